@@ -1,0 +1,5 @@
+import sys
+
+from cio_jax.cli import main
+
+sys.exit(main())

@@ -1,0 +1,83 @@
+"""The JAX parameter pytree of the vehicle.
+
+Every field is an array (traced): changing a mass, a gain or a thrust coefficient
+never recompiles.  Sizes (number of rotors) are shapes, hence static.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+
+class VehicleParams(NamedTuple):
+    total_mass: jnp.ndarray           # m_t [kg]
+    wheel_mass: jnp.ndarray           # m_w [kg]
+    body_inertia: jnp.ndarray         # (3,) diag, body alone [kg m^2]
+    c_t: jnp.ndarray                  # C_T [N/(rev/s)^2]
+    c_q: jnp.ndarray                  # C_Q [N m/(rev/s)^2]
+    rotor_pos: jnp.ndarray            # (n, 3) body frame [m]
+    rotor_axis: jnp.ndarray           # (n, 3) unit thrust axes, body frame
+    rotor_spin: jnp.ndarray           # (n,) +1 / -1
+    max_rotor_speed: jnp.ndarray      # [rev/s]
+    motor_time_constant: jnp.ndarray  # [s]
+    pwm_coeffs: jnp.ndarray           # (3,) a, b, c of T = a pwm^2 + b pwm + c
+    wheel_radius: jnp.ndarray         # r [m]
+    wheel_spin_inertia: jnp.ndarray   # J [kg m^2]
+    wheel_transverse_inertia: jnp.ndarray  # [kg m^2]
+    half_shaft: jnp.ndarray           # L [m]
+    bearing_damping: jnp.ndarray      # [N m s/rad]
+    gains: jnp.ndarray                # (3,) K_f, K_M, K_we [1/s]
+
+    @classmethod
+    def from_config(cls, cfg, dtype=None) -> "VehicleParams":
+        az = np.deg2rad(np.asarray(cfg.rotor_azimuth_deg, dtype=np.float64))
+        rho = cfg.arm_length
+        pos = np.stack([rho * np.cos(az), rho * np.sin(az),
+                        cfg.layer_offset * np.asarray(cfg.rotor_layer, dtype=np.float64)], axis=-1)
+        axis = np.tile(np.array([0.0, 0.0, 1.0]), (cfg.n_rotors, 1))
+        f = lambda x: jnp.asarray(x, dtype=dtype if dtype is not None else jnp.result_type(float))
+        return cls(
+            total_mass=f(cfg.total_mass),
+            wheel_mass=f(cfg.wheel_mass),
+            body_inertia=f(cfg.body_inertia),
+            c_t=f(cfg.c_t),
+            c_q=f(cfg.c_q),
+            rotor_pos=f(pos),
+            rotor_axis=f(axis),
+            rotor_spin=f(np.asarray(cfg.rotor_spin, dtype=np.float64)),
+            max_rotor_speed=f(cfg.max_rotor_speed),
+            motor_time_constant=f(cfg.motor_time_constant),
+            pwm_coeffs=f([cfg.pwm.a, cfg.pwm.b, cfg.pwm.c]),
+            wheel_radius=f(cfg.wheel_radius),
+            wheel_spin_inertia=f(cfg.wheel_spin_inertia),
+            wheel_transverse_inertia=f(cfg.wheel_transverse_inertia),
+            half_shaft=f(cfg.half_shaft),
+            bearing_damping=f(cfg.bearing_damping),
+            gains=f([cfg.force_gain, cfg.moment_gain, cfg.wheel_torque_gain]),
+        )
+
+
+def system_inertia(p: VehicleParams) -> jnp.ndarray:
+    """I_sys (3x3) about the system CoM, body axes (SPEC section 3).
+
+    I_sys = I_body + 2 diag(J_t, 0, J_t) + 2 m_w L^2 diag(1, 0, 1) + 2 J e_y e_y^T.
+    The wheel spin J appears here because the wheels turn with the body about y
+    (gamma_y); their spin relative to the body enters H separately.
+    """
+    jt, j = p.wheel_transverse_inertia, p.wheel_spin_inertia
+    orb = 2.0 * p.wheel_mass * p.half_shaft**2
+    d = p.body_inertia + jnp.stack([2 * jt + orb, 2 * j, 2 * jt + orb])
+    return jnp.diag(d)
+
+
+def angular_momentum(p: VehicleParams, gyro: jnp.ndarray, wheel_rate: jnp.ndarray) -> jnp.ndarray:
+    """Total angular momentum about the CoM in body axes: H = I_sys gamma + J (w_l + w_r) e_y.
+
+    ``wheel_rate`` is (..., 2) = (omega_left, omega_right), relative to the body.
+    """
+    spin = p.wheel_spin_inertia * (wheel_rate[..., 0] + wheel_rate[..., 1])
+    h = jnp.einsum("ij,...j->...i", system_inertia(p), gyro)
+    return h + jnp.stack([jnp.zeros_like(spin), spin, jnp.zeros_like(spin)], axis=-1)
