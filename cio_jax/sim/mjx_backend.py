@@ -1,0 +1,139 @@
+"""MJX backend: vmap over episodes, scan over time, compiled once per shape.
+
+Per-episode obstacle poses and contact properties are *data* (batched fields of the
+``mjx.Model``: ``body_pos``, ``body_quat``, ``geom_friction``, ``geom_solref``), so a
+new seed or parameter value never recompiles; only (episodes, steps) are static.
+The controller and mission are the same JAX functions the native backend calls.
+MJX is the backend for accelerators and differentiable simulation; on a 2-core CPU
+the native backend is ~100x faster (BENCHMARKS.md).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from cio_jax.model.mjcf import ContactProps, load_model
+from cio_jax.sim import controller as ctl
+from cio_jax.sim.core import SENSOR_DIM, CtrlState, Recording, SimSettings, control_step
+from cio_jax.sim.mission import EpisodeMission, init_state
+from cio_jax.sim.native import initial_qpos, obstacle_body_ids, obstacle_geom_ids, tyre_geom_ids
+
+
+def contact_block(m, d, tyre_sets, floor_ids, obs_ids):
+    """The native contact-sensor block (2 wheels x {obs, floor} x [found, force, torque,
+    pos, normal]) computed from MJX contact data, with the native sensors' signs
+    (force/torque on the partner, normal from the wheel towards the partner)."""
+    from mujoco.mjx._src import support
+
+    c = d._impl.contact
+    if c.geom1.shape[0] == 0:
+        return jnp.zeros((2 * 2 * 13,), d.qpos.dtype)
+    f6, idx = support.contact_force_dim(m, d, 3)
+    f_c = jnp.zeros((c.geom1.shape[0], 3), d.qpos.dtype).at[idx].set(f6[:, :3])
+    frame = c.frame.reshape(-1, 3, 3)
+    f_w = jnp.einsum("ci,cij->cj", f_c, frame)            # world force on geom2 from geom1
+    active = (c.dist < 0) & (jnp.sum(f_w**2, -1) > 1e-12)
+    out = []
+    for tyres in tyre_sets:
+        in1, in2 = jnp.isin(c.geom1, tyres), jnp.isin(c.geom2, tyres)
+        other = jnp.where(in2, c.geom1, c.geom2)
+        on_wheel = jnp.where(in2[:, None], f_w, -f_w)          # force on the wheel
+        n_wheel_to_partner = jnp.where(in2[:, None], -frame[:, 0], frame[:, 0])
+        for partner in (obs_ids, floor_ids):
+            sel = active & (in1 | in2) & jnp.isin(other, partner)
+            w = jnp.where(sel, jnp.linalg.norm(on_wheel, axis=-1), 0.0)
+            F = jnp.sum(on_wheel * sel[:, None], axis=0)
+            wsum = jnp.sum(w)
+            pos = jnp.sum(c.pos * w[:, None], axis=0) / jnp.where(wsum > 0, wsum, 1.0)
+            tq = jnp.sum(jnp.cross(c.pos - pos, on_wheel) * sel[:, None], axis=0)
+            k = jnp.argmax(w)
+            normal = jnp.where(wsum > 0, n_wheel_to_partner[k], 0.0)
+            out += [jnp.sum(sel).astype(d.qpos.dtype)[None], -F, -tq, pos, normal]
+    return jnp.concatenate(out)
+
+
+class MjxBackend:
+    name = "mjx"
+
+    def __init__(self, cfg, scenario, settings: SimSettings = SimSettings(), chunk: int = 256,
+                 gains: ctl.ControllerGains | None = None):
+        self.cfg, self.scenario, self.settings = cfg, scenario, settings
+        self.template = scenario.template()
+        self.model = load_model(cfg, self.template, ContactProps(), settings.timestep, contact_sensors=False)
+        self.mx = mjx.put_model(self.model)
+        self.obs_ids = obstacle_geom_ids(self.model, self.template)
+        self.body_ids = obstacle_body_ids(self.model, self.template)
+        self.tyre_ids = tyre_geom_ids(self.model)
+        self.params = cfg.params()
+        self.gains = gains if gains is not None else ctl.ControllerGains.default()
+        self.chunk = chunk
+        self._run = jax.jit(self._build(), static_argnames=("n_steps",))
+        self.compiles = 0
+
+    def _episode_fields(self, batch):
+        """Per-episode model fields (E, ...) as arrays."""
+        E = len(batch)
+        mov = self.body_ids >= 0
+        bpos = np.broadcast_to(np.asarray(self.model.body_pos), (E,) + self.model.body_pos.shape).copy()
+        bquat = np.broadcast_to(np.asarray(self.model.body_quat), (E,) + self.model.body_quat.shape).copy()
+        bpos[:, self.body_ids[mov]] = batch.obstacle_pos[:, mov]
+        bquat[:, self.body_ids[mov]] = batch.obstacle_quat[:, mov]
+        fr = np.broadcast_to(np.asarray(self.model.geom_friction), (E,) + self.model.geom_friction.shape).copy()
+        sr = np.broadcast_to(np.asarray(self.model.geom_solref), (E,) + self.model.geom_solref.shape).copy()
+        ids = np.concatenate([self.obs_ids, self.tyre_ids])
+        fr[:, ids, 0] = batch.friction[:, None]
+        sr[:, ids, 0] = batch.timeconst[:, None]
+        sr[:, ids, 1] = batch.dampratio[:, None]
+        return jnp.asarray(bpos), jnp.asarray(bquat), jnp.asarray(fr), jnp.asarray(sr)
+
+    def _build(self):
+        mx, p, gains = self.mx, self.params, self.gains
+        kind, S = self.scenario.mission, self.settings.substeps
+        dt = jnp.asarray(self.settings.timestep)
+        dt_ctrl = self.settings.sample_time
+        n_rot = self.cfg.n_rotors
+        hover = float(np.sqrt(self.cfg.total_mass * 9.81 / (self.cfg.c_t * n_rot)))
+        half = len(self.tyre_ids) // 2
+        tyre_sets = (jnp.asarray(self.tyre_ids[:half]), jnp.asarray(self.tyre_ids[half:]))
+        floor_ids = jnp.asarray(self.obs_ids[:1])   # template index 0 is the floor
+        obs_ids = jnp.asarray(self.obs_ids[1:]) if len(self.obs_ids) > 1 else jnp.asarray([-7])
+
+        def episode(bpos, bquat, fr, sr, qpos0, em, n_steps):
+            m = mx.replace(body_pos=bpos, body_quat=bquat, geom_friction=fr, geom_solref=sr)
+            d = mjx.make_data(m).replace(qpos=qpos0)
+            d = mjx.forward(m, d)
+            cs = CtrlState(init_state(em), jnp.full((n_rot,), hover, qpos0.dtype))
+            sens_of = lambda d: jnp.concatenate([d.sensordata, contact_block(m, d, tyre_sets, floor_ids, obs_ids)])
+
+            def ctrl_step(carry, k):
+                d, cs = carry
+                t = k * dt_ctrl
+                cs, ctrl, n_end = control_step(p, gains, kind, S, dt, em, cs, t, d.qpos, d.qvel, sens_of(d))
+
+                def phys(d, u):
+                    return mjx.step(m, d.replace(ctrl=u)), None
+
+                d, _ = jax.lax.scan(phys, d, ctrl.astype(d.qpos.dtype))
+                return (d, cs), (d.qpos, d.qvel, sens_of(d), n_end)
+
+            _, out = jax.lax.scan(ctrl_step, (d, cs), jnp.arange(n_steps, dtype=qpos0.dtype))
+            return out
+
+        def run(bpos, bquat, fr, sr, qpos0, em, n_steps):
+            self.compiles += 1  # runs at trace time only
+            f = lambda a, b, c, e, q, m_: episode(a, b, c, e, q, m_, n_steps)
+            return jax.vmap(f)(bpos, bquat, fr, sr, qpos0, em)
+
+        return run
+
+    def run(self, batch, n_steps: int) -> Recording:
+        bpos, bquat, fr, sr = self._episode_fields(batch)
+        qpos0 = jnp.asarray(initial_qpos(self.model, batch))
+        em = EpisodeMission.from_batch(batch)
+        qpos, qvel, sens, rotor = self._run(bpos, bquat, fr, sr, qpos0, em, n_steps=n_steps)
+        time = (np.arange(n_steps) + 1) * self.settings.sample_time
+        return Recording(time, np.asarray(qpos), np.asarray(qvel), np.asarray(sens), np.asarray(rotor))

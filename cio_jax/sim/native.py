@@ -1,0 +1,142 @@
+"""Native MuJoCo backend: ``mujoco.rollout`` (multithreaded C) in chunks of
+``substeps`` physics steps, with the JAX controller vectorised over the batch
+between chunks.
+
+The per-episode obstacle poses and contact properties are written into a pool of
+model copies made once per run (``rollout`` accepts one model per episode when the
+models share a size signature), so nothing is recompiled or re-parsed per episode.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import rollout
+
+from cio_jax.model.mjcf import WHEEL_NAMES, ContactProps, load_model
+from cio_jax.sim import controller as ctl
+from cio_jax.sim.core import SENSOR_DIM, CtrlState, Recording, SimSettings, batched_control_step
+from cio_jax.sim.mission import EpisodeMission, init_state
+
+
+def obstacle_geom_ids(m: mujoco.MjModel, template) -> np.ndarray:
+    return np.array([m.geom(o.name).id for o in template], dtype=np.int64)
+
+
+def obstacle_body_ids(m: mujoco.MjModel, template) -> np.ndarray:
+    """Body ids of the movable obstacles (-1 for the floor, which is a world geom)."""
+    return np.array([m.body(f"{o.name}_body").id if o.kind != "floor" else -1 for o in template], dtype=np.int64)
+
+
+def tyre_geom_ids(m: mujoco.MjModel) -> np.ndarray:
+    return np.array([i for i in range(m.ngeom) if m.geom(i).name.startswith(tuple(f"{w}_tyre" for w in WHEEL_NAMES))])
+
+
+def apply_episode(m: mujoco.MjModel, batch, i: int, obs_ids, body_ids, tyre_ids) -> None:
+    """Write episode i's obstacle poses and contact properties into model m.
+    (The floor, template index 0, stays where it is.)"""
+    mov = body_ids >= 0
+    m.body_pos[body_ids[mov]] = batch.obstacle_pos[i][mov]
+    m.body_quat[body_ids[mov]] = batch.obstacle_quat[i][mov]
+    ids = np.concatenate([obs_ids, tyre_ids])
+    m.geom_friction[ids, 0] = batch.friction[i]
+    m.geom_solref[ids, 0] = batch.timeconst[i]
+    m.geom_solref[ids, 1] = batch.dampratio[i]
+
+
+def initial_qpos(m: mujoco.MjModel, batch) -> np.ndarray:
+    n = len(batch)
+    qpos = np.zeros((n, m.nq))
+    qpos[:, :3] = batch.init_pos
+    qpos[:, 3] = np.cos(batch.init_yaw / 2)
+    qpos[:, 6] = np.sin(batch.init_yaw / 2)
+    qpos[:, 7:9] = batch.init_wheel
+    return qpos
+
+
+class NativeBackend:
+    """Simulate batches of episodes with native MuJoCo."""
+
+    name = "native"
+
+    def __init__(self, cfg, scenario, settings: SimSettings = SimSettings(), chunk: int = 256,
+                 nthread: int | None = None, gains: ctl.ControllerGains | None = None):
+        self.cfg, self.scenario, self.settings = cfg, scenario, settings
+        self.template = scenario.template()
+        self.model = load_model(cfg, self.template, ContactProps(), settings.timestep)
+        if self.model.nsensordata != SENSOR_DIM:
+            raise RuntimeError(f"sensor layout: expected {SENSOR_DIM} values, model has {self.model.nsensordata}")
+        self.chunk = chunk
+        self.nthread = nthread or max(1, min(os.cpu_count() or 1, 8))
+        self.obs_ids = obstacle_geom_ids(self.model, self.template)
+        self.body_ids = obstacle_body_ids(self.model, self.template)
+        self.tyre_ids = tyre_geom_ids(self.model)
+        self.params = cfg.params()
+        self.gains = gains if gains is not None else ctl.ControllerGains.default()
+        self._step = jax.jit(batched_control_step(self.params, self.gains, scenario.mission, settings.substeps,
+                                                  jnp.asarray(settings.timestep)))
+        self._pool: list[mujoco.MjModel] = []
+        self._datas = [mujoco.MjData(self.model) for _ in range(self.nthread)]
+        self._spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        self._nstate = mujoco.mj_stateSize(self.model, self._spec)
+        d = mujoco.MjData(self.model)
+        self._qpos_slice = slice(1, 1 + self.model.nq)
+        self._qvel_slice = slice(1 + self.model.nq, 1 + self.model.nq + self.model.nv)
+        del d
+
+    def _models(self, n: int) -> list[mujoco.MjModel]:
+        while len(self._pool) < n:
+            self._pool.append(copy.copy(self.model))
+        return self._pool[:n]
+
+    def initial_state(self, batch) -> np.ndarray:
+        m = self.model
+        d = mujoco.MjData(m)
+        qpos = initial_qpos(m, batch)
+        out = np.zeros((len(batch), self._nstate))
+        for i in range(len(batch)):
+            d.qpos[:] = qpos[i]
+            d.qvel[:] = 0.0
+            d.time = 0.0
+            mujoco.mj_getState(m, d, out[i], self._spec)
+        return out
+
+    def run(self, batch, n_steps: int) -> Recording:
+        """Simulate ``len(batch)`` episodes for ``n_steps`` control steps."""
+        E = len(batch)
+        models = self._models(E)
+        for i in range(E):
+            apply_episode(models[i], batch, i, self.obs_ids, self.body_ids, self.tyre_ids)
+        S = self.settings.substeps
+        state = self.initial_state(batch)
+        em = EpisodeMission.from_batch(batch)
+        hover = float(np.sqrt(self.cfg.total_mass * 9.81 / (self.cfg.c_t * self.cfg.n_rotors)))
+        cs = CtrlState(jax.vmap(init_state)(em), jnp.full((E, self.cfg.n_rotors), hover))
+        nq, nv, nu = self.model.nq, self.model.nv, self.model.nu
+        rec_q = np.zeros((E, n_steps, nq))
+        rec_v = np.zeros((E, n_steps, nv))
+        rec_s = np.zeros((E, n_steps, SENSOR_DIM))
+        rec_n = np.zeros((E, n_steps, nu))
+        sens = np.zeros((E, SENSOR_DIM))
+        st_out = np.zeros((E, S, self._nstate))
+        sd_out = np.zeros((E, S, SENSOR_DIM))
+        dt_ctrl = self.settings.sample_time
+        for k in range(n_steps):
+            t = jnp.asarray(k * dt_ctrl)
+            cs, ctrl, n_end = self._step(em, cs, t, jnp.asarray(state[:, self._qpos_slice]),
+                                         jnp.asarray(state[:, self._qvel_slice]), jnp.asarray(sens))
+            rollout.rollout(models, self._datas, state, np.asarray(ctrl, np.float64), nstep=S,
+                            state=st_out, sensordata=sd_out, skip_checks=True, persistent_pool=True)
+            state = st_out[:, -1].copy()
+            sens = sd_out[:, -1]
+            rec_q[:, k] = state[:, self._qpos_slice]
+            rec_v[:, k] = state[:, self._qvel_slice]
+            rec_s[:, k] = sens
+            rec_n[:, k] = np.asarray(n_end)
+        time = (np.arange(n_steps) + 1) * dt_ctrl
+        return Recording(time, rec_q, rec_v, rec_s, rec_n)
