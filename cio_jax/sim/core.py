@@ -6,7 +6,9 @@ period).  Per control step, for each episode: the mission picks a velocity setpo
 from the true state, the controller computes rotor-speed commands, the motor lag
 gives the rotor speed at each physics substep, and ``ctrl`` (= thrust C_T n^2 per
 rotor) is handed to the physics for those substeps.  Samples are taken at the end
-of each control step.
+of each control step, at the instant before its last physics substep (MuJoCo
+evaluates sensors and contact forces at the start of a step): sample k is at
+t = (k + 1) T_s - dt, and the state, the IMU and the contact truth all refer to it.
 """
 
 from __future__ import annotations

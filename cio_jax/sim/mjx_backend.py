@@ -115,10 +115,11 @@ class MjxBackend:
                 cs, ctrl, n_end = control_step(p, gains, kind, S, dt, em, cs, t, d.qpos, d.qvel, sens_of(d))
 
                 def phys(d, u):
-                    return mjx.step(m, d.replace(ctrl=u)), None
+                    return mjx.step(m, d.replace(ctrl=u)), (d.qpos, d.qvel)
 
-                d, _ = jax.lax.scan(phys, d, ctrl.astype(d.qpos.dtype))
-                return (d, cs), (d.qpos, d.qvel, sens_of(d), n_end)
+                d, (qs, vs) = jax.lax.scan(phys, d, ctrl.astype(d.qpos.dtype))
+                # as native: sensors of a step describe its start, so sample the state there too
+                return (d, cs), (qs[-1], vs[-1], sens_of(d), n_end)
 
             _, out = jax.lax.scan(ctrl_step, (d, cs), jnp.arange(n_steps, dtype=qpos0.dtype))
             return out
@@ -135,5 +136,5 @@ class MjxBackend:
         qpos0 = jnp.asarray(initial_qpos(self.model, batch))
         em = EpisodeMission.from_batch(batch)
         qpos, qvel, sens, rotor = self._run(bpos, bquat, fr, sr, qpos0, em, n_steps=n_steps)
-        time = (np.arange(n_steps) + 1) * self.settings.sample_time
+        time = (np.arange(n_steps) + 1) * self.settings.sample_time - self.settings.timestep
         return Recording(time, np.asarray(qpos), np.asarray(qvel), np.asarray(sens), np.asarray(rotor))

@@ -132,11 +132,15 @@ class NativeBackend:
                                          jnp.asarray(state[:, self._qvel_slice]), jnp.asarray(sens))
             rollout.rollout(models, self._datas, state, np.asarray(ctrl, np.float64), nstep=S,
                             state=st_out, sensordata=sd_out, skip_checks=True, persistent_pool=True)
+            # MuJoCo computes sensors (and contact forces) at the start of a step, before
+            # integrating: sample k is the instant before the last substep, for the
+            # state and the sensors alike.
+            before = st_out[:, -2] if S > 1 else state
+            rec_q[:, k] = before[:, self._qpos_slice]
+            rec_v[:, k] = before[:, self._qvel_slice]
             state = st_out[:, -1].copy()
             sens = sd_out[:, -1]
-            rec_q[:, k] = state[:, self._qpos_slice]
-            rec_v[:, k] = state[:, self._qvel_slice]
             rec_s[:, k] = sens
             rec_n[:, k] = np.asarray(n_end)
-        time = (np.arange(n_steps) + 1) * dt_ctrl
+        time = (np.arange(n_steps) + 1) * dt_ctrl - self.settings.timestep
         return Recording(time, rec_q, rec_v, rec_s, rec_n)

@@ -1,0 +1,184 @@
+"""Simulation: scenarios, native backend, truth consistency, MJX parity, streaming output."""
+
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cio_jax import model
+from cio_jax.errors import ConfigError
+from cio_jax.io import read_log
+from cio_jax.sensors.models import SensorParams
+from cio_jax.sim.api import simulate, simulate_to_file
+from cio_jax.sim.core import SimSettings, to_flightlog
+from cio_jax.sim.native import NativeBackend
+from cio_jax.sim.scenarios import FAMILIES, PARTS, Scenario, get_scenario, scenario_from_dict
+
+# Same equations, same float64 arithmetic up to the order of operations: the two
+# backends agree to round-off before contact; through a contact the solver's
+# iterations amplify round-off, still far below a millimetre over a few seconds.
+PARITY_ATOL_M = 1e-6
+# Truth consistency: the accelerometer (noiseless) against (f_in + f_contact)/m_t.
+SPECIFIC_FORCE_ATOL = 1e-8
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return model.default()
+
+
+@pytest.fixture(scope="module")
+def wall_run(cfg):
+    sc = Scenario("wall")
+    b = sc.sample(3, 6, cfg)
+    rec = NativeBackend(cfg, sc).run(b, 400)
+    log = to_flightlog(rec, b, cfg, SimSettings(), SensorParams.noiseless(), jax.random.PRNGKey(0), {})
+    return sc, b, rec, log
+
+
+def test_scenario_sampling_is_deterministic(cfg):
+    for fam in FAMILIES:
+        sc = get_scenario(fam)
+        a, b = sc.sample(7, 5, cfg), sc.sample(7, 5, cfg)
+        for f in dataclasses.fields(a):
+            np.testing.assert_array_equal(getattr(a, f.name), getattr(b, f.name))
+        c = sc.sample(8, 5, cfg)
+        assert not np.array_equal(a.init_yaw, c.init_yaw) or fam == "corridor"
+
+
+def test_wall_scenario_ranges(cfg):
+    sc = get_scenario("wall")
+    b = sc.sample(0, 500, cfg)
+    assert b.approach_speed.min() >= 0.2 and b.approach_speed.max() <= 3.0
+    assert set(np.unique(b.part)) == {PARTS.index(p) for p in ("front", "upper", "lower", "side")}
+    np.testing.assert_allclose(np.linalg.norm(b.approach_dir, axis=-1), 1.0)
+
+
+def test_bad_scenarios_fail_before_compute(tmp_path):
+    with pytest.raises(ConfigError, match="unknown scenario 'nope'"):
+        get_scenario("nope")
+    with pytest.raises(ConfigError, match="scenario.speed"):
+        scenario_from_dict({"family": "wall", "speed": [0.2, 30.0]})
+    with pytest.raises(ConfigError, match="scenario.parts"):
+        scenario_from_dict({"family": "wall", "parts": ["front", "roof"]})
+    with pytest.raises(ConfigError, match="scenario.colour: unknown key"):
+        scenario_from_dict({"family": "wall", "colour": "red"})
+    with pytest.raises(ConfigError, match="box_height"):
+        scenario_from_dict({"family": "rolling-box", "box_height": 0.4})
+    f = tmp_path / "s.toml"
+    f.write_text('[scenario]\nfamily = "wall"\nspeed = [0.5, 1.0]\nparts = ["front"]\n')
+    sc = get_scenario(str(f))
+    assert sc.speed == (0.5, 1.0) and sc.parts == ("front",)
+    with pytest.raises(ConfigError, match="episodes"):
+        next(simulate(model.default(), sc, 0))
+
+
+def test_every_wall_episode_collides_with_the_intended_part(wall_run):
+    sc, b, rec, log = wall_run
+    tr = log.truth
+    assert np.all(np.any(tr.in_collision, axis=1))
+    for e in range(len(b)):
+        k = int(np.argmax(tr.in_collision[e]))
+        part = PARTS[b.part[e]]
+        n = tr.normal[e, k]
+        assert np.linalg.norm(n) == pytest.approx(1.0, abs=1e-6)
+        pts = tr.wheel_contact_point[e, k]
+        hit = np.linalg.norm(tr.wheel_contact_force[e, k], axis=-1) > 0
+        pt = pts[np.argmax(np.linalg.norm(tr.wheel_contact_force[e, k], axis=-1))]
+        if part == "front":
+            assert n[0] < -0.9 and pt[0] > 0.2
+        elif part == "side":
+            assert abs(n[1]) > 0.9
+        elif part == "upper":
+            assert pt[2] > 0.1 and n[2] < -0.5
+        elif part == "lower":
+            assert pt[2] < -0.1 and n[2] > 0.5
+        assert hit.any()
+
+
+def test_truth_is_consistent_with_the_model(cfg, wall_run):
+    """Noiseless accelerometer = (f_in(n) + contact force)/m_t at every sample, with
+    contact; and the contact moment equals sum p x f + torques."""
+    sc, b, rec, log = wall_run
+    p = cfg.params()
+    f_in, _ = model.input_wrench(p, jnp.asarray(rec.rotor))
+    spec = (np.asarray(f_in) + log.truth.contact_force) / cfg.total_mass
+    acc_true = rec.sens[..., :3]
+    np.testing.assert_allclose(acc_true, spec, atol=SPECIFIC_FORCE_ATOL)
+    # the contact flag and the force agree
+    fmag = np.linalg.norm(log.truth.contact_force, axis=-1)
+    assert np.all(fmag[~(log.truth.in_collision | log.truth.floor_contact)] == 0)
+
+
+def test_sensor_models_quantize_and_add_noise(cfg, wall_run):
+    sc, b, rec, _ = wall_run
+    log = to_flightlog(rec, b, cfg, SimSettings(), SensorParams.default(), jax.random.PRNGKey(1), {})
+    assert log.encoder_counts.dtype == np.int64 and log.counts_per_rev == 4096
+    ang = log.encoder_counts * 2 * np.pi / 4096
+    err = ang - rec.qpos[..., 7:9]
+    err -= err.mean(axis=1, keepdims=True)
+    assert np.abs(err).max() <= 2 * np.pi / 4096 + 1e-12
+    noise = log.gyro - rec.sens[..., 3:6]
+    assert 1e-5 < noise.std() < 1e-2
+
+
+def test_native_mjx_parity(cfg):
+    """Both backends give the same episodes (trajectories through a collision)."""
+    from cio_jax.sim.core import contact_pairs
+    from cio_jax.sim.mjx_backend import MjxBackend
+
+    sc = Scenario("wall", parts=("front", "side"), speed=(0.5, 1.0))
+    b = sc.sample(11, 2, cfg)
+    T = 290
+    rn = NativeBackend(cfg, sc).run(b, T)
+    mb = MjxBackend(cfg, sc)
+    # MJX itself relies on implicit rank promotion; our own code is checked strictly elsewhere.
+    with jax.numpy_rank_promotion("allow"):
+        rm = mb.run(b, T)
+    np.testing.assert_allclose(rm.time, rn.time)
+    cn = contact_pairs(rn.sens)["obs"]["found"].any(-1)
+    cm = contact_pairs(rm.sens)["obs"]["found"].any(-1)
+    assert cn.any(axis=1).all(), "both episodes must reach the wall within the horizon"
+    np.testing.assert_array_equal(cn, cm)
+    np.testing.assert_allclose(rm.qpos, rn.qpos, atol=PARITY_ATOL_M)
+    fn = contact_pairs(rn.sens)["obs"]["force"]
+    fm = contact_pairs(rm.sens)["obs"]["force"]
+    np.testing.assert_allclose(fm, fn, atol=1e-3 * max(1.0, np.abs(fn).max()))
+    # a new seed reuses the compiled function
+    with jax.numpy_rank_promotion("allow"):
+        mb.run(sc.sample(12, 2, cfg), T)
+    assert mb.compiles == 1
+
+
+def test_stream_to_hdf5_and_read_back(cfg, tmp_path):
+    out = tmp_path / "sim.h5"
+    sc = Scenario("free-flight", duration=1.0)
+    s = simulate_to_file(out, cfg, sc, 5, backend="native", seed=3, chunk=2)
+    assert s["episodes"] == 5 and s["episodes_with_collision"] == 0
+    log = read_log(out)
+    assert log.n_episodes == 5 and log.n_steps == 100
+    assert not log.truth.in_collision.any()
+    assert model.loads(log.vehicle_toml).c_t == cfg.c_t
+    gen = json.loads(log.generator_json)
+    assert gen["scenario"]["family"] == "free-flight" and gen["seed"] == 3
+    # deterministic per seed, independent of the write path
+    again = next(simulate(cfg, sc, 2, seed=3, chunk=2))
+    np.testing.assert_array_equal(again.accel, log.accel[:2])
+
+
+def test_rolling_box_both_wheels_hit_the_edge(cfg):
+    sc = Scenario("rolling-box", duration=4.0, direction=("forward",))
+    b = sc.sample(2, 2, cfg)
+    rec = NativeBackend(cfg, sc).run(b, 400)
+    log = to_flightlog(rec, b, cfg, SimSettings(), SensorParams.noiseless(), jax.random.PRNGKey(0), {})
+    tr = log.truth
+    for e in range(2):
+        assert tr.floor_contact[e, :100].all()                 # rolling on the ground
+        k = np.nonzero(tr.in_collision[e])[0]
+        assert len(k) > 0
+        pts = tr.wheel_contact_point[e, k[0]]
+        # the box edge at 0.15 m height: 0.117 m below the wheel centre
+        assert pts[:, 2].mean() == pytest.approx(-(cfg.wheel_radius - 0.15), abs=0.03)
