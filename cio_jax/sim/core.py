@@ -126,10 +126,15 @@ def to_flightlog(rec: Recording, batch, cfg, settings: SimSettings, sensor_param
     f_wheel = to_body(f_obs + f_flr)                                  # (E, T, 2, 3)
     pt_world = np.where(c["obs"]["found"][..., None], r_obs, np.where(c["floor"]["found"][..., None], r_flr, 0.0))
     pt_body = to_body(pt_world)
-    in_coll = np.any(c["obs"]["found"], axis=-1)
-    fmag = np.linalg.norm(f_obs, axis=-1)
-    w = np.argmax(fmag, axis=-1)
-    n_world = np.take_along_axis(c["obs"]["normal"], w[..., None, None], axis=-2)[..., 0, :]
+    # A collision is any contact with an obstacle, and, while flying, with the floor
+    # (a touchdown is a collision for the estimator; rolling on it is not).
+    flying = (batch.rolling < 0.5)[:, None, None]
+    floor_coll = c["floor"]["found"] & flying
+    in_coll = np.any(c["obs"]["found"] | floor_coll, axis=-1)
+    cand_f = np.concatenate([np.linalg.norm(f_obs, axis=-1), np.linalg.norm(f_flr, axis=-1) * floor_coll], axis=-1)
+    cand_n = np.concatenate([c["obs"]["normal"], c["floor"]["normal"]], axis=-2)
+    w = np.argmax(cand_f, axis=-1)
+    n_world = np.take_along_axis(cand_n, w[..., None, None], axis=-2)[..., 0, :]
     n_world = np.where(in_coll[..., None], n_world, 0.0)
     truth = Truth(
         position=pos, velocity=to_body(qvel[..., :3]), quat=quat, angular_velocity=qvel[..., 3:6],

@@ -174,10 +174,12 @@ def _sample_wall(sc: Scenario, rng, n: int, cfg) -> EpisodeBatch:
     axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
     axis = np.where(flat[:, None], axis, np.array([0.0, 0.0, 1.0]))  # vertical walls: tilt in the horizontal plane
     d = _rodrigues(-n_world, axis, inc)
-    h0 = np.where(part == PARTS.index("ceiling"), 1.2, np.where(part == PARTS.index("floor"), 2.2, 1.6))
+    base = np.maximum(0.15, 1.5 * speed)  # distance flown along d before contact
+    # start high enough that a downward approach (lower-part walls) meets the wall, not the floor
+    h0 = np.where(part == PARTS.index("ceiling"), 1.2, np.maximum(1.6, 1.0 + base * np.maximum(-d[:, 2], 0.0)))
     p0 = np.stack([np.zeros(n), np.zeros(n), h0], axis=-1)
     sup = _support(cfg, -n_body)
-    gap = np.maximum(0.15, 1.5 * speed) * np.cos(inc)  # distance along the normal to cover
+    gap = base * np.cos(inc)  # distance along the normal to cover
     pos = np.tile(np.array(sc.template()[1].point, dtype=float), (n, 3, 1))
     quat = np.tile(np.array([1.0, 0, 0, 0]), (n, 3, 1))
     pos[:, 0] = 0.0
