@@ -106,8 +106,11 @@ class NativeBackend:
             mujoco.mj_getState(m, d, out[i], self._spec)
         return out
 
-    def run(self, batch, n_steps: int) -> Recording:
-        """Simulate ``len(batch)`` episodes for ``n_steps`` control steps."""
+    def run(self, batch, n_steps: int, record_ctrl: bool = False) -> Recording:
+        """Simulate ``len(batch)`` episodes for ``n_steps`` control steps.
+
+        ``record_ctrl`` keeps every physics step's ``ctrl`` in ``self.last_ctrl``
+        (E, n_steps * substeps, nu), for replaying the run open-loop (benchmarks)."""
         E = len(batch)
         models = self._models(E)
         for i in range(E):
@@ -126,11 +129,22 @@ class NativeBackend:
         st_out = np.zeros((E, S, self._nstate))
         sd_out = np.zeros((E, S, SENSOR_DIM))
         dt_ctrl = self.settings.sample_time
+        self.last_ctrl = np.zeros((E, n_steps * S, nu)) if record_ctrl else None
+        # The jitted controller sees a fixed batch size (the chunk size): a ragged last
+        # chunk is padded (rows repeated) instead of recompiled.
+        P = max(E, self.chunk)
+        pad = (lambda x: np.concatenate([x, np.repeat(x[:1], P - E, axis=0)])) if P > E else (lambda x: x)
+        padj = lambda tree: jax.tree.map(lambda x: jnp.asarray(pad(np.asarray(x))), tree)
+        em, cs = padj(em), padj(cs)
         for k in range(n_steps):
             t = jnp.asarray(k * dt_ctrl)
-            cs, ctrl, n_end = self._step(em, cs, t, jnp.asarray(state[:, self._qpos_slice]),
-                                         jnp.asarray(state[:, self._qvel_slice]), jnp.asarray(sens))
-            rollout.rollout(models, self._datas, state, np.asarray(ctrl, np.float64), nstep=S,
+            cs, ctrl, n_end = self._step(em, cs, t, jnp.asarray(pad(state[:, self._qpos_slice])),
+                                         jnp.asarray(pad(state[:, self._qvel_slice])), jnp.asarray(pad(sens)))
+            ctrl, n_end = ctrl[:E], n_end[:E]
+            ctrl = np.asarray(ctrl, np.float64)
+            if record_ctrl:
+                self.last_ctrl[:, k * S:(k + 1) * S] = ctrl
+            rollout.rollout(models, self._datas, state, ctrl, nstep=S,
                             state=st_out, sensordata=sd_out, skip_checks=True, persistent_pool=True)
             # MuJoCo computes sensors (and contact forces) at the start of a step, before
             # integrating: sample k is the instant before the last substep, for the
