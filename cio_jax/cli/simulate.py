@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 
-from cio_jax.cli._common import print_json, progress_bar
+from cio_jax.cli._common import enable_x64, print_json, progress_bar
 from cio_jax.sim.scenarios import FAMILIES
 
 
@@ -20,7 +20,8 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--config", metavar="FILE", help="vehicle TOML (default: built-in Rollocopter)")
     p.add_argument("--chunk", type=int, default=256, help="episodes simulated (and written) per chunk")
-    p.add_argument("--encoder-bits", type=int, default=12)
+    p.add_argument("--encoder-bits", type=int, default=None,
+                   help="encoder resolution R (2^R counts/rev; default 12, or the scenario file's [sensors])")
     p.add_argument("--out", required=True, metavar="FILE.h5")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=run)
@@ -29,23 +30,28 @@ def register(sub) -> None:
 def run(args) -> int:
     from cio_jax import model
     from cio_jax.errors import CLIError
-    from cio_jax.sensors.models import SensorSpec
+    from cio_jax.sensors.models import sensors_from_dict
     from cio_jax.sim.api import simulate_to_file
     from cio_jax.sim.core import SimSettings
-    from cio_jax.sim.scenarios import get_scenario
+    from cio_jax.sim.scenarios import load_scenario
 
     if args.episodes < 1:
         raise CLIError(f"--episodes: expected an integer >= 1, got {args.episodes}")
     if args.chunk < 1:
         raise CLIError(f"--chunk: expected an integer >= 1, got {args.chunk}")
+    enable_x64()
     cfg = model.load(args.config)
-    scenario = get_scenario(args.scenario)
-    settings = SimSettings(sensors=SensorSpec(encoder_bits=args.encoder_bits).check())
+    scenario, sensors = load_scenario(args.scenario)
+    if args.encoder_bits is not None:
+        sensors = {**sensors, "encoder_bits": args.encoder_bits}
+    spec, sensor_params = sensors_from_dict(sensors, source=args.scenario)
+    settings = SimSettings(sensors=spec)
     update, close = progress_bar(args.episodes, f"simulate {scenario.family}", not args.json and args.episodes > args.chunk)
     t0 = time.perf_counter()
     try:
         summary = simulate_to_file(args.out, cfg, scenario, args.episodes, backend=args.backend, seed=args.seed,
-                                   settings=settings, chunk=min(args.chunk, args.episodes), progress=update)
+                                   settings=settings, sensor_params=sensor_params,
+                                   chunk=min(args.chunk, args.episodes), progress=update)
     finally:
         close()
     summary["wall_time_s"] = time.perf_counter() - t0

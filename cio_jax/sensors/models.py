@@ -8,7 +8,9 @@ IMU (per axis): y = sat(x + b + w),  w ~ N(0, density^2 / T_s) white,
 b[k+1] = b[k] + N(0, rw^2 T_s) (random walk), initial bias ~ N(0, bias0^2).
 Encoder: counts = floor(theta * cpr / 2 pi + offset) as int64 (offset uniform in
 [0, 1) count: the unknown phase of the code wheel), held between samples.
-Rotor speed: n + N(0, sigma_n^2); PWM: the config's quadratic inverted.
+Rotor speed: n + N(0, sigma_n^2); PWM: the config's quadratic inverted (the PWM
+that commands the true speed, quantised to 1 us).  AHRS (optional): the true attitude
+rotated by a small random rotation (``ahrs_sigma`` rad per axis, white).
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ class SensorParams(NamedTuple):
     gyro_bias0: jnp.ndarray        # [rad/s]
     gyro_range: jnp.ndarray        # [rad/s]
     rotor_speed_sigma: jnp.ndarray  # [rev/s]
+    ahrs_sigma: jnp.ndarray        # [rad] per axis
 
     @classmethod
     def default(cls, dtype=None):
@@ -39,14 +42,14 @@ class SensorParams(NamedTuple):
         f = lambda x: jnp.asarray(x, dtype=dtype if dtype is not None else jnp.result_type(float))
         return cls(accel_density=f(2.0e-3), accel_bias_rw=f(1.0e-4), accel_bias0=f(0.02), accel_range=f(16 * 9.81),
                    gyro_density=f(1.7e-4), gyro_bias_rw=f(2.0e-6), gyro_bias0=f(1.0e-3),
-                   gyro_range=f(math.radians(2000.0)), rotor_speed_sigma=f(0.5))
+                   gyro_range=f(math.radians(2000.0)), rotor_speed_sigma=f(0.5), ahrs_sigma=f(math.radians(0.5)))
 
     @classmethod
     def noiseless(cls, dtype=None):
         d = cls.default(dtype)
         z = jnp.zeros_like(d.accel_density)
         return d._replace(accel_density=z, accel_bias_rw=z, accel_bias0=z, gyro_density=z, gyro_bias_rw=z,
-                          gyro_bias0=z, rotor_speed_sigma=z)
+                          gyro_bias0=z, rotor_speed_sigma=z, ahrs_sigma=z)
 
 
 class SensorSpec(NamedTuple):
@@ -55,17 +58,46 @@ class SensorSpec(NamedTuple):
     encoder_bits: int = 12         # counts per revolution = 2**bits
     encoder_decimation: int = 1    # encoder sampled every k base samples (held in between)
     ahrs: bool = False             # also output an attitude (truth + small noise)
+    rotor: str = "speed"           # rotor readings: "speed", "pwm" or "both"
 
     def check(self) -> "SensorSpec":
         if not (isinstance(self.encoder_bits, int) and 1 <= self.encoder_bits <= 30):
             raise ConfigError(f"sensors.encoder_bits: expected an integer in [1, 30], got {self.encoder_bits!r}")
         if not (isinstance(self.encoder_decimation, int) and self.encoder_decimation >= 1):
             raise ConfigError(f"sensors.encoder_decimation: expected an integer >= 1, got {self.encoder_decimation!r}")
+        if not isinstance(self.ahrs, bool):
+            raise ConfigError(f"sensors.ahrs: expected true or false, got {self.ahrs!r}")
+        if self.rotor not in ("speed", "pwm", "both"):
+            raise ConfigError(f"sensors.rotor: expected 'speed', 'pwm' or 'both', got {self.rotor!r}")
         return self
 
     @property
     def counts_per_rev(self) -> int:
         return 2 ** self.encoder_bits
+
+
+_SPEC_KEYS = {"encoder_bits": int, "encoder_decimation": int, "ahrs": bool, "rotor": str}
+
+
+def sensors_from_dict(d: dict, source: str = "<dict>") -> tuple[SensorSpec, SensorParams]:
+    """The ``[sensors]`` table of a scenario file: any SensorSpec or SensorParams field
+    (SI units, see the class docs); unknown keys are errors naming the key."""
+    base = SensorParams.default()
+    spec_kw, par_kw = {}, {}
+    for k, v in d.items():
+        if k in _SPEC_KEYS:
+            spec_kw[k] = v
+        elif k in SensorParams._fields:
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise ConfigError(f"sensors.{k}: expected a finite number >= 0, got {v!r}")
+            par_kw[k] = jnp.asarray(float(v), dtype=base.accel_density.dtype)
+        else:
+            raise ConfigError(f"sensors.{k}: unknown key in {source}; expected one of "
+                              f"{sorted(list(_SPEC_KEYS) + list(SensorParams._fields))}")
+    for k in ("accel_range", "gyro_range"):
+        if k in par_kw and float(par_kw[k]) <= 0:
+            raise ConfigError(f"sensors.{k}: expected > 0, got {float(par_kw[k])}")
+    return SensorSpec(**spec_kw).check(), base._replace(**par_kw)
 
 
 def _imu_axis(key, x, dt, density, rw, bias0, rng_limit):
@@ -85,13 +117,33 @@ class SensorOutputs(NamedTuple):
     accel: jnp.ndarray           # (E, T, 3)
     gyro: jnp.ndarray            # (E, T, 3)
     encoder_counts: jnp.ndarray  # (E, T, 2) int
-    rotor_speed: jnp.ndarray     # (E, T, n)
+    rotor_speed: jnp.ndarray     # (E, T, n) or None
+    rotor_pwm: jnp.ndarray       # (E, T, n) or None
+    attitude: jnp.ndarray        # (E, T, 4) or None
     saturated: jnp.ndarray       # (E, T) bool, any IMU axis clipped
 
 
-def apply_sensors(key, spec: SensorSpec, sp: SensorParams, dt, accel, gyro, wheel_angle, rotor_speed) -> SensorOutputs:
-    """Turn true signals (E, T, ...) into sensor readings."""
-    ka, kg, ke, kn = jax.random.split(key, 4)
+def speed_to_pwm(vehicle, n):
+    """Invert T = a pwm^2 + b pwm + c for T = C_T n^2 (the larger root), clipped to the
+    PWM range.  ``vehicle`` is a VehicleParams; n in rev/s."""
+    a, b, c = vehicle.pwm_coeffs[0], vehicle.pwm_coeffs[1], vehicle.pwm_coeffs[2]
+    T = vehicle.c_t * n**2
+    disc = jnp.maximum(b * b - 4 * a * (c - T), 0.0)
+    return (-b + jnp.sqrt(disc)) / (2 * a)
+
+
+def _quat_mul(p, q):
+    pw, px, py, pz = p[..., 0], p[..., 1], p[..., 2], p[..., 3]
+    qw, qx, qy, qz = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return jnp.stack([pw * qw - px * qx - py * qy - pz * qz, pw * qx + px * qw + py * qz - pz * qy,
+                      pw * qy - px * qz + py * qw + pz * qx, pw * qz + px * qy - py * qx + pz * qw], axis=-1)
+
+
+def apply_sensors(key, spec: SensorSpec, sp: SensorParams, dt, accel, gyro, wheel_angle, rotor_speed,
+                  quat=None, vehicle=None, pwm_range=(1000.0, 2000.0)) -> SensorOutputs:
+    """Turn true signals (E, T, ...) into sensor readings.  ``quat`` (true attitude) is
+    needed with ``spec.ahrs``; ``vehicle`` (VehicleParams) for PWM readings."""
+    ka, kg, ke, kn, kq = jax.random.split(key, 5)
     a, sat_a = _imu_axis(ka, accel, dt, sp.accel_density, sp.accel_bias_rw, sp.accel_bias0, sp.accel_range)
     g, sat_g = _imu_axis(kg, gyro, dt, sp.gyro_density, sp.gyro_bias_rw, sp.gyro_bias0, sp.gyro_range)
     cpr = spec.counts_per_rev
@@ -101,5 +153,19 @@ def apply_sensors(key, spec: SensorSpec, sp: SensorParams, dt, accel, gyro, whee
         T = counts.shape[1]
         idx = (jnp.arange(T) // spec.encoder_decimation) * spec.encoder_decimation
         counts = counts[:, idx]
-    n = rotor_speed + jax.random.normal(kn, rotor_speed.shape, rotor_speed.dtype) * sp.rotor_speed_sigma
-    return SensorOutputs(a, g, counts, jnp.maximum(n, 0.0), sat_a | sat_g)
+    n = jnp.maximum(rotor_speed + jax.random.normal(kn, rotor_speed.shape, rotor_speed.dtype) * sp.rotor_speed_sigma, 0.0)
+    pwm = None
+    if spec.rotor in ("pwm", "both"):
+        if vehicle is None:
+            raise ConfigError("sensors.rotor: PWM readings need the vehicle's PWM map")
+        pwm = jnp.clip(jnp.round(speed_to_pwm(vehicle, rotor_speed)), pwm_range[0], pwm_range[1])
+    att = None
+    if spec.ahrs:
+        if quat is None:
+            raise ConfigError("sensors.ahrs: an AHRS output needs the true attitude")
+        rv = jax.random.normal(kq, quat.shape[:-1] + (3,), quat.dtype) * sp.ahrs_sigma
+        dq = jnp.concatenate([jnp.ones(quat.shape[:-1] + (1,), quat.dtype), 0.5 * rv], axis=-1)
+        dq = dq / jnp.linalg.norm(dq, axis=-1, keepdims=True)
+        att = _quat_mul(quat, dq)
+        att = att * jnp.sign(att[..., :1] + 1e-30)
+    return SensorOutputs(a, g, counts, n if spec.rotor in ("speed", "both") else None, pwm, att, sat_a | sat_g)

@@ -144,11 +144,14 @@ def to_flightlog(rec: Recording, batch, cfg, settings: SimSettings, sensor_param
         normal=to_body(n_world), floor_contact=np.any(c["floor"]["found"], axis=-1))
     dt = settings.sample_time
     so = apply_sensors(key, settings.sensors, sensor_params, jnp.asarray(dt), jnp.asarray(sens[..., 0:3]),
-                       jnp.asarray(sens[..., 3:6]), jnp.asarray(sens[..., 6:8]), jnp.asarray(rec.rotor, jnp.float64))
+                       jnp.asarray(sens[..., 3:6]), jnp.asarray(sens[..., 6:8]), jnp.asarray(rec.rotor),
+                       quat=jnp.asarray(quat), vehicle=cfg.params(), pwm_range=(cfg.pwm.pwm_min, cfg.pwm.pwm_max))
+    opt = lambda x: None if x is None else np.asarray(x, np.float64)
     time = np.broadcast_to(rec.time[None, :], (E, T)).astype(np.float64)
     return FlightLog(
         time=np.ascontiguousarray(time), accel=np.asarray(so.accel, np.float64), gyro=np.asarray(so.gyro, np.float64),
         mode=np.broadcast_to(batch.rolling[:, None], (E, T)).astype(np.int8),
         encoder_counts=np.asarray(so.encoder_counts).astype(np.int64), counts_per_rev=settings.sensors.counts_per_rev,
-        rotor_speed=np.asarray(so.rotor_speed, np.float64), truth=truth, vehicle_toml=cfg.to_toml(),
+        rotor_speed=opt(so.rotor_speed), rotor_pwm=opt(so.rotor_pwm), attitude=opt(so.attitude),
+        truth=truth, vehicle_toml=cfg.to_toml(),
         generator_json=json.dumps(generator), source="sim")

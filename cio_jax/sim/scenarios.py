@@ -348,10 +348,16 @@ def scenario_from_dict(d: dict[str, Any], source: str = "<dict>") -> Scenario:
 
 def get_scenario(name_or_file: str | None) -> Scenario:
     """A family name (``wall``, ``free-flight``, ...) or a TOML file with a [scenario] table."""
+    return load_scenario(name_or_file)[0]
+
+
+def load_scenario(name_or_file: str | None) -> tuple[Scenario, dict]:
+    """(Scenario, the file's ``[sensors]`` table or {}) from a family name or a TOML file.
+    A file may hold only the tables ``scenario`` and ``sensors``."""
     if name_or_file is None:
-        return Scenario("wall")
+        return Scenario("wall"), {}
     if name_or_file in FAMILIES:
-        return Scenario(name_or_file)
+        return Scenario(name_or_file), {}
     p = Path(name_or_file)
     if p.suffix == ".toml" or p.exists():
         if not p.is_file():
@@ -362,5 +368,11 @@ def get_scenario(name_or_file: str | None) -> Scenario:
             raise ConfigError(f"--scenario: {p} is not valid TOML ({e})") from None
         if "scenario" not in data or not isinstance(data["scenario"], dict):
             raise ConfigError(f"scenario: {p} has no [scenario] table")
-        return scenario_from_dict(data["scenario"], source=str(p))
+        extra = sorted(set(data) - {"scenario", "sensors"})
+        if extra:
+            raise ConfigError(f"{extra[0]}: unknown table in {p}; expected [scenario] and optionally [sensors]")
+        sensors = data.get("sensors", {})
+        if not isinstance(sensors, dict):
+            raise ConfigError(f"sensors: expected a table in {p}")
+        return scenario_from_dict(data["scenario"], source=str(p)), sensors
     raise ConfigError(f"--scenario: unknown scenario {name_or_file!r}; expected one of {', '.join(FAMILIES)} or a .toml file")
