@@ -126,13 +126,14 @@ def test_sensor_models_quantize_and_add_noise(cfg, wall_run):
 
 
 def test_native_mjx_parity(cfg):
-    """Both backends give the same episodes (trajectories through a collision)."""
+    """Both backends give the same episodes: trajectories through a collision and the
+    retreat after it (4 s), and so the same per-episode statistics."""
     from cio_jax.sim.core import contact_pairs
     from cio_jax.sim.mjx_backend import MjxBackend
 
     sc = Scenario("wall", parts=("front", "side"), speed=(0.5, 1.0))
     b = sc.sample(11, 2, cfg)
-    T = 290
+    T = 400
     rn = NativeBackend(cfg, sc).run(b, T)
     mb = MjxBackend(cfg, sc)
     # MJX itself relies on implicit rank promotion; our own code is checked strictly elsewhere.
@@ -147,6 +148,9 @@ def test_native_mjx_parity(cfg):
     fn = contact_pairs(rn.sens)["obs"]["force"]
     fm = contact_pairs(rm.sens)["obs"]["force"]
     np.testing.assert_allclose(fm, fn, atol=1e-3 * max(1.0, np.abs(fn).max()))
+    # statistics over the whole episodes: contact duration and peak force
+    np.testing.assert_array_equal(cn.sum(axis=1), cm.sum(axis=1))
+    np.testing.assert_allclose(np.abs(fm).max(axis=(1, 2, 3)), np.abs(fn).max(axis=(1, 2, 3)), rtol=1e-3)
     # a new seed reuses the compiled function
     with jax.numpy_rank_promotion("allow"):
         mb.run(sc.sample(12, 2, cfg), T)

@@ -1,0 +1,21 @@
+"""Simulation: scenarios -> MuJoCo (native or MJX) -> sensors -> FlightLog.
+
+Public API::
+
+    simulate(cfg, scenario, episodes, *, backend="native", seed=0, settings=SimSettings(),
+             sensor_params=None, chunk=256, progress=None) -> iterator of FlightLog chunks
+    simulate_to_file(path, cfg, scenario, episodes, **same) -> summary dict
+    Scenario(family, ...), get_scenario(name_or_file), load_scenario(...), FAMILIES, PARTS
+    SimSettings(timestep=0.002, substeps=5, sensors=SensorSpec())
+    NativeBackend, MjxBackend (cio_jax.sim.mjx_backend; imports MJX)
+
+See docs/simulation.md.
+"""
+
+from cio_jax.sim.api import BACKENDS, make_backend, simulate, simulate_to_file
+from cio_jax.sim.core import SimSettings, to_flightlog
+from cio_jax.sim.native import NativeBackend
+from cio_jax.sim.scenarios import FAMILIES, PARTS, EpisodeBatch, Scenario, get_scenario, load_scenario
+
+__all__ = ["BACKENDS", "FAMILIES", "PARTS", "EpisodeBatch", "NativeBackend", "Scenario", "SimSettings",
+           "get_scenario", "load_scenario", "make_backend", "simulate", "simulate_to_file", "to_flightlog"]
