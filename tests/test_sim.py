@@ -46,7 +46,7 @@ def test_scenario_sampling_is_deterministic(cfg):
         for f in dataclasses.fields(a):
             np.testing.assert_array_equal(getattr(a, f.name), getattr(b, f.name))
         c = sc.sample(8, 5, cfg)
-        assert not np.array_equal(a.init_yaw, c.init_yaw) or fam == "corridor"
+        assert not np.array_equal(a.friction, c.friction)
 
 
 def test_wall_scenario_ranges(cfg):
@@ -186,3 +186,32 @@ def test_rolling_box_both_wheels_hit_the_edge(cfg):
         pts = tr.wheel_contact_point[e, k[0]]
         # the box edge at 0.15 m height: 0.117 m below the wheel centre
         assert pts[:, 2].mean() == pytest.approx(-(cfg.wheel_radius - 0.15), abs=0.03)
+
+
+@pytest.mark.parametrize("family,parts", [
+    ("table2", {"front": lambda n, pt: n[0] < -0.9, "lower": lambda n, pt: pt[2] < -0.1 and n[2] > 0.5,
+                "upper": lambda n, pt: pt[2] > 0.1 and n[2] < -0.5}),
+    ("table3", {"front": lambda n, pt: n[0] < -0.9, "back": lambda n, pt: n[0] > 0.9}),
+])
+def test_paper_schedules(cfg, family, parts):
+    """Tables 2 and 3: collisions at the listed times (within 1 s) on the listed parts
+    (first 36 s of each schedule, to keep the test short)."""
+    from cio_jax.sim.scenarios import SCHEDULES
+
+    sc = Scenario(family, duration=36.0)
+    b = sc.sample(0, 1, cfg)
+    rec = NativeBackend(cfg, sc).run(b, 3600)
+    log = to_flightlog(rec, b, cfg, SimSettings(), SensorParams.noiseless(), jax.random.PRNGKey(0), {})
+    tr = log.truth
+    ic = tr.in_collision[0]
+    onsets = np.nonzero(ic & ~np.r_[False, ic[:-1]])[0]
+    expected = [(t, part) for t, part, _ in SCHEDULES[family] if t < 35]
+    for t, part in expected:
+        near = onsets[np.abs(log.time[0, onsets] - t) < 1.0]
+        assert len(near), f"no collision within 1 s of {t} s"
+        k = near[0]
+        w = np.argmax(np.linalg.norm(tr.wheel_contact_force[0, k], axis=-1))
+        assert parts[part](tr.normal[0, k], tr.wheel_contact_point[0, k, w]), (t, part, tr.normal[0, k])
+    # and no collision far from the schedule
+    times = log.time[0, onsets]
+    assert all(min(abs(tt - t) for t, _ in expected) < 2.0 for tt in times)

@@ -31,12 +31,15 @@ class ControllerGains(NamedTuple):
     max_tilt: jnp.ndarray     # [rad]
     max_accel: jnp.ndarray    # horizontal acceleration limit [m/s^2]
     rolling_lift: jnp.ndarray  # fraction of m_t g carried by the rotors when rolling
+    max_yaw_rate: jnp.ndarray  # [rad/s]
+    yaw_authority: jnp.ndarray  # fraction of the hover yaw authority the yaw loop may use
 
     @classmethod
     def default(cls, dtype=None):
         f = lambda x: jnp.asarray(x, dtype=dtype if dtype is not None else jnp.result_type(float))
         return cls(vel=f([2.0, 2.0, 2.5]), att=f([60.0, 60.0, 20.0]), rate=f([14.0, 14.0, 8.0]),
-                   max_tilt=f(0.6), max_accel=f(4.0), rolling_lift=f(0.55))
+                   max_tilt=f(0.6), max_accel=f(4.0), rolling_lift=f(0.55), max_yaw_rate=f(1.0),
+                   yaw_authority=f(0.4))
 
 
 def _vee(m: jnp.ndarray) -> jnp.ndarray:
@@ -74,7 +77,12 @@ def command(p: VehicleParams, g: ControllerGains, quat, vel_world, gyro, v_sp, y
     thrust = jnp.dot(f_des, R[:, 2])
     I = jnp.diagonal(system_inertia(p))
     w_des = -g.att / g.rate * e_R
+    # yaw has little authority (rotor drag torques): limit its rate and moment so that a
+    # yaw manoeuvre never saturates the rotors needed for thrust, roll and pitch
+    w_des = w_des.at[2].set(jnp.clip(w_des[2], -g.max_yaw_rate, g.max_yaw_rate))
     moment = I * g.rate * (w_des - gyro) + jnp.cross(gyro, I * gyro)
+    yaw_cap = g.yaw_authority * 8.0 * p.c_q * (p.total_mass * GRAVITY / (8.0 * p.c_t))
+    moment = moment.at[2].set(jnp.clip(moment[2], -yaw_cap, yaw_cap))
     alloc = allocate(p, jnp.concatenate([thrust[None], moment]))
     return alloc.speed, alloc.saturated
 

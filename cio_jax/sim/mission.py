@@ -8,7 +8,11 @@ static integer per family.
   ``retreat_speed`` for ``retreat_time``, then hover;
 * bounce: fly along ``approach_dir``; at every new collision reflect the setpoint
   about the contact normal (paper eq. 16);
-* free: sums of sinusoids on (v_x, v_y, v_z, yaw rate) plus a weak position hold.
+* free: sums of sinusoids on (v_x, v_y, v_z, yaw rate) plus a weak position hold;
+* schedule: a list of approaches; before each one's start time, hold the position of
+  its staging point (with its yaw); from the start, approach along its direction; at
+  its collision, back away along the normal for ``retreat_time``, then go to the next
+  staging point.
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from cio_jax.sim.scenarios import MISSION_APPROACH, MISSION_BOUNCE, MISSION_FREE
+from cio_jax.sim.scenarios import MISSION_APPROACH, MISSION_BOUNCE, MISSION_FREE, MISSION_SCHEDULE
 
 
 class MissionState(NamedTuple):
@@ -41,6 +45,11 @@ class EpisodeMission(NamedTuple):
     sine_amp: jnp.ndarray
     sine_freq: jnp.ndarray
     sine_phase: jnp.ndarray
+    sched_start: jnp.ndarray
+    sched_dir: jnp.ndarray
+    sched_speed: jnp.ndarray
+    sched_yaw: jnp.ndarray
+    sched_stage: jnp.ndarray
 
     @classmethod
     def from_batch(cls, b, dtype=None):
@@ -50,7 +59,7 @@ class EpisodeMission(NamedTuple):
 
 def init_state(em: EpisodeMission) -> MissionState:
     z = jnp.zeros_like(em.t_go)
-    return MissionState(phase=z, t_event=z - 1e3, v_sp=em.approach_dir * em.approach_speed,
+    return MissionState(phase=z - 1.0, t_event=z - 1e3, v_sp=em.approach_dir * em.approach_speed,
                         was_contact=jnp.zeros(z.shape, bool))
 
 
@@ -66,7 +75,7 @@ def setpoint(kind: int, em: EpisodeMission, st: MissionState, t, pos, contact, n
 
     onset = contact & ~st.was_contact & (t >= em.t_go)
     if kind == MISSION_APPROACH:
-        phase = st.phase
+        phase = jnp.maximum(st.phase, 0.0)
         phase = jnp.where((phase == 0) & (t >= em.t_go), 1, phase)
         hit = onset & (phase <= 1)
         t_event = jnp.where(hit, t, st.t_event)
@@ -88,4 +97,27 @@ def setpoint(kind: int, em: EpisodeMission, st: MissionState, t, pos, contact, n
         go = t >= em.t_go
         v_sp = jnp.where(go, v_new, jnp.zeros(3, pos.dtype))
         return v_sp, em.init_yaw, MissionState(st.phase, jnp.where(onset, t, st.t_event), v_new, contact)
+    if kind == MISSION_SCHEDULE:
+        # phase = index of the last event whose collision happened (-1: none yet)
+        started = em.sched_start <= t
+        j = jnp.sum(started) - 1                                   # current event (-1: none)
+        jc = jnp.clip(j, 0, em.sched_start.shape[0] - 1)
+        approaching = (j >= 0) & (st.phase < j)
+        hit = onset & approaching
+        phase = jnp.where(hit, j.astype(st.phase.dtype), st.phase)
+        t_event = jnp.where(hit, t, st.t_event)
+        away = jnp.where(em.rolling > 0.5, -em.sched_dir[jc], normal_world)
+        away = jnp.where(hit, away, st.v_sp)
+        retreating = (~approaching | hit) & (t - t_event < em.retreat_time)
+        nxt = jnp.clip(j + 1, 0, em.sched_start.shape[0] - 1)
+        target = jnp.where(approaching, em.sched_stage[jc], em.sched_stage[nxt])
+        hold = target - pos
+        hn = jnp.sqrt(jnp.sum(hold**2) + 1e-12)
+        hold = hold * jnp.minimum(1.0, 1.0 / hn)                  # at most 1 m/s, gain 1/s
+        v_sp = jnp.where(approaching, em.sched_speed[jc] * em.sched_dir[jc],
+                         jnp.where(retreating, em.retreat_speed * away, hold))
+        # before an event starts, hold its staging point
+        v_sp = jnp.where(j < 0, jnp.clip(em.sched_stage[0] - pos, -1.0, 1.0), v_sp)
+        yaw = jnp.where(approaching | (j < 0), em.sched_yaw[jc], em.sched_yaw[nxt])
+        return v_sp, yaw, MissionState(phase, t_event, away, contact)
     raise ValueError(f"mission kind {kind}")

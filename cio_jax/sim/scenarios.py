@@ -14,7 +14,10 @@ Families (``FAMILIES``):
 * ``free-flight``: rich manoeuvres (sums of sinusoids, yaw) with no contact, for
   system identification;
 * ``corridor``: fly down a corridor of two parallel walls, bouncing off them;
-* ``maze``: bounce through a field of box pillars.
+* ``maze``: bounce through a field of box pillars;
+* ``table2``, ``table3``: one long flight (100 s) / roll (85 s) in a walled room with
+  collisions at the times and on the wheel parts of the paper's Tables 2 and 3
+  (``SCHEDULES``), including the paper's 53 s case as a slow, small contact.
 
 Every plane and box collides with the capsule tyres in both backends.
 """
@@ -37,7 +40,23 @@ FAR = 500.0  # unused obstacles are parked this far away
 PARTS = ("front", "upper", "lower", "side", "floor", "ceiling")
 
 # Mission kinds (a static code per family, executed branchlessly in JAX).
-MISSION_APPROACH, MISSION_FREE, MISSION_BOUNCE = 0, 1, 2
+MISSION_APPROACH, MISSION_FREE, MISSION_BOUNCE, MISSION_SCHEDULE = 0, 1, 2, 3
+N_EVENTS = 12  # schedule slots per episode (unused slots never start)
+
+# The paper's collision schedules.  Table 2 lists ten times but only five parts
+# (F, F, FW, FU, FL(45 deg)); our reading cycles those five over the ten times, with
+# the 53 s collision made the paper's "small, slow contact" (0.05 m/s).  Parts:
+# front / lower (FW) / upper (FU) / front-left at 45 deg yaw (FL) / back (B, rolling).
+# Entries: (contact time [s], part, approach speed [m/s]).
+SCHEDULES = {
+    "table2": ((20, "front", 1.0), (24, "front", 1.0), (30, "lower", 1.0), (34, "upper", 1.0),
+               (53, "front", 0.05), (61, "front-left", 1.0), (67, "front", 1.0), (78, "lower", 1.0),
+               (85, "upper", 1.0), (90, "front-left", 1.0)),
+    "table3": ((16, "front", 0.8), (26, "front", 0.8), (32, "back", 0.8), (34, "front", 0.8), (41, "front", 0.8),
+               (52, "front", 0.8), (78, "front", 0.8)),
+}
+ROOM = 3.0  # half width of the flying schedule room [m]
+ROOM_ROLL = 1.0  # half length of the rolling corridor (front and back walls) [m]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,6 +81,11 @@ class EpisodeBatch:
     sine_freq: np.ndarray         # (n, 4, M) [rad/s]
     sine_phase: np.ndarray        # (n, 4, M)
     part: np.ndarray              # (n,) int index into PARTS (-1 where not applicable)
+    sched_start: np.ndarray       # (n, N_EVENTS) approach start times [s] (1e9: unused)
+    sched_dir: np.ndarray         # (n, N_EVENTS, 3) approach directions (world)
+    sched_speed: np.ndarray       # (n, N_EVENTS)
+    sched_yaw: np.ndarray         # (n, N_EVENTS) yaw during the approach
+    sched_stage: np.ndarray       # (n, N_EVENTS, 3) staging point the approach starts from
 
     def __len__(self) -> int:
         return self.init_pos.shape[0]
@@ -75,7 +99,7 @@ class Scenario:
     """A scenario family with its parameter ranges (validated)."""
 
     family: str
-    duration: float = 4.0
+    duration: float | None = None   # [s]; None: the family's default (4 s; table2 100 s, table3 85 s)
     speed: tuple[float, float] = (0.2, 3.0)
     incidence_deg: tuple[float, float] = (0.0, 70.0)
     parts: tuple[str, ...] = ("front", "upper", "lower", "side")
@@ -86,10 +110,14 @@ class Scenario:
     corridor_width: float = 2.0
     direction: tuple[str, ...] = ("forward", "backward")
 
+    def __post_init__(self):
+        if self.duration is None:
+            object.__setattr__(self, "duration", {"table2": 100.0, "table3": 85.0}.get(self.family, 4.0))
+
     @property
     def mission(self) -> int:
-        return {"free-flight": MISSION_FREE, "corridor": MISSION_BOUNCE, "maze": MISSION_BOUNCE}.get(
-            self.family, MISSION_APPROACH)
+        return {"free-flight": MISSION_FREE, "corridor": MISSION_BOUNCE, "maze": MISSION_BOUNCE,
+                "table2": MISSION_SCHEDULE, "table3": MISSION_SCHEDULE}.get(self.family, MISSION_APPROACH)
 
     def template(self) -> tuple[Plane | Box, ...]:
         """The obstacle geoms (their poses here are placeholders; per-episode poses
@@ -108,6 +136,8 @@ class Scenario:
             return (floor, Plane("wall_l", (0, FAR, 0), (0, -1, 0)), Plane("wall_r", (0, -FAR, 0), (0, 1, 0)))
         if self.family == "maze":
             return (floor,) + tuple(Box(f"pillar{i}", far, (0.25, 0.25, 2.0)) for i in range(_MAZE_PILLARS))
+        if self.family in ("table2", "table3"):
+            return (floor,) + tuple(Box(f"room{i}", far, (_HALF_THICK, 2 * ROOM, 3.0)) for i in range(4))
         raise ConfigError(f"scenario.family: unknown {self.family!r}; expected one of {FAMILIES}")
 
     # -- sampling -------------------------------------------------------------
@@ -119,7 +149,7 @@ class Scenario:
 
 
 _MAZE_PILLARS = 6
-FAMILIES = ("wall", "rolling-wall", "rolling-box", "free-flight", "corridor", "maze")
+FAMILIES = ("wall", "rolling-wall", "rolling-box", "free-flight", "corridor", "maze", "table2", "table3")
 
 
 def _quat_z_to(n: np.ndarray) -> np.ndarray:
@@ -153,6 +183,9 @@ def _common(sc: Scenario, rng, n: int) -> dict[str, Any]:
         t_go=np.full(n, 0.5), retreat_speed=np.full(n, 0.5), retreat_time=np.full(n, 1.0),
         sine_amp=np.zeros((n, 4, M)), sine_freq=np.ones((n, 4, M)), sine_phase=np.zeros((n, 4, M)),
         part=np.full(n, -1, dtype=np.int64),
+        sched_start=np.full((n, N_EVENTS), 1e9), sched_dir=np.tile([1.0, 0, 0], (n, N_EVENTS, 1)),
+        sched_speed=np.zeros((n, N_EVENTS)), sched_yaw=np.zeros((n, N_EVENTS)),
+        sched_stage=np.zeros((n, N_EVENTS, 3)),
     )
 
 
@@ -288,8 +321,110 @@ def _sample_maze(sc: Scenario, rng, n: int, cfg) -> EpisodeBatch:
                         rolling=np.zeros(n), approach_dir=d, approach_speed=speed, **c)
 
 
+def _qmul(p, q):
+    pw, px, py, pz = p
+    qw, qx, qy, qz = q
+    return (pw * qw - px * qx - py * qy - pz * qz, pw * qx + px * qw + py * qz - pz * qy,
+            pw * qy - px * qz + py * qw + pz * qx, pw * qz + px * qy - py * qx + pz * qw)
+
+
+def _qrot(q, v):
+    w, x, y, z = q
+    R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                  [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                  [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    return R @ np.asarray(v, float)
+
+
+_HALF_THICK = 0.1
+
+
+def room_walls(rolling: bool) -> list[tuple[tuple, tuple]]:
+    """Poses (centre, quat) of the four room boxes, template indices 1..4 (box local x
+    is the thickness axis): +x vertical wall; +y overhang leaning 45 deg into the room
+    (its face looks down: upper-part hits); -x ramp leaning 45 deg out (its face looks
+    up: lower-part hits); -y vertical wall.  Rolling: vertical walls at +-x only."""
+    c, s = math.cos(math.pi / 8), math.sin(math.pi / 8)
+    r2 = math.sqrt(0.5)
+    yaw90 = (math.cos(math.pi / 4), 0.0, 0.0, math.sin(math.pi / 4))
+    if rolling:
+        return [((ROOM_ROLL + _HALF_THICK, 0.0, 2.0), (1.0, 0, 0, 0)), ((0.0, FAR, 0.0), yaw90),
+                ((-ROOM_ROLL - _HALF_THICK, 0.0, 2.0), (1.0, 0, 0, 0)), ((0.0, -FAR, 0.0), yaw90)]
+    # the tilted faces cross the room's edge (|x|, |y| = ROOM) at the flight height 1.6 m
+    h = 1.6
+    over_n = np.array([0.0, -r2, -r2])
+    ramp_n = np.array([r2, 0.0, r2])
+    over_c = tuple(np.array([0.0, ROOM, h]) - _HALF_THICK * over_n)
+    ramp_c = tuple(np.array([-ROOM, 0.0, h]) - _HALF_THICK * ramp_n)
+    return [((ROOM + _HALF_THICK, 0.0, 2.0), (1.0, 0, 0, 0)),
+            (over_c, _qmul((c, s, 0.0, 0.0), yaw90)),
+            (ramp_c, (c, 0.0, -s, 0.0)),
+            ((0.0, -ROOM - _HALF_THICK, 2.0), yaw90)]
+
+
+def _inner_face(centre, quat):
+    """(unit normal into the room, a point of the inner face) of a room box."""
+    a = _qrot(quat, (1.0, 0.0, 0.0))
+    n = a if np.dot(a, -np.asarray(centre)) > 0 else -a
+    return n, np.asarray(centre) + _HALF_THICK * n
+
+
+# part -> (approach direction (world), yaw during the approach, room wall index)
+_SCHEDULE_PARTS = {
+    "front": ((1.0, 0.0, 0.0), 0.0, 0),
+    "front-left": ((1.0, 0.0, 0.0), -math.pi / 4, 0),
+    "upper": ((0.0, 1.0, 0.0), math.pi / 2, 1),
+    "lower": ((-1.0, 0.0, 0.0), math.pi, 2),
+    "back": ((-1.0, 0.0, 0.0), 0.0, 2),
+}
+
+
+def _sample_schedule(sc: Scenario, rng, n: int, cfg) -> EpisodeBatch:
+    """The paper's schedules (SCHEDULES); seeds vary the contact properties and jitter
+    the approach start times by +-0.2 s."""
+    c = _common(sc, rng, n)
+    rolling = sc.family == "table3"
+    h = cfg.wheel_radius + 0.002 if rolling else 1.6
+    walls = room_walls(rolling)
+    for j, (t_hit, part, speed) in enumerate(SCHEDULES[sc.family]):
+        d, yaw, wi = _SCHEDULE_PARTS[part]
+        d = np.asarray(d)
+        nrm, face = _inner_face(*walls[wi])
+        x0 = np.array([0.0, 0.0, h])
+        dist0 = float(np.dot(nrm, x0 - face))                 # centre-to-face distance at x0
+        n_body = _rotz(np.array([-yaw]), (-nrm)[None])[0]      # towards the wall, body frame
+        sup = float(_support(cfg, n_body))
+        # path covered at speed before contact (rolling: short, Table 3 has hits 2 s apart)
+        gap = 0.5 if rolling else (max(0.6, 1.2 * speed) if speed >= 0.5 else 0.25)
+        cosang = float(-np.dot(d, nrm))
+        lam = (dist0 - sup - gap * cosang) / cosang
+        stage = x0 + lam * d
+        jitter = rng.uniform(-0.2, 0.2, n)
+        c["sched_start"][:, j] = t_hit - gap / speed - 0.8 + jitter
+        c["sched_dir"][:, j] = d
+        c["sched_speed"][:, j] = speed
+        c["sched_yaw"][:, j] = yaw
+        c["sched_stage"][:, j] = stage
+    K = len(sc.template())
+    pos = np.zeros((n, K, 3))
+    quat = np.tile(np.array([1.0, 0, 0, 0]), (n, K, 1))
+    for i, (p, q) in enumerate(walls):
+        pos[:, i + 1] = p
+        quat[:, i + 1] = q
+    J = len(SCHEDULES[sc.family])
+    c["sched_stage"][:, J:] = c["sched_stage"][:, J - 1:J]   # after the last event: stay there
+    c["sched_yaw"][:, J:] = c["sched_yaw"][:, J - 1:J]
+    c["retreat_speed"] = np.full(n, 0.3 if rolling else 0.5)
+    c["t_go"] = np.zeros(n)
+    p0 = np.tile(c["sched_stage"][0, 0], (n, 1))
+    return EpisodeBatch(obstacle_pos=pos, obstacle_quat=quat, init_pos=p0, init_yaw=c["sched_yaw"][:, 0].copy(),
+                        rolling=np.full(n, 1.0 if rolling else 0.0), approach_dir=np.tile([1.0, 0, 0], (n, 1)),
+                        approach_speed=np.zeros(n), **c)
+
+
 _SAMPLERS = {"wall": _sample_wall, "rolling-wall": _sample_rolling, "rolling-box": _sample_rolling,
-             "free-flight": _sample_free, "corridor": _sample_corridor, "maze": _sample_maze}
+             "free-flight": _sample_free, "corridor": _sample_corridor, "maze": _sample_maze,
+             "table2": _sample_schedule, "table3": _sample_schedule}
 
 
 def _range(key: str, v: Any, lo: float, hi: float) -> tuple[float, float]:
