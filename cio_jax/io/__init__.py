@@ -1,0 +1,56 @@
+"""Flight logs: the HDF5 schema ``cio_jax.flightlog`` v1 (docs/schema.md) and importers.
+
+Public API::
+
+    FlightLog, Truth                       in-memory containers (numpy arrays)
+    validate(log)                          -> log, or SchemaError naming the field
+    require(log, *what, purpose=None)      SchemaError naming what a consumer misses
+    write_log(path, log)                   atomic write
+    read_log(path, episodes=None)          read + validate (optionally some episodes)
+    iter_log(path, chunk_episodes=256)     read a large file in chunks
+    LogWriter(path, ...)                   streaming writer (context manager, .append)
+    concat(logs), log_info(path)
+    FIELDS, TRUTH_FIELDS                   the schema table
+
+Importers (mapping configs: docs/sysid.md, examples in data/mappings/)::
+
+    import_ulog(path, mapping), import_rosbag(path, mapping), import_csv(path, mapping)
+    load_mapping(path, format=None), parse_mapping(dict, ...), builtin_mapping(name)
+    LogImportError
+"""
+
+from cio_jax.errors import SchemaError
+from cio_jax.io._csv import import_csv
+from cio_jax.io._hdf5 import LogWriter, iter_log, log_info, read_log, write_log
+from cio_jax.io._mapping import (
+    ImportMapping,
+    LogImportError,
+    builtin_mapping,
+    convert_attitude,
+    load_mapping,
+    parse_mapping,
+)
+from cio_jax.io._rosbag import import_rosbag
+from cio_jax.io._ulog import import_ulog
+from cio_jax.io._schema import (
+    ALL_FIELDS,
+    FIELDS,
+    SCHEMA_NAME,
+    SCHEMA_VERSION,
+    TRUTH_FIELDS,
+    Field,
+    FlightLog,
+    Truth,
+    concat,
+    get_field,
+    require,
+    validate,
+)
+
+__all__ = [
+    "ALL_FIELDS", "FIELDS", "TRUTH_FIELDS", "SCHEMA_NAME", "SCHEMA_VERSION", "Field",
+    "FlightLog", "Truth", "SchemaError", "LogWriter", "concat", "get_field", "iter_log",
+    "log_info", "read_log", "require", "validate", "write_log",
+    "ImportMapping", "LogImportError", "builtin_mapping", "convert_attitude", "import_csv",
+    "import_rosbag", "import_ulog", "load_mapping", "parse_mapping",
+]

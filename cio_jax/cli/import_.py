@@ -1,0 +1,92 @@
+"""``cio import ulog|rosbag|csv INPUT --out LOG.h5``: convert a logged flight into the
+flight-log schema (docs/schema.md) following a mapping config (docs/sysid.md)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from cio_jax.cli._common import print_json
+
+DEFAULT_MAPPINGS = {"ulog": "px4_ulog", "rosbag": "ros_imu", "csv": "flight_csv"}
+
+
+def register(sub) -> None:
+    p = sub.add_parser("import", help="import a PX4 ULog, ROS bag or CSV log into the HDF5 flight-log schema",
+                       description="Import a logged flight into the cio_jax flight-log schema (HDF5). "
+                                   "A mapping config (TOML) says which topic/column feeds which field, "
+                                   "with units and axis maps; see docs/sysid.md.")
+    fmts = p.add_subparsers(dest="format", metavar="FORMAT")
+    fmts.required = True
+    for fmt, what in (("ulog", "PX4 ULog file (.ulg)"), ("rosbag", "ROS 1 .bag or ROS 2 bag directory/.mcap"),
+                      ("csv", "CSV file with a header row")):
+        q = fmts.add_parser(fmt, help=f"import a {what}")
+        q.add_argument("input", metavar="INPUT", help=what)
+        q.add_argument("--out", required=True, metavar="LOG.h5", help="output flight log (HDF5)")
+        q.add_argument("--mapping", metavar="TOML", default=DEFAULT_MAPPINGS[fmt],
+                       help=f"mapping config: a file, or a built-in name in data/mappings/ "
+                            f"(default: {DEFAULT_MAPPINGS[fmt]})")
+        q.add_argument("--vehicle", metavar="FILE",
+                       help="vehicle config TOML to store with the log (overrides the mapping's 'vehicle'); "
+                            "'builtin' for the Rollocopter")
+        q.add_argument("--rate", type=float, metavar="HZ", help="resample onto a uniform grid (overrides rate_hz)")
+        q.add_argument("--json", action="store_true", help="print a machine-readable summary")
+        q.set_defaults(func=run)
+
+
+def _mapping(args):
+    import dataclasses
+
+    from cio_jax.errors import CLIError
+    from cio_jax.io import builtin_mapping, load_mapping
+
+    m = args.mapping
+    path = Path(m)
+    if not path.is_file():
+        if "/" in m or m.endswith(".toml"):
+            raise CLIError(f"--mapping: no such file {m!r}")
+        path = builtin_mapping(m)
+    mp = load_mapping(path, format=args.format)
+    if args.vehicle:
+        from cio_jax.model import load
+
+        mp = dataclasses.replace(mp, vehicle_toml=load(None if args.vehicle == "builtin" else args.vehicle).to_toml())
+    if args.rate is not None:
+        if not args.rate > 0:
+            raise CLIError(f"--rate: expected a rate > 0 Hz, got {args.rate}")
+        mp = dataclasses.replace(mp, rate_hz=float(args.rate))
+    return mp
+
+
+def run(args) -> int:
+    import json
+
+    import numpy as np
+
+    from cio_jax.io import import_csv, import_rosbag, import_ulog, write_log
+
+    mp = _mapping(args)
+    fn = {"ulog": import_ulog, "rosbag": import_rosbag, "csv": import_csv}[args.format]
+    log = fn(args.input, mp)
+    out = write_log(args.out, log)
+    dt = np.diff(log.time[0])
+    summary = {
+        "out": str(out), "source": log.source, "samples": log.n_steps,
+        "duration_s": float(log.time[0, -1] - log.time[0, 0]), "rate_hz": float(1.0 / np.median(dt)),
+        "fields": [f for f in ("attitude", "encoder_counts", "rotor_speed", "rotor_pwm")
+                   if getattr(log, f) is not None],
+        "vehicle": "unknown" if not log.vehicle_toml else log.vehicle().name,
+        "streams": json.loads(log.generator_json)["streams"],
+    }
+    if args.json:
+        print_json(summary)
+    else:
+        print(f"wrote {summary['out']}: {summary['samples']} samples, {summary['duration_s']:.2f} s at "
+              f"{summary['rate_hz']:.1f} Hz; fields: imu accel, gyro, mode"
+              + "".join(f", {f}" for f in summary["fields"]) + f"; vehicle: {summary['vehicle']}")
+        for name, s in summary["streams"].items():
+            if isinstance(s, dict):
+                print(f"  {name:12s} <- {s['source']}: {s['n_samples']} samples, {s['median_rate_hz']:.1f} Hz, "
+                      f"max gap {s['max_gap_s']:.3f} s")
+            else:
+                print(f"  {name:12s}: {s}")
+    return 0

@@ -1,0 +1,59 @@
+"""CSV importer: one file, one header row, a time column and a column map.
+
+All streams share the file's time column (``[csv] time``, ``time_scale``); a
+stream's ``fields`` are column names.  Empty cells are errors naming the column.
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+
+from cio_jax.io._mapping import ImportMapping, LogImportError, RawStream, build_log, load_mapping
+
+
+def read_csv_columns(path: str | Path, delimiter: str = ",") -> dict[str, np.ndarray]:
+    """Columns of a CSV file with a header row, as float64 (errors name the column and row)."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"{p}: no such file")
+    with open(p, newline="") as fh:
+        rows = list(csv.reader(fh, delimiter=delimiter))
+    if not rows:
+        raise LogImportError(f"{p}: empty file (expected a header row)")
+    header = [h.strip() for h in rows[0]]
+    body = [r for r in rows[1:] if r and any(c.strip() for c in r)]
+    if len(set(header)) != len(header):
+        dup = sorted({h for h in header if header.count(h) > 1})
+        raise LogImportError(f"{p}: duplicate column name(s) {dup}")
+    out = {}
+    for j, h in enumerate(header):
+        col = np.empty(len(body))
+        for i, r in enumerate(body):
+            try:
+                col[i] = float(r[j])
+            except (IndexError, ValueError):
+                cell = r[j] if j < len(r) else "<missing>"
+                raise LogImportError(f"{p}: column {h!r}, row {i + 2}: not a number ({cell!r})") from None
+        out[h] = col
+    return out
+
+
+def import_csv(path: str | Path, mapping: ImportMapping | str | Path):
+    if not isinstance(mapping, ImportMapping):
+        mapping = load_mapping(mapping, format="csv")
+    p = Path(path)
+    cols = read_csv_columns(p, mapping.csv.get("delimiter", ","))
+    tname = mapping.csv["time"]
+    if tname not in cols:
+        raise LogImportError(f"{p}: no time column {tname!r} ([csv] time); columns: {list(cols)}")
+    t = cols[tname] * float(mapping.csv.get("time_scale", 1.0))
+    raw = {}
+    for name, sm in mapping.streams.items():
+        missing = [f for f in sm.fields if f not in cols]
+        if missing:
+            raise LogImportError(f"{p}: column {missing[0]!r} (stream {name}) not in the file; columns: {list(cols)}")
+        raw[name] = RawStream(name, f"{p.name}: columns {list(sm.fields)}", t, np.stack([cols[f] for f in sm.fields], -1))
+    return build_log(mapping, raw, input_path=str(p))

@@ -1,0 +1,454 @@
+"""The flight-log schema ``cio_jax.flightlog`` version 1: field table, in-memory
+containers and validation.  See docs/schema.md for the human-readable table.
+
+One schema for logged and simulated flights.  Episodes are stacked on a leading
+axis E, time on axis T (all episodes of one file share T).  Required fields:
+``/time``, ``/imu/accel``, ``/imu/gyro``, ``/mode``.  Everything else is optional
+(an IMU-only log is valid for the EKF); consumers that need a field call
+``require(log, ...)``, which fails with a message naming what is missing.
+
+Containers: ``FlightLog`` and ``Truth`` are frozen dataclasses of numpy arrays
+(host data, not pytrees: they carry strings and optional fields, and must not cross
+``jax.jit``; estimators take the arrays they need).  Validation never fixes
+anything: wrong dtype, shape, unit, non-increasing time or a NaN/Inf is a
+``SchemaError`` that names the HDF5 path of the field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+
+from cio_jax.errors import ConfigError, SchemaError
+
+SCHEMA_NAME = "cio_jax.flightlog"
+SCHEMA_VERSION = 1
+
+# Tolerance on |q| - 1 for quaternions and on |normal| in {0, 1}.
+UNIT_NORM_TOL = 1e-6
+
+
+@dataclasses.dataclass(frozen=True)
+class Field:
+    """One dataset of the schema.
+
+    ``shape`` uses the symbols "E" (episodes), "T" (time steps), "R" (rotors) and
+    integers for fixed sizes.  ``attr`` is the attribute name on ``FlightLog``
+    (or ``Truth`` for paths under /truth/).
+    """
+
+    path: str
+    attr: str
+    shape: tuple
+    dtype: np.dtype
+    units: str
+    frame: str
+    required: bool
+    doc: str
+
+    @property
+    def group(self) -> str:
+        return self.path.rsplit("/", 1)[0] or "/"
+
+    @property
+    def name(self) -> str:
+        return self.path.rsplit("/", 1)[1]
+
+
+F64, I64, I8, B = np.dtype("float64"), np.dtype("int64"), np.dtype("int8"), np.dtype("bool")
+
+# The schema, in file order.  Single source of truth for reader, writer, validate and docs.
+FIELDS: tuple[Field, ...] = (
+    Field("/time", "time", ("E", "T"), F64, "s", "none", True,
+          "sample time, strictly increasing within each episode"),
+    Field("/imu/accel", "accel", ("E", "T", 3), F64, "m/s^2", "body", True,
+          "specific force (gravity not included: +9.81 on z at hover)"),
+    Field("/imu/gyro", "gyro", ("E", "T", 3), F64, "rad/s", "body", True,
+          "angular velocity of the body"),
+    Field("/imu/attitude", "attitude", ("E", "T", 4), F64, "1", "world-from-body", False,
+          "AHRS unit quaternion (w, x, y, z)"),
+    Field("/encoder/counts", "encoder_counts", ("E", "T", 2), I64, "count", "wheel [left, right]", False,
+          "wheel encoder counts relative to the body; attribute counts_per_rev (int > 0)"),
+    Field("/rotor/speed", "rotor_speed", ("E", "T", "R"), F64, "rev/s", "rotor index", False,
+          "rotor speeds n_i"),
+    Field("/rotor/pwm", "rotor_pwm", ("E", "T", "R"), F64, "us", "rotor index", False,
+          "motor PWM commands"),
+    Field("/mode", "mode", ("E", "T"), I8, "1", "none", True,
+          "0 = flying, 1 = rolling"),
+)
+
+TRUTH_FIELDS: tuple[Field, ...] = (
+    Field("/truth/position", "position", ("E", "T", 3), F64, "m", "world", False,
+          "CoM position"),
+    Field("/truth/velocity", "velocity", ("E", "T", 3), F64, "m/s", "body", False,
+          "CoM velocity"),
+    Field("/truth/quat", "quat", ("E", "T", 4), F64, "1", "world-from-body", False,
+          "attitude, unit quaternion (w, x, y, z)"),
+    Field("/truth/angular_velocity", "angular_velocity", ("E", "T", 3), F64, "rad/s", "body", False,
+          "body angular velocity"),
+    Field("/truth/wheel_angle", "wheel_angle", ("E", "T", 2), F64, "rad", "wheel [left, right]", False,
+          "wheel angle relative to the body"),
+    Field("/truth/wheel_rate", "wheel_rate", ("E", "T", 2), F64, "rad/s", "wheel [left, right]", False,
+          "wheel rate relative to the body"),
+    Field("/truth/contact_force", "contact_force", ("E", "T", 3), F64, "N", "body", False,
+          "total external contact force on the vehicle"),
+    Field("/truth/contact_moment", "contact_moment", ("E", "T", 3), F64, "N m", "body, about the CoM", False,
+          "total external contact moment about the CoM"),
+    Field("/truth/wheel_contact_force", "wheel_contact_force", ("E", "T", 2, 3), F64, "N",
+          "body; wheel [left, right]", False, "contact force on each wheel"),
+    Field("/truth/wheel_contact_point", "wheel_contact_point", ("E", "T", 2, 3), F64, "m",
+          "body, from the CoM; wheel [left, right]", False, "contact point on each wheel"),
+    Field("/truth/in_collision", "in_collision", ("E", "T"), B, "1", "none", False,
+          "contact with anything but the floor in flight, or with a wall/obstacle while rolling"),
+    Field("/truth/normal", "normal", ("E", "T", 3), F64, "1", "body", False,
+          "collision normal, unit vector (zero when not in collision)"),
+    Field("/truth/floor_contact", "floor_contact", ("E", "T"), B, "1", "none", False,
+          "touching the floor"),
+)
+
+ALL_FIELDS = FIELDS + TRUTH_FIELDS
+BY_PATH = {f.path: f for f in ALL_FIELDS}
+GROUPS = ("/imu", "/encoder", "/rotor", "/truth")
+# A user-extension group: the reader ignores whatever is under it.
+EXTRA_GROUP = "/extra"
+ROOT_ATTRS = ("schema", "schema_version", "vehicle_toml", "generator_json", "source")
+QUAT_PATHS = ("/imu/attitude", "/truth/quat")
+
+
+# --------------------------------------------------------------------------- containers
+
+def _take(x, idx):
+    return None if x is None else x[idx]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Truth:
+    """Ground truth (simulation, motion capture).  Every field optional, (E, T, ...)."""
+
+    position: np.ndarray | None = None
+    velocity: np.ndarray | None = None
+    quat: np.ndarray | None = None
+    angular_velocity: np.ndarray | None = None
+    wheel_angle: np.ndarray | None = None
+    wheel_rate: np.ndarray | None = None
+    contact_force: np.ndarray | None = None
+    contact_moment: np.ndarray | None = None
+    wheel_contact_force: np.ndarray | None = None
+    wheel_contact_point: np.ndarray | None = None
+    in_collision: np.ndarray | None = None
+    normal: np.ndarray | None = None
+    floor_contact: np.ndarray | None = None
+
+    def episodes(self, idx) -> "Truth":
+        idx = _episode_index(idx)
+        return Truth(**{f.attr: _take(getattr(self, f.attr), idx) for f in TRUTH_FIELDS})
+
+    def present(self) -> tuple[str, ...]:
+        return tuple(f.attr for f in TRUTH_FIELDS if getattr(self, f.attr) is not None)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class FlightLog:
+    """A batch of E episodes of T samples (numpy arrays; see docs/schema.md).
+
+    ``vehicle_toml`` is the vehicle config text (``cio_jax.model.loads`` reads it);
+    the empty string means "vehicle unknown" (e.g. a PX4 log imported without a
+    vehicle file).  ``generator_json`` is JSON text describing what produced the
+    log (scenario and sensor settings, or the import mapping).
+    ``log[i]``/``log[a:b]``/``log[[...]]`` select episodes (the axis is kept).
+    """
+
+    time: np.ndarray
+    accel: np.ndarray
+    gyro: np.ndarray
+    mode: np.ndarray
+    attitude: np.ndarray | None = None
+    encoder_counts: np.ndarray | None = None
+    counts_per_rev: int | None = None
+    rotor_speed: np.ndarray | None = None
+    rotor_pwm: np.ndarray | None = None
+    truth: Truth | None = None
+    vehicle_toml: str = ""
+    generator_json: str = "{}"
+    source: str = "sim"
+
+    # -- sizes ---------------------------------------------------------------
+    @property
+    def n_episodes(self) -> int:
+        return int(np.shape(self.time)[0])
+
+    @property
+    def n_steps(self) -> int:
+        return int(np.shape(self.time)[1])
+
+    @property
+    def n_rotors(self) -> int | None:
+        for x in (self.rotor_speed, self.rotor_pwm):
+            if x is not None:
+                return int(np.shape(x)[-1])
+        return None
+
+    def __len__(self) -> int:
+        return self.n_episodes
+
+    # -- episode selection -----------------------------------------------------
+    def episodes(self, idx) -> "FlightLog":
+        """Episodes ``idx`` (int, slice, or sequence of ints); the E axis is kept."""
+        idx = _episode_index(idx)
+        kw = {f.attr: _take(getattr(self, f.attr), idx) for f in FIELDS}
+        return dataclasses.replace(
+            self, **kw, truth=None if self.truth is None else self.truth.episodes(idx))
+
+    __getitem__ = episodes
+
+    def replace(self, **changes) -> "FlightLog":
+        return dataclasses.replace(self, **changes)
+
+    def vehicle(self):
+        """The vehicle config stored with the log (``SchemaError`` if none)."""
+        require(self, "vehicle")
+        from cio_jax.model import loads
+
+        return loads(self.vehicle_toml, source="log vehicle_toml")
+
+    def generator(self) -> Any:
+        return json.loads(self.generator_json)
+
+
+def _episode_index(idx):
+    if isinstance(idx, (int, np.integer)):
+        return slice(int(idx), int(idx) + 1) if idx != -1 else slice(-1, None)
+    if isinstance(idx, slice):
+        return idx
+    arr = np.asarray(idx)
+    if arr.dtype == bool or np.issubdtype(arr.dtype, np.integer):
+        return arr
+    raise SchemaError(f"episodes: expected an int, a slice or a sequence of ints, got {idx!r}")
+
+
+# --------------------------------------------------------------------------- validation
+
+def _shape_sym(shape: tuple, sizes: dict) -> tuple[str, tuple]:
+    sym = "(" + ", ".join("n_rotors" if s == "R" else str(s) for s in shape) + ")"
+    return sym, tuple(sizes.get(s, s) if isinstance(s, str) else s for s in shape)
+
+
+def check_array(f: Field, x: Any, sizes: dict) -> None:
+    """Check one field's type, dtype, shape and finiteness; ``sizes`` maps E, T, R."""
+    if not isinstance(x, np.ndarray):
+        raise SchemaError(f"{f.path}: expected a numpy array of dtype {f.dtype}, got {type(x).__name__}")
+    if x.dtype != f.dtype:
+        raise SchemaError(f"{f.path}: expected dtype {f.dtype}, got {x.dtype}")
+    sym, want = _shape_sym(f.shape, sizes)
+    if x.shape != want:
+        raise SchemaError(f"{f.path}: expected shape {sym} = {want}, got {x.shape}")
+    if f.dtype.kind == "f":
+        bad = ~np.isfinite(x)
+        if bad.any():
+            first = tuple(int(i) for i in np.argwhere(bad)[0])
+            what = "NaN" if np.isnan(x[first]) else "Inf"
+            raise SchemaError(f"{f.path}: {int(bad.sum())} non-finite value(s) ({what} first at index {first})")
+
+
+def _check_norms(path: str, x: np.ndarray, allow_zero: bool) -> None:
+    n = np.linalg.norm(x, axis=-1)
+    ok = np.abs(n - 1.0) <= UNIT_NORM_TOL
+    if allow_zero:
+        ok |= n <= UNIT_NORM_TOL
+    if not ok.all():
+        first = tuple(int(i) for i in np.argwhere(~ok)[0])
+        want = "unit (or zero) vectors" if allow_zero else "unit quaternions"
+        raise SchemaError(f"{path}: expected {want} (tolerance {UNIT_NORM_TOL}), norm {float(n[first])!r} at index {first}")
+
+
+def validate(log: FlightLog) -> FlightLog:
+    """Check ``log`` against the schema; raises ``SchemaError`` naming the field.
+
+    Returns ``log`` unchanged (never fixes anything), so ``validate(make())`` chains.
+    """
+    if not isinstance(log, FlightLog):
+        raise SchemaError(f"<log>: expected a cio_jax.io.FlightLog, got {type(log).__name__}")
+    t = log.time
+    if t is None:
+        raise SchemaError("/time: missing (required)")
+    if not isinstance(t, np.ndarray) or t.ndim != 2:
+        raise SchemaError(f"/time: expected shape (E, T), got {getattr(t, 'shape', type(t).__name__)}")
+    E, T = t.shape
+    if E < 1 or T < 1:
+        raise SchemaError(f"/time: expected at least one episode and one sample, got shape {t.shape}")
+    sizes = {"E": E, "T": T}
+    r = log.n_rotors
+    if r is not None:
+        sizes["R"] = r
+    for f in FIELDS:
+        x = getattr(log, f.attr)
+        if x is None:
+            if f.required:
+                raise SchemaError(f"{f.path}: missing (required)")
+            continue
+        check_array(f, x, sizes)
+    if T > 1:
+        dt = np.diff(t, axis=1)
+        if not (dt > 0).all():
+            e, k = (int(i) for i in np.argwhere(~(dt > 0))[0])
+            raise SchemaError(f"/time: not strictly increasing in episode {e} at sample {k + 1} "
+                              f"({float(t[e, k])!r} -> {float(t[e, k + 1])!r})")
+    if not np.isin(log.mode, (0, 1)).all():
+        bad = np.unique(log.mode[~np.isin(log.mode, (0, 1))])
+        raise SchemaError(f"/mode: expected 0 (flying) or 1 (rolling), got values {bad.tolist()}")
+    if log.attitude is not None:
+        _check_norms("/imu/attitude", log.attitude, allow_zero=False)
+    if log.encoder_counts is not None:
+        c = log.counts_per_rev
+        if isinstance(c, np.integer):
+            c = int(c)
+        if not isinstance(c, int) or isinstance(c, bool) or c <= 0:
+            raise SchemaError(f"/encoder/counts@counts_per_rev: expected an int > 0, got {c!r}")
+    elif log.counts_per_rev is not None:
+        raise SchemaError("/encoder/counts@counts_per_rev: given without /encoder/counts")
+    if log.truth is not None:
+        if not isinstance(log.truth, Truth):
+            raise SchemaError(f"/truth: expected a cio_jax.io.Truth, got {type(log.truth).__name__}")
+        for f in TRUTH_FIELDS:
+            x = getattr(log.truth, f.attr)
+            if x is not None:
+                check_array(f, x, sizes)
+        if log.truth.quat is not None:
+            _check_norms("/truth/quat", log.truth.quat, allow_zero=False)
+        if log.truth.normal is not None:
+            _check_norms("/truth/normal", log.truth.normal, allow_zero=True)
+    _check_metadata(log.vehicle_toml, log.generator_json, log.source, r)
+    return log
+
+
+def _check_metadata(vehicle_toml: Any, generator_json: Any, source: Any, n_rotors: int | None) -> None:
+    if not isinstance(vehicle_toml, str):
+        raise SchemaError(f"/@vehicle_toml: expected a string (vehicle config TOML, or '' if unknown), "
+                          f"got {type(vehicle_toml).__name__}")
+    if vehicle_toml:
+        from cio_jax.model import loads
+
+        try:
+            cfg = loads(vehicle_toml, source="/@vehicle_toml")
+        except ConfigError as e:
+            raise SchemaError(f"/@vehicle_toml: not a valid vehicle config ({e})") from None
+        if n_rotors is not None and n_rotors != cfg.n_rotors:
+            raise SchemaError(f"/rotor: {n_rotors} rotor columns but the vehicle config "
+                              f"({cfg.name!r}) has {cfg.n_rotors} rotors")
+    if not isinstance(generator_json, str):
+        raise SchemaError(f"/@generator_json: expected a JSON string, got {type(generator_json).__name__}")
+    try:
+        json.loads(generator_json)
+    except json.JSONDecodeError as e:
+        raise SchemaError(f"/@generator_json: not valid JSON ({e})") from None
+    if not isinstance(source, str) or not source:
+        raise SchemaError(f"/@source: expected a non-empty string ('sim', 'ulog', 'rosbag', 'csv', ...), "
+                          f"got {source!r}")
+
+
+# --------------------------------------------------------------------------- require
+
+_REQUIRE_ALIASES = {
+    "rotor": ("/rotor/speed", "/rotor/pwm"),
+    "imu": ("/imu/accel",),  # accel and gyro are both required by the schema
+    "encoder": ("/encoder/counts",),
+    "attitude": ("/imu/attitude",),
+}
+
+
+def require(log: FlightLog, *what: str, purpose: str | None = None) -> None:
+    """Fail with a ``SchemaError`` naming what is missing for a consumer.
+
+    Each item of ``what`` is a path (``"/rotor/speed"``, ``"truth/contact_force"``),
+    a group alias (``"rotor"``: rotor speed **or** PWM; ``"imu"``; ``"encoder"``;
+    ``"attitude"``; ``"truth"``: any truth) or ``"vehicle"`` (a vehicle config).
+    """
+    why = f" (needed for {purpose})" if purpose else ""
+    for item in what:
+        key = item if item.startswith("/") else "/" + item
+        name = key.strip("/")
+        if name == "vehicle":
+            if not log.vehicle_toml:
+                raise SchemaError(f"/@vehicle_toml: the log has no vehicle config{why}; "
+                                  "give one (e.g. --vehicle FILE)")
+            continue
+        if name == "truth":
+            if log.truth is None or not log.truth.present():
+                raise SchemaError(f"/truth: the log has no ground truth{why}")
+            continue
+        paths = _REQUIRE_ALIASES.get(name, (key,))
+        for p in paths:
+            if p not in BY_PATH:
+                raise SchemaError(f"require: unknown field {item!r}; expected a schema path "
+                                  f"({', '.join(BY_PATH)}) or one of {sorted(_REQUIRE_ALIASES) + ['truth', 'vehicle']}")
+        if not any(get_field(log, p) is not None for p in paths):
+            names = " or ".join(paths)
+            raise SchemaError(f"{names}: missing from the log (source {log.source!r}){why}")
+
+
+def get_field(log: FlightLog, path: str):
+    """The array at schema ``path`` (None if absent)."""
+    f = BY_PATH[path]
+    if path.startswith("/truth/"):
+        return None if log.truth is None else getattr(log.truth, f.attr)
+    return getattr(log, f.attr)
+
+
+def present_fields(log: FlightLog) -> tuple[Field, ...]:
+    return tuple(f for f in ALL_FIELDS if get_field(log, f.path) is not None)
+
+
+def concat(logs: Sequence[FlightLog]) -> FlightLog:
+    """Stack logs with the same fields, T and metadata on the episode axis."""
+    logs = list(logs)
+    if not logs:
+        raise SchemaError("concat: no logs given")
+    first = logs[0]
+    sig = _signature(first)
+    for i, lg in enumerate(logs[1:], 1):
+        _check_compatible(sig, lg, f"concat: log {i}")
+    kw = {}
+    for f in FIELDS:
+        x = getattr(first, f.attr)
+        kw[f.attr] = None if x is None else np.concatenate([getattr(lg, f.attr) for lg in logs], axis=0)
+    truth = None
+    if first.truth is not None:
+        truth = Truth(**{f.attr: (None if getattr(first.truth, f.attr) is None else
+                                  np.concatenate([getattr(lg.truth, f.attr) for lg in logs], axis=0))
+                         for f in TRUTH_FIELDS})
+    return dataclasses.replace(first, **kw, truth=truth)
+
+
+def _signature(log: FlightLog) -> dict:
+    """What must agree between chunks of one file."""
+    return {
+        "fields": tuple(f.path for f in present_fields(log)),
+        "T": log.n_steps,
+        "R": log.n_rotors,
+        "counts_per_rev": log.counts_per_rev,
+        "truth": log.truth is not None,
+        "vehicle_toml": log.vehicle_toml,
+        "generator_json": log.generator_json,
+        "source": log.source,
+    }
+
+
+def _check_compatible(sig: dict, log: FlightLog, where: str) -> None:
+    other = _signature(log)
+    for k, v in sig.items():
+        if other[k] != v:
+            if k == "fields":
+                a, b = set(v), set(other[k])
+                raise SchemaError(f"{where}: fields differ from the first chunk "
+                                  f"(missing {sorted(a - b)}, extra {sorted(b - a)})")
+            if k in ("vehicle_toml", "generator_json"):
+                raise SchemaError(f"{where}: /@{k} differs from the first chunk")
+            raise SchemaError(f"{where}: {k} = {other[k]!r} differs from the first chunk ({v!r})")
+
+
+def iter_fields(log: FlightLog) -> Iterable[tuple[Field, np.ndarray]]:
+    for f in present_fields(log):
+        yield f, get_field(log, f.path)

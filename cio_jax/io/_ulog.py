@@ -1,0 +1,72 @@
+"""PX4 ULog importer (pyulog).
+
+PX4 conventions and how they map onto ours (SPEC section 2):
+
+- body frame FRD (x forward, y right, z down) -> ours FLU: (x, y, z) -> (x, -y, -z);
+- world frame NED -> ours ENU-like (x, y horizontal, z up): (n, e, d) -> (e, n, -d);
+- ``vehicle_attitude.q`` is (w, x, y, z), NED-from-FRD; ours is ENU-from-FLU:
+  R_ours = W R_px4 B^T with W the NED->ENU and B the FRD->FLU axis maps
+  (mapping keys ``world_axes = ["y", "x", "-z"]``, ``body_axes = ["x", "-y", "-z"]``);
+- ``sensor_combined.accelerometer_m_s2`` is specific force (reads -9.81 on z at rest
+  in FRD, hence +9.81 in FLU, as our schema wants); timestamps in microseconds.
+- ``actuator_outputs.output[i]`` are PWM [us] on PX4's PWM outputs.
+
+A topic name ``"actuator_outputs:1"`` selects multi-instance ``multi_id`` 1.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from cio_jax.io._mapping import ImportMapping, LogImportError, RawStream, build_log, load_mapping
+
+
+def _split(topic: str) -> tuple[str, int]:
+    if ":" in topic:
+        name, _, mid = topic.partition(":")
+        try:
+            return name, int(mid)
+        except ValueError:
+            raise LogImportError(f"topic {topic!r}: expected NAME or NAME:MULTI_ID") from None
+    return topic, 0
+
+
+def import_ulog(path: str | Path, mapping: ImportMapping | str | Path):
+    """Read a PX4 ULog file into a one-episode ``FlightLog`` following ``mapping``."""
+    import pyulog
+    from pyulog import ULog
+
+    if not isinstance(mapping, ImportMapping):
+        mapping = load_mapping(mapping, format="ulog")
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"{p}: no such file")
+    names = sorted({_split(s.topic)[0] for s in mapping.streams.values()})
+    try:
+        ulog = ULog(str(p), names)
+    except Exception as e:  # pyulog raises bare Exceptions on corrupt files
+        raise LogImportError(f"{p}: not a readable ULog file ({type(e).__name__}: {e})") from None
+    have = {(d.name, d.multi_id): d for d in ulog.data_list}
+    raw = {}
+    for name, sm in mapping.streams.items():
+        topic, mid = _split(sm.topic)
+        d = have.get((topic, mid))
+        if d is None:
+            avail = sorted({f"{n}:{m}" if m else n for (n, m) in have}) or "none of the mapped topics"
+            raise LogImportError(f"{p}: topic {sm.topic!r} (stream {name}) not in the log; "
+                                 f"mapped topics present: {avail}")
+        label = f"topic {sm.topic!r}"
+        cols = []
+        for f in sm.fields:
+            if f not in d.data:
+                raise LogImportError(f"{label}: no field {f!r} (stream {name}); fields: {sorted(d.data)}")
+            cols.append(np.asarray(d.data[f], dtype=np.float64))
+        if sm.time not in d.data:
+            raise LogImportError(f"{label}: no time field {sm.time!r} (stream {name})")
+        t = np.asarray(d.data[sm.time], dtype=np.float64) * sm.time_scale
+        raw[name] = RawStream(name, label, t, np.stack(cols, axis=-1))
+    extra = {"pyulog": pyulog.__version__ if hasattr(pyulog, "__version__") else "?",
+             "sys_name": ulog.msg_info_dict.get("sys_name"), "ver_hw": ulog.msg_info_dict.get("ver_hw")}
+    return build_log(mapping, raw, input_path=str(p), extra=extra)
