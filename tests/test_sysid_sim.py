@@ -1,0 +1,24 @@
+"""Known truth through the real simulator: free-flight MuJoCo logs of a vehicle whose
+C_T and C_Q differ from the nominal config; the fit starts from the nominal values."""
+
+import numpy as np
+import pytest
+
+from cio_jax import model, sysid
+from cio_jax.sim import Scenario, simulate
+
+# Two 20 s free-flight episodes with the default sensor noise: the fit reaches
+# ~2e-4 relative on both coefficients (docs/sysid.md); 1e-3 leaves margin across seeds.
+REL_TOL = 1e-3
+
+
+def test_recover_thrust_and_torque_coefficients_from_simulated_free_flight():
+    truth = model.default().replace(rotor_cp=0.12, rotor_cq=0.009)
+    log = next(simulate(truth, Scenario("free-flight", duration=20.0), 2, seed=1, chunk=2))
+    assert not log.truth.in_collision.any()
+    fit = sysid.fit_thrust(log, model.default())
+    assert fit.values["C_T"] == pytest.approx(truth.c_t, rel=REL_TOL)
+    assert fit.values["C_Q"] == pytest.approx(truth.c_q, rel=REL_TOL)
+    # and not the nominal values it started from
+    assert abs(fit.values["C_T"] - model.default().c_t) > 50 * fit.stderr["C_T"]
+    assert np.isfinite(fit.stderr["C_T"]) and np.isfinite(fit.stderr["C_Q"])
