@@ -257,3 +257,11 @@ def test_mjcf_loads_in_mjx(cfg):
     # and the native model carries the contact sensors
     mn = mjcf.load_model(cfg, [mjcf.Plane("floor", (0, 0, 0), (0, 0, 1), "floor")])
     assert mn.nsensordata == 10 + 4 * 13
+
+
+def test_contact_wrench_batched(p):
+    """Leading batch axes work under rank_promotion='raise'."""
+    f = jnp.ones((4, 5, 2, 3))
+    pts = jnp.zeros((4, 5, 2, 3))
+    cw = model.wheel_contact_wrench(p, f, pts)
+    assert cw.force.shape == (4, 5, 3) and cw.moment.shape == (4, 5, 3) and cw.wheel_torque.shape == (4, 5, 2)

@@ -56,7 +56,7 @@ def wheel_contact_wrench(p: VehicleParams, f_wheel: jnp.ndarray, p_wheel: jnp.nd
     ``p_wheel`` (..., 2, 3) on the left/right wheels (body frame, from the CoM)."""
     f = jnp.sum(f_wheel, axis=-2)
     m = jnp.sum(jnp.cross(p_wheel, f_wheel), axis=-2)
-    rel = p_wheel - wheel_centres(p)
+    rel = p_wheel - jnp.broadcast_to(wheel_centres(p), p_wheel.shape)
     # y-component of rel x f: r_z f_x - r_x f_z   (4b)
     tw = rel[..., 2] * f_wheel[..., 0] - rel[..., 0] * f_wheel[..., 2]
     return WheelContactWrench(f, m, tw)

@@ -1,0 +1,222 @@
+"""``cio detect LOG.h5 [--json] [--plot DIR]``: observers (5a-5c, 7a-7c) and the
+collision detector (8) on any log in the schema (logged or simulated); metrics
+against the truth when the log has ``/truth/in_collision``."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from cio_jax.cli._common import enable_x64, print_json
+from cio_jax.errors import CLIError
+
+MAX_EVENTS_LISTED = 200
+
+
+def register(sub) -> None:
+    p = sub.add_parser("detect", help="run the force/moment/wheel-torque observers and the collision detector on a log")
+    p.add_argument("log", metavar="LOG.h5", help="flight log (schema cio_jax.flightlog, docs/schema.md)")
+    p.add_argument("--json", action="store_true", help="machine-readable output (metrics as top-level keys)")
+    p.add_argument("--plot", metavar="DIR", help="write Fig. 7-style plots (estimates, sqrt(W), events) to DIR")
+    p.add_argument("--vehicle", metavar="FILE", help="vehicle TOML (default: the log's vehicle_toml, else the built-in Rollocopter)")
+    p.add_argument("--threshold", type=float, default=2.0, help="detection threshold on sqrt(W) [N] (default 2.0)")
+    p.add_argument("--threshold-off", type=float, default=None, help="hysteresis release threshold [N] (default 0.7 x threshold)")
+    p.add_argument("--min-duration", type=float, default=0.02, help="minimum event duration before it is declared [s] (default 0.02)")
+    p.add_argument("--terms", default="force,moment,wheel", help="terms of W (8): comma-separated subset of force,moment,wheel")
+    p.add_argument("--wheel-weight", type=float, default=1.0, metavar="X",
+                   help="multiply the wheel-torque weight w_we = 1/r^2 of W by X (its noise floor is far below the IMU terms'; "
+                        "docs/observers.md, Results)")
+    p.add_argument("--wheel-form", choices=("momentum", "direct"), default="momentum", help="wheel-torque estimate used in W")
+    p.add_argument("--highpass", type=float, default=None, metavar="TAU",
+                   help="high-pass the IMU-based estimates with time constant TAU [s] (paper section 4.1: removes IMU offsets)")
+    p.add_argument("--tau", type=float, default=0.1, help="pseudo-differentiator time constant [s] (default 0.1)")
+    p.add_argument("--episodes", default=None, help="episode selection, e.g. 0:10 or 3 (default all)")
+    p.add_argument("--float32", action="store_true", help="run the estimators in float32")
+    p.set_defaults(func=run)
+
+
+def _episodes(spec):
+    if spec is None:
+        return None
+    try:
+        if ":" in spec:
+            a, b = spec.split(":", 1)
+            return slice(int(a) if a else None, int(b) if b else None)
+        return [int(x) for x in spec.split(",")]
+    except ValueError:
+        raise CLIError(f"--episodes: expected N, N,M,... or A:B, got {spec!r}") from None
+
+
+def _vehicle(args, log):
+    from cio_jax import model
+
+    if args.vehicle:
+        return model.load(args.vehicle), args.vehicle
+    if log.vehicle_toml:
+        return log.vehicle(), "log vehicle_toml"
+    print("cio detect: note: the log has no vehicle config; using the built-in Rollocopter (give --vehicle FILE)",
+          file=sys.stderr)
+    return model.default(), "built-in rollocopter"
+
+
+def _event_list(out, dt, t0):
+    onset = np.asarray(out.onset)
+    offset = np.asarray(out.offset)
+    sw = np.asarray(out.sqrt_W)
+    nrm = np.asarray(out.normal_hat)
+    events = []
+    for e, k in zip(*np.nonzero(onset)):
+        later = np.nonzero(offset[e, k + 1:])[0]
+        end = k + 1 + later[0] if later.size else onset.shape[1]
+        seg = slice(k, end)
+        peak = k + int(np.argmax(sw[e, seg]))
+        events.append({"episode": int(e), "onset_s": float(t0[e] + k * dt), "offset_s": float(t0[e] + end * dt),
+                       "peak_sqrt_W_N": float(sw[e, peak]), "normal": nrm[e, peak].tolist()})
+    return events
+
+
+def run(args) -> int:
+    import jax
+    import jax.numpy as jnp
+
+    from cio_jax import detection
+    from cio_jax.io import read_log
+
+    if not args.float32:
+        enable_x64()
+    terms = tuple(t.strip() for t in args.terms.split(",") if t.strip())
+    bad = [t for t in terms if t not in detection.TERMS]
+    if bad or not terms:
+        raise CLIError(f"--terms: expected a comma-separated subset of {','.join(detection.TERMS)}, got {args.terms!r}")
+    if args.threshold <= 0:
+        raise CLIError(f"--threshold: expected > 0, got {args.threshold}")
+    if args.highpass is not None and args.highpass <= 0:
+        raise CLIError(f"--highpass: expected a time constant > 0 [s], got {args.highpass}")
+    if args.tau <= 0:
+        raise CLIError(f"--tau: expected > 0 [s], got {args.tau}")
+    path = Path(args.log)
+    if not path.is_file():
+        raise CLIError(f"{args.log}: no such file")
+    log = read_log(path, episodes=_episodes(args.episodes))
+    cfg, vehicle_src = _vehicle(args, log)
+    dtype = jnp.float32 if args.float32 else jnp.float64
+    vp = cfg.params() if not args.float32 else type(cfg.params()).from_config(cfg, dtype=jnp.float32)
+    inputs, dt = detection.inputs_from_log(log, vp, dtype=dtype)
+
+    settings = detection.default_settings(
+        vp, dt, threshold_on=args.threshold, threshold_off=args.threshold_off, min_duration=args.min_duration,
+        tau_pd=args.tau, tau_hp=args.highpass if args.highpass else 1.0)
+    from cio_jax.observers import ObserverConfig
+
+    if args.wheel_weight <= 0:
+        raise CLIError(f"--wheel-weight: expected > 0, got {args.wheel_weight}")
+    w = settings.detector.weights * jnp.asarray([1.0, 1.0, args.wheel_weight], dtype)
+    settings = settings._replace(detector=settings.detector._replace(weights=w))
+
+    config = detection.EstimatorConfig(
+        observer=ObserverConfig(wheel_form=args.wheel_form, highpass=args.highpass is not None),
+        detector=detection.DetectorConfig(terms=terms))
+    out = jax.jit(detection.run_estimators, static_argnames="config")(inputs, vp, settings, config=config)
+    out = jax.device_get(out)
+
+    t0 = np.asarray(log.time)[:, 0]
+    events = _event_list(out, dt, t0)
+    truth = log.truth
+    metrics = None
+    if truth is not None and truth.in_collision is not None:
+        metrics = detection.score(out, truth, dt)
+
+    report = {
+        "file": str(path), "n_episodes": log.n_episodes, "n_steps": log.n_steps, "sample_time_s": dt,
+        "vehicle": vehicle_src,
+        "settings": {"terms": list(terms), "threshold_N": args.threshold,
+                     "threshold_off_N": float(np.asarray(settings.detector.threshold_off)),
+                     "min_duration_s": args.min_duration, "wheel_form": args.wheel_form,
+                     "weights": np.asarray(settings.detector.weights).tolist(),
+                     "highpass_tau_s": args.highpass, "tau_pd_s": args.tau,
+                     "float": "float32" if args.float32 else "float64"},
+        "n_events": len(events),
+        "events": events[:MAX_EVENTS_LISTED],
+        "events_truncated": len(events) > MAX_EVENTS_LISTED,
+        "truth": metrics is not None,
+    }
+    if metrics is not None:
+        report.update(metrics)
+    if args.plot:
+        files = plot_outputs(Path(args.plot), log, out, dt, settings, terms)
+        report["plots"] = [str(f) for f in files]
+
+    if args.json:
+        print_json(report)
+        return 0
+    print(f"{path}: {log.n_episodes} episode(s) x {log.n_steps} samples, T_s = {dt * 1e3:.3g} ms, vehicle: {vehicle_src}")
+    print(f"  W terms {','.join(terms)}; threshold {args.threshold:g} N on sqrt(W) "
+          f"(off {report['settings']['threshold_off_N']:.3g} N), min duration {args.min_duration:g} s")
+    print(f"  {len(events)} event(s) detected")
+    for ev in events[:20]:
+        n = ev["normal"]
+        print(f"    ep {ev['episode']:4d}  t = {ev['onset_s']:8.3f} .. {ev['offset_s']:8.3f} s  "
+              f"peak sqrt(W) {ev['peak_sqrt_W_N']:7.2f} N  normal ({n[0]:+.2f}, {n[1]:+.2f}, {n[2]:+.2f})")
+    if len(events) > 20:
+        print(f"    ... ({len(events) - 20} more; --json lists up to {MAX_EVENTS_LISTED})")
+    if metrics is None:
+        print("  no /truth/in_collision in the log: no metrics")
+    else:
+        fmt = lambda v, f: "n/a" if v is None else f.format(v)
+        print(f"  against truth ({metrics['n_truth']} contact events; hit = first detection from "
+              f"{metrics['early_s']:g} s before onset to {metrics['late_s']:g} s after the end):")
+        print(f"    recall {fmt(metrics['recall'], '{:.3f}')}  precision {fmt(metrics['precision'], '{:.3f}')}  "
+              f"false alarms {fmt(metrics['false_alarms_per_min'], '{:.2f}')}/min")
+        print(f"    onset latency {fmt(metrics['onset_latency_s'], '{:.3f}')} s  normal error "
+              f"{fmt(metrics['normal_angle_err_deg'], '{:.1f}')} deg  force RMSE {fmt(metrics['force_rmse'], '{:.2f}')} N  "
+              f"moment RMSE {fmt(metrics['moment_rmse'], '{:.3f}')} N m (during contact)")
+    if args.plot:
+        print(f"  plots: {', '.join(report['plots'])}")
+    return 0
+
+
+def plot_outputs(outdir: Path, log, out, dt, settings, terms, max_episodes: int = 4) -> list[Path]:
+    """Fig. 7-style figure per episode: f^, M^, M^_w, sqrt(W) with the threshold and
+    the detected (red) and true (grey) contact intervals."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    outdir.mkdir(parents=True, exist_ok=True)
+    files = []
+    t_all = np.asarray(log.time)
+    truth = log.truth
+    th = float(np.asarray(settings.detector.threshold_on))
+    for e in range(min(log.n_episodes, max_episodes)):
+        t = t_all[e]
+        fig, ax = plt.subplots(4, 1, figsize=(10, 9), sharex=True)
+        f = np.asarray(out.f_hat[e]); m = np.asarray(out.m_hat[e]); mw = np.asarray(out.mw_hat[e])
+        for i, c in enumerate("xyz"):
+            ax[0].plot(t, f[:, i], label=f"$\\hat f_{c}$")
+            ax[1].plot(t, m[:, i], label=f"$\\hat M_{c}$")
+        if truth is not None and truth.contact_force is not None:
+            ax[0].plot(t, np.linalg.norm(truth.contact_force[e], axis=-1), "k:", lw=1, label="|f| truth")
+        ax[2].plot(t, mw[:, 0], label="$\\hat M_{w,l}$")
+        ax[2].plot(t, mw[:, 1], label="$\\hat M_{w,r}$")
+        ax[3].plot(t, np.asarray(out.sqrt_W[e]), "k", lw=1, label="$\\sqrt{W}$")
+        ax[3].axhline(th, color="r", ls="--", lw=1, label=f"threshold {th:g} N")
+        ine = np.asarray(out.in_event[e])
+        for a in ax:
+            a.fill_between(t, 0, 1, where=ine, color="r", alpha=0.15, transform=a.get_xaxis_transform(), lw=0)
+            if truth is not None and truth.in_collision is not None:
+                a.fill_between(t, 0, 1, where=np.asarray(truth.in_collision[e], bool), color="k", alpha=0.12,
+                               transform=a.get_xaxis_transform(), lw=0)
+            a.legend(loc="upper right", fontsize=7, ncol=4)
+            a.grid(alpha=0.3)
+        ax[0].set_ylabel("force [N]"); ax[1].set_ylabel("moment [N m]")
+        ax[2].set_ylabel("wheel torque [N m]"); ax[3].set_ylabel("sqrt(W) [N]"); ax[3].set_xlabel("t [s]")
+        ax[0].set_title(f"episode {e}: estimates (red: detected events, grey: true contact); W terms {','.join(terms)}")
+        fig.tight_layout()
+        p = outdir / f"detect_ep{e:03d}.png"
+        fig.savefig(p, dpi=90)
+        plt.close(fig)
+        files.append(p)
+    return files

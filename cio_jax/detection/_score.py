@@ -1,0 +1,186 @@
+"""Scoring detections against ground truth (numpy, vectorized over episodes).
+
+Matching rule (docs/observers.md, "Scoring"):
+
+1. A *truth event* is a maximal run of ``truth.in_collision`` samples, after gaps of
+   at most ``merge_gap`` seconds (default 0.1 s) between runs are filled (a contact
+   that flickers is one collision); its onset is the first sample, its end the last.
+2. Each truth event owns a window from ``early`` seconds before its onset to
+   ``late`` seconds after its end.  Windows never overlap: where two would, the
+   samples belong to the *later* event's pre-onset part (an event is owned by
+   the contact that is about to happen, not the one that has ended).
+3. A *detection* is a rising edge of ``in_event`` (the declared onset).  It is a
+   *hit* if its onset lies in a truth window and it is the first detection in
+   that window; later detections in the same window are *duplicates*;
+   detections outside every window are *false alarms*.
+4. recall = hits / truth events; precision = hits / detections (duplicates and
+   false alarms both count against it); false alarms per minute = false alarms /
+   total logged minutes.
+5. onset latency = declared onset of the hit - truth onset [s] (mean; median too).
+6. normal-angle error, per hit: the angle between the estimated normal, the
+   direction of the sum of f^ over the window's in-event samples, and the truth
+   normal, the direction of the sum of ``truth.normal`` (or of the truth contact
+   force if no normal is logged) over the event's contact samples [deg].
+7. force / moment RMSE: sqrt(mean |f^ - f|^2) over all samples in contact
+   (``in_collision`` as logged, gaps not filled), in N and N m, body frame.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+BIG = np.iinfo(np.int64).max // 4
+
+
+def _get(obj, name):
+    if obj is None:
+        return None
+    if isinstance(obj, dict):
+        return obj.get(name)
+    return getattr(obj, name, None)
+
+
+def _windows(c: np.ndarray, early: int, late: int):
+    """Window id (E, T) of each sample (-1 outside), truth onsets (E, T), event ids."""
+    E, T = c.shape
+    idx = np.broadcast_to(np.arange(T), (E, T))
+    prev = np.concatenate([np.zeros((E, 1), bool), c[:, :-1]], axis=1)
+    t_on = c & ~prev
+    ev = np.cumsum(t_on, axis=1) - 1                                   # latest started event
+    next_on = np.minimum.accumulate(np.where(t_on, idx, BIG)[:, ::-1], axis=1)[:, ::-1]
+    last_c = np.maximum.accumulate(np.where(c, idx, -BIG), axis=1)
+    pre = (next_on < BIG) & (next_on - idx <= early)
+    id_pre = np.take_along_axis(ev, np.minimum(next_on, T - 1), axis=1)
+    post = (last_c >= 0) & (idx - last_c <= late)
+    wid = np.where(pre, id_pre, np.where(post, ev, -1))
+    return wid, t_on
+
+
+def merge_gaps(c: np.ndarray, gap: int) -> np.ndarray:
+    """Fill gaps of at most ``gap`` samples between contact runs (E, T): a contact that
+    flickers (MuJoCo bouncing on a wall) is one collision."""
+    if gap <= 0:
+        return c
+    E, T = c.shape
+    idx = np.broadcast_to(np.arange(T), (E, T))
+    last_c = np.maximum.accumulate(np.where(c, idx, -BIG), axis=1)
+    next_c = np.minimum.accumulate(np.where(c, idx, BIG)[:, ::-1], axis=1)[:, ::-1]
+    fill = (last_c >= 0) & (next_c < BIG) & (next_c - last_c - 1 <= gap)
+    return c | fill
+
+
+def _stat(x, fn):
+    return None if x.size == 0 else float(fn(x))
+
+
+def score(outputs, truth, dt, *, early=0.05, late=0.3, merge_gap=0.1) -> dict:
+    """Detection and estimation metrics of ``outputs`` (``EstimatorOutputs``, (E, T, ...))
+    against ``truth`` (any object or dict with ``in_collision`` (E, T) and optionally
+    ``contact_force``, ``contact_moment``, ``normal``; e.g. ``cio_jax.io.Truth``).
+
+    Keys: recall, precision, false_alarms_per_min, onset_latency_s,
+    onset_latency_median_s, normal_angle_err_deg, normal_angle_err_median_deg,
+    force_rmse, moment_rmse, n_truth, n_detected, n_hits, n_duplicates,
+    n_false_alarms, minutes, early_s, late_s.  Undefined values are ``None``.
+    """
+    c = _get(truth, "in_collision")
+    if c is None:
+        raise ValueError("score: truth.in_collision is required")
+    c = np.asarray(c, bool)
+    if c.ndim == 1:
+        c = c[None]
+    dt = float(dt)
+    on = np.asarray(outputs.onset, bool).reshape(c.shape)
+    ine = np.asarray(outputs.in_event, bool).reshape(c.shape)
+    f_hat = np.asarray(outputs.f_hat, np.float64).reshape(c.shape + (3,))
+    E, T = c.shape
+    c_raw = c
+    c = merge_gaps(c, int(round(merge_gap / dt)))
+    e_steps, l_steps = int(round(early / dt)), int(round(late / dt))
+    wid, t_on = _windows(c, e_steps, l_steps)
+
+    n_ev = t_on.sum(axis=1)
+    offs = np.concatenate([[0], np.cumsum(n_ev)[:-1]])
+    gid = np.where(wid >= 0, wid + offs[:, None], -1)
+    N = int(n_ev.sum())
+    idx = np.broadcast_to(np.arange(T), (E, T))
+
+    in_win = on & (gid >= 0)
+    first = np.full(N, BIG, np.int64)
+    np.minimum.at(first, gid[in_win], idx[in_win])
+    hit = first < BIG
+    n_hits = int(hit.sum())
+    n_det = int(on.sum())
+    n_in_win = int(in_win.sum())
+    n_fa = n_det - n_in_win
+    n_dup = n_in_win - n_hits
+    minutes = E * T * dt / 60.0
+
+    on_idx = np.nonzero(t_on)[1]                                        # row-major = gid order
+    lat = (first[hit] - on_idx[hit]) * dt
+
+    # normals
+    ang = np.zeros(0)
+    if N:
+        est = np.zeros((N, 3))
+        sel = ine & (gid >= 0)
+        np.add.at(est, gid[sel], f_hat[sel])
+        tn = _get(truth, "normal")
+        src = tn if tn is not None else _get(truth, "contact_force")
+        if src is not None:
+            src = np.asarray(src, np.float64).reshape(c.shape + (3,))
+            tru = np.zeros((N, 3))
+            sel_t = c & (gid >= 0)
+            np.add.at(tru, gid[sel_t], src[sel_t])
+            ne, nt = np.linalg.norm(est, axis=1), np.linalg.norm(tru, axis=1)
+            ok = hit & (ne > 0) & (nt > 0)
+            cosang = np.sum(est[ok] * tru[ok], axis=1) / (ne[ok] * nt[ok])
+            ang = np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
+
+    def rmse(name, est):
+        tr = _get(truth, name)
+        if tr is None or not c.any():
+            return None
+        tr = np.asarray(tr, np.float64).reshape(c.shape + (-1,))
+        est = np.asarray(est, np.float64).reshape(tr.shape)
+        d = est[c_raw] - tr[c_raw]
+        return float(np.sqrt(np.mean(np.sum(d * d, axis=-1))))
+
+    return {
+        "recall": None if N == 0 else n_hits / N,
+        "precision": None if n_det == 0 else n_hits / n_det,
+        "false_alarms_per_min": n_fa / minutes if minutes > 0 else None,
+        "onset_latency_s": _stat(lat, np.mean),
+        "onset_latency_median_s": _stat(lat, np.median),
+        "normal_angle_err_deg": _stat(ang, np.mean),
+        "normal_angle_err_median_deg": _stat(ang, np.median),
+        "force_rmse": rmse("contact_force", outputs.f_hat),
+        "moment_rmse": rmse("contact_moment", outputs.m_hat),
+        "n_truth": N,
+        "n_detected": n_det,
+        "n_hits": n_hits,
+        "n_duplicates": n_dup,
+        "n_false_alarms": n_fa,
+        "minutes": minutes,
+        "early_s": early,
+        "late_s": late,
+        "merge_gap_s": merge_gap,
+    }
+
+
+def per_event_hits(outputs, truth, dt, *, early=0.05, late=0.3, merge_gap=0.1):
+    """(hit (N,) bool, truth onset sample (N,), episode (N,)) for each truth event."""
+    c = np.asarray(_get(truth, "in_collision"), bool)
+    if c.ndim == 1:
+        c = c[None]
+    c = merge_gaps(c, int(round(merge_gap / dt)))
+    on = np.asarray(outputs.onset, bool).reshape(c.shape)
+    wid, t_on = _windows(c, int(round(early / dt)), int(round(late / dt)))
+    n_ev = t_on.sum(axis=1)
+    offs = np.concatenate([[0], np.cumsum(n_ev)[:-1]])
+    gid = np.where(wid >= 0, wid + offs[:, None], -1)
+    N = int(n_ev.sum())
+    cnt = np.bincount(gid[on & (gid >= 0)], minlength=N)
+    ep, t = np.nonzero(t_on)
+    return cnt > 0, t, ep
+

@@ -1,0 +1,102 @@
+"""Contact-point solver (9): exact recovery, status flags, never NaN, the box check."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cio_jax.contact import (
+    BAD_INPUT,
+    NO_FORCE,
+    OUTSIDE_RIM,
+    box_experiment,
+    rim_points,
+    solve_contact_points,
+    solve_contact_points_batch,
+)
+from cio_jax.model import default, wheel_contact_wrench
+
+VP = default().params()
+POINT_TOL = 1e-9   # [m], exact wrenches
+
+
+def _random_contacts(n, key, one_wheel=False, lateral=0.5):
+    k1, k2, k3, k4 = jax.random.split(key, 4)
+    ang = jax.random.uniform(k1, (n, 2), minval=-math.pi, maxval=math.pi)
+    rad = jnp.stack([jnp.cos(ang), jnp.sin(ang)], -1)
+    tan = jnp.stack([-jnp.sin(ang), jnp.cos(ang)], -1)
+    nrm = jax.random.uniform(k2, (n, 2), minval=1.0, maxval=10.0)
+    mu = jax.random.uniform(k3, (n, 2), minval=-0.5, maxval=0.5)
+    fp = -nrm[..., None] * rad + (mu * nrm)[..., None] * tan          # into the wheel, with friction
+    # lateral part on the right wheel only (pushing +y), |f_y| <= lateral * normal
+    fy = jnp.stack([jnp.zeros(n), lateral * nrm[:, 1] * jax.random.uniform(k4, (n,))], -1)
+    f = jnp.stack([fp[..., 0], fy, fp[..., 1]], -1)
+    if one_wheel:
+        f = f.at[:, 1].set(0.0)
+    pts = jax.vmap(lambda a: rim_points(VP, a))(ang)
+    w = jax.vmap(lambda ff, p: wheel_contact_wrench(VP, ff, p))(f, pts)
+    return w, pts, f
+
+
+def test_exact_recovery_batch():
+    w, pts, f = _random_contacts(500, jax.random.PRNGKey(0))
+    out = jax.jit(lambda a, b, c: solve_contact_points_batch(VP, a, b, c))(w.force, w.moment, w.wheel_torque)
+    assert out.point.shape == (500, 2, 3) and out.status.shape == (500, 2)
+    assert np.all(np.asarray(out.status) == 0)
+    np.testing.assert_allclose(out.point, pts, atol=POINT_TOL)
+    np.testing.assert_allclose(out.force, f, atol=1e-8)
+    assert float(jnp.max(out.residual)) < 1e-9
+
+
+def test_one_wheel_and_flags():
+    w, pts, f = _random_contacts(200, jax.random.PRNGKey(1), one_wheel=True)
+    out = jax.jit(lambda a, b, c: solve_contact_points_batch(VP, a, b, c))(w.force, w.moment, w.wheel_torque)
+    st = np.asarray(out.status)
+    assert np.all(st[:, 0] == 0) and np.all(st[:, 1] & NO_FORCE)
+    np.testing.assert_allclose(out.point[:, 0], pts[:, 0], atol=POINT_TOL)
+
+
+def test_never_nan_and_flags():
+    cases = jnp.array([
+        [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],            # nothing: NO_FORCE on both
+        [np.nan, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],         # NaN input
+        [-2.0, 0.0, 0.0, 0.0, 0.0, 0.625, 5.0, 0.0],         # lever arm 2.5 m > r: OUTSIDE_RIM
+        [1e9, -1e9, 1e9, 1e9, 1e9, -1e9, 1e9, 1e9],          # absurd magnitudes
+        [np.inf, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+    ])
+    out = jax.jit(lambda c: solve_contact_points_batch(VP, c[:, :3], c[:, 3:6], c[:, 6:]))(cases)
+    for leaf in jax.tree_util.tree_leaves(out):
+        assert np.all(np.isfinite(np.asarray(leaf)))
+    st = np.asarray(out.status)
+    assert np.all(st[0] & NO_FORCE)
+    assert np.all(st[1] & BAD_INPUT) and np.all(st[4] & BAD_INPUT)
+    assert st[2, 0] & OUTSIDE_RIM
+    assert not np.asarray(out.ok)[:2].any()
+
+
+def test_noisy_wrench_and_gradient():
+    w, pts, f = _random_contacts(200, jax.random.PRNGKey(2))
+    k = jax.random.PRNGKey(3)
+    fn = w.force + 0.05 * jax.random.normal(k, w.force.shape)
+    out = jax.jit(lambda a, b, c: solve_contact_points_batch(VP, a, b, c))(fn, w.moment, w.wheel_torque)
+    err = np.linalg.norm(np.asarray(out.point - pts), axis=-1)
+    assert np.median(err) < 0.01
+    g = jax.jit(jax.grad(lambda tw: jnp.sum(solve_contact_points(VP, w.force[0], w.moment[0], tw).point)))(w.wheel_torque[0])
+    assert np.all(np.isfinite(np.asarray(g)))
+
+
+def test_box_experiment_bias():
+    """Paper section 4.2: 15 cm box, true contact 0.117 m below the axle.  Without the
+    ground reaction the solver is exact; with it (rolling mode, IMU force includes the
+    ground normal) the point is pulled down the rim and the box height comes out low."""
+    box = jax.jit(lambda h, push, tf: box_experiment(VP, h, push, tf))
+    r = box(0.15, 5.0, 0.5)
+    assert float(r.true_depth) == pytest.approx(0.1167)
+    np.testing.assert_allclose(r.est_depth_no_ground, 0.1167, atol=1e-9)
+    assert np.all(np.asarray(r.est_height) < 0.15) and np.all(np.asarray(r.depth_bias) > 0.05)
+    assert np.all(np.asarray(r.status) == 0)
+    # the bias shrinks as the rotors carry more of the weight (less ground reaction)
+    r9 = box(0.15, 5.0, 0.9)
+    assert np.all(np.asarray(r9.depth_bias) < np.asarray(r.depth_bias))
