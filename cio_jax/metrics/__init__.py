@@ -1,0 +1,9 @@
+"""Shared scoring helpers.
+
+From ``_consistency`` (issue 6): rmse, rms_over_time, nees, chi2_bounds,
+fraction_inside, average_nis.
+"""
+
+from cio_jax.metrics._consistency import (  # noqa: F401
+    average_nis, chi2_bounds, fraction_inside, nees, rms_over_time, rmse,
+)

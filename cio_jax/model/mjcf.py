@@ -131,7 +131,7 @@ CONTACT_SENSORS = tuple(
 def _contact_sensors() -> str:
     out = []
     for name, wheel, how in CONTACT_SENSORS:
-        partner = f'subtree2="obstacles"' if how == "subtree2" else 'body2="world"'
+        partner = 'subtree2="obstacles"' if how == "subtree2" else 'body2="world"'
         out.append(f'    <contact name="{name}" subtree1="{wheel}" {partner} data="found force torque pos" reduce="netforce" num="1"/>')
         out.append(f'    <contact name="{name}_n" subtree1="{wheel}" {partner} data="normal" reduce="maxforce" num="1"/>')
     return "\n".join(out)
@@ -150,7 +150,6 @@ def vehicle_mjcf(cfg, obstacles: Sequence[Plane | Box] = (), props: ContactProps
     jt, j = cfg.wheel_transverse_inertia, cfg.wheel_spin_inertia
     ib = cfg.body_inertia
     rho = tyre_polygon_radius(r, n_segments)
-    seg_half = rho * math.sin(math.pi / n_segments)  # half length of each capsule's axis
     k_q = cfg.c_q / cfg.c_t
     sol = f'solref="{props.timeconst:.6g} {props.dampratio:.6g}" friction="{props.friction:.6g} 0.005 0.0001"'
 

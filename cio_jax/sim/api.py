@@ -18,7 +18,7 @@ import jax
 import numpy as np
 
 from cio_jax.errors import ConfigError
-from cio_jax.sensors.models import SensorParams, SensorSpec
+from cio_jax.sensors.models import SensorParams
 from cio_jax.sim.core import SimSettings, to_flightlog
 from cio_jax.sim.scenarios import FAMILIES, Scenario
 

@@ -112,8 +112,9 @@ def to_flightlog(rec: Recording, batch, cfg, settings: SimSettings, sensor_param
     qpos, qvel, sens = (np.asarray(x, np.float64) for x in (rec.qpos, rec.qvel, rec.sens))
     quat = qpos[..., 3:7] / np.linalg.norm(qpos[..., 3:7], axis=-1, keepdims=True)
     R = np.asarray(quat_to_rot(jnp.asarray(quat)))                     # (E, T, 3, 3)
-    Rt = np.swapaxes(R, -1, -2)
-    to_body = lambda v: np.einsum("etij,et...j->et...i", Rt, v) if v.ndim == 3 else np.einsum("etij,etwj->etwi", Rt, v)
+
+    def to_body(v):  # Rᵀ v per sample, for (E, T, 3) or (E, T, W, 3): row vectors times R
+        return (v[..., None, :] @ R)[..., 0, :] if v.ndim == 3 else v @ R
     pos = qpos[..., :3]
     c = contact_pairs(sens)
     f_obs = c["obs"]["force"] * c["obs"]["found"][..., None]

@@ -12,13 +12,12 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 from mujoco import mjx
 
 from cio_jax.model.mjcf import ContactProps, load_model
 from cio_jax.sim import controller as ctl
-from cio_jax.sim.core import SENSOR_DIM, CtrlState, Recording, SimSettings, control_step
+from cio_jax.sim.core import CtrlState, Recording, SimSettings, control_step
 from cio_jax.sim.mission import EpisodeMission, init_state
 from cio_jax.sim.native import initial_qpos, obstacle_body_ids, obstacle_geom_ids, tyre_geom_ids
 

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from cio_jax.errors import ConfigError
-from cio_jax.model.mjcf import N_SEGMENTS, TYRE_RADIUS, Box, ContactProps, Plane, tyre_polygon_radius
+from cio_jax.model.mjcf import N_SEGMENTS, TYRE_RADIUS, Box, Plane, tyre_polygon_radius
 
 FAR = 500.0  # unused obstacles are parked this far away
 

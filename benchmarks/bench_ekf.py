@@ -1,0 +1,123 @@
+"""Benchmark: the CIO EKF vs dynamax's ``extended_kalman_filter`` on the same
+15-state model (issue 6).
+
+Model (both filters): robot_localization's transfer function f(x, dt) with
+dt = 0.01 s, process covariance dt·Q (Q = robot_localization's default), and the
+IMU emission h(x) = (ω, a − Rᵀ(rpy) g) with R = blockdiag(R_gyro, R_accel) fed
+the raw gyro and specific force.  Ours runs with ``gravity_coupling=True`` (the
+same h, sequential 3-D updates — the same posterior since R is block diagonal)
+and, for reference, in robot_localization's default preprocessing mode, both
+through ``run_batch`` (episode-minor layout); and the same filter written the
+naive way (``vmap`` of the per-episode ``run_filter``) for comparison.  Both
+return the filtered means only; both in float32 (x64 off).  Time is steps per
+second over the batch (episodes × steps / wall time), median of repeats, after a
+compile/warm-up call.
+
+Usage: python benchmarks/bench_ekf.py [--batch 2048] [--steps 1000] [--repeats 3]
+Needs dynamax (the dev extra); the library and tests do not.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import time
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--batch", type=int, default=2048)
+    ap.add_argument("--steps", type=int, default=1000)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--skip-dynamax", action="store_true")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+
+    from cio_jax.ekf import EkfConfig, default_params, make_inputs, run_batch, run_filter, ros_default_Q
+    from cio_jax.ekf._model import gravity_body, transition
+    from cio_jax.ekf._synthetic import simulate_model
+
+    dtype = jnp.float32
+    dt = 0.01
+    B, T = args.batch, args.steps
+    Q = ros_default_Q(dtype)
+    x0 = jnp.zeros(15, dtype)
+    P0 = jnp.eye(15, dtype=dtype) * 1e-4
+    data = jax.jit(partial(simulate_model, n_steps=T, n_episodes=B, dt=dt, Q=Q, x0=x0, P0=P0,
+                           dtype=dtype))(jax.random.PRNGKey(0))
+    inputs = make_inputs(data["time"], data["gyro"], data["accel"], dtype=dtype)
+    params = default_params(dtype)
+    X0 = jnp.broadcast_to(x0, (B, 15))
+    PP0 = jnp.broadcast_to(P0, (B, 15, 15))
+    jax.block_until_ready(inputs)
+
+    fns = {}
+    same = EkfConfig(contact="none", gravity_coupling=True, store_cov=False)
+    ros = EkfConfig(contact="none", store_cov=False)
+    # ours: run_batch (episode-minor layout), the library's batch entry point
+    for name, cfg in (("cio_ekf_same_model", same), ("cio_ekf_ros_preprocess", ros)):
+        fns[name] = (jax.jit(lambda p, u, a, b, cfg=cfg: run_batch(cfg, p, u, a, b).x),
+                     (params, inputs, X0, PP0))
+    # ours, written the naive way: the per-episode filter under vmap (reference)
+    fns["cio_ekf_same_model_vmap"] = (jax.jit(jax.vmap(
+        lambda p, u, a, b: run_filter(same, p, u, a, b)[1].x, in_axes=(None, 0, 0, 0))),
+        (params, inputs, X0, PP0))
+    if not args.skip_dynamax:
+        from dynamax.nonlinear_gaussian_ssm import ParamsNLGSSM, extended_kalman_filter
+
+        R = jnp.zeros((6, 6), dtype).at[:3, :3].set(params.R_gyro).at[3:, 3:].set(params.R_accel)
+        dparams = ParamsNLGSSM(
+            initial_mean=x0, initial_covariance=P0,
+            dynamics_function=lambda z: transition(z, jnp.asarray(dt, dtype)),
+            dynamics_covariance=dt * Q,
+            emission_function=lambda z: jnp.concatenate([z[9:12], z[12:15] - gravity_body(z[3:6])]),
+            emission_covariance=R)
+        emissions = jnp.concatenate([inputs.gyro, inputs.accel], axis=-1)
+        fns["dynamax_ekf"] = (jax.jit(jax.vmap(lambda y: extended_kalman_filter(
+            dparams, y, output_fields=["filtered_means"]).filtered_means)), (emissions,))
+
+    # compile + warm up, then interleave the repeats (the machine is shared: each
+    # round sees the same load for every filter)
+    outs, times = {}, {k: [] for k in fns}
+    for k, (fn, a) in fns.items():
+        outs[k] = jax.block_until_ready(fn(*a))
+    for _ in range(args.repeats):
+        for k, (fn, a) in fns.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(*a))
+            times[k].append(time.perf_counter() - t0)
+    # float32 over 1000 steps: the two layouts round differently (fusion order);
+    # compare velocities, rates and accelerations (positions integrate the drift)
+    results = {"max_abs_diff_run_batch_vs_vmap_vel_rate_acc": float(jnp.max(jnp.abs(
+        outs["cio_ekf_same_model"][:, :, 6:15] - outs["cio_ekf_same_model_vmap"][:, :, 6:15])))}
+    for k, ts in times.items():
+        t = statistics.median(ts)
+        results[k] = {"seconds_median": t, "seconds_all": ts, "steps_per_s": B * T / t}
+    if "dynamax_ekf" in results:
+        # dynamax conditions then predicts; ours predicts (dt = 0 at step 0) then
+        # conditions: the filtered means at the same sample are comparable.  They
+        # differ by the relinearisation of the accel Jacobian after our gyro update
+        # (sequential 3-D updates) and dynamax's 1e-9 diagonal boost in its solve.
+        diff = jnp.max(jnp.abs(outs["dynamax_ekf"][:, :, 6:15] - outs["cio_ekf_same_model"][:, :, 6:15]))
+        results["max_abs_diff_vel_rate_acc"] = float(diff)
+        for k in ("cio_ekf_same_model", "cio_ekf_ros_preprocess", "cio_ekf_same_model_vmap"):
+            results[f"ratio_{k}_over_dynamax"] = results[k]["steps_per_s"] / results["dynamax_ekf"]["steps_per_s"]
+    results["config"] = {"batch": B, "steps": T, "repeats": args.repeats, "dtype": "float32",
+                         "jax": jax.__version__, "backend": jax.default_backend(),
+                         "cpus": os.cpu_count(), "machine": platform.processor() or platform.machine()}
+    if args.json:
+        print(json.dumps(results, indent=2))
+    else:
+        for k, v in results.items():
+            print(k, v)
+
+
+if __name__ == "__main__":
+    main()

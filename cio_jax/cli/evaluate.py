@@ -1,0 +1,114 @@
+"""``cio evaluate``: score the CIO EKF against the IMU-only baseline on a log.
+
+    cio evaluate LOG.h5 [--events auto|truth|detector] [--contact parallel|normal]
+                 [--when after|end|onset] [--delay S] [--episodes N] [--json] [--plot DIR]
+
+Needs truth (position, velocity, quat).  Collision updates come from
+``--events``: ``truth`` (/truth/in_collision and /truth/normal), ``detector``
+(the project's observers + detector (8) on the log: needs encoders, rotor data
+and a vehicle), or ``auto`` (default: the detector when the log has encoders and
+rotor data, else truth).  ``--when`` picks the update samples (default
+``after``: each sample following an in-contact sample).  Prints velocity RMSE
+(overall, per mode, within 1 s after collision updates, over the last 10 %),
+drift rate and NEES/NIS against 95 % chi-square bounds for CIO and IMU-only;
+``--plot DIR`` writes figures like the paper's Fig. 10, 11 and 14 plus drift and
+NEES.  Runs in float64.  See docs/ekf.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+from cio_jax.errors import CLIError
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "evaluate",
+        help="CIO EKF vs IMU-only: velocity RMSE, drift, NEES/NIS (paper Fig. 10, 11, 14)",
+        description=__doc__.split("\n")[0] + "  See docs/ekf.md.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("log", metavar="LOG.h5", help="flight log (cio_jax.flightlog schema) with truth")
+    p.add_argument("--events", choices=("auto", "truth", "detector"), default="auto",
+                   help="collision source: auto = detector if the log has encoders and rotor data, else truth")
+    p.add_argument("--when", choices=("after", "end", "onset"), default="after",
+                   help="which samples of a contact get the pseudo-measurement")
+    p.add_argument("--delay", type=float, default=0.0, metavar="S",
+                   help="apply each collision update S seconds later (lets an unsaturated impact "
+                        "spike pass through the acceleration state first; see docs/ekf.md)")
+    p.add_argument("--contact", choices=("parallel", "normal"), default="parallel",
+                   help="parallel: the paper's 3-D update (14, 15); normal: 1-D N^T v = 0")
+    p.add_argument("--attitude", choices=("auto", "on", "off"), default="auto",
+                   help="fuse /imu/attitude (auto: when the log has it)")
+    p.add_argument("--accel-limit", type=float, default=None, metavar="MS2",
+                   help="accelerometer saturation: samples with |a_i| >= limit are skipped")
+    p.add_argument("--gyro-limit", type=float, default=None, metavar="RADS",
+                   help="gyro saturation: samples with |w_i| >= limit are skipped")
+    p.add_argument("--episodes", type=int, default=None, metavar="N", help="evaluate the first N episodes")
+    p.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    p.add_argument("--plot", metavar="DIR", default=None, help="write figures into DIR")
+    p.set_defaults(func=_run)
+
+
+def _run(args) -> int:
+    from cio_jax.cli._common import enable_x64, print_json
+
+    enable_x64()
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from cio_jax.ekf import EkfConfig, default_params
+    from cio_jax.ekf import evaluate_log, plot_evaluation, run_batch
+    from cio_jax.io import read_log
+
+    if not (np.isfinite(args.delay) and args.delay >= 0):
+        raise CLIError(f"--delay: expected a finite number >= 0, got {args.delay}")
+    if args.episodes is not None and args.episodes < 1:
+        raise CLIError(f"--episodes: expected an integer >= 1, got {args.episodes}")
+    for flag, v in (("--accel-limit", args.accel_limit), ("--gyro-limit", args.gyro_limit)):
+        if v is not None and not (np.isfinite(v) and v > 0):
+            raise CLIError(f"{flag}: expected a finite number > 0, got {v}")
+    log = read_log(args.log)
+    if args.episodes is not None:
+        log = log.episodes(slice(0, args.episodes))
+    use_att = {"auto": log.attitude is not None, "on": True, "off": False}[args.attitude]
+    if use_att and log.attitude is None:
+        raise CLIError("--attitude on: the log has no /imu/attitude")
+    config = EkfConfig(contact=args.contact, use_attitude=use_att)
+    params = default_params(jnp.float64,
+                            accel_limit=np.inf if args.accel_limit is None else args.accel_limit,
+                            gyro_limit=np.inf if args.gyro_limit is None else args.gyro_limit)
+    runner = jax.jit(run_batch, static_argnums=0)
+    res = evaluate_log(log, events=args.events, config=config, params=params, runner=runner,
+                       when=args.when, delay_s=args.delay)
+    if args.plot:
+        res["metrics"]["plots"] = plot_evaluation(res, args.plot)
+    m = res["metrics"]
+    if args.json:
+        print_json(m)
+        return 0
+    print(f"{args.log}: {m['n_episodes']} episodes x {m['n_steps']} samples, events from {m['events']}, "
+          f"contact model {m['contact_model']}, {m['n_collision_updates_cio']} collision updates")
+    print(f"{'':32s}{'CIO':>10s}{'IMU only':>10s}")
+    rows = [("velocity RMSE [m/s]", "vel_rmse"), ("  within 1 s after collisions", "vel_rmse_after_collision"),
+            ("  last 10 % of the run", "vel_rmse_final"), ("drift rate [m/s per s]", "vel_drift_rate"),
+            ("velocity NEES (mean, 3 dof)", "vel_nees_mean"), ("  fraction inside 95 % bounds", "vel_nees_inside")]
+    for label, key in rows:
+        a, b = m.get(f"{key}_cio"), m.get(f"{key}_imu")
+        if a is None:
+            continue
+        print(f"{label:32s}{a:10.4f}{b:10.4f}")
+    for mode in ("flying", "rolling"):
+        if mode in m:
+            mm = m[mode]
+            print(f"{mode + ' velocity RMSE':32s}{mm['vel_rmse_cio']:10.4f}{mm['vel_rmse_imu']:10.4f}")
+    if "vel_nees_bounds" in m:
+        lo, hi = m["vel_nees_bounds"]
+        print(f"NEES 95 % bounds for the average of {m['n_episodes']} episodes: [{lo:.3f}, {hi:.3f}]")
+    for p in m.get("plots", []):
+        print("wrote", p)
+    return 0
+
+
+__all__ = ["register"]

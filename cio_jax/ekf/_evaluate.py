@@ -1,0 +1,377 @@
+"""Evaluation: CIO vs the IMU-only baseline on batches with ground truth.
+
+Collision input of the filter: ``collision (E, T) bool`` — apply the
+pseudo-measurement at this sample — and ``normal (E, T, 3)`` (body frame, from
+the wall into the robot).  Two sources:
+
+* truth (``events_from_truth``): from ``/truth/in_collision`` and
+  ``/truth/normal``.  Default ``when="after"``: every sample that follows an
+  in-contact sample, with that sample's normal — the impact has been integrated
+  (or skipped, if it saturated the accelerometer), so the velocity's normal
+  component should now be ~0.  ``"end"``: only the sample after each contact
+  interval; ``"onset"``: the first in-contact sample.
+* the detector (``detector_events``: ``cio_jax.detection.run_estimators``): its
+  in-event flags and force-direction normals, through the same ``when`` rule
+  (``delay_events`` shifts bare onset flags, e.g. from another detector).
+
+``score`` turns the two filters' outputs into numbers (velocity RMSE overall, per
+mode, after collisions and at the end of the run; drift rate; NEES/NIS against
+chi-square bounds) and curves for ``plot_evaluation``.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cio_jax.ekf._filter import EkfConfig, EkfParams, default_params, imu_only, make_inputs, run_batch
+from cio_jax.ekf._model import ATT, N_STATE, VEL, gravity_body, rpy_from_quat, wrap_angle
+from cio_jax.errors import CioError, SchemaError
+from cio_jax.metrics._consistency import average_nis, chi2_bounds, fraction_inside, nees, rmse
+
+EVENT_SOURCES = ("auto", "truth", "detector")
+
+
+# --------------------------------------------------------------------------- events
+
+def events_from_truth(in_collision, normal, when: str = "after"):
+    """Collision flags and normals for the filter from truth (numpy, (..., T))."""
+    c = np.asarray(in_collision, bool)
+    n = np.asarray(normal, float)
+    prev = np.zeros_like(c)
+    prev[..., 1:] = c[..., :-1]
+    n_prev = np.zeros_like(n)
+    n_prev[..., 1:, :] = n[..., :-1, :]
+    if when == "after":
+        return prev, n_prev
+    if when == "end":
+        return prev & ~c, n_prev
+    if when == "onset":
+        return c & ~prev, n
+    raise CioError(f"events_from_truth: when must be 'after', 'end' or 'onset', got {when!r}")
+
+
+def delay_events(collision, normal, n: int):
+    """Shift flags and normals ``n ≥ 0`` samples later along the time axis."""
+    if n < 0:
+        raise CioError(f"delay_events: n must be >= 0, got {n}")
+    c = np.asarray(collision, bool)
+    v = np.asarray(normal, float)
+    if n == 0:
+        return c, v
+    c2 = np.zeros_like(c)
+    v2 = np.zeros_like(v)
+    c2[..., n:] = c[..., :-n]
+    v2[..., n:, :] = v[..., :-n, :]
+    return c2, v2
+
+
+# --------------------------------------------------------------------------- runs
+
+def initial_state(position, quat, velocity, gyro0, accel0, *, P0_diag=None, dtype=None):
+    """x0 (E, 15) from truth at the first sample (pose, body velocity), the first
+    gyro sample and the first accelerometer sample with gravity removed; P0
+    diagonal (default: 1e-6 pose, 1e-4 velocity and rates, 1e-2 acceleration)."""
+    rpy = np.asarray(rpy_from_quat(jnp.asarray(quat, jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)))
+    acc = np.asarray(accel0) + np.asarray(gravity_body(jnp.asarray(rpy)))
+    acc = np.where(np.isfinite(acc), acc, 0.0)
+    gyr = np.where(np.isfinite(gyro0), gyro0, 0.0)
+    x0 = np.concatenate([position, rpy, velocity, gyr, acc], axis=-1)
+    if P0_diag is None:
+        P0_diag = np.array([1e-6] * 6 + [1e-4] * 6 + [1e-2] * 3)
+    P0 = np.broadcast_to(np.diag(P0_diag), x0.shape[:-1] + (N_STATE, N_STATE))
+    dtype = dtype or jnp.zeros(()).dtype
+    return jnp.asarray(x0, dtype), jnp.asarray(P0, dtype)
+
+
+# --------------------------------------------------------------------------- scoring
+
+def _state_error(x_hat, x_true):
+    e = np.asarray(x_hat, float) - np.asarray(x_true, float)
+    e[..., ATT] = np.asarray(wrap_angle(jnp.asarray(e[..., ATT])))
+    return e
+
+
+def _drift_rate(t, curve):
+    ok = np.isfinite(curve)
+    if ok.sum() < 2:
+        return float("nan")
+    return float(np.polyfit(t[ok], curve[ok], 1)[0])
+
+
+def _after_mask(collision, n_after: int):
+    """(E, T) samples within n_after samples after an applied collision."""
+    c = np.asarray(collision, bool)
+    m = np.zeros_like(c)
+    for k in range(n_after):
+        m[..., k:] |= c[..., : c.shape[-1] - k]
+    return m
+
+
+def score(out_cio, out_imu, time, velocity, collision, *, mode=None, truth_state=None,
+          after_s: float = 1.0, alpha: float = 0.05) -> dict[str, Any]:
+    """Numbers (``result["metrics"]``, JSON-able) and curves (``result["curves"]``).
+
+    ``velocity`` (E, T, 3) body-frame truth; ``collision`` (E, T) the flags the
+    CIO filter was given (accepted updates are counted from its outputs);
+    ``mode`` (E, T) 0 flying / 1 rolling; ``truth_state`` (E, T, 15) for the
+    full-state NEES (synthetic data)."""
+    time = np.asarray(time, float)
+    vel = np.asarray(velocity, float)
+    E, T = vel.shape[:2]
+    dt = float(np.median(np.diff(time, axis=-1))) if T > 1 else 0.0
+    t_rel = time[0] - time[0, 0]
+    metrics: dict[str, Any] = {"n_episodes": int(E), "n_steps": int(T), "dt": dt}
+    curves: dict[str, Any] = {"time": t_rel}
+    applied = np.asarray(out_cio.contact.accepted, bool)
+    metrics["n_collision_flags"] = int(np.asarray(collision, bool).sum())
+    metrics["n_collision_updates_cio"] = int(applied.sum())
+    after = _after_mask(applied, max(1, int(round(after_s / dt))) if dt > 0 else 1)
+    final = np.zeros((E, T), bool)
+    final[:, int(0.9 * T):] = True
+    lo3, hi3 = chi2_bounds(3, E, alpha)
+    metrics["vel_nees_bounds"] = [lo3, hi3]
+    for tag, out in (("cio", out_cio), ("imu", out_imu)):
+        x = np.asarray(out.x, float)
+        ev = x[..., VEL] - vel
+        metrics[f"vel_rmse_{tag}"] = float(rmse(ev))
+        metrics[f"vel_rmse_final_{tag}"] = float(rmse(ev, where=final))
+        metrics[f"vel_rmse_after_collision_{tag}"] = (float(rmse(ev, where=after)) if after.any()
+                                                      else float("nan"))
+        curve = np.sqrt(np.mean(np.sum(ev**2, -1), 0))
+        curves[f"vel_err_{tag}"] = curve
+        curves[f"vel_{tag}"] = x[..., VEL]
+        metrics[f"vel_drift_rate_{tag}"] = _drift_rate(t_rel, curve)
+        if mode is not None:
+            md = np.asarray(mode)
+            for name, val in (("flying", 0), ("rolling", 1)):
+                sel = md == val
+                if sel.any():
+                    metrics.setdefault(name, {})[f"vel_rmse_{tag}"] = float(rmse(ev, where=sel))
+                    metrics[name][f"vel_rmse_after_collision_{tag}"] = (
+                        float(rmse(ev, where=sel & after)) if (sel & after).any() else float("nan"))
+        metrics[f"ok_fraction_{tag}"] = float(np.mean(np.asarray(out.ok)))
+        if out.P is not None:
+            P = np.asarray(out.P, float)
+            nv = np.asarray(nees(jnp.asarray(ev), jnp.asarray(P[..., VEL, VEL])))
+            an = np.nanmean(nv, axis=0)
+            curves[f"vel_nees_{tag}"] = an
+            metrics[f"vel_nees_mean_{tag}"] = float(np.nanmean(an))
+            metrics[f"vel_nees_inside_{tag}"] = fraction_inside(an, lo3, hi3)
+            if truth_state is not None:
+                e = _state_error(x, truth_state)
+                nf = np.asarray(nees(jnp.asarray(e), jnp.asarray(P)))
+                anf = np.nanmean(nf, axis=0)
+                lo, hi = chi2_bounds(N_STATE, E, alpha)
+                metrics["nees_bounds"] = [lo, hi]
+                curves[f"nees_{tag}"] = anf
+                metrics[f"nees_mean_{tag}"] = float(np.nanmean(anf))
+                metrics[f"nees_inside_{tag}"] = fraction_inside(anf, lo, hi)
+        for sensor in ("gyro", "accel", "contact"):
+            info = getattr(out, sensor)
+            used = np.asarray(info.accepted, bool)
+            if not used.any():
+                continue
+            dof = int(np.max(np.asarray(info.dof)[used]))
+            mean_t, cnt = average_nis(jnp.asarray(info.nis), jnp.asarray(info.dof), jnp.asarray(used))
+            mean_t, cnt = np.asarray(mean_t), np.asarray(cnt)
+            lo, hi = chi2_bounds(dof, E, alpha)
+            full = cnt == E
+            metrics[f"nis_{sensor}_mean_{tag}"] = float(np.mean(np.asarray(info.nis)[used]))
+            metrics[f"nis_{sensor}_dof"] = dof
+            if full.any():
+                metrics[f"nis_{sensor}_inside_{tag}"] = fraction_inside(mean_t[full], lo, hi)
+                metrics[f"nis_{sensor}_bounds"] = [lo, hi]
+    for key in ("vel_rmse", "vel_rmse_after_collision", "vel_rmse_final"):
+        a, b = metrics[f"{key}_cio"], metrics[f"{key}_imu"]
+        metrics[f"{key}_ratio_cio_over_imu"] = float(a / b) if b > 0 else float("nan")
+    curves.update(truth_vel=vel, collision=applied, mode=None if mode is None else np.asarray(mode))
+    return {"metrics": metrics, "curves": curves}
+
+
+# --------------------------------------------------------------------------- logs
+
+def detector_events(log, *, when: str = "after", vehicle=None, settings=None):
+    """Collision flags and normals from the project's detector
+    (``cio_jax.detection.run_estimators``: observers (5a–5c) and W[k] (8)) on a
+    FlightLog: its in-event flags and force-direction normals (the external
+    force pushes the robot away from the wall, i.e. from the wall into the
+    robot), turned into update times like ``events_from_truth``.  Needs what the
+    observers need (IMU, encoders, rotor speed or PWM, a vehicle config)."""
+    from cio_jax import detection as det
+    from cio_jax.model import default as default_vehicle
+
+    if vehicle is None:
+        vehicle = (log.vehicle() if log.vehicle_toml else default_vehicle()).params()
+    inputs, dt = det.inputs_from_log(log, vehicle)
+    settings = settings or det.default_settings(vehicle, dt)
+    out = det.run_estimators(inputs, vehicle, settings)
+    return events_from_truth(np.asarray(out.in_event), np.asarray(out.normal_hat), when)
+
+
+def log_events(log, source: str = "auto", *, when: str = "after"):
+    """(collision, normal, source_used) for a FlightLog.  ``source``: "truth",
+    "detector" (``detector_events``) or "auto" (the detector when the log has
+    what it needs — encoders and rotor data — else truth)."""
+    if source not in EVENT_SOURCES:
+        raise CioError(f"events: expected one of {EVENT_SOURCES}, got {source!r}")
+    if source == "auto":
+        has_det = log.encoder_counts is not None and (log.rotor_speed is not None or log.rotor_pwm is not None)
+        source = "detector" if has_det else "truth"
+    if source == "detector":
+        c, n = detector_events(log, when=when)
+        return c, n, "detector"
+    truth = log.truth
+    if truth is None or truth.in_collision is None or truth.normal is None:
+        raise SchemaError("/truth/in_collision, /truth/normal: missing from the log "
+                          "(needed for --events truth)")
+    c, n = events_from_truth(truth.in_collision, truth.normal, when)
+    return c, n, "truth"
+
+
+def evaluate_log(log, *, events: str = "auto", config: EkfConfig | None = None,
+                 params: EkfParams | None = None, runner=None, after_s: float = 1.0,
+                 when: str = "after", delay_s: float = 0.0, dtype=None) -> dict[str, Any]:
+    """Run CIO and the IMU-only baseline on every episode of a FlightLog with
+    truth (position, velocity, quat) and score them.
+
+    ``runner(config, params, inputs, x0, P0) -> EkfOutputs`` defaults to
+    ``run_batch``; entry points pass a jitted one.  The initial state is the
+    truth at the first sample (``initial_state``)."""
+    tr = log.truth
+    missing = [f"/truth/{k}" for k in ("position", "velocity", "quat")
+               if tr is None or getattr(tr, k) is None]
+    if missing:
+        raise SchemaError(f"{', '.join(missing)}: missing from the log (needed for cio evaluate)")
+    config = config or EkfConfig(contact="parallel", use_attitude=log.attitude is not None)
+    params = params or default_params(dtype or jnp.zeros(()).dtype)
+    dtype = params.Q.dtype
+    runner = runner or run_batch
+    collision, normal, used = log_events(log, events, when=when)
+    if delay_s:
+        dt = float(np.median(np.diff(np.asarray(log.time), axis=-1)))
+        collision, normal = delay_events(collision, normal, int(round(delay_s / dt)))
+    inputs = make_inputs(log.time, log.gyro, log.accel, log.attitude, collision, normal, dtype=dtype)
+    x0, P0 = initial_state(tr.position[:, 0], tr.quat[:, 0], tr.velocity[:, 0], log.gyro[:, 0],
+                           log.accel[:, 0], dtype=dtype)
+    out_cio = runner(config, params, inputs, x0, P0)
+    out_imu = runner(imu_only(config), params, inputs, x0, P0)
+    res = score(out_cio, out_imu, log.time, tr.velocity, collision, mode=log.mode, after_s=after_s)
+    res["metrics"]["events"] = used
+    res["metrics"]["contact_model"] = config.contact
+    return res
+
+
+# --------------------------------------------------------------------------- plots
+
+def _save(fig, outdir, name):
+    import os
+
+    import matplotlib.pyplot as plt
+
+    p = os.path.join(outdir, name)
+    fig.tight_layout()
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    return p
+
+
+def plot_evaluation(result: dict[str, Any], outdir, *, prefix: str = "") -> list[str]:
+    """Figures like the paper's Fig. 10/11 (velocity estimates vs truth, flying and
+    rolling), Fig. 14 (error around collision updates), plus drift and NEES.
+    Returns the written paths."""
+    import os
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    os.makedirs(outdir, exist_ok=True)
+    c = result["curves"]
+    t = c["time"]
+    paths = []
+    mode = c.get("mode")
+    ep_mode = (np.round(np.mean(mode, axis=1)).astype(int) if mode is not None
+               else np.zeros(c["truth_vel"].shape[0], int))
+    for val, name, fig_no in ((0, "flying", 10), (1, "rolling", 11)):
+        eps = np.nonzero(ep_mode == val)[0]
+        if eps.size == 0:
+            continue
+        coll_counts = c["collision"][eps].sum(axis=1)
+        e = int(eps[np.argmax(coll_counts)])
+        fig, axs = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+        hits = t[c["collision"][e]]
+        for i, lab in enumerate(("vx", "vy", "vz")):
+            axs[i].plot(t, c["truth_vel"][e, :, i], "k", lw=1.5, label="truth")
+            axs[i].plot(t, c["vel_cio"][e, :, i], "C0", lw=1, label="CIO")
+            axs[i].plot(t, c["vel_imu"][e, :, i], "C3", lw=1, ls="--", label="IMU only")
+            for h in hits[:200]:
+                axs[i].axvline(h, color="0.8", lw=0.5, zorder=0)
+            axs[i].set_ylabel(f"{lab} [m/s]")
+        axs[0].legend(loc="upper right", fontsize=8)
+        axs[0].set_title(f"CIO EKF, {name} (episode {e}); grey: collision updates (cf. paper Fig. {fig_no})")
+        axs[-1].set_xlabel("time [s]")
+        paths.append(_save(fig, outdir, f"{prefix}fig{fig_no}_{name}_velocity.png"))
+    # Fig. 14: error aligned on collision updates
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 1.0
+    pre, post = int(round(0.5 / dt)), int(round(2.0 / dt))
+    segs = {"cio": [], "imu": []}
+    E, T = c["collision"].shape
+    for e_, k in zip(*np.nonzero(c["collision"])):
+        if k - pre < 0 or k + post > T:
+            continue
+        if k > 0 and c["collision"][e_, k - 1]:
+            continue  # first update of a run only
+        for tag in segs:
+            err = np.linalg.norm(c[f"vel_{tag}"][e_, k - pre:k + post] - c["truth_vel"][e_, k - pre:k + post], axis=-1)
+            segs[tag].append(err)
+    if segs["cio"]:
+        fig, ax = plt.subplots(figsize=(7, 4))
+        lag = (np.arange(-pre, post)) * dt
+        for tag, col, lab in (("cio", "C0", "CIO"), ("imu", "C3", "IMU only")):
+            s = np.array(segs[tag])
+            ax.plot(lag, np.median(s, 0), col, label=f"{lab} (median)")
+            ax.fill_between(lag, np.percentile(s, 25, 0), np.percentile(s, 75, 0), color=col, alpha=0.2)
+        ax.axvline(0, color="k", lw=0.8)
+        ax.set_xlabel("time from collision update [s]")
+        ax.set_ylabel("|v̂ − v| [m/s]")
+        ax.set_title(f"Collision updates ({result['metrics'].get('contact_model', '')}), {len(segs['cio'])} events (cf. paper Fig. 14)")
+        ax.legend()
+        paths.append(_save(fig, outdir, f"{prefix}fig14_collision_update.png"))
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.plot(t, c["vel_err_cio"], "C0", label="CIO")
+    ax.plot(t, c["vel_err_imu"], "C3", label="IMU only")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("velocity RMS error [m/s]")
+    ax.set_title("Velocity drift over time (RMS over episodes)")
+    ax.legend()
+    paths.append(_save(fig, outdir, f"{prefix}drift.png"))
+    if "vel_nees_cio" in c:
+        lo, hi = result["metrics"]["vel_nees_bounds"]
+        fig, ax = plt.subplots(figsize=(7, 4))
+        ax.semilogy(t, c["vel_nees_cio"], "C0", label="CIO")
+        ax.semilogy(t, c["vel_nees_imu"], "C3", label="IMU only")
+        ax.axhspan(lo, hi, color="0.85", label="95% χ² bounds")
+        ax.set_xlabel("time [s]")
+        ax.set_ylabel("average velocity NEES (3 dof)")
+        ax.legend()
+        paths.append(_save(fig, outdir, f"{prefix}nees.png"))
+    return paths
+
+
+def metrics_json(result: dict[str, Any]) -> str:
+    def clean(v):
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [clean(x) for x in v]
+        if isinstance(v, float) and not np.isfinite(v):
+            return None
+        return v
+
+    return json.dumps(clean(result["metrics"]), indent=2, sort_keys=True)

@@ -1,0 +1,273 @@
+"""robot_localization's 15-state omnidirectional motion model (SPEC §6).
+
+State, in robot_localization's order (``filter_common.h``)::
+
+    0  1  2   3     4      5    6   7   8   9       10       11     12  13  14
+    x  y  z   roll  pitch  yaw  vx  vy  vz  vroll   vpitch   vyaw   ax  ay  az
+
+Pose in the world frame, velocities and accelerations in the body frame.  Over a
+step of ``dt`` (robot_localization's ``Ekf::predict``)::
+
+    p   += R(rpy) (v dt + a dt²/2)          R = Rz(yaw) Ry(pitch) Rx(roll)
+    rpy += E(roll, pitch) ω dt              Euler-angle kinematics (ZYX)
+    v   += a dt                             (no ω×v term, as in robot_localization)
+    ω, a unchanged                          angles wrapped to (-π, π]
+
+and P⁻ = F P Fᵀ + dt·Q (Q is a rate, as robot_localization scales it).
+
+The Jacobian F = ∂f/∂x is I plus six 3×3 blocks; we never form it as a dense
+15×15 product: ``predict_cov`` applies F to the row blocks of P directly.
+The blocks were derived here from the product form of R:
+``∂(R u)/∂roll = R (e_x × u)``, ``∂(R u)/∂pitch = Rz Ry (e_y × Rx u)``,
+``∂(R u)/∂yaw = e_z × (R u)`` (tests check them against ``jax.jacfwd``).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+N_STATE = 15
+POS = slice(0, 3)
+ATT = slice(3, 6)
+VEL = slice(6, 9)
+RATE = slice(9, 12)
+ACC = slice(12, 15)
+I_POS, I_ATT, I_VEL, I_RATE, I_ACC = 0, 3, 6, 9, 12
+STATE_NAMES = ("x", "y", "z", "roll", "pitch", "yaw", "vx", "vy", "vz",
+               "vroll", "vpitch", "vyaw", "ax", "ay", "az")
+
+#: robot_localization's default process-noise diagonal (FilterBase constructor,
+#: params/ekf.yaml), a rate: the filter adds dt·Q each prediction.
+ROS_DEFAULT_Q_DIAG = np.array(
+    [0.05, 0.05, 0.06, 0.03, 0.03, 0.06, 0.025, 0.025, 0.04, 0.01, 0.01, 0.02, 0.01, 0.01, 0.015]
+)
+#: robot_localization's default initial estimate covariance is 1e-9·I.
+ROS_DEFAULT_P0_DIAG = 1e-9
+GRAVITY = 9.81  # SPEC §2: g = (0, 0, -9.81) m/s² in the world frame
+
+
+def wrap_angle(a):
+    """Wrap to [-π, π) (robot_localization's ``angles::normalize_angle`` up to the
+    boundary point).  Differentiable almost everywhere."""
+    return jnp.mod(a + jnp.pi, 2.0 * jnp.pi) - jnp.pi
+
+
+def _trig(rpy):
+    return (jnp.sin(rpy[0]), jnp.cos(rpy[0]), jnp.sin(rpy[1]), jnp.cos(rpy[1]),
+            jnp.sin(rpy[2]), jnp.cos(rpy[2]))
+
+
+def _rot_trig(sr, cr, sp, cp, sy, cy):
+    return jnp.stack([
+        jnp.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr]),
+        jnp.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr]),
+        jnp.stack([-sp, cp * sr, cp * cr])])
+
+
+def rot_from_rpy(rpy):
+    """World-from-body rotation R = Rz(yaw) Ry(pitch) Rx(roll) (tf2 ``setRPY``),
+    written out entry by entry."""
+    return _rot_trig(*_trig(rpy))
+
+
+# Array layout.  Every function of the filter indexes matrices and vectors on
+# their *leading* axes (vector (n, *b), matrix (m, n, *b)) and treats any trailing
+# axes *b as a batch: the same code runs on one episode (no trailing axes, and
+# under ``vmap``) and on a batch laid out episode-minor, where every operation is
+# elementwise over a contiguous episode axis (the fast CPU layout: docs/ekf.md,
+# "Speed").  Constants are broadcast with ``bcast``.
+
+def trailing_batch(fn):
+    """Run ``fn`` with numpy rank promotion allowed: a per-episode scalar (*b)
+    broadcasting against a vector (n, *b) is this layout's intended broadcast
+    (callers may set ``jax_numpy_rank_promotion='raise'`` for their own code)."""
+    @functools.wraps(fn)
+    def wrapped(*args, **kwargs):
+        with jax.numpy_rank_promotion("allow"):
+            return fn(*args, **kwargs)
+    return wrapped
+
+
+def bcast(c, like_ndim_batch: int):
+    """Append ``like_ndim_batch`` unit axes to a constant (matrix or vector)."""
+    c = jnp.asarray(c)
+    return jnp.reshape(c, c.shape + (1,) * like_ndim_batch)
+
+
+def mT(A):
+    """Transpose of the leading (matrix) axes."""
+    return jnp.swapaxes(A, 0, 1)
+
+
+def mv_small(A, v):
+    """A @ v for a small (m, k, *b) matrix and (k, *b) vector, unrolled over k."""
+    out = A[:, 0] * v[0]
+    for k in range(1, A.shape[1]):
+        out = out + A[:, k] * v[k]
+    return out
+
+
+def mm_small(A, B):
+    """A @ B for (m, k, *b) by (k, n, *b), unrolled over the small k (≤ 3 here):
+    k broadcast multiply-adds, fused by XLA into elementwise loops over the
+    trailing batch axis.  (As ``sum(A[:, :, None] * B[None], 1)`` the products
+    become reductions, which XLA:CPU hands to YNNPACK: ~3× slower here.)"""
+    out = A[:, 0][:, None] * B[0][None]
+    for k in range(1, A.shape[1]):
+        out = out + A[:, k][:, None] * B[k][None]
+    return out
+
+
+def euler_rate_matrix(rpy):
+    """E with d(rpy)/dt = E ω_body (ZYX Euler angles)."""
+    sr, cr = jnp.sin(rpy[0]), jnp.cos(rpy[0])
+    cp = jnp.cos(rpy[1])
+    cpi = 1.0 / cp
+    tp = jnp.sin(rpy[1]) * cpi
+    o, z = jnp.ones_like(sr), jnp.zeros_like(sr)
+    return jnp.stack([jnp.stack([o, sr * tp, cr * tp]),
+                      jnp.stack([z, cr, -sr]),
+                      jnp.stack([z, sr * cpi, cr * cpi])])
+
+
+def rpy_from_quat(q):
+    """ZYX Euler angles of a (w, x, y, z) world-from-body quaternion (any leading
+    axes).  Pitch is clipped to ±π/2 (gimbal lock, as robot_localization's tf2)."""
+    q = q / jnp.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    roll = jnp.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    pitch = jnp.arcsin(jnp.clip(2.0 * (w * y - z * x), -1.0, 1.0))
+    yaw = jnp.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return jnp.stack([roll, pitch, yaw], axis=-1)
+
+
+def quat_from_rpy(rpy):
+    """(w, x, y, z) quaternion of ZYX Euler angles (any leading axes)."""
+    hr, hp, hy = rpy[..., 0] / 2, rpy[..., 1] / 2, rpy[..., 2] / 2
+    cr, sr, cp, sp, cy, sy = jnp.cos(hr), jnp.sin(hr), jnp.cos(hp), jnp.sin(hp), jnp.cos(hy), jnp.sin(hy)
+    return jnp.stack([cr * cp * cy + sr * sp * sy,
+                      sr * cp * cy - cr * sp * sy,
+                      cr * sp * cy + sr * cp * sy,
+                      cr * cp * sy - sr * sp * cy], axis=-1)
+
+
+@trailing_batch
+def gravity_body_t(rpy):
+    """Rᵀ g for rpy laid out (3, *b) (the filter's layout)."""
+    sr, cr, sp, cp = jnp.sin(rpy[0]), jnp.cos(rpy[0]), jnp.sin(rpy[1]), jnp.cos(rpy[1])
+    return GRAVITY * jnp.stack([sp, -cp * sr, -cp * cr])
+
+
+def gravity_body(rpy):
+    """Rᵀ g: gravity in the body frame, g (sin p, −cos p sin r, −cos p cos r), for
+    rpy (..., 3).  The accelerometer's specific force f gives the linear
+    acceleration a = f + Rᵀ g (robot_localization subtracts Rᵀ(0, 0, +9.81))."""
+    rpy = jnp.asarray(rpy)
+    return jnp.moveaxis(gravity_body_t(jnp.moveaxis(rpy, -1, 0)), 0, -1)
+
+
+@trailing_batch
+def transition(x, dt):
+    """x⁺ = f(x, dt) (robot_localization's transfer function), angles wrapped."""
+    rpy, v, w, a = x[ATT], x[VEL], x[RATE], x[ACC]
+    R = rot_from_rpy(rpy)
+    E = euler_rate_matrix(rpy)
+    pos = x[POS] + mv_small(R, v * dt + a * (0.5 * dt * dt))
+    att = wrap_angle(rpy + mv_small(E, w) * dt)
+    return jnp.concatenate([pos, att, v + a * dt, w, a])
+
+
+@trailing_batch
+def transition_blocks(x, dt):
+    """The non-identity 3×3 blocks of F = ∂f/∂x and the rotation/Euler matrices.
+
+    Returns ``(J_pa, R, J_aa, E)`` with F[pos, att] = J_pa, F[pos, vel] = R dt,
+    F[pos, acc] = R dt²/2, F[att, att] = J_aa (includes the identity),
+    F[att, rate] = E dt, F[vel, acc] = I dt.
+    """
+    rpy, v, w, a = x[ATT], x[VEL], x[RATE], x[ACC]
+    sr, cr, sp, cp, sy, cy = _trig(rpy)
+    R = _rot_trig(sr, cr, sp, cp, sy, cy)
+    u = v * dt + a * (0.5 * dt * dt)
+    zero = jnp.zeros_like(sr)
+    # ∂(R u)/∂roll = R (e_x × u), e_x × u = (0, −u_z, u_y)
+    d_roll = mv_small(R, jnp.stack([zero, -u[2], u[1]]))
+    # ∂(R u)/∂pitch = Rz Ry (e_y × Rx u), Rx u = (u_x, ·, sr u_y + cr u_z),
+    # e_y × (Rx u) = ((Rx u)_z, 0, −u_x)
+    rxu_z = sr * u[1] + cr * u[2]
+    ey_x = jnp.stack([rxu_z, zero, -u[0]])
+    RzRy = jnp.stack([jnp.stack([cy * cp, -sy, cy * sp]),
+                      jnp.stack([sy * cp, cy, sy * sp]),
+                      jnp.stack([-sp, zero, cp])])
+    d_pitch = mv_small(RzRy, ey_x)
+    # ∂(R u)/∂yaw = e_z × (R u) = (−(Ru)_y, (Ru)_x, 0)
+    Ru = mv_small(R, u)
+    d_yaw = jnp.stack([-Ru[1], Ru[0], zero])
+    J_pa = jnp.stack([d_roll, d_pitch, d_yaw], axis=1)
+
+    cpi = 1.0 / cp
+    tp = sp * cpi
+    wp, wy = w[1], w[2]
+    s_term = sr * wp + cr * wy          # (sr wp + cr wy)
+    c_term = cr * wp - sr * wy          # ∂ s_term / ∂ roll
+    # ∂(E ω)/∂roll, ∂(E ω)/∂pitch (yaw does not enter E)
+    dr = jnp.stack([tp * c_term, -sr * wp - cr * wy, cpi * c_term])
+    dp = jnp.stack([cpi * cpi * s_term, jnp.zeros_like(s_term), tp * cpi * s_term])
+    zero3 = jnp.zeros_like(dr)
+    J_aa = bcast(jnp.eye(3, dtype=u.dtype), jnp.ndim(dt)) + dt * jnp.stack([dr, dp, zero3], axis=1)
+    o = jnp.ones_like(sr)
+    E = jnp.stack([jnp.stack([o, sr * tp, cr * tp]),
+                   jnp.stack([zero, cr, -sr]),
+                   jnp.stack([zero, sr * cpi, cr * cpi])])
+    return J_pa, R, J_aa, E
+
+
+def transition_jacobian(x, dt):
+    """Dense F (15×15), for tests and reference implementations only."""
+    J_pa, R, J_aa, E = transition_blocks(x, dt)
+    F = jnp.eye(N_STATE, dtype=x.dtype)
+    F = F.at[POS, ATT].set(J_pa)
+    F = F.at[POS, VEL].set(R * dt)
+    F = F.at[POS, ACC].set(R * (0.5 * dt * dt))
+    F = F.at[ATT, ATT].set(J_aa)
+    F = F.at[ATT, RATE].set(E * dt)
+    F = F.at[VEL, ACC].set(jnp.eye(3, dtype=x.dtype) * dt)
+    return F
+
+
+_mm = mm_small
+
+
+def _apply_F_rows(M, blocks, dt):
+    """F @ M for a (15, n) M, using F's block structure."""
+    J_pa, R, J_aa, E = blocks
+    p, o, v, w, a = M[POS], M[ATT], M[VEL], M[RATE], M[ACC]
+    new_p = p + _mm(J_pa, o) + _mm(R, v * dt + a * (0.5 * dt * dt))
+    new_o = _mm(J_aa, o) + _mm(E * dt, w)
+    new_v = v + a * dt
+    return jnp.concatenate([new_p, new_o, new_v, w, a], axis=0)
+
+
+def _apply_Ft_cols(M, blocks, dt):
+    """M @ Fᵀ for an (n, 15) M, by column blocks (no transpose of M)."""
+    J_pa, R, J_aa, E = blocks
+    p, o, v, w, a = M[:, POS], M[:, ATT], M[:, VEL], M[:, RATE], M[:, ACC]
+    new_p = p + _mm(o, mT(J_pa)) + _mm(v * dt + a * (0.5 * dt * dt), mT(R))
+    new_o = _mm(o, mT(J_aa)) + _mm(w, mT(E * dt))
+    new_v = v + a * dt
+    return jnp.concatenate([new_p, new_o, new_v, w, a], axis=1)
+
+
+@trailing_batch
+def predict_cov(P, x, dt, Q):
+    """P⁻ = F P Fᵀ + dt Q with F linearised at the prior mean ``x`` (symmetrised).
+    ``Q`` is (15, 15), shared by every episode of a batch laid out (15, 15, *b)."""
+    blocks = transition_blocks(x, dt)
+    FP = _apply_F_rows(P, blocks, dt)
+    FPFt = _apply_Ft_cols(FP, blocks, dt)
+    Pn = FPFt + dt * bcast(Q, jnp.ndim(dt))
+    return 0.5 * (Pn + mT(Pn))

@@ -1,0 +1,192 @@
+"""Synthetic data for the EKF — clearly labelled **model-matched** test data, not
+simulator output.
+
+* ``simulate_model``: integrates robot_localization's own 15-state model with
+  process noise w ~ N(0, dt·Q) and emits IMU readings from it (gyro = ω + noise,
+  accel = a − Rᵀg + noise, optional AHRS quaternion).  The EKF's assumptions hold
+  exactly (up to linearisation): use it for NEES/NIS consistency.
+* ``simulate_bouncing``: a "billiard" between walls, flying (3-D box, floor and
+  ceiling are walls) or rolling (planar, level attitude).  The body follows the
+  same kinematics (so IMU-only drift comes only from sensor noise, optional
+  accelerometer bias and attitude error), a velocity controller tracks a reference
+  velocity that reflects at every wall hit (paper eq. 16), and at a hit the normal
+  component of the velocity is removed over one sample (an inelastic impact; the
+  accelerometer sees Δv/dt, which saturates it when ``accel_limit`` is small).
+  Truth normals (body frame, from the wall into the robot) and in-collision flags
+  come with it.
+
+Both are pure JAX (``lax.scan`` over time, ``vmap`` over episodes via
+``jax.random.split``); they return dicts of arrays with a leading episode axis.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cio_jax.ekf._model import (
+    ACC, ATT, N_STATE, RATE, VEL, gravity_body, quat_from_rpy, rot_from_rpy,
+    transition, wrap_angle,
+)
+
+
+def _imu(key, x, gyro_std, accel_std, attitude_std, accel_bias):
+    k1, k2, k3 = jax.random.split(key, 3)
+    dtype = x.dtype
+    gyro = x[RATE] + gyro_std * jax.random.normal(k1, (3,), dtype)
+    accel = x[ACC] - gravity_body(x[ATT]) + accel_bias + accel_std * jax.random.normal(k2, (3,), dtype)
+    rpy_m = x[ATT] + attitude_std * jax.random.normal(k3, (3,), dtype)
+    return gyro, accel, quat_from_rpy(rpy_m)
+
+
+def simulate_model(key, n_steps: int, n_episodes: int, *, dt=0.01, Q, x0, P0,
+                   gyro_std=0.01, accel_std=0.1, attitude_std=0.01, dtype=jnp.float64):
+    """Model-matched episodes: x_0 ~ N(x0, P0), x_{k+1} = f(x_k, dt) + w_k.
+
+    Returns dict with ``time (E,T)``, ``gyro``, ``accel (E,T,3)``, ``attitude
+    (E,T,4)`` and ``state (E,T,15)`` (the true state)."""
+    Q = jnp.asarray(Q, dtype)
+    x0 = jnp.asarray(x0, dtype)
+    L0 = jnp.linalg.cholesky(jnp.asarray(P0, dtype) + 1e-15 * jnp.eye(N_STATE, dtype=dtype))
+    Lq = jnp.linalg.cholesky(dt * Q + 1e-15 * jnp.eye(N_STATE, dtype=dtype))
+    zero_bias = jnp.zeros(3, dtype)
+
+    def episode(k):
+        k0, kr = jax.random.split(k)
+        xa = x0 + L0 @ jax.random.normal(k0, (N_STATE,), dtype)
+        xa = xa.at[ATT].set(wrap_angle(xa[ATT]))
+
+        def body(x, kk):
+            kw, km = jax.random.split(kk)
+            g, a, q = _imu(km, x, gyro_std, accel_std, attitude_std, zero_bias)
+            xn = transition(x, jnp.asarray(dt, dtype)) + Lq @ jax.random.normal(kw, (N_STATE,), dtype)
+            xn = xn.at[ATT].set(wrap_angle(xn[ATT]))
+            return xn, (x, g, a, q)
+
+        _, (xs, g, a, q) = jax.lax.scan(body, xa, jax.random.split(kr, n_steps))
+        return xs, g, a, q
+
+    xs, g, a, q = jax.vmap(episode)(jax.random.split(key, n_episodes))
+    time = jnp.broadcast_to(jnp.arange(n_steps, dtype=dtype) * dt, (n_episodes, n_steps))
+    return {"time": time, "gyro": g, "accel": a, "attitude": q, "state": xs}
+
+
+def simulate_bouncing(key, n_steps: int, n_episodes: int, *, mode: str = "flying", dt=0.01,
+                      box=(4.0, 3.0, 2.0), speed=1.0, gain=1.5, accel_noise=0.3,
+                      restitution=0.0, gyro_std=0.005, accel_std=0.05, attitude_std=0.01,
+                      accel_bias_std=0.0, dtype=jnp.float64):
+    """Billiard episodes between the walls of a box centred at the origin
+    (half-sizes ``box``; flying: also floor/ceiling).  ``mode`` "flying" or
+    "rolling".  Returns dict: time, gyro, accel, attitude (AHRS), state (E,T,15),
+    position, velocity (body), quat, in_collision (E,T) bool, normal (E,T,3) body,
+    mode (E,T) int8 (0 flying, 1 rolling)."""
+    if mode not in ("flying", "rolling"):
+        raise ValueError(f"mode: expected 'flying' or 'rolling', got {mode!r}")
+    flying = mode == "flying"
+    half = jnp.asarray(box, dtype)
+    dtj = jnp.asarray(dt, dtype)
+    walls = np.concatenate([np.eye(3), -np.eye(3)])  # inward normals of the 6 walls
+    if not flying:
+        walls = walls[[0, 1, 3, 4]]
+    walls = jnp.asarray(walls, dtype)
+
+    def episode(k):
+        ks = jax.random.split(k, 8)
+        # smooth body rates: sums of two sinusoids per axis (flying), yaw only (rolling)
+        amp = jnp.asarray([0.4, 0.4, 0.5] if flying else [0.0, 0.0, 0.5], dtype)
+        f1 = jax.random.uniform(ks[0], (3,), dtype, 0.1, 0.5)
+        ph = jax.random.uniform(ks[1], (3,), dtype, 0.0, 2 * np.pi)
+        p0 = jax.random.uniform(ks[2], (3,), dtype, -0.6, 0.6) * half
+        d0 = jax.random.normal(ks[3], (3,), dtype)
+        if not flying:
+            p0 = p0.at[2].set(0.0)
+            d0 = d0.at[2].set(0.0)
+        vref0 = speed * d0 / jnp.linalg.norm(d0)
+        bias = accel_bias_std * jax.random.normal(ks[4], (3,), dtype)
+        rpy0 = jnp.zeros(3, dtype).at[2].set(jax.random.uniform(ks[5], (), dtype, -np.pi, np.pi))
+        v0 = rot_from_rpy(rpy0).T @ vref0
+
+        def body(carry, inp):
+            p, rpy, v, vref, a_ou = carry
+            kk, t = inp
+            ka, km = jax.random.split(kk)
+            w = amp * jnp.sin(2 * np.pi * f1 * t + ph)
+            # flying: keep roll/pitch bounded by a restoring term
+            w = w - (jnp.concatenate([rpy[:2], jnp.zeros(1, dtype)]) * 0.8 if flying else 0.0)
+            R = rot_from_rpy(rpy)
+            v_w = R @ v
+            # wall contact: beyond a wall and moving into it
+            dist = half[None, :] * jnp.ones((walls.shape[0], 1), dtype)
+            depth = jnp.sum(walls * p[None, :], axis=1) + jnp.sum(jnp.abs(walls) * dist, axis=1)
+            into = walls @ v_w
+            hits = (depth <= 0.0) & (into < 0.0)
+            hit = jnp.any(hits)
+            n_w = jnp.where(hits[:, None], walls, 0.0).sum(axis=0)
+            n_w = jnp.where(hit, n_w / jnp.maximum(jnp.linalg.norm(n_w), 1e-12), 0.0)
+            n_b = R.T @ n_w
+            # per wall hit: the reference velocity reflects (eq. 16) and keeps an
+            # outward component; the normal velocity is removed over one sample
+            v_new = v
+            for i in range(walls.shape[0]):
+                n_i = walls[i]
+                n_bi = R.T @ n_i
+                vn = vref @ n_i
+                vref_i = vref - 2.0 * jnp.minimum(vn, 0.0) * n_i
+                vref_i = vref_i + jnp.maximum(0.3 * speed - vref_i @ n_i, 0.0) * n_i
+                vref = jnp.where(hits[i], vref_i, vref)
+                v_new = jnp.where(hits[i], v_new - (1.0 + restitution) * jnp.minimum(v_new @ n_bi, 0.0) * n_bi, v_new)
+            a_ou = a_ou + (-a_ou * 0.5 * dtj) + accel_noise * jnp.sqrt(dtj) * jax.random.normal(ka, (3,), dtype)
+            a_cmd = gain * (R.T @ vref - v) + (a_ou if flying else a_ou * jnp.asarray([1.0, 0.3, 0.0], dtype))
+            if not flying:
+                a_cmd = a_cmd.at[2].set(-v[2] / dt)
+            a = a_cmd + (v_new - v) / dtj
+            x = jnp.concatenate([p, rpy, v, w, a])
+            g, acc, q = _imu(km, x, gyro_std, accel_std, attitude_std, bias)
+            xn = transition(x, dtj)
+            carry = (xn[0:3], xn[ATT], xn[VEL], vref, a_ou)
+            return carry, (x, g, acc, q, hit, n_b)
+
+        times = jnp.arange(n_steps, dtype=dtype) * dtj
+        carry0 = (p0, rpy0, v0, vref0, jnp.zeros(3, dtype))
+        _, out = jax.lax.scan(body, carry0, (jax.random.split(ks[6], n_steps), times))
+        return out
+
+    xs, g, a, q, hit, nb = jax.vmap(episode)(jax.random.split(key, n_episodes))
+    time = jnp.broadcast_to(jnp.arange(n_steps, dtype=dtype) * dt, (n_episodes, n_steps))
+    return {
+        "time": time, "gyro": g, "accel": a, "attitude": q, "state": xs,
+        "position": xs[..., 0:3], "velocity": xs[..., VEL], "quat": quat_from_rpy(xs[..., ATT]),
+        "angular_velocity": xs[..., RATE], "in_collision": hit, "normal": nb,
+        "mode": jnp.full((n_episodes, n_steps), 0 if flying else 1, jnp.int8),
+    }
+
+
+__all__ = ["simulate_model", "simulate_bouncing", "bouncing_log"]
+
+
+def bouncing_log(key, n_episodes: int, n_steps: int, *, modes=("flying", "rolling"), with_attitude=False,
+                 **kwargs):
+    """A ``cio_jax.io.FlightLog`` of ``simulate_bouncing`` episodes (split evenly
+    over ``modes``), float64, with truth; ``source="synthetic-bouncing"``.
+    Labelled model-matched synthetic data for tests and demos."""
+    import json
+
+    from cio_jax.io import FlightLog, Truth
+
+    keys = jax.random.split(key, len(modes))
+    parts = []
+    counts = [n_episodes // len(modes) + (1 if i < n_episodes % len(modes) else 0) for i in range(len(modes))]
+    for k, m, n in zip(keys, modes, counts):
+        if n:
+            parts.append(simulate_bouncing(k, n_steps, n, mode=m, dtype=jnp.float64, **kwargs))
+    cat = {name: np.concatenate([np.asarray(p[name]) for p in parts]) for name in parts[0]}
+    truth = Truth(position=cat["position"], velocity=cat["velocity"], quat=cat["quat"],
+                  angular_velocity=cat["angular_velocity"], in_collision=cat["in_collision"].astype(bool),
+                  normal=cat["normal"])
+    return FlightLog(time=cat["time"], accel=cat["accel"], gyro=cat["gyro"], mode=cat["mode"].astype(np.int8),
+                     attitude=cat["attitude"] if with_attitude else None, truth=truth,
+                     generator_json=json.dumps({"generator": "cio_jax.ekf.simulate_bouncing",
+                                                "modes": list(modes), **{k: v for k, v in kwargs.items()
+                                                                         if isinstance(v, (int, float, str))}}),
+                     source="synthetic")

@@ -1,0 +1,181 @@
+"""Masked, gated, Joseph-form Kalman updates with block-sparse H.
+
+robot_localization's ``Ekf::correct`` builds a selection matrix H (ones at the
+measured state indices), gates on the squared Mahalanobis distance
+``yᵀ S⁻¹ y ≥ n_sigmas²`` (reject), wraps angle innovations and updates P in Joseph
+form.  We keep that algebra but never form a dense H:
+
+* H is a tuple of column blocks ``((start, M), ...)``: H[:, start:start+w] = M
+  (``M=None`` means the identity, i.e. a pure selection).  P Hᵀ is then a sum of
+  column slices of P, H P Hᵀ a few small products, and the Joseph form
+  ``(I − KH) P (I − KH)ᵀ + K R Kᵀ`` expands to ``P + G + Gᵀ`` with
+  ``G = (K S/2 − P Hᵀ) Kᵀ`` — exact for any K, symmetric up to rounding.
+* A measurement component is *masked* (NaN/Inf as in robot_localization, a
+  saturated sensor, or a step with no collision): its innovation is zeroed and its
+  row/column of S replaced by the identity, so its gain column is exactly zero.  A
+  fully masked or gated-out update has K = 0 and returns (x, P) bit for bit — a
+  zero-information update, branch-free under ``vmap``.
+* S⁻¹ = adj(S)/det(S) in closed form for m ≤ 3 (elementwise, so it vectorises across a
+  batch), Cholesky otherwise.  A non-positive or non-finite S rejects the update
+  and is reported in ``bad``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from cio_jax.ekf._model import bcast, mm_small, mT, mv_small, trailing_batch, wrap_angle
+
+
+class UpdateInfo(NamedTuple):
+    nis: jnp.ndarray        # yᵀ S⁻¹ y over the unmasked components (0 if none)
+    dof: jnp.ndarray        # number of unmasked components
+    accepted: jnp.ndarray   # bool: the update was applied
+    bad: jnp.ndarray        # bool: S was not positive definite / finite
+
+
+def _adj_small(S):
+    """Adjugate, determinant and positive-definiteness of a small symmetric S
+    (m×m): S⁻¹ = adj / det (det = 1 where S is not PD).  For m > 3 (unbatched
+    only) adj is the inverse from a Cholesky factor and det = 1."""
+    m = S.shape[0]
+    if m > 3 and S.ndim > 2:
+        raise ValueError("kalman_update: m > 3 needs an unbatched S (use vmap)")
+    if m == 1:
+        s = S[0, 0]
+        ok = jnp.isfinite(s) & (s > 0)
+        return jnp.ones_like(S), jnp.where(ok, s, 1.0), ok
+    if m == 2:
+        a, b, d = S[0, 0], S[0, 1], S[1, 1]
+        det = a * d - b * b
+        ok = jnp.isfinite(det) & (det > 0) & (a > 0)
+        return jnp.stack([jnp.stack([d, -b]), jnp.stack([-b, a])]), jnp.where(ok, det, 1.0), ok
+    if m == 3:
+        a, b, c = S[0, 0], S[0, 1], S[0, 2]
+        d, e, f = S[1, 1], S[1, 2], S[2, 2]
+        A = d * f - e * e
+        B = c * e - b * f
+        C = b * e - c * d
+        D = a * f - c * c
+        Ee = b * c - a * e
+        Fq = a * d - b * b
+        det = a * A + b * B + c * C
+        ok = jnp.isfinite(det) & (det > 0) & (a > 0) & (Fq > 0)
+        adj = jnp.stack([jnp.stack([A, B, C]), jnp.stack([B, D, Ee]), jnp.stack([C, Ee, Fq])])
+        return adj, jnp.where(ok, det, 1.0), ok
+    L = jnp.linalg.cholesky(S)
+    ok = jnp.all(jnp.isfinite(L))
+    eye = jnp.eye(m, dtype=S.dtype)
+    L = jnp.where(ok, L, eye)
+    Linv = jnp.linalg.solve(L, eye)  # small: fine
+    return Linv.T @ Linv, jnp.ones((), S.dtype), ok
+
+
+mm = mm_small
+
+
+def _h_rows(X, H, m):
+    """H @ X for a (15, n) X."""
+    out = None
+    for start, M in H:
+        rows = X[start:start + (m if M is None else M.shape[1])]
+        term = rows if M is None else mm(M, rows)
+        out = term if out is None else out + term
+    return out
+
+
+def _x_ht(X, H, m):
+    """X @ Hᵀ for an (n, 15) X."""
+    out = None
+    for start, M in H:
+        cols = X[:, start:start + (m if M is None else M.shape[1])]
+        term = cols if M is None else mm(cols, mT(M))
+        out = term if out is None else out + term
+    return out
+
+
+@trailing_batch
+def kalman_update(x, P, innovation, H, R, mask, gate_sigmas, angle_rows=()):
+    """One masked, gated Joseph-form update.
+
+    Args:
+      x, P: prior mean (n,) and covariance (n, n).
+      innovation: y = z − h(x) (m,), may hold NaN where ``mask`` is False.
+      H: tuple of ``(start, M)`` column blocks of the (m, n) measurement Jacobian;
+        ``M=None`` is an m×m identity (selection of x[start:start+m]).
+      R: (m, m) measurement covariance.
+      mask: (m,) bool, components to use.
+      (Leading axes are the matrix/vector axes; any trailing axes of x, P,
+      innovation, mask and the blocks M are a batch — see ``_model``.  R is shared.)
+      gate_sigmas: scalar Mahalanobis threshold in sigmas (reject when
+        yᵀS⁻¹y ≥ gate²); ``inf`` disables the gate (robot_localization's default).
+      angle_rows: static indices into y to wrap to [-π, π).
+
+    Returns:
+      (x⁺, P⁺, UpdateInfo)
+    """
+    m = innovation.shape[0]
+    nb = P.ndim - 2
+    y = innovation
+    if angle_rows:
+        idx = jnp.asarray(angle_rows)
+        y = y.at[idx].set(wrap_angle(y[idx]))
+    mask = mask & jnp.isfinite(y)
+    y = jnp.where(mask, y, 0.0)
+    PHt = _x_ht(P, H, m)                      # (n, m)
+    S = _h_rows(PHt, H, m) + bcast(R, nb)     # (m, m)
+    S = 0.5 * (S + mT(S))
+    both = mask[:, None] & mask[None, :]
+    eye = bcast(jnp.eye(m, dtype=P.dtype), nb)
+    S = jnp.where(both, S, eye)
+    adj, det, ok = _adj_small(S)
+    adj = jnp.where(ok, adj, eye)
+    PHt = jnp.where(mask[None, :], PHt, 0.0)
+    nis = jnp.sum(y * mv_small(adj, y), axis=0) / det
+    any_used = jnp.any(mask, axis=0)
+    gate2 = jnp.asarray(gate_sigmas, P.dtype) ** 2
+    accepted = any_used & ok & (nis < gate2)
+    # Joseph form (13c), (I − K H) P (I − K H)ᵀ + K R Kᵀ, evaluated as
+    # P + G + Gᵀ with G = (K S / 2 − P Hᵀ) Kᵀ: the same matrix for *any* gain K
+    # (expand the product), so masked/rejected gains stay exact; one 15×m×15
+    # product instead of four.
+    # G + Gᵀ = Σ_k (d_k k_kᵀ + k_k d_kᵀ) over the m columns: built without a
+    # transpose of P-sized arrays.  Each entry is a + b and its mirror b + a,
+    # symmetric up to rounding (XLA may contract into FMAs); the next prediction
+    # re-symmetrises exactly.
+    #
+    # Speed: the gain and the P-sized update each run under a ``cond`` on "any
+    # episode accepted".  Besides skipping the work when nothing was accepted
+    # (most collision steps), a conditional is a fusion boundary: XLA's CPU loop
+    # fusion otherwise copies every cheap elementwise producer into each consumer
+    # that reads it — the innovation, masks, gate, S⁻¹ and gain re-evaluated for
+    # each of the 15×m gain entries and 15×15 covariance entries (measured at
+    # batch 2048: the step 3-4× slower).  As operands of a conditional they are
+    # computed once into buffers.  (``optimization_barrier`` does not stop fusion
+    # on XLA:CPU.)  Under ``vmap`` the conds become selects: the same values.
+    any_acc = jnp.any(accepted)
+
+    def gain(PHt, adj, det, S, accepted):
+        K_det = jnp.where(accepted, mm(PHt, adj), 0.0)     # K = P Hᵀ adj(S) / det
+        return K_det / det, (0.5 * mm(K_det, S) - det * PHt) / det
+
+    def no_gain(PHt, adj, det, S, accepted):
+        return jnp.zeros_like(PHt), -PHt
+
+    K, D = jax.lax.cond(any_acc, gain, no_gain, PHt, adj, det, S, accepted)
+    x_new = x + mv_small(K, y)
+
+    def joseph(P, K, D):
+        P_new = P
+        for k in range(m):
+            P_new = P_new + (D[:, k][:, None] * K[:, k][None] + K[:, k][:, None] * D[:, k][None])
+        return P_new
+
+    P_new = jax.lax.cond(any_acc, joseph, lambda P, K, D: P, P, K, D)
+    dof = jnp.sum(mask, axis=0).astype(P.dtype)
+    info = UpdateInfo(nis=jnp.where(any_used & ok, nis, 0.0), dof=dof, accepted=accepted,
+                      bad=any_used & ~ok)
+    return x_new, P_new, info
