@@ -215,3 +215,15 @@ def test_paper_schedules(cfg, family, parts):
     # and no collision far from the schedule
     times = log.time[0, onsets]
     assert all(min(abs(tt - t) for t, _ in expected) < 2.0 for tt in times)
+
+
+def test_pipelined_native_run_equals_sequential(cfg, wall_run):
+    """The two-group pipeline (rollout of one group overlapping the other's
+    controller) gives the same episodes as the plain loop, including an odd batch
+    (unequal groups, padded controller batch)."""
+    sc, b, rec, _ = wall_run                      # pipelined (the default), 6 episodes
+    seq = NativeBackend(cfg, sc).run(b, 400, pipeline=False)
+    for name in ("qpos", "qvel", "sens", "rotor"):
+        np.testing.assert_allclose(getattr(rec, name), getattr(seq, name), rtol=0, atol=PARITY_ATOL_M)
+    odd = NativeBackend(cfg, sc).run(b.select(slice(0, 5)), 120)
+    np.testing.assert_allclose(odd.qpos, seq.qpos[:5, :120], rtol=0, atol=PARITY_ATOL_M)

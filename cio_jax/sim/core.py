@@ -103,18 +103,16 @@ class Recording(NamedTuple):
     rotor: np.ndarray    # (E, T, n)
 
 
-def to_flightlog(rec: Recording, batch, cfg, settings: SimSettings, sensor_params: SensorParams, key,
-                 generator: dict):
-    """Ground truth + sensor models -> a FlightLog (numpy, float64)."""
-    from cio_jax.io import FlightLog, Truth
+@jax.jit
+def _truth_arrays(qpos, qvel, sens, flying):
+    """Ground truth per sample from the recorded state and contact sensors (jitted:
+    one fused pass instead of dozens of numpy temporaries)."""
+    quat = qpos[..., 3:7] / jnp.linalg.norm(qpos[..., 3:7], axis=-1, keepdims=True)
+    R = quat_to_rot(quat)                                              # (E, T, 3, 3)
 
-    E, T = rec.qpos.shape[:2]
-    qpos, qvel, sens = (np.asarray(x, np.float64) for x in (rec.qpos, rec.qvel, rec.sens))
-    quat = qpos[..., 3:7] / np.linalg.norm(qpos[..., 3:7], axis=-1, keepdims=True)
-    R = np.asarray(quat_to_rot(jnp.asarray(quat)))                     # (E, T, 3, 3)
+    def to_body(v):  # Rᵀ v per sample, for (E, T, 3) or (E, T, W, 3)
+        return jnp.einsum("etji,etj->eti", R, v) if v.ndim == 3 else jnp.einsum("etji,etwj->etwi", R, v)
 
-    def to_body(v):  # Rᵀ v per sample, for (E, T, 3) or (E, T, W, 3): row vectors times R
-        return (v[..., None, :] @ R)[..., 0, :] if v.ndim == 3 else v @ R
     pos = qpos[..., :3]
     c = contact_pairs(sens)
     f_obs = c["obs"]["force"] * c["obs"]["found"][..., None]
@@ -123,26 +121,40 @@ def to_flightlog(rec: Recording, batch, cfg, settings: SimSettings, sensor_param
     t_flr = c["floor"]["torque"] * c["floor"]["found"][..., None]
     r_obs = c["obs"]["pos"] - pos[:, :, None, :]
     r_flr = c["floor"]["pos"] - pos[:, :, None, :]
-    m_world = np.sum(np.cross(r_obs, f_obs) + t_obs + np.cross(r_flr, f_flr) + t_flr, axis=-2)
-    f_wheel = to_body(f_obs + f_flr)                                  # (E, T, 2, 3)
-    pt_world = np.where(c["obs"]["found"][..., None], r_obs, np.where(c["floor"]["found"][..., None], r_flr, 0.0))
-    pt_body = to_body(pt_world)
+    m_world = jnp.sum(jnp.cross(r_obs, f_obs) + t_obs + jnp.cross(r_flr, f_flr) + t_flr, axis=-2)
+    f_wheel = to_body(f_obs + f_flr)                                   # (E, T, 2, 3)
+    pt_world = jnp.where(c["obs"]["found"][..., None], r_obs,
+                         jnp.where(c["floor"]["found"][..., None], r_flr, 0.0))
     # A collision is any contact with an obstacle, and, while flying, with the floor
     # (a touchdown is a collision for the estimator; rolling on it is not).
-    flying = (batch.rolling < 0.5)[:, None, None]
-    floor_coll = c["floor"]["found"] & flying
-    in_coll = np.any(c["obs"]["found"] | floor_coll, axis=-1)
-    cand_f = np.concatenate([np.linalg.norm(f_obs, axis=-1), np.linalg.norm(f_flr, axis=-1) * floor_coll], axis=-1)
-    cand_n = np.concatenate([c["obs"]["normal"], c["floor"]["normal"]], axis=-2)
-    w = np.argmax(cand_f, axis=-1)
-    n_world = np.take_along_axis(cand_n, w[..., None, None], axis=-2)[..., 0, :]
-    n_world = np.where(in_coll[..., None], n_world, 0.0)
-    truth = Truth(
-        position=pos, velocity=to_body(qvel[..., :3]), quat=quat, angular_velocity=qvel[..., 3:6],
+    floor_coll = c["floor"]["found"] & flying[:, None, None]
+    in_coll = jnp.any(c["obs"]["found"] | floor_coll, axis=-1)
+    cand_f = jnp.concatenate([jnp.linalg.norm(f_obs, axis=-1), jnp.linalg.norm(f_flr, axis=-1) * floor_coll], axis=-1)
+    cand_n = jnp.concatenate([c["obs"]["normal"], c["floor"]["normal"]], axis=-2)
+    w = jnp.argmax(cand_f, axis=-1)
+    n_world = jnp.take_along_axis(cand_n, w[..., None, None], axis=-2)[..., 0, :]
+    n_world = jnp.where(in_coll[..., None], n_world, 0.0)
+    return dict(
+        position=pos, velocity=to_body(qvel[..., :3]), quat_unit=quat, angular_velocity=qvel[..., 3:6],
         wheel_angle=qpos[..., 7:9], wheel_rate=qvel[..., 6:8],
-        contact_force=np.sum(f_wheel, axis=-2), contact_moment=to_body(m_world),
-        wheel_contact_force=f_wheel, wheel_contact_point=pt_body, in_collision=in_coll,
-        normal=to_body(n_world), floor_contact=np.any(c["floor"]["found"], axis=-1))
+        contact_force=jnp.sum(f_wheel, axis=-2), contact_moment=to_body(m_world),
+        wheel_contact_force=f_wheel, wheel_contact_point=to_body(pt_world), in_collision=in_coll,
+        normal=to_body(n_world), floor_contact=jnp.any(c["floor"]["found"], axis=-1))
+
+
+def to_flightlog(rec: Recording, batch, cfg, settings: SimSettings, sensor_params: SensorParams, key,
+                 generator: dict):
+    """Ground truth + sensor models -> a FlightLog (numpy, float64)."""
+    from cio_jax.io import FlightLog, Truth
+
+    E, T = rec.qpos.shape[:2]
+    with jax.enable_x64(True):  # truth is float64 whatever the caller's JAX setting
+        tr = _truth_arrays(*(jnp.asarray(x, jnp.float64) for x in (rec.qpos, rec.qvel, rec.sens)),
+                           jnp.asarray(batch.rolling < 0.5))
+        tr = {k: np.asarray(v) for k, v in tr.items()}
+    quat = tr.pop("quat_unit")
+    truth = Truth(quat=quat, **tr)
+    sens = rec.sens
     dt = settings.sample_time
     so = apply_sensors(key, settings.sensors, sensor_params, jnp.asarray(dt), jnp.asarray(sens[..., 0:3]),
                        jnp.asarray(sens[..., 3:6]), jnp.asarray(sens[..., 6:8]), jnp.asarray(rec.rotor),

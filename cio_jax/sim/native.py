@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import copy
 import os
+from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import jax.numpy as jnp
@@ -106,11 +107,17 @@ class NativeBackend:
             mujoco.mj_getState(m, d, out[i], self._spec)
         return out
 
-    def run(self, batch, n_steps: int, record_ctrl: bool = False) -> Recording:
+    def run(self, batch, n_steps: int, record_ctrl: bool = False, pipeline: bool = True) -> Recording:
         """Simulate ``len(batch)`` episodes for ``n_steps`` control steps.
 
         ``record_ctrl`` keeps every physics step's ``ctrl`` in ``self.last_ctrl``
-        (E, n_steps * substeps, nu), for replaying the run open-loop (benchmarks)."""
+        (E, n_steps * substeps, nu), for replaying the run open-loop (benchmarks).
+
+        ``pipeline`` splits the batch into two groups and overlaps them: while one
+        group's physics chunk runs in ``mujoco.rollout`` (C threads, the GIL
+        released) on a worker thread, the main thread records the other group's
+        last chunk and runs its controller.  The episodes are independent, so the
+        result is the same as without it (tested)."""
         E = len(batch)
         models = self._models(E)
         for i in range(E):
@@ -125,36 +132,78 @@ class NativeBackend:
         rec_v = np.zeros((E, n_steps, nv))
         rec_s = np.zeros((E, n_steps, SENSOR_DIM))
         rec_n = np.zeros((E, n_steps, nu))
-        sens = np.zeros((E, SENSOR_DIM))
-        st_out = np.zeros((E, S, self._nstate))
-        sd_out = np.zeros((E, S, SENSOR_DIM))
         dt_ctrl = self.settings.sample_time
         self.last_ctrl = np.zeros((E, n_steps * S, nu)) if record_ctrl else None
-        # The jitted controller sees a fixed batch size (the chunk size): a ragged last
-        # chunk is padded (rows repeated) instead of recompiled.
-        P = max(E, self.chunk)
-        pad = (lambda x: np.concatenate([x, np.repeat(x[:1], P - E, axis=0)])) if P > E else (lambda x: x)
-        padj = lambda tree: jax.tree.map(lambda x: jnp.asarray(pad(np.asarray(x))), tree)
-        em, cs = padj(em), padj(cs)
-        for k in range(n_steps):
+        n_groups = 2 if (pipeline and E >= 2) else 1
+        bounds = np.linspace(0, E, n_groups + 1).round().astype(int)
+        # The jitted controller sees one fixed batch size per backend and mode (half
+        # the chunk size when pipelined): a smaller group is padded (rows repeated),
+        # not recompiled.
+        P = max(int(bounds[1] - bounds[0]), -(-self.chunk // n_groups))
+        groups = []
+        for g in range(n_groups):
+            sl = slice(int(bounds[g]), int(bounds[g + 1]))
+            n = sl.stop - sl.start
+            pad = (lambda x, n=n: np.concatenate([x, np.repeat(x[:1], P - n, axis=0)])) if P > n else (lambda x: x)
+            padj = lambda tree, pad=pad, sl=sl: jax.tree.map(lambda x: jnp.asarray(pad(np.asarray(x)[sl])), tree)  # noqa: E731
+            datas = self._datas if g == 0 else self._datas_b()
+            groups.append(dict(sl=sl, n=n, pad=pad, em=padj(em), cs=padj(cs), models=models[sl], datas=datas,
+                               state=state[sl].copy(), sens=np.zeros((n, SENSOR_DIM)),
+                               st_out=np.zeros((n, S, self._nstate)), sd_out=np.zeros((n, S, SENSOR_DIM)),
+                               n_end=None, fut=None))
+
+        def control(gr, k):
             t = jnp.asarray(k * dt_ctrl)
-            cs, ctrl, n_end = self._step(em, cs, t, jnp.asarray(pad(state[:, self._qpos_slice])),
-                                         jnp.asarray(pad(state[:, self._qvel_slice])), jnp.asarray(pad(sens)))
-            ctrl, n_end = ctrl[:E], n_end[:E]
-            ctrl = np.asarray(ctrl, np.float64)
+            pad = gr["pad"]
+            gr["cs"], ctrl, n_end = self._step(gr["em"], gr["cs"], t, jnp.asarray(pad(gr["state"][:, self._qpos_slice])),
+                                               jnp.asarray(pad(gr["state"][:, self._qvel_slice])),
+                                               jnp.asarray(pad(gr["sens"])))
+            ctrl = np.asarray(ctrl[:gr["n"]], np.float64)
+            gr["n_end"] = n_end
             if record_ctrl:
-                self.last_ctrl[:, k * S:(k + 1) * S] = ctrl
-            rollout.rollout(models, self._datas, state, ctrl, nstep=S,
-                            state=st_out, sensordata=sd_out, skip_checks=True, persistent_pool=True)
+                self.last_ctrl[gr["sl"], k * S:(k + 1) * S] = ctrl
+            return ctrl
+
+        def physics(gr, ctrl):
+            rollout.rollout(gr["models"], gr["datas"], gr["state"], ctrl, nstep=S, state=gr["st_out"],
+                            sensordata=gr["sd_out"], skip_checks=True, persistent_pool=True)
+
+        def record(gr, k):
             # MuJoCo computes sensors (and contact forces) at the start of a step, before
             # integrating: sample k is the instant before the last substep, for the
             # state and the sensors alike.
-            before = st_out[:, -2] if S > 1 else state
-            rec_q[:, k] = before[:, self._qpos_slice]
-            rec_v[:, k] = before[:, self._qvel_slice]
-            state = st_out[:, -1].copy()
-            sens = sd_out[:, -1]
-            rec_s[:, k] = sens
-            rec_n[:, k] = np.asarray(n_end)
+            sl, st_out = gr["sl"], gr["st_out"]
+            before = st_out[:, -2] if S > 1 else gr["state"]
+            rec_q[sl, k] = before[:, self._qpos_slice]
+            rec_v[sl, k] = before[:, self._qvel_slice]
+            gr["state"] = st_out[:, -1].copy()
+            gr["sens"] = gr["sd_out"][:, -1].copy()
+            rec_s[sl, k] = gr["sens"]
+            rec_n[sl, k] = np.asarray(gr["n_end"][:gr["n"]])
+
+        if n_groups == 1:
+            gr = groups[0]
+            for k in range(n_steps):
+                physics(gr, control(gr, k))
+                record(gr, k)
+        else:
+            # one worker: the groups' rollouts run one after the other, each overlapping
+            # the main thread's bookkeeping and controller for the other group
+            with ThreadPoolExecutor(max_workers=1) as pool:
+                for k in range(n_steps):
+                    for gr in groups:
+                        if gr["fut"] is not None:
+                            gr["fut"].result()
+                            record(gr, k - 1)
+                        gr["fut"] = pool.submit(physics, gr, control(gr, k))
+                for gr in groups:
+                    gr["fut"].result()
+                    record(gr, n_steps - 1)
         time = (np.arange(n_steps) + 1) * dt_ctrl - self.settings.timestep
         return Recording(time, rec_q, rec_v, rec_s, rec_n)
+
+    def _datas_b(self) -> list[mujoco.MjData]:
+        """A second set of MjData for the pipeline's second group."""
+        if not hasattr(self, "_datas2"):
+            self._datas2 = [mujoco.MjData(self.model) for _ in range(self.nthread)]
+        return self._datas2
