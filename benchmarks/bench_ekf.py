@@ -29,6 +29,7 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 def main(argv=None):
@@ -93,10 +94,20 @@ def main(argv=None):
             t0 = time.perf_counter()
             jax.block_until_ready(fn(*a))
             times[k].append(time.perf_counter() - t0)
-    # float32 over 1000 steps: the two layouts round differently (fusion order);
-    # compare velocities, rates and accelerations (positions integrate the drift)
-    results = {"max_abs_diff_run_batch_vs_vmap_vel_rate_acc": float(jnp.max(jnp.abs(
-        outs["cio_ekf_same_model"][:, :, 6:15] - outs["cio_ekf_same_model_vmap"][:, :, 6:15])))}
+    # Accuracy side notes.  simulate_model's attitude is a random walk (Q's rate
+    # 0.03 rad²/s): a few of 2048 true trajectories pass near pitch ±90°, the Euler
+    # singularity of robot_localization's model, where every filter of this model
+    # diverges.  Compare over the regular episodes only (|true pitch| < 1.2 rad
+    # throughout), velocities, rates and accelerations (positions integrate drift).
+    regular = np.asarray(jnp.max(jnp.abs(data["state"][:, :, 4]), axis=1) < 1.2)
+
+    def max_diff(a, b):
+        return float(np.max(np.abs(np.asarray(a)[regular, :, 6:15] - np.asarray(b)[regular, :, 6:15])))
+
+    results = {"episodes_regular": int(regular.sum()), "episodes_near_gimbal_lock": int((~regular).sum()),
+               # float32: the two layouts round differently (fusion order)
+               "max_abs_diff_run_batch_vs_vmap_vel_rate_acc": max_diff(outs["cio_ekf_same_model"],
+                                                                       outs["cio_ekf_same_model_vmap"])}
     for k, ts in times.items():
         t = statistics.median(ts)
         results[k] = {"seconds_median": t, "seconds_all": ts, "steps_per_s": B * T / t}
@@ -105,8 +116,7 @@ def main(argv=None):
         # conditions: the filtered means at the same sample are comparable.  They
         # differ by the relinearisation of the accel Jacobian after our gyro update
         # (sequential 3-D updates) and dynamax's 1e-9 diagonal boost in its solve.
-        diff = jnp.max(jnp.abs(outs["dynamax_ekf"][:, :, 6:15] - outs["cio_ekf_same_model"][:, :, 6:15]))
-        results["max_abs_diff_vel_rate_acc"] = float(diff)
+        results["max_abs_diff_vs_dynamax_vel_rate_acc"] = max_diff(outs["dynamax_ekf"], outs["cio_ekf_same_model"])
         for k in ("cio_ekf_same_model", "cio_ekf_ros_preprocess", "cio_ekf_same_model_vmap"):
             results[f"ratio_{k}_over_dynamax"] = results[k]["steps_per_s"] / results["dynamax_ekf"]["steps_per_s"]
     results["config"] = {"batch": B, "steps": T, "repeats": args.repeats, "dtype": "float32",

@@ -252,22 +252,44 @@ def _apply_F_rows(M, blocks, dt):
     return jnp.concatenate([new_p, new_o, new_v, w, a], axis=0)
 
 
-def _apply_Ft_cols(M, blocks, dt):
-    """M @ Fᵀ for an (n, 15) M, by column blocks (no transpose of M)."""
+def _apply_Ft_sym(M, blocks, dt):
+    """M Fᵀ for M = F P with P symmetric, which is symmetric: only the 15 upper
+    3×3 blocks are computed (column blocks of Fᵀ applied to row blocks of M), the
+    lower ones are their transposes and the diagonal blocks are symmetrised.  The
+    result is exactly symmetric without a transpose of a P-sized array."""
     J_pa, R, J_aa, E = blocks
-    p, o, v, w, a = M[:, POS], M[:, ATT], M[:, VEL], M[:, RATE], M[:, ACC]
-    new_p = p + _mm(o, mT(J_pa)) + _mm(v * dt + a * (0.5 * dt * dt), mT(R))
-    new_o = _mm(o, mT(J_aa)) + _mm(w, mT(E * dt))
-    new_v = v + a * dt
-    return jnp.concatenate([new_p, new_o, new_v, w, a], axis=1)
+
+    def block(Mr, c):
+        p, o, v, w, a = Mr[:, POS], Mr[:, ATT], Mr[:, VEL], Mr[:, RATE], Mr[:, ACC]
+        if c == 0:
+            return p + _mm(o, mT(J_pa)) + _mm(v * dt + a * (0.5 * dt * dt), mT(R))
+        if c == 1:
+            return _mm(o, mT(J_aa)) + _mm(w, mT(E * dt))
+        if c == 2:
+            return v + a * dt
+        return w if c == 3 else a
+
+    up = {}
+    for r in range(5):
+        Mr = M[3 * r:3 * r + 3]
+        for c in range(r, 5):
+            b = block(Mr, c)
+            up[r, c] = 0.5 * (b + mT(b)) if r == c else b
+    rows = [jnp.concatenate([up[r, c] if r <= c else mT(up[c, r]) for c in range(5)], axis=1) for r in range(5)]
+    return jnp.concatenate(rows, axis=0)
 
 
 @trailing_batch
 def predict_cov(P, x, dt, Q):
-    """P⁻ = F P Fᵀ + dt Q with F linearised at the prior mean ``x`` (symmetrised).
+    """P⁻ = F P Fᵀ + dt Q with F linearised at the prior mean ``x``, exactly
+    symmetric (built from its upper blocks; Q symmetrised).
     ``Q`` is (15, 15), shared by every episode of a batch laid out (15, 15, *b)."""
     blocks = transition_blocks(x, dt)
-    FP = _apply_F_rows(P, blocks, dt)
-    FPFt = _apply_Ft_cols(FP, blocks, dt)
-    Pn = FPFt + dt * bcast(Q, jnp.ndim(dt))
-    return 0.5 * (Pn + mT(Pn))
+    # F P under a cond on "time elapsed": dt = 0 makes F = I exactly, so the false
+    # branch is the same value.  The conditional is a fusion boundary: F P is
+    # computed once into a buffer instead of inside every entry of F P Fᵀ (see
+    # _update.kalman_update, "Speed"; measured 7 % on the whole step).  Under vmap
+    # it becomes a select.
+    FP = jax.lax.cond(jnp.any(dt != 0), lambda P, b: _apply_F_rows(P, b, dt), lambda P, b: P, P, blocks)
+    FPFt = _apply_Ft_sym(FP, blocks, dt)
+    return FPFt + dt * bcast(0.5 * (Q + Q.T), jnp.ndim(dt))

@@ -125,7 +125,14 @@ def kalman_update(x, P, innovation, H, R, mask, gate_sigmas, angle_rows=()):
         y = y.at[idx].set(wrap_angle(y[idx]))
     mask = mask & jnp.isfinite(y)
     y = jnp.where(mask, y, 0.0)
-    PHt = _x_ht(P, H, m)                      # (n, m)
+    # P Hᵀ under a cond on "any episode has this measurement" (zeros otherwise,
+    # when every component is masked and K = 0 anyway): a fusion boundary, so S,
+    # its adjugate and the gate read P Hᵀ from a buffer instead of re-deriving it
+    # (measured 14 % on the whole step; see "Speed" below).  H's starts are static.
+    starts = tuple(st for st, _ in H)
+    PHt = jax.lax.cond(jnp.any(mask), lambda P, Ms: _x_ht(P, tuple(zip(starts, Ms)), m),
+                       lambda P, Ms: jnp.zeros(P.shape[:1] + (m,) + P.shape[2:], P.dtype),
+                       P, tuple(M for _, M in H))    # (n, m)
     S = _h_rows(PHt, H, m) + bcast(R, nb)     # (m, m)
     S = 0.5 * (S + mT(S))
     both = mask[:, None] & mask[None, :]
