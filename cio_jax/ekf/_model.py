@@ -242,14 +242,15 @@ def transition_jacobian(x, dt):
 _mm = mm_small
 
 
-def _apply_F_rows(M, blocks, dt):
-    """F @ M for a (15, n) M, using F's block structure."""
+def _apply_F_top(M, blocks, dt):
+    """Rows 0-8 (pose and velocity) of F @ M for a (15, n) M, using F's block
+    structure; F's rows 9-14 (rates, accelerations) are the identity's."""
     J_pa, R, J_aa, E = blocks
     p, o, v, w, a = M[POS], M[ATT], M[VEL], M[RATE], M[ACC]
     new_p = p + _mm(J_pa, o) + _mm(R, v * dt + a * (0.5 * dt * dt))
     new_o = _mm(J_aa, o) + _mm(E * dt, w)
     new_v = v + a * dt
-    return jnp.concatenate([new_p, new_o, new_v, w, a], axis=0)
+    return jnp.concatenate([new_p, new_o, new_v], axis=0)
 
 
 def _apply_Ft_sym(M, blocks, dt):
@@ -285,11 +286,12 @@ def predict_cov(P, x, dt, Q):
     symmetric (built from its upper blocks; Q symmetrised).
     ``Q`` is (15, 15), shared by every episode of a batch laid out (15, 15, *b)."""
     blocks = transition_blocks(x, dt)
-    # F P under a cond on "time elapsed": dt = 0 makes F = I exactly, so the false
-    # branch is the same value.  The conditional is a fusion boundary: F P is
+    # F P (its changed rows 0-8) under a cond on "time elapsed": dt = 0 makes F = I
+    # exactly, so the false branch is the same value.  The conditional is a fusion boundary: F P is
     # computed once into a buffer instead of inside every entry of F P Fᵀ (see
     # _update.kalman_update, "Speed"; measured 7 % on the whole step).  Under vmap
     # it becomes a select.
-    FP = jax.lax.cond(jnp.any(dt != 0), lambda P, b: _apply_F_rows(P, b, dt), lambda P, b: P, P, blocks)
+    top = jax.lax.cond(jnp.any(dt != 0), lambda P, b: _apply_F_top(P, b, dt), lambda P, b: P[:9], P, blocks)
+    FP = jnp.concatenate([top, P[9:]], axis=0)
     FPFt = _apply_Ft_sym(FP, blocks, dt)
     return FPFt + dt * bcast(0.5 * (Q + Q.T), jnp.ndim(dt))
