@@ -270,7 +270,7 @@ def run_batch(config: EkfConfig, params: EkfParams, inputs: EkfInputs, x0, P0):
     contiguous episode axis; on CPU this is several times faster than ``vmap``
     (docs/ekf.md, "Speed").  Not jitted: wrap it (config static).  Params are
     shared by all episodes (vmap over ``run_filter`` for per-episode params)."""
-    init, step = make_ekf(config)
+    _, step = make_ekf(config)
     x0 = jnp.asarray(x0)
     P0 = jnp.asarray(P0, dtype=x0.dtype)
     E = x0.shape[0]

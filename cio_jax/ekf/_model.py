@@ -122,16 +122,18 @@ def mm_small(A, B):
     return out
 
 
-def euler_rate_matrix(rpy):
-    """E with d(rpy)/dt = E ω_body (ZYX Euler angles)."""
-    sr, cr = jnp.sin(rpy[0]), jnp.cos(rpy[0])
-    cp = jnp.cos(rpy[1])
+def _euler_trig(sr, cr, sp, cp):
     cpi = 1.0 / cp
-    tp = jnp.sin(rpy[1]) * cpi
+    tp = sp * cpi
     o, z = jnp.ones_like(sr), jnp.zeros_like(sr)
     return jnp.stack([jnp.stack([o, sr * tp, cr * tp]),
                       jnp.stack([z, cr, -sr]),
                       jnp.stack([z, sr * cpi, cr * cpi])])
+
+
+def euler_rate_matrix(rpy):
+    """E with d(rpy)/dt = E ω_body (ZYX Euler angles)."""
+    return _euler_trig(jnp.sin(rpy[0]), jnp.cos(rpy[0]), jnp.sin(rpy[1]), jnp.cos(rpy[1]))
 
 
 def rpy_from_quat(q):
@@ -219,11 +221,7 @@ def transition_blocks(x, dt):
     dp = jnp.stack([cpi * cpi * s_term, jnp.zeros_like(s_term), tp * cpi * s_term])
     zero3 = jnp.zeros_like(dr)
     J_aa = bcast(jnp.eye(3, dtype=u.dtype), jnp.ndim(dt)) + dt * jnp.stack([dr, dp, zero3], axis=1)
-    o = jnp.ones_like(sr)
-    E = jnp.stack([jnp.stack([o, sr * tp, cr * tp]),
-                   jnp.stack([zero, cr, -sr]),
-                   jnp.stack([zero, sr * cpi, cr * cpi])])
-    return J_pa, R, J_aa, E
+    return J_pa, R, J_aa, _euler_trig(sr, cr, sp, cp)
 
 
 def transition_jacobian(x, dt):
@@ -286,11 +284,10 @@ def predict_cov(P, x, dt, Q):
     symmetric (built from its upper blocks; Q symmetrised).
     ``Q`` is (15, 15), shared by every episode of a batch laid out (15, 15, *b)."""
     blocks = transition_blocks(x, dt)
-    # F P (its changed rows 0-8) under a cond on "time elapsed": dt = 0 makes F = I
-    # exactly, so the false branch is the same value.  The conditional is a fusion boundary: F P is
-    # computed once into a buffer instead of inside every entry of F P Fᵀ (see
-    # _update.kalman_update, "Speed"; measured 7 % on the whole step).  Under vmap
-    # it becomes a select.
+    # F P's changed rows 0-8 under a cond on "time elapsed" (dt = 0 makes F = I
+    # exactly, so the false branch is the same value).  The conditional is a fusion
+    # boundary: they are computed once into a buffer instead of inside every entry
+    # of F P Fᵀ (see _update.kalman_update, "Speed").  Under vmap it is a select.
     top = jax.lax.cond(jnp.any(dt != 0), lambda P, b: _apply_F_top(P, b, dt), lambda P, b: P[:9], P, blocks)
     FP = jnp.concatenate([top, P[9:]], axis=0)
     FPFt = _apply_Ft_sym(FP, blocks, dt)

@@ -146,8 +146,7 @@ class NativeBackend:
             n = sl.stop - sl.start
             pad = (lambda x, n=n: np.concatenate([x, np.repeat(x[:1], P - n, axis=0)])) if P > n else (lambda x: x)
             padj = lambda tree, pad=pad, sl=sl: jax.tree.map(lambda x: jnp.asarray(pad(np.asarray(x)[sl])), tree)  # noqa: E731
-            datas = self._datas if g == 0 else self._datas_b()
-            groups.append(dict(sl=sl, n=n, pad=pad, em=padj(em), cs=padj(cs), models=models[sl], datas=datas,
+            groups.append(dict(sl=sl, n=n, pad=pad, em=padj(em), cs=padj(cs), models=models[sl],
                                state=state[sl].copy(), sens=np.zeros((n, SENSOR_DIM)),
                                st_out=np.zeros((n, S, self._nstate)), sd_out=np.zeros((n, S, SENSOR_DIM)),
                                n_end=None, fut=None))
@@ -165,7 +164,7 @@ class NativeBackend:
             return ctrl
 
         def physics(gr, ctrl):
-            rollout.rollout(gr["models"], gr["datas"], gr["state"], ctrl, nstep=S, state=gr["st_out"],
+            rollout.rollout(gr["models"], self._datas, gr["state"], ctrl, nstep=S, state=gr["st_out"],
                             sensordata=gr["sd_out"], skip_checks=True, persistent_pool=True)
 
         def record(gr, k):
@@ -201,9 +200,3 @@ class NativeBackend:
                     record(gr, n_steps - 1)
         time = (np.arange(n_steps) + 1) * dt_ctrl - self.settings.timestep
         return Recording(time, rec_q, rec_v, rec_s, rec_n)
-
-    def _datas_b(self) -> list[mujoco.MjData]:
-        """A second set of MjData for the pipeline's second group."""
-        if not hasattr(self, "_datas2"):
-            self._datas2 = [mujoco.MjData(self.model) for _ in range(self.nthread)]
-        return self._datas2
