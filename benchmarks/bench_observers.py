@@ -1,6 +1,6 @@
 """Benchmark: observers (5a-5c, 7a-7c) + detector (8), steps per second (issue 4).
 
-``cio_jax.detection.run_estimators`` (every observer, both wheel-torque forms, the
+``cio_jax.pipeline.run_estimators`` (every observer, both wheel-torque forms, the
 rolling observers and the detector with all three terms of W) on a batch of
 episodes x steps of synthetic hover-like sensor data (random noise around hover,
 integer encoder counts, half the episodes flying, half rolling), float32 (x64 off),
@@ -72,24 +72,24 @@ def main():
     ap.add_argument("--variants", default="full,force")
     args = ap.parse_args()
 
-    from cio_jax import detection
+    from cio_jax import detection, pipeline
 
     vp, inp = make_inputs(args.batch, args.steps)
-    st = detection.default_settings(vp, 0.01)
+    st = pipeline.default_settings(vp, 0.01)
     res = {"batch": args.batch, "steps": args.steps, "dtype": "float32", "repeats": args.repeats,
            "jax": jax.__version__, "device": str(jax.devices()[0]), "cpu_count": os.cpu_count(),
            "machine": platform.machine(), "results": {}}
     for name in args.variants.split(","):
         if name == "full":
-            cfgs = detection.EstimatorConfig()
+            cfgs = pipeline.EstimatorConfig()
         elif name == "force":
-            cfgs = detection.EstimatorConfig(detector=detection.DetectorConfig(terms=("force",)))
+            cfgs = pipeline.EstimatorConfig(detector=detection.DetectorConfig(terms=("force",)))
         else:
             raise SystemExit(f"unknown variant {name!r}")
         # Return only what a consumer needs from the hot loop (W, events, estimates).
         fn = jax.jit(lambda i, p, s, c=cfgs: (lambda o: (o.f_hat, o.m_hat, o.mw_hat, o.sqrt_W, o.in_event,
                                                          o.onset, o.normal_hat))(
-            detection.run_estimators(i, p, s, c)))
+            pipeline.run_estimators(i, p, s, c)))
         t0 = time.perf_counter()
         jax.block_until_ready(fn(inp, vp, st))
         compile_s = time.perf_counter() - t0

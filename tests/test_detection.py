@@ -11,14 +11,13 @@ import pytest
 from cio_jax import detection
 from cio_jax.detection import (
     DetectorConfig,
-    default_settings,
     detector_init,
     detector_params,
     detector_step,
     evaluation_function,
-    run_estimators,
     score,
 )
+from cio_jax.pipeline import default_settings, run_estimators
 from cio_jax.errors import SchemaError
 from cio_jax.model import default
 from cio_jax.observers import synthetic as syn

@@ -12,7 +12,7 @@ from cio_jax.ekf import (
     predict_cov, ros_default_Q, rpy_from_quat, run_batch, run_filter, simulate_bouncing,
     simulate_model, transition, transition_jacobian, wrap_angle, quat_from_rpy, gravity_body,
 )
-from cio_jax.ekf._evaluate import events_from_truth
+from cio_jax.pipeline import events_from_truth
 from cio_jax.errors import ConfigError
 from cio_jax.metrics import chi2_bounds, fraction_inside, nees
 

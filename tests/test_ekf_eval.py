@@ -6,7 +6,7 @@ import jax
 import numpy as np
 import pytest
 
-from cio_jax.ekf._evaluate import delay_events, events_from_truth
+from cio_jax.pipeline import delay_events, events_from_truth
 from cio_jax.ekf._synthetic import bouncing_log
 from cio_jax.metrics import chi2_bounds, fraction_inside, nees, rmse
 

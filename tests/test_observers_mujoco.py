@@ -15,7 +15,7 @@ import pytest
 
 sim_api = pytest.importorskip("cio_jax.sim.api")
 
-from cio_jax import detection, model  # noqa: E402
+from cio_jax import detection, model, pipeline  # noqa: E402
 from cio_jax.sim.scenarios import Scenario  # noqa: E402
 
 FORCE_TOL_REL = 0.01     # of the peak filtered contact force
@@ -31,7 +31,7 @@ def wall():
     log = next(sim_api.simulate(cfg, Scenario("wall"), 4, seed=3, chunk=4))
     vp = cfg.params()
     inp, dt = detection.inputs_from_log(log, vp)
-    out = jax.jit(detection.run_estimators)(inp, vp, detection.default_settings(vp, dt))
+    out = jax.jit(pipeline.run_estimators)(inp, vp, pipeline.default_settings(vp, dt))
     return cfg, vp, log, dt, jax.device_get(out)
 
 

@@ -28,7 +28,7 @@ def demo(cfg, episodes: int, seed: int, out: str, threshold: float | None = None
     import jax
     import numpy as np
 
-    from cio_jax import detection
+    from cio_jax import detection, pipeline
     from cio_jax.io import read_log
     from cio_jax.sim.api import simulate_to_file
     from cio_jax.sim.scenarios import Scenario
@@ -41,9 +41,9 @@ def demo(cfg, episodes: int, seed: int, out: str, threshold: float | None = None
     log = read_log(out)                       # the estimators see only what a logged flight has
     inputs, dt = detection.inputs_from_log(log)
     kw = {} if threshold is None else {"threshold_on": threshold}
-    settings = detection.default_settings(cfg.params(), dt, **kw)
-    config = detection.EstimatorConfig(detector=detection.DetectorConfig(terms=("force",)))
-    run = jax.jit(detection.run_estimators, static_argnames="config")
+    settings = pipeline.default_settings(cfg.params(), dt, **kw)
+    config = pipeline.EstimatorConfig(detector=detection.DetectorConfig(terms=("force",)))
+    run = jax.jit(pipeline.run_estimators, static_argnames="config")
     outputs = run(inputs, cfg.params(), settings, config=config)
     metrics = detection.score(outputs, log.truth, dt)
     t_all = time.perf_counter() - t0

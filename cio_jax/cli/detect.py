@@ -81,7 +81,7 @@ def run(args) -> int:
     import jax
     import jax.numpy as jnp
 
-    from cio_jax import detection
+    from cio_jax import detection, pipeline
     from cio_jax.io import read_log
 
     if not args.float32:
@@ -105,7 +105,7 @@ def run(args) -> int:
     vp = cfg.params() if not args.float32 else type(cfg.params()).from_config(cfg, dtype=jnp.float32)
     inputs, dt = detection.inputs_from_log(log, vp, dtype=dtype)
 
-    settings = detection.default_settings(
+    settings = pipeline.default_settings(
         vp, dt, threshold_on=args.threshold, threshold_off=args.threshold_off, min_duration=args.min_duration,
         tau_pd=args.tau, tau_hp=args.highpass if args.highpass else 1.0)
     from cio_jax.observers import ObserverConfig
@@ -115,10 +115,10 @@ def run(args) -> int:
     w = settings.detector.weights * jnp.asarray([1.0, 1.0, args.wheel_weight], dtype)
     settings = settings._replace(detector=settings.detector._replace(weights=w))
 
-    config = detection.EstimatorConfig(
+    config = pipeline.EstimatorConfig(
         observer=ObserverConfig(wheel_form=args.wheel_form, highpass=args.highpass is not None),
         detector=detection.DetectorConfig(terms=terms))
-    out = jax.jit(detection.run_estimators, static_argnames="config")(inputs, vp, settings, config=config)
+    out = jax.jit(pipeline.run_estimators, static_argnames="config")(inputs, vp, settings, config=config)
     out = jax.device_get(out)
 
     t0 = np.asarray(log.time)[:, 0]

@@ -59,7 +59,8 @@ def _run(args) -> int:
     import numpy as np
 
     from cio_jax.ekf import EkfConfig, default_params
-    from cio_jax.ekf import evaluate_log, plot_evaluation, run_batch
+    from cio_jax.ekf import run_batch
+    from cio_jax.pipeline import evaluate_log, plot_evaluation
     from cio_jax.io import read_log
 
     if not (np.isfinite(args.delay) and args.delay >= 0):

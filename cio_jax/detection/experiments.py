@@ -41,7 +41,7 @@ def small_contact_study(n_episodes: int = 128, seed: int = 0, threshold: float =
     import jax
     import jax.numpy as jnp
 
-    from cio_jax import detection
+    from cio_jax import detection, pipeline
     from cio_jax.model import default
     from cio_jax.observers import ObserverConfig
     from cio_jax.observers import synthetic as syn
@@ -79,8 +79,8 @@ def small_contact_study(n_episodes: int = 128, seed: int = 0, threshold: float =
     inp0, tr0 = sim(free, jax.random.split(jax.random.PRNGKey(seed + 1), E))
     inp0 = inp0._replace(counts_per_rev=inp0.counts_per_rev[0])
 
-    st = detection.default_settings(vp, 0.01, threshold_on=threshold, tau_hp=tau_hp)
-    run = jax.jit(detection.run_estimators, static_argnames="config")
+    st = pipeline.default_settings(vp, 0.01, threshold_on=threshold, tau_hp=tau_hp)
+    run = jax.jit(pipeline.run_estimators, static_argnames="config")
     truth = {"in_collision": np.asarray(tr.in_collision), "contact_force": np.asarray(tr.force),
              "contact_moment": np.asarray(tr.moment), "normal": np.asarray(tr.normal)}
     res = {"n_episodes": E, "threshold_N": threshold, "tau_hp_s": tau_hp, "force_range_N": list(force_range),
@@ -88,7 +88,7 @@ def small_contact_study(n_episodes: int = 128, seed: int = 0, threshold: float =
     bins = np.array([0.3, 0.75, 1.5, 2.5, 4.0])
     peak = np.linalg.norm(np.asarray(tr.force), axis=-1).max(axis=1)
     for name, terms, wscale in VARIANTS:
-        cfg = detection.EstimatorConfig(observer=ObserverConfig(highpass=True),
+        cfg = pipeline.EstimatorConfig(observer=ObserverConfig(highpass=True),
                                         detector=detection.DetectorConfig(terms=terms))
         st = st._replace(detector=st.detector._replace(weights=st.detector.weights * jnp.array([1.0, 1.0, wscale])))
         out = run(inp, vp, st, config=cfg)
@@ -147,12 +147,12 @@ def paper_runs(outdir: Path, logs: Path, threshold: float = 2.0, tau_hp=None) ->
     """Run the estimators on simulated table2 / table3 / rolling-box logs in ``logs``."""
     import jax
 
-    from cio_jax import detection
+    from cio_jax import detection, pipeline
     from cio_jax.contact import solve_contact_points_batch
     from cio_jax.io import read_log
     from cio_jax.observers import ObserverConfig
 
-    run = jax.jit(detection.run_estimators, static_argnames="config")
+    run = jax.jit(pipeline.run_estimators, static_argnames="config")
     res = {}
     for fam, fig in (("table2", "fig7_flying"), ("table3", "fig8_rolling")):
         p = logs / f"{fam}.h5"
@@ -163,10 +163,10 @@ def paper_runs(outdir: Path, logs: Path, threshold: float = 2.0, tau_hp=None) ->
         cfg = log.vehicle()
         vp = cfg.params()
         inp, dt = detection.inputs_from_log(log, vp)
-        st = detection.default_settings(vp, dt, threshold_on=threshold, tau_hp=tau_hp or 1.0)
+        st = pipeline.default_settings(vp, dt, threshold_on=threshold, tau_hp=tau_hp or 1.0)
         r = {}
         for name, terms, wscale in VARIANTS:
-            conf = detection.EstimatorConfig(observer=ObserverConfig(highpass=tau_hp is not None),
+            conf = pipeline.EstimatorConfig(observer=ObserverConfig(highpass=tau_hp is not None),
                                              detector=detection.DetectorConfig(terms=terms))
             stv = st._replace(detector=st.detector._replace(weights=st.detector.weights * np.array([1.0, 1.0, wscale])))
             out = run(inp, vp, stv, config=conf)
@@ -182,7 +182,7 @@ def paper_runs(outdir: Path, logs: Path, threshold: float = 2.0, tau_hp=None) ->
         log = read_log(p)
         vp = log.vehicle().params()
         inp, dt = detection.inputs_from_log(log, vp)
-        st = detection.default_settings(vp, dt, threshold_on=threshold)
+        st = pipeline.default_settings(vp, dt, threshold_on=threshold)
         out = run(inp, vp, st)
         o = out.observers
         cp = jax.jit(lambda f, m, w: solve_contact_points_batch(vp, f, m, w))(o.f_imu, o.m_imu, o.mw_momentum)

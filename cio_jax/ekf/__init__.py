@@ -12,10 +12,11 @@ Public API::
     transition(x, dt), transition_jacobian(x, dt), predict_cov(P, x, dt, Q)
     rot_from_rpy, rpy_from_quat, quat_from_rpy, gravity_body, wrap_angle
     simulate_model, simulate_bouncing, bouncing_log   model-matched synthetic data (labelled)
-    events_from_truth, delay_events, detector_events  collision flags/normals for the filter
     run_batch(config, params, inputs, x0, P0)   E episodes, episode-minor fast path
-    initial_state, score, evaluate_log, plot_evaluation   CIO vs IMU-only scoring
     ros_yaml(params, P0=None)                robot_localization YAML parameters
+
+Evaluation on logs (events_from_truth, delay_events, detector_events, initial_state,
+score, evaluate_log) lives in ``cio_jax.pipeline``.
 """
 
 from cio_jax.ekf._filter import (
@@ -23,12 +24,8 @@ from cio_jax.ekf._filter import (
     make_ekf, make_inputs, ros_default_Q, run_batch, run_filter,
 )
 from cio_jax.ekf._model import (
-    GRAVITY, N_STATE, ROS_DEFAULT_Q_DIAG, STATE_NAMES, gravity_body, predict_cov, quat_from_rpy,
+    ATT, VEL, GRAVITY, N_STATE, ROS_DEFAULT_Q_DIAG, STATE_NAMES, gravity_body, predict_cov, quat_from_rpy,
     rot_from_rpy, rpy_from_quat, transition, transition_jacobian, wrap_angle,
-)
-from cio_jax.ekf._evaluate import (
-    delay_events, detector_events, evaluate_log, events_from_truth, initial_state, plot_evaluation,
-    score,
 )
 from cio_jax.ekf._rosyaml import ros_yaml
 from cio_jax.ekf._synthetic import bouncing_log, simulate_bouncing, simulate_model
@@ -37,9 +34,8 @@ from cio_jax.ekf._update import UpdateInfo, kalman_update
 __all__ = [
     "CONTACT_MODES", "EkfConfig", "EkfInputs", "EkfOutputs", "EkfParams", "EkfState", "UpdateInfo",
     "default_params", "imu_only", "make_ekf", "make_inputs", "ros_default_Q", "run_filter",
-    "GRAVITY", "N_STATE", "ROS_DEFAULT_Q_DIAG", "STATE_NAMES", "gravity_body", "predict_cov",
+    "ATT", "VEL", "GRAVITY", "N_STATE", "ROS_DEFAULT_Q_DIAG", "STATE_NAMES", "gravity_body", "predict_cov",
     "quat_from_rpy", "rot_from_rpy", "rpy_from_quat", "transition", "transition_jacobian",
     "wrap_angle", "kalman_update", "simulate_bouncing", "simulate_model", "bouncing_log",
-    "delay_events", "detector_events", "evaluate_log", "events_from_truth", "initial_state",
-    "plot_evaluation", "run_batch", "score", "ros_yaml",
+    "run_batch", "ros_yaml",
 ]

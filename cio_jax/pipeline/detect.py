@@ -20,18 +20,19 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from cio_jax.detection._detector import (
-    DetectorConfig,
-    DetectorParams,
-    DetectorState,
-    detector_params,
-    detector_step,
+from cio_jax.detection import DetectorConfig, DetectorParams, DetectorState, detector_params, detector_step
+from cio_jax.model import VehicleParams, input_wrench
+from cio_jax.observers import (
+    EstimatorInputs,
+    Observer,
+    ObserverConfig,
+    ObserverOutput,
+    ObserverParams,
+    ObserverSample,
+    ObserverState,
+    make_observer,
+    observer_params,
 )
-from cio_jax.model.params import VehicleParams
-from cio_jax.model.rotors import input_wrench
-from cio_jax.observers._observers import Observer, ObserverOutput, ObserverState, make_observer
-from cio_jax.observers._run import EstimatorInputs
-from cio_jax.observers._types import ObserverConfig, ObserverParams, ObserverSample, observer_params
 
 
 class EstimatorSettings(NamedTuple):

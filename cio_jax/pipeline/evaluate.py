@@ -10,7 +10,7 @@ the wall into the robot).  Two sources:
   (or skipped, if it saturated the accelerometer), so the velocity's normal
   component should now be ~0.  ``"end"``: only the sample after each contact
   interval; ``"onset"``: the first in-contact sample.
-* the detector (``detector_events``: ``cio_jax.detection.run_estimators``): its
+* the detector (``detector_events``: ``cio_jax.pipeline.run_estimators``): its
   in-event flags and force-direction normals, through the same ``when`` rule
   (``delay_events`` shifts bare onset flags, e.g. from another detector).
 
@@ -28,10 +28,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cio_jax.ekf._filter import EkfConfig, EkfParams, default_params, imu_only, make_inputs, run_batch
-from cio_jax.ekf._model import ATT, N_STATE, VEL, gravity_body, rpy_from_quat, wrap_angle
+from cio_jax.ekf import (
+    ATT, N_STATE, VEL, EkfConfig, EkfParams, default_params, gravity_body, imu_only, make_inputs,
+    rpy_from_quat, run_batch, wrap_angle,
+)
 from cio_jax.errors import CioError, SchemaError
-from cio_jax.metrics._consistency import average_nis, chi2_bounds, fraction_inside, nees, rmse
+from cio_jax.metrics import average_nis, chi2_bounds, fraction_inside, nees, rmse
 
 EVENT_SOURCES = ("auto", "truth", "detector")
 
@@ -197,19 +199,20 @@ def score(out_cio, out_imu, time, velocity, collision, *, mode=None, truth_state
 
 def detector_events(log, *, when: str = "after", vehicle=None, settings=None):
     """Collision flags and normals from the project's detector
-    (``cio_jax.detection.run_estimators``: observers (5a–5c) and W[k] (8)) on a
+    (``cio_jax.pipeline.run_estimators``: observers (5a–5c) and W[k] (8)) on a
     FlightLog: its in-event flags and force-direction normals (the external
     force pushes the robot away from the wall, i.e. from the wall into the
     robot), turned into update times like ``events_from_truth``.  Needs what the
     observers need (IMU, encoders, rotor speed or PWM, a vehicle config)."""
     from cio_jax import detection as det
     from cio_jax.model import default as default_vehicle
+    from cio_jax.pipeline import detect
 
     if vehicle is None:
         vehicle = (log.vehicle() if log.vehicle_toml else default_vehicle()).params()
     inputs, dt = det.inputs_from_log(log, vehicle)
-    settings = settings or det.default_settings(vehicle, dt)
-    out = det.run_estimators(inputs, vehicle, settings)
+    settings = settings or detect.default_settings(vehicle, dt)
+    out = detect.run_estimators(inputs, vehicle, settings)
     return events_from_truth(np.asarray(out.in_event), np.asarray(out.normal_hat), when)
 
 

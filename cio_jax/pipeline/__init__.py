@@ -1,0 +1,35 @@
+"""The pipeline layer: stages composed end to end (docs/architecture.md).
+
+``detect``   log / episodes → observers (5a–5c, 7a–7c) → detector (8) → events, scores
+``evaluate`` log → CIO and IMU-only EKFs → scores
+
+Used by the CLI (``cio detect``, ``cio evaluate``, ``cio demo``) and by the sweeps.
+"""
+
+from cio_jax.pipeline.detect import (
+    EstimatorConfig,
+    EstimatorOutputs,
+    EstimatorSettings,
+    EstimatorState,
+    default_settings,
+    make_estimator,
+    run_estimators,
+)
+from cio_jax.pipeline.evaluate import (
+    EVENT_SOURCES,
+    delay_events,
+    detector_events,
+    evaluate_log,
+    events_from_truth,
+    initial_state,
+    log_events,
+    metrics_json,
+    plot_evaluation,
+)
+
+__all__ = [
+    "EVENT_SOURCES", "EstimatorConfig", "EstimatorOutputs", "EstimatorSettings", "EstimatorState",
+    "default_settings", "delay_events", "detector_events", "evaluate_log", "events_from_truth",
+    "initial_state", "log_events", "make_estimator", "metrics_json", "plot_evaluation",
+    "run_estimators",
+]
