@@ -24,8 +24,8 @@ from cio_jax.pipeline.evaluate import (
     initial_state,
     log_events,
     metrics_json,
-    plot_evaluation,
 )
+from cio_jax.metrics import plot_evaluation
 
 __all__ = [
     "EVENT_SOURCES", "EstimatorConfig", "EstimatorOutputs", "EstimatorSettings", "EstimatorState",
