@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import sys
 
 import numpy as np
@@ -29,8 +28,9 @@ def to_jsonable(x):
 
 
 def print_json(obj) -> None:
-    json.dump(to_jsonable(obj), sys.stdout, indent=2, allow_nan=False, default=str)
-    sys.stdout.write("\n")
+    from cio_jax.pipeline.results import to_json  # the one encoder of every report
+
+    sys.stdout.write(to_json(obj) + "\n")
 
 
 def progress_bar(total: int, desc: str, enabled: bool):

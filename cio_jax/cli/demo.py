@@ -44,8 +44,7 @@ def demo(cfg, episodes: int, seed: int, out: str, threshold: float | None = None
     settings = pipeline.default_settings(cfg.params(), dt, **kw)
     config = pipeline.EstimatorConfig(detector=detection.DetectorConfig(terms=("force",)))
     run = jax.jit(pipeline.run_estimators, static_argnames="config")
-    outputs = run(inputs, cfg.params(), settings, config=config)
-    metrics = detection.score(outputs, log.truth, dt)
+    metrics = pipeline.detect(inputs, cfg.params(), settings, config, dt=dt, truth=log.truth, runner=run).scores
     t_all = time.perf_counter() - t0
     peak = np.linalg.norm(log.truth.contact_force, axis=-1).max(axis=1)
     return {

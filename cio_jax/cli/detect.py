@@ -61,22 +61,6 @@ def _vehicle(args, log):
     return model.default(), "built-in rollocopter"
 
 
-def _event_list(out, dt, t0):
-    onset = np.asarray(out.onset)
-    offset = np.asarray(out.offset)
-    sw = np.asarray(out.sqrt_W)
-    nrm = np.asarray(out.normal_hat)
-    events = []
-    for e, k in zip(*np.nonzero(onset)):
-        later = np.nonzero(offset[e, k + 1:])[0]
-        end = k + 1 + later[0] if later.size else onset.shape[1]
-        seg = slice(k, end)
-        peak = k + int(np.argmax(sw[e, seg]))
-        events.append({"episode": int(e), "onset_s": float(t0[e] + k * dt), "offset_s": float(t0[e] + end * dt),
-                       "peak_sqrt_W_N": float(sw[e, peak]), "normal": nrm[e, peak].tolist()})
-    return events
-
-
 def run(args) -> int:
     import jax
     import jax.numpy as jnp
@@ -122,7 +106,7 @@ def run(args) -> int:
     out = jax.device_get(out)
 
     t0 = np.asarray(log.time)[:, 0]
-    events = _event_list(out, dt, t0)
+    events = pipeline.event_list(out, dt, t0)
     truth = log.truth
     metrics = None
     if truth is not None and truth.in_collision is not None:

@@ -12,6 +12,7 @@ from cio_jax.pipeline.detect import (
     EstimatorSettings,
     EstimatorState,
     default_settings,
+    detect,
     make_estimator,
     run_estimators,
 )
@@ -19,6 +20,7 @@ from cio_jax.pipeline.evaluate import (
     EVENT_SOURCES,
     delay_events,
     detector_events,
+    evaluate,
     evaluate_log,
     events_from_truth,
     initial_state,
@@ -26,9 +28,11 @@ from cio_jax.pipeline.evaluate import (
     metrics_json,
 )
 from cio_jax.metrics import plot_evaluation
+from cio_jax.pipeline.results import DetectResult, EvaluateResult, event_list, to_json, to_jsonable
 
 __all__ = [
-    "EVENT_SOURCES", "EstimatorConfig", "EstimatorOutputs", "EstimatorSettings", "EstimatorState",
+    "DetectResult", "EvaluateResult", "EVENT_SOURCES", "EstimatorConfig", "detect", "evaluate", "event_list",
+    "to_json", "to_jsonable", "EstimatorOutputs", "EstimatorSettings", "EstimatorState",
     "default_settings", "delay_events", "detector_events", "evaluate_log", "events_from_truth",
     "initial_state", "log_events", "make_estimator", "metrics_json", "plot_evaluation",
     "run_estimators",

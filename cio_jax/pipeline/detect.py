@@ -125,3 +125,31 @@ def run_estimators(inputs: EstimatorInputs, params: VehicleParams, settings: Est
     o, d = jax.vmap(episode)(raw)
     return EstimatorOutputs(o.f_hat, o.m_hat, o.mw_hat, d.W, d.sqrt_W, d.in_event, d.onset, d.offset,
                             d.normal_hat, o)
+
+
+def detect(inputs: EstimatorInputs, vehicle: VehicleParams, settings: EstimatorSettings,
+           config: EstimatorConfig = EstimatorConfig(), *, dt: float, truth=None, t0=None,
+           runner=None):
+    """Observers → detector → events (and scores against ``truth`` when given) as a
+    ``DetectResult``.  ``runner`` defaults to ``run_estimators``; entry points pass
+    ``jax.jit(run_estimators, static_argnames="config")``."""
+    import numpy as np
+
+    from cio_jax.detection import score
+    from cio_jax.pipeline.results import DetectResult, event_list
+
+    out = jax.device_get((runner or run_estimators)(inputs, vehicle, settings, config=config))
+    scores = None
+    has = truth.get("in_collision") if isinstance(truth, dict) else getattr(truth, "in_collision", None)
+    if has is not None:
+        scores = score(out, truth, dt)
+    det = settings.detector
+    summary = {"terms": list(config.detector.terms),
+               "threshold_N": float(np.asarray(det.threshold_on)),
+               "threshold_off_N": float(np.asarray(det.threshold_off)),
+               "min_duration_s": float(np.asarray(det.min_duration)),
+               "weights": np.asarray(det.weights).tolist(),
+               "wheel_form": config.observer.wheel_form, "highpass": config.observer.highpass,
+               "tau_pd_s": float(np.asarray(settings.observer.tau_pd))}
+    E, T = np.asarray(out.onset).shape
+    return DetectResult(E, T, float(dt), summary, event_list(out, dt, t0), scores, out)

@@ -280,3 +280,11 @@ def metrics_json(result: dict[str, Any]) -> str:
         return v
 
     return json.dumps(clean(result["metrics"]), indent=2, sort_keys=True)
+
+
+def evaluate(log, **kw):
+    """``evaluate_log`` as a typed ``EvaluateResult`` (same keywords)."""
+    from cio_jax.pipeline.results import EvaluateResult
+
+    res = evaluate_log(log, **kw)
+    return EvaluateResult(res["metrics"], res["curves"])
