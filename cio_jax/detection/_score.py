@@ -184,3 +184,73 @@ def per_event_hits(outputs, truth, dt, *, early=0.05, late=0.3, merge_gap=0.1):
     ep, t = np.nonzero(t_on)
     return cnt > 0, t, ep
 
+
+
+def episode_counts(outputs, truth, dt, *, early=0.05, late=0.3, merge_gap=0.1) -> dict:
+    """The counts and sums behind ``score``, per episode ((E,) float64 arrays), so that
+    batches of episodes merge exactly (sum them) and Monte-Carlo standard errors can
+    be formed (episodes are the independent units).  Same matching rule as ``score``.
+
+    Keys: n_truth, n_hits, n_detected, n_false_alarms, minutes, latency_sum [s] (over
+    hits), angle_sum [deg] and n_angle (hits with an estimated and a true direction),
+    impulse_err_sum [N s] and n_impulse (hits; |sum of f^ dt over the window's in-event
+    samples - sum of the true contact force dt over its contact samples|), and
+    force_sq_sum / n_contact (|f^ - f|^2 over contact samples, for the force RMSE)."""
+    c = np.asarray(_get(truth, "in_collision"), bool)
+    if c.ndim == 1:
+        c = c[None]
+    dt = float(dt)
+    E, T = c.shape
+    on = np.asarray(outputs.onset, bool).reshape(c.shape)
+    ine = np.asarray(outputs.in_event, bool).reshape(c.shape)
+    f_hat = np.asarray(outputs.f_hat, np.float64).reshape(c.shape + (3,))
+    c_raw = c
+    c = merge_gaps(c, int(round(merge_gap / dt)))
+    wid, t_on = _windows(c, int(round(early / dt)), int(round(late / dt)))
+    n_ev = t_on.sum(axis=1)
+    offs = np.concatenate([[0], np.cumsum(n_ev)[:-1]])
+    gid = np.where(wid >= 0, wid + offs[:, None], -1)
+    N = int(n_ev.sum())
+    ev_ep = np.repeat(np.arange(E), n_ev)
+    idx = np.broadcast_to(np.arange(T), (E, T))
+    in_win = on & (gid >= 0)
+    first = np.full(N, BIG, np.int64)
+    np.minimum.at(first, gid[in_win], idx[in_win])
+    hit = first < BIG
+    on_idx = np.nonzero(t_on)[1]
+    per = lambda w: np.bincount(ev_ep, weights=w, minlength=E).astype(np.float64)  # noqa: E731
+    out = {"n_truth": n_ev.astype(np.float64), "n_hits": per(hit.astype(float)),
+           "n_detected": on.sum(axis=1).astype(np.float64),
+           "n_false_alarms": (on.sum(axis=1) - in_win.sum(axis=1)).astype(np.float64),
+           "minutes": np.full(E, T * dt / 60.0),
+           "latency_sum": per(np.where(hit, (first - on_idx) * dt, 0.0))}
+    est = np.zeros((N, 3))
+    sel = ine & (gid >= 0)
+    np.add.at(est, gid[sel], f_hat[sel])
+    tn = _get(truth, "normal")
+    src = tn if tn is not None else _get(truth, "contact_force")
+    ang = np.zeros(N)
+    ok = np.zeros(N, bool)
+    if src is not None and N:
+        src = np.asarray(src, np.float64).reshape(c.shape + (3,))
+        tru = np.zeros((N, 3))
+        sel_t = c & (gid >= 0)
+        np.add.at(tru, gid[sel_t], src[sel_t])
+        ne, nt = np.linalg.norm(est, axis=1), np.linalg.norm(tru, axis=1)
+        ok = hit & (ne > 0) & (nt > 0)
+        cosang = np.sum(est * tru, axis=1) / np.where(ok, ne * nt, 1.0)
+        ang = np.where(ok, np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0))), 0.0)
+    out["angle_sum"], out["n_angle"] = per(ang), per(ok.astype(float))
+    cf = _get(truth, "contact_force")
+    imp = np.zeros(N)
+    if cf is not None and N:
+        cf = np.asarray(cf, np.float64).reshape(c.shape + (3,))
+        tru_i = np.zeros((N, 3))
+        np.add.at(tru_i, gid[c & (gid >= 0)], cf[c & (gid >= 0)])
+        imp = np.where(hit, np.linalg.norm((est - tru_i) * dt, axis=1), 0.0)
+        d = np.where(c_raw[..., None], f_hat - cf, 0.0)
+        out["force_sq_sum"] = np.sum(d * d, axis=(1, 2))
+        out["n_contact"] = c_raw.sum(axis=1).astype(np.float64)
+    out["impulse_err_sum"] = per(imp)
+    out["n_impulse"] = per(hit.astype(float) if cf is not None else np.zeros(N))
+    return out

@@ -140,13 +140,15 @@ def _quat_mul(p, q):
 
 
 def apply_sensors(key, spec: SensorSpec, sp: SensorParams, dt, accel, gyro, wheel_angle, rotor_speed,
-                  quat=None, vehicle=None, pwm_range=(1000.0, 2000.0)) -> SensorOutputs:
+                  quat=None, vehicle=None, pwm_range=(1000.0, 2000.0), counts_per_rev=None) -> SensorOutputs:
     """Turn true signals (E, T, ...) into sensor readings.  ``quat`` (true attitude) is
-    needed with ``spec.ahrs``; ``vehicle`` (VehicleParams) for PWM readings."""
+    needed with ``spec.ahrs``; ``vehicle`` (VehicleParams) for PWM readings;
+    ``counts_per_rev`` (an array, traced) replaces ``spec.counts_per_rev`` (sweeps over
+    encoder resolution without recompiling)."""
     ka, kg, ke, kn, kq = jax.random.split(key, 5)
     a, sat_a = _imu_axis(ka, accel, dt, sp.accel_density, sp.accel_bias_rw, sp.accel_bias0, sp.accel_range)
     g, sat_g = _imu_axis(kg, gyro, dt, sp.gyro_density, sp.gyro_bias_rw, sp.gyro_bias0, sp.gyro_range)
-    cpr = spec.counts_per_rev
+    cpr = spec.counts_per_rev if counts_per_rev is None else counts_per_rev
     offset = jax.random.uniform(ke, (wheel_angle.shape[0], 1, 2), wheel_angle.dtype)
     counts = jnp.floor(wheel_angle * (cpr / (2 * jnp.pi)) + offset).astype(jnp.int64 if jax.config.jax_enable_x64 else jnp.int32)
     if spec.encoder_decimation > 1:

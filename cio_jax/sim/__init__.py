@@ -5,6 +5,9 @@ Public API::
     simulate(cfg, scenario, episodes, *, backend="native", seed=0, settings=SimSettings(),
              sensor_params=None, chunk=256, progress=None) -> iterator of FlightLog chunks
     simulate_to_file(path, cfg, scenario, episodes, **same) -> summary dict
+    simulate_truth(cfg, scenario, seed, start, stop, ...) -> (time, Truth, TrueSignals)
+    sample_episodes(scenario, cfg, seed, start, stop), episode_keys(seed, start, stop),
+    episode_sensors(keys, spec, params, dt, ...)   an episode depends on (seed, index) only
     Scenario(family, ...), get_scenario(name_or_file), load_scenario(...), FAMILIES, PARTS
     SimSettings(timestep=0.002, substeps=5, sensors=SensorSpec())
     NativeBackend, MjxBackend (cio_jax.sim.mjx_backend; imports MJX)
@@ -12,10 +15,11 @@ Public API::
 See docs/simulation.md.
 """
 
-from cio_jax.sim.api import BACKENDS, make_backend, simulate, simulate_to_file
-from cio_jax.sim.core import SimSettings, to_flightlog
+from cio_jax.sim.api import BACKENDS, make_backend, sample_episodes, simulate, simulate_to_file, simulate_truth
+from cio_jax.sim.core import SimSettings, TrueSignals, episode_keys, episode_sensors, to_flightlog
 from cio_jax.sim.native import NativeBackend
 from cio_jax.sim.scenarios import FAMILIES, PARTS, EpisodeBatch, Scenario, get_scenario, load_scenario
 
 __all__ = ["BACKENDS", "FAMILIES", "PARTS", "EpisodeBatch", "NativeBackend", "Scenario", "SimSettings",
-           "get_scenario", "load_scenario", "make_backend", "simulate", "simulate_to_file", "to_flightlog"]
+           "get_scenario", "load_scenario", "make_backend", "simulate", "simulate_to_file", "to_flightlog",
+           "TrueSignals", "episode_keys", "episode_sensors", "sample_episodes", "simulate_truth"]

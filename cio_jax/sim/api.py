@@ -2,9 +2,11 @@
 
 ``simulate(...)`` yields FlightLog chunks (episodes on the leading axis), so a
 caller can stream 1e4–1e5 episodes to HDF5 with bounded memory
-(``simulate_to_file``).  Seeds: the scenario of chunk c is sampled with
-``SeedSequence([seed, c])`` and its sensor noise with a key folded from the same
-numbers, so results depend only on (seed, chunk size), not on the backend.
+(``simulate_to_file``).  Seeds: episode i of the stream ``seed`` is row i mod B of
+the block of B = ``SAMPLE_BLOCK`` episodes sampled with ``SeedSequence([seed, i // B])``,
+and its sensor noise uses the key ``fold_in(PRNGKey(seed), i)``: an episode's data
+depend on (seed, i) only -- not on the chunk size, the episode count or the backend
+(``--episodes 2`` gives the first two episodes of ``--episodes 4``).
 """
 
 from __future__ import annotations
@@ -14,15 +16,29 @@ import json
 import math
 from typing import Iterator
 
-import jax
 import numpy as np
 
 from cio_jax.errors import ConfigError
 from cio_jax.sensors.models import SensorParams
-from cio_jax.sim.core import SimSettings, to_flightlog
+from cio_jax.sim.core import SimSettings, TrueSignals, episode_keys, recording_truth, to_flightlog, true_signals
 from cio_jax.sim.scenarios import FAMILIES, Scenario
 
 BACKENDS = ("native", "mjx")
+SAMPLE_BLOCK = 64   # episodes per scenario-sampling block (fixed: part of the seeding contract)
+
+
+def sample_episodes(scenario: Scenario, cfg, seed: int, start: int, stop: int):
+    """Episodes [start, stop) of the stream ``seed`` (an ``EpisodeBatch``); episode i is
+    row i mod B of block i // B, sampled with ``SeedSequence([seed, i // B])``."""
+    B = SAMPLE_BLOCK
+    b0, b1 = start // B, (stop - 1) // B
+    blocks = [scenario.sample(int(np.random.SeedSequence([seed, b]).generate_state(1)[0]), B, cfg)
+              for b in range(b0, b1 + 1)]
+    first = blocks[0]
+    if len(blocks) > 1:
+        first = type(first)(**{f.name: np.concatenate([getattr(b, f.name) for b in blocks])
+                               for f in dataclasses.fields(first)})
+    return first.select(slice(start - b0 * B, stop - b0 * B))
 
 
 def make_backend(name: str, cfg, scenario: Scenario, settings: SimSettings, chunk: int):
@@ -66,15 +82,28 @@ def simulate(cfg, scenario: Scenario, episodes: int, *, backend: str = "native",
     gen = generator_record(scenario, settings, sp, backend, seed, chunk)
     n_chunks = math.ceil(episodes / chunk)
     for c in range(n_chunks):
-        n = min(chunk, episodes - c * chunk)
-        child = int(np.random.SeedSequence([seed, c]).generate_state(1)[0])
-        batch = scenario.sample(child, n, cfg)
+        a, b = c * chunk, min(episodes, (c + 1) * chunk)
+        batch = sample_episodes(scenario, cfg, seed, a, b)
         rec = be.run(batch, T)
-        key = jax.random.fold_in(jax.random.PRNGKey(seed), c)
-        log = to_flightlog(rec, batch, cfg, settings, sp, key, gen)
+        log = to_flightlog(rec, batch, cfg, settings, sp, episode_keys(seed, a, b), gen, pad_to=chunk)
+        n = b - a
         if progress is not None:
             progress(n)
         yield log
+
+
+def simulate_truth(cfg, scenario: Scenario, seed: int, start: int, stop: int, *, backend="native",
+                   settings: SimSettings = SimSettings(), backend_obj=None, pad_to: int | None = None):
+    """Episodes [start, stop) of the stream ``seed`` without the sensor models:
+    ``(time (T,), Truth, TrueSignals)`` (numpy).  Re-run the sensors on the recorded
+    truth with ``cio_jax.sim.core.episode_sensors`` (keys ``episode_keys(seed, start,
+    stop)``), as ``simulate`` does: same seed, same episodes, same readings.
+    ``backend_obj``: a backend made by ``make_backend`` to reuse (its model pool)."""
+    be = backend_obj or make_backend(backend, cfg, scenario, settings, stop - start)
+    batch = sample_episodes(scenario, cfg, seed, start, stop)
+    rec = be.run(batch, n_steps_for(scenario, settings))
+    truth = recording_truth(rec, batch, pad_to)
+    return rec.time, truth, true_signals(rec, batch, truth)
 
 
 def simulate_to_file(path, cfg, scenario: Scenario, episodes: int, progress=None, **kw) -> dict:

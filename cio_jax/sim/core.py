@@ -14,6 +14,7 @@ t = (k + 1) T_s - dt, and the state, the IMU and the contact truth all refer to 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 from typing import NamedTuple
 
@@ -24,7 +25,7 @@ import numpy as np
 from cio_jax.model.dynamics import quat_to_rot
 from cio_jax.model.mjcf import CONTACT_SENSORS
 from cio_jax.model.params import VehicleParams
-from cio_jax.sensors.models import SensorParams, SensorSpec, apply_sensors
+from cio_jax.sensors.models import SensorOutputs, SensorParams, SensorSpec, apply_sensors
 from cio_jax.sim import controller as ctl
 from cio_jax.sim.mission import EpisodeMission, MissionState, setpoint
 
@@ -142,23 +143,97 @@ def _truth_arrays(qpos, qvel, sens, flying):
         normal=to_body(n_world), floor_contact=jnp.any(c["floor"]["found"], axis=-1))
 
 
+@functools.partial(jax.jit, static_argnames=("spec", "pwm_range"))
+def episode_sensors(keys, spec: SensorSpec, sp: SensorParams, dt, accel, gyro, wheel_angle, rotor_speed,
+                    quat, vehicle, pwm_range, counts_per_rev=None) -> SensorOutputs:
+    """``apply_sensors`` with one key per episode (``keys`` (E, 2)): episode e's readings
+    depend on its key and its true signals only, not on the batch it is simulated in.
+    Jitted here once (the sensor parameters are traced; ``spec`` is static)."""
+    def one(k, a, g, w, n, q):
+        so = apply_sensors(k, spec, sp, dt, a[None], g[None], w[None], n[None],
+                           quat=None if q is None else q[None], vehicle=vehicle, pwm_range=pwm_range,
+                           counts_per_rev=counts_per_rev)
+        return jax.tree.map(lambda x: x[0], so)
+
+    return jax.vmap(one)(keys, accel, gyro, wheel_angle, rotor_speed, quat)
+
+
+def episode_keys(seed: int, start: int, stop: int):
+    """Sensor-noise keys of episodes [start, stop) of the stream ``seed``: episode i's key
+    is ``fold_in(PRNGKey(seed), i)``."""
+    base = jax.random.PRNGKey(seed)
+    return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(start, stop, dtype=jnp.uint32))
+
+
+def _pad_rows(x, n: int):
+    """Pad axis 0 of x to n rows (repeating row 0) so that jitted functions see one shape."""
+    x = np.asarray(x)
+    if x.shape[0] >= n:
+        return x
+    return np.concatenate([x, np.repeat(x[:1], n - x.shape[0], axis=0)])
+
+
+def recording_truth(rec: Recording, batch, pad_to: int | None = None):
+    """Ground truth (``cio_jax.io.Truth``, numpy float64) of a backend recording."""
+    from cio_jax.io import Truth
+
+    E = rec.qpos.shape[0]
+    P = max(E, pad_to or E)
+    pad = lambda x: _pad_rows(x, P)  # noqa: E731
+    with jax.enable_x64(True):  # truth is float64 whatever the caller's JAX setting
+        tr = _truth_arrays(*(jnp.asarray(pad(x), jnp.float64) for x in (rec.qpos, rec.qvel, rec.sens)),
+                           jnp.asarray(pad(batch.rolling < 0.5)))
+        tr = {k: np.asarray(v)[:E] for k, v in tr.items()}
+    quat = tr.pop("quat_unit")
+    return Truth(quat=quat, **tr)
+
+
+class TrueSignals(NamedTuple):
+    """What the sensor models read (E, T, ...), numpy: specific force and angular rate
+    (body), wheel angles [rad], rotor speeds [rev/s], attitude, flight mode."""
+
+    accel: np.ndarray
+    gyro: np.ndarray
+    wheel_angle: np.ndarray
+    rotor_speed: np.ndarray
+    quat: np.ndarray
+    mode: np.ndarray     # (E, T) int8, 0 flying / 1 rolling
+
+
+def true_signals(rec: Recording, batch, truth) -> TrueSignals:
+    """The sensor models' inputs from a recording (to re-run the sensors on recorded truth)."""
+    E, T = rec.qpos.shape[:2]
+    return TrueSignals(rec.sens[..., 0:3], rec.sens[..., 3:6], rec.sens[..., 6:8], rec.rotor, truth.quat,
+                       np.broadcast_to(batch.rolling[:, None], (E, T)).astype(np.int8))
+
+
 def to_flightlog(rec: Recording, batch, cfg, settings: SimSettings, sensor_params: SensorParams, key,
-                 generator: dict):
-    """Ground truth + sensor models -> a FlightLog (numpy, float64)."""
-    from cio_jax.io import FlightLog, Truth
+                 generator: dict, pad_to: int | None = None):
+    """Ground truth + sensor models -> a FlightLog (numpy, float64).
+
+    ``key``: one key per episode (E, 2) (``episode_keys``: readings independent of the
+    batching), or a single key, split into E.  ``pad_to``: pad the batch to this many
+    episodes for the jitted truth and sensor passes (a ragged last chunk does not
+    recompile); the result has E episodes either way."""
+    from cio_jax.io import FlightLog
 
     E, T = rec.qpos.shape[:2]
-    with jax.enable_x64(True):  # truth is float64 whatever the caller's JAX setting
-        tr = _truth_arrays(*(jnp.asarray(x, jnp.float64) for x in (rec.qpos, rec.qvel, rec.sens)),
-                           jnp.asarray(batch.rolling < 0.5))
-        tr = {k: np.asarray(v) for k, v in tr.items()}
-    quat = tr.pop("quat_unit")
-    truth = Truth(quat=quat, **tr)
+    P = max(E, pad_to or E)
+    keys = jnp.asarray(key)
+    if keys.ndim == 1:
+        keys = jax.random.split(keys, E)
+    pad = lambda x: _pad_rows(x, P)  # noqa: E731
+    cut = lambda x: None if x is None else np.asarray(x)[:E]  # noqa: E731
+    truth = recording_truth(rec, batch, pad_to)
+    quat = truth.quat
     sens = rec.sens
     dt = settings.sample_time
-    so = apply_sensors(key, settings.sensors, sensor_params, jnp.asarray(dt), jnp.asarray(sens[..., 0:3]),
-                       jnp.asarray(sens[..., 3:6]), jnp.asarray(sens[..., 6:8]), jnp.asarray(rec.rotor),
-                       quat=jnp.asarray(quat), vehicle=cfg.params(), pwm_range=(cfg.pwm.pwm_min, cfg.pwm.pwm_max))
+    so = episode_sensors(jnp.asarray(pad(np.asarray(keys))), settings.sensors, sensor_params, jnp.asarray(dt),
+                         jnp.asarray(pad(sens[..., 0:3])), jnp.asarray(pad(sens[..., 3:6])),
+                         jnp.asarray(pad(sens[..., 6:8])), jnp.asarray(pad(rec.rotor)),
+                         jnp.asarray(pad(quat)) if settings.sensors.ahrs else None, cfg.params(),
+                         (float(cfg.pwm.pwm_min), float(cfg.pwm.pwm_max)))
+    so = SensorOutputs(*(cut(x) for x in so))
     opt = lambda x: None if x is None else np.asarray(x, np.float64)
     time = np.broadcast_to(rec.time[None, :], (E, T)).astype(np.float64)
     return FlightLog(

@@ -10,6 +10,9 @@ the native backend is ~100x faster (BENCHMARKS.md).
 
 from __future__ import annotations
 
+import functools
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -55,6 +58,55 @@ def contact_block(m, d, tyre_sets, floor_ids, obs_ids):
     return jnp.concatenate(out)
 
 
+TRACES = {"rollout": 0}   # how many times the batched MJX rollout was traced (tests)
+
+
+class _Static(NamedTuple):
+    """What the compiled rollout is specialised on (hashable)."""
+
+    kind: int          # mission kind
+    substeps: int
+    n_rotors: int
+    n_steps: int
+    dt_ctrl: float
+
+
+@functools.partial(jax.jit, static_argnames=("static",))
+def mjx_rollout(mx, p, gains, dt, hover, tyre_sets, floor_ids, obs_ids, bpos, bquat, fr, sr, qpos0, em,
+                *, static: _Static):
+    """E episodes (leading axis of ``bpos``...``em``), vmapped, scanned over time.
+
+    Jitted once per (static, shapes) for the whole process: the model, vehicle
+    parameters, gains and per-episode fields are traced arguments, so a new backend
+    instance, vehicle or seed reuses the compiled function."""
+    TRACES["rollout"] += 1  # runs at trace time only
+    kind, S, n_rot, n_steps, dt_ctrl = static
+
+    def episode(bpos, bquat, fr, sr, qpos0, em):
+        m = mx.replace(body_pos=bpos, body_quat=bquat, geom_friction=fr, geom_solref=sr)
+        d = mjx.make_data(m).replace(qpos=qpos0)
+        d = mjx.forward(m, d)
+        cs = CtrlState(init_state(em), jnp.full((n_rot,), hover, qpos0.dtype))
+        sens_of = lambda d: jnp.concatenate([d.sensordata, contact_block(m, d, tyre_sets, floor_ids, obs_ids)])  # noqa: E731
+
+        def ctrl_step(carry, k):
+            d, cs = carry
+            t = k * dt_ctrl
+            cs, ctrl, n_end = control_step(p, gains, kind, S, dt, em, cs, t, d.qpos, d.qvel, sens_of(d))
+
+            def phys(d, u):
+                return mjx.step(m, d.replace(ctrl=u)), (d.qpos, d.qvel)
+
+            d, (qs, vs) = jax.lax.scan(phys, d, ctrl.astype(d.qpos.dtype))
+            # as native: sensors of a step describe its start, so sample the state there too
+            return (d, cs), (qs[-1], vs[-1], sens_of(d), n_end)
+
+        _, out = jax.lax.scan(ctrl_step, (d, cs), jnp.arange(n_steps, dtype=qpos0.dtype))
+        return out
+
+    return jax.vmap(episode)(bpos, bquat, fr, sr, qpos0, em)
+
+
 class MjxBackend:
     name = "mjx"
 
@@ -70,8 +122,17 @@ class MjxBackend:
         self.params = cfg.params()
         self.gains = gains if gains is not None else ctl.ControllerGains.default()
         self.chunk = chunk
-        self._run = jax.jit(self._build(), static_argnames=("n_steps",))
-        self.compiles = 0
+        half = len(self.tyre_ids) // 2
+        self._ids = ((jnp.asarray(self.tyre_ids[:half]), jnp.asarray(self.tyre_ids[half:])),
+                     jnp.asarray(self.obs_ids[:1]),   # template index 0 is the floor
+                     jnp.asarray(self.obs_ids[1:]) if len(self.obs_ids) > 1 else jnp.asarray([-7]))
+        self._hover = float(np.sqrt(cfg.total_mass * 9.81 / (cfg.c_t * cfg.n_rotors)))
+        self._t0 = TRACES["rollout"]
+
+    @property
+    def compiles(self) -> int:
+        """Traces of the shared compiled rollout since this backend was made."""
+        return TRACES["rollout"] - self._t0
 
     def _episode_fields(self, batch):
         """Per-episode model fields (E, ...) as arrays."""
@@ -87,53 +148,24 @@ class MjxBackend:
         fr[:, ids, 0] = batch.friction[:, None]
         sr[:, ids, 0] = batch.timeconst[:, None]
         sr[:, ids, 1] = batch.dampratio[:, None]
-        return jnp.asarray(bpos), jnp.asarray(bquat), jnp.asarray(fr), jnp.asarray(sr)
-
-    def _build(self):
-        mx, p, gains = self.mx, self.params, self.gains
-        kind, S = self.scenario.mission, self.settings.substeps
-        dt = jnp.asarray(self.settings.timestep)
-        dt_ctrl = self.settings.sample_time
-        n_rot = self.cfg.n_rotors
-        hover = float(np.sqrt(self.cfg.total_mass * 9.81 / (self.cfg.c_t * n_rot)))
-        half = len(self.tyre_ids) // 2
-        tyre_sets = (jnp.asarray(self.tyre_ids[:half]), jnp.asarray(self.tyre_ids[half:]))
-        floor_ids = jnp.asarray(self.obs_ids[:1])   # template index 0 is the floor
-        obs_ids = jnp.asarray(self.obs_ids[1:]) if len(self.obs_ids) > 1 else jnp.asarray([-7])
-
-        def episode(bpos, bquat, fr, sr, qpos0, em, n_steps):
-            m = mx.replace(body_pos=bpos, body_quat=bquat, geom_friction=fr, geom_solref=sr)
-            d = mjx.make_data(m).replace(qpos=qpos0)
-            d = mjx.forward(m, d)
-            cs = CtrlState(init_state(em), jnp.full((n_rot,), hover, qpos0.dtype))
-            sens_of = lambda d: jnp.concatenate([d.sensordata, contact_block(m, d, tyre_sets, floor_ids, obs_ids)])
-
-            def ctrl_step(carry, k):
-                d, cs = carry
-                t = k * dt_ctrl
-                cs, ctrl, n_end = control_step(p, gains, kind, S, dt, em, cs, t, d.qpos, d.qvel, sens_of(d))
-
-                def phys(d, u):
-                    return mjx.step(m, d.replace(ctrl=u)), (d.qpos, d.qvel)
-
-                d, (qs, vs) = jax.lax.scan(phys, d, ctrl.astype(d.qpos.dtype))
-                # as native: sensors of a step describe its start, so sample the state there too
-                return (d, cs), (qs[-1], vs[-1], sens_of(d), n_end)
-
-            _, out = jax.lax.scan(ctrl_step, (d, cs), jnp.arange(n_steps, dtype=qpos0.dtype))
-            return out
-
-        def run(bpos, bquat, fr, sr, qpos0, em, n_steps):
-            self.compiles += 1  # runs at trace time only
-            f = lambda a, b, c, e, q, m_: episode(a, b, c, e, q, m_, n_steps)
-            return jax.vmap(f)(bpos, bquat, fr, sr, qpos0, em)
-
-        return run
+        return bpos, bquat, fr, sr
 
     def run(self, batch, n_steps: int) -> Recording:
-        bpos, bquat, fr, sr = self._episode_fields(batch)
-        qpos0 = jnp.asarray(initial_qpos(self.model, batch))
-        em = EpisodeMission.from_batch(batch)
-        qpos, qvel, sens, rotor = self._run(bpos, bquat, fr, sr, qpos0, em, n_steps=n_steps)
+        """Simulate ``len(batch)`` episodes.  A batch smaller than the largest this backend
+        has run (a ragged last chunk) is padded to that size: no recompilation."""
+        E = len(batch)
+        self._P = P = max(E, getattr(self, "_P", 0))
+        pad = lambda x: np.concatenate([x, np.repeat(x[:1], P - E, axis=0)]) if P > E else x  # noqa: E731
+        bpos, bquat, fr, sr = (jnp.asarray(pad(x)) for x in self._episode_fields(batch))
+        qpos0 = jnp.asarray(pad(initial_qpos(self.model, batch)))
+        em = jax.tree.map(lambda x: jnp.asarray(pad(np.asarray(x))), EpisodeMission.from_batch(batch))
+        st = _Static(int(self.scenario.mission), int(self.settings.substeps), int(self.cfg.n_rotors), int(n_steps),
+                     float(self.settings.sample_time))
+        tyre_sets, floor_ids, obs_ids = self._ids
+        dtype = qpos0.dtype
+        qpos, qvel, sens, rotor = mjx_rollout(self.mx, self.params, self.gains, jnp.asarray(self.settings.timestep, dtype),
+                                              jnp.asarray(self._hover, dtype), tyre_sets, floor_ids, obs_ids,
+                                              bpos, bquat, fr, sr, qpos0, em, static=st)
         time = (np.arange(n_steps) + 1) * self.settings.sample_time - self.settings.timestep
-        return Recording(time, np.asarray(qpos), np.asarray(qvel), np.asarray(sens), np.asarray(rotor))
+        cut = lambda x: np.asarray(x)[:E]  # noqa: E731
+        return Recording(time, cut(qpos), cut(qvel), cut(sens), cut(rotor))

@@ -10,6 +10,7 @@ models share a size signature), so nothing is recompiled or re-parsed per episod
 from __future__ import annotations
 
 import copy
+import functools
 import os
 from concurrent.futures import ThreadPoolExecutor
 
@@ -23,6 +24,18 @@ from cio_jax.model.mjcf import WHEEL_NAMES, ContactProps, load_model
 from cio_jax.sim import controller as ctl
 from cio_jax.sim.core import SENSOR_DIM, CtrlState, Recording, SimSettings, batched_control_step
 from cio_jax.sim.mission import EpisodeMission, init_state
+
+
+TRACES = {"control": 0}   # how many times the batched controller was traced (tests)
+
+
+@functools.partial(jax.jit, static_argnames=("kind", "substeps"))
+def control_batch(p, gains, dt, em, cs, t, qpos, qvel, sens, *, kind: int, substeps: int):
+    """The controller over a batch, jitted once per (mission kind, substeps, batch size,
+    dtype) for the whole process: vehicle parameters, gains and time step are traced,
+    so a new backend (vehicle, scenario, seed) reuses the compiled function."""
+    TRACES["control"] += 1  # runs at trace time only
+    return batched_control_step(p, gains, kind, substeps, dt)(em, cs, t, qpos, qvel, sens)
 
 
 def obstacle_geom_ids(m: mujoco.MjModel, template) -> np.ndarray:
@@ -79,8 +92,10 @@ class NativeBackend:
         self.tyre_ids = tyre_geom_ids(self.model)
         self.params = cfg.params()
         self.gains = gains if gains is not None else ctl.ControllerGains.default()
-        self._step = jax.jit(batched_control_step(self.params, self.gains, scenario.mission, settings.substeps,
-                                                  jnp.asarray(settings.timestep)))
+        dt = jnp.asarray(settings.timestep)
+        kind, S = scenario.mission, settings.substeps
+        self._step = lambda em, cs, t, q, v, sens: control_batch(  # noqa: E731
+            self.params, self.gains, dt, em, cs, t, q, v, sens, kind=kind, substeps=S)
         self._pool: list[mujoco.MjModel] = []
         self._datas = [mujoco.MjData(self.model) for _ in range(self.nthread)]
         self._spec = mujoco.mjtState.mjSTATE_FULLPHYSICS

@@ -1,0 +1,425 @@
+"""Sweep specs (TOML): what to simulate, which parameters to vary, which metrics.
+
+A spec (docs/sweeps.md)::
+
+    name = "reference"
+    seed = 0              # base seed: episode i of every point is the same episode
+    episodes = 10000      # per point
+    chunk = 256           # episodes per work unit
+    metrics = ["recall", "precision", ...]          # optional, default: all detection metrics
+
+    [scenario]            # the scenario's parameters (cio_jax.sim.scenarios)
+    family = "wall"
+
+    [fixed]               # parameters every point shares (same names as axes)
+    "detector.threshold_on" = 2.0
+
+    [design]
+    kind = "grid"         # grid | random | sobol
+    samples = 64          # random, sobol: number of points (sobol: a power of 2 is best)
+    seed = 0              # random, sobol: the design's own seed
+
+    [axes]                # grid: a list of values per axis
+    "sensors.encoder_bits" = [6, 8, 10, 12]
+    "observer.k_wheel" = [5.0, 10.0, 20.0]
+    # random / sobol: {low = 5.0, high = 80.0, log = true}, {low = 6, high = 18, integer = true}
+    # or {values = [...]} (a discrete choice)
+
+Axis and fixed names are ``stage.parameter``; nested tables (``[axes.observer]``)
+are accepted too.  ``PARAMETERS`` lists every name with its stage, type and whether
+it is traced (vmapped, no recompilation) or static (a group of its own).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import itertools
+import json
+import math
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cio_jax.errors import CioError
+
+
+class SpecError(CioError):
+    """A sweep spec is invalid (the message names the key)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Param:
+    stage: str      # scenario | sensors | observer | detector
+    kind: str       # float | int | bool | str | range | list
+    traced: bool    # True: stacked and vmapped; False: a static group (or a simulation group)
+    doc: str
+    choices: tuple = ()
+    lo: float = -math.inf
+    hi: float = math.inf
+
+
+_SENSOR_FLOATS = {
+    "accel_density": "accelerometer white noise [m/s^2/sqrt(Hz)]",
+    "accel_bias_rw": "accelerometer bias random walk [m/s^3/sqrt(Hz)]",
+    "accel_bias0": "accelerometer initial bias sigma [m/s^2]",
+    "accel_range": "accelerometer saturation [m/s^2]",
+    "gyro_density": "gyro white noise [rad/s/sqrt(Hz)]",
+    "gyro_bias_rw": "gyro bias random walk [rad/s^2/sqrt(Hz)]",
+    "gyro_bias0": "gyro initial bias sigma [rad/s]",
+    "gyro_range": "gyro saturation [rad/s]",
+    "rotor_speed_sigma": "rotor-speed reading noise [rev/s]",
+}
+
+PARAMETERS: dict[str, Param] = {
+    # scenario: each distinct value set is its own simulation group
+    "scenario.family": Param("scenario", "str", False, "scenario family"),
+    "scenario.duration": Param("scenario", "float", False, "episode length [s]", lo=0.5, hi=600),
+    "scenario.speed": Param("scenario", "range", False, "approach speed range [m/s]"),
+    "scenario.incidence_deg": Param("scenario", "range", False, "incidence angle range [deg]"),
+    "scenario.friction": Param("scenario", "range", False, "friction coefficient range"),
+    "scenario.timeconst": Param("scenario", "range", False, "contact solref time constant range [s]"),
+    "scenario.dampratio": Param("scenario", "range", False, "contact solref damping ratio range"),
+    "scenario.parts": Param("scenario", "list", False, "which parts of the vehicle hit the wall"),
+    "scenario.direction": Param("scenario", "list", False, "rolling directions"),
+    "scenario.box_height": Param("scenario", "float", False, "box height [m]"),
+    "scenario.corridor_width": Param("scenario", "float", False, "corridor width [m]"),
+    # sensors: re-run on the recorded truth (no re-simulation); traced
+    "sensors.encoder_bits": Param("sensors", "int", True, "encoder resolution R [bits]", lo=1, hi=30),
+    **{f"sensors.{k}": Param("sensors", "float", True, v, lo=0.0) for k, v in _SENSOR_FLOATS.items()},
+    # observers (5a-5c, 7a-7c): traced gains and time constants; static forms
+    "observer.k_force": Param("observer", "float", True, "K_f [1/s] (5a)", lo=0.0),
+    "observer.k_moment": Param("observer", "float", True, "K_M [1/s] (5b)", lo=0.0),
+    "observer.k_wheel": Param("observer", "float", True, "K_we [1/s] (5c)", lo=0.0),
+    "observer.k_roll": Param("observer", "float", True, "K_fx = K_fy = K_Mz [1/s] (7a-7c)", lo=0.0),
+    "observer.tau_pd": Param("observer", "float", True, "pseudo-differentiator tau [s]", lo=0.0),
+    "observer.tau_hp": Param("observer", "float", True, "IMU high-pass time constant [s]", lo=0.0),
+    "observer.tau_pitch": Param("observer", "float", True, "rolling-frame pitch filter [s]", lo=0.0),
+    "observer.wheel_form": Param("observer", "str", False, "wheel-torque estimate reported",
+                                 choices=("momentum", "direct")),
+    "observer.pd_form": Param("observer", "str", False, "pseudo-differentiator form", choices=("unit", "paper")),
+    "observer.highpass": Param("observer", "bool", False, "high-pass the IMU-based estimates"),
+    # detector (8): traced weights, thresholds, minimum duration; static terms
+    "detector.threshold_on": Param("detector", "float", True, "threshold on sqrt(W) [N]", lo=0.0),
+    "detector.threshold_off": Param("detector", "float", True, "release threshold [N] (default 0.7 x on)",
+                                    lo=0.0),
+    "detector.min_duration": Param("detector", "float", True, "minimum event duration [s]", lo=0.0),
+    "detector.w_force": Param("detector", "float", True, "weight w_f", lo=0.0),
+    "detector.w_moment": Param("detector", "float", True, "weight w_M [1/m^2]", lo=0.0),
+    "detector.w_wheel": Param("detector", "float", True, "weight w_we [1/m^2]", lo=0.0),
+    "detector.wheel_weight_scale": Param("detector", "float", True, "factor on the default w_we", lo=0.0),
+    "detector.terms": Param("detector", "list", False, "terms of W", choices=("force", "moment", "wheel")),
+}
+
+STAGES = ("scenario", "sensors", "observer", "detector")
+
+# metric -> (unit, description); every one is reported with its Monte-Carlo standard error
+METRICS: dict[str, tuple[str, str]] = {
+    "recall": ("", "hits / truth events"),
+    "precision": ("", "hits / detections"),
+    "false_alarms_per_min": ("1/min", "false alarms per logged minute"),
+    "onset_latency_s": ("s", "declared onset - truth onset, mean over hits"),
+    "normal_angle_err_deg": ("deg", "direction error of the estimated normal, mean over hits"),
+    "impulse_err_Ns": ("N s", "|impulse of f^ - true impulse| over the event window, mean over hits"),
+    "force_rmse_N": ("N", "RMS of |f^ - f| over contact samples"),
+    "wheel_torque_noise_Nm": ("N m", "RMS of the wheel-torque estimate away from contacts (both wheels)"),
+    "wheel_torque_noise_theory_Nm": ("N m", "quantisation theory (Lyapunov, exact) for the point's encoder, "
+                                            "tau, T_s, K_we and forms"),
+    "wheel_torque_noise_over_theory": ("", "measured / theory"),
+}
+DEFAULT_METRICS = tuple(METRICS)
+
+_TOP = {"name", "description", "seed", "episodes", "chunk", "metrics", "vehicle", "scenario", "fixed", "design",
+        "axes", "scoring", "backend", "point_batch"}
+_SCORING = {"early": 0.05, "late": 0.3, "merge_gap": 0.1, "quiet_after": 1.0}
+DESIGNS = ("grid", "random", "sobol")
+
+
+@dataclasses.dataclass(frozen=True)
+class Axis:
+    name: str
+    values: tuple | None = None      # grid / discrete choice
+    low: float | None = None         # random / sobol range
+    high: float | None = None
+    log: bool = False
+    integer: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepSpec:
+    name: str
+    description: str
+    seed: int
+    episodes: int
+    chunk: int
+    metrics: tuple[str, ...]
+    vehicle: str | None
+    backend: str
+    scenario: dict[str, Any]
+    fixed: dict[str, Any]
+    design: str
+    samples: int
+    design_seed: int
+    axes: tuple[Axis, ...]
+    scoring: dict[str, float]
+    point_batch: int
+    source: str = "<dict>"
+
+    # ------------------------------------------------------------------ points
+    def points(self) -> list[dict[str, Any]]:
+        """The design's points (axis name -> value), in a fixed order (point id = index)."""
+        if not self.axes:
+            return [{}]
+        if self.design == "grid":
+            names = [a.name for a in self.axes]
+            return [dict(zip(names, combo)) for combo in itertools.product(*(a.values for a in self.axes))]
+        d = len(self.axes)
+        if self.design == "random":
+            u = np.random.default_rng(self.design_seed).random((self.samples, d))
+        else:
+            from scipy.stats import qmc
+
+            u = qmc.Sobol(d, scramble=True, seed=self.design_seed).random(self.samples)
+        pts = []
+        for row in u:
+            p = {}
+            for a, x in zip(self.axes, row):
+                p[a.name] = _from_unit(a, float(x))
+            pts.append(p)
+        return pts
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d.pop("source")
+        d["axes"] = [dataclasses.asdict(a) for a in self.axes]
+        return d
+
+    def digest(self) -> str:
+        """Identity of what is computed (the manifest refuses a resume with another spec)."""
+        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _from_unit(a: Axis, x: float):
+    if a.values is not None:
+        return a.values[min(int(x * len(a.values)), len(a.values) - 1)]
+    if a.log:
+        v = math.exp(math.log(a.low) + x * (math.log(a.high) - math.log(a.low)))
+    else:
+        v = a.low + x * (a.high - a.low)
+    if a.integer:
+        return int(min(math.floor(v + 0.5) if not a.log else round(v), a.high))
+    return float(v)
+
+
+# ---------------------------------------------------------------------- checks
+
+def check_value(key: str, name: str, v: Any) -> Any:
+    """Validate one parameter value; returns it normalised (tuples for lists)."""
+    p = PARAMETERS[name]
+    if p.kind == "float":
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise SpecError(f"{key}: expected a finite number, got {v!r}")
+        if not (p.lo <= v <= p.hi):
+            raise SpecError(f"{key}: expected a value in [{p.lo}, {p.hi}], got {v!r}")
+        return float(v)
+    if p.kind == "int":
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise SpecError(f"{key}: expected an integer, got {v!r}")
+        if not (p.lo <= v <= p.hi):
+            raise SpecError(f"{key}: expected an integer in [{p.lo:g}, {p.hi:g}], got {v!r}")
+        return int(v)
+    if p.kind == "bool":
+        if not isinstance(v, bool):
+            raise SpecError(f"{key}: expected true or false, got {v!r}")
+        return v
+    if p.kind == "str":
+        if not isinstance(v, str) or (p.choices and v not in p.choices):
+            raise SpecError(f"{key}: expected one of {list(p.choices) or 'a string'}, got {v!r}")
+        return v
+    if p.kind == "range":
+        if (not isinstance(v, (list, tuple)) or len(v) != 2
+                or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
+            raise SpecError(f"{key}: expected [min, max], got {v!r}")
+        return (float(v[0]), float(v[1]))
+    if p.kind == "list":
+        if isinstance(v, str):
+            v = [s.strip() for s in v.split(",") if s.strip()]
+        if not isinstance(v, (list, tuple)) or not v or not all(isinstance(x, str) for x in v):
+            raise SpecError(f"{key}: expected a non-empty list of strings, got {v!r}")
+        if p.choices and any(x not in p.choices for x in v):
+            raise SpecError(f"{key}: expected a subset of {list(p.choices)}, got {list(v)!r}")
+        return tuple(v)
+    raise AssertionError(p.kind)
+
+
+def _flatten(table: dict, where: str) -> dict[str, Any]:
+    out = {}
+    for k, v in table.items():
+        if k in STAGES and isinstance(v, dict) and not (set(v) & {"low", "high", "values"}):
+            for k2, v2 in v.items():
+                out[f"{k}.{k2}"] = v2
+        else:
+            out[k] = v
+    for k in out:
+        if k not in PARAMETERS:
+            stage = k.split(".")[0]
+            known = sorted(n for n in PARAMETERS if n.startswith(stage + ".")) or sorted(PARAMETERS)
+            raise SpecError(f"{where}.{k}: unknown parameter; expected one of {', '.join(known)}")
+    return out
+
+
+def _int(d, key, default, lo, hi=None):
+    v = d.get(key, default)
+    if isinstance(v, bool) or not isinstance(v, int) or v < lo or (hi is not None and v > hi):
+        raise SpecError(f"{key}: expected an integer >= {lo}" + (f" and <= {hi}" if hi else "") + f", got {v!r}")
+    return v
+
+
+def spec_from_dict(d: dict[str, Any], source: str = "<dict>") -> SweepSpec:
+    if not isinstance(d, dict):
+        raise SpecError(f"{source}: expected a table")
+    unknown = sorted(set(d) - _TOP)
+    if unknown:
+        raise SpecError(f"{unknown[0]}: unknown key in {source}; expected one of {', '.join(sorted(_TOP))}")
+    name = d.get("name", Path(source).stem if source != "<dict>" else "sweep")
+    if not isinstance(name, str) or not name:
+        raise SpecError(f"name: expected a non-empty string, got {name!r}")
+    desc = d.get("description", "")
+    if not isinstance(desc, str):
+        raise SpecError(f"description: expected a string, got {desc!r}")
+    seed = _int(d, "seed", 0, 0, 2**63 - 1)
+    episodes = _int(d, "episodes", 256, 1, 10**7)
+    chunk = _int(d, "chunk", min(256, episodes), 1, 8192)
+    point_batch = _int(d, "point_batch", 16, 1, 4096)
+    backend = d.get("backend", "native")
+    if backend not in ("native", "mjx"):
+        raise SpecError(f"backend: expected 'native' or 'mjx', got {backend!r}")
+    vehicle = d.get("vehicle")
+    if vehicle is not None and not isinstance(vehicle, str):
+        raise SpecError(f"vehicle: expected a vehicle name or a TOML path, got {vehicle!r}")
+    metrics = d.get("metrics", list(DEFAULT_METRICS))
+    if not isinstance(metrics, list) or not metrics or not all(isinstance(m, str) for m in metrics):
+        raise SpecError(f"metrics: expected a non-empty list of metric names, got {metrics!r}")
+    for m in metrics:
+        if m not in METRICS:
+            raise SpecError(f"metrics: unknown metric {m!r}; expected one of {', '.join(METRICS)}")
+    scen = d.get("scenario", {"family": "wall"})
+    if not isinstance(scen, dict):
+        raise SpecError(f"scenario: expected a table, got {scen!r}")
+    scen = {k: v for k, v in scen.items()}
+    for k, v in list(scen.items()):
+        full = f"scenario.{k}"
+        if full not in PARAMETERS:
+            raise SpecError(f"scenario.{k}: unknown parameter; expected one of "
+                            f"{', '.join(sorted(n.split('.', 1)[1] for n in PARAMETERS if n.startswith('scenario.')))}")
+        scen[k] = check_value(full, full, v)
+    _check_scenario(scen, "scenario")
+    fixed_raw = d.get("fixed", {})
+    if not isinstance(fixed_raw, dict):
+        raise SpecError(f"fixed: expected a table, got {fixed_raw!r}")
+    fixed = {k: check_value(f"fixed.{k}", k, v) for k, v in _flatten(fixed_raw, "fixed").items()}
+    bad = [k for k in fixed if k.startswith("scenario.")]
+    if bad:
+        raise SpecError(f"fixed.{bad[0]}: scenario parameters go in the [scenario] table")
+    design = d.get("design", {})
+    if not isinstance(design, dict):
+        raise SpecError(f"design: expected a table, got {design!r}")
+    extra = sorted(set(design) - {"kind", "samples", "seed"})
+    if extra:
+        raise SpecError(f"design.{extra[0]}: unknown key; expected kind, samples, seed")
+    kind = design.get("kind", "grid")
+    if kind not in DESIGNS:
+        raise SpecError(f"design.kind: expected one of {', '.join(DESIGNS)}, got {kind!r}")
+    samples = design.get("samples", 16)
+    if isinstance(samples, bool) or not isinstance(samples, int) or samples < 1:
+        raise SpecError(f"design.samples: expected an integer >= 1, got {samples!r}")
+    dseed = design.get("seed", 0)
+    if isinstance(dseed, bool) or not isinstance(dseed, int) or dseed < 0:
+        raise SpecError(f"design.seed: expected an integer >= 0, got {dseed!r}")
+    axes_raw = d.get("axes", {})
+    if not isinstance(axes_raw, dict):
+        raise SpecError(f"axes: expected a table, got {axes_raw!r}")
+    axes = []
+    for k, v in _flatten(axes_raw, "axes").items():
+        key = f"axes.{k}"
+        if k in fixed:
+            raise SpecError(f"{key}: also in [fixed]; a parameter is either fixed or an axis")
+        axes.append(_axis(key, k, v, kind))
+    scoring = dict(_SCORING)
+    sc = d.get("scoring", {})
+    if not isinstance(sc, dict):
+        raise SpecError(f"scoring: expected a table, got {sc!r}")
+    for k, v in sc.items():
+        if k not in _SCORING:
+            raise SpecError(f"scoring.{k}: unknown key; expected one of {', '.join(_SCORING)}")
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
+            raise SpecError(f"scoring.{k}: expected a finite number >= 0 [s], got {v!r}")
+        scoring[k] = float(v)
+    spec = SweepSpec(name, desc, seed, episodes, chunk, tuple(metrics), vehicle, backend, scen, fixed, kind,
+                     samples, dseed, tuple(axes), scoring, point_batch, source)
+    for p in spec.points():     # scenario combinations must be valid before any work
+        sp = {k.split(".", 1)[1]: v for k, v in p.items() if k.startswith("scenario.")}
+        if sp:
+            _check_scenario({**scen, **sp}, "axes")
+    return spec
+
+
+def _axis(key: str, name: str, v: Any, design: str) -> Axis:
+    p = PARAMETERS[name]
+    if isinstance(v, dict):
+        extra = sorted(set(v) - {"low", "high", "log", "integer", "values"})
+        if extra:
+            raise SpecError(f"{key}.{extra[0]}: unknown key; expected low, high, log, integer or values")
+        if "values" in v:
+            vals = v["values"]
+        else:
+            if design == "grid":
+                raise SpecError(f"{key}: a grid axis is a list of values (low/high ranges need design.kind = "
+                                "'random' or 'sobol')")
+            if not p.traced or p.kind not in ("float", "int"):
+                raise SpecError(f"{key}: a range needs a numeric traced parameter; give values = [...]")
+            if "low" not in v or "high" not in v:
+                raise SpecError(f"{key}: expected both low and high")
+            lo = check_value(f"{key}.low", name, v["low"])
+            hi = check_value(f"{key}.high", name, v["high"])
+            if not lo < hi:
+                raise SpecError(f"{key}: expected low < high, got {lo!r}, {hi!r}")
+            log = v.get("log", False)
+            if not isinstance(log, bool) or (log and lo <= 0):
+                raise SpecError(f"{key}.log: expected true or false (and low > 0 for log), got {log!r}")
+            integer = v.get("integer", p.kind == "int")
+            if not isinstance(integer, bool) or (p.kind == "int" and not integer):
+                raise SpecError(f"{key}.integer: expected true for an integer parameter, got {integer!r}")
+            return Axis(name, None, float(lo), float(hi), log, integer)
+    else:
+        vals = v
+    if not isinstance(vals, list):
+        raise SpecError(f"{key}: expected a list of values, got {vals!r}")
+    if not vals:
+        raise SpecError(f"{key}: empty axis; give at least one value")
+    return Axis(name, tuple(check_value(f"{key}[{i}]", name, x) for i, x in enumerate(vals)))
+
+
+def _check_scenario(scen: dict, where: str) -> None:
+    from cio_jax.sim.scenarios import scenario_from_dict
+
+    d = {k: (list(v) if isinstance(v, tuple) else v) for k, v in scen.items()}
+    try:
+        scenario_from_dict(d, source="the sweep spec")
+    except CioError as e:
+        raise SpecError(f"{where}: {e}") from None
+
+
+def load_spec(path: str | Path) -> SweepSpec:
+    p = Path(path)
+    if not p.is_file():
+        raise SpecError(f"{path}: no such spec file")
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise SpecError(f"{path}: not UTF-8 text") from None
+    except tomllib.TOMLDecodeError as e:
+        raise SpecError(f"{path}: not valid TOML ({e})") from None
+    return spec_from_dict(data, source=str(p))

@@ -1,0 +1,127 @@
+"""Sweep results on disk: atomic work-unit files and a manifest.
+
+Layout of ``--out DIR``::
+
+    DIR/manifest.json      spec (as run), its digest, the unit list
+    DIR/units/<id>.npz     one finished unit: per-point sums and counts (atomic)
+    DIR/results.csv        the merged table (one row per point; written at the end)
+    DIR/results.json       the same with the spec
+    DIR/timing.json        wall time, per-unit times, workers (varies run to run)
+
+A unit file appears only complete (written to a temporary file in the same
+directory, flushed, fsynced, then renamed), so a sweep killed at any moment --
+SIGKILL included -- leaves either the finished unit or nothing; ``--resume`` runs
+the units without a file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cio_jax.errors import CioError
+
+MANIFEST_VERSION = 1
+
+
+class StoreError(CioError):
+    """The output directory cannot be used (names the path and why)."""
+
+
+def _fsync_dir(d: Path) -> None:
+    try:
+        fd = os.open(d, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    _fsync_dir(path.parent)
+
+
+def atomic_write_text(path, text: str) -> None:
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def atomic_savez(path, **arrays) -> None:
+    import io
+
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+class Store:
+    """The output directory of one sweep."""
+
+    def __init__(self, out: str | os.PathLike, spec, units, *, resume: bool):
+        self.root = Path(out)
+        self.units_dir = self.root / "units"
+        man = self.root / "manifest.json"
+        if self.root.exists() and not self.root.is_dir():
+            raise StoreError(f"--out {out}: exists and is not a directory")
+        if man.is_file():
+            try:
+                old = json.loads(man.read_text())
+            except (OSError, ValueError):
+                raise StoreError(f"--out {out}: manifest.json is unreadable; use a new directory") from None
+            if not resume:
+                raise StoreError(f"--out {out}: holds a sweep already; pass --resume to continue it "
+                                 "or choose a new directory")
+            if old.get("spec_digest") != spec.digest():
+                raise StoreError(f"--out {out}: holds a different sweep (spec digest {old.get('spec_digest')} "
+                                 f"!= {spec.digest()}); use a new directory")
+        elif self.root.is_dir() and any(self.root.iterdir()) and not resume:
+            raise StoreError(f"--out {out}: directory is not empty and holds no sweep; choose a new directory")
+        try:
+            self.units_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise StoreError(f"--out {out}: cannot create ({e.strerror})") from None
+        if not os.access(self.root, os.W_OK):
+            raise StoreError(f"--out {out}: not writable")
+        if not man.is_file():
+            atomic_write_text(man, json.dumps({"version": MANIFEST_VERSION, "spec_digest": spec.digest(),
+                                               "spec": spec.to_dict(),
+                                               "units": [u._asdict() for u in units]}, indent=1, default=str))
+
+    def unit_path(self, uid: str) -> Path:
+        return self.units_dir / f"{uid}.npz"
+
+    def load(self, uid: str) -> dict[str, Any] | None:
+        p = self.unit_path(uid)
+        if not p.is_file():
+            return None
+        try:
+            z = np.load(p, allow_pickle=False)
+            meta = json.loads(str(z["meta"]))
+            return {"unit": meta["unit"], "point_ids": z["point_ids"], "sums": z["sums"],
+                    "sim_s": meta["sim_s"], "estimators_s": meta["estimators_s"], "pid": meta.get("pid")}
+        except Exception:  # a file that is not a complete unit (cannot happen with atomic writes)
+            return None
+
+    def save(self, r: dict[str, Any]) -> None:
+        meta = {"unit": r["unit"], "sim_s": r["sim_s"], "estimators_s": r["estimators_s"], "pid": r.get("pid")}
+        atomic_savez(self.unit_path(r["unit"]["id"]), point_ids=r["point_ids"], sums=r["sums"],
+                     meta=np.asarray(json.dumps(meta)))
