@@ -101,6 +101,8 @@ class Store:
             raise StoreError(f"--out {out}: cannot create ({e.strerror})") from None
         if not os.access(self.root, os.W_OK):
             raise StoreError(f"--out {out}: not writable")
+        for stale in self.units_dir.glob(".*.tmp"):   # a write interrupted by a kill
+            stale.unlink(missing_ok=True)
         if not man.is_file():
             atomic_write_text(man, json.dumps({"version": MANIFEST_VERSION, "spec_digest": spec.digest(),
                                                "spec": spec.to_dict(),

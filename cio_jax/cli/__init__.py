@@ -21,6 +21,7 @@ SUBCOMMANDS = (
     "encoder",
     "import_",
     "sysid",
+    "sweep",
 )
 
 

@@ -1,0 +1,117 @@
+"""``cio sweep``: a Monte-Carlo sweep from a TOML spec (docs/sweeps.md)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+from cio_jax.cli._common import enable_x64, print_json
+from cio_jax.errors import CLIError
+
+
+def _workers(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if not 1 <= v <= 256:
+        raise argparse.ArgumentTypeError(f"expected an integer in [1, 256], got {text!r}")
+    return v
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "sweep", help="Monte-Carlo sweep over any stage's parameters (resumable, parallel, Dask)",
+        description="Run the sweep in SPEC.toml: simulate once per (scenario, chunk), re-run sensors, observers "
+                    "and detector for every point, merge per-point metrics with Monte-Carlo standard errors. "
+                    "Writes DIR/results.csv (one row per point), DIR/results.json, DIR/manifest.json, "
+                    "DIR/units/. See docs/sweeps.md.")
+    p.add_argument("spec", metavar="SPEC.toml", help="sweep spec (examples in sweeps/*.toml)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory (new, or a sweep to --resume)")
+    p.add_argument("--resume", action="store_true", help="continue the sweep in --out (finished units are kept)")
+    p.add_argument("--workers", type=_workers, default=1, metavar="N",
+                   help="local worker processes (default 1: in this process)")
+    p.add_argument("--scheduler", metavar="ADDR", help="run on a Dask cluster, e.g. tcp://HOST:8786")
+    p.add_argument("--episodes-dir", metavar="DIR",
+                   help="keep simulated episodes here and reuse them (same seed, scenario and chunks)")
+    p.add_argument("--plot", nargs="?", const="", default=None, metavar="DIR",
+                   help="write heatmaps, Pareto fronts and threshold curves (default DIR: OUT/plots)")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def _progress(enabled: bool):
+    if not enabled:
+        return None, lambda: None
+    state = {"t": 0.0}
+
+    def show(done, total, elapsed, eta):
+        now = time.monotonic()
+        if done < total and now - state["t"] < 0.5:
+            return
+        state["t"] = now
+        w = 30
+        fill = int(w * done / max(total, 1))
+        eta_s = "?" if eta is None else f"{eta:,.0f} s"
+        sys.stderr.write(f"\r  sweep [{'#' * fill}{'.' * (w - fill)}] {done}/{total} units  "
+                         f"{elapsed:,.0f} s elapsed, ETA {eta_s}   ")
+        sys.stderr.flush()
+
+    def close():
+        sys.stderr.write("\n")
+
+    return show, close
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    from cio_jax.sweeps import load_spec, run_sweep
+
+    spec = load_spec(args.spec)
+    if args.scheduler is not None and not args.scheduler.strip():
+        raise CLIError("--scheduler: expected an address such as tcp://HOST:8786")
+    plot_dir = None
+    if args.plot is not None:
+        plot_dir = Path(args.plot) if args.plot else Path(args.out) / "plots"
+        if plot_dir.exists() and not plot_dir.is_dir():
+            raise CLIError(f"--plot {plot_dir}: exists and is not a directory")
+    if args.episodes_dir is not None:
+        ed = Path(args.episodes_dir)
+        if ed.exists() and not ed.is_dir():
+            raise CLIError(f"--episodes-dir {ed}: exists and is not a directory")
+    enable_x64()
+    show, close = _progress(not (args.json or args.quiet))
+    try:
+        res = run_sweep(spec, args.out, resume=args.resume, workers=args.workers, scheduler=args.scheduler,
+                        episodes_dir=args.episodes_dir, progress=show)
+    finally:
+        close()
+    if plot_dir is not None:
+        from cio_jax.sweeps.plots import plot_sweep
+
+        res["plots"] = plot_sweep(spec, res["rows"], plot_dir)
+    if args.json:
+        print_json({k: v for k, v in res.items()})
+        return 0
+    t = res["timing"]
+    print(f"cio sweep {spec.name}: {res['points']} point(s) x {spec.episodes} episode(s), "
+          f"{t['units_total']} unit(s) ({t['units_run']} run, {t['units_resumed']} resumed) "
+          f"in {t['wall_s']:.1f} s ({t['executor']})")
+    cols = [m for m in ("recall", "precision", "false_alarms_per_min", "onset_latency_s",
+                        "wheel_torque_noise_over_theory") if m in spec.metrics][:4]
+    names = [a.name for a in spec.axes]
+    fmt = lambda v: "n/a" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))  # noqa: E731
+    print("  " + "  ".join(f"{c:>22s}" for c in names + cols))
+    for r in res["rows"][:20]:
+        cells = [fmt(r.get(n)) for n in names]
+        cells += [f"{fmt(r[c])} ± {fmt(r[c + '_se'])}" for c in cols]
+        print("  " + "  ".join(f"{c:>22s}" for c in cells))
+    if len(res["rows"]) > 20:
+        print(f"  ... {len(res['rows']) - 20} more rows")
+    print(f"  table: {res['csv']}  (and {res['json']})")
+    for p in res.get("plots", []):
+        print(f"  plot: {p}")
+    return 0

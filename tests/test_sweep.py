@@ -1,0 +1,214 @@
+"""Monte-Carlo sweeps (issue 12): specs, exact merging, reuse of simulations, no
+recompilation of traced axes, identical tables with 1 / 2 workers / a Dask
+LocalCluster, and SIGKILL-and-resume.  Sweeps here are tiny (a few episodes)."""
+
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cio_jax.sweeps import SpecError, engine, run_sweep, spec_from_dict
+from cio_jax.sweeps.engine import QUANTITIES, merge, ratio_stats
+
+REPO = Path(__file__).resolve().parents[1]
+
+TINY = {
+    "name": "tiny", "episodes": 5, "chunk": 2, "seed": 3,
+    "scenario": {"family": "wall", "duration": 2.5, "speed": [1.5, 3.0]},
+    "axes": {"sensors.encoder_bits": [8, 12], "observer.k_force": [10.0, 30.0]},
+}
+TINY_TOML = """
+name = "tiny"
+episodes = 5
+chunk = 2
+seed = 3
+[scenario]
+family = "wall"
+duration = 2.5
+speed = [1.5, 3.0]
+[axes]
+"sensors.encoder_bits" = [8, 12]
+"observer.k_force" = [10.0, 30.0]
+"""
+REL_SE_TOL = 1e-12   # merged vs whole-batch statistics: same sums, float64 rounding only
+
+
+# ----------------------------------------------------------------------- specs
+
+@pytest.mark.parametrize("bad, key", [
+    ({"axes": {"observer.k_forc": [1.0]}}, "axes.observer.k_forc"),
+    ({"axes": {"observer": {"k_forc": [1.0]}}}, "axes.observer.k_forc"),
+    ({"axes": {"sensors.encoder_bits": []}}, "axes.sensors.encoder_bits: empty axis"),
+    ({"axes": {"sensors.encoder_bits": [8, "x"]}}, "axes.sensors.encoder_bits[1]: expected an integer"),
+    ({"axes": {"observer.k_force": [1.0, float("nan")]}}, "axes.observer.k_force[1]: expected a finite number"),
+    ({"axes": {"detector.terms": [["force", "torque"]]}}, "axes.detector.terms[0]"),
+    ({"episodes": 0}, "episodes: expected an integer >= 1"),
+    ({"episodes": "many"}, "episodes: expected an integer"),
+    ({"metrics": ["recall", "f1"]}, "metrics: unknown metric 'f1'"),
+    ({"design": {"kind": "latin"}}, "design.kind"),
+    ({"scenario": {"family": "moon"}}, "scenario"),
+    ({"scenario": {"speeed": [1, 2]}}, "scenario.speeed: unknown parameter"),
+    ({"fixed": {"observer.k_force": 1.0}, "axes": {"observer.k_force": [2.0]}}, "axes.observer.k_force: also in"),
+    ({"bogus": 1}, "bogus: unknown key"),
+    ({"axes": {"observer.k_force": {"low": 1.0, "high": 2.0}}}, "axes.observer.k_force: a grid axis"),
+])
+def test_bad_spec_names_the_key(bad, key):
+    with pytest.raises(SpecError) as e:
+        spec_from_dict({"episodes": 4, **bad})
+    msg = str(e.value)
+    assert key in msg and "\n" not in msg
+
+
+def test_designs():
+    g = spec_from_dict({"axes": {"sensors.encoder_bits": [6, 8, 10], "observer.k_wheel": [5.0, 10.0]}})
+    pts = g.points()
+    assert len(pts) == 6 and pts[0] == {"sensors.encoder_bits": 6, "observer.k_wheel": 5.0}
+    for kind in ("random", "sobol"):
+        s = spec_from_dict({"design": {"kind": kind, "samples": 8, "seed": 4},
+                            "axes": {"observer.k_wheel": {"low": 1.0, "high": 100.0, "log": True},
+                                     "sensors.encoder_bits": {"low": 6, "high": 18},
+                                     "observer.wheel_form": {"values": ["momentum", "direct"]}}})
+        pts = s.points()
+        assert len(pts) == 8 and pts == s.points()          # reproducible
+        assert all(1.0 <= p["observer.k_wheel"] <= 100.0 for p in pts)
+        assert all(isinstance(p["sensors.encoder_bits"], int) and 6 <= p["sensors.encoder_bits"] <= 18 for p in pts)
+        assert {p["observer.wheel_form"] for p in pts} <= {"momentum", "direct"}
+
+
+def test_merged_chunk_statistics_equal_the_whole():
+    rng = np.random.default_rng(0)
+    E = 37
+    num = rng.poisson(2.0, E).astype(float)
+    den = num + rng.poisson(1.0, E)
+    whole = np.array([num.sum(), den.sum(), (num**2).sum(), (den**2).sum(), (num * den).sum(), E])
+    # direct formula over all episodes
+    R = num.sum() / den.sum()
+    se = np.sqrt(np.sum((num - R * den) ** 2) / (E * (E - 1))) / den.mean()
+    r_all, se_all = ratio_stats(whole)
+    assert r_all == pytest.approx(R, rel=REL_SE_TOL) and se_all == pytest.approx(se, rel=1e-9)
+    # the same episodes in ragged chunks, merged in unit order whatever order they finished in
+    cuts = [0, 5, 6, 20, 37]
+    plan = engine.Plan([{}], [{}], [{}], [0], [engine.Unit(f"g0_c{i}", 0, i, a, b)
+                                               for i, (a, b) in enumerate(zip(cuts[:-1], cuts[1:]))])
+    results = []
+    for i, (a, b) in enumerate(zip(cuts[:-1], cuts[1:])):
+        n, d = num[a:b], den[a:b]
+        s = np.zeros((1, len(QUANTITIES), 6))
+        s[0, 0] = (n.sum(), d.sum(), (n * n).sum(), (d * d).sum(), (n * d).sum(), b - a)
+        results.append({"unit": {"id": f"g0_c{i}"}, "point_ids": np.array([0]), "sums": s})
+    fwd = merge(plan, results)
+    rev = merge(plan, results[::-1])
+    assert np.array_equal(fwd, rev)
+    r_m, se_m = ratio_stats(fwd[0, 0])
+    assert r_m == pytest.approx(r_all, rel=REL_SE_TOL) and se_m == pytest.approx(se_all, rel=REL_SE_TOL)
+
+
+# ------------------------------------------------------------------ the engine
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The tiny sweep, uninterrupted, in this process."""
+    out = tmp_path_factory.mktemp("sweep") / "ref"
+    calls = []
+    import cio_jax.sim as sim
+
+    real = sim.simulate_truth
+
+    def counting(*a, **k):
+        calls.append(a[3:5])
+        return real(*a, **k)
+
+    sim.simulate_truth = counting
+    try:
+        t0 = engine.TRACES["estimators"]
+        res = run_sweep(spec_from_dict(TINY), out)
+        traces = engine.TRACES["estimators"] - t0
+    finally:
+        sim.simulate_truth = real
+    return out, res, calls, traces
+
+
+def test_sensor_axis_reuses_episodes_and_traced_axes_do_not_recompile(reference):
+    out, res, calls, traces = reference
+    # 4 points (2 encoder resolutions x 2 gains) x 3 chunks (2, 2, 1 episodes): simulated once per chunk
+    assert sorted(calls) == [(0, 2), (2, 4), (4, 5)]
+    # every point of every chunk, the ragged last one included, through one compiled function
+    assert traces == 1
+    assert res["points"] == 4 and all(r["episodes"] == 5 for r in res["rows"])
+    rows = res["rows"]
+    # encoder resolution: torque noise falls with bits; k_force leaves it alone (same episodes, same noise)
+    by = {(r["sensors.encoder_bits"], r["observer.k_force"]): r for r in rows}
+    assert by[(12, 10.0)]["wheel_torque_noise_Nm"] < by[(8, 10.0)]["wheel_torque_noise_Nm"]
+    assert by[(8, 10.0)]["wheel_torque_noise_Nm"] == by[(8, 30.0)]["wheel_torque_noise_Nm"]
+    assert by[(8, 10.0)]["recall"] is not None and 0.0 <= by[(8, 10.0)]["recall"] <= 1.0
+
+
+def test_static_axis_is_a_group_with_its_own_compile(tmp_path):
+    d = {**TINY, "episodes": 2, "chunk": 2,
+         "axes": {"observer.wheel_form": ["momentum", "direct"], "observer.k_wheel": [10.0, 20.0]}}
+    t0 = engine.TRACES["estimators"]
+    res = run_sweep(spec_from_dict(d), tmp_path / "o")
+    assert engine.TRACES["estimators"] - t0 == 2
+    assert res["points"] == 4
+
+
+def test_same_table_with_two_worker_processes_and_a_local_cluster(reference, tmp_path):
+    from distributed import Client, LocalCluster
+
+    ref_out = reference[0]
+    ref_csv = (ref_out / "results.csv").read_bytes()
+    ref_json = (ref_out / "results.json").read_bytes()
+    r2 = run_sweep(spec_from_dict(TINY), tmp_path / "w2", workers=2)
+    assert len(r2["timing"]["worker_pids"]) >= 1 and os.getpid() not in r2["timing"]["worker_pids"]
+    assert (tmp_path / "w2" / "results.csv").read_bytes() == ref_csv
+    assert (tmp_path / "w2" / "results.json").read_bytes() == ref_json
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None) as cl, \
+            Client(cl) as client:
+        run_sweep(spec_from_dict(TINY), tmp_path / "dask", scheduler=client)
+    assert (tmp_path / "dask" / "results.csv").read_bytes() == ref_csv
+
+
+def test_sigkill_and_resume_gives_the_uninterrupted_table(reference, tmp_path):
+    ref_csv = (reference[0] / "results.csv").read_bytes()
+    spec = tmp_path / "tiny.toml"
+    spec.write_text(TINY_TOML)
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-c", "import sys; from cio_jax.cli import main; sys.exit(main())", "sweep", str(spec), "--out", str(out), "--quiet", "--resume"]
+    env = {**os.environ, "MUJOCO_GL": "disable"}
+    rng = random.Random(12)
+    kills = 0
+    for _ in range(3):
+        p = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        time.sleep(rng.uniform(2.0, 14.0))
+        if p.poll() is None:
+            p.send_signal(signal.SIGKILL)
+            kills += 1
+        p.wait()
+        # nothing half-written: every unit file is complete (a killed write leaves only a hidden .tmp)
+        for f in (out / "units").glob("*.npz"):
+            assert np.load(f)["sums"].ndim == 3, f
+    r = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert (out / "results.csv").read_bytes() == ref_csv
+    assert not list((out / "units").glob(".*.tmp"))        # stale temporaries removed on resume
+    assert kills >= 1
+
+
+def test_cli_refuses_an_existing_sweep_without_resume(reference, capsys):
+    from cio_jax.cli import main
+
+    ref_out = reference[0]
+    spec = ref_out.parent / "tiny.toml"
+    spec.write_text(TINY_TOML)
+    assert main(["sweep", str(spec), "--out", str(ref_out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--resume" in err[0]
+    spec.write_text(TINY_TOML.replace('"observer.k_force" = [10.0, 30.0]', '"observer.k_forse" = [1.0]'))
+    assert main(["sweep", str(spec), "--out", str(ref_out.parent / "new")]) == 2
+    assert "axes.observer.k_forse: unknown parameter" in capsys.readouterr().err
