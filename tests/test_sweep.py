@@ -65,6 +65,14 @@ def test_bad_spec_names_the_key(bad, key):
     assert key in msg and "\n" not in msg
 
 
+@pytest.mark.parametrize("name", ["reference", "encoder_resolution", "detection_terms", "thresholds", "gains"])
+def test_shipped_specs_load(name):
+    from cio_jax.sweeps import load_spec
+
+    s = load_spec(REPO / "sweeps" / f"{name}.toml")
+    assert s.name == name and len(s.points()) >= 8
+
+
 def test_designs():
     g = spec_from_dict({"axes": {"sensors.encoder_bits": [6, 8, 10], "observer.k_wheel": [5.0, 10.0]}})
     pts = g.points()

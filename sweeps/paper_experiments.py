@@ -1,6 +1,6 @@
 """The paper's experiments in simulation (issue 4, item 4) and the small-contact study.
 
-    python -m cio_jax.detection.experiments OUTDIR [--logs DIR] [--episodes N]
+    python -m cio_jax.sweeps.paper_experiments OUTDIR [--logs DIR] [--episodes N]
 
 * ``small_contact_study``: a batch of small, slow contacts on the wheel rims
   (synthetic signals from the model, ``cio_jax.observers.synthetic``: IMU white noise
