@@ -11,7 +11,11 @@ Measures, in one run on this machine:
 
 Usage: python benchmarks/bench_sim.py [--episodes 1024] [--repeats 3] [--mjx-episodes 64]
        [--mjx-steps 100] [--stream 10000] [--skip-mjx] [--skip-stream]
-Prints JSON.  Medians over repeats.
+       python benchmarks/bench_sim.py --sizes 256,512,1024 --repeats 3   (the ratio study:
+       each size with and without the two pipelined groups; wall and CPU time)
+Prints JSON.  Medians over repeats; ours and raw alternate within each repeat.  CPU
+time (all threads of the process) is reported beside wall time: on a loaded shared
+machine the wall ratio measures the scheduler's share per thread as much as our code.
 """
 
 from __future__ import annotations
@@ -33,7 +37,7 @@ def _rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def bench_native(n_ep: int, repeats: int) -> dict:
+def bench_native(n_ep: int, repeats: int, pipeline: bool = True) -> dict:
     import jax
     import mujoco
     from mujoco import rollout
@@ -51,13 +55,14 @@ def bench_native(n_ep: int, repeats: int) -> dict:
     be = NativeBackend(cfg, sc, settings, chunk=n_ep)
     batch = sc.sample(0, n_ep, cfg)
     be.run(batch.select(slice(0, 8)), 3)   # compile the controller
-    ours, raw = [], []
+    ours, raw, ours_cpu, raw_cpu = [], [], [], []
     steps = n_ep * T * settings.substeps
     for r in range(repeats):
-        t0 = time.perf_counter()
-        rec = be.run(batch, T, record_ctrl=True)
+        t0, c0 = time.perf_counter(), time.process_time()
+        rec = be.run(batch, T, record_ctrl=True, pipeline=pipeline)
         log = to_flightlog(rec, batch, cfg, settings, SensorParams.default(), jax.random.PRNGKey(r), {})
         ours.append(time.perf_counter() - t0)
+        ours_cpu.append(time.process_time() - c0)
         n_coll = int(np.any(log.truth.in_collision, axis=1).sum())
         models = be._models(n_ep)
         for i in range(n_ep):
@@ -65,15 +70,21 @@ def bench_native(n_ep: int, repeats: int) -> dict:
         st0 = be.initial_state(batch)
         ctrl = be.last_ctrl
         datas = [mujoco.MjData(be.model) for _ in range(be.nthread)]
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         rollout.rollout(models, datas, st0, ctrl, persistent_pool=True)
         raw.append(time.perf_counter() - t0)
+        raw_cpu.append(time.process_time() - c0)
     t_o, t_r = float(np.median(ours)), float(np.median(raw))
+    c_o, c_r = float(np.median(ours_cpu)), float(np.median(raw_cpu))
     return {"episodes": n_ep, "samples_per_episode": T, "physics_steps": steps, "threads": be.nthread,
             "episodes_with_collision": n_coll,
             "native_s": t_o, "native_episodes_per_s": n_ep / t_o, "native_steps_per_s": steps / t_o,
             "raw_rollout_s": t_r, "raw_rollout_steps_per_s": steps / t_r,
-            "ratio_native_over_raw": t_r / t_o, "native_runs_s": ours, "raw_runs_s": raw}
+            "ratio_native_over_raw": t_r / t_o, "native_runs_s": ours, "raw_runs_s": raw,
+            "pipeline": pipeline, "native_cpu_s": c_o, "raw_cpu_s": c_r,
+            "cpu_ratio_native_over_raw": c_r / c_o,
+            "ratio_per_repeat": [b / a for a, b in zip(ours, raw)],
+            "load_average": os.getloadavg()}
 
 
 def bench_mjx(n_ep: int, n_steps: int, repeats: int) -> dict:
@@ -127,6 +138,8 @@ def bench_stream(n_ep: int) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--episodes", type=int, default=1024)
+    ap.add_argument("--sizes", type=str, default=None,
+                    help="comma-separated batch sizes for the ratio study (each with and without the pipeline)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--mjx-episodes", type=int, default=64)
     ap.add_argument("--mjx-steps", type=int, default=100)
@@ -135,6 +148,16 @@ def main() -> None:
     ap.add_argument("--skip-stream", action="store_true")
     a = ap.parse_args()
     res = {"machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()}}
+    if a.sizes:
+        res["ratio_study"] = []
+        for n in (int(x) for x in a.sizes.split(",")):
+            for pipe in (True, False):
+                r = bench_native(n, a.repeats, pipeline=pipe)
+                r = {k: v for k, v in r.items() if k not in ("native_runs_s", "raw_runs_s")}
+                res["ratio_study"].append(r)
+                print(json.dumps(r), file=sys.stderr, flush=True)
+        print(json.dumps(res, indent=2))
+        return
     res["native"] = bench_native(a.episodes, a.repeats)
     print(json.dumps(res["native"]), file=sys.stderr)
     if not a.skip_mjx:

@@ -45,7 +45,10 @@ QUANTITIES = (
     ("impulse_err_Ns", "impulse_err_sum", "n_impulse", None),
     ("force_rmse_N", "force_sq_sum", "n_contact", "sqrt"),
     ("wheel_torque_noise_Nm", "mw_sq_sum", "n_quiet", "sqrt"),
+    ("vel_rmse_cio_m_s", "vel_sq_cio", "n_vel", "sqrt"),
+    ("vel_rmse_imu_m_s", "vel_sq_imu", "n_vel", "sqrt"),
 )
+TRUTH_FIELDS = ("in_collision", "contact_force", "contact_moment", "normal", "position", "quat", "velocity")
 N_SUMS = 6   # sum n, sum d, sum n^2, sum d^2, sum n d, episodes
 TRACES = {"estimators": 0}   # traces of the compiled point-batch function (tests)
 
@@ -91,11 +94,51 @@ def make_plan(spec: SweepSpec) -> Plan:
 def static_key(p: dict[str, Any]) -> tuple:
     """The static (compile-time) choices of a point: one group, one compile each."""
     return (p.get("observer.wheel_form", "momentum"), p.get("observer.pd_form", "unit"),
-            bool(p.get("observer.highpass", False)), tuple(p.get("detector.terms", ("force", "moment", "wheel"))))
+            bool(p.get("observer.highpass", False)), tuple(p.get("detector.terms", ("force", "moment", "wheel"))),
+            p.get("ekf.contact", "parallel"))
 
 
 def traced_names(params: list[dict[str, Any]]) -> tuple[str, ...]:
-    return tuple(sorted({k for p in params for k in p if PARAMETERS[k].traced}))
+    """Traced parameters of the sensor/observer/detector call (the EKF's are set per point)."""
+    return tuple(sorted({k for p in params for k in p if PARAMETERS[k].traced and not k.startswith("ekf.")}))
+
+
+_EKF_RUNNER = {}
+
+
+def _ekf_rmse(p: dict[str, Any], tgrid, truth, accel, gyro, in_event, normal_hat, n: int, imu_cache: dict,
+              sensor_key) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-episode sum |v^ - v|^2 for the CIO EKF (events from the detector, the
+    ``after`` rule of ``pipeline.events_from_truth``) and the IMU-only EKF (cached per
+    sensor/EKF parameters: it does not see the detector), and the sample counts."""
+    import jax
+
+    from cio_jax.ekf import EkfConfig, default_params, imu_only, make_inputs, run_batch
+    from cio_jax.pipeline import events_from_truth, initial_state
+
+    if "run" not in _EKF_RUNNER:
+        _EKF_RUNNER["run"] = jax.jit(run_batch, static_argnums=0)
+    run = _EKF_RUNNER["run"]
+    E, T = in_event.shape
+    kw = {k.split(".", 1)[1]: float(v) for k, v in p.items() if k.startswith("ekf.") and k != "ekf.contact"}
+    params = default_params(**kw)
+    cfg = EkfConfig(contact=p.get("ekf.contact", "parallel"), use_attitude=False)
+    time_ = np.broadcast_to(np.asarray(tgrid)[None, :], (E, T))
+    pad = lambda x: np.concatenate([x, np.repeat(x[:1], E - n, axis=0)]) if n < E else x  # noqa: E731
+    vel = pad(truth["velocity"])
+    x0, P0 = initial_state(pad(truth["position"][:, 0]), pad(truth["quat"][:, 0]), vel[:, 0], gyro[:, 0],
+                           accel[:, 0])
+
+    def sq(out):
+        e = np.asarray(out.x)[..., 6:9] - vel
+        return np.sum(e * e, axis=(1, 2))[:n]
+
+    coll, nrm = events_from_truth(in_event, normal_hat, "after")
+    cio = sq(run(cfg, params, make_inputs(time_, gyro, accel, None, coll, nrm), x0, P0))
+    key = (sensor_key, tuple(sorted(kw.items())))
+    if key not in imu_cache:
+        imu_cache[key] = sq(run(imu_only(cfg), params, make_inputs(time_, gyro, accel), x0, P0))
+    return cio, imu_cache[key], np.full(n, float(T))
 
 
 # ------------------------------------------------------------------ the unit
@@ -166,7 +209,7 @@ def load_episodes(spec: SweepSpec, plan: Plan, unit: Unit, episodes_dir=None):
     scen = plan.sim_groups[unit.group]
     t, tr, sig = simulate_truth(ctx.cfg, ctx.scenario(scen), spec.seed, unit.start, unit.stop,
                                 backend=spec.backend, backend_obj=ctx.backend(scen), pad_to=spec.chunk)
-    truth = {k: np.asarray(getattr(tr, k)) for k in ("in_collision", "contact_force", "contact_moment", "normal")}
+    truth = {k: np.asarray(getattr(tr, k)) for k in TRUTH_FIELDS}
     if path is not None:
         from cio_jax.sweeps.store import atomic_savez
 
@@ -176,8 +219,9 @@ def load_episodes(spec: SweepSpec, plan: Plan, unit: Unit, episodes_dir=None):
     return t, truth, sig
 
 
-@functools.partial(jax.jit, static_argnames=("config", "spec", "names", "pwm_range"))
-def _point_batch(keys, sig, dt, vehicle, sensor_params, settings, tp, *, config, spec, names, pwm_range):
+@functools.partial(jax.jit, static_argnames=("config", "spec", "names", "pwm_range", "with_imu"))
+def _point_batch(keys, sig, dt, vehicle, sensor_params, settings, tp, *, config, spec, names, pwm_range,
+                 with_imu=False):
     """Sensors (re-run on the true signals) → observers → detector for a stack of
     points (leading axis of every ``tp`` entry), vmapped."""
     import jax
@@ -218,7 +262,9 @@ def _point_batch(keys, sig, dt, vehicle, sensor_params, settings, tp, *, config,
         de = de._replace(weights=w, threshold_on=th_on, threshold_off=th_off,
                          min_duration=v.get("detector.min_duration", de.min_duration))
         out = run_estimators(inputs, vehicle, settings._replace(observer=ob, detector=de), config)
-        return out.onset, out.in_event, out.f_hat, out.mw_hat
+        if not with_imu:
+            return out.onset, out.in_event, out.f_hat, out.mw_hat
+        return out.onset, out.in_event, out.f_hat, out.mw_hat, out.normal_hat, so.accel, so.gyro
 
     return jax.vmap(one)(tp)
 
@@ -276,18 +322,23 @@ def run_unit(spec: SweepSpec, unit: Unit, episodes_dir=None) -> dict[str, Any]:
         for j, i in enumerate(ids):
             groups.setdefault(static_key(plan.params[i]), []).append(j)
         B = spec.point_batch
+        with_ekf = any(m.startswith("vel_rmse") for m in spec.metrics)
+        imu_cache: dict = {}
         for skey, members in groups.items():
-            wheel_form, pd_form, highpass, terms = skey
+            wheel_form, pd_form, highpass, terms, _ = skey
             config = EstimatorConfig(ObserverConfig(pd_form=pd_form, wheel_form=wheel_form, highpass=highpass),
                                      DetectorConfig(terms=terms))
-            names = traced_names([plan.params[ids[j]] for j in members])
+            # (a group whose points differ only in EKF parameters still needs a stacked axis)
+            names = traced_names([plan.params[ids[j]] for j in members]) or ("_point",)
             for b0 in range(0, len(members), B):
                 batch = members[b0:b0 + B]
                 full = batch + [batch[0]] * (B - len(batch)) if len(members) > B else batch
-                tp = tuple(jnp.asarray([float(plan.params[ids[j]][k]) for j in full], jnp.float64) for k in names)
-                on, ine, f_hat, mw = jax.device_get(_point_batch(
+                tp = tuple(jnp.asarray([float(plan.params[ids[j]].get(k, 0.0)) for j in full], jnp.float64)
+                           for k in names)
+                res = jax.device_get(_point_batch(
                     keys, sig_j, jnp.asarray(dt), vp, sensor_params, settings, tp, config=config, spec=sspec,
-                    names=names, pwm_range=pwm))
+                    names=names, pwm_range=pwm, with_imu=with_ekf))
+                on, ine, f_hat, mw = res[:4]
                 for q, j in enumerate(batch):
                     out = _Out(on[q, :n], ine[q, :n], f_hat[q, :n])
                     cnt = episode_counts(out, truth, dt, early=spec.scoring["early"], late=spec.scoring["late"],
@@ -295,6 +346,11 @@ def run_unit(spec: SweepSpec, unit: Unit, episodes_dir=None) -> dict[str, Any]:
                     m2 = np.where(quiet[..., None], mw[q, :n] ** 2, 0.0)
                     cnt["mw_sq_sum"] = m2.sum(axis=(1, 2))
                     cnt["n_quiet"] = 2.0 * quiet.sum(axis=1)
+                    if with_ekf:
+                        pp = plan.params[ids[j]]
+                        skey_s = tuple(sorted((k, v) for k, v in pp.items() if k.startswith("sensors.")))
+                        cnt["vel_sq_cio"], cnt["vel_sq_imu"], cnt["n_vel"] = _ekf_rmse(
+                            pp, tgrid, truth, res[5][q], res[6][q], ine[q], res[4][q], n, imu_cache, skey_s)
                     for qi, (_, num, den, _) in enumerate(QUANTITIES):
                         a = cnt.get(num, np.zeros(n))
                         d = cnt.get(den, np.zeros(n))

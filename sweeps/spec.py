@@ -111,9 +111,15 @@ PARAMETERS: dict[str, Param] = {
     "detector.w_wheel": Param("detector", "float", True, "weight w_we [1/m^2]", lo=0.0),
     "detector.wheel_weight_scale": Param("detector", "float", True, "factor on the default w_we", lo=0.0),
     "detector.terms": Param("detector", "list", False, "terms of W", choices=("force", "moment", "wheel")),
+    # EKF (robot_localization's 15 states + the CIO update), fed with the detector's events
+    "ekf.contact": Param("ekf", "str", False, "CIO pseudo-measurement", choices=("parallel", "normal")),
+    "ekf.gyro_std": Param("ekf", "float", True, "gyro measurement sigma [rad/s]", lo=0.0),
+    "ekf.accel_std": Param("ekf", "float", True, "accelerometer measurement sigma [m/s^2]", lo=0.0),
+    "ekf.contact_std": Param("ekf", "float", True, "parallel-update sigma [m/s]", lo=0.0),
+    "ekf.normal_std": Param("ekf", "float", True, "sigma_n of the normal update [m/s]", lo=0.0),
 }
 
-STAGES = ("scenario", "sensors", "observer", "detector")
+STAGES = ("scenario", "sensors", "observer", "detector", "ekf")
 
 # metric -> (unit, description); every one is reported with its Monte-Carlo standard error
 METRICS: dict[str, tuple[str, str]] = {
@@ -129,7 +135,12 @@ METRICS: dict[str, tuple[str, str]] = {
                                             "tau, T_s, K_we and forms"),
     "wheel_torque_noise_over_theory": ("", "measured / theory"),
 }
-DEFAULT_METRICS = tuple(METRICS)
+EKF_METRICS = {
+    "vel_rmse_cio_m_s": ("m/s", "CIO EKF (detector events) velocity error, RMS of |v^ - v| over samples"),
+    "vel_rmse_imu_m_s": ("m/s", "IMU-only EKF velocity error, RMS of |v^ - v| over samples"),
+}
+DEFAULT_METRICS = tuple(METRICS)   # the EKF metrics are opt-in (two filters per point and chunk)
+METRICS.update(EKF_METRICS)
 
 _TOP = {"name", "description", "seed", "episodes", "chunk", "metrics", "vehicle", "scenario", "fixed", "design",
         "axes", "scoring", "backend", "point_batch"}

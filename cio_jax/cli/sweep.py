@@ -101,7 +101,8 @@ def run(args) -> int:
           f"{t['units_total']} unit(s) ({t['units_run']} run, {t['units_resumed']} resumed) "
           f"in {t['wall_s']:.1f} s ({t['executor']})")
     cols = [m for m in ("recall", "precision", "false_alarms_per_min", "onset_latency_s",
-                        "wheel_torque_noise_over_theory") if m in spec.metrics][:4]
+                        "wheel_torque_noise_over_theory", "vel_rmse_cio_m_s", "vel_rmse_imu_m_s")
+            if m in spec.metrics][:4]
     names = [a.name for a in spec.axes]
     fmt = lambda v: "n/a" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))  # noqa: E731
     print("  " + "  ".join(f"{c:>22s}" for c in names + cols))

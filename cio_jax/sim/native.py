@@ -167,12 +167,13 @@ class NativeBackend:
                                n_end=None, fut=None))
 
         def control(gr, k):
-            t = jnp.asarray(k * dt_ctrl)
+            t = np.asarray(k * dt_ctrl)
             pad = gr["pad"]
-            gr["cs"], ctrl, n_end = self._step(gr["em"], gr["cs"], t, jnp.asarray(pad(gr["state"][:, self._qpos_slice])),
-                                               jnp.asarray(pad(gr["state"][:, self._qvel_slice])),
-                                               jnp.asarray(pad(gr["sens"])))
-            ctrl = np.asarray(ctrl[:gr["n"]], np.float64)
+            # numpy in, numpy out: no JAX dispatch besides the one compiled call (slicing a
+            # device array would be another XLA op per group and step)
+            gr["cs"], ctrl, n_end = self._step(gr["em"], gr["cs"], t, pad(gr["state"][:, self._qpos_slice]),
+                                               pad(gr["state"][:, self._qvel_slice]), pad(gr["sens"]))
+            ctrl = np.asarray(ctrl, np.float64)[:gr["n"]]
             gr["n_end"] = n_end
             if record_ctrl:
                 self.last_ctrl[gr["sl"], k * S:(k + 1) * S] = ctrl
@@ -193,7 +194,7 @@ class NativeBackend:
             gr["state"] = st_out[:, -1].copy()
             gr["sens"] = gr["sd_out"][:, -1].copy()
             rec_s[sl, k] = gr["sens"]
-            rec_n[sl, k] = np.asarray(gr["n_end"][:gr["n"]])
+            rec_n[sl, k] = np.asarray(gr["n_end"])[:gr["n"]]
 
         if n_groups == 1:
             gr = groups[0]

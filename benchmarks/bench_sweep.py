@@ -1,0 +1,98 @@
+"""Sweep benchmark (issue 12): the reference sweep -- 10^4 simulated wall collisions x 13
+encoder resolutions (6..18 bits) x 5 wheel-torque observer gains, detection metrics and
+the wheel-torque noise against the quantisation theory -- its time and peak memory,
+and the speed-up of 2 local workers over 1 on the estimator part.
+
+    python benchmarks/bench_sweep.py [--episodes 10000] [--chunk 256] [--repeats 1]
+                                     [--workers 2] [--skip-full]
+
+Steps (each in a fresh subprocess, so that peak RSS is its own):
+  1. full: the sweep from scratch (simulation + estimators), ``--workers`` workers,
+     keeping the simulated episodes (``episodes_dir``); wall time, peak RSS of the
+     driver and of the largest worker;
+  2. estimator part: the same sweep again on the kept episodes with 1 worker and with
+     ``--workers`` workers, alternating, ``--repeats`` times; median wall times, ratio.
+Prints JSON.  Also records the load average: on a shared machine the figures are only
+as good as the share of the cores the benchmark got.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+CHILD = r"""
+import json, resource, sys, time
+from cio_jax.sweeps import load_spec, spec_from_dict, run_sweep
+import tomllib, dataclasses
+a = json.loads(sys.argv[1])
+d = tomllib.loads(open(a["spec"]).read())
+d["episodes"], d["chunk"] = a["episodes"], a["chunk"]
+spec = spec_from_dict(d)
+t = time.perf_counter()
+r = run_sweep(spec, a["out"], workers=a["workers"], episodes_dir=a["episodes_dir"])
+wall = time.perf_counter() - t
+print(json.dumps({"wall_s": wall, "timing": r["timing"], "points": r["points"],
+                  "peak_rss_driver_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                  "peak_rss_children_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024,
+                  "row0": {k: v for k, v in r["rows"][0].items()}}))
+"""
+
+
+def _run(spec, out, episodes, chunk, workers, episodes_dir) -> dict:
+    arg = json.dumps({"spec": spec, "out": out, "episodes": episodes, "chunk": chunk, "workers": workers,
+                      "episodes_dir": episodes_dir})
+    env = {**os.environ, "MUJOCO_GL": "disable"}
+    r = subprocess.run([sys.executable, "-c", CHILD, arg], capture_output=True, text=True, env=env)
+    if r.returncode != 0:
+        raise SystemExit(r.stderr[-3000:])
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--spec", default=os.path.join(os.path.dirname(__file__), "..", "sweeps", "reference.toml"))
+    ap.add_argument("--episodes", type=int, default=10000)
+    ap.add_argument("--chunk", type=int, default=256)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--skip-full", action="store_true", help="only the estimator part (episodes simulated first)")
+    a = ap.parse_args()
+    res = {"machine": {"cpus": os.cpu_count(), "load_average_start": os.getloadavg()},
+           "episodes": a.episodes, "chunk": a.chunk}
+    with tempfile.TemporaryDirectory() as d:
+        eps = os.path.join(d, "episodes")
+        t0 = time.perf_counter()
+        full = _run(a.spec, os.path.join(d, "full"), a.episodes, a.chunk, 1 if a.skip_full else a.workers, eps)
+        full["bench_wall_s"] = time.perf_counter() - t0
+        res["full" if not a.skip_full else "simulate_first"] = full
+        print(json.dumps(full), file=sys.stderr, flush=True)
+        one, many = [], []
+        for r in range(a.repeats):
+            for w, acc in ((1, one), (a.workers, many)):
+                x = _run(a.spec, os.path.join(d, f"est_{w}_{r}"), a.episodes, a.chunk, w, eps)
+                acc.append(x)
+                print(json.dumps({"workers": w, "wall_s": x["wall_s"], "estimators_s": x["timing"]["estimators_s"],
+                                  "load": os.getloadavg()}), file=sys.stderr, flush=True)
+        t1 = float(np.median([x["wall_s"] for x in one]))
+        tn = float(np.median([x["wall_s"] for x in many]))
+        res["estimator_part"] = {
+            "workers_1_wall_s": [x["wall_s"] for x in one], f"workers_{a.workers}_wall_s": [x["wall_s"] for x in many],
+            "median_1_s": t1, f"median_{a.workers}_s": tn, "speedup": t1 / tn,
+            "peak_rss_1_mb": max(x["peak_rss_driver_mb"] for x in one),
+            f"peak_rss_{a.workers}_driver_mb": max(x["peak_rss_driver_mb"] for x in many),
+            f"peak_rss_{a.workers}_worker_mb": max(x["peak_rss_children_mb"] for x in many),
+            "same_table": all(x["row0"] == one[0]["row0"] for x in one + many)}
+    res["machine"]["load_average_end"] = os.getloadavg()
+    print(json.dumps(res, indent=2))
+
+
+if __name__ == "__main__":
+    main()
