@@ -220,7 +220,7 @@ def test_failed_write_keeps_old_file(tmp_path, monkeypatch):
         raise OSError("disk full")
 
     monkeypatch.setattr(hdf.os, "replace", boom)
-    with pytest.raises(OSError, match="disk full"):
+    with pytest.raises(hdf.LogWriteError, match="disk full"):  # one line naming the file, not an OSError
         write_log(p, make_log(E=2, seed=5))
     monkeypatch.undo()
     assert sorted(x.name for x in tmp_path.iterdir()) == ["keep.h5"]

@@ -240,7 +240,7 @@ def test_config_errors_name_the_key(text, key):
 
 
 def test_config_file_missing(tmp_path):
-    with pytest.raises(ConfigError, match="--config: no such file"):
+    with pytest.raises(ConfigError, match="no such vehicle config file"):
         model.load(tmp_path / "nope.toml")
     f = tmp_path / "v.toml"
     f.write_text(BASE.replace("total = 4.036", "total = 5.0"))

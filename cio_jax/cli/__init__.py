@@ -3,13 +3,22 @@ exposes ``register(subparsers)``, which adds its parser and sets ``func``.
 
 Entry points own the global JAX settings (precision, platform): nothing is set at
 import time of the library.
+
+The contract every subcommand keeps (docs/cli.md): options are validated before any
+work (``cio_jax.cli._options``); a user error is one line on stderr and exit 2;
+SIGINT / SIGTERM remove any temporary, keep an existing output intact, print one
+line and exit 130 / 143; an OS error during a write (disk full, permission) is one
+line and exit 2, never a traceback.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
+import signal
 import sys
+import traceback
 
 # Subcommand modules, in the order ``cio --help`` lists them (the data flow).
 SUBCOMMANDS = (
@@ -24,36 +33,133 @@ SUBCOMMANDS = (
 )
 
 
-from cio_jax.errors import CioError, CLIError  # noqa: F401  (re-exported for subcommands)
+from cio_jax.errors import CioError, CLIError  # noqa: F401,E402  (re-exported for subcommands)
+from cio_jax.cli._options import CioArgumentParser, check_paths  # noqa: E402
+
+
+class Terminated(BaseException):
+    """Raised in the main thread on SIGTERM (like KeyboardInterrupt for SIGINT), so that
+    every ``with`` block and ``finally`` runs and temporaries are removed."""
+
+
+def _broken(name: str, err: BaseException):
+    msg = f"subcommand {name.rstrip('_')!r} is unavailable: its module failed to import ({type(err).__name__}: {err})"
+
+    def register(sub):
+        p = sub.add_parser(name.rstrip("_"), help=f"(unavailable: {type(err).__name__}: {err})", add_help=False)
+        p.add_argument("rest", nargs=argparse.REMAINDER)
+
+        def run(args):
+            raise CLIError(msg)
+
+        p.set_defaults(func=run)
+
+    return register
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = CioArgumentParser(
         prog="cio",
-        description="Contact Inertial Odometry for the Rollocopter: simulate, estimate, evaluate, identify.",
+        description="Contact Inertial Odometry for the Rollocopter: simulate, estimate, evaluate, identify. "
+                    "Command-line contract: docs/cli.md.",
     )
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=CioArgumentParser)
     sub.required = True
     for name in SUBCOMMANDS:
         try:
             mod = importlib.import_module(f"cio_jax.cli.{name}")
-        except ModuleNotFoundError as e:
-            if e.name == f"cio_jax.cli.{name}":
-                continue  # subcommand not built in this checkout
-            raise
-        mod.register(sub)
+            register = mod.register
+        except Exception as e:  # a broken subcommand is an error when used, never silently dropped
+            register = _broken(name, e)
+        register(sub)
     return parser
+
+
+def _on_sigterm(signum, frame):
+    raise Terminated()
+
+
+def _one_line(e: BaseException) -> str:
+    s = str(e).strip() or type(e).__name__
+    return " ".join(s.split("\n")[0].split()) if "\n" in s else s
+
+
+def _os_error(e: OSError) -> str:
+    import errno
+
+    what = e.strerror or str(e)
+    if e.errno in (errno.ENOSPC, errno.EDQUOT):
+        what = "no space left on the device"
+    elif e.errno == errno.EFBIG:
+        what = "file too large for the file system or the process's file-size limit"
+    name = e.filename if e.filename is not None else ""
+    return f"{name}: {what}" if name else what
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    prog = f"cio {args.command}"
+    in_main = _in_main_thread()
+    old_term = old_xfsz = None
+    if in_main:
+        old_term = signal.signal(signal.SIGTERM, _on_sigterm)
+        if hasattr(signal, "SIGXFSZ"):  # over a file-size limit: EFBIG (an error), not a core dump
+            old_xfsz = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    import warnings
+
+    old_show = warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        print(f"{prog}: warning: {_one_line(message)}", file=sys.stderr)
+
+    warnings.showwarning = show
     try:
+        check_paths(args)
         rc = args.func(args)
-    except (CioError, FileNotFoundError) as e:
-        print(f"cio: error: {e}", file=sys.stderr)
+    except CioError as e:
+        print(f"{prog}: error: {_one_line(e)}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted (SIGINT); no partial output was left", file=sys.stderr)
+        return 130
+    except Terminated:
+        print(f"{prog}: terminated (SIGTERM); no partial output was left", file=sys.stderr)
+        return 143
+    except MemoryError:
+        print(f"{prog}: error: out of memory; ask for less (docs/cli.md, 'Bounds')", file=sys.stderr)
+        return 2
+    except UnicodeDecodeError as e:
+        print(f"{prog}: error: an input is not UTF-8 text ({e.reason} at byte {e.start})", file=sys.stderr)
+        return 2
+    except OSError as e:
+        print(f"{prog}: error: {_os_error(e)}", file=sys.stderr)
+        return 2
+    except Exception as e:  # a bug: one line by default, the traceback with CIO_TRACEBACK=1
+        if os.environ.get("CIO_TRACEBACK"):
+            raise
+        tb = traceback.extract_tb(e.__traceback__)
+        where = f" at {os.path.basename(tb[-1].filename)}:{tb[-1].lineno}" if tb else ""
+        print(f"{prog}: internal error: {type(e).__name__}: {_one_line(e)}{where} "
+              "(a bug; please report it; CIO_TRACEBACK=1 shows the traceback)", file=sys.stderr)
+        return 1
+    finally:
+        warnings.showwarning = old_show
+        if in_main:
+            signal.signal(signal.SIGTERM, old_term if old_term is not None else signal.SIG_DFL)
+            if old_xfsz is not None:
+                signal.signal(signal.SIGXFSZ, old_xfsz)
+        try:
+            sys.stdout.flush()
+        except (OSError, ValueError):
+            pass
     return int(rc or 0)
+
+
+def _in_main_thread() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,11 +1,11 @@
-"""Helpers shared by the subcommands."""
+"""Helpers shared by the subcommands (the option kinds, the JSON printer and the
+progress bar live in ``cio_jax.cli._options``; re-exported here for old callers)."""
 
 from __future__ import annotations
 
-import json
 import sys
 
-import numpy as np
+from cio_jax.cli._options import print_json, to_jsonable  # noqa: F401  (re-exported)
 
 
 def enable_x64() -> None:
@@ -15,29 +15,58 @@ def enable_x64() -> None:
     jax.config.update("jax_enable_x64", True)
 
 
-def to_jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): to_jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [to_jsonable(v) for v in x]
-    if hasattr(x, "__array__"):
-        a = np.asarray(x)
-        return a.item() if a.ndim == 0 else a.tolist()
-    if isinstance(x, float) and not np.isfinite(x):
-        return None
-    return x
-
-
-def print_json(obj) -> None:
-    json.dump(to_jsonable(obj), sys.stdout, indent=2, allow_nan=False, default=str)
-    sys.stdout.write("\n")
-
-
 def progress_bar(total: int, desc: str, enabled: bool):
-    """A tqdm bar on stderr (disabled for --json or short runs); returns (update, close)."""
-    if not enabled:
+    """A tqdm bar on stderr (disabled for --json, --quiet, short runs or when stderr is
+    not a terminal); returns (update, close)."""
+    if not enabled or not sys.stderr.isatty():
         return (lambda n: None), (lambda: None)
     from tqdm import tqdm
 
     bar = tqdm(total=total, desc=desc, unit="ep", file=sys.stderr, leave=False)
     return bar.update, bar.close
+
+
+def load_vehicle(spec, log=None, args=None, what: str = "cio"):
+    """The vehicle of a command: ``--vehicle FILE`` (or 'builtin'), else the log's
+    stored config, else the built-in Rollocopter (with a note).  Returns (cfg, label)."""
+    from cio_jax import model
+    from cio_jax.cli._options import note
+
+    if spec == "builtin":
+        return model.default(), "built-in rollocopter"
+    if spec:
+        return model.load(spec), str(spec)
+    if log is not None and getattr(log, "vehicle_toml", None):
+        return log.vehicle(), "log vehicle_toml"
+    if log is not None:
+        note(args, f"{what}: note: the log has no vehicle config; using the built-in Rollocopter (give --vehicle FILE)")
+    return model.default(), "built-in rollocopter"
+
+
+def check_rotors(cfg, log, flag: str = "--vehicle") -> None:
+    """A clear error when the vehicle's rotor count differs from the log's rotor columns."""
+    from cio_jax.errors import CLIError
+
+    r = getattr(log, "n_rotors", None)
+    if r is not None and r != cfg.n_rotors:
+        raise CLIError(f"{flag}: the vehicle {cfg.name!r} has {cfg.n_rotors} rotors, the log's /rotor data have "
+                       f"{r} columns; give the vehicle config of the aircraft that flew this log")
+
+
+def check_time(log, purpose: str) -> float:
+    """The one rule on /time for every consumer of a log: one sample time T_s (every
+    interval within 5 % of the median); a hole or jitter beyond that is refused with
+    the episode and sample named.  Returns T_s."""
+    from cio_jax.io._timing import sample_time
+
+    return sample_time(log, purpose)
+
+
+def read_log_selected(path, sel, flag: str = "--episodes"):
+    """Read a log, applying an ``EpisodeSelection`` checked against the file's size."""
+    from cio_jax.io import log_info, read_log
+
+    if sel is None:
+        return read_log(path)
+    n = log_info(path)["n_episodes"]
+    return read_log(path, episodes=sel.resolve(n, flag))

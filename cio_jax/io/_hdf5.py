@@ -2,7 +2,15 @@
 
 Writes are atomic: data go to a temporary file in the destination's directory,
 which replaces the destination (``os.replace``) only once it is complete and
-closed.  An exception part-way leaves neither a partial file nor the temporary.
+closed.  An exception part-way (including KeyboardInterrupt and the CLI's SIGTERM
+exception) leaves neither a partial file nor the temporary, and an existing file at
+the destination intact.  An OS error while writing (disk full, file-size limit,
+permission) becomes ``LogWriteError`` naming the destination.  The final file gets
+the usual permissions (0666 minus the umask), not the temporary's 0600.
+
+Every dataset carries a Fletcher32 checksum, so a flipped byte is detected on
+read (``SchemaError`` naming the field).  Chunks hold at most the episodes of the
+first appended chunk, so a 4-episode file is not padded to a 512 KiB chunk per field.
 
 ``LogWriter`` streams: each ``append(chunk)`` grows the episode axis of resizable,
 chunked datasets, so 1e4-1e5 episodes are written with memory bounded by one chunk.
@@ -18,7 +26,7 @@ from typing import Iterator
 import h5py
 import numpy as np
 
-from cio_jax.errors import SchemaError
+from cio_jax.errors import CioError, SchemaError
 from cio_jax.io._schema import (
     ALL_FIELDS,
     BY_PATH,
@@ -42,13 +50,37 @@ from cio_jax.io._schema import (
 _CHUNK_BYTES = 1 << 19
 
 
+class LogWriteError(CioError):
+    """Writing a log failed for an OS reason (disk full, permission, file-size limit)."""
+
+
+def _write_error(path, e: OSError) -> LogWriteError:
+    import errno
+
+    what = e.strerror or str(e)
+    if e.errno in (errno.ENOSPC, getattr(errno, "EDQUOT", -1)):
+        what = "no space left on the device"
+    elif e.errno == errno.EFBIG:
+        what = "file too large (file system or process file-size limit)"
+    elif "space" in str(e).lower():
+        what = f"no space left on the device ({e})"
+    return LogWriteError(f"{path}: could not write the log: {what}; nothing was written")
+
+
+def _umask_mode() -> int:
+    m = os.umask(0)
+    os.umask(m)
+    return 0o666 & ~m
+
+
 def _chunks(shape: tuple, itemsize: int) -> tuple:
-    """Chunk shape for a dataset (E, T, ...): whole episodes when they fit the target."""
+    """Chunk shape for a dataset (E, T, ...): whole episodes when they fit the target,
+    never more episodes than ``shape[0]`` (the first chunk appended)."""
     T = shape[1]
     inner = int(np.prod(shape[2:], dtype=np.int64)) * itemsize
     per_ep = max(1, T * inner)
     if per_ep <= _CHUNK_BYTES:
-        return (max(1, _CHUNK_BYTES // per_ep),) + tuple(shape[1:])
+        return (max(1, min(int(shape[0]), _CHUNK_BYTES // per_ep)),) + tuple(shape[1:])
     ct = max(1, _CHUNK_BYTES // max(1, inner))
     return (1, min(T, ct)) + tuple(shape[2:])
 
@@ -83,11 +115,19 @@ class LogWriter:
         parent = self.path.parent if str(self.path.parent) else Path(".")
         if not parent.is_dir():
             raise FileNotFoundError(f"{self.path}: directory {str(parent)!r} does not exist")
-        fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=parent)
+        if self.path.is_dir():
+            raise LogWriteError(f"{self.path}: is a directory, expected a file name")
+        try:
+            fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=parent)
+        except OSError as e:
+            raise _write_error(self.path, e) from None
         os.close(fd)
         self._tmp = Path(tmp)
         try:
             self._h5 = h5py.File(self._tmp, "w")
+        except OSError as e:
+            self._tmp.unlink(missing_ok=True)
+            raise _write_error(self.path, e) from None
         except BaseException:
             self._tmp.unlink(missing_ok=True)
             raise
@@ -105,16 +145,23 @@ class LogWriter:
         if self._meta:
             chunk = chunk.replace(**self._meta)
         validate(chunk)
-        if self._sig is None:
-            self._sig = _signature(chunk)
-            self._create(chunk)
-        else:
-            _check_compatible(self._sig, chunk, f"{self.path}: chunk at episode {self._n}")
-        e0, e1 = self._n, self._n + chunk.n_episodes
-        for f in present_fields(chunk):
-            ds = self._h5[f.path]
-            ds.resize(e1, axis=0)
-            ds[e0:e1] = get_field(chunk, f.path)
+        try:
+            if self._sig is None:
+                self._sig = _signature(chunk)
+                self._create(chunk)
+            else:
+                _check_compatible(self._sig, chunk, f"{self.path}: chunk at episode {self._n}")
+            e0, e1 = self._n, self._n + chunk.n_episodes
+            for f in present_fields(chunk):
+                ds = self._h5[f.path]
+                ds.resize(e1, axis=0)
+                ds[e0:e1] = get_field(chunk, f.path)
+        except OSError as e:
+            self._abort()
+            raise _write_error(self.path, e) from None
+        except BaseException:
+            self._abort()
+            raise
         self._n = e1
 
     def _create(self, log: FlightLog) -> None:
@@ -128,7 +175,8 @@ class LogWriter:
             x = get_field(log, f.path)
             shape = (0,) + x.shape[1:]
             ds = h.create_dataset(f.path, shape=shape, maxshape=(None,) + x.shape[1:], dtype=f.dtype,
-                                  chunks=_chunks(x.shape, f.dtype.itemsize), compression=self._compression)
+                                  chunks=_chunks(x.shape, f.dtype.itemsize), compression=self._compression,
+                                  fletcher32=True)
             ds.attrs["units"] = f.units
             ds.attrs["frame"] = f.frame
             ds.attrs["description"] = f.doc
@@ -145,7 +193,11 @@ class LogWriter:
             raise SchemaError(f"{self.path}: no episodes were appended; nothing written")
         try:
             self._h5.close()
+            os.chmod(self._tmp, _umask_mode())
             os.replace(self._tmp, self.path)
+        except OSError as e:
+            self._tmp.unlink(missing_ok=True)
+            raise _write_error(self.path, e) from None
         except BaseException:
             self._tmp.unlink(missing_ok=True)
             raise
@@ -154,6 +206,8 @@ class LogWriter:
         self._done = True
         try:
             self._h5.close()
+        except Exception:  # a failed flush on close (disk full): the temporary goes anyway
+            pass
         finally:
             self._tmp.unlink(missing_ok=True)
 
@@ -279,7 +333,12 @@ def _read_selection(h: h5py.File, meta: dict, sel) -> FlightLog:
             return ds[()]
         try:
             return ds[sel]
-        except (OSError, ValueError, TypeError) as e:
+        except OSError as e:
+            if "checksum" in str(e).lower() or "filter" in str(e).lower():
+                raise SchemaError(f"{path}: corrupted data: the Fletcher32 checksum does not match (the file was "
+                                  f"damaged after it was written)") from None
+            raise SchemaError(f"{path}: could not read the selected episodes from shape {ds.shape} ({e})") from None
+        except (ValueError, TypeError) as e:
             raise SchemaError(f"{path}: could not read the selected episodes from shape {ds.shape} ({e})") from None
 
     kw = {f.attr: get(f.path) for f in FIELDS}
@@ -369,4 +428,4 @@ def log_info(path: str | os.PathLike) -> dict:
                 "n_rotors": r, "fields": fields, **meta}
 
 
-__all__ = ["LogWriter", "write_log", "read_log", "iter_log", "log_info", "check_array"]
+__all__ = ["LogWriteError", "LogWriter", "write_log", "read_log", "iter_log", "log_info", "check_array"]

@@ -20,6 +20,7 @@ from typing import Any
 
 
 from cio_jax.errors import ConfigError
+from cio_jax.model._validate import read_text, toml_string, validate as _physical
 
 
 def _fmt(key: str, expected: str, got: Any) -> str:
@@ -191,7 +192,7 @@ class VehicleConfig:
 
         p = self.pwm
         return "\n".join([
-            f'name = "{self.name}"',
+            f"name = {toml_string(self.name)}",
             "",
             "[mass]",
             f"total = {self.total_mass!r}",
@@ -264,7 +265,7 @@ def from_dict(data: dict[str, Any], source: str = "<dict>") -> VehicleConfig:
     pw = r["pwm"]
     if pw["pwm_max"] <= pw["pwm_min"]:
         raise ConfigError(_fmt("rotor.pwm.pwm_max", f"> rotor.pwm.pwm_min = {pw['pwm_min']}", pw["pwm_max"]))
-    return VehicleConfig(
+    return _physical(VehicleConfig(
         name=name,
         total_mass=m["total"], wheel_mass=m["wheel"], body_inertia=m["body_inertia"],
         rotor_diameter=r["diameter"], rotor_cp=r["thrust_coefficient"], rotor_cq=r["torque_coefficient"],
@@ -276,7 +277,7 @@ def from_dict(data: dict[str, Any], source: str = "<dict>") -> VehicleConfig:
         half_shaft=w["half_shaft"], bearing_damping=w["bearing_damping"],
         force_gain=o["force_gain"], moment_gain=o["moment_gain"], wheel_torque_gain=o["wheel_torque_gain"],
         source=source,
-    )
+    ))
 
 
 def loads(text: str, source: str = "<string>") -> VehicleConfig:
@@ -294,8 +295,8 @@ def load(path: str | Path | None = None) -> VehicleConfig:
         return loads(text, source="<built-in rollocopter.toml>")
     p = Path(path)
     if not p.is_file():
-        raise ConfigError(f"--config: no such file {str(p)!r}")
-    return loads(p.read_text(), source=str(p))
+        raise ConfigError(f"{str(p)}: no such vehicle config file")
+    return loads(read_text(p, "vehicle config"), source=str(p))
 
 
 def default() -> VehicleConfig:

@@ -32,6 +32,7 @@ from typing import Sequence
 import numpy as np
 
 from cio_jax.errors import ConfigError
+from cio_jax.model._validate import xml_attr
 
 N_SEGMENTS = 24
 TYRE_RADIUS = 0.02  # capsule radius [m]
@@ -187,7 +188,7 @@ def vehicle_mjcf(cfg, obstacles: Sequence[Plane | Box] = (), props: ContactProps
         {tyre(name)}
       </body>''')
 
-    return f'''<mujoco model="{cfg.name}">
+    return f'''<mujoco model={xml_attr(cfg.name)}>
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{timestep:.6g}" gravity="0 0 -9.81" integrator="implicitfast">
     <flag eulerdamp="disable"/>
