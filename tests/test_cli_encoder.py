@@ -59,9 +59,7 @@ def test_bad_values_name_the_flag(capsys, flag, value):
 
 
 def test_missing_required_flag_is_a_usage_error():
-    with pytest.raises(SystemExit) as e:
-        main(["encoder", "--ts", "0.01", "--tau", "0.1"])
-    assert e.value.code == 2
+    assert main(["encoder", "--ts", "0.01", "--tau", "0.1"]) == 2  # main returns the usage error's code
 
 
 def test_plot_theory_and_monte_carlo(tmp_path, capsys):

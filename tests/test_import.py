@@ -293,5 +293,7 @@ def test_cli_import_ulog(tmp_path, capsys):
 def test_cli_import_errors(tmp_path, capsys):
     assert main(["import", "csv", str(tmp_path / "none.csv"), "--out", str(tmp_path / "x.h5")]) == 2
     assert "no such file" in capsys.readouterr().err
-    assert main(["import", "csv", str(tmp_path / "none.csv"), "--mapping", "nosuch", "--out", "x.h5"]) == 2
+    (tmp_path / "some.csv").write_text("t,ax\n0,1\n")  # inputs are checked first (docs/cli.md)
+    assert main(["import", "csv", str(tmp_path / "some.csv"), "--mapping", "nosuch",
+                 "--out", str(tmp_path / "x.h5")]) == 2
     assert "no built-in mapping" in capsys.readouterr().err

@@ -98,7 +98,12 @@ def _os_error(e: OSError) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # usage errors return 2 (one line already printed); --help still exits
+        if e.code in (0, None):
+            raise
+        return int(e.code) if isinstance(e.code, int) else 2
     prog = f"cio {args.command}"
     in_main = _in_main_thread()
     old_term = old_xfsz = None

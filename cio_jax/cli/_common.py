@@ -70,3 +70,17 @@ def read_log_selected(path, sel, flag: str = "--episodes"):
         return read_log(path)
     n = log_info(path)["n_episodes"]
     return read_log(path, episodes=sel.resolve(n, flag))
+
+
+def check_finite(name: str, x, what: str) -> None:
+    """CLIError when a result is not finite (never print nan/inf as a number)."""
+    import numpy as np
+
+    from cio_jax.errors import CLIError
+
+    a = np.asarray(x)
+    bad = ~np.isfinite(a)
+    if bad.any():
+        idx = [int(i) for i in np.argwhere(bad)[0]]
+        raise CLIError(f"{name}: {what} are not finite ({int(bad.sum())} values, first at index {idx}); "
+                       "the log's values or units are probably wrong")

@@ -15,8 +15,10 @@ Option types (argparse ``type=``; a bad value is a one-line usage error, exit 2)
     episodes            -> EpisodeSelection: "N", "A:B", "A:", ":B" or "i,j,k" (indices >= 0)
     input_file          -> InputPath (a str): an existing, readable regular file
     text_file           -> InputPath: as input_file, and valid UTF-8 text (TOML, CSV)
+    name_or_file        -> str or InputPath: a built-in name, or a text file (.toml)
     output_file(*suffixes)    -> a type giving OutputPath (a str): not a directory, its
                            directory exists and is writable; suffix checked if given
+    check_output(text, *suffixes, flag)   the same check for a path computed at run time
     plot_dir            -> PlotDir (a str): a directory (created later) whose parent is writable
     plot_target         -> PlotDir or OutputPath: a directory, or an image file .png/.pdf/.svg
 
@@ -34,6 +36,7 @@ Checks run for every subcommand by ``cio_jax.cli.main`` after parsing::
 
 Helpers::
 
+    write_text_atomic(path, text, flag)      atomic text write, umask permissions, one-line errors
     print_json(obj)                  the one JSON printer (NaN/inf -> null, numpy -> lists)
     progress(total, desc, args, unit="ep")   context manager; .update(n); .set(n, **postfix)
     fmt_metric(v, spec, reason="undefined")  "n/a (reason)" when v is None or not finite
@@ -277,6 +280,13 @@ def text_file(text) -> InputPath:
     return p
 
 
+def name_or_file(text):
+    """A built-in name, or (when it exists or ends in .toml) a UTF-8 text file."""
+    if Path(text).exists() or str(text).endswith(".toml"):
+        return text_file(text)
+    return str(text)
+
+
 def vehicle_file(text) -> InputPath | str:
     """``--vehicle``: a UTF-8 TOML file, or the word ``builtin`` (the Rollocopter)."""
     if text == "builtin":
@@ -303,6 +313,14 @@ def output_file(*suffixes: str):
 
     parse.__name__ = "output file"
     return parse
+
+
+def check_output(text, *suffixes: str, flag: str = "--out") -> OutputPath:
+    """``output_file`` for a path computed at run time (a default): CLIError naming ``flag``."""
+    try:
+        return output_file(*suffixes)(text)
+    except argparse.ArgumentTypeError as e:
+        raise CLIError(f"{flag}: {e}") from None
 
 
 def plot_dir(text) -> PlotDir:
@@ -381,6 +399,9 @@ def add_quiet(p) -> None:
 
 def add_force(p, what: str = "requests beyond the memory / size bounds (docs/cli.md)") -> None:
     p.add_argument("--force", action="store_true", help=f"allow {what}")
+
+
+H5_SUFFIXES = (".h5", ".hdf5", ".hdf")
 
 
 def add_plot(p, help: str | None = None) -> None:
@@ -473,6 +494,32 @@ def note(args, msg: str) -> None:
         print(msg, file=sys.stderr)
 
 
+def write_text_atomic(path, text: str, flag: str = "--out") -> None:
+    """Write a text file atomically (hidden temporary beside it, then a rename), with
+    the umask's permissions; an OS error is a one-line CLIError naming the flag."""
+    import tempfile
+
+    path = Path(path)
+    parent = path.parent if str(path.parent) else Path(".")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=parent)
+    except OSError as e:
+        raise CLIError(f"{flag}: cannot write {str(path)!r}: {e.strerror or e}") from None
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        m = os.umask(0)
+        os.umask(m)
+        os.chmod(tmp, 0o666 & ~m)
+        os.replace(tmp, path)
+    except OSError as e:
+        Path(tmp).unlink(missing_ok=True)
+        raise CLIError(f"{flag}: cannot write {str(path)!r}: {e.strerror or e}; nothing was written") from None
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
 # --------------------------------------------------------------------------- budgets
 
 def available_memory() -> int:
@@ -536,8 +583,8 @@ def estimate_log_bytes(n_episodes: int, n_steps: int, n_rotors: int = 8) -> int:
 __all__ = [
     "CioArgumentParser", "EpisodeSelection", "InputPath", "OutputPath", "PlotDir", "LIMITS",
     "positive_float", "nonneg_float", "finite_float", "probability", "seed", "count", "episodes",
-    "input_file", "text_file", "vehicle_file", "output_file", "plot_dir", "plot_target", "check_utf8",
+    "input_file", "text_file", "name_or_file", "vehicle_file", "output_file", "check_output", "plot_dir", "plot_target", "check_utf8",
     "check_paths", "add_vehicle", "add_json", "add_quiet", "add_force", "add_plot", "add_episodes",
-    "to_jsonable", "print_json", "fmt_metric", "check_less", "progress", "note",
+    "to_jsonable", "print_json", "write_text_atomic", "H5_SUFFIXES", "fmt_metric", "check_less", "progress", "note",
     "available_memory", "check_budget", "check_disk", "estimate_log_bytes",
 ]

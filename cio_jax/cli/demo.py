@@ -10,21 +10,26 @@ from __future__ import annotations
 import time
 
 from cio_jax.cli._common import enable_x64, print_json
+from cio_jax.cli._options import (H5_SUFFIXES, LIMITS, add_force, add_json, add_quiet, add_vehicle, count, fmt_metric,
+                                  output_file, positive_float, progress, seed)
 
 
 def register(sub) -> None:
     p = sub.add_parser("demo", help="simulate flying wall collisions, detect them from the IMU, score, write a log")
-    p.add_argument("--episodes", type=int, default=64)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--config", metavar="FILE", help="vehicle TOML (default: built-in Rollocopter)")
-    p.add_argument("--threshold", type=float, default=None, metavar="N",
+    p.add_argument("--episodes", type=count(1), default=64, help="episodes to simulate")
+    p.add_argument("--seed", type=seed, default=0, help="PRNG seed (0 .. 2^32-1)")
+    add_vehicle(p)
+    p.add_argument("--threshold", type=positive_float, default=None, metavar="N",
                    help="detection threshold on sqrt(W) [N] (default: the detector's default)")
-    p.add_argument("--out", default="cio_demo.h5", metavar="FILE.h5", help="where to write the simulated log")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--out", default="cio_demo.h5", metavar="FILE.h5", type=output_file(*H5_SUFFIXES),
+                   help="where to write the simulated log")
+    add_json(p)
+    add_quiet(p)
+    add_force(p, f"more than {LIMITS['episodes']:.0e} episodes")
     p.set_defaults(func=run)
 
 
-def demo(cfg, episodes: int, seed: int, out: str, threshold: float | None = None) -> dict:
+def demo(cfg, episodes: int, seed: int, out: str, threshold: float | None = None, progress=None) -> dict:
     import jax
     import numpy as np
 
@@ -35,7 +40,8 @@ def demo(cfg, episodes: int, seed: int, out: str, threshold: float | None = None
 
     t0 = time.perf_counter()
     scenario = Scenario("wall")
-    sim = simulate_to_file(out, cfg, scenario, episodes, backend="native", seed=seed, chunk=min(episodes, 256))
+    sim = simulate_to_file(out, cfg, scenario, episodes, backend="native", seed=seed, chunk=min(episodes, 256),
+                           progress=progress)
     t_sim = time.perf_counter() - t0
 
     log = read_log(out)                       # the estimators see only what a logged flight has
@@ -65,17 +71,21 @@ def demo(cfg, episodes: int, seed: int, out: str, threshold: float | None = None
 
 def run(args) -> int:
     from cio_jax import model
-    from cio_jax.errors import CLIError
+    from cio_jax.cli.simulate import check_request
+    from cio_jax.sim.api import n_steps_for
+    from cio_jax.sim.core import SimSettings
+    from cio_jax.sim.scenarios import Scenario
 
-    if args.episodes < 1:
-        raise CLIError(f"--episodes: expected an integer >= 1, got {args.episodes}")
     enable_x64()
-    cfg = model.load(args.config)
-    r = demo(cfg, args.episodes, args.seed, args.out, args.threshold)
+    cfg = model.load(None if args.vehicle == "builtin" else args.vehicle)
+    args.chunk = args.episodes  # the demo reads the whole log back: budget all of it
+    check_request(args, n_steps_for(Scenario("wall"), SimSettings()), cfg.n_rotors)
+    with progress(args.episodes, "demo: simulate", args) as bar:
+        r = demo(cfg, args.episodes, args.seed, args.out, args.threshold, progress=bar.update)
     if args.json:
         print_json(r)
         return 0
-    fmt = lambda x, spec: "n/a" if x is None else format(x, spec)
+    fmt = lambda x, spec: fmt_metric(x, spec, "no events")
     print(f"cio demo: {r['episodes']} flying wall collisions simulated with native MuJoCo "
           f"({r['samples_per_episode']} samples at {1 / r['sample_time_s']:.0f} Hz) in {r['sim_time_s']:.1f} s")
     print(f"  force observer (5a) + detector (8, force term, threshold {r['detector']['threshold_N']:.2f} N on sqrt(W)):")

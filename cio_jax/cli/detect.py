@@ -9,7 +9,9 @@ from pathlib import Path
 
 import numpy as np
 
-from cio_jax.cli._common import enable_x64, print_json
+from cio_jax.cli._common import check_finite, check_rotors, check_time, enable_x64, load_vehicle, print_json, read_log_selected
+from cio_jax.cli._options import (add_episodes, add_plot, add_quiet, add_vehicle, check_less, input_file, nonneg_float,
+                                  positive_float, progress)
 from cio_jax.errors import CLIError
 
 MAX_EVENTS_LISTED = 200
@@ -17,48 +19,30 @@ MAX_EVENTS_LISTED = 200
 
 def register(sub) -> None:
     p = sub.add_parser("detect", help="run the force/moment/wheel-torque observers and the collision detector on a log")
-    p.add_argument("log", metavar="LOG.h5", help="flight log (schema cio_jax.flightlog, docs/schema.md)")
-    p.add_argument("--json", action="store_true", help="machine-readable output (metrics as top-level keys)")
-    p.add_argument("--plot", metavar="DIR", help="write Fig. 7-style plots (estimates, sqrt(W), events) to DIR")
-    p.add_argument("--vehicle", metavar="FILE", help="vehicle TOML (default: the log's vehicle_toml, else the built-in Rollocopter)")
-    p.add_argument("--threshold", type=float, default=2.0, help="detection threshold on sqrt(W) [N] (default 2.0)")
-    p.add_argument("--threshold-off", type=float, default=None, help="hysteresis release threshold [N] (default 0.7 x threshold)")
-    p.add_argument("--min-duration", type=float, default=0.02, help="minimum event duration before it is declared [s] (default 0.02)")
+    p.add_argument("log", metavar="LOG.h5", type=input_file, help="flight log (schema cio_jax.flightlog, docs/schema.md)")
+    p.add_argument("--json", action="store_true", help="machine-readable output (metrics as top-level keys; undefined: null)")
+    add_plot(p, "write Fig. 7-style plots (estimates, sqrt(W), events) to DIR")
+    add_vehicle(p, "vehicle TOML (default: the log's vehicle_toml, else the built-in Rollocopter); --config is an alias")
+    p.add_argument("--threshold", type=positive_float, default=2.0, help="detection threshold on sqrt(W) [N] (default 2.0)")
+    p.add_argument("--threshold-off", type=positive_float, default=None,
+                   help="hysteresis release threshold [N], below --threshold (default 0.7 x threshold)")
+    p.add_argument("--min-duration", type=nonneg_float, default=0.02, help="minimum event duration before it is declared [s] (default 0.02)")
     p.add_argument("--terms", default="force,moment,wheel", help="terms of W (8): comma-separated subset of force,moment,wheel")
-    p.add_argument("--wheel-weight", type=float, default=1.0, metavar="X",
+    p.add_argument("--wheel-weight", type=positive_float, default=1.0, metavar="X",
                    help="multiply the wheel-torque weight w_we = 1/r^2 of W by X (its noise floor is far below the IMU terms'; "
                         "docs/observers.md, Results)")
     p.add_argument("--wheel-form", choices=("momentum", "direct"), default="momentum", help="wheel-torque estimate used in W")
-    p.add_argument("--highpass", type=float, default=None, metavar="TAU",
+    p.add_argument("--highpass", type=positive_float, default=None, metavar="TAU",
                    help="high-pass the IMU-based estimates with time constant TAU [s] (paper section 4.1: removes IMU offsets)")
-    p.add_argument("--tau", type=float, default=0.1, help="pseudo-differentiator time constant [s] (default 0.1)")
-    p.add_argument("--episodes", default=None, help="episode selection, e.g. 0:10 or 3 (default all)")
+    p.add_argument("--tau", type=positive_float, default=0.1, help="pseudo-differentiator time constant [s] (default 0.1)")
+    add_episodes(p)
     p.add_argument("--float32", action="store_true", help="run the estimators in float32")
+    add_quiet(p)
     p.set_defaults(func=run)
 
 
-def _episodes(spec):
-    if spec is None:
-        return None
-    try:
-        if ":" in spec:
-            a, b = spec.split(":", 1)
-            return slice(int(a) if a else None, int(b) if b else None)
-        return [int(x) for x in spec.split(",")]
-    except ValueError:
-        raise CLIError(f"--episodes: expected N, N,M,... or A:B, got {spec!r}") from None
-
-
 def _vehicle(args, log):
-    from cio_jax import model
-
-    if args.vehicle:
-        return model.load(args.vehicle), args.vehicle
-    if log.vehicle_toml:
-        return log.vehicle(), "log vehicle_toml"
-    print("cio detect: note: the log has no vehicle config; using the built-in Rollocopter (give --vehicle FILE)",
-          file=sys.stderr)
-    return model.default(), "built-in rollocopter"
+    return load_vehicle(args.vehicle, log, args, "cio detect")
 
 
 def _event_list(out, dt, t0):
@@ -78,11 +62,7 @@ def _event_list(out, dt, t0):
 
 
 def run(args) -> int:
-    import jax
-    import jax.numpy as jnp
-
     from cio_jax import detection
-    from cio_jax.io import read_log
 
     if not args.float32:
         enable_x64()
@@ -90,17 +70,23 @@ def run(args) -> int:
     bad = [t for t in terms if t not in detection.TERMS]
     if bad or not terms:
         raise CLIError(f"--terms: expected a comma-separated subset of {','.join(detection.TERMS)}, got {args.terms!r}")
-    if args.threshold <= 0:
-        raise CLIError(f"--threshold: expected > 0, got {args.threshold}")
-    if args.highpass is not None and args.highpass <= 0:
-        raise CLIError(f"--highpass: expected a time constant > 0 [s], got {args.highpass}")
-    if args.tau <= 0:
-        raise CLIError(f"--tau: expected > 0 [s], got {args.tau}")
+    check_less("--threshold-off", args.threshold_off, "--threshold", args.threshold)
     path = Path(args.log)
-    if not path.is_file():
-        raise CLIError(f"{args.log}: no such file")
-    log = read_log(path, episodes=_episodes(args.episodes))
+    with progress(3, "detect", args, unit="stage") as bar:
+        return _run(args, path, terms, bar)
+
+
+def _run(args, path, terms, bar) -> int:
+    import jax
+    import jax.numpy as jnp
+
+    from cio_jax import detection
+
+    log = read_log_selected(path, args.episodes)
     cfg, vehicle_src = _vehicle(args, log)
+    check_rotors(cfg, log)
+    check_time(log, "cio detect")
+    bar.update(1)
     dtype = jnp.float32 if args.float32 else jnp.float64
     vp = cfg.params() if not args.float32 else type(cfg.params()).from_config(cfg, dtype=jnp.float32)
     inputs, dt = detection.inputs_from_log(log, vp, dtype=dtype)
@@ -110,8 +96,6 @@ def run(args) -> int:
         tau_pd=args.tau, tau_hp=args.highpass if args.highpass else 1.0)
     from cio_jax.observers import ObserverConfig
 
-    if args.wheel_weight <= 0:
-        raise CLIError(f"--wheel-weight: expected > 0, got {args.wheel_weight}")
     w = settings.detector.weights * jnp.asarray([1.0, 1.0, args.wheel_weight], dtype)
     settings = settings._replace(detector=settings.detector._replace(weights=w))
 
@@ -120,6 +104,8 @@ def run(args) -> int:
         detector=detection.DetectorConfig(terms=terms))
     out = jax.jit(detection.run_estimators, static_argnames="config")(inputs, vp, settings, config=config)
     out = jax.device_get(out)
+    bar.update(2)
+    check_finite("sqrt(W)", out.sqrt_W, "the observers' estimates")
 
     t0 = np.asarray(log.time)[:, 0]
     events = _event_list(out, dt, t0)

@@ -16,7 +16,12 @@ import argparse
 import json
 import math
 
+from cio_jax.cli._options import (LIMITS, add_force, add_quiet, check_budget, count, nonneg_float, plot_target,
+                                  positive_float, print_json, progress, seed)
 from cio_jax.errors import CLIError
+
+LIMITS.setdefault("mc_samples", 10**9)  # encoder Monte Carlo: points x episodes x steps
+MAX_BITS = 64
 
 _LABELS = {
     "direct": {
@@ -47,32 +52,35 @@ def register(subparsers) -> None:
         description=__doc__.split("\n")[0] + "  See docs/quantization.md.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument("--ts", type=float, required=True, metavar="S", help="sampling period T_s [s]")
-    p.add_argument("--tau", type=float, required=True, metavar="S",
+    p.add_argument("--ts", type=positive_float, required=True, metavar="S", help="sampling period T_s [s]")
+    p.add_argument("--tau", type=positive_float, required=True, metavar="S",
                    help="pseudo-differentiator time constant tau [s]")
-    p.add_argument("--signal", type=float, required=True, metavar="NM",
+    p.add_argument("--signal", type=positive_float, required=True, metavar="NM",
                    help="detection signal S [N m]; the rule is n_sigma * sigma <= S")
-    p.add_argument("--inertia", type=float, default=None, metavar="KGM2",
+    p.add_argument("--inertia", type=positive_float, default=None, metavar="KGM2",
                    help="wheel spin inertia J [kg m^2] (default: the vehicle config's, Table 1)")
     p.add_argument("--estimator", choices=("direct", "momentum"), default="direct",
                    help="direct: J x two pseudo-differentiators; momentum: observer (5c) on J w")
-    p.add_argument("--gain", type=float, default=None, metavar="PER_S",
+    p.add_argument("--gain", type=positive_float, default=None, metavar="PER_S",
                    help="K_we of the momentum observer [1/s] (default: the vehicle config's)")
     p.add_argument("--form", choices=("paper", "unit"), default="paper",
                    help="discretisation: paper = (25b) as printed; unit = unit ramp gain "
                         "(cio_jax.observers' default pd_form)")
-    p.add_argument("--n-sigma", type=float, default=3.0, help="multiple of sigma kept below S")
+    p.add_argument("--n-sigma", type=positive_float, default=3.0, help="multiple of sigma kept below S")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
-    p.add_argument("--plot", metavar="FILE.png", default=None,
-                   help="draw 3 sigma of the torque noise against R (theory lines, Monte-Carlo points)")
-    p.add_argument("--bits-range", type=int, nargs=2, default=(4, 14), metavar=("MIN", "MAX"),
+    p.add_argument("--plot", metavar="DIR|FILE.png", default=None, type=plot_target,
+                   help="draw 3 sigma of the torque noise against R (theory lines, Monte-Carlo points) into "
+                        "DIR/encoder_noise.png, or into FILE (.png, .pdf, .svg)")
+    p.add_argument("--bits-range", type=count(1, 32), nargs=2, default=(4, 14), metavar=("MIN", "MAX"),
                    help="R range of the plot")
-    p.add_argument("--mc-speed", type=float, default=None, metavar="RAD_S",
+    p.add_argument("--mc-speed", type=nonneg_float, default=None, metavar="RAD_S",
                    help="wheel rate of the 'real wheel' Monte-Carlo points (default: 1 m/s ground speed)")
-    p.add_argument("--mc-episodes", type=int, default=8, help="Monte-Carlo episodes per point")
-    p.add_argument("--mc-steps", type=int, default=3000, help="Monte-Carlo samples per episode")
+    p.add_argument("--mc-episodes", type=count(2), default=8, help="Monte-Carlo episodes per point")
+    p.add_argument("--mc-steps", type=count(100), default=3000, help="Monte-Carlo samples per episode")
     p.add_argument("--no-mc", action="store_true", help="plot theory lines only")
-    p.add_argument("--seed", type=int, default=0, help="Monte-Carlo PRNG seed")
+    p.add_argument("--seed", type=seed, default=0, help="Monte-Carlo PRNG seed (0 .. 2^32-1)")
+    add_quiet(p)
+    add_force(p, f"Monte Carlo beyond {LIMITS['mc_samples']:.0e} samples or half the available RAM")
     p.set_defaults(func=run)
 
 
@@ -95,6 +103,15 @@ def _validate(args):
     if args.ts >= 20 * args.tau or args.tau >= 1e5 * args.ts:
         raise CLIError(f"--tau / --ts: T_s/tau = {args.ts / args.tau:.3g} is outside [1e-5, 20] "
                        "(the discrete filter degenerates)")
+    if args.plot and not args.no_mc:
+        points = hi - lo + 1
+        n = points * args.mc_episodes * args.mc_steps
+        if n > LIMITS["mc_samples"] and not args.force:
+            raise CLIError(f"--mc-steps / --mc-episodes: the Monte Carlo would run {n:.3g} samples "
+                           f"({points} points x {args.mc_episodes} episodes x {args.mc_steps} steps), beyond the "
+                           f"bound of {LIMITS['mc_samples']:.0e} (ask for less, or --force)")
+        # two runs, a few float64 arrays per (point, episode, step) while vmapped
+        check_budget(2 * 4 * 8 * n, "the Monte Carlo", args, "--mc-steps")
 
 
 def compute(args) -> dict:
@@ -118,8 +135,18 @@ def compute(args) -> dict:
         else:
             r = float(Q.required_bits(args.signal, args.tau, args.ts, J, args.estimator, gain, f,
                                       args.n_sigma, args.form))
+            if not math.isfinite(r):
+                raise CLIError(f"--signal / --tau / --ts: the {f} formula gives a non-finite resolution ({r}); "
+                               "the inputs are outside its range")
         row = {"label": _LABELS[args.estimator][f], "bits_real": r}
-        if r is not None:
+        if r is not None and r < 1:
+            # any encoder meets the rule: the real-valued R is no resolution to buy
+            row.update(bits=1, q_max=None, q_at_bits=float(Q.quantization_step(1)), exact_n_sigma_at_bits=None,
+                       note="any encoder meets the rule (R < 1)")
+        elif r is not None and r > MAX_BITS:
+            row.update(bits=None, q_max=None, q_at_bits=None, exact_n_sigma_at_bits=None,
+                       note=f"no encoder up to {MAX_BITS} bits meets the rule")
+        elif r is not None:
             n = int(Q.integer_bits(r))
             sig = float(Q.torque_noise_std(n, args.tau, args.ts, J, args.estimator, gain, "exact",
                                            args.form))
@@ -147,6 +174,10 @@ def _table(out: dict) -> str:
     lines = [head, "",
              f"{'formula':<50} {'R (real)':>9} {'R':>4} {'q max [rad]':>12} {'exact ' + format(i['n_sigma'], 'g') + 'σ at R [N m]':>20}"]
     for row in out["results"].values():
+        if row.get("note"):
+            shown = "< 1" if row["bits_real"] < 1 else f"> {MAX_BITS}"
+            lines.append(f"{row['label']:<50} {shown:>9} {row['bits'] or 'n/a':>4}  ({row['note']})")
+            continue
         if row["bits"] is None:
             lines.append(f"{row['label']:<50} {'n/a':>9}  (paper (10) hard-codes 3 sigma)")
             continue
@@ -209,9 +240,21 @@ def _plot(args, out: dict) -> dict:
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(args.plot, dpi=120)
+    fig.savefig(_plot_file(args.plot), dpi=120)
     plt.close(fig)
     return info
+
+
+def _plot_file(target) -> str:
+    """``--plot``: a directory gets encoder_noise.png inside; a file name is used as is."""
+    from pathlib import Path
+
+    from cio_jax.cli._options import PlotDir
+
+    if isinstance(target, PlotDir):
+        Path(target).mkdir(parents=True, exist_ok=True)
+        return str(Path(target) / "encoder_noise.png")
+    return str(target)
 
 
 def run(args) -> int:
@@ -221,11 +264,13 @@ def run(args) -> int:
     with jax.enable_x64(True):  # quantisation variances need float64; scoped, not global
         out = compute(args)
         if args.plot:
-            out["plot"] = {"file": args.plot, **_plot(args, out)}
+            with progress(1, "encoder Monte Carlo (compiles first)", args, unit="plot") as bar:
+                out["plot"] = {"file": _plot_file(args.plot), **_plot(args, out)}
+                bar.update(1)
     if args.json:
-        print(json.dumps(out, indent=1))
+        print_json(out)
     else:
         print(_table(out))
         if args.plot:
-            print(f"\nplot written to {args.plot}")
+            print(f"\nplot written to {out['plot']['file']}")
     return 0

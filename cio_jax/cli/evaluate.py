@@ -18,6 +18,9 @@ NEES.  Runs in float64.  See docs/ekf.md.
 from __future__ import annotations
 
 import argparse
+
+from cio_jax.cli._options import (add_episodes, add_plot, add_quiet, add_vehicle, fmt_metric, input_file,
+                                  nonneg_float, positive_float, progress)
 from cio_jax.errors import CLIError
 
 
@@ -28,25 +31,27 @@ def register(subparsers) -> None:
         description=__doc__.split("\n")[0] + "  See docs/ekf.md.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument("log", metavar="LOG.h5", help="flight log (cio_jax.flightlog schema) with truth")
+    p.add_argument("log", metavar="LOG.h5", type=input_file, help="flight log (cio_jax.flightlog schema) with truth")
     p.add_argument("--events", choices=("auto", "truth", "detector"), default="auto",
                    help="collision source: auto = detector if the log has encoders and rotor data, else truth")
     p.add_argument("--when", choices=("after", "end", "onset"), default="after",
                    help="which samples of a contact get the pseudo-measurement")
-    p.add_argument("--delay", type=float, default=0.0, metavar="S",
+    p.add_argument("--delay", type=nonneg_float, default=0.0, metavar="S",
                    help="apply each collision update S seconds later (lets an unsaturated impact "
                         "spike pass through the acceleration state first; see docs/ekf.md)")
     p.add_argument("--contact", choices=("parallel", "normal"), default="parallel",
                    help="parallel: the paper's 3-D update (14, 15); normal: 1-D N^T v = 0")
     p.add_argument("--attitude", choices=("auto", "on", "off"), default="auto",
                    help="fuse /imu/attitude (auto: when the log has it)")
-    p.add_argument("--accel-limit", type=float, default=None, metavar="MS2",
+    p.add_argument("--accel-limit", type=positive_float, default=None, metavar="MS2",
                    help="accelerometer saturation: samples with |a_i| >= limit are skipped")
-    p.add_argument("--gyro-limit", type=float, default=None, metavar="RADS",
+    p.add_argument("--gyro-limit", type=positive_float, default=None, metavar="RADS",
                    help="gyro saturation: samples with |w_i| >= limit are skipped")
-    p.add_argument("--episodes", type=int, default=None, metavar="N", help="evaluate the first N episodes")
-    p.add_argument("--json", action="store_true", help="print the metrics as JSON")
-    p.add_argument("--plot", metavar="DIR", default=None, help="write figures into DIR")
+    add_episodes(p, "episodes to evaluate: N, A:B, A:, :B or i,j,k (default: all; ':4' = the first four)")
+    add_vehicle(p, "vehicle TOML for --events detector (default: the log's vehicle_toml); --config is an alias")
+    p.add_argument("--json", action="store_true", help="print the metrics as JSON (undefined metrics: null)")
+    add_plot(p, "write figures into DIR")
+    add_quiet(p)
     p.set_defaults(func=_run)
 
 
@@ -62,16 +67,18 @@ def _run(args) -> int:
     from cio_jax.ekf import evaluate_log, plot_evaluation, run_batch
     from cio_jax.io import read_log
 
-    if not (np.isfinite(args.delay) and args.delay >= 0):
-        raise CLIError(f"--delay: expected a finite number >= 0, got {args.delay}")
-    if args.episodes is not None and args.episodes < 1:
-        raise CLIError(f"--episodes: expected an integer >= 1, got {args.episodes}")
-    for flag, v in (("--accel-limit", args.accel_limit), ("--gyro-limit", args.gyro_limit)):
-        if v is not None and not (np.isfinite(v) and v > 0):
-            raise CLIError(f"{flag}: expected a finite number > 0, got {v}")
-    log = read_log(args.log)
-    if args.episodes is not None:
-        log = log.episodes(slice(0, args.episodes))
+    from cio_jax.cli._common import check_rotors, check_time, read_log_selected
+
+    log = read_log_selected(args.log, args.episodes)
+    check_time(log, "cio evaluate")
+    if args.vehicle:
+        from cio_jax.cli._common import load_vehicle
+
+        cfg, _ = load_vehicle(args.vehicle, log, args, "cio evaluate")
+        check_rotors(cfg, log)
+        log = log.replace(vehicle_toml=cfg.to_toml())
+    elif log.vehicle_toml:
+        check_rotors(log.vehicle(), log, "/@vehicle_toml")
     use_att = {"auto": log.attitude is not None, "on": True, "off": False}[args.attitude]
     if use_att and log.attitude is None:
         raise CLIError("--attitude on: the log has no /imu/attitude")
@@ -80,8 +87,10 @@ def _run(args) -> int:
                             accel_limit=np.inf if args.accel_limit is None else args.accel_limit,
                             gyro_limit=np.inf if args.gyro_limit is None else args.gyro_limit)
     runner = jax.jit(run_batch, static_argnums=0)
-    res = evaluate_log(log, events=args.events, config=config, params=params, runner=runner,
-                       when=args.when, delay_s=args.delay)
+    with progress(1, "evaluate (compiles first)", args, unit="run") as bar:
+        res = evaluate_log(log, events=args.events, config=config, params=params, runner=runner,
+                           when=args.when, delay_s=args.delay)
+        bar.update(1)
     if args.plot:
         res["metrics"]["plots"] = plot_evaluation(res, args.plot)
     m = res["metrics"]
@@ -94,15 +103,18 @@ def _run(args) -> int:
     rows = [("velocity RMSE [m/s]", "vel_rmse"), ("  within 1 s after collisions", "vel_rmse_after_collision"),
             ("  last 10 % of the run", "vel_rmse_final"), ("drift rate [m/s per s]", "vel_drift_rate"),
             ("velocity NEES (mean, 3 dof)", "vel_nees_mean"), ("  fraction inside 95 % bounds", "vel_nees_inside")]
+    reasons = {"vel_rmse_after_collision": "no collision updates"}
     for label, key in rows:
-        a, b = m.get(f"{key}_cio"), m.get(f"{key}_imu")
-        if a is None:
+        if f"{key}_cio" not in m:
             continue
-        print(f"{label:32s}{a:10.4f}{b:10.4f}")
+        a, b = m.get(f"{key}_cio"), m.get(f"{key}_imu")
+        why = reasons.get(key, "undefined")
+        print(f"{label:32s}{fmt_metric(a, '10.4f', why):>10s}{fmt_metric(b, '10.4f', why):>10s}")
     for mode in ("flying", "rolling"):
         if mode in m:
             mm = m[mode]
-            print(f"{mode + ' velocity RMSE':32s}{mm['vel_rmse_cio']:10.4f}{mm['vel_rmse_imu']:10.4f}")
+            print(f"{mode + ' velocity RMSE':32s}{fmt_metric(mm['vel_rmse_cio'], '10.4f', 'no samples'):>10s}"
+                  f"{fmt_metric(mm['vel_rmse_imu'], '10.4f', 'no samples'):>10s}")
     if "vel_nees_bounds" in m:
         lo, hi = m["vel_nees_bounds"]
         print(f"NEES 95 % bounds for the average of {m['n_episodes']} episodes: [{lo:.3f}, {hi:.3f}]")

@@ -6,6 +6,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from cio_jax.cli._common import print_json
+from cio_jax.cli._options import (H5_SUFFIXES, LIMITS, add_force, add_quiet, input_file, name_or_file, output_file,
+                                  positive_float, progress, text_file, vehicle_file)
 
 DEFAULT_MAPPINGS = {"ulog": "px4_ulog", "rosbag": "ros_imu", "csv": "flight_csv"}
 
@@ -20,17 +22,34 @@ def register(sub) -> None:
     for fmt, what in (("ulog", "PX4 ULog file (.ulg)"), ("rosbag", "ROS 1 .bag or ROS 2 bag directory/.mcap"),
                       ("csv", "CSV file with a header row")):
         q = fmts.add_parser(fmt, help=f"import a {what}")
-        q.add_argument("input", metavar="INPUT", help=what)
-        q.add_argument("--out", required=True, metavar="LOG.h5", help="output flight log (HDF5)")
-        q.add_argument("--mapping", metavar="TOML", default=DEFAULT_MAPPINGS[fmt],
+        q.add_argument("input", metavar="INPUT", help=what,
+                       type={"csv": text_file, "ulog": input_file}.get(fmt, _path_in))
+        q.add_argument("--out", required=True, metavar="LOG.h5", help="output flight log (HDF5)",
+                       type=output_file(*H5_SUFFIXES))
+        q.add_argument("--mapping", metavar="TOML", default=DEFAULT_MAPPINGS[fmt], type=name_or_file,
                        help=f"mapping config: a file, or a built-in name in data/mappings/ "
                             f"(default: {DEFAULT_MAPPINGS[fmt]})")
-        q.add_argument("--vehicle", metavar="FILE",
+        q.add_argument("--vehicle", "--config", dest="vehicle", metavar="FILE", type=vehicle_file,
                        help="vehicle config TOML to store with the log (overrides the mapping's 'vehicle'); "
-                            "'builtin' for the Rollocopter")
-        q.add_argument("--rate", type=float, metavar="HZ", help="resample onto a uniform grid (overrides rate_hz)")
+                            "'builtin' for the Rollocopter; --config is an alias")
+        q.add_argument("--rate", type=positive_float, metavar="HZ",
+                       help=f"resample onto a uniform grid (overrides rate_hz; at most {LIMITS['rate_hz']:g} Hz "
+                            "without --force)")
         q.add_argument("--json", action="store_true", help="print a machine-readable summary")
+        add_quiet(q)
+        add_force(q, f"--rate above {LIMITS['rate_hz']:g} Hz")
         q.set_defaults(func=run)
+
+
+def _path_in(text):
+    """A ROS 2 bag is a directory: accept an existing file or directory."""
+    import argparse
+
+    from cio_jax.cli._options import InputPath
+
+    if not Path(text).exists():
+        raise argparse.ArgumentTypeError(f"no such file or directory {text!r}")
+    return InputPath(text)
 
 
 def _mapping(args):
@@ -51,8 +70,9 @@ def _mapping(args):
 
         mp = dataclasses.replace(mp, vehicle_toml=load(None if args.vehicle == "builtin" else args.vehicle).to_toml())
     if args.rate is not None:
-        if not args.rate > 0:
-            raise CLIError(f"--rate: expected a rate > 0 Hz, got {args.rate}")
+        if args.rate > LIMITS["rate_hz"] and not args.force:
+            raise CLIError(f"--rate: {args.rate:g} Hz is above {LIMITS['rate_hz']:g} Hz, faster than any IMU "
+                           "logs (or --force)")
         mp = dataclasses.replace(mp, rate_hz=float(args.rate))
     return mp
 
@@ -64,10 +84,21 @@ def run(args) -> int:
 
     from cio_jax.io import import_csv, import_rosbag, import_ulog, write_log
 
+    import warnings
+
     mp = _mapping(args)
     fn = {"ulog": import_ulog, "rosbag": import_rosbag, "csv": import_csv}[args.format]
-    log = fn(args.input, mp)
-    out = write_log(args.out, log)
+    if args.format == "ulog":
+        from cio_jax.io._integrity import ulog_truncation
+
+        msg = ulog_truncation(args.input)
+        if msg:
+            warnings.warn(msg)
+    with progress(2, f"import {args.format}", args, unit="stage") as bar:
+        log = fn(args.input, mp)
+        bar.update(1)
+        out = write_log(args.out, log)
+        bar.update(1)
     dt = np.diff(log.time[0])
     summary = {
         "out": str(out), "source": log.source, "samples": log.n_steps,

@@ -5,6 +5,8 @@ from __future__ import annotations
 import time
 
 from cio_jax.cli._common import enable_x64, print_json, progress_bar
+from cio_jax.cli._options import (H5_SUFFIXES, LIMITS, add_force, add_json, add_quiet, add_vehicle, check_budget, check_disk,
+                                  count, estimate_log_bytes, name_or_file, output_file, seed)
 from cio_jax.sim.scenarios import FAMILIES
 
 
@@ -13,18 +15,36 @@ def register(sub) -> None:
         "simulate", help="simulate episodes (MuJoCo) into an HDF5 flight log",
         description="Scenario families: " + ", ".join(FAMILIES) + " (default: wall = flying wall collisions), "
                     "or a TOML file with a [scenario] table (see docs/simulation.md).")
-    p.add_argument("--scenario", default="wall", metavar="NAME|FILE",
+    p.add_argument("--scenario", default="wall", metavar="NAME|FILE", type=name_or_file,
                    help="one of: " + ", ".join(FAMILIES) + "; or a scenario .toml file")
-    p.add_argument("--episodes", type=int, default=64)
+    p.add_argument("--episodes", type=count(1), default=64, help="episodes to simulate")
     p.add_argument("--backend", choices=("native", "mjx"), default="native")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--config", metavar="FILE", help="vehicle TOML (default: built-in Rollocopter)")
-    p.add_argument("--chunk", type=int, default=256, help="episodes simulated (and written) per chunk")
-    p.add_argument("--encoder-bits", type=int, default=None,
+    p.add_argument("--seed", type=seed, default=0, help="PRNG seed (0 .. 2^32-1)")
+    add_vehicle(p)
+    p.add_argument("--chunk", type=count(1), default=256, help="episodes simulated (and written) per chunk")
+    p.add_argument("--encoder-bits", type=count(1, 32), default=None,
                    help="encoder resolution R (2^R counts/rev; default 12, or the scenario file's [sensors])")
-    p.add_argument("--out", required=True, metavar="FILE.h5")
-    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--out", required=True, metavar="FILE.h5", type=output_file(*H5_SUFFIXES))
+    add_json(p)
+    add_quiet(p)
+    add_force(p, f"more than {LIMITS['episodes']:.0e} episodes or chunks beyond half the available RAM")
     p.set_defaults(func=run)
+
+
+def check_request(args, n_steps: int, n_rotors: int, what: str = "simulate") -> None:
+    """Refuse a simulation whose output cannot fit on disk or whose chunk cannot fit in
+    memory (estimated before anything runs)."""
+    from cio_jax.errors import CLIError
+
+    if args.episodes > LIMITS["episodes"] and not args.force:
+        raise CLIError(f"--episodes: {args.episodes} episodes is beyond the bound of {LIMITS['episodes']:.0e} "
+                       "per command (split the sweep, or --force)")
+    chunk = min(args.chunk, args.episodes)
+    # a chunk lives a few times over (simulator records, sensor models, the log)
+    check_budget(4 * estimate_log_bytes(chunk, n_steps, n_rotors), f"a chunk of {chunk} episodes x {n_steps} "
+                 "samples", args, "--chunk")
+    check_disk(args.out, estimate_log_bytes(args.episodes, n_steps, n_rotors),
+               f"{args.episodes} episodes x {n_steps} samples")
 
 
 def run(args) -> int:
@@ -35,18 +55,18 @@ def run(args) -> int:
     from cio_jax.sim.core import SimSettings
     from cio_jax.sim.scenarios import load_scenario
 
-    if args.episodes < 1:
-        raise CLIError(f"--episodes: expected an integer >= 1, got {args.episodes}")
-    if args.chunk < 1:
-        raise CLIError(f"--chunk: expected an integer >= 1, got {args.chunk}")
+    from cio_jax.sim.api import n_steps_for
+
     enable_x64()
-    cfg = model.load(args.config)
+    cfg = model.load(None if args.vehicle == "builtin" else args.vehicle)
     scenario, sensors = load_scenario(args.scenario)
     if args.encoder_bits is not None:
         sensors = {**sensors, "encoder_bits": args.encoder_bits}
     spec, sensor_params = sensors_from_dict(sensors, source=args.scenario)
     settings = SimSettings(sensors=spec)
-    update, close = progress_bar(args.episodes, f"simulate {scenario.family}", not args.json and args.episodes > args.chunk)
+    check_request(args, n_steps_for(scenario, settings), cfg.n_rotors)
+    update, close = progress_bar(args.episodes, f"simulate {scenario.family}",
+                                 not (args.json or args.quiet) and args.episodes > args.chunk)
     t0 = time.perf_counter()
     try:
         summary = simulate_to_file(args.out, cfg, scenario, args.episodes, backend=args.backend, seed=args.seed,

@@ -3,12 +3,12 @@ from free flight; ``cio sysid stand CSV``: thrust-stand PWM/RPM -> thrust maps."
 
 from __future__ import annotations
 
-import os
-import sys
-import tempfile
 from pathlib import Path
 
-from cio_jax.cli._common import enable_x64, print_json
+from cio_jax.cli._common import check_rotors, check_time, enable_x64, print_json, read_log_selected
+from cio_jax.cli._options import (add_episodes, add_plot, add_quiet, add_vehicle, check_output, count, input_file,
+                                  output_file,
+                                  progress, text_file)
 
 
 def register(sub) -> None:
@@ -17,52 +17,36 @@ def register(sub) -> None:
     what = p.add_subparsers(dest="what", metavar="WHAT")
     what.required = True
     q = what.add_parser("thrust", help="fit C_T, C_Q (or the PWM -> thrust map) from the free-flight part of a log")
-    q.add_argument("log", metavar="LOG.h5", help="flight log (cio_jax.flightlog schema)")
-    q.add_argument("--vehicle", metavar="FILE", help="vehicle config (default: the one stored in the log)")
+    q.add_argument("log", metavar="LOG.h5", type=input_file, help="flight log (cio_jax.flightlog schema)")
+    add_vehicle(q, "vehicle config (default: the one stored in the log); --config is an alias")
     q.add_argument("--inputs", choices=("auto", "speed", "pwm"), default="auto",
                    help="rotor inputs to fit from (default: speed if logged, else PWM)")
     q.add_argument("--motor-lag", action="store_true", help="also fit a first-order motor time constant")
     q.add_argument("--no-cq", action="store_true", help="hold C_Q at the vehicle's value")
-    q.add_argument("--window", type=int, default=10, metavar="N", help="samples per moment window (default 10)")
-    q.add_argument("--episodes", metavar="I:J", help="use only these episodes (python slice, e.g. 0:10)")
+    q.add_argument("--window", type=count(2), default=10, metavar="N", help="samples per moment window (default 10)")
+    add_episodes(q, "use only these episodes: N, A:B, A:, :B or i,j,k (default: all)")
     q.add_argument("--no-truth-mask", action="store_true",
                    help="do not use /truth contact flags to exclude samples (rely on the outlier detector)")
-    q.add_argument("--vehicle-out", metavar="FILE",
+    q.add_argument("--vehicle-out", metavar="FILE", type=output_file(".toml"),
                    help="where to write the fitted vehicle config (default: LOG.fitted.toml beside the log)")
     q.add_argument("--json", action="store_true", help="print the report as JSON")
-    q.add_argument("--plot", metavar="DIR", help="write residual plots (PNG) into DIR")
-    q.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_plot(q, "write residual plots (PNG) into DIR")
+    add_quiet(q)
     q.set_defaults(func=run_thrust)
     s = what.add_parser("stand", help="fit PWM -> thrust and RPM -> thrust maps of thrust-stand CSV data")
-    s.add_argument("csv", nargs="+", metavar="CSV", help="thrust-stand CSV (columns weight[g], pwm, rpm1..rpm4, ...)")
-    s.add_argument("--rotors", type=int, default=4, help="motors on the stand (default 4)")
-    s.add_argument("--settle", type=int, default=3, help="samples a PWM level must hold before use (default 3)")
+    s.add_argument("csv", nargs="+", metavar="CSV", type=text_file, help="thrust-stand CSV (columns weight[g], pwm, rpm1..rpm4, ...)")
+    s.add_argument("--rotors", type=count(1, 64), default=4, help="motors on the stand (default 4)")
+    s.add_argument("--settle", type=count(1), default=3, help="samples a PWM level must hold before use (default 3)")
     s.add_argument("--json", action="store_true", help="print the report as JSON")
-    s.add_argument("--plot", metavar="DIR", help="write fit plots (PNG) into DIR")
+    add_plot(s, "write fit plots (PNG) into DIR")
+    add_quiet(s)
     s.set_defaults(func=run_stand)
 
 
-def _slice(text):
-    from cio_jax.errors import CLIError
-
-    try:
-        parts = [int(x) if x else None for x in text.split(":")]
-        if len(parts) == 1:
-            return slice(parts[0], parts[0] + 1)
-        return slice(*parts)
-    except (ValueError, TypeError):
-        raise CLIError(f"--episodes: expected I or I:J (python slice), got {text!r}") from None
-
-
 def _atomic_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    from cio_jax.cli._options import write_text_atomic
+
+    write_text_atomic(path, text, "--vehicle-out")
 
 
 def run_thrust(args) -> int:
@@ -72,32 +56,24 @@ def run_thrust(args) -> int:
     from cio_jax.model import load
     from cio_jax.sysid import FitOptions, fit_thrust
 
-    if args.window < 2:
-        raise CLIError(f"--window: expected >= 2 samples, got {args.window}")
-    log = read_log(args.log, episodes=_slice(args.episodes) if args.episodes else None)
-    cfg = load(args.vehicle) if args.vehicle else None
+    log = read_log_selected(args.log, args.episodes)
+    cfg = load(None if args.vehicle == "builtin" else args.vehicle) if args.vehicle else None
+    if cfg is not None:
+        check_rotors(cfg, log)
+    elif log.vehicle_toml:
+        check_rotors(log.vehicle(), log, "/@vehicle_toml")
+    check_time(log, "cio sysid thrust")
     opts = FitOptions(inputs=args.inputs, fit_cq=not args.no_cq, motor_lag=args.motor_lag, window=args.window,
                       use_truth=not args.no_truth_mask)
-    bar = None
-    if not args.quiet:  # on stderr: --json output on stdout stays clean
-        from tqdm import tqdm
-
-        bar = tqdm(total=opts.rounds, desc="sysid thrust (first round compiles)", unit="round",
-                   file=sys.stderr, leave=False)
-
-    def progress(rounds_done, n_rounds, iterations, loss):
-        if bar is not None:
-            bar.set_description("sysid thrust")
-            bar.n = rounds_done
-            bar.set_postfix(iterations=iterations, loss=f"{loss:.4g}")
-            bar.refresh()
-
-    try:
-        fit = fit_thrust(log, cfg, opts, progress=progress)
-    finally:
-        if bar is not None:
-            bar.close()
     out = Path(args.vehicle_out) if args.vehicle_out else Path(args.log).with_suffix(".fitted.toml")
+    if not args.vehicle_out:  # the default output: checked before the fit, like --vehicle-out
+        check_output(str(out), ".toml", flag="--vehicle-out (default: beside the log)")
+    with progress(opts.rounds, "sysid thrust (first round compiles)", args, unit="round") as bar:
+        def on_round(rounds_done, n_rounds, iterations, loss):
+            bar.set(rounds_done, "sysid thrust", iterations=iterations, loss=f"{loss:.4g}")
+
+        fit = fit_thrust(log, cfg, opts, progress=on_round)
+    _check_fit(fit)
     _atomic_text(out, "# Fitted by `cio sysid thrust` from " + str(args.log) + "\n" + fit.vehicle.to_toml())
     report = fit.to_dict()
     report["vehicle_out"] = str(out)
@@ -114,11 +90,40 @@ def run_thrust(args) -> int:
     return 0
 
 
+def _check_fit(fit) -> None:
+    """A fit whose parameters or residuals are not finite is an error, never a result
+    (a NaN cell in a CSV, values beyond the sensors' range)."""
+    import numpy as np
+
+    from cio_jax.errors import CLIError
+
+    d = fit.to_dict() if hasattr(fit, "to_dict") else fit.as_dict()
+    vals = {f"{k}": v.get("value") for k, v in d.get("parameters", {}).items()}
+    for key in ("residuals", "residual_rms_N"):
+        r = d.get(key)
+        if isinstance(r, dict):
+            vals.update({f"{key}.{k}": v for k, v in r.items()})
+        elif r is not None:
+            vals[key] = r
+    for name, v in vals.items():
+        try:
+            a = np.asarray(v, dtype=float)
+        except (TypeError, ValueError):
+            continue
+        if a.size and not np.isfinite(a).all():
+            src = getattr(fit, "source", None)
+            raise CLIError(f"{src + ': ' if src else ''}the fit gives a non-finite {name} "
+                           f"({a.ravel()[~np.isfinite(a.ravel())][0]}); check the data (NaN cells, values beyond "
+                           "the sensors' range) and the vehicle config")
+
+
 def run_stand(args) -> int:
     enable_x64()
     from cio_jax.sysid import fit_thrust_stand
 
     fits = [fit_thrust_stand(c, settle=args.settle, n_rotors=args.rotors) for c in args.csv]
+    for f in fits:
+        _check_fit(f)
     report = {"fits": [f.as_dict() for f in fits]}
     if args.plot:
         from cio_jax.sysid._report import plot_stand_fit

@@ -7,6 +7,7 @@ stream's ``fields`` are column names.  Empty cells are errors naming the column.
 from __future__ import annotations
 
 import csv
+import io
 from pathlib import Path
 
 import numpy as np
@@ -19,8 +20,9 @@ def read_csv_columns(path: str | Path, delimiter: str = ",") -> dict[str, np.nda
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"{p}: no such file")
-    with open(p, newline="") as fh:
-        rows = list(csv.reader(fh, delimiter=delimiter))
+    from cio_jax.model._validate import read_text  # UTF-8 (a BOM, as Excel writes, is fine), else one line
+
+    rows = list(csv.reader(io.StringIO(read_text(p, "CSV file"), newline=""), delimiter=delimiter))
     if not rows:
         raise LogImportError(f"{p}: empty file (expected a header row)")
     header = [h.strip() for h in rows[0]]

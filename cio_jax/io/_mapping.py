@@ -284,12 +284,15 @@ def parse_mapping(data: Mapping[str, Any], *, origin: str = "<mapping>", base_di
     return ImportMapping(fmt, streams, rate, ref, gap, vehicle_toml, source, start, end, dict(csv), dict(data), origin)
 
 
+from cio_jax.model._validate import read_text  # noqa: E402  (UTF-8 check naming the file)
+
+
 def load_mapping(path: str | Path, *, format: str | None = None) -> ImportMapping:
     p = Path(path)
     if not p.is_file():
         raise ConfigError(f"--mapping: no such file {str(p)!r}")
     try:
-        data = tomllib.loads(p.read_text())
+        data = tomllib.loads(read_text(p, "mapping config"))
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{p}: not valid TOML ({e})") from None
     return parse_mapping(data, origin=str(p), base_dir=p.parent, format=format)
@@ -426,6 +429,9 @@ def build_log(mapping: ImportMapping, raw: dict[str, RawStream], *, input_path: 
         raise LogImportError(f"{input_path}: the streams do not overlap in time: {spans}")
     if mapping.rate_hz is not None:
         n = int(math.floor((t1 - t0) * mapping.rate_hz + 1e-9)) + 1
+        from cio_jax.io._integrity import check_grid_size  # before allocating (docs/cli.md, bounds)
+
+        check_grid_size(n, sum(c[1].shape[-1] for c in conv.values()), mapping.rate_hz, input_path)
         grid = t0 + np.arange(n) / mapping.rate_hz
     else:
         tr = conv[mapping.reference][0]

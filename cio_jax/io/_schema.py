@@ -321,6 +321,9 @@ def validate(log: FlightLog) -> FlightLog:
         if log.truth.normal is not None:
             _check_norms("/truth/normal", log.truth.normal, allow_zero=True)
     _check_metadata(log.vehicle_toml, log.generator_json, log.source, r)
+    from cio_jax.io._timing import check_plausible  # values beyond any sensor's range (docs/cli.md)
+
+    check_plausible(log)
     return log
 
 

@@ -32,3 +32,35 @@ def sample_time(log, purpose: str = "this command") -> float:
                           f"(t = {t[e, k]:.6g} s; median T_s = {dt:.6g} s, tolerance {DT_TOLERANCE:.0%}); "
                           f"{purpose} needs one sample time (re-import with a fixed rate_hz, or cut the log)")
     return dt
+
+
+# Magnitudes beyond any sensor's range: finite, but not a measurement (a unit error,
+# a corrupt file, or a sentinel such as 1e200).  The limits are far above every
+# real sensor (accelerometers saturate at <= 400 g ~ 4e3 m/s^2, gyros at <= 70 rad/s),
+# so a legitimate log never trips them.
+PLAUSIBLE = {
+    "/imu/accel": (1e5, "m/s^2"),
+    "/imu/gyro": (1e4, "rad/s"),
+    "/rotor/speed": (1e5, "rev/s"),
+    "/rotor/pwm": (1e6, "us"),
+    "/time": (1e11, "s"),
+}
+
+
+def check_plausible(log) -> None:
+    """``SchemaError`` naming the field, episode and sample of a value beyond any
+    sensor's range (``PLAUSIBLE``)."""
+    from cio_jax.io._schema import get_field
+
+    for path, (lim, unit) in PLAUSIBLE.items():
+        try:
+            x = get_field(log, path)
+        except (KeyError, AttributeError):
+            continue
+        if x is None:
+            continue
+        a = np.abs(np.asarray(x, np.float64))
+        if a.size and float(a.max()) > lim:
+            idx = tuple(int(i) for i in np.unravel_index(int(np.argmax(a)), a.shape))
+            raise SchemaError(f"{path}: value {float(np.asarray(x)[idx])!r} {unit} at index {list(idx)} is beyond any "
+                              f"sensor's range (|x| <= {lim:g} {unit}); check the units or the file")
