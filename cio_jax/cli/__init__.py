@@ -137,6 +137,13 @@ def main(argv: list[str] | None = None) -> int:
     except UnicodeDecodeError as e:
         print(f"{prog}: error: an input is not UTF-8 text ({e.reason} at byte {e.start})", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # `cio ... | head`: the reader left; not an error to report
+        try:
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+        except (OSError, ValueError):
+            pass
+        return 141
     except OSError as e:
         print(f"{prog}: error: {_os_error(e)}", file=sys.stderr)
         return 2

@@ -98,13 +98,17 @@ def _check_fit(fit) -> None:
     from cio_jax.errors import CLIError
 
     d = fit.to_dict() if hasattr(fit, "to_dict") else fit.as_dict()
-    vals = {f"{k}": v.get("value") for k, v in d.get("parameters", {}).items()}
-    for key in ("residuals", "residual_rms_N"):
-        r = d.get(key)
-        if isinstance(r, dict):
-            vals.update({f"{key}.{k}": v for k, v in r.items()})
-        elif r is not None:
-            vals[key] = r
+    vals = {}
+
+    def walk(x, path):
+        if isinstance(x, dict):
+            for k, v in x.items():
+                key = f"{path}.{k}" if path else str(k)
+                if k == "value" or str(k).startswith(("residual", "rms")):
+                    vals[key] = v
+                walk(v, key)
+
+    walk(d, "")
     for name, v in vals.items():
         try:
             a = np.asarray(v, dtype=float)

@@ -145,6 +145,7 @@ class LogWriter:
         if self._meta:
             chunk = chunk.replace(**self._meta)
         validate(chunk)
+        self._check_room(chunk)
         try:
             if self._sig is None:
                 self._sig = _signature(chunk)
@@ -157,7 +158,7 @@ class LogWriter:
                 ds.resize(e1, axis=0)
                 ds[e0:e1] = get_field(chunk, f.path)
         except OSError as e:
-            self._abort()
+            self._abort(neutralise=True)
             raise _write_error(self.path, e) from None
         except BaseException:
             self._abort()
@@ -193,6 +194,13 @@ class LogWriter:
             raise SchemaError(f"{self.path}: no episodes were appended; nothing written")
         try:
             self._h5.close()
+        except OSError as e:
+            self._abort(neutralise=True)
+            raise _write_error(self.path, e) from None
+        except BaseException:
+            self._abort(neutralise=True)
+            raise
+        try:
             os.chmod(self._tmp, _umask_mode())
             os.replace(self._tmp, self.path)
         except OSError as e:
@@ -202,8 +210,55 @@ class LogWriter:
             self._tmp.unlink(missing_ok=True)
             raise
 
-    def _abort(self) -> None:
+    def _check_room(self, chunk: FlightLog) -> None:
+        """Refuse a chunk that cannot fit (process file-size limit, free disk space)
+        before writing it: HDF5 does not recover from a failed write (it retries its
+        buffers on every close and can crash the interpreter)."""
+        import errno
+
+        nbytes = sum(int(np.asarray(get_field(chunk, f.path)).nbytes) for f in present_fields(chunk))
+        need = int(1.05 * nbytes) + (256 << 10)   # chunk index, attributes, metadata
+        total = getattr(self, "_bytes", 0) + need
+        try:
+            import resource
+
+            soft = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+            if soft == resource.RLIM_INFINITY:
+                soft = None
+        except (ImportError, ValueError, OSError):
+            soft = None
+        if soft is not None and total > soft:
+            self._abort()
+            raise _write_error(self.path, OSError(errno.EFBIG, "file too large")) from None
+        try:
+            st = os.statvfs(self._tmp.parent)
+            free = st.f_bavail * st.f_frsize
+        except OSError:
+            free = None
+        if free is not None and need > free:
+            self._abort()
+            raise _write_error(self.path, OSError(errno.ENOSPC, "no space left")) from None
+        self._bytes = total
+
+    def _neutralise(self) -> None:
+        """After a failed write (disk full, EFBIG) HDF5 keeps dirty buffers it retries on
+        every close and at exit, and crashes the interpreter.  Point its file
+        descriptor at /dev/null, so those writes succeed into nothing; the temporary
+        is removed anyway."""
+        try:
+            fd = self._h5.id.get_vfd_handle()
+            null = os.open(os.devnull, os.O_RDWR)
+            try:
+                os.dup2(null, fd)
+            finally:
+                os.close(null)
+        except Exception:
+            pass
+
+    def _abort(self, neutralise: bool = False) -> None:
         self._done = True
+        if neutralise:
+            self._neutralise()
         try:
             self._h5.close()
         except Exception:  # a failed flush on close (disk full): the temporary goes anyway

@@ -1,0 +1,413 @@
+"""The CLI contract (docs/cli.md, issue 14): a bad-input corpus generated at test time.
+
+Every bad case, one per failure class and per subcommand, must give exit code 2, ONE
+message line on stderr naming the problem, no traceback, and leave the working
+directory exactly as it was (no file at --out or beside it, an existing file intact).
+The corpus runs in-process (``cio_jax.cli.main``); subprocesses only for signals and
+the file-size limit.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from cio_jax import model
+from cio_jax.cli import main
+from cio_jax.errors import ConfigError, SchemaError
+from cio_jax.io import FlightLog, Truth, read_log, write_log
+
+BUILTIN = model.default()
+ROTORS8 = BUILTIN.n_rotors
+
+
+# --------------------------------------------------------------------------- fixtures
+
+def _log(E=2, T=60, *, gap=False, accel_spike=None, collisions=True, vehicle=BUILTIN) -> FlightLog:
+    rng = np.random.default_rng(1)
+    t = np.tile(np.arange(T) * 0.01, (E, 1))
+    if gap:
+        t[:, T // 2:] += 1.0  # a 1 s hole in /time
+    quat = np.zeros((E, T, 4)); quat[..., 0] = 1.0
+    coll = np.zeros((E, T), bool)
+    if collisions:
+        coll[:, 20:25] = True
+    normal = np.zeros((E, T, 3)); normal[coll] = [1.0, 0.0, 0.0]
+    accel = rng.normal(0, 0.1, (E, T, 3)) + [0, 0, 9.81]
+    truth = Truth(position=np.zeros((E, T, 3)), velocity=np.zeros((E, T, 3)), quat=quat,
+                  angular_velocity=np.zeros((E, T, 3)), in_collision=coll, normal=normal,
+                  contact_force=np.zeros((E, T, 3)))
+    return FlightLog(time=t, accel=accel, gyro=rng.normal(0, 0.01, (E, T, 3)),
+                     mode=np.zeros((E, T), np.int8),
+                     encoder_counts=np.zeros((E, T, 2), np.int64), counts_per_rev=4096,
+                     rotor_speed=np.full((E, T, vehicle.n_rotors), 110.0), truth=truth,
+                     vehicle_toml=vehicle.to_toml(), generator_json="{}", source="test")
+
+
+def _stand_csv(nan_cell=False) -> str:
+    rows = ["weight[g],pwm,vbat[V],rpm1,rpm2,rpm3,rpm4"]
+    for lvl in range(0, 8):
+        pwm = lvl * 8000
+        rpm = 0 if lvl == 0 else 4000 + 2500 * lvl
+        w = 0.0 if lvl == 0 else 1.2e-7 * 4 * rpm ** 2 / 9.81 * 1e3 / 3600
+        for k in range(6):
+            rows.append(f"{w + 0.01 * k:.4f},{pwm},3.9,{rpm},{rpm},{rpm},{rpm}")
+    if nan_cell:  # one NaN load-cell reading in a steady sample (level 4, its 5th sample)
+        rows[1 + 4 * 6 + 4] = "nan," + rows[1 + 4 * 6 + 4].split(",", 1)[1]
+    return "\n".join(rows) + "\n"
+
+
+def _flight_csv(n=200) -> str:
+    head = "t_ms,ax,ay,az,gx,gy,gz," + ",".join(f"rpm{i}" for i in range(1, 9))
+    lines = [head]
+    for k in range(n):
+        lines.append(f"{k * 10},0,0,1,0,0,0," + ",".join(["6000"] * 8))
+    return "\n".join(lines) + "\n"
+
+
+def _vehicle_toml(**edits) -> str:
+    text = BUILTIN.to_toml()
+    for old, new in edits.items():
+        assert old in text, old
+        text = text.replace(old, new)
+    return text
+
+
+@pytest.fixture(scope="module")
+def corpus(tmp_path_factory):
+    d = tmp_path_factory.mktemp("corpus")
+    write_log(d / "log.h5", _log())
+    write_log(d / "gap.h5", _log(gap=True))
+    # absurd IMU samples: written behind the writer's back (the reader must flag them)
+    write_log(d / "spike.h5", _log())
+    with h5py.File(d / "spike.h5", "r+") as h:
+        a = h["/imu/accel"][...]
+        a[0, 5, 0] = 1e200
+        h["/imu/accel"][...] = a
+    v4 = _vehicle_toml(**{
+        "azimuth_deg = [-45.0, 45.0, 135.0, -135.0, 45.0, -45.0, -135.0, 135.0]": "azimuth_deg = [-45.0, 45.0, 135.0, -135.0]",
+        "layer = [1, 1, 1, 1, -1, -1, -1, -1]": "layer = [1, 1, 1, 1]",
+        "spin = [1, -1, 1, -1, -1, 1, -1, 1]": "spin = [1, -1, 1, -1]"})
+    (d / "v4.toml").write_text(v4)
+    (d / "good.toml").write_text(BUILTIN.to_toml())
+    (d / "latin1.toml").write_bytes(BUILTIN.to_toml().replace('name = "rollocopter"', 'name = "caf\xe9"').encode("latin-1"))
+    (d / "inertia.toml").write_text(_vehicle_toml(**{"body_inertia = [0.09, 0.074, 0.09]": "body_inertia = [0.5, 0.074, 0.09]"}))
+    (d / "huge.toml").write_text(_vehicle_toml(**{"diameter = 0.2286": "diameter = 1e100"}))
+    (d / "weak.toml").write_text(_vehicle_toml(**{"max_speed = 200.0": "max_speed = 20.0"}))
+    (d / "quote.toml").write_text(_vehicle_toml(**{'name = "rollocopter"': 'name = "rollo\\"copter\\\\ <x&y>"'}))
+    (d / "binary.csv").write_bytes(bytes(range(256)) * 4)
+    (d / "stand.csv").write_text(_stand_csv())
+    (d / "stand_bom.csv").write_bytes(b"\xef\xbb\xbf" + _stand_csv().encode())
+    (d / "stand_nan.csv").write_text(_stand_csv(nan_cell=True))
+    (d / "flight.csv").write_text(_flight_csv())
+    (d / "existing.h5").write_bytes(b"precious bytes")
+    (d / "plotfile").write_text("not a directory")
+    (d / "outdir").mkdir()
+    (d / "scenario_latin1.toml").write_bytes('[scenario]\nfamily = "wall"\n# caf\xe9\n'.encode("latin-1"))
+    return d
+
+
+def _snapshot(d: Path) -> dict:
+    return {str(p.relative_to(d)): (p.read_bytes() if p.is_file() else None) for p in sorted(d.rglob("*"))}
+
+
+def _run(capsys, argv):
+    rc = main([str(a) for a in argv])
+    cap = capsys.readouterr()
+    return rc, cap.out, cap.err
+
+
+# --------------------------------------------------------------------------- the corpus
+# (class, argv with {d} for the corpus directory, a fragment the one line must contain)
+
+CASES = [
+    # 1. an output that would destroy an input
+    ("1", ["sysid", "thrust", "{d}/log.h5", "--vehicle", "{d}/good.toml", "--vehicle-out", "{d}/good.toml"], "would destroy the input"),
+    ("1", ["import", "ulog", "{d}/existing.h5", "--out", "{d}/existing.h5"], "would destroy the input"),
+    ("1", ["import", "csv", "{d}/flight.csv", "--out", "{d}/flight.csv"], "--out"),
+    ("1", ["simulate", "--scenario", "{d}/scenario_latin1.toml", "--out", "{d}/scenario_latin1.toml"], "--"),
+    # 3. write failures, checked before the work
+    ("3", ["simulate", "--episodes", "1", "--out", "{d}/outdir"], "is a directory"),
+    ("3", ["demo", "--episodes", "1", "--out", "{d}/nodir/x.h5"], "does not exist"),
+    ("3", ["import", "csv", "{d}/flight.csv", "--out", "{d}/outdir"], "is a directory"),
+    ("3", ["detect", "{d}/log.h5", "--plot", "{d}/plotfile"], "expected a directory"),
+    ("3", ["evaluate", "{d}/log.h5", "--plot", "{d}/plotfile"], "expected a directory"),
+    ("3", ["sysid", "thrust", "{d}/log.h5", "--vehicle-out", "{d}/nodir/fit.toml"], "--vehicle-out"),
+    ("3", ["sysid", "stand", "{d}/stand.csv", "--plot", "{d}/plotfile"], "expected a directory"),
+    ("3", ["encoder", "--ts", "0.01", "--tau", "0.1", "--signal", "0.05", "--plot", "{d}/noise.jpg"], "unsupported plot format"),
+    # 4. unbounded requests
+    ("4", ["simulate", "--episodes", "1000000000", "--out", "{d}/big.h5"], "--episodes"),
+    ("4", ["simulate", "--episodes", "200000", "--chunk", "200000", "--out", "{d}/big.h5"], "memory"),
+    ("4", ["demo", "--episodes", "1e9", "--out", "{d}/big.h5"], "--episodes"),
+    ("4", ["import", "csv", "{d}/flight.csv", "--rate", "1e9", "--out", "{d}/big.h5"], "--rate"),
+    ("4", ["import", "csv", "{d}/flight.csv", "--rate", "1e13", "--force", "--out", "{d}/big.h5"], "memory"),
+    ("4", ["encoder", "--ts", "0.01", "--tau", "0.1", "--signal", "0.05", "--plot", "{d}/outdir", "--mc-steps", "1e9"], "--mc-steps"),
+    # 5. text that is not UTF-8
+    ("5", ["vehicle", "--vehicle", "{d}/latin1.toml"], "not UTF-8"),
+    ("5", ["simulate", "--scenario", "{d}/scenario_latin1.toml", "--out", "{d}/s.h5"], "not UTF-8"),
+    ("5", ["import", "csv", "{d}/binary.csv", "--out", "{d}/b.h5"], "binary"),
+    ("5", ["import", "csv", "{d}/flight.csv", "--mapping", "{d}/latin1.toml", "--out", "{d}/b.h5"], "not UTF-8"),
+    ("5", ["sysid", "stand", "{d}/binary.csv"], "binary"),
+    ("5", ["detect", "{d}/log.h5", "--config", "{d}/latin1.toml"], "not UTF-8"),
+    # 6. NaN and nonsense options
+    ("6", ["detect", "{d}/log.h5", "--threshold", "nan"], "--threshold"),
+    ("6", ["detect", "{d}/log.h5", "--tau", "nan"], "--tau"),
+    ("6", ["detect", "{d}/log.h5", "--wheel-weight", "nan"], "--wheel-weight"),
+    ("6", ["detect", "{d}/log.h5", "--threshold", "inf"], "--threshold"),
+    ("6", ["detect", "{d}/log.h5", "--threshold-off", "3"], "--threshold-off"),
+    ("6", ["detect", "{d}/log.h5", "--threshold-off", "-1"], "--threshold-off"),
+    ("6", ["detect", "{d}/log.h5", "--min-duration", "-1"], "--min-duration"),
+    ("6", ["detect", "{d}/log.h5", "--episodes", "::0"], "--episodes"),
+    ("6", ["demo", "--threshold", "-1", "--out", "{d}/d.h5"], "--threshold"),
+    ("6", ["simulate", "--seed", "-1", "--out", "{d}/s.h5"], "--seed"),
+    ("6", ["simulate", "--seed", str(2 ** 80), "--out", "{d}/s.h5"], "--seed"),
+    ("6", ["import", "csv", "{d}/flight.csv", "--rate", "inf", "--out", "{d}/s.h5"], "--rate"),
+    ("6", ["sysid", "stand", "{d}/stand.csv", "--rotors", "0"], "--rotors"),
+    ("6", ["evaluate", "{d}/log.h5", "--delay", "nan"], "--delay"),
+    ("6", ["encoder", "--ts", "nan", "--tau", "0.1", "--signal", "0.05"], "--ts"),
+    ("6", ["vehicle", "--json", "--vehicle", "{d}/missing.toml"], "no such file"),
+    # 7. results that are not numbers
+    ("7", ["sysid", "stand", "{d}/stand_nan.csv"], "stand_nan.csv"),
+    ("7", ["detect", "{d}/spike.h5"], "beyond any sensor's range"),
+    ("7", ["sysid", "thrust", "{d}/spike.h5"], "beyond any sensor's range"),
+    # 8. configs that would break later
+    ("8", ["vehicle", "--vehicle", "{d}/inertia.toml"], "triangle inequality"),
+    ("8", ["vehicle", "--vehicle", "{d}/huge.toml"], "rotor.diameter"),
+    ("8", ["simulate", "--config", "{d}/inertia.toml", "--out", "{d}/s.h5"], "mass.body_inertia"),
+    # 9. mismatches
+    ("9", ["detect", "{d}/log.h5", "--vehicle", "{d}/v4.toml"], "4 rotors"),
+    ("9", ["evaluate", "{d}/log.h5", "--vehicle", "{d}/v4.toml"], "4 rotors"),
+    ("9", ["sysid", "thrust", "{d}/log.h5", "--vehicle", "{d}/v4.toml"], "4 rotors"),
+    ("9", ["detect", "{d}/gap.h5"], "/time: a hole"),
+    ("9", ["evaluate", "{d}/gap.h5"], "/time: a hole"),
+    ("9", ["sysid", "thrust", "{d}/gap.h5"], "/time: a hole"),
+    # 10. messages that name the flag, not a file or a temporary
+    ("10", ["detect", "{d}/log.h5", "--episodes", "-1"], "--episodes"),
+    ("10", ["sysid", "thrust", "{d}/log.h5", "--vehicle", "nope.toml"], "--vehicle"),
+    ("10", ["evaluate", "{d}/log.h5", "--episodes", "5"], "--episodes: episode 5 out of range"),
+    ("10", ["simulate", "--episodes", "-1", "--out", "{d}/s.h5"], "--episodes"),
+]
+
+
+@pytest.mark.parametrize("cls,argv,fragment", CASES, ids=[f"class{c}-{a[0]}-{i}" for i, (c, a, _) in enumerate(CASES)])
+def test_bad_input(corpus, capsys, cls, argv, fragment):
+    before = _snapshot(corpus)
+    rc, out, err = _run(capsys, [a.format(d=corpus) for a in argv])
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert rc == 2, (rc, err)
+    assert "Traceback" not in err and "Traceback" not in out
+    assert len(lines) == 1, err
+    assert fragment in lines[0], lines[0]
+    assert lines[0].startswith("cio "), lines[0]
+    assert "nan" not in out.lower()
+    assert _snapshot(corpus) == before  # nothing left at --out or beside it; existing files intact
+
+
+def test_every_subcommand_in_the_corpus():
+    names = {a[0] for _, a, _ in CASES}
+    from cio_jax.cli import SUBCOMMANDS
+
+    assert {s.rstrip("_") for s in SUBCOMMANDS} <= names
+
+
+def test_permission_denied_is_one_line(corpus, capsys, tmp_path):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    try:
+        if os.access(ro, os.W_OK):  # root ignores modes: the write itself must fail cleanly instead
+            ro.chmod(0o700)
+            (ro / "x.h5").mkdir()
+            argv = ["import", "csv", corpus / "flight.csv", "--out", ro / "x.h5"]
+            frag = "is a directory"
+        else:
+            argv = ["import", "csv", corpus / "flight.csv", "--out", ro / "x.h5"]
+            frag = "permission denied"
+        rc, _, err = _run(capsys, argv)
+        assert rc == 2 and len(err.strip().splitlines()) == 1 and frag in err
+    finally:
+        ro.chmod(0o700)
+
+
+# --------------------------------------------------------------------------- valid controls
+
+def test_controls_pass(corpus, capsys, tmp_path):
+    # a name with quotes, a backslash and XML metacharacters is escaped in TOML and MJCF
+    rc, out, err = _run(capsys, ["vehicle", "--json", "--vehicle", corpus / "quote.toml"])
+    assert rc == 0, err
+    cfg = model.load(corpus / "quote.toml")
+    assert model.loads(cfg.to_toml()).name == 'rollo"copter\\ <x&y>'
+    import mujoco
+
+    from cio_jax.model.mjcf import vehicle_mjcf
+
+    mujoco.MjModel.from_xml_string(vehicle_mjcf(cfg))
+    # a vehicle that cannot lift its weight loads, with one warning line
+    rc, out, err = _run(capsys, ["vehicle", "--vehicle", corpus / "weak.toml"])
+    assert rc == 0 and "cannot lift its weight" in err and len(err.strip().splitlines()) == 1
+    # a UTF-8 BOM (Excel) in a CSV is fine
+    rc, out, err = _run(capsys, ["sysid", "stand", corpus / "stand_bom.csv", "--json"])
+    assert rc == 0, err
+    fit = json.loads(out)["fits"][0]
+    assert np.isfinite(fit["speed_to_thrust"]["parameters"]["C_T"]["value"])
+    # an encoder signal so large that any encoder meets the rule: no negative bit count
+    rc, out, err = _run(capsys, ["encoder", "--ts", "0.01", "--tau", "0.1", "--signal", "1e300", "--json"])
+    assert rc == 0, err
+    for row in json.loads(out)["results"].values():
+        assert row["bits"] == 1 and "any encoder" in row["note"]
+    # import, then --vehicle and --config mean the same
+    out_h5 = tmp_path / "flight.h5"
+    rc, out, err = _run(capsys, ["import", "csv", corpus / "flight.csv", "--out", out_h5, "--config", "builtin"])
+    assert rc == 0, err
+    assert read_log(out_h5).n_steps > 100
+
+
+def test_evaluate_free_flight_prints_no_nan(corpus, capsys, tmp_path):
+    """No collisions: 'within 1 s after collisions' is n/a (text) and null (JSON)."""
+    p = tmp_path / "free.h5"
+    write_log(p, _log(E=1, T=150, collisions=False))  # > 1 s: ekf._evaluate._after_mask fails on shorter logs
+    rc, out, err = _run(capsys, ["evaluate", p, "--events", "truth"])
+    assert rc == 0, err
+    assert "nan" not in out.lower() and "n/a (no collision updates)" in out
+    rc, out, err = _run(capsys, ["evaluate", p, "--events", "truth", "--json"])
+    assert rc == 0, err
+    m = json.loads(out)  # allow_nan=False in the printer: NaN cannot appear
+    assert m["vel_rmse_after_collision_cio"] is None
+
+
+# --------------------------------------------------------------------------- library side (classes 5, 8, 11)
+
+def test_library_errors_name_the_file_and_key(corpus):
+    with pytest.raises(ConfigError, match="latin1.toml: not UTF-8"):
+        model.load(corpus / "latin1.toml")
+    with pytest.raises(ConfigError, match="no such vehicle config file"):  # no CLI flag in a library message
+        model.load(corpus / "missing.toml")
+    with pytest.raises(SchemaError, match="/imu/accel: value 1e\\+200"):
+        read_log(corpus / "spike.h5")
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        model.load(corpus / "weak.toml")
+    assert any("cannot lift" in str(x.message) for x in w)
+
+
+def test_output_files_respect_umask(tmp_path):
+    old = os.umask(0o022)
+    try:
+        write_log(tmp_path / "a.h5", _log(E=1))
+        assert (tmp_path / "a.h5").stat().st_mode & 0o777 == 0o644
+        os.umask(0o077)
+        write_log(tmp_path / "b.h5", _log(E=1))
+        assert (tmp_path / "b.h5").stat().st_mode & 0o777 == 0o600
+    finally:
+        os.umask(old)
+
+
+def test_fletcher32_detects_a_flipped_byte(tmp_path):
+    p = tmp_path / "c.h5"
+    write_log(p, _log(E=1))
+    with h5py.File(p) as h:
+        ds = h["/imu/gyro"]
+        assert ds.fletcher32
+        off = ds.id.get_chunk_info(0).byte_offset  # chunked: the first chunk
+    raw = bytearray(p.read_bytes())
+    raw[off + 17] ^= 0xFF
+    p.write_bytes(bytes(raw))
+    with pytest.raises(SchemaError, match="/imu/gyro.*checksum"):
+        read_log(p)
+
+
+def test_chunks_fit_small_logs(tmp_path):
+    p = tmp_path / "four.h5"
+    log = _log(E=4, T=400)
+    write_log(p, log)
+    data = sum(np.asarray(getattr(log, f)).nbytes for f in ("time", "accel", "gyro", "mode", "encoder_counts", "rotor_speed"))
+    data += sum(np.asarray(getattr(log.truth, f)).nbytes for f in ("position", "velocity", "quat", "angular_velocity",
+                                                                    "in_collision", "normal", "contact_force"))
+    assert p.stat().st_size < 1.3 * data + 64 * 1024, (p.stat().st_size, data)
+
+
+def test_truncated_ulog_is_detected(tmp_path):
+    from cio_jax.io._integrity import ULOG_MAGIC, ulog_truncation
+
+    msgs = b"".join(len(b).to_bytes(2, "little") + b"D" + b for b in (b"x" * 30, b"y" * 50, b"z" * 70))
+    whole = ULOG_MAGIC + b"\x01" + b"\x00" * 8 + msgs
+    (tmp_path / "ok.ulg").write_bytes(whole)
+    (tmp_path / "cut.ulg").write_bytes(whole[:-20])
+    assert ulog_truncation(tmp_path / "ok.ulg") is None
+    assert "truncated ULog" in ulog_truncation(tmp_path / "cut.ulg")
+
+
+def test_broken_subcommand_is_an_error(monkeypatch, capsys):
+    import cio_jax.cli as cli
+
+    monkeypatch.setattr(cli, "SUBCOMMANDS", cli.SUBCOMMANDS + ("no_such_module_xyz",))
+    rc = cli.main(["no_such_module_xyz"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "failed to import" in err and len(err.strip().splitlines()) == 1
+
+
+# --------------------------------------------------------------------------- subprocesses: signals, file-size limit
+
+def _env():
+    env = dict(os.environ, CIO_PROGRESS="0", JAX_PLATFORMS="cpu", PYTHONUNBUFFERED="1")
+    return env
+
+
+@pytest.mark.parametrize("sig,code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)], ids=["SIGTERM", "SIGINT"])
+def test_signal_keeps_existing_output(tmp_path, sig, code):
+    out = tmp_path / "run.h5"
+    out.write_bytes(b"the previous run")
+    cmd = [sys.executable, "-m", "cio_jax.cli", "simulate", "--scenario", "free-flight", "--episodes", "100000",
+           "--chunk", "2", "--out", str(out)]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=_env(), cwd=tmp_path)
+    try:
+        t0 = time.monotonic()
+        while not any(x.name.endswith(".tmp") for x in tmp_path.iterdir()):  # the writer has started
+            assert p.poll() is None, p.communicate()
+            assert time.monotonic() - t0 < 240, "simulate never started writing"
+            time.sleep(0.2)
+        time.sleep(1.0)
+        p.send_signal(sig)
+        _, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    err = err.decode()
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert p.returncode == code, err
+    assert "Traceback" not in err and len(lines) == 1, err
+    assert ("SIGTERM" if sig == signal.SIGTERM else "SIGINT") in lines[0]
+    assert out.read_bytes() == b"the previous run"
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["run.h5"]
+
+
+def test_file_size_limit_is_one_line(corpus, tmp_path):
+    """EFBIG (a file-size limit; ENOSPC takes the same path): one line, exit 2, no crash."""
+    import resource
+
+    big = tmp_path / "big.csv"
+    big.write_text(_flight_csv(n=20000))
+    out = tmp_path / "out.h5"
+    out.write_bytes(b"keep me")
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (200_000, 200_000))
+
+    cmd = [sys.executable, "-m", "cio_jax.cli", "import", "csv", str(big), "--out", str(out)]
+    r = subprocess.run(cmd, capture_output=True, env=_env(), cwd=tmp_path, preexec_fn=limit, timeout=300)
+    err = r.stderr.decode()
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert r.returncode == 2, err
+    assert "Traceback" not in err and len(lines) == 1 and "too large" in lines[0], err
+    assert out.read_bytes() == b"keep me"
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["big.csv", "out.h5"]
