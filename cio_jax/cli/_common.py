@@ -54,12 +54,12 @@ def check_rotors(cfg, log, flag: str = "--vehicle") -> None:
 
 
 def check_time(log, purpose: str) -> float:
-    """The one rule on /time for every consumer of a log: one sample time T_s (every
-    interval within 5 % of the median); a hole or jitter beyond that is refused with
-    the episode and sample named.  Returns T_s."""
-    from cio_jax.io._timing import sample_time
+    """The one rule on /time for every consumer of a log (``cio_jax.io._timing``): an
+    interval longer than 0.5 s (the importers' max_gap_s) is a hole, refused with the
+    episode and sample named.  Returns the median sample interval."""
+    from cio_jax.io._timing import check_holes
 
-    return sample_time(log, purpose)
+    return check_holes(log, purpose)
 
 
 def read_log_selected(path, sel, flag: str = "--episodes"):

@@ -1,10 +1,14 @@
-"""The one rule on a log's sample times, used by every consumer (detect, evaluate,
-sysid, ...): one sample time T_s per file.  Every interval of ``/time`` must be within
-``DT_TOLERANCE`` (5 %) of the median interval; a hole (a dropped second of data) or
-jitter beyond that is refused, naming the episode and sample, because the observers'
-discretisation, the EKF's propagation and the fits' windows all assume one T_s.
-Importers resample onto a uniform grid (``rate_hz``) and refuse source gaps longer
-than ``max_gap_s`` (docs/real-logs.md), so imported logs pass this rule."""
+"""The one rule on holes in a log's ``/time``, used by every consumer (detect,
+evaluate, sysid, ...) and matching the importers' default ``max_gap_s``: an interval
+longer than ``MAX_GAP_S`` (0.5 s) between two samples of an episode is a hole (data
+were lost), and no command bridges it: it is refused, naming the episode, the sample
+and the time.  Importers refuse the same gaps in their source streams before
+resampling (docs/real-logs.md).
+
+Consumers that need one sample time in addition (the observers of ``cio detect``,
+the motor-lag fit) check uniformity themselves (``detection.log_sample_time``: every
+interval within 5 % of the median); ``sample_time`` here reports the median.
+"""
 
 from __future__ import annotations
 
@@ -12,11 +16,12 @@ import numpy as np
 
 from cio_jax.errors import SchemaError
 
-DT_TOLERANCE = 0.05
+MAX_GAP_S = 0.5
 
 
-def sample_time(log, purpose: str = "this command") -> float:
-    """T_s of ``log`` (median interval); ``SchemaError`` naming /time otherwise."""
+def check_holes(log, purpose: str = "this command", max_gap_s: float = MAX_GAP_S) -> float:
+    """``SchemaError`` naming /time if an episode has an interval > ``max_gap_s``;
+    returns the median sample interval."""
     t = np.asarray(log.time, np.float64)
     if t.ndim != 2 or t.shape[-1] < 2:
         raise SchemaError(f"/time: {purpose} needs at least 2 samples per episode, got shape {t.shape}")
@@ -24,14 +29,15 @@ def sample_time(log, purpose: str = "this command") -> float:
     dt = float(np.median(d))
     if not (np.isfinite(dt) and dt > 0):
         raise SchemaError(f"/time: median sample interval {dt!r} s is not a positive number")
-    dev = np.abs(d - dt)
-    if float(dev.max()) > DT_TOLERANCE * dt:
-        e, k = np.unravel_index(int(np.argmax(dev)), d.shape)
-        kind = "a hole" if d[e, k] > dt else "an interval"
-        raise SchemaError(f"/time: {kind} of {d[e, k]:.6g} s in episode {e} after sample {k} "
-                          f"(t = {t[e, k]:.6g} s; median T_s = {dt:.6g} s, tolerance {DT_TOLERANCE:.0%}); "
-                          f"{purpose} needs one sample time (re-import with a fixed rate_hz, or cut the log)")
+    if float(d.max()) > max_gap_s:
+        e, k = np.unravel_index(int(np.argmax(d)), d.shape)
+        raise SchemaError(f"/time: a hole of {d[e, k]:.6g} s in episode {e} after sample {k} (t = {t[e, k]:.6g} s; "
+                          f"median T_s = {dt:.6g} s); {purpose} does not bridge gaps longer than {max_gap_s:g} s "
+                          "(the importers' max_gap_s): cut the log at the hole")
     return dt
+
+
+sample_time = check_holes
 
 
 # Magnitudes beyond any sensor's range: finite, but not a measurement (a unit error,
