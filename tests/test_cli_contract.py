@@ -411,3 +411,23 @@ def test_file_size_limit_is_one_line(corpus, tmp_path):
     assert "Traceback" not in err and len(lines) == 1 and "too large" in lines[0], err
     assert out.read_bytes() == b"keep me"
     assert sorted(x.name for x in tmp_path.iterdir()) == ["big.csv", "out.h5"]
+
+
+def test_disk_full_is_one_line_before_writing(corpus, capsys, tmp_path, monkeypatch):
+    """ENOSPC: the writer sees the free space cannot hold the chunk and stops first."""
+    import types
+
+    out = tmp_path / "full.h5"
+    out.write_bytes(b"keep me")
+    real = os.statvfs
+
+    def full(path):
+        st = real(path)
+        return types.SimpleNamespace(f_bavail=0, f_frsize=st.f_frsize, f_blocks=st.f_blocks)
+
+    monkeypatch.setattr(os, "statvfs", full)
+    rc, _, err = _run(capsys, ["import", "csv", corpus / "flight.csv", "--out", out])
+    monkeypatch.undo()
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and "no space left" in err, err
+    assert out.read_bytes() == b"keep me"
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["full.h5"]

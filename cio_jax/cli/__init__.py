@@ -97,9 +97,12 @@ def _os_error(e: OSError) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
     try:
+        parser = build_parser()
         args = parser.parse_args(argv)
+    except KeyboardInterrupt:  # Ctrl-C while the subcommands import: nothing started yet
+        print("cio: interrupted (SIGINT)", file=sys.stderr)
+        return 130
     except SystemExit as e:  # usage errors return 2 (one line already printed); --help still exits
         if e.code in (0, None):
             raise
