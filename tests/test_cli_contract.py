@@ -400,11 +400,11 @@ def test_file_size_limit_is_one_line(corpus, tmp_path):
     out = tmp_path / "out.h5"
     out.write_bytes(b"keep me")
 
-    def limit():
-        resource.setrlimit(resource.RLIMIT_FSIZE, (200_000, 200_000))
-
-    cmd = [sys.executable, "-m", "cio_jax.cli", "import", "csv", str(big), "--out", str(out)]
-    r = subprocess.run(cmd, capture_output=True, env=_env(), cwd=tmp_path, preexec_fn=limit, timeout=300)
+    assert resource.RLIMIT_FSIZE  # the limit is set inside the child (no preexec_fn with threads)
+    prog = ("import resource, sys; resource.setrlimit(resource.RLIMIT_FSIZE, (200_000, 200_000)); "
+            "from cio_jax.cli import main; sys.exit(main(sys.argv[1:]))")
+    cmd = [sys.executable, "-c", prog, "import", "csv", str(big), "--out", str(out)]
+    r = subprocess.run(cmd, capture_output=True, env=_env(), cwd=tmp_path, timeout=300)
     err = r.stderr.decode()
     lines = [ln for ln in err.splitlines() if ln.strip()]
     assert r.returncode == 2, err

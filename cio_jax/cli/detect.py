@@ -4,7 +4,6 @@ against the truth when the log has ``/truth/in_collision``."""
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np

@@ -65,7 +65,6 @@ def _run(args) -> int:
 
     from cio_jax.ekf import EkfConfig, default_params
     from cio_jax.ekf import evaluate_log, plot_evaluation, run_batch
-    from cio_jax.io import read_log
 
     from cio_jax.cli._common import check_rotors, check_time, read_log_selected
 

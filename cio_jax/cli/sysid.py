@@ -7,8 +7,7 @@ from pathlib import Path
 
 from cio_jax.cli._common import check_rotors, check_time, enable_x64, print_json, read_log_selected
 from cio_jax.cli._options import (add_episodes, add_plot, add_quiet, add_vehicle, check_output, count, input_file,
-                                  output_file,
-                                  progress, text_file)
+                                  output_file, progress, text_file)
 
 
 def register(sub) -> None:
@@ -51,8 +50,6 @@ def _atomic_text(path: Path, text: str) -> None:
 
 def run_thrust(args) -> int:
     enable_x64()
-    from cio_jax.errors import CLIError
-    from cio_jax.io import read_log
     from cio_jax.model import load
     from cio_jax.sysid import FitOptions, fit_thrust
 
