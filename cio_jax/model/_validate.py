@@ -31,7 +31,7 @@ GRAVITY = 9.81
 # from float overflow in the derived quantities.
 _RANGES = {
     "mass.total": ("total_mass", 1e-4, 1e5, "kg"),
-    "mass.wheel": ("wheel_mass", 1e-6, 1e4, "kg"),
+    "mass.wheel": ("wheel_mass", 0.0, 1e4, "kg"),   # 0 / absent: a vehicle without wheels
     "rotor.diameter": ("rotor_diameter", 1e-3, 50.0, "m"),
     "rotor.arm_length": ("arm_length", 1e-3, 100.0, "m"),
     "rotor.layer_offset": ("layer_offset", 0.0, 100.0, "m"),
@@ -40,10 +40,10 @@ _RANGES = {
     "rotor.air_density": ("air_density", 1e-3, 100.0, "kg/m^3"),
     "rotor.thrust_coefficient": ("rotor_cp", 1e-8, 10.0, "1"),
     "rotor.torque_coefficient": ("rotor_cq", 1e-9, 10.0, "1"),
-    "wheel.radius": ("wheel_radius", 1e-3, 100.0, "m"),
-    "wheel.half_shaft": ("half_shaft", 1e-3, 100.0, "m"),
-    "wheel.spin_inertia": ("wheel_spin_inertia", 1e-12, 1e6, "kg m^2"),
-    "wheel.transverse_inertia": ("wheel_transverse_inertia", 1e-12, 1e6, "kg m^2"),
+    "wheel.radius": ("wheel_radius", 0.0, 100.0, "m"),
+    "wheel.half_shaft": ("half_shaft", 0.0, 100.0, "m"),
+    "wheel.spin_inertia": ("wheel_spin_inertia", 0.0, 1e6, "kg m^2"),
+    "wheel.transverse_inertia": ("wheel_transverse_inertia", 0.0, 1e6, "kg m^2"),
     "wheel.bearing_damping": ("bearing_damping", 0.0, 1e6, "N m s/rad"),
     "observer.force_gain": ("force_gain", 1e-6, 1e6, "1/s"),
     "observer.moment_gain": ("moment_gain", 1e-6, 1e6, "1/s"),
@@ -111,10 +111,10 @@ def check(cfg) -> None:
                 f"inequality (no mass distribution gives {list(I)})")
     if any(v > 1e6 for v in I):
         raise ConfigError(f"mass.body_inertia: expected values <= 1e6 kg m^2, got {list(I)}")
-    derived = {"C_T = rho C_p D^4 (rotor.diameter, rotor.thrust_coefficient)": cfg.c_t,
-               "C_Q = rho C_q D^5 (rotor.diameter, rotor.torque_coefficient)": cfg.c_q}
+    derived = {"C_T = rho C_p D^4 (rotor.diameter, rotor.thrust_coefficient)": _get(cfg, "c_t"),
+               "C_Q = rho C_q D^5 (rotor.diameter, rotor.torque_coefficient)": _get(cfg, "c_q")}
     for what, v in derived.items():
-        if not (math.isfinite(v) and v > 0):
+        if v is not None and not (math.isfinite(v) and v > 0):
             raise ConfigError(f"{what}: derived value {v!r} is not a finite number > 0")
     n = cfg.n_rotors
     if n > 64:
