@@ -2,22 +2,12 @@
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 
-from cio_jax.cli._common import enable_x64, print_json
+from cio_jax.cli._common import enable_x64
+from cio_jax.cli._options import add_json, add_quiet, count, plot_dir, print_json, text_file
 from cio_jax.errors import CLIError
-
-
-def _workers(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
-    if not 1 <= v <= 256:
-        raise argparse.ArgumentTypeError(f"expected an integer in [1, 256], got {text!r}")
-    return v
 
 
 def register(sub) -> None:
@@ -27,23 +17,23 @@ def register(sub) -> None:
                     "and detector for every point, merge per-point metrics with Monte-Carlo standard errors. "
                     "Writes DIR/results.csv (one row per point), DIR/results.json, DIR/manifest.json, "
                     "DIR/units/. See docs/sweeps.md.")
-    p.add_argument("spec", metavar="SPEC.toml", help="sweep spec (examples in sweeps/*.toml)")
+    p.add_argument("spec", metavar="SPEC.toml", type=text_file, help="sweep spec (examples in sweeps/*.toml)")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory (new, or a sweep to --resume)")
     p.add_argument("--resume", action="store_true", help="continue the sweep in --out (finished units are kept)")
-    p.add_argument("--workers", type=_workers, default=1, metavar="N",
+    p.add_argument("--workers", type=count(1, 256), default=1, metavar="N",
                    help="local worker processes (default 1: in this process)")
     p.add_argument("--scheduler", metavar="ADDR", help="run on a Dask cluster, e.g. tcp://HOST:8786")
     p.add_argument("--episodes-dir", metavar="DIR",
                    help="keep simulated episodes here and reuse them (same seed, scenario and chunks)")
-    p.add_argument("--plot", nargs="?", const="", default=None, metavar="DIR",
-                   help="write heatmaps, Pareto fronts and threshold curves (default DIR: OUT/plots)")
-    p.add_argument("--json", action="store_true", help="print the summary as JSON")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--plot", nargs="?", type=plot_dir, const="", default=None, metavar="DIR",
+                   help="write heatmaps, Pareto fronts and threshold curves into DIR (default: OUT/plots)")
+    add_json(p)
+    add_quiet(p)
     p.set_defaults(func=run)
 
 
 def _progress(enabled: bool):
-    if not enabled:
+    if not enabled or not sys.stderr.isatty():
         return None, lambda: None
     state = {"t": 0.0}
 
