@@ -23,8 +23,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cio_jax.geometry import hover_speed
 from cio_jax.io import FlightLog, Truth
-from cio_jax.model import GRAVITY, VehicleConfig, accelerations, mixer_matrix
+from cio_jax.model import VehicleConfig, accelerations, mixer_matrix
 
 
 def _inverse_pwm(cfg: VehicleConfig, thrust: np.ndarray) -> np.ndarray:
@@ -111,7 +112,7 @@ def simulate_free_flight(cfg: VehicleConfig, *, duration_s: float = 30.0, rate_h
     T = int(round(duration_s * rate_hz)) + 1
     h = 1.0 / rate_hz
     p = cfg.params()
-    n_h2 = cfg.total_mass * GRAVITY / (cfg.c_t * R)
+    n_h2 = hover_speed(cfg.total_mass, cfg.c_t, R) ** 2
     amp = rng.uniform(0.5, 1.0, (E, R, n_sines)) * amplitude / np.sqrt(n_sines)
     freq = rng.uniform(*freq_hz, (E, 1, n_sines))
     phase = rng.uniform(0, 2 * np.pi, (E, R, n_sines))

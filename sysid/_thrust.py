@@ -45,6 +45,7 @@ import numpy as np
 import optax
 
 from cio_jax.errors import CioError
+from cio_jax.geometry import hover_speed
 from cio_jax.io import FlightLog, require
 from cio_jax.model import GRAVITY, PwmMap, VehicleConfig, angular_momentum, mixer_matrix, pwm_to_thrust
 
@@ -157,7 +158,7 @@ def free_flight_mask(log: FlightLog, cfg: VehicleConfig, inputs: str, opts: FitO
                 not_free |= x
     p = cfg.params()
     if inputs == "speed":
-        n_h = float(np.sqrt(cfg.total_mass * GRAVITY / (cfg.c_t * cfg.n_rotors)))
+        n_h = float(hover_speed(cfg.total_mass, cfg.c_t, cfg.n_rotors))
         idle = (log.rotor_speed < opts.min_input_frac * n_h).any(-1)
     else:
         thr = np.asarray(pwm_to_thrust(p, jnp.asarray(log.rotor_pwm)))

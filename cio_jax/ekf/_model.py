@@ -30,6 +30,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cio_jax.geometry import GRAVITY, quat_from_rpy, rpy_from_quat  # noqa: F401  SPEC §2 g; re-exported
+
 N_STATE = 15
 POS = slice(0, 3)
 ATT = slice(3, 6)
@@ -47,7 +49,6 @@ ROS_DEFAULT_Q_DIAG = np.array(
 )
 #: robot_localization's default initial estimate covariance is 1e-9·I.
 ROS_DEFAULT_P0_DIAG = 1e-9
-GRAVITY = 9.81  # SPEC §2: g = (0, 0, -9.81) m/s² in the world frame
 
 
 def wrap_angle(a):
@@ -134,27 +135,6 @@ def _euler_trig(sr, cr, sp, cp):
 def euler_rate_matrix(rpy):
     """E with d(rpy)/dt = E ω_body (ZYX Euler angles)."""
     return _euler_trig(jnp.sin(rpy[0]), jnp.cos(rpy[0]), jnp.sin(rpy[1]), jnp.cos(rpy[1]))
-
-
-def rpy_from_quat(q):
-    """ZYX Euler angles of a (w, x, y, z) world-from-body quaternion (any leading
-    axes).  Pitch is clipped to ±π/2 (gimbal lock, as robot_localization's tf2)."""
-    q = q / jnp.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    roll = jnp.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
-    pitch = jnp.arcsin(jnp.clip(2.0 * (w * y - z * x), -1.0, 1.0))
-    yaw = jnp.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    return jnp.stack([roll, pitch, yaw], axis=-1)
-
-
-def quat_from_rpy(rpy):
-    """(w, x, y, z) quaternion of ZYX Euler angles (any leading axes)."""
-    hr, hp, hy = rpy[..., 0] / 2, rpy[..., 1] / 2, rpy[..., 2] / 2
-    cr, sr, cp, sp, cy, sy = jnp.cos(hr), jnp.sin(hr), jnp.cos(hp), jnp.sin(hp), jnp.cos(hy), jnp.sin(hy)
-    return jnp.stack([cr * cp * cy + sr * sp * sy,
-                      sr * cp * cy - cr * sp * sy,
-                      cr * sp * cy + sr * cp * sy,
-                      cr * cp * sy - sr * sp * cy], axis=-1)
 
 
 @trailing_batch

@@ -36,6 +36,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from cio_jax import geometry
 from cio_jax.errors import CioError, ConfigError
 from cio_jax.io._schema import FlightLog, validate
 
@@ -317,32 +318,8 @@ class RawStream:
     values: np.ndarray
 
 
-def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
-
-
-def _matrix_to_quat(R: np.ndarray) -> np.ndarray:
-    """Shepperd's method, vectorised; returns unit (w, x, y, z)."""
-    m = R
-    tr = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
-    cands = np.stack([
-        np.stack([1 + tr, m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]], -1),
-        np.stack([m[..., 2, 1] - m[..., 1, 2], 1 + 2 * m[..., 0, 0] - tr, m[..., 0, 1] + m[..., 1, 0],
-                  m[..., 0, 2] + m[..., 2, 0]], -1),
-        np.stack([m[..., 0, 2] - m[..., 2, 0], m[..., 0, 1] + m[..., 1, 0], 1 + 2 * m[..., 1, 1] - tr,
-                  m[..., 1, 2] + m[..., 2, 1]], -1),
-        np.stack([m[..., 1, 0] - m[..., 0, 1], m[..., 0, 2] + m[..., 2, 0], m[..., 1, 2] + m[..., 2, 1],
-                  1 + 2 * m[..., 2, 2] - tr], -1),
-    ], -2)                                                       # (..., 4, 4)
-    diag = np.stack([tr, m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]], -1)
-    k = np.argmax(diag, axis=-1)
-    q = np.take_along_axis(cands, k[..., None, None], axis=-2)[..., 0, :]
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+_quat_to_matrix = geometry.quat_to_rot
+_matrix_to_quat = geometry.rot_to_quat
 
 
 def convert_attitude(q: np.ndarray, world_axes: np.ndarray, body_axes: np.ndarray) -> np.ndarray:
@@ -404,7 +381,7 @@ def build_log(mapping: ImportMapping, raw: dict[str, RawStream], *, input_path: 
         if sm.axes is not None:
             v = v @ sm.axes.T
         if name == "attitude":
-            q = v if sm.order == "wxyz" else v[:, [3, 0, 1, 2]]
+            q = v if sm.order == "wxyz" else geometry.quat_xyzw_to_wxyz(v)
             n = np.linalg.norm(q, axis=-1)
             if (np.abs(n - 1.0) > 1e-2).any():
                 k = int(np.argmax(np.abs(n - 1.0) > 1e-2))

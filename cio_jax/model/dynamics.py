@@ -23,20 +23,11 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
+from cio_jax.geometry import quat_to_rot  # noqa: F401  (re-exported: model.quat_to_rot)
 from cio_jax.model.params import VehicleParams, angular_momentum, system_inertia
 from cio_jax.model.rotors import GRAVITY
 
 GRAVITY_WORLD = (0.0, 0.0, -GRAVITY)
-
-
-def quat_to_rot(q: jnp.ndarray) -> jnp.ndarray:
-    """Rotation matrix (..., 3, 3) world-from-body from unit quaternion (w, x, y, z)."""
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return jnp.stack([
-        jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        jnp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        jnp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
 
 
 def wheel_centres(p: VehicleParams) -> jnp.ndarray:

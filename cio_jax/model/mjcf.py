@@ -32,6 +32,7 @@ from typing import Sequence
 import numpy as np
 
 from cio_jax.errors import ConfigError
+from cio_jax.geometry import GRAVITY, quat_z_to
 
 N_SEGMENTS = 24
 TYRE_RADIUS = 0.02  # capsule radius [m]
@@ -68,21 +69,6 @@ def _vec(x: Sequence[float]) -> str:
     return " ".join(f"{float(v):.10g}" for v in x)
 
 
-def _quat_z_to(normal: np.ndarray) -> np.ndarray:
-    """Quaternion (w,x,y,z) rotating +z onto ``normal``."""
-    n = normal / np.linalg.norm(normal)
-    z = np.array([0.0, 0.0, 1.0])
-    c = float(np.dot(z, n))
-    if c > 1 - 1e-12:
-        return np.array([1.0, 0.0, 0.0, 0.0])
-    if c < -1 + 1e-12:
-        return np.array([0.0, 1.0, 0.0, 0.0])
-    axis = np.cross(z, n)
-    axis /= np.linalg.norm(axis)
-    ang = math.acos(c)
-    return np.concatenate([[math.cos(ang / 2)], math.sin(ang / 2) * axis])
-
-
 def tyre_polygon_radius(wheel_radius: float, n_segments: int = N_SEGMENTS, tyre: float = TYRE_RADIUS) -> float:
     """Circumradius of the capsule-axis polygon so that the mean outer radius is r."""
     return (wheel_radius - tyre) / (0.5 * (1.0 + math.cos(math.pi / n_segments)))
@@ -101,7 +87,7 @@ def obstacle_xml(obstacles: Sequence[Plane | Box], props: ContactProps, bodies: 
             n = np.asarray(ob.normal, dtype=float)
             if not np.all(np.isfinite(n)) or np.linalg.norm(n) < 1e-9:
                 raise ConfigError(f"obstacle {ob.name}.normal: expected a non-zero finite vector, got {ob.normal}")
-            pose = f'pos="{_vec(ob.point)}" quat="{_vec(_quat_z_to(n))}"'
+            pose = f'pos="{_vec(ob.point)}" quat="{_vec(quat_z_to(n))}"'
             geom = f'<geom name="{ob.name}" type="plane" size="0 0 1" {fr} {solref} rgba=".6 .6 .65 1"'
         elif isinstance(ob, Box):
             if any(h <= 0 for h in ob.half_size):
@@ -189,7 +175,7 @@ def vehicle_mjcf(cfg, obstacles: Sequence[Plane | Box] = (), props: ContactProps
 
     return f'''<mujoco model="{cfg.name}">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="{timestep:.6g}" gravity="0 0 -9.81" integrator="implicitfast">
+  <option timestep="{timestep:.6g}" gravity="0 0 {-GRAVITY:.10g}" integrator="implicitfast">
     <flag eulerdamp="disable"/>
   </option>
   <worldbody>

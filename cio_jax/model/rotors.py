@@ -20,9 +20,10 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
+from cio_jax import geometry
+from cio_jax.geometry import GRAVITY  # [m/s^2], world -z (SPEC section 2)
 from cio_jax.model.params import VehicleParams
 
-GRAVITY = 9.81  # [m/s^2], world -z (SPEC section 2)
 MIXER_ROWS = (2, 3, 4, 5)  # f_z, M_x, M_y, M_z
 
 
@@ -88,5 +89,4 @@ def pwm_to_speed(p: VehicleParams, pwm: jnp.ndarray) -> jnp.ndarray:
 
 def hover_speed(p: VehicleParams) -> jnp.ndarray:
     """Rotor speed [rev/s] at which n equal rotors carry m_t g (thrust axes along z)."""
-    fz = p.c_t * jnp.sum(p.rotor_axis[:, 2])
-    return jnp.sqrt(p.total_mass * GRAVITY / fz)
+    return geometry.hover_speed(p.total_mass, p.c_t, jnp.sum(p.rotor_axis[:, 2]))

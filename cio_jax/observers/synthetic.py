@@ -18,7 +18,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from cio_jax.model.dynamics import accelerations, quat_to_rot, wheel_contact_wrench, wheel_centres
+from cio_jax.geometry import quat_mul, quat_to_rot
+from cio_jax.model.dynamics import accelerations, wheel_contact_wrench, wheel_centres
 from cio_jax.model.params import VehicleParams, system_inertia
 from cio_jax.model.rotors import GRAVITY, allocate, hover_speed, input_wrench
 from cio_jax.observers._filters import safe_unit
@@ -107,12 +108,6 @@ class FlyingState(NamedTuple):
     rotor: jnp.ndarray | None = None  # (n_rotors,) rotor speeds [rev/s] (first-order motor lag)
 
 
-def _qmul_vec(q, w):
-    """q (x) (0, w)."""
-    qw, qv = q[0], q[1:]
-    return jnp.concatenate([-jnp.dot(qv, w)[None], qw * w + jnp.cross(qv, w)])
-
-
 def _derivs(vp, x: FlyingState, n_cmd, t, contacts, wheel_torque_ext):
     n = x.rotor
     f_in, m_in = input_wrench(vp, n)
@@ -121,7 +116,7 @@ def _derivs(vp, x: FlyingState, n_cmd, t, contacts, wheel_torque_ext):
                         ct.wheel_torque + wheel_torque_ext)
     R = quat_to_rot(x.quat)
     ndot = (n_cmd - n) / vp.motor_time_constant
-    return FlyingState(R @ x.vel, 0.5 * _qmul_vec(x.quat, x.gyro), acc.linear, acc.angular, x.omega, acc.wheel,
+    return FlyingState(R @ x.vel, 0.5 * quat_mul(x.quat, jnp.concatenate([jnp.zeros_like(x.gyro[:1]), x.gyro])), acc.linear, acc.angular, x.omega, acc.wheel,
                        ndot), acc
 
 

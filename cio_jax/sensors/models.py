@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 
 from cio_jax.errors import ConfigError
+from cio_jax.geometry import GRAVITY, quat_mul
 
 
 class SensorParams(NamedTuple):
@@ -40,7 +41,7 @@ class SensorParams(NamedTuple):
     def default(cls, dtype=None):
         """A consumer MEMS IMU (ICM-20602-class): 16 g, 2000 deg/s."""
         f = lambda x: jnp.asarray(x, dtype=dtype if dtype is not None else jnp.result_type(float))
-        return cls(accel_density=f(2.0e-3), accel_bias_rw=f(1.0e-4), accel_bias0=f(0.02), accel_range=f(16 * 9.81),
+        return cls(accel_density=f(2.0e-3), accel_bias_rw=f(1.0e-4), accel_bias0=f(0.02), accel_range=f(16 * GRAVITY),
                    gyro_density=f(1.7e-4), gyro_bias_rw=f(2.0e-6), gyro_bias0=f(1.0e-3),
                    gyro_range=f(math.radians(2000.0)), rotor_speed_sigma=f(0.5), ahrs_sigma=f(math.radians(0.5)))
 
@@ -132,13 +133,6 @@ def speed_to_pwm(vehicle, n):
     return (-b + jnp.sqrt(disc)) / (2 * a)
 
 
-def _quat_mul(p, q):
-    pw, px, py, pz = p[..., 0], p[..., 1], p[..., 2], p[..., 3]
-    qw, qx, qy, qz = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return jnp.stack([pw * qw - px * qx - py * qy - pz * qz, pw * qx + px * qw + py * qz - pz * qy,
-                      pw * qy - px * qz + py * qw + pz * qx, pw * qz + px * qy - py * qx + pz * qw], axis=-1)
-
-
 def apply_sensors(key, spec: SensorSpec, sp: SensorParams, dt, accel, gyro, wheel_angle, rotor_speed,
                   quat=None, vehicle=None, pwm_range=(1000.0, 2000.0)) -> SensorOutputs:
     """Turn true signals (E, T, ...) into sensor readings.  ``quat`` (true attitude) is
@@ -166,6 +160,6 @@ def apply_sensors(key, spec: SensorSpec, sp: SensorParams, dt, accel, gyro, whee
         rv = jax.random.normal(kq, quat.shape[:-1] + (3,), quat.dtype) * sp.ahrs_sigma
         dq = jnp.concatenate([jnp.ones(quat.shape[:-1] + (1,), quat.dtype), 0.5 * rv], axis=-1)
         dq = dq / jnp.linalg.norm(dq, axis=-1, keepdims=True)
-        att = _quat_mul(quat, dq)
+        att = quat_mul(quat, dq)
         att = att * jnp.sign(att[..., :1] + 1e-30)
     return SensorOutputs(a, g, counts, n if spec.rotor in ("speed", "both") else None, pwm, att, sat_a | sat_g)

@@ -19,7 +19,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from cio_jax.model.dynamics import quat_to_rot
+from cio_jax.geometry import quat_to_rot, yaw_from_quat
 from cio_jax.model.params import VehicleParams, system_inertia
 from cio_jax.model.rotors import GRAVITY, allocate
 
@@ -97,9 +97,7 @@ def motor_lag(p: VehicleParams, n: jnp.ndarray, n_cmd: jnp.ndarray, dt: jnp.ndar
     return n_cmd[None, :] + (n - n_cmd)[None, :] * (a ** k)[:, None]
 
 
-def yaw_of(quat: jnp.ndarray) -> jnp.ndarray:
-    w, x, y, z = quat[..., 0], quat[..., 1], quat[..., 2], quat[..., 3]
-    return jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+yaw_of = yaw_from_quat
 
 
 batched_command = jax.vmap(command, in_axes=(None, None, 0, 0, 0, 0, 0, 0))

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cio_jax.model.dynamics import quat_to_rot
+from cio_jax.geometry import quat_to_rot
 from cio_jax.model.mjcf import CONTACT_SENSORS
 from cio_jax.model.params import VehicleParams
 from cio_jax.sensors.models import SensorParams, SensorSpec, apply_sensors

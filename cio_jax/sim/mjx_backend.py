@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
+from cio_jax.geometry import hover_speed
 from cio_jax.model.mjcf import ContactProps, load_model
 from cio_jax.sim import controller as ctl
 from cio_jax.sim.core import CtrlState, Recording, SimSettings, control_step
@@ -95,7 +96,7 @@ class MjxBackend:
         dt = jnp.asarray(self.settings.timestep)
         dt_ctrl = self.settings.sample_time
         n_rot = self.cfg.n_rotors
-        hover = float(np.sqrt(self.cfg.total_mass * 9.81 / (self.cfg.c_t * n_rot)))
+        hover = float(hover_speed(self.cfg.total_mass, self.cfg.c_t, n_rot))
         half = len(self.tyre_ids) // 2
         tyre_sets = (jnp.asarray(self.tyre_ids[:half]), jnp.asarray(self.tyre_ids[half:]))
         floor_ids = jnp.asarray(self.obs_ids[:1])   # template index 0 is the floor

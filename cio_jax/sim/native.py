@@ -19,6 +19,7 @@ import mujoco
 import numpy as np
 from mujoco import rollout
 
+from cio_jax.geometry import hover_speed
 from cio_jax.model.mjcf import WHEEL_NAMES, ContactProps, load_model
 from cio_jax.sim import controller as ctl
 from cio_jax.sim.core import SENSOR_DIM, CtrlState, Recording, SimSettings, batched_control_step
@@ -125,7 +126,7 @@ class NativeBackend:
         S = self.settings.substeps
         state = self.initial_state(batch)
         em = EpisodeMission.from_batch(batch)
-        hover = float(np.sqrt(self.cfg.total_mass * 9.81 / (self.cfg.c_t * self.cfg.n_rotors)))
+        hover = float(hover_speed(self.cfg.total_mass, self.cfg.c_t, self.cfg.n_rotors))
         cs = CtrlState(jax.vmap(init_state)(em), jnp.full((E, self.cfg.n_rotors), hover))
         nq, nv, nu = self.model.nq, self.model.nv, self.model.nu
         rec_q = np.zeros((E, n_steps, nq))

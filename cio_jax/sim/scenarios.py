@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from cio_jax import geometry
 from cio_jax.errors import ConfigError
 from cio_jax.model.mjcf import N_SEGMENTS, TYRE_RADIUS, Box, Plane, tyre_polygon_radius
 
@@ -152,21 +153,8 @@ _MAZE_PILLARS = 6
 FAMILIES = ("wall", "rolling-wall", "rolling-box", "free-flight", "corridor", "maze", "table2", "table3")
 
 
-def _quat_z_to(n: np.ndarray) -> np.ndarray:
-    """(w,x,y,z) rotating +z onto unit vectors n (..., 3)."""
-    n = n / np.linalg.norm(n, axis=-1, keepdims=True)
-    z = np.array([0.0, 0.0, 1.0])
-    axis = np.cross(z, n)
-    s = np.linalg.norm(axis, axis=-1, keepdims=True)
-    c = n[..., 2:3]
-    ang = np.arctan2(s, c)
-    axis = np.where(s > 1e-12, axis / np.maximum(s, 1e-12), np.array([1.0, 0.0, 0.0]))
-    return np.concatenate([np.cos(ang / 2), np.sin(ang / 2) * axis], axis=-1)
-
-
-def _rotz(yaw: np.ndarray, v: np.ndarray) -> np.ndarray:
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1], v[..., 2]], axis=-1)
+_quat_z_to = geometry.quat_z_to
+_rotz = geometry.rotz
 
 
 def _support(cfg, u_body: np.ndarray) -> np.ndarray:
@@ -322,18 +310,10 @@ def _sample_maze(sc: Scenario, rng, n: int, cfg) -> EpisodeBatch:
 
 
 def _qmul(p, q):
-    pw, px, py, pz = p
-    qw, qx, qy, qz = q
-    return (pw * qw - px * qx - py * qy - pz * qz, pw * qx + px * qw + py * qz - pz * qy,
-            pw * qy - px * qz + py * qw + pz * qx, pw * qz + px * qy - py * qx + pz * qw)
+    return tuple(float(c) for c in geometry.quat_mul(p, q))
 
 
-def _qrot(q, v):
-    w, x, y, z = q
-    R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                  [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                  [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
-    return R @ np.asarray(v, float)
+_qrot = geometry.quat_rotate
 
 
 _HALF_THICK = 0.1
