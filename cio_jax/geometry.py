@@ -28,7 +28,7 @@ GRAVITY = 9.81  # [m/s^2], world -z (SPEC section 2): the only literal g in cio_
 
 __all__ = [
     "GRAVITY", "quat_to_rot", "rot_to_quat", "quat_mul", "quat_conj", "quat_rotate", "quat_z_to",
-    "quat_xyzw_to_wxyz", "quat_wxyz_to_xyzw", "quat_from_axis_angle", "rotz", "yaw_from_quat",
+    "quat_xyzw_to_wxyz", "quat_wxyz_to_xyzw", "quat_from_axis_angle", "quat_to_axis_angle", "rotz", "yaw_from_quat",
     "rpy_from_quat", "quat_from_rpy", "hover_speed",
 ]
 
@@ -91,7 +91,7 @@ def quat_conj(q):
     """Conjugate (the inverse of a unit quaternion)."""
     xp = _xp(q)
     q = _arr(xp, q)
-    return q * xp.asarray([1.0, -1.0, -1.0, -1.0], dtype=q.dtype)
+    return xp.concatenate([q[..., :1], -q[..., 1:]], axis=-1)
 
 
 def quat_rotate(q, v):
@@ -114,6 +114,20 @@ def quat_from_axis_angle(rotvec):
     return xp.concatenate([c, s * r], axis=-1)
 
 
+def quat_to_axis_angle(q):
+    """Rotation vectors (..., 3) (axis × angle, angle in [0, π]) of unit quaternions
+    (..., 4); q and -q give the same vector.  Smooth through zero rotation."""
+    xp = _xp(q)
+    q = _arr(xp, q)
+    q = q * xp.where(q[..., :1] < 0, -1.0, 1.0)
+    v = q[..., 1:]
+    s2 = xp.sum(v * v, axis=-1, keepdims=True)
+    s = xp.sqrt(xp.where(s2 > 0, s2, 1.0))
+    ang = 2.0 * xp.arctan2(s, q[..., :1])
+    k = xp.where(s2 > 1e-24, ang / s, 2.0 / xp.maximum(q[..., :1], 1e-30))
+    return k * v
+
+
 def quat_z_to(n):
     """Quaternion (..., 4) rotating +z onto the directions ``n`` (..., 3) (need not
     be unit); -z maps to a half turn about x."""
@@ -125,7 +139,7 @@ def quat_z_to(n):
     s = xp.linalg.norm(axis, axis=-1, keepdims=True)
     c = n[..., 2:3]
     ang = xp.arctan2(s, c)
-    axis = xp.where(s > 1e-12, axis / xp.maximum(s, 1e-12), xp.asarray([1.0, 0.0, 0.0], dtype=n.dtype))
+    axis = xp.where(s > 1e-12, axis / xp.maximum(s, 1e-12), xp.broadcast_to(xp.asarray([1.0, 0.0, 0.0], dtype=n.dtype), n.shape))
     return xp.concatenate([xp.cos(ang / 2), xp.sin(ang / 2) * axis], axis=-1)
 
 

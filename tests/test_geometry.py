@@ -58,6 +58,10 @@ def test_quat_rotate_and_axis_angle():
     v = rng.normal(size=(16, 3))
     np.testing.assert_allclose(geo.quat_rotate(q, v), Rotation.from_rotvec(rv).apply(v), atol=TOL)
     np.testing.assert_allclose(geo.quat_from_axis_angle(np.zeros(3)), [1, 0, 0, 0], atol=0)
+    np.testing.assert_allclose(geo.quat_to_axis_angle(q), Rotation.from_quat(geo.quat_wxyz_to_xyzw(q)).as_rotvec(),
+                               atol=1e-12)
+    np.testing.assert_allclose(geo.quat_to_axis_angle(-q), geo.quat_to_axis_angle(q), atol=1e-12)
+    np.testing.assert_allclose(geo.quat_to_axis_angle(np.array([1.0, 0, 0, 0])), np.zeros(3), atol=0)
     # gradient finite at zero rotation (the small-angle branch)
     g = jax.jacfwd(geo.quat_from_axis_angle)(jnp.zeros(3))
     assert np.all(np.isfinite(g))

@@ -1,10 +1,10 @@
 """Observers and detector against MuJoCo ground truth (cio_jax.sim, native backend).
 
-Named tolerances.  Impacts in MuJoCo last a few ms, shorter than T_s = 10 ms, and the
-logged truth is the contact wrench *at* each sample: an instantaneous value, not the
-interval mean.  The force observer sees the same instants (the simulated accelerometer
-samples the specific force), so it is compared with the first-order filter of the
-sampled truth.  The momentum observer integrates H over the interval, i.e. it sees the
+Named tolerances.  Impacts in MuJoCo last a few ms, shorter than T_s = 10 ms.  The
+default simulated accelerometer integrates over each sample interval (sensors
+``sampling = "integrate"``), so the force observer is compared with the first-order
+filter of the interval-mean truth ``truth.contact_force_mean`` (like with like; the
+instantaneous ``truth.contact_force`` aliases impacts).  The momentum observer integrates H over the interval, i.e. it sees the
 impulse; it is compared with the angular impulse of the true motion (H from the true
 angular and wheel rates), not with the sampled truth moment (which aliases impacts).
 """
@@ -45,7 +45,7 @@ def _lpf(x, k, dt):
 
 def test_force_matches_mujoco(wall):
     cfg, vp, log, dt, out = wall
-    ref = _lpf(np.asarray(log.truth.contact_force), cfg.force_gain, dt)
+    ref = _lpf(np.asarray(log.truth.contact_force_mean), cfg.force_gain, dt)
     err = np.abs(np.asarray(out.observers.f_imu) - ref).max()
     assert err < FORCE_TOL_ABS + FORCE_TOL_REL * np.abs(ref).max()
 

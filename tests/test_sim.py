@@ -11,7 +11,7 @@ import pytest
 from cio_jax import model
 from cio_jax.errors import ConfigError
 from cio_jax.io import read_log
-from cio_jax.sensors.models import SensorParams
+from cio_jax.sensors.models import SensorParams, SensorSpec
 from cio_jax.sim.api import simulate, simulate_to_file
 from cio_jax.sim.core import SimSettings, to_flightlog
 from cio_jax.sim.native import NativeBackend
@@ -115,7 +115,8 @@ def test_truth_is_consistent_with_the_model(cfg, wall_run):
 
 def test_sensor_models_quantize_and_add_noise(cfg, wall_run):
     sc, b, rec, _ = wall_run
-    log = to_flightlog(rec, b, cfg, SimSettings(), SensorParams.default(), jax.random.PRNGKey(1), {})
+    point = SimSettings(sensors=SensorSpec(sampling="point"))   # noise against the instantaneous truth
+    log = to_flightlog(rec, b, cfg, point, SensorParams.default(), jax.random.PRNGKey(1), {})
     assert log.encoder_counts.dtype == np.int64 and log.counts_per_rev == 4096
     ang = log.encoder_counts * 2 * np.pi / 4096
     err = ang - rec.qpos[..., 7:9]

@@ -95,6 +95,9 @@ TRUTH_FIELDS: tuple[Field, ...] = (
           "wheel rate relative to the body"),
     Field("/truth/contact_force", "contact_force", ("E", "T", 3), F64, "N", "body", False,
           "total external contact force on the vehicle"),
+    Field("/truth/contact_force_mean", "contact_force_mean", ("E", "T", 3), F64, "N", "body", False,
+          "contact force averaged over the sample interval (t[k-1], t[k]] (from momentum; "
+          "what an integrating IMU sees)"),
     Field("/truth/contact_moment", "contact_moment", ("E", "T", 3), F64, "N m", "body, about the CoM", False,
           "total external contact moment about the CoM"),
     Field("/truth/wheel_contact_force", "wheel_contact_force", ("E", "T", 2, 3), F64, "N",
@@ -135,6 +138,7 @@ class Truth:
     wheel_angle: np.ndarray | None = None
     wheel_rate: np.ndarray | None = None
     contact_force: np.ndarray | None = None
+    contact_force_mean: np.ndarray | None = None
     contact_moment: np.ndarray | None = None
     wheel_contact_force: np.ndarray | None = None
     wheel_contact_point: np.ndarray | None = None

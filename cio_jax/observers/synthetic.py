@@ -24,6 +24,7 @@ from cio_jax.model.params import VehicleParams, system_inertia
 from cio_jax.model.rotors import GRAVITY, allocate, hover_speed, input_wrench
 from cio_jax.observers._filters import safe_unit
 from cio_jax.observers._run import EstimatorInputs
+from cio_jax.sensors.models import interval_mean_imu
 
 
 class Contacts(NamedTuple):
@@ -149,7 +150,8 @@ def hover_control(vp: VehicleParams, x: FlyingState, pos_ref):
 
 def simulate_flying(vehicle: VehicleParams, contacts: Contacts, n_steps: int, dt=0.01, *, substeps: int = 5,
                     control: bool = True, noise: SensorNoise = SensorNoise(), key=None,
-                    counts_per_rev=4096, wheel_torque_ext=None, x0: FlyingState | None = None):
+                    counts_per_rev=4096, wheel_torque_ext=None, x0: FlyingState | None = None,
+                    sampling: str = "point"):
     """One flying episode of ``n_steps`` sensor samples (static).
 
     The controller's command is held over each sample interval; the rotors follow it
@@ -160,6 +162,10 @@ def simulate_flying(vehicle: VehicleParams, contacts: Contacts, n_steps: int, dt
     episode axis with ``[None]``) and ``ContactTruth`` (T, ...).  With
     ``control=False`` the rotors hold the hover speed.  ``wheel_torque_ext`` (2,)
     is an extra constant torque on each wheel (e.g. a motor), not a contact.
+    ``sampling``: the IMU reports the instantaneous value at each sample (``"point"``,
+    the default here: observer tests compare with the contact truth at the same
+    instants) or its mean over the sample interval (``"integrate"``, the default of
+    the simulator's sensor suite; ``cio_jax.sensors.interval_mean_imu``).
     """
     vp = vehicle
     dtype = jnp.asarray(vp.total_mass).dtype
@@ -185,20 +191,28 @@ def simulate_flying(vehicle: VehicleParams, contacts: Contacts, n_steps: int, dt
         _, acc = _derivs(vp, x, n, t, contacts, wt)
         n_now = x.rotor
         ka, kg = jax.random.split(kk)
-        accel = acc.specific_force + abias + noise.accel_std * jax.random.normal(ka, (3,), dtype)
-        gyro = x.gyro + gbias + noise.gyro_std * jax.random.normal(kg, (3,), dtype)
+        na = abias + noise.accel_std * jax.random.normal(ka, (3,), dtype)
+        ng = gbias + noise.gyro_std * jax.random.normal(kg, (3,), dtype)
         counts = jnp.round(x.theta * cpr / (2 * math.pi)).astype(jnp.int32)
         truth = contact_truth(vp, t, contacts)
         h = dt / substeps
+        kin = (acc.specific_force, x.gyro, x.quat, quat_to_rot(x.quat) @ x.vel)
 
         def sub(j, y):
             return _rk4(vp, y, n, t + j * h, h, contacts, wt)
 
         x = jax.lax.fori_loop(0, substeps, sub, x)
-        return x, (accel, gyro, counts, n_now, truth, t)
+        return x, (kin, na, ng, counts, n_now, truth, t)
 
     keys = jax.random.split(key, n_steps)
-    _, (accel, gyro, counts, n, truth, t) = jax.lax.scan(sample_step, x0, (jnp.arange(n_steps, dtype=dtype), keys))
+    _, (kin, na, ng, counts, n, truth, t) = jax.lax.scan(sample_step, x0, (jnp.arange(n_steps, dtype=dtype), keys))
+    accel, gyro, quat, vel_w = kin
+    if sampling == "integrate":
+        a_m, g_m = interval_mean_imu(dt, quat[None], vel_w[None], accel[None], gyro[None])
+        accel, gyro = a_m[0], g_m[0]
+    elif sampling != "point":
+        raise ValueError(f"sampling: expected 'integrate' or 'point', got {sampling!r}")
+    accel, gyro = accel + na, gyro + ng
     inputs = EstimatorInputs(accel, gyro, counts, cpr, n, jnp.zeros(n_steps, jnp.int32))
     return inputs, truth
 

@@ -1,5 +1,5 @@
 """Sensor models (IMU, encoders, rotor speed / PWM, AHRS); see docs/simulation.md."""
 
-from cio_jax.sensors.models import SensorOutputs, SensorParams, SensorSpec, apply_sensors, sensors_from_dict, speed_to_pwm
+from cio_jax.sensors.models import SensorOutputs, SensorParams, SensorSpec, apply_sensors, interval_mean_imu, sensors_from_dict, speed_to_pwm
 
-__all__ = ["SensorOutputs", "SensorParams", "SensorSpec", "apply_sensors", "sensors_from_dict", "speed_to_pwm"]
+__all__ = ["SensorOutputs", "SensorParams", "SensorSpec", "apply_sensors", "interval_mean_imu", "sensors_from_dict", "speed_to_pwm"]

@@ -4,13 +4,27 @@ Pure JAX, applied to a whole simulated batch (E, T, ...) at once, deterministic 
 key.  Parameters are a NamedTuple of arrays (sweeping a noise level never
 recompiles); rates are static integers (decimation factors of the base rate).
 
+IMU sampling (``SensorSpec.sampling``): ``"integrate"`` (default) reports the mean
+specific force and the mean angular rate over each sample interval (t[k-1], t[k]],
+as a real IMU does behind its anti-alias filter or as delta-velocity / delta-angle
+output: an impact shorter than T_s then shows its full impulse whatever its phase).
+The means are formed from the recorded truth: mean acceleration (v_w[k] - v_w[k-1]) / T_s
+(the simulator's velocity changes by exactly the integral of its accelerations),
+rotated into the body frame at the interval's mid attitude, plus g; the mean rate is
+the delta angle log(q[k-1]^-1 q[k]) / T_s.  ``"point"`` reports the value at the
+sample instant (an aliasing IMU).  The first sample has no interval: its point value.
 IMU (per axis): y = sat(x + b + w),  w ~ N(0, density^2 / T_s) white,
 b[k+1] = b[k] + N(0, rw^2 T_s) (random walk), initial bias ~ N(0, bias0^2).
 Encoder: counts = floor(theta * cpr / 2 pi + offset) as int64 (offset uniform in
 [0, 1) count: the unknown phase of the code wheel), held between samples.
 Rotor speed: n + N(0, sigma_n^2); PWM: the config's quadratic inverted (the PWM
-that commands the true speed, quantised to 1 us).  AHRS (optional): the true attitude
-rotated by a small random rotation (``ahrs_sigma`` rad per axis, white).
+that commands the true speed, quantised to 1 us).  AHRS (on by default,
+``ahrs_model``): ``"mahony"`` runs a Mahony complementary filter on the simulated IMU
+readings (noise, bias, saturation and all) with a magnetometer-like heading reference
+(true yaw + a per-episode offset ``ahrs_heading_bias0`` + white noise
+``ahrs_heading_sigma``), see ``cio_jax.sensors._ahrs``;
+``"noise"`` is the true attitude rotated by a small white random rotation
+(``ahrs_sigma`` rad per axis: an idealised reference with no correlated error).
 """
 
 from __future__ import annotations
@@ -22,7 +36,8 @@ import jax
 import jax.numpy as jnp
 
 from cio_jax.errors import ConfigError
-from cio_jax.geometry import GRAVITY, quat_mul
+from cio_jax.geometry import GRAVITY, quat_conj, quat_from_axis_angle, quat_mul, quat_to_axis_angle, quat_to_rot, yaw_from_quat
+from cio_jax.sensors._ahrs import mahony_ahrs
 
 
 class SensorParams(NamedTuple):
@@ -35,7 +50,12 @@ class SensorParams(NamedTuple):
     gyro_bias0: jnp.ndarray        # [rad/s]
     gyro_range: jnp.ndarray        # [rad/s]
     rotor_speed_sigma: jnp.ndarray  # [rev/s]
-    ahrs_sigma: jnp.ndarray        # [rad] per axis
+    ahrs_sigma: jnp.ndarray        # [rad] per axis (ahrs_model "noise")
+    ahrs_kp: jnp.ndarray           # [1/s] Mahony tilt correction gain (ahrs_model "mahony")
+    ahrs_ki: jnp.ndarray           # [1/s^2] Mahony gyro-bias integral gain
+    ahrs_heading_gain: jnp.ndarray  # [1/s] heading correction gain
+    ahrs_heading_sigma: jnp.ndarray  # [rad] white noise of the heading reference (magnetometer)
+    ahrs_heading_bias0: jnp.ndarray  # [rad] per-episode heading-reference offset (residual hard-iron error)
 
     @classmethod
     def default(cls, dtype=None):
@@ -43,14 +63,20 @@ class SensorParams(NamedTuple):
         f = lambda x: jnp.asarray(x, dtype=dtype if dtype is not None else jnp.result_type(float))
         return cls(accel_density=f(2.0e-3), accel_bias_rw=f(1.0e-4), accel_bias0=f(0.02), accel_range=f(16 * GRAVITY),
                    gyro_density=f(1.7e-4), gyro_bias_rw=f(2.0e-6), gyro_bias0=f(1.0e-3),
-                   gyro_range=f(math.radians(2000.0)), rotor_speed_sigma=f(0.5), ahrs_sigma=f(math.radians(0.5)))
+                   gyro_range=f(math.radians(2000.0)), rotor_speed_sigma=f(0.5), ahrs_sigma=f(math.radians(0.5)),
+                   ahrs_kp=f(1.0), ahrs_ki=f(0.3), ahrs_heading_gain=f(0.2),
+                   ahrs_heading_sigma=f(math.radians(2.0)), ahrs_heading_bias0=f(math.radians(1.0)))
 
     @classmethod
     def noiseless(cls, dtype=None):
         d = cls.default(dtype)
         z = jnp.zeros_like(d.accel_density)
         return d._replace(accel_density=z, accel_bias_rw=z, accel_bias0=z, gyro_density=z, gyro_bias_rw=z,
-                          gyro_bias0=z, rotor_speed_sigma=z, ahrs_sigma=z)
+                          gyro_bias0=z, rotor_speed_sigma=z, ahrs_sigma=z, ahrs_heading_sigma=z, ahrs_heading_bias0=z)
+
+
+SAMPLINGS = ("integrate", "point")
+AHRS_MODELS = ("mahony", "noise")
 
 
 class SensorSpec(NamedTuple):
@@ -58,8 +84,10 @@ class SensorSpec(NamedTuple):
 
     encoder_bits: int = 12         # counts per revolution = 2**bits
     encoder_decimation: int = 1    # encoder sampled every k base samples (held in between)
-    ahrs: bool = False             # also output an attitude (truth + small noise)
+    ahrs: bool = True              # also output an attitude reference (AHRS)
+    ahrs_model: str = "mahony"     # "mahony" (filter on the simulated IMU) or "noise" (truth + white noise)
     rotor: str = "speed"           # rotor readings: "speed", "pwm" or "both"
+    sampling: str = "integrate"    # IMU: "integrate" (interval mean) or "point" (instantaneous)
 
     def check(self) -> "SensorSpec":
         if not (isinstance(self.encoder_bits, int) and 1 <= self.encoder_bits <= 30):
@@ -68,6 +96,10 @@ class SensorSpec(NamedTuple):
             raise ConfigError(f"sensors.encoder_decimation: expected an integer >= 1, got {self.encoder_decimation!r}")
         if not isinstance(self.ahrs, bool):
             raise ConfigError(f"sensors.ahrs: expected true or false, got {self.ahrs!r}")
+        if self.ahrs_model not in AHRS_MODELS:
+            raise ConfigError(f"sensors.ahrs_model: expected one of {AHRS_MODELS}, got {self.ahrs_model!r}")
+        if self.sampling not in SAMPLINGS:
+            raise ConfigError(f"sensors.sampling: expected one of {SAMPLINGS}, got {self.sampling!r}")
         if self.rotor not in ("speed", "pwm", "both"):
             raise ConfigError(f"sensors.rotor: expected 'speed', 'pwm' or 'both', got {self.rotor!r}")
         return self
@@ -77,7 +109,7 @@ class SensorSpec(NamedTuple):
         return 2 ** self.encoder_bits
 
 
-_SPEC_KEYS = {"encoder_bits": int, "encoder_decimation": int, "ahrs": bool, "rotor": str}
+_SPEC_KEYS = {"encoder_bits": int, "encoder_decimation": int, "ahrs": bool, "rotor": str, "sampling": str, "ahrs_model": str}
 
 
 def sensors_from_dict(d: dict, source: str = "<dict>") -> tuple[SensorSpec, SensorParams]:
@@ -99,6 +131,26 @@ def sensors_from_dict(d: dict, source: str = "<dict>") -> tuple[SensorSpec, Sens
         if k in par_kw and float(par_kw[k]) <= 0:
             raise ConfigError(f"sensors.{k}: expected > 0, got {float(par_kw[k])}")
     return SensorSpec(**spec_kw).check(), base._replace(**par_kw)
+
+
+def interval_mean_imu(dt, quat, velocity_world, accel_point, gyro_point):
+    """True IMU signals averaged over each sample interval, from recorded truth.
+
+    ``quat`` (E, T, 4) world-from-body, ``velocity_world`` (E, T, 3) of the IMU point
+    (here the CoM), ``accel_point`` / ``gyro_point`` (E, T, 3) the instantaneous
+    values (used at the first sample, which has no interval).  Returns (specific
+    force, angular rate), both (E, T, 3) body frame.  Rotating the world-frame mean
+    acceleration at the mid attitude is exact to O((|ω| T_s)^2) of the varying part.
+    """
+    q0, q1 = quat[:, :-1], quat[:, 1:]
+    rv = quat_to_axis_angle(quat_mul(quat_conj(q0), q1))             # body delta angle
+    gyro_mean = rv / dt
+    q_mid = quat_mul(q0, quat_from_axis_angle(0.5 * rv))
+    dv = velocity_world[:, 1:] - velocity_world[:, :-1]
+    a_w = dv / dt + jnp.broadcast_to(jnp.asarray([0.0, 0.0, GRAVITY], dv.dtype), dv.shape)
+    f_mean = jnp.einsum("etji,etj->eti", quat_to_rot(q_mid), a_w)
+    return (jnp.concatenate([accel_point[:, :1], f_mean], axis=1),
+            jnp.concatenate([gyro_point[:, :1], gyro_mean], axis=1))
 
 
 def _imu_axis(key, x, dt, density, rw, bias0, rng_limit):
@@ -134,10 +186,18 @@ def speed_to_pwm(vehicle, n):
 
 
 def apply_sensors(key, spec: SensorSpec, sp: SensorParams, dt, accel, gyro, wheel_angle, rotor_speed,
-                  quat=None, vehicle=None, pwm_range=(1000.0, 2000.0)) -> SensorOutputs:
-    """Turn true signals (E, T, ...) into sensor readings.  ``quat`` (true attitude) is
-    needed with ``spec.ahrs``; ``vehicle`` (VehicleParams) for PWM readings."""
+                  quat=None, vehicle=None, pwm_range=(1000.0, 2000.0), velocity_world=None) -> SensorOutputs:
+    """Turn true signals (E, T, ...) into sensor readings.  ``accel``, ``gyro`` are the
+    instantaneous values at the samples; ``quat`` (true attitude) and
+    ``velocity_world`` (E, T, 3) are needed with ``spec.sampling == "integrate"``
+    (see ``interval_mean_imu``) and ``quat`` with ``spec.ahrs``; ``vehicle``
+    (VehicleParams) for PWM readings."""
     ka, kg, ke, kn, kq = jax.random.split(key, 5)
+    if spec.sampling == "integrate":
+        if quat is None or velocity_world is None:
+            raise ConfigError("sensors.sampling: 'integrate' needs the true attitude and world velocity "
+                              "(use sampling = 'point' without them)")
+        accel, gyro = interval_mean_imu(dt, quat, velocity_world, accel, gyro)
     a, sat_a = _imu_axis(ka, accel, dt, sp.accel_density, sp.accel_bias_rw, sp.accel_bias0, sp.accel_range)
     g, sat_g = _imu_axis(kg, gyro, dt, sp.gyro_density, sp.gyro_bias_rw, sp.gyro_bias0, sp.gyro_range)
     cpr = spec.counts_per_rev
@@ -157,9 +217,15 @@ def apply_sensors(key, spec: SensorSpec, sp: SensorParams, dt, accel, gyro, whee
     if spec.ahrs:
         if quat is None:
             raise ConfigError("sensors.ahrs: an AHRS output needs the true attitude")
-        rv = jax.random.normal(kq, quat.shape[:-1] + (3,), quat.dtype) * sp.ahrs_sigma
-        dq = jnp.concatenate([jnp.ones(quat.shape[:-1] + (1,), quat.dtype), 0.5 * rv], axis=-1)
-        dq = dq / jnp.linalg.norm(dq, axis=-1, keepdims=True)
-        att = quat_mul(quat, dq)
+        if spec.ahrs_model == "noise":
+            rv = jax.random.normal(kq, quat.shape[:-1] + (3,), quat.dtype) * sp.ahrs_sigma
+            dq = jnp.concatenate([jnp.ones(quat.shape[:-1] + (1,), quat.dtype), 0.5 * rv], axis=-1)
+            dq = dq / jnp.linalg.norm(dq, axis=-1, keepdims=True)
+            att = quat_mul(quat, dq)
+        else:
+            kq, kb = jax.random.split(kq)
+            yaw_ref = (yaw_from_quat(quat) + jax.random.normal(kq, quat.shape[:-1], quat.dtype) * sp.ahrs_heading_sigma
+                       + jax.random.normal(kb, quat.shape[:1] + (1,), quat.dtype) * sp.ahrs_heading_bias0)
+            att = mahony_ahrs(a, g, dt, quat[:, 0], yaw_ref, sp.ahrs_kp, sp.ahrs_ki, sp.ahrs_heading_gain)
         att = att * jnp.sign(att[..., :1] + 1e-30)
     return SensorOutputs(a, g, counts, n if spec.rotor in ("speed", "both") else None, pwm, att, sat_a | sat_g)

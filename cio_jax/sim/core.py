@@ -24,7 +24,8 @@ import numpy as np
 from cio_jax.geometry import quat_to_rot
 from cio_jax.model.mjcf import CONTACT_SENSORS
 from cio_jax.model.params import VehicleParams
-from cio_jax.sensors.models import SensorParams, SensorSpec, apply_sensors
+from cio_jax.model.rotors import input_wrench
+from cio_jax.sensors.models import SensorParams, SensorSpec, apply_sensors, interval_mean_imu
 from cio_jax.sim import controller as ctl
 from cio_jax.sim.mission import EpisodeMission, MissionState, setpoint
 
@@ -142,6 +143,23 @@ def _truth_arrays(qpos, qvel, sens, flying):
         normal=to_body(n_world), floor_contact=jnp.any(c["floor"]["found"], axis=-1))
 
 
+def interval_mean_contact_force(cfg, dt, quat, rec: Recording) -> np.ndarray:
+    """Truth contact force averaged over each sample interval (E, T, 3), body frame:
+    m_t × (true interval-mean specific force) − (rotor force, trapezoid), float64.
+    The system momentum is m_t v (the wheels sit symmetrically about the CoM), so
+    this is exact up to the thrust's variation within an interval; summed × T_s over
+    an event it is the event's impulse whatever the sampling phase."""
+    with jax.enable_x64(True):
+        q = jnp.asarray(quat, jnp.float64)
+        vw = jnp.asarray(rec.qvel[..., :3], jnp.float64)
+        f_pt = jnp.asarray(rec.sens[..., 0:3], jnp.float64)
+        f_sf, _ = interval_mean_imu(jnp.asarray(dt, jnp.float64), q, vw, f_pt, f_pt)
+        p = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), cfg.params())
+        f_in, _ = input_wrench(p, jnp.asarray(rec.rotor, jnp.float64))
+        f_in_mean = jnp.concatenate([f_in[:, :1], 0.5 * (f_in[:, 1:] + f_in[:, :-1])], axis=1)
+        return np.asarray(p.total_mass * f_sf - f_in_mean)
+
+
 def to_flightlog(rec: Recording, batch, cfg, settings: SimSettings, sensor_params: SensorParams, key,
                  generator: dict):
     """Ground truth + sensor models -> a FlightLog (numpy, float64)."""
@@ -156,9 +174,11 @@ def to_flightlog(rec: Recording, batch, cfg, settings: SimSettings, sensor_param
     truth = Truth(quat=quat, **tr)
     sens = rec.sens
     dt = settings.sample_time
+    truth = dataclasses.replace(truth, contact_force_mean=interval_mean_contact_force(cfg, dt, quat, rec))
     so = apply_sensors(key, settings.sensors, sensor_params, jnp.asarray(dt), jnp.asarray(sens[..., 0:3]),
                        jnp.asarray(sens[..., 3:6]), jnp.asarray(sens[..., 6:8]), jnp.asarray(rec.rotor),
-                       quat=jnp.asarray(quat), vehicle=cfg.params(), pwm_range=(cfg.pwm.pwm_min, cfg.pwm.pwm_max))
+                       quat=jnp.asarray(quat), vehicle=cfg.params(), pwm_range=(cfg.pwm.pwm_min, cfg.pwm.pwm_max),
+                       velocity_world=jnp.asarray(rec.qvel[..., :3]))
     opt = lambda x: None if x is None else np.asarray(x, np.float64)
     time = np.broadcast_to(rec.time[None, :], (E, T)).astype(np.float64)
     return FlightLog(
