@@ -165,7 +165,7 @@ def test_free_wheels_read_no_torque_while_body_pitches():
     inp, tr = _sim(con, n=150, counts_per_rev=2**20, x0=x0)
     assert np.abs(np.asarray(inp.gyro[:, 1])).max() > 0.5      # the body does pitch (controller recovers)
     op = observer_params(VP, DT)
-    out = jax.jit(lambda s, p: scan_episode(make_wheel_torque_observer(), s, p))(samples_from_arrays(inp, VP), op)
+    out = jax.jit(lambda s, p: scan_episode(make_wheel_torque_observer(), s, p))(samples_from_arrays(inp, VP, DT), op)
     assert np.abs(np.asarray(out.momentum[20:])).max() < 2e-3
 
 
@@ -326,4 +326,37 @@ def test_encoder_increments_survive_many_turns_in_float32():
     vp32 = VehicleParams.from_config(default(), dtype=jnp.float32)
     s = samples_from_arrays(inp, vp32)
     np.testing.assert_allclose(np.asarray(s.dtheta[0, 1]), 2 * np.pi * np.array([1, -3]) / 4096, rtol=1e-6)
-    assert np.all(np.asarray(s.dtheta[0, 0]) == 0)
+    # the first sample carries the start-up increment (here: the only interval's)
+    np.testing.assert_array_equal(np.asarray(s.dtheta[0, 0]), np.asarray(s.dtheta[0, 1]))
+
+
+START_WHEEL_TOL = 0.02    # [N m] wheel torque from the first sample, 12-bit encoders, spinning wheels
+START_MOMENT_TOL = 0.05   # [N m]
+
+
+def test_log_starting_with_spinning_wheels_has_no_transient_or_alarm():
+    """Issue 10 item 8: a log cut mid-motion starts with the wheels spinning (here
+    60 and 45 rad/s relative to the body, hovering, no contact).  The observers start
+    from the logged rate (the mean increment of the first intervals), so neither the
+    wheel-torque nor the moment observer shows a start-up transient, and the detector
+    raises no alarm.  Started as if at rest (the old behaviour, emulated by zeroing
+    the first increment) the same log reads a large spurious torque."""
+    from cio_jax.detection import default_settings, run_estimators
+    x0 = syn.FlyingState(jnp.zeros(3), jnp.array([1.0, 0, 0, 0]), jnp.zeros(3), jnp.zeros(3),
+                         jnp.array([0.3, 1.1]), jnp.array([60.0, 45.0]))
+    con = syn.make_contacts(10.0, 1.0, jnp.zeros((2, 3)), jnp.zeros((2, 3)))
+    inp, _ = _sim(con, n=100, counts_per_rev=4096, x0=x0)
+    batch = jax.tree_util.tree_map(lambda x: x[None] if jnp.ndim(x) > 0 else x, inp)
+    out = jax.jit(run_estimators)(batch, VP, default_settings(VP, DT))
+    assert not np.asarray(out.in_event).any()
+    assert np.abs(np.asarray(out.mw_hat)).max() < START_WHEEL_TOL
+    assert np.abs(np.asarray(out.m_hat)).max() < START_MOMENT_TOL
+    # same through the observers-only driver
+    s = samples_from_arrays(inp, VP, DT)
+    op = observer_params(VP, DT)
+    mw = jax.jit(lambda s, p: scan_episode(make_wheel_torque_observer(), s, p))(s, op).momentum
+    assert np.abs(np.asarray(mw)).max() < START_WHEEL_TOL
+    # the test can fail: starting from rest gives a transient far above the tolerance
+    s_rest = s._replace(dtheta=s.dtheta.at[0].set(0.0))
+    mw_rest = jax.jit(lambda s, p: scan_episode(make_wheel_torque_observer(), s, p))(s_rest, op).momentum
+    assert np.abs(np.asarray(mw_rest)).max() > 10 * START_WHEEL_TOL

@@ -30,7 +30,7 @@ from cio_jax.detection._detector import (
 from cio_jax.model.params import VehicleParams
 from cio_jax.model.rotors import input_wrench
 from cio_jax.observers._observers import Observer, ObserverOutput, ObserverState, make_observer
-from cio_jax.observers._run import EstimatorInputs
+from cio_jax.observers._run import EstimatorInputs, start_increment
 from cio_jax.observers._types import ObserverConfig, ObserverParams, ObserverSample, observer_params
 
 
@@ -110,12 +110,15 @@ def run_estimators(inputs: EstimatorInputs, params: VehicleParams, settings: Est
 
     def episode(raw):
         first = jax.tree_util.tree_map(lambda x: x[0], raw)
-        carry0 = (est.init(sample_of(first, first[2]), settings), first[2])
+        d0 = start_increment(raw[2], inputs.counts_per_rev, dtype, raw[1][:, 1], settings.observer.dt)  # logged rate
+        s0 = sample_of(first, first[2])._replace(dtheta=d0)
+        carry0 = (est.init(s0, settings), first[2], jnp.asarray(True))
 
         def body(carry, x):
-            c, c_prev = carry
-            c, y = est.step(c, sample_of(x, c_prev), settings)
-            return (c, x[2]), y
+            c, c_prev, is_first = carry
+            s = sample_of(x, c_prev)
+            c, y = est.step(c, s._replace(dtheta=jnp.where(is_first, d0, s.dtheta)), settings)
+            return (c, x[2], jnp.asarray(False)), y
 
         _, (o, d) = jax.lax.scan(body, carry0, raw)
         return o, d

@@ -50,8 +50,10 @@ class WheelRateState(NamedTuple):
 
 
 def _wheel_rate_init(sample: ObserverSample, params: ObserverParams) -> WheelRateState:
-    # Wheels assumed at rest relative to the body at the first sample (unknown otherwise).
-    om = jnp.zeros_like(sample.dtheta) + sample.gyro[1]
+    # Start at the logged rate: the first sample's dtheta is the increment assumed for
+    # the interval before it (``start_increment``), so a log cut mid-motion with the
+    # wheels spinning shows no start-up transient (zero dtheta: wheels at rest).
+    om = sample.dtheta / params.dt + sample.gyro[1]
     return WheelRateState(om, jnp.zeros_like(om))
 
 
@@ -85,6 +87,8 @@ def make_force_observer(config: ObserverConfig = ObserverConfig()) -> Observer:
     """(5a): f_e^ = K_f int (m_t a - f_in - f_e^) dt; carry and output f_e^ (3,)."""
 
     def init(sample, params):
+        # zero, not the first sample's m_t a - f_in: one unfiltered noisy sample (0.8 N
+        # per axis at 0.2 m/s^2 accelerometer noise) would itself read as an event
         return jnp.zeros_like(sample.accel)
 
     def step(f, sample, params):
@@ -249,7 +253,10 @@ def _rolling_init(sample: ObserverSample, omega_abs, params: ObserverParams) -> 
     vx, gz = _rolling_kin(params, omega_abs)
     z = jnp.zeros_like(vx)
     cs, _ = _accel_pitch_cs(sample.accel, z, jnp.stack([z + 1.0, z]))
-    return RollingState(cs, jnp.zeros_like(omega_abs), z, vx, gz, jnp.asarray(sample.mode))
+    # (7b) is algebraic: start it at the first sample's constraint force (turning at
+    # the start of a log is not a lateral event); (7a), (7c) need a rate change: 0.
+    fy = params.vehicle.total_mass * vx * gz - sample.f_in[1]
+    return RollingState(cs, jnp.stack([z, fy]), z, vx, gz, jnp.asarray(sample.mode))
 
 
 def _rolling_update(s: RollingState, sample: ObserverSample, w: WheelRateState, params: ObserverParams,

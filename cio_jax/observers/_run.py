@@ -28,13 +28,42 @@ class EstimatorInputs(NamedTuple):
     mode: jnp.ndarray           # (E, T) int
 
 
-def samples_from_arrays(inputs: EstimatorInputs, vehicle: VehicleParams) -> ObserverSample:
+#: samples over which the wheel rate at the start of a log is estimated (0.08 s at
+#: 100 Hz: a 12-bit encoder resolves 0.02 rad/s; a log cut mid-motion starts with
+#: the wheels spinning, and the observers must start from that rate, not from rest).
+START_SAMPLES = 8
+
+
+def start_increment(counts, counts_per_rev, dtype, gyro_y=None, dt=None, n: int = START_SAMPLES):
+    """Encoder increment [rad] (..., 2) to assume for the interval before the first
+    sample, so that the observers start at the wheels' logged rate (docs/observers.md,
+    start-up).  With the pitch rate ``gyro_y`` (..., T) and ``dt``: the wheels'
+    *absolute* rate (constant for a free wheel, whatever the body does) is the mean
+    absolute increment over the first ``n`` intervals (gyro by the trapezoid), and the relative increment is
+    that minus T_s gamma_y[0].  Without them: the mean relative increment."""
+    c = jnp.asarray(counts)
+    if c.shape[-2] < 2:
+        return jnp.zeros(c.shape[:-2] + (2,), dtype)
+    n = max(1, min(n, c.shape[-2] - 1))
+    d = (c[..., n, :] - c[..., 0, :]).astype(dtype)             # integer difference, exact
+    d = d * (jnp.asarray(2.0 * math.pi, dtype) / (n * jnp.asarray(counts_per_rev, dtype)))
+    if gyro_y is not None and dt is not None:
+        gy = jnp.asarray(gyro_y, dtype)
+        trap = 0.5 * (gy[..., 0:n] + gy[..., 1:n + 1])          # interval means of gamma_y (trapezoid)
+        d = d + (dt * (jnp.mean(trap, axis=-1) - gy[..., 0]))[..., None]
+    return d
+
+
+def samples_from_arrays(inputs: EstimatorInputs, vehicle: VehicleParams, dt=None) -> ObserverSample:
     """Per-sample observer inputs (E, T, ...): encoder increments in radians (from the
-    integer counts, exact), rotor wrench from (1-2).  Works for any leading shape."""
+    integer counts, exact), rotor wrench from (1-2).  Works for any leading shape.
+    The first sample's increment is ``start_increment`` (the rate the log starts at;
+    give the sample time ``dt`` for the exact free-wheel start)."""
     dtype = inputs.accel.dtype
     c = jnp.asarray(inputs.counts)
     dc = jnp.diff(c, axis=-2, prepend=c[..., :1, :])            # integer, exact
     dtheta = dc.astype(dtype) * (jnp.asarray(2.0 * math.pi, dtype) / jnp.asarray(inputs.counts_per_rev, dtype))
+    dtheta = dtheta.at[..., 0, :].set(start_increment(c, inputs.counts_per_rev, dtype, inputs.gyro[..., 1], dt))
     f_in, m_in = input_wrench(vehicle, inputs.rotor_speed.astype(dtype))
     return ObserverSample(inputs.accel, inputs.gyro, dtheta, f_in, m_in, jnp.asarray(inputs.mode, jnp.int32))
 

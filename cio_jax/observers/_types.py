@@ -84,7 +84,9 @@ class ObserverSample(NamedTuple):
 
     ``dtheta`` is the encoder increment since the previous sample in radians,
     2 pi (c[k] - c[k-1]) / counts_per_rev, formed from the integer counts outside the
-    scan (``samples_from_arrays``); zero at the first sample.  ``f_in``, ``m_in``
+    scan (``samples_from_arrays``); at the first sample, the mean increment of the
+    first few intervals (``start_increment``: the observers start at the logged
+    wheel rate).  ``f_in``, ``m_in``
     come from ``cio_jax.model.input_wrench(params, n)``.
     """
 
