@@ -231,3 +231,30 @@ def test_flickering_contact_is_one_event():
     m = score(_Out(on, ine), {"in_collision": c}, DT)
     assert m["n_truth"] == 2 and m["n_hits"] == 1 and m["recall"] == 0.5
     assert score(_Out(on, ine), {"in_collision": c}, DT, merge_gap=0.0)["n_truth"] == 4
+
+
+def test_scores_mean_what_they_say():
+    """Issue 10 item 7.  A 20 ms, 40 N push whose force is 20 deg off the truth normal
+    (friction): the impulse per event is recovered (observer DC gain 1 + the filter's
+    tail), the force direction matches the true force, the wall-normal error equals
+    the friction angle, and the force RMSE against the truth filtered at the
+    observer's bandwidth is far below the raw-truth RMSE (which measures the
+    bandwidth, not the observer)."""
+    ang = np.radians(20.0)
+    pts = jnp.stack([syn.rim_point(VP, 0, 0.0), syn.rim_point(VP, 1, 0.0)])
+    F = 20.0 * jnp.array([-np.cos(ang), 0.0, np.sin(ang)])
+    con = syn.make_contacts(jnp.array([0.5]), 0.02, jnp.broadcast_to(F, (1, 2, 3)), pts[None], ramp=0.005,
+                            normal=jnp.array([[-1.0, 0.0, 0.0]]))
+    inp, tr = jax.jit(lambda c: syn.simulate_flying(VP, c, 150, substeps=10, control=False))(con)
+    batch = jax.tree_util.tree_map(lambda x: x[None] if jnp.ndim(x) > 0 else x, inp)
+    out = jax.jit(run_estimators)(batch, VP, default_settings(VP, DT, threshold_on=1.0))
+    truth = {"in_collision": np.asarray(tr.in_collision)[None], "contact_force": np.asarray(tr.force)[None],
+             "normal": np.asarray(tr.normal)[None]}
+    m = score(out, truth, DT, bandwidth=10.0)
+    assert m["n_hits"] == 1
+    # point-sampled synthetic truth: sum(f) T_s of a 20 ms raised-cosine pulse is its integral to ~1 %
+    assert m["impulse_rel_err_median"] < 0.03
+    assert m["force_dir_err_deg"] < 2.0
+    assert m["friction_angle_deg"] == pytest.approx(20.0, abs=0.5)
+    assert m["normal_angle_err_deg"] == pytest.approx(20.0, abs=2.0)
+    assert m["force_rmse_filtered"] < 0.1 * m["force_rmse"]

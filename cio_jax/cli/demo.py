@@ -45,7 +45,8 @@ def demo(cfg, episodes: int, seed: int, out: str, threshold: float | None = None
     config = detection.EstimatorConfig(detector=detection.DetectorConfig(terms=("force",)))
     run = jax.jit(detection.run_estimators, static_argnames="config")
     outputs = run(inputs, cfg.params(), settings, config=config)
-    metrics = detection.score(outputs, log.truth, dt)
+    k_f = float(np.asarray(settings.observer.k_force))
+    metrics = detection.score(outputs, log.truth, dt, bandwidth=k_f)
     t_all = time.perf_counter() - t0
     peak = np.linalg.norm(log.truth.contact_force, axis=-1).max(axis=1)
     return {
@@ -57,6 +58,14 @@ def demo(cfg, episodes: int, seed: int, out: str, threshold: float | None = None
         "onset_latency_s": metrics["onset_latency_s"],
         "normal_angle_err_deg": metrics["normal_angle_err_deg"],
         "force_rmse_N": metrics["force_rmse"],
+        "observer_bandwidth_per_s": k_f,
+        "force_rmse_filtered_N": metrics["force_rmse_filtered"],
+        "impulse_rel_err_median": metrics["impulse_rel_err_median"],
+        "impulse_rel_err_mean": metrics["impulse_rel_err_mean"],
+        "impulse_true_median_Ns": metrics["impulse_true_median_Ns"],
+        "force_dir_err_deg": metrics["force_dir_err_deg"],
+        "force_dir_err_median_deg": metrics["force_dir_err_median_deg"],
+        "friction_angle_deg": metrics["friction_angle_deg"],
         "n_truth_events": metrics["n_truth"], "n_hits": metrics["n_hits"],
         "median_peak_contact_force_N": float(np.median(peak)),
         "log": sim["out"], "sim_time_s": t_sim, "total_time_s": t_all,
@@ -81,8 +90,18 @@ def run(args) -> int:
     print(f"  force observer (5a) + detector (8, force term, threshold {r['detector']['threshold_N']:.2f} N on sqrt(W)):")
     print(f"    recall    {fmt(r['recall'], '.3f')}  ({r['n_hits']} of {r['n_truth_events']} collisions)")
     print(f"    precision {fmt(r['precision'], '.3f')}   false alarms {fmt(r['false_alarms_per_min'], '.2f')} /min")
-    print(f"    onset latency {fmt(r['onset_latency_s'], '.3f')} s   normal error {fmt(r['normal_angle_err_deg'], '.1f')} deg")
-    print(f"    force RMSE during contact {fmt(r['force_rmse_N'], '.1f')} N "
-          f"(median peak contact force {r['median_peak_contact_force_N']:.0f} N)")
+    pct = lambda x: "n/a" if x is None else f"{100 * x:.1f} %"
+    print(f"    onset latency {fmt(r['onset_latency_s'], '.3f')} s")
+    print(f"    impulse per collision: error {pct(r['impulse_rel_err_median'])} median, "
+          f"{pct(r['impulse_rel_err_mean'])} mean (estimated vs true integral of f dt; "
+          f"median true impulse {fmt(r['impulse_true_median_Ns'], '.2f')} N s)")
+    print(f"    force direction error {fmt(r['force_dir_err_deg'], '.1f')} deg mean, "
+          f"{fmt(r['force_dir_err_median_deg'], '.1f')} median (against the true contact force)")
+    print(f"    wall-normal error {fmt(r['normal_angle_err_deg'], '.1f')} deg: the true force itself is "
+          f"{fmt(r['friction_angle_deg'], '.1f')} deg off the normal (friction, median)")
+    print(f"    force RMSE during contact {fmt(r['force_rmse_filtered_N'], '.1f')} N against the truth filtered at "
+          f"the observer's bandwidth K = {r['observer_bandwidth_per_s']:g} /s "
+          f"({fmt(r['force_rmse_N'], '.1f')} N against the raw truth, median peak {r['median_peak_contact_force_N']:.0f} N: "
+          f"a {1e3 / r['observer_bandwidth_per_s']:.0f} ms filter cannot follow a ms impact)")
     print(f"  log written to {r['log']}  (total {r['total_time_s']:.1f} s)")
     return 0

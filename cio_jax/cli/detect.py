@@ -126,7 +126,7 @@ def run(args) -> int:
     truth = log.truth
     metrics = None
     if truth is not None and truth.in_collision is not None:
-        metrics = detection.score(out, truth, dt)
+        metrics = detection.score(out, truth, dt, bandwidth=float(np.asarray(settings.observer.k_force)))
 
     report = {
         "file": str(path), "n_episodes": log.n_episodes, "n_steps": log.n_steps, "sample_time_s": dt,
@@ -171,7 +171,11 @@ def run(args) -> int:
               f"false alarms {fmt(metrics['false_alarms_per_min'], '{:.2f}')}/min")
         print(f"    onset latency {fmt(metrics['onset_latency_s'], '{:.3f}')} s  normal error "
               f"{fmt(metrics['normal_angle_err_deg'], '{:.1f}')} deg  force RMSE {fmt(metrics['force_rmse'], '{:.2f}')} N  "
-              f"moment RMSE {fmt(metrics['moment_rmse'], '{:.3f}')} N m (during contact)")
+              f"moment RMSE {fmt(metrics['moment_rmse'], '{:.3f}')} N m (during contact, raw truth)")
+        print(f"    impulse error {fmt(metrics['impulse_rel_err_median'], '{:.1%}')} median per event; force "
+              f"direction error {fmt(metrics['force_dir_err_deg'], '{:.1f}')} deg (vs the true force; friction puts "
+              f"it {fmt(metrics['friction_angle_deg'], '{:.1f}')} deg off the normal); force RMSE "
+              f"{fmt(metrics['force_rmse_filtered'], '{:.2f}')} N vs truth filtered at the observer's bandwidth")
     if args.plot:
         print(f"  plots: {', '.join(report['plots'])}")
     return 0

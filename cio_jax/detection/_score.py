@@ -22,7 +22,23 @@ Matching rule (docs/observers.md, "Scoring"):
    normal, the direction of the sum of ``truth.normal`` (or of the truth contact
    force if no normal is logged) over the event's contact samples [deg].
 7. force / moment RMSE: sqrt(mean |f^ - f|^2) over all samples in contact
-   (``in_collision`` as logged, gaps not filled), in N and N m, body frame.
+   (``in_collision`` as logged, gaps not filled), in N and N m, body frame.  Against
+   the raw truth this mostly measures the observer's bandwidth (a first-order filter
+   at K = 10 /s cannot follow a 20 ms impact), so with ``bandwidth`` = K the score
+   also gives ``force_rmse_filtered``: against the truth passed through the same
+   exact-ZOH first-order filter (what a perfect observer of that bandwidth reads).
+8. impulse per hit event (``impulse_*``): estimated sum(f^) T_s over the event's
+   window, plus the filter's tail f^[end]/K beyond it when ``bandwidth`` is given,
+   against the true impulse sum(f) T_s over the same window; the truth is
+   ``contact_force_mean`` (the interval mean, so the sum is the exact integral of f
+   whatever the sampling) when logged, else ``contact_force``.  Reported: median and
+   mean relative magnitude error |J^ - J| / |J| and the median |J|.
+9. directions per hit event: ``force_dir_err_deg`` is the angle between the
+   estimated impulse and the *true contact-force* impulse (what the observer
+   measures); ``normal_angle_err_deg`` (6) compares with the wall normal, which
+   differs from the force by friction: ``friction_angle_deg`` is the angle between
+   the true force impulse and the true normal (median over events), stated so that
+   the wall-normal error can be read against it.
 """
 
 from __future__ import annotations
@@ -73,7 +89,23 @@ def _stat(x, fn):
     return None if x.size == 0 else float(fn(x))
 
 
-def score(outputs, truth, dt, *, early=0.05, late=0.3, merge_gap=0.1) -> dict:
+def _angle_deg(a, b):
+    na, nb = np.linalg.norm(a, axis=-1), np.linalg.norm(b, axis=-1)
+    ok = (na > 0) & (nb > 0)
+    cosang = np.sum(a[ok] * b[ok], axis=-1) / (na[ok] * nb[ok])
+    return np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
+
+
+def filter_like_observer(x, bandwidth, dt):
+    """The exact-ZOH first-order low-pass of the observers (pole exp(-K T_s)) along
+    axis 1 of (E, T, ...) from zero: what a perfect observer of bandwidth K reads."""
+    from scipy.signal import lfilter
+
+    a = np.exp(-float(bandwidth) * dt)
+    return lfilter([1.0 - a], [1.0, -a], np.asarray(x, np.float64), axis=1)
+
+
+def score(outputs, truth, dt, *, early=0.05, late=0.3, merge_gap=0.1, bandwidth=None) -> dict:
     """Detection and estimation metrics of ``outputs`` (``EstimatorOutputs``, (E, T, ...))
     against ``truth`` (any object or dict with ``in_collision`` (E, T) and optionally
     ``contact_force``, ``contact_moment``, ``normal``; e.g. ``cio_jax.io.Truth``).
@@ -81,7 +113,10 @@ def score(outputs, truth, dt, *, early=0.05, late=0.3, merge_gap=0.1) -> dict:
     Keys: recall, precision, false_alarms_per_min, onset_latency_s,
     onset_latency_median_s, normal_angle_err_deg, normal_angle_err_median_deg,
     force_rmse, moment_rmse, n_truth, n_detected, n_hits, n_duplicates,
-    n_false_alarms, minutes, early_s, late_s.  Undefined values are ``None``.
+    n_false_alarms, minutes, early_s, late_s; impulse_rel_err_median,
+    impulse_rel_err_mean, impulse_true_median_Ns, force_dir_err_deg,
+    force_dir_err_median_deg, friction_angle_deg, and with ``bandwidth`` (the force
+    observer's K [1/s]) force_rmse_filtered.  Undefined values are ``None``.
     """
     c = _get(truth, "in_collision")
     if c is None:
@@ -137,6 +172,41 @@ def score(outputs, truth, dt, *, early=0.05, late=0.3, merge_gap=0.1) -> dict:
             cosang = np.sum(est[ok] * tru[ok], axis=1) / (ne[ok] * nt[ok])
             ang = np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
 
+    # impulses and force directions per hit event (items 8, 9 of the rule)
+    imp_rel, dir_err, fric = np.zeros(0), np.zeros(0), np.zeros(0)
+    j_true_med = None
+    f_src = _get(truth, "contact_force_mean")
+    if f_src is None:
+        f_src = _get(truth, "contact_force")
+    if N and f_src is not None:
+        f_tr = np.asarray(f_src, np.float64).reshape(c.shape + (3,))
+        win = gid >= 0
+        j_est = np.zeros((N, 3))
+        j_tru = np.zeros((N, 3))
+        np.add.at(j_est, gid[win], f_hat[win] * dt)
+        np.add.at(j_tru, gid[win], f_tr[win] * dt)
+        if bandwidth is not None:                       # the filter's tail beyond each window
+            last = np.full(N, -1, np.int64)
+            np.maximum.at(last, gid[win], (idx + T * np.arange(E)[:, None])[win])
+            j_est += f_hat.reshape(E * T, 3)[last] / float(bandwidth)
+        nt = np.linalg.norm(j_tru, axis=1)
+        ok = hit & (nt > 0)
+        imp_rel = np.linalg.norm(j_est[ok] - j_tru[ok], axis=1) / nt[ok]
+        j_true_med = _stat(nt[ok], np.median)
+        dir_err = _angle_deg(j_est[ok], j_tru[ok])
+        tn = _get(truth, "normal")
+        if tn is not None:
+            tru_n = np.zeros((N, 3))
+            sel_t = c & (gid >= 0)
+            np.add.at(tru_n, gid[sel_t], np.asarray(tn, np.float64).reshape(c.shape + (3,))[sel_t])
+            fric = _angle_deg(j_tru[ok], tru_n[ok])
+
+    f_filt = None
+    if bandwidth is not None and f_src is not None and c_raw.any():
+        ref = filter_like_observer(np.asarray(f_src, np.float64).reshape(c.shape + (3,)), bandwidth, dt)
+        d = f_hat[c_raw] - ref[c_raw]
+        f_filt = float(np.sqrt(np.mean(np.sum(d * d, axis=-1))))
+
     def rmse(name, est):
         tr = _get(truth, name)
         if tr is None or not c.any():
@@ -156,6 +226,13 @@ def score(outputs, truth, dt, *, early=0.05, late=0.3, merge_gap=0.1) -> dict:
         "normal_angle_err_median_deg": _stat(ang, np.median),
         "force_rmse": rmse("contact_force", outputs.f_hat),
         "moment_rmse": rmse("contact_moment", outputs.m_hat),
+        "force_rmse_filtered": f_filt,
+        "impulse_rel_err_median": _stat(imp_rel, np.median),
+        "impulse_rel_err_mean": _stat(imp_rel, np.mean),
+        "impulse_true_median_Ns": j_true_med,
+        "force_dir_err_deg": _stat(dir_err, np.mean),
+        "force_dir_err_median_deg": _stat(dir_err, np.median),
+        "friction_angle_deg": _stat(fric, np.median),
         "n_truth": N,
         "n_detected": n_det,
         "n_hits": n_hits,
