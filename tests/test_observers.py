@@ -360,3 +360,36 @@ def test_log_starting_with_spinning_wheels_has_no_transient_or_alarm():
     s_rest = s._replace(dtheta=s.dtheta.at[0].set(0.0))
     mw_rest = jax.jit(lambda s, p: scan_episode(make_wheel_torque_observer(), s, p))(s_rest, op).momentum
     assert np.abs(np.asarray(mw_rest)).max() > 10 * START_WHEEL_TOL
+
+
+QUANT_STD_TOL_REL = 0.08   # Monte Carlo: 64 episodes x 1500 samples (sampling error of a std ~1-3 %)
+
+
+@pytest.mark.parametrize("bits", [8, 12])
+def test_wheel_torque_on_quantised_counts_matches_theory(bits):
+    """Issue 10: the wheel-torque observer (the library's own, both forms) on
+    quantised counts of a free wheel has the noise std that
+    ``quantization.torque_noise_std`` predicts (exact Lyapunov, unit PD form, the
+    observer's K_we and tau).  The wheel turns at an irrational rate with a random
+    code-wheel phase, so the quantisation error is white uniform (the theory's model)."""
+    from cio_jax import quantization as Q
+    E, T = 64, 1500
+    cpr = 2 ** bits
+    rng = np.random.default_rng(bits)
+    rate = 2 * np.pi * (3.0 + np.sqrt(2.0) + rng.uniform(0, 1, (E, 1))) / cpr / DT   # ~4-5 counts/sample
+    theta = rate * (np.arange(T) * DT)[None] + rng.uniform(0, 2 * np.pi, (E, 1))
+    counts = np.floor(theta[..., None] * cpr / (2 * np.pi) + rng.uniform(0, 1, (E, 1, 2))).astype(np.int64)
+    z3 = jnp.zeros((E, T, 3))
+    inp = syn.EstimatorInputs(z3.at[..., 2].set(9.81), z3, jnp.asarray(counts), jnp.asarray(float(cpr)),
+                              jnp.zeros((E, T, 8)), jnp.zeros((E, T), jnp.int32))
+    s = samples_from_arrays(inp, VP, DT)
+    op = observer_params(VP, DT)                        # K_we = 10 /s, tau = 0.1 s
+    out = jax.jit(jax.vmap(lambda s: scan_episode(make_wheel_torque_observer(), s, op)))(s)
+    J = float(VP.wheel_spin_inertia)
+    for est, series in (("momentum", out.momentum), ("direct", out.direct)):
+        x = np.asarray(series)[:, 300:]                 # past the start-up (5 tau)
+        x = x - x.mean(axis=1, keepdims=True)
+        measured = x.std()
+        theory = float(Q.torque_noise_std(bits, 0.1, DT, J, est, 10.0 if est == "momentum" else None, form="unit"))
+        print(f"bits {bits} {est}: measured {measured:.3e} N m, theory {theory:.3e} N m")
+        assert measured == pytest.approx(theory, rel=QUANT_STD_TOL_REL), (est, measured, theory)
