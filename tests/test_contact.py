@@ -100,3 +100,52 @@ def test_box_experiment_bias():
     # the bias shrinks as the rotors carry more of the weight (less ground reaction)
     r9 = box(0.15, 5.0, 0.9)
     assert np.all(np.asarray(r9.depth_bias) < np.asarray(r.depth_bias))
+
+
+GROUND_DEPTH_TOL = 0.01   # [m] issue 10 item 11: within 1 cm for pushes >= 5 N
+
+
+@pytest.mark.parametrize("push", [5.0, 10.0, 40.0])
+@pytest.mark.parametrize("tf", [0.0, 0.5])
+def test_ground_reaction_removed_recovers_a_horizontal_collision(push, tf):
+    """Rolling, pitch 0.1 rad, both wheels hit at 30 deg below the axle by a force
+    horizontal in the rolling frame (push per wheel), the ground carrying the weight
+    minus the rotors' lift at the bottom of each rim.  The combined wrench puts the
+    point near the ground contact; with the estimated ground reaction (weight minus
+    lift, through the attitude) removed, the depth is within 1 cm."""
+    from cio_jax.contact import ground_reaction, remove_ground_reaction
+    from cio_jax.geometry import GRAVITY
+    from cio_jax.model.dynamics import wheel_centres
+    th = 0.1
+    cs = jnp.array([math.cos(th), math.sin(th)])
+    R = jnp.array([[cs[0], 0.0, -cs[1]], [0.0, 1.0, 0.0], [cs[1], 0.0, cs[0]]])   # body-from-rolling
+    r = float(VP.wheel_radius)
+    phi = -math.radians(30.0)
+    rho = R @ jnp.array([r * math.cos(phi), 0.0, r * math.sin(phi)])
+    c = wheel_centres(VP)
+    f_col = R @ jnp.array([-push, 0.0, 0.0])
+    lift = tf * float(VP.total_mass) * GRAVITY
+    f_in = R @ jnp.array([2 * push, 0.0, lift])                       # rotors push forward and lift
+    gr = ground_reaction(VP, cs, f_in)
+    w_c = wheel_contact_wrench(VP, jnp.stack([f_col, f_col]), c + rho[None])
+    w_g = wheel_contact_wrench(VP, gr.force, gr.point)                # the true ground = the model here
+    F, M, Mw = w_c.force + w_g.force, w_c.moment + w_g.moment, w_c.wheel_torque + w_g.wheel_torque
+    true_depth = -float((R.T @ rho)[2])
+    depth = lambda pts: -np.asarray((pts - c) @ R)[:, 2]              # rolling-frame depth below the axle
+    combined = depth(solve_contact_points(VP, F, M, Mw).point)
+    removed = depth(solve_contact_points(VP, *remove_ground_reaction(VP, F, M, Mw, gr)).point)
+    assert np.abs(removed - true_depth).max() < GROUND_DEPTH_TOL
+    assert np.abs(combined - true_depth).max() > 3 * GROUND_DEPTH_TOL or push >= 40.0
+    assert np.all(np.asarray(gr.sigma) > 0)
+
+
+def test_box_with_ground_removed_is_not_observable():
+    """The paper's box: the edge pushes the rim *upwards* too, unloading the ground by
+    the same amount, so the measured sum cannot tell the two apart.  Removing weight
+    minus lift takes the box's vertical part with it and the point goes to hub height
+    (depth 0 against the true 0.117 m); only the true ground force (not measurable)
+    gives 0.117 m.  Pinned here so that a change of model is seen."""
+    r = box_experiment(VP, 0.15, 5.0, 0.0)
+    np.testing.assert_allclose(np.asarray(r.est_depth_no_ground), float(r.true_depth), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(r.est_depth_removed), 0.0, atol=1e-3)
+    assert np.all(np.asarray(r.est_depth) > 0.2)

@@ -25,6 +25,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
+from cio_jax.contact._ground import ground_reaction, remove_ground_reaction
 from cio_jax.contact._solver import ContactParams, solve_contact_points
 from cio_jax.model.dynamics import wheel_centres, wheel_contact_wrench
 from cio_jax.model.params import VehicleParams
@@ -38,8 +39,10 @@ class BoxResult(NamedTuple):
     depth_bias: jnp.ndarray    # (2,) est_depth - true_depth [m]
     box_force: jnp.ndarray     # (3,) per-wheel box force
     ground_force: jnp.ndarray  # (3,) per-wheel ground force
-    est_depth_no_ground: jnp.ndarray  # (2,) the same solve with the ground reaction removed
+    est_depth_no_ground: jnp.ndarray  # (2,) the same solve with the *true* ground reaction removed
     status: jnp.ndarray        # (2,) solver status
+    est_depth_removed: jnp.ndarray = None   # (2,) with the *estimated* ground reaction removed (m g - lift)
+    ground_sigma: jnp.ndarray = None        # (2,) 1-sigma of the estimated ground normal force [N]
 
 
 def box_wrench(vehicle: VehicleParams, box_height=0.15, push=5.0, thrust_fraction=0.0):
@@ -72,4 +75,13 @@ def box_experiment(vehicle: VehicleParams, box_height=0.15, push=5.0, thrust_fra
     depth = r - box_height
     est_depth = -(est.point[:, 2] - wheel_centres(vehicle)[:, 2])
     clean_depth = -(clean.point[:, 2] - wheel_centres(vehicle)[:, 2])
-    return BoxResult(depth, est_depth, r - est_depth, est_depth - depth, f_box, f_gnd, clean_depth, est.status)
+    # what an estimator can do: remove the ground reaction estimated from weight minus lift
+    f_in_z = thrust_fraction * vehicle.total_mass * GRAVITY
+    f_in = jnp.stack([push, 0.0 * push, f_in_z])
+    gr = ground_reaction(vehicle, jnp.stack([1.0 + 0.0 * r, 0.0 * r]), f_in)
+    f_c, m_c, w_c = remove_ground_reaction(vehicle, wb.force + wg.force, wb.moment + wg.moment,
+                                           wb.wheel_torque + wg.wheel_torque, gr)
+    rem = solve_contact_points(vehicle, f_c, m_c, w_c, params)
+    rem_depth = -(rem.point[:, 2] - wheel_centres(vehicle)[:, 2])
+    return BoxResult(depth, est_depth, r - est_depth, est_depth - depth, f_box, f_gnd, clean_depth, est.status,
+                     rem_depth, gr.sigma)
