@@ -240,8 +240,8 @@ def _point_batch(keys, sig, dt, vehicle, sensor_params, settings, tp, *, config,
                                        if k.startswith("sensors.") and k != "sensors.encoder_bits"})
         bits = v.get("sensors.encoder_bits")
         cpr = (2.0 ** bits) if bits is not None else jnp.asarray(float(spec.counts_per_rev), dtype)
-        so = episode_sensors(keys, spec, sp, dt, sig.accel, sig.gyro, sig.wheel_angle, sig.rotor_speed, None,
-                             vehicle, pwm_range, counts_per_rev=cpr)
+        so = episode_sensors(keys, spec, sp, dt, sig.accel, sig.gyro, sig.wheel_angle, sig.rotor_speed, sig.quat,
+                             vehicle, pwm_range, counts_per_rev=cpr, velocity_world=sig.velocity_world)
         inputs = EstimatorInputs(so.accel, so.gyro, so.encoder_counts, cpr, so.rotor_speed,
                                  sig.mode.astype(jnp.int32))
         ob = settings.observer

@@ -24,7 +24,7 @@ from cio_jax.observers._observers import (
     make_wheel_torque_observer,
     rolling_to_body,
 )
-from cio_jax.observers._run import EstimatorInputs, samples_from_arrays, scan_batch, scan_episode
+from cio_jax.observers._run import EstimatorInputs, samples_from_arrays, scan_batch, scan_episode, start_increment
 from cio_jax.observers._types import ObserverConfig, ObserverParams, ObserverSample, observer_params
 
 __all__ = [
@@ -33,5 +33,5 @@ __all__ = [
     "lowpass", "make_force_observer", "make_moment_observer", "make_observer", "make_rolling_observer",
     "make_wheel_rate", "make_wheel_torque_observer", "observer_params", "pd_gain", "pseudo_diff",
     "rolling_to_body", "safe_norm", "safe_sqrt", "safe_unit", "samples_from_arrays", "scan_batch",
-    "scan_episode", "zoh_pole",
+    "scan_episode", "start_increment", "zoh_pole",
 ]

@@ -32,6 +32,7 @@ from cio_jax.observers import (
     ObserverState,
     make_observer,
     observer_params,
+    start_increment,
 )
 
 
@@ -111,12 +112,15 @@ def run_estimators(inputs: EstimatorInputs, params: VehicleParams, settings: Est
 
     def episode(raw):
         first = jax.tree_util.tree_map(lambda x: x[0], raw)
-        carry0 = (est.init(sample_of(first, first[2]), settings), first[2])
+        d0 = start_increment(raw[2], inputs.counts_per_rev, dtype, raw[1][:, 1], settings.observer.dt)  # logged rate
+        s0 = sample_of(first, first[2])._replace(dtheta=d0)
+        carry0 = (est.init(s0, settings), first[2], jnp.asarray(True))
 
         def body(carry, x):
-            c, c_prev = carry
-            c, y = est.step(c, sample_of(x, c_prev), settings)
-            return (c, x[2]), y
+            c, c_prev, is_first = carry
+            s = sample_of(x, c_prev)
+            c, y = est.step(c, s._replace(dtheta=jnp.where(is_first, d0, s.dtheta)), settings)
+            return (c, x[2], jnp.asarray(False)), y
 
         _, (o, d) = jax.lax.scan(body, carry0, raw)
         return o, d
@@ -142,7 +146,7 @@ def detect(inputs: EstimatorInputs, vehicle: VehicleParams, settings: EstimatorS
     scores = None
     has = truth.get("in_collision") if isinstance(truth, dict) else getattr(truth, "in_collision", None)
     if has is not None:
-        scores = score(out, truth, dt)
+        scores = score(out, truth, dt, bandwidth=float(np.asarray(settings.observer.k_force)))
     det = settings.detector
     summary = {"terms": list(config.detector.terms),
                "threshold_N": float(np.asarray(det.threshold_on)),

@@ -22,10 +22,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cio_jax.model.dynamics import quat_to_rot
+from cio_jax.geometry import quat_to_rot
 from cio_jax.model.mjcf import CONTACT_SENSORS
 from cio_jax.model.params import VehicleParams
-from cio_jax.sensors.models import SensorOutputs, SensorParams, SensorSpec, apply_sensors
+from cio_jax.model.rotors import input_wrench
+from cio_jax.sensors.models import SensorOutputs, SensorParams, SensorSpec, apply_sensors, interval_mean_imu
 from cio_jax.sim import controller as ctl
 from cio_jax.sim.mission import EpisodeMission, MissionState, setpoint
 
@@ -145,17 +146,17 @@ def _truth_arrays(qpos, qvel, sens, flying):
 
 @functools.partial(jax.jit, static_argnames=("spec", "pwm_range"))
 def episode_sensors(keys, spec: SensorSpec, sp: SensorParams, dt, accel, gyro, wheel_angle, rotor_speed,
-                    quat, vehicle, pwm_range, counts_per_rev=None) -> SensorOutputs:
+                    quat, vehicle, pwm_range, counts_per_rev=None, velocity_world=None) -> SensorOutputs:
     """``apply_sensors`` with one key per episode (``keys`` (E, 2)): episode e's readings
     depend on its key and its true signals only, not on the batch it is simulated in.
     Jitted here once (the sensor parameters are traced; ``spec`` is static)."""
-    def one(k, a, g, w, n, q):
+    def one(k, a, g, w, n, q, v):
         so = apply_sensors(k, spec, sp, dt, a[None], g[None], w[None], n[None],
                            quat=None if q is None else q[None], vehicle=vehicle, pwm_range=pwm_range,
-                           counts_per_rev=counts_per_rev)
+                           velocity_world=None if v is None else v[None], counts_per_rev=counts_per_rev)
         return jax.tree.map(lambda x: x[0], so)
 
-    return jax.vmap(one)(keys, accel, gyro, wheel_angle, rotor_speed, quat)
+    return jax.vmap(one)(keys, accel, gyro, wheel_angle, rotor_speed, quat, velocity_world)
 
 
 def episode_keys(seed: int, start: int, stop: int):
@@ -198,13 +199,31 @@ class TrueSignals(NamedTuple):
     rotor_speed: np.ndarray
     quat: np.ndarray
     mode: np.ndarray     # (E, T) int8, 0 flying / 1 rolling
+    velocity_world: np.ndarray  # (E, T, 3) [m/s], for the integrating IMU (sensors.sampling)
 
 
 def true_signals(rec: Recording, batch, truth) -> TrueSignals:
     """The sensor models' inputs from a recording (to re-run the sensors on recorded truth)."""
     E, T = rec.qpos.shape[:2]
     return TrueSignals(rec.sens[..., 0:3], rec.sens[..., 3:6], rec.sens[..., 6:8], rec.rotor, truth.quat,
-                       np.broadcast_to(batch.rolling[:, None], (E, T)).astype(np.int8))
+                       np.broadcast_to(batch.rolling[:, None], (E, T)).astype(np.int8), rec.qvel[..., :3])
+
+
+def interval_mean_contact_force(cfg, dt, quat, rec: Recording) -> np.ndarray:
+    """Truth contact force averaged over each sample interval (E, T, 3), body frame:
+    m_t × (true interval-mean specific force) − (rotor force, trapezoid), float64.
+    The system momentum is m_t v (the wheels sit symmetrically about the CoM), so
+    this is exact up to the thrust's variation within an interval; summed × T_s over
+    an event it is the event's impulse whatever the sampling phase."""
+    with jax.enable_x64(True):
+        q = jnp.asarray(quat, jnp.float64)
+        vw = jnp.asarray(rec.qvel[..., :3], jnp.float64)
+        f_pt = jnp.asarray(rec.sens[..., 0:3], jnp.float64)
+        f_sf, _ = interval_mean_imu(jnp.asarray(dt, jnp.float64), q, vw, f_pt, f_pt)
+        p = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), cfg.params())
+        f_in, _ = input_wrench(p, jnp.asarray(rec.rotor, jnp.float64))
+        f_in_mean = jnp.concatenate([f_in[:, :1], 0.5 * (f_in[:, 1:] + f_in[:, :-1])], axis=1)
+        return np.asarray(p.total_mass * f_sf - f_in_mean)
 
 
 def to_flightlog(rec: Recording, batch, cfg, settings: SimSettings, sensor_params: SensorParams, key,
@@ -228,11 +247,13 @@ def to_flightlog(rec: Recording, batch, cfg, settings: SimSettings, sensor_param
     quat = truth.quat
     sens = rec.sens
     dt = settings.sample_time
+    truth = dataclasses.replace(truth, contact_force_mean=interval_mean_contact_force(cfg, dt, quat, rec))
     so = episode_sensors(jnp.asarray(pad(np.asarray(keys))), settings.sensors, sensor_params, jnp.asarray(dt),
                          jnp.asarray(pad(sens[..., 0:3])), jnp.asarray(pad(sens[..., 3:6])),
                          jnp.asarray(pad(sens[..., 6:8])), jnp.asarray(pad(rec.rotor)),
-                         jnp.asarray(pad(quat)) if settings.sensors.ahrs else None, cfg.params(),
-                         (float(cfg.pwm.pwm_min), float(cfg.pwm.pwm_max)))
+                         jnp.asarray(pad(quat)), cfg.params(),
+                         (float(cfg.pwm.pwm_min), float(cfg.pwm.pwm_max)),
+                         velocity_world=jnp.asarray(pad(rec.qvel[..., :3])))
     so = SensorOutputs(*(cut(x) for x in so))
     opt = lambda x: None if x is None else np.asarray(x, np.float64)
     time = np.broadcast_to(rec.time[None, :], (E, T)).astype(np.float64)

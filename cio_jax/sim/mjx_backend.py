@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
+from cio_jax.geometry import hover_speed
 from cio_jax.model.mjcf import ContactProps, load_model
 from cio_jax.sim import controller as ctl
 from cio_jax.sim.core import CtrlState, Recording, SimSettings, control_step
@@ -126,7 +127,7 @@ class MjxBackend:
         self._ids = ((jnp.asarray(self.tyre_ids[:half]), jnp.asarray(self.tyre_ids[half:])),
                      jnp.asarray(self.obs_ids[:1]),   # template index 0 is the floor
                      jnp.asarray(self.obs_ids[1:]) if len(self.obs_ids) > 1 else jnp.asarray([-7]))
-        self._hover = float(np.sqrt(cfg.total_mass * 9.81 / (cfg.c_t * cfg.n_rotors)))
+        self._hover = float(hover_speed(cfg.total_mass, cfg.c_t, cfg.n_rotors))
         self._t0 = TRACES["rollout"]
 
     @property
