@@ -25,7 +25,7 @@ import warnings
 
 from cio_jax.errors import ConfigError
 
-GRAVITY = 9.81
+from cio_jax.geometry import GRAVITY
 
 # Plausible ranges (inclusive).  Far beyond any flying or rolling robot, still far
 # from float overflow in the derived quantities.
