@@ -248,10 +248,16 @@ def to_flightlog(rec: Recording, batch, cfg, settings: SimSettings, sensor_param
     sens = rec.sens
     dt = settings.sample_time
     truth = dataclasses.replace(truth, contact_force_mean=interval_mean_contact_force(cfg, dt, quat, rec))
+    # The sensors read MuJoCo's attitude normalised in NumPy (elementwise): the jitted
+    # truth pass vectorises over the (padded) batch, and its last-bit differences would
+    # be amplified by the interval means' delta angles, breaking "an episode depends on
+    # (seed, index) only".
+    q_raw = np.asarray(rec.qpos[..., 3:7], np.float64)
+    q_sens = q_raw / np.linalg.norm(q_raw, axis=-1, keepdims=True)
     so = episode_sensors(jnp.asarray(pad(np.asarray(keys))), settings.sensors, sensor_params, jnp.asarray(dt),
                          jnp.asarray(pad(sens[..., 0:3])), jnp.asarray(pad(sens[..., 3:6])),
                          jnp.asarray(pad(sens[..., 6:8])), jnp.asarray(pad(rec.rotor)),
-                         jnp.asarray(pad(quat)), cfg.params(),
+                         jnp.asarray(pad(q_sens)), cfg.params(),
                          (float(cfg.pwm.pwm_min), float(cfg.pwm.pwm_max)),
                          velocity_world=jnp.asarray(pad(rec.qvel[..., :3])))
     so = SensorOutputs(*(cut(x) for x in so))
