@@ -14,7 +14,7 @@ from cio_jax.sim.scenarios._base import (  # noqa: F401
     ROOM_ROLL, SCHEDULES, EpisodeBatch, Family, Key, Scenario, family, get_scenario, load_scenario, register,
     scenario_from_dict,
 )
-from cio_jax.sim.scenarios import wall, rolling, free_flight, corridor, pillars, schedule  # noqa: E402,F401
+from cio_jax.sim.scenarios import wall, rolling, free_flight, corridor, pillars, schedule, mazes  # noqa: E402,F401
 from cio_jax.sim.scenarios.schedule import room_walls  # noqa: F401
 
 FAMILIES = tuple(REGISTRY)
