@@ -1,0 +1,407 @@
+"""The estimator stack online: native MuJoCo physics, the sensor models, observers
+(5a–5c) + detector (8), the CIO EKF, the reactive planner and the flight controller
+in one closed loop at the sensor rate, batched over episodes.
+
+Per control step k (T_s = ``substeps`` × physics step, 10 ms by default):
+
+1. physics: ``mujoco.rollout`` runs every episode's ``substeps`` steps with the
+   rotor thrusts chosen at step k − 1 (C threads, the whole batch at once);
+2. sample k (the state before the last substep, as ``sim.native``): the sensor
+   models turn the true accelerometer / gyro / wheel angles / rotor speeds into
+   readings — IMU white noise + bias random walk + saturation, quantised encoder
+   counts, rotor-speed noise, an AHRS attitude — with the same noise model as
+   ``sensors.apply_sensors`` (the noise sequences are drawn up front by it);
+3. the estimators, *the same step functions as offline*: ``pipeline.detect.
+   make_estimator`` (observers + detector) and ``ekf.make_ekf``; the EKF gets the
+   collision pseudo-measurement at k when the detector was in an event at k − 1,
+   with that sample's normal (``pipeline.evaluate.events_from_truth(..., "after")``,
+   the offline rule).  Its initial state is ``pipeline.evaluate.initial_state`` of
+   sample 0 — exactly what ``evaluate_log`` does offline (tested step by step);
+4. the planner (``navigation.planner``) on the estimates and detector onsets
+   (normals rotated to the world by the *estimated* attitude), then the flight
+   controller (``sim.controller.command``) tracking its reference with the
+   *estimated* velocity and attitude and the measured gyro; motor lag; thrusts.
+
+Estimators: ``truth`` (the true state and true contacts: the upper bound), ``cio``
+(CIO EKF with detector events), ``imu`` (the same EKF without contact updates; the
+planner still reacts to detected collisions) and ``frozen`` (the initial state held
+forever: shows the loop really uses the estimate).
+
+One jitted function per control step for the whole batch; the Python loop runs
+over time steps only (as ``sim.native``), because native MuJoCo's physics runs
+between them.
+"""
+
+from __future__ import annotations
+
+import copy
+import functools
+import dataclasses
+import math
+import os
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import rollout
+
+from cio_jax.ekf import EkfConfig, EkfInputs, EkfParams, default_params, make_ekf
+from cio_jax.ekf._model import quat_from_rpy, rot_from_rpy
+from cio_jax.errors import ConfigError
+from cio_jax.model.dynamics import quat_to_rot
+from cio_jax.model.mjcf import ContactProps, load_model
+from cio_jax.model.rotors import input_wrench
+from cio_jax.navigation.planner import (
+    Estimates, Events, PlannerConfig, PlannerParams, make_planner, planner_params,
+)
+from cio_jax.observers import ObserverSample
+from cio_jax.pipeline.detect import EstimatorConfig, EstimatorSettings, default_settings, make_estimator
+from cio_jax.pipeline.evaluate import initial_state
+from cio_jax.sensors.models import SensorParams, SensorSpec, apply_sensors
+from cio_jax.sim import controller as ctl
+from cio_jax.sim.core import SENSOR_DIM, SimSettings, _truth_arrays
+from cio_jax.sim.native import apply_episode, initial_qpos, obstacle_body_ids, obstacle_geom_ids, tyre_geom_ids
+
+ESTIMATORS = ("truth", "cio", "imu", "frozen")
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopConfig:
+    """Static choices of the closed loop (changing one recompiles)."""
+
+    estimator: str = "cio"
+    ekf: EkfConfig = EkfConfig(contact="parallel", use_attitude=True, store_cov=False)
+    detection: EstimatorConfig = EstimatorConfig()
+    planner: PlannerConfig = PlannerConfig()
+    sim: SimSettings = SimSettings(sensors=SensorSpec(ahrs=True))
+
+    def __post_init__(self):
+        if self.estimator not in ESTIMATORS:
+            raise ConfigError(f"--estimator: expected one of {', '.join(ESTIMATORS)}, got {self.estimator!r}")
+        if not self.sim.sensors.ahrs and self.ekf.use_attitude:
+            raise ConfigError("LoopConfig.sim.sensors.ahrs: the EKF fuses an AHRS attitude (ekf.use_attitude); "
+                              "enable the AHRS sensor or set use_attitude=False")
+
+    @property
+    def ekf_used(self) -> EkfConfig:
+        return self.ekf._replace(contact="none") if self.estimator == "imu" else self.ekf
+
+
+class LoopParams(NamedTuple):
+    """Traced parameters of the loop (arrays)."""
+
+    vehicle: object               # VehicleParams
+    gains: ctl.ControllerGains
+    detection: EstimatorSettings
+    ekf: EkfParams
+    sensors: SensorParams
+
+
+def loop_params(cfg, config: LoopConfig, *, sensors: SensorParams | None = None, ekf: EkfParams | None = None,
+                threshold_on: float = 2.0) -> LoopParams:
+    vp = cfg.params()
+    dt = config.sim.sample_time
+    return LoopParams(vp, ctl.ControllerGains.default(), default_settings(vp, dt, threshold_on=threshold_on),
+                      ekf if ekf is not None else default_params(jnp.zeros(()).dtype),
+                      sensors if sensors is not None else SensorParams.default())
+
+
+class Raw(NamedTuple):
+    """One episode's true sample: MuJoCo state + sensors, rotor speed."""
+
+    qpos: jnp.ndarray
+    qvel: jnp.ndarray
+    sens: jnp.ndarray    # (SENSOR_DIM,)
+    rotor: jnp.ndarray   # (n,) true rotor speed at the end of the chunk
+
+
+class Noise(NamedTuple):
+    """One episode's sensor noise at one sample (drawn up front, ``draw_noise``)."""
+
+    accel: jnp.ndarray   # (3,) bias + white
+    gyro: jnp.ndarray    # (3,)
+    rotor: jnp.ndarray   # (n,)
+    ahrs: jnp.ndarray    # (3,) small rotation vector
+    enc_offset: jnp.ndarray  # (2,) code-wheel phase in counts, constant per episode
+
+
+class Reading(NamedTuple):
+    accel: jnp.ndarray
+    gyro: jnp.ndarray
+    counts: jnp.ndarray      # (2,) int
+    rotor_speed: jnp.ndarray
+    attitude: jnp.ndarray    # (4,)
+
+
+class Carry(NamedTuple):
+    est: object          # EstimatorState (observers + detector)
+    c_prev: jnp.ndarray  # (2,) previous encoder counts
+    ekf: object          # EkfState
+    in_event: jnp.ndarray  # detector in-event at the previous sample
+    normal: jnp.ndarray    # its normal (body)
+    planner: object
+    rotor: jnp.ndarray   # true rotor speed (motor lag state)
+    coll_prev: jnp.ndarray  # truth in-collision at the previous sample
+    frozen_v: jnp.ndarray   # (3,) world velocity held by the frozen estimator
+    frozen_q: jnp.ndarray   # (4,) attitude held
+
+
+class Record(NamedTuple):
+    """What one control step records per episode."""
+
+    position: jnp.ndarray     # (3,) truth, world
+    vel_true: jnp.ndarray     # (3,) world
+    vel_est: jnp.ndarray      # (3,) world, as the controller sees it
+    vel_ref: jnp.ndarray      # (3,) planner reference, world
+    in_collision: jnp.ndarray  # () truth
+    normal_true: jnp.ndarray  # (3,) world
+    onset: jnp.ndarray        # () the event the planner reacted to
+    in_event: jnp.ndarray     # () detector
+    normal_hat: jnp.ndarray   # (3,) detector, body
+    tilt: jnp.ndarray         # () [rad]
+    x_ekf: jnp.ndarray        # (15,)
+    reading: Reading
+    vphase: jnp.ndarray
+
+
+def _counts_dtype():
+    return jnp.int64 if jax.config.jax_enable_x64 else jnp.int32
+
+
+def read_sensors(raw: Raw, noise: Noise, sp: SensorParams, cpr: int) -> Reading:
+    """The sensor models of ``sensors.apply_sensors`` for one sample (noise given)."""
+    accel = jnp.clip(raw.sens[0:3] + noise.accel, -sp.accel_range, sp.accel_range)
+    gyro = jnp.clip(raw.sens[3:6] + noise.gyro, -sp.gyro_range, sp.gyro_range)
+    counts = jnp.floor(raw.sens[6:8] * (cpr / (2 * jnp.pi)) + noise.enc_offset).astype(_counts_dtype())
+    n = jnp.maximum(raw.rotor + noise.rotor, 0.0)
+    q = raw.qpos[3:7] / jnp.linalg.norm(raw.qpos[3:7])
+    dq = jnp.concatenate([jnp.ones(1, q.dtype), 0.5 * noise.ahrs])
+    dq = dq / jnp.linalg.norm(dq)
+    w1, x1, y1, z1 = q
+    w2, x2, y2, z2 = dq
+    att = jnp.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+    att = att * jnp.sign(att[0] + 1e-30)
+    return Reading(accel, gyro, counts, n, att)
+
+
+@functools.partial(jax.jit, static_argnames=("spec", "E", "T", "n_rotors", "dtype"))
+def draw_noise(key, spec: SensorSpec, sp: SensorParams, dt: float, E: int, T: int, n_rotors: int, dtype) -> Noise:
+    """Noise sequences (E, T, ...) with the offline sensor model: the IMU's comes
+    from ``apply_sensors`` on zero signals (bias + white, same key layout)."""
+    z3 = jnp.zeros((E, T, 3), dtype)
+    so = apply_sensors(key, spec._replace(ahrs=False, rotor="speed"), sp._replace(
+        accel_range=jnp.asarray(jnp.inf, dtype), gyro_range=jnp.asarray(jnp.inf, dtype)),
+        jnp.asarray(dt, dtype), z3, z3, jnp.zeros((E, T, 2), dtype), jnp.zeros((E, T, n_rotors), dtype))
+    ka, kg, ke, kn, kq = jax.random.split(key, 5)
+    offset = jax.random.uniform(ke, (E, 1, 2), dtype)
+    rotor = jax.random.normal(kn, (E, T, n_rotors), dtype) * sp.rotor_speed_sigma
+    ahrs = jax.random.normal(kq, (E, T, 3), dtype) * sp.ahrs_sigma
+    return Noise(so.accel, so.gyro, rotor, ahrs, jnp.broadcast_to(offset, (E, T, 2)))
+
+
+def _episode_truth(raw: Raw):
+    """Truth at one sample (position, world velocity, quat, contact, world normal),
+    from ``sim.core``'s truth assembly (the same as in simulated logs)."""
+    tr = _truth_arrays(raw.qpos[None, None], raw.qvel[None, None], raw.sens[None, None], jnp.ones(1, bool))
+    tr = jax.tree_util.tree_map(lambda a: a[0, 0], tr)
+    R = quat_to_rot(tr["quat_unit"])
+    return tr["position"], R @ tr["velocity"], tr["quat_unit"], tr["in_collision"], R @ tr["normal"], tr["velocity"]
+
+
+def make_loop(config: LoopConfig, cfg):
+    """``(init, step)`` of the loop for one episode (vmap them over the batch).
+
+    ``init(raw0, noise0, lp, pp, forward, yaw, side, x0, P0) -> Carry`` and
+    ``step(carry, raw, noise, lp, pp, t, first) -> (carry, ctrl (substeps, n), Record)``."""
+    est = make_estimator(config.detection)
+    ekf_init, ekf_step = make_ekf(config.ekf_used)
+    plan_init, plan_step = make_planner(config.planner)
+    S = config.sim.substeps
+    Ts = config.sim.sample_time
+    cpr = config.sim.sensors.counts_per_rev
+    estimator = config.estimator
+
+    def sample_of(rd: Reading, c_prev, lp: LoopParams):
+        dtype = rd.accel.dtype
+        dtheta = (rd.counts - c_prev).astype(dtype) * (jnp.asarray(2.0 * math.pi, dtype) / jnp.asarray(cpr, dtype))
+        f_in, m_in = input_wrench(lp.vehicle, rd.rotor_speed)
+        return ObserverSample(rd.accel, rd.gyro, dtheta, f_in, m_in, jnp.zeros((), jnp.int32))
+
+    def settings_of(lp: LoopParams):
+        return lp.detection._replace(observer=lp.detection.observer._replace(vehicle=lp.vehicle))
+
+    def init(raw0: Raw, noise0: Noise, lp: LoopParams, pp: PlannerParams, forward, yaw, side, x0, P0) -> Carry:
+        rd = read_sensors(raw0, noise0, lp.sensors, cpr)
+        st = settings_of(lp)
+        es = est.init(sample_of(rd, rd.counts, lp), st)
+        pos, v_w, q, coll, n_w, _ = _episode_truth(raw0)
+        dtype = rd.accel.dtype
+        return Carry(es, rd.counts, ekf_init(x0, P0), jnp.asarray(False), jnp.zeros(3, dtype),
+                     plan_init(forward, yaw, side, pp), raw0.rotor, jnp.asarray(False), v_w, q)
+
+    def step(c: Carry, raw: Raw, noise: Noise, lp: LoopParams, pp: PlannerParams, t, first):
+        rd = read_sensors(raw, noise, lp.sensors, cpr)
+        dtype = rd.accel.dtype
+        st = settings_of(lp)
+        es, (o, d) = est.step(c.est, sample_of(rd, c.c_prev, lp), st)
+        inp = EkfInputs(dt=jnp.where(first, 0.0, Ts).astype(dtype), gyro=rd.gyro, accel=rd.accel,
+                        attitude=rd.attitude, collision=c.in_event, normal=c.normal)
+        ekf_state, eo = ekf_step(c.ekf, inp, lp.ekf)
+        x = eo.x
+        pos, v_w, q_true, coll, n_w, _ = _episode_truth(raw)
+        R_est = rot_from_rpy(x[3:6])
+        if estimator == "truth":
+            v_est, q_est = v_w, q_true
+            onset, n_plan = coll & ~c.coll_prev, n_w
+        elif estimator == "frozen":
+            v_est, q_est = c.frozen_v, c.frozen_q
+            onset, n_plan = d.onset, quat_to_rot(q_est) @ d.normal_hat
+        else:
+            v_est, q_est = R_est @ x[6:9], quat_from_rpy(x[3:6])
+            onset, n_plan = d.onset, R_est @ d.normal_hat
+        yaw_est = jnp.arctan2(2 * (q_est[0] * q_est[3] + q_est[1] * q_est[2]),
+                              1 - 2 * (q_est[2] ** 2 + q_est[3] ** 2))
+        ps, ref = plan_step(c.planner, Estimates(t, v_est, yaw_est), Events(onset, n_plan), pp)
+        n_cmd, _ = ctl.command(lp.vehicle, lp.gains, q_est, v_est, rd.gyro, ref.velocity, ref.yaw,
+                               jnp.zeros((), dtype))
+        n_sub = ctl.motor_lag(lp.vehicle, c.rotor, n_cmd, jnp.asarray(Ts / S, dtype), S)
+        ctrl = lp.vehicle.c_t * n_sub**2
+        Rt = quat_to_rot(q_true)
+        tilt = jnp.arccos(jnp.clip(Rt[2, 2], -1.0, 1.0))
+        rec = Record(pos, v_w, v_est, ref.velocity, coll, n_w, onset, d.in_event, d.normal_hat, tilt, x, rd,
+                     ps.vphase)
+        nc = Carry(es, rd.counts, ekf_state, d.in_event, d.normal_hat, ps, n_sub[-1], coll, c.frozen_v, c.frozen_q)
+        return nc, ctrl, rec
+
+    return init, step
+
+
+@dataclasses.dataclass
+class LoopResult:
+    """Numpy records (E, T, ...) of a closed-loop run, plus what scoring needs."""
+
+    time: np.ndarray          # (T,)
+    records: Record           # fields (E, T, ...)
+    n_steps_run: int
+    layouts: list
+    estimator: str
+    sample_time: float
+
+
+class ClosedLoop:
+    """Batched closed-loop runner on native MuJoCo for one scenario family."""
+
+    def __init__(self, cfg, scenario, config: LoopConfig = LoopConfig(), nthread: int | None = None):
+        self.cfg, self.scenario, self.config = cfg, scenario, config
+        self.template = scenario.template()
+        st = config.sim
+        self.model = load_model(cfg, self.template, ContactProps(), st.timestep)
+        if self.model.nsensordata != SENSOR_DIM:
+            raise RuntimeError(f"sensor layout: expected {SENSOR_DIM} values, model has {self.model.nsensordata}")
+        self.nthread = nthread or max(1, min(os.cpu_count() or 1, 8))
+        self.obs_ids = obstacle_geom_ids(self.model, self.template)
+        self.body_ids = obstacle_body_ids(self.model, self.template)
+        self.tyre_ids = tyre_geom_ids(self.model)
+        self._datas = [mujoco.MjData(self.model) for _ in range(self.nthread)]
+        self._spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        self._nstate = mujoco.mj_stateSize(self.model, self._spec)
+        nq, nv = self.model.nq, self.model.nv
+        self._qpos = slice(1, 1 + nq)
+        self._qvel = slice(1 + nq, 1 + nq + nv)
+        init, step = make_loop(config, cfg)
+        self._init = jax.jit(jax.vmap(init, in_axes=(0, 0, None, 0, 0, 0, 0, 0, 0)))
+        self._step = jax.jit(jax.vmap(step, in_axes=(0, 0, 0, None, 0, None, None)))
+
+    def _physics(self, models, state, ctrl, st_out, sd_out):
+        rollout.rollout(models, self._datas, state, ctrl, nstep=self.config.sim.substeps, state=st_out,
+                        sensordata=sd_out, skip_checks=True, persistent_pool=True)
+
+    def run(self, batch, layouts, time_limit: float, *, seed: int = 0, lp: LoopParams | None = None,
+            pp: PlannerParams | None = None, progress=None, stop_when=None) -> LoopResult:
+        """Run ``len(batch)`` episodes for ``time_limit`` seconds, or until
+        ``stop_when(record, k)`` — called with every step's ``Record`` (numpy, (E, ...))
+        — returns True (every episode over)."""
+        cfg, config = self.cfg, self.config
+        E = len(batch)
+        S = config.sim.substeps
+        Ts = config.sim.sample_time
+        T = int(round(time_limit / Ts))
+        if T < 2:
+            raise ConfigError(f"--time-limit: expected at least {2 * Ts} s, got {time_limit}")
+        lp = lp if lp is not None else loop_params(cfg, config)
+        dtype = jnp.asarray(lp.vehicle.total_mass).dtype
+        models = [copy.copy(self.model) for _ in range(E)]
+        for i in range(E):
+            apply_episode(models[i], batch, i, self.obs_ids, self.body_ids, self.tyre_ids)
+        m = self.model
+        d = mujoco.MjData(m)
+        qpos0 = initial_qpos(m, batch)
+        state = np.zeros((E, self._nstate))
+        for i in range(E):
+            d.qpos[:] = qpos0[i]
+            d.qvel[:] = 0.0
+            d.time = 0.0
+            mujoco.mj_getState(m, d, state[i], self._spec)
+        hover = float(np.sqrt(cfg.total_mass * 9.81 / (cfg.c_t * cfg.n_rotors)))
+        ctrl = np.full((E, S, cfg.n_rotors), cfg.c_t * hover**2)
+        rotor = np.full((E, cfg.n_rotors), hover)
+        st_out = np.zeros((E, S, self._nstate))
+        sd_out = np.zeros((E, S, SENSOR_DIM))
+        key = jax.random.fold_in(jax.random.PRNGKey(seed), 1)
+        noise = draw_noise(key, config.sim.sensors, lp.sensors, Ts, E, T, cfg.n_rotors, np.dtype(dtype).name)
+        noise = jax.tree_util.tree_map(np.asarray, noise)
+
+        def sample(k):
+            self._physics(models, state, ctrl, st_out, sd_out)
+            before = st_out[:, -2] if S > 1 else state
+            raw = Raw(jnp.asarray(before[:, self._qpos], dtype), jnp.asarray(before[:, self._qvel], dtype),
+                      jnp.asarray(sd_out[:, -1], dtype), jnp.asarray(rotor, dtype))
+            state[:] = st_out[:, -1]
+            return raw
+
+        nk = lambda k: jax.tree_util.tree_map(lambda a: jnp.asarray(a[:, k]), noise)  # noqa: E731
+        if pp is None:
+            pp = planner_params()
+        goal = np.stack([lay.goal_dir for lay in layouts])
+        pp_b = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (E,) + jnp.shape(a)), pp)
+        pp_b = pp_b._replace(goal_dir=jnp.asarray(goal, dtype))
+        forward = jnp.asarray(np.stack([lay.heading for lay in layouts]), dtype)
+        yaw = jnp.asarray(batch.init_yaw, dtype)
+        side = jnp.asarray(np.where(np.random.default_rng([seed, 3]).random(E) < 0.5, -1.0, 1.0), dtype)
+
+        raw = sample(0)
+        rd0, tr0 = _first(raw, nk(0), lp.sensors, config.sim.sensors.counts_per_rev)
+        x0, P0 = initial_state(np.asarray(tr0[0]), np.asarray(tr0[2]), np.asarray(tr0[5]), np.asarray(rd0.gyro),
+                               np.asarray(rd0.accel), dtype=dtype)
+        carry = self._init(raw, nk(0), lp, pp_b, forward, yaw, side, x0, P0)
+        recs = []
+        t_axis = (np.arange(T) + 1) * Ts - config.sim.timestep
+        k_run = T
+        check_every = max(1, int(round(1.0 / Ts)))
+        for k in range(T):
+            carry, c, rec = self._step(carry, raw, nk(k), lp, pp_b, jnp.asarray(t_axis[k], dtype),
+                                       jnp.asarray(k == 0))
+            ctrl = np.asarray(c, np.float64)
+            rotor = np.asarray(carry.rotor, np.float64)
+            recs.append(jax.tree_util.tree_map(np.asarray, rec))
+            if progress is not None and (k + 1) % check_every == 0:
+                progress(k + 1, T)
+            if stop_when is not None and stop_when(recs[-1], k + 1):
+                k_run = k + 1
+                break
+            if k + 1 < T:
+                raw = sample(k + 1)
+        records = _stack(recs)
+        return LoopResult(t_axis[:k_run], records, k_run, layouts, config.estimator, Ts)
+
+
+@functools.partial(jax.jit, static_argnames=("cpr",))
+def _first(raw, noise, sp, cpr):
+    return jax.vmap(read_sensors, in_axes=(0, 0, None, None))(raw, noise, sp, cpr), jax.vmap(_episode_truth)(raw)
+
+
+def _stack(recs):
+    return jax.tree_util.tree_map(lambda *a: np.stack(a, axis=1), *recs)
