@@ -161,6 +161,7 @@ class Record(NamedTuple):
     in_event: jnp.ndarray     # () detector
     normal_hat: jnp.ndarray   # (3,) detector, body
     tilt: jnp.ndarray         # () [rad]
+    quat_true: jnp.ndarray    # (4,)
     x_ekf: jnp.ndarray        # (15,)
     reading: Reading
     vphase: jnp.ndarray
@@ -271,7 +272,7 @@ def make_loop(config: LoopConfig, cfg):
         ctrl = lp.vehicle.c_t * n_sub**2
         Rt = quat_to_rot(q_true)
         tilt = jnp.arccos(jnp.clip(Rt[2, 2], -1.0, 1.0))
-        rec = Record(pos, v_w, v_est, ref.velocity, coll, n_w, onset, d.in_event, d.normal_hat, tilt, x, rd,
+        rec = Record(pos, v_w, v_est, ref.velocity, coll, n_w, onset, d.in_event, d.normal_hat, tilt, q_true, x, rd,
                      ps.vphase)
         nc = Carry(es, rd.counts, ekf_state, d.in_event, d.normal_hat, ps, n_sub[-1], coll, c.frozen_v, c.frozen_q)
         return nc, ctrl, rec
@@ -401,6 +402,31 @@ class ClosedLoop:
 @functools.partial(jax.jit, static_argnames=("cpr",))
 def _first(raw, noise, sp, cpr):
     return jax.vmap(read_sensors, in_axes=(0, 0, None, None))(raw, noise, sp, cpr), jax.vmap(_episode_truth)(raw)
+
+
+def to_flightlog(res: LoopResult, cfg, config: LoopConfig = LoopConfig()):
+    """The readings the loop's estimators saw, with the truth, as a FlightLog: save
+    it with ``cio_jax.io.write_log`` and re-run any offline tool on it (``cio
+    evaluate``, ``cio detect``)."""
+    import json
+
+    from cio_jax.io import FlightLog, Truth
+
+    r = res.records
+    E, T = r.position.shape[:2]
+    R = np.asarray(quat_to_rot(jnp.asarray(r.quat_true)))
+    body = lambda v: np.einsum("etji,etj->eti", R, v)  # noqa: E731
+    truth = Truth(position=r.position, velocity=body(r.vel_true), quat=r.quat_true,
+                  in_collision=r.in_collision.astype(bool), normal=body(r.normal_true))
+    rd = r.reading
+    return FlightLog(time=np.broadcast_to(res.time, (E, T)).copy(), accel=np.asarray(rd.accel, float),
+                     gyro=np.asarray(rd.gyro, float), mode=np.zeros((E, T), np.int8),
+                     attitude=np.asarray(rd.attitude, float) if config.sim.sensors.ahrs else None,
+                     encoder_counts=np.asarray(rd.counts).astype(np.int64),
+                     counts_per_rev=config.sim.sensors.counts_per_rev,
+                     rotor_speed=np.asarray(rd.rotor_speed, float), truth=truth, vehicle_toml=cfg.to_toml(),
+                     generator_json=json.dumps({"generator": "cio_jax.navigation", "estimator": res.estimator}),
+                     source="sim")
 
 
 def _stack(recs):

@@ -1,0 +1,69 @@
+"""The closed loop: online estimators = offline pipeline step by step; the loop
+really uses the estimate; a crash ends the episode."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cio_jax.ekf import EkfConfig, default_params, run_batch, make_inputs
+from cio_jax.model import default
+from cio_jax.navigation.closed_loop import ClosedLoop, LoopConfig, to_flightlog
+from cio_jax.navigation.outcomes import Limits, episode_outcomes, summary
+from cio_jax.navigation.run import navigate
+from cio_jax.pipeline.detect import default_settings, run_estimators
+from cio_jax.pipeline.evaluate import events_from_truth, initial_state
+from cio_jax.detection import inputs_from_log
+from cio_jax.sim.scenarios import Scenario
+from cio_jax.sim.scenarios.mazes import sample_mazes
+
+# float64 throughout; online (vmapped steps) vs offline (scan / episode-minor batch)
+# differ only by operation order
+TOL_OBS = 1e-9
+TOL_EKF = 1e-8
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return default()
+
+
+def test_online_equals_offline_step_by_step(cfg):
+    sc = Scenario("tunnel")
+    batch, lays = sample_mazes(sc, 1, 2, cfg)
+    config = LoopConfig(estimator="cio")
+    res = ClosedLoop(cfg, sc, config).run(batch, lays, 4.0, seed=1)
+    r = res.records
+    assert r.in_event.any(), "the run should contain detected collisions"
+    log = to_flightlog(res, cfg, config)
+    vp = cfg.params()
+    inputs, dt = inputs_from_log(log, vp)
+    out = run_estimators(inputs, vp, default_settings(vp, dt))
+    np.testing.assert_array_equal(np.asarray(out.in_event), r.in_event)
+    np.testing.assert_allclose(np.asarray(out.normal_hat), r.normal_hat, atol=TOL_OBS)
+    coll, nrm = events_from_truth(np.asarray(out.in_event), np.asarray(out.normal_hat), "after")
+    ekf_in = make_inputs(log.time, log.gyro, log.accel, log.attitude, coll, nrm)
+    tr = log.truth
+    x0, P0 = initial_state(tr.position[:, 0], tr.quat[:, 0], tr.velocity[:, 0], log.gyro[:, 0], log.accel[:, 0])
+    eo = run_batch(config.ekf, default_params(), ekf_in, x0, P0)
+    np.testing.assert_allclose(np.asarray(eo.x), r.x_ekf, atol=TOL_EKF, rtol=0)
+    assert int(np.asarray(eo.contact.accepted).sum()) > 0
+
+
+def test_tunnel_truth_reaches_goal_frozen_does_not(cfg):
+    _, o_t, s_t = navigate(cfg, "tunnel", episodes=2, estimator="truth", time_limit=30.0, seed=0)
+    assert s_t["success_rate"] == 1.0, s_t
+    assert np.all(o_t["t_goal"] < 30.0)
+    _, o_f, s_f = navigate(cfg, "tunnel", episodes=2, estimator="frozen", time_limit=30.0, seed=0)
+    assert s_f["success_rate"] == 0.0, s_f
+
+
+def test_crash_is_detected_and_ends_the_episode(cfg):
+    # a tilt limit the normal bouncing flight exceeds: every episode crashes early
+    lim = Limits(max_tilt_deg=3.0)
+    res, o, s = navigate(cfg, "tunnel", episodes=2, estimator="truth", time_limit=10.0, seed=0, limits=lim)
+    assert s["crash_rate"] == 1.0 and s["crash_reasons"]["tilt"] == 2
+    assert np.all(o["k_end"] <= len(res.time)) and not o["success"].any()
+    # the run stopped early (every episode over), and errors count only until the crash
+    assert len(res.time) < 1000
+    assert np.all(o["active"].sum(1) == o["k_end"])
