@@ -30,6 +30,8 @@ SUBCOMMANDS = (
     "encoder",
     "import_",
     "sysid",
+    "navigate",
+    "budget",
 )
 
 

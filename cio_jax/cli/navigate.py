@@ -1,0 +1,73 @@
+"""``cio navigate``: fly a maze on the IMU alone (closed loop: planner + online
+estimators + controller in native MuJoCo) and report success, crashes and errors."""
+
+from __future__ import annotations
+
+import time
+
+from cio_jax.cli._options import add_json, add_plot, add_quiet, add_vehicle, count, positive_float, print_json, progress, seed
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "navigate", help="navigate a maze on the IMU alone: reactive planner with CIO in the loop",
+        description="Closed-loop navigation (paper §3.2, §4.4): the bouncing planner (16)/(17) with touchdowns "
+                    "every 2 s, the observers + detector + EKF online at the sensor rate, the flight controller "
+                    "on the estimate (docs/navigation.md).")
+    p.add_argument("--maze", choices=("paper", "tunnel", "random"), default="paper",
+                   help="paper: a paper-like maze with five turns; tunnel: straight; random: a random staircase "
+                        "per episode from --seed")
+    p.add_argument("--seed", type=seed, default=0)
+    p.add_argument("--episodes", type=count(1, 4096), default=8)
+    p.add_argument("--estimator", choices=("cio", "imu", "truth", "frozen"), default="cio",
+                   help="cio: CIO EKF; imu: the same EKF without contact updates; truth: the true state (upper "
+                        "bound); frozen: the initial state held (shows the loop uses the estimate)")
+    p.add_argument("--time-limit", type=positive_float, default=None, metavar="S",
+                   help="seconds per episode (default: paper/random 90, tunnel 40)")
+    p.add_argument("--max-tilt", type=positive_float, default=60.0, metavar="DEG", help="crash above this tilt")
+    p.add_argument("--max-impact", type=positive_float, default=2.0, metavar="M_PER_S",
+                   help="crash when a collision starts faster than this (normal speed)")
+    p.add_argument("--gif", action="store_true", help="with --plot: also an animation of episode 0")
+    add_plot(p, "write trajectory and error plots (PNG) into DIR")
+    add_vehicle(p)
+    add_json(p)
+    add_quiet(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from cio_jax import model
+    from cio_jax.cli._common import enable_x64
+    from cio_jax.navigation.outcomes import Limits, animate_episode, plot_errors, plot_trajectories
+    from cio_jax.navigation.run import DEFAULT_TIME_LIMIT, navigate
+
+    enable_x64()
+    cfg = model.load(getattr(args, "vehicle", None))
+    lim = Limits(max_tilt_deg=args.max_tilt, max_impact_speed=args.max_impact)
+    tl = args.time_limit or DEFAULT_TIME_LIMIT[args.maze]
+    t0 = time.perf_counter()
+    with progress(int(round(tl)), f"navigate {args.maze} ({args.estimator})", args, unit="s") as bar:
+        res, out, s = navigate(cfg, args.maze, episodes=args.episodes, estimator=args.estimator, seed=args.seed,
+                               time_limit=tl, limits=lim,
+                               progress=lambda k, T: bar.set(int(k * res_dt)))
+    s["wall_time_s"] = time.perf_counter() - t0
+    if args.plot:
+        paths = plot_trajectories({args.estimator: (res, out)}, args.plot, prefix=f"{args.maze}_{args.estimator}_")
+        paths += plot_errors({args.estimator: (res, out)}, args.plot, prefix=f"{args.maze}_{args.estimator}_")
+        if args.gif:
+            paths.append(animate_episode(res, out, args.plot, 0, prefix=f"{args.maze}_"))
+        s["plots"] = paths
+    if args.json:
+        print_json(s)
+    else:
+        tg = s["time_to_goal_median_s"]
+        print(f"{args.maze} maze, {s['episodes']} episodes, estimator {args.estimator}: success "
+              f"{100 * s['success_rate']:.0f} %, crash {100 * s['crash_rate']:.0f} % {s['crash_reasons']}, "
+              f"time to goal (median) {'n/a' if tg is None else f'{tg:.1f} s'}, velocity RMSE "
+              f"{s['vel_rmse']:.3f} m/s (first/last quarter {s['vel_err_first_quarter']:.3f}/"
+              f"{s['vel_err_last_quarter']:.3f}), {s['collisions_per_min']:.1f} collisions/min; "
+              f"{s['wall_time_s']:.0f} s wall")
+    return 0
+
+
+res_dt = 0.01  # the loop's sample time (progress in simulated seconds)
