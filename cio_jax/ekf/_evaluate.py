@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cio_jax.ekf._filter import EkfConfig, EkfParams, default_params, imu_only, make_inputs, run_batch
-from cio_jax.ekf._model import ATT, N_STATE, VEL, gravity_body, rpy_from_quat, wrap_angle
+from cio_jax.ekf._model import ATT, N_STATE, N_STATE_BIAS, VEL, gravity_body, rpy_from_quat, wrap_angle
 from cio_jax.errors import CioError, SchemaError
 from cio_jax.metrics._consistency import average_nis, chi2_bounds, fraction_inside, nees, rmse
 
@@ -72,10 +72,18 @@ def delay_events(collision, normal, n: int):
 
 # --------------------------------------------------------------------------- runs
 
-def initial_state(position, quat, velocity, gyro0, accel0, *, P0_diag=None, dtype=None):
+#: prior σ of the bias states (x0 = 0): accelerometer [m/s²], gyro [rad/s]
+ACCEL_BIAS_PRIOR_STD = 0.05
+GYRO_BIAS_PRIOR_STD = 3e-3
+
+
+def initial_state(position, quat, velocity, gyro0, accel0, *, P0_diag=None, dtype=None, bias=False,
+                  accel_bias_std=ACCEL_BIAS_PRIOR_STD, gyro_bias_std=GYRO_BIAS_PRIOR_STD):
     """x0 (E, 15) from truth at the first sample (pose, body velocity), the first
     gyro sample and the first accelerometer sample with gravity removed; P0
-    diagonal (default: 1e-6 pose, 1e-4 velocity and rates, 1e-2 acceleration)."""
+    diagonal (default: 1e-6 pose, 1e-4 velocity and rates, 1e-2 acceleration).
+    ``bias=True``: (E, 21) with zero biases of prior σ ``accel_bias_std``,
+    ``gyro_bias_std`` (``P0_diag`` then covers the first 15 states)."""
     rpy = np.asarray(rpy_from_quat(jnp.asarray(quat, jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)))
     acc = np.asarray(accel0) + np.asarray(gravity_body(jnp.asarray(rpy)))
     acc = np.where(np.isfinite(acc), acc, 0.0)
@@ -83,7 +91,11 @@ def initial_state(position, quat, velocity, gyro0, accel0, *, P0_diag=None, dtyp
     x0 = np.concatenate([position, rpy, velocity, gyr, acc], axis=-1)
     if P0_diag is None:
         P0_diag = np.array([1e-6] * 6 + [1e-4] * 6 + [1e-2] * 3)
-    P0 = np.broadcast_to(np.diag(P0_diag), x0.shape[:-1] + (N_STATE, N_STATE))
+    if bias:
+        x0 = np.concatenate([x0, np.zeros(x0.shape[:-1] + (6,))], axis=-1)
+        P0_diag = np.concatenate([np.asarray(P0_diag, float), [accel_bias_std**2] * 3, [gyro_bias_std**2] * 3])
+    n = N_STATE_BIAS if bias else N_STATE
+    P0 = np.broadcast_to(np.diag(P0_diag), x0.shape[:-1] + (n, n))
     dtype = dtype or jnp.zeros(()).dtype
     return jnp.asarray(x0, dtype), jnp.asarray(P0, dtype)
 
@@ -163,16 +175,18 @@ def score(out_cio, out_imu, time, velocity, collision, *, mode=None, truth_state
             metrics[f"vel_nees_mean_{tag}"] = float(np.nanmean(an))
             metrics[f"vel_nees_inside_{tag}"] = fraction_inside(an, lo3, hi3)
             if truth_state is not None:
-                e = _state_error(x, truth_state)
-                nf = np.asarray(nees(jnp.asarray(e), jnp.asarray(P)))
+                e = _state_error(x[..., :N_STATE], truth_state)
+                nf = np.asarray(nees(jnp.asarray(e), jnp.asarray(P[..., :N_STATE, :N_STATE])))
                 anf = np.nanmean(nf, axis=0)
                 lo, hi = chi2_bounds(N_STATE, E, alpha)
                 metrics["nees_bounds"] = [lo, hi]
                 curves[f"nees_{tag}"] = anf
                 metrics[f"nees_mean_{tag}"] = float(np.nanmean(anf))
                 metrics[f"nees_inside_{tag}"] = fraction_inside(anf, lo, hi)
-        for sensor in ("gyro", "accel", "contact"):
+        for sensor in ("gyro", "accel", "contact", "wheel", "ground"):
             info = getattr(out, sensor)
+            if info is None:
+                continue
             used = np.asarray(info.accepted, bool)
             if not used.any():
                 continue
@@ -189,13 +203,17 @@ def score(out_cio, out_imu, time, velocity, collision, *, mode=None, truth_state
     for key in ("vel_rmse", "vel_rmse_after_collision", "vel_rmse_final"):
         a, b = metrics[f"{key}_cio"], metrics[f"{key}_imu"]
         metrics[f"{key}_ratio_cio_over_imu"] = float(a / b) if b > 0 else float("nan")
+    for name in ("flying", "rolling"):
+        if name in metrics:
+            a, b = metrics[name]["vel_rmse_cio"], metrics[name]["vel_rmse_imu"]
+            metrics[name]["vel_rmse_ratio_cio_over_imu"] = float(a / b) if b > 0 else float("nan")
     curves.update(truth_vel=vel, collision=applied, mode=None if mode is None else np.asarray(mode))
     return {"metrics": metrics, "curves": curves}
 
 
 # --------------------------------------------------------------------------- logs
 
-def detector_events(log, *, when: str = "after", vehicle=None, settings=None):
+def detector_events(log, *, when: str = "after", vehicle=None, settings=None, return_in_event=False):
     """Collision flags and normals from the project's detector
     (``cio_jax.detection.run_estimators``: observers (5a–5c) and W[k] (8)) on a
     FlightLog: its in-event flags and force-direction normals (the external
@@ -210,27 +228,50 @@ def detector_events(log, *, when: str = "after", vehicle=None, settings=None):
     inputs, dt = det.inputs_from_log(log, vehicle)
     settings = settings or det.default_settings(vehicle, dt)
     out = det.run_estimators(inputs, vehicle, settings)
-    return events_from_truth(np.asarray(out.in_event), np.asarray(out.normal_hat), when)
+    c, n = events_from_truth(np.asarray(out.in_event), np.asarray(out.normal_hat), when)
+    if return_in_event:
+        return c, n, np.asarray(out.in_event)
+    return c, n
 
 
-def log_events(log, source: str = "auto", *, when: str = "after"):
+def log_events(log, source: str = "auto", *, when: str = "after", return_in_event=False):
     """(collision, normal, source_used) for a FlightLog.  ``source``: "truth",
     "detector" (``detector_events``) or "auto" (the detector when the log has
-    what it needs — encoders and rotor data — else truth)."""
+    what it needs — encoders and rotor data — else truth).  ``return_in_event``:
+    also the raw (E, T) in-event/in-collision flags (wheel-odometry gating)."""
     if source not in EVENT_SOURCES:
         raise CioError(f"events: expected one of {EVENT_SOURCES}, got {source!r}")
     if source == "auto":
         has_det = log.encoder_counts is not None and (log.rotor_speed is not None or log.rotor_pwm is not None)
         source = "detector" if has_det else "truth"
     if source == "detector":
-        c, n = detector_events(log, when=when)
-        return c, n, "detector"
+        c, n, ev = detector_events(log, when=when, return_in_event=True)
+        return (c, n, "detector", ev) if return_in_event else (c, n, "detector")
     truth = log.truth
     if truth is None or truth.in_collision is None or truth.normal is None:
         raise SchemaError("/truth/in_collision, /truth/normal: missing from the log "
                           "(needed for --events truth)")
     c, n = events_from_truth(truth.in_collision, truth.normal, when)
-    return c, n, "truth"
+    return (c, n, "truth", np.asarray(truth.in_collision, bool)) if return_in_event else (c, n, "truth")
+
+
+def evaluation_config(log=None, *, contact: str = "normal", motion: str = "rigid", attitude: str = "auto",
+                      bias: bool = False, wheel: bool = False, ground: bool = False, **kw) -> EkfConfig:
+    """The filter ``cio evaluate`` runs by default (issue 10): rigid-body
+    kinematics, the 1-D normal collision update, the AHRS attitude fused when the
+    log has one (``attitude`` "auto"/"on"/"off"), optional bias states, wheel
+    odometry and the rolling ground-contact constraint.  With bias states the accelerometer is fused through h(x) = a − Rᵀg
+    + b_a (gravity coupled through the attitude).  Other ``EkfConfig`` fields by
+    keyword."""
+    if attitude not in ("auto", "on", "off"):
+        raise CioError(f"attitude: expected 'auto', 'on' or 'off', got {attitude!r}")
+    has_att = log is not None and log.attitude is not None
+    if attitude == "on" and not has_att:
+        raise SchemaError("/imu/attitude: missing from the log (needed for attitude='on')")
+    use_att = has_att if attitude == "auto" else attitude == "on"
+    kw.setdefault("gravity_coupling", bias)
+    return EkfConfig(contact=contact, motion=motion, use_attitude=use_att, bias=bias, wheel=wheel,
+                     ground=ground, **kw)
 
 
 def evaluate_log(log, *, events: str = "auto", config: EkfConfig | None = None,
@@ -247,22 +288,43 @@ def evaluate_log(log, *, events: str = "auto", config: EkfConfig | None = None,
                if tr is None or getattr(tr, k) is None]
     if missing:
         raise SchemaError(f"{', '.join(missing)}: missing from the log (needed for cio evaluate)")
-    config = config or EkfConfig(contact="parallel", use_attitude=log.attitude is not None)
-    params = params or default_params(dtype or jnp.zeros(()).dtype)
+    config = config or evaluation_config(log)
+    params = params or default_params(dtype or jnp.zeros(()).dtype, bias=config.bias)
     dtype = params.Q.dtype
     runner = runner or run_batch
-    collision, normal, used = log_events(log, events, when=when)
+    collision, normal, used, in_event = log_events(log, events, when=when, return_in_event=True)
     if delay_s:
         dt = float(np.median(np.diff(np.asarray(log.time), axis=-1)))
         collision, normal = delay_events(collision, normal, int(round(delay_s / dt)))
-    inputs = make_inputs(log.time, log.gyro, log.accel, log.attitude, collision, normal, dtype=dtype)
+    wheel = None
+    if config.wheel:
+        from cio_jax.ekf._wheel import wheel_speed
+        from cio_jax.model import default as default_vehicle
+
+        vp = (log.vehicle() if log.vehicle_toml else default_vehicle()).params()
+        wheel = wheel_speed(log, float(vp.wheel_radius), reject=in_event)
+    attitude = log.attitude if config.use_attitude else None
+    rolling = (np.asarray(log.mode) == 1) if config.ground else None
+    inputs = make_inputs(log.time, log.gyro, log.accel, attitude, collision, normal, dtype=dtype, wheel=wheel,
+                         rolling=rolling)
     x0, P0 = initial_state(tr.position[:, 0], tr.quat[:, 0], tr.velocity[:, 0], log.gyro[:, 0],
-                           log.accel[:, 0], dtype=dtype)
+                           log.accel[:, 0], dtype=dtype, bias=config.bias)
     out_cio = runner(config, params, inputs, x0, P0)
-    out_imu = runner(imu_only(config), params, inputs, x0, P0)
+    # the baseline: the same filter without contact updates (and without wheels
+    # or the ground constraint: the paper's IMU-only comparison)
+    base = imu_only(config)
+    out_imu = runner(base, params, inputs._replace(wheel=None, rolling=None), x0, P0)
     res = score(out_cio, out_imu, log.time, tr.velocity, collision, mode=log.mode, after_s=after_s)
-    res["metrics"]["events"] = used
-    res["metrics"]["contact_model"] = config.contact
+    m = res["metrics"]
+    m["events"] = used
+    m["contact_model"] = config.contact
+    m["motion"] = config.motion
+    m["attitude_fused"] = config.use_attitude
+    m["bias_states"] = config.bias
+    m["wheel_odometry"] = config.wheel
+    m["ground_constraint"] = config.ground
+    if config.wheel:
+        m["n_wheel_updates_cio"] = int(np.asarray(out_cio.wheel.accepted).sum())
     return res
 
 

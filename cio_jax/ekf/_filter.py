@@ -3,7 +3,8 @@ pseudo-measurements of the paper (14, 15), as ``make_ekf(config) -> (init, step)
 
 One step per IMU sample k (time t_k, dt_k = t_k − t_{k−1}, dt_0 = 0):
 
-1. predict by dt_k (``_model``): x⁻ = f(x), P⁻ = F P Fᵀ + dt Q;
+1. predict by dt_k (``_model``): x⁻ = f(x), P⁻ = F P Fᵀ + dt Q, with
+   ``motion="ros"`` (robot_localization: v̇ = a) or ``"rigid"`` (v̇ = a − ω×v);
 2. optional AHRS attitude (roll, pitch, yaw from the quaternion), angle-wrapped;
 3. gyro → (vroll, vpitch, vyaw);
 4. accelerometer → (ax, ay, az) after removing gravity, a = f + Rᵀg, with the AHRS
@@ -14,7 +15,20 @@ One step per IMU sample k (time t_k, dt_k = t_k − t_{k−1}, dt_0 = 0):
    robot_localization's behaviour, which ignores that coupling);
 5. collision pseudo-measurement when ``inputs.collision``: ``"parallel"`` — the
    paper's 3-D update z = v_∥ = v⁻ − (v⁻·N)/(N·N) N with covariance Σ_ε, H = [0 I 0]
-   on the velocity; ``"normal"`` — the 1-D update 0 = N̂ᵀv with variance σ_n².
+   on the velocity; ``"normal"`` — the 1-D update μ_n = N̂ᵀv + ε, ε ~ N(0, σ_n²);
+6. optional wheel odometry (``wheel=True``): z = r·(γ_y + ω_wheel) (forward speed of
+   the axle, from the encoders and the gyro, NaN where the caller rejects it: not
+   rolling, slip or collision) against h(x) = eᵀv, e the body-frame unit vector
+   along the ground perpendicular to the axle (body y), from the attitude estimate;
+7. optional ground contact while rolling (``ground=True``, ``inputs.rolling``): the
+   paper's rolling-mode constraints (§2, eq. 6: no lateral motion, V_y' = 0, and no
+   motion off the ground) as a 2-D pseudo-measurement 0 = (e_yᵀv, n_gᵀv) + ε, e_y
+   the axle (body y), n_g = Rᵀe_z the ground normal (level ground), ε ~ N(0, R_ground).
+
+With ``bias=True`` the state has 21 entries (accelerometer bias 15–17, gyro bias
+18–20, random walks through Q): the gyro measures ω + b_g, the accelerometer
+a − Rᵀg + b_a (gravity coupled through the attitude unless ``gravity_coupling``
+is False and an AHRS attitude removes it).
 
 Every update is masked and gated (``_update.kalman_update``): NaN/Inf components
 are skipped (robot_localization), a saturated sensor (|component| ≥ limit) skips
@@ -31,8 +45,9 @@ import numpy as np
 
 from cio_jax.errors import ConfigError
 from cio_jax.ekf._model import (
-    ACC, ATT, GRAVITY, I_ACC, I_ATT, I_RATE, I_VEL, N_STATE, RATE, ROS_DEFAULT_Q_DIAG, VEL,
-    bcast, gravity_body_t, trailing_batch, predict_cov, rpy_from_quat, transition, wrap_angle,
+    ACC, ATT, BACC, BGYR, GRAVITY, I_ACC, I_ATT, I_BACC, I_BGYR, I_RATE, I_VEL, MOTION_MODELS, N_STATE,
+    N_STATE_BIAS, RATE, ROS_DEFAULT_Q_DIAG, VEL, bcast, gravity_body_t, trailing_batch, predict_cov,
+    rpy_from_quat, transition, wrap_angle,
 )
 from cio_jax.ekf._update import UpdateInfo, kalman_update
 
@@ -42,18 +57,35 @@ CONTACT_MODES = ("none", "parallel", "normal")
 class EkfConfig(NamedTuple):
     """Static filter configuration (Python values; changing one recompiles).
 
-    contact: ``"none"`` (the IMU-only baseline), ``"parallel"`` (the paper's 3-D
-      parallel-velocity update, eq. 14–15) or ``"normal"`` (1-D Nᵀv = 0).
+    contact: ``"none"`` (the IMU-only baseline), ``"normal"`` (default: the 1-D
+      update N̂ᵀv = μ_n + ε) or ``"parallel"`` (the paper's 3-D parallel-velocity
+      update, eq. 14–15; overconfident: it also shrinks the tangential covariance).
     use_attitude: fuse ``inputs.attitude`` (AHRS quaternion) when finite.
     gravity_coupling: fuse the raw specific force through h(x) = a − Rᵀg (see
       module doc); False is robot_localization's preprocessing.
     store_cov: return P for every step (needed for NEES; off for speed).
+    motion: ``"ros"`` (robot_localization's exact model, v̇ = a: parity, deployment,
+      YAML export; the library default) or ``"rigid"`` (v̇ = a − ω×v, the body-frame
+      rigid-body kinematics; the default of ``cio evaluate``/``evaluation_config``).
+    bias: add accelerometer and gyro bias states (21 states; ``Q`` and ``x0`` must be
+      21-sized: ``default_params(bias=True)``, ``with_bias_states``).
+    wheel: fuse ``inputs.wheel`` (rolling forward speed from the encoders).
+    ground: while ``inputs.rolling``, the rolling-contact constraint (no velocity
+      along the axle or off the ground).
     """
 
-    contact: str = "parallel"
+    contact: str = "normal"
     use_attitude: bool = False
     gravity_coupling: bool = False
     store_cov: bool = True
+    motion: str = "ros"
+    bias: bool = False
+    wheel: bool = False
+    ground: bool = False
+
+    @property
+    def n_state(self) -> int:
+        return N_STATE_BIAS if self.bias else N_STATE
 
 
 class EkfParams(NamedTuple):
@@ -73,11 +105,17 @@ class EkfParams(NamedTuple):
     gate_contact: jnp.ndarray
     gyro_limit: jnp.ndarray    # () rad/s: |ω_i| ≥ limit marks the sample saturated
     accel_limit: jnp.ndarray   # () m/s²
+    # (fields with defaults, so that code building EkfParams by name keeps working)
+    normal_mean: jnp.ndarray | None = None   # () μ_n: expected N̂ᵀv at a collision update, m/s (None = 0)
+    var_wheel: jnp.ndarray | None = None     # () (m/s)² of the wheel forward-speed update
+    gate_wheel: jnp.ndarray | None = None    # () sigmas
+    R_ground: jnp.ndarray | None = None      # (2, 2) (m/s)²: (lateral, off-ground) of the rolling constraint
+    gate_ground: jnp.ndarray | None = None   # () sigmas
 
 
 class EkfState(NamedTuple):
-    x: jnp.ndarray  # (15,)
-    P: jnp.ndarray  # (15, 15)
+    x: jnp.ndarray  # (n,) n = 15, or 21 with bias states
+    P: jnp.ndarray  # (n, n)
 
 
 class EkfInputs(NamedTuple):
@@ -89,6 +127,8 @@ class EkfInputs(NamedTuple):
     attitude: jnp.ndarray    # (4,) AHRS quaternion (w, x, y, z) world-from-body, NaN if none
     collision: jnp.ndarray   # () bool: apply the collision pseudo-measurement now
     normal: jnp.ndarray      # (3,) collision normal, body frame (from wall into robot)
+    wheel: jnp.ndarray | None = None  # () m/s rolling forward speed r·(γ_y + ω_wheel), NaN = none
+    rolling: jnp.ndarray | None = None  # () bool: on the ground (rolling mode), for EkfConfig.ground
 
 
 class EkfOutputs(NamedTuple):
@@ -99,6 +139,8 @@ class EkfOutputs(NamedTuple):
     attitude: UpdateInfo
     contact: UpdateInfo
     ok: jnp.ndarray           # bool: P finite with a positive diagonal, no non-PD S
+    wheel: UpdateInfo | None = None   # config.wheel only
+    ground: UpdateInfo | None = None  # config.ground only
 
 
 def ros_default_Q(dtype=jnp.float64):
@@ -106,19 +148,46 @@ def ros_default_Q(dtype=jnp.float64):
     return jnp.diag(jnp.asarray(ROS_DEFAULT_Q_DIAG, dtype=dtype))
 
 
+#: σ_n of the 1-D normal update: measured, see docs/ekf.md ("Collision updates:
+#: what σ_n is") and ``benchmarks/paper_schedules.py --normal-stats``.
+NORMAL_STD = 0.7
+NORMAL_MEAN = 0.0
+#: σ of the rolling-contact constraint (lateral, off-ground) [m/s]: measured, docs/ekf.md
+GROUND_STD = (0.01, 0.03)
+#: default random-walk rates of the bias states: (m/s²)²/s and (rad/s)²/s
+ACCEL_BIAS_RW = 1.0e-3
+GYRO_BIAS_RW = 1.0e-5
+
+
+def bias_Q(Q15, dtype=jnp.float64, accel_bias_rw=ACCEL_BIAS_RW, gyro_bias_rw=GYRO_BIAS_RW):
+    """The 21×21 process-noise rate: ``Q15`` plus the bias random walks (rates
+    σ_rw², in (m/s²)²/s and (rad/s)²/s) on the diagonal."""
+    Q = jnp.zeros((N_STATE_BIAS, N_STATE_BIAS), dtype).at[:N_STATE, :N_STATE].set(jnp.asarray(Q15, dtype))
+    return (Q.at[BACC, BACC].set(jnp.eye(3, dtype=dtype) * accel_bias_rw**2)
+            .at[BGYR, BGYR].set(jnp.eye(3, dtype=dtype) * gyro_bias_rw**2))
+
+
 def default_params(dtype=jnp.float64, *, Q=None, gyro_std=0.01, accel_std=0.1, attitude_std=0.01,
-                   contact_std=0.1, normal_std=0.05, gate=np.inf, contact_gate=np.inf,
-                   gyro_limit=np.inf, accel_limit=np.inf) -> EkfParams:
-    """Parameters with robot_localization's default Q and isotropic sensor noise."""
+                   contact_std=0.1, normal_std=NORMAL_STD, normal_mean=NORMAL_MEAN, gate=np.inf,
+                   contact_gate=np.inf, gyro_limit=np.inf, accel_limit=np.inf, bias=False,
+                   accel_bias_rw=ACCEL_BIAS_RW, gyro_bias_rw=GYRO_BIAS_RW, wheel_std=0.05,
+                   wheel_gate=5.0, ground_std=GROUND_STD, ground_gate=np.inf) -> EkfParams:
+    """Parameters with robot_localization's default Q and isotropic sensor noise.
+    ``bias=True``: Q is 21×21 (``bias_Q``), for ``EkfConfig(bias=True)``."""
     f = lambda v: jnp.asarray(v, dtype=dtype)  # noqa: E731
     eye = jnp.eye(3, dtype=dtype)
+    Q = ros_default_Q(dtype) if Q is None else f(Q)
+    if bias and Q.shape == (N_STATE, N_STATE):
+        Q = bias_Q(Q, dtype, accel_bias_rw, gyro_bias_rw)
     return EkfParams(
-        Q=ros_default_Q(dtype) if Q is None else f(Q),
+        Q=Q,
         R_gyro=eye * gyro_std**2, R_accel=eye * accel_std**2,
         R_attitude=eye * attitude_std**2, R_contact=eye * contact_std**2,
         var_normal=f(normal_std**2),
         gate_gyro=f(gate), gate_accel=f(gate), gate_attitude=f(gate), gate_contact=f(contact_gate),
         gyro_limit=f(gyro_limit), accel_limit=f(accel_limit),
+        normal_mean=f(normal_mean), var_wheel=f(wheel_std**2), gate_wheel=f(wheel_gate),
+        R_ground=jnp.diag(f(np.broadcast_to(np.asarray(ground_std, float), (2,)) ** 2)), gate_ground=f(ground_gate),
     )
 
 
@@ -127,20 +196,35 @@ def _check_config(config: EkfConfig) -> None:
         raise ConfigError(f"config: expected an EkfConfig, got {type(config).__name__}")
     if config.contact not in CONTACT_MODES:
         raise ConfigError(f"EkfConfig.contact: expected one of {CONTACT_MODES}, got {config.contact!r}")
-    for name in ("use_attitude", "gravity_coupling", "store_cov"):
+    if config.motion not in MOTION_MODELS:
+        raise ConfigError(f"EkfConfig.motion: expected one of {MOTION_MODELS}, got {config.motion!r}")
+    for name in ("use_attitude", "gravity_coupling", "store_cov", "bias", "wheel", "ground"):
         if not isinstance(getattr(config, name), bool):
             raise ConfigError(f"EkfConfig.{name}: expected a bool, got {getattr(config, name)!r}")
 
 
 def imu_only(config: EkfConfig) -> EkfConfig:
-    """The IMU-only baseline: the same filter without contact updates."""
-    return config._replace(contact="none")
+    """The IMU-only baseline: the same filter without contact updates, wheel
+    odometry or the ground constraint (the paper's comparison)."""
+    return config._replace(contact="none", wheel=False, ground=False)
 
 
 def _empty_info(dtype, bshape=()):
     z = jnp.zeros(bshape, dtype)
     f = jnp.zeros(bshape, bool)
     return UpdateInfo(nis=z, dof=z, accepted=f, bad=f)
+
+
+@trailing_batch
+def _forward_axis(rpy):
+    """Body-frame unit vector along level ground, perpendicular to the axle
+    (body y): e ∝ e_y × (Rᵀ e_z) = (cos p cos r, 0, sin p).  Treated as known at the
+    current estimate (its attitude derivative multiplies the velocity across the
+    ground plane, ~0 while rolling)."""
+    sr, cr, sp, cp = jnp.sin(rpy[0]), jnp.cos(rpy[0]), jnp.sin(rpy[1]), jnp.cos(rpy[1])
+    ex = cp * cr
+    nrm = jnp.sqrt(ex * ex + sp * sp)
+    return jnp.stack([ex / nrm, jnp.zeros_like(ex), sp / nrm])
 
 
 @trailing_batch
@@ -161,11 +245,14 @@ def make_ekf(config: EkfConfig = EkfConfig()):
     """
     _check_config(config)
 
+    n = config.n_state
+
     def init(x0, P0) -> EkfState:
         x0 = jnp.asarray(x0)
         P0 = jnp.asarray(P0, dtype=x0.dtype)
-        if x0.shape != (N_STATE,) or P0.shape != (N_STATE, N_STATE):
-            raise ConfigError(f"init: expected x0 (15,) and P0 (15, 15), got {x0.shape} and {P0.shape}")
+        if x0.shape != (n,) or P0.shape != (n, n):
+            raise ConfigError(f"init: expected x0 ({n},) and P0 ({n}, {n}) (EkfConfig.bias={config.bias}), "
+                              f"got {x0.shape} and {P0.shape}")
         return EkfState(x0, P0)
 
     @trailing_batch
@@ -177,10 +264,13 @@ def make_ekf(config: EkfConfig = EkfConfig()):
         nb = P.ndim - 2
         bshape = P.shape[2:]
         dt = jnp.asarray(inp.dt, dtype)
+        if P.shape[:2] != (n, n) or params.Q.shape != (n, n):
+            raise ConfigError(f"EkfConfig.bias={config.bias} needs a {n}-state filter: got P {P.shape[:2]}, "
+                              f"params.Q {params.Q.shape} (default_params(bias=...))")
 
         # 1. predict (F linearised at the prior mean, as robot_localization)
-        P = predict_cov(P, x, dt, params.Q)
-        x = transition(x, dt)
+        P = predict_cov(P, x, dt, params.Q, config.motion)
+        x = transition(x, dt, config.motion)
 
         # 2. AHRS attitude
         q = jnp.asarray(inp.attitude, dtype)
@@ -197,9 +287,11 @@ def make_ekf(config: EkfConfig = EkfConfig()):
         # 3. gyro
         gyro = jnp.asarray(inp.gyro, dtype)
         gyro_ok = ~jnp.any(jnp.isfinite(gyro) & (jnp.abs(gyro) >= params.gyro_limit), axis=0)
-        x, P, info_g = kalman_update(
-            x, P, gyro - x[RATE], ((I_RATE, None),), params.R_gyro,
-            jnp.isfinite(gyro) & gyro_ok, params.gate_gyro)
+        if config.bias:
+            y_g, H_g = gyro - x[RATE] - x[BGYR], ((I_RATE, None), (I_BGYR, None))
+        else:
+            y_g, H_g = gyro - x[RATE], ((I_RATE, None),)
+        x, P, info_g = kalman_update(x, P, y_g, H_g, params.R_gyro, jnp.isfinite(gyro) & gyro_ok, params.gate_gyro)
 
         # 4. accelerometer
         acc = jnp.asarray(inp.accel, dtype)
@@ -215,6 +307,9 @@ def make_ekf(config: EkfConfig = EkfConfig()):
             a_lin = acc + gravity_body_t(rpy_g)
             y = a_lin - x[ACC]
             H = ((I_ACC, None),)
+        if config.bias:
+            y = y - x[BACC]
+            H = H + ((I_BACC, None),)
         x, P, info_a = kalman_update(x, P, y, H, params.R_accel, acc_mask, params.gate_accel)
 
         # 5. collision pseudo-measurement
@@ -232,20 +327,53 @@ def make_ekf(config: EkfConfig = EkfConfig()):
                 x, P, info_c = kalman_update(
                     x, P, v_par - v, ((I_VEL, None),), params.R_contact,
                     jnp.broadcast_to(valid, (3,) + bshape), params.gate_contact)
-            else:  # "normal": 0 = N̂ᵀ v + ε, ε ~ N(0, σ_n²)
+            else:  # "normal": μ_n = N̂ᵀ v + ε, ε ~ N(0, σ_n²)
                 n_hat = N / jnp.sqrt(nn)
+                mu = 0.0 if params.normal_mean is None else params.normal_mean
                 x, P, info_c = kalman_update(
-                    x, P, (-jnp.sum(n_hat * v, axis=0))[None], ((I_VEL, n_hat[None, :]),),
+                    x, P, (mu - jnp.sum(n_hat * v, axis=0))[None], ((I_VEL, n_hat[None, :]),),
                     jnp.reshape(params.var_normal, (1, 1)), valid[None], params.gate_contact)
+
+        # 6. wheel odometry (rolling): forward speed of the axle along the ground
+        info_w = None
+        if config.wheel:
+            if inp.wheel is None or params.var_wheel is None or params.gate_wheel is None:
+                raise ConfigError("EkfConfig.wheel=True needs inputs.wheel (make_inputs(wheel=...)) and "
+                                  "params.var_wheel, params.gate_wheel (default_params)")
+            e = _forward_axis(x[ATT])
+            z = jnp.asarray(inp.wheel, dtype)
+            x, P, info_w = kalman_update(
+                x, P, (z - jnp.sum(e * x[VEL], axis=0))[None], ((I_VEL, e[None, :]),),
+                jnp.reshape(params.var_wheel, (1, 1)), jnp.isfinite(z)[None], params.gate_wheel)
+
+        # 7. rolling contact with the ground
+        info_gr = None
+        if config.ground:
+            if inp.rolling is None or params.R_ground is None or params.gate_ground is None:
+                raise ConfigError("EkfConfig.ground=True needs inputs.rolling (make_inputs(rolling=...)) and "
+                                  "params.R_ground, params.gate_ground (default_params)")
+            rpy = x[ATT]
+            sr, cr, sp, cp = jnp.sin(rpy[0]), jnp.cos(rpy[0]), jnp.sin(rpy[1]), jnp.cos(rpy[1])
+            z0 = jnp.zeros_like(sr)
+            Mg = jnp.stack([jnp.stack([z0, z0 + 1.0, z0]), jnp.stack([-sp, cp * sr, cp * cr])])   # (2, 3, *b)
+            v = x[VEL]
+            yg = -jnp.stack([v[1], jnp.sum(Mg[1] * v, axis=0)])
+            roll_ok = jnp.asarray(inp.rolling, bool)
+            x, P, info_gr = kalman_update(x, P, yg, ((I_VEL, Mg),), params.R_ground,
+                                          jnp.broadcast_to(roll_ok, (2,) + bshape), params.gate_ground)
 
         # robot_localization wraps the angles after every correction; nothing in
         # between depends on the branch (trig and wrapped innovations only)
         x = x.at[ATT].set(wrap_angle(x[ATT]))
-        d = jnp.diagonal(P, axis1=0, axis2=1)          # (*b, 15)
-        ok = (jnp.all(jnp.isfinite(P), axis=(0, 1)) & jnp.all(d > 0, axis=-1)
-              & ~(info_att.bad | info_g.bad | info_a.bad | info_c.bad))
+        d = jnp.diagonal(P, axis1=0, axis2=1)          # (*b, n)
+        bad = info_att.bad | info_g.bad | info_a.bad | info_c.bad
+        for extra in (info_w, info_gr):
+            if extra is not None:
+                bad = bad | extra.bad
+        ok = jnp.all(jnp.isfinite(P), axis=(0, 1)) & jnp.all(d > 0, axis=-1) & ~bad
         out = EkfOutputs(x=x, P=P if config.store_cov else None, gyro=info_g, accel=info_a,
-                         attitude=info_att, contact=info_c, ok=ok)
+                         attitude=info_att, contact=info_c, ok=ok, wheel=info_w,
+                         ground=info_gr)
         return EkfState(x, P), out
 
     return init, step
@@ -274,24 +402,31 @@ def run_batch(config: EkfConfig, params: EkfParams, inputs: EkfInputs, x0, P0):
     x0 = jnp.asarray(x0)
     P0 = jnp.asarray(P0, dtype=x0.dtype)
     E = x0.shape[0]
-    if x0.shape != (E, N_STATE) or P0.shape != (E, N_STATE, N_STATE):
-        raise ConfigError(f"run_batch: expected x0 (E, 15) and P0 (E, 15, 15), got {x0.shape} and {P0.shape}")
+    n = config.n_state
+    if x0.shape != (E, n) or P0.shape != (E, n, n):
+        raise ConfigError(f"run_batch: expected x0 (E, {n}) and P0 (E, {n}, {n}) (EkfConfig.bias={config.bias}), "
+                          f"got {x0.shape} and {P0.shape}")
     for name, arr in zip(EkfInputs._fields, inputs):
+        if arr is None:
+            continue
         if jnp.shape(arr)[:1] != (E,) or jnp.ndim(arr) < 2:
             raise ConfigError(f"run_batch: inputs.{name}: expected a leading (E={E}, T) axis pair, "
                               f"got shape {jnp.shape(arr)}")
     to_minor = lambda a: jnp.moveaxis(jnp.asarray(a), 0, -1)      # (E, T, *f) -> (T, *f, E)  # noqa: E731
     state = EkfState(to_minor(x0), to_minor(P0))
-    seq = EkfInputs(*(to_minor(a) for a in inputs))
+    seq = EkfInputs(*(None if a is None else to_minor(a) for a in inputs))
     _, out = jax.lax.scan(lambda s, u: step(s, u, params), state, seq)
     return jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, -1, 0), out)  # -> (E, T, *f)
 
 
-def make_inputs(time, gyro, accel, attitude=None, collision=None, normal=None, dtype=None) -> EkfInputs:
+def make_inputs(time, gyro, accel, attitude=None, collision=None, normal=None, dtype=None,
+                wheel=None, rolling=None) -> EkfInputs:
     """``EkfInputs`` from per-sample arrays with leading axes (..., T): dt from
     ``time`` (dt = 0 at the first sample), missing attitude → NaN, missing
-    collision → none.  numpy in, jax out; ``dtype`` defaults to float64 when x64
-    is on, else float32."""
+    collision → none, ``wheel`` (..., T) forward speed [m/s] (NaN = no update;
+    None: no wheel field, for ``EkfConfig(wheel=False)``), ``rolling`` (..., T) bool
+    (on the ground, for ``EkfConfig(ground=True)``).  numpy in, jax out;
+    ``dtype`` defaults to float64 when x64 is on, else float32."""
     if dtype is None:
         dtype = jnp.zeros(()).dtype
     time = np.asarray(time, dtype=np.float64)
@@ -309,6 +444,11 @@ def make_inputs(time, gyro, accel, attitude=None, collision=None, normal=None, d
                             ("collision", collision, ()), ("normal", normal, (3,))):
         if np.shape(arr) != shape + tail:
             raise ConfigError(f"{name}: expected shape {shape + tail}, got {np.shape(arr)}")
+    for name, arr in (("wheel", wheel), ("rolling", rolling)):
+        if arr is not None and np.shape(arr) != shape:
+            raise ConfigError(f"{name}: expected shape {shape}, got {np.shape(arr)}")
     return EkfInputs(dt=jnp.asarray(dt, dtype), gyro=jnp.asarray(gyro, dtype),
                      accel=jnp.asarray(accel, dtype), attitude=jnp.asarray(attitude, dtype),
-                     collision=jnp.asarray(collision, bool), normal=jnp.asarray(normal, dtype))
+                     collision=jnp.asarray(collision, bool), normal=jnp.asarray(normal, dtype),
+                     wheel=None if wheel is None else jnp.asarray(wheel, dtype),
+                     rolling=None if rolling is None else jnp.asarray(rolling, bool))

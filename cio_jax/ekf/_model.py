@@ -10,8 +10,20 @@ step of ``dt`` (robot_localization's ``Ekf::predict``)::
 
     p   += R(rpy) (v dt + a dt²/2)          R = Rz(yaw) Ry(pitch) Rx(roll)
     rpy += E(roll, pitch) ω dt              Euler-angle kinematics (ZYX)
-    v   += a dt                             (no ω×v term, as in robot_localization)
+    v   += a dt                             motion="ros": no ω×v term, as robot_localization
+    v   += (a − ω×v) dt                     motion="rigid": body-frame rigid-body kinematics
     ω, a unchanged                          angles wrapped to (-π, π]
+
+``a`` is the body-frame linear acceleration Rᵀ p̈ (specific force plus Rᵀg).  A
+velocity held in the rotating body frame changes as v̇ = Rᵀp̈ − ω×v: the
+transport term robot_localization drops (harmless when wheel odometry or a
+velocity sensor corrects v at every step, not for dead reckoning; docs/ekf.md).
+The rigid step is explicit Euler like the rest of the model; its Jacobian adds
+F[vel, vel] = I − [ω]× dt and F[vel, rate] = [v]× dt.
+
+Optional extra states (``EkfConfig.bias``) follow index 15 (accelerometer bias
+15–17, gyro bias 18–20): random walks, F = I on them; every function here leaves
+rows beyond 15 unchanged, so the same code serves 15 and 21 states.
 
 and P⁻ = F P Fᵀ + dt·Q (Q is a rate, as robot_localization scales it).
 
@@ -31,14 +43,25 @@ import jax.numpy as jnp
 import numpy as np
 
 N_STATE = 15
+N_STATE_BIAS = 21
 POS = slice(0, 3)
 ATT = slice(3, 6)
 VEL = slice(6, 9)
 RATE = slice(9, 12)
 ACC = slice(12, 15)
-I_POS, I_ATT, I_VEL, I_RATE, I_ACC = 0, 3, 6, 9, 12
+BACC = slice(15, 18)
+BGYR = slice(18, 21)
+I_POS, I_ATT, I_VEL, I_RATE, I_ACC, I_BACC, I_BGYR = 0, 3, 6, 9, 12, 15, 18
 STATE_NAMES = ("x", "y", "z", "roll", "pitch", "yaw", "vx", "vy", "vz",
                "vroll", "vpitch", "vyaw", "ax", "ay", "az")
+#: names of the 21-state filter with bias states (``EkfConfig.bias``)
+STATE_NAMES_BIAS = STATE_NAMES + ("bax", "bay", "baz", "bgx", "bgy", "bgz")
+MOTION_MODELS = ("ros", "rigid")
+
+
+def _check_motion(motion):
+    if motion not in MOTION_MODELS:
+        raise ValueError(f"motion: expected one of {MOTION_MODELS}, got {motion!r}")
 
 #: robot_localization's default process-noise diagonal (FilterBase constructor,
 #: params/ekf.yaml), a rate: the filter adds dt·Q each prediction.
@@ -172,25 +195,45 @@ def gravity_body(rpy):
     return jnp.moveaxis(gravity_body_t(jnp.moveaxis(rpy, -1, 0)), 0, -1)
 
 
+def cross(u, v):
+    """u × v for vectors laid out (3, *b)."""
+    return jnp.stack([u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]])
+
+
+def skew(u):
+    """[u]×, (3, 3, *b), with [u]× v = u × v."""
+    z = jnp.zeros_like(u[0])
+    return jnp.stack([jnp.stack([z, -u[2], u[1]]),
+                      jnp.stack([u[2], z, -u[0]]),
+                      jnp.stack([-u[1], u[0], z])])
+
+
 @trailing_batch
-def transition(x, dt):
-    """x⁺ = f(x, dt) (robot_localization's transfer function), angles wrapped."""
+def transition(x, dt, motion: str = "ros"):
+    """x⁺ = f(x, dt), angles wrapped.  ``motion="ros"``: robot_localization's
+    transfer function; ``"rigid"``: v⁺ = v + (a − ω×v) dt.  Rows beyond 15 (bias
+    states) are unchanged."""
+    _check_motion(motion)
     rpy, v, w, a = x[ATT], x[VEL], x[RATE], x[ACC]
     R = rot_from_rpy(rpy)
     E = euler_rate_matrix(rpy)
     pos = x[POS] + mv_small(R, v * dt + a * (0.5 * dt * dt))
     att = wrap_angle(rpy + mv_small(E, w) * dt)
-    return jnp.concatenate([pos, att, v + a * dt, w, a])
+    vdot = a if motion == "ros" else a - cross(w, v)
+    return jnp.concatenate([pos, att, v + vdot * dt, w, a, x[N_STATE:]])
 
 
 @trailing_batch
-def transition_blocks(x, dt):
+def transition_blocks(x, dt, motion: str = "ros"):
     """The non-identity 3×3 blocks of F = ∂f/∂x and the rotation/Euler matrices.
 
-    Returns ``(J_pa, R, J_aa, E)`` with F[pos, att] = J_pa, F[pos, vel] = R dt,
-    F[pos, acc] = R dt²/2, F[att, att] = J_aa (includes the identity),
-    F[att, rate] = E dt, F[vel, acc] = I dt.
+    Returns ``(J_pa, R, J_aa, E, J_vv, J_vw)`` with F[pos, att] = J_pa,
+    F[pos, vel] = R dt, F[pos, acc] = R dt²/2, F[att, att] = J_aa (includes the
+    identity), F[att, rate] = E dt, F[vel, acc] = I dt, and for ``motion="rigid"``
+    F[vel, vel] = J_vv = I − [ω]× dt, F[vel, rate] = J_vw = [v]× dt
+    (∂(−ω×v)/∂ω = ∂(v×ω)/∂ω = [v]×); both ``None`` for ``"ros"`` (F[vel, vel] = I).
     """
+    _check_motion(motion)
     rpy, v, w, a = x[ATT], x[VEL], x[RATE], x[ACC]
     sr, cr, sp, cp, sy, cy = _trig(rpy)
     R = _rot_trig(sr, cr, sp, cp, sy, cy)
@@ -220,20 +263,29 @@ def transition_blocks(x, dt):
     dr = jnp.stack([tp * c_term, -sr * wp - cr * wy, cpi * c_term])
     dp = jnp.stack([cpi * cpi * s_term, jnp.zeros_like(s_term), tp * cpi * s_term])
     zero3 = jnp.zeros_like(dr)
-    J_aa = bcast(jnp.eye(3, dtype=u.dtype), jnp.ndim(dt)) + dt * jnp.stack([dr, dp, zero3], axis=1)
-    return J_pa, R, J_aa, _euler_trig(sr, cr, sp, cp)
+    eye3 = bcast(jnp.eye(3, dtype=u.dtype), jnp.ndim(dt))
+    J_aa = eye3 + dt * jnp.stack([dr, dp, zero3], axis=1)
+    if motion == "rigid":
+        J_vv = eye3 - skew(w) * dt
+        J_vw = skew(v) * dt
+    else:
+        J_vv = J_vw = None
+    return J_pa, R, J_aa, _euler_trig(sr, cr, sp, cp), J_vv, J_vw
 
 
-def transition_jacobian(x, dt):
-    """Dense F (15×15), for tests and reference implementations only."""
-    J_pa, R, J_aa, E = transition_blocks(x, dt)
-    F = jnp.eye(N_STATE, dtype=x.dtype)
+def transition_jacobian(x, dt, motion: str = "ros"):
+    """Dense F (n×n, n = len(x)), for tests and reference implementations only."""
+    J_pa, R, J_aa, E, J_vv, J_vw = transition_blocks(x, dt, motion)
+    F = jnp.eye(x.shape[0], dtype=x.dtype)
     F = F.at[POS, ATT].set(J_pa)
     F = F.at[POS, VEL].set(R * dt)
     F = F.at[POS, ACC].set(R * (0.5 * dt * dt))
     F = F.at[ATT, ATT].set(J_aa)
     F = F.at[ATT, RATE].set(E * dt)
     F = F.at[VEL, ACC].set(jnp.eye(3, dtype=x.dtype) * dt)
+    if J_vv is not None:
+        F = F.at[VEL, VEL].set(J_vv)
+        F = F.at[VEL, RATE].set(J_vw)
     return F
 
 
@@ -241,13 +293,13 @@ _mm = mm_small
 
 
 def _apply_F_top(M, blocks, dt):
-    """Rows 0-8 (pose and velocity) of F @ M for a (15, n) M, using F's block
-    structure; F's rows 9-14 (rates, accelerations) are the identity's."""
-    J_pa, R, J_aa, E = blocks
+    """Rows 0-8 (pose and velocity) of F @ M for an (n, k) M, using F's block
+    structure; F's rows 9 on (rates, accelerations, biases) are the identity's."""
+    J_pa, R, J_aa, E, J_vv, J_vw = blocks
     p, o, v, w, a = M[POS], M[ATT], M[VEL], M[RATE], M[ACC]
     new_p = p + _mm(J_pa, o) + _mm(R, v * dt + a * (0.5 * dt * dt))
     new_o = _mm(J_aa, o) + _mm(E * dt, w)
-    new_v = v + a * dt
+    new_v = (v if J_vv is None else _mm(J_vv, v) + _mm(J_vw, w)) + a * dt
     return jnp.concatenate([new_p, new_o, new_v], axis=0)
 
 
@@ -256,7 +308,8 @@ def _apply_Ft_sym(M, blocks, dt):
     3×3 blocks are computed (column blocks of Fᵀ applied to row blocks of M), the
     lower ones are their transposes and the diagonal blocks are symmetrised.  The
     result is exactly symmetric without a transpose of a P-sized array."""
-    J_pa, R, J_aa, E = blocks
+    J_pa, R, J_aa, E, J_vv, J_vw = blocks
+    nblk = M.shape[0] // 3
 
     def block(Mr, c):
         p, o, v, w, a = Mr[:, POS], Mr[:, ATT], Mr[:, VEL], Mr[:, RATE], Mr[:, ACC]
@@ -265,25 +318,27 @@ def _apply_Ft_sym(M, blocks, dt):
         if c == 1:
             return _mm(o, mT(J_aa)) + _mm(w, mT(E * dt))
         if c == 2:
-            return v + a * dt
-        return w if c == 3 else a
+            return (v if J_vv is None else _mm(v, mT(J_vv)) + _mm(w, mT(J_vw))) + a * dt
+        return Mr[:, 3 * c:3 * c + 3]
 
     up = {}
-    for r in range(5):
+    for r in range(nblk):
         Mr = M[3 * r:3 * r + 3]
-        for c in range(r, 5):
+        for c in range(r, nblk):
             b = block(Mr, c)
             up[r, c] = 0.5 * (b + mT(b)) if r == c else b
-    rows = [jnp.concatenate([up[r, c] if r <= c else mT(up[c, r]) for c in range(5)], axis=1) for r in range(5)]
+    rows = [jnp.concatenate([up[r, c] if r <= c else mT(up[c, r]) for c in range(nblk)], axis=1)
+            for r in range(nblk)]
     return jnp.concatenate(rows, axis=0)
 
 
 @trailing_batch
-def predict_cov(P, x, dt, Q):
+def predict_cov(P, x, dt, Q, motion: str = "ros"):
     """P⁻ = F P Fᵀ + dt Q with F linearised at the prior mean ``x``, exactly
     symmetric (built from its upper blocks; Q symmetrised).
-    ``Q`` is (15, 15), shared by every episode of a batch laid out (15, 15, *b)."""
-    blocks = transition_blocks(x, dt)
+    ``Q`` is (n, n), shared by every episode of a batch laid out (n, n, *b);
+    n = 15, or 21 with bias states (identity rows of F)."""
+    blocks = transition_blocks(x, dt, motion)
     # F P's changed rows 0-8 under a cond on "time elapsed" (dt = 0 makes F = I
     # exactly, so the false branch is the same value).  The conditional is a fusion
     # boundary: they are computed once into a buffer instead of inside every entry

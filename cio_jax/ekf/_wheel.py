@@ -1,0 +1,68 @@
+"""Wheel odometry for the EKF's optional rolling-mode velocity update (issue 10.6).
+
+On the ground the axle's centre moves along the ground, perpendicular to the axle,
+at v = r·(γ_y + ω̄): r the wheel radius, γ_y the body's rate about the axle (body
+y, from the gyro) and ω̄ the mean wheel rate relative to the body (from the
+encoders).  ``wheel_speed`` turns a log into that measurement, NaN where it must
+not be used:
+
+* not rolling (``/mode`` ≠ 1);
+* a collision or slip, as the observers see it: a sample inside a detector event
+  (√W above threshold: the rolling force observer (7a) sees m v̇ − f_in, which a
+  wheel slipping or the robot pushing on an obstacle both make large), dilated by
+  ``guard_s`` on each side;
+* the first sample of each episode (no difference yet).
+
+The wheel rate is the backward difference of the counts over one sample; its
+quantisation noise has variance 2·(2π/N)²/12 / T_s² per wheel (two independent
+uniform errors), /2 for the mean of two wheels; ``wheel_speed_std`` adds the
+gyro's white noise and a floor for unmodelled effects (tyre deflection, bumps).
+The filter gates the update again on its own innovation (``gate_wheel`` sigmas),
+which catches slip the detector misses.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cio_jax.errors import SchemaError
+
+
+def _dilate(mask, n: int):
+    m = np.asarray(mask, bool).copy()
+    out = m.copy()
+    for k in range(1, n + 1):
+        out[..., k:] |= m[..., :-k]
+        out[..., :-k] |= m[..., k:]
+    return out
+
+
+def wheel_speed(log, wheel_radius: float, *, reject=None, guard_s: float = 0.05):
+    """(E, T) forward speed r·(γ_y + ω̄) [m/s] from the encoders and the gyro, NaN
+    where not rolling, where ``reject`` (E, T) bool (detector events: collision or
+    slip) within ``guard_s`` seconds, and at each episode's first sample."""
+    if log.encoder_counts is None or log.counts_per_rev is None:
+        raise SchemaError("/encoder/counts: missing from the log (needed for --wheel)")
+    t = np.asarray(log.time, float)
+    dt = np.diff(t, axis=-1)
+    counts = np.asarray(log.encoder_counts, np.float64)
+    ang = counts * (2.0 * np.pi / float(log.counts_per_rev))
+    rate = np.full(ang.shape, np.nan)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rate[:, 1:] = np.diff(ang, axis=1) / dt[..., None]
+    v = wheel_radius * (np.mean(rate, axis=-1) + np.asarray(log.gyro, float)[..., 1])
+    ok = np.asarray(log.mode) == 1
+    if reject is not None:
+        step = float(np.median(dt)) if dt.size else 1.0
+        ok &= ~_dilate(reject, max(0, int(round(guard_s / step))))
+    return np.where(ok & np.isfinite(v), v, np.nan)
+
+
+def wheel_speed_std(counts_per_rev: int, dt: float, wheel_radius: float, *, gyro_std: float = 0.0,
+                    floor: float = 0.01) -> float:
+    """σ of ``wheel_speed`` [m/s]: encoder quantisation through the one-sample
+    difference, mean of two wheels (σ² = r²·2(2π/N)²/12/T_s²/2), the gyro's σ·r, and
+    ``floor`` in quadrature."""
+    lsb = 2.0 * np.pi / counts_per_rev
+    var_q = wheel_radius**2 * (2.0 * lsb**2 / 12.0) / dt**2 / 2.0
+    return float(np.sqrt(var_q + (wheel_radius * gyro_std) ** 2 + floor**2))
