@@ -72,7 +72,7 @@ class LoopConfig:
     """Static choices of the closed loop (changing one recompiles)."""
 
     estimator: str = "cio"
-    ekf: EkfConfig = EkfConfig(contact="parallel", use_attitude=True, store_cov=False)
+    ekf: EkfConfig = EkfConfig(contact="normal", use_attitude=True, store_cov=False, motion="rigid")
     detection: EstimatorConfig = EstimatorConfig()
     planner: PlannerConfig = PlannerConfig()
     sim: SimSettings = SimSettings(sensors=SensorSpec(ahrs=True))
@@ -256,16 +256,16 @@ def make_loop(config: LoopConfig, cfg):
         R_est = rot_from_rpy(x[3:6])
         if estimator == "truth":
             v_est, q_est = v_w, q_true
-            onset, n_plan = coll & ~c.coll_prev, n_w
+            onset, n_plan, active = coll & ~c.coll_prev, n_w, coll
         elif estimator == "frozen":
             v_est, q_est = c.frozen_v, c.frozen_q
-            onset, n_plan = d.onset, quat_to_rot(q_est) @ d.normal_hat
+            onset, n_plan, active = d.onset, quat_to_rot(q_est) @ d.normal_hat, d.in_event
         else:
             v_est, q_est = R_est @ x[6:9], quat_from_rpy(x[3:6])
-            onset, n_plan = d.onset, R_est @ d.normal_hat
+            onset, n_plan, active = d.onset, R_est @ d.normal_hat, d.in_event
         yaw_est = jnp.arctan2(2 * (q_est[0] * q_est[3] + q_est[1] * q_est[2]),
                               1 - 2 * (q_est[2] ** 2 + q_est[3] ** 2))
-        ps, ref = plan_step(c.planner, Estimates(t, v_est, yaw_est), Events(onset, n_plan), pp)
+        ps, ref = plan_step(c.planner, Estimates(t, v_est, yaw_est), Events(onset, n_plan, active), pp)
         n_cmd, _ = ctl.command(lp.vehicle, lp.gains, q_est, v_est, rd.gyro, ref.velocity, ref.yaw,
                                jnp.zeros((), dtype))
         n_sub = ctl.motor_lag(lp.vehicle, c.rotor, n_cmd, jnp.asarray(Ts / S, dtype), S)

@@ -33,7 +33,9 @@ Flying (``PlannerConfig.mode == "flying"``):
 * vertical: a touchdown (descent at ``descend_speed``) is commanded every
   ``touchdown_period`` seconds (measured between commands; ``inf`` disables); a floor
   collision (N_z ≥ ``floor_min``) starts a climb at ``climb_speed`` for ``climb_time``
-  (the bounce off the ground), a ceiling collision (N_z ≤ −``floor_min``) a descent;
+  (the bounce off the ground) — during a descent any ongoing floor contact does
+  (``Events.active``), and a descent longer than ``descend_timeout`` climbs anyway —
+  and a ceiling collision (N_z ≤ −``floor_min``) starts a descent;
 * collisions closer than ``refractory`` seconds to the previous one are ignored (one
   physical impact gives one detector event, but a bounce can re-trigger).
 
@@ -84,6 +86,7 @@ class PlannerParams(NamedTuple):
     descend_speed: jnp.ndarray    # [m/s]
     climb_speed: jnp.ndarray      # [m/s]
     climb_time: jnp.ndarray       # [s]
+    descend_timeout: jnp.ndarray  # [s] a descent longer than this climbs (no floor found)
     refractory: jnp.ndarray       # [s]
     goal_dir: jnp.ndarray         # (2,) world horizontal unit vector: breaks front-collision ties
     roll_speed: jnp.ndarray       # [m/s]
@@ -94,7 +97,8 @@ class PlannerParams(NamedTuple):
 
 
 def planner_params(*, speed=0.8, cone_half_angle_deg=25.0, front_angle_deg=50.0, wall_min=0.7, floor_min=0.7,
-                   touchdown_period=2.0, descend_speed=0.5, climb_speed=0.6, climb_time=0.8, refractory=0.3,
+                   touchdown_period=2.0, descend_speed=0.5, climb_speed=0.6, climb_time=0.8, descend_timeout=4.0,
+                   refractory=0.3,
                    goal_dir=(1.0, 0.0), roll_speed=0.6, backup_speed=0.3, backup_time=1.0,
                    turn_tolerance_deg=5.0, turn_timeout=4.0, dtype=None) -> PlannerParams:
     """Defaults: 0.8 m/s, a 25° cone, a touchdown every 2 s (paper §3.2)."""
@@ -112,7 +116,7 @@ def planner_params(*, speed=0.8, cone_half_angle_deg=25.0, front_angle_deg=50.0,
         speed=f(speed), cone_half_angle=f(math.radians(cone_half_angle_deg)),
         front_angle=f(math.radians(front_angle_deg)), wall_min=f(wall_min), floor_min=f(floor_min),
         touchdown_period=f(touchdown_period), descend_speed=f(descend_speed), climb_speed=f(climb_speed),
-        climb_time=f(climb_time), refractory=f(refractory), goal_dir=f(g / jnp.linalg.norm(g)),
+        climb_time=f(climb_time), descend_timeout=f(descend_timeout), refractory=f(refractory), goal_dir=f(g / jnp.linalg.norm(g)),
         roll_speed=f(roll_speed), backup_speed=f(backup_speed), backup_time=f(backup_time),
         turn_tolerance=f(math.radians(turn_tolerance_deg)), turn_timeout=f(turn_timeout))
 
@@ -140,6 +144,9 @@ class Estimates(NamedTuple):
 class Events(NamedTuple):
     onset: jnp.ndarray     # () bool: a collision was detected at this sample
     normal: jnp.ndarray    # (3,) its normal, world (heading) frame, from the wall into the robot
+    active: jnp.ndarray | None = None  # () bool: in a collision now (None: = onset); ends a descent
+    #                                   on a floor contact that began earlier (landing on a slope of
+    #                                   contact, resting on the floor)
 
 
 class Reference(NamedTuple):
@@ -222,10 +229,14 @@ def make_planner(config: PlannerConfig = PlannerConfig()):
         f_new = jnp.where(front, _turn_towards(s.forward, nh, params.goal_dir), s.forward)
         d_new = jnp.where(fresh, cone_project(nh, f_new, params.cone_half_angle), s.direction)
         nz = ev.normal[2]
-        floor = ok & (nz >= params.floor_min)
+        vp, tp, tt = s.vphase, s.t_phase, s.t_touch
+        active = ev.onset if ev.active is None else ev.active
+        # a floor contact ends a descent whether or not it just began; a descent that
+        # finds no floor within descend_timeout climbs anyway
+        landed = (vp == DESCEND) & ((active & (nz >= params.floor_min)) | (t - tp >= params.descend_timeout))
+        floor = (ok & (nz >= params.floor_min)) | landed
         ceiling = ok & (nz <= -params.floor_min)
         # vertical state machine
-        vp, tp, tt = s.vphase, s.t_phase, s.t_touch
         climb_done = (vp == CLIMB) & (t - tp >= params.climb_time)
         vp = jnp.where(climb_done, CRUISE, vp)
         due = (t - tt >= params.touchdown_period) & (vp != DESCEND)
