@@ -65,12 +65,12 @@ def test_cli_budget(capsys, tmp_path):
 def test_cli_navigate_json_and_bad_input(capsys, tmp_path):
     import json
 
-    assert main(["navigate", "--maze", "tunnel", "--episodes", "1", "--estimator", "truth", "--time-limit", "1.0",
+    assert main(["navigate", "--maze", "tunnel", "--episodes", "2", "--estimator", "truth", "--time-limit", "1.0",
                  "--json", "--plot", str(tmp_path / "plots")]) == 0
     out = json.loads(capsys.readouterr().out)
     for k in ("success_rate", "crash_rate", "time_to_goal_median_s", "vel_rmse"):
         assert k in out
-    assert out["episodes"] == 1 and out["success_rate"] == 0.0   # 1 s is too short for 10 m
+    assert out["episodes"] == 2 and out["success_rate"] == 0.0   # 1 s is too short for 10 m
     assert (tmp_path / "plots" / "tunnel_truth_trajectories.png").is_file()
     with pytest.raises(SystemExit) as e:
         main(["navigate", "--maze", "labyrinth"])

@@ -280,6 +280,20 @@ def make_loop(config: LoopConfig, cfg):
     return init, step
 
 
+_CACHE: dict = {}
+
+
+def _compiled(config: LoopConfig, cfg):
+    """The jitted, vmapped (init, step) for a static config and vehicle, built once
+    per process (a new ClosedLoop of the same config reuses the compiled code)."""
+    key = (config, cfg.to_toml())
+    if key not in _CACHE:
+        init, step = make_loop(config, cfg)
+        _CACHE[key] = (jax.jit(jax.vmap(init, in_axes=(0, 0, None, 0, 0, 0, 0, 0, 0))),
+                       jax.jit(jax.vmap(step, in_axes=(0, 0, 0, None, 0, None, None))))
+    return _CACHE[key]
+
+
 @dataclasses.dataclass
 class LoopResult:
     """Numpy records (E, T, ...) of a closed-loop run, plus what scoring needs."""
@@ -312,9 +326,7 @@ class ClosedLoop:
         nq, nv = self.model.nq, self.model.nv
         self._qpos = slice(1, 1 + nq)
         self._qvel = slice(1 + nq, 1 + nq + nv)
-        init, step = make_loop(config, cfg)
-        self._init = jax.jit(jax.vmap(init, in_axes=(0, 0, None, 0, 0, 0, 0, 0, 0)))
-        self._step = jax.jit(jax.vmap(step, in_axes=(0, 0, 0, None, 0, None, None)))
+        self._init, self._step = _compiled(config, cfg)
 
     def _physics(self, models, state, ctrl, st_out, sd_out):
         rollout.rollout(models, self._datas, state, ctrl, nstep=self.config.sim.substeps, state=st_out,

@@ -129,6 +129,8 @@ def summary(res, out: dict | None = None, limits: Limits = Limits()) -> dict:
         "vel_err_first_quarter": fq_all, "vel_err_last_quarter": lq_all,
         "vel_err_quarter_ratio": f(lq_all / fq_all) if fq_all > 0 else None,
         "bounded_fraction": float(np.mean(lq <= limits.bound_ratio * np.maximum(fq, 1e-12))),
+        "success_rate_by_time": {f"{tt:g}": float(np.mean(o["success"] & (o["t_goal"] <= tt)))
+                                 for tt in np.arange(15.0, float(len(res.time) * res.sample_time) + 1e-9, 15.0)},
         "limits": dataclasses.asdict(limits),
     }
 
