@@ -27,6 +27,8 @@ def register(sub) -> None:
     p.add_argument("--max-tilt", type=positive_float, default=60.0, metavar="DEG", help="crash above this tilt")
     p.add_argument("--max-impact", type=positive_float, default=2.0, metavar="M_PER_S",
                    help="crash when a collision starts faster than this (normal speed)")
+    p.add_argument("--speed", type=positive_float, default=0.8, metavar="M_PER_S",
+                   help="planner cruise speed (the reference's horizontal speed)")
     p.add_argument("--gif", action="store_true", help="with --plot: also an animation of episode 0")
     add_plot(p, "write trajectory and error plots (PNG) into DIR")
     add_vehicle(p)
@@ -39,6 +41,7 @@ def run(args) -> int:
     from cio_jax import model
     from cio_jax.cli._common import enable_x64
     from cio_jax.navigation.outcomes import Limits, animate_episode, plot_errors, plot_trajectories
+    from cio_jax.navigation.planner import planner_params
     from cio_jax.navigation.run import DEFAULT_TIME_LIMIT, navigate
 
     enable_x64()
@@ -48,14 +51,16 @@ def run(args) -> int:
     t0 = time.perf_counter()
     with progress(int(round(tl)), f"navigate {args.maze} ({args.estimator})", args, unit="s") as bar:
         res, out, s = navigate(cfg, args.maze, episodes=args.episodes, estimator=args.estimator, seed=args.seed,
-                               time_limit=tl, limits=lim,
+                               time_limit=tl, limits=lim, planner=planner_params(speed=args.speed),
                                progress=lambda k, T: bar.set(int(k * res_dt)))
     s["wall_time_s"] = time.perf_counter() - t0
+    s["speed_mps"] = args.speed
     if args.plot:
-        paths = plot_trajectories({args.estimator: (res, out)}, args.plot, prefix=f"{args.maze}_{args.estimator}_")
-        paths += plot_errors({args.estimator: (res, out)}, args.plot, prefix=f"{args.maze}_{args.estimator}_")
+        tag = f"{args.maze}_{args.estimator}_" + ("" if args.speed == 0.8 else f"v{args.speed:g}_")
+        paths = plot_trajectories({args.estimator: (res, out)}, args.plot, prefix=tag)
+        paths += plot_errors({args.estimator: (res, out)}, args.plot, prefix=tag)
         if args.gif:
-            paths.append(animate_episode(res, out, args.plot, 0, prefix=f"{args.maze}_"))
+            paths.append(animate_episode(res, out, args.plot, 0, prefix=tag))
         s["plots"] = paths
     if args.json:
         print_json(s)

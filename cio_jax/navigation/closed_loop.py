@@ -76,8 +76,11 @@ class LoopConfig:
     detection: EstimatorConfig = EstimatorConfig()
     planner: PlannerConfig = PlannerConfig()
     sim: SimSettings = SimSettings(sensors=SensorSpec(ahrs=True))
+    imu_sampling: str = "point"  # "point": the instant of the sample (as sim.native); "integrate": interval means
 
     def __post_init__(self):
+        if self.imu_sampling not in ("integrate", "point"):
+            raise ConfigError(f"LoopConfig.imu_sampling: expected 'integrate' or 'point', got {self.imu_sampling!r}")
         if self.estimator not in ESTIMATORS:
             raise ConfigError(f"--estimator: expected one of {', '.join(ESTIMATORS)}, got {self.estimator!r}")
         if not self.sim.sensors.ahrs and self.ekf.use_attitude:
@@ -367,11 +370,18 @@ class ClosedLoop:
         noise = draw_noise(key, config.sim.sensors, lp.sensors, Ts, E, T, cfg.n_rotors, np.dtype(dtype).name)
         noise = jax.tree_util.tree_map(np.asarray, noise)
 
+        integrate = config.imu_sampling == "integrate"
+
         def sample(k):
             self._physics(models, state, ctrl, st_out, sd_out)
             before = st_out[:, -2] if S > 1 else state
+            sens = sd_out[:, -1].copy()
+            if integrate:
+                # an integrating IMU (anti-alias filter / delta-velocity output): the mean
+                # of the accelerometer and gyro over the sample interval
+                sens[:, 0:6] = sd_out[:, :, 0:6].mean(axis=1)
             raw = Raw(jnp.asarray(before[:, self._qpos], dtype), jnp.asarray(before[:, self._qvel], dtype),
-                      jnp.asarray(sd_out[:, -1], dtype), jnp.asarray(rotor, dtype))
+                      jnp.asarray(sens, dtype), jnp.asarray(rotor, dtype))
             state[:] = st_out[:, -1]
             return raw
 

@@ -214,7 +214,6 @@ def plot_errors(results: dict, outdir: str, *, prefix: str = "") -> list[str]:
     axs[1].set_xlabel("time [s]")
     axs[0].legend()
     axs[0].set_title("Estimation error in the loop (RMS over running episodes)")
-    axs[0].set_yscale("log")
     p = os.path.join(outdir, f"{prefix}errors.png")
     fig.tight_layout()
     fig.savefig(p, dpi=110)
