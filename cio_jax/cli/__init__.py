@@ -31,6 +31,8 @@ SUBCOMMANDS = (
     "import_",
     "sysid",
     "sweep",
+    "navigate",
+    "budget",
 )
 
 
