@@ -362,7 +362,8 @@ def _flag_values(args):
     for key, v in vars(args).items():
         for x in (v if isinstance(v, (list, tuple)) else [v]):
             if isinstance(x, (InputPath, OutputPath, PlotDir)):
-                yield "--" + key.replace("_", "-"), x
+                positional = key in ("log", "input", "csv", "inputs", "logs")
+                yield (key.upper() if positional else "--" + key.replace("_", "-")), x
 
 
 def check_paths(args) -> None:
