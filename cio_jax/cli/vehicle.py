@@ -9,7 +9,8 @@ from cio_jax.cli._common import enable_x64, print_json
 
 def register(sub) -> None:
     p = sub.add_parser("vehicle", help="print the vehicle's derived quantities (C_T, C_Q, hover speed, I_sys, mixer)")
-    p.add_argument("--config", metavar="FILE", help="vehicle TOML file (default: the built-in Rollocopter, paper Table 1)")
+    p.add_argument("--config", metavar="FILE", help="vehicle TOML file or a built-in name (rollocopter, crazyflie21, "
+                                                 "px4_450; default: the built-in Rollocopter, paper Table 1)")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.set_defaults(func=run)
 
@@ -21,6 +22,11 @@ def derived(cfg) -> dict:
     return {
         "name": cfg.name,
         "source": cfg.source,
+        "n_rotors": cfg.n_rotors,
+        "wheels": cfg.has_wheels,
+        "coefficients_given": cfg.coefficient_form,
+        "weight_N": cfg.weight,
+        "sources": cfg.sources,
         "C_T_N_per_rps2": cfg.c_t,
         "C_Q_Nm_per_rps2": cfg.c_q,
         "hover_speed_rps": float(model.hover_speed(p)),
@@ -45,16 +51,27 @@ def run(args) -> int:
         print_json(d)
         return 0
     np.set_printoptions(precision=4, suppress=False, linewidth=120)
+    import math
+
+    n = d["n_rotors"]
+    layout = {4: "quadrotor", 6: "hexarotor", 8: "octorotor"}.get(n, f"{n}-rotor")
     print(f"vehicle {d['name']}  ({d['source']})")
-    print(f"  C_T = rho C_p D^4 = {d['C_T_N_per_rps2']:.5e} N/(rev/s)^2")
-    print(f"  C_Q = rho C_q D^5 = {d['C_Q_Nm_per_rps2']:.5e} N m/(rev/s)^2")
-    print(f"  total mass m_t = {d['total_mass_kg']:.4g} kg (body {d['body_mass_kg']:.4g} kg)")
+    print(f"  {n} rotors ({layout}), {'two wheels' if d['wheels'] else 'no wheels'}")
+    how = "rho C_p D^4" if d["coefficients_given"] == "dimensionless" else "given"
+    print(f"  C_T ({how}) = {d['C_T_N_per_rps2']:.5e} N/(rev/s)^2 = "
+          f"{d['C_T_N_per_rps2'] / (2 * math.pi) ** 2:.5e} N/(rad/s)^2")
+    print(f"  C_Q ({how.replace('D^4', 'D^5').replace('C_p', 'C_q')}) = {d['C_Q_Nm_per_rps2']:.5e} N m/(rev/s)^2 = "
+          f"{d['C_Q_Nm_per_rps2'] / (2 * math.pi) ** 2:.5e} N m/(rad/s)^2")
+    print(f"  total mass m_t = {d['total_mass_kg']:.4g} kg (body {d['body_mass_kg']:.4g} kg), weight {d['weight_N']:.4g} N")
     print(f"  hover: {d['hover_speed_rps']:.2f} rev/s per rotor, {d['hover_thrust_per_rotor_N']:.3f} N each")
     print(f"  max thrust (all rotors at n_max) = {d['max_thrust_N']:.1f} N")
-    print("  I_sys [kg m^2] (body + wheels: transverse, orbital 2 m_w L^2, spin 2J about y):")
+    print("  I_sys [kg m^2]" + (" (body + wheels: transverse, orbital 2 m_w L^2, spin 2J about y):"
+                               if d["wheels"] else " (body):"))
     for row in d["I_sys_kgm2"]:
         print("    " + "  ".join(f"{v:9.5f}" for v in row))
-    print("  mixer C (rows f_z, M_x, M_y, M_z; columns n_1^2 .. n_8^2):")
+    print(f"  mixer C (rows f_z, M_x, M_y, M_z; columns n_1^2 .. n_{n}^2):")
     for name, row in zip(d["mixer_rows"], d["mixer"]):
         print(f"    {name:4s}" + "  ".join(f"{v:+.3e}" for v in row))
+    if d["sources"]:
+        print("  sources: " + d["sources"])
     return 0

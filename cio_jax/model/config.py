@@ -1,8 +1,15 @@
 """Vehicle configuration: a TOML file loaded into a typed, validated object.
 
-The file format is ``data/vehicles/rollocopter.toml`` (paper Table 1).  Every key is
-required and no unknown key is accepted: a typo must not silently fall back to a
-default.  Errors name the key (``mass.total``) and what was expected.
+The file format is ``data/vehicles/rollocopter.toml`` (paper Table 1).  No unknown key
+is accepted: a typo must not silently fall back to a default.  Errors name the key
+(``mass.total``) and what was expected.  Optional parts (docs/vehicle.md):
+
+* ``[wheel]`` and ``mass.wheel``: absent for an ordinary multirotor (no fake wheels);
+* ``rotor.thrust_coefficient`` / ``rotor.torque_coefficient`` (dimensionless C_p, C_q)
+  or, instead, ``rotor.c_t = { value = ..., units = "N/(rad/s)^2" }`` and
+  ``rotor.c_q = { value = ..., units = "N m/(rad/s)^2" }`` given directly (units
+  named: per (rev/s)^2, (rad/s)^2 or rpm^2), converted to C_p = C_T / (rho D^4);
+* ``rotor.layer_offset`` (default 0: one rotor plane).
 
 ``VehicleConfig`` holds plain Python floats and tuples (static, hashable); the
 JAX-side parameter pytree is ``cio_jax.model.VehicleParams`` built from it by
@@ -57,20 +64,50 @@ def _sign(key: str, v: Any) -> int:
     return int(v)
 
 
+class _Optional:
+    """Schema marker: the key (or section) may be absent; ``default`` is used then."""
+
+    def __init__(self, check, default=None):
+        self.check, self.default = check, default
+
+
+# Units of directly given coefficients -> factor to N/(rev/s)^2 (or N m/(rev/s)^2).
+# A coefficient per (rad/s)^2 is (2 pi)^2 times larger per (rev/s)^2; per rpm^2, 60^2.
+COEFF_UNITS = {"(rev/s)^2": 1.0, "(rad/s)^2": (2.0 * math.pi) ** 2, "rpm^2": 60.0**2}
+
+
+def _coefficient(kind: str):
+    base = "N" if kind == "thrust" else "N m"
+    allowed = [f"{base}/{u}" for u in COEFF_UNITS]
+
+    def check(key: str, v: Any) -> float:
+        if not isinstance(v, dict) or set(v) != {"value", "units"}:
+            raise ConfigError(_fmt(key, f"a table {{ value = NUMBER, units = one of {allowed} }}", v))
+        val = _positive(f"{key}.value", v["value"])
+        u = v["units"]
+        if u not in allowed:
+            raise ConfigError(_fmt(f"{key}.units", f"one of {allowed}", u))
+        return val * COEFF_UNITS[u.split("/", 1)[1]]   # -> per (rev/s)^2
+
+    return check
+
+
 # The schema: section -> key -> validator.  Order is the file's order.
 _SCHEMA: dict[str, dict[str, Any]] = {
     "mass": {
         "total": _positive,
-        "wheel": _positive,
+        "wheel": _Optional(_positive),
         "body_inertia": lambda k, v: _vector(k, v, 3, _positive),
     },
     "rotor": {
         "diameter": _positive,
-        "thrust_coefficient": _positive,
-        "torque_coefficient": _positive,
+        "thrust_coefficient": _Optional(_positive),
+        "torque_coefficient": _Optional(_positive),
+        "c_t": _Optional(_coefficient("thrust")),
+        "c_q": _Optional(_coefficient("torque")),
         "air_density": _positive,
         "arm_length": _positive,
-        "layer_offset": _nonneg,
+        "layer_offset": _Optional(_nonneg, 0.0),
         "max_speed": _positive,
         "motor_time_constant": _positive,
         "azimuth_deg": lambda k, v: _vector(k, v, None, _finite),
@@ -84,13 +121,13 @@ _SCHEMA: dict[str, dict[str, Any]] = {
             "pwm_max": _finite,
         },
     },
-    "wheel": {
+    "wheel": _Optional({
         "radius": _positive,
         "spin_inertia": _positive,
         "transverse_inertia": _positive,
         "half_shaft": _positive,
         "bearing_damping": _nonneg,
-    },
+    }),
     "observer": {
         "force_gain": _positive,
         "moment_gain": _positive,
@@ -109,6 +146,11 @@ def _check_section(prefix: str, data: Any, schema: dict[str, Any]) -> dict[str, 
     out: dict[str, Any] = {}
     for key, check in schema.items():
         full = f"{prefix}.{key}" if prefix else key
+        if isinstance(check, _Optional):
+            if key not in data:
+                out[key] = check.default
+                continue
+            check = check.check
         if key not in data:
             raise ConfigError(f"{full}: missing key")
         if isinstance(check, dict):
@@ -158,6 +200,11 @@ class VehicleConfig:
     moment_gain: float
     wheel_torque_gain: float
     source: str = "<built-in>"
+    has_wheels: bool = True
+    # How the coefficients were given (for to_toml and `cio vehicle`): "dimensionless"
+    # or the units string of a directly given c_t / c_q.
+    coefficient_form: str = "dimensionless"
+    sources: str = ""   # free text: where the numbers come from (config key ``sources``)
 
     # -- derived quantities (paper eq. 1) ------------------------------------
     @property
@@ -167,6 +214,18 @@ class VehicleConfig:
     @property
     def body_mass(self) -> float:
         return self.total_mass - 2.0 * self.wheel_mass
+
+    @property
+    def weight(self) -> float:
+        """m_t g [N]."""
+        return self.total_mass * 9.81
+
+    @property
+    def moment_arm(self) -> float:
+        """The length L of the moment weight w_M = 1/L^2 in W (8): the wheel half-shaft
+        with wheels (paper), the rotor arm l without (a moment M at the arm is the
+        force M/l)."""
+        return self.half_shaft if self.has_wheels else self.arm_length
 
     @property
     def c_t(self) -> float:
@@ -190,18 +249,33 @@ class VehicleConfig:
             return "[" + ", ".join(repr(x) for x in xs) + "]"
 
         p = self.pwm
-        return "\n".join([
-            f'name = "{self.name}"',
+        head = [f'name = "{self.name}"']
+        if self.sources:
+            head.append(f"sources = {_toml_str(self.sources)}")
+        mass = ["[mass]", f"total = {self.total_mass!r}"]
+        if self.has_wheels:
+            mass.append(f"wheel = {self.wheel_mass!r}")
+        wheel = [] if not self.has_wheels else [
+            "[wheel]",
+            f"radius = {self.wheel_radius!r}",
+            f"spin_inertia = {self.wheel_spin_inertia!r}",
+            f"transverse_inertia = {self.wheel_transverse_inertia!r}",
+            f"half_shaft = {self.half_shaft!r}",
+            f"bearing_damping = {self.bearing_damping!r}",
             "",
-            "[mass]",
-            f"total = {self.total_mass!r}",
-            f"wheel = {self.wheel_mass!r}",
+        ]
+        return "\n".join([
+            *head,
+            "",
+            *mass,
             f"body_inertia = {lst(self.body_inertia)}",
             "",
             "[rotor]",
             f"diameter = {self.rotor_diameter!r}",
-            f"thrust_coefficient = {self.rotor_cp!r}",
-            f"torque_coefficient = {self.rotor_cq!r}",
+            *([f"thrust_coefficient = {self.rotor_cp!r}", f"torque_coefficient = {self.rotor_cq!r}"]
+              if self.coefficient_form == "dimensionless" else
+              [f'c_t = {{ value = {self.c_t!r}, units = "N/(rev/s)^2" }}',
+               f'c_q = {{ value = {self.c_q!r}, units = "N m/(rev/s)^2" }}']),
             f"air_density = {self.air_density!r}",
             f"arm_length = {self.arm_length!r}",
             f"layer_offset = {self.layer_offset!r}",
@@ -218,13 +292,7 @@ class VehicleConfig:
             f"pwm_min = {p.pwm_min!r}",
             f"pwm_max = {p.pwm_max!r}",
             "",
-            "[wheel]",
-            f"radius = {self.wheel_radius!r}",
-            f"spin_inertia = {self.wheel_spin_inertia!r}",
-            f"transverse_inertia = {self.wheel_transverse_inertia!r}",
-            f"half_shaft = {self.half_shaft!r}",
-            f"bearing_damping = {self.bearing_damping!r}",
-            "",
+            *wheel,
             "[observer]",
             f"force_gain = {self.force_gain!r}",
             f"moment_gain = {self.moment_gain!r}",
@@ -248,14 +316,37 @@ def from_dict(data: dict[str, Any], source: str = "<dict>") -> VehicleConfig:
         raise ConfigError("name: missing key")
     if not isinstance(name, str) or not name:
         raise ConfigError(_fmt("name", "a non-empty string", name))
+    sources = data.pop("sources", "")
+    if not isinstance(sources, str):
+        raise ConfigError(_fmt("sources", "a string (where the numbers come from)", sources))
     v = _check_section("", data, _SCHEMA)
     m, r, w, o = v["mass"], v["rotor"], v["wheel"], v["observer"]
+    has_wheels = w is not None
+    if has_wheels and m["wheel"] is None:
+        raise ConfigError("mass.wheel: missing key (required with a [wheel] section)")
+    if not has_wheels and m["wheel"] is not None:
+        raise ConfigError("mass.wheel: given without a [wheel] section (remove it, or describe the wheels)")
+    form = "dimensionless"
+    for dimless, direct, p in (("thrust_coefficient", "c_t", 4), ("torque_coefficient", "c_q", 5)):
+        if (r[dimless] is None) == (r[direct] is None):
+            raise ConfigError(f"rotor.{dimless}: give exactly one of rotor.{dimless} (dimensionless) "
+                              f"or rotor.{direct} = {{ value = ..., units = ... }}")
+        if r[direct] is not None:
+            # stored dimensionless: C = C_direct / (rho D^p); c_t/c_q give back the value
+            r[dimless] = r[direct] / (r["air_density"] * r["diameter"] ** p)
+            form = "direct"
+    if form == "direct":
+        form = "N/(rev/s)^2"
     n = len(r["azimuth_deg"])
     if n < 1:
         raise ConfigError(_fmt("rotor.azimuth_deg", "at least one rotor", r["azimuth_deg"]))
     for key in ("layer", "spin"):
         if len(r[key]) != n:
             raise ConfigError(_fmt(f"rotor.{key}", f"{n} entries (one per rotor, like rotor.azimuth_deg)", r[key]))
+    if not has_wheels:
+        m["wheel"] = 0.0
+        w = {"radius": 0.0, "spin_inertia": 0.0, "transverse_inertia": 0.0, "half_shaft": 0.0,
+             "bearing_damping": 0.0}
     if m["total"] <= 2 * m["wheel"]:
         raise ConfigError(_fmt("mass.total", f"> 2 * mass.wheel = {2 * m['wheel']}", m["total"]))
     jt, js = w["transverse_inertia"], w["spin_inertia"]
@@ -275,8 +366,23 @@ def from_dict(data: dict[str, Any], source: str = "<dict>") -> VehicleConfig:
         wheel_radius=w["radius"], wheel_spin_inertia=js, wheel_transverse_inertia=jt,
         half_shaft=w["half_shaft"], bearing_damping=w["bearing_damping"],
         force_gain=o["force_gain"], moment_gain=o["moment_gain"], wheel_torque_gain=o["wheel_torque_gain"],
-        source=source,
+        source=source, has_wheels=has_wheels, coefficient_form=form, sources=sources,
     )
+
+
+def _toml_str(x: str) -> str:
+    return '"' + x.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
+
+
+BUILTIN = ("rollocopter", "crazyflie21", "px4_450")
+
+
+def builtin_path(name: str):
+    """The shipped config ``data/vehicles/NAME.toml`` (``ConfigError`` if none)."""
+    f = importlib.resources.files("cio_jax._data").joinpath(f"vehicles/{name}.toml")
+    if not f.is_file():
+        raise ConfigError(f"vehicle {name!r}: not a file and not a built-in config (built-in: {', '.join(BUILTIN)})")
+    return f
 
 
 def loads(text: str, source: str = "<string>") -> VehicleConfig:
@@ -288,11 +394,13 @@ def loads(text: str, source: str = "<string>") -> VehicleConfig:
 
 
 def load(path: str | Path | None = None) -> VehicleConfig:
-    """Load a vehicle file; ``None`` gives the built-in Rollocopter (Table 1)."""
+    """Load a vehicle file; ``None`` gives the built-in Rollocopter (Table 1); a
+    built-in name (``crazyflie21``, ``px4_450``, ``rollocopter``) a shipped config."""
     if path is None:
-        text = importlib.resources.files("cio_jax._data").joinpath("vehicles/rollocopter.toml").read_text()
-        return loads(text, source="<built-in rollocopter.toml>")
+        path = "rollocopter"
     p = Path(path)
+    if not p.is_file() and isinstance(path, str) and "/" not in path and not path.endswith(".toml"):
+        return loads(builtin_path(path).read_text(), source=f"<built-in {path}.toml>")
     if not p.is_file():
         raise ConfigError(f"--config: no such file {str(p)!r}")
     return loads(p.read_text(), source=str(p))

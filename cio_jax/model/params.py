@@ -39,6 +39,12 @@ class VehicleParams(NamedTuple):
                         cfg.layer_offset * np.asarray(cfg.rotor_layer, dtype=np.float64)], axis=-1)
         axis = np.tile(np.array([0.0, 0.0, 1.0]), (cfg.n_rotors, 1))
         f = lambda x: jnp.asarray(x, dtype=dtype if dtype is not None else jnp.result_type(float))
+        # Without wheels (an ordinary multirotor) every wheel mass and inertia is 0, so
+        # the wheel terms of I_sys, H and (5c) vanish; half_shaft and wheel_radius then
+        # carry the rotor arm l, the length of the detector's moment weight w_M = 1/l^2
+        # (VehicleConfig.moment_arm), and are never used as wheel geometry.
+        arm = getattr(cfg, "moment_arm", cfg.half_shaft)
+        radius = cfg.wheel_radius if getattr(cfg, "has_wheels", True) else cfg.arm_length
         return cls(
             total_mass=f(cfg.total_mass),
             wheel_mass=f(cfg.wheel_mass),
@@ -51,10 +57,10 @@ class VehicleParams(NamedTuple):
             max_rotor_speed=f(cfg.max_rotor_speed),
             motor_time_constant=f(cfg.motor_time_constant),
             pwm_coeffs=f([cfg.pwm.a, cfg.pwm.b, cfg.pwm.c]),
-            wheel_radius=f(cfg.wheel_radius),
+            wheel_radius=f(radius),
             wheel_spin_inertia=f(cfg.wheel_spin_inertia),
             wheel_transverse_inertia=f(cfg.wheel_transverse_inertia),
-            half_shaft=f(cfg.half_shaft),
+            half_shaft=f(arm),
             bearing_damping=f(cfg.bearing_damping),
             gains=f([cfg.force_gain, cfg.moment_gain, cfg.wheel_torque_gain]),
         )
