@@ -24,10 +24,11 @@ from cio_jax.io import (
 )
 from cio_jax.io._mapping import _quat_to_matrix
 
-REAL = Path(__file__).parents[2] / "shared" / "data" / "real"
-ULOG = REAL / "px4-ulog-samples"
+from _realdata import find
+
+ULOG = (find("px4-ulog-samples/sample.ulg") or Path("px4-ulog-samples/sample.ulg")).parent
 needs_ulog = pytest.mark.skipif(not (ULOG / "sample.ulg").is_file(),
-                                reason=f"real ULog samples not found at {ULOG} (../shared/data/real from the repo)")
+                                reason="real ULog samples not found (../shared/data/real beside the repo; tests/_realdata.py)")
 
 
 def _px4(**changes) -> dict:
@@ -281,13 +282,13 @@ def test_cli_import_ulog(tmp_path, capsys):
     out = tmp_path / "s.h5"
     assert main(["import", "ulog", str(ULOG / "sample.ulg"), "--out", str(out), "--rate", "100", "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
-    assert summary["samples"] > 6000 and summary["vehicle"] == "unknown"
+    assert summary["samples"] > 6000 and summary["vehicle"] == "px4_450"  # the mapping's generic stand-in
     log = read_log(out)
     assert log.rotor_pwm is not None and log.source == "ulog"
-    # the bench log cannot be fitted: no vehicle, and the rotors never spin
+    # the bench log cannot be fitted: the rotors never spin (PWM_DISARMED throughout)
     assert main(["sysid", "thrust", str(out), "--quiet"]) == 2
     err = capsys.readouterr().err
-    assert "vehicle config" in err
+    assert "rotors idle" in err
 
 
 def test_cli_import_errors(tmp_path, capsys):

@@ -27,7 +27,9 @@ from cio_jax.sysid import (
 from cio_jax.sysid import _thrust
 
 CFG = model.default()
-STAND = Path(__file__).parents[2] / "shared" / "data" / "real" / "crazyflie-thrust-stand"
+from _realdata import find
+
+STAND = (find("crazyflie-thrust-stand/cf2.1-stock-prop.csv") or Path("crazyflie-thrust-stand/x")).parent
 
 # Tolerances (named, per the conventions)
 Z_MAX = 4.0                 # |estimate - truth| / standard error

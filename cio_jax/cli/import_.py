@@ -27,7 +27,7 @@ def register(sub) -> None:
                             f"(default: {DEFAULT_MAPPINGS[fmt]})")
         q.add_argument("--vehicle", metavar="FILE",
                        help="vehicle config TOML to store with the log (overrides the mapping's 'vehicle'); "
-                            "'builtin' for the Rollocopter")
+                            "'builtin' for the Rollocopter, or a built-in name: crazyflie21, px4_450")
         q.add_argument("--rate", type=float, metavar="HZ", help="resample onto a uniform grid (overrides rate_hz)")
         q.add_argument("--json", action="store_true", help="print a machine-readable summary")
         q.set_defaults(func=run)
@@ -50,6 +50,13 @@ def _mapping(args):
         from cio_jax.model import load
 
         mp = dataclasses.replace(mp, vehicle_toml=load(None if args.vehicle == "builtin" else args.vehicle).to_toml())
+    if mp.vehicle_toml and mp.streams.get("rotor_pwm") is not None:
+        from cio_jax.model import loads
+
+        n_map, n_veh = len(mp.streams["rotor_pwm"].fields), loads(mp.vehicle_toml).n_rotors
+        if n_map != n_veh:
+            raise CLIError(f"--vehicle: the vehicle has {n_veh} rotors but the mapping reads {n_map} PWM outputs "
+                           f"(streams.rotor_pwm.fields); give a mapping with {n_veh} outputs")
     if args.rate is not None:
         if not args.rate > 0:
             raise CLIError(f"--rate: expected a rate > 0 Hz, got {args.rate}")
@@ -76,7 +83,9 @@ def run(args) -> int:
                    if getattr(log, f) is not None],
         "vehicle": "unknown" if not log.vehicle_toml else log.vehicle().name,
         "streams": json.loads(log.generator_json)["streams"],
+        "time_origin_s": json.loads(log.generator_json).get("time_origin_s"),
     }
+    summary["lost"] = summary["streams"].get("lost", [])
     if args.json:
         print_json(summary)
     else:
@@ -84,9 +93,19 @@ def run(args) -> int:
               f"{summary['rate_hz']:.1f} Hz; fields: imu accel, gyro, mode"
               + "".join(f", {f}" for f in summary["fields"]) + f"; vehicle: {summary['vehicle']}")
         for name, s in summary["streams"].items():
+            if name == "lost":
+                continue
             if isinstance(s, dict):
                 print(f"  {name:12s} <- {s['source']}: {s['n_samples']} samples, {s['median_rate_hz']:.1f} Hz, "
                       f"max gap {s['max_gap_s']:.3f} s")
             else:
                 print(f"  {name:12s}: {s}")
+        if summary["time_origin_s"] is not None:
+            print(f"  times are seconds since the log start ({summary['time_origin_s']:.6f} s on the source clock)")
+        if summary["lost"]:
+            print(f"  {len(summary['lost'])} stream(s) do not cover the IMU span (kept the IMU span):")
+            for m in summary["lost"]:
+                print(f"    {m}")
+        else:
+            print("  every stream covers the IMU span")
     return 0

@@ -72,7 +72,7 @@ UNIT_FACTORS: dict[tuple[str, str], float] = {
 
 _AXES = {"x": 0, "y": 1, "z": 2}
 _STREAM_KEYS = {"topic", "fields", "time", "time_scale", "scale", "units", "axes", "interp",
-                "world_axes", "body_axes", "order", "counts_per_rev", "offset"}
+                "world_axes", "body_axes", "order", "counts_per_rev", "offset", "optional", "required"}
 _TOP_KEYS = {"format", "rate_hz", "reference", "max_gap_s", "vehicle", "source", "streams", "description",
              "csv", "start_s", "end_s"}
 
@@ -92,6 +92,11 @@ class StreamMap:
     body_axes: np.ndarray | None = None
     order: str = "wxyz"
     counts_per_rev: int | None = None
+    # optional: a topic/column absent from the log is skipped (and reported), not an error.
+    # required: the stream must cover the IMU's whole span (else the import fails naming
+    # it); otherwise samples outside its span are NaN-filled and masked (/valid/...).
+    optional: bool = False
+    required: bool = False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -212,8 +217,16 @@ def _parse_stream(fmt: str, name: str, d: Any, where: str) -> StreamMap:
         raise ConfigError(f"{key}.interp: expected one of {INTERPS}, got {interp!r}")
     if name in ("encoder", "mode") and interp in ("linear", "nlerp"):
         raise ConfigError(f"{key}.interp: {name} is integer-valued; use 'previous' or 'nearest'")
+    flags = {}
+    for flag in ("optional", "required"):
+        v = d.get(flag, False)
+        if not isinstance(v, bool):
+            raise ConfigError(f"{key}.{flag}: expected true or false, got {v!r}")
+        flags[flag] = v
+    if name in REQUIRED_STREAMS and flags["optional"]:
+        raise ConfigError(f"{key}.optional: the IMU streams accel and gyro cannot be optional")
     return StreamMap(name, topic, tuple(fields), time, time_scale, scale, offset, axes, interp, wa, ba, order,
-                     counts_per_rev)
+                     counts_per_rev, **flags)
 
 
 def parse_mapping(data: Mapping[str, Any], *, origin: str = "<mapping>", base_dir: Path | None = None,
@@ -254,8 +267,12 @@ def parse_mapping(data: Mapping[str, Any], *, origin: str = "<mapping>", base_di
     if vehicle:
         from cio_jax.model import load
 
+        from cio_jax.model.config import BUILTIN
+
         if vehicle == "builtin":
             vehicle_toml = load(None).to_toml()
+        elif vehicle in BUILTIN:
+            vehicle_toml = load(vehicle).to_toml()
         else:
             p = Path(vehicle)
             if not p.is_absolute() and base_dir is not None:
@@ -375,13 +392,37 @@ def _interp(t_src: np.ndarray, v: np.ndarray, t: np.ndarray, how: str) -> np.nda
     return v[i]
 
 
-def build_log(mapping: ImportMapping, raw: dict[str, RawStream], *, input_path: str, extra: dict | None = None) -> FlightLog:
-    """Scale, rotate, align and resample raw streams into a one-episode ``FlightLog``."""
+# stream name -> the /valid/<name> mask that covers it
+VALID_NAME = {"attitude": "attitude", "rotor_speed": "rotor", "rotor_pwm": "rotor", "encoder": "encoder",
+              "mode": "mode"}
+
+
+def imu_rate(t: np.ndarray) -> float:
+    """The output rate chosen from IMU stamps: 1 / median interval, rounded to a whole
+    number of Hz (to 0.1 Hz below 10 Hz)."""
+    r = 1.0 / float(np.median(np.diff(t)))
+    return float(round(r)) if r >= 10 else round(r, 1)
+
+
+def build_log(mapping: ImportMapping, raw: dict[str, RawStream], *, input_path: str, extra: dict | None = None,
+              t_origin: float | None = None) -> FlightLog:
+    """Scale, rotate, align and resample raw streams into a one-episode ``FlightLog``.
+
+    The grid is uniform over the IMU's span at ``mapping.rate_hz`` (default: the IMU's
+    own rate, ``imu_rate``).  Optional streams that start late / end early are
+    NaN-filled and masked (``/valid/...``) and reported in ``generator_json``
+    ``streams.lost``.  ``t_origin`` (source clock, s): when given, output times are
+    seconds since it (the log start) and it is kept as ``time_origin_s``."""
     conv: dict[str, tuple[np.ndarray, np.ndarray, str]] = {}
     notes: dict[str, Any] = {}
     for name, sm in mapping.streams.items():
+        if name not in raw:          # an optional stream absent from the log
+            notes[name] = f"not in the log ({sm.topic or ', '.join(sm.fields)}); optional, skipped"
+            continue
         rs = raw[name]
         t, v = np.asarray(rs.t, dtype=np.float64), np.asarray(rs.values, dtype=np.float64)
+        if t_origin is not None:
+            t = t - t_origin
         if t.ndim != 1 or len(t) < 2:
             raise LogImportError(f"{rs.label}: {len(t)} sample(s); at least 2 are needed for stream {name!r}")
         if not np.isfinite(t).all():
@@ -414,24 +455,30 @@ def build_log(mapping: ImportMapping, raw: dict[str, RawStream], *, input_path: 
         conv[name] = (t, v, sm.interp)
         notes[name] = {"source": rs.label, "n_samples": int(len(t)),
                        "median_rate_hz": float(1.0 / np.median(dt)), "max_gap_s": float(dt.max())}
-    # the common time span
-    t0 = max(c[0][0] for c in conv.values())
-    t1 = min(c[0][-1] for c in conv.values())
+    # The output span is the IMU's (accel and gyro, the required streams): a stream
+    # that starts late or ends early never crops the log; its samples outside its own
+    # span are NaN-filled (float) or held (integer) and masked in /valid/<stream>.
+    imu = [conv[r][0] for r in REQUIRED_STREAMS]
+    t0 = max(t[0] for t in imu)
+    t1 = min(t[-1] for t in imu)
+    ref_t = conv[mapping.reference][0] if mapping.reference in REQUIRED_STREAMS else conv["gyro"][0]
     if mapping.start_s is not None:
-        t0 = max(t0, conv[mapping.reference][0][0] + mapping.start_s)
+        t0 = max(t0, ref_t[0] + mapping.start_s)
     if mapping.end_s is not None:
-        t1 = min(t1, conv[mapping.reference][0][0] + mapping.end_s)
+        t1 = min(t1, ref_t[0] + mapping.end_s)
     if not t1 > t0:
-        spans = {n: (float(c[0][0]), float(c[0][-1])) for n, c in conv.items()}
-        raise LogImportError(f"{input_path}: the streams do not overlap in time: {spans}")
-    if mapping.rate_hz is not None:
-        n = int(math.floor((t1 - t0) * mapping.rate_hz + 1e-9)) + 1
-        grid = t0 + np.arange(n) / mapping.rate_hz
+        spans = {n: (float(conv[n][0][0]), float(conv[n][0][-1])) for n in REQUIRED_STREAMS}
+        raise LogImportError(f"{input_path}: the IMU streams do not overlap in time: {spans}")
+    rate = mapping.rate_hz
+    if rate is None:
+        rate = imu_rate(conv["gyro"][0])
+        notes["rate"] = f"{rate:g} Hz, chosen from the IMU (gyro median interval); override with --rate"
     else:
-        tr = conv[mapping.reference][0]
-        grid = tr[(tr >= t0) & (tr <= t1)]
+        notes["rate"] = f"{rate:g} Hz, from the mapping / --rate"
+    n = int(math.floor((t1 - t0) * rate + 1e-9)) + 1
+    grid = t0 + np.arange(n) / rate
     if len(grid) < 2:
-        raise LogImportError(f"{input_path}: fewer than 2 output samples in the common span [{t0}, {t1}] s")
+        raise LogImportError(f"{input_path}: fewer than 2 output samples in the IMU span [{t0}, {t1}] s")
     if mapping.max_gap_s is not None:
         for name, (t, v, how) in conv.items():
             if how not in ("linear", "nlerp"):
@@ -443,29 +490,72 @@ def build_log(mapping: ImportMapping, raw: dict[str, RawStream], *, input_path: 
                 raise LogImportError(f"{raw[name].label}: gap of {gaps[k]:.3f} s at t = {float(t[k])!r} s exceeds "
                                      f"max_gap_s = {mapping.max_gap_s} (interpolating across it would invent data)")
     out: dict[str, np.ndarray] = {}
+    valid: dict[str, np.ndarray] = {}
+    lost = []
     for name, (t, v, how) in conv.items():
         out[name] = _interp(t, v, grid, how)
+        if name in REQUIRED_STREAMS:
+            continue
+        # Inside the stream's span, with half a sample interval of slack at either end
+        # (a full one after the last sample of a held stream: its value stands until the next).
+        # A held stream (often published on change, with a heartbeat) stands for up to its
+        # longest observed interval after the last sample.
+        h = float(np.median(np.diff(t)))
+        tail = float(np.max(np.diff(t))) if how in ("previous", "nearest") else 0.5 * h
+        ok = (grid >= t[0] - 0.5 * h) & (grid <= t[-1] + tail)
+        if not ok.all():
+            late, early = float(max(t[0] - t0, 0.0)), float(max(t1 - t[-1], 0.0))
+            sm = mapping.streams[name]
+            msg = (f"{raw[name].label} (stream {name}) covers {100 * ok.mean():.1f} % of the IMU span: "
+                   f"starts {late:.3f} s late, ends {early:.3f} s early")
+            if sm.required:
+                raise LogImportError(f"{msg}; the mapping marks it required")
+            notes[name]["coverage"] = float(ok.mean())
+            notes[name]["missing_start_s"], notes[name]["missing_end_s"] = late, early
+            fill = "held" if name == "encoder" else "0" if name == "mode" else "NaN"
+            lost.append(msg + f" (outside it: {fill}, masked in /valid/{VALID_NAME[name]})")
+            valid[name] = ok
+    notes["lost"] = lost
     E = lambda x: x[None]  # one episode
     kw: dict[str, Any] = dict(time=E(grid), accel=E(out["accel"]), gyro=E(out["gyro"]))
+    def nan_fill(name, x):
+        if name in valid:
+            x = np.where(valid[name][:, None], x, np.nan)
+        return x
+
     if "attitude" in out:
-        kw["attitude"] = E(out["attitude"] / np.linalg.norm(out["attitude"], axis=-1, keepdims=True))
+        kw["attitude"] = E(nan_fill("attitude", out["attitude"] / np.linalg.norm(out["attitude"], axis=-1, keepdims=True)))
     for name in ("rotor_speed", "rotor_pwm"):
         if name in out:
-            kw[name] = E(out[name])
+            kw[name] = E(nan_fill(name, out[name]))
+    rotor_masks = [valid[n] for n in ("rotor_speed", "rotor_pwm") if n in valid]
+    if rotor_masks:
+        kw["rotor_valid"] = E(np.logical_and.reduce(rotor_masks))
+    if "attitude" in valid:
+        kw["attitude_valid"] = E(valid["attitude"])
     if "encoder" in out:
-        kw["encoder_counts"] = E(np.rint(out["encoder"]).astype(np.int64))
+        kw["encoder_counts"] = E(np.rint(out["encoder"]).astype(np.int64))   # held outside its span
         kw["counts_per_rev"] = mapping.streams["encoder"].counts_per_rev
+        if "encoder" in valid:
+            kw["encoder_valid"] = E(valid["encoder"])
     if "mode" in out:
         m = np.rint(out["mode"][:, 0])
         if not np.isin(m, (0, 1)).all():
             raise LogImportError(f"{raw['mode'].label}: mode values {np.unique(m)[:5].tolist()} are not 0/1 "
                                  "(0 = flying, 1 = rolling / on the ground)")
+        if "mode" in valid:
+            m = np.where(valid["mode"], m, 0)   # 0 outside the stream's span, masked in /valid/mode
+            kw["mode_valid"] = E(valid["mode"])
         kw["mode"] = E(m.astype(np.int8))
     else:
         kw["mode"] = np.zeros((1, len(grid)), np.int8)
-        notes["mode"] = "not mapped: 0 (flying) everywhere"
+        notes["mode"] = (notes.get("mode", "not mapped") + ": 0 (flying) everywhere; `cio detect` infers "
+                         "landed/flying from thrust and acceleration")
     gen = {"importer": mapping.format, "input": str(input_path), "mapping_file": mapping.origin,
            "mapping": mapping.raw, "streams": notes, **(extra or {})}
+    if t_origin is not None:
+        gen["time_origin_s"] = float(t_origin)
+        gen["time"] = "seconds since the log start; time_origin_s is the log start on the source clock (boot time)"
     log = FlightLog(**kw, vehicle_toml=mapping.vehicle_toml, generator_json=json.dumps(gen, default=str),
                     source=mapping.source)
     return validate(log)

@@ -77,8 +77,22 @@ FIELDS: tuple[Field, ...] = (
     Field("/rotor/pwm", "rotor_pwm", ("E", "T", "R"), F64, "us", "rotor index", False,
           "motor PWM commands"),
     Field("/mode", "mode", ("E", "T"), I8, "1", "none", True,
-          "0 = flying, 1 = rolling"),
+          "0 = flying, 1 = rolling (a vehicle without wheels: on the ground)"),
+    # Validity masks of optional streams that do not cover the whole log (an importer
+    # keeps the IMU's span; a stream that starts late or ends early is NaN-filled, or
+    # held for integer fields, outside its span and marked False here).  Absent = all valid.
+    Field("/valid/attitude", "attitude_valid", ("E", "T"), B, "1", "none", False,
+          "True where /imu/attitude holds data (NaN elsewhere)"),
+    Field("/valid/rotor", "rotor_valid", ("E", "T"), B, "1", "none", False,
+          "True where /rotor/speed and /rotor/pwm hold data (NaN elsewhere)"),
+    Field("/valid/encoder", "encoder_valid", ("E", "T"), B, "1", "none", False,
+          "True where /encoder/counts holds data (held values elsewhere)"),
+    Field("/valid/mode", "mode_valid", ("E", "T"), B, "1", "none", False,
+          "True where /mode comes from the source (0 elsewhere)"),
 )
+
+# data field -> its validity mask attribute (NaN allowed where the mask is False)
+MASKED = {"attitude": "attitude_valid", "rotor_speed": "rotor_valid", "rotor_pwm": "rotor_valid"}
 
 TRUTH_FIELDS: tuple[Field, ...] = (
     Field("/truth/position", "position", ("E", "T", 3), F64, "m", "world", False,
@@ -111,7 +125,7 @@ TRUTH_FIELDS: tuple[Field, ...] = (
 
 ALL_FIELDS = FIELDS + TRUTH_FIELDS
 BY_PATH = {f.path: f for f in ALL_FIELDS}
-GROUPS = ("/imu", "/encoder", "/rotor", "/truth")
+GROUPS = ("/imu", "/encoder", "/rotor", "/valid", "/truth")
 # A user-extension group: the reader ignores whatever is under it.
 EXTRA_GROUP = "/extra"
 ROOT_ATTRS = ("schema", "schema_version", "vehicle_toml", "generator_json", "source")
@@ -170,6 +184,10 @@ class FlightLog:
     counts_per_rev: int | None = None
     rotor_speed: np.ndarray | None = None
     rotor_pwm: np.ndarray | None = None
+    attitude_valid: np.ndarray | None = None
+    rotor_valid: np.ndarray | None = None
+    encoder_valid: np.ndarray | None = None
+    mode_valid: np.ndarray | None = None
     truth: Truth | None = None
     vehicle_toml: str = ""
     generator_json: str = "{}"
@@ -236,8 +254,9 @@ def _shape_sym(shape: tuple, sizes: dict) -> tuple[str, tuple]:
     return sym, tuple(sizes.get(s, s) if isinstance(s, str) else s for s in shape)
 
 
-def check_array(f: Field, x: Any, sizes: dict) -> None:
-    """Check one field's type, dtype, shape and finiteness; ``sizes`` maps E, T, R."""
+def check_array(f: Field, x: Any, sizes: dict, valid: np.ndarray | None = None) -> None:
+    """Check one field's type, dtype, shape and finiteness; ``sizes`` maps E, T, R.
+    ``valid`` (E, T): finiteness is required only where it is True."""
     if not isinstance(x, np.ndarray):
         raise SchemaError(f"{f.path}: expected a numpy array of dtype {f.dtype}, got {type(x).__name__}")
     if x.dtype != f.dtype:
@@ -247,6 +266,8 @@ def check_array(f: Field, x: Any, sizes: dict) -> None:
         raise SchemaError(f"{f.path}: expected shape {sym} = {want}, got {x.shape}")
     if f.dtype.kind == "f":
         bad = ~np.isfinite(x)
+        if valid is not None:
+            bad &= np.reshape(valid, valid.shape + (1,) * (x.ndim - 2))
         if bad.any():
             first = tuple(int(i) for i in np.argwhere(bad)[0])
             what = "NaN" if np.isnan(x[first]) else "Inf"
@@ -289,7 +310,10 @@ def validate(log: FlightLog) -> FlightLog:
             if f.required:
                 raise SchemaError(f"{f.path}: missing (required)")
             continue
-        check_array(f, x, sizes)
+        mask = getattr(log, MASKED[f.attr]) if f.attr in MASKED else None
+        if mask is not None and (not isinstance(mask, np.ndarray) or mask.dtype != B or mask.shape != (E, T)):
+            mask = None   # checked (and reported) as its own field below
+        check_array(f, x, sizes, mask)
     if T > 1:
         dt = np.diff(t, axis=1)
         if not (dt > 0).all():
@@ -300,7 +324,13 @@ def validate(log: FlightLog) -> FlightLog:
         bad = np.unique(log.mode[~np.isin(log.mode, (0, 1))])
         raise SchemaError(f"/mode: expected 0 (flying) or 1 (rolling), got values {bad.tolist()}")
     if log.attitude is not None:
-        _check_norms("/imu/attitude", log.attitude, allow_zero=False)
+        att = log.attitude if log.attitude_valid is None else log.attitude[log.attitude_valid][None]
+        _check_norms("/imu/attitude", att, allow_zero=False)
+    for data, m in (("/imu/attitude", "attitude_valid"), ("/rotor/speed", "rotor_valid"),
+                    ("/encoder/counts", "encoder_valid")):
+        if getattr(log, m) is not None and all(get_field(log, p) is None for p in
+                                               ((data,) if m != "rotor_valid" else ("/rotor/speed", "/rotor/pwm"))):
+            raise SchemaError(f"/valid/{m.split('_')[0]}: given without the data it masks")
     if log.encoder_counts is not None:
         c = log.counts_per_rev
         if isinstance(c, np.integer):

@@ -12,6 +12,18 @@ PX4 conventions and how they map onto ours (SPEC section 2):
 - ``actuator_outputs.output[i]`` are PWM [us] on PX4's PWM outputs.
 
 A topic name ``"actuator_outputs:1"`` selects multi-instance ``multi_id`` 1.
+
+Time: output times are seconds since the log start (``ULog.start_timestamp``); the
+start on PX4's boot clock is kept as ``generator_json["time_origin_s"]``.  The grid
+is the IMU's span at the IMU's rate (or ``rate_hz``/``--rate``); a topic that starts
+late or ends early is NaN-filled and masked (``/valid/...``), never a crop.
+
+``actuator_outputs`` -> thrust: the values are PWM [us] (``rotor_pwm``); consumers turn
+them into per-rotor thrust with the vehicle's ``[rotor.pwm]`` map,
+T_i = a pwm^2 + b pwm + c for pwm_min <= pwm <= pwm_max (0 below pwm_min: PX4 writes
+PWM_DISARMED, e.g. 900 us, when disarmed), and into an equivalent rotor speed
+n_i = sqrt(T_i / C_T).  Output order is PX4's motor order for the airframe (the
+vehicle config's rotor table must list rotors in that order).
 """
 
 from __future__ import annotations
@@ -53,6 +65,8 @@ def import_ulog(path: str | Path, mapping: ImportMapping | str | Path):
     for name, sm in mapping.streams.items():
         topic, mid = _split(sm.topic)
         d = have.get((topic, mid))
+        if d is None and sm.optional:
+            continue
         if d is None:
             avail = sorted({f"{n}:{m}" if m else n for (n, m) in have}) or "none of the mapped topics"
             raise LogImportError(f"{p}: topic {sm.topic!r} (stream {name}) not in the log; "
@@ -69,4 +83,4 @@ def import_ulog(path: str | Path, mapping: ImportMapping | str | Path):
         raw[name] = RawStream(name, label, t, np.stack(cols, axis=-1))
     extra = {"pyulog": pyulog.__version__ if hasattr(pyulog, "__version__") else "?",
              "sys_name": ulog.msg_info_dict.get("sys_name"), "ver_hw": ulog.msg_info_dict.get("ver_hw")}
-    return build_log(mapping, raw, input_path=str(p), extra=extra)
+    return build_log(mapping, raw, input_path=str(p), extra=extra, t_origin=ulog.start_timestamp * 1e-6)
