@@ -214,9 +214,13 @@ def test_cli_detect(tmp_path, capsys):
     assert (tmp_path / "plots" / "detect_ep000.png").stat().st_size > 0
     assert main(["detect", str(path), "--terms", "force,torque"]) == 2
     assert "--terms" in capsys.readouterr().err
-    # a log without encoders: a clear error naming the field, no traceback
+    # a log without encoders runs the force and moment observers alone, and says so (issue 15)
     path2 = write_log(tmp_path / "noenc.h5", _flightlog(inp, tr, drop=("encoder_counts", "counts_per_rev")))
-    assert main(["detect", str(path2)]) == 2
+    assert main(["detect", str(path2)]) == 0
+    out = capsys.readouterr().out
+    assert "wheel: left out: the log has no /encoder/counts" in out and "W terms force,moment" in out
+    # asking for a term the log cannot feed is one clear error
+    assert main(["detect", str(path2), "--terms", "force,wheel"]) == 2
     err = capsys.readouterr().err
     assert "/encoder/counts" in err and "Traceback" not in err
 

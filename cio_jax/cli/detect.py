@@ -20,11 +20,18 @@ def register(sub) -> None:
     p.add_argument("log", metavar="LOG.h5", help="flight log (schema cio_jax.flightlog, docs/schema.md)")
     p.add_argument("--json", action="store_true", help="machine-readable output (metrics as top-level keys)")
     p.add_argument("--plot", metavar="DIR", help="write Fig. 7-style plots (estimates, sqrt(W), events) to DIR")
-    p.add_argument("--vehicle", metavar="FILE", help="vehicle TOML (default: the log's vehicle_toml, else the built-in Rollocopter)")
-    p.add_argument("--threshold", type=float, default=2.0, help="detection threshold on sqrt(W) [N] (default 2.0)")
+    p.add_argument("--vehicle", metavar="FILE", help="vehicle TOML or built-in name (crazyflie21, px4_450, rollocopter; "
+                                                  "default: the log's vehicle_toml, else the built-in Rollocopter)")
+    p.add_argument("--threshold", type=float, default=None,
+                   help="detection threshold on sqrt(W) [N] (default: max(3 x the log's noise floor, 0.05 x weight), "
+                        "reported; docs/real-logs.md)")
     p.add_argument("--threshold-off", type=float, default=None, help="hysteresis release threshold [N] (default 0.7 x threshold)")
     p.add_argument("--min-duration", type=float, default=0.02, help="minimum event duration before it is declared [s] (default 0.02)")
-    p.add_argument("--terms", default="force,moment,wheel", help="terms of W (8): comma-separated subset of force,moment,wheel")
+    p.add_argument("--terms", default="auto", help="terms of W (8): comma-separated subset of force,moment,wheel "
+                                                   "(default auto: every term the log's contents allow, stated)")
+    p.add_argument("--baselines", action="store_true",
+                   help="also run the flight stacks' crash detectors (high-g, ArduCopter crash check, Crazyflie "
+                        "supervisor) and compare (docs/real-logs.md)")
     p.add_argument("--wheel-weight", type=float, default=1.0, metavar="X",
                    help="multiply the wheel-torque weight w_we = 1/r^2 of W by X (its noise floor is far below the IMU terms'; "
                         "docs/observers.md, Results)")
@@ -56,9 +63,15 @@ def _vehicle(args, log):
         return model.load(args.vehicle), args.vehicle
     if log.vehicle_toml:
         return log.vehicle(), "log vehicle_toml"
+    cfg = model.default()
+    n = log.n_rotors
+    if n is not None and n != cfg.n_rotors:
+        raise CLIError(f"{args.log}: the log has no vehicle config and {n} rotor column(s), but the default vehicle "
+                       f"(the built-in Rollocopter) has {cfg.n_rotors}: give --vehicle (built-in: crazyflie21, "
+                       f"px4_450; or your own TOML, docs/vehicle.md)")
     print("cio detect: note: the log has no vehicle config; using the built-in Rollocopter (give --vehicle FILE)",
           file=sys.stderr)
-    return model.default(), "built-in rollocopter"
+    return cfg, "built-in rollocopter"
 
 
 def _event_list(out, dt, t0):
@@ -86,11 +99,14 @@ def run(args) -> int:
 
     if not args.float32:
         enable_x64()
-    terms = tuple(t.strip() for t in args.terms.split(",") if t.strip())
-    bad = [t for t in terms if t not in detection.TERMS]
-    if bad or not terms:
-        raise CLIError(f"--terms: expected a comma-separated subset of {','.join(detection.TERMS)}, got {args.terms!r}")
-    if args.threshold <= 0:
+    requested = None
+    if args.terms != "auto":
+        requested = tuple(t.strip() for t in args.terms.split(",") if t.strip())
+        bad = [t for t in requested if t not in detection.TERMS]
+        if bad or not requested:
+            raise CLIError(f"--terms: expected 'auto' or a comma-separated subset of {','.join(detection.TERMS)}, "
+                           f"got {args.terms!r}")
+    if args.threshold is not None and args.threshold <= 0:
         raise CLIError(f"--threshold: expected > 0, got {args.threshold}")
     if args.highpass is not None and args.highpass <= 0:
         raise CLIError(f"--highpass: expected a time constant > 0 [s], got {args.highpass}")
@@ -103,10 +119,18 @@ def run(args) -> int:
     cfg, vehicle_src = _vehicle(args, log)
     dtype = jnp.float32 if args.float32 else jnp.float64
     vp = cfg.params() if not args.float32 else type(cfg.params()).from_config(cfg, dtype=jnp.float32)
-    inputs, dt = detection.inputs_from_log(log, vp, dtype=dtype)
+    from cio_jax.detection._mode import flight_mode
+    from cio_jax.detection._terms import log_inputs
+    from cio_jax.detection._threshold import apply_gate, auto_threshold
+
+    inputs, choice = log_inputs(log, cfg, vehicle_src, dtype=dtype, requested_terms=requested)
+    terms = choice.terms
+    dt = detection.log_sample_time(log)
+    mode = flight_mode(log, cfg, None if choice.rotor_source == "none" else np.asarray(inputs.rotor_speed), dt)
+    gate = mode.gate & choice.rotor_valid
 
     settings = detection.default_settings(
-        vp, dt, threshold_on=args.threshold, threshold_off=args.threshold_off, min_duration=args.min_duration,
+        vp, dt, threshold_on=args.threshold or 1.0, threshold_off=args.threshold_off, min_duration=args.min_duration,
         tau_pd=args.tau, tau_hp=args.highpass if args.highpass else 1.0)
     from cio_jax.observers import ObserverConfig
 
@@ -120,6 +144,14 @@ def run(args) -> int:
         detector=detection.DetectorConfig(terms=terms))
     out = jax.jit(detection.run_estimators, static_argnames="config")(inputs, vp, settings, config=config)
     out = jax.device_get(out)
+    th = auto_threshold(np.asarray(out.sqrt_W), gate, dt, cfg.weight)
+    th_on = args.threshold if args.threshold is not None else th.on
+    th_off = args.threshold_off if args.threshold_off is not None else 0.7 * th_on
+    if args.threshold_off is not None and args.threshold_off > th_on:
+        raise CLIError(f"--threshold-off: expected <= the threshold ({th_on:g} N), got {args.threshold_off:g}")
+    settings = settings._replace(detector=settings.detector._replace(
+        threshold_on=jnp.asarray(th_on, dtype), threshold_off=jnp.asarray(th_off, dtype)))
+    out = apply_gate(out, gate, th_on, th_off, args.min_duration, dt)
 
     t0 = np.asarray(log.time)[:, 0]
     events = _event_list(out, dt, t0)
@@ -131,7 +163,11 @@ def run(args) -> int:
     report = {
         "file": str(path), "n_episodes": log.n_episodes, "n_steps": log.n_steps, "sample_time_s": dt,
         "vehicle": vehicle_src,
-        "settings": {"terms": list(terms), "threshold_N": args.threshold,
+        "terms_used": {t: choice.reasons[t] for t in ("force", "moment", "wheel")},
+        "flight_mode": mode.as_dict(),
+        "threshold": {**th.as_dict(), "used_N": th_on,
+                      "chosen_by": "--threshold" if args.threshold is not None else "default rule: " + th.rule},
+        "settings": {"terms": list(terms), "threshold_N": th_on,
                      "threshold_off_N": float(np.asarray(settings.detector.threshold_off)),
                      "min_duration_s": args.min_duration, "wheel_form": args.wheel_form,
                      "weights": np.asarray(settings.detector.weights).tolist(),
@@ -152,8 +188,13 @@ def run(args) -> int:
         print_json(report)
         return 0
     print(f"{path}: {log.n_episodes} episode(s) x {log.n_steps} samples, T_s = {dt * 1e3:.3g} ms, vehicle: {vehicle_src}")
-    print(f"  W terms {','.join(terms)}; threshold {args.threshold:g} N on sqrt(W) "
-          f"(off {report['settings']['threshold_off_N']:.3g} N), min duration {args.min_duration:g} s")
+    print(f"  W terms {','.join(terms)} (chosen from the log's contents):")
+    for line in choice.describe():
+        print(f"    {line}")
+    print(f"  flight mode {mode.source}: {mode.detail}; on the ground {100 * mode.landed_fraction:.1f} % of samples")
+    fl = "n/a" if th.floor is None else f"{th.floor:.4g} N"
+    print(f"  threshold {th_on:.4g} N on sqrt(W) ({report['threshold']['chosen_by']}; noise floor {fl}) "
+          f"(off {th_off:.4g} N), min duration {args.min_duration:g} s")
     print(f"  {len(events)} event(s) detected")
     for ev in events[:20]:
         n = ev["normal"]

@@ -1,0 +1,140 @@
+"""Flight mode of a vehicle without wheels, and the detector gate it implies.
+
+A multirotor standing on the ground feels the ground's reaction: m_t a - f_in = N, a
+large, steady "external force" that is not a collision.  The detector is therefore
+gated off while the vehicle is on the ground, and for a settling time after it leaves
+the ground (the observers are first-order filters: the ground reaction they had
+converged to decays as exp(-K t); 3/K leaves 5 %).
+
+Where the mode comes from (``mode_source``):
+
+* ``"log"``: the log's ``/mode`` was imported from the flight stack (PX4
+  ``vehicle_land_detected.landed``; Betaflight's ARM flag) - 1 = on the ground;
+* ``"inferred"``: otherwise, from thrust and acceleration, sustained over
+  ``window_s`` (a morphological opening, so a brief push is never "landed"):
+  with rotor data: on the ground when the rotors carry little
+  (thrust < ``low_thrust`` m g and the specific force is about g), or when the
+  ground carries much (m a_z - thrust > ``support`` m g) and the body does not turn;
+  without rotor data: only a still vehicle (|gyro| and the spread of |a| below the
+  floor of spinning propellers) counts as on the ground.
+
+For a vehicle with wheels (the Rollocopter) ``/mode`` means rolling, which has its own
+observers (7a-7c): nothing is gated.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+
+from cio_jax.model.rotors import GRAVITY
+
+
+@dataclasses.dataclass(frozen=True)
+class ModeRules:
+    window_s: float = 0.5       # a state must hold this long (opening of the raw mask)
+    low_thrust: float = 0.25    # x m g: rotors idle or off
+    support: float = 0.5        # x m g: ground reaction along body z
+    max_rate: float = 0.5       # [rad/s] |gyro| while supported
+    still_rate: float = 0.05    # [rad/s] without rotor data
+    still_accel_std: float = 0.1  # [m/s^2] spread of |a| without rotor data
+    settle_gains: float = 3.0   # settling after take-off: settle_gains / min(K_f, K_M) [s]
+
+
+@dataclasses.dataclass(frozen=True)
+class FlightMode:
+    landed: np.ndarray     # (E, T) bool: on the ground
+    gate: np.ndarray       # (E, T) bool: the detector may declare events
+    source: str            # "log", "inferred", "rolling mode (wheels)"
+    detail: str            # how it was decided, one sentence
+    landed_fraction: float
+
+    def as_dict(self) -> dict:
+        return {"source": self.source, "detail": self.detail, "landed_fraction": self.landed_fraction}
+
+
+def _opening(x: np.ndarray, w: int) -> np.ndarray:
+    """Keep only runs of True at least w samples long (erosion then dilation, along the last axis)."""
+    if w <= 1:
+        return x
+    out = np.zeros_like(x)
+    for e in range(x.shape[0]):
+        row = x[e].astype(np.int8)
+        d = np.diff(np.concatenate([[0], row, [0]]))
+        starts, ends = np.nonzero(d == 1)[0], np.nonzero(d == -1)[0]
+        for a, b in zip(starts, ends):
+            if b - a >= w:
+                out[e, a:b] = True
+    return out
+
+
+def _rolling_std(x: np.ndarray, w: int) -> np.ndarray:
+    k = np.ones(w) / w
+    m = np.apply_along_axis(lambda r: np.convolve(r, k, mode="same"), -1, x)
+    m2 = np.apply_along_axis(lambda r: np.convolve(r, k, mode="same"), -1, x * x)
+    return np.sqrt(np.maximum(m2 - m * m, 0.0))
+
+
+def mode_from_log(log) -> str | None:
+    """The source of /mode if an importer took it from the flight stack, else None."""
+    try:
+        s = json.loads(log.generator_json).get("streams", {}).get("mode")
+    except (ValueError, AttributeError):
+        return None
+    return s.get("source") if isinstance(s, dict) else None
+
+
+def infer_landed(log, cfg, n: np.ndarray | None, dt: float, rules: ModeRules = ModeRules()) -> tuple[np.ndarray, str]:
+    a = np.asarray(log.accel, np.float64)
+    g = np.asarray(log.gyro, np.float64)
+    w = max(1, int(round(rules.window_s / dt)))
+    mg = cfg.total_mass * GRAVITY
+    rate = np.linalg.norm(g, axis=-1)
+    anorm = np.linalg.norm(a, axis=-1)
+    if n is not None:
+        thrust = cfg.c_t * np.sum(n**2, axis=-1)
+        idle = (thrust < rules.low_thrust * mg) & (np.abs(anorm - GRAVITY) < 0.25 * GRAVITY)
+        supported = (cfg.total_mass * a[..., 2] - thrust > rules.support * mg) & (rate < rules.max_rate)
+        raw = idle | supported
+        how = (f"inferred from thrust and acceleration: on the ground where thrust < {rules.low_thrust:g} m g "
+               f"with |a| ~ g, or m a_z - thrust > {rules.support:g} m g with |gyro| < {rules.max_rate:g} rad/s, "
+               f"held >= {rules.window_s:g} s")
+    else:
+        still = ((rate < rules.still_rate) & (_rolling_std(anorm, w) < rules.still_accel_std)
+                 & (np.abs(anorm - GRAVITY) < 0.05 * GRAVITY))
+        raw = still
+        how = (f"inferred from stillness only (no rotor data): on the ground where |gyro| < {rules.still_rate:g} rad/s "
+               f"and std |a| < {rules.still_accel_std:g} m/s^2 over {rules.window_s:g} s (a hover this still would "
+               "read as landed)")
+    return _opening(raw, w), how
+
+
+def flight_mode(log, cfg, n: np.ndarray | None, dt: float, rules: ModeRules = ModeRules()) -> FlightMode:
+    E, T = log.n_episodes, log.n_steps
+    if cfg.has_wheels:
+        return FlightMode(np.zeros((E, T), bool), np.ones((E, T), bool), "rolling mode (wheels)",
+                          "the vehicle has wheels: /mode is rolling/flying and selects the observers; nothing gated", 0.0)
+    src = mode_from_log(log)
+    inferred, how = infer_landed(log, cfg, n, dt, rules)
+    if src is not None:
+        landed = np.asarray(log.mode) == 1
+        if log.mode_valid is not None:
+            mv = np.asarray(log.mode_valid, bool)
+            landed = np.where(mv, landed, inferred)
+            detail = f"from the log ({src}); where it does not reach, {how}"
+        else:
+            detail = f"from the log ({src})"
+        source = "log"
+    else:
+        landed, detail, source = inferred, how, "inferred"
+    k = min(cfg.force_gain, cfg.moment_gain)
+    settle = int(np.ceil(rules.settle_gains / k / dt))
+    gate = ~landed
+    for e in range(E):   # settling after each take-off (a landed -> flying edge)
+        ends = np.nonzero(landed[e, :-1] & ~landed[e, 1:])[0] + 1
+        for i in ends:
+            gate[e, i:i + settle] = False
+    detail += f"; detector off on the ground and for {settle * dt:.2f} s after each take-off (3/K settling)"
+    return FlightMode(landed, gate, source, detail, float(landed.mean()))
