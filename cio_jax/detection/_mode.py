@@ -4,7 +4,7 @@ A multirotor standing on the ground feels the ground's reaction: m_t a - f_in = 
 large, steady "external force" that is not a collision.  The detector is therefore
 gated off while the vehicle is on the ground, and for a settling time after it leaves
 the ground (the observers are first-order filters: the ground reaction they had
-converged to decays as exp(-K t); 3/K leaves 5 %).
+converged to decays as exp(-K t); 5/K leaves 0.7 %).
 
 Where the mode comes from (``mode_source``):
 
@@ -36,11 +36,11 @@ from cio_jax.model.rotors import GRAVITY
 class ModeRules:
     window_s: float = 0.5       # a state must hold this long (opening of the raw mask)
     low_thrust: float = 0.25    # x m g: rotors idle or off
-    support: float = 0.5        # x m g: ground reaction along body z
+    support: float = 0.2        # x m g: ground reaction along body z
     max_rate: float = 0.5       # [rad/s] |gyro| while supported
     still_rate: float = 0.05    # [rad/s] without rotor data
     still_accel_std: float = 0.1  # [m/s^2] spread of |a| without rotor data
-    settle_gains: float = 3.0   # settling after take-off: settle_gains / min(K_f, K_M) [s]
+    settle_gains: float = 5.0   # settling after take-off: settle_gains / min(K_f, K_M) [s] (e^-5 < 1 %)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,6 +70,15 @@ def _opening(x: np.ndarray, w: int) -> np.ndarray:
     return out
 
 
+def _moving_mean(x: np.ndarray, w: int) -> np.ndarray:
+    """Centred moving mean over w samples along axis 1 of (E, T, k), edges shortened."""
+    c = np.cumsum(np.concatenate([np.zeros_like(x[:, :1]), x], axis=1), axis=1)
+    T = x.shape[1]
+    lo = np.clip(np.arange(T) - w // 2, 0, T)
+    hi = np.clip(np.arange(T) - w // 2 + w, 0, T)
+    return (c[:, hi] - c[:, lo]) / (hi - lo)[None, :, None]
+
+
 def _rolling_std(x: np.ndarray, w: int) -> np.ndarray:
     k = np.ones(w) / w
     m = np.apply_along_axis(lambda r: np.convolve(r, k, mode="same"), -1, x)
@@ -87,22 +96,25 @@ def mode_from_log(log) -> str | None:
 
 
 def infer_landed(log, cfg, n: np.ndarray | None, dt: float, rules: ModeRules = ModeRules()) -> tuple[np.ndarray, str]:
-    a = np.asarray(log.accel, np.float64)
-    g = np.asarray(log.gyro, np.float64)
     w = max(1, int(round(rules.window_s / dt)))
+    # the rules apply to moving averages over the window (sensor noise and propeller
+    # vibration average out; a state must then also hold for the whole window)
+    a = _moving_mean(np.asarray(log.accel, np.float64), w)
+    raw_a = np.asarray(log.accel, np.float64)
+    g = _moving_mean(np.asarray(log.gyro, np.float64), w)
     mg = cfg.total_mass * GRAVITY
     rate = np.linalg.norm(g, axis=-1)
     anorm = np.linalg.norm(a, axis=-1)
     if n is not None:
-        thrust = cfg.c_t * np.sum(n**2, axis=-1)
+        thrust = _moving_mean(cfg.c_t * np.sum(n**2, axis=-1)[..., None], w)[..., 0]
         idle = (thrust < rules.low_thrust * mg) & (np.abs(anorm - GRAVITY) < 0.25 * GRAVITY)
         supported = (cfg.total_mass * a[..., 2] - thrust > rules.support * mg) & (rate < rules.max_rate)
         raw = idle | supported
-        how = (f"inferred from thrust and acceleration: on the ground where thrust < {rules.low_thrust:g} m g "
+        how = (f"inferred from thrust and acceleration ({rules.window_s:g} s means): on the ground where thrust < {rules.low_thrust:g} m g "
                f"with |a| ~ g, or m a_z - thrust > {rules.support:g} m g with |gyro| < {rules.max_rate:g} rad/s, "
                f"held >= {rules.window_s:g} s")
     else:
-        still = ((rate < rules.still_rate) & (_rolling_std(anorm, w) < rules.still_accel_std)
+        still = ((rate < rules.still_rate) & (_rolling_std(np.linalg.norm(raw_a, axis=-1), w) < rules.still_accel_std)
                  & (np.abs(anorm - GRAVITY) < 0.05 * GRAVITY))
         raw = still
         how = (f"inferred from stillness only (no rotor data): on the ground where |gyro| < {rules.still_rate:g} rad/s "
@@ -136,5 +148,5 @@ def flight_mode(log, cfg, n: np.ndarray | None, dt: float, rules: ModeRules = Mo
         ends = np.nonzero(landed[e, :-1] & ~landed[e, 1:])[0] + 1
         for i in ends:
             gate[e, i:i + settle] = False
-    detail += f"; detector off on the ground and for {settle * dt:.2f} s after each take-off (3/K settling)"
+    detail += f"; detector off on the ground and for {settle * dt:.2f} s after each take-off (5/K settling: the observers forget the ground reaction)"
     return FlightMode(landed, gate, source, detail, float(landed.mean()))
