@@ -103,7 +103,7 @@ def test_ulog_errors_name_topic_and_field():
     with pytest.raises(LogImportError, match=r"topic 'actuator_outputs': gap of .* exceeds max_gap_s"):
         import_ulog(ULOG / "sample.ulg", parse_mapping(_px4(max_gap_s=0.08, **{"streams.rotor_pwm": {
             "topic": "actuator_outputs", "fields": ["output[0]"], "interp": "linear"}}), format="ulog"))
-    with pytest.raises(LogImportError, match="not a readable ULog"):
+    with pytest.raises(LogImportError, match="this is a text file, not a PX4 ULog file"):
         import_ulog(Path(__file__), builtin_mapping("px4_ulog"))
 
 

@@ -256,3 +256,60 @@ def test_real_px4_logs_import_and_detect(tmp_path, capsys):
             assert rep["n_events"] == 0
         else:  # the land detector is in the log: the mode comes from it
             assert rep["flight_mode"]["source"] == "log" and 0.5 < rep["flight_mode"]["landed_fraction"] < 1.0
+
+
+# --------------------------------------------------------------------------- 6 blackbox, 8 wrong files
+
+def _bbl():
+    return find("betaflight-blackbox/example_smooth_tune.BBL") or real(
+        "betaflight-blackbox/example_smooth_tune_first400k.BBL")
+
+
+def test_blackbox_imports_in_si_units(tmp_path, capsys):
+    from cio_jax.io import import_blackbox
+
+    cut = real("betaflight-blackbox/example_smooth_tune_first400k.BBL")
+    log = import_blackbox(cut)
+    gen = json.loads(log.generator_json)
+    assert gen["acc_1G"] == 2048 and gen["gyro_deg_s_per_lsb"] == 1.0 and "Betaflight 3.1.5" in gen["firmware"]
+    assert gen["frames"]["truncated"] and gen["frames"]["dropped_before_first_I_frame"] == 7
+    # uniform grid at the log's ~1980 Hz, seconds since the first frame
+    assert log.time[0, 0] == 0.0 and np.median(np.diff(log.time[0])) == pytest.approx(1 / 1980, rel=1e-9)
+    # SI: hovering, the specific force is ~ g along body z (FLU), rates a few rad/s at most
+    a = log.accel[0]
+    assert 9.3 < np.median(a[:, 2]) < 10.8 and np.abs(np.median(a[:, :2], axis=0)).max() < 0.5
+    assert 0.5 < np.abs(log.gyro[0]).max() < 20.0            # rad/s, not deg/s
+    # motor outputs in the log's DShot units, within its motorOutput range [138, 2047]
+    assert log.rotor_pwm.shape == (1, log.n_steps, 4)
+    assert log.rotor_pwm.min() >= 138 and log.rotor_pwm.max() <= 2047 and log.rotor_pwm.max() > 500
+    assert gen["flight_modes"]["armed"] > 0.9
+    # CLI, and the full file where it is available
+    out = tmp_path / "bb.h5"
+    assert main(["import", "blackbox", str(_bbl()), "--out", str(out), "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["vehicle"] == "unknown" and "rotor_pwm" in s["fields"]
+    back = read_log(out)
+    assert back.source == "blackbox" and back.n_rotors == 4
+    # no vehicle, 4 motors: detect says what to give
+    assert main(["detect", str(out)]) == 2
+    assert "no vehicle config and 4 rotor column(s)" in capsys.readouterr().err
+
+
+def test_wrong_file_type_is_one_clear_line(tmp_path, capsys):
+    ulg = real("px4-ulog-samples/sample_log_small.ulg")
+    cases = [
+        (["import", "csv", str(ulg)], "this is a PX4 ULog file, not a CSV text file with a header row; use `cio import ulog`"),
+        (["import", "rosbag", str(ulg)], "this is a PX4 ULog file, not a ROS 1 .bag"),
+        (["import", "ulog", str(_bbl())], "this is a Betaflight/Cleanflight blackbox log, not a PX4 ULog file"),
+        (["import", "blackbox", str(ulg)], "this is a PX4 ULog file, not a Betaflight/Cleanflight blackbox log"),
+    ]
+    binary = tmp_path / "x.csv"
+    binary.write_bytes(bytes(range(256)) * 8)
+    cases.append((["import", "csv", str(binary)], "this is a binary file, not a CSV text file"))
+    latin = tmp_path / "latin.csv"
+    latin.write_bytes(b"t,ax\n" + b"1,2\n" * 10 + "caf\u00e9,3\n".encode("latin-1"))
+    cases.append((["import", "csv", str(latin)], "not UTF-8 text at byte"))
+    for argv, msg in cases:
+        assert main([*argv, "--out", str(tmp_path / "o.h5")]) == 2, argv
+        err = capsys.readouterr().err
+        assert msg in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err

@@ -7,18 +7,19 @@ from pathlib import Path
 
 from cio_jax.cli._common import print_json
 
-DEFAULT_MAPPINGS = {"ulog": "px4_ulog", "rosbag": "ros_imu", "csv": "flight_csv"}
+DEFAULT_MAPPINGS = {"ulog": "px4_ulog", "rosbag": "ros_imu", "csv": "flight_csv", "blackbox": "betaflight_blackbox"}
 
 
 def register(sub) -> None:
-    p = sub.add_parser("import", help="import a PX4 ULog, ROS bag or CSV log into the HDF5 flight-log schema",
+    p = sub.add_parser("import", help="import a PX4 ULog, Betaflight blackbox, ROS bag or CSV log into the HDF5 flight-log schema",
                        description="Import a logged flight into the cio_jax flight-log schema (HDF5). "
                                    "A mapping config (TOML) says which topic/column feeds which field, "
                                    "with units and axis maps; see docs/sysid.md.")
     fmts = p.add_subparsers(dest="format", metavar="FORMAT")
     fmts.required = True
     for fmt, what in (("ulog", "PX4 ULog file (.ulg)"), ("rosbag", "ROS 1 .bag or ROS 2 bag directory/.mcap"),
-                      ("csv", "CSV file with a header row")):
+                      ("csv", "CSV file with a header row"),
+                      ("blackbox", "Betaflight/Cleanflight blackbox log (.BBL, .BFL)")):
         q = fmts.add_parser(fmt, help=f"import a {what}")
         q.add_argument("input", metavar="INPUT", help=what)
         q.add_argument("--out", required=True, metavar="LOG.h5", help="output flight log (HDF5)")
@@ -28,7 +29,11 @@ def register(sub) -> None:
         q.add_argument("--vehicle", metavar="FILE",
                        help="vehicle config TOML to store with the log (overrides the mapping's 'vehicle'); "
                             "'builtin' for the Rollocopter, or a built-in name: crazyflie21, px4_450")
-        q.add_argument("--rate", type=float, metavar="HZ", help="resample onto a uniform grid (overrides rate_hz)")
+        q.add_argument("--rate", type=float, metavar="HZ",
+                       help="uniform output rate (default: the mapping's rate_hz, else the IMU's own rate)")
+        if fmt == "blackbox":
+            q.add_argument("--log-index", type=int, default=1, metavar="N",
+                           help="which log inside the file (1-based; a flash dump can hold several)")
         q.add_argument("--json", action="store_true", help="print a machine-readable summary")
         q.set_defaults(func=run)
 
@@ -69,11 +74,18 @@ def run(args) -> int:
 
     import numpy as np
 
-    from cio_jax.io import import_csv, import_rosbag, import_ulog, write_log
+    from cio_jax.io import import_blackbox, import_csv, import_rosbag, import_ulog, write_log
 
     mp = _mapping(args)
-    fn = {"ulog": import_ulog, "rosbag": import_rosbag, "csv": import_csv}[args.format]
-    log = fn(args.input, mp)
+    if args.format == "blackbox":
+        if args.log_index < 1:
+            from cio_jax.errors import CLIError
+
+            raise CLIError(f"--log-index: expected an int >= 1, got {args.log_index}")
+        log = import_blackbox(args.input, mp, log_index=args.log_index)
+    else:
+        fn = {"ulog": import_ulog, "rosbag": import_rosbag, "csv": import_csv}[args.format]
+        log = fn(args.input, mp)
     out = write_log(args.out, log)
     dt = np.diff(log.time[0])
     summary = {
@@ -86,6 +98,10 @@ def run(args) -> int:
         "time_origin_s": json.loads(log.generator_json).get("time_origin_s"),
     }
     summary["lost"] = summary["streams"].get("lost", [])
+    gen = json.loads(log.generator_json)
+    if "frames" in gen:
+        summary["frames"] = gen["frames"]
+        summary["flight_modes"] = gen.get("flight_modes")
     if args.json:
         print_json(summary)
     else:
@@ -102,6 +118,12 @@ def run(args) -> int:
                 print(f"  {name:12s}: {s}")
         if summary["time_origin_s"] is not None:
             print(f"  times are seconds since the log start ({summary['time_origin_s']:.6f} s on the source clock)")
+        fr = summary.get("frames")
+        if fr:
+            print(f"  frames: {fr['frames']} decoded, {fr['dropped_before_first_I_frame']} before the first I frame "
+                  f"dropped, {fr['dropped_time_not_increasing']} with non-increasing time dropped")
+            if fr.get("truncated"):
+                print(f"  the file ends mid-frame: {fr['truncated']}")
         if summary["lost"]:
             print(f"  {len(summary['lost'])} stream(s) do not cover the IMU span (kept the IMU span):")
             for m in summary["lost"]:

@@ -14,12 +14,14 @@ Public API::
 
 Importers (mapping configs: docs/sysid.md, examples in data/mappings/)::
 
-    import_ulog(path, mapping), import_rosbag(path, mapping), import_csv(path, mapping)
+    import_ulog(path, mapping), import_rosbag(path, mapping), import_csv(path, mapping),
+    import_blackbox(path, mapping=None, log_index=1)
     load_mapping(path, format=None), parse_mapping(dict, ...), builtin_mapping(name)
     LogImportError
 """
 
 from cio_jax.errors import SchemaError
+from cio_jax.io._blackbox import import_blackbox
 from cio_jax.io._csv import import_csv
 from cio_jax.io._hdf5 import LogWriter, iter_log, log_info, read_log, write_log
 from cio_jax.io._mapping import (
@@ -51,6 +53,6 @@ __all__ = [
     "ALL_FIELDS", "FIELDS", "TRUTH_FIELDS", "SCHEMA_NAME", "SCHEMA_VERSION", "Field",
     "FlightLog", "Truth", "SchemaError", "LogWriter", "concat", "get_field", "iter_log",
     "log_info", "read_log", "require", "validate", "write_log",
-    "ImportMapping", "LogImportError", "builtin_mapping", "convert_attitude", "import_csv",
+    "ImportMapping", "LogImportError", "builtin_mapping", "convert_attitude", "import_blackbox", "import_csv",
     "import_rosbag", "import_ulog", "load_mapping", "parse_mapping",
 ]

@@ -16,11 +16,17 @@ from cio_jax.io._mapping import ImportMapping, LogImportError, RawStream, build_
 
 def read_csv_columns(path: str | Path, delimiter: str = ",") -> dict[str, np.ndarray]:
     """Columns of a CSV file with a header row, as float64 (errors name the column and row)."""
+    from cio_jax.io._sniff import expect
+
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"{p}: no such file")
-    with open(p, newline="") as fh:
-        rows = list(csv.reader(fh, delimiter=delimiter))
+    expect(p, "csv")
+    try:
+        with open(p, newline="", encoding="utf-8") as fh:
+            rows = list(csv.reader(fh, delimiter=delimiter))
+    except UnicodeDecodeError as e:
+        raise LogImportError(f"{p}: not UTF-8 text at byte {e.start} (expected a CSV text file with a header row)") from None
     if not rows:
         raise LogImportError(f"{p}: empty file (expected a header row)")
     header = [h.strip() for h in rows[0]]

@@ -44,7 +44,7 @@ class LogImportError(CioError):
     """A source log cannot be imported (names the topic, field or column)."""
 
 
-FORMATS = ("ulog", "rosbag", "csv")
+FORMATS = ("ulog", "rosbag", "csv", "blackbox")
 
 # stream name -> (number of components or None = any, default interp, schema units, FlightLog attr)
 STREAMS: dict[str, tuple[int | None, str, str, str]] = {
@@ -144,7 +144,7 @@ def _parse_stream(fmt: str, name: str, d: Any, where: str) -> StreamMap:
         raise ConfigError(f"{key}.{unknown[0]}: unknown key; expected one of {sorted(_STREAM_KEYS)}")
     n, interp_default, units, _ = STREAMS[name]
     topic = d.get("topic", "")
-    if fmt != "csv" and (not isinstance(topic, str) or not topic):
+    if fmt in ("ulog", "rosbag") and (not isinstance(topic, str) or not topic):
         raise ConfigError(f"{key}.topic: expected the {'ULog message' if fmt == 'ulog' else 'bag topic'} name")
     fields = d.get("fields")
     if not isinstance(fields, list) or not fields or not all(isinstance(f, str) and f for f in fields):
@@ -152,7 +152,7 @@ def _parse_stream(fmt: str, name: str, d: Any, where: str) -> StreamMap:
     if n is not None and len(fields) != n:
         raise ConfigError(f"{key}.fields: expected {n} names for {name}, got {len(fields)}")
     k = len(fields)
-    default_time = {"ulog": "timestamp", "rosbag": "header", "csv": None}[fmt]
+    default_time = {"ulog": "timestamp", "rosbag": "header", "csv": None, "blackbox": "time"}[fmt]
     time = d.get("time", default_time)
     if fmt == "csv" and time is None:
         time = None  # from the [csv] table
@@ -160,7 +160,7 @@ def _parse_stream(fmt: str, name: str, d: Any, where: str) -> StreamMap:
         raise ConfigError(f"{key}.time: expected a string, got {time!r}")
     if fmt == "rosbag" and time not in ("header", "bag"):
         raise ConfigError(f"{key}.time: expected 'header' (header.stamp) or 'bag' (receive time), got {time!r}")
-    time_scale = _number(f"{key}.time_scale", d.get("time_scale", {"ulog": 1e-6, "rosbag": 1.0, "csv": 1.0}[fmt]),
+    time_scale = _number(f"{key}.time_scale", d.get("time_scale", {"ulog": 1e-6, "rosbag": 1.0, "csv": 1.0, "blackbox": 1e-6}[fmt]),
                          positive=True)
     counts_per_rev = None
     if name == "encoder":

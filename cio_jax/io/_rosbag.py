@@ -57,6 +57,9 @@ def import_rosbag(path: str | Path, mapping: ImportMapping | str | Path):
     p = Path(path)
     if not p.exists():
         raise FileNotFoundError(f"{p}: no such file or directory")
+    from cio_jax.io._sniff import expect
+
+    expect(p, "rosbag")
     by_topic: dict[str, list] = {}
     for name, sm in mapping.streams.items():
         by_topic.setdefault(sm.topic, []).append((name, sm, _compile_path_all(sm, f"topic {sm.topic!r}")))

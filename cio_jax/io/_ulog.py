@@ -55,6 +55,9 @@ def import_ulog(path: str | Path, mapping: ImportMapping | str | Path):
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"{p}: no such file")
+    from cio_jax.io._sniff import expect
+
+    expect(p, "ulog")
     names = sorted({_split(s.topic)[0] for s in mapping.streams.values()})
     try:
         ulog = ULog(str(p), names)
