@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 UNITS = {"C_T": "N/(rev/s)^2", "C_Q": "N m/(rev/s)^2", "tau": "s", "pwm_a": "N/us^2", "pwm_b": "N/us",
-         "pwm_c": "N", "pwm_alpha": "N", "pwm_beta": "N", "pwm_gamma": "N"}
+         "pwm_c": "N", "pwm_alpha": "N", "pwm_beta": "N", "pwm_gamma": "N", "com_x": "m", "com_y": "m"}
 
 
 def format_thrust_fit(fit, report: dict | None = None) -> str:
@@ -17,7 +17,8 @@ def format_thrust_fit(fit, report: dict | None = None) -> str:
         se = fit.stderr.get(k, float("nan"))
         rel = abs(se / v) * 100 if v else float("nan")
         rob = fit.stderr_robust.get(k)
-        extra = f", lag-1 robust +- {rob:.2e}" if rob is not None else ""
+        lags = getattr(fit, "diagnostics", {}).get("hac_lags")
+        extra = f", HAC ({lags} lags) +- {rob:.2e}" if rob is not None else ""
         lines.append(f"  {k:10s} = {v:+.6e} +- {se:.2e} {UNITS.get(k, '')}  ({rel:.2g} %{extra})")
     if len(fit.names) > 1:
         lines.append("  correlation: " + "  ".join(f"{n}" for n in fit.names))
@@ -34,8 +35,24 @@ def format_thrust_fit(fit, report: dict | None = None) -> str:
         cf = fit.closed_form
         lines.append(f"  closed-form least squares: max relative difference {cf['max_rel_diff']:.2e} "
                      f"({cf['max_diff_in_stderr']:.2e} standard errors)")
+    if getattr(fit, "accel_bias", None):
+        for b in fit.accel_bias:
+            lines.append(f"  accelerometer bias, episode {b['episode']} ({'/'.join(b['axes'])}): "
+                         + " / ".join(f"{v:+.4f} +- {e:.4f}" for v, e in zip(b["value_m_s2"], b["stderr_m_s2"]))
+                         + " m/s^2 (fitted; its uncertainty is in C_T's)")
+    bal = getattr(fit, "diagnostics", {}).get("balance") or {}
+    if "k_force" in bal and "k_moment" in bal:
+        lines.append(f"  thrust scale from the force balance {bal['k_force']:.4f} +- {bal['k_force_se']:.4f}, from the "
+                     f"roll/pitch moment balance {bal['k_moment']:.4f} +- {bal['k_moment_se']:.4f}")
     s = fit.samples
     lines.append("  samples: " + ", ".join(f"{k} {v}" for k, v in s.items()))
+    for w in getattr(fit, "warnings", []):
+        lines.append(f"  WARNING: {w}")
+    written = getattr(fit, "written", None)
+    if written is not None:
+        lines.append("  written to the vehicle config: " + (", ".join(k for k in written if k in
+                                                                       ("C_T", "C_Q", "tau", "pwm_a", "pwm_b", "pwm_c"))
+                                                             or "nothing"))
     if report and "vehicle_out" in report:
         lines.append(f"  fitted vehicle config: {report['vehicle_out']}")
     for p in (report or {}).get("plots", []):

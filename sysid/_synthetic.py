@@ -100,17 +100,24 @@ def simulate_free_flight(cfg: VehicleConfig, *, duration_s: float = 30.0, rate_h
                          amplitude: float = 0.25, n_sines: int = 4, freq_hz: tuple = (0.2, 4.0),
                          motor_tau: float | None = None, log_pwm: bool = False, log_speed: bool = True,
                          encoder_cpr: int | None = 4096, collisions: int = 0, collision_force: float = 15.0,
-                         substeps: int = 4, seed: int = 0) -> FlightLog:
+                         substeps: int = 4, seed: int = 0, accel_bias=None, com_offset=None) -> FlightLog:
     """Simulated free-flight log(s) of ``cfg`` (true C_T, C_Q, tau are the config's).
 
     ``collisions`` force pulses per episode (0.05-0.2 s, ``collision_force`` N, at a
-    wheel rim) are marked in ``truth.in_collision``.  Returns a validated FlightLog.
+    wheel rim) are marked in ``truth.in_collision``.  ``accel_bias`` ((3,) or (E, 3)
+    [m/s^2]) is added to the accelerometer (a constant per episode); ``com_offset``
+    ((2,) [m], x, y) puts the true centre of mass there relative to the rotor table's
+    origin (the rotors' moment arms change; the log's vehicle config does not know it).
+    Returns a validated FlightLog.
     """
     rng = np.random.default_rng(seed)
     E, R = n_episodes, cfg.n_rotors
     T = int(round(duration_s * rate_hz)) + 1
     h = 1.0 / rate_hz
     p = cfg.params()
+    if com_offset is not None:
+        c = np.array([com_offset[0], com_offset[1], 0.0])
+        p = p._replace(rotor_pos=p.rotor_pos - jnp.asarray(c)[None, :])
     n_h2 = cfg.total_mass * GRAVITY / (cfg.c_t * R)
     amp = rng.uniform(0.5, 1.0, (E, R, n_sines)) * amplitude / np.sqrt(n_sines)
     freq = rng.uniform(*freq_hz, (E, 1, n_sines))
@@ -135,6 +142,8 @@ def simulate_free_flight(cfg: VehicleConfig, *, duration_s: float = 30.0, rate_h
     out = {k: np.asarray(v) for k, v in out.items()}
     t = np.broadcast_to(np.arange(T) * h, (E, T)).copy()
     accel = out["spec"] + rng.normal(0, accel_noise, (E, T, 3))
+    if accel_bias is not None:
+        accel = accel + np.broadcast_to(np.asarray(accel_bias, float), (E, 3))[:, None, :]
     gyro = out["gyro"] + rng.normal(0, gyro_noise, (E, T, 3))
     kw = dict(time=t, accel=accel, gyro=gyro, mode=np.zeros((E, T), np.int8))
     cmd = out["cmd"]
@@ -154,5 +163,7 @@ def simulate_free_flight(cfg: VehicleConfig, *, duration_s: float = 30.0, rate_h
     gen = {"generator": "cio_jax.sysid.simulate_free_flight (synthetic, rotational dynamics only)",
            "duration_s": duration_s, "rate_hz": rate_hz, "accel_noise": accel_noise, "gyro_noise": gyro_noise,
            "amplitude": amplitude, "motor_tau": motor_tau, "collisions": collisions, "seed": seed,
+           "accel_bias": None if accel_bias is None else np.asarray(accel_bias, float).tolist(),
+           "com_offset": None if com_offset is None else list(com_offset),
            "true": {"C_T": cfg.c_t, "C_Q": cfg.c_q}}
     return FlightLog(**kw, truth=truth, vehicle_toml=cfg.to_toml(), generator_json=json.dumps(gen), source="sim")

@@ -37,6 +37,10 @@ CLOSED_FORM_RTOL = 1e-8     # optax L-BFGS vs numpy lstsq on the same weighted p
 NOISE_FREE_RTOL_CT = 1e-9
 NOISE_FREE_RTOL_CQ = 5e-4   # Simpson windows + encoder-rate differences (docs/sysid.md)
 TAU_RTOL = 0.02
+# C_T relative accuracy on these 2 x 10 s logs.  With the per-episode accelerometer
+# bias fitted (the default, issue 10 item 10) a z bias trades against C_T wherever the
+# thrust varies little, so C_T's uncertainty is ~1e-3 relative (it was 2.5e-4 without).
+CT_RTOL = 3e-3
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +56,7 @@ def test_known_truth_speed(flight):
     fit = fit_thrust(flight)
     assert fit.converged and fit.inputs == "speed"
     assert abs(_z(fit, "C_T", CFG.c_t)) < Z_MAX and abs(_z(fit, "C_Q", CFG.c_q)) < Z_MAX
-    assert abs(fit.values["C_T"] / CFG.c_t - 1) < 1e-3
+    assert abs(fit.values["C_T"] / CFG.c_t - 1) < CT_RTOL
     assert abs(fit.values["C_Q"] / CFG.c_q - 1) < 0.1
     # where the problem is linear, gradient descent equals closed-form least squares
     assert fit.closed_form["max_rel_diff"] < CLOSED_FORM_RTOL
@@ -75,7 +79,7 @@ def test_no_recompile_and_finite_gradients(flight):
     other = simulate_free_flight(CFG.replace(rotor_cp=0.12), duration_s=10.0, n_episodes=2, seed=12)
     fit = fit_thrust(other)  # same shapes, other data and coefficients
     assert [f._cache_size() for f in fitter] == sizes
-    assert abs(fit.values["C_T"] / other.vehicle().c_t - 1) < 1e-3
+    assert abs(fit.values["C_T"] / other.vehicle().c_t - 1) < CT_RTOL
     # gradient health, including the motor-lag path (through the compiled init: value and |grad|)
     for opts in (FitOptions(), FitOptions(motor_lag=True)):
         _grad_ok(flight, opts)
@@ -84,8 +88,9 @@ def test_no_recompile_and_finite_gradients(flight):
 def _grad_ok(log, opts):
     prep = prepare(log, None, opts)
     init = make_fitter("speed", opts).init
-    scale = jnp.asarray(_thrust._scales(CFG, "speed", opts))
-    u = jnp.full(len(_thrust.param_names("speed", opts)), 0.9)
+    E = log.n_episodes
+    scale = jnp.asarray(_thrust._scales(CFG, "speed", opts, E))
+    u = jnp.full(len(_thrust.param_names("speed", opts, E)), 0.9)
     st = init(u, prep.data, prep.params, scale)
     assert np.isfinite(float(st.value)) and np.isfinite(float(st.gnorm)) and float(st.gnorm) > 0
 
@@ -164,7 +169,7 @@ def test_cli_sysid_thrust(flight, tmp_path, capsys):
     assert main(["sysid", "thrust", str(p), "--json", "--quiet", "--plot", str(plots)]) == 0
     rep = json.loads(capsys.readouterr().out)
     ct = rep["parameters"]["C_T"]
-    assert abs(ct["value"] / CFG.c_t - 1) < 1e-3 and ct["stderr"] > 0
+    assert abs(ct["value"] / CFG.c_t - 1) < CT_RTOL and ct["stderr"] > 0
     assert rep["closed_form"]["max_rel_diff"] < CLOSED_FORM_RTOL
     fitted = model.load(rep["vehicle_out"])
     assert fitted.c_t == pytest.approx(ct["value"], rel=1e-12)

@@ -23,6 +23,15 @@ def register(sub) -> None:
                    help="rotor inputs to fit from (default: speed if logged, else PWM)")
     q.add_argument("--motor-lag", action="store_true", help="also fit a first-order motor time constant")
     q.add_argument("--no-cq", action="store_true", help="hold C_Q at the vehicle's value")
+    q.add_argument("--force-only", action="store_true",
+                   help="fit the force balance alone (no moment windows; C_Q held): C_T when the moment model is in "
+                        "doubt (CoM offset, unequal motors)")
+    q.add_argument("--no-accel-bias", action="store_true",
+                   help="do not fit a per-episode accelerometer bias (default: fitted, and in C_T's uncertainty)")
+    q.add_argument("--com-offset", action="store_true",
+                   help="also fit the centre of mass's (x, y) offset from the rotor table's origin")
+    q.add_argument("--hac-lags", type=int, default=None, metavar="N",
+                   help="Newey-West lags for the robust errors (default: from the residuals' autocorrelation)")
     q.add_argument("--window", type=int, default=10, metavar="N", help="samples per moment window (default 10)")
     q.add_argument("--episodes", metavar="I:J", help="use only these episodes (python slice, e.g. 0:10)")
     q.add_argument("--no-truth-mask", action="store_true",
@@ -76,8 +85,13 @@ def run_thrust(args) -> int:
         raise CLIError(f"--window: expected >= 2 samples, got {args.window}")
     log = read_log(args.log, episodes=_slice(args.episodes) if args.episodes else None)
     cfg = load(args.vehicle) if args.vehicle else None
+    if args.force_only and args.com_offset:
+        raise CLIError("--com-offset: the CoM offset is seen only by the moment balance; not with --force-only")
+    if args.hac_lags is not None and args.hac_lags < 0:
+        raise CLIError(f"--hac-lags: expected >= 0, got {args.hac_lags}")
     opts = FitOptions(inputs=args.inputs, fit_cq=not args.no_cq, motor_lag=args.motor_lag, window=args.window,
-                      use_truth=not args.no_truth_mask)
+                      use_truth=not args.no_truth_mask, force_only=args.force_only,
+                      accel_bias=not args.no_accel_bias, com_offset=args.com_offset, hac_lags=args.hac_lags)
     bar = None
     if not args.quiet:  # on stderr: --json output on stdout stays clean
         from tqdm import tqdm
@@ -98,7 +112,10 @@ def run_thrust(args) -> int:
         if bar is not None:
             bar.close()
     out = Path(args.vehicle_out) if args.vehicle_out else Path(args.log).with_suffix(".fitted.toml")
-    _atomic_text(out, "# Fitted by `cio sysid thrust` from " + str(args.log) + "\n" + fit.vehicle.to_toml())
+    note = "".join(f"# WARNING: {w}\n" for w in fit.warnings)
+    _atomic_text(out, "# Fitted by `cio sysid thrust` from " + str(args.log) + "\n" + note + fit.vehicle.to_toml())
+    for w in fit.warnings:
+        print(f"cio sysid thrust: warning: {w}", file=sys.stderr)
     report = fit.to_dict()
     report["vehicle_out"] = str(out)
     if args.plot:
