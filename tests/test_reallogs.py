@@ -313,3 +313,64 @@ def test_wrong_file_type_is_one_clear_line(tmp_path, capsys):
         assert main([*argv, "--out", str(tmp_path / "o.h5")]) == 2, argv
         err = capsys.readouterr().err
         assert msg in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+
+
+# --------------------------------------------------------------------------- 9 baselines
+
+def _quiet(T=2000, dt=0.004, seed=0):
+    rng = np.random.default_rng(seed)
+    a = np.zeros((1, T, 3))
+    a[..., 2] = 9.81
+    a += 0.2 * rng.standard_normal(a.shape)
+    g = 0.02 * rng.standard_normal((1, T, 3))
+    return a, g, dt
+
+
+def test_baselines_fire_on_their_rule_and_not_on_a_quiet_flight():
+    from cio_jax.detection import baselines as bl
+
+    a, g, dt = _quiet()
+    quiet = [bl.high_g(a, dt), bl.high_g(a, dt, axis="x"), bl.betaflight_crash(g, dt),
+             bl.arducopter_crash_check(a, dt), bl.crazyflie_supervisor(a, dt)]
+    assert [int(e.onset.sum()) for e in quiet] == [0] * 5
+    k = 1000
+    # high-g: a 3 g deceleration spike along x for 20 ms (ArduPilot Plane CRASH_ACC_THRESH, 2 g)
+    hit = a.copy()
+    hit[0, k:k + 5, 0] = -3.0 * 9.81
+    for axis in ("x", "norm"):
+        ev = bl.high_g(hit, dt, axis=axis)
+        assert ev.onset.sum() == 1 and np.argmax(ev.onset[0]) == k
+    # Betaflight: the rate jumps to 600 deg/s within 5 ms (d/dt ~ 120 000 deg/s^2 > 50 000) at zero setpoint
+    gy = g.copy()
+    gy[0, k:, 0] = np.minimum(np.arange(2000 - k) * dt / 0.005, 1.0) * 600 * np.pi / 180
+    ev = bl.betaflight_crash(gy, dt)
+    assert ev.onset.sum() == 1 and k <= np.argmax(ev.onset[0]) <= k + 5
+    # ...and a commanded flip at the same rate is not a crash (setpoint above 350 deg/s)
+    assert bl.betaflight_crash(gy, dt, setpoint=gy).onset.sum() == 0
+    # ArduCopter: lying at 45 deg, still, for 2 s -> fires 2 s after it starts
+    tilt = a.copy()
+    tilt[0, k:] = [0.0, 9.81 * np.sin(np.pi / 4), 9.81 * np.cos(np.pi / 4)]
+    ev = bl.arducopter_crash_check(tilt, dt)
+    assert ev.onset.sum() == 1 and np.argmax(ev.onset[0]) == pytest.approx(k + 2.0 / dt - 1, abs=2)
+    short = a.copy()
+    short[0, k:k + 400] = tilt[0, k]                           # 1.6 s only: no crash
+    assert bl.arducopter_crash_check(short, dt).onset.sum() == 0
+    # Crazyflie: upside down (a_z = -g) for 0.1 s; free fall (|a| ~ 0) for 1 s
+    up = a.copy()
+    up[0, k:k + 50, 2] = -9.81
+    ev = bl.crazyflie_supervisor(up, dt)
+    assert ev.onset.sum() == 1 and np.argmax(ev.onset[0]) == pytest.approx(k + 0.1 / dt - 1, abs=1)
+    ff = a.copy()
+    ff[0, k:k + 300] = 0.0
+    ev = bl.crazyflie_supervisor(ff, dt)
+    assert ev.onset.sum() == 1 and np.argmax(ev.onset[0]) == pytest.approx(k + 1.0 / dt - 1, abs=1)
+
+
+def test_cli_baselines_on_a_gentle_contact(tmp_path, capsys):
+    cfg = model.load("px4_450")
+    log = multirotor_flight(cfg, impacts=((6.0, (0.3 * cfg.weight, 0.0, 0.0), 0.05),), pwm=True, seed=7)
+    rep = _detect_json(write_log(tmp_path / "g.h5", log), capsys, "--baselines")
+    names = [b["name"] for b in rep["baselines"]]
+    assert names == ["high_g", "betaflight_crash", "arducopter_crash_check", "crazyflie_supervisor"]
+    assert rep["recall"] == 1.0 and rep["false_alarms_per_min"] == 0.0      # ours finds the gentle push
+    assert all(b["recall"] == 0.0 and b["n_false_alarms"] == 0 for b in rep["baselines"])  # theirs miss it

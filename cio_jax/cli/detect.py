@@ -180,6 +180,10 @@ def run(args) -> int:
     }
     if metrics is not None:
         report.update(metrics)
+    if args.baselines:
+        from cio_jax.detection.baselines import run_baselines, summarize
+
+        report["baselines"] = [summarize(b, dt, truth, t0) for b in run_baselines(log, gate=mode.gate)]
     if args.plot:
         files = plot_outputs(Path(args.plot), log, out, dt, settings, terms)
         report["plots"] = [str(f) for f in files]
@@ -213,6 +217,23 @@ def run(args) -> int:
         print(f"    onset latency {fmt(metrics['onset_latency_s'], '{:.3f}')} s  normal error "
               f"{fmt(metrics['normal_angle_err_deg'], '{:.1f}')} deg  force RMSE {fmt(metrics['force_rmse'], '{:.2f}')} N  "
               f"moment RMSE {fmt(metrics['moment_rmse'], '{:.3f}')} N m (during contact)")
+    if args.baselines:
+        minutes = log.n_episodes * log.n_steps * dt / 60.0
+        print("  baselines (flight stacks' crash rules, gated off on the ground like ours; docs/real-logs.md):")
+        hdr = f"    {'detector':24s} {'events':>6s} {'/min':>6s}"
+        if metrics is not None:
+            hdr += f" {'recall':>7s} {'precision':>9s} {'FA/min':>7s} {'latency s':>9s}"
+        print(hdr)
+        rows = [{"name": "cio (this detector)", "n_events": len(events), "events_per_min": len(events) / minutes,
+                 **({k: metrics[k] for k in ("recall", "precision", "false_alarms_per_min", "onset_latency_s")}
+                    if metrics is not None else {})}] + report["baselines"]
+        fmt = lambda v, f: "n/a" if v is None else f.format(v)
+        for r in rows:
+            line = f"    {r['name']:24s} {r['n_events']:6d} {r['events_per_min']:6.2f}"
+            if metrics is not None:
+                line += (f" {fmt(r.get('recall'), '{:.3f}'):>7s} {fmt(r.get('precision'), '{:.3f}'):>9s} "
+                         f"{fmt(r.get('false_alarms_per_min'), '{:.2f}'):>7s} {fmt(r.get('onset_latency_s'), '{:.3f}'):>9s}")
+            print(line)
     if args.plot:
         print(f"  plots: {', '.join(report['plots'])}")
     return 0
