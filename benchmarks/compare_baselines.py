@@ -43,6 +43,7 @@ def synthetic(tmp: Path) -> dict:
             for seed in range(4):
                 imp = () if label == "quiet" else ((6.0, (k * cfg.weight, 0.0, 0.0), dur),)
                 logs.append(multirotor_flight(cfg, impacts=imp, seed=100 + seed, pwm=name == "px4_450"))
+            logs = [lg.replace(generator_json=logs[0].generator_json) for lg in logs]
             path = write_log(tmp / f"{name}_{label}.h5", concat(logs))
             rows[(name, label)] = detect(path)
     return rows
