@@ -144,6 +144,9 @@ def vehicle_mjcf(cfg, obstacles: Sequence[Plane | Box] = (), props: ContactProps
     ``contact_sensors=False`` leaves out the contact sensors (MJX implements only
     geom-matched, non-reduced contact sensors; the MJX backend computes the same
     quantities from its contact data instead)."""
+    if not getattr(cfg, "has_wheels", True):
+        raise ConfigError(f"vehicle {cfg.name!r} has no wheels: the simulator models the Rollocopter's two wheels "
+                          "(all contacts are on them); simulate a vehicle with a [wheel] section")
     if not (0 < timestep <= 0.01):
         raise ConfigError(f"timestep: expected 0 < timestep <= 0.01 s, got {timestep}")
     L, r = cfg.half_shaft, cfg.wheel_radius
