@@ -38,9 +38,18 @@ def load_vehicle(spec, log=None, args=None, what: str = "cio"):
         return model.load(spec), str(spec)
     if log is not None and getattr(log, "vehicle_toml", None):
         return log.vehicle(), "log vehicle_toml"
+    cfg = model.default()
     if log is not None:
+        from cio_jax.errors import CLIError
+
+        n = getattr(log, "n_rotors", None)
+        if n is not None and n != cfg.n_rotors:
+            src = getattr(args, "log", None) or "the log"
+            raise CLIError(f"{src}: the log has no vehicle config and {n} rotor column(s), but the default vehicle "
+                           f"(the built-in Rollocopter) has {cfg.n_rotors}: give --vehicle (built-in: crazyflie21, "
+                           f"px4_450; or your own TOML, docs/vehicle.md)")
         note(args, f"{what}: note: the log has no vehicle config; using the built-in Rollocopter (give --vehicle FILE)")
-    return model.default(), "built-in rollocopter"
+    return cfg, "built-in rollocopter"
 
 
 def check_rotors(cfg, log, flag: str = "--vehicle") -> None:

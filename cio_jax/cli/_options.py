@@ -288,9 +288,15 @@ def name_or_file(text):
 
 
 def vehicle_file(text) -> InputPath | str:
-    """``--vehicle``: a UTF-8 TOML file, or the word ``builtin`` (the Rollocopter)."""
+    """``--vehicle``: a UTF-8 TOML file, the word ``builtin`` (the Rollocopter), or the
+    name of a shipped config (``cio_jax.model.config.BUILTIN``: rollocopter,
+    crazyflie21, px4_450) when no file of that name exists."""
     if text == "builtin":
         return "builtin"
+    from cio_jax.model.config import BUILTIN
+
+    if text in BUILTIN and not Path(text).exists():
+        return text
     return text_file(text)
 
 

@@ -21,12 +21,19 @@ def register(sub) -> None:
     p.add_argument("log", metavar="LOG.h5", type=input_file, help="flight log (schema cio_jax.flightlog, docs/schema.md)")
     p.add_argument("--json", action="store_true", help="machine-readable output (metrics as top-level keys; undefined: null)")
     add_plot(p, "write Fig. 7-style plots (estimates, sqrt(W), events) to DIR")
-    add_vehicle(p, "vehicle TOML (default: the log's vehicle_toml, else the built-in Rollocopter); --config is an alias")
-    p.add_argument("--threshold", type=positive_float, default=2.0, help="detection threshold on sqrt(W) [N] (default 2.0)")
+    add_vehicle(p, "vehicle TOML or built-in name (crazyflie21, px4_450, rollocopter; default: the log's vehicle_toml, "
+                "else the built-in Rollocopter); --config is an alias")
+    p.add_argument("--threshold", type=positive_float, default=None,
+                   help="detection threshold on sqrt(W) [N] (default: max(3 x the log's noise floor, 0.05 x weight), "
+                        "reported; docs/real-logs.md)")
     p.add_argument("--threshold-off", type=positive_float, default=None,
-                   help="hysteresis release threshold [N], below --threshold (default 0.7 x threshold)")
+                   help="hysteresis release threshold [N], below the threshold (default 0.7 x threshold)")
     p.add_argument("--min-duration", type=nonneg_float, default=0.02, help="minimum event duration before it is declared [s] (default 0.02)")
-    p.add_argument("--terms", default="force,moment,wheel", help="terms of W (8): comma-separated subset of force,moment,wheel")
+    p.add_argument("--terms", default="auto", help="terms of W (8): comma-separated subset of force,moment,wheel "
+                                                   "(default auto: every term the log's contents allow, stated)")
+    p.add_argument("--baselines", action="store_true",
+                   help="also run the flight stacks' crash detectors (high-g, ArduCopter crash check, Crazyflie "
+                        "supervisor) and compare (docs/real-logs.md)")
     p.add_argument("--wheel-weight", type=positive_float, default=1.0, metavar="X",
                    help="multiply the wheel-torque weight w_we = 1/r^2 of W by X (its noise floor is far below the IMU terms'; "
                         "docs/observers.md, Results)")
@@ -49,17 +56,21 @@ def run(args) -> int:
 
     if not args.float32:
         enable_x64()
-    terms = tuple(t.strip() for t in args.terms.split(",") if t.strip())
-    bad = [t for t in terms if t not in detection.TERMS]
-    if bad or not terms:
-        raise CLIError(f"--terms: expected a comma-separated subset of {','.join(detection.TERMS)}, got {args.terms!r}")
-    check_less("--threshold-off", args.threshold_off, "--threshold", args.threshold)
+    requested = None
+    if args.terms != "auto":
+        requested = tuple(t.strip() for t in args.terms.split(",") if t.strip())
+        bad = [t for t in requested if t not in detection.TERMS]
+        if bad or not requested:
+            raise CLIError(f"--terms: expected 'auto' or a comma-separated subset of {','.join(detection.TERMS)}, "
+                           f"got {args.terms!r}")
+    if args.threshold is not None:
+        check_less("--threshold-off", args.threshold_off, "--threshold", args.threshold)
     path = Path(args.log)
     with progress(3, "detect", args, unit="stage") as bar:
-        return _run(args, path, terms, bar)
+        return _run(args, path, requested, bar)
 
 
-def _run(args, path, terms, bar) -> int:
+def _run(args, path, requested, bar) -> int:
     import jax
     import jax.numpy as jnp
 
@@ -72,10 +83,18 @@ def _run(args, path, terms, bar) -> int:
     bar.update(1)
     dtype = jnp.float32 if args.float32 else jnp.float64
     vp = cfg.params() if not args.float32 else type(cfg.params()).from_config(cfg, dtype=jnp.float32)
-    inputs, dt = detection.inputs_from_log(log, vp, dtype=dtype)
+    from cio_jax.detection._mode import flight_mode
+    from cio_jax.detection._terms import log_inputs
+    from cio_jax.detection._threshold import apply_gate, auto_threshold
+
+    inputs, choice = log_inputs(log, cfg, vehicle_src, dtype=dtype, requested_terms=requested)
+    terms = choice.terms
+    dt = detection.log_sample_time(log)
+    mode = flight_mode(log, cfg, None if choice.rotor_source == "none" else np.asarray(inputs.rotor_speed), dt)
+    gate = mode.gate & choice.rotor_valid
 
     settings = pipeline.default_settings(
-        vp, dt, threshold_on=args.threshold, threshold_off=args.threshold_off, min_duration=args.min_duration,
+        vp, dt, threshold_on=args.threshold or 1.0, threshold_off=args.threshold_off, min_duration=args.min_duration,
         tau_pd=args.tau, tau_hp=args.highpass if args.highpass else 1.0)
     from cio_jax.observers import ObserverConfig
 
@@ -89,6 +108,14 @@ def _run(args, path, terms, bar) -> int:
     out = jax.device_get(out)
     bar.update(2)
     check_finite("sqrt(W)", out.sqrt_W, "the observers' estimates")
+    th = auto_threshold(np.asarray(out.sqrt_W), gate, dt, cfg.weight)
+    th_on = args.threshold if args.threshold is not None else th.on
+    th_off = args.threshold_off if args.threshold_off is not None else 0.7 * th_on
+    if args.threshold_off is not None and args.threshold_off > th_on:
+        raise CLIError(f"--threshold-off: expected <= the threshold ({th_on:g} N), got {args.threshold_off:g}")
+    settings = settings._replace(detector=settings.detector._replace(
+        threshold_on=jnp.asarray(th_on, dtype), threshold_off=jnp.asarray(th_off, dtype)))
+    out = apply_gate(out, gate, th_on, th_off, args.min_duration, dt)
 
     t0 = np.asarray(log.time)[:, 0]
     events = pipeline.event_list(out, dt, t0)
@@ -100,7 +127,11 @@ def _run(args, path, terms, bar) -> int:
     report = {
         "file": str(path), "n_episodes": log.n_episodes, "n_steps": log.n_steps, "sample_time_s": dt,
         "vehicle": vehicle_src,
-        "settings": {"terms": list(terms), "threshold_N": args.threshold,
+        "terms_used": {t: choice.reasons[t] for t in ("force", "moment", "wheel")},
+        "flight_mode": mode.as_dict(),
+        "threshold": {**th.as_dict(), "used_N": th_on,
+                      "chosen_by": "--threshold" if args.threshold is not None else "default rule: " + th.rule},
+        "settings": {"terms": list(terms), "threshold_N": th_on,
                      "threshold_off_N": float(np.asarray(settings.detector.threshold_off)),
                      "min_duration_s": args.min_duration, "wheel_form": args.wheel_form,
                      "weights": np.asarray(settings.detector.weights).tolist(),
@@ -113,6 +144,10 @@ def _run(args, path, terms, bar) -> int:
     }
     if metrics is not None:
         report.update(metrics)
+    if args.baselines:
+        from cio_jax.detection.baselines import run_baselines, summarize
+
+        report["baselines"] = [summarize(b, dt, truth, t0) for b in run_baselines(log, gate=mode.gate)]
     if args.plot:
         files = plot_outputs(Path(args.plot), log, out, dt, settings, terms)
         report["plots"] = [str(f) for f in files]
@@ -121,8 +156,13 @@ def _run(args, path, terms, bar) -> int:
         print_json(report)
         return 0
     print(f"{path}: {log.n_episodes} episode(s) x {log.n_steps} samples, T_s = {dt * 1e3:.3g} ms, vehicle: {vehicle_src}")
-    print(f"  W terms {','.join(terms)}; threshold {args.threshold:g} N on sqrt(W) "
-          f"(off {report['settings']['threshold_off_N']:.3g} N), min duration {args.min_duration:g} s")
+    print(f"  W terms {','.join(terms)} (chosen from the log's contents):")
+    for line in choice.describe():
+        print(f"    {line}")
+    print(f"  flight mode {mode.source}: {mode.detail}; on the ground {100 * mode.landed_fraction:.1f} % of samples")
+    fl = "n/a" if th.floor is None else f"{th.floor:.4g} N"
+    print(f"  threshold {th_on:.4g} N on sqrt(W) ({report['threshold']['chosen_by']}; noise floor {fl}) "
+          f"(off {th_off:.4g} N), min duration {args.min_duration:g} s")
     print(f"  {len(events)} event(s) detected")
     for ev in events[:20]:
         n = ev["normal"]
@@ -145,6 +185,23 @@ def _run(args, path, terms, bar) -> int:
               f"direction error {fmt(metrics['force_dir_err_deg'], '{:.1f}')} deg (vs the true force; friction puts "
               f"it {fmt(metrics['friction_angle_deg'], '{:.1f}')} deg off the normal); force RMSE "
               f"{fmt(metrics['force_rmse_filtered'], '{:.2f}')} N vs truth filtered at the observer's bandwidth")
+    if args.baselines:
+        minutes = log.n_episodes * log.n_steps * dt / 60.0
+        print("  baselines (flight stacks' crash rules, gated off on the ground like ours; docs/real-logs.md):")
+        hdr = f"    {'detector':24s} {'events':>6s} {'/min':>6s}"
+        if metrics is not None:
+            hdr += f" {'recall':>7s} {'precision':>9s} {'FA/min':>7s} {'latency s':>9s}"
+        print(hdr)
+        rows = [{"name": "cio (this detector)", "n_events": len(events), "events_per_min": len(events) / minutes,
+                 **({k: metrics[k] for k in ("recall", "precision", "false_alarms_per_min", "onset_latency_s")}
+                    if metrics is not None else {})}] + report["baselines"]
+        fmt = lambda v, f: "n/a" if v is None else f.format(v)
+        for r in rows:
+            line = f"    {r['name']:24s} {r['n_events']:6d} {r['events_per_min']:6.2f}"
+            if metrics is not None:
+                line += (f" {fmt(r.get('recall'), '{:.3f}'):>7s} {fmt(r.get('precision'), '{:.3f}'):>9s} "
+                         f"{fmt(r.get('false_alarms_per_min'), '{:.2f}'):>7s} {fmt(r.get('onset_latency_s'), '{:.3f}'):>9s}")
+            print(line)
     if args.plot:
         print(f"  plots: {', '.join(report['plots'])}")
     return 0

@@ -3,8 +3,10 @@ from free flight; ``cio sysid stand CSV``: thrust-stand PWM/RPM -> thrust maps."
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
+from cio_jax.errors import CLIError
 from cio_jax.cli._common import check_rotors, check_time, enable_x64, print_json, read_log_selected
 from cio_jax.cli._options import (add_episodes, add_plot, add_quiet, add_vehicle, check_output, count, input_file,
                                   output_file, progress, text_file)
@@ -22,6 +24,15 @@ def register(sub) -> None:
                    help="rotor inputs to fit from (default: speed if logged, else PWM)")
     q.add_argument("--motor-lag", action="store_true", help="also fit a first-order motor time constant")
     q.add_argument("--no-cq", action="store_true", help="hold C_Q at the vehicle's value")
+    q.add_argument("--force-only", action="store_true",
+                   help="fit the force balance alone (no moment windows; C_Q held): C_T when the moment model is in "
+                        "doubt (CoM offset, unequal motors)")
+    q.add_argument("--no-accel-bias", action="store_true",
+                   help="do not fit a per-episode accelerometer bias (default: fitted, and in C_T's uncertainty)")
+    q.add_argument("--com-offset", action="store_true",
+                   help="also fit the centre of mass's (x, y) offset from the rotor table's origin")
+    q.add_argument("--hac-lags", type=count(0), default=None, metavar="N",
+                   help="Newey-West lags for the robust errors (default: from the residuals' autocorrelation)")
     q.add_argument("--window", type=count(2), default=10, metavar="N", help="samples per moment window (default 10)")
     add_episodes(q, "use only these episodes: N, A:B, A:, :B or i,j,k (default: all)")
     q.add_argument("--no-truth-mask", action="store_true",
@@ -60,8 +71,11 @@ def run_thrust(args) -> int:
     elif log.vehicle_toml:
         check_rotors(log.vehicle(), log, "/@vehicle_toml")
     check_time(log, "cio sysid thrust")
+    if args.force_only and args.com_offset:
+        raise CLIError("--com-offset: the CoM offset is seen only by the moment balance; not with --force-only")
     opts = FitOptions(inputs=args.inputs, fit_cq=not args.no_cq, motor_lag=args.motor_lag, window=args.window,
-                      use_truth=not args.no_truth_mask)
+                      use_truth=not args.no_truth_mask, force_only=args.force_only,
+                      accel_bias=not args.no_accel_bias, com_offset=args.com_offset, hac_lags=args.hac_lags)
     out = Path(args.vehicle_out) if args.vehicle_out else Path(args.log).with_suffix(".fitted.toml")
     if not args.vehicle_out:  # the default output: checked before the fit, like --vehicle-out
         check_output(str(out), ".toml", flag="--vehicle-out (default: beside the log)")
@@ -71,7 +85,10 @@ def run_thrust(args) -> int:
 
         fit = fit_thrust(log, cfg, opts, progress=on_round)
     _check_fit(fit)
-    _atomic_text(out, "# Fitted by `cio sysid thrust` from " + str(args.log) + "\n" + fit.vehicle.to_toml())
+    note = "".join(f"# WARNING: {w}\n" for w in fit.warnings)
+    _atomic_text(out, "# Fitted by `cio sysid thrust` from " + str(args.log) + "\n" + note + fit.vehicle.to_toml())
+    for w in fit.warnings:
+        print(f"cio sysid thrust: warning: {w}", file=sys.stderr)
     report = fit.to_dict()
     report["vehicle_out"] = str(out)
     if args.plot:

@@ -17,9 +17,12 @@ from cio_jax.io._mapping import ImportMapping, LogImportError, RawStream, build_
 
 def read_csv_columns(path: str | Path, delimiter: str = ",") -> dict[str, np.ndarray]:
     """Columns of a CSV file with a header row, as float64 (errors name the column and row)."""
+    from cio_jax.io._sniff import expect
+
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"{p}: no such file")
+    expect(p, "csv")
     from cio_jax.model._validate import read_text  # UTF-8 (a BOM, as Excel writes, is fine), else one line
 
     rows = list(csv.reader(io.StringIO(read_text(p, "CSV file"), newline=""), delimiter=delimiter))
