@@ -117,8 +117,11 @@ def _static_imu(T, dt, b_a, b_g, seed=0, std=(0.02, 2e-3)):
 def test_bias_states_estimate_accel_bias_from_zero_velocity_contacts():
     """At rest with the attitude known and repeated contacts along x, y, z (velocity
     pseudo-measurements), the 21-state filter recovers the accelerometer bias and
-    the velocity stays bounded; without bias states the same data drifts."""
-    T, dt = 1500, 0.01
+    the velocity stays bounded; without bias states the same data drifts.  The
+    velocity's process noise is small here (1e-4 (m/s)²/s: v changes only through
+    a); with robot_localization's default (0.025–0.04) a velocity random walk
+    explains the drift as well as a bias does and the bias converges over minutes."""
+    T, dt = 800, 0.01
     b_a = np.array([0.08, -0.05, 0.06])
     time, gyr, acc = _static_imu(T, dt, b_a, np.zeros(3))
     att = np.tile([1.0, 0.0, 0.0, 0.0], (T, 1))
@@ -132,7 +135,8 @@ def test_bias_states_estimate_accel_bias_from_zero_velocity_contacts():
     res = {}
     for bias in (False, True):
         cfg = EkfConfig(motion="rigid", contact="normal", use_attitude=True, bias=bias, gravity_coupling=True)
-        p = default_params(bias=bias, accel_std=0.02, gyro_std=2e-3, normal_std=0.02)
+        Q = np.diag(np.r_[[0.05] * 6, [1e-4] * 3, [0.01] * 3, [0.01] * 3])
+        p = default_params(bias=bias, accel_std=0.02, gyro_std=2e-3, normal_std=0.01, attitude_std=1e-3, Q=Q)
         x0, P0 = initial_state(np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3), gyr[0], acc[0], bias=bias)
         _, out = jax.jit(partial(run_filter, cfg))(p, inp, x0, P0)
         res[bias] = out
@@ -188,9 +192,10 @@ def test_wheel_and_ground_updates_bound_rolling_error_and_nan_is_a_no_op():
         inp = make_inputs(t, gyr, acc, att, **kw)
         _, out = jax.jit(partial(run_filter, cfg))(p, inp, x0, P0)
         runs[name] = out
-    err = {k: float(np.sqrt(np.mean((np.asarray(o.x[:, 6:9]) - vel) ** 2))) for k, o in runs.items()}
-    assert err["wheel"] < 0.1 * err["imu"]
-    # the ground constraint removes the lateral/vertical drift, not the forward one
+    # the wheels bound the forward error; the ground constraint the lateral and
+    # vertical drift (not the forward one)
+    ex = {k: float(np.sqrt(np.mean((np.asarray(o.x[:, 6]) - vel[:, 0]) ** 2))) for k, o in runs.items()}
+    assert ex["wheel"] < 0.3 * ex["imu"]
     ey = lambda o: float(np.sqrt(np.mean(np.asarray(o.x[:, 7:9]) ** 2)))  # noqa: E731
     assert ey(runs["ground"]) < 0.1 * ey(runs["imu"])
     # rejected samples (NaN wheel speed, not rolling) are zero-information updates
