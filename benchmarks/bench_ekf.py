@@ -13,7 +13,11 @@ return the filtered means only; both in float32 (x64 off).  Time is steps per
 second over the batch (episodes × steps / wall time), median of repeats, after a
 compile/warm-up call.
 
-Usage: python benchmarks/bench_ekf.py [--batch 2048] [--steps 1000] [--repeats 3]
+``--motion rigid`` (default: both) runs the rigid-body model (v̇ = a − ω×v, issue 10)
+in ours and in dynamax's dynamics function; every model is measured in the same
+process, interleaved.
+
+Usage: python benchmarks/bench_ekf.py [--batch 2048] [--steps 1000] [--repeats 3] [--motion ros,rigid]
 Needs dynamax (the dev extra); the library and tests do not.
 """
 
@@ -38,6 +42,7 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--skip-dynamax", action="store_true")
+    ap.add_argument("--motion", default="ros,rigid", help="comma-separated motion models to measure")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
 
@@ -60,29 +65,32 @@ def main(argv=None):
     jax.block_until_ready(inputs)
 
     fns = {}
-    same = EkfConfig(contact="none", gravity_coupling=True, store_cov=False)
-    ros = EkfConfig(contact="none", store_cov=False)
-    # ours: run_batch (episode-minor layout), the library's batch entry point
-    for name, cfg in (("cio_ekf_same_model", same), ("cio_ekf_ros_preprocess", ros)):
-        fns[name] = (jax.jit(lambda p, u, a, b, cfg=cfg: run_batch(cfg, p, u, a, b).x),
-                     (params, inputs, X0, PP0))
-    # ours, written the naive way: the per-episode filter under vmap (reference)
-    fns["cio_ekf_same_model_vmap"] = (jax.jit(jax.vmap(
-        lambda p, u, a, b: run_filter(same, p, u, a, b)[1].x, in_axes=(None, 0, 0, 0))),
-        (params, inputs, X0, PP0))
-    if not args.skip_dynamax:
-        from dynamax.nonlinear_gaussian_ssm import ParamsNLGSSM, extended_kalman_filter
+    motions = [m for m in args.motion.split(",") if m]
+    for motion in motions:
+        sfx = "" if motion == "ros" else f"_{motion}"
+        same = EkfConfig(contact="none", gravity_coupling=True, store_cov=False, motion=motion)
+        ros = EkfConfig(contact="none", store_cov=False, motion=motion)
+        # ours: run_batch (episode-minor layout), the library's batch entry point
+        for name, cfg in ((f"cio_ekf_same_model{sfx}", same), (f"cio_ekf_ros_preprocess{sfx}", ros)):
+            fns[name] = (jax.jit(lambda p, u, a, b, cfg=cfg: run_batch(cfg, p, u, a, b).x),
+                         (params, inputs, X0, PP0))
+        # ours, written the naive way: the per-episode filter under vmap (reference)
+        fns[f"cio_ekf_same_model_vmap{sfx}"] = (jax.jit(jax.vmap(
+            lambda p, u, a, b, same=same: run_filter(same, p, u, a, b)[1].x, in_axes=(None, 0, 0, 0))),
+            (params, inputs, X0, PP0))
+        if not args.skip_dynamax:
+            from dynamax.nonlinear_gaussian_ssm import ParamsNLGSSM, extended_kalman_filter
 
-        R = jnp.zeros((6, 6), dtype).at[:3, :3].set(params.R_gyro).at[3:, 3:].set(params.R_accel)
-        dparams = ParamsNLGSSM(
-            initial_mean=x0, initial_covariance=P0,
-            dynamics_function=lambda z: transition(z, jnp.asarray(dt, dtype)),
-            dynamics_covariance=dt * Q,
-            emission_function=lambda z: jnp.concatenate([z[9:12], z[12:15] - gravity_body(z[3:6])]),
-            emission_covariance=R)
-        emissions = jnp.concatenate([inputs.gyro, inputs.accel], axis=-1)
-        fns["dynamax_ekf"] = (jax.jit(jax.vmap(lambda y: extended_kalman_filter(
-            dparams, y, output_fields=["filtered_means"]).filtered_means)), (emissions,))
+            R = jnp.zeros((6, 6), dtype).at[:3, :3].set(params.R_gyro).at[3:, 3:].set(params.R_accel)
+            dparams = ParamsNLGSSM(
+                initial_mean=x0, initial_covariance=P0,
+                dynamics_function=lambda z, motion=motion: transition(z, jnp.asarray(dt, dtype), motion),
+                dynamics_covariance=dt * Q,
+                emission_function=lambda z: jnp.concatenate([z[9:12], z[12:15] - gravity_body(z[3:6])]),
+                emission_covariance=R)
+            emissions = jnp.concatenate([inputs.gyro, inputs.accel], axis=-1)
+            fns[f"dynamax_ekf{sfx}"] = (jax.jit(jax.vmap(lambda y, dparams=dparams: extended_kalman_filter(
+                dparams, y, output_fields=["filtered_means"]).filtered_means)), (emissions,))
 
     # compile + warm up, then interleave the repeats (the machine is shared: each
     # round sees the same load for every filter)
@@ -104,21 +112,25 @@ def main(argv=None):
     def max_diff(a, b):
         return float(np.max(np.abs(np.asarray(a)[regular, :, 6:15] - np.asarray(b)[regular, :, 6:15])))
 
-    results = {"episodes_regular": int(regular.sum()), "episodes_near_gimbal_lock": int((~regular).sum()),
-               # float32: the two layouts round differently (fusion order)
-               "max_abs_diff_run_batch_vs_vmap_vel_rate_acc": max_diff(outs["cio_ekf_same_model"],
-                                                                       outs["cio_ekf_same_model_vmap"])}
+    results = {"episodes_regular": int(regular.sum()), "episodes_near_gimbal_lock": int((~regular).sum())}
     for k, ts in times.items():
         t = statistics.median(ts)
         results[k] = {"seconds_median": t, "seconds_all": ts, "steps_per_s": B * T / t}
-    if "dynamax_ekf" in results:
-        # dynamax conditions then predicts; ours predicts (dt = 0 at step 0) then
-        # conditions: the filtered means at the same sample are comparable.  They
-        # differ by the relinearisation of the accel Jacobian after our gyro update
-        # (sequential 3-D updates) and dynamax's 1e-9 diagonal boost in its solve.
-        results["max_abs_diff_vs_dynamax_vel_rate_acc"] = max_diff(outs["dynamax_ekf"], outs["cio_ekf_same_model"])
-        for k in ("cio_ekf_same_model", "cio_ekf_ros_preprocess", "cio_ekf_same_model_vmap"):
-            results[f"ratio_{k}_over_dynamax"] = results[k]["steps_per_s"] / results["dynamax_ekf"]["steps_per_s"]
+    for motion in motions:
+        sfx = "" if motion == "ros" else f"_{motion}"
+        # float32: the two layouts round differently (fusion order)
+        results[f"max_abs_diff_run_batch_vs_vmap_vel_rate_acc{sfx}"] = max_diff(
+            outs[f"cio_ekf_same_model{sfx}"], outs[f"cio_ekf_same_model_vmap{sfx}"])
+        if f"dynamax_ekf{sfx}" in results:
+            # dynamax conditions then predicts; ours predicts (dt = 0 at step 0) then
+            # conditions: the filtered means at the same sample are comparable.  They
+            # differ by the relinearisation of the accel Jacobian after our gyro update
+            # (sequential 3-D updates) and dynamax's 1e-9 diagonal boost in its solve.
+            results[f"max_abs_diff_vs_dynamax_vel_rate_acc{sfx}"] = max_diff(
+                outs[f"dynamax_ekf{sfx}"], outs[f"cio_ekf_same_model{sfx}"])
+            for k in ("cio_ekf_same_model", "cio_ekf_ros_preprocess", "cio_ekf_same_model_vmap"):
+                results[f"ratio_{k}{sfx}_over_dynamax{sfx}"] = (results[k + sfx]["steps_per_s"]
+                                                                / results[f"dynamax_ekf{sfx}"]["steps_per_s"])
     results["config"] = {"batch": B, "steps": T, "repeats": args.repeats, "dtype": "float32",
                          "jax": jax.__version__, "backend": jax.default_backend(),
                          "cpus": os.cpu_count(), "machine": platform.processor() or platform.machine()}

@@ -1,14 +1,21 @@
 """``cio evaluate``: score the CIO EKF against the IMU-only baseline on a log.
 
-    cio evaluate LOG.h5 [--events auto|truth|detector] [--contact parallel|normal]
-                 [--when after|end|onset] [--delay S] [--episodes N] [--json] [--plot DIR]
+    cio evaluate LOG.h5 [--events auto|truth|detector] [--contact normal|parallel]
+                 [--motion rigid|ros] [--attitude auto|on|off] [--bias] [--wheel]
+                 [--ground on|off] [--when after|end|onset] [--delay S] [--episodes N]
+                 [--json] [--plot DIR]
 
 Needs truth (position, velocity, quat).  Collision updates come from
 ``--events``: ``truth`` (/truth/in_collision and /truth/normal), ``detector``
 (the project's observers + detector (8) on the log: needs encoders, rotor data
 and a vehicle), or ``auto`` (default: the detector when the log has encoders and
 rotor data, else truth).  ``--when`` picks the update samples (default
-``after``: each sample following an in-contact sample).  Prints velocity RMSE
+``after``: each sample following an in-contact sample).  The filter (issue 10):
+rigid-body kinematics (``--motion ros`` for robot_localization's model), the 1-D
+normal update with the measured σ_n (``--contact parallel``: the paper's 3-D
+update), the AHRS attitude when the log has one, the rolling ground-contact
+constraint; ``--bias`` adds accelerometer/gyro bias states, ``--wheel`` wheel
+odometry in rolling mode (CIO only: the IMU-only baseline never gets it).  Prints velocity RMSE
 (overall, per mode, within 1 s after collision updates, over the last 10 %),
 drift rate and NEES/NIS against 95 % chi-square bounds for CIO and IMU-only;
 ``--plot DIR`` writes figures like the paper's Fig. 10, 11 and 14 plus drift and
@@ -36,8 +43,18 @@ def register(subparsers) -> None:
     p.add_argument("--delay", type=float, default=0.0, metavar="S",
                    help="apply each collision update S seconds later (lets an unsaturated impact "
                         "spike pass through the acceleration state first; see docs/ekf.md)")
-    p.add_argument("--contact", choices=("parallel", "normal"), default="parallel",
-                   help="parallel: the paper's 3-D update (14, 15); normal: 1-D N^T v = 0")
+    p.add_argument("--contact", choices=("normal", "parallel"), default="normal",
+                   help="normal: 1-D N^T v = 0 with the measured sigma_n; parallel: the paper's 3-D update "
+                        "(14, 15), overconfident")
+    p.add_argument("--motion", choices=("rigid", "ros"), default="rigid",
+                   help="rigid: v' = a - w x v (body-frame kinematics); ros: robot_localization's model (no w x v)")
+    p.add_argument("--bias", action="store_true", help="add accelerometer and gyro bias states (21-state filter)")
+    p.add_argument("--wheel", action="store_true",
+                   help="fuse wheel odometry r(gamma_y + omega) in rolling mode (gated by the detector)")
+    p.add_argument("--ground", choices=("on", "off"), default="on",
+                   help="rolling ground-contact constraint (no velocity along the axle or off the ground)")
+    p.add_argument("--normal-std", type=float, default=None, metavar="MS",
+                   help="sigma_n of the 1-D normal update [m/s] (default: the measured value, docs/ekf.md)")
     p.add_argument("--attitude", choices=("auto", "on", "off"), default="auto",
                    help="fuse /imu/attitude (auto: when the log has it)")
     p.add_argument("--accel-limit", type=float, default=None, metavar="MS2",
@@ -58,27 +75,32 @@ def _run(args) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    from cio_jax.ekf import EkfConfig, default_params
+    from cio_jax.ekf import default_params
     from cio_jax.ekf import evaluate_log, plot_evaluation, run_batch
+    from cio_jax.ekf._evaluate import evaluation_config
     from cio_jax.io import read_log
 
     if not (np.isfinite(args.delay) and args.delay >= 0):
         raise CLIError(f"--delay: expected a finite number >= 0, got {args.delay}")
     if args.episodes is not None and args.episodes < 1:
         raise CLIError(f"--episodes: expected an integer >= 1, got {args.episodes}")
-    for flag, v in (("--accel-limit", args.accel_limit), ("--gyro-limit", args.gyro_limit)):
+    for flag, v in (("--accel-limit", args.accel_limit), ("--gyro-limit", args.gyro_limit),
+                    ("--normal-std", args.normal_std)):
         if v is not None and not (np.isfinite(v) and v > 0):
             raise CLIError(f"{flag}: expected a finite number > 0, got {v}")
     log = read_log(args.log)
     if args.episodes is not None:
         log = log.episodes(slice(0, args.episodes))
-    use_att = {"auto": log.attitude is not None, "on": True, "off": False}[args.attitude]
-    if use_att and log.attitude is None:
+    if args.attitude == "on" and log.attitude is None:
         raise CLIError("--attitude on: the log has no /imu/attitude")
-    config = EkfConfig(contact=args.contact, use_attitude=use_att)
-    params = default_params(jnp.float64,
+    if args.wheel and log.encoder_counts is None:
+        raise CLIError("--wheel: the log has no /encoder/counts")
+    config = evaluation_config(log, contact=args.contact, motion=args.motion, attitude=args.attitude,
+                               bias=args.bias, wheel=args.wheel, ground=args.ground == "on")
+    extra = {} if args.normal_std is None else {"normal_std": args.normal_std}
+    params = default_params(jnp.float64, bias=args.bias,
                             accel_limit=np.inf if args.accel_limit is None else args.accel_limit,
-                            gyro_limit=np.inf if args.gyro_limit is None else args.gyro_limit)
+                            gyro_limit=np.inf if args.gyro_limit is None else args.gyro_limit, **extra)
     runner = jax.jit(run_batch, static_argnums=0)
     res = evaluate_log(log, events=args.events, config=config, params=params, runner=runner,
                        when=args.when, delay_s=args.delay)
@@ -90,6 +112,9 @@ def _run(args) -> int:
         return 0
     print(f"{args.log}: {m['n_episodes']} episodes x {m['n_steps']} samples, events from {m['events']}, "
           f"contact model {m['contact_model']}, {m['n_collision_updates_cio']} collision updates")
+    print(f"filter: motion {m['motion']}, attitude {'fused' if m['attitude_fused'] else 'not fused'}, "
+          f"bias states {'on' if m['bias_states'] else 'off'}, ground constraint {'on' if m['ground_constraint'] else 'off'}, "
+          f"wheel odometry {'on (CIO only)' if m['wheel_odometry'] else 'off'}")
     print(f"{'':32s}{'CIO':>10s}{'IMU only':>10s}")
     rows = [("velocity RMSE [m/s]", "vel_rmse"), ("  within 1 s after collisions", "vel_rmse_after_collision"),
             ("  last 10 % of the run", "vel_rmse_final"), ("drift rate [m/s per s]", "vel_drift_rate"),

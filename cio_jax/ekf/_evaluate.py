@@ -256,11 +256,12 @@ def log_events(log, source: str = "auto", *, when: str = "after", return_in_even
 
 
 def evaluation_config(log=None, *, contact: str = "normal", motion: str = "rigid", attitude: str = "auto",
-                      bias: bool = False, wheel: bool = False, ground: bool = False, **kw) -> EkfConfig:
+                      bias: bool = False, wheel: bool = False, ground: bool = True, **kw) -> EkfConfig:
     """The filter ``cio evaluate`` runs by default (issue 10): rigid-body
     kinematics, the 1-D normal collision update, the AHRS attitude fused when the
-    log has one (``attitude`` "auto"/"on"/"off"), optional bias states, wheel
-    odometry and the rolling ground-contact constraint.  With bias states the accelerometer is fused through h(x) = a − Rᵀg
+    log has one (``attitude`` "auto"/"on"/"off"), the rolling ground-contact
+    constraint (on: it applies only to samples with ``/mode`` = 1, so it is a no-op
+    in flight), optional bias states and wheel odometry.  With bias states the accelerometer is fused through h(x) = a − Rᵀg
     + b_a (gravity coupled through the attitude).  Other ``EkfConfig`` fields by
     keyword."""
     if attitude not in ("auto", "on", "off"):
@@ -276,13 +277,15 @@ def evaluation_config(log=None, *, contact: str = "normal", motion: str = "rigid
 
 def evaluate_log(log, *, events: str = "auto", config: EkfConfig | None = None,
                  params: EkfParams | None = None, runner=None, after_s: float = 1.0,
-                 when: str = "after", delay_s: float = 0.0, dtype=None) -> dict[str, Any]:
+                 when: str = "after", delay_s: float = 0.0, dtype=None, event_data=None) -> dict[str, Any]:
     """Run CIO and the IMU-only baseline on every episode of a FlightLog with
     truth (position, velocity, quat) and score them.
 
     ``runner(config, params, inputs, x0, P0) -> EkfOutputs`` defaults to
     ``run_batch``; entry points pass a jitted one.  The initial state is the
-    truth at the first sample (``initial_state``)."""
+    truth at the first sample (``initial_state``).  ``config`` defaults to
+    ``evaluation_config(log)``; ``event_data`` reuses ``log_events(...,
+    return_in_event=True)`` across calls (the detector is the slow part)."""
     tr = log.truth
     missing = [f"/truth/{k}" for k in ("position", "velocity", "quat")
                if tr is None or getattr(tr, k) is None]
@@ -292,7 +295,9 @@ def evaluate_log(log, *, events: str = "auto", config: EkfConfig | None = None,
     params = params or default_params(dtype or jnp.zeros(()).dtype, bias=config.bias)
     dtype = params.Q.dtype
     runner = runner or run_batch
-    collision, normal, used, in_event = log_events(log, events, when=when, return_in_event=True)
+    if event_data is None:   # (collision, normal, source, in_event), e.g. from log_events, to reuse
+        event_data = log_events(log, events, when=when, return_in_event=True)
+    collision, normal, used, in_event = event_data
     if delay_s:
         dt = float(np.median(np.diff(np.asarray(log.time), axis=-1)))
         collision, normal = delay_events(collision, normal, int(round(delay_s / dt)))
