@@ -154,6 +154,8 @@ NORMAL_STD = 0.7
 NORMAL_MEAN = 0.0
 #: σ of the rolling-contact constraint (lateral, off-ground) [m/s]: measured, docs/ekf.md
 GROUND_STD = (0.01, 0.03)
+#: attitude process-noise rate of the bias-state filter [rad²/s] (default_params(bias=True))
+BIAS_Q_ATTITUDE = 1e-6
 #: default random-walk rates of the bias states: (m/s²)²/s and (rad/s)²/s
 ACCEL_BIAS_RW = 1.0e-3
 GYRO_BIAS_RW = 1.0e-5
@@ -173,10 +175,18 @@ def default_params(dtype=jnp.float64, *, Q=None, gyro_std=0.01, accel_std=0.1, a
                    accel_bias_rw=ACCEL_BIAS_RW, gyro_bias_rw=GYRO_BIAS_RW, wheel_std=0.05,
                    wheel_gate=5.0, ground_std=GROUND_STD, ground_gate=np.inf) -> EkfParams:
     """Parameters with robot_localization's default Q and isotropic sensor noise.
-    ``bias=True``: Q is 21×21 (``bias_Q``), for ``EkfConfig(bias=True)``."""
+    ``bias=True``: Q is 21×21 (``bias_Q``), for ``EkfConfig(bias=True)``, and (when
+    ``Q`` is not given) its attitude rate is ``BIAS_Q_ATTITUDE`` instead of
+    robot_localization's 0.03–0.06 rad²/s: without an attitude sensor that random
+    walk would let the tilt absorb the accelerometer bias (docs/ekf.md)."""
     f = lambda v: jnp.asarray(v, dtype=dtype)  # noqa: E731
     eye = jnp.eye(3, dtype=dtype)
-    Q = ros_default_Q(dtype) if Q is None else f(Q)
+    if Q is None:
+        Q = ros_default_Q(dtype)
+        if bias:   # the attitude integrates the rate state: no extra attitude random walk
+            Q = Q.at[ATT, ATT].set(jnp.eye(3, dtype=dtype) * BIAS_Q_ATTITUDE)
+    else:
+        Q = f(Q)
     if bias and Q.shape == (N_STATE, N_STATE):
         Q = bias_Q(Q, dtype, accel_bias_rw, gyro_bias_rw)
     return EkfParams(
