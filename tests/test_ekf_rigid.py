@@ -297,3 +297,32 @@ def test_config_validation_new_options():
         with pytest.raises(ConfigError):
             run_filter(EkfConfig(**bad), default_params(), None, jnp.zeros(15), jnp.eye(15))
     assert imu_only(EkfConfig(wheel=True, ground=True, contact="normal")) == EkfConfig(contact="none")
+
+
+def test_normal_velocity_stats_inflation():
+    """Runs of equal errors (ρ = 1) inflate by the run length; independent errors
+    (ρ ≈ 0) do not."""
+    from cio_jax.ekf._contact_stats import normal_velocity_stats
+
+    rng = np.random.default_rng(0)
+    E, T, L = 2, 4000, 20
+    c = np.zeros((E, T), bool)
+    for e in range(E):
+        for s in range(100, T - L, 200):
+            c[e, s:s + L] = True
+    n = np.zeros((E, T, 3))
+    n[..., 0] = 2.0                                   # not unit: normalised inside
+    v_event = np.zeros((E, T, 3))
+    v_white = np.zeros((E, T, 3))
+    v_white[..., 0] = rng.normal(size=(E, T)) * 0.1
+    for e in range(E):
+        for s in range(100, T - L, 200):
+            v_event[e, s:s + L, 0] = rng.normal() * 0.1
+    se = normal_velocity_stats(c, n, v_event)
+    sw = normal_velocity_stats(c, n, v_white)
+    assert se["n_events"] == sw["n_events"] == 2 * len(range(100, T - L, 200))
+    assert se["updates_per_event"] == L
+    assert se["rho_within_event"] == pytest.approx(1.0, abs=1e-9)
+    assert se["inflation"] == pytest.approx(L)
+    assert sw["rho_within_event"] < 0.2 and sw["inflation"] < 0.2 * L
+    assert se["sigma_n_per_sample"] == pytest.approx(se["rms"] * np.sqrt(L))
