@@ -275,7 +275,9 @@ def _bounce_inputs(n_eps, T, mode="flying", key=0, **kw):
     return d, inputs, x0, P0
 
 
-BOUNCE_PARAMS = dict(gyro_std=0.005, accel_std=0.05, accel_limit=40.0)
+# normal_std: the billiard impacts are inelastic and the truth flags exact, so N̂ᵀv after an
+# impact is ~0: the model-matched σ_n (the library default, 0.7, is measured for detector events)
+BOUNCE_PARAMS = dict(gyro_std=0.005, accel_std=0.05, accel_limit=40.0, normal_std=0.05)
 
 
 @pytest.fixture(scope="module")

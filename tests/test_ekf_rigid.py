@@ -326,3 +326,32 @@ def test_normal_velocity_stats_inflation():
     assert se["inflation"] == pytest.approx(L)
     assert sw["rho_within_event"] < 0.2 and sw["inflation"] < 0.2 * L
     assert se["sigma_n_per_sample"] == pytest.approx(se["rms"] * np.sqrt(L))
+
+
+def test_gradients_through_rigid_bias_wheel_ground_are_finite():
+    """The tuner's view: d(loss)/d(traced parameters) is finite and non-zero with
+    every issue-10 option on."""
+    t, gyr, acc, vel = _rolling_synthetic(T=120)
+    T = t.size
+    coll = np.zeros(T, bool)
+    coll[60:64] = True
+    normal = np.zeros((T, 3))
+    normal[:, 0] = 1.0
+    inp = make_inputs(t, gyr, acc, np.tile([1.0, 0, 0, 0], (T, 1)), coll, normal,
+                      wheel=vel[:, 0] + 0.01, rolling=np.ones(T, bool))
+    cfg = EkfConfig(motion="rigid", contact="normal", use_attitude=True, bias=True, gravity_coupling=True,
+                    wheel=True, ground=True, store_cov=False)
+    x0, P0 = initial_state(np.zeros(3), np.array([1.0, 0, 0, 0]), vel[0], gyr[0], acc[0], bias=True)
+    base = default_params(bias=True)
+
+    def loss(logs):
+        q, vn, vw, rg = logs
+        p = base._replace(Q=jnp.diag(jnp.diag(base.Q) * jnp.exp(q)), var_normal=base.var_normal * jnp.exp(vn),
+                          var_wheel=base.var_wheel * jnp.exp(vw), R_ground=base.R_ground * jnp.exp(rg))
+        _, out = run_filter(cfg, p, inp, x0, P0)
+        return jnp.mean((out.x[:, 6:9] - vel) ** 2)
+
+    g = jax.jit(jax.grad(loss))((jnp.zeros(21), jnp.zeros(()), jnp.zeros(()), jnp.zeros(())))
+    for leaf in g:
+        assert bool(jnp.all(jnp.isfinite(leaf)))
+        assert float(jnp.max(jnp.abs(leaf))) > 0.0
