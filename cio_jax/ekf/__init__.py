@@ -16,19 +16,25 @@ Public API::
     run_batch(config, params, inputs, x0, P0)   E episodes, episode-minor fast path
     initial_state, score, evaluate_log, plot_evaluation   CIO vs IMU-only scoring
     ros_yaml(params, P0=None)                robot_localization YAML parameters
+    evaluation_config(log, ...)              the filter cio evaluate runs (rigid, 1-D normal, AHRS, ground)
+    wheel_speed, wheel_speed_std             rolling wheel odometry from the encoders
+    normal_velocity_stats                    what σ_n should be (truth at the update times)
+    bias_Q, MOTION_MODELS, N_STATE_BIAS, STATE_NAMES_BIAS
 """
 
+from cio_jax.ekf._contact_stats import normal_velocity_stats
+from cio_jax.ekf._wheel import wheel_speed, wheel_speed_std
 from cio_jax.ekf._filter import (
-    CONTACT_MODES, EkfConfig, EkfInputs, EkfOutputs, EkfParams, EkfState, default_params, imu_only,
+    bias_Q, CONTACT_MODES, EkfConfig, EkfInputs, EkfOutputs, EkfParams, EkfState, default_params, imu_only,
     make_ekf, make_inputs, ros_default_Q, run_batch, run_filter,
 )
 from cio_jax.ekf._model import (
-    GRAVITY, N_STATE, ROS_DEFAULT_Q_DIAG, STATE_NAMES, gravity_body, predict_cov, quat_from_rpy,
+    GRAVITY, MOTION_MODELS, N_STATE, N_STATE_BIAS, STATE_NAMES_BIAS, ROS_DEFAULT_Q_DIAG, STATE_NAMES, gravity_body, predict_cov, quat_from_rpy,
     rot_from_rpy, rpy_from_quat, transition, transition_jacobian, wrap_angle,
 )
 from cio_jax.ekf._evaluate import (
-    delay_events, detector_events, evaluate_log, events_from_truth, initial_state, plot_evaluation,
-    score,
+    delay_events, detector_events, evaluate_log, evaluation_config, events_from_truth, initial_state,
+    plot_evaluation, score,
 )
 from cio_jax.ekf._rosyaml import ros_yaml
 from cio_jax.ekf._synthetic import bouncing_log, simulate_bouncing, simulate_model
@@ -42,4 +48,6 @@ __all__ = [
     "wrap_angle", "kalman_update", "simulate_bouncing", "simulate_model", "bouncing_log",
     "delay_events", "detector_events", "evaluate_log", "events_from_truth", "initial_state",
     "plot_evaluation", "run_batch", "score", "ros_yaml",
+    "evaluation_config", "wheel_speed", "wheel_speed_std", "normal_velocity_stats", "bias_Q", "MOTION_MODELS",
+    "N_STATE_BIAS", "STATE_NAMES_BIAS",
 ]
