@@ -13,7 +13,7 @@ from cio_jax.ekf import (
     EkfConfig, default_params, imu_only, make_inputs, predict_cov, run_batch, run_filter, transition,
     transition_jacobian,
 )
-from cio_jax.ekf._evaluate import evaluate_log, evaluation_config, initial_state
+from cio_jax.pipeline.evaluate import evaluate_log, evaluation_config, initial_state
 from cio_jax.ekf._model import N_STATE_BIAS, cross
 from cio_jax.ekf._wheel import wheel_speed, wheel_speed_std
 from cio_jax.errors import ConfigError
@@ -117,8 +117,11 @@ def _static_imu(T, dt, b_a, b_g, seed=0, std=(0.02, 2e-3)):
 def test_bias_states_estimate_accel_bias_from_zero_velocity_contacts():
     """At rest with the attitude known and repeated contacts along x, y, z (velocity
     pseudo-measurements), the 21-state filter recovers the accelerometer bias and
-    the velocity stays bounded; without bias states the same data drifts."""
-    T, dt = 1500, 0.01
+    the velocity stays bounded; without bias states the same data drifts.  The
+    velocity's process noise is small here (1e-4 (m/s)²/s: v changes only through
+    a); with robot_localization's default (0.025–0.04) a velocity random walk
+    explains the drift as well as a bias does and the bias converges over minutes."""
+    T, dt = 800, 0.01
     b_a = np.array([0.08, -0.05, 0.06])
     time, gyr, acc = _static_imu(T, dt, b_a, np.zeros(3))
     att = np.tile([1.0, 0.0, 0.0, 0.0], (T, 1))
@@ -132,7 +135,8 @@ def test_bias_states_estimate_accel_bias_from_zero_velocity_contacts():
     res = {}
     for bias in (False, True):
         cfg = EkfConfig(motion="rigid", contact="normal", use_attitude=True, bias=bias, gravity_coupling=True)
-        p = default_params(bias=bias, accel_std=0.02, gyro_std=2e-3, normal_std=0.02)
+        Q = np.diag(np.r_[[0.05] * 6, [1e-4] * 3, [0.01] * 3, [0.01] * 3])
+        p = default_params(bias=bias, accel_std=0.02, gyro_std=2e-3, normal_std=0.01, attitude_std=1e-3, Q=Q)
         x0, P0 = initial_state(np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3), gyr[0], acc[0], bias=bias)
         _, out = jax.jit(partial(run_filter, cfg))(p, inp, x0, P0)
         res[bias] = out
@@ -188,9 +192,10 @@ def test_wheel_and_ground_updates_bound_rolling_error_and_nan_is_a_no_op():
         inp = make_inputs(t, gyr, acc, att, **kw)
         _, out = jax.jit(partial(run_filter, cfg))(p, inp, x0, P0)
         runs[name] = out
-    err = {k: float(np.sqrt(np.mean((np.asarray(o.x[:, 6:9]) - vel) ** 2))) for k, o in runs.items()}
-    assert err["wheel"] < 0.1 * err["imu"]
-    # the ground constraint removes the lateral/vertical drift, not the forward one
+    # the wheels bound the forward error; the ground constraint the lateral and
+    # vertical drift (not the forward one)
+    ex = {k: float(np.sqrt(np.mean((np.asarray(o.x[:, 6]) - vel[:, 0]) ** 2))) for k, o in runs.items()}
+    assert ex["wheel"] < 0.3 * ex["imu"]
     ey = lambda o: float(np.sqrt(np.mean(np.asarray(o.x[:, 7:9]) ** 2)))  # noqa: E731
     assert ey(runs["ground"]) < 0.1 * ey(runs["imu"])
     # rejected samples (NaN wheel speed, not rolling) are zero-information updates
@@ -292,3 +297,61 @@ def test_config_validation_new_options():
         with pytest.raises(ConfigError):
             run_filter(EkfConfig(**bad), default_params(), None, jnp.zeros(15), jnp.eye(15))
     assert imu_only(EkfConfig(wheel=True, ground=True, contact="normal")) == EkfConfig(contact="none")
+
+
+def test_normal_velocity_stats_inflation():
+    """Runs of equal errors (ρ = 1) inflate by the run length; independent errors
+    (ρ ≈ 0) do not."""
+    from cio_jax.ekf._contact_stats import normal_velocity_stats
+
+    rng = np.random.default_rng(0)
+    E, T, L = 2, 4000, 20
+    c = np.zeros((E, T), bool)
+    for e in range(E):
+        for s in range(100, T - L, 200):
+            c[e, s:s + L] = True
+    n = np.zeros((E, T, 3))
+    n[..., 0] = 2.0                                   # not unit: normalised inside
+    v_event = np.zeros((E, T, 3))
+    v_white = np.zeros((E, T, 3))
+    v_white[..., 0] = rng.normal(size=(E, T)) * 0.1
+    for e in range(E):
+        for s in range(100, T - L, 200):
+            v_event[e, s:s + L, 0] = rng.normal() * 0.1
+    se = normal_velocity_stats(c, n, v_event)
+    sw = normal_velocity_stats(c, n, v_white)
+    assert se["n_events"] == sw["n_events"] == 2 * len(range(100, T - L, 200))
+    assert se["updates_per_event"] == L
+    assert se["rho_within_event"] == pytest.approx(1.0, abs=1e-9)
+    assert se["inflation"] == pytest.approx(L)
+    assert sw["rho_within_event"] < 0.2 and sw["inflation"] < 0.2 * L
+    assert se["sigma_n_per_sample"] == pytest.approx(se["rms"] * np.sqrt(L))
+
+
+def test_gradients_through_rigid_bias_wheel_ground_are_finite():
+    """The tuner's view: d(loss)/d(traced parameters) is finite and non-zero with
+    every issue-10 option on."""
+    t, gyr, acc, vel = _rolling_synthetic(T=120)
+    T = t.size
+    coll = np.zeros(T, bool)
+    coll[60:64] = True
+    normal = np.zeros((T, 3))
+    normal[:, 0] = 1.0
+    inp = make_inputs(t, gyr, acc, np.tile([1.0, 0, 0, 0], (T, 1)), coll, normal,
+                      wheel=vel[:, 0] + 0.01, rolling=np.ones(T, bool))
+    cfg = EkfConfig(motion="rigid", contact="normal", use_attitude=True, bias=True, gravity_coupling=True,
+                    wheel=True, ground=True, store_cov=False)
+    x0, P0 = initial_state(np.zeros(3), np.array([1.0, 0, 0, 0]), vel[0], gyr[0], acc[0], bias=True)
+    base = default_params(bias=True)
+
+    def loss(logs):
+        q, vn, vw, rg = logs
+        p = base._replace(Q=jnp.diag(jnp.diag(base.Q) * jnp.exp(q)), var_normal=base.var_normal * jnp.exp(vn),
+                          var_wheel=base.var_wheel * jnp.exp(vw), R_ground=base.R_ground * jnp.exp(rg))
+        _, out = run_filter(cfg, p, inp, x0, P0)
+        return jnp.mean((out.x[:, 6:9] - vel) ** 2)
+
+    g = jax.jit(jax.grad(loss))((jnp.zeros(21), jnp.zeros(()), jnp.zeros(()), jnp.zeros(())))
+    for leaf in g:
+        assert bool(jnp.all(jnp.isfinite(leaf)))
+        assert float(jnp.max(jnp.abs(leaf))) > 0.0

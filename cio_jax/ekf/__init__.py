@@ -14,18 +14,25 @@ Public API::
     simulate_model, simulate_bouncing, bouncing_log   model-matched synthetic data (labelled)
     run_batch(config, params, inputs, x0, P0)   E episodes, episode-minor fast path
     ros_yaml(params, P0=None)                robot_localization YAML parameters
+    wheel_speed, wheel_speed_std             rolling wheel odometry from the encoders
+    normal_velocity_stats                    what σ_n should be (truth at the update times)
+    bias_Q, MOTION_MODELS, N_STATE_BIAS, STATE_NAMES_BIAS
 
 Evaluation on logs (events_from_truth, delay_events, detector_events, initial_state,
-score, evaluate_log) lives in ``cio_jax.pipeline``.
+score, evaluate_log, evaluation_config: the filter ``cio evaluate`` runs) lives in
+``cio_jax.pipeline``.
 """
 
+from cio_jax.ekf._contact_stats import normal_velocity_stats
+from cio_jax.ekf._wheel import wheel_speed, wheel_speed_std
 from cio_jax.ekf._filter import (
-    CONTACT_MODES, EkfConfig, EkfInputs, EkfOutputs, EkfParams, EkfState, default_params, imu_only,
+    bias_Q, CONTACT_MODES, EkfConfig, EkfInputs, EkfOutputs, EkfParams, EkfState, default_params, imu_only,
     make_ekf, make_inputs, ros_default_Q, run_batch, run_filter,
 )
 from cio_jax.ekf._model import (
-    ATT, VEL, GRAVITY, N_STATE, ROS_DEFAULT_Q_DIAG, STATE_NAMES, gravity_body, predict_cov, quat_from_rpy,
-    rot_from_rpy, rpy_from_quat, transition, transition_jacobian, wrap_angle,
+    ATT, VEL, GRAVITY, MOTION_MODELS, N_STATE, N_STATE_BIAS, STATE_NAMES_BIAS, ROS_DEFAULT_Q_DIAG, STATE_NAMES,
+    gravity_body, predict_cov, quat_from_rpy, rot_from_rpy, rpy_from_quat, transition, transition_jacobian,
+    wrap_angle,
 )
 from cio_jax.ekf._rosyaml import ros_yaml
 from cio_jax.ekf._synthetic import bouncing_log, simulate_bouncing, simulate_model
@@ -38,4 +45,6 @@ __all__ = [
     "quat_from_rpy", "rot_from_rpy", "rpy_from_quat", "transition", "transition_jacobian",
     "wrap_angle", "kalman_update", "simulate_bouncing", "simulate_model", "bouncing_log",
     "run_batch", "ros_yaml",
+    "wheel_speed", "wheel_speed_std", "normal_velocity_stats", "bias_Q", "MOTION_MODELS",
+    "N_STATE_BIAS", "STATE_NAMES_BIAS",
 ]

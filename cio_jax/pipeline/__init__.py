@@ -22,6 +22,7 @@ from cio_jax.pipeline.evaluate import (
     detector_events,
     evaluate,
     evaluate_log,
+    evaluation_config,
     events_from_truth,
     initial_state,
     log_events,
@@ -33,7 +34,7 @@ from cio_jax.pipeline.results import DetectResult, EvaluateResult, event_list, t
 __all__ = [
     "DetectResult", "EvaluateResult", "EVENT_SOURCES", "EstimatorConfig", "detect", "evaluate", "event_list",
     "to_json", "to_jsonable", "EstimatorOutputs", "EstimatorSettings", "EstimatorState",
-    "default_settings", "delay_events", "detector_events", "evaluate_log", "events_from_truth",
+    "default_settings", "delay_events", "detector_events", "evaluate_log", "evaluation_config", "events_from_truth",
     "initial_state", "log_events", "make_estimator", "metrics_json", "plot_evaluation",
     "run_estimators",
 ]
