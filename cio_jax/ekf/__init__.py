@@ -15,7 +15,7 @@ Public API::
     events_from_truth, delay_events, detector_events  collision flags/normals for the filter
     run_batch(config, params, inputs, x0, P0)   E episodes, episode-minor fast path
     initial_state, score, evaluate_log, plot_evaluation   CIO vs IMU-only scoring
-    ros_yaml(params, P0=None)                robot_localization YAML parameters
+    ros_yaml(params, P0=None, layout=), params_from_ros_yaml(text)   robot_localization YAML
 """
 
 from cio_jax.ekf._filter import (
@@ -30,7 +30,7 @@ from cio_jax.ekf._evaluate import (
     delay_events, detector_events, evaluate_log, events_from_truth, initial_state, plot_evaluation,
     score,
 )
-from cio_jax.ekf._rosyaml import ros_yaml
+from cio_jax.ekf._rosyaml import params_from_ros_yaml, ros_yaml
 from cio_jax.ekf._synthetic import bouncing_log, simulate_bouncing, simulate_model
 from cio_jax.ekf._update import UpdateInfo, kalman_update
 
@@ -41,5 +41,5 @@ __all__ = [
     "quat_from_rpy", "rot_from_rpy", "rpy_from_quat", "transition", "transition_jacobian",
     "wrap_angle", "kalman_update", "simulate_bouncing", "simulate_model", "bouncing_log",
     "delay_events", "detector_events", "evaluate_log", "events_from_truth", "initial_state",
-    "plot_evaluation", "run_batch", "score", "ros_yaml",
+    "plot_evaluation", "run_batch", "score", "ros_yaml", "params_from_ros_yaml",
 ]

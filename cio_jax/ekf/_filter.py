@@ -140,7 +140,7 @@ def imu_only(config: EkfConfig) -> EkfConfig:
 def _empty_info(dtype, bshape=()):
     z = jnp.zeros(bshape, dtype)
     f = jnp.zeros(bshape, bool)
-    return UpdateInfo(nis=z, dof=z, accepted=f, bad=f)
+    return UpdateInfo(nis=z, dof=z, accepted=f, bad=f, logdet=z)
 
 
 @trailing_batch

@@ -35,6 +35,8 @@ class UpdateInfo(NamedTuple):
     dof: jnp.ndarray        # number of unmasked components
     accepted: jnp.ndarray   # bool: the update was applied
     bad: jnp.ndarray        # bool: S was not positive definite / finite
+    logdet: jnp.ndarray = 0.0  # log det S over the unmasked components (0 if none or bad):
+                               # with ``nis`` the innovation likelihood (cio_jax.tuning)
 
 
 def _adj_small(S):
@@ -183,6 +185,7 @@ def kalman_update(x, P, innovation, H, R, mask, gate_sigmas, angle_rows=()):
 
     P_new = jax.lax.cond(any_acc, joseph, lambda P, K, D: P, P, K, D)
     dof = jnp.sum(mask, axis=0).astype(P.dtype)
+    logdet = jnp.log(det) if m <= 3 else 2.0 * jnp.sum(jnp.log(jnp.abs(jnp.diagonal(jnp.linalg.cholesky(S)))))
     info = UpdateInfo(nis=jnp.where(any_used & ok, nis, 0.0), dof=dof, accepted=accepted,
-                      bad=any_used & ~ok)
+                      bad=any_used & ~ok, logdet=jnp.where(any_used & ok, logdet, 0.0))
     return x_new, P_new, info

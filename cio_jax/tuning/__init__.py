@@ -1,0 +1,30 @@
+"""Covariance tuning for deployment (issue 11): gradient descent through the EKF
+on its noise parameters, Allan-variance starting values from a static segment,
+and export as robot_localization YAML with a provenance JSON.  See docs/tuning.md.
+
+Public API::
+
+    Spec(tune, q_form, r_form), TUNABLE, LOSSES
+    TuneData, data_from_log(log, ...), data_from_simulation(d, P0=...), data_hash
+    init_theta(spec, params, P0), apply_theta(spec, theta, params, P0)
+    run_terms(config, params, data, ...), loss_from_terms, metrics_from_terms
+    tune(config, data, loss=..., spec=..., ...) -> TuneResult       (optax driver)
+    evaluate_params(config, params, data) -> metrics
+    provenance(result, ...), load_params(path), params_from_noise(noise, base), plot_history
+    allan_noise(time, gyro, accel, ...), plot_allan                   (noise.py)
+    TuningError, NonFiniteLoss
+"""
+
+from cio_jax.tuning.tune import (
+    LOSSES, TUNABLE, NonFiniteLoss, Spec, Terms, TuneData, TuneResult, TuningError, apply_theta,
+    data_from_log, data_from_simulation, data_hash, evaluate_params, init_theta, load_params,
+    loss_from_terms, metrics_from_terms, params_from_noise, plot_history, provenance, run_terms,
+    split_episodes, truth_states, tune,
+)
+
+__all__ = [
+    "LOSSES", "TUNABLE", "NonFiniteLoss", "Spec", "Terms", "TuneData", "TuneResult", "TuningError",
+    "apply_theta", "data_from_log", "data_from_simulation", "data_hash", "evaluate_params", "init_theta",
+    "load_params", "loss_from_terms", "metrics_from_terms", "params_from_noise", "plot_history",
+    "provenance", "run_terms", "split_episodes", "truth_states", "tune",
+]
