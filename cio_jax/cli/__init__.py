@@ -18,6 +18,8 @@ SUBCOMMANDS = (
     "demo",
     "detect",
     "evaluate",
+    "noise",
+    "tune",
     "encoder",
     "import_",
     "sysid",

@@ -45,6 +45,8 @@ def register(subparsers) -> None:
     p.add_argument("--gyro-limit", type=float, default=None, metavar="RADS",
                    help="gyro saturation: samples with |w_i| >= limit are skipped")
     p.add_argument("--episodes", type=int, default=None, metavar="N", help="evaluate the first N episodes")
+    p.add_argument("--params", metavar="tuned.json", default=None,
+                   help="filter parameters from `cio tune` (its provenance JSON); see docs/tuning.md")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
     p.add_argument("--plot", metavar="DIR", default=None, help="write figures into DIR")
     p.set_defaults(func=_run)
@@ -79,6 +81,9 @@ def _run(args) -> int:
     params = default_params(jnp.float64,
                             accel_limit=np.inf if args.accel_limit is None else args.accel_limit,
                             gyro_limit=np.inf if args.gyro_limit is None else args.gyro_limit)
+    if args.params:
+        from cio_jax.tuning import load_params
+        params = load_params(args.params, base=params)[0]
     runner = jax.jit(run_batch, static_argnums=0)
     res = evaluate_log(log, events=args.events, config=config, params=params, runner=runner,
                        when=args.when, delay_s=args.delay)

@@ -18,13 +18,15 @@ Public API::
 from cio_jax.tuning.tune import (
     LOSSES, TUNABLE, NonFiniteLoss, Spec, Terms, TuneData, TuneResult, TuningError, apply_theta,
     data_from_log, data_from_simulation, data_hash, evaluate_params, init_theta, load_params,
-    loss_from_terms, metrics_from_terms, params_from_noise, plot_history, provenance, run_terms,
+    loss_from_terms, metrics_from_terms, pad_time, params_from_noise, plot_history, provenance, run_terms,
     split_episodes, truth_states, tune,
 )
+from cio_jax.tuning.noise import allan_channel, allan_noise, plot_allan
 
 __all__ = [
+    "allan_channel", "allan_noise", "plot_allan",
     "LOSSES", "TUNABLE", "NonFiniteLoss", "Spec", "Terms", "TuneData", "TuneResult", "TuningError",
     "apply_theta", "data_from_log", "data_from_simulation", "data_hash", "evaluate_params", "init_theta",
-    "load_params", "loss_from_terms", "metrics_from_terms", "params_from_noise", "plot_history",
+    "load_params", "loss_from_terms", "metrics_from_terms", "pad_time", "params_from_noise", "plot_history",
     "provenance", "run_terms", "split_episodes", "truth_states", "tune",
 ]

@@ -349,7 +349,7 @@ def _step_terms(state, out, truth_k, params, truth_idx, with_truth):
     return Terms(nll, n_meas, nis, nis_dof, truth_nll, nees, n_truth, vel_se, n_vel, n_bad, n_rej)
 
 
-def _pad_time(data: TuneData, segment: int) -> TuneData:
+def pad_time(data: TuneData, segment: int) -> TuneData:
     """Pad T to a multiple of ``segment`` with zero-information samples (dt = 0,
     NaN sensors, no collision, NaN truth): the filter passes them bit for bit."""
     T = data.inputs.dt.shape[1]
@@ -397,7 +397,7 @@ def run_terms(config: EkfConfig, params: EkfParams, data: TuneData, *, P0=None, 
     T = data.inputs.dt.shape[1]
     if segment and T > segment:
         if T % segment:
-            raise TuningError(f"segment: T={T} is not a multiple of segment={segment} (pad with _pad_time)")
+            raise TuningError(f"segment: T={T} is not a multiple of segment={segment} (pad with pad_time)")
         nseg = T // segment
         seq = jax.tree_util.tree_map(lambda a: jnp.reshape(a, (nseg, segment) + a.shape[1:]), seq)
 
@@ -412,7 +412,14 @@ def run_terms(config: EkfConfig, params: EkfParams, data: TuneData, *, P0=None, 
 
 
 def loss_from_terms(loss: str, t: Terms, n_truth_states: int):
-    """Scalar loss from summed ``Terms`` (see module doc)."""
+    """Scalar loss from summed ``Terms`` (see module doc).  NaN when the filter
+    reported any bad step (non-PD S, non-finite P): its masked updates would
+    otherwise drop out of the sums and hide the failure."""
+    val = _loss_value(loss, t, n_truth_states)
+    return jnp.where(jnp.sum(t.n_bad) > 0, jnp.nan, val)
+
+
+def _loss_value(loss: str, t: Terms, n_truth_states: int):
     s = lambda a: jnp.sum(a)  # noqa: E731
     if loss == "nll":
         return s(t.nll) / jnp.maximum(s(t.n_meas), 1.0)
@@ -495,7 +502,7 @@ def split_episodes(n: int, validation: float, seed: int = 0):
 
 @functools.lru_cache(maxsize=32)
 def _compiled(config, spec, loss, truth_idx, segment, optimizer, lr, steps):
-    """Jitted (value_and_grad step, evaluation) for the static settings."""
+    """(optax transformation, jitted optimiser step) for the static settings."""
     n_truth = len(truth_idx)
     with_truth = loss in ("truth-nll", "nees")
 
@@ -503,10 +510,6 @@ def _compiled(config, spec, loss, truth_idx, segment, optimizer, lr, steps):
         params, P0 = apply_theta(spec, theta, base, None)
         t = run_terms(config, params, data, P0=P0, truth_idx=truth_idx, with_truth=with_truth, segment=segment)
         return loss_from_terms(loss, t, n_truth)
-
-    def evaluate(theta, base, data):
-        params, P0 = apply_theta(spec, theta, base, None)
-        return run_terms(config, params, data, P0=P0, truth_idx=truth_idx, with_truth=True, segment=0)
 
     if optimizer == "adam":
         sched = optax.cosine_decay_schedule(lr, max(steps, 1), alpha=0.05)
@@ -526,7 +529,7 @@ def _compiled(config, spec, loss, truth_idx, segment, optimizer, lr, steps):
             return optax.apply_updates(theta, upd), opt_state, val, g
     else:
         raise TuningError(f"--optimizer: expected adam or lbfgs, got {optimizer!r}")
-    return opt, jax.jit(step), jax.jit(evaluate), jax.jit(objective)
+    return opt, jax.jit(step)
 
 
 def _finite_tree(tree) -> bool:
@@ -569,12 +572,12 @@ def tune(config: EkfConfig, data: TuneData, *, loss: str = "nll", spec: Spec = S
     if P0 is None and "P0" in spec.tune:
         P0 = data.P0[0]
     theta = init_theta(spec, base, P0)
-    data = _pad_time(data, segment) if segment else data
+    data = pad_time(data, segment) if segment else data
     tr_idx, va_idx = split_episodes(data.n_episodes, validation, seed)
     train = data.take(tr_idx)
     valid = data.take(va_idx) if len(va_idx) else None
     b = min(batch, len(tr_idx)) if optimizer == "adam" else len(tr_idx)
-    opt, step_fn, eval_fn, obj_fn = _compiled(config, spec, loss, truth_idx, segment, optimizer, float(lr), int(steps))
+    opt, step_fn = _compiled(config, spec, loss, truth_idx, segment, optimizer, float(lr), int(steps))
     opt_state = opt.init(theta)
     rng = np.random.default_rng(seed + 1)
     n_truth = len(truth_idx)
@@ -582,10 +585,13 @@ def tune(config: EkfConfig, data: TuneData, *, loss: str = "nll", spec: Spec = S
     hist = {"step": [], "loss_train": [], "eval_step": [], "eval_train": [], "eval_validation": []}
     n_evals = 0
 
+    runner = _eval_runner(config, truth_idx)
+
     def full_loss(th, d):
         nonlocal n_evals
         n_evals += d.n_episodes
-        return float(loss_from_terms(loss, eval_fn(th, base, d), n_truth))
+        params, P0t = apply_theta(spec, th, base, None)
+        return float(loss_from_terms(loss, runner(params, d, P0t), n_truth))
 
     best = {"theta": theta, "score": np.inf, "step": 0}
     bad_evals = 0
@@ -606,7 +612,8 @@ def tune(config: EkfConfig, data: TuneData, *, loss: str = "nll", spec: Spec = S
         score = lv if valid is not None else lt
         if not np.isfinite(score):
             raise NonFiniteLoss(f"{'validation' if valid is not None else 'training'} loss is {score} at step {k} "
-                                f"(loss {loss}); stopped, last finite parameters in .result", snapshot(k))
+                                f"(loss {loss}): NaN/Inf in the filter or a step it flagged bad (non-PD S, "
+                                "non-finite P); stopped, last finite parameters in .result", snapshot(k))
         improved = (not np.isfinite(best["score"])) or score < best["score"] - 1e-4 * abs(best["score"])
         if improved:
             best.update(theta=th, score=score, step=k)
@@ -630,8 +637,9 @@ def tune(config: EkfConfig, data: TuneData, *, loss: str = "nll", spec: Spec = S
         val = float(val)
         if not np.isfinite(val) or not _finite_tree(g):
             what = "loss" if not np.isfinite(val) else "gradient"
-            raise NonFiniteLoss(f"training {what} is non-finite ({val}) at step {k} (loss {loss}); stopped, "
-                                "last finite parameters in .result", snapshot(k))
+            raise NonFiniteLoss(f"training {what} is non-finite ({val}) at step {k} (loss {loss}): NaN/Inf in the "
+                                "filter or a step it flagged bad (non-PD S, non-finite P); stopped, last finite "
+                                "parameters in .result", snapshot(k))
         theta = new_theta
         hist["step"].append(k)
         hist["loss_train"].append(val)
@@ -662,9 +670,10 @@ def evaluate_params(config: EkfConfig, params: EkfParams, data: TuneData, *, P0=
 
 @functools.lru_cache(maxsize=32)
 def _eval_runner(config, truth_idx):
-    f = jax.jit(lambda params, data, P0: run_terms(config, params, data, P0=P0, truth_idx=truth_idx,
-                                                   with_truth=True))
-    return lambda params, data, P0: f(params, data, P0)
+    """Jitted forward pass → ``Terms`` (shared by the driver's evaluations and
+    ``evaluate_params``: one compilation per data shape; P0 None or (n, n))."""
+    return jax.jit(lambda params, data, P0: run_terms(config, params, data, P0=P0, truth_idx=truth_idx,
+                                                      with_truth=True))
 
 
 # --------------------------------------------------------------------------- starting values

@@ -1,0 +1,93 @@
+"""``cio noise``: IMU noise from a static segment (Allan deviation).
+
+    cio noise LOG.h5 --static START:END [--episode I] [--out noise.json] [--json] [--plot DIR]
+
+Computes the overlapping Allan deviation of the three gyro and three
+accelerometer channels over ``START ≤ t < END`` (seconds on the log's time axis)
+of one episode, reads off the angle/velocity random walk (slope −½), the bias
+instability (the minimum) and the rate random walk (slope +½, when the segment
+is long enough), and turns them into the EKF's R_gyro, R_accel and lower bounds
+on the Q rates of the rate and acceleration states.  ``--out`` writes the JSON
+that ``cio tune --init`` reads.  See docs/tuning.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from cio_jax.errors import CLIError
+
+
+def _segment(text: str):
+    try:
+        a, b = text.split(":")
+        return float(a), float(b)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected START:END in seconds (e.g. 0:60), got {text!r}") from None
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "noise", help="IMU noise from a static segment: Allan deviation -> R and Q rates (cio tune --init)",
+        description=__doc__.split("\n")[0] + "  See docs/tuning.md.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("log", metavar="LOG.h5", help="flight log (cio_jax.flightlog schema)")
+    p.add_argument("--static", type=_segment, required=True, metavar="START:END",
+                   help="the static (motionless) segment, seconds on the log's time axis")
+    p.add_argument("--episode", type=int, default=0, metavar="I", help="which episode of a batch")
+    p.add_argument("--out", metavar="noise.json", default=None, help="write the result as JSON")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--plot", metavar="DIR", default=None, help="write the Allan deviation plot into DIR")
+    p.set_defaults(func=_run)
+
+
+def _run(args) -> int:
+    import numpy as np
+
+    from cio_jax.cli._common import print_json, to_jsonable
+    from cio_jax.io import read_log
+    from cio_jax.tuning.noise import allan_noise, plot_allan
+
+    log = read_log(args.log)
+    if not 0 <= args.episode < log.n_episodes:
+        raise CLIError(f"--episode: expected 0 <= I < {log.n_episodes}, got {args.episode}")
+    e = args.episode
+    start, end = args.static
+    res = allan_noise(np.asarray(log.time)[e], np.asarray(log.gyro)[e], np.asarray(log.accel)[e],
+                      start=start, end=end)
+    res["log"] = str(args.log)
+    res["episode"] = e
+    if args.plot:
+        res["plots"] = plot_allan(res, args.plot)
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(to_jsonable(res), f, indent=2)
+    if args.json:
+        print_json({k: v for k, v in res.items() if k != "channels"} | {"out": args.out})
+        return 0
+    s = res["summary"]
+    print(f"{args.log} episode {e}: static {start:g}-{end:g} s, {res['channels']['gyro_x']['n_samples']} samples "
+          f"at {res['rate_hz']:.1f} Hz")
+    fmt = lambda v: "   n/a   " if v is None else f"{v:9.3g}"  # noqa: E731
+    print(f"{'':38s}{'x':>9s}{'y':>9s}{'z':>9s}")
+    for label, key in (("angle random walk [rad/sqrt(s)]", "angle_random_walk_rad_per_sqrt_s"),
+                       ("gyro bias instability [rad/s]", "gyro_bias_instability_rad_per_s"),
+                       ("gyro rate random walk [rad/s/sqrt(s)]", "gyro_rate_random_walk"),
+                       ("velocity random walk [m/s/sqrt(s)]", "velocity_random_walk_m_per_s_per_sqrt_s"),
+                       ("accel bias instability [m/s2]", "accel_bias_instability_m_per_s2"),
+                       ("accel rate random walk [m/s2/sqrt(s)]", "accel_rate_random_walk")):
+        print(f"{label:38s}" + "".join(fmt(v) for v in s[key]))
+    k = res["ekf"]
+    print("EKF: R_gyro diag " + ", ".join(f"{v:.3g}" for v in k["R_gyro"]) + " (rad/s)^2; R_accel diag "
+          + ", ".join(f"{v:.3g}" for v in k["R_accel"]) + " (m/s^2)^2")
+    print("     Q rate lower bounds: rates " + ", ".join(f"{v:.3g}" for v in k["Q_rate"]) + "; accelerations "
+          + ", ".join(f"{v:.3g}" for v in k["Q_accel"]))
+    for p in res.get("plots", []):
+        print("wrote", p)
+    if args.out:
+        print("wrote", args.out, "(cio tune --init)")
+    return 0
+
+
+__all__ = ["register"]

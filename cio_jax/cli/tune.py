@@ -1,0 +1,231 @@
+"""``cio tune``: tune the EKF's noise covariances by gradient descent, export them.
+
+    cio tune LOG.h5 [--loss nll|truth-nll|mse|nees|nis] [--tune Q,R_accel,...]
+             [--validation 0.2] [--steps N] [--init noise.json] [--out tuned.yaml]
+             [--layout ros2|ros1] [--json] [--plot DIR]
+
+Backpropagates through the EKF (``cio_jax.tuning``) with optax and keeps the
+parameters with the best held-out validation loss.  ``--loss nll`` (default)
+needs no truth (innovation likelihood); ``truth-nll``, ``mse``, ``nees`` need
+/truth.  ``--out X.yaml`` writes robot_localization parameters (ROS 2 or ROS 1
+layout) and ``X.json`` beside it: every tuned value, the loss, the split, the
+data's hash and the package versions; ``cio evaluate LOG.h5 --params X.json``
+reads it.  Runs in float64 unless ``--float32``.  See docs/tuning.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+from cio_jax.errors import CLIError
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "tune", help="tune Q, R and collision noise by gradient descent; export robot_localization YAML",
+        description=__doc__.split("\n")[0] + "  See docs/tuning.md.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("log", metavar="LOG.h5", help="flight log (cio_jax.flightlog schema)")
+    p.add_argument("--loss", choices=("nll", "truth-nll", "mse", "nees", "nis"), default="nll",
+                   help="nll: innovation likelihood (no truth); truth-nll, mse, nees: need /truth; nis: consistency")
+    p.add_argument("--tune", default="Q,R_gyro,R_accel", metavar="NAMES",
+                   help="comma-separated: Q, R_gyro, R_accel, R_attitude, R_contact, var_normal, P0")
+    p.add_argument("--q-form", choices=("diag", "chol"), default="diag",
+                   help="Q as a log-diagonal or per-3x3-block Cholesky factor")
+    p.add_argument("--r-form", choices=("diag", "chol"), default="diag", help="R_* likewise")
+    p.add_argument("--validation", type=float, default=0.2, metavar="F", help="held-out fraction of episodes")
+    p.add_argument("--steps", type=int, default=200, metavar="N", help="optimiser steps (at most)")
+    p.add_argument("--batch", type=int, default=32, metavar="E", help="episodes per Adam minibatch")
+    p.add_argument("--lr", type=float, default=0.05, help="Adam peak learning rate (cosine decay), on log-variances")
+    p.add_argument("--optimizer", choices=("adam", "lbfgs"), default="adam",
+                   help="adam: minibatches; lbfgs: the whole training set each step")
+    p.add_argument("--eval-every", type=int, default=10, metavar="K", help="validation every K steps")
+    p.add_argument("--patience", type=int, default=5, metavar="P",
+                   help="early stop after P validations without improvement")
+    p.add_argument("--segment", type=int, default=100, metavar="S",
+                   help="jax.checkpoint segment length in steps (memory ~ T/S + S filter states)")
+    p.add_argument("--init", metavar="noise.json", default=None,
+                   help="start from `cio noise`'s R_gyro, R_accel and Q-rate bounds")
+    p.add_argument("--contact", choices=("parallel", "normal", "none"), default="parallel",
+                   help="collision pseudo-measurement of the tuned filter")
+    p.add_argument("--attitude", choices=("auto", "on", "off"), default="auto",
+                   help="fuse /imu/attitude (auto: when the log has it)")
+    p.add_argument("--events", choices=("auto", "truth", "detector"), default="auto",
+                   help="collision source (as cio evaluate); auto without collision truth or encoders: none")
+    p.add_argument("--ekf", action="append", default=[], metavar="KEY=VALUE",
+                   help="any other static EkfConfig option (repeatable), e.g. --ekf gravity_coupling=true")
+    p.add_argument("--episodes", type=int, default=None, metavar="N", help="use the first N episodes")
+    p.add_argument("--seed", type=int, default=0, help="split and minibatch seed")
+    p.add_argument("--float32", action="store_true", help="run in float32 (default float64)")
+    p.add_argument("--out", metavar="tuned.yaml", default=None,
+                   help="write robot_localization YAML here and the provenance JSON beside it (.json)")
+    p.add_argument("--layout", choices=("ros2", "ros1"), default="ros2", help="YAML layout")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--plot", metavar="DIR", default=None, help="write the train/validation curves into DIR")
+    p.set_defaults(func=_run)
+
+
+def _coerce(key: str, text: str, default):
+    if isinstance(default, bool):
+        if text.lower() in ("1", "true", "yes", "on"):
+            return True
+        if text.lower() in ("0", "false", "no", "off"):
+            return False
+        raise CLIError(f"--ekf {key}: expected true or false, got {text!r}")
+    for typ in (int, float):
+        if isinstance(default, typ):
+            try:
+                return typ(text)
+            except ValueError:
+                raise CLIError(f"--ekf {key}: expected {typ.__name__}, got {text!r}") from None
+    return text
+
+
+def ekf_config(pairs, **fixed):
+    """EkfConfig from fixed fields plus ``KEY=VALUE`` strings (types from the defaults)."""
+    from cio_jax.ekf import EkfConfig
+
+    cfg = EkfConfig(**{k: v for k, v in fixed.items() if k in EkfConfig._fields})
+    defaults = EkfConfig()
+    for item in pairs:
+        if "=" not in item:
+            raise CLIError(f"--ekf: expected KEY=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        k = k.strip().replace("-", "_")
+        if k not in EkfConfig._fields:
+            raise CLIError(f"--ekf {k}: not an EkfConfig option (expected one of {', '.join(EkfConfig._fields)})")
+        cfg = cfg._replace(**{k: _coerce(k, v.strip(), getattr(defaults, k))})
+    return cfg
+
+
+def _run(args) -> int:
+    import numpy as np
+
+    from cio_jax.cli._common import enable_x64, print_json, progress_bar
+
+    if not args.float32:
+        enable_x64()
+    import jax.numpy as jnp
+
+    from cio_jax.ekf import default_params, ros_yaml
+    from cio_jax.io import read_log
+    from cio_jax.tuning import (
+        NonFiniteLoss, Spec, data_from_log, data_hash, pad_time, evaluate_params, params_from_noise, plot_history,
+        provenance, tune,
+    )
+
+    for flag, v, lo in (("--steps", args.steps, 1), ("--batch", args.batch, 1), ("--eval-every", args.eval_every, 1),
+                        ("--patience", args.patience, 1), ("--segment", args.segment, 0)):
+        if v < lo:
+            raise CLIError(f"{flag}: expected an integer >= {lo}, got {v}")
+    if args.episodes is not None and args.episodes < 1:
+        raise CLIError(f"--episodes: expected an integer >= 1, got {args.episodes}")
+    if not (np.isfinite(args.lr) and args.lr > 0):
+        raise CLIError(f"--lr: expected a finite number > 0, got {args.lr}")
+    if args.out and not args.out.endswith((".yaml", ".yml")):
+        raise CLIError(f"--out: expected a .yaml path (the .json is written beside it), got {args.out!r}")
+    dtype = jnp.float32 if args.float32 else jnp.float64
+    log = read_log(args.log)
+    if args.episodes is not None:
+        log = log.episodes(slice(0, args.episodes))
+    use_att = {"auto": log.attitude is not None, "on": True, "off": False}[args.attitude]
+    if use_att and log.attitude is None:
+        raise CLIError("--attitude on: the log has no /imu/attitude")
+    config = ekf_config(args.ekf, contact=args.contact, use_attitude=use_att)
+    spec = Spec(tuple(s.strip() for s in args.tune.split(",") if s.strip()), args.q_form, args.r_form)
+    base = default_params(dtype)
+    if args.init:
+        try:
+            with open(args.init) as f:
+                noise = json.load(f)
+        except (OSError, json.JSONDecodeError) as e:
+            raise CLIError(f"--init: cannot read {args.init} as JSON ({e})") from None
+        base = params_from_noise(noise, base)
+    data = data_from_log(log, events=args.events, dtype=dtype)
+    if args.segment:
+        data = pad_time(data, args.segment)   # zero-information samples (as tune does): one compiled shape
+    upd, close = progress_bar(args.steps, "tune", enabled=not args.json)
+
+    def cb(rec):
+        upd(1)
+
+    try:
+        res = tune(config, data, loss=args.loss, spec=spec, base=base, steps=args.steps, batch=args.batch, lr=args.lr,
+                   optimizer=args.optimizer, validation=args.validation, seed=args.seed, eval_every=args.eval_every,
+                   patience=args.patience, segment=args.segment, callback=cb)
+    except NonFiniteLoss as e:
+        close()
+        raise CLIError(str(e)) from None
+    close()
+    held = data.take(res.validation_idx) if len(res.validation_idx) else data.take(res.train_idx)
+    m_tuned = evaluate_params(config, res.params, held, P0=res.P0, truth_idx=res.truth_idx)
+    m_def = evaluate_params(config, base, held, truth_idx=res.truth_idx)
+    h = res.history
+    i = h["eval_step"].index(res.best_step)
+    out = {
+        "log": str(args.log), "loss": args.loss, "tuned": list(spec.tune), "optimizer": args.optimizer,
+        "loss_train": h["eval_train"][i], "loss_validation": h["eval_validation"][i],
+        "loss_train_initial": h["eval_train"][0], "loss_validation_initial": h["eval_validation"][0],
+        "best_step": res.best_step, "steps_run": res.n_steps_run, "stopped_early": res.stopped_early,
+        "n_train": int(len(res.train_idx)), "n_validation": int(len(res.validation_idx)),
+        "metrics_on": "validation" if len(res.validation_idx) else "training",
+        "nll_validation_tuned": m_tuned["nll"], "nll_validation_default": m_def["nll"],
+        "nis_per_dof_validation_tuned": m_tuned["nis_per_dof"], "nis_per_dof_validation_default": m_def["nis_per_dof"],
+        "vel_rmse_validation_tuned": m_tuned.get("vel_rmse"), "vel_rmse_validation_default": m_def.get("vel_rmse"),
+        "anees_validation": m_tuned.get("anees"), "anees_validation_default": m_def.get("anees"),
+        "anees_dof": m_tuned.get("anees_dof"), "anees_bounds": m_tuned.get("anees_bounds"),
+        "n_bad_steps_validation": m_tuned["n_bad_steps"],
+        "wall_s": res.wall_s, "filter_episode_evals": res.n_filter_evals,
+        "Q_diag": np.diag(np.asarray(res.params.Q)).tolist(),
+        "R_gyro_diag": np.diag(np.asarray(res.params.R_gyro)).tolist(),
+        "R_accel_diag": np.diag(np.asarray(res.params.R_accel)).tolist(),
+    }
+    files = []
+    if args.plot:
+        files += plot_history(res, args.plot)
+    if args.out:
+        prov = provenance(res, data=None, source=os.path.abspath(args.log), data_sha256=data_hash(data),
+                          metrics={"tuned": m_tuned, "default": m_def, "on": out["metrics_on"]})
+        prov["data"].update(n_episodes=data.n_episodes, n_steps=int(data.inputs.dt.shape[1]))
+        jpath = os.path.splitext(args.out)[0] + ".json"
+        P0 = res.P0 if res.P0 is not None else np.asarray(data.P0[0])
+        header = (f"cio tune {os.path.basename(args.log)}: loss {args.loss}, tuned {','.join(spec.tune)}, "
+                  f"validation {out['loss_validation']}\nprovenance: {os.path.basename(jpath)} "
+                  f"(data sha256 {prov['data']['sha256'][:16]}...)")
+        rate = 1.0 / float(np.median(np.diff(np.asarray(log.time)[0]))) if log.n_steps > 1 else 100.0
+        with open(args.out, "w") as f:
+            f.write(ros_yaml(res.params, P0, layout=args.layout, use_attitude=use_att, frequency=round(rate, 3),
+                             header=header))
+        from cio_jax.cli._common import to_jsonable
+        with open(jpath, "w") as f:
+            json.dump(to_jsonable(prov), f, indent=2, allow_nan=False, default=str)
+        files += [args.out, jpath]
+    out["files"] = files
+    if args.json:
+        print_json(out)
+        return 0
+    f4 = lambda v: "n/a" if v is None else f"{v:.4g}"  # noqa: E731
+    print(f"{args.log}: tuned {','.join(spec.tune)} by {args.optimizer} on loss {args.loss}: "
+          f"{out['n_train']} training / {out['n_validation']} validation episodes, "
+          f"{res.n_steps_run} steps{' (early stop)' if res.stopped_early else ''}, best at step {res.best_step}, "
+          f"{res.wall_s:.1f} s")
+    print(f"  loss: training {f4(out['loss_train_initial'])} -> {f4(out['loss_train'])}, "
+          f"validation {f4(out['loss_validation_initial'])} -> {f4(out['loss_validation'])}")
+    print(f"  on the {out['metrics_on']} episodes          default     tuned")
+    for label, a, b in (("innovation NLL / measurement", m_def["nll"], m_tuned["nll"]),
+                        ("NIS per dof (1 = consistent)", m_def["nis_per_dof"], m_tuned["nis_per_dof"]),
+                        ("velocity RMSE [m/s]", m_def.get("vel_rmse"), m_tuned.get("vel_rmse")),
+                        ("ANEES", m_def.get("anees"), m_tuned.get("anees"))):
+        print(f"  {label:34s}{f4(a):>10s}{f4(b):>10s}")
+    if out["anees_bounds"]:
+        lo, hi = out["anees_bounds"]
+        print(f"  ANEES over {out['anees_dof']} states; 95 % bounds for the average of {len(held.x0)} episodes: "
+              f"[{lo:.3g}, {hi:.3g}]")
+    for p in files:
+        print("wrote", p)
+    return 0
+
+
+__all__ = ["register", "ekf_config"]

@@ -1,0 +1,164 @@
+"""IMU noise from a static segment: Allan deviation (``allantools``) and the
+random-walk coefficients read off it, turned into the EKF's R and Q.
+
+For a rate signal y (gyro, rad/s; accelerometer, m/s²) sampled at f_s = 1/dt,
+the overlapping Allan deviation σ(τ) (IEEE Std 952 / 1293) has, on log–log axes:
+
+* slope −½: white noise, σ(τ) = N/√τ.  N is the angle random walk (gyro,
+  rad/s/√Hz = rad/√s) or velocity random walk (accelerometer, m/s/√s).  Read off
+  as the median of σ(τ)√τ over the octave taus whose local slope is within
+  ±0.15 of −½ (at least the two shortest taus if none).
+* the minimum: bias instability B = σ_min / 0.664 (flicker floor, at τ_B).
+* slope +½: rate random walk K, σ(τ) = K √(τ/3) (rad/s/√s, m/s²/√s): the
+  median of σ(τ)√(3/τ) over taus after the minimum with local slope within
+  ±0.15 of +½; ``None`` if the segment is too short to show it.
+
+Into the filter (robot_localization's model has no bias state: ω and a are
+states driven by Q):
+
+* R_gyro = N_g² / dt, R_accel = N_a² / dt (per-sample variance of white noise of
+  density N at the sample rate);
+* Q_rate, Q_accel (the rate/acceleration states' process-noise rates) at least
+  K² — the sensor's own bias wander, which the rate state must absorb.  Without a
+  resolved K, the random walk that meets the bias-instability floor at τ_B,
+  K_B = B·0.664·√(3/τ_B), is used, flagged ``"from": "bias_instability"``.
+  These are lower bounds: the vehicle's own motion needs more, which ``cio tune``
+  finds.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from cio_jax.errors import CioError
+
+
+def _slopes(taus, adev):
+    lt, la = np.log(taus), np.log(adev)
+    s = np.gradient(la, lt) if len(taus) > 1 else np.zeros_like(lt)
+    return s
+
+
+def allan_channel(y, rate: float) -> dict[str, Any]:
+    """Allan analysis of one channel (1-D rate samples at ``rate`` Hz)."""
+    import allantools
+
+    y = np.asarray(y, float)
+    y = y[np.isfinite(y)]
+    if y.size < 16:
+        raise CioError(f"--static: the segment has {y.size} finite samples; the Allan deviation needs >= 16")
+    taus, adev, aerr, n = allantools.oadev(y, rate=rate, data_type="freq", taus="octave")
+    ok = np.isfinite(adev) & (adev > 0)
+    taus, adev, aerr = taus[ok], adev[ok], aerr[ok]
+    if taus.size < 2:
+        raise CioError("--static: the segment is too short or constant (fewer than 2 Allan taus)")
+    s = _slopes(taus, adev)
+    imin = int(np.argmin(adev))
+    white = np.nonzero((np.abs(s + 0.5) < 0.15) & (np.arange(taus.size) <= max(imin, 1)))[0]
+    if white.size == 0:
+        white = np.arange(min(2, taus.size))
+    N = float(np.median(adev[white] * np.sqrt(taus[white])))
+    B = float(adev[imin] / 0.664)
+    tau_B = float(taus[imin])
+    rrw = np.nonzero((np.abs(s - 0.5) < 0.15) & (np.arange(taus.size) > imin))[0]
+    K = float(np.median(adev[rrw] * np.sqrt(3.0 / taus[rrw]))) if rrw.size else None
+    return {"taus": taus.tolist(), "adev": adev.tolist(), "adev_err": aerr.tolist(),
+            "white": N, "white_taus": taus[white].tolist(), "bias_instability": B, "tau_bias_instability": tau_B,
+            "rate_random_walk": K, "rrw_taus": taus[rrw].tolist(),
+            "std": float(np.std(y)), "mean": float(np.mean(y)), "n_samples": int(y.size)}
+
+
+def allan_noise(time, gyro, accel, *, start: float, end: float) -> dict[str, Any]:
+    """Allan analysis of the static segment ``start ≤ t < end`` (seconds, on the
+    log's own time axis) of one episode: ``time`` (T,), ``gyro``/``accel`` (T, 3).
+    Returns a JSON-able dict: per channel ("gyro_x" … "accel_z") the Allan curve
+    and coefficients; ``"ekf"``: R_gyro, R_accel (3 variances), Q_rate, Q_accel
+    (3 rates, lower bounds) for ``cio tune --init``."""
+    t = np.asarray(time, float)
+    if not (np.isfinite(start) and np.isfinite(end) and end > start):
+        raise CioError(f"--static: expected START:END with END > START (seconds), got {start}:{end}")
+    sel = (t >= start) & (t < end)
+    if sel.sum() < 16:
+        raise CioError(f"--static {start:g}:{end:g}: selects {int(sel.sum())} samples of a log spanning "
+                       f"[{t[0]:g}, {t[-1]:g}] s; need >= 16")
+    dts = np.diff(t[sel])
+    dt = float(np.median(dts))
+    if not dt > 0:
+        raise CioError("time: the static segment has no positive sample interval")
+    if np.max(np.abs(dts - dt)) > 0.1 * dt:
+        irregular = True
+    else:
+        irregular = False
+    rate = 1.0 / dt
+    out: dict[str, Any] = {"segment": [float(start), float(end)], "dt": dt, "rate_hz": rate,
+                           "irregular_sampling": irregular, "channels": {}}
+    g, a = np.asarray(gyro, float)[sel], np.asarray(accel, float)[sel]
+    for name, arr in (("gyro", g), ("accel", a)):
+        for i, ax in enumerate("xyz"):
+            out["channels"][f"{name}_{ax}"] = allan_channel(arr[:, i], rate)
+    ch = out["channels"]
+
+    def q_of(name):
+        vals, src = [], []
+        for ax in "xyz":
+            c = ch[f"{name}_{ax}"]
+            if c["rate_random_walk"] is not None:
+                vals.append(c["rate_random_walk"] ** 2)
+                src.append("rate_random_walk")
+            else:
+                kb = c["bias_instability"] * 0.664 * np.sqrt(3.0 / c["tau_bias_instability"])
+                vals.append(float(kb ** 2))
+                src.append("bias_instability")
+        return vals, src
+
+    qr, sr = q_of("gyro")
+    qa, sa = q_of("accel")
+    out["ekf"] = {
+        "R_gyro": [ch[f"gyro_{ax}"]["white"] ** 2 / dt for ax in "xyz"],
+        "R_accel": [ch[f"accel_{ax}"]["white"] ** 2 / dt for ax in "xyz"],
+        "Q_rate": qr, "Q_rate_from": sr, "Q_accel": qa, "Q_accel_from": sa,
+    }
+    out["summary"] = {
+        "angle_random_walk_rad_per_sqrt_s": [ch[f"gyro_{ax}"]["white"] for ax in "xyz"],
+        "velocity_random_walk_m_per_s_per_sqrt_s": [ch[f"accel_{ax}"]["white"] for ax in "xyz"],
+        "gyro_bias_instability_rad_per_s": [ch[f"gyro_{ax}"]["bias_instability"] for ax in "xyz"],
+        "accel_bias_instability_m_per_s2": [ch[f"accel_{ax}"]["bias_instability"] for ax in "xyz"],
+        "gyro_rate_random_walk": [ch[f"gyro_{ax}"]["rate_random_walk"] for ax in "xyz"],
+        "accel_rate_random_walk": [ch[f"accel_{ax}"]["rate_random_walk"] for ax in "xyz"],
+    }
+    return out
+
+
+def plot_allan(result: dict, outdir, *, prefix: str = "") -> list[str]:
+    """Allan deviation of the six channels with the fitted −½ (white) and +½
+    (rate random walk) lines and the bias-instability floor."""
+    import os
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    os.makedirs(outdir, exist_ok=True)
+    fig, axs = plt.subplots(1, 2, figsize=(11, 4.2))
+    for ax, name, unit in ((axs[0], "gyro", "rad/s"), (axs[1], "accel", "m/s²")):
+        for i, a in enumerate("xyz"):
+            c = result["channels"][f"{name}_{a}"]
+            t = np.asarray(c["taus"])
+            ax.loglog(t, c["adev"], f"C{i}o-", ms=3, label=f"{name} {a}")
+            ax.loglog(t, c["white"] / np.sqrt(t), f"C{i}:", lw=0.8)
+            ax.axhline(c["bias_instability"] * 0.664, color=f"C{i}", lw=0.5, ls="--")
+            if c["rate_random_walk"] is not None:
+                ax.loglog(t, c["rate_random_walk"] * np.sqrt(t / 3.0), f"C{i}-.", lw=0.8)
+        ax.set_xlabel("τ [s]")
+        ax.set_ylabel(f"Allan deviation [{unit}]")
+        ax.set_title(f"{name}: dotted N/√τ, dashed 0.664·B, dash-dot K√(τ/3)", fontsize=9)
+        ax.legend(fontsize=8)
+        ax.grid(True, which="both", lw=0.3)
+    fig.tight_layout()
+    p = os.path.join(outdir, f"{prefix}allan.png")
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    return [p]

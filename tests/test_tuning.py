@@ -1,0 +1,190 @@
+"""cio_jax.tuning: covariance tuning through the EKF (issue 11).
+
+The expensive part is compiling the gradient of the 15-state filter's scan; the
+tests share one tuned result (module fixture) and reuse its compiled functions.
+"""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cio_jax.ekf import EkfConfig, default_params, params_from_ros_yaml, ros_yaml, simulate_model
+from cio_jax.tuning import (
+    LOSSES, NonFiniteLoss, Spec, TuningError, apply_theta, allan_noise, data_from_simulation, init_theta,
+    load_params, loss_from_terms, params_from_noise, provenance, run_terms, tune,
+)
+
+# Model-matched truth: robot_localization's model driven by w ~ N(0, dt Q), IMU
+# noise different from default_params' so that recovering it means something.
+Q_TRUE = np.array([0.01] * 3 + [0.01] * 3 + [0.05] * 3 + [0.01] * 3 + [1.0] * 3)
+GYRO_STD, ACCEL_STD, ATT_STD = 0.02, 0.05, 0.02
+CFG = EkfConfig(contact="none", use_attitude=True, gravity_coupling=True)
+SPEC = Spec(("Q", "R_gyro", "R_accel", "R_attitude"))
+#: recovered / true within this (the issue's figure) for every identifiable entry
+REL_TOL = 0.10
+#: Q entries the innovations see: attitude, rates, accelerations.  Position and
+#: velocity are never measured and feed back into nothing measured: their NLL
+#: gradient is exactly zero (docs/tuning.md).
+IDENTIFIABLE_Q = list(range(3, 6)) + list(range(9, 15))
+P0 = np.eye(15) * 1e-4
+
+
+@pytest.fixture(scope="module")
+def matched():
+    E, T = 12, 500
+    d = simulate_model(jax.random.PRNGKey(7), T, E, Q=np.diag(Q_TRUE), x0=np.zeros(15), P0=P0,
+                       gyro_std=GYRO_STD, accel_std=ACCEL_STD, attitude_std=ATT_STD)
+    data = data_from_simulation(d, P0=P0)
+    base = default_params()
+    res = tune(CFG, data, loss="nll", spec=SPEC, base=base, steps=40, optimizer="lbfgs", validation=2 / 12,
+               eval_every=5, patience=3, segment=100)
+    return data, base, res
+
+
+def test_ml_recovers_true_q_and_r_diagonals(matched):
+    data, base, res = matched
+    q = np.diag(np.asarray(res.params.Q))
+    ratio_q = q[IDENTIFIABLE_Q] / Q_TRUE[IDENTIFIABLE_Q]
+    assert np.all(np.abs(ratio_q - 1) < REL_TOL), ratio_q
+    for name, std in (("R_gyro", GYRO_STD), ("R_accel", ACCEL_STD), ("R_attitude", ATT_STD)):
+        r = np.diag(np.asarray(getattr(res.params, name))) / std**2
+        assert np.all(np.abs(r - 1) < REL_TOL), (name, r)
+    # the unobservable entries keep their starting values (zero gradient)
+    q0 = np.diag(np.asarray(base.Q))
+    np.testing.assert_allclose(q[[0, 1, 2, 6, 7, 8]], q0[[0, 1, 2, 6, 7, 8]], rtol=1e-12)
+    # and the starting point was far: defaults are off by more than 2x somewhere
+    assert np.max(np.abs(np.log(q0[IDENTIFIABLE_Q] / Q_TRUE[IDENTIFIABLE_Q]))) > np.log(2)
+
+
+def test_tuning_improves_validation_loss_over_defaults(matched):
+    data, base, res = matched
+    h = res.history
+    assert len(res.validation_idx) == 2 and not set(res.validation_idx) & set(res.train_idx)
+    i = h["eval_step"].index(res.best_step)
+    assert h["eval_validation"][i] < h["eval_validation"][0] - 0.05   # nats per measurement
+    assert all(np.isfinite(h["loss_train"]))
+
+
+def test_tuned_covariances_positive_definite(matched):
+    _, _, res = matched
+    for name in ("Q", "R_gyro", "R_accel", "R_attitude"):
+        assert np.linalg.eigvalsh(np.asarray(getattr(res.params, name))).min() > 0
+    # by construction, for any θ, in both forms (extreme values included)
+    rng = np.random.default_rng(0)
+    base = default_params()
+    for form in ("diag", "chol"):
+        spec = Spec(("Q", "R_gyro", "R_accel", "R_contact", "var_normal", "P0"), form, form)
+        th0 = init_theta(spec, base, np.eye(15))
+        for scale in (1.0, 10.0):
+            th = {k: v + scale * rng.standard_normal(v.shape) for k, v in th0.items()}
+            p, P0t = apply_theta(spec, th, base)
+            for M in (p.Q, p.R_gyro, p.R_accel, p.R_contact, P0t):
+                M = np.asarray(M)
+                assert np.all(np.linalg.eigvals(M).real > 0) and np.allclose(M, M.T)
+            assert float(p.var_normal) > 0
+    # chol form round-trips a full block
+    spec = Spec(("R_accel",), "diag", "chol")
+    A = np.array([[2.0, 0.3, 0.1], [0.3, 1.0, -0.2], [0.1, -0.2, 0.5]])
+    p, _ = apply_theta(spec, init_theta(spec, base._replace(R_accel=jnp.asarray(A))), base)
+    np.testing.assert_allclose(np.asarray(p.R_accel), A, rtol=1e-12)
+
+
+def test_nan_loss_is_reported_not_continued(matched):
+    data, base, res = matched
+    bad = data._replace(x0=data.x0.at[:, 4].set(jnp.nan))    # every episode's pitch
+    with pytest.raises(NonFiniteLoss, match="nan"):
+        tune(CFG, bad, loss="nll", spec=SPEC, base=base, steps=40, optimizer="lbfgs", validation=2 / 12,
+             eval_every=5, patience=3, segment=100)
+    with pytest.raises(TuningError, match="positive definite"):
+        init_theta(SPEC, base._replace(R_gyro=base.R_gyro.at[0, 0].set(-1.0)))
+    with pytest.raises(TuningError, match="--tune"):
+        tune(CFG, data, spec=Spec(("Q", "bogus")))
+    with pytest.raises(TuningError, match="--loss truth-nll"):
+        tune(CFG, data._replace(truth=jnp.full_like(data.truth, jnp.nan)), loss="truth-nll")
+
+
+def test_yaml_export_parses_225_entries_and_round_trips(matched, tmp_path):
+    yaml = pytest.importorskip("yaml")
+    data, base, res = matched
+    P0t = np.asarray(data.P0[0])
+    for layout in ("ros2", "ros1"):
+        text = ros_yaml(res.params, P0t, layout=layout, use_attitude=True, header="test")
+        doc = yaml.safe_load(text)
+        p = doc["ekf_filter_node"]["ros__parameters"] if layout == "ros2" else doc
+        assert len(p["process_noise_covariance"]) == 225 and len(p["initial_estimate_covariance"]) == 225
+        assert p["imu0_config"][3:6] == [True] * 3 and p["imu0_config"][9:15] == [True] * 6
+        params2, P02, use_att = params_from_ros_yaml(text)
+        assert use_att
+        for a, b in zip(res.params, params2):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        np.testing.assert_array_equal(np.asarray(P02), P0t)
+    # same filter: identical outputs on the validation episodes
+    val = data.take(res.validation_idx)
+    t1 = jax.jit(lambda p: run_terms(CFG, p, val))(res.params)
+    t2 = jax.jit(lambda p: run_terms(CFG, p, val))(params2)
+    for a, b in zip(t1, t2):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # provenance JSON → the loader used by `cio evaluate --params`
+    prov = provenance(res, data=data, source="test")
+    path = tmp_path / "tuned.json"
+    path.write_text(json.dumps(prov, allow_nan=False))
+    loaded, P0l, cfg = load_params(path)
+    for a, b in zip(res.params, loaded):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert prov["split"]["validation"] == [int(i) for i in res.validation_idx]
+    assert len(prov["data"]["sha256"]) == 64 and prov["versions"]["jax"]
+    assert cfg["use_attitude"] is True and prov["loss"] == "nll"
+
+
+def test_every_loss_has_finite_nonzero_gradients():
+    """Small bouncing episodes with collision updates: all five losses, one
+    compilation (the Jacobian of the stacked losses)."""
+    from cio_jax.ekf import events_from_truth, simulate_bouncing
+
+    d = simulate_bouncing(jax.random.PRNGKey(3), 80, 2, mode="flying")
+    c, n = events_from_truth(np.asarray(d["in_collision"]), np.asarray(d["normal"]))
+    c = c.copy()
+    c[:, [30, 60]] = True
+    n = n.copy()
+    n[:, [30, 60]] = [1.0, 0.0, 0.0]
+    data = data_from_simulation(d, P0=np.eye(15) * 1e-4, collision=c, normal=n)
+    data = data._replace(truth=data.truth.at[..., 12:].set(jnp.nan))    # like a log: no acceleration truth
+    cfg = EkfConfig(contact="parallel", use_attitude=True)
+    spec = Spec(("Q", "R_gyro", "R_accel", "R_attitude", "R_contact"), "diag", "chol")
+    base = default_params()
+    th = init_theta(spec, base)
+
+    def losses(th):
+        p, _ = apply_theta(spec, th, base)
+        t = run_terms(cfg, p, data, truth_idx=tuple(range(12)), segment=40)
+        return jnp.stack([loss_from_terms(name, t, 12) for name in LOSSES])
+
+    J = jax.jit(jax.jacrev(losses))(th)
+    for name, g in J.items():
+        g = np.asarray(g)
+        assert np.all(np.isfinite(g)), name
+        for i, loss in enumerate(LOSSES):
+            if loss == "mse" and name == "R_attitude":
+                continue
+            assert np.max(np.abs(g[i])) > 0, (loss, name)
+
+
+def test_allan_noise_reads_white_noise_and_init_applies_it():
+    rng = np.random.default_rng(0)
+    dt, T = 0.005, 40000
+    t = np.arange(T) * dt
+    arw, vrw = 0.003, 0.02
+    gyro = arw / np.sqrt(dt) * rng.standard_normal((T, 3))
+    accel = vrw / np.sqrt(dt) * rng.standard_normal((T, 3)) + [0.0, 0.0, 9.81]
+    r = allan_noise(t, gyro, accel, start=0.0, end=1e9)
+    np.testing.assert_allclose(r["summary"]["angle_random_walk_rad_per_sqrt_s"], arw, rtol=0.05)
+    np.testing.assert_allclose(r["summary"]["velocity_random_walk_m_per_s_per_sqrt_s"], vrw, rtol=0.05)
+    np.testing.assert_allclose(r["ekf"]["R_gyro"], arw**2 / dt, rtol=0.1)
+    p = params_from_noise(json.loads(json.dumps(r)), default_params())
+    np.testing.assert_allclose(np.diag(np.asarray(p.R_accel)), r["ekf"]["R_accel"])
+    assert np.all(np.diag(np.asarray(p.Q))[9:12] == r["ekf"]["Q_rate"])
+    with pytest.raises(Exception, match="--static"):
+        allan_noise(t, gyro, accel, start=5.0, end=5.01)
