@@ -14,7 +14,8 @@ import pytest
 from cio_jax.ekf import EkfConfig, default_params, params_from_ros_yaml, ros_yaml, simulate_model
 from cio_jax.tuning import (
     LOSSES, NonFiniteLoss, Spec, TuningError, apply_theta, allan_noise, data_from_simulation, init_theta,
-    load_params, loss_from_terms, params_from_noise, provenance, run_terms, tune,
+    evaluate_params, load_params, loss_from_terms, params_from_noise, provenance, run_terms, split_episodes,
+    tune,
 )
 
 # Model-matched truth: robot_localization's model driven by w ~ N(0, dt Q), IMU
@@ -32,20 +33,30 @@ IDENTIFIABLE_Q = list(range(3, 6)) + list(range(9, 15))
 P0 = np.eye(15) * 1e-4
 
 
+E, T = 12, 500
+TUNE_KW = dict(loss="nll", spec=SPEC, steps=40, optimizer="lbfgs", validation=0.0, eval_every=5, patience=2,
+               tol=0.0, segment=100)
+
+
+def _episodes(key):
+    d = simulate_model(jax.random.PRNGKey(key), T, E, Q=np.diag(Q_TRUE), x0=np.zeros(15), P0=P0,
+                       gyro_std=GYRO_STD, accel_std=ACCEL_STD, attitude_std=ATT_STD)
+    return data_from_simulation(d, P0=P0)
+
+
 @pytest.fixture(scope="module")
 def matched():
-    E, T = 12, 500
-    d = simulate_model(jax.random.PRNGKey(7), T, E, Q=np.diag(Q_TRUE), x0=np.zeros(15), P0=P0,
-                       gyro_std=GYRO_STD, accel_std=ACCEL_STD, attitude_std=ATT_STD)
-    data = data_from_simulation(d, P0=P0)
+    """Maximum likelihood (L-BFGS on the innovation NLL) on all 12 episodes,
+    from the defaults; the held-out episodes are a separate draw (same shape:
+    no recompilation)."""
+    data = _episodes(7)
     base = default_params()
-    res = tune(CFG, data, loss="nll", spec=SPEC, base=base, steps=40, optimizer="lbfgs", validation=2 / 12,
-               eval_every=5, patience=3, segment=100)
-    return data, base, res
+    res = tune(CFG, data, base=base, **TUNE_KW)
+    return data, base, res, _episodes(8)
 
 
 def test_ml_recovers_true_q_and_r_diagonals(matched):
-    data, base, res = matched
+    data, base, res, held = matched
     q = np.diag(np.asarray(res.params.Q))
     ratio_q = q[IDENTIFIABLE_Q] / Q_TRUE[IDENTIFIABLE_Q]
     assert np.all(np.abs(ratio_q - 1) < REL_TOL), ratio_q
@@ -60,16 +71,21 @@ def test_ml_recovers_true_q_and_r_diagonals(matched):
 
 
 def test_tuning_improves_validation_loss_over_defaults(matched):
-    data, base, res = matched
+    data, base, res, held = matched
     h = res.history
-    assert len(res.validation_idx) == 2 and not set(res.validation_idx) & set(res.train_idx)
-    i = h["eval_step"].index(res.best_step)
-    assert h["eval_validation"][i] < h["eval_validation"][0] - 0.05   # nats per measurement
-    assert all(np.isfinite(h["loss_train"]))
+    assert all(np.isfinite(h["loss_train"])) and h["eval_train"][-1] < h["eval_train"][0]
+    m_tuned = evaluate_params(CFG, res.params, held)
+    m_def = evaluate_params(CFG, base, held)
+    assert m_tuned["nll"] < m_def["nll"] - 0.05          # nats per measurement, on unseen episodes
+    assert abs(m_tuned["nis_per_dof"] - 1) < abs(m_def["nis_per_dof"] - 1)
+    # the split used by validation-based early stopping: disjoint, seeded, complete
+    tr, va = split_episodes(10, 0.2, seed=3)
+    assert len(va) == 2 and sorted(set(tr) | set(va)) == list(range(10)) and not set(tr) & set(va)
+    assert np.array_equal(split_episodes(10, 0.2, seed=3)[1], va)
 
 
 def test_tuned_covariances_positive_definite(matched):
-    _, _, res = matched
+    _, _, res, _ = matched
     for name in ("Q", "R_gyro", "R_accel", "R_attitude"):
         assert np.linalg.eigvalsh(np.asarray(getattr(res.params, name))).min() > 0
     # by construction, for any θ, in both forms (extreme values included)
@@ -93,11 +109,11 @@ def test_tuned_covariances_positive_definite(matched):
 
 
 def test_nan_loss_is_reported_not_continued(matched):
-    data, base, res = matched
+    data, base, res, held = matched
     bad = data._replace(x0=data.x0.at[:, 4].set(jnp.nan))    # every episode's pitch
-    with pytest.raises(NonFiniteLoss, match="nan"):
-        tune(CFG, bad, loss="nll", spec=SPEC, base=base, steps=40, optimizer="lbfgs", validation=2 / 12,
-             eval_every=5, patience=3, segment=100)
+    with pytest.raises(NonFiniteLoss, match="nan") as err:
+        tune(CFG, bad, base=base, **TUNE_KW)
+    assert err.value.result is not None and err.value.result.n_steps_run == 0
     with pytest.raises(TuningError, match="positive definite"):
         init_theta(SPEC, base._replace(R_gyro=base.R_gyro.at[0, 0].set(-1.0)))
     with pytest.raises(TuningError, match="--tune"):
@@ -108,7 +124,7 @@ def test_nan_loss_is_reported_not_continued(matched):
 
 def test_yaml_export_parses_225_entries_and_round_trips(matched, tmp_path):
     yaml = pytest.importorskip("yaml")
-    data, base, res = matched
+    data, base, res, held = matched
     P0t = np.asarray(data.P0[0])
     for layout in ("ros2", "ros1"):
         text = ros_yaml(res.params, P0t, layout=layout, use_attitude=True, header="test")
@@ -121,12 +137,8 @@ def test_yaml_export_parses_225_entries_and_round_trips(matched, tmp_path):
         for a, b in zip(res.params, params2):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
         np.testing.assert_array_equal(np.asarray(P02), P0t)
-    # same filter: identical outputs on the validation episodes
-    val = data.take(res.validation_idx)
-    t1 = jax.jit(lambda p: run_terms(CFG, p, val))(res.params)
-    t2 = jax.jit(lambda p: run_terms(CFG, p, val))(params2)
-    for a, b in zip(t1, t2):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # same filter: identical outputs on held-out episodes
+    assert evaluate_params(CFG, res.params, held) == evaluate_params(CFG, params2, held)
     # provenance JSON → the loader used by `cio evaluate --params`
     prov = provenance(res, data=data, source="test")
     path = tmp_path / "tuned.json"

@@ -469,7 +469,8 @@ class TuneResult(NamedTuple):
     theta: dict                  # best θ (by validation loss, or training loss without a split)
     params: EkfParams            # tuned parameters
     P0: Any                      # tuned P0 (15, 15) or None (not tuned)
-    history: dict                # step, loss_train (minibatch), eval_step, eval_train, eval_validation
+    history: dict                # step, loss_train (minibatch), eval_step, eval_train, eval_validation,
+                                 # eval_wall_s (seconds since the start, compilation included)
     best_step: int
     train_idx: np.ndarray
     validation_idx: np.ndarray
@@ -520,7 +521,11 @@ def _compiled(config, spec, loss, truth_idx, segment, optimizer, lr, steps):
             upd, opt_state = opt.update(g, opt_state, theta)
             return optax.apply_updates(theta, upd), opt_state, val, g
     elif optimizer == "lbfgs":
-        opt = optax.lbfgs()
+        # Backtracking (Armijo) line search on values only: one gradient per step
+        # to compile and run (the default zoom search differentiates inside its
+        # loop, which doubles the compiled program).
+        opt = optax.lbfgs(linesearch=optax.scale_by_backtracking_linesearch(
+            max_backtracking_steps=20, store_grad=False))
 
         def step(theta, opt_state, base, data):
             f = lambda th: objective(th, base, data)  # noqa: E731
@@ -539,7 +544,7 @@ def _finite_tree(tree) -> bool:
 def tune(config: EkfConfig, data: TuneData, *, loss: str = "nll", spec: Spec = Spec(),
          base: EkfParams | None = None, P0=None, steps: int = 200, batch: int = 32, lr: float = 0.05,
          optimizer: str = "adam", validation: float = 0.2, seed: int = 0, eval_every: int = 10,
-         patience: int = 5, segment: int = 100, truth_idx=None,
+         patience: int = 5, tol: float = 1e-5, segment: int = 100, truth_idx=None,
          callback: Callable[[dict], None] | None = None) -> TuneResult:
     """Tune ``spec.tune`` of ``base`` (default ``default_params``) on ``data``.
 
@@ -547,7 +552,9 @@ def tune(config: EkfConfig, data: TuneData, *, loss: str = "nll", spec: Spec = S
     same size every step, so one compilation); L-BFGS: the whole training set each
     step.  Every ``eval_every`` steps the loss is evaluated on the full training
     and validation sets; the best θ by validation loss is kept, and training
-    stops after ``patience`` evaluations without a 1e-4 relative improvement.
+    stops after ``patience`` evaluations without a relative improvement of
+    ``tol`` (the per-measurement NLL is flat near its optimum: a 10 % change of
+    one variance moves it by ~1e-4, so keep ``tol`` small).
     ``callback(record)`` is called after every step (progress bars).
     Raises ``NonFiniteLoss`` on a NaN/Inf loss or gradient."""
     t_start = _time.perf_counter()
@@ -560,6 +567,8 @@ def tune(config: EkfConfig, data: TuneData, *, loss: str = "nll", spec: Spec = S
             raise TuningError(f"{name}: expected an integer >= {lo}, got {v!r}")
     if not (np.isfinite(lr) and lr > 0):
         raise TuningError(f"lr: expected a finite number > 0, got {lr}")
+    if not (np.isfinite(tol) and tol >= 0):
+        raise TuningError(f"tol: expected a finite number >= 0, got {tol}")
     dtype = data.x0.dtype
     base = base if base is not None else default_params(dtype)
     base = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), base)
@@ -582,7 +591,8 @@ def tune(config: EkfConfig, data: TuneData, *, loss: str = "nll", spec: Spec = S
     rng = np.random.default_rng(seed + 1)
     n_truth = len(truth_idx)
 
-    hist = {"step": [], "loss_train": [], "eval_step": [], "eval_train": [], "eval_validation": []}
+    hist = {"step": [], "loss_train": [], "eval_step": [], "eval_train": [], "eval_validation": [],
+            "eval_wall_s": []}
     n_evals = 0
 
     runner = _eval_runner(config, truth_idx)
@@ -609,12 +619,13 @@ def tune(config: EkfConfig, data: TuneData, *, loss: str = "nll", spec: Spec = S
         hist["eval_step"].append(k)
         hist["eval_train"].append(lt)
         hist["eval_validation"].append(lv)
+        hist["eval_wall_s"].append(_time.perf_counter() - t_start)
         score = lv if valid is not None else lt
         if not np.isfinite(score):
             raise NonFiniteLoss(f"{'validation' if valid is not None else 'training'} loss is {score} at step {k} "
                                 f"(loss {loss}): NaN/Inf in the filter or a step it flagged bad (non-PD S, "
                                 "non-finite P); stopped, last finite parameters in .result", snapshot(k))
-        improved = (not np.isfinite(best["score"])) or score < best["score"] - 1e-4 * abs(best["score"])
+        improved = (not np.isfinite(best["score"])) or score < best["score"] - tol * abs(best["score"])
         if improved:
             best.update(theta=th, score=score, step=k)
             bad_evals = 0
@@ -737,9 +748,10 @@ def _unnum(v):
 
 def provenance(result: TuneResult, *, data: TuneData | None = None, source: str | None = None,
                metrics: dict | None = None, data_sha256: str | None = None) -> dict:
-    """The tuned filter and where it came from (JSON-able)."""
+    """The tuned filter and where it came from (JSON-able; non-finite numbers as
+    None, infinite gates and limits as the strings "inf")."""
     h = result.history
-    return {
+    return _clean({
         "format": "cio_jax.tuned/1",
         "config": dict(result.config._asdict()),
         "params": params_to_dict(result.params),
@@ -759,7 +771,21 @@ def provenance(result: TuneResult, *, data: TuneData | None = None, source: str 
         "history": {k: list(v) for k, v in h.items()},
         "wall_s": result.wall_s, "filter_episode_evals": result.n_filter_evals,
         "versions": _versions(),
-    }
+    })
+
+
+def _clean(v):
+    if isinstance(v, dict):
+        return {k: _clean(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_clean(x) for x in v]
+    if isinstance(v, (float, np.floating)):
+        return float(v) if np.isfinite(v) else None
+    if isinstance(v, (np.integer,)):
+        return int(v)
+    if isinstance(v, np.bool_):
+        return bool(v)
+    return v
 
 
 def load_params(path, base: EkfParams | None = None, dtype=jnp.float64):

@@ -1,0 +1,229 @@
+"""Covariance tuning: gradient descent through the EKF vs the alternatives, same
+data, same run (issue 11 item 7).
+
+Methods, each scored on the same held-out validation episodes:
+
+* ``defaults``  — robot_localization's default Q and ``default_params``' sensor noise;
+* ``oracle``    — the simulator's true Q and R (model-matched data only);
+* ``random``    — random search, log-uniform within ×e^±5 of the defaults, best
+                  training innovation NLL;
+* ``bo-nees`` / ``bo-nis`` — Bayesian optimisation of Chen et al.'s consistency cost
+                  J = |log(ANEES/n)| (truth) or |log(ANIS/m)| on the training set,
+                  optuna's TPE sampler (its GP sampler needs PyTorch, not installed),
+                  same box;
+* ``bo-nll``    — the same optimiser on our objective (the innovation NLL), for the
+                  "reaches the BO's best validation loss" comparison;
+* ``grad-nll``  — ours: L-BFGS on the innovation NLL (no truth);
+* ``grad-mse``  — ours: Adam on the velocity MSE (truth), bouncing data only.
+
+Datasets: (A) model-matched episodes of robot_localization's own model
+(``simulate_model``; oracle exact), (B) the "billiard" episodes with collisions,
+flying and rolling (``simulate_bouncing``, truth collision events, parallel
+update).  ``--scale`` times tuning on 1024 episodes × 1000 steps instead.
+
+    python benchmarks/bench_tune.py [--episodes 32] [--steps 400] [--trials 60] [--only A|B]
+    python benchmarks/bench_tune.py --scale
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from cio_jax.ekf import (  # noqa: E402
+    EkfConfig, default_params, events_from_truth, simulate_bouncing, simulate_model,
+)
+from cio_jax.tuning import (  # noqa: E402
+    Spec, apply_theta, data_from_simulation, init_theta, loss_from_terms, metrics_from_terms, pad_time,
+    split_episodes, truth_states, tune,
+)
+from cio_jax.tuning.tune import _eval_runner  # noqa: E402
+
+Q_TRUE = np.array([0.01] * 3 + [0.01] * 3 + [0.05] * 3 + [0.01] * 3 + [1.0] * 3)
+GYRO_STD, ACCEL_STD, ATT_STD = 0.02, 0.05, 0.02
+BOX = 5.0
+
+
+def dataset_a(E, T, seed=0):
+    P0 = np.eye(15) * 1e-4
+    d = simulate_model(jax.random.PRNGKey(seed), T, E, Q=np.diag(Q_TRUE), x0=np.zeros(15), P0=P0,
+                       gyro_std=GYRO_STD, accel_std=ACCEL_STD, attitude_std=ATT_STD)
+    cfg = EkfConfig(contact="none", use_attitude=True, gravity_coupling=True)
+    spec = Spec(("Q", "R_gyro", "R_accel", "R_attitude"))
+    oracle = default_params()._replace(Q=jnp.diag(jnp.asarray(Q_TRUE)), R_gyro=jnp.eye(3) * GYRO_STD**2,
+                                       R_accel=jnp.eye(3) * ACCEL_STD**2, R_attitude=jnp.eye(3) * ATT_STD**2)
+    return data_from_simulation(d, P0=P0), cfg, spec, oracle
+
+
+def dataset_b(E, T, seed=1):
+    parts = []
+    for i, mode in enumerate(("flying", "rolling")):
+        parts.append(simulate_bouncing(jax.random.PRNGKey(seed + i), T, E // 2, mode=mode, gyro_std=GYRO_STD,
+                                       accel_std=ACCEL_STD, attitude_std=ATT_STD))
+    d = {k: np.concatenate([np.asarray(p[k]) for p in parts]) for k in ("time", "gyro", "accel", "attitude", "state",
+                                                                         "in_collision", "normal")}
+    c, n = events_from_truth(d["in_collision"], d["normal"], "after")
+    data = data_from_simulation(d, P0=np.diag([1e-6] * 6 + [1e-4] * 6 + [1e-2] * 3), collision=c, normal=n)
+    # like a real log: no acceleration truth (the impacts make it a spike train)
+    data = data._replace(truth=data.truth.at[..., 12:].set(jnp.nan))
+    cfg = EkfConfig(contact="parallel", use_attitude=True)
+    spec = Spec(("Q", "R_gyro", "R_accel", "R_attitude", "R_contact"))
+    return data, cfg, spec, None
+
+
+def flat(theta):
+    keys = sorted(theta)
+    return keys, np.concatenate([np.ravel(np.asarray(theta[k])) for k in keys])
+
+
+def unflat(keys, shapes, v):
+    out, i = {}, 0
+    for k in keys:
+        n = int(np.prod(shapes[k]))
+        out[k] = jnp.asarray(v[i:i + n].reshape(shapes[k]))
+        i += n
+    return out
+
+
+def run_dataset(name, data, cfg, spec, oracle, args):
+    base = default_params()
+    data = pad_time(data, args.segment)
+    tr, va = split_episodes(data.n_episodes, 0.25, 0)
+    train, valid = data.take(tr), data.take(va)
+    tidx = truth_states(data)
+    runner = _eval_runner(cfg, tidx)
+    th0 = init_theta(spec, base)
+    keys, v0 = flat(th0)
+    shapes = {k: np.shape(th0[k]) for k in keys}
+    n_t = len(tidx)
+
+    def terms(params, d):
+        return runner(params, d, None)
+
+    def score(params, d, loss):
+        return float(loss_from_terms(loss, terms(params, d), n_t))
+
+    def report(params, **extra):
+        m = metrics_from_terms(terms(params, valid), n_t)
+        return {"nll_validation": m["nll"], "vel_rmse_validation": m.get("vel_rmse"), "anees_validation": m.get("anees"),
+                "anees_bounds": m.get("anees_bounds"), "nis_per_dof_validation": m["nis_per_dof"],
+                "n_bad_steps": m["n_bad_steps"], **extra}
+
+    rows = {}
+    terms(base, train)  # compile the forward pass once, outside every method's clock
+    terms(base, valid)
+    rows["defaults"] = report(base, wall_s=0.0, filter_episode_evals=0)
+    if oracle is not None:
+        rows["oracle"] = report(oracle, wall_s=0.0, filter_episode_evals=0)
+    print(name, "defaults", rows["defaults"], flush=True)
+
+    def search(method, loss, sampler):
+        import optuna
+
+        optuna.logging.set_verbosity(optuna.logging.WARNING)
+        t0 = time.perf_counter()
+        trace = []
+
+        def objective(trial):
+            v = np.array([trial.suggest_float(f"t{i}", v0[i] - 5.0, v0[i] + 5.0) for i in range(len(v0))])
+            p, _ = apply_theta(spec, unflat(keys, shapes, v), base)
+            val = score(p, train, loss)
+            trace.append((time.perf_counter() - t0, val))
+            return val if np.isfinite(val) else 1e30
+
+        study = optuna.create_study(sampler=sampler)
+        study.enqueue_trial({f"t{i}": float(v0[i]) for i in range(len(v0))})   # start from the defaults
+        study.optimize(objective, n_trials=args.trials)
+        wall = time.perf_counter() - t0
+        best = np.array([study.best_params[f"t{i}"] for i in range(len(v0))])
+        p, _ = apply_theta(spec, unflat(keys, shapes, best), base)
+        r = report(p, wall_s=wall, filter_episode_evals=args.trials * len(tr), objective=loss,
+                   best_train_objective=study.best_value)
+        print(name, method, r, flush=True)
+        return r, p
+
+    import optuna
+
+    rows["random"], _ = search("random", "nll", optuna.samplers.RandomSampler(seed=0))
+    bo_name = "bo-nees" if n_t else "bo-nis"
+    rows[bo_name], _ = search(bo_name, "nees" if n_t else "nis", optuna.samplers.TPESampler(seed=0))
+    rows["bo-nll"], bo_nll_params = search("bo-nll", "nll", optuna.samplers.TPESampler(seed=0))
+
+    def grad(method, loss, optimizer, steps, batch, lr, warm):
+        res = tune(cfg, data, loss=loss, spec=spec, base=base, steps=steps, optimizer=optimizer, batch=batch, lr=lr,
+                   validation=0.25, seed=0, eval_every=5, patience=4, segment=args.segment)
+        assert list(res.validation_idx) == list(va)
+        r = report(res.params, wall_s=res.wall_s, filter_episode_evals=res.n_filter_evals, objective=loss,
+                   steps=res.n_steps_run, best_step=res.best_step, warm_compile_cache=warm)
+        if loss == "nll":
+            # validation NLL of bo-nll's best and when the gradient run first reached it
+            target = rows["bo-nll"]["nll_validation"]
+            hit = [w for w, lv in zip(res.history["eval_wall_s"], res.history["eval_validation"]) if lv <= target]
+            r["wall_s_to_reach_bo_nll_best"] = hit[0] if hit else None
+            r["ratio_to_reach_over_bo_nll_wall"] = (hit[0] / rows["bo-nll"]["wall_s"]) if hit else None
+        print(name, method, r, flush=True)
+        return r
+
+    rows["grad-nll"] = grad("grad-nll", "nll", "lbfgs", args.lbfgs_steps, 0 + len(tr), 1.0, False)
+    # rerun with the compilation cached (what a second `cio tune` in one process costs)
+    rows["grad-nll (compiled)"] = grad("grad-nll", "nll", "lbfgs", args.lbfgs_steps, len(tr), 1.0, True)
+    if name == "B":
+        rows["grad-mse"] = grad("grad-mse", "mse", "adam", args.adam_steps, 8, 0.1, False)
+    return {"dataset": name, "n_train": len(tr), "n_validation": len(va), "n_steps": int(data.inputs.dt.shape[1]),
+            "truth_states": list(tidx), "tuned": list(spec.tune), "trials": args.trials, "rows": rows}
+
+
+def scale(args):
+    """1024 episodes × 1000 steps: Adam, batch 32, early stopping."""
+    E, T = 1024, 1000
+    t0 = time.perf_counter()
+    data, cfg, spec, _ = dataset_a(E, T, seed=5)
+    jax.block_until_ready(data.truth)
+    t_sim = time.perf_counter() - t0
+    res = tune(cfg, data, loss="nll", spec=spec, steps=args.adam_steps, batch=32, lr=0.1, validation=0.1,
+               eval_every=10, patience=3, segment=args.segment)
+    h = res.history
+    out = {"n_episodes": E, "n_steps": T, "simulate_s": t_sim, "tune_wall_s": res.wall_s, "steps_run": res.n_steps_run,
+           "best_step": res.best_step, "validation_nll": h["eval_validation"], "eval_wall_s": h["eval_wall_s"],
+           "filter_episode_evals": res.n_filter_evals}
+    print(json.dumps(out, indent=1))
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--episodes", type=int, default=32)
+    ap.add_argument("--steps", type=int, default=400)
+    ap.add_argument("--trials", type=int, default=60)
+    ap.add_argument("--lbfgs-steps", type=int, default=25)
+    ap.add_argument("--adam-steps", type=int, default=60)
+    ap.add_argument("--segment", type=int, default=100)
+    ap.add_argument("--only", choices=("A", "B"), default=None)
+    ap.add_argument("--scale", action="store_true")
+    ap.add_argument("--out", default=None, help="write the results as JSON")
+    args = ap.parse_args(argv)
+    if args.scale:
+        out = scale(args)
+    else:
+        out = []
+        if args.only in (None, "A"):
+            out.append(run_dataset("A", *dataset_a(args.episodes, args.steps), args))
+        if args.only in (None, "B"):
+            out.append(run_dataset("B", *dataset_b(args.episodes, args.steps), args))
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(out, f, indent=1, default=float)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
