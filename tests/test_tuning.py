@@ -20,7 +20,10 @@ from cio_jax.tuning import (
 
 # Model-matched truth: robot_localization's model driven by w ~ N(0, dt Q), IMU
 # noise different from default_params' so that recovering it means something.
-Q_TRUE = np.array([0.01] * 3 + [0.01] * 3 + [0.05] * 3 + [0.01] * 3 + [1.0] * 3)
+# Each state's random walk per step (dt·Q) equals its sensor's variance (q/r = 1,
+# where both are best identified): with 6000 samples per axis the ML estimates'
+# spread is ~3 %, so 10 % is > 3 sigma for each of the 18 entries.
+Q_TRUE = np.array([0.01] * 3 + [0.04] * 3 + [0.05] * 3 + [0.04] * 3 + [0.25] * 3)
 GYRO_STD, ACCEL_STD, ATT_STD = 0.02, 0.05, 0.02
 CFG = EkfConfig(contact="none", use_attitude=True, gravity_coupling=True)
 SPEC = Spec(("Q", "R_gyro", "R_accel", "R_attitude"))
@@ -200,3 +203,24 @@ def test_allan_noise_reads_white_noise_and_init_applies_it():
     assert np.all(np.diag(np.asarray(p.Q))[9:12] == r["ekf"]["Q_rate"])
     with pytest.raises(Exception, match="--static"):
         allan_noise(t, gyro, accel, start=5.0, end=5.01)
+
+
+def test_cli_noise_writes_init_json_and_plot(tmp_path, capsys):
+    from cio_jax.cli import main
+    from cio_jax.io import FlightLog, write_log
+
+    rng = np.random.default_rng(1)
+    dt, T = 0.01, 6000
+    t = np.arange(T)[None] * dt
+    gyro = 0.002 / np.sqrt(dt) * rng.standard_normal((1, T, 3))
+    accel = 0.01 / np.sqrt(dt) * rng.standard_normal((1, T, 3)) + [0.0, 0.0, 9.81]
+    path = tmp_path / "static.h5"
+    write_log(path, FlightLog(time=t, accel=accel, gyro=gyro, mode=np.zeros((1, T), np.int8), source="synthetic"))
+    out = tmp_path / "noise.json"
+    assert main(["noise", str(path), "--static", "0:60", "--out", str(out), "--plot", str(tmp_path)]) == 0
+    doc = json.loads(out.read_text())
+    np.testing.assert_allclose(doc["summary"]["angle_random_walk_rad_per_sqrt_s"], 0.002, rtol=0.1)
+    assert (tmp_path / "allan.png").exists()
+    params_from_noise(doc, default_params())
+    assert main(["noise", str(path), "--static", "100:200"]) == 2
+    assert "--static" in capsys.readouterr().err

@@ -143,7 +143,7 @@ def _run(args) -> int:
         except (OSError, json.JSONDecodeError) as e:
             raise CLIError(f"--init: cannot read {args.init} as JSON ({e})") from None
         base = params_from_noise(noise, base)
-    data = data_from_log(log, events=args.events, dtype=dtype)
+    data = data_from_log(log, events=args.events, dtype=dtype, bias=bool(getattr(config, "bias", False)))
     if args.segment:
         data = pad_time(data, args.segment)   # zero-information samples (as tune does): one compiled shape
     upd, close = progress_bar(args.steps, "tune", enabled=not args.json)
@@ -183,12 +183,23 @@ def _run(args) -> int:
         "R_accel_diag": np.diag(np.asarray(res.params.R_accel)).tolist(),
     }
     files = []
-    if args.plot:
+    motion = getattr(config, "motion", "ros")
+    if args.out and (motion != "ros" or getattr(config, "bias", False)):
+        import sys
+        print(f"cio: warning: the YAML is robot_localization's model; this filter was tuned with motion={motion!r}"
+              f"{', bias states' if getattr(config, 'bias', False) else ''} (its 15x15 block is exported)",
+              file=sys.stderr)
         files += plot_history(res, args.plot)
     if args.out:
-        prov = provenance(res, data=None, source=os.path.abspath(args.log), data_sha256=data_hash(data),
+        import hashlib
+        h = hashlib.sha256()
+        with open(args.log, "rb") as f:
+            for chunk in iter(lambda: f.read(1 << 20), b""):
+                h.update(chunk)
+        prov = provenance(res, data=None, source=os.path.abspath(args.log), data_sha256=h.hexdigest(),
                           metrics={"tuned": m_tuned, "default": m_def, "on": out["metrics_on"]})
-        prov["data"].update(n_episodes=data.n_episodes, n_steps=int(data.inputs.dt.shape[1]))
+        prov["data"].update(n_episodes=data.n_episodes, n_steps=int(log.n_steps), episodes_option=args.episodes,
+                            events=args.events, arrays_sha256=data_hash(data))
         jpath = os.path.splitext(args.out)[0] + ".json"
         P0 = res.P0 if res.P0 is not None else np.asarray(data.P0[0])
         header = (f"cio tune {os.path.basename(args.log)}: loss {args.loss}, tuned {','.join(spec.tune)}, "

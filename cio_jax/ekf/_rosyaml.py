@@ -71,9 +71,10 @@ def ros_yaml(params: EkfParams, P0=None, *, node: str = "ekf_filter_node", frequ
             lines.append(f"{ind}{key}: {_fmt(g)}")
         else:
             lines.append(f"{ind}# {key}: not set (no gate, robot_localization's default)")
-    lines += _matrix("process_noise_covariance", params.Q, ind)
+    # robot_localization has 15 states: a filter with bias states exports its 15×15 block
+    lines += _matrix("process_noise_covariance", np.asarray(params.Q)[:15, :15], ind)
     if P0 is not None:
-        lines += _matrix("initial_estimate_covariance", P0, ind)
+        lines += _matrix("initial_estimate_covariance", np.asarray(P0)[:15, :15], ind)
     # the IMU driver's covariances and the CIO collision noise
     lines.append("# For the IMU driver (sensor_msgs/Imu covariances, row-major) and the CIO collision "
                  "pseudo-measurement; not robot_localization parameters.")

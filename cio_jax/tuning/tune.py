@@ -131,12 +131,14 @@ def _p0_default(has_truth: bool):
 
 
 def data_from_log(log, *, events: str = "auto", when: str = "after", dtype=jnp.float64,
-                  use_truth: bool = True) -> TuneData:
+                  use_truth: bool = True, bias: bool = False) -> TuneData:
     """``TuneData`` from a ``FlightLog``.  Collision updates from ``events`` (as
     ``cio evaluate``: truth or the detector); truth states from /truth (position,
     attitude from quat, body velocity, angular velocity; no acceleration truth).
     Without truth (or ``use_truth=False``) the filter starts at rest, levelled by
-    the first accelerometer sample (or the AHRS attitude), yaw 0."""
+    the first accelerometer sample (or the AHRS attitude), yaw 0.  ``bias``:
+    the filter has bias states (``EkfConfig.bias``): x0 gets zero biases."""
+    kw = {"bias": True} if bias else {}
     from cio_jax.ekf import initial_state
     try:
         from cio_jax.pipeline.evaluate import log_events
@@ -161,7 +163,7 @@ def data_from_log(log, *, events: str = "auto", when: str = "after", dtype=jnp.f
         if tr.angular_velocity is not None:
             truth[..., 9:12] = tr.angular_velocity
         x0, P0 = initial_state(tr.position[:, 0], tr.quat[:, 0], tr.velocity[:, 0], log.gyro[:, 0],
-                               log.accel[:, 0], P0_diag=_p0_default(True), dtype=dtype)
+                               log.accel[:, 0], P0_diag=_p0_default(True), dtype=dtype, **kw)
     else:
         a0 = np.where(np.isfinite(log.accel[:, 0]), log.accel[:, 0], 0.0)
         if log.attitude is not None and np.all(np.isfinite(log.attitude[:, 0])):
@@ -172,7 +174,7 @@ def data_from_log(log, *, events: str = "auto", when: str = "after", dtype=jnp.f
                             np.arctan2(-a0[:, 0], np.hypot(a0[:, 1], a0[:, 2])), np.zeros(E)], -1)
         q = np.asarray(_quat(rpy))
         x0, P0 = initial_state(np.zeros((E, 3)), q, np.zeros((E, 3)), log.gyro[:, 0], log.accel[:, 0],
-                               P0_diag=_p0_default(False), dtype=dtype)
+                               P0_diag=_p0_default(False), dtype=dtype, **kw)
     return TuneData(inputs, x0, P0, jnp.asarray(truth, dtype))
 
 
@@ -366,7 +368,7 @@ def pad_time(data: TuneData, segment: int) -> TuneData:
             return False
         return 0.0 if name in ("dt", "normal") else jnp.nan
 
-    inputs = EkfInputs(*(p(a, fill(n, a)) for n, a in zip(EkfInputs._fields, data.inputs)))
+    inputs = EkfInputs(*(None if a is None else p(a, fill(n, a)) for n, a in zip(EkfInputs._fields, data.inputs)))
     return TuneData(inputs, data.x0, data.P0, p(data.truth, jnp.nan))
 
 
@@ -383,7 +385,7 @@ def run_terms(config: EkfConfig, params: EkfParams, data: TuneData, *, P0=None, 
     n = data.x0.shape[1]
     P0m = to_minor(data.P0) if P0 is None else jnp.broadcast_to(jnp.asarray(P0, dtype)[..., None], (n, n, E))
     state = EkfState(x0, P0m)
-    seq = (EkfInputs(*(to_minor(a) for a in data.inputs)), to_minor(data.truth))
+    seq = (EkfInputs(*(None if a is None else to_minor(a) for a in data.inputs)), to_minor(data.truth))
     zero = Terms(*([jnp.zeros((E,), dtype)] * len(Terms._fields)))
 
     def body(carry, u):
@@ -529,7 +531,7 @@ def _compiled(config, spec, loss, truth_idx, segment, optimizer, lr, steps):
 
         def step(theta, opt_state, base, data):
             f = lambda th: objective(th, base, data)  # noqa: E731
-            val, g = optax.value_and_grad_from_state(f)(theta, state=opt_state)
+            val, g = jax.value_and_grad(f)(theta)
             upd, opt_state = opt.update(g, opt_state, theta, value=val, grad=g, value_fn=f)
             return optax.apply_updates(theta, upd), opt_state, val, g
     else:
@@ -544,7 +546,7 @@ def _finite_tree(tree) -> bool:
 def tune(config: EkfConfig, data: TuneData, *, loss: str = "nll", spec: Spec = Spec(),
          base: EkfParams | None = None, P0=None, steps: int = 200, batch: int = 32, lr: float = 0.05,
          optimizer: str = "adam", validation: float = 0.2, seed: int = 0, eval_every: int = 10,
-         patience: int = 5, tol: float = 1e-5, segment: int = 100, truth_idx=None,
+         patience: int = 5, tol: float = 1e-5, segment: int = 100, truth_idx=None, eval_train_max: int = 256,
          callback: Callable[[dict], None] | None = None) -> TuneResult:
     """Tune ``spec.tune`` of ``base`` (default ``default_params``) on ``data``.
 
@@ -555,6 +557,8 @@ def tune(config: EkfConfig, data: TuneData, *, loss: str = "nll", spec: Spec = S
     stops after ``patience`` evaluations without a relative improvement of
     ``tol`` (the per-measurement NLL is flat near its optimum: a 10 % change of
     one variance moves it by ~1e-4, so keep ``tol`` small).
+    The training-set loss at evaluations is over at most ``eval_train_max``
+    training episodes (a fixed seeded subset; it is for the curves only).
     ``callback(record)`` is called after every step (progress bars).
     Raises ``NonFiniteLoss`` on a NaN/Inf loss or gradient."""
     t_start = _time.perf_counter()
@@ -585,6 +589,11 @@ def tune(config: EkfConfig, data: TuneData, *, loss: str = "nll", spec: Spec = S
     tr_idx, va_idx = split_episodes(data.n_episodes, validation, seed)
     train = data.take(tr_idx)
     valid = data.take(va_idx) if len(va_idx) else None
+    if len(tr_idx) > eval_train_max:
+        sub = np.sort(np.random.default_rng(seed + 2).choice(len(tr_idx), eval_train_max, replace=False))
+        train_eval = train.take(sub)
+    else:
+        train_eval = train
     b = min(batch, len(tr_idx)) if optimizer == "adam" else len(tr_idx)
     opt, step_fn = _compiled(config, spec, loss, truth_idx, segment, optimizer, float(lr), int(steps))
     opt_state = opt.init(theta)
@@ -614,7 +623,7 @@ def tune(config: EkfConfig, data: TuneData, *, loss: str = "nll", spec: Spec = S
 
     def do_eval(k, th):
         nonlocal bad_evals, stopped
-        lt = full_loss(th, train)
+        lt = full_loss(th, train_eval)
         lv = full_loss(th, valid) if valid is not None else float("nan")
         hist["eval_step"].append(k)
         hist["eval_train"].append(lt)
@@ -734,7 +743,7 @@ def _arr(a):
 
 
 def params_to_dict(params: EkfParams) -> dict:
-    return {k: (_num(v) if np.ndim(v) == 0 else _arr(v)) for k, v in params._asdict().items()}
+    return {k: (None if v is None else _num(v) if np.ndim(v) == 0 else _arr(v)) for k, v in params._asdict().items()}
 
 
 def _num(v):
@@ -804,12 +813,12 @@ def load_params(path, base: EkfParams | None = None, dtype=jnp.float64):
     base = base if base is not None else default_params(dtype)
     upd = {}
     for k, v in doc["params"].items():
-        if k not in EkfParams._fields:
+        if k not in EkfParams._fields or v is None:
             continue
-        ref = np.shape(getattr(base, k))
+        ref = getattr(base, k)
         a = np.asarray(_unnum(v) if np.ndim(v) == 0 else v, float)
-        if a.shape != ref:
-            raise TuningError(f"--params: {path}: params.{k}: expected shape {ref}, got {a.shape}")
+        if ref is not None and a.shape != np.shape(ref):
+            raise TuningError(f"--params: {path}: params.{k}: expected shape {np.shape(ref)}, got {a.shape}")
         upd[k] = jnp.asarray(a, dtype)
     for k in ("Q", "R_gyro", "R_accel", "R_attitude", "R_contact"):
         if k in upd and np.linalg.eigvalsh(0.5 * (np.asarray(upd[k]) + np.asarray(upd[k]).T)).min() <= 0:
