@@ -21,10 +21,12 @@ from cio_jax.tuning import (
 # Model-matched truth: robot_localization's model driven by w ~ N(0, dt Q), IMU
 # noise different from default_params' so that recovering it means something.
 # Each state's random walk per step (dt·Q) equals its sensor's variance (q/r = 1,
-# where both are best identified): with 6000 samples per axis the ML estimates'
-# spread is ~3 %, so 10 % is > 3 sigma for each of the 18 entries.
-Q_TRUE = np.array([0.01] * 3 + [0.04] * 3 + [0.05] * 3 + [0.04] * 3 + [0.25] * 3)
-GYRO_STD, ACCEL_STD, ATT_STD = 0.02, 0.05, 0.02
+# where both are best identified), and the attitude stays far from the Euler
+# singularity over the 5 s episodes (the EKF's linearisation holds).
+Q_TRUE = np.array([0.01] * 3 + [0.01] * 3 + [0.05] * 3 + [0.01] * 3 + [1.0] * 3)
+GYRO_STD, ACCEL_STD, ATT_STD = 0.01, 0.1, 0.01
+#: the start: robot_localization's Q and sensor noise far from the truth
+START = dict(gyro_std=0.03, accel_std=0.03, attitude_std=0.03)
 CFG = EkfConfig(contact="none", use_attitude=True, gravity_coupling=True)
 SPEC = Spec(("Q", "R_gyro", "R_accel", "R_attitude"))
 #: recovered / true within this (the issue's figure) for every identifiable entry
@@ -36,8 +38,8 @@ IDENTIFIABLE_Q = list(range(3, 6)) + list(range(9, 15))
 P0 = np.eye(15) * 1e-4
 
 
-E, T = 12, 500
-TUNE_KW = dict(loss="nll", spec=SPEC, steps=40, optimizer="lbfgs", validation=0.0, eval_every=5, patience=2,
+E, T = 16, 500
+TUNE_KW = dict(loss="nll", spec=SPEC, steps=60, optimizer="lbfgs", validation=0.0, eval_every=5, patience=3,
                tol=0.0, segment=100)
 
 
@@ -49,11 +51,11 @@ def _episodes(key):
 
 @pytest.fixture(scope="module")
 def matched():
-    """Maximum likelihood (L-BFGS on the innovation NLL) on all 12 episodes,
+    """Maximum likelihood (L-BFGS on the innovation NLL) on all 16 episodes,
     from the defaults; the held-out episodes are a separate draw (same shape:
     no recompilation)."""
     data = _episodes(7)
-    base = default_params()
+    base = default_params(**START)
     res = tune(CFG, data, base=base, **TUNE_KW)
     return data, base, res, _episodes(8)
 
@@ -69,8 +71,9 @@ def test_ml_recovers_true_q_and_r_diagonals(matched):
     # the unobservable entries keep their starting values (zero gradient)
     q0 = np.diag(np.asarray(base.Q))
     np.testing.assert_allclose(q[[0, 1, 2, 6, 7, 8]], q0[[0, 1, 2, 6, 7, 8]], rtol=1e-12)
-    # and the starting point was far: defaults are off by more than 2x somewhere
+    # and the starting point was far: Q off by more than 2x somewhere, R by 9x
     assert np.max(np.abs(np.log(q0[IDENTIFIABLE_Q] / Q_TRUE[IDENTIFIABLE_Q]))) > np.log(2)
+    assert float(base.R_gyro[0, 0]) / GYRO_STD**2 > 8 and ACCEL_STD**2 / float(base.R_accel[0, 0]) > 8
 
 
 def test_tuning_improves_validation_loss_over_defaults(matched):
@@ -97,12 +100,15 @@ def test_tuned_covariances_positive_definite(matched):
     for form in ("diag", "chol"):
         spec = Spec(("Q", "R_gyro", "R_accel", "R_contact", "var_normal", "P0"), form, form)
         th0 = init_theta(spec, base, np.eye(15))
-        for scale in (1.0, 10.0):
+        # (θ ± 3 spans variances over e^±12 and more with the off-diagonal terms;
+        # far beyond that float64 itself cannot tell a PD matrix from a singular one)
+        for scale in (1.0, 3.0):
             th = {k: v + scale * rng.standard_normal(v.shape) for k, v in th0.items()}
             p, P0t = apply_theta(spec, th, base)
             for M in (p.Q, p.R_gyro, p.R_accel, p.R_contact, P0t):
                 M = np.asarray(M)
-                assert np.all(np.linalg.eigvals(M).real > 0) and np.allclose(M, M.T)
+                np.testing.assert_array_equal(M, M.T)
+                assert np.all(np.isfinite(np.linalg.cholesky(M)))      # raises LinAlgError if not PD
             assert float(p.var_normal) > 0
     # chol form round-trips a full block
     spec = Spec(("R_accel",), "diag", "chol")
