@@ -48,7 +48,7 @@ def register(subparsers) -> None:
                    help="jax.checkpoint segment length in steps (memory ~ T/S + S filter states)")
     p.add_argument("--init", metavar="noise.json", default=None,
                    help="start from `cio noise`'s R_gyro, R_accel and Q-rate bounds")
-    p.add_argument("--contact", choices=("parallel", "normal", "none"), default="parallel",
+    p.add_argument("--contact", choices=("normal", "parallel", "none"), default="normal",
                    help="collision pseudo-measurement of the tuned filter")
     p.add_argument("--attitude", choices=("auto", "on", "off"), default="auto",
                    help="fuse /imu/attitude (auto: when the log has it)")
