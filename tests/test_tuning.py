@@ -188,7 +188,10 @@ def test_every_loss_has_finite_nonzero_gradients():
         g = np.asarray(g)
         assert np.all(np.isfinite(g)), name
         for i, loss in enumerate(LOSSES):
-            if loss == "mse" and name == "R_attitude":
+            # robot_localization's model (v' = a) with the AHRS attitude removing
+            # gravity: the velocity never sees the gyro or the attitude update
+            # (exact zeros)
+            if loss == "mse" and name in ("R_gyro", "R_attitude"):
                 continue
             assert np.max(np.abs(g[i])) > 0, (loss, name)
 
