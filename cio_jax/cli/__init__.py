@@ -27,6 +27,8 @@ SUBCOMMANDS = (
     "demo",
     "detect",
     "evaluate",
+    "noise",
+    "tune",
     "encoder",
     "import_",
     "sysid",

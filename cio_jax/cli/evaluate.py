@@ -69,6 +69,8 @@ def register(subparsers) -> None:
     p.add_argument("--json", action="store_true", help="print the metrics as JSON (undefined metrics: null)")
     add_plot(p, "write figures into DIR")
     add_quiet(p)
+    p.add_argument("--params", metavar="tuned.json", type=input_file, default=None,
+                   help="filter parameters from `cio tune` (its provenance JSON); see docs/tuning.md")
     p.set_defaults(func=_run)
 
 
@@ -106,6 +108,9 @@ def _run(args) -> int:
     params = default_params(jnp.float64, bias=args.bias,
                             accel_limit=np.inf if args.accel_limit is None else args.accel_limit,
                             gyro_limit=np.inf if args.gyro_limit is None else args.gyro_limit, **extra)
+    if args.params:
+        from cio_jax.tuning import load_params
+        params = load_params(args.params, base=params)[0]
     runner = jax.jit(run_batch, static_argnums=0)
     with progress(1, "evaluate (compiles first)", args, unit="run") as bar:
         res = evaluate_log(log, events=args.events, config=config, params=params, runner=runner,

@@ -13,7 +13,7 @@ Public API::
     rot_from_rpy, rpy_from_quat, quat_from_rpy, gravity_body, wrap_angle
     simulate_model, simulate_bouncing, bouncing_log   model-matched synthetic data (labelled)
     run_batch(config, params, inputs, x0, P0)   E episodes, episode-minor fast path
-    ros_yaml(params, P0=None)                robot_localization YAML parameters
+    ros_yaml(params, P0=None, layout=), params_from_ros_yaml(text)   robot_localization YAML
     wheel_speed, wheel_speed_std             rolling wheel odometry from the encoders
     normal_velocity_stats                    what σ_n should be (truth at the update times)
     bias_Q, MOTION_MODELS, N_STATE_BIAS, STATE_NAMES_BIAS
@@ -34,7 +34,7 @@ from cio_jax.ekf._model import (
     gravity_body, predict_cov, quat_from_rpy, rot_from_rpy, rpy_from_quat, transition, transition_jacobian,
     wrap_angle,
 )
-from cio_jax.ekf._rosyaml import ros_yaml
+from cio_jax.ekf._rosyaml import params_from_ros_yaml, ros_yaml
 from cio_jax.ekf._synthetic import bouncing_log, simulate_bouncing, simulate_model
 from cio_jax.ekf._update import UpdateInfo, kalman_update
 
@@ -44,7 +44,7 @@ __all__ = [
     "ATT", "VEL", "GRAVITY", "N_STATE", "ROS_DEFAULT_Q_DIAG", "STATE_NAMES", "gravity_body", "predict_cov",
     "quat_from_rpy", "rot_from_rpy", "rpy_from_quat", "transition", "transition_jacobian",
     "wrap_angle", "kalman_update", "simulate_bouncing", "simulate_model", "bouncing_log",
-    "run_batch", "ros_yaml",
+    "run_batch", "ros_yaml", "params_from_ros_yaml",
     "wheel_speed", "wheel_speed_std", "normal_velocity_stats", "bias_Q", "MOTION_MODELS",
     "N_STATE_BIAS", "STATE_NAMES_BIAS",
 ]
