@@ -130,10 +130,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         print(f"{prog}: interrupted (SIGINT); no partial output was left", file=sys.stderr)
-        return 130
+        return _signal_exit(130, argv)
     except Terminated:
         print(f"{prog}: terminated (SIGTERM); no partial output was left", file=sys.stderr)
-        return 143
+        return _signal_exit(143, argv)
     except MemoryError:
         print(f"{prog}: error: out of memory; ask for less (docs/cli.md, 'Bounds')", file=sys.stderr)
         return 2
@@ -169,6 +169,21 @@ def main(argv: list[str] | None = None) -> int:
         except (OSError, ValueError):
             pass
     return int(rc or 0)
+
+
+def _signal_exit(code: int, argv) -> int:
+    """After a signal, every cleanup has run (temporaries removed).  Run as a program
+    (``argv`` None), end the process now: native libraries interrupted mid-call (MuJoCo's
+    thread pool, XLA) can crash the interpreter's teardown, which would turn 143 into
+    a segfault.  Called in-process (tests), return the code."""
+    if argv is not None:
+        return code
+    for f in (sys.stdout, sys.stderr):
+        try:
+            f.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(code)
 
 
 def _in_main_thread() -> bool:
