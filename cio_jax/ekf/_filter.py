@@ -231,7 +231,7 @@ def _forward_axis(rpy):
     (body y): e ∝ e_y × (Rᵀ e_z) = (cos p cos r, 0, sin p).  Treated as known at the
     current estimate (its attitude derivative multiplies the velocity across the
     ground plane, ~0 while rolling)."""
-    sr, cr, sp, cp = jnp.sin(rpy[0]), jnp.cos(rpy[0]), jnp.sin(rpy[1]), jnp.cos(rpy[1])
+    cr, sp, cp = jnp.cos(rpy[0]), jnp.sin(rpy[1]), jnp.cos(rpy[1])
     ex = cp * cr
     nrm = jnp.sqrt(ex * ex + sp * sp)
     return jnp.stack([ex / nrm, jnp.zeros_like(ex), sp / nrm])
