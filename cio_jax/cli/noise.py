@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 
+from cio_jax.cli._options import count, input_file, output_file, plot_dir
 from cio_jax.errors import CLIError
 
 
@@ -32,13 +33,13 @@ def register(subparsers) -> None:
         "noise", help="IMU noise from a static segment: Allan deviation -> R and Q rates (cio tune --init)",
         description=__doc__.split("\n")[0] + "  See docs/tuning.md.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("log", metavar="LOG.h5", help="flight log (cio_jax.flightlog schema)")
+    p.add_argument("log", metavar="LOG.h5", type=input_file, help="flight log (cio_jax.flightlog schema)")
     p.add_argument("--static", type=_segment, required=True, metavar="START:END",
                    help="the static (motionless) segment, seconds on the log's time axis")
-    p.add_argument("--episode", type=int, default=0, metavar="I", help="which episode of a batch")
-    p.add_argument("--out", metavar="noise.json", default=None, help="write the result as JSON")
+    p.add_argument("--episode", type=count(0), default=0, metavar="I", help="which episode of a batch")
+    p.add_argument("--out", metavar="noise.json", type=output_file(".json"), default=None, help="write the result as JSON")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
-    p.add_argument("--plot", metavar="DIR", default=None, help="write the Allan deviation plot into DIR")
+    p.add_argument("--plot", metavar="DIR", type=plot_dir, default=None, help="write the Allan deviation plot into DIR")
     p.set_defaults(func=_run)
 
 
@@ -61,8 +62,9 @@ def _run(args) -> int:
     if args.plot:
         res["plots"] = plot_allan(res, args.plot)
     if args.out:
-        with open(args.out, "w") as f:
-            json.dump(to_jsonable(res), f, indent=2)
+        from cio_jax.cli._options import write_text_atomic
+
+        write_text_atomic(args.out, json.dumps(to_jsonable(res), indent=2), "--out")
     if args.json:
         print_json({k: v for k, v in res.items() if k != "channels"} | {"out": args.out})
         return 0

@@ -19,6 +19,7 @@ import argparse
 import json
 import os
 
+from cio_jax.cli._options import count, input_file, output_file, plot_dir, positive_float, probability, seed, text_file
 from cio_jax.errors import CLIError
 
 
@@ -27,7 +28,7 @@ def register(subparsers) -> None:
         "tune", help="tune Q, R and collision noise by gradient descent; export robot_localization YAML",
         description=__doc__.split("\n")[0] + "  See docs/tuning.md.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("log", metavar="LOG.h5", help="flight log (cio_jax.flightlog schema)")
+    p.add_argument("log", metavar="LOG.h5", type=input_file, help="flight log (cio_jax.flightlog schema)")
     p.add_argument("--loss", choices=("nll", "truth-nll", "mse", "nees", "nis"), default="nll",
                    help="nll: innovation likelihood (no truth); truth-nll, mse, nees: need /truth; nis: consistency")
     p.add_argument("--tune", default="Q,R_gyro,R_accel", metavar="NAMES",
@@ -35,18 +36,18 @@ def register(subparsers) -> None:
     p.add_argument("--q-form", choices=("diag", "chol"), default="diag",
                    help="Q as a log-diagonal or per-3x3-block Cholesky factor")
     p.add_argument("--r-form", choices=("diag", "chol"), default="diag", help="R_* likewise")
-    p.add_argument("--validation", type=float, default=0.2, metavar="F", help="held-out fraction of episodes")
-    p.add_argument("--steps", type=int, default=200, metavar="N", help="optimiser steps (at most)")
-    p.add_argument("--batch", type=int, default=32, metavar="E", help="episodes per Adam minibatch")
-    p.add_argument("--lr", type=float, default=0.05, help="Adam peak learning rate (cosine decay), on log-variances")
+    p.add_argument("--validation", type=probability, default=0.2, metavar="F", help="held-out fraction of episodes")
+    p.add_argument("--steps", type=count(1), default=200, metavar="N", help="optimiser steps (at most)")
+    p.add_argument("--batch", type=count(1), default=32, metavar="E", help="episodes per Adam minibatch")
+    p.add_argument("--lr", type=positive_float, default=0.05, help="Adam peak learning rate (cosine decay), on log-variances")
     p.add_argument("--optimizer", choices=("adam", "lbfgs"), default="adam",
                    help="adam: minibatches; lbfgs: the whole training set each step")
-    p.add_argument("--eval-every", type=int, default=10, metavar="K", help="validation every K steps")
-    p.add_argument("--patience", type=int, default=5, metavar="P",
+    p.add_argument("--eval-every", type=count(1), default=10, metavar="K", help="validation every K steps")
+    p.add_argument("--patience", type=count(1), default=5, metavar="P",
                    help="early stop after P validations without improvement")
-    p.add_argument("--segment", type=int, default=100, metavar="S",
+    p.add_argument("--segment", type=count(1), default=100, metavar="S",
                    help="jax.checkpoint segment length in steps (memory ~ T/S + S filter states)")
-    p.add_argument("--init", metavar="noise.json", default=None,
+    p.add_argument("--init", metavar="noise.json", type=text_file, default=None,
                    help="start from `cio noise`'s R_gyro, R_accel and Q-rate bounds")
     p.add_argument("--contact", choices=("normal", "parallel", "none"), default="normal",
                    help="collision pseudo-measurement of the tuned filter")
@@ -56,14 +57,15 @@ def register(subparsers) -> None:
                    help="collision source (as cio evaluate); auto without collision truth or encoders: none")
     p.add_argument("--ekf", action="append", default=[], metavar="KEY=VALUE",
                    help="any other static EkfConfig option (repeatable), e.g. --ekf gravity_coupling=true")
-    p.add_argument("--episodes", type=int, default=None, metavar="N", help="use the first N episodes")
-    p.add_argument("--seed", type=int, default=0, help="split and minibatch seed")
+    p.add_argument("--episodes", type=count(1), default=None, metavar="N", help="use the first N episodes")
+    p.add_argument("--seed", type=seed, default=0, help="split and minibatch seed")
     p.add_argument("--float32", action="store_true", help="run in float32 (default float64)")
-    p.add_argument("--out", metavar="tuned.yaml", default=None,
+    p.add_argument("--out", metavar="tuned.yaml", type=output_file(".yaml", ".yml"), default=None,
                    help="write robot_localization YAML here and the provenance JSON beside it (.json)")
     p.add_argument("--layout", choices=("ros2", "ros1"), default="ros2", help="YAML layout")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
-    p.add_argument("--plot", metavar="DIR", default=None, help="write the train/validation curves into DIR")
+    p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    p.add_argument("--plot", metavar="DIR", type=plot_dir, default=None, help="write the train/validation curves into DIR")
     p.set_defaults(func=_run)
 
 
@@ -126,6 +128,14 @@ def _run(args) -> int:
         raise CLIError(f"--lr: expected a finite number > 0, got {args.lr}")
     if args.out and not args.out.endswith((".yaml", ".yml")):
         raise CLIError(f"--out: expected a .yaml path (the .json is written beside it), got {args.out!r}")
+    if args.out:  # the provenance .json beside --out must not be one of the inputs
+        from pathlib import Path
+
+        jp = Path(os.path.splitext(args.out)[0] + ".json").resolve()
+        for flag, v in (("LOG.h5", args.log), ("--init", args.init)):
+            if v and Path(v).resolve() == jp:
+                raise CLIError(f"--out: its provenance file {str(jp)!r} would overwrite the input {flag}; "
+                               "choose another --out name")
     dtype = jnp.float32 if args.float32 else jnp.float64
     log = read_log(args.log)
     if args.episodes is not None:
@@ -146,7 +156,7 @@ def _run(args) -> int:
     data = data_from_log(log, events=args.events, dtype=dtype, bias=bool(getattr(config, "bias", False)))
     if args.segment:
         data = pad_time(data, args.segment)   # zero-information samples (as tune does): one compiled shape
-    upd, close = progress_bar(args.steps, "tune", enabled=not args.json)
+    upd, close = progress_bar(args.steps, "tune", enabled=not (args.json or args.quiet))
 
     def cb(rec):
         upd(1)
@@ -206,12 +216,13 @@ def _run(args) -> int:
                   f"validation {out['loss_validation']}\nprovenance: {os.path.basename(jpath)} "
                   f"(data sha256 {prov['data']['sha256'][:16]}...)")
         rate = 1.0 / float(np.median(np.diff(np.asarray(log.time)[0]))) if log.n_steps > 1 else 100.0
-        with open(args.out, "w") as f:
-            f.write(ros_yaml(res.params, P0, layout=args.layout, use_attitude=use_att, frequency=round(rate, 3),
-                             header=header))
         from cio_jax.cli._common import to_jsonable
-        with open(jpath, "w") as f:
-            json.dump(to_jsonable(prov), f, indent=2, allow_nan=False, default=str)
+        from cio_jax.cli._options import write_text_atomic
+
+        write_text_atomic(args.out, ros_yaml(res.params, P0, layout=args.layout, use_attitude=use_att,
+                                             frequency=round(rate, 3), header=header), "--out")
+        write_text_atomic(jpath, json.dumps(to_jsonable(prov), indent=2, allow_nan=False, default=str),
+                          "--out (its provenance .json)")
         files += [args.out, jpath]
     out["files"] = files
     if args.json:
