@@ -113,6 +113,7 @@ def corpus(tmp_path_factory):
     (d / "existing.h5").write_bytes(b"precious bytes")
     (d / "plotfile").write_text("not a directory")
     (d / "outdir").mkdir()
+    (d / "good.json").write_text("{}")
     (d / "scenario_latin1.toml").write_bytes('[scenario]\nfamily = "wall"\n# caf\xe9\n'.encode("latin-1"))
     return d
 
@@ -166,7 +167,8 @@ CASES = [
     ("6", ["detect", "{d}/log.h5", "--tau", "nan"], "--tau"),
     ("6", ["detect", "{d}/log.h5", "--wheel-weight", "nan"], "--wheel-weight"),
     ("6", ["detect", "{d}/log.h5", "--threshold", "inf"], "--threshold"),
-    ("6", ["detect", "{d}/log.h5", "--threshold-off", "3"], "--threshold-off"),
+    ("6", ["detect", "{d}/log.h5", "--threshold", "1", "--threshold-off", "3"], "--threshold-off"),
+    ("6", ["detect", "{d}/log.h5", "--threshold-off", "1e6"], "--threshold-off"),
     ("6", ["detect", "{d}/log.h5", "--threshold-off", "-1"], "--threshold-off"),
     ("6", ["detect", "{d}/log.h5", "--min-duration", "-1"], "--min-duration"),
     ("6", ["detect", "{d}/log.h5", "--episodes", "::0"], "--episodes"),
@@ -198,6 +200,15 @@ CASES = [
     ("10", ["sysid", "thrust", "{d}/log.h5", "--vehicle", "nope.toml"], "--vehicle"),
     ("10", ["evaluate", "{d}/log.h5", "--episodes", "5"], "--episodes: episode 5 out of range"),
     ("10", ["simulate", "--episodes", "-1", "--out", "{d}/s.h5"], "--episodes"),
+    # the subcommands added with tuning, navigation and the flight budget
+    ("1", ["noise", "{d}/log.h5", "--static", "0:0.1", "--out", "{d}/log.h5"], ".json"),
+    ("1", ["tune", "{d}/log.h5", "--out", "{d}/good.yaml", "--init", "{d}/good.json"], "would overwrite the input --init"),
+    ("3", ["tune", "{d}/log.h5", "--plot", "{d}/plotfile"], "expected a directory"),
+    ("6", ["tune", "{d}/log.h5", "--validation", "nan"], "--validation"),
+    ("6", ["tune", "{d}/log.h5", "--lr", "-1"], "--lr"),
+    ("6", ["noise", "{d}/log.h5", "--static", "0:0.1", "--episode", "-1"], "--episode"),
+    ("6", ["navigate", "--maze", "paper", "--episodes", "0"], "--episodes"),
+    ("6", ["budget", "--bound", "nan"], "--bound"),
 ]
 
 
