@@ -341,7 +341,7 @@ def test_log_starting_with_spinning_wheels_has_no_transient_or_alarm():
     wheel-torque nor the moment observer shows a start-up transient, and the detector
     raises no alarm.  Started as if at rest (the old behaviour, emulated by zeroing
     the first increment) the same log reads a large spurious torque."""
-    from cio_jax.detection import default_settings, run_estimators
+    from cio_jax.pipeline import default_settings, run_estimators
     x0 = syn.FlyingState(jnp.zeros(3), jnp.array([1.0, 0, 0, 0]), jnp.zeros(3), jnp.zeros(3),
                          jnp.array([0.3, 1.1]), jnp.array([60.0, 45.0]))
     con = syn.make_contacts(10.0, 1.0, jnp.zeros((2, 3)), jnp.zeros((2, 3)))

@@ -43,7 +43,7 @@ def test_detect_result_matches_the_stages():
     st = pipeline.default_settings(VP, DT, threshold_on=2.0)
     run = jax.jit(pipeline.run_estimators, static_argnames="config")
     res = pipeline.detect(inp, VP, st, dt=DT, truth=truth, runner=run)
-    ref = score(run(inp, VP, st), truth, DT)
+    ref = score(run(inp, VP, st), truth, DT, bandwidth=float(np.asarray(st.observer.k_force)))
     assert res.scores == ref
     assert len(res.events) == ref["n_detected"] > 0
     d = json.loads(res.to_json())

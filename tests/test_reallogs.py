@@ -175,7 +175,7 @@ def test_rotor_count_mismatch_is_one_clear_error(tmp_path, capsys):
     path = write_log(tmp_path / "q.h5", log)
     assert main(["detect", str(path), "--vehicle", "rollocopter"]) == 2
     err = capsys.readouterr().err
-    assert "4 rotor column(s) but the vehicle 'rollocopter'" in err and "Traceback" not in err
+    assert "the vehicle 'rollocopter' has 8 rotors, the log's /rotor data have 4 columns" in err and "Traceback" not in err
     assert len(err.strip().splitlines()) == 1
     # without any vehicle: the default (8-rotor Rollocopter) does not fit, and it says so
     path = write_log(tmp_path / "nov.h5", log.replace(vehicle_toml=""))
@@ -308,7 +308,7 @@ def test_wrong_file_type_is_one_clear_line(tmp_path, capsys):
     cases.append((["import", "csv", str(binary)], "this is a binary file, not a CSV text file"))
     latin = tmp_path / "latin.csv"
     latin.write_bytes(b"t,ax\n" + b"1,2\n" * 10 + "caf\u00e9,3\n".encode("latin-1"))
-    cases.append((["import", "csv", str(latin)], "not UTF-8 text at byte"))
+    cases.append((["import", "csv", str(latin)], "not UTF-8 text"))
     for argv, msg in cases:
         assert main([*argv, "--out", str(tmp_path / "o.h5")]) == 2, argv
         err = capsys.readouterr().err

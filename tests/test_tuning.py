@@ -163,7 +163,8 @@ def test_yaml_export_parses_225_entries_and_round_trips(matched, tmp_path):
 def test_every_loss_has_finite_nonzero_gradients():
     """Small bouncing episodes with collision updates: all five losses, one
     compilation (the Jacobian of the stacked losses)."""
-    from cio_jax.ekf import events_from_truth, simulate_bouncing
+    from cio_jax.ekf import simulate_bouncing
+    from cio_jax.pipeline import events_from_truth
 
     d = simulate_bouncing(jax.random.PRNGKey(3), 80, 2, mode="flying")
     c, n = events_from_truth(np.asarray(d["in_collision"]), np.asarray(d["normal"]))

@@ -24,7 +24,7 @@ def register(sub) -> None:
                       ("blackbox", "Betaflight/Cleanflight blackbox log (.BBL, .BFL)")):
         q = fmts.add_parser(fmt, help=f"import a {what}")
         q.add_argument("input", metavar="INPUT", help=what,
-                       type={"csv": text_file, "ulog": input_file}.get(fmt, _path_in))
+                       type={"csv": input_file, "ulog": input_file}.get(fmt, _path_in))  # the importer names a wrong file type
         q.add_argument("--out", required=True, metavar="LOG.h5", help="output flight log (HDF5)",
                        type=output_file(*H5_SUFFIXES))
         q.add_argument("--mapping", metavar="TOML", default=DEFAULT_MAPPINGS[fmt], type=name_or_file,

@@ -138,7 +138,7 @@ def monte_carlo(m: BudgetModel, sp: SensorParams, horizon: float, *, collision_e
     n = int(round(horizon / m.dt))
     _, _, K = propagate(m, horizon, collision_every)
     upd = _update_mask(n, m.dt, collision_every)
-    spec = SensorSpec(ahrs=m.tilt_sigma > 0)
+    spec = SensorSpec(ahrs=m.tilt_sigma > 0, sampling="point", ahrs_model="noise")  # noise sequences on known signals
     sumsq = np.zeros(n)
     done = 0
     with jax.enable_x64(True):

@@ -75,7 +75,9 @@ class LoopConfig:
     ekf: EkfConfig = EkfConfig(contact="normal", use_attitude=True, store_cov=False, motion="rigid")
     detection: EstimatorConfig = EstimatorConfig()
     planner: PlannerConfig = PlannerConfig()
-    sim: SimSettings = SimSettings(sensors=SensorSpec(ahrs=True))
+    # the loop draws its noise up front: point-sampled IMU noise sequences and the AHRS
+    # "noise" model (the Mahony filter of sensors/ runs offline on whole logs; docs/navigation.md)
+    sim: SimSettings = SimSettings(sensors=SensorSpec(ahrs=True, sampling="point", ahrs_model="noise"))
     imu_sampling: str = "point"  # "point": the instant of the sample (as sim.native); "integrate": interval means
 
     def __post_init__(self):
@@ -196,7 +198,7 @@ def draw_noise(key, spec: SensorSpec, sp: SensorParams, dt: float, E: int, T: in
     """Noise sequences (E, T, ...) with the offline sensor model: the IMU's comes
     from ``apply_sensors`` on zero signals (bias + white, same key layout)."""
     z3 = jnp.zeros((E, T, 3), dtype)
-    so = apply_sensors(key, spec._replace(ahrs=False, rotor="speed"), sp._replace(
+    so = apply_sensors(key, spec._replace(ahrs=False, rotor="speed", sampling="point"), sp._replace(
         accel_range=jnp.asarray(jnp.inf, dtype), gyro_range=jnp.asarray(jnp.inf, dtype)),
         jnp.asarray(dt, dtype), z3, z3, jnp.zeros((E, T, 2), dtype), jnp.zeros((E, T, n_rotors), dtype))
     ka, kg, ke, kn, kq = jax.random.split(key, 5)

@@ -28,8 +28,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cio_jax.ekf._filter import EkfConfig, EkfParams, default_params, imu_only, make_inputs, run_batch
-from cio_jax.ekf._model import ATT, N_STATE, N_STATE_BIAS, VEL, gravity_body, rpy_from_quat, wrap_angle
+from cio_jax.ekf import (ATT, N_STATE, N_STATE_BIAS, VEL, EkfConfig, EkfParams, default_params, gravity_body, imu_only,
+                         make_inputs, rpy_from_quat, run_batch, wrap_angle)
 from cio_jax.errors import CioError, SchemaError
 from cio_jax.metrics import average_nis, chi2_bounds, fraction_inside, nees, rmse
 
@@ -222,13 +222,13 @@ def detector_events(log, *, when: str = "after", vehicle=None, settings=None, re
     observers need (IMU, encoders, rotor speed or PWM, a vehicle config)."""
     from cio_jax import detection as det
     from cio_jax.model import default as default_vehicle
-    from cio_jax.pipeline import detect
+    from cio_jax.pipeline.detect import default_settings, run_estimators
 
     if vehicle is None:
         vehicle = (log.vehicle() if log.vehicle_toml else default_vehicle()).params()
     inputs, dt = det.inputs_from_log(log, vehicle)
-    settings = settings or detect.default_settings(vehicle, dt)
-    out = detect.run_estimators(inputs, vehicle, settings)
+    settings = settings or default_settings(vehicle, dt)
+    out = run_estimators(inputs, vehicle, settings)
     c, n = events_from_truth(np.asarray(out.in_event), np.asarray(out.normal_hat), when)
     if return_in_event:
         return c, n, np.asarray(out.in_event)
@@ -304,7 +304,7 @@ def evaluate_log(log, *, events: str = "auto", config: EkfConfig | None = None,
         collision, normal = delay_events(collision, normal, int(round(delay_s / dt)))
     wheel = None
     if config.wheel:
-        from cio_jax.ekf._wheel import wheel_speed
+        from cio_jax.ekf import wheel_speed
         from cio_jax.model import default as default_vehicle
 
         vp = (log.vehicle() if log.vehicle_toml else default_vehicle()).params()
