@@ -72,9 +72,8 @@ def test_cli_navigate_json_and_bad_input(capsys, tmp_path):
         assert k in out
     assert out["episodes"] == 2 and out["success_rate"] == 0.0   # 1 s is too short for 10 m
     assert (tmp_path / "plots" / "tunnel_truth_trajectories.png").is_file()
-    with pytest.raises(SystemExit) as e:
-        main(["navigate", "--maze", "labyrinth"])
-    assert e.value.code == 2
-    with pytest.raises(SystemExit) as e:
-        main(["navigate", "--time-limit", "-3"])
-    assert e.value.code == 2
+    capsys.readouterr()
+    assert main(["navigate", "--maze", "labyrinth"]) == 2   # usage errors: one line, exit 2 (docs/cli.md)
+    assert main(["navigate", "--time-limit", "-3"]) == 2
+    err = capsys.readouterr().err
+    assert "--maze" in err and "--time-limit" in err and "Traceback" not in err
