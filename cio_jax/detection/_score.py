@@ -105,6 +105,29 @@ def filter_like_observer(x, bandwidth, dt):
     return lfilter([1.0 - a], [1.0, -a], np.asarray(x, np.float64), axis=1)
 
 
+
+def _event_normal_angles(truth, c, ine, gid, f_hat, hit, N):
+    """Per true event (N,): the angle [deg] between the summed estimated force over
+    its detection and the summed true normal (else contact force) over the contact,
+    and where it is defined (a hit with both sums non-zero); 0 elsewhere."""
+    ang, ok = np.zeros(N), np.zeros(N, bool)
+    tn = _get(truth, "normal")
+    src = tn if tn is not None else _get(truth, "contact_force")
+    if src is None or not N:
+        return ang, ok
+    est = np.zeros((N, 3))
+    sel = ine & (gid >= 0)
+    np.add.at(est, gid[sel], f_hat[sel])
+    src = np.asarray(src, np.float64).reshape(c.shape + (3,))
+    tru = np.zeros((N, 3))
+    sel_t = c & (gid >= 0)
+    np.add.at(tru, gid[sel_t], src[sel_t])
+    ne, nt = np.linalg.norm(est, axis=1), np.linalg.norm(tru, axis=1)
+    ok = hit & (ne > 0) & (nt > 0)
+    cosang = np.sum(est * tru, axis=1) / np.where(ok, ne * nt, 1.0)
+    ang = np.where(ok, np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0))), 0.0)
+    return ang, ok
+
 def score(outputs, truth, dt, *, early=0.05, late=0.3, merge_gap=0.1, bandwidth=None) -> dict:
     """Detection and estimation metrics of ``outputs`` (``EstimatorOutputs``, (E, T, ...))
     against ``truth`` (any object or dict with ``in_collision`` (E, T) and optionally
@@ -155,22 +178,8 @@ def score(outputs, truth, dt, *, early=0.05, late=0.3, merge_gap=0.1, bandwidth=
     lat = (first[hit] - on_idx[hit]) * dt
 
     # normals
-    ang = np.zeros(0)
-    if N:
-        est = np.zeros((N, 3))
-        sel = ine & (gid >= 0)
-        np.add.at(est, gid[sel], f_hat[sel])
-        tn = _get(truth, "normal")
-        src = tn if tn is not None else _get(truth, "contact_force")
-        if src is not None:
-            src = np.asarray(src, np.float64).reshape(c.shape + (3,))
-            tru = np.zeros((N, 3))
-            sel_t = c & (gid >= 0)
-            np.add.at(tru, gid[sel_t], src[sel_t])
-            ne, nt = np.linalg.norm(est, axis=1), np.linalg.norm(tru, axis=1)
-            ok = hit & (ne > 0) & (nt > 0)
-            cosang = np.sum(est[ok] * tru[ok], axis=1) / (ne[ok] * nt[ok])
-            ang = np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
+    ang_all, ok = _event_normal_angles(truth, c, ine, gid, f_hat, hit, N)
+    ang = ang_all[ok]
 
     # impulses and force directions per hit event (items 8, 9 of the rule)
     imp_rel, dir_err, fric = np.zeros(0), np.zeros(0), np.zeros(0)
@@ -301,27 +310,14 @@ def episode_counts(outputs, truth, dt, *, early=0.05, late=0.3, merge_gap=0.1) -
            "n_false_alarms": (on.sum(axis=1) - in_win.sum(axis=1)).astype(np.float64),
            "minutes": np.full(E, T * dt / 60.0),
            "latency_sum": per(np.where(hit, (first - on_idx) * dt, 0.0))}
-    est = np.zeros((N, 3))
-    sel = ine & (gid >= 0)
-    np.add.at(est, gid[sel], f_hat[sel])
-    tn = _get(truth, "normal")
-    src = tn if tn is not None else _get(truth, "contact_force")
-    ang = np.zeros(N)
-    ok = np.zeros(N, bool)
-    if src is not None and N:
-        src = np.asarray(src, np.float64).reshape(c.shape + (3,))
-        tru = np.zeros((N, 3))
-        sel_t = c & (gid >= 0)
-        np.add.at(tru, gid[sel_t], src[sel_t])
-        ne, nt = np.linalg.norm(est, axis=1), np.linalg.norm(tru, axis=1)
-        ok = hit & (ne > 0) & (nt > 0)
-        cosang = np.sum(est * tru, axis=1) / np.where(ok, ne * nt, 1.0)
-        ang = np.where(ok, np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0))), 0.0)
+    ang, ok = _event_normal_angles(truth, c, ine, gid, f_hat, hit, N)
     out["angle_sum"], out["n_angle"] = per(ang), per(ok.astype(float))
     cf = _get(truth, "contact_force")
     imp = np.zeros(N)
     if cf is not None and N:
         cf = np.asarray(cf, np.float64).reshape(c.shape + (3,))
+        est = np.zeros((N, 3))
+        np.add.at(est, gid[ine & (gid >= 0)], f_hat[ine & (gid >= 0)])
         tru_i = np.zeros((N, 3))
         np.add.at(tru_i, gid[c & (gid >= 0)], cf[c & (gid >= 0)])
         imp = np.where(hit, np.linalg.norm((est - tru_i) * dt, axis=1), 0.0)
