@@ -23,6 +23,7 @@ the targets with PASS/FAIL, and writes everything as JSON (``--out``).
 
 Usage: python benchmarks/paper_schedules.py [--dir /tmp/ekf_logs] [--out FILE.json]
        [--only table2|table3] [--configs default,ros,...]
+       python benchmarks/paper_schedules.py --box LOG.h5   (item 11: contact depth on a rolling-box log)
 """
 
 from __future__ import annotations
@@ -58,6 +59,50 @@ def ensure_log(d, name, episodes):
     return path
 
 
+def box_depths(path):
+    """Rolling-box log: contact depth below the axle from the combined IMU wrench and
+    with the estimated ground reaction removed, against the simulator's true box contact
+    points (per wheel, samples in contact with the box, solver ok)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from cio_jax import detection, pipeline
+    from cio_jax.contact import ground_reaction, remove_ground_reaction, solve_contact_points_batch
+    from cio_jax.io import read_log
+    from cio_jax.model import input_wrench
+    from cio_jax.model.dynamics import wheel_centres
+
+    log = read_log(path)
+    vp = log.vehicle().params()
+    inp, dt = detection.inputs_from_log(log, vp)
+    out = jax.jit(pipeline.run_estimators, static_argnames="config")(inp, vp, pipeline.default_settings(vp, dt))
+    o = out.observers
+    f_in, _ = input_wrench(vp, jnp.asarray(inp.rotor_speed, o.f_imu.dtype))
+    pcs = jnp.stack([jnp.cos(o.pitch), jnp.sin(o.pitch)], -1)
+    gr = jax.vmap(jax.vmap(lambda p, f: ground_reaction(vp, p, f)))(pcs, f_in)
+    f_c, m_c, w_c = jax.vmap(jax.vmap(lambda f, m, w, g: remove_ground_reaction(vp, f, m, w, g)))(
+        o.f_imu, o.m_imu, o.mw_momentum, gr)
+    solve = jax.jit(lambda f, m, w: solve_contact_points_batch(vp, f, m, w))
+    comb, rem = solve(o.f_imu, o.m_imu, o.mw_momentum), solve(f_c, m_c, w_c)
+    cz = np.asarray(wheel_centres(vp))[:, 2]
+    wcp = np.asarray(log.truth.wheel_contact_point)
+    box = np.asarray(log.truth.in_collision, bool)[..., None] & (np.linalg.norm(wcp, axis=-1) > 0)
+    mode = np.asarray(log.mode)[..., None] == 1
+    push = np.asarray(f_in)[..., 0:1] >= 5.0                       # rotors push forward by >= 5 N
+    true_d = -(wcp[..., 2] - cz)
+    res = {"true_depth_median_m": float(np.median(true_d[box])), "edge_depth_m": float(vp.wheel_radius) - 0.15}
+    for name, cp in (("combined", comb), ("ground_removed", rem)):
+        d = -(np.asarray(cp.point)[..., 2] - cz)
+        for sel_name, sel in (("all", box & mode), ("push>=5N", box & mode & push)):
+            s = sel & np.asarray(cp.ok)
+            err = np.abs(d - true_d)[s]
+            res[f"{name}_{sel_name}"] = {"n": int(s.sum()), "depth_median_m": float(np.median(d[s])) if s.any() else None,
+                                        "abs_err_median_m": float(np.median(err)) if s.any() else None,
+                                        "within_1cm": float(np.mean(err < 0.01)) if s.any() else None}
+    return res
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--dir", default="/tmp/ekf_logs")
@@ -65,7 +110,17 @@ def main(argv=None):
     ap.add_argument("--only", choices=tuple(SCHEDULES), default=None)
     ap.add_argument("--configs", default=",".join(CONFIGS))
     ap.add_argument("--out", default=None, help="write all metrics as JSON")
+    ap.add_argument("--box", default=None, metavar="LOG",
+                    help="only the contact-depth study on a rolling-box log (issue 10 item 11), e.g. one made by "
+                         "cio simulate --scenario rolling-box --episodes 4 --seed 5")
     args = ap.parse_args(argv)
+    if args.box:
+        res = box_depths(args.box)
+        print(json.dumps(res, indent=1))
+        if args.out:
+            with open(args.out, "w") as fh:
+                json.dump(res, fh, indent=2)
+        return 0
 
     import jax
 

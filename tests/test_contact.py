@@ -149,3 +149,75 @@ def test_box_with_ground_removed_is_not_observable():
     np.testing.assert_allclose(np.asarray(r.est_depth_no_ground), float(r.true_depth), atol=1e-6)
     np.testing.assert_allclose(np.asarray(r.est_depth_removed), 0.0, atol=1e-3)
     assert np.all(np.asarray(r.est_depth) > 0.2)
+
+
+def _static_box_contacts(h, push, lift, mu_box):
+    """Per-wheel contacts that hold the robot still against a box edge of height h:
+    the edge (normal N along the rim radius, friction mu_box N along the rim tangent)
+    and the ground at the bottom of the rim (G_x, G_z).  Solved from the three static
+    equations per wheel (horizontal, vertical, passive-wheel torque) for a rotor force
+    (push forward, lift up).  Returns (forces (2, 2, 3), points (2, 2, 3)): [wheel, contact]."""
+    from cio_jax.geometry import GRAVITY
+    from cio_jax.model.dynamics import wheel_centres
+    r = float(VP.wheel_radius)
+    d = r - h
+    rho = np.array([math.sqrt(r * r - d * d), 0.0, -d])
+    n = -rho / r                                    # into the wheel
+    t = np.array([-n[2], 0.0, n[0]])                 # rim tangent (x-z plane)
+    fx, fz = -0.5 * push, 0.5 * (float(VP.total_mass) * GRAVITY - lift)   # per wheel: -(rotor + weight)
+    tb = rho[2] * t[0] - rho[0] * t[2]               # axle torque of a unit tangential force at the edge
+    # unknowns (N, G_x, G_z):  x: N(n_x + mu t_x) + G_x = fx;  z: N(n_z + mu t_z) + G_z = fz;
+    # torque: mu N tb + (-r) G_x = 0
+    A = np.array([[n[0] + mu_box * t[0], 1.0, 0.0], [n[2] + mu_box * t[2], 0.0, 1.0], [mu_box * tb, -r, 0.0]])
+    N, gx, gz = np.linalg.solve(A, np.array([fx, 0.0 * fx + fz, 0.0]))
+    fb = N * (n + mu_box * t)
+    fg = np.array([gx, 0.0, gz])
+    c = np.asarray(wheel_centres(VP))
+    f = np.stack([np.stack([fb, fg])] * 2)
+    p = np.stack([np.stack([c[i] + rho, c[i] + np.array([0.0, 0.0, -r])]) for i in range(2)])
+    return f, p, d, gz
+
+
+@pytest.mark.parametrize("mu_box", [0.0, 0.4])
+def test_box_depth_is_not_observable_from_a_static_wrench(mu_box):
+    """Issue 10 item 11, from first principles.  Held still against a box edge, the
+    robot's contact forces sum (Newton-Euler) to minus the rotor and gravity wrench, and
+    the passive wheels' axle torques to zero, *whatever the edge height*.  Boxes from 3
+    to 20 cm (true contact 0.24 to 0.07 m below the axle), with or without friction on
+    the edge, with the ground's friction set by the wheel-torque balance and its normal
+    by the vertical balance, give identical observer inputs (force, moment, wheel
+    torques; to 1e-9) for the same rotor force: no estimator that reads them can place
+    the contact within 1 cm for both a 3 cm and a 20 cm box.  Removing the modelled
+    ground reaction (weight minus lift) therefore returns one depth for all of them
+    (hub height for a frictionless edge)."""
+    from cio_jax.contact import ground_reaction, remove_ground_reaction
+    push, lift = 5.0, 0.3 * float(VP.total_mass) * 9.80665
+    wr, depths, gzs = [], [], []
+    for h in (0.03, 0.08, 0.15, 0.20):
+        f, p, d, gz = _static_box_contacts(h, push, lift, mu_box)
+        assert gz > 0
+        w = [wheel_contact_wrench(VP, jnp.asarray(f[:, k]), jnp.asarray(p[:, k])) for k in range(2)]
+        wr.append(np.concatenate([np.asarray(w[0].force + w[1].force), np.asarray(w[0].moment + w[1].moment),
+                                  np.asarray(w[0].wheel_torque + w[1].wheel_torque)]))
+        depths.append(d)
+        gzs.append(gz)
+    wr = np.array(wr)
+    np.testing.assert_allclose(wr, np.broadcast_to(wr[0], wr.shape), atol=1e-9)
+    assert max(depths) - min(depths) > 0.15 and max(gzs) - min(gzs) > 0.5   # really different contacts
+    # each box alone (its own force only, the ground's known) is solved exactly: the
+    # information lost is the split between the two contacts, not the solver
+    f, p, d, _ = _static_box_contacts(0.15, push, lift, mu_box)
+    wb = wheel_contact_wrench(VP, jnp.asarray(f[:, 0]), jnp.asarray(p[:, 0]))
+    from cio_jax.model.dynamics import wheel_centres
+    cz = float(wheel_centres(VP)[0, 2])
+    np.testing.assert_allclose(-(np.asarray(solve_contact_points(VP, wb.force, wb.moment, wb.wheel_torque).point)[:, 2] - cz),
+                               d, atol=1e-6)
+    # the lead's reconstruction: ground friction from the wheel torques, ground normal from
+    # weight minus lift, at the rim bottoms -> one answer for every box
+    gr = ground_reaction(VP, jnp.array([1.0, 0.0]), jnp.array([push, 0.0, lift]))
+    sol = solve_contact_points(VP, *remove_ground_reaction(VP, jnp.asarray(wr[0, :3]), jnp.asarray(wr[0, 3:6]),
+                                                           jnp.asarray(wr[0, 6:]), gr))
+    est = -(np.asarray(sol.point)[:, 2] - cz)
+    assert np.abs(est - 0.0).max() < 1e-3 if mu_box == 0.0 else np.isfinite(est).all()
+    errs = [np.abs(est - dd).max() for dd in depths]
+    assert max(errs) > 0.05          # at least one box is far off, as it must be
