@@ -16,7 +16,8 @@ filter configurations:
 * ``+wheels`` (rolling): plus wheel odometry (not part of the IMU-only comparison);
 * ``ros``: robot_localization's motion model (no ω×v), otherwise default;
 * ``parallel``: the paper's 3-D update (overconfident by construction);
-* ``no-attitude`` and ``no-attitude+bias``: without the AHRS, without/with bias states.
+* ``no-attitude`` and ``no-attitude+bias``: without the AHRS, without/with bias states;
+* ``bias``: the AHRS fused and bias states (gravity coupled through the attitude).
 
 It prints the σ_n statistics (true normal velocity at the update times), a table and
 the targets with PASS/FAIL, and writes everything as JSON (``--out``).
@@ -44,6 +45,7 @@ CONFIGS = {
     "parallel": dict(contact="parallel"),
     "no-attitude": dict(attitude="off"),
     "no-attitude+bias": dict(attitude="off", bias=True),
+    "bias": dict(bias=True),
 }
 ROLLING_ONLY = ("collisions-only", "+wheels")
 

@@ -157,3 +157,20 @@ def test_ahrs_is_on_by_default_in_the_suite():
     assert spec.ahrs and spec.ahrs_model == "mahony"
     with pytest.raises(ConfigError, match="sensors.ahrs_model"):
         sensors_from_dict({"ahrs_model": "kalman"})
+
+
+def test_datasheet_ahrs_error_has_the_specified_spread_and_correlation():
+    """ahrs_model "datasheet": a Gauss-Markov error per body axis with the datasheet's
+    spread (MTi-30: 0.5 deg roll/pitch, 1.0 deg yaw) and the stated correlation time."""
+    import math
+    from cio_jax.sensors.models import SensorParams, gauss_markov_error
+    sp = SensorParams.default(jnp.float64) if jax.config.jax_enable_x64 else SensorParams.default()
+    dt, T, E = 0.01, 20000, 8
+    e = np.asarray(gauss_markov_error(jax.random.PRNGKey(3), (E, T), dt, sp))
+    rms = np.sqrt(np.mean(e ** 2, axis=(0, 1)))
+    np.testing.assert_allclose(rms, [math.radians(0.5)] * 2 + [math.radians(1.0)], rtol=0.15)
+    lag = int(round(float(sp.ahrs_tau) / dt))                       # autocorrelation at one tau: exp(-1)
+    rho = np.mean(e[:, lag:] * e[:, :-lag], axis=(0, 1)) / np.mean(e ** 2, axis=(0, 1))
+    np.testing.assert_allclose(rho, math.exp(-1.0), atol=0.12)
+    spec, _ = sensors_from_dict({"ahrs_model": "datasheet", "ahrs_tau": 1.0})
+    assert spec.ahrs_model == "datasheet"

@@ -24,7 +24,12 @@ readings (noise, bias, saturation and all) with a magnetometer-like heading refe
 (true yaw + a per-episode offset ``ahrs_heading_bias0`` + white noise
 ``ahrs_heading_sigma``), see ``cio_jax.sensors._ahrs``;
 ``"noise"`` is the true attitude rotated by a small white random rotation
-(``ahrs_sigma`` rad per axis: an idealised reference with no correlated error).
+(``ahrs_sigma`` rad per axis: an idealised reference with no correlated error);
+``"datasheet"`` is the true attitude rotated by a first-order Gauss-Markov error per
+body axis (``ahrs_tilt_sigma`` roll/pitch, ``ahrs_yaw_sigma`` yaw, correlation time
+``ahrs_tau``): the spec of a commercial AHRS, by default an Xsens MTi-30 (MTi User
+Manual MT0605P, section 4.3: roll/pitch dynamic 0.5 deg typical 1-sigma RMS, yaw
+1.0 deg; the datasheet gives no correlation time, 2 s is our assumption).
 """
 
 from __future__ import annotations
@@ -56,6 +61,9 @@ class SensorParams(NamedTuple):
     ahrs_heading_gain: jnp.ndarray  # [1/s] heading correction gain
     ahrs_heading_sigma: jnp.ndarray  # [rad] white noise of the heading reference (magnetometer)
     ahrs_heading_bias0: jnp.ndarray  # [rad] per-episode heading-reference offset (residual hard-iron error)
+    ahrs_tilt_sigma: jnp.ndarray = None  # [rad] roll/pitch error std (ahrs_model "datasheet")
+    ahrs_yaw_sigma: jnp.ndarray = None   # [rad] yaw error std (ahrs_model "datasheet")
+    ahrs_tau: jnp.ndarray = None         # [s] correlation time of the datasheet error
 
     @classmethod
     def default(cls, dtype=None):
@@ -65,18 +73,20 @@ class SensorParams(NamedTuple):
                    gyro_density=f(1.7e-4), gyro_bias_rw=f(2.0e-6), gyro_bias0=f(1.0e-3),
                    gyro_range=f(math.radians(2000.0)), rotor_speed_sigma=f(0.5), ahrs_sigma=f(math.radians(0.5)),
                    ahrs_kp=f(1.0), ahrs_ki=f(0.3), ahrs_heading_gain=f(0.2),
-                   ahrs_heading_sigma=f(math.radians(2.0)), ahrs_heading_bias0=f(math.radians(1.0)))
+                   ahrs_heading_sigma=f(math.radians(2.0)), ahrs_heading_bias0=f(math.radians(1.0)),
+                   ahrs_tilt_sigma=f(math.radians(0.5)), ahrs_yaw_sigma=f(math.radians(1.0)), ahrs_tau=f(2.0))
 
     @classmethod
     def noiseless(cls, dtype=None):
         d = cls.default(dtype)
         z = jnp.zeros_like(d.accel_density)
         return d._replace(accel_density=z, accel_bias_rw=z, accel_bias0=z, gyro_density=z, gyro_bias_rw=z,
-                          gyro_bias0=z, rotor_speed_sigma=z, ahrs_sigma=z, ahrs_heading_sigma=z, ahrs_heading_bias0=z)
+                          gyro_bias0=z, rotor_speed_sigma=z, ahrs_sigma=z, ahrs_heading_sigma=z, ahrs_heading_bias0=z,
+                          ahrs_tilt_sigma=z, ahrs_yaw_sigma=z)
 
 
 SAMPLINGS = ("integrate", "point")
-AHRS_MODELS = ("mahony", "noise")
+AHRS_MODELS = ("mahony", "noise", "datasheet")
 
 
 class SensorSpec(NamedTuple):
@@ -131,6 +141,23 @@ def sensors_from_dict(d: dict, source: str = "<dict>") -> tuple[SensorSpec, Sens
         if k in par_kw and float(par_kw[k]) <= 0:
             raise ConfigError(f"sensors.{k}: expected > 0, got {float(par_kw[k])}")
     return SensorSpec(**spec_kw).check(), base._replace(**par_kw)
+
+
+def gauss_markov_error(key, shape, dt, sp: SensorParams):
+    """(E, T, 3) body-frame rotation-vector error of the "datasheet" AHRS: per axis
+    e[k] = a e[k-1] + sqrt(1 - a^2) sigma w[k], a = exp(-T_s/tau), stationary from the
+    first sample (e[0] ~ N(0, sigma^2))."""
+    sig = jnp.stack([sp.ahrs_tilt_sigma, sp.ahrs_tilt_sigma, sp.ahrs_yaw_sigma])
+    w = jax.random.normal(key, tuple(shape) + (3,), sig.dtype) * sig[(None,) * len(shape)]
+    a = jnp.exp(-dt / sp.ahrs_tau)
+    c = jnp.sqrt(1.0 - a * a)
+
+    def step(e, wk):
+        e = a * e + c * wk
+        return e, e
+
+    _, es = jax.lax.scan(step, w[:, 0], jnp.moveaxis(w[:, 1:], 1, 0))
+    return jnp.concatenate([w[:, :1], jnp.moveaxis(es, 0, 1)], axis=1)
 
 
 def interval_mean_imu(dt, quat, velocity_world, accel_point, gyro_point):
@@ -224,6 +251,8 @@ def apply_sensors(key, spec: SensorSpec, sp: SensorParams, dt, accel, gyro, whee
             dq = jnp.concatenate([jnp.ones(quat.shape[:-1] + (1,), quat.dtype), 0.5 * rv], axis=-1)
             dq = dq / jnp.linalg.norm(dq, axis=-1, keepdims=True)
             att = quat_mul(quat, dq)
+        elif spec.ahrs_model == "datasheet":
+            att = quat_mul(quat, quat_from_axis_angle(gauss_markov_error(kq, quat.shape[:-1], dt, sp)))
         else:
             kq, kb = jax.random.split(kq)
             yaw_ref = (yaw_from_quat(quat) + jax.random.normal(kq, quat.shape[:-1], quat.dtype) * sp.ahrs_heading_sigma
