@@ -28,7 +28,8 @@ CONF = {"default": ({}, {}), "no-attitude+bias": (dict(attitude="off", bias=True
         "collisions-only": (dict(ground=False), {}), "bias-att0.03": (dict(bias=True), dict(attitude_std=0.03)),
         "bias-att0.1": (dict(bias=True), dict(attitude_std=0.1)), "bias-att0.3": (dict(bias=True), dict(attitude_std=0.3)),
         "bias-pre": (dict(bias=True, gravity_coupling=False), {}),
-        "couple-att0.03": (dict(gravity_coupling=True), dict(attitude_std=0.03))}
+        "couple-att0.03": (dict(gravity_coupling=True), dict(attitude_std=0.03)),
+        "sn0.3": ({}, dict(normal_std=0.3)), "sn0.5": ({}, dict(normal_std=0.5)), "sn1.0": ({}, dict(normal_std=1.0))}
 
 def tilt_err(att, q):
     e = np.asarray(quat_to_axis_angle(quat_mul(quat_conj(jnp.asarray(q)), jnp.asarray(att))))  # body-frame error
