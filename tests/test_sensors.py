@@ -174,3 +174,12 @@ def test_datasheet_ahrs_error_has_the_specified_spread_and_correlation():
     np.testing.assert_allclose(rho, math.exp(-1.0), atol=0.12)
     spec, _ = sensors_from_dict({"ahrs_model": "datasheet", "ahrs_tau": 1.0})
     assert spec.ahrs_model == "datasheet"
+    # through the sensor suite: the attitude output is the truth rotated by that error
+    from cio_jax.geometry import quat_conj, quat_mul, quat_to_axis_angle
+    q, v = _truth()
+    E, T = q.shape[:2]
+    z = jnp.zeros((E, T, 3), jnp.asarray(q).dtype)
+    out = apply_sensors(jax.random.PRNGKey(1), spec, SensorParams.default(jnp.asarray(q).dtype), jnp.asarray(DT), z, z,
+                        jnp.zeros((E, T, 2)), jnp.ones((E, T, 8)), quat=jnp.asarray(q), velocity_world=jnp.asarray(v))
+    err = np.asarray(quat_to_axis_angle(quat_mul(quat_conj(jnp.asarray(q)), out.attitude)))
+    assert np.all(np.isfinite(err)) and 0.0 < np.abs(err).max() < math.radians(6.0)
