@@ -39,9 +39,8 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from cio_jax.ekf import (  # noqa: E402
-    EkfConfig, default_params, events_from_truth, simulate_bouncing, simulate_model,
-)
+from cio_jax.ekf import EkfConfig, default_params, simulate_bouncing, simulate_model  # noqa: E402
+from cio_jax.pipeline import events_from_truth  # noqa: E402
 from cio_jax.tuning import (  # noqa: E402
     Spec, apply_theta, data_from_simulation, init_theta, loss_from_terms, metrics_from_terms, pad_time,
     split_episodes, truth_states, tune,
@@ -199,6 +198,103 @@ def scale(args):
     return out
 
 
+# --------------------------------------------------------------------------- default scenarios (issue 11, "done when")
+
+SCEN_SPEC = Spec(("Q", "R_gyro", "R_accel", "R_attitude", "var_normal"))
+SCEN_LOSSES = ("nll", "truth-nll", "mse", "nees")
+
+
+def _concat(datas):
+    from cio_jax.tuning import TuneData
+
+    T = max(int(d.inputs.dt.shape[1]) for d in datas)
+    datas = [pad_time(d, T) if int(d.inputs.dt.shape[1]) != T else d for d in datas]
+    return TuneData(*jax.tree_util.tree_map(lambda *a: jnp.concatenate(a, axis=0), *(tuple(d) for d in datas)))
+
+
+def dataset_scenarios(paths, events, motion, segment):
+    """Logs from ``cio simulate`` (flying ``wall``, ``rolling-wall``) as ``cio
+    evaluate`` runs them: ``evaluation_config`` (rigid-body or ros kinematics,
+    1-D normal collision update, AHRS attitude, rolling ground constraint),
+    collision events from ``events`` (the detector by default), truth initial
+    state.  Returns (data, config, per-log episode ranges)."""
+    from cio_jax.io import read_log
+    from cio_jax.pipeline import evaluation_config
+    from cio_jax.tuning import data_from_log
+
+    datas, groups, cfg, i0 = [], [], None, 0
+    for p in paths:
+        log = read_log(p)
+        c = evaluation_config(log, motion=motion)
+        if cfg is not None and c != cfg:
+            raise SystemExit(f"{p}: needs another EkfConfig ({c}) than the first log ({cfg})")
+        cfg = c
+        d = pad_time(data_from_log(log, events=events, ground=c.ground), segment)
+        datas.append(d)
+        groups.append(np.arange(i0, i0 + d.n_episodes))
+        i0 += d.n_episodes
+    return _concat(datas), cfg, groups
+
+
+def run_scenarios(args):
+    """Held-out test episodes (a seeded quarter of each log) never seen by any
+    tuning; the rest split 80/20 into training and validation (early stopping).
+    Each loss tuned by Adam (batch, steps, lr below), scored on the test
+    episodes.  Oracle: the velocity-MSE-optimal filter *on the test episodes
+    themselves* (L-BFGS on the test set's velocity MSE, from the best of the
+    tuned filters) — a lower bound on the velocity RMSE any tuning can reach
+    with this filter and these parameters; the simulator's own noise is no
+    oracle here (the motion is not the filter's random walk)."""
+    data, cfg, groups = dataset_scenarios(args.logs, args.events, args.motion, args.segment)
+    rng = np.random.default_rng(100)
+    test = np.sort(np.concatenate([rng.permutation(g)[: max(1, len(g) // 4)] for g in groups]))
+    trval = np.setdiff1d(np.arange(data.n_episodes), test)
+    held, pool = data.take(test), data.take(trval)
+    tidx = truth_states(data)
+    n_t = len(tidx)
+    runner = _eval_runner(cfg, tidx)
+    base = default_params()
+
+    def report(params, **extra):
+        m = metrics_from_terms(runner(params, held, None), n_t)
+        return {"vel_rmse_test": m.get("vel_rmse"), "anees_test": m.get("anees"), "anees_bounds": m.get("anees_bounds"),
+                "anees_inside": m.get("anees_inside"), "nll_test": m["nll"], "nis_per_dof_test": m["nis_per_dof"],
+                "truth_nll_test": m.get("truth_nll"), "n_bad_steps": m["n_bad_steps"], **extra}
+
+    rows = {"defaults": report(base)}
+    print("scenarios", cfg, "test", len(test), "train+validation", len(trval), flush=True)
+    print("defaults", rows["defaults"], flush=True)
+    best_mse = (np.inf, None)
+    for loss in args.losses:
+        t0 = time.perf_counter()
+        res = tune(cfg, pool, loss=loss, spec=SCEN_SPEC, base=base, steps=args.adam_steps, batch=args.batch,
+                   lr=args.lr, validation=0.2, seed=0, eval_every=10, patience=3, segment=args.segment)
+        r = report(res.params, wall_s=time.perf_counter() - t0, steps=res.n_steps_run, best_step=res.best_step,
+                   loss_validation=res.history["eval_validation"][res.history["eval_step"].index(res.best_step)])
+        rows[f"tuned ({loss})"] = r
+        print(f"tuned ({loss})", r, flush=True)
+        if r["vel_rmse_test"] is not None and r["vel_rmse_test"] < best_mse[0]:
+            best_mse = (r["vel_rmse_test"], res.params)
+    if args.oracle_steps:
+        t0 = time.perf_counter()
+        start = best_mse[1] if best_mse[1] is not None else base
+        res = tune(cfg, held, loss="mse", spec=SCEN_SPEC, base=start, steps=args.oracle_steps, optimizer="lbfgs",
+                   validation=0.0, seed=0, eval_every=5, patience=3, tol=1e-6, segment=args.segment)
+        rows["oracle (mse on the test set)"] = report(res.params, wall_s=time.perf_counter() - t0,
+                                                      steps=res.n_steps_run)
+        print("oracle", rows["oracle (mse on the test set)"], flush=True)
+    ref = rows.get("oracle (mse on the test set)")
+    for k, r in rows.items():
+        if r["vel_rmse_test"] is None:
+            continue
+        r["vs_defaults"] = r["vel_rmse_test"] / rows["defaults"]["vel_rmse_test"] - 1
+        if ref:
+            r["vs_oracle"] = r["vel_rmse_test"] / ref["vel_rmse_test"] - 1
+    return {"dataset": "scenarios", "logs": list(args.logs), "events": args.events, "config": dict(cfg._asdict()),
+            "n_test": len(test), "n_train_validation": len(trval), "n_steps": int(data.inputs.dt.shape[1]),
+            "truth_states": list(tidx), "tuned": list(SCEN_SPEC.tune), "rows": rows}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--episodes", type=int, default=32)
@@ -210,8 +306,19 @@ def main(argv=None):
     ap.add_argument("--only", choices=("A", "B"), default=None)
     ap.add_argument("--scale", action="store_true")
     ap.add_argument("--out", default=None, help="write the results as JSON")
+    ap.add_argument("--logs", nargs="+", default=None, metavar="LOG.h5",
+                    help="default-scenario logs (cio simulate --scenario wall / rolling-wall): tune each loss, "
+                         "score on held-out episodes against the defaults and the oracle")
+    ap.add_argument("--events", default="detector", choices=("auto", "truth", "detector"))
+    ap.add_argument("--motion", default="rigid", choices=("rigid", "ros"))
+    ap.add_argument("--losses", default=",".join(SCEN_LOSSES), type=lambda s: tuple(s.split(",")))
+    ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument("--lr", type=float, default=0.1)
+    ap.add_argument("--oracle-steps", type=int, default=30)
     args = ap.parse_args(argv)
-    if args.scale:
+    if args.logs:
+        out = run_scenarios(args)
+    elif args.scale:
         out = scale(args)
     else:
         out = []

@@ -234,3 +234,24 @@ def test_cli_noise_writes_init_json_and_plot(tmp_path, capsys):
     params_from_noise(doc, default_params())
     assert main(["noise", str(path), "--static", "100:200"]) == 2
     assert "--static" in capsys.readouterr().err
+
+
+def test_data_from_log_reads_truth_events_and_rolling():
+    """The log path of `cio tune` (no compilation): truth states, collision
+    events, the rolling flag for the ground constraint, and the no-truth start."""
+    from cio_jax.ekf import bouncing_log
+    from cio_jax.tuning import data_from_log
+
+    log = bouncing_log(jax.random.PRNGKey(2), 4, 400, with_attitude=True)
+    d = data_from_log(log, events="truth", ground=True)
+    assert d.truth.shape == (4, 400, 15) and d.x0.shape == (4, 15) and d.P0.shape == (4, 15, 15)
+    np.testing.assert_array_equal(np.asarray(d.truth[..., 6:9]), log.truth.velocity)
+    np.testing.assert_array_equal(np.asarray(d.x0[:, 0:3]), log.truth.position[:, 0])
+    assert np.all(np.isnan(np.asarray(d.truth[..., 12:])))          # no acceleration truth in a log
+    np.testing.assert_array_equal(np.asarray(d.inputs.rolling), np.asarray(log.mode) == 1)
+    assert log.truth.in_collision.any() and (np.asarray(log.mode) == 1).any()
+    assert np.asarray(d.inputs.collision).any()
+    assert data_from_log(log, events="truth").inputs.rolling is None   # ground off: no flag
+    blind = data_from_log(log, events="truth", use_truth=False)
+    assert np.all(np.isnan(np.asarray(blind.truth)))
+    np.testing.assert_array_equal(np.asarray(blind.x0[:, 6:9]), 0.0)  # starts at rest

@@ -153,7 +153,8 @@ def _run(args) -> int:
         except (OSError, json.JSONDecodeError) as e:
             raise CLIError(f"--init: cannot read {args.init} as JSON ({e})") from None
         base = params_from_noise(noise, base)
-    data = data_from_log(log, events=args.events, dtype=dtype, bias=bool(getattr(config, "bias", False)))
+    data = data_from_log(log, events=args.events, dtype=dtype, bias=bool(getattr(config, "bias", False)),
+                         ground=bool(getattr(config, "ground", False)))
     if args.segment:
         data = pad_time(data, args.segment)   # zero-information samples (as tune does): one compiled shape
     upd, close = progress_bar(args.steps, "tune", enabled=not (args.json or args.quiet))
@@ -199,6 +200,7 @@ def _run(args) -> int:
         print(f"cio: warning: the YAML is robot_localization's model; this filter was tuned with motion={motion!r}"
               f"{', bias states' if getattr(config, 'bias', False) else ''} (its 15x15 block is exported)",
               file=sys.stderr)
+    if args.plot:
         files += plot_history(res, args.plot)
     if args.out:
         import hashlib

@@ -131,19 +131,17 @@ def _p0_default(has_truth: bool):
 
 
 def data_from_log(log, *, events: str = "auto", when: str = "after", dtype=jnp.float64,
-                  use_truth: bool = True, bias: bool = False) -> TuneData:
+                  use_truth: bool = True, bias: bool = False, ground: bool = False) -> TuneData:
     """``TuneData`` from a ``FlightLog``.  Collision updates from ``events`` (as
     ``cio evaluate``: truth or the detector); truth states from /truth (position,
     attitude from quat, body velocity, angular velocity; no acceleration truth).
     Without truth (or ``use_truth=False``) the filter starts at rest, levelled by
     the first accelerometer sample (or the AHRS attitude), yaw 0.  ``bias``:
-    the filter has bias states (``EkfConfig.bias``): x0 gets zero biases."""
+    the filter has bias states (``EkfConfig.bias``): x0 gets zero biases.
+    ``ground``: the filter applies the rolling ground-contact constraint
+    (``EkfConfig.ground``): ``inputs.rolling`` from /mode = 1, as ``cio evaluate``."""
     kw = {"bias": True} if bias else {}
-    from cio_jax.ekf import initial_state
-    try:
-        from cio_jax.pipeline.evaluate import log_events
-    except ImportError:  # before the pipeline move (sweeps)
-        from cio_jax.ekf._evaluate import log_events
+    from cio_jax.pipeline import initial_state, log_events
 
     time = np.asarray(log.time, float)
     E, T = time.shape
@@ -153,7 +151,9 @@ def data_from_log(log, *, events: str = "auto", when: str = "after", dtype=jnp.f
         collision, normal = None, None
     else:
         collision, normal, _ = log_events(log, events, when=when)
-    inputs = make_inputs(log.time, log.gyro, log.accel, log.attitude, collision, normal, dtype=dtype)
+    rolling = (np.asarray(log.mode) == 1) if ground else None
+    inputs = make_inputs(log.time, log.gyro, log.accel, log.attitude, collision, normal, dtype=dtype,
+                         rolling=rolling)
     truth = np.full((E, T, N_STATE), np.nan)
     have = tr is not None and tr.position is not None and tr.velocity is not None and tr.quat is not None
     if have:
@@ -167,7 +167,7 @@ def data_from_log(log, *, events: str = "auto", when: str = "after", dtype=jnp.f
     else:
         a0 = np.where(np.isfinite(log.accel[:, 0]), log.accel[:, 0], 0.0)
         if log.attitude is not None and np.all(np.isfinite(log.attitude[:, 0])):
-            rpy = np.asarray(rpy_from_quat(jnp.asarray(log.attitude[:, 0], jnp.float64)))
+            rpy = np.array(rpy_from_quat(jnp.asarray(log.attitude[:, 0], jnp.float64)))
             rpy[:, 2] = 0.0
         else:
             rpy = np.stack([np.arctan2(a0[:, 1], a0[:, 2]),
