@@ -39,8 +39,13 @@ P0 = np.eye(15) * 1e-4
 
 
 E, T = 16, 500
-TUNE_KW = dict(loss="nll", spec=SPEC, steps=60, optimizer="lbfgs", validation=0.0, eval_every=5, patience=3,
-               tol=0.0, segment=100)
+#: L-BFGS converges in ~15 steps here (the NLL moves < 1e-6 relative after step
+#: 15, and Q, R agree with a 50-step run to 0.1 %): 20 steps with a relative
+#: early-stop tolerance are enough (the test's cost is the gradient's compilation
+#: plus these steps)
+L_BFGS_STEPS, STOP_TOL = 20, 1e-6
+TUNE_KW = dict(loss="nll", spec=SPEC, steps=L_BFGS_STEPS, optimizer="lbfgs", validation=0.0, eval_every=5,
+               patience=2, tol=STOP_TOL, segment=100)
 
 
 def _episodes(key):
@@ -240,7 +245,7 @@ def test_data_from_log_reads_truth_events_and_rolling():
     """The log path of `cio tune` (no compilation): truth states, collision
     events, the rolling flag for the ground constraint, and the no-truth start."""
     from cio_jax.ekf import bouncing_log
-    from cio_jax.tuning import data_from_log
+    from cio_jax.tuning import auto_loss, data_from_log
 
     log = bouncing_log(jax.random.PRNGKey(2), 4, 400, with_attitude=True)
     d = data_from_log(log, events="truth", ground=True)
@@ -255,3 +260,5 @@ def test_data_from_log_reads_truth_events_and_rolling():
     blind = data_from_log(log, events="truth", use_truth=False)
     assert np.all(np.isnan(np.asarray(blind.truth)))
     np.testing.assert_array_equal(np.asarray(blind.x0[:, 6:9]), 0.0)  # starts at rest
+    # cio tune's default loss (--loss auto): the truth likelihood where there is truth
+    assert auto_loss(d) == "truth-nll" and auto_loss(blind) == "nll"

@@ -29,8 +29,9 @@ def register(subparsers) -> None:
         description=__doc__.split("\n")[0] + "  See docs/tuning.md.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("log", metavar="LOG.h5", type=input_file, help="flight log (cio_jax.flightlog schema)")
-    p.add_argument("--loss", choices=("nll", "truth-nll", "mse", "nees", "nis"), default="nll",
-                   help="nll: innovation likelihood (no truth); truth-nll, mse, nees: need /truth; nis: consistency")
+    p.add_argument("--loss", choices=("auto", "nll", "truth-nll", "mse", "nees", "nis"), default="auto",
+                   help="auto: truth-nll when the log has /truth (position, attitude, velocity), else nll; "
+                        "nll: innovation likelihood (no truth); truth-nll, mse, nees: need /truth; nis: consistency")
     p.add_argument("--tune", default="Q,R_gyro,R_accel", metavar="NAMES",
                    help="comma-separated: Q, R_gyro, R_accel, R_attitude, R_contact, var_normal, P0")
     p.add_argument("--q-form", choices=("diag", "chol"), default="diag",
@@ -114,7 +115,8 @@ def _run(args) -> int:
     from cio_jax.ekf import default_params, ros_yaml
     from cio_jax.io import read_log
     from cio_jax.tuning import (
-        NonFiniteLoss, Spec, data_from_log, data_hash, pad_time, evaluate_params, params_from_noise, plot_history,
+        NonFiniteLoss, Spec, auto_loss, data_from_log, data_hash, pad_time, evaluate_params, params_from_noise,
+        plot_history,
         provenance, tune,
     )
 
@@ -155,6 +157,8 @@ def _run(args) -> int:
         base = params_from_noise(noise, base)
     data = data_from_log(log, events=args.events, dtype=dtype, bias=bool(getattr(config, "bias", False)),
                          ground=bool(getattr(config, "ground", False)))
+    if args.loss == "auto":   # docs/tuning.md: truth-nll is accurate and consistent where truth exists
+        args.loss = auto_loss(data)
     if args.segment:
         data = pad_time(data, args.segment)   # zero-information samples (as tune does): one compiled shape
     upd, close = progress_bar(args.steps, "tune", enabled=not (args.json or args.quiet))

@@ -9,6 +9,7 @@ Public API::
     init_theta(spec, params, P0), apply_theta(spec, theta, params, P0)
     run_terms(config, params, data, ...), loss_from_terms, metrics_from_terms
     tune(config, data, loss=..., spec=..., ...) -> TuneResult       (optax driver)
+    auto_loss(data): truth-nll with truth, else nll (cio tune's default)
     evaluate_params(config, params, data) -> metrics
     provenance(result, ...), load_params(path), params_from_noise(noise, base), plot_history
     allan_noise(time, gyro, accel, ...), plot_allan                   (noise.py)
@@ -16,7 +17,7 @@ Public API::
 """
 
 from cio_jax.tuning.tune import (
-    LOSSES, TUNABLE, NonFiniteLoss, Spec, Terms, TuneData, TuneResult, TuningError, apply_theta,
+    LOSSES, TUNABLE, NonFiniteLoss, Spec, Terms, TuneData, TuneResult, TuningError, apply_theta, auto_loss,
     data_from_log, data_from_simulation, data_hash, evaluate_params, init_theta, load_params,
     loss_from_terms, metrics_from_terms, pad_time, params_from_noise, plot_history, provenance, run_terms,
     split_episodes, truth_states, tune,
@@ -26,7 +27,7 @@ from cio_jax.tuning.noise import allan_channel, allan_noise, plot_allan
 __all__ = [
     "allan_channel", "allan_noise", "plot_allan",
     "LOSSES", "TUNABLE", "NonFiniteLoss", "Spec", "Terms", "TuneData", "TuneResult", "TuningError",
-    "apply_theta", "data_from_log", "data_from_simulation", "data_hash", "evaluate_params", "init_theta",
+    "apply_theta", "auto_loss", "data_from_log", "data_from_simulation", "data_hash", "evaluate_params", "init_theta",
     "load_params", "loss_from_terms", "metrics_from_terms", "pad_time", "params_from_noise", "plot_history",
     "provenance", "run_terms", "split_episodes", "truth_states", "tune",
 ]

@@ -489,6 +489,14 @@ def truth_states(data: TuneData) -> tuple[int, ...]:
     return tuple(int(i) for i in np.nonzero(fin)[0])
 
 
+def auto_loss(data: TuneData) -> str:
+    """The recommended loss for ``data``: ``"truth-nll"`` when it has truth for
+    position, attitude and velocity (on the default scenarios it is the one loss
+    whose tuned filter is both more accurate than the defaults and consistent:
+    BENCHMARKS.md, docs/tuning.md), else ``"nll"`` (maximum likelihood, no truth)."""
+    return "truth-nll" if set(range(9)) <= set(truth_states(data)) else "nll"
+
+
 def split_episodes(n: int, validation: float, seed: int = 0):
     """(train, validation) index arrays: a seeded permutation, ``validation`` the
     held-out fraction (at least one episode each when 0 < validation < 1)."""
