@@ -149,8 +149,9 @@ def main(argv: list[str] | None = None) -> int:
     out = run(quick=a.quick)
     _print(out)
     if a.json:
-        with open(a.json, "w") as f:
-            json.dump(out, f, indent=1)
+        from cio_jax.files import write_text_atomic
+
+        write_text_atomic(a.json, json.dumps(out, indent=1))
     return 0
 
 

@@ -25,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from cio_jax.files import save_figure, write_text_atomic
+
 
 # (name, W terms, factor on w_we).  The wheel-torque estimate's noise floor (encoder
 # quantisation) is ~100x below the IMU terms' (accelerometer vibration), so weighting it
@@ -139,8 +141,7 @@ def _plot_run(path, log, out, dt, title, threshold):
     ax[3].set_ylabel("sqrt(W) [N]"); ax[3].set_xlabel("t [s]")
     ax[0].set_title(title + " (grey: true contact, red: detected)")
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    save_figure(fig, path, dpi=90)
 
 
 def paper_runs(outdir: Path, logs: Path, threshold: float = 2.0, tau_hp=None) -> dict:
@@ -215,8 +216,7 @@ def paper_runs(outdir: Path, logs: Path, threshold: float = 2.0, tau_hp=None) ->
         ax[1].set_ylabel("sqrt(W) [N]"); ax[1].set_xlabel("t [s]")
         ax[0].set_title("Fig. 9: contact point, 15 cm box, rolling (IMU force includes the ground reaction)")
         fig.tight_layout()
-        fig.savefig(outdir / "fig9_box.png", dpi=90)
-        plt.close(fig)
+        save_figure(fig, outdir / "fig9_box.png", dpi=90)
     return res
 
 
@@ -237,7 +237,7 @@ def main(argv=None) -> int:
         res["small_contact_study"] = small_contact_study(args.episodes)
     if args.logs:
         res["paper_runs"] = paper_runs(out, Path(args.logs))
-    (out / "results.json").write_text(json.dumps(res, indent=2, default=float))
+    write_text_atomic(out / "results.json", json.dumps(res, indent=2, default=float))
     json.dump(res, sys.stdout, indent=2, default=float)
     return 0
 

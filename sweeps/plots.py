@@ -9,6 +9,8 @@ from typing import Any
 
 import numpy as np
 
+from cio_jax.files import save_figure
+
 
 def _numeric_axes(spec, rows):
     out = []
@@ -51,8 +53,7 @@ def plot_sweep(spec, rows: list[dict[str, Any]], outdir) -> list[str]:
     def save(fig, name):
         p = outdir / name
         fig.tight_layout()
-        fig.savefig(p, dpi=100)
-        plt.close(fig)
+        save_figure(fig, p, dpi=100)
         paths.append(str(p))
 
     # heatmaps over the first two numeric axes (other axes averaged)

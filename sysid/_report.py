@@ -6,6 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
+from cio_jax.files import save_figure
+
 UNITS = {"C_T": "N/(rev/s)^2", "C_Q": "N m/(rev/s)^2", "tau": "s", "pwm_a": "N/us^2", "pwm_b": "N/us",
          "pwm_c": "N", "pwm_alpha": "N", "pwm_beta": "N", "pwm_gamma": "N", "com_x": "m", "com_y": "m"}
 
@@ -84,8 +86,7 @@ def plot_thrust_fit(fit, outdir: Path) -> list[str]:
     axs[-1].set_xlabel("t [s]")
     f = outdir / "force_residual.png"
     fig.tight_layout()
-    fig.savefig(f, dpi=110)
-    plt.close(fig)
+    save_figure(fig, f, dpi=110)
     files.append(str(f))
     fig, axs = plt.subplots(1, 2, figsize=(10, 4))
     rf = fit.r_f[fit.mask_f]
@@ -101,8 +102,7 @@ def plot_thrust_fit(fit, outdir: Path) -> list[str]:
     axs[1].legend()
     fig.tight_layout()
     f = outdir / "residual_hist.png"
-    fig.savefig(f, dpi=110)
-    plt.close(fig)
+    save_figure(fig, f, dpi=110)
     files.append(str(f))
     return files
 
@@ -144,6 +144,5 @@ def plot_stand_fit(sf, outdir: Path) -> list[str]:
     fig.suptitle(f"{stem}: RMS {p.rms * 1e3:.2f} mN/rotor (PWM), {s.rms * 1e3:.2f} mN (speed)")
     fig.tight_layout()
     f = outdir / f"stand_{stem}.png"
-    fig.savefig(f, dpi=110)
-    plt.close(fig)
+    save_figure(fig, f, dpi=110)
     return [str(f)]

@@ -64,10 +64,7 @@ def test_stage_packages_import_only_upstream_public_apis():
                     parts = node.module.split(".")
                     if parts[1] in ("pipeline", "cli") or parts[1] == "sweeps":
                         bad.append(f"{f.relative_to(root)}: {node.module}")
-    # Known, reported upward import (a memory-budget helper the io layer borrows from the
-    # CLI; it belongs below both): remove from this list when it moves.
-    known = {"io/_integrity.py: cio_jax.cli._options"}
-    assert not set(bad) - known, bad
+    assert not bad, bad
     for f in (root / "pipeline").glob("*.py"):
         for node in ast.walk(ast.parse(f.read_text())):
             if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("cio_jax."):

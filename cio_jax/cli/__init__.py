@@ -127,6 +127,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{prog}: warning: {_one_line(message)}", file=sys.stderr)
 
     warnings.showwarning = show
+    x64_before = _x64_state()
+    filters_before = warnings.filters[:]
     try:
         check_paths(args)
         rc = args.func(args)
@@ -165,6 +167,8 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     finally:
         warnings.showwarning = old_show
+        _restore_x64(x64_before)
+        warnings.filters[:] = filters_before
         if in_main:
             signal.signal(signal.SIGTERM, old_term if old_term is not None else signal.SIG_DFL)
             if old_xfsz is not None:
@@ -189,6 +193,19 @@ def _signal_exit(code: int, argv) -> int:
         except (OSError, ValueError):
             pass
     os._exit(code)
+
+
+def _x64_state():
+    """JAX's float64 switch, if JAX is loaded (a subcommand's --float32 must not leak
+    into the next in-process call)."""
+    jax = sys.modules.get("jax")
+    return None if jax is None else bool(jax.config.jax_enable_x64)
+
+
+def _restore_x64(before) -> None:
+    jax = sys.modules.get("jax")
+    if jax is not None and before is not None and bool(jax.config.jax_enable_x64) != before:
+        jax.config.update("jax_enable_x64", before)
 
 
 def _in_main_thread() -> bool:

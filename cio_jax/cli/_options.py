@@ -27,6 +27,7 @@ Adders (same flag, same meaning, in every subcommand)::
     add_vehicle(p, help=None)   --vehicle FILE (alias --config), dest "vehicle"
     add_json(p), add_quiet(p), add_force(p)
     add_plot(p, help=None)      --plot DIR
+    add_precision(p)            --float32 / --float64 (dest "precision"); apply_precision(args) -> dtype
     add_episodes(p, help=None)  --episodes SEL (selection of a log's episodes)
 
 Checks run for every subcommand by ``cio_jax.cli.main`` after parsing::
@@ -421,34 +422,62 @@ def add_episodes(p, help: str | None = None) -> None:
                    help=help or "episodes of the log: N, A:B, A:, :B or i,j,k (default: all)")
 
 
+PRECISIONS = ("float64", "float32")
+
+
+def add_precision(p, default: str = "float64", what: str = "the JAX computation") -> None:
+    """``--float32`` / ``--float64`` (dest ``precision``): the precision of ``what``
+    (docs/cli.md lists the subcommands that have it and why the others do not)."""
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--float32", dest="precision", action="store_const", const="float32",
+                   help=f"run {what} in float32 (faster on GPUs, ~1e-6 relative rounding)"
+                        + (" (default)" if default == "float32" else ""))
+    g.add_argument("--float64", dest="precision", action="store_const", const="float64",
+                   help=f"run {what} in float64" + (" (default)" if default == "float64" else ""))
+    p.set_defaults(precision=default)
+
+
+def apply_precision(args):
+    """Set JAX's precision from ``args.precision`` (entry points own it; ``cio_jax.cli.main``
+    restores the previous setting afterwards) and return the float dtype to compute in."""
+    import warnings
+
+    import jax
+    import jax.numpy as jnp
+
+    x64 = getattr(args, "precision", "float64") != "float32"
+    jax.config.update("jax_enable_x64", x64)
+    if not x64:  # library code that asks for float64 gets float32: that is the point of --float32
+        warnings.filterwarnings("ignore", message="Explicitly requested dtype.*float64", category=UserWarning)
+    return jnp.float64 if x64 else jnp.float32
+
+
 # --------------------------------------------------------------------------- output
 
-def to_jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): to_jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [to_jsonable(v) for v in x]
-    if isinstance(x, Path):
-        return str(x)
-    if hasattr(x, "__array__") and not isinstance(x, str):
-        a = np.asarray(x)
-        if a.ndim == 0:
-            return to_jsonable(a.item())
-        return to_jsonable(a.tolist())
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
+def to_jsonable(x, undefined: dict | None = None):
+    """The package's one encoder (``cio_jax.pipeline.results.to_jsonable``)."""
+    from cio_jax.pipeline.results import to_jsonable as _enc
+
+    return _enc(x, undefined)
 
 
-def print_json(obj) -> None:
-    """The one JSON printer: indent 2, NaN/inf as null, numpy arrays as lists."""
-    json.dump(to_jsonable(obj), sys.stdout, indent=2, allow_nan=False, default=str)
+def print_json(obj, reasons: dict | None = None) -> None:
+    """The one JSON printer (every subcommand's ``--json``): indent 2, numpy scalars and
+    arrays as numbers and lists, NaN/inf as ``null``, explained under ``null_reasons``
+    (``{path: reason}``; ``reasons`` maps a key to a better reason than "not a number")."""
+    from cio_jax.pipeline.results import to_json
+
+    sys.stdout.write(to_json(obj, indent=2, reasons=dict(reasons or {})))
     sys.stdout.write("\n")
     sys.stdout.flush()
 
 
 def fmt_metric(v, spec: str = ".4g", reason: str = "undefined") -> str:
     """Format a metric; None or non-finite -> 'n/a (reason)'."""
+    from cio_jax.pipeline.results import Undefined
+
+    if isinstance(v, Undefined):
+        return f"n/a ({v.reason})"
     if v is None or (isinstance(v, (float, np.floating)) and not math.isfinite(float(v))):
         return f"n/a ({reason})"
     return format(v, spec)
@@ -502,54 +531,20 @@ def note(args, msg: str) -> None:
 
 
 def write_text_atomic(path, text: str, flag: str = "--out") -> None:
-    """Write a text file atomically (hidden temporary beside it, then a rename), with
-    the umask's permissions; an OS error is a one-line CLIError naming the flag."""
-    import tempfile
+    """Write a text file atomically through ``cio_jax.files`` (hidden temporary beside
+    it, then a rename; umask permissions); an OS error is a one-line CLIError naming the flag."""
+    from cio_jax.files import WriteError
+    from cio_jax.files import write_text_atomic as _write
 
-    path = Path(path)
-    parent = path.parent if str(path.parent) else Path(".")
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=parent)
-    except OSError as e:
-        raise CLIError(f"{flag}: cannot write {str(path)!r}: {e.strerror or e}") from None
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        m = os.umask(0)
-        os.umask(m)
-        os.chmod(tmp, 0o666 & ~m)
-        os.replace(tmp, path)
-    except OSError as e:
-        Path(tmp).unlink(missing_ok=True)
-        raise CLIError(f"{flag}: cannot write {str(path)!r}: {e.strerror or e}; nothing was written") from None
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+        _write(path, text)
+    except WriteError as e:
+        raise CLIError(f"{flag}: {e}") from None
 
 
 # --------------------------------------------------------------------------- budgets
 
-def available_memory() -> int:
-    """Bytes of RAM available now (MemAvailable; falls back to total physical memory)."""
-    try:
-        with open("/proc/meminfo") as fh:
-            for line in fh:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    try:
-        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    except (ValueError, OSError, AttributeError):
-        return 8 << 30
-
-
-def _human(n: float) -> str:
-    for unit in ("B", "KB", "MB", "GB", "TB", "PB"):
-        if abs(n) < 1000 or unit == "PB":
-            return f"{n:.3g} {unit}"
-        n /= 1000.0
-    return f"{n:.3g} EB"
+from cio_jax.files import available_memory, human_bytes as _human  # noqa: E402  (re-exported)
 
 
 def check_budget(nbytes: float, what: str, args=None, flag: str | None = None) -> None:
@@ -592,6 +587,6 @@ __all__ = [
     "positive_float", "nonneg_float", "finite_float", "probability", "seed", "count", "episodes",
     "input_file", "text_file", "name_or_file", "vehicle_file", "output_file", "check_output", "plot_dir", "plot_target", "check_utf8",
     "check_paths", "add_vehicle", "add_json", "add_quiet", "add_force", "add_plot", "add_episodes",
-    "to_jsonable", "print_json", "write_text_atomic", "H5_SUFFIXES", "fmt_metric", "check_less", "progress", "note",
+    "to_jsonable", "print_json", "add_precision", "apply_precision", "PRECISIONS", "write_text_atomic", "H5_SUFFIXES", "fmt_metric", "check_less", "progress", "note",
     "available_memory", "check_budget", "check_disk", "estimate_log_bytes",
 ]

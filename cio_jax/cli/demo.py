@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import time
 
-from cio_jax.cli._common import enable_x64, print_json
-from cio_jax.cli._options import (H5_SUFFIXES, LIMITS, add_force, add_json, add_quiet, add_vehicle, count, fmt_metric,
+from cio_jax.cli._common import print_json
+from cio_jax.cli._options import (H5_SUFFIXES, LIMITS, add_force, add_json, add_precision, apply_precision, add_quiet, add_vehicle, count, fmt_metric,
                                   output_file, positive_float, progress, seed)
 
 
@@ -25,6 +25,7 @@ def register(sub) -> None:
                    help="where to write the simulated log")
     add_json(p)
     add_quiet(p)
+    add_precision(p, what="the observers and the detector (the simulation always runs in float64)")
     add_force(p, f"more than {LIMITS['episodes']:.0e} episodes")
     p.set_defaults(func=run)
 
@@ -40,17 +41,20 @@ def demo(cfg, episodes: int, seed: int, out: str, threshold: float | None = None
 
     t0 = time.perf_counter()
     scenario = Scenario("wall")
-    sim = simulate_to_file(out, cfg, scenario, episodes, backend="native", seed=seed, chunk=min(episodes, 256),
-                           progress=progress)
+    with jax.enable_x64(True):  # the simulated log does not depend on the estimators' precision
+        sim = simulate_to_file(out, cfg, scenario, episodes, backend="native", seed=seed, chunk=min(episodes, 256),
+                               progress=progress)
     t_sim = time.perf_counter() - t0
 
     log = read_log(out)                       # the estimators see only what a logged flight has
-    inputs, dt = detection.inputs_from_log(log)
+    vp = type(cfg.params()).from_config(cfg, dtype=jax.numpy.zeros(()).dtype)
+    inputs, dt = detection.inputs_from_log(log, vp)
     kw = {} if threshold is None else {"threshold_on": threshold}
-    settings = pipeline.default_settings(cfg.params(), dt, **kw)
+    settings = pipeline.default_settings(vp, dt, **kw)
     config = pipeline.EstimatorConfig(detector=detection.DetectorConfig(terms=("force",)))
     run = jax.jit(pipeline.run_estimators, static_argnames="config")
-    metrics = pipeline.detect(inputs, cfg.params(), settings, config, dt=dt, truth=log.truth, runner=run).scores
+    det = pipeline.detect(inputs, vp, settings, config, dt=dt, truth=log.truth, runner=run)
+    metrics = det.scores
     k_f = float(np.asarray(settings.observer.k_force))
     t_all = time.perf_counter() - t0
     peak = np.linalg.norm(log.truth.contact_force, axis=-1).max(axis=1)
@@ -74,6 +78,7 @@ def demo(cfg, episodes: int, seed: int, out: str, threshold: float | None = None
         "n_truth_events": metrics["n_truth"], "n_hits": metrics["n_hits"],
         "median_peak_contact_force_N": float(np.median(peak)),
         "log": sim["out"], "sim_time_s": t_sim, "total_time_s": t_all,
+        "float": str(np.asarray(det.outputs.sqrt_W).dtype),
     }
 
 
@@ -84,7 +89,7 @@ def run(args) -> int:
     from cio_jax.sim.core import SimSettings
     from cio_jax.sim.scenarios import Scenario
 
-    enable_x64()
+    apply_precision(args)
     cfg = model.load(None if args.vehicle == "builtin" else args.vehicle)
     args.chunk = args.episodes  # the demo reads the whole log back: budget all of it
     check_request(args, n_steps_for(Scenario("wall"), SimSettings()), cfg.n_rotors)

@@ -9,9 +9,10 @@ from pathlib import Path
 import numpy as np
 
 from cio_jax.cli._common import check_finite, check_rotors, check_time, enable_x64, load_vehicle, print_json, read_log_selected
-from cio_jax.cli._options import (add_episodes, add_plot, add_quiet, add_vehicle, check_less, input_file, nonneg_float,
+from cio_jax.cli._options import (add_episodes, add_precision, apply_precision, add_plot, add_quiet, add_vehicle, check_less, input_file, nonneg_float,
                                   positive_float, progress)
 from cio_jax.errors import CLIError
+from cio_jax.files import save_figure
 
 MAX_EVENTS_LISTED = 200
 
@@ -42,7 +43,7 @@ def register(sub) -> None:
                    help="high-pass the IMU-based estimates with time constant TAU [s] (paper section 4.1: removes IMU offsets)")
     p.add_argument("--tau", type=positive_float, default=0.1, help="pseudo-differentiator time constant [s] (default 0.1)")
     add_episodes(p)
-    p.add_argument("--float32", action="store_true", help="run the estimators in float32")
+    add_precision(p, what="the observers and the detector")
     add_quiet(p)
     p.set_defaults(func=run)
 
@@ -54,8 +55,7 @@ def _vehicle(args, log):
 def run(args) -> int:
     from cio_jax import detection
 
-    if not args.float32:
-        enable_x64()
+    apply_precision(args)
     requested = None
     if args.terms != "auto":
         requested = tuple(t.strip() for t in args.terms.split(",") if t.strip())
@@ -81,8 +81,8 @@ def _run(args, path, requested, bar) -> int:
     check_rotors(cfg, log)
     check_time(log, "cio detect")
     bar.update(1)
-    dtype = jnp.float32 if args.float32 else jnp.float64
-    vp = cfg.params() if not args.float32 else type(cfg.params()).from_config(cfg, dtype=jnp.float32)
+    dtype = jnp.float32 if args.precision == "float32" else jnp.float64
+    vp = cfg.params() if dtype == jnp.float64 else type(cfg.params()).from_config(cfg, dtype=jnp.float32)
     from cio_jax.detection._mode import flight_mode
     from cio_jax.detection._terms import log_inputs
     from cio_jax.detection._threshold import apply_gate, auto_threshold
@@ -136,7 +136,7 @@ def _run(args, path, requested, bar) -> int:
                      "min_duration_s": args.min_duration, "wheel_form": args.wheel_form,
                      "weights": np.asarray(settings.detector.weights).tolist(),
                      "highpass_tau_s": args.highpass, "tau_pd_s": args.tau,
-                     "float": "float32" if args.float32 else "float64"},
+                     "float": str(np.asarray(out.sqrt_W).dtype)},
         "n_events": len(events),
         "events": events[:MAX_EVENTS_LISTED],
         "events_truncated": len(events) > MAX_EVENTS_LISTED,
@@ -246,7 +246,6 @@ def plot_outputs(outdir: Path, log, out, dt, settings, terms, max_episodes: int 
         ax[0].set_title(f"episode {e}: estimates (red: detected events, grey: true contact); W terms {','.join(terms)}")
         fig.tight_layout()
         p = outdir / f"detect_ep{e:03d}.png"
-        fig.savefig(p, dpi=90)
-        plt.close(fig)
+        save_figure(fig, p, dpi=90)
         files.append(p)
     return files

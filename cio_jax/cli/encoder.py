@@ -240,8 +240,9 @@ def _plot(args, out: dict) -> dict:
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(_plot_file(args.plot), dpi=120)
-    plt.close(fig)
+    from cio_jax.files import save_figure
+
+    save_figure(fig, _plot_file(args.plot), dpi=120)
     return info
 
 

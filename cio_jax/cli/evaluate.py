@@ -19,14 +19,14 @@ odometry in rolling mode (CIO only: the IMU-only baseline never gets it).  Print
 (overall, per mode, within 1 s after collision updates, over the last 10 %),
 drift rate and NEES/NIS against 95 % chi-square bounds for CIO and IMU-only;
 ``--plot DIR`` writes figures like the paper's Fig. 10, 11 and 14 plus drift and
-NEES.  Runs in float64.  See docs/ekf.md.
+NEES.  Runs in float64 unless ``--float32``.  See docs/ekf.md.
 """
 
 from __future__ import annotations
 
 import argparse
 
-from cio_jax.cli._options import (add_episodes, add_plot, add_quiet, add_vehicle, fmt_metric, input_file,
+from cio_jax.cli._options import (add_episodes, add_plot, add_precision, apply_precision, add_quiet, add_vehicle, fmt_metric, input_file,
                                   nonneg_float, positive_float, progress)
 from cio_jax.errors import CLIError
 
@@ -69,15 +69,16 @@ def register(subparsers) -> None:
     p.add_argument("--json", action="store_true", help="print the metrics as JSON (undefined metrics: null)")
     add_plot(p, "write figures into DIR")
     add_quiet(p)
+    add_precision(p, what="both filters")
     p.add_argument("--params", metavar="tuned.json", type=input_file, default=None,
                    help="filter parameters from `cio tune` (its provenance JSON); see docs/tuning.md")
     p.set_defaults(func=_run)
 
 
 def _run(args) -> int:
-    from cio_jax.cli._common import enable_x64, print_json
+    from cio_jax.cli._common import print_json
 
-    enable_x64()
+    dtype = apply_precision(args)
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -105,12 +106,13 @@ def _run(args) -> int:
     config = evaluation_config(log, contact=args.contact, motion=args.motion, attitude=args.attitude,
                                bias=args.bias, wheel=args.wheel, ground=args.ground == "on")
     extra = {} if args.normal_std is None else {"normal_std": args.normal_std}
-    params = default_params(jnp.float64, bias=args.bias,
+    params = default_params(dtype, bias=args.bias,
                             accel_limit=np.inf if args.accel_limit is None else args.accel_limit,
                             gyro_limit=np.inf if args.gyro_limit is None else args.gyro_limit, **extra)
     if args.params:
         from cio_jax.tuning import load_params
         params = load_params(args.params, base=params)[0]
+        params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a, params)
     runner = jax.jit(run_batch, static_argnums=0)
     with progress(1, "evaluate (compiles first)", args, unit="run") as bar:
         res = evaluate_log(log, events=args.events, config=config, params=params, runner=runner,
@@ -120,7 +122,9 @@ def _run(args) -> int:
         res["metrics"]["plots"] = plot_evaluation(res, args.plot)
     m = res["metrics"]
     if args.json:
-        print_json(m)
+        print_json(m, reasons={"vel_rmse_after_collision_cio": "no collision updates",
+                               "vel_rmse_after_collision_imu": "no collision updates",
+                               "vel_rmse_after_collision_ratio_cio_over_imu": "no collision updates"})
         return 0
     print(f"{args.log}: {m['n_episodes']} episodes x {m['n_steps']} samples, events from {m['events']}, "
           f"contact model {m['contact_model']}, {m['n_collision_updates_cio']} collision updates")

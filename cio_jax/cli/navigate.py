@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import time
 
-from cio_jax.cli._options import add_json, add_plot, add_quiet, add_vehicle, count, positive_float, print_json, progress, seed
+from cio_jax.cli._options import add_json, add_plot, add_precision, add_quiet, apply_precision, add_vehicle, count, positive_float, print_json, progress, seed
 
 
 def register(sub) -> None:
@@ -34,17 +34,21 @@ def register(sub) -> None:
     add_vehicle(p)
     add_json(p)
     add_quiet(p)
+    add_precision(p, what="the online estimators (the MuJoCo physics is float64)")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     from cio_jax import model
-    from cio_jax.cli._common import enable_x64
     from cio_jax.navigation.outcomes import Limits, animate_episode, plot_errors, plot_trajectories
     from cio_jax.navigation.planner import planner_params
     from cio_jax.navigation.run import DEFAULT_TIME_LIMIT, navigate
 
-    enable_x64()
+    if args.gif and not args.plot:
+        from cio_jax.errors import CLIError
+
+        raise CLIError("--gif: the animation is written into the --plot directory; give --plot DIR")
+    apply_precision(args)
     cfg = model.load(getattr(args, "vehicle", None))
     lim = Limits(max_tilt_deg=args.max_tilt, max_impact_speed=args.max_impact)
     tl = args.time_limit or DEFAULT_TIME_LIMIT[args.maze]
@@ -55,6 +59,7 @@ def run(args) -> int:
                                progress=lambda k, T: bar.set(int(k * res_dt)))
     s["wall_time_s"] = time.perf_counter() - t0
     s["speed_mps"] = args.speed
+    s["float"] = str(getattr(res.records.vel_est, "dtype", "float64"))
     if args.plot:
         tag = f"{args.maze}_{args.estimator}_" + ("" if args.speed == 0.8 else f"v{args.speed:g}_")
         paths = plot_trajectories({args.estimator: (res, out)}, args.plot, prefix=tag)

@@ -19,7 +19,7 @@ import argparse
 import json
 import os
 
-from cio_jax.cli._options import count, input_file, output_file, plot_dir, positive_float, probability, seed, text_file
+from cio_jax.cli._options import add_precision, apply_precision, count, input_file, output_file, plot_dir, positive_float, probability, seed, text_file
 from cio_jax.errors import CLIError
 
 
@@ -59,7 +59,7 @@ def register(subparsers) -> None:
                    help="any other static EkfConfig option (repeatable), e.g. --ekf gravity_coupling=true")
     p.add_argument("--episodes", type=count(1), default=None, metavar="N", help="use the first N episodes")
     p.add_argument("--seed", type=seed, default=0, help="split and minibatch seed")
-    p.add_argument("--float32", action="store_true", help="run in float32 (default float64)")
+    add_precision(p, what="the filter and its gradients")
     p.add_argument("--out", metavar="tuned.yaml", type=output_file(".yaml", ".yml"), default=None,
                    help="write robot_localization YAML here and the provenance JSON beside it (.json)")
     p.add_argument("--layout", choices=("ros2", "ros1"), default="ros2", help="YAML layout")
@@ -105,10 +105,10 @@ def ekf_config(pairs, **fixed):
 def _run(args) -> int:
     import numpy as np
 
-    from cio_jax.cli._common import enable_x64, print_json, progress_bar
+    from cio_jax.cli._common import print_json
+    from cio_jax.cli._options import progress
 
-    if not args.float32:
-        enable_x64()
+    dtype = apply_precision(args)
     import jax.numpy as jnp
 
     from cio_jax.ekf import default_params, ros_yaml
@@ -136,7 +136,6 @@ def _run(args) -> int:
             if v and Path(v).resolve() == jp:
                 raise CLIError(f"--out: its provenance file {str(jp)!r} would overwrite the input {flag}; "
                                "choose another --out name")
-    dtype = jnp.float32 if args.float32 else jnp.float64
     log = read_log(args.log)
     if args.episodes is not None:
         log = log.episodes(slice(0, args.episodes))
@@ -156,19 +155,16 @@ def _run(args) -> int:
     data = data_from_log(log, events=args.events, dtype=dtype, bias=bool(getattr(config, "bias", False)))
     if args.segment:
         data = pad_time(data, args.segment)   # zero-information samples (as tune does): one compiled shape
-    upd, close = progress_bar(args.steps, "tune", enabled=not (args.json or args.quiet))
+    with progress(args.steps, "tune (first step compiles)", args, unit="step") as bar:
+        def cb(rec):
+            bar.update(1)
 
-    def cb(rec):
-        upd(1)
-
-    try:
-        res = tune(config, data, loss=args.loss, spec=spec, base=base, steps=args.steps, batch=args.batch, lr=args.lr,
-                   optimizer=args.optimizer, validation=args.validation, seed=args.seed, eval_every=args.eval_every,
-                   patience=args.patience, segment=args.segment, callback=cb)
-    except NonFiniteLoss as e:
-        close()
-        raise CLIError(str(e)) from None
-    close()
+        try:
+            res = tune(config, data, loss=args.loss, spec=spec, base=base, steps=args.steps, batch=args.batch,
+                       lr=args.lr, optimizer=args.optimizer, validation=args.validation, seed=args.seed,
+                       eval_every=args.eval_every, patience=args.patience, segment=args.segment, callback=cb)
+        except NonFiniteLoss as e:
+            raise CLIError(str(e)) from None
     held = data.take(res.validation_idx) if len(res.validation_idx) else data.take(res.train_idx)
     m_tuned = evaluate_params(config, res.params, held, P0=res.P0, truth_idx=res.truth_idx)
     m_def = evaluate_params(config, base, held, truth_idx=res.truth_idx)
@@ -196,9 +192,10 @@ def _run(args) -> int:
     motion = getattr(config, "motion", "ros")
     if args.out and (motion != "ros" or getattr(config, "bias", False)):
         import sys
-        print(f"cio: warning: the YAML is robot_localization's model; this filter was tuned with motion={motion!r}"
-              f"{', bias states' if getattr(config, 'bias', False) else ''} (its 15x15 block is exported)",
-              file=sys.stderr)
+        print(f"cio tune: warning: the YAML is robot_localization's model; this filter was tuned with "
+              f"motion={motion!r}{', bias states' if getattr(config, 'bias', False) else ''} (its 15x15 block is "
+              "exported)", file=sys.stderr)
+    if args.plot:
         files += plot_history(res, args.plot)
     if args.out:
         import hashlib

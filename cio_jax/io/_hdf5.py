@@ -68,9 +68,9 @@ def _write_error(path, e: OSError) -> LogWriteError:
 
 
 def _umask_mode() -> int:
-    m = os.umask(0)
-    os.umask(m)
-    return 0o666 & ~m
+    from cio_jax.files import umask_mode
+
+    return umask_mode()
 
 
 def _chunks(shape: tuple, itemsize: int) -> tuple:

@@ -38,7 +38,7 @@ def ulog_truncation(path) -> str | None:
 def check_grid_size(n_samples: int, n_columns: int, rate_hz: float, where: str) -> None:
     """Refuse (``LogImportError``) a resampling grid whose arrays would not fit in half
     the available RAM, before allocating it (``rate_hz = 1e9`` over a 6 s log: 6e9 samples)."""
-    from cio_jax.cli._options import _human, available_memory
+    from cio_jax.files import available_memory, human_bytes as _human
     from cio_jax.io._mapping import LogImportError
 
     nbytes = float(n_samples) * (n_columns + 1) * 8 * 3  # output + interpolation temporaries

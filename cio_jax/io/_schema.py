@@ -229,6 +229,24 @@ class FlightLog:
     def replace(self, **changes) -> "FlightLog":
         return dataclasses.replace(self, **changes)
 
+    def valid_data(self, attr: str):
+        """A masked stream (``attitude``, ``rotor_speed``, ``rotor_pwm``) as float data
+        with NaN wherever its ``/valid`` mask is False (the estimators skip non-finite
+        samples), or None when the log has no such stream.  Consumers call this rather
+        than reading the raw field, so a sample outside a late or early-ending topic's
+        span never reaches a filter, whatever value the importer left there."""
+        if attr not in MASKED:
+            raise SchemaError(f"valid_data: expected one of {', '.join(MASKED)}, got {attr!r}")
+        x = getattr(self, attr)
+        if x is None:
+            return None
+        m = getattr(self, MASKED[attr])
+        x = np.asarray(x, dtype=np.float64)
+        if m is None:
+            return x
+        m = np.asarray(m, bool)
+        return np.where(m.reshape(m.shape + (1,) * (x.ndim - 2)), x, np.nan)
+
     def vehicle(self):
         """The vehicle config stored with the log (``SchemaError`` if none)."""
         require(self, "vehicle")

@@ -16,8 +16,9 @@ def _save(fig, outdir, name):
 
     p = os.path.join(outdir, name)
     fig.tight_layout()
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
+    from cio_jax.files import save_figure
+
+    save_figure(fig, p, dpi=110)
     return p
 
 

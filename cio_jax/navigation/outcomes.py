@@ -30,6 +30,7 @@ import os
 import numpy as np
 
 from cio_jax.errors import ConfigError
+from cio_jax.files import save_figure, save_gif
 
 
 @dataclasses.dataclass(frozen=True)
@@ -187,8 +188,7 @@ def plot_trajectories(results: dict, outdir: str, *, max_episodes: int = 16, pre
                      f"green success, red crash (x), orange timeout; dots: detected collisions", fontsize=9)
     p = os.path.join(outdir, f"{prefix}trajectories.png")
     fig.tight_layout()
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
+    save_figure(fig, p, dpi=110)
     return [p]
 
 
@@ -216,8 +216,7 @@ def plot_errors(results: dict, outdir: str, *, prefix: str = "") -> list[str]:
     axs[0].set_title("Estimation error in the loop (RMS over running episodes)")
     p = os.path.join(outdir, f"{prefix}errors.png")
     fig.tight_layout()
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
+    save_figure(fig, p, dpi=110)
     return [p]
 
 
@@ -225,7 +224,6 @@ def animate_episode(res, o, outdir: str, episode: int = 0, *, fps: int = 10, max
                     prefix: str = "") -> str:
     """A short top-down GIF of one episode (true position, estimated velocity arrow,
     detected collisions)."""
-    import imageio.v2 as imageio
     import matplotlib
 
     matplotlib.use("Agg")
@@ -256,7 +254,7 @@ def animate_episode(res, o, outdir: str, episode: int = 0, *, fps: int = 10, max
         frames.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())
     plt.close(fig)
     path = os.path.join(outdir, f"{prefix}episode{episode}_{res.estimator}.gif")
-    imageio.mimsave(path, frames, duration=1.0 / fps, loop=0)
+    save_gif(path, frames, duration=1.0 / fps, loop=0)
     return path
 
 

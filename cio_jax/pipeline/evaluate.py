@@ -309,7 +309,7 @@ def evaluate_log(log, *, events: str = "auto", config: EkfConfig | None = None,
 
         vp = (log.vehicle() if log.vehicle_toml else default_vehicle()).params()
         wheel = wheel_speed(log, float(vp.wheel_radius), reject=in_event)
-    attitude = log.attitude if config.use_attitude else None
+    attitude = log.valid_data("attitude") if config.use_attitude else None  # /valid/attitude honoured
     rolling = (np.asarray(log.mode) == 1) if config.ground else None
     inputs = make_inputs(log.time, log.gyro, log.accel, attitude, collision, normal, dtype=dtype, wheel=wheel,
                          rolling=rolling)
@@ -329,22 +329,17 @@ def evaluate_log(log, *, events: str = "auto", config: EkfConfig | None = None,
     m["bias_states"] = config.bias
     m["wheel_odometry"] = config.wheel
     m["ground_constraint"] = config.ground
+    m["float"] = str(np.dtype(out_cio.x.dtype))
     if config.wheel:
         m["n_wheel_updates_cio"] = int(np.asarray(out_cio.wheel.accepted).sum())
     return res
 
 
 def metrics_json(result: dict[str, Any]) -> str:
-    def clean(v):
-        if isinstance(v, dict):
-            return {k: clean(x) for k, x in v.items()}
-        if isinstance(v, (list, tuple)):
-            return [clean(x) for x in v]
-        if isinstance(v, float) and not np.isfinite(v):
-            return None
-        return v
+    """The metrics as JSON through the package's one encoder (``results.to_json``; keys sorted)."""
+    from cio_jax.pipeline.results import to_jsonable
 
-    return json.dumps(clean(result["metrics"]), indent=2, sort_keys=True)
+    return json.dumps(to_jsonable(result["metrics"]), indent=2, sort_keys=True, allow_nan=False)
 
 
 def evaluate(log, **kw):

@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from cio_jax.errors import CioError
+from cio_jax.files import save_figure
 
 
 def _slopes(taus, adev):
@@ -159,6 +160,5 @@ def plot_allan(result: dict, outdir, *, prefix: str = "") -> list[str]:
         ax.grid(True, which="both", lw=0.3)
     fig.tight_layout()
     p = os.path.join(outdir, f"{prefix}allan.png")
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
+    save_figure(fig, p, dpi=110)
     return [p]

@@ -68,6 +68,7 @@ from cio_jax.ekf import (
     rpy_from_quat, wrap_angle,
 )
 from cio_jax.errors import CioError
+from cio_jax.files import save_figure
 
 TUNABLE = ("Q", "R_gyro", "R_accel", "R_attitude", "R_contact", "var_normal", "P0")
 LOSSES = ("nll", "truth-nll", "mse", "nees", "nis")
@@ -153,7 +154,8 @@ def data_from_log(log, *, events: str = "auto", when: str = "after", dtype=jnp.f
         collision, normal = None, None
     else:
         collision, normal, _ = log_events(log, events, when=when)
-    inputs = make_inputs(log.time, log.gyro, log.accel, log.attitude, collision, normal, dtype=dtype)
+    att = log.valid_data("attitude")  # NaN where /valid/attitude is False: the filter skips those samples
+    inputs = make_inputs(log.time, log.gyro, log.accel, att, collision, normal, dtype=dtype)
     truth = np.full((E, T, N_STATE), np.nan)
     have = tr is not None and tr.position is not None and tr.velocity is not None and tr.quat is not None
     if have:
@@ -166,8 +168,8 @@ def data_from_log(log, *, events: str = "auto", when: str = "after", dtype=jnp.f
                                log.accel[:, 0], P0_diag=_p0_default(True), dtype=dtype, **kw)
     else:
         a0 = np.where(np.isfinite(log.accel[:, 0]), log.accel[:, 0], 0.0)
-        if log.attitude is not None and np.all(np.isfinite(log.attitude[:, 0])):
-            rpy = np.asarray(rpy_from_quat(jnp.asarray(log.attitude[:, 0], jnp.float64)))
+        if att is not None and np.all(np.isfinite(att[:, 0])):
+            rpy = np.asarray(rpy_from_quat(jnp.asarray(att[:, 0], jnp.float64)))
             rpy[:, 2] = 0.0
         else:
             rpy = np.stack([np.arctan2(a0[:, 1], a0[:, 2]),
@@ -851,6 +853,5 @@ def plot_history(result: TuneResult, outdir, *, prefix: str = "") -> list[str]:
     ax.legend(fontsize=8)
     fig.tight_layout()
     p = os.path.join(outdir, f"{prefix}tune_curves.png")
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
+    save_figure(fig, p, dpi=110)
     return [p]

@@ -1,0 +1,165 @@
+"""Writing output files: the one atomic-write helper, and the machine's memory.
+
+Every file the package writes (figures, GIFs, CSV, JSON, TOML, YAML, NPZ; the HDF5
+logs use the same naming and permissions in ``cio_jax.io``) goes through
+``atomic_path``: the data go to a hidden temporary beside the destination
+(``.NAME.XXXX.tmp``), which replaces it (``os.replace``) only when complete.  An
+exception on the way -- an OS error, a bug, ``KeyboardInterrupt`` (SIGINT) or the
+CLI's SIGTERM exception -- removes the temporary and leaves an existing file at the
+destination untouched.  The final file gets the usual permissions (0666 minus the
+umask), not the temporary's 0600.  An OS error is a ``WriteError`` naming the file.
+
+This module sits below every stage (it imports only the standard library and
+``cio_jax.errors``), so the io layer, the stages, the sweeps and the CLI share it::
+
+    with atomic_path("out/fig.png") as tmp:    # tmp: a path in out/, same suffix rules
+        fig.savefig(tmp, format="png")
+    write_bytes_atomic(path, data) / write_text_atomic(path, text)
+    save_figure(fig, path, **savefig_kwargs)   # format from the destination's suffix
+    umask_mode()                               # 0666 minus the umask
+    available_memory() / human_bytes(n)
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import os
+import tempfile
+from pathlib import Path
+
+from cio_jax.errors import CioError
+
+# Figure formats every writer accepts (matplotlib backends we rely on, imageio for GIF).
+FIGURE_SUFFIXES = (".png", ".pdf", ".svg")
+
+
+class WriteError(CioError):
+    """Writing an output file failed for an OS reason (names the file)."""
+
+
+def umask_mode() -> int:
+    """0666 minus the process's umask (the mode of a file created with open())."""
+    m = os.umask(0)
+    os.umask(m)
+    return 0o666 & ~m
+
+
+def os_error_text(e: OSError) -> str:
+    what = e.strerror or str(e)
+    if e.errno in (errno.ENOSPC, getattr(errno, "EDQUOT", -1)):
+        what = "no space left on the device"
+    elif e.errno == errno.EFBIG:
+        what = "file too large for the file system or the process's file-size limit"
+    return what
+
+
+def _fsync_dir(d: Path) -> None:
+    try:
+        fd = os.open(d, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def atomic_path(path, *, fsync: bool = False):
+    """Yield a temporary path beside ``path``; on a normal exit it replaces ``path``
+    (umask permissions), on any exception (signals included) it is removed."""
+    path = Path(path)
+    parent = path.parent if str(path.parent) else Path(".")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=parent)
+        os.close(fd)
+    except OSError as e:
+        raise WriteError(f"{path}: cannot write: {os_error_text(e)}") from None
+    tmp = Path(tmp)
+    try:
+        yield tmp
+        if fsync:
+            with open(tmp, "rb+") as fh:
+                os.fsync(fh.fileno())
+        os.chmod(tmp, umask_mode())
+        os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise WriteError(f"{path}: cannot write: {os_error_text(e)}; nothing was written") from None
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    if fsync:
+        _fsync_dir(parent)
+
+
+def write_bytes_atomic(path, data: bytes, *, fsync: bool = False) -> Path:
+    with atomic_path(path, fsync=fsync) as tmp:
+        tmp.write_bytes(data)
+    return Path(path)
+
+
+def write_text_atomic(path, text: str, *, fsync: bool = False) -> Path:
+    return write_bytes_atomic(path, text.encode("utf-8"), fsync=fsync)
+
+
+def figure_format(path) -> str:
+    """The figure format of a destination path (its suffix), or WriteError."""
+    suf = Path(path).suffix.lower()
+    if suf not in FIGURE_SUFFIXES:
+        raise WriteError(f"{path}: unsupported figure format {suf or '(none)'!r}; expected "
+                         f"{', '.join(FIGURE_SUFFIXES)}")
+    return suf[1:]
+
+
+def save_figure(fig, path, **kwargs) -> str:
+    """``fig.savefig`` through ``atomic_path`` (the format from ``path``'s suffix),
+    then close the figure.  Returns ``str(path)``."""
+    import matplotlib.pyplot as plt
+
+    fmt = figure_format(path)
+    try:
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, format=fmt, **kwargs)
+    finally:
+        plt.close(fig)
+    return str(path)
+
+
+def save_gif(path, frames, **kwargs) -> str:
+    """An animated GIF (imageio) through ``atomic_path``."""
+    import imageio.v2 as imageio
+
+    with atomic_path(path) as tmp:
+        imageio.mimsave(tmp, frames, format="GIF", **kwargs)
+    return str(path)
+
+
+def available_memory() -> int:
+    """Bytes of RAM available now (MemAvailable; falls back to total physical memory)."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return 8 << 30
+
+
+def human_bytes(n: float) -> str:
+    for unit in ("B", "KB", "MB", "GB", "TB", "PB"):
+        if abs(n) < 1000 or unit == "PB":
+            return f"{n:.3g} {unit}"
+        n /= 1000.0
+    return f"{n:.3g} EB"
+
+
+__all__ = ["WriteError", "FIGURE_SUFFIXES", "umask_mode", "os_error_text", "atomic_path", "write_bytes_atomic",
+           "write_text_atomic", "figure_format", "save_figure", "save_gif", "available_memory", "human_bytes"]
