@@ -140,7 +140,7 @@ def data_from_log(log, *, events: str = "auto", when: str = "after", dtype=jnp.f
     the first accelerometer sample (or the AHRS attitude), yaw 0.  ``bias``:
     the filter has bias states (``EkfConfig.bias``): x0 gets zero biases."""
     kw = {"bias": True} if bias else {}
-    from cio_jax.ekf import initial_state
+    from cio_jax.pipeline.evaluate import initial_state
     try:
         from cio_jax.pipeline.evaluate import log_events
     except ImportError:  # before the pipeline move (sweeps)
