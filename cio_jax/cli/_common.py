@@ -15,17 +15,6 @@ def enable_x64() -> None:
     jax.config.update("jax_enable_x64", True)
 
 
-def progress_bar(total: int, desc: str, enabled: bool):
-    """A tqdm bar on stderr (disabled for --json, --quiet, short runs or when stderr is
-    not a terminal); returns (update, close)."""
-    if not enabled or not sys.stderr.isatty():
-        return (lambda n: None), (lambda: None)
-    from tqdm import tqdm
-
-    bar = tqdm(total=total, desc=desc, unit="ep", file=sys.stderr, leave=False)
-    return bar.update, bar.close
-
-
 def load_vehicle(spec, log=None, args=None, what: str = "cio"):
     """The vehicle of a command: ``--vehicle FILE`` (or 'builtin'), else the log's
     stored config, else the built-in Rollocopter (with a note).  Returns (cfg, label)."""

@@ -496,10 +496,12 @@ class _Bar:
         if self._bar is not None:
             self._bar.update(n)
 
-    def set(self, n: int, desc: str | None = None, **postfix) -> None:
+    def set(self, n: int, desc: str | None = None, total: int | None = None, **postfix) -> None:
         if self._bar is not None:
             if desc:
                 self._bar.set_description(desc)
+            if total is not None and total != self._bar.total:
+                self._bar.total = total
             self._bar.n = n
             if postfix:
                 self._bar.set_postfix(**postfix)
@@ -507,16 +509,23 @@ class _Bar:
 
 
 @contextlib.contextmanager
-def progress(total: int, desc: str, args=None, unit: str = "ep"):
-    """A progress bar on stderr, shown when stderr is a terminal and neither --quiet
-    nor --json is given.  Yields an object with ``update(n)`` and ``set(n, **postfix)``."""
+def progress(total: int, desc: str, args=None, unit: str = "ep", eta: str = "tqdm"):
+    """The one progress bar (every subcommand): tqdm on stderr, shown when stderr is a
+    terminal and neither --quiet nor --json is given (``CIO_PROGRESS=0``: never).
+    Yields an object with ``update(n)`` and ``set(n, desc=None, total=None, **postfix)``.
+    ``eta="tqdm"``: tqdm's own remaining-time estimate; ``eta="postfix"``: the caller
+    knows better (e.g. resumed sweep units finish instantly) and passes ``ETA=...``
+    to ``set``."""
     quiet = bool(getattr(args, "quiet", False)) or bool(getattr(args, "json", False))
     show = not quiet and sys.stderr.isatty() and os.environ.get("CIO_PROGRESS", "1") != "0"
     bar = None
     if show:
         from tqdm import tqdm
 
-        bar = tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, leave=False)
+        fmt = None
+        if eta == "postfix":
+            fmt = "{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} " + unit + " [{elapsed} elapsed{postfix}]"
+        bar = tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, leave=False, bar_format=fmt)
     try:
         yield _Bar(bar)
     finally:

@@ -4,7 +4,7 @@ collisions every N seconds (docs/navigation.md, "Flight budget")."""
 
 from __future__ import annotations
 
-from cio_jax.cli._options import add_json, count, positive_float, print_json, text_file
+from cio_jax.cli._options import add_force, add_json, add_quiet, check_budget, count, positive_float, print_json, text_file
 
 
 def register(sub) -> None:
@@ -28,6 +28,8 @@ def register(sub) -> None:
     p.add_argument("--monte-carlo", type=count(0, 100000), default=0, metavar="N",
                    help="also run N Monte-Carlo runs of the simulator's IMU through the filter and compare")
     add_json(p)
+    add_quiet(p)
+    add_force(p)
     p.set_defaults(func=run)
 
 
@@ -59,20 +61,27 @@ def run(args) -> int:
     from cio_jax.navigation.budget import BudgetModel, budget, monte_carlo, propagate
 
     enable_x64()
+    n = float(args.horizon) * float(args.rate)  # samples of the propagated curves (and of each MC run)
+    check_budget(n * 8 * 16 + (min(500, args.monte_carlo) * n * 8 * 8 if args.monte_carlo else 0),
+                 f"a {args.horizon:g} s horizon at {args.rate:g} Hz ({n:.3g} samples)", args, "--horizon")
     sp, label = _load_imu(args.imu)
     dt = 1.0 / args.rate
     m = BudgetModel.from_sensors(sp, dt, args.normal_std, args.axis)
     out = budget(m, args.bound, collision_every=args.collision_every, horizon=args.horizon)
     out.update(imu=label, axis=args.axis, rate_hz=args.rate, model=m._asdict())
     if args.monte_carlo:
-        for key, every in (("no_collisions", None), ("with_collisions", args.collision_every)):
-            t, s, _ = propagate(m, args.horizon, every)
-            mc = monte_carlo(m, sp, args.horizon, collision_every=every, runs=args.monte_carlo,
-                             axis=0 if args.axis == "horizontal" else 2, chunk=min(500, args.monte_carlo))
-            above = np.nonzero(mc > args.bound)[0]
-            out[key]["monte_carlo"] = {"runs": args.monte_carlo,
-                                       "time_s": float(t[above[0]]) if above.size else None,
-                                       "max_sigma_ratio_mc_over_theory": float(np.max(mc[10:] / s[10:]))}
+        from cio_jax.cli._options import progress
+
+        with progress(2, "budget Monte Carlo", args, unit="case") as bar:
+            for key, every in (("no_collisions", None), ("with_collisions", args.collision_every)):
+                t, s, _ = propagate(m, args.horizon, every)
+                mc = monte_carlo(m, sp, args.horizon, collision_every=every, runs=args.monte_carlo,
+                                 axis=0 if args.axis == "horizontal" else 2, chunk=min(500, args.monte_carlo))
+                above = np.nonzero(mc > args.bound)[0]
+                out[key]["monte_carlo"] = {"runs": args.monte_carlo,
+                                           "time_s": float(t[above[0]]) if above.size else None,
+                                           "max_sigma_ratio_mc_over_theory": float(np.max(mc[10:] / s[10:]))}
+                bar.update(1)
     if args.json:
         print_json(out)
     else:

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import time
 
-from cio_jax.cli._common import enable_x64, print_json, progress_bar
+from cio_jax.cli._common import enable_x64, print_json
+from cio_jax.cli._options import progress
 from cio_jax.cli._options import (H5_SUFFIXES, LIMITS, add_force, add_json, add_quiet, add_vehicle, check_budget, check_disk,
                                   count, estimate_log_bytes, name_or_file, output_file, seed)
 from cio_jax.sim.scenarios import FAMILIES
@@ -65,15 +66,11 @@ def run(args) -> int:
     spec, sensor_params = sensors_from_dict(sensors, source=args.scenario)
     settings = SimSettings(sensors=spec)
     check_request(args, n_steps_for(scenario, settings), cfg.n_rotors)
-    update, close = progress_bar(args.episodes, f"simulate {scenario.family}",
-                                 not (args.json or args.quiet) and args.episodes > args.chunk)
     t0 = time.perf_counter()
-    try:
+    with progress(args.episodes, f"simulate {scenario.family}", args) as bar:
         summary = simulate_to_file(args.out, cfg, scenario, args.episodes, backend=args.backend, seed=args.seed,
                                    settings=settings, sensor_params=sensor_params,
-                                   chunk=min(args.chunk, args.episodes), progress=update)
-    finally:
-        close()
+                                   chunk=min(args.chunk, args.episodes), progress=bar.update)
     summary["wall_time_s"] = time.perf_counter() - t0
     if args.json:
         print_json(summary)

@@ -2,11 +2,8 @@
 
 from __future__ import annotations
 
-import sys
-import time
-
 from cio_jax.cli._common import enable_x64
-from cio_jax.cli._options import add_json, add_quiet, count, plot_dir, print_json, text_file
+from cio_jax.cli._options import add_json, add_quiet, count, plot_dir, print_json, progress, text_file
 from cio_jax.errors import CLIError
 
 
@@ -32,29 +29,6 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def _progress(enabled: bool):
-    if not enabled or not sys.stderr.isatty():
-        return None, lambda: None
-    state = {"t": 0.0}
-
-    def show(done, total, elapsed, eta):
-        now = time.monotonic()
-        if done < total and now - state["t"] < 0.5:
-            return
-        state["t"] = now
-        w = 30
-        fill = int(w * done / max(total, 1))
-        eta_s = "?" if eta is None else f"{eta:,.0f} s"
-        sys.stderr.write(f"\r  sweep [{'#' * fill}{'.' * (w - fill)}] {done}/{total} units  "
-                         f"{elapsed:,.0f} s elapsed, ETA {eta_s}   ")
-        sys.stderr.flush()
-
-    def close():
-        sys.stderr.write("\n")
-
-    return show, close
-
-
 def run(args) -> int:
     from pathlib import Path
 
@@ -73,12 +47,12 @@ def run(args) -> int:
         if ed.exists() and not ed.is_dir():
             raise CLIError(f"--episodes-dir {ed}: exists and is not a directory")
     enable_x64()
-    show, close = _progress(not (args.json or args.quiet))
-    try:
+    with progress(0, f"sweep {spec.name}", args, unit="units", eta="postfix") as bar:
+        def show(done, total, elapsed, eta):  # the engine's ETA counts only units still to run
+            bar.set(done, total=total, ETA="?" if eta is None else f"{eta:,.0f} s")
+
         res = run_sweep(spec, args.out, resume=args.resume, workers=args.workers, scheduler=args.scheduler,
                         episodes_dir=args.episodes_dir, progress=show)
-    finally:
-        close()
     if plot_dir is not None:
         from cio_jax.sweeps.plots import plot_sweep
 
