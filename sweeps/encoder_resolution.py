@@ -151,7 +151,9 @@ def main(argv: list[str] | None = None) -> int:
     if a.json:
         from cio_jax.files import write_text_atomic
 
-        write_text_atomic(a.json, json.dumps(out, indent=1))
+        from cio_jax.pipeline.results import to_json
+
+        write_text_atomic(a.json, to_json(out, indent=1))
     return 0
 
 

@@ -18,7 +18,6 @@ Entry point: sets x64 itself (not the library).
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from pathlib import Path
@@ -237,8 +236,10 @@ def main(argv=None) -> int:
         res["small_contact_study"] = small_contact_study(args.episodes)
     if args.logs:
         res["paper_runs"] = paper_runs(out, Path(args.logs))
-    write_text_atomic(out / "results.json", json.dumps(res, indent=2, default=float))
-    json.dump(res, sys.stdout, indent=2, default=float)
+    from cio_jax.pipeline.results import to_json
+
+    write_text_atomic(out / "results.json", to_json(res, indent=2))
+    print(to_json(res, indent=2))
     return 0
 
 

@@ -9,7 +9,6 @@ diagnostics) -> _thrust (``fit_thrust``).
 from __future__ import annotations
 
 import dataclasses
-import json
 from typing import Any, NamedTuple
 
 import jax.numpy as jnp
@@ -144,7 +143,10 @@ class ThrustFit:
             "vehicle_written": self.written,
         }
 
-    def to_json(self, **kw) -> str:
-        return json.dumps(self.to_dict(), **kw)
+    def to_json(self, indent: int | None = 2) -> str:
+        """Through the package's one encoder (NaN/inf -> null)."""
+        from cio_jax.pipeline.results import to_json
+
+        return to_json(self.to_dict(), indent)
 
 

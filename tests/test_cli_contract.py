@@ -444,3 +444,225 @@ def test_disk_full_is_one_line_before_writing(corpus, capsys, tmp_path, monkeypa
     assert rc == 2 and len(err.strip().splitlines()) == 1 and "no space left" in err, err
     assert out.read_bytes() == b"keep me"
     assert sorted(x.name for x in tmp_path.iterdir()) == ["full.h5"]
+
+
+# --------------------------------------------------------------------------- second round (issue 14)
+# Figures and reports are written atomically; one precision option; one JSON printer;
+# one progress bar; the EKF honours /valid masks; a fresh hostile corpus.
+
+FLOAT32_RTOL = 2e-3   # float32 vs float64 metrics of a 1.2 s filter run (relative)
+FLOAT32_ATOL = 1e-5   # ... and absolute [m/s], for metrics near zero
+
+_REPO = Path(__file__).resolve().parents[1]
+
+
+def _sources():
+    for sub in ("cio_jax", "sweeps", "sysid"):
+        yield from sorted((_REPO / sub).rglob("*.py"))
+
+
+def test_every_writer_goes_through_the_atomic_helper():
+    """No figure, GIF, CSV or JSON is written in place: savefig / mimsave / open(..., 'w')
+    / write_text / np.save appear only in cio_jax/files.py (the one atomic helper)."""
+    import re
+
+    pats = re.compile(r"\.savefig\(|mimsave\(|mimwrite\(|imwrite\(|\.write_text\(|\.write_bytes\(|np\.save\(|"
+                      r"\.to_csv\(|open\([^)]*['\"][wax]b?['\"]")
+    bad = []
+    for f in _sources():
+        if f == _REPO / "cio_jax" / "files.py":
+            continue
+        for i, line in enumerate(f.read_text().splitlines(), 1):
+            if pats.search(line) and "tmp.write" not in line:
+                bad.append(f"{f.relative_to(_REPO)}:{i}: {line.strip()}")
+    assert not bad, bad
+
+
+@pytest.mark.parametrize("failure,code", [("enospc", 2), ("sigint", 130), ("sigterm", 143)])
+def test_plot_failure_leaves_no_partial_file(corpus, capsys, tmp_path, monkeypatch, failure, code):
+    """A figure write that fails or is interrupted half-way: the old figure is intact,
+    no temporary is left, one line, the conventional exit code."""
+    import errno
+
+    import matplotlib.figure
+
+    from cio_jax.cli import Terminated
+
+    plots = tmp_path / "plöts"  # a unicode directory name
+    plots.mkdir()
+    (plots / "stand_stand.png").write_bytes(b"the previous figure")
+
+    def half_then_fail(self, fname, *a, **k):
+        Path(fname).write_bytes(b"\x89PNG half a figure")
+        raise {"enospc": OSError(errno.ENOSPC, "No space left on device"), "sigint": KeyboardInterrupt(),
+               "sigterm": Terminated()}[failure]
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", half_then_fail)
+    rc, out, err = _run(capsys, ["sysid", "stand", corpus / "stand.csv", "--plot", plots])
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert rc == code, err
+    assert len(lines) == 1 and "Traceback" not in err, err
+    if failure == "enospc":
+        assert "no space left" in lines[0] and "stand_stand.png" in lines[0]
+    assert sorted(p.name for p in plots.iterdir()) == ["stand_stand.png"]
+    assert (plots / "stand_stand.png").read_bytes() == b"the previous figure"
+
+
+def test_figures_respect_umask(tmp_path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from cio_jax.files import WriteError, save_figure
+
+    old = os.umask(0o027)
+    try:
+        save_figure(plt.figure(), tmp_path / "a.svg")
+        assert (tmp_path / "a.svg").stat().st_mode & 0o777 == 0o640
+        assert (tmp_path / "a.svg").read_text().lstrip().startswith("<?xml")
+    finally:
+        os.umask(old)
+    with pytest.raises(WriteError, match="unsupported figure format '.jpg'"):
+        save_figure(plt.figure(), tmp_path / "a.jpg")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.svg"]
+
+
+# --- one precision option
+
+PRECISION_COMMANDS = ("demo", "detect", "evaluate", "tune", "navigate")
+
+
+def test_precision_option_is_shared(corpus):
+    from cio_jax.cli import build_parser
+
+    parser = build_parser()
+    log = str(corpus / "log.h5")
+    base = {"demo": [], "detect": [log], "evaluate": [log], "tune": [log], "navigate": []}
+    for cmd in PRECISION_COMMANDS:
+        assert parser.parse_args([cmd, *base[cmd]]).precision == "float64"
+        assert parser.parse_args([cmd, *base[cmd], "--float32"]).precision == "float32"
+        with pytest.raises(SystemExit):
+            parser.parse_args([cmd, *base[cmd], "--float32", "--float64"])
+
+
+def test_float32_changes_the_dtype_and_agrees(capsys, tmp_path):
+    import jax
+
+    p = tmp_path / "prec.h5"
+    write_log(p, _log(E=1, T=120))
+    x64 = bool(jax.config.jax_enable_x64)
+    res = {}
+    for prec in ("float32", "float64"):
+        rc, out, err = _run(capsys, ["evaluate", p, "--events", "truth", "--json", "--" + prec])
+        assert rc == 0, err
+        res[prec] = json.loads(out)
+        assert res[prec]["float"] == prec  # the dtype the filter ran in (its state's)
+        assert bool(jax.config.jax_enable_x64) == x64  # the switch does not leak out of the command
+    for key in ("vel_rmse_cio", "vel_rmse_imu", "vel_rmse_final_cio", "vel_nees_mean_cio"):
+        assert res["float32"][key] == pytest.approx(res["float64"][key], rel=FLOAT32_RTOL, abs=FLOAT32_ATOL), key
+
+
+# --- one JSON printer, one progress bar
+
+def test_one_json_printer(capsys):
+    from cio_jax.cli._options import print_json
+    from cio_jax.pipeline.results import Undefined
+
+    print_json({"a": np.float32(1.5), "b": np.arange(2), "c": float("nan"), "d": np.inf, "e": Undefined("no collisions"),
+                "f": np.bool_(True), "g": np.int64(3), "h": [np.nan], "i": {"j": np.float64("nan")}},
+               reasons={"c": "no samples"})
+    text = capsys.readouterr().out
+    assert "NaN" not in text and "Infinity" not in text
+    d = json.loads(text)
+    assert d["a"] == 1.5 and d["b"] == [0, 1] and d["f"] is True and d["g"] == 3
+    assert d["c"] is None and d["d"] is None and d["e"] is None and d["h"] == [None]
+    assert d["null_reasons"] == {"c": "no samples", "d": "infinite", "e": "no collisions",
+                                 "h[0]": "not a number (undefined)", "i.j": "not a number (undefined)"}
+
+
+def test_one_encoder_and_one_progress_bar_in_the_sources():
+    """Every subcommand prints JSON through print_json and shows progress through
+    _options.progress: no second encoder, no hand-made bar."""
+    import re
+
+    bad = []
+    for f in _sources():
+        rel = str(f.relative_to(_REPO))
+        src = f.read_text()
+        if rel != "cio_jax/pipeline/results.py" and re.search(r"^def to_json(able)?\(", src, re.M):
+            if "from cio_jax.pipeline.results import" not in src.split("def to_json", 1)[1][:600]:
+                bad.append(f"{rel}: a second JSON encoder")
+        if rel != "cio_jax/cli/_options.py" and re.search(r"\btqdm\(|stderr\.write\(f?[\"']\\r", src):
+            bad.append(f"{rel}: a progress bar of its own")
+        if "progress_bar(" in src:
+            bad.append(f"{rel}: progress_bar")
+        if rel.startswith("cio_jax/cli/") and re.search(r"json\.dumps?\((?!to_jsonable)", src):
+            bad.append(f"{rel}: json.dump without the encoder")
+    assert not bad, bad
+
+
+def test_progress_bar_with_the_engines_eta(monkeypatch):
+    import io
+    import types
+
+    from cio_jax.cli._options import progress
+
+    buf = io.StringIO()
+    buf.isatty = lambda: True
+    monkeypatch.setattr(sys, "stderr", buf)
+    monkeypatch.setenv("CIO_PROGRESS", "1")
+    with progress(0, "sweep x", types.SimpleNamespace(quiet=False, json=False), unit="units", eta="postfix") as bar:
+        bar.set(3, total=10, ETA="42 s")
+    assert "3/10 units" in buf.getvalue() and "ETA=42 s" in buf.getvalue()
+    buf2 = io.StringIO()
+    buf2.isatty = lambda: True
+    monkeypatch.setattr(sys, "stderr", buf2)
+    with progress(5, "x", types.SimpleNamespace(quiet=True, json=False)) as bar:
+        bar.update(1)
+    assert buf2.getvalue() == ""
+
+
+# --- the EKF reads the importer's /valid masks
+
+def _late_attitude_logs(tmp_path):
+    log = _log(E=2, T=150)
+    att = np.zeros((2, 150, 4)); att[..., 0] = 1.0
+    valid = np.ones((2, 150), bool); valid[:, :40] = False  # the attitude topic starts 0.4 s late
+    nan = att.copy(); nan[:, :40] = np.nan
+    held = att.copy(); held[:, :40] = [0.0, 1.0, 0.0, 0.0]  # a value an importer held: upside down
+    write_log(tmp_path / "att_nan.h5", log.replace(attitude=nan, attitude_valid=valid))
+    write_log(tmp_path / "att_held.h5", log.replace(attitude=held, attitude_valid=valid))
+    return log, valid
+
+
+def test_evaluate_honours_the_attitude_mask(capsys, tmp_path):
+    _late_attitude_logs(tmp_path)
+    res = {}
+    for name in ("att_nan", "att_held"):
+        rc, out, err = _run(capsys, ["evaluate", tmp_path / f"{name}.h5", "--events", "truth", "--json"])
+        assert rc == 0, err
+        assert "NaN" not in out
+        res[name] = json.loads(out)
+        assert res[name]["attitude_fused"] is True
+        assert np.isfinite(res[name]["vel_rmse_cio"]) and res[name]["ok_fraction_cio"] == 1.0
+    # masked samples are skipped: what the importer left there does not matter
+    assert res["att_nan"]["vel_rmse_cio"] == res["att_held"]["vel_rmse_cio"]
+    assert res["att_nan"]["nis_gyro_mean_cio"] == res["att_held"]["nis_gyro_mean_cio"]
+    rc, out, err = _run(capsys, ["evaluate", tmp_path / "att_nan.h5", "--events", "truth"])
+    assert rc == 0 and "nan" not in out.lower(), out
+
+
+def test_tune_inputs_honour_the_attitude_mask(tmp_path):
+    """cio tune's log -> EKF input assembly: masked attitude samples are NaN (skipped)."""
+    import jax
+
+    from cio_jax.io import read_log
+    from cio_jax.tuning import data_from_log
+
+    _, valid = _late_attitude_logs(tmp_path)
+    with jax.enable_x64(True):
+        data = data_from_log(read_log(tmp_path / "att_held.h5"), events="truth")
+    att = np.asarray(data.inputs.attitude)
+    assert np.isnan(att[:, :40]).all() and np.isfinite(att[:, 40:]).all()
+    assert np.isfinite(np.asarray(data.x0)).all()

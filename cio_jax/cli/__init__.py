@@ -102,23 +102,36 @@ def _os_error(e: OSError) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    in_main = _in_main_thread()
+    old_term = old_xfsz = None
+    if in_main:  # first: a SIGTERM while the subcommands import is one line too
+        old_term = signal.signal(signal.SIGTERM, _on_sigterm)
+        if hasattr(signal, "SIGXFSZ"):  # over a file-size limit: EFBIG (an error), not a core dump
+            old_xfsz = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+
+    def restore_signals():
+        if in_main:
+            signal.signal(signal.SIGTERM, old_term if old_term is not None else signal.SIG_DFL)
+            if old_xfsz is not None:
+                signal.signal(signal.SIGXFSZ, old_xfsz)
+
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
     except KeyboardInterrupt:  # Ctrl-C while the subcommands import: nothing started yet
+        restore_signals()
         print("cio: interrupted (SIGINT)", file=sys.stderr)
-        return 130
+        return _signal_exit(130, argv)
+    except Terminated:
+        restore_signals()
+        print("cio: terminated (SIGTERM)", file=sys.stderr)
+        return _signal_exit(143, argv)
     except SystemExit as e:  # usage errors return 2 (one line already printed); --help still exits
+        restore_signals()
         if e.code in (0, None):
             raise
         return int(e.code) if isinstance(e.code, int) else 2
     prog = f"cio {args.command}"
-    in_main = _in_main_thread()
-    old_term = old_xfsz = None
-    if in_main:
-        old_term = signal.signal(signal.SIGTERM, _on_sigterm)
-        if hasattr(signal, "SIGXFSZ"):  # over a file-size limit: EFBIG (an error), not a core dump
-            old_xfsz = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     import warnings
 
     old_show = warnings.showwarning
@@ -143,6 +156,10 @@ def main(argv: list[str] | None = None) -> int:
         return _signal_exit(143, argv)
     except MemoryError:
         print(f"{prog}: error: out of memory; ask for less (docs/cli.md, 'Bounds')", file=sys.stderr)
+        return 2
+    except OverflowError as e:  # a value so large that the arithmetic on it overflows (e.g. a std of 1e300)
+        print(f"{prog}: error: numerical overflow ({_one_line(e)}): an option or input value is too large",
+              file=sys.stderr)
         return 2
     except UnicodeDecodeError as e:
         print(f"{prog}: error: an input is not UTF-8 text ({e.reason} at byte {e.start})", file=sys.stderr)
@@ -169,10 +186,7 @@ def main(argv: list[str] | None = None) -> int:
         warnings.showwarning = old_show
         _restore_x64(x64_before)
         warnings.filters[:] = filters_before
-        if in_main:
-            signal.signal(signal.SIGTERM, old_term if old_term is not None else signal.SIG_DFL)
-            if old_xfsz is not None:
-                signal.signal(signal.SIGXFSZ, old_xfsz)
+        restore_signals()
         try:
             sys.stdout.flush()
         except (OSError, ValueError):

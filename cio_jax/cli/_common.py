@@ -3,7 +3,6 @@ progress bar live in ``cio_jax.cli._options``; re-exported here for old callers)
 
 from __future__ import annotations
 
-import sys
 
 from cio_jax.cli._options import print_json, to_jsonable  # noqa: F401  (re-exported)
 

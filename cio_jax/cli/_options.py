@@ -12,6 +12,7 @@ Option types (argparse ``type=``; a bad value is a one-line usage error, exit 2)
     probability         finite number in [0, 1]
     seed                integer in [0, 2**32 - 1]
     count(lo=1, hi=None)      -> a type: integer in [lo, hi]
+    positive_upto(hi, why)    -> a type: finite number in (0, hi]
     episodes            -> EpisodeSelection: "N", "A:B", "A:", ":B" or "i,j,k" (indices >= 0)
     input_file          -> InputPath (a str): an existing, readable regular file
     text_file           -> InputPath: as input_file, and valid UTF-8 text (TOML, CSV)
@@ -113,6 +114,21 @@ def positive_float(text) -> float:
     if not (math.isfinite(v) and v > 0):
         raise _bad("a finite number > 0", text)
     return v
+
+
+def positive_upto(hi: float, why: str = ""):
+    """An argparse type: a finite number in (0, hi] (a physical or numerical bound:
+    a standard deviation that is squared, a speed, an angle)."""
+    want = f"a finite number in (0, {hi:g}]" + (f" ({why})" if why else "")
+
+    def parse(text) -> float:
+        v = _float(text)
+        if not (math.isfinite(v) and 0 < v <= hi):
+            raise _bad(want, text)
+        return v
+
+    parse.__name__ = "positive_upto"
+    return parse
 
 
 def nonneg_float(text) -> float:
@@ -593,7 +609,7 @@ def estimate_log_bytes(n_episodes: int, n_steps: int, n_rotors: int = 8) -> int:
 
 __all__ = [
     "CioArgumentParser", "EpisodeSelection", "InputPath", "OutputPath", "PlotDir", "LIMITS",
-    "positive_float", "nonneg_float", "finite_float", "probability", "seed", "count", "episodes",
+    "positive_float", "positive_upto", "nonneg_float", "finite_float", "probability", "seed", "count", "episodes",
     "input_file", "text_file", "name_or_file", "vehicle_file", "output_file", "check_output", "plot_dir", "plot_target", "check_utf8",
     "check_paths", "add_vehicle", "add_json", "add_quiet", "add_force", "add_plot", "add_episodes",
     "to_jsonable", "print_json", "add_precision", "apply_precision", "PRECISIONS", "write_text_atomic", "H5_SUFFIXES", "fmt_metric", "check_less", "progress", "note",

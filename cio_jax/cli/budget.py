@@ -4,7 +4,7 @@ collisions every N seconds (docs/navigation.md, "Flight budget")."""
 
 from __future__ import annotations
 
-from cio_jax.cli._options import add_force, add_json, add_quiet, check_budget, count, positive_float, print_json, text_file
+from cio_jax.cli._options import add_force, add_json, add_quiet, check_budget, count, positive_float, positive_upto, print_json, text_file
 
 
 def register(sub) -> None:
@@ -16,10 +16,10 @@ def register(sub) -> None:
     p.add_argument("--imu", type=text_file, metavar="FILE", default=None,
                    help="TOML with the IMU noise (a [sensors] table or top-level keys: accel_density, accel_bias0, "
                         "accel_bias_rw, ahrs_sigma, ...; default: the built-in consumer MEMS IMU)")
-    p.add_argument("--bound", type=positive_float, default=0.5, metavar="M_PER_S", help="velocity 1-sigma bound")
+    p.add_argument("--bound", type=positive_upto(1e3, "m/s"), default=0.5, metavar="M_PER_S", help="velocity 1-sigma bound")
     p.add_argument("--collision-every", type=positive_float, default=2.0, metavar="S",
                    help="seconds between collisions (each a 1-D normal-velocity update) for the second budget")
-    p.add_argument("--normal-std", type=positive_float, default=0.05, metavar="M_PER_S",
+    p.add_argument("--normal-std", type=positive_upto(1e3, "m/s"), default=0.05, metavar="M_PER_S",
                    help="sigma of the collision's zero-normal-velocity measurement")
     p.add_argument("--axis", choices=("horizontal", "vertical"), default="horizontal",
                    help="horizontal axes also get gravity leaking through the AHRS attitude error")
@@ -50,6 +50,8 @@ def _load_imu(path):
     if not isinstance(table, dict):
         raise ConfigError(f"sensors: expected a table in {path}")
     table = {k: v for k, v in table.items() if k not in ("scenario",)}
+    if not table:
+        raise ConfigError(f"--imu: {path} has no sensor keys (an empty file?); see docs/navigation.md")
     _, sp = sensors_from_dict(table, source=str(path))
     return sp, str(path)
 

@@ -27,7 +27,7 @@ from __future__ import annotations
 import argparse
 
 from cio_jax.cli._options import (add_episodes, add_plot, add_precision, apply_precision, add_quiet, add_vehicle, fmt_metric, input_file,
-                                  nonneg_float, positive_float, progress)
+                                  nonneg_float, positive_float, positive_upto, progress)
 from cio_jax.errors import CLIError
 
 
@@ -56,7 +56,7 @@ def register(subparsers) -> None:
                    help="fuse wheel odometry r(gamma_y + omega) in rolling mode (gated by the detector)")
     p.add_argument("--ground", choices=("on", "off"), default="on",
                    help="rolling ground-contact constraint (no velocity along the axle or off the ground)")
-    p.add_argument("--normal-std", type=positive_float, default=None, metavar="MS",
+    p.add_argument("--normal-std", type=positive_upto(1e3, "m/s"), default=None, metavar="MS",
                    help="sigma_n of the 1-D normal update [m/s] (default: the measured value, docs/ekf.md)")
     p.add_argument("--attitude", choices=("auto", "on", "off"), default="auto",
                    help="fuse /imu/attitude (auto: when the log has it)")

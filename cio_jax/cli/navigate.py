@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import time
 
-from cio_jax.cli._options import add_json, add_plot, add_precision, add_quiet, apply_precision, add_vehicle, count, positive_float, print_json, progress, seed
+from cio_jax.cli._options import add_force, add_json, check_budget, add_plot, add_precision, add_quiet, apply_precision, add_vehicle, count, positive_float, positive_upto, print_json, progress, seed
 
 
 def register(sub) -> None:
@@ -24,10 +24,10 @@ def register(sub) -> None:
                         "bound); frozen: the initial state held (shows the loop uses the estimate)")
     p.add_argument("--time-limit", type=positive_float, default=None, metavar="S",
                    help="seconds per episode (default: paper/random 90, tunnel 40)")
-    p.add_argument("--max-tilt", type=positive_float, default=60.0, metavar="DEG", help="crash above this tilt")
+    p.add_argument("--max-tilt", type=positive_upto(180.0, "degrees"), default=60.0, metavar="DEG", help="crash above this tilt")
     p.add_argument("--max-impact", type=positive_float, default=2.0, metavar="M_PER_S",
                    help="crash when a collision starts faster than this (normal speed)")
-    p.add_argument("--speed", type=positive_float, default=0.8, metavar="M_PER_S",
+    p.add_argument("--speed", type=positive_upto(20.0, "m/s: a planner cruise speed"), default=0.8, metavar="M_PER_S",
                    help="planner cruise speed (the reference's horizontal speed)")
     p.add_argument("--gif", action="store_true", help="with --plot: also an animation of episode 0")
     add_plot(p, "write trajectory and error plots (PNG) into DIR")
@@ -35,6 +35,7 @@ def register(sub) -> None:
     add_json(p)
     add_quiet(p)
     add_precision(p, what="the online estimators (the MuJoCo physics is float64)")
+    add_force(p)
     p.set_defaults(func=run)
 
 
@@ -52,6 +53,11 @@ def run(args) -> int:
     cfg = model.load(getattr(args, "vehicle", None))
     lim = Limits(max_tilt_deg=args.max_tilt, max_impact_speed=args.max_impact)
     tl = args.time_limit or DEFAULT_TIME_LIMIT[args.maze]
+    steps = tl / res_dt
+    # noise drawn up front (accel, gyro, AHRS, rotors) and the per-step records, float64:
+    # refuse before XLA is asked for an array it cannot even describe (it aborts the process)
+    check_budget(float(args.episodes) * steps * 8 * (9 + cfg.n_rotors + 64),
+                 f"{args.episodes} episode(s) of {tl:g} s at {1 / res_dt:g} Hz", args, "--time-limit")
     t0 = time.perf_counter()
     with progress(int(round(tl)), f"navigate {args.maze} ({args.estimator})", args, unit="s") as bar:
         res, out, s = navigate(cfg, args.maze, episodes=args.episodes, estimator=args.estimator, seed=args.seed,

@@ -46,7 +46,8 @@ def register(subparsers) -> None:
 def _run(args) -> int:
     import numpy as np
 
-    from cio_jax.cli._common import print_json, to_jsonable
+    from cio_jax.cli._common import print_json
+    from cio_jax.pipeline.results import to_json
     from cio_jax.io import read_log
     from cio_jax.tuning.noise import allan_noise, plot_allan
 
@@ -64,7 +65,7 @@ def _run(args) -> int:
     if args.out:
         from cio_jax.cli._options import write_text_atomic
 
-        write_text_atomic(args.out, json.dumps(to_jsonable(res), indent=2), "--out")
+        write_text_atomic(args.out, to_json(res, indent=2), "--out")
     if args.json:
         print_json({k: v for k, v in res.items() if k != "channels"} | {"out": args.out})
         return 0

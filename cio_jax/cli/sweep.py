@@ -34,6 +34,13 @@ def run(args) -> int:
 
     from cio_jax.sweeps import load_spec, run_sweep
 
+    import tomllib
+
+    try:
+        if not tomllib.loads(Path(args.spec).read_text(encoding="utf-8-sig")):
+            raise CLIError(f"{args.spec}: an empty sweep spec (no keys); examples in sweeps/*.toml")
+    except tomllib.TOMLDecodeError:
+        pass  # load_spec names the TOML error
     spec = load_spec(args.spec)
     if args.scheduler is not None and not args.scheduler.strip():
         raise CLIError("--scheduler: expected an address such as tcp://HOST:8786")

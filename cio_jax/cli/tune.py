@@ -153,6 +153,7 @@ def _run(args) -> int:
             raise CLIError(f"--init: cannot read {args.init} as JSON ({e})") from None
         base = params_from_noise(noise, base)
     data = data_from_log(log, events=args.events, dtype=dtype, bias=bool(getattr(config, "bias", False)))
+    args.segment = min(args.segment, max(1, int(log.n_steps)))  # a segment beyond the log is the whole log
     if args.segment:
         data = pad_time(data, args.segment)   # zero-information samples (as tune does): one compiled shape
     with progress(args.steps, "tune (first step compiles)", args, unit="step") as bar:
@@ -213,12 +214,12 @@ def _run(args) -> int:
                   f"validation {out['loss_validation']}\nprovenance: {os.path.basename(jpath)} "
                   f"(data sha256 {prov['data']['sha256'][:16]}...)")
         rate = 1.0 / float(np.median(np.diff(np.asarray(log.time)[0]))) if log.n_steps > 1 else 100.0
-        from cio_jax.cli._common import to_jsonable
+        from cio_jax.pipeline.results import to_json
         from cio_jax.cli._options import write_text_atomic
 
         write_text_atomic(args.out, ros_yaml(res.params, P0, layout=args.layout, use_attitude=use_att,
                                              frequency=round(rate, 3), header=header), "--out")
-        write_text_atomic(jpath, json.dumps(to_jsonable(prov), indent=2, allow_nan=False, default=str),
+        write_text_atomic(jpath, to_json(prov, indent=2),
                           "--out (its provenance .json)")
         files += [args.out, jpath]
     out["files"] = files
