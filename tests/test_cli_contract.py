@@ -666,3 +666,152 @@ def test_tune_inputs_honour_the_attitude_mask(tmp_path):
     att = np.asarray(data.inputs.attitude)
     assert np.isnan(att[:, :40]).all() and np.isfinite(att[:, 40:]).all()
     assert np.isfinite(np.asarray(data.x0)).all()
+
+
+# --- a fresh bad-input corpus (other paths, other option combinations, real files)
+
+_REAL = _REPO / "tests" / "data" / "real"
+
+
+@pytest.fixture(scope="module")
+def corpus2(tmp_path_factory):
+    d = tmp_path_factory.mktemp("corpus2") / "dïr ✓"   # a unicode path with a space
+    d.mkdir()
+    write_log(d / "log.h5", _log(E=2, T=60))
+    write_log(d / "one.h5", _log(E=1, T=1))        # a one-sample log
+    for name in ("empty.h5", "empty.csv", "empty.toml", "empty.ulg", "empty.BBL", "empty.json"):
+        (d / name).write_bytes(b"")
+    (d / "flight.csv").write_text(_flight_csv())
+    (d / "stand.csv").write_text(_stand_csv())
+    (d / "veh.toml").write_text(BUILTIN.to_toml())
+    (d / "link.h5").symlink_to(d / "log.h5")          # outputs that are inputs through a symlink
+    (d / "link.toml").symlink_to(d / "veh.toml")
+    (d / "tuned.json").symlink_to(d / "log.h5")       # tune's provenance file beside --out
+    (d / "notdir").write_text("a file")
+    (d / "plots").mkdir()
+    (d / "spec.toml").write_text((_REPO / "sweeps" / "thresholds.toml").read_text())
+    return d
+
+
+CASES2 = [
+    # wrong file types and empty files
+    ("empty", ["detect", "{d}/empty.h5"], "not a readable HDF5 file"),
+    ("empty", ["tune", "{d}/empty.h5"], "not a readable HDF5 file"),
+    ("empty", ["noise", "{d}/empty.h5", "--static", "0:0.5"], "not a readable HDF5 file"),
+    ("empty", ["sysid", "stand", "{d}/empty.csv"], "empty file"),
+    ("empty", ["import", "ulog", "{d}/empty.ulg", "--out", "{d}/o.h5"], "empty file"),
+    ("empty", ["import", "blackbox", "{d}/empty.BBL", "--out", "{d}/o.h5"], "empty file"),
+    ("empty", ["sweep", "{d}/empty.toml", "--out", "{d}/sw"], "an empty sweep spec"),
+    ("empty", ["budget", "--imu", "{d}/empty.toml"], "no sensor keys"),
+    ("empty", ["vehicle", "--vehicle", "{d}/empty.toml"], "name"),
+    ("empty", ["evaluate", "{d}/log.h5", "--params", "{d}/empty.json"], "not a JSON file"),
+    ("type", ["import", "ulog", f"{_REAL}/betaflight-blackbox/example_smooth_tune_first400k.BBL", "--out", "{d}/o.h5"],
+     "use `cio import blackbox`"),
+    ("type", ["vehicle", "--vehicle", "{d}/log.h5"], "binary"),
+    ("type", ["detect", "{d}/veh.toml"], "not a readable HDF5 file"),
+    ("type", ["sysid", "stand", f"{_REAL}/betaflight-blackbox/LICENSE"], "LICENSE"),
+    # zero-length logs
+    ("short", ["detect", "{d}/one.h5"], "at least 2 samples"),
+    ("short", ["evaluate", "{d}/one.h5"], "at least 2 samples"),
+    ("short", ["sysid", "thrust", "{d}/one.h5"], "at least 2 samples"),
+    ("short", ["noise", "{d}/one.h5", "--static", "0:1"], "need >= 16"),
+    # an output that is an input through a symlink
+    ("alias", ["sysid", "thrust", "{d}/log.h5", "--vehicle", "{d}/veh.toml", "--vehicle-out", "{d}/link.toml"],
+     "would destroy the input"),
+    ("alias", ["tune", "{d}/log.h5", "--out", "{d}/tuned.yaml"], "would overwrite the input"),
+    ("alias", ["detect", "{d}/link.h5", "--plot", "{d}/link.h5"], "expected a directory"),
+    # plot paths
+    ("plot", ["sysid", "stand", "{d}/stand.csv", "--plot", "{d}/fig.gif"], "looks like a file name"),
+    ("plot", ["evaluate", "{d}/log.h5", "--plot", "{d}/notdir/sub"], "is not a directory"),
+    ("plot", ["navigate", "--gif", "--episodes", "1"], "--gif"),
+    ("plot", ["encoder", "--ts", "0.01", "--tau", "0.1", "--signal", "0.05", "--plot", "{d}/plots/a.tiff"],
+     "unsupported plot format"),
+    ("plot", ["sweep", "{d}/spec.toml", "--out", "{d}/notdir"], "not a directory"),
+    ("plot", ["sweep", "{d}/spec.toml", "--out", "{d}/sw", "--plot", "{d}/notdir"], "expected a directory"),
+    # huge, negative, NaN numbers
+    ("number", ["navigate", "--time-limit", "1e9", "--episodes", "1"], "--time-limit"),
+    ("number", ["navigate", "--speed", "1e300"], "--speed"),
+    ("number", ["navigate", "--max-tilt", "400"], "--max-tilt"),
+    ("number", ["budget", "--monte-carlo", "100000", "--horizon", "1e6"], "--horizon"),
+    ("number", ["budget", "--normal-std", "1e300"], "--normal-std"),
+    ("number", ["evaluate", "{d}/log.h5", "--normal-std", "1e300"], "--normal-std"),
+    ("number", ["detect", "{d}/log.h5", "--highpass", "1e-300"], "--highpass"),
+    ("number", ["detect", "{d}/log.h5", "--tau", "1e300"], "--tau"),
+    ("number", ["encoder", "--ts", "1e-300", "--tau", "0.1", "--signal", "0.05"], "T_s/tau"),
+    ("number", ["noise", "{d}/log.h5", "--static", "nan:1"], "--static"),
+    ("number", ["sysid", "thrust", "{d}/log.h5", "--window", "1e12"], "window"),
+    ("number", ["detect", "{d}/log.h5", "--float32", "--float64"], "not allowed"),
+]
+
+
+@pytest.mark.parametrize("kind,argv,fragment", CASES2, ids=[f"{k}-{a[0]}-{i}" for i, (k, a, _) in enumerate(CASES2)])
+def test_fresh_bad_input(corpus2, capsys, kind, argv, fragment):
+    test_bad_input(corpus2, capsys, kind, argv, fragment)
+
+
+def test_read_only_directory_is_one_line(corpus2, capsys, tmp_path, monkeypatch):
+    """A directory the process may not write (EACCES when the temporary is created; as
+    root, modes do not stop writes, so the failure is injected): one line, nothing left."""
+    import errno
+    import tempfile
+
+    def denied(*a, **k):
+        raise PermissionError(errno.EACCES, "Permission denied")
+
+    plots = tmp_path / "ro"
+    plots.mkdir()
+    monkeypatch.setattr(tempfile, "mkstemp", denied)
+    rc, out, err = _run(capsys, ["sysid", "stand", corpus2 / "stand.csv", "--plot", plots])
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert rc == 2 and len(lines) == 1 and "Permission denied" in lines[0], err
+    assert list(plots.iterdir()) == []
+
+
+def _wait_then_signal(p, sig, seconds):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < seconds:
+        assert p.poll() is None, p.communicate()
+        time.sleep(0.2)
+    p.send_signal(sig)
+
+
+def test_signals_mid_run_evaluate_sweep_navigate_tune(tmp_path):
+    """SIGTERM / SIGINT while evaluate, sweep, navigate and tune run: 143 / 130, one
+    line, no temporary anywhere, an existing output intact."""
+    write_log(tmp_path / "log.h5", _log(E=2, T=300))
+    plots = tmp_path / "plots"
+    plots.mkdir()
+    (plots / "keep.png").write_bytes(b"old")
+    (tmp_path / "tuned.yaml").write_text("old yaml")
+    spec = (_REPO / "sweeps" / "thresholds.toml").read_text()
+    (tmp_path / "spec.toml").write_text(spec)
+    runs = [
+        (["evaluate", "log.h5", "--events", "truth", "--plot", "plots"], signal.SIGTERM, 143),
+        (["tune", "log.h5", "--steps", "100000", "--out", "tuned.yaml"], signal.SIGINT, 130),
+        (["navigate", "--episodes", "1", "--time-limit", "60", "--plot", "plots"], signal.SIGTERM, 143),
+        (["sweep", "spec.toml", "--out", "sw"], signal.SIGINT, 130),
+    ]
+    procs = []
+    for argv, sig, code in runs:
+        cmd = [sys.executable, "-m", "cio_jax.cli", *argv]
+        procs.append((subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=_env(), cwd=tmp_path),
+                      argv, sig, code))
+    try:
+        time.sleep(20.0)  # all four are past their imports and working (compiling or running)
+        for p, argv, sig, code in procs:
+            assert p.poll() is None, (argv, p.communicate())
+            p.send_signal(sig)
+        for p, argv, sig, code in procs:
+            _, err = p.communicate(timeout=180)
+            err = err.decode()
+            lines = [ln for ln in err.splitlines() if ln.strip()]
+            assert p.returncode == code, (argv, err)
+            assert "Traceback" not in err and len(lines) == 1, (argv, err)
+    finally:
+        for p, *_ in procs:
+            if p.poll() is None:
+                p.kill()
+    left = [str(x.relative_to(tmp_path)) for x in tmp_path.rglob("*") if x.name.endswith(".tmp")]
+    assert not left, left
+    assert sorted(x.name for x in plots.iterdir()) == ["keep.png"] and (plots / "keep.png").read_bytes() == b"old"
+    assert (tmp_path / "tuned.yaml").read_text() == "old yaml"

@@ -499,6 +499,21 @@ def fmt_metric(v, spec: str = ".4g", reason: str = "undefined") -> str:
     return format(v, spec)
 
 
+TS_OVER_TAU = (1e-5, 20.0)   # a first-order discrete filter with T_s/tau outside degenerates
+
+
+def check_time_constant(flag: str, tau: float | None, ts: float, ts_what: str = "the sample time") -> None:
+    """The one rule for filter time constants (``--tau``, ``--highpass``): T_s/tau in
+    [1e-5, 20]; beyond, the discrete filter degenerates (all-pass or frozen)."""
+    if tau is None:
+        return
+    lo, hi = TS_OVER_TAU
+    r = ts / tau
+    if not lo <= r <= hi:
+        raise CLIError(f"{flag}: T_s/tau = {r:.3g} ({ts_what} {ts:g} s, tau {tau:g} s) is outside [{lo:g}, {hi:g}] "
+                       "(the discrete filter degenerates)")
+
+
 def check_less(flag_a: str, a, flag_b: str, b) -> None:
     if a is not None and b is not None and not a < b:
         raise CLIError(f"{flag_a}: expected less than {flag_b} = {b:g}, got {a:g}")
@@ -612,6 +627,6 @@ __all__ = [
     "positive_float", "positive_upto", "nonneg_float", "finite_float", "probability", "seed", "count", "episodes",
     "input_file", "text_file", "name_or_file", "vehicle_file", "output_file", "check_output", "plot_dir", "plot_target", "check_utf8",
     "check_paths", "add_vehicle", "add_json", "add_quiet", "add_force", "add_plot", "add_episodes",
-    "to_jsonable", "print_json", "add_precision", "apply_precision", "PRECISIONS", "write_text_atomic", "H5_SUFFIXES", "fmt_metric", "check_less", "progress", "note",
+    "to_jsonable", "print_json", "add_precision", "apply_precision", "PRECISIONS", "write_text_atomic", "H5_SUFFIXES", "fmt_metric", "check_less", "check_time_constant", "TS_OVER_TAU", "progress", "note",
     "available_memory", "check_budget", "check_disk", "estimate_log_bytes",
 ]

@@ -90,6 +90,10 @@ def _run(args, path, requested, bar) -> int:
     inputs, choice = log_inputs(log, cfg, vehicle_src, dtype=dtype, requested_terms=requested)
     terms = choice.terms
     dt = detection.log_sample_time(log)
+    from cio_jax.cli._options import check_time_constant
+
+    check_time_constant("--tau", args.tau, dt, "the log's sample time")
+    check_time_constant("--highpass", args.highpass, dt, "the log's sample time")
     mode = flight_mode(log, cfg, None if choice.rotor_source == "none" else np.asarray(inputs.rotor_speed), dt)
     gate = mode.gate & choice.rotor_valid
 

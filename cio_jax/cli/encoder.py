@@ -100,9 +100,9 @@ def _validate(args):
         raise CLIError(f"--mc-episodes: expected >= 2, got {args.mc_episodes}")
     if args.mc_steps < 100:
         raise CLIError(f"--mc-steps: expected >= 100, got {args.mc_steps}")
-    if args.ts >= 20 * args.tau or args.tau >= 1e5 * args.ts:
-        raise CLIError(f"--tau / --ts: T_s/tau = {args.ts / args.tau:.3g} is outside [1e-5, 20] "
-                       "(the discrete filter degenerates)")
+    from cio_jax.cli._options import check_time_constant
+
+    check_time_constant("--tau / --ts", args.tau, args.ts, "--ts")
     if args.plot and not args.no_mc:
         points = hi - lo + 1
         n = points * args.mc_episodes * args.mc_steps
