@@ -371,10 +371,6 @@ def from_dict(data: dict[str, Any], source: str = "<dict>") -> VehicleConfig:
     ))
 
 
-def _toml_str(x: str) -> str:
-    return '"' + x.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
-
-
 BUILTIN = ("rollocopter", "crazyflie21", "px4_450")
 
 
