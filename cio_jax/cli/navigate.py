@@ -76,13 +76,16 @@ def run(args) -> int:
     if args.json:
         print_json(s)
     else:
+        from cio_jax.cli._options import fmt_metric
+
+        f = lambda v, spec: fmt_metric(v, spec, "no samples")  # noqa: E731
         tg = s["time_to_goal_median_s"]
         print(f"{args.maze} maze, {s['episodes']} episodes, estimator {args.estimator}: success "
               f"{100 * s['success_rate']:.0f} %, crash {100 * s['crash_rate']:.0f} % {s['crash_reasons']}, "
-              f"time to goal (median) {'n/a' if tg is None else f'{tg:.1f} s'}, velocity RMSE "
-              f"{s['vel_rmse']:.3f} m/s (first/last quarter {s['vel_err_first_quarter']:.3f}/"
-              f"{s['vel_err_last_quarter']:.3f}), {s['collisions_per_min']:.1f} collisions/min; "
-              f"{s['wall_time_s']:.0f} s wall")
+              f"time to goal (median) {'n/a (no episode reached the goal)' if tg is None else f'{tg:.1f} s'}, "
+              f"velocity RMSE {f(s['vel_rmse'], '.3f')} m/s (first/last quarter "
+              f"{f(s['vel_err_first_quarter'], '.3f')}/{f(s['vel_err_last_quarter'], '.3f')}), "
+              f"{f(s['collisions_per_min'], '.1f')} collisions/min; {s['wall_time_s']:.0f} s wall")
     return 0
 
 

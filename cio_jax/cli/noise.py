@@ -72,7 +72,9 @@ def _run(args) -> int:
     s = res["summary"]
     print(f"{args.log} episode {e}: static {start:g}-{end:g} s, {res['channels']['gyro_x']['n_samples']} samples "
           f"at {res['rate_hz']:.1f} Hz")
-    fmt = lambda v: "   n/a   " if v is None else f"{v:9.3g}"  # noqa: E731
+    import math
+
+    fmt = lambda v: "   n/a   " if v is None or not math.isfinite(v) else f"{v:9.3g}"  # noqa: E731
     print(f"{'':38s}{'x':>9s}{'y':>9s}{'z':>9s}")
     for label, key in (("angle random walk [rad/sqrt(s)]", "angle_random_walk_rad_per_sqrt_s"),
                        ("gyro bias instability [rad/s]", "gyro_bias_instability_rad_per_s"),

@@ -75,7 +75,10 @@ def run(args) -> int:
                         "wheel_torque_noise_over_theory", "vel_rmse_cio_m_s", "vel_rmse_imu_m_s")
             if m in spec.metrics][:4]
     names = [a.name for a in spec.axes]
-    fmt = lambda v: "n/a" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))  # noqa: E731
+    from cio_jax.cli._options import fmt_metric
+
+    fmt = lambda v: (fmt_metric(v, ".4g").replace(" (undefined)", "") if isinstance(v, float) or v is None  # noqa: E731
+                     else str(v))
     print("  " + "  ".join(f"{c:>22s}" for c in names + cols))
     for r in res["rows"][:20]:
         cells = [fmt(r.get(n)) for n in names]

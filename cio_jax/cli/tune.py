@@ -226,7 +226,9 @@ def _run(args) -> int:
     if args.json:
         print_json(out)
         return 0
-    f4 = lambda v: "n/a" if v is None else f"{v:.4g}"  # noqa: E731
+    from cio_jax.cli._options import fmt_metric
+
+    f4 = lambda v: fmt_metric(v, ".4g", "undefined").replace(" (undefined)", "")  # noqa: E731
     print(f"{args.log}: tuned {','.join(spec.tune)} by {args.optimizer} on loss {args.loss}: "
           f"{out['n_train']} training / {out['n_validation']} validation episodes, "
           f"{res.n_steps_run} steps{' (early stop)' if res.stopped_early else ''}, best at step {res.best_step}, "
