@@ -720,6 +720,13 @@ CASES2 = [
      "would destroy the input"),
     ("alias", ["tune", "{d}/log.h5", "--out", "{d}/tuned.yaml"], "would overwrite the input"),
     ("alias", ["detect", "{d}/link.h5", "--plot", "{d}/link.h5"], "expected a directory"),
+    ("alias", ["sysid", "thrust", "{d}/log.h5", "--vehicle", "{d}/veh.toml", "--vehicle-out", "{d}/./veh.toml"],
+     "would destroy the input"),
+    ("alias", ["import", "csv", "{d}/flight.csv", "--out", "{d}/../dïr ✓/link.h5", "--mapping", "{d}/link.h5"],
+     "--mapping"),
+    ("empty", ["simulate", "--scenario", "{d}/empty.toml", "--out", "{d}/o.h5"], "[scenario]"),
+    ("plot", ["demo", "--episodes", "1", "--out", "{d}/notdir/x.h5"], "is not a directory"),
+    ("number", ["demo", "--float32", "--episodes", "1e9", "--out", "{d}/d.h5"], "--episodes"),
     # plot paths
     ("plot", ["sysid", "stand", "{d}/stand.csv", "--plot", "{d}/fig.gif"], "looks like a file name"),
     ("plot", ["evaluate", "{d}/log.h5", "--plot", "{d}/notdir/sub"], "is not a directory"),
@@ -747,6 +754,12 @@ CASES2 = [
 @pytest.mark.parametrize("kind,argv,fragment", CASES2, ids=[f"{k}-{a[0]}-{i}" for i, (k, a, _) in enumerate(CASES2)])
 def test_fresh_bad_input(corpus2, capsys, kind, argv, fragment):
     test_bad_input(corpus2, capsys, kind, argv, fragment)
+
+
+def test_fresh_corpus_covers_every_subcommand():
+    from cio_jax.cli import SUBCOMMANDS
+
+    assert {s.rstrip("_") for s in SUBCOMMANDS} <= {a[0] for _, a, _ in CASES2}
 
 
 def test_read_only_directory_is_one_line(corpus2, capsys, tmp_path, monkeypatch):
