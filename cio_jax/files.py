@@ -54,6 +54,28 @@ def os_error_text(e: OSError) -> str:
     return what
 
 
+# Temporaries being written now: a SIGTERM whose exception cannot reach the main thread
+# in time (it is inside a long native call: an XLA compile) removes them before exiting.
+_LIVE: set = set()
+
+
+def register_temporary(path) -> None:
+    _LIVE.add(Path(path))
+
+
+def discard_temporary(path) -> None:
+    _LIVE.discard(Path(path))
+
+
+def remove_live_temporaries() -> None:
+    """Remove every temporary still being written (the CLI's SIGTERM watchdog)."""
+    for p in list(_LIVE):
+        try:
+            p.unlink(missing_ok=True)
+        except OSError:
+            pass
+
+
 def _fsync_dir(d: Path) -> None:
     try:
         fd = os.open(d, os.O_RDONLY)
@@ -79,6 +101,7 @@ def atomic_path(path, *, fsync: bool = False):
     except OSError as e:
         raise WriteError(f"{path}: cannot write: {os_error_text(e)}") from None
     tmp = Path(tmp)
+    register_temporary(tmp)
     try:
         yield tmp
         if fsync:
@@ -92,6 +115,8 @@ def atomic_path(path, *, fsync: bool = False):
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+    finally:
+        discard_temporary(tmp)
     if fsync:
         _fsync_dir(parent)
 
@@ -161,5 +186,5 @@ def human_bytes(n: float) -> str:
     return f"{n:.3g} EB"
 
 
-__all__ = ["WriteError", "FIGURE_SUFFIXES", "umask_mode", "os_error_text", "atomic_path", "write_bytes_atomic",
+__all__ = ["register_temporary", "discard_temporary", "remove_live_temporaries", "WriteError", "FIGURE_SUFFIXES", "umask_mode", "os_error_text", "atomic_path", "write_bytes_atomic",
            "write_text_atomic", "figure_format", "save_figure", "save_gif", "available_memory", "human_bytes"]

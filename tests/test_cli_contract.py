@@ -631,7 +631,7 @@ def _late_attitude_logs(tmp_path):
     valid = np.ones((2, 150), bool); valid[:, :40] = False  # the attitude topic starts 0.4 s late
     nan = att.copy(); nan[:, :40] = np.nan
     held = att.copy(); held[:, :40] = [0.0, 1.0, 0.0, 0.0]  # a value an importer held: upside down
-    write_log(tmp_path / "att_nan.h5", log.replace(attitude=nan, attitude_valid=valid))
+    write_log(tmp_path / "att_late.h5", log.replace(attitude=nan, attitude_valid=valid))
     write_log(tmp_path / "att_held.h5", log.replace(attitude=held, attitude_valid=valid))
     return log, valid
 
@@ -639,7 +639,7 @@ def _late_attitude_logs(tmp_path):
 def test_evaluate_honours_the_attitude_mask(capsys, tmp_path):
     _late_attitude_logs(tmp_path)
     res = {}
-    for name in ("att_nan", "att_held"):
+    for name in ("att_late", "att_held"):
         rc, out, err = _run(capsys, ["evaluate", tmp_path / f"{name}.h5", "--events", "truth", "--json"])
         assert rc == 0, err
         assert "NaN" not in out
@@ -647,9 +647,9 @@ def test_evaluate_honours_the_attitude_mask(capsys, tmp_path):
         assert res[name]["attitude_fused"] is True
         assert np.isfinite(res[name]["vel_rmse_cio"]) and res[name]["ok_fraction_cio"] == 1.0
     # masked samples are skipped: what the importer left there does not matter
-    assert res["att_nan"]["vel_rmse_cio"] == res["att_held"]["vel_rmse_cio"]
-    assert res["att_nan"]["nis_gyro_mean_cio"] == res["att_held"]["nis_gyro_mean_cio"]
-    rc, out, err = _run(capsys, ["evaluate", tmp_path / "att_nan.h5", "--events", "truth"])
+    assert res["att_late"]["vel_rmse_cio"] == res["att_held"]["vel_rmse_cio"]
+    assert res["att_late"]["nis_gyro_mean_cio"] == res["att_held"]["nis_gyro_mean_cio"]
+    rc, out, err = _run(capsys, ["evaluate", tmp_path / "att_late.h5", "--events", "truth"])
     assert rc == 0 and "nan" not in out.lower(), out
 
 
@@ -828,3 +828,53 @@ def test_signals_mid_run_evaluate_sweep_navigate_tune(tmp_path):
     assert not left, left
     assert sorted(x.name for x in plots.iterdir()) == ["keep.png"] and (plots / "keep.png").read_bytes() == b"old"
     assert (tmp_path / "tuned.yaml").read_text() == "old yaml"
+
+
+def test_sigterm_while_stuck_in_native_code(tmp_path):
+    """The main thread inside a native call that never returns to the interpreter (here
+    pause(2); in practice a long XLA compile): the watchdog removes the temporary,
+    prints one line and exits 143 after SIGTERM_GRACE_S; the existing output is intact."""
+    (tmp_path / "out.txt").write_text("the previous output")
+    prog = r'''
+import ctypes, signal, sys
+import cio_jax.cli as cli
+from cio_jax.cli._options import CioArgumentParser
+from cio_jax.files import atomic_path
+
+def stuck(args):
+    with atomic_path("out.txt") as tmp:
+        tmp.write_text("half")
+        print("writing", flush=True)
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})  # this thread never sees it:
+        ctypes.CDLL(None).pause()                                     # as if inside a long native call
+
+def parser():
+    p = CioArgumentParser(prog="cio")
+    sub = p.add_subparsers(dest="command", parser_class=CioArgumentParser)
+    sub.add_parser("stuck").set_defaults(func=stuck)
+    return p
+
+cli.build_parser = parser
+sys.argv = ["cio", "stuck"]
+sys.exit(cli.main())
+'''
+    p = subprocess.Popen([sys.executable, "-c", prog], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=_env(),
+                         cwd=tmp_path)
+    try:
+        assert p.stdout.readline().strip() == b"writing"
+        assert len([x for x in tmp_path.iterdir() if x.name.endswith(".tmp")]) == 1
+        t0 = time.monotonic()
+        p.send_signal(signal.SIGTERM)
+        _, err = p.communicate(timeout=60)
+        waited = time.monotonic() - t0
+    finally:
+        if p.poll() is None:
+            p.kill()
+    from cio_jax.cli import SIGTERM_GRACE_S
+
+    err = err.decode()
+    assert p.returncode == 143, err
+    assert len([ln for ln in err.splitlines() if ln.strip()]) == 1 and "SIGTERM" in err, err
+    assert waited >= SIGTERM_GRACE_S - 0.5
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["out.txt"]
+    assert (tmp_path / "out.txt").read_text() == "the previous output"

@@ -84,6 +84,58 @@ def _on_sigterm(signum, frame):
     raise Terminated()
 
 
+#: seconds the main thread gets to act on SIGTERM before the watchdog exits for it
+SIGTERM_GRACE_S = 10.0
+_TERM_HANDLED = __import__("threading").Event()
+
+
+def _sigterm_watchdog() -> None:
+    """Program runs only.  A Python signal handler (``_on_sigterm``: ``Terminated`` in the
+    main thread, so every cleanup runs) runs only when the main thread returns to the
+    interpreter; inside a long native call (an XLA compile under load: minutes) it
+    waits.  The C-level handler also writes the signal number to a wakeup pipe
+    (``signal.set_wakeup_fd``, whichever thread -- a BLAS or XLA pool thread -- took the
+    signal); a helper thread reads it, and if the main thread has not handled the signal
+    after ``SIGTERM_GRACE_S``, removes every live temporary (``cio_jax.files``; an
+    existing output was never touched), prints the one line and exits 143."""
+    import threading
+    import time
+
+    try:
+        r, w = os.pipe()
+        os.set_blocking(w, False)
+        signal.set_wakeup_fd(w, warn_on_full_buffer=False)
+    except (OSError, ValueError, AttributeError):
+        return
+
+    def waiter():
+        while True:
+            try:
+                data = os.read(r, 64)
+            except OSError:
+                return
+            if not data:
+                return
+            if signal.SIGTERM in data:
+                break
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < SIGTERM_GRACE_S:
+            if _TERM_HANDLED.wait(0.2):
+                return  # the main thread is cleaning up and will exit 143 itself
+        from cio_jax.files import remove_live_temporaries
+
+        remove_live_temporaries()
+        cmd = sys.argv[1] if len(sys.argv) > 1 and not sys.argv[1].startswith("-") else ""
+        try:
+            sys.stderr.write(f"cio{' ' + cmd if cmd else ''}: terminated (SIGTERM); no partial output was left\n")
+            sys.stderr.flush()
+        except (OSError, ValueError):
+            pass
+        os._exit(143)
+
+    threading.Thread(target=waiter, name="cio-sigterm", daemon=True).start()
+
+
 def _one_line(e: BaseException) -> str:
     s = str(e).strip() or type(e).__name__
     return " ".join(s.split("\n")[0].split()) if "\n" in s else s
@@ -106,6 +158,8 @@ def main(argv: list[str] | None = None) -> int:
     old_term = old_xfsz = None
     if in_main:  # first: a SIGTERM while the subcommands import is one line too
         old_term = signal.signal(signal.SIGTERM, _on_sigterm)
+        if argv is None:
+            _sigterm_watchdog()
         if hasattr(signal, "SIGXFSZ"):  # over a file-size limit: EFBIG (an error), not a core dump
             old_xfsz = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
 
@@ -123,6 +177,7 @@ def main(argv: list[str] | None = None) -> int:
         print("cio: interrupted (SIGINT)", file=sys.stderr)
         return _signal_exit(130, argv)
     except Terminated:
+        _TERM_HANDLED.set()
         restore_signals()
         print("cio: terminated (SIGTERM)", file=sys.stderr)
         return _signal_exit(143, argv)
@@ -152,6 +207,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{prog}: interrupted (SIGINT); no partial output was left", file=sys.stderr)
         return _signal_exit(130, argv)
     except Terminated:
+        _TERM_HANDLED.set()
         print(f"{prog}: terminated (SIGTERM); no partial output was left", file=sys.stderr)
         return _signal_exit(143, argv)
     except MemoryError:

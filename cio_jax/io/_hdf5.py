@@ -123,6 +123,9 @@ class LogWriter:
             raise _write_error(self.path, e) from None
         os.close(fd)
         self._tmp = Path(tmp)
+        from cio_jax.files import register_temporary
+
+        register_temporary(self._tmp)  # removed by the CLI's SIGTERM watchdog if the main thread is stuck
         try:
             self._h5 = h5py.File(self._tmp, "w")
         except OSError as e:
