@@ -97,9 +97,12 @@ def _sigterm_watchdog() -> None:
     (``signal.set_wakeup_fd``, whichever thread -- a BLAS or XLA pool thread -- took the
     signal); a helper thread reads it, and if the main thread has not handled the signal
     after ``SIGTERM_GRACE_S``, removes every live temporary (``cio_jax.files``; an
-    existing output was never touched), prints the one line and exits 143."""
+    existing output was never touched), prints the one line and exits 143 (SIGINT the
+    same way: 130)."""
     import threading
     import time
+
+    from cio_jax.files import remove_live_temporaries  # now: the main thread may hold the import lock later
 
     try:
         r, w = os.pipe()
@@ -116,22 +119,22 @@ def _sigterm_watchdog() -> None:
                 return
             if not data:
                 return
-            if signal.SIGTERM in data:
+            if signal.SIGTERM in data or signal.SIGINT in data:
+                sig = signal.SIGTERM if signal.SIGTERM in data else signal.SIGINT
                 break
         t0 = time.monotonic()
         while time.monotonic() - t0 < SIGTERM_GRACE_S:
             if _TERM_HANDLED.wait(0.2):
                 return  # the main thread is cleaning up and will exit 143 itself
-        from cio_jax.files import remove_live_temporaries
-
         remove_live_temporaries()
         cmd = sys.argv[1] if len(sys.argv) > 1 and not sys.argv[1].startswith("-") else ""
         try:
-            sys.stderr.write(f"cio{' ' + cmd if cmd else ''}: terminated (SIGTERM); no partial output was left\n")
+            what = "terminated (SIGTERM)" if sig == signal.SIGTERM else "interrupted (SIGINT)"
+            sys.stderr.write(f"cio{' ' + cmd if cmd else ''}: {what}; no partial output was left\n")
             sys.stderr.flush()
         except (OSError, ValueError):
             pass
-        os._exit(143)
+        os._exit(143 if sig == signal.SIGTERM else 130)
 
     threading.Thread(target=waiter, name="cio-sigterm", daemon=True).start()
 
@@ -173,6 +176,7 @@ def main(argv: list[str] | None = None) -> int:
         parser = build_parser()
         args = parser.parse_args(argv)
     except KeyboardInterrupt:  # Ctrl-C while the subcommands import: nothing started yet
+        _TERM_HANDLED.set()
         restore_signals()
         print("cio: interrupted (SIGINT)", file=sys.stderr)
         return _signal_exit(130, argv)
@@ -204,6 +208,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{prog}: error: {_one_line(e)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
+        _TERM_HANDLED.set()
         print(f"{prog}: interrupted (SIGINT); no partial output was left", file=sys.stderr)
         return _signal_exit(130, argv)
     except Terminated:
