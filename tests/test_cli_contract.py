@@ -878,3 +878,43 @@ sys.exit(cli.main())
     assert waited >= SIGTERM_GRACE_S - 0.5
     assert sorted(x.name for x in tmp_path.iterdir()) == ["out.txt"]
     assert (tmp_path / "out.txt").read_text() == "the previous output"
+
+
+def test_sigterm_inside_a_gc_callback(tmp_path):
+    """SIGTERM landing in a callback whose exceptions Python ignores (XLA's gc callback,
+    seen under load): no 'Exception ignored' traceback; delivered again, 143, one line."""
+    prog = r'''
+import gc, os, signal, sys, time
+import cio_jax.cli as cli
+from cio_jax.cli._options import CioArgumentParser
+
+def cb(phase, info):
+    if phase == "start" and getattr(cb, "armed", False):
+        cb.armed = False
+        os.kill(os.getpid(), signal.SIGTERM)
+        for _ in range(1000):
+            pass  # the handler runs here, inside the callback
+
+def work(args):
+    gc.callbacks.append(cb)
+    cb.armed = True
+    gc.collect()
+    for _ in range(100):
+        time.sleep(0.01)
+    print("not interrupted")
+
+def parser():
+    p = CioArgumentParser(prog="cio")
+    sub = p.add_subparsers(dest="command", parser_class=CioArgumentParser)
+    sub.add_parser("gc").set_defaults(func=work)
+    return p
+
+cli.build_parser = parser
+sys.argv = ["cio", "gc"]
+sys.exit(cli.main())
+'''
+    r = subprocess.run([sys.executable, "-c", prog], capture_output=True, env=_env(), cwd=tmp_path, timeout=120)
+    err = r.stderr.decode()
+    assert r.returncode == 143, (r.stdout, err)
+    assert "Traceback" not in err and "Exception ignored" not in err, err
+    assert len([ln for ln in err.splitlines() if ln.strip()]) == 1 and b"not interrupted" not in r.stdout

@@ -166,7 +166,31 @@ def main(argv: list[str] | None = None) -> int:
         if hasattr(signal, "SIGXFSZ"):  # over a file-size limit: EFBIG (an error), not a core dump
             old_xfsz = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
 
+    old_unraisable = sys.unraisablehook
+
+    def unraisable(u):
+        # the signal's exception raised inside a callback whose exceptions Python ignores
+        # (a gc callback of XLA): no "Exception ignored" traceback; deliver it again, so
+        # the main thread raises it at its next bytecode
+        if isinstance(u.exc_value, (Terminated, KeyboardInterrupt)):
+            import _thread
+            import threading
+            import time
+
+            sig = signal.SIGTERM if isinstance(u.exc_value, Terminated) else signal.SIGINT
+
+            def again():  # from another thread, once the callback has returned
+                time.sleep(0.05)
+                _thread.interrupt_main(sig)
+
+            threading.Thread(target=again, daemon=True).start()
+            return
+        old_unraisable(u)
+
+    sys.unraisablehook = unraisable
+
     def restore_signals():
+        sys.unraisablehook = old_unraisable
         if in_main:
             signal.signal(signal.SIGTERM, old_term if old_term is not None else signal.SIG_DFL)
             if old_xfsz is not None:
