@@ -149,8 +149,11 @@ def main(argv: list[str] | None = None) -> int:
     out = run(quick=a.quick)
     _print(out)
     if a.json:
-        with open(a.json, "w") as f:
-            json.dump(out, f, indent=1)
+        from cio_jax.files import write_text_atomic
+
+        from cio_jax.pipeline.results import to_json
+
+        write_text_atomic(a.json, to_json(out, indent=1))
     return 0
 
 

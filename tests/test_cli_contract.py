@@ -444,3 +444,477 @@ def test_disk_full_is_one_line_before_writing(corpus, capsys, tmp_path, monkeypa
     assert rc == 2 and len(err.strip().splitlines()) == 1 and "no space left" in err, err
     assert out.read_bytes() == b"keep me"
     assert sorted(x.name for x in tmp_path.iterdir()) == ["full.h5"]
+
+
+# --------------------------------------------------------------------------- second round (issue 14)
+# Figures and reports are written atomically; one precision option; one JSON printer;
+# one progress bar; the EKF honours /valid masks; a fresh hostile corpus.
+
+FLOAT32_RTOL = 2e-3   # float32 vs float64 metrics of a 1.2 s filter run (relative)
+FLOAT32_ATOL = 1e-5   # ... and absolute [m/s], for metrics near zero
+
+_REPO = Path(__file__).resolve().parents[1]
+
+
+def _sources():
+    for sub in ("cio_jax", "sweeps", "sysid"):
+        yield from sorted((_REPO / sub).rglob("*.py"))
+
+
+def test_every_writer_goes_through_the_atomic_helper():
+    """No figure, GIF, CSV or JSON is written in place: savefig / mimsave / open(..., 'w')
+    / write_text / np.save appear only in cio_jax/files.py (the one atomic helper)."""
+    import re
+
+    pats = re.compile(r"\.savefig\(|mimsave\(|mimwrite\(|imwrite\(|\.write_text\(|\.write_bytes\(|np\.save\(|"
+                      r"\.to_csv\(|open\([^)]*['\"][wax]b?['\"]")
+    bad = []
+    for f in _sources():
+        if f == _REPO / "cio_jax" / "files.py":
+            continue
+        for i, line in enumerate(f.read_text().splitlines(), 1):
+            if pats.search(line) and "tmp.write" not in line:
+                bad.append(f"{f.relative_to(_REPO)}:{i}: {line.strip()}")
+    assert not bad, bad
+
+
+@pytest.mark.parametrize("failure,code", [("enospc", 2), ("sigint", 130), ("sigterm", 143)])
+def test_plot_failure_leaves_no_partial_file(corpus, capsys, tmp_path, monkeypatch, failure, code):
+    """A figure write that fails or is interrupted half-way: the old figure is intact,
+    no temporary is left, one line, the conventional exit code."""
+    import errno
+
+    import matplotlib.figure
+
+    from cio_jax.cli import Terminated
+
+    plots = tmp_path / "plöts"  # a unicode directory name
+    plots.mkdir()
+    (plots / "stand_stand.png").write_bytes(b"the previous figure")
+
+    def half_then_fail(self, fname, *a, **k):
+        Path(fname).write_bytes(b"\x89PNG half a figure")
+        raise {"enospc": OSError(errno.ENOSPC, "No space left on device"), "sigint": KeyboardInterrupt(),
+               "sigterm": Terminated()}[failure]
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", half_then_fail)
+    rc, out, err = _run(capsys, ["sysid", "stand", corpus / "stand.csv", "--plot", plots])
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert rc == code, err
+    assert len(lines) == 1 and "Traceback" not in err, err
+    if failure == "enospc":
+        assert "no space left" in lines[0] and "stand_stand.png" in lines[0]
+    assert sorted(p.name for p in plots.iterdir()) == ["stand_stand.png"]
+    assert (plots / "stand_stand.png").read_bytes() == b"the previous figure"
+
+
+def test_figures_respect_umask(tmp_path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from cio_jax.files import WriteError, save_figure
+
+    old = os.umask(0o027)
+    try:
+        save_figure(plt.figure(), tmp_path / "a.svg")
+        assert (tmp_path / "a.svg").stat().st_mode & 0o777 == 0o640
+        assert (tmp_path / "a.svg").read_text().lstrip().startswith("<?xml")
+    finally:
+        os.umask(old)
+    with pytest.raises(WriteError, match="unsupported figure format '.jpg'"):
+        save_figure(plt.figure(), tmp_path / "a.jpg")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.svg"]
+
+
+# --- one precision option
+
+PRECISION_COMMANDS = ("demo", "detect", "evaluate", "tune", "navigate")
+
+
+def test_precision_option_is_shared(corpus):
+    from cio_jax.cli import build_parser
+
+    parser = build_parser()
+    log = str(corpus / "log.h5")
+    base = {"demo": [], "detect": [log], "evaluate": [log], "tune": [log], "navigate": []}
+    for cmd in PRECISION_COMMANDS:
+        assert parser.parse_args([cmd, *base[cmd]]).precision == "float64"
+        assert parser.parse_args([cmd, *base[cmd], "--float32"]).precision == "float32"
+        with pytest.raises(SystemExit):
+            parser.parse_args([cmd, *base[cmd], "--float32", "--float64"])
+
+
+def test_float32_changes_the_dtype_and_agrees(capsys, tmp_path):
+    import jax
+
+    p = tmp_path / "prec.h5"
+    write_log(p, _log(E=1, T=120))
+    x64 = bool(jax.config.jax_enable_x64)
+    res = {}
+    for prec in ("float32", "float64"):
+        rc, out, err = _run(capsys, ["evaluate", p, "--events", "truth", "--json", "--" + prec])
+        assert rc == 0, err
+        res[prec] = json.loads(out)
+        assert res[prec]["float"] == prec  # the dtype the filter ran in (its state's)
+        assert bool(jax.config.jax_enable_x64) == x64  # the switch does not leak out of the command
+    for key in ("vel_rmse_cio", "vel_rmse_imu", "vel_rmse_final_cio", "vel_nees_mean_cio"):
+        assert res["float32"][key] == pytest.approx(res["float64"][key], rel=FLOAT32_RTOL, abs=FLOAT32_ATOL), key
+
+
+# --- one JSON printer, one progress bar
+
+def test_one_json_printer(capsys):
+    from cio_jax.cli._options import print_json
+    from cio_jax.pipeline.results import Undefined
+
+    print_json({"a": np.float32(1.5), "b": np.arange(2), "c": float("nan"), "d": np.inf, "e": Undefined("no collisions"),
+                "f": np.bool_(True), "g": np.int64(3), "h": [np.nan], "i": {"j": np.float64("nan")}},
+               reasons={"c": "no samples"})
+    text = capsys.readouterr().out
+    assert "NaN" not in text and "Infinity" not in text
+    d = json.loads(text)
+    assert d["a"] == 1.5 and d["b"] == [0, 1] and d["f"] is True and d["g"] == 3
+    assert d["c"] is None and d["d"] is None and d["e"] is None and d["h"] == [None]
+    assert d["null_reasons"] == {"c": "no samples", "d": "infinite", "e": "no collisions",
+                                 "h[0]": "not a number (undefined)", "i.j": "not a number (undefined)"}
+
+
+def test_one_encoder_and_one_progress_bar_in_the_sources():
+    """Every subcommand prints JSON through print_json and shows progress through
+    _options.progress: no second encoder, no hand-made bar."""
+    import re
+
+    bad = []
+    for f in _sources():
+        rel = str(f.relative_to(_REPO))
+        src = f.read_text()
+        if rel != "cio_jax/pipeline/results.py" and re.search(r"^def to_json(able)?\(", src, re.M):
+            if "from cio_jax.pipeline.results import" not in src.split("def to_json", 1)[1][:600]:
+                bad.append(f"{rel}: a second JSON encoder")
+        if rel != "cio_jax/cli/_options.py" and re.search(r"\btqdm\(|stderr\.write\(f?[\"']\\r", src):
+            bad.append(f"{rel}: a progress bar of its own")
+        if "progress_bar(" in src:
+            bad.append(f"{rel}: progress_bar")
+        if rel.startswith("cio_jax/cli/") and re.search(r"json\.dumps?\((?!to_jsonable)", src):
+            bad.append(f"{rel}: json.dump without the encoder")
+    assert not bad, bad
+
+
+def test_progress_bar_with_the_engines_eta(monkeypatch):
+    import io
+    import types
+
+    from cio_jax.cli._options import progress
+
+    buf = io.StringIO()
+    buf.isatty = lambda: True
+    monkeypatch.setattr(sys, "stderr", buf)
+    monkeypatch.setenv("CIO_PROGRESS", "1")
+    with progress(0, "sweep x", types.SimpleNamespace(quiet=False, json=False), unit="units", eta="postfix") as bar:
+        bar.set(3, total=10, ETA="42 s")
+    assert "3/10 units" in buf.getvalue() and "ETA=42 s" in buf.getvalue()
+    buf2 = io.StringIO()
+    buf2.isatty = lambda: True
+    monkeypatch.setattr(sys, "stderr", buf2)
+    with progress(5, "x", types.SimpleNamespace(quiet=True, json=False)) as bar:
+        bar.update(1)
+    assert buf2.getvalue() == ""
+
+
+# --- the EKF reads the importer's /valid masks
+
+def _late_attitude_logs(tmp_path):
+    log = _log(E=2, T=150)
+    att = np.zeros((2, 150, 4)); att[..., 0] = 1.0
+    valid = np.ones((2, 150), bool); valid[:, :40] = False  # the attitude topic starts 0.4 s late
+    nan = att.copy(); nan[:, :40] = np.nan
+    held = att.copy(); held[:, :40] = [0.0, 1.0, 0.0, 0.0]  # a value an importer held: upside down
+    write_log(tmp_path / "att_late.h5", log.replace(attitude=nan, attitude_valid=valid))
+    write_log(tmp_path / "att_held.h5", log.replace(attitude=held, attitude_valid=valid))
+    return log, valid
+
+
+def test_evaluate_honours_the_attitude_mask(capsys, tmp_path):
+    _late_attitude_logs(tmp_path)
+    res = {}
+    for name in ("att_late", "att_held"):
+        rc, out, err = _run(capsys, ["evaluate", tmp_path / f"{name}.h5", "--events", "truth", "--json"])
+        assert rc == 0, err
+        assert "NaN" not in out
+        res[name] = json.loads(out)
+        assert res[name]["attitude_fused"] is True
+        assert np.isfinite(res[name]["vel_rmse_cio"]) and res[name]["ok_fraction_cio"] == 1.0
+    # masked samples are skipped: what the importer left there does not matter
+    assert res["att_late"]["vel_rmse_cio"] == res["att_held"]["vel_rmse_cio"]
+    assert res["att_late"]["nis_gyro_mean_cio"] == res["att_held"]["nis_gyro_mean_cio"]
+    rc, out, err = _run(capsys, ["evaluate", tmp_path / "att_late.h5", "--events", "truth"])
+    assert rc == 0 and "nan" not in out.lower(), out
+
+
+def test_tune_inputs_honour_the_attitude_mask(tmp_path):
+    """cio tune's log -> EKF input assembly: masked attitude samples are NaN (skipped)."""
+    import jax
+
+    from cio_jax.io import read_log
+    from cio_jax.tuning import data_from_log
+
+    _, valid = _late_attitude_logs(tmp_path)
+    with jax.enable_x64(True):
+        data = data_from_log(read_log(tmp_path / "att_held.h5"), events="truth")
+    att = np.asarray(data.inputs.attitude)
+    assert np.isnan(att[:, :40]).all() and np.isfinite(att[:, 40:]).all()
+    assert np.isfinite(np.asarray(data.x0)).all()
+
+
+# --- a fresh bad-input corpus (other paths, other option combinations, real files)
+
+_REAL = _REPO / "tests" / "data" / "real"
+
+
+@pytest.fixture(scope="module")
+def corpus2(tmp_path_factory):
+    d = tmp_path_factory.mktemp("corpus2") / "dïr ✓"   # a unicode path with a space
+    d.mkdir()
+    write_log(d / "log.h5", _log(E=2, T=60))
+    write_log(d / "one.h5", _log(E=1, T=1))        # a one-sample log
+    for name in ("empty.h5", "empty.csv", "empty.toml", "empty.ulg", "empty.BBL", "empty.json"):
+        (d / name).write_bytes(b"")
+    (d / "flight.csv").write_text(_flight_csv())
+    (d / "stand.csv").write_text(_stand_csv())
+    (d / "veh.toml").write_text(BUILTIN.to_toml())
+    (d / "link.h5").symlink_to(d / "log.h5")          # outputs that are inputs through a symlink
+    (d / "link.toml").symlink_to(d / "veh.toml")
+    (d / "tuned.json").symlink_to(d / "log.h5")       # tune's provenance file beside --out
+    (d / "notdir").write_text("a file")
+    (d / "plots").mkdir()
+    (d / "spec.toml").write_text((_REPO / "sweeps" / "thresholds.toml").read_text())
+    return d
+
+
+CASES2 = [
+    # wrong file types and empty files
+    ("empty", ["detect", "{d}/empty.h5"], "not a readable HDF5 file"),
+    ("empty", ["tune", "{d}/empty.h5"], "not a readable HDF5 file"),
+    ("empty", ["noise", "{d}/empty.h5", "--static", "0:0.5"], "not a readable HDF5 file"),
+    ("empty", ["sysid", "stand", "{d}/empty.csv"], "empty file"),
+    ("empty", ["import", "ulog", "{d}/empty.ulg", "--out", "{d}/o.h5"], "empty file"),
+    ("empty", ["import", "blackbox", "{d}/empty.BBL", "--out", "{d}/o.h5"], "empty file"),
+    ("empty", ["sweep", "{d}/empty.toml", "--out", "{d}/sw"], "an empty sweep spec"),
+    ("empty", ["budget", "--imu", "{d}/empty.toml"], "no sensor keys"),
+    ("empty", ["vehicle", "--vehicle", "{d}/empty.toml"], "name"),
+    ("empty", ["evaluate", "{d}/log.h5", "--params", "{d}/empty.json"], "not a JSON file"),
+    ("type", ["import", "ulog", f"{_REAL}/betaflight-blackbox/example_smooth_tune_first400k.BBL", "--out", "{d}/o.h5"],
+     "use `cio import blackbox`"),
+    ("type", ["vehicle", "--vehicle", "{d}/log.h5"], "binary"),
+    ("type", ["detect", "{d}/veh.toml"], "not a readable HDF5 file"),
+    ("type", ["sysid", "stand", f"{_REAL}/betaflight-blackbox/LICENSE"], "LICENSE"),
+    # zero-length logs
+    ("short", ["detect", "{d}/one.h5"], "at least 2 samples"),
+    ("short", ["evaluate", "{d}/one.h5"], "at least 2 samples"),
+    ("short", ["sysid", "thrust", "{d}/one.h5"], "at least 2 samples"),
+    ("short", ["noise", "{d}/one.h5", "--static", "0:1"], "need >= 16"),
+    # an output that is an input through a symlink
+    ("alias", ["sysid", "thrust", "{d}/log.h5", "--vehicle", "{d}/veh.toml", "--vehicle-out", "{d}/link.toml"],
+     "would destroy the input"),
+    ("alias", ["tune", "{d}/log.h5", "--out", "{d}/tuned.yaml"], "would overwrite the input"),
+    ("alias", ["detect", "{d}/link.h5", "--plot", "{d}/link.h5"], "expected a directory"),
+    ("alias", ["sysid", "thrust", "{d}/log.h5", "--vehicle", "{d}/veh.toml", "--vehicle-out", "{d}/./veh.toml"],
+     "would destroy the input"),
+    ("alias", ["import", "csv", "{d}/flight.csv", "--out", "{d}/../dïr ✓/link.h5", "--mapping", "{d}/link.h5"],
+     "--mapping"),
+    ("empty", ["simulate", "--scenario", "{d}/empty.toml", "--out", "{d}/o.h5"], "[scenario]"),
+    ("plot", ["demo", "--episodes", "1", "--out", "{d}/notdir/x.h5"], "is not a directory"),
+    ("number", ["demo", "--float32", "--episodes", "1e9", "--out", "{d}/d.h5"], "--episodes"),
+    # plot paths
+    ("plot", ["sysid", "stand", "{d}/stand.csv", "--plot", "{d}/fig.gif"], "looks like a file name"),
+    ("plot", ["evaluate", "{d}/log.h5", "--plot", "{d}/notdir/sub"], "is not a directory"),
+    ("plot", ["navigate", "--gif", "--episodes", "1"], "--gif"),
+    ("plot", ["encoder", "--ts", "0.01", "--tau", "0.1", "--signal", "0.05", "--plot", "{d}/plots/a.tiff"],
+     "unsupported plot format"),
+    ("plot", ["sweep", "{d}/spec.toml", "--out", "{d}/notdir"], "not a directory"),
+    ("plot", ["sweep", "{d}/spec.toml", "--out", "{d}/sw", "--plot", "{d}/notdir"], "expected a directory"),
+    # huge, negative, NaN numbers
+    ("number", ["navigate", "--time-limit", "1e9", "--episodes", "1"], "--time-limit"),
+    ("number", ["navigate", "--speed", "1e300"], "--speed"),
+    ("number", ["navigate", "--max-tilt", "400"], "--max-tilt"),
+    ("number", ["budget", "--monte-carlo", "100000", "--horizon", "1e6"], "--horizon"),
+    ("number", ["budget", "--normal-std", "1e300"], "--normal-std"),
+    ("number", ["evaluate", "{d}/log.h5", "--normal-std", "1e300"], "--normal-std"),
+    ("number", ["detect", "{d}/log.h5", "--highpass", "1e-300"], "--highpass"),
+    ("number", ["detect", "{d}/log.h5", "--tau", "1e300"], "--tau"),
+    ("number", ["encoder", "--ts", "1e-300", "--tau", "0.1", "--signal", "0.05"], "T_s/tau"),
+    ("number", ["noise", "{d}/log.h5", "--static", "nan:1"], "--static"),
+    ("number", ["sysid", "thrust", "{d}/log.h5", "--window", "1e12"], "window"),
+    ("number", ["detect", "{d}/log.h5", "--float32", "--float64"], "not allowed"),
+]
+
+
+@pytest.mark.parametrize("kind,argv,fragment", CASES2, ids=[f"{k}-{a[0]}-{i}" for i, (k, a, _) in enumerate(CASES2)])
+def test_fresh_bad_input(corpus2, capsys, kind, argv, fragment):
+    test_bad_input(corpus2, capsys, kind, argv, fragment)
+
+
+def test_fresh_corpus_covers_every_subcommand():
+    from cio_jax.cli import SUBCOMMANDS
+
+    assert {s.rstrip("_") for s in SUBCOMMANDS} <= {a[0] for _, a, _ in CASES2}
+
+
+def test_read_only_directory_is_one_line(corpus2, capsys, tmp_path, monkeypatch):
+    """A directory the process may not write (EACCES when the temporary is created; as
+    root, modes do not stop writes, so the failure is injected): one line, nothing left."""
+    import errno
+    import tempfile
+
+    def denied(*a, **k):
+        raise PermissionError(errno.EACCES, "Permission denied")
+
+    plots = tmp_path / "ro"
+    plots.mkdir()
+    monkeypatch.setattr(tempfile, "mkstemp", denied)
+    rc, out, err = _run(capsys, ["sysid", "stand", corpus2 / "stand.csv", "--plot", plots])
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert rc == 2 and len(lines) == 1 and "Permission denied" in lines[0], err
+    assert list(plots.iterdir()) == []
+
+
+def _wait_then_signal(p, sig, seconds):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < seconds:
+        assert p.poll() is None, p.communicate()
+        time.sleep(0.2)
+    p.send_signal(sig)
+
+
+def test_signals_mid_run_evaluate_sweep_navigate_tune(tmp_path):
+    """SIGTERM / SIGINT while evaluate, sweep, navigate and tune run: 143 / 130, one
+    line, no temporary anywhere, an existing output intact."""
+    write_log(tmp_path / "log.h5", _log(E=2, T=300))
+    plots = tmp_path / "plots"
+    plots.mkdir()
+    (plots / "keep.png").write_bytes(b"old")
+    (tmp_path / "tuned.yaml").write_text("old yaml")
+    spec = (_REPO / "sweeps" / "thresholds.toml").read_text()
+    (tmp_path / "spec.toml").write_text(spec)
+    runs = [
+        (["evaluate", "log.h5", "--events", "truth", "--plot", "plots"], signal.SIGTERM, 143),
+        (["tune", "log.h5", "--steps", "100000", "--out", "tuned.yaml"], signal.SIGINT, 130),
+        (["navigate", "--episodes", "1", "--time-limit", "60", "--plot", "plots"], signal.SIGTERM, 143),
+        (["sweep", "spec.toml", "--out", "sw"], signal.SIGINT, 130),
+    ]
+    procs = []
+    for argv, sig, code in runs:
+        cmd = [sys.executable, "-m", "cio_jax.cli", *argv]
+        procs.append((subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=_env(), cwd=tmp_path),
+                      argv, sig, code))
+    try:
+        time.sleep(20.0)  # all four are past their imports and working (compiling or running)
+        for p, argv, sig, code in procs:
+            assert p.poll() is None, (argv, p.communicate())
+            p.send_signal(sig)
+        for p, argv, sig, code in procs:
+            _, err = p.communicate(timeout=180)
+            err = err.decode()
+            lines = [ln for ln in err.splitlines() if ln.strip()]
+            assert p.returncode == code, (argv, err)
+            assert "Traceback" not in err and len(lines) == 1, (argv, err)
+    finally:
+        for p, *_ in procs:
+            if p.poll() is None:
+                p.kill()
+    left = [str(x.relative_to(tmp_path)) for x in tmp_path.rglob("*") if x.name.endswith(".tmp")]
+    assert not left, left
+    assert sorted(x.name for x in plots.iterdir()) == ["keep.png"] and (plots / "keep.png").read_bytes() == b"old"
+    assert (tmp_path / "tuned.yaml").read_text() == "old yaml"
+
+
+def test_sigterm_while_stuck_in_native_code(tmp_path):
+    """The main thread inside a native call that never returns to the interpreter (here
+    pause(2); in practice a long XLA compile): the watchdog removes the temporary,
+    prints one line and exits 143 after SIGTERM_GRACE_S; the existing output is intact."""
+    (tmp_path / "out.txt").write_text("the previous output")
+    prog = r'''
+import ctypes, signal, sys
+import cio_jax.cli as cli
+from cio_jax.cli._options import CioArgumentParser
+from cio_jax.files import atomic_path
+
+def stuck(args):
+    with atomic_path("out.txt") as tmp:
+        tmp.write_text("half")
+        print("writing", flush=True)
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})  # this thread never sees it:
+        ctypes.CDLL(None).pause()                                     # as if inside a long native call
+
+def parser():
+    p = CioArgumentParser(prog="cio")
+    sub = p.add_subparsers(dest="command", parser_class=CioArgumentParser)
+    sub.add_parser("stuck").set_defaults(func=stuck)
+    return p
+
+cli.build_parser = parser
+sys.argv = ["cio", "stuck"]
+sys.exit(cli.main())
+'''
+    p = subprocess.Popen([sys.executable, "-c", prog], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=_env(),
+                         cwd=tmp_path)
+    try:
+        assert p.stdout.readline().strip() == b"writing"
+        assert len([x for x in tmp_path.iterdir() if x.name.endswith(".tmp")]) == 1
+        t0 = time.monotonic()
+        p.send_signal(signal.SIGTERM)
+        _, err = p.communicate(timeout=60)
+        waited = time.monotonic() - t0
+    finally:
+        if p.poll() is None:
+            p.kill()
+    from cio_jax.cli import SIGTERM_GRACE_S
+
+    err = err.decode()
+    assert p.returncode == 143, err
+    assert len([ln for ln in err.splitlines() if ln.strip()]) == 1 and "SIGTERM" in err, err
+    assert waited >= SIGTERM_GRACE_S - 0.5
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["out.txt"]
+    assert (tmp_path / "out.txt").read_text() == "the previous output"
+
+
+def test_sigterm_inside_a_gc_callback(tmp_path):
+    """SIGTERM landing in a callback whose exceptions Python ignores (XLA's gc callback,
+    seen under load): no 'Exception ignored' traceback; delivered again, 143, one line."""
+    prog = r'''
+import gc, os, signal, sys, time
+import cio_jax.cli as cli
+from cio_jax.cli._options import CioArgumentParser
+
+def cb(phase, info):
+    if phase == "start" and getattr(cb, "armed", False):
+        cb.armed = False
+        os.kill(os.getpid(), signal.SIGTERM)
+        for _ in range(1000):
+            pass  # the handler runs here, inside the callback
+
+def work(args):
+    gc.callbacks.append(cb)
+    cb.armed = True
+    gc.collect()
+    for _ in range(100):
+        time.sleep(0.01)
+    print("not interrupted")
+
+def parser():
+    p = CioArgumentParser(prog="cio")
+    sub = p.add_subparsers(dest="command", parser_class=CioArgumentParser)
+    sub.add_parser("gc").set_defaults(func=work)
+    return p
+
+cli.build_parser = parser
+sys.argv = ["cio", "gc"]
+sys.exit(cli.main())
+'''
+    r = subprocess.run([sys.executable, "-c", prog], capture_output=True, env=_env(), cwd=tmp_path, timeout=120)
+    err = r.stderr.decode()
+    assert r.returncode == 143, (r.stdout, err)
+    assert "Traceback" not in err and "Exception ignored" not in err, err
+    assert len([ln for ln in err.splitlines() if ln.strip()]) == 1 and b"not interrupted" not in r.stdout

@@ -84,6 +84,61 @@ def _on_sigterm(signum, frame):
     raise Terminated()
 
 
+#: seconds the main thread gets to act on SIGTERM before the watchdog exits for it
+SIGTERM_GRACE_S = 10.0
+_TERM_HANDLED = __import__("threading").Event()
+
+
+def _sigterm_watchdog() -> None:
+    """Program runs only.  A Python signal handler (``_on_sigterm``: ``Terminated`` in the
+    main thread, so every cleanup runs) runs only when the main thread returns to the
+    interpreter; inside a long native call (an XLA compile under load: minutes) it
+    waits.  The C-level handler also writes the signal number to a wakeup pipe
+    (``signal.set_wakeup_fd``, whichever thread -- a BLAS or XLA pool thread -- took the
+    signal); a helper thread reads it, and if the main thread has not handled the signal
+    after ``SIGTERM_GRACE_S``, removes every live temporary (``cio_jax.files``; an
+    existing output was never touched), prints the one line and exits 143 (SIGINT the
+    same way: 130)."""
+    import threading
+    import time
+
+    from cio_jax.files import remove_live_temporaries  # now: the main thread may hold the import lock later
+
+    try:
+        r, w = os.pipe()
+        os.set_blocking(w, False)
+        signal.set_wakeup_fd(w, warn_on_full_buffer=False)
+    except (OSError, ValueError, AttributeError):
+        return
+
+    def waiter():
+        while True:
+            try:
+                data = os.read(r, 64)
+            except OSError:
+                return
+            if not data:
+                return
+            if signal.SIGTERM in data or signal.SIGINT in data:
+                sig = signal.SIGTERM if signal.SIGTERM in data else signal.SIGINT
+                break
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < SIGTERM_GRACE_S:
+            if _TERM_HANDLED.wait(0.2):
+                return  # the main thread is cleaning up and will exit 143 itself
+        remove_live_temporaries()
+        cmd = sys.argv[1] if len(sys.argv) > 1 and not sys.argv[1].startswith("-") else ""
+        try:
+            what = "terminated (SIGTERM)" if sig == signal.SIGTERM else "interrupted (SIGINT)"
+            sys.stderr.write(f"cio{' ' + cmd if cmd else ''}: {what}; no partial output was left\n")
+            sys.stderr.flush()
+        except (OSError, ValueError):
+            pass
+        os._exit(143 if sig == signal.SIGTERM else 130)
+
+    threading.Thread(target=waiter, name="cio-sigterm", daemon=True).start()
+
+
 def _one_line(e: BaseException) -> str:
     s = str(e).strip() or type(e).__name__
     return " ".join(s.split("\n")[0].split()) if "\n" in s else s
@@ -102,23 +157,64 @@ def _os_error(e: OSError) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    in_main = _in_main_thread()
+    old_term = old_xfsz = None
+    if in_main:  # first: a SIGTERM while the subcommands import is one line too
+        old_term = signal.signal(signal.SIGTERM, _on_sigterm)
+        if argv is None:
+            _sigterm_watchdog()
+        if hasattr(signal, "SIGXFSZ"):  # over a file-size limit: EFBIG (an error), not a core dump
+            old_xfsz = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+
+    old_unraisable = sys.unraisablehook
+
+    def unraisable(u):
+        # the signal's exception raised inside a callback whose exceptions Python ignores
+        # (a gc callback of XLA): no "Exception ignored" traceback; deliver it again, so
+        # the main thread raises it at its next bytecode
+        if isinstance(u.exc_value, (Terminated, KeyboardInterrupt)):
+            import _thread
+            import threading
+            import time
+
+            sig = signal.SIGTERM if isinstance(u.exc_value, Terminated) else signal.SIGINT
+
+            def again():  # from another thread, once the callback has returned
+                time.sleep(0.05)
+                _thread.interrupt_main(sig)
+
+            threading.Thread(target=again, daemon=True).start()
+            return
+        old_unraisable(u)
+
+    sys.unraisablehook = unraisable
+
+    def restore_signals():
+        sys.unraisablehook = old_unraisable
+        if in_main:
+            signal.signal(signal.SIGTERM, old_term if old_term is not None else signal.SIG_DFL)
+            if old_xfsz is not None:
+                signal.signal(signal.SIGXFSZ, old_xfsz)
+
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
     except KeyboardInterrupt:  # Ctrl-C while the subcommands import: nothing started yet
+        _TERM_HANDLED.set()
+        restore_signals()
         print("cio: interrupted (SIGINT)", file=sys.stderr)
-        return 130
+        return _signal_exit(130, argv)
+    except Terminated:
+        _TERM_HANDLED.set()
+        restore_signals()
+        print("cio: terminated (SIGTERM)", file=sys.stderr)
+        return _signal_exit(143, argv)
     except SystemExit as e:  # usage errors return 2 (one line already printed); --help still exits
+        restore_signals()
         if e.code in (0, None):
             raise
         return int(e.code) if isinstance(e.code, int) else 2
     prog = f"cio {args.command}"
-    in_main = _in_main_thread()
-    old_term = old_xfsz = None
-    if in_main:
-        old_term = signal.signal(signal.SIGTERM, _on_sigterm)
-        if hasattr(signal, "SIGXFSZ"):  # over a file-size limit: EFBIG (an error), not a core dump
-            old_xfsz = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     import warnings
 
     old_show = warnings.showwarning
@@ -127,6 +223,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{prog}: warning: {_one_line(message)}", file=sys.stderr)
 
     warnings.showwarning = show
+    x64_before = _x64_state()
+    filters_before = warnings.filters[:]
     try:
         check_paths(args)
         rc = args.func(args)
@@ -134,13 +232,19 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{prog}: error: {_one_line(e)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
+        _TERM_HANDLED.set()
         print(f"{prog}: interrupted (SIGINT); no partial output was left", file=sys.stderr)
         return _signal_exit(130, argv)
     except Terminated:
+        _TERM_HANDLED.set()
         print(f"{prog}: terminated (SIGTERM); no partial output was left", file=sys.stderr)
         return _signal_exit(143, argv)
     except MemoryError:
         print(f"{prog}: error: out of memory; ask for less (docs/cli.md, 'Bounds')", file=sys.stderr)
+        return 2
+    except OverflowError as e:  # a value so large that the arithmetic on it overflows (e.g. a std of 1e300)
+        print(f"{prog}: error: numerical overflow ({_one_line(e)}): an option or input value is too large",
+              file=sys.stderr)
         return 2
     except UnicodeDecodeError as e:
         print(f"{prog}: error: an input is not UTF-8 text ({e.reason} at byte {e.start})", file=sys.stderr)
@@ -165,10 +269,9 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     finally:
         warnings.showwarning = old_show
-        if in_main:
-            signal.signal(signal.SIGTERM, old_term if old_term is not None else signal.SIG_DFL)
-            if old_xfsz is not None:
-                signal.signal(signal.SIGXFSZ, old_xfsz)
+        _restore_x64(x64_before)
+        warnings.filters[:] = filters_before
+        restore_signals()
         try:
             sys.stdout.flush()
         except (OSError, ValueError):
@@ -189,6 +292,19 @@ def _signal_exit(code: int, argv) -> int:
         except (OSError, ValueError):
             pass
     os._exit(code)
+
+
+def _x64_state():
+    """JAX's float64 switch, if JAX is loaded (a subcommand's --float32 must not leak
+    into the next in-process call)."""
+    jax = sys.modules.get("jax")
+    return None if jax is None else bool(jax.config.jax_enable_x64)
+
+
+def _restore_x64(before) -> None:
+    jax = sys.modules.get("jax")
+    if jax is not None and before is not None and bool(jax.config.jax_enable_x64) != before:
+        jax.config.update("jax_enable_x64", before)
 
 
 def _in_main_thread() -> bool:

@@ -3,7 +3,6 @@ progress bar live in ``cio_jax.cli._options``; re-exported here for old callers)
 
 from __future__ import annotations
 
-import sys
 
 from cio_jax.cli._options import print_json, to_jsonable  # noqa: F401  (re-exported)
 
@@ -13,17 +12,6 @@ def enable_x64() -> None:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-
-
-def progress_bar(total: int, desc: str, enabled: bool):
-    """A tqdm bar on stderr (disabled for --json, --quiet, short runs or when stderr is
-    not a terminal); returns (update, close)."""
-    if not enabled or not sys.stderr.isatty():
-        return (lambda n: None), (lambda: None)
-    from tqdm import tqdm
-
-    bar = tqdm(total=total, desc=desc, unit="ep", file=sys.stderr, leave=False)
-    return bar.update, bar.close
 
 
 def load_vehicle(spec, log=None, args=None, what: str = "cio"):

@@ -12,6 +12,7 @@ Option types (argparse ``type=``; a bad value is a one-line usage error, exit 2)
     probability         finite number in [0, 1]
     seed                integer in [0, 2**32 - 1]
     count(lo=1, hi=None)      -> a type: integer in [lo, hi]
+    positive_upto(hi, why)    -> a type: finite number in (0, hi]
     episodes            -> EpisodeSelection: "N", "A:B", "A:", ":B" or "i,j,k" (indices >= 0)
     input_file          -> InputPath (a str): an existing, readable regular file
     text_file           -> InputPath: as input_file, and valid UTF-8 text (TOML, CSV)
@@ -27,6 +28,7 @@ Adders (same flag, same meaning, in every subcommand)::
     add_vehicle(p, help=None)   --vehicle FILE (alias --config), dest "vehicle"
     add_json(p), add_quiet(p), add_force(p)
     add_plot(p, help=None)      --plot DIR
+    add_precision(p)            --float32 / --float64 (dest "precision"); apply_precision(args) -> dtype
     add_episodes(p, help=None)  --episodes SEL (selection of a log's episodes)
 
 Checks run for every subcommand by ``cio_jax.cli.main`` after parsing::
@@ -112,6 +114,21 @@ def positive_float(text) -> float:
     if not (math.isfinite(v) and v > 0):
         raise _bad("a finite number > 0", text)
     return v
+
+
+def positive_upto(hi: float, why: str = ""):
+    """An argparse type: a finite number in (0, hi] (a physical or numerical bound:
+    a standard deviation that is squared, a speed, an angle)."""
+    want = f"a finite number in (0, {hi:g}]" + (f" ({why})" if why else "")
+
+    def parse(text) -> float:
+        v = _float(text)
+        if not (math.isfinite(v) and 0 < v <= hi):
+            raise _bad(want, text)
+        return v
+
+    parse.__name__ = "positive_upto"
+    return parse
 
 
 def nonneg_float(text) -> float:
@@ -421,37 +438,80 @@ def add_episodes(p, help: str | None = None) -> None:
                    help=help or "episodes of the log: N, A:B, A:, :B or i,j,k (default: all)")
 
 
+PRECISIONS = ("float64", "float32")
+
+
+def add_precision(p, default: str = "float64", what: str = "the JAX computation") -> None:
+    """``--float32`` / ``--float64`` (dest ``precision``): the precision of ``what``
+    (docs/cli.md lists the subcommands that have it and why the others do not)."""
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--float32", dest="precision", action="store_const", const="float32",
+                   help=f"run {what} in float32 (faster on GPUs, ~1e-6 relative rounding)"
+                        + (" (default)" if default == "float32" else ""))
+    g.add_argument("--float64", dest="precision", action="store_const", const="float64",
+                   help=f"run {what} in float64" + (" (default)" if default == "float64" else ""))
+    p.set_defaults(precision=default)
+
+
+def apply_precision(args):
+    """Set JAX's precision from ``args.precision`` (entry points own it; ``cio_jax.cli.main``
+    restores the previous setting afterwards) and return the float dtype to compute in."""
+    import warnings
+
+    import jax
+    import jax.numpy as jnp
+
+    x64 = getattr(args, "precision", "float64") != "float32"
+    jax.config.update("jax_enable_x64", x64)
+    if not x64:  # library code that asks for float64 gets float32: that is the point of --float32
+        warnings.filterwarnings("ignore", message="Explicitly requested dtype.*float64", category=UserWarning)
+    return jnp.float64 if x64 else jnp.float32
+
+
 # --------------------------------------------------------------------------- output
 
-def to_jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): to_jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [to_jsonable(v) for v in x]
-    if isinstance(x, Path):
-        return str(x)
-    if hasattr(x, "__array__") and not isinstance(x, str):
-        a = np.asarray(x)
-        if a.ndim == 0:
-            return to_jsonable(a.item())
-        return to_jsonable(a.tolist())
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
+def to_jsonable(x, undefined: dict | None = None):
+    """The package's one encoder (``cio_jax.pipeline.results.to_jsonable``)."""
+    from cio_jax.pipeline.results import to_jsonable as _enc
+
+    return _enc(x, undefined)
 
 
-def print_json(obj) -> None:
-    """The one JSON printer: indent 2, NaN/inf as null, numpy arrays as lists."""
-    json.dump(to_jsonable(obj), sys.stdout, indent=2, allow_nan=False, default=str)
+def print_json(obj, reasons: dict | None = None) -> None:
+    """The one JSON printer (every subcommand's ``--json``): indent 2, numpy scalars and
+    arrays as numbers and lists, NaN/inf as ``null``, explained under ``null_reasons``
+    (``{path: reason}``; ``reasons`` maps a key to a better reason than "not a number")."""
+    from cio_jax.pipeline.results import to_json
+
+    sys.stdout.write(to_json(obj, indent=2, reasons=dict(reasons or {})))
     sys.stdout.write("\n")
     sys.stdout.flush()
 
 
 def fmt_metric(v, spec: str = ".4g", reason: str = "undefined") -> str:
     """Format a metric; None or non-finite -> 'n/a (reason)'."""
+    from cio_jax.pipeline.results import Undefined
+
+    if isinstance(v, Undefined):
+        return f"n/a ({v.reason})"
     if v is None or (isinstance(v, (float, np.floating)) and not math.isfinite(float(v))):
         return f"n/a ({reason})"
     return format(v, spec)
+
+
+TS_OVER_TAU = (1e-5, 20.0)   # a first-order discrete filter with T_s/tau outside degenerates
+
+
+def check_time_constant(flag: str, tau: float | None, ts: float, ts_what: str = "the sample time") -> None:
+    """The one rule for filter time constants (``--tau``, ``--highpass``): T_s/tau in
+    [1e-5, 20]; beyond, the discrete filter degenerates (all-pass or frozen)."""
+    if tau is None:
+        return
+    lo, hi = TS_OVER_TAU
+    r = ts / tau
+    if not lo <= r <= hi:
+        raise CLIError(f"{flag}: T_s/tau = {r:.3g} ({ts_what} {ts:g} s, tau {tau:g} s) is outside [{lo:g}, {hi:g}] "
+                       "(the discrete filter degenerates)")
 
 
 def check_less(flag_a: str, a, flag_b: str, b) -> None:
@@ -467,10 +527,12 @@ class _Bar:
         if self._bar is not None:
             self._bar.update(n)
 
-    def set(self, n: int, desc: str | None = None, **postfix) -> None:
+    def set(self, n: int, desc: str | None = None, total: int | None = None, **postfix) -> None:
         if self._bar is not None:
             if desc:
                 self._bar.set_description(desc)
+            if total is not None and total != self._bar.total:
+                self._bar.total = total
             self._bar.n = n
             if postfix:
                 self._bar.set_postfix(**postfix)
@@ -478,16 +540,23 @@ class _Bar:
 
 
 @contextlib.contextmanager
-def progress(total: int, desc: str, args=None, unit: str = "ep"):
-    """A progress bar on stderr, shown when stderr is a terminal and neither --quiet
-    nor --json is given.  Yields an object with ``update(n)`` and ``set(n, **postfix)``."""
+def progress(total: int, desc: str, args=None, unit: str = "ep", eta: str = "tqdm"):
+    """The one progress bar (every subcommand): tqdm on stderr, shown when stderr is a
+    terminal and neither --quiet nor --json is given (``CIO_PROGRESS=0``: never).
+    Yields an object with ``update(n)`` and ``set(n, desc=None, total=None, **postfix)``.
+    ``eta="tqdm"``: tqdm's own remaining-time estimate; ``eta="postfix"``: the caller
+    knows better (e.g. resumed sweep units finish instantly) and passes ``ETA=...``
+    to ``set``."""
     quiet = bool(getattr(args, "quiet", False)) or bool(getattr(args, "json", False))
     show = not quiet and sys.stderr.isatty() and os.environ.get("CIO_PROGRESS", "1") != "0"
     bar = None
     if show:
         from tqdm import tqdm
 
-        bar = tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, leave=False)
+        fmt = None
+        if eta == "postfix":
+            fmt = "{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} " + unit + " [{elapsed} elapsed{postfix}]"
+        bar = tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, leave=False, bar_format=fmt)
     try:
         yield _Bar(bar)
     finally:
@@ -502,54 +571,20 @@ def note(args, msg: str) -> None:
 
 
 def write_text_atomic(path, text: str, flag: str = "--out") -> None:
-    """Write a text file atomically (hidden temporary beside it, then a rename), with
-    the umask's permissions; an OS error is a one-line CLIError naming the flag."""
-    import tempfile
+    """Write a text file atomically through ``cio_jax.files`` (hidden temporary beside
+    it, then a rename; umask permissions); an OS error is a one-line CLIError naming the flag."""
+    from cio_jax.files import WriteError
+    from cio_jax.files import write_text_atomic as _write
 
-    path = Path(path)
-    parent = path.parent if str(path.parent) else Path(".")
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=parent)
-    except OSError as e:
-        raise CLIError(f"{flag}: cannot write {str(path)!r}: {e.strerror or e}") from None
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        m = os.umask(0)
-        os.umask(m)
-        os.chmod(tmp, 0o666 & ~m)
-        os.replace(tmp, path)
-    except OSError as e:
-        Path(tmp).unlink(missing_ok=True)
-        raise CLIError(f"{flag}: cannot write {str(path)!r}: {e.strerror or e}; nothing was written") from None
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+        _write(path, text)
+    except WriteError as e:
+        raise CLIError(f"{flag}: {e}") from None
 
 
 # --------------------------------------------------------------------------- budgets
 
-def available_memory() -> int:
-    """Bytes of RAM available now (MemAvailable; falls back to total physical memory)."""
-    try:
-        with open("/proc/meminfo") as fh:
-            for line in fh:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    try:
-        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    except (ValueError, OSError, AttributeError):
-        return 8 << 30
-
-
-def _human(n: float) -> str:
-    for unit in ("B", "KB", "MB", "GB", "TB", "PB"):
-        if abs(n) < 1000 or unit == "PB":
-            return f"{n:.3g} {unit}"
-        n /= 1000.0
-    return f"{n:.3g} EB"
+from cio_jax.files import available_memory, human_bytes as _human  # noqa: E402  (re-exported)
 
 
 def check_budget(nbytes: float, what: str, args=None, flag: str | None = None) -> None:
@@ -589,9 +624,9 @@ def estimate_log_bytes(n_episodes: int, n_steps: int, n_rotors: int = 8) -> int:
 
 __all__ = [
     "CioArgumentParser", "EpisodeSelection", "InputPath", "OutputPath", "PlotDir", "LIMITS",
-    "positive_float", "nonneg_float", "finite_float", "probability", "seed", "count", "episodes",
+    "positive_float", "positive_upto", "nonneg_float", "finite_float", "probability", "seed", "count", "episodes",
     "input_file", "text_file", "name_or_file", "vehicle_file", "output_file", "check_output", "plot_dir", "plot_target", "check_utf8",
     "check_paths", "add_vehicle", "add_json", "add_quiet", "add_force", "add_plot", "add_episodes",
-    "to_jsonable", "print_json", "write_text_atomic", "H5_SUFFIXES", "fmt_metric", "check_less", "progress", "note",
+    "to_jsonable", "print_json", "add_precision", "apply_precision", "PRECISIONS", "write_text_atomic", "H5_SUFFIXES", "fmt_metric", "check_less", "check_time_constant", "TS_OVER_TAU", "progress", "note",
     "available_memory", "check_budget", "check_disk", "estimate_log_bytes",
 ]

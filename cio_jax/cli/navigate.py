@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import time
 
-from cio_jax.cli._options import add_json, add_plot, add_quiet, add_vehicle, count, positive_float, print_json, progress, seed
+from cio_jax.cli._options import add_force, add_json, check_budget, add_plot, add_precision, add_quiet, apply_precision, add_vehicle, count, positive_float, positive_upto, print_json, progress, seed
 
 
 def register(sub) -> None:
@@ -24,30 +24,40 @@ def register(sub) -> None:
                         "bound); frozen: the initial state held (shows the loop uses the estimate)")
     p.add_argument("--time-limit", type=positive_float, default=None, metavar="S",
                    help="seconds per episode (default: paper/random 90, tunnel 40)")
-    p.add_argument("--max-tilt", type=positive_float, default=60.0, metavar="DEG", help="crash above this tilt")
+    p.add_argument("--max-tilt", type=positive_upto(180.0, "degrees"), default=60.0, metavar="DEG", help="crash above this tilt")
     p.add_argument("--max-impact", type=positive_float, default=2.0, metavar="M_PER_S",
                    help="crash when a collision starts faster than this (normal speed)")
-    p.add_argument("--speed", type=positive_float, default=0.8, metavar="M_PER_S",
+    p.add_argument("--speed", type=positive_upto(20.0, "m/s: a planner cruise speed"), default=0.8, metavar="M_PER_S",
                    help="planner cruise speed (the reference's horizontal speed)")
     p.add_argument("--gif", action="store_true", help="with --plot: also an animation of episode 0")
     add_plot(p, "write trajectory and error plots (PNG) into DIR")
     add_vehicle(p)
     add_json(p)
     add_quiet(p)
+    add_precision(p, what="the online estimators (the MuJoCo physics is float64)")
+    add_force(p)
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     from cio_jax import model
-    from cio_jax.cli._common import enable_x64
     from cio_jax.navigation.outcomes import Limits, animate_episode, plot_errors, plot_trajectories
     from cio_jax.navigation.planner import planner_params
     from cio_jax.navigation.run import DEFAULT_TIME_LIMIT, navigate
 
-    enable_x64()
+    if args.gif and not args.plot:
+        from cio_jax.errors import CLIError
+
+        raise CLIError("--gif: the animation is written into the --plot directory; give --plot DIR")
+    apply_precision(args)
     cfg = model.load(getattr(args, "vehicle", None))
     lim = Limits(max_tilt_deg=args.max_tilt, max_impact_speed=args.max_impact)
     tl = args.time_limit or DEFAULT_TIME_LIMIT[args.maze]
+    steps = tl / res_dt
+    # noise drawn up front (accel, gyro, AHRS, rotors) and the per-step records, float64:
+    # refuse before XLA is asked for an array it cannot even describe (it aborts the process)
+    check_budget(float(args.episodes) * steps * 8 * (9 + cfg.n_rotors + 64),
+                 f"{args.episodes} episode(s) of {tl:g} s at {1 / res_dt:g} Hz", args, "--time-limit")
     t0 = time.perf_counter()
     with progress(int(round(tl)), f"navigate {args.maze} ({args.estimator})", args, unit="s") as bar:
         res, out, s = navigate(cfg, args.maze, episodes=args.episodes, estimator=args.estimator, seed=args.seed,
@@ -55,6 +65,7 @@ def run(args) -> int:
                                progress=lambda k, T: bar.set(int(k * res_dt)))
     s["wall_time_s"] = time.perf_counter() - t0
     s["speed_mps"] = args.speed
+    s["float"] = str(getattr(res.records.vel_est, "dtype", "float64"))
     if args.plot:
         tag = f"{args.maze}_{args.estimator}_" + ("" if args.speed == 0.8 else f"v{args.speed:g}_")
         paths = plot_trajectories({args.estimator: (res, out)}, args.plot, prefix=tag)
@@ -65,13 +76,16 @@ def run(args) -> int:
     if args.json:
         print_json(s)
     else:
+        from cio_jax.cli._options import fmt_metric
+
+        f = lambda v, spec: fmt_metric(v, spec, "no samples")  # noqa: E731
         tg = s["time_to_goal_median_s"]
         print(f"{args.maze} maze, {s['episodes']} episodes, estimator {args.estimator}: success "
               f"{100 * s['success_rate']:.0f} %, crash {100 * s['crash_rate']:.0f} % {s['crash_reasons']}, "
-              f"time to goal (median) {'n/a' if tg is None else f'{tg:.1f} s'}, velocity RMSE "
-              f"{s['vel_rmse']:.3f} m/s (first/last quarter {s['vel_err_first_quarter']:.3f}/"
-              f"{s['vel_err_last_quarter']:.3f}), {s['collisions_per_min']:.1f} collisions/min; "
-              f"{s['wall_time_s']:.0f} s wall")
+              f"time to goal (median) {'n/a (no episode reached the goal)' if tg is None else f'{tg:.1f} s'}, "
+              f"velocity RMSE {f(s['vel_rmse'], '.3f')} m/s (first/last quarter "
+              f"{f(s['vel_err_first_quarter'], '.3f')}/{f(s['vel_err_last_quarter'], '.3f')}), "
+              f"{f(s['collisions_per_min'], '.1f')} collisions/min; {s['wall_time_s']:.0f} s wall")
     return 0
 
 

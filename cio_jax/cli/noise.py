@@ -46,7 +46,8 @@ def register(subparsers) -> None:
 def _run(args) -> int:
     import numpy as np
 
-    from cio_jax.cli._common import print_json, to_jsonable
+    from cio_jax.cli._common import print_json
+    from cio_jax.pipeline.results import to_json
     from cio_jax.io import read_log
     from cio_jax.tuning.noise import allan_noise, plot_allan
 
@@ -64,14 +65,16 @@ def _run(args) -> int:
     if args.out:
         from cio_jax.cli._options import write_text_atomic
 
-        write_text_atomic(args.out, json.dumps(to_jsonable(res), indent=2), "--out")
+        write_text_atomic(args.out, to_json(res, indent=2), "--out")
     if args.json:
         print_json({k: v for k, v in res.items() if k != "channels"} | {"out": args.out})
         return 0
     s = res["summary"]
     print(f"{args.log} episode {e}: static {start:g}-{end:g} s, {res['channels']['gyro_x']['n_samples']} samples "
           f"at {res['rate_hz']:.1f} Hz")
-    fmt = lambda v: "   n/a   " if v is None else f"{v:9.3g}"  # noqa: E731
+    import math
+
+    fmt = lambda v: "   n/a   " if v is None or not math.isfinite(v) else f"{v:9.3g}"  # noqa: E731
     print(f"{'':38s}{'x':>9s}{'y':>9s}{'z':>9s}")
     for label, key in (("angle random walk [rad/sqrt(s)]", "angle_random_walk_rad_per_sqrt_s"),
                        ("gyro bias instability [rad/s]", "gyro_bias_instability_rad_per_s"),

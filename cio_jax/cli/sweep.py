@@ -2,11 +2,8 @@
 
 from __future__ import annotations
 
-import sys
-import time
-
 from cio_jax.cli._common import enable_x64
-from cio_jax.cli._options import add_json, add_quiet, count, plot_dir, print_json, text_file
+from cio_jax.cli._options import add_json, add_quiet, count, plot_dir, print_json, progress, text_file
 from cio_jax.errors import CLIError
 
 
@@ -32,34 +29,18 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def _progress(enabled: bool):
-    if not enabled or not sys.stderr.isatty():
-        return None, lambda: None
-    state = {"t": 0.0}
-
-    def show(done, total, elapsed, eta):
-        now = time.monotonic()
-        if done < total and now - state["t"] < 0.5:
-            return
-        state["t"] = now
-        w = 30
-        fill = int(w * done / max(total, 1))
-        eta_s = "?" if eta is None else f"{eta:,.0f} s"
-        sys.stderr.write(f"\r  sweep [{'#' * fill}{'.' * (w - fill)}] {done}/{total} units  "
-                         f"{elapsed:,.0f} s elapsed, ETA {eta_s}   ")
-        sys.stderr.flush()
-
-    def close():
-        sys.stderr.write("\n")
-
-    return show, close
-
-
 def run(args) -> int:
     from pathlib import Path
 
     from cio_jax.sweeps import load_spec, run_sweep
 
+    import tomllib
+
+    try:
+        if not tomllib.loads(Path(args.spec).read_text(encoding="utf-8-sig")):
+            raise CLIError(f"{args.spec}: an empty sweep spec (no keys); examples in sweeps/*.toml")
+    except tomllib.TOMLDecodeError:
+        pass  # load_spec names the TOML error
     spec = load_spec(args.spec)
     if args.scheduler is not None and not args.scheduler.strip():
         raise CLIError("--scheduler: expected an address such as tcp://HOST:8786")
@@ -73,12 +54,12 @@ def run(args) -> int:
         if ed.exists() and not ed.is_dir():
             raise CLIError(f"--episodes-dir {ed}: exists and is not a directory")
     enable_x64()
-    show, close = _progress(not (args.json or args.quiet))
-    try:
+    with progress(0, f"sweep {spec.name}", args, unit="units", eta="postfix") as bar:
+        def show(done, total, elapsed, eta):  # the engine's ETA counts only units still to run
+            bar.set(done, total=total, ETA="?" if eta is None else f"{eta:,.0f} s")
+
         res = run_sweep(spec, args.out, resume=args.resume, workers=args.workers, scheduler=args.scheduler,
                         episodes_dir=args.episodes_dir, progress=show)
-    finally:
-        close()
     if plot_dir is not None:
         from cio_jax.sweeps.plots import plot_sweep
 
@@ -94,7 +75,10 @@ def run(args) -> int:
                         "wheel_torque_noise_over_theory", "vel_rmse_cio_m_s", "vel_rmse_imu_m_s")
             if m in spec.metrics][:4]
     names = [a.name for a in spec.axes]
-    fmt = lambda v: "n/a" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))  # noqa: E731
+    from cio_jax.cli._options import fmt_metric
+
+    fmt = lambda v: (fmt_metric(v, ".4g").replace(" (undefined)", "") if isinstance(v, float) or v is None  # noqa: E731
+                     else str(v))
     print("  " + "  ".join(f"{c:>22s}" for c in names + cols))
     for r in res["rows"][:20]:
         cells = [fmt(r.get(n)) for n in names]

@@ -19,7 +19,7 @@ import argparse
 import json
 import os
 
-from cio_jax.cli._options import count, input_file, output_file, plot_dir, positive_float, probability, seed, text_file
+from cio_jax.cli._options import add_precision, apply_precision, count, input_file, output_file, plot_dir, positive_float, probability, seed, text_file
 from cio_jax.errors import CLIError
 
 
@@ -60,7 +60,7 @@ def register(subparsers) -> None:
                    help="any other static EkfConfig option (repeatable), e.g. --ekf gravity_coupling=true")
     p.add_argument("--episodes", type=count(1), default=None, metavar="N", help="use the first N episodes")
     p.add_argument("--seed", type=seed, default=0, help="split and minibatch seed")
-    p.add_argument("--float32", action="store_true", help="run in float32 (default float64)")
+    add_precision(p, what="the filter and its gradients")
     p.add_argument("--out", metavar="tuned.yaml", type=output_file(".yaml", ".yml"), default=None,
                    help="write robot_localization YAML here and the provenance JSON beside it (.json)")
     p.add_argument("--layout", choices=("ros2", "ros1"), default="ros2", help="YAML layout")
@@ -106,10 +106,10 @@ def ekf_config(pairs, **fixed):
 def _run(args) -> int:
     import numpy as np
 
-    from cio_jax.cli._common import enable_x64, print_json, progress_bar
+    from cio_jax.cli._common import print_json
+    from cio_jax.cli._options import progress
 
-    if not args.float32:
-        enable_x64()
+    dtype = apply_precision(args)
     import jax.numpy as jnp
 
     from cio_jax.ekf import default_params, ros_yaml
@@ -138,7 +138,6 @@ def _run(args) -> int:
             if v and Path(v).resolve() == jp:
                 raise CLIError(f"--out: its provenance file {str(jp)!r} would overwrite the input {flag}; "
                                "choose another --out name")
-    dtype = jnp.float32 if args.float32 else jnp.float64
     log = read_log(args.log)
     if args.episodes is not None:
         log = log.episodes(slice(0, args.episodes))
@@ -159,21 +158,19 @@ def _run(args) -> int:
                          ground=bool(getattr(config, "ground", False)))
     if args.loss == "auto":   # docs/tuning.md: truth-nll is accurate and consistent where truth exists
         args.loss = auto_loss(data)
+    args.segment = min(args.segment, max(1, int(log.n_steps)))  # a segment beyond the log is the whole log
     if args.segment:
         data = pad_time(data, args.segment)   # zero-information samples (as tune does): one compiled shape
-    upd, close = progress_bar(args.steps, "tune", enabled=not (args.json or args.quiet))
+    with progress(args.steps, "tune (first step compiles)", args, unit="step") as bar:
+        def cb(rec):
+            bar.update(1)
 
-    def cb(rec):
-        upd(1)
-
-    try:
-        res = tune(config, data, loss=args.loss, spec=spec, base=base, steps=args.steps, batch=args.batch, lr=args.lr,
-                   optimizer=args.optimizer, validation=args.validation, seed=args.seed, eval_every=args.eval_every,
-                   patience=args.patience, segment=args.segment, callback=cb)
-    except NonFiniteLoss as e:
-        close()
-        raise CLIError(str(e)) from None
-    close()
+        try:
+            res = tune(config, data, loss=args.loss, spec=spec, base=base, steps=args.steps, batch=args.batch,
+                       lr=args.lr, optimizer=args.optimizer, validation=args.validation, seed=args.seed,
+                       eval_every=args.eval_every, patience=args.patience, segment=args.segment, callback=cb)
+        except NonFiniteLoss as e:
+            raise CLIError(str(e)) from None
     held = data.take(res.validation_idx) if len(res.validation_idx) else data.take(res.train_idx)
     m_tuned = evaluate_params(config, res.params, held, P0=res.P0, truth_idx=res.truth_idx)
     m_def = evaluate_params(config, base, held, truth_idx=res.truth_idx)
@@ -201,9 +198,9 @@ def _run(args) -> int:
     motion = getattr(config, "motion", "ros")
     if args.out and (motion != "ros" or getattr(config, "bias", False)):
         import sys
-        print(f"cio: warning: the YAML is robot_localization's model; this filter was tuned with motion={motion!r}"
-              f"{', bias states' if getattr(config, 'bias', False) else ''} (its 15x15 block is exported)",
-              file=sys.stderr)
+        print(f"cio tune: warning: the YAML is robot_localization's model; this filter was tuned with "
+              f"motion={motion!r}{', bias states' if getattr(config, 'bias', False) else ''} (its 15x15 block is "
+              "exported)", file=sys.stderr)
     if args.plot:
         files += plot_history(res, args.plot)
     if args.out:
@@ -222,19 +219,21 @@ def _run(args) -> int:
                   f"validation {out['loss_validation']}\nprovenance: {os.path.basename(jpath)} "
                   f"(data sha256 {prov['data']['sha256'][:16]}...)")
         rate = 1.0 / float(np.median(np.diff(np.asarray(log.time)[0]))) if log.n_steps > 1 else 100.0
-        from cio_jax.cli._common import to_jsonable
+        from cio_jax.pipeline.results import to_json
         from cio_jax.cli._options import write_text_atomic
 
         write_text_atomic(args.out, ros_yaml(res.params, P0, layout=args.layout, use_attitude=use_att,
                                              frequency=round(rate, 3), header=header), "--out")
-        write_text_atomic(jpath, json.dumps(to_jsonable(prov), indent=2, allow_nan=False, default=str),
+        write_text_atomic(jpath, to_json(prov, indent=2),
                           "--out (its provenance .json)")
         files += [args.out, jpath]
     out["files"] = files
     if args.json:
         print_json(out)
         return 0
-    f4 = lambda v: "n/a" if v is None else f"{v:.4g}"  # noqa: E731
+    from cio_jax.cli._options import fmt_metric
+
+    f4 = lambda v: fmt_metric(v, ".4g", "undefined").replace(" (undefined)", "")  # noqa: E731
     print(f"{args.log}: tuned {','.join(spec.tune)} by {args.optimizer} on loss {args.loss}: "
           f"{out['n_train']} training / {out['n_validation']} validation episodes, "
           f"{res.n_steps_run} steps{' (early stop)' if res.stopped_early else ''}, best at step {res.best_step}, "
