@@ -219,31 +219,58 @@ def load_episodes(spec: SweepSpec, plan: Plan, unit: Unit, episodes_dir=None):
     return t, truth, sig
 
 
-@functools.partial(jax.jit, static_argnames=("config", "spec", "names", "pwm_range", "with_imu"))
-def _point_batch(keys, sig, dt, vehicle, sensor_params, settings, tp, *, config, spec, names, pwm_range,
-                 with_imu=False):
+@functools.partial(jax.jit, static_argnames=("config", "spec", "names", "pwm_range", "with_imu", "est_dtype"))
+def _point_batch(keys, sig, dt, vehicle, sensor_params, settings, tp, quiet, *, config, spec, names, pwm_range,
+                 with_imu=False, est_dtype="float32"):
     """Sensors (re-run on the true signals) → observers → detector for a stack of
-    points (leading axis of every ``tp`` entry), vmapped."""
+    points (leading axis of every ``tp`` entry), vmapped.
+
+    The sensor stage runs once per call when no sensor-noise parameter is an axis
+    (IMU, rotor readings and their noise do not depend on the encoder resolution; each
+    sensor has its own part of the episode key): only the encoder counts are formed per
+    point, from the true wheel angles (``episode_encoder_counts``, count for count what
+    the full sensor model gives).  The sensors run in the dtype of ``sig`` (float64:
+    the readings of ``simulate``); the observers and the detector in ``est_dtype``.
+    Returns per point: onset, in_event, f_hat, the sum
+    of mw_hat^2 over the ``quiet`` samples per episode (E,), and with ``with_imu`` the
+    normal estimate and the IMU readings (the IMU with a leading axis of 1 when shared)."""
     import jax
     import jax.numpy as jnp
 
     from cio_jax.observers import EstimatorInputs
     from cio_jax.pipeline import run_estimators
-    from cio_jax.sim import episode_sensors
+    from cio_jax.sim import episode_encoder_counts, episode_sensors
 
     TRACES["estimators"] += 1  # trace time only
     dtype = sig.accel.dtype
+    edt = jnp.dtype(est_dtype)
+    cast = lambda tree: jax.tree.map(  # noqa: E731
+        lambda x: x.astype(edt) if jnp.issubdtype(jnp.result_type(x), jnp.floating) else x, tree)
+    vehicle_e, settings = cast(vehicle), cast(settings)
+    noise_names = tuple(k for k in names if k.startswith("sensors.") and k != "sensors.encoder_bits")
+    spec_cpr = jnp.asarray(float(spec.counts_per_rev), dtype)
+
+    def sensors(v, cpr):
+        sp = sensor_params._replace(**{k.split(".", 1)[1]: v[k] for k in noise_names})
+        return episode_sensors(keys, spec, sp, dt, sig.accel, sig.gyro, sig.wheel_angle, sig.rotor_speed, sig.quat,
+                               vehicle, pwm_range, counts_per_rev=cpr, velocity_world=sig.velocity_world)
+
+    shared = None if noise_names else sensors({}, spec_cpr)
 
     def one(tpp):
         v = dict(zip(names, tpp))
-        sp = sensor_params._replace(**{k.split(".", 1)[1]: v[k] for k in names
-                                       if k.startswith("sensors.") and k != "sensors.encoder_bits"})
         bits = v.get("sensors.encoder_bits")
-        cpr = (2.0 ** bits) if bits is not None else jnp.asarray(float(spec.counts_per_rev), dtype)
-        so = episode_sensors(keys, spec, sp, dt, sig.accel, sig.gyro, sig.wheel_angle, sig.rotor_speed, sig.quat,
-                             vehicle, pwm_range, counts_per_rev=cpr, velocity_world=sig.velocity_world)
-        inputs = EstimatorInputs(so.accel, so.gyro, so.encoder_counts, cpr, so.rotor_speed,
-                                 sig.mode.astype(jnp.int32))
+        cpr = spec_cpr if bits is None else 2.0 ** bits
+        if shared is None:      # the whole sensor model per point (a sensor-noise axis)
+            so = sensors(v, cpr)
+            counts = so.encoder_counts
+        else:                   # shared IMU/rotor readings; the encoder alone per point
+            so = shared
+            counts = so.encoder_counts if bits is None else episode_encoder_counts(
+                keys, sig.wheel_angle, cpr, decimation=spec.encoder_decimation)
+        inputs = EstimatorInputs(so.accel.astype(edt), so.gyro.astype(edt), counts, cpr,
+                                 so.rotor_speed.astype(edt), sig.mode.astype(jnp.int32))
+        v = {k: (x if k.startswith("sensors.") else x.astype(edt)) for k, x in v.items()}
         ob = settings.observer
         kw = {k.split(".", 1)[1]: v[k] for k in names
               if k.startswith("observer.") and k != "observer.k_roll"}
@@ -261,12 +288,19 @@ def _point_batch(keys, sig, dt, vehicle, sensor_params, settings, tp, *, config,
             w = w.at[2].multiply(v["detector.wheel_weight_scale"])
         de = de._replace(weights=w, threshold_on=th_on, threshold_off=th_off,
                          min_duration=v.get("detector.min_duration", de.min_duration))
-        out = run_estimators(inputs, vehicle, settings._replace(observer=ob, detector=de), config)
+        out = run_estimators(inputs, vehicle_e, settings._replace(observer=ob, detector=de), config)
+        mw = out.mw_hat.astype(jnp.float64 if jax.config.jax_enable_x64 else edt)
+        mw_sq = jnp.sum(jnp.where(quiet[..., None], mw ** 2, 0.0), axis=(1, 2))
+        res = (out.onset, out.in_event, out.f_hat, mw_sq)
         if not with_imu:
-            return out.onset, out.in_event, out.f_hat, out.mw_hat
-        return out.onset, out.in_event, out.f_hat, out.mw_hat, out.normal_hat, so.accel, so.gyro
+            return res
+        imu = (so.accel, so.gyro) if shared is None else ()
+        return res + (out.normal_hat,) + imu
 
-    return jax.vmap(one)(tp)
+    out = jax.vmap(one)(tp)
+    if with_imu and shared is not None:
+        out = out + (shared.accel[None], shared.gyro[None])
+    return out
 
 
 def _quiet_mask(c: np.ndarray, dt: float, scoring: dict) -> np.ndarray:
@@ -313,9 +347,11 @@ def run_unit(spec: SweepSpec, unit: Unit, episodes_dir=None) -> dict[str, Any]:
         vp = ctx.cfg.params()
         settings = default_settings(vp, dt)
         sensor_params = SensorParams.default(jnp.float64)
-        sspec = SensorSpec()
+        sspec = SensorSpec(ahrs=False)   # the estimators here read no attitude (the EKFs: use_attitude=False)
         pwm = (float(ctx.cfg.pwm.pwm_min), float(ctx.cfg.pwm.pwm_max))
         quiet = _quiet_mask(truth["in_collision"], dt, spec.scoring)
+        quiet_j = jnp.asarray(pad(quiet))
+        n_quiet = 2.0 * quiet.sum(axis=1)
         ids = [i for i, g in enumerate(plan.point_group) if g == unit.group]
         sums = np.zeros((len(ids), len(QUANTITIES), N_SUMS))
         groups: dict[tuple, list[int]] = {}
@@ -336,21 +372,21 @@ def run_unit(spec: SweepSpec, unit: Unit, episodes_dir=None) -> dict[str, Any]:
                 tp = tuple(jnp.asarray([float(plan.params[ids[j]].get(k, 0.0)) for j in full], jnp.float64)
                            for k in names)
                 res = jax.device_get(_point_batch(
-                    keys, sig_j, jnp.asarray(dt), vp, sensor_params, settings, tp, config=config, spec=sspec,
-                    names=names, pwm_range=pwm, with_imu=with_ekf))
-                on, ine, f_hat, mw = res[:4]
+                    keys, sig_j, jnp.asarray(dt), vp, sensor_params, settings, tp, quiet_j, config=config,
+                    spec=sspec, names=names, pwm_range=pwm, with_imu=with_ekf, est_dtype=spec.estimator_dtype))
+                on, ine, f_hat, mw_sq = res[:4]
                 for q, j in enumerate(batch):
                     out = _Out(on[q, :n], ine[q, :n], f_hat[q, :n])
                     cnt = episode_counts(out, truth, dt, early=spec.scoring["early"], late=spec.scoring["late"],
                                          merge_gap=spec.scoring["merge_gap"])
-                    m2 = np.where(quiet[..., None], mw[q, :n] ** 2, 0.0)
-                    cnt["mw_sq_sum"] = m2.sum(axis=(1, 2))
-                    cnt["n_quiet"] = 2.0 * quiet.sum(axis=1)
+                    cnt["mw_sq_sum"] = mw_sq[q, :n]
+                    cnt["n_quiet"] = n_quiet
                     if with_ekf:
                         pp = plan.params[ids[j]]
                         skey_s = tuple(sorted((k, v) for k, v in pp.items() if k.startswith("sensors.")))
+                        qi_ = q if res[5].shape[0] > 1 else 0
                         cnt["vel_sq_cio"], cnt["vel_sq_imu"], cnt["n_vel"] = _ekf_rmse(
-                            pp, tgrid, truth, res[5][q], res[6][q], ine[q], res[4][q], n, imu_cache, skey_s)
+                            pp, tgrid, truth, res[5][qi_], res[6][qi_], ine[q], res[4][q], n, imu_cache, skey_s)
                     for qi, (_, num, den, _) in enumerate(QUANTITIES):
                         a = cnt.get(num, np.zeros(n))
                         d = cnt.get(den, np.zeros(n))

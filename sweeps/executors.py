@@ -4,7 +4,10 @@ distributed cluster (``--scheduler tcp://HOST:8786``).
 Every executor yields unit results as they finish; the driver writes them (the
 store) and merges them in unit order, so results do not depend on the executor.
 Local workers are started with the ``spawn`` method (JAX is not fork-safe) and run
-single-threaded XLA and MuJoCo (two workers on two cores do not fight for them).
+single-threaded XLA, BLAS/OpenMP and MuJoCo (``SINGLE_THREAD_ENV``: two workers on two
+cores do not fight for them); compiled functions persist in a compilation cache
+(``compilation_cache_dir``), so a worker process compiles the point-batch function only
+when no earlier process has.
 """
 
 from __future__ import annotations
@@ -19,11 +22,53 @@ class ExecutorError(CioError):
     """The executor cannot run (names the option)."""
 
 
+SINGLE_THREAD_ENV = {
+    # one core per worker process: XLA's Eigen pool and intra-op parallelism off, and
+    # the BLAS/OpenMP pools of NumPy/SciPy at one thread.  Set before JAX initialises
+    # its CPU backend (the worker's first JAX computation), so they take effect.
+    "XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1",
+    "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
+}
+
+
+def compilation_cache_dir() -> str | None:
+    """Where compiled XLA executables persist across processes and runs
+    (``CIO_SWEEP_JAX_CACHE``; default ``~/.cache/cio_jax/jax``; ``off`` disables): a
+    worker that finds the point-batch function compiled by an earlier process loads it
+    instead of compiling it again."""
+    d = os.environ.get("CIO_SWEEP_JAX_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "cio_jax", "jax"))
+    return None if d.lower() in ("", "off", "none", "0") else d
+
+
+def enable_compilation_cache() -> None:
+    d = compilation_cache_dir()
+    if d is None:
+        return
+    import jax
+
+    try:
+        os.makedirs(d, exist_ok=True)
+        jax.config.update("jax_compilation_cache_dir", d)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    except (OSError, AttributeError):   # an unwritable cache only costs the compile
+        pass
+
+
 def _init_worker(threads: int) -> None:
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
-                               " --xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1").strip()
+    for k, v in SINGLE_THREAD_ENV.items():
+        os.environ[k] = (os.environ.get(k, "") + " " + v).strip() if k == "XLA_FLAGS" else v
     os.environ["CIO_SWEEP_SIM_THREADS"] = str(threads)
     os.environ.setdefault("MUJOCO_GL", "disable")
+    enable_compilation_cache()
+
+
+def worker_settings() -> dict[str, Any]:
+    """What a worker process runs with (tests): its thread settings and XLA's view of them."""
+    import jax
+
+    jax.numpy.zeros(1).block_until_ready()   # the CPU backend is up
+    return {"pid": os.getpid(), **{k: os.environ.get(k) for k in (*SINGLE_THREAD_ENV, "CIO_SWEEP_SIM_THREADS")},
+            "jax_cache_dir": jax.config.jax_compilation_cache_dir}
 
 
 def _unit_task(spec, unit, episodes_dir):
@@ -33,18 +78,26 @@ def _unit_task(spec, unit, episodes_dir):
 
 
 def run_inline(spec, units: Iterable, episodes_dir=None) -> Iterator[dict[str, Any]]:
+    enable_compilation_cache()
     for u in units:
         yield _unit_task(spec, u, episodes_dir)
 
 
-def run_processes(spec, units: list, workers: int, episodes_dir=None) -> Iterator[dict[str, Any]]:
+def worker_pool(workers: int):
+    """The local worker processes (spawned, single-threaded XLA/BLAS, MuJoCo on
+    cpu_count // workers threads, the compilation cache on)."""
     import multiprocessing as mp
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from concurrent.futures import ProcessPoolExecutor
 
     threads = max(1, (os.cpu_count() or 1) // workers)
-    ctx = mp.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
-                             initargs=(threads,)) as ex:
+    return ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
+                               initargs=(threads,))
+
+
+def run_processes(spec, units: list, workers: int, episodes_dir=None) -> Iterator[dict[str, Any]]:
+    from concurrent.futures import FIRST_COMPLETED, wait
+
+    with worker_pool(workers) as ex:
         pending = set()
         it = iter(units)
         # keep at most 2 units per worker in flight: results stream back in order of completion
@@ -63,6 +116,7 @@ def run_processes(spec, units: list, workers: int, episodes_dir=None) -> Iterato
 
 def _dask_task(spec, unit, episodes_dir):
     os.environ.setdefault("MUJOCO_GL", "disable")
+    enable_compilation_cache()
     return _unit_task(spec, unit, episodes_dir)
 
 

@@ -139,11 +139,12 @@ EKF_METRICS = {
     "vel_rmse_cio_m_s": ("m/s", "CIO EKF (detector events) velocity error, RMS of |v^ - v| over samples"),
     "vel_rmse_imu_m_s": ("m/s", "IMU-only EKF velocity error, RMS of |v^ - v| over samples"),
 }
+ESTIMATOR_DTYPES = ("float32", "float64")   # of the observers and the detector
 DEFAULT_METRICS = tuple(METRICS)   # the EKF metrics are opt-in (two filters per point and chunk)
 METRICS.update(EKF_METRICS)
 
 _TOP = {"name", "description", "seed", "episodes", "chunk", "metrics", "vehicle", "scenario", "fixed", "design",
-        "axes", "scoring", "backend", "point_batch"}
+        "axes", "scoring", "backend", "point_batch", "estimator_dtype"}
 _SCORING = {"early": 0.05, "late": 0.3, "merge_gap": 0.1, "quiet_after": 1.0}
 DESIGNS = ("grid", "random", "sobol")
 
@@ -177,6 +178,7 @@ class SweepSpec:
     scoring: dict[str, float]
     point_batch: int
     source: str = "<dict>"
+    estimator_dtype: str = "float32"   # observers + detector (sensors and scoring stay float64)
 
     # ------------------------------------------------------------------ points
     def points(self) -> list[dict[str, Any]]:
@@ -304,6 +306,9 @@ def spec_from_dict(d: dict[str, Any], source: str = "<dict>") -> SweepSpec:
     episodes = _int(d, "episodes", 256, 1, 10**7)
     chunk = _int(d, "chunk", min(256, episodes), 1, 8192)
     point_batch = _int(d, "point_batch", 16, 1, 4096)
+    estimator_dtype = d.get("estimator_dtype", "float32")
+    if estimator_dtype not in ESTIMATOR_DTYPES:
+        raise SpecError(f"estimator_dtype: expected one of {', '.join(ESTIMATOR_DTYPES)}, got {estimator_dtype!r}")
     backend = d.get("backend", "native")
     if backend not in ("native", "mjx"):
         raise SpecError(f"backend: expected 'native' or 'mjx', got {backend!r}")
@@ -369,7 +374,7 @@ def spec_from_dict(d: dict[str, Any], source: str = "<dict>") -> SweepSpec:
             raise SpecError(f"scoring.{k}: expected a finite number >= 0 [s], got {v!r}")
         scoring[k] = float(v)
     spec = SweepSpec(name, desc, seed, episodes, chunk, tuple(metrics), vehicle, backend, scen, fixed, kind,
-                     samples, dseed, tuple(axes), scoring, point_batch, source)
+                     samples, dseed, tuple(axes), scoring, point_batch, source, estimator_dtype)
     for p in spec.points():     # scenario combinations must be valid before any work
         sp = {k.split(".", 1)[1]: v for k, v in p.items() if k.startswith("scenario.")}
         if sp:

@@ -43,3 +43,32 @@ def test_new_backend_reuses_the_compiled_controller():
     NativeBackend(cfg, Scenario("wall", duration=0.3, speed=(0.5, 1.0)), chunk=4).run(b, 3)
     NativeBackend(cfg, Scenario("wall", duration=0.2), chunk=4).run(b.select(slice(0, 3)), 3)
     assert native.TRACES["control"] == t0
+
+
+def test_encoder_counts_alone_equal_the_full_sensor_model():
+    """The sweeps' encoder-resolution axis quantises the true wheel angles alone
+    (``episode_encoder_counts``); count for count what ``episode_sensors`` gives."""
+    import jax
+    import jax.numpy as jnp
+
+    from cio_jax.sensors.models import SensorParams, SensorSpec
+    from cio_jax.sim import episode_encoder_counts, episode_keys, episode_sensors
+
+    cfg = model.default()
+    rng = np.random.default_rng(0)
+    E, T = 3, 40
+    with jax.enable_x64(True):
+        keys = episode_keys(7, 10, 10 + E)
+        wheel = jnp.asarray(np.cumsum(rng.normal(0.0, 0.05, (E, T, 2)), axis=1) + rng.uniform(-50, 50, (E, 1, 2)))
+        z3 = jnp.asarray(rng.normal(0.0, 1.0, (E, T, 3)))
+        quat = jnp.tile(jnp.asarray([1.0, 0.0, 0.0, 0.0]), (E, T, 1))
+        rotor = jnp.full((E, T, 8), 80.0)
+        for dec in (1, 2):
+            spec = SensorSpec(ahrs=False, encoder_decimation=dec)
+            for bits in (6, 12, 18):
+                cpr = jnp.asarray(2.0 ** bits)
+                full = episode_sensors(keys, spec, SensorParams.default(jnp.float64), jnp.asarray(0.01), z3, z3,
+                                       wheel, rotor, quat, cfg.params(), (1000.0, 2000.0), counts_per_rev=cpr,
+                                       velocity_world=z3).encoder_counts
+                alone = episode_encoder_counts(keys, wheel, cpr, decimation=dec)
+                np.testing.assert_array_equal(np.asarray(alone), np.asarray(full), err_msg=f"bits {bits} dec {dec}")

@@ -157,6 +157,48 @@ def test_sensor_axis_reuses_episodes_and_traced_axes_do_not_recompile(reference)
     assert by[(8, 10.0)]["recall"] is not None and 0.0 <= by[(8, 10.0)]["recall"] <= 1.0
 
 
+F32_REL_TOL = 1e-4   # float32 vs float64 observers: rounding only (detection counts identical here)
+
+
+def _metric_rows(res):
+    from cio_jax.sweeps.engine import metric_columns
+
+    cols = metric_columns(spec_from_dict(TINY))
+    return [{c: r[c] for c in cols} for r in res["rows"]]
+
+
+def test_traced_encoder_bits_give_the_table_of_the_full_sensor_model(reference, tmp_path):
+    """Encoder bits as a traced axis quantise the recorded wheel angles alone, the IMU
+    readings shared by every point; a sensor-noise axis (here one value: the default)
+    runs the whole sensor model per point.  Same episodes, same table."""
+    d = {**TINY, "axes": {**TINY["axes"], "sensors.accel_density": [2.0e-3]}}
+    per_point = run_sweep(spec_from_dict(d), tmp_path / "full", episodes_dir=None)
+    assert _metric_rows(per_point) == _metric_rows(reference[1])
+
+
+def test_float32_estimators_agree_with_float64(reference, tmp_path):
+    f64 = run_sweep(spec_from_dict({**TINY, "estimator_dtype": "float64"}), tmp_path / "f64")
+    for a, b in zip(_metric_rows(reference[1]), _metric_rows(f64)):
+        for k, x in a.items():
+            y = b[k]
+            assert (x is None) == (y is None), k
+            if x is not None:
+                assert abs(x - y) <= F32_REL_TOL * max(abs(y), 1e-12), (k, x, y)
+
+
+def test_worker_processes_run_single_threaded_with_the_compilation_cache(tmp_path, monkeypatch):
+    from cio_jax.sweeps import executors
+
+    monkeypatch.setenv("CIO_SWEEP_JAX_CACHE", str(tmp_path / "xla"))
+    with executors.worker_pool(2) as ex:
+        s = ex.submit(executors.worker_settings).result()
+    assert s["pid"] != os.getpid()
+    assert "--xla_cpu_multi_thread_eigen=false" in s["XLA_FLAGS"] and "intra_op_parallelism_threads=1" in s["XLA_FLAGS"]
+    assert s["OMP_NUM_THREADS"] == s["MKL_NUM_THREADS"] == s["OPENBLAS_NUM_THREADS"] == "1"
+    assert s["CIO_SWEEP_SIM_THREADS"] == str(max(1, (os.cpu_count() or 1) // 2))
+    assert s["jax_cache_dir"] == str(tmp_path / "xla")
+
+
 def test_static_axis_is_a_group_with_its_own_compile(tmp_path):
     d = {**TINY, "episodes": 2, "chunk": 2,
          "axes": {"observer.wheel_form": ["momentum", "direct"], "observer.k_wheel": [10.0, 20.0]}}

@@ -8,6 +8,7 @@ Public API::
     simulate_truth(cfg, scenario, seed, start, stop, ...) -> (time, Truth, TrueSignals)
     sample_episodes(scenario, cfg, seed, start, stop), episode_keys(seed, start, stop),
     episode_sensors(keys, spec, params, dt, ...)   an episode depends on (seed, index) only
+    episode_encoder_counts(keys, wheel_angle, counts_per_rev)   its encoder readings alone
     Scenario(family, ...), get_scenario(name_or_file), load_scenario(...), FAMILIES, PARTS
     SimSettings(timestep=0.002, substeps=5, sensors=SensorSpec())
     NativeBackend, MjxBackend (cio_jax.sim.mjx_backend; imports MJX)
@@ -16,10 +17,11 @@ See docs/simulation.md.
 """
 
 from cio_jax.sim.api import BACKENDS, make_backend, sample_episodes, simulate, simulate_to_file, simulate_truth
-from cio_jax.sim.core import SimSettings, TrueSignals, episode_keys, episode_sensors, to_flightlog
+from cio_jax.sim.core import (SimSettings, TrueSignals, episode_encoder_counts, episode_keys, episode_sensors,
+                              to_flightlog)
 from cio_jax.sim.native import NativeBackend
 from cio_jax.sim.scenarios import FAMILIES, PARTS, EpisodeBatch, Scenario, get_scenario, load_scenario
 
 __all__ = ["BACKENDS", "FAMILIES", "PARTS", "EpisodeBatch", "NativeBackend", "Scenario", "SimSettings",
            "get_scenario", "load_scenario", "make_backend", "simulate", "simulate_to_file", "to_flightlog",
-           "TrueSignals", "episode_keys", "episode_sensors", "sample_episodes", "simulate_truth"]
+           "TrueSignals", "episode_encoder_counts", "episode_keys", "episode_sensors", "sample_episodes", "simulate_truth"]

@@ -159,6 +159,26 @@ def episode_sensors(keys, spec: SensorSpec, sp: SensorParams, dt, accel, gyro, w
     return jax.vmap(one)(keys, accel, gyro, wheel_angle, rotor_speed, quat, velocity_world)
 
 
+@functools.partial(jax.jit, static_argnames=("decimation",))
+def episode_encoder_counts(keys, wheel_angle, counts_per_rev, decimation: int = 1):
+    """The encoder readings of ``episode_sensors`` alone (E, T, 2), for a traced
+    ``counts_per_rev``: quantisation of the true wheel angles with episode e's count
+    offset (the encoder part of its key), so that a sweep over encoder resolution
+    re-runs only this, not the IMU/AHRS models.  Equal, count for count, to
+    ``episode_sensors(...).encoder_counts`` with the same keys (tested).  Keep the wheel
+    angles in float64: at 18 bits a float32 angle is too coarse for the count."""
+    def one(k, w):
+        ke = jax.random.split(k, 5)[2]   # apply_sensors: ka, kg, ke, kn, kq = split(key, 5)
+        offset = jax.random.uniform(ke, (1, 1, 2), w.dtype)
+        c = jnp.floor(w[None] * (counts_per_rev / (2 * jnp.pi)) + offset)
+        c = c.astype(jnp.int64 if jax.config.jax_enable_x64 else jnp.int32)[0]
+        if decimation > 1:
+            c = c[(jnp.arange(c.shape[0]) // decimation) * decimation]
+        return c
+
+    return jax.vmap(one)(keys, wheel_angle)
+
+
 def episode_keys(seed: int, start: int, stop: int):
     """Sensor-noise keys of episodes [start, stop) of the stream ``seed``: episode i's key
     is ``fold_in(PRNGKey(seed), i)``."""
