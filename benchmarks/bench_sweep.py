@@ -12,7 +12,8 @@ Steps (each in a fresh subprocess, so that peak RSS is its own):
      driver and of the largest worker;
   2. estimator part: the same sweep again on the kept episodes with 1 worker and with
      ``--workers`` workers, alternating, ``--repeats`` times; median wall times, ratio.
-Prints JSON.  Also records the load average: on a shared machine the figures are only
+Peak memory: of the driver, of the largest worker, and of all of them together (the
+process tree's RSS summed, sampled every 0.5 s).  Prints JSON.  Also records the load average: on a shared machine the figures are only
 as good as the share of the cores the benchmark got.
 """
 
@@ -21,9 +22,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 
 import numpy as np
@@ -46,14 +49,51 @@ print(json.dumps({"wall_s": wall, "timing": r["timing"], "points": r["points"],
 """
 
 
-def _run(spec, out, episodes, chunk, workers, episodes_dir) -> dict:
+def _tree_rss_mb(pid: int) -> float:
+    """Sum of the RSS of a process and its descendants (driver + workers) [MB]."""
+    import psutil
+
+    try:
+        p = psutil.Process(pid)
+        procs = [p, *p.children(recursive=True)]
+    except psutil.Error:
+        return 0.0
+    tot = 0
+    for q in procs:
+        try:
+            tot += q.memory_info().rss
+        except psutil.Error:
+            pass
+    return tot / 2**20
+
+
+def _run(spec, out, episodes, chunk, workers, episodes_dir, cache_dir) -> dict:
     arg = json.dumps({"spec": spec, "out": out, "episodes": episodes, "chunk": chunk, "workers": workers,
                       "episodes_dir": episodes_dir})
-    env = {**os.environ, "MUJOCO_GL": "disable"}
-    r = subprocess.run([sys.executable, "-c", CHILD, arg], capture_output=True, text=True, env=env)
-    if r.returncode != 0:
-        raise SystemExit(r.stderr[-3000:])
-    return json.loads(r.stdout.strip().splitlines()[-1])
+    env = {**os.environ, "MUJOCO_GL": "disable", "CIO_SWEEP_JAX_CACHE": cache_dir}
+    ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    p = subprocess.Popen([sys.executable, "-c", CHILD, arg], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, env=env)
+    peak = [0.0]
+    done = threading.Event()
+
+    def watch():
+        while not done.is_set():
+            peak[0] = max(peak[0], _tree_rss_mb(p.pid))
+            done.wait(0.5)
+
+    th = threading.Thread(target=watch, daemon=True)
+    th.start()
+    stdout, stderr = p.communicate()
+    done.set()
+    th.join()
+    if p.returncode != 0:
+        raise SystemExit(stderr[-3000:])
+    ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    r = json.loads(stdout.strip().splitlines()[-1])
+    r["peak_rss_tree_mb"] = peak[0]     # driver + workers together, sampled every 0.5 s
+    r["cpu_s"] = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)   # all its processes
+    return r
 
 
 def main() -> None:
@@ -69,26 +109,33 @@ def main() -> None:
            "episodes": a.episodes, "chunk": a.chunk}
     with tempfile.TemporaryDirectory() as d:
         eps = os.path.join(d, "episodes")
+        # the full run starts with an empty compilation cache (cold: every worker compiles);
+        # the estimator runs find it filled by the full run (as a second sweep would)
+        cache = os.path.join(d, "xla_cache")
         t0 = time.perf_counter()
-        full = _run(a.spec, os.path.join(d, "full"), a.episodes, a.chunk, 1 if a.skip_full else a.workers, eps)
+        full = _run(a.spec, os.path.join(d, "full"), a.episodes, a.chunk, 1 if a.skip_full else a.workers, eps,
+                    cache)
         full["bench_wall_s"] = time.perf_counter() - t0
         res["full" if not a.skip_full else "simulate_first"] = full
         print(json.dumps(full), file=sys.stderr, flush=True)
         one, many = [], []
         for r in range(a.repeats):
             for w, acc in ((1, one), (a.workers, many)):
-                x = _run(a.spec, os.path.join(d, f"est_{w}_{r}"), a.episodes, a.chunk, w, eps)
+                x = _run(a.spec, os.path.join(d, f"est_{w}_{r}"), a.episodes, a.chunk, w, eps, cache)
                 acc.append(x)
-                print(json.dumps({"workers": w, "wall_s": x["wall_s"], "estimators_s": x["timing"]["estimators_s"],
-                                  "load": os.getloadavg()}), file=sys.stderr, flush=True)
+                print(json.dumps({"workers": w, "wall_s": x["wall_s"], "cpu_s": x["cpu_s"],
+                                  "estimators_s": x["timing"]["estimators_s"], "load": os.getloadavg()}),
+                      file=sys.stderr, flush=True)
         t1 = float(np.median([x["wall_s"] for x in one]))
         tn = float(np.median([x["wall_s"] for x in many]))
         res["estimator_part"] = {
             "workers_1_wall_s": [x["wall_s"] for x in one], f"workers_{a.workers}_wall_s": [x["wall_s"] for x in many],
+            "workers_1_cpu_s": [x["cpu_s"] for x in one], f"workers_{a.workers}_cpu_s": [x["cpu_s"] for x in many],
             "median_1_s": t1, f"median_{a.workers}_s": tn, "speedup": t1 / tn,
             "peak_rss_1_mb": max(x["peak_rss_driver_mb"] for x in one),
             f"peak_rss_{a.workers}_driver_mb": max(x["peak_rss_driver_mb"] for x in many),
             f"peak_rss_{a.workers}_worker_mb": max(x["peak_rss_children_mb"] for x in many),
+            f"peak_rss_tree_{a.workers}_mb": max(x["peak_rss_tree_mb"] for x in many),
             "same_table": all(x["row0"] == one[0]["row0"] for x in one + many)}
     res["machine"]["load_average_end"] = os.getloadavg()
     print(json.dumps(res, indent=2))

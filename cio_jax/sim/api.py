@@ -93,15 +93,19 @@ def simulate(cfg, scenario: Scenario, episodes: int, *, backend: str = "native",
 
 
 def simulate_truth(cfg, scenario: Scenario, seed: int, start: int, stop: int, *, backend="native",
-                   settings: SimSettings = SimSettings(), backend_obj=None, pad_to: int | None = None):
+                   settings: SimSettings = SimSettings(), backend_obj=None, pad_to: int | None = None,
+                   pipeline: bool = True):
     """Episodes [start, stop) of the stream ``seed`` without the sensor models:
     ``(time (T,), Truth, TrueSignals)`` (numpy).  Re-run the sensors on the recorded
     truth with ``cio_jax.sim.core.episode_sensors`` (keys ``episode_keys(seed, start,
     stop)``), as ``simulate`` does: same seed, same episodes, same readings.
-    ``backend_obj``: a backend made by ``make_backend`` to reuse (its model pool)."""
+    ``backend_obj``: a backend made by ``make_backend`` to reuse (its model pool).
+    ``pipeline`` (native): overlap two groups' physics and control on two threads
+    (``NativeBackend.run``); a single-core worker is faster without (same results)."""
     be = backend_obj or make_backend(backend, cfg, scenario, settings, stop - start)
     batch = sample_episodes(scenario, cfg, seed, start, stop)
-    rec = be.run(batch, n_steps_for(scenario, settings))
+    kw = {} if pipeline or getattr(be, "name", "") != "native" else {"pipeline": False}
+    rec = be.run(batch, n_steps_for(scenario, settings), **kw)
     truth = recording_truth(rec, batch, pad_to)
     return rec.time, truth, true_signals(rec, batch, truth)
 
