@@ -55,6 +55,18 @@ def bench_native(n_ep: int, repeats: int, pipeline: bool = True) -> dict:
     be = NativeBackend(cfg, sc, settings, chunk=n_ep)
     batch = sc.sample(0, n_ep, cfg)
     be.run(batch.select(slice(0, 8)), 3)   # compile the controller
+    # ... and to_flightlog's jitted passes (truth, sensors) at this batch size and horizon,
+    # on a dummy recording: otherwise the first timed run of every batch size includes
+    # their compile (it did before 2026-12-18: 0.31 at 256 episodes in a 1-repeat run
+    # against 0.78 for the next, compiled, run of the same size)
+    from cio_jax.sim.core import SENSOR_DIM, Recording
+
+    m = be.model
+    q0 = np.zeros((n_ep, T, m.nq))
+    q0[..., 3] = 1.0
+    dummy = Recording((np.arange(T) + 1) * settings.sample_time, q0, np.zeros((n_ep, T, m.nv)),
+                      np.zeros((n_ep, T, SENSOR_DIM)), np.full((n_ep, T, m.nu), 80.0))
+    to_flightlog(dummy, batch, cfg, settings, SensorParams.default(), jax.random.PRNGKey(0), {})
     ours, raw, ours_cpu, raw_cpu = [], [], [], []
     steps = n_ep * T * settings.substeps
     for r in range(repeats):

@@ -208,8 +208,9 @@ def load_episodes(spec: SweepSpec, plan: Plan, unit: Unit, episodes_dir=None):
     ctx = _context(spec)
     scen = plan.sim_groups[unit.group]
     t, tr, sig = simulate_truth(ctx.cfg, ctx.scenario(scen), spec.seed, unit.start, unit.stop,
-                                backend=spec.backend, backend_obj=ctx.backend(scen), pad_to=spec.chunk,
-                                pipeline=os.environ.get("CIO_SWEEP_SIM_THREADS", "") != "1")
+                                backend=spec.backend, backend_obj=ctx.backend(scen), pad_to=spec.chunk)
+    # (not pipeline=False in single-core workers: the controller would then run at
+    # another batch size than in process, and the episodes differ in the last bits)
     truth = {k: np.asarray(getattr(tr, k)) for k in TRUTH_FIELDS}
     if path is not None:
         from cio_jax.sweeps.store import atomic_savez

@@ -101,7 +101,8 @@ def simulate_truth(cfg, scenario: Scenario, seed: int, start: int, stop: int, *,
     stop)``), as ``simulate`` does: same seed, same episodes, same readings.
     ``backend_obj``: a backend made by ``make_backend`` to reuse (its model pool).
     ``pipeline`` (native): overlap two groups' physics and control on two threads
-    (``NativeBackend.run``); a single-core worker is faster without (same results)."""
+    (``NativeBackend.run``).  The controller is then jitted at another batch size, so
+    the two modes agree to rounding, not bit for bit: a sweep keeps the default."""
     be = backend_obj or make_backend(backend, cfg, scenario, settings, stop - start)
     batch = sample_episodes(scenario, cfg, seed, start, stop)
     kw = {} if pipeline or getattr(be, "name", "") != "native" else {"pipeline": False}
