@@ -13,8 +13,9 @@ Steps (each in a fresh subprocess, so that peak RSS is its own):
   2. estimator part: the same sweep again on the kept episodes with 1 worker and with
      ``--workers`` workers, alternating, ``--repeats`` times; median wall times, ratio.
 Peak memory: of the driver, of the largest worker, and of all of them together (the
-process tree's RSS summed, sampled every 0.5 s).  Prints JSON.  Also records the load average: on a shared machine the figures are only
-as good as the share of the cores the benchmark got.
+process tree's RSS summed, sampled every 0.5 s).  Prints JSON, with CPU seconds beside
+wall seconds and the load average: on a shared machine the figures are only as good as
+the share of the cores the benchmark got.
 """
 
 from __future__ import annotations

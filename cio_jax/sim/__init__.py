@@ -24,4 +24,5 @@ from cio_jax.sim.scenarios import FAMILIES, PARTS, EpisodeBatch, Scenario, get_s
 
 __all__ = ["BACKENDS", "FAMILIES", "PARTS", "EpisodeBatch", "NativeBackend", "Scenario", "SimSettings",
            "get_scenario", "load_scenario", "make_backend", "simulate", "simulate_to_file", "to_flightlog",
-           "TrueSignals", "episode_encoder_counts", "episode_keys", "episode_sensors", "sample_episodes", "simulate_truth"]
+           "TrueSignals", "episode_encoder_counts", "episode_keys", "episode_sensors", "sample_episodes",
+           "simulate_truth"]
