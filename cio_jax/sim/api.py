@@ -86,10 +86,12 @@ def simulate(cfg, scenario: Scenario, episodes: int, *, backend: str = "native",
         batch = sample_episodes(scenario, cfg, seed, a, b)
         rec = be.run(batch, T)
         log = to_flightlog(rec, batch, cfg, settings, sp, episode_keys(seed, a, b), gen, pad_to=chunk)
+        del rec   # streaming memory: no chunk's recording or log outlives its turn
         n = b - a
         if progress is not None:
             progress(n)
         yield log
+        del log
 
 
 def simulate_truth(cfg, scenario: Scenario, seed: int, start: int, stop: int, *, backend="native",
@@ -118,7 +120,7 @@ def simulate_to_file(path, cfg, scenario: Scenario, episodes: int, progress=None
     n_coll = 0
     n_ep = 0
     peak_force = 0.0
-    meta = None
+    n_steps = sample_time = None
     with LogWriter(path) as w:
         for log in simulate(cfg, scenario, episodes, progress=progress, **kw):
             w.append(log)
@@ -126,9 +128,10 @@ def simulate_to_file(path, cfg, scenario: Scenario, episodes: int, progress=None
             n_coll += int(np.sum(np.any(tr.in_collision, axis=1)))
             n_ep += log.n_episodes
             peak_force = max(peak_force, float(np.max(np.linalg.norm(tr.contact_force, axis=-1))))
-            meta = log
-    return {"out": str(path), "episodes": n_ep, "steps_per_episode": meta.n_steps,
-            "sample_time_s": float(meta.time[0, 1] - meta.time[0, 0]),
+            n_steps, sample_time = log.n_steps, float(log.time[0, 1] - log.time[0, 0])
+            del log, tr   # not held while the next chunk is simulated
+    return {"out": str(path), "episodes": n_ep, "steps_per_episode": n_steps,
+            "sample_time_s": sample_time,
             "episodes_with_collision": n_coll, "peak_contact_force_N": peak_force,
             "scenario": scenario.family, "backend": kw.get("backend", "native"), "seed": kw.get("seed", 0)}
 
