@@ -86,22 +86,29 @@ def simulate(cfg, scenario: Scenario, episodes: int, *, backend: str = "native",
         batch = sample_episodes(scenario, cfg, seed, a, b)
         rec = be.run(batch, T)
         log = to_flightlog(rec, batch, cfg, settings, sp, episode_keys(seed, a, b), gen, pad_to=chunk)
+        del rec   # streaming memory: no chunk's recording or log outlives its turn
         n = b - a
         if progress is not None:
             progress(n)
         yield log
+        del log
 
 
 def simulate_truth(cfg, scenario: Scenario, seed: int, start: int, stop: int, *, backend="native",
-                   settings: SimSettings = SimSettings(), backend_obj=None, pad_to: int | None = None):
+                   settings: SimSettings = SimSettings(), backend_obj=None, pad_to: int | None = None,
+                   pipeline: bool = True):
     """Episodes [start, stop) of the stream ``seed`` without the sensor models:
     ``(time (T,), Truth, TrueSignals)`` (numpy).  Re-run the sensors on the recorded
     truth with ``cio_jax.sim.core.episode_sensors`` (keys ``episode_keys(seed, start,
     stop)``), as ``simulate`` does: same seed, same episodes, same readings.
-    ``backend_obj``: a backend made by ``make_backend`` to reuse (its model pool)."""
+    ``backend_obj``: a backend made by ``make_backend`` to reuse (its model pool).
+    ``pipeline`` (native): overlap two groups' physics and control on two threads
+    (``NativeBackend.run``).  The controller is then jitted at another batch size, so
+    the two modes agree to rounding, not bit for bit: a sweep keeps the default."""
     be = backend_obj or make_backend(backend, cfg, scenario, settings, stop - start)
     batch = sample_episodes(scenario, cfg, seed, start, stop)
-    rec = be.run(batch, n_steps_for(scenario, settings))
+    kw = {} if pipeline or getattr(be, "name", "") != "native" else {"pipeline": False}
+    rec = be.run(batch, n_steps_for(scenario, settings), **kw)
     truth = recording_truth(rec, batch, pad_to)
     return rec.time, truth, true_signals(rec, batch, truth)
 
@@ -113,7 +120,7 @@ def simulate_to_file(path, cfg, scenario: Scenario, episodes: int, progress=None
     n_coll = 0
     n_ep = 0
     peak_force = 0.0
-    meta = None
+    n_steps = sample_time = None
     with LogWriter(path) as w:
         for log in simulate(cfg, scenario, episodes, progress=progress, **kw):
             w.append(log)
@@ -121,9 +128,10 @@ def simulate_to_file(path, cfg, scenario: Scenario, episodes: int, progress=None
             n_coll += int(np.sum(np.any(tr.in_collision, axis=1)))
             n_ep += log.n_episodes
             peak_force = max(peak_force, float(np.max(np.linalg.norm(tr.contact_force, axis=-1))))
-            meta = log
-    return {"out": str(path), "episodes": n_ep, "steps_per_episode": meta.n_steps,
-            "sample_time_s": float(meta.time[0, 1] - meta.time[0, 0]),
+            n_steps, sample_time = log.n_steps, float(log.time[0, 1] - log.time[0, 0])
+            del log, tr   # not held while the next chunk is simulated
+    return {"out": str(path), "episodes": n_ep, "steps_per_episode": n_steps,
+            "sample_time_s": sample_time,
             "episodes_with_collision": n_coll, "peak_contact_force_N": peak_force,
             "scenario": scenario.family, "backend": kw.get("backend", "native"), "seed": kw.get("seed", 0)}
 
