@@ -844,8 +844,8 @@ from cio_jax.files import atomic_path
 def stuck(args):
     with atomic_path("out.txt") as tmp:
         tmp.write_text("half")
-        print("writing", flush=True)
-        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})  # this thread never sees it:
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})  # this thread never sees it (blocked
+        print("writing", flush=True)                                 # before the test may send it):
         ctypes.CDLL(None).pause()                                     # as if inside a long native call
 
 def parser():
