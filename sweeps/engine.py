@@ -27,6 +27,7 @@ import functools
 import hashlib
 import math
 import os
+import threading
 import time
 from typing import Any, NamedTuple
 
@@ -179,15 +180,19 @@ class _Context:
         return self.backends[k]
 
 
-_CONTEXTS: dict[str, _Context] = {}
+_CONTEXTS = threading.local()
 
 
 def _context(spec: SweepSpec) -> _Context:
+    """The calling thread's context.  Per thread, not per process: a backend's MuJoCo
+    model pool and MjData are written by every rollout, so two threads of one process
+    (a Dask worker with several threads, an in-process LocalCluster) sharing one would
+    race inside MuJoCo (it segfaulted)."""
     d = spec.digest()
-    if d not in _CONTEXTS:
-        _CONTEXTS.clear()
-        _CONTEXTS[d] = _Context(spec)
-    return _CONTEXTS[d]
+    ctxs = getattr(_CONTEXTS, "by_digest", None)
+    if ctxs is None or d not in ctxs:
+        _CONTEXTS.by_digest = ctxs = {d: _Context(spec)}
+    return ctxs[d]
 
 
 def load_episodes(spec: SweepSpec, plan: Plan, unit: Unit, episodes_dir=None):
