@@ -14,6 +14,7 @@ from cio_jax.navigation.run import navigate
 from cio_jax.pipeline.detect import default_settings, run_estimators
 from cio_jax.pipeline.evaluate import events_from_truth, initial_state
 from cio_jax.detection import inputs_from_log
+from cio_jax.sensors.models import SensorParams, apply_sensors
 from cio_jax.sim.scenarios import Scenario
 from cio_jax.sim.scenarios.mazes import sample_mazes
 
@@ -28,11 +29,39 @@ def cfg():
     return default()
 
 
-def test_online_equals_offline_step_by_step(cfg):
+@pytest.fixture(scope="module")
+def cio_run(cfg):
+    """4 s of two tunnel episodes with CIO in the loop and the default sensors
+    (integrating IMU, Mahony AHRS online)."""
     sc = Scenario("tunnel")
     batch, lays = sample_mazes(sc, 1, 2, cfg)
     config = LoopConfig(estimator="cio")
-    res = ClosedLoop(cfg, sc, config).run(batch, lays, 4.0, seed=1)
+    return ClosedLoop(cfg, sc, config).run(batch, lays, 4.0, seed=1), config
+
+
+def test_online_sensors_equal_offline_sensor_models(cio_run):
+    """The loop's readings are ``sensors.apply_sensors`` (integrating IMU, Mahony AHRS,
+    encoders, rotor speed) on the loop's own truth with the same key."""
+    res, config = cio_run
+    r = res.records
+    spec = config.sim.sensors
+    assert spec.sampling == "integrate" and spec.ahrs_model == "mahony"
+    key = jax.random.fold_in(jax.random.PRNGKey(1), 1)
+    so = apply_sensors(key, spec, SensorParams.default(), jnp.asarray(res.sample_time), jnp.asarray(r.accel_point),
+                       jnp.asarray(r.gyro_point), jnp.asarray(r.wheel_angle), jnp.asarray(r.rotor_true),
+                       quat=jnp.asarray(r.quat_true), velocity_world=jnp.asarray(r.vel_true),
+                       counts_per_rev=spec.counts_per_rev)
+    np.testing.assert_allclose(r.reading.accel, np.asarray(so.accel), atol=TOL_OBS, rtol=0)
+    np.testing.assert_allclose(r.reading.gyro, np.asarray(so.gyro), atol=TOL_OBS, rtol=0)
+    np.testing.assert_array_equal(r.reading.counts, np.asarray(so.encoder_counts))
+    np.testing.assert_allclose(r.reading.rotor_speed, np.asarray(so.rotor_speed), atol=TOL_OBS, rtol=0)
+    np.testing.assert_allclose(r.reading.attitude, np.asarray(so.attitude), atol=TOL_OBS, rtol=0)
+    # the IMU really integrates: interval means differ from the point values
+    assert np.max(np.abs(r.reading.accel - r.accel_point)) > 0.05
+
+
+def test_online_equals_offline_step_by_step(cfg, cio_run):
+    res, config = cio_run
     r = res.records
     assert r.in_event.any(), "the run should contain detected collisions"
     log = to_flightlog(res, cfg, config)

@@ -115,6 +115,35 @@ def test_flying_side_and_front_collisions():
     assert int(s.vphase) == DESCEND and float(ref.velocity[2]) < 0
 
 
+def test_long_event_is_acted_on_again_and_front_turn_stays_on_the_grid():
+    """A touchdown event that goes on into the wall ahead (the detector never
+    re-triggers while pressed on it): after ``reassert`` s the current normal counts."""
+    a = math.radians(25)
+    p = planner_params(cone_half_angle_deg=25, goal_dir=(1.0, 1.0), speed=1.0, touchdown_period=1e9, reassert=0.5)
+    init, step = make_planner()
+    s = init(jnp.array([1.0, 0.0]), 0.0, 1.0, p)
+    est = lambda t: Estimates(jnp.asarray(t), jnp.zeros(3), jnp.asarray(0.0))  # noqa: E731
+    # onset on the floor at t = 1
+    s, ref = step(s, est(1.0), Events(jnp.asarray(True), jnp.array([0.0, 0.0, 1.0]), jnp.asarray(True)), p)
+    assert int(s.vphase) == CLIMB and int(s.n_walls) == 0
+    # the same event, now pushing on the wall ahead (normal -x, 30 deg off): nothing before 0.5 s ...
+    n = jnp.array([-math.cos(math.radians(30)), -math.sin(math.radians(30)), 0.0])
+    s, ref = step(s, est(1.4), Events(jnp.asarray(False), n, jnp.asarray(True)), p)
+    np.testing.assert_allclose(s.forward, [1, 0], atol=TOL)
+    # ... then a front collision: f turns exactly 90 deg (to +y, the goal side), not to the
+    # tangent of the 30-deg-off normal
+    s, ref = step(s, est(1.5), Events(jnp.asarray(False), n, jnp.asarray(True)), p)
+    assert int(s.n_front) == 1
+    np.testing.assert_allclose(s.forward, [0, 1], atol=TOL)
+    # acting on the same normal again changes nothing
+    s2, ref2 = step(s, est(2.0), Events(jnp.asarray(False), n, jnp.asarray(True)), p)
+    np.testing.assert_allclose(s2.forward, s.forward, atol=TOL)
+    np.testing.assert_allclose(ref2.velocity[:2], ref.velocity[:2], atol=TOL)
+    # without the event going on, no re-trigger
+    s3, _ = step(s, est(3.0), Events(jnp.asarray(False), n, jnp.asarray(False)), p)
+    assert int(s3.n_walls) == int(s.n_walls)
+
+
 def test_rolling_back_turn_go():
     p = planner_params(roll_speed=0.5, backup_speed=0.3, backup_time=1.0, goal_dir=(0.0, 1.0))
     init, step = make_planner(PlannerConfig("rolling"))

@@ -47,7 +47,7 @@ import mujoco
 import numpy as np
 from mujoco import rollout
 
-from cio_jax.ekf import EkfConfig, EkfInputs, EkfParams, default_params, make_ekf
+from cio_jax.ekf import EkfConfig, EkfInputs, EkfParams, default_params, imu_only, make_ekf
 from cio_jax.ekf._model import quat_from_rpy, rot_from_rpy
 from cio_jax.errors import ConfigError
 from cio_jax.model.dynamics import quat_to_rot
@@ -59,12 +59,16 @@ from cio_jax.navigation.planner import (
 from cio_jax.observers import ObserverSample
 from cio_jax.pipeline.detect import EstimatorConfig, EstimatorSettings, default_settings, make_estimator
 from cio_jax.pipeline.evaluate import initial_state
-from cio_jax.sensors.models import SensorParams, SensorSpec, apply_sensors
+from cio_jax.sensors._ahrs import mahony_step
+from cio_jax.sensors.models import SensorParams, SensorSpec, apply_sensors, interval_mean_imu
 from cio_jax.sim import controller as ctl
 from cio_jax.sim.core import SENSOR_DIM, SimSettings, _truth_arrays
 from cio_jax.sim.native import apply_episode, initial_qpos, obstacle_body_ids, obstacle_geom_ids, tyre_geom_ids
 
 ESTIMATORS = ("truth", "cio", "imu", "frozen")
+#: rolling: no wheel-odometry update within this long after a detector event (the
+#: causal half of ``ekf.wheel_speed``'s guard; the filter's innovation gate does the rest)
+WHEEL_GUARD_S = 0.05
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,14 +79,12 @@ class LoopConfig:
     ekf: EkfConfig = EkfConfig(contact="normal", use_attitude=True, store_cov=False, motion="rigid")
     detection: EstimatorConfig = EstimatorConfig()
     planner: PlannerConfig = PlannerConfig()
-    # the loop draws its noise up front: point-sampled IMU noise sequences and the AHRS
-    # "noise" model (the Mahony filter of sensors/ runs offline on whole logs; docs/navigation.md)
-    sim: SimSettings = SimSettings(sensors=SensorSpec(ahrs=True, sampling="point", ahrs_model="noise"))
-    imu_sampling: str = "point"  # "point": the instant of the sample (as sim.native); "integrate": interval means
+    # the sensor models (SensorSpec): the defaults are the simulator's, an integrating IMU
+    # (interval means) and the Mahony AHRS run online on the noisy IMU; "point" sampling and
+    # the "noise" AHRS (truth + white rotation) are options (SENSORS_POINT)
+    sim: SimSettings = SimSettings()
 
     def __post_init__(self):
-        if self.imu_sampling not in ("integrate", "point"):
-            raise ConfigError(f"LoopConfig.imu_sampling: expected 'integrate' or 'point', got {self.imu_sampling!r}")
         if self.estimator not in ESTIMATORS:
             raise ConfigError(f"--estimator: expected one of {', '.join(ESTIMATORS)}, got {self.estimator!r}")
         if not self.sim.sensors.ahrs and self.ekf.use_attitude:
@@ -91,7 +93,7 @@ class LoopConfig:
 
     @property
     def ekf_used(self) -> EkfConfig:
-        return self.ekf._replace(contact="none") if self.estimator == "imu" else self.ekf
+        return imu_only(self.ekf) if self.estimator == "imu" else self.ekf
 
 
 class LoopParams(NamedTuple):
@@ -128,8 +130,13 @@ class Noise(NamedTuple):
     accel: jnp.ndarray   # (3,) bias + white
     gyro: jnp.ndarray    # (3,)
     rotor: jnp.ndarray   # (n,)
-    ahrs: jnp.ndarray    # (3,) small rotation vector
+    ahrs: jnp.ndarray    # (3,) small rotation vector ("noise" AHRS)
     enc_offset: jnp.ndarray  # (2,) code-wheel phase in counts, constant per episode
+    heading: jnp.ndarray  # () heading-reference error [rad] (Mahony AHRS: white + per-episode offset)
+
+
+#: the previous loop sensors: point-sampled IMU, truth + white-noise AHRS
+SENSORS_POINT = SensorSpec(ahrs=True, sampling="point", ahrs_model="noise")
 
 
 class Reading(NamedTuple):
@@ -144,6 +151,10 @@ class Carry(NamedTuple):
     est: object          # EstimatorState (observers + detector)
     c_prev: jnp.ndarray  # (2,) previous encoder counts
     ekf: object          # EkfState
+    ahrs_q: jnp.ndarray  # (4,) Mahony AHRS attitude
+    ahrs_b: jnp.ndarray  # (3,) its gyro-bias estimate
+    prev_q: jnp.ndarray  # (4,) true attitude at the previous sample (interval-mean IMU)
+    prev_vw: jnp.ndarray  # (3,) true world velocity at the previous sample
     in_event: jnp.ndarray  # detector in-event at the previous sample
     normal: jnp.ndarray    # its normal (body)
     planner: object
@@ -151,6 +162,7 @@ class Carry(NamedTuple):
     coll_prev: jnp.ndarray  # truth in-collision at the previous sample
     frozen_v: jnp.ndarray   # (3,) world velocity held by the frozen estimator
     frozen_q: jnp.ndarray   # (4,) attitude held
+    since_event: jnp.ndarray  # () samples since the detector was last in an event (wheel guard)
 
 
 class Record(NamedTuple):
@@ -170,16 +182,38 @@ class Record(NamedTuple):
     x_ekf: jnp.ndarray        # (15,)
     reading: Reading
     vphase: jnp.ndarray
+    accel_point: jnp.ndarray  # (3,) true instantaneous specific force (MuJoCo's sensor)
+    gyro_point: jnp.ndarray   # (3,)
+    wheel_angle: jnp.ndarray  # (2,) true wheel angles
+    rotor_true: jnp.ndarray   # (n,) true rotor speed
 
 
 def _counts_dtype():
     return jnp.int64 if jax.config.jax_enable_x64 else jnp.int32
 
 
-def read_sensors(raw: Raw, noise: Noise, sp: SensorParams, cpr: int) -> Reading:
-    """The sensor models of ``sensors.apply_sensors`` for one sample (noise given)."""
-    accel = jnp.clip(raw.sens[0:3] + noise.accel, -sp.accel_range, sp.accel_range)
-    gyro = jnp.clip(raw.sens[3:6] + noise.gyro, -sp.gyro_range, sp.gyro_range)
+def true_imu(raw: Raw, prev_q, prev_vw, first, dt, sampling: str):
+    """True accelerometer / gyro signal of one sample: the instantaneous values
+    ("point") or, as ``sensors.apply_sensors`` does by default, the interval means
+    from the previous sample's truth (``interval_mean_imu``; the first sample: point)."""
+    a_pt, w_pt = raw.sens[0:3], raw.sens[3:6]
+    if sampling == "point":
+        return a_pt, w_pt
+    q = raw.qpos[3:7] / jnp.linalg.norm(raw.qpos[3:7])
+    vw = quat_to_rot(q) @ raw.qvel[:3]
+    quat = jnp.stack([prev_q, q])[None]
+    vel = jnp.stack([prev_vw, vw])[None]
+    a2, w2 = interval_mean_imu(dt, quat, vel, jnp.stack([a_pt, a_pt])[None], jnp.stack([w_pt, w_pt])[None])
+    return jnp.where(first, a_pt, a2[0, 1]), jnp.where(first, w_pt, w2[0, 1])
+
+
+def read_sensors(raw: Raw, noise: Noise, sp: SensorParams, cpr: int, imu=None) -> Reading:
+    """The sensor models of ``sensors.apply_sensors`` for one sample (noise given);
+    ``imu``: the true (accel, gyro) (default: point values).  The attitude is the
+    "noise" AHRS (the Mahony one is stepped by the loop)."""
+    a_true, w_true = imu if imu is not None else (raw.sens[0:3], raw.sens[3:6])
+    accel = jnp.clip(a_true + noise.accel, -sp.accel_range, sp.accel_range)
+    gyro = jnp.clip(w_true + noise.gyro, -sp.gyro_range, sp.gyro_range)
     counts = jnp.floor(raw.sens[6:8] * (cpr / (2 * jnp.pi)) + noise.enc_offset).astype(_counts_dtype())
     n = jnp.maximum(raw.rotor + noise.rotor, 0.0)
     q = raw.qpos[3:7] / jnp.linalg.norm(raw.qpos[3:7])
@@ -205,13 +239,18 @@ def draw_noise(key, spec: SensorSpec, sp: SensorParams, dt: float, E: int, T: in
     offset = jax.random.uniform(ke, (E, 1, 2), dtype)
     rotor = jax.random.normal(kn, (E, T, n_rotors), dtype) * sp.rotor_speed_sigma
     ahrs = jax.random.normal(kq, (E, T, 3), dtype) * sp.ahrs_sigma
-    return Noise(so.accel, so.gyro, rotor, ahrs, jnp.broadcast_to(offset, (E, T, 2)))
+    kq2, kb = jax.random.split(kq)   # apply_sensors' Mahony heading reference
+    heading = (jax.random.normal(kq2, (E, T), dtype) * sp.ahrs_heading_sigma
+               + jax.random.normal(kb, (E, 1), dtype) * sp.ahrs_heading_bias0)
+    return Noise(so.accel, so.gyro, rotor, ahrs, jnp.broadcast_to(offset, (E, T, 2)), heading)
 
 
-def _episode_truth(raw: Raw):
+def _episode_truth(raw: Raw, flying: bool = True):
     """Truth at one sample (position, world velocity, quat, contact, world normal),
-    from ``sim.core``'s truth assembly (the same as in simulated logs)."""
-    tr = _truth_arrays(raw.qpos[None, None], raw.qvel[None, None], raw.sens[None, None], jnp.ones(1, bool))
+    from ``sim.core``'s truth assembly (the same as in simulated logs; rolling, floor
+    contact is not a collision)."""
+    tr = _truth_arrays(raw.qpos[None, None], raw.qvel[None, None], raw.sens[None, None],
+                       jnp.full(1, flying, bool))
     tr = jax.tree_util.tree_map(lambda a: a[0, 0], tr)
     R = quat_to_rot(tr["quat_unit"])
     return tr["position"], R @ tr["velocity"], tr["quat_unit"], tr["in_collision"], R @ tr["normal"], tr["velocity"]
@@ -239,25 +278,66 @@ def make_loop(config: LoopConfig, cfg):
     def settings_of(lp: LoopParams):
         return lp.detection._replace(observer=lp.detection.observer._replace(vehicle=lp.vehicle))
 
+    spec = config.sim.sensors
+    rolling = config.planner.mode == "rolling"
+    guard = max(0, int(round(WHEEL_GUARD_S / Ts)))
+
+    def readings(raw: Raw, noise: Noise, lp: LoopParams, c_prev_q, c_prev_vw, ahrs_q, ahrs_b, first):
+        """Sensor readings at one sample and the AHRS state after it."""
+        dtype = raw.sens.dtype
+        imu = true_imu(raw, c_prev_q, c_prev_vw, first, jnp.asarray(Ts, dtype), spec.sampling)
+        rd = read_sensors(raw, noise, lp.sensors, cpr, imu)
+        q_true = raw.qpos[3:7] / jnp.linalg.norm(raw.qpos[3:7])
+        if spec.ahrs and spec.ahrs_model == "mahony":
+            sp = lp.sensors
+            yaw_true = jnp.arctan2(2 * (q_true[0] * q_true[3] + q_true[1] * q_true[2]),
+                                   1 - 2 * (q_true[2] ** 2 + q_true[3] ** 2))
+            q_new, b_new = mahony_step(ahrs_q, ahrs_b, rd.accel, rd.gyro, yaw_true + noise.heading,
+                                       jnp.asarray(Ts, dtype), sp.ahrs_kp, sp.ahrs_ki, sp.ahrs_heading_gain)
+            # the output at the first sample is the start attitude (as mahony_ahrs)
+            q_new = jnp.where(first, q_true, q_new)
+            b_new = jnp.where(first, jnp.zeros(3, dtype), b_new)
+            rd = rd._replace(attitude=q_new * jnp.sign(q_new[0] + 1e-30))
+            ahrs_q, ahrs_b = q_new, b_new
+        return rd, ahrs_q, ahrs_b, q_true, quat_to_rot(q_true) @ raw.qvel[:3]
+
     def init(raw0: Raw, noise0: Noise, lp: LoopParams, pp: PlannerParams, forward, yaw, side, x0, P0) -> Carry:
-        rd = read_sensors(raw0, noise0, lp.sensors, cpr)
+        dtype = raw0.sens.dtype
+        q0 = raw0.qpos[3:7] / jnp.linalg.norm(raw0.qpos[3:7])
+        vw0 = quat_to_rot(q0) @ raw0.qvel[:3]
+        rd, aq, ab, _, _ = readings(raw0, noise0, lp, q0, vw0, q0, jnp.zeros(3, dtype), jnp.asarray(True))
         st = settings_of(lp)
         es = est.init(sample_of(rd, rd.counts, lp), st)
-        pos, v_w, q, coll, n_w, _ = _episode_truth(raw0)
-        dtype = rd.accel.dtype
-        return Carry(es, rd.counts, ekf_init(x0, P0), jnp.asarray(False), jnp.zeros(3, dtype),
-                     plan_init(forward, yaw, side, pp), raw0.rotor, jnp.asarray(False), v_w, q)
+        pos, v_w, q, coll, n_w, _ = _episode_truth(raw0, not rolling)
+        return Carry(es, rd.counts, ekf_init(x0, P0), aq, ab, q0, vw0, jnp.asarray(False), jnp.zeros(3, dtype),
+                     plan_init(forward, yaw, side, pp), raw0.rotor, jnp.asarray(False), v_w, q,
+                     jnp.zeros((), jnp.int32))
 
-    def step(c: Carry, raw: Raw, noise: Noise, lp: LoopParams, pp: PlannerParams, t, first):
-        rd = read_sensors(raw, noise, lp.sensors, cpr)
+    def step(c: Carry, raw: Raw, noise_all: Noise, lp: LoopParams, pp: PlannerParams, t, k):
+        first = k == 0
+        noise = jax.tree_util.tree_map(lambda a: a[k], noise_all)
+        rd, aq, ab, q_now, vw_now = readings(raw, noise, lp, c.prev_q, c.prev_vw, c.ahrs_q, c.ahrs_b, first)
         dtype = rd.accel.dtype
         st = settings_of(lp)
-        es, (o, d) = est.step(c.est, sample_of(rd, c.c_prev, lp), st)
+        smp = sample_of(rd, c.c_prev, lp)
+        if rolling:
+            smp = smp._replace(mode=jnp.ones((), jnp.int32))
+        es, (o, d) = est.step(c.est, smp, st)
+        extra = {}
+        # causal wheel guard: no wheel update within WHEEL_GUARD_S after a detector event
+        since = jnp.where(d.in_event, 0, jnp.minimum(c.since_event + 1, 10_000))
+        if config.ekf_used.wheel:
+            dth = (rd.counts - c.c_prev).astype(dtype) * (jnp.asarray(2.0 * math.pi / cpr, dtype))
+            v_wheel = lp.vehicle.wheel_radius * (jnp.mean(dth) / Ts + rd.gyro[1])
+            ok = (since > guard) & ~first
+            extra["wheel"] = jnp.where(ok, v_wheel, jnp.nan)
+        if config.ekf_used.ground:
+            extra["rolling"] = jnp.asarray(rolling)
         inp = EkfInputs(dt=jnp.where(first, 0.0, Ts).astype(dtype), gyro=rd.gyro, accel=rd.accel,
-                        attitude=rd.attitude, collision=c.in_event, normal=c.normal)
+                        attitude=rd.attitude, collision=c.in_event, normal=c.normal, **extra)
         ekf_state, eo = ekf_step(c.ekf, inp, lp.ekf)
         x = eo.x
-        pos, v_w, q_true, coll, n_w, _ = _episode_truth(raw)
+        pos, v_w, q_true, coll, n_w, _ = _episode_truth(raw, not rolling)
         R_est = rot_from_rpy(x[3:6])
         if estimator == "truth":
             v_est, q_est = v_w, q_true
@@ -272,14 +352,15 @@ def make_loop(config: LoopConfig, cfg):
                               1 - 2 * (q_est[2] ** 2 + q_est[3] ** 2))
         ps, ref = plan_step(c.planner, Estimates(t, v_est, yaw_est), Events(onset, n_plan, active), pp)
         n_cmd, _ = ctl.command(lp.vehicle, lp.gains, q_est, v_est, rd.gyro, ref.velocity, ref.yaw,
-                               jnp.zeros((), dtype))
+                               jnp.asarray(1.0 if rolling else 0.0, dtype))
         n_sub = ctl.motor_lag(lp.vehicle, c.rotor, n_cmd, jnp.asarray(Ts / S, dtype), S)
         ctrl = lp.vehicle.c_t * n_sub**2
         Rt = quat_to_rot(q_true)
         tilt = jnp.arccos(jnp.clip(Rt[2, 2], -1.0, 1.0))
         rec = Record(pos, v_w, v_est, ref.velocity, coll, n_w, onset, d.in_event, d.normal_hat, tilt, q_true, x, rd,
-                     ps.vphase)
-        nc = Carry(es, rd.counts, ekf_state, d.in_event, d.normal_hat, ps, n_sub[-1], coll, c.frozen_v, c.frozen_q)
+                     ps.vphase, raw.sens[0:3], raw.sens[3:6], raw.sens[6:8], raw.rotor)
+        nc = Carry(es, rd.counts, ekf_state, aq, ab, q_now, vw_now, d.in_event, d.normal_hat, ps, n_sub[-1], coll,
+                   c.frozen_v, c.frozen_q, since)
         return nc, ctrl, rec
 
     return init, step
@@ -369,25 +450,19 @@ class ClosedLoop:
         st_out = np.zeros((E, S, self._nstate))
         sd_out = np.zeros((E, S, SENSOR_DIM))
         key = jax.random.fold_in(jax.random.PRNGKey(seed), 1)
+        # the noise sequences stay on the device; the step indexes them by k
         noise = draw_noise(key, config.sim.sensors, lp.sensors, Ts, E, T, cfg.n_rotors, np.dtype(dtype).name)
-        noise = jax.tree_util.tree_map(np.asarray, noise)
-
-        integrate = config.imu_sampling == "integrate"
 
         def sample(k):
             self._physics(models, state, ctrl, st_out, sd_out)
             before = st_out[:, -2] if S > 1 else state
-            sens = sd_out[:, -1].copy()
-            if integrate:
-                # an integrating IMU (anti-alias filter / delta-velocity output): the mean
-                # of the accelerometer and gyro over the sample interval
-                sens[:, 0:6] = sd_out[:, :, 0:6].mean(axis=1)
+            sens = sd_out[:, -1]
             raw = Raw(jnp.asarray(before[:, self._qpos], dtype), jnp.asarray(before[:, self._qvel], dtype),
                       jnp.asarray(sens, dtype), jnp.asarray(rotor, dtype))
             state[:] = st_out[:, -1]
             return raw
 
-        nk = lambda k: jax.tree_util.tree_map(lambda a: jnp.asarray(a[:, k]), noise)  # noqa: E731
+        nk = lambda k: jax.tree_util.tree_map(lambda a: a[:, k], noise)  # noqa: E731
         if pp is None:
             pp = planner_params()
         goal = np.stack([lay.goal_dir for lay in layouts])
@@ -407,8 +482,8 @@ class ClosedLoop:
         k_run = T
         check_every = max(1, int(round(1.0 / Ts)))
         for k in range(T):
-            carry, c, rec = self._step(carry, raw, nk(k), lp, pp_b, jnp.asarray(t_axis[k], dtype),
-                                       jnp.asarray(k == 0))
+            carry, c, rec = self._step(carry, raw, noise, lp, pp_b, jnp.asarray(t_axis[k], dtype),
+                                       jnp.asarray(k, jnp.int32))
             ctrl = np.asarray(c, np.float64)
             rotor = np.asarray(carry.rotor, np.float64)
             recs.append(jax.tree_util.tree_map(np.asarray, rec))
@@ -426,6 +501,7 @@ class ClosedLoop:
 @functools.partial(jax.jit, static_argnames=("cpr",))
 def _first(raw, noise, sp, cpr):
     return jax.vmap(read_sensors, in_axes=(0, 0, None, None))(raw, noise, sp, cpr), jax.vmap(_episode_truth)(raw)
+    # (the initial state needs only position, attitude and velocity: the same flying or rolling)
 
 
 def to_flightlog(res: LoopResult, cfg, config: LoopConfig = LoopConfig()):
@@ -444,7 +520,8 @@ def to_flightlog(res: LoopResult, cfg, config: LoopConfig = LoopConfig()):
                   in_collision=r.in_collision.astype(bool), normal=body(r.normal_true))
     rd = r.reading
     return FlightLog(time=np.broadcast_to(res.time, (E, T)).copy(), accel=np.asarray(rd.accel, float),
-                     gyro=np.asarray(rd.gyro, float), mode=np.zeros((E, T), np.int8),
+                     gyro=np.asarray(rd.gyro, float),
+                     mode=np.full((E, T), 1 if config.planner.mode == "rolling" else 0, np.int8),
                      attitude=np.asarray(rd.attitude, float) if config.sim.sensors.ahrs else None,
                      encoder_counts=np.asarray(rd.counts).astype(np.int64),
                      counts_per_rev=config.sim.sensors.counts_per_rev,

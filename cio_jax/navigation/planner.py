@@ -24,8 +24,9 @@ Flying (``PlannerConfig.mode == "flying"``):
   start heading) and a reference direction d;
 * a wall collision (|N_h| ≥ ``wall_min``) with estimated normal N: if it is a *front*
   collision (the angle between −N_h and f below ``front_angle``) the forward axis
-  turns 90° to the wall tangent that points more along ``goal_dir`` (the paper's
-  "turn 90 deg and go along the wall"); then d = the projection of N_h onto the cone
+  turns by ±90°, to the side that points more along ``goal_dir`` (the paper's
+  "turn 90 deg and go along the wall"; ties: the wall tangent of the estimated
+  normal); then d = the projection of N_h onto the cone
   of half angle ``cone_half_angle`` about f (17): N_h itself when inside the cone,
   else the cone edge nearest to it.  (16), v_pre − 2 (v_pre·N)/(N·N) N, is
   ``reflect``; the flying planner uses (17), as the paper does after showing (16)'s
@@ -37,7 +38,12 @@ Flying (``PlannerConfig.mode == "flying"``):
   (``Events.active``), and a descent longer than ``descend_timeout`` climbs anyway —
   and a ceiling collision (N_z ≤ −``floor_min``) starts a descent;
 * collisions closer than ``refractory`` seconds to the previous one are ignored (one
-  physical impact gives one detector event, but a bounce can re-trigger).
+  physical impact gives one detector event, but a bounce can re-trigger);
+* a detector event that is still on ``reassert`` seconds after the last collision
+  acted on counts as a new collision with its current normal: a robot pressed
+  against a wall stays in one event and would otherwise never turn (an event that
+  began as a touchdown and went on into the wall ahead).  Acting twice on the same
+  normal changes nothing (the turn and the projection are idempotent).
 
 Rolling (``mode == "rolling"``): go straight along the reference heading at
 ``roll_speed``; on a wall collision (i) back up at ``backup_speed`` for
@@ -94,16 +100,17 @@ class PlannerParams(NamedTuple):
     backup_time: jnp.ndarray      # [s]
     turn_tolerance: jnp.ndarray   # [rad]
     turn_timeout: jnp.ndarray     # [s]
+    reassert: jnp.ndarray         # [s] a detector event that lasts this long is acted on again
 
 
 def planner_params(*, speed=0.8, cone_half_angle_deg=25.0, front_angle_deg=50.0, wall_min=0.7, floor_min=0.7,
                    touchdown_period=2.0, descend_speed=0.5, climb_speed=0.6, climb_time=0.8, descend_timeout=4.0,
                    refractory=0.3,
                    goal_dir=(1.0, 0.0), roll_speed=0.6, backup_speed=0.3, backup_time=1.0,
-                   turn_tolerance_deg=5.0, turn_timeout=4.0, dtype=None) -> PlannerParams:
+                   turn_tolerance_deg=5.0, turn_timeout=4.0, reassert=0.5, dtype=None) -> PlannerParams:
     """Defaults: 0.8 m/s, a 25° cone, a touchdown every 2 s (paper §3.2)."""
     for name, v in (("speed", speed), ("descend_speed", descend_speed), ("climb_speed", climb_speed),
-                    ("touchdown_period", touchdown_period), ("roll_speed", roll_speed)):
+                    ("touchdown_period", touchdown_period), ("roll_speed", roll_speed), ("reassert", reassert)):
         if not (isinstance(v, (int, float)) and v > 0):
             raise ConfigError(f"planner.{name}: expected a number > 0, got {v!r}")
     if not (0.0 < cone_half_angle_deg < 90.0):
@@ -118,7 +125,7 @@ def planner_params(*, speed=0.8, cone_half_angle_deg=25.0, front_angle_deg=50.0,
         touchdown_period=f(touchdown_period), descend_speed=f(descend_speed), climb_speed=f(climb_speed),
         climb_time=f(climb_time), descend_timeout=f(descend_timeout), refractory=f(refractory), goal_dir=f(g / jnp.linalg.norm(g)),
         roll_speed=f(roll_speed), backup_speed=f(backup_speed), backup_time=f(backup_time),
-        turn_tolerance=f(math.radians(turn_tolerance_deg)), turn_timeout=f(turn_timeout))
+        turn_tolerance=f(math.radians(turn_tolerance_deg)), turn_timeout=f(turn_timeout), reassert=f(reassert))
 
 
 class PlannerState(NamedTuple):
@@ -191,6 +198,17 @@ def _turn_towards(f, nh, goal):
     return jnp.where(s >= 0, t1, -t1)
 
 
+def _turn_90(f, nh, goal):
+    """The paper's front-collision turn: f rotated by ±90°, to the side that points
+    more along ``goal`` (ties: the side of the wall tangent ``_turn_towards``).  On
+    the grid of f whatever the error of the estimated normal (a corner hit's normal
+    can be 30° off)."""
+    cand = jnp.stack([-f[1], f[0]])
+    s = jnp.sum(cand * goal)
+    s = jnp.where(jnp.abs(s) > 1e-6, s, jnp.sum(cand * _turn_towards(f, nh, goal)))
+    return jnp.where(s >= 0, cand, -cand)
+
+
 def _wrap(a):
     return jnp.arctan2(jnp.sin(a), jnp.cos(a))
 
@@ -223,14 +241,16 @@ def make_planner(config: PlannerConfig = PlannerConfig()):
 
     def step_flying(s: PlannerState, est: Estimates, ev: Events, params: PlannerParams):
         t = est.time
-        ok = ev.onset & (t - s.t_coll >= params.refractory)
+        active = ev.onset if ev.active is None else ev.active
+        # an onset, or a detector event still going on ``reassert`` after the last
+        # collision acted on (pressed against a wall, the detector never re-triggers)
+        ok = (ev.onset | (active & (t - s.t_coll >= params.reassert))) & (t - s.t_coll >= params.refractory)
         fresh, nh = wall_event(s, ev._replace(onset=ok), params)
         front = fresh & (-jnp.sum(nh * s.forward) > jnp.cos(params.front_angle))
-        f_new = jnp.where(front, _turn_towards(s.forward, nh, params.goal_dir), s.forward)
+        f_new = jnp.where(front, _turn_90(s.forward, nh, params.goal_dir), s.forward)
         d_new = jnp.where(fresh, cone_project(nh, f_new, params.cone_half_angle), s.direction)
         nz = ev.normal[2]
         vp, tp, tt = s.vphase, s.t_phase, s.t_touch
-        active = ev.onset if ev.active is None else ev.active
         # a floor contact ends a descent whether or not it just began; a descent that
         # finds no floor within descend_timeout climbs anyway
         landed = (vp == DESCEND) & ((active & (nz >= params.floor_min)) | (t - tp >= params.descend_timeout))
@@ -254,12 +274,14 @@ def make_planner(config: PlannerConfig = PlannerConfig()):
 
     def step_rolling(s: PlannerState, est: Estimates, ev: Events, params: PlannerParams):
         t = est.time
-        ok = ev.onset & (t - s.t_coll >= params.refractory) & (s.vphase == GO)
+        active = ev.onset if ev.active is None else ev.active
+        ok = ((ev.onset | (active & (t - s.t_coll >= params.reassert))) & (t - s.t_coll >= params.refractory)
+              & (s.vphase == GO))
         fresh, nh = wall_event(s, ev._replace(onset=ok), params)
         h = jnp.stack([jnp.cos(s.heading), jnp.sin(s.heading)])
         front = fresh & (-jnp.sum(nh * h) > jnp.cos(params.front_angle))
         refl = reflect(h, nh)                                              # (16)
-        turn90 = _turn_towards(h, nh, params.goal_dir)
+        turn90 = _turn_90(h, nh, params.goal_dir)
         target = jnp.where(front, turn90, refl)
         heading_new = jnp.where(fresh, jnp.arctan2(target[1], target[0]), s.heading)
         vp, tp = s.vphase, s.t_phase

@@ -33,23 +33,29 @@ def _wrap(a):
     return jnp.mod(a + jnp.pi, 2.0 * jnp.pi) - jnp.pi
 
 
+def mahony_step(q, b, a, w, yref, dt, kp, ki, k_heading):
+    """One Mahony update (the body of ``mahony_ahrs``'s scan, for online use): state
+    (q (4,), gyro-bias estimate b (3,)), IMU readings a, w (3,), heading reference
+    yref [rad] -> (q, b)."""
+    R = quat_to_rot(q)
+    v = R[2]                                          # Rᵀ e_z: third row of R
+    na = jnp.sqrt(jnp.sum(a * a))
+    gate = jnp.clip(1.0 - jnp.abs(na / GRAVITY - 1.0) / ACCEL_GATE, 0.0, 1.0)
+    e_a = gate * jnp.cross(a / jnp.maximum(na, 1e-9), v)
+    e_h = _wrap(yref - yaw_from_quat(q)) * v
+    b = b + ki * (e_a + e_h) * dt
+    q = quat_mul(q, quat_from_axis_angle((w + b + kp * e_a + k_heading * e_h) * dt))
+    q = q / jnp.sqrt(jnp.sum(q * q))
+    return q, b
+
+
 def mahony_ahrs(accel, gyro, dt, q0, yaw_ref, kp, ki, k_heading):
     """Attitude (E, T, 4) (w, x, y, z) from IMU readings (E, T, 3), initial attitude
     q0 (E, 4), heading reference yaw_ref (E, T) [rad]; gains [1/s] (arrays, traced)."""
 
     def episode(a_e, w_e, q_start, yref_e):
         def step(carry, x):
-            q, b = carry
-            a, w, yref = x
-            R = quat_to_rot(q)
-            v = R[2]                                          # Rᵀ e_z: third row of R
-            na = jnp.sqrt(jnp.sum(a * a))
-            gate = jnp.clip(1.0 - jnp.abs(na / GRAVITY - 1.0) / ACCEL_GATE, 0.0, 1.0)
-            e_a = gate * jnp.cross(a / jnp.maximum(na, 1e-9), v)
-            e_h = _wrap(yref - yaw_from_quat(q)) * v
-            b = b + ki * (e_a + e_h) * dt
-            q = quat_mul(q, quat_from_axis_angle((w + b + kp * e_a + k_heading * e_h) * dt))
-            q = q / jnp.sqrt(jnp.sum(q * q))
+            q, b = mahony_step(*carry, *x, dt, kp, ki, k_heading)
             return (q, b), q
 
         # the output at sample 0 is the start attitude; later ones after each update
