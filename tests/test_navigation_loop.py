@@ -8,13 +8,14 @@ import pytest
 
 from cio_jax.ekf import EkfConfig, default_params, run_batch, make_inputs
 from cio_jax.model import default
-from cio_jax.navigation.closed_loop import ClosedLoop, LoopConfig, to_flightlog
+from cio_jax.navigation.closed_loop import LOOP_SENSORS, ClosedLoop, LoopConfig, to_flightlog
 from cio_jax.navigation.outcomes import Limits, episode_outcomes, summary
 from cio_jax.navigation.run import navigate
 from cio_jax.pipeline.detect import default_settings, run_estimators
 from cio_jax.pipeline.evaluate import events_from_truth, initial_state
 from cio_jax.detection import inputs_from_log
-from cio_jax.sensors.models import SensorParams, apply_sensors
+from cio_jax.sensors.models import SensorParams, SensorSpec, apply_sensors
+from cio_jax.sim import SimSettings
 from cio_jax.sim.scenarios import Scenario
 from cio_jax.sim.scenarios.mazes import sample_mazes
 
@@ -31,11 +32,11 @@ def cfg():
 
 @pytest.fixture(scope="module")
 def cio_run(cfg):
-    """4 s of two tunnel episodes with CIO in the loop and the default sensors
-    (integrating IMU, Mahony AHRS online)."""
+    """4 s of two tunnel episodes with CIO in the loop and the simulator's default
+    sensors (integrating IMU, Mahony AHRS stepped online)."""
     sc = Scenario("tunnel")
     batch, lays = sample_mazes(sc, 1, 2, cfg)
-    config = LoopConfig(estimator="cio")
+    config = LoopConfig(estimator="cio", sim=SimSettings(sensors=LOOP_SENSORS["mahony"]))
     return ClosedLoop(cfg, sc, config).run(batch, lays, 4.0, seed=1), config
 
 
@@ -45,7 +46,7 @@ def test_online_sensors_equal_offline_sensor_models(cio_run):
     res, config = cio_run
     r = res.records
     spec = config.sim.sensors
-    assert spec.sampling == "integrate" and spec.ahrs_model == "mahony"
+    assert spec == SensorSpec()   # the simulator's defaults
     key = jax.random.fold_in(jax.random.PRNGKey(1), 1)
     so = apply_sensors(key, spec, SensorParams.default(), jnp.asarray(res.sample_time), jnp.asarray(r.accel_point),
                        jnp.asarray(r.gyro_point), jnp.asarray(r.wheel_angle), jnp.asarray(r.rotor_true),
@@ -96,3 +97,22 @@ def test_crash_is_detected_and_ends_the_episode(cfg):
     # the run stopped early (every episode over), and errors count only until the crash
     assert len(res.time) < 1000
     assert np.all(o["active"].sum(1) == o["k_end"])
+
+
+def test_rolling_closed_loop_backs_up_turns_and_goes(cfg):
+    """Rolling mode in the loop (paper: back up, turn by (16), go; a front collision
+    turns 90 deg): on the floor the whole time, the first corner's wall ahead is hit,
+    the robot backs up, turns towards the goal and rolls up the second corridor."""
+    from cio_jax.navigation.planner import BACK, TURN
+
+    res, o, s = navigate(cfg, "paper", episodes=1, estimator="truth", time_limit=22.0, seed=0, mode="rolling")
+    r = res.records
+    assert s["mode"] == "rolling" and s["crash_rate"] == 0.0, s
+    z = r.position[0, :, 2]
+    assert np.all(np.abs(z - cfg.wheel_radius) < 0.05), (z.min(), z.max())   # never took off
+    ph = r.vphase[0]
+    assert (ph == BACK).any() and (ph == TURN).any()
+    k_back = int(np.argmax(ph == BACK))
+    assert r.position[0, k_back, 0] > 5.5        # the first hit is the corner's wall ahead (x ~ 6.7)
+    assert r.position[0, -1, 1] > 1.0            # then up the +y corridor
+    assert r.vel_ref[0, k_back, 0] < 0           # backing up along the old heading

@@ -26,9 +26,10 @@ def register(sub) -> None:
                    help="flying: bounce off walls, floor and ceiling with touchdowns every 2 s; rolling: start on "
                         "the floor, back up, turn by (16), go (front collision: turn 90 deg); CIO also fuses the "
                         "wheel odometry and the rolling ground constraint")
-    p.add_argument("--sensors", choices=("default", "point"), default="default",
-                   help="default: the simulator's sensor models (integrating IMU, Mahony AHRS on the noisy IMU, "
-                        "run online); point: point-sampled IMU and a truth + white-noise AHRS")
+    p.add_argument("--sensors", choices=("integrate", "point", "mahony"), default="integrate",
+                   help="integrate (default): integrating IMU (interval means) + an AHRS with white attitude noise; "
+                        "point: point-sampled IMU + the same AHRS; mahony: the simulator's defaults, integrating "
+                        "IMU + the Mahony AHRS run online on the noisy IMU (docs/navigation.md: it fails in the loop)")
     p.add_argument("--time-limit", type=positive_float, default=None, metavar="S",
                    help="seconds per episode (default: paper/random 90, tunnel 40)")
     p.add_argument("--max-tilt", type=positive_float, default=60.0, metavar="DEG", help="crash above this tilt")
@@ -45,14 +46,13 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from cio_jax import model
-    from cio_jax.cli._common import enable_x64
     import dataclasses
 
-    from cio_jax.navigation.closed_loop import SENSORS_POINT, LoopConfig
-    from cio_jax.navigation.outcomes import Limits
-    from cio_jax.navigation.planner import PlannerConfig, animate_episode, plot_errors, plot_trajectories
-    from cio_jax.navigation.planner import planner_params
+    from cio_jax import model
+    from cio_jax.cli._common import enable_x64
+    from cio_jax.navigation.closed_loop import LOOP_SENSORS, LoopConfig
+    from cio_jax.navigation.outcomes import Limits, animate_episode, plot_errors, plot_trajectories
+    from cio_jax.navigation.planner import PlannerConfig, planner_params
     from cio_jax.navigation.run import DEFAULT_TIME_LIMIT, navigate
 
     enable_x64()
@@ -63,8 +63,7 @@ def run(args) -> int:
     config = LoopConfig(estimator=args.estimator, planner=PlannerConfig(args.mode))
     if args.mode == "rolling":
         config = dataclasses.replace(config, ekf=config.ekf._replace(wheel=True, ground=True))
-    if args.sensors == "point":
-        config = dataclasses.replace(config, sim=dataclasses.replace(config.sim, sensors=SENSORS_POINT))
+    config = dataclasses.replace(config, sim=dataclasses.replace(config.sim, sensors=LOOP_SENSORS[args.sensors]))
     with progress(int(round(tl)), f"navigate {args.maze} ({args.estimator})", args, unit="s") as bar:
         res, out, s = navigate(cfg, args.maze, episodes=args.episodes, estimator=args.estimator, seed=args.seed,
                                time_limit=tl, limits=lim, planner=planner_params(speed=args.speed),
@@ -73,7 +72,7 @@ def run(args) -> int:
     s["speed_mps"] = args.speed
     if args.plot:
         tag = (f"{args.maze}_{args.estimator}_" + ("" if args.mode == "flying" else "rolling_")
-               + ("" if args.sensors == "default" else "point_") + ("" if args.speed == 0.8 else f"v{args.speed:g}_"))
+               + ("" if args.sensors == "integrate" else f"{args.sensors}_") + ("" if args.speed == 0.8 else f"v{args.speed:g}_"))
         paths = plot_trajectories({args.estimator: (res, out)}, args.plot, prefix=tag)
         paths += plot_errors({args.estimator: (res, out)}, args.plot, prefix=tag)
         if args.gif:

@@ -66,6 +66,12 @@ from cio_jax.sim.core import SENSOR_DIM, SimSettings, _truth_arrays
 from cio_jax.sim.native import apply_episode, initial_qpos, obstacle_body_ids, obstacle_geom_ids, tyre_geom_ids
 
 ESTIMATORS = ("truth", "cio", "imu", "frozen")
+#: the previous loop sensors: point-sampled IMU, truth + white-noise AHRS
+SENSORS_POINT = SensorSpec(ahrs=True, sampling="point", ahrs_model="noise")
+#: the loop's default: the simulator's integrating IMU, the white-noise AHRS
+SENSORS_INTEGRATE = SensorSpec(ahrs=True, sampling="integrate", ahrs_model="noise")
+#: ``cio navigate --sensors``: "mahony" is the simulator's default SensorSpec()
+LOOP_SENSORS = {"integrate": SENSORS_INTEGRATE, "point": SENSORS_POINT, "mahony": SensorSpec()}
 #: rolling: no wheel-odometry update within this long after a detector event (the
 #: causal half of ``ekf.wheel_speed``'s guard; the filter's innovation gate does the rest)
 WHEEL_GUARD_S = 0.05
@@ -79,10 +85,10 @@ class LoopConfig:
     ekf: EkfConfig = EkfConfig(contact="normal", use_attitude=True, store_cov=False, motion="rigid")
     detection: EstimatorConfig = EstimatorConfig()
     planner: PlannerConfig = PlannerConfig()
-    # the sensor models (SensorSpec): the defaults are the simulator's, an integrating IMU
-    # (interval means) and the Mahony AHRS run online on the noisy IMU; "point" sampling and
-    # the "noise" AHRS (truth + white rotation) are options (SENSORS_POINT)
-    sim: SimSettings = SimSettings()
+    # the sensor models (SensorSpec), run online: the simulator's integrating IMU (interval
+    # means) with the white-noise AHRS by default; LOOP_SENSORS has the point-sampled IMU
+    # and the simulator's full default (the Mahony AHRS stepped on the noisy IMU)
+    sim: SimSettings = SimSettings(sensors=SENSORS_INTEGRATE)
 
     def __post_init__(self):
         if self.estimator not in ESTIMATORS:
@@ -135,8 +141,6 @@ class Noise(NamedTuple):
     heading: jnp.ndarray  # () heading-reference error [rad] (Mahony AHRS: white + per-episode offset)
 
 
-#: the previous loop sensors: point-sampled IMU, truth + white-noise AHRS
-SENSORS_POINT = SensorSpec(ahrs=True, sampling="point", ahrs_model="noise")
 
 
 class Reading(NamedTuple):
