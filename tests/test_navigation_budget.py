@@ -75,5 +75,8 @@ def test_cli_navigate_json_and_bad_input(capsys, tmp_path):
     capsys.readouterr()
     assert main(["navigate", "--maze", "labyrinth"]) == 2   # usage errors: one line, exit 2 (docs/cli.md)
     assert main(["navigate", "--time-limit", "-3"]) == 2
+    assert main(["navigate", "--mode", "hover"]) == 2
+    assert main(["navigate", "--sensors", "lidar"]) == 2
     err = capsys.readouterr().err
-    assert "--maze" in err and "--time-limit" in err and "Traceback" not in err
+    assert "--maze" in err and "--time-limit" in err and "--mode" in err and "--sensors" in err
+    assert "Traceback" not in err
