@@ -10,7 +10,11 @@ Per control step k (T_s = ``substeps`` × physics step, 10 ms by default):
    models turn the true accelerometer / gyro / wheel angles / rotor speeds into
    readings — IMU white noise + bias random walk + saturation, quantised encoder
    counts, rotor-speed noise, an AHRS attitude — with the same noise model as
-   ``sensors.apply_sensors`` (the noise sequences are drawn up front by it);
+   ``sensors.apply_sensors`` (the noise sequences are drawn up front by it, same key
+   layout, and stay on the device).  ``LoopConfig.sim.sensors``: the integrating IMU
+   (``interval_mean_imu`` from the previous and current sample's truth: causal) by
+   default, or point sampling; the white-noise AHRS by default, or the Mahony AHRS
+   stepped online (``sensors._ahrs.mahony_step``) — ``LOOP_SENSORS``;
 3. the estimators, *the same step functions as offline*: ``pipeline.detect.
    make_estimator`` (observers + detector) and ``ekf.make_ekf``; the EKF gets the
    collision pseudo-measurement at k when the detector was in an event at k − 1,
@@ -21,6 +25,12 @@ Per control step k (T_s = ``substeps`` × physics step, 10 ms by default):
    (normals rotated to the world by the *estimated* attitude), then the flight
    controller (``sim.controller.command``) tracking its reference with the
    *estimated* velocity and attitude and the measured gyro; motor lag; thrusts.
+
+Rolling (``LoopConfig.planner.mode == "rolling"``): the controller's rolling mode, the
+observers' mode 1, and (with ``EkfConfig(wheel=True, ground=True)``, as ``navigate``
+sets for CIO) the wheel odometry from the encoders — none within ``WHEEL_GUARD_S``
+after a detector event — and the rolling ground constraint; floor contact is not a
+collision.
 
 Estimators: ``truth`` (the true state and true contacts: the upper bound), ``cio``
 (CIO EKF with detector events), ``imu`` (the same EKF without contact updates; the
