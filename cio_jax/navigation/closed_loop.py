@@ -214,7 +214,7 @@ def true_imu(raw: Raw, prev_q, prev_vw, first, dt, sampling: str):
     if sampling == "point":
         return a_pt, w_pt
     q = raw.qpos[3:7] / jnp.linalg.norm(raw.qpos[3:7])
-    vw = quat_to_rot(q) @ raw.qvel[:3]
+    vw = raw.qvel[:3]                      # a free joint's linear velocity is in the world frame
     quat = jnp.stack([prev_q, q])[None]
     vel = jnp.stack([prev_vw, vw])[None]
     a2, w2 = interval_mean_imu(dt, quat, vel, jnp.stack([a_pt, a_pt])[None], jnp.stack([w_pt, w_pt])[None])
@@ -313,12 +313,12 @@ def make_loop(config: LoopConfig, cfg):
             b_new = jnp.where(first, jnp.zeros(3, dtype), b_new)
             rd = rd._replace(attitude=q_new * jnp.sign(q_new[0] + 1e-30))
             ahrs_q, ahrs_b = q_new, b_new
-        return rd, ahrs_q, ahrs_b, q_true, quat_to_rot(q_true) @ raw.qvel[:3]
+        return rd, ahrs_q, ahrs_b, q_true, raw.qvel[:3]
 
     def init(raw0: Raw, noise0: Noise, lp: LoopParams, pp: PlannerParams, forward, yaw, side, x0, P0) -> Carry:
         dtype = raw0.sens.dtype
         q0 = raw0.qpos[3:7] / jnp.linalg.norm(raw0.qpos[3:7])
-        vw0 = quat_to_rot(q0) @ raw0.qvel[:3]
+        vw0 = raw0.qvel[:3]
         rd, aq, ab, _, _ = readings(raw0, noise0, lp, q0, vw0, q0, jnp.zeros(3, dtype), jnp.asarray(True))
         st = settings_of(lp)
         es = est.init(sample_of(rd, rd.counts, lp), st)
