@@ -8,12 +8,14 @@ import pytest
 
 from cio_jax.ekf import EkfConfig, default_params, run_batch, make_inputs
 from cio_jax.model import default
-from cio_jax.navigation.closed_loop import ClosedLoop, LoopConfig, to_flightlog
+from cio_jax.navigation.closed_loop import LOOP_SENSORS, ClosedLoop, LoopConfig, to_flightlog
 from cio_jax.navigation.outcomes import Limits, episode_outcomes, summary
 from cio_jax.navigation.run import navigate
 from cio_jax.pipeline.detect import default_settings, run_estimators
 from cio_jax.pipeline.evaluate import events_from_truth, initial_state
 from cio_jax.detection import inputs_from_log
+from cio_jax.sensors.models import SensorParams, SensorSpec, apply_sensors
+from cio_jax.sim import SimSettings
 from cio_jax.sim.scenarios import Scenario
 from cio_jax.sim.scenarios.mazes import sample_mazes
 
@@ -28,11 +30,39 @@ def cfg():
     return default()
 
 
-def test_online_equals_offline_step_by_step(cfg):
+@pytest.fixture(scope="module")
+def cio_run(cfg):
+    """4 s of two tunnel episodes with CIO in the loop and the simulator's default
+    sensors (integrating IMU, Mahony AHRS stepped online)."""
     sc = Scenario("tunnel")
     batch, lays = sample_mazes(sc, 1, 2, cfg)
-    config = LoopConfig(estimator="cio")
-    res = ClosedLoop(cfg, sc, config).run(batch, lays, 4.0, seed=1)
+    config = LoopConfig(estimator="cio", sim=SimSettings(sensors=LOOP_SENSORS["mahony"]))
+    return ClosedLoop(cfg, sc, config).run(batch, lays, 4.0, seed=1), config
+
+
+def test_online_sensors_equal_offline_sensor_models(cio_run):
+    """The loop's readings are ``sensors.apply_sensors`` (integrating IMU, Mahony AHRS,
+    encoders, rotor speed) on the loop's own truth with the same key."""
+    res, config = cio_run
+    r = res.records
+    spec = config.sim.sensors
+    assert spec == SensorSpec()   # the simulator's defaults
+    key = jax.random.fold_in(jax.random.PRNGKey(1), 1)
+    so = apply_sensors(key, spec, SensorParams.default(), jnp.asarray(res.sample_time), jnp.asarray(r.accel_point),
+                       jnp.asarray(r.gyro_point), jnp.asarray(r.wheel_angle), jnp.asarray(r.rotor_true),
+                       quat=jnp.asarray(r.quat_true), velocity_world=jnp.asarray(r.vel_true),
+                       counts_per_rev=spec.counts_per_rev)
+    np.testing.assert_allclose(r.reading.accel, np.asarray(so.accel), atol=TOL_OBS, rtol=0)
+    np.testing.assert_allclose(r.reading.gyro, np.asarray(so.gyro), atol=TOL_OBS, rtol=0)
+    np.testing.assert_array_equal(r.reading.counts, np.asarray(so.encoder_counts))
+    np.testing.assert_allclose(r.reading.rotor_speed, np.asarray(so.rotor_speed), atol=TOL_OBS, rtol=0)
+    np.testing.assert_allclose(r.reading.attitude, np.asarray(so.attitude), atol=TOL_OBS, rtol=0)
+    # the IMU really integrates: interval means differ from the point values
+    assert np.max(np.abs(r.reading.accel - r.accel_point)) > 0.05
+
+
+def test_online_equals_offline_step_by_step(cfg, cio_run):
+    res, config = cio_run
     r = res.records
     assert r.in_event.any(), "the run should contain detected collisions"
     log = to_flightlog(res, cfg, config)
@@ -67,3 +97,22 @@ def test_crash_is_detected_and_ends_the_episode(cfg):
     # the run stopped early (every episode over), and errors count only until the crash
     assert len(res.time) < 1000
     assert np.all(o["active"].sum(1) == o["k_end"])
+
+
+def test_rolling_closed_loop_backs_up_turns_and_goes(cfg):
+    """Rolling mode in the loop (paper: back up, turn by (16), go; a front collision
+    turns 90 deg): on the floor the whole time, the first corner's wall ahead is hit,
+    the robot backs up, turns towards the goal and rolls up the second corridor."""
+    from cio_jax.navigation.planner import BACK, TURN
+
+    res, o, s = navigate(cfg, "paper", episodes=1, estimator="truth", time_limit=22.0, seed=0, mode="rolling")
+    r = res.records
+    assert s["mode"] == "rolling" and s["crash_rate"] == 0.0, s
+    z = r.position[0, :, 2]
+    assert np.all(np.abs(z - cfg.wheel_radius) < 0.05), (z.min(), z.max())   # never took off
+    ph = r.vphase[0]
+    assert (ph == BACK).any() and (ph == TURN).any()
+    k_back = int(np.argmax(ph == BACK))
+    assert r.position[0, k_back, 0] > 5.5        # the first hit is the corner's wall ahead (x ~ 6.7)
+    assert r.position[0, -1, 1] > 1.0            # then up the +y corridor
+    assert r.vel_ref[0, k_back, 0] < 0           # backing up along the old heading

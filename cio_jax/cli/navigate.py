@@ -22,6 +22,14 @@ def register(sub) -> None:
     p.add_argument("--estimator", choices=("cio", "imu", "truth", "frozen"), default="cio",
                    help="cio: CIO EKF; imu: the same EKF without contact updates; truth: the true state (upper "
                         "bound); frozen: the initial state held (shows the loop uses the estimate)")
+    p.add_argument("--mode", choices=("flying", "rolling"), default="flying",
+                   help="flying: bounce off walls, floor and ceiling with touchdowns every 2 s; rolling: start on "
+                        "the floor, back up, turn by (16), go (front collision: turn 90 deg); CIO also fuses the "
+                        "wheel odometry and the rolling ground constraint")
+    p.add_argument("--sensors", choices=("integrate", "point", "mahony"), default="integrate",
+                   help="integrate (default): integrating IMU (interval means) + an AHRS with white attitude noise; "
+                        "point: point-sampled IMU + the same AHRS; mahony: the simulator's defaults, integrating "
+                        "IMU + the Mahony AHRS run online on the noisy IMU (docs/navigation.md: it fails in the loop)")
     p.add_argument("--time-limit", type=positive_float, default=None, metavar="S",
                    help="seconds per episode (default: paper/random 90, tunnel 40)")
     p.add_argument("--max-tilt", type=positive_upto(180.0, "degrees"), default=60.0, metavar="DEG", help="crash above this tilt")
@@ -40,9 +48,12 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    import dataclasses
+
     from cio_jax import model
+    from cio_jax.navigation.closed_loop import LOOP_SENSORS, LoopConfig
     from cio_jax.navigation.outcomes import Limits, animate_episode, plot_errors, plot_trajectories
-    from cio_jax.navigation.planner import planner_params
+    from cio_jax.navigation.planner import PlannerConfig, planner_params
     from cio_jax.navigation.run import DEFAULT_TIME_LIMIT, navigate
 
     if args.gif and not args.plot:
@@ -59,15 +70,20 @@ def run(args) -> int:
     check_budget(float(args.episodes) * steps * 8 * (9 + cfg.n_rotors + 64),
                  f"{args.episodes} episode(s) of {tl:g} s at {1 / res_dt:g} Hz", args, "--time-limit")
     t0 = time.perf_counter()
+    config = LoopConfig(estimator=args.estimator, planner=PlannerConfig(args.mode))
+    if args.mode == "rolling":
+        config = dataclasses.replace(config, ekf=config.ekf._replace(wheel=True, ground=True))
+    config = dataclasses.replace(config, sim=dataclasses.replace(config.sim, sensors=LOOP_SENSORS[args.sensors]))
     with progress(int(round(tl)), f"navigate {args.maze} ({args.estimator})", args, unit="s") as bar:
         res, out, s = navigate(cfg, args.maze, episodes=args.episodes, estimator=args.estimator, seed=args.seed,
                                time_limit=tl, limits=lim, planner=planner_params(speed=args.speed),
-                               progress=lambda k, T: bar.set(int(k * res_dt)))
+                               progress=lambda k, T: bar.set(int(k * res_dt)), mode=args.mode, config=config)
     s["wall_time_s"] = time.perf_counter() - t0
     s["speed_mps"] = args.speed
     s["float"] = str(getattr(res.records.vel_est, "dtype", "float64"))
     if args.plot:
-        tag = f"{args.maze}_{args.estimator}_" + ("" if args.speed == 0.8 else f"v{args.speed:g}_")
+        tag = (f"{args.maze}_{args.estimator}_" + ("" if args.mode == "flying" else "rolling_")
+               + ("" if args.sensors == "integrate" else f"{args.sensors}_") + ("" if args.speed == 0.8 else f"v{args.speed:g}_"))
         paths = plot_trajectories({args.estimator: (res, out)}, args.plot, prefix=tag)
         paths += plot_errors({args.estimator: (res, out)}, args.plot, prefix=tag)
         if args.gif:
