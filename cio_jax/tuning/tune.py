@@ -169,7 +169,7 @@ def data_from_log(log, *, events: str = "auto", when: str = "after", dtype=jnp.f
     else:
         a0 = np.where(np.isfinite(log.accel[:, 0]), log.accel[:, 0], 0.0)
         if att is not None and np.all(np.isfinite(att[:, 0])):
-            rpy = np.asarray(rpy_from_quat(jnp.asarray(att[:, 0], jnp.float64)))
+            rpy = np.array(rpy_from_quat(jnp.asarray(att[:, 0], jnp.float64)))  # writable: yaw is zeroed
             rpy[:, 2] = 0.0
         else:
             rpy = np.stack([np.arctan2(a0[:, 1], a0[:, 2]),
