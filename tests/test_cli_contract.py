@@ -199,6 +199,8 @@ CASES = [
     ("10", ["detect", "{d}/log.h5", "--episodes", "-1"], "--episodes"),
     ("10", ["sysid", "thrust", "{d}/log.h5", "--vehicle", "nope.toml"], "--vehicle"),
     ("10", ["evaluate", "{d}/log.h5", "--episodes", "5"], "--episodes: episode 5 out of range"),
+    ("10", ["tune", "{d}/log.h5", "--episodes", "5"], "--episodes: episode 5 out of range"),  # one syntax
+    ("6", ["tune", "{d}/log.h5", "--episodes", "3:3"], "--episodes"),
     ("10", ["simulate", "--episodes", "-1", "--out", "{d}/s.h5"], "--episodes"),
     # the subcommands added with tuning, navigation and the flight budget
     ("1", ["noise", "{d}/log.h5", "--static", "0:0.1", "--out", "{d}/log.h5"], ".json"),

@@ -19,7 +19,7 @@ import argparse
 import json
 import os
 
-from cio_jax.cli._options import add_precision, apply_precision, count, input_file, output_file, plot_dir, positive_float, probability, seed, text_file
+from cio_jax.cli._options import add_episodes, add_precision, apply_precision, count, input_file, output_file, plot_dir, positive_float, probability, seed, text_file
 from cio_jax.errors import CLIError
 
 
@@ -58,7 +58,8 @@ def register(subparsers) -> None:
                    help="collision source (as cio evaluate); auto without collision truth or encoders: none")
     p.add_argument("--ekf", action="append", default=[], metavar="KEY=VALUE",
                    help="any other static EkfConfig option (repeatable), e.g. --ekf gravity_coupling=true")
-    p.add_argument("--episodes", type=count(1), default=None, metavar="N", help="use the first N episodes")
+    add_episodes(p, "episodes of the log to tune on (then split into training / validation): N, A:B, A:, :B or "
+                    "i,j,k (default: all)")
     p.add_argument("--seed", type=seed, default=0, help="split and minibatch seed")
     add_precision(p, what="the filter and its gradients")
     p.add_argument("--out", metavar="tuned.yaml", type=output_file(".yaml", ".yml"), default=None,
@@ -106,14 +107,13 @@ def ekf_config(pairs, **fixed):
 def _run(args) -> int:
     import numpy as np
 
-    from cio_jax.cli._common import print_json
+    from cio_jax.cli._common import print_json, read_log_selected
     from cio_jax.cli._options import progress
 
     dtype = apply_precision(args)
     import jax.numpy as jnp
 
     from cio_jax.ekf import default_params, ros_yaml
-    from cio_jax.io import read_log
     from cio_jax.tuning import (
         NonFiniteLoss, Spec, auto_loss, data_from_log, data_hash, pad_time, evaluate_params, params_from_noise,
         plot_history,
@@ -124,8 +124,6 @@ def _run(args) -> int:
                         ("--patience", args.patience, 1), ("--segment", args.segment, 0)):
         if v < lo:
             raise CLIError(f"{flag}: expected an integer >= {lo}, got {v}")
-    if args.episodes is not None and args.episodes < 1:
-        raise CLIError(f"--episodes: expected an integer >= 1, got {args.episodes}")
     if not (np.isfinite(args.lr) and args.lr > 0):
         raise CLIError(f"--lr: expected a finite number > 0, got {args.lr}")
     if args.out and not args.out.endswith((".yaml", ".yml")):
@@ -138,9 +136,7 @@ def _run(args) -> int:
             if v and Path(v).resolve() == jp:
                 raise CLIError(f"--out: its provenance file {str(jp)!r} would overwrite the input {flag}; "
                                "choose another --out name")
-    log = read_log(args.log)
-    if args.episodes is not None:
-        log = log.episodes(slice(0, args.episodes))
+    log = read_log_selected(args.log, args.episodes)   # the shared selection syntax (docs/cli.md)
     use_att = {"auto": log.attitude is not None, "on": True, "off": False}[args.attitude]
     if use_att and log.attitude is None:
         raise CLIError("--attitude on: the log has no /imu/attitude")
@@ -211,7 +207,7 @@ def _run(args) -> int:
                 h.update(chunk)
         prov = provenance(res, data=None, source=os.path.abspath(args.log), data_sha256=h.hexdigest(),
                           metrics={"tuned": m_tuned, "default": m_def, "on": out["metrics_on"]})
-        prov["data"].update(n_episodes=data.n_episodes, n_steps=int(log.n_steps), episodes_option=args.episodes,
+        prov["data"].update(n_episodes=data.n_episodes, n_steps=int(log.n_steps), episodes_option=None if args.episodes is None else args.episodes.text,
                             events=args.events, arrays_sha256=data_hash(data))
         jpath = os.path.splitext(args.out)[0] + ".json"
         P0 = res.P0 if res.P0 is not None else np.asarray(data.P0[0])
