@@ -40,12 +40,25 @@ def compilation_cache_dir() -> str | None:
     return None if d.lower() in ("", "off", "none", "0") else d
 
 
+def _cache_subdir(d: str) -> str:
+    """One subdirectory per XLA configuration: an executable compiled under other
+    ``XLA_FLAGS`` (the workers' single-threaded Eigen) or another jaxlib must never be
+    loaded (reading one crashed the interpreter)."""
+    import hashlib
+
+    import jaxlib
+
+    key = f"{getattr(jaxlib, '__version__', '')} {os.environ.get('XLA_FLAGS', '')}"
+    return os.path.join(d, hashlib.sha256(key.encode()).hexdigest()[:12])
+
+
 def enable_compilation_cache() -> None:
     d = compilation_cache_dir()
     if d is None:
         return
     import jax
 
+    d = _cache_subdir(d)
     try:
         os.makedirs(d, exist_ok=True)
         jax.config.update("jax_compilation_cache_dir", d)
@@ -78,7 +91,8 @@ def _unit_task(spec, unit, episodes_dir):
 
 
 def run_inline(spec, units: Iterable, episodes_dir=None) -> Iterator[dict[str, Any]]:
-    enable_compilation_cache()
+    # no compilation cache here: it is a process-wide JAX setting, and this is the
+    # caller's process (a notebook, the test session); worker processes turn it on
     for u in units:
         yield _unit_task(spec, u, episodes_dir)
 
@@ -116,7 +130,8 @@ def run_processes(spec, units: list, workers: int, episodes_dir=None) -> Iterato
 
 def _dask_task(spec, unit, episodes_dir):
     os.environ.setdefault("MUJOCO_GL", "disable")
-    enable_compilation_cache()
+    # no compilation cache: a Dask worker may be the caller's own process (an in-process
+    # LocalCluster), and the cache is a process-wide JAX setting
     return _unit_task(spec, unit, episodes_dir)
 
 

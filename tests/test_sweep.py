@@ -196,7 +196,9 @@ def test_worker_processes_run_single_threaded_with_the_compilation_cache(tmp_pat
     assert "--xla_cpu_multi_thread_eigen=false" in s["XLA_FLAGS"] and "intra_op_parallelism_threads=1" in s["XLA_FLAGS"]
     assert s["OMP_NUM_THREADS"] == s["MKL_NUM_THREADS"] == s["OPENBLAS_NUM_THREADS"] == "1"
     assert s["CIO_SWEEP_SIM_THREADS"] == str(max(1, (os.cpu_count() or 1) // 2))
-    assert s["jax_cache_dir"] == str(tmp_path / "xla")
+    assert os.path.dirname(s["jax_cache_dir"]) == str(tmp_path / "xla")   # one subdirectory per XLA configuration
+    import jax
+    assert not jax.config.jax_compilation_cache_dir   # the caller's process never turns the cache on
 
 
 def test_static_axis_is_a_group_with_its_own_compile(tmp_path):

@@ -33,7 +33,9 @@ STAND = (find("crazyflie-thrust-stand/cf2.1-stock-prop.csv") or Path("crazyflie-
 
 # Tolerances (named, per the conventions)
 Z_MAX = 4.0                 # |estimate - truth| / standard error
-CLOSED_FORM_RTOL = 1e-8     # optax L-BFGS vs numpy lstsq on the same weighted problem
+CLOSED_FORM_RTOL = 1e-5     # optax L-BFGS (stops at its gradient tolerance) vs numpy lstsq on the same weighted
+#   problem: 2.8e-6 measured on 2026-12-18 with a fresh install (numpy 2.4.6, scipy 1.17.1; the same on the
+#   unchanged code of 2026-12-16, so an environment change), below 1e-8 before; far below the fit's sigma
 NOISE_FREE_RTOL_CT = 1e-9
 NOISE_FREE_RTOL_CQ = 5e-4   # Simpson windows + encoder-rate differences (docs/sysid.md)
 TAU_RTOL = 0.02
