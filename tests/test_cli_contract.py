@@ -832,6 +832,22 @@ def test_signals_mid_run_evaluate_sweep_navigate_tune(tmp_path):
     assert (tmp_path / "tuned.yaml").read_text() == "old yaml"
 
 
+
+def _run_as_cio(name: str, func: str) -> str:
+    """Program text: register ``func`` as the only subcommand ``name`` and run it through
+    ``cio_jax.cli.main`` (its signal handling and cleanup), as the subprocess tests need."""
+    return f'''
+def parser():
+    p = CioArgumentParser(prog="cio")
+    sub = p.add_subparsers(dest="command", parser_class=CioArgumentParser)
+    sub.add_parser("{name}").set_defaults(func={func})
+    return p
+
+cli.build_parser = parser
+sys.argv = ["cio", "{name}"]
+sys.exit(cli.main())
+'''
+
 def test_sigterm_while_stuck_in_native_code(tmp_path):
     """The main thread inside a native call that never returns to the interpreter (here
     pause(2); in practice a long XLA compile): the watchdog removes the temporary,
@@ -850,16 +866,7 @@ def stuck(args):
         print("writing", flush=True)                                 # before the test may send it):
         ctypes.CDLL(None).pause()                                     # as if inside a long native call
 
-def parser():
-    p = CioArgumentParser(prog="cio")
-    sub = p.add_subparsers(dest="command", parser_class=CioArgumentParser)
-    sub.add_parser("stuck").set_defaults(func=stuck)
-    return p
-
-cli.build_parser = parser
-sys.argv = ["cio", "stuck"]
-sys.exit(cli.main())
-'''
+''' + _run_as_cio("stuck", "stuck")
     p = subprocess.Popen([sys.executable, "-c", prog], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=_env(),
                          cwd=tmp_path)
     try:
@@ -905,16 +912,7 @@ def work(args):
         time.sleep(0.01)
     print("not interrupted")
 
-def parser():
-    p = CioArgumentParser(prog="cio")
-    sub = p.add_subparsers(dest="command", parser_class=CioArgumentParser)
-    sub.add_parser("gc").set_defaults(func=work)
-    return p
-
-cli.build_parser = parser
-sys.argv = ["cio", "gc"]
-sys.exit(cli.main())
-'''
+''' + _run_as_cio("gc", "work")
     r = subprocess.run([sys.executable, "-c", prog], capture_output=True, env=_env(), cwd=tmp_path, timeout=120)
     err = r.stderr.decode()
     assert r.returncode == 143, (r.stdout, err)
