@@ -42,8 +42,9 @@ def compilation_cache_dir() -> str | None:
 
 def _cache_subdir(d: str) -> str:
     """One subdirectory per XLA configuration: an executable compiled under other
-    ``XLA_FLAGS`` (the workers' single-threaded Eigen) or another jaxlib must never be
-    loaded (reading one crashed the interpreter)."""
+    ``XLA_FLAGS`` (the workers' single-threaded Eigen) or another jaxlib is never
+    loaded.  (A crash once blamed on such a load was the test process running out of
+    memory mappings: tests/conftest.py.)"""
     import hashlib
 
     import jaxlib

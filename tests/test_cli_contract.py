@@ -862,9 +862,10 @@ from cio_jax.files import atomic_path
 def stuck(args):
     with atomic_path("out.txt") as tmp:
         tmp.write_text("half")
+        pause = ctypes.CDLL(None).pause
         signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})  # this thread never sees it (blocked
         print("writing", flush=True)                                 # before the test may send it):
-        ctypes.CDLL(None).pause()                                     # as if inside a long native call
+        pause()                                                       # as if inside a long native call
 
 ''' + _run_as_cio("stuck", "stuck")
     p = subprocess.Popen([sys.executable, "-c", prog], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=_env(),
@@ -872,6 +873,11 @@ def stuck(args):
     try:
         assert p.stdout.readline().strip() == b"writing"
         assert len([x for x in tmp_path.iterdir() if x.name.endswith(".tmp")]) == 1
+        # Python runs a signal's handler in the main thread at its next bytecode,
+        # whatever that thread's signal mask: a SIGTERM that arrives before the main
+        # thread is inside pause() is handled at once (seen under load: exit after
+        # 5 ms, not the watchdog's grace).  Give it time to get there.
+        time.sleep(1.0)
         t0 = time.monotonic()
         p.send_signal(signal.SIGTERM)
         _, err = p.communicate(timeout=60)
