@@ -53,7 +53,7 @@ SLOW_FIRST = ("test_tuning.py", "test_ekf_rigid.py", "test_sweep.py", "test_navi
 
 def pytest_collection_modifyitems(config, items):
     rank = {name: i for i, name in enumerate(SLOW_FIRST)}
-    items.sort(key=lambda it: rank.get(os.path.basename(str(it.fspath)), len(rank)))  # stable: file order kept
+    items.sort(key=lambda it: rank.get(it.path.name, len(rank)))  # stable: file order kept
 
 
 def pytest_sessionfinish(session):

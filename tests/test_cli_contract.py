@@ -832,7 +832,6 @@ def test_signals_mid_run_evaluate_sweep_navigate_tune(tmp_path):
     assert (tmp_path / "tuned.yaml").read_text() == "old yaml"
 
 
-
 def _run_as_cio(name: str, func: str) -> str:
     """Program text: register ``func`` as the only subcommand ``name`` and run it through
     ``cio_jax.cli.main`` (its signal handling and cleanup), as the subprocess tests need."""
@@ -847,6 +846,7 @@ cli.build_parser = parser
 sys.argv = ["cio", "{name}"]
 sys.exit(cli.main())
 '''
+
 
 def test_sigterm_while_stuck_in_native_code(tmp_path):
     """The main thread inside a native call that never returns to the interpreter (here
