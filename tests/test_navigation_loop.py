@@ -74,8 +74,14 @@ def test_online_equals_offline_step_by_step(cfg, cio_run):
     coll, nrm = events_from_truth(np.asarray(out.in_event), np.asarray(out.normal_hat), "after")
     ekf_in = make_inputs(log.time, log.gyro, log.accel, log.attitude, coll, nrm)
     tr = log.truth
-    x0, P0 = initial_state(tr.position[:, 0], tr.quat[:, 0], tr.velocity[:, 0], log.gyro[:, 0], log.accel[:, 0])
-    eo = run_batch(config.ekf, default_params(), ekf_in, x0, P0)
+    # the loop's EKF: bias states with the IMU's specification as prior and random walk
+    assert config.ekf.bias
+    sp = SensorParams.default()
+    x0, P0 = initial_state(tr.position[:, 0], tr.quat[:, 0], tr.velocity[:, 0], log.gyro[:, 0], log.accel[:, 0],
+                           bias=True, accel_bias_std=float(sp.accel_bias0), gyro_bias_std=float(sp.gyro_bias0))
+    ekf_p = default_params(bias=True, accel_bias_rw=float(sp.accel_bias_rw), gyro_bias_rw=float(sp.gyro_bias_rw))
+    eo = run_batch(config.ekf, ekf_p, ekf_in, x0, P0)
+    assert r.x_ekf.shape[-1] == 21
     np.testing.assert_allclose(np.asarray(eo.x), r.x_ekf, atol=TOL_EKF, rtol=0)
     assert int(np.asarray(eo.contact.accepted).sum()) > 0
 
@@ -116,3 +122,32 @@ def test_rolling_closed_loop_backs_up_turns_and_goes(cfg):
     assert r.position[0, k_back, 0] > 5.5        # the first hit is the corner's wall ahead (x ~ 6.7)
     assert r.position[0, -1, 1] > 1.0            # then up the +y corridor
     assert r.vel_ref[0, k_back, 0] < 0           # backing up along the old heading
+
+
+def test_loop_ekf_bias_states_take_the_imu_specification(cfg):
+    """The loop's EKF has bias states by default, with the IMU's turn-on bias as prior σ
+    and its bias instability as random walk; ``bias=False`` is the 15-state filter."""
+    from cio_jax.ekf._filter import BACC, BGYR
+    from cio_jax.navigation.closed_loop import loop_initial_state, loop_params
+
+    config = LoopConfig()
+    assert config.ekf.bias and config.ekf_used.bias
+    sp = SensorParams.default()._replace(accel_bias0=jnp.asarray(0.03), gyro_bias0=jnp.asarray(2e-3),
+                                         accel_bias_rw=jnp.asarray(3e-4), gyro_bias_rw=jnp.asarray(4e-6))
+    lp = loop_params(cfg, config, sensors=sp)
+    Q = np.asarray(lp.ekf.Q)
+    assert Q.shape == (21, 21)
+    np.testing.assert_allclose(np.diag(Q)[BACC], 3e-4**2, rtol=1e-12)
+    np.testing.assert_allclose(np.diag(Q)[BGYR], 4e-6**2, rtol=1e-12)
+    z3 = np.zeros((1, 3))
+    q0 = np.array([[1.0, 0.0, 0.0, 0.0]])
+    x0, P0 = loop_initial_state(config, sp, z3, q0, z3, z3, np.array([[0.0, 0.0, 9.81]]))
+    assert x0.shape == (1, 21)
+    np.testing.assert_allclose(np.diag(np.asarray(P0[0]))[BACC], 0.03**2, rtol=1e-12)
+    np.testing.assert_allclose(np.diag(np.asarray(P0[0]))[BGYR], 2e-3**2, rtol=1e-12)
+    np.testing.assert_array_equal(np.asarray(x0[0, 15:]), 0.0)
+    # the IMU-only baseline keeps them; bias=False is the 15-state filter
+    assert LoopConfig(estimator="imu").ekf_used.bias
+    off = LoopConfig(ekf=config.ekf._replace(bias=False))
+    assert loop_params(cfg, off).ekf.Q.shape == (15, 15)
+    assert loop_initial_state(off, sp, z3, q0, z3, z3, np.array([[0.0, 0.0, 9.81]]))[0].shape == (1, 15)

@@ -30,6 +30,9 @@ def register(sub) -> None:
                    help="integrate (default): integrating IMU (interval means) + an AHRS with white attitude noise; "
                         "point: point-sampled IMU + the same AHRS; mahony: the simulator's defaults, integrating "
                         "IMU + the Mahony AHRS run online on the noisy IMU (docs/navigation.md: it fails in the loop)")
+    p.add_argument("--no-bias-states", dest="bias_states", action="store_false",
+                   help="run the EKF without its accelerometer/gyro bias states (on by default, with the IMU's "
+                        "specified turn-on bias as prior and its bias random walk: docs/navigation.md)")
     p.add_argument("--time-limit", type=positive_float, default=None, metavar="S",
                    help="seconds per episode (default: paper/random 90, tunnel 40)")
     p.add_argument("--max-tilt", type=positive_upto(180.0, "degrees"), default=60.0, metavar="DEG", help="crash above this tilt")
@@ -67,12 +70,13 @@ def run(args) -> int:
     steps = tl / res_dt
     # noise drawn up front (accel, gyro, AHRS, rotors) and the per-step records, float64:
     # refuse before XLA is asked for an array it cannot even describe (it aborts the process)
-    check_budget(float(args.episodes) * steps * 8 * (9 + cfg.n_rotors + 64),
+    check_budget(float(args.episodes) * steps * 8 * (9 + cfg.n_rotors + 70),
                  f"{args.episodes} episode(s) of {tl:g} s at {1 / res_dt:g} Hz", args, "--time-limit")
     t0 = time.perf_counter()
     config = LoopConfig(estimator=args.estimator, planner=PlannerConfig(args.mode))
     if args.mode == "rolling":
         config = dataclasses.replace(config, ekf=config.ekf._replace(wheel=True, ground=True))
+    config = dataclasses.replace(config, ekf=config.ekf._replace(bias=args.bias_states))
     config = dataclasses.replace(config, sim=dataclasses.replace(config.sim, sensors=LOOP_SENSORS[args.sensors]))
     with progress(int(round(tl)), f"navigate {args.maze} ({args.estimator})", args, unit="s") as bar:
         res, out, s = navigate(cfg, args.maze, episodes=args.episodes, estimator=args.estimator, seed=args.seed,
@@ -83,7 +87,7 @@ def run(args) -> int:
     s["float"] = str(getattr(res.records.vel_est, "dtype", "float64"))
     if args.plot:
         tag = (f"{args.maze}_{args.estimator}_" + ("" if args.mode == "flying" else "rolling_")
-               + ("" if args.sensors == "integrate" else f"{args.sensors}_") + ("" if args.speed == 0.8 else f"v{args.speed:g}_"))
+               + ("" if args.sensors == "integrate" else f"{args.sensors}_") + ("" if args.speed == 0.8 else f"v{args.speed:g}_") + ("" if args.bias_states else "nobias_"))
         paths = plot_trajectories({args.estimator: (res, out)}, args.plot, prefix=tag)
         paths += plot_errors({args.estimator: (res, out)}, args.plot, prefix=tag)
         if args.gif:

@@ -20,7 +20,11 @@ Per control step k (T_s = ``substeps`` × physics step, 10 ms by default):
    collision pseudo-measurement at k when the detector was in an event at k − 1,
    with that sample's normal (``pipeline.evaluate.events_from_truth(..., "after")``,
    the offline rule).  Its initial state is ``pipeline.evaluate.initial_state`` of
-   sample 0 — exactly what ``evaluate_log`` does offline (tested step by step);
+   sample 0 — exactly what ``evaluate_log`` does offline (tested step by step).  By
+   default it has accelerometer and gyro bias states (``EkfConfig(bias=True)``) whose
+   prior and random walk are the IMU's specification (``loop_params``,
+   ``loop_initial_state``): they halve the rise of the velocity error over a maze run
+   (docs/navigation.md);
 4. the planner (``navigation.planner``) on the estimates and detector onsets
    (normals rotated to the world by the *estimated* attitude), then the flight
    controller (``sim.controller.command``) tracking its reference with the
@@ -92,7 +96,9 @@ class LoopConfig:
     """Static choices of the closed loop (changing one recompiles)."""
 
     estimator: str = "cio"
-    ekf: EkfConfig = EkfConfig(contact="normal", use_attitude=True, store_cov=False, motion="rigid")
+    # bias states on (21 states): their prior and random walk come from the IMU's
+    # specification (``loop_params``, ``loop_initial_state``); docs/navigation.md
+    ekf: EkfConfig = EkfConfig(contact="normal", use_attitude=True, store_cov=False, motion="rigid", bias=True)
     detection: EstimatorConfig = EstimatorConfig()
     planner: PlannerConfig = PlannerConfig()
     # the sensor models (SensorSpec), run online: the simulator's integrating IMU (interval
@@ -124,11 +130,28 @@ class LoopParams(NamedTuple):
 
 def loop_params(cfg, config: LoopConfig, *, sensors: SensorParams | None = None, ekf: EkfParams | None = None,
                 threshold_on: float = 2.0) -> LoopParams:
+    """The loop's traced parameters.  The EKF's defaults are ``default_params``; with
+    bias states (``config.ekf.bias``, the default) their random walks are the IMU's own
+    (``sensors.accel_bias_rw``, ``gyro_bias_rw``): the filter is told the sensor's
+    specification, as a user would read it off the datasheet."""
     vp = cfg.params()
     dt = config.sim.sample_time
-    return LoopParams(vp, ctl.ControllerGains.default(), default_settings(vp, dt, threshold_on=threshold_on),
-                      ekf if ekf is not None else default_params(jnp.zeros(()).dtype),
-                      sensors if sensors is not None else SensorParams.default())
+    sp = sensors if sensors is not None else SensorParams.default()
+    if ekf is None:
+        kw = {}
+        if config.ekf.bias:
+            kw = dict(accel_bias_rw=float(sp.accel_bias_rw), gyro_bias_rw=float(sp.gyro_bias_rw))
+        ekf = default_params(jnp.zeros(()).dtype, bias=config.ekf.bias, **kw)
+    return LoopParams(vp, ctl.ControllerGains.default(), default_settings(vp, dt, threshold_on=threshold_on), ekf, sp)
+
+
+def loop_initial_state(config: LoopConfig, sensors: SensorParams, position, quat, velocity, gyro0, accel0, dtype=None):
+    """x0, P0 of the loop's EKF (``pipeline.evaluate.initial_state``): with bias states
+    their prior σ is the IMU's turn-on bias (``sensors.accel_bias0``, ``gyro_bias0``)."""
+    kw = {}
+    if config.ekf_used.bias:
+        kw = dict(bias=True, accel_bias_std=float(sensors.accel_bias0), gyro_bias_std=float(sensors.gyro_bias0))
+    return initial_state(position, quat, velocity, gyro0, accel0, dtype=dtype, **kw)
 
 
 class Raw(NamedTuple):
@@ -193,7 +216,7 @@ class Record(NamedTuple):
     normal_hat: jnp.ndarray   # (3,) detector, body
     tilt: jnp.ndarray         # () [rad]
     quat_true: jnp.ndarray    # (4,)
-    x_ekf: jnp.ndarray        # (15,)
+    x_ekf: jnp.ndarray        # (15,), or (21,) with bias states (the default)
     reading: Reading
     vphase: jnp.ndarray
     accel_point: jnp.ndarray  # (3,) true instantaneous specific force (MuJoCo's sensor)
@@ -488,8 +511,8 @@ class ClosedLoop:
 
         raw = sample(0)
         rd0, tr0 = _first(raw, nk(0), lp.sensors, config.sim.sensors.counts_per_rev)
-        x0, P0 = initial_state(np.asarray(tr0[0]), np.asarray(tr0[2]), np.asarray(tr0[5]), np.asarray(rd0.gyro),
-                               np.asarray(rd0.accel), dtype=dtype)
+        x0, P0 = loop_initial_state(config, lp.sensors, np.asarray(tr0[0]), np.asarray(tr0[2]), np.asarray(tr0[5]),
+                                    np.asarray(rd0.gyro), np.asarray(rd0.accel), dtype=dtype)
         carry = self._init(raw, nk(0), lp, pp_b, forward, yaw, side, x0, P0)
         recs = []
         t_axis = (np.arange(T) + 1) * Ts - config.sim.timestep

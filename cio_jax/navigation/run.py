@@ -57,5 +57,6 @@ def navigate(cfg, maze: str = "paper", *, episodes: int = 8, estimator: str = "c
     out = episode_outcomes(res, limits)
     s = summary(res, out, limits)
     s.update(maze=maze, seed=seed, time_limit_s=tl, mode=mode,
-             sensors={"sampling": config.sim.sensors.sampling, "ahrs_model": config.sim.sensors.ahrs_model})
+             sensors={"sampling": config.sim.sensors.sampling, "ahrs_model": config.sim.sensors.ahrs_model},
+             bias_states=bool(config.ekf_used.bias))
     return res, out, s
