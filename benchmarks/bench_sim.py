@@ -139,7 +139,10 @@ def bench_stream(n_ep: int) -> dict:
             "t=time.perf_counter()\n"
             f"s = simulate_to_file({out!r}, model.default(), Scenario('wall'), {n_ep}, chunk=256)\n"
             "s['wall_s']=time.perf_counter()-t\n"
-            "s['peak_rss_mb']=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss/1024\n"
+            # VmHWM, not ru_maxrss: Linux carries ru_maxrss across exec, so a child's
+            # ru_maxrss starts at its parent's peak (this benchmark's ~1.2 GB)
+            "hwm=[l for l in open('/proc/self/status') if l.startswith('VmHWM')] if sys.platform.startswith('linux') else []\n"
+            "s['peak_rss_mb']=int(hwm[0].split()[1])/1024 if hwm else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss/1024\n"
             "print(json.dumps(s))\n")
         r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
         s = json.loads(r.stdout.strip().splitlines()[-1])

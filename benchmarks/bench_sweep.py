@@ -44,7 +44,10 @@ t = time.perf_counter()
 r = run_sweep(spec, a["out"], workers=a["workers"], episodes_dir=a["episodes_dir"])
 wall = time.perf_counter() - t
 print(json.dumps({"wall_s": wall, "timing": r["timing"], "points": r["points"],
-                  "peak_rss_driver_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                  # VmHWM, not ru_maxrss, which Linux carries over from the parent across exec
+                  "peak_rss_driver_mb": (int([l for l in open("/proc/self/status") if l.startswith("VmHWM")][0].split()[1])
+                                         / 1024 if sys.platform.startswith("linux")
+                                         else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024),
                   "peak_rss_children_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024,
                   "row0": {k: v for k, v in r["rows"][0].items()}}))
 """

@@ -351,3 +351,16 @@ def test_extra_group_ignored_and_not_hdf5(tmp_path):
         read_log(q)
     with pytest.raises(FileNotFoundError):
         read_log(tmp_path / "nope.h5")
+
+
+def test_trim_heap_finds_glibc_on_linux():
+    """``cio_jax._heap.trim_heap`` (streaming memory) is a real malloc_trim on Linux
+    with glibc, a no-op elsewhere; it never raises."""
+    import platform
+    import sys
+
+    from cio_jax import _heap
+
+    assert isinstance(_heap.trim_heap(), bool)
+    if sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc":
+        assert _heap._glibc() is not None

@@ -158,11 +158,16 @@ def test_native_mjx_parity(cfg):
     assert mb.compiles == 1
 
 
-def test_stream_to_hdf5_and_read_back(cfg, tmp_path):
+def test_stream_to_hdf5_and_read_back(cfg, tmp_path, monkeypatch):
+    import cio_jax.sim.api as sim_api
+
+    trims = []
+    monkeypatch.setattr(sim_api, "trim_heap", lambda: trims.append(1) or True)
     out = tmp_path / "sim.h5"
     sc = Scenario("free-flight", duration=1.0)
     s = simulate_to_file(out, cfg, sc, 5, backend="native", seed=3, chunk=2)
     assert s["episodes"] == 5 and s["episodes_with_collision"] == 0
+    assert len(trims) == 3   # the heap handed back after every chunk (streaming memory)
     log = read_log(out)
     assert log.n_episodes == 5 and log.n_steps == 100
     assert not log.truth.in_collision.any()

@@ -18,6 +18,7 @@ from typing import Iterator
 
 import numpy as np
 
+from cio_jax._heap import trim_heap
 from cio_jax.errors import ConfigError
 from cio_jax.sensors.models import SensorParams
 from cio_jax.sim.core import SimSettings, TrueSignals, episode_keys, recording_truth, to_flightlog, true_signals
@@ -92,6 +93,7 @@ def simulate(cfg, scenario: Scenario, episodes: int, *, backend: str = "native",
             progress(n)
         yield log
         del log
+        trim_heap()   # hand the chunk's freed arrays back to the OS (cio_jax._heap: RSS stays flat)
 
 
 def simulate_truth(cfg, scenario: Scenario, seed: int, start: int, stop: int, *, backend="native",
