@@ -4,7 +4,7 @@ the wheel-torque noise against the quantisation theory -- its time and peak memo
 and the speed-up of 2 local workers over 1 on the estimator part.
 
     python benchmarks/bench_sweep.py [--episodes 10000] [--chunk 256] [--repeats 1]
-                                     [--workers 2] [--skip-full]
+                                     [--workers 2] [--skip-full] [--one-process]
 
 Steps (each in a fresh subprocess, so that peak RSS is its own):
   1. full: the sweep from scratch (simulation + estimators), ``--workers`` workers,
@@ -40,6 +40,9 @@ a = json.loads(sys.argv[1])
 d = tomllib.loads(open(a["spec"]).read())
 d["episodes"], d["chunk"] = a["episodes"], a["chunk"]
 spec = spec_from_dict(d)
+if a.get("one_process"):   # one worker *process* (single-threaded, as each of N workers), not in-process
+    from cio_jax.sweeps import executors
+    executors.run_inline = lambda spec, todo, ed: executors.run_processes(spec, todo, 1, ed)
 t = time.perf_counter()
 r = run_sweep(spec, a["out"], workers=a["workers"], episodes_dir=a["episodes_dir"])
 wall = time.perf_counter() - t
@@ -71,9 +74,9 @@ def _tree_rss_mb(pid: int) -> float:
     return tot / 2**20
 
 
-def _run(spec, out, episodes, chunk, workers, episodes_dir, cache_dir) -> dict:
+def _run(spec, out, episodes, chunk, workers, episodes_dir, cache_dir, one_process: bool = False) -> dict:
     arg = json.dumps({"spec": spec, "out": out, "episodes": episodes, "chunk": chunk, "workers": workers,
-                      "episodes_dir": episodes_dir})
+                      "episodes_dir": episodes_dir, "one_process": one_process})
     env = {**os.environ, "MUJOCO_GL": "disable", "CIO_SWEEP_JAX_CACHE": cache_dir}
     ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     p = subprocess.Popen([sys.executable, "-c", CHILD, arg], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -108,6 +111,9 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--skip-full", action="store_true", help="only the estimator part (episodes simulated first)")
+    ap.add_argument("--one-process", action="store_true",
+                    help="also time 1 worker *process* (single-threaded like each of the N workers) on the estimator "
+                         "part: the like-for-like scaling figure beside the in-process 1-worker baseline")
     a = ap.parse_args()
     res = {"machine": {"cpus": os.cpu_count(), "load_average_start": os.getloadavg()},
            "episodes": a.episodes, "chunk": a.chunk}
@@ -122,16 +128,25 @@ def main() -> None:
         full["bench_wall_s"] = time.perf_counter() - t0
         res["full" if not a.skip_full else "simulate_first"] = full
         print(json.dumps(full), file=sys.stderr, flush=True)
-        one, many = [], []
+        one, one_p, many = [], [], []
+        arms = [(1, False, one), (a.workers, False, many)]
+        if a.one_process:
+            arms.insert(1, (1, True, one_p))
         for r in range(a.repeats):
-            for w, acc in ((1, one), (a.workers, many)):
-                x = _run(a.spec, os.path.join(d, f"est_{w}_{r}"), a.episodes, a.chunk, w, eps, cache)
+            for w, proc, acc in arms:
+                x = _run(a.spec, os.path.join(d, f"est_{w}{'p' if proc else ''}_{r}"), a.episodes, a.chunk, w, eps,
+                         cache, one_process=proc)
                 acc.append(x)
-                print(json.dumps({"workers": w, "wall_s": x["wall_s"], "cpu_s": x["cpu_s"],
+                print(json.dumps({"workers": w, "one_process": proc, "wall_s": x["wall_s"], "cpu_s": x["cpu_s"],
                                   "estimators_s": x["timing"]["estimators_s"], "load": os.getloadavg()}),
                       file=sys.stderr, flush=True)
         t1 = float(np.median([x["wall_s"] for x in one]))
         tn = float(np.median([x["wall_s"] for x in many]))
+        if one_p:
+            t1p = float(np.median([x["wall_s"] for x in one_p]))
+            res["estimator_part_one_process"] = {
+                "workers_1_process_wall_s": [x["wall_s"] for x in one_p], "median_1_process_s": t1p,
+                "speedup_vs_1_process": t1p / tn, "same_table": all(x["row0"] == one[0]["row0"] for x in one_p)}
         res["estimator_part"] = {
             "workers_1_wall_s": [x["wall_s"] for x in one], f"workers_{a.workers}_wall_s": [x["wall_s"] for x in many],
             "workers_1_cpu_s": [x["cpu_s"] for x in one], f"workers_{a.workers}_cpu_s": [x["cpu_s"] for x in many],

@@ -14,8 +14,18 @@ jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
 import gc  # noqa: E402
+import signal  # noqa: E402
 
 import pytest  # noqa: E402
+
+# A suite started as a background job of a non-interactive shell (`( cmd & )`, some CI
+# runners) inherits SIGINT *ignored*, and so does every process it starts: the CLI's
+# SIGINT tests would then time out or see a run complete, because Python leaves an
+# ignored SIGINT ignored.  The signal tests are about what the CLI does when SIGINT
+# arrives, so the suite restores the default disposition (inherited by the CLI
+# subprocesses it spawns: Python then installs its KeyboardInterrupt handler).
+if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 # Every compiled XLA executable keeps its machine code in memory mappings of its own,
 # and JAX keeps every executable it compiled (eager operations included) while its

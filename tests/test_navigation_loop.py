@@ -151,3 +151,8 @@ def test_loop_ekf_bias_states_take_the_imu_specification(cfg):
     off = LoopConfig(ekf=config.ekf._replace(bias=False))
     assert loop_params(cfg, off).ekf.Q.shape == (15, 15)
     assert loop_initial_state(off, sp, z3, q0, z3, z3, np.array([[0.0, 0.0, 9.81]]))[0].shape == (1, 15)
+    # a noiseless IMU: the bias prior and random walk are floored, never zero
+    quiet = SensorParams.noiseless()
+    assert np.all(np.diag(np.asarray(loop_params(cfg, config, sensors=quiet).ekf.Q)) > 0)
+    assert np.all(np.diag(np.asarray(loop_initial_state(config, quiet, z3, q0, z3, z3,
+                                                         np.array([[0.0, 0.0, 9.81]]))[1][0])) > 0)

@@ -89,6 +89,9 @@ LOOP_SENSORS = {"integrate": SENSORS_INTEGRATE, "point": SENSORS_POINT, "mahony"
 #: rolling: no wheel-odometry update within this long after a detector event (the
 #: causal half of ``ekf.wheel_speed``'s guard; the filter's innovation gate does the rest)
 WHEEL_GUARD_S = 0.05
+#: the smallest bias prior σ and random walk the loop gives its EKF (a noiseless IMU has
+#: zero; the filter's health flag needs a positive covariance diagonal)
+BIAS_FLOOR = 1e-6
 
 
 @dataclasses.dataclass(frozen=True)
@@ -139,8 +142,9 @@ def loop_params(cfg, config: LoopConfig, *, sensors: SensorParams | None = None,
     sp = sensors if sensors is not None else SensorParams.default()
     if ekf is None:
         kw = {}
-        if config.ekf.bias:
-            kw = dict(accel_bias_rw=float(sp.accel_bias_rw), gyro_bias_rw=float(sp.gyro_bias_rw))
+        if config.ekf.bias:   # (floored: a noiseless IMU must not leave P with a zero diagonal)
+            kw = dict(accel_bias_rw=max(float(sp.accel_bias_rw), BIAS_FLOOR),
+                      gyro_bias_rw=max(float(sp.gyro_bias_rw), BIAS_FLOOR))
         ekf = default_params(jnp.zeros(()).dtype, bias=config.ekf.bias, **kw)
     return LoopParams(vp, ctl.ControllerGains.default(), default_settings(vp, dt, threshold_on=threshold_on), ekf, sp)
 
@@ -150,7 +154,8 @@ def loop_initial_state(config: LoopConfig, sensors: SensorParams, position, quat
     their prior σ is the IMU's turn-on bias (``sensors.accel_bias0``, ``gyro_bias0``)."""
     kw = {}
     if config.ekf_used.bias:
-        kw = dict(bias=True, accel_bias_std=float(sensors.accel_bias0), gyro_bias_std=float(sensors.gyro_bias0))
+        kw = dict(bias=True, accel_bias_std=max(float(sensors.accel_bias0), BIAS_FLOOR),
+                  gyro_bias_std=max(float(sensors.gyro_bias0), BIAS_FLOOR))
     return initial_state(position, quat, velocity, gyro0, accel0, dtype=dtype, **kw)
 
 
