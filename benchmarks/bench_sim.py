@@ -24,17 +24,12 @@ import argparse
 import json
 import os
 import platform
-import resource
 import subprocess
 import sys
 import tempfile
 import time
 
 import numpy as np
-
-
-def _rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def bench_native(n_ep: int, repeats: int, pipeline: bool = True) -> dict:
@@ -132,17 +127,16 @@ def bench_stream(n_ep: int) -> dict:
     with tempfile.TemporaryDirectory() as d:
         out = os.path.join(d, "stream.h5")
         code = (
-            "import resource, time, json, sys\n"
+            "import time, json\n"
+            "from cio_jax._heap import peak_rss_mb\n"
             "from cio_jax import model\n"
             "from cio_jax.sim.api import simulate_to_file\n"
             "from cio_jax.sim.scenarios import Scenario\n"
             "t=time.perf_counter()\n"
             f"s = simulate_to_file({out!r}, model.default(), Scenario('wall'), {n_ep}, chunk=256)\n"
             "s['wall_s']=time.perf_counter()-t\n"
-            # VmHWM, not ru_maxrss: Linux carries ru_maxrss across exec, so a child's
-            # ru_maxrss starts at its parent's peak (this benchmark's ~1.2 GB)
-            "hwm=[l for l in open('/proc/self/status') if l.startswith('VmHWM')] if sys.platform.startswith('linux') else []\n"
-            "s['peak_rss_mb']=int(hwm[0].split()[1])/1024 if hwm else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss/1024\n"
+            # the child's own peak (ru_maxrss would start at this parent's ~1.2 GB)
+            "s['peak_rss_mb']=peak_rss_mb()\n"
             "print(json.dumps(s))\n")
         r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
         s = json.loads(r.stdout.strip().splitlines()[-1])

@@ -34,6 +34,7 @@ import numpy as np
 
 CHILD = r"""
 import json, resource, sys, time
+from cio_jax._heap import peak_rss_mb
 from cio_jax.sweeps import load_spec, spec_from_dict, run_sweep
 import tomllib, dataclasses
 a = json.loads(sys.argv[1])
@@ -47,10 +48,7 @@ t = time.perf_counter()
 r = run_sweep(spec, a["out"], workers=a["workers"], episodes_dir=a["episodes_dir"])
 wall = time.perf_counter() - t
 print(json.dumps({"wall_s": wall, "timing": r["timing"], "points": r["points"],
-                  # VmHWM, not ru_maxrss, which Linux carries over from the parent across exec
-                  "peak_rss_driver_mb": (int([l for l in open("/proc/self/status") if l.startswith("VmHWM")][0].split()[1])
-                                         / 1024 if sys.platform.startswith("linux")
-                                         else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024),
+                  "peak_rss_driver_mb": peak_rss_mb(),   # its own (ru_maxrss carries the parent's across exec)
                   "peak_rss_children_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024,
                   "row0": {k: v for k, v in r["rows"][0].items()}}))
 """

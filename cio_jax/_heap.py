@@ -10,6 +10,8 @@ of 256: peak RSS 835 MB after the first chunk and 992 MB at the end; with
 ``trim_heap`` after every chunk 817 MB, set by the first chunk, and the resident set
 between chunks 550–650 MB instead of 800–870; BENCHMARKS.md).  ``malloc_trim(0)``
 hands the free pages back.  Elsewhere (macOS, musl) it is a no-op.
+
+``peak_rss_mb`` is this process's own peak resident set (the benchmarks report it).
 """
 
 from __future__ import annotations
@@ -42,3 +44,21 @@ def trim_heap() -> bool:
     library has no ``malloc_trim``."""
     lib = _glibc()
     return bool(lib.malloc_trim(0)) if lib is not None else False
+
+
+def peak_rss_mb() -> float:
+    """This process's peak resident set [MB]: ``VmHWM`` on Linux, not ``ru_maxrss``,
+    which Linux carries across ``execve`` (a child's ``ru_maxrss`` starts at its parent's
+    peak: a child of an 800 MB parent reported 827 MB with a VmHWM of 14 MB);
+    ``ru_maxrss`` elsewhere."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    import resource
+
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 2**20 if sys.platform == "darwin" else peak / 1024.0   # bytes on macOS, KiB elsewhere

@@ -364,3 +364,22 @@ def test_trim_heap_finds_glibc_on_linux():
     assert isinstance(_heap.trim_heap(), bool)
     if sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc":
         assert _heap._glibc() is not None
+
+
+def test_peak_rss_is_the_process_own_not_its_parents():
+    """``cio_jax._heap.peak_rss_mb`` (the benchmarks' peak memory) reports a child's own
+    peak: Linux carries ``ru_maxrss`` across exec, so a child of a parent holding 300 MB
+    would report at least that (it did: the streaming benchmark's 1247 MB was its parent's)."""
+    import subprocess
+    import sys
+
+    import numpy as np
+
+    from cio_jax._heap import peak_rss_mb
+
+    held = np.ones(300 * 2**20 // 8)   # 300 MB, touched
+    assert peak_rss_mb() >= 300
+    code = "from cio_jax._heap import peak_rss_mb; print(peak_rss_mb())"
+    child = float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout)
+    del held
+    assert 0 < child < 200, child
