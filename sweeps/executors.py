@@ -4,8 +4,9 @@ distributed cluster (``--scheduler tcp://HOST:8786``).
 Every executor yields unit results as they finish; the driver writes them (the
 store) and merges them in unit order, so results do not depend on the executor.
 Local workers are started with the ``spawn`` method (JAX is not fork-safe) and run
-single-threaded XLA, BLAS/OpenMP and MuJoCo (``SINGLE_THREAD_ENV``: two workers on two
-cores do not fight for them); compiled functions persist in a compilation cache
+single-threaded XLA, BLAS/OpenMP and MuJoCo (``SINGLE_THREAD_ENV`` and
+``start_single_threaded_jax``: two workers on two cores do not fight for them); compiled
+functions persist in a compilation cache
 (``compilation_cache_dir``), so a worker process compiles the point-batch function only
 when no earlier process has.
 """
@@ -23,12 +24,68 @@ class ExecutorError(CioError):
 
 
 SINGLE_THREAD_ENV = {
-    # one core per worker process: XLA's Eigen pool and intra-op parallelism off, and
-    # the BLAS/OpenMP pools of NumPy/SciPy at one thread.  Set before JAX initialises
-    # its CPU backend (the worker's first JAX computation), so they take effect.
-    "XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1",
+    # one core per worker process: XLA's Eigen pool off, and the BLAS/OpenMP pools of
+    # NumPy/SciPy at one thread.  Set before JAX initialises its CPU backend (the
+    # worker's first JAX computation), so they take effect.  These flags alone do NOT
+    # make XLA single-threaded (measured 2026-12-18, jaxlib 0.10: 1.9 cores busy on a
+    # jitted loop with them set): its CPU client sizes its intra-op thread pool from
+    # the CPU affinity mask, which ``start_single_threaded_jax`` narrows while the
+    # backend starts.
+    "XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false",
     "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
 }
+
+BACKEND_CPUS: dict[str, int | None] = {"cpus": None}   # what the worker's XLA backend saw (tests)
+
+
+def start_single_threaded_jax() -> int | None:
+    """Start JAX's CPU backend with one intra-op thread, and leave the process free to
+    run on every core.  XLA sizes its thread pools from the CPU affinity mask at
+    client creation (``tsl::port::MaxParallelism``), and no flag of jaxlib 0.10 sets
+    it: so the mask is narrowed to one core while the backend starts and restored
+    after (the worker is not pinned; MuJoCo's threads, started later, see every core).
+    Returns the number of CPUs the backend saw (None where affinity is not
+    supported: macOS, Windows).  Call it before anything else uses JAX: once the
+    backend is up its pools are sized, and this changes nothing."""
+    import jax
+
+    if not hasattr(os, "sched_setaffinity"):
+        jax.numpy.zeros(1).block_until_ready()
+        return None
+    full = os.sched_getaffinity(0)
+    try:
+        os.sched_setaffinity(0, {min(full)})
+        jax.numpy.zeros(1).block_until_ready()   # the CPU client is created here
+        seen = len(os.sched_getaffinity(0))
+    finally:
+        # sched_setaffinity(0) is the calling thread's: the threads XLA started meanwhile
+        # inherited the narrow mask and keep it unless each is given the full one back
+        # (without this, every worker's XLA thread sat on the same core)
+        for tid in _thread_ids():
+            try:
+                os.sched_setaffinity(tid, full)
+            except OSError:   # a thread that ended meanwhile
+                pass
+    BACKEND_CPUS["cpus"] = seen
+    return seen
+
+
+def _thread_ids() -> list[int]:
+    try:
+        return [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        return [0]
+
+
+def thread_affinities() -> list[list[int]]:
+    """The CPU affinity of every thread of this process (Linux; tests)."""
+    out = []
+    for tid in _thread_ids():
+        try:
+            out.append(sorted(os.sched_getaffinity(tid)))
+        except OSError:
+            pass
+    return out
 
 
 def compilation_cache_dir() -> str | None:
@@ -74,15 +131,34 @@ def _init_worker(threads: int) -> None:
     os.environ["CIO_SWEEP_SIM_THREADS"] = str(threads)
     os.environ.setdefault("MUJOCO_GL", "disable")
     enable_compilation_cache()
+    start_single_threaded_jax()
 
 
 def worker_settings() -> dict[str, Any]:
     """What a worker process runs with (tests): its thread settings and XLA's view of them."""
+    import time
+
     import jax
 
     jax.numpy.zeros(1).block_until_ready()   # the CPU backend is up
+
+    @jax.jit
+    def busy(x):   # large enough for XLA to split over its intra-op threads, if it has several
+        for _ in range(4):
+            x = jax.numpy.tanh(x @ x.T[:, :256] * 1e-3) + x * 0.5
+        return x
+
+    x = jax.numpy.ones((2048, 256))
+    busy(x).block_until_ready()
+    t, c = time.perf_counter(), time.process_time()
+    for _ in range(5):
+        busy(x).block_until_ready()
+    wall, cpu = time.perf_counter() - t, time.process_time() - c
     return {"pid": os.getpid(), **{k: os.environ.get(k) for k in (*SINGLE_THREAD_ENV, "CIO_SWEEP_SIM_THREADS")},
-            "jax_cache_dir": jax.config.jax_compilation_cache_dir}
+            "jax_cache_dir": jax.config.jax_compilation_cache_dir, "backend_cpus": BACKEND_CPUS["cpus"],
+            "affinity": sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
+            "thread_affinities": thread_affinities() if hasattr(os, "sched_getaffinity") else None,
+            "busy_wall_s": wall, "busy_cpu_s": cpu}
 
 
 def _unit_task(spec, unit, episodes_dir):

@@ -193,7 +193,17 @@ def test_worker_processes_run_single_threaded_with_the_compilation_cache(tmp_pat
     with executors.worker_pool(2) as ex:
         s = ex.submit(executors.worker_settings).result()
     assert s["pid"] != os.getpid()
-    assert "--xla_cpu_multi_thread_eigen=false" in s["XLA_FLAGS"] and "intra_op_parallelism_threads=1" in s["XLA_FLAGS"]
+    assert "--xla_cpu_multi_thread_eigen=false" in s["XLA_FLAGS"]
+    if hasattr(os, "sched_setaffinity"):
+        # XLA's intra-op pool was sized for one core, and the worker is not pinned
+        assert s["backend_cpus"] == 1
+        assert s["affinity"] == sorted(os.sched_getaffinity(0))
+        assert all(a == s["affinity"] for a in s["thread_affinities"]), s["thread_affinities"]   # XLA's threads too
+        # ... and it shows: a jitted loop keeps at most about one core busy (with the
+        # XLA_FLAGS alone it kept 1.9 of 2 busy).  One thread cannot exceed its wall
+        # time, so this only fails if XLA computes on several threads.
+        if (os.cpu_count() or 1) >= 2:
+            assert s["busy_cpu_s"] <= 1.25 * s["busy_wall_s"], s
     assert s["OMP_NUM_THREADS"] == s["MKL_NUM_THREADS"] == s["OPENBLAS_NUM_THREADS"] == "1"
     assert s["CIO_SWEEP_SIM_THREADS"] == str(max(1, (os.cpu_count() or 1) // 2))
     assert os.path.dirname(s["jax_cache_dir"]) == str(tmp_path / "xla")   # one subdirectory per XLA configuration
