@@ -49,7 +49,10 @@ def bench_native(n_ep: int, repeats: int, pipeline: bool = True) -> dict:
     T = int(round(sc.duration / settings.sample_time))
     be = NativeBackend(cfg, sc, settings, chunk=n_ep)
     batch = sc.sample(0, n_ep, cfg)
-    be.run(batch.select(slice(0, 8)), 3)   # compile the controller
+    # compile the controller at the batch size this mode runs it at (without the pipeline: the
+    # whole batch, with it: half; warming up only the pipelined size put the unpipelined
+    # compile into its first timed repeat, the 0.50 of 2026-12-18 13:00)
+    be.run(batch.select(slice(0, 8)), 3, pipeline=pipeline)
     # ... and to_flightlog's jitted passes (truth, sensors) at this batch size and horizon,
     # on a dummy recording: otherwise the first timed run of every batch size includes
     # their compile (it did before 2026-12-18: 0.31 at 256 episodes in a 1-repeat run
