@@ -270,6 +270,7 @@ def run_scenarios(args):
         res = tune(cfg, pool, loss=loss, spec=SCEN_SPEC, base=base, steps=args.adam_steps, batch=args.batch,
                    lr=args.lr, validation=0.2, seed=0, eval_every=10, patience=3, segment=args.segment)
         r = report(res.params, wall_s=time.perf_counter() - t0, steps=res.n_steps_run, best_step=res.best_step,
+                   covariance_scale=res.covariance_scale,
                    loss_validation=res.history["eval_validation"][res.history["eval_step"].index(res.best_step)])
         rows[f"tuned ({loss})"] = r
         print(f"tuned ({loss})", r, flush=True)

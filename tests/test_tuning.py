@@ -260,5 +260,73 @@ def test_data_from_log_reads_truth_events_and_rolling():
     blind = data_from_log(log, events="truth", use_truth=False)
     assert np.all(np.isnan(np.asarray(blind.truth)))
     np.testing.assert_array_equal(np.asarray(blind.x0[:, 6:9]), 0.0)  # starts at rest
-    # cio tune's default loss (--loss auto): the truth likelihood where there is truth
-    assert auto_loss(d) == "truth-nll" and auto_loss(blind) == "nll"
+    # cio tune's default loss (--loss auto): the velocity MSE (scale calibrated) where there is truth
+    assert auto_loss(d) == "mse" and auto_loss(blind) == "nll"
+
+
+def _bouncing_data(E=4, T=120):
+    from cio_jax.ekf import simulate_bouncing
+    from cio_jax.pipeline import events_from_truth
+
+    d = simulate_bouncing(jax.random.PRNGKey(5), T, E, mode="flying")
+    c, n = events_from_truth(np.asarray(d["in_collision"]), np.asarray(d["normal"]))
+    data = data_from_simulation(d, P0=np.eye(15) * 1e-4, collision=c, normal=n)
+    return data._replace(truth=data.truth.at[..., 12:].set(jnp.nan))
+
+
+#: x̂ under a common covariance scale: equal to rounding (float64)
+SCALE_INVARIANCE_ATOL = 1e-9
+
+
+def test_common_covariance_scale_leaves_the_estimate_and_scales_nees():
+    """Q, every R and P0 times c: the same estimates, P times c, NEES divided by c;
+    ``consistency_scale`` then gives ANEES = its degrees of freedom."""
+    from cio_jax.ekf import run_batch
+    from cio_jax.tuning import consistency_scale, metrics_from_terms, scale_covariances
+
+    data = _bouncing_data()
+    cfg = EkfConfig(contact="normal", use_attitude=True)
+    p = default_params()
+    c = 37.0
+    ps = scale_covariances(p, c)
+    assert float(ps.var_normal) == pytest.approx(c * float(p.var_normal))
+    assert np.allclose(np.asarray(ps.Q), c * np.asarray(p.Q)) and np.allclose(np.asarray(ps.R_ground),
+                                                                              c * np.asarray(p.R_ground))
+    assert np.asarray(ps.gate_accel) == np.asarray(p.gate_accel)   # gates and limits untouched
+    out = run_batch(cfg, p, data.inputs, data.x0, data.P0)
+    outs = run_batch(cfg, ps, data.inputs, data.x0, data.P0 * c)
+    np.testing.assert_allclose(np.asarray(outs.x), np.asarray(out.x), atol=SCALE_INVARIANCE_ATOL)
+    np.testing.assert_allclose(np.asarray(outs.P), c * np.asarray(out.P), rtol=1e-8, atol=1e-12)
+    tidx = tuple(range(12))
+    m = metrics_from_terms(run_terms(cfg, p, data, truth_idx=tidx), 12)
+    k = consistency_scale(m)
+    t = run_terms(cfg, scale_covariances(p, k), data._replace(P0=data.P0 * k), truth_idx=tidx)
+    mk = metrics_from_terms(t, 12)
+    assert mk["anees"] == pytest.approx(12.0, rel=1e-6)
+    assert mk["vel_rmse"] == pytest.approx(m["vel_rmse"], rel=1e-9)
+
+
+def test_mse_tuning_calibrates_the_covariance_scale():
+    """The velocity MSE is blind to the covariances' scale: tune(loss="mse") sets it so
+    that the tuning episodes' ANEES is its dof (P0 is data, not scaled: close, not
+    exact), and leaves the velocity error where the MSE put it."""
+    data = _bouncing_data()
+    cfg = EkfConfig(contact="normal", use_attitude=True)
+    spec = Spec(("Q", "R_accel", "var_normal"))
+    res = tune(cfg, data, loss="mse", spec=spec, steps=3, batch=2, lr=0.1, validation=0.25, eval_every=3,
+               segment=40)
+    raw = tune(cfg, data, loss="mse", spec=spec, steps=3, batch=2, lr=0.1, validation=0.25, eval_every=3,
+               segment=40, calibrate_scale=False)
+    assert raw.covariance_scale == 1.0 and res.covariance_scale != 1.0
+    np.testing.assert_allclose(np.asarray(res.params.Q), res.covariance_scale * np.asarray(raw.params.Q), rtol=1e-12)
+    tidx = tuple(range(12))
+    mr = evaluate_params(cfg, raw.params, data, truth_idx=tidx)
+    mc = evaluate_params(cfg, res.params, data, truth_idx=tidx)
+    assert abs(np.log(mc["anees"] / 12.0)) < abs(np.log(mr["anees"] / 12.0))
+    assert mc["anees"] == pytest.approx(12.0, rel=0.25)
+    # only the scale moved: with the start's P0 scaled alike the estimate is the MSE's
+    # (unscaled, the start differs: 3.7 % in velocity RMSE on these 1.2 s episodes,
+    # 0.07 % on the 4 s default scenarios)
+    ms = evaluate_params(cfg, res.params, data._replace(P0=data.P0 * res.covariance_scale), truth_idx=tidx)
+    assert ms["vel_rmse"] == pytest.approx(mr["vel_rmse"], rel=1e-9)
+    assert provenance(res)["covariance_scale"] == res.covariance_scale

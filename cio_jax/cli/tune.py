@@ -30,7 +30,7 @@ def register(subparsers) -> None:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("log", metavar="LOG.h5", type=input_file, help="flight log (cio_jax.flightlog schema)")
     p.add_argument("--loss", choices=("auto", "nll", "truth-nll", "mse", "nees", "nis"), default="auto",
-                   help="auto: truth-nll when the log has /truth (position, attitude, velocity), else nll; "
+                   help="auto: mse (covariance scale then calibrated) when the log has /truth velocity, else nll; "
                         "nll: innovation likelihood (no truth); truth-nll, mse, nees: need /truth; nis: consistency")
     p.add_argument("--tune", default="Q,R_gyro,R_accel", metavar="NAMES",
                    help="comma-separated: Q, R_gyro, R_accel, R_attitude, R_contact, var_normal, P0")
@@ -152,7 +152,7 @@ def _run(args) -> int:
         base = params_from_noise(noise, base)
     data = data_from_log(log, events=args.events, dtype=dtype, bias=bool(getattr(config, "bias", False)),
                          ground=bool(getattr(config, "ground", False)))
-    if args.loss == "auto":   # docs/tuning.md: truth-nll is accurate and consistent where truth exists
+    if args.loss == "auto":   # docs/tuning.md: calibrated mse is the most accurate where truth exists
         args.loss = auto_loss(data)
     args.segment = min(args.segment, max(1, int(log.n_steps)))  # a segment beyond the log is the whole log
     if args.segment:
@@ -177,6 +177,7 @@ def _run(args) -> int:
         "loss_train": h["eval_train"][i], "loss_validation": h["eval_validation"][i],
         "loss_train_initial": h["eval_train"][0], "loss_validation_initial": h["eval_validation"][0],
         "best_step": res.best_step, "steps_run": res.n_steps_run, "stopped_early": res.stopped_early,
+        "covariance_scale": res.covariance_scale,
         "n_train": int(len(res.train_idx)), "n_validation": int(len(res.validation_idx)),
         "metrics_on": "validation" if len(res.validation_idx) else "training",
         "nll_validation_tuned": m_tuned["nll"], "nll_validation_default": m_def["nll"],

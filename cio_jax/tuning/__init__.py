@@ -20,7 +20,7 @@ from cio_jax.tuning.tune import (
     LOSSES, TUNABLE, NonFiniteLoss, Spec, Terms, TuneData, TuneResult, TuningError, apply_theta, auto_loss,
     data_from_log, data_from_simulation, data_hash, evaluate_params, init_theta, load_params,
     loss_from_terms, metrics_from_terms, pad_time, params_from_noise, plot_history, provenance, run_terms,
-    split_episodes, truth_states, tune,
+    split_episodes, truth_states, tune, COVARIANCE_FIELDS, consistency_scale, scale_covariances,
 )
 from cio_jax.tuning.noise import allan_channel, allan_noise, plot_allan
 
@@ -30,4 +30,5 @@ __all__ = [
     "apply_theta", "auto_loss", "data_from_log", "data_from_simulation", "data_hash", "evaluate_params", "init_theta",
     "load_params", "loss_from_terms", "metrics_from_terms", "pad_time", "params_from_noise", "plot_history",
     "provenance", "run_terms", "split_episodes", "truth_states", "tune",
+    "COVARIANCE_FIELDS", "consistency_scale", "scale_covariances",
 ]

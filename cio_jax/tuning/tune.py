@@ -483,6 +483,7 @@ class TuneResult(NamedTuple):
     wall_s: float
     n_filter_evals: int          # episode-passes of the filter (forward+backward count as one)
     truth_idx: tuple
+    covariance_scale: float = 1.0   # c applied to every covariance after the loss (``calibrate_scale``)
 
 
 def truth_states(data: TuneData) -> tuple[int, ...]:
@@ -492,11 +493,13 @@ def truth_states(data: TuneData) -> tuple[int, ...]:
 
 
 def auto_loss(data: TuneData) -> str:
-    """The recommended loss for ``data``: ``"truth-nll"`` when it has truth for
-    position, attitude and velocity (on the default scenarios it is the one loss
-    whose tuned filter is both more accurate than the defaults and consistent:
-    BENCHMARKS.md, docs/tuning.md), else ``"nll"`` (maximum likelihood, no truth)."""
-    return "truth-nll" if set(range(9)) <= set(truth_states(data)) else "nll"
+    """The recommended loss for ``data``: ``"mse"`` (then the covariances' scale
+    calibrated: ``tune``'s ``calibrate_scale``) when it has velocity truth — on the
+    default scenarios, held out, it cut the velocity RMSE by 23–26 % against
+    robot_localization's defaults, where ``truth-nll`` cut it by 9 %, with ANEES
+    8.5 / 12.5 against 11.0 / 14.1 (64- and 256-episode logs; BENCHMARKS.md,
+    docs/tuning.md) — else ``"nll"`` (maximum likelihood, no truth)."""
+    return "mse" if set(range(6, 9)) <= set(truth_states(data)) else "nll"
 
 
 def split_episodes(n: int, validation: float, seed: int = 0):
@@ -553,11 +556,36 @@ def _finite_tree(tree) -> bool:
     return all(bool(jnp.all(jnp.isfinite(a))) for a in jax.tree_util.tree_leaves(tree))
 
 
+#: covariance fields of EkfParams scaled together by ``scale_covariances``
+COVARIANCE_FIELDS = ("Q", "R_gyro", "R_accel", "R_attitude", "R_contact", "var_normal", "var_wheel", "R_ground")
+
+
+def scale_covariances(params: EkfParams, c) -> EkfParams:
+    """Every covariance of ``params`` (Q and all measurement noises) times ``c``.
+    The EKF's estimate is blind to this (K = P⁻Hᵀ(HP⁻Hᵀ + R)⁻¹ and P⁻ = FPFᵀ + dt Q are
+    unchanged in x when P0, Q and every R scale together; tested): only the reported
+    covariance scales, by ``c``, and with it NEES and NIS by 1/``c``.  Gates in sigmas
+    would see the change; the default gates are off (``inf``)."""
+    c = jnp.asarray(c)
+    return params._replace(**{k: getattr(params, k) * c for k in COVARIANCE_FIELDS
+                              if getattr(params, k) is not None})
+
+
+def consistency_scale(metrics: dict) -> float:
+    """The ``c`` for ``scale_covariances`` that makes the average NEES equal its
+    degrees of freedom on the data ``metrics`` came from (``metrics_from_terms``;
+    without truth, the average NIS per degree of freedom equal 1)."""
+    a, n = metrics.get("anees"), metrics.get("anees_dof") or 0
+    if a is not None and n and np.isfinite(a):
+        return float(a) / n
+    return float(metrics["nis_per_dof"])
+
+
 def tune(config: EkfConfig, data: TuneData, *, loss: str = "nll", spec: Spec = Spec(),
          base: EkfParams | None = None, P0=None, steps: int = 200, batch: int = 32, lr: float = 0.05,
          optimizer: str = "adam", validation: float = 0.2, seed: int = 0, eval_every: int = 10,
          patience: int = 5, tol: float = 1e-5, segment: int = 100, truth_idx=None, eval_train_max: int = 256,
-         callback: Callable[[dict], None] | None = None) -> TuneResult:
+         callback: Callable[[dict], None] | None = None, calibrate_scale: bool | None = None) -> TuneResult:
     """Tune ``spec.tune`` of ``base`` (default ``default_params``) on ``data``.
 
     Adam: each step draws ``batch`` training episodes (without replacement; the
@@ -570,6 +598,13 @@ def tune(config: EkfConfig, data: TuneData, *, loss: str = "nll", spec: Spec = S
     The training-set loss at evaluations is over at most ``eval_train_max``
     training episodes (a fixed seeded subset; it is for the curves only).
     ``callback(record)`` is called after every step (progress bars).
+    ``calibrate_scale`` (default: on for ``loss="mse"``, off otherwise): the velocity
+    MSE cannot see the common scale of the covariances (``scale_covariances``), so
+    after the optimiser it is left wherever the start put it (ANEES 840 on the default
+    scenarios); calibration then multiplies every covariance (and a tuned P0) by the
+    ``consistency_scale`` measured on all the tuning episodes (training + validation:
+    one scalar), which makes their average NEES equal its degrees of freedom and leaves
+    the estimates as they are.  The other losses fit the scale themselves.
     Raises ``NonFiniteLoss`` on a NaN/Inf loss or gradient."""
     t_start = _time.perf_counter()
     spec = check_spec(spec)
@@ -654,6 +689,26 @@ def tune(config: EkfConfig, data: TuneData, *, loss: str = "nll", spec: Spec = S
                 stopped = True
         return lt, lv
 
+    if calibrate_scale is None:
+        calibrate_scale = loss == "mse"
+
+    def finish(k):
+        res = snapshot(k)
+        if not calibrate_scale:
+            return res
+        # the tuning episodes with the data's own P0 (unless P0 is tuned): P0 is data here,
+        # so it is not scaled, and the estimate moves by that alone (0.07 % in velocity
+        # RMSE on the default scenarios; with P0 scaled too it is unchanged, tested)
+        # (the sets the evaluations already ran on: no new compilation)
+        parts = [runner(res.params, d, res.P0) for d in (train_eval, valid) if d is not None]
+        t = jax.tree_util.tree_map(lambda *a: jnp.concatenate([jnp.atleast_1d(x) for x in a]), *parts)
+        c = consistency_scale(metrics_from_terms(t, n_truth))
+        if not (np.isfinite(c) and c > 0):
+            raise NonFiniteLoss(f"calibrate_scale: the consistency scale is {c}; parameters left uncalibrated "
+                                "in .result", res)
+        return res._replace(params=scale_covariances(res.params, c),
+                            P0=None if res.P0 is None else res.P0 * c, covariance_scale=c)
+
     do_eval(0, theta)
     k = 0
     for k in range(1, steps + 1):
@@ -681,7 +736,7 @@ def tune(config: EkfConfig, data: TuneData, *, loss: str = "nll", spec: Spec = S
             callback(rec)
         if stopped:
             break
-    return snapshot(k)
+    return finish(k)
 
 
 def evaluate_params(config: EkfConfig, params: EkfParams, data: TuneData, *, P0=None, truth_idx=None,
@@ -781,6 +836,7 @@ def provenance(result: TuneResult, *, data: TuneData | None = None, source: str 
         "loss_train": h["eval_train"][h["eval_step"].index(result.best_step)],
         "loss_validation": h["eval_validation"][h["eval_step"].index(result.best_step)],
         "best_step": result.best_step, "steps_run": result.n_steps_run, "stopped_early": result.stopped_early,
+        "covariance_scale": result.covariance_scale,
         "split": {"train": [int(i) for i in result.train_idx], "validation": [int(i) for i in result.validation_idx]},
         "truth_states": list(result.truth_idx),
         "data": {"source": source, "sha256": data_sha256 or (data_hash(data) if data is not None else None),
