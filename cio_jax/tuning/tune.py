@@ -602,9 +602,9 @@ def tune(config: EkfConfig, data: TuneData, *, loss: str = "nll", spec: Spec = S
     MSE cannot see the common scale of the covariances (``scale_covariances``), so
     after the optimiser it is left wherever the start put it (ANEES 840 on the default
     scenarios); calibration then multiplies every covariance (and a tuned P0) by the
-    ``consistency_scale`` measured on all the tuning episodes (training + validation:
-    one scalar), which makes their average NEES equal its degrees of freedom and leaves
-    the estimates as they are.  The other losses fit the scale themselves.
+    ``consistency_scale`` measured on the tuning episodes (validation plus the training
+    episodes the evaluations use, at most ``eval_train_max``: one scalar), which makes
+    their average NEES equal its degrees of freedom and leaves the estimates as they are.  The other losses fit the scale themselves.
     Raises ``NonFiniteLoss`` on a NaN/Inf loss or gradient."""
     t_start = _time.perf_counter()
     spec = check_spec(spec)
@@ -696,12 +696,12 @@ def tune(config: EkfConfig, data: TuneData, *, loss: str = "nll", spec: Spec = S
         res = snapshot(k)
         if not calibrate_scale:
             return res
-        # the tuning episodes with the data's own P0 (unless P0 is tuned): P0 is data here,
-        # so it is not scaled, and the estimate moves by that alone (0.07 % in velocity
-        # RMSE on the default scenarios; with P0 scaled too it is unchanged, tested)
-        # (the sets the evaluations already ran on: no new compilation)
+        # on the sets the evaluations ran on (no new compilation), with the data's own P0
+        # unless P0 is tuned: P0 is data here, so it is not scaled, and the estimate moves
+        # by that alone (0.07 % in velocity RMSE on the default scenarios; with P0 scaled
+        # too it is unchanged, tested)
         parts = [runner(res.params, d, res.P0) for d in (train_eval, valid) if d is not None]
-        t = jax.tree_util.tree_map(lambda *a: jnp.concatenate([jnp.atleast_1d(x) for x in a]), *parts)
+        t = jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *parts)   # Terms: (E,) per episode
         c = consistency_scale(metrics_from_terms(t, n_truth))
         if not (np.isfinite(c) and c > 0):
             raise NonFiniteLoss(f"calibrate_scale: the consistency scale is {c}; parameters left uncalibrated "
