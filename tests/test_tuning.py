@@ -95,6 +95,19 @@ def test_tuning_improves_validation_loss_over_defaults(matched):
     assert np.array_equal(split_episodes(10, 0.2, seed=3)[1], va)
 
 
+def test_optimiser_step_compiles_once(matched):
+    """Every step runs the one compiled program: optax's L-BFGS state starts with a
+    weak-typed counter that the step returns strong, which recompiled the whole
+    gradient program on the second step (15 s here) until ``tune`` made it strong."""
+    from cio_jax.tuning.tune import _compiled, check_spec
+
+    _, _, res, _ = matched
+    _, step = _compiled(CFG, check_spec(SPEC), "nll", res.truth_idx, TUNE_KW["segment"], "lbfgs", 0.05,
+                        L_BFGS_STEPS)
+    assert res.n_steps_run > 2
+    assert step._cache_size() == 1
+
+
 def test_tuned_covariances_positive_definite(matched):
     _, _, res, _ = matched
     for name in ("Q", "R_gyro", "R_accel", "R_attitude"):

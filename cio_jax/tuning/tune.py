@@ -641,7 +641,10 @@ def tune(config: EkfConfig, data: TuneData, *, loss: str = "nll", spec: Spec = S
         train_eval = train
     b = min(batch, len(tr_idx)) if optimizer == "adam" else len(tr_idx)
     opt, step_fn = _compiled(config, spec, loss, truth_idx, segment, optimizer, float(lr), int(steps))
-    opt_state = opt.init(theta)
+    # strong types: optax's L-BFGS starts its line-search counter as a weak-typed
+    # scalar and the step returns it strong, so the second step recompiled the whole
+    # program (measured: 15 s of compile and 3.7 s of tracing, twice)
+    opt_state = jax.tree_util.tree_map(lambda a: jnp.array(a, dtype=jnp.asarray(a).dtype), opt.init(theta))
     rng = np.random.default_rng(seed + 1)
     n_truth = len(truth_idx)
 
