@@ -15,7 +15,7 @@ from cio_jax.ekf import EkfConfig, default_params, params_from_ros_yaml, ros_yam
 from cio_jax.tuning import (
     LOSSES, NonFiniteLoss, Spec, TuningError, apply_theta, allan_noise, data_from_simulation, init_theta,
     evaluate_params, load_params, loss_from_terms, params_from_noise, provenance, run_terms, split_episodes,
-    tune,
+    stillness, tune,
 )
 
 # Model-matched truth: robot_localization's model driven by w ~ N(0, dt Q), IMU
@@ -231,6 +231,15 @@ def test_allan_noise_reads_white_noise_and_init_applies_it():
     assert np.all(np.diag(np.asarray(p.Q))[9:12] == r["ekf"]["Q_rate"])
     with pytest.raises(Exception, match="--static"):
         allan_noise(t, gyro, accel, start=5.0, end=5.01)
+    # the stillness check: white noise (even this noisy gyro, 10 deg/sqrt(h)) is static;
+    # a 5-degree rocking at 0.5 Hz or a slow 3-degree tilt of the accelerometer is not
+    assert r["stillness"]["static"], r["stillness"]
+    rock = gyro + np.c_[np.radians(5.0) * np.pi * np.cos(np.pi * t), 0 * t, 0 * t]
+    st = stillness(t, rock, accel)
+    assert not st["static"] and st["max_rotation_deg"] > 2 * st["thresholds"]["rotation_deg"], st
+    tilt = accel + np.c_[9.81 * np.sin(np.radians(3.0) * np.sin(0.2 * np.pi * t)), 0 * t, 0 * t]
+    st = stillness(t, gyro, tilt)
+    assert not st["static"] and st["accel_window_mean_spread_m_s2"] > st["thresholds"]["accel_m_s2"], st
 
 
 def test_cli_noise_writes_init_json_and_plot(tmp_path, capsys):
@@ -250,8 +259,17 @@ def test_cli_noise_writes_init_json_and_plot(tmp_path, capsys):
     np.testing.assert_allclose(doc["summary"]["angle_random_walk_rad_per_sqrt_s"], 0.002, rtol=0.1)
     assert (tmp_path / "allan.png").exists()
     params_from_noise(doc, default_params())
+    assert "not static" not in capsys.readouterr().err
     assert main(["noise", str(path), "--static", "100:200"]) == 2
     assert "--static" in capsys.readouterr().err
+    # a segment that moves: the figures are still printed, with a warning naming why
+    gyro[0, :, 1] += 0.3 * np.sin(2 * np.pi * 0.3 * t[0])
+    moving = tmp_path / "moving.h5"
+    write_log(moving, FlightLog(time=t, accel=accel, gyro=gyro, mode=np.zeros((1, T), np.int8), source="synthetic"))
+    assert main(["noise", str(moving), "--static", "0:60", "--json"]) == 0
+    cap = capsys.readouterr()
+    assert "is not static" in cap.err and "turned by up to" in cap.err
+    assert json.loads(cap.out)["stillness"]["static"] is False
 
 
 def test_data_from_log_reads_truth_events_and_rolling():

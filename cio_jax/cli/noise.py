@@ -60,6 +60,15 @@ def _run(args) -> int:
                       start=start, end=end)
     res["log"] = str(args.log)
     res["episode"] = e
+    st = res["stillness"]
+    if not st["static"]:
+        import sys
+
+        print(f"cio noise: warning: {args.log} {start:g}-{end:g} s is not static (within {st['window_s']:.3g} s the "
+              f"IMU turned by up to {st['max_rotation_deg']:.3g} deg, limit {st['thresholds']['rotation_deg']:g}; "
+              f"accelerometer window means spread {st['accel_window_mean_spread_m_s2']:.3g} m/s^2, limit "
+              f"{st['thresholds']['accel_m_s2']:g}): the Allan figures below measure that motion, not the sensor "
+              "noise; choose a motionless segment (docs/tuning.md)", file=sys.stderr)
     if args.plot:
         res["plots"] = plot_allan(res, args.plot)
     if args.out:

@@ -12,7 +12,7 @@ Public API::
     auto_loss(data): truth-nll with truth, else nll (cio tune's default)
     evaluate_params(config, params, data) -> metrics
     provenance(result, ...), load_params(path), params_from_noise(noise, base), plot_history
-    allan_noise(time, gyro, accel, ...), plot_allan                   (noise.py)
+    allan_noise(time, gyro, accel, ...), plot_allan, stillness        (noise.py)
     TuningError, NonFiniteLoss
 """
 
@@ -22,10 +22,10 @@ from cio_jax.tuning.tune import (
     loss_from_terms, metrics_from_terms, pad_time, params_from_noise, plot_history, provenance, run_terms,
     split_episodes, truth_states, tune, COVARIANCE_FIELDS, consistency_scale, scale_covariances,
 )
-from cio_jax.tuning.noise import allan_channel, allan_noise, plot_allan
+from cio_jax.tuning.noise import allan_channel, allan_noise, plot_allan, stillness
 
 __all__ = [
-    "allan_channel", "allan_noise", "plot_allan",
+    "allan_channel", "allan_noise", "plot_allan", "stillness",
     "LOSSES", "TUNABLE", "NonFiniteLoss", "Spec", "Terms", "TuneData", "TuneResult", "TuningError",
     "apply_theta", "auto_loss", "data_from_log", "data_from_simulation", "data_hash", "evaluate_params", "init_theta",
     "load_params", "loss_from_terms", "metrics_from_terms", "pad_time", "params_from_noise", "plot_history",

@@ -71,12 +71,52 @@ def allan_channel(y, rate: float) -> dict[str, Any]:
             "std": float(np.std(y)), "mean": float(np.mean(y)), "n_samples": int(y.size)}
 
 
+#: a segment is called static when, in every ``STILL_WINDOW_S`` window, the IMU turned by
+#: less than ``STILL_ROTATION_DEG`` (the gyro integrated with the segment's mean, the
+#: bias, removed) and the accelerometer axes' window means spread (rms over the
+#: windows) by less than ``STILL_ACCEL_M_S2`` -- or, for a noisier sensor, less than
+#: ``STILL_NOISE_SIGMAS`` times what its own white noise (from sample-to-sample
+#: differences, which slow motion barely moves) gives over a window.  A consumer MEMS
+#: IMU (0.3 deg/sqrt(h), 0.1 m/s/sqrt(h)) is two orders of magnitude below the fixed
+#: limits, which also leave room for a warm-up bias drift of ~1 deg/s and ~0.1 m/s^2
+#: across the segment; a vehicle being carried, rocked or flown is far above.
+#: Vibration from spinning rotors averages out within a window and passes.
+STILL_WINDOW_S, STILL_ROTATION_DEG, STILL_ACCEL_M_S2, STILL_NOISE_SIGMAS = 1.0, 1.0, 0.1, 6.0
+
+
+def stillness(time, gyro, accel) -> dict[str, Any]:
+    """Whether the IMU was motionless over ``time`` (T,), ``gyro``/``accel`` (T, 3):
+    the largest rotation within a ``STILL_WINDOW_S`` window [deg] (gyro minus its
+    segment mean, integrated), the largest rms spread of an accelerometer axis's window
+    means [m/s²], the limits they are held to, and ``static`` (both under).  The Allan
+    figures of a segment that is not static measure the motion, not the sensor."""
+    t = np.asarray(time, float)
+    g = np.asarray(gyro, float)
+    a = np.asarray(accel, float)
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 0.0
+    n = max(2, min(t.size, int(round(STILL_WINDOW_S / dt)) if dt > 0 else t.size))
+    k = max(1, t.size // n)
+    white = lambda x: np.std(np.diff(x, axis=0), axis=0) / np.sqrt(2.0)  # noqa: E731  per-sample sigma
+    gw = (g[: k * n] - g.mean(axis=0)).reshape(k, n, 3)
+    ang = np.cumsum(gw, axis=1) * dt
+    ang -= ang[:, :1]
+    rot = float(np.degrees(np.max(np.linalg.norm(ang, axis=2))))
+    rot_lim = max(STILL_ROTATION_DEG, float(np.degrees(STILL_NOISE_SIGMAS * np.linalg.norm(white(g)) * dt * np.sqrt(n))))
+    am = a[: k * n].reshape(k, n, 3).mean(axis=1)
+    spread = float(np.max(np.std(am, axis=0))) if k > 1 else 0.0
+    acc_lim = max(STILL_ACCEL_M_S2, float(STILL_NOISE_SIGMAS * np.max(white(a)) / np.sqrt(n)))
+    return {"window_s": n * dt, "windows": k, "max_rotation_deg": rot, "accel_window_mean_spread_m_s2": spread,
+            "static": bool(rot < rot_lim and spread < acc_lim),
+            "thresholds": {"rotation_deg": rot_lim, "accel_m_s2": acc_lim}}
+
+
 def allan_noise(time, gyro, accel, *, start: float, end: float) -> dict[str, Any]:
     """Allan analysis of the static segment ``start ≤ t < end`` (seconds, on the
     log's own time axis) of one episode: ``time`` (T,), ``gyro``/``accel`` (T, 3).
     Returns a JSON-able dict: per channel ("gyro_x" … "accel_z") the Allan curve
     and coefficients; ``"ekf"``: R_gyro, R_accel (3 variances), Q_rate, Q_accel
-    (3 rates, lower bounds) for ``cio tune --init``."""
+    (3 rates, lower bounds) for ``cio tune --init``; ``"stillness"``: whether the
+    segment was motionless (``stillness``; computed, not enforced: the caller warns)."""
     t = np.asarray(time, float)
     if not (np.isfinite(start) and np.isfinite(end) and end > start):
         raise CioError(f"--static: expected START:END with END > START (seconds), got {start}:{end}")
@@ -100,6 +140,7 @@ def allan_noise(time, gyro, accel, *, start: float, end: float) -> dict[str, Any
         for i, ax in enumerate("xyz"):
             out["channels"][f"{name}_{ax}"] = allan_channel(arr[:, i], rate)
     ch = out["channels"]
+    out["stillness"] = stillness(t[sel], g, a)
 
     def q_of(name):
         vals, src = [], []
