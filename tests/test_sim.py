@@ -223,6 +223,21 @@ def test_paper_schedules(cfg, family, parts):
     assert all(min(abs(tt - t) for t, _ in expected) < 2.0 for tt in times)
 
 
+def test_pipeline_forms_are_bit_identical(cfg, wall_run):
+    """The two pipelined forms -- a thread per group (two or more MuJoCo threads,
+    each group's rollouts on nthread // 2 of them) and the one-physics-thread form
+    (a sweep worker's single core) -- give the same episodes to the last bit,
+    whatever the thread count; the default backend on this machine is one of them."""
+    sc, b, rec, _ = wall_run
+    odd = b.select(slice(0, 5))                   # unequal groups, padded controller batch
+    runs = {n: NativeBackend(cfg, sc, nthread=n).run(odd, 150) for n in (1, 2, 4)}
+    for n in (2, 4):
+        for name in ("qpos", "qvel", "sens", "rotor"):
+            np.testing.assert_array_equal(getattr(runs[n], name), getattr(runs[1], name), err_msg=(n, name))
+    np.testing.assert_array_equal(runs[1].qpos, NativeBackend(cfg, sc).run(odd, 150).qpos)
+    assert not np.array_equal(runs[1].qpos[0], runs[1].qpos[1])   # distinct episodes (the test can fail)
+
+
 def test_pipelined_native_run_equals_sequential(cfg, wall_run):
     """The two-group pipeline (rollout of one group overlapping the other's
     controller) gives the same episodes as the plain loop, including an odd batch

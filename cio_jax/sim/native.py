@@ -129,11 +129,16 @@ class NativeBackend:
         ``record_ctrl`` keeps every physics step's ``ctrl`` in ``self.last_ctrl``
         (E, n_steps * substeps, nu), for replaying the run open-loop (benchmarks).
 
-        ``pipeline`` splits the batch into two groups and overlaps them: while one
-        group's physics chunk runs in ``mujoco.rollout`` (C threads, the GIL
-        released) on a worker thread, the main thread records the other group's
-        last chunk and runs its controller.  The episodes are independent, so the
-        result is the same as without it (tested)."""
+        ``pipeline`` splits the batch into two groups and overlaps them.  With two or
+        more MuJoCo threads (``nthread``), each group runs in a thread of its own --
+        its controller, then its physics chunk in ``mujoco.rollout`` (the GIL
+        released) on ``nthread // 2`` threads -- so one group's controller runs while
+        the other's physics does.  With one (a sweep worker's share of the cores),
+        one group's physics runs on a worker thread while the main thread records the
+        other group's last chunk and runs its controller.  The episodes are
+        independent, so the result is the same as without it (tested); the controller
+        runs at half the batch size, the same in both pipelined forms (bit-identical
+        to each other)."""
         E = len(batch)
         models = self._models(E)
         for i in range(E):
@@ -202,6 +207,33 @@ class NativeBackend:
             for k in range(n_steps):
                 physics(gr, control(gr, k))
                 record(gr, k)
+        elif self.nthread >= n_groups:
+            # one thread per group, each running its own group's controller and its own
+            # rollouts on nthread // n_groups MuJoCo threads (one: on the calling thread,
+            # no pool to wake and wait for).  Both cores stay busy without a third
+            # thread competing for them: measured at 256 episodes, 0.77-0.88 of a raw
+            # rollout against 0.63-0.80 for the one-physics-thread pipeline below.
+            per = self.nthread // n_groups
+            ctrl0 = [control(gr, 0) for gr in groups]   # first call here: one trace, not one per thread
+
+            def run_group(g):
+                gr = groups[g]
+                datas = self._datas[g * per:(g + 1) * per]
+                # this group's own rollout object: nthread 0 runs on this thread; more
+                # starts a pool of its own (the module's persistent pool is one per process)
+                pool = rollout.Rollout(nthread=per if per > 1 else 0)
+                try:
+                    for k in range(n_steps):
+                        ctrl = ctrl0[g] if k == 0 else control(gr, k)
+                        pool.rollout(gr["models"], datas, gr["state"], ctrl, nstep=S, state=gr["st_out"],
+                                     sensordata=gr["sd_out"], skip_checks=True)
+                        record(gr, k)
+                finally:
+                    pool.close()
+
+            with ThreadPoolExecutor(max_workers=n_groups) as ex:
+                for f in [ex.submit(run_group, g) for g in range(n_groups)]:
+                    f.result()
         else:
             # one worker: the groups' rollouts run one after the other, each overlapping
             # the main thread's bookkeeping and controller for the other group
