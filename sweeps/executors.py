@@ -90,39 +90,19 @@ def thread_affinities() -> list[list[int]]:
 
 def compilation_cache_dir() -> str | None:
     """Where compiled XLA executables persist across processes and runs
-    (``CIO_SWEEP_JAX_CACHE``; default ``~/.cache/cio_jax/jax``; ``off`` disables): a
+    (``cio_jax._jaxcache``: ``CIO_JAX_CACHE``, or its earlier name
+    ``CIO_SWEEP_JAX_CACHE``; default ``~/.cache/cio_jax/jax``; ``off`` disables): a
     worker that finds the point-batch function compiled by an earlier process loads it
     instead of compiling it again."""
-    d = os.environ.get("CIO_SWEEP_JAX_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "cio_jax", "jax"))
-    return None if d.lower() in ("", "off", "none", "0") else d
+    from cio_jax import _jaxcache
 
-
-def _cache_subdir(d: str) -> str:
-    """One subdirectory per XLA configuration: an executable compiled under other
-    ``XLA_FLAGS`` (the workers' single-threaded Eigen) or another jaxlib is never
-    loaded.  (A crash once blamed on such a load was the test process running out of
-    memory mappings: tests/conftest.py.)"""
-    import hashlib
-
-    import jaxlib
-
-    key = f"{getattr(jaxlib, '__version__', '')} {os.environ.get('XLA_FLAGS', '')}"
-    return os.path.join(d, hashlib.sha256(key.encode()).hexdigest()[:12])
+    return _jaxcache.cache_dir()
 
 
 def enable_compilation_cache() -> None:
-    d = compilation_cache_dir()
-    if d is None:
-        return
-    import jax
+    from cio_jax import _jaxcache
 
-    d = _cache_subdir(d)
-    try:
-        os.makedirs(d, exist_ok=True)
-        jax.config.update("jax_compilation_cache_dir", d)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-    except (OSError, AttributeError):   # an unwritable cache only costs the compile
-        pass
+    _jaxcache.enable()
 
 
 def _init_worker(threads: int) -> None:

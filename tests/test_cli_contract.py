@@ -374,8 +374,37 @@ def test_broken_subcommand_is_an_error(monkeypatch, capsys):
 # --------------------------------------------------------------------------- subprocesses: signals, file-size limit
 
 def _env():
-    env = dict(os.environ, CIO_PROGRESS="0", JAX_PLATFORMS="cpu", PYTHONUNBUFFERED="1")
+    # (the persistent compilation cache off: these tests do not read or write the user's)
+    env = dict(os.environ, CIO_PROGRESS="0", JAX_PLATFORMS="cpu", PYTHONUNBUFFERED="1", CIO_JAX_CACHE="off")
     return env
+
+
+def test_cio_process_keeps_its_compiles_and_library_calls_leave_jax_alone(tmp_path, capsys):
+    """A `cio` process writes what it compiles into CIO_JAX_CACHE (one subdirectory per
+    jaxlib and XLA_FLAGS), a second run finds it there, `off` writes nothing, and
+    ``main([...])`` called from Python leaves JAX's cache setting as it was."""
+    import jax
+
+    log = tmp_path / "x.h5"
+    write_log(log, _log())
+    cache, home = tmp_path / "xla", tmp_path / "home"
+    home.mkdir()
+    cmd = [sys.executable, "-m", "cio_jax.cli", "detect", str(log), "--json"]
+    env = {**_env(), "CIO_JAX_CACHE": str(cache), "HOME": str(home)}
+    r = subprocess.run(cmd, capture_output=True, env=env, cwd=tmp_path, timeout=300)
+    assert r.returncode == 0, r.stderr.decode()
+    first = sorted(p.relative_to(cache) for p in cache.rglob("*") if p.is_file())
+    assert first and all(len(p.parts) == 2 for p in first), first   # <config subdir>/<entry>
+    r = subprocess.run(cmd, capture_output=True, env={**env, "JAX_LOG_COMPILES": "1"}, cwd=tmp_path, timeout=300)
+    assert r.returncode == 0, r.stderr.decode()
+    assert "Persistent compilation cache hit" in r.stderr.decode()     # loaded, not compiled again
+    assert {p.relative_to(cache) for p in cache.rglob("*") if p.is_file()} >= set(first)
+    r = subprocess.run(cmd, capture_output=True, env={**env, "CIO_JAX_CACHE": "off"}, cwd=tmp_path, timeout=300)
+    assert r.returncode == 0 and not any(home.rglob("*")), list(home.rglob("*"))
+    before = jax.config.jax_compilation_cache_dir
+    assert main(["detect", str(log), "--json"]) == 0
+    capsys.readouterr()
+    assert jax.config.jax_compilation_cache_dir == before
 
 
 @pytest.mark.parametrize("sig,code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)], ids=["SIGTERM", "SIGINT"])
