@@ -189,7 +189,8 @@ def test_float32_estimators_agree_with_float64(reference, tmp_path):
 def test_worker_processes_run_single_threaded_with_the_compilation_cache(tmp_path, monkeypatch):
     from cio_jax.sweeps import executors
 
-    monkeypatch.setenv("CIO_SWEEP_JAX_CACHE", str(tmp_path / "xla"))
+    monkeypatch.delenv("CIO_JAX_CACHE", raising=False)
+    monkeypatch.setenv("CIO_SWEEP_JAX_CACHE", str(tmp_path / "xla"))   # the earlier name still works
     with executors.worker_pool(2) as ex:
         s = ex.submit(executors.worker_settings).result()
     assert s["pid"] != os.getpid()
