@@ -75,7 +75,7 @@ def _tree_rss_mb(pid: int) -> float:
 def _run(spec, out, episodes, chunk, workers, episodes_dir, cache_dir, one_process: bool = False) -> dict:
     arg = json.dumps({"spec": spec, "out": out, "episodes": episodes, "chunk": chunk, "workers": workers,
                       "episodes_dir": episodes_dir, "one_process": one_process})
-    env = {**os.environ, "MUJOCO_GL": "disable", "CIO_SWEEP_JAX_CACHE": cache_dir}
+    env = {**os.environ, "MUJOCO_GL": "disable", "CIO_JAX_CACHE": cache_dir}
     ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     p = subprocess.Popen([sys.executable, "-c", CHILD, arg], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                          text=True, env=env)
