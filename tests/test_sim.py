@@ -238,6 +238,43 @@ def test_pipeline_forms_are_bit_identical(cfg, wall_run):
     assert not np.array_equal(runs[1].qpos[0], runs[1].qpos[1])   # distinct episodes (the test can fail)
 
 
+def test_group_threads_keep_the_callers_x64_and_stop_together(cfg, wall_run):
+    """The thread-per-group run (two MuJoCo threads) computes under the caller's
+    ``jax.enable_x64`` context (JAX's contexts are per thread: a sweep simulates inside
+    one) and stops both groups within a step when either fails (an error, or Ctrl-C /
+    SIGTERM in the caller), instead of running the other group to the end."""
+    import warnings
+
+    sc, b, _, _ = wall_run
+    odd = b.select(slice(0, 3))
+    before = jax.config.jax_enable_x64
+    jax.config.update("jax_enable_x64", False)
+    try:
+        with jax.enable_x64(True), warnings.catch_warnings():
+            warnings.simplefilter("error")          # no "float64 truncated to float32"
+            one = NativeBackend(cfg, sc, nthread=1).run(odd, 60)
+            two = NativeBackend(cfg, sc, nthread=2).run(odd, 60)
+    finally:
+        jax.config.update("jax_enable_x64", before)
+    np.testing.assert_array_equal(two.qpos, one.qpos)
+
+    be = NativeBackend(cfg, sc, nthread=2)
+    calls, step = [0], be._step
+
+    def failing(*a):
+        calls[0] += 1
+        if calls[0] == 12:
+            raise RuntimeError("controller failed")
+        return step(*a)
+
+    be._step = failing
+    with pytest.raises(RuntimeError, match="controller failed"):
+        be.run(odd, 400)
+    assert calls[0] < 20, calls[0]      # without the shared stop: ~800 (the other group ran on)
+    with pytest.raises(ValueError, match="n_steps"):
+        be.run(odd, 0)
+
+
 def test_pipelined_native_run_equals_sequential(cfg, wall_run):
     """The two-group pipeline (rollout of one group overlapping the other's
     controller) gives the same episodes as the plain loop, including an odd batch

@@ -12,6 +12,7 @@ from __future__ import annotations
 import copy
 import functools
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 
 import jax
@@ -139,6 +140,8 @@ class NativeBackend:
         independent, so the result is the same as without it (tested); the controller
         runs at half the batch size, the same in both pipelined forms (bit-identical
         to each other)."""
+        if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 1:
+            raise ValueError(f"n_steps: expected an integer >= 1, got {n_steps!r}")
         E = len(batch)
         models = self._models(E)
         for i in range(E):
@@ -210,11 +213,16 @@ class NativeBackend:
         elif self.nthread >= n_groups:
             # one thread per group, each running its own group's controller and its own
             # rollouts on nthread // n_groups MuJoCo threads (one: on the calling thread,
-            # no pool to wake and wait for).  Both cores stay busy without a third
-            # thread competing for them: measured at 256 episodes, 0.77-0.88 of a raw
-            # rollout against 0.63-0.80 for the one-physics-thread pipeline below.
+            # no pool to wake and wait for; an odd thread count leaves one idle).  Both
+            # cores stay busy without a third thread competing for them: measured at 256
+            # episodes (A/B, 5 repeats), 0.72 of a raw rollout against 0.675 for the
+            # one-physics-thread pipeline below (BENCHMARKS.md).
             per = self.nthread // n_groups
             ctrl0 = [control(gr, 0) for gr in groups]   # first call here: one trace, not one per thread
+            # JAX's config contexts are per thread: the groups' threads run under the
+            # caller's x64 setting (a sweep simulates inside `enable_x64(True)`)
+            x64 = bool(jax.config.jax_enable_x64)
+            stop = threading.Event()   # an error, Ctrl-C or SIGTERM anywhere stops both groups within a step
 
             def run_group(g):
                 gr = groups[g]
@@ -223,17 +231,28 @@ class NativeBackend:
                 # starts a pool of its own (the module's persistent pool is one per process)
                 pool = rollout.Rollout(nthread=per if per > 1 else 0)
                 try:
-                    for k in range(n_steps):
-                        ctrl = ctrl0[g] if k == 0 else control(gr, k)
-                        pool.rollout(gr["models"], datas, gr["state"], ctrl, nstep=S, state=gr["st_out"],
-                                     sensordata=gr["sd_out"], skip_checks=True)
-                        record(gr, k)
+                    with jax.enable_x64(x64):
+                        for k in range(n_steps):
+                            if stop.is_set():
+                                return
+                            ctrl = ctrl0[g] if k == 0 else control(gr, k)
+                            pool.rollout(gr["models"], datas, gr["state"], ctrl, nstep=S, state=gr["st_out"],
+                                         sensordata=gr["sd_out"], skip_checks=True)
+                            record(gr, k)
+                except BaseException:
+                    stop.set()
+                    raise
                 finally:
                     pool.close()
 
             with ThreadPoolExecutor(max_workers=n_groups) as ex:
-                for f in [ex.submit(run_group, g) for g in range(n_groups)]:
-                    f.result()
+                futs = [ex.submit(run_group, g) for g in range(n_groups)]
+                try:
+                    for f in futs:
+                        f.result()
+                except BaseException:   # (KeyboardInterrupt / Terminated arrive in this thread)
+                    stop.set()
+                    raise
         else:
             # one worker: the groups' rollouts run one after the other, each overlapping
             # the main thread's bookkeeping and controller for the other group
