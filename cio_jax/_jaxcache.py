@@ -11,8 +11,14 @@ default (off) unless it sets the option itself.
 ``none``, ``0``) disables it.  ``CIO_SWEEP_JAX_CACHE``, its earlier name, is still read
 when ``CIO_JAX_CACHE`` is unset.  Entries go into one subdirectory per jaxlib version
 and ``XLA_FLAGS`` (a sweep worker's single-threaded executables are never loaded by a
-multi-threaded process, nor across upgrades); the cache is capped at ``MAX_BYTES``
-(least recently used entries evicted).
+multi-threaded process, nor across upgrades).  ``CIO_JAX_CACHE_MIN_S`` (default
+``MIN_COMPILE_S``): compilations shorter than this are not written.
+
+Size: when ``enable`` finds the subdirectory over ``MAX_BYTES`` it deletes the oldest
+entries (by modification time) down to three quarters of it.  JAX's own cap
+(``jax_compilation_cache_max_size``) is not used: it keeps a second "-atime" file per
+entry, and an entry whose writer was killed between the two files (a SIGKILLed sweep
+worker) makes every later eviction fail.
 """
 
 from __future__ import annotations
@@ -22,7 +28,7 @@ import os
 
 #: compilations shorter than this are not written (a load costs ~0.1 s)
 MIN_COMPILE_S = 0.5
-#: the cache's size cap in bytes (JAX evicts the least recently used entries)
+#: the size at which ``enable`` prunes the oldest entries (to 3/4 of it)
 MAX_BYTES = 2 * 2**30
 
 
@@ -45,31 +51,71 @@ def subdir(d: str) -> str:
     return os.path.join(d, hashlib.sha256(key.encode()).hexdigest()[:12])
 
 
+def _writable(d: str) -> bool:
+    import tempfile
+
+    try:
+        os.makedirs(d, exist_ok=True)
+        fd, p = tempfile.mkstemp(dir=d, prefix=".probe-")
+        os.close(fd)
+        os.unlink(p)
+    except OSError:
+        return False
+    return True
+
+
+def prune(d: str, max_bytes: int = MAX_BYTES) -> int:
+    """Delete the oldest files of ``d`` until it holds at most 3/4 of ``max_bytes``
+    when it holds more than ``max_bytes``; returns the bytes freed.  A file another
+    process is reading may go: that process recompiles (JAX treats an unreadable
+    entry as a miss)."""
+    try:
+        entries = []
+        with os.scandir(d) as it:
+            for e in it:
+                if e.is_file(follow_symlinks=False):
+                    st = e.stat(follow_symlinks=False)
+                    entries.append((st.st_mtime, st.st_size, e.path))
+    except OSError:
+        return 0
+    total = sum(s for _, s, _ in entries)
+    if total <= max_bytes:
+        return 0
+    freed = 0
+    for _, size, path in sorted(entries):
+        if total - freed <= 0.75 * max_bytes:
+            break
+        try:
+            os.unlink(path)
+            freed += size
+        except OSError:
+            pass
+    return freed
+
+
+def _min_compile_s() -> float:
+    v = os.environ.get("CIO_JAX_CACHE_MIN_S")
+    try:
+        return MIN_COMPILE_S if v is None else max(0.0, float(v))
+    except ValueError:
+        return MIN_COMPILE_S
+
+
 def enable() -> str | None:
     """Turn the persistent cache on for this process; returns the directory used, or
     None (disabled, or not writable: then it only costs the compiles)."""
     d = cache_dir()
     if d is None:
         return None
+    d = subdir(d)
+    if not _writable(d):   # (a read-only cache would print a warning per compile)
+        return None
+    prune(d)
     import jax
 
-    d = subdir(d)
     try:
-        os.makedirs(d, exist_ok=True)
         jax.config.update("jax_compilation_cache_dir", d)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_S)
-        if hasattr(jax.config, "jax_compilation_cache_max_size") and _has_filelock():
-            # (JAX enforces the cap through filelock, a dependency; without it every
-            # cache read would fail, so the cap is left off rather than the cache)
-            jax.config.update("jax_compilation_cache_max_size", MAX_BYTES)
-    except (OSError, AttributeError, ValueError):
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", _min_compile_s())
+    except (AttributeError, ValueError):
         return None
     return d
-
-
-def _has_filelock() -> bool:
-    try:
-        import filelock  # noqa: F401
-    except ImportError:
-        return False
-    return True

@@ -390,7 +390,8 @@ def test_cio_process_keeps_its_compiles_and_library_calls_leave_jax_alone(tmp_pa
     cache, home = tmp_path / "xla", tmp_path / "home"
     home.mkdir()
     cmd = [sys.executable, "-m", "cio_jax.cli", "detect", str(log), "--json"]
-    env = {**_env(), "CIO_JAX_CACHE": str(cache), "HOME": str(home)}
+    # (every compile is kept, however short: the test does not depend on this machine's speed)
+    env = {**_env(), "CIO_JAX_CACHE": str(cache), "HOME": str(home), "CIO_JAX_CACHE_MIN_S": "0"}
     r = subprocess.run(cmd, capture_output=True, env=env, cwd=tmp_path, timeout=300)
     assert r.returncode == 0, r.stderr.decode()
     first = sorted(p.relative_to(cache) for p in cache.rglob("*") if p.is_file())
@@ -399,12 +400,46 @@ def test_cio_process_keeps_its_compiles_and_library_calls_leave_jax_alone(tmp_pa
     assert r.returncode == 0, r.stderr.decode()
     assert "Persistent compilation cache hit" in r.stderr.decode()     # loaded, not compiled again
     assert {p.relative_to(cache) for p in cache.rglob("*") if p.is_file()} >= set(first)
+    kept = {p.relative_to(cache) for p in cache.rglob("*") if p.is_file()}
     r = subprocess.run(cmd, capture_output=True, env={**env, "CIO_JAX_CACHE": "off"}, cwd=tmp_path, timeout=300)
     assert r.returncode == 0 and not any(home.rglob("*")), list(home.rglob("*"))
+    assert not (tmp_path / "off").exists() and {p.relative_to(cache) for p in cache.rglob("*") if p.is_file()} == kept
     before = jax.config.jax_compilation_cache_dir
     assert main(["detect", str(log), "--json"]) == 0
     capsys.readouterr()
     assert jax.config.jax_compilation_cache_dir == before
+
+
+def test_compilation_cache_settings_pruning_and_unwritable_dirs(tmp_path, monkeypatch):
+    """``_jaxcache``: the directory from CIO_JAX_CACHE (then the earlier
+    CIO_SWEEP_JAX_CACHE, then ~/.cache), ``off`` disables; an unusable directory turns
+    the cache off instead of failing (or warning on every compile); an oversized
+    directory loses its oldest entries down to 3/4 of the cap."""
+    import jax
+
+    from cio_jax import _jaxcache
+
+    monkeypatch.delenv("CIO_JAX_CACHE", raising=False)
+    monkeypatch.setenv("CIO_SWEEP_JAX_CACHE", str(tmp_path / "old"))
+    assert _jaxcache.cache_dir() == str(tmp_path / "old")
+    monkeypatch.setenv("CIO_JAX_CACHE", str(tmp_path / "new"))
+    assert _jaxcache.cache_dir() == str(tmp_path / "new")
+    for off in ("off", "OFF", "", "none", "0"):
+        monkeypatch.setenv("CIO_JAX_CACHE", off)
+        assert _jaxcache.cache_dir() is None and _jaxcache.enable() is None
+    (tmp_path / "file").write_text("x")
+    monkeypatch.setenv("CIO_JAX_CACHE", str(tmp_path / "file" / "cache"))   # under a regular file
+    before = jax.config.jax_compilation_cache_dir
+    assert _jaxcache.enable() is None and jax.config.jax_compilation_cache_dir == before
+    d = tmp_path / "entries"
+    d.mkdir()
+    for i in range(10):                  # 10 x 100 bytes, entry 0 the oldest
+        p = d / f"e{i}"
+        p.write_bytes(b"x" * 100)
+        os.utime(p, (1000 + i, 1000 + i))
+    assert _jaxcache.prune(str(d), max_bytes=2000) == 0 and len(list(d.iterdir())) == 10
+    assert _jaxcache.prune(str(d), max_bytes=800) == 400           # down to <= 600 bytes
+    assert sorted(p.name for p in d.iterdir()) == [f"e{i}" for i in range(4, 10)]
 
 
 @pytest.mark.parametrize("sig,code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)], ids=["SIGTERM", "SIGINT"])

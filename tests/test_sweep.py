@@ -243,7 +243,9 @@ def test_sigkill_and_resume_gives_the_uninterrupted_table(reference, tmp_path):
     spec.write_text(TINY_TOML)
     out = tmp_path / "killed"
     cmd = [sys.executable, "-c", "import sys; from cio_jax.cli import main; sys.exit(main())", "sweep", str(spec), "--out", str(out), "--quiet", "--resume"]
-    env = {**os.environ, "MUJOCO_GL": "disable"}
+    # (a `cio` process keeps its compiles: here in a cache of the test's own, which the
+    # kills may leave with half-written entries; JAX then recompiles, same table)
+    env = {**os.environ, "MUJOCO_GL": "disable", "CIO_JAX_CACHE": str(tmp_path / "xla")}
     rng = random.Random(12)
     kills = 0
     for _ in range(3):

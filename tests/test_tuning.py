@@ -240,6 +240,19 @@ def test_allan_noise_reads_white_noise_and_init_applies_it():
     tilt = accel + np.c_[9.81 * np.sin(np.radians(3.0) * np.sin(0.2 * np.pi * t)), 0 * t, 0 * t]
     st = stillness(t, gyro, tilt)
     assert not st["static"] and st["accel_window_mean_spread_m_s2"] > st["thresholds"]["accel_m_s2"], st
+    # the windows cover the whole segment: motion in its last 0.8 s is seen; a segment
+    # shorter than two windows is still cut in two (a tilt in its second half is seen)
+    tail = gyro.copy()
+    tail[t > t[-1] - 0.8, 0] += 0.5
+    assert not stillness(t, tail, accel)["static"]
+    short = t < 1.9
+    late_tilt = accel[short] + np.c_[9.81 * np.sin(np.radians(3.0) * (t[short] > 0.95)), 0 * t[short], 0 * t[short]]
+    assert stillness(t[short], gyro[short], accel[short])["static"]
+    assert not stillness(t[short], gyro[short], late_tilt)["static"]
+    bad = gyro.copy()
+    bad[100, 1] = np.nan
+    with pytest.raises(Exception, match="gyro: 1 non-finite"):
+        allan_noise(t, bad, accel, start=0.0, end=1e9)
 
 
 def test_cli_noise_writes_init_json_and_plot(tmp_path, capsys):

@@ -225,11 +225,11 @@ def main(argv: list[str] | None = None) -> int:
     warnings.showwarning = show
     x64_before = _x64_state()
     filters_before = warnings.filters[:]
-    if argv is None:   # the `cio` process itself: compiled functions persist across runs (cio_jax._jaxcache)
-        from cio_jax import _jaxcache
-
-        _jaxcache.enable()
     try:
+        if argv is None:   # the `cio` process itself: compiled functions persist across runs (cio_jax._jaxcache)
+            from cio_jax import _jaxcache
+
+            _jaxcache.enable()
         check_paths(args)
         rc = args.func(args)
     except CioError as e:

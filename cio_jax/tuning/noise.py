@@ -86,27 +86,41 @@ STILL_WINDOW_S, STILL_ROTATION_DEG, STILL_ACCEL_M_S2, STILL_NOISE_SIGMAS = 1.0, 
 
 def stillness(time, gyro, accel) -> dict[str, Any]:
     """Whether the IMU was motionless over ``time`` (T,), ``gyro``/``accel`` (T, 3):
-    the largest rotation within a ``STILL_WINDOW_S`` window [deg] (gyro minus its
+    the segment is cut into windows of about ``STILL_WINDOW_S`` covering all of it (at
+    least two); reported are the largest rotation within a window [deg] (gyro minus its
     segment mean, integrated), the largest rms spread of an accelerometer axis's window
     means [m/s²], the limits they are held to, and ``static`` (both under).  The Allan
     figures of a segment that is not static measure the motion, not the sensor."""
     t = np.asarray(time, float)
     g = np.asarray(gyro, float)
     a = np.asarray(accel, float)
-    dt = float(np.median(np.diff(t))) if t.size > 1 else 0.0
-    n = max(2, min(t.size, int(round(STILL_WINDOW_S / dt)) if dt > 0 else t.size))
-    k = max(1, t.size // n)
+    if t.ndim != 1 or t.size < 4 or g.shape != (t.size, 3) or a.shape != (t.size, 3):
+        raise CioError(f"--static: the stillness check needs >= 4 samples of time (T,), gyro and accel (T, 3); "
+                       f"got time {t.shape}, gyro {g.shape}, accel {a.shape}")
+    for name, x in (("time", t), ("gyro", g), ("accel", a)):
+        bad = int(np.sum(~np.isfinite(x)))
+        if bad:
+            raise CioError(f"{name}: {bad} non-finite value(s) in the --static segment")
+    dt = float(np.median(np.diff(t)))
+    if not dt > 0:
+        raise CioError("time: the --static segment has no positive sample interval")
+    T = t.size
+    n = min(T, max(2, int(round(STILL_WINDOW_S / dt))))
+    windows = np.array_split(np.arange(T), max(2, int(round(T / n))))
     white = lambda x: np.std(np.diff(x, axis=0), axis=0) / np.sqrt(2.0)  # noqa: E731  per-sample sigma
-    gw = (g[: k * n] - g.mean(axis=0)).reshape(k, n, 3)
-    ang = np.cumsum(gw, axis=1) * dt
-    ang -= ang[:, :1]
-    rot = float(np.degrees(np.max(np.linalg.norm(ang, axis=2))))
-    rot_lim = max(STILL_ROTATION_DEG, float(np.degrees(STILL_NOISE_SIGMAS * np.linalg.norm(white(g)) * dt * np.sqrt(n))))
-    am = a[: k * n].reshape(k, n, 3).mean(axis=1)
-    spread = float(np.max(np.std(am, axis=0))) if k > 1 else 0.0
-    acc_lim = max(STILL_ACCEL_M_S2, float(STILL_NOISE_SIGMAS * np.max(white(a)) / np.sqrt(n)))
-    return {"window_s": n * dt, "windows": k, "max_rotation_deg": rot, "accel_window_mean_spread_m_s2": spread,
-            "static": bool(rot < rot_lim and spread < acc_lim),
+    g0 = g - g.mean(axis=0)
+    rot = 0.0
+    for w in windows:
+        ang = np.cumsum(g0[w], axis=0) * dt
+        rot = max(rot, float(np.max(np.linalg.norm(ang - ang[0], axis=1))))
+    rot = float(np.degrees(rot))
+    nw = max(len(w) for w in windows)
+    rot_lim = max(STILL_ROTATION_DEG, float(np.degrees(STILL_NOISE_SIGMAS * np.linalg.norm(white(g)) * dt * np.sqrt(nw))))
+    am = np.array([a[w].mean(axis=0) for w in windows])
+    spread = float(np.max(np.std(am, axis=0)))
+    acc_lim = max(STILL_ACCEL_M_S2, float(STILL_NOISE_SIGMAS * np.max(white(a)) / np.sqrt(min(len(w) for w in windows))))
+    return {"window_s": nw * dt, "windows": len(windows), "max_rotation_deg": rot,
+            "accel_window_mean_spread_m_s2": spread, "static": bool(rot < rot_lim and spread < acc_lim),
             "thresholds": {"rotation_deg": rot_lim, "accel_m_s2": acc_lim}}
 
 
@@ -136,11 +150,11 @@ def allan_noise(time, gyro, accel, *, start: float, end: float) -> dict[str, Any
     out: dict[str, Any] = {"segment": [float(start), float(end)], "dt": dt, "rate_hz": rate,
                            "irregular_sampling": irregular, "channels": {}}
     g, a = np.asarray(gyro, float)[sel], np.asarray(accel, float)[sel]
+    out["stillness"] = stillness(t[sel], g, a)   # first: it also rejects non-finite samples, naming the field
     for name, arr in (("gyro", g), ("accel", a)):
         for i, ax in enumerate("xyz"):
             out["channels"][f"{name}_{ax}"] = allan_channel(arr[:, i], rate)
     ch = out["channels"]
-    out["stillness"] = stillness(t[sel], g, a)
 
     def q_of(name):
         vals, src = [], []
