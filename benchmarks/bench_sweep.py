@@ -49,27 +49,30 @@ r = run_sweep(spec, a["out"], workers=a["workers"], episodes_dir=a["episodes_dir
 wall = time.perf_counter() - t
 print(json.dumps({"wall_s": wall, "timing": r["timing"], "points": r["points"],
                   "peak_rss_driver_mb": peak_rss_mb(),   # its own (ru_maxrss carries the parent's across exec)
-                  "peak_rss_children_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024,
                   "row0": {k: v for k, v in r["rows"][0].items()}}))
 """
 
 
-def _tree_rss_mb(pid: int) -> float:
-    """Sum of the RSS of a process and its descendants (driver + workers) [MB]."""
+def _tree_rss_mb(pid: int) -> tuple[float, float]:
+    """(sum of the RSS of a process and its descendants -- driver + workers --, the
+    largest RSS of one descendant -- a worker) [MB]."""
     import psutil
 
     try:
         p = psutil.Process(pid)
         procs = [p, *p.children(recursive=True)]
     except psutil.Error:
-        return 0.0
-    tot = 0
+        return 0.0, 0.0
+    tot, child = 0, 0
     for q in procs:
         try:
-            tot += q.memory_info().rss
+            rss = q.memory_info().rss
         except psutil.Error:
-            pass
-    return tot / 2**20
+            continue
+        tot += rss
+        if q.pid != pid:
+            child = max(child, rss)
+    return tot / 2**20, child / 2**20
 
 
 def _run(spec, out, episodes, chunk, workers, episodes_dir, cache_dir, one_process: bool = False) -> dict:
@@ -79,12 +82,13 @@ def _run(spec, out, episodes, chunk, workers, episodes_dir, cache_dir, one_proce
     ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     p = subprocess.Popen([sys.executable, "-c", CHILD, arg], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                          text=True, env=env)
-    peak = [0.0]
+    peak = [0.0, 0.0]
     done = threading.Event()
 
     def watch():
         while not done.is_set():
-            peak[0] = max(peak[0], _tree_rss_mb(p.pid))
+            tree, worker = _tree_rss_mb(p.pid)
+            peak[0], peak[1] = max(peak[0], tree), max(peak[1], worker)
             done.wait(0.5)
 
     th = threading.Thread(target=watch, daemon=True)
@@ -97,6 +101,7 @@ def _run(spec, out, episodes, chunk, workers, episodes_dir, cache_dir, one_proce
     ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     r = json.loads(stdout.strip().splitlines()[-1])
     r["peak_rss_tree_mb"] = peak[0]     # driver + workers together, sampled every 0.5 s
+    r["peak_rss_worker_mb"] = peak[1]   # the largest single worker, sampled likewise
     r["cpu_s"] = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)   # all its processes
     return r
 
@@ -151,7 +156,9 @@ def main() -> None:
             "median_1_s": t1, f"median_{a.workers}_s": tn, "speedup": t1 / tn,
             "peak_rss_1_mb": max(x["peak_rss_driver_mb"] for x in one),
             f"peak_rss_{a.workers}_driver_mb": max(x["peak_rss_driver_mb"] for x in many),
-            f"peak_rss_{a.workers}_worker_mb": max(x["peak_rss_children_mb"] for x in many),
+            # (sampled: RUSAGE_CHILDREN's ru_maxrss starts at the driver's own peak, which a
+            # spawned child inherits across exec, so it overstated the workers)
+            f"peak_rss_{a.workers}_worker_mb": max(x["peak_rss_worker_mb"] for x in many),
             f"peak_rss_tree_{a.workers}_mb": max(x["peak_rss_tree_mb"] for x in many),
             "same_table": all(x["row0"] == one[0]["row0"] for x in one + many)}
     res["machine"]["load_average_end"] = os.getloadavg()

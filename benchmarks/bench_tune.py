@@ -42,10 +42,9 @@ import numpy as np  # noqa: E402
 from cio_jax.ekf import EkfConfig, default_params, simulate_bouncing, simulate_model  # noqa: E402
 from cio_jax.pipeline import events_from_truth  # noqa: E402
 from cio_jax.tuning import (  # noqa: E402
-    Spec, apply_theta, data_from_simulation, init_theta, loss_from_terms, metrics_from_terms, pad_time,
+    Spec, apply_theta, data_from_simulation, eval_runner, init_theta, loss_from_terms, metrics_from_terms, pad_time,
     split_episodes, truth_states, tune,
 )
-from cio_jax.tuning.tune import _eval_runner  # noqa: E402
 
 Q_TRUE = np.array([0.01] * 3 + [0.01] * 3 + [0.05] * 3 + [0.01] * 3 + [1.0] * 3)
 GYRO_STD, ACCEL_STD, ATT_STD = 0.02, 0.05, 0.02
@@ -99,7 +98,7 @@ def run_dataset(name, data, cfg, spec, oracle, args):
     tr, va = split_episodes(data.n_episodes, 0.25, 0)
     train, valid = data.take(tr), data.take(va)
     tidx = truth_states(data)
-    runner = _eval_runner(cfg, tidx)
+    runner = eval_runner(cfg, tidx)
     th0 = init_theta(spec, base)
     keys, v0 = flat(th0)
     shapes = {k: np.shape(th0[k]) for k in keys}
@@ -252,7 +251,7 @@ def run_scenarios(args):
     held, pool = data.take(test), data.take(trval)
     tidx = truth_states(data)
     n_t = len(tidx)
-    runner = _eval_runner(cfg, tidx)
+    runner = eval_runner(cfg, tidx)
     base = default_params()
 
     def report(params, **extra):

@@ -76,7 +76,7 @@ from cio_jax.pipeline.evaluate import initial_state
 from cio_jax.sensors._ahrs import mahony_step
 from cio_jax.sensors.models import SensorParams, SensorSpec, apply_sensors, interval_mean_imu
 from cio_jax.sim import controller as ctl
-from cio_jax.sim.core import SENSOR_DIM, SimSettings, _truth_arrays
+from cio_jax.sim.core import SENSOR_DIM, SimSettings, truth_arrays
 from cio_jax.sim.native import apply_episode, initial_qpos, obstacle_body_ids, obstacle_geom_ids, tyre_geom_ids
 
 ESTIMATORS = ("truth", "cio", "imu", "frozen")
@@ -291,7 +291,7 @@ def _episode_truth(raw: Raw, flying: bool = True):
     """Truth at one sample (position, world velocity, quat, contact, world normal),
     from ``sim.core``'s truth assembly (the same as in simulated logs; rolling, floor
     contact is not a collision)."""
-    tr = _truth_arrays(raw.qpos[None, None], raw.qvel[None, None], raw.sens[None, None],
+    tr = truth_arrays(raw.qpos[None, None], raw.qvel[None, None], raw.sens[None, None],
                        jnp.full(1, flying, bool))
     tr = jax.tree_util.tree_map(lambda a: a[0, 0], tr)
     R = quat_to_rot(tr["quat_unit"])

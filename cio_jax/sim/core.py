@@ -106,7 +106,7 @@ class Recording(NamedTuple):
 
 
 @jax.jit
-def _truth_arrays(qpos, qvel, sens, flying):
+def truth_arrays(qpos, qvel, sens, flying):
     """Ground truth per sample from the recorded state and contact sensors (jitted:
     one fused pass instead of dozens of numpy temporaries)."""
     quat = qpos[..., 3:7] / jnp.linalg.norm(qpos[..., 3:7], axis=-1, keepdims=True)
@@ -202,7 +202,7 @@ def recording_truth(rec: Recording, batch, pad_to: int | None = None):
     P = max(E, pad_to or E)
     pad = lambda x: _pad_rows(x, P)  # noqa: E731
     with jax.enable_x64(True):  # truth is float64 whatever the caller's JAX setting
-        tr = _truth_arrays(*(jnp.asarray(pad(x), jnp.float64) for x in (rec.qpos, rec.qvel, rec.sens)),
+        tr = truth_arrays(*(jnp.asarray(pad(x), jnp.float64) for x in (rec.qpos, rec.qvel, rec.sens)),
                            jnp.asarray(pad(batch.rolling < 0.5)))
         tr = {k: np.asarray(v)[:E] for k, v in tr.items()}
     quat = tr.pop("quat_unit")

@@ -10,7 +10,7 @@ Public API::
     run_terms(config, params, data, ...), loss_from_terms, metrics_from_terms
     tune(config, data, loss=..., spec=..., ...) -> TuneResult       (optax driver)
     auto_loss(data): truth-nll with truth, else nll (cio tune's default)
-    evaluate_params(config, params, data) -> metrics
+    evaluate_params(config, params, data) -> metrics; eval_runner(config, truth_idx): the jitted forward pass
     provenance(result, ...), load_params(path), params_from_noise(noise, base), plot_history
     allan_noise(time, gyro, accel, ...), plot_allan, stillness        (noise.py)
     TuningError, NonFiniteLoss
@@ -18,7 +18,7 @@ Public API::
 
 from cio_jax.tuning.tune import (
     LOSSES, TUNABLE, NonFiniteLoss, Spec, Terms, TuneData, TuneResult, TuningError, apply_theta, auto_loss,
-    data_from_log, data_from_simulation, data_hash, evaluate_params, init_theta, load_params,
+    data_from_log, data_from_simulation, data_hash, eval_runner, evaluate_params, init_theta, load_params,
     loss_from_terms, metrics_from_terms, pad_time, params_from_noise, plot_history, provenance, run_terms,
     split_episodes, truth_states, tune, COVARIANCE_FIELDS, consistency_scale, scale_covariances,
 )
@@ -27,7 +27,8 @@ from cio_jax.tuning.noise import allan_channel, allan_noise, plot_allan, stillne
 __all__ = [
     "allan_channel", "allan_noise", "plot_allan", "stillness",
     "LOSSES", "TUNABLE", "NonFiniteLoss", "Spec", "Terms", "TuneData", "TuneResult", "TuningError",
-    "apply_theta", "auto_loss", "data_from_log", "data_from_simulation", "data_hash", "evaluate_params", "init_theta",
+    "apply_theta", "auto_loss", "data_from_log", "data_from_simulation", "data_hash", "eval_runner", "evaluate_params",
+    "init_theta",
     "load_params", "loss_from_terms", "metrics_from_terms", "pad_time", "params_from_noise", "plot_history",
     "provenance", "run_terms", "split_episodes", "truth_states", "tune",
     "COVARIANCE_FIELDS", "consistency_scale", "scale_covariances",

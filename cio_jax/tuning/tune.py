@@ -440,7 +440,7 @@ def _loss_value(loss: str, t: Terms, n_truth_states: int):
 
 def metrics_from_terms(t: Terms, n_truth_states: int, alpha: float = 0.05) -> dict[str, Any]:
     """Readable numbers (JSON-able floats) from per-episode ``Terms``."""
-    from cio_jax.metrics._consistency import chi2_bounds
+    from cio_jax.metrics import chi2_bounds
 
     t = Terms(*(np.asarray(a, float) for a in t))
     out: dict[str, Any] = {}
@@ -652,7 +652,7 @@ def tune(config: EkfConfig, data: TuneData, *, loss: str = "nll", spec: Spec = S
             "eval_wall_s": []}
     n_evals = 0
 
-    runner = _eval_runner(config, truth_idx)
+    runner = eval_runner(config, truth_idx)
 
     def full_loss(th, d):
         nonlocal n_evals
@@ -749,7 +749,7 @@ def evaluate_params(config: EkfConfig, params: EkfParams, data: TuneData, *, P0=
     if truth_idx is None:
         truth_idx = truth_states(data)
     truth_idx = tuple(truth_idx)
-    runner = runner or _eval_runner(config, truth_idx)
+    runner = runner or eval_runner(config, truth_idx)
     dtype = data.x0.dtype
     params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), params)
     t = runner(params, data, None if P0 is None else jnp.asarray(P0, dtype))
@@ -757,7 +757,7 @@ def evaluate_params(config: EkfConfig, params: EkfParams, data: TuneData, *, P0=
 
 
 @functools.lru_cache(maxsize=32)
-def _eval_runner(config, truth_idx):
+def eval_runner(config, truth_idx):
     """Jitted forward pass → ``Terms`` (shared by the driver's evaluations and
     ``evaluate_params``: one compilation per data shape; P0 None or (n, n))."""
     return jax.jit(lambda params, data, P0: run_terms(config, params, data, P0=P0, truth_idx=truth_idx,
