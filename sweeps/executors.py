@@ -7,8 +7,8 @@ Local workers are started with the ``spawn`` method (JAX is not fork-safe) and r
 single-threaded XLA, BLAS/OpenMP and MuJoCo (``SINGLE_THREAD_ENV`` and
 ``start_single_threaded_jax``: two workers on two cores do not fight for them); compiled
 functions persist in a compilation cache
-(``compilation_cache_dir``), so a worker process compiles the point-batch function only
-when no earlier process has.
+(``cio_jax._jaxcache``: ``CIO_JAX_CACHE``, default ``~/.cache/cio_jax/jax``), so a worker
+process compiles the point-batch function only when no earlier process has.
 """
 
 from __future__ import annotations
@@ -88,29 +88,14 @@ def thread_affinities() -> list[list[int]]:
     return out
 
 
-def compilation_cache_dir() -> str | None:
-    """Where compiled XLA executables persist across processes and runs
-    (``cio_jax._jaxcache``: ``CIO_JAX_CACHE``, or its earlier name
-    ``CIO_SWEEP_JAX_CACHE``; default ``~/.cache/cio_jax/jax``; ``off`` disables): a
-    worker that finds the point-batch function compiled by an earlier process loads it
-    instead of compiling it again."""
-    from cio_jax import _jaxcache
-
-    return _jaxcache.cache_dir()
-
-
-def enable_compilation_cache() -> None:
-    from cio_jax import _jaxcache
-
-    _jaxcache.enable()
-
-
 def _init_worker(threads: int) -> None:
     for k, v in SINGLE_THREAD_ENV.items():
         os.environ[k] = (os.environ.get(k, "") + " " + v).strip() if k == "XLA_FLAGS" else v
     os.environ["CIO_SWEEP_SIM_THREADS"] = str(threads)
     os.environ.setdefault("MUJOCO_GL", "disable")
-    enable_compilation_cache()
+    from cio_jax import _jaxcache
+
+    _jaxcache.enable()
     start_single_threaded_jax()
 
 
