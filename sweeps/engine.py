@@ -333,12 +333,13 @@ def run_unit(spec: SweepSpec, unit: Unit, episodes_dir=None) -> dict[str, Any]:
     import jax
     import jax.numpy as jnp
 
-    from cio_jax.detection import DetectorConfig, episode_counts
+    from cio_jax.detection import DetectorConfig, count_windows, episode_counts
     from cio_jax.observers import ObserverConfig
     from cio_jax.pipeline import EstimatorConfig, default_settings
     from cio_jax.sensors.models import SensorParams, SensorSpec
     from cio_jax.sim import episode_keys
 
+    began = time.time()
     with jax.enable_x64(True):
         plan = make_plan(spec)
         ctx = _context(spec)
@@ -358,6 +359,9 @@ def run_unit(spec: SweepSpec, unit: Unit, episodes_dir=None) -> dict[str, Any]:
         sspec = SensorSpec(ahrs=False)   # the estimators here read no attitude (the EKFs: use_attitude=False)
         pwm = (float(ctx.cfg.pwm.pwm_min), float(ctx.cfg.pwm.pwm_max))
         quiet = _quiet_mask(truth["in_collision"], dt, spec.scoring)
+        # the truth half of the scoring (events, windows, true impulses), once for every point
+        windows = count_windows(truth, dt, early=spec.scoring["early"], late=spec.scoring["late"],
+                                merge_gap=spec.scoring["merge_gap"])
         quiet_j = jnp.asarray(pad(quiet))
         n_quiet = 2.0 * quiet.sum(axis=1)
         ids = [i for i, g in enumerate(plan.point_group) if g == unit.group]
@@ -385,8 +389,7 @@ def run_unit(spec: SweepSpec, unit: Unit, episodes_dir=None) -> dict[str, Any]:
                 on, ine, f_hat, mw_sq = res[:4]
                 for q, j in enumerate(batch):
                     out = _Out(on[q, :n], ine[q, :n], f_hat[q, :n])
-                    cnt = episode_counts(out, truth, dt, early=spec.scoring["early"], late=spec.scoring["late"],
-                                         merge_gap=spec.scoring["merge_gap"])
+                    cnt = episode_counts(out, truth, dt, windows=windows)
                     cnt["mw_sq_sum"] = mw_sq[q, :n]
                     cnt["n_quiet"] = n_quiet
                     if with_ekf:
@@ -401,7 +404,7 @@ def run_unit(spec: SweepSpec, unit: Unit, episodes_dir=None) -> dict[str, Any]:
                         sums[j, qi] = (a.sum(), d.sum(), (a * a).sum(), (d * d).sum(), (a * d).sum(), n)
         t_est = time.perf_counter() - t1
     return {"unit": unit._asdict(), "point_ids": np.asarray(ids, np.int64), "sums": sums,
-            "sim_s": t_sim, "estimators_s": t_est, "pid": os.getpid()}
+            "sim_s": t_sim, "estimators_s": t_est, "pid": os.getpid(), "began": began, "ended": time.time()}
 
 
 class _Out(NamedTuple):
@@ -547,7 +550,7 @@ def run_sweep(spec: SweepSpec, out, *, resume: bool = False, workers: int = 1, s
         else:
             results.append(r)
     total_units = len(plan.units)
-    t0 = time.perf_counter()
+    t0, start = time.perf_counter(), time.time()
     if scheduler is not None:
         it = executors.run_dask(spec, todo, scheduler, episodes_dir)
         how = f"dask {scheduler if isinstance(scheduler, str) else type(scheduler).__name__}"
@@ -578,7 +581,14 @@ def run_sweep(spec: SweepSpec, out, *, resume: bool = False, workers: int = 1, s
               "sim_s": float(sum(r["sim_s"] for r in results if r["unit"]["id"] in {u.id for u in todo})),
               "estimators_s": float(sum(r["estimators_s"] for r in results
                                         if r["unit"]["id"] in {u.id for u in todo})),
-              "worker_pids": sorted({int(r["pid"]) for r in results if r.get("pid") is not None})}
+              "worker_pids": sorted({int(r["pid"]) for r in results if r.get("pid") is not None}),
+              # this run's units in the order they finished: when each began and ended
+              # (seconds from the sweep's start, wall clock of the machine that ran it)
+              "units": [{"id": r["unit"]["id"], "pid": r.get("pid"), "sim_s": r["sim_s"],
+                         "estimators_s": r["estimators_s"],
+                         "began_s": None if r.get("began") is None else r["began"] - start,
+                         "ended_s": None if r.get("ended") is None else r["ended"] - start}
+                        for r in results[len(results) - ran:]]}
     atomic_write_text(Path(store.root) / "timing.json", json.dumps(timing, indent=1) + "\n")
     return {"name": spec.name, "out": str(store.root), "csv": csv_path, "json": json_path, "points": len(rows),
             "episodes_per_point": spec.episodes, "rows": rows, "timing": timing}

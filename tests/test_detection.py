@@ -261,3 +261,43 @@ def test_scores_mean_what_they_say():
     assert m["friction_angle_deg"] == pytest.approx(20.0, abs=0.5)
     assert m["normal_angle_err_deg"] == pytest.approx(20.0, abs=2.0)
     assert m["force_rmse_filtered"] < 0.1 * m["force_rmse"]
+
+
+def test_shared_count_windows_give_each_estimate_its_own_counts():
+    """A sweep forms the truth half of the scoring once per chunk (``count_windows``)
+    and scores every point with it: the counts are those of ``episode_counts`` alone,
+    bit for bit, and they agree with ``score`` (a separate code path) on the same
+    estimate: recall, precision, false alarms, latency, normal angle, force RMSE."""
+    from cio_jax.detection import count_windows, episode_counts
+
+    rng = np.random.default_rng(3)
+    E, T = 6, 400
+    c = np.zeros((E, T), bool)
+    for e in range(E):
+        for s in rng.choice(np.arange(20, T - 30), 3, replace=False):
+            c[e, s:s + rng.integers(1, 8)] = True
+        c[e, rng.integers(0, T, 4)] = True                # flicker
+    cf = np.where(c[..., None], rng.normal(0.0, 30.0, (E, T, 3)), 0.0)
+    normal = np.where(c[..., None], [1.0, 0.0, 0.0], 0.0)
+    truth = {"in_collision": c, "contact_force": cf, "normal": normal}
+    w = count_windows(truth, DT)
+    for k in range(3):
+        ine = np.zeros((E, T), bool)
+        for e in range(E):
+            for s in rng.choice(np.arange(T - 15), 4, replace=False):
+                ine[e, s:s + rng.integers(2, 12)] = True
+        on = ine & ~np.concatenate([np.zeros((E, 1), bool), ine[:, :-1]], axis=1)
+        f_hat = (cf + rng.normal(0.0, 5.0, cf.shape)).astype(np.float32)
+        out = _Out(on, ine, f_hat=f_hat)
+        alone, shared = episode_counts(out, truth, DT), episode_counts(out, truth, DT, windows=w)
+        assert alone.keys() == shared.keys()
+        assert all(np.array_equal(alone[q], shared[q]) for q in alone), k
+        m = score(out, truth, DT)
+        tot = {q: float(np.sum(v)) for q, v in shared.items()}
+        assert tot["n_hits"] > 0 and tot["n_angle"] > 0
+        assert tot["n_truth"] == m["n_truth"] and tot["n_hits"] == m["n_hits"]
+        assert tot["n_hits"] / tot["n_detected"] == pytest.approx(m["precision"], rel=1e-12)
+        assert tot["n_false_alarms"] / tot["minutes"] == pytest.approx(m["false_alarms_per_min"], rel=1e-12)
+        assert tot["latency_sum"] / tot["n_hits"] == pytest.approx(m["onset_latency_s"], rel=1e-9)
+        assert tot["angle_sum"] / tot["n_angle"] == pytest.approx(m["normal_angle_err_deg"], rel=1e-9)
+        assert np.sqrt(tot["force_sq_sum"] / tot["n_contact"]) == pytest.approx(m["force_rmse"], rel=1e-12)

@@ -2,6 +2,7 @@
 recompilation of traced axes, identical tables with 1 / 2 workers / a Dask
 LocalCluster, and SIGKILL-and-resume.  Sweeps here are tiny (a few episodes)."""
 
+import json
 import os
 import random
 import signal
@@ -229,6 +230,11 @@ def test_same_table_with_two_worker_processes_and_a_local_cluster(reference, tmp
     ref_json = (ref_out / "results.json").read_bytes()
     r2 = run_sweep(spec_from_dict(TINY), tmp_path / "w2", workers=2)
     assert len(r2["timing"]["worker_pids"]) >= 1 and os.getpid() not in r2["timing"]["worker_pids"]
+    # timing.json: every unit run, by a worker, with when it began and ended
+    units = json.loads((tmp_path / "w2" / "timing.json").read_text())["units"]
+    assert sorted(u["id"] for u in units) == sorted(u.id for u in engine.make_plan(spec_from_dict(TINY)).units)
+    assert {u["pid"] for u in units} == set(r2["timing"]["worker_pids"])
+    assert all(0.0 <= u["began_s"] < u["ended_s"] <= r2["timing"]["wall_s"] + 1.0 for u in units), units
     assert (tmp_path / "w2" / "results.csv").read_bytes() == ref_csv
     assert (tmp_path / "w2" / "results.json").read_bytes() == ref_json
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None) as cl, \

@@ -43,6 +43,8 @@ Matching rule (docs/observers.md, "Scoring"):
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 BIG = np.iinfo(np.int64).max // 4
@@ -106,27 +108,42 @@ def filter_like_observer(x, bandwidth, dt):
 
 
 
-def _event_normal_angles(truth, c, ine, gid, f_hat, hit, N):
-    """Per true event (N,): the angle [deg] between the summed estimated force over
-    its detection and the summed true normal (else contact force) over the contact,
-    and where it is defined (a hit with both sums non-zero); 0 elsewhere."""
-    ang, ok = np.zeros(N), np.zeros(N, bool)
+def _event_truth_sums(truth, c, gid, N):
+    """Per true event (N, 3): the sum of the true normal (else contact force) over its
+    contact samples, or None when neither is logged (the truth half of
+    ``_event_normal_angles``)."""
     tn = _get(truth, "normal")
     src = tn if tn is not None else _get(truth, "contact_force")
     if src is None or not N:
-        return ang, ok
-    est = np.zeros((N, 3))
-    sel = ine & (gid >= 0)
-    np.add.at(est, gid[sel], f_hat[sel])
+        return None
     src = np.asarray(src, np.float64).reshape(c.shape + (3,))
     tru = np.zeros((N, 3))
     sel_t = c & (gid >= 0)
     np.add.at(tru, gid[sel_t], src[sel_t])
+    return tru
+
+
+def _event_normal_angles(truth, c, ine, gid, f_hat, hit, N, tru=False, est=None):
+    """Per true event (N,): the angle [deg] between the summed estimated force over
+    its detection and the summed true normal (else contact force) over the contact,
+    and where it is defined (a hit with both sums non-zero); 0 elsewhere.  ``tru``:
+    the truth sums (``_event_truth_sums``) when already formed; ``est``: likewise the
+    estimated sums."""
+    ang, ok = np.zeros(N), np.zeros(N, bool)
+    if tru is False:
+        tru = _event_truth_sums(truth, c, gid, N)
+    if tru is None:
+        return ang, ok
+    if est is None:
+        est = np.zeros((N, 3))
+        sel = ine & (gid >= 0)
+        np.add.at(est, gid[sel], f_hat[sel])
     ne, nt = np.linalg.norm(est, axis=1), np.linalg.norm(tru, axis=1)
     ok = hit & (ne > 0) & (nt > 0)
     cosang = np.sum(est * tru, axis=1) / np.where(ok, ne * nt, 1.0)
     ang = np.where(ok, np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0))), 0.0)
     return ang, ok
+
 
 def score(outputs, truth, dt, *, early=0.05, late=0.3, merge_gap=0.1, bandwidth=None) -> dict:
     """Detection and estimation metrics of ``outputs`` (``EstimatorOutputs``, (E, T, ...))
@@ -272,7 +289,57 @@ def per_event_hits(outputs, truth, dt, *, early=0.05, late=0.3, merge_gap=0.1):
 
 
 
-def episode_counts(outputs, truth, dt, *, early=0.05, late=0.3, merge_gap=0.1) -> dict:
+class CountWindows(NamedTuple):
+    """The truth half of ``episode_counts``: what depends on the truth and the
+    scoring windows only, formed once and shared by every estimate scored against the
+    same episodes (a sweep scores tens of points on each chunk)."""
+
+    shape: tuple            # (E, T)
+    dt: float
+    c_raw: np.ndarray       # (E, T) in_collision as logged
+    gid: np.ndarray         # (E, T) event id of each sample's window (-1 outside), numbered over the batch
+    n_ev: np.ndarray        # (E,) true events per episode
+    ev_ep: np.ndarray       # (N,) episode of each event
+    on_idx: np.ndarray      # (N,) sample index of each event's onset
+    sel_c: np.ndarray       # (E, T) contact samples (gaps filled) inside a window
+    tru_dir: np.ndarray | None   # (N, 3) summed true normal (else force) per event; None: not logged
+    cf: np.ndarray | None        # (E, T, 3) true contact force; None: not logged
+    tru_imp: np.ndarray | None   # (N, 3) summed true contact force per event
+    c_flat: np.ndarray      # (M,) flat (E*T) indices of the logged contact samples
+    c_ep: np.ndarray        # (M,) their episodes
+
+
+def count_windows(truth, dt, *, early=0.05, late=0.3, merge_gap=0.1) -> CountWindows:
+    """The truth half of ``episode_counts`` for these episodes and scoring windows:
+    pass it as ``windows=`` to score several estimates of the same episodes (the
+    counts are the same, bit for bit, as without it)."""
+    c = np.asarray(_get(truth, "in_collision"), bool)
+    if c.ndim == 1:
+        c = c[None]
+    dt = float(dt)
+    E, T = c.shape
+    c_raw = c
+    c = merge_gaps(c, int(round(merge_gap / dt)))
+    wid, t_on = _windows(c, int(round(early / dt)), int(round(late / dt)))
+    n_ev = t_on.sum(axis=1)
+    offs = np.concatenate([[0], np.cumsum(n_ev)[:-1]])
+    gid = np.where(wid >= 0, wid + offs[:, None], -1)
+    N = int(n_ev.sum())
+    sel_c = c & (gid >= 0)
+    cf = _get(truth, "contact_force")
+    tru_imp = None
+    if cf is not None:
+        cf = np.asarray(cf, np.float64).reshape(c.shape + (3,))
+        tru_imp = np.zeros((N, 3))
+        if N:
+            np.add.at(tru_imp, gid[sel_c], cf[sel_c])
+    c_flat = np.flatnonzero(c_raw)
+    return CountWindows((E, T), dt, c_raw, gid, n_ev, np.repeat(np.arange(E), n_ev), np.nonzero(t_on)[1], sel_c,
+                        _event_truth_sums(truth, c, gid, N), cf, tru_imp, c_flat, c_flat // T)
+
+
+def episode_counts(outputs, truth, dt, *, early=0.05, late=0.3, merge_gap=0.1, windows: CountWindows | None = None
+                   ) -> dict:
     """The counts and sums behind ``score``, per episode ((E,) float64 arrays), so that
     batches of episodes merge exactly (sum them) and Monte-Carlo standard errors can
     be formed (episodes are the independent units).  Same matching rule as ``score``.
@@ -283,57 +350,54 @@ def episode_counts(outputs, truth, dt, *, early=0.05, late=0.3, merge_gap=0.1) -
     samples - sum of the true contact force dt over its contact samples|), force_dir_sum
     [deg] and n_force_dir (hits: the angle between those two impulse vectors, i.e. the
     direction error against the true contact force, friction included), and
-    force_sq_sum / n_contact (|f^ - f|^2 over contact samples, for the force RMSE)."""
-    c = np.asarray(_get(truth, "in_collision"), bool)
-    if c.ndim == 1:
-        c = c[None]
-    dt = float(dt)
-    E, T = c.shape
-    on = np.asarray(outputs.onset, bool).reshape(c.shape)
-    ine = np.asarray(outputs.in_event, bool).reshape(c.shape)
-    f_hat = np.asarray(outputs.f_hat, np.float64).reshape(c.shape + (3,))
-    c_raw = c
-    c = merge_gaps(c, int(round(merge_gap / dt)))
-    wid, t_on = _windows(c, int(round(early / dt)), int(round(late / dt)))
-    n_ev = t_on.sum(axis=1)
-    offs = np.concatenate([[0], np.cumsum(n_ev)[:-1]])
-    gid = np.where(wid >= 0, wid + offs[:, None], -1)
-    N = int(n_ev.sum())
-    ev_ep = np.repeat(np.arange(E), n_ev)
+    force_sq_sum / n_contact (|f^ - f|^2 over contact samples, for the force RMSE).
+
+    ``windows``: ``count_windows(truth, dt, ...)`` formed once for several estimates of
+    the same episodes (then ``truth`` and the window arguments are not read again)."""
+    w = windows if windows is not None else count_windows(truth, dt, early=early, late=late, merge_gap=merge_gap)
+    E, T = w.shape
+    dt = w.dt
+    gid, ev_ep = w.gid, w.ev_ep
+    N = len(ev_ep)
+    on = np.asarray(outputs.onset, bool).reshape(w.shape)
+    ine = np.asarray(outputs.in_event, bool).reshape(w.shape)
+    f_hat = np.asarray(outputs.f_hat).reshape(w.shape + (3,))
     idx = np.broadcast_to(np.arange(T), (E, T))
     in_win = on & (gid >= 0)
     first = np.full(N, BIG, np.int64)
     np.minimum.at(first, gid[in_win], idx[in_win])
     hit = first < BIG
-    on_idx = np.nonzero(t_on)[1]
-    per = lambda w: np.bincount(ev_ep, weights=w, minlength=E).astype(np.float64)  # noqa: E731
-    out = {"n_truth": n_ev.astype(np.float64), "n_hits": per(hit.astype(float)),
+    per = lambda x: np.bincount(ev_ep, weights=x, minlength=E).astype(np.float64)  # noqa: E731
+    out = {"n_truth": w.n_ev.astype(np.float64), "n_hits": per(hit.astype(float)),
            "n_detected": on.sum(axis=1).astype(np.float64),
            "n_false_alarms": (on.sum(axis=1) - in_win.sum(axis=1)).astype(np.float64),
            "minutes": np.full(E, T * dt / 60.0),
-           "latency_sum": per(np.where(hit, (first - on_idx) * dt, 0.0))}
-    ang, ok = _event_normal_angles(truth, c, ine, gid, f_hat, hit, N)
+           "latency_sum": per(np.where(hit, (first - w.on_idx) * dt, 0.0))}
+    # the estimated force summed over each window's in-event samples (N, 3), in sample
+    # order (bincount accumulates in input order, as np.add.at did); only the selected
+    # samples are read and made float64
+    sel = ine & (gid >= 0)
+    g, fs = gid[sel], np.asarray(f_hat[sel], np.float64)
+    est = np.stack([np.bincount(g, weights=fs[:, j], minlength=N) for j in range(3)], axis=1) if N \
+        else np.zeros((0, 3))
+    ang, ok = _event_normal_angles(None, None, ine, gid, None, hit, N, tru=w.tru_dir, est=est)
     out["angle_sum"], out["n_angle"] = per(ang), per(ok.astype(float))
-    cf = _get(truth, "contact_force")
     imp = np.zeros(N)
-    if cf is not None and N:
-        cf = np.asarray(cf, np.float64).reshape(c.shape + (3,))
-        est = np.zeros((N, 3))
-        np.add.at(est, gid[ine & (gid >= 0)], f_hat[ine & (gid >= 0)])
-        tru_i = np.zeros((N, 3))
-        np.add.at(tru_i, gid[c & (gid >= 0)], cf[c & (gid >= 0)])
+    if w.cf is not None and N:
+        tru_i = w.tru_imp
         imp = np.where(hit, np.linalg.norm((est - tru_i) * dt, axis=1), 0.0)
         # the direction of the estimated impulse against the true one (the contact force's
         # own direction, friction included), per hit with both non-zero
         dir_ok = hit & (np.linalg.norm(est, axis=1) > 0) & (np.linalg.norm(tru_i, axis=1) > 0)
         dir_err = np.zeros(N)
         dir_err[dir_ok] = _angle_deg(est[dir_ok], tru_i[dir_ok])
-        d = np.where(c_raw[..., None], f_hat - cf, 0.0)
-        out["force_sq_sum"] = np.sum(d * d, axis=(1, 2))
-        out["n_contact"] = c_raw.sum(axis=1).astype(np.float64)
+        # |f^ - f|^2 over the logged contact samples only (a few per cent of the samples)
+        d = np.asarray(f_hat.reshape(E * T, 3)[w.c_flat], np.float64) - w.cf.reshape(E * T, 3)[w.c_flat]
+        out["force_sq_sum"] = np.bincount(w.c_ep, weights=np.sum(d * d, axis=1), minlength=E).astype(np.float64)
+        out["n_contact"] = w.c_raw.sum(axis=1).astype(np.float64)
     else:
         dir_err, dir_ok = np.zeros(N), np.zeros(N, bool)
     out["impulse_err_sum"] = per(imp)
-    out["n_impulse"] = per(hit.astype(float) if cf is not None else np.zeros(N))
+    out["n_impulse"] = per(hit.astype(float) if w.cf is not None else np.zeros(N))
     out["force_dir_sum"], out["n_force_dir"] = per(dir_err), per(dir_ok.astype(float))
     return out
