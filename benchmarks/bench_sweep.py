@@ -11,7 +11,8 @@ Steps (each in a fresh subprocess, so that peak RSS is its own):
      keeping the simulated episodes (``episodes_dir``); wall time, peak RSS of the
      driver and of the largest worker;
   2. estimator part: the same sweep again on the kept episodes with 1 worker and with
-     ``--workers`` workers, alternating, ``--repeats`` times; median wall times, ratio.
+     ``--workers`` workers, alternating, ``--repeats`` times; median wall times, their
+     ratio, and the ratio of each repeat's pair (and the median of those).
 Peak memory: of the driver, of the largest worker, and of all of them together (the
 process tree's RSS summed, sampled every 0.5 s).  Prints JSON, with CPU seconds beside
 wall seconds and the load average: on a shared machine the figures are only as good as
@@ -149,11 +150,19 @@ def main() -> None:
             t1p = float(np.median([x["wall_s"] for x in one_p]))
             res["estimator_part_one_process"] = {
                 "workers_1_process_wall_s": [x["wall_s"] for x in one_p], "median_1_process_s": t1p,
-                "speedup_vs_1_process": t1p / tn, "same_table": all(x["row0"] == one[0]["row0"] for x in one_p)}
+                "speedup_vs_1_process": t1p / tn,
+                "speedup_vs_1_process_per_repeat": [a["wall_s"] / b["wall_s"] for a, b in zip(one_p, many)],
+                "speedup_vs_1_process_median_of_pairs": float(np.median(
+                    [a["wall_s"] / b["wall_s"] for a, b in zip(one_p, many)])),
+                "same_table": all(x["row0"] == one[0]["row0"] for x in one_p)}
         res["estimator_part"] = {
             "workers_1_wall_s": [x["wall_s"] for x in one], f"workers_{a.workers}_wall_s": [x["wall_s"] for x in many],
             "workers_1_cpu_s": [x["cpu_s"] for x in one], f"workers_{a.workers}_cpu_s": [x["cpu_s"] for x in many],
             "median_1_s": t1, f"median_{a.workers}_s": tn, "speedup": t1 / tn,
+            # the arms alternate within a repeat, so each repeat is a pair run minutes apart:
+            # on a machine whose speed drifts, the median of the pairs' ratios is the steadier figure
+            "speedup_per_repeat": [a["wall_s"] / b["wall_s"] for a, b in zip(one, many)],
+            "speedup_median_of_pairs": float(np.median([a["wall_s"] / b["wall_s"] for a, b in zip(one, many)])),
             "peak_rss_1_mb": max(x["peak_rss_driver_mb"] for x in one),
             f"peak_rss_{a.workers}_driver_mb": max(x["peak_rss_driver_mb"] for x in many),
             # (sampled: RUSAGE_CHILDREN's ru_maxrss starts at the driver's own peak, which a

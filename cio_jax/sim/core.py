@@ -181,9 +181,16 @@ def episode_encoder_counts(keys, wheel_angle, counts_per_rev, decimation: int = 
 
 def episode_keys(seed: int, start: int, stop: int):
     """Sensor-noise keys of episodes [start, stop) of the stream ``seed``: episode i's key
-    is ``fold_in(PRNGKey(seed), i)``."""
+    is ``fold_in(PRNGKey(seed), i)``.  (Jitted once per (seed, stop - start), the start
+    traced: the eager vmap re-traced on every call, ~50 ms a chunk, and cost ~0.35 s on
+    a process's first.)"""
+    return _episode_keys(int(seed), jnp.asarray(start, jnp.uint32), int(stop) - int(start))
+
+
+@functools.partial(jax.jit, static_argnums=(0, 2))
+def _episode_keys(seed: int, start, n: int):
     base = jax.random.PRNGKey(seed)
-    return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(start, stop, dtype=jnp.uint32))
+    return jax.vmap(lambda i: jax.random.fold_in(base, i))(start + jnp.arange(n, dtype=jnp.uint32))
 
 
 def _pad_rows(x, n: int):
