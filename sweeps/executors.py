@@ -152,6 +152,7 @@ def worker_pool(workers: int):
 
 def run_processes(spec, units: list, workers: int, episodes_dir=None) -> Iterator[dict[str, Any]]:
     from concurrent.futures import FIRST_COMPLETED, wait
+    from concurrent.futures.process import BrokenProcessPool
 
     with worker_pool(workers) as ex:
         pending = set()
@@ -164,7 +165,16 @@ def run_processes(spec, units: list, workers: int, episodes_dir=None) -> Iterato
         while pending:
             done, pending = wait(pending, return_when=FIRST_COMPLETED)
             for f in done:
-                yield f.result()
+                try:
+                    r = f.result()
+                except BrokenProcessPool:
+                    raise ExecutorError(
+                        "--workers: a worker process ended abruptly (killed, out of memory, or: "
+                        "run_sweep(workers>1) was called from a script without an "
+                        "'if __name__ == \"__main__\":' guard -- worker processes are spawned and "
+                        "import the script again); the units finished so far are kept: run again "
+                        "with --resume (resume=True)") from None
+                yield r
                 nxt = next(it, None)
                 if nxt is not None:
                     pending.add(ex.submit(_unit_task, spec, nxt, episodes_dir))

@@ -243,6 +243,29 @@ def test_same_table_with_two_worker_processes_and_a_local_cluster(reference, tmp
     assert (tmp_path / "dask" / "results.csv").read_bytes() == ref_csv
 
 
+def test_a_worker_that_dies_is_a_clear_error_naming_the_main_guard(tmp_path):
+    """run_sweep(workers=2) from a script without an ``if __name__ == "__main__":`` guard:
+    the spawned workers import the script again and die; the caller gets one
+    ExecutorError that says why and how to go on, not a BrokenProcessPool."""
+    script = tmp_path / "noguard.py"
+    script.write_text(
+        "import sys\n"
+        "from cio_jax.sweeps import run_sweep, spec_from_dict\n"
+        "from cio_jax.sweeps.executors import ExecutorError\n"
+        f"spec = spec_from_dict({TINY!r})\n"
+        "try:\n"
+        f"    run_sweep(spec, {str(tmp_path / 'o')!r}, workers=2)\n"
+        "except ExecutorError as e:\n"
+        "    print('EXECUTOR-ERROR', e)\n"
+        "    sys.exit(3)\n")
+    env = {**os.environ, "MUJOCO_GL": "disable", "CIO_JAX_CACHE": "off"}
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=600, env=env,
+                       cwd=tmp_path)
+    assert r.returncode == 3, (r.stdout, r.stderr[-2000:])
+    assert "EXECUTOR-ERROR --workers:" in r.stdout and "__main__" in r.stdout and "--resume" in r.stdout
+    assert (tmp_path / "o" / "manifest.json").is_file()   # the sweep's directory is there to resume
+
+
 def test_sigkill_and_resume_gives_the_uninterrupted_table(reference, tmp_path):
     ref_csv = (reference[0] / "results.csv").read_bytes()
     spec = tmp_path / "tiny.toml"
