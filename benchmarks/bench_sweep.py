@@ -107,6 +107,12 @@ def _run(spec, out, episodes, chunk, workers, episodes_dir, cache_dir, one_proce
     return r
 
 
+def _pair_ratios(slow: list, fast: list) -> list:
+    """Per repeat, the wall time of one arm over the other's (the arms alternate within a
+    repeat, so each repeat is a pair)."""
+    return [a["wall_s"] / b["wall_s"] for a, b in zip(slow, fast)]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--spec", default=os.path.join(os.path.dirname(__file__), "..", "sweeps", "reference.toml"))
@@ -148,12 +154,12 @@ def main() -> None:
         tn = float(np.median([x["wall_s"] for x in many]))
         if one_p:
             t1p = float(np.median([x["wall_s"] for x in one_p]))
+            pairs_p = _pair_ratios(one_p, many)
             res["estimator_part_one_process"] = {
                 "workers_1_process_wall_s": [x["wall_s"] for x in one_p], "median_1_process_s": t1p,
                 "speedup_vs_1_process": t1p / tn,
-                "speedup_vs_1_process_per_repeat": [a["wall_s"] / b["wall_s"] for a, b in zip(one_p, many)],
-                "speedup_vs_1_process_median_of_pairs": float(np.median(
-                    [a["wall_s"] / b["wall_s"] for a, b in zip(one_p, many)])),
+                "speedup_vs_1_process_per_repeat": pairs_p,
+                "speedup_vs_1_process_median_of_pairs": float(np.median(pairs_p)),
                 "same_table": all(x["row0"] == one[0]["row0"] for x in one_p)}
         res["estimator_part"] = {
             "workers_1_wall_s": [x["wall_s"] for x in one], f"workers_{a.workers}_wall_s": [x["wall_s"] for x in many],
@@ -161,8 +167,8 @@ def main() -> None:
             "median_1_s": t1, f"median_{a.workers}_s": tn, "speedup": t1 / tn,
             # the arms alternate within a repeat, so each repeat is a pair run minutes apart:
             # on a machine whose speed drifts, the median of the pairs' ratios is the steadier figure
-            "speedup_per_repeat": [a["wall_s"] / b["wall_s"] for a, b in zip(one, many)],
-            "speedup_median_of_pairs": float(np.median([a["wall_s"] / b["wall_s"] for a, b in zip(one, many)])),
+            "speedup_per_repeat": _pair_ratios(one, many),
+            "speedup_median_of_pairs": float(np.median(_pair_ratios(one, many))),
             "peak_rss_1_mb": max(x["peak_rss_driver_mb"] for x in one),
             f"peak_rss_{a.workers}_driver_mb": max(x["peak_rss_driver_mb"] for x in many),
             # (sampled: RUSAGE_CHILDREN's ru_maxrss starts at the driver's own peak, which a

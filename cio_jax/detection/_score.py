@@ -110,8 +110,7 @@ def filter_like_observer(x, bandwidth, dt):
 
 def _event_truth_sums(truth, c, gid, N):
     """Per true event (N, 3): the sum of the true normal (else contact force) over its
-    contact samples, or None when neither is logged (the truth half of
-    ``_event_normal_angles``)."""
+    contact samples, or None when neither is logged (``_event_normal_angles``'s ``tru``)."""
     tn = _get(truth, "normal")
     src = tn if tn is not None else _get(truth, "contact_force")
     if src is None or not N:
@@ -123,21 +122,14 @@ def _event_truth_sums(truth, c, gid, N):
     return tru
 
 
-def _event_normal_angles(truth, c, ine, gid, f_hat, hit, N, tru=False, est=None):
+def _event_normal_angles(est, tru, hit):
     """Per true event (N,): the angle [deg] between the summed estimated force over
-    its detection and the summed true normal (else contact force) over the contact,
-    and where it is defined (a hit with both sums non-zero); 0 elsewhere.  ``tru``:
-    the truth sums (``_event_truth_sums``) when already formed; ``est``: likewise the
-    estimated sums."""
-    ang, ok = np.zeros(N), np.zeros(N, bool)
-    if tru is False:
-        tru = _event_truth_sums(truth, c, gid, N)
+    its detection (``est`` (N, 3)) and the summed true normal, else contact force, over
+    the contact (``tru``: ``_event_truth_sums``, None when neither is logged), and where
+    it is defined (a hit with both sums non-zero); 0 elsewhere."""
+    N = len(hit)
     if tru is None:
-        return ang, ok
-    if est is None:
-        est = np.zeros((N, 3))
-        sel = ine & (gid >= 0)
-        np.add.at(est, gid[sel], f_hat[sel])
+        return np.zeros(N), np.zeros(N, bool)
     ne, nt = np.linalg.norm(est, axis=1), np.linalg.norm(tru, axis=1)
     ok = hit & (ne > 0) & (nt > 0)
     cosang = np.sum(est * tru, axis=1) / np.where(ok, ne * nt, 1.0)
@@ -195,7 +187,11 @@ def score(outputs, truth, dt, *, early=0.05, late=0.3, merge_gap=0.1, bandwidth=
     lat = (first[hit] - on_idx[hit]) * dt
 
     # normals
-    ang_all, ok = _event_normal_angles(truth, c, ine, gid, f_hat, hit, N)
+    tru_dir = _event_truth_sums(truth, c, gid, N)
+    est_in = np.zeros((N, 3))
+    sel = ine & (gid >= 0)
+    np.add.at(est_in, gid[sel], f_hat[sel])
+    ang_all, ok = _event_normal_angles(est_in, tru_dir, hit)
     ang = ang_all[ok]
 
     # impulses and force directions per hit event (items 8, 9 of the rule)
@@ -220,12 +216,8 @@ def score(outputs, truth, dt, *, early=0.05, late=0.3, merge_gap=0.1, bandwidth=
         imp_rel = np.linalg.norm(j_est[ok] - j_tru[ok], axis=1) / nt[ok]
         j_true_med = _stat(nt[ok], np.median)
         dir_err = _angle_deg(j_est[ok], j_tru[ok])
-        tn = _get(truth, "normal")
-        if tn is not None:
-            tru_n = np.zeros((N, 3))
-            sel_t = c & (gid >= 0)
-            np.add.at(tru_n, gid[sel_t], np.asarray(tn, np.float64).reshape(c.shape + (3,))[sel_t])
-            fric = _angle_deg(j_tru[ok], tru_n[ok])
+        if _get(truth, "normal") is not None:    # then tru_dir is the summed true normal
+            fric = _angle_deg(j_tru[ok], tru_dir[ok])
 
     f_filt = None
     if bandwidth is not None and f_src is not None and c_raw.any():
@@ -301,7 +293,6 @@ class CountWindows(NamedTuple):
     n_ev: np.ndarray        # (E,) true events per episode
     ev_ep: np.ndarray       # (N,) episode of each event
     on_idx: np.ndarray      # (N,) sample index of each event's onset
-    sel_c: np.ndarray       # (E, T) contact samples (gaps filled) inside a window
     tru_dir: np.ndarray | None   # (N, 3) summed true normal (else force) per event; None: not logged
     cf: np.ndarray | None        # (E, T, 3) true contact force; None: not logged
     tru_imp: np.ndarray | None   # (N, 3) summed true contact force per event
@@ -334,7 +325,7 @@ def count_windows(truth, dt, *, early=0.05, late=0.3, merge_gap=0.1) -> CountWin
         if N:
             np.add.at(tru_imp, gid[sel_c], cf[sel_c])
     c_flat = np.flatnonzero(c_raw)
-    return CountWindows((E, T), dt, c_raw, gid, n_ev, np.repeat(np.arange(E), n_ev), np.nonzero(t_on)[1], sel_c,
+    return CountWindows((E, T), dt, c_raw, gid, n_ev, np.repeat(np.arange(E), n_ev), np.nonzero(t_on)[1],
                         _event_truth_sums(truth, c, gid, N), cf, tru_imp, c_flat, c_flat // T)
 
 
@@ -378,9 +369,8 @@ def episode_counts(outputs, truth, dt, *, early=0.05, late=0.3, merge_gap=0.1, w
     # samples are read and made float64
     sel = ine & (gid >= 0)
     g, fs = gid[sel], np.asarray(f_hat[sel], np.float64)
-    est = np.stack([np.bincount(g, weights=fs[:, j], minlength=N) for j in range(3)], axis=1) if N \
-        else np.zeros((0, 3))
-    ang, ok = _event_normal_angles(None, None, ine, gid, None, hit, N, tru=w.tru_dir, est=est)
+    est = np.stack([np.bincount(g, weights=fs[:, j], minlength=N) for j in range(3)], axis=1)
+    ang, ok = _event_normal_angles(est, w.tru_dir, hit)
     out["angle_sum"], out["n_angle"] = per(ang), per(ok.astype(float))
     imp = np.zeros(N)
     if w.cf is not None and N:
