@@ -15,10 +15,13 @@ BIAS_SCALE = 0.05     # accelerometer bias [m/s^2]
 COM_SCALE = 0.01      # CoM offset [m]
 
 
-def bias_axes(inputs: str) -> tuple[int, ...]:
+def bias_axes(inputs: str, opts: FitOptions | None = None) -> tuple[int, ...]:
     """Axes of the per-episode accelerometer bias: with PWM inputs the PWM map's
-    constant term (N_rotors x c along body z) cannot be told from a z bias."""
-    return (0, 1, 2) if inputs == "speed" else (0, 1)
+    constant term (N_rotors x c along body z) cannot be told from a z bias; axes in
+    ``opts.bias_fixed`` (the identifiability rule's) are held at 0."""
+    ax = (0, 1, 2) if inputs == "speed" else (0, 1)
+    fixed = opts.bias_fixed if opts is not None else ()
+    return tuple(a for a in ax if a not in fixed)
 
 
 def layout(inputs: str, opts: FitOptions, n_episodes: int = 1) -> dict[str, slice]:
@@ -30,22 +33,22 @@ def layout(inputs: str, opts: FitOptions, n_episodes: int = 1) -> dict[str, slic
         out[name] = slice(i, i + k)
         i += k
 
-    put("core", 1 if inputs == "speed" else 3)
+    put("core", 0 if opts.hold_core else (1 if inputs == "speed" else 3))
     if opts.fit_cq and not opts.force_only:
         put("C_Q", 1)
     if opts.motor_lag:
         put("tau", 1)
     if opts.com_offset:
         put("com", 2)
-    if opts.accel_bias:
-        put("bias", n_episodes * len(bias_axes(inputs)))
+    if opts.accel_bias and bias_axes(inputs, opts):
+        put("bias", n_episodes * len(bias_axes(inputs, opts)))
     out["n"] = slice(0, i)
     return out
 
 
 def param_names(inputs: str, opts: FitOptions, n_episodes: int = 1) -> tuple[str, ...]:
     lay = layout(inputs, opts, n_episodes)
-    names = ("C_T",) if inputs == "speed" else ("pwm_alpha", "pwm_beta", "pwm_gamma")
+    names = () if opts.hold_core else (("C_T",) if inputs == "speed" else ("pwm_alpha", "pwm_beta", "pwm_gamma"))
     if "C_Q" in lay:
         names += ("C_Q",)
     if "tau" in lay:
@@ -53,7 +56,7 @@ def param_names(inputs: str, opts: FitOptions, n_episodes: int = 1) -> tuple[str
     if "com" in lay:
         names += ("com_x", "com_y")
     if "bias" in lay:
-        names += tuple(f"bias_{'xyz'[a]}[{e}]" for e in range(n_episodes) for a in bias_axes(inputs))
+        names += tuple(f"bias_{'xyz'[a]}[{e}]" for e in range(n_episodes) for a in bias_axes(inputs, opts))
     return names
 
 
@@ -61,7 +64,7 @@ def _scales(cfg: VehicleConfig, inputs: str, opts: FitOptions, n_episodes: int =
     """Reference magnitude of each parameter (u = theta / scale is O(1))."""
     lay = layout(inputs, opts, n_episodes)
     t_h = cfg.total_mass * GRAVITY / cfg.n_rotors
-    s = [cfg.c_t] if inputs == "speed" else [t_h, t_h, t_h]
+    s = [] if opts.hold_core else ([cfg.c_t] if inputs == "speed" else [t_h, t_h, t_h])
     if "C_Q" in lay:
         s.append(cfg.c_q)
     if "tau" in lay:
@@ -117,7 +120,11 @@ def _lowpass(x: jnp.ndarray, h: jnp.ndarray, tau: jnp.ndarray) -> jnp.ndarray:
 def _split_theta(th: jnp.ndarray, inputs: str, opts: FitOptions, p, n_episodes: int = 1) -> dict:
     lay = layout(inputs, opts, n_episodes)
     out = {}
-    if inputs == "speed":
+    if opts.hold_core:
+        out["c_t"] = p.c_t
+        if inputs == "pwm":
+            out["pwm_coeffs"] = p.pwm_coeffs
+    elif inputs == "speed":
         out["c_t"] = th[0]
     else:
         out["c_t"] = p.c_t
@@ -128,7 +135,7 @@ def _split_theta(th: jnp.ndarray, inputs: str, opts: FitOptions, p, n_episodes: 
     if "com" in lay:
         out["com"] = th[lay["com"]]
     if "bias" in lay:
-        ax = bias_axes(inputs)
+        ax = bias_axes(inputs, opts)
         b = th[lay["bias"]].reshape(n_episodes, len(ax))
         out["bias"] = jnp.zeros((n_episodes, 3), th.dtype).at[:, jnp.asarray(ax)].set(b)
     return out
@@ -180,7 +187,7 @@ def _n_residuals(data: FitData, opts: FitOptions | None = None) -> jnp.ndarray:
 
 def _physical(th: np.ndarray, names, inputs) -> dict[str, float]:
     out = dict(zip(names, (float(x) for x in th)))
-    if inputs == "pwm":
+    if inputs == "pwm" and "pwm_alpha" in out:
         a, b, c = pwm_coeffs_from_normalised(out["pwm_alpha"], out["pwm_beta"], out["pwm_gamma"])
         out.update(pwm_a=float(a), pwm_b=float(b), pwm_c=float(c))
     return out
@@ -199,7 +206,17 @@ def fitted_vehicle(cfg: VehicleConfig, values: dict[str, float]) -> VehicleConfi
         ch["motor_time_constant"] = values["tau"]
     if "pwm_a" in values:
         ch["pwm"] = PwmMap(values["pwm_a"], values["pwm_b"], values["pwm_c"], cfg.pwm.pwm_min, cfg.pwm.pwm_max)
-    return cfg.replace(**ch) if ch else cfg
+    if not ch:
+        return cfg
+    import warnings
+
+    from cio_jax.model._validate import PhysicsWarning
+
+    with warnings.catch_warnings():
+        # the fitted config's own checks (thrust-to-weight) are the fit's plausibility checks
+        # (``_ident.plausibility``), reported as about the fitted config, not the log's
+        warnings.simplefilter("ignore", PhysicsWarning)
+        return cfg.replace(**ch)
 
 
 def closed_form(prep: Prepared, opts: FitOptions) -> np.ndarray | None:
@@ -211,6 +228,7 @@ def closed_form(prep: Prepared, opts: FitOptions) -> np.ndarray | None:
     """
     if prep.inputs != "speed" or opts.motor_lag or opts.com_offset:
         return None
+    hold = opts.hold_core
     d = prep.data
     p = prep.params
     fit_cq = opts.fit_cq and not opts.force_only
@@ -230,14 +248,18 @@ def closed_form(prep: Prepared, opts: FitOptions) -> np.ndarray | None:
     Ft = np.einsum("ij,etj->eti", Wt[:3], n2)[mf]                    # (N, 3)
     Fq = np.einsum("ij,etj->eti", Wq[:3], n2)[mf]
     y_f = (m * acc)[mf]
-    cols_f = [Ft / sf] + ([Fq / sf] if fit_cq else [])
+    if hold:                                  # C_T held at the config's: its rows move to the data side
+        y_f = y_f - float(p.c_t) * Ft
+    cols_f = ([] if hold else [Ft / sf]) + ([Fq / sf] if fit_cq else [])
     if opts.accel_bias:
         ep = np.broadcast_to(np.arange(E)[:, None], mf.shape)[mf]     # (N,) episode of each row
         for e in range(E):
-            for a in bias_axes(prep.inputs):
+            for a in bias_axes(prep.inputs, opts):
                 col = np.zeros_like(Ft)
                 col[ep == e, a] = -m
                 cols_f.append(col / sf)
+    if not cols_f:
+        return np.zeros(0)
     X = np.stack([c.ravel() for c in cols_f], -1)
     y = (y_f / sf).ravel()
     if not opts.force_only:
@@ -246,7 +268,9 @@ def closed_form(prep: Prepared, opts: FitOptions) -> np.ndarray | None:
         Mt = wsum(np.einsum("ij,etj->eti", Wt[3:], n2))[mm]
         Mq = wsum(np.einsum("ij,etj->eti", Wq[3:], n2))[mm]
         y_m = np.asarray(d.dH)[mm]
-        cols_m = [Mt / sm] + ([Mq / sm] if fit_cq else [])
+        if hold:
+            y_m = y_m - float(p.c_t) * Mt
+        cols_m = ([] if hold else [Mt / sm]) + ([Mq / sm] if fit_cq else [])
         cols_m += [np.zeros_like(Mt)] * (len(cols_f) - len(cols_m))
         X = np.concatenate([X, np.stack([c.ravel() for c in cols_m], -1)])
         y = np.concatenate([y, (y_m / sm).ravel()])

@@ -61,7 +61,9 @@ def _compiled(T: int, h: float, substeps: int, lag: bool):
             acc = accelerations(p, jnp.array([1.0, 0.0, 0.0, 0.0]), jnp.zeros(3), gam, om, wr[:3], wr[3:],
                                 fe, me, jnp.zeros(2))
             dy = (u - y) / tau if lag else jnp.zeros_like(y)
-            return (acc.angular, acc.wheel, om, dy)
+            # a vehicle without wheels (spin inertia 0) has no wheel state: its rate stays 0 (not 0/0)
+            wdot = jnp.where(p.wheel_spin_inertia > 0, acc.wheel, jnp.zeros_like(acc.wheel))
+            return (acc.angular, wdot, om, dy)
 
         def rk4(x, t, ep):
             hs = h / substeps
@@ -135,7 +137,7 @@ def simulate_free_flight(cfg: VehicleConfig, *, duration_s: float = 30.0, rate_h
     c_f = np.where(unused[..., None], 0.0, c_f)
     c_t0 = np.where(unused, 2.0 * duration_s + 1.0, c_t0)
     ep = tuple(jnp.asarray(x) for x in (amp, freq, phase, c_t0, c_dur, c_f, c_p))
-    om0 = jnp.asarray(rng.uniform(-20, 20, (E, 2)))
+    om0 = jnp.asarray(rng.uniform(-20, 20, (E, 2)) * (1.0 if cfg.has_wheels else 0.0))
     x0 = (jnp.asarray(rng.normal(0, 0.1, (E, 3))), om0, jnp.zeros((E, 2)),
           jnp.full((E, R), n_h2) * (1.0 + jnp.sum(jnp.asarray(amp) * jnp.sin(jnp.asarray(phase)), -1)))
     run = _compiled(T, h, substeps, motor_tau is not None)

@@ -31,6 +31,7 @@ unidentifiable is a warning (the written vehicle keeps its C_Q), never an abort.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from typing import Callable
 
@@ -50,6 +51,17 @@ from cio_jax.sysid._model import (  # noqa: F401  (re-exported: tests and caller
     param_names,
     pwm_coeffs_from_normalised,
     residuals,
+)
+from cio_jax.sysid._ident import (
+    RHO_COLLINEAR,
+    bias_axes_to_fix,
+    hover_check_pwm,
+    hover_check_speed,
+    hover_samples,
+    information,
+    is_bias,
+    pairs,
+    plausibility,
 )
 from cio_jax.sysid._optimize import Fitter, OptState, make_fitter, run_rounds  # noqa: F401
 from cio_jax.sysid._prepare import free_flight_mask, prepare  # noqa: F401
@@ -79,7 +91,7 @@ def _initial_u(cfg: VehicleConfig, inputs: str, opts: FitOptions, n_episodes: in
     lay = layout(inputs, opts, n_episodes)
     n_names = lay["n"].stop
     u = jnp.ones(n_names)
-    if inputs == "pwm":  # start from the vehicle's PWM map (in normalised form)
+    if inputs == "pwm" and not opts.hold_core:  # start from the vehicle's PWM map (in normalised form)
         pc = cfg.pwm
         x0 = np.array([-1.0, 0.0, 1.0])
         pw = PWM_CENTER + PWM_HALF * x0
@@ -95,13 +107,8 @@ def _initial_u(cfg: VehicleConfig, inputs: str, opts: FitOptions, n_episodes: in
     return u
 
 
-def fit_thrust(log: FlightLog, cfg: VehicleConfig | None = None, opts: FitOptions = FitOptions(),
-               progress: Callable[[int, int, int, float], None] | None = None) -> ThrustFit:
-    """Fit thrust/torque coefficients from the free-flight part of ``log``.
-
-    ``progress(rounds_done, n_rounds, iterations, loss)`` is called between compiled
-    chunks (the CLI drives a tqdm bar with it).
-    """
+def _fit_stage(log: FlightLog, cfg: VehicleConfig | None, opts: FitOptions, progress=None) -> ThrustFit:
+    """One least-squares fit (the force stage, the moment stage, or the joint fit)."""
     clock = time.perf_counter
     t_start = clock()
     prep = prepare(log, cfg, opts)
@@ -132,6 +139,7 @@ def fit_thrust(log: FlightLog, cfg: VehicleConfig | None = None, opts: FitOption
                              opts.force_only)
     se_hac = np.sqrt(np.clip(np.diag(cov_hac), 0, None))
     lay = layout(inputs, kopts, E)
+    info = information(Hu)
     core = slice(0, lay["bias"].start) if "bias" in lay else slice(0, len(names))
     cnames = names[core]
     csub = cov[core, core]
@@ -142,11 +150,11 @@ def fit_thrust(log: FlightLog, cfg: VehicleConfig | None = None, opts: FitOption
     stderr_robust = dict(zip(cnames, (float(s) for s in se_hac[core])))
     bias = None
     if "bias" in lay:
-        ax = bias_axes(inputs)
+        ax = bias_axes(inputs, kopts)
         b, sb = th[lay["bias"]].reshape(E, len(ax)), se_hac[lay["bias"]].reshape(E, len(ax))
         bias = [{"episode": e, "axes": ["xyz"[a] for a in ax], "value_m_s2": b[e].tolist(),
                  "stderr_m_s2": sb[e].tolist()} for e in range(E)]
-    if inputs == "pwm":  # propagate to (a, b, c): linear map of (alpha, beta, gamma)
+    if inputs == "pwm" and not opts.hold_core:  # propagate to (a, b, c): linear map of (alpha, beta, gamma)
         J = np.array([pwm_coeffs_from_normalised(*e) for e in np.eye(3)]).T
         for name, c in (("stderr", cov), ("robust", cov_hac)):
             cabc = J @ c[:3, :3] @ J.T
@@ -160,7 +168,8 @@ def fit_thrust(log: FlightLog, cfg: VehicleConfig | None = None, opts: FitOption
     w_cq = cq_warning(values, stderr, stderr_robust)
     if w_cq:
         warnings.append(w_cq)
-    m_acc = cfg.total_mass * (np.asarray(data.accel) - (0.0 if "bias" not in lay else _bias_array(th, lay, inputs, E)))
+    m_acc = cfg.total_mass * (np.asarray(data.accel) - (0.0 if "bias" not in lay else _bias_array(th, lay, inputs, E,
+                                                                                                   kopts)))
     f_in = m_acc - r_f
     dt_med = float(np.median(np.asarray(data.dt)))
     bal = {}
@@ -173,7 +182,7 @@ def fit_thrust(log: FlightLog, cfg: VehicleConfig | None = None, opts: FitOption
     written = {k: v for k, v in values.items() if not (k == "C_Q" and w_cq)}
     cf = None
     th_cf = closed_form(_PreparedView(prep, data_fit), kopts)
-    if th_cf is not None:
+    if th_cf is not None and core.stop > core.start:
         rel = np.abs(th[core] - th_cf[core]) / np.maximum(np.abs(th_cf[core]), 1e-300)
         cf = {"values": dict(zip(cnames, (float(x) for x in th_cf[core]))),
               "max_rel_diff": float(rel.max()),
@@ -197,14 +206,221 @@ def fit_thrust(log: FlightLog, cfg: VehicleConfig | None = None, opts: FitOption
                    "accel_bias_fitted": opts.accel_bias, "com_offset_fitted": opts.com_offset,
                    "stderr_note": "stderr: Hessian (white residuals); stderr_robust: Newey-West HAC with hac_lags "
                                   "lags; both include the fitted accelerometer bias (a systematic term) when fitted"}
+    ident = {"names": list(names), "corr": info["corr"], "condition_number": info["condition_number"],
+             "theta": th, "pairs": pairs(names, info["corr"], th, opts.bias_bound), "cov_hac": cov_hac}
     return ThrustFit(inputs, cnames, values, stderr, corr, res, samples, cf, iters, converged, history,
                      fitted_vehicle(cfg, written), stderr_robust=stderr_robust, timing=timing, r_f=r_f, r_m=r_m,
                      mask_f=mf, mask_m=mm, time=prep.time, warnings=warnings, accel_bias=bias,
-                     diagnostics=diagnostics, written=written)
+                     diagnostics=diagnostics, written=written, identifiability=ident)
 
 
-def _bias_array(th, lay, inputs, E):
-    ax = bias_axes(inputs)
+def _resolve_cfg(log: FlightLog, cfg: VehicleConfig | None) -> VehicleConfig:
+    if cfg is not None:
+        return cfg
+    if not log.vehicle_toml:
+        raise SysidError("/@vehicle_toml: the log has no vehicle config and none was given; thrust fitting "
+                         "needs the mass, inertia and rotor layout (--vehicle FILE)")
+    return log.vehicle()
+
+
+def fit_thrust(log: FlightLog, cfg: VehicleConfig | None = None, opts: FitOptions = FitOptions(),
+               progress: Callable[[int, int, int, float], None] | None = None) -> ThrustFit:
+    """Fit thrust/torque coefficients from the free-flight part of ``log``.
+
+    Default (``opts.joint`` False): the **force stage** fits C_T (or the PWM map) and the
+    accelerometer bias from the force rows alone; the identifiability rule (``_ident``)
+    may hold bias axes at 0 and repeat it; the **moment stage** then fits C_Q (and the
+    CoM offset) from the moment windows with C_T held, so a moment model that does not
+    fit never pulls C_T.  ``joint=True`` fits everything together (the moment rows
+    then inform C_T through the arms).  The result carries the identifiability report,
+    the plausibility checks, the hover consistency figure and a status word.
+
+    ``progress(rounds_done, n_rounds, iterations, loss)`` is called between compiled
+    chunks (the CLI drives a tqdm bar with it).
+    """
+    cfg = _resolve_cfg(log, cfg)
+    staged = not opts.force_only and opts.ct_from != "joint" and (opts.fits_cq or opts.com_offset)
+    n_stages = 3 if staged and opts.ct_from == "auto" else (2 if staged else 1)
+    state = {"stage": 0, "iters": 0}
+
+    def prog(r, n, it, loss):
+        if progress is not None:
+            progress(min(state["stage"] * n + r, n * n_stages), n * n_stages, state["iters"] + it, loss)
+
+    def identified(s, fixed):
+        """Fit; hold the bias axes the rule names at 0 and fit again (at most 3 repeats)."""
+        first = None
+        for _ in range(4):
+            f = _fit_stage(log, cfg, s, prog)
+            found = f.identifiability["pairs"]
+            first = found if first is None else first
+            new = {a: p for a, p in bias_axes_to_fix(found).items() if a not in fixed}
+            if not (opts.accel_bias and opts.bias_auto and new):
+                break
+            fixed.update(new)
+            s = dataclasses.replace(s, bias_fixed=tuple(sorted(set(s.bias_fixed) | set(new))))
+        state["iters"] += sum(f.iterations)
+        state["stage"] += 1
+        return f, s, first
+
+    fixed: dict[int, dict] = {}
+    s1 = dataclasses.replace(opts, force_only=True, com_offset=False) if staged else opts
+    fit1, s1, first_pairs = identified(s1, fixed)
+    fit = fit1
+    if not staged:
+        fit.diagnostics["ct_from"] = ("force rows" if opts.force_only else "force and moment rows (joint fit)")
+    else:
+        core = {k: v for k, v in fit1.values.items() if k in ("C_T", "pwm_a", "pwm_b", "pwm_c", "tau")}
+        cfg2 = fitted_vehicle(cfg, core)
+        log2 = log
+        if fit1.accel_bias:
+            b = np.zeros((log.n_episodes, 3))
+            for e in fit1.accel_bias:
+                for ax, v in zip(e["axes"], e["value_m_s2"]):
+                    b[e["episode"], "xyz".index(ax)] = v
+            log2 = log.replace(accel=np.asarray(log.accel) - b[:, None, :])
+        s2 = dataclasses.replace(opts, hold_core=True, accel_bias=False, force_only=False, bias_fixed=())
+        fit2 = _fit_stage(log2, cfg2, s2, prog)
+        state["iters"] += sum(fit2.iterations)
+        state["stage"] += 1
+        bal = fit2.diagnostics.get("balance", {})
+        disagree = balance_warning(bal, cfg.arm_length) if bal else "no moment windows"
+        if opts.ct_from == "auto" and not disagree:
+            sj = dataclasses.replace(opts, ct_from="joint", bias_fixed=s1.bias_fixed)
+            fit, _, _ = identified(sj, fixed)
+            fit.diagnostics["ct_from"] = (f"force and moment rows (joint fit): the roll/pitch moment balance agrees "
+                                          f"with the force balance (thrust scale {bal.get('k_moment', float('nan')):.4f}"
+                                          f" +- {bal.get('k_moment_se', float('nan')):.4f} vs "
+                                          f"{bal.get('k_force', float('nan')):.4f})")
+        else:
+            fit = _merge(fit1, fit2, cfg)
+            why = ("--ct-from force" if opts.ct_from == "force" else
+                   f"the roll/pitch moment balance disagrees with the force balance (thrust scale "
+                   f"{bal.get('k_moment', float('nan')):.4f} +- {bal.get('k_moment_se', float('nan')):.4f} vs "
+                   f"{bal.get('k_force', float('nan')):.4f} +- {bal.get('k_force_se', float('nan')):.4f})")
+            fit.diagnostics["ct_from"] = (f"force rows ({why}); C_Q from the moment windows with C_T held")
+    _assess(fit, log, cfg, opts, fixed, first_pairs or [])
+    return fit
+
+
+def _merge(f1: ThrustFit, f2: ThrustFit, cfg: VehicleConfig) -> ThrustFit:
+    """The force stage's C_T (or PWM map), bias and force residuals with the moment stage's
+    C_Q, CoM offset, moment residuals and balance diagnostics (separate stages: their
+    correlation is 0 by construction)."""
+    keep = [i for i, n in enumerate(f2.names) if n not in f1.names]      # the force stage's tau stays
+    names = f1.names + tuple(f2.names[i] for i in keep)
+    P1, P = len(f1.names), len(f1.names) + len(keep)
+    corr = np.zeros((P, P))
+    corr[:P1, :P1] = f1.corr
+    corr[P1:, P1:] = np.asarray(f2.corr)[np.ix_(keep, keep)]
+    k2 = set(f2.values) - set(f1.values)
+    values = {**f1.values, **{k: v for k, v in f2.values.items() if k in k2}}
+    stderr = {**f1.stderr, **{k: v for k, v in f2.stderr.items() if k in k2}}
+    robust = {**f1.stderr_robust, **{k: v for k, v in f2.stderr_robust.items() if k in k2}}
+    res = dict(f1.residuals)
+    for k in ("moment_window_rms_Nms", "moment_rms_Nm", "window_s"):
+        res[k] = f2.residuals[k]
+    samples = dict(f1.samples)
+    samples["used moment windows"] = f2.samples["used moment windows"]
+    cf = None
+    if f1.closed_form is not None and f2.closed_form is not None:
+        cf = {"values": {**f1.closed_form["values"], **f2.closed_form["values"]},
+              "max_rel_diff": max(f1.closed_form["max_rel_diff"], f2.closed_form["max_rel_diff"]),
+              "max_diff_in_stderr": max(f1.closed_form["max_diff_in_stderr"], f2.closed_form["max_diff_in_stderr"])}
+    elif f1.closed_form is not None and not f2.names:
+        cf = f1.closed_form
+    warnings = list(f1.warnings) + [w for w in f2.warnings if w not in f1.warnings]
+    written = {**f1.written, **{k: v for k, v in f2.written.items() if k in k2}}
+    diag = dict(f1.diagnostics)
+    diag["balance"] = f2.diagnostics.get("balance", {})
+    diag["force_only"] = False
+    diag["com_offset_fitted"] = f2.diagnostics.get("com_offset_fitted", False)
+    diag["moment_stage"] = {"hac_lags": f2.diagnostics.get("hac_lags"),
+                            "note": "C_Q (and the CoM offset) from the moment windows with C_T held at the force "
+                                    "stage's value; C_T's uncertainty is not propagated into C_Q's"}
+    timing = {k: f1.timing.get(k, 0.0) + f2.timing.get(k, 0.0) for k in f1.timing}
+    ident = dict(f1.identifiability)
+    ident["moment_stage"] = {"names": f2.identifiability["names"], "corr": f2.identifiability["corr"],
+                             "condition_number": f2.identifiability["condition_number"],
+                             "pairs": f2.identifiability["pairs"]}
+    return ThrustFit(f1.inputs, names, values, stderr, corr, res, samples, cf, f1.iterations + f2.iterations,
+                     f1.optimiser_converged and f2.optimiser_converged, f1.loss_history + f2.loss_history,
+                     fitted_vehicle(cfg, written), stderr_robust=robust, timing=timing, warnings=warnings,
+                     accel_bias=f1.accel_bias, diagnostics=diag, written=written, identifiability=ident,
+                     r_f=f1.r_f, r_m=f2.r_m, mask_f=f1.mask_f, mask_m=f2.mask_m, time=f1.time)
+
+
+def _assess(fit: ThrustFit, log: FlightLog, cfg: VehicleConfig, opts: FitOptions, fixed: dict,
+            first_pairs: list) -> None:
+    """Identifiability report, plausibility checks, hover figure and the status word (in place)."""
+    raw = fit.identifiability
+    remaining = list(raw.get("pairs", [])) + list(raw.get("moment_stage", {}).get("pairs", []))
+    ident = {
+        "rule": (f"a pair is not separable when |rho| > {RHO_COLLINEAR}, or |rho| > 0.99 with an accelerometer bias "
+                 f"beyond {opts.bias_bound:g} m/s^2 (rho from the inverse information matrix at the solution)"),
+        "condition_number": raw.get("condition_number"),
+        "names": raw.get("names"),
+        "correlation": np.asarray(raw.get("corr")).tolist() if raw.get("corr") is not None else None,
+        "max_abs_corr": _max_corr(raw.get("names", []), raw.get("corr")),
+        "fixed": [{"parameter": f"bias_{'xyz'[a]}", "held_at_m_s2": 0.0, "pair": p["pair"], "rho": p["rho"],
+                   "rule": p["rule"], "frees_it": "--fit-accel-bias"} for a, p in sorted(fixed.items())],
+        "first_fit_pairs": first_pairs,
+        "unidentified_pairs": remaining,
+    }
+    if "moment_stage" in raw:
+        ms = raw["moment_stage"]
+        ident["moment_stage"] = {"names": ms["names"], "condition_number": ms["condition_number"],
+                                 "correlation": np.asarray(ms["corr"]).tolist()}
+    fit.identifiability = ident
+    fit.diagnostics["bias_fixed_axes"] = ["xyz"[a] for a in sorted(fixed)]
+    for a, p in sorted(fixed.items()):
+        fit.warnings.append(f"the accelerometer bias on {'xyz'[a]} is held at 0: the data cannot separate "
+                            f"{p['pair'][0]} from {p['pair'][1]} (rho = {p['rho']:+.4f}; {p['rule']}); "
+                            "--fit-accel-bias fits it anyway")
+    # hover consistency (independent of the fit: raw accelerometer, logged rotor data)
+    mf = fit.mask_f
+    hm = hover_samples(np.asarray(log.accel), np.asarray(log.gyro), mf)
+    if fit.inputs == "speed":
+        hover = hover_check_speed(cfg, np.asarray(log.rotor_speed), hm, fit.values["C_T"])
+    else:
+        from cio_jax.model import pwm_to_thrust
+
+        q = fit.vehicle.params()
+        thr = np.asarray(pwm_to_thrust(q, jnp.asarray(log.rotor_pwm))).sum(-1)
+        hover = hover_check_pwm(cfg, thr, hm)
+    fit.diagnostics["hover"] = hover
+    checks, warn = plausibility(fit.vehicle, fit.inputs, fit.values, fit.accel_bias, hover, opts.bias_bound, fixed)
+    fit.plausibility = checks
+    fit.warnings.extend(warn)
+    reasons = []
+    if not fit.optimiser_converged:
+        status = "not-converged"
+        reasons.append("the optimiser stopped before convergence")
+    elif remaining:
+        status = "unidentifiable"
+        for p in remaining:
+            rho = "n/a" if p["rho"] is None else f"{p['rho']:+.4f}"
+            reasons.append(f"the data cannot separate {p['pair'][0]} from {p['pair'][1]} (rho = {rho}; {p['rule']})")
+    elif warn:
+        status = "implausible"
+        reasons.extend(warn)
+    else:
+        status = "converged"
+    fit.status, fit.status_reasons = status, reasons
+    if status == "unidentifiable":
+        fit.warnings.extend(r for r in reasons if r not in fit.warnings)
+
+
+def _max_corr(names, corr) -> dict | None:
+    if corr is None or len(names) < 2:
+        return None
+    c = np.where(np.eye(len(names), dtype=bool), -1.0, np.abs(np.nan_to_num(np.asarray(corr), nan=1.0)))
+    i, j = np.unravel_index(np.argmax(c), c.shape)
+    return {"pair": [names[i], names[j]], "rho": float(np.asarray(corr)[i, j])}
+
+
+def _bias_array(th, lay, inputs, E, opts=None):
+    ax = bias_axes(inputs, opts)
     b = np.zeros((E, 3))
     b[:, list(ax)] = th[lay["bias"]].reshape(E, len(ax))
     return b[:, None, :]

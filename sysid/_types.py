@@ -44,6 +44,14 @@ class FitOptions:
     accel_bias: bool = True         # fit a constant accelerometer bias per episode (x, y, z; x, y with PWM
                                     # inputs, whose constant thrust term absorbs a z bias)
     com_offset: bool = False        # fit the CoM offset (x, y) from the rotor plane's centre
+    bias_auto: bool = True          # with accel_bias: an axis the data cannot separate from the thrust
+                                    # (identifiability rule, ``_ident``) is held at 0 and reported
+    bias_fixed: tuple = ()          # bias axes held at 0 (set by the identifiability rule; 0, 1, 2 = x, y, z)
+    ct_from: str = "auto"           # "force": C_T and the bias from the force rows, C_Q (CoM offset) from the
+                                    # moment rows with C_T held; "joint": all rows together; "auto": joint
+                                    # only when the moment rows pass the balance check, else "force"
+    hold_core: bool = False         # internal (the moment stage): C_T / the PWM map held at the config's
+    bias_bound: float = 0.5         # [m/s^2] the largest accelerometer bias a consumer MEMS IMU plausibly has
     hac_lags: int | None = None     # Newey-West bandwidth (samples); None: from the residuals' autocorrelation
     wheel_rate_span: int = 1        # encoder rate: central difference over +-span samples (wider: less
                                     # quantisation noise, more lag bias; 5 biases C_Q by ~0.1 %)
@@ -55,7 +63,8 @@ class FitOptions:
     def compile_key(self) -> "FitOptions":
         """The options the compiled functions depend on (others are host-side only)."""
         return FitOptions(fit_cq=self.fit_cq and not self.force_only, motor_lag=self.motor_lag, window=self.window,
-                          force_only=self.force_only, accel_bias=self.accel_bias, com_offset=self.com_offset)
+                          force_only=self.force_only, accel_bias=self.accel_bias, com_offset=self.com_offset,
+                          bias_fixed=tuple(sorted(set(self.bias_fixed))), hold_core=self.hold_core)
 
     @property
     def fits_cq(self) -> bool:
@@ -70,6 +79,12 @@ class FitOptions:
             raise SysidError(f"rounds: expected >= 1, got {self.rounds}")
         if self.force_only and self.com_offset:
             raise SysidError("com_offset: the CoM offset is seen only by the moment balance; not with force_only")
+        if self.ct_from not in ("auto", "force", "joint"):
+            raise SysidError(f"ct_from: expected 'auto', 'force' or 'joint', got {self.ct_from!r}")
+        if any(a not in (0, 1, 2) for a in self.bias_fixed):
+            raise SysidError(f"bias_fixed: expected axes 0, 1, 2 (x, y, z), got {self.bias_fixed!r}")
+        if not self.bias_bound > 0:
+            raise SysidError(f"bias_bound: expected > 0 m/s^2, got {self.bias_bound!r}")
         if self.hac_lags is not None and self.hac_lags < 0:
             raise SysidError(f"hac_lags: expected >= 0 samples, got {self.hac_lags}")
 
@@ -115,7 +130,7 @@ class ThrustFit:
     samples: dict[str, int]
     closed_form: dict[str, Any] | None
     iterations: list[int]
-    converged: bool
+    optimiser_converged: bool
     loss_history: list[float]
     vehicle: VehicleConfig
     stderr_robust: dict = dataclasses.field(default_factory=dict)
@@ -124,11 +139,21 @@ class ThrustFit:
     accel_bias: list | None = None            # per episode (3,) [m/s^2] with stderr, when fitted
     diagnostics: dict = dataclasses.field(default_factory=dict)
     written: dict = dataclasses.field(default_factory=dict)   # which fitted values the vehicle config took
+    status: str = "converged"                 # converged | not-converged | unidentifiable | implausible
+    status_reasons: list = dataclasses.field(default_factory=list)
+    identifiability: dict = dataclasses.field(default_factory=dict)
+    plausibility: dict = dataclasses.field(default_factory=dict)
     r_f: np.ndarray = dataclasses.field(repr=False, default=None)
     r_m: np.ndarray = dataclasses.field(repr=False, default=None)
     mask_f: np.ndarray = dataclasses.field(repr=False, default=None)
     mask_m: np.ndarray = dataclasses.field(repr=False, default=None)
     time: np.ndarray = dataclasses.field(repr=False, default=None)
+
+    @property
+    def converged(self) -> bool:
+        """True only when the fit is trustworthy: the optimiser converged, every parameter
+        is identified, the plausibility checks pass (``status == "converged"``)."""
+        return self.status == "converged"
 
     def to_dict(self) -> dict:
         return {
@@ -138,7 +163,9 @@ class ThrustFit:
                            for k in self.values},
             "correlation": {"names": list(self.names), "matrix": np.asarray(self.corr).tolist()},
             "residuals": self.residuals, "samples": self.samples, "closed_form": self.closed_form,
-            "iterations": self.iterations, "converged": self.converged, "timing_s": self.timing,
+            "iterations": self.iterations, "status": self.status, "status_reasons": list(self.status_reasons),
+            "converged": self.converged, "optimiser_converged": self.optimiser_converged,
+            "identifiability": self.identifiability, "plausibility": self.plausibility, "timing_s": self.timing,
             "warnings": list(self.warnings), "accel_bias": self.accel_bias, "diagnostics": self.diagnostics,
             "vehicle_written": self.written,
         }
