@@ -137,6 +137,7 @@ def plausibility(cfg_fit, inputs: str, values: dict, bias: list | None, hover: d
                             f"absorbing a thrust-model misfit, and C_T with it; --no-accel-bias holds it at 0")
     from cio_jax.model._validate import thrust_to_weight
 
+    extra = ""
     if inputs == "speed":
         tw = float(thrust_to_weight(cfg_fit))
         what = f"rotor.max_speed = {cfg_fit.max_rotor_speed:g} rev/s"
@@ -145,12 +146,16 @@ def plausibility(cfg_fit, inputs: str, values: dict, bias: list | None, hover: d
         tmax = p.a * p.pwm_max**2 + p.b * p.pwm_max + p.c
         tw = float(cfg_fit.n_rotors * tmax / (cfg_fit.total_mass * GRAVITY))
         what = f"pwm_max = {p.pwm_max:g}"
+        if hover and "pwm_range_flown" in hover:
+            lo, hi = hover["pwm_range_flown"]
+            extra = (f"; the quadratic was fitted over the PWM range flown, {lo:.0f} .. {hi:.0f}, and extrapolates "
+                     "badly beyond it: fit the map on a thrust stand (cio sysid stand) or fly a wider throttle range")
     ok = TW_MIN <= tw <= TW_MAX
     checks["thrust_to_weight"] = {"value": tw, "range": [TW_MIN, TW_MAX], "ok": ok}
     if not ok:
         side = "cannot lift its weight with a control margin" if tw < TW_MIN else "is implausibly strong"
         warn.append(f"the fitted vehicle config (from this fit) {side}: thrust-to-weight {tw:.3g} at {what} "
-                    f"(a vehicle that flew has {TW_MIN:g} .. {TW_MAX:g})")
+                    f"(a vehicle that flew has {TW_MIN:g} .. {TW_MAX:g}){extra}")
     if inputs == "speed" and hover:
         rel = hover["C_T_rel_to_hover"]
         ok = abs(rel) <= HOVER_REL_MAX

@@ -13,19 +13,72 @@ UNITS = {"C_T": "N/(rev/s)^2", "C_Q": "N m/(rev/s)^2", "tau": "s", "pwm_a": "N/u
 
 
 def format_thrust_fit(fit, report: dict | None = None) -> str:
+    status = getattr(fit, "status", "converged" if fit.converged else "not-converged")
+    word = {"converged": "converged (identified, plausible)", "not-converged": "NOT CONVERGED",
+            "unidentifiable": "UNIDENTIFIABLE", "implausible": "IMPLAUSIBLE"}.get(status, status)
     lines = [f"thrust fit ({fit.inputs} inputs), {sum(fit.iterations)} L-BFGS iterations in "
-             f"{len(fit.iterations)} rounds, {'converged' if fit.converged else 'NOT converged'}"]
+             f"{len(fit.iterations)} rounds, status: {word}"]
+    for r in getattr(fit, "status_reasons", []) if status != "converged" else []:
+        lines.append(f"  status reason: {r}")
+    ct_from = getattr(fit, "diagnostics", {}).get("ct_from")
+    if ct_from:
+        lines.append(f"  C_T from the {ct_from}")
     for k, v in fit.values.items():
         se = fit.stderr.get(k, float("nan"))
         rel = abs(se / v) * 100 if v else float("nan")
         rob = fit.stderr_robust.get(k)
         lags = getattr(fit, "diagnostics", {}).get("hac_lags")
-        extra = f", HAC ({lags} lags) +- {rob:.2e}" if rob is not None else ""
-        lines.append(f"  {k:10s} = {v:+.6e} +- {se:.2e} {UNITS.get(k, '')}  ({rel:.2g} %{extra})")
+        if rob is not None:   # the sandwich (HAC) error carries correlated misfit; the larger one is quoted
+            big = max(se, rob)
+            rel = abs(big / v) * 100 if v else float("nan")
+            lines.append(f"  {k:10s} = {v:+.6e} +- {big:.2e} {UNITS.get(k, '')}  ({rel:.2g} %; HAC ({lags} lags) "
+                         f"+- {rob:.2e}, white-noise Hessian +- {se:.2e})")
+        else:
+            lines.append(f"  {k:10s} = {v:+.6e} +- {se:.2e} {UNITS.get(k, '')}  ({rel:.2g} %)")
     if len(fit.names) > 1:
-        lines.append("  correlation: " + "  ".join(f"{n}" for n in fit.names))
+        note = " (Hessian; PWM terms in x = (pwm - 1500)/500)" if fit.inputs == "pwm" else " (Hessian)"
+        lines.append("  correlation" + note + ": " + "  ".join(f"{n}" for n in fit.names))
         for n, row in zip(fit.names, np.asarray(fit.corr)):
             lines.append(f"    {n:10s} " + " ".join(f"{x:+.3f}" for x in row))
+    idf = getattr(fit, "identifiability", {}) or {}
+    if idf:
+        mc = idf.get("max_abs_corr")
+        txt = f"  identifiability: condition number {idf.get('condition_number', float('nan')):.3g} (unit-diagonal " \
+              "information)"
+        if mc:
+            txt += f", largest |rho| {abs(mc['rho']):.4f} ({mc['pair'][0]}, {mc['pair'][1]})"
+        lines.append(txt)
+        for f in idf.get("fixed", []):
+            lines.append(f"    {f['parameter']} held at {f['held_at_m_s2']:g} m/s^2: not separable from "
+                         f"{[n for n in f['pair'] if not n.startswith('bias_')][0]} (rho = {f['rho']:+.5f}, "
+                         f"{f['rule']}); {f['frees_it']} fits it")
+        for pr in idf.get("unidentified_pairs", []):
+            rho = "n/a" if pr["rho"] is None else f"{pr['rho']:+.5f}"
+            lines.append(f"    NOT SEPARABLE: {pr['pair'][0]} and {pr['pair'][1]} (rho = {rho}, {pr['rule']})")
+    hov = getattr(fit, "diagnostics", {}).get("hover") or {}
+    if "C_T_hover" in hov:
+        lines.append(f"  hover check (independent of the fit): m g / mean(sum n^2) = {hov['C_T_hover']:.6e} over "
+                     f"{hov['hover_samples']} hover samples; fitted C_T is {100 * hov['C_T_rel_to_hover']:+.2f} % from "
+                     f"it; hover speed logged {hov['logged_hover_speed_rev_s']:.1f} rev/s, from the fitted C_T "
+                     f"{hov['fitted_hover_speed_rev_s']:.1f} rev/s; sum n^2 varies by {100 * hov['sum_n2_cv']:.2g} % (std/mean)")
+    elif "thrust_rel_to_weight" in hov:
+        lines.append(f"  hover check (independent of the fit): the fitted PWM map gives {hov['mean_thrust_N']:.4g} N over "
+                     f"{hov['hover_samples']} hover samples, m g = {hov['weight_N']:.4g} N "
+                     f"({100 * hov['thrust_rel_to_weight']:+.2f} %); thrust varies by {100 * hov['thrust_cv']:.2g} %")
+    pl = getattr(fit, "plausibility", {}) or {}
+    if pl:
+        parts = []
+        if "accel_bias" in pl:
+            parts.append(f"|accel bias| {pl['accel_bias']['max_abs_m_s2']:.3g} <= {pl['accel_bias']['bound_m_s2']:g} m/s^2 "
+                         f"{'ok' if pl['accel_bias']['ok'] else 'FAILS'}")
+        if "thrust_to_weight" in pl:
+            t = pl["thrust_to_weight"]
+            parts.append(f"T/W {t['value']:.3g} in [{t['range'][0]:g}, {t['range'][1]:g}] {'ok' if t['ok'] else 'FAILS'}")
+        if "hover" in pl:
+            h = pl["hover"]
+            rel = h.get("C_T_rel_to_hover", h.get("thrust_rel_to_weight"))
+            parts.append(f"hover {100 * rel:+.2f} % within {100 * h['bound']:g} % {'ok' if h['ok'] else 'FAILS'}")
+        lines.append("  plausibility: " + "; ".join(parts))
     r = fit.residuals
     lines.append("  force residual m_t a - f_in (the force observer in free flight): RMS x/y/z = "
                  + " / ".join(f"{x:.4g}" for x in r["force_rms_N"]) + " N, mean = "
@@ -41,7 +94,7 @@ def format_thrust_fit(fit, report: dict | None = None) -> str:
         for b in fit.accel_bias:
             lines.append(f"  accelerometer bias, episode {b['episode']} ({'/'.join(b['axes'])}): "
                          + " / ".join(f"{v:+.4f} +- {e:.4f}" for v, e in zip(b["value_m_s2"], b["stderr_m_s2"]))
-                         + " m/s^2 (fitted; its uncertainty is in C_T's)")
+                         + " m/s^2 (fitted, HAC errors; its uncertainty is in C_T's)")
     bal = getattr(fit, "diagnostics", {}).get("balance") or {}
     if "k_force" in bal and "k_moment" in bal:
         lines.append(f"  thrust scale from the force balance {bal['k_force']:.4f} +- {bal['k_force_se']:.4f}, from the "
@@ -82,7 +135,19 @@ def plot_thrust_fit(fit, outdir: Path) -> list[str]:
         r = np.where(fit.mask_f[e], fit.r_f[e, :, i], np.nan)
         ax.plot(t[e] - t[e, 0], r, lw=0.5)
         ax.set_ylabel(f"r_f,{'xyz'[i]} [N]")
-    axs[0].set_title("force residual m_t a - f_in in free flight (episode 0; gaps: excluded)")
+    bias = (getattr(fit, "accel_bias", None) or [None])[0]
+    btxt = ""
+    if bias is not None:
+        bz = dict(zip(bias["axes"], bias["value_m_s2"]))
+        btxt = "; fitted accel bias removed: " + ", ".join(f"b_{a} = {v:+.3g} m/s^2" for a, v in bz.items())
+        for i, ax in enumerate(axs):
+            b = bz.get("xyz"[i])
+            if b:   # what the residual would be with the written config alone (no bias state)
+                ax.axhline(-fit.vehicle.total_mass * b, color="r", lw=0.8, ls="--",
+                           label=f"-m b_{'xyz'[i]}: the residual without the bias")
+                ax.legend(loc="upper right", fontsize=7)
+    axs[0].set_title(f"force residual m_t (a - b) - f_in in free flight (episode 0; gaps: excluded){btxt}",
+                     fontsize=8)
     axs[-1].set_xlabel("t [s]")
     f = outdir / "force_residual.png"
     fig.tight_layout()
@@ -104,7 +169,60 @@ def plot_thrust_fit(fit, outdir: Path) -> list[str]:
     f = outdir / "residual_hist.png"
     save_figure(fig, f, dpi=110)
     files.append(str(f))
+    pd = getattr(fit, "plot_data", None) or {}
+    if pd:
+        files.append(_plot_thrust_balance(plt, fit, pd, outdir))
     return files
+
+
+def _plot_thrust_balance(plt, fit, pd, outdir: Path) -> str:
+    """m a_z (raw accelerometer) against sum n^2 (or the map's thrust) with the fitted line,
+    the line the written config alone gives (no bias) and the hover consistency line:
+    a C_T that is far off is a line far from the data, whatever the residuals say."""
+    m = fit.mask_f
+    x, y = pd["x"][m], pd["m_az"][m]
+    fig, ax = plt.subplots(figsize=(8, 5))
+    k = max(1, x.size // 20000)
+    ax.plot(x[::k], y[::k], ".", ms=1.5, alpha=0.4, label="free-flight samples")
+    xs = np.linspace(0.0, float(np.max(x)) * 1.05, 50)
+    wt = fit.vehicle.total_mass * 9.81
+    if fit.inputs == "speed":
+        ct = fit.values["C_T"]
+        bz = 0.0
+        for b in (fit.accel_bias or [])[:1]:
+            bz = dict(zip(b["axes"], b["value_m_s2"])).get("z", 0.0)
+        ax.plot(xs, ct * xs + fit.vehicle.total_mass * bz, "-", lw=1.2,
+                label=f"fit: C_T x + m b_z (C_T = {ct:.4g}, b_z = {bz:+.3g} m/s^2)")
+        ax.plot(xs, ct * xs, "--", lw=1.2, label="written config: C_T x (no bias)")
+        hov = fit.diagnostics.get("hover", {})
+        if "C_T_hover" in hov:
+            ax.plot(xs, hov["C_T_hover"] * xs, ":", color="k", lw=1.2,
+                    label=f"hover consistency m g / mean(sum n^2) = {hov['C_T_hover']:.4g} "
+                          f"(fit {100 * hov['C_T_rel_to_hover']:+.1f} %)")
+    else:
+        R = fit.vehicle.n_rotors
+        pm = fit.vehicle.pwm
+        lo, hi = np.percentile(x, [0.5, 99.5])
+        xs = np.linspace(max(pm.pwm_min, lo - (hi - lo)), min(pm.pwm_max, hi + (hi - lo)), 100)
+        ax.plot(xs, R * (pm.a * xs**2 + pm.b * xs + pm.c), "-", lw=1.2,
+                label="fitted map: n_rotors x T(pwm), all rotors at that PWM")
+        a0, b0, c0 = pd["prior_pwm"]
+        ax.plot(xs, R * (a0 * xs**2 + b0 * xs + c0), ":", color="k", lw=1.0, label="the config's map before the fit")
+    ax.axhline(wt, color="grey", lw=0.6, label="m g")
+    lo, hi = np.percentile(x, [0.5, 99.5])
+    pad = 0.5 * (hi - lo) + 1e-12
+    ax.set_xlim(max(0.0, lo - pad), hi + pad)
+    ylo, yhi = np.percentile(y, [0.5, 99.5])
+    ypad = 0.5 * (yhi - ylo) + 0.05 * wt
+    ax.set_ylim(min(ylo, 0.5 * wt) - ypad, max(yhi, 1.2 * wt) + ypad)
+    ax.set_xlabel(pd["x_label"])
+    ax.set_ylabel("m a_z [N] (raw accelerometer)")
+    ax.set_title(f"thrust balance, status: {getattr(fit, 'status', '?')}", fontsize=9)
+    ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    f = outdir / "thrust_balance.png"
+    save_figure(fig, f, dpi=110)
+    return str(f)
 
 
 def format_stand_fit(sf) -> str:

@@ -146,6 +146,12 @@ def fit_thrust_stand(path: str | Path, *, settle: int = 3, n_rotors: int = 4, we
     if use.sum() < 5:
         raise SysidError(f"{path}: only {int(use.sum())} steady samples with the motors running")
     p = pwm[use]
+    levels = np.unique(p)
+    if levels.size < 3:
+        shown = ", ".join(f"{x:g}" for x in levels)
+        raise SysidError(f"{path}: column {pwm_column!r} has {levels.size} steady level{'s' if levels.size > 1 else ''} "
+                         f"with the motors running ({shown}); {'one level' if levels.size == 1 else 'two levels'} cannot "
+                         "fit a curve: the PWM -> thrust quadratic needs at least 3 levels (a sweep)")
     t_rot = thrust[use] / n_rotors
     fit_pwm = linear_fit(("a", "b", "c"), np.stack([p**2, p, np.ones_like(p)], -1), t_rot)
     n2 = np.sum((rpm[use] / 60.0) ** 2, axis=-1)

@@ -139,7 +139,7 @@ def _fit_stage(log: FlightLog, cfg: VehicleConfig | None, opts: FitOptions, prog
                              opts.force_only)
     se_hac = np.sqrt(np.clip(np.diag(cov_hac), 0, None))
     lay = layout(inputs, kopts, E)
-    info = information(Hu)
+    info = information(_flown_basis(Hu, prep, lay) if inputs == "pwm" and not kopts.hold_core else Hu)
     core = slice(0, lay["bias"].start) if "bias" in lay else slice(0, len(names))
     cnames = names[core]
     csub = cov[core, core]
@@ -212,6 +212,27 @@ def _fit_stage(log: FlightLog, cfg: VehicleConfig | None, opts: FitOptions, prog
                      fitted_vehicle(cfg, written), stderr_robust=stderr_robust, timing=timing, r_f=r_f, r_m=r_m,
                      mask_f=mf, mask_m=mm, time=prep.time, warnings=warnings, accel_bias=bias,
                      diagnostics=diagnostics, written=written, identifiability=ident)
+
+
+def _flown_basis(Hu: np.ndarray, prep: Prepared, lay: dict) -> np.ndarray:
+    """The information of the PWM map in the basis of the flown range, x' = (pwm - c) / h
+    (c: median free-flight PWM, h: half its 1-99 % spread), where the quadratic's three
+    terms are as separable as the data make them (in the fixed x = (pwm - 1500) / 500 a
+    narrow range far from 1500, e.g. DShot 600..900, makes them collinear by the basis
+    alone).  T = alpha x^2 + beta x + gamma = alpha' x'^2 + beta' x' + gamma' with
+    (alpha', beta', gamma') = M (alpha, beta, gamma)."""
+    pw = np.asarray(prep.data.inputs)[np.asarray(prep.data.mask_f).astype(bool)]
+    if pw.size < 3:
+        return Hu
+    lo, hi = np.percentile(pw, [1, 99])
+    c, h = float(np.median(pw)), max(0.5 * float(hi - lo), 1e-9)
+    sc, d = h / PWM_HALF, (c - PWM_CENTER) / PWM_HALF
+    M = np.array([[sc * sc, 0.0, 0.0], [2.0 * sc * d, sc, 0.0], [d * d, d, 1.0]])
+    T = np.eye(Hu.shape[0])
+    k = lay["core"]
+    T[k, k] = M
+    Ti = np.linalg.inv(T)
+    return Ti.T @ Hu @ Ti
 
 
 def _resolve_cfg(log: FlightLog, cfg: VehicleConfig | None) -> VehicleConfig:
@@ -389,6 +410,14 @@ def _assess(fit: ThrustFit, log: FlightLog, cfg: VehicleConfig, opts: FitOptions
         thr = np.asarray(pwm_to_thrust(q, jnp.asarray(log.rotor_pwm))).sum(-1)
         hover = hover_check_pwm(cfg, thr, hm)
     fit.diagnostics["hover"] = hover
+    fit.plot_data = {"m_az": cfg.total_mass * np.asarray(log.accel)[..., 2], "hover_mask": hm,
+                     "x": (np.sum(np.asarray(log.rotor_speed) ** 2, axis=-1) if fit.inputs == "speed"
+                           else np.mean(np.asarray(log.rotor_pwm), axis=-1)),
+                     "x_label": "sum n_i^2 [(rev/s)^2]" if fit.inputs == "speed" else "mean rotor PWM (log units)",
+                     "prior_pwm": (cfg.pwm.a, cfg.pwm.b, cfg.pwm.c)}
+    if fit.inputs == "pwm":
+        pw = np.asarray(log.rotor_pwm)[mf]
+        hover["pwm_range_flown"] = [float(np.percentile(pw, 1)), float(np.percentile(pw, 99))]
     checks, warn = plausibility(fit.vehicle, fit.inputs, fit.values, fit.accel_bias, hover, opts.bias_bound, fixed)
     fit.plausibility = checks
     fit.warnings.extend(warn)

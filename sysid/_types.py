@@ -143,6 +143,7 @@ class ThrustFit:
     status_reasons: list = dataclasses.field(default_factory=list)
     identifiability: dict = dataclasses.field(default_factory=dict)
     plausibility: dict = dataclasses.field(default_factory=dict)
+    plot_data: dict = dataclasses.field(repr=False, default_factory=dict)   # raw m a_z, sum n^2 (or thrust)
     r_f: np.ndarray = dataclasses.field(repr=False, default=None)
     r_m: np.ndarray = dataclasses.field(repr=False, default=None)
     mask_f: np.ndarray = dataclasses.field(repr=False, default=None)

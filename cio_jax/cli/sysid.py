@@ -27,8 +27,19 @@ def register(sub) -> None:
     q.add_argument("--force-only", action="store_true",
                    help="fit the force balance alone (no moment windows; C_Q held): C_T when the moment model is in "
                         "doubt (CoM offset, unequal motors)")
-    q.add_argument("--no-accel-bias", action="store_true",
-                   help="do not fit a per-episode accelerometer bias (default: fitted, and in C_T's uncertainty)")
+    bias = q.add_mutually_exclusive_group()
+    bias.add_argument("--no-accel-bias", action="store_true",
+                      help="do not fit a per-episode accelerometer bias (default: fitted where the data separate it "
+                           "from the thrust, else held at 0 and reported)")
+    bias.add_argument("--fit-accel-bias", action="store_true",
+                      help="fit the accelerometer bias on every axis even where the data cannot separate it from "
+                           "the thrust (the status then says unidentifiable)")
+    q.add_argument("--ct-from", choices=("auto", "force", "joint"), default="auto",
+                   help="rows that determine C_T: auto (default: the force rows, and the moment rows too only when "
+                        "their balance agrees with the force rows'), force, or joint (all rows)")
+    q.add_argument("--allow-unidentifiable", action="store_true",
+                   help="write the fitted config even when the status is unidentifiable (default: exit 2 naming "
+                        "the pair)")
     q.add_argument("--com-offset", action="store_true",
                    help="also fit the centre of mass's (x, y) offset from the rotor table's origin")
     q.add_argument("--hac-lags", type=count(0), default=None, metavar="N",
@@ -75,16 +86,20 @@ def run_thrust(args) -> int:
         raise CLIError("--com-offset: the CoM offset is seen only by the moment balance; not with --force-only")
     opts = FitOptions(inputs=args.inputs, fit_cq=not args.no_cq, motor_lag=args.motor_lag, window=args.window,
                       use_truth=not args.no_truth_mask, force_only=args.force_only,
-                      accel_bias=not args.no_accel_bias, com_offset=args.com_offset, hac_lags=args.hac_lags)
+                      accel_bias=not args.no_accel_bias, bias_auto=not args.fit_accel_bias,
+                      com_offset=args.com_offset, hac_lags=args.hac_lags, ct_from=args.ct_from)
     out = Path(args.vehicle_out) if args.vehicle_out else Path(args.log).with_suffix(".fitted.toml")
     if not args.vehicle_out:  # the default output: checked before the fit, like --vehicle-out
         check_output(str(out), ".toml", flag="--vehicle-out (default: beside the log)")
     with progress(opts.rounds, "sysid thrust (first round compiles)", args, unit="round") as bar:
         def on_round(rounds_done, n_rounds, iterations, loss):
-            bar.set(rounds_done, "sysid thrust", iterations=iterations, loss=f"{loss:.4g}")
+            bar.set(rounds_done, "sysid thrust", total=n_rounds, iterations=iterations, loss=f"{loss:.4g}")
 
         fit = fit_thrust(log, cfg, opts, progress=on_round)
     _check_fit(fit)
+    if fit.status == "unidentifiable" and not args.allow_unidentifiable:
+        raise CLIError(f"{args.log}: " + "; ".join(fit.status_reasons) + "; " + _frees(fit)
+                       + " (nothing written; --allow-unidentifiable writes the fit anyway)")
     note = "".join(f"# WARNING: {w}\n" for w in fit.warnings)
     _atomic_text(out, "# Fitted by `cio sysid thrust` from " + str(args.log) + "\n" + note + fit.vehicle.to_toml())
     for w in fit.warnings:
@@ -102,6 +117,19 @@ def run_thrust(args) -> int:
 
     print(format_thrust_fit(fit, report))
     return 0
+
+
+def _frees(fit) -> str:
+    """What to do about the unidentified pairs, by option name."""
+    names = {n for p in fit.identifiability.get("unidentified_pairs", []) for n in p["pair"]}
+    if any(n.startswith("bias_") for n in names):
+        return "drop --fit-accel-bias (the default holds such a bias at 0) or give a flight with more thrust variation"
+    if names & {"pwm_alpha", "pwm_beta", "pwm_gamma"}:
+        return ("the PWM range flown is too narrow for a quadratic map: fit the map on a thrust stand (cio sysid stand) "
+                "or log rotor speeds (--inputs speed)")
+    if "C_Q" in names or "com_x" in names or "com_y" in names:
+        return "--no-cq or drop --com-offset, or give a flight with more yaw / roll-pitch excitation"
+    return "give a flight with more excitation"
 
 
 def _check_fit(fit) -> None:
