@@ -209,7 +209,7 @@ def test_cli_detect(tmp_path, capsys):
     assert main(["detect", str(path), "--json", "--plot", str(tmp_path / "plots")]) == 0
     rep = json.loads(capsys.readouterr().out)
     assert rep["recall"] == pytest.approx(4 / 6) and rep["precision"] == 1.0
-    assert rep["n_events"] == 4 and len(rep["plots"]) == 2
+    assert rep["n_events"] == 4 and len(rep["plots"]) == 4   # per episode: the whole log, its events zoomed
     assert (tmp_path / "plots" / "detect_ep000.png").stat().st_size > 0
     assert main(["detect", str(path), "--terms", "force,torque"]) == 2
     assert "--terms" in capsys.readouterr().err

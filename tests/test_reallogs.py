@@ -249,13 +249,27 @@ def test_real_px4_logs_import_and_detect(tmp_path, capsys):
         assert imp["vehicle"] == "px4_450" and imp["rate_hz"] == pytest.approx(250 if name == "sample.ulg" else 205,
                                                                                rel=0.01)
         rep = _detect_json(out, capsys)
-        assert rep["settings"]["terms"] == ["force", "moment"]
         # the bench log (disarmed, PWM 900 us) is on the ground or carried throughout: no collision
         if name == "sample.ulg":
+            assert rep["settings"]["terms"] == ["force", "moment"]
             assert rep["flight_mode"]["source"] == "inferred" and rep["flight_mode"]["landed_fraction"] > 0.99
-            assert rep["n_events"] == 0
+            assert rep["n_events"] == 0 and rep["thrust_model"]["checked"] is False and rep["fallback"] is None
         else:  # the land detector is in the log: the mode comes from it
             assert rep["flight_mode"]["source"] == "log" and 0.5 < rep["flight_mode"]["landed_fraction"] < 1.0
+            # a VTOL flown with the generic quad: the thrust model does not fit (floor and residual ~64 % of
+            # m g, PWM at 9 Hz), said so, and the detector falls back to the lateral force and the high-g rule
+            tm = rep["thrust_model"]
+            assert tm["fits"] is False and tm["floor_fraction"] > 0.5 and tm["residual_fraction"] > 0.5
+            assert tm["rotor_rate_hz"] < 15 and rep["fallback"].startswith("the thrust model does not fit")
+            assert rep["settings"]["terms"] == ["force"] and "lateral" in rep["terms_used"]["force"]
+            assert rep["settings"]["high_g_rule"] == "the whole flight" and rep["n_events"] == 0
+            # the gated spans are listed: on the ground, settling after take-off, touchdown
+            whys = {s["why"].split(" (")[0] for s in rep["gated_spans"]}
+            assert whys == {"on the ground", "settling after take-off", "touchdown"}
+            # --terms full keeps the thrust-map terms (and still says that the model does not fit)
+            rep = _detect_json(out, capsys, "--terms", "full")
+            assert rep["settings"]["terms"] == ["force", "moment"] and rep["fallback"] is None
+            assert rep["thrust_model"]["fits"] is False
 
 
 # --------------------------------------------------------------------------- 6 blackbox, 8 wrong files

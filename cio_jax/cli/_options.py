@@ -356,6 +356,8 @@ def plot_dir(text) -> PlotDir:
     if p.suffix.lower() in _IMAGE_LIKE:
         raise _TypeError(f"{str(text)!r} looks like a file name; --plot takes a directory (figures are named inside it)")
     parent = p.parent if str(p.parent) else Path(".")
+    while not parent.exists() and parent != parent.parent:   # a/b with no a: created with its parents
+        parent = parent.parent
     _writable_dir(parent, text, "the figure directory")
     return PlotDir(text)
 

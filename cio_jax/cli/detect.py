@@ -1,6 +1,7 @@
 """``cio detect LOG.h5 [--json] [--plot DIR]``: observers (5a-5c, 7a-7c) and the
 collision detector (8) on any log in the schema (logged or simulated); metrics
-against the truth when the log has ``/truth/in_collision``."""
+against the truth when the log has ``/truth/in_collision``.  The work is
+``cio_jax.pipeline.detect.detect_log``; this module parses and renders."""
 
 from __future__ import annotations
 
@@ -8,13 +9,12 @@ from pathlib import Path
 
 import numpy as np
 
-from cio_jax.cli._common import check_finite, check_rotors, check_time, enable_x64, load_vehicle, print_json, read_log_selected
+from cio_jax.cli._common import check_rotors, check_time, enable_x64, load_vehicle, print_json, read_log_selected
 from cio_jax.cli._options import (add_episodes, add_precision, apply_precision, add_plot, add_quiet, add_vehicle, check_less, input_file, nonneg_float,
                                   positive_float, progress)
 from cio_jax.errors import CLIError
-from cio_jax.files import save_figure
 
-MAX_EVENTS_LISTED = 200
+MAX_EVENTS_LISTED = 200   # as cio_jax.pipeline.detect (not imported here: keeps `cio --help` free of JAX)
 
 
 def register(sub) -> None:
@@ -30,8 +30,12 @@ def register(sub) -> None:
     p.add_argument("--threshold-off", type=positive_float, default=None,
                    help="hysteresis release threshold [N], below the threshold (default 0.7 x threshold)")
     p.add_argument("--min-duration", type=nonneg_float, default=0.02, help="minimum event duration before it is declared [s] (default 0.02)")
-    p.add_argument("--terms", default="auto", help="terms of W (8): comma-separated subset of force,moment,wheel "
-                                                   "(default auto: every term the log's contents allow, stated)")
+    p.add_argument("--terms", default="auto",
+                   help="what the detector uses: auto (default: every term of W (8) the log's contents allow; when the "
+                        "thrust model does not fit the log (noise floor or hover thrust residual > 25 %% of m g) the "
+                        "lateral force and the high-g rule instead, stated), full (every term, never the fallback), "
+                        "lateral (the lateral force alone: no thrust map), or a comma-separated list of "
+                        "force,lateral,moment,wheel,highg (docs/observers.md)")
     p.add_argument("--baselines", action="store_true",
                    help="also run the flight stacks' crash detectors (high-g, ArduCopter crash check, Crazyflie "
                         "supervisor) and compare (docs/real-logs.md)")
@@ -52,118 +56,90 @@ def _vehicle(args, log):
     return load_vehicle(args.vehicle, log, args, "cio detect")
 
 
+_FLAGS = {"threshold_off": "--threshold-off", "terms": "--terms", "wheel_form": "--wheel-form"}
+
+
 def run(args) -> int:
-    from cio_jax import detection
+    from cio_jax.detection._terms import parse_terms
+    from cio_jax.errors import CioError
 
     apply_precision(args)
-    requested = None
-    if args.terms != "auto":
-        requested = tuple(t.strip() for t in args.terms.split(",") if t.strip())
-        bad = [t for t in requested if t not in detection.TERMS]
-        if bad or not requested:
-            raise CLIError(f"--terms: expected 'auto' or a comma-separated subset of {','.join(detection.TERMS)}, "
-                           f"got {args.terms!r}")
+    try:
+        parse_terms(args.terms, "--terms")
+    except CioError as e:
+        raise CLIError(str(e)) from None
     if args.threshold is not None:
         check_less("--threshold-off", args.threshold_off, "--threshold", args.threshold)
     path = Path(args.log)
     with progress(3, "detect", args, unit="stage") as bar:
-        return _run(args, path, requested, bar)
+        return _run(args, path, bar)
 
 
-def _run(args, path, requested, bar) -> int:
+def _run(args, path, bar) -> int:
     import jax
     import jax.numpy as jnp
 
     from cio_jax import detection, pipeline
+    from cio_jax.cli._options import check_time_constant
+    from cio_jax.errors import ConfigError
+    from cio_jax.pipeline.detect import DetectOptions, detect_log
 
     log = read_log_selected(path, args.episodes)
     cfg, vehicle_src = _vehicle(args, log)
     check_rotors(cfg, log)
     check_time(log, "cio detect")
     bar.update(1)
-    dtype = jnp.float32 if args.precision == "float32" else jnp.float64
-    vp = cfg.params() if dtype == jnp.float64 else type(cfg.params()).from_config(cfg, dtype=jnp.float32)
-    from cio_jax.detection._mode import flight_mode
-    from cio_jax.detection._terms import log_inputs
-    from cio_jax.detection._threshold import apply_gate, auto_threshold
-
-    inputs, choice = log_inputs(log, cfg, vehicle_src, dtype=dtype, requested_terms=requested)
-    terms = choice.terms
     dt = detection.log_sample_time(log)
-    from cio_jax.cli._options import check_time_constant
-
     check_time_constant("--tau", args.tau, dt, "the log's sample time")
     check_time_constant("--highpass", args.highpass, dt, "the log's sample time")
-    mode = flight_mode(log, cfg, None if choice.rotor_source == "none" else np.asarray(inputs.rotor_speed), dt)
-    gate = mode.gate & choice.rotor_valid
-
-    settings = pipeline.default_settings(
-        vp, dt, threshold_on=args.threshold or 1.0, threshold_off=args.threshold_off, min_duration=args.min_duration,
-        tau_pd=args.tau, tau_hp=args.highpass if args.highpass else 1.0)
-    from cio_jax.observers import ObserverConfig
-
-    w = settings.detector.weights * jnp.asarray([1.0, 1.0, args.wheel_weight], dtype)
-    settings = settings._replace(detector=settings.detector._replace(weights=w))
-
-    config = pipeline.EstimatorConfig(
-        observer=ObserverConfig(wheel_form=args.wheel_form, highpass=args.highpass is not None),
-        detector=detection.DetectorConfig(terms=terms))
-    out = jax.jit(pipeline.run_estimators, static_argnames="config")(inputs, vp, settings, config=config)
-    out = jax.device_get(out)
+    opts = DetectOptions(terms=args.terms, threshold=args.threshold, threshold_off=args.threshold_off,
+                         min_duration=args.min_duration, wheel_weight=args.wheel_weight, wheel_form=args.wheel_form,
+                         highpass=args.highpass, tau=args.tau,
+                         dtype=jnp.float32 if args.precision == "float32" else jnp.float64)
+    try:
+        res = detect_log(log, cfg, opts, vehicle_src=vehicle_src,
+                         runner=jax.jit(pipeline.run_estimators, static_argnames="config"))
+    except ConfigError as e:
+        msg = str(e)
+        field = msg.split(":", 1)[0]
+        if field in _FLAGS:
+            raise CLIError(_FLAGS[field] + msg[len(field):]) from None
+        raise
     bar.update(2)
-    check_finite("sqrt(W)", out.sqrt_W, "the observers' estimates")
-    th = auto_threshold(np.asarray(out.sqrt_W), gate, dt, cfg.weight)
-    th_on = args.threshold if args.threshold is not None else th.on
-    th_off = args.threshold_off if args.threshold_off is not None else 0.7 * th_on
-    if args.threshold_off is not None and args.threshold_off > th_on:
-        raise CLIError(f"--threshold-off: expected <= the threshold ({th_on:g} N), got {args.threshold_off:g}")
-    settings = settings._replace(detector=settings.detector._replace(
-        threshold_on=jnp.asarray(th_on, dtype), threshold_off=jnp.asarray(th_off, dtype)))
-    out = apply_gate(out, gate, th_on, th_off, args.min_duration, dt)
-
-    t0 = np.asarray(log.time)[:, 0]
-    events = pipeline.event_list(out, dt, t0)
+    report = {"file": str(path), **res.report()}
+    metrics = res.metrics
     truth = log.truth
-    metrics = None
-    if truth is not None and truth.in_collision is not None:
-        metrics = detection.score(out, truth, dt, bandwidth=float(np.asarray(settings.observer.k_force)))
-
-    report = {
-        "file": str(path), "n_episodes": log.n_episodes, "n_steps": log.n_steps, "sample_time_s": dt,
-        "vehicle": vehicle_src,
-        "terms_used": {t: choice.reasons[t] for t in ("force", "moment", "wheel")},
-        "flight_mode": mode.as_dict(),
-        "threshold": {**th.as_dict(), "used_N": th_on,
-                      "chosen_by": "--threshold" if args.threshold is not None else "default rule: " + th.rule},
-        "settings": {"terms": list(terms), "threshold_N": th_on,
-                     "threshold_off_N": float(np.asarray(settings.detector.threshold_off)),
-                     "min_duration_s": args.min_duration, "wheel_form": args.wheel_form,
-                     "weights": np.asarray(settings.detector.weights).tolist(),
-                     "highpass_tau_s": args.highpass, "tau_pd_s": args.tau,
-                     "float": str(np.asarray(out.sqrt_W).dtype)},
-        "n_events": len(events),
-        "events": events[:MAX_EVENTS_LISTED],
-        "events_truncated": len(events) > MAX_EVENTS_LISTED,
-        "truth": metrics is not None,
-    }
-    if metrics is not None:
-        report.update(metrics)
+    events = res.events
+    th, th_on, th_off = res.threshold, res.threshold_on, res.threshold_off
     if args.baselines:
         from cio_jax.detection.baselines import run_baselines, summarize
 
-        report["baselines"] = [summarize(b, dt, truth, t0) for b in run_baselines(log, gate=mode.gate)]
+        report["baselines"] = [summarize(b, dt, truth, res.t0) for b in run_baselines(log, gate=res.mode.gate)]
     if args.plot:
-        files = plot_outputs(Path(args.plot), log, out, dt, settings, terms)
-        report["plots"] = [str(f) for f in files]
+        from cio_jax.metrics._detect_plots import plot_detection
+
+        report["plots"] = [str(f) for f in plot_detection(res, Path(args.plot), truth=truth)]
 
     if args.json:
         print_json(report)
         return 0
+    mode, choice, check = res.mode, res.choice, res.thrust_check
     print(f"{path}: {log.n_episodes} episode(s) x {log.n_steps} samples, T_s = {dt * 1e3:.3g} ms, vehicle: {vehicle_src}")
-    print(f"  W terms {','.join(terms)} (chosen from the log's contents):")
+    print(f"  thrust model: {check.detail}")
+    if res.fallback is not None:
+        print("  WARNING: fallback to the terms that do not need the thrust map (lateral force, high-g rule); "
+              "--terms full keeps the thrust-map terms")
+    how = "chosen from the log's contents" if args.terms == "auto" else f"--terms {args.terms}"
+    print(f"  W terms {','.join(res.terms)} ({how}" + ("; fallback" if res.fallback else "") + "):")
     for line in choice.describe():
         print(f"    {line}")
+    print(f"    high-g: {report['terms_used']['high_g']}")
     print(f"  flight mode {mode.source}: {mode.detail}; on the ground {100 * mode.landed_fraction:.1f} % of samples")
+    spans = report["gated_spans"]
+    if spans:
+        shown = ", ".join(f"{s['start_s']:.2f}-{s['end_s']:.2f} s {s['why'].split(' (')[0]}" for s in spans[:4])
+        print(f"  gated: {len(spans)} span(s){' (--json lists them)' if len(spans) > 4 else ''}: {shown}"
+              + (" ..." if len(spans) > 4 else ""))
     fl = "n/a" if th.floor is None else f"{th.floor:.4g} N"
     print(f"  threshold {th_on:.4g} N on sqrt(W) ({report['threshold']['chosen_by']}; noise floor {fl}) "
           f"(off {th_off:.4g} N), min duration {args.min_duration:g} s")
@@ -171,7 +147,8 @@ def _run(args, path, requested, bar) -> int:
     for ev in events[:20]:
         n = ev["normal"]
         print(f"    ep {ev['episode']:4d}  t = {ev['onset_s']:8.3f} .. {ev['offset_s']:8.3f} s  "
-              f"peak sqrt(W) {ev['peak_sqrt_W_N']:7.2f} N  normal ({n[0]:+.2f}, {n[1]:+.2f}, {n[2]:+.2f})")
+              f"peak sqrt(W) {ev['peak_sqrt_W_N']:7.2f} N  normal ({n[0]:+.2f}, {n[1]:+.2f}, {n[2]:+.2f})  "
+              f"by {ev['rule']}" + (f"  ({ev['phase']})" if ev["phase"] != "flight" else ""))
     if len(events) > 20:
         print(f"    ... ({len(events) - 20} more; --json lists up to {MAX_EVENTS_LISTED})")
     if metrics is None:
@@ -210,46 +187,3 @@ def _run(args, path, requested, bar) -> int:
         print(f"  plots: {', '.join(report['plots'])}")
     return 0
 
-
-def plot_outputs(outdir: Path, log, out, dt, settings, terms, max_episodes: int = 4) -> list[Path]:
-    """Fig. 7-style figure per episode: f^, M^, M^_w, sqrt(W) with the threshold and
-    the detected (red) and true (grey) contact intervals."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    outdir.mkdir(parents=True, exist_ok=True)
-    files = []
-    t_all = np.asarray(log.time)
-    truth = log.truth
-    th = float(np.asarray(settings.detector.threshold_on))
-    for e in range(min(log.n_episodes, max_episodes)):
-        t = t_all[e]
-        fig, ax = plt.subplots(4, 1, figsize=(10, 9), sharex=True)
-        f = np.asarray(out.f_hat[e]); m = np.asarray(out.m_hat[e]); mw = np.asarray(out.mw_hat[e])
-        for i, c in enumerate("xyz"):
-            ax[0].plot(t, f[:, i], label=f"$\\hat f_{c}$")
-            ax[1].plot(t, m[:, i], label=f"$\\hat M_{c}$")
-        if truth is not None and truth.contact_force is not None:
-            ax[0].plot(t, np.linalg.norm(truth.contact_force[e], axis=-1), "k:", lw=1, label="|f| truth")
-        ax[2].plot(t, mw[:, 0], label="$\\hat M_{w,l}$")
-        ax[2].plot(t, mw[:, 1], label="$\\hat M_{w,r}$")
-        ax[3].plot(t, np.asarray(out.sqrt_W[e]), "k", lw=1, label="$\\sqrt{W}$")
-        ax[3].axhline(th, color="r", ls="--", lw=1, label=f"threshold {th:g} N")
-        ine = np.asarray(out.in_event[e])
-        for a in ax:
-            a.fill_between(t, 0, 1, where=ine, color="r", alpha=0.15, transform=a.get_xaxis_transform(), lw=0)
-            if truth is not None and truth.in_collision is not None:
-                a.fill_between(t, 0, 1, where=np.asarray(truth.in_collision[e], bool), color="k", alpha=0.12,
-                               transform=a.get_xaxis_transform(), lw=0)
-            a.legend(loc="upper right", fontsize=7, ncol=4)
-            a.grid(alpha=0.3)
-        ax[0].set_ylabel("force [N]"); ax[1].set_ylabel("moment [N m]")
-        ax[2].set_ylabel("wheel torque [N m]"); ax[3].set_ylabel("sqrt(W) [N]"); ax[3].set_xlabel("t [s]")
-        ax[0].set_title(f"episode {e}: estimates (red: detected events, grey: true contact); W terms {','.join(terms)}")
-        fig.tight_layout()
-        p = outdir / f"detect_ep{e:03d}.png"
-        save_figure(fig, p, dpi=90)
-        files.append(p)
-    return files

@@ -18,8 +18,12 @@ Where the mode comes from (``mode_source``):
   without rotor data: only a still vehicle (|gyro| and the spread of |a| below the
   floor of spinning propellers) counts as on the ground.
 
-For a vehicle with wheels (the Rollocopter) ``/mode`` means rolling, which has its own
-observers (7a-7c): nothing is gated.
+What ``/mode`` means comes from the log (``rolling_semantics``): it selects the rolling
+observers (7a-7c) only for a vehicle with wheels whose log carries the wheels'
+encoders (``/encoder/counts``), as a Rollocopter log does; nothing is gated then.  A
+``[wheel]`` table in the vehicle config alone never does: on a log without encoders
+(every PX4, Betaflight or Crazyflie log) ``/mode`` = 1 means on the ground and gates
+the detector as above.
 """
 
 from __future__ import annotations
@@ -41,6 +45,8 @@ class ModeRules:
     still_rate: float = 0.05    # [rad/s] without rotor data
     still_accel_std: float = 0.1  # [m/s^2] spread of |a| without rotor data
     settle_gains: float = 5.0   # settling after take-off: settle_gains / min(K_f, K_M) [s] (e^-5 < 1 %)
+    touchdown_s: float = 0.25   # the first part of a landed span after flight (half the window: the
+                                # means smear the edge), where the high-g rule stays on
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,9 +56,13 @@ class FlightMode:
     source: str            # "log", "inferred", "rolling mode (wheels)"
     detail: str            # how it was decided, one sentence
     landed_fraction: float
+    settling: np.ndarray | None = None   # (E, T) bool: off for the settling time after a take-off
+    settle_s: float = 0.0
+    touchdown: np.ndarray | None = None  # (E, T) bool: the first touchdown_s of each landed span after flight
 
     def as_dict(self) -> dict:
-        return {"source": self.source, "detail": self.detail, "landed_fraction": self.landed_fraction}
+        return {"source": self.source, "detail": self.detail, "landed_fraction": self.landed_fraction,
+                "settle_after_takeoff_s": self.settle_s}
 
 
 def _opening(x: np.ndarray, w: int) -> np.ndarray:
@@ -95,7 +105,11 @@ def mode_from_log(log) -> str | None:
     return s.get("source") if isinstance(s, dict) else None
 
 
-def infer_landed(log, cfg, n: np.ndarray | None, dt: float, rules: ModeRules = ModeRules()) -> tuple[np.ndarray, str]:
+def infer_landed(log, cfg, n: np.ndarray | None, dt: float, rules: ModeRules = ModeRules(),
+                 thrust_fits: bool = True) -> tuple[np.ndarray, str]:
+    """(landed (E, T), how).  ``thrust_fits=False`` (the thrust model does not fit the
+    log, ``_model_check``): the "ground carries much" rule, which compares m a_z with
+    the modelled thrust, is dropped; idle rotors, or a still vehicle, count as landed."""
     w = max(1, int(round(rules.window_s / dt)))
     # the rules apply to moving averages over the window (sensor noise and propeller
     # vibration average out; a state must then also hold for the whole window)
@@ -109,10 +123,18 @@ def infer_landed(log, cfg, n: np.ndarray | None, dt: float, rules: ModeRules = M
         thrust = _moving_mean(cfg.c_t * np.sum(n**2, axis=-1)[..., None], w)[..., 0]
         idle = (thrust < rules.low_thrust * mg) & (np.abs(anorm - GRAVITY) < 0.25 * GRAVITY)
         supported = (cfg.total_mass * a[..., 2] - thrust > rules.support * mg) & (rate < rules.max_rate)
-        raw = idle | supported
-        how = (f"inferred from thrust and acceleration ({rules.window_s:g} s means): on the ground where thrust < {rules.low_thrust:g} m g "
-               f"with |a| ~ g, or m a_z - thrust > {rules.support:g} m g with |gyro| < {rules.max_rate:g} rad/s, "
-               f"held >= {rules.window_s:g} s")
+        if thrust_fits:
+            raw = idle | supported
+            how = (f"inferred from thrust and acceleration ({rules.window_s:g} s means): on the ground where thrust < {rules.low_thrust:g} m g "
+                   f"with |a| ~ g, or m a_z - thrust > {rules.support:g} m g with |gyro| < {rules.max_rate:g} rad/s, "
+                   f"held >= {rules.window_s:g} s")
+        else:
+            still = ((rate < rules.still_rate) & (_rolling_std(np.linalg.norm(raw_a, axis=-1), w) < rules.still_accel_std)
+                     & (np.abs(anorm - GRAVITY) < 0.05 * GRAVITY))
+            raw = idle | still
+            how = (f"inferred from idle rotors or stillness ({rules.window_s:g} s means; the thrust model does not fit, so "
+                   f"m a_z - thrust is not used): on the ground where thrust < {rules.low_thrust:g} m g with |a| ~ g, or "
+                   f"|gyro| < {rules.still_rate:g} rad/s and std |a| < {rules.still_accel_std:g} m/s^2, held >= {rules.window_s:g} s")
     else:
         still = ((rate < rules.still_rate) & (_rolling_std(np.linalg.norm(raw_a, axis=-1), w) < rules.still_accel_std)
                  & (np.abs(anorm - GRAVITY) < 0.05 * GRAVITY))
@@ -123,13 +145,27 @@ def infer_landed(log, cfg, n: np.ndarray | None, dt: float, rules: ModeRules = M
     return _opening(raw, w), how
 
 
-def flight_mode(log, cfg, n: np.ndarray | None, dt: float, rules: ModeRules = ModeRules()) -> FlightMode:
+def rolling_semantics(log, cfg) -> tuple[bool, str]:
+    """(True if the log's /mode is rolling/flying and selects the observers, why)."""
+    if not cfg.has_wheels:
+        return False, "the vehicle has no wheels: /mode = 1 means on the ground"
+    if log.encoder_counts is None:
+        return False, ("the vehicle config has a [wheel] table but the log has no /encoder/counts: /mode = 1 "
+                       "read as on the ground (a multirotor), not rolling")
+    return True, "the vehicle has wheels and the log their encoders: /mode is rolling/flying and selects the observers"
+
+
+def flight_mode(log, cfg, n: np.ndarray | None, dt: float, rules: ModeRules = ModeRules(),
+                rolling: bool | None = None, thrust_fits: bool = True) -> FlightMode:
     E, T = log.n_episodes, log.n_steps
-    if cfg.has_wheels:
+    roll, why = rolling_semantics(log, cfg)
+    if rolling is None:
+        rolling = roll
+    if rolling:
         return FlightMode(np.zeros((E, T), bool), np.ones((E, T), bool), "rolling mode (wheels)",
-                          "the vehicle has wheels: /mode is rolling/flying and selects the observers; nothing gated", 0.0)
+                          why + "; nothing gated", 0.0)
     src = mode_from_log(log)
-    inferred, how = infer_landed(log, cfg, n, dt, rules)
+    inferred, how = infer_landed(log, cfg, n, dt, rules, thrust_fits)
     if src is not None:
         landed = np.asarray(log.mode) == 1
         if log.mode_valid is not None:
@@ -141,12 +177,23 @@ def flight_mode(log, cfg, n: np.ndarray | None, dt: float, rules: ModeRules = Mo
         source = "log"
     else:
         landed, detail, source = inferred, how, "inferred"
+    if cfg.has_wheels:
+        detail = why + "; " + detail
     k = min(cfg.force_gain, cfg.moment_gain)
     settle = int(np.ceil(rules.settle_gains / k / dt))
-    gate = ~landed
+    settling = np.zeros((E, T), bool)
     for e in range(E):   # settling after each take-off (a landed -> flying edge)
         ends = np.nonzero(landed[e, :-1] & ~landed[e, 1:])[0] + 1
         for i in ends:
-            gate[e, i:i + settle] = False
-    detail += f"; detector off on the ground and for {settle * dt:.2f} s after each take-off (5/K settling: the observers forget the ground reaction)"
-    return FlightMode(landed, gate, source, detail, float(landed.mean()))
+            settling[e, i:i + settle] = True
+    settling &= ~landed
+    gate = ~landed & ~settling
+    touchdown = np.zeros((E, T), bool)
+    nt = max(1, int(round(rules.touchdown_s / dt)))
+    for e in range(E):   # flying -> landed edges
+        for i in np.nonzero(~landed[e, :-1] & landed[e, 1:])[0] + 1:
+            touchdown[e, i:i + nt] = True
+    touchdown &= landed
+    detail += (f"; W off on the ground and for {settle * dt:.2f} s after each take-off (5/K settling: the observers "
+               "forget the ground reaction)")
+    return FlightMode(landed, gate, source, detail, float(landed.mean()), settling, settle * dt, touchdown)

@@ -11,6 +11,14 @@ speeds); it has no wheel encoders.  The observers need:
   wheels (if any) are assumed not to spin relative to the body.
 * wheel (5c): needs encoders and a vehicle with wheels.
 
+``--terms`` names (``parse_terms``): ``auto`` (default: every term the log allows; when
+the thrust model does not fit the log, the lateral fallback, ``cio_jax.detection._model_check``),
+``full`` (every term the log allows, never the fallback), ``lateral`` (the lateral force
+alone, rotor data ignored: no thrust map needed), or a comma-separated list of
+``force``, ``lateral``, ``moment``, ``wheel``, ``highg`` (``highg``: the high-g rule
+| |a| - g | > 2 g over the whole flight, beside W; ``lateral`` replaces ``force`` and
+cannot go with ``moment``, which needs the thrust map too).
+
 ``log_inputs`` returns the estimator inputs plus a plain-language account of the
 choice (``TermChoice``); ``check_rotor_count`` turns a log/vehicle mismatch into one
 clear error instead of a shape error deep inside JAX.
@@ -25,6 +33,58 @@ import numpy as np
 
 from cio_jax.errors import SchemaError
 from cio_jax.observers._run import EstimatorInputs
+
+
+TERM_NAMES = ("force", "lateral", "moment", "wheel", "highg")
+TERM_KEYWORDS = ("auto", "full", "lateral")
+
+
+@dataclasses.dataclass(frozen=True)
+class TermRequest:
+    kind: str                        # "auto", "full" or "list"
+    terms: tuple[str, ...] = ()      # for "list": subset of TERM_NAMES, in the given order
+    text: str = "auto"
+
+    @property
+    def lateral(self) -> bool:
+        return self.kind == "list" and "lateral" in self.terms
+
+    @property
+    def high_g(self) -> bool:
+        return self.kind == "list" and "highg" in self.terms
+
+    @property
+    def w_terms(self) -> tuple[str, ...] | None:
+        """The terms of W asked for (``lateral`` -> force), None for auto/full."""
+        if self.kind != "list":
+            return None
+        return tuple(dict.fromkeys("force" if t == "lateral" else t for t in self.terms if t != "highg"))
+
+
+def parse_terms(text, field: str = "terms") -> TermRequest:
+    """``TermRequest`` from a ``--terms`` value; ``ConfigError`` naming ``field`` otherwise."""
+    from cio_jax.errors import ConfigError
+
+    expected = (f"expected auto, full, lateral or a comma-separated list of {','.join(TERM_NAMES)}")
+    if isinstance(text, (tuple, list)):
+        text = ",".join(str(t) for t in text)
+    if not isinstance(text, str):
+        raise ConfigError(f"{field}: {expected}, got {text!r}")
+    t = text.strip().lower()
+    if t in ("auto", "full"):
+        return TermRequest(t, (), text)
+    names = tuple(x.strip() for x in t.split(",") if x.strip())
+    bad = [x for x in names if x not in TERM_NAMES]
+    if bad or not names:
+        raise ConfigError(f"{field}: {expected}, got {text!r}" + (f" ({bad[0]!r} is not a term)" if bad else ""))
+    if "lateral" in names and "force" in names:
+        raise ConfigError(f"{field}: 'lateral' is the force term without the thrust map; give force or lateral, not both")
+    if "lateral" in names and "moment" in names:
+        raise ConfigError(f"{field}: 'lateral' cannot go with 'moment' (the moment term needs the rotor data's "
+                          "thrust map, which the lateral force does without)")
+    if names == ("highg",):
+        raise ConfigError(f"{field}: 'highg' is a rule beside W; name at least one term of W too (e.g. lateral,highg)")
+    return TermRequest("list", tuple(dict.fromkeys(names)), text)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,10 +136,17 @@ def rotor_speeds(log, cfg) -> tuple[np.ndarray | None, str, np.ndarray]:
     return n, src, valid
 
 
-def choose_terms(log, cfg, rotor_src: str, requested: tuple[str, ...] | None = None) -> tuple[tuple, dict]:
+def choose_terms(log, cfg, rotor_src: str, requested: tuple[str, ...] | None = None,
+                 lateral: str | None = None, rolling: bool | None = None) -> tuple[tuple, dict]:
+    """(terms, reasons).  ``lateral``: why the force runs on its lateral components
+    only although the log has rotor data (the thrust map is not used: no moment term)."""
     reasons: dict[str, str] = {}
     has_enc = log.encoder_counts is not None
-    if rotor_src == "none":
+    wheels = cfg.has_wheels if rolling is None else rolling
+    if lateral is not None and rotor_src != "none":
+        reasons["force"] = f"used, lateral components only ({lateral}; thrust taken along body z, equal to m a_z)"
+        reasons["moment"] = f"left out: {lateral} (M_in comes from the same thrust map)"
+    elif rotor_src == "none":
         reasons["force"] = "used, lateral components only (no rotor speeds or PWM: thrust unknown, along body z)"
         reasons["moment"] = "left out: no rotor speeds or PWM (M_in unknown)"
     else:
@@ -91,6 +158,8 @@ def choose_terms(log, cfg, rotor_src: str, requested: tuple[str, ...] | None = N
         reasons["wheel"] = "left out: the vehicle has no wheels"
     elif not has_enc:
         reasons["wheel"] = "left out: the log has no /encoder/counts"
+    elif not wheels:
+        reasons["wheel"] = "left out: the log's /mode is not a rolling mode (a [wheel] table alone does not make it one)"
     else:
         reasons["wheel"] = "used (encoders)"
     avail = tuple(t for t in ("force", "moment", "wheel") if reasons[t].startswith("used"))
@@ -106,17 +175,27 @@ def choose_terms(log, cfg, rotor_src: str, requested: tuple[str, ...] | None = N
 
 
 def log_inputs(log, cfg, vehicle_src: str = "vehicle", dtype=None,
-               requested_terms: tuple[str, ...] | None = None) -> tuple[EstimatorInputs, TermChoice]:
+               requested_terms: tuple[str, ...] | None = None, *, lateral: str | None = None,
+               rolling: bool | None = None) -> tuple[EstimatorInputs, TermChoice]:
     """Estimator inputs built from whatever the log holds (see the module doc).
 
-    Vehicles without wheels always run the flying observers (mode 0): the log's mode
-    (1 = on the ground) gates the detector instead (``cio_jax.detection._mode``)."""
+    ``rolling`` (default: ``rolling_semantics(log, cfg)``): the log's /mode selects the
+    rolling observers (7a-7c).  Otherwise the flying observers run throughout (mode 0)
+    and the log's mode (1 = on the ground) gates the detector instead
+    (``cio_jax.detection._mode``).  ``lateral`` (a reason): the force on its lateral
+    components only, rotor data ignored (no thrust map)."""
+    from cio_jax.detection._mode import rolling_semantics
+
     check_rotor_count(log, cfg, vehicle_src)
+    if rolling is None:
+        rolling = rolling_semantics(log, cfg)[0]
     dtype = dtype or jnp.result_type(float)
     E, T = log.n_episodes, log.n_steps
     n, src, valid = rotor_speeds(log, cfg)
-    terms, reasons = choose_terms(log, cfg, src, requested_terms)
+    terms, reasons = choose_terms(log, cfg, src, requested_terms, lateral=lateral, rolling=rolling)
     accel = np.asarray(log.accel, np.float64)
+    if lateral is not None:
+        n, valid = None, np.ones((E, T), bool)   # rotor data not used: nothing to be missing
     if n is None:
         # thrust along body z taken equal to m a_z: the z residual vanishes, x-y remain
         per = np.maximum(cfg.total_mass * accel[..., 2], 0.0) / (cfg.c_t * cfg.n_rotors)
@@ -125,7 +204,7 @@ def log_inputs(log, cfg, vehicle_src: str = "vehicle", dtype=None,
         counts, cpr = np.asarray(log.encoder_counts), log.counts_per_rev
     else:
         counts, cpr = np.zeros((E, T, 2), np.int64), 1
-    mode = np.asarray(log.mode) if cfg.has_wheels else np.zeros((E, T), np.int32)
+    mode = np.asarray(log.mode) if rolling else np.zeros((E, T), np.int32)
     inputs = EstimatorInputs(jnp.asarray(accel, dtype), jnp.asarray(log.gyro, dtype), jnp.asarray(counts),
                              jnp.asarray(cpr, dtype), jnp.asarray(n, dtype), jnp.asarray(mode, jnp.int32))
-    return inputs, TermChoice(terms, reasons, src, src == "none", valid)
+    return inputs, TermChoice(terms, reasons, src, src == "none" or lateral is not None, valid)

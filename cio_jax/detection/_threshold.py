@@ -18,7 +18,9 @@ here is
 
 ``gated_events`` is the detector's event logic (hysteresis, minimum duration; see
 ``_detector``) with an extra gate: where the gate is off (on the ground, settling after
-take-off, rotor data missing) the raw state is off.
+take-off, rotor data missing) the raw state is off, and after the gate opens an event
+needs sqrt(W) to have been at or below the release threshold first (a fresh crossing:
+what the observers still hold from the gated span is not a new event).
 """
 
 from __future__ import annotations
@@ -76,14 +78,18 @@ def auto_threshold(sqrt_w, gate, dt, weight: float, rule: ThresholdRule = Thresh
 
 def _events_episode(sw, gate, on, off, min_dur, dt):
     def step(c, x):
-        raw_prev, run, ine_prev = c
+        raw_prev, run, ine_prev, armed_prev = c
         s, g = x
-        raw = jnp.where(raw_prev, s > off, s > on) & g
+        # armed: sqrt(W) has been at or below the release threshold since the gate
+        # opened, so that what the observers still hold from a gated span (the ground
+        # reaction, an impact the high-g rule took) is not a new event
+        raw = jnp.where(raw_prev, s > off, armed_prev & (s > on)) & g
+        armed = g & (armed_prev | (s <= off))
         run = jnp.where(raw, run + dt, jnp.zeros_like(run))
         ine = raw & (run >= min_dur - 0.5 * dt)
-        return (raw, run, ine), (ine, ine & ~ine_prev, ~ine & ine_prev)
+        return (raw, run, ine, armed), (ine, ine & ~ine_prev, ~ine & ine_prev)
 
-    c0 = (jnp.asarray(False), jnp.zeros((), sw.dtype), jnp.asarray(False))
+    c0 = (jnp.asarray(False), jnp.zeros((), sw.dtype), jnp.asarray(False), jnp.asarray(False))
     _, out = jax.lax.scan(step, c0, (sw, gate))
     return out
 

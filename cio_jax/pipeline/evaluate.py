@@ -214,24 +214,24 @@ def score(out_cio, out_imu, time, velocity, collision, *, mode=None, truth_state
 # --------------------------------------------------------------------------- logs
 
 def detector_events(log, *, when: str = "after", vehicle=None, settings=None, return_in_event=False):
-    """Collision flags and normals from the project's detector
-    (``cio_jax.pipeline.run_estimators``: observers (5a–5c) and W[k] (8)) on a
-    FlightLog: its in-event flags and force-direction normals (the external
-    force pushes the robot away from the wall, i.e. from the wall into the
-    robot), turned into update times like ``events_from_truth``.  Needs what the
-    observers need (IMU, encoders, rotor speed or PWM, a vehicle config)."""
-    from cio_jax import detection as det
-    from cio_jax.model import default as default_vehicle
-    from cio_jax.pipeline.detect import default_settings, run_estimators
+    """Collision flags and normals from the project's detector on a FlightLog, the
+    same workflow as ``cio detect`` (``cio_jax.pipeline.detect.detect_log``: terms of
+    W (8) from the log's contents, flight mode and gate, thrust-model check and
+    fallback, threshold, the high-g rule): its in-event flags and force-direction
+    normals (the external force pushes the robot away from the wall, i.e. from the
+    wall into the robot), turned into update times like ``events_from_truth``.
+    Runs on every log ``cio detect`` accepts (a Rollocopter log with encoders, a
+    multirotor log with rotor PWM or speeds, an IMU alone).  ``vehicle``: a
+    VehicleConfig, built-in name or TOML path (default: the log's vehicle_toml, else
+    the built-in Rollocopter); ``settings``: ``EstimatorSettings`` used as given
+    instead of the log's default rule."""
+    from cio_jax.pipeline.detect import DetectOptions, detect_log
 
-    if vehicle is None:
-        vehicle = (log.vehicle() if log.vehicle_toml else default_vehicle()).params()
-    inputs, dt = det.inputs_from_log(log, vehicle)
-    settings = settings or default_settings(vehicle, dt)
-    out = run_estimators(inputs, vehicle, settings)
-    c, n = events_from_truth(np.asarray(out.in_event), np.asarray(out.normal_hat), when)
+    res = detect_log(log, vehicle, DetectOptions(), settings=settings)
+    ine = np.asarray(res.out.in_event, bool)
+    c, n = events_from_truth(ine, np.asarray(res.out.normal_hat), when)
     if return_in_event:
-        return c, n, np.asarray(out.in_event)
+        return c, n, ine
     return c, n
 
 
