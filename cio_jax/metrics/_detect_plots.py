@@ -7,7 +7,8 @@ Per episode (at most ``max_episodes``):
   M^ (only when the moment term ran), the wheel torques (only with the wheel term),
   sqrt(W) with its threshold, and | |a| - g | with the high-g threshold where that
   rule ran; shaded: on the ground (brown), W gated while it settles after take-off
-  (yellow), detected events (red), true contact (grey, only when the log has truth);
+  (yellow), the start of each touchdown (orange), detected events (red), true contact
+  (grey, only when the log has truth);
 * ``detect_epNNN_events.png``: one zoomed panel per event (up to ``max_zoom``), a
   window of at least 1 s around it, so that a 50 ms impact is visible on a long log.
 """
@@ -22,8 +23,7 @@ from cio_jax.model.rotors import GRAVITY
 
 _LANDED = dict(color="#8c564b", alpha=0.18)
 _SETTLE = dict(color="#e6b800", alpha=0.28)
-_EVENT = dict(color="r", alpha=0.22)
-_TRUTH = dict(color="k", alpha=0.14)
+_TOUCH = dict(color="#17becf", alpha=0.25)
 
 
 def _shade(ax, t, mask, style):
@@ -32,14 +32,33 @@ def _shade(ax, t, mask, style):
                         step="post", **style)
 
 
+def _events(ax, t, ine):
+    """Each event as a red outlined span with a line at its onset (visible at any zoom)."""
+    if not np.any(ine):
+        return
+    d = np.diff(np.concatenate([[0], ine.astype(np.int8), [0]]))
+    dt = t[1] - t[0] if len(t) > 1 else 0.0
+    for a, b in zip(np.nonzero(d == 1)[0], np.nonzero(d == -1)[0]):
+        ax.axvspan(t[a], t[b - 1] + dt, facecolor=(1, 0, 0, 0.18), edgecolor="r", lw=0.8)
+        ax.axvline(t[a], color="r", lw=0.8)
+
+
+def _truth(ax, t, tru):
+    if tru is not None and np.any(tru):
+        ax.fill_between(t, 0, 0.07, where=tru, transform=ax.get_xaxis_transform(), lw=0, step="post",
+                        color="k", alpha=0.6)
+
+
 def _legend_text(res, has_truth):
-    parts = ["red: detected events"]
+    parts = ["red: detected events (line at onset)"]
     if np.any(res.mode.landed):
         parts.append("brown: on the ground (W off)")
     if res.mode.settling is not None and np.any(res.mode.settling):
-        parts.append("yellow: settling after take-off (W off" + (", high-g on)" if res.options.takeoff_high_g else ")"))
+        parts.append("yellow: settling after take-off (W off" + (", high-g on)" if res.options.high_g_at_ground_edges else ")"))
+    if res.mode.touchdown is not None and np.any(res.mode.touchdown):
+        parts.append("cyan: touchdown (W off" + (", high-g on)" if res.options.high_g_at_ground_edges else ")"))
     if has_truth:
-        parts.append("grey: true contact")
+        parts.append("black bar at the bottom: true contact")
     return "; ".join(parts)
 
 
@@ -67,7 +86,8 @@ def plot_detection(res, outdir, *, truth=None, max_episodes: int = 4, max_zoom: 
         f = np.asarray(out.f_hat[e])
         sw = np.asarray(out.sqrt_W[e])
         ine = np.asarray(out.in_event[e], bool)
-        landed = np.asarray(res.mode.landed[e], bool)
+        touch = None if res.mode.touchdown is None else np.asarray(res.mode.touchdown[e], bool)
+        landed = np.asarray(res.mode.landed[e], bool) & (True if touch is None else ~touch)
         settle = None if res.mode.settling is None else np.asarray(res.mode.settling[e], bool)
         tru = np.asarray(truth.in_collision[e], bool) if has_truth else None
         accel = res_accel(res, e)
@@ -80,7 +100,7 @@ def plot_detection(res, outdir, *, truth=None, max_episodes: int = 4, max_zoom: 
         if hg_used:
             panels.append("highg")
 
-        def draw(ax, name, sl):
+        def draw(ax, name, sl, legend=True):
             tt = t[sl]
             if name == "force":
                 comps = "xy" if lateral else "xyz"
@@ -112,10 +132,13 @@ def plot_detection(res, outdir, *, truth=None, max_episodes: int = 4, max_zoom: 
             _shade(ax, tt, landed[sl], _LANDED)
             if settle is not None:
                 _shade(ax, tt, settle[sl], _SETTLE)
-            _shade(ax, tt, ine[sl], _EVENT)
+            if touch is not None:
+                _shade(ax, tt, touch[sl], _TOUCH)
+            _events(ax, tt, ine[sl])
             if tru is not None:
-                _shade(ax, tt, tru[sl], _TRUTH)
-            ax.legend(loc="upper right", fontsize=7, ncol=4)
+                _truth(ax, tt, tru[sl])
+            if legend:
+                ax.legend(loc="upper right", fontsize=7 if sl == slice(None) else 6, ncol=4 if sl == slice(None) else 1)
             ax.grid(alpha=0.3)
 
         fig, ax = plt.subplots(len(panels), 1, figsize=(11, 1.9 * len(panels) + 1.2), sharex=True, squeeze=False)
@@ -124,9 +147,11 @@ def plot_detection(res, outdir, *, truth=None, max_episodes: int = 4, max_zoom: 
             draw(a, name, slice(None))
         ax[-1].set_xlabel("t [s]")
         n_ev = int(np.asarray(out.onset[e]).sum())
+        import textwrap
+
         ax[0].set_title(f"episode {e}: {n_ev} event(s); W terms {','.join(terms)}"
                         + (" (fallback: thrust model does not fit)" if res.fallback else "") + "\n"
-                        + _legend_text(res, has_truth), fontsize=9)
+                        + textwrap.fill(_legend_text(res, has_truth), 150), fontsize=9)
         fig.tight_layout()
         p = outdir / f"detect_ep{e:03d}.png"
         save_figure(fig, p, dpi=90)
@@ -136,7 +161,7 @@ def plot_detection(res, outdir, *, truth=None, max_episodes: int = 4, max_zoom: 
         if not evs:
             continue
         zp = [pn for pn in panels if pn in ("force", "sqrtW", "highg")]
-        fig, ax = plt.subplots(len(zp), len(evs), figsize=(max(4.0, 3.6 * len(evs)), 2.2 * len(zp) + 1.0),
+        fig, ax = plt.subplots(len(zp), len(evs), figsize=(max(7.0, 3.6 * len(evs)), 2.2 * len(zp) + 1.3),
                                squeeze=False)
         dt = res.dt
         for j, ev in enumerate(evs):
@@ -146,13 +171,15 @@ def plot_detection(res, outdir, *, truth=None, max_episodes: int = 4, max_zoom: 
             lo = max(0, a0 - int(half / dt))
             hi = min(len(t), b0 + int(half / dt) + 1)
             for i, name in enumerate(zp):
-                draw(ax[i, j], name, slice(lo, hi))
+                draw(ax[i, j], name, slice(lo, hi), legend=j == 0)
                 if j > 0:
                     ax[i, j].set_ylabel("")
             ax[0, j].set_title(f"event {j + 1}: {ev['onset_s']:.3f}-{ev['offset_s']:.3f} s "
                                f"({1e3 * (ev['offset_s'] - ev['onset_s']):.0f} ms, {ev['rule']})", fontsize=8)
             ax[-1, j].set_xlabel("t [s]")
-        fig.suptitle(f"episode {e}: each event zoomed ({_legend_text(res, has_truth)})", fontsize=8)
+        import textwrap
+
+        fig.suptitle(textwrap.fill(f"episode {e}: each event zoomed; {_legend_text(res, has_truth)}", 110), fontsize=8)
         fig.tight_layout()
         p = outdir / f"detect_ep{e:03d}_events.png"
         save_figure(fig, p, dpi=90)
