@@ -1,15 +1,19 @@
 """``cio evaluate``: score the CIO EKF against the IMU-only baseline on a log.
 
-    cio evaluate LOG.h5 [--events auto|truth|detector] [--contact normal|parallel]
+    cio evaluate LOG.h5 [--events auto|truth|detector|none] [--contact normal|parallel]
                  [--motion rigid|ros] [--attitude auto|on|off] [--bias] [--wheel]
                  [--ground on|off] [--when after|end|onset] [--delay S] [--episodes N]
                  [--json] [--plot DIR]
 
-Needs truth (position, velocity, quat).  Collision updates come from
-``--events``: ``truth`` (/truth/in_collision and /truth/normal), ``detector``
-(the project's observers + detector (8) on the log: needs encoders, rotor data
-and a vehicle), or ``auto`` (default: the detector when the log has encoders and
-rotor data, else truth).  ``--when`` picks the update samples (default
+Scores against truth (position, velocity, quat) or, on a logged flight without
+truth, against the log's reference trajectory (``/reference``: motion capture or
+the flight stack's own estimate, imported through the mapping), labelled "vs
+reference (source)"; the initial state is the truth (or the reference) at the
+first sample.  Collision updates come from ``--events``: ``truth``
+(/truth/in_collision and /truth/normal), ``detector`` (the project's observers +
+detector (8) on the log), ``none`` (no collision updates: CIO equals IMU-only), or
+``auto`` (default: the detector when the log has what it needs, else truth when
+the log has collision truth, else none).  ``--when`` picks the update samples (default
 ``after``: each sample following an in-contact sample).  The filter (issue 10):
 rigid-body kinematics (``--motion ros`` for robot_localization's model), the 1-D
 normal update with the measured σ_n (``--contact parallel``: the paper's 3-D
@@ -38,9 +42,11 @@ def register(subparsers) -> None:
         description=__doc__.split("\n")[0] + "  See docs/ekf.md.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument("log", metavar="LOG.h5", type=input_file, help="flight log (cio_jax.flightlog schema) with truth")
-    p.add_argument("--events", choices=("auto", "truth", "detector"), default="auto",
-                   help="collision source: auto = detector if the log has encoders and rotor data, else truth")
+    p.add_argument("log", metavar="LOG.h5", type=input_file,
+                   help="flight log (cio_jax.flightlog schema) with truth or a /reference trajectory")
+    p.add_argument("--events", choices=("auto", "truth", "detector", "none"), default="auto",
+                   help="collision source: auto = the detector when the log has what it needs, else truth when "
+                        "present, else none (no collision updates)")
     p.add_argument("--when", choices=("after", "end", "onset"), default="after",
                    help="which samples of a contact get the pseudo-measurement")
     p.add_argument("--delay", type=nonneg_float, default=0.0, metavar="S",
@@ -91,6 +97,14 @@ def _run(args) -> int:
 
     log = read_log_selected(args.log, args.episodes)
     check_time(log, "cio evaluate")
+    from cio_jax.errors import CioError
+    from cio_jax.pipeline.evaluate import check_delay, score_target
+
+    try:
+        check_delay(log, args.delay)
+    except CioError as e:
+        raise CLIError(str(e)) from None
+    score_target(log)   # what it scores against: a one-line error before anything compiles
     if args.vehicle:
         from cio_jax.cli._common import load_vehicle
 
@@ -128,25 +142,52 @@ def _run(args) -> int:
         return 0
     print(f"{args.log}: {m['n_episodes']} episodes x {m['n_steps']} samples, events from {m['events']}, "
           f"contact model {m['contact_model']}, {m['n_collision_updates_cio']} collision updates")
+    if args.events == "auto" and m.get("events_reason", "").startswith("auto: the detector cannot"):
+        print(f"events: {m['events_reason']}")
+    ref = "reference_source" in m
+    if ref:
+        comps = ", ".join(m["reference_components"])
+        print(f"scored against the reference: {m['reference_source']} (not ground truth), velocity in the "
+              f"{m['reference_frame']} frame, components {comps}; {m['n_scored_samples']} samples with a reference")
+        print(f"initial state: {m['initial_state']}")
+    vs = " vs reference" if ref else ""
     print(f"filter: motion {m['motion']}, attitude {'fused' if m['attitude_fused'] else 'not fused'}, "
           f"bias states {'on' if m['bias_states'] else 'off'}, ground constraint {'on' if m['ground_constraint'] else 'off'}, "
           f"wheel odometry {'on (CIO only)' if m['wheel_odometry'] else 'off'}")
-    print(f"{'':32s}{'CIO':>10s}{'IMU only':>10s}")
-    rows = [("velocity RMSE [m/s]", "vel_rmse"), ("  within 1 s after collisions", "vel_rmse_after_collision"),
-            ("  last 10 % of the run", "vel_rmse_final"), ("drift rate [m/s per s]", "vel_drift_rate"),
+    w = 40
+    print(f"{'':{w}s}{'CIO':>10s}{'IMU only':>10s}")
+    rows = [(f"velocity RMSE{vs} [m/s]", "vel_rmse"), ("  within 1 s after collisions", "vel_rmse_after_collision"),
+            ("  last 10 % of the run", "vel_rmse_final"), (f"drift rate{vs} [m/s per s]", "vel_drift_rate"),
             ("velocity NEES (mean, 3 dof)", "vel_nees_mean"), ("  fraction inside 95 % bounds", "vel_nees_inside")]
     reasons = {"vel_rmse_after_collision": "no collision updates"}
+    footnotes: list[str] = []
+
+    def cell(v, why):
+        # a number, or "n/a" with its reason once below the table (a reason never
+        # runs into the next column)
+        text = fmt_metric(v, "10.4f", why)
+        if text.startswith("n/a"):
+            note = f"{why}" if text == f"n/a ({why})" else text[5:-1]
+            if note not in footnotes:
+                footnotes.append(note)
+            return f"n/a [{footnotes.index(note) + 1}]"
+        return text
+
     for label, key in rows:
         if f"{key}_cio" not in m:
             continue
         a, b = m.get(f"{key}_cio"), m.get(f"{key}_imu")
         why = reasons.get(key, "undefined")
-        print(f"{label:32s}{fmt_metric(a, '10.4f', why):>10s}{fmt_metric(b, '10.4f', why):>10s}")
+        print(f"{label:{w}s}{cell(a, why):>10s}{cell(b, why):>10s}")
     for mode in ("flying", "rolling"):
         if mode in m:
             mm = m[mode]
-            print(f"{mode + ' velocity RMSE':32s}{fmt_metric(mm['vel_rmse_cio'], '10.4f', 'no samples'):>10s}"
-                  f"{fmt_metric(mm['vel_rmse_imu'], '10.4f', 'no samples'):>10s}")
+            print(f"{mode + ' velocity RMSE' + vs:{w}s}{cell(mm['vel_rmse_cio'], 'no samples'):>10s}"
+                  f"{cell(mm['vel_rmse_imu'], 'no samples'):>10s}")
+    for i, note in enumerate(footnotes, 1):
+        print(f"  [{i}] n/a: {note}")
+    if ref:
+        print("  (no NEES against a reference: it is not ground truth)")
     if "vel_nees_bounds" in m:
         lo, hi = m["vel_nees_bounds"]
         print(f"NEES 95 % bounds for the average of {m['n_episodes']} episodes: [{lo:.3f}, {hi:.3f}]")

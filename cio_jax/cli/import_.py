@@ -119,7 +119,8 @@ def run(args) -> int:
         "out": str(out), "source": log.source, "samples": log.n_steps,
         "duration_s": float(log.time[0, -1] - log.time[0, 0]), "rate_hz": float(1.0 / np.median(dt)),
         "fields": [f for f in ("attitude", "encoder_counts", "rotor_speed", "rotor_pwm")
-                   if getattr(log, f) is not None],
+                   if getattr(log, f) is not None] + ([f"reference ({log.reference.describe()})"]
+                                                      if log.reference is not None else []),
         "vehicle": "unknown" if not log.vehicle_toml else log.vehicle().name,
         "streams": json.loads(log.generator_json)["streams"],
         "time_origin_s": json.loads(log.generator_json).get("time_origin_s"),
@@ -152,7 +153,8 @@ def run(args) -> int:
             if fr.get("truncated"):
                 print(f"  the file ends mid-frame: {fr['truncated']}")
         if summary["lost"]:
-            print(f"  {len(summary['lost'])} stream(s) do not cover the IMU span (kept the IMU span):")
+            print(f"  {len(summary['lost'])} stream(s) do not cover the IMU span or are partly invalid "
+                  "(kept the IMU span):")
             for m in summary["lost"]:
                 print(f"    {m}")
         else:

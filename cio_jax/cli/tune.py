@@ -58,8 +58,9 @@ def register(subparsers) -> None:
                    help="collision pseudo-measurement of the tuned filter")
     p.add_argument("--attitude", choices=("auto", "on", "off"), default="auto",
                    help="fuse /imu/attitude (auto: when the log has it)")
-    p.add_argument("--events", choices=("auto", "truth", "detector"), default="auto",
-                   help="collision source (as cio evaluate); auto without collision truth or encoders: none")
+    p.add_argument("--events", choices=("auto", "truth", "detector", "none"), default="auto",
+                   help="collision source (as cio evaluate): auto = the detector when the log has what it needs, "
+                        "else collision truth when present, else none")
     p.add_argument("--ekf", action="append", default=[], metavar="KEY=VALUE",
                    help="any other static EkfConfig option (repeatable), e.g. --ekf gravity_coupling=true")
     add_episodes(p, "episodes of the log to tune on (then split into training / validation): N, A:B, A:, :B or "
@@ -74,7 +75,8 @@ def register(subparsers) -> None:
                    help="write robot_localization YAML here and the provenance JSON beside it (.json)")
     p.add_argument("--layout", choices=("ros2", "ros1"), default="ros2", help="YAML layout")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
-    p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    p.add_argument("--quiet", "-q", action="store_true",
+                   help="no progress report (a bar on a terminal, else a line every 10 s)")
     p.add_argument("--plot", metavar="DIR", type=plot_dir, default=None, help="write the train/validation curves into DIR")
     p.set_defaults(func=_run)
 
@@ -178,15 +180,27 @@ def _run(args) -> int:
         base = params_from_noise(noise, base)
     data = data_from_log(log, events=args.events, dtype=dtype, bias=bool(getattr(config, "bias", False)),
                          ground=bool(getattr(config, "ground", False)))
+    has_truth = log.truth is not None and log.truth.velocity is not None
+    ref = log.reference if not has_truth else None
     if args.loss == "auto":   # docs/tuning.md: calibrated mse is the most accurate where truth exists
-        args.loss = auto_loss(data)
+        args.loss = auto_loss(data) if has_truth else "nll"   # a reference is not truth: mse only when asked
+    if args.loss in ("truth-nll", "nees") and not has_truth:
+        raise CLIError(f"--loss {args.loss}: needs /truth (a reference trajectory is not truth: use --loss mse "
+                       "against it, or nll)")
+    if args.loss == "mse" and not has_truth and (ref is None or (ref.velocity is None and ref.velocity_body is None)):
+        raise CLIError("--loss mse: needs /truth/velocity or a /reference velocity (import the flight with a "
+                       "reference stream: docs/real-logs.md); use --loss nll for logs without either")
     args.segment = min(args.segment, max(1, int(log.n_steps)))  # a segment beyond the log is the whole log
     if args.segment:
         data = pad_time(data, args.segment)   # zero-information samples (as tune does): one compiled shape
     polish = args.polish if args.optimizer == "adam" else 0
     with progress(args.steps + polish, "tune (first step compiles)", args, unit="step") as bar:
-        def cb(rec):
-            bar.update(1)
+        last: dict = {}
+
+        def cb(rec):   # the bar's postfix, and the plain line's tail when stderr is not a terminal
+            if "eval_validation" in rec:
+                last.update(train=f"{rec['eval_train']:.5g}", validation=f"{rec['eval_validation']:.5g}")
+            bar.set(bar.n + 1, desc="tune", loss=f"{rec['loss']:.5g}", **last)
 
         try:
             res = tune(config, data, loss=args.loss, spec=spec, base=base, steps=args.steps, batch=args.batch,
@@ -198,10 +212,16 @@ def _run(args) -> int:
     held = data.take(res.validation_idx) if len(res.validation_idx) else data.take(res.train_idx)
     m_tuned = evaluate_params(config, res.params, held, P0=res.P0, truth_idx=res.truth_idx)
     m_def = evaluate_params(config, base, held, truth_idx=res.truth_idx)
+    if not has_truth:   # NEES against a reference (an estimate, or mocap) is not a consistency check
+        for m_ in (m_tuned, m_def):
+            for k in ("anees", "anees_dof", "anees_bounds", "truth_nll"):
+                m_.pop(k, None)
     h = res.history
     i = h["eval_step"].index(res.best_step)
     out = {
-        "log": str(args.log), "loss": args.loss, "tuned": list(spec.tune), "optimizer": args.optimizer, "polish": polish,
+        "log": str(args.log), "loss": args.loss,
+        "loss_against": ("truth" if has_truth else f"reference: {ref.describe()}" if args.loss == "mse" and ref
+                         else "no truth (innovations)"), "tuned": list(spec.tune), "optimizer": args.optimizer, "polish": polish,
         "loss_train": h["eval_train"][i], "loss_validation": h["eval_validation"][i],
         "loss_train_initial": h["eval_train"][0], "loss_validation_initial": h["eval_validation"][0],
         "best_step": res.best_step, "steps_run": res.n_steps_run, "stopped_early": res.stopped_early,
@@ -264,12 +284,15 @@ def _run(args) -> int:
           f"{'episodes' if window is None else 'windows of %.3g s' % window['window_s']}, "
           f"{res.n_steps_run} steps{' (early stop)' if res.stopped_early else ''}, best at step {res.best_step}, "
           f"{res.wall_s:.1f} s")
+    if out["loss_against"].startswith("reference"):
+        print(f"  mse vs {out['loss_against']} (not ground truth)")
     print(f"  loss: training {f4(out['loss_train_initial'])} -> {f4(out['loss_train'])}, "
           f"validation {f4(out['loss_validation_initial'])} -> {f4(out['loss_validation'])}")
     print(f"  on the {out['metrics_on']} episodes          default     tuned")
     for label, a, b in (("innovation NLL / measurement", m_def["nll"], m_tuned["nll"]),
                         ("NIS per dof (1 = consistent)", m_def["nis_per_dof"], m_tuned["nis_per_dof"]),
-                        ("velocity RMSE [m/s]", m_def.get("vel_rmse"), m_tuned.get("vel_rmse")),
+                        ("velocity RMSE" + (" vs reference" if ref is not None else "") + " [m/s]",
+                         m_def.get("vel_rmse"), m_tuned.get("vel_rmse")),
                         ("ANEES", m_def.get("anees"), m_tuned.get("anees"))):
         print(f"  {label:34s}{f4(a):>10s}{f4(b):>10s}")
     if out["anees_bounds"]:

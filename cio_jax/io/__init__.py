@@ -10,7 +10,8 @@ Public API::
     iter_log(path, chunk_episodes=256)     read a large file in chunks
     LogWriter(path, ...)                   streaming writer (context manager, .append)
     concat(logs), log_info(path)
-    FIELDS, TRUTH_FIELDS                   the schema table
+    FIELDS, TRUTH_FIELDS, REFERENCE_FIELDS the schema table
+    Reference                              a reference trajectory (mocap or an estimate)
 
 Importers (mapping configs: docs/sysid.md, examples in data/mappings/)::
 
@@ -41,7 +42,10 @@ from cio_jax.io._schema import (
     SCHEMA_VERSION,
     TRUTH_FIELDS,
     Field,
+    REFERENCE_FIELDS,
+    REFERENCE_SOURCES,
     FlightLog,
+    Reference,
     Truth,
     concat,
     get_field,
@@ -51,7 +55,7 @@ from cio_jax.io._schema import (
 
 __all__ = [
     "ALL_FIELDS", "FIELDS", "TRUTH_FIELDS", "SCHEMA_NAME", "SCHEMA_VERSION", "Field",
-    "FlightLog", "Truth", "SchemaError", "LogWriter", "concat", "get_field", "iter_log",
+    "FlightLog", "Truth", "Reference", "REFERENCE_FIELDS", "REFERENCE_SOURCES", "SchemaError", "LogWriter", "concat", "get_field", "iter_log",
     "log_info", "read_log", "require", "validate", "write_log",
     "ImportMapping", "LogImportError", "builtin_mapping", "convert_attitude", "import_blackbox", "import_csv",
     "import_rosbag", "import_ulog", "load_mapping", "parse_mapping",

@@ -1,7 +1,8 @@
 """CSV importer: one file, one header row, a time column and a column map.
 
 All streams share the file's time column (``[csv] time``, ``time_scale``); a
-stream's ``fields`` are column names.  Empty cells are errors naming the column.
+stream's ``fields`` are column names.  Empty cells are errors naming the column
+(a reference stream's missing samples: write ``nan``, or a 0 in its ``valid`` column).
 """
 
 from __future__ import annotations
@@ -60,5 +61,13 @@ def import_csv(path: str | Path, mapping: ImportMapping | str | Path):
         missing = [f for f in sm.fields if f not in cols]
         if missing:
             raise LogImportError(f"{p}: column {missing[0]!r} (stream {name}) not in the file; columns: {list(cols)}")
-        raw[name] = RawStream(name, f"{p.name}: columns {list(sm.fields)}", t, np.stack([cols[f] for f in sm.fields], -1))
+        flags = None
+        if sm.valid:
+            missing = [f for f in sm.valid if f not in cols]
+            if missing:
+                raise LogImportError(f"{p}: validity column {missing[0]!r} (stream {name}.valid) not in the file; "
+                                     f"columns: {list(cols)}")
+            flags = np.stack([cols[f] != 0 for f in sm.valid], -1)
+        raw[name] = RawStream(name, f"{p.name}: columns {list(sm.fields)}", t, np.stack([cols[f] for f in sm.fields], -1),
+                              flags)
     return build_log(mapping, raw, input_path=str(p))

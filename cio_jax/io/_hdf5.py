@@ -33,10 +33,12 @@ from cio_jax.io._schema import (
     EXTRA_GROUP,
     FIELDS,
     GROUPS,
+    REFERENCE_FIELDS,
     SCHEMA_NAME,
     SCHEMA_VERSION,
     TRUTH_FIELDS,
     FlightLog,
+    Reference,
     Truth,
     _check_compatible,
     _signature,
@@ -186,6 +188,9 @@ class LogWriter:
             ds.attrs["description"] = f.doc
             if f.path == "/encoder/counts":
                 ds.attrs["counts_per_rev"] = np.int64(log.counts_per_rev)
+        if log.reference is not None:
+            h["/reference"].attrs["source"] = log.reference.source
+            h["/reference"].attrs["label"] = log.reference.label
 
     def close(self) -> None:
         """Finish the file and move it into place."""
@@ -398,6 +403,16 @@ def _check_file(h: h5py.File, where: str) -> dict:
         if not np.issubdtype(np.asarray(c).dtype, np.integer) or np.asarray(c).shape != () or int(c) <= 0:
             raise SchemaError(f"{where}/encoder/counts@counts_per_rev: expected an int > 0, got {c!r}")
         meta["counts_per_rev"] = int(c)
+    if "reference" in h:
+        g = h["reference"]
+        for key in ("source", "label"):
+            v = g.attrs.get(key)
+            if isinstance(v, bytes):
+                v = v.decode("utf-8")
+            if not isinstance(v, str):
+                raise SchemaError(f"{where}/reference@{key}: missing string attribute "
+                                  + ("(mocap or estimate)" if key == "source" else "(where the reference came from)"))
+            meta[f"reference_{key}"] = v
     meta["n_episodes"] = int(h["/time"].shape[0]) if h["/time"].ndim >= 1 else 0
     return meta
 
@@ -423,7 +438,11 @@ def _read_selection(h: h5py.File, meta: dict, sel) -> FlightLog:
     truth = None
     if "truth" in h:
         truth = Truth(**{f.attr: get(f.path) for f in TRUTH_FIELDS})
-    return FlightLog(**kw, truth=truth, counts_per_rev=meta.get("counts_per_rev"),
+    ref = None
+    if "reference" in h:
+        ref = Reference(source=meta["reference_source"], label=meta["reference_label"],
+                        **{f.attr: get(f.path) for f in REFERENCE_FIELDS})
+    return FlightLog(**kw, truth=truth, reference=ref, counts_per_rev=meta.get("counts_per_rev"),
                      vehicle_toml=meta["vehicle_toml"], generator_json=meta["generator_json"],
                      source=meta["source"])
 

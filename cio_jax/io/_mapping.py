@@ -18,7 +18,16 @@ A mapping is a small TOML file::
     axes = ["x", "-y", "-z"]   # output axis i = sign * input component (FRD -> FLU)
 
 Stream names: ``accel``, ``gyro`` (required), ``attitude``, ``rotor_speed``,
-``rotor_pwm``, ``encoder``, ``mode``.  Attitude takes ``world_axes``/``body_axes``
+``rotor_pwm``, ``encoder``, ``mode``, and the reference trajectory (``/reference``,
+docs/schema.md): ``reference_position`` (world frame), ``reference_velocity``
+(``frame = "world"`` or ``"body"``, required), ``reference_attitude`` (as
+``attitude``).  Each reference stream must say what it is, ``source = "mocap"`` or
+``"estimate"`` (the flight stack's own estimate, e.g. PX4's
+``vehicle_local_position``), and may give a ``label`` (default: its topic or
+columns); all of a mapping's reference streams share one source and label.
+``valid`` names flag fields/columns (one for every component, or one per field)
+whose zero marks a sample invalid (PX4's ``v_xy_valid``): masked, like non-finite
+reference values and reference gaps longer than ``max_gap_s``.  Attitude takes ``world_axes``/``body_axes``
 (frame maps of the input world and body frames onto ours) and ``order`` ("wxyz"
 or "xyzw").  ``encoder`` takes ``counts_per_rev``.  Each stream may set
 ``interp`` ("linear", "previous" or "nearest"); defaults: linear for IMU, attitude
@@ -56,7 +65,12 @@ STREAMS: dict[str, tuple[int | None, str, str, str]] = {
     "rotor_pwm": (None, "previous", "us", "rotor_pwm"),
     "encoder": (2, "previous", "count", "encoder_counts"),
     "mode": (1, "previous", "1", "mode"),
+    "reference_position": (3, "linear", "m", "position"),
+    "reference_velocity": (3, "linear", "m/s", "velocity"),
+    "reference_attitude": (4, "nlerp", "1", "quat"),
 }
+REFERENCE_STREAMS = ("reference_position", "reference_velocity", "reference_attitude")
+ATTITUDE_STREAMS = ("attitude", "reference_attitude")
 REQUIRED_STREAMS = ("accel", "gyro")
 INTERPS = ("linear", "previous", "nearest", "nlerp")
 
@@ -69,11 +83,14 @@ UNIT_FACTORS: dict[tuple[str, str], float] = {
     ("count", "count"): 1.0, ("count", "rev"): None,  # rev -> counts needs counts_per_rev
     ("count", "rad"): None,
     ("1", "1"): 1.0,
+    ("m", "m"): 1.0, ("m", "cm"): 1e-2, ("m", "mm"): 1e-3,
+    ("m/s", "m/s"): 1.0, ("m/s", "cm/s"): 1e-2, ("m/s", "mm/s"): 1e-3, ("m/s", "km/h"): 1.0 / 3.6,
 }
 
 _AXES = {"x": 0, "y": 1, "z": 2}
 _STREAM_KEYS = {"topic", "fields", "time", "time_scale", "scale", "units", "axes", "interp",
-                "world_axes", "body_axes", "order", "counts_per_rev", "offset", "optional", "required"}
+                "world_axes", "body_axes", "order", "counts_per_rev", "offset", "optional", "required",
+                "source", "label", "frame", "valid"}
 _TOP_KEYS = {"format", "rate_hz", "reference", "max_gap_s", "vehicle", "source", "streams", "description",
              "csv", "start_s", "end_s"}
 
@@ -98,6 +115,12 @@ class StreamMap:
     # it); otherwise samples outside its span are NaN-filled and masked (/valid/...).
     optional: bool = False
     required: bool = False
+    # reference streams: what the reference is ("mocap" | "estimate"), where from, its
+    # frame (velocity: "world" | "body"), and validity-flag fields (one per field, or one)
+    source: str | None = None
+    label: str = ""
+    frame: str = "world"
+    valid: tuple[str, ...] = ()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -197,13 +220,13 @@ def _parse_stream(fmt: str, name: str, d: Any, where: str) -> StreamMap:
         offset = np.full(k, _number(f"{key}.offset", o))
     axes = None
     if "axes" in d:
-        if k != 3 or name == "attitude":
-            raise ConfigError(f"{key}.axes: only for 3-vector streams (accel, gyro); "
-                              "attitude takes world_axes and body_axes")
+        if k != 3 or name in ATTITUDE_STREAMS:
+            raise ConfigError(f"{key}.axes: only for 3-vector streams (accel, gyro, reference_position, "
+                              "reference_velocity); attitude takes world_axes and body_axes")
         axes = _axis_matrix(f"{key}.axes", d["axes"])
     wa = ba = None
     order = "wxyz"
-    if name == "attitude":
+    if name in ATTITUDE_STREAMS:
         wa = _axis_matrix(f"{key}.world_axes", d["world_axes"]) if "world_axes" in d else np.eye(3)
         ba = _axis_matrix(f"{key}.body_axes", d["body_axes"]) if "body_axes" in d else np.eye(3)
         order = d.get("order", "wxyz")
@@ -212,7 +235,7 @@ def _parse_stream(fmt: str, name: str, d: Any, where: str) -> StreamMap:
     else:
         for bad in ("world_axes", "body_axes", "order"):
             if bad in d:
-                raise ConfigError(f"{key}.{bad}: only for the attitude stream")
+                raise ConfigError(f"{key}.{bad}: only for the attitude streams (attitude, reference_attitude)")
     interp = d.get("interp", interp_default)
     if interp not in INTERPS:
         raise ConfigError(f"{key}.interp: expected one of {INTERPS}, got {interp!r}")
@@ -226,8 +249,42 @@ def _parse_stream(fmt: str, name: str, d: Any, where: str) -> StreamMap:
         flags[flag] = v
     if name in REQUIRED_STREAMS and flags["optional"]:
         raise ConfigError(f"{key}.optional: the IMU streams accel and gyro cannot be optional")
+    ref: dict[str, Any] = {}
+    if name in REFERENCE_STREAMS:
+        from cio_jax.io._schema import REFERENCE_SOURCES
+
+        src = d.get("source")
+        if src not in REFERENCE_SOURCES:
+            raise ConfigError(f"{key}.source: expected 'mocap' (motion capture) or 'estimate' (the flight stack's "
+                              f"own state estimate, e.g. PX4 vehicle_local_position), got {src!r}")
+        label = d.get("label", "")
+        if not isinstance(label, str):
+            raise ConfigError(f"{key}.label: expected a string, got {label!r}")
+        frame = d.get("frame")
+        if name == "reference_velocity":
+            if frame not in ("world", "body"):
+                raise ConfigError(f"{key}.frame: expected 'world' or 'body' (the frame the velocity is expressed "
+                                  f"in), got {frame!r}")
+        elif frame not in (None, "world" if name == "reference_position" else "world-from-body"):
+            raise ConfigError(f"{key}.frame: {name} is always in the "
+                              f"{'world frame' if name == 'reference_position' else 'world-from-body frame'}")
+        valid = d.get("valid", [])
+        if isinstance(valid, str):
+            valid = [valid]
+        if not isinstance(valid, list) or not all(isinstance(v, str) and v for v in valid) or \
+                len(valid) not in (0, 1, k):
+            raise ConfigError(f"{key}.valid: expected a flag field name, or one per field ({k}), got {valid!r}")
+        if valid and fmt not in ("ulog", "csv"):
+            raise ConfigError(f"{key}.valid: validity flags are read from ULog and CSV logs only")
+        if valid and name == "reference_attitude" and len(set(valid)) > 1:
+            raise ConfigError(f"{key}.valid: an attitude is valid or not as a whole: give one flag")
+        ref = dict(source=src, label=label, frame=frame or "world", valid=tuple(valid))
+    else:
+        for bad in ("source", "label", "frame", "valid"):
+            if bad in d:
+                raise ConfigError(f"{key}.{bad}: only for the reference streams {list(REFERENCE_STREAMS)}")
     return StreamMap(name, topic, tuple(fields), time, time_scale, scale, offset, axes, interp, wa, ba, order,
-                     counts_per_rev, **flags)
+                     counts_per_rev, **flags, **ref)
 
 
 def parse_mapping(data: Mapping[str, Any], *, origin: str = "<mapping>", base_dir: Path | None = None,
@@ -254,6 +311,15 @@ def parse_mapping(data: Mapping[str, Any], *, origin: str = "<mapping>", base_di
         if r not in streams_raw:
             raise ConfigError(f"{where}streams.{r}: missing (the IMU streams accel and gyro are required)")
     streams = {n: _parse_stream(fmt, n, d, where) for n, d in streams_raw.items()}
+    refs = [streams[n] for n in REFERENCE_STREAMS if n in streams]
+    for sm in refs[1:]:
+        for attr in ("source", "label"):
+            if getattr(sm, attr) != getattr(refs[0], attr):
+                raise ConfigError(f"{where}streams.{sm.name}.{attr}: {getattr(sm, attr)!r} differs from "
+                                  f"streams.{refs[0].name}.{attr} ({getattr(refs[0], attr)!r}); a log has one "
+                                  "reference: give its streams one source and label")
+    if data.get("reference") in REFERENCE_STREAMS:
+        raise ConfigError(f"{where}reference: the grid follows an IMU stream, not {data.get('reference')!r}")
     rate = data.get("rate_hz")
     rate = None if rate is None else _number(f"{where}rate_hz", rate, positive=True)
     ref = data.get("reference", "gyro")
@@ -336,6 +402,7 @@ class RawStream:
     label: str          # "topic 'x'" / "column 'y'" for messages
     t: np.ndarray
     values: np.ndarray
+    valid: np.ndarray | None = None   # (N, k) bool, reference streams' validity flags (True = valid)
 
 
 _quat_to_matrix = geometry.quat_to_rot
@@ -377,6 +444,40 @@ VALID_NAME = {"attitude": "attitude", "rotor_speed": "rotor", "rotor_pwm": "roto
               "mode": "mode"}
 
 
+def _reference_on_grid(name, t, x, okr, grid, how, max_gap_s, notes, lost, label):
+    """A reference stream on the grid and its (n, k) validity: inside the stream's span,
+    both bracketing source samples valid (linear interpolation never mixes in an invalid
+    one), and no source gap longer than ``max_gap_s`` bridged (masked, not refused)."""
+    i = np.clip(np.searchsorted(t, grid, side="right") - 1, 0, len(t) - 1)
+    j = np.clip(i + 1, 0, len(t) - 1)
+    h = float(np.median(np.diff(t)))
+    inside = (grid >= t[0] - 0.5 * h) & (grid <= t[-1] + 0.5 * h)
+    ok = okr[i] & okr[j] & inside[:, None]
+    gaps = 0
+    if max_gap_s is not None:
+        wide = (t[j] - t[i]) > max_gap_s
+        gaps = int(wide.sum())
+        ok &= ~wide[:, None]
+    frac = ok.mean(axis=0)
+    notes[name]["valid_fraction"] = [float(f) for f in frac]
+    if not ok.all():
+        why = []
+        if not inside.all():
+            why.append(f"covers {100 * inside.mean():.1f} % of the IMU span")
+        if gaps:
+            why.append(f"{gaps} grid sample(s) in gaps longer than max_gap_s")
+        axes_names = "wxyz" if name == "reference_attitude" else "xyz"
+        nbad = (~okr).sum(axis=0)
+        if name == "reference_attitude" and nbad.any():
+            why.append(f"{int(nbad[0])} of {len(t)} source samples flagged invalid or non-finite")
+        elif nbad.any():
+            why.append(", ".join(f"{axes_names[c]} invalid in {int(nbad[c])}" for c in range(len(nbad)) if nbad[c])
+                       + f" of {len(t)} source samples (flags or non-finite values)")
+        lost.append(f"{label} (stream {name}): {', '.join(why) or 'partly invalid'} (there: NaN, masked in "
+                    f"/reference/*_valid)")
+    return x, ok
+
+
 def imu_rate(t: np.ndarray) -> float:
     """The output rate chosen from IMU stamps: 1 / median interval, rounded to a whole
     number of Hz (to 0.1 Hz below 10 Hz)."""
@@ -394,6 +495,7 @@ def build_log(mapping: ImportMapping, raw: dict[str, RawStream], *, input_path: 
     ``streams.lost``.  ``t_origin`` (source clock, s): when given, output times are
     seconds since it (the log start) and it is kept as ``time_origin_s``."""
     conv: dict[str, tuple[np.ndarray, np.ndarray, str]] = {}
+    ref_ok: dict[str, np.ndarray] = {}    # reference stream -> (N, k) validity of its source samples
     notes: dict[str, Any] = {}
     for name, sm in mapping.streams.items():
         if name not in raw:          # an optional stream absent from the log
@@ -417,6 +519,19 @@ def build_log(mapping: ImportMapping, raw: dict[str, RawStream], *, input_path: 
             raise LogImportError(f"{rs.label}: {int((dt == 0).sum())} duplicate time stamp(s), first at "
                                  f"{float(t[k])!r} s; this importer does not guess which sample to keep")
         bad = ~np.isfinite(v)
+        if name in REFERENCE_STREAMS:
+            # a reference may have dropouts: non-finite values and samples its flags mark
+            # invalid are masked (never interpolated into), not an error
+            okr = ~bad
+            if rs.valid is not None:
+                fl = np.asarray(rs.valid, bool)
+                okr &= fl if fl.shape == v.shape else fl[:, :1]
+            if name == "reference_attitude":
+                okr = np.broadcast_to(okr.all(axis=1, keepdims=True), v.shape).copy()
+                v = np.where(okr, v, np.array([1.0, 0.0, 0.0, 0.0]) if sm.order == "wxyz" else
+                             np.array([0.0, 0.0, 0.0, 1.0]))
+            v = np.where(okr, v, 0.0) if name != "reference_attitude" else v
+            bad = np.zeros_like(bad)
         if bad.any():
             r, c = (int(x) for x in np.argwhere(bad)[0])
             raise LogImportError(f"{rs.label}: field {sm.fields[c]!r} has {int(bad.sum())} non-finite value(s), "
@@ -424,7 +539,11 @@ def build_log(mapping: ImportMapping, raw: dict[str, RawStream], *, input_path: 
         v = v * sm.scale - sm.offset
         if sm.axes is not None:
             v = v @ sm.axes.T
-        if name == "attitude":
+            if name in REFERENCE_STREAMS:
+                okr = (okr.astype(float) @ np.abs(sm.axes).T) > 0.5
+        if name in REFERENCE_STREAMS:
+            ref_ok[name] = okr
+        if name in ATTITUDE_STREAMS:
             q = v if sm.order == "wxyz" else geometry.quat_xyzw_to_wxyz(v)
             n = np.linalg.norm(q, axis=-1)
             if (np.abs(n - 1.0) > 1e-2).any():
@@ -464,7 +583,7 @@ def build_log(mapping: ImportMapping, raw: dict[str, RawStream], *, input_path: 
         raise LogImportError(f"{input_path}: fewer than 2 output samples in the IMU span [{t0}, {t1}] s")
     if mapping.max_gap_s is not None:
         for name, (t, v, how) in conv.items():
-            if how not in ("linear", "nlerp"):
+            if how not in ("linear", "nlerp") or name in REFERENCE_STREAMS:   # reference gaps: masked below
                 continue
             inside = (t[1:] > t0) & (t[:-1] < t1)
             gaps = np.diff(t) * inside
@@ -478,6 +597,10 @@ def build_log(mapping: ImportMapping, raw: dict[str, RawStream], *, input_path: 
     for name, (t, v, how) in conv.items():
         out[name] = _interp(t, v, grid, how)
         if name in REQUIRED_STREAMS:
+            continue
+        if name in REFERENCE_STREAMS:
+            out[name], valid[name] = _reference_on_grid(name, t, out[name], ref_ok[name], grid, how,
+                                                        mapping.max_gap_s, notes, lost, raw[name].label)
             continue
         # Inside the stream's span, with half a sample interval of slack at either end
         # (a full one after the last sample of a held stream: its value stands until the next).
@@ -534,6 +657,33 @@ def build_log(mapping: ImportMapping, raw: dict[str, RawStream], *, input_path: 
         kw["mode"] = np.zeros((1, len(grid)), np.int8)
         notes["mode"] = (notes.get("mode", "not mapped") + ": 0 (flying) everywhere; `cio detect` infers "
                          "landed/flying from thrust and acceleration")
+    refs = [n for n in REFERENCE_STREAMS if n in out]
+    if refs:
+        from cio_jax.io._schema import Reference
+
+        sm0 = mapping.streams[refs[0]]
+        rkw: dict[str, Any] = {}
+        for n in refs:
+            sm = mapping.streams[n]
+            attr = {"reference_position": "position", "reference_attitude": "quat",
+                    "reference_velocity": "velocity" if sm.frame == "world" else "velocity_body"}[n]
+            m = valid[n]
+            x = np.where(m, out[n], np.nan)
+            if n == "reference_attitude":
+                m = m.all(axis=-1)
+                x = np.where(m[:, None], out[n] / np.linalg.norm(out[n], axis=-1, keepdims=True), np.nan)
+            rkw[attr] = E(x)
+            rkw[{"position": "position_valid", "quat": "quat_valid"}.get(attr, "velocity_valid")] = E(m)
+        label = sm0.label or raw[refs[0]].label
+        kw["reference"] = Reference(source=sm0.source, label=label, **rkw)
+        notes["reference"] = (f"{kw['reference'].describe()}: " + "; ".join(
+            f"{n.removeprefix('reference_')}"
+            + (f" ({mapping.streams[n].frame} frame)" if n == "reference_velocity" else "")
+            + " valid " + ", ".join(f"{a} {100 * valid[n][:, i].mean():.1f} %" for i, a in
+                                    enumerate("wxyz" if n == "reference_attitude" else "xyz"))
+            for n in refs if n != "reference_attitude")
+            + ("; attitude valid %.1f %%" % (100 * valid["reference_attitude"].all(-1).mean())
+               if "reference_attitude" in refs else ""))
     gen = {"importer": mapping.format, "input": str(input_path), "mapping_file": mapping.origin,
            "mapping": mapping.raw, "streams": notes, **(extra or {})}
     if t_origin is not None:

@@ -126,9 +126,36 @@ TRUTH_FIELDS: tuple[Field, ...] = (
           "touching the floor"),
 )
 
-ALL_FIELDS = FIELDS + TRUTH_FIELDS
+# A reference trajectory that is not ground truth: motion capture, or the flight stack's
+# own (GPS-aided) state estimate.  The group carries the string attributes ``source``
+# (REFERENCE_SOURCES) and ``label`` (where it came from, e.g. "PX4 vehicle_local_position").
+# NaN is allowed where the field's mask (``*_valid``) is False: no reference there
+# (outside the stream's span, or a sample the source marks invalid).
+REFERENCE_FIELDS: tuple[Field, ...] = (
+    Field("/reference/position", "position", ("E", "T", 3), F64, "m", "world", False,
+          "reference position (motion capture, or the flight stack's estimate)"),
+    Field("/reference/velocity", "velocity", ("E", "T", 3), F64, "m/s", "world", False,
+          "reference velocity in the world frame"),
+    Field("/reference/velocity_body", "velocity_body", ("E", "T", 3), F64, "m/s", "body", False,
+          "reference velocity in the body frame"),
+    Field("/reference/quat", "quat", ("E", "T", 4), F64, "1", "world-from-body", False,
+          "reference attitude, unit quaternion (w, x, y, z)"),
+    Field("/reference/position_valid", "position_valid", ("E", "T", 3), B, "1", "none", False,
+          "True where the component of /reference/position holds data (NaN elsewhere)"),
+    Field("/reference/velocity_valid", "velocity_valid", ("E", "T", 3), B, "1", "none", False,
+          "True where the component of /reference/velocity (or velocity_body) holds data (NaN elsewhere)"),
+    Field("/reference/quat_valid", "quat_valid", ("E", "T"), B, "1", "none", False,
+          "True where /reference/quat holds data (NaN elsewhere)"),
+)
+REFERENCE_SOURCES = ("mocap", "estimate")
+REFERENCE_SOURCE_NAMES = {"mocap": "motion capture", "estimate": "estimate"}
+# reference data field -> its mask
+REFERENCE_MASKED = {"position": "position_valid", "velocity": "velocity_valid", "velocity_body": "velocity_valid",
+                    "quat": "quat_valid"}
+
+ALL_FIELDS = FIELDS + TRUTH_FIELDS + REFERENCE_FIELDS
 BY_PATH = {f.path: f for f in ALL_FIELDS}
-GROUPS = ("/imu", "/encoder", "/rotor", "/valid", "/truth")
+GROUPS = ("/imu", "/encoder", "/rotor", "/valid", "/truth", "/reference")
 # A user-extension group: the reader ignores whatever is under it.
 EXTRA_GROUP = "/extra"
 ROOT_ATTRS = ("schema", "schema_version", "vehicle_toml", "generator_json", "source")
@@ -169,6 +196,52 @@ class Truth:
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
+class Reference:
+    """A reference trajectory that is not ground truth (docs/schema.md, "/reference"):
+    ``source`` "mocap" (motion capture) or "estimate" (the flight stack's own,
+    e.g. GPS-aided, state estimate), ``label`` where it came from.  Arrays (E, T, ...),
+    each optional; NaN only where the field's mask is False."""
+
+    source: str
+    label: str = ""
+    position: np.ndarray | None = None
+    velocity: np.ndarray | None = None
+    velocity_body: np.ndarray | None = None
+    quat: np.ndarray | None = None
+    position_valid: np.ndarray | None = None
+    velocity_valid: np.ndarray | None = None
+    quat_valid: np.ndarray | None = None
+
+    def episodes(self, idx) -> "Reference":
+        idx = _episode_index(idx)
+        return dataclasses.replace(self, **{f.attr: _take(getattr(self, f.attr), idx) for f in REFERENCE_FIELDS})
+
+    def map_arrays(self, fn) -> "Reference":
+        return dataclasses.replace(self, **{f.attr: None if getattr(self, f.attr) is None else fn(getattr(self, f.attr))
+                                            for f in REFERENCE_FIELDS})
+
+    def present(self) -> tuple[str, ...]:
+        return tuple(f.attr for f in REFERENCE_FIELDS if getattr(self, f.attr) is not None)
+
+    def describe(self) -> str:
+        """The source as printed: 'estimate (PX4 vehicle_local_position)', 'motion capture (vicon)'."""
+        name = REFERENCE_SOURCE_NAMES.get(self.source, self.source)
+        return f"{name} ({self.label})" if self.label else name
+
+    def data(self, attr: str):
+        """A reference field as float data, NaN where its mask is False (None if absent)."""
+        x = getattr(self, attr)
+        if x is None:
+            return None
+        x = np.asarray(x, np.float64)
+        m = getattr(self, REFERENCE_MASKED[attr])
+        if m is None:
+            return x
+        m = np.asarray(m, bool)
+        return np.where(m if m.ndim == x.ndim else m[..., None], x, np.nan)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
 class FlightLog:
     """A batch of E episodes of T samples (numpy arrays; see docs/schema.md).
 
@@ -193,6 +266,7 @@ class FlightLog:
     encoder_valid: np.ndarray | None = None
     mode_valid: np.ndarray | None = None
     truth: Truth | None = None
+    reference: Reference | None = None
     vehicle_toml: str = ""
     generator_json: str = "{}"
     source: str = "sim"
@@ -222,7 +296,8 @@ class FlightLog:
         idx = _episode_index(idx)
         kw = {f.attr: _take(getattr(self, f.attr), idx) for f in FIELDS}
         return dataclasses.replace(
-            self, **kw, truth=None if self.truth is None else self.truth.episodes(idx))
+            self, **kw, truth=None if self.truth is None else self.truth.episodes(idx),
+            reference=None if self.reference is None else self.reference.episodes(idx))
 
     __getitem__ = episodes
 
@@ -242,7 +317,8 @@ class FlightLog:
             np.asarray(x)[:, :W * n_steps].reshape((x.shape[0] * W, int(n_steps)) + x.shape[2:]))
         kw = {f.attr: cut(getattr(self, f.attr)) for f in FIELDS}
         truth = None if self.truth is None else Truth(**{f.attr: cut(getattr(self.truth, f.attr)) for f in TRUTH_FIELDS})
-        return dataclasses.replace(self, **kw, truth=truth)
+        ref = None if self.reference is None else self.reference.map_arrays(cut)
+        return dataclasses.replace(self, **kw, truth=truth, reference=ref)
 
     def replace(self, **changes) -> "FlightLog":
         return dataclasses.replace(self, **changes)
@@ -390,11 +466,50 @@ def validate(log: FlightLog) -> FlightLog:
             _check_norms("/truth/quat", log.truth.quat, allow_zero=False)
         if log.truth.normal is not None:
             _check_norms("/truth/normal", log.truth.normal, allow_zero=True)
+    if log.reference is not None:
+        _check_reference(log.reference, sizes)
     _check_metadata(log.vehicle_toml, log.generator_json, log.source, r)
     from cio_jax.io._timing import check_plausible  # values beyond any sensor's range (docs/cli.md)
 
     check_plausible(log)
     return log
+
+
+def _check_reference(ref: Any, sizes: dict) -> None:
+    if not isinstance(ref, Reference):
+        raise SchemaError(f"/reference: expected a cio_jax.io.Reference, got {type(ref).__name__}")
+    if ref.source not in REFERENCE_SOURCES:
+        raise SchemaError(f"/reference@source: expected one of {list(REFERENCE_SOURCES)} (motion capture, or the "
+                          f"flight stack's own estimate), got {ref.source!r}")
+    if not isinstance(ref.label, str):
+        raise SchemaError(f"/reference@label: expected a string, got {type(ref.label).__name__}")
+    if not ref.present() or all(a.endswith("_valid") for a in ref.present()):
+        raise SchemaError("/reference: the group holds no position, velocity or attitude")
+    if ref.velocity is not None and ref.velocity_body is not None:
+        raise SchemaError("/reference/velocity, /reference/velocity_body: give one reference velocity, "
+                          "in the world or the body frame, not both")
+    by = {f.attr: f for f in REFERENCE_FIELDS}
+    for attr, mattr in REFERENCE_MASKED.items():
+        x, m = getattr(ref, attr), getattr(ref, mattr)
+        if m is not None:
+            check_array(by[mattr], m, sizes)
+        if x is None:
+            continue
+        f = by[attr]
+        check_array(f, x, sizes, valid=None if m is None else np.zeros(m.shape[:2], bool) if m.ndim == 3 else m)
+        if m is not None and m.ndim == 3:   # per component: NaN only where the component's mask is False
+            bad = ~np.isfinite(x) & m
+            if bad.any():
+                first = tuple(int(i) for i in np.argwhere(bad)[0])
+                raise SchemaError(f"{f.path}: {int(bad.sum())} non-finite value(s) where "
+                                  f"/reference/{mattr} is True (first at index {first})")
+    for attr, mattr in REFERENCE_MASKED.items():
+        if getattr(ref, mattr) is not None and not any(getattr(ref, a) is not None for a, mm in
+                                                         REFERENCE_MASKED.items() if mm == mattr):
+            raise SchemaError(f"/reference/{mattr}: given without the data it masks")
+    if ref.quat is not None:
+        q = ref.quat if ref.quat_valid is None else ref.quat[ref.quat_valid][None]
+        _check_norms("/reference/quat", q, allow_zero=False)
 
 
 def _check_metadata(vehicle_toml: Any, generator_json: Any, source: Any, n_rotors: int | None) -> None:
@@ -467,6 +582,8 @@ def get_field(log: FlightLog, path: str):
     f = BY_PATH[path]
     if path.startswith("/truth/"):
         return None if log.truth is None else getattr(log.truth, f.attr)
+    if path.startswith("/reference/"):
+        return None if log.reference is None else getattr(log.reference, f.attr)
     return getattr(log, f.attr)
 
 
@@ -492,7 +609,13 @@ def concat(logs: Sequence[FlightLog]) -> FlightLog:
         truth = Truth(**{f.attr: (None if getattr(first.truth, f.attr) is None else
                                   np.concatenate([getattr(lg.truth, f.attr) for lg in logs], axis=0))
                          for f in TRUTH_FIELDS})
-    return dataclasses.replace(first, **kw, truth=truth)
+    ref = None
+    if first.reference is not None:
+        ref = dataclasses.replace(first.reference, **{
+            f.attr: (None if getattr(first.reference, f.attr) is None else
+                     np.concatenate([getattr(lg.reference, f.attr) for lg in logs], axis=0))
+            for f in REFERENCE_FIELDS})
+    return dataclasses.replace(first, **kw, truth=truth, reference=ref)
 
 
 def _signature(log: FlightLog) -> dict:
@@ -503,6 +626,7 @@ def _signature(log: FlightLog) -> dict:
         "R": log.n_rotors,
         "counts_per_rev": log.counts_per_rev,
         "truth": log.truth is not None,
+        "reference": None if log.reference is None else (log.reference.source, log.reference.label),
         "vehicle_toml": log.vehicle_toml,
         "generator_json": log.generator_json,
         "source": log.source,

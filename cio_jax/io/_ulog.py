@@ -83,7 +83,14 @@ def import_ulog(path: str | Path, mapping: ImportMapping | str | Path):
         if sm.time not in d.data:
             raise LogImportError(f"{label}: no time field {sm.time!r} (stream {name})")
         t = np.asarray(d.data[sm.time], dtype=np.float64) * sm.time_scale
-        raw[name] = RawStream(name, label, t, np.stack(cols, axis=-1))
+        flags = None
+        if sm.valid:
+            for f in sm.valid:
+                if f not in d.data:
+                    raise LogImportError(f"{label}: no validity field {f!r} (stream {name}.valid); "
+                                         f"fields: {sorted(d.data)}")
+            flags = np.stack([np.asarray(d.data[f]) != 0 for f in sm.valid], axis=-1)
+        raw[name] = RawStream(name, label, t, np.stack(cols, axis=-1), flags)
     extra = {"pyulog": pyulog.__version__ if hasattr(pyulog, "__version__") else "?",
              "sys_name": ulog.msg_info_dict.get("sys_name"), "ver_hw": ulog.msg_info_dict.get("ver_hw")}
     return build_log(mapping, raw, input_path=str(p), extra=extra, t_origin=ulog.start_timestamp * 1e-6)

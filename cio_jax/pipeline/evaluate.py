@@ -1,4 +1,6 @@
-"""Evaluation: CIO vs the IMU-only baseline on batches with ground truth.
+"""Evaluation: CIO vs the IMU-only baseline on batches with ground truth, or on
+logged flights against a reference trajectory (``/reference``: motion capture or
+the flight stack's own estimate; scores are then labelled "vs reference (source)").
 
 Collision input of the filter: ``collision (E, T) bool`` — apply the
 pseudo-measurement at this sample — and ``normal (E, T, 3)`` (body frame, from
@@ -22,7 +24,7 @@ chi-square bounds) and curves for ``cio_jax.metrics.plot_evaluation``.
 from __future__ import annotations
 
 import json
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -33,7 +35,7 @@ from cio_jax.ekf import (ATT, N_STATE, N_STATE_BIAS, VEL, EkfConfig, EkfParams, 
 from cio_jax.errors import CioError, SchemaError
 from cio_jax.metrics import average_nis, chi2_bounds, fraction_inside, nees, rmse
 
-EVENT_SOURCES = ("auto", "truth", "detector")
+EVENT_SOURCES = ("auto", "truth", "detector", "none")
 
 
 # --------------------------------------------------------------------------- events
@@ -125,15 +127,22 @@ def _after_mask(collision, n_after: int):
 
 
 def score(out_cio, out_imu, time, velocity, collision, *, mode=None, truth_state=None,
-          after_s: float = 1.0, alpha: float = 0.05) -> dict[str, Any]:
+          after_s: float = 1.0, alpha: float = 0.05, valid=None, frame: str = "body") -> dict[str, Any]:
     """Numbers (``result["metrics"]``, JSON-able) and curves (``result["curves"]``).
 
-    ``velocity`` (E, T, 3) body-frame truth; ``collision`` (E, T) the flags the
-    CIO filter was given (accepted updates are counted from its outputs);
+    ``velocity`` (E, T, 3) body-frame truth (or a reference); ``collision`` (E, T) the
+    flags the CIO filter was given (accepted updates are counted from its outputs);
     ``mode`` (E, T) 0 flying / 1 rolling; ``truth_state`` (E, T, 15) for the
-    full-state NEES (synthetic data)."""
+    full-state NEES (synthetic data).  ``valid`` (E, T, 3): the components of
+    ``velocity`` that hold data (a reference with dropouts or per-axis flags): errors
+    are taken over those only, a sample with none is left out, and no NEES is formed
+    (a reference is not truth).  ``frame`` "world": ``velocity`` is in the world frame
+    and each estimate is rotated there with its own attitude estimate."""
     time = np.asarray(time, float)
     vel = np.asarray(velocity, float)
+    vmask = None if valid is None else np.asarray(valid, bool)
+    if vmask is not None:
+        vel = np.where(vmask, vel, 0.0)
     E, T = vel.shape[:2]
     dt = float(np.median(np.diff(time, axis=-1))) if T > 1 else 0.0
     t_rel = time[0] - time[0, 0]
@@ -146,15 +155,32 @@ def score(out_cio, out_imu, time, velocity, collision, *, mode=None, truth_state
     final = np.zeros((E, T), bool)
     final[:, int(0.9 * T):] = True
     lo3, hi3 = chi2_bounds(3, E, alpha)
-    metrics["vel_nees_bounds"] = [lo3, hi3]
+    if vmask is None:
+        metrics["vel_nees_bounds"] = [lo3, hi3]
+    scored = np.ones((E, T), bool) if vmask is None else vmask.any(-1)
+    if vmask is not None:
+        metrics["n_scored_samples"] = int(scored.sum())
+        if not scored.any():
+            raise SchemaError("/reference: no sample has a valid reference velocity component; nothing to score")
     for tag, out in (("cio", out_cio), ("imu", out_imu)):
         x = np.asarray(out.x, float)
-        ev = x[..., VEL] - vel
-        metrics[f"vel_rmse_{tag}"] = float(rmse(ev))
-        metrics[f"vel_rmse_final_{tag}"] = float(rmse(ev, where=final))
-        metrics[f"vel_rmse_after_collision_{tag}"] = (float(rmse(ev, where=after)) if after.any()
-                                                      else float("nan"))
-        curve = np.sqrt(np.mean(np.sum(ev**2, -1), 0))
+        v_hat = x[..., VEL]
+        if frame == "world":
+            from cio_jax import geometry
+
+            R = geometry.quat_to_rot(geometry.quat_from_rpy(x[..., ATT]))
+            v_hat = np.einsum("...ij,...j->...i", R, v_hat)
+        ev = v_hat - vel
+        if vmask is not None:
+            ev = np.where(vmask, ev, 0.0)
+        sq = lambda where: float(rmse(ev, where=where & scored)) if (where & scored).any() else float("nan")  # noqa: E731
+        metrics[f"vel_rmse_{tag}"] = sq(np.ones((E, T), bool))
+        metrics[f"vel_rmse_final_{tag}"] = sq(final)
+        metrics[f"vel_rmse_after_collision_{tag}"] = sq(after)
+        with np.errstate(invalid="ignore"):
+            curve = np.sqrt(np.sum(np.sum(ev**2, -1) * scored, 0) / np.sum(scored, 0))
+        x = x.copy()
+        x[..., VEL] = v_hat
         curves[f"vel_err_{tag}"] = curve
         curves[f"vel_{tag}"] = x[..., VEL]
         metrics[f"vel_drift_rate_{tag}"] = _drift_rate(t_rel, curve)
@@ -163,11 +189,10 @@ def score(out_cio, out_imu, time, velocity, collision, *, mode=None, truth_state
             for name, val in (("flying", 0), ("rolling", 1)):
                 sel = md == val
                 if sel.any():
-                    metrics.setdefault(name, {})[f"vel_rmse_{tag}"] = float(rmse(ev, where=sel))
-                    metrics[name][f"vel_rmse_after_collision_{tag}"] = (
-                        float(rmse(ev, where=sel & after)) if (sel & after).any() else float("nan"))
+                    metrics.setdefault(name, {})[f"vel_rmse_{tag}"] = sq(sel)
+                    metrics[name][f"vel_rmse_after_collision_{tag}"] = sq(sel & after)
         metrics[f"ok_fraction_{tag}"] = float(np.mean(np.asarray(out.ok)))
-        if out.P is not None:
+        if out.P is not None and vmask is None:
             P = np.asarray(out.P, float)
             nv = np.asarray(nees(jnp.asarray(ev), jnp.asarray(P[..., VEL, VEL])))
             an = np.nanmean(nv, axis=0)
@@ -207,7 +232,7 @@ def score(out_cio, out_imu, time, velocity, collision, *, mode=None, truth_state
         if name in metrics:
             a, b = metrics[name]["vel_rmse_cio"], metrics[name]["vel_rmse_imu"]
             metrics[name]["vel_rmse_ratio_cio_over_imu"] = float(a / b) if b > 0 else float("nan")
-    curves.update(truth_vel=vel, collision=applied, mode=None if mode is None else np.asarray(mode))
+    curves.update(truth_vel=vel if vmask is None else np.where(vmask, vel, np.nan), collision=applied, mode=None if mode is None else np.asarray(mode))
     return {"metrics": metrics, "curves": curves}
 
 
@@ -235,25 +260,63 @@ def detector_events(log, *, when: str = "after", vehicle=None, settings=None, re
     return c, n
 
 
-def log_events(log, source: str = "auto", *, when: str = "after", return_in_event=False):
-    """(collision, normal, source_used) for a FlightLog.  ``source``: "truth",
-    "detector" (``detector_events``) or "auto" (the detector when the log has
-    what it needs — encoders and rotor data — else truth).  ``return_in_event``:
-    also the raw (E, T) in-event/in-collision flags (wheel-odometry gating)."""
+class EventChoice(NamedTuple):
+    """The collision input chosen for a log: flags (E, T), normals (E, T, 3), the
+    source used ("detector", "truth" or "none"), the raw in-event / in-collision
+    flags (E, T) and, for ``auto``, why that source was chosen."""
+
+    collision: np.ndarray
+    normal: np.ndarray
+    source: str
+    in_event: np.ndarray
+    reason: str
+
+
+def _has_collision_truth(log) -> bool:
+    tr = log.truth
+    return tr is not None and tr.in_collision is not None and tr.normal is not None
+
+
+def choose_events(log, source: str = "auto", *, when: str = "after") -> EventChoice:
+    """Collision input for a FlightLog.  ``source``: "detector" (``detector_events``),
+    "truth" (/truth/in_collision and /truth/normal), "none" (no collision updates:
+    CIO then equals the IMU-only filter), or "auto": the detector when the log has
+    what the detector needs (it is tried; a ``SchemaError`` naming a missing field
+    means it cannot run), else truth when the log has collision truth, else none."""
     if source not in EVENT_SOURCES:
         raise CioError(f"events: expected one of {EVENT_SOURCES}, got {source!r}")
+    E, T = np.shape(log.time)
+    reason = f"--events {source}"
     if source == "auto":
-        has_det = log.encoder_counts is not None and (log.rotor_speed is not None or log.rotor_pwm is not None)
-        source = "detector" if has_det else "truth"
+        try:
+            c, n, ev = detector_events(log, when=when, return_in_event=True)
+            return EventChoice(c, n, "detector", ev, "auto: the log has what the detector needs")
+        except SchemaError as e:
+            why = str(e)
+        source = "truth" if _has_collision_truth(log) else "none"
+        reason = (f"auto: the detector cannot run on this log ({why}); "
+                  + ("collision truth used" if source == "truth" else "no collision truth either: no collision updates"))
     if source == "detector":
         c, n, ev = detector_events(log, when=when, return_in_event=True)
-        return (c, n, "detector", ev) if return_in_event else (c, n, "detector")
-    truth = log.truth
-    if truth is None or truth.in_collision is None or truth.normal is None:
+        return EventChoice(c, n, "detector", ev, reason)
+    if source == "none":
+        return EventChoice(np.zeros((E, T), bool), np.zeros((E, T, 3)), "none", np.zeros((E, T), bool), reason)
+    if not _has_collision_truth(log):
         raise SchemaError("/truth/in_collision, /truth/normal: missing from the log "
-                          "(needed for --events truth)")
+                          "(needed for --events truth; --events detector or none run without them)")
+    truth = log.truth
     c, n = events_from_truth(truth.in_collision, truth.normal, when)
-    return (c, n, "truth", np.asarray(truth.in_collision, bool)) if return_in_event else (c, n, "truth")
+    return EventChoice(c, n, "truth", np.asarray(truth.in_collision, bool), reason)
+
+
+def log_events(log, source: str = "auto", *, when: str = "after", return_in_event=False):
+    """(collision, normal, source_used) for a FlightLog (``choose_events``: "truth",
+    "detector", "none" or "auto" = the detector when the log has what it needs, else
+    truth when present, else none).  ``return_in_event``: also the raw (E, T)
+    in-event/in-collision flags (wheel-odometry gating)."""
+    ch = choose_events(log, source, when=when)
+    return (ch.collision, ch.normal, ch.source, ch.in_event) if return_in_event else \
+        (ch.collision, ch.normal, ch.source)
 
 
 def evaluation_config(log=None, *, contact: str = "normal", motion: str = "rigid", attitude: str = "auto",
@@ -276,36 +339,122 @@ def evaluation_config(log=None, *, contact: str = "normal", motion: str = "rigid
                      ground=ground, **kw)
 
 
+class ScoreTarget(NamedTuple):
+    """What ``evaluate_log`` scores against: ``kind`` "truth" or "reference",
+    ``velocity`` (E, T, 3) in ``frame`` ("body" or "world"), ``valid`` (E, T, 3) or
+    None (all), ``label`` as printed, and the initial state's position (E, 3),
+    attitude (E, 4) and body velocity (E, 3) at the first sample, with ``x0_note``."""
+
+    kind: str
+    velocity: np.ndarray
+    frame: str
+    valid: np.ndarray | None
+    label: str
+    position0: np.ndarray
+    quat0: np.ndarray
+    velocity0: np.ndarray
+    x0_note: str
+
+
+def score_target(log) -> ScoreTarget:
+    """Truth (position, velocity, quat) when the log has it, else its ``/reference``
+    velocity; ``SchemaError`` naming what is missing otherwise.  Without truth the
+    initial state is the reference at the first sample: its position (0 where not
+    valid), its attitude, else the AHRS attitude, else level from the first
+    accelerometer sample (yaw 0), and its velocity rotated into the body frame (0 for
+    components it does not give there)."""
+    tr = log.truth
+    have = [k for k in ("position", "velocity", "quat") if tr is not None and getattr(tr, k) is not None]
+    if len(have) == 3:
+        return ScoreTarget("truth", np.asarray(tr.velocity, float), "body", None, "truth",
+                           tr.position[:, 0], tr.quat[:, 0], tr.velocity[:, 0], "truth at the first sample")
+    ref = log.reference
+    if ref is None or (ref.velocity is None and ref.velocity_body is None):
+        missing = [f"/truth/{k}" for k in ("position", "velocity", "quat") if k not in have]
+        what = ", ".join(missing) + " (or a /reference velocity)"
+        raise SchemaError(f"{what}: missing from the log (needed for cio evaluate, which scores the estimates "
+                          "against truth or a reference trajectory); import the flight with a reference stream "
+                          "(motion capture or the flight stack's estimate: docs/real-logs.md), or use "
+                          "`cio tune LOG --loss nll` (innovation consistency, no reference) or `cio detect LOG`")
+    from cio_jax import geometry
+
+    E = log.n_episodes
+    notes = []
+    world = ref.velocity is not None
+    vel = ref.data("velocity" if world else "velocity_body")
+    valid = ~np.isnan(vel)
+    # attitude at the first sample: the reference's, else the AHRS's, else level
+    q0 = np.tile([1.0, 0.0, 0.0, 0.0], (E, 1))
+    src = np.full(E, "level from the first accelerometer sample (yaw 0)", dtype=object)
+    a0 = np.where(np.isfinite(log.accel[:, 0]), log.accel[:, 0], [0.0, 0.0, 9.81])
+    lvl = np.stack([np.arctan2(a0[:, 1], a0[:, 2]), np.arctan2(-a0[:, 0], np.hypot(a0[:, 1], a0[:, 2])),
+                    np.zeros(E)], -1)
+    q0 = np.asarray(geometry.quat_from_rpy(lvl))
+    for name, cand in (("AHRS attitude", log.valid_data("attitude") if log.attitude is not None else None),
+                       ("reference attitude", ref.data("quat"))):
+        if cand is not None:
+            ok = np.isfinite(cand[:, 0]).all(-1)
+            q0 = np.where(ok[:, None], np.nan_to_num(cand[:, 0]), q0)
+            src = np.where(ok, name, src)
+    notes.append("attitude: " + ", ".join(sorted(set(src.tolist()))))
+    pos = ref.data("position")
+    p0 = np.zeros((E, 3)) if pos is None else np.nan_to_num(pos[:, 0])
+    notes.append("position: " + ("reference" if pos is not None and np.isfinite(pos[:, 0]).all() else
+                                 "reference where valid, else 0" if pos is not None else "0 (no reference position)"))
+    v0 = np.nan_to_num(vel[:, 0])
+    if world:
+        v0 = np.einsum("eji,ej->ei", np.asarray(geometry.quat_to_rot(q0)), v0)   # R^T v_world
+    unknown = [a for i, a in enumerate("xyz") if not valid[:, 0, i].all()]
+    notes.append("velocity: reference" + (f" ({', '.join(unknown)} not given there: 0)" if unknown else ""))
+    label = f"reference: {ref.describe()}"
+    return ScoreTarget("reference", vel, "world" if world else "body", valid, label, p0, q0, v0,
+                       "the reference at the first sample: " + "; ".join(notes))
+
+
+def check_delay(log, delay_s: float) -> int:
+    """The collision-update delay in samples; ``CioError`` if it is negative or not
+    shorter than the log (every update would fall off its end: CIO would equal IMU-only)."""
+    if not (np.isfinite(delay_s) and delay_s >= 0):
+        raise CioError(f"--delay: expected a number of seconds >= 0, got {delay_s!r}")
+    if not delay_s:
+        return 0
+    t = np.asarray(log.time, float)
+    dt = float(np.median(np.diff(t, axis=-1)))
+    span = float(np.min(t[:, -1] - t[:, 0]))
+    n = int(round(delay_s / dt))
+    if n >= t.shape[-1] - 1 or delay_s >= span:
+        raise CioError(f"--delay: {delay_s:g} s is not shorter than the log ({span:.4g} s per episode): every "
+                       "collision update would fall after its end (CIO would equal IMU-only); give a delay of "
+                       "a fraction of a second")
+    return n
+
+
 def evaluate_log(log, *, events: str = "auto", config: EkfConfig | None = None,
                  params: EkfParams | None = None, runner=None, after_s: float = 1.0,
                  when: str = "after", delay_s: float = 0.0, dtype=None, event_data=None) -> dict[str, Any]:
-    """Run CIO and the IMU-only baseline on every episode of a FlightLog with
-    truth (position, velocity, quat) and score them.
+    """Run CIO and the IMU-only baseline on every episode of a FlightLog and score them
+    against its truth (position, velocity, quat), or, without truth, against its
+    ``/reference`` velocity (``score_target``; metrics ``scored_against`` and
+    ``reference_source`` say which).
 
     ``runner(config, params, inputs, x0, P0) -> EkfOutputs`` defaults to
     ``run_batch``; entry points pass a jitted one.  The initial state is the
-    truth at the first sample (``initial_state``).  ``config`` defaults to
-    ``evaluation_config(log)``; ``event_data`` reuses ``log_events(...,
+    truth (or the reference) at the first sample (``initial_state``).  ``config``
+    defaults to ``evaluation_config(log)``; ``event_data`` reuses ``log_events(...,
     return_in_event=True)`` across calls (the detector is the slow part)."""
-    tr = log.truth
-    missing = [f"/truth/{k}" for k in ("position", "velocity", "quat")
-               if tr is None or getattr(tr, k) is None]
-    if missing:
-        hint = ("; a logged flight has no truth to score against: `cio tune LOG --loss nll` fits and reports the "
-                "filter's innovation consistency (NIS) on it, `cio detect LOG` its collisions"
-                if tr is None or all(getattr(tr, k) is None for k in ("position", "velocity", "quat")) else "")
-        raise SchemaError(f"{', '.join(missing)}: missing from the log (needed for cio evaluate, which scores the "
-                          f"estimates against the truth){hint}")
+    target = score_target(log)
+    n_delay = check_delay(log, delay_s)
     config = config or evaluation_config(log)
     params = params or default_params(dtype or jnp.zeros(()).dtype, bias=config.bias)
     dtype = params.Q.dtype
     runner = runner or run_batch
+    reason = "given"
     if event_data is None:   # (collision, normal, source, in_event), e.g. from log_events, to reuse
-        event_data = log_events(log, events, when=when, return_in_event=True)
+        ch = choose_events(log, events, when=when)
+        event_data, reason = (ch.collision, ch.normal, ch.source, ch.in_event), ch.reason
     collision, normal, used, in_event = event_data
-    if delay_s:
-        dt = float(np.median(np.diff(np.asarray(log.time), axis=-1)))
-        collision, normal = delay_events(collision, normal, int(round(delay_s / dt)))
+    if n_delay:
+        collision, normal = delay_events(collision, normal, n_delay)
     wheel = None
     if config.wheel:
         from cio_jax.ekf import wheel_speed
@@ -317,16 +466,25 @@ def evaluate_log(log, *, events: str = "auto", config: EkfConfig | None = None,
     rolling = (np.asarray(log.mode) == 1) if config.ground else None
     inputs = make_inputs(log.time, log.gyro, log.accel, attitude, collision, normal, dtype=dtype, wheel=wheel,
                          rolling=rolling)
-    x0, P0 = initial_state(tr.position[:, 0], tr.quat[:, 0], tr.velocity[:, 0], log.gyro[:, 0],
+    x0, P0 = initial_state(target.position0, target.quat0, target.velocity0, log.gyro[:, 0],
                            log.accel[:, 0], dtype=dtype, bias=config.bias)
     out_cio = runner(config, params, inputs, x0, P0)
     # the baseline: the same filter without contact updates (and without wheels
     # or the ground constraint: the paper's IMU-only comparison)
     base = imu_only(config)
     out_imu = runner(base, params, inputs._replace(wheel=None, rolling=None), x0, P0)
-    res = score(out_cio, out_imu, log.time, tr.velocity, collision, mode=log.mode, after_s=after_s)
+    res = score(out_cio, out_imu, log.time, target.velocity, collision, mode=log.mode, after_s=after_s,
+                valid=target.valid, frame=target.frame)
     m = res["metrics"]
     m["events"] = used
+    m["events_reason"] = reason
+    m["scored_against"] = target.label
+    m["initial_state"] = target.x0_note
+    if target.kind == "reference":
+        m["reference_source"] = log.reference.describe()
+        m["reference_frame"] = target.frame
+        m["reference_components"] = [a for i, a in enumerate("xyz") if target.valid[..., i].any()]
+    m["delay_s"] = float(delay_s)
     m["contact_model"] = config.contact
     m["motion"] = config.motion
     m["attitude_fused"] = config.use_attitude

@@ -96,12 +96,16 @@ class NonFiniteLoss(CioError):
 class TuneData(NamedTuple):
     """Episodes for tuning, episode-major: ``inputs`` fields (E, T, ...), ``x0``
     (E, 15), ``P0`` (E, 15, 15) and ``truth`` (E, T, 15), NaN where a state has
-    no truth (all NaN for a real log)."""
+    no truth (all NaN for a real log without a reference; a velocity reference fills
+    the velocity columns where it is valid, per component).  ``vel_world`` (E,) or
+    None: 1 where the velocity columns are in the world frame (a world-frame
+    reference: the mse loss rotates the estimate there with its own attitude)."""
 
     inputs: EkfInputs
     x0: jnp.ndarray
     P0: jnp.ndarray
     truth: jnp.ndarray
+    vel_world: jnp.ndarray | None = None
 
     @property
     def n_episodes(self) -> int:
@@ -140,24 +144,37 @@ def data_from_log(log, *, events: str = "auto", when: str = "after", dtype=jnp.f
     the first accelerometer sample (yaw 0), or at the AHRS attitude (its yaw included).  ``bias``:
     the filter has bias states (``EkfConfig.bias``): x0 gets zero biases.
     ``ground``: the filter applies the rolling ground-contact constraint
-    (``EkfConfig.ground``): ``inputs.rolling`` from /mode = 1, as ``cio evaluate``."""
+    (``EkfConfig.ground``): ``inputs.rolling`` from /mode = 1, as ``cio evaluate``.
+    A log without truth but with a ``/reference`` velocity (motion capture or the
+    flight stack's estimate): the velocity columns of ``truth`` hold it (world or
+    body frame, ``vel_world``), for ``loss="mse"``, and the filter starts from the
+    reference at the first sample (as ``cio evaluate``)."""
     kw = {"bias": True} if bias else {}
     from cio_jax.pipeline import initial_state, log_events
 
     time = np.asarray(log.time, float)
     E, T = time.shape
     tr = log.truth if use_truth else None
-    has_coll = tr is not None and tr.in_collision is not None and tr.normal is not None
-    if events == "auto" and not has_coll and log.encoder_counts is None:
+    collision, normal, used = log_events(log, events, when=when)
+    if used == "none":
         collision, normal = None, None
-    else:
-        collision, normal, _ = log_events(log, events, when=when)
     rolling = (np.asarray(log.mode) == 1) if ground else None
     att = log.valid_data("attitude")  # NaN where /valid/attitude is False: the filter skips those samples
     inputs = make_inputs(log.time, log.gyro, log.accel, att, collision, normal, dtype=dtype,
                          rolling=rolling)
     truth = np.full((E, T, N_STATE), np.nan)
     have = tr is not None and tr.position is not None and tr.velocity is not None and tr.quat is not None
+    ref = log.reference if use_truth else None
+    vel_world = None
+    if not have and ref is not None and (ref.velocity is not None or ref.velocity_body is not None):
+        from cio_jax.pipeline.evaluate import score_target
+
+        tg = score_target(log)
+        truth[..., 6:9] = tg.velocity                 # NaN where the reference gives no component
+        vel_world = jnp.full((E,), 1.0 if tg.frame == "world" else 0.0, dtype)
+        x0, P0 = initial_state(tg.position0, tg.quat0, tg.velocity0, log.gyro[:, 0], log.accel[:, 0],
+                               P0_diag=_p0_default(False), dtype=dtype, **kw)
+        return TuneData(inputs, x0, P0, jnp.asarray(truth, dtype), vel_world)
     if have:
         truth[..., 0:3] = tr.position
         truth[..., 3:6] = np.asarray(rpy_from_quat(jnp.asarray(tr.quat, jnp.float64)))
@@ -307,9 +324,10 @@ def _update_infos(out):
     return [(name, getattr(out, name)) for name in out._fields if isinstance(getattr(out, name), UpdateInfo)]
 
 
-def _step_terms(state, out, truth_k, params, truth_idx, with_truth):
+def _step_terms(state, out, truth_k, params, truth_idx, with_truth, vel_world=None):
     """Loss contributions of one step, episode-minor: state.x (15, B), state.P
-    (15, 15, B), truth_k (15, B)."""
+    (15, 15, B), truth_k (15, B); ``vel_world`` (B,) or None: 1 where the velocity
+    truth is in the world frame."""
     dtype = state.P.dtype
     B = state.P.shape[2:]
     z = jnp.zeros(B, dtype)
@@ -328,11 +346,19 @@ def _step_terms(state, out, truth_k, params, truth_idx, with_truth):
     n_bad = (~out.ok).astype(dtype)
     x = state.x
     # velocity squared error
+    # velocity squared error over the components that have truth (a reference may give
+    # only some, e.g. PX4's vertical velocity without a GPS fix)
     tv = truth_k[_VEL]
-    vok = jnp.all(jnp.isfinite(tv), axis=0)
-    ev = jnp.where(vok, x[_VEL] - jnp.where(vok, tv, 0.0), 0.0)
+    fin = jnp.isfinite(tv)
+    v = x[_VEL]
+    if vel_world is not None:
+        from cio_jax.ekf import rot_from_rpy
+
+        vw = jnp.einsum("ijb,jb->ib", rot_from_rpy(x[3:6]), v)
+        v = jnp.where(vel_world > 0.5, vw, v)
+    ev = jnp.where(fin, v - jnp.where(fin, tv, 0.0), 0.0)
     vel_se = jnp.sum(ev * ev, axis=0)
-    n_vel = vok.astype(dtype)
+    n_vel = jnp.any(fin, axis=0).astype(dtype)
     if with_truth and truth_idx:
         idx = np.asarray(truth_idx)
         tk = truth_k[idx]
@@ -378,7 +404,7 @@ def pad_time(data: TuneData, segment: int) -> TuneData:
         return 0.0 if name in ("dt", "normal") else jnp.nan
 
     inputs = EkfInputs(*(None if a is None else p(a, fill(n, a)) for n, a in zip(EkfInputs._fields, data.inputs)))
-    return TuneData(inputs, data.x0, data.P0, p(data.truth, jnp.nan))
+    return TuneData(inputs, data.x0, data.P0, p(data.truth, jnp.nan), data.vel_world)
 
 
 def run_terms(config: EkfConfig, params: EkfParams, data: TuneData, *, P0=None, truth_idx=(),
@@ -395,6 +421,7 @@ def run_terms(config: EkfConfig, params: EkfParams, data: TuneData, *, P0=None, 
     P0m = to_minor(data.P0) if P0 is None else jnp.broadcast_to(jnp.asarray(P0, dtype)[..., None], (n, n, E))
     state = EkfState(x0, P0m)
     seq = (EkfInputs(*(None if a is None else to_minor(a) for a in data.inputs)), to_minor(data.truth))
+    vel_world = None if data.vel_world is None else jnp.asarray(data.vel_world, dtype)
     zero = Terms(*([jnp.zeros((E,), dtype)] * len(Terms._fields)))
 
     def body(carry, u):
@@ -402,7 +429,7 @@ def run_terms(config: EkfConfig, params: EkfParams, data: TuneData, *, P0=None, 
         inp, tk = u
         with jax.numpy_rank_promotion("allow"):
             st, out = step(st, inp, params)
-            t = _step_terms(st, out, tk, params, truth_idx, with_truth)
+            t = _step_terms(st, out, tk, params, truth_idx, with_truth, vel_world)
         return (st, Terms(*(a + b for a, b in zip(acc, t)))), None
 
     T = data.inputs.dt.shape[1]
@@ -641,7 +668,7 @@ def tune(config: EkfConfig, data: TuneData, *, loss: str = "nll", spec: Spec = S
     if truth_idx is None:
         truth_idx = truth_states(data)
     truth_idx = tuple(int(i) for i in truth_idx)
-    if loss in ("truth-nll", "nees", "mse") and (not truth_idx or (loss == "mse" and not set(range(6, 9)) <= set(truth_idx))):
+    if loss in ("truth-nll", "nees", "mse") and (not truth_idx or (loss == "mse" and not set(range(6, 9)) & set(truth_idx))):
         raise TuningError(f"--loss {loss}: needs truth ({'velocity' if loss == 'mse' else 'states'}) in the data; "
                           "use --loss nll (or nis) for logs without truth")
     if P0 is None and "P0" in spec.tune:
