@@ -185,7 +185,7 @@ def _run(args) -> int:
             print(f"{mode + ' velocity RMSE' + vs:{w}s}{cell(mm['vel_rmse_cio'], 'no samples'):>10s}"
                   f"{cell(mm['vel_rmse_imu'], 'no samples'):>10s}")
     for i, note in enumerate(footnotes, 1):
-        print(f"  [{i}] n/a: {note}")
+        print(f"  [{i}] n/a ({note})")
     if ref:
         print("  (no NEES against a reference: it is not ground truth)")
     if "vel_nees_bounds" in m:

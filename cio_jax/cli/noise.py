@@ -56,8 +56,12 @@ def _run(args) -> int:
         raise CLIError(f"--episode: expected 0 <= I < {log.n_episodes}, got {args.episode}")
     e = args.episode
     start, end = args.static
-    res = allan_noise(np.asarray(log.time)[e], np.asarray(log.gyro)[e], np.asarray(log.accel)[e],
-                      start=start, end=end)
+    from cio_jax.cli._options import progress
+
+    with progress(1, "noise (Allan deviation)", args, unit="stage") as bar:   # long static segments take a while
+        res = allan_noise(np.asarray(log.time)[e], np.asarray(log.gyro)[e], np.asarray(log.accel)[e],
+                          start=start, end=end)
+        bar.update(1)
     res["log"] = str(args.log)
     res["episode"] = e
     st = res["stillness"]

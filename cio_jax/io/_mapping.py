@@ -452,10 +452,13 @@ def _reference_on_grid(name, t, x, okr, grid, how, max_gap_s, notes, lost, label
     j = np.clip(i + 1, 0, len(t) - 1)
     h = float(np.median(np.diff(t)))
     inside = (grid >= t[0] - 0.5 * h) & (grid <= t[-1] + 0.5 * h)
-    ok = okr[i] & okr[j] & inside[:, None]
+    span = t[j] - t[i]
+    frac_next = np.where(span > 0, (grid - t[i]) / np.where(span > 0, span, 1.0), 0.0)
+    uses_next = frac_next > 1e-9            # a grid point on a source sample uses that sample alone
+    ok = okr[i] & (okr[j] | ~uses_next[:, None]) & inside[:, None]
     gaps = 0
     if max_gap_s is not None:
-        wide = (t[j] - t[i]) > max_gap_s
+        wide = (span > max_gap_s) & uses_next
         gaps = int(wide.sum())
         ok &= ~wide[:, None]
     frac = ok.mean(axis=0)
