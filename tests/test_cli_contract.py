@@ -784,7 +784,7 @@ CASES2 = [
     ("type", ["detect", "{d}/veh.toml"], "it is a text file (.toml), not a flight log"),
     ("type", ["tune", "{d}/flight.csv"], "flight.csv --out log.h5` (thrust-stand data: `cio sysid stand`)"),
     ("rate", ["tune", "{d}/tworate.h5", "--window", "0.2"], "--window: the episodes are sampled at different rates"),
-    ("truth", ["evaluate", "{d}/notruth.h5"], "a logged flight has no truth to score against: `cio tune LOG --loss nll`"),
+    ("truth", ["evaluate", "{d}/notruth.h5"], "(or a /reference velocity): missing from the log"),
     ("type", ["sysid", "stand", f"{_REAL}/betaflight-blackbox/LICENSE"], "LICENSE"),
     # zero-length logs
     ("short", ["detect", "{d}/one.h5"], "at least 2 samples"),

@@ -179,10 +179,12 @@ def _run(args) -> int:
         a, b = m.get(f"{key}_cio"), m.get(f"{key}_imu")
         why = reasons.get(key, "undefined")
         print(f"{label:{w}s}{cell(a, why):>10s}{cell(b, why):>10s}")
+    wheelless = bool(log.vehicle_toml) and not log.vehicle().has_wheels   # /mode 1 = on the ground
     for mode in ("flying", "rolling"):
         if mode in m:
             mm = m[mode]
-            print(f"{mode + ' velocity RMSE' + vs:{w}s}{cell(mm['vel_rmse_cio'], 'no samples'):>10s}"
+            name = "on the ground" if mode == "rolling" and wheelless else mode
+            print(f"{name + ' velocity RMSE' + vs:{w}s}{cell(mm['vel_rmse_cio'], 'no samples'):>10s}"
                   f"{cell(mm['vel_rmse_imu'], 'no samples'):>10s}")
     for i, note in enumerate(footnotes, 1):
         print(f"  [{i}] n/a ({note})")

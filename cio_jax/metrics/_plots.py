@@ -49,7 +49,7 @@ def plot_evaluation(result: dict[str, Any], outdir, *, prefix: str = "") -> list
         fig, axs = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
         hits = t[c["collision"][e]]
         for i, lab in enumerate(("vx", "vy", "vz")):
-            axs[i].plot(t, c["truth_vel"][e, :, i], "k", lw=1.5, label="truth")
+            axs[i].plot(t, c["truth_vel"][e, :, i], "k", lw=1.5, label=c.get("truth_label", "truth"))
             axs[i].plot(t, c["vel_cio"][e, :, i], "C0", lw=1, label="CIO")
             axs[i].plot(t, c["vel_imu"][e, :, i], "C3", lw=1, ls="--", label="IMU only")
             for h in hits[:200]:

@@ -476,6 +476,8 @@ def evaluate_log(log, *, events: str = "auto", config: EkfConfig | None = None,
     res = score(out_cio, out_imu, log.time, target.velocity, collision, mode=log.mode, after_s=after_s,
                 valid=target.valid, frame=target.frame)
     m = res["metrics"]
+    if target.kind == "reference":   # the figures' black line is the reference, named as such
+        res["curves"]["truth_label"] = f"{target.label} ({target.frame} frame)"
     m["events"] = used
     m["events_reason"] = reason
     m["scored_against"] = target.label
