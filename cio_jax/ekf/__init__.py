@@ -35,6 +35,8 @@ from cio_jax.ekf._model import (
     wrap_angle,
 )
 from cio_jax.ekf._rosyaml import params_from_ros_yaml, ros_yaml
+from cio_jax.ekf._filter import NodeCarry, ROS_GRAVITY, node_carry, node_schedule, with_node_schedule  # node parity
+from cio_jax.ekf._rosyaml import RosExport, ros_export  # node parity
 from cio_jax.ekf._synthetic import bouncing_log, simulate_bouncing, simulate_model
 from cio_jax.ekf._update import UpdateInfo, kalman_update
 
@@ -48,3 +50,4 @@ __all__ = [
     "wheel_speed", "wheel_speed_std", "normal_velocity_stats", "bias_Q", "MOTION_MODELS",
     "N_STATE_BIAS", "STATE_NAMES_BIAS",
 ]
+__all__ += ["NodeCarry", "ROS_GRAVITY", "node_carry", "node_schedule", "with_node_schedule", "ros_export", "RosExport"]

@@ -161,10 +161,20 @@ def euler_rate_matrix(rpy):
 
 
 @trailing_batch
-def gravity_body_t(rpy):
-    """Rᵀ g for rpy laid out (3, *b) (the filter's layout)."""
+def gravity_body_t(rpy, g=GRAVITY):
+    """Rᵀ g for rpy laid out (3, *b) (the filter's layout); ``g`` the magnitude."""
     sr, cr, sp, cp = jnp.sin(rpy[0]), jnp.cos(rpy[0]), jnp.sin(rpy[1]), jnp.cos(rpy[1])
-    return GRAVITY * jnp.stack([sp, -cp * sr, -cp * cr])
+    return g * jnp.stack([sp, -cp * sr, -cp * cr])
+
+
+@trailing_batch
+def gravity_body_quat_t(q, g):
+    """Rᵀ(q) (0, 0, −g) for a quaternion (w, x, y, z) laid out (4, *b), from the
+    rotation matrix's bottom row (R₂₀, R₂₁, R₂₂) of the normalised quaternion
+    (no Euler angles in between: the node's path, tf2 ``setRotation``)."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    s = 2.0 / (w * w + x * x + y * y + z * z)
+    return -g * jnp.stack([s * (x * z - w * y), s * (y * z + w * x), 1.0 - s * (x * x + y * y)])
 
 
 def gravity_body(rpy):

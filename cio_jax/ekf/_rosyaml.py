@@ -10,13 +10,25 @@ them, with the collision pseudo-measurement's noise, in a second section
 and ROS 1 (parameters at the top level, loaded with ``rosparam`` into the node's
 namespace).  Numbers are written with Python's shortest round-trip repr, so
 ``params_from_ros_yaml`` gives back the same filter bit for bit.
+
+Every node parameter the estimate depends on is written (``ros_export``):
+``frequency``, ``sensor_timeout``, ``predict_to_current_time``, ``two_d_mode``,
+``gravitational_acceleration``, ``imu0_config`` (what was fused),
+``imu0_remove_gravitational_acceleration``, ``imu0_relative``,
+``imu0_differential``, ``dynamic_process_noise_covariance``, ``use_control``,
+``smooth_lagged_data``.  Where the tuned filter cannot be reproduced by the node
+(``EkfConfig.node`` off, collision updates, saturation limits, an orientation in
+the messages that the tuned filter did not see, ...) the export says so, in a
+comment and in ``RosExport.warnings`` (for the caller to show).
 """
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
-from cio_jax.ekf._filter import EkfParams
+from cio_jax.ekf._filter import GRAVITY, ROS_GRAVITY, EkfConfig, EkfParams
 
 LAYOUTS = ("ros2", "ros1")
 SENSOR_SECTION = "cio_sensor_covariances"
@@ -45,32 +57,125 @@ def _flat(name: str, M, indent: str) -> str:
     return f"{indent}{name}: [{', '.join(_fmt(v) for v in np.asarray(M, float).ravel())}]"
 
 
-def ros_yaml(params: EkfParams, P0=None, *, node: str = "ekf_filter_node", frequency: float = 100.0,
-             layout: str = "ros2", use_attitude: bool = False, header: str = "") -> str:
-    """robot_localization YAML for ``params`` (and ``P0`` (15, 15) if given).
+#: the node versions the two layouts target (robot_localization's branches, read for the node mode)
+TARGETS = {"ros2": "robot_localization ROS 2 (ros2 / rolling branches): ekf_node, node: ros__parameters: keys",
+           "ros1": "robot_localization ROS 1 (noetic-devel): ekf_localization_node, top-level rosparam keys"}
 
-    ``layout``: ``"ros2"`` (``node: ros__parameters:``) or ``"ros1"`` (top-level
-    keys).  ``use_attitude`` sets ``imu0_config``'s roll/pitch/yaw (the filter
-    fuses the IMU's orientation); angular velocity and linear acceleration are
-    always fused.  ``header``: comment lines to put first (provenance)."""
+
+class RosExport(NamedTuple):
+    """``ros_export``'s result: the YAML, the warnings (also in the YAML as
+    comments) and the node parameters written (for provenance)."""
+
+    text: str
+    warnings: tuple
+    settings: dict
+
+
+def _b(v: bool) -> str:
+    return "true" if v else "false"
+
+
+def ros_export(params: EkfParams, P0=None, *, config: EkfConfig | None = None, node: str = "ekf_filter_node",
+               frequency: float = 100.0, layout: str = "ros2", use_attitude: bool | None = None, header: str = "",
+               orientation_in_messages: bool | None = None, x0=None) -> RosExport:
+    """robot_localization YAML for ``params`` (and ``P0`` (15, 15) if given) and
+    the filter ``config`` they were tuned with.
+
+    ``config.node`` (robot_localization's node mode) gives the node's timer,
+    sensor timeout, ``predict_to_current_time`` and gravity; otherwise
+    ``frequency`` (the IMU rate) and our filter's g are written, and a warning
+    says that the node feeds its filter differently.  ``frequency``: the IMU
+    rate [Hz], the node's ``frequency`` when ``config.node_frequency`` is 0.
+    ``use_attitude`` (default ``config.use_attitude``) sets ``imu0_config``'s
+    roll/pitch/yaw; angular velocity and linear acceleration are always fused.
+    ``orientation_in_messages``: whether the tuning data's IMU messages carried
+    an orientation (None: unknown) — the node removes gravity with it whenever
+    present.  ``x0`` (15,): written as ``initial_state``.  ``layout``: ``"ros2"``
+    or ``"ros1"``.  ``header``: comment lines to put first (provenance)."""
     if layout not in LAYOUTS:
         raise ValueError(f"layout: expected one of {LAYOUTS}, got {layout!r}")
+    if config is not None and not isinstance(config, EkfConfig):
+        raise ValueError(f"config: expected an EkfConfig, got {type(config).__name__}")
+    if use_attitude is None:
+        use_attitude = bool(config.use_attitude) if config is not None else False
+    if not (np.isfinite(frequency) and frequency > 0):
+        raise ValueError(f"frequency: expected a finite number > 0 Hz, got {frequency!r}")
+    is_node = config is not None and config.node
+    freq = float(config.node_frequency) if is_node and config.node_frequency > 0 else float(frequency)
+    timeout = float(config.node_sensor_timeout) if is_node and config.node_sensor_timeout > 0 else 1.0 / freq
+    ptct = bool(config.node_predict_to_current_time) if is_node else False
+    grav = float(config.node_gravity) if is_node else GRAVITY
+    warnings: list[str] = []
+    notes: list[str] = []
+    if config is None:
+        notes.append("no filter configuration given: exported without checking that the node reproduces it")
+    elif not is_node:
+        warnings.append("tuned with EkfConfig(node=False): robot_localization's node feeds its filter differently "
+                        "(gravity removed with the previous cycle's attitude or the message's quaternion, "
+                        "whole-vector drops, variance floor 1e-9, first-message initialisation, timer); "
+                        "tune with node=True for the filter that runs (docs/ekf.md)")
+        if config.motion != "ros" or config.bias:
+            warnings.append(f"the YAML is robot_localization's model; this filter was tuned with "
+                            f"motion={config.motion!r}{', bias states' if config.bias else ''} (its 15x15 block "
+                            "is exported)")
+        if orientation_in_messages and not use_attitude:
+            warnings.append("use_attitude=False with an IMU that publishes orientation: the node removes gravity "
+                            "with the message's quaternion, the tuned filter with its own attitude; the node "
+                            "reproduces it only if the driver sets orientation_covariance[0] = -1")
+    if config is not None and config.contact != "none":
+        warnings.append(f"the CIO collision update (contact={config.contact!r}) is not a robot_localization input: "
+                        "the node runs the IMU-only filter (`cio evaluate --params`'s IMU-only column)")
+    if config is not None and (config.wheel or config.ground):
+        warnings.append("wheel odometry / the ground constraint are not robot_localization inputs: not exported")
+    if np.isfinite(float(params.gyro_limit)) or np.isfinite(float(params.accel_limit)):
+        warnings.append("saturation limits: robot_localization does not reject saturated samples; the IMU driver "
+                        "must drop them (or publish NaN) for the node to match")
+    if is_node:
+        if orientation_in_messages and not use_attitude:
+            notes.append("tuned with the IMU's orientation in every message (not fused): the node removes gravity "
+                         "with it; the driver must publish it (orientation_covariance[0] != -1)")
+        elif orientation_in_messages is False:
+            notes.append("tuned without orientation in the messages: the driver must set "
+                         "orientation_covariance[0] = -1 (else the node removes gravity with its quaternion)")
+        if config.node_frequency == 0:
+            notes.append("frequency = the IMU rate, timer ticks in phase with the messages (one cycle per message)")
+        elif not ptct:
+            notes.append("with frequency above the IMU rate and predict_to_current_time false, the predictions at "
+                         "empty cycles depend on sensor_timeout against the node's clock jitter")
+    if x0 is None:
+        warnings.append("initial_state not written: the tuned filter started each episode at its own state; the "
+                        "node starts at initial_state (default zeros): set it, or use set_pose, before comparing")
+    notes.append("the IMU's frame_id must be base_link (identity transform), as tuned")
     if layout == "ros2":
         ind, top = "    ", [f"{node}:", "  ros__parameters:"]
     else:
         ind, top = "", []
-    lines = [f"# {h}" for h in header.splitlines()] + top
-    att = "true" if use_attitude else "false"
-    imu_cfg = ["false"] * 3 + [att] * 3 + ["false"] * 3 + ["true"] * 6
-    lines += [f"{ind}frequency: {frequency:g}", f"{ind}two_d_mode: false",
-              f"{ind}imu0_config: [{', '.join(imu_cfg)}]",
-              f"{ind}imu0_remove_gravitational_acceleration: true"]
+    lines = [f"# {h}" for h in header.splitlines()]
+    lines.append(f"# target: {TARGETS[layout]}")
+    lines += [f"# WARNING: {w}" for w in warnings] + [f"# note: {n}" for n in notes]
+    lines += top
+    imu_cfg = ["false"] * 3 + [_b(use_attitude)] * 3 + ["false"] * 3 + ["true"] * 6
+    settings = {"frequency": freq, "sensor_timeout": timeout, "predict_to_current_time": ptct, "two_d_mode": False,
+                "gravitational_acceleration": grav, "imu0_config": [v == "true" for v in imu_cfg],
+                "imu0_remove_gravitational_acceleration": True, "imu0_relative": False, "imu0_differential": False,
+                "dynamic_process_noise_covariance": False, "use_control": False, "smooth_lagged_data": False}
+    for k, v in settings.items():
+        if isinstance(v, bool):
+            lines.append(f"{ind}{k}: {_b(v)}")
+        elif isinstance(v, list):
+            lines.append(f"{ind}{k}: [{', '.join(_b(b) for b in v)}]")
+        else:
+            lines.append(f"{ind}{k}: {_fmt(v)}")
     for key, field in _GATES:
         g = float(getattr(params, field))
         if np.isfinite(g):
             lines.append(f"{ind}{key}: {_fmt(g)}")
+            settings[key] = g
         else:
             lines.append(f"{ind}# {key}: not set (no gate, robot_localization's default)")
+    if x0 is not None:
+        x0 = np.asarray(x0, float).ravel()[:15]
+        lines.append(_flat("initial_state", x0, ind))
     # robot_localization has 15 states: a filter with bias states exports its 15×15 block
     lines += _matrix("process_noise_covariance", np.asarray(params.Q)[:15, :15], ind)
     if P0 is not None:
@@ -93,13 +198,30 @@ def ros_yaml(params: EkfParams, P0=None, *, node: str = "ekf_filter_node", frequ
     lines.append(f"{sind}collision_rejection_threshold: {_fmt(params.gate_contact)}")
     lines.append(f"{sind}angular_velocity_saturation: {_fmt(params.gyro_limit)}")
     lines.append(f"{sind}linear_acceleration_saturation: {_fmt(params.accel_limit)}")
-    return "\n".join(lines) + "\n"
+    settings["layout"] = layout
+    settings["target"] = TARGETS[layout]
+    return RosExport("\n".join(lines) + "\n", tuple(warnings), settings)
 
 
-def params_from_ros_yaml(text: str, base: EkfParams | None = None, *, node: str | None = None):
+def ros_yaml(params: EkfParams, P0=None, *, node: str = "ekf_filter_node", frequency: float = 100.0,
+             layout: str = "ros2", use_attitude: bool | None = None, header: str = "",
+             config: EkfConfig | None = None, orientation_in_messages: bool | None = None, x0=None) -> str:
+    """robot_localization YAML for ``params``: ``ros_export(...).text`` (the
+    warnings are in the YAML as comments)."""
+    return ros_export(params, P0, config=config, node=node, frequency=frequency, layout=layout,
+                      use_attitude=use_attitude, header=header, orientation_in_messages=orientation_in_messages,
+                      x0=x0).text
+
+
+def params_from_ros_yaml(text: str, base: EkfParams | None = None, *, node: str | None = None,
+                         config: bool = False):
     """Parse ``ros_yaml``'s output (either layout) → ``(EkfParams, P0 or None,
     use_attitude)``.  Values absent from the YAML keep ``base``'s (default
-    ``default_params()``).  Needs PyYAML."""
+    ``default_params()``).  ``config=True``: the third item is instead the
+    ``EkfConfig`` of the node the YAML configures (``node=True``, IMU only, its
+    ``frequency``, ``sensor_timeout``, ``predict_to_current_time`` and
+    ``gravitational_acceleration``, each at the node's default when absent), and
+    a fourth item is ``initial_state`` (15,) or None.  Needs PyYAML."""
     import jax.numpy as jnp
     import yaml
 
@@ -144,4 +266,42 @@ def params_from_ros_yaml(text: str, base: EkfParams | None = None, *, node: str 
     P0 = None if P0 is None else mat(P0, 15, "initial_estimate_covariance")
     cfg = p.get("imu0_config")
     use_att = bool(cfg[3]) if isinstance(cfg, list) and len(cfg) == 15 else False
-    return base._replace(**upd), P0, use_att
+    if not config:
+        return base._replace(**upd), P0, use_att
+    from cio_jax.ekf._filter import EkfConfig
+
+    def num(key, default):
+        v = p.get(key, default)
+        try:
+            v = float(v)
+        except (TypeError, ValueError):
+            raise CioError(f"ros yaml: {key}: expected a number, got {v!r}") from None
+        if not (np.isfinite(v) and v > 0):
+            raise CioError(f"ros yaml: {key}: expected a finite number > 0, got {v!r}")
+        return v
+
+    if isinstance(cfg, list) and len(cfg) == 15:
+        fused = [bool(c) for c in cfg]
+        if fused[:3] != [False] * 3 or fused[6:9] != [False] * 3 or fused[9:15] != [True] * 6 or len(set(fused[3:6])) != 1:
+            raise CioError(f"ros yaml: imu0_config: expected roll/pitch/yaw all on or all off, angular velocity and "
+                           f"linear acceleration on, the rest off (what the CIO filter fuses), got {cfg}")
+    if bool(p.get("two_d_mode", False)):
+        raise CioError("ros yaml: two_d_mode: true is not reproduced by the node mode (expected false)")
+    for key in ("imu0_relative", "imu0_differential", "dynamic_process_noise_covariance", "use_control",
+                "smooth_lagged_data"):
+        if bool(p.get(key, False)):
+            raise CioError(f"ros yaml: {key}: true is not reproduced by the node mode (expected false)")
+    if not bool(p.get("imu0_remove_gravitational_acceleration", False)):
+        raise CioError("ros yaml: imu0_remove_gravitational_acceleration: expected true (the CIO filter removes "
+                       "gravity; the node's default is false)")
+    freq = num("frequency", 30.0)
+    ec = EkfConfig(contact="none", use_attitude=use_att, motion="ros", node=True, node_frequency=freq,
+                   node_sensor_timeout=num("sensor_timeout", 1.0 / freq),
+                   node_predict_to_current_time=bool(p.get("predict_to_current_time", False)),
+                   node_gravity=num("gravitational_acceleration", ROS_GRAVITY))
+    x0 = p.get("initial_state")
+    if x0 is not None:
+        x0 = np.asarray(x0, float)
+        if x0.shape != (15,):
+            raise CioError(f"ros yaml: initial_state: expected 15 entries, got {x0.size}")
+    return base._replace(**upd), P0, ec, x0
