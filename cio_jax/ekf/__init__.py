@@ -18,6 +18,13 @@ Public API::
     normal_velocity_stats                    what σ_n should be (truth at the update times)
     bias_Q, MOTION_MODELS, N_STATE_BIAS, STATE_NAMES_BIAS
 
+The strapdown INS (error-state EKF, docs/ekf.md "The strapdown INS")::
+
+    InsConfig, InsParams, InsState, InsInputs, InsOutputs, default_ins_params, ins_imu_only
+    make_ins(config) -> (init, step); run_ins (one episode, scan), run_ins_batch (episode-minor)
+    make_ins_inputs, decimate_aid
+    AlignSettings, Alignment, align, align_log, still_samples, ekf_initial_state   start-up alignment
+
 Evaluation on logs (events_from_truth, delay_events, detector_events, initial_state,
 score, evaluate_log, evaluation_config: the filter ``cio evaluate`` runs) lives in
 ``cio_jax.pipeline``.
@@ -37,6 +44,11 @@ from cio_jax.ekf._model import (
 from cio_jax.ekf._rosyaml import params_from_ros_yaml, ros_yaml
 from cio_jax.ekf._synthetic import bouncing_log, simulate_bouncing, simulate_model
 from cio_jax.ekf._update import UpdateInfo, kalman_update
+from cio_jax.ekf._ins import (
+    InsConfig, InsInputs, InsOutputs, InsParams, InsState, decimate_aid, default_ins_params, ins_imu_only,
+    make_ins, make_ins_inputs, run_ins, run_ins_batch,
+)
+from cio_jax.ekf._align import AlignSettings, Alignment, align, align_log, ekf_initial_state, still_samples
 
 __all__ = [
     "CONTACT_MODES", "EkfConfig", "EkfInputs", "EkfOutputs", "EkfParams", "EkfState", "UpdateInfo",
@@ -47,4 +59,7 @@ __all__ = [
     "run_batch", "ros_yaml", "params_from_ros_yaml",
     "wheel_speed", "wheel_speed_std", "normal_velocity_stats", "bias_Q", "MOTION_MODELS",
     "N_STATE_BIAS", "STATE_NAMES_BIAS",
+    "InsConfig", "InsInputs", "InsOutputs", "InsParams", "InsState", "decimate_aid", "default_ins_params",
+    "ins_imu_only", "make_ins", "make_ins_inputs", "run_ins", "run_ins_batch",
+    "AlignSettings", "Alignment", "align", "align_log", "ekf_initial_state", "still_samples",
 ]

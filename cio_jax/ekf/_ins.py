@@ -153,6 +153,7 @@ class InsOutputs(NamedTuple):
     P: jnp.ndarray | None     # (15, 15) (config.store_cov)
     v_body: jnp.ndarray       # (3,) Rᵀ v
     P_v_body: jnp.ndarray     # (3, 3) its covariance, to first order (velocity and attitude errors)
+    P_v: jnp.ndarray          # (3, 3) covariance of the world-frame velocity
     tilt_std: jnp.ndarray     # (2,) σ of the world-frame tilt error (x, y)
     held: jnp.ndarray         # (2,) bool: gyro, accel sample held (masked)
     contact: UpdateInfo
@@ -168,7 +169,7 @@ AID_TILT_STD = 0.03
 AID_YAW_STD = 0.05
 AID_RATE_HZ = 1.0
 #: σ of the pre-mission zero-velocity update [m/s]
-ZUPT_STD = 0.01
+ZUPT_STD = 0.02
 
 
 def default_ins_params(dtype=jnp.float64, sensor_params=None, *, normal_std=NORMAL_STD, normal_mean=NORMAL_MEAN,
@@ -584,7 +585,7 @@ def make_ins(config: InsConfig = InsConfig()):
         d = jnp.diagonal(P, axis1=0, axis2=1)
         ok = (jnp.all(jnp.isfinite(P), axis=(0, 1)) & jnp.all(d > 0, axis=-1) & jnp.all(jnp.isfinite(x), axis=0)
               & ~bad)
-        out = InsOutputs(x=x, P=P if config.store_cov else None, v_body=vb, P_v_body=Pvb, tilt_std=tilt_std,
+        out = InsOutputs(x=x, P=P if config.store_cov else None, v_body=vb, P_v_body=Pvb, P_v=P[EV, EV], tilt_std=tilt_std,
                          held=jnp.stack([~g_ok, ~a_ok]), contact=info_c, wheel=info_w, ground=info_gr, aid=info_aid,
                          zupt=info_z, ok=ok)
         return InsState(x, P, hold), out

@@ -2,6 +2,7 @@
 
 ``detect``   log / episodes → observers (5a–5c, 7a–7c) → detector (8) → events, scores
 ``evaluate`` log → CIO and IMU-only EKFs → scores
+``evaluate_ins`` log → alignment → CIO and IMU-only strapdown INS → the same scores
 
 Used by the CLI (``cio detect``, ``cio evaluate``, ``cio demo``) and by the sweeps.
 """
@@ -28,6 +29,7 @@ from cio_jax.pipeline.evaluate import (
     log_events,
     metrics_json,
 )
+from cio_jax.pipeline.evaluate_ins import evaluate_ins_log, truth_start
 from cio_jax.metrics import plot_evaluation
 from cio_jax.pipeline.results import DetectResult, EvaluateResult, event_list, to_json, to_jsonable
 
@@ -36,5 +38,5 @@ __all__ = [
     "to_json", "to_jsonable", "EstimatorOutputs", "EstimatorSettings", "EstimatorState",
     "default_settings", "delay_events", "detector_events", "evaluate_log", "evaluation_config", "events_from_truth",
     "initial_state", "log_events", "make_estimator", "metrics_json", "plot_evaluation",
-    "run_estimators",
+    "run_estimators", "evaluate_ins_log", "truth_start",
 ]

@@ -1,0 +1,167 @@
+"""Evaluation of the strapdown INS (``cio_jax.ekf``'s ``run_ins_batch``) on a
+FlightLog with truth: CIO (collision, and while rolling ground, updates) against the
+INS on the IMU alone, scored by ``score`` exactly as ``evaluate_log`` scores the
+robot_localization-family filter (body-frame velocity v_b = R̂ᵀ v̂ with its
+covariance mapped to first order through the velocity and attitude errors).
+docs/ekf.md, "The strapdown INS".
+
+Start (``start``): ``"align"`` (default: the IMU-only alignment of
+``cio_jax.ekf.align_log``, zero-velocity updates during the pre-mission rest only, yaw
+from the log's AHRS at the first sample when it has one; no truth) or ``"truth"``
+(p, v, q from the truth at the first sample, biases zero with their priors: a
+study protocol).  Attitude aid (``aid``): ``"none"``, ``"tilt"`` or
+``"tilt+heading"``, fused at ``aid_rate_hz`` from the log's /imu/attitude.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cio_jax.ekf import _ins as ins
+from cio_jax.ekf._align import AlignSettings, align_log
+from cio_jax.errors import CioError, SchemaError
+from cio_jax.geometry import quat_conj, quat_mul, quat_rotate, quat_to_axis_angle
+from cio_jax.metrics import chi2_bounds, fraction_inside, nees, rmse
+from cio_jax.pipeline.evaluate import ACCEL_BIAS_PRIOR_STD, GYRO_BIAS_PRIOR_STD, log_events, score
+
+STARTS = ("align", "truth")
+#: the attitude aid of the evaluation: measured on table2 (docs/ekf.md, "The strapdown INS")
+DEFAULT_AID = "none"
+DEFAULT_AID_RATE_HZ = ins.AID_RATE_HZ
+
+
+class _Scored(NamedTuple):
+    """The INS outputs in the shape ``score`` reads (x[..., 6:9] = v_b, P's velocity block)."""
+
+    x: np.ndarray
+    P: np.ndarray
+    ok: np.ndarray
+    contact: Any
+    gyro: Any = None
+    accel: Any = None
+    wheel: Any = None
+    ground: Any = None
+
+
+def _for_score(out):
+    vb = np.asarray(out.v_body)
+    E, T = vb.shape[:2]
+    x = np.zeros((E, T, 9), vb.dtype)
+    x[..., 6:9] = vb
+    P = np.zeros((E, T, 9, 9), vb.dtype)
+    P[..., 6:9, 6:9] = np.asarray(out.P_v_body)
+    return _Scored(x=x, P=P, ok=np.asarray(out.ok), contact=out.contact, wheel=out.wheel, ground=out.ground)
+
+
+def truth_start(log, dtype=None):
+    """x0 (E, 16), P0 (E, 15, 15) from the truth at the first sample (pose, world
+    velocity), zero biases with the priors of ``evaluate_log``'s bias states."""
+    tr = log.truth
+    q = np.asarray(tr.quat[:, 0], float)
+    v_w = np.asarray(quat_rotate(q, np.asarray(tr.velocity[:, 0], float)))
+    E = q.shape[0]
+    x0 = np.concatenate([np.asarray(tr.position[:, 0], float), v_w, q, np.zeros((E, 6))], axis=1)
+    d = np.array([1e-6] * 3 + [1e-4] * 3 + [1e-6] * 3 + [ACCEL_BIAS_PRIOR_STD**2] * 3 + [GYRO_BIAS_PRIOR_STD**2] * 3)
+    return x0, np.broadcast_to(np.diag(d), (E, 15, 15)).copy()
+
+
+def tilt_errors(q_hat, q_true):
+    """World-frame attitude error Log(q̂ ⊗ q⁻¹) (..., 3): x, y tilt, z heading."""
+    return np.asarray(quat_to_axis_angle(quat_mul(np.asarray(q_hat, float), quat_conj(np.asarray(q_true, float)))))
+
+
+def evaluate_ins_log(log, *, events: str = "auto", start: str = "align", aid: str = DEFAULT_AID,
+                     aid_rate_hz: float = DEFAULT_AID_RATE_HZ, config: ins.InsConfig | None = None,
+                     params: ins.InsParams | None = None, runner=None, after_s: float = 1.0, when: str = "after",
+                     dtype=None, event_data=None, align_settings: AlignSettings = AlignSettings(),
+                     sensor_params=None) -> dict[str, Any]:
+    """Run the INS with CIO updates and the INS on the IMU alone on every episode of
+    a FlightLog with truth, and score them with ``score`` (the same dict as
+    ``evaluate_log``; extra metrics: world-frame velocity RMSE and NEES, tilt RMS,
+    the alignment).  ``runner(config, params, inputs, x0, P0) -> InsOutputs``
+    defaults to ``run_ins_batch`` (entry points pass a jitted one); ``event_data``
+    reuses ``log_events(..., return_in_event=True)``."""
+    tr = log.truth
+    missing = [f"/truth/{k}" for k in ("position", "velocity", "quat") if tr is None or getattr(tr, k) is None]
+    if missing:
+        raise SchemaError(f"{', '.join(missing)}: missing from the log (needed to score the INS against the truth)")
+    if start not in STARTS:
+        raise CioError(f"start: expected one of {STARTS}, got {start!r}")
+    if aid not in ins.AID_MODES:
+        raise CioError(f"aid: expected one of {ins.AID_MODES}, got {aid!r}")
+    if aid != "none" and log.attitude is None:
+        raise SchemaError("/imu/attitude: missing from the log (needed for an attitude aid)")
+    dtype = dtype or jnp.zeros(()).dtype
+    params = params or ins.default_ins_params(dtype, sensor_params)
+    config = config or ins.InsConfig(contact="normal", ground=True, aid=aid, zupt=start == "align")
+    runner = runner or ins.run_ins_batch
+    if event_data is None:
+        event_data = log_events(log, events, when=when, return_in_event=True)
+    collision, normal, used, in_event = event_data
+
+    al = None
+    if start == "align":
+        al = align_log(log, settings=align_settings, sensor_params=sensor_params)
+        x0, P0, zupt = al.x0, al.P0, al.rest
+    else:
+        x0, P0 = truth_start(log)
+        zupt = np.zeros(np.shape(log.time), bool)
+    att = None
+    if config.aid != "none":
+        att = ins.decimate_aid(log.valid_data("attitude"), log.time, aid_rate_hz)
+    wheel = None
+    if config.wheel:
+        from cio_jax.ekf import wheel_speed
+        from cio_jax.model import default as default_vehicle
+
+        vp = (log.vehicle() if log.vehicle_toml else default_vehicle()).params()
+        wheel = wheel_speed(log, float(vp.wheel_radius), reject=in_event)
+    rolling = np.asarray(log.mode) == 1
+    inputs = ins.make_ins_inputs(log.time, log.gyro, log.accel, attitude=att, collision=collision, normal=normal,
+                                 wheel=wheel, rolling=rolling, zupt=zupt, dtype=dtype)
+    x0j, P0j = jnp.asarray(x0, dtype), jnp.asarray(P0, dtype)
+    out_cio = runner(config, params, inputs, x0j, P0j)
+    base = ins.ins_imu_only(config)
+    out_imu = runner(base, params, inputs, x0j, P0j)
+    res = score(_for_score(out_cio), _for_score(out_imu), log.time, tr.velocity, collision, mode=log.mode,
+                after_s=after_s)
+    m = res["metrics"]
+    E = np.shape(log.time)[0]
+    lo3, hi3 = chi2_bounds(3, E)
+    v_w_true = np.asarray(quat_rotate(np.asarray(tr.quat, float), np.asarray(tr.velocity, float)))
+    for tag, out in (("cio", out_cio), ("imu", out_imu)):
+        x = np.asarray(out.x, float)
+        ew = x[..., ins.XV] - v_w_true
+        m[f"vel_world_rmse_{tag}"] = float(rmse(ew))
+        an = np.nanmean(np.asarray(nees(jnp.asarray(ew), jnp.asarray(np.asarray(out.P_v, float)))), axis=0)
+        m[f"vel_world_nees_mean_{tag}"] = float(np.nanmean(an))
+        m[f"vel_world_nees_inside_{tag}"] = fraction_inside(an, lo3, hi3)
+        te = tilt_errors(x[..., ins.XQ], tr.quat)
+        m[f"tilt_rms_deg_{tag}"] = float(np.degrees(np.sqrt(np.mean(te[..., :2] ** 2))))
+        m[f"heading_rms_deg_{tag}"] = float(np.degrees(np.sqrt(np.mean(te[..., 2] ** 2))))
+        m[f"imu_held_fraction_{tag}"] = float(np.mean(np.asarray(out.held)))
+    m["events"] = used
+    m["estimator"] = "ins"
+    m["start"] = start
+    m["attitude_aid"] = config.aid
+    m["attitude_aid_rate_hz"] = float(aid_rate_hz) if config.aid != "none" else None
+    m["ground_constraint"] = config.ground
+    m["wheel_odometry"] = config.wheel
+    m["float"] = str(np.dtype(np.asarray(out_cio.x).dtype))
+    if al is not None:
+        dt = float(np.median(np.diff(np.asarray(log.time), axis=-1)))
+        m["alignment"] = {"at_rest": [bool(b) for b in al.at_rest],
+                          "rest_s": [float(max(0, b - a) * dt) for a, b in zip(al.rest_start, al.rest_end)],
+                          "heading": al.heading, "message": al.message}
+    res["curves"]["tilt_err_cio"] = np.degrees(np.sqrt(np.mean(tilt_errors(
+        np.asarray(out_cio.x)[..., ins.XQ], tr.quat)[..., :2] ** 2, axis=(0, 2))))
+    return res
+
+
+def jit_ins_runner():
+    """A jitted ``run_ins_batch`` (config static) for repeated evaluations."""
+    return jax.jit(ins.run_ins_batch, static_argnums=0)
