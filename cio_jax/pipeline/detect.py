@@ -446,7 +446,7 @@ def detect_log(log, vehicle=None, options: DetectOptions = DetectOptions(), *, v
              else "take-off settling and touchdown" if o.high_g_at_ground_edges else "off")
     hg_info = {"where": where, "threshold_m_s2": o.high_g_threshold, "hold_s": o.high_g_hold_s,
                "rule": hg.rule, "samples_on": int(hg_ine.sum()),
-               "reason": ("off: rolling mode has its own observers" if rolling else
+               "reason": ("off: the log's /mode is rolling/flying (wheels and encoders): nothing is gated" if rolling else
                           f"used over {where} ({hg.rule}, held {o.high_g_hold_s:g} s; on the ground only in the "
                           f"first {ModeRules().touchdown_s:g} s of a touchdown)"
                           if where != "off" else "off")}
