@@ -267,3 +267,11 @@ def test_real_betaflight_guessed_vehicle_falls_back_without_false_alarms(tmp_pat
     assert main(["detect", str(out)]) == 0
     text = capsys.readouterr().out
     assert "WARNING: fallback" in text and "noise floor 0.516 N = 44 % of m g" in text
+
+
+@pytest.mark.parametrize("field, value", [("threshold", -1.0), ("min_duration", float("nan")), ("tau", 0.0),
+                                          ("wheel_form", "x"), ("terms", "wheels")])
+def test_bad_options_name_the_field(field, value):
+    log = multirotor_flight(PX4, duration=4.0, land_s=3.5, impacts=())
+    with pytest.raises(ConfigError, match=f"^{field}: expected"):
+        _det(log, **{field: value})

@@ -345,6 +345,18 @@ def detect_log(log, vehicle=None, options: DetectOptions = DetectOptions(), *, v
     from cio_jax.pipeline.results import event_list
 
     o = options
+    import math
+
+    for name, v, lo in (("threshold", o.threshold, "positive"), ("threshold_off", o.threshold_off, "positive"),
+                        ("min_duration", o.min_duration, "nonneg"), ("wheel_weight", o.wheel_weight, "positive"),
+                        ("highpass", o.highpass, "positive"), ("tau", o.tau, "positive"),
+                        ("high_g_threshold", o.high_g_threshold, "positive"), ("high_g_hold_s", o.high_g_hold_s, "nonneg")):
+        if v is None and name in ("threshold", "threshold_off", "highpass"):
+            continue
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and (v > 0 if lo == "positive" else v >= 0)
+        if not ok:
+            raise ConfigError(f"{name}: expected a finite {'positive' if lo == 'positive' else 'non-negative'} number, "
+                              f"got {v!r}")
     if o.wheel_form not in ("momentum", "direct"):
         raise ConfigError(f"wheel_form: expected 'momentum' or 'direct', got {o.wheel_form!r}")
     req = parse_terms(o.terms)
