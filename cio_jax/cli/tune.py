@@ -294,6 +294,8 @@ def _run(args) -> int:
                         ("velocity RMSE" + (" vs reference" if ref is not None else "") + " [m/s]",
                          m_def.get("vel_rmse"), m_tuned.get("vel_rmse")),
                         ("ANEES", m_def.get("anees"), m_tuned.get("anees"))):
+        if label == "ANEES" and not has_truth:
+            continue   # no NEES against a reference (it is not ground truth)
         print(f"  {label:34s}{f4(a):>10s}{f4(b):>10s}")
     if out["anees_bounds"]:
         lo, hi = out["anees_bounds"]
