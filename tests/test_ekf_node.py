@@ -444,3 +444,49 @@ def test_export_warns_where_the_node_cannot_reproduce_the_filter():
     # an old YAML without gravitational_acceleration is the node's default
     with pytest.raises(Exception, match="imu0_remove_gravitational_acceleration"):
         params_from_ros_yaml("process_noise_covariance: " + str([0.0] * 225), config=True)
+
+
+# --------------------------------------------------------------------------- cio tune --out / cio evaluate --params
+
+def test_cli_tune_exports_the_node_and_evaluate_scores_it(tmp_path, capsys):
+    """`cio tune --out x.yaml` tunes the node mode and writes its parameters; `cio
+    evaluate --params x.json` scores that node: its IMU-only column equals the node
+    configured by the YAML (read back independently), on the same log."""
+    import json
+
+    from cio_jax.cli import main
+    from cio_jax.ekf import bouncing_log, run_batch
+    from cio_jax.io import write_log
+    from cio_jax.pipeline import initial_state
+
+    log = bouncing_log(jax.random.PRNGKey(5), 4, 300, modes=("flying",), with_attitude=True)
+    path = tmp_path / "log.h5"
+    write_log(path, log)
+    out = tmp_path / "tuned.yaml"
+    assert main(["tune", str(path), "--steps", "2", "--eval-every", "1", "--segment", "50", "--quiet",
+                 "--loss", "nll", "--out", str(out), "--layout", "ros1"]) == 0
+    err = capsys.readouterr().err
+    assert "initial_state" in err                    # the export's warnings reach stderr
+    text = out.read_text()
+    doc = yaml.safe_load(text)
+    for k in _NODE_KEYS[:-1]:
+        assert k in doc, k
+    assert doc["gravitational_acceleration"] == ROS_GRAVITY and doc["frequency"] == 100.0
+    prov = json.loads((tmp_path / "tuned.json").read_text())
+    assert prov["config"]["node"] is True and prov["config"]["contact"] == "none"
+    assert prov["export"]["ros"] == "ROS 1" and "noetic" in prov["export"]["target"]
+    assert prov["export"]["orientation_in_messages"] is True
+    assert main(["evaluate", str(path), "--params", str(tmp_path / "tuned.json"), "--events", "truth",
+                 "--json", "--quiet"]) == 0
+    m = json.loads(capsys.readouterr().out)
+    assert m["node_parity"] is True and m["motion"] == "ros"
+    # the node the YAML configures, driven independently
+    p2, P02, cfg2, _ = params_from_ros_yaml(text, config=True)
+    tr = log.truth
+    inp = make_inputs(log.time, log.gyro, log.accel, log.valid_data("attitude"))
+    x0, _ = initial_state(tr.position[:, 0], tr.quat[:, 0], tr.velocity[:, 0], log.gyro[:, 0], log.accel[:, 0])
+    P0 = jnp.broadcast_to(P02, (log.n_episodes, 15, 15))
+    x = np.asarray(run_batch(cfg2, p2, inp, x0, P0).x)
+    ev = x[..., 6:9] - np.asarray(tr.velocity)
+    rmse = float(np.sqrt(np.mean(np.sum(ev ** 2, -1))))
+    assert m["vel_rmse_imu"] == pytest.approx(rmse, rel=1e-9, abs=1e-12)

@@ -109,11 +109,17 @@ def _run(args) -> int:
     params = default_params(dtype, bias=args.bias,
                             accel_limit=np.inf if args.accel_limit is None else args.accel_limit,
                             gyro_limit=np.inf if args.gyro_limit is None else args.gyro_limit, **extra)
+    node_cfg = None
     if args.params:
         from cio_jax.tuning import load_params
-        params = load_params(args.params, base=params)[0]
+        params, _, tuned_cfg, export = _load_tuned(load_params, args.params, params)
         params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a, params)
+        if tuned_cfg.get("node"):
+            node_cfg = (tuned_cfg, export)
     runner = jax.jit(run_batch, static_argnums=0)
+    if node_cfg is not None:
+        # robot_localization's node, as `cio tune --out` exported it: the IMU-only column is the node
+        config, runner = _node_evaluation(node_cfg, log, args, runner, dtype)
     with progress(1, "evaluate (compiles first)", args, unit="run") as bar:
         res = evaluate_log(log, events=args.events, config=config, params=params, runner=runner,
                            when=args.when, delay_s=args.delay)
@@ -121,6 +127,7 @@ def _run(args) -> int:
     if args.plot:
         res["metrics"]["plots"] = plot_evaluation(res, args.plot)
     m = res["metrics"]
+    m["node_parity"] = node_cfg is not None
     if args.json:
         print_json(m, reasons={"vel_rmse_after_collision_cio": "no collision updates",
                                "vel_rmse_after_collision_imu": "no collision updates",
@@ -153,6 +160,49 @@ def _run(args) -> int:
     for p in m.get("plots", []):
         print("wrote", p)
     return 0
+
+
+def _load_tuned(load_params, path, base):
+    """``load_params`` plus the provenance's ``export`` record (empty if none)."""
+    import json
+
+    params, P0, cfg = load_params(path, base=base)
+    try:
+        with open(path) as f:
+            export = json.load(f).get("export") or {}
+    except (OSError, ValueError):
+        export = {}
+    return params, P0, cfg or {}, export
+
+
+def _node_evaluation(node_cfg, log, args, runner, dtype):
+    """(config, runner) scoring robot_localization's node as ``cio tune --out``
+    exported it (docs/tuning.md): the tuned node settings, orientation in the
+    messages when the tuning log had it (the node removes gravity with it, fused
+    or not), the exported initial_estimate_covariance, the timer's schedule."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from cio_jax.ekf import EkfConfig, with_node_schedule
+
+    cfg, export = node_cfg
+    fields = {k: cfg[k] for k in ("use_attitude", "node_frequency", "node_sensor_timeout",
+                                  "node_predict_to_current_time", "node_gravity") if k in cfg}
+    if fields.get("use_attitude") and log.attitude is None:
+        raise CLIError("--params: the tuned node fuses the IMU's orientation; the log has no /imu/attitude")
+    config = EkfConfig(contact=args.contact, motion="ros", node=True, **fields)
+    att = log.valid_data("attitude") if (log.attitude is not None and export.get("orientation_in_messages", True)) \
+        else None
+    P0x = export.get("initial_estimate_covariance")
+
+    def node_runner(c, p, inputs, x0, P0):
+        if att is not None:
+            inputs = inputs._replace(attitude=jnp.asarray(att, inputs.accel.dtype))
+        if P0x is not None:
+            P0 = jnp.broadcast_to(jnp.asarray(np.asarray(P0x, float), P0.dtype), P0.shape)
+        return runner(c, p, with_node_schedule(c, inputs), x0, P0)
+
+    return config, node_runner
 
 
 __all__ = ["register"]

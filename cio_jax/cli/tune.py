@@ -9,8 +9,12 @@ parameters with the best held-out validation loss.  ``--loss nll`` (default)
 needs no truth (innovation likelihood); ``truth-nll``, ``mse``, ``nees`` need
 /truth.  ``--out X.yaml`` writes robot_localization parameters (ROS 2 or ROS 1
 layout) and ``X.json`` beside it: every tuned value, the loss, the split, the
-data's hash and the package versions; ``cio evaluate LOG.h5 --params X.json``
-reads it.  Runs in float64 unless ``--float32``.  See docs/tuning.md.
+data's hash, the package versions and the node version targeted; ``cio evaluate
+LOG.h5 --params X.json`` reads it.  With ``--out`` the tuned filter is
+robot_localization's node (``EkfConfig(node=True)``: what the node does with the
+YAML; ``--ekf node=false`` for the plain filter) without collision updates
+(the node has no input for them) unless ``--contact`` is given; the export's
+warnings (where the node cannot reproduce the tuned filter) go to stderr.  Runs in float64 unless ``--float32``.  See docs/tuning.md.
 """
 
 from __future__ import annotations
@@ -54,8 +58,9 @@ def register(subparsers) -> None:
     p.add_argument("--init", metavar="noise.json", type=text_file, default=None,
                    help="start from `cio noise`'s R_gyro and R_accel, with Q's rate and acceleration entries "
                         "raised to its lower bounds where the defaults are below them")
-    p.add_argument("--contact", choices=("normal", "parallel", "none"), default="normal",
-                   help="collision pseudo-measurement of the tuned filter")
+    p.add_argument("--contact", choices=("normal", "parallel", "none"), default=None,
+                   help="collision pseudo-measurement of the tuned filter (default: normal; none with --out, "
+                        "robot_localization having no input for it)")
     p.add_argument("--attitude", choices=("auto", "on", "off"), default="auto",
                    help="fuse /imu/attitude (auto: when the log has it)")
     p.add_argument("--events", choices=("auto", "truth", "detector"), default="auto",
@@ -166,7 +171,9 @@ def _run(args) -> int:
     use_att = {"auto": log.attitude is not None, "on": True, "off": False}[args.attitude]
     if use_att and log.attitude is None:
         raise CLIError("--attitude on: the log has no /imu/attitude")
-    config = ekf_config(args.ekf, contact=args.contact, use_attitude=use_att)
+    contact = args.contact or ("none" if args.out else "normal")
+    # the YAML target: tune the filter robot_localization's node runs (docs/ekf.md); --ekf can override
+    config = ekf_config(args.ekf, contact=contact, use_attitude=use_att, **({"node": True} if args.out else {}))
     spec = Spec(tuple(s.strip() for s in args.tune.split(",") if s.strip()), args.q_form, args.r_form)
     base = default_params(dtype)
     if args.init:
@@ -220,12 +227,6 @@ def _run(args) -> int:
         "R_accel_diag": np.diag(np.asarray(res.params.R_accel)).tolist(),
     }
     files = []
-    motion = getattr(config, "motion", "ros")
-    if args.out and (motion != "ros" or getattr(config, "bias", False)):
-        import sys
-        print(f"cio tune: warning: the YAML is robot_localization's model; this filter was tuned with "
-              f"motion={motion!r}{', bias states' if getattr(config, 'bias', False) else ''} (its 15x15 block is "
-              "exported)", file=sys.stderr)
     if args.plot:
         files += plot_history(res, args.plot)
     if args.out:
@@ -246,9 +247,19 @@ def _run(args) -> int:
         rate = 1.0 / float(np.median(np.diff(np.asarray(log.time)[0]))) if log.n_steps > 1 else 100.0
         from cio_jax.pipeline.results import to_json
         from cio_jax.cli._options import write_text_atomic
+        from cio_jax.ekf import ros_export
+        import sys
 
-        write_text_atomic(args.out, ros_yaml(res.params, P0, layout=args.layout, use_attitude=use_att,
-                                             frequency=round(rate, 3), header=header), "--out")
+        has_q = log.attitude is not None and bool(np.isfinite(np.asarray(log.valid_data("attitude"))).any())
+        ex = ros_export(res.params, P0, config=config, layout=args.layout, use_attitude=use_att,
+                        frequency=round(rate, 3), header=header, orientation_in_messages=has_q)
+        for w in ex.warnings:
+            print(f"cio tune: warning: {w}", file=sys.stderr)
+        prov["export"] = {"yaml": os.path.basename(args.out), "layout": args.layout, "target": ex.settings["target"],
+                          "ros": "ROS 2" if args.layout == "ros2" else "ROS 1", "node_parameters": ex.settings,
+                          "initial_estimate_covariance": np.asarray(P0, float).tolist(),
+                          "orientation_in_messages": has_q, "warnings": list(ex.warnings)}
+        write_text_atomic(args.out, ex.text, "--out")
         write_text_atomic(jpath, to_json(prov, indent=2),
                           "--out (its provenance .json)")
         files += [args.out, jpath]

@@ -23,6 +23,7 @@ from cio_jax.tuning.tune import (
     split_episodes, truth_states, tune, COVARIANCE_FIELDS, consistency_scale, scale_covariances,
 )
 from cio_jax.tuning.noise import allan_channel, allan_noise, plot_allan, stillness
+from cio_jax.tuning.tune import node_data  # robot_localization's node mode
 
 __all__ = [
     "allan_channel", "allan_noise", "plot_allan", "stillness",
@@ -33,3 +34,4 @@ __all__ = [
     "provenance", "run_terms", "split_episodes", "truth_states", "tune",
     "COVARIANCE_FIELDS", "consistency_scale", "scale_covariances",
 ]
+__all__ += ["node_data"]

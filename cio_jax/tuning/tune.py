@@ -67,6 +67,7 @@ from cio_jax.ekf import (
     N_STATE, EkfConfig, EkfInputs, EkfParams, EkfState, UpdateInfo, default_params, make_ekf, make_inputs,
     rpy_from_quat, wrap_angle,
 )
+from cio_jax.ekf import node_carry, with_node_schedule  # robot_localization's node mode
 from cio_jax.errors import CioError
 from cio_jax.files import save_figure
 
@@ -375,7 +376,7 @@ def pad_time(data: TuneData, segment: int) -> TuneData:
     def fill(name, a):
         if a.dtype == jnp.bool_:
             return False
-        return 0.0 if name in ("dt", "normal") else jnp.nan
+        return 0.0 if name in ("dt", "normal", "node_pre", "node_dt", "node_post") else jnp.nan
 
     inputs = EkfInputs(*(None if a is None else p(a, fill(n, a)) for n, a in zip(EkfInputs._fields, data.inputs)))
     return TuneData(inputs, data.x0, data.P0, p(data.truth, jnp.nan))
@@ -393,7 +394,7 @@ def run_terms(config: EkfConfig, params: EkfParams, data: TuneData, *, P0=None, 
     x0 = to_minor(data.x0)
     n = data.x0.shape[1]
     P0m = to_minor(data.P0) if P0 is None else jnp.broadcast_to(jnp.asarray(P0, dtype)[..., None], (n, n, E))
-    state = EkfState(x0, P0m)
+    state = EkfState(x0, P0m, node_carry(config, x0))
     seq = (EkfInputs(*(None if a is None else to_minor(a) for a in data.inputs)), to_minor(data.truth))
     zero = Terms(*([jnp.zeros((E,), dtype)] * len(Terms._fields)))
 
@@ -420,6 +421,15 @@ def run_terms(config: EkfConfig, params: EkfParams, data: TuneData, *, P0=None, 
     else:
         (_, acc), _ = jax.lax.scan(body, (state, zero), seq)
     return acc
+
+
+def node_data(config: EkfConfig, data: TuneData) -> TuneData:
+    """``data`` with robot_localization's timer schedule in its inputs when
+    ``config`` is the node mode with a timer (``with_node_schedule``; host-side,
+    before jit); otherwise ``data`` itself."""
+    if not (config.node and config.node_frequency > 0) or data.inputs.node_dt is not None:
+        return data
+    return data._replace(inputs=with_node_schedule(config, data.inputs))
 
 
 def loss_from_terms(loss: str, t: Terms, n_truth_states: int):
@@ -647,6 +657,7 @@ def tune(config: EkfConfig, data: TuneData, *, loss: str = "nll", spec: Spec = S
     if P0 is None and "P0" in spec.tune:
         P0 = data.P0[0]
     theta = init_theta(spec, base, P0)
+    data = node_data(config, data)
     data = pad_time(data, segment) if segment else data
     tr_idx, va_idx = split_episodes(data.n_episodes, validation, seed)
     train = data.take(tr_idx)
@@ -799,6 +810,7 @@ def evaluate_params(config: EkfConfig, params: EkfParams, data: TuneData, *, P0=
         truth_idx = truth_states(data)
     truth_idx = tuple(truth_idx)
     runner = runner or eval_runner(config, truth_idx)
+    data = node_data(config, data)
     dtype = data.x0.dtype
     params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), params)
     t = runner(params, data, None if P0 is None else jnp.asarray(P0, dtype))
