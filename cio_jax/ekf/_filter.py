@@ -33,6 +33,11 @@ is False and an AHRS attitude removes it).
 Every update is masked and gated (``_update.kalman_update``): NaN/Inf components
 are skipped (robot_localization), a saturated sensor (|component| ≥ limit) skips
 its whole 3-vector, a step without a collision is a zero-information update.
+
+``EkfConfig(node=True)`` is robot_localization's *node* instead (``_node_step``):
+how ros_filter.cpp feeds the same filter (gravity timing and constant, the
+message's quaternion, whole-vector drops, the 1e-9 variance floor, first-message
+initialisation, the timer: ``node_schedule``); docs/ekf.md.
 """
 
 from __future__ import annotations
