@@ -25,7 +25,7 @@ constant, so every take-off, landing or manoeuvre leaves a transient thrust erro
 ``residual_fraction`` (0.25) of m g, or the rotor data update slower than
 ``min_rotor_rate_hz`` (15 Hz).  Logs whose model fits sit far below (synthetic
 flights: < 1 %; a Betaflight quad with a fitted map: ~5 %); the misfits seen on real
-logs sit far above (43 % to 109 %).  ``cio detect --terms auto`` then falls back to
+logs sit far above (44 % to 109 %).  ``cio detect --terms auto`` then falls back to
 the terms that do not need the thrust map (the lateral force and the high-g rule).
 """
 
