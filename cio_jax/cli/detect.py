@@ -21,7 +21,8 @@ def register(sub) -> None:
     p = sub.add_parser("detect", help="run the force/moment/wheel-torque observers and the collision detector on a log")
     p.add_argument("log", metavar="LOG.h5", type=input_file, help="flight log (schema cio_jax.flightlog, docs/schema.md)")
     p.add_argument("--json", action="store_true", help="machine-readable output (metrics as top-level keys; undefined: null)")
-    add_plot(p, "write Fig. 7-style plots (estimates, sqrt(W), events) to DIR")
+    add_plot(p, "write Fig. 7-style plots to DIR (created with its parents): per episode the whole log (the "
+                "terms used, sqrt(W), gated spans, events) and each event zoomed")
     add_vehicle(p, "vehicle TOML or built-in name (crazyflie21, px4_450, rollocopter; default: the log's vehicle_toml, "
                 "else the built-in Rollocopter); --config is an alias")
     p.add_argument("--threshold", type=positive_float, default=None,
@@ -32,7 +33,8 @@ def register(sub) -> None:
     p.add_argument("--min-duration", type=nonneg_float, default=0.02, help="minimum event duration before it is declared [s] (default 0.02)")
     p.add_argument("--terms", default="auto",
                    help="what the detector uses: auto (default: every term of W (8) the log's contents allow; when the "
-                        "thrust model does not fit the log (noise floor or hover thrust residual > 25 %% of m g) the "
+                        "thrust model does not fit the log (noise floor or hover thrust residual > 25 %% of m g, or rotor "
+                        "data slower than 15 Hz) the "
                         "lateral force and the high-g rule instead, stated), full (every term, never the fallback), "
                         "lateral (the lateral force alone: no thrust map), or a comma-separated list of "
                         "force,lateral,moment,wheel,highg (docs/observers.md)")
