@@ -219,7 +219,10 @@ CASES = [
 
 
 @pytest.mark.parametrize("cls,argv,fragment", CASES, ids=[f"class{c}-{a[0]}-{i}" for i, (c, a, _) in enumerate(CASES)])
-def test_bad_input(corpus, capsys, cls, argv, fragment):
+def test_bad_input(corpus, capsys, monkeypatch, cls, argv, fragment):
+    # the progress lines a slow machine prints before a late error (every ~10 s of work, tested on
+    # their own below) are not part of the error: the one-line rule is about the error itself
+    monkeypatch.setenv("CIO_PROGRESS", "0")
     before = _snapshot(corpus)
     rc, out, err = _run(capsys, [a.format(d=corpus) for a in argv])
     lines = [ln for ln in err.splitlines() if ln.strip()]
