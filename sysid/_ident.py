@@ -18,6 +18,11 @@ prior) by default and the fit repeated (``FitOptions.bias_auto``; ``--fit-accel-
 fits it anyway, ``--no-accel-bias`` never fits it).  A collinear pair that remains (two
 thrust parameters, e.g. the PWM quadratic's terms on a narrow PWM range, or a bias the
 user forced) makes the status ``unidentifiable``.
+
+Status words (``_thrust._assess``), first that applies: ``not-converged`` (the optimiser
+stopped), ``unidentifiable``, ``implausible`` (a plausibility check failed), ``misfit``
+(the roll/pitch moment balance disagrees with the force balance: C_T from the force
+rows, C_Q not written), ``converged``.
 """
 
 from __future__ import annotations

@@ -15,14 +15,16 @@ UNITS = {"C_T": "N/(rev/s)^2", "C_Q": "N m/(rev/s)^2", "tau": "s", "pwm_a": "N/u
 def format_thrust_fit(fit, report: dict | None = None) -> str:
     status = getattr(fit, "status", "converged" if fit.converged else "not-converged")
     word = {"converged": "converged (identified, plausible)", "not-converged": "NOT CONVERGED",
-            "unidentifiable": "UNIDENTIFIABLE", "implausible": "IMPLAUSIBLE"}.get(status, status)
+            "unidentifiable": "UNIDENTIFIABLE", "implausible": "IMPLAUSIBLE",
+            "misfit": "MISFIT (moment model)"}.get(status, status)
     lines = [f"thrust fit ({fit.inputs} inputs), {sum(fit.iterations)} L-BFGS iterations in "
              f"{len(fit.iterations)} rounds, status: {word}"]
     for r in getattr(fit, "status_reasons", []) if status != "converged" else []:
         lines.append(f"  status reason: {r}")
     ct_from = getattr(fit, "diagnostics", {}).get("ct_from")
     if ct_from:
-        lines.append(f"  C_T from the {ct_from}")
+        what = "C_T" if fit.inputs == "speed" else "the PWM map"
+        lines.append(f"  {what} from the {ct_from}")
     for k, v in fit.values.items():
         se = fit.stderr.get(k, float("nan"))
         rel = abs(se / v) * 100 if v else float("nan")
@@ -62,7 +64,7 @@ def format_thrust_fit(fit, report: dict | None = None) -> str:
                      f"it; hover speed logged {hov['logged_hover_speed_rev_s']:.1f} rev/s, from the fitted C_T "
                      f"{hov['fitted_hover_speed_rev_s']:.1f} rev/s; sum n^2 varies by {100 * hov['sum_n2_cv']:.2g} % (std/mean)")
     elif "thrust_rel_to_weight" in hov:
-        lines.append(f"  hover check (independent of the fit): the fitted PWM map gives {hov['mean_thrust_N']:.4g} N over "
+        lines.append(f"  hover check: the fitted PWM map gives {hov['mean_thrust_N']:.4g} N over "
                      f"{hov['hover_samples']} hover samples, m g = {hov['weight_N']:.4g} N "
                      f"({100 * hov['thrust_rel_to_weight']:+.2f} %); thrust varies by {100 * hov['thrust_cv']:.2g} %")
     pl = getattr(fit, "plausibility", {}) or {}
@@ -232,6 +234,11 @@ def format_stand_fit(sf) -> str:
     for k, v, e in zip(p.names, p.values, p.stderr):
         lines.append(f"    {k} = {v:+.6e} +- {e:.2e}")
     lines.append(f"    residual RMS {p.rms * 1e3:.3f} mN per rotor; optax vs closed form: {p.gd_max_rel_diff:.1e}")
+    idf = getattr(p, "identifiability", None) or {}
+    if "max_abs_corr" in idf:
+        mc = idf["max_abs_corr"]
+        lines.append(f"    identifiability (basis centred on the levels): condition number {idf['condition_number']:.3g}, "
+                     f"largest |rho| {abs(mc['rho']):.4f} ({mc['pair'][0]}, {mc['pair'][1]})")
     lines.append(f"  speed -> thrust, thrust = C_T sum n_i^2 (n in rev/s)  ({s.n} samples):")
     lines.append(f"    C_T = {s.values[0]:.6e} +- {s.stderr[0]:.2e} N/(rev/s)^2")
     lines.append(f"    residual RMS {s.rms * 1e3:.3f} mN total; optax vs closed form: {s.gd_max_rel_diff:.1e}")

@@ -51,11 +51,13 @@ class LinearFit:
     residuals: np.ndarray = dataclasses.field(repr=False)
     x: np.ndarray = dataclasses.field(repr=False)
     y: np.ndarray = dataclasses.field(repr=False)
+    identifiability: dict = dataclasses.field(default_factory=dict)
 
     def as_dict(self) -> dict:
         return {"parameters": {k: {"value": float(v), "stderr": float(s)}
                                for k, v, s in zip(self.names, self.values, self.stderr)},
-                "residual_rms_N": self.rms, "n_samples": self.n, "optax_max_rel_diff": self.gd_max_rel_diff}
+                "residual_rms_N": self.rms, "n_samples": self.n, "optax_max_rel_diff": self.gd_max_rel_diff,
+                "identifiability": self.identifiability}
 
 
 @dataclasses.dataclass
@@ -110,7 +112,9 @@ def _optax_lstsq(X: np.ndarray, y: np.ndarray) -> np.ndarray:
     return np.asarray(u) / s * ys
 
 
-def linear_fit(names: Sequence[str], X: np.ndarray, y: np.ndarray) -> LinearFit:
+def linear_fit(names: Sequence[str], X: np.ndarray, y: np.ndarray, basis: np.ndarray | None = None) -> LinearFit:
+    """Least squares y = X theta; ``basis``: the same model in a better-conditioned basis
+    (the PWM quadratic centred on the levels flown), for the identifiability report."""
     n, k = X.shape
     if n <= k:
         raise SysidError(f"{n} usable samples for {k} parameters {list(names)}")
@@ -121,7 +125,23 @@ def linear_fit(names: Sequence[str], X: np.ndarray, y: np.ndarray) -> LinearFit:
     gd = _optax_lstsq(X, y)
     rel = float(np.max(np.abs(gd - th) / np.abs(th)))
     return LinearFit(tuple(names), th, np.sqrt(np.diag(cov)), float(np.sqrt(np.mean(r**2))), n, gd, rel,
-                     r, X, y)
+                     r, X, y, _identifiability(names, X if basis is None else basis))
+
+
+def _identifiability(names, X: np.ndarray) -> dict:
+    """Condition number of the unit-diagonal information X^T X and the largest parameter
+    correlation (the same rule as the flight fit: |rho| > 0.999 is not separable)."""
+    from cio_jax.sysid._ident import RHO_COLLINEAR, information
+
+    info = information(X.T @ X)
+    c = np.asarray(info["corr"])
+    out = {"condition_number": info["condition_number"]}
+    if len(names) > 1:
+        a = np.where(np.eye(len(names), dtype=bool), -1.0, np.abs(np.nan_to_num(c, nan=1.0)))
+        i, j = np.unravel_index(np.argmax(a), a.shape)
+        out["max_abs_corr"] = {"pair": [names[i], names[j]], "rho": float(c[i, j])}
+        out["separable"] = bool(np.isfinite(c[i, j]) and abs(c[i, j]) <= RHO_COLLINEAR)
+    return out
 
 
 def fit_thrust_stand(path: str | Path, *, settle: int = 3, n_rotors: int = 4, weight_column: str = "weight[g]",
@@ -153,7 +173,14 @@ def fit_thrust_stand(path: str | Path, *, settle: int = 3, n_rotors: int = 4, we
                          f"with the motors running ({shown}); {'one level' if levels.size == 1 else 'two levels'} cannot "
                          "fit a curve: the PWM -> thrust quadratic needs at least 3 levels (a sweep)")
     t_rot = thrust[use] / n_rotors
-    fit_pwm = linear_fit(("a", "b", "c"), np.stack([p**2, p, np.ones_like(p)], -1), t_rot)
+    xc = (p - np.median(p)) / max(0.5 * float(np.ptp(p)), 1e-12)      # the levels' own basis
+    fit_pwm = linear_fit(("a", "b", "c"), np.stack([p**2, p, np.ones_like(p)], -1), t_rot,
+                         basis=np.stack([xc**2, xc, np.ones_like(xc)], -1))
+    if not fit_pwm.identifiability.get("separable", True):
+        mc = fit_pwm.identifiability["max_abs_corr"]
+        raise SysidError(f"{path}: the PWM levels ({levels.size}, {levels.min():g} .. {levels.max():g}) cannot "
+                         f"separate {mc['pair'][0]} from {mc['pair'][1]} of the quadratic (rho = {mc['rho']:+.5f}); "
+                         "sweep a wider PWM range")
     n2 = np.sum((rpm[use] / 60.0) ** 2, axis=-1)
     fit_speed = linear_fit(("C_T",), n2[:, None], thrust[use])
     return StandFit(str(path), tare, fit_pwm, fit_speed, n_rotors)

@@ -121,14 +121,21 @@ def balance_check(m_acc: np.ndarray, f_in: np.ndarray, mask_f: np.ndarray, dH: n
     return out
 
 
-def balance_warning(b: dict, arm: float) -> str | None:
+def balance_warning(b: dict, arm: float, com_given: bool = False, staged: bool = False) -> str | None:
+    """A warning when the roll/pitch moment rows do not agree with the force rows.
+    ``com_given``: the CoM offset is already fitted (not suggested again); ``staged``:
+    C_T already comes from the force rows alone (said so, instead of suggesting it)."""
     if "disagreement_sigma" in b and b["disagreement_sigma"] > 3.0 and b["disagreement_rel"] > 0.02:
+        tail = ("the thrust (C_T or the PWM map) is taken from the force rows alone (--ct-from joint would let the "
+                "moment rows pull it)"
+                if staged else "--ct-from force (or --force-only) takes C_T from the force balance alone")
+        com = "" if com_given else "; --com-offset fits a centre-of-mass offset"
         return (f"the force and moment balances disagree: the force balance scales the thrust by "
                 f"{b['k_force']:.4f} +- {b['k_force_se']:.4f}, the roll/pitch moment balance by {b['k_moment']:.4f} "
                 f"+- {b['k_moment_se']:.4f} ({b['disagreement_sigma']:.1f} sigma): a centre-of-mass offset, unequal "
-                "motors or wrong rotor positions; try --com-offset, or --force-only for C_T from the force balance")
+                f"motors, wrong rotor positions or an unmodelled motor lag; {tail}{com}")
     c = b.get("implied_com_offset_m")
-    if c is not None and np.hypot(*c) > 0.005 * arm and b["com_offset_sigma"] > 5.0:
+    if not com_given and c is not None and np.hypot(*c) > 0.005 * arm and b["com_offset_sigma"] > 5.0:
         return (f"the roll/pitch moment balance needs a constant moment {b['mean_roll_pitch_moment_Nm']} N m, as a "
                 f"centre-of-mass offset of ({1e3 * c[0]:.1f}, {1e3 * c[1]:.1f}) mm from the rotor centre would give; "
                 "fit it with --com-offset")

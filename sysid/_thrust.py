@@ -176,7 +176,7 @@ def _fit_stage(log: FlightLog, cfg: VehicleConfig | None, opts: FitOptions, prog
     if not opts.force_only and mm.any():
         dH = np.asarray(data.dH)
         bal = balance_check(m_acc, f_in, mf, dH, dH - r_m, mm, opts.window * dt_med, cfg.weight)
-        w_bal = balance_warning(bal, cfg.arm_length)
+        w_bal = balance_warning(bal, cfg.arm_length, com_given=opts.com_offset, staged=opts.hold_core)
         if w_bal:
             warnings.append(w_bal)
     written = {k: v for k, v in values.items() if not (k == "C_Q" and w_cq)}
@@ -305,7 +305,7 @@ def fit_thrust(log: FlightLog, cfg: VehicleConfig | None = None, opts: FitOption
         state["iters"] += sum(fit2.iterations)
         state["stage"] += 1
         bal = fit2.diagnostics.get("balance", {})
-        disagree = balance_warning(bal, cfg.arm_length) if bal else "no moment windows"
+        disagree = balance_warning(bal, cfg.arm_length, com_given=opts.com_offset) if bal else "no moment windows"
         if opts.ct_from == "auto" and not disagree:
             sj = dataclasses.replace(opts, ct_from="joint", bias_fixed=s1.bias_fixed)
             fit, _, _ = identified(sj, fixed)
@@ -319,7 +319,7 @@ def fit_thrust(log: FlightLog, cfg: VehicleConfig | None = None, opts: FitOption
                    f"the roll/pitch moment balance disagrees with the force balance (thrust scale "
                    f"{bal.get('k_moment', float('nan')):.4f} +- {bal.get('k_moment_se', float('nan')):.4f} vs "
                    f"{bal.get('k_force', float('nan')):.4f} +- {bal.get('k_force_se', float('nan')):.4f})")
-            fit.diagnostics["ct_from"] = (f"force rows ({why}); C_Q from the moment windows with C_T held")
+            fit.diagnostics["ct_from"] = (f"force rows ({why}); C_Q from the moment windows with the thrust model held")
     _assess(fit, log, cfg, opts, fixed, first_pairs or [])
     return fit
 
@@ -421,6 +421,14 @@ def _assess(fit: ThrustFit, log: FlightLog, cfg: VehicleConfig, opts: FitOptions
     checks, warn = plausibility(fit.vehicle, fit.inputs, fit.values, fit.accel_bias, hover, opts.bias_bound, fixed)
     fit.plausibility = checks
     fit.warnings.extend(warn)
+    bal = fit.diagnostics.get("balance") or {}
+    misfit = balance_warning(bal, cfg.arm_length, com_given=opts.com_offset) if bal else None
+    if misfit and "C_Q" in fit.written:
+        # the moment model does not fit: its C_Q is not trusted either (the config keeps its own)
+        fit.written.pop("C_Q")
+        fit.vehicle = fitted_vehicle(cfg, fit.written)
+        fit.warnings.append("C_Q is not written: the moment balance it comes from does not fit (the vehicle config "
+                            "keeps its C_Q)")
     reasons = []
     if not fit.optimiser_converged:
         status = "not-converged"
@@ -433,6 +441,13 @@ def _assess(fit: ThrustFit, log: FlightLog, cfg: VehicleConfig, opts: FitOptions
     elif warn:
         status = "implausible"
         reasons.extend(warn)
+    elif misfit:
+        status = "misfit"
+        pulled = opts.ct_from == "joint" and not opts.force_only
+        reasons.append("the roll/pitch moment balance does not fit (" + (
+            "and --ct-from joint lets it pull C_T" if pulled else
+            "C_T comes from the force rows and passes the checks") +
+            "); C_Q from this moment model is not written (the vehicle config keeps its C_Q)")
     else:
         status = "converged"
     fit.status, fit.status_reasons = status, reasons

@@ -139,7 +139,7 @@ class ThrustFit:
     accel_bias: list | None = None            # per episode (3,) [m/s^2] with stderr, when fitted
     diagnostics: dict = dataclasses.field(default_factory=dict)
     written: dict = dataclasses.field(default_factory=dict)   # which fitted values the vehicle config took
-    status: str = "converged"                 # converged | not-converged | unidentifiable | implausible
+    status: str = "converged"                 # converged | not-converged | unidentifiable | implausible | misfit
     status_reasons: list = dataclasses.field(default_factory=list)
     identifiability: dict = dataclasses.field(default_factory=dict)
     plausibility: dict = dataclasses.field(default_factory=dict)

@@ -51,9 +51,12 @@ def test_hover_only_default_holds_the_z_bias(hover_fit):
     assert set(fixed[0]["pair"]) == {"C_T", "bias_z[0]"} and abs(fixed[0]["rho"]) > RHO_COLLINEAR
     assert all(ax == ["x", "y"] for ax in (b["axes"] for b in fit.accel_bias))
     assert any("held at 0" in w and "C_T" in w and "--fit-accel-bias" in w for w in fit.warnings)
-    assert fit.status == "converged" and fit.converged
-    # the roll/pitch moment rows do not fit (the lag): C_T comes from the force rows alone
+    # the roll/pitch moment rows do not fit (the lag): C_T comes from the force rows alone, the
+    # status says the moment model does not fit, and its C_Q is not written
     assert fit.diagnostics["ct_from"].startswith("force rows")
+    assert fit.status == "misfit" and not fit.converged
+    assert "C_T comes from the force rows" in fit.status_reasons[0]
+    assert "C_Q" not in fit.written and fit.vehicle.c_q == CF.c_q
     json.loads(fit.to_json())
 
 
@@ -77,7 +80,7 @@ def test_hover_only_forced_bias_is_never_converged(hover_log, hover_fit, tmp_pat
     assert main(["sysid", "thrust", str(path), "--quiet", "--vehicle-out", str(out), "--plot",
                  str(tmp_path / "p")]) == 0
     text = capsys.readouterr().out
-    assert "status: converged" in text and "hover check" in text and "bias_z held at 0" in text
+    assert "status: MISFIT (moment model)" in text and "hover check" in text and "bias_z held at 0" in text
     assert (tmp_path / "p" / "thrust_balance.png").is_file()
     assert model.load(out).c_t == pytest.approx(hover_fit.values["C_T"], rel=1e-12)
 
@@ -122,6 +125,15 @@ def test_stand_single_level_is_one_clear_error(tmp_path, capsys):
         assert main(["sysid", "stand", str(p)]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "'pwm'" in err[0] and f"{word} cannot fit a curve" in err[0], err
+
+
+def test_stand_reports_identifiability():
+    from cio_jax.sysid import fit_thrust_stand
+
+    fit = fit_thrust_stand(real("crazyflie-thrust-stand/cf2.1-stock-prop.csv"))
+    idf = fit.pwm.identifiability
+    assert idf["separable"] and idf["condition_number"] < 100 and abs(idf["max_abs_corr"]["rho"]) < 0.9
+    assert "identifiability" in fit.as_dict()["pwm_to_thrust_per_rotor"]
 
 
 def test_crazyflie_spin_signs_match_bitcraze_mixer():
