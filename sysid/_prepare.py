@@ -135,8 +135,21 @@ def prepare(log: FlightLog, cfg: VehicleConfig | None = None, opts: FitOptions =
     mask, flags = free_flight_mask(log, cfg, inputs, opts)
     if not mask.any():
         reasons = ", ".join(f"{k}: {v}" for k, v in flags.items() if k not in ("total", "free flight") and v)
+        hint = ""
+        if flags.get("rotors idle", 0) == flags["total"]:
+            if inputs == "pwm":
+                pw = np.asarray(log.rotor_pwm)
+                hint = (f"; every sample has a rotor whose thrust by the [rotor.pwm] map of the vehicle "
+                        f"{cfg.name!r} is below {100 * opts.min_input_frac:g} % of hover: the log's PWM spans {np.nanmin(pw):g} .. "
+                        f"{np.nanmax(pw):g}, the map's pwm_min .. pwm_max {cfg.pwm.pwm_min:g} .. {cfg.pwm.pwm_max:g} "
+                        "(is it this vehicle, in the log's PWM units?)")
+            else:
+                n_h = float(hover_speed(cfg.total_mass, cfg.c_t, cfg.n_rotors))
+                hint = (f"; every sample has a rotor below {100 * opts.min_input_frac:g} % of the hover speed "
+                        f"{n_h:.4g} rev/s of the vehicle {cfg.name!r} (largest logged "
+                        f"{np.nanmax(log.rotor_speed):.4g}; rotor speeds must be in rev/s)")
         raise SysidError(f"no free-flight segment in the log ({flags['total']} samples; excluded: "
-                         f"{reasons or 'none'}); thrust fitting needs flight without contact")
+                         f"{reasons or 'none'}); thrust fitting needs flight without contact{hint}")
     p = cfg.params()
     dtn = np.diff(log.time, axis=1)
     dt = np.concatenate([dtn[:, :1], dtn], axis=1)

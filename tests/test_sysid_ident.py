@@ -127,6 +127,15 @@ def test_stand_single_level_is_one_clear_error(tmp_path, capsys):
         assert len(err) == 1 and "'pwm'" in err[0] and f"{word} cannot fit a curve" in err[0], err
 
 
+def test_all_rotors_idle_says_why(hover_log):
+    from cio_jax.sysid import SysidError
+
+    slow = hover_log.replace(rotor_speed=hover_log.rotor_speed / 60.0)      # e.g. rev/min taken as rev/s the wrong way
+    with pytest.raises(SysidError, match=r"rotors idle: 2001\).*below 20 % of the hover speed .* rev/s of the vehicle "
+                                         r"'crazyflie21'.*must be in rev/s"):
+        fit_thrust(slow)
+
+
 def test_stand_reports_identifiability():
     from cio_jax.sysid import fit_thrust_stand
 
