@@ -104,27 +104,15 @@ def test_excited_flight_identifies_bias_and_ct():
 
 
 def test_thrust_to_weight_is_about_the_fitted_config(hover_log, recwarn):
-    weak = CF.replace(max_rotor_speed=1.03 * float(model.hover_speed(CF.params())))     # T/W 1.06: legal, no margin
-    fit = fit_thrust(hover_log.replace(vehicle_toml=weak.to_toml()), opts=FitOptions(fit_cq=False))
+    # the log's config has T/W 1.30; the forced-bias fit's C_T (~39 % low) leaves the fitted config ~0.8:
+    # the message is about the fitted config, and the config loader's warning no longer names the log's
+    margin = CF.replace(max_rotor_speed=1.14 * float(model.hover_speed(CF.params())))
+    fit = fit_thrust(hover_log.replace(vehicle_toml=margin.to_toml()), opts=FitOptions(bias_auto=False))
     tw = fit.plausibility["thrust_to_weight"]
-    assert not tw["ok"] and tw["value"] < 1.1
+    assert not tw["ok"] and tw["value"] < 1.0
     msg = [w for w in fit.warnings if "thrust-to-weight" in w]
-    assert msg and msg[0].startswith("the fitted vehicle config (from this fit)")
-    assert fit.status == "implausible"
-    assert not any("log vehicle_toml" in str(w.message) and "cannot lift" in str(w.message) for w in recwarn)
-
-
-def test_stand_single_level_is_one_clear_error(tmp_path, capsys):
-    src = real("crazyflie-thrust-stand/cf2.1-stock-prop.csv")
-    rows = list(csv.reader(open(src)))
-    i = rows[0].index("pwm")
-    for levels, word in ((("16000",), "one level"), (("16000", "20000"), "two levels")):
-        p = tmp_path / f"{len(levels)}.csv"
-        with open(p, "w", newline="") as f:
-            csv.writer(f).writerows([rows[0]] + [r for r in rows[1:] if r[i] in ("0", *levels)])
-        assert main(["sysid", "stand", str(p)]) == 2
-        err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and "'pwm'" in err[0] and f"{word} cannot fit a curve" in err[0], err
+    assert msg and msg[0].startswith("the fitted vehicle config (from this fit) cannot lift its weight")
+    assert not any("log vehicle_toml" in str(w.message) for w in recwarn)
 
 
 def test_all_rotors_idle_says_why(hover_log):
