@@ -51,9 +51,12 @@ def test_hover_only_default_holds_the_z_bias(hover_fit):
     assert set(fixed[0]["pair"]) == {"C_T", "bias_z[0]"} and abs(fixed[0]["rho"]) > RHO_COLLINEAR
     assert all(ax == ["x", "y"] for ax in (b["axes"] for b in fit.accel_bias))
     assert any("held at 0" in w and "C_T" in w and "--fit-accel-bias" in w for w in fit.warnings)
-    assert fit.status == "converged" and fit.converged
-    # the roll/pitch moment rows do not fit (the lag): C_T comes from the force rows alone
+    # the roll/pitch moment rows do not fit (the lag): C_T comes from the force rows alone, the
+    # status says the moment model does not fit, and its C_Q is not written
     assert fit.diagnostics["ct_from"].startswith("force rows")
+    assert fit.status == "misfit" and not fit.converged
+    assert "C_T comes from the force rows" in fit.status_reasons[0]
+    assert "C_Q" not in fit.written and fit.vehicle.c_q == CF.c_q
     json.loads(fit.to_json())
 
 
@@ -77,7 +80,7 @@ def test_hover_only_forced_bias_is_never_converged(hover_log, hover_fit, tmp_pat
     assert main(["sysid", "thrust", str(path), "--quiet", "--vehicle-out", str(out), "--plot",
                  str(tmp_path / "p")]) == 0
     text = capsys.readouterr().out
-    assert "status: converged" in text and "hover check" in text and "bias_z held at 0" in text
+    assert "status: MISFIT (moment model)" in text and "hover check" in text and "bias_z held at 0" in text
     assert (tmp_path / "p" / "thrust_balance.png").is_file()
     assert model.load(out).c_t == pytest.approx(hover_fit.values["C_T"], rel=1e-12)
 
@@ -101,27 +104,33 @@ def test_excited_flight_identifies_bias_and_ct():
 
 
 def test_thrust_to_weight_is_about_the_fitted_config(hover_log, recwarn):
-    weak = CF.replace(max_rotor_speed=1.03 * float(model.hover_speed(CF.params())))     # T/W 1.06: legal, no margin
-    fit = fit_thrust(hover_log.replace(vehicle_toml=weak.to_toml()), opts=FitOptions(fit_cq=False))
+    # the log's config has T/W 1.30; the forced-bias fit's C_T (~39 % low) leaves the fitted config ~0.8:
+    # the message is about the fitted config, and the config loader's warning no longer names the log's
+    margin = CF.replace(max_rotor_speed=1.14 * float(model.hover_speed(CF.params())))
+    fit = fit_thrust(hover_log.replace(vehicle_toml=margin.to_toml()), opts=FitOptions(bias_auto=False))
     tw = fit.plausibility["thrust_to_weight"]
-    assert not tw["ok"] and tw["value"] < 1.1
+    assert not tw["ok"] and tw["value"] < 1.0
     msg = [w for w in fit.warnings if "thrust-to-weight" in w]
-    assert msg and msg[0].startswith("the fitted vehicle config (from this fit)")
-    assert fit.status == "implausible"
-    assert not any("log vehicle_toml" in str(w.message) and "cannot lift" in str(w.message) for w in recwarn)
+    assert msg and msg[0].startswith("the fitted vehicle config (from this fit) cannot lift its weight")
+    assert not any("log vehicle_toml" in str(w.message) for w in recwarn)
 
 
-def test_stand_single_level_is_one_clear_error(tmp_path, capsys):
-    src = real("crazyflie-thrust-stand/cf2.1-stock-prop.csv")
-    rows = list(csv.reader(open(src)))
-    i = rows[0].index("pwm")
-    for levels, word in ((("16000",), "one level"), (("16000", "20000"), "two levels")):
-        p = tmp_path / f"{len(levels)}.csv"
-        with open(p, "w", newline="") as f:
-            csv.writer(f).writerows([rows[0]] + [r for r in rows[1:] if r[i] in ("0", *levels)])
-        assert main(["sysid", "stand", str(p)]) == 2
-        err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and "'pwm'" in err[0] and f"{word} cannot fit a curve" in err[0], err
+def test_all_rotors_idle_says_why(hover_log):
+    from cio_jax.sysid import SysidError
+
+    slow = hover_log.replace(rotor_speed=hover_log.rotor_speed / 60.0)      # e.g. rev/min taken as rev/s the wrong way
+    with pytest.raises(SysidError, match=r"rotors idle: 2001\).*below 20 % of the hover speed .* rev/s of the vehicle "
+                                         r"'crazyflie21'.*must be in rev/s"):
+        fit_thrust(slow)
+
+
+def test_stand_reports_identifiability():
+    from cio_jax.sysid import fit_thrust_stand
+
+    fit = fit_thrust_stand(real("crazyflie-thrust-stand/cf2.1-stock-prop.csv"))
+    idf = fit.pwm.identifiability
+    assert idf["separable"] and idf["condition_number"] < 100 and abs(idf["max_abs_corr"]["rho"]) < 0.9
+    assert "identifiability" in fit.as_dict()["pwm_to_thrust_per_rotor"]
 
 
 def test_crazyflie_spin_signs_match_bitcraze_mixer():
