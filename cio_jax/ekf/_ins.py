@@ -183,7 +183,7 @@ def default_ins_params(dtype=jnp.float64, sensor_params=None, *, normal_std=NORM
     from cio_jax.sensors.models import SensorParams
 
     sp = sensor_params if sensor_params is not None else SensorParams.default()
-    f = lambda v: jnp.asarray(np.asarray(v, float), dtype=dtype)  # noqa: E731
+    f = lambda v: jnp.asarray(v, dtype=dtype)  # noqa: E731
     return InsParams(
         accel_density=f(sp.accel_density), gyro_density=f(sp.gyro_density),
         accel_bias_rw=f(sp.accel_bias_rw), gyro_bias_rw=f(sp.gyro_bias_rw),

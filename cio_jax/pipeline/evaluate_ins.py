@@ -9,8 +9,9 @@ Start (``start``): ``"align"`` (default: the IMU-only alignment of
 ``cio_jax.ekf.align_log``, zero-velocity updates during the pre-mission rest only, yaw
 from the log's AHRS at the first sample when it has one; no truth) or ``"truth"``
 (p, v, q from the truth at the first sample, biases zero with their priors: a
-study protocol).  Attitude aid (``aid``): ``"none"``, ``"tilt"`` or
-``"tilt+heading"``, fused at ``aid_rate_hz`` from the log's /imu/attitude.
+study protocol).  Attitude aid (``aid``): ``"auto"`` (default: ``"tilt"`` when the
+log has /imu/attitude, else ``"none"``), ``"none"``, ``"tilt"`` or ``"tilt+heading"``,
+fused at ``aid_rate_hz`` (default 1 Hz, σ 0.03 rad: measured) from /imu/attitude.
 """
 
 from __future__ import annotations
@@ -29,8 +30,9 @@ from cio_jax.metrics import chi2_bounds, fraction_inside, nees, rmse
 from cio_jax.pipeline.evaluate import ACCEL_BIAS_PRIOR_STD, GYRO_BIAS_PRIOR_STD, log_events, score
 
 STARTS = ("align", "truth")
-#: the attitude aid of the evaluation: measured on table2 (docs/ekf.md, "The strapdown INS")
-DEFAULT_AID = "none"
+#: the attitude aid of the evaluation ("auto": the AHRS tilt when the log has /imu/attitude),
+#: at AID_RATE_HZ with σ AID_TILT_STD: measured on table2/table3 (docs/ekf.md, "The strapdown INS")
+DEFAULT_AID = "auto"
 DEFAULT_AID_RATE_HZ = ins.AID_RATE_HZ
 
 
@@ -91,8 +93,10 @@ def evaluate_ins_log(log, *, events: str = "auto", start: str = "align", aid: st
         raise SchemaError(f"{', '.join(missing)}: missing from the log (needed to score the INS against the truth)")
     if start not in STARTS:
         raise CioError(f"start: expected one of {STARTS}, got {start!r}")
+    if aid == "auto":
+        aid = "tilt" if log.attitude is not None else "none"
     if aid not in ins.AID_MODES:
-        raise CioError(f"aid: expected one of {ins.AID_MODES}, got {aid!r}")
+        raise CioError(f"aid: expected 'auto' or one of {ins.AID_MODES}, got {aid!r}")
     if aid != "none" and log.attitude is None:
         raise SchemaError("/imu/attitude: missing from the log (needed for an attitude aid)")
     dtype = dtype or jnp.zeros(()).dtype
