@@ -17,6 +17,9 @@ compile/warm-up call.
 in ours and in dynamax's dynamics function; every model is measured in the same
 process, interleaved.
 
+``cio_ins_batch``: the strapdown INS (``run_ins_batch``, docs/ekf.md "The strapdown
+INS") on the same IMU stream: the IMU is its input, so its step is a prediction only.
+
 Usage: python benchmarks/bench_ekf.py [--batch 2048] [--steps 1000] [--repeats 3] [--motion ros,rigid]
 Needs dynamax (the dev extra); the library and tests do not.
 """
@@ -92,6 +95,19 @@ def main(argv=None):
             fns[f"dynamax_ekf{sfx}"] = (jax.jit(jax.vmap(lambda y, dparams=dparams: extended_kalman_filter(
                 dparams, y, output_fields=["filtered_means"]).filtered_means)), (emissions,))
 
+    # the strapdown INS (error-state, 15 error states) on the same IMU stream, batched
+    # (episode-minor, run_ins_batch): the IMU is its input, so a step is a
+    # prediction only (no IMU updates); the body-frame velocity is returned
+    from cio_jax.ekf import InsConfig, default_ins_params, make_ins_inputs, run_ins_batch
+
+    ins_cfg = InsConfig(contact="none", zupt=False)
+    ins_params = default_ins_params(dtype)
+    ins_inputs = make_ins_inputs(data["time"], data["gyro"], data["accel"], dtype=dtype)
+    ins_x0 = jnp.broadcast_to(jnp.zeros(16, dtype).at[6].set(1.0), (B, 16))
+    ins_P0 = jnp.broadcast_to(jnp.eye(15, dtype=dtype) * 1e-4, (B, 15, 15))
+    fns["cio_ins_batch"] = (jax.jit(lambda p, u, a, b: run_ins_batch(ins_cfg, p, u, a, b).v_body),
+                            (ins_params, ins_inputs, ins_x0, ins_P0))
+
     # compile + warm up, then interleave the repeats (the machine is shared: each
     # round sees the same load for every filter)
     outs, times = {}, {k: [] for k in fns}
@@ -131,6 +147,12 @@ def main(argv=None):
             for k in ("cio_ekf_same_model", "cio_ekf_ros_preprocess", "cio_ekf_same_model_vmap"):
                 results[f"ratio_{k}{sfx}_over_dynamax{sfx}"] = (results[k + sfx]["steps_per_s"]
                                                                 / results[f"dynamax_ekf{sfx}"]["steps_per_s"])
+    results["ratio_cio_ins_batch_over_cio_ekf_same_model"] = (results["cio_ins_batch"]["steps_per_s"]
+                                                               / results["cio_ekf_same_model"]["steps_per_s"]
+                                                               if "cio_ekf_same_model" in results else float("nan"))
+    if "dynamax_ekf" in results:
+        results["ratio_cio_ins_batch_over_dynamax"] = (results["cio_ins_batch"]["steps_per_s"]
+                                                       / results["dynamax_ekf"]["steps_per_s"])
     results["config"] = {"batch": B, "steps": T, "repeats": args.repeats, "dtype": "float32",
                          "jax": jax.__version__, "backend": jax.default_backend(),
                          "cpus": os.cpu_count(), "machine": platform.processor() or platform.machine()}
