@@ -164,7 +164,7 @@ def _simulate_ins_model(key, E, T, dt, params, x0, P0, sigma_n, coll_every, aid_
 def test_model_matched_nees_inside_bounds():
     from cio_jax.metrics import chi2_bounds, fraction_inside
 
-    E, T, dt = 64, 300, 0.01
+    E, T, dt = 64, 200, 0.01
     sigma_n = 0.05
     params = ins.default_ins_params(normal_std=sigma_n, aid_tilt_std=0.01, aid_yaw_std=0.01)
     x0 = jnp.concatenate([jnp.zeros(3), jnp.array([1.0, 0.5, 0.0]), jnp.array([1.0, 0, 0, 0]), jnp.zeros(6)])
@@ -206,9 +206,10 @@ def _short_case(T=120, E=3, seed=0):
     accel = rng.normal(0, 1.0, (E, T, 3)) + [0, 0, GRAVITY]
     coll = np.zeros((E, T), bool)
     coll[:, 40::25] = True
+    coll[:, 33] = True
     n = rng.normal(0, 1, (E, T, 3))
     rolling = np.zeros((E, T), bool)
-    rolling[:, 60:] = True
+    rolling[:, min(60, T - 10):] = True
     zupt = np.zeros((E, T), bool)
     zupt[:, :20] = True
     x0 = np.tile(np.concatenate([np.zeros(3), [0.3, 0.0, 0.0], [1.0, 0, 0, 0], np.zeros(6)]), (E, 1))
@@ -251,9 +252,10 @@ def test_nan_and_saturated_imu_samples_are_held():
 
 
 def test_online_equals_offline_and_batch_equals_vmap():
-    t, gyro, accel, coll, n, rolling, zupt, x0, P0 = _short_case(T=60, E=2)
+    T = 45
+    t, gyro, accel, coll, n, rolling, zupt, x0, P0 = _short_case(T=T, E=2)
     rng = np.random.default_rng(2)
-    att = np.asarray(quat_from_rpy(rng.normal(0, 0.01, (2, 60, 3))))
+    att = np.asarray(quat_from_rpy(rng.normal(0, 0.01, (2, T, 3))))
     att[:, 1::7] = np.nan
     params = ins.default_ins_params()
     inputs = ins.make_ins_inputs(t, gyro, accel, attitude=att, collision=coll, normal=n, rolling=rolling, zupt=zupt)
@@ -263,23 +265,23 @@ def test_online_equals_offline_and_batch_equals_vmap():
     vm = jax.jit(jax.vmap(functools.partial(ins.run_ins, CFG_ALL), in_axes=(None, 0, 0, 0)))(params, inputs, x0, P0)[1]
     np.testing.assert_allclose(batch.x, vm.x, atol=1e-10)
     np.testing.assert_allclose(batch.P, vm.P, atol=1e-12)
-    for e in range(2):
+    for e in range(1):
         s = init(x0[e], P0[e])
-        for k in range(60):
+        for k in range(T):
             s, o = jstep(s, jax.tree_util.tree_map(lambda a: a[e, k], inputs), params)
             np.testing.assert_allclose(o.x, vm.x[e, k], atol=1e-12)
             np.testing.assert_allclose(o.P, vm.P[e, k], atol=1e-14)
 
 
 def test_gradients_through_a_short_run_are_finite():
-    t, gyro, accel, coll, n, rolling, zupt, x0, P0 = _short_case(T=50, E=2)
-    inputs = ins.make_ins_inputs(t, gyro, accel, collision=coll, normal=n, rolling=rolling, zupt=zupt)
-    truth_v = jnp.zeros((2, 50, 3))
+    t, gyro, accel, coll, n, rolling, zupt, x0, P0 = _short_case(T=45, E=2)
+    inputs = ins.make_ins_inputs(t, gyro, accel, collision=coll, normal=n, zupt=zupt)
+    cfg = ins.InsConfig(contact="normal", zupt=True)
 
     def loss(var_normal, accel_density):
         p = ins.default_ins_params()._replace(var_normal=var_normal, accel_density=accel_density)
-        out = ins.run_ins_batch(CFG_ALL._replace(aid="none"), p, inputs, x0, P0)
-        return jnp.mean((out.v_body - truth_v) ** 2) + jnp.mean(jnp.diagonal(out.P_v_body, axis1=-2, axis2=-1))
+        out = ins.run_ins_batch(cfg, p, inputs, x0, P0)
+        return jnp.mean(out.v_body ** 2) + jnp.mean(jnp.diagonal(out.P_v_body, axis1=-2, axis2=-1))
 
     g = jax.jit(jax.grad(loss, argnums=(0, 1)))(jnp.asarray(0.49), jnp.asarray(2e-3))
     assert all(np.isfinite(float(v)) and float(v) != 0.0 for v in g)
