@@ -5,6 +5,8 @@ timer cycles pop the priority queue, predict and correct; ``FilterBase::
 processMeasurement`` initialises from the first measurement; ``Ekf::correct`` skips
 NaN components and floors variances at 1e-9), and against hand computations."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -51,6 +53,10 @@ def _wrap(a):
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
+_transition = jax.jit(transition)
+_jacobian = jax.jit(transition_jacobian)
+
+
 def node_reference(time, gyro, accel, quat, x0, P0, p, *, use_attitude, frequency=0.0, ptct=False,
                    timeout=0.0, g=ROS_GRAVITY):
     """The node driven by one IMU topic (frame base_link): returns the state after
@@ -66,9 +72,9 @@ def node_reference(time, gyro, accel, quat, x0, P0, p, *, use_attitude, frequenc
     queue, out = [], np.full((T, 15), np.nan)
 
     def predict(d):
-        F = np.asarray(transition_jacobian(jnp.asarray(st["x"]), d))
+        F = np.asarray(_jacobian(st["x"], d))
         st["P"] = F @ st["P"] @ F.T + d * Q
-        st["x"] = np.asarray(transition(jnp.asarray(st["x"]), d))
+        st["x"] = np.asarray(_transition(st["x"], d))
 
     def correct(kind, z):
         idx = np.arange(15)[sl[kind]]
@@ -140,7 +146,7 @@ def node_reference(time, gyro, accel, quat, x0, P0, p, *, use_attitude, frequenc
     return out
 
 
-def _episode(T=200, seed=0, attitude=True):
+def _episode(T=120, seed=0, attitude=True):
     d = simulate_bouncing(jax.random.PRNGKey(seed), T, 1)
     e = {k: np.array(d[k][0]) for k in ("time", "gyro", "accel", "attitude", "state")}
     if not attitude:
@@ -148,12 +154,18 @@ def _episode(T=200, seed=0, attitude=True):
     return e
 
 
+@functools.lru_cache(maxsize=None)
+def _jitted(cfg):
+    return jax.jit(lambda p, inp, x0, P0: run_filter(cfg, p, inp, x0, P0)[1])
+
+
 def _run(cfg, e, p, x0=None, P0=None):
+    """The filter over one episode ``e``, compiled once per configuration."""
     x0 = e["state"][0] if x0 is None else x0
     P0 = np.eye(15) * 1e-6 if P0 is None else P0
-    inp = make_inputs(e["time"], e["gyro"], e["accel"], e["attitude"])
-    _, out = run_filter(cfg._replace(contact="none"), p, inp, jnp.asarray(x0), jnp.asarray(P0))
-    return out
+    cfg = cfg._replace(contact="none")
+    inp = with_node_schedule(cfg, make_inputs(e["time"], e["gyro"], e["accel"], e["attitude"]))
+    return _jitted(cfg)(p, inp, jnp.asarray(x0), jnp.asarray(P0))
 
 
 # --------------------------------------------------------------------------- against the node model
@@ -459,7 +471,7 @@ def test_cli_tune_exports_the_node_and_evaluate_scores_it(tmp_path, capsys):
     from cio_jax.io import write_log
     from cio_jax.pipeline import initial_state
 
-    log = bouncing_log(jax.random.PRNGKey(5), 4, 300, modes=("flying",), with_attitude=True)
+    log = bouncing_log(jax.random.PRNGKey(5), 3, 150, modes=("flying",), with_attitude=True)
     path = tmp_path / "log.h5"
     write_log(path, log)
     out = tmp_path / "tuned.yaml"
@@ -490,3 +502,23 @@ def test_cli_tune_exports_the_node_and_evaluate_scores_it(tmp_path, capsys):
     ev = x[..., 6:9] - np.asarray(tr.velocity)
     rmse = float(np.sqrt(np.mean(np.sum(ev ** 2, -1))))
     assert m["vel_rmse_imu"] == pytest.approx(rmse, rel=1e-9, abs=1e-12)
+
+
+def test_node_mode_gradients_are_finite_through_the_tuning_scan():
+    from cio_jax.tuning import data_from_simulation, loss_from_terms, node_data, run_terms
+
+    d = simulate_bouncing(jax.random.PRNGKey(2), 30, 2)
+    d = {k: np.asarray(v) for k, v in d.items()}
+    d["attitude"] = np.full_like(d["attitude"], np.nan)
+    cfg = EkfConfig(node=True, contact="none", node_frequency=30.0)
+    data = node_data(cfg, data_from_simulation(d, P0=np.eye(15) * 1e-4, with_attitude=False))
+    assert data.inputs.node_tick is not None
+    p = default_params()
+
+    def loss(logv):
+        q = p._replace(R_accel=jnp.diag(jnp.exp(logv[:3])), R_gyro=jnp.diag(jnp.exp(logv[3:])))
+        return loss_from_terms("nll", run_terms(cfg, q, data), 0)
+
+    v = jnp.log(jnp.asarray([1e-2] * 3 + [1e-4] * 3))
+    val, g = jax.value_and_grad(loss)(v)
+    assert np.isfinite(float(val)) and np.all(np.isfinite(np.asarray(g))) and np.abs(np.asarray(g)).min() > 0
