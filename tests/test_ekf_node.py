@@ -394,7 +394,7 @@ def test_node_mode_config_errors_name_the_field():
 
 # --------------------------------------------------------------------------- the YAML export
 
-_NODE_KEYS = ("frequency", "sensor_timeout", "predict_to_current_time", "two_d_mode", "gravitational_acceleration",
+_NODE_KEYS = ("imu0", "frequency", "sensor_timeout", "predict_to_current_time", "two_d_mode", "gravitational_acceleration",
               "imu0_config", "imu0_remove_gravitational_acceleration", "imu0_relative", "imu0_differential",
               "dynamic_process_noise_covariance", "use_control", "smooth_lagged_data", "process_noise_covariance",
               "initial_estimate_covariance", "initial_state")

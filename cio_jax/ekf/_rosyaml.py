@@ -145,7 +145,8 @@ def ros_export(params: EkfParams, P0=None, *, config: EkfConfig | None = None, n
     if x0 is None:
         warnings.append("initial_state not written: the tuned filter started each episode at its own state; the "
                         "node starts at initial_state (default zeros): set it, or use set_pose, before comparing")
-    notes.append("the IMU's frame_id must be base_link (identity transform), as tuned")
+    notes.append("the IMU's frame_id must be base_link (identity transform), as tuned; imu0 is its topic "
+                 "(imu/data here: rename to your driver's)")
     if layout == "ros2":
         ind, top = "    ", [f"{node}:", "  ros__parameters:"]
     else:
@@ -155,6 +156,7 @@ def ros_export(params: EkfParams, P0=None, *, config: EkfConfig | None = None, n
     lines += [f"# WARNING: {w}" for w in warnings] + [f"# note: {n}" for n in notes]
     lines += top
     imu_cfg = ["false"] * 3 + [_b(use_attitude)] * 3 + ["false"] * 3 + ["true"] * 6
+    lines.append(f"{ind}imu0: imu/data")
     settings = {"frequency": freq, "sensor_timeout": timeout, "predict_to_current_time": ptct, "two_d_mode": False,
                 "gravitational_acceleration": grav, "imu0_config": [v == "true" for v in imu_cfg],
                 "imu0_remove_gravitational_acceleration": True, "imu0_relative": False, "imu0_differential": False,
