@@ -831,8 +831,8 @@ CASES2 = [
 
 
 @pytest.mark.parametrize("kind,argv,fragment", CASES2, ids=[f"{k}-{a[0]}-{i}" for i, (k, a, _) in enumerate(CASES2)])
-def test_fresh_bad_input(corpus2, capsys, kind, argv, fragment):
-    test_bad_input(corpus2, capsys, kind, argv, fragment)
+def test_fresh_bad_input(corpus2, capsys, monkeypatch, kind, argv, fragment):
+    test_bad_input(corpus2, capsys, monkeypatch, kind, argv, fragment)
 
 
 def test_fresh_corpus_covers_every_subcommand():
