@@ -108,11 +108,21 @@ def traced_names(params: list[dict[str, Any]]) -> tuple[str, ...]:
 _EKF_RUNNER = {}
 
 
+#: the sweep's velocity estimator (``ekf.estimator``) and the INS's start (``ekf.start``) by default
+DEFAULT_VEL_ESTIMATOR = "ins"
+DEFAULT_INS_START = "align"
+
+
 def _ekf_rmse(p: dict[str, Any], tgrid, truth, accel, gyro, in_event, normal_hat, n: int, imu_cache: dict,
-              sensor_key) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per-episode sum |v^ - v|^2 for the CIO EKF (events from the detector, the
-    ``after`` rule of ``pipeline.events_from_truth``) and the IMU-only EKF (cached per
-    sensor/EKF parameters: it does not see the detector), and the sample counts."""
+              sensor_key, mode=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-episode sum |v^ - v|^2 (body frame) for CIO (events from the detector, the
+    ``after`` rule of ``pipeline.events_from_truth``) and the same estimator on the IMU
+    alone (cached per sensor/estimator parameters: it does not see the detector), and
+    the sample counts.  ``ekf.estimator`` "ins" (default): the strapdown INS of
+    ``cio evaluate`` (``_ins_rmse``); "ekf": robot_localization's 15 states with the
+    ``ekf.contact`` update, from the truth at the first sample, no attitude input."""
+    if p.get("ekf.estimator", DEFAULT_VEL_ESTIMATOR) == "ins":
+        return _ins_rmse(p, tgrid, truth, accel, gyro, in_event, normal_hat, n, imu_cache, sensor_key, mode)
     import jax
 
     from cio_jax.ekf import EkfConfig, default_params, imu_only, make_inputs, run_batch
@@ -122,7 +132,8 @@ def _ekf_rmse(p: dict[str, Any], tgrid, truth, accel, gyro, in_event, normal_hat
         _EKF_RUNNER["run"] = jax.jit(run_batch, static_argnums=0)
     run = _EKF_RUNNER["run"]
     E, T = in_event.shape
-    kw = {k.split(".", 1)[1]: float(v) for k, v in p.items() if k.startswith("ekf.") and k != "ekf.contact"}
+    kw = {k.split(".", 1)[1]: float(v) for k, v in p.items()
+          if k.startswith("ekf.") and k not in ("ekf.contact", "ekf.estimator", "ekf.start")}
     params = default_params(**kw)
     cfg = EkfConfig(contact=p.get("ekf.contact", "parallel"), use_attitude=False)
     time_ = np.broadcast_to(np.asarray(tgrid)[None, :], (E, T))
@@ -137,9 +148,65 @@ def _ekf_rmse(p: dict[str, Any], tgrid, truth, accel, gyro, in_event, normal_hat
 
     coll, nrm = events_from_truth(in_event, normal_hat, "after")
     cio = sq(run(cfg, params, make_inputs(time_, gyro, accel, None, coll, nrm), x0, P0))
-    key = (sensor_key, tuple(sorted(kw.items())))
+    key = ("ekf", sensor_key, tuple(sorted(kw.items())))
     if key not in imu_cache:
         imu_cache[key] = sq(run(imu_only(cfg), params, make_inputs(time_, gyro, accel), x0, P0))
+    return cio, imu_cache[key], np.full(n, float(T))
+
+
+def _ins_rmse(p, tgrid, truth, accel, gyro, in_event, normal_hat, n, imu_cache, sensor_key, mode):
+    """``_ekf_rmse`` for the strapdown INS: the configuration of ``cio evaluate``'s
+    default (1-D normal update with ``ekf.normal_std``, the ground constraint while
+    ``mode`` = 1, no attitude aid), its noise from the point's IMU (the default
+    ``SensorParams`` with the point's ``sensors.*`` densities and random walks), started
+    from the start-up alignment (``ekf.start`` "align", default: zero-velocity updates
+    in the pre-mission rest) or from the truth at the first sample ("truth")."""
+    from types import SimpleNamespace
+
+    import jax
+
+    from cio_jax.ekf import _ins as ins
+    from cio_jax.ekf._align import align
+    from cio_jax.pipeline import events_from_truth
+    from cio_jax.pipeline.evaluate_ins import truth_start
+    from cio_jax.sensors.models import SensorParams
+
+    if "ins" not in _EKF_RUNNER:
+        _EKF_RUNNER["ins"] = jax.jit(ins.run_ins_batch, static_argnums=0)
+    run = _EKF_RUNNER["ins"]
+    E, T = in_event.shape
+    pad = lambda x: np.concatenate([x, np.repeat(x[:1], E - n, axis=0)]) if n < E else x  # noqa: E731
+    sp = SensorParams.default()
+    imu_kw = {k: float(v) for k, v in sensor_key if k.split(".", 1)[1] in
+              ("accel_density", "gyro_density", "accel_bias_rw", "gyro_bias_rw")}
+    sp = sp._replace(**{k.split(".", 1)[1]: v for k, v in imu_kw.items()})
+    kw = {} if "ekf.normal_std" not in p else {"normal_std": float(p["ekf.normal_std"])}
+    params = ins.default_ins_params(np.float64, sp, **kw)
+    start = p.get("ekf.start", DEFAULT_INS_START)
+    time_ = np.broadcast_to(np.asarray(tgrid)[None, :], (E, T))
+    vel = pad(truth["velocity"])
+    if start == "align":
+        al = align(time_, np.asarray(accel), np.asarray(gyro), accel_density=float(sp.accel_density),
+                   gyro_density=float(sp.gyro_density))
+        x0, P0, zupt = al.x0, al.P0, al.rest
+    else:
+        tr = SimpleNamespace(**{k: pad(truth[k]) for k in ("position", "velocity", "quat")})
+        x0, P0 = truth_start(SimpleNamespace(truth=tr))
+        zupt = np.zeros((E, T), bool)
+    rolling = np.zeros((E, T), bool) if mode is None else np.asarray(mode) == 1
+    cfg = ins.InsConfig(contact="normal", ground=True, zupt=True)
+    coll, nrm = events_from_truth(in_event, normal_hat, "after")
+    inputs = ins.make_ins_inputs(time_, gyro, accel, collision=coll, normal=nrm, rolling=rolling, zupt=zupt,
+                                 dtype=np.float64)
+
+    def sq(out):
+        e = np.asarray(out.v_body) - vel
+        return np.sum(e * e, axis=(1, 2))[:n]
+
+    cio = sq(run(cfg, params, inputs, x0, P0))
+    key = ("ins", start, sensor_key, tuple(sorted(kw.items())))
+    if key not in imu_cache:
+        imu_cache[key] = sq(run(ins.ins_imu_only(cfg), params, inputs, x0, P0))
     return cio, imu_cache[key], np.full(n, float(T))
 
 
@@ -397,7 +464,8 @@ def run_unit(spec: SweepSpec, unit: Unit, episodes_dir=None) -> dict[str, Any]:
                         skey_s = tuple(sorted((k, v) for k, v in pp.items() if k.startswith("sensors.")))
                         qi_ = q if res[5].shape[0] > 1 else 0
                         cnt["vel_sq_cio"], cnt["vel_sq_imu"], cnt["n_vel"] = _ekf_rmse(
-                            pp, tgrid, truth, res[5][qi_], res[6][qi_], ine[q], res[4][q], n, imu_cache, skey_s)
+                            pp, tgrid, truth, res[5][qi_], res[6][qi_], ine[q], res[4][q], n, imu_cache, skey_s,
+                            mode=pad(np.asarray(sig.mode)))
                     for qi, (_, num, den, _) in enumerate(QUANTITIES):
                         a = cnt.get(num, np.zeros(n))
                         d = cnt.get(den, np.zeros(n))

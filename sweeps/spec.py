@@ -111,11 +111,16 @@ PARAMETERS: dict[str, Param] = {
     "detector.w_wheel": Param("detector", "float", True, "weight w_we [1/m^2]", lo=0.0),
     "detector.wheel_weight_scale": Param("detector", "float", True, "factor on the default w_we", lo=0.0),
     "detector.terms": Param("detector", "list", False, "terms of W", choices=("force", "moment", "wheel")),
-    # EKF (robot_localization's 15 states + the CIO update), fed with the detector's events
-    "ekf.contact": Param("ekf", "str", False, "CIO pseudo-measurement", choices=("parallel", "normal")),
-    "ekf.gyro_std": Param("ekf", "float", True, "gyro measurement sigma [rad/s]", lo=0.0),
-    "ekf.accel_std": Param("ekf", "float", True, "accelerometer measurement sigma [m/s^2]", lo=0.0),
-    "ekf.contact_std": Param("ekf", "float", True, "parallel-update sigma [m/s]", lo=0.0),
+    # the velocity estimator of the vel_rmse metrics, fed with the detector's events: the
+    # strapdown INS (default) or the EKF (robot_localization's 15 states + the CIO update)
+    "ekf.estimator": Param("ekf", "str", False, "velocity estimator (ins: strapdown INS; ekf: 15-state EKF)",
+                           choices=("ins", "ekf")),
+    "ekf.start": Param("ekf", "str", False, "INS start (align: start-up alignment; truth)",
+                       choices=("align", "truth")),
+    "ekf.contact": Param("ekf", "str", False, "EKF only: CIO pseudo-measurement", choices=("parallel", "normal")),
+    "ekf.gyro_std": Param("ekf", "float", True, "EKF only: gyro measurement sigma [rad/s]", lo=0.0),
+    "ekf.accel_std": Param("ekf", "float", True, "EKF only: accelerometer measurement sigma [m/s^2]", lo=0.0),
+    "ekf.contact_std": Param("ekf", "float", True, "EKF only: parallel-update sigma [m/s]", lo=0.0),
     "ekf.normal_std": Param("ekf", "float", True, "sigma_n of the normal update [m/s]", lo=0.0),
 }
 
@@ -384,7 +389,23 @@ def spec_from_dict(d: dict[str, Any], source: str = "<dict>") -> SweepSpec:
         sp = {k.split(".", 1)[1]: v for k, v in p.items() if k.startswith("scenario.")}
         if sp:
             _check_scenario({**scen, **sp}, "axes")
+        _check_estimator({**fixed, **p}, fixed)
     return spec
+
+
+_EKF_ONLY = ("ekf.contact", "ekf.gyro_std", "ekf.accel_std", "ekf.contact_std")
+
+
+def _check_estimator(p: dict[str, Any], fixed: dict[str, Any]) -> None:
+    """Options of one velocity estimator given with the other: one error naming the key."""
+    est = p.get("ekf.estimator", "ins")
+    bad = [k for k in _EKF_ONLY if k in p] if est == "ins" else ["ekf.start"] if "ekf.start" in p else []
+    if bad:
+        k = bad[0]
+        where = "fixed" if k in fixed else "axes"
+        other = "ekf" if est == "ins" else "ins"
+        raise SpecError(f"{where}.{k}: applies to ekf.estimator = \"{other}\" only (this point's estimator is "
+                        f"\"{est}\"; the default is \"ins\", the strapdown INS)")
 
 
 def _axis(key: str, name: str, v: Any, design: str) -> Axis:

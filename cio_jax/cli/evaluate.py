@@ -1,29 +1,38 @@
-"""``cio evaluate``: score the CIO EKF against the IMU-only baseline on a log.
+"""``cio evaluate``: score CIO against the IMU-only baseline on a log.
 
-    cio evaluate LOG.h5 [--events auto|truth|detector|none] [--contact normal|parallel]
-                 [--motion rigid|ros] [--attitude auto|on|off] [--bias] [--wheel]
-                 [--ground on|off] [--when after|end|onset] [--delay S] [--episodes N]
-                 [--json] [--plot DIR]
+    cio evaluate LOG.h5 [--estimator ins|ekf] [--start align|truth]
+                 [--events auto|truth|detector|none] [--when after|end|onset] [--delay S]
+                 [--ground on|off] [--wheel] [--normal-std MS] [--accel-limit A] [--gyro-limit W]
+                 INS only: [--aid none|tilt|tilt+heading] [--aid-rate HZ]
+                 EKF only: [--contact normal|parallel] [--motion rigid|ros] [--attitude auto|on|off]
+                           [--bias] [--params tuned.json]
+                 [--episodes N] [--json] [--plot DIR]
+
+The estimator (``--estimator``): ``ins`` (default) is the strapdown error-state INS
+(the IMU as the input; collision, ground and wheel updates; biases estimated);
+``ekf`` is the robot_localization-family rigid-body filter (``--motion ros`` for
+robot_localization's model; the model ``cio tune`` tunes and exports).  The start
+(``--start``): ``align`` (the INS's default: the start-up alignment from the IMU
+alone, no truth used) or ``truth`` (the truth, or the reference, at the first sample:
+a study protocol; the EKF's default).  With the aligned start on a log with truth,
+the truth-start figures are reported beside (JSON: ``truth_start``).
 
 Scores against truth (position, velocity, quat) or, on a logged flight without
 truth, against the log's reference trajectory (``/reference``: motion capture or
 the flight stack's own estimate, imported through the mapping), labelled "vs
-reference (source)"; the initial state is the truth (or the reference) at the
-first sample.  Collision updates come from ``--events``: ``truth``
+reference (source)".  Collision updates come from ``--events``: ``truth``
 (/truth/in_collision and /truth/normal), ``detector`` (the project's observers +
 detector (8) on the log), ``none`` (no collision updates: CIO equals IMU-only), or
 ``auto`` (default: the detector when the log has what it needs, else truth when
 the log has collision truth, else none).  ``--when`` picks the update samples (default
-``after``: each sample following an in-contact sample).  The filter (issue 10):
-rigid-body kinematics (``--motion ros`` for robot_localization's model), the 1-D
-normal update with the measured σ_n (``--contact parallel``: the paper's 3-D
-update), the AHRS attitude when the log has one, the rolling ground-contact
-constraint; ``--bias`` adds accelerometer/gyro bias states, ``--wheel`` wheel
-odometry in rolling mode (CIO only: the IMU-only baseline never gets it).  Prints velocity RMSE
-(overall, per mode, within 1 s after collision updates, over the last 10 %),
-drift rate and NEES/NIS against 95 % chi-square bounds for CIO and IMU-only;
-``--plot DIR`` writes figures like the paper's Fig. 10, 11 and 14 plus drift and
-NEES.  Runs in float64 unless ``--float32``.  See docs/ekf.md.
+``after``: each sample following an in-contact sample).  Both estimators use the 1-D
+normal update with the measured σ_n and the rolling ground-contact constraint;
+``--wheel`` adds wheel odometry in rolling mode (CIO only: the IMU-only baseline never
+gets it).  Prints velocity RMSE (overall, per mode, within 1 s after collision
+updates, over the last 10 %), drift rate and NEES/NIS against 95 % chi-square
+bounds for CIO and IMU-only; ``--plot DIR`` writes figures like the paper's Fig. 10,
+11 and 14 plus drift and NEES.  Runs in float64 unless ``--float32``.  See
+docs/ekf.md.
 """
 
 from __future__ import annotations
@@ -38,12 +47,21 @@ from cio_jax.errors import CLIError
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "evaluate",
-        help="CIO EKF vs IMU-only: velocity RMSE, drift, NEES/NIS (paper Fig. 10, 11, 14)",
+        help="CIO vs IMU-only (strapdown INS by default): velocity RMSE, drift, NEES/NIS (paper Fig. 10, 11, 14)",
         description=__doc__.split("\n")[0] + "  See docs/ekf.md.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("log", metavar="LOG.h5", type=input_file,
                    help="flight log (cio_jax.flightlog schema) with truth or a /reference trajectory")
+    p.add_argument("--estimator", choices=("ins", "ekf"), default="ins",
+                   help="ins: the strapdown error-state INS; ekf: the robot_localization-family rigid-body filter")
+    p.add_argument("--start", choices=("align", "truth"), default=None,
+                   help="initial state: align = the start-up alignment from the IMU alone (no truth; default of "
+                        "the INS), truth = the truth (or reference) at the first sample (default of the EKF)")
+    p.add_argument("--aid", choices=("none", "tilt", "tilt+heading"), default=None,
+                   help="INS only: fuse the log's AHRS attitude as a tilt (and heading) aid (default: none)")
+    p.add_argument("--aid-rate", type=positive_float, default=None, metavar="HZ",
+                   help="INS only: rate of the attitude aid [Hz] (default: 1)")
     p.add_argument("--events", choices=("auto", "truth", "detector", "none"), default="auto",
                    help="collision source: auto = the detector when the log has what it needs, else truth when "
                         "present, else none (no collision updates)")
@@ -52,20 +70,23 @@ def register(subparsers) -> None:
     p.add_argument("--delay", type=nonneg_float, default=0.0, metavar="S",
                    help="apply each collision update S seconds later (lets an unsaturated impact "
                         "spike pass through the acceleration state first; see docs/ekf.md)")
-    p.add_argument("--contact", choices=("normal", "parallel"), default="normal",
-                   help="normal: 1-D N^T v = 0 with the measured sigma_n; parallel: the paper's 3-D update "
+    p.add_argument("--contact", choices=("normal", "parallel"), default=None,
+                   help="EKF only (the INS has the normal update); default normal.  normal: 1-D N^T v = 0 with the measured sigma_n; parallel: the paper's 3-D update "
                         "(14, 15), overconfident")
-    p.add_argument("--motion", choices=("rigid", "ros"), default="rigid",
-                   help="rigid: v' = a - w x v (body-frame kinematics); ros: robot_localization's model (no w x v)")
-    p.add_argument("--bias", action="store_true", help="add accelerometer and gyro bias states (21-state filter)")
+    p.add_argument("--motion", choices=("rigid", "ros"), default=None,
+                   help="EKF only; default rigid.  rigid: v' = a - w x v (body-frame kinematics); ros: robot_localization's model (no w x v)")
+    p.add_argument("--bias", action="store_true", default=None,
+                   help="EKF only (the INS always estimates the biases): add accelerometer and gyro bias states "
+                        "(21-state filter)")
     p.add_argument("--wheel", action="store_true",
                    help="fuse wheel odometry r(gamma_y + omega) in rolling mode (gated by the detector)")
     p.add_argument("--ground", choices=("on", "off"), default="on",
                    help="rolling ground-contact constraint (no velocity along the axle or off the ground)")
     p.add_argument("--normal-std", type=positive_upto(1e3, "m/s"), default=None, metavar="MS",
                    help="sigma_n of the 1-D normal update [m/s] (default: the measured value, docs/ekf.md)")
-    p.add_argument("--attitude", choices=("auto", "on", "off"), default="auto",
-                   help="fuse /imu/attitude (auto: when the log has it)")
+    p.add_argument("--attitude", choices=("auto", "on", "off"), default=None,
+                   help="EKF only (the INS's AHRS option is --aid): fuse /imu/attitude (default auto: when the log "
+                        "has it)")
     p.add_argument("--accel-limit", type=positive_float, default=None, metavar="MS2",
                    help="accelerometer saturation: samples with |a_i| >= limit are skipped")
     p.add_argument("--gyro-limit", type=positive_float, default=None, metavar="RADS",
@@ -77,20 +98,40 @@ def register(subparsers) -> None:
     add_quiet(p)
     add_precision(p, what="both filters")
     p.add_argument("--params", metavar="tuned.json", type=input_file, default=None,
-                   help="filter parameters from `cio tune` (its provenance JSON); see docs/tuning.md")
+                   help="EKF only: filter parameters from `cio tune` (its provenance JSON, robot_localization's "
+                        "model); see docs/tuning.md")
     p.set_defaults(func=_run)
+
+
+#: options of one estimator only: (dest, flag, the estimator it belongs to, why not the other)
+_ONLY = (("motion", "--motion", "ekf", "the INS has no motion model choice: it integrates the IMU"),
+         ("bias", "--bias", "ekf", "the INS always estimates the accelerometer and gyro biases"),
+         ("attitude", "--attitude", "ekf", "the INS's AHRS option is --aid"),
+         ("params", "--params", "ekf", "cio tune tunes robot_localization's model, the EKF's"),
+         ("aid", "--aid", "ins", "the EKF's AHRS option is --attitude"),
+         ("aid_rate", "--aid-rate", "ins", "the EKF's AHRS option is --attitude"))
+
+
+def check_estimator_options(args) -> None:
+    """One line naming an option given with the estimator it does not apply to."""
+    for dest, flag, owner, why in _ONLY:
+        if getattr(args, dest) is not None and args.estimator != owner:
+            raise CLIError(f"{flag}: applies to --estimator {owner} only ({why}); drop it or add "
+                           f"--estimator {owner}")
+    if args.estimator == "ins" and args.contact == "parallel":
+        raise CLIError("--contact parallel: applies to --estimator ekf only (the INS has the 1-D normal update); "
+                       "drop it or add --estimator ekf")
 
 
 def _run(args) -> int:
     from cio_jax.cli._common import print_json
 
+    check_estimator_options(args)
     dtype = apply_precision(args)
     import jax
     import jax.numpy as jnp
     import numpy as np
 
-    from cio_jax.ekf import default_params
-    from cio_jax.ekf import run_batch
     from cio_jax.pipeline import evaluate_log, evaluation_config, plot_evaluation
 
     from cio_jax.cli._common import check_rotors, check_time, read_log_selected
@@ -104,7 +145,11 @@ def _run(args) -> int:
         check_delay(log, args.delay)
     except CioError as e:
         raise CLIError(str(e)) from None
-    score_target(log)   # what it scores against: a one-line error before anything compiles
+    target = score_target(log)   # what it scores against: a one-line error before anything compiles
+    start = args.start or ("align" if args.estimator == "ins" else "truth")
+    if start == "truth" and target.kind != "truth" and args.estimator == "ins":
+        raise CLIError("--start truth: the log has no truth (/truth/position, velocity, quat); the default "
+                       "--start align needs none")
     if args.vehicle:
         from cio_jax.cli._common import load_vehicle
 
@@ -115,23 +160,41 @@ def _run(args) -> int:
         check_rotors(log.vehicle(), log, "/@vehicle_toml")
     if args.attitude == "on" and log.attitude is None:
         raise CLIError("--attitude on: the log has no /imu/attitude")
+    if args.aid not in (None, "none") and log.attitude is None:
+        raise CLIError(f"--aid {args.aid}: the log has no /imu/attitude")
     if args.wheel and log.encoder_counts is None:
         raise CLIError("--wheel: the log has no /encoder/counts")
-    config = evaluation_config(log, contact=args.contact, motion=args.motion, attitude=args.attitude,
-                               bias=args.bias, wheel=args.wheel, ground=args.ground == "on")
+    limits = dict(accel_limit=np.inf if args.accel_limit is None else args.accel_limit,
+                  gyro_limit=np.inf if args.gyro_limit is None else args.gyro_limit)
     extra = {} if args.normal_std is None else {"normal_std": args.normal_std}
-    params = default_params(dtype, bias=args.bias,
-                            accel_limit=np.inf if args.accel_limit is None else args.accel_limit,
-                            gyro_limit=np.inf if args.gyro_limit is None else args.gyro_limit, **extra)
-    if args.params:
-        from cio_jax.tuning import load_params
-        params = load_params(args.params, base=params)[0]
-        params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a, params)
-    runner = jax.jit(run_batch, static_argnums=0)
-    with progress(1, "evaluate (compiles first)", args, unit="run") as bar:
-        res = evaluate_log(log, events=args.events, config=config, params=params, runner=runner,
-                           when=args.when, delay_s=args.delay)
-        bar.update(1)
+    if args.estimator == "ekf":
+        from cio_jax.ekf import default_params, run_batch
+
+        bias = bool(args.bias)
+        config = evaluation_config(log, contact=args.contact or "normal", motion=args.motion or "rigid",
+                                   attitude=args.attitude or "auto", bias=bias, wheel=args.wheel,
+                                   ground=args.ground == "on")
+        params = default_params(dtype, bias=bias, **limits, **extra)
+        if args.params:
+            from cio_jax.tuning import load_params
+            params = load_params(args.params, base=params)[0]
+            params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a, params)
+        runner = jax.jit(run_batch, static_argnums=0)
+        kw = {}
+    else:
+        from cio_jax.ekf import _ins as ins
+        from cio_jax.pipeline.evaluate_ins import DEFAULT_AID
+
+        config = ins.InsConfig(contact="normal", ground=args.ground == "on", wheel=args.wheel,
+                               aid=args.aid or DEFAULT_AID, zupt=True)
+        params = ins.default_ins_params(dtype, **limits, **extra)
+        runner = jax.jit(ins.run_ins_batch, static_argnums=0)
+        kw = {"aid_rate_hz": args.aid_rate}
+    both = start == "align" and target.kind == "truth"
+    with progress(2 if both else 1, "evaluate (compiles first)", args, unit="run") as bar:
+        res = evaluate_log(log, estimator=args.estimator, start=start, events=args.events, config=config,
+                           params=params, runner=runner, when=args.when, delay_s=args.delay, **kw)
+        bar.update(2 if both else 1)
     if args.plot:
         res["metrics"]["plots"] = plot_evaluation(res, args.plot)
     m = res["metrics"]
@@ -149,16 +212,33 @@ def _run(args) -> int:
         comps = ", ".join(m["reference_components"])
         print(f"scored against the reference: {m['reference_source']} (not ground truth), velocity in the "
               f"{m['reference_frame']} frame, components {comps}; {m['n_scored_samples']} samples with a reference")
-        print(f"initial state: {m['initial_state']}")
     vs = " vs reference" if ref else ""
-    print(f"filter: motion {m['motion']}, attitude {'fused' if m['attitude_fused'] else 'not fused'}, "
-          f"bias states {'on' if m['bias_states'] else 'off'}, ground constraint {'on' if m['ground_constraint'] else 'off'}, "
-          f"wheel odometry {'on (CIO only)' if m['wheel_odometry'] else 'off'}")
+    if m["estimator"] == "ins":
+        aid = m["attitude_aid"]
+        aid_s = "none" if aid == "none" else f"{aid} at {m['attitude_aid_rate_hz']:g} Hz"
+        print(f"estimator: strapdown INS (error-state EKF, IMU as the input, biases estimated), attitude aid "
+              f"{aid_s}, ground constraint {'on' if m['ground_constraint'] else 'off'}, "
+              f"wheel odometry {'on (CIO only)' if m['wheel_odometry'] else 'off'}")
+    else:
+        print(f"estimator: robot_localization-family EKF, motion {m['motion']}, attitude "
+              f"{'fused' if m['attitude_fused'] else 'not fused'}, bias states {'on' if m['bias_states'] else 'off'}, "
+              f"ground constraint {'on' if m['ground_constraint'] else 'off'}, "
+              f"wheel odometry {'on (CIO only)' if m['wheel_odometry'] else 'off'}")
+    print(f"start: {m['initial_state']}")
+    note = (m.get("alignment") or {}).get("message") or m.get("alignment_message")
+    if note:
+        print(note)
+    ts = m.get("truth_start")
     w = 40
-    print(f"{'':{w}s}{'CIO':>10s}{'IMU only':>10s}")
+    if ts is not None:
+        print(f"{'':{w}s}{'aligned start (default)':>20s}{'truth start (study)':>21s}")
+        print(f"{'':{w}s}{'CIO':>10s}{'IMU only':>10s} {'CIO':>10s}{'IMU only':>10s}")
+    else:
+        print(f"{'':{w}s}{'CIO':>10s}{'IMU only':>10s}")
     rows = [(f"velocity RMSE{vs} [m/s]", "vel_rmse"), ("  within 1 s after collisions", "vel_rmse_after_collision"),
             ("  last 10 % of the run", "vel_rmse_final"), (f"drift rate{vs} [m/s per s]", "vel_drift_rate"),
-            ("velocity NEES (mean, 3 dof)", "vel_nees_mean"), ("  fraction inside 95 % bounds", "vel_nees_inside")]
+            ("velocity NEES (mean, 3 dof)", "vel_nees_mean"), ("  fraction inside 95 % bounds", "vel_nees_inside"),
+            ("tilt error RMS [deg]", "tilt_rms_deg")]
     reasons = {"vel_rmse_after_collision": "no collision updates"}
     footnotes: list[str] = []
 
@@ -173,19 +253,26 @@ def _run(args) -> int:
             return f"n/a [{footnotes.index(note) + 1}]"
         return text
 
+    def beside(get, why):
+        if ts is None:
+            return ""
+        return f" {cell(get(ts, 'cio'), why):>10s}{cell(get(ts, 'imu'), why):>10s}"
+
     for label, key in rows:
         if f"{key}_cio" not in m:
             continue
         a, b = m.get(f"{key}_cio"), m.get(f"{key}_imu")
         why = reasons.get(key, "undefined")
-        print(f"{label:{w}s}{cell(a, why):>10s}{cell(b, why):>10s}")
+        print(f"{label:{w}s}{cell(a, why):>10s}{cell(b, why):>10s}"
+              + beside(lambda d, t, k=key: d.get(f"{k}_{t}"), why))
     wheelless = bool(log.vehicle_toml) and not log.vehicle().has_wheels   # /mode 1 = on the ground
     for mode in ("flying", "rolling"):
         if mode in m:
             mm = m[mode]
             name = "on the ground" if mode == "rolling" and wheelless else mode
             print(f"{name + ' velocity RMSE' + vs:{w}s}{cell(mm['vel_rmse_cio'], 'no samples'):>10s}"
-                  f"{cell(mm['vel_rmse_imu'], 'no samples'):>10s}")
+                  f"{cell(mm['vel_rmse_imu'], 'no samples'):>10s}"
+                  + beside(lambda d, t, md=mode: d.get(md, {}).get(f"vel_rmse_{t}"), "no samples"))
     for i, note in enumerate(footnotes, 1):
         print(f"  [{i}] n/a ({note})")
     if ref:

@@ -18,10 +18,13 @@ from cio_jax.pipeline.detect import (
     run_estimators,
 )
 from cio_jax.pipeline.evaluate import (
+    ESTIMATORS,
     EVENT_SOURCES,
+    STARTS,
     delay_events,
     detector_events,
     evaluate,
+    evaluate_ekf_log,
     evaluate_log,
     evaluation_config,
     events_from_truth,
@@ -38,5 +41,5 @@ __all__ = [
     "to_json", "to_jsonable", "EstimatorOutputs", "EstimatorSettings", "EstimatorState",
     "default_settings", "delay_events", "detector_events", "evaluate_log", "evaluation_config", "events_from_truth",
     "initial_state", "log_events", "make_estimator", "metrics_json", "plot_evaluation",
-    "run_estimators", "evaluate_ins_log", "truth_start",
+    "run_estimators", "evaluate_ins_log", "truth_start", "evaluate_ekf_log", "ESTIMATORS", "STARTS",
 ]

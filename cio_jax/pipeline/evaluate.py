@@ -36,6 +36,9 @@ from cio_jax.errors import CioError, SchemaError
 from cio_jax.metrics import average_nis, chi2_bounds, fraction_inside, nees, rmse
 
 EVENT_SOURCES = ("auto", "truth", "detector", "none")
+#: the estimators of ``evaluate_log`` (the first is the default) and the starts
+ESTIMATORS = ("ins", "ekf")
+STARTS = ("align", "truth")
 
 
 # --------------------------------------------------------------------------- events
@@ -429,19 +432,25 @@ def check_delay(log, delay_s: float) -> int:
     return n
 
 
-def evaluate_log(log, *, events: str = "auto", config: EkfConfig | None = None,
-                 params: EkfParams | None = None, runner=None, after_s: float = 1.0,
-                 when: str = "after", delay_s: float = 0.0, dtype=None, event_data=None) -> dict[str, Any]:
-    """Run CIO and the IMU-only baseline on every episode of a FlightLog and score them
+def evaluate_ekf_log(log, *, events: str = "auto", config: EkfConfig | None = None,
+                     params: EkfParams | None = None, runner=None, after_s: float = 1.0,
+                     when: str = "after", delay_s: float = 0.0, dtype=None, event_data=None,
+                     start: str = "truth") -> dict[str, Any]:
+    """The robot_localization-family filter (``estimator="ekf"`` of ``evaluate_log``):
+    run CIO and the IMU-only baseline on every episode of a FlightLog and score them
     against its truth (position, velocity, quat), or, without truth, against its
     ``/reference`` velocity (``score_target``; metrics ``scored_against`` and
     ``reference_source`` say which).
 
     ``runner(config, params, inputs, x0, P0) -> EkfOutputs`` defaults to
-    ``run_batch``; entry points pass a jitted one.  The initial state is the
-    truth (or the reference) at the first sample (``initial_state``).  ``config``
-    defaults to ``evaluation_config(log)``; ``event_data`` reuses ``log_events(...,
+    ``run_batch``; entry points pass a jitted one.  ``start`` "truth" (default): the
+    truth (or the reference) at the first sample (``initial_state``); "align": the
+    IMU-only start-up alignment (``cio_jax.ekf.align_log`` through
+    ``ekf_initial_state``; no truth used).  ``config`` defaults to
+    ``evaluation_config(log)``; ``event_data`` reuses ``log_events(...,
     return_in_event=True)`` across calls (the detector is the slow part)."""
+    if start not in STARTS:
+        raise CioError(f"start: expected one of {STARTS}, got {start!r}")
     target = score_target(log)
     n_delay = check_delay(log, delay_s)
     config = config or evaluation_config(log)
@@ -466,8 +475,20 @@ def evaluate_log(log, *, events: str = "auto", config: EkfConfig | None = None,
     rolling = (np.asarray(log.mode) == 1) if config.ground else None
     inputs = make_inputs(log.time, log.gyro, log.accel, attitude, collision, normal, dtype=dtype, wheel=wheel,
                          rolling=rolling)
-    x0, P0 = initial_state(target.position0, target.quat0, target.velocity0, log.gyro[:, 0],
-                           log.accel[:, 0], dtype=dtype, bias=config.bias)
+    align_msg = ""
+    if start == "align":
+        from cio_jax.ekf._align import align_log, ekf_initial_state
+
+        al = align_log(log)
+        x0, P0 = ekf_initial_state(al, log.gyro[:, 0], log.accel[:, 0], bias=config.bias)
+        x0, P0 = jnp.asarray(x0, dtype), jnp.asarray(P0, dtype)
+        align_msg = al.message
+        x0_note = "the start-up alignment (IMU only; yaw " + (
+            "from the AHRS)" if al.heading == "ahrs" else "0: no heading reference)")
+    else:
+        x0, P0 = initial_state(target.position0, target.quat0, target.velocity0, log.gyro[:, 0],
+                               log.accel[:, 0], dtype=dtype, bias=config.bias)
+        x0_note = target.x0_note
     out_cio = runner(config, params, inputs, x0, P0)
     # the baseline: the same filter without contact updates (and without wheels
     # or the ground constraint: the paper's IMU-only comparison)
@@ -481,7 +502,11 @@ def evaluate_log(log, *, events: str = "auto", config: EkfConfig | None = None,
     m["events"] = used
     m["events_reason"] = reason
     m["scored_against"] = target.label
-    m["initial_state"] = target.x0_note
+    m["estimator"] = "ekf"
+    m["start"] = start
+    m["initial_state"] = x0_note
+    if start == "align":
+        m["alignment_message"] = align_msg
     if target.kind == "reference":
         m["reference_source"] = log.reference.describe()
         m["reference_frame"] = target.frame
@@ -496,6 +521,178 @@ def evaluate_log(log, *, events: str = "auto", config: EkfConfig | None = None,
     m["float"] = str(np.dtype(out_cio.x.dtype))
     if config.wheel:
         m["n_wheel_updates_cio"] = int(np.asarray(out_cio.wheel.accepted).sum())
+    return res
+
+
+#: the figures of the truth-start run reported beside the aligned start (``metrics["truth_start"]``)
+_BESIDE_PREFIXES = ("vel_rmse", "vel_nees", "vel_drift", "vel_world", "tilt_rms", "heading_rms", "ok_fraction")
+
+
+def _has_truth(log) -> bool:
+    tr = log.truth
+    return tr is not None and all(getattr(tr, k) is not None for k in ("position", "velocity", "quat"))
+
+
+def _evaluate_ins_reference(log, target: ScoreTarget, *, event_data, aid, aid_rate_hz, config, params, runner,
+                            after_s, dtype, sensor_params) -> dict[str, Any]:
+    """The INS from the start-up alignment on a log without truth, scored against its
+    ``/reference`` (``score_target``): the same runs as ``evaluate_ins_log``'s aligned
+    start (its input assembly), the estimate put in the reference's frame (world:
+    the INS's world velocity; body: Rᵀv)."""
+    from cio_jax.ekf import _ins as ins
+    from cio_jax.ekf._align import align_log
+    from cio_jax.pipeline.evaluate_ins import _for_score
+
+    dtype = dtype or jnp.zeros(()).dtype
+    params = params or ins.default_ins_params(dtype, sensor_params)
+    config = config or ins.InsConfig(contact="normal", ground=True, aid=aid, zupt=True)
+    runner = runner or ins.run_ins_batch
+    collision, normal, used, in_event = event_data
+    al = align_log(log, sensor_params=sensor_params)
+    att = ins.decimate_aid(log.valid_data("attitude"), log.time, aid_rate_hz) if config.aid != "none" else None
+    wheel = None
+    if config.wheel:
+        from cio_jax.ekf import wheel_speed
+        from cio_jax.model import default as default_vehicle
+
+        vp = (log.vehicle() if log.vehicle_toml else default_vehicle()).params()
+        wheel = wheel_speed(log, float(vp.wheel_radius), reject=in_event)
+    inputs = ins.make_ins_inputs(log.time, log.gyro, log.accel, attitude=att, collision=collision, normal=normal,
+                                 wheel=wheel, rolling=np.asarray(log.mode) == 1, zupt=al.rest, dtype=dtype)
+    x0, P0 = jnp.asarray(al.x0, dtype), jnp.asarray(al.P0, dtype)
+    outs = [runner(c, params, inputs, x0, P0) for c in (config, ins.ins_imu_only(config))]
+    scored = []
+    for out in outs:
+        s = _for_score(out)
+        if target.frame == "world":
+            s.x[..., 6:9] = np.asarray(out.x)[..., ins.XV]
+        scored.append(s)
+    res = score(scored[0], scored[1], log.time, target.velocity, collision, mode=log.mode, after_s=after_s,
+                valid=target.valid)
+    m = res["metrics"]
+    m.update(events=used, estimator="ins", start="align", attitude_aid=config.aid,
+             attitude_aid_rate_hz=float(aid_rate_hz) if config.aid != "none" else None,
+             ground_constraint=config.ground, wheel_odometry=config.wheel,
+             float=str(np.dtype(np.asarray(outs[0].x).dtype)))
+    dt = float(np.median(np.diff(np.asarray(log.time), axis=-1)))
+    m["alignment"] = {"at_rest": [bool(b) for b in al.at_rest],
+                      "rest_s": [float(max(0, b - a) * dt) for a, b in zip(al.rest_start, al.rest_end)],
+                      "heading": al.heading, "message": al.message}
+    return res
+
+
+def evaluate_log(log, *, estimator: str = "ins", start: str | None = None, events: str = "auto",
+                 config=None, params=None, runner=None, after_s: float = 1.0, when: str = "after",
+                 delay_s: float = 0.0, dtype=None, event_data=None, aid: str | None = None,
+                 aid_rate_hz: float | None = None, truth_start_beside: bool = True,
+                 sensor_params=None) -> dict[str, Any]:
+    """What ``cio evaluate`` runs: CIO against the same estimator on the IMU alone, on
+    every episode of a FlightLog, scored against its truth or, without truth, its
+    ``/reference`` (``score_target``).
+
+    ``estimator``: ``"ins"`` (default: the strapdown error-state INS,
+    ``cio_jax.pipeline.evaluate_ins.evaluate_ins_log``; ``config`` an ``InsConfig``,
+    ``params`` ``InsParams``, ``runner`` like ``run_ins_batch``) or ``"ekf"`` (the
+    robot_localization-family filter, ``evaluate_ekf_log``; ``EkfConfig``,
+    ``EkfParams``, ``run_batch``).  ``start``: ``"align"`` (the IMU-only start-up
+    alignment, no truth used; the INS's default) or ``"truth"`` (the truth, or the
+    reference, at the first sample: a study protocol; the EKF's default, as before).
+    ``truth_start_beside``: with ``start="align"`` on a log with truth, also run the
+    truth start and put its figures under ``metrics["truth_start"]``.  ``aid``,
+    ``aid_rate_hz``: the INS's AHRS attitude aid (``evaluate_ins_log``).  ``event_data``
+    reuses ``log_events(..., return_in_event=True)`` across calls (the detector is the
+    slow part); ``delay_s`` shifts the collision updates for either estimator.  The
+    metrics say ``estimator`` and ``start``."""
+    if estimator not in ESTIMATORS:
+        raise CioError(f"estimator: expected one of {ESTIMATORS}, got {estimator!r}")
+    start = start or ("align" if estimator == "ins" else "truth")
+    if start not in STARTS:
+        raise CioError(f"start: expected one of {STARTS}, got {start!r}")
+    if estimator == "ekf":
+        if aid is not None or aid_rate_hz is not None:
+            raise CioError("aid, aid_rate_hz: apply to estimator='ins' only (the EKF fuses the AHRS through "
+                           "evaluation_config(attitude=...))")
+        if config is not None and not isinstance(config, EkfConfig):
+            raise CioError(f"config: expected an EkfConfig for estimator='ekf', got {type(config).__name__}")
+        both = truth_start_beside and start == "align" and _has_truth(log)
+        reason = None
+        if both and event_data is None:   # the detector runs once for both starts
+            score_target(log)
+            ch = choose_events(log, events, when=when)
+            event_data, reason = (ch.collision, ch.normal, ch.source, ch.in_event), ch.reason
+        kw = dict(events=events, config=config, params=params, runner=runner, after_s=after_s, when=when,
+                  delay_s=delay_s, dtype=dtype, event_data=event_data)
+        res = evaluate_ekf_log(log, start=start, **kw)
+        if reason is not None:
+            res["metrics"]["events_reason"] = reason
+        return _with_beside(res, evaluate_ekf_log(log, start="truth", **kw) if both else None)
+
+    from cio_jax.ekf import _ins as ins
+    from cio_jax.pipeline.evaluate_ins import DEFAULT_AID, DEFAULT_AID_RATE_HZ, evaluate_ins_log
+
+    if config is not None and not isinstance(config, ins.InsConfig):
+        raise CioError(f"config: expected an InsConfig for estimator='ins', got {type(config).__name__} "
+                       "(an EkfConfig is for estimator='ekf')")
+    if params is not None and not isinstance(params, ins.InsParams):
+        raise CioError(f"params: expected InsParams for estimator='ins', got {type(params).__name__} "
+                       "(EkfParams, e.g. from cio tune, are for estimator='ekf')")
+    aid = DEFAULT_AID if aid is None else aid
+    aid_rate_hz = DEFAULT_AID_RATE_HZ if aid_rate_hz is None else aid_rate_hz
+    target = score_target(log)
+    n_delay = check_delay(log, delay_s)
+    reason = "given"
+    if event_data is None:
+        ch = choose_events(log, events, when=when)
+        event_data, reason = (ch.collision, ch.normal, ch.source, ch.in_event), ch.reason
+    collision, normal, used, in_event = event_data
+    if n_delay:
+        collision, normal = delay_events(collision, normal, n_delay)
+    ev = (collision, normal, used, in_event)
+    if config is None:   # zero-velocity updates compiled in for both starts (a truth start has no rest flags)
+        if aid not in ins.AID_MODES:
+            raise CioError(f"aid: expected one of {ins.AID_MODES}, got {aid!r}")
+        config = ins.InsConfig(contact="normal", ground=True, aid=aid, zupt=True)
+    if target.kind == "reference":
+        if start == "truth":
+            raise SchemaError("/truth/position, /truth/velocity, /truth/quat: missing from the log (needed for "
+                              "start='truth'; the default start='align' needs no truth)")
+        res = _evaluate_ins_reference(log, target, event_data=ev, aid=aid, aid_rate_hz=aid_rate_hz, config=config,
+                                      params=params, runner=runner, after_s=after_s, dtype=dtype,
+                                      sensor_params=sensor_params)
+        res["curves"]["truth_label"] = f"{target.label} ({target.frame} frame)"
+        beside = None
+    else:
+        kw = dict(events=events, aid=aid, aid_rate_hz=aid_rate_hz, config=config, params=params, runner=runner,
+                  after_s=after_s, when=when, dtype=dtype, event_data=ev, sensor_params=sensor_params)
+        res = evaluate_ins_log(log, start=start, **kw)
+        beside = evaluate_ins_log(log, start="truth", **kw) if truth_start_beside and start == "align" else None
+    m = res["metrics"]
+    m["events_reason"] = reason
+    m["scored_against"] = target.label
+    al = m.get("alignment")
+    m["initial_state"] = ("the truth at the first sample (pose, velocity), biases 0 with their priors"
+                          if start == "truth" else "the start-up alignment (IMU only; yaw "
+                          + ("from the AHRS)" if al and al["heading"] == "ahrs" else "0: no heading reference)"))
+    if target.kind == "reference":
+        m["reference_source"] = log.reference.describe()
+        m["reference_frame"] = target.frame
+        m["reference_components"] = [a for i, a in enumerate("xyz") if target.valid[..., i].any()]
+    m["delay_s"] = float(delay_s)
+    m["contact_model"] = config.contact
+    return _with_beside(res, beside)
+
+
+def _with_beside(res, beside):
+    """Put the truth-start figures of ``beside`` under ``metrics["truth_start"]``."""
+    if beside is None:
+        return res
+    bm = beside["metrics"]
+    sub = {k: v for k, v in bm.items() if k.startswith(_BESIDE_PREFIXES)}
+    for mode in ("flying", "rolling"):
+        if mode in bm:
+            sub[mode] = bm[mode]
+    sub["n_collision_updates_cio"] = bm["n_collision_updates_cio"]
+    res["metrics"]["truth_start"] = sub
     return res
 
 

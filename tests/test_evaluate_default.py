@@ -1,0 +1,140 @@
+"""The default estimator of ``cio evaluate`` / ``evaluate_log`` is the strapdown INS from
+the start-up alignment (truth-start figures beside), ``--estimator ekf`` keeps the
+robot_localization-family filter, options of one estimator are refused with the other,
+and a log scored against a /reference (no truth) works with the INS."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from cio_jax.cli import main
+from cio_jax.io import FlightLog, Reference, Truth, write_log
+from cio_jax.errors import CioError
+
+DT = 0.01
+T = 400          # 1.5 s at rest, 1 s of constant acceleration along x, 1.5 s at constant speed
+ACC = 1.2        # m/s²
+#: the INS on this noise-free-but-for-a-small-IMU-noise log: the velocity follows the
+#: integrated acceleration to within this [m/s] (the alignment's levelling, no drift worth
+#: the name in 4 s)
+INS_TOL = 0.05
+
+
+def _straight(E=2, seed=0):
+    """At rest, then a level acceleration along body x = world x (yaw 0), then constant speed."""
+    rng = np.random.default_rng(seed)
+    t = np.tile(np.arange(T) * DT, (E, 1))
+    a = np.zeros((E, T, 3))
+    on = (t >= 1.5) & (t < 2.5)
+    a[..., 0] = np.where(on, ACC, 0.0)
+    v = np.cumsum(a[..., 0] * DT, axis=1)                     # world x velocity at the end of each interval
+    vel = np.zeros((E, T, 3))
+    vel[..., 0] = v
+    pos = np.cumsum(vel * DT, axis=1)
+    accel = a.copy()
+    accel[..., 2] = 9.81
+    accel += rng.normal(0, 2e-3 / np.sqrt(DT), accel.shape)   # the default IMU's white noise
+    gyro = rng.normal(0, 1.7e-4 / np.sqrt(DT), (E, T, 3))
+    q = np.zeros((E, T, 4))
+    q[..., 0] = 1.0
+    return t, accel, gyro, pos, vel, q
+
+
+def _truth_log():
+    t, accel, gyro, pos, vel, q = _straight()
+    E = t.shape[0]
+    truth = Truth(position=pos, velocity=vel, quat=q, angular_velocity=np.zeros_like(vel),
+                  in_collision=np.zeros((E, T), bool), normal=np.zeros((E, T, 3)))
+    return FlightLog(t, accel, gyro, np.zeros((E, T), np.int8), truth=truth, source="synthetic")
+
+
+def _reference_log():
+    t, accel, gyro, pos, vel, q = _straight()
+    E = t.shape[0]
+    ref = Reference("mocap", "test", velocity=vel, velocity_valid=np.ones((E, T, 3), bool), position=pos,
+                    position_valid=np.ones((E, T, 3), bool))
+    return FlightLog(t, accel, gyro, np.zeros((E, T), np.int8), reference=ref, source="synthetic")
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory):
+    d = tmp_path_factory.mktemp("evdef")
+    return str(write_log(d / "truth.h5", _truth_log())), str(write_log(d / "ref.h5", _reference_log()))
+
+
+def _json(capsys, argv):
+    rc = main([str(a) for a in argv])
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    return json.loads(cap.out)
+
+
+def test_default_is_the_ins_from_the_alignment_with_the_truth_start_beside(logs, capsys):
+    m = _json(capsys, ["evaluate", logs[0], "--events", "none", "--json"])
+    assert m["estimator"] == "ins" and m["start"] == "align"
+    assert m["alignment"]["at_rest"] == [True, True] and m["alignment"]["message"] == ""
+    assert m["initial_state"].startswith("the start-up alignment")
+    assert m["vel_rmse_cio"] < INS_TOL and m["vel_rmse_imu"] < INS_TOL
+    ts = m["truth_start"]
+    assert ts["vel_rmse_cio"] < INS_TOL and "tilt_rms_deg_cio" in ts and "vel_nees_mean_cio" in ts
+    # the truth start starts exactly on the truth: its first-second error is smaller than the aligned start's,
+    # and the two runs are different numbers (not one run reported twice)
+    assert ts["vel_rmse_cio"] != m["vel_rmse_cio"]
+    # the table shows both starts
+    assert main(["evaluate", logs[0], "--events", "none"]) == 0
+    out = capsys.readouterr().out
+    assert "aligned start (default)" in out and "truth start (study)" in out and "strapdown INS" in out
+
+
+def test_start_truth_and_the_ekf_estimator(logs, capsys):
+    m = _json(capsys, ["evaluate", logs[0], "--events", "none", "--start", "truth", "--json"])
+    assert m["estimator"] == "ins" and m["start"] == "truth" and "truth_start" not in m and "alignment" not in m
+    assert m["vel_rmse_cio"] < INS_TOL
+    e = _json(capsys, ["evaluate", logs[0], "--events", "none", "--estimator", "ekf", "--json"])
+    assert e["estimator"] == "ekf" and e["start"] == "truth" and e["motion"] == "rigid"   # today's filter
+    assert "truth_start" not in e
+
+
+@pytest.mark.parametrize("argv, flag", [
+    (["--motion", "ros"], "--motion"), (["--bias"], "--bias"), (["--attitude", "off"], "--attitude"),
+    (["--contact", "parallel"], "--contact parallel"), (["--params", "x.json"], "--params"),
+    (["--estimator", "ekf", "--aid", "tilt"], "--aid"), (["--estimator", "ekf", "--aid-rate", "2"], "--aid-rate"),
+])
+def test_an_option_of_the_other_estimator_is_refused(logs, capsys, argv, flag, tmp_path):
+    argv = [str(tmp_path / "x.json") if a == "x.json" else a for a in argv]
+    if "--params" in argv:
+        (tmp_path / "x.json").write_text("{}")
+    rc = main(["evaluate", logs[0], *argv])
+    err = capsys.readouterr().err
+    assert rc == 2
+    line = [ln for ln in err.splitlines() if ln.strip()][-1]
+    assert flag in line and "applies to --estimator" in line
+
+
+def test_ins_against_a_reference_without_truth(logs, capsys):
+    m = _json(capsys, ["evaluate", logs[1], "--events", "none", "--json"])
+    assert m["estimator"] == "ins" and m["start"] == "align" and "truth_start" not in m
+    assert m["scored_against"] == "reference: motion capture (test)" and m["reference_frame"] == "world"
+    assert m["vel_rmse_cio"] < INS_TOL and m["vel_rmse_imu"] < INS_TOL
+    assert "vel_nees_mean_cio" not in m                      # a reference is not truth
+    rc = main(["evaluate", logs[1], "--events", "none", "--start", "truth"])
+    assert rc == 2 and "--start truth" in capsys.readouterr().err
+
+
+def test_library_default_mirrors_the_cli(logs):
+    from cio_jax.io import read_log
+    from cio_jax.pipeline import EvaluateResult, evaluate, evaluate_log
+
+    log = read_log(logs[0])
+    res = evaluate_log(log, events="none", truth_start_beside=False)
+    assert res["metrics"]["estimator"] == "ins" and res["metrics"]["start"] == "align"
+    assert isinstance(evaluate(log, events="none", start="truth"), EvaluateResult)
+    from cio_jax.ekf import EkfConfig
+
+    with pytest.raises(CioError, match="config: expected an InsConfig"):
+        evaluate_log(log, events="none", config=EkfConfig())
+    with pytest.raises(CioError, match="estimator: expected one of"):
+        evaluate_log(log, estimator="kalman")
