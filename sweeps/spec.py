@@ -146,8 +146,9 @@ METRICS: dict[str, tuple[str, str]] = {
     "wheel_torque_noise_over_theory": ("", "measured / theory"),
 }
 EKF_METRICS = {
-    "vel_rmse_cio_m_s": ("m/s", "CIO EKF (detector events) velocity error, RMS of |v^ - v| over samples"),
-    "vel_rmse_imu_m_s": ("m/s", "IMU-only EKF velocity error, RMS of |v^ - v| over samples"),
+    "vel_rmse_cio_m_s": ("m/s", "CIO (ekf.estimator, default the INS; detector events) velocity error, "
+                                "RMS of |v^ - v| over samples"),
+    "vel_rmse_imu_m_s": ("m/s", "IMU-only (the same estimator) velocity error, RMS of |v^ - v| over samples"),
 }
 ESTIMATOR_DTYPES = ("float32", "float64")   # of the observers and the detector
 DEFAULT_METRICS = tuple(METRICS)   # the EKF metrics are opt-in (two filters per point and chunk)

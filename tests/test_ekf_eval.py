@@ -54,7 +54,9 @@ def log_path(tmp_path_factory):
 def test_cli_evaluate_json_and_plots(log_path, tmp_path, capsys):
     from cio_jax.cli import main
 
-    rc = main(["evaluate", log_path, "--json", "--events", "truth", "--accel-limit", "40",
+    # the robot_localization-family filter on data simulated from its own model (the
+    # strapdown INS, the default, is not model-matched here: tests/test_evaluate_default.py)
+    rc = main(["evaluate", log_path, "--estimator", "ekf", "--json", "--events", "truth", "--accel-limit", "40",
                "--plot", str(tmp_path / "plots")])
     assert rc == 0
     m = json.loads(capsys.readouterr().out)
@@ -72,7 +74,7 @@ def test_cli_evaluate_text_and_errors(log_path, tmp_path, capsys):
     from cio_jax.cli import main
     from cio_jax.io import read_log, write_log
 
-    assert main(["evaluate", log_path, "--events", "truth", "--accel-limit", "40"]) == 0
+    assert main(["evaluate", log_path, "--estimator", "ekf", "--events", "truth", "--accel-limit", "40"]) == 0
     out = capsys.readouterr().out
     assert "velocity RMSE" in out and "CIO" in out and "IMU only" in out
     assert main(["evaluate", log_path, "--delay", "-1"]) == 2

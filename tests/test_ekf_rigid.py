@@ -282,7 +282,7 @@ def test_end_to_end_detector_events_cio_beats_imu_only(sim_logs):
     the default evaluation filter (rigid, 1-D normal update, AHRS): CIO beats
     IMU-only on flying wall runs; rolling with the ground constraint, and with wheels."""
     wall, roll = sim_logs
-    m = evaluate_log(wall, events="detector", runner=run_batch_jit)["metrics"]
+    m = evaluate_log(wall, estimator="ekf", events="detector", runner=run_batch_jit)["metrics"]
     assert m["events"] == "detector" and m["motion"] == "rigid" and m["contact_model"] == "normal"
     assert m["n_collision_updates_cio"] > 0
     assert m["vel_rmse_cio"] < m["vel_rmse_imu"]

@@ -72,8 +72,9 @@ def _json(capsys, argv):
     return json.loads(cap.out)
 
 
-def test_default_is_the_ins_from_the_alignment_with_the_truth_start_beside(logs, capsys):
-    m = _json(capsys, ["evaluate", logs[0], "--events", "none", "--json"])
+def test_default_is_the_ins_from_the_alignment_with_the_truth_start_beside(logs, capsys, tmp_path):
+    m = _json(capsys, ["evaluate", logs[0], "--events", "none", "--json", "--plot", tmp_path / "plots"])
+    assert {p.rsplit("/", 1)[-1] for p in m["plots"]} >= {"fig10_flying_velocity.png", "drift.png", "nees.png"}
     assert m["estimator"] == "ins" and m["start"] == "align"
     assert m["alignment"]["at_rest"] == [True, True] and m["alignment"]["message"] == ""
     assert m["initial_state"].startswith("the start-up alignment")
@@ -135,6 +136,8 @@ def test_library_default_mirrors_the_cli(logs):
     from cio_jax.ekf import EkfConfig
 
     with pytest.raises(CioError, match="config: expected an InsConfig"):
-        evaluate_log(log, events="none", config=EkfConfig())
+        evaluate_log(log, estimator="ins", events="none", config=EkfConfig())
+    # an EkfConfig without an estimator: the EKF, as before
+    assert evaluate_log(log, events="none", config=EkfConfig(motion="rigid"))["metrics"]["estimator"] == "ekf"
     with pytest.raises(CioError, match="estimator: expected one of"):
         evaluate_log(log, estimator="kalman")

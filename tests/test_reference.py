@@ -146,8 +146,11 @@ def test_csv_mocap_reference_import_and_evaluate(tmp_path, capsys):
     assert np.allclose(ref.position[0, 50, 0], 1.0)            # mm -> m
     assert ref.quat_valid.sum() == 150 - 10                     # the grid is the CSV's own stamps here
     # scored in the world frame: the estimate (body velocity (0, -1, 0) at yaw 90 deg)
-    # rotated by the filter's own attitude; a frame mistake would give an error of ~2 m/s
-    rc, o, err = _run(capsys, ["evaluate", out, "--events", "none", "--json"])
+    # rotated by the filter's own attitude; a frame mistake would give an error of ~2 m/s.
+    # The EKF from the reference at the first sample: the log starts gliding at constant
+    # speed, which the IMU cannot tell from rest (the INS's start-up alignment takes it
+    # for rest; its reference scoring: tests/test_evaluate_default.py)
+    rc, o, err = _run(capsys, ["evaluate", out, "--estimator", "ekf", "--events", "none", "--json"])
     assert rc == 0, err
     res = json.loads(o)
     assert res["scored_against"] == "reference: motion capture (vicon)"

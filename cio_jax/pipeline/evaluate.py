@@ -581,7 +581,7 @@ def _evaluate_ins_reference(log, target: ScoreTarget, *, event_data, aid, aid_ra
     return res
 
 
-def evaluate_log(log, *, estimator: str = "ins", start: str | None = None, events: str = "auto",
+def evaluate_log(log, *, estimator: str | None = None, start: str | None = None, events: str = "auto",
                  config=None, params=None, runner=None, after_s: float = 1.0, when: str = "after",
                  delay_s: float = 0.0, dtype=None, event_data=None, aid: str | None = None,
                  aid_rate_hz: float | None = None, truth_start_beside: bool = True,
@@ -590,7 +590,8 @@ def evaluate_log(log, *, estimator: str = "ins", start: str | None = None, event
     every episode of a FlightLog, scored against its truth or, without truth, its
     ``/reference`` (``score_target``).
 
-    ``estimator``: ``"ins"`` (default: the strapdown error-state INS,
+    ``estimator``: ``"ins"`` (the default, unless ``config`` is an ``EkfConfig`` or
+    ``params`` ``EkfParams``: then ``"ekf"``; the strapdown error-state INS,
     ``cio_jax.pipeline.evaluate_ins.evaluate_ins_log``; ``config`` an ``InsConfig``,
     ``params`` ``InsParams``, ``runner`` like ``run_ins_batch``) or ``"ekf"`` (the
     robot_localization-family filter, ``evaluate_ekf_log``; ``EkfConfig``,
@@ -603,6 +604,8 @@ def evaluate_log(log, *, estimator: str = "ins", start: str | None = None, event
     reuses ``log_events(..., return_in_event=True)`` across calls (the detector is the
     slow part); ``delay_s`` shifts the collision updates for either estimator.  The
     metrics say ``estimator`` and ``start``."""
+    if estimator is None:
+        estimator = "ekf" if isinstance(config, EkfConfig) or isinstance(params, EkfParams) else "ins"
     if estimator not in ESTIMATORS:
         raise CioError(f"estimator: expected one of {ESTIMATORS}, got {estimator!r}")
     start = start or ("align" if estimator == "ins" else "truth")
