@@ -108,9 +108,12 @@ def traced_names(params: list[dict[str, Any]]) -> tuple[str, ...]:
 _EKF_RUNNER = {}
 
 
-#: the sweep's velocity estimator (``ekf.estimator``) and the INS's start (``ekf.start``) by default
+#: the sweep's velocity estimator (``ekf.estimator``) and the INS's start (``ekf.start``) by default:
+#: the truth at the first sample, because the sweep's episodes start in motion (the wall
+#: family: 4 of 4 episodes without a still span, so the alignment can only level; CIO 0.266
+#: m/s from that levelled start against 0.178 from the truth, docs/sweeps.md)
 DEFAULT_VEL_ESTIMATOR = "ins"
-DEFAULT_INS_START = "align"
+DEFAULT_INS_START = "truth"
 
 
 def _ekf_rmse(p: dict[str, Any], tgrid, truth, accel, gyro, in_event, normal_hat, n: int, imu_cache: dict,
@@ -159,8 +162,9 @@ def _ins_rmse(p, tgrid, truth, accel, gyro, in_event, normal_hat, n, imu_cache, 
     default (1-D normal update with ``ekf.normal_std``, the ground constraint while
     ``mode`` = 1, no attitude aid), its noise from the point's IMU (the default
     ``SensorParams`` with the point's ``sensors.*`` densities and random walks), started
-    from the start-up alignment (``ekf.start`` "align", default: zero-velocity updates
-    in the pre-mission rest) or from the truth at the first sample ("truth")."""
+    from the truth at the first sample (``ekf.start`` "truth", the default: biases zero
+    with their priors) or from the start-up alignment ("align": zero-velocity updates in
+    a pre-mission rest, a levelled-only start where there is none)."""
     from types import SimpleNamespace
 
     import jax

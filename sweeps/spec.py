@@ -115,7 +115,7 @@ PARAMETERS: dict[str, Param] = {
     # strapdown INS (default) or the EKF (robot_localization's 15 states + the CIO update)
     "ekf.estimator": Param("ekf", "str", False, "velocity estimator (ins: strapdown INS; ekf: 15-state EKF)",
                            choices=("ins", "ekf")),
-    "ekf.start": Param("ekf", "str", False, "INS start (align: start-up alignment; truth)",
+    "ekf.start": Param("ekf", "str", False, "INS start (truth, default: the truth at the first sample; align: start-up alignment)",
                        choices=("align", "truth")),
     "ekf.contact": Param("ekf", "str", False, "EKF only: CIO pseudo-measurement", choices=("parallel", "normal")),
     "ekf.gyro_std": Param("ekf", "float", True, "EKF only: gyro measurement sigma [rad/s]", lo=0.0),

@@ -710,7 +710,9 @@ def test_evaluate_honours_the_attitude_mask(capsys, tmp_path):
     _late_attitude_logs(tmp_path)
     res = {}
     for name in ("att_late", "att_held"):
-        rc, out, err = _run(capsys, ["evaluate", tmp_path / f"{name}.h5", "--events", "truth", "--json"])
+        # the EKF fuses the AHRS attitude (the INS's aid is opt-in: --aid)
+        rc, out, err = _run(capsys, ["evaluate", tmp_path / f"{name}.h5", "--estimator", "ekf", "--events", "truth",
+                                     "--json"])
         assert rc == 0, err
         assert "NaN" not in out
         res[name] = json.loads(out)
@@ -719,7 +721,7 @@ def test_evaluate_honours_the_attitude_mask(capsys, tmp_path):
     # masked samples are skipped: what the importer left there does not matter
     assert res["att_late"]["vel_rmse_cio"] == res["att_held"]["vel_rmse_cio"]
     assert res["att_late"]["nis_gyro_mean_cio"] == res["att_held"]["nis_gyro_mean_cio"]
-    rc, out, err = _run(capsys, ["evaluate", tmp_path / "att_late.h5", "--events", "truth"])
+    rc, out, err = _run(capsys, ["evaluate", tmp_path / "att_late.h5", "--estimator", "ekf", "--events", "truth"])
     assert rc == 0 and "nan" not in out.lower(), out
 
 

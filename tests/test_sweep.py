@@ -356,3 +356,23 @@ def test_force_direction_error_is_against_the_true_force_not_the_normal():
     rot = np.array([[np.cos(r), -np.sin(r), 0], [np.sin(r), np.cos(r), 0], [0, 0, 1]])
     cnt2 = episode_counts(out._replace(f_hat=f @ rot.T), truth, dt)
     assert cnt2["force_dir_sum"][0] == pytest.approx(30.0, abs=1e-6)
+
+
+# ----------------------------------------------------------------------- velocity estimator
+
+def test_velocity_metrics_use_the_ins_by_default_and_the_ekf_when_asked(tmp_path):
+    """vel_rmse_* with the strapdown INS (default) and ekf.estimator = "ekf" (the 15-state
+    filter) on the same episodes: both finite, different numbers (two estimators, not one),
+    and an EKF-only option with the INS is refused naming the key."""
+    d = {**TINY, "episodes": 2, "chunk": 2, "axes": {"ekf.estimator": ["ins", "ekf"]},
+         "metrics": ["vel_rmse_cio_m_s", "vel_rmse_imu_m_s"]}
+    rows = run_sweep(spec_from_dict(d), tmp_path / "v")["rows"]
+    assert len(rows) == 2
+    for r in rows:
+        assert all(np.isfinite(r[k]) and r[k] > 0 for k in ("vel_rmse_cio_m_s", "vel_rmse_imu_m_s"))
+    assert abs(rows[0]["vel_rmse_imu_m_s"] - rows[1]["vel_rmse_imu_m_s"]) > 1e-6
+    assert engine.DEFAULT_VEL_ESTIMATOR == "ins"
+    with pytest.raises(SpecError, match=r"fixed.ekf.gyro_std: applies to ekf.estimator = \"ekf\" only"):
+        spec_from_dict({**d, "axes": {}, "fixed": {"ekf.gyro_std": 0.01}})
+    with pytest.raises(SpecError, match=r"axes.ekf.start: applies to ekf.estimator = \"ins\" only"):
+        spec_from_dict({**d, "fixed": {"ekf.estimator": "ekf"}, "axes": {"ekf.start": ["align"]}})

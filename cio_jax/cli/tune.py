@@ -9,7 +9,7 @@ parameters with the best held-out validation loss.  ``--loss nll`` (default)
 needs no truth (innovation likelihood); ``truth-nll``, ``mse``, ``nees`` need
 /truth.  ``--out X.yaml`` writes robot_localization parameters (ROS 2 or ROS 1
 layout) and ``X.json`` beside it: every tuned value, the loss, the split, the
-data's hash and the package versions; ``cio evaluate LOG.h5 --params X.json``
+data's hash and the package versions; ``cio evaluate LOG.h5 --estimator ekf --params X.json``
 reads it.  Runs in float64 unless ``--float32``.  See docs/tuning.md.
 """
 
