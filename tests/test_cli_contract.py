@@ -779,7 +779,7 @@ CASES2 = [
     ("empty", ["sweep", "{d}/empty.toml", "--out", "{d}/sw"], "an empty sweep spec"),
     ("empty", ["budget", "--imu", "{d}/empty.toml"], "no sensor keys"),
     ("empty", ["vehicle", "--vehicle", "{d}/empty.toml"], "name"),
-    ("empty", ["evaluate", "{d}/log.h5", "--params", "{d}/empty.json"], "not a JSON file"),
+    ("empty", ["evaluate", "{d}/log.h5", "--estimator", "ekf", "--params", "{d}/empty.json"], "not a JSON file"),
     ("type", ["import", "ulog", f"{_REAL}/betaflight-blackbox/example_smooth_tune_first400k.BBL", "--out", "{d}/o.h5"],
      "use `cio import blackbox`"),
     ("type", ["vehicle", "--vehicle", "{d}/log.h5"], "binary"),
