@@ -169,8 +169,8 @@ def _ins_rmse(p, tgrid, truth, accel, gyro, in_event, normal_hat, n, imu_cache, 
 
     import jax
 
-    from cio_jax.ekf import _ins as ins
-    from cio_jax.ekf._align import align
+    from cio_jax import ekf as ins
+    from cio_jax.ekf import align
     from cio_jax.pipeline import events_from_truth
     from cio_jax.pipeline.evaluate_ins import truth_start
     from cio_jax.sensors.models import SensorParams

@@ -182,7 +182,7 @@ def _run(args) -> int:
         runner = jax.jit(run_batch, static_argnums=0)
         kw = {}
     else:
-        from cio_jax.ekf import _ins as ins
+        from cio_jax import ekf as ins
         from cio_jax.pipeline.evaluate_ins import DEFAULT_AID
 
         config = ins.InsConfig(contact="normal", ground=args.ground == "on", wheel=args.wheel,

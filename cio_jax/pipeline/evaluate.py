@@ -477,7 +477,7 @@ def evaluate_ekf_log(log, *, events: str = "auto", config: EkfConfig | None = No
                          rolling=rolling)
     align_msg = ""
     if start == "align":
-        from cio_jax.ekf._align import align_log, ekf_initial_state
+        from cio_jax.ekf import align_log, ekf_initial_state
 
         al = align_log(log)
         x0, P0 = ekf_initial_state(al, log.gyro[:, 0], log.accel[:, 0], bias=config.bias)
@@ -539,8 +539,8 @@ def _evaluate_ins_reference(log, target: ScoreTarget, *, event_data, aid, aid_ra
     ``/reference`` (``score_target``): the same runs as ``evaluate_ins_log``'s aligned
     start (its input assembly), the estimate put in the reference's frame (world:
     the INS's world velocity; body: Rᵀv)."""
-    from cio_jax.ekf import _ins as ins
-    from cio_jax.ekf._align import align_log
+    from cio_jax import ekf as ins
+    from cio_jax.ekf import align_log
     from cio_jax.pipeline.evaluate_ins import _for_score
 
     dtype = dtype or jnp.zeros(()).dtype
@@ -565,7 +565,7 @@ def _evaluate_ins_reference(log, target: ScoreTarget, *, event_data, aid, aid_ra
     for out in outs:
         s = _for_score(out)
         if target.frame == "world":
-            s.x[..., 6:9] = np.asarray(out.x)[..., ins.XV]
+            s.x[..., 6:9] = np.asarray(out.x)[..., 3:6]   # the INS's nominal world velocity (p, v, q, b_a, b_g)
         scored.append(s)
     res = score(scored[0], scored[1], log.time, target.velocity, collision, mode=log.mode, after_s=after_s,
                 valid=target.valid)
@@ -630,7 +630,7 @@ def evaluate_log(log, *, estimator: str | None = None, start: str | None = None,
             res["metrics"]["events_reason"] = reason
         return _with_beside(res, evaluate_ekf_log(log, start="truth", **kw) if both else None)
 
-    from cio_jax.ekf import _ins as ins
+    from cio_jax import ekf as ins
     from cio_jax.pipeline.evaluate_ins import DEFAULT_AID, DEFAULT_AID_RATE_HZ, evaluate_ins_log
 
     if config is not None and not isinstance(config, ins.InsConfig):
@@ -652,8 +652,6 @@ def evaluate_log(log, *, estimator: str | None = None, start: str | None = None,
         collision, normal = delay_events(collision, normal, n_delay)
     ev = (collision, normal, used, in_event)
     if config is None:   # zero-velocity updates compiled in for both starts (a truth start has no rest flags)
-        if aid not in ins.AID_MODES:
-            raise CioError(f"aid: expected one of {ins.AID_MODES}, got {aid!r}")
         config = ins.InsConfig(contact="normal", ground=True, aid=aid, zupt=True)
     if target.kind == "reference":
         if start == "truth":
