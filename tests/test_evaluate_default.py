@@ -97,6 +97,10 @@ def test_start_truth_and_the_ekf_estimator(logs, capsys):
     e = _json(capsys, ["evaluate", logs[0], "--events", "none", "--estimator", "ekf", "--json"])
     assert e["estimator"] == "ekf" and e["start"] == "truth" and e["motion"] == "rigid"   # today's filter
     assert "truth_start" not in e
+    # the EKF from the start-up alignment, its truth start beside (the same numbers as its own run)
+    ea = _json(capsys, ["evaluate", logs[0], "--events", "none", "--estimator", "ekf", "--start", "align", "--json"])
+    assert ea["estimator"] == "ekf" and ea["start"] == "align" and ea["initial_state"].startswith("the start-up")
+    assert ea["truth_start"]["vel_rmse_cio"] == e["vel_rmse_cio"]
 
 
 @pytest.mark.parametrize("argv, flag", [
