@@ -9,6 +9,10 @@ Public API (signatures in docs/observers.md)::
     episode_counts(outputs, truth, dt, ..., windows=None) -> dict of (E,) counts and sums (mergeable)
     count_windows(truth, dt, ...) -> CountWindows (the truth half, shared by several estimates)
     inputs_from_log(log, vehicle=None) -> (EstimatorInputs, dt)
+    flight_mode, rolling_semantics, ModeRules        flight mode, ground gates (multirotor logs)
+    check_thrust_model, flying_samples               does the thrust map fit the log?
+    log_inputs, parse_terms, rotor_speeds            which terms of W the log supports
+    auto_threshold, gated_events                     the threshold from the noise floor, gated events
 """
 
 from cio_jax.detection._detector import (
@@ -23,6 +27,10 @@ from cio_jax.detection._detector import (
     evaluation_function,
 )
 from cio_jax.detection._log import inputs_from_log, log_sample_time
+from cio_jax.detection._mode import ModeRules, flight_mode, rolling_semantics
+from cio_jax.detection._model_check import check_thrust_model, flying_samples
+from cio_jax.detection._terms import log_inputs, parse_terms, rotor_speeds
+from cio_jax.detection._threshold import auto_threshold, gated_events
 from cio_jax.detection._score import CountWindows, count_windows, episode_counts, merge_gaps, per_event_hits, score
 from cio_jax.observers._run import EstimatorInputs
 
@@ -30,4 +38,7 @@ __all__ = [
     "TERMS", "CountWindows", "DetectorConfig", "DetectorOutput", "DetectorParams", "DetectorState",
     "EstimatorInputs", "detector_init", "detector_params", "detector_step", "evaluation_function",
     "count_windows", "episode_counts", "merge_gaps", "inputs_from_log", "log_sample_time", "per_event_hits", "score",
+    # multirotor logs (docs/real-logs.md): flight mode and gates, the thrust-model check, terms, thresholds
+    "ModeRules", "flight_mode", "rolling_semantics", "check_thrust_model", "flying_samples", "log_inputs",
+    "parse_terms", "rotor_speeds", "auto_threshold", "gated_events",
 ]

@@ -336,10 +336,8 @@ def detect_log(log, vehicle=None, options: DetectOptions = DetectOptions(), *, v
     import numpy as np
 
     from cio_jax import detection
-    from cio_jax.detection._mode import ModeRules, flight_mode, rolling_semantics
-    from cio_jax.detection._model_check import check_thrust_model, flying_samples
-    from cio_jax.detection._terms import log_inputs, parse_terms, rotor_speeds
-    from cio_jax.detection._threshold import auto_threshold, gated_events
+    from cio_jax.detection import (ModeRules, auto_threshold, check_thrust_model, flight_mode, flying_samples,
+                                   gated_events, log_inputs, parse_terms, rolling_semantics, rotor_speeds)
     from cio_jax.detection.baselines import high_g as high_g_rule
     from cio_jax.errors import ConfigError
     from cio_jax.pipeline.results import event_list

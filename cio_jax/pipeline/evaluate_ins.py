@@ -22,8 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cio_jax.ekf import _ins as ins
-from cio_jax.ekf._align import AlignSettings, align_log
+from cio_jax import ekf as ins
+from cio_jax.ekf import AlignSettings, align_log
 from cio_jax.errors import CioError, SchemaError
 from cio_jax.geometry import quat_conj, quat_mul, quat_rotate, quat_to_axis_angle
 from cio_jax.metrics import chi2_bounds, fraction_inside, nees, rmse
@@ -139,12 +139,12 @@ def evaluate_ins_log(log, *, events: str = "auto", start: str = "align", aid: st
     v_w_true = np.asarray(quat_rotate(np.asarray(tr.quat, float), np.asarray(tr.velocity, float)))
     for tag, out in (("cio", out_cio), ("imu", out_imu)):
         x = np.asarray(out.x, float)
-        ew = x[..., ins.XV] - v_w_true
+        ew = x[..., ins.INS_VEL] - v_w_true
         m[f"vel_world_rmse_{tag}"] = float(rmse(ew))
         an = np.nanmean(np.asarray(nees(jnp.asarray(ew), jnp.asarray(np.asarray(out.P_v, float)))), axis=0)
         m[f"vel_world_nees_mean_{tag}"] = float(np.nanmean(an))
         m[f"vel_world_nees_inside_{tag}"] = fraction_inside(an, lo3, hi3)
-        te = tilt_errors(x[..., ins.XQ], tr.quat)
+        te = tilt_errors(x[..., ins.INS_QUAT], tr.quat)
         m[f"tilt_rms_deg_{tag}"] = float(np.degrees(np.sqrt(np.mean(te[..., :2] ** 2))))
         m[f"heading_rms_deg_{tag}"] = float(np.degrees(np.sqrt(np.mean(te[..., 2] ** 2))))
         m[f"imu_held_fraction_{tag}"] = float(np.mean(np.asarray(out.held)))
@@ -162,7 +162,7 @@ def evaluate_ins_log(log, *, events: str = "auto", start: str = "align", aid: st
                           "rest_s": [float(max(0, b - a) * dt) for a, b in zip(al.rest_start, al.rest_end)],
                           "heading": al.heading, "message": al.message}
     res["curves"]["tilt_err_cio"] = np.degrees(np.sqrt(np.mean(tilt_errors(
-        np.asarray(out_cio.x)[..., ins.XQ], tr.quat)[..., :2] ** 2, axis=(0, 2))))
+        np.asarray(out_cio.x)[..., ins.INS_QUAT], tr.quat)[..., :2] ** 2, axis=(0, 2))))
     return res
 
 
