@@ -172,6 +172,7 @@ def _run(args) -> int:
     limits = dict(accel_limit=np.inf if args.accel_limit is None else args.accel_limit,
                   gyro_limit=np.inf if args.gyro_limit is None else args.gyro_limit)
     extra = {} if args.normal_std is None else {"normal_std": args.normal_std}
+    node_cfg = None
     if args.estimator == "ekf":
         from cio_jax.ekf import default_params, run_batch
 
@@ -180,7 +181,6 @@ def _run(args) -> int:
                                    attitude=args.attitude or "auto", bias=bias, wheel=args.wheel,
                                    ground=args.ground == "on")
         params = default_params(dtype, bias=bias, **limits, **extra)
-        node_cfg = None
         if args.params:
             from cio_jax.tuning import load_params
             params, _, tuned_cfg, export = _load_tuned(load_params, args.params, params)
@@ -194,10 +194,10 @@ def _run(args) -> int:
         kw = {}
     else:
         from cio_jax import ekf as ins
-        from cio_jax.pipeline.evaluate_ins import DEFAULT_AID
+        from cio_jax.pipeline.evaluate_ins import resolve_aid
 
         config = ins.InsConfig(contact="normal", ground=args.ground == "on", wheel=args.wheel,
-                               aid=args.aid or DEFAULT_AID, zupt=True)
+                               aid=resolve_aid(log, args.aid), zupt=True)
         params = ins.default_ins_params(dtype, **limits, **extra)
         runner = jax.jit(ins.run_ins_batch, static_argnums=0)
         kw = {"aid_rate_hz": args.aid_rate}
@@ -325,7 +325,7 @@ def _node_evaluation(node_cfg, log, args, runner, dtype):
                                   "node_predict_to_current_time", "node_gravity") if k in cfg}
     if fields.get("use_attitude") and log.attitude is None:
         raise CLIError("--params: the tuned node fuses the IMU's orientation; the log has no /imu/attitude")
-    config = EkfConfig(contact=args.contact, motion="ros", node=True, **fields)
+    config = EkfConfig(contact=args.contact or "normal", motion="ros", node=True, **fields)
     att = log.valid_data("attitude") if (log.attitude is not None and export.get("orientation_in_messages", True)) \
         else None
     P0x = export.get("initial_estimate_covariance")

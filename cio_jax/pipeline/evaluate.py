@@ -631,7 +631,7 @@ def evaluate_log(log, *, estimator: str | None = None, start: str | None = None,
         return _with_beside(res, evaluate_ekf_log(log, start="truth", **kw) if both else None)
 
     from cio_jax import ekf as ins
-    from cio_jax.pipeline.evaluate_ins import DEFAULT_AID, DEFAULT_AID_RATE_HZ, evaluate_ins_log
+    from cio_jax.pipeline.evaluate_ins import DEFAULT_AID_RATE_HZ, evaluate_ins_log, resolve_aid
 
     if config is not None and not isinstance(config, ins.InsConfig):
         raise CioError(f"config: expected an InsConfig for estimator='ins', got {type(config).__name__} "
@@ -639,7 +639,7 @@ def evaluate_log(log, *, estimator: str | None = None, start: str | None = None,
     if params is not None and not isinstance(params, ins.InsParams):
         raise CioError(f"params: expected InsParams for estimator='ins', got {type(params).__name__} "
                        "(EkfParams, e.g. from cio tune, are for estimator='ekf')")
-    aid = DEFAULT_AID if aid is None else aid
+    aid = resolve_aid(log, aid) if config is None else config.aid
     aid_rate_hz = DEFAULT_AID_RATE_HZ if aid_rate_hz is None else aid_rate_hz
     target = score_target(log)
     n_delay = check_delay(log, delay_s)

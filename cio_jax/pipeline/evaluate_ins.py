@@ -76,6 +76,18 @@ def tilt_errors(q_hat, q_true):
     return np.asarray(quat_to_axis_angle(quat_mul(np.asarray(q_hat, float), quat_conj(np.asarray(q_true, float)))))
 
 
+def resolve_aid(log, aid: str | None = DEFAULT_AID) -> str:
+    """The attitude aid for a log: ``None`` or ``"auto"`` → ``"tilt"`` when the log has
+    /imu/attitude, else ``"none"``; an explicit aid is checked against the log."""
+    if aid is None or aid == "auto":
+        return "tilt" if log.attitude is not None else "none"
+    if aid not in ins.AID_MODES:
+        raise CioError(f"aid: expected 'auto' or one of {ins.AID_MODES}, got {aid!r}")
+    if aid != "none" and log.attitude is None:
+        raise SchemaError("/imu/attitude: missing from the log (needed for an attitude aid)")
+    return aid
+
+
 def evaluate_ins_log(log, *, events: str = "auto", start: str = "align", aid: str = DEFAULT_AID,
                      aid_rate_hz: float = DEFAULT_AID_RATE_HZ, config: ins.InsConfig | None = None,
                      params: ins.InsParams | None = None, runner=None, after_s: float = 1.0, when: str = "after",
@@ -93,12 +105,7 @@ def evaluate_ins_log(log, *, events: str = "auto", start: str = "align", aid: st
         raise SchemaError(f"{', '.join(missing)}: missing from the log (needed to score the INS against the truth)")
     if start not in STARTS:
         raise CioError(f"start: expected one of {STARTS}, got {start!r}")
-    if aid == "auto":
-        aid = "tilt" if log.attitude is not None else "none"
-    if aid not in ins.AID_MODES:
-        raise CioError(f"aid: expected 'auto' or one of {ins.AID_MODES}, got {aid!r}")
-    if aid != "none" and log.attitude is None:
-        raise SchemaError("/imu/attitude: missing from the log (needed for an attitude aid)")
+    aid = resolve_aid(log, aid)
     dtype = dtype or jnp.zeros(()).dtype
     params = params or ins.default_ins_params(dtype, sensor_params)
     config = config or ins.InsConfig(contact="normal", ground=True, aid=aid, zupt=start == "align")
