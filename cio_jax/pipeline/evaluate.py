@@ -507,11 +507,7 @@ def evaluate_ekf_log(log, *, events: str = "auto", config: EkfConfig | None = No
     m["initial_state"] = x0_note
     if start == "align":
         m["alignment_message"] = align_msg
-    if target.kind == "reference":
-        m["reference_source"] = log.reference.describe()
-        m["reference_frame"] = target.frame
-        m["reference_components"] = [a for i, a in enumerate("xyz") if target.valid[..., i].any()]
-    m["delay_s"] = float(delay_s)
+    _target_metrics(m, log, target, delay_s)
     m["contact_model"] = config.contact
     m["motion"] = config.motion
     m["attitude_fused"] = config.use_attitude
@@ -674,13 +670,18 @@ def evaluate_log(log, *, estimator: str | None = None, start: str | None = None,
     m["initial_state"] = ("the truth at the first sample (pose, velocity), biases 0 with their priors"
                           if start == "truth" else "the start-up alignment (IMU only; yaw "
                           + ("from the AHRS)" if al and al["heading"] == "ahrs" else "0: no heading reference)"))
+    _target_metrics(m, log, target, delay_s)
+    m["contact_model"] = config.contact
+    return _with_beside(res, beside)
+
+
+def _target_metrics(m, log, target: ScoreTarget, delay_s: float) -> None:
+    """What both estimators report about the score target and the delay."""
     if target.kind == "reference":
         m["reference_source"] = log.reference.describe()
         m["reference_frame"] = target.frame
         m["reference_components"] = [a for i, a in enumerate("xyz") if target.valid[..., i].any()]
     m["delay_s"] = float(delay_s)
-    m["contact_model"] = config.contact
-    return _with_beside(res, beside)
 
 
 def _with_beside(res, beside):
