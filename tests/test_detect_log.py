@@ -128,14 +128,20 @@ def test_a_fitting_model_keeps_every_term():
     assert res.terms == ("force", "moment") and res.high_g["where"] == "take-off settling and touchdown"
 
 
-@pytest.mark.parametrize("scale", [2.0, 0.5])
+@pytest.mark.parametrize("scale", [2.0, 0.5, 0.2])
 def test_a_wrong_thrust_map_falls_back_and_finds_the_take_off_crash(scale):
-    """PWM at 10 Hz and a thrust map off by 2x either way (the wrong vehicle): said so,
-    lateral force + high-g rule, the impact found with at most one other event."""
+    """PWM at 10 Hz and a thrust map off by 2x either way, or 5x too weak (no sample reads
+    as flying by the map's thrust), the wrong vehicle: said so, lateral force + high-g
+    rule, the impact found with at most one other event."""
     log = _pwm_at(_takeoff_crash(0.5, seed=6), 10.0)
     res = _det(log, _scaled_map(PX4, scale))
     tm = res.thrust_check
     assert tm.fits is False and abs(tm.residual_fraction) > 0.4 and tm.rotor_rate_hz == pytest.approx(10.0)
+    if scale == 0.2:
+        assert "never reaches 25 % of m g" in tm.detail and "too weak" in tm.detail
+    assert res.thrust_warning is None
+    if scale < 1:   # stopped rotors, not the map's "idle", mark the ground: 2 s + 2 s of 12 (a weak map reads all as idle)
+        assert 0.25 < res.mode.landed_fraction < 0.4
     assert res.fallback and "does not fit" in res.fallback
     assert res.terms == ("force",) and res.choice.lateral_force_only and res.high_g["where"] == "the whole flight"
     assert "lateral" in res.choice.reasons["force"] and res.choice.reasons["moment"].startswith("left out")
@@ -143,8 +149,12 @@ def test_a_wrong_thrust_map_falls_back_and_finds_the_take_off_crash(scale):
     # --terms full keeps the thrust-map terms and misses it (an underestimated map reads the flight as landed)
     full = _det(log, _scaled_map(PX4, scale), terms="full")
     assert full.fallback is None and full.terms == ("force", "moment") and full.thrust_check.fits is False
-    if scale == 0.5:
-        assert full.metrics["recall"] == 0.0
+    # ... and says so: one line, and in the JSON, with what the detector sees
+    w = full.thrust_warning
+    assert w.startswith("--terms full: the thrust-map terms kept on a log whose thrust model does not fit")
+    assert "\n" not in w and full.report()["thrust_model_warning"] == w and "on the ground in" in w
+    if scale < 1:
+        assert full.metrics["recall"] == 0.0 and "on the ground in 100 %" in w
 
 
 def test_rotor_data_at_10_hz_is_a_misfit_even_with_the_right_map():
@@ -267,6 +277,11 @@ def test_real_betaflight_guessed_vehicle_falls_back_without_false_alarms(tmp_pat
     assert main(["detect", str(out)]) == 0
     text = capsys.readouterr().out
     assert "WARNING: fallback" in text and "noise floor 0.516 N = 44 % of m g" in text
+    # forced thrust-map terms on the same log: kept, and one warning line (and in the JSON)
+    assert main(["detect", str(out), "--terms", "full"]) == 0
+    text = capsys.readouterr().out
+    warn = [ln for ln in text.splitlines() if "WARNING" in ln]
+    assert len(warn) == 1 and "--terms full: the thrust-map terms kept" in warn[0] and "fall back" in warn[0]
 
 
 @pytest.mark.parametrize("field, value", [("threshold", -1.0), ("min_duration", float("nan")), ("tau", 0.0),

@@ -298,3 +298,72 @@ def test_cli_import_errors(tmp_path, capsys):
     assert main(["import", "csv", str(tmp_path / "some.csv"), "--mapping", "nosuch",
                  "--out", str(tmp_path / "x.h5")]) == 2
     assert "no built-in mapping" in capsys.readouterr().err
+
+
+_LPOS = """std_msgs/Header header
+float32 x
+float32 y
+float32 z
+float32 vx
+float32 vy
+float32 vz
+bool xy_valid
+bool z_valid
+bool v_xy_valid
+bool v_z_valid
+"""
+
+
+def test_rosbag_reference_validity_flags(tmp_path):
+    """Reference streams from a bag honour validity flags in the same message, as the ULog
+    and CSV mappings do (PX4's ROS 2 ``VehicleLocalPosition``: v_xy_valid, v_z_valid;
+    here a ROS 1 bag, which carries its message definitions): flagged samples are NaN
+    and masked per component, and the import reports them."""
+    import tomllib
+
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    ts.register(get_types_from_msg(_LPOS, "px4_msgs/msg/VehicleLocalPosition"))
+    T = ts.types
+    Time, Header, LP = T["builtin_interfaces/msg/Time"], T["std_msgs/msg/Header"], T["px4_msgs/msg/VehicleLocalPosition"]
+    path = tmp_path / "ref.bag"
+    msgs = list(_ros_messages(ts, True))
+    for k in range(150):                       # 100 Hz over the IMU's 1.5 s; xy invalid for t < 1000.5
+        t = 1000.0 + k * 0.01
+        hdr = Header(seq=0, stamp=Time(sec=int(t), nanosec=int(round((t - int(t)) * 1e9))), frame_id="map")
+        msgs.append(("/fmu/out/vehicle_local_position", LP,
+                     LP(header=hdr, x=0.0, y=0.0, z=0.0, vx=1.0, vy=2.0, vz=-0.5, xy_valid=False, z_valid=True,
+                        v_xy_valid=t >= 1000.5, v_z_valid=True), t))
+    msgs.sort(key=lambda m: m[3])
+    conns = {}
+    with Writer(path) as w:
+        for topic, typ, msg, t in msgs:
+            if topic not in conns:
+                conns[topic] = w.add_connection(topic, typ.__msgtype__, typestore=ts)
+            w.write(conns[topic], int(round(t * 1e9)), ts.serialize_ros1(msg, typ.__msgtype__))
+    d = tomllib.loads(builtin_mapping("ros_imu").read_text())
+    ref = dict(topic="/fmu/out/vehicle_local_position", fields=["vy", "vx", "vz"], axes=["x", "y", "-z"],
+               units="m/s", time="header", frame="world", source="estimate", label="PX4 vehicle_local_position")
+    d["streams"]["reference_velocity"] = dict(ref, valid=["v_xy_valid", "v_xy_valid", "v_z_valid"])
+    d["streams"]["reference_position"] = dict(ref, fields=["y", "x", "z"], units="m", valid=["xy_valid", "xy_valid",
+                                                                                          "z_valid"])
+    del d["streams"]["reference_position"]["frame"]
+    log = import_rosbag(path, parse_mapping(d, format="rosbag"))
+    r, t = log.reference, log.time[0]
+    assert r.source == "estimate" and r.label == "PX4 vehicle_local_position"
+    vv, pv = np.asarray(r.velocity_valid[0]), np.asarray(r.position_valid[0])
+    late = t >= 1000.5 - 1e-9                  # on a valid source sample, or both bracketing ones valid
+    np.testing.assert_array_equal(vv[:, 0], late & (t <= 1001.49 + 1e-9))
+    np.testing.assert_array_equal(vv[:, 0], vv[:, 1])
+    assert vv[:, 2][t <= 1001.49].all() and not pv[:, :2].any() and pv[:, 2][t <= 1001.49].all()
+    v = np.asarray(r.velocity[0])
+    np.testing.assert_allclose(v[vv[:, 0]][:, :2], np.broadcast_to([2.0, 1.0], (int(vv[:, 0].sum()), 2)))
+    assert np.isnan(v[~vv[:, 0], 0]).all() and np.allclose(v[vv[:, 2], 2], 0.5)
+    lost = " ".join(json.loads(log.generator_json)["streams"]["lost"])
+    assert "x invalid in 50" in lost and "y invalid in 50 of 150 source samples" in lost
+    # a flag path the message lacks names the stream's valid key
+    d["streams"]["reference_velocity"]["valid"] = ["v_valid"]
+    with pytest.raises(LogImportError, match=r"reference_velocity\.valid.*has no field 'v_valid'"):
+        import_rosbag(path, parse_mapping(d, format="rosbag"))

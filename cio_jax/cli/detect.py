@@ -131,6 +131,8 @@ def _run(args, path, bar) -> int:
     if res.fallback is not None:
         print("  WARNING: fallback to the terms that do not need the thrust map (lateral force, high-g rule); "
               "--terms full keeps the thrust-map terms")
+    if res.thrust_warning is not None:
+        print(f"  WARNING: {res.thrust_warning}")
     how = "chosen from the log's contents" if args.terms == "auto" else f"--terms {args.terms}"
     print(f"  W terms {','.join(res.terms)} ({how}" + ("; fallback" if res.fallback else "") + "):")
     for line in choice.describe():

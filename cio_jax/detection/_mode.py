@@ -40,6 +40,7 @@ from cio_jax.model.rotors import GRAVITY
 class ModeRules:
     window_s: float = 0.5       # a state must hold this long (opening of the raw mask)
     low_thrust: float = 0.25    # x m g: rotors idle or off
+    off_thrust: float = 0.02    # x m g: rotors stopped (below pwm_min), the idle rule when the map does not fit
     support: float = 0.2        # x m g: ground reaction along body z
     max_rate: float = 0.5       # [rad/s] |gyro| while supported
     still_rate: float = 0.05    # [rad/s] without rotor data
@@ -129,11 +130,14 @@ def infer_landed(log, cfg, n: np.ndarray | None, dt: float, rules: ModeRules = M
                    f"with |a| ~ g, or m a_z - thrust > {rules.support:g} m g with |gyro| < {rules.max_rate:g} rad/s, "
                    f"held >= {rules.window_s:g} s")
         else:
+            # the map's thrust is no guide to "idle" either (a map 5x too weak reads a hover
+            # as idle rotors): only stopped rotors count
+            off = (thrust < rules.off_thrust * mg) & (np.abs(anorm - GRAVITY) < 0.25 * GRAVITY)
             still = ((rate < rules.still_rate) & (_rolling_std(np.linalg.norm(raw_a, axis=-1), w) < rules.still_accel_std)
                      & (np.abs(anorm - GRAVITY) < 0.05 * GRAVITY))
-            raw = idle | still
-            how = (f"inferred from idle rotors or stillness ({rules.window_s:g} s means; the thrust model does not fit, so "
-                   f"m a_z - thrust is not used): on the ground where thrust < {rules.low_thrust:g} m g with |a| ~ g, or "
+            raw = off | still
+            how = (f"inferred from stopped rotors or stillness ({rules.window_s:g} s means; the thrust model does not fit, so "
+                   f"m a_z - thrust is not used): on the ground where thrust < {rules.off_thrust:g} m g with |a| ~ g, or "
                    f"|gyro| < {rules.still_rate:g} rad/s and std |a| < {rules.still_accel_std:g} m/s^2, held >= {rules.window_s:g} s")
     else:
         still = ((rate < rules.still_rate) & (_rolling_std(np.linalg.norm(raw_a, axis=-1), w) < rules.still_accel_std)

@@ -44,6 +44,7 @@ class ModelCheckRule:
     residual_fraction: float = 0.25
     min_rotor_rate_hz: float = 15.0
     min_samples: int = 20
+    min_running_s: float = 1.0     # rotors running this long with no flying sample: the map is too weak
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,8 +101,15 @@ def flying_samples(log, cfg, n, mode, valid) -> np.ndarray:
     return valid & (thrust > ModeRules().low_thrust * cfg.total_mass * GRAVITY)
 
 
+def _low_thrust() -> float:
+    """``_mode.ModeRules.low_thrust``: the flying rule's fraction of m g."""
+    from cio_jax.detection._mode import ModeRules
+
+    return ModeRules().low_thrust
+
+
 def check_thrust_model(log, cfg, n: np.ndarray | None, flying: np.ndarray, floor: float | None,
-                       rule: ModelCheckRule = ModelCheckRule()) -> ThrustCheck:
+                       rule: ModelCheckRule = ModelCheckRule(), valid: np.ndarray | None = None) -> ThrustCheck:
     """``ThrustCheck`` of rotor speeds ``n`` (E, T, R) [rev/s], as the observers use them,
     over the ``flying`` (E, T) samples, with the noise floor ``floor`` [N] of sqrt(W)."""
     mg = cfg.total_mass * GRAVITY
@@ -112,9 +120,26 @@ def check_thrust_model(log, cfg, n: np.ndarray | None, flying: np.ndarray, floor
     rate = rotor_rate_hz(log)
     sel = np.asarray(flying, bool)
     k = int(sel.sum())
+    thrust = cfg.c_t * np.sum(np.asarray(n, np.float64) ** 2, axis=-1)
+    if k < rule.min_samples and valid is not None:
+        # no sample where the map's thrust says "flying": a map far too weak reads a whole
+        # flight as idle rotors; rotors that run (every one turning) for a while say so
+        nn = np.asarray(n, np.float64)
+        running = np.all(nn > 0, axis=-1) & np.asarray(valid, bool)
+        t = np.asarray(log.time, np.float64)
+        dt = float(np.median(np.diff(t[0]))) if t.shape[-1] > 1 else 0.0
+        run_s = float(running.sum()) * dt
+        if running.sum() >= rule.min_samples and run_s >= rule.min_running_s:
+            top = float(np.max(thrust[running])) / mg
+            res = float(np.median(cfg.total_mass * np.asarray(log.accel, np.float64)[..., 2][running] - thrust[running]))
+            return ThrustCheck(True, False, floor, ff, res, res / mg, int(running.sum()),
+                               f"the thrust model does not fit this log: the rotors run for {run_s:.3g} s but the "
+                               f"map's thrust never reaches {100 * _low_thrust():.0f} % of m g (at most "
+                               f"{100 * top:.1f} %; m a_z - thrust {100 * res / mg:+.0f} % of m g there), so no sample "
+                               "reads as flying: the [rotor.pwm]/C_T map is too weak for this aircraft (or the "
+                               "vehicle never left the ground)", rate)
     if k < rule.min_samples:
         return ThrustCheck(False, None, floor, ff, None, None, k, "not checked: no flying samples", rate)
-    thrust = cfg.c_t * np.sum(np.asarray(n, np.float64) ** 2, axis=-1)
     res = float(np.median(cfg.total_mass * np.asarray(log.accel, np.float64)[..., 2][sel] - thrust[sel]))
     rf = res / mg
     bad = []

@@ -25,8 +25,8 @@ docs/schema.md): ``reference_position`` (world frame), ``reference_velocity``
 ``"estimate"`` (the flight stack's own estimate, e.g. PX4's
 ``vehicle_local_position``), and may give a ``label`` (default: its topic or
 columns); all of a mapping's reference streams share one source and label.
-``valid`` names flag fields/columns (one for every component, or one per field)
-whose zero marks a sample invalid (PX4's ``v_xy_valid``): masked, like non-finite
+``valid`` names flag fields/columns/attribute paths (ULog, CSV, bags; one for every
+component, or one per field) whose zero marks a sample invalid (PX4's ``v_xy_valid``): masked, like non-finite
 reference values and reference gaps longer than ``max_gap_s``.  Attitude takes ``world_axes``/``body_axes``
 (frame maps of the input world and body frames onto ours) and ``order`` ("wxyz"
 or "xyzw").  ``encoder`` takes ``counts_per_rev``.  Each stream may set
@@ -274,8 +274,6 @@ def _parse_stream(fmt: str, name: str, d: Any, where: str) -> StreamMap:
         if not isinstance(valid, list) or not all(isinstance(v, str) and v for v in valid) or \
                 len(valid) not in (0, 1, k):
             raise ConfigError(f"{key}.valid: expected a flag field name, or one per field ({k}), got {valid!r}")
-        if valid and fmt not in ("ulog", "csv"):
-            raise ConfigError(f"{key}.valid: validity flags are read from ULog and CSV logs only")
         if valid and name == "reference_attitude" and len(set(valid)) > 1:
             raise ConfigError(f"{key}.valid: an attitude is valid or not as a whole: give one flag")
         ref = dict(source=src, label=label, frame=frame or "world", valid=tuple(valid))

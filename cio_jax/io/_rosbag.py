@@ -6,6 +6,13 @@
 for ``std_msgs/Float64MultiArray`` ``data[3]``.  ``time = "header"`` uses
 ``header.stamp``; ``"bag"`` the bag's receive time.  REP 103: ROS body frames are
 already FLU and world frames ENU, so IMU axes usually map one to one.
+
+Reference streams (``reference_position``, ``reference_velocity``,
+``reference_attitude``) may name validity flags in the same message (``valid``, one
+attribute path for every component or one per field, as for ULog and CSV): a sample
+whose flag reads 0 (False) is invalid and masked in ``/reference/*_valid``, like a
+non-finite value.  PX4's ROS 2 topics carry them (``px4_msgs/VehicleLocalPosition``:
+``xy_valid``, ``z_valid``, ``v_xy_valid``, ``v_z_valid``).
 """
 
 from __future__ import annotations
@@ -62,8 +69,9 @@ def import_rosbag(path: str | Path, mapping: ImportMapping | str | Path):
     expect(p, "rosbag")
     by_topic: dict[str, list] = {}
     for name, sm in mapping.streams.items():
-        by_topic.setdefault(sm.topic, []).append((name, sm, _compile_path_all(sm, f"topic {sm.topic!r}")))
-    data = {name: ([], []) for name in mapping.streams}
+        by_topic.setdefault(sm.topic, []).append((name, sm, _compile_path_all(sm, f"topic {sm.topic!r}"),
+                                                  [_compile_path(f, f"topic {sm.topic!r}") for f in sm.valid]))
+    data = {name: ([], [], []) for name in mapping.streams}
     try:
         reader = AnyReader([p])
         reader.open()
@@ -77,7 +85,7 @@ def import_rosbag(path: str | Path, mapping: ImportMapping | str | Path):
         conns = [c for c in reader.connections if c.topic in by_topic]
         for conn, stamp, rawdata in reader.messages(connections=conns):
             msg = reader.deserialize(rawdata, conn.msgtype)
-            for name, sm, parts in by_topic[conn.topic]:
+            for name, sm, parts, vparts in by_topic[conn.topic]:
                 label = f"topic {conn.topic!r} ({conn.msgtype})"
                 if sm.time == "header":
                     h = getattr(msg, "header", None)
@@ -89,10 +97,13 @@ def import_rosbag(path: str | Path, mapping: ImportMapping | str | Path):
                     t = stamp * 1e-9
                 data[name][0].append(t * sm.time_scale)
                 data[name][1].append([_get(msg, pp, f, label) for pp, f in zip(parts, sm.fields)])
+                if vparts:
+                    data[name][2].append([_get(msg, pp, f, f"{label}, stream {name}.valid")
+                                          for pp, f in zip(vparts, sm.valid)])
     finally:
         reader.close()
     raw = {}
-    for name, (t, v) in data.items():
+    for name, (t, v, fl) in data.items():
         sm = mapping.streams[name]
         label = f"topic {sm.topic!r}"
         if not t:
@@ -100,7 +111,8 @@ def import_rosbag(path: str | Path, mapping: ImportMapping | str | Path):
         t = np.asarray(t)
         v = np.asarray(v, dtype=np.float64)
         order = np.argsort(t, kind="stable")  # bag order is receive order; header stamps may interleave
-        raw[name] = RawStream(name, label, t[order], v[order])
+        flags = np.asarray(fl, dtype=np.float64)[order] != 0 if sm.valid else None
+        raw[name] = RawStream(name, label, t[order], v[order], flags)
     return build_log(mapping, raw, input_path=str(p))
 
 

@@ -216,6 +216,7 @@ class LogDetection:
     settings: EstimatorSettings
     thrust_check: object            # ThrustCheck (of the thrust-map run; not checked without rotor data)
     fallback: str | None            # why the lateral fallback ran, None if it did not
+    thrust_warning: str | None      # terms forced on a log whose thrust model does not fit (else None)
     terms_request: str
     high_g: dict                    # the high-g rule: where it ran, its threshold, samples
     w_event: object                 # (E, T) bool: W's own events
@@ -263,6 +264,7 @@ class LogDetection:
             "terms_used": terms_used,
             "thrust_model": self.thrust_check.as_dict(),
             "fallback": self.fallback,
+            "thrust_model_warning": self.thrust_warning,
             "flight_mode": self.mode.as_dict(),
             "threshold": {**self.threshold.as_dict(), "used_N": self.threshold_on, "chosen_by": self.chosen_by},
             "settings": {"terms": list(self.terms), "high_g_rule": self.high_g["where"],
@@ -409,12 +411,25 @@ def detect_log(log, vehicle=None, options: DetectOptions = DetectOptions(), *, v
         flying = flying_samples(log, cfg, n, mode, choice.rotor_valid)
     else:
         flying = gate
-    check = check_thrust_model(log, cfg, n, flying, th.floor)
+    check = check_thrust_model(log, cfg, n, flying, th.floor,
+                               valid=None if rolling or mode.source == "log" else choice.rotor_valid)
     fallback = None
+    thrust_warning = None
     if req.kind == "auto" and check.fits is False:
         fallback = (check.detail + "; fell back to the terms that do not need the thrust map: the lateral force "
                     "and the high-g rule")
         inputs, choice, n, mode, out, gate, th = one("fallback: the thrust model does not fit this log", False)
+    elif check.fits is False:
+        # the user forced the thrust-map terms (--terms full, or a list with force/moment):
+        # say what the detector sees with a map that does not fit
+        from cio_jax.model.rotors import GRAVITY
+
+        mg = cfg.total_mass * GRAVITY
+        fl = "" if th.floor is None else f", noise floor {th.floor:.3g} N = {100 * th.floor / mg:.0f} % of m g"
+        thrust_warning = (f"--terms {req.text}: the thrust-map terms kept on a log whose thrust model does not fit "
+                          f"(--terms auto would fall back to the lateral force and the high-g rule); with this map "
+                          f"the detector sees the vehicle on the ground in {100 * mode.landed_fraction:.0f} % of "
+                          f"samples (W off there){fl}: impacts may be missed or read as landed")
     det = settings.detector
     if o.threshold is not None:
         th_on, chosen_by = float(o.threshold), "--threshold"
@@ -483,5 +498,5 @@ def detect_log(log, vehicle=None, options: DetectOptions = DetectOptions(), *, v
     if truth is not None and truth.in_collision is not None:
         metrics = detection.score(out, truth, dt, bandwidth=float(np.asarray(settings.observer.k_force)))
     return LogDetection(out, events, dt, t0, t, cfg, vehicle_src, choice, mode, th, th_on, th_off, chosen_by,
-                        settings, check, fallback, req.text if isinstance(req.text, str) else str(req.text),
+                        settings, check, fallback, thrust_warning, req.text if isinstance(req.text, str) else str(req.text),
                         hg_info, w_ine, hg_ine, metrics, rolling, o, np.asarray(log.accel, np.float64))
