@@ -67,7 +67,7 @@ def test_reference_group_round_trip_and_validation(tmp_path):
     # validated like the other fields, naming the field
     bad_nan = v.copy()
     bad_nan[0, 20, 0] = np.nan          # where the mask says valid
-    for r, msg in ((Reference("gps", velocity=np.zeros((1, T, 3))), "/reference@source"),
+    for r, msg in ((Reference("sonar", velocity=np.zeros((1, T, 3))), "/reference@source"),
                    (Reference("mocap", velocity=bad_nan, velocity_valid=m), "/reference/velocity: 1 non-finite"),
                    (Reference("mocap", velocity=np.zeros((1, T, 3)), velocity_body=np.zeros((1, T, 3))), "not both"),
                    (Reference("mocap", velocity=np.zeros((1, T, 2))), "/reference/velocity: expected shape"),
@@ -186,7 +186,7 @@ def test_mapping_reference_errors_name_the_key(tmp_path, capsys):
         (with_stream("velocity", {"fields": ["x", "y", "z"]}), "streams.velocity: unknown stream; expected one of"),
         (with_stream("reference_velocity", {"fields": ["x", "y", "z"], "frame": "world"}),
          "streams.reference_velocity.source: expected 'mocap'"),
-        (with_stream("reference_velocity", {"fields": ["x", "y", "z"], "source": "gps", "frame": "world"}),
+        (with_stream("reference_velocity", {"fields": ["x", "y", "z"], "source": "sonar", "frame": "world"}),
          "streams.reference_velocity.source"),
         (with_stream("reference_velocity", {"fields": ["x", "y", "z"], "source": "mocap"}),
          "streams.reference_velocity.frame: expected 'world' or 'body'"),
@@ -330,3 +330,34 @@ def test_progress_line_through_a_pipe(px4_small):
     assert r.returncode == 0, r.stderr
     assert "evaluate (compiles first): 0/1 run, " in r.stderr and " s elapsed" in r.stderr
     assert "velocity RMSE vs reference" in r.stdout
+
+
+# Velocity RMSE bound against the GPS receiver's velocity on the shared PX4 sample: the
+# receiver reports a speed accuracy (s_variance_m_s) of 0.46-0.72 m/s there, its velocity
+# scatters by ~0.1 m/s per axis while landed, and the flight is 1.1 s of a 6.5-s log.
+GPS_VEL_RMSE_BOUND = 0.5   # [m/s]
+
+
+def test_real_px4_gps_velocity_reference_through_the_cli(tmp_path, capsys):
+    """The shared PX4 sample has a 3D GPS fix (14-15 satellites) but EKF2's
+    vehicle_local_position never has a valid horizontal velocity: `cio import ulog
+    --mapping px4_ulog_gps` takes the receiver's own velocity as the reference, and
+    `cio evaluate` (CLI alone, defaults) scores against it, labelled as what it is."""
+    ulg = find("px4-ulog-samples/sample_log_small.ulg")
+    if ulg is None:
+        pytest.skip("sample_log_small.ulg not found")
+    out = tmp_path / "g.h5"
+    assert main(["import", "ulog", str(ulg), "--mapping", "px4_ulog_gps", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "reference (GPS receiver (PX4 vehicle_gps_position))" in text
+    assert "velocity (world frame) valid x 98.3 %, y 98.3 %, z 98.3 %" in text   # the topic starts 0.11 s late
+    ref = read_log(out).reference
+    assert ref.source == "gps" and ref.velocity is not None and ref.position is None
+    assert main(["evaluate", str(out), "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["reference_source"] == "GPS receiver (PX4 vehicle_gps_position)"
+    assert res["scored_against"] == "reference: GPS receiver (PX4 vehicle_gps_position)"
+    assert res["reference_components"] == ["x", "y", "z"] and res["n_scored_samples"] > 1250
+    v, v_imu = res["vel_rmse_cio"], res["vel_rmse_imu"]
+    assert math.isfinite(v) and 0.0 < v < GPS_VEL_RMSE_BOUND and math.isfinite(v_imu)
+    assert "vel_nees_mean_cio" not in res                       # a reference is not ground truth

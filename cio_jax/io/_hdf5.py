@@ -411,7 +411,7 @@ def _check_file(h: h5py.File, where: str) -> dict:
                 v = v.decode("utf-8")
             if not isinstance(v, str):
                 raise SchemaError(f"{where}/reference@{key}: missing string attribute "
-                                  + ("(mocap or estimate)" if key == "source" else "(where the reference came from)"))
+                                  + ("(mocap, estimate or gps)" if key == "source" else "(where the reference came from)"))
             meta[f"reference_{key}"] = v
     meta["n_episodes"] = int(h["/time"].shape[0]) if h["/time"].ndim >= 1 else 0
     return meta

@@ -21,9 +21,10 @@ Stream names: ``accel``, ``gyro`` (required), ``attitude``, ``rotor_speed``,
 ``rotor_pwm``, ``encoder``, ``mode``, and the reference trajectory (``/reference``,
 docs/schema.md): ``reference_position`` (world frame), ``reference_velocity``
 (``frame = "world"`` or ``"body"``, required), ``reference_attitude`` (as
-``attitude``).  Each reference stream must say what it is, ``source = "mocap"`` or
+``attitude``).  Each reference stream must say what it is, ``source = "mocap"``,
 ``"estimate"`` (the flight stack's own estimate, e.g. PX4's
-``vehicle_local_position``), and may give a ``label`` (default: its topic or
+``vehicle_local_position``) or ``"gps"`` (the receiver's own solution, e.g. PX4's
+``vehicle_gps_position`` velocity), and may give a ``label`` (default: its topic or
 columns); all of a mapping's reference streams share one source and label.
 ``valid`` names flag fields/columns/attribute paths (ULog, CSV, bags; one for every
 component, or one per field) whose zero marks a sample invalid (PX4's ``v_xy_valid``): masked, like non-finite
@@ -255,8 +256,9 @@ def _parse_stream(fmt: str, name: str, d: Any, where: str) -> StreamMap:
 
         src = d.get("source")
         if src not in REFERENCE_SOURCES:
-            raise ConfigError(f"{key}.source: expected 'mocap' (motion capture) or 'estimate' (the flight stack's "
-                              f"own state estimate, e.g. PX4 vehicle_local_position), got {src!r}")
+            raise ConfigError(f"{key}.source: expected 'mocap' (motion capture), 'estimate' (the flight stack's "
+                              f"own state estimate, e.g. PX4 vehicle_local_position) or 'gps' (the GPS receiver's "
+                              f"own solution, e.g. PX4 vehicle_gps_position), got {src!r}")
         label = d.get("label", "")
         if not isinstance(label, str):
             raise ConfigError(f"{key}.label: expected a string, got {label!r}")

@@ -126,8 +126,8 @@ TRUTH_FIELDS: tuple[Field, ...] = (
           "touching the floor"),
 )
 
-# A reference trajectory that is not ground truth: motion capture, or the flight stack's
-# own (GPS-aided) state estimate.  The group carries the string attributes ``source``
+# A reference trajectory that is not ground truth: motion capture, the flight stack's
+# own (GPS-aided) state estimate, or the GPS receiver's own (Doppler) velocity.  The group carries the string attributes ``source``
 # (REFERENCE_SOURCES) and ``label`` (where it came from, e.g. "PX4 vehicle_local_position").
 # NaN is allowed where the field's mask (``*_valid``) is False: no reference there
 # (outside the stream's span, or a sample the source marks invalid).
@@ -147,8 +147,8 @@ REFERENCE_FIELDS: tuple[Field, ...] = (
     Field("/reference/quat_valid", "quat_valid", ("E", "T"), B, "1", "none", False,
           "True where /reference/quat holds data (NaN elsewhere)"),
 )
-REFERENCE_SOURCES = ("mocap", "estimate")
-REFERENCE_SOURCE_NAMES = {"mocap": "motion capture", "estimate": "estimate"}
+REFERENCE_SOURCES = ("mocap", "estimate", "gps")
+REFERENCE_SOURCE_NAMES = {"mocap": "motion capture", "estimate": "estimate", "gps": "GPS receiver"}
 # reference data field -> its mask
 REFERENCE_MASKED = {"position": "position_valid", "velocity": "velocity_valid", "velocity_body": "velocity_valid",
                     "quat": "quat_valid"}
@@ -479,8 +479,8 @@ def _check_reference(ref: Any, sizes: dict) -> None:
     if not isinstance(ref, Reference):
         raise SchemaError(f"/reference: expected a cio_jax.io.Reference, got {type(ref).__name__}")
     if ref.source not in REFERENCE_SOURCES:
-        raise SchemaError(f"/reference@source: expected one of {list(REFERENCE_SOURCES)} (motion capture, or the "
-                          f"flight stack's own estimate), got {ref.source!r}")
+        raise SchemaError(f"/reference@source: expected one of {list(REFERENCE_SOURCES)} (motion capture, the "
+                          f"flight stack's own estimate, or the GPS receiver's solution), got {ref.source!r}")
     if not isinstance(ref.label, str):
         raise SchemaError(f"/reference@label: expected a string, got {type(ref.label).__name__}")
     if not ref.present() or all(a.endswith("_valid") for a in ref.present()):
