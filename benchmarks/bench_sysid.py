@@ -7,7 +7,12 @@
    free-flight logs (cio_jax.sysid.simulate_free_flight): mean |relative error| over
    seeds, and the mean reported standard error.
 
-    python benchmarks/bench_sysid.py [--quick] [--json OUT.json]
+    python benchmarks/bench_sysid.py [--quick] [--timing-only] [--ct-from auto|force|joint] [--json OUT.json]
+
+The fit runs with the default options (``FitOptions()``: the force stage, the moment
+stage and, when the force-vs-moment balance passes, the joint fit, with the
+identifiability rule and plausibility checks); ``--ct-from joint`` times the single
+joint least-squares fit alone.
 """
 
 from __future__ import annotations
@@ -27,6 +32,9 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="smaller grid (smoke test)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--json", metavar="OUT")
+    ap.add_argument("--timing-only", action="store_true", help="part 1 only (the one-hour fit's wall time)")
+    ap.add_argument("--ct-from", choices=("auto", "force", "joint"), default=None,
+                    help="FitOptions.ct_from (default: the library's default)")
     args = ap.parse_args()
     jax.config.update("jax_enable_x64", True)
 
@@ -43,26 +51,35 @@ def main() -> None:
     logs = [simulate_free_flight(cfg, duration_s=dur, n_episodes=1, seed=100 + i, substeps=2)
             for i in range(args.repeats + 1)]
     t_sim = time.perf_counter() - t0
-    times, iters, parts = [], [], []
+    times, cpus, iters, parts = [], [], [], []
+    opts = FitOptions() if args.ct_from is None else FitOptions(ct_from=args.ct_from)
+    out["options"] = "FitOptions()" if args.ct_from is None else f"FitOptions(ct_from={args.ct_from!r})"
     for i, log in enumerate(logs):
-        t0 = time.perf_counter()
-        fit = fit_thrust(log, opts=FitOptions())
+        t0, c0 = time.perf_counter(), time.process_time()
+        fit = fit_thrust(log, opts=opts)
         dt = time.perf_counter() - t0
         times.append(dt)
+        cpus.append(time.process_time() - c0)   # CPU time of all threads: less sensitive to a loaded machine
         iters.append(sum(fit.iterations))
         parts.append(fit.timing)
-        print(f"  fit {i} ({'compile + fit' if i == 0 else 'compiled'}): {dt:.2f} s, "
+        print(f"  fit {i} ({'compile + fit' if i == 0 else 'compiled'}): {dt:.2f} s (CPU {cpus[-1]:.2f} s), "
               f"{sum(fit.iterations)} L-BFGS iterations, C_T err {fit.values['C_T'] / cfg.c_t - 1:+.2e}, "
               f"C_Q err {fit.values['C_Q'] / cfg.c_q - 1:+.2e}; "
               + ", ".join(f"{k} {v:.2f}" for k, v in fit.timing.items()))
     steady = statistics.median(times[1:])
     out["one_hour"] = {"duration_s": dur, "samples": logs[0].n_steps, "first_call_s": times[0],
-                       "median_compiled_s": steady, "iterations": iters, "simulate_s": t_sim / len(logs),
+                       "median_compiled_s": steady, "median_compiled_cpu_s": statistics.median(cpus[1:]),
+                       "first_call_cpu_s": cpus[0], "iterations": iters, "simulate_s": t_sim / len(logs),
                        "median_parts_s": {k: statistics.median(p[k] for p in parts[1:]) for k in parts[0]},
                        "per_iteration_ms": 1e3 * steady / max(1, statistics.median(iters[1:]))}
     print(f"{dur:.0f} s of 100 Hz data: first call {times[0]:.2f} s, compiled {steady:.2f} s (median of "
-          f"{len(times) - 1}), {out['one_hour']['per_iteration_ms']:.1f} ms per iteration incl. line search")
+          f"{len(times) - 1}; CPU {statistics.median(cpus[1:]):.2f} s), {out['one_hour']['per_iteration_ms']:.1f} ms per iteration incl. line search")
 
+    if args.timing_only:
+        if args.json:
+            with open(args.json, "w") as fh:
+                json.dump(out, fh, indent=2)
+        return
     # 2. error vs log length and noise
     lengths = [10.0, 60.0] if args.quick else [10.0, 60.0, 600.0]
     noises = [0.25, 1.0, 4.0]

@@ -107,8 +107,28 @@ def _initial_u(cfg: VehicleConfig, inputs: str, opts: FitOptions, n_episodes: in
     return u
 
 
-def _fit_stage(log: FlightLog, cfg: VehicleConfig | None, opts: FitOptions, progress=None) -> ThrustFit:
-    """One least-squares fit (the force stage, the moment stage, or the joint fit)."""
+def _warm_u(u0: jnp.ndarray, names: tuple, scale: jnp.ndarray, opts: FitOptions, theta0: dict) -> jnp.ndarray:
+    """``u0`` with the parameters named in ``theta0`` (physical values, as in
+    ``identifiability["theta"]``) set from it: the joint fit starts where the force and
+    moment stages ended instead of at the vehicle's values."""
+    sc = np.asarray(scale)
+    u = np.asarray(u0, dtype=np.float64).copy()
+    for i, name in enumerate(names):
+        v = theta0.get(name)
+        if v is None or not np.isfinite(v):
+            continue
+        if name == "tau" and opts.motor_lag:
+            if v > 0:
+                u[i] = 1.0 + np.log(v / sc[i])
+        else:
+            u[i] = v / sc[i]
+    return jnp.asarray(u, dtype=jnp.asarray(u0).dtype)
+
+
+def _fit_stage(log: FlightLog, cfg: VehicleConfig | None, opts: FitOptions, progress=None,
+               theta0: dict | None = None) -> ThrustFit:
+    """One least-squares fit (the force stage, the moment stage, or the joint fit);
+    ``theta0`` (name -> value) warm-starts the named parameters."""
     clock = time.perf_counter
     t_start = clock()
     prep = prepare(log, cfg, opts)
@@ -120,6 +140,8 @@ def _fit_stage(log: FlightLog, cfg: VehicleConfig | None, opts: FitOptions, prog
     fitter = make_fitter(inputs, kopts)
     scale = jnp.asarray(_scales(cfg, inputs, kopts, E))
     u0 = _initial_u(cfg, inputs, kopts, E, scale)
+    if theta0:
+        u0 = _warm_u(u0, names, scale, kopts, theta0)
     u, data, r_f, r_m, iters, history, converged = run_rounds(prep, fitter, u0, scale, opts, progress)
     t_opt = clock()
     data_fit = data  # the weights of the final round (the closed-form check uses them)
@@ -268,11 +290,11 @@ def fit_thrust(log: FlightLog, cfg: VehicleConfig | None = None, opts: FitOption
         if progress is not None:
             progress(min(state["stage"] * n + r, n * n_stages), n * n_stages, state["iters"] + it, loss)
 
-    def identified(s, fixed):
+    def identified(s, fixed, theta0=None):
         """Fit; hold the bias axes the rule names at 0 and fit again (at most 3 repeats)."""
         first = None
         for _ in range(4):
-            f = _fit_stage(log, cfg, s, prog)
+            f = _fit_stage(log, cfg, s, prog, theta0)
             found = f.identifiability["pairs"]
             first = found if first is None else first
             new = {a: p for a, p in bias_axes_to_fix(found).items() if a not in fixed}
@@ -308,7 +330,11 @@ def fit_thrust(log: FlightLog, cfg: VehicleConfig | None = None, opts: FitOption
         disagree = balance_warning(bal, cfg.arm_length, com_given=opts.com_offset) if bal else "no moment windows"
         if opts.ct_from == "auto" and not disagree:
             sj = dataclasses.replace(opts, ct_from="joint", bias_fixed=s1.bias_fixed)
-            fit, _, _ = identified(sj, fixed)
+            # warm start: the force stage's thrust and bias, the moment stage's C_Q / CoM
+            # (the same optimum, in fewer L-BFGS iterations)
+            th0 = {**dict(zip(fit1.identifiability["names"], np.asarray(fit1.identifiability["theta"], float))),
+                   **dict(zip(fit2.identifiability["names"], np.asarray(fit2.identifiability["theta"], float)))}
+            fit, _, _ = identified(sj, fixed, th0)
             fit.diagnostics["ct_from"] = (f"force and moment rows (joint fit): the roll/pitch moment balance agrees "
                                           f"with the force balance (thrust scale {bal.get('k_moment', float('nan')):.4f}"
                                           f" +- {bal.get('k_moment_se', float('nan')):.4f} vs "

@@ -25,7 +25,8 @@ def load_vehicle(spec, log=None, args=None, what: str = "cio"):
     if spec:
         return model.load(spec), str(spec)
     if log is not None and getattr(log, "vehicle_toml", None):
-        return log.vehicle(), "log vehicle_toml"
+        cfg = log.vehicle()
+        return cfg, f"{cfg.name} (stored in the log)"
     cfg = model.default()
     if log is not None:
         from cio_jax.errors import CLIError

@@ -306,7 +306,8 @@ def _vehicle_config(vehicle, log):
 
     if vehicle is None:
         if getattr(log, "vehicle_toml", None):
-            return log.vehicle(), "log vehicle_toml"
+            cfg = log.vehicle()
+            return cfg, f"{cfg.name} (stored in the log)"
         return model.default(), "built-in rollocopter"
     if isinstance(vehicle, (str,)) or hasattr(vehicle, "__fspath__"):
         return model.load(vehicle), str(vehicle)
