@@ -105,7 +105,7 @@ def test_start_truth_and_the_ekf_estimator(logs, capsys):
 
 @pytest.mark.parametrize("argv, flag", [
     (["--motion", "ros"], "--motion"), (["--bias"], "--bias"), (["--attitude", "off"], "--attitude"),
-    (["--contact", "parallel"], "--contact parallel"), (["--estimator", "ins", "--params", "x.json"], "--params"),
+    (["--contact", "parallel"], "--contact parallel"),
     (["--estimator", "ekf", "--aid", "tilt"], "--aid"), (["--estimator", "ekf", "--aid-rate", "2"], "--aid-rate"),
 ])
 def test_an_option_of_the_other_estimator_is_refused(logs, capsys, argv, flag, tmp_path):

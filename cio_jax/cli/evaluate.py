@@ -99,8 +99,9 @@ def register(subparsers) -> None:
     add_quiet(p)
     add_precision(p, what="both filters")
     p.add_argument("--params", metavar="tuned.json", type=input_file, default=None,
-                   help="EKF only: filter parameters from `cio tune` (its provenance JSON, robot_localization's "
-                        "model); see docs/tuning.md")
+                   help="filter parameters from `cio tune`: its provenance JSON of robot_localization's model "
+                        "(the EKF's), or with --estimator ins the INS's JSON of `cio tune --estimator ins` (the "
+                        "estimator follows the file when not given); see docs/tuning.md")
     p.set_defaults(func=_run)
 
 
@@ -108,7 +109,6 @@ def register(subparsers) -> None:
 _ONLY = (("motion", "--motion", "ekf", "the INS has no motion model choice: it integrates the IMU"),
          ("bias", "--bias", "ekf", "the INS always estimates the accelerometer and gyro biases"),
          ("attitude", "--attitude", "ekf", "the INS's AHRS option is --aid"),
-         ("params", "--params", "ekf", "cio tune tunes robot_localization's model, the EKF's"),
          ("aid", "--aid", "ins", "the EKF's AHRS option is --attitude"),
          ("aid_rate", "--aid-rate", "ins", "the EKF's AHRS option is --attitude"))
 
@@ -118,14 +118,32 @@ def check_estimator_options(args) -> None:
     no estimator is given), then one line naming an option given with the estimator it does not
     apply to."""
     if args.estimator is None:
-        args.estimator = "ekf" if args.params is not None else "ins"
+        args.estimator = "ekf" if args.params is not None and not _is_ins_params(args.params) else "ins"
     for dest, flag, owner, why in _ONLY:
         if getattr(args, dest) is not None and args.estimator != owner:
             raise CLIError(f"{flag}: applies to --estimator {owner} only ({why}); drop it or add "
                            f"--estimator {owner}")
+    if args.estimator == "ekf" and args.params is not None and _is_ins_params(args.params):
+        raise CLIError(f"--params: {args.params} holds the INS's parameters (cio tune --estimator ins); use it with "
+                       "--estimator ins")
     if args.estimator == "ins" and args.contact == "parallel":
         raise CLIError("--contact parallel: applies to --estimator ekf only (the INS has the 1-D normal update); "
                        "drop it or add --estimator ekf")
+
+
+def _is_ins_params(path) -> bool:
+    """Whether ``path`` is the INS's export (``cio tune --estimator ins``); False for anything
+    else (the EKF's loader then names what is wrong with it)."""
+    import json
+
+    from cio_jax.tuning.ins import INS_FORMAT
+
+    try:
+        with open(path) as f:
+            doc = json.load(f)
+    except (OSError, ValueError):
+        return False
+    return isinstance(doc, dict) and doc.get("format") == INS_FORMAT
 
 
 def _run(args) -> int:
@@ -196,11 +214,14 @@ def _run(args) -> int:
         from cio_jax import ekf as ins
         from cio_jax.pipeline.evaluate_ins import resolve_aid
 
-        config = ins.InsConfig(contact="normal", ground=args.ground == "on", wheel=args.wheel,
-                               aid=resolve_aid(log, args.aid), zupt=True)
+        aid, aid_rate = args.aid, args.aid_rate
         params = ins.default_ins_params(dtype, **limits, **extra)
+        if args.params:   # cio tune --estimator ins: its parameters, and its aid where none is given
+            params, aid, aid_rate = _load_ins_tuned(args, log, dtype, limits, extra)
+        config = ins.InsConfig(contact="normal", ground=args.ground == "on", wheel=args.wheel,
+                               aid=resolve_aid(log, aid), zupt=True)
         runner = jax.jit(ins.run_ins_batch, static_argnums=0)
-        kw = {"aid_rate_hz": args.aid_rate}
+        kw = {"aid_rate_hz": aid_rate}
     both = start == "align" and target.kind == "truth"
     with progress(2 if both else 1, "evaluate (compiles first)", args, unit="run") as bar:
         res = evaluate_log(log, estimator=args.estimator, start=start, events=args.events, config=config,
@@ -295,6 +316,40 @@ def _run(args) -> int:
     for p in m.get("plots", []):
         print("wrote", p)
     return 0
+
+
+def _load_ins_tuned(args, log, dtype, limits, extra):
+    """``--estimator ins --params FILE``: (InsParams, aid, aid rate) from ``cio tune --estimator
+    ins``'s JSON; the command line's --normal-std, --accel-limit, --gyro-limit, --aid and
+    --aid-rate win over the file; a tuned config that differs from this run's is a notice."""
+    import sys
+
+    import numpy as np
+
+    from cio_jax.errors import CioError
+    from cio_jax.tuning.ins import load_ins_params
+
+    try:
+        params, doc = load_ins_params(args.params, dtype=dtype)
+    except CioError as e:
+        raise CLIError(str(e)) from None
+    upd = {}
+    if args.normal_std is not None:
+        upd["var_normal"] = extra["normal_std"] ** 2
+    for k in ("accel_limit", "gyro_limit"):
+        if getattr(args, k) is not None:
+            upd[k] = limits[k]
+    params = params._replace(**{k: np.asarray(v, params.var_normal.dtype) for k, v in upd.items()})
+    cfg = doc.get("config") if isinstance(doc.get("config"), dict) else {}
+    aid = args.aid if args.aid is not None else cfg.get("aid")
+    if aid not in (None, "none") and log.attitude is None:
+        aid = None if args.aid is None else aid      # the tuning log had an AHRS, this one has not: auto
+    rate = args.aid_rate if args.aid_rate is not None else cfg.get("aid_rate_hz")
+    for key, now in (("ground", args.ground == "on"), ("wheel", bool(args.wheel))):
+        if key in cfg and bool(cfg[key]) != now:
+            print(f"cio evaluate: notice: --params {args.params} was tuned with {key} "
+                  f"{'on' if cfg[key] else 'off'}, this run has it {'on' if now else 'off'}", file=sys.stderr)
+    return params, aid, rate
 
 
 def _load_tuned(load_params, path, base):

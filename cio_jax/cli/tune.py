@@ -33,11 +33,18 @@ def register(subparsers) -> None:
         description=__doc__.split("\n")[0] + "  See docs/tuning.md.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("log", metavar="LOG.h5", type=input_file, help="flight log (cio_jax.flightlog schema)")
+    p.add_argument("--estimator", choices=("ekf", "ins"), default="ekf",
+                   help="ekf: robot_localization's model, exported as its YAML (default); ins: the strapdown "
+                        "INS of cio evaluate, its noise exported as our JSON for cio evaluate --estimator ins "
+                        "--params (docs/tuning.md)")
     p.add_argument("--loss", choices=("auto", "nll", "truth-nll", "mse", "nees", "nis"), default="auto",
                    help="auto: mse (covariance scale then calibrated) when the log has /truth velocity, else nll; "
                         "nll: innovation likelihood (no truth); truth-nll, mse, nees: need /truth; nis: consistency")
-    p.add_argument("--tune", default="Q,R_gyro,R_accel", metavar="NAMES",
-                   help="comma-separated: Q, R_gyro, R_accel, R_attitude, R_contact, var_normal, P0")
+    p.add_argument("--tune", default=None, metavar="NAMES",
+                   help="comma-separated; ekf: Q, R_gyro, R_accel, R_attitude, R_contact, var_normal, P0 (default "
+                        "Q,R_gyro,R_accel); ins: accel_density, gyro_density, accel_bias_rw, gyro_bias_rw, "
+                        "normal_std, ground_lateral_std, ground_vertical_std, wheel_std, aid_tilt_std, aid_yaw_std "
+                        "(default: all but wheel_std and aid_yaw_std)")
     p.add_argument("--q-form", choices=("diag", "chol"), default="diag",
                    help="Q as a log-diagonal or per-3x3-block Cholesky factor")
     p.add_argument("--r-form", choices=("diag", "chol"), default="diag", help="R_* likewise")
@@ -61,8 +68,20 @@ def register(subparsers) -> None:
     p.add_argument("--contact", choices=("normal", "parallel", "none"), default=None,
                    help="collision pseudo-measurement of the tuned filter (default: normal; none with --out, "
                         "robot_localization having no input for it)")
-    p.add_argument("--attitude", choices=("auto", "on", "off"), default="auto",
-                   help="fuse /imu/attitude (auto: when the log has it)")
+    p.add_argument("--attitude", choices=("auto", "on", "off"), default=None,
+                   help="ekf: fuse /imu/attitude (default auto: when the log has it)")
+    p.add_argument("--aid", choices=("auto", "none", "tilt", "tilt+heading"), default=None,
+                   help="ins: the AHRS attitude aid (default auto: tilt when the log has /imu/attitude, as cio "
+                        "evaluate)")
+    p.add_argument("--aid-rate", type=positive_float, default=None, metavar="HZ",
+                   help="ins: rate of the attitude aid [Hz] (default: 1, as cio evaluate)")
+    p.add_argument("--ground", choices=("on", "off"), default=None,
+                   help="ins: the rolling ground-contact constraint (default on, as cio evaluate)")
+    p.add_argument("--wheel", action="store_true", default=None,
+                   help="ins: fuse wheel odometry in rolling mode (as cio evaluate --wheel)")
+    p.add_argument("--no-hold", action="store_true",
+                   help="tune every listed parameter even where the data cannot inform or separate it "
+                        "(identifiability still reported; the status is then 'unidentifiable')")
     p.add_argument("--events", choices=("auto", "truth", "detector", "none"), default="auto",
                    help="collision source (as cio evaluate): auto = the detector when the log has what it needs, "
                         "else collision truth when present, else none")
@@ -76,14 +95,26 @@ def register(subparsers) -> None:
                         "(default: off)")
     p.add_argument("--seed", type=seed, default=0, help="split and minibatch seed")
     add_precision(p, what="the filter and its gradients")
-    p.add_argument("--out", metavar="tuned.yaml", type=output_file(".yaml", ".yml"), default=None,
-                   help="write robot_localization YAML here and the provenance JSON beside it (.json)")
-    p.add_argument("--layout", choices=("ros2", "ros1"), default="ros2", help="YAML layout")
+    p.add_argument("--out", metavar="tuned.yaml", type=output_file(".yaml", ".yml", ".json"), default=None,
+                   help="ekf: write robot_localization YAML here and the provenance JSON beside it (.json); "
+                        "ins: write the tuned INS parameters with their provenance here (.json)")
+    p.add_argument("--layout", choices=("ros2", "ros1"), default=None, help="ekf: YAML layout (default ros2)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--quiet", "-q", action="store_true",
                    help="no progress report (a bar on a terminal, else a line every 10 s)")
     p.add_argument("--plot", metavar="DIR", type=plot_dir, default=None, help="write the train/validation curves into DIR")
     p.set_defaults(func=_run)
+
+
+#: options of one estimator only: (dest, flag, the estimator, why not the other)
+_ONLY = (("attitude", "--attitude", "ekf", "the INS's AHRS option is --aid"),
+         ("contact", "--contact", "ekf", "the INS has the 1-D normal update"),
+         ("layout", "--layout", "ekf", "the INS is exported as our JSON, not robot_localization's YAML"),
+         ("init", "--init", "ekf", "cio noise's JSON holds the EKF's R and Q"),
+         ("aid", "--aid", "ins", "the EKF's AHRS option is --attitude"),
+         ("aid_rate", "--aid-rate", "ins", "the EKF's AHRS option is --attitude"),
+         ("ground", "--ground", "ins", "the EKF's options are --ekf KEY=VALUE"),
+         ("wheel", "--wheel", "ins", "the EKF's options are --ekf KEY=VALUE"))
 
 
 def _coerce(key: str, text: str, default):
@@ -119,6 +150,35 @@ def ekf_config(pairs, **fixed):
     return cfg
 
 
+def read_windowed(args):
+    """The log with ``--episodes`` applied and, with ``--window``, cut into windows:
+    ``(FlightLog, window record or None)``."""
+    import numpy as np
+
+    from cio_jax.cli._common import read_log_selected
+
+    log = read_log_selected(args.log, args.episodes)   # the shared selection syntax (docs/cli.md)
+    window = None
+    if args.window is not None:
+        dts = np.diff(np.asarray(log.time), axis=-1)
+        dt = float(np.median(dts)) if dts.size else float("nan")
+        if dts.size and log.n_episodes > 1:
+            per = np.median(dts, axis=-1)
+            if not np.all(np.abs(per - dt) <= 0.02 * dt):
+                raise CLIError(f"--window: the episodes are sampled at different rates (median intervals "
+                               f"{per.min():.4g}-{per.max():.4g} s); a window of samples would span different "
+                               "times: select episodes of one rate (--episodes)")
+        n_win = int(round(args.window / dt)) if np.isfinite(dt) and dt > 0 else 0
+        if n_win < 2 or n_win > log.n_steps:
+            raise CLIError(f"--window {args.window:g}: expected between 2 samples ({2 * dt:.3g} s) and the log's "
+                           f"length ({log.n_steps} samples, {log.n_steps * dt:.4g} s) at its {dt:.3g} s sampling")
+        T_src = log.n_steps
+        log = log.windows(n_win)
+        window = {"window_s": n_win * dt, "window_samples": n_win, "n_windows": log.n_episodes,
+                  "dropped_samples_per_episode": T_src % n_win}
+    return log, window
+
+
 def _run(args) -> int:
     import numpy as np
 
@@ -141,8 +201,19 @@ def _run(args) -> int:
             raise CLIError(f"{flag}: expected an integer >= {lo}, got {v}")
     if not (np.isfinite(args.lr) and args.lr > 0):
         raise CLIError(f"--lr: expected a finite number > 0, got {args.lr}")
+    for dest, flag, owner, why in _ONLY:
+        if getattr(args, dest) is not None and args.estimator != owner:
+            raise CLIError(f"{flag}: applies to --estimator {owner} only ({why}); drop it or add --estimator {owner}")
+    if args.estimator == "ins":
+        from cio_jax.cli._tune_ins import run_ins
+
+        return run_ins(args)
+    args.attitude = args.attitude or "auto"
+    args.layout = args.layout or "ros2"
+    args.tune = args.tune or "Q,R_gyro,R_accel"
     if args.out and not args.out.endswith((".yaml", ".yml")):
-        raise CLIError(f"--out: expected a .yaml path (the .json is written beside it), got {args.out!r}")
+        raise CLIError(f"--out: expected a .yaml path (the .json is written beside it; a .json --out is the "
+                       f"INS's export, --estimator ins), got {args.out!r}")
     if args.out:  # the provenance .json beside --out must not be one of the inputs
         from pathlib import Path
 
@@ -151,25 +222,7 @@ def _run(args) -> int:
             if v and Path(v).resolve() == jp:
                 raise CLIError(f"--out: its provenance file {str(jp)!r} would overwrite the input {flag}; "
                                "choose another --out name")
-    log = read_log_selected(args.log, args.episodes)   # the shared selection syntax (docs/cli.md)
-    window = None
-    if args.window is not None:
-        dts = np.diff(np.asarray(log.time), axis=-1)
-        dt = float(np.median(dts)) if dts.size else float("nan")
-        if dts.size and log.n_episodes > 1:
-            per = np.median(dts, axis=-1)
-            if not np.all(np.abs(per - dt) <= 0.02 * dt):
-                raise CLIError(f"--window: the episodes are sampled at different rates (median intervals "
-                               f"{per.min():.4g}-{per.max():.4g} s); a window of samples would span different "
-                               "times: select episodes of one rate (--episodes)")
-        n_win = int(round(args.window / dt)) if np.isfinite(dt) and dt > 0 else 0
-        if n_win < 2 or n_win > log.n_steps:
-            raise CLIError(f"--window {args.window:g}: expected between 2 samples ({2 * dt:.3g} s) and the log's "
-                           f"length ({log.n_steps} samples, {log.n_steps * dt:.4g} s) at its {dt:.3g} s sampling")
-        T_src = log.n_steps
-        log = log.windows(n_win)
-        window = {"window_s": n_win * dt, "window_samples": n_win, "n_windows": log.n_episodes,
-                  "dropped_samples_per_episode": T_src % n_win}
+    log, window = read_windowed(args)
     use_att = {"auto": log.attitude is not None, "on": True, "off": False}[args.attitude]
     if use_att and log.attitude is None:
         raise CLIError("--attitude on: the log has no /imu/attitude")
@@ -317,4 +370,4 @@ def _run(args) -> int:
     return 0
 
 
-__all__ = ["register", "ekf_config"]
+__all__ = ["register", "ekf_config", "read_windowed"]

@@ -404,7 +404,8 @@ def pad_time(data: TuneData, segment: int) -> TuneData:
             return False
         return 0.0 if name in ("dt", "normal", "node_pre", "node_dt", "node_post") else jnp.nan
 
-    inputs = EkfInputs(*(None if a is None else p(a, fill(n, a)) for n, a in zip(EkfInputs._fields, data.inputs)))
+    kind = type(data.inputs)   # EkfInputs, or InsInputs (tuning.ins)
+    inputs = kind(*(None if a is None else p(a, fill(n, a)) for n, a in zip(kind._fields, data.inputs)))
     return TuneData(inputs, data.x0, data.P0, p(data.truth, jnp.nan), data.vel_world)
 
 
@@ -448,6 +449,34 @@ def run_terms(config: EkfConfig, params: EkfParams, data: TuneData, *, P0=None, 
     else:
         (_, acc), _ = jax.lax.scan(body, (state, zero), seq)
     return acc
+
+
+class _Backend(NamedTuple):
+    """The filter-specific pieces of the driver: the EKF's (robot_localization's model)
+    or the INS's (``cio_jax.tuning.ins``)."""
+
+    check_spec: Callable
+    default_params: Callable
+    init_theta: Callable
+    apply_theta: Callable
+    run_terms: Callable
+    node_data: Callable
+    scale: Callable
+    vel_cols: frozenset
+
+
+def _backend(config) -> _Backend:
+    from cio_jax.ekf import InsConfig
+
+    if isinstance(config, InsConfig):
+        from cio_jax.ekf import default_ins_params
+        from cio_jax.tuning import ins as _ins
+
+        return _Backend(_ins.check_spec_ins, lambda dtype: default_ins_params(dtype), _ins.init_theta_ins,
+                        _ins.apply_theta_ins, _ins.run_terms_ins, lambda c, d: d, _ins.scale_ins,
+                        frozenset(range(3)))
+    return _Backend(check_spec, lambda dtype: default_params(dtype), init_theta, apply_theta, run_terms,
+                    node_data, scale_covariances, frozenset(range(6, 9)))
 
 
 def node_data(config: EkfConfig, data: TuneData) -> TuneData:
@@ -537,14 +566,15 @@ def truth_states(data: TuneData) -> tuple[int, ...]:
     return tuple(int(i) for i in np.nonzero(fin)[0])
 
 
-def auto_loss(data: TuneData) -> str:
+def auto_loss(data: TuneData, config=None) -> str:
     """The recommended loss for ``data``: ``"mse"`` (then the covariances' scale
     calibrated: ``tune``'s ``calibrate_scale``) when it has velocity truth — on the
     default scenarios, held out, it cut the velocity RMSE by 23–26 % against
     robot_localization's defaults, where ``truth-nll`` cut it by 9 %, with ANEES
     8.5 / 12.5 against 11.0 / 14.1 (64- and 256-episode logs; BENCHMARKS.md,
     docs/tuning.md) — else ``"nll"`` (maximum likelihood, no truth)."""
-    return "mse" if set(range(6, 9)) <= set(truth_states(data)) else "nll"
+    cols = _backend(config).vel_cols if config is not None else frozenset(range(6, 9))
+    return "mse" if cols <= set(truth_states(data)) else "nll"
 
 
 def split_episodes(n: int, validation: float, seed: int = 0):
@@ -563,21 +593,23 @@ def split_episodes(n: int, validation: float, seed: int = 0):
 
 @functools.lru_cache(maxsize=32)
 def _compiled(config, spec, loss, truth_idx, segment, optimizer, lr, steps):
-    """(optax transformation, jitted optimiser step) for the static settings."""
-    n_truth = len(truth_idx)
-    with_truth = loss in ("truth-nll", "nees")
+    """(optax transformation, jitted optimiser step) for the static settings.  The step's
+    ``hold`` (None, or θ's structure of booleans): the gradient of those entries is
+    zeroed, so they stay where θ starts them (held parameters, ``tuning.ident``)."""
+    objective = _objective(config, spec, loss, truth_idx, segment)
 
-    def objective(theta, base, data):
-        params, P0 = apply_theta(spec, theta, base, None)
-        t = run_terms(config, params, data, P0=P0, truth_idx=truth_idx, with_truth=with_truth, segment=segment)
-        return loss_from_terms(loss, t, n_truth)
+    def masked(g, hold):
+        if hold is None:
+            return g
+        return jax.tree_util.tree_map(lambda a, m: jnp.where(m, jnp.zeros_like(a), a), g, hold)
 
     if optimizer == "adam":
         sched = optax.cosine_decay_schedule(lr, max(steps, 1), alpha=0.05)
         opt = optax.adam(sched)
 
-        def step(theta, opt_state, base, data):
+        def step(theta, opt_state, base, data, hold=None):
             val, g = jax.value_and_grad(objective)(theta, base, data)
+            g = masked(g, hold)
             upd, opt_state = opt.update(g, opt_state, theta)
             return optax.apply_updates(theta, upd), opt_state, val, g
     elif optimizer == "lbfgs":
@@ -587,14 +619,40 @@ def _compiled(config, spec, loss, truth_idx, segment, optimizer, lr, steps):
         opt = optax.lbfgs(linesearch=optax.scale_by_backtracking_linesearch(
             max_backtracking_steps=20, store_grad=False))
 
-        def step(theta, opt_state, base, data):
+        def step(theta, opt_state, base, data, hold=None):
             f = lambda th: objective(th, base, data)  # noqa: E731
             val, g = jax.value_and_grad(f)(theta)
+            g = masked(g, hold)
             upd, opt_state = opt.update(g, opt_state, theta, value=val, grad=g, value_fn=f)
             return optax.apply_updates(theta, upd), opt_state, val, g
     else:
         raise TuningError(f"--optimizer: expected adam or lbfgs, got {optimizer!r}")
     return opt, jax.jit(step)
+
+
+def _objective(config, spec, loss, truth_idx, segment):
+    """objective(theta, base, data) -> the scalar loss (not jitted)."""
+    be = _backend(config)
+    n_truth = len(truth_idx)
+    with_truth = loss in ("truth-nll", "nees")
+
+    def objective(theta, base, data):
+        params, P0 = be.apply_theta(spec, theta, base, None)
+        t = be.run_terms(config, params, data, P0=P0, truth_idx=truth_idx, with_truth=with_truth, segment=segment)
+        return loss_from_terms(loss, t, n_truth)
+
+    return objective
+
+
+def hold_mask(theta: dict, hold: dict | None) -> dict:
+    """``hold`` as booleans of θ's shapes (all False when None: the optimiser step is
+    compiled for one structure whether or not anything is held)."""
+    hold = hold or {}
+    extra = sorted(set(hold) - set(theta))
+    if extra:
+        raise TuningError(f"hold: {', '.join(extra)} not tuned (expected names of {', '.join(theta)})")
+    return {k: jnp.array(jnp.broadcast_to(jnp.asarray(hold.get(k, False), bool), jnp.shape(v)))
+            for k, v in theta.items()}
 
 
 def _finite_tree(tree) -> bool:
@@ -631,7 +689,7 @@ def tune(config: EkfConfig, data: TuneData, *, loss: str = "nll", spec: Spec = S
          optimizer: str = "adam", validation: float = 0.2, seed: int = 0, eval_every: int = 10,
          patience: int = 5, tol: float = 1e-5, segment: int = 100, truth_idx=None, eval_train_max: int = 256,
          callback: Callable[[dict], None] | None = None, calibrate_scale: bool | None = None,
-         polish: int = 0) -> TuneResult:
+         polish: int = 0, hold: dict | None = None) -> TuneResult:
     """Tune ``spec.tune`` of ``base`` (default ``default_params``) on ``data``.
 
     Adam: each step draws ``batch`` training episodes (without replacement; the
@@ -659,9 +717,14 @@ def tune(config: EkfConfig, data: TuneData, *, loss: str = "nll", spec: Spec = S
     ``covariance_scale`` the scale applied after the last stage.  Adam's minibatches get near the optimum
     cheaply and L-BFGS finishes it: on the default scenarios' held-out episodes 20
     steps took the velocity RMSE from 4.9–5.0 % above the oracle to 0.6–1.9 % (docs/tuning.md).
+    ``config`` an ``InsConfig``: the INS's noise (``cio_jax.tuning.ins``; ``spec.tune``
+    from its ``INS_TUNABLE``, ``base`` ``InsParams``, ``data`` from ``ins_data_from_log``).
+    ``hold`` (θ's names → booleans of θ's shape): entries kept at their starting value
+    (their gradient zeroed; ``cio_jax.tuning.ident``).
     Raises ``NonFiniteLoss`` on a NaN/Inf loss or gradient."""
     t_start = _time.perf_counter()
-    spec = check_spec(spec)
+    be = _backend(config)
+    spec = be.check_spec(spec)
     if loss not in LOSSES:
         raise TuningError(f"--loss: expected one of {', '.join(LOSSES)}, got {loss!r}")
     for name, v, lo in (("--steps", steps, 1), ("batch", batch, 1), ("eval_every", eval_every, 1),
@@ -673,18 +736,19 @@ def tune(config: EkfConfig, data: TuneData, *, loss: str = "nll", spec: Spec = S
     if not (np.isfinite(tol) and tol >= 0):
         raise TuningError(f"tol: expected a finite number >= 0, got {tol}")
     dtype = data.x0.dtype
-    base = base if base is not None else default_params(dtype)
+    base = base if base is not None else be.default_params(dtype)
     base = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), base)
     if truth_idx is None:
         truth_idx = truth_states(data)
     truth_idx = tuple(int(i) for i in truth_idx)
-    if loss in ("truth-nll", "nees", "mse") and (not truth_idx or (loss == "mse" and not set(range(6, 9)) & set(truth_idx))):
+    if loss in ("truth-nll", "nees", "mse") and (not truth_idx or (loss == "mse" and not be.vel_cols & set(truth_idx))):
         raise TuningError(f"--loss {loss}: needs truth ({'velocity' if loss == 'mse' else 'states'}) in the data; "
                           "use --loss nll (or nis) for logs without truth")
     if P0 is None and "P0" in spec.tune:
         P0 = data.P0[0]
-    theta = init_theta(spec, base, P0)
-    data = node_data(config, data)
+    theta = be.init_theta(spec, base, P0)
+    hold = hold_mask(theta, hold)
+    data = be.node_data(config, data)
     data = pad_time(data, segment) if segment else data
     tr_idx, va_idx = split_episodes(data.n_episodes, validation, seed)
     train = data.take(tr_idx)
@@ -712,7 +776,7 @@ def tune(config: EkfConfig, data: TuneData, *, loss: str = "nll", spec: Spec = S
     def full_loss(th, d):
         nonlocal n_evals
         n_evals += d.n_episodes
-        params, P0t = apply_theta(spec, th, base, None)
+        params, P0t = be.apply_theta(spec, th, base, None)
         return float(loss_from_terms(loss, runner(params, d, P0t), n_truth))
 
     best = {"theta": theta, "score": np.inf, "step": 0}
@@ -720,7 +784,7 @@ def tune(config: EkfConfig, data: TuneData, *, loss: str = "nll", spec: Spec = S
     stopped = False
 
     def snapshot(k):
-        params, P0t = apply_theta(spec, best["theta"], base, None)
+        params, P0t = be.apply_theta(spec, best["theta"], base, None)
         return TuneResult(spec, config, loss, best["theta"], params, P0t, hist, best["step"], tr_idx, va_idx, k,
                           stopped, _time.perf_counter() - t_start, n_evals, truth_idx)
 
@@ -767,7 +831,7 @@ def tune(config: EkfConfig, data: TuneData, *, loss: str = "nll", spec: Spec = S
         if not (np.isfinite(c) and c > 0):
             raise NonFiniteLoss(f"calibrate_scale: the consistency scale is {c}; parameters left uncalibrated "
                                 "in .result", res)
-        return res._replace(params=scale_covariances(res.params, c),
+        return res._replace(params=be.scale(res.params, c),
                             P0=None if res.P0 is None else res.P0 * c, covariance_scale=c)
 
     do_eval(0, theta)
@@ -778,7 +842,7 @@ def tune(config: EkfConfig, data: TuneData, *, loss: str = "nll", spec: Spec = S
             mb = train.take(np.sort(idx))
         else:
             mb = train
-        new_theta, opt_state, val, g = step_fn(theta, opt_state, base, mb)
+        new_theta, opt_state, val, g = step_fn(theta, opt_state, base, mb, hold)
         n_evals += b
         val = float(val)
         if not np.isfinite(val) or not _finite_tree(g):
@@ -806,7 +870,7 @@ def tune(config: EkfConfig, data: TuneData, *, loss: str = "nll", spec: Spec = S
                                segment=segment, truth_idx=truth_idx, eval_train_max=eval_train_max,
                                callback=None if callback is None else
                                (lambda r, n=res.n_steps_run: callback({**r, "step": n + r["step"]})),
-                               calibrate_scale=calibrate_scale), t_start)
+                               calibrate_scale=calibrate_scale, hold=hold), t_start)
 
 
 def _polished(first: TuneResult, second: TuneResult, t_start: float) -> TuneResult:
@@ -837,7 +901,7 @@ def evaluate_params(config: EkfConfig, params: EkfParams, data: TuneData, *, P0=
         truth_idx = truth_states(data)
     truth_idx = tuple(truth_idx)
     runner = runner or eval_runner(config, truth_idx)
-    data = node_data(config, data)
+    data = _backend(config).node_data(config, data)
     dtype = data.x0.dtype
     params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), params)
     t = runner(params, data, None if P0 is None else jnp.asarray(P0, dtype))
@@ -848,8 +912,8 @@ def evaluate_params(config: EkfConfig, params: EkfParams, data: TuneData, *, P0=
 def eval_runner(config, truth_idx):
     """Jitted forward pass → ``Terms`` (shared by the driver's evaluations and
     ``evaluate_params``: one compilation per data shape; P0 None or (n, n))."""
-    return jax.jit(lambda params, data, P0: run_terms(config, params, data, P0=P0, truth_idx=truth_idx,
-                                                      with_truth=True))
+    rt = _backend(config).run_terms
+    return jax.jit(lambda params, data, P0: rt(config, params, data, P0=P0, truth_idx=truth_idx, with_truth=True))
 
 
 # --------------------------------------------------------------------------- starting values
@@ -919,12 +983,13 @@ def _unnum(v):
 
 
 def provenance(result: TuneResult, *, data: TuneData | None = None, source: str | None = None,
-               metrics: dict | None = None, data_sha256: str | None = None) -> dict:
+               metrics: dict | None = None, data_sha256: str | None = None,
+               format: str = "cio_jax.tuned/1") -> dict:
     """The tuned filter and where it came from (JSON-able; non-finite numbers as
     None, infinite gates and limits as the strings "inf")."""
     h = result.history
     return _clean({
-        "format": "cio_jax.tuned/1",
+        "format": format,
         "config": dict(result.config._asdict()),
         "params": params_to_dict(result.params),
         "P0": None if result.P0 is None else _arr(result.P0),
