@@ -474,3 +474,8 @@ def test_cli_tune_window_splits_one_long_flight(tmp_path, capsys):
     assert out["metrics_on"] == "validation" and np.isfinite(out["loss_validation"])
     # the windows start at the AHRS heading, so the held-out NLL has no start-up spike
     assert out["nll_validation_default"] < 0
+    # identifiability (docs/tuning.md): no update sees the position, so its process noise has no
+    # information and is held at its default; the status word is one of the three
+    assert {"Q[0]", "Q[1]", "Q[2]"} <= set(out["held"]) and out["held"]["Q[0]"]["why"] == "no information"
+    assert out["status"] in ("converged", "not-converged", "unidentifiable")
+    assert "Q[0]" not in out["identifiability"]["names"]

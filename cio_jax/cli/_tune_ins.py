@@ -11,8 +11,6 @@ from cio_jax.errors import CLIError
 
 
 def run_ins(args) -> int:
-    import numpy as np
-
     from cio_jax.cli._common import print_json
     from cio_jax.cli._options import apply_precision, progress
 
@@ -67,7 +65,6 @@ def run_ins(args) -> int:
                        "without either")
     args.segment = min(args.segment, max(1, int(log.n_steps)))
     data = pad_time(data, args.segment)
-    base = None
     with progress(2 * args.steps, "tune INS (first step compiles)", args, unit="step") as bar:
         last: dict = {}
 
@@ -108,11 +105,7 @@ def run_ins(args) -> int:
         "loss_against": ("truth (world-frame velocity)" if has_truth else f"reference: {ref.describe()}"
                          if args.loss == "mse" and has_ref else "no truth (innovations)"),
         "tuned": list(spec.tune), "optimizer": args.optimizer,
-        "status": ident["status"], "held": ident["held"],
-        "identifiability": {k: ident["analysis"][k] for k in ("names", "correlation", "condition_number",
-                                                                "no_information", "collinear",
-                                                                "information_diagonal", "positive_definite")},
-        "identifiability_rule": ident["rule"],
+        **ident_summary(ident),
         "values": values, "defaults": defaults,
         "config": {**config._asdict(), "aid_rate_hz": setup.aid_rate_hz if config.aid != "none" else None},
         "events": setup.events, "events_reason": setup.events_reason,
@@ -172,18 +165,7 @@ def run_ins(args) -> int:
           f"{'episodes' if window is None else 'windows of %.3g s' % window['window_s']}, "
           f"{res.n_steps_run} steps{' (early stop)' if res.stopped_early else ''}, best at step {res.best_step}, "
           f"{res.wall_s:.1f} s; events from {setup.events}")
-    print(f"  status: {ident['status']}"
-          + {"converged": " (a minimum, every tuned parameter informed and separable)",
-             "not-converged": " (the validation loss was still improving at the step limit, or the loss is not at "
-                              "a minimum: more --steps)",
-             "unidentifiable": " (a pair the data cannot separate is tuned: --no-hold)"}[ident["status"]])
-    for n, hd in ident["held"].items():
-        print(f"  held at its default: {n} = {hd['value']:.4g} ({hd['why']})")
-    an = ident["analysis"]
-    print(f"  information: condition number {an['condition_number']:.3g} over {len(an['names'])} parameter(s)")
-    for p in an["collinear"]:
-        rho = "" if p["rho"] is None else f", rho {p['rho']:+.4f}"
-        print(f"  not separable: {p['pair'][0]} and {p['pair'][1]} ({p['rule']}{rho})")
+    print_identifiability(ident)
     print(f"  loss: training {f4(out['loss_train_initial'])} -> {f4(out['loss_train'])}, "
           f"validation {f4(out['loss_validation_initial'])} -> {f4(out['loss_validation'])}")
     print(f"  {'parameter':24s}{'default':>12s}{'tuned':>12s}")
@@ -220,3 +202,30 @@ def _loss_of(loss: str, m: dict):
         v, n = m.get("anees"), m.get("anees_dof")
         return abs(math.log(v / n)) if v and n else None
     return None
+
+
+def ident_summary(ident: dict) -> dict:
+    """The identifiability keys of ``cio tune --json`` (and the export)."""
+    return {"status": ident["status"], "held": ident["held"],
+            "identifiability": {k: ident["analysis"][k] for k in ("names", "correlation", "condition_number",
+                                                                    "no_information", "collinear",
+                                                                    "information_diagonal", "positive_definite")},
+            "identifiability_rule": ident["rule"]}
+
+
+def print_identifiability(ident: dict) -> None:
+    """The status word, the held parameters and the information's condition number (text output)."""
+    print(f"  status: {ident['status']}"
+          + {"converged": " (a minimum, every tuned parameter informed and separable)",
+             "not-converged": " (the validation loss was still improving at the step limit, or the loss is not at "
+                              "a minimum: more --steps)",
+             "unidentifiable": " (a pair the data cannot separate is tuned: --no-hold)"}[ident["status"]])
+    for n, hd in ident["held"].items():
+        print(f"  held at its default: {n} = {hd['value']:.4g} ({hd['why']}; docs/tuning.md, \"Identifiability\")")
+    an = ident["analysis"]
+    cond = an["condition_number"]
+    cond = "undefined (not at a minimum)" if cond is None or not cond < float("inf") else f"{cond:.3g}"
+    print(f"  information: condition number {cond} over {len(an['names'])} parameter(s)")
+    for p in an["collinear"]:
+        rho = "" if p["rho"] is None else f", rho {p['rho']:+.4f}"
+        print(f"  not separable: {p['pair'][0]} and {p['pair'][1]} ({p['rule']}{rho})")

@@ -15,6 +15,12 @@ robot_localization's node (``EkfConfig(node=True)``: what the node does with the
 YAML; ``--ekf node=false`` for the plain filter) without collision updates
 (the node has no input for them) unless ``--contact`` is given; the export's
 warnings (where the node cannot reproduce the tuned filter) go to stderr.  Runs in float64 unless ``--float32``.  See docs/tuning.md.
+
+``--estimator ins``: the strapdown INS of ``cio evaluate`` instead (its IMU noise
+densities and bias random walks, the σ of its collision, ground, wheel and aid
+updates, in log space), with the identifiability rule at the solution (parameters the
+data cannot inform or separate held at their defaults, a status word), exported with
+``--out X.json`` as our JSON for ``cio evaluate --estimator ins --params X.json``.
 """
 
 from __future__ import annotations
@@ -182,8 +188,9 @@ def read_windowed(args):
 def _run(args) -> int:
     import numpy as np
 
-    from cio_jax.cli._common import print_json, read_log_selected
+    from cio_jax.cli._common import print_json
     from cio_jax.cli._options import progress
+    from cio_jax.cli._tune_ins import ident_summary, print_identifiability
 
     dtype = apply_precision(args)
     import jax.numpy as jnp
@@ -254,7 +261,7 @@ def _run(args) -> int:
     if args.segment:
         data = pad_time(data, args.segment)   # zero-information samples (as tune does): one compiled shape
     polish = args.polish if args.optimizer == "adam" else 0
-    with progress(args.steps + polish, "tune (first step compiles)", args, unit="step") as bar:
+    with progress(2 * (args.steps + polish), "tune (first step compiles)", args, unit="step") as bar:
         last: dict = {}
 
         def cb(rec):   # the bar's postfix, and the plain line's tail when stderr is not a terminal
@@ -263,10 +270,13 @@ def _run(args) -> int:
             bar.set(bar.n + 1, desc="tune", loss=f"{rec['loss']:.5g}", **last)
 
         try:
-            res = tune(config, data, loss=args.loss, spec=spec, base=base, steps=args.steps, batch=args.batch,
-                       lr=args.lr, optimizer=args.optimizer, validation=args.validation, seed=args.seed,
-                       eval_every=args.eval_every, patience=args.patience, segment=args.segment, callback=cb,
-                       polish=polish)
+            from cio_jax.tuning.ident import tune_identified
+
+            res, ident = tune_identified(config, data, loss=args.loss, spec=spec, base=base, steps=args.steps,
+                                         batch=args.batch, lr=args.lr, optimizer=args.optimizer,
+                                         validation=args.validation, seed=args.seed, eval_every=args.eval_every,
+                                         patience=args.patience, segment=args.segment, callback=cb, polish=polish,
+                                         hold_auto=not args.no_hold)
         except NonFiniteLoss as e:
             raise CLIError(str(e)) from None
     held = data.take(res.validation_idx) if len(res.validation_idx) else data.take(res.train_idx)
@@ -295,6 +305,7 @@ def _run(args) -> int:
         "anees_dof": m_tuned.get("anees_dof"), "anees_bounds": m_tuned.get("anees_bounds"),
         "n_bad_steps_validation": m_tuned["n_bad_steps"],
         "wall_s": res.wall_s, "filter_episode_evals": res.n_filter_evals, "window": window,
+        **ident_summary(ident),
         "Q_diag": np.diag(np.asarray(res.params.Q)).tolist(),
         "R_gyro_diag": np.diag(np.asarray(res.params.R_gyro)).tolist(),
         "R_accel_diag": np.diag(np.asarray(res.params.R_accel)).tolist(),
@@ -328,6 +339,8 @@ def _run(args) -> int:
                         frequency=round(rate, 3), header=header, orientation_in_messages=has_q)
         for w in ex.warnings:
             print(f"cio tune: warning: {w}", file=sys.stderr)
+        prov["identifiability"] = {"status": out["status"], "held": out["held"], **out["identifiability"],
+                                   "rule": out["identifiability_rule"]}
         prov["export"] = {"yaml": os.path.basename(args.out), "layout": args.layout, "target": ex.settings["target"],
                           "ros": "ROS 2" if args.layout == "ros2" else "ROS 1", "node_parameters": ex.settings,
                           "initial_estimate_covariance": np.asarray(P0, float).tolist(),
@@ -350,6 +363,7 @@ def _run(args) -> int:
           f"{res.wall_s:.1f} s")
     if out["loss_against"].startswith("reference"):
         print(f"  mse vs {out['loss_against']} (not ground truth)")
+    print_identifiability(ident)
     print(f"  loss: training {f4(out['loss_train_initial'])} -> {f4(out['loss_train'])}, "
           f"validation {f4(out['loss_validation_initial'])} -> {f4(out['loss_validation'])}")
     print(f"  on the {out['metrics_on']} episodes          default     tuned")

@@ -13,6 +13,8 @@ Public API::
     evaluate_params(config, params, data) -> metrics; eval_runner(config, truth_idx): the jitted forward pass
     provenance(result, ...), load_params(path), params_from_noise(noise, base), plot_history
     allan_noise(time, gyro, accel, ...), plot_allan, stillness        (noise.py)
+    the INS (tune(InsConfig, ...)): ins_data_from_log, INS_TUNABLE, INS_DEFAULT_TUNE, load_ins_params (ins.py)
+    identifiability at the solution: tune_identified, analyse                            (ident.py)
     TuningError, NonFiniteLoss
 """
 
@@ -34,4 +36,9 @@ __all__ = [
     "provenance", "run_terms", "split_episodes", "truth_states", "tune",
     "COVARIANCE_FIELDS", "consistency_scale", "scale_covariances",
 ]
+from cio_jax.tuning.ins import INS_DEFAULT_TUNE, INS_FORMAT, INS_TUNABLE, ins_data_from_log, load_ins_params
+from cio_jax.tuning.ident import analyse, tune_identified
+
 __all__ += ["node_data"]
+__all__ += ["INS_DEFAULT_TUNE", "INS_FORMAT", "INS_TUNABLE", "ins_data_from_log", "load_ins_params", "analyse",
+            "tune_identified"]

@@ -168,8 +168,6 @@ def tune_identified(config, data, *, spec, base=None, loss="nll", hold_auto: boo
     base = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), base)
     calibrate = kw.get("calibrate_scale")
     calibrate = (loss == "mse") if calibrate is None else calibrate
-    if kw.get("polish"):
-        raise ValueError("tune_identified: polish is not supported (use optimizer='lbfgs')")
     optimizer, batch = kw.get("optimizer", "adam"), kw.get("batch", 32)
     lr, steps = kw.get("lr", 0.05), kw.get("steps", 200)
     args = dict(loss=loss, spec=spec, segment=segment, validation=validation, seed=seed,
@@ -182,7 +180,10 @@ def tune_identified(config, data, *, spec, base=None, loss="nll", hold_auto: boo
     d = pad_time(d, segment) if segment else d
     n_h = min(batch, len(tr_idx)) if optimizer == "adam" else len(tr_idx)
     train = d.take(tr_idx[:n_h])            # the step's shape: the Adam minibatch size, or the training set
-    theta0 = be.init_theta(spec, base, kw.get("P0"))
+    P0 = kw.get("P0")
+    if P0 is None and "P0" in spec.tune:
+        P0 = data.P0[0]
+    theta0 = be.init_theta(spec, base, P0)
     names = flat_names(theta0)
     scale_dir = loss == "mse" and bool(calibrate)
 
@@ -202,8 +203,9 @@ def tune_identified(config, data, *, spec, base=None, loss="nll", hold_auto: boo
         if hold_set:
             mask = _flat_mask(theta0, hold_set)
             start = {k: jnp.where(jnp.asarray(mask[k]), theta0[k], res.theta[k]) for k in theta0}
-            base2, _ = be.apply_theta(spec, start, base, None)
-            res = tune(config, data, base=base2, callback=callback, hold=mask, **args)
+            base2, P0_2 = be.apply_theta(spec, start, base, None)
+            args2 = dict(args, P0=P0_2) if "P0" in spec.tune else args
+            res = tune(config, data, base=base2, callback=callback, hold=mask, **args2)
             report["first"] = first
             v0 = np.concatenate([np.ravel(np.asarray(theta0[k], float)) for k in sorted(theta0)])
             for n in sorted(hold_set, key=names.index):
