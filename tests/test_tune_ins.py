@@ -151,3 +151,13 @@ def test_collinear_pair_by_construction_is_held():
     # with b held the rest is well determined
     r2 = analyse(H, names, ["a", "c"])
     assert r2["collinear"] == [] and r2["no_information"] == [] and r2["condition_number"] < 10
+
+
+def test_text_output_names_the_status_and_the_held_parameters(tuned, capsys):
+    log, _, _ = tuned
+    rc = main(["tune", log, "--estimator", "ins", "--events", "truth", "--loss", "mse", "--validation", "0",
+               "--steps", "3", "--eval-every", "1", "--segment", "100", "--quiet"])
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert "status: " in out and "held at its default: ground_lateral_std = 0.01 (no information" in out
+    assert "condition number" in out and "normal_std" in out
