@@ -15,6 +15,12 @@ robot_localization's node (``EkfConfig(node=True)``: what the node does with the
 YAML; ``--ekf node=false`` for the plain filter) without collision updates
 (the node has no input for them) unless ``--contact`` is given; the export's
 warnings (where the node cannot reproduce the tuned filter) go to stderr.  Runs in float64 unless ``--float32``.  See docs/tuning.md.
+
+``--estimator ins``: the strapdown INS of ``cio evaluate`` instead (its IMU noise
+densities and bias random walks, the σ of its collision, ground, wheel and aid
+updates, in log space), with the identifiability rule at the solution (parameters the
+data cannot inform or separate held at their defaults, a status word), exported with
+``--out X.json`` as our JSON for ``cio evaluate --estimator ins --params X.json``.
 """
 
 from __future__ import annotations
@@ -33,11 +39,18 @@ def register(subparsers) -> None:
         description=__doc__.split("\n")[0] + "  See docs/tuning.md.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("log", metavar="LOG.h5", type=input_file, help="flight log (cio_jax.flightlog schema)")
+    p.add_argument("--estimator", choices=("ekf", "ins"), default="ekf",
+                   help="ekf: robot_localization's model, exported as its YAML (default); ins: the strapdown "
+                        "INS of cio evaluate, its noise exported as our JSON for cio evaluate --estimator ins "
+                        "--params (docs/tuning.md)")
     p.add_argument("--loss", choices=("auto", "nll", "truth-nll", "mse", "nees", "nis"), default="auto",
                    help="auto: mse (covariance scale then calibrated) when the log has /truth velocity, else nll; "
                         "nll: innovation likelihood (no truth); truth-nll, mse, nees: need /truth; nis: consistency")
-    p.add_argument("--tune", default="Q,R_gyro,R_accel", metavar="NAMES",
-                   help="comma-separated: Q, R_gyro, R_accel, R_attitude, R_contact, var_normal, P0")
+    p.add_argument("--tune", default=None, metavar="NAMES",
+                   help="comma-separated; ekf: Q, R_gyro, R_accel, R_attitude, R_contact, var_normal, P0 (default "
+                        "Q,R_gyro,R_accel); ins: accel_density, gyro_density, accel_bias_rw, gyro_bias_rw, "
+                        "normal_std, ground_lateral_std, ground_vertical_std, wheel_std, aid_tilt_std, aid_yaw_std "
+                        "(default: all but wheel_std and aid_yaw_std)")
     p.add_argument("--q-form", choices=("diag", "chol"), default="diag",
                    help="Q as a log-diagonal or per-3x3-block Cholesky factor")
     p.add_argument("--r-form", choices=("diag", "chol"), default="diag", help="R_* likewise")
@@ -61,8 +74,20 @@ def register(subparsers) -> None:
     p.add_argument("--contact", choices=("normal", "parallel", "none"), default=None,
                    help="collision pseudo-measurement of the tuned filter (default: normal; none with --out, "
                         "robot_localization having no input for it)")
-    p.add_argument("--attitude", choices=("auto", "on", "off"), default="auto",
-                   help="fuse /imu/attitude (auto: when the log has it)")
+    p.add_argument("--attitude", choices=("auto", "on", "off"), default=None,
+                   help="ekf: fuse /imu/attitude (default auto: when the log has it)")
+    p.add_argument("--aid", choices=("auto", "none", "tilt", "tilt+heading"), default=None,
+                   help="ins: the AHRS attitude aid (default auto: tilt when the log has /imu/attitude, as cio "
+                        "evaluate)")
+    p.add_argument("--aid-rate", type=positive_float, default=None, metavar="HZ",
+                   help="ins: rate of the attitude aid [Hz] (default: 1, as cio evaluate)")
+    p.add_argument("--ground", choices=("on", "off"), default=None,
+                   help="ins: the rolling ground-contact constraint (default on, as cio evaluate)")
+    p.add_argument("--wheel", action="store_true", default=None,
+                   help="ins: fuse wheel odometry in rolling mode (as cio evaluate --wheel)")
+    p.add_argument("--no-hold", action="store_true",
+                   help="tune every listed parameter even where the data cannot inform or separate it "
+                        "(identifiability still reported; the status is then 'unidentifiable')")
     p.add_argument("--events", choices=("auto", "truth", "detector", "none"), default="auto",
                    help="collision source (as cio evaluate): auto = the detector when the log has what it needs, "
                         "else collision truth when present, else none")
@@ -76,14 +101,26 @@ def register(subparsers) -> None:
                         "(default: off)")
     p.add_argument("--seed", type=seed, default=0, help="split and minibatch seed")
     add_precision(p, what="the filter and its gradients")
-    p.add_argument("--out", metavar="tuned.yaml", type=output_file(".yaml", ".yml"), default=None,
-                   help="write robot_localization YAML here and the provenance JSON beside it (.json)")
-    p.add_argument("--layout", choices=("ros2", "ros1"), default="ros2", help="YAML layout")
+    p.add_argument("--out", metavar="tuned.yaml", type=output_file(".yaml", ".yml", ".json"), default=None,
+                   help="ekf: write robot_localization YAML here and the provenance JSON beside it (.json); "
+                        "ins: write the tuned INS parameters with their provenance here (.json)")
+    p.add_argument("--layout", choices=("ros2", "ros1"), default=None, help="ekf: YAML layout (default ros2)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--quiet", "-q", action="store_true",
                    help="no progress report (a bar on a terminal, else a line every 10 s)")
     p.add_argument("--plot", metavar="DIR", type=plot_dir, default=None, help="write the train/validation curves into DIR")
     p.set_defaults(func=_run)
+
+
+#: options of one estimator only: (dest, flag, the estimator, why not the other)
+_ONLY = (("attitude", "--attitude", "ekf", "the INS's AHRS option is --aid"),
+         ("contact", "--contact", "ekf", "the INS has the 1-D normal update"),
+         ("layout", "--layout", "ekf", "the INS is exported as our JSON, not robot_localization's YAML"),
+         ("init", "--init", "ekf", "cio noise's JSON holds the EKF's R and Q"),
+         ("aid", "--aid", "ins", "the EKF's AHRS option is --attitude"),
+         ("aid_rate", "--aid-rate", "ins", "the EKF's AHRS option is --attitude"),
+         ("ground", "--ground", "ins", "the EKF's options are --ekf KEY=VALUE"),
+         ("wheel", "--wheel", "ins", "the EKF's options are --ekf KEY=VALUE"))
 
 
 def _coerce(key: str, text: str, default):
@@ -119,38 +156,13 @@ def ekf_config(pairs, **fixed):
     return cfg
 
 
-def _run(args) -> int:
+def read_windowed(args):
+    """The log with ``--episodes`` applied and, with ``--window``, cut into windows:
+    ``(FlightLog, window record or None)``."""
     import numpy as np
 
-    from cio_jax.cli._common import print_json, read_log_selected
-    from cio_jax.cli._options import progress
+    from cio_jax.cli._common import read_log_selected
 
-    dtype = apply_precision(args)
-    import jax.numpy as jnp
-
-    from cio_jax.ekf import default_params, ros_yaml
-    from cio_jax.tuning import (
-        NonFiniteLoss, Spec, auto_loss, data_from_log, data_hash, pad_time, evaluate_params, params_from_noise,
-        plot_history,
-        provenance, tune,
-    )
-
-    for flag, v, lo in (("--steps", args.steps, 1), ("--batch", args.batch, 1), ("--eval-every", args.eval_every, 1),
-                        ("--patience", args.patience, 1), ("--segment", args.segment, 0)):
-        if v < lo:
-            raise CLIError(f"{flag}: expected an integer >= {lo}, got {v}")
-    if not (np.isfinite(args.lr) and args.lr > 0):
-        raise CLIError(f"--lr: expected a finite number > 0, got {args.lr}")
-    if args.out and not args.out.endswith((".yaml", ".yml")):
-        raise CLIError(f"--out: expected a .yaml path (the .json is written beside it), got {args.out!r}")
-    if args.out:  # the provenance .json beside --out must not be one of the inputs
-        from pathlib import Path
-
-        jp = Path(os.path.splitext(args.out)[0] + ".json").resolve()
-        for flag, v in (("LOG.h5", args.log), ("--init", args.init)):
-            if v and Path(v).resolve() == jp:
-                raise CLIError(f"--out: its provenance file {str(jp)!r} would overwrite the input {flag}; "
-                               "choose another --out name")
     log = read_log_selected(args.log, args.episodes)   # the shared selection syntax (docs/cli.md)
     window = None
     if args.window is not None:
@@ -170,6 +182,54 @@ def _run(args) -> int:
         log = log.windows(n_win)
         window = {"window_s": n_win * dt, "window_samples": n_win, "n_windows": log.n_episodes,
                   "dropped_samples_per_episode": T_src % n_win}
+    return log, window
+
+
+def _run(args) -> int:
+    import numpy as np
+
+    from cio_jax.cli._common import print_json
+    from cio_jax.cli._options import progress
+    from cio_jax.cli._tune_ins import ident_summary, print_identifiability
+
+    dtype = apply_precision(args)
+    import jax.numpy as jnp
+
+    from cio_jax.ekf import default_params, ros_yaml
+    from cio_jax.tuning import (
+        NonFiniteLoss, Spec, auto_loss, data_from_log, data_hash, pad_time, evaluate_params, params_from_noise,
+        plot_history,
+        provenance, tune,
+    )
+
+    for flag, v, lo in (("--steps", args.steps, 1), ("--batch", args.batch, 1), ("--eval-every", args.eval_every, 1),
+                        ("--patience", args.patience, 1), ("--segment", args.segment, 0)):
+        if v < lo:
+            raise CLIError(f"{flag}: expected an integer >= {lo}, got {v}")
+    if not (np.isfinite(args.lr) and args.lr > 0):
+        raise CLIError(f"--lr: expected a finite number > 0, got {args.lr}")
+    for dest, flag, owner, why in _ONLY:
+        if getattr(args, dest) is not None and args.estimator != owner:
+            raise CLIError(f"{flag}: applies to --estimator {owner} only ({why}); drop it or add --estimator {owner}")
+    if args.estimator == "ins":
+        from cio_jax.cli._tune_ins import run_ins
+
+        return run_ins(args)
+    args.attitude = args.attitude or "auto"
+    args.layout = args.layout or "ros2"
+    args.tune = args.tune or "Q,R_gyro,R_accel"
+    if args.out and not args.out.endswith((".yaml", ".yml")):
+        raise CLIError(f"--out: expected a .yaml path (the .json is written beside it; a .json --out is the "
+                       f"INS's export, --estimator ins), got {args.out!r}")
+    if args.out:  # the provenance .json beside --out must not be one of the inputs
+        from pathlib import Path
+
+        jp = Path(os.path.splitext(args.out)[0] + ".json").resolve()
+        for flag, v in (("LOG.h5", args.log), ("--init", args.init)):
+            if v and Path(v).resolve() == jp:
+                raise CLIError(f"--out: its provenance file {str(jp)!r} would overwrite the input {flag}; "
+                               "choose another --out name")
+    log, window = read_windowed(args)
     use_att = {"auto": log.attitude is not None, "on": True, "off": False}[args.attitude]
     if use_att and log.attitude is None:
         raise CLIError("--attitude on: the log has no /imu/attitude")
@@ -201,7 +261,7 @@ def _run(args) -> int:
     if args.segment:
         data = pad_time(data, args.segment)   # zero-information samples (as tune does): one compiled shape
     polish = args.polish if args.optimizer == "adam" else 0
-    with progress(args.steps + polish, "tune (first step compiles)", args, unit="step") as bar:
+    with progress(2 * (args.steps + polish), "tune (first step compiles)", args, unit="step") as bar:
         last: dict = {}
 
         def cb(rec):   # the bar's postfix, and the plain line's tail when stderr is not a terminal
@@ -210,10 +270,13 @@ def _run(args) -> int:
             bar.set(bar.n + 1, desc="tune", loss=f"{rec['loss']:.5g}", **last)
 
         try:
-            res = tune(config, data, loss=args.loss, spec=spec, base=base, steps=args.steps, batch=args.batch,
-                       lr=args.lr, optimizer=args.optimizer, validation=args.validation, seed=args.seed,
-                       eval_every=args.eval_every, patience=args.patience, segment=args.segment, callback=cb,
-                       polish=polish)
+            from cio_jax.tuning.ident import tune_identified
+
+            res, ident = tune_identified(config, data, loss=args.loss, spec=spec, base=base, steps=args.steps,
+                                         batch=args.batch, lr=args.lr, optimizer=args.optimizer,
+                                         validation=args.validation, seed=args.seed, eval_every=args.eval_every,
+                                         patience=args.patience, segment=args.segment, callback=cb, polish=polish,
+                                         hold_auto=not args.no_hold)
         except NonFiniteLoss as e:
             raise CLIError(str(e)) from None
     held = data.take(res.validation_idx) if len(res.validation_idx) else data.take(res.train_idx)
@@ -242,6 +305,7 @@ def _run(args) -> int:
         "anees_dof": m_tuned.get("anees_dof"), "anees_bounds": m_tuned.get("anees_bounds"),
         "n_bad_steps_validation": m_tuned["n_bad_steps"],
         "wall_s": res.wall_s, "filter_episode_evals": res.n_filter_evals, "window": window,
+        **ident_summary(ident),
         "Q_diag": np.diag(np.asarray(res.params.Q)).tolist(),
         "R_gyro_diag": np.diag(np.asarray(res.params.R_gyro)).tolist(),
         "R_accel_diag": np.diag(np.asarray(res.params.R_accel)).tolist(),
@@ -275,6 +339,8 @@ def _run(args) -> int:
                         frequency=round(rate, 3), header=header, orientation_in_messages=has_q)
         for w in ex.warnings:
             print(f"cio tune: warning: {w}", file=sys.stderr)
+        prov["identifiability"] = {"status": out["status"], "held": out["held"], **out["identifiability"],
+                                   "rule": out["identifiability_rule"]}
         prov["export"] = {"yaml": os.path.basename(args.out), "layout": args.layout, "target": ex.settings["target"],
                           "ros": "ROS 2" if args.layout == "ros2" else "ROS 1", "node_parameters": ex.settings,
                           "initial_estimate_covariance": np.asarray(P0, float).tolist(),
@@ -297,6 +363,7 @@ def _run(args) -> int:
           f"{res.wall_s:.1f} s")
     if out["loss_against"].startswith("reference"):
         print(f"  mse vs {out['loss_against']} (not ground truth)")
+    print_identifiability(ident)
     print(f"  loss: training {f4(out['loss_train_initial'])} -> {f4(out['loss_train'])}, "
           f"validation {f4(out['loss_validation_initial'])} -> {f4(out['loss_validation'])}")
     print(f"  on the {out['metrics_on']} episodes          default     tuned")
@@ -317,4 +384,4 @@ def _run(args) -> int:
     return 0
 
 
-__all__ = ["register", "ekf_config"]
+__all__ = ["register", "ekf_config", "read_windowed"]
