@@ -32,11 +32,11 @@ def cfg():
 
 @pytest.fixture(scope="module")
 def cio_run(cfg):
-    """4 s of two tunnel episodes with CIO in the loop and the simulator's default
-    sensors (integrating IMU, Mahony AHRS stepped online)."""
+    """4 s of two tunnel episodes with CIO in the loop, the old EKF (``filter="ekf"``) and
+    the simulator's default sensors (integrating IMU, Mahony AHRS stepped online)."""
     sc = Scenario("tunnel")
     batch, lays = sample_mazes(sc, 1, 2, cfg)
-    config = LoopConfig(estimator="cio", sim=SimSettings(sensors=LOOP_SENSORS["mahony"]))
+    config = LoopConfig(estimator="cio", sim=SimSettings(sensors=LOOP_SENSORS["mahony"]), filter="ekf")
     return ClosedLoop(cfg, sc, config).run(batch, lays, 4.0, seed=1), config
 
 
@@ -81,6 +81,7 @@ def test_online_equals_offline_step_by_step(cfg, cio_run):
                            bias=True, accel_bias_std=float(sp.accel_bias0), gyro_bias_std=float(sp.gyro_bias0))
     ekf_p = default_params(bias=True, accel_bias_rw=float(sp.accel_bias_rw), gyro_bias_rw=float(sp.gyro_bias_rw))
     eo = run_batch(config.ekf, ekf_p, ekf_in, x0, P0)
+    assert res.filter == "ekf" and res.k_start == 0   # the EKF: no pre-mission rest, as before the INS
     assert r.x_ekf.shape[-1] == 21
     np.testing.assert_allclose(np.asarray(eo.x), r.x_ekf, atol=TOL_EKF, rtol=0)
     assert int(np.asarray(eo.contact.accepted).sum()) > 0
@@ -102,7 +103,7 @@ def test_crash_is_detected_and_ends_the_episode(cfg):
     assert np.all(o["k_end"] <= len(res.time)) and not o["success"].any()
     # the run stopped early (every episode over), and errors count only until the crash
     assert len(res.time) < 1000
-    assert np.all(o["active"].sum(1) == o["k_end"])
+    assert np.all(o["active"].sum(1) == o["k_end"] - res.k_start)   # after take-off (the INS's rest)
 
 
 def test_rolling_closed_loop_backs_up_turns_and_goes(cfg):

@@ -3,9 +3,10 @@ estimators + controller in native MuJoCo) and report success, crashes and errors
 
 from __future__ import annotations
 
+import sys
 import time
 
-from cio_jax.cli._options import add_force, add_json, check_budget, add_plot, add_precision, add_quiet, apply_precision, add_vehicle, count, positive_float, positive_upto, print_json, progress, seed
+from cio_jax.cli._options import nonneg_float, add_force, add_json, check_budget, add_plot, add_precision, add_quiet, apply_precision, add_vehicle, count, positive_float, positive_upto, print_json, progress, seed
 
 
 def register(sub) -> None:
@@ -22,6 +23,16 @@ def register(sub) -> None:
     p.add_argument("--estimator", choices=("cio", "imu", "truth", "frozen"), default="cio",
                    help="cio: CIO EKF; imu: the same EKF without contact updates; truth: the true state (upper "
                         "bound); frozen: the initial state held (shows the loop uses the estimate)")
+    p.add_argument("--filter", choices=("ins", "ekf"), default="ins",
+                   help="the loop's filter: ins (default): the strapdown INS of cio evaluate (error-state EKF, "
+                        "IMU as the input, aligned at rest before take-off); ekf: the robot_localization-family "
+                        "EKF with bias states (the loop's filter before the INS; cio evaluate --estimator ekf)")
+    p.add_argument("--start", choices=("align", "truth"), default="align",
+                   help="INS start: align (default): the IMU-only alignment over a pre-mission rest before "
+                        "take-off; truth: the true state at the first sample (a study option)")
+    p.add_argument("--rest", type=nonneg_float, default=None, metavar="S",
+                   help="pre-mission rest before take-off, seconds (rotors at hover, no control; default: 2 for "
+                        "the aligned INS, else 0)")
     p.add_argument("--mode", choices=("flying", "rolling"), default="flying",
                    help="flying: bounce off walls, floor and ceiling with touchdowns every 2 s; rolling: start on "
                         "the floor, back up, turn by (16), go (front collision: turn 90 deg); CIO also fuses the "
@@ -31,7 +42,7 @@ def register(sub) -> None:
                         "point: point-sampled IMU + the same AHRS; mahony: the simulator's defaults, integrating "
                         "IMU + the Mahony AHRS run online on the noisy IMU (docs/navigation.md: it fails in the loop)")
     p.add_argument("--no-bias-states", dest="bias_states", action="store_false",
-                   help="run the EKF without its accelerometer/gyro bias states (on by default, with the IMU's "
+                   help="--filter ekf: run the EKF without its accelerometer/gyro bias states (on by default, with the IMU's "
                         "specified turn-on bias as prior and its bias random walk: docs/navigation.md)")
     p.add_argument("--time-limit", type=positive_float, default=None, metavar="S",
                    help="seconds per episode (default: paper/random 90, tunnel 40)")
@@ -54,31 +65,45 @@ def run(args) -> int:
     import dataclasses
 
     from cio_jax import model
-    from cio_jax.navigation.closed_loop import LOOP_SENSORS, LoopConfig
+    from cio_jax.navigation.closed_loop import LOOP_SENSORS, REST_S, LoopConfig
     from cio_jax.navigation.outcomes import Limits, animate_episode, plot_errors, plot_trajectories
     from cio_jax.navigation.planner import PlannerConfig, planner_params
-    from cio_jax.navigation.run import DEFAULT_TIME_LIMIT, navigate
+    from cio_jax.navigation.run import DEFAULT_TIME_LIMIT, navigate, rolling_filters
 
     if args.gif and not args.plot:
         from cio_jax.errors import CLIError
 
         raise CLIError("--gif: the animation is written into the --plot directory; give --plot DIR")
+    from cio_jax.errors import CLIError
+
+    if not args.bias_states and args.filter != "ekf":
+        raise CLIError("--no-bias-states: applies to --filter ekf only (the INS always estimates the IMU biases)")
+    if args.start != "align" and args.filter != "ins":
+        raise CLIError(f"--start: {args.start!r} applies to --filter ins only")
+    if args.rest is not None and args.rest >= 60:
+        raise CLIError(f"--rest: expected seconds in [0, 60), got {args.rest:g}")
+    if args.rest is not None and args.rest < 0.01 and args.filter == "ins" and args.start == "align":
+        raise CLIError(f"--rest: the aligned INS start needs a pre-mission rest (>= 0.01 s; 2 s by default), "
+                       f"got {args.rest:g}")
     apply_precision(args)
     cfg = model.load(getattr(args, "vehicle", None))
     lim = Limits(max_tilt_deg=args.max_tilt, max_impact_speed=args.max_impact)
     tl = args.time_limit or DEFAULT_TIME_LIMIT[args.maze]
-    steps = tl / res_dt
+    rest = args.rest if args.rest is not None else (REST_S if args.filter == "ins" and args.start == "align" else 0.0)
+    steps = (tl + rest) / res_dt
     # noise drawn up front (accel, gyro, AHRS, rotors) and the per-step records, float64:
     # refuse before XLA is asked for an array it cannot even describe (it aborts the process)
-    check_budget(float(args.episodes) * steps * 8 * (9 + cfg.n_rotors + 70),
+    check_budget(float(args.episodes) * steps * 8 * (9 + cfg.n_rotors + 90),
                  f"{args.episodes} episode(s) of {tl:g} s at {1 / res_dt:g} Hz", args, "--time-limit")
     t0 = time.perf_counter()
-    config = LoopConfig(estimator=args.estimator, planner=PlannerConfig(args.mode))
+    config = LoopConfig(estimator=args.estimator, planner=PlannerConfig(args.mode), filter=args.filter,
+                        start=args.start, rest_s=args.rest)
     if args.mode == "rolling":
-        config = dataclasses.replace(config, ekf=config.ekf._replace(wheel=True, ground=True))
+        config = rolling_filters(config)
     config = dataclasses.replace(config, ekf=config.ekf._replace(bias=args.bias_states))
     config = dataclasses.replace(config, sim=dataclasses.replace(config.sim, sensors=LOOP_SENSORS[args.sensors]))
-    with progress(int(round(tl)), f"navigate {args.maze} ({args.estimator})", args, unit="s") as bar:
+    with progress(int(round(tl + rest)), f"navigate {args.maze} ({args.estimator}, {args.filter})", args,
+                  unit="s") as bar:
         res, out, s = navigate(cfg, args.maze, episodes=args.episodes, estimator=args.estimator, seed=args.seed,
                                time_limit=tl, limits=lim, planner=planner_params(speed=args.speed),
                                progress=lambda k, T: bar.set(int(k * res_dt)), mode=args.mode, config=config)
@@ -86,7 +111,8 @@ def run(args) -> int:
     s["speed_mps"] = args.speed
     s["float"] = str(getattr(res.records.vel_est, "dtype", "float64"))
     if args.plot:
-        tag = (f"{args.maze}_{args.estimator}_" + ("" if args.mode == "flying" else "rolling_")
+        tag = (f"{args.maze}_{args.estimator}_" + ("" if args.filter == "ins" else f"{args.filter}_")
+               + ("" if args.start == "align" else f"{args.start}_") + ("" if args.mode == "flying" else "rolling_")
                + ("" if args.sensors == "integrate" else f"{args.sensors}_") + ("" if args.speed == 0.8 else f"v{args.speed:g}_") + ("" if args.bias_states else "nobias_"))
         paths = plot_trajectories({args.estimator: (res, out)}, args.plot, prefix=tag)
         paths += plot_errors({args.estimator: (res, out)}, args.plot, prefix=tag)
@@ -100,7 +126,10 @@ def run(args) -> int:
 
         f = lambda v, spec: fmt_metric(v, spec, "no samples")  # noqa: E731
         tg = s["time_to_goal_median_s"]
-        print(f"{args.maze} maze, {s['episodes']} episodes, estimator {args.estimator}: success "
+        al = s.get("alignment") or {}
+        if al.get("message"):
+            print(al["message"], file=sys.stderr)
+        print(f"{args.maze} maze, {s['episodes']} episodes, estimator {args.estimator} ({args.filter}): success "
               f"{100 * s['success_rate']:.0f} %, crash {100 * s['crash_rate']:.0f} % {s['crash_reasons']}, "
               f"time to goal (median) {'n/a (no episode reached the goal)' if tg is None else f'{tg:.1f} s'}, "
               f"velocity RMSE {f(s['vel_rmse'], '.3f')} m/s (first/last quarter "

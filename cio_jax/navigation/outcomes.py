@@ -19,6 +19,10 @@ Definitions (``Limits``; all judged on the **true** state):
   ``merge_s`` (0.2 s) without contact, per minute of the episode;
 * bounded: the RMS velocity error over the last quarter of an episode is at most
   ``bound_ratio`` (1.5) times that over its first quarter.
+
+A run with a pre-mission rest (``LoopResult.k_start`` samples before take-off, the
+INS's alignment) is scored from take-off: the rest counts in no statistic, and the
+time to goal is measured from take-off.
 """
 
 from __future__ import annotations
@@ -58,7 +62,8 @@ def _first(mask: np.ndarray) -> np.ndarray:
 def episode_outcomes(res, limits: Limits = Limits()) -> dict:
     """Per-episode outcome arrays (E,) and per-sample error curves (E, T)."""
     r = res.records
-    t = np.asarray(res.time)
+    k0 = int(getattr(res, "k_start", 0) or 0)
+    t = np.asarray(res.time) - k0 * res.sample_time   # time since take-off
     E, T = r.position.shape[:2]
     pos = r.position
     in_goal = np.stack([lay.in_goal(pos[e]) for e, lay in enumerate(res.layouts)])
@@ -84,17 +89,17 @@ def episode_outcomes(res, limits: Limits = Limits()) -> dict:
     crash = (k_crash < T) & ~success
     k_end = np.minimum(np.minimum(k_goal, k_crash) + 1, T)
     reason = np.where(~crash, "", np.where(k_crash == k_tilt, "tilt", np.where(k_crash == k_impact, "impact", "left")))
-    active = np.arange(T)[None, :] < k_end[:, None]
+    active = (np.arange(T)[None, :] < k_end[:, None]) & (np.arange(T)[None, :] >= k0)
     vel_err = np.linalg.norm(r.vel_est - r.vel_true, axis=-1)
     pos_err = np.linalg.norm(r.x_ekf[..., :3] - pos, axis=-1)
-    dur = np.maximum(k_end, 1) * res.sample_time
+    dur = np.maximum(k_end - k0, 1) * res.sample_time
     n_coll = np.sum(collision_start & active, axis=1)
     first_q = np.zeros(E)
     last_q = np.zeros(E)
     for e in range(E):
         n = int(k_end[e])
-        q = max(1, n // 4)
-        first_q[e] = math.sqrt(float(np.mean(vel_err[e, :q] ** 2)))
+        q = max(1, (n - k0) // 4)
+        first_q[e] = math.sqrt(float(np.mean(vel_err[e, k0:k0 + q] ** 2)))
         last_q[e] = math.sqrt(float(np.mean(vel_err[e, n - q:n] ** 2)))
     return dict(success=success, crash=crash, crash_reason=reason, t_goal=np.where(success, t[np.minimum(k_goal, T - 1)], np.nan),
                 k_end=k_end, duration_s=dur, collisions=n_coll, collisions_per_min=n_coll / dur * 60.0,
@@ -117,10 +122,13 @@ def summary(res, out: dict | None = None, limits: Limits = Limits()) -> dict:
     fq_all = float(np.sqrt(np.mean(fq**2)))
     lq_all = float(np.sqrt(np.mean(lq**2)))
     reasons = {k: int(np.sum(o["crash_reason"] == k)) for k in ("tilt", "impact", "left")}
+    k0 = int(getattr(res, "k_start", 0) or 0)
+    flown = float((len(res.time) - k0) * res.sample_time)   # after take-off
     f = lambda x: None if not np.isfinite(x) else float(x)  # noqa: E731
     return {
         "estimator": res.estimator, "episodes": E, "time_limit_s": float(res.time[-1] + res.sample_time)
-        if len(res.time) else 0.0, "simulated_s": float(len(res.time) * res.sample_time),
+        - k0 * res.sample_time if len(res.time) else 0.0, "simulated_s": float(len(res.time) * res.sample_time),
+        "rest_s": k0 * res.sample_time,
         "success_rate": float(np.mean(o["success"])), "crash_rate": float(np.mean(o["crash"])),
         "timeout_rate": float(np.mean(~o["success"] & ~o["crash"])), "crash_reasons": reasons,
         "time_to_goal_median_s": f(np.median(tg)) if tg.size else None,
@@ -131,7 +139,7 @@ def summary(res, out: dict | None = None, limits: Limits = Limits()) -> dict:
         "vel_err_quarter_ratio": f(lq_all / fq_all) if fq_all > 0 else None,
         "bounded_fraction": float(np.mean(lq <= limits.bound_ratio * np.maximum(fq, 1e-12))),
         "success_rate_by_time": {f"{tt:g}": float(np.mean(o["success"] & (o["t_goal"] <= tt)))
-                                 for tt in np.arange(15.0, float(len(res.time) * res.sample_time) + 1e-9, 15.0)},
+                                 for tt in np.arange(15.0, flown + 1e-9, 15.0)},
         "limits": dataclasses.asdict(limits),
     }
 
