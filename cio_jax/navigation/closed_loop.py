@@ -16,7 +16,11 @@ Per control step k (T_s = ``substeps`` × physics step, 10 ms by default):
    default, or point sampling; the white-noise AHRS by default, or the Mahony AHRS
    stepped online (``sensors._ahrs.mahony_step``) — ``LOOP_SENSORS``;
 3. the estimators, *the same step functions as offline*: ``pipeline.detect.
-   make_estimator`` (observers + detector) and ``ekf.make_ekf``; the EKF gets the
+   make_estimator`` (observers + detector) and the filter (``LoopConfig.filter``): the
+   strapdown INS ``ekf.make_ins`` (default; aligned by ``ekf.align`` over a pre-mission
+   rest of ``REST_S`` before take-off, the rest's samples then run through
+   ``ekf.run_ins``: ``ClosedLoop._take_off``; the AHRS aid of ``ins_for``), or
+   ``ekf.make_ekf`` (``filter="ekf"``, the loop's filter before the INS).  The EKF gets the
    collision pseudo-measurement at k when the detector was in an event at k − 1,
    with that sample's normal (``pipeline.evaluate.events_from_truth(..., "after")``,
    the offline rule).  Its initial state is ``pipeline.evaluate.initial_state`` of
@@ -803,7 +807,8 @@ def to_flightlog(res: LoopResult, cfg, config: LoopConfig = LoopConfig()):
                      encoder_counts=np.asarray(rd.counts).astype(np.int64),
                      counts_per_rev=config.sim.sensors.counts_per_rev,
                      rotor_speed=np.asarray(rd.rotor_speed, float), truth=truth, vehicle_toml=cfg.to_toml(),
-                     generator_json=json.dumps({"generator": "cio_jax.navigation", "estimator": res.estimator}),
+                     generator_json=json.dumps({"generator": "cio_jax.navigation", "estimator": res.estimator,
+                                                 "filter": res.filter, "rest_samples": res.k_start}),
                      source="sim")
 
 
