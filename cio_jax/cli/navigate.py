@@ -31,8 +31,8 @@ def register(sub) -> None:
                    help="INS start: align (default): the IMU-only alignment over a pre-mission rest before "
                         "take-off; truth: the true state at the first sample (a study option)")
     p.add_argument("--rest", type=nonneg_float, default=None, metavar="S",
-                   help="pre-mission rest before take-off, seconds (rotors at hover, no control; default: 2 for "
-                        "the aligned INS, else 0)")
+                   help="pre-mission rest before take-off, seconds (rotors at hover, no control; default: for "
+                        "the aligned INS 2, rolling 5; else 0)")
     p.add_argument("--mode", choices=("flying", "rolling"), default="flying",
                    help="flying: bounce off walls, floor and ceiling with touchdowns every 2 s; rolling: start on "
                         "the floor, back up, turn by (16), go (front collision: turn 90 deg); CIO also fuses the "
@@ -65,7 +65,7 @@ def run(args) -> int:
     import dataclasses
 
     from cio_jax import model
-    from cio_jax.navigation.closed_loop import LOOP_SENSORS, REST_S, LoopConfig
+    from cio_jax.navigation.closed_loop import LOOP_SENSORS, REST_S, REST_S_ROLLING, LoopConfig
     from cio_jax.navigation.outcomes import Limits, animate_episode, plot_errors, plot_trajectories
     from cio_jax.navigation.planner import PlannerConfig, planner_params
     from cio_jax.navigation.run import DEFAULT_TIME_LIMIT, navigate, rolling_filters
@@ -89,7 +89,8 @@ def run(args) -> int:
     cfg = model.load(getattr(args, "vehicle", None))
     lim = Limits(max_tilt_deg=args.max_tilt, max_impact_speed=args.max_impact)
     tl = args.time_limit or DEFAULT_TIME_LIMIT[args.maze]
-    rest = args.rest if args.rest is not None else (REST_S if args.filter == "ins" and args.start == "align" else 0.0)
+    rest = args.rest if args.rest is not None else (
+        (REST_S_ROLLING if args.mode == "rolling" else REST_S) if args.filter == "ins" and args.start == "align" else 0.0)
     steps = (tl + rest) / res_dt
     # noise drawn up front (accel, gyro, AHRS, rotors) and the per-step records, float64:
     # refuse before XLA is asked for an array it cannot even describe (it aborts the process)

@@ -96,6 +96,9 @@ STARTS = ("align", "truth")
 #: the pre-mission rest before take-off [s] (the INS's alignment; docs/navigation.md):
 #: the alignment drops the first 0.5 s and needs 0.5 s more (``AlignSettings``)
 REST_S = 2.0
+#: rolling: the robot settles onto its wheels and rocks for a few seconds first (2 s left
+#: 1 of 2 episodes without a still span; 5 s: both aligned at rest, docs/navigation.md)
+REST_S_ROLLING = 5.0
 #: the previous loop sensors: point-sampled IMU, truth + white-noise AHRS
 SENSORS_POINT = SensorSpec(ahrs=True, sampling="point", ahrs_model="noise")
 #: the loop's default: the simulator's integrating IMU, the white-noise AHRS
@@ -203,7 +206,9 @@ class LoopConfig:
         """The pre-mission rest [s] (rotors at hover thrust, no control, before take-off)."""
         if self.rest_s is not None:
             return float(self.rest_s)
-        return REST_S if (self.filter == "ins" and self.start == "align") else 0.0
+        if not (self.filter == "ins" and self.start == "align"):
+            return 0.0
+        return REST_S_ROLLING if self.planner.mode == "rolling" else REST_S
 
     @property
     def rest_samples(self) -> int:
