@@ -17,8 +17,15 @@ compile/warm-up call.
 in ours and in dynamax's dynamics function; every model is measured in the same
 process, interleaved.
 
-``cio_ins_batch``: the strapdown INS (``run_ins_batch``, docs/ekf.md "The strapdown
-INS") on the same IMU stream: the IMU is its input, so its step is a prediction only.
+``cio_ins_eval``: the strapdown INS (``run_ins_batch``, docs/ekf.md "The strapdown
+INS") on the same IMU stream with the measurement updates of ``cio evaluate``'s
+default active (``InsConfig(contact="normal", ground=True, aid="tilt", zupt=True)``):
+zero-velocity updates over the first 1 s, the attitude aid at 1 Hz, collisions in
+bursts of 30 samples every 250 (a random phase per episode: about 12 % of the
+episodes in contact at any step), and the ground constraint on half of the episodes
+from step 500.  ``cio_ekf_same_model_contact`` is the 15-state filter with the same
+collision and ground masks (``contact="normal", ground=True``).  ``cio_ins_batch``:
+the INS with no measurement (the IMU is its input, so its step is a prediction only).
 
 Usage: python benchmarks/bench_ekf.py [--batch 2048] [--steps 1000] [--repeats 3] [--motion ros,rigid]
 Needs dynamax (the dev extra); the library and tests do not.
@@ -100,13 +107,36 @@ def main(argv=None):
     # prediction only (no IMU updates); the body-frame velocity is returned
     from cio_jax.ekf import InsConfig, default_ins_params, make_ins_inputs, run_ins_batch
 
-    ins_cfg = InsConfig(contact="none", zupt=False)
+    from cio_jax.ekf import decimate_aid
+
     ins_params = default_ins_params(dtype)
-    ins_inputs = make_ins_inputs(data["time"], data["gyro"], data["accel"], dtype=dtype)
     ins_x0 = jnp.broadcast_to(jnp.zeros(16, dtype).at[6].set(1.0), (B, 16))
     ins_P0 = jnp.broadcast_to(jnp.eye(15, dtype=dtype) * 1e-4, (B, 15, 15))
-    fns["cio_ins_batch"] = (jax.jit(lambda p, u, a, b: run_ins_batch(ins_cfg, p, u, a, b).v_body),
+    ins_inputs = make_ins_inputs(data["time"], data["gyro"], data["accel"], dtype=dtype)
+    fns["cio_ins_batch"] = (jax.jit(lambda p, u, a, b: run_ins_batch(InsConfig(contact="none", zupt=False),
+                                                                     p, u, a, b).v_body),
                             (ins_params, ins_inputs, ins_x0, ins_P0))
+    # the measurement masks of an evaluation (module doc)
+    rng = np.random.default_rng(1)
+    k = np.arange(T)
+    coll = ((k[None, :] + rng.integers(0, 250, (B, 1))) % 250) < 30
+    coll[:, :100] = False
+    normal = rng.normal(0.0, 1.0, (B, T, 3))
+    rolling = np.zeros((B, T), bool)
+    rolling[1::2, min(500, T):] = True
+    zupt = np.broadcast_to(k < 100, (B, T))
+    att = decimate_aid(np.asarray(data["attitude"]), np.asarray(data["time"]), 1.0)
+    eval_cfg = InsConfig(contact="normal", ground=True, aid="tilt", zupt=True)
+    eval_inputs = make_ins_inputs(data["time"], data["gyro"], data["accel"], attitude=att, collision=coll,
+                                  normal=normal, rolling=rolling, zupt=zupt, dtype=dtype)
+    fns["cio_ins_eval"] = (jax.jit(lambda p, u, a, b: run_ins_batch(eval_cfg, p, u, a, b).v_body),
+                           (ins_params, eval_inputs, ins_x0, ins_P0))
+    contact_cfg = EkfConfig(contact="normal", ground=True, gravity_coupling=True, store_cov=False, motion="ros")
+    contact_inputs = make_inputs(data["time"], data["gyro"], data["accel"], None, coll, normal, dtype=dtype,
+                                 rolling=rolling)
+    fns["cio_ekf_same_model_contact"] = (jax.jit(lambda p, u, a, b: run_batch(contact_cfg, p, u, a, b).x),
+                                         (params, contact_inputs, X0, PP0))
+    jax.block_until_ready(eval_inputs)
 
     # compile + warm up, then interleave the repeats (the machine is shared: each
     # round sees the same load for every filter)
@@ -147,12 +177,13 @@ def main(argv=None):
             for k in ("cio_ekf_same_model", "cio_ekf_ros_preprocess", "cio_ekf_same_model_vmap"):
                 results[f"ratio_{k}{sfx}_over_dynamax{sfx}"] = (results[k + sfx]["steps_per_s"]
                                                                 / results[f"dynamax_ekf{sfx}"]["steps_per_s"])
-    results["ratio_cio_ins_batch_over_cio_ekf_same_model"] = (results["cio_ins_batch"]["steps_per_s"]
-                                                               / results["cio_ekf_same_model"]["steps_per_s"]
-                                                               if "cio_ekf_same_model" in results else float("nan"))
-    if "dynamax_ekf" in results:
-        results["ratio_cio_ins_batch_over_dynamax"] = (results["cio_ins_batch"]["steps_per_s"]
-                                                       / results["dynamax_ekf"]["steps_per_s"])
+    for ins_key in ("cio_ins_batch", "cio_ins_eval"):
+        for ref in ("cio_ekf_same_model", "cio_ekf_same_model_contact", "dynamax_ekf"):
+            if ref in results:
+                results[f"ratio_{ins_key}_over_{ref}"] = (results[ins_key]["steps_per_s"]
+                                                          / results[ref]["steps_per_s"])
+    ev = np.asarray(outs["cio_ins_eval"])
+    results["cio_ins_eval_finite_fraction"] = float(np.mean(np.isfinite(ev)))
     results["config"] = {"batch": B, "steps": T, "repeats": args.repeats, "dtype": "float32",
                          "jax": jax.__version__, "backend": jax.default_backend(),
                          "cpus": os.cpu_count(), "machine": platform.processor() or platform.machine()}

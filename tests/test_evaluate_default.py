@@ -145,3 +145,26 @@ def test_library_default_mirrors_the_cli(logs):
     assert evaluate_log(log, events="none", config=EkfConfig(motion="rigid"))["metrics"]["estimator"] == "ekf"
     with pytest.raises(CioError, match="estimator: expected one of"):
         evaluate_log(log, estimator="kalman")
+
+
+def test_imu_range_of_a_simulated_log_masks_its_saturated_samples():
+    """A log that records its IMU's range (a simulated one: generator_json's
+    sensor_params) has the samples at the range held by the INS; a log without one
+    holds only non-finite samples."""
+    from cio_jax.pipeline import evaluate_ins_log
+    from cio_jax.pipeline.evaluate_ins import imu_limits
+
+    base = _truth_log()
+    assert imu_limits(base) == (np.inf, np.inf)
+    t, accel, gyro, pos, vel, q = _straight()
+    accel[:, 200, 0] = 20.0                       # clipped at a 20 m/s² range (the simulator's convention)
+    gyro[1, 300, 2] = -3.0                        # at a 3 rad/s range
+    gen = json.dumps({"generator": "cio_jax.sim", "sensor_params": {"accel_range": 20.0, "gyro_range": 3.0}})
+    log = FlightLog(t, accel, gyro, np.zeros(t.shape, np.int8), truth=base.truth, generator_json=gen, source="sim")
+    assert imu_limits(log) == (20.0, 3.0)
+    m = evaluate_ins_log(log, events="none")["metrics"]
+    assert m["imu_limits"] == {"accel": 20.0, "gyro": 3.0}
+    assert m["imu_held_fraction_cio"] == pytest.approx(3 / (2 * T * 2))    # 3 held 3-vectors of (E, T, 2) flags
+    m0 = evaluate_ins_log(FlightLog(t, accel, gyro, np.zeros(t.shape, np.int8), truth=base.truth,
+                                    source="synthetic"), events="none")["metrics"]
+    assert m0["imu_limits"] == {"accel": None, "gyro": None} and m0["imu_held_fraction_cio"] == 0.0

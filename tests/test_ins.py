@@ -14,6 +14,10 @@ from cio_jax.geometry import GRAVITY, quat_from_rpy
 
 JAC_TOL = 1e-9      # analytic vs jacfwd Jacobians (float64, exact formulas)
 
+#: one jitted batch runner for the module (config static): the tests that share a
+#: configuration and input shapes share its compiled function
+RUN = jax.jit(ins.run_ins_batch, static_argnums=0)
+
 
 def _nominal(rng, speed=1.5):
     q = quat_from_rpy(rng.uniform(-0.6, 0.6, 3))
@@ -28,16 +32,23 @@ def test_transition_jacobian_matches_jacfwd(seed):
     gyro = jnp.asarray(rng.normal(0, 2.0, 3))          # large rates: J_r(Δθ) matters
     accel = jnp.asarray(rng.normal(0, 5.0, 3) + [0, 0, GRAVITY])
     dt = jnp.asarray(0.02)
-    f0 = ins.propagate_nominal(x, gyro, accel, dt)
-    ref = jax.jacfwd(lambda d: ins.difference(ins.propagate_nominal(ins.inject(x, d), gyro, accel, dt), f0))(
-        jnp.zeros(15))
-    F = ins.dense_F(ins.transition_blocks(x, gyro, accel, dt), x.dtype)
+    F, ref, blk = _transition_and_jacfwd(x, gyro, accel, dt)
     np.testing.assert_allclose(F, ref, atol=JAC_TOL, rtol=0)
     # the noise inputs: an accelerometer / gyro input error n enters as −(bias error)
     for sl, G in ((ins.EBA, "Ga"), (ins.EBG, "Gg")):
-        blocks = ins.transition_blocks(x, gyro, accel, dt)[G]
-        Gd = jnp.concatenate([b for b in blocks], axis=0) * dt
-        np.testing.assert_allclose(Gd, -F[:3 * len(blocks), sl], atol=JAC_TOL)
+        Gd = jnp.concatenate([b for b in blk[G]], axis=0) * dt
+        np.testing.assert_allclose(Gd, -F[:3 * len(blk[G]), sl], atol=JAC_TOL)
+
+
+@jax.jit
+def _transition_and_jacfwd(x, gyro, accel, dt):
+    """The analytic F (with its blocks) and jacfwd's, in one compiled call (faster than
+    the op-by-op dispatch of an eager jacfwd)."""
+    f0 = ins.propagate_nominal(x, gyro, accel, dt)
+    ref = jax.jacfwd(lambda d: ins.difference(ins.propagate_nominal(ins.inject(x, d), gyro, accel, dt), f0))(
+        jnp.zeros(15))
+    blk = ins.transition_blocks(x, gyro, accel, dt)
+    return ins.dense_F(blk, x.dtype), ref, blk
 
 
 def _meas_case(seed):
@@ -50,33 +61,40 @@ def _meas_case(seed):
 @pytest.mark.parametrize("seed", [0, 3])
 def test_measurement_jacobians_match_jacfwd(seed):
     x, n_hat = _meas_case(seed)
+    r = _measurement_jacobians(x, n_hat)
+    # collision: h = N̂ᵀ Rᵀ v
+    np.testing.assert_allclose(r["H_contact"], r["ref_contact"], atol=JAC_TOL)
+    # ground: (e_yᵀ Rᵀ v, e_zᵀ v)
+    np.testing.assert_allclose(r["H_ground"], r["ref_ground"], atol=JAC_TOL)
+    # wheel: eᵀ Rᵀ v, e held at the estimate (documented approximation)
+    np.testing.assert_allclose(r["H_wheel"], r["ref_wheel"], atol=JAC_TOL)
+    # aid: world-frame attitude error Log(q_true ⊗ q⁻¹) = R δθ
+    np.testing.assert_allclose(r["ref_aid"][:, ins.ETH], ins.qrot(x[ins.XQ]), atol=JAC_TOL)
+    np.testing.assert_allclose(r["ref_aid"][:, :6], 0.0, atol=JAC_TOL)
+    # zupt: h = v
+    np.testing.assert_allclose(r["ref_zupt"][:, ins.EV], np.eye(3), atol=JAC_TOL)
+
+
+@jax.jit
+def _measurement_jacobians(x, n_hat):
+    """The analytic measurement Jacobians and jacfwd's, in one compiled call."""
     z15 = jnp.zeros(15)
 
     def vb(xx):
         return ins.body_velocity(xx)[0]
 
     vb0, Hv, Hth = ins.body_velocity(x)
-    # collision: h = N̂ᵀ Rᵀ v
-    ref = jax.jacfwd(lambda d: jnp.dot(n_hat, vb(ins.inject(x, d))))(z15)
-    H = jnp.zeros(15).at[ins.EV].set(Hv.T @ n_hat).at[ins.ETH].set(Hth.T @ n_hat)
-    np.testing.assert_allclose(H, ref, atol=JAC_TOL)
-    # ground: (e_yᵀ Rᵀ v, e_zᵀ v)
-    ref = jax.jacfwd(lambda d: jnp.stack([vb(ins.inject(x, d))[1], ins.inject(x, d)[5]]))(z15)
-    Hg = jnp.zeros((2, 15)).at[0, ins.EV].set(Hv[1]).at[0, ins.ETH].set(Hth[1]).at[1, 5].set(1.0)
-    np.testing.assert_allclose(Hg, ref, atol=JAC_TOL)
-    # wheel: eᵀ Rᵀ v, e held at the estimate (documented approximation)
+    r = {"ref_contact": jax.jacfwd(lambda d: jnp.dot(n_hat, vb(ins.inject(x, d))))(z15),
+         "H_contact": jnp.zeros(15).at[ins.EV].set(Hv.T @ n_hat).at[ins.ETH].set(Hth.T @ n_hat),
+         "ref_ground": jax.jacfwd(lambda d: jnp.stack([vb(ins.inject(x, d))[1], ins.inject(x, d)[5]]))(z15),
+         "H_ground": jnp.zeros((2, 15)).at[0, ins.EV].set(Hv[1]).at[0, ins.ETH].set(Hth[1]).at[1, 5].set(1.0)}
     e = ins._forward_axis_body(ins.qrot(x[ins.XQ]))
-    ref = jax.jacfwd(lambda d: jnp.dot(e, vb(ins.inject(x, d))))(z15)
-    Hw = jnp.zeros(15).at[ins.EV].set(Hv.T @ e).at[ins.ETH].set(Hth.T @ e)
-    np.testing.assert_allclose(Hw, ref, atol=JAC_TOL)
-    # aid: world-frame attitude error Log(q_true ⊗ q⁻¹) = R δθ
+    r["ref_wheel"] = jax.jacfwd(lambda d: jnp.dot(e, vb(ins.inject(x, d))))(z15)
+    r["H_wheel"] = jnp.zeros(15).at[ins.EV].set(Hv.T @ e).at[ins.ETH].set(Hth.T @ e)
     qc = ins.qconj(x[ins.XQ])
-    ref = jax.jacfwd(lambda d: ins.qlog(ins.qmul(ins.inject(x, d)[ins.XQ], qc)))(z15)
-    np.testing.assert_allclose(ref[:, ins.ETH], ins.qrot(x[ins.XQ]), atol=JAC_TOL)
-    np.testing.assert_allclose(ref[:, :6], 0.0, atol=JAC_TOL)
-    # zupt: h = v
-    ref = jax.jacfwd(lambda d: ins.inject(x, d)[ins.XV])(z15)
-    np.testing.assert_allclose(ref[:, ins.EV], np.eye(3), atol=JAC_TOL)
+    r["ref_aid"] = jax.jacfwd(lambda d: ins.qlog(ins.qmul(ins.inject(x, d)[ins.XQ], qc)))(z15)
+    r["ref_zupt"] = jax.jacfwd(lambda d: ins.inject(x, d)[ins.XV])(z15)
+    return r
 
 
 def test_reset_and_its_jacobian():
@@ -166,7 +184,8 @@ def test_model_matched_nees_inside_bounds():
 
     E, T, dt = 64, 200, 0.01
     sigma_n = 0.05
-    params = ins.default_ins_params(normal_std=sigma_n, aid_tilt_std=0.01, aid_yaw_std=0.01)
+    # the model's impacts leave N̂ᵀv_b ~ N(0, σ_n²): no rebound mean
+    params = ins.default_ins_params(normal_std=sigma_n, normal_mean=0.0, aid_tilt_std=0.01, aid_yaw_std=0.01)
     x0 = jnp.concatenate([jnp.zeros(3), jnp.array([1.0, 0.5, 0.0]), jnp.array([1.0, 0, 0, 0]), jnp.zeros(6)])
     P0 = jnp.diag(jnp.array([1e-4] * 3 + [1e-2] * 3 + [1e-5] * 3 + [1e-4] * 3 + [1e-6] * 3))
     xs, gy, ac, nn, coll, aid = _simulate_ins_model(jax.random.PRNGKey(7), E, T, dt, params, x0, P0, sigma_n,
@@ -174,8 +193,7 @@ def test_model_matched_nees_inside_bounds():
     inputs = ins.make_ins_inputs(np.broadcast_to(np.arange(T) * dt, (E, T)), gy, ac, attitude=aid,
                                  collision=coll, normal=nn)
     cfg = ins.InsConfig(aid="tilt+heading", zupt=False, store_cov=True)
-    out = jax.jit(ins.run_ins_batch, static_argnums=0)(cfg, params, inputs, jnp.broadcast_to(x0, (E, 16)),
-                                                       jnp.broadcast_to(P0, (E, 15, 15)))
+    out = RUN(cfg, params, inputs, jnp.broadcast_to(x0, (E, 16)), jnp.broadcast_to(P0, (E, 15, 15)))
     assert np.all(np.asarray(out.ok))
     assert np.asarray(out.contact.accepted).sum() == coll.sum()
     err = np.asarray(jax.vmap(jax.vmap(ins.difference))(xs, out.x))           # true ⊖ estimate
@@ -198,7 +216,9 @@ def test_model_matched_nees_inside_bounds():
 
 # --------------------------------------------------------------------------- masking, online = offline, gradients
 
-def _short_case(T=120, E=3, seed=0):
+def _short_case(T=80, E=3, seed=0):
+    """A short random case; the masking and online/offline tests use the same shapes
+    (and ``CFG_ALL``), so they share ``RUN``'s compiled function."""
     rng = np.random.default_rng(seed)
     dt = 0.01
     t = np.broadcast_to(np.arange(T) * dt, (E, T)).copy()
@@ -233,7 +253,7 @@ def test_nan_and_saturated_imu_samples_are_held():
     held[1, 70] = accel[1, 69]
     heldg = gyro.copy()
     heldg[2, 30] = gyro[2, 29]
-    run = jax.jit(ins.run_ins_batch, static_argnums=0)
+    run = RUN
     mk = lambda g, a: ins.make_ins_inputs(t, g, a, collision=coll, normal=n, rolling=rolling, zupt=zupt)  # noqa: E731
     out_bad = run(CFG_ALL, params, mk(badg, bad), x0, P0)
     out_ref = run(CFG_ALL, params, mk(heldg, held), x0, P0)
@@ -252,16 +272,16 @@ def test_nan_and_saturated_imu_samples_are_held():
 
 
 def test_online_equals_offline_and_batch_equals_vmap():
-    T = 45
-    t, gyro, accel, coll, n, rolling, zupt, x0, P0 = _short_case(T=T, E=2)
+    t, gyro, accel, coll, n, rolling, zupt, x0, P0 = _short_case()
+    E, T = t.shape
     rng = np.random.default_rng(2)
-    att = np.asarray(quat_from_rpy(rng.normal(0, 0.01, (2, T, 3))))
+    att = np.asarray(quat_from_rpy(rng.normal(0, 0.01, (E, T, 3))))
     att[:, 1::7] = np.nan
     params = ins.default_ins_params()
     inputs = ins.make_ins_inputs(t, gyro, accel, attitude=att, collision=coll, normal=n, rolling=rolling, zupt=zupt)
     init, step = ins.make_ins(CFG_ALL)
     jstep = jax.jit(step)
-    batch = jax.jit(ins.run_ins_batch, static_argnums=0)(CFG_ALL, params, inputs, x0, P0)
+    batch = RUN(CFG_ALL, params, inputs, x0, P0)
     vm = jax.jit(jax.vmap(functools.partial(ins.run_ins, CFG_ALL), in_axes=(None, 0, 0, 0)))(params, inputs, x0, P0)[1]
     np.testing.assert_allclose(batch.x, vm.x, atol=1e-10)
     np.testing.assert_allclose(batch.P, vm.P, atol=1e-12)

@@ -47,14 +47,15 @@ from cio_jax.ekf._rosyaml import RosExport, ros_export  # node parity
 from cio_jax.ekf._synthetic import bouncing_log, simulate_bouncing, simulate_model
 from cio_jax.ekf._update import UpdateInfo, kalman_update
 from cio_jax.ekf._ins import (
-    AID_MODES, AID_RATE_HZ, InsConfig, InsInputs, InsOutputs, InsParams, InsState, decimate_aid, default_ins_params,
+    AID_MODES, AID_RATE_HZ, INS_NORMAL_MEAN, InsConfig, InsInputs, InsOutputs, InsParams, InsState, decimate_aid,
+    default_ins_params,
     ins_imu_only, make_ins, make_ins_inputs, run_ins, run_ins_batch,
 )
 from cio_jax.ekf._ins import XQ as INS_QUAT, XV as INS_VEL
 from cio_jax.ekf._align import AlignSettings, Alignment, align, align_log, ekf_initial_state, still_samples
 
 __all__ = [
-    "AID_MODES", "AID_RATE_HZ", "INS_QUAT", "INS_VEL",
+    "AID_MODES", "AID_RATE_HZ", "INS_NORMAL_MEAN", "INS_QUAT", "INS_VEL",
     "CONTACT_MODES", "EkfConfig", "EkfInputs", "EkfOutputs", "EkfParams", "EkfState", "UpdateInfo",
     "default_params", "imu_only", "make_ekf", "make_inputs", "ros_default_Q", "run_filter",
     "ATT", "VEL", "GRAVITY", "N_STATE", "ROS_DEFAULT_Q_DIAG", "STATE_NAMES", "gravity_body", "predict_cov",

@@ -49,8 +49,9 @@ I, J_r(δθ̂), I, I), Solà §6.3):
 * ``aid``: an attitude reference quaternion q_a (an AHRS): the world-frame
   rotation error Log(q_a ⊗ q⁻¹) ≈ R δθ, its x, y components (tilt) and with
   ``aid="tilt+heading"`` its z component (heading); NaN = no update;
-* collision: 0 = N̂ᵀ Rᵀ v + ε (N̂ in the body frame, the 1-D normal update of the
-  paper's §3.1 in the form of docs/ekf.md): H_v = N̂ᵀRᵀ, H_θ = N̂ᵀ[v_b]×;
+* collision: μ_n = N̂ᵀ Rᵀ v + ε (N̂ in the body frame, the 1-D normal update of the
+  paper's §3.1 in the form of docs/ekf.md; μ_n the mean rebound of a flying impact,
+  0 while ``inputs.rolling``): H_v = N̂ᵀRᵀ, H_θ = N̂ᵀ[v_b]×;
 * wheel: the forward speed eᵀ Rᵀ v (e the body-frame unit vector along level
   ground perpendicular to the axle, body y; treated as known at the estimate);
 * ground, while ``inputs.rolling``: 0 = (e_yᵀ Rᵀ v, e_zᵀ v) + ε (no velocity along
@@ -66,7 +67,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cio_jax.errors import ConfigError
-from cio_jax.ekf._filter import GROUND_STD, NORMAL_MEAN, NORMAL_STD  # the measured σ_n, σ_ground (docs/ekf.md)
+from cio_jax.ekf._filter import GROUND_STD, NORMAL_STD  # the measured σ_n, σ_ground (docs/ekf.md)
 from cio_jax.ekf._model import GRAVITY, bcast, mm_small, mT, mv_small, skew, trailing_batch
 from cio_jax.ekf._update import UpdateInfo, kalman_update
 
@@ -115,7 +116,7 @@ class InsParams(NamedTuple):
     held_accel_std: jnp.ndarray  # () m/s²: extra input σ of a held accelerometer sample
     held_gyro_std: jnp.ndarray   # () rad/s
     var_normal: jnp.ndarray      # () (m/s)²: σ_n² of the collision update
-    normal_mean: jnp.ndarray     # () m/s: μ_n
+    normal_mean: jnp.ndarray     # () m/s: μ_n, the mean rebound of a flying impact (0 while ``inputs.rolling``)
     gate_contact: jnp.ndarray    # ()
     var_wheel: jnp.ndarray       # () (m/s)²
     gate_wheel: jnp.ndarray      # ()
@@ -170,9 +171,14 @@ AID_YAW_STD = 0.05
 AID_RATE_HZ = 1.0
 #: σ of the pre-mission zero-velocity update [m/s]
 ZUPT_STD = 0.02
+#: μ_n of the collision update in flight [m/s]: the mean normal velocity N̂ᵀv_b at the
+#: flagged samples of a flying impact (the rebound), measured from the truth with the
+#: project's detector on table2 (+0.071 and +0.068 m/s on seeds 3 and 5, 16 episodes
+#: each; docs/ekf.md).  Rolling impacts do not rebound (+0.006 on table3): 0 there.
+INS_NORMAL_MEAN = 0.07
 
 
-def default_ins_params(dtype=jnp.float64, sensor_params=None, *, normal_std=NORMAL_STD, normal_mean=NORMAL_MEAN,
+def default_ins_params(dtype=jnp.float64, sensor_params=None, *, normal_std=NORMAL_STD, normal_mean=INS_NORMAL_MEAN,
                        contact_gate=np.inf, wheel_std=0.05, wheel_gate=5.0, ground_std=GROUND_STD,
                        ground_gate=np.inf, aid_tilt_std=AID_TILT_STD, aid_yaw_std=AID_YAW_STD, aid_gate=np.inf,
                        zupt_std=ZUPT_STD, zupt_gate=np.inf, accel_limit=np.inf, gyro_limit=np.inf,
@@ -503,7 +509,10 @@ def make_ins(config: InsConfig = InsConfig()):
 
         def update(x, P, y, H, R, mask, gate):
             dx, P, info = kalman_update(zero_dx, P, y, H, R, mask, gate)
-            x, P = reset(x, P, dx)
+            # the injection and reset under a cond on "any episode accepted" (δx̂ = 0
+            # otherwise, where the reset is the identity): skipped on most steps, and a
+            # fusion boundary (docs/ekf.md, "Speed"); a select under vmap
+            x, P = jax.lax.cond(jnp.any(info.accepted), reset, lambda x, P, dx: (x, P), x, P, dx)
             return x, P, info
 
         # 2. zero-velocity update (pre-mission rest only)
@@ -543,7 +552,8 @@ def make_ins(config: InsConfig = InsConfig()):
             vb, Hv, Hth = body_velocity(x)
             hv = mv_small(mT(Hv), n_hat)                 # (N̂ᵀ Rᵀ)ᵀ = R N̂
             hth = mv_small(mT(Hth), n_hat)
-            y = (params.normal_mean - jnp.sum(n_hat * vb, axis=0))[None]
+            mu = jnp.where(jnp.asarray(inp.rolling, bool), 0.0, params.normal_mean)   # the rebound: flying only
+            y = (mu - jnp.sum(n_hat * vb, axis=0))[None]
             x, P, info_c = update(x, P, y, ((I_EV, hv[None]), (I_ETH, hth[None])),
                                   jnp.reshape(params.var_normal, (1, 1)), valid[None], params.gate_contact)
             bad = bad | info_c.bad

@@ -12,6 +12,8 @@ from the log's AHRS at the first sample when it has one; no truth) or ``"truth"`
 study protocol).  Attitude aid (``aid``): ``"auto"`` (default: ``"tilt"`` when the
 log has /imu/attitude, else ``"none"``), ``"none"``, ``"tilt"`` or ``"tilt+heading"``,
 fused at ``aid_rate_hz`` (default 1 Hz, σ 0.03 rad: measured) from /imu/attitude.
+With ``params`` unset, the IMU's range (``imu_limits``: a simulated log records it)
+sets the held-sample masking of saturated samples.
 """
 
 from __future__ import annotations
@@ -76,6 +78,25 @@ def tilt_errors(q_hat, q_true):
     return np.asarray(quat_to_axis_angle(quat_mul(np.asarray(q_hat, float), quat_conj(np.asarray(q_true, float)))))
 
 
+def imu_limits(log) -> tuple[float, float]:
+    """(accel_limit, gyro_limit) for the held-sample masking: the IMU's range where the
+    log records it (a simulated log's ``generator_json`` "sensor_params": accel_range
+    [m/s²], gyro_range [rad/s]; the simulator clips there), else inf (no range known:
+    only non-finite samples are held).  The log schema itself has no range field, so
+    imported logs get inf."""
+    import json
+
+    try:
+        sp = json.loads(getattr(log, "generator_json", None) or "{}").get("sensor_params") or {}
+    except (ValueError, AttributeError):
+        sp = {}
+    out = []
+    for k in ("accel_range", "gyro_range"):
+        v = sp.get(k) if isinstance(sp, dict) else None
+        out.append(float(v) if isinstance(v, (int, float)) and np.isfinite(v) and v > 0 else np.inf)
+    return out[0], out[1]
+
+
 def resolve_aid(log, aid: str | None = DEFAULT_AID) -> str:
     """The attitude aid for a log: ``None`` or ``"auto"`` → ``"tilt"`` when the log has
     /imu/attitude, else ``"none"``; an explicit aid is checked against the log."""
@@ -107,7 +128,9 @@ def evaluate_ins_log(log, *, events: str = "auto", start: str = "align", aid: st
         raise CioError(f"start: expected one of {STARTS}, got {start!r}")
     aid = resolve_aid(log, aid)
     dtype = dtype or jnp.zeros(()).dtype
-    params = params or ins.default_ins_params(dtype, sensor_params)
+    if params is None:
+        a_lim, g_lim = imu_limits(log)
+        params = ins.default_ins_params(dtype, sensor_params, accel_limit=a_lim, gyro_limit=g_lim)
     config = config or ins.InsConfig(contact="normal", ground=True, aid=aid, zupt=start == "align")
     runner = runner or ins.run_ins_batch
     if event_data is None:
@@ -163,6 +186,8 @@ def evaluate_ins_log(log, *, events: str = "auto", start: str = "align", aid: st
     m["ground_constraint"] = config.ground
     m["wheel_odometry"] = config.wheel
     m["float"] = str(np.dtype(np.asarray(out_cio.x).dtype))
+    lim = lambda v: float(v) if np.isfinite(float(v)) else None  # noqa: E731
+    m["imu_limits"] = {"accel": lim(params.accel_limit), "gyro": lim(params.gyro_limit)}
     if al is not None:
         dt = float(np.median(np.diff(np.asarray(log.time), axis=-1)))
         m["alignment"] = {"at_rest": [bool(b) for b in al.at_rest],
