@@ -11,7 +11,7 @@ write (default sensors, ``cio_jax.sim`` API), runs the project's detector on eac
 for each filter: CIO velocity RMSE, the last 10 % of the run, the IMU-only figure,
 the velocity NEES (3 dof, body frame) against its 95 % bounds and the tilt RMS:
 
-* ``rl default``: today's ``evaluate_log`` (robot_localization family, Mahony AHRS
+* ``rl default``: ``evaluate_log(estimator="ekf")`` (robot_localization family, Mahony AHRS
   fused, truth start);
 * ``rl default, aligned start``: the same filter started from ``align_log`` through
   ``ekf_initial_state`` (no truth at the start);
@@ -77,7 +77,7 @@ def rl_rows(log, ev, runner):
         keep[cfg.contact] = out
         return out
 
-    res = evaluate_log(log, event_data=ev, runner=capture)
+    res = evaluate_log(log, estimator="ekf", event_data=ev, runner=capture)
     rows = {"rl default (truth start)": _row(res["metrics"], _rl_tilt_deg(np.asarray(keep["normal"].x), log.truth.quat))}
     # the same filter from the alignment (no truth at the start)
     cfg = evaluation_config(log)
