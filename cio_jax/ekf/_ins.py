@@ -502,18 +502,34 @@ def make_ins(config: InsConfig = InsConfig()):
         blk = transition_blocks(x, gyro, accel, dt)
         var_a = params.accel_density**2 + jnp.where(a_ok, 0.0, params.held_accel_std**2 * dt)
         var_g = params.gyro_density**2 + jnp.where(g_ok, 0.0, params.held_gyro_std**2 * dt)
-        P = predict_cov(P, blk, var_a, var_g, params.accel_bias_rw**2, params.gyro_bias_rw**2, dt)
+        # under a cond on "any episode's time advanced" (dt = 0: F = I, Q = 0): a fusion
+        # boundary, so that P⁻ is computed once into a buffer instead of re-derived inside
+        # each update that reads it (measured: the step with any update 15× slower
+        # without it; docs/ekf.md, "Speed"); a select under vmap
+        P = jax.lax.cond(jnp.any(dt > 0),
+                         lambda P, blk, va, vg, vba, vbg, dt: predict_cov(P, blk, va, vg, vba, vbg, dt),
+                         lambda P, *_: P, P, blk, var_a, var_g, params.accel_bias_rw**2, params.gyro_bias_rw**2, dt)
         x = propagate_nominal(x, gyro, accel, dt)
         zero_dx = jnp.zeros((N_ERROR,) + bshape, dtype)
         bad = jnp.zeros(bshape, bool)
 
         def update(x, P, y, H, R, mask, gate):
-            dx, P, info = kalman_update(zero_dx, P, y, H, R, mask, gate)
-            # the injection and reset under a cond on "any episode accepted" (δx̂ = 0
-            # otherwise, where the reset is the identity): skipped on most steps, and a
-            # fusion boundary (docs/ekf.md, "Speed"); a select under vmap
-            x, P = jax.lax.cond(jnp.any(info.accepted), reset, lambda x, P, dx: (x, P), x, P, dx)
-            return x, P, info
+            starts = tuple(st for st, _ in H)
+
+            def run(x, P, y, Ms, mask):
+                dx, P, info = kalman_update(zero_dx, P, y, tuple(zip(starts, Ms)), R, mask, gate)
+                # the injection and reset under a cond on "any episode accepted" (δx̂ = 0
+                # otherwise, where the reset is the identity): a fusion boundary, and
+                # skipped where nothing was accepted
+                x, P = jax.lax.cond(jnp.any(info.accepted), reset, lambda x, P, dx: (x, P), x, P, dx)
+                return x, P, info
+
+            # the whole update under a cond on "any episode has this measurement" (no
+            # episode: x, P unchanged and the empty UpdateInfo, exactly what the masked
+            # update gives): most steps of the aid and the zero-velocity update skip it.
+            # Under vmap both become selects with the same values (docs/ekf.md, "Speed").
+            return jax.lax.cond(jnp.any(mask), run, lambda x, P, y, Ms, mask: (x, P, _empty(dtype, bshape)),
+                                x, P, y, tuple(M for _, M in H), mask)
 
         # 2. zero-velocity update (pre-mission rest only)
         info_z = None
