@@ -4,18 +4,22 @@
                  [--events auto|truth|detector|none] [--when after|end|onset] [--delay S]
                  [--ground on|off] [--wheel] [--normal-std MS] [--accel-limit A] [--gyro-limit W]
                  INS only: [--aid none|tilt|tilt+heading] [--aid-rate HZ]
-                 EKF only: [--contact normal|parallel] [--motion rigid|ros] [--attitude auto|on|off]
-                           [--bias] [--params tuned.json]
+                 EKF only: [--preset measured|ahrs] [--contact normal|parallel] [--motion rigid|ros]
+                           [--attitude auto|on|off] [--bias] [--params tuned.json]
                  [--episodes N] [--json] [--plot DIR]
 
 The estimator (``--estimator``): ``ins`` (default) is the strapdown error-state INS
 (the IMU as the input; collision, ground and wheel updates; biases estimated);
 ``ekf`` is the robot_localization-family rigid-body filter (``--motion ros`` for
-robot_localization's model; the model ``cio tune`` tunes and exports).  The start
-(``--start``): ``align`` (the INS's default: the start-up alignment from the IMU
-alone, no truth used) or ``truth`` (the truth, or the reference, at the first sample:
-a study protocol; the EKF's default).  With the aligned start on a log with truth,
-the truth-start figures are reported beside (JSON: ``truth_start``).
+robot_localization's model; the model ``cio tune`` tunes and exports), in its
+evaluation preset (``--preset``): ``measured`` (default: its own attitude from the
+gyro, bias states, Q on the rate and acceleration states measured from the log's
+IMU, the AHRS an aid at 1 Hz) or ``ahrs`` (the previous preset: the AHRS attitude
+removes gravity at every sample, robot_localization's default Q).  The start
+(``--start``, both estimators): ``align`` (default: the start-up alignment from the
+IMU alone, no truth used) or ``truth`` (the truth, or the reference, at the first
+sample: a study protocol).  With the aligned start on a log with truth, the
+truth-start figures are reported beside (JSON: ``truth_start``).
 
 Scores against truth (position, velocity, quat) or, on a logged flight without
 truth, against the log's reference trajectory (``/reference``: motion capture or
@@ -57,8 +61,13 @@ def register(subparsers) -> None:
                    help="ins: the strapdown error-state INS (default); ekf: the robot_localization-family "
                         "rigid-body filter (the default with --params, which holds that filter's parameters)")
     p.add_argument("--start", choices=("align", "truth"), default=None,
-                   help="initial state: align = the start-up alignment from the IMU alone (no truth; default of "
-                        "the INS), truth = the truth (or reference) at the first sample (default of the EKF)")
+                   help="initial state: align = the start-up alignment from the IMU alone (no truth; default), "
+                        "truth = the truth (or reference) at the first sample (a study protocol)")
+    p.add_argument("--preset", choices=("measured", "ahrs"), default=None,
+                   help="EKF only: measured (default) = own attitude from the gyro, bias states, Q on the rate and "
+                        "acceleration states measured from the log's IMU, the AHRS an aid at 1 Hz; ahrs = the "
+                        "previous preset (the AHRS attitude removes gravity at every sample, robot_localization's "
+                        "default Q; the preset of --params)")
     p.add_argument("--aid", choices=("none", "tilt", "tilt+heading"), default=None,
                    help="INS only: fuse the log's AHRS attitude as a tilt (and heading) aid (default: none)")
     p.add_argument("--aid-rate", type=positive_float, default=None, metavar="HZ",
@@ -78,7 +87,7 @@ def register(subparsers) -> None:
                    help="EKF only; default rigid.  rigid: v' = a - w x v (body-frame kinematics); ros: robot_localization's model (no w x v)")
     p.add_argument("--bias", action="store_true", default=None,
                    help="EKF only (the INS always estimates the biases): add accelerometer and gyro bias states "
-                        "(21-state filter)")
+                        "(21-state filter; always on in --preset measured)")
     p.add_argument("--wheel", action="store_true",
                    help="fuse wheel odometry r(gamma_y + omega) in rolling mode (gated by the detector)")
     p.add_argument("--ground", choices=("on", "off"), default="on",
@@ -87,7 +96,7 @@ def register(subparsers) -> None:
                    help="sigma_n of the 1-D normal update [m/s] (default: the measured value, docs/ekf.md)")
     p.add_argument("--attitude", choices=("auto", "on", "off"), default=None,
                    help="EKF only (the INS's AHRS option is --aid): fuse /imu/attitude (default auto: when the log "
-                        "has it)")
+                        "has it; at 1 Hz as an aid in --preset measured, every sample in --preset ahrs)")
     p.add_argument("--accel-limit", type=positive_float, default=None, metavar="MS2",
                    help="accelerometer saturation: samples with |a_i| >= limit are skipped")
     p.add_argument("--gyro-limit", type=positive_float, default=None, metavar="RADS",
@@ -109,6 +118,7 @@ _ONLY = (("motion", "--motion", "ekf", "the INS has no motion model choice: it i
          ("bias", "--bias", "ekf", "the INS always estimates the accelerometer and gyro biases"),
          ("attitude", "--attitude", "ekf", "the INS's AHRS option is --aid"),
          ("params", "--params", "ekf", "cio tune tunes robot_localization's model, the EKF's"),
+         ("preset", "--preset", "ekf", "the INS has no presets: its noise is the IMU's"),
          ("aid", "--aid", "ins", "the EKF's AHRS option is --attitude"),
          ("aid_rate", "--aid-rate", "ins", "the EKF's AHRS option is --attitude"))
 
@@ -123,6 +133,11 @@ def check_estimator_options(args) -> None:
         if getattr(args, dest) is not None and args.estimator != owner:
             raise CLIError(f"{flag}: applies to --estimator {owner} only ({why}); drop it or add "
                            f"--estimator {owner}")
+    if args.estimator == "ekf" and args.params is not None:
+        if args.preset == "measured":
+            raise CLIError("--preset measured: --params holds a tuned robot_localization filter, which runs in "
+                           "--preset ahrs (the preset it was tuned in); drop --preset or --params")
+        args.preset = "ahrs"
     if args.estimator == "ins" and args.contact == "parallel":
         raise CLIError("--contact parallel: applies to --estimator ekf only (the INS has the 1-D normal update); "
                        "drop it or add --estimator ekf")
@@ -137,7 +152,7 @@ def _run(args) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    from cio_jax.pipeline import evaluate_log, evaluation_config, plot_evaluation
+    from cio_jax.pipeline import evaluate_log, plot_evaluation
 
     from cio_jax.cli._common import check_rotors, check_time, read_log_selected
 
@@ -151,7 +166,7 @@ def _run(args) -> int:
     except CioError as e:
         raise CLIError(str(e)) from None
     target = score_target(log)   # what it scores against: a one-line error before anything compiles
-    start = args.start or ("align" if args.estimator == "ins" else "truth")
+    start = args.start or "align"
     if start == "truth" and target.kind != "truth" and args.estimator == "ins":
         raise CLIError("--start truth: the log has no truth (/truth/position, velocity, quat); the default "
                        "--start align needs none")
@@ -174,13 +189,14 @@ def _run(args) -> int:
     extra = {} if args.normal_std is None else {"normal_std": args.normal_std}
     node_cfg = None
     if args.estimator == "ekf":
-        from cio_jax.ekf import default_params, run_batch
+        from cio_jax.ekf import run_batch
 
-        bias = bool(args.bias)
-        config = evaluation_config(log, contact=args.contact or "normal", motion=args.motion or "rigid",
-                                   attitude=args.attitude or "auto", bias=bias, wheel=args.wheel,
-                                   ground=args.ground == "on")
-        params = default_params(dtype, bias=bias, **limits, **extra)
+        from cio_jax.pipeline import ekf_preset
+
+        pre = ekf_preset(log, args.preset or "measured", attitude=args.attitude or "auto",
+                         contact=args.contact or "normal", motion=args.motion or "rigid", ground=args.ground == "on",
+                         wheel=args.wheel, bias=True if args.bias else None, dtype=dtype, **limits, **extra)
+        config, params = pre.config, pre.params
         if args.params:
             from cio_jax.tuning import load_params
             params, _, tuned_cfg, export = _load_tuned(load_params, args.params, params)
@@ -191,7 +207,7 @@ def _run(args) -> int:
         if node_cfg is not None:
             # robot_localization's node, as `cio tune --out` exported it: the IMU-only column is the node
             config, runner = _node_evaluation(node_cfg, log, args, runner, dtype)
-        kw = {}
+        kw = {"attitude_rate_hz": pre.attitude_rate_hz}
     else:
         from cio_jax import ekf as ins
         from cio_jax.pipeline.evaluate_ins import resolve_aid
@@ -206,6 +222,11 @@ def _run(args) -> int:
         res = evaluate_log(log, estimator=args.estimator, start=start, events=args.events, config=config,
                            params=params, runner=runner, when=args.when, delay_s=args.delay, **kw)
         bar.update(2 if both else 1)
+    if args.estimator == "ekf":
+        res["metrics"]["preset"] = pre.name
+        if pre.measured is not None:
+            res["metrics"]["process_noise_measured"] = {"q_rate": [float(v) for v in pre.measured.q_rate],
+                                                        "q_accel": [float(v) for v in pre.measured.q_accel]}
     if args.plot:
         res["metrics"]["plots"] = plot_evaluation(res, args.plot)
     m = res["metrics"]
@@ -232,8 +253,14 @@ def _run(args) -> int:
               f"{aid_s}, ground constraint {'on' if m['ground_constraint'] else 'off'}, "
               f"wheel odometry {'on (CIO only)' if m['wheel_odometry'] else 'off'}")
     else:
-        print(f"estimator: robot_localization-family EKF, motion {m['motion']}, attitude "
-              f"{'fused' if m['attitude_fused'] else 'not fused'}, bias states {'on' if m['bias_states'] else 'off'}, "
+        rate = m.get("attitude_rate_hz")
+        att_s = ("not fused" if not m["attitude_fused"] else "fused every sample" if rate is None
+                 else f"an aid at {rate:g} Hz")
+        pq = m.get("process_noise_measured")
+        q_s = "" if pq is None else (" (Q rate " + "/".join(f"{v:.2g}" for v in pq["q_rate"]) + ", accel "
+                                     + "/".join(f"{v:.2g}" for v in pq["q_accel"]) + " from the IMU)")
+        print(f"estimator: robot_localization-family EKF, preset {m['preset']}{q_s}, motion {m['motion']}, AHRS "
+              f"attitude {att_s}, bias states {'on' if m['bias_states'] else 'off'}, "
               f"ground constraint {'on' if m['ground_constraint'] else 'off'}, "
               f"wheel odometry {'on (CIO only)' if m['wheel_odometry'] else 'off'}")
     print(f"start: {m['initial_state']}")

@@ -25,6 +25,11 @@ The strapdown INS (error-state EKF, docs/ekf.md "The strapdown INS")::
     make_ins_inputs, decimate_aid
     AlignSettings, Alignment, align, align_log, still_samples, ekf_initial_state   start-up alignment
 
+The measured evaluation preset of the robot_localization family (docs/ekf.md)::
+
+    measured_q(time, gyro, accel, sensor_params) -> MeasuredQ   Q on rate/acceleration from the IMU
+    measured_params(time, gyro, accel, dtype, ...)               its 21-state EkfParams
+
 Evaluation on logs (events_from_truth, delay_events, detector_events, initial_state,
 score, evaluate_log, evaluation_config: the filter ``cio evaluate`` runs) lives in
 ``cio_jax.pipeline``.
@@ -68,3 +73,7 @@ __all__ = [
     "AlignSettings", "Alignment", "align", "align_log", "ekf_initial_state", "still_samples",
 ]
 __all__ += ["NodeCarry", "ROS_GRAVITY", "node_carry", "node_schedule", "with_node_schedule", "ros_export", "RosExport"]
+from cio_jax.ekf._preset import (AHRS_AID_RATE_HZ, AHRS_AID_TILT_STD, AHRS_AID_YAW_STD, MeasuredQ,  # noqa: E402
+                                 measured_params, measured_q)
+__all__ += ["AHRS_AID_RATE_HZ", "AHRS_AID_TILT_STD", "AHRS_AID_YAW_STD", "MeasuredQ", "measured_params",
+            "measured_q"]

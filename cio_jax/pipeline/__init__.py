@@ -18,12 +18,15 @@ from cio_jax.pipeline.detect import (
     run_estimators,
 )
 from cio_jax.pipeline.evaluate import (
+    EKF_PRESETS,
     ESTIMATORS,
     EVENT_SOURCES,
+    EkfPreset,
     STARTS,
     delay_events,
     detector_events,
     evaluate,
+    ekf_preset,
     evaluate_ekf_log,
     evaluate_log,
     evaluation_config,
@@ -43,3 +46,4 @@ __all__ = [
     "initial_state", "log_events", "make_estimator", "metrics_json", "plot_evaluation",
     "run_estimators", "evaluate_ins_log", "truth_start", "evaluate_ekf_log", "ESTIMATORS", "STARTS",
 ]
+__all__ += ["EKF_PRESETS", "EkfPreset", "ekf_preset"]

@@ -342,6 +342,61 @@ def evaluation_config(log=None, *, contact: str = "normal", motion: str = "rigid
                      ground=ground, **kw)
 
 
+#: the evaluation presets of the robot_localization family (``ekf_preset``; the first is the default)
+EKF_PRESETS = ("measured", "ahrs")
+
+
+class EkfPreset(NamedTuple):
+    """What ``ekf_preset`` gives: the preset's ``name``, its ``config`` and
+    ``params``, the rate [Hz] at which the AHRS attitude is fused (``None``: every
+    sample) and, for ``"measured"``, the ``MeasuredQ`` its process noise came from."""
+
+    name: str
+    config: EkfConfig
+    params: EkfParams
+    attitude_rate_hz: float | None
+    measured: Any = None
+
+
+def ekf_preset(log, preset: str = "measured", *, attitude: str = "auto", motion: str = "rigid",
+               contact: str = "normal", ground: bool = True, wheel: bool = False, bias: bool | None = None,
+               dtype=None, sensor_params=None, **param_kw) -> EkfPreset:
+    """The robot_localization-family filter ``cio evaluate --estimator ekf`` runs
+    (docs/ekf.md, "The measured preset").
+
+    ``"measured"`` (default): the filter keeps its own attitude from the gyro (the
+    21-state filter: accelerometer and gyro bias states, the specific force fused
+    through h(x) = a − Rᵀg + b_a with its attitude Jacobian), Q on the rate and
+    acceleration states measured from the log's IMU increments and none on
+    position, attitude or velocity (``cio_jax.ekf.measured_params``), the IMU's
+    datasheet noise; the AHRS (``attitude`` "auto": when the log has one) is an aid
+    only, fused at ``AHRS_AID_RATE_HZ`` with σ 0.03 rad tilt, 0.05 rad heading.
+    ``"ahrs"``: the previous preset (``evaluation_config``: the AHRS attitude fused
+    at every sample removes gravity; robot_localization's default Q and sensor
+    noise; ``bias`` optional).  ``param_kw`` go to ``default_params`` (σ_n, limits,
+    gates)."""
+    if preset not in EKF_PRESETS:
+        raise CioError(f"preset: expected one of {EKF_PRESETS}, got {preset!r}")
+    dtype = dtype or jnp.zeros(()).dtype
+    if preset == "ahrs":
+        b = bool(bias)
+        cfg = evaluation_config(log, contact=contact, motion=motion, attitude=attitude, bias=b, wheel=wheel,
+                                ground=ground)
+        return EkfPreset(preset, cfg, default_params(dtype, bias=b, **param_kw), None)
+    if bias is False:
+        raise CioError("bias: the 'measured' preset always has the bias states; bias=False is the 'ahrs' preset's "
+                       "option")
+    if log is None:
+        raise CioError("log: the 'measured' preset measures its process noise on the log's IMU; got None")
+    from cio_jax.ekf._preset import AHRS_AID_RATE_HZ, measured_params, measured_q
+
+    cfg = evaluation_config(log, contact=contact, motion=motion, attitude=attitude, bias=True, wheel=wheel,
+                            ground=ground)
+    mq = measured_q(log.time, log.gyro, log.accel, sensor_params)
+    params = measured_params(log.time, log.gyro, log.accel, dtype, sensor_params=sensor_params, **param_kw)
+    return EkfPreset(preset, cfg, params, AHRS_AID_RATE_HZ if cfg.use_attitude else None, mq)
+
+
 class ScoreTarget(NamedTuple):
     """What ``evaluate_log`` scores against: ``kind`` "truth" or "reference",
     ``velocity`` (E, T, 3) in ``frame`` ("body" or "world"), ``valid`` (E, T, 3) or
@@ -435,7 +490,8 @@ def check_delay(log, delay_s: float) -> int:
 def evaluate_ekf_log(log, *, events: str = "auto", config: EkfConfig | None = None,
                      params: EkfParams | None = None, runner=None, after_s: float = 1.0,
                      when: str = "after", delay_s: float = 0.0, dtype=None, event_data=None,
-                     start: str = "truth") -> dict[str, Any]:
+                     start: str = "align", preset: str | None = None,
+                     attitude_rate_hz: float | None = None) -> dict[str, Any]:
     """The robot_localization-family filter (``estimator="ekf"`` of ``evaluate_log``):
     run CIO and the IMU-only baseline on every episode of a FlightLog and score them
     against its truth (position, velocity, quat), or, without truth, against its
@@ -443,18 +499,33 @@ def evaluate_ekf_log(log, *, events: str = "auto", config: EkfConfig | None = No
     ``reference_source`` say which).
 
     ``runner(config, params, inputs, x0, P0) -> EkfOutputs`` defaults to
-    ``run_batch``; entry points pass a jitted one.  ``start`` "truth" (default): the
-    truth (or the reference) at the first sample (``initial_state``); "align": the
+    ``run_batch``; entry points pass a jitted one.  ``start`` "align" (default): the
     IMU-only start-up alignment (``cio_jax.ekf.align_log`` through
-    ``ekf_initial_state``; no truth used).  ``config`` defaults to
-    ``evaluation_config(log)``; ``event_data`` reuses ``log_events(...,
-    return_in_event=True)`` across calls (the detector is the slow part)."""
+    ``ekf_initial_state``; no truth used); "truth": the truth (or the reference) at
+    the first sample (``initial_state``).  Without ``config`` and ``params`` the
+    filter is ``ekf_preset(log, preset)`` (default "measured"); with either, the
+    other defaults to ``evaluation_config(log)`` / ``default_params(bias=config.bias)``
+    (``preset`` is then refused).  ``attitude_rate_hz``: fuse the AHRS attitude at
+    that rate only (``None``: every sample, or the preset's rate).  ``event_data``
+    reuses ``log_events(..., return_in_event=True)`` across calls (the detector is
+    the slow part)."""
     if start not in STARTS:
         raise CioError(f"start: expected one of {STARTS}, got {start!r}")
     target = score_target(log)
     n_delay = check_delay(log, delay_s)
+    pre = None
+    if config is None and params is None:
+        pre = ekf_preset(log, preset or EKF_PRESETS[0], dtype=dtype)
+        config, params = pre.config, pre.params
+        attitude_rate_hz = pre.attitude_rate_hz if attitude_rate_hz is None else attitude_rate_hz
+    elif preset is not None:
+        raise CioError(f"preset: {preset!r} builds config and params; given with config or params it would be "
+                       "ignored (pass ekf_preset(log, preset).config/.params instead)")
     config = config or evaluation_config(log)
     params = params or default_params(dtype or jnp.zeros(()).dtype, bias=config.bias)
+    if attitude_rate_hz is not None and not (isinstance(attitude_rate_hz, (int, float)) and attitude_rate_hz > 0):
+        raise CioError(f"attitude_rate_hz: expected a rate > 0 [Hz] (inf = every sample) or None, got "
+                       f"{attitude_rate_hz!r}")
     dtype = params.Q.dtype
     runner = runner or run_batch
     reason = "given"
@@ -472,6 +543,10 @@ def evaluate_ekf_log(log, *, events: str = "auto", config: EkfConfig | None = No
         vp = (log.vehicle() if log.vehicle_toml else default_vehicle()).params()
         wheel = wheel_speed(log, float(vp.wheel_radius), reject=in_event)
     attitude = log.valid_data("attitude") if config.use_attitude else None  # /valid/attitude honoured
+    if attitude is not None and attitude_rate_hz is not None:
+        from cio_jax.ekf import decimate_aid
+
+        attitude = decimate_aid(attitude, log.time, attitude_rate_hz)
     rolling = (np.asarray(log.mode) == 1) if config.ground else None
     inputs = make_inputs(log.time, log.gyro, log.accel, attitude, collision, normal, dtype=dtype, wheel=wheel,
                          rolling=rolling)
@@ -511,6 +586,12 @@ def evaluate_ekf_log(log, *, events: str = "auto", config: EkfConfig | None = No
     m["contact_model"] = config.contact
     m["motion"] = config.motion
     m["attitude_fused"] = config.use_attitude
+    m["attitude_rate_hz"] = (None if not config.use_attitude or attitude_rate_hz is None
+                             or not np.isfinite(attitude_rate_hz) else float(attitude_rate_hz))
+    m["preset"] = pre.name if pre is not None else "given"
+    if pre is not None and pre.measured is not None:
+        m["process_noise_measured"] = {"q_rate": [float(v) for v in pre.measured.q_rate],
+                                       "q_accel": [float(v) for v in pre.measured.q_accel]}
     m["bias_states"] = config.bias
     m["wheel_odometry"] = config.wheel
     m["ground_constraint"] = config.ground
@@ -581,7 +662,8 @@ def evaluate_log(log, *, estimator: str | None = None, start: str | None = None,
                  config=None, params=None, runner=None, after_s: float = 1.0, when: str = "after",
                  delay_s: float = 0.0, dtype=None, event_data=None, aid: str | None = None,
                  aid_rate_hz: float | None = None, truth_start_beside: bool = True,
-                 sensor_params=None) -> dict[str, Any]:
+                 sensor_params=None, preset: str | None = None,
+                 attitude_rate_hz: float | None = None) -> dict[str, Any]:
     """What ``cio evaluate`` runs: CIO against the same estimator on the IMU alone, on
     every episode of a FlightLog, scored against its truth or, without truth, its
     ``/reference`` (``score_target``).
@@ -592,8 +674,11 @@ def evaluate_log(log, *, estimator: str | None = None, start: str | None = None,
     ``params`` ``InsParams``, ``runner`` like ``run_ins_batch``) or ``"ekf"`` (the
     robot_localization-family filter, ``evaluate_ekf_log``; ``EkfConfig``,
     ``EkfParams``, ``run_batch``).  ``start``: ``"align"`` (the IMU-only start-up
-    alignment, no truth used; the INS's default) or ``"truth"`` (the truth, or the
-    reference, at the first sample: a study protocol; the EKF's default, as before).
+    alignment, no truth used; the default of both estimators) or ``"truth"`` (the
+    truth, or the reference, at the first sample: a study protocol).  ``preset``,
+    ``attitude_rate_hz``: the EKF's evaluation preset (``ekf_preset``: "measured",
+    the default, or "ahrs", the previous one) and its AHRS fusion rate
+    (``evaluate_ekf_log``).
     ``truth_start_beside``: with ``start="align"`` on a log with truth, also run the
     truth start and put its figures under ``metrics["truth_start"]``.  ``aid``,
     ``aid_rate_hz``: the INS's AHRS attitude aid (``evaluate_ins_log``).  ``event_data``
@@ -604,9 +689,12 @@ def evaluate_log(log, *, estimator: str | None = None, start: str | None = None,
         estimator = "ekf" if isinstance(config, EkfConfig) or isinstance(params, EkfParams) else "ins"
     if estimator not in ESTIMATORS:
         raise CioError(f"estimator: expected one of {ESTIMATORS}, got {estimator!r}")
-    start = start or ("align" if estimator == "ins" else "truth")
+    start = start or "align"
     if start not in STARTS:
         raise CioError(f"start: expected one of {STARTS}, got {start!r}")
+    if estimator != "ekf" and (preset is not None or attitude_rate_hz is not None):
+        raise CioError("preset, attitude_rate_hz: apply to estimator='ekf' only (the INS's AHRS option is aid, "
+                       "aid_rate_hz)")
     if estimator == "ekf":
         if aid is not None or aid_rate_hz is not None:
             raise CioError("aid, aid_rate_hz: apply to estimator='ins' only (the EKF fuses the AHRS through "
@@ -620,7 +708,8 @@ def evaluate_log(log, *, estimator: str | None = None, start: str | None = None,
             ch = choose_events(log, events, when=when)
             event_data, reason = (ch.collision, ch.normal, ch.source, ch.in_event), ch.reason
         kw = dict(events=events, config=config, params=params, runner=runner, after_s=after_s, when=when,
-                  delay_s=delay_s, dtype=dtype, event_data=event_data)
+                  delay_s=delay_s, dtype=dtype, event_data=event_data, preset=preset,
+                  attitude_rate_hz=attitude_rate_hz)
         res = evaluate_ekf_log(log, start=start, **kw)
         if reason is not None:
             res["metrics"]["events_reason"] = reason
