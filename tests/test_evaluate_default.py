@@ -1,6 +1,6 @@
 """The default estimator of ``cio evaluate`` / ``evaluate_log`` is the strapdown INS from
 the start-up alignment (truth-start figures beside), ``--estimator ekf`` keeps the
-robot_localization-family filter, options of one estimator are refused with the other,
+robot_localization-family filter (its measured preset from the alignment by default), options of one estimator are refused with the other,
 and a log scored against a /reference (no truth) works with the INS."""
 
 from __future__ import annotations
@@ -94,11 +94,16 @@ def test_start_truth_and_the_ekf_estimator(logs, capsys):
     m = _json(capsys, ["evaluate", logs[0], "--events", "none", "--start", "truth", "--json"])
     assert m["estimator"] == "ins" and m["start"] == "truth" and "truth_start" not in m and "alignment" not in m
     assert m["vel_rmse_cio"] < INS_TOL
-    e = _json(capsys, ["evaluate", logs[0], "--events", "none", "--estimator", "ekf", "--json"])
-    assert e["estimator"] == "ekf" and e["start"] == "truth" and e["motion"] == "rigid"   # today's filter
-    assert "truth_start" not in e
-    # the EKF from the start-up alignment, its truth start beside (the same numbers as its own run)
-    ea = _json(capsys, ["evaluate", logs[0], "--events", "none", "--estimator", "ekf", "--start", "align", "--json"])
+    # the EKF from the truth start; the previous preset is a named option
+    e = _json(capsys, ["evaluate", logs[0], "--events", "none", "--estimator", "ekf", "--start", "truth", "--json"])
+    assert e["estimator"] == "ekf" and e["start"] == "truth" and e["motion"] == "rigid"
+    assert e["preset"] == "measured" and e["bias_states"] and "truth_start" not in e
+    old = _json(capsys, ["evaluate", logs[0], "--events", "none", "--estimator", "ekf", "--start", "truth",
+                         "--preset", "ahrs", "--json"])
+    assert old["preset"] == "ahrs" and not old["bias_states"] and "process_noise_measured" not in old
+    assert old["vel_rmse_cio"] != e["vel_rmse_cio"]
+    # the EKF's default start is the start-up alignment, its truth start beside (the same numbers as its own run)
+    ea = _json(capsys, ["evaluate", logs[0], "--events", "none", "--estimator", "ekf", "--json"])
     assert ea["estimator"] == "ekf" and ea["start"] == "align" and ea["initial_state"].startswith("the start-up")
     assert ea["truth_start"]["vel_rmse_cio"] == e["vel_rmse_cio"]
 
@@ -107,6 +112,7 @@ def test_start_truth_and_the_ekf_estimator(logs, capsys):
     (["--motion", "ros"], "--motion"), (["--bias"], "--bias"), (["--attitude", "off"], "--attitude"),
     (["--contact", "parallel"], "--contact parallel"), (["--estimator", "ins", "--params", "x.json"], "--params"),
     (["--estimator", "ekf", "--aid", "tilt"], "--aid"), (["--estimator", "ekf", "--aid-rate", "2"], "--aid-rate"),
+    (["--preset", "ahrs"], "--preset"),
 ])
 def test_an_option_of_the_other_estimator_is_refused(logs, capsys, argv, flag, tmp_path):
     argv = [str(tmp_path / "x.json") if a == "x.json" else a for a in argv]
