@@ -54,10 +54,11 @@ def log_path(tmp_path_factory):
 def test_cli_evaluate_json_and_plots(log_path, tmp_path, capsys):
     from cio_jax.cli import main
 
-    # the robot_localization-family filter on data simulated from its own model (the
-    # strapdown INS, the default, is not model-matched here: tests/test_evaluate_default.py)
-    rc = main(["evaluate", log_path, "--estimator", "ekf", "--json", "--events", "truth", "--accel-limit", "40",
-               "--plot", str(tmp_path / "plots")])
+    # the robot_localization-family filter with robot_localization's noise model (--preset ahrs)
+    # from the truth, on data simulated from that model (the strapdown INS, the default, is not
+    # model-matched here: tests/test_evaluate_default.py; nor is the measured preset: docs/ekf.md)
+    rc = main(["evaluate", log_path, "--estimator", "ekf", "--preset", "ahrs", "--start", "truth", "--json",
+               "--events", "truth", "--accel-limit", "40", "--plot", str(tmp_path / "plots")])
     assert rc == 0
     m = json.loads(capsys.readouterr().out)
     keys = [k for k in m if "rmse" in k and "vel" in k]

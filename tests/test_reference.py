@@ -150,9 +150,11 @@ def test_csv_mocap_reference_import_and_evaluate(tmp_path, capsys):
     # The EKF from the reference at the first sample: the log starts gliding at constant
     # speed, which the IMU cannot tell from rest (the INS's start-up alignment takes it
     # for rest; its reference scoring: tests/test_evaluate_default.py)
-    rc, o, err = _run(capsys, ["evaluate", out, "--estimator", "ekf", "--events", "none", "--json"])
+    rc, o, err = _run(capsys, ["evaluate", out, "--estimator", "ekf", "--start", "truth", "--events", "none",
+                               "--json"])
     assert rc == 0, err
     res = json.loads(o)
+    assert res["start"] == "truth" and res["initial_state"].startswith("the reference at the first sample")
     assert res["scored_against"] == "reference: motion capture (vicon)"
     assert res["reference_frame"] == "world" and res["reference_components"] == ["x", "y", "z"]
     assert res["events"] == "none" and res["n_collision_updates_cio"] == 0
