@@ -324,7 +324,9 @@ def log_events(log, source: str = "auto", *, when: str = "after", return_in_even
 
 def evaluation_config(log=None, *, contact: str = "normal", motion: str = "rigid", attitude: str = "auto",
                       bias: bool = False, wheel: bool = False, ground: bool = True, **kw) -> EkfConfig:
-    """The filter ``cio evaluate`` runs by default (issue 10): rigid-body
+    """The ``EkfConfig`` of the evaluation presets (``ekf_preset``: with the
+    defaults and ``default_params()`` it is the ``"ahrs"`` preset; the
+    ``"measured"`` preset is this with ``bias=True``): rigid-body
     kinematics, the 1-D normal collision update, the AHRS attitude fused when the
     log has one (``attitude`` "auto"/"on"/"off"), the rolling ground-contact
     constraint (on: it applies only to samples with ``/mode`` = 1, so it is a no-op
