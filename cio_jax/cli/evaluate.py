@@ -166,7 +166,8 @@ def _run(args) -> int:
     except CioError as e:
         raise CLIError(str(e)) from None
     target = score_target(log)   # what it scores against: a one-line error before anything compiles
-    start = args.start or "align"
+    # --params scores a tuned/exported robot_localization filter as before: from the truth (or reference) start
+    start = args.start or ("truth" if args.params else "align")
     if start == "truth" and target.kind != "truth" and args.estimator == "ins":
         raise CLIError("--start truth: the log has no truth (/truth/position, velocity, quat); the default "
                        "--start align needs none")
