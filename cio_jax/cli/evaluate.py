@@ -184,8 +184,9 @@ def _run(args) -> int:
     except CioError as e:
         raise CLIError(str(e)) from None
     target = score_target(log)   # what it scores against: a one-line error before anything compiles
-    # --params scores a tuned/exported robot_localization filter as before: from the truth (or reference) start
-    start = args.start or ("truth" if args.params else "align")
+    # --params scores a tuned/exported robot_localization filter as before: from the truth (or reference)
+    # start; the INS's tuned file was tuned from the alignment, and is scored from it
+    start = args.start or ("truth" if args.params and args.estimator == "ekf" else "align")
     if start == "truth" and target.kind != "truth" and args.estimator == "ins":
         raise CLIError("--start truth: the log has no truth (/truth/position, velocity, quat); the default "
                        "--start align needs none")

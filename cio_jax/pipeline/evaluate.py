@@ -390,7 +390,7 @@ def ekf_preset(log, preset: str = "measured", *, attitude: str = "auto", motion:
                        "option")
     if log is None:
         raise CioError("log: the 'measured' preset measures its process noise on the log's IMU; got None")
-    from cio_jax.ekf._preset import AHRS_AID_RATE_HZ, measured_params, measured_q
+    from cio_jax.ekf import AHRS_AID_RATE_HZ, measured_params, measured_q
 
     cfg = evaluation_config(log, contact=contact, motion=motion, attitude=attitude, bias=True, wheel=wheel,
                             ground=ground)
