@@ -131,6 +131,17 @@ def write_text_atomic(path, text: str, *, fsync: bool = False) -> Path:
     return write_bytes_atomic(path, text.encode("utf-8"), fsync=fsync)
 
 
+def file_sha256(path) -> str:
+    """The SHA-256 of a file's bytes (hex), read in 1 MiB chunks."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
 def figure_format(path) -> str:
     """The figure format of a destination path (its suffix), or WriteError."""
     suf = Path(path).suffix.lower()

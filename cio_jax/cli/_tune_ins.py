@@ -128,16 +128,11 @@ def run_ins(args) -> int:
     if args.plot:
         files += plot_history(res, args.plot)
     if args.out:
-        import hashlib
-
         from cio_jax.cli._options import write_text_atomic
+        from cio_jax.files import file_sha256
         from cio_jax.pipeline.results import to_json
 
-        hsh = hashlib.sha256()
-        with open(args.log, "rb") as f:
-            for chunk in iter(lambda: f.read(1 << 20), b""):
-                hsh.update(chunk)
-        prov = provenance(res, data=None, source=os.path.abspath(args.log), data_sha256=hsh.hexdigest(),
+        prov = provenance(res, data=None, source=os.path.abspath(args.log), data_sha256=file_sha256(args.log),
                           metrics={"tuned": m_tuned, "default": m_def, "on": out["metrics_on"], "all": m_all},
                           format=INS_FORMAT)
         prov["config"] = out["config"]

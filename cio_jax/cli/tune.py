@@ -314,12 +314,9 @@ def _run(args) -> int:
     if args.plot:
         files += plot_history(res, args.plot)
     if args.out:
-        import hashlib
-        h = hashlib.sha256()
-        with open(args.log, "rb") as f:
-            for chunk in iter(lambda: f.read(1 << 20), b""):
-                h.update(chunk)
-        prov = provenance(res, data=None, source=os.path.abspath(args.log), data_sha256=h.hexdigest(),
+        from cio_jax.files import file_sha256
+
+        prov = provenance(res, data=None, source=os.path.abspath(args.log), data_sha256=file_sha256(args.log),
                           metrics={"tuned": m_tuned, "default": m_def, "on": out["metrics_on"]})
         prov["data"].update(n_episodes=data.n_episodes, n_steps=int(log.n_steps), episodes_option=None if args.episodes is None else args.episodes.text,
                             events=args.events, arrays_sha256=data_hash(data))

@@ -167,10 +167,9 @@ def run_terms_ins(config: InsConfig, params: InsParams, data, *, P0=None, truth_
     """``run_terms`` for the INS (same ``Terms``; ``P0`` unused: the alignment's P0
     is data).  The truth-based terms use the world-frame velocity (``truth_idx``
     non-empty) or nothing."""
-    from cio_jax.tuning.tune import Terms, TuningError
+    from cio_jax.tuning.tune import Terms, scan_terms
 
-    _, step = make_ins(config._replace(store_cov=False))
-    init, _ = make_ins(config._replace(store_cov=False))
+    init, step = make_ins(config._replace(store_cov=False))
     E = data.x0.shape[0]
     dtype = data.x0.dtype
     to_minor = lambda a: jnp.moveaxis(jnp.asarray(a), 0, -1)  # noqa: E731
@@ -188,21 +187,7 @@ def run_terms_ins(config: InsConfig, params: InsParams, data, *, P0=None, truth_
             t = _step_terms_ins(st.x, st.P, out, tk, params, with_truth, vel_world)
         return (st, Terms(*(a + b for a, b in zip(acc, t)))), None
 
-    T = data.inputs.dt.shape[1]
-    if segment and T > segment:
-        if T % segment:
-            raise TuningError(f"segment: T={T} is not a multiple of segment={segment} (pad with pad_time)")
-        nseg = T // segment
-        seq = jax.tree_util.tree_map(lambda a: jnp.reshape(a, (nseg, segment) + a.shape[1:]), seq)
-
-        @jax.checkpoint
-        def seg_body(carry, useg):
-            return jax.lax.scan(body, carry, useg)[0], None
-
-        (_, acc), _ = jax.lax.scan(seg_body, (state, zero), seq)
-    else:
-        (_, acc), _ = jax.lax.scan(body, (state, zero), seq)
-    return acc
+    return scan_terms(body, state, zero, seq, data.inputs.dt.shape[1], segment)
 
 
 class InsTuneSetup(NamedTuple):

@@ -434,7 +434,14 @@ def run_terms(config: EkfConfig, params: EkfParams, data: TuneData, *, P0=None, 
             t = _step_terms(st, out, tk, params, truth_idx, with_truth, vel_world)
         return (st, Terms(*(a + b for a, b in zip(acc, t)))), None
 
-    T = data.inputs.dt.shape[1]
+    return scan_terms(body, state, zero, seq, data.inputs.dt.shape[1], segment)
+
+
+def scan_terms(body, state, zero: Terms, seq, T: int, segment: int) -> Terms:
+    """Scan ``body`` ((filter state, Terms) carry) over the T-step ``seq`` from
+    ``(state, zero)`` and return the accumulated ``Terms``; ``segment > 0`` (T a
+    multiple of it) scans in ``jax.checkpoint`` segments.  Serves both filters'
+    ``run_terms``."""
     if segment and T > segment:
         if T % segment:
             raise TuningError(f"segment: T={T} is not a multiple of segment={segment} (pad with pad_time)")
