@@ -28,14 +28,10 @@ import os
 import tempfile
 from pathlib import Path
 
-from cio_jax.errors import CioError
+from cio_jax.errors import WriteError
 
 # Figure formats every writer accepts (matplotlib backends we rely on, imageio for GIF).
 FIGURE_SUFFIXES = (".png", ".pdf", ".svg")
-
-
-class WriteError(CioError):
-    """Writing an output file failed for an OS reason (names the file)."""
 
 
 def umask_mode() -> int:

@@ -151,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.json:
         from cio_jax.files import write_text_atomic
 
-        from cio_jax.pipeline.results import to_json
+        from cio_jax.jsonio import to_json
 
         write_text_atomic(a.json, to_json(out, indent=1))
     return 0

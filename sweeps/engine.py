@@ -577,7 +577,7 @@ def write_results(root, spec: SweepSpec, plan: Plan, rows: list[dict[str, Any]])
     import json
     from pathlib import Path
 
-    from cio_jax.pipeline import to_json
+    from cio_jax.jsonio import to_json
     from cio_jax.sweeps.store import atomic_write_text
 
     root = Path(root)

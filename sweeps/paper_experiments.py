@@ -236,7 +236,7 @@ def main(argv=None) -> int:
         res["small_contact_study"] = small_contact_study(args.episodes)
     if args.logs:
         res["paper_runs"] = paper_runs(out, Path(args.logs))
-    from cio_jax.pipeline.results import to_json
+    from cio_jax.jsonio import to_json
 
     write_text_atomic(out / "results.json", to_json(res, indent=2))
     print(to_json(res, indent=2))

@@ -173,7 +173,7 @@ class ThrustFit:
 
     def to_json(self, indent: int | None = 2) -> str:
         """Through the package's one encoder (NaN/inf -> null)."""
-        from cio_jax.pipeline.results import to_json
+        from cio_jax.jsonio import to_json
 
         return to_json(self.to_dict(), indent)
 

@@ -640,7 +640,7 @@ def test_float32_changes_the_dtype_and_agrees(capsys, tmp_path):
 
 def test_one_json_printer(capsys):
     from cio_jax.cli._options import print_json
-    from cio_jax.pipeline.results import Undefined
+    from cio_jax.jsonio import Undefined
 
     print_json({"a": np.float32(1.5), "b": np.arange(2), "c": float("nan"), "d": np.inf, "e": Undefined("no collisions"),
                 "f": np.bool_(True), "g": np.int64(3), "h": [np.nan], "i": {"j": np.float64("nan")}},
@@ -663,8 +663,8 @@ def test_one_encoder_and_one_progress_bar_in_the_sources():
     for f in _sources():
         rel = str(f.relative_to(_REPO))
         src = f.read_text()
-        if rel != "cio_jax/pipeline/results.py" and re.search(r"^def to_json(able)?\(", src, re.M):
-            if "from cio_jax.pipeline.results import" not in src.split("def to_json", 1)[1][:600]:
+        if rel != "cio_jax/jsonio.py" and re.search(r"^def to_json(able)?\(", src, re.M):
+            if "from cio_jax.jsonio import" not in src.split("def to_json", 1)[1][:600]:
                 bad.append(f"{rel}: a second JSON encoder")
         if rel != "cio_jax/cli/_options.py" and re.search(r"\btqdm\(|stderr\.write\(f?[\"']\\r", src):
             bad.append(f"{rel}: a progress bar of its own")

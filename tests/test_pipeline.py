@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cio_jax import pipeline
+from cio_jax import jsonio, pipeline
 from cio_jax.detection import score
 from cio_jax.model import default
 from cio_jax.observers import synthetic as syn
@@ -25,7 +25,7 @@ class _P(NamedTuple):
 
 
 def test_to_json_undefined_values_are_null():
-    s = pipeline.to_json({"x": math.nan, "y": [np.float32(1.5), np.inf], "p": _P(-math.inf, np.arange(2)),
+    s = jsonio.to_json({"x": math.nan, "y": [np.float32(1.5), np.inf], "p": _P(-math.inf, np.arange(2)),
                           "z": np.int64(3), "ok": np.bool_(True)})
     assert "NaN" not in s and "Infinity" not in s
     assert json.loads(s) == {"x": None, "y": [1.5, None], "p": {"a": None, "b": [0, 1]}, "z": 3, "ok": True}

@@ -233,7 +233,9 @@ def main(argv: list[str] | None = None) -> int:
         check_paths(args)
         rc = args.func(args)
     except CioError as e:
-        print(f"{prog}: error: {_one_line(e)}", file=sys.stderr)
+        from cio_jax.cli._fields import error_text
+
+        print(f"{prog}: error: {_one_line(CioError(error_text(e, prog.split()[-1])))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         _TERM_HANDLED.set()

@@ -475,7 +475,7 @@ def apply_precision(args):
 
 def to_jsonable(x, undefined: dict | None = None):
     """The package's one encoder (``cio_jax.pipeline.results.to_jsonable``)."""
-    from cio_jax.pipeline.results import to_jsonable as _enc
+    from cio_jax.jsonio import to_jsonable as _enc
 
     return _enc(x, undefined)
 
@@ -484,7 +484,7 @@ def print_json(obj, reasons: dict | None = None) -> None:
     """The one JSON printer (every subcommand's ``--json``): indent 2, numpy scalars and
     arrays as numbers and lists, NaN/inf as ``null``, explained under ``null_reasons``
     (``{path: reason}``; ``reasons`` maps a key to a better reason than "not a number")."""
-    from cio_jax.pipeline.results import to_json
+    from cio_jax.jsonio import to_json
 
     sys.stdout.write(to_json(obj, indent=2, reasons=dict(reasons or {})))
     sys.stdout.write("\n")
@@ -493,7 +493,7 @@ def print_json(obj, reasons: dict | None = None) -> None:
 
 def fmt_metric(v, spec: str = ".4g", reason: str = "undefined") -> str:
     """Format a metric; None or non-finite -> 'n/a (reason)'."""
-    from cio_jax.pipeline.results import Undefined
+    from cio_jax.jsonio import Undefined
 
     if isinstance(v, Undefined):
         return f"n/a ({v.reason})"

@@ -130,7 +130,7 @@ def run_ins(args) -> int:
     if args.out:
         from cio_jax.cli._options import write_text_atomic
         from cio_jax.files import file_sha256
-        from cio_jax.pipeline.results import to_json
+        from cio_jax.jsonio import to_json
 
         prov = provenance(res, data=None, source=os.path.abspath(args.log), data_sha256=file_sha256(args.log),
                           metrics={"tuned": m_tuned, "default": m_def, "on": out["metrics_on"], "all": m_all},

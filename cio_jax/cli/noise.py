@@ -47,7 +47,7 @@ def _run(args) -> int:
     import numpy as np
 
     from cio_jax.cli._common import print_json
-    from cio_jax.pipeline.results import to_json
+    from cio_jax.jsonio import to_json
     from cio_jax.io import read_log
     from cio_jax.tuning.noise import allan_noise, plot_allan
 

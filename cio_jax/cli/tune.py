@@ -326,7 +326,7 @@ def _run(args) -> int:
                   f"validation {out['loss_validation']}\nprovenance: {os.path.basename(jpath)} "
                   f"(data sha256 {prov['data']['sha256'][:16]}...)")
         rate = 1.0 / float(np.median(np.diff(np.asarray(log.time)[0]))) if log.n_steps > 1 else 100.0
-        from cio_jax.pipeline.results import to_json
+        from cio_jax.jsonio import to_json
         from cio_jax.cli._options import write_text_atomic
         from cio_jax.ekf import ros_export
         import sys

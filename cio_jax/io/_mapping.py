@@ -47,12 +47,8 @@ from typing import Any, Mapping
 import numpy as np
 
 from cio_jax import geometry
-from cio_jax.errors import CioError, ConfigError
+from cio_jax.errors import ConfigError, LogImportError
 from cio_jax.io._schema import FlightLog, validate
-
-
-class LogImportError(CioError):
-    """A source log cannot be imported (names the topic, field or column)."""
 
 
 FORMATS = ("ulog", "rosbag", "csv", "blackbox")

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cio_jax.model.rotors import GRAVITY
+from cio_jax.geometry import GRAVITY
 
 _LANDED = dict(color="#8c564b", alpha=0.18)
 _SETTLE = dict(color="#e6b800", alpha=0.28)

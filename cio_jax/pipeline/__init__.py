@@ -37,11 +37,11 @@ from cio_jax.pipeline.evaluate import (
 )
 from cio_jax.pipeline.evaluate_ins import evaluate_ins_log, truth_start
 from cio_jax.metrics import plot_evaluation
-from cio_jax.pipeline.results import DetectResult, EvaluateResult, event_list, to_json, to_jsonable
+from cio_jax.pipeline.results import DetectResult, EvaluateResult, event_list
 
 __all__ = [
     "DetectResult", "EvaluateResult", "EVENT_SOURCES", "EstimatorConfig", "detect", "evaluate", "event_list",
-    "to_json", "to_jsonable", "EstimatorOutputs", "EstimatorSettings", "EstimatorState",
+    "EstimatorOutputs", "EstimatorSettings", "EstimatorState",
     "default_settings", "delay_events", "detector_events", "evaluate_log", "evaluation_config", "events_from_truth",
     "initial_state", "log_events", "make_estimator", "metrics_json", "plot_evaluation",
     "run_estimators", "evaluate_ins_log", "truth_start", "evaluate_ekf_log", "ESTIMATORS", "STARTS",

@@ -791,7 +791,7 @@ def _with_beside(res, beside):
 
 def metrics_json(result: dict[str, Any]) -> str:
     """The metrics as JSON through the package's one encoder (``results.to_json``; keys sorted)."""
-    from cio_jax.pipeline.results import to_jsonable
+    from cio_jax.jsonio import to_jsonable
 
     return json.dumps(to_jsonable(result["metrics"]), indent=2, sort_keys=True, allow_nan=False)
 

@@ -87,8 +87,8 @@ class NonFiniteLoss(CioError):
     """The loss or its gradient became NaN/Inf; ``.result`` holds the last finite
     ``TuneResult`` (or None)."""
 
-    def __init__(self, message, result=None):
-        super().__init__(message)
+    def __init__(self, message, result=None, *, field=None):
+        super().__init__(message, field=field)
         self.result = result
 
 
