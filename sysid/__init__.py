@@ -32,3 +32,6 @@ __all__ = [
     "fitted_vehicle", "free_flight_mask", "make_fitter", "prepare", "pwm_coeffs_from_normalised",
     "read_thrust_stand", "simulate_free_flight",
 ]
+from cio_jax.sysid._ident import RHO_COLLINEAR, information  # noqa: E402
+
+__all__ += ["RHO_COLLINEAR", "information"]

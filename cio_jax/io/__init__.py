@@ -60,3 +60,8 @@ __all__ = [
     "ImportMapping", "LogImportError", "builtin_mapping", "convert_attitude", "import_blackbox", "import_csv",
     "import_rosbag", "import_ulog", "load_mapping", "parse_mapping",
 ]
+from cio_jax.io._csv import read_csv_columns  # noqa: E402
+from cio_jax.io._integrity import ULOG_MAGIC, ulog_truncation  # noqa: E402
+from cio_jax.io._timing import check_holes  # noqa: E402
+
+__all__ += ["ULOG_MAGIC", "check_holes", "read_csv_columns", "ulog_truncation"]

@@ -25,3 +25,4 @@ from cio_jax.model.rotors import (
     pwm_to_thrust,
     thrust,
 )
+from cio_jax.model._validate import PhysicsWarning, read_text, thrust_to_weight
