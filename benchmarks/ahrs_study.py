@@ -16,7 +16,7 @@ import jax.numpy as jnp
 from cio_jax.io import read_log
 from cio_jax.ekf import default_params, run_batch
 from cio_jax.pipeline.evaluate import evaluate_log, evaluation_config, log_events
-from cio_jax.sensors._ahrs import mahony_ahrs
+from cio_jax.sensors import mahony_ahrs
 from cio_jax.geometry import yaw_from_quat, quat_mul, quat_conj, quat_to_axis_angle, quat_from_axis_angle
 
 runner = jax.jit(run_batch, static_argnums=0)

@@ -10,7 +10,9 @@ destination untouched.  The final file gets the usual permissions (0666 minus th
 umask), not the temporary's 0600.  An OS error is a ``WriteError`` naming the file.
 
 This module sits below every stage (it imports only the standard library and
-``cio_jax.errors``), so the io layer, the stages, the sweeps and the CLI share it::
+``cio_jax.errors``), so the io layer, the stages, the sweeps and the CLI share it
+(``LogWriter``, whose file stays open across appends, uses the same
+``new_temporary`` / ``commit_temporary`` / ``remove_temporary``)::
 
     with atomic_path("out/fig.png") as tmp:    # tmp: a path in out/, same suffix rules
         fig.savefig(tmp, format="png")
@@ -24,6 +26,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import hashlib
 import os
 import tempfile
 from pathlib import Path
@@ -35,18 +38,35 @@ FIGURE_SUFFIXES = (".png", ".pdf", ".svg")
 
 
 def umask_mode() -> int:
-    """0666 minus the process's umask (the mode of a file created with open())."""
+    """The mode of a file created with ``open()``.
+
+    Returns:
+        0666 minus the process's umask.
+    """
     m = os.umask(0)
     os.umask(m)
     return 0o666 & ~m
 
 
 def os_error_text(e: OSError) -> str:
+    """What an OS error means, in words: the one wording of every writer and the CLI.
+
+    Args:
+        e: the error (``errno`` and ``strerror`` are read; the file name is not part
+            of the text: callers name the file themselves).
+
+    Returns:
+        "no space left on the device" (ENOSPC, EDQUOT, or an error that says so
+        without an errno, as HDF5's do), "file too large for the file system or the
+        process's file-size limit" (EFBIG), else the error's own text.
+    """
     what = e.strerror or str(e)
     if e.errno in (errno.ENOSPC, getattr(errno, "EDQUOT", -1)):
         what = "no space left on the device"
     elif e.errno == errno.EFBIG:
         what = "file too large for the file system or the process's file-size limit"
+    elif "space" in str(e).lower():
+        what = f"no space left on the device ({e})"
     return what
 
 
@@ -56,10 +76,20 @@ _LIVE: set = set()
 
 
 def register_temporary(path) -> None:
+    """Remember a temporary being written (removed by ``remove_live_temporaries``).
+
+    Args:
+        path: the temporary.
+    """
     _LIVE.add(Path(path))
 
 
 def discard_temporary(path) -> None:
+    """Forget a temporary (it was moved into place or removed).
+
+    Args:
+        path: the temporary.
+    """
     _LIVE.discard(Path(path))
 
 
@@ -85,31 +115,47 @@ def _fsync_dir(d: Path) -> None:
         os.close(fd)
 
 
-@contextlib.contextmanager
-def atomic_path(path, *, fsync: bool = False):
-    """Yield a temporary path beside ``path``; on a normal exit it replaces ``path``
-    (umask permissions), on any exception (signals included) it is removed."""
+def new_temporary(path) -> Path:
+    """A hidden temporary beside ``path`` (``.NAME.XXXX.tmp``), registered for removal.
+
+    Args:
+        path: the destination the temporary will replace.
+
+    Returns:
+        The temporary's path (an empty file, mode 0600).
+
+    Raises:
+        OSError: the temporary cannot be created (callers name the destination).
+    """
     path = Path(path)
     parent = path.parent if str(path.parent) else Path(".")
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=parent)
-        os.close(fd)
-    except OSError as e:
-        raise WriteError(f"{path}: cannot write: {os_error_text(e)}") from None
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=parent)
+    os.close(fd)
     tmp = Path(tmp)
     register_temporary(tmp)
+    return tmp
+
+
+def commit_temporary(tmp, path, *, fsync: bool = False) -> None:
+    """Move a complete temporary into place: umask permissions, then ``os.replace``.
+
+    Args:
+        tmp: the temporary (from ``new_temporary``).
+        path: the destination.
+        fsync: flush the data and the directory entry to the disk.
+
+    Raises:
+        OSError: the move failed; the temporary is removed and ``path`` untouched.
+    """
+    parent = Path(path).parent if str(Path(path).parent) else Path(".")
     try:
-        yield tmp
         if fsync:
             with open(tmp, "rb+") as fh:
                 os.fsync(fh.fileno())
         os.chmod(tmp, umask_mode())
         os.replace(tmp, path)
-    except OSError as e:
-        tmp.unlink(missing_ok=True)
-        raise WriteError(f"{path}: cannot write: {os_error_text(e)}; nothing was written") from None
     except BaseException:
-        tmp.unlink(missing_ok=True)
+        Path(tmp).unlink(missing_ok=True)
         raise
     finally:
         discard_temporary(tmp)
@@ -117,20 +163,92 @@ def atomic_path(path, *, fsync: bool = False):
         _fsync_dir(parent)
 
 
+def remove_temporary(tmp) -> None:
+    """Remove a temporary that will not be committed, and forget it.
+
+    Args:
+        tmp: the temporary.
+    """
+    Path(tmp).unlink(missing_ok=True)
+    discard_temporary(tmp)
+
+
+@contextlib.contextmanager
+def atomic_path(path, *, fsync: bool = False):
+    """A temporary path beside ``path`` that replaces it when the block completes.
+
+    Args:
+        path: the destination.
+        fsync: flush the data and the directory entry to the disk.
+
+    Returns:
+        A context manager yielding the temporary's path: on a normal exit it replaces
+        ``path`` (umask permissions), on any exception (signals included) it is removed.
+
+    Raises:
+        WriteError: an OS error creating, writing or moving the file (names ``path``).
+    """
+    path = Path(path)
+    try:
+        tmp = new_temporary(path)
+    except OSError as e:
+        raise WriteError(f"{path}: cannot write: {os_error_text(e)}") from None
+    try:
+        yield tmp
+        commit_temporary(tmp, path, fsync=fsync)
+    except OSError as e:
+        remove_temporary(tmp)
+        raise WriteError(f"{path}: cannot write: {os_error_text(e)}; nothing was written") from None
+    except BaseException:
+        remove_temporary(tmp)
+        raise
+
+
 def write_bytes_atomic(path, data: bytes, *, fsync: bool = False) -> Path:
+    """Write bytes to a file atomically (``atomic_path``).
+
+    Args:
+        path: the destination.
+        data: the bytes.
+        fsync: flush the data and the directory entry to the disk.
+
+    Returns:
+        The destination.
+
+    Raises:
+        WriteError: an OS error (names the file; nothing is written).
+    """
     with atomic_path(path, fsync=fsync) as tmp:
         tmp.write_bytes(data)
     return Path(path)
 
 
 def write_text_atomic(path, text: str, *, fsync: bool = False) -> Path:
+    """Write UTF-8 text to a file atomically (``atomic_path``).
+
+    Args:
+        path: the destination.
+        text: the text.
+        fsync: flush the data and the directory entry to the disk.
+
+    Returns:
+        The destination.
+
+    Raises:
+        WriteError: an OS error (names the file; nothing is written).
+    """
     return write_bytes_atomic(path, text.encode("utf-8"), fsync=fsync)
 
 
 def file_sha256(path) -> str:
-    """The SHA-256 of a file's bytes (hex), read in 1 MiB chunks."""
-    import hashlib
+    """The SHA-256 of a file's bytes, read in 1 MiB chunks.
 
+    Args:
+        path: the file.
+
+    Returns:
+        The digest in hex.
+    """
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):
@@ -139,7 +257,17 @@ def file_sha256(path) -> str:
 
 
 def figure_format(path) -> str:
-    """The figure format of a destination path (its suffix), or WriteError."""
+    """The figure format of a destination path, from its suffix.
+
+    Args:
+        path: the destination.
+
+    Returns:
+        "png", "pdf" or "svg".
+
+    Raises:
+        WriteError: another suffix.
+    """
     suf = Path(path).suffix.lower()
     if suf not in FIGURE_SUFFIXES:
         raise WriteError(f"{path}: unsupported figure format {suf or '(none)'!r}; expected "
@@ -148,8 +276,19 @@ def figure_format(path) -> str:
 
 
 def save_figure(fig, path, **kwargs) -> str:
-    """``fig.savefig`` through ``atomic_path`` (the format from ``path``'s suffix),
-    then close the figure.  Returns ``str(path)``."""
+    """Save a matplotlib figure through ``atomic_path`` and close it.
+
+    Args:
+        fig: the figure.
+        path: the destination (.png, .pdf, .svg: the format).
+        **kwargs: passed to ``fig.savefig``.
+
+    Returns:
+        ``str(path)``.
+
+    Raises:
+        WriteError: an unsupported suffix, or an OS error (nothing is written).
+    """
     import matplotlib.pyplot as plt
 
     fmt = figure_format(path)
@@ -162,7 +301,19 @@ def save_figure(fig, path, **kwargs) -> str:
 
 
 def save_gif(path, frames, **kwargs) -> str:
-    """An animated GIF (imageio) through ``atomic_path``."""
+    """Save an animated GIF (imageio) through ``atomic_path``.
+
+    Args:
+        path: the destination.
+        frames: the frames (arrays).
+        **kwargs: passed to ``imageio.mimsave``.
+
+    Returns:
+        ``str(path)``.
+
+    Raises:
+        WriteError: an OS error (nothing is written).
+    """
     import imageio.v2 as imageio
 
     with atomic_path(path) as tmp:
@@ -171,7 +322,11 @@ def save_gif(path, frames, **kwargs) -> str:
 
 
 def available_memory() -> int:
-    """Bytes of RAM available now (MemAvailable; falls back to total physical memory)."""
+    """Bytes of RAM available now.
+
+    Returns:
+        MemAvailable; else the total physical memory; else 8 GiB.
+    """
     try:
         with open("/proc/meminfo") as fh:
             for line in fh:
@@ -186,6 +341,14 @@ def available_memory() -> int:
 
 
 def human_bytes(n: float) -> str:
+    """A byte count in words.
+
+    Args:
+        n: bytes.
+
+    Returns:
+        Three significant digits and a decimal unit, e.g. "1.5 GB".
+    """
     for unit in ("B", "KB", "MB", "GB", "TB", "PB"):
         if abs(n) < 1000 or unit == "PB":
             return f"{n:.3g} {unit}"
@@ -193,5 +356,7 @@ def human_bytes(n: float) -> str:
     return f"{n:.3g} EB"
 
 
-__all__ = ["register_temporary", "discard_temporary", "remove_live_temporaries", "WriteError", "FIGURE_SUFFIXES", "umask_mode", "os_error_text", "atomic_path", "write_bytes_atomic",
-           "write_text_atomic", "figure_format", "save_figure", "save_gif", "available_memory", "human_bytes"]
+__all__ = ["register_temporary", "discard_temporary", "remove_live_temporaries", "new_temporary", "commit_temporary",
+           "remove_temporary", "FIGURE_SUFFIXES", "umask_mode", "os_error_text", "atomic_path", "write_bytes_atomic",
+           "write_text_atomic", "file_sha256", "figure_format", "save_figure", "save_gif", "available_memory",
+           "human_bytes"]

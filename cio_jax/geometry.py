@@ -1,5 +1,5 @@
 """Rotations, quaternions, gravity and hover speed: the one home for the
-geometry every part of cio_jax uses (SPEC §2 frames).
+geometry every part of cio_jax uses (docs/architecture.md, "Frames and units").
 
 Conventions
 -----------
@@ -24,7 +24,7 @@ import numpy as np
 import jax
 import jax.numpy as jnp
 
-GRAVITY = 9.81  # [m/s^2], world -z (SPEC section 2): the only literal g in cio_jax
+GRAVITY = 9.81  # [m/s^2], world -z: the only literal g in cio_jax
 
 __all__ = [
     "GRAVITY", "quat_to_rot", "rot_to_quat", "quat_mul", "quat_conj", "quat_rotate", "quat_z_to",

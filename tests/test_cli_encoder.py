@@ -1,4 +1,4 @@
-"""``cio encoder`` (issue 5): the worked example end to end, errors naming the flag,
+"""``cio encoder``: the worked example end to end, errors naming the flag,
 the plot."""
 
 import json

@@ -22,13 +22,13 @@ from cio_jax.io import (
     parse_mapping,
     read_log,
 )
-from cio_jax.io._mapping import _quat_to_matrix
+from cio_jax.geometry import quat_to_rot as _quat_to_matrix
 
 from _realdata import find
 
 ULOG = (find("px4-ulog-samples/sample.ulg") or Path("px4-ulog-samples/sample.ulg")).parent
 needs_ulog = pytest.mark.skipif(not (ULOG / "sample.ulg").is_file(),
-                                reason="real ULog samples not found (../shared/data/real beside the repo; tests/_realdata.py)")
+                                reason="real ULog samples not found (tests/_realdata.py)")
 
 
 def _px4(**changes) -> dict:

@@ -214,13 +214,14 @@ def test_failed_write_keeps_old_file(tmp_path, monkeypatch):
     p = tmp_path / "keep.h5"
     good = make_log(E=1)
     write_log(p, good)
-    import cio_jax.io._hdf5 as hdf
+    import cio_jax.files
+    from cio_jax.errors import WriteError
 
     def boom(*a, **k):
         raise OSError("disk full")
 
-    monkeypatch.setattr(hdf.os, "replace", boom)
-    with pytest.raises(hdf.LogWriteError, match="disk full"):  # one line naming the file, not an OSError
+    monkeypatch.setattr(cio_jax.files.os, "replace", boom)
+    with pytest.raises(WriteError, match="disk full"):  # one line naming the file, not an OSError
         write_log(p, make_log(E=2, seed=5))
     monkeypatch.undo()
     assert sorted(x.name for x in tmp_path.iterdir()) == ["keep.h5"]

@@ -27,7 +27,7 @@ def p(cfg):
 
 
 def test_table1_derived_quantities(cfg, p):
-    # SPEC section 3: C_T ~ 3.545e-4, C_Q ~ 5.89e-6, hover ~ 118 rev/s
+    # paper Table 1: C_T ~ 3.545e-4, C_Q ~ 5.89e-6, hover ~ 118 rev/s
     assert cfg.c_t == pytest.approx(1.18 * 0.11 * 0.2286**4, rel=1e-12)
     assert cfg.c_t == pytest.approx(3.545e-4, rel=1e-3)
     assert cfg.c_q == pytest.approx(5.89e-6, rel=1e-3)

@@ -1,4 +1,4 @@
-"""Encoder quantisation-noise theory (issue 5): Lyapunov machinery, the paper's
+"""Encoder quantisation-noise theory: Lyapunov machinery, the paper's
 (26), (27), (10) against the exact theory, Monte Carlo against the theory with
 tolerances derived from the sample count, gradients against finite differences.
 

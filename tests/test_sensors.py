@@ -1,4 +1,4 @@
-"""Sensor models: the integrating IMU (issue 10 item 3).
+"""Sensor models: the integrating IMU.
 
 Reference: the analytic impulse of a prescribed short contact (raised-cosine
 edges, shorter than one sample interval) applied to the model's own dynamics,
@@ -105,7 +105,7 @@ def test_sampling_option_and_errors():
     assert out.accel.shape == (E, T, 3) and np.all(np.isfinite(np.asarray(out.accel)))
 
 
-# ---------------------------------------------------------------- AHRS (issue 10 item 4)
+# ---------------------------------------------------------------- AHRS
 
 AHRS_TILT_TOL_DEG = 0.5    # noiseless, unaccelerated, gyro bias 0.01 rad/s: tilt error after convergence
 AHRS_YAW_TOL_DEG = 1.0
@@ -113,7 +113,7 @@ AHRS_YAW_TOL_DEG = 1.0
 
 def _attitude_run(T=1500, bias=0.01, accel_world=None, q_err=None):
     from cio_jax.geometry import GRAVITY, quat_conj, quat_from_rpy, quat_mul, quat_to_axis_angle, quat_to_rot
-    from cio_jax.sensors._ahrs import mahony_ahrs
+    from cio_jax.sensors import mahony_ahrs
     t = np.arange(T) * DT
     rpy = np.stack([0.3 * np.sin(0.7 * t), 0.2 * np.sin(1.1 * t + 1.0), 0.4 * t], -1)
     q = quat_from_rpy(rpy)

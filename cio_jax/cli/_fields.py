@@ -17,6 +17,16 @@ FLAGS: dict[str, str | dict[str, str]] = {
     # --- tuning (tune)
 
     # --- io (import)
+    "mapping": {"import": "--mapping"},
+    "vehicle": {"import": "--vehicle"},
+    # quantization (encoder)
+    "ts": {"encoder": "--ts"},
+    "tau": {"encoder": "--tau"},
+    "signal": {"encoder": "--signal"},
+    "inertia": {"encoder": "--inertia"},
+    "gain": {"encoder": "--gain"},
+    "n_sigma": {"encoder": "--n-sigma"},
+    "signal / tau / ts": {"encoder": "--signal / --tau / --ts"},
 
     # --- sim, navigation, sweeps (simulate, navigate, sweep)
 

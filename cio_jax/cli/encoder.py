@@ -13,36 +13,17 @@ draws the torque noise (3 sigma) against R: theory lines and Monte-Carlo points
 from __future__ import annotations
 
 import argparse
-import json
-import math
+from pathlib import Path
 
-from cio_jax.cli._options import (LIMITS, add_force, add_quiet, check_budget, count, nonneg_float, plot_target,
-                                  positive_float, print_json, progress, seed)
+import jax
+
+from cio_jax.cli._options import (LIMITS, PlotDir, add_force, add_quiet, check_budget, check_time_constant, count,
+                                  nonneg_float, plot_target, positive_float, print_json, progress, seed)
 from cio_jax.errors import CLIError
+from cio_jax.model import default
+from cio_jax.quantization import MAX_BITS, encoder_report, plot_encoder_noise
 
 LIMITS.setdefault("mc_samples", 10**9)  # encoder Monte Carlo: points x episodes x steps
-MAX_BITS = 64
-
-_LABELS = {
-    "direct": {
-        "exact": "exact (Lyapunov, 2-state cascade)",
-        "paper27": "paper (27) (first stage treated as white)",
-        "paper10": "paper (10) as printed",
-    },
-    "momentum": {
-        "exact": "exact (Lyapunov, pseudo-diff. -> observer (5c))",
-        "paper27": "paper's method (stages treated as white)",
-        "paper10": "paper (10) as printed (direct estimator only)",
-    },
-}
-
-
-def _positive(flag: str, v):
-    if v is None:
-        return v
-    if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-        raise CLIError(f"{flag}: expected a finite number > 0, got {v!r}")
-    return float(v)
 
 
 def register(subparsers) -> None:
@@ -84,24 +65,11 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def _validate(args):
-    _positive("--ts", args.ts)
-    _positive("--tau", args.tau)
-    _positive("--signal", args.signal)
-    _positive("--inertia", args.inertia)
-    _positive("--gain", args.gain)
-    _positive("--n-sigma", args.n_sigma)
-    if args.mc_speed is not None and not (math.isfinite(args.mc_speed) and args.mc_speed >= 0):
-        raise CLIError(f"--mc-speed: expected a finite number >= 0, got {args.mc_speed!r}")
+def _validate(args) -> None:
+    """What the argument types cannot check alone: the plot's range and its budget."""
     lo, hi = args.bits_range
     if not (1 <= lo < hi <= 32):
         raise CLIError(f"--bits-range: expected 1 <= MIN < MAX <= 32, got {lo} {hi}")
-    if args.mc_episodes < 2:
-        raise CLIError(f"--mc-episodes: expected >= 2, got {args.mc_episodes}")
-    if args.mc_steps < 100:
-        raise CLIError(f"--mc-steps: expected >= 100, got {args.mc_steps}")
-    from cio_jax.cli._options import check_time_constant
-
     check_time_constant("--tau / --ts", args.tau, args.ts, "--ts")
     if args.plot and not args.no_mc:
         points = hi - lo + 1
@@ -114,58 +82,41 @@ def _validate(args):
         check_budget(2 * 4 * 8 * n, "the Monte Carlo", args, "--mc-steps")
 
 
-def compute(args) -> dict:
-    """The numbers ``run`` prints (also used by tests)."""
-    import cio_jax.quantization as Q
-    from cio_jax.model import default
+def _plot_file(target) -> str:
+    """``--plot``: a directory gets encoder_noise.png inside; a file name is used as is."""
+    if isinstance(target, PlotDir):
+        Path(target).mkdir(parents=True, exist_ok=True)
+        return str(Path(target) / "encoder_noise.png")
+    return str(target)
 
+
+def run(args) -> int:
+    _validate(args)
     cfg = default()
-    J = args.inertia if args.inertia is not None else cfg.wheel_spin_inertia
-    K = args.gain if args.gain is not None else cfg.wheel_torque_gain
-    gain = K if args.estimator == "momentum" else None
-    out = {
-        "inputs": {"ts": args.ts, "tau": args.tau, "signal": args.signal, "inertia": J,
-                   "estimator": args.estimator, "gain": gain, "n_sigma": args.n_sigma,
-                   "form": args.form},
-        "results": {},
-    }
-    for f in Q.FORMULAS:
-        if f == "paper10" and args.n_sigma != 3.0:
-            r = None  # (10) hard-codes 3 sigma
-        else:
-            r = float(Q.required_bits(args.signal, args.tau, args.ts, J, args.estimator, gain, f,
-                                      args.n_sigma, args.form))
-            if not math.isfinite(r):
-                raise CLIError(f"--signal / --tau / --ts: the {f} formula gives a non-finite resolution ({r}); "
-                               "the inputs are outside its range")
-        row = {"label": _LABELS[args.estimator][f], "bits_real": r}
-        if r is not None and r < 1:
-            # any encoder meets the rule: the real-valued R is no resolution to buy
-            row.update(bits=1, q_max=None, q_at_bits=float(Q.quantization_step(1)), exact_n_sigma_at_bits=None,
-                       note="any encoder meets the rule (R < 1)")
-        elif r is not None and r > MAX_BITS:
-            row.update(bits=None, q_max=None, q_at_bits=None, exact_n_sigma_at_bits=None,
-                       note=f"no encoder up to {MAX_BITS} bits meets the rule")
-        elif r is not None:
-            n = int(Q.integer_bits(r))
-            sig = float(Q.torque_noise_std(n, args.tau, args.ts, J, args.estimator, gain, "exact",
-                                           args.form))
-            row.update(bits=n, q_max=float(2 * math.pi * 2.0 ** (-r)),
-                       q_at_bits=float(Q.quantization_step(n)),
-                       exact_n_sigma_at_bits=args.n_sigma * sig)
-        else:
-            row.update(bits=None, q_max=None, q_at_bits=None, exact_n_sigma_at_bits=None)
-        out["results"][f] = row
-    t1, t2 = Q.stage_time_constants(args.tau, args.estimator, gain)
-    out["exact_over_white_variance"] = float(Q.cascade_ratio(t1, t2, args.ts))
-    out["ramp_gain"] = (1.0 if args.form == "unit" else
-                        float(Q.derivative_gain(t1, args.ts) * Q.derivative_gain(t2, args.ts)))
-    sens = Q.noise_sensitivity(8.0, args.signal, args.tau, args.ts, J, args.estimator, gain, args.form)
-    out["sensitivity"] = {"dbits_dtau": float(sens.dbits_dtau), "dbits_dts": float(sens.dbits_dts)}
-    return out
+    with jax.enable_x64(True):  # quantisation variances need float64; scoped, not global
+        report = encoder_report(args.ts, args.tau, args.signal,
+                                args.inertia if args.inertia is not None else cfg.wheel_spin_inertia,
+                                estimator=args.estimator, n_sigma=args.n_sigma, form=args.form,
+                                gain=args.gain if args.gain is not None else cfg.wheel_torque_gain)
+        out = report.to_dict()
+        if args.plot:
+            speed = None if args.no_mc else args.mc_speed if args.mc_speed is not None else 1.0 / cfg.wheel_radius
+            with progress(1, "encoder Monte Carlo (compiles first)", args, unit="plot") as bar:
+                info = plot_encoder_noise(report, _plot_file(args.plot), tuple(args.bits_range), mc_speed=speed,
+                                          mc_episodes=args.mc_episodes, mc_steps=args.mc_steps, seed=args.seed)
+                out["plot"] = {"file": _plot_file(args.plot), **info}
+                bar.update(1)
+    if args.json:
+        print_json(out)
+    else:
+        print(render(out))
+        if args.plot:
+            print(f"\nplot written to {out['plot']['file']}")
+    return 0
 
 
-def _table(out: dict) -> str:
+def render(out: dict) -> str:
+    """The report as the table ``cio encoder`` prints."""
     i = out["inputs"]
     head = (f"encoder resolution for {i['estimator']} wheel-torque estimation: T_s = {i['ts']} s, "
             f"tau = {i['tau']} s, S = {i['signal']} N m, J = {i['inertia']} kg m^2"
@@ -189,89 +140,3 @@ def _table(out: dict) -> str:
               f"dR/dtau = {out['sensitivity']['dbits_dtau']:.4g} bit/s, "
               f"dR/dT_s = {out['sensitivity']['dbits_dts']:.4g} bit/s (exact theory)"]
     return "\n".join(lines)
-
-
-def _plot(args, out: dict) -> dict:
-    import jax
-    import jax.numpy as jnp
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    import cio_jax.quantization as Q
-    from cio_jax.model import default
-
-    i = out["inputs"]
-    J, gain, est, ns = i["inertia"], i["gain"], i["estimator"], i["n_sigma"]
-    lo, hi = args.bits_range
-    bits = np.linspace(lo, hi, 200)
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    for f, style in (("exact", "-"), ("paper27", "--"), ("paper10", ":")):
-        s = np.sqrt(np.asarray(Q.torque_noise_gain(args.tau, args.ts, J, est, gain, f, args.form))
-                    * np.asarray(Q.quantization_variance(jnp.asarray(bits))))
-        ax.semilogy(bits, ns * s, style, label=out["results"][f]["label"])
-    ax.axhline(args.signal, color="k", lw=0.8, label=f"S = {args.signal} N m")
-    info = {}
-    if not args.no_mc:
-        mc = jax.jit(Q.monte_carlo, static_argnames=("estimator", "n_episodes", "n_steps", "n_burn", "form"))
-        rb = jnp.arange(lo, hi + 1, dtype=float)
-        t1, t2 = Q.stage_time_constants(args.tau, est, gain)
-        n_burn = int(30 * max(float(t1), float(t2)) / args.ts) + 10
-        speed = args.mc_speed if args.mc_speed is not None else 1.0 / default().wheel_radius
-        key = jax.random.PRNGKey(args.seed)
-        kw = dict(inertia=J, estimator=est, gain=gain, n_episodes=args.mc_episodes,
-                  n_steps=args.mc_steps, n_burn=n_burn, form=args.form)
-        white = mc(key, rb, args.tau, args.ts, Q.white_motion(10.0), **kw)
-        c = Q.counts_per_sample(speed, rb, args.ts)
-        real = mc(jax.random.fold_in(key, 1), rb, args.tau, args.ts, Q.smooth_motion(c, 0.2, 1.0), **kw)
-        sw = ns * np.sqrt(np.asarray(white.torque_var.mean(-1)))
-        sr = ns * np.sqrt(np.asarray(real.torque_var.mean(-1)))
-        ax.semilogy(np.asarray(rb), sw, "o", mfc="none", label="Monte Carlo, white error")
-        ax.semilogy(np.asarray(rb), sr, "x",
-                    label=f"Monte Carlo, wheel at {speed:.3g} rad/s (±20 % at 1 Hz)")
-        info = {"mc_bits": np.asarray(rb).tolist(), "mc_white_n_sigma": sw.tolist(),
-                "mc_wheel_n_sigma": sr.tolist(), "mc_wheel_counts_per_sample": np.asarray(c).tolist(),
-                "mc_speed": speed}
-    ax.set_xlabel("encoder resolution R [bit]")
-    ax.set_ylabel(f"{ns:g} σ of wheel-torque noise [N m]")
-    ax.set_title(f"{est}: T_s = {args.ts} s, τ = {args.tau} s, J = {J} kg m²", fontsize=10)
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    from cio_jax.files import save_figure
-
-    save_figure(fig, _plot_file(args.plot), dpi=120)
-    return info
-
-
-def _plot_file(target) -> str:
-    """``--plot``: a directory gets encoder_noise.png inside; a file name is used as is."""
-    from pathlib import Path
-
-    from cio_jax.cli._options import PlotDir
-
-    if isinstance(target, PlotDir):
-        Path(target).mkdir(parents=True, exist_ok=True)
-        return str(Path(target) / "encoder_noise.png")
-    return str(target)
-
-
-def run(args) -> int:
-    import jax
-
-    _validate(args)
-    with jax.enable_x64(True):  # quantisation variances need float64; scoped, not global
-        out = compute(args)
-        if args.plot:
-            with progress(1, "encoder Monte Carlo (compiles first)", args, unit="plot") as bar:
-                out["plot"] = {"file": _plot_file(args.plot), **_plot(args, out)}
-                bar.update(1)
-    if args.json:
-        print_json(out)
-    else:
-        print(_table(out))
-        if args.plot:
-            print(f"\nplot written to {out['plot']['file']}")
-    return 0

@@ -1,15 +1,17 @@
-"""``cio import ulog|rosbag|csv INPUT --out LOG.h5``: convert a logged flight into the
-flight-log schema (docs/schema.md) following a mapping config (docs/sysid.md)."""
+"""``cio import ulog|rosbag|csv|blackbox INPUT --out LOG.h5``: convert a logged flight
+into the flight-log schema (docs/schema.md) following a mapping config (docs/sysid.md)."""
 
 from __future__ import annotations
 
+import argparse
+import warnings
 from pathlib import Path
 
 from cio_jax.cli._common import print_json
-from cio_jax.cli._options import (H5_SUFFIXES, LIMITS, add_force, add_quiet, input_file, name_or_file, output_file,
-                                  count, positive_float, progress, text_file, vehicle_file)
-
-DEFAULT_MAPPINGS = {"ulog": "px4_ulog", "rosbag": "ros_imu", "csv": "flight_csv", "blackbox": "betaflight_blackbox"}
+from cio_jax.cli._options import (H5_SUFFIXES, LIMITS, InputPath, add_force, add_quiet, count, input_file,
+                                  name_or_file, output_file, positive_float, progress, vehicle_file)
+from cio_jax.errors import CLIError
+from cio_jax.io import DEFAULT_MAPPINGS, import_log, import_mapping, import_summary, ulog_truncation, write_log
 
 
 def register(sub) -> None:
@@ -48,115 +50,58 @@ def register(sub) -> None:
 
 def _path_in(text):
     """A ROS 2 bag is a directory: accept an existing file or directory."""
-    import argparse
-
-    from cio_jax.cli._options import InputPath
-
     if not Path(text).exists():
         raise argparse.ArgumentTypeError(f"no such file or directory {text!r}")
     return InputPath(text)
 
 
-def _mapping(args):
-    import dataclasses
-
-    from cio_jax.errors import CLIError
-    from cio_jax.io import builtin_mapping, load_mapping
-
-    m = args.mapping
-    path = Path(m)
-    if not path.is_file():
-        if "/" in m or m.endswith(".toml"):
-            raise CLIError(f"--mapping: no such file {m!r}")
-        path = builtin_mapping(m)
-    mp = load_mapping(path, format=args.format)
-    if args.vehicle:
-        from cio_jax.model import load
-
-        mp = dataclasses.replace(mp, vehicle_toml=load(None if args.vehicle == "builtin" else args.vehicle).to_toml())
-    if mp.vehicle_toml and mp.streams.get("rotor_pwm") is not None:
-        from cio_jax.model import loads
-
-        n_map, n_veh = len(mp.streams["rotor_pwm"].fields), loads(mp.vehicle_toml).n_rotors
-        if n_map != n_veh:
-            raise CLIError(f"--vehicle: the vehicle has {n_veh} rotors but the mapping reads {n_map} PWM outputs "
-                           f"(streams.rotor_pwm.fields); give a mapping with {n_veh} outputs")
-    if args.rate is not None:
-        if args.rate > LIMITS["rate_hz"] and not args.force:
-            raise CLIError(f"--rate: {args.rate:g} Hz is above {LIMITS['rate_hz']:g} Hz, faster than any IMU "
-                           "logs (or --force)")
-        mp = dataclasses.replace(mp, rate_hz=float(args.rate))
-    return mp
-
-
 def run(args) -> int:
-    import json
-
-    import numpy as np
-
-    from cio_jax.io import import_blackbox, import_csv, import_rosbag, import_ulog, write_log
-
-    import warnings
-
-    mp = _mapping(args)
+    mp = import_mapping(args.format, args.mapping, vehicle=args.vehicle, rate_hz=args.rate)
+    if args.rate is not None and args.rate > LIMITS["rate_hz"] and not args.force:
+        raise CLIError(f"--rate: {args.rate:g} Hz is above {LIMITS['rate_hz']:g} Hz, faster than any IMU "
+                       "logs (or --force)")
     if args.format == "ulog":
-        from cio_jax.io._integrity import ulog_truncation
-
         msg = ulog_truncation(args.input)
         if msg:
             warnings.warn(msg)
     with progress(2, f"import {args.format}", args, unit="stage") as bar:
-        if args.format == "blackbox":
-            log = import_blackbox(args.input, mp, log_index=args.log_index)
-        else:
-            fn = {"ulog": import_ulog, "rosbag": import_rosbag, "csv": import_csv}[args.format]
-            log = fn(args.input, mp)
+        log = import_log(args.format, args.input, mp, log_index=getattr(args, "log_index", 1))
         bar.update(1)
         out = write_log(args.out, log)
         bar.update(1)
-    dt = np.diff(log.time[0])
-    summary = {
-        "out": str(out), "source": log.source, "samples": log.n_steps,
-        "duration_s": float(log.time[0, -1] - log.time[0, 0]), "rate_hz": float(1.0 / np.median(dt)),
-        "fields": [f for f in ("attitude", "encoder_counts", "rotor_speed", "rotor_pwm")
-                   if getattr(log, f) is not None] + ([f"reference ({log.reference.describe()})"]
-                                                      if log.reference is not None else []),
-        "vehicle": "unknown" if not log.vehicle_toml else log.vehicle().name,
-        "streams": json.loads(log.generator_json)["streams"],
-        "time_origin_s": json.loads(log.generator_json).get("time_origin_s"),
-    }
-    summary["lost"] = summary["streams"].get("lost", [])
-    gen = json.loads(log.generator_json)
-    if "frames" in gen:
-        summary["frames"] = gen["frames"]
-        summary["flight_modes"] = gen.get("flight_modes")
+    summary = import_summary(log, out)
     if args.json:
         print_json(summary)
     else:
-        print(f"wrote {summary['out']}: {summary['samples']} samples, {summary['duration_s']:.2f} s at "
-              f"{summary['rate_hz']:.1f} Hz; fields: imu accel, gyro, mode"
-              + "".join(f", {f}" for f in summary["fields"]) + f"; vehicle: {summary['vehicle']}")
-        for name, s in summary["streams"].items():
-            if name == "lost":
-                continue
-            if isinstance(s, dict):
-                print(f"  {name:12s} <- {s['source']}: {s['n_samples']} samples, {s['median_rate_hz']:.1f} Hz, "
-                      f"max gap {s['max_gap_s']:.3f} s")
-            else:
-                print(f"  {name:12s}: {s}")
-        if summary["time_origin_s"] is not None:
-            print(f"  times are seconds since the log start ({summary['time_origin_s']:.6f} s on the source clock)")
-        fr = summary.get("frames")
-        if fr:
-            print(f"  frames: {fr['frames']} decoded, {fr['dropped_before_first_I_frame']} before the first I frame "
-                  f"dropped, {fr['dropped_time_not_increasing']} with non-increasing time dropped")
-            if fr.get("truncated"):
-                print(f"  the file ends mid-frame: {fr['truncated']}")
-        if summary["lost"]:
-            print(f"  {len(summary['lost'])} stream(s) do not cover the IMU span or are partly invalid "
-                  "(kept the IMU span):")
-            for m in summary["lost"]:
-                print(f"    {m}")
-        else:
-            print("  every stream covers the IMU span")
+        render(summary)
     return 0
+
+
+def render(summary: dict) -> None:
+    """The import summary as ``cio import`` prints it."""
+    print(f"wrote {summary['out']}: {summary['samples']} samples, {summary['duration_s']:.2f} s at "
+          f"{summary['rate_hz']:.1f} Hz; fields: imu accel, gyro, mode"
+          + "".join(f", {f}" for f in summary["fields"]) + f"; vehicle: {summary['vehicle']}")
+    for name, s in summary["streams"].items():
+        if name == "lost":
+            continue
+        if isinstance(s, dict):
+            print(f"  {name:12s} <- {s['source']}: {s['n_samples']} samples, {s['median_rate_hz']:.1f} Hz, "
+                  f"max gap {s['max_gap_s']:.3f} s")
+        else:
+            print(f"  {name:12s}: {s}")
+    if summary["time_origin_s"] is not None:
+        print(f"  times are seconds since the log start ({summary['time_origin_s']:.6f} s on the source clock)")
+    fr = summary.get("frames")
+    if fr:
+        print(f"  frames: {fr['frames']} decoded, {fr['dropped_before_first_I_frame']} before the first I frame "
+              f"dropped, {fr['dropped_time_not_increasing']} with non-increasing time dropped")
+        if fr.get("truncated"):
+            print(f"  the file ends mid-frame: {fr['truncated']}")
+    if summary["lost"]:
+        print(f"  {len(summary['lost'])} stream(s) do not cover the IMU span or are partly invalid "
+              "(kept the IMU span):")
+        for m in summary["lost"]:
+            print(f"    {m}")
+    else:
+        print("  every stream covers the IMU span")

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
+from cio_jax import model
 from cio_jax.cli._common import enable_x64, print_json
 from cio_jax.cli._options import add_json, add_vehicle
 
@@ -16,46 +19,19 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def derived(cfg) -> dict:
-    from cio_jax import model
-    from cio_jax.model._validate import thrust_to_weight
-
-    p = cfg.params()
-    return {
-        "name": cfg.name,
-        "source": cfg.source,
-        "n_rotors": cfg.n_rotors,
-        "wheels": cfg.has_wheels,
-        "coefficients_given": cfg.coefficient_form,
-        "weight_N": cfg.weight,
-        "sources": cfg.sources,
-        "C_T_N_per_rps2": cfg.c_t,
-        "C_Q_Nm_per_rps2": cfg.c_q,
-        "hover_speed_rps": float(model.hover_speed(p)),
-        "hover_thrust_per_rotor_N": cfg.total_mass * model.GRAVITY / cfg.n_rotors,
-        "total_mass_kg": cfg.total_mass,
-        "body_mass_kg": cfg.body_mass,
-        "I_sys_kgm2": np.asarray(model.system_inertia(p)).tolist(),
-        "mixer_rows": ["f_z", "M_x", "M_y", "M_z"],
-        "mixer": np.asarray(model.mixer4(p)).tolist(),
-        "rotor_positions_m": np.asarray(p.rotor_pos).tolist(),
-        "max_thrust_N": cfg.c_t * cfg.max_rotor_speed**2 * cfg.n_rotors,
-        "thrust_to_weight": thrust_to_weight(cfg),
-    }
-
-
 def run(args) -> int:
-    from cio_jax import model
-
     enable_x64()
-    cfg = model.load(None if args.vehicle == "builtin" else args.vehicle)
-    d = derived(cfg)
+    d = model.derived(model.load(None if args.vehicle == "builtin" else args.vehicle))
     if args.json:
         print_json(d)
-        return 0
-    np.set_printoptions(precision=4, suppress=False, linewidth=120)
-    import math
+    else:
+        render(d)
+    return 0
 
+
+def render(d: dict) -> None:
+    """The derived quantities as ``cio vehicle`` prints them."""
+    np.set_printoptions(precision=4, suppress=False, linewidth=120)
     n = d["n_rotors"]
     layout = {4: "quadrotor", 6: "hexarotor", 8: "octorotor"}.get(n, f"{n}-rotor")
     print(f"vehicle {d['name']}  ({d['source']})")
@@ -78,4 +54,3 @@ def run(args) -> int:
         print(f"    {name:4s}" + "  ".join(f"{v:+.3e}" for v in row))
     if d["sources"]:
         print("  sources: " + d["sources"])
-    return 0

@@ -30,13 +30,16 @@ not increase; both are counted in the report.
 
 from __future__ import annotations
 
-import math
+import logging
 import struct
 from pathlib import Path
 
 import numpy as np
 
-from cio_jax.io._mapping import ImportMapping, LogImportError, RawStream, build_log, load_mapping
+from cio_jax.errors import LogImportError
+from cio_jax.io._mapping import ImportMapping
+from cio_jax.io._resample import RawStream, build_log
+from cio_jax.io._sniff import open_source
 
 
 def _float_bits(v) -> float:
@@ -44,8 +47,20 @@ def _float_bits(v) -> float:
 
 
 def read_blackbox(path: str | Path, log_index: int = 1) -> tuple[dict, list[str], np.ndarray, dict]:
-    """(headers, field names, main-frame values (N, F) float with NaN for absent slow
-    fields, notes).  ``log_index``: 1-based log inside the file."""
+    """The main frames of one log in a blackbox file.
+
+    Args:
+        path: the blackbox file.
+        log_index: which log inside the file (1-based).
+
+    Returns:
+        ``(headers, names, values, notes)``: the header fields, the main-frame field
+        names, the values (N, F) as float with NaN for absent slow fields, and the
+        decoding notes (frames, dropped frames, truncation).
+
+    Raises:
+        LogImportError: not a readable blackbox log, or no intra frame to decode.
+    """
     from orangebox import Parser
 
     p = Path(path)
@@ -55,8 +70,6 @@ def read_blackbox(path: str | Path, log_index: int = 1) -> tuple[dict, list[str]
         raise LogImportError(f"{p}: not a readable blackbox log ({type(e).__name__}: {e})") from None
     names = list(parser.field_names)
     rows, kinds = [], []
-    import logging
-
     logging.getLogger("orangebox").setLevel(logging.ERROR)
     truncated = None
     it = parser.frames()
@@ -81,18 +94,24 @@ def read_blackbox(path: str | Path, log_index: int = 1) -> tuple[dict, list[str]
 
 
 def import_blackbox(path: str | Path, mapping: ImportMapping | str | Path | None = None, log_index: int = 1):
-    """Read a Betaflight/Cleanflight blackbox log into a one-episode ``FlightLog``."""
-    from cio_jax.io._mapping import builtin_mapping
-    from cio_jax.io._sniff import expect
+    """Read a Betaflight/Cleanflight blackbox log into a one-episode ``FlightLog``.
 
-    if mapping is None:
-        mapping = builtin_mapping("betaflight_blackbox")
-    if not isinstance(mapping, ImportMapping):
-        mapping = load_mapping(mapping, format="blackbox")
-    p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"{p}: no such file")
-    expect(p, "blackbox")
+    Args:
+        path: the source log.
+        mapping: an ``ImportMapping``, the path of a mapping TOML (docs/sysid.md), or None: the built-in
+            ``betaflight_blackbox`` mapping.
+        log_index: which log inside the file (1-based).
+
+    Returns:
+        The validated one-episode ``FlightLog`` (times in seconds since the first valid frame).
+
+    Raises:
+        ConfigError: an invalid mapping (names the key).
+        LogImportError: the source is not a blackbox log, or a mapped field is missing or
+            cannot be resampled (names it).
+        FileNotFoundError: no such source.
+    """
+    p, mapping = open_source(path, mapping, "blackbox", default_mapping="betaflight_blackbox")
     headers, names, vals, notes = read_blackbox(p, log_index)
     col = {n: i for i, n in enumerate(names)}
     if "time" not in col:

@@ -13,19 +13,33 @@ from pathlib import Path
 
 import numpy as np
 
-from cio_jax.io._mapping import ImportMapping, LogImportError, RawStream, build_log, load_mapping
+from cio_jax.errors import LogImportError
+from cio_jax.io._mapping import ImportMapping
+from cio_jax.io._resample import RawStream, build_log
+from cio_jax.io._sniff import expect, open_source
+from cio_jax.model import read_text
 
 
 def read_csv_columns(path: str | Path, delimiter: str = ",") -> dict[str, np.ndarray]:
-    """Columns of a CSV file with a header row, as float64 (errors name the column and row)."""
-    from cio_jax.io._sniff import expect
+    """Columns of a CSV file with a header row, as float64.
 
+    Args:
+        path: the CSV file (UTF-8; a BOM is fine).
+        delimiter: the column separator.
+
+    Returns:
+        Column name -> values (float64, one per data row; blank rows skipped).
+
+    Raises:
+        LogImportError: not a CSV text file, an empty file, duplicate column names, or
+            a cell that is not a number (names the column and row).
+        FileNotFoundError: no such file.
+    """
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"{p}: no such file")
     expect(p, "csv")
-    from cio_jax.model._validate import read_text  # UTF-8 (a BOM, as Excel writes, is fine), else one line
-
+    # UTF-8 (a BOM, as Excel writes, is fine), else one line
     rows = list(csv.reader(io.StringIO(read_text(p, "CSV file"), newline=""), delimiter=delimiter))
     if not rows:
         raise LogImportError(f"{p}: empty file (expected a header row)")
@@ -48,9 +62,22 @@ def read_csv_columns(path: str | Path, delimiter: str = ",") -> dict[str, np.nda
 
 
 def import_csv(path: str | Path, mapping: ImportMapping | str | Path):
-    if not isinstance(mapping, ImportMapping):
-        mapping = load_mapping(mapping, format="csv")
-    p = Path(path)
+    """Read a CSV flight log (one header row, a time column) into a one-episode ``FlightLog``.
+
+    Args:
+        path: the source log.
+        mapping: an ``ImportMapping`` or the path of a mapping TOML (docs/sysid.md).
+
+    Returns:
+        The validated one-episode ``FlightLog`` (times in seconds).
+
+    Raises:
+        ConfigError: an invalid mapping (names the key).
+        LogImportError: the source is not a CSV text file, or a mapped column is missing or
+            cannot be resampled (names it).
+        FileNotFoundError: no such source.
+    """
+    p, mapping = open_source(path, mapping, "csv")
     cols = read_csv_columns(p, mapping.csv.get("delimiter", ","))
     tname = mapping.csv["time"]
     if tname not in cols:

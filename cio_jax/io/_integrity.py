@@ -11,12 +11,22 @@ from __future__ import annotations
 import struct
 from pathlib import Path
 
+from cio_jax.errors import LogImportError
+from cio_jax.files import available_memory, human_bytes
+
 ULOG_MAGIC = b"ULog\x01\x12\x35"
 
 
 def ulog_truncation(path) -> str | None:
-    """A one-line description if the ULog file at ``path`` ends inside a message
-    (truncated), else None.  Non-ULog files: None (the importer reports those)."""
+    """Whether a ULog file ends inside a message (truncated).
+
+    Args:
+        path: the file.
+
+    Returns:
+        A one-line description if it is truncated, else None (also for a file that is
+        not a ULog: the importer reports those).
+    """
     data = Path(path).read_bytes()
     if not data.startswith(ULOG_MAGIC) or len(data) < 16:
         return None
@@ -36,14 +46,21 @@ def ulog_truncation(path) -> str | None:
 
 
 def check_grid_size(n_samples: int, n_columns: int, rate_hz: float, where: str) -> None:
-    """Refuse (``LogImportError``) a resampling grid whose arrays would not fit in half
-    the available RAM, before allocating it (``rate_hz = 1e9`` over a 6 s log: 6e9 samples)."""
-    from cio_jax.files import available_memory, human_bytes as _human
-    from cio_jax.io._mapping import LogImportError
+    """Refuse a resampling grid whose arrays would not fit in half the available RAM,
+    before allocating it (``rate_hz = 1e9`` over a 6 s log: 6e9 samples).
 
+    Args:
+        n_samples: output samples.
+        n_columns: output columns over every stream.
+        rate_hz: the output rate (named in the error).
+        where: the source, prefixed to the error.
+
+    Raises:
+        LogImportError: the grid is too large.
+    """
     nbytes = float(n_samples) * (n_columns + 1) * 8 * 3  # output + interpolation temporaries
     cap = 0.5 * available_memory()
     if nbytes > cap:
         raise LogImportError(f"{where}: rate_hz = {rate_hz:g} Hz gives {float(n_samples):.3g} output samples, "
-                             f"about {_human(nbytes)} of memory (more than {_human(cap)}, half the available RAM); "
+                             f"about {human_bytes(nbytes)} of memory (more than {human_bytes(cap)}, half the available RAM); "
                              "choose a lower rate")

@@ -22,7 +22,10 @@ from pathlib import Path
 
 import numpy as np
 
-from cio_jax.io._mapping import ImportMapping, LogImportError, RawStream, build_log, load_mapping
+from cio_jax.errors import LogImportError
+from cio_jax.io._mapping import ImportMapping
+from cio_jax.io._resample import RawStream, build_log
+from cio_jax.io._sniff import open_source
 
 _PART = re.compile(r"^([A-Za-z_][A-Za-z0-9_]*)((?:\[\d+\])*)$")
 
@@ -57,16 +60,24 @@ def _get(msg, parts, path: str, label: str):
 
 
 def import_rosbag(path: str | Path, mapping: ImportMapping | str | Path):
+    """Read a ROS 1 bag or a ROS 2 bag into a one-episode ``FlightLog`` following ``mapping``.
+
+    Args:
+        path: the source log.
+        mapping: an ``ImportMapping`` or the path of a mapping TOML (docs/sysid.md).
+
+    Returns:
+        The validated one-episode ``FlightLog`` (times in seconds).
+
+    Raises:
+        ConfigError: an invalid mapping (names the key).
+        LogImportError: the source is not a ROS bag, or a mapped topic or field is missing or
+            cannot be resampled (names it).
+        FileNotFoundError: no such source.
+    """
     from rosbags.highlevel import AnyReader
 
-    if not isinstance(mapping, ImportMapping):
-        mapping = load_mapping(mapping, format="rosbag")
-    p = Path(path)
-    if not p.exists():
-        raise FileNotFoundError(f"{p}: no such file or directory")
-    from cio_jax.io._sniff import expect
-
-    expect(p, "rosbag")
+    p, mapping = open_source(path, mapping, "rosbag")
     by_topic: dict[str, list] = {}
     for name, sm in mapping.streams.items():
         by_topic.setdefault(sm.topic, []).append((name, sm, _compile_path_all(sm, f"topic {sm.topic!r}"),

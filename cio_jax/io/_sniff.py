@@ -6,14 +6,16 @@ starting ``H Product:Blackbox``), ``"rosbag1"`` (``#ROSBAG V2.0``), ``"rosbag2"`
 directory with ``metadata.yaml`` or an ``.mcap``/``.db3`` file), ``"hdf5"`` (the HDF5
 signature), ``"text"`` (decodes as UTF-8: CSV candidates), ``"binary"`` or ``"empty"``.
 ``expect(path, importer)`` raises ``LogImportError`` naming the file, what it looks
-like, what the importer expected and the command to use.
+like, what the importer expected and the command to use.  ``open_source`` is the
+opening every importer shares: the mapping parsed, the source found and sniffed.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from cio_jax.io._mapping import LogImportError
+from cio_jax.errors import LogImportError
+from cio_jax.io._mapping import ImportMapping, builtin_mapping, load_mapping
 
 KIND_NAMES = {
     "ulog": "a PX4 ULog file", "blackbox": "a Betaflight/Cleanflight blackbox log", "rosbag1": "a ROS 1 bag",
@@ -36,6 +38,15 @@ COMMAND = {**IMPORTER, "text": "cio import csv` if it is a CSV file`",
 
 
 def sniff(path: str | Path) -> str:
+    """What kind of file this is, from its first bytes.
+
+    Args:
+        path: a file or a directory.
+
+    Returns:
+        One of "ulog", "blackbox", "rosbag1", "rosbag2", "hdf5", "text", "binary",
+        "empty" or "directory".
+    """
     p = Path(path)
     if p.is_dir():
         if (p / "metadata.yaml").is_file() or any(p.glob("*.mcap")) or any(p.glob("*.db3")):
@@ -66,7 +77,19 @@ def sniff(path: str | Path) -> str:
 
 
 def expect(path: str | Path, importer: str) -> str:
-    """The sniffed kind, or ``LogImportError`` if ``importer`` cannot read it."""
+    """Check that an importer can read a file.
+
+    Args:
+        path: the source.
+        importer: "csv", "ulog", "rosbag" or "blackbox".
+
+    Returns:
+        The sniffed kind.
+
+    Raises:
+        LogImportError: no such file, or another kind of file (names what it looks
+            like and the command that reads it).
+    """
     p = Path(path)
     if not p.exists():
         raise LogImportError(f"{p}: no such file or directory")
@@ -76,3 +99,36 @@ def expect(path: str | Path, importer: str) -> str:
         hint = f"; use `{COMMAND[kind]}`" if kind in COMMAND else ""
         raise LogImportError(f"{p}: this is {KIND_NAMES[kind]}, not {want}{hint}".replace("``", ""))
     return kind
+
+
+def open_source(path: str | Path, mapping: ImportMapping | str | Path | None, importer: str,
+                default_mapping: str | None = None) -> tuple[Path, ImportMapping]:
+    """The opening every importer shares: the mapping parsed, the source checked.
+
+    Args:
+        path: the source log (a file; a ROS 2 bag may be a directory).
+        mapping: an ``ImportMapping``, the path of a mapping TOML, or None for
+            ``default_mapping`` (a built-in mapping name).
+        importer: "ulog", "blackbox", "rosbag" or "csv" (the mapping's format).
+        default_mapping: the built-in mapping used when ``mapping`` is None.
+
+    Returns:
+        ``(path, mapping)``: the source as a ``Path`` and the parsed mapping.
+
+    Raises:
+        ConfigError: the mapping is invalid (names the key).
+        LogImportError: the source is not the kind of file the importer reads.
+        FileNotFoundError: no such source.
+    """
+    if mapping is None:
+        mapping = builtin_mapping(default_mapping)
+    if not isinstance(mapping, ImportMapping):
+        mapping = load_mapping(mapping, format=importer)
+    p = Path(path)
+    if importer == "rosbag":
+        if not p.exists():
+            raise FileNotFoundError(f"{p}: no such file or directory")
+    elif not p.is_file():
+        raise FileNotFoundError(f"{p}: no such file")
+    expect(p, importer)
+    return p, mapping

@@ -7,7 +7,7 @@ resampling (docs/real-logs.md).
 
 Consumers that need one sample time in addition (the observers of ``cio detect``,
 the motor-lag fit) check uniformity themselves (``detection.log_sample_time``: every
-interval within 5 % of the median); ``sample_time`` here reports the median.
+interval within 5 % of the median); ``check_holes`` returns the median.
 """
 
 from __future__ import annotations
@@ -15,13 +15,26 @@ from __future__ import annotations
 import numpy as np
 
 from cio_jax.errors import SchemaError
+from cio_jax.io._schema import get_field
 
 MAX_GAP_S = 0.5
 
 
 def check_holes(log, purpose: str = "this command", max_gap_s: float = MAX_GAP_S) -> float:
-    """``SchemaError`` naming /time if an episode has an interval > ``max_gap_s``;
-    returns the median sample interval."""
+    """Refuse a hole in ``/time``: an interval longer than ``max_gap_s`` in an episode.
+
+    Args:
+        log: the log (``log.time`` (E, T)).
+        purpose: the consumer, named in the error.
+        max_gap_s: the longest interval that is not a hole [s].
+
+    Returns:
+        The median sample interval [s].
+
+    Raises:
+        SchemaError: fewer than 2 samples, a non-positive median interval, or a hole
+            (names the episode, the sample and the time).
+    """
     t = np.asarray(log.time, np.float64)
     if t.ndim != 2 or t.shape[-1] < 2:
         raise SchemaError(f"/time: {purpose} needs at least 2 samples per episode, got shape {t.shape}")
@@ -36,8 +49,6 @@ def check_holes(log, purpose: str = "this command", max_gap_s: float = MAX_GAP_S
                           "(the importers' max_gap_s): cut the log at the hole")
     return dt
 
-
-sample_time = check_holes
 
 
 # Magnitudes beyond any sensor's range: finite, but not a measurement (a unit error,
@@ -54,10 +65,14 @@ PLAUSIBLE = {
 
 
 def check_plausible(log) -> None:
-    """``SchemaError`` naming the field, episode and sample of a value beyond any
-    sensor's range (``PLAUSIBLE``)."""
-    from cio_jax.io._schema import get_field
+    """Refuse a value beyond any sensor's range (``PLAUSIBLE``).
 
+    Args:
+        log: the log.
+
+    Raises:
+        SchemaError: names the field, the episode and the sample.
+    """
     for path, (lim, unit) in PLAUSIBLE.items():
         try:
             x = get_field(log, path)

@@ -1,6 +1,6 @@
 """PX4 ULog importer (pyulog).
 
-PX4 conventions and how they map onto ours (SPEC section 2):
+PX4 conventions and how they map onto ours (docs/architecture.md, "Frames and units"):
 
 - body frame FRD (x forward, y right, z down) -> ours FLU: (x, y, z) -> (x, -y, -z);
 - world frame NED -> ours ENU-like (x, y horizontal, z up): (n, e, d) -> (e, n, -d);
@@ -32,7 +32,10 @@ from pathlib import Path
 
 import numpy as np
 
-from cio_jax.io._mapping import ImportMapping, LogImportError, RawStream, build_log, load_mapping
+from cio_jax.errors import LogImportError
+from cio_jax.io._mapping import ImportMapping
+from cio_jax.io._resample import RawStream, build_log
+from cio_jax.io._sniff import open_source
 
 
 def _split(topic: str) -> tuple[str, int]:
@@ -46,18 +49,25 @@ def _split(topic: str) -> tuple[str, int]:
 
 
 def import_ulog(path: str | Path, mapping: ImportMapping | str | Path):
-    """Read a PX4 ULog file into a one-episode ``FlightLog`` following ``mapping``."""
+    """Read a PX4 ULog file into a one-episode ``FlightLog`` following ``mapping``.
+
+    Args:
+        path: the source log.
+        mapping: an ``ImportMapping`` or the path of a mapping TOML (docs/sysid.md).
+
+    Returns:
+        The validated one-episode ``FlightLog`` (times in seconds since the log start).
+
+    Raises:
+        ConfigError: an invalid mapping (names the key).
+        LogImportError: the source is not a ULog file, or a mapped topic or field is missing or
+            cannot be resampled (names it).
+        FileNotFoundError: no such source.
+    """
     import pyulog
     from pyulog import ULog
 
-    if not isinstance(mapping, ImportMapping):
-        mapping = load_mapping(mapping, format="ulog")
-    p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"{p}: no such file")
-    from cio_jax.io._sniff import expect
-
-    expect(p, "ulog")
+    p, mapping = open_source(path, mapping, "ulog")
     names = sorted({_split(s.topic)[0] for s in mapping.streams.values()})
     try:
         ulog = ULog(str(p), names)

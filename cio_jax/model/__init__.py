@@ -1,12 +1,13 @@
 """Vehicle model: configuration, thrust and mixer, multibody dynamics, MJCF."""
 
-from cio_jax.model.config import ConfigError, PwmMap, VehicleConfig, default, load, loads
+from cio_jax.model._validate import PhysicsWarning, read_text, thrust_to_weight
+from cio_jax.model.config import BUILTIN, PwmMap, VehicleConfig, default, load, loads
+from cio_jax.model.derived import derived
 from cio_jax.model.dynamics import (
     Accelerations,
     WheelContactWrench,
     accelerations,
     gyroscopic_wheel_term,
-    quat_to_rot,
     rolling_kinematics,
     wheel_centres,
     wheel_contact_wrench,
@@ -25,4 +26,16 @@ from cio_jax.model.rotors import (
     pwm_to_thrust,
     thrust,
 )
-from cio_jax.model._validate import PhysicsWarning, read_text, thrust_to_weight
+
+__all__ = [
+    # configuration
+    "BUILTIN", "PwmMap", "VehicleConfig", "default", "load", "loads", "derived",
+    "PhysicsWarning", "read_text", "thrust_to_weight",
+    # parameters, rotors and mixer
+    "VehicleParams", "angular_momentum", "system_inertia",
+    "GRAVITY", "Allocation", "allocate", "drag_torque", "hover_speed", "input_wrench", "mixer4", "mixer_matrix",
+    "pwm_to_speed", "pwm_to_thrust", "thrust",
+    # multibody dynamics
+    "Accelerations", "WheelContactWrench", "accelerations", "gyroscopic_wheel_term", "rolling_kinematics",
+    "wheel_centres", "wheel_contact_wrench",
+]

@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import math
 import warnings
+from pathlib import Path
+from xml.sax.saxutils import quoteattr
 
 from cio_jax.errors import ConfigError
 
@@ -77,8 +79,6 @@ def toml_string(s: str) -> str:
 
 def xml_attr(s: str) -> str:
     """``s`` quoted for an XML attribute value (MJCF)."""
-    from xml.sax.saxutils import quoteattr
-
     return quoteattr(s)
 
 
@@ -125,7 +125,14 @@ def check(cfg) -> None:
 
 
 def thrust_to_weight(cfg) -> float:
-    """Maximum total thrust (all rotors at ``max_speed``, axes vertical) over weight."""
+    """Maximum total thrust (all rotors at ``max_speed``, axes vertical) over weight.
+
+    Args:
+        cfg: the ``VehicleConfig``.
+
+    Returns:
+        The ratio (below 1: the vehicle cannot lift off).
+    """
     return cfg.c_t * cfg.max_rotor_speed ** 2 * cfg.n_rotors / (cfg.total_mass * GRAVITY)
 
 
@@ -150,10 +157,19 @@ def validate(cfg, warn: bool = True):
 
 
 def read_text(path, what: str = "file") -> str:
-    """A UTF-8 text file's contents (a BOM is dropped); ``ConfigError`` naming the file
-    if it is binary or not UTF-8 (e.g. Latin-1)."""
-    from pathlib import Path
+    """A UTF-8 text file's contents (a BOM is dropped).
 
+    Args:
+        path: the file.
+        what: what the file is, named in errors ("vehicle config", "CSV file").
+
+    Returns:
+        The text.
+
+    Raises:
+        ConfigError: a binary file or not UTF-8 (e.g. Latin-1), naming the file and
+            the first bad byte's line.
+    """
     data = Path(path).read_bytes()
     if b"\x00" in data[:8192]:
         raise ConfigError(f"{path}: a binary file, expected a UTF-8 text {what}")

@@ -28,6 +28,7 @@ from typing import Any
 
 from cio_jax.errors import ConfigError
 from cio_jax.model._validate import read_text, toml_string, validate as _physical
+from cio_jax.model.params import VehicleParams
 
 
 def _fmt(key: str, expected: str, got: Any) -> str:
@@ -240,8 +241,6 @@ class VehicleConfig:
 
     def params(self):
         """The JAX parameter pytree (arrays; traced, so sweeps do not recompile)."""
-        from cio_jax.model.params import VehicleParams
-
         return VehicleParams.from_config(self)
 
     def to_toml(self) -> str:
@@ -308,7 +307,19 @@ class VehicleConfig:
 
 
 def from_dict(data: dict[str, Any], source: str = "<dict>") -> VehicleConfig:
-    """Validate a parsed TOML document.  Raises ConfigError naming the key."""
+    """Validate a parsed vehicle TOML document.
+
+    Args:
+        data: the parsed TOML.
+        source: where it came from, kept as ``VehicleConfig.source``.
+
+    Returns:
+        The ``VehicleConfig`` (physically checked: implausible values warn,
+        ``PhysicsWarning``).
+
+    Raises:
+        ConfigError: a missing, unknown or invalid key (names it).
+    """
     if not isinstance(data, dict):
         raise ConfigError(_fmt("<root>", "a table", data))
     data = dict(data)
@@ -375,7 +386,17 @@ BUILTIN = ("rollocopter", "crazyflie21", "px4_450")
 
 
 def builtin_path(name: str):
-    """The shipped config ``data/vehicles/NAME.toml`` (``ConfigError`` if none)."""
+    """The shipped config ``data/vehicles/NAME.toml``.
+
+    Args:
+        name: one of ``BUILTIN``.
+
+    Returns:
+        The package resource.
+
+    Raises:
+        ConfigError: no built-in config of that name.
+    """
     f = importlib.resources.files("cio_jax._data").joinpath(f"vehicles/{name}.toml")
     if not f.is_file():
         raise ConfigError(f"vehicle {name!r}: not a file and not a built-in config (built-in: {', '.join(BUILTIN)})")
@@ -383,6 +404,18 @@ def builtin_path(name: str):
 
 
 def loads(text: str, source: str = "<string>") -> VehicleConfig:
+    """Parse vehicle config TOML text.
+
+    Args:
+        text: the TOML.
+        source: where it came from, named in errors and kept as ``source``.
+
+    Returns:
+        The ``VehicleConfig``.
+
+    Raises:
+        ConfigError: not TOML, or an invalid key (names it).
+    """
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
@@ -391,8 +424,18 @@ def loads(text: str, source: str = "<string>") -> VehicleConfig:
 
 
 def load(path: str | Path | None = None) -> VehicleConfig:
-    """Load a vehicle file; ``None`` gives the built-in Rollocopter (Table 1); a
-    built-in name (``crazyflie21``, ``px4_450``, ``rollocopter``) a shipped config."""
+    """Load a vehicle config.
+
+    Args:
+        path: a TOML file, a built-in name (``crazyflie21``, ``px4_450``,
+            ``rollocopter``), or None for the built-in Rollocopter (paper Table 1).
+
+    Returns:
+        The ``VehicleConfig``.
+
+    Raises:
+        ConfigError: no such file or built-in config, not UTF-8 TOML, or an invalid key.
+    """
     if path is None:
         path = "rollocopter"
     p = Path(path)
@@ -404,4 +447,9 @@ def load(path: str | Path | None = None) -> VehicleConfig:
 
 
 def default() -> VehicleConfig:
+    """The built-in Rollocopter (paper Table 1).
+
+    Returns:
+        The ``VehicleConfig``.
+    """
     return load(None)

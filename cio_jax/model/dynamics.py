@@ -1,4 +1,4 @@
-"""Multibody dynamics of body + two wheels (SPEC section 3, paper 3a-3c, 4a-4b).
+"""Multibody dynamics of body + two wheels (paper eqs. (3a)-(3c), (4a)-(4b)).
 
 Frames: body x forward, y left along the shaft, z up, origin at the system CoM.
 Wheels (index 0 = left at +L, 1 = right at -L) turn about body y; omega_i is the
@@ -31,20 +31,39 @@ GRAVITY_WORLD = (0.0, 0.0, -GRAVITY)
 
 
 def wheel_centres(p: VehicleParams) -> jnp.ndarray:
-    """(2, 3) wheel centres in the body frame: left (0, +L, 0), right (0, -L, 0)."""
+    """The wheel centres in the body frame: left (0, +L, 0), right (0, -L, 0).
+
+    Args:
+        p: the vehicle parameters (``VehicleConfig.params()``).
+
+    Returns:
+        (2, 3) [m].
+    """
     z = jnp.zeros_like(p.half_shaft)
     return jnp.stack([jnp.stack([z, p.half_shaft, z]), jnp.stack([z, -p.half_shaft, z])])
 
 
 class WheelContactWrench(NamedTuple):
+    """The external wrench of wheel contacts: ``force`` (..., 3) on the vehicle and
+    ``moment`` (..., 3) about the CoM (paper eq. (4a), generalised to 3-D points), body
+    frame, and ``wheel_torque`` (..., 2) about each axle (paper eq. (4b)).
+    """
     force: jnp.ndarray        # (..., 3) total external force on the vehicle, body frame
     moment: jnp.ndarray       # (..., 3) about the CoM (4a, generalised to 3-D points)
     wheel_torque: jnp.ndarray  # (..., 2) about each axle (4b)
 
 
 def wheel_contact_wrench(p: VehicleParams, f_wheel: jnp.ndarray, p_wheel: jnp.ndarray) -> WheelContactWrench:
-    """External wrench of contact forces ``f_wheel`` (..., 2, 3) applied at points
-    ``p_wheel`` (..., 2, 3) on the left/right wheels (body frame, from the CoM)."""
+    """The external wrench of contact forces on the left/right wheels.
+
+    Args:
+        p: the vehicle parameters (``VehicleConfig.params()``).
+        f_wheel: contact forces (..., 2, 3) [N], body frame.
+        p_wheel: their points of application (..., 2, 3) [m], body frame, from the CoM.
+
+    Returns:
+        The ``WheelContactWrench``.
+    """
     f = jnp.sum(f_wheel, axis=-2)
     m = jnp.sum(jnp.cross(p_wheel, f_wheel), axis=-2)
     rel = p_wheel - jnp.broadcast_to(wheel_centres(p), p_wheel.shape)
@@ -54,6 +73,11 @@ def wheel_contact_wrench(p: VehicleParams, f_wheel: jnp.ndarray, p_wheel: jnp.nd
 
 
 class Accelerations(NamedTuple):
+    """The forward dynamics' output: ``linear`` v' (..., 3) (body-frame derivative of
+    the body velocity), ``angular`` gamma' (..., 3), ``wheel`` omega' (..., 2) (relative
+    wheel accelerations) and ``specific_force`` (f_in + f_e)/m_t (..., 3), what an
+    accelerometer at the CoM reads.
+    """
     linear: jnp.ndarray       # v' (..., 3), body-frame derivative of the body velocity
     angular: jnp.ndarray      # gamma' (..., 3)
     wheel: jnp.ndarray        # omega' (..., 2), relative wheel accelerations
@@ -73,10 +97,24 @@ def accelerations(
     wheel_torque: jnp.ndarray,
     wheel_gyroscopic: bool = True,
 ) -> Accelerations:
-    """Forward dynamics (3a-3c).  All vectors in the body frame.
+    """Forward dynamics (paper eqs. (3a)-(3c)); every vector in the body frame.
 
-    ``wheel_gyroscopic=False`` drops gamma x (J (w_l + w_r) e_y), as the paper's (3b)
-    does; it exists to measure what that costs.
+    Args:
+        p: the vehicle parameters (``VehicleConfig.params()``).
+        quat: attitude (..., 4), world-from-body (w, x, y, z).
+        vel: body velocity (..., 3) [m/s].
+        gyro: body rates (..., 3) [rad/s].
+        wheel_rate: wheel rates (..., 2) relative to the body [rad/s].
+        f_in: rotor force (..., 3) [N].
+        m_in: rotor moment (..., 3) [N m].
+        f_e: external (contact) force (..., 3) [N].
+        m_e: external moment about the CoM (..., 3) [N m].
+        wheel_torque: external torque about each axle (..., 2) [N m].
+        wheel_gyroscopic: False drops gamma x (J (w_l + w_r) e_y), as the paper's
+            (3b) does (to measure what that costs).
+
+    Returns:
+        The ``Accelerations``.
     """
     R = quat_to_rot(quat)
     g_body = jnp.einsum("...ji,j->...i", R, jnp.asarray(GRAVITY_WORLD, dtype=vel.dtype))
@@ -100,18 +138,34 @@ def accelerations(
 
 
 def gyroscopic_wheel_term(p: VehicleParams, gyro: jnp.ndarray, wheel_rate: jnp.ndarray) -> jnp.ndarray:
-    """gamma x (J (w_l + w_r) e_y) [N m]: the term the paper's (3b) drops."""
+    """gamma x (J (w_l + w_r) e_y): the term the paper's (3b) drops.
+
+    Args:
+        p: the vehicle parameters (``VehicleConfig.params()``).
+        gyro: body rates (..., 3) [rad/s].
+        wheel_rate: wheel rates (..., 2) relative to the body [rad/s].
+
+    Returns:
+        (..., 3) [N m].
+    """
     spin = p.wheel_spin_inertia * (wheel_rate[..., 0] + wheel_rate[..., 1])
     hw = jnp.stack([jnp.zeros_like(spin), spin, jnp.zeros_like(spin)], axis=-1)
     return jnp.cross(gyro, hw)
 
 
 def rolling_kinematics(p: VehicleParams, wheel_rate: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """Nonholonomic rolling model (6): v_x = r/2 (w_r + w_l), v_y = 0, gamma_z = r/(2L) (w_r - w_l).
+    """Nonholonomic rolling model (paper eq. (6)): v_x = r/2 (w_r + w_l), v_y = 0,
+    gamma_z = r/(2L) (w_r - w_l).
 
-    Returns (v_x, gamma_z) in the rolling frame.  Sign: with omega_i > 0 rolling the
-    vehicle forward (SPEC section 2) and the left wheel at +y, a faster right wheel turns
-    the vehicle left (+z).
+    Sign: with omega_i > 0 rolling the vehicle forward (docs/architecture.md, "Frames
+    and units") and the left wheel at +y, a faster right wheel turns the vehicle left (+z).
+
+    Args:
+        p: the vehicle parameters (``VehicleConfig.params()``).
+        wheel_rate: wheel rates (..., 2) relative to the body [rad/s].
+
+    Returns:
+        ``(v_x, gamma_z)`` in the rolling frame [m/s, rad/s].
     """
     wl, wr = wheel_rate[..., 0], wheel_rate[..., 1]
     return 0.5 * p.wheel_radius * (wr + wl), p.wheel_radius / (2.0 * p.half_shaft) * (wr - wl)

@@ -13,6 +13,11 @@ import numpy as np
 
 
 class VehicleParams(NamedTuple):
+    """The vehicle's parameters as JAX arrays (a pytree: traced, so sweeps over them
+    do not recompile).  Build it with ``VehicleConfig.params()``; the fields carry their
+    units in the source (masses, inertias, C_T, C_Q, rotor geometry, PWM map, wheel
+    geometry, observer gains K_f, K_M, K_we).
+    """
     total_mass: jnp.ndarray           # m_t [kg]
     wheel_mass: jnp.ndarray           # m_w [kg]
     body_inertia: jnp.ndarray         # (3,) diag, body alone [kg m^2]
@@ -33,6 +38,15 @@ class VehicleParams(NamedTuple):
 
     @classmethod
     def from_config(cls, cfg, dtype=None) -> "VehicleParams":
+        """The parameters of a vehicle config.
+
+        Args:
+            cfg: the ``VehicleConfig``.
+            dtype: the array dtype (default: JAX's default float).
+
+        Returns:
+            The ``VehicleParams``.
+        """
         az = np.deg2rad(np.asarray(cfg.rotor_azimuth_deg, dtype=np.float64))
         rho = cfg.arm_length
         pos = np.stack([rho * np.cos(az), rho * np.sin(az),
@@ -67,11 +81,17 @@ class VehicleParams(NamedTuple):
 
 
 def system_inertia(p: VehicleParams) -> jnp.ndarray:
-    """I_sys (3x3) about the system CoM, body axes (SPEC section 3).
+    """I_sys about the system CoM, body axes (paper section 3).
 
     I_sys = I_body + 2 diag(J_t, 0, J_t) + 2 m_w L^2 diag(1, 0, 1) + 2 J e_y e_y^T.
     The wheel spin J appears here because the wheels turn with the body about y
     (gamma_y); their spin relative to the body enters H separately.
+
+    Args:
+        p: the vehicle parameters (``VehicleConfig.params()``).
+
+    Returns:
+        (3, 3) [kg m^2].
     """
     jt, j = p.wheel_transverse_inertia, p.wheel_spin_inertia
     orb = 2.0 * p.wheel_mass * p.half_shaft**2
@@ -82,7 +102,13 @@ def system_inertia(p: VehicleParams) -> jnp.ndarray:
 def angular_momentum(p: VehicleParams, gyro: jnp.ndarray, wheel_rate: jnp.ndarray) -> jnp.ndarray:
     """Total angular momentum about the CoM in body axes: H = I_sys gamma + J (w_l + w_r) e_y.
 
-    ``wheel_rate`` is (..., 2) = (omega_left, omega_right), relative to the body.
+    Args:
+        p: the vehicle parameters (``VehicleConfig.params()``).
+        gyro: body rates gamma (..., 3) [rad/s].
+        wheel_rate: (..., 2) = (omega_left, omega_right) relative to the body [rad/s].
+
+    Returns:
+        H (..., 3) [kg m^2/s].
     """
     spin = p.wheel_spin_inertia * (wheel_rate[..., 0] + wheel_rate[..., 1])
     h = jnp.einsum("ij,...j->...i", system_inertia(p), gyro)

@@ -21,51 +21,100 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from cio_jax import geometry
-from cio_jax.geometry import GRAVITY  # [m/s^2], world -z (SPEC section 2)
+from cio_jax.geometry import GRAVITY  # [m/s^2], world -z
 from cio_jax.model.params import VehicleParams
 
 MIXER_ROWS = (2, 3, 4, 5)  # f_z, M_x, M_y, M_z
 
 
 def thrust(p: VehicleParams, n: jnp.ndarray) -> jnp.ndarray:
-    """T_i = C_T n_i^2 [N] (1a); n in rev/s."""
+    """Rotor thrusts T_i = C_T n_i^2 (paper eq. (1a)).
+
+    Args:
+        p: the vehicle parameters (``VehicleConfig.params()``).
+        n: rotor speeds (..., n_rotors) [rev/s].
+
+    Returns:
+        Thrusts (..., n_rotors) [N].
+    """
     return p.c_t * n**2
 
 
 def drag_torque(p: VehicleParams, n: jnp.ndarray) -> jnp.ndarray:
-    """Q_i = C_Q n_i^2 [N m] (1b)."""
+    """Rotor drag torques Q_i = C_Q n_i^2 (paper eq. (1b)).
+
+    Args:
+        p: the vehicle parameters (``VehicleConfig.params()``).
+        n: rotor speeds (..., n_rotors) [rev/s].
+
+    Returns:
+        Drag torques (..., n_rotors) [N m].
+    """
     return p.c_q * n**2
 
 
 def mixer_matrix(p: VehicleParams) -> jnp.ndarray:
-    """Full 6 x n wrench-per-n^2 matrix (body frame, about the CoM)."""
+    """The full wrench-per-n^2 matrix (body frame, about the CoM).
+
+    Args:
+        p: the vehicle parameters (``VehicleConfig.params()``).
+
+    Returns:
+        (6, n_rotors): rows f_x, f_y, f_z, M_x, M_y, M_z per unit n_i^2.
+    """
     f = p.c_t * p.rotor_axis                                    # (n, 3)
     m = p.c_t * jnp.cross(p.rotor_pos, p.rotor_axis) - (p.c_q * p.rotor_spin)[:, None] * p.rotor_axis
     return jnp.concatenate([f, m], axis=-1).T                   # (6, n)
 
 
 def mixer4(p: VehicleParams) -> jnp.ndarray:
-    """The paper's 4 x n mixer C: (f_z, M_x, M_y, M_z) = C n^2  (eq. 2, with arms)."""
+    """The paper's mixer C: (f_z, M_x, M_y, M_z) = C n^2 (paper eq. (2), with arms).
+
+    Args:
+        p: the vehicle parameters (``VehicleConfig.params()``).
+
+    Returns:
+        (4, n_rotors).
+    """
     return mixer_matrix(p)[jnp.array(MIXER_ROWS)]
 
 
 def input_wrench(p: VehicleParams, n: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """(f_in, M_in), each (..., 3), body frame, from rotor speeds n (..., n_rotors)."""
+    """The rotors' force and moment on the body.
+
+    Args:
+        p: the vehicle parameters (``VehicleConfig.params()``).
+        n: rotor speeds (..., n_rotors) [rev/s].
+
+    Returns:
+        ``(f_in, M_in)``, each (..., 3), body frame, about the CoM [N, N m].
+    """
     w = jnp.einsum("ij,...j->...i", mixer_matrix(p), n**2)
     return w[..., :3], w[..., 3:]
 
 
 class Allocation(NamedTuple):
+    """Rotor speeds allocated to a desired wrench: ``speed`` (..., n) [rev/s],
+    ``saturated`` (...,) whether n^2 was clipped at 0 or n at n_max, and ``achieved``
+    (..., 4) the wrench the clipped speeds produce.
+    """
     speed: jnp.ndarray       # (..., n) rotor speeds [rev/s]
     saturated: jnp.ndarray   # (...,) bool: n^2 clipped at 0 or n at n_max
     achieved: jnp.ndarray    # (..., 4) the wrench the clipped speeds produce
 
 
 def allocate(p: VehicleParams, wrench4: jnp.ndarray) -> Allocation:
-    """Desired (f_z, M_x, M_y, M_z) -> rotor speeds by the pseudo-inverse.
+    """Rotor speeds for a desired (f_z, M_x, M_y, M_z) by the pseudo-inverse of C.
 
-    n^2 = pinv(C) w, then clipped to [0, n_max^2].  ``saturated`` says whether the
-    clipping changed anything; ``achieved`` is the wrench actually produced.
+    n^2 = pinv(C) w, then clipped to [0, n_max^2].
+
+    Args:
+        p: the vehicle parameters (``VehicleConfig.params()``).
+        wrench4: desired (..., 4) wrench [N, N m].
+
+    Returns:
+        The ``Allocation`` (speeds, whether clipping changed anything, the wrench
+        actually produced).
     """
     c = mixer4(p)
     n2 = jnp.einsum("ij,...j->...i", jnp.linalg.pinv(c), wrench4)
@@ -77,16 +126,39 @@ def allocate(p: VehicleParams, wrench4: jnp.ndarray) -> Allocation:
 
 
 def pwm_to_thrust(p: VehicleParams, pwm: jnp.ndarray) -> jnp.ndarray:
-    """Per-rotor thrust [N] from PWM [us], the config's quadratic, clipped at 0."""
+    """Per-rotor thrust from PWM, the config's quadratic, clipped at 0.
+
+    Args:
+        p: the vehicle parameters (``VehicleConfig.params()``).
+        pwm: PWM commands (..., n_rotors) [us].
+
+    Returns:
+        Thrusts (..., n_rotors) [N].
+    """
     a, b, c = p.pwm_coeffs[0], p.pwm_coeffs[1], p.pwm_coeffs[2]
     return jnp.maximum(a * pwm**2 + b * pwm + c, 0.0)
 
 
 def pwm_to_speed(p: VehicleParams, pwm: jnp.ndarray) -> jnp.ndarray:
-    """Rotor speed [rev/s] equivalent to a PWM reading, through T = C_T n^2."""
+    """The rotor speed equivalent to a PWM reading, through T = C_T n^2.
+
+    Args:
+        p: the vehicle parameters (``VehicleConfig.params()``).
+        pwm: PWM commands (..., n_rotors) [us].
+
+    Returns:
+        Rotor speeds (..., n_rotors) [rev/s].
+    """
     return jnp.sqrt(pwm_to_thrust(p, pwm) / p.c_t)
 
 
 def hover_speed(p: VehicleParams) -> jnp.ndarray:
-    """Rotor speed [rev/s] at which n equal rotors carry m_t g (thrust axes along z)."""
+    """The rotor speed at which n equal rotors carry m_t g (thrust axes along z).
+
+    Args:
+        p: the vehicle parameters (``VehicleConfig.params()``).
+
+    Returns:
+        The speed [rev/s] (a scalar array).
+    """
     return geometry.hover_speed(p.total_mass, p.c_t, jnp.sum(p.rotor_axis[:, 2]))

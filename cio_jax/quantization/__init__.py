@@ -37,6 +37,7 @@ from cio_jax.quantization._montecarlo import (
     smooth_motion,
     white_motion,
 )
+from cio_jax.quantization._report import MAX_BITS, EncoderReport, encoder_report, plot_encoder_noise
 from cio_jax.quantization._theory import (
     ESTIMATORS,
     FORMS,
@@ -77,4 +78,6 @@ __all__ = [
     # Monte Carlo
     "UNIFORM_EXCESS_KURTOSIS", "WheelMotion", "white_motion", "smooth_motion",
     "counts_per_sample", "MCResult", "monte_carlo", "monte_carlo_cascade", "mc_standard_error",
+    # the encoder-resolution report
+    "MAX_BITS", "EncoderReport", "encoder_report", "plot_encoder_noise",
 ]

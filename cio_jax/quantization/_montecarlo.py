@@ -184,7 +184,7 @@ def monte_carlo(key, bits, tau, ts, motion: WheelMotion, *, inertia=1.0,
         t2 = _f(tau)
     else:
         if gain is None:
-            raise ConfigError("gain: the momentum estimator needs K_we [1/s], got None")
+            raise ConfigError("the momentum estimator needs K_we [1/s], got None", field="gain")
         t2 = 1.0 / _f(gain)
     return monte_carlo_cascade(key, bits, tau, t2, ts, motion, inertia=inertia,
                                n_episodes=n_episodes, n_steps=n_steps, n_burn=n_burn, form=form)

@@ -79,16 +79,16 @@ TWO_PI = 2.0 * math.pi
 def _check_positive(name: str, v) -> None:
     """Validate concrete inputs (Python / NumPy numbers); traced values pass."""
     if isinstance(v, bool):
-        raise ConfigError(f"{name}: expected a finite number > 0, got {v!r}")
+        raise ConfigError(f"expected a finite number > 0, got {v!r}", field=name)
     if isinstance(v, numbers.Real) or isinstance(v, np.ndarray):
         arr = np.asarray(v, dtype=float)
         if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
-            raise ConfigError(f"{name}: expected a finite number > 0, got {v!r}")
+            raise ConfigError(f"expected a finite number > 0, got {v!r}", field=name)
 
 
 def _check_choice(name: str, v, choices) -> None:
     if v not in choices:
-        raise ConfigError(f"{name}: expected one of {', '.join(choices)}, got {v!r}")
+        raise ConfigError(f"expected one of {', '.join(choices)}, got {v!r}", field=name)
 
 
 def _f(x):
@@ -162,7 +162,7 @@ def estimator_system(tau, ts, inertia=1.0, estimator: str = "direct", gain=None,
         second = pseudo_differentiator(tau, ts, form)
     else:
         if gain is None:
-            raise ConfigError("gain: the momentum estimator needs K_we [1/s], got None")
+            raise ConfigError("the momentum estimator needs K_we [1/s], got None", field="gain")
         second = momentum_observer(gain, ts, form)
     return _scaled(series(first, second), _f(inertia))
 
@@ -173,7 +173,7 @@ def stage_time_constants(tau, estimator: str = "direct", gain=None):
     if estimator == "direct":
         return _f(tau), _f(tau)
     if gain is None:
-        raise ConfigError("gain: the momentum estimator needs K_we [1/s], got None")
+        raise ConfigError("the momentum estimator needs K_we [1/s], got None", field="gain")
     return _f(tau), 1.0 / _f(gain)
 
 
