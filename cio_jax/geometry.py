@@ -43,7 +43,14 @@ def _arr(xp, x):
 
 
 def quat_to_rot(q):
-    """Rotation matrix (..., 3, 3) world-from-body of a unit quaternion (..., 4) (w, x, y, z)."""
+    """The world-from-body rotation matrix of a unit quaternion.
+
+    Args:
+        q: unit quaternions (..., 4) (w, x, y, z).
+
+    Returns:
+        (..., 3, 3).
+    """
     xp = _xp(q)
     q = _arr(xp, q)
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
@@ -55,10 +62,18 @@ def quat_to_rot(q):
 
 
 def rot_to_quat(R):
-    """Unit quaternion (..., 4) (w, x, y, z) of rotation matrices (..., 3, 3)
-    (Shepperd's method: the best-conditioned of four candidates).  The sign is
-    whatever the chosen candidate gives; callers that need w ≥ 0 or a continuous
-    sign fix it themselves."""
+    """The unit quaternion of rotation matrices (Shepperd's method: the
+    best-conditioned of four candidates).
+
+    The sign is whatever the chosen candidate gives; callers that need w >= 0 or a
+    continuous sign fix it themselves.
+
+    Args:
+        R: rotation matrices (..., 3, 3).
+
+    Returns:
+        (..., 4) (w, x, y, z).
+    """
     xp = _xp(R)
     m = _arr(xp, R)
     tr = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
@@ -78,7 +93,15 @@ def rot_to_quat(R):
 
 
 def quat_mul(p, q):
-    """Hamilton product p ⊗ q (..., 4), both (w, x, y, z)."""
+    """The Hamilton product p ⊗ q.
+
+    Args:
+        p: quaternions (..., 4) (w, x, y, z).
+        q: quaternions (..., 4) (w, x, y, z).
+
+    Returns:
+        (..., 4).
+    """
     xp = _xp(p, q)
     p, q = _arr(xp, p), _arr(xp, q)
     pw, px, py, pz = p[..., 0], p[..., 1], p[..., 2], p[..., 3]
@@ -88,22 +111,43 @@ def quat_mul(p, q):
 
 
 def quat_conj(q):
-    """Conjugate (the inverse of a unit quaternion)."""
+    """The conjugate (the inverse of a unit quaternion).
+
+    Args:
+        q: unit quaternions (..., 4) (w, x, y, z).
+
+    Returns:
+        (..., 4).
+    """
     xp = _xp(q)
     q = _arr(xp, q)
     return xp.concatenate([q[..., :1], -q[..., 1:]], axis=-1)
 
 
 def quat_rotate(q, v):
-    """R(q) v for unit quaternions (..., 4) and vectors (..., 3) (body to world)."""
+    """R(q) v: body vectors into the world.
+
+    Args:
+        q: unit quaternions (..., 4) (w, x, y, z).
+        v: vectors (..., 3).
+
+    Returns:
+        (..., 3).
+    """
     xp = _xp(q, v)
     q, v = _arr(xp, q), _arr(xp, v)
     return xp.einsum("...ij,...j->...i", quat_to_rot(q), v)
 
 
 def quat_from_axis_angle(rotvec):
-    """Quaternion (..., 4) of rotation vectors (..., 3) (axis × angle [rad]);
-    exact at zero."""
+    """The quaternion of rotation vectors (axis × angle); exact at zero.
+
+    Args:
+        rotvec: rotation vectors (..., 3) [rad].
+
+    Returns:
+        (..., 4) (w, x, y, z).
+    """
     xp = _xp(rotvec)
     r = _arr(xp, rotvec)
     ang2 = xp.sum(r * r, axis=-1, keepdims=True)
@@ -115,8 +159,15 @@ def quat_from_axis_angle(rotvec):
 
 
 def quat_to_axis_angle(q):
-    """Rotation vectors (..., 3) (axis × angle, angle in [0, π]) of unit quaternions
-    (..., 4); q and -q give the same vector.  Smooth through zero rotation."""
+    """The rotation vectors (axis × angle, angle in [0, π]) of unit quaternions;
+    q and -q give the same vector.  Smooth through zero rotation.
+
+    Args:
+        q: unit quaternions (..., 4) (w, x, y, z).
+
+    Returns:
+        (..., 3) [rad].
+    """
     xp = _xp(q)
     q = _arr(xp, q)
     q = q * xp.where(q[..., :1] < 0, -1.0, 1.0)
@@ -129,8 +180,14 @@ def quat_to_axis_angle(q):
 
 
 def quat_z_to(n):
-    """Quaternion (..., 4) rotating +z onto the directions ``n`` (..., 3) (need not
-    be unit); -z maps to a half turn about x."""
+    """The quaternion rotating +z onto directions ``n``; -z maps to a half turn about x.
+
+    Args:
+        n: directions (..., 3) (need not be unit).
+
+    Returns:
+        (..., 4) (w, x, y, z).
+    """
     xp = _xp(n)
     n = _arr(xp, n)
     n = n / xp.linalg.norm(n, axis=-1, keepdims=True)
@@ -144,17 +201,39 @@ def quat_z_to(n):
 
 
 def quat_xyzw_to_wxyz(q):
-    """(x, y, z, w) (ROS) -> (w, x, y, z) (ours)."""
+    """(x, y, z, w) (ROS) -> (w, x, y, z) (ours).
+
+    Args:
+        q: quaternions (..., 4) (x, y, z, w).
+
+    Returns:
+        (..., 4) (w, x, y, z).
+    """
     return q[..., [3, 0, 1, 2]]
 
 
 def quat_wxyz_to_xyzw(q):
-    """(w, x, y, z) (ours) -> (x, y, z, w) (ROS)."""
+    """(w, x, y, z) (ours) -> (x, y, z, w) (ROS).
+
+    Args:
+        q: quaternions (..., 4) (w, x, y, z).
+
+    Returns:
+        (..., 4) (x, y, z, w).
+    """
     return q[..., [1, 2, 3, 0]]
 
 
 def rotz(yaw, v):
-    """Rotate vectors v (..., 3) by ``yaw`` [rad] about world z."""
+    """Rotate vectors by ``yaw`` about world z.
+
+    Args:
+        yaw: angles (...) [rad].
+        v: vectors (..., 3).
+
+    Returns:
+        (..., 3).
+    """
     xp = _xp(yaw, v)
     yaw, v = _arr(xp, yaw), _arr(xp, v)
     c, s = xp.cos(yaw), xp.sin(yaw)
@@ -162,7 +241,14 @@ def rotz(yaw, v):
 
 
 def yaw_from_quat(q):
-    """ZYX yaw [rad] of (w, x, y, z) quaternions (..., 4)."""
+    """The ZYX yaw of quaternions.
+
+    Args:
+        q: unit quaternions (..., 4) (w, x, y, z).
+
+    Returns:
+        (...) [rad].
+    """
     xp = _xp(q)
     q = _arr(xp, q)
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
@@ -170,8 +256,15 @@ def yaw_from_quat(q):
 
 
 def rpy_from_quat(q):
-    """ZYX Euler angles (..., 3) of a (w, x, y, z) world-from-body quaternion (..., 4).
-    Pitch is clipped to ±π/2 (gimbal lock, as robot_localization's tf2)."""
+    """The ZYX Euler angles (roll, pitch, yaw) of world-from-body quaternions.
+    Pitch is clipped to ±π/2 (gimbal lock, as robot_localization's tf2).
+
+    Args:
+        q: unit quaternions (..., 4) (w, x, y, z).
+
+    Returns:
+        (..., 3) [rad].
+    """
     xp = _xp(q)
     q = _arr(xp, q)
     q = q / xp.linalg.norm(q, axis=-1, keepdims=True)
@@ -183,7 +276,14 @@ def rpy_from_quat(q):
 
 
 def quat_from_rpy(rpy):
-    """(w, x, y, z) quaternion (..., 4) of ZYX Euler angles (..., 3)."""
+    """The quaternion of ZYX Euler angles.
+
+    Args:
+        rpy: (roll, pitch, yaw) (..., 3) [rad].
+
+    Returns:
+        (..., 4) (w, x, y, z).
+    """
     xp = _xp(rpy)
     rpy = _arr(xp, rpy)
     hr, hp, hy = rpy[..., 0] / 2, rpy[..., 1] / 2, rpy[..., 2] / 2
@@ -195,7 +295,15 @@ def quat_from_rpy(rpy):
 
 
 def hover_speed(total_mass, c_t, n_lift):
-    """Rotor speed [rev/s] at which ``n_lift`` equal rotors (the sum of their thrust
-    axes' z components; the rotor count when all point up) carry m g through
-    T = C_T n².  Python floats in, a float out; arrays in, an array out."""
+    """The rotor speed at which ``n_lift`` equal rotors carry m g through T = C_T n².
+
+    Args:
+        total_mass: m [kg].
+        c_t: C_T [N/(rev/s)^2].
+        n_lift: the sum of the rotors' thrust-axis z components (the rotor count when
+            all point up).
+
+    Returns:
+        The speed [rev/s]: a float for Python floats, an array for arrays.
+    """
     return (total_mass * GRAVITY / (c_t * n_lift)) ** 0.5

@@ -40,6 +40,8 @@ from cio_jax.quantization._theory import (
 
 
 class NoiseSensitivity(NamedTuple):
+    """The exact torque noise floor at ``bits`` and the required bits for ``signal``,
+    each with its gradients in tau and T_s (units with each field)."""
     sigma: jnp.ndarray          # torque noise floor [N m] at ``bits``
     dsigma_dtau: jnp.ndarray    # [N m / s]
     dsigma_dts: jnp.ndarray     # [N m / s]
@@ -60,7 +62,21 @@ def _bits(signal, tau, ts, inertia, estimator, gain, form, n_sigma=3.0):
 
 def noise_sensitivity(bits, signal, tau, ts, inertia, estimator: str = "direct",
                       gain=None, form: str = "paper") -> NoiseSensitivity:
-    """Exact noise floor and required bits with their gradients in tau and T_s."""
+    """Exact noise floor and required bits with their gradients in tau and T_s.
+
+    Args:
+        bits: encoder resolution R [bit] (real-valued allowed; arrays broadcast).
+        signal: detection signal S [N m].
+        tau: pseudo-differentiator time constant tau [s].
+        ts: sampling period T_s [s].
+        inertia: wheel spin inertia J [kg m^2].
+        estimator: "direct" (J x two pseudo-differentiators) or "momentum" (observer (5c)).
+        gain: K_we of the momentum observer [1/s] (required for "momentum").
+        form: "paper" ((25b) as printed) or "unit" (unit ramp gain).
+
+    Returns:
+        The ``NoiseSensitivity`` (sigma at ``bits``, required bits, and their gradients).
+    """
     for name, v in (("bits", bits), ("signal", signal), ("tau", tau), ("ts", ts),
                     ("inertia", inertia)):
         _check_positive(name, v)
@@ -74,14 +90,35 @@ def noise_sensitivity(bits, signal, tau, ts, inertia, estimator: str = "direct",
 
 def cascade_required_bits(signal, t1, t2, ts, inertia, n_sigma=3.0, form: str = "paper"):
     """Exact required bits for a 2-stage cascade of (25) stages with time constants
-    (t1, t2) (the momentum observer is t2 = 1/K_we)."""
+    (t1, t2) (the momentum observer is t2 = 1/K_we).
+
+    Args:
+        signal: detection signal S [N m].
+        t1: time constant of the first stage [s].
+        t2: time constant of the second stage [s] (1/K_we for the momentum observer).
+        ts: sampling period T_s [s].
+        inertia: wheel spin inertia J [kg m^2].
+        n_sigma: multiple of sigma kept below S.
+        form: "paper" ((25b) as printed) or "unit" (unit ramp gain).
+
+    Returns:
+        R [bit].
+    """
     sys = series(pseudo_differentiator(t1, ts, form), pseudo_differentiator(t2, ts, form))
     G = noise_gain(sys) * _f(inertia) ** 2
     return jnp.log2(TWO_PI * _f(n_sigma) / math.sqrt(12.0) * jnp.sqrt(G) / _f(signal))
 
 
 def bandwidth(t1, t2):
-    """-3 dB frequency [rad/s] of 1/((1 + t1 s)(1 + t2 s))."""
+    """-3 dB frequency [rad/s] of 1/((1 + t1 s)(1 + t2 s)).
+
+    Args:
+        t1: time constant of the first stage [s].
+        t2: time constant of the second stage [s] (1/K_we for the momentum observer).
+
+    Returns:
+        The -3 dB frequency [rad/s].
+    """
     t1, t2 = _f(t1), _f(t2)
     s2, p2 = t1**2 + t2**2, (t1 * t2) ** 2
     # (1 + t1^2 w^2)(1 + t2^2 w^2) = 2  ->  p2 w^4 + s2 w^2 - 1 = 0
@@ -91,11 +128,20 @@ def bandwidth(t1, t2):
 
 def equal_tau_for_bandwidth(w_b):
     """tau of two equal stages whose cascade has -3 dB frequency w_b:
-    sqrt(sqrt(2) - 1) / w_b."""
+    sqrt(sqrt(2) - 1) / w_b.
+
+    Args:
+        w_b: cascade bandwidth (-3 dB) [rad/s].
+
+    Returns:
+        tau [s].
+    """
     return math.sqrt(math.sqrt(2.0) - 1.0) / _f(w_b)
 
 
 class Design(NamedTuple):
+    """The optimal stage time constants for a bandwidth, the bits they need, and the
+    equal-stage design for comparison (units with each field)."""
     t1: jnp.ndarray              # optimal first time constant [s] (encoder -> rate)
     t2: jnp.ndarray              # optimal second time constant [s] (tau or 1/K_we)
     bits: jnp.ndarray            # required bits at the optimum
@@ -107,7 +153,20 @@ class Design(NamedTuple):
 def optimal_time_constants(signal, ts, inertia, w_b, n_grid: int = 2001,
                            newton_steps: int = 8, form: str = "paper") -> Design:
     """Minimise the exact required bits over (t1, t2) subject to
-    (1 + t1^2 w_b^2)(1 + t2^2 w_b^2) = 2 (see module docstring)."""
+    (1 + t1^2 w_b^2)(1 + t2^2 w_b^2) = 2 (see module docstring).
+
+    Args:
+        signal: detection signal S [N m].
+        ts: sampling period T_s [s].
+        inertia: wheel spin inertia J [kg m^2].
+        w_b: cascade bandwidth (-3 dB) [rad/s].
+        n_grid: grid points of the search over t1.
+        newton_steps: Newton refinements after the grid search.
+        form: "paper" ((25b) as printed) or "unit" (unit ramp gain).
+
+    Returns:
+        The ``Design`` (t1, t2 and the bits they need).
+    """
     for name, v in (("signal", signal), ("ts", ts), ("inertia", inertia), ("w_b", w_b)):
         _check_positive(name, v)
     w_b = _f(w_b)

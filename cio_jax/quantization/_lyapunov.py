@@ -34,7 +34,15 @@ def series(first: LTISystem, second: LTISystem) -> LTISystem:
     """The series connection ``second(first(u))`` as one state-space model.
 
     State (x1, x2):  x1+ = A1 x1 + b1 u,  y1 = c1 x1 + d1 u,
-                     x2+ = A2 x2 + b2 y1,  y = c2 x2 + d2 y1."""
+                     x2+ = A2 x2 + b2 y1,  y = c2 x2 + d2 y1.
+
+    Args:
+        first: the system applied first.
+        second: the system applied to its output.
+
+    Returns:
+        The combined ``LTISystem`` (state (x1, x2)).
+    """
     A1, b1, c1, d1 = first
     A2, b2, c2, d2 = second
     n1, n2 = A1.shape[-1], A2.shape[-1]
@@ -48,13 +56,27 @@ def series(first: LTISystem, second: LTISystem) -> LTISystem:
 
 
 def spectral_radius(A: jnp.ndarray) -> jnp.ndarray:
-    """max |eig(A)|; the steady state (21) exists iff it is < 1."""
+    """max |eig(A)|; the steady state (21) exists iff it is < 1.
+
+    Args:
+        A: state matrix (n, n).
+
+    Returns:
+        max |eig(A)| (a scalar array).
+    """
     return jnp.max(jnp.abs(jnp.linalg.eigvals(A)))
 
 
 def is_stable(sys: LTISystem) -> jnp.ndarray:
     """Status flag (bool array): the steady-state variance exists.  Not
-    differentiable (eigvals); use it as a check, not inside a loss."""
+    differentiable (eigvals); use it as a check, not inside a loss.
+
+    Args:
+        sys: the discrete system (``LTISystem``).
+
+    Returns:
+        A bool array: whether the steady-state variance exists.
+    """
     return spectral_radius(sys.A) < 1.0
 
 
@@ -70,7 +92,17 @@ def solve_discrete_lyapunov(A: jnp.ndarray, Q: jnp.ndarray, method: str = "kron"
     (covers 2^64 terms: any rho(A) < 1 - 1e-15); scales as n^3 per step.
 
     For unstable A the result is meaningless: check ``is_stable`` (a status flag,
-    never a NaN that spreads)."""
+    never a NaN that spreads).
+
+    Args:
+        A: state matrix (n, n).
+        Q: input covariance (n, n).
+        method: "kron" (one dense solve) or "doubling".
+        doubling_steps: squarings of the doubling method.
+
+    Returns:
+        X (n, n).
+    """
     n = A.shape[-1]
     Q = 0.5 * (Q + Q.T)
     if method == "kron":
@@ -87,13 +119,31 @@ def solve_discrete_lyapunov(A: jnp.ndarray, Q: jnp.ndarray, method: str = "kron"
 
 
 def steady_state_covariance(sys: LTISystem, V, method: str = "kron") -> jnp.ndarray:
-    """X of (21) for white input of variance V."""
+    """X of (21) for white input of variance V.
+
+    Args:
+        sys: the discrete system (``LTISystem``).
+        V: variance of the white input.
+        method: "kron" (one dense solve) or "doubling".
+
+    Returns:
+        X (n, n).
+    """
     V = jnp.asarray(V, sys.A.dtype)
     return solve_discrete_lyapunov(sys.A, V * jnp.outer(sys.b, sys.b), method=method)
 
 
 def output_variance(sys: LTISystem, V, method: str = "kron") -> jnp.ndarray:
-    """sigma^2 = c X c^T + V d^2 (22) for white input of variance V."""
+    """sigma^2 = c X c^T + V d^2 (22) for white input of variance V.
+
+    Args:
+        sys: the discrete system (``LTISystem``).
+        V: variance of the white input.
+        method: "kron" (one dense solve) or "doubling".
+
+    Returns:
+        sigma^2 of the output.
+    """
     V = jnp.asarray(V, sys.A.dtype)
     X = steady_state_covariance(sys, V, method=method)
     return sys.c @ X @ sys.c + V * sys.d**2
@@ -101,12 +151,28 @@ def output_variance(sys: LTISystem, V, method: str = "kron") -> jnp.ndarray:
 
 def noise_gain(sys: LTISystem, method: str = "kron") -> jnp.ndarray:
     """Output variance per unit white-input variance = sum_k h[k]^2 (the squared
-    H2 norm of the impulse response)."""
+    H2 norm of the impulse response).
+
+    Args:
+        sys: the discrete system (``LTISystem``).
+        method: "kron" (one dense solve) or "doubling".
+
+    Returns:
+        sum_k h[k]^2 (output variance per unit input variance).
+    """
     return output_variance(sys, 1.0, method=method)
 
 
 def impulse_response(sys: LTISystem, length: int) -> jnp.ndarray:
-    """h[0] = d, h[k] = c A^(k-1) b, k = 1..length-1 (``length`` static)."""
+    """h[0] = d, h[k] = c A^(k-1) b, k = 1..length-1 (``length`` static).
+
+    Args:
+        sys: the discrete system (``LTISystem``).
+        length: impulse-response length (static).
+
+    Returns:
+        h (length,).
+    """
     def step(x, _):
         return sys.A @ x, sys.c @ x
     _, tail = lax.scan(step, sys.b, None, length=length - 1)

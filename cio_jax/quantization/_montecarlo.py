@@ -65,18 +65,44 @@ class WheelMotion(NamedTuple):
 
 
 def white_motion(counts_per_sample=10.0) -> WheelMotion:
-    """A wheel whose quantisation error is exactly iid uniform (jitter = 1 count)."""
+    """A wheel whose quantisation error is exactly iid uniform (jitter = 1 count).
+
+    Args:
+        counts_per_sample: mean wheel travel per sample [counts].
+
+    Returns:
+        The ``WheelMotion``.
+    """
     return WheelMotion(_f(counts_per_sample), _f(0.0), _f(0.0), _f(1.0), _f(1.0))
 
 
 def smooth_motion(counts_per_sample, mod_depth=0.2, mod_freq=1.0, spread=0.0) -> WheelMotion:
     """A smoothly moving wheel: mean speed plus a sinusoidal speed modulation, no
-    jitter.  This is where the white-noise premise can fail."""
+    jitter.  This is where the white-noise premise can fail.
+
+    Args:
+        counts_per_sample: mean wheel travel per sample [counts].
+        mod_depth: relative depth of the sinusoidal speed modulation.
+        mod_freq: modulation frequency [Hz].
+        spread: per-episode spread of the mean speed (relative).
+
+    Returns:
+        The ``WheelMotion``.
+    """
     return WheelMotion(_f(counts_per_sample), _f(spread), _f(mod_depth), _f(mod_freq), _f(0.0))
 
 
 def counts_per_sample(speed, bits, ts):
-    """Wheel travel per sample [counts] at wheel rate ``speed`` [rad/s]."""
+    """Wheel travel per sample [counts] at wheel rate ``speed`` [rad/s].
+
+    Args:
+        speed: wheel rate [rad/s].
+        bits: encoder resolution R [bit] (real-valued allowed; arrays broadcast).
+        ts: sampling period T_s [s].
+
+    Returns:
+        Counts per sample.
+    """
     return jnp.abs(_f(speed)) * _f(ts) / quantization_step(bits)
 
 
@@ -157,7 +183,24 @@ def monte_carlo_cascade(key, bits, t1, t2, ts, motion: WheelMotion, *, inertia=1
 
     Not jitted (library rule): jit it at the call site with ``n_episodes``,
     ``n_steps``, ``n_burn``, ``form`` static.  Choose ``n_burn`` of at least ~30 max(t1, t2)/T_s
-    so the start-up transient is negligible."""
+    so the start-up transient is negligible.
+
+    Args:
+        key: PRNG key.
+        bits: encoder resolution R [bit] (real-valued allowed; arrays broadcast).
+        t1: time constant of the first stage [s].
+        t2: time constant of the second stage [s] (1/K_we for the momentum observer).
+        ts: sampling period T_s [s].
+        motion: the wheel motion (``WheelMotion``, in counts).
+        inertia: wheel spin inertia J [kg m^2].
+        n_episodes: independent episodes (static).
+        n_steps: samples per episode after burn-in (static).
+        n_burn: burn-in samples (static); at least ~30 max(t1, t2)/T_s.
+        form: "paper" ((25b) as printed) or "unit" (unit ramp gain).
+
+    Returns:
+        The ``MCResult``: per-episode mean squares, shape broadcast(...) + (n_episodes,).
+    """
     _check_choice("form", form, FORMS)
     args = (_f(bits), _f(t1), _f(t2), _f(ts), _f(inertia)) + tuple(_f(m) for m in motion)
     shape = jnp.broadcast_shapes(*(x.shape for x in args))
@@ -178,7 +221,28 @@ def monte_carlo(key, bits, tau, ts, motion: WheelMotion, *, inertia=1.0,
                 estimator: str = "direct", gain=None, n_episodes: int = 16,
                 n_steps: int = 4000, n_burn: int = 1000, form: str = "paper") -> MCResult:
     """Quantise and filter through the ``estimator``'s discrete filters (see
-    ``monte_carlo_cascade``; jit with ``estimator`` static as well)."""
+    ``monte_carlo_cascade``; jit with ``estimator`` static as well).
+
+    Args:
+        key: PRNG key.
+        bits: encoder resolution R [bit] (real-valued allowed; arrays broadcast).
+        tau: pseudo-differentiator time constant tau [s].
+        ts: sampling period T_s [s].
+        motion: the wheel motion (``WheelMotion``, in counts).
+        inertia: wheel spin inertia J [kg m^2].
+        estimator: "direct" (J x two pseudo-differentiators) or "momentum" (observer (5c)).
+        gain: K_we of the momentum observer [1/s] (required for "momentum").
+        n_episodes: independent episodes (static).
+        n_steps: samples per episode after burn-in (static).
+        n_burn: burn-in samples (static); at least ~30 max(t1, t2)/T_s.
+        form: "paper" ((25b) as printed) or "unit" (unit ramp gain).
+
+    Returns:
+        The ``MCResult``.
+
+    Raises:
+        ConfigError: an input out of range or an unknown choice (names it).
+    """
     _check_choice("estimator", estimator, ESTIMATORS)
     if estimator == "direct":
         t2 = _f(tau)
@@ -196,7 +260,19 @@ def mc_standard_error(sys: LTISystem, V, n_steps: int, n_episodes: int,
     ``n_steps`` consecutive stationary samples in each of ``n_episodes`` independent
     episodes) for a filter ``sys`` driven by iid noise of variance V; and the
     effective sample size.  ``length`` (static) truncates the impulse response:
-    take it several times the filter's memory, and <= n_steps."""
+    take it several times the filter's memory, and <= n_steps.
+
+    Args:
+        sys: the discrete system (``LTISystem``).
+        V: variance of the white input.
+        n_steps: samples per episode after burn-in (static).
+        n_episodes: independent episodes (static).
+        excess_kurtosis: excess kurtosis of the input noise (uniform: -1.2).
+        length: impulse-response length (static).
+
+    Returns:
+        ``(std, effective_samples)``: the standard deviation of the variance estimate and the effective sample size.
+    """
     V = _f(V)
     h = impulse_response(sys, length)
     C = V * jnp.correlate(h, h, mode="full")                     # lags -(L-1)..(L-1)

@@ -98,17 +98,38 @@ def _f(x):
 # ------------------------------------------------------------------ quantisation
 
 def quantization_step(bits):
-    """q = 2 pi / 2^R [rad] (R may be real-valued)."""
+    """q = 2 pi / 2^R [rad] (R may be real-valued).
+
+    Args:
+        bits: encoder resolution R [bit] (real-valued allowed; arrays broadcast).
+
+    Returns:
+        q [rad].
+    """
     return TWO_PI * jnp.exp2(-_f(bits))
 
 
 def quantization_variance(bits):
-    """V = q^2 / 12 (23)."""
+    """V = q^2 / 12 (23).
+
+    Args:
+        bits: encoder resolution R [bit] (real-valued allowed; arrays broadcast).
+
+    Returns:
+        V [rad^2].
+    """
     return quantization_step(bits) ** 2 / 12.0
 
 
 def bits_from_step(q):
-    """R = log2(2 pi / q)."""
+    """R = log2(2 pi / q).
+
+    Args:
+        q: count width [rad].
+
+    Returns:
+        R [bit].
+    """
     return jnp.log2(TWO_PI / _f(q))
 
 
@@ -125,7 +146,16 @@ def _form_scale(h, form):
 
 def pseudo_differentiator(tau, ts, form: str = "paper") -> LTISystem:
     """(25a, 25b): A = a, b = 1 - a, c = -1/tau, d = 1/tau, a = e^(-T_s/tau).
-    ``form="unit"``: c and d times tau (1 - a)/T_s (unit ramp gain)."""
+    ``form="unit"``: c and d times tau (1 - a)/T_s (unit ramp gain).
+
+    Args:
+        tau: pseudo-differentiator time constant tau [s].
+        ts: sampling period T_s [s].
+        form: "paper" ((25b) as printed) or "unit" (unit ramp gain).
+
+    Returns:
+        The one-stage ``LTISystem``.
+    """
     tau, ts = _f(tau), _f(ts)
     a = jnp.exp(-ts / tau)
     k = _form_scale(ts / tau, form)
@@ -138,7 +168,16 @@ def momentum_observer(gain, ts, form: str = "paper") -> LTISystem:
     to M[k], exact zero-order-hold discretisation of the held J w[k] (see module
     docstring).  It is ``pseudo_differentiator(1/gain, ts)``, written out from the
     observer.  ``form="unit"`` holds the interval-mean rate (p[k] - p[k-1])/T_s
-    instead (``cio_jax.observers``' discretisation): output times (1 - b)/(K T_s)."""
+    instead (``cio_jax.observers``' discretisation): output times (1 - b)/(K T_s).
+
+    Args:
+        gain: K_we of the momentum observer [1/s] (required for "momentum").
+        ts: sampling period T_s [s].
+        form: "paper" ((25b) as printed) or "unit" (unit ramp gain).
+
+    Returns:
+        The observer's ``LTISystem``.
+    """
     gain, ts = _f(gain), _f(ts)
     b = jnp.exp(-gain * ts)
     k = _form_scale(gain * ts, form)
@@ -155,7 +194,22 @@ def estimator_system(tau, ts, inertia=1.0, estimator: str = "direct", gain=None,
     """Encoder angle [rad] -> wheel-torque estimate [N m] (2 states).
 
     ``direct``: J * stage(tau) -> stage(tau).  ``momentum``: stage(tau) -> J ->
-    observer(gain).  ``gain`` (K_we [1/s]) is required for ``momentum``."""
+    observer(gain).  ``gain`` (K_we [1/s]) is required for ``momentum``.
+
+    Args:
+        tau: pseudo-differentiator time constant tau [s].
+        ts: sampling period T_s [s].
+        inertia: wheel spin inertia J [kg m^2].
+        estimator: "direct" (J x two pseudo-differentiators) or "momentum" (observer (5c)).
+        gain: K_we of the momentum observer [1/s] (required for "momentum").
+        form: "paper" ((25b) as printed) or "unit" (unit ramp gain).
+
+    Returns:
+        The two-state ``LTISystem``.
+
+    Raises:
+        ConfigError: an input out of range or an unknown choice (names it).
+    """
     _check_choice("estimator", estimator, ESTIMATORS)
     first = pseudo_differentiator(tau, ts, form)
     if estimator == "direct":
@@ -168,7 +222,19 @@ def estimator_system(tau, ts, inertia=1.0, estimator: str = "direct", gain=None,
 
 
 def stage_time_constants(tau, estimator: str = "direct", gain=None):
-    """(t1, t2) of the estimator's two stages."""
+    """(t1, t2) of the estimator's two stages.
+
+    Args:
+        tau: pseudo-differentiator time constant tau [s].
+        estimator: "direct" (J x two pseudo-differentiators) or "momentum" (observer (5c)).
+        gain: K_we of the momentum observer [1/s] (required for "momentum").
+
+    Returns:
+        ``(t1, t2)`` [s].
+
+    Raises:
+        ConfigError: an input out of range or an unknown choice (names it).
+    """
     _check_choice("estimator", estimator, ESTIMATORS)
     if estimator == "direct":
         return _f(tau), _f(tau)
@@ -180,19 +246,46 @@ def stage_time_constants(tau, estimator: str = "direct", gain=None):
 # ----------------------------------------------------------------- closed forms
 
 def one_stage_variance(bits, tau, ts):
-    """(26): sigma^2 = q^2 e^h / (6 tau^2 (e^h + 1)) [rad^2/s^2] -- exact for (25)."""
+    """(26): sigma^2 = q^2 e^h / (6 tau^2 (e^h + 1)) [rad^2/s^2] -- exact for (25).
+
+    Args:
+        bits: encoder resolution R [bit] (real-valued allowed; arrays broadcast).
+        tau: pseudo-differentiator time constant tau [s].
+        ts: sampling period T_s [s].
+
+    Returns:
+        sigma^2 [rad^2/s^2].
+    """
     q, tau, h = quantization_step(bits), _f(tau), _f(ts) / _f(tau)
     return q**2 * jnp.exp(h) / (6.0 * tau**2 * (jnp.exp(h) + 1.0))
 
 
 def two_stage_variance_paper(bits, tau, ts):
-    """(27) as printed: q^2 e^(2h) / (3 tau^4 (e^h + 1)^2) -- (26) applied twice."""
+    """(27) as printed: q^2 e^(2h) / (3 tau^4 (e^h + 1)^2) -- (26) applied twice.
+
+    Args:
+        bits: encoder resolution R [bit] (real-valued allowed; arrays broadcast).
+        tau: pseudo-differentiator time constant tau [s].
+        ts: sampling period T_s [s].
+
+    Returns:
+        sigma^2 [rad^2/s^4].
+    """
     q, tau, h = quantization_step(bits), _f(tau), _f(ts) / _f(tau)
     return q**2 * jnp.exp(2 * h) / (3.0 * tau**4 * (jnp.exp(h) + 1.0) ** 2)
 
 
 def two_stage_variance_exact(bits, tau, ts):
-    """Exact variance of the (25)-(25) cascade: q^2 (a + 3) / (6 tau^4 (1 + a)^3)."""
+    """Exact variance of the (25)-(25) cascade: q^2 (a + 3) / (6 tau^4 (1 + a)^3).
+
+    Args:
+        bits: encoder resolution R [bit] (real-valued allowed; arrays broadcast).
+        tau: pseudo-differentiator time constant tau [s].
+        ts: sampling period T_s [s].
+
+    Returns:
+        sigma^2 [rad^2/s^4].
+    """
     q, tau = quantization_step(bits), _f(tau)
     a = jnp.exp(-_f(ts) / tau)
     return q**2 * (a + 3.0) / (6.0 * tau**4 * (1.0 + a) ** 3)
@@ -200,13 +293,30 @@ def two_stage_variance_exact(bits, tau, ts):
 
 def cascade_ratio(t1, t2, ts):
     """exact / white-input variance of a 2-stage cascade:
-    (3 - a - b - a b) / (2 (1 - a b)); (a + 3) / (2 (1 + a)) for t1 = t2."""
+    (3 - a - b - a b) / (2 (1 - a b)); (a + 3) / (2 (1 + a)) for t1 = t2.
+
+    Args:
+        t1: time constant of the first stage [s].
+        t2: time constant of the second stage [s] (1/K_we for the momentum observer).
+        ts: sampling period T_s [s].
+
+    Returns:
+        The ratio (1 for white stages).
+    """
     a, b = jnp.exp(-_f(ts) / _f(t1)), jnp.exp(-_f(ts) / _f(t2))
     return (3.0 - a - b - a * b) / (2.0 * (1.0 - a * b))
 
 
 def derivative_gain(tau, ts):
-    """Ramp (low-frequency) gain of (25): h / (1 - e^(-h)); 1 in continuous time."""
+    """Ramp (low-frequency) gain of (25): h / (1 - e^(-h)); 1 in continuous time.
+
+    Args:
+        tau: pseudo-differentiator time constant tau [s].
+        ts: sampling period T_s [s].
+
+    Returns:
+        The gain (1 in continuous time).
+    """
     h = _f(ts) / _f(tau)
     return h / (-jnp.expm1(-h))
 
@@ -224,7 +334,20 @@ def _paper10_gain(tau, ts):
 def torque_noise_gain(tau, ts, inertia=1.0, estimator: str = "direct", gain=None,
                       formula: str = "exact", form: str = "paper"):
     """G such that var(torque estimate) = G * q^2/12 [N^2 m^2 / rad^2].
-    ``paper10`` is the printed formula and ignores ``estimator`` and ``form``."""
+    ``paper10`` is the printed formula and ignores ``estimator`` and ``form``.
+
+    Args:
+        tau: pseudo-differentiator time constant tau [s].
+        ts: sampling period T_s [s].
+        inertia: wheel spin inertia J [kg m^2].
+        estimator: "direct" (J x two pseudo-differentiators) or "momentum" (observer (5c)).
+        gain: K_we of the momentum observer [1/s] (required for "momentum").
+        formula: "exact" (Lyapunov), "paper27" or "paper10" (as printed).
+        form: "paper" ((25b) as printed) or "unit" (unit ramp gain).
+
+    Returns:
+        G [N^2 m^2 / rad^2].
+    """
     _check_choice("formula", formula, FORMULAS)
     J2 = _f(inertia) ** 2
     if formula == "exact":
@@ -239,13 +362,37 @@ def torque_noise_gain(tau, ts, inertia=1.0, estimator: str = "direct", gain=None
 
 def torque_noise_std(bits, tau, ts, inertia, estimator: str = "direct", gain=None,
                      formula: str = "exact", form: str = "paper"):
-    """sigma of the wheel-torque estimate [N m] from quantisation alone."""
+    """sigma of the wheel-torque estimate [N m] from quantisation alone.
+
+    Args:
+        bits: encoder resolution R [bit] (real-valued allowed; arrays broadcast).
+        tau: pseudo-differentiator time constant tau [s].
+        ts: sampling period T_s [s].
+        inertia: wheel spin inertia J [kg m^2].
+        estimator: "direct" (J x two pseudo-differentiators) or "momentum" (observer (5c)).
+        gain: K_we of the momentum observer [1/s] (required for "momentum").
+        formula: "exact" (Lyapunov), "paper27" or "paper10" (as printed).
+        form: "paper" ((25b) as printed) or "unit" (unit ramp gain).
+
+    Returns:
+        sigma [N m].
+    """
     G = torque_noise_gain(tau, ts, inertia, estimator, gain, formula, form)
     return jnp.sqrt(G * quantization_variance(bits))
 
 
 def velocity_noise_std(bits, tau, ts, form: str = "paper"):
-    """sigma of the wheel-rate estimate (one stage) [rad/s], via Lyapunov."""
+    """sigma of the wheel-rate estimate (one stage) [rad/s], via Lyapunov.
+
+    Args:
+        bits: encoder resolution R [bit] (real-valued allowed; arrays broadcast).
+        tau: pseudo-differentiator time constant tau [s].
+        ts: sampling period T_s [s].
+        form: "paper" ((25b) as printed) or "unit" (unit ramp gain).
+
+    Returns:
+        sigma [rad/s].
+    """
     return jnp.sqrt(output_variance(pseudo_differentiator(tau, ts, form), quantization_variance(bits)))
 
 
@@ -259,7 +406,22 @@ def required_bits(signal, tau, ts, inertia, estimator: str = "direct", gain=None
 
     ``formula="paper10"`` evaluates the printed (10) (which hard-codes n_sigma = 3 and
     the paper's form).  ``form="unit"``: the unit-ramp-gain discretisation (see the
-    module docstring).  Differentiable."""
+    module docstring).  Differentiable.
+
+    Args:
+        signal: detection signal S [N m].
+        tau: pseudo-differentiator time constant tau [s].
+        ts: sampling period T_s [s].
+        inertia: wheel spin inertia J [kg m^2].
+        estimator: "direct" (J x two pseudo-differentiators) or "momentum" (observer (5c)).
+        gain: K_we of the momentum observer [1/s] (required for "momentum").
+        formula: "exact" (Lyapunov), "paper27" or "paper10" (as printed).
+        n_sigma: multiple of sigma kept below S.
+        form: "paper" ((25b) as printed) or "unit" (unit ramp gain).
+
+    Returns:
+        R [bit] (real-valued; differentiable).
+    """
     for name, v in (("signal", signal), ("tau", tau), ("ts", ts), ("inertia", inertia),
                     ("n_sigma", n_sigma)):
         _check_positive(name, v)
@@ -279,13 +441,35 @@ def required_bits(signal, tau, ts, inertia, estimator: str = "direct", gain=None
 
 def integer_bits(real_bits):
     """The integer encoder resolution to buy: ceil(R) (the least integer meeting the
-    rule), computed with a 1e-9 guard against round-off at exact integers."""
+    rule), computed with a 1e-9 guard against round-off at exact integers.
+
+    Args:
+        real_bits: the real-valued R.
+
+    Returns:
+        ceil(R) as an int array.
+    """
     return np.ceil(np.asarray(real_bits, dtype=float) - 1e-9).astype(int)
 
 
 def max_step_for_signal(signal, tau, ts, inertia, estimator: str = "direct", gain=None,
                         formula: str = "exact", n_sigma=3.0, form: str = "paper"):
-    """The largest count width q [rad] meeting the rule: 2 pi / 2^R."""
+    """The largest count width q [rad] meeting the rule: 2 pi / 2^R.
+
+    Args:
+        signal: detection signal S [N m].
+        tau: pseudo-differentiator time constant tau [s].
+        ts: sampling period T_s [s].
+        inertia: wheel spin inertia J [kg m^2].
+        estimator: "direct" (J x two pseudo-differentiators) or "momentum" (observer (5c)).
+        gain: K_we of the momentum observer [1/s] (required for "momentum").
+        formula: "exact" (Lyapunov), "paper27" or "paper10" (as printed).
+        n_sigma: multiple of sigma kept below S.
+        form: "paper" ((25b) as printed) or "unit" (unit ramp gain).
+
+    Returns:
+        q [rad].
+    """
     return TWO_PI * jnp.exp2(-required_bits(signal, tau, ts, inertia, estimator, gain,
                                             formula, n_sigma, form))
 

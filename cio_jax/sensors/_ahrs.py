@@ -34,9 +34,22 @@ def _wrap(a):
 
 
 def mahony_step(q, b, a, w, yref, dt, kp, ki, k_heading):
-    """One Mahony update (the body of ``mahony_ahrs``'s scan, for online use): state
-    (q (4,), gyro-bias estimate b (3,)), IMU readings a, w (3,), heading reference
-    yref [rad] -> (q, b)."""
+    """One Mahony update (the body of ``mahony_ahrs``'s scan, for online use).
+
+    Args:
+        q: attitude estimate (4,), world-from-body (w, x, y, z).
+        b: gyro-bias estimate (3,) [rad/s].
+        a: accelerometer reading (3,) [m/s^2].
+        w: gyro reading (3,) [rad/s].
+        yref: heading reference [rad].
+        dt: sample interval [s].
+        kp: tilt correction gain [1/s].
+        ki: gyro-bias integral gain [1/s^2].
+        k_heading: heading correction gain [1/s].
+
+    Returns:
+        The updated ``(q, b)``.
+    """
     R = quat_to_rot(q)
     v = R[2]                                          # Rᵀ e_z: third row of R
     na = jnp.sqrt(jnp.sum(a * a))
@@ -50,8 +63,21 @@ def mahony_step(q, b, a, w, yref, dt, kp, ki, k_heading):
 
 
 def mahony_ahrs(accel, gyro, dt, q0, yaw_ref, kp, ki, k_heading):
-    """Attitude (E, T, 4) (w, x, y, z) from IMU readings (E, T, 3), initial attitude
-    q0 (E, 4), heading reference yaw_ref (E, T) [rad]; gains [1/s] (arrays, traced)."""
+    """A Mahony AHRS over whole episodes (scan over time, vmapped over episodes).
+
+    Args:
+        accel: accelerometer readings (E, T, 3) [m/s^2].
+        gyro: gyro readings (E, T, 3) [rad/s].
+        dt: sample interval [s].
+        q0: initial attitude (E, 4) (w, x, y, z).
+        yaw_ref: heading reference (E, T) [rad].
+        kp: tilt correction gain [1/s] (an array: traced).
+        ki: gyro-bias integral gain [1/s^2].
+        k_heading: heading correction gain [1/s].
+
+    Returns:
+        Attitude (E, T, 4) (w, x, y, z); sample 0 is ``q0``.
+    """
 
     def episode(a_e, w_e, q_start, yref_e):
         def step(carry, x):

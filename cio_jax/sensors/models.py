@@ -46,6 +46,9 @@ from cio_jax.sensors._ahrs import mahony_ahrs
 
 
 class SensorParams(NamedTuple):
+    """The sensors' noise, bias, range and AHRS parameters as JAX arrays (a pytree:
+    traced, so sweeps over them do not recompile); units with each field.
+    """
     accel_density: jnp.ndarray     # [m/s^2/sqrt(Hz)]
     accel_bias_rw: jnp.ndarray     # [m/s^3/sqrt(Hz)]
     accel_bias0: jnp.ndarray       # [m/s^2]
@@ -123,8 +126,19 @@ _SPEC_KEYS = {"encoder_bits": int, "encoder_decimation": int, "ahrs": bool, "rot
 
 
 def sensors_from_dict(d: dict, source: str = "<dict>") -> tuple[SensorSpec, SensorParams]:
-    """The ``[sensors]`` table of a scenario file: any SensorSpec or SensorParams field
-    (SI units, see the class docs); unknown keys are errors naming the key."""
+    """The ``[sensors]`` table of a scenario file.
+
+    Args:
+        d: the table: any ``SensorSpec`` or ``SensorParams`` field (SI units, see the
+            class docs).
+        source: the file, named in errors.
+
+    Returns:
+        ``(SensorSpec, SensorParams)``: the defaults with the table's values.
+
+    Raises:
+        ConfigError: an unknown key or an invalid value (names ``sensors.KEY``).
+    """
     base = SensorParams.default()
     spec_kw, par_kw = {}, {}
     for k, v in d.items():
@@ -144,9 +158,20 @@ def sensors_from_dict(d: dict, source: str = "<dict>") -> tuple[SensorSpec, Sens
 
 
 def gauss_markov_error(key, shape, dt, sp: SensorParams):
-    """(E, T, 3) body-frame rotation-vector error of the "datasheet" AHRS: per axis
-    e[k] = a e[k-1] + sqrt(1 - a^2) sigma w[k], a = exp(-T_s/tau), stationary from the
-    first sample (e[0] ~ N(0, sigma^2))."""
+    """The body-frame rotation-vector error of the "datasheet" AHRS.
+
+    Per axis e[k] = a e[k-1] + sqrt(1 - a^2) sigma w[k], a = exp(-T_s/tau),
+    stationary from the first sample (e[0] ~ N(0, sigma^2)).
+
+    Args:
+        key: PRNG key.
+        shape: (E, T).
+        dt: sample interval [s].
+        sp: the sensor parameters (tilt and yaw sigma, tau).
+
+    Returns:
+        (E, T, 3) [rad].
+    """
     sig = jnp.stack([sp.ahrs_tilt_sigma, sp.ahrs_tilt_sigma, sp.ahrs_yaw_sigma])
     w = jax.random.normal(key, tuple(shape) + (3,), sig.dtype) * sig[(None,) * len(shape)]
     a = jnp.exp(-dt / sp.ahrs_tau)
@@ -163,11 +188,19 @@ def gauss_markov_error(key, shape, dt, sp: SensorParams):
 def interval_mean_imu(dt, quat, velocity_world, accel_point, gyro_point):
     """True IMU signals averaged over each sample interval, from recorded truth.
 
-    ``quat`` (E, T, 4) world-from-body, ``velocity_world`` (E, T, 3) of the IMU point
-    (here the CoM), ``accel_point`` / ``gyro_point`` (E, T, 3) the instantaneous
-    values (used at the first sample, which has no interval).  Returns (specific
-    force, angular rate), both (E, T, 3) body frame.  Rotating the world-frame mean
-    acceleration at the mid attitude is exact to O((|ω| T_s)^2) of the varying part.
+    Rotating the world-frame mean acceleration at the mid attitude is exact to
+    O((|w| T_s)^2) of the varying part.
+
+    Args:
+        dt: sample interval [s].
+        quat: attitude (E, T, 4), world-from-body.
+        velocity_world: velocity of the IMU point (here the CoM) (E, T, 3) [m/s].
+        accel_point: instantaneous specific force (E, T, 3) (used at the first
+            sample, which has no interval).
+        gyro_point: instantaneous angular rate (E, T, 3).
+
+    Returns:
+        ``(specific_force, angular_rate)``, both (E, T, 3), body frame.
     """
     q0, q1 = quat[:, :-1], quat[:, 1:]
     rv = quat_to_axis_angle(quat_mul(quat_conj(q0), q1))             # body delta angle
@@ -194,6 +227,10 @@ def _imu_axis(key, x, dt, density, rw, bias0, rng_limit):
 
 
 class SensorOutputs(NamedTuple):
+    """Sensor readings: ``accel``, ``gyro`` (E, T, 3), ``encoder_counts`` (E, T, 2)
+    int, ``rotor_speed``/``rotor_pwm`` (E, T, n) or None, ``attitude`` (E, T, 4) or None,
+    and ``saturated`` (E, T): whether any IMU axis was clipped.
+    """
     accel: jnp.ndarray           # (E, T, 3)
     gyro: jnp.ndarray            # (E, T, 3)
     encoder_counts: jnp.ndarray  # (E, T, 2) int
@@ -204,8 +241,16 @@ class SensorOutputs(NamedTuple):
 
 
 def speed_to_pwm(vehicle, n):
-    """Invert T = a pwm^2 + b pwm + c for T = C_T n^2 (the larger root), clipped to the
-    PWM range.  ``vehicle`` is a VehicleParams; n in rev/s."""
+    """The PWM that gives rotor speed n: T = a pwm^2 + b pwm + c solved for T = C_T n^2
+    (the larger root).
+
+    Args:
+        vehicle: the ``VehicleParams`` (PWM map, C_T).
+        n: rotor speeds [rev/s].
+
+    Returns:
+        PWM [us] (not clipped; ``apply_sensors`` clips to the PWM range).
+    """
     a, b, c = vehicle.pwm_coeffs[0], vehicle.pwm_coeffs[1], vehicle.pwm_coeffs[2]
     T = vehicle.c_t * n**2
     disc = jnp.maximum(b * b - 4 * a * (c - T), 0.0)
@@ -215,12 +260,32 @@ def speed_to_pwm(vehicle, n):
 def apply_sensors(key, spec: SensorSpec, sp: SensorParams, dt, accel, gyro, wheel_angle, rotor_speed,
                   quat=None, vehicle=None, pwm_range=(1000.0, 2000.0), velocity_world=None,
                   counts_per_rev=None) -> SensorOutputs:
-    """Turn true signals (E, T, ...) into sensor readings.  ``accel``, ``gyro`` are the
-    instantaneous values at the samples; ``quat`` (true attitude) and
-    ``velocity_world`` (E, T, 3) are needed with ``spec.sampling == "integrate"``
-    (see ``interval_mean_imu``) and ``quat`` with ``spec.ahrs``; ``vehicle``
-    (VehicleParams) for PWM readings; ``counts_per_rev`` (an array, traced) replaces
-    ``spec.counts_per_rev`` (sweeps over encoder resolution without recompiling)."""
+    """Turn true signals (E, T, ...) into sensor readings.
+
+    Args:
+        key: PRNG key.
+        spec: the static sensor choices (``SensorSpec``).
+        sp: the traced sensor parameters (``SensorParams``).
+        dt: sample interval [s].
+        accel: instantaneous specific force at the samples (E, T, 3).
+        gyro: instantaneous angular rate (E, T, 3).
+        wheel_angle: wheel angles (E, T, 2) [rad].
+        rotor_speed: rotor speeds (E, T, n) [rev/s].
+        quat: true attitude (E, T, 4): needed with ``spec.sampling == "integrate"``
+            and with ``spec.ahrs``.
+        vehicle: ``VehicleParams``, for PWM readings.
+        pwm_range: (min, max) PWM [us].
+        velocity_world: (E, T, 3), needed with ``spec.sampling == "integrate"``
+            (``interval_mean_imu``).
+        counts_per_rev: an array (traced) replacing ``spec.counts_per_rev`` (sweeps
+            over encoder resolution without recompiling).
+
+    Returns:
+        The ``SensorOutputs``.
+
+    Raises:
+        ConfigError: a reading that needs an input not given (names ``sensors.KEY``).
+    """
     ka, kg, ke, kn, kq = jax.random.split(key, 5)
     if spec.sampling == "integrate":
         if quat is None or velocity_world is None:
