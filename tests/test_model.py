@@ -6,7 +6,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from cio_jax import model
+from cio_jax import geometry, model
 from cio_jax.errors import ConfigError
 from cio_jax.model import mjcf
 
@@ -99,7 +99,7 @@ def _random_state(cfg, seed):
 
 def _mujoco_accelerations(cfg, m, q, v, g, w, n, fw, pw):
     d = mujoco.MjData(m)
-    R = np.asarray(model.quat_to_rot(jnp.asarray(q)))
+    R = np.asarray(geometry.quat_to_rot(jnp.asarray(q)))
     d.qpos[:3] = [0.1, 0.2, 1.5]
     d.qpos[3:7] = q
     d.qvel[:3] = R @ v

@@ -63,12 +63,22 @@ class LogWriter:
                 w.append(chunk)
 
     The first chunk fixes the fields present, T, n_rotors, counts_per_rev and the
-    metadata; later chunks must agree (``SchemaError`` otherwise).  Metadata given
-    here (``vehicle_toml``, ``generator_json``, ``source``) replace the chunks' own
-    values (so a simulator can append bare chunks).  Every chunk is validated.
-    ``compression``: None (default, fastest), "lzf" or "gzip".
-    The file appears at ``path`` only when the ``with`` block ends without an
-    exception (or on ``close()``); otherwise nothing is left behind.
+    metadata; later chunks must agree (``SchemaError`` otherwise).  Every chunk is
+    validated.  The file appears at ``path`` only when the ``with`` block ends without
+    an exception (or on ``close()``); otherwise nothing is left behind.
+
+    Args:
+        path: the destination HDF5 file.
+        vehicle_toml: replaces the chunks' own ``vehicle_toml`` (so a simulator can
+            append bare chunks); likewise ``generator_json`` and ``source``.
+        generator_json: see ``vehicle_toml``.
+        source: see ``vehicle_toml``.
+        compression: None (default, fastest), "lzf" or "gzip".
+
+    Raises:
+        SchemaError: an unknown compression.
+        WriteError: ``path`` is a directory, or the temporary cannot be created.
+        FileNotFoundError: the destination's directory does not exist.
     """
 
     def __init__(self, path: str | os.PathLike, *, vehicle_toml: str | None = None,
@@ -107,6 +117,16 @@ class LogWriter:
         return self._n
 
     def append(self, chunk: FlightLog) -> None:
+        """Validate a chunk of episodes and append it.
+
+        Args:
+            chunk: a ``FlightLog`` with the first chunk's fields, T and metadata.
+
+        Raises:
+            SchemaError: the chunk breaks the schema or differs from the first chunk.
+            WriteError: an OS error, or a chunk that cannot fit (file-size limit, free
+                disk space); the temporary is removed.
+        """
         if self._done:
             raise SchemaError(f"{self.path}: LogWriter is closed")
         if self._meta:
@@ -155,7 +175,12 @@ class LogWriter:
             h["/reference"].attrs["label"] = log.reference.label
 
     def close(self) -> None:
-        """Finish the file and move it into place."""
+        """Finish the file and move it into place.
+
+        Raises:
+            SchemaError: no episodes were appended (nothing is written).
+            WriteError: an OS error (nothing is written).
+        """
         if self._done:
             return
         self._done = True

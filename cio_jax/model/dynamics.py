@@ -23,7 +23,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from cio_jax.geometry import quat_to_rot  # noqa: F401  (re-exported: model.quat_to_rot)
+from cio_jax.geometry import quat_to_rot
 from cio_jax.model.params import VehicleParams, angular_momentum, system_inertia
 from cio_jax.model.rotors import GRAVITY
 
