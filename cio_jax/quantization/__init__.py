@@ -38,6 +38,14 @@ from cio_jax.quantization._montecarlo import (
     white_motion,
 )
 from cio_jax.quantization._report import MAX_BITS, EncoderReport, encoder_report, plot_encoder_noise
+from cio_jax.quantization._rule import (
+    integer_bits,
+    max_step_for_signal,
+    required_bits,
+    torque_noise_gain,
+    torque_noise_std,
+    velocity_noise_std,
+)
 from cio_jax.quantization._theory import (
     ESTIMATORS,
     FORMS,
@@ -46,20 +54,14 @@ from cio_jax.quantization._theory import (
     cascade_ratio,
     derivative_gain,
     estimator_system,
-    integer_bits,
-    max_step_for_signal,
     momentum_observer,
     one_stage_variance,
     pseudo_differentiator,
     quantization_step,
     quantization_variance,
-    required_bits,
     stage_time_constants,
-    torque_noise_gain,
-    torque_noise_std,
     two_stage_variance_exact,
     two_stage_variance_paper,
-    velocity_noise_std,
 )
 
 __all__ = [

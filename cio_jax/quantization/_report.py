@@ -20,17 +20,14 @@ from cio_jax.errors import ConfigError
 from cio_jax.files import save_figure
 from cio_jax.quantization._design import noise_sensitivity
 from cio_jax.quantization._montecarlo import counts_per_sample, monte_carlo, smooth_motion, white_motion
+from cio_jax.quantization._rule import integer_bits, required_bits, torque_noise_gain, torque_noise_std
 from cio_jax.quantization._theory import (
     FORMULAS,
     cascade_ratio,
     derivative_gain,
-    integer_bits,
     quantization_step,
     quantization_variance,
-    required_bits,
     stage_time_constants,
-    torque_noise_gain,
-    torque_noise_std,
 )
 
 # The largest resolution the report offers to buy [bit].
