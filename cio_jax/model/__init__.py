@@ -2,7 +2,7 @@
 
 from cio_jax.model._validate import PhysicsWarning, read_text, thrust_to_weight
 from cio_jax.model.config import BUILTIN, PwmMap, VehicleConfig, default, load, loads
-from cio_jax.model.derived import derived
+from cio_jax.model._derived import derived
 from cio_jax.model.dynamics import (
     Accelerations,
     WheelContactWrench,
