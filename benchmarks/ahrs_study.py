@@ -1,4 +1,4 @@
-"""Issue 10 attitude-reference study: replace a paper-schedule log's /imu/attitude by
+"""Attitude-reference study: replace a paper-schedule log's /imu/attitude by
 variants and run the CIO filter (docs/ekf.md, "What limits the flying figure").
 
 Usage: python benchmarks/ahrs_study.py LOGS VARIANTS [CONFIGS] [DIR]

@@ -1,4 +1,4 @@
-"""Issue 15: ordinary multirotor logs - wheel-less vehicles, detection from what the log
+"""Ordinary multirotor logs - wheel-less vehicles, detection from what the log
 holds, flight mode, scaled thresholds, honest ULog import (real files and synthetic)."""
 
 from __future__ import annotations
@@ -14,7 +14,8 @@ from cio_jax import model
 from cio_jax.cli import main
 from cio_jax.detection.multirotor_synthetic import multirotor_flight
 from cio_jax.errors import ConfigError, SchemaError
-from cio_jax.io import builtin_mapping, import_ulog, read_log, validate, write_log
+from cio_jax.io import (builtin_mapping, import_log, import_mapping, import_summary, import_ulog, read_log, validate,
+                        write_log)
 
 # --------------------------------------------------------------------------- 1 vehicles
 
@@ -102,8 +103,7 @@ def test_shipped_configs(capsys):
     # Crazyflie: the stand's C_T hovers 27 g at ~17 000 rpm (the stand reached 23 700 rpm at full command)
     assert 15_000 < float(model.hover_speed(cf.params())) * 60 < 19_000
     # the PWM map reproduces the stand's thrust at the hover command ~ T = m g / 4
-    assert main(["vehicle", "--config", "crazyflie21", "--json"]) == 0
-    d = json.loads(capsys.readouterr().out)
+    d = model.derived(cf)
     assert d["n_rotors"] == 4 and d["wheels"] is False and len(d["mixer"][0]) == 4
     assert main(["vehicle", "--config", "px4_450"]) == 0
     out = capsys.readouterr().out
@@ -244,8 +244,8 @@ def test_real_px4_logs_import_and_detect(tmp_path, capsys):
     for name in ("sample.ulg", "sample_log_small.ulg"):
         src = real(f"px4-ulog-samples/{name}")
         out = tmp_path / (name + ".h5")
-        assert main(["import", "ulog", str(src), "--out", str(out), "--json"]) == 0
-        imp = json.loads(capsys.readouterr().out)
+        log = import_log("ulog", src, import_mapping("ulog"))
+        imp = import_summary(log, write_log(out, log))
         assert imp["vehicle"] == "px4_450" and imp["rate_hz"] == pytest.approx(250 if name == "sample.ulg" else 205,
                                                                                rel=0.01)
         rep = _detect_json(out, capsys)

@@ -19,7 +19,7 @@ from cio_jax.observers import synthetic as syn
 from cio_jax.sensors import SensorParams, SensorSpec, apply_sensors, sensors_from_dict
 
 DT = 0.01
-IMPULSE_TOL_REL = 0.01   # measured 1.4e-4 at 110 samples (issue: "within a few per cent")
+IMPULSE_TOL_REL = 0.01   # measured 1.4e-4 at 110 samples (the bound: "within a few per cent")
 PHASES = (0.0, 0.2, 0.4, 0.6, 0.8)
 VP = default().params()
 F_PUSH = 60.0            # [N] total, both wheels, against -x
