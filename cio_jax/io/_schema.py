@@ -99,7 +99,14 @@ class Reference:
         return f"{name} ({self.label})" if self.label else name
 
     def data(self, attr: str):
-        """A reference field as float data, NaN where its mask is False (None if absent)."""
+        """A reference field as float data, NaN where its mask is False.
+
+        Args:
+            attr: "position", "velocity", "velocity_body" or "quat".
+
+        Returns:
+            The float64 array, or None if the reference has no such field.
+        """
         x = getattr(self, attr)
         if x is None:
             return None
@@ -162,7 +169,17 @@ class FlightLog:
 
     # -- episode selection -----------------------------------------------------
     def episodes(self, idx) -> "FlightLog":
-        """Episodes ``idx`` (int, slice, or sequence of ints); the E axis is kept."""
+        """Some episodes of the log (the E axis is kept).
+
+        Args:
+            idx: an int, a slice, or a sequence of ints (or a boolean mask).
+
+        Returns:
+            The selected ``FlightLog`` (truth and reference selected alike).
+
+        Raises:
+            SchemaError: another kind of index.
+        """
         idx = _episode_index(idx)
         kw = {f.attr: _take(getattr(self, f.attr), idx) for f in FIELDS}
         return dataclasses.replace(
@@ -172,11 +189,22 @@ class FlightLog:
     __getitem__ = episodes
 
     def windows(self, n_steps: int) -> "FlightLog":
-        """Every episode cut into consecutive windows of ``n_steps`` samples, each an
-        episode of its own: (E, T, ...) -> (E * (T // n_steps), n_steps, ...), episode
-        by episode, the last ``T % n_steps`` samples of each dropped.  For tuning and
-        evaluating on one long flight (`cio tune --window`): a validation split needs
-        more than one episode.  Times stay those of the source."""
+        """Every episode cut into consecutive windows of ``n_steps`` samples.
+
+        (E, T, ...) -> (E * (T // n_steps), n_steps, ...), episode by episode, the last
+        ``T % n_steps`` samples of each dropped.  For tuning and evaluating on one long
+        flight: a validation split needs more than one episode.  Times stay those of
+        the source.
+
+        Args:
+            n_steps: samples per window (an int >= 2).
+
+        Returns:
+            The windowed ``FlightLog``.
+
+        Raises:
+            SchemaError: ``n_steps`` is not an int >= 2, or longer than the log.
+        """
         if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 2:
             raise SchemaError(f"windows: n_steps: expected an integer >= 2, got {n_steps!r}")
         T = self.n_steps
@@ -191,14 +219,32 @@ class FlightLog:
         return dataclasses.replace(self, **kw, truth=truth, reference=ref)
 
     def replace(self, **changes) -> "FlightLog":
+        """A copy with fields changed (not validated: call ``validate``).
+
+        Args:
+            **changes: field name -> new value.
+
+        Returns:
+            The new ``FlightLog``.
+        """
         return dataclasses.replace(self, **changes)
 
     def valid_data(self, attr: str):
-        """A masked stream (``attitude``, ``rotor_speed``, ``rotor_pwm``) as float data
-        with NaN wherever its ``/valid`` mask is False (the estimators skip non-finite
-        samples), or None when the log has no such stream.  Consumers call this rather
-        than reading the raw field, so a sample outside a late or early-ending topic's
-        span never reaches a filter, whatever value the importer left there."""
+        """A masked stream as float data with NaN wherever its ``/valid`` mask is False.
+
+        Consumers call this rather than reading the raw field, so a sample outside a
+        late or early-ending topic's span never reaches a filter (the estimators skip
+        non-finite samples), whatever value the importer left there.
+
+        Args:
+            attr: "attitude", "rotor_speed" or "rotor_pwm".
+
+        Returns:
+            The float64 array, or None when the log has no such stream.
+
+        Raises:
+            SchemaError: another attribute.
+        """
         if attr not in MASKED:
             raise SchemaError(f"valid_data: expected one of {', '.join(MASKED)}, got {attr!r}")
         x = getattr(self, attr)
@@ -212,11 +258,23 @@ class FlightLog:
         return np.where(m.reshape(m.shape + (1,) * (x.ndim - 2)), x, np.nan)
 
     def vehicle(self):
-        """The vehicle config stored with the log (``SchemaError`` if none)."""
+        """The vehicle config stored with the log.
+
+        Returns:
+            The ``VehicleConfig`` parsed from ``vehicle_toml``.
+
+        Raises:
+            SchemaError: the log has no vehicle config.
+        """
         require(self, "vehicle")
         return loads(self.vehicle_toml, source="log vehicle_toml")
 
     def generator(self) -> Any:
+        """What produced the log.
+
+        Returns:
+            ``generator_json`` parsed.
+        """
         return json.loads(self.generator_json)
 
 
