@@ -13,6 +13,14 @@ from cio_jax.errors import CioError
 # field -> flag, or {command: flag} where the same field has another flag per command.
 FLAGS: dict[str, str | dict[str, str]] = {
     # --- cli, pipeline (detect, evaluate, demo, encoder, vehicle)
+    "terms": {"detect": "--terms"},
+    "threshold": {"detect": "--threshold"},
+    "threshold_off": {"detect": "--threshold-off"},
+    "min_duration": {"detect": "--min-duration"},
+    "wheel_weight": {"detect": "--wheel-weight"},
+    "wheel_form": {"detect": "--wheel-form"},
+    "highpass": {"detect": "--highpass"},
+    "tau": {"detect": "--tau"},
 
     # --- tuning (tune)
 

@@ -1,20 +1,18 @@
 """``cio detect LOG.h5 [--json] [--plot DIR]``: observers (5a-5c, 7a-7c) and the
 collision detector (8) on any log in the schema (logged or simulated); metrics
 against the truth when the log has ``/truth/in_collision``.  The work is
-``cio_jax.pipeline.detect.detect_log``; this module parses and renders."""
+``cio_jax.pipeline.detect_log``; this module parses and renders."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
+import jax
 
-from cio_jax.cli._common import check_rotors, check_time, enable_x64, load_vehicle, print_json, read_log_selected
-from cio_jax.cli._options import (add_episodes, add_precision, apply_precision, add_plot, add_quiet, add_vehicle, check_less, input_file, nonneg_float,
-                                  positive_float, progress)
-from cio_jax.errors import CLIError
-
-MAX_EVENTS_LISTED = 200   # as cio_jax.pipeline.detect (not imported here: keeps `cio --help` free of JAX)
+from cio_jax import detection, metrics, pipeline
+from cio_jax.cli._common import check_rotors, check_time, load_vehicle, print_json, read_log_selected
+from cio_jax.cli._options import (add_episodes, add_precision, apply_precision, add_plot, add_quiet, add_vehicle, check_less,
+                                  check_time_constant, input_file, nonneg_float, positive_float, progress)
 
 
 def register(sub) -> None:
@@ -54,90 +52,53 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def _vehicle(args, log):
-    return load_vehicle(args.vehicle, log, args, "cio detect")
-
-
-_FLAGS = {"threshold_off": "--threshold-off", "terms": "--terms", "wheel_form": "--wheel-form"}
-
-
 def run(args) -> int:
-    from cio_jax.detection._terms import parse_terms
-    from cio_jax.errors import CioError
-
-    apply_precision(args)
-    try:
-        parse_terms(args.terms, "--terms")
-    except CioError as e:
-        raise CLIError(str(e)) from None
+    dtype = apply_precision(args)
+    opts = pipeline.DetectOptions(terms=args.terms, threshold=args.threshold, threshold_off=args.threshold_off,
+                                  min_duration=args.min_duration, wheel_weight=args.wheel_weight,
+                                  wheel_form=args.wheel_form, highpass=args.highpass, tau=args.tau, dtype=dtype,
+                                  baselines=args.baselines)
     if args.threshold is not None:
         check_less("--threshold-off", args.threshold_off, "--threshold", args.threshold)
     path = Path(args.log)
     with progress(3, "detect", args, unit="stage") as bar:
-        return _run(args, path, bar)
+        log = read_log_selected(path, args.episodes)
+        cfg, vehicle_src = load_vehicle(args.vehicle, log, args, "cio detect")
+        check_rotors(cfg, log)
+        check_time(log, "cio detect")
+        bar.update(1)
+        dt = detection.log_sample_time(log)
+        check_time_constant("--tau", args.tau, dt, "the log's sample time")
+        check_time_constant("--highpass", args.highpass, dt, "the log's sample time")
+        res = pipeline.detect_log(log, cfg, opts, vehicle_src=vehicle_src,
+                                  runner=jax.jit(pipeline.run_estimators, static_argnames="config"))
+        bar.update(2)
+        report = {"file": str(path), **res.to_dict()}
+        if args.plot:
+            report["plots"] = [str(f) for f in metrics.plot_detection(res, Path(args.plot), truth=log.truth)]
+        if args.json:
+            print_json(report)
+        else:
+            render(res, report, path, args.terms, pipeline.MAX_EVENTS_LISTED)
+    return 0
 
 
-def _run(args, path, bar) -> int:
-    import jax
-    import jax.numpy as jnp
-
-    from cio_jax import detection, pipeline
-    from cio_jax.cli._options import check_time_constant
-    from cio_jax.errors import ConfigError
-    from cio_jax.pipeline.detect import DetectOptions, detect_log
-
-    log = read_log_selected(path, args.episodes)
-    cfg, vehicle_src = _vehicle(args, log)
-    check_rotors(cfg, log)
-    check_time(log, "cio detect")
-    bar.update(1)
-    dt = detection.log_sample_time(log)
-    check_time_constant("--tau", args.tau, dt, "the log's sample time")
-    check_time_constant("--highpass", args.highpass, dt, "the log's sample time")
-    opts = DetectOptions(terms=args.terms, threshold=args.threshold, threshold_off=args.threshold_off,
-                         min_duration=args.min_duration, wheel_weight=args.wheel_weight, wheel_form=args.wheel_form,
-                         highpass=args.highpass, tau=args.tau,
-                         dtype=jnp.float32 if args.precision == "float32" else jnp.float64)
-    try:
-        res = detect_log(log, cfg, opts, vehicle_src=vehicle_src,
-                         runner=jax.jit(pipeline.run_estimators, static_argnames="config"))
-    except ConfigError as e:
-        msg = str(e)
-        field = msg.split(":", 1)[0]
-        if field in _FLAGS:
-            raise CLIError(_FLAGS[field] + msg[len(field):]) from None
-        raise
-    bar.update(2)
-    report = {"file": str(path), **res.report()}
-    metrics = res.metrics
-    truth = log.truth
-    events = res.events
-    th, th_on, th_off = res.threshold, res.threshold_on, res.threshold_off
-    if args.baselines:
-        from cio_jax.detection.baselines import run_baselines, summarize
-
-        report["baselines"] = [summarize(b, dt, truth, res.t0) for b in run_baselines(log, gate=res.mode.gate)]
-    if args.plot:
-        from cio_jax.metrics._detect_plots import plot_detection
-
-        report["plots"] = [str(f) for f in plot_detection(res, Path(args.plot), truth=truth)]
-
-    if args.json:
-        print_json(report)
-        return 0
-    mode, choice, check = res.mode, res.choice, res.thrust_check
-    print(f"{path}: {log.n_episodes} episode(s) x {log.n_steps} samples, T_s = {dt * 1e3:.3g} ms, vehicle: {vehicle_src}")
-    print(f"  thrust model: {check.detail}")
+def render(res, report: dict, path, terms: str, max_listed: int) -> None:
+    """The text report of a ``DetectResult`` (``report``: its JSON, with the plots)."""
+    fmt = lambda v, f: "n/a" if v is None else f.format(v)
+    mode, th, m, events, dt = res.mode, res.threshold, res.scores, res.events, res.dt
+    print(f"{path}: {res.n_episodes} episode(s) x {res.n_steps} samples, T_s = {dt * 1e3:.3g} ms, vehicle: {res.vehicle_src}")
+    print(f"  thrust model: {res.thrust_check.detail}")
     if res.fallback is not None:
         print("  WARNING: fallback to the terms that do not need the thrust map (lateral force, high-g rule); "
               "--terms full keeps the thrust-map terms")
     if res.thrust_warning is not None:
         print(f"  WARNING: {res.thrust_warning}")
-    how = "chosen from the log's contents" if args.terms == "auto" else f"--terms {args.terms}"
+    how = "chosen from the log's contents" if terms == "auto" else f"--terms {terms}"
     print(f"  W terms {','.join(res.terms)} ({how}" + ("; fallback" if res.fallback else "") + "):")
-    for line in choice.describe():
+    for line in res.choice.describe():
         print(f"    {line}")
-    print(f"    high-g: {report['terms_used']['high_g']}")
+    print(f"    high-g: {res.high_g['reason']}")
     print(f"  flight mode {mode.source}: {mode.detail}; on the ground {100 * mode.landed_fraction:.1f} % of samples")
     spans = report["gated_spans"]
     if spans:
@@ -145,8 +106,8 @@ def _run(args, path, bar) -> int:
         print(f"  gated: {len(spans)} span(s){' (--json lists them)' if len(spans) > 4 else ''}: {shown}"
               + (" ..." if len(spans) > 4 else ""))
     fl = "n/a" if th.floor is None else f"{th.floor:.4g} N"
-    print(f"  threshold {th_on:.4g} N on sqrt(W) ({report['threshold']['chosen_by']}; noise floor {fl}) "
-          f"(off {th_off:.4g} N), min duration {args.min_duration:g} s")
+    print(f"  threshold {res.threshold_on:.4g} N on sqrt(W) ({res.chosen_by}; noise floor {fl}) "
+          f"(off {res.threshold_off:.4g} N), min duration {res.options.min_duration:g} s")
     print(f"  {len(events)} event(s) detected")
     for ev in events[:20]:
         n = ev["normal"]
@@ -154,40 +115,36 @@ def _run(args, path, bar) -> int:
               f"peak sqrt(W) {ev['peak_sqrt_W_N']:7.2f} N  normal ({n[0]:+.2f}, {n[1]:+.2f}, {n[2]:+.2f})  "
               f"by {ev['rule']}" + (f"  ({ev['phase']})" if ev["phase"] != "flight" else ""))
     if len(events) > 20:
-        print(f"    ... ({len(events) - 20} more; --json lists up to {MAX_EVENTS_LISTED})")
-    if metrics is None:
+        print(f"    ... ({len(events) - 20} more; --json lists up to {max_listed})")
+    if m is None:
         print("  no /truth/in_collision in the log: no metrics")
     else:
-        fmt = lambda v, f: "n/a" if v is None else f.format(v)
-        print(f"  against truth ({metrics['n_truth']} contact events; hit = first detection from "
-              f"{metrics['early_s']:g} s before onset to {metrics['late_s']:g} s after the end):")
-        print(f"    recall {fmt(metrics['recall'], '{:.3f}')}  precision {fmt(metrics['precision'], '{:.3f}')}  "
-              f"false alarms {fmt(metrics['false_alarms_per_min'], '{:.2f}')}/min")
-        print(f"    onset latency {fmt(metrics['onset_latency_s'], '{:.3f}')} s  normal error "
-              f"{fmt(metrics['normal_angle_err_deg'], '{:.1f}')} deg  force RMSE {fmt(metrics['force_rmse'], '{:.2f}')} N  "
-              f"moment RMSE {fmt(metrics['moment_rmse'], '{:.3f}')} N m (during contact, raw truth)")
-        print(f"    impulse error {fmt(metrics['impulse_rel_err_median'], '{:.1%}')} median per event; force "
-              f"direction error {fmt(metrics['force_dir_err_deg'], '{:.1f}')} deg (vs the true force; friction puts "
-              f"it {fmt(metrics['friction_angle_deg'], '{:.1f}')} deg off the normal); force RMSE "
-              f"{fmt(metrics['force_rmse_filtered'], '{:.2f}')} N vs truth filtered at the observer's bandwidth")
-    if args.baselines:
-        minutes = log.n_episodes * log.n_steps * dt / 60.0
+        print(f"  against truth ({m['n_truth']} contact events; hit = first detection from "
+              f"{m['early_s']:g} s before onset to {m['late_s']:g} s after the end):")
+        print(f"    recall {fmt(m['recall'], '{:.3f}')}  precision {fmt(m['precision'], '{:.3f}')}  "
+              f"false alarms {fmt(m['false_alarms_per_min'], '{:.2f}')}/min")
+        print(f"    onset latency {fmt(m['onset_latency_s'], '{:.3f}')} s  normal error "
+              f"{fmt(m['normal_angle_err_deg'], '{:.1f}')} deg  force RMSE {fmt(m['force_rmse'], '{:.2f}')} N  "
+              f"moment RMSE {fmt(m['moment_rmse'], '{:.3f}')} N m (during contact, raw truth)")
+        print(f"    impulse error {fmt(m['impulse_rel_err_median'], '{:.1%}')} median per event; force "
+              f"direction error {fmt(m['force_dir_err_deg'], '{:.1f}')} deg (vs the true force; friction puts "
+              f"it {fmt(m['friction_angle_deg'], '{:.1f}')} deg off the normal); force RMSE "
+              f"{fmt(m['force_rmse_filtered'], '{:.2f}')} N vs truth filtered at the observer's bandwidth")
+    if res.baselines is not None:
+        minutes = res.n_episodes * res.n_steps * dt / 60.0
         print("  baselines (flight stacks' crash rules, gated off on the ground like ours; docs/real-logs.md):")
         hdr = f"    {'detector':24s} {'events':>6s} {'/min':>6s}"
-        if metrics is not None:
+        if m is not None:
             hdr += f" {'recall':>7s} {'precision':>9s} {'FA/min':>7s} {'latency s':>9s}"
         print(hdr)
         rows = [{"name": "cio (this detector)", "n_events": len(events), "events_per_min": len(events) / minutes,
-                 **({k: metrics[k] for k in ("recall", "precision", "false_alarms_per_min", "onset_latency_s")}
-                    if metrics is not None else {})}] + report["baselines"]
-        fmt = lambda v, f: "n/a" if v is None else f.format(v)
+                 **({k: m[k] for k in ("recall", "precision", "false_alarms_per_min", "onset_latency_s")}
+                    if m is not None else {})}] + res.baselines
         for r in rows:
             line = f"    {r['name']:24s} {r['n_events']:6d} {r['events_per_min']:6.2f}"
-            if metrics is not None:
+            if m is not None:
                 line += (f" {fmt(r.get('recall'), '{:.3f}'):>7s} {fmt(r.get('precision'), '{:.3f}'):>9s} "
                          f"{fmt(r.get('false_alarms_per_min'), '{:.2f}'):>7s} {fmt(r.get('onset_latency_s'), '{:.3f}'):>9s}")
             print(line)
-    if args.plot:
+    if "plots" in report:
         print(f"  plots: {', '.join(report['plots'])}")
-    return 0
-

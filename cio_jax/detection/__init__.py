@@ -32,11 +32,10 @@ from cio_jax.detection._model_check import check_thrust_model, flying_samples
 from cio_jax.detection._terms import log_inputs, parse_terms, rotor_speeds
 from cio_jax.detection._threshold import auto_threshold, gated_events
 from cio_jax.detection._score import CountWindows, count_windows, episode_counts, merge_gaps, per_event_hits, score
-from cio_jax.observers._run import EstimatorInputs
 
 __all__ = [
     "TERMS", "CountWindows", "DetectorConfig", "DetectorOutput", "DetectorParams", "DetectorState",
-    "EstimatorInputs", "detector_init", "detector_params", "detector_step", "evaluation_function",
+    "detector_init", "detector_params", "detector_step", "evaluation_function",
     "count_windows", "episode_counts", "merge_gaps", "inputs_from_log", "log_sample_time", "per_event_hits", "score",
     # multirotor logs (docs/real-logs.md): flight mode and gates, the thrust-model check, terms, thresholds
     "ModeRules", "flight_mode", "rolling_semantics", "check_thrust_model", "flying_samples", "log_inputs",

@@ -27,8 +27,8 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from cio_jax.model.params import VehicleParams
-from cio_jax.observers._filters import safe_sqrt, safe_unit
+from cio_jax.model import VehicleParams
+from cio_jax.observers import safe_sqrt, safe_unit
 
 TERMS = ("force", "moment", "wheel")
 

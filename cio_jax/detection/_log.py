@@ -6,7 +6,8 @@ import numpy as np
 import jax.numpy as jnp
 
 from cio_jax.errors import SchemaError
-from cio_jax.observers._run import EstimatorInputs
+from cio_jax.model import pwm_to_speed
+from cio_jax.observers import EstimatorInputs
 
 # Relative spread of the sample interval above which a log is refused (the observers'
 # exact ZOH discretisation assumes one T_s).
@@ -46,7 +47,6 @@ def inputs_from_log(log, vehicle=None, dtype=None) -> tuple[EstimatorInputs, flo
     elif log.rotor_pwm is not None:
         if vehicle is None:
             raise SchemaError("/rotor/pwm: the log has PWM only; a vehicle config is needed to convert it")
-        from cio_jax.model.rotors import pwm_to_speed
         n = pwm_to_speed(vehicle, jnp.asarray(log.rotor_pwm, dtype))
     else:
         raise SchemaError(f"/rotor/speed or /rotor/pwm: missing from the log (source {log.source!r}) "

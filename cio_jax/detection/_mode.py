@@ -33,7 +33,7 @@ import json
 
 import numpy as np
 
-from cio_jax.model.rotors import GRAVITY
+from cio_jax.geometry import GRAVITY
 
 
 @dataclasses.dataclass(frozen=True)

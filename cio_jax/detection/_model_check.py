@@ -32,10 +32,12 @@ the terms that do not need the thrust map (the lateral force and the high-g rule
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
 
-from cio_jax.model.rotors import GRAVITY
+from cio_jax.detection._mode import ModeRules
+from cio_jax.geometry import GRAVITY
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,8 +69,6 @@ def rotor_rate_hz(log) -> float | None:
     """How often the log's rotor data are updated [Hz]: the importer's figure for the
     stream where it gave one, else from the samples where the values change (None
     when they hardly change)."""
-    import json
-
     name = "rotor_speed" if log.rotor_speed is not None else "rotor_pwm" if log.rotor_pwm is not None else None
     if name is None:
         return None
@@ -93,8 +93,6 @@ def rotor_rate_hz(log) -> float | None:
 def flying_samples(log, cfg, n, mode, valid) -> np.ndarray:
     """The samples the check uses (module doc): off the ground by the log's mode, else
     modelled thrust above the idle level."""
-    from cio_jax.detection._mode import ModeRules
-
     if mode.source == "log":
         return mode.gate & valid
     thrust = cfg.c_t * np.sum(np.asarray(n, np.float64) ** 2, axis=-1)
@@ -103,8 +101,6 @@ def flying_samples(log, cfg, n, mode, valid) -> np.ndarray:
 
 def _low_thrust() -> float:
     """``_mode.ModeRules.low_thrust``: the flying rule's fraction of m g."""
-    from cio_jax.detection._mode import ModeRules
-
     return ModeRules().low_thrust
 
 

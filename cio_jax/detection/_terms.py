@@ -31,8 +31,9 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 
-from cio_jax.errors import SchemaError
-from cio_jax.observers._run import EstimatorInputs
+from cio_jax.detection._mode import rolling_semantics
+from cio_jax.errors import ConfigError, SchemaError
+from cio_jax.observers import EstimatorInputs
 
 
 TERM_NAMES = ("force", "lateral", "moment", "wheel", "highg")
@@ -62,28 +63,40 @@ class TermRequest:
 
 
 def parse_terms(text, field: str = "terms") -> TermRequest:
-    """``TermRequest`` from a ``--terms`` value; ``ConfigError`` naming ``field`` otherwise."""
-    from cio_jax.errors import ConfigError
+    """What the detector is asked to use, from its ``terms`` option.
 
+    Args:
+        text: ``"auto"``, ``"full"``, ``"lateral"`` or a comma-separated list (or a
+            sequence) of force, lateral, moment, wheel, highg (module doc).
+        field: the option's name in the error.
+
+    Returns:
+        The ``TermRequest``.
+
+    Raises:
+        ConfigError: (``field=field``) for an unknown name or a combination that cannot run.
+    """
     expected = (f"expected auto, full, lateral or a comma-separated list of {','.join(TERM_NAMES)}")
     if isinstance(text, (tuple, list)):
         text = ",".join(str(t) for t in text)
     if not isinstance(text, str):
-        raise ConfigError(f"{field}: {expected}, got {text!r}")
+        raise ConfigError(f"{expected}, got {text!r}", field=field)
     t = text.strip().lower()
     if t in ("auto", "full"):
         return TermRequest(t, (), text)
     names = tuple(x.strip() for x in t.split(",") if x.strip())
     bad = [x for x in names if x not in TERM_NAMES]
     if bad or not names:
-        raise ConfigError(f"{field}: {expected}, got {text!r}" + (f" ({bad[0]!r} is not a term)" if bad else ""))
+        raise ConfigError(f"{expected}, got {text!r}" + (f" ({bad[0]!r} is not a term)" if bad else ""), field=field)
     if "lateral" in names and "force" in names:
-        raise ConfigError(f"{field}: 'lateral' is the force term without the thrust map; give force or lateral, not both")
+        raise ConfigError("'lateral' is the force term without the thrust map; give force or lateral, not both",
+                          field=field)
     if "lateral" in names and "moment" in names:
-        raise ConfigError(f"{field}: 'lateral' cannot go with 'moment' (the moment term needs the rotor data's "
-                          "thrust map, which the lateral force does without)")
+        raise ConfigError("'lateral' cannot go with 'moment' (the moment term needs the rotor data's "
+                          "thrust map, which the lateral force does without)", field=field)
     if names == ("highg",):
-        raise ConfigError(f"{field}: 'highg' is a rule beside W; name at least one term of W too (e.g. lateral,highg)")
+        raise ConfigError("'highg' is a rule beside W; name at least one term of W too (e.g. lateral,highg)",
+                          field=field)
     return TermRequest("list", tuple(dict.fromkeys(names)), text)
 
 
@@ -104,9 +117,9 @@ def check_rotor_count(log, cfg, vehicle_src: str) -> None:
     n = log.n_rotors
     if n is not None and n != cfg.n_rotors:
         what = "/rotor/speed" if log.rotor_speed is not None else "/rotor/pwm"
-        raise SchemaError(f"{what}: the log has {n} rotor column(s) but the vehicle {cfg.name!r} ({vehicle_src}) "
-                          f"has {cfg.n_rotors} rotors; give --vehicle with a {n}-rotor config "
-                          f"(built-in: crazyflie21, px4_450; or your own file, docs/vehicle.md)")
+        raise SchemaError(f"the log has {n} rotor column(s) but the vehicle {cfg.name!r} ({vehicle_src}) "
+                          f"has {cfg.n_rotors} rotors; give the vehicle config of a {n}-rotor aircraft "
+                          f"(built-in: crazyflie21, px4_450; or your own file, docs/vehicle.md)", field=what)
 
 
 def pwm_thrust(cfg, pwm: np.ndarray) -> np.ndarray:
@@ -167,7 +180,7 @@ def choose_terms(log, cfg, rotor_src: str, requested: tuple[str, ...] | None = N
         return avail, reasons
     missing = [t for t in requested if t not in avail]
     if missing:
-        raise SchemaError(f"--terms: {missing[0]!r} cannot run on this log ({reasons[missing[0]]})")
+        raise SchemaError(f"{missing[0]!r} cannot run on this log ({reasons[missing[0]]})", field="terms")
     for t in avail:
         if t not in requested:
             reasons[t] = "left out (--terms)"
@@ -184,8 +197,6 @@ def log_inputs(log, cfg, vehicle_src: str = "vehicle", dtype=None,
     and the log's mode (1 = on the ground) gates the detector instead
     (``cio_jax.detection._mode``).  ``lateral`` (a reason): the force on its lateral
     components only, rotor data ignored (no thrust map)."""
-    from cio_jax.detection._mode import rolling_semantics
-
     check_rotor_count(log, cfg, vehicle_src)
     if rolling is None:
         rolling = rolling_semantics(log, cfg)[0]

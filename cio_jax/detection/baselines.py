@@ -39,7 +39,9 @@ import dataclasses
 
 import numpy as np
 
-from cio_jax.model.rotors import GRAVITY
+from cio_jax.detection._log import log_sample_time
+from cio_jax.detection._score import score
+from cio_jax.geometry import GRAVITY
 
 DEG = np.pi / 180.0
 
@@ -170,8 +172,6 @@ BASELINES = ("high_g", "betaflight_crash", "arducopter_crash_check", "crazyflie_
 
 def run_baselines(log, gate=None) -> list[BaselineEvents]:
     """Every baseline on a ``FlightLog`` (one sample time, as ``cio detect`` requires)."""
-    from cio_jax.detection._log import log_sample_time
-
     dt = log_sample_time(log)
     # the impact rules are gated like ours (off on the ground: touchdowns); the
     # tumble / crash-state rules are not (a crashed vehicle looks "landed")
@@ -185,8 +185,6 @@ def run_baselines(log, gate=None) -> list[BaselineEvents]:
 
 def summarize(ev: BaselineEvents, dt: float, truth=None, t0=None) -> dict:
     """Events and, with truth, the same metrics as our detector."""
-    from cio_jax.detection._score import score
-
     E, T = ev.onset.shape
     out = {"name": ev.name, "rule": ev.rule, "n_events": int(ev.onset.sum()),
            "events_per_min": float(ev.onset.sum() / (E * T * dt / 60.0))}

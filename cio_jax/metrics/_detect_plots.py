@@ -1,4 +1,4 @@
-"""Figures of a detection (``cio_jax.pipeline.detect.detect_log``), for ``cio detect --plot``.
+"""Figures of a detection (``cio_jax.pipeline.detect_log``), for ``cio detect --plot``.
 
 Per episode (at most ``max_episodes``):
 
@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cio_jax.files import save_figure
 from cio_jax.geometry import GRAVITY
 
 _LANDED = dict(color="#8c564b", alpha=0.18)
@@ -63,17 +64,26 @@ def _legend_text(res, has_truth):
 
 
 def plot_detection(res, outdir, *, truth=None, max_episodes: int = 4, max_zoom: int = 8) -> list[Path]:
-    """Write the figures above into ``outdir`` (created with its parents); returns the paths."""
+    """Write the figures of a detection (module doc).
+
+    Args:
+        res: the ``cio_jax.pipeline.DetectResult`` of ``detect_log``.
+        outdir: the folder (created with its parents).
+        truth: the log's ``Truth``, to shade the true contacts (or None).
+        max_episodes: plot at most this many episodes.
+        max_zoom: zoom on at most this many events per episode.
+
+    Returns:
+        The paths written.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from cio_jax.files import save_figure
-
     outdir = Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)
-    out = res.out
+    out = res.outputs
     terms = res.terms
     lateral = res.choice.lateral_force_only
     has_truth = truth is not None and getattr(truth, "in_collision", None) is not None

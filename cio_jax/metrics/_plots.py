@@ -4,20 +4,17 @@ velocity drift and NEES.  Plain numpy + matplotlib on the result's ``curves``.""
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
 import numpy as np
 
+from cio_jax.files import save_figure
+
 
 def _save(fig, outdir, name):
-    import os
-
-    import matplotlib.pyplot as plt
-
     p = os.path.join(outdir, name)
     fig.tight_layout()
-    from cio_jax.files import save_figure
-
     save_figure(fig, p, dpi=110)
     return p
 
@@ -25,9 +22,16 @@ def _save(fig, outdir, name):
 def plot_evaluation(result: dict[str, Any], outdir, *, prefix: str = "") -> list[str]:
     """Figures like the paper's Fig. 10/11 (velocity estimates vs truth, flying and
     rolling), Fig. 14 (error around collision updates), plus drift and NEES.
-    Returns the written paths."""
-    import os
 
+    Args:
+        result: ``{"metrics": ..., "curves": ...}`` of an evaluation
+            (``EvaluateResult.as_plot_input()``).
+        outdir: the folder (created).
+        prefix: prepended to each file name.
+
+    Returns:
+        The paths written.
+    """
     import matplotlib
 
     matplotlib.use("Agg")

@@ -1,22 +1,26 @@
 """The pipeline layer: stages composed end to end (docs/architecture.md).
 
-``detect``   log / episodes → observers (5a–5c, 7a–7c) → detector (8) → events, scores
+``detect``   episodes → observers (5a–5c, 7a–7c) → detector (8) → events, scores (``DetectResult``)
+``detect_log`` a flight log → the same, with the terms, gate and threshold chosen from the log
+``demo``     simulate wall collisions → detect → score → an HDF5 log
 ``evaluate`` log → CIO and IMU-only EKFs → scores
 ``evaluate_ins`` log → alignment → CIO and IMU-only strapdown INS → the same scores
 
 Used by the CLI (``cio detect``, ``cio evaluate``, ``cio demo``) and by the sweeps.
 """
 
-from cio_jax.pipeline.detect import (
+from cio_jax.pipeline.estimators import (
     EstimatorConfig,
     EstimatorOutputs,
     EstimatorSettings,
     EstimatorState,
     default_settings,
-    detect,
     make_estimator,
     run_estimators,
 )
+from cio_jax.pipeline.detect import DetectOptions, detect, detect_log, vehicle_config
+from cio_jax.pipeline.demo import DEMO_SCENARIO, demo
+from cio_jax.pipeline.results import MAX_EVENTS_LISTED
 from cio_jax.pipeline.evaluate import (
     EKF_PRESETS,
     ESTIMATORS,
@@ -47,3 +51,4 @@ __all__ = [
     "run_estimators", "evaluate_ins_log", "truth_start", "evaluate_ekf_log", "ESTIMATORS", "STARTS",
 ]
 __all__ += ["EKF_PRESETS", "EkfPreset", "ekf_preset"]
+__all__ += ["DEMO_SCENARIO", "DetectOptions", "MAX_EVENTS_LISTED", "demo", "detect_log", "vehicle_config"]
