@@ -1,4 +1,4 @@
-"""Benchmark: observers (5a-5c, 7a-7c) + detector (8), steps per second (issue 4).
+"""Benchmark: observers (5a-5c, 7a-7c) + detector (8), steps per second.
 
 ``cio_jax.pipeline.run_estimators`` (every observer, both wheel-torque forms, the
 rolling observers and the detector with all three terms of W) on a batch of
@@ -29,11 +29,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cio_jax import detection, pipeline
+from cio_jax.model import default, hover_speed
+from cio_jax.observers import EstimatorInputs
+
 
 def make_inputs(batch: int, steps: int, seed: int = 0):
-    from cio_jax.model import default, hover_speed
-    from cio_jax.observers import EstimatorInputs
-
     cfg = default()
     vp = type(cfg.params()).from_config(cfg, dtype=jnp.float32)
     rng = np.random.default_rng(seed)
@@ -71,8 +72,6 @@ def main():
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--variants", default="full,force")
     args = ap.parse_args()
-
-    from cio_jax import detection, pipeline
 
     vp, inp = make_inputs(args.batch, args.steps)
     st = pipeline.default_settings(vp, 0.01)

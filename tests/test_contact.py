@@ -12,11 +12,14 @@ from cio_jax.contact import (
     NO_FORCE,
     OUTSIDE_RIM,
     box_experiment,
+    ground_reaction,
+    remove_ground_reaction,
     rim_points,
     solve_contact_points,
     solve_contact_points_batch,
 )
-from cio_jax.model import default, wheel_contact_wrench
+from cio_jax.geometry import GRAVITY
+from cio_jax.model import default, wheel_centres, wheel_contact_wrench
 
 VP = default().params()
 POINT_TOL = 1e-9   # [m], exact wrenches
@@ -102,7 +105,7 @@ def test_box_experiment_bias():
     assert np.all(np.asarray(r9.depth_bias) < np.asarray(r.depth_bias))
 
 
-GROUND_DEPTH_TOL = 0.01   # [m] issue 10 item 11: within 1 cm for pushes >= 5 N
+GROUND_DEPTH_TOL = 0.01   # [m]: within 1 cm for pushes >= 5 N
 
 
 @pytest.mark.parametrize("push", [5.0, 10.0, 40.0])
@@ -113,9 +116,6 @@ def test_ground_reaction_removed_recovers_a_horizontal_collision(push, tf):
     minus the rotors' lift at the bottom of each rim.  The combined wrench puts the
     point near the ground contact; with the estimated ground reaction (weight minus
     lift, through the attitude) removed, the depth is within 1 cm."""
-    from cio_jax.contact import ground_reaction, remove_ground_reaction
-    from cio_jax.geometry import GRAVITY
-    from cio_jax.model.dynamics import wheel_centres
     th = 0.1
     cs = jnp.array([math.cos(th), math.sin(th)])
     R = jnp.array([[cs[0], 0.0, -cs[1]], [0.0, 1.0, 0.0], [cs[1], 0.0, cs[0]]])   # body-from-rolling
@@ -157,8 +157,6 @@ def _static_box_contacts(h, push, lift, mu_box):
     and the ground at the bottom of the rim (G_x, G_z).  Solved from the three static
     equations per wheel (horizontal, vertical, passive-wheel torque) for a rotor force
     (push forward, lift up).  Returns (forces (2, 2, 3), points (2, 2, 3)): [wheel, contact]."""
-    from cio_jax.geometry import GRAVITY
-    from cio_jax.model.dynamics import wheel_centres
     r = float(VP.wheel_radius)
     d = r - h
     rho = np.array([math.sqrt(r * r - d * d), 0.0, -d])
@@ -190,7 +188,6 @@ def test_box_depth_is_not_observable_from_a_static_wrench(mu_box):
     the contact within 1 cm for both a 3 cm and a 20 cm box.  Removing the modelled
     ground reaction (weight minus lift) therefore returns one depth for all of them
     (hub height for a frictionless edge)."""
-    from cio_jax.contact import ground_reaction, remove_ground_reaction
     push, lift = 5.0, 0.3 * float(VP.total_mass) * 9.80665
     wr, depths, gzs = [], [], []
     for h in (0.03, 0.08, 0.15, 0.20):
@@ -208,7 +205,6 @@ def test_box_depth_is_not_observable_from_a_static_wrench(mu_box):
     # information lost is the split between the two contacts, not the solver
     f, p, d, _ = _static_box_contacts(0.15, push, lift, mu_box)
     wb = wheel_contact_wrench(VP, jnp.asarray(f[:, 0]), jnp.asarray(p[:, 0]))
-    from cio_jax.model.dynamics import wheel_centres
     cz = float(wheel_centres(VP)[0, 2])
     np.testing.assert_allclose(-(np.asarray(solve_contact_points(VP, wb.force, wb.moment, wb.wheel_torque).point)[:, 2] - cz),
                                d, atol=1e-6)

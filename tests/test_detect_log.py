@@ -1,4 +1,4 @@
-"""The detection workflow on a log (``cio_jax.pipeline.detect.detect_log``): the same
+"""The detection workflow on a log (``cio_jax.pipeline.detect_log``): the same
 events from the library, the CLI and ``cio evaluate``'s detector events; the
 thrust-model check and its fallback; the high-g rule through the post-take-off gate;
 rolling semantics from the log, not from a [wheel] table; gated spans; plots."""
@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -15,14 +16,13 @@ import pytest
 from _realdata import real
 from cio_jax import model
 from cio_jax.cli import main
-from cio_jax.detection._terms import parse_terms
-from cio_jax.detection._threshold import gated_events
+from cio_jax.detection import gated_events, parse_terms
 from cio_jax.detection.multirotor_synthetic import multirotor_flight
 from cio_jax.errors import ConfigError
-from cio_jax.io import write_log
-from cio_jax.pipeline import run_estimators
-from cio_jax.pipeline.detect import DetectOptions, detect_log
-from cio_jax.pipeline.evaluate import detector_events
+from cio_jax.io import read_log, write_log
+from cio_jax.jsonio import to_json
+from cio_jax.metrics import plot_detection
+from cio_jax.pipeline import DetectOptions, detect_log, detector_events, run_estimators
 
 RUN = jax.jit(run_estimators, static_argnames="config")
 PX4 = model.load("px4_450")
@@ -67,8 +67,8 @@ def _scaled_map(cfg, s):
     ("force,lateral", "not both"), ("highg", "at least one term of W"), (3, "expected auto")])
 def test_bad_terms_name_the_field(bad, match):
     with pytest.raises(ConfigError, match=match) as e:
-        parse_terms(bad, "--terms")
-    assert str(e.value).startswith("--terms:")
+        parse_terms(bad)
+    assert e.value.field == "terms" and str(e.value).startswith("terms: ")
 
 
 def test_terms_names():
@@ -95,16 +95,19 @@ def test_library_cli_and_evaluate_give_the_same_events(tmp_path, capsys):
     log = multirotor_flight(PX4, impacts=((6.0, (0.3 * PX4.weight, 0.0, 0.0), 0.05),), pwm=True, seed=1)
     res = _det(log)
     assert len(res.events) == 1 and 6.0 <= res.events[0]["onset_s"] <= 6.08
-    assert res.metrics["recall"] == 1.0 and res.metrics["precision"] == 1.0
+    assert res.scores["recall"] == 1.0 and res.scores["precision"] == 1.0
     path = write_log(tmp_path / "q.h5", log)
     assert main(["detect", str(path), "--json"]) == 0
     rep = json.loads(capsys.readouterr().out)
     assert rep["n_events"] == 1 and rep["events"][0]["onset_s"] == pytest.approx(res.events[0]["onset_s"])
     assert rep["threshold"]["used_N"] == pytest.approx(res.threshold_on, rel=1e-9)
+    # the CLI's JSON is the library's report of the log it read, plus the file
+    lib = detect_log(read_log(path), None, DetectOptions(), vehicle_src=rep["vehicle"], runner=RUN)
+    assert rep == json.loads(to_json({"file": str(path), **lib.to_dict()}))
     # cio evaluate's detector events: the same workflow, on a multirotor log without wheel encoders
     assert log.encoder_counts is None
     c, n, ine = detector_events(log, return_in_event=True)
-    assert np.array_equal(ine, res.out.in_event)
+    assert np.array_equal(ine, res.outputs.in_event)
     k = np.nonzero(c[0])[0]
     assert k.size > 0 and 6.0 <= k[0] * DT <= 6.1 and abs(n[0, k[0], 0]) > 0.99
 
@@ -145,31 +148,31 @@ def test_a_wrong_thrust_map_falls_back_and_finds_the_take_off_crash(scale):
     assert res.fallback and "does not fit" in res.fallback
     assert res.terms == ("force",) and res.choice.lateral_force_only and res.high_g["where"] == "the whole flight"
     assert "lateral" in res.choice.reasons["force"] and res.choice.reasons["moment"].startswith("left out")
-    assert res.metrics["recall"] == 1.0 and len(res.events) <= 2
+    assert res.scores["recall"] == 1.0 and len(res.events) <= 2
     # --terms full keeps the thrust-map terms and misses it (an underestimated map reads the flight as landed)
     full = _det(log, _scaled_map(PX4, scale), terms="full")
     assert full.fallback is None and full.terms == ("force", "moment") and full.thrust_check.fits is False
     # ... and says so: one line, and in the JSON, with what the detector sees
     w = full.thrust_warning
     assert w.startswith("--terms full: the thrust-map terms kept on a log whose thrust model does not fit")
-    assert "\n" not in w and full.report()["thrust_model_warning"] == w and "on the ground in" in w
+    assert "\n" not in w and full.to_dict()["thrust_model_warning"] == w and "on the ground in" in w
     if scale < 1:
-        assert full.metrics["recall"] == 0.0 and "on the ground in 100 %" in w
+        assert full.scores["recall"] == 0.0 and "on the ground in 100 %" in w
 
 
 def test_rotor_data_at_10_hz_is_a_misfit_even_with_the_right_map():
     log = _pwm_at(multirotor_flight(PX4, impacts=((6.0, (0.3 * PX4.weight, 0.0, 0.0), 0.05),), pwm=True, seed=6), 10)
     full = _det(log, terms="full")
-    assert full.thrust_check.floor_fraction < 0.25 and full.metrics["n_false_alarms"] >= 1   # the landing ramp
+    assert full.thrust_check.floor_fraction < 0.25 and full.scores["n_false_alarms"] >= 1   # the landing ramp
     res = _det(log)
     assert res.fallback and "rotor data at 10 Hz" in res.thrust_check.detail
-    assert res.metrics["recall"] == 1.0 and res.metrics["n_false_alarms"] == 0
+    assert res.scores["recall"] == 1.0 and res.scores["n_false_alarms"] == 0
 
 
 def test_explicit_lateral_skips_the_check():
     res = _det(_takeoff_crash(0.5), terms="lateral")
     assert res.terms == ("force",) and res.thrust_check.checked is False and res.fallback is None
-    assert res.metrics["recall"] == 1.0 and len(res.events) == 1
+    assert res.scores["recall"] == 1.0 and len(res.events) == 1
 
 
 # --------------------------------------------------------------------------- 3 post-take-off gate
@@ -181,12 +184,12 @@ def test_take_off_crash_is_one_event_whatever_the_delay(delay, from_log):
     log = _takeoff_crash(delay)
     log = _with_log_mode(log) if from_log else log
     res = _det(log)
-    assert len(res.events) == 1 and res.metrics["recall"] == 1.0, res.events
+    assert len(res.events) == 1 and res.scores["recall"] == 1.0, res.events
     ev = res.events[0]
     assert LIFT + delay <= ev["onset_s"] + 0.01 <= LIFT + delay + 0.06
     if delay <= 0.3:   # inside the settling gate: the high-g rule's
         assert ev["rule"] == "high-g" and ev["phase"] == "take-off settling"
-    spans = res.report()["gated_spans"]
+    spans = res.to_dict()["gated_spans"]
     st = [s for s in spans if s["why"].startswith("settling after take-off")]
     assert len(st) == 1 and st[0]["end_s"] - st[0]["start_s"] == pytest.approx(0.5, abs=2 * DT)
     assert any(s["why"] == "on the ground" and s["start_s"] == 0.0 for s in spans)
@@ -195,7 +198,7 @@ def test_take_off_crash_is_one_event_whatever_the_delay(delay, from_log):
 
 def test_without_the_high_g_rule_the_gate_hides_the_take_off_crash():
     res = _det(_with_log_mode(_takeoff_crash(0.05)), high_g_at_ground_edges=False)
-    assert res.metrics["recall"] == 0.0 and res.events == []
+    assert res.scores["recall"] == 0.0 and res.events == []
 
 
 def test_a_fresh_crossing_after_the_gate_opens():
@@ -217,7 +220,7 @@ def test_a_wheel_table_alone_does_not_make_a_quad_roll():
     assert not res.rolling and res.mode.source == "inferred" and res.mode.landed_fraction > 0.3
     assert "[wheel] table but the log has no /encoder/counts" in res.mode.detail
     assert res.choice.reasons["wheel"] == "left out: the log has no /encoder/counts"
-    assert res.metrics["recall"] == 1.0 and res.metrics["n_false_alarms"] == 0   # nothing on the ground
+    assert res.scores["recall"] == 1.0 and res.scores["n_false_alarms"] == 0   # nothing on the ground
     # the same log with encoders: the log's /mode is rolling/flying for a wheeled vehicle
     log2 = log.replace(encoder_counts=np.zeros((1, log.n_steps, 2), np.int64), counts_per_rev=4096)
     res2 = _det(log2, quad_with_wheels)
@@ -227,7 +230,7 @@ def test_a_wheel_table_alone_does_not_make_a_quad_roll():
 # --------------------------------------------------------------------------- 6 plots
 
 
-def test_plots_show_what_was_used(tmp_path, capsys, monkeypatch):
+def test_plots_show_what_was_used(tmp_path, monkeypatch):
     import matplotlib.figure
 
     figs = []
@@ -239,11 +242,11 @@ def test_plots_show_what_was_used(tmp_path, capsys, monkeypatch):
 
     monkeypatch.setattr(matplotlib.figure.Figure, "savefig", keep)
     log = multirotor_flight(PX4, duration=60.0, land_s=58.0, pwm=True, seed=8,
-                            impacts=((30.0, (0.5 * PX4.weight, 0.3 * PX4.weight, 0.0), 0.055),))
-    path = write_log(tmp_path / "q.h5", log.replace(truth=None))
+                            impacts=((30.0, (0.5 * PX4.weight, 0.3 * PX4.weight, 0.0), 0.055),)).replace(truth=None)
     out = tmp_path / "new" / "plots"          # neither exists
-    assert main(["detect", str(path), "--plot", str(out), "--quiet"]) == 0
+    paths = plot_detection(detect_log(log, None, runner=RUN), out)
     assert sorted(p.name for p in out.iterdir()) == ["detect_ep000.png", "detect_ep000_events.png"]
+    assert sorted(p.name for p in map(Path, paths)) == ["detect_ep000.png", "detect_ep000_events.png"]
     whole, zoom = figs
     labels = [x[0] for x in whole[:-1]]
     assert labels == ["force [N]", "moment [N m]", "sqrt(W) [N]", "|a|-g [m/s$^2$]"]   # no wheel torque
@@ -254,7 +257,7 @@ def test_plots_show_what_was_used(tmp_path, capsys, monkeypatch):
     assert hi - lo < 2.0 and lo < 30.0 < hi
     # the lateral fallback: no moment panel
     figs.clear()
-    assert main(["detect", str(path), "--plot", str(out), "--quiet", "--terms", "lateral"]) == 0
+    plot_detection(detect_log(log, None, DetectOptions(terms="lateral"), runner=RUN), out)
     assert [x[0] for x in figs[0][:-1]] == ["force [N] (lateral)", "sqrt(W) [N]", "|a|-g [m/s$^2$]"]
 
 
@@ -269,19 +272,17 @@ def test_real_betaflight_guessed_vehicle_falls_back_without_false_alarms(tmp_pat
     assert main(["import", "blackbox", str(real("betaflight-blackbox/example_smooth_tune_first400k.BBL")),
                  "--out", str(out), "--vehicle", "docs/examples/cs110_dshot.toml", "--quiet"]) == 0
     capsys.readouterr()
-    assert main(["detect", str(out), "--json"]) == 0
-    rep = json.loads(capsys.readouterr().out)
-    tm = rep["thrust_model"]
-    assert tm["fits"] is False and 0.35 < tm["floor_fraction"] < 0.55 and 0.35 < tm["residual_fraction"] < 0.55
-    assert rep["settings"]["terms"] == ["force"] and rep["n_events"] == 0
-    assert main(["detect", str(out)]) == 0
-    text = capsys.readouterr().out
-    assert "WARNING: fallback" in text and "noise floor 0.516 N = 44 % of m g" in text
-    # forced thrust-map terms on the same log: kept, and one warning line (and in the JSON)
-    assert main(["detect", str(out), "--terms", "full"]) == 0
-    text = capsys.readouterr().out
-    warn = [ln for ln in text.splitlines() if "WARNING" in ln]
-    assert len(warn) == 1 and "--terms full: the thrust-map terms kept" in warn[0] and "fall back" in warn[0]
+    log = read_log(out)
+    res = detect_log(log, None, runner=RUN)
+    tm = res.thrust_check
+    assert tm.fits is False and 0.35 < tm.floor_fraction < 0.55 and 0.35 < tm.residual_fraction < 0.55
+    assert res.to_dict()["settings"]["terms"] == ["force"] and res.events == []
+    assert res.fallback and "noise floor 0.516 N = 44 % of m g" in tm.detail
+    # forced thrust-map terms on the same log: kept, and one warning line (in the JSON too)
+    full = detect_log(log, None, DetectOptions(terms="full"), runner=RUN)
+    w = full.thrust_warning
+    assert full.fallback is None and "\n" not in w and full.to_dict()["thrust_model_warning"] == w
+    assert "--terms full: the thrust-map terms kept" in w and "fall back" in w
 
 
 @pytest.mark.parametrize("field, value", [("threshold", -1.0), ("min_duration", float("nan")), ("tau", 0.0),

@@ -1,7 +1,6 @@
 """Detector (8), event logic, scoring rule, run_estimators, inputs from logs, cio detect."""
 
 import functools
-import json
 
 import jax
 import jax.numpy as jnp
@@ -9,16 +8,21 @@ import numpy as np
 import pytest
 
 from cio_jax import detection
+from cio_jax.cli import main
 from cio_jax.detection import (
     DetectorConfig,
+    count_windows,
     detector_init,
     detector_params,
     detector_step,
+    episode_counts,
     evaluation_function,
     score,
 )
-from cio_jax.pipeline import default_settings, run_estimators
-from cio_jax.errors import SchemaError
+from cio_jax.errors import ConfigError, SchemaError
+from cio_jax.io import FlightLog, Truth, read_log, write_log
+from cio_jax.metrics import plot_detection
+from cio_jax.pipeline import DetectOptions, default_settings, detect_log, run_estimators
 from cio_jax.model import default
 from cio_jax.observers import synthetic as syn
 
@@ -170,8 +174,6 @@ def test_run_estimators_rolling_mode():
 
 
 def _flightlog(inp, tr, drop=None):
-    from cio_jax.io import FlightLog, Truth
-
     E, T = inp.accel.shape[:2]
     kw = dict(time=np.broadcast_to(np.arange(T) * DT, (E, T)).copy(), accel=np.asarray(inp.accel, np.float64),
               gyro=np.asarray(inp.gyro, np.float64), mode=np.asarray(inp.mode, np.int8),
@@ -200,28 +202,37 @@ def test_bad_logs_name_the_field():
         detection.inputs_from_log(log.replace(time=t))
 
 
-def test_cli_detect(tmp_path, capsys):
-    from cio_jax.cli import main
-    from cio_jax.io import write_log
-
+def test_detect_log_on_a_flying_log(tmp_path):
     inp, tr = _flying_batch()
-    path = write_log(tmp_path / "fly.h5", _flightlog(inp, tr))
-    assert main(["detect", str(path), "--json", "--plot", str(tmp_path / "plots")]) == 0
-    rep = json.loads(capsys.readouterr().out)
-    assert rep["recall"] == pytest.approx(4 / 6) and rep["precision"] == 1.0
-    assert rep["n_events"] == 4 and len(rep["plots"]) == 4   # per episode: the whole log, its events zoomed
+    log = read_log(write_log(tmp_path / "fly.h5", _flightlog(inp, tr)))
+    res = detect_log(log, runner=jax.jit(run_estimators, static_argnames="config"))
+    rep = res.to_dict()
+    assert rep["recall"] == pytest.approx(4 / 6) and rep["precision"] == 1.0 and rep["n_events"] == 4
+    paths = plot_detection(res, tmp_path / "plots", truth=log.truth)
+    assert len(paths) == 4   # per episode: the whole log, its events zoomed
     assert (tmp_path / "plots" / "detect_ep000.png").stat().st_size > 0
+    with pytest.raises(ConfigError, match="'torque' is not a term") as e:
+        DetectOptions(terms="force,torque")
+    assert e.value.field == "terms"
+    # a log without encoders runs the force and moment observers alone, and says so
+    log2 = _flightlog(inp, tr, drop=("encoder_counts", "counts_per_rev"))
+    res2 = detect_log(log2)
+    assert res2.choice.reasons["wheel"] == "left out: the log has no /encoder/counts"
+    assert res2.terms == ("force", "moment")
+    # asking for a term the log cannot feed is one clear error
+    with pytest.raises(SchemaError, match="/encoder/counts") as e:
+        detect_log(log2, options=DetectOptions(terms="force,wheel"))
+    assert e.value.field == "terms"
+
+
+def test_cli_detect_errors_are_one_line(tmp_path, capsys):
+    inp, tr = _flying_batch()
+    path = write_log(tmp_path / "noenc.h5", _flightlog(inp, tr, drop=("encoder_counts", "counts_per_rev")))
     assert main(["detect", str(path), "--terms", "force,torque"]) == 2
     assert "--terms" in capsys.readouterr().err
-    # a log without encoders runs the force and moment observers alone, and says so (issue 15)
-    path2 = write_log(tmp_path / "noenc.h5", _flightlog(inp, tr, drop=("encoder_counts", "counts_per_rev")))
-    assert main(["detect", str(path2)]) == 0
-    out = capsys.readouterr().out
-    assert "wheel: left out: the log has no /encoder/counts" in out and "W terms force,moment" in out
-    # asking for a term the log cannot feed is one clear error
-    assert main(["detect", str(path2), "--terms", "force,wheel"]) == 2
+    assert main(["detect", str(path), "--terms", "force,wheel"]) == 2
     err = capsys.readouterr().err
-    assert "/encoder/counts" in err and "Traceback" not in err
+    assert "--terms: 'wheel' cannot run on this log" in err and "/encoder/counts" in err and "Traceback" not in err
 
 
 def test_flickering_contact_is_one_event():
@@ -268,8 +279,6 @@ def test_shared_count_windows_give_each_estimate_its_own_counts():
     and scores every point with it: the counts are those of ``episode_counts`` alone,
     bit for bit, and they agree with ``score`` (a separate code path) on the same
     estimate: recall, precision, false alarms, latency, normal angle, force RMSE."""
-    from cio_jax.detection import count_windows, episode_counts
-
     rng = np.random.default_rng(3)
     E, T = 6, 400
     c = np.zeros((E, T), bool)

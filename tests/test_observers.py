@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from cio_jax import quantization as Q
 from cio_jax.model import VehicleParams, default
 from cio_jax.observers import (
     ObserverConfig,
@@ -23,6 +24,7 @@ from cio_jax.observers import (
     scan_episode,
 )
 from cio_jax.observers import synthetic as syn
+from cio_jax.pipeline import default_settings, run_estimators
 
 DT = 0.01
 # Named tolerances (relative unless stated).
@@ -341,7 +343,6 @@ def test_log_starting_with_spinning_wheels_has_no_transient_or_alarm():
     wheel-torque nor the moment observer shows a start-up transient, and the detector
     raises no alarm.  Started as if at rest (the old behaviour, emulated by zeroing
     the first increment) the same log reads a large spurious torque."""
-    from cio_jax.pipeline import default_settings, run_estimators
     x0 = syn.FlyingState(jnp.zeros(3), jnp.array([1.0, 0, 0, 0]), jnp.zeros(3), jnp.zeros(3),
                          jnp.array([0.3, 1.1]), jnp.array([60.0, 45.0]))
     con = syn.make_contacts(10.0, 1.0, jnp.zeros((2, 3)), jnp.zeros((2, 3)))
@@ -372,7 +373,6 @@ def test_wheel_torque_on_quantised_counts_matches_theory(bits):
     ``quantization.torque_noise_std`` predicts (exact Lyapunov, unit PD form, the
     observer's K_we and tau).  The wheel turns at an irrational rate with a random
     code-wheel phase, so the quantisation error is white uniform (the theory's model)."""
-    from cio_jax import quantization as Q
     E, T = 64, 1500
     cpr = 2 ** bits
     rng = np.random.default_rng(bits)

@@ -16,7 +16,7 @@ The IMU-based estimate (5a) measures the *sum* N n + G e_z on each wheel, and th
 wheel torque (5c) reads zero, so the solver (9) returns the rim point on the
 combined force's line through the centre: it is pulled towards the ground contact
 (0, -r).  The contact point comes out lower on the wheel than the box edge, i.e.
-the box height is under-estimated (SPEC: "biased low").
+the box height is under-estimated (biased low).
 """
 
 from __future__ import annotations
@@ -33,6 +33,7 @@ from cio_jax.model.rotors import GRAVITY
 
 
 class BoxResult(NamedTuple):
+    """The box experiment's result: true and estimated depths and heights, their bias, the wrenches."""
     true_depth: jnp.ndarray    # r - h [m] (0.117 for the paper's box): edge below the axle
     est_depth: jnp.ndarray     # (2,) estimated depth below the axle, -rho_z [m]
     est_height: jnp.ndarray    # (2,) estimated contact height above the ground, r - est_depth [m]
@@ -46,8 +47,19 @@ class BoxResult(NamedTuple):
 
 
 def box_wrench(vehicle: VehicleParams, box_height=0.15, push=5.0, thrust_fraction=0.0):
-    """(f_wheel (2, 3), p_wheel (2, 3), box force (3,), ground force (3,)) per wheel,
-    body = rolling frame (no pitch).  ``push`` [N] is the rotors' total forward force."""
+    """The wrenches of the box experiment (paper section 4.2), per wheel, body = rolling
+    frame (no pitch).
+
+    Args:
+        vehicle: the vehicle.
+        box_height: the box edge's height above the ground [m].
+        push: the rotors' total forward force [N].
+        thrust_fraction: the rotors' lift as a fraction of the weight.
+
+    Returns:
+        (box force (3,), ground force (3,), box points (2, 3), ground points (2, 3)),
+        forces per wheel, points in the body frame from the CoM.
+    """
     r = vehicle.wheel_radius
     depth = r - box_height
     rho_b = jnp.stack([jnp.sqrt(r * r - depth * depth), 0.0 * r, -depth])
@@ -62,7 +74,18 @@ def box_wrench(vehicle: VehicleParams, box_height=0.15, push=5.0, thrust_fractio
 
 def box_experiment(vehicle: VehicleParams, box_height=0.15, push=5.0, thrust_fraction=0.0,
                    params: ContactParams | None = None) -> BoxResult:
-    """Estimated contact depth from the combined (box + ground) wrench, vs the truth."""
+    """The estimated contact depth from the combined (box + ground) wrench, vs the truth.
+
+    Args:
+        vehicle: the vehicle.
+        box_height: the box edge's height above the ground [m].
+        push: the rotors' total forward force [N].
+        thrust_fraction: the rotors' lift as a fraction of the weight.
+        params: the solver's ``ContactParams`` (default ``contact_params()``).
+
+    Returns:
+        ``BoxResult``.
+    """
     r = vehicle.wheel_radius
     f_box, f_gnd, p_box, p_gnd = box_wrench(vehicle, box_height, push, thrust_fraction)
     fw_b = jnp.stack([f_box, f_box])

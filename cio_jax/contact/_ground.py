@@ -37,15 +37,24 @@ THRUST_REL_SIGMA = 0.05
 
 
 class GroundReaction(NamedTuple):
+    """The ground's reaction per wheel: normal force (2, 3), point (2, 3), 1-sigma (2,)."""
     force: jnp.ndarray   # (2, 3) per-wheel ground normal force, body frame [N]
     point: jnp.ndarray   # (2, 3) bottom of each rim, body frame from the CoM [m]
     sigma: jnp.ndarray   # (2,) 1-sigma of each wheel's normal force [N]
 
 
 def ground_reaction(vehicle: VehicleParams, pitch_cs, f_in) -> GroundReaction:
-    """Per-wheel ground normal force and point (body frame) for a body pitched by
-    ``pitch_cs`` = (cos θ, sin θ) about y relative to the rolling frame (as the rolling
-    observer reports it), rotor force ``f_in`` (3,) body frame."""
+    """Per-wheel ground normal force and point (body frame).
+
+    Args:
+        vehicle: the vehicle.
+        pitch_cs: (cos, sin) of the body's pitch about y relative to the rolling frame
+            (as the rolling observer reports it).
+        f_in: the rotor force (3,), body frame [N].
+
+    Returns:
+        ``GroundReaction``: force (2, 3), point (2, 3), sigma (2,).
+    """
     c, s = pitch_cs[0], pitch_cs[1]
     up = jnp.stack([-s, jnp.zeros_like(s), c])            # e_z' in the body (rolling_to_body of e_z)
     lift = jnp.dot(f_in, up)
@@ -57,9 +66,20 @@ def ground_reaction(vehicle: VehicleParams, pitch_cs, f_in) -> GroundReaction:
 
 
 def remove_ground_reaction(vehicle: VehicleParams, force, moment, wheel_torque, ground: GroundReaction):
-    """The collision wrench: (force, moment about the CoM, wheel torques) minus the
-    ground reaction's.  A normal force at the bottom of the rim has no torque about
-    the axle, so the wheel torques are unchanged."""
+    """The collision wrench: the estimated wrench minus the ground reaction's.  A normal
+    force at the bottom of the rim has no torque about the axle, so the wheel torques
+    are unchanged.
+
+    Args:
+        vehicle: the vehicle.
+        force: the force estimate (3,).
+        moment: the moment estimate about the CoM (3,).
+        wheel_torque: the wheel-torque estimates (2,).
+        ground: ``ground_reaction(...)``.
+
+    Returns:
+        (force, moment, wheel_torque) of the collision alone.
+    """
     f = force - jnp.sum(ground.force, axis=0)
     m = moment - jnp.sum(jnp.cross(ground.point, ground.force), axis=0)
     return f, m, wheel_torque

@@ -45,17 +45,30 @@ BAD_INPUT = 8
 
 
 class ContactParams(NamedTuple):
+    """The contact-point solver's traced parameters (``contact_params``)."""
     f_min: jnp.ndarray      # [N] below this in-plane force a wheel is "not in contact"
     damping: jnp.ndarray    # initial Levenberg-Marquardt damping (relative to diag(J^T J)); x10 on a rejected step, /3 on an accepted one
     tol_angle: jnp.ndarray  # [rad] convergence tolerance on the last angle step
 
 
 def contact_params(f_min=0.5, damping=1e-3, tol_angle=1e-4, dtype=None) -> ContactParams:
+    """The contact-point solver's parameters.
+
+    Args:
+        f_min: below this in-plane force [N] a wheel is "not in contact".
+        damping: initial Levenberg-Marquardt damping (relative to diag(J^T J)).
+        tol_angle: convergence tolerance on the last angle step [rad].
+        dtype: float dtype (default JAX's default float).
+
+    Returns:
+        ``ContactParams``.
+    """
     f = lambda x: jnp.asarray(x, dtype=dtype or jnp.result_type(float))
     return ContactParams(f(f_min), f(damping), f(tol_angle))
 
 
 class ContactPoints(NamedTuple):
+    """Contact points per wheel: point, rim angle, force, residual and status flags."""
     point: jnp.ndarray     # (2, 3) body frame, from the CoM (left, right)
     angle: jnp.ndarray     # (2,) phi_i [rad]
     force: jnp.ndarray     # (2, 3) per-wheel force, body frame
@@ -65,7 +78,15 @@ class ContactPoints(NamedTuple):
 
 
 def rim_points(vehicle: VehicleParams, angle):
-    """(2, 3) body-frame points at rim angles ``angle`` (2,)."""
+    """Body-frame points on the rims.
+
+    Args:
+        vehicle: the vehicle.
+        angle: rim angles (2,) [rad].
+
+    Returns:
+        (2, 3) points from the CoM.
+    """
     r = vehicle.wheel_radius
     rel = jnp.stack([r * jnp.cos(angle), jnp.zeros_like(angle), r * jnp.sin(angle)], axis=-1)
     return wheel_centres(vehicle) + rel
@@ -123,9 +144,20 @@ def _start(vp, f, m, tw, cp: ContactParams, n_fixed: int = 4):
 
 def solve_contact_points(vehicle: VehicleParams, force, moment, wheel_torque, params: ContactParams | None = None,
                          n_iter: int = 8) -> ContactPoints:
-    """Contact points for one wrench estimate: ``force`` (3,), ``moment`` (3,) about
-    the CoM, ``wheel_torque`` (2,), body frame.  ``n_iter`` is static.  For batches,
-    ``solve_contact_points_batch``."""
+    """Contact points (9) for one wrench estimate, body frame.
+
+    Args:
+        vehicle: the vehicle.
+        force: force estimate (3,).
+        moment: moment estimate about the CoM (3,).
+        wheel_torque: wheel-torque estimates (2,).
+        params: ``ContactParams`` (default ``contact_params()``).
+        n_iter: Levenberg-Marquardt iterations (static).
+
+    Returns:
+        ``ContactPoints`` with per-wheel status flags (never NaN).  For batches,
+        ``solve_contact_points_batch``.
+    """
     vp = vehicle
     cp = contact_params(dtype=jnp.asarray(force).dtype) if params is None else params
     finite = jnp.all(jnp.isfinite(force)) & jnp.all(jnp.isfinite(moment)) & jnp.all(jnp.isfinite(wheel_torque))
@@ -172,7 +204,19 @@ def solve_contact_points(vehicle: VehicleParams, force, moment, wheel_torque, pa
 
 def solve_contact_points_batch(vehicle: VehicleParams, force, moment, wheel_torque,
                                params: ContactParams | None = None, n_iter: int = 8) -> ContactPoints:
-    """``solve_contact_points`` over any leading shape (..., 3), (..., 3), (..., 2)."""
+    """``solve_contact_points`` over any leading shape.
+
+    Args:
+        vehicle: the vehicle.
+        force: (..., 3).
+        moment: (..., 3).
+        wheel_torque: (..., 2).
+        params: ``ContactParams`` (default ``contact_params()``).
+        n_iter: Levenberg-Marquardt iterations (static).
+
+    Returns:
+        ``ContactPoints`` (..., ...).
+    """
     lead = force.shape[:-1]
     fl = lambda x, k: x.reshape((-1,) + x.shape[len(lead):]) if k else x
     out = jax.vmap(lambda f, m, t: solve_contact_points(vehicle, f, m, t, params, n_iter))(

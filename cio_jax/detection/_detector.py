@@ -34,6 +34,7 @@ TERMS = ("force", "moment", "wheel")
 
 
 class DetectorParams(NamedTuple):
+    """The detector's traced parameters: weights (w_f, w_M, w_we), on/off thresholds [N], minimum duration [s]."""
     weights: jnp.ndarray        # (3,) w_f, w_M [1/m^2], w_we [1/m^2]
     threshold_on: jnp.ndarray   # on sqrt(W) [N]
     threshold_off: jnp.ndarray  # [N]
@@ -42,8 +43,18 @@ class DetectorParams(NamedTuple):
 
 def detector_params(vehicle: VehicleParams, threshold_on=2.0, threshold_off=None, min_duration=0.02,
                     weights=None) -> DetectorParams:
-    """Paper weights w_f = 1, w_M = 1/L^2, w_we = 1/r^2; ``threshold_off`` defaults to
-    0.7 x ``threshold_on``."""
+    """The detector's parameters with the paper's weights.
+
+    Args:
+        vehicle: the vehicle (its dtype is the parameters').
+        threshold_on: detection threshold on sqrt(W) [N].
+        threshold_off: release threshold [N] (default 0.7 x ``threshold_on``).
+        min_duration: minimum event duration [s].
+        weights: (w_f, w_M, w_we) (default the paper's 1, 1/L^2, 1/r^2).
+
+    Returns:
+        ``DetectorParams``.
+    """
     dtype = jnp.asarray(vehicle.total_mass).dtype
     f = lambda x: jnp.asarray(x, dtype=dtype)
     if weights is None:
@@ -68,7 +79,18 @@ class DetectorConfig:
 
 
 def evaluation_function(f_hat, m_hat, mw_hat, weights, terms=TERMS):
-    """W (8) [N^2], any leading shape."""
+    """The evaluation function W (8) [N^2], any leading shape.
+
+    Args:
+        f_hat: force estimate (..., 3).
+        m_hat: moment estimate (..., 3).
+        mw_hat: wheel-torque estimates (..., 2).
+        weights: (w_f, w_M, w_we).
+        terms: the terms of W to sum ("force", "moment", "wheel").
+
+    Returns:
+        W (...).
+    """
     w = jnp.zeros(f_hat.shape[:-1], f_hat.dtype)
     if "force" in terms:
         w = w + weights[0] * jnp.sum(f_hat * f_hat, axis=-1)
@@ -80,12 +102,14 @@ def evaluation_function(f_hat, m_hat, mw_hat, weights, terms=TERMS):
 
 
 class DetectorState(NamedTuple):
+    """The detector's carry: the hysteresis state, how long it has been on [s], the last declared state."""
     raw: jnp.ndarray       # () bool, hysteresis state
     run: jnp.ndarray       # () [s] time the raw state has been on
     in_event: jnp.ndarray  # () bool, previous sample's declared state
 
 
 class DetectorOutput(NamedTuple):
+    """One detector step's output: W [N^2], sqrt(W) [N], in-event, onset and offset flags, the normal (3,)."""
     W: jnp.ndarray
     sqrt_W: jnp.ndarray
     in_event: jnp.ndarray
@@ -95,11 +119,32 @@ class DetectorOutput(NamedTuple):
 
 
 def detector_init(dtype=jnp.float32) -> DetectorState:
+    """The detector's state before the first sample.
+
+    Args:
+        dtype: float dtype of the running time.
+
+    Returns:
+        ``DetectorState`` (off).
+    """
     return DetectorState(jnp.asarray(False), jnp.asarray(0.0, dtype), jnp.asarray(False))
 
 
 def detector_step(s: DetectorState, f_hat, m_hat, mw_hat, params: DetectorParams, dt, terms=TERMS):
-    """One causal detector step; returns (state, DetectorOutput)."""
+    """One causal detector step: W, hysteresis, minimum duration, the normal.
+
+    Args:
+        s: the previous ``DetectorState``.
+        f_hat: force estimate (3,).
+        m_hat: moment estimate (3,).
+        mw_hat: wheel-torque estimates (2,).
+        params: ``DetectorParams``.
+        dt: sample time [s].
+        terms: the terms of W (static).
+
+    Returns:
+        (``DetectorState``, ``DetectorOutput``).
+    """
     W = evaluation_function(f_hat, m_hat, mw_hat, params.weights, terms)
     sw = safe_sqrt(W)
     raw = jnp.where(s.raw, sw > params.threshold_off, sw > params.threshold_on)

@@ -15,7 +15,18 @@ DT_TOLERANCE = 0.05
 
 
 def log_sample_time(log) -> float:
-    """The log's sample time T_s (median interval); ``SchemaError`` if not uniform."""
+    """The log's sample time T_s (the median interval).
+
+    Args:
+        log: the FlightLog.
+
+    Returns:
+        T_s [s].
+
+    Raises:
+        SchemaError: (``/time``) fewer than 2 samples per episode, or an interval
+            off the median by more than ``DT_TOLERANCE``.
+    """
     t = np.asarray(log.time, np.float64)
     if t.shape[-1] < 2:
         raise SchemaError(f"/time: need at least 2 samples per episode, got {t.shape[-1]}")
@@ -30,9 +41,19 @@ def log_sample_time(log) -> float:
 
 
 def inputs_from_log(log, vehicle=None, dtype=None) -> tuple[EstimatorInputs, float]:
-    """(EstimatorInputs, T_s) from a FlightLog.  Needs IMU, encoders and rotor speed or
-    PWM (converted with the vehicle's PWM map); raises ``SchemaError`` naming what is
-    missing."""
+    """Estimator inputs from a Rollocopter FlightLog (IMU, encoders, rotor speed or PWM).
+
+    Args:
+        log: the FlightLog.
+        vehicle: ``VehicleParams`` to convert PWM to rotor speed (needed for a PWM-only log).
+        dtype: float dtype (default JAX's default float).
+
+    Returns:
+        (``EstimatorInputs``, T_s [s]).
+
+    Raises:
+        SchemaError: naming the dataset that is missing, or a non-uniform ``/time``.
+    """
     for name, x in (("/imu/accel", log.accel), ("/imu/gyro", log.gyro), ("/mode", log.mode)):
         if x is None:
             raise SchemaError(f"{name}: missing from the log (needed by the observers)")

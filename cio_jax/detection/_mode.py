@@ -38,6 +38,7 @@ from cio_jax.geometry import GRAVITY
 
 @dataclasses.dataclass(frozen=True)
 class ModeRules:
+    """The thresholds of the flight-mode inference (module doc): windows, thrust fractions of m g, rates, settling."""
     window_s: float = 0.5       # a state must hold this long (opening of the raw mask)
     low_thrust: float = 0.25    # x m g: rotors idle or off
     off_thrust: float = 0.02    # x m g: rotors stopped (below pwm_min), the idle rule when the map does not fit
@@ -150,7 +151,15 @@ def infer_landed(log, cfg, n: np.ndarray | None, dt: float, rules: ModeRules = M
 
 
 def rolling_semantics(log, cfg) -> tuple[bool, str]:
-    """(True if the log's /mode is rolling/flying and selects the observers, why)."""
+    """Whether the log's /mode is rolling/flying and selects the observers.
+
+    Args:
+        log: the FlightLog.
+        cfg: the VehicleConfig.
+
+    Returns:
+        (True for a wheeled vehicle's log with encoders, why).
+    """
     if not cfg.has_wheels:
         return False, "the vehicle has no wheels: /mode = 1 means on the ground"
     if log.encoder_counts is None:
@@ -161,6 +170,23 @@ def rolling_semantics(log, cfg) -> tuple[bool, str]:
 
 def flight_mode(log, cfg, n: np.ndarray | None, dt: float, rules: ModeRules = ModeRules(),
                 rolling: bool | None = None, thrust_fits: bool = True) -> FlightMode:
+    """On the ground or flying, per sample, and where the detector may declare events.
+
+    Args:
+        log: the FlightLog.
+        cfg: the VehicleConfig.
+        n: rotor speeds (E, T, R) [rev/s] as the thrust map gives them, or None.
+        dt: sample time [s].
+        rules: the thresholds of the inference (``ModeRules``).
+        rolling: the log's /mode selects the rolling observers (default:
+            ``rolling_semantics``); then nothing is gated.
+        thrust_fits: False when the thrust model does not fit the log (the thrust
+            rules are then not used to infer the ground).
+
+    Returns:
+        ``FlightMode``: landed and gate (E, T), how they were decided, the settling and
+        touchdown spans.
+    """
     E, T = log.n_episodes, log.n_steps
     roll, why = rolling_semantics(log, cfg)
     if rolling is None:

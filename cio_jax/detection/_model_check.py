@@ -91,8 +91,19 @@ def rotor_rate_hz(log) -> float | None:
 
 
 def flying_samples(log, cfg, n, mode, valid) -> np.ndarray:
-    """The samples the check uses (module doc): off the ground by the log's mode, else
-    modelled thrust above the idle level."""
+    """The samples the thrust-model check uses (module doc): off the ground by the
+    log's mode, else modelled thrust above the idle level.
+
+    Args:
+        log: the FlightLog.
+        cfg: the VehicleConfig.
+        n: rotor speeds (E, T, R) [rev/s].
+        mode: the ``FlightMode``.
+        valid: (E, T) rotor data present.
+
+    Returns:
+        (E, T) bool.
+    """
     if mode.source == "log":
         return mode.gate & valid
     thrust = cfg.c_t * np.sum(np.asarray(n, np.float64) ** 2, axis=-1)
@@ -106,8 +117,22 @@ def _low_thrust() -> float:
 
 def check_thrust_model(log, cfg, n: np.ndarray | None, flying: np.ndarray, floor: float | None,
                        rule: ModelCheckRule = ModelCheckRule(), valid: np.ndarray | None = None) -> ThrustCheck:
-    """``ThrustCheck`` of rotor speeds ``n`` (E, T, R) [rev/s], as the observers use them,
-    over the ``flying`` (E, T) samples, with the noise floor ``floor`` [N] of sqrt(W)."""
+    """Does the vehicle's thrust map fit the log?
+
+    Args:
+        log: the FlightLog.
+        cfg: the VehicleConfig.
+        n: rotor speeds (E, T, R) [rev/s], as the observers use them, or None (no
+            rotor data: not checked).
+        flying: (E, T) the samples to check over (``flying_samples``).
+        floor: the noise floor of sqrt(W) [N] (``auto_threshold``), or None.
+        rule: the limits (``ModelCheckRule``).
+        valid: (E, T) rotor data present (None: all).
+
+    Returns:
+        ``ThrustCheck``: whether it fits, the floor and hover-residual fractions of
+        m g, the rotor data's rate, and one sentence saying why.
+    """
     mg = cfg.total_mass * GRAVITY
     ff = None if floor is None else floor / mg
     if n is None:

@@ -75,8 +75,16 @@ def _windows(c: np.ndarray, early: int, late: int):
 
 
 def merge_gaps(c: np.ndarray, gap: int) -> np.ndarray:
-    """Fill gaps of at most ``gap`` samples between contact runs (E, T): a contact that
-    flickers (MuJoCo bouncing on a wall) is one collision."""
+    """Fill gaps of at most ``gap`` samples between contact runs: a contact that
+    flickers (MuJoCo bouncing on a wall) is one collision.
+
+    Args:
+        c: contact flags (E, T) bool.
+        gap: the longest gap filled [samples].
+
+    Returns:
+        The merged flags (E, T).
+    """
     if gap <= 0:
         return c
     E, T = c.shape
@@ -138,17 +146,28 @@ def _event_normal_angles(est, tru, hit):
 
 
 def score(outputs, truth, dt, *, early=0.05, late=0.3, merge_gap=0.1, bandwidth=None) -> dict:
-    """Detection and estimation metrics of ``outputs`` (``EstimatorOutputs``, (E, T, ...))
-    against ``truth`` (any object or dict with ``in_collision`` (E, T) and optionally
-    ``contact_force``, ``contact_moment``, ``normal``; e.g. ``cio_jax.io.Truth``).
+    """Detection and estimation metrics of detector outputs against the truth.
 
-    Keys: recall, precision, false_alarms_per_min, onset_latency_s,
-    onset_latency_median_s, normal_angle_err_deg, normal_angle_err_median_deg,
-    force_rmse, moment_rmse, n_truth, n_detected, n_hits, n_duplicates,
-    n_false_alarms, minutes, early_s, late_s; impulse_rel_err_median,
-    impulse_rel_err_mean, impulse_true_median_Ns, force_dir_err_deg,
-    force_dir_err_median_deg, friction_angle_deg, and with ``bandwidth`` (the force
-    observer's K [1/s]) force_rmse_filtered.  Undefined values are ``None``.
+    Args:
+        outputs: ``EstimatorOutputs`` (E, T, ...) (or anything with ``onset``,
+            ``in_event`` and, for the estimation metrics, ``f_hat``, ``m_hat``,
+            ``normal_hat``).
+        truth: any object or dict with ``in_collision`` (E, T) and optionally
+            ``contact_force``, ``contact_moment``, ``normal`` (e.g. ``cio_jax.io.Truth``).
+        dt: sample time [s].
+        early: a detection up to this long before the onset counts [s].
+        late: ... and up to this long after the end [s].
+        merge_gap: contact runs closer than this are one event [s].
+        bandwidth: the force observer's K [1/s]; adds force_rmse_filtered.
+
+    Returns:
+        A dict: recall, precision, false_alarms_per_min, onset_latency_s,
+        onset_latency_median_s, normal_angle_err_deg, normal_angle_err_median_deg,
+        force_rmse, moment_rmse, n_truth, n_detected, n_hits, n_duplicates,
+        n_false_alarms, minutes, early_s, late_s; impulse_rel_err_median,
+        impulse_rel_err_mean, impulse_true_median_Ns, force_dir_err_deg,
+        force_dir_err_median_deg, friction_angle_deg, and with ``bandwidth``
+        force_rmse_filtered.  Undefined values are ``None``.
     """
     c = _get(truth, "in_collision")
     if c is None:
@@ -264,7 +283,19 @@ def score(outputs, truth, dt, *, early=0.05, late=0.3, merge_gap=0.1, bandwidth=
 
 
 def per_event_hits(outputs, truth, dt, *, early=0.05, late=0.3, merge_gap=0.1):
-    """(hit (N,) bool, truth onset sample (N,), episode (N,)) for each truth event."""
+    """Which truth events the detector hit (same matching rule as ``score``).
+
+    Args:
+        outputs: detector outputs with ``onset`` (E, T).
+        truth: object or dict with ``in_collision`` (E, T).
+        dt: sample time [s].
+        early: a detection up to this long before the onset counts [s].
+        late: ... and up to this long after the end [s].
+        merge_gap: contact runs closer than this are one event [s].
+
+    Returns:
+        (hit (N,) bool, truth onset sample (N,), episode (N,)) per truth event.
+    """
     c = np.asarray(_get(truth, "in_collision"), bool)
     if c.ndim == 1:
         c = c[None]
@@ -303,7 +334,19 @@ class CountWindows(NamedTuple):
 def count_windows(truth, dt, *, early=0.05, late=0.3, merge_gap=0.1) -> CountWindows:
     """The truth half of ``episode_counts`` for these episodes and scoring windows:
     pass it as ``windows=`` to score several estimates of the same episodes (the
-    counts are the same, bit for bit, as without it)."""
+    counts are the same, bit for bit, as without it).
+
+    Args:
+        truth: object or dict with ``in_collision`` (E, T) (and ``contact_force``,
+            ``normal`` when present).
+        dt: sample time [s].
+        early: a detection up to this long before the onset counts [s].
+        late: ... and up to this long after the end [s].
+        merge_gap: contact runs closer than this are one event [s].
+
+    Returns:
+        ``CountWindows``.
+    """
     c = np.asarray(_get(truth, "in_collision"), bool)
     if c.ndim == 1:
         c = c[None]
@@ -335,16 +378,27 @@ def episode_counts(outputs, truth, dt, *, early=0.05, late=0.3, merge_gap=0.1, w
     batches of episodes merge exactly (sum them) and Monte-Carlo standard errors can
     be formed (episodes are the independent units).  Same matching rule as ``score``.
 
-    Keys: n_truth, n_hits, n_detected, n_false_alarms, minutes, latency_sum [s] (over
-    hits), angle_sum [deg] and n_angle (hits with an estimated and a true direction),
-    impulse_err_sum [N s] and n_impulse (hits; |sum of f^ dt over the window's in-event
-    samples - sum of the true contact force dt over its contact samples|), force_dir_sum
-    [deg] and n_force_dir (hits: the angle between those two impulse vectors, i.e. the
-    direction error against the true contact force, friction included), and
-    force_sq_sum / n_contact (|f^ - f|^2 over contact samples, for the force RMSE).
+    Args:
+        outputs: ``EstimatorOutputs`` (E, T, ...).
+        truth: object or dict with ``in_collision`` (E, T) and optionally
+            ``contact_force``, ``normal``.
+        dt: sample time [s].
+        early: a detection up to this long before the onset counts [s].
+        late: ... and up to this long after the end [s].
+        merge_gap: contact runs closer than this are one event [s].
+        windows: ``count_windows(truth, dt, ...)`` formed once for several estimates of
+            the same episodes (then ``truth`` and the window arguments are not read again).
 
-    ``windows``: ``count_windows(truth, dt, ...)`` formed once for several estimates of
-    the same episodes (then ``truth`` and the window arguments are not read again)."""
+    Returns:
+        A dict of (E,) arrays: n_truth, n_hits, n_detected, n_false_alarms, minutes,
+        latency_sum [s] (over hits), angle_sum [deg] and n_angle (hits with an estimated
+        and a true direction), impulse_err_sum [N s] and n_impulse (hits; |sum of f^ dt
+        over the window's in-event samples - sum of the true contact force dt over its
+        contact samples|), force_dir_sum [deg] and n_force_dir (hits: the angle between
+        those two impulse vectors, i.e. the direction error against the true contact
+        force, friction included), and force_sq_sum / n_contact (|f^ - f|^2 over contact
+        samples, for the force RMSE).
+    """
     w = windows if windows is not None else count_windows(truth, dt, early=early, late=late, merge_gap=merge_gap)
     E, T = w.shape
     dt = w.dt

@@ -132,9 +132,17 @@ def pwm_thrust(cfg, pwm: np.ndarray) -> np.ndarray:
 
 
 def rotor_speeds(log, cfg) -> tuple[np.ndarray | None, str, np.ndarray]:
-    """(n (E, T, R) rev/s or None, source, valid (E, T)): speeds as logged, or the
-    speeds equivalent to the PWM thrust (n = sqrt(T / C_T)); NaN samples (a stream
-    that did not cover the log) are zero and invalid."""
+    """Rotor speeds from the log: as logged, or equivalent to the PWM thrust
+    (n = sqrt(T / C_T)); NaN samples (a stream that did not cover the log) are zero
+    and invalid.
+
+    Args:
+        log: the FlightLog.
+        cfg: the VehicleConfig (its PWM map and C_T).
+
+    Returns:
+        (n (E, T, R) [rev/s] or None, source "speed"/"pwm"/"none", valid (E, T)).
+    """
     E, T = log.n_episodes, log.n_steps
     valid = np.ones((E, T), bool) if log.rotor_valid is None else np.asarray(log.rotor_valid, bool).copy()
     if log.rotor_speed is not None:
@@ -192,11 +200,26 @@ def log_inputs(log, cfg, vehicle_src: str = "vehicle", dtype=None,
                rolling: bool | None = None) -> tuple[EstimatorInputs, TermChoice]:
     """Estimator inputs built from whatever the log holds (see the module doc).
 
-    ``rolling`` (default: ``rolling_semantics(log, cfg)``): the log's /mode selects the
-    rolling observers (7a-7c).  Otherwise the flying observers run throughout (mode 0)
-    and the log's mode (1 = on the ground) gates the detector instead
-    (``cio_jax.detection._mode``).  ``lateral`` (a reason): the force on its lateral
-    components only, rotor data ignored (no thrust map)."""
+    Args:
+        log: the FlightLog.
+        cfg: the VehicleConfig.
+        vehicle_src: how the vehicle was chosen (for the errors).
+        dtype: float dtype (default JAX's default float).
+        requested_terms: the terms of W asked for (None: every term the log allows).
+        lateral: a reason to run the force on its lateral components only, rotor
+            data ignored (no thrust map); None otherwise.
+        rolling: the log's /mode selects the rolling observers (7a-7c) (default:
+            ``rolling_semantics(log, cfg)``).  Otherwise the flying observers run
+            throughout (mode 0) and the log's mode (1 = on the ground) gates the
+            detector instead (``flight_mode``).
+
+    Returns:
+        (``EstimatorInputs``, ``TermChoice``: the terms and why each is used or left out).
+
+    Raises:
+        SchemaError: the log's rotor columns do not match the vehicle (named by the
+            rotor dataset), or a requested term cannot run on it (``field="terms"``).
+    """
     check_rotor_count(log, cfg, vehicle_src)
     if rolling is None:
         rolling = rolling_semantics(log, cfg)[0]

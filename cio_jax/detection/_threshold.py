@@ -65,6 +65,18 @@ def noise_floor(sqrt_w: np.ndarray, gate: np.ndarray, dt: float, rule: Threshold
 
 
 def auto_threshold(sqrt_w, gate, dt, weight: float, rule: ThresholdRule = ThresholdRule()) -> Threshold:
+    """The default threshold on sqrt(W) from the log's noise floor and the weight (module doc).
+
+    Args:
+        sqrt_w: sqrt(W) (E, T) [N].
+        gate: (E, T) where the detector may declare events (the floor is measured there).
+        dt: sample time [s].
+        weight: the vehicle's weight m_t g [N].
+        rule: ``ThresholdRule``.
+
+    Returns:
+        ``Threshold``: the value, the floor (None without a quiet window), the rule used.
+    """
     floor, nw = noise_floor(np.asarray(sqrt_w), np.asarray(gate, bool), dt, rule)
     lo = rule.weight_fraction * weight
     if floor is None:
@@ -98,7 +110,19 @@ _events = jax.jit(jax.vmap(_events_episode, in_axes=(0, 0, None, None, None, Non
 
 
 def gated_events(sqrt_w, gate, on, off, min_duration, dt):
-    """(in_event, onset, offset), each (E, T) bool; the detector's logic with ``gate``."""
+    """The detector's event logic (hysteresis, minimum duration) with a gate (module doc).
+
+    Args:
+        sqrt_w: sqrt(W) (E, T) [N].
+        gate: (E, T) bool, where events may be declared.
+        on: detection threshold [N].
+        off: release threshold [N].
+        min_duration: minimum event duration [s].
+        dt: sample time [s].
+
+    Returns:
+        (in_event, onset, offset), each (E, T) bool.
+    """
     sw = jnp.asarray(sqrt_w)
     f = lambda x: jnp.asarray(x, sw.dtype)
     ine, ons, offs = _events(sw, jnp.asarray(gate, bool), f(on), f(off), f(min_duration), f(dt))

@@ -2,7 +2,7 @@
 
 For tests and the baseline comparison: what a PX4/Crazyflie log holds (IMU, rotor
 speeds or PWM, attitude) around a known schedule, from the translational dynamics of
-SPEC section 3 with a level attitude (the contact wrench acts through the CoM, so the
+the vehicle model (docs/simulation.md) with a level attitude (the contact wrench acts through the CoM, so the
 attitude stays level and the body frame is the world frame):
 
 * on the ground (``t < takeoff_s`` and ``t >= land_s``): rotors at ``idle`` x hover

@@ -35,12 +35,24 @@ START_SAMPLES = 8
 
 
 def start_increment(counts, counts_per_rev, dtype, gyro_y=None, dt=None, n: int = START_SAMPLES):
-    """Encoder increment [rad] (..., 2) to assume for the interval before the first
+    """The encoder increment [rad] (..., 2) to assume for the interval before the first
     sample, so that the observers start at the wheels' logged rate (docs/observers.md,
-    start-up).  With the pitch rate ``gyro_y`` (..., T) and ``dt``: the wheels'
-    *absolute* rate (constant for a free wheel, whatever the body does) is the mean
-    absolute increment over the first ``n`` intervals (gyro by the trapezoid), and the relative increment is
-    that minus T_s gamma_y[0].  Without them: the mean relative increment."""
+    start-up).  With the pitch rate and ``dt``: the wheels' *absolute* rate (constant for
+    a free wheel, whatever the body does) is the mean absolute increment over the first
+    ``n`` intervals (gyro by the trapezoid), and the relative increment is that minus
+    T_s gamma_y[0].  Without them: the mean relative increment.
+
+    Args:
+        counts: integer encoder counts (..., T, 2).
+        counts_per_rev: counts per revolution.
+        dtype: float dtype.
+        gyro_y: the pitch rate (..., T) [rad/s] (optional).
+        dt: T_s [s] (with ``gyro_y``).
+        n: intervals averaged.
+
+    Returns:
+        The increment (..., 2) [rad].
+    """
     c = jnp.asarray(counts)
     if c.shape[-2] < 2:
         return jnp.zeros(c.shape[:-2] + (2,), dtype)
@@ -55,10 +67,18 @@ def start_increment(counts, counts_per_rev, dtype, gyro_y=None, dt=None, n: int 
 
 
 def samples_from_arrays(inputs: EstimatorInputs, vehicle: VehicleParams, dt=None) -> ObserverSample:
-    """Per-sample observer inputs (E, T, ...): encoder increments in radians (from the
-    integer counts, exact), rotor wrench from (1-2).  Works for any leading shape.
-    The first sample's increment is ``start_increment`` (the rate the log starts at;
-    give the sample time ``dt`` for the exact free-wheel start)."""
+    """Per-sample observer inputs from estimator inputs, for any leading shape (E, T, ...):
+    encoder increments in radians (from the integer counts, exact), rotor wrench from
+    (1-2).  The first sample's increment is ``start_increment`` (the rate the log starts at).
+
+    Args:
+        inputs: ``EstimatorInputs``.
+        vehicle: the vehicle.
+        dt: T_s [s], for the exact free-wheel start (optional).
+
+    Returns:
+        ``ObserverSample`` (E, T, ...).
+    """
     dtype = inputs.accel.dtype
     c = jnp.asarray(inputs.counts)
     dc = jnp.diff(c, axis=-2, prepend=c[..., :1, :])            # integer, exact
@@ -69,12 +89,30 @@ def samples_from_arrays(inputs: EstimatorInputs, vehicle: VehicleParams, dt=None
 
 
 def scan_episode(observer, samples, params):
-    """Run ``observer`` over one episode (samples with leading axis T)."""
+    """Run ``observer`` over one episode.
+
+    Args:
+        observer: an ``Observer(init, step)``.
+        samples: its samples, leading axis T.
+        params: its parameters.
+
+    Returns:
+        The outputs, leading axis T.
+    """
     carry0 = observer.init(jax.tree_util.tree_map(lambda x: x[0], samples), params)
     _, out = jax.lax.scan(lambda c, s: observer.step(c, s, params), carry0, samples)
     return out
 
 
 def scan_batch(observer, samples, params):
-    """Run ``observer`` over E episodes (samples with leading axes E, T); ``params`` shared."""
+    """Run ``observer`` over E episodes, ``params`` shared.
+
+    Args:
+        observer: an ``Observer(init, step)``.
+        samples: its samples, leading axes (E, T).
+        params: its parameters.
+
+    Returns:
+        The outputs, leading axes (E, T).
+    """
     return jax.vmap(lambda s: scan_episode(observer, s, params))(samples)

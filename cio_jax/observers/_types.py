@@ -1,6 +1,6 @@
 """Parameter, configuration and sample containers of the observers.
 
-Traced vs static (CONVENTIONS.md): every field of ``ObserverParams`` is an array,
+Traced vs static: every field of ``ObserverParams`` is an array,
 so a new gain, time constant, sample time or vehicle parameter never recompiles;
 ``ObserverConfig`` holds the static choices (which pseudo-differentiator form,
 which wheel-torque form is reported, optional high-pass) and is hashable.
@@ -35,9 +35,24 @@ class ObserverParams(NamedTuple):
 
 def observer_params(vehicle: VehicleParams, dt=0.01, *, k_force=None, k_moment=None, k_wheel=None,
                     k_roll=None, tau_pd=0.1, tau_hp=1.0, tau_pitch=0.5) -> ObserverParams:
-    """Defaults: gains from the vehicle config ([observer] section, paper Table 1:
-    K_f = K_M = K_we = 10 /s; rolling gains = K_f, K_f, K_M), tau = 100 ms (paper
-    section 2.5), T_s = 10 ms.  Arrays take the dtype of ``vehicle.total_mass``."""
+    """The observers' traced parameters.  Defaults: gains from the vehicle config
+    ([observer] section, paper Table 1: K_f = K_M = K_we = 10 /s; rolling gains = K_f,
+    K_f, K_M), tau = 100 ms (paper section 2.5), T_s = 10 ms.
+
+    Args:
+        vehicle: the vehicle; arrays take the dtype of ``vehicle.total_mass``.
+        dt: T_s [s].
+        k_force: K_f [1/s] (default the vehicle's).
+        k_moment: K_M [1/s] (default the vehicle's).
+        k_wheel: K_we [1/s] (default the vehicle's).
+        k_roll: the rolling observers' gains (3,) (default K_f, K_f, K_M).
+        tau_pd: pseudo-differentiator time constant [s].
+        tau_hp: high-pass time constant [s] (used with ``ObserverConfig.highpass``).
+        tau_pitch: time constant of the rolling pitch estimate [s].
+
+    Returns:
+        ``ObserverParams``.
+    """
     dtype = jnp.asarray(vehicle.total_mass).dtype
     g = vehicle.gains
     f = lambda x: jnp.asarray(x, dtype=dtype)
@@ -60,7 +75,7 @@ class ObserverConfig:
     highpass: subtract a first-order low-pass (time constant ``tau_hp``) from the
         IMU-based estimates (5a, 5b) as the paper does to remove IMU offsets
         (section 4.1).  Off by default: it also removes slow true forces.
-    wheel_gyroscopic: keep gamma x (J (w_l + w_r) e_y) in (5b) (SPEC section 3).
+    wheel_gyroscopic: keep gamma x (J (w_l + w_r) e_y) in (5b) (docs/observers.md).
     rolling_effective_inertia: in rolling mode, use m_t + 2J/r^2 and
         I_z' + 2 J L^2 / r^2 (the ground traction that spins the passive wheels up is
         not a collision); ``False`` uses m_t and I_z' as the paper's (7a, 7c).
