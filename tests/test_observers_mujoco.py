@@ -16,7 +16,7 @@ import pytest
 sim_api = pytest.importorskip("cio_jax.sim.api")
 
 from cio_jax import detection, model, pipeline  # noqa: E402
-from cio_jax.sim.scenarios import Scenario  # noqa: E402
+from cio_jax.sim import Scenario  # noqa: E402
 
 FORCE_TOL_REL = 0.01     # of the peak filtered contact force
 FORCE_TOL_ABS = 0.6      # [N] (IMU noise, rotor-speed noise)

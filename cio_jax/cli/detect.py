@@ -23,28 +23,23 @@ def register(sub) -> None:
                 "terms used, sqrt(W), gated spans, events) and each event zoomed")
     add_vehicle(p, "vehicle TOML or built-in name (crazyflie21, px4_450, rollocopter; default: the log's vehicle_toml, "
                 "else the built-in Rollocopter); --config is an alias")
-    p.add_argument("--threshold", type=positive_float, default=None,
-                   help="detection threshold on sqrt(W) [N] (default: max(3 x the log's noise floor, 0.05 x weight), "
-                        "reported; docs/real-logs.md)")
+    p.add_argument("--threshold", type=positive_float, default=None, help="detection threshold on sqrt(W) [N] (default: "
+                   "max(3 x the log's noise floor, 0.05 x weight), reported; docs/real-logs.md)")
     p.add_argument("--threshold-off", type=positive_float, default=None,
                    help="hysteresis release threshold [N], below the threshold (default 0.7 x threshold)")
     p.add_argument("--min-duration", type=nonneg_float, default=0.02, help="minimum event duration before it is declared [s] (default 0.02)")
-    p.add_argument("--terms", default="auto",
-                   help="what the detector uses: auto (default: every term of W (8) the log's contents allow; when the "
-                        "thrust model does not fit the log (noise floor or hover thrust residual > 25 %% of m g, or rotor "
-                        "data slower than 15 Hz) the "
-                        "lateral force and the high-g rule instead, stated), full (every term, never the fallback), "
-                        "lateral (the lateral force alone: no thrust map), or a comma-separated list of "
-                        "force,lateral,moment,wheel,highg (docs/observers.md)")
-    p.add_argument("--baselines", action="store_true",
-                   help="also run the flight stacks' crash detectors (high-g, ArduCopter crash check, Crazyflie "
-                        "supervisor) and compare (docs/real-logs.md)")
-    p.add_argument("--wheel-weight", type=positive_float, default=1.0, metavar="X",
-                   help="multiply the wheel-torque weight w_we = 1/r^2 of W by X (its noise floor is far below the IMU terms'; "
-                        "docs/observers.md, Results)")
+    p.add_argument("--terms", default="auto", help="what the detector uses: auto (default: every term of W (8) the log's "
+                   "contents allow; when the thrust model does not fit the log (noise floor or hover thrust residual > 25 %% "
+                   "of m g, or rotor data slower than 15 Hz) the lateral force and the high-g rule instead, stated), full "
+                   "(every term, never the fallback), lateral (the lateral force alone: no thrust map), or a "
+                   "comma-separated list of force,lateral,moment,wheel,highg (docs/observers.md)")
+    p.add_argument("--baselines", action="store_true", help="also run the flight stacks' crash detectors (high-g, "
+                   "ArduCopter crash check, Crazyflie supervisor) and compare (docs/real-logs.md)")
+    p.add_argument("--wheel-weight", type=positive_float, default=1.0, metavar="X", help="multiply the wheel-torque weight "
+                   "w_we = 1/r^2 of W by X (its noise floor is far below the IMU terms'; docs/observers.md, Results)")
     p.add_argument("--wheel-form", choices=("momentum", "direct"), default="momentum", help="wheel-torque estimate used in W")
-    p.add_argument("--highpass", type=positive_float, default=None, metavar="TAU",
-                   help="high-pass the IMU-based estimates with time constant TAU [s] (paper section 4.1: removes IMU offsets)")
+    p.add_argument("--highpass", type=positive_float, default=None, metavar="TAU", help="high-pass the IMU-based estimates "
+                   "with time constant TAU [s] (paper section 4.1: removes IMU offsets)")
     p.add_argument("--tau", type=positive_float, default=0.1, help="pseudo-differentiator time constant [s] (default 0.1)")
     add_episodes(p)
     add_precision(p, what="the observers and the detector")
@@ -133,10 +128,8 @@ def render(res, report: dict, path, terms: str, max_listed: int) -> None:
     if res.baselines is not None:
         minutes = res.n_episodes * res.n_steps * dt / 60.0
         print("  baselines (flight stacks' crash rules, gated off on the ground like ours; docs/real-logs.md):")
-        hdr = f"    {'detector':24s} {'events':>6s} {'/min':>6s}"
-        if m is not None:
-            hdr += f" {'recall':>7s} {'precision':>9s} {'FA/min':>7s} {'latency s':>9s}"
-        print(hdr)
+        print(f"    {'detector':24s} {'events':>6s} {'/min':>6s}"
+              + (f" {'recall':>7s} {'precision':>9s} {'FA/min':>7s} {'latency s':>9s}" if m is not None else ""))
         rows = [{"name": "cio (this detector)", "n_events": len(events), "events_per_min": len(events) / minutes,
                  **({k: m[k] for k in ("recall", "precision", "false_alarms_per_min", "onset_latency_s")}
                     if m is not None else {})}] + res.baselines

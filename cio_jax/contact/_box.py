@@ -27,9 +27,8 @@ import jax.numpy as jnp
 
 from cio_jax.contact._ground import ground_reaction, remove_ground_reaction
 from cio_jax.contact._solver import ContactParams, solve_contact_points
-from cio_jax.model.dynamics import wheel_centres, wheel_contact_wrench
-from cio_jax.model.params import VehicleParams
-from cio_jax.model.rotors import GRAVITY
+from cio_jax.geometry import GRAVITY
+from cio_jax.model import VehicleParams, wheel_centres, wheel_contact_wrench
 
 
 class BoxResult(NamedTuple):

@@ -29,8 +29,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from cio_jax.geometry import GRAVITY
-from cio_jax.model.dynamics import wheel_centres
-from cio_jax.model.params import VehicleParams
+from cio_jax.model import VehicleParams, wheel_centres
 
 MASS_REL_SIGMA = 0.02
 THRUST_REL_SIGMA = 0.05

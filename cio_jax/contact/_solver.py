@@ -35,8 +35,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from cio_jax.model.dynamics import wheel_centres, wheel_contact_wrench
-from cio_jax.model.params import VehicleParams
+from cio_jax.model import VehicleParams, wheel_centres, wheel_contact_wrench
 
 NO_FORCE = 1
 OUTSIDE_RIM = 2

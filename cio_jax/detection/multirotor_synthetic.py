@@ -23,8 +23,8 @@ import json
 
 import numpy as np
 
+from cio_jax.geometry import GRAVITY
 from cio_jax.io import FlightLog, Truth
-from cio_jax.model.rotors import GRAVITY
 
 
 def multirotor_flight(cfg, *, duration=12.0, dt=0.004, takeoff_s=2.0, land_s=10.0, ramp_s=0.5, climb=1.1,

@@ -8,8 +8,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from cio_jax.model.params import VehicleParams
-from cio_jax.model.rotors import input_wrench
+from cio_jax.model import VehicleParams, input_wrench
 from cio_jax.observers._types import ObserverSample
 
 

@@ -13,7 +13,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from cio_jax.model.params import VehicleParams
+from cio_jax.model import VehicleParams
 from cio_jax.observers._filters import PD_FORMS
 
 WHEEL_FORMS = ("momentum", "direct")

@@ -18,13 +18,12 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from cio_jax.geometry import quat_mul, quat_to_rot
-from cio_jax.model.dynamics import accelerations, wheel_contact_wrench, wheel_centres
-from cio_jax.model.params import VehicleParams, system_inertia
-from cio_jax.model.rotors import GRAVITY, allocate, hover_speed, input_wrench
+from cio_jax.geometry import GRAVITY, quat_mul, quat_to_rot
+from cio_jax.model import (VehicleParams, accelerations, allocate, hover_speed, input_wrench, system_inertia,
+                           wheel_centres, wheel_contact_wrench)
 from cio_jax.observers._filters import safe_unit
 from cio_jax.observers._run import EstimatorInputs
-from cio_jax.sensors.models import interval_mean_imu
+from cio_jax.sensors import interval_mean_imu
 
 
 class Contacts(NamedTuple):
