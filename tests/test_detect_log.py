@@ -107,7 +107,7 @@ def test_library_cli_and_evaluate_give_the_same_events(tmp_path, capsys):
     # cio evaluate's detector events: the same workflow, on a multirotor log without wheel encoders
     assert log.encoder_counts is None
     c, n, ine = detector_events(log, return_in_event=True)
-    assert np.array_equal(ine, res.outputs.in_event)
+    assert np.array_equal(ine, res.out.in_event)
     k = np.nonzero(c[0])[0]
     assert k.size > 0 and 6.0 <= k[0] * DT <= 6.1 and abs(n[0, k[0], 0]) > 0.99
 

@@ -47,7 +47,7 @@ def test_detect_result_matches_the_stages():
     assert res.scores == ref
     assert len(res.events) == ref["n_detected"] > 0
     d = json.loads(res.to_json())
-    assert d["recall"] == ref["recall"] and d["n_events"] == len(res.events) and "outputs" not in d
+    assert d["recall"] == ref["recall"] and d["n_events"] == len(res.events) and "out" not in d and "outputs" not in d
     assert d["settings"]["threshold_N"] == 2.0
 
 

@@ -83,7 +83,7 @@ def plot_detection(res, outdir, *, truth=None, max_episodes: int = 4, max_zoom: 
 
     outdir = Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)
-    out = res.outputs
+    out = res.out
     terms = res.terms
     lateral = res.choice.lateral_force_only
     has_truth = truth is not None and getattr(truth, "in_collision", None) is not None

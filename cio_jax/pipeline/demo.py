@@ -81,5 +81,5 @@ def demo(cfg, episodes: int, seed: int, out: str, threshold: float | None = None
         "n_truth_events": metrics["n_truth"], "n_hits": metrics["n_hits"],
         "median_peak_contact_force_N": float(np.median(peak)),
         "log": sim["out"], "sim_time_s": t_sim, "total_time_s": t_all,
-        "float": str(np.asarray(det.outputs.sqrt_W).dtype),
+        "float": str(np.asarray(det.out.sqrt_W).dtype),
     }

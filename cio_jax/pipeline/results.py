@@ -60,15 +60,15 @@ class DetectResult:
     ``pipeline.detect`` (episodes) fills the first block; ``pipeline.detect_log`` (a
     flight log) also the choices it made and their reasons (None otherwise).
 
-    ``outputs``: ``EstimatorOutputs`` (E, T, ...) (arrays, left out of the JSON); for
+    ``out``: the ``EstimatorOutputs`` (E, T, ...) (arrays, left out of the JSON); for
     a log, ``in_event``/``onset``/``offset``/``normal_hat`` after the gate and the
-    high-g rule.  ``events``: ``event_list(outputs)`` (for a log with each event's
+    high-g rule.  ``events``: ``event_list(out)`` (for a log with each event's
     ``rule`` and ``phase``).  ``scores``: ``cio_jax.detection.score`` against the
     truth, or None.  ``settings``/``config``: what ran (``EstimatorSettings`` with the
     thresholds used, ``EstimatorConfig``).
     """
 
-    outputs: Any = dataclasses.field(repr=False, compare=False)
+    out: Any = dataclasses.field(repr=False, compare=False)
     events: list[dict[str, Any]]
     dt: float
     scores: dict[str, Any] | None
@@ -99,11 +99,11 @@ class DetectResult:
 
     @property
     def n_episodes(self) -> int:
-        return int(np.shape(self.outputs.onset)[0])
+        return int(np.shape(self.out.onset)[0])
 
     @property
     def n_steps(self) -> int:
-        return int(np.shape(self.outputs.onset)[1])
+        return int(np.shape(self.out.onset)[1])
 
     @property
     def terms(self) -> tuple:
@@ -191,7 +191,7 @@ class DetectResult:
                          "min_duration_s": o.min_duration, "wheel_form": o.wheel_form,
                          "weights": np.asarray(det.weights).tolist(),
                          "highpass_tau_s": o.highpass, "tau_pd_s": o.tau,
-                         "float": str(np.asarray(self.outputs.sqrt_W).dtype)},
+                         "float": str(np.asarray(self.out.sqrt_W).dtype)},
             "high_g": {k: v for k, v in self.high_g.items() if k != "reason"},
             "gated_spans": spans[:MAX_SPANS_LISTED],
             "gated_spans_truncated": len(spans) > MAX_SPANS_LISTED,
