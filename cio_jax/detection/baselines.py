@@ -48,6 +48,7 @@ DEG = np.pi / 180.0
 
 @dataclasses.dataclass(frozen=True)
 class BaselineEvents:
+    """A baseline detector's events: its name, the rule in words, in-event and onset flags (E, T)."""
     name: str
     rule: str
     in_event: np.ndarray   # (E, T) bool
@@ -104,6 +105,19 @@ def _gated(name, rule, cond, gate):
 
 
 def high_g(accel, dt, *, threshold=2.0 * GRAVITY, axis="norm", hold_s=0.1, gate=None) -> BaselineEvents:
+    """The high-g rule (module doc): | |a| - g | (or one axis) above a threshold, held.
+
+    Args:
+        accel: specific force (E, T, 3) [m/s^2].
+        dt: sample time [s].
+        threshold: [m/s^2] (default 2 g).
+        axis: ``"norm"`` (| |a| - g |) or ``"x"`` (the deceleration along body x).
+        hold_s: each trigger holds the event this long [s].
+        gate: (E, T) bool, where the rule may fire (None: everywhere).
+
+    Returns:
+        ``BaselineEvents``.
+    """
     a = np.asarray(accel, np.float64)
     if axis == "x":
         x = -a[..., 0]
@@ -119,6 +133,22 @@ def high_g(accel, dt, *, threshold=2.0 * GRAVITY, axis="norm", hold_s=0.1, gate=
 
 def betaflight_crash(gyro, dt, *, gthreshold_dps=400.0, dthreshold=50.0, setpoint=None,
                      setpoint_threshold_dps=350.0, dterm_lpf_hz=100.0, crash_time_s=0.5, gate=None) -> BaselineEvents:
+    """Betaflight's crash detection (module doc).
+
+    Args:
+        gyro: body rates (E, T, 3) [rad/s].
+        dt: sample time [s].
+        gthreshold_dps: rate-error threshold [deg/s].
+        dthreshold: D-term threshold (x 1000 deg/s^2).
+        setpoint: the pilot's rate setpoint (E, T, 3) [rad/s] (None: 0, hover).
+        setpoint_threshold_dps: the setpoint must stay below this [deg/s].
+        dterm_lpf_hz: low-pass of the gyro before the derivative [Hz].
+        crash_time_s: each trigger holds the event this long [s].
+        gate: (E, T) bool, where the rule may fire.
+
+    Returns:
+        ``BaselineEvents``.
+    """
     g = np.asarray(gyro, np.float64)[..., :2] / DEG                          # roll, pitch [deg/s]
     sp = np.zeros_like(g) if setpoint is None else np.asarray(setpoint, np.float64)[..., :2] / DEG
     gf = _lowpass(g, dt, dterm_lpf_hz)
@@ -144,6 +174,21 @@ def _tilt(accel, attitude):
 
 def arducopter_crash_check(accel, dt, *, attitude=None, angle_deg=30.0, accel_max=3.0, trigger_s=2.0,
                            accel_filter_hz=1.0, gate=None) -> BaselineEvents:
+    """ArduCopter's crash check (module doc).
+
+    Args:
+        accel: specific force (E, T, 3) [m/s^2].
+        dt: sample time [s].
+        attitude: attitude quaternions (E, T, 4) (None: the tilt from the specific force).
+        angle_deg: attitude-error threshold [deg].
+        accel_max: earth-frame acceleration below this [m/s^2].
+        trigger_s: both held this long [s].
+        accel_filter_hz: low-pass of the acceleration [Hz].
+        gate: (E, T) bool, where the rule may fire.
+
+    Returns:
+        ``BaselineEvents``.
+    """
     a = np.asarray(accel, np.float64)
     # earth-frame acceleration with gravity removed, magnitude: | |a| - g | to first order
     # for any attitude (|R a| = |a|), low-passed as ArduCopter's land_accel_ef_filter
@@ -157,6 +202,22 @@ def arducopter_crash_check(accel, dt, *, attitude=None, angle_deg=30.0, accel_ma
 
 def crazyflie_supervisor(accel, dt, *, tilt_az_g=0.5, tilt_s=1.0, upside_az_g=-0.2, upside_s=0.1,
                          free_fall_g=0.1, free_fall_s=1.0, gate=None) -> BaselineEvents:
+    """The Crazyflie supervisor's tumble and free-fall rules (module doc).
+
+    Args:
+        accel: specific force (E, T, 3) [m/s^2].
+        dt: sample time [s].
+        tilt_az_g: tumbled when body-z specific force is below this [g] ...
+        tilt_s: ... for this long [s].
+        upside_az_g: upside down below this [g] ...
+        upside_s: ... for this long [s].
+        free_fall_g: free fall when every axis is below this [g] ...
+        free_fall_s: ... for this long [s].
+        gate: (E, T) bool, where the rule may fire.
+
+    Returns:
+        ``BaselineEvents``.
+    """
     a = np.asarray(accel, np.float64) / GRAVITY
     n = lambda s: max(1, int(round(s / dt)))
     tilted = _held(a[..., 2] < tilt_az_g, n(tilt_s))
@@ -171,7 +232,18 @@ BASELINES = ("high_g", "betaflight_crash", "arducopter_crash_check", "crazyflie_
 
 
 def run_baselines(log, gate=None) -> list[BaselineEvents]:
-    """Every baseline on a ``FlightLog`` (one sample time, as ``cio detect`` requires)."""
+    """Every baseline on a FlightLog: the impact rules gated like ours (off on the
+    ground: touchdowns), the tumble and crash-state rules not (a crashed vehicle looks
+    landed).
+
+    Args:
+        log: the FlightLog (one sample time, as ``cio detect`` requires).
+        gate: (E, T) bool, where the impact rules may fire (None: everywhere).
+
+    Returns:
+        ``BaselineEvents`` of high_g, betaflight_crash, arducopter_crash_check,
+        crazyflie_supervisor, in that order.
+    """
     dt = log_sample_time(log)
     # the impact rules are gated like ours (off on the ground: touchdowns); the
     # tumble / crash-state rules are not (a crashed vehicle looks "landed")
@@ -184,7 +256,19 @@ def run_baselines(log, gate=None) -> list[BaselineEvents]:
 
 
 def summarize(ev: BaselineEvents, dt: float, truth=None, t0=None) -> dict:
-    """Events and, with truth, the same metrics as our detector."""
+    """A baseline's events and, with truth, the same metrics as our detector.
+
+    Args:
+        ev: ``BaselineEvents``.
+        dt: sample time [s].
+        truth: the log's Truth (or None).
+        t0: (E,) start time of each episode [s], to list the first 20 onsets.
+
+    Returns:
+        A dict: name, rule, n_events, events_per_min, onsets_s (with ``t0``) and, with
+        truth, recall, precision, false_alarms_per_min, onset_latency_s, n_truth,
+        n_hits, n_false_alarms.
+    """
     E, T = ev.onset.shape
     out = {"name": ev.name, "rule": ev.rule, "n_events": int(ev.onset.sum()),
            "events_per_min": float(ev.onset.sum() / (E * T * dt / 60.0))}

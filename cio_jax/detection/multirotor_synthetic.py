@@ -30,6 +30,28 @@ from cio_jax.io import FlightLog, Truth
 def multirotor_flight(cfg, *, duration=12.0, dt=0.004, takeoff_s=2.0, land_s=10.0, ramp_s=0.5, climb=1.1,
                       idle=0.1, impacts=((6.0, (1.0, 0.0, 0.0), 0.05),), accel_noise=0.15, gyro_noise=0.01,
                       speed_noise=0.005, pwm=False, seed=0) -> FlightLog:
+    """A one-episode synthetic multirotor log (module doc).
+
+    Args:
+        cfg: the VehicleConfig (no wheels).
+        duration: the log's length [s].
+        dt: sample time [s].
+        takeoff_s: when the thrust ramp starts [s].
+        land_s: when the vehicle is back on the ground [s].
+        ramp_s: length of the thrust ramps [s].
+        climb: the climb thrust as a fraction of m g.
+        idle: the rotor speed on the ground as a fraction of the hover speed.
+        impacts: ((onset [s], peak force (3,) [N], duration [s]), ...): half-sine contact
+            forces through the CoM.
+        accel_noise: accelerometer white noise [m/s^2].
+        gyro_noise: gyro white noise [rad/s].
+        speed_noise: relative rotor-speed noise.
+        pwm: log the rotors as PWM (the vehicle's map inverted) instead of speeds.
+        seed: PRNG seed.
+
+    Returns:
+        The ``FlightLog`` with truth (in_collision, contact force, normal).
+    """
     rng = np.random.default_rng(seed)
     T = int(round(duration / dt))
     t = np.arange(T) * dt

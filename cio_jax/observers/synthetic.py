@@ -42,6 +42,19 @@ class Contacts(NamedTuple):
 
 
 def make_contacts(onset, duration, force, point, ramp=0.0, normal=None) -> Contacts:
+    """``Contacts`` from arrays, broadcast to C contacts.
+
+    Args:
+        onset: (C,) start times [s].
+        duration: (C,) durations [s].
+        force: per-wheel plateau forces (C, 2, 3), body frame [N].
+        point: application points (C, 2, 3), body frame from the CoM [m].
+        ramp: raised-cosine edge length [s] (0: a step).
+        normal: (C, 3) truth normals (default the direction of the total force).
+
+    Returns:
+        ``Contacts``.
+    """
     onset = jnp.atleast_1d(jnp.asarray(onset, dtype=float))
     c = onset.shape[0]
     f = jnp.broadcast_to(jnp.asarray(force, dtype=float), (c, 2, 3))
@@ -53,14 +66,31 @@ def make_contacts(onset, duration, force, point, ramp=0.0, normal=None) -> Conta
 
 
 def rim_point(vehicle: VehicleParams, wheel: int, angle):
-    """Body-frame point on wheel ``wheel``'s rim at ``angle`` from +x towards +z."""
+    """Body-frame point on a wheel's rim.
+
+    Args:
+        vehicle: the vehicle.
+        wheel: 0 (left) or 1 (right).
+        angle: from +x towards +z [rad].
+
+    Returns:
+        The point (3,) from the CoM.
+    """
     c = wheel_centres(vehicle)[wheel]
     r = vehicle.wheel_radius
     return c + jnp.stack([r * jnp.cos(angle), jnp.zeros_like(angle), r * jnp.sin(angle)])
 
 
 def contact_amplitude(t, contacts: Contacts):
-    """(C,) in [0, 1]: raised-cosine edges, plateau, zero outside."""
+    """Each contact's amplitude at time ``t``: raised-cosine edges, plateau, zero outside.
+
+    Args:
+        t: time [s].
+        contacts: ``Contacts``.
+
+    Returns:
+        (C,) in [0, 1].
+    """
     x = t - contacts.onset
     rmp = contacts.ramp
     safe = jnp.where(rmp > 0, rmp, 1.0)
@@ -71,6 +101,7 @@ def contact_amplitude(t, contacts: Contacts):
 
 
 class ContactTruth(NamedTuple):
+    """The true external wrench of the contacts at one instant (body frame)."""
     force: jnp.ndarray         # (3,) total external force, body
     moment: jnp.ndarray        # (3,) about the CoM
     wheel_torque: jnp.ndarray  # (2,) about each axle (4b)
@@ -80,6 +111,16 @@ class ContactTruth(NamedTuple):
 
 
 def contact_truth(vehicle: VehicleParams, t, contacts: Contacts) -> ContactTruth:
+    """The true wrench of the contacts at time ``t``.
+
+    Args:
+        vehicle: the vehicle.
+        t: time [s].
+        contacts: ``Contacts``.
+
+    Returns:
+        ``ContactTruth``.
+    """
     amp = contact_amplitude(t, contacts)
     fw = amp[:, None, None] * contacts.force                       # (C, 2, 3)
     # vmap: the model's wheel_contact_wrench broadcasts (2, 3) centres against (..., 2, 3)
@@ -92,6 +133,7 @@ def contact_truth(vehicle: VehicleParams, t, contacts: Contacts) -> ContactTruth
 
 
 class SensorNoise(NamedTuple):
+    """IMU noise of the synthetic episodes: white standard deviations and constant biases."""
     accel_std: jnp.ndarray = 0.0    # white, per sample [m/s^2]
     gyro_std: jnp.ndarray = 0.0     # [rad/s]
     accel_bias: jnp.ndarray = 0.0   # (3,) or scalar [m/s^2]
@@ -99,6 +141,7 @@ class SensorNoise(NamedTuple):
 
 
 class FlyingState(NamedTuple):
+    """The synthetic flying vehicle's state: position, attitude, body velocity and rates, wheels, rotors."""
     pos: jnp.ndarray
     quat: jnp.ndarray
     vel: jnp.ndarray    # body
@@ -131,7 +174,16 @@ def _rk4(vp, x, n, t, h, contacts, wt):
 
 
 def hover_control(vp: VehicleParams, x: FlyingState, pos_ref):
-    """Rotor speeds of a simple position/attitude PD about hover (truth feedback)."""
+    """Rotor speeds of a simple position/attitude PD about hover (truth feedback).
+
+    Args:
+        vp: the vehicle.
+        x: the ``FlyingState``.
+        pos_ref: the position to hold (3,) [m].
+
+    Returns:
+        Rotor speeds (n_rotors,) [rev/s].
+    """
     R = quat_to_rot(x.quat)
     v_w = R @ x.vel
     kp = jnp.array([1.0, 1.0, 4.0], dtype=x.vel.dtype)
@@ -157,14 +209,27 @@ def simulate_flying(vehicle: VehicleParams, contacts: Contacts, n_steps: int, dt
     with the vehicle's first-order motor lag, so rotor speeds (logged at the samples)
     and the input wrench are continuous in time, as on the real vehicle.
 
-    Returns ``(inputs, truth)``: ``EstimatorInputs`` with leading axis T (add an
-    episode axis with ``[None]``) and ``ContactTruth`` (T, ...).  With
-    ``control=False`` the rotors hold the hover speed.  ``wheel_torque_ext`` (2,)
-    is an extra constant torque on each wheel (e.g. a motor), not a contact.
-    ``sampling``: the IMU reports the instantaneous value at each sample (``"point"``,
-    the default here: observer tests compare with the contact truth at the same
-    instants) or its mean over the sample interval (``"integrate"``, the default of
-    the simulator's sensor suite; ``cio_jax.sensors.interval_mean_imu``).
+    Args:
+        vehicle: the vehicle.
+        contacts: ``Contacts``.
+        n_steps: samples (static).
+        dt: sample time [s].
+        substeps: RK4 steps per sample.
+        control: hover controller on (False: the rotors hold the hover speed).
+        noise: ``SensorNoise``.
+        key: PRNG key of the noise.
+        counts_per_rev: encoder resolution.
+        wheel_torque_ext: an extra constant torque (2,) on each wheel (e.g. a motor),
+            not a contact.
+        x0: the initial ``FlyingState`` (default at rest, hovering).
+        sampling: the IMU reports the instantaneous value at each sample (``"point"``,
+            the default here: observer tests compare with the contact truth at the same
+            instants) or its mean over the sample interval (``"integrate"``, the default
+            of the simulator's sensor suite; ``cio_jax.sensors.interval_mean_imu``).
+
+    Returns:
+        ``(inputs, truth)``: ``EstimatorInputs`` with leading axis T (add an episode
+        axis with ``[None]``) and ``ContactTruth`` (T, ...).
     """
     vp = vehicle
     dtype = jnp.asarray(vp.total_mass).dtype
@@ -217,6 +282,7 @@ def simulate_flying(vehicle: VehicleParams, contacts: Contacts, n_steps: int, dt
 
 
 class RollingTruth(NamedTuple):
+    """The true collision wrench and rolling state of a synthetic rolling episode."""
     force: jnp.ndarray    # (3,) collision force, body frame
     moment: jnp.ndarray   # (3,) collision moment about the CoM, body
     force_roll: jnp.ndarray  # (3,) what (7a-7c) estimate, rolling frame: (f_cx', f_y' (ground + collision), 0)
@@ -234,7 +300,25 @@ def simulate_rolling(vehicle: VehicleParams, contacts: Contacts, n_steps: int, d
     given in the *rolling* frame (``contacts.force``).  The passive wheels make the
     ground supply -J Omega_i'/r per wheel, so the motion obeys
     (m_t + 2J/r^2) v_x' = f_in,x' + f_c,x',  (I_z' + 2 J L^2/r^2) gamma_z' = M_in,z' + M_c,z',
-    and the ground supplies the lateral (centripetal) force.  Returns (inputs, truth)."""
+    and the ground supplies the lateral (centripetal) force.
+
+    Args:
+        vehicle: the vehicle.
+        contacts: ``Contacts`` (forces in the rolling frame).
+        n_steps: samples (static).
+        dt: sample time [s].
+        pitch: the body's constant pitch [rad].
+        rotor_speed: rotor speeds (n_rotors,) [rev/s] (default 0.6 x hover).
+        v0: initial forward speed [m/s].
+        gz0: initial yaw rate [rad/s].
+        substeps: integration steps per sample.
+        counts_per_rev: encoder resolution.
+        noise: ``SensorNoise``.
+        key: PRNG key of the noise.
+
+    Returns:
+        ``(inputs, truth)``: ``EstimatorInputs`` (T, ...) and ``RollingTruth`` (T, ...).
+    """
     vp = vehicle
     dtype = jnp.asarray(vp.total_mass).dtype
     dt = jnp.asarray(dt, dtype)

@@ -44,7 +44,14 @@ def event_list(outputs, dt: float, t0=None) -> list[dict[str, Any]]:
 
 
 def true_runs(mask) -> list[tuple[int, int, int]]:
-    """(episode, start, end) of each run of True in an (E, T) mask (end exclusive)."""
+    """The runs of True in an (E, T) mask.
+
+    Args:
+        mask: (E, T) bool.
+
+    Returns:
+        (episode, start, end) per run, end exclusive.
+    """
     out = []
     for e in range(mask.shape[0]):
         d = np.diff(np.concatenate([[0], mask[e].astype(np.int8), [0]]))
