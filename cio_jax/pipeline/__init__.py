@@ -18,7 +18,7 @@ from cio_jax.pipeline.estimators import (
     make_estimator,
     run_estimators,
 )
-from cio_jax.pipeline.detect import DetectOptions, detect, detect_log, vehicle_config
+from cio_jax.pipeline.detect import DetectOptions, detect, detect_log
 from cio_jax.pipeline.demo import DEMO_SCENARIO, demo
 from cio_jax.pipeline.results import MAX_EVENTS_LISTED
 from cio_jax.pipeline.evaluate import (
@@ -51,4 +51,4 @@ __all__ = [
     "run_estimators", "evaluate_ins_log", "truth_start", "evaluate_ekf_log", "ESTIMATORS", "STARTS",
 ]
 __all__ += ["EKF_PRESETS", "EkfPreset", "ekf_preset"]
-__all__ += ["DEMO_SCENARIO", "DetectOptions", "MAX_EVENTS_LISTED", "demo", "detect_log", "vehicle_config"]
+__all__ += ["DEMO_SCENARIO", "DetectOptions", "MAX_EVENTS_LISTED", "demo", "detect_log"]
