@@ -86,8 +86,8 @@ class DetectResult:
     time: Any = dataclasses.field(default=None, repr=False, compare=False)   # (E, T)
     vehicle: Any = None              # the VehicleConfig
     vehicle_src: str | None = None
-    choice: Any = None               # TermChoice of the final run
-    mode: Any = None                 # FlightMode
+    choice: Any = dataclasses.field(default=None, compare=False)   # TermChoice of the final run
+    mode: Any = dataclasses.field(default=None, repr=False, compare=False)   # FlightMode
     threshold: Any = None            # Threshold (the rule's figure)
     threshold_on: float | None = None
     threshold_off: float | None = None
