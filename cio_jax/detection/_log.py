@@ -6,7 +6,8 @@ import numpy as np
 import jax.numpy as jnp
 
 from cio_jax.errors import SchemaError
-from cio_jax.observers._run import EstimatorInputs
+from cio_jax.model import pwm_to_speed
+from cio_jax.observers import EstimatorInputs
 
 # Relative spread of the sample interval above which a log is refused (the observers'
 # exact ZOH discretisation assumes one T_s).
@@ -14,7 +15,18 @@ DT_TOLERANCE = 0.05
 
 
 def log_sample_time(log) -> float:
-    """The log's sample time T_s (median interval); ``SchemaError`` if not uniform."""
+    """The log's sample time T_s (the median interval).
+
+    Args:
+        log: the FlightLog.
+
+    Returns:
+        T_s [s].
+
+    Raises:
+        SchemaError: (``/time``) fewer than 2 samples per episode, or an interval
+            off the median by more than ``DT_TOLERANCE``.
+    """
     t = np.asarray(log.time, np.float64)
     if t.shape[-1] < 2:
         raise SchemaError(f"/time: need at least 2 samples per episode, got {t.shape[-1]}")
@@ -29,9 +41,19 @@ def log_sample_time(log) -> float:
 
 
 def inputs_from_log(log, vehicle=None, dtype=None) -> tuple[EstimatorInputs, float]:
-    """(EstimatorInputs, T_s) from a FlightLog.  Needs IMU, encoders and rotor speed or
-    PWM (converted with the vehicle's PWM map); raises ``SchemaError`` naming what is
-    missing."""
+    """Estimator inputs from a Rollocopter FlightLog (IMU, encoders, rotor speed or PWM).
+
+    Args:
+        log: the FlightLog.
+        vehicle: ``VehicleParams`` to convert PWM to rotor speed (needed for a PWM-only log).
+        dtype: float dtype (default JAX's default float).
+
+    Returns:
+        (``EstimatorInputs``, T_s [s]).
+
+    Raises:
+        SchemaError: naming the dataset that is missing, or a non-uniform ``/time``.
+    """
     for name, x in (("/imu/accel", log.accel), ("/imu/gyro", log.gyro), ("/mode", log.mode)):
         if x is None:
             raise SchemaError(f"{name}: missing from the log (needed by the observers)")
@@ -46,7 +68,6 @@ def inputs_from_log(log, vehicle=None, dtype=None) -> tuple[EstimatorInputs, flo
     elif log.rotor_pwm is not None:
         if vehicle is None:
             raise SchemaError("/rotor/pwm: the log has PWM only; a vehicle config is needed to convert it")
-        from cio_jax.model.rotors import pwm_to_speed
         n = pwm_to_speed(vehicle, jnp.asarray(log.rotor_pwm, dtype))
     else:
         raise SchemaError(f"/rotor/speed or /rotor/pwm: missing from the log (source {log.source!r}) "

@@ -32,10 +32,12 @@ the terms that do not need the thrust map (the lateral force and the high-g rule
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
 
-from cio_jax.model.rotors import GRAVITY
+from cio_jax.detection._mode import ModeRules
+from cio_jax.geometry import GRAVITY
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,8 +69,6 @@ def rotor_rate_hz(log) -> float | None:
     """How often the log's rotor data are updated [Hz]: the importer's figure for the
     stream where it gave one, else from the samples where the values change (None
     when they hardly change)."""
-    import json
-
     name = "rotor_speed" if log.rotor_speed is not None else "rotor_pwm" if log.rotor_pwm is not None else None
     if name is None:
         return None
@@ -91,10 +91,19 @@ def rotor_rate_hz(log) -> float | None:
 
 
 def flying_samples(log, cfg, n, mode, valid) -> np.ndarray:
-    """The samples the check uses (module doc): off the ground by the log's mode, else
-    modelled thrust above the idle level."""
-    from cio_jax.detection._mode import ModeRules
+    """The samples the thrust-model check uses (module doc): off the ground by the
+    log's mode, else modelled thrust above the idle level.
 
+    Args:
+        log: the FlightLog.
+        cfg: the VehicleConfig.
+        n: rotor speeds (E, T, R) [rev/s].
+        mode: the ``FlightMode``.
+        valid: (E, T) rotor data present.
+
+    Returns:
+        (E, T) bool.
+    """
     if mode.source == "log":
         return mode.gate & valid
     thrust = cfg.c_t * np.sum(np.asarray(n, np.float64) ** 2, axis=-1)
@@ -103,15 +112,27 @@ def flying_samples(log, cfg, n, mode, valid) -> np.ndarray:
 
 def _low_thrust() -> float:
     """``_mode.ModeRules.low_thrust``: the flying rule's fraction of m g."""
-    from cio_jax.detection._mode import ModeRules
-
     return ModeRules().low_thrust
 
 
 def check_thrust_model(log, cfg, n: np.ndarray | None, flying: np.ndarray, floor: float | None,
                        rule: ModelCheckRule = ModelCheckRule(), valid: np.ndarray | None = None) -> ThrustCheck:
-    """``ThrustCheck`` of rotor speeds ``n`` (E, T, R) [rev/s], as the observers use them,
-    over the ``flying`` (E, T) samples, with the noise floor ``floor`` [N] of sqrt(W)."""
+    """Does the vehicle's thrust map fit the log?
+
+    Args:
+        log: the FlightLog.
+        cfg: the VehicleConfig.
+        n: rotor speeds (E, T, R) [rev/s], as the observers use them, or None (no
+            rotor data: not checked).
+        flying: (E, T) the samples to check over (``flying_samples``).
+        floor: the noise floor of sqrt(W) [N] (``auto_threshold``), or None.
+        rule: the limits (``ModelCheckRule``).
+        valid: (E, T) rotor data present (None: all).
+
+    Returns:
+        ``ThrustCheck``: whether it fits, the floor and hover-residual fractions of
+        m g, the rotor data's rate, and one sentence saying why.
+    """
     mg = cfg.total_mass * GRAVITY
     ff = None if floor is None else floor / mg
     if n is None:
