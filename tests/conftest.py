@@ -1,4 +1,4 @@
-"""Strict test environment (CONVENTIONS.md): float64 and no implicit rank promotion.
+"""Strict test environment: float64 and no implicit rank promotion.
 
 Set here, never at library import time.
 """

@@ -1,4 +1,4 @@
-"""The CLI contract (docs/cli.md, issue 14): a bad-input corpus generated at test time.
+"""The CLI contract (docs/cli.md): a bad-input corpus generated at test time.
 
 Every bad case, one per failure class and per subcommand, must give exit code 2, ONE
 message line on stderr naming the problem, no traceback, and leave the working
@@ -378,6 +378,43 @@ def test_broken_subcommand_is_an_error(monkeypatch, capsys):
     assert rc == 2 and "failed to import" in err and len(err.strip().splitlines()) == 1
 
 
+def _one_subcommand(monkeypatch, name, func):
+    """``cio NAME`` runs ``func`` through ``cio_jax.cli.main`` (its error printing)."""
+    import cio_jax.cli as cli
+    from cio_jax.cli._parser import CioArgumentParser
+
+    def parser():
+        p = CioArgumentParser(prog="cio")
+        sub = p.add_subparsers(dest="command", parser_class=CioArgumentParser)
+        sub.add_parser(name).set_defaults(func=func)
+        return p
+
+    monkeypatch.setattr(cli, "build_parser", parser)
+
+
+@pytest.mark.parametrize("field, flags, command, printed", [
+    ("loss", {"loss": "--loss"}, "tune", "cio tune: error: --loss: expected nll or mse, got 'x'"),
+    ("episodes", {"episodes": {"tune": "--episodes", "sweep": "--runs"}}, "sweep",
+     "cio sweep: error: --runs: expected nll or mse, got 'x'"),
+    ("episodes", {"episodes": {"tune": "--episodes"}}, "noise", "cio noise: error: episodes: expected nll or mse, got 'x'"),
+    ("vehicle.mass", {"loss": "--loss"}, "tune", "cio tune: error: vehicle.mass: expected nll or mse, got 'x'"),
+    (None, {"loss": "--loss"}, "tune", "cio tune: error: expected nll or mse, got 'x'"),
+])
+def test_library_error_prints_the_flag_of_its_field(monkeypatch, capsys, field, flags, command, printed):
+    """A library error names its field, never a flag; the CLI prints the flag that sets
+    the field in that subcommand (cli/_fields.py), else the field as it is."""
+    from cio_jax.cli import _fields
+
+    def run(args):
+        raise ConfigError("expected nll or mse, got 'x'", field=field)
+
+    _one_subcommand(monkeypatch, command, run)
+    monkeypatch.setattr(_fields, "FLAGS", flags)
+    rc = main([command])
+    assert rc == 2
+    assert capsys.readouterr().err == printed + "\n"
+
+
 # --------------------------------------------------------------------------- subprocesses: signals, file-size limit
 
 def _env():
@@ -519,7 +556,7 @@ def test_disk_full_is_one_line_before_writing(corpus, capsys, tmp_path, monkeypa
     assert sorted(x.name for x in tmp_path.iterdir()) == ["full.h5"]
 
 
-# --------------------------------------------------------------------------- second round (issue 14)
+# --------------------------------------------------------------------------- more failure classes
 # Figures and reports are written atomically; one precision option; one JSON printer;
 # one progress bar; the EKF honours /valid masks; a fresh hostile corpus.
 
@@ -666,7 +703,7 @@ def test_one_encoder_and_one_progress_bar_in_the_sources():
         if rel != "cio_jax/jsonio.py" and re.search(r"^def to_json(able)?\(", src, re.M):
             if "from cio_jax.jsonio import" not in src.split("def to_json", 1)[1][:600]:
                 bad.append(f"{rel}: a second JSON encoder")
-        if rel != "cio_jax/cli/_options.py" and re.search(r"\btqdm\(|stderr\.write\(f?[\"']\\r", src):
+        if rel != "cio_jax/cli/_progress.py" and re.search(r"\btqdm\(|stderr\.write\(f?[\"']\\r", src):
             bad.append(f"{rel}: a progress bar of its own")
         if "progress_bar(" in src:
             bad.append(f"{rel}: progress_bar")

@@ -1,14 +1,23 @@
-"""Helpers shared by the subcommands (the option kinds, the JSON printer and the
-progress bar live in ``cio_jax.cli._options``; re-exported here for old callers)."""
+"""Helpers shared by the subcommands: the vehicle of a command, the checks of a log
+before it is used, precision.  (``print_json`` is importable here too: subcommands import
+it from this module.)"""
 
 from __future__ import annotations
 
+import numpy as np
 
-from cio_jax.cli._options import print_json, to_jsonable  # noqa: F401  (re-exported)
+from cio_jax.cli._printing import note, print_json
+from cio_jax.errors import CLIError
+
+__all__ = ["enable_x64", "load_vehicle", "check_rotors", "check_time", "read_log_selected", "check_finite",
+           "print_json"]
+
+# cio_jax.model and cio_jax.io are imported inside the functions: they load JAX and
+# h5py, and ``cio --help`` (argument parsing) does not.
 
 
 def enable_x64() -> None:
-    """Entry points run the estimators in float64 (the library does not decide)."""
+    """Run the estimators in float64 (entry points decide; the library does not)."""
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -16,9 +25,21 @@ def enable_x64() -> None:
 
 def load_vehicle(spec, log=None, args=None, what: str = "cio"):
     """The vehicle of a command: ``--vehicle FILE`` (or 'builtin'), else the log's
-    stored config, else the built-in Rollocopter (with a note).  Returns (cfg, label)."""
+    stored config, else the built-in Rollocopter (with a note).
+
+    Args:
+        spec: the ``--vehicle`` value (a file, a built-in name, "builtin" or None).
+        log: the log the command reads, if any.
+        args: the parsed arguments (``quiet`` silences the note; ``log`` names the file).
+        what: the command, for the note.
+
+    Returns:
+        ``(cfg, label)``: the ``VehicleConfig`` and where it came from.
+
+    Raises:
+        CLIError: the log has no vehicle config and another rotor count than the default.
+    """
     from cio_jax import model
-    from cio_jax.cli._options import note
 
     if spec == "builtin":
         return model.default(), "built-in rollocopter"
@@ -29,8 +50,6 @@ def load_vehicle(spec, log=None, args=None, what: str = "cio"):
         return cfg, f"{cfg.name} (stored in the log)"
     cfg = model.default()
     if log is not None:
-        from cio_jax.errors import CLIError
-
         n = getattr(log, "n_rotors", None)
         if n is not None and n != cfg.n_rotors:
             src = getattr(args, "log", None) or "the log"
@@ -42,9 +61,16 @@ def load_vehicle(spec, log=None, args=None, what: str = "cio"):
 
 
 def check_rotors(cfg, log, flag: str = "--vehicle") -> None:
-    """A clear error when the vehicle's rotor count differs from the log's rotor columns."""
-    from cio_jax.errors import CLIError
+    """Refuse a vehicle whose rotor count differs from the log's rotor columns.
 
+    Args:
+        cfg: the vehicle config.
+        log: the flight log.
+        flag: the option that chose the vehicle.
+
+    Raises:
+        CLIError: the counts differ.
+    """
     r = getattr(log, "n_rotors", None)
     if r is not None and r != cfg.n_rotors:
         raise CLIError(f"{flag}: the vehicle {cfg.name!r} has {cfg.n_rotors} rotors, the log's /rotor data have "
@@ -52,16 +78,33 @@ def check_rotors(cfg, log, flag: str = "--vehicle") -> None:
 
 
 def check_time(log, purpose: str) -> float:
-    """The one rule on /time for every consumer of a log (``cio_jax.io._timing``): an
+    """The one rule on /time for every consumer of a log (``cio_jax.io.check_holes``): an
     interval longer than 0.5 s (the importers' max_gap_s) is a hole, refused with the
-    episode and sample named.  Returns the median sample interval."""
-    from cio_jax.io._timing import check_holes
+    episode and sample named.
+
+    Args:
+        log: the flight log.
+        purpose: what the log is used for, for the message.
+
+    Returns:
+        The median sample interval in seconds.
+    """
+    from cio_jax.io import check_holes
 
     return check_holes(log, purpose)
 
 
 def read_log_selected(path, sel, flag: str = "--episodes"):
-    """Read a log, applying an ``EpisodeSelection`` checked against the file's size."""
+    """Read a log, applying an ``EpisodeSelection`` checked against the file's size.
+
+    Args:
+        path: the HDF5 log.
+        sel: the selection, or None for every episode.
+        flag: the option named in an error.
+
+    Returns:
+        The ``FlightLog``.
+    """
     from cio_jax.io import log_info, read_log
 
     if sel is None:
@@ -71,11 +114,16 @@ def read_log_selected(path, sel, flag: str = "--episodes"):
 
 
 def check_finite(name: str, x, what: str) -> None:
-    """CLIError when a result is not finite (never print nan/inf as a number)."""
-    import numpy as np
+    """Refuse a result that is not finite (never print nan/inf as a number).
 
-    from cio_jax.errors import CLIError
+    Args:
+        name: the input named in the error.
+        x: the values.
+        what: what they are, for the message.
 
+    Raises:
+        CLIError: some value is not finite.
+    """
     a = np.asarray(x)
     bad = ~np.isfinite(a)
     if bad.any():

@@ -26,7 +26,15 @@ FLAGS: dict[str, str | dict[str, str]] = {
 
 
 def flag_for(field: str | None, command: str = "") -> str | None:
-    """The flag that sets ``field`` in ``command``, or None."""
+    """The flag that sets a field.
+
+    Args:
+        field: the error's field (None: no field).
+        command: the subcommand ("tune"), for a field whose flag differs per command.
+
+    Returns:
+        The flag ("--loss"), or None when no flag of ``command`` sets ``field``.
+    """
     f = FLAGS.get(field or "")
     if isinstance(f, dict):
         return f.get(command)
@@ -34,6 +42,15 @@ def flag_for(field: str | None, command: str = "") -> str | None:
 
 
 def error_text(e: CioError, command: str = "") -> str:
-    """The error's message as the CLI prints it: the field replaced by its flag."""
+    """An error's message as the CLI prints it.
+
+    Args:
+        e: the library or CLI error.
+        command: the subcommand that raised it.
+
+    Returns:
+        ``FLAG: detail`` when a flag sets the error's field, else ``str(e)``
+        (``field: detail``, or the detail alone for an error without a field).
+    """
     flag = flag_for(getattr(e, "field", None), command)
     return f"{flag}: {e.detail}" if flag else str(e)
