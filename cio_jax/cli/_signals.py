@@ -111,11 +111,15 @@ class Signals:
         if isinstance(u.exc_value, (Terminated, KeyboardInterrupt)):
             sig = signal.SIGTERM if isinstance(u.exc_value, Terminated) else signal.SIGINT
 
-            def again():  # from another thread, once the callback has returned: the main
-                time.sleep(0.05)  # thread raises it at its next bytecode
+            started = threading.Event()
+
+            def again():  # from another thread, once this hook and the callback have returned:
+                started.wait(1.0)  # the main thread raises it at its next bytecode (never inside
+                time.sleep(0.05)   # this hook, which would print "Exception ignored")
                 _thread.interrupt_main(sig)
 
             threading.Thread(target=again, daemon=True).start()
+            started.set()
             return
         self.old_unraisable(u)
 
