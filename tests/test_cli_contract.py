@@ -20,13 +20,21 @@ import warnings
 from pathlib import Path
 
 import h5py
+import jax
 import numpy as np
 import pytest
 
-from cio_jax import model
-from cio_jax.cli import main
+import cio_jax.cli as cli
+from cio_jax import _jaxcache, model
+from cio_jax.cli import SIGTERM_GRACE_S, SUBCOMMANDS, Terminated, _fields, build_parser, main
+from cio_jax.cli._options import print_json, progress
+from cio_jax.cli._parser import CioArgumentParser
 from cio_jax.errors import ConfigError, SchemaError
-from cio_jax.io import FlightLog, Truth, read_log, write_log
+from cio_jax.files import WriteError, save_figure
+from cio_jax.io import ULOG_MAGIC, FlightLog, Truth, read_log, ulog_truncation, write_log
+from cio_jax.jsonio import Undefined
+from cio_jax.model.mjcf import vehicle_mjcf
+from cio_jax.tuning import data_from_log
 
 BUILTIN = model.default()
 ROTORS8 = BUILTIN.n_rotors
@@ -237,7 +245,6 @@ def test_bad_input(corpus, capsys, monkeypatch, cls, argv, fragment):
 
 def test_every_subcommand_in_the_corpus():
     names = {a[0] for _, a, _ in CASES}
-    from cio_jax.cli import SUBCOMMANDS
 
     assert {s.rstrip("_") for s in SUBCOMMANDS} <= names
 
@@ -271,7 +278,6 @@ def test_controls_pass(corpus, capsys, tmp_path):
     assert model.loads(cfg.to_toml()).name == 'rollo"copter\\ <x&y>'
     import mujoco
 
-    from cio_jax.model.mjcf import vehicle_mjcf
 
     mujoco.MjModel.from_xml_string(vehicle_mjcf(cfg))
     # a vehicle that cannot lift its weight loads, with one warning line
@@ -359,8 +365,6 @@ def test_chunks_fit_small_logs(tmp_path):
 
 
 def test_truncated_ulog_is_detected(tmp_path):
-    from cio_jax.io._integrity import ULOG_MAGIC, ulog_truncation
-
     msgs = b"".join(len(b).to_bytes(2, "little") + b"D" + b for b in (b"x" * 30, b"y" * 50, b"z" * 70))
     whole = ULOG_MAGIC + b"\x01" + b"\x00" * 8 + msgs
     (tmp_path / "ok.ulg").write_bytes(whole)
@@ -370,8 +374,6 @@ def test_truncated_ulog_is_detected(tmp_path):
 
 
 def test_broken_subcommand_is_an_error(monkeypatch, capsys):
-    import cio_jax.cli as cli
-
     monkeypatch.setattr(cli, "SUBCOMMANDS", cli.SUBCOMMANDS + ("no_such_module_xyz",))
     rc = cli.main(["no_such_module_xyz"])
     err = capsys.readouterr().err
@@ -380,8 +382,6 @@ def test_broken_subcommand_is_an_error(monkeypatch, capsys):
 
 def _one_subcommand(monkeypatch, name, func):
     """``cio NAME`` runs ``func`` through ``cio_jax.cli.main`` (its error printing)."""
-    import cio_jax.cli as cli
-    from cio_jax.cli._parser import CioArgumentParser
 
     def parser():
         p = CioArgumentParser(prog="cio")
@@ -403,7 +403,6 @@ def _one_subcommand(monkeypatch, name, func):
 def test_library_error_prints_the_flag_of_its_field(monkeypatch, capsys, field, flags, command, printed):
     """A library error names its field, never a flag; the CLI prints the flag that sets
     the field in that subcommand (cli/_fields.py), else the field as it is."""
-    from cio_jax.cli import _fields
 
     def run(args):
         raise ConfigError("expected nll or mse, got 'x'", field=field)
@@ -427,7 +426,6 @@ def test_cio_process_keeps_its_compiles_and_library_calls_leave_jax_alone(tmp_pa
     """A `cio` process writes what it compiles into CIO_JAX_CACHE (one subdirectory per
     jaxlib and XLA_FLAGS), a second run finds it there, `off` writes nothing, and
     ``main([...])`` called from Python leaves JAX's cache setting as it was."""
-    import jax
 
     log = tmp_path / "x.h5"
     write_log(log, _log())
@@ -459,9 +457,7 @@ def test_compilation_cache_settings_pruning_and_unwritable_dirs(tmp_path, monkey
     CIO_SWEEP_JAX_CACHE, then ~/.cache), ``off`` disables; an unusable directory turns
     the cache off instead of failing (or warning on every compile); an oversized
     directory loses its oldest entries down to 3/4 of the cap."""
-    import jax
 
-    from cio_jax import _jaxcache
 
     monkeypatch.delenv("CIO_JAX_CACHE", raising=False)
     monkeypatch.setenv("CIO_SWEEP_JAX_CACHE", str(tmp_path / "old"))
@@ -596,7 +592,6 @@ def test_plot_failure_leaves_no_partial_file(corpus, capsys, tmp_path, monkeypat
 
     import matplotlib.figure
 
-    from cio_jax.cli import Terminated
 
     plots = tmp_path / "plöts"  # a unicode directory name
     plots.mkdir()
@@ -624,7 +619,6 @@ def test_figures_respect_umask(tmp_path):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from cio_jax.files import WriteError, save_figure
 
     old = os.umask(0o027)
     try:
@@ -644,8 +638,6 @@ PRECISION_COMMANDS = ("demo", "detect", "evaluate", "tune", "navigate")
 
 
 def test_precision_option_is_shared(corpus):
-    from cio_jax.cli import build_parser
-
     parser = build_parser()
     log = str(corpus / "log.h5")
     base = {"demo": [], "detect": [log], "evaluate": [log], "tune": [log], "navigate": []}
@@ -657,8 +649,6 @@ def test_precision_option_is_shared(corpus):
 
 
 def test_float32_changes_the_dtype_and_agrees(capsys, tmp_path):
-    import jax
-
     p = tmp_path / "prec.h5"
     write_log(p, _log(E=1, T=120))
     x64 = bool(jax.config.jax_enable_x64)
@@ -676,9 +666,6 @@ def test_float32_changes_the_dtype_and_agrees(capsys, tmp_path):
 # --- one JSON printer, one progress bar
 
 def test_one_json_printer(capsys):
-    from cio_jax.cli._options import print_json
-    from cio_jax.jsonio import Undefined
-
     print_json({"a": np.float32(1.5), "b": np.arange(2), "c": float("nan"), "d": np.inf, "e": Undefined("no collisions"),
                 "f": np.bool_(True), "g": np.int64(3), "h": [np.nan], "i": {"j": np.float64("nan")}},
                reasons={"c": "no samples"})
@@ -716,7 +703,6 @@ def test_progress_bar_with_the_engines_eta(monkeypatch):
     import io
     import types
 
-    from cio_jax.cli._options import progress
 
     buf = io.StringIO()
     buf.isatty = lambda: True
@@ -767,10 +753,7 @@ def test_evaluate_honours_the_attitude_mask(capsys, tmp_path):
 
 def test_tune_inputs_honour_the_attitude_mask(tmp_path):
     """cio tune's log -> EKF input assembly: masked attitude samples are NaN (skipped)."""
-    import jax
 
-    from cio_jax.io import read_log
-    from cio_jax.tuning import data_from_log
 
     _, valid = _late_attitude_logs(tmp_path)
     with jax.enable_x64(True):
@@ -875,8 +858,6 @@ def test_fresh_bad_input(corpus2, capsys, monkeypatch, kind, argv, fragment):
 
 
 def test_fresh_corpus_covers_every_subcommand():
-    from cio_jax.cli import SUBCOMMANDS
-
     assert {s.rstrip("_") for s in SUBCOMMANDS} <= {a[0] for _, a, _ in CASES2}
 
 
@@ -1001,7 +982,6 @@ def stuck(args):
     finally:
         if p.poll() is None:
             p.kill()
-    from cio_jax.cli import SIGTERM_GRACE_S
 
     err = err.decode()
     assert p.returncode == 143, err
