@@ -1,4 +1,4 @@
-"""CIO evaluation: events, metrics, ``cio evaluate`` (issue 6)."""
+"""CIO evaluation: events, metrics, the CIO and IMU-only runs, ``evaluate_log`` and ``cio evaluate``."""
 
 import json
 
@@ -6,9 +6,11 @@ import jax
 import numpy as np
 import pytest
 
-from cio_jax.pipeline import delay_events, events_from_truth
-from cio_jax.ekf._synthetic import bouncing_log
+from cio_jax.ekf import EkfConfig, bouncing_log, default_params, imu_only, make_inputs, run_batch
+from cio_jax.io import read_log
 from cio_jax.metrics import chi2_bounds, fraction_inside, nees, rmse
+from cio_jax.pipeline import (EvaluateOptions, EvaluateResult, FilterOptions, delay_events, evaluate_filter,
+                              events_from_truth, initial_state, run_cio_and_imu)
 
 
 def test_events_from_truth_and_delay():
@@ -51,16 +53,33 @@ def log_path(tmp_path_factory):
     return str(path)
 
 
-def test_cli_evaluate_json_and_plots(log_path, tmp_path, capsys):
-    from cio_jax.cli import main
+def test_cio_and_imu_only_runs_on_the_same_inputs(log_path):
+    log = read_log(log_path)
+    cfg = EkfConfig(contact="normal", use_attitude=False)
+    params = default_params()
+    c, n = events_from_truth(log.truth.in_collision, log.truth.normal)
+    inputs = make_inputs(log.time, log.gyro, log.accel, None, c, n)
+    x0, P0 = initial_state(log.truth.position[:, 0], log.truth.quat[:, 0], log.truth.velocity[:, 0],
+                           log.gyro[:, 0], log.accel[:, 0])
+    pair = run_cio_and_imu(cfg, params, inputs, x0, P0)
+    np.testing.assert_array_equal(np.asarray(pair.cio.x), np.asarray(run_batch(cfg, params, inputs, x0, P0).x))
+    base = run_batch(imu_only(cfg), params, inputs, x0, P0)
+    np.testing.assert_array_equal(np.asarray(pair.imu.x), np.asarray(base.x))
+    assert int(np.asarray(pair.cio.contact.accepted).sum()) > 0 == int(np.asarray(pair.imu.contact.accepted).sum())
+    # the baseline of an earlier call is reused as it is (it does not see the collisions)
+    again = run_cio_and_imu(cfg, params, inputs._replace(collision=np.zeros_like(c)), x0, P0, imu=pair.imu)
+    assert again.imu is pair.imu and int(np.asarray(again.cio.contact.accepted).sum()) == 0
 
-    # the robot_localization-family filter with robot_localization's noise model (--preset ahrs)
+
+def test_evaluate_json_and_plots(log_path, tmp_path):
+    # the robot_localization-family filter with robot_localization's noise model (preset ahrs)
     # from the truth, on data simulated from that model (the strapdown INS, the default, is not
     # model-matched here: tests/test_evaluate_default.py; nor is the measured preset: docs/ekf.md)
-    rc = main(["evaluate", log_path, "--estimator", "ekf", "--preset", "ahrs", "--start", "truth", "--json",
-               "--events", "truth", "--accel-limit", "40", "--plot", str(tmp_path / "plots")])
-    assert rc == 0
-    m = json.loads(capsys.readouterr().out)
+    res = evaluate_filter(read_log(log_path), FilterOptions(estimator="ekf", preset="ahrs", accel_limit=40.0),
+                          EvaluateOptions(start="truth", events="truth"), plot_dir=str(tmp_path / "plots"))
+    assert isinstance(res, EvaluateResult)
+    m = json.loads(res.to_json())
+    assert set(m) - {"null_reasons"} == set(res.to_dict()) and m["preset"] == "ahrs" and not m["node_parity"]
     keys = [k for k in m if "rmse" in k and "vel" in k]
     assert any("cio" in k for k in keys) and any("imu" in k for k in keys)
     assert m["events"] == "truth" and m["n_collision_updates_cio"] > 0
@@ -73,7 +92,7 @@ def test_cli_evaluate_json_and_plots(log_path, tmp_path, capsys):
 
 def test_cli_evaluate_text_and_errors(log_path, tmp_path, capsys):
     from cio_jax.cli import main
-    from cio_jax.io import read_log, write_log
+    from cio_jax.io import write_log
 
     assert main(["evaluate", log_path, "--estimator", "ekf", "--events", "truth", "--accel-limit", "40"]) == 0
     out = capsys.readouterr().out

@@ -11,8 +11,11 @@ import numpy as np
 import pytest
 
 from cio_jax.cli import main
-from cio_jax.io import FlightLog, Reference, Truth, write_log
+from cio_jax.ekf import EkfConfig
 from cio_jax.errors import CioError
+from cio_jax.io import FlightLog, Reference, Truth, read_log, write_log
+from cio_jax.pipeline import (EvaluateOptions, EvaluateResult, FilterOptions, evaluate_filter, evaluate_ins_log,
+                              evaluate_log, imu_limits)
 
 DT = 0.01
 T = 400          # 1.5 s at rest, 1 s of constant acceleration along x, 1.5 s at constant speed
@@ -65,15 +68,14 @@ def logs(tmp_path_factory):
     return str(write_log(d / "truth.h5", _truth_log())), str(write_log(d / "ref.h5", _reference_log()))
 
 
-def _json(capsys, argv):
-    rc = main([str(a) for a in argv])
-    cap = capsys.readouterr()
-    assert rc == 0, cap.err
-    return json.loads(cap.out)
+def _metrics(path, filt=FilterOptions(), **kw):
+    """What ``cio evaluate PATH`` runs with the filter ``filt``: its metrics."""
+    return evaluate_filter(read_log(path), filt, EvaluateOptions(**kw)).metrics
 
 
 def test_default_is_the_ins_from_the_alignment_with_the_truth_start_beside(logs, capsys, tmp_path):
-    m = _json(capsys, ["evaluate", logs[0], "--events", "none", "--json", "--plot", tmp_path / "plots"])
+    m = evaluate_filter(read_log(logs[0]), FilterOptions(), EvaluateOptions(events="none"),
+                        plot_dir=str(tmp_path / "plots")).metrics
     assert {p.rsplit("/", 1)[-1] for p in m["plots"]} >= {"fig10_flying_velocity.png", "drift.png", "nees.png"}
     assert m["estimator"] == "ins" and m["start"] == "align"
     assert m["alignment"]["at_rest"] == [True, True] and m["alignment"]["message"] == ""
@@ -91,19 +93,18 @@ def test_default_is_the_ins_from_the_alignment_with_the_truth_start_beside(logs,
 
 
 def test_start_truth_and_the_ekf_estimator(logs, capsys):
-    m = _json(capsys, ["evaluate", logs[0], "--events", "none", "--start", "truth", "--json"])
+    m = _metrics(logs[0], events="none", start="truth")
     assert m["estimator"] == "ins" and m["start"] == "truth" and "truth_start" not in m and "alignment" not in m
     assert m["vel_rmse_cio"] < INS_TOL
     # the EKF from the truth start; the previous preset is a named option
-    e = _json(capsys, ["evaluate", logs[0], "--events", "none", "--estimator", "ekf", "--start", "truth", "--json"])
+    e = _metrics(logs[0], FilterOptions(estimator="ekf"), events="none", start="truth")
     assert e["estimator"] == "ekf" and e["start"] == "truth" and e["motion"] == "rigid"
     assert e["preset"] == "measured" and e["bias_states"] and "truth_start" not in e
-    old = _json(capsys, ["evaluate", logs[0], "--events", "none", "--estimator", "ekf", "--start", "truth",
-                         "--preset", "ahrs", "--json"])
+    old = _metrics(logs[0], FilterOptions(estimator="ekf", preset="ahrs"), events="none", start="truth")
     assert old["preset"] == "ahrs" and not old["bias_states"] and "process_noise_measured" not in old
     assert old["vel_rmse_cio"] != e["vel_rmse_cio"]
     # the EKF's default start is the start-up alignment, its truth start beside (the same numbers as its own run)
-    ea = _json(capsys, ["evaluate", logs[0], "--events", "none", "--estimator", "ekf", "--json"])
+    ea = _metrics(logs[0], FilterOptions(estimator="ekf"), events="none")
     assert ea["estimator"] == "ekf" and ea["start"] == "align" and ea["initial_state"].startswith("the start-up")
     assert ea["truth_start"]["vel_rmse_cio"] == e["vel_rmse_cio"]
 
@@ -126,7 +127,7 @@ def test_an_option_of_the_other_estimator_is_refused(logs, capsys, argv, flag, t
 
 
 def test_ins_against_a_reference_without_truth(logs, capsys):
-    m = _json(capsys, ["evaluate", logs[1], "--events", "none", "--json"])
+    m = _metrics(logs[1], events="none")
     assert m["estimator"] == "ins" and m["start"] == "align" and "truth_start" not in m
     assert m["scored_against"] == "reference: motion capture (test)" and m["reference_frame"] == "world"
     assert m["vel_rmse_cio"] < INS_TOL and m["vel_rmse_imu"] < INS_TOL
@@ -135,31 +136,33 @@ def test_ins_against_a_reference_without_truth(logs, capsys):
     assert rc == 2 and "--start truth" in capsys.readouterr().err
 
 
-def test_library_default_mirrors_the_cli(logs):
-    from cio_jax.io import read_log
-    from cio_jax.pipeline import EvaluateResult, evaluate, evaluate_log
-
+def test_library_default_mirrors_the_cli(logs, capsys):
     log = read_log(logs[0])
     res = evaluate_log(log, events="none", truth_start_beside=False)
-    assert res["metrics"]["estimator"] == "ins" and res["metrics"]["start"] == "align"
-    assert isinstance(evaluate(log, events="none", start="truth"), EvaluateResult)
-    from cio_jax.ekf import EkfConfig
-
-    with pytest.raises(CioError, match="config: expected an InsConfig"):
+    assert isinstance(res, EvaluateResult)
+    assert res.metrics["estimator"] == "ins" and res.metrics["start"] == "align" and "truth_start" not in res.metrics
+    # the options object and its keywords are one thing
+    opts = EvaluateOptions(events="none", start="truth")
+    assert evaluate_log(log, opts).metrics == evaluate_log(log, start="truth", events="none").metrics
+    with pytest.raises(CioError, match="config: expected an InsConfig") as e:
         evaluate_log(log, estimator="ins", events="none", config=EkfConfig())
+    assert e.value.field == "config"
     # an EkfConfig without an estimator: the EKF, as before
-    assert evaluate_log(log, events="none", config=EkfConfig(motion="rigid"))["metrics"]["estimator"] == "ekf"
-    with pytest.raises(CioError, match="estimator: expected one of"):
+    assert evaluate_log(log, events="none", config=EkfConfig(motion="rigid")).metrics["estimator"] == "ekf"
+    with pytest.raises(CioError, match="estimator: expected one of") as e:
         evaluate_log(log, estimator="kalman")
+    assert e.value.field == "estimator"
+    # the JSON of the result is what `cio evaluate --json` prints
+    assert main(["evaluate", logs[0], "--events", "none", "--start", "truth", "--json"]) == 0
+    cli = json.loads(capsys.readouterr().out)
+    lib = evaluate_filter(log, FilterOptions(), opts)
+    assert cli == json.loads(lib.to_json())
 
 
 def test_imu_range_of_a_simulated_log_masks_its_saturated_samples():
     """A log that records its IMU's range (a simulated one: generator_json's
     sensor_params) has the samples at the range held by the INS; a log without one
     holds only non-finite samples."""
-    from cio_jax.pipeline import evaluate_ins_log
-    from cio_jax.pipeline.evaluate_ins import imu_limits
-
     base = _truth_log()
     assert imu_limits(base) == (np.inf, np.inf)
     t, accel, gyro, pos, vel, q = _straight()
@@ -168,9 +171,9 @@ def test_imu_range_of_a_simulated_log_masks_its_saturated_samples():
     gen = json.dumps({"generator": "cio_jax.sim", "sensor_params": {"accel_range": 20.0, "gyro_range": 3.0}})
     log = FlightLog(t, accel, gyro, np.zeros(t.shape, np.int8), truth=base.truth, generator_json=gen, source="sim")
     assert imu_limits(log) == (20.0, 3.0)
-    m = evaluate_ins_log(log, events="none")["metrics"]
+    m = evaluate_ins_log(log, events="none").metrics
     assert m["imu_limits"] == {"accel": 20.0, "gyro": 3.0}
     assert m["imu_held_fraction_cio"] == pytest.approx(3 / (2 * T * 2))    # 3 held 3-vectors of (E, T, 2) flags
     m0 = evaluate_ins_log(FlightLog(t, accel, gyro, np.zeros(t.shape, np.int8), truth=base.truth,
-                                    source="synthetic"), events="none")["metrics"]
+                                    source="synthetic"), events="none").metrics
     assert m0["imu_limits"] == {"accel": None, "gyro": None} and m0["imu_held_fraction_cio"] == 0.0

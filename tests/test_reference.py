@@ -23,6 +23,7 @@ from _realdata import find
 from cio_jax.cli import main
 from cio_jax.errors import ConfigError, SchemaError
 from cio_jax.io import FlightLog, Reference, parse_mapping, read_log, validate, write_log
+from cio_jax.pipeline import evaluate_log
 
 REPO = Path(__file__).resolve().parents[1]
 PX4_SMALL = "px4-ulog-samples/sample_log_small.ulg"
@@ -150,10 +151,7 @@ def test_csv_mocap_reference_import_and_evaluate(tmp_path, capsys):
     # The EKF from the reference at the first sample: the log starts gliding at constant
     # speed, which the IMU cannot tell from rest (the INS's start-up alignment takes it
     # for rest; its reference scoring: tests/test_evaluate_default.py)
-    rc, o, err = _run(capsys, ["evaluate", out, "--estimator", "ekf", "--start", "truth", "--events", "none",
-                               "--json"])
-    assert rc == 0, err
-    res = json.loads(o)
+    res = evaluate_log(read_log(out), estimator="ekf", start="truth", events="none").metrics
     assert res["start"] == "truth" and res["initial_state"].startswith("the reference at the first sample")
     assert res["scored_against"] == "reference: motion capture (vicon)"
     assert res["reference_frame"] == "world" and res["reference_components"] == ["x", "y", "z"]
@@ -245,11 +243,9 @@ def test_px4_vehicle_local_position_is_the_reference_estimate(px4_small):
     assert np.allclose(ref.velocity[0, :, 2], want, atol=1e-5)
 
 
-def test_px4_evaluate_against_the_reference_cli(px4_small, capsys):
+def test_px4_evaluate_against_the_reference(px4_small, capsys):
     _, out = px4_small
-    rc, o, err = _run(capsys, ["evaluate", out, "--json"])
-    assert rc == 0, err
-    m = json.loads(o)
+    m = evaluate_log(read_log(out)).metrics
     assert m["reference_source"] == "estimate (PX4 vehicle_local_position)"
     assert m["scored_against"] == "reference: estimate (PX4 vehicle_local_position)"
     assert m["reference_components"] == ["z"] and m["reference_frame"] == "world"
@@ -344,7 +340,7 @@ def test_real_px4_gps_velocity_reference_through_the_cli(tmp_path, capsys):
     """The shared PX4 sample has a 3D GPS fix (14-15 satellites) but EKF2's
     vehicle_local_position never has a valid horizontal velocity: `cio import ulog
     --mapping px4_ulog_gps` takes the receiver's own velocity as the reference, and
-    `cio evaluate` (CLI alone, defaults) scores against it, labelled as what it is."""
+    ``evaluate_log`` (defaults) scores against it, labelled as what it is."""
     ulg = find("px4-ulog-samples/sample_log_small.ulg")
     if ulg is None:
         pytest.skip("sample_log_small.ulg not found")
@@ -355,8 +351,7 @@ def test_real_px4_gps_velocity_reference_through_the_cli(tmp_path, capsys):
     assert "velocity (world frame) valid x 98.3 %, y 98.3 %, z 98.3 %" in text   # the topic starts 0.11 s late
     ref = read_log(out).reference
     assert ref.source == "gps" and ref.velocity is not None and ref.position is None
-    assert main(["evaluate", str(out), "--json"]) == 0
-    res = json.loads(capsys.readouterr().out)
+    res = evaluate_log(read_log(out)).metrics
     assert res["reference_source"] == "GPS receiver (PX4 vehicle_gps_position)"
     assert res["scored_against"] == "reference: GPS receiver (PX4 vehicle_gps_position)"
     assert res["reference_components"] == ["x", "y", "z"] and res["n_scored_samples"] > 1250

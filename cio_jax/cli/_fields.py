@@ -13,6 +13,12 @@ from cio_jax.errors import CioError
 # field -> flag, or {command: flag} where the same field has another flag per command.
 FLAGS: dict[str, str | dict[str, str]] = {
     # --- cli, pipeline (detect, evaluate, demo, encoder, vehicle)
+    "delay_s": {"evaluate": "--delay"},
+    "params": {"evaluate": "--params"},
+    "estimator": {"evaluate": "--estimator"},
+    "start": {"evaluate": "--start"},
+    "events": {"evaluate": "--events"},
+    "when": {"evaluate": "--when"},
 
     # --- tuning (tune)
 

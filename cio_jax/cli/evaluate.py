@@ -43,9 +43,17 @@ from __future__ import annotations
 
 import argparse
 
-from cio_jax.cli._options import (add_episodes, add_plot, add_precision, apply_precision, add_quiet, add_vehicle, fmt_metric, input_file,
-                                  nonneg_float, positive_float, positive_upto, progress)
+import dataclasses
+import json
+import sys
+
+from cio_jax.cli._common import check_rotors, check_time, load_vehicle, print_json, read_log_selected
+from cio_jax.cli._options import (add_episodes, add_plot, add_precision, apply_precision, add_quiet, add_vehicle,
+                                  fmt_metric, input_file, nonneg_float, positive_float, positive_upto, progress)
 from cio_jax.errors import CLIError
+from cio_jax.pipeline import (EvaluateOptions, EvaluateResult, FilterOptions, check_delay, default_start,
+                              evaluate_filter, score_target, tuned_ins_config)
+from cio_jax.tuning import INS_FORMAT, load_ins_params, load_params
 
 
 def register(subparsers) -> None:
@@ -111,7 +119,7 @@ def register(subparsers) -> None:
                    help="filter parameters from `cio tune`: its provenance JSON of robot_localization's model "
                         "(the EKF's), or with --estimator ins the INS's JSON of `cio tune --estimator ins` (the "
                         "estimator follows the file when not given); see docs/tuning.md")
-    p.set_defaults(func=_run)
+    p.set_defaults(func=run)
 
 
 #: options of one estimator only: (dest, flag, the estimator it belongs to, why not the other)
@@ -149,10 +157,6 @@ def check_estimator_options(args) -> None:
 def _is_ins_params(path) -> bool:
     """Whether ``path`` is the INS's export (``cio tune --estimator ins``); False for anything
     else (the EKF's loader then names what is wrong with it)."""
-    import json
-
-    from cio_jax.tuning.ins import INS_FORMAT
-
     try:
         with open(path) as f:
             doc = json.load(f)
@@ -161,104 +165,71 @@ def _is_ins_params(path) -> bool:
     return isinstance(doc, dict) and doc.get("format") == INS_FORMAT
 
 
-def _run(args) -> int:
-    from cio_jax.cli._common import print_json
+def _load_tuned(path, base):
+    """``cio tune``'s parameters over ``base`` plus the provenance's ``export`` record (empty if none)."""
+    params, P0, cfg = load_params(path, base=base)
+    try:
+        with open(path) as f:
+            export = json.load(f).get("export") or {}
+    except (OSError, ValueError):
+        export = {}
+    return params, P0, cfg or {}, export
 
+
+def run(args) -> int:
+    """``cio evaluate``: check the options against the log, evaluate (``evaluate_filter``), render."""
     check_estimator_options(args)
     dtype = apply_precision(args)
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-
-    from cio_jax.pipeline import evaluate_log, plot_evaluation
-
-    from cio_jax.cli._common import check_rotors, check_time, read_log_selected
-
     log = read_log_selected(args.log, args.episodes)
     check_time(log, "cio evaluate")
-    from cio_jax.errors import CioError
-    from cio_jax.pipeline.evaluate import check_delay, score_target
-
-    try:
-        check_delay(log, args.delay)
-    except CioError as e:
-        raise CLIError(str(e)) from None
+    check_delay(log, args.delay)
     target = score_target(log)   # what it scores against: a one-line error before anything compiles
+    filt = FilterOptions(estimator=args.estimator, preset=args.preset, attitude=args.attitude, motion=args.motion,
+                         contact=args.contact, bias=bool(args.bias), ground=args.ground == "on", wheel=args.wheel,
+                         normal_std=args.normal_std, accel_limit=args.accel_limit, gyro_limit=args.gyro_limit,
+                         aid=args.aid, aid_rate_hz=args.aid_rate,
+                         tuned_ekf=(lambda base: _load_tuned(args.params, base)) if args.params else None)
     # --params scores a tuned/exported robot_localization filter as before: from the truth (or reference)
     # start; the INS's tuned file was tuned from the alignment, and is scored from it
-    start = args.start or ("truth" if args.params and args.estimator == "ekf" else "align")
+    start = default_start(filt, args.start)
     if start == "truth" and target.kind != "truth" and args.estimator == "ins":
         raise CLIError("--start truth: the log has no truth (/truth/position, velocity, quat); the default "
                        "--start align needs none")
     if args.vehicle:
-        from cio_jax.cli._common import load_vehicle
-
         cfg, _ = load_vehicle(args.vehicle, log, args, "cio evaluate")
         check_rotors(cfg, log)
         log = log.replace(vehicle_toml=cfg.to_toml())
     elif log.vehicle_toml:
         check_rotors(log.vehicle(), log, "/@vehicle_toml")
-    if args.attitude == "on" and log.attitude is None:
-        raise CLIError("--attitude on: the log has no /imu/attitude")
-    if args.aid not in (None, "none") and log.attitude is None:
-        raise CLIError(f"--aid {args.aid}: the log has no /imu/attitude")
-    if args.wheel and log.encoder_counts is None:
-        raise CLIError("--wheel: the log has no /encoder/counts")
-    limits = dict(accel_limit=np.inf if args.accel_limit is None else args.accel_limit,
-                  gyro_limit=np.inf if args.gyro_limit is None else args.gyro_limit)
-    extra = {} if args.normal_std is None else {"normal_std": args.normal_std}
-    node_cfg = None
-    if args.estimator == "ekf":
-        from cio_jax.ekf import run_batch
+    for bad, what in ((args.attitude == "on" and log.attitude is None, "--attitude on: the log has no /imu/attitude"),
+                      (args.aid not in (None, "none") and log.attitude is None,
+                       f"--aid {args.aid}: the log has no /imu/attitude"),
+                      (args.wheel and log.encoder_counts is None, "--wheel: the log has no /encoder/counts")):
+        if bad:
+            raise CLIError(what)
+    if args.params and args.estimator == "ins":
+        params, doc = load_ins_params(args.params, dtype=dtype)
+        cfg = tuned_ins_config(doc)
+        for key, now in (("ground", args.ground == "on"), ("wheel", bool(args.wheel))):
+            if key in cfg and bool(cfg[key]) != now:
+                print(f"cio evaluate: notice: --params {args.params} was tuned with {key} "
+                      f"{'on' if cfg[key] else 'off'}, this run has it {'on' if now else 'off'}", file=sys.stderr)
+        filt = dataclasses.replace(filt, tuned_ekf=None, tuned_ins=(params, doc))
+    runs = 2 if start == "align" and target.kind == "truth" else 1
+    with progress(runs, "evaluate (compiles first)", args, unit="run") as bar:
+        res = evaluate_filter(log, filt, EvaluateOptions(start=start, events=args.events, when=args.when,
+                                                         delay_s=args.delay), dtype=dtype, plot_dir=args.plot)
+        bar.update(runs)
+    render(res, args, log)
+    return 0
 
-        from cio_jax.pipeline import ekf_preset
 
-        pre = ekf_preset(log, args.preset or "measured", attitude=args.attitude or "auto",
-                         contact=args.contact or "normal", motion=args.motion or "rigid", ground=args.ground == "on",
-                         wheel=args.wheel, bias=True if args.bias else None, dtype=dtype, **limits, **extra)
-        config, params = pre.config, pre.params
-        if args.params:
-            from cio_jax.tuning import load_params
-            params, _, tuned_cfg, export = _load_tuned(load_params, args.params, params)
-            params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a, params)
-            if tuned_cfg.get("node"):
-                node_cfg = (tuned_cfg, export)
-        runner = jax.jit(run_batch, static_argnums=0)
-        if node_cfg is not None:
-            # robot_localization's node, as `cio tune --out` exported it: the IMU-only column is the node
-            config, runner = _node_evaluation(node_cfg, log, args, runner, dtype)
-        kw = {"attitude_rate_hz": pre.attitude_rate_hz}
-    else:
-        from cio_jax import ekf as ins
-        from cio_jax.pipeline.evaluate_ins import resolve_aid
-
-        aid, aid_rate = args.aid, args.aid_rate
-        params = ins.default_ins_params(dtype, **limits, **extra)
-        if args.params:   # cio tune --estimator ins: its parameters, and its aid where none is given
-            params, aid, aid_rate = _load_ins_tuned(args, log, dtype, limits, extra)
-        config = ins.InsConfig(contact="normal", ground=args.ground == "on", wheel=args.wheel,
-                               aid=resolve_aid(log, aid), zupt=True)
-        runner = jax.jit(ins.run_ins_batch, static_argnums=0)
-        kw = {"aid_rate_hz": aid_rate}
-    both = start == "align" and target.kind == "truth"
-    with progress(2 if both else 1, "evaluate (compiles first)", args, unit="run") as bar:
-        res = evaluate_log(log, estimator=args.estimator, start=start, events=args.events, config=config,
-                           params=params, runner=runner, when=args.when, delay_s=args.delay, **kw)
-        bar.update(2 if both else 1)
-    if args.estimator == "ekf":
-        res["metrics"]["preset"] = pre.name
-        if pre.measured is not None:
-            res["metrics"]["process_noise_measured"] = {"q_rate": [float(v) for v in pre.measured.q_rate],
-                                                        "q_accel": [float(v) for v in pre.measured.q_accel]}
-    if args.plot:
-        res["metrics"]["plots"] = plot_evaluation(res, args.plot)
-    m = res["metrics"]
-    m["node_parity"] = node_cfg is not None
+def render(res: EvaluateResult, args, log) -> None:
+    """Print the result: its JSON (``--json``) or the table of CIO against IMU only."""
+    m = res.metrics
     if args.json:
-        print_json(m, reasons={"vel_rmse_after_collision_cio": "no collision updates",
-                               "vel_rmse_after_collision_imu": "no collision updates",
-                               "vel_rmse_after_collision_ratio_cio_over_imu": "no collision updates"})
-        return 0
+        print_json(res, reasons=res.NULL_REASONS)
+        return
     print(f"{args.log}: {m['n_episodes']} episodes x {m['n_steps']} samples, events from {m['events']}, "
           f"contact model {m['contact_model']}, {m['n_collision_updates_cio']} collision updates")
     if args.events == "auto" and m.get("events_reason", "").startswith("auto: the detector cannot"):
@@ -344,84 +315,6 @@ def _run(args) -> int:
         print(f"NEES 95 % bounds for the average of {m['n_episodes']} episodes: [{lo:.3f}, {hi:.3f}]")
     for p in m.get("plots", []):
         print("wrote", p)
-    return 0
-
-
-def _load_ins_tuned(args, log, dtype, limits, extra):
-    """``--estimator ins --params FILE``: (InsParams, aid, aid rate) from ``cio tune --estimator
-    ins``'s JSON; the command line's --normal-std, --accel-limit, --gyro-limit, --aid and
-    --aid-rate win over the file; a tuned config that differs from this run's is a notice."""
-    import sys
-
-    import numpy as np
-
-    from cio_jax.errors import CioError
-    from cio_jax.tuning.ins import load_ins_params
-
-    try:
-        params, doc = load_ins_params(args.params, dtype=dtype)
-    except CioError as e:
-        raise CLIError(str(e)) from None
-    upd = {}
-    if args.normal_std is not None:
-        upd["var_normal"] = extra["normal_std"] ** 2
-    for k in ("accel_limit", "gyro_limit"):
-        if getattr(args, k) is not None:
-            upd[k] = limits[k]
-    params = params._replace(**{k: np.asarray(v, params.var_normal.dtype) for k, v in upd.items()})
-    cfg = doc.get("config") if isinstance(doc.get("config"), dict) else {}
-    aid = args.aid if args.aid is not None else cfg.get("aid")
-    if aid not in (None, "none") and log.attitude is None:
-        aid = None if args.aid is None else aid      # the tuning log had an AHRS, this one has not: auto
-    rate = args.aid_rate if args.aid_rate is not None else cfg.get("aid_rate_hz")
-    for key, now in (("ground", args.ground == "on"), ("wheel", bool(args.wheel))):
-        if key in cfg and bool(cfg[key]) != now:
-            print(f"cio evaluate: notice: --params {args.params} was tuned with {key} "
-                  f"{'on' if cfg[key] else 'off'}, this run has it {'on' if now else 'off'}", file=sys.stderr)
-    return params, aid, rate
-
-
-def _load_tuned(load_params, path, base):
-    """``load_params`` plus the provenance's ``export`` record (empty if none)."""
-    import json
-
-    params, P0, cfg = load_params(path, base=base)
-    try:
-        with open(path) as f:
-            export = json.load(f).get("export") or {}
-    except (OSError, ValueError):
-        export = {}
-    return params, P0, cfg or {}, export
-
-
-def _node_evaluation(node_cfg, log, args, runner, dtype):
-    """(config, runner) scoring robot_localization's node as ``cio tune --out``
-    exported it (docs/tuning.md): the tuned node settings, orientation in the
-    messages when the tuning log had it (the node removes gravity with it, fused
-    or not), the exported initial_estimate_covariance, the timer's schedule."""
-    import jax.numpy as jnp
-    import numpy as np
-
-    from cio_jax.ekf import EkfConfig, with_node_schedule
-
-    cfg, export = node_cfg
-    fields = {k: cfg[k] for k in ("use_attitude", "node_frequency", "node_sensor_timeout",
-                                  "node_predict_to_current_time", "node_gravity") if k in cfg}
-    if fields.get("use_attitude") and log.attitude is None:
-        raise CLIError("--params: the tuned node fuses the IMU's orientation; the log has no /imu/attitude")
-    config = EkfConfig(contact=args.contact or "normal", motion="ros", node=True, **fields)
-    att = log.valid_data("attitude") if (log.attitude is not None and export.get("orientation_in_messages", True)) \
-        else None
-    P0x = export.get("initial_estimate_covariance")
-
-    def node_runner(c, p, inputs, x0, P0):
-        if att is not None:
-            inputs = inputs._replace(attitude=jnp.asarray(att, inputs.accel.dtype))
-        if P0x is not None:
-            P0 = jnp.broadcast_to(jnp.asarray(np.asarray(P0x, float), P0.dtype), P0.shape)
-        return runner(c, p, with_node_schedule(c, inputs), x0, P0)
-
-    return config, node_runner
 
 
 __all__ = ["register"]

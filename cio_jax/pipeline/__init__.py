@@ -1,8 +1,9 @@
 """The pipeline layer: stages composed end to end (docs/architecture.md).
 
 ``detect``   log / episodes → observers (5a–5c, 7a–7c) → detector (8) → events, scores
-``evaluate`` log → CIO and IMU-only EKFs → scores
-``evaluate_ins`` log → alignment → CIO and IMU-only strapdown INS → the same scores
+``evaluate_log`` log → events → CIO and IMU-only filters (``evaluate_ins``: the strapdown INS
+from the alignment, the default; ``evaluate_ekf``: the robot_localization family) → scores
+(``compare``) → ``EvaluateResult``
 
 Used by the CLI (``cio detect``, ``cio evaluate``, ``cio demo``) and by the sweeps.
 """
@@ -17,33 +18,57 @@ from cio_jax.pipeline.detect import (
     make_estimator,
     run_estimators,
 )
-from cio_jax.pipeline.evaluate import (
-    EKF_PRESETS,
-    ESTIMATORS,
-    EVENT_SOURCES,
-    EkfPreset,
+from cio_jax.pipeline.compare import (
+    ACCEL_BIAS_PRIOR_STD,
+    GYRO_BIAS_PRIOR_STD,
     STARTS,
+    FilterPair,
+    ScoreTarget,
+    run_cio_and_imu,
+    score,
+    score_target,
+)
+from cio_jax.pipeline.events import (
+    EVENT_SOURCES,
+    EventChoice,
+    check_delay,
+    choose_events,
     delay_events,
     detector_events,
-    evaluate,
+    events_from_truth,
+    log_events,
+)
+from cio_jax.pipeline.evaluate import ESTIMATORS, EvaluateOptions, evaluate_log
+from cio_jax.pipeline.evaluate_ekf import (
+    EKF_PRESETS,
+    EkfPreset,
     ekf_preset,
     evaluate_ekf_log,
-    evaluate_log,
     evaluation_config,
-    events_from_truth,
     initial_state,
-    log_events,
-    metrics_json,
 )
-from cio_jax.pipeline.evaluate_ins import evaluate_ins_log, truth_start
+from cio_jax.pipeline.evaluate_setup import FilterOptions, default_start, evaluate_filter, tuned_ins_config
+from cio_jax.pipeline.evaluate_ins import (
+    DEFAULT_AID_RATE_HZ,
+    evaluate_ins_log,
+    imu_limits,
+    jit_ins_runner,
+    resolve_aid,
+    tilt_errors,
+    truth_start,
+)
 from cio_jax.metrics import plot_evaluation
 from cio_jax.pipeline.results import DetectResult, EvaluateResult, event_list
 
 __all__ = [
-    "DetectResult", "EvaluateResult", "EVENT_SOURCES", "EstimatorConfig", "detect", "evaluate", "event_list",
+    "DetectResult", "EvaluateResult", "EVENT_SOURCES", "EstimatorConfig", "detect", "event_list",
     "EstimatorOutputs", "EstimatorSettings", "EstimatorState",
     "default_settings", "delay_events", "detector_events", "evaluate_log", "evaluation_config", "events_from_truth",
-    "initial_state", "log_events", "make_estimator", "metrics_json", "plot_evaluation",
+    "initial_state", "log_events", "make_estimator", "plot_evaluation",
     "run_estimators", "evaluate_ins_log", "truth_start", "evaluate_ekf_log", "ESTIMATORS", "STARTS",
 ]
 __all__ += ["EKF_PRESETS", "EkfPreset", "ekf_preset"]
+__all__ += ["ACCEL_BIAS_PRIOR_STD", "GYRO_BIAS_PRIOR_STD", "FilterPair", "ScoreTarget", "run_cio_and_imu", "score",
+            "score_target", "EventChoice", "check_delay", "choose_events", "EvaluateOptions", "DEFAULT_AID_RATE_HZ",
+            "imu_limits", "jit_ins_runner", "resolve_aid", "tilt_errors", "FilterOptions", "default_start",
+            "evaluate_filter", "tuned_ins_config"]

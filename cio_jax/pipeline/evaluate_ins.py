@@ -20,18 +20,22 @@ from __future__ import annotations
 
 from typing import Any, NamedTuple
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from cio_jax import ekf as ins
-from cio_jax.ekf import AlignSettings, align_log
+from cio_jax.ekf import VEL, AlignSettings, align_log
 from cio_jax.errors import CioError, SchemaError
 from cio_jax.geometry import quat_conj, quat_mul, quat_rotate, quat_to_axis_angle
 from cio_jax.metrics import chi2_bounds, fraction_inside, nees, rmse
-from cio_jax.pipeline.evaluate import ACCEL_BIAS_PRIOR_STD, GYRO_BIAS_PRIOR_STD, log_events, score
+from cio_jax.pipeline.compare import (ACCEL_BIAS_PRIOR_STD, GYRO_BIAS_PRIOR_STD, STARTS, ScoreTarget,
+                                      run_cio_and_imu, score, wheel_odometry)
+from cio_jax.pipeline.events import log_events
+from cio_jax.pipeline.results import EvaluateResult
 
-STARTS = ("align", "truth")
 #: the attitude aid of the evaluation ("auto": the AHRS tilt when the log has /imu/attitude),
 #: at AID_RATE_HZ with σ AID_TILT_STD: measured on table2/table3 (docs/ekf.md, "The strapdown INS")
 DEFAULT_AID = "auto"
@@ -39,7 +43,7 @@ DEFAULT_AID_RATE_HZ = ins.AID_RATE_HZ
 
 
 class _Scored(NamedTuple):
-    """The INS outputs in the shape ``score`` reads (x[..., 6:9] = v_b, P's velocity block)."""
+    """The INS outputs in the shape ``score`` reads (x[..., VEL] = v_b, P's velocity block)."""
 
     x: np.ndarray
     P: np.ndarray
@@ -55,9 +59,9 @@ def _for_score(out):
     vb = np.asarray(out.v_body)
     E, T = vb.shape[:2]
     x = np.zeros((E, T, 9), vb.dtype)
-    x[..., 6:9] = vb
+    x[..., VEL] = vb
     P = np.zeros((E, T, 9, 9), vb.dtype)
-    P[..., 6:9, 6:9] = np.asarray(out.P_v_body)
+    P[..., VEL, VEL] = np.asarray(out.P_v_body)
     return _Scored(x=x, P=P, ok=np.asarray(out.ok), contact=out.contact, wheel=out.wheel, ground=out.ground)
 
 
@@ -84,8 +88,6 @@ def imu_limits(log) -> tuple[float, float]:
     [m/s²], gyro_range [rad/s]; the simulator clips there), else inf (no range known:
     only non-finite samples are held).  The log schema itself has no range field, so
     imported logs get inf."""
-    import json
-
     try:
         sp = json.loads(getattr(log, "generator_json", None) or "{}").get("sensor_params") or {}
     except (ValueError, AttributeError):
@@ -103,7 +105,7 @@ def resolve_aid(log, aid: str | None = DEFAULT_AID) -> str:
     if aid is None or aid == "auto":
         return "tilt" if log.attitude is not None else "none"
     if aid not in ins.AID_MODES:
-        raise CioError(f"aid: expected 'auto' or one of {ins.AID_MODES}, got {aid!r}")
+        raise CioError(f"expected 'auto' or one of {ins.AID_MODES}, got {aid!r}", field="aid")
     if aid != "none" and log.attitude is None:
         raise SchemaError("/imu/attitude: missing from the log (needed for an attitude aid)")
     return aid
@@ -113,7 +115,7 @@ def evaluate_ins_log(log, *, events: str = "auto", start: str = "align", aid: st
                      aid_rate_hz: float = DEFAULT_AID_RATE_HZ, config: ins.InsConfig | None = None,
                      params: ins.InsParams | None = None, runner=None, after_s: float = 1.0, when: str = "after",
                      dtype=None, event_data=None, align_settings: AlignSettings = AlignSettings(),
-                     sensor_params=None) -> dict[str, Any]:
+                     sensor_params=None) -> EvaluateResult:
     """Run the INS with CIO updates and the INS on the IMU alone on every episode of
     a FlightLog with truth, and score them with ``score`` (the same dict as
     ``evaluate_log``; extra metrics: world-frame velocity RMSE and NEES, tilt RMS,
@@ -125,7 +127,7 @@ def evaluate_ins_log(log, *, events: str = "auto", start: str = "align", aid: st
     if missing:
         raise SchemaError(f"{', '.join(missing)}: missing from the log (needed to score the INS against the truth)")
     if start not in STARTS:
-        raise CioError(f"start: expected one of {STARTS}, got {start!r}")
+        raise CioError(f"expected one of {STARTS}, got {start!r}", field="start")
     aid = resolve_aid(log, aid)
     dtype = dtype or jnp.zeros(()).dtype
     if params is None:
@@ -147,23 +149,15 @@ def evaluate_ins_log(log, *, events: str = "auto", start: str = "align", aid: st
     att = None
     if config.aid != "none":
         att = ins.decimate_aid(log.valid_data("attitude"), log.time, aid_rate_hz)
-    wheel = None
-    if config.wheel:
-        from cio_jax.ekf import wheel_speed
-        from cio_jax.model import default as default_vehicle
-
-        vp = (log.vehicle() if log.vehicle_toml else default_vehicle()).params()
-        wheel = wheel_speed(log, float(vp.wheel_radius), reject=in_event)
+    wheel = wheel_odometry(log, in_event) if config.wheel else None
     rolling = np.asarray(log.mode) == 1
     inputs = ins.make_ins_inputs(log.time, log.gyro, log.accel, attitude=att, collision=collision, normal=normal,
                                  wheel=wheel, rolling=rolling, zupt=zupt, dtype=dtype)
     x0j, P0j = jnp.asarray(x0, dtype), jnp.asarray(P0, dtype)
-    out_cio = runner(config, params, inputs, x0j, P0j)
-    base = ins.ins_imu_only(config)
-    out_imu = runner(base, params, inputs, x0j, P0j)
+    out_cio, out_imu = run_cio_and_imu(config, params, inputs, x0j, P0j, runner=runner)
     res = score(_for_score(out_cio), _for_score(out_imu), log.time, tr.velocity, collision, mode=log.mode,
                 after_s=after_s)
-    m = res["metrics"]
+    m = res.metrics
     E = np.shape(log.time)[0]
     lo3, hi3 = chi2_bounds(3, E)
     v_w_true = np.asarray(quat_rotate(np.asarray(tr.quat, float), np.asarray(tr.velocity, float)))
@@ -193,8 +187,46 @@ def evaluate_ins_log(log, *, events: str = "auto", start: str = "align", aid: st
         m["alignment"] = {"at_rest": [bool(b) for b in al.at_rest],
                           "rest_s": [float(max(0, b - a) * dt) for a, b in zip(al.rest_start, al.rest_end)],
                           "heading": al.heading, "message": al.message}
-    res["curves"]["tilt_err_cio"] = np.degrees(np.sqrt(np.mean(tilt_errors(
+    res.curves["tilt_err_cio"] = np.degrees(np.sqrt(np.mean(tilt_errors(
         np.asarray(out_cio.x)[..., ins.INS_QUAT], tr.quat)[..., :2] ** 2, axis=(0, 2))))
+    return res
+
+
+def evaluate_ins_reference(log, target: ScoreTarget, *, event_data, aid, aid_rate_hz, config, params, runner,
+                            after_s, dtype, sensor_params) -> EvaluateResult:
+    """The INS from the start-up alignment on a log without truth, scored against its
+    ``/reference`` (``score_target``): the same runs as ``evaluate_ins_log``'s aligned
+    start (its input assembly), the estimate put in the reference's frame (world:
+    the INS's world velocity; body: Rᵀv)."""
+    dtype = dtype or jnp.zeros(()).dtype
+    params = params or ins.default_ins_params(dtype, sensor_params)
+    config = config or ins.InsConfig(contact="normal", ground=True, aid=aid, zupt=True)
+    runner = runner or ins.run_ins_batch
+    collision, normal, used, in_event = event_data
+    al = align_log(log, sensor_params=sensor_params)
+    att = ins.decimate_aid(log.valid_data("attitude"), log.time, aid_rate_hz) if config.aid != "none" else None
+    wheel = wheel_odometry(log, in_event) if config.wheel else None
+    inputs = ins.make_ins_inputs(log.time, log.gyro, log.accel, attitude=att, collision=collision, normal=normal,
+                                 wheel=wheel, rolling=np.asarray(log.mode) == 1, zupt=al.rest, dtype=dtype)
+    x0, P0 = jnp.asarray(al.x0, dtype), jnp.asarray(al.P0, dtype)
+    outs = run_cio_and_imu(config, params, inputs, x0, P0, runner=runner)
+    scored = []
+    for out in outs:
+        s = _for_score(out)
+        if target.frame == "world":
+            s.x[..., VEL] = np.asarray(out.x)[..., ins.INS_VEL]   # the INS's nominal world velocity
+        scored.append(s)
+    res = score(scored[0], scored[1], log.time, target.velocity, collision, mode=log.mode, after_s=after_s,
+                valid=target.valid)
+    m = res.metrics
+    m.update(events=used, estimator="ins", start="align", attitude_aid=config.aid,
+             attitude_aid_rate_hz=float(aid_rate_hz) if config.aid != "none" else None,
+             ground_constraint=config.ground, wheel_odometry=config.wheel,
+             float=str(np.dtype(np.asarray(outs[0].x).dtype)))
+    dt = float(np.median(np.diff(np.asarray(log.time), axis=-1)))
+    m["alignment"] = {"at_rest": [bool(b) for b in al.at_rest],
+                      "rest_s": [float(max(0, b - a) * dt) for a, b in zip(al.rest_start, al.rest_end)],
+                      "heading": al.heading, "message": al.message}
     return res
 
 

@@ -59,18 +59,47 @@ class DetectResult:
 
 @dataclasses.dataclass(frozen=True)
 class EvaluateResult:
-    """What ``pipeline.evaluate`` returns: ``metrics`` (the JSON-able numbers of
-    ``evaluate.score``: CIO and IMU-only velocity RMSE, drift, NEES/NIS) and ``curves``
-    (arrays for ``cio_jax.metrics.plot_evaluation``; left out of the JSON)."""
+    """What ``pipeline.evaluate_log`` returns (and ``evaluate_ekf_log``,
+    ``evaluate_ins_log``, ``compare.score``).
+
+    Attributes:
+        metrics: the JSON-able numbers (``compare.score``: CIO and IMU-only velocity
+            RMSE, drift, NEES/NIS; plus what was run).
+        curves: arrays for ``cio_jax.metrics.plot_evaluation`` (left out of the JSON).
+    """
 
     metrics: dict[str, Any]
     curves: dict[str, Any] = dataclasses.field(default_factory=dict, repr=False, compare=False)
 
+    #: why a metric is undefined (``null`` in the JSON), by key
+    NULL_REASONS = {"vel_rmse_after_collision_cio": "no collision updates",
+                    "vel_rmse_after_collision_imu": "no collision updates",
+                    "vel_rmse_after_collision_ratio_cio_over_imu": "no collision updates"}
+
     def to_dict(self) -> dict[str, Any]:
+        """The metrics as a dict.
+
+        Returns:
+            A shallow copy of ``metrics``.
+        """
         return dict(self.metrics)
 
     def to_json(self, indent: int | None = 2) -> str:
-        return to_json(self, indent)
+        """The metrics as JSON through ``cio_jax.jsonio`` (undefined numbers ``null``,
+        each explained under ``null_reasons``).
+
+        Args:
+            indent: JSON indentation (``None``: one line).
+
+        Returns:
+            The JSON text (``cio evaluate --json`` prints it).
+        """
+        return to_json(self, indent, reasons=dict(self.NULL_REASONS))
 
     def as_plot_input(self) -> dict[str, Any]:
+        """The ``{"metrics", "curves"}`` dict ``cio_jax.metrics.plot_evaluation`` reads.
+
+        Returns:
+            ``{"metrics": metrics, "curves": curves}``.
+        """
         return {"metrics": self.metrics, "curves": self.curves}
