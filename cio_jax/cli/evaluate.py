@@ -57,6 +57,11 @@ from cio_jax.tuning import INS_FORMAT, load_ins_params, load_params
 
 
 def register(subparsers) -> None:
+    """Add ``cio evaluate`` to the CLI.
+
+    Args:
+        subparsers: the ``cio`` parser's subparsers.
+    """
     p = subparsers.add_parser(
         "evaluate",
         help="CIO vs IMU-only (strapdown INS by default): velocity RMSE, drift, NEES/NIS (paper Fig. 10, 11, 14)",
@@ -134,7 +139,14 @@ _ONLY = (("motion", "--motion", "ekf", "the INS has no motion model choice: it i
 def check_estimator_options(args) -> None:
     """Resolve ``--estimator`` (ins; ekf when ``--params`` names a tuned robot_localization filter and
     no estimator is given), then one line naming an option given with the estimator it does not
-    apply to."""
+    apply to.
+
+    Args:
+        args: the parsed arguments (``estimator`` and ``preset`` are set in place).
+
+    Raises:
+        CLIError: an option of the other estimator, or ``--params`` of the other estimator.
+    """
     if args.estimator is None:
         args.estimator = "ekf" if args.params is not None and not _is_ins_params(args.params) else "ins"
     for dest, flag, owner, why in _ONLY:
@@ -177,7 +189,14 @@ def _load_tuned(path, base):
 
 
 def run(args) -> int:
-    """``cio evaluate``: check the options against the log, evaluate (``evaluate_filter``), render."""
+    """``cio evaluate``: check the options against the log, evaluate (``evaluate_filter``), render.
+
+    Args:
+        args: the parsed arguments.
+
+    Returns:
+        The exit status (0).
+    """
     check_estimator_options(args)
     dtype = apply_precision(args)
     log = read_log_selected(args.log, args.episodes)
@@ -225,7 +244,13 @@ def run(args) -> int:
 
 
 def render(res: EvaluateResult, args, log) -> None:
-    """Print the result: its JSON (``--json``) or the table of CIO against IMU only."""
+    """Print the result: its JSON (``--json``) or the table of CIO against IMU only.
+
+    Args:
+        res: the ``EvaluateResult``.
+        args: the parsed arguments (``json``, ``log``, ``events``).
+        log: the FlightLog evaluated (its vehicle names the ground mode).
+    """
     m = res.metrics
     if args.json:
         print_json(res, reasons=res.NULL_REASONS)

@@ -113,16 +113,36 @@ def _after_mask(collision, n_after: int):
 
 def score(out_cio, out_imu, time, velocity, collision, *, mode=None, truth_state=None,
           after_s: float = 1.0, alpha: float = 0.05, valid=None, frame: str = "body") -> EvaluateResult:
-    """Numbers (``result["metrics"]``, JSON-able) and curves (``result["curves"]``).
+    """Score CIO against the IMU-only baseline.
 
-    ``velocity`` (E, T, 3) body-frame truth (or a reference); ``collision`` (E, T) the
-    flags the CIO filter was given (accepted updates are counted from its outputs);
-    ``mode`` (E, T) 0 flying / 1 rolling; ``truth_state`` (E, T, 15) for the
-    full-state NEES (synthetic data).  ``valid`` (E, T, 3): the components of
-    ``velocity`` that hold data (a reference with dropouts or per-axis flags): errors
-    are taken over those only, a sample with none is left out, and no NEES is formed
-    (a reference is not truth).  ``frame`` "world": ``velocity`` is in the world frame
-    and each estimate is rotated there with its own attitude estimate."""
+    Args:
+        out_cio: the CIO filter's outputs (``x`` with the velocity at ``VEL``, ``P``,
+            ``ok``, per-sensor ``UpdateInfo``).
+        out_imu: the IMU-only filter's outputs, alike.
+        time: (E, T) sample times [s].
+        velocity: (E, T, 3) body-frame truth (or a reference).
+        collision: (E, T) the flags the CIO filter was given (accepted updates are
+            counted from its outputs).
+        mode: (E, T) 0 flying / 1 rolling, or ``None``.
+        truth_state: (E, T, 15) for the full-state NEES (synthetic data), or ``None``.
+        after_s: the window [s] after an accepted collision update of the "after
+            collision" RMSE.
+        alpha: the chi-square bounds' level (0.05: 95 %).
+        valid: (E, T, 3) the components of ``velocity`` that hold data (a reference
+            with dropouts or per-axis flags): errors are taken over those only, a
+            sample with none is left out, and no NEES is formed (a reference is not
+            truth); ``None``: all.
+        frame: ``"world"``: ``velocity`` is in the world frame and each estimate is
+            rotated there with its own attitude estimate; ``"body"``: as it is.
+
+    Returns:
+        ``EvaluateResult``: ``metrics`` (JSON-able numbers: velocity RMSE overall,
+        per mode, after collisions and over the last 10 %; drift rate; NEES/NIS with
+        their chi-square bounds) and ``curves`` (for ``plot_evaluation``).
+
+    Raises:
+        SchemaError: ``valid`` leaves no sample to score.
+    """
     time = np.asarray(time, float)
     vel = np.asarray(velocity, float)
     vmask = None if valid is None else np.asarray(valid, bool)
@@ -245,7 +265,17 @@ def score_target(log) -> ScoreTarget:
     initial state is the reference at the first sample: its position (0 where not
     valid), its attitude, else the AHRS attitude, else level from the first
     accelerometer sample (yaw 0), and its velocity rotated into the body frame (0 for
-    components it does not give there)."""
+    components it does not give there).
+
+    Args:
+        log: the FlightLog.
+
+    Returns:
+        ``ScoreTarget``.
+
+    Raises:
+        SchemaError: the log has neither truth nor a reference velocity.
+    """
     tr = log.truth
     have = [k for k in ("position", "velocity", "quat") if tr is not None and getattr(tr, k) is not None]
     if len(have) == 3:

@@ -27,7 +27,23 @@ def initial_state(position, quat, velocity, gyro0, accel0, *, P0_diag=None, dtyp
     gyro sample and the first accelerometer sample with gravity removed; P0
     diagonal (default: 1e-6 pose, 1e-4 velocity and rates, 1e-2 acceleration).
     ``bias=True``: (E, 21) with zero biases of prior σ ``accel_bias_std``,
-    ``gyro_bias_std`` (``P0_diag`` then covers the first 15 states)."""
+    ``gyro_bias_std`` (``P0_diag`` then covers the first 15 states).
+
+    Args:
+        position: (E, 3) world position at the first sample.
+        quat: (E, 4) attitude at the first sample.
+        velocity: (E, 3) body velocity at the first sample.
+        gyro0: (E, 3) the first gyro sample (non-finite: 0).
+        accel0: (E, 3) the first accelerometer sample (non-finite: 0).
+        P0_diag: the diagonal of P0 over the first 15 states, or ``None``.
+        dtype: the arrays' float type (default: JAX's default float).
+        bias: add the six bias states.
+        accel_bias_std: prior σ of the accelerometer biases [m/s²].
+        gyro_bias_std: prior σ of the gyro biases [rad/s].
+
+    Returns:
+        ``(x0, P0)``: (E, n) and (E, n, n) JAX arrays, n = 15 or 21.
+    """
     rpy = np.asarray(rpy_from_quat(jnp.asarray(quat, jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)))
     acc = np.asarray(accel0) + np.asarray(gravity_body(jnp.asarray(rpy)))
     acc = np.where(np.isfinite(acc), acc, 0.0)
@@ -52,9 +68,27 @@ def evaluation_config(log=None, *, contact: str = "normal", motion: str = "rigid
     kinematics, the 1-D normal collision update, the AHRS attitude fused when the
     log has one (``attitude`` "auto"/"on"/"off"), the rolling ground-contact
     constraint (on: it applies only to samples with ``/mode`` = 1, so it is a no-op
-    in flight), optional bias states and wheel odometry.  With bias states the accelerometer is fused through h(x) = a − Rᵀg
-    + b_a (gravity coupled through the attitude).  Other ``EkfConfig`` fields by
-    keyword."""
+    in flight), optional bias states and wheel odometry.  With bias states the
+    accelerometer is fused through h(x) = a − Rᵀg + b_a (gravity coupled through the
+    attitude).
+
+    Args:
+        log: the FlightLog (whether it has an AHRS attitude), or ``None``.
+        contact: the collision update ("normal" or "parallel").
+        motion: the motion model ("rigid" or "ros").
+        attitude: fuse the AHRS attitude: "auto" (when the log has one), "on", "off".
+        bias: the bias states.
+        wheel: wheel odometry.
+        ground: the rolling ground-contact constraint.
+        **kw: other ``EkfConfig`` fields.
+
+    Returns:
+        The ``EkfConfig``.
+
+    Raises:
+        CioError: ``field="attitude"`` for another choice.
+        SchemaError: ``attitude="on"`` on a log without /imu/attitude.
+    """
     if attitude not in ("auto", "on", "off"):
         raise CioError(f"expected 'auto', 'on' or 'off', got {attitude!r}", field="attitude")
     has_att = log is not None and log.attitude is not None
@@ -97,8 +131,28 @@ def ekf_preset(log, preset: str = "measured", *, attitude: str = "auto", motion:
     only, fused at ``AHRS_AID_RATE_HZ`` with σ 0.03 rad tilt, 0.05 rad heading.
     ``"ahrs"``: the previous preset (``evaluation_config``: the AHRS attitude fused
     at every sample removes gravity; robot_localization's default Q and sensor
-    noise; ``bias`` optional).  ``param_kw`` go to ``default_params`` (σ_n, limits,
-    gates)."""
+    noise; ``bias`` optional).
+
+    Args:
+        log: the FlightLog (the measured preset measures its IMU).
+        preset: one of ``EKF_PRESETS``.
+        attitude: the AHRS fusion ("auto", "on", "off"; ``evaluation_config``).
+        motion: the motion model.
+        contact: the collision update.
+        ground: the rolling ground-contact constraint.
+        wheel: wheel odometry.
+        bias: the bias states ("ahrs" only; ``None``: the preset's).
+        dtype: the parameters' float type (default: JAX's default float).
+        sensor_params: the IMU's ``SensorParams`` (default: the simulator's IMU).
+        **param_kw: ``default_params`` keywords (σ_n, limits, gates).
+
+    Returns:
+        ``EkfPreset``.
+
+    Raises:
+        CioError: ``field="preset"``, ``"bias"`` (``False`` with "measured") or
+            ``"log"`` (``None`` with "measured").
+    """
     if preset not in EKF_PRESETS:
         raise CioError(f"expected one of {EKF_PRESETS}, got {preset!r}", field="preset")
     dtype = dtype or jnp.zeros(()).dtype
@@ -138,9 +192,34 @@ def evaluate_ekf_log(log, *, events: str = "auto", config: EkfConfig | None = No
     filter is ``ekf_preset(log, preset)`` (default "measured"); with either, the
     other defaults to ``evaluation_config(log)`` / ``default_params(bias=config.bias)``
     (``preset`` is then refused).  ``attitude_rate_hz``: fuse the AHRS attitude at
-    that rate only (``None``: every sample, or the preset's rate).  ``event_data``
-    reuses ``log_events(..., return_in_event=True)`` across calls (the detector is
-    the slow part)."""
+    that rate only (``None``: every sample, or the preset's rate).
+
+    Args:
+        log: the FlightLog.
+        events: the collision source (``choose_events``).
+        config: the ``EkfConfig``, or ``None``.
+        params: the ``EkfParams``, or ``None``.
+        runner: ``runner(config, params, inputs, x0, P0) -> EkfOutputs`` (default
+            ``run_batch``; entry points pass a jitted one).
+        after_s: the "after collision" window [s] of ``score``.
+        when: the update rule of ``events_from_truth``.
+        delay_s: shift the collision updates this many seconds later.
+        dtype: the float type when neither ``config`` nor ``params`` is given.
+        event_data: ``log_events(..., return_in_event=True)`` reused across calls
+            (the detector is the slow part), or ``None``.
+        start: ``"align"`` or ``"truth"``.
+        preset: the preset when neither ``config`` nor ``params`` is given.
+        attitude_rate_hz: the AHRS fusion rate [Hz], or ``None``.
+
+    Returns:
+        ``EvaluateResult`` (metrics also say what was run: preset, start, events,
+        contact model, motion, attitude fusion, bias states, ...).
+
+    Raises:
+        CioError: ``field="start"``, ``"preset"`` (given with ``config`` or
+            ``params``), ``"attitude_rate_hz"``, ``"delay_s"``, ``"events"``.
+        SchemaError: the log lacks what the run needs.
+    """
     if start not in STARTS:
         raise CioError(f"expected one of {STARTS}, got {start!r}", field="start")
     target = score_target(log)

@@ -66,8 +66,16 @@ def _for_score(out):
 
 
 def truth_start(log, dtype=None):
-    """x0 (E, 16), P0 (E, 15, 15) from the truth at the first sample (pose, world
-    velocity), zero biases with the priors of ``evaluate_log``'s bias states."""
+    """The INS's initial state from the truth at the first sample (pose, world
+    velocity), zero biases with the priors of ``evaluate_log``'s bias states.
+
+    Args:
+        log: a FlightLog (or anything with ``truth.position``, ``.velocity``, ``.quat``).
+        dtype: unused (the arrays are float64 numpy).
+
+    Returns:
+        ``(x0, P0)``: (E, 16) and (E, 15, 15).
+    """
     tr = log.truth
     q = np.asarray(tr.quat[:, 0], float)
     v_w = np.asarray(quat_rotate(q, np.asarray(tr.velocity[:, 0], float)))
@@ -78,7 +86,15 @@ def truth_start(log, dtype=None):
 
 
 def tilt_errors(q_hat, q_true):
-    """World-frame attitude error Log(q̂ ⊗ q⁻¹) (..., 3): x, y tilt, z heading."""
+    """World-frame attitude error Log(q̂ ⊗ q⁻¹).
+
+    Args:
+        q_hat: (..., 4) estimated attitude quaternions.
+        q_true: (..., 4) true attitude quaternions.
+
+    Returns:
+        (..., 3) rotation vectors [rad]: x, y tilt, z heading.
+    """
     return np.asarray(quat_to_axis_angle(quat_mul(np.asarray(q_hat, float), quat_conj(np.asarray(q_true, float)))))
 
 
@@ -87,7 +103,14 @@ def imu_limits(log) -> tuple[float, float]:
     log records it (a simulated log's ``generator_json`` "sensor_params": accel_range
     [m/s²], gyro_range [rad/s]; the simulator clips there), else inf (no range known:
     only non-finite samples are held).  The log schema itself has no range field, so
-    imported logs get inf."""
+    imported logs get inf.
+
+    Args:
+        log: the FlightLog.
+
+    Returns:
+        ``(accel_limit, gyro_limit)`` [m/s², rad/s].
+    """
     try:
         sp = json.loads(getattr(log, "generator_json", None) or "{}").get("sensor_params") or {}
     except (ValueError, AttributeError):
@@ -100,8 +123,20 @@ def imu_limits(log) -> tuple[float, float]:
 
 
 def resolve_aid(log, aid: str | None = DEFAULT_AID) -> str:
-    """The attitude aid for a log: ``None`` or ``"auto"`` → ``"tilt"`` when the log has
-    /imu/attitude, else ``"none"``; an explicit aid is checked against the log."""
+    """The attitude aid for a log.
+
+    Args:
+        log: the FlightLog.
+        aid: ``None`` or ``"auto"`` (``"tilt"`` when the log has /imu/attitude, else
+            ``"none"``), or one of ``AID_MODES``, checked against the log.
+
+    Returns:
+        The aid, one of ``AID_MODES``.
+
+    Raises:
+        CioError: ``field="aid"`` for another choice.
+        SchemaError: an aid on a log without /imu/attitude.
+    """
     if aid is None or aid == "auto":
         return "tilt" if log.attitude is not None else "none"
     if aid not in ins.AID_MODES:
@@ -119,9 +154,32 @@ def evaluate_ins_log(log, *, events: str = "auto", start: str = "align", aid: st
     """Run the INS with CIO updates and the INS on the IMU alone on every episode of
     a FlightLog with truth, and score them with ``score`` (the same dict as
     ``evaluate_log``; extra metrics: world-frame velocity RMSE and NEES, tilt RMS,
-    the alignment).  ``runner(config, params, inputs, x0, P0) -> InsOutputs``
-    defaults to ``run_ins_batch`` (entry points pass a jitted one); ``event_data``
-    reuses ``log_events(..., return_in_event=True)``."""
+    the alignment).
+
+    Args:
+        log: the FlightLog, with truth.
+        events: the collision source (``choose_events``).
+        start: ``"align"`` or ``"truth"``.
+        aid: the attitude aid (``resolve_aid``).
+        aid_rate_hz: the aid's rate [Hz].
+        config: the ``InsConfig``, or ``None``.
+        params: the ``InsParams``, or ``None`` (the IMU's noise; ``imu_limits``).
+        runner: ``runner(config, params, inputs, x0, P0) -> InsOutputs`` (default
+            ``run_ins_batch``; entry points pass a jitted one).
+        after_s: the "after collision" window [s] of ``score``.
+        when: the update rule of ``events_from_truth``.
+        dtype: the float type (default: JAX's default float).
+        event_data: ``log_events(..., return_in_event=True)`` reused, or ``None``.
+        align_settings: the start-up alignment's ``AlignSettings``.
+        sensor_params: the IMU's ``SensorParams`` (noise, alignment).
+
+    Returns:
+        ``EvaluateResult``.
+
+    Raises:
+        CioError: ``field="start"`` or ``"aid"``.
+        SchemaError: the log has no truth, or lacks what the run needs.
+    """
     tr = log.truth
     missing = [f"/truth/{k}" for k in ("position", "velocity", "quat") if tr is None or getattr(tr, k) is None]
     if missing:
@@ -197,7 +255,24 @@ def evaluate_ins_reference(log, target: ScoreTarget, *, event_data, aid, aid_rat
     """The INS from the start-up alignment on a log without truth, scored against its
     ``/reference`` (``score_target``): the same runs as ``evaluate_ins_log``'s aligned
     start (its input assembly), the estimate put in the reference's frame (world:
-    the INS's world velocity; body: Rᵀv)."""
+    the INS's world velocity; body: Rᵀv).
+
+    Args:
+        log: the FlightLog, with a ``/reference``.
+        target: its ``score_target``.
+        event_data: ``(collision, normal, source, in_event)``.
+        aid: the attitude aid.
+        aid_rate_hz: the aid's rate [Hz].
+        config: the ``InsConfig``, or ``None``.
+        params: the ``InsParams``, or ``None`` (the IMU's noise).
+        runner: as ``evaluate_ins_log``'s, or ``None``.
+        after_s: the "after collision" window [s] of ``score``.
+        dtype: the float type, or ``None``.
+        sensor_params: the IMU's ``SensorParams``, or ``None``.
+
+    Returns:
+        ``EvaluateResult``.
+    """
     dtype = dtype or jnp.zeros(()).dtype
     params = params or ins.default_ins_params(dtype, sensor_params)
     config = config or ins.InsConfig(contact="normal", ground=True, aid=aid, zupt=True)
@@ -209,7 +284,7 @@ def evaluate_ins_reference(log, target: ScoreTarget, *, event_data, aid, aid_rat
     inputs = ins.make_ins_inputs(log.time, log.gyro, log.accel, attitude=att, collision=collision, normal=normal,
                                  wheel=wheel, rolling=np.asarray(log.mode) == 1, zupt=al.rest, dtype=dtype)
     x0, P0 = jnp.asarray(al.x0, dtype), jnp.asarray(al.P0, dtype)
-    outs = run_cio_and_imu(config, params, inputs, x0, P0, runner=runner)
+    outs = run_cio_and_imu(config, params, inputs, x0, P0, runner=runner)   # FilterPair(cio, imu)
     scored = []
     for out in outs:
         s = _for_score(out)
@@ -222,7 +297,7 @@ def evaluate_ins_reference(log, target: ScoreTarget, *, event_data, aid, aid_rat
     m.update(events=used, estimator="ins", start="align", attitude_aid=config.aid,
              attitude_aid_rate_hz=float(aid_rate_hz) if config.aid != "none" else None,
              ground_constraint=config.ground, wheel_odometry=config.wheel,
-             float=str(np.dtype(np.asarray(outs[0].x).dtype)))
+             float=str(np.dtype(np.asarray(outs.cio.x).dtype)))
     dt = float(np.median(np.diff(np.asarray(log.time), axis=-1)))
     m["alignment"] = {"at_rest": [bool(b) for b in al.at_rest],
                       "rest_s": [float(max(0, b - a) * dt) for a, b in zip(al.rest_start, al.rest_end)],
@@ -231,5 +306,9 @@ def evaluate_ins_reference(log, target: ScoreTarget, *, event_data, aid, aid_rat
 
 
 def jit_ins_runner():
-    """A jitted ``run_ins_batch`` (config static) for repeated evaluations."""
+    """A jitted ``run_ins_batch`` (config static) for repeated evaluations.
+
+    Returns:
+        ``jax.jit(run_ins_batch, static_argnums=0)``.
+    """
     return jax.jit(ins.run_ins_batch, static_argnums=0)

@@ -29,7 +29,21 @@ EVENT_SOURCES = ("auto", "truth", "detector", "none")
 
 
 def events_from_truth(in_collision, normal, when: str = "after"):
-    """Collision flags and normals for the filter from truth (numpy, (..., T))."""
+    """Collision flags and normals for the filter from truth (numpy, (..., T)).
+
+    Args:
+        in_collision: (..., T) in-contact flags.
+        normal: (..., T, 3) contact normals (body frame, from the wall into the robot).
+        when: ``"after"`` (every sample that follows an in-contact sample, with that
+            sample's normal), ``"end"`` (the sample after each contact interval) or
+            ``"onset"`` (the first in-contact sample).
+
+    Returns:
+        ``(collision, normal)``: (..., T) bool flags and (..., T, 3) normals.
+
+    Raises:
+        CioError: ``field="when"`` for another rule.
+    """
     c = np.asarray(in_collision, bool)
     n = np.asarray(normal, float)
     prev = np.zeros_like(c)
@@ -46,7 +60,19 @@ def events_from_truth(in_collision, normal, when: str = "after"):
 
 
 def delay_events(collision, normal, n: int):
-    """Shift flags and normals ``n ≥ 0`` samples later along the time axis."""
+    """Shift flags and normals ``n`` samples later along the time axis.
+
+    Args:
+        collision: (..., T) flags.
+        normal: (..., T, 3) normals.
+        n: the shift in samples, ``>= 0``.
+
+    Returns:
+        ``(collision, normal)`` shifted (the first ``n`` samples without updates).
+
+    Raises:
+        CioError: ``field="n"`` when ``n < 0``.
+    """
     if n < 0:
         raise CioError(f"must be >= 0, got {n}", field="n")
     c = np.asarray(collision, bool)
@@ -61,8 +87,19 @@ def delay_events(collision, normal, n: int):
 
 
 def check_delay(log, delay_s: float) -> int:
-    """The collision-update delay in samples; ``CioError`` if it is negative or not
-    shorter than the log (every update would fall off its end: CIO would equal IMU-only)."""
+    """The collision-update delay in samples.
+
+    Args:
+        log: the FlightLog (its time axis).
+        delay_s: the delay [s].
+
+    Returns:
+        The delay in samples (0 for no delay).
+
+    Raises:
+        CioError: ``field="delay_s"`` if it is negative or not shorter than the log
+            (every update would fall off its end: CIO would equal IMU-only).
+    """
     if not (np.isfinite(delay_s) and delay_s >= 0):
         raise CioError(f"expected a number of seconds >= 0, got {delay_s!r}", field="delay_s")
     if not delay_s:
@@ -86,10 +123,23 @@ def detector_events(log, *, when: str = "after", vehicle=None, settings=None, re
     normals (the external force pushes the robot away from the wall, i.e. from the
     wall into the robot), turned into update times like ``events_from_truth``.
     Runs on every log ``cio detect`` accepts (a Rollocopter log with encoders, a
-    multirotor log with rotor PWM or speeds, an IMU alone).  ``vehicle``: a
-    VehicleConfig, built-in name or TOML path (default: the log's vehicle_toml, else
-    the built-in Rollocopter); ``settings``: ``EstimatorSettings`` used as given
-    instead of the log's default rule."""
+    multirotor log with rotor PWM or speeds, an IMU alone).
+
+    Args:
+        log: the FlightLog.
+        when: the update rule of ``events_from_truth``.
+        vehicle: a VehicleConfig, built-in name or TOML path (default: the log's
+            vehicle_toml, else the built-in Rollocopter).
+        settings: ``EstimatorSettings`` used as given instead of the log's default
+            rule, or ``None``.
+        return_in_event: also return the raw (E, T) in-event flags.
+
+    Returns:
+        ``(collision, normal)``, or ``(collision, normal, in_event)``.
+
+    Raises:
+        SchemaError: the log lacks what the detector needs.
+    """
     res = detect_log(log, vehicle, DetectOptions(), settings=settings)
     ine = np.asarray(res.out.in_event, bool)
     c, n = events_from_truth(ine, np.asarray(res.out.normal_hat), when)
@@ -120,7 +170,21 @@ def choose_events(log, source: str = "auto", *, when: str = "after") -> EventCho
     "truth" (/truth/in_collision and /truth/normal), "none" (no collision updates:
     CIO then equals the IMU-only filter), or "auto": the detector when the log has
     what the detector needs (it is tried; a ``SchemaError`` naming a missing field
-    means it cannot run), else truth when the log has collision truth, else none."""
+    means it cannot run), else truth when the log has collision truth, else none.
+
+    Args:
+        log: the FlightLog.
+        source: one of ``EVENT_SOURCES``.
+        when: the update rule of ``events_from_truth``.
+
+    Returns:
+        ``EventChoice``: flags, normals, the source used, the raw flags, the reason.
+
+    Raises:
+        CioError: ``field="events"`` for another source.
+        SchemaError: ``"truth"`` on a log without collision truth; ``"detector"`` on
+            a log the detector cannot run on.
+    """
     if source not in EVENT_SOURCES:
         raise CioError(f"expected one of {EVENT_SOURCES}, got {source!r}", field="events")
     E, T = np.shape(log.time)
@@ -150,8 +214,21 @@ def choose_events(log, source: str = "auto", *, when: str = "after") -> EventCho
 def log_events(log, source: str = "auto", *, when: str = "after", return_in_event=False):
     """(collision, normal, source_used) for a FlightLog (``choose_events``: "truth",
     "detector", "none" or "auto" = the detector when the log has what it needs, else
-    truth when present, else none).  ``return_in_event``: also the raw (E, T)
-    in-event/in-collision flags (wheel-odometry gating)."""
+    truth when present, else none).
+
+    Args:
+        log: the FlightLog.
+        source: one of ``EVENT_SOURCES``.
+        when: the update rule of ``events_from_truth``.
+        return_in_event: also the raw (E, T) in-event/in-collision flags
+            (wheel-odometry gating).
+
+    Returns:
+        ``(collision, normal, source_used)``, or with ``in_event`` appended.
+
+    Raises:
+        CioError, SchemaError: as ``choose_events``.
+    """
     ch = choose_events(log, source, when=when)
     return (ch.collision, ch.normal, ch.source, ch.in_event) if return_in_event else \
         (ch.collision, ch.normal, ch.source)
