@@ -6,8 +6,10 @@ import jax
 import numpy as np
 import pytest
 
-from cio_jax.ekf import EkfConfig, bouncing_log, default_params, imu_only, make_inputs, run_batch
-from cio_jax.io import read_log
+from cio_jax.cli import main
+from cio_jax.ekf import (EkfConfig, bouncing_log, default_params, imu_only, make_inputs, ros_default_Q, ros_yaml,
+                         run_batch)
+from cio_jax.io import read_log, write_log
 from cio_jax.metrics import chi2_bounds, fraction_inside, nees, rmse
 from cio_jax.pipeline import (EvaluateOptions, EvaluateResult, FilterOptions, delay_events, evaluate_filter,
                               events_from_truth, initial_state, run_cio_and_imu)
@@ -46,8 +48,6 @@ def test_metric_helpers():
 
 @pytest.fixture(scope="module")
 def log_path(tmp_path_factory):
-    from cio_jax.io import write_log
-
     path = tmp_path_factory.mktemp("ekf") / "bounce.h5"
     write_log(path, bouncing_log(jax.random.PRNGKey(5), 4, 600, accel_bias_std=0.05))
     return str(path)
@@ -91,9 +91,6 @@ def test_evaluate_json_and_plots(log_path, tmp_path):
 
 
 def test_cli_evaluate_text_and_errors(log_path, tmp_path, capsys):
-    from cio_jax.cli import main
-    from cio_jax.io import write_log
-
     assert main(["evaluate", log_path, "--estimator", "ekf", "--events", "truth", "--accel-limit", "40"]) == 0
     out = capsys.readouterr().out
     assert "velocity RMSE" in out and "CIO" in out and "IMU only" in out
@@ -109,8 +106,6 @@ def test_cli_evaluate_text_and_errors(log_path, tmp_path, capsys):
 
 def test_ros_yaml_export():
     yaml = pytest.importorskip("yaml")
-    from cio_jax.ekf import default_params, ros_default_Q, ros_yaml
-
     text = ros_yaml(default_params(gate=5.0), np.eye(15) * 1e-9)
     p = yaml.safe_load(text)["ekf_filter_node"]["ros__parameters"]
     np.testing.assert_allclose(np.reshape(p["process_noise_covariance"], (15, 15)), ros_default_Q())

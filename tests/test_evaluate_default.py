@@ -143,7 +143,7 @@ def test_library_default_mirrors_the_cli(logs, capsys):
     assert res.metrics["estimator"] == "ins" and res.metrics["start"] == "align" and "truth_start" not in res.metrics
     # the options object and its keywords are one thing
     opts = EvaluateOptions(events="none", start="truth")
-    assert evaluate_log(log, opts).metrics == evaluate_log(log, start="truth", events="none").metrics
+    assert evaluate_log(log, opts).to_json() == evaluate_log(log, start="truth", events="none").to_json()
     with pytest.raises(CioError, match="config: expected an InsConfig") as e:
         evaluate_log(log, estimator="ins", events="none", config=EkfConfig())
     assert e.value.field == "config"

@@ -16,14 +16,18 @@ import types
 from pathlib import Path
 
 import h5py
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from _realdata import find
 from cio_jax.cli import main
+from cio_jax.cli._options import progress
+from cio_jax.ekf import EkfConfig, default_params
 from cio_jax.errors import ConfigError, SchemaError
 from cio_jax.io import FlightLog, Reference, parse_mapping, read_log, validate, write_log
 from cio_jax.pipeline import evaluate_log
+from cio_jax.tuning import data_from_log, evaluate_params
 
 REPO = Path(__file__).resolve().parents[1]
 PX4_SMALL = "px4-ulog-samples/sample_log_small.ulg"
@@ -161,10 +165,6 @@ def test_csv_mocap_reference_import_and_evaluate(tmp_path, capsys):
     assert "vel_nees_mean_cio" not in res                       # a reference is not truth
 
     # tune's mse against the same reference: the loss rotates the estimate into the world frame
-    from cio_jax.ekf import EkfConfig, default_params
-    from cio_jax.tuning import data_from_log, evaluate_params
-    import jax.numpy as jnp
-
     data = data_from_log(read_log(out), events="none")
     assert data.vel_world is not None and float(data.vel_world[0]) == 1.0
     cfg = EkfConfig(contact="normal", motion="rigid", use_attitude=False)
@@ -288,8 +288,6 @@ def test_tune_truth_losses_refused_against_a_reference(px4_small, capsys):
 # --------------------------------------------------------------------------- progress
 
 def test_progress_plain_line_when_stderr_is_not_a_terminal(monkeypatch):
-    from cio_jax.cli._options import progress
-
     buf = io.StringIO()                       # isatty() is False
     monkeypatch.setattr(sys, "stderr", buf)
     monkeypatch.setenv("CIO_PROGRESS", "1")
