@@ -20,7 +20,13 @@ FLAGS: dict[str, str | dict[str, str]] = {
     "wheel_weight": {"detect": "--wheel-weight"},
     "wheel_form": {"detect": "--wheel-form"},
     "highpass": {"detect": "--highpass"},
-    "tau": {"detect": "--tau"},
+    "tau": {"detect": "--tau", "encoder": "--tau"},
+    "delay_s": {"evaluate": "--delay"},
+    "params": {"evaluate": "--params"},
+    "estimator": {"evaluate": "--estimator"},
+    "start": {"evaluate": "--start"},
+    "events": {"evaluate": "--events"},
+    "when": {"evaluate": "--when"},
 
     # --- tuning (tune)
 
@@ -29,7 +35,6 @@ FLAGS: dict[str, str | dict[str, str]] = {
     "vehicle": {"import": "--vehicle"},
     # quantization (encoder)
     "ts": {"encoder": "--ts"},
-    "tau": {"encoder": "--tau"},
     "signal": {"encoder": "--signal"},
     "inertia": {"encoder": "--inertia"},
     "gain": {"encoder": "--gain"},
