@@ -15,6 +15,14 @@ FLAGS: dict[str, str | dict[str, str]] = {
     # --- cli, pipeline (detect, evaluate, demo, encoder, vehicle)
 
     # --- tuning (tune)
+    "loss": {"tune": "--loss"}, "tune": {"tune": "--tune"}, "q_form": {"tune": "--q-form"},
+    "r_form": {"tune": "--r-form"}, "validation": {"tune": "--validation"}, "steps": {"tune": "--steps"},
+    "batch": {"tune": "--batch"}, "lr": {"tune": "--lr"}, "optimizer": {"tune": "--optimizer"},
+    "polish": {"tune": "--polish"}, "eval_every": {"tune": "--eval-every"}, "patience": {"tune": "--patience"},
+    "segment": {"tune": "--segment"}, "init": {"tune": "--init"}, "window": {"tune": "--window"},
+    "attitude": {"tune": "--attitude"}, "aid": {"tune": "--aid"}, "wheel": {"tune": "--wheel"},
+    "out": {"tune": "--out", "noise": "--out"}, "out_provenance": {"tune": "--out (its provenance .json)"},
+    "static": {"noise": "--static"}, "episode": {"noise": "--episode"},
 
     # --- io (import)
 

@@ -14,10 +14,15 @@ that ``cio tune --init`` reads.  See docs/tuning.md.
 from __future__ import annotations
 
 import argparse
-import json
+import math
+import sys
 
-from cio_jax.cli._options import count, input_file, output_file, plot_dir
-from cio_jax.errors import CLIError
+from cio_jax.cli._options import count, input_file, output_file, plot_dir, print_json, progress, write_text_atomic
+from cio_jax.cli._tune_args import value_error
+from cio_jax.io import read_log
+from cio_jax.jsonio import to_json
+from cio_jax.tuning import TuningError
+from cio_jax.tuning.noise import noise_log, plot_allan
 
 
 def _segment(text: str):
@@ -44,30 +49,16 @@ def register(subparsers) -> None:
 
 
 def _run(args) -> int:
-    import numpy as np
-
-    from cio_jax.cli._common import print_json
-    from cio_jax.jsonio import to_json
-    from cio_jax.io import read_log
-    from cio_jax.tuning.noise import allan_noise, plot_allan
-
     log = read_log(args.log)
-    if not 0 <= args.episode < log.n_episodes:
-        raise CLIError(f"--episode: expected 0 <= I < {log.n_episodes}, got {args.episode}")
-    e = args.episode
     start, end = args.static
-    from cio_jax.cli._options import progress
-
-    with progress(1, "noise (Allan deviation)", args, unit="stage") as bar:   # long static segments take a while
-        res = allan_noise(np.asarray(log.time)[e], np.asarray(log.gyro)[e], np.asarray(log.accel)[e],
-                          start=start, end=end)
-        bar.update(1)
-    res["log"] = str(args.log)
-    res["episode"] = e
+    try:
+        with progress(1, "noise (Allan deviation)", args, unit="stage") as bar:   # long static segments take a while
+            res = noise_log(log, episode=args.episode, start=start, end=end, source=str(args.log))
+            bar.update(1)
+    except TuningError as e:
+        raise value_error(e, "noise") from None
     st = res["stillness"]
     if not st["static"]:
-        import sys
-
         print(f"cio noise: warning: {args.log} {start:g}-{end:g} s is not static (within {st['window_s']:.3g} s the "
               f"IMU turned by up to {st['max_rotation_deg']:.3g} deg, limit {st['thresholds']['rotation_deg']:g}; "
               f"accelerometer window means spread {st['accel_window_mean_spread_m_s2']:.3g} m/s^2, limit "
@@ -76,19 +67,22 @@ def _run(args) -> int:
     if args.plot:
         res["plots"] = plot_allan(res, args.plot)
     if args.out:
-        from cio_jax.cli._options import write_text_atomic
-
         write_text_atomic(args.out, to_json(res, indent=2), "--out")
     if args.json:
         print_json({k: v for k, v in res.items() if k != "channels"} | {"out": args.out})
         return 0
+    render(res, args)
+    return 0
+
+
+def render(res: dict, args) -> None:
+    """The text report of ``cio noise``."""
     s = res["summary"]
+    start, end = args.static
     u0, u1 = res["segment_used"]
     clipped = f" (requested {start:g}-{end:g} s, clipped to the log)" if res["segment_clipped"] else ""
-    print(f"{args.log} episode {e}: static {u0:g}-{u1:g} s{clipped}, {res['channels']['gyro_x']['n_samples']} samples "
-          f"at {res['rate_hz']:.1f} Hz")
-    import math
-
+    print(f"{args.log} episode {res['episode']}: static {u0:g}-{u1:g} s{clipped}, "
+          f"{res['channels']['gyro_x']['n_samples']} samples at {res['rate_hz']:.1f} Hz")
     fmt = lambda v: "   n/a   " if v is None or not math.isfinite(v) else f"{v:9.3g}"  # noqa: E731
     print(f"{'':38s}{'x':>9s}{'y':>9s}{'z':>9s}")
     for label, key in (("angle random walk [rad/sqrt(s)]", "angle_random_walk_rad_per_sqrt_s"),
@@ -107,7 +101,6 @@ def _run(args) -> int:
         print("wrote", p)
     if args.out:
         print("wrote", args.out, "(cio tune --init)")
-    return 0
 
 
 __all__ = ["register"]

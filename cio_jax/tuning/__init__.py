@@ -1,44 +1,50 @@
-"""Covariance tuning for deployment (issue 11): gradient descent through the EKF
-on its noise parameters, Allan-variance starting values from a static segment,
-and export as robot_localization YAML with a provenance JSON.  See docs/tuning.md.
+"""Covariance tuning for deployment: gradient descent through the EKF (or the INS) on
+its noise parameters, Allan-variance starting values from a static segment, the
+identifiability rule at the solution, and export as robot_localization YAML with a
+provenance JSON.  See docs/tuning.md.
 
 Public API::
 
+    tune_log(log, TuneOptions) -> TuneReport; write_outputs(report, ...)   the cio tune workflow
+    tune(config, data, TuneSettings(...), base=...) -> TuneResult; make_optimizer(name, lr, steps)
+    tune_identified(config, data, settings) -> (TuneResult, report); analyse           (ident.py)
     Spec(tune, q_form, r_form), TUNABLE, LOSSES
-    TuneData, data_from_log(log, ...), data_from_simulation(d, P0=...), data_hash
+    TuneData, data_from_log(log, ...), data_from_simulation(d, P0=...), data_hash, windows
     init_theta(spec, params, P0), apply_theta(spec, theta, params, P0)
     run_terms(config, params, data, ...), loss_from_terms, metrics_from_terms
-    tune(config, data, loss=..., spec=..., ...) -> TuneResult       (optax driver)
-    auto_loss(data): truth-nll with truth, else nll (cio tune's default)
-    evaluate_params(config, params, data) -> metrics; eval_runner(config, truth_idx): the jitted forward pass
+    auto_loss(data): mse with velocity truth, else nll
+    evaluate_params(config, params, data) -> metrics; eval_runner(config, truth_idx)
     provenance(result, ...), load_params(path), params_from_noise(noise, base), plot_history
-    allan_noise(time, gyro, accel, ...), plot_allan, stillness        (noise.py)
-    the INS (tune(InsConfig, ...)): ins_data_from_log, INS_TUNABLE, INS_DEFAULT_TUNE, load_ins_params (ins.py)
-    identifiability at the solution: tune_identified, analyse                            (ident.py)
+    allan_noise(time, gyro, accel, ...), noise_report(log, ...), plot_allan, stillness   (noise.py)
+    the INS: ins_data_from_log, INS_TUNABLE, INS_DEFAULT_TUNE, load_ins_params           (ins.py)
     TuningError, NonFiniteLoss
 """
 
-from cio_jax.tuning.tune import (
-    LOSSES, TUNABLE, NonFiniteLoss, Spec, Terms, TuneData, TuneResult, TuningError, apply_theta, auto_loss,
-    data_from_log, data_from_simulation, data_hash, eval_runner, evaluate_params, init_theta, load_params,
-    loss_from_terms, metrics_from_terms, pad_time, params_from_noise, plot_history, provenance, run_terms,
-    split_episodes, truth_states, tune, COVARIANCE_FIELDS, consistency_scale, scale_covariances,
+from cio_jax.tuning.data import (
+    NonFiniteLoss, TuneData, TuningError, data_from_log, data_from_simulation, data_hash, node_data, pad_time,
+    split_episodes, truth_states, windows,
 )
+from cio_jax.tuning.export import load_params, params_to_dict, plot_history, provenance
+from cio_jax.tuning.ident import analyse, tune_identified
+from cio_jax.tuning.ins import INS_DEFAULT_TUNE, INS_FORMAT, INS_TUNABLE, ins_data_from_log, load_ins_params
+from cio_jax.tuning.losses import LOSSES, Terms, loss_from_terms, metrics_from_terms, run_terms
 from cio_jax.tuning.noise import allan_channel, allan_noise, plot_allan, stillness
-from cio_jax.tuning.tune import node_data  # robot_localization's node mode
+from cio_jax.tuning.params import (
+    COVARIANCE_FIELDS, TUNABLE, Spec, apply_theta, consistency_scale, init_theta, params_from_noise, scale_covariances,
+)
+from cio_jax.tuning.tune import (
+    StepProgram, TuneResult, TuneSettings, auto_loss, eval_runner, evaluate_params, make_optimizer, tune,
+)
+from cio_jax.tuning.workflow import TuneOptions, TuneReport, tune_log, write_outputs
 
 __all__ = [
-    "allan_channel", "allan_noise", "plot_allan", "stillness",
-    "LOSSES", "TUNABLE", "NonFiniteLoss", "Spec", "Terms", "TuneData", "TuneResult", "TuningError",
-    "apply_theta", "auto_loss", "data_from_log", "data_from_simulation", "data_hash", "eval_runner", "evaluate_params",
-    "init_theta",
-    "load_params", "loss_from_terms", "metrics_from_terms", "pad_time", "params_from_noise", "plot_history",
-    "provenance", "run_terms", "split_episodes", "truth_states", "tune",
-    "COVARIANCE_FIELDS", "consistency_scale", "scale_covariances",
+    "COVARIANCE_FIELDS", "INS_DEFAULT_TUNE", "INS_FORMAT", "INS_TUNABLE", "LOSSES", "TUNABLE",
+    "NonFiniteLoss", "Spec", "StepProgram", "Terms", "TuneData", "TuneOptions", "TuneReport", "TuneResult",
+    "TuneSettings", "TuningError",
+    "allan_channel", "allan_noise", "analyse", "apply_theta", "auto_loss", "consistency_scale", "data_from_log",
+    "data_from_simulation", "data_hash", "eval_runner", "evaluate_params", "init_theta", "ins_data_from_log",
+    "load_ins_params", "load_params", "loss_from_terms", "make_optimizer", "metrics_from_terms", "node_data",
+    "pad_time", "params_from_noise", "params_to_dict", "plot_allan", "plot_history", "provenance", "run_terms",
+    "scale_covariances", "split_episodes", "stillness", "truth_states", "tune", "tune_identified", "tune_log",
+    "windows", "write_outputs",
 ]
-from cio_jax.tuning.ins import INS_DEFAULT_TUNE, INS_FORMAT, INS_TUNABLE, ins_data_from_log, load_ins_params
-from cio_jax.tuning.ident import analyse, tune_identified
-
-__all__ += ["node_data"]
-__all__ += ["INS_DEFAULT_TUNE", "INS_FORMAT", "INS_TUNABLE", "ins_data_from_log", "load_ins_params", "analyse",
-            "tune_identified"]

@@ -3,7 +3,7 @@
 The information matrix is the Hessian H of the tuning loss (on the training episodes)
 in θ, the log-parameters the optimiser moves (``jax.hessian``; one entry per scalar of
 θ: a log-σ of the INS, a log-variance of a diagonal EKF covariance).  As in ``cio
-sysid`` (``cio_jax.sysid._ident.information``), H scaled to unit diagonal gives the
+sysid`` (``cio_jax.sysid.information``), H scaled to unit diagonal gives the
 condition number, and the parameter correlations are those of H⁻¹.  The rule, applied
 to the entries being tuned:
 
@@ -37,14 +37,26 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cio_jax.sysid._ident import RHO_COLLINEAR, information
+from jax.flatten_util import ravel_pytree
+
+from cio_jax.sysid import RHO_COLLINEAR, information
+from cio_jax.tuning.data import pad_time, split_episodes
+from cio_jax.tuning.params import hold_mask
+from cio_jax.tuning.tune import TuneSettings, backend, tune
 
 INFO_REL_FLOOR = 1e-6
 COND_MAX = 1e6
 
 
 def flat_names(theta: dict) -> list[str]:
-    """Names of θ's scalars in ``ravel_pytree`` order (dict keys sorted)."""
+    """Names of θ's scalars in ``ravel_pytree`` order (dict keys sorted).
+
+    Args:
+        theta: θ, name → array.
+
+    Returns:
+        ``name`` for a scalar, ``name[i,j]`` for each entry of an array.
+    """
     out = []
     for k in sorted(theta):
         a = np.asarray(theta[k])
@@ -68,19 +80,27 @@ def _flat_mask(theta: dict, held: set[str]) -> dict:
 FD_STEP = 1e-3
 
 
-def hessian(step_fn, opt, theta: dict, base, data, hold: dict, columns: list[int] | None = None) -> np.ndarray:
-    """H = ∇²_θ loss at ``theta`` on ``data`` (P, P), by central differences of the
-    gradient that the tune's own compiled optimiser step returns (``tune._compiled``:
-    no further compilation; ``data`` of the step's shape).  Only ``columns`` (default
-    all) are computed, the others left 0; rows of ``hold`` entries are 0 (their
-    gradient is masked)."""
-    from jax.flatten_util import ravel_pytree
+def hessian(program, theta: dict, base, data, hold: dict, columns: list[int] | None = None) -> np.ndarray:
+    """H = ∇²_θ loss at ``theta`` on ``data``, by central differences of the gradient
+    that the tune's own compiled optimiser step returns (``TuneResult.program``: no
+    further compilation; ``data`` of the step's shape).
 
-    opt_state = jax.tree_util.tree_map(lambda a: jnp.array(a, dtype=jnp.asarray(a).dtype), opt.init(theta))
+    Args:
+        program: the ``StepProgram`` of the tune.
+        theta: where.
+        base: the parameters θ is applied to.
+        data: episodes of the step's shape.
+        hold: θ's structure of booleans (rows of held entries are 0: their gradient is masked).
+        columns: the columns computed (default all), the others left 0.
+
+    Returns:
+        H (P, P), symmetrised over the computed columns.
+    """
+    opt_state = program.init(theta)
     vec, unravel = ravel_pytree(theta)
 
     def grad(v):
-        g = step_fn(unravel(v), opt_state, base, data, hold)[3]
+        g = program.step(unravel(v), opt_state, base, data, hold)[3]
         return np.asarray(ravel_pytree(g)[0], float)
 
     P = int(vec.size)
@@ -97,8 +117,20 @@ def hessian(step_fn, opt, theta: dict, base, data, hold: dict, columns: list[int
 
 
 def analyse(H: np.ndarray, names: list[str], free: list[str], *, scale_direction: bool = False) -> dict[str, Any]:
-    """The rule (module doc) on the ``free`` entries of H: correlations, condition
-    number, the entries with no information, the collinear pairs, and which to hold."""
+    """The rule (module doc) on the ``free`` entries of H.
+
+    Args:
+        H: the information (P, P).
+        names: the names of its rows (``flat_names``).
+        free: the entries the rule applies to.
+        scale_direction: give the common-scale direction the best-determined entry's
+            information first (``mse`` with the covariance scale calibrated).
+
+    Returns:
+        JSON-able: ``names`` (informed entries), ``correlation``, ``condition_number``,
+        ``no_information``, ``collinear`` (pairs with ρ and the rule), ``hold``,
+        ``information_diagonal``, ``min_eigenvalue``, ``positive_definite``.
+    """
     idx = [names.index(n) for n in free]
     Hf = H[np.ix_(idx, idx)] if idx else np.zeros((0, 0))
     d = np.abs(np.diag(Hf))          # negative curvature is information too (not at a minimum: the status says so)
@@ -151,36 +183,39 @@ def _still_improving(res) -> bool:
         and res.best_step > 0
 
 
-def tune_identified(config, data, *, spec, base=None, loss="nll", hold_auto: bool = True, segment: int = 100,
-                    validation: float = 0.2, seed: int = 0, eval_train_max: int = 256, callback=None,
-                    **kw) -> tuple[Any, dict]:
+def tune_identified(config, data, settings: TuneSettings = TuneSettings(), *, base=None, P0=None,
+                    hold_auto: bool = True, callback=None) -> tuple[Any, dict]:
     """``tune``, then the identifiability rule at its solution; entries the rule holds
-    are reset to their starting value and the tune run again with them held
-    (``hold_auto``; off: reported only).  Returns ``(TuneResult, report)``; the
-    report (JSON-able): ``status``, ``held`` (name → value and why), the final
-    analysis (correlations, condition number) and the first one when it held any."""
-    from cio_jax.tuning.tune import _backend, _compiled, hold_mask, pad_time, split_episodes, tune
+    are reset to their starting value and the tune run again with them held.
 
-    be = _backend(config)
-    spec = be.check_spec(spec)
+    Args:
+        config: the filter's static configuration (``EkfConfig`` or ``InsConfig``).
+        data: the episodes.
+        settings: the tune's ``TuneSettings``.
+        base: the starting parameters (default the filter's defaults).
+        P0: the starting P0 when "P0" is tuned.
+        hold_auto: hold what the rule says (off: reported only).
+        callback: ``tune``'s progress callback (both runs).
+
+    Returns:
+        ``(TuneResult, report)``; the report (JSON-able): ``status``, ``held`` (name →
+        value and why), ``analysis`` (the final one: correlations, condition number),
+        ``first`` (the first one when it held any), ``rule``, ``still_improving``.
+    """
+    be = backend(config)
+    spec = be.check_spec(settings.spec)
     dtype = data.x0.dtype
     base = base if base is not None else be.default_params(dtype)
     base = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), base)
-    calibrate = kw.get("calibrate_scale")
-    calibrate = (loss == "mse") if calibrate is None else calibrate
-    optimizer, batch = kw.get("optimizer", "adam"), kw.get("batch", 32)
-    lr, steps = kw.get("lr", 0.05), kw.get("steps", 200)
-    args = dict(loss=loss, spec=spec, segment=segment, validation=validation, seed=seed,
-                eval_train_max=eval_train_max, **kw)
-    res = tune(config, data, base=base, callback=callback, **args)
-    truth_idx = tuple(res.truth_idx)
-    opt, step_fn = _compiled(config, spec, loss, truth_idx, segment, optimizer, float(lr), int(steps))
-    tr_idx, _ = split_episodes(data.n_episodes, validation, seed)
+    loss, segment = settings.loss, settings.segment
+    calibrate = (loss == "mse") if settings.calibrate_scale is None else settings.calibrate_scale
+    res = tune(config, data, settings, base=base, P0=P0, callback=callback)
+    program = res.program
+    tr_idx, _ = split_episodes(data.n_episodes, settings.validation, settings.seed)
     d = be.node_data(config, data)
     d = pad_time(d, segment) if segment else d
-    n_h = min(batch, len(tr_idx)) if optimizer == "adam" else len(tr_idx)
-    train = d.take(tr_idx[:n_h])            # the step's shape: the Adam minibatch size, or the training set
-    P0 = kw.get("P0")
+    n_h = len(tr_idx) if settings.batch is None else min(settings.batch, len(tr_idx))
+    train = d.take(tr_idx[:n_h])            # the step's shape: the minibatch size, or the training set
     if P0 is None and "P0" in spec.tune:
         P0 = data.P0[0]
     theta0 = be.init_theta(spec, base, P0)
@@ -188,7 +223,7 @@ def tune_identified(config, data, *, spec, base=None, loss="nll", hold_auto: boo
     scale_dir = loss == "mse" and bool(calibrate)
 
     def run_analysis(r, free, hold, b):
-        H = hessian(step_fn, opt, {k: jnp.asarray(v, dtype) for k, v in r.theta.items()},
+        H = hessian(program, {k: jnp.asarray(v, dtype) for k, v in r.theta.items()},
                     jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), b), train, hold,
                     columns=[names.index(n) for n in free])
         return analyse(H, names, free, scale_direction=scale_dir)
@@ -204,8 +239,8 @@ def tune_identified(config, data, *, spec, base=None, loss="nll", hold_auto: boo
             mask = _flat_mask(theta0, hold_set)
             start = {k: jnp.where(jnp.asarray(mask[k]), theta0[k], res.theta[k]) for k in theta0}
             base2, P0_2 = be.apply_theta(spec, start, base, None)
-            args2 = dict(args, P0=P0_2) if "P0" in spec.tune else args
-            res = tune(config, data, base=base2, callback=callback, hold=mask, **args2)
+            res = tune(config, data, settings, base=base2, P0=P0_2 if "P0" in spec.tune else P0, callback=callback,
+                       hold=mask, program=program)
             report["first"] = first
             v0 = np.concatenate([np.ravel(np.asarray(theta0[k], float)) for k in sorted(theta0)])
             for n in sorted(hold_set, key=names.index):

@@ -35,14 +35,25 @@ it has no innovations of its own and reaches the likelihood through P.
 
 from __future__ import annotations
 
+import json
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cio_jax import ekf as _ekf
-from cio_jax.ekf import InsConfig, InsInputs, InsParams, UpdateInfo, default_ins_params, make_ins
+from cio_jax.ekf import (
+    INS_VEL, InsConfig, InsInputs, InsParams, align_log, decimate_aid, default_ins_params, make_ins, make_ins_inputs,
+    wheel_speed,
+)
+from cio_jax.geometry import quat_rotate
+from cio_jax.model import default as default_vehicle
+from cio_jax.pipeline.evaluate import choose_events, score_target
+from cio_jax.pipeline.evaluate_ins import DEFAULT_AID_RATE_HZ, resolve_aid
+from cio_jax.tuning.data import TuneData, TuningError
+from cio_jax.tuning.export import _arr, _num, _unnum
+from cio_jax.tuning.losses import Terms, scan_terms, update_terms
+from cio_jax.tuning.params import Spec
 
 #: name -> (InsParams field, index into it or None, power: the field holds value**power)
 INS_FIELDS = {
@@ -60,6 +71,7 @@ INS_TUNABLE = tuple(INS_FIELDS)
 INS_DEFAULT_TUNE = ("accel_density", "gyro_density", "accel_bias_rw", "gyro_bias_rw", "normal_std",
                     "ground_lateral_std", "ground_vertical_std", "aid_tilt_std")
 _LOG2PI = float(np.log(2.0 * np.pi))
+INS_FORMAT = "cio_jax.tuned-ins/1"
 #: InsParams fields that are standard deviations (scale with √c) and variances (with c)
 _STD_FIELDS = ("accel_density", "gyro_density", "accel_bias_rw", "gyro_bias_rw", "held_accel_std",
                "held_gyro_std", "aid_tilt_std", "aid_yaw_std", "zupt_std")
@@ -67,17 +79,35 @@ _VAR_FIELDS = ("var_normal", "var_wheel", "R_ground")
 
 
 def check_spec_ins(spec):
-    from cio_jax.tuning.tune import Spec, TuningError
+    """``spec`` with its names checked against ``INS_TUNABLE`` (duplicates dropped).
 
+    Args:
+        spec: a ``Spec`` of INS names.
+
+    Returns:
+        The checked ``Spec``.
+
+    Raises:
+        TuningError: an unknown name, or none.
+    """
     tune = tuple(dict.fromkeys(spec.tune))
     bad = [t for t in tune if t not in INS_FIELDS]
     if bad or not tune:
-        raise TuningError(f"--tune: expected a comma-separated subset of {', '.join(INS_TUNABLE)} for "
-                          f"--estimator ins, got {','.join(spec.tune) or '(nothing)'}")
+        raise TuningError(f"expected a comma-separated subset of {', '.join(INS_TUNABLE)} for "
+                          f"--estimator ins, got {','.join(spec.tune) or '(nothing)'}", field="tune")
     return Spec(tune, spec.q_form, spec.r_form)
 
 
 def ins_value(params: InsParams, name: str):
+    """The value of the tuned quantity ``name`` (``INS_FIELDS``) in ``params``.
+
+    Args:
+        params: the ``InsParams``.
+        name: one of ``INS_TUNABLE``.
+
+    Returns:
+        The value (a σ or a noise density).
+    """
     field, idx, power = INS_FIELDS[name]
     v = getattr(params, field)
     v = v if idx is None else v[idx]
@@ -85,8 +115,19 @@ def ins_value(params: InsParams, name: str):
 
 
 def init_theta_ins(spec, params: InsParams, P0=None) -> dict:
-    from cio_jax.tuning.tune import TuningError
+    """θ (log of each tuned value) at ``params``; ``P0`` unused (the alignment's is data).
 
+    Args:
+        spec: the tuned names.
+        params: the starting ``InsParams``.
+        P0: unused.
+
+    Returns:
+        θ, name → log-value.
+
+    Raises:
+        TuningError: a starting value that is not finite and > 0.
+    """
     th = {}
     for name in check_spec_ins(spec).tune:
         v = jnp.asarray(ins_value(params, name))
@@ -97,6 +138,17 @@ def init_theta_ins(spec, params: InsParams, P0=None) -> dict:
 
 
 def apply_theta_ins(spec, theta: dict, params: InsParams, P0=None):
+    """``(params, P0)`` with θ's values substituted.
+
+    Args:
+        spec: the tuned names (unused: θ's keys say).
+        theta: name → log-value.
+        params: the ``InsParams`` to update.
+        P0: returned as given.
+
+    Returns:
+        ``(InsParams, P0)``.
+    """
     upd = {}
     for name, t in theta.items():
         field, idx, power = INS_FIELDS[name]
@@ -116,30 +168,14 @@ def scale_ins(params: InsParams, c) -> InsParams:
                            **{k: getattr(params, k) * c for k in _VAR_FIELDS})
 
 
-def _infos(out):
-    return [(n, getattr(out, n)) for n in out._fields if isinstance(getattr(out, n), UpdateInfo)]
-
-
 def _step_terms_ins(x, P, out, tk, params, with_truth, vel_world):
     """Loss contributions of one INS step, episode-minor (x (16, B), P (15, 15, B),
     tk (3, B) world velocity truth)."""
-    from cio_jax.tuning.tune import Terms
-
     dtype = P.dtype
     B = P.shape[2:]
     z = jnp.zeros(B, dtype)
-    nll, n_meas, nis, nis_dof, n_rej = z, z, z, z, z
-    for name, info in _infos(out):
-        g2 = jnp.asarray(getattr(params, f"gate_{name}", jnp.inf), dtype) ** 2
-        used = (info.dof > 0) & ~info.bad
-        term = 0.5 * (jnp.asarray(info.logdet, dtype) + jnp.minimum(info.nis, g2) + info.dof * _LOG2PI)
-        nll = nll + jnp.where(used, term, 0.0)
-        n_meas = n_meas + jnp.where(used, info.dof, 0.0)
-        nis = nis + jnp.where(info.accepted, info.nis, 0.0)
-        nis_dof = nis_dof + jnp.where(info.accepted, info.dof, 0.0)
-        n_rej = n_rej + (used & ~info.accepted).astype(dtype)
-    n_bad = (~out.ok).astype(dtype)
-    v = x[_ekf.INS_VEL]
+    nll, n_meas, nis, nis_dof, n_rej, n_bad = update_terms(out, params, dtype, B)
+    v = x[INS_VEL]
     if vel_world is not None:
         v = jnp.where(vel_world > 0.5, v, out.v_body)
     fin = jnp.isfinite(tk)
@@ -167,8 +203,6 @@ def run_terms_ins(config: InsConfig, params: InsParams, data, *, P0=None, truth_
     """``run_terms`` for the INS (same ``Terms``; ``P0`` unused: the alignment's P0
     is data).  The truth-based terms use the world-frame velocity (``truth_idx``
     non-empty) or nothing."""
-    from cio_jax.tuning.tune import Terms, scan_terms
-
     init, step = make_ins(config._replace(store_cov=False))
     E = data.x0.shape[0]
     dtype = data.x0.dtype
@@ -211,12 +245,6 @@ def ins_data_from_log(log, *, events: str = "auto", when: str = "after", aid: st
     (``choose_events``), rolling from /mode, wheel speeds when ``wheel``.  ``truth``:
     the world-frame velocity from /truth (or the reference's velocity, ``vel_world``
     saying its frame); all NaN without either (then only nll and nis apply)."""
-    from cio_jax.ekf import align_log, decimate_aid
-    from cio_jax.geometry import quat_rotate
-    from cio_jax.pipeline.evaluate import choose_events, score_target
-    from cio_jax.pipeline.evaluate_ins import DEFAULT_AID_RATE_HZ, resolve_aid
-    from cio_jax.tuning.tune import TuneData
-
     aid = resolve_aid(log, aid)
     rate = DEFAULT_AID_RATE_HZ if aid_rate_hz is None else float(aid_rate_hz)
     config = InsConfig(contact="normal", ground=bool(ground), wheel=bool(wheel), aid=aid, zupt=True)
@@ -226,12 +254,9 @@ def ins_data_from_log(log, *, events: str = "auto", when: str = "after", aid: st
     att = decimate_aid(log.valid_data("attitude"), log.time, rate) if aid != "none" else None
     wh = None
     if wheel:
-        from cio_jax.ekf import wheel_speed
-        from cio_jax.model import default as default_vehicle
-
         vp = (log.vehicle() if log.vehicle_toml else default_vehicle()).params()
         wh = wheel_speed(log, float(vp.wheel_radius), reject=ch.in_event)
-    inputs = _ekf.make_ins_inputs(log.time, log.gyro, log.accel, attitude=att, collision=collision, normal=normal,
+    inputs = make_ins_inputs(log.time, log.gyro, log.accel, attitude=att, collision=collision, normal=normal,
                                   wheel=wh, rolling=np.asarray(log.mode) == 1, zupt=al.rest, dtype=dtype)
     E, T = np.shape(log.time)
     truth = np.full((E, T, 3), np.nan)
@@ -251,12 +276,15 @@ def ins_data_from_log(log, *, events: str = "auto", when: str = "after", aid: st
 
 
 def ins_params_to_dict(params: InsParams) -> dict:
-    from cio_jax.tuning.tune import _arr, _num
+    """``params`` as JSON-able numbers (non-finite ones as strings).
 
+    Args:
+        params: the ``InsParams``.
+
+    Returns:
+        field → number or nested list.
+    """
     return {k: (_num(v) if np.ndim(v) == 0 else _arr(v)) for k, v in params._asdict().items()}
-
-
-INS_FORMAT = "cio_jax.tuned-ins/1"
 
 
 def load_ins_params(path, base: InsParams | None = None, dtype=jnp.float64):
@@ -266,10 +294,6 @@ def load_ins_params(path, base: InsParams | None = None, dtype=jnp.float64):
     may be "inf"; ``normal_mean`` any finite number); fields the file lacks keep
     ``base``'s values (default ``default_ins_params``).  A bad file raises
     ``TuningError`` naming the field."""
-    import json
-
-    from cio_jax.tuning.tune import TuningError, _unnum
-
     try:
         with open(path) as f:
             doc = json.load(f)

@@ -28,12 +28,13 @@ states driven by Q):
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
 import numpy as np
 
-from cio_jax.errors import CioError
 from cio_jax.files import save_figure
+from cio_jax.tuning.data import TuningError
 
 
 def _slopes(taus, adev):
@@ -43,18 +44,31 @@ def _slopes(taus, adev):
 
 
 def allan_channel(y, rate: float) -> dict[str, Any]:
-    """Allan analysis of one channel (1-D rate samples at ``rate`` Hz)."""
+    """Allan analysis of one channel.
+
+    Args:
+        y: 1-D rate samples (non-finite ones dropped).
+        rate: the sample rate [Hz].
+
+    Returns:
+        JSON-able: the Allan curve (``taus``, ``adev``, ``adev_err``), the white-noise
+        density ``white``, ``bias_instability`` at ``tau_bias_instability``,
+        ``rate_random_walk`` (None if not resolved) and the samples' statistics.
+
+    Raises:
+        TuningError: fewer than 16 finite samples, or fewer than 2 Allan taus.
+    """
     import allantools
 
     y = np.asarray(y, float)
     y = y[np.isfinite(y)]
     if y.size < 16:
-        raise CioError(f"--static: the segment has {y.size} finite samples; the Allan deviation needs >= 16")
+        raise TuningError(f"the segment has {y.size} finite samples; the Allan deviation needs >= 16", field="static")
     taus, adev, aerr, n = allantools.oadev(y, rate=rate, data_type="freq", taus="octave")
     ok = np.isfinite(adev) & (adev > 0)
     taus, adev, aerr = taus[ok], adev[ok], aerr[ok]
     if taus.size < 2:
-        raise CioError("--static: the segment is too short or constant (fewer than 2 Allan taus)")
+        raise TuningError("the segment is too short or constant (fewer than 2 Allan taus)", field="static")
     s = _slopes(taus, adev)
     imin = int(np.argmin(adev))
     white = np.nonzero((np.abs(s + 0.5) < 0.15) & (np.arange(taus.size) <= max(imin, 1)))[0]
@@ -90,20 +104,34 @@ def stillness(time, gyro, accel) -> dict[str, Any]:
     least two); reported are the largest rotation within a window [deg] (gyro minus its
     segment mean, integrated), the largest rms spread of an accelerometer axis's window
     means [m/s²], the limits they are held to, and ``static`` (both under).  The Allan
-    figures of a segment that is not static measure the motion, not the sensor."""
+    figures of a segment that is not static measure the motion, not the sensor.
+
+    Args:
+        time: (T,) seconds.
+        gyro: (T, 3) rad/s.
+        accel: (T, 3) m/s².
+
+    Returns:
+        JSON-able: ``window_s``, ``windows``, ``max_rotation_deg``,
+        ``accel_window_mean_spread_m_s2``, ``static``, ``thresholds``.
+
+    Raises:
+        TuningError: fewer than 4 samples, wrong shapes, non-finite samples, or no
+            positive sample interval.
+    """
     t = np.asarray(time, float)
     g = np.asarray(gyro, float)
     a = np.asarray(accel, float)
     if t.ndim != 1 or t.size < 4 or g.shape != (t.size, 3) or a.shape != (t.size, 3):
-        raise CioError(f"--static: the stillness check needs >= 4 samples of time (T,), gyro and accel (T, 3); "
-                       f"got time {t.shape}, gyro {g.shape}, accel {a.shape}")
+        raise TuningError(f"the stillness check needs >= 4 samples of time (T,), gyro and accel (T, 3); "
+                          f"got time {t.shape}, gyro {g.shape}, accel {a.shape}", field="static")
     for name, x in (("time", t), ("gyro", g), ("accel", a)):
         bad = int(np.sum(~np.isfinite(x)))
         if bad:
-            raise CioError(f"{name}: {bad} non-finite value(s) in the --static segment")
+            raise TuningError(f"{bad} non-finite value(s) in the --static segment", field=name)
     dt = float(np.median(np.diff(t)))
     if not dt > 0:
-        raise CioError("time: the --static segment has no positive sample interval")
+        raise TuningError("the --static segment has no positive sample interval", field="time")
     T = t.size
     n = min(T, max(2, int(round(STILL_WINDOW_S / dt))))
     windows = np.array_split(np.arange(T), max(2, int(round(T / n))))
@@ -130,18 +158,32 @@ def allan_noise(time, gyro, accel, *, start: float, end: float) -> dict[str, Any
     Returns a JSON-able dict: per channel ("gyro_x" … "accel_z") the Allan curve
     and coefficients; ``"ekf"``: R_gyro, R_accel (3 variances), Q_rate, Q_accel
     (3 rates, lower bounds) for ``cio tune --init``; ``"stillness"``: whether the
-    segment was motionless (``stillness``; computed, not enforced: the caller warns)."""
+    segment was motionless (``stillness``; computed, not enforced: the caller warns).
+
+    Args:
+        time: (T,) seconds.
+        gyro: (T, 3) rad/s.
+        accel: (T, 3) m/s².
+        start: the segment's start [s].
+        end: its end [s] (excluded).
+
+    Returns:
+        The analysis (above).
+
+    Raises:
+        TuningError: a bad or too short segment (field ``static``), or bad samples.
+    """
     t = np.asarray(time, float)
     if not (np.isfinite(start) and np.isfinite(end) and end > start):
-        raise CioError(f"--static: expected START:END with END > START (seconds), got {start}:{end}")
+        raise TuningError(f"expected START:END with END > START (seconds), got {start}:{end}", field="static")
     sel = (t >= start) & (t < end)
     if sel.sum() < 16:
-        raise CioError(f"--static {start:g}:{end:g}: selects {int(sel.sum())} samples of a log spanning "
-                       f"[{t[0]:g}, {t[-1]:g}] s; need >= 16")
+        raise TuningError(f"selects {int(sel.sum())} samples of a log spanning [{t[0]:g}, {t[-1]:g}] s; need >= 16",
+                          field="static", value=f"{start:g}:{end:g}")
     dts = np.diff(t[sel])
     dt = float(np.median(dts))
     if not dt > 0:
-        raise CioError("time: the static segment has no positive sample interval")
+        raise TuningError("the static segment has no positive sample interval", field="time")
     if np.max(np.abs(dts - dt)) > 0.1 * dt:
         irregular = True
     else:
@@ -195,8 +237,16 @@ def allan_noise(time, gyro, accel, *, start: float, end: float) -> dict[str, Any
 
 def plot_allan(result: dict, outdir, *, prefix: str = "") -> list[str]:
     """Allan deviation of the six channels with the fitted −½ (white) and +½
-    (rate random walk) lines and the bias-instability floor."""
-    import os
+    (rate random walk) lines and the bias-instability floor.
+
+    Args:
+        result: ``allan_noise``'s analysis.
+        outdir: the directory (created).
+        prefix: the file name's prefix.
+
+    Returns:
+        The paths written.
+    """
 
     import matplotlib
 
@@ -223,3 +273,28 @@ def plot_allan(result: dict, outdir, *, prefix: str = "") -> list[str]:
     p = os.path.join(outdir, f"{prefix}allan.png")
     save_figure(fig, p, dpi=110)
     return [p]
+
+
+def noise_log(log, *, episode: int = 0, start: float, end: float, source: str | None = None) -> dict[str, Any]:
+    """``allan_noise`` of one episode of a flight log (``cio noise``).
+
+    Args:
+        log: a ``FlightLog``.
+        episode: which episode.
+        start: the static segment's start [s, the log's time axis].
+        end: its end [s].
+        source: the log's path, recorded as ``log``.
+
+    Returns:
+        ``allan_noise``'s analysis with ``log`` and ``episode`` added.
+
+    Raises:
+        TuningError: an episode out of range, or ``allan_noise``'s errors.
+    """
+    if not 0 <= episode < log.n_episodes:
+        raise TuningError(f"expected 0 <= I < {log.n_episodes}, got {episode}", field="episode")
+    e = episode
+    res = allan_noise(np.asarray(log.time)[e], np.asarray(log.gyro)[e], np.asarray(log.accel)[e], start=start, end=end)
+    res["log"] = source
+    res["episode"] = e
+    return res
