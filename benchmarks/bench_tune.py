@@ -1,5 +1,5 @@
 """Covariance tuning: gradient descent through the EKF vs the alternatives, same
-data, same run (issue 11 item 7).
+data, same run.
 
 Methods, each scored on the same held-out validation episodes:
 
@@ -49,11 +49,19 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from cio_jax.ekf import EkfConfig, default_params, simulate_bouncing, simulate_model  # noqa: E402
-from cio_jax.pipeline import events_from_truth  # noqa: E402
+from cio_jax.io import read_log  # noqa: E402
+from cio_jax.pipeline import evaluation_config, events_from_truth  # noqa: E402
 from cio_jax.tuning import (  # noqa: E402
-    Spec, apply_theta, data_from_simulation, eval_runner, init_theta, loss_from_terms, metrics_from_terms, pad_time,
-    split_episodes, truth_states, tune,
+    Spec, TuneData, TuneSettings, apply_theta, data_from_log, data_from_simulation, eval_runner, init_theta,
+    loss_from_terms, make_optimizer, metrics_from_terms, pad_time, split_episodes, truth_states, tune,
 )
+
+
+def _tune(cfg, data, *, base=None, optimizer="adam", lr=0.05, batch=32, steps=200, **kw):
+    """``tune`` with the optimiser named (Adam on minibatches, L-BFGS on the whole training set)."""
+    s = TuneSettings(steps=steps, batch=None if optimizer == "lbfgs" else batch,
+                     optimizer=make_optimizer(optimizer, lr, steps), **kw)
+    return tune(cfg, data, s, base=base)
 
 Q_TRUE = np.array([0.01] * 3 + [0.01] * 3 + [0.05] * 3 + [0.01] * 3 + [1.0] * 3)
 GYRO_STD, ACCEL_STD, ATT_STD = 0.02, 0.05, 0.02
@@ -168,7 +176,7 @@ def run_dataset(name, data, cfg, spec, oracle, args):
     rows["bo-nll"], bo_nll_params = search("bo-nll", "nll", optuna.samplers.TPESampler(seed=0), args.bo_repeats)
 
     def grad(method, loss, optimizer, steps, batch, lr, warm, eval_every=5, eval_train_max=256):
-        res = tune(cfg, data, loss=loss, spec=spec, base=base, steps=steps, optimizer=optimizer, batch=batch, lr=lr,
+        res = _tune(cfg, data, loss=loss, spec=spec, base=base, steps=steps, optimizer=optimizer, batch=batch, lr=lr,
                    validation=0.25, seed=0, eval_every=eval_every, patience=4, segment=args.segment,
                    eval_train_max=eval_train_max)
         assert list(res.validation_idx) == list(va)
@@ -222,7 +230,7 @@ def scale(args):
     data, cfg, spec, _ = dataset_a(E, T, seed=5)
     jax.block_until_ready(data.truth)
     t_sim = time.perf_counter() - t0
-    res = tune(cfg, data, loss="nll", spec=spec, steps=args.adam_steps, batch=32, lr=0.1, validation=0.1,
+    res = _tune(cfg, data, loss="nll", spec=spec, steps=args.adam_steps, batch=32, lr=0.1, validation=0.1,
                eval_every=10, patience=3, segment=args.segment)
     h = res.history
     out = {"n_episodes": E, "n_steps": T, "simulate_s": t_sim, "tune_wall_s": res.wall_s, "steps_run": res.n_steps_run,
@@ -232,15 +240,13 @@ def scale(args):
     return out
 
 
-# --------------------------------------------------------------------------- default scenarios (issue 11, "done when")
+# --------------------------------------------------------------------------- default scenarios
 
 SCEN_SPEC = Spec(("Q", "R_gyro", "R_accel", "R_attitude", "var_normal"))
 SCEN_LOSSES = ("nll", "truth-nll", "mse", "nees")
 
 
 def _concat(datas):
-    from cio_jax.tuning import TuneData
-
     T = max(int(d.inputs.dt.shape[1]) for d in datas)
     datas = [pad_time(d, T) if int(d.inputs.dt.shape[1]) != T else d for d in datas]
     return TuneData(*jax.tree_util.tree_map(lambda *a: jnp.concatenate(a, axis=0), *(tuple(d) for d in datas)))
@@ -252,10 +258,6 @@ def dataset_scenarios(paths, events, motion, segment):
     1-D normal collision update, AHRS attitude, rolling ground constraint),
     collision events from ``events`` (the detector by default), truth initial
     state.  Returns (data, config, per-log episode ranges)."""
-    from cio_jax.io import read_log
-    from cio_jax.pipeline import evaluation_config
-    from cio_jax.tuning import data_from_log
-
     datas, groups, cfg, i0 = [], [], None, 0
     for p in paths:
         log = read_log(p)
@@ -312,7 +314,7 @@ def run_scenarios(args):
 
     for loss in args.losses:
         t0 = time.perf_counter()
-        res = tune(cfg, pool, loss=loss, spec=SCEN_SPEC, base=base, steps=args.adam_steps, batch=args.batch,
+        res = _tune(cfg, pool, loss=loss, spec=SCEN_SPEC, base=base, steps=args.adam_steps, batch=args.batch,
                    lr=args.lr, validation=0.2, seed=0, eval_every=10, patience=3, segment=args.segment)
         record(f"tuned ({loss})", res, t0)
         if args.polish_steps:
@@ -320,14 +322,14 @@ def run_scenarios(args):
             # split, the best step by validation kept (no test episode seen); `tune(polish=)`
             # does the same but with the Adam run's tol (1e-5 by default) for this stage
             t0 = time.perf_counter()
-            res = tune(cfg, pool, loss=loss, spec=SCEN_SPEC, base=res.params, steps=args.polish_steps,
+            res = _tune(cfg, pool, loss=loss, spec=SCEN_SPEC, base=res.params, steps=args.polish_steps,
                        optimizer="lbfgs", validation=0.2, seed=0, eval_every=2, patience=3, tol=1e-6,
                        segment=args.segment)
             record(f"tuned ({loss}) + L-BFGS", res, t0)
     if args.oracle_steps:
         t0 = time.perf_counter()
         start = best_mse[1] if best_mse[1] is not None else base
-        res = tune(cfg, held, loss="mse", spec=SCEN_SPEC, base=start, steps=args.oracle_steps, optimizer="lbfgs",
+        res = _tune(cfg, held, loss="mse", spec=SCEN_SPEC, base=start, steps=args.oracle_steps, optimizer="lbfgs",
                    validation=0.0, seed=0, eval_every=5, patience=3, tol=1e-6, segment=args.segment)
         rows["oracle (mse on the test set)"] = report(res.params, wall_s=time.perf_counter() - t0,
                                                       steps=res.n_steps_run)

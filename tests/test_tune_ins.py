@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from cio_jax.cli import main
-from cio_jax.io import FlightLog, Truth, write_log
+from cio_jax.io import FlightLog, Truth, read_log, write_log
+from cio_jax.tuning import TuneOptions, tune_log, write_outputs
 
 DT = 0.01
 T = 300
@@ -61,9 +62,9 @@ def tuned(tmp_path_factory):
     d = tmp_path_factory.mktemp("tune_ins")
     log = str(write_log(d / "log.h5", _log()))
     out = d / "ins.json"
-    rc = main(["tune", log, "--estimator", "ins", "--events", "truth", "--loss", "mse", "--validation", "0",
-               "--steps", "3", "--eval-every", "1", "--segment", "100", "--out", str(out), "--json", "--quiet"])
-    assert rc == 0
+    report = tune_log(read_log(log), TuneOptions(estimator="ins", events="truth", loss="mse", validation=0.0, steps=3,
+                                                 eval_every=1, segment=100, out=str(out), source=log))
+    assert write_outputs(report) == [str(out)] and report.summary["estimator"] == "ins"
     return log, out, d
 
 
@@ -138,7 +139,8 @@ def test_collinear_pair_by_construction_is_held():
     """The loss sees θa and θb only through their sum (and θa alone a millionth as much):
     |ρ| > 0.999, the one with less information of its own (θb) is held; θc is free; a
     parameter the loss never sees has no information."""
-    from cio_jax.tuning.ident import RHO_COLLINEAR, analyse
+    from cio_jax.sysid import RHO_COLLINEAR
+    from cio_jax.tuning import analyse
 
     J = np.array([[1.0, 1.0, 0.0, 0.0], [1e-3, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])   # residual rows
     H = J.T @ J

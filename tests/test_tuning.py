@@ -1,9 +1,10 @@
-"""cio_jax.tuning: covariance tuning through the EKF (issue 11).
+"""cio_jax.tuning: covariance tuning through the EKF.
 
 The expensive part is compiling the gradient of the 15-state filter's scan; the
 tests share one tuned result (module fixture) and reuse its compiled functions.
 """
 
+import dataclasses
 import json
 
 import jax
@@ -13,9 +14,9 @@ import pytest
 
 from cio_jax.ekf import EkfConfig, default_params, params_from_ros_yaml, ros_yaml, simulate_model
 from cio_jax.tuning import (
-    LOSSES, NonFiniteLoss, Spec, TuningError, apply_theta, allan_noise, data_from_simulation, init_theta,
-    evaluate_params, load_params, loss_from_terms, params_from_noise, provenance, run_terms, split_episodes,
-    stillness, tune,
+    LOSSES, NonFiniteLoss, Spec, TuneOptions, TuneSettings, TuningError, apply_theta, allan_noise,
+    data_from_simulation, init_theta, evaluate_params, load_params, loss_from_terms, make_optimizer,
+    params_from_noise, provenance, run_terms, split_episodes, stillness, tune, tune_log,
 )
 
 # Model-matched truth: robot_localization's model driven by w ~ N(0, dt Q), IMU
@@ -44,8 +45,8 @@ E, T = 16, 500
 #: early-stop tolerance are enough (the test's cost is the gradient's compilation
 #: plus these steps)
 L_BFGS_STEPS, STOP_TOL = 20, 1e-6
-TUNE_KW = dict(loss="nll", spec=SPEC, steps=L_BFGS_STEPS, optimizer="lbfgs", validation=0.0, eval_every=5,
-               patience=2, tol=STOP_TOL, segment=100)
+SETTINGS = TuneSettings(loss="nll", spec=SPEC, steps=L_BFGS_STEPS, batch=None, optimizer=make_optimizer("lbfgs"),
+                        validation=0.0, eval_every=5, patience=2, tol=STOP_TOL, segment=100)
 
 
 def _episodes(key):
@@ -61,7 +62,7 @@ def matched():
     no recompilation)."""
     data = _episodes(7)
     base = default_params(**START)
-    res = tune(CFG, data, base=base, **TUNE_KW)
+    res = tune(CFG, data, SETTINGS, base=base)
     return data, base, res, _episodes(8)
 
 
@@ -102,15 +103,11 @@ def test_tuning_improves_validation_loss_over_defaults(matched):
 
 def test_optimiser_step_compiles_once(matched):
     """Every step runs the one compiled program: optax's L-BFGS state starts with a
-    weak-typed counter that the step returns strong, which recompiled the whole
-    gradient program on the second step (15 s here) until ``tune`` made it strong."""
-    from cio_jax.tuning.tune import _compiled, check_spec
-
+    weak-typed counter that the step returns strong, which would recompile the whole
+    gradient program on the second step (15 s here) unless ``tune`` makes it strong."""
     _, _, res, _ = matched
-    _, step = _compiled(CFG, check_spec(SPEC), "nll", res.truth_idx, TUNE_KW["segment"], "lbfgs", 0.05,
-                        L_BFGS_STEPS)
     assert res.n_steps_run > 2
-    assert step._cache_size() == 1
+    assert res.program.traces == 1 and res.program.step._cache_size() == 1
 
 
 def test_tuned_covariances_positive_definite(matched):
@@ -144,14 +141,19 @@ def test_nan_loss_is_reported_not_continued(matched):
     data, base, res, held = matched
     bad = data._replace(x0=data.x0.at[:, 4].set(jnp.nan))    # every episode's pitch
     with pytest.raises(NonFiniteLoss, match="nan") as err:
-        tune(CFG, bad, base=base, **TUNE_KW)
+        tune(CFG, bad, SETTINGS, base=base)
     assert err.value.result is not None and err.value.result.n_steps_run == 0
     with pytest.raises(TuningError, match="positive definite"):
         init_theta(SPEC, base._replace(R_gyro=base.R_gyro.at[0, 0].set(-1.0)))
-    with pytest.raises(TuningError, match="--tune"):
-        tune(CFG, data, spec=Spec(("Q", "bogus")))
-    with pytest.raises(TuningError, match="--loss truth-nll"):
-        tune(CFG, data._replace(truth=jnp.full_like(data.truth, jnp.nan)), loss="truth-nll")
+    with pytest.raises(TuningError, match="subset of") as err:
+        tune(CFG, data, TuneSettings(spec=Spec(("Q", "bogus"))))
+    assert err.value.field == "tune"
+    with pytest.raises(TuningError, match="needs truth") as err:
+        tune(CFG, data._replace(truth=jnp.full_like(data.truth, jnp.nan)), TuneSettings(loss="truth-nll"))
+    assert (err.value.field, err.value.value) == ("loss", "truth-nll")
+    with pytest.raises(TuningError, match="expected one of") as err:
+        tune(CFG, data, TuneSettings(loss="bogus"))
+    assert err.value.field == "loss"
 
 
 def test_yaml_export_parses_225_entries_and_round_trips(matched, tmp_path):
@@ -241,8 +243,9 @@ def test_allan_noise_reads_white_noise_and_init_applies_it():
     p_low = params_from_noise(json.loads(json.dumps(r)), low)
     np.testing.assert_allclose(np.diag(np.asarray(p_low.Q))[9:12], r["ekf"]["Q_rate"])   # raised to the bounds
     np.testing.assert_array_equal(np.diag(np.asarray(p_low.Q))[:9], np.diag(np.asarray(low.Q))[:9])
-    with pytest.raises(Exception, match="--static"):
+    with pytest.raises(TuningError, match="selects") as err:
         allan_noise(t, gyro, accel, start=5.0, end=5.01)
+    assert (err.value.field, err.value.value) == ("static", "5:5.01")
     # the span analysed is reported: the whole log for a request reaching past it
     # (flagged), the samples' own span for one inside it (not flagged)
     assert r["segment_clipped"] and r["segment_used"] == pytest.approx([0.0, T * dt])
@@ -401,10 +404,10 @@ def test_mse_tuning_calibrates_the_covariance_scale():
     data = _bouncing_data()
     cfg = EkfConfig(contact="normal", use_attitude=True)
     spec = Spec(("Q", "R_accel", "var_normal"))
-    res = tune(cfg, data, loss="mse", spec=spec, steps=3, batch=2, lr=0.1, validation=0.25, eval_every=3,
-               segment=40)
-    raw = tune(cfg, data, loss="mse", spec=spec, steps=3, batch=2, lr=0.1, validation=0.25, eval_every=3,
-               segment=40, calibrate_scale=False)
+    s = TuneSettings(loss="mse", spec=spec, steps=3, batch=2, optimizer=make_optimizer("adam", 0.1, 3),
+                     validation=0.25, eval_every=3, segment=40)
+    res = tune(cfg, data, s)
+    raw = tune(cfg, data, dataclasses.replace(s, calibrate_scale=False))
     assert raw.covariance_scale == 1.0 and res.covariance_scale != 1.0
     np.testing.assert_allclose(np.asarray(res.params.Q), res.covariance_scale * np.asarray(raw.params.Q), rtol=1e-12)
     tidx = tuple(range(12))
@@ -428,9 +431,11 @@ def test_polish_is_lbfgs_from_the_adam_result_with_one_history():
     cfg = EkfConfig(contact="normal", use_attitude=True)
     spec = Spec(("Q", "R_accel", "var_normal"))
     kw = dict(loss="mse", spec=spec, validation=0.25, segment=40)
-    adam = tune(cfg, data, steps=3, batch=2, lr=0.1, eval_every=3, **kw)
-    lb = tune(cfg, data, base=adam.params, steps=4, optimizer="lbfgs", eval_every=2, patience=3, **kw)
-    both = tune(cfg, data, steps=3, batch=2, lr=0.1, eval_every=3, polish=4, **kw)
+    adam_s = TuneSettings(steps=3, batch=2, optimizer=make_optimizer("adam", 0.1, 3), eval_every=3, **kw)
+    adam = tune(cfg, data, adam_s)
+    lb = tune(cfg, data, TuneSettings(steps=4, batch=None, optimizer=make_optimizer("lbfgs"), eval_every=2,
+                                      patience=3, **kw), base=adam.params)
+    both = tune(cfg, data, dataclasses.replace(adam_s, polish=4))
     for f in ("Q", "R_accel", "var_normal"):
         np.testing.assert_array_equal(np.asarray(getattr(both.params, f)), np.asarray(getattr(lb.params, f)))
     assert both.covariance_scale == lb.covariance_scale
@@ -444,16 +449,25 @@ def test_polish_is_lbfgs_from_the_adam_result_with_one_history():
     assert provenance(both)["best_step"] == both.best_step
     # by validation, the polish is never worse than where it started
     assert min(hl["eval_validation"]) <= hl["eval_validation"][0]
-    with pytest.raises(TuningError, match="polish"):
-        tune(cfg, data, steps=3, polish=-1, **kw)
+    with pytest.raises(TuningError, match="expected an integer >= 0") as err:
+        tune(cfg, data, TuneSettings(steps=3, polish=-1, **kw))
+    assert err.value.field == "polish"
+    # the default optimiser is Adam with the cosine schedule over the steps
+    default = tune(cfg, data, TuneSettings(steps=3, batch=2, eval_every=3, **kw))
+    explicit = tune(cfg, data, TuneSettings(steps=3, batch=2, eval_every=3, optimizer=make_optimizer("adam", 0.05, 3),
+                                            **kw))
+    assert default.history["loss_train"] == explicit.history["loss_train"]
+    with pytest.raises(TuningError, match="expected adam or lbfgs") as err:
+        make_optimizer("sgd")
+    assert err.value.field == "optimizer"
 
 
-def test_cli_tune_window_splits_one_long_flight(tmp_path, capsys):
-    """One long truth-less flight (the usual real log): without --window there is nothing to
-    hold out (1 training / 0 validation episodes); `--window 1` cuts it into 1-s windows,
-    split into training and validation, reported in the JSON."""
+def test_tune_log_window_splits_one_long_flight(tmp_path, capsys):
+    """One long truth-less flight (the usual real log): without a window there is nothing to
+    hold out (1 training / 0 validation episodes); ``window=1`` cuts it into 1-s windows,
+    split into training and validation, reported in the summary."""
     from cio_jax.cli import main
-    from cio_jax.io import FlightLog, write_log
+    from cio_jax.io import FlightLog, read_log, write_log
 
     rng = np.random.default_rng(4)
     T, dt = 650, 0.01
@@ -465,9 +479,8 @@ def test_cli_tune_window_splits_one_long_flight(tmp_path, capsys):
     path = tmp_path / "flight.h5"
     write_log(path, FlightLog(time=t, accel=accel, gyro=gyro, mode=np.zeros((1, T), np.int8), attitude=att,
                               source="synthetic"))
-    argv = ["tune", str(path), "--steps", "2", "--eval-every", "1", "--segment", "50", "--json", "--quiet"]
-    assert main(argv + ["--window", "1"]) == 0
-    out = json.loads(capsys.readouterr().out)
+    report = tune_log(read_log(path), TuneOptions(steps=2, eval_every=1, segment=50, window=1.0))
+    out = report.summary
     assert out["window"] == {"window_s": pytest.approx(1.0), "window_samples": 100, "n_windows": 6,
                              "dropped_samples_per_episode": 50}
     assert out["n_train"] + out["n_validation"] == 6 and out["n_validation"] >= 1
@@ -479,3 +492,12 @@ def test_cli_tune_window_splits_one_long_flight(tmp_path, capsys):
     assert {"Q[0]", "Q[1]", "Q[2]"} <= set(out["held"]) and out["held"]["Q[0]"]["why"] == "no information"
     assert out["status"] in ("converged", "not-converged", "unidentifiable")
     assert "Q[0]" not in out["identifiability"]["names"]
+    assert out["loss"] == "nll" and report.exports == () and not report.has_truth
+    # an option the log cannot serve: the library names the field and the value, the CLI the flag
+    with pytest.raises(TuningError) as err:
+        tune_log(read_log(path), TuneOptions(loss="truth-nll"))
+    assert (err.value.field, err.value.value) == ("loss", "truth-nll")
+    assert main(["tune", str(path), "--loss", "truth-nll", "--quiet"]) == 2
+    assert "cio tune: error: --loss truth-nll: needs /truth (a reference trajectory" in capsys.readouterr().err
+    assert main(["tune", str(path), "--window", "100", "--quiet"]) == 2
+    assert "--window 100: expected between 2 samples" in capsys.readouterr().err

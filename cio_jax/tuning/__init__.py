@@ -32,9 +32,8 @@ from cio_jax.tuning.noise import allan_channel, allan_noise, plot_allan, stillne
 from cio_jax.tuning.params import (
     COVARIANCE_FIELDS, TUNABLE, Spec, apply_theta, consistency_scale, init_theta, params_from_noise, scale_covariances,
 )
-from cio_jax.tuning.tune import (
-    StepProgram, TuneResult, TuneSettings, auto_loss, eval_runner, evaluate_params, make_optimizer, tune,
-)
+from cio_jax.tuning.program import StepProgram, TuneSettings, eval_runner, make_optimizer
+from cio_jax.tuning.tune import TuneResult, auto_loss, evaluate_params, tune
 from cio_jax.tuning.workflow import TuneOptions, TuneReport, tune_log, write_outputs
 
 __all__ = [

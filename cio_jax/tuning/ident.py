@@ -42,7 +42,8 @@ from jax.flatten_util import ravel_pytree
 from cio_jax.sysid import RHO_COLLINEAR, information
 from cio_jax.tuning.data import pad_time, split_episodes
 from cio_jax.tuning.params import hold_mask
-from cio_jax.tuning.tune import TuneSettings, backend, tune
+from cio_jax.tuning.program import TuneSettings, backend
+from cio_jax.tuning.tune import tune
 
 INFO_REL_FLOOR = 1e-6
 COND_MAX = 1e6
@@ -240,7 +241,7 @@ def tune_identified(config, data, settings: TuneSettings = TuneSettings(), *, ba
             start = {k: jnp.where(jnp.asarray(mask[k]), theta0[k], res.theta[k]) for k in theta0}
             base2, P0_2 = be.apply_theta(spec, start, base, None)
             res = tune(config, data, settings, base=base2, P0=P0_2 if "P0" in spec.tune else P0, callback=callback,
-                       hold=mask, program=program)
+                       hold=mask)
             report["first"] = first
             v0 = np.concatenate([np.ravel(np.asarray(theta0[k], float)) for k in sorted(theta0)])
             for n in sorted(hold_set, key=names.index):

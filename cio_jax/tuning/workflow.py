@@ -24,7 +24,8 @@ from cio_jax.tuning.export import plot_history, provenance
 from cio_jax.tuning.ident import tune_identified
 from cio_jax.tuning.ins import INS_DEFAULT_TUNE, INS_FORMAT, ins_data_from_log, ins_value
 from cio_jax.tuning.params import Spec, params_from_noise
-from cio_jax.tuning.tune import TuneSettings, auto_loss, evaluate_params, make_optimizer
+from cio_jax.tuning.program import TuneSettings, make_optimizer
+from cio_jax.tuning.tune import auto_loss, evaluate_params
 
 #: the default names tuned by the EKF
 EKF_DEFAULT_TUNE = ("Q", "R_gyro", "R_accel")
