@@ -30,7 +30,7 @@ GYRO_STD, ACCEL_STD, ATT_STD = 0.01, 0.1, 0.01
 START = dict(gyro_std=0.03, accel_std=0.03, attitude_std=0.03)
 CFG = EkfConfig(contact="none", use_attitude=True, gravity_coupling=True)
 SPEC = Spec(("Q", "R_gyro", "R_accel", "R_attitude"))
-#: recovered / true within this (the issue's figure) for every identifiable entry
+#: recovered / true within this for every identifiable entry
 REL_TOL = 0.10
 #: Q entries the innovations see: attitude, rates, accelerations.  Position and
 #: velocity are never measured and feed back into nothing measured: their NLL

@@ -81,7 +81,19 @@ class TuneData(NamedTuple):
 def data_from_simulation(d, *, P0, collision=None, normal=None, with_attitude=True, dtype=jnp.float64,
                          x0_from_truth=True) -> TuneData:
     """``TuneData`` from a synthetic dict (``simulate_model`` / ``simulate_bouncing``):
-    full 15-state truth, x0 the true first state."""
+    full 15-state truth, x0 the true first state.
+
+    Args:
+        d: the simulation's dict (``time``, ``gyro``, ``accel``, ``attitude``, ``state``).
+        P0: the initial covariance (15, 15), broadcast to every episode.
+        collision, normal: collision events (E, T) and normals (E, T, 3), or None.
+        with_attitude: fuse the simulated AHRS attitude.
+        dtype: the arrays' dtype.
+        x0_from_truth: x0 is the true first state.
+
+    Returns:
+        The ``TuneData``.
+    """
     att = d["attitude"] if with_attitude else None
     inputs = make_inputs(d["time"], d["gyro"], d["accel"], att, collision, normal, dtype=dtype)
     state = jnp.asarray(d["state"], dtype)
@@ -110,7 +122,20 @@ def data_from_log(log, *, events: str = "auto", when: str = "after", dtype=jnp.f
     A log without truth but with a ``/reference`` velocity (motion capture or the
     flight stack's estimate): the velocity columns of ``truth`` hold it (world or
     body frame, ``vel_world``), for ``loss="mse"``, and the filter starts from the
-    reference at the first sample (as ``cio evaluate``)."""
+    reference at the first sample (as ``cio evaluate``).
+
+    Args:
+        log: a ``FlightLog``.
+        events: the collision source (auto, truth, detector, none).
+        when: which sample of an event the update uses.
+        dtype: the arrays' dtype.
+        use_truth: use /truth (and /reference) for the truth columns and the start.
+        bias: the filter has bias states.
+        ground: the filter applies the rolling ground-contact constraint.
+
+    Returns:
+        The ``TuneData``.
+    """
     kw = {"bias": True} if bias else {}
     time = np.asarray(log.time, float)
     E, T = time.shape
@@ -164,7 +189,14 @@ def data_from_log(log, *, events: str = "auto", when: str = "after", dtype=jnp.f
 
 
 def data_hash(data: TuneData) -> str:
-    """SHA-256 of the tuning data's arrays (provenance)."""
+    """SHA-256 of the tuning data's arrays (provenance).
+
+    Args:
+        data: the tuning data.
+
+    Returns:
+        The hex digest.
+    """
     h = hashlib.sha256()
     for a in jax.tree_util.tree_leaves(tuple(data)):
         a = np.ascontiguousarray(np.asarray(a))
@@ -174,7 +206,15 @@ def data_hash(data: TuneData) -> str:
 
 def pad_time(data: TuneData, segment: int) -> TuneData:
     """Pad T to a multiple of ``segment`` with zero-information samples (dt = 0,
-    NaN sensors, no collision, NaN truth): the filter passes them bit for bit."""
+    NaN sensors, no collision, NaN truth): the filter passes them bit for bit.
+
+    Args:
+        data: the tuning data.
+        segment: the segment length (T padded to a multiple of it).
+
+    Returns:
+        The padded data (``data`` itself when T is a multiple already).
+    """
     T = data.inputs.dt.shape[1]
     pad = (-T) % segment
     if pad == 0:
@@ -197,7 +237,15 @@ def pad_time(data: TuneData, segment: int) -> TuneData:
 def node_data(config: EkfConfig, data: TuneData) -> TuneData:
     """``data`` with robot_localization's timer schedule in its inputs when
     ``config`` is the node mode with a timer (``with_node_schedule``; host-side,
-    before jit); otherwise ``data`` itself."""
+    before jit); otherwise ``data`` itself.
+
+    Args:
+        config: the filter's static configuration.
+        data: the tuning data.
+
+    Returns:
+        The data with the node's schedule, or ``data``.
+    """
     if not (config.node and config.node_frequency > 0) or data.inputs.node_dt is not None:
         return data
     return data._replace(inputs=with_node_schedule(config, data.inputs))
@@ -219,7 +267,19 @@ def truth_states(data: TuneData) -> tuple[int, ...]:
 
 def split_episodes(n: int, validation: float, seed: int = 0):
     """(train, validation) index arrays: a seeded permutation, ``validation`` the
-    held-out fraction (at least one episode each when 0 < validation < 1)."""
+    held-out fraction (at least one episode each when 0 < validation < 1).
+
+    Args:
+        n: the number of episodes.
+        validation: the held-out fraction, in [0, 1).
+        seed: the permutation's seed.
+
+    Returns:
+        ``(train, validation)`` sorted index arrays.
+
+    Raises:
+        TuningError: a fraction out of range, or none left for training (field ``validation``).
+    """
     if not (0.0 <= validation < 1.0):
         raise TuningError(f"expected a fraction in [0, 1), got {validation}", field="validation")
     perm = np.random.default_rng(seed).permutation(n)

@@ -161,7 +161,15 @@ def apply_theta_ins(spec, theta: dict, params: InsParams, P0=None):
 def scale_ins(params: InsParams, c) -> InsParams:
     """Every noise figure of ``params`` scaled so that every covariance it makes is
     times ``c`` (standard deviations and densities by √c, variances by c): the INS's
-    estimate is blind to that when P0 scales too (as ``scale_covariances``)."""
+    estimate is blind to that when P0 scales too (as ``scale_covariances``).
+
+    Args:
+        params: the ``InsParams``.
+        c: the covariance scale.
+
+    Returns:
+        The scaled ``InsParams``.
+    """
     c = jnp.asarray(c)
     s = jnp.sqrt(c)
     return params._replace(**{k: getattr(params, k) * s for k in _STD_FIELDS},
@@ -202,7 +210,20 @@ def run_terms_ins(config: InsConfig, params: InsParams, data, *, P0=None, truth_
                   segment: int = 0):
     """``run_terms`` for the INS (same ``Terms``; ``P0`` unused: the alignment's P0
     is data).  The truth-based terms use the world-frame velocity (``truth_idx``
-    non-empty) or nothing."""
+    non-empty) or nothing.
+
+    Args:
+        config: the ``InsConfig``.
+        params: the ``InsParams``.
+        data: the INS's ``TuneData``.
+        P0: unused.
+        truth_idx: non-empty: the truth terms are computed.
+        with_truth: compute the truth terms.
+        segment: ``jax.checkpoint`` segment length (0: none).
+
+    Returns:
+        The per-episode ``Terms``.
+    """
     init, step = make_ins(config._replace(store_cov=False))
     E = data.x0.shape[0]
     dtype = data.x0.dtype
@@ -244,7 +265,23 @@ def ins_data_from_log(log, *, events: str = "auto", when: str = "after", aid: st
     decimated to ``aid_rate_hz`` (default 1 Hz), collision updates from ``events``
     (``choose_events``), rolling from /mode, wheel speeds when ``wheel``.  ``truth``:
     the world-frame velocity from /truth (or the reference's velocity, ``vel_world``
-    saying its frame); all NaN without either (then only nll and nis apply)."""
+    saying its frame); all NaN without either (then only nll and nis apply).
+
+    Args:
+        log: a ``FlightLog``.
+        events: the collision source.
+        when: which sample of an event the update uses.
+        aid: the AHRS aid (auto, none, tilt, tilt+heading).
+        aid_rate_hz: the aid's rate (default 1 Hz).
+        ground: the rolling ground constraint.
+        wheel: fuse wheel odometry.
+        use_truth: use /truth (or /reference) for the truth columns.
+        dtype: the arrays' dtype.
+        sensor_params: the alignment's sensor parameters (default the log's).
+
+    Returns:
+        ``(TuneData, InsTuneSetup)``.
+    """
     aid = resolve_aid(log, aid)
     rate = DEFAULT_AID_RATE_HZ if aid_rate_hz is None else float(aid_rate_hz)
     config = InsConfig(contact="normal", ground=bool(ground), wheel=bool(wheel), aid=aid, zupt=True)
@@ -293,7 +330,19 @@ def load_ins_params(path, base: InsParams | None = None, dtype=jnp.float64):
     ``InsParams`` name, the shape of the default, finite and > 0 (gates and limits
     may be "inf"; ``normal_mean`` any finite number); fields the file lacks keep
     ``base``'s values (default ``default_ins_params``).  A bad file raises
-    ``TuningError`` naming the field."""
+    ``TuningError`` naming the field.
+
+    Args:
+        path: the JSON file.
+        base: the parameters the file's missing fields keep.
+        dtype: the arrays' dtype.
+
+    Returns:
+        ``(InsParams, document)``.
+
+    Raises:
+        TuningError: a missing, unreadable or bad file.
+    """
     try:
         with open(path) as f:
             doc = json.load(f)

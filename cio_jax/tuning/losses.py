@@ -142,7 +142,20 @@ def run_terms(config: EkfConfig, params: EkfParams, data: TuneData, *, P0=None, 
               with_truth=True, segment: int = 0) -> Terms:
     """Run the filter over ``data`` (T a multiple of ``segment`` when > 0) and
     return the per-episode ``Terms``.  Episode-minor layout (as ``run_batch``);
-    ``segment > 0`` scans in ``jax.checkpoint`` segments.  Not jitted."""
+    ``segment > 0`` scans in ``jax.checkpoint`` segments.  Not jitted.
+
+    Args:
+        config: the ``EkfConfig``.
+        params: the ``EkfParams``.
+        data: the ``TuneData``.
+        P0: a common initial covariance (n, n), or None (the data's).
+        truth_idx: the states with truth for the truth terms.
+        with_truth: compute the truth terms.
+        segment: ``jax.checkpoint`` segment length (0: none).
+
+    Returns:
+        The per-episode ``Terms``.
+    """
     _, step = make_ekf(config._replace(store_cov=False))
     E = data.x0.shape[0]
     dtype = data.x0.dtype
@@ -170,7 +183,22 @@ def scan_terms(body, state, zero: Terms, seq, T: int, segment: int) -> Terms:
     """Scan ``body`` ((filter state, Terms) carry) over the T-step ``seq`` from
     ``(state, zero)`` and return the accumulated ``Terms``; ``segment > 0`` (T a
     multiple of it) scans in ``jax.checkpoint`` segments.  Serves both filters'
-    ``run_terms``."""
+    ``run_terms``.
+
+    Args:
+        body: the scan body ``((state, Terms), (inputs, truth)) -> ((state, Terms), None)``.
+        state: the filter's initial state.
+        zero: the zero ``Terms``.
+        seq: the inputs and truth, time-major.
+        T: the number of steps.
+        segment: the segment length (0: one scan).
+
+    Returns:
+        The summed ``Terms``.
+
+    Raises:
+        TuningError: T not a multiple of ``segment`` (field ``segment``).
+    """
     if segment and T > segment:
         if T % segment:
             raise TuningError(f"T={T} is not a multiple of segment={segment} (pad with pad_time)", field="segment")
@@ -190,7 +218,19 @@ def scan_terms(body, state, zero: Terms, seq, T: int, segment: int) -> Terms:
 def loss_from_terms(loss: str, t: Terms, n_truth_states: int):
     """Scalar loss from summed ``Terms`` (see module doc).  NaN when the filter
     reported any bad step (non-PD S, non-finite P): its masked updates would
-    otherwise drop out of the sums and hide the failure."""
+    otherwise drop out of the sums and hide the failure.
+
+    Args:
+        loss: one of ``LOSSES``.
+        t: the summed ``Terms``.
+        n_truth_states: the number of states with truth (``nees``).
+
+    Returns:
+        The scalar loss (NaN on a bad step).
+
+    Raises:
+        TuningError: an unknown loss (field ``loss``).
+    """
     val = _loss_value(loss, t, n_truth_states)
     return jnp.where(jnp.sum(t.n_bad) > 0, jnp.nan, val)
 
@@ -211,7 +251,18 @@ def _loss_value(loss: str, t: Terms, n_truth_states: int):
 
 
 def metrics_from_terms(t: Terms, n_truth_states: int, alpha: float = 0.05) -> dict[str, Any]:
-    """Readable numbers (JSON-able floats) from per-episode ``Terms``."""
+    """Readable numbers (JSON-able floats) from per-episode ``Terms``.
+
+    Args:
+        t: the per-episode ``Terms``.
+        n_truth_states: the number of states with truth.
+        alpha: the ANEES bounds' two-sided level.
+
+    Returns:
+        ``nll``, ``nis_per_dof``, ``vel_rmse``/``mse`` (with velocity truth), ``anees`` with
+        its dof, bounds and ``anees_inside``, ``truth_nll`` (with truth), ``n_bad_steps``,
+        ``n_rejected_updates``.
+    """
     t = Terms(*(np.asarray(a, float) for a in t))
     out: dict[str, Any] = {}
     nm = t.n_meas.sum()

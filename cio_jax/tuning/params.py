@@ -28,6 +28,17 @@ class Spec(NamedTuple):
 
 
 def check_spec(spec: Spec) -> Spec:
+    """``spec`` with its names and forms checked.
+
+    Args:
+        spec: the ``Spec``.
+
+    Returns:
+        The ``Spec`` with duplicates dropped.
+
+    Raises:
+        TuningError: an unknown name or form (field ``tune``, ``q_form``, ``r_form``).
+    """
     tune = tuple(spec.tune)
     bad = [t for t in tune if t not in TUNABLE]
     if bad or not tune:
@@ -56,7 +67,19 @@ def _chol_block(t):
 
 def init_theta(spec: Spec, params: EkfParams, P0=None) -> dict:
     """θ for the starting ``params`` (and ``P0`` (15, 15) when it is tuned).
-    Off-diagonal terms are dropped in the ``diag`` forms."""
+    Off-diagonal terms are dropped in the ``diag`` forms.
+
+    Args:
+        spec: what is tuned.
+        params: the starting ``EkfParams``.
+        P0: the starting P0 (15, 15) when "P0" is tuned.
+
+    Returns:
+        θ, name → array.
+
+    Raises:
+        TuningError: a starting value that is not positive definite, or P0 missing.
+    """
     spec = check_spec(spec)
     th = {}
     for name in spec.tune:
@@ -82,7 +105,17 @@ def init_theta(spec: Spec, params: EkfParams, P0=None) -> dict:
 
 def apply_theta(spec: Spec, theta: dict, params: EkfParams, P0=None):
     """(params, P0) with the tuned entries of θ substituted (P0 returned as given
-    unless "P0" is tuned, then (15, 15))."""
+    unless "P0" is tuned, then (15, 15)).
+
+    Args:
+        spec: what is tuned.
+        theta: θ, name → array.
+        params: the ``EkfParams`` to update.
+        P0: returned as given unless "P0" is tuned.
+
+    Returns:
+        ``(EkfParams, P0)``.
+    """
     upd = {}
     for name, t in theta.items():
         if name == "P0":
@@ -101,7 +134,18 @@ def apply_theta(spec: Spec, theta: dict, params: EkfParams, P0=None):
 
 def hold_mask(theta: dict, hold: dict | None) -> dict:
     """``hold`` as booleans of θ's shapes (all False when None: the optimiser step is
-    compiled for one structure whether or not anything is held)."""
+    compiled for one structure whether or not anything is held).
+
+    Args:
+        theta: θ.
+        hold: name → booleans (broadcast to the entry's shape), or None.
+
+    Returns:
+        name → boolean array of θ's shapes.
+
+    Raises:
+        TuningError: a held name that is not tuned (field ``hold``).
+    """
     hold = hold or {}
     extra = sorted(set(hold) - set(theta))
     if extra:
@@ -120,7 +164,15 @@ def scale_covariances(params: EkfParams, c) -> EkfParams:
     The EKF's estimate is blind to this (K = P⁻Hᵀ(HP⁻Hᵀ + R)⁻¹ and P⁻ = FPFᵀ + dt Q are
     unchanged in x when P0, Q and every R scale together; tested): only the reported
     covariance scales, by ``c``, and with it NEES and NIS by 1/``c``.  Gates in sigmas
-    would see the change; the default gates are off (``inf``)."""
+    would see the change; the default gates are off (``inf``).
+
+    Args:
+        params: the ``EkfParams``.
+        c: the scale.
+
+    Returns:
+        The scaled ``EkfParams``.
+    """
     c = jnp.asarray(c)
     return params._replace(**{k: getattr(params, k) * c for k in COVARIANCE_FIELDS
                               if getattr(params, k) is not None})
@@ -129,7 +181,14 @@ def scale_covariances(params: EkfParams, c) -> EkfParams:
 def consistency_scale(metrics: dict) -> float:
     """The ``c`` for ``scale_covariances`` that makes the average NEES equal its
     degrees of freedom on the data ``metrics`` came from (``metrics_from_terms``;
-    without truth, the average NIS per degree of freedom equal 1)."""
+    without truth, the average NIS per degree of freedom equal 1).
+
+    Args:
+        metrics: ``metrics_from_terms``' dict.
+
+    Returns:
+        c.
+    """
     a, n = metrics.get("anees"), metrics.get("anees_dof") or 0
     if a is not None and n and np.isfinite(a):
         return float(a) / n
@@ -142,10 +201,19 @@ def params_from_noise(noise: dict, base: EkfParams) -> EkfParams:
     rate and acceleration states) to ``base``.  R_gyro and R_accel are replaced (the
     sensor's measured white noise); the Q entries are *lower bounds* (the bias wander a
     motionless IMU shows; the vehicle's motion needs more), so each diagonal entry is
-    raised to its bound where ``base`` is below it and kept otherwise.  (Until
-    2026-12-18 the bounds replaced the entries: Q then started 4-6 orders of magnitude
-    below what a flight needs, and on a PX4 log the first training NLL per measurement
-    was 1e4.)"""
+    raised to its bound where ``base`` is below it and kept otherwise (the bounds alone
+    start Q 4-6 orders of magnitude below what a flight needs).
+
+    Args:
+        noise: ``cio noise``'s JSON document.
+        base: the ``EkfParams`` to update.
+
+    Returns:
+        The updated ``EkfParams``.
+
+    Raises:
+        TuningError: not that document, or a bad entry (field ``init``).
+    """
     ekf = noise.get("ekf") if isinstance(noise, dict) else None
     if not isinstance(ekf, dict):
         raise TuningError("expected the JSON of `cio noise` (an object with key 'ekf')", field="init")
