@@ -13,7 +13,8 @@ import pytest
 
 from cio_jax.cli import main
 from cio_jax.io import FlightLog, Truth, read_log, write_log
-from cio_jax.tuning import TuneOptions, tune_log, write_outputs
+from cio_jax.sysid import RHO_COLLINEAR
+from cio_jax.tuning import TuneOptions, analyse, tune_log, write_outputs
 
 DT = 0.01
 T = 300
@@ -139,9 +140,6 @@ def test_collinear_pair_by_construction_is_held():
     """The loss sees θa and θb only through their sum (and θa alone a millionth as much):
     |ρ| > 0.999, the one with less information of its own (θb) is held; θc is free; a
     parameter the loss never sees has no information."""
-    from cio_jax.sysid import RHO_COLLINEAR
-    from cio_jax.tuning import analyse
-
     J = np.array([[1.0, 1.0, 0.0, 0.0], [1e-3, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])   # residual rows
     H = J.T @ J
     names = ["a", "b", "c", "d"]

@@ -12,11 +12,18 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cio_jax.ekf import EkfConfig, default_params, params_from_ros_yaml, ros_yaml, simulate_model
+from cio_jax.cli import main
+from cio_jax.ekf import (
+    EkfConfig, bouncing_log, default_params, params_from_ros_yaml, ros_yaml, rpy_from_quat, run_batch, simulate_bouncing,
+    simulate_model,
+)
+from cio_jax.io import FlightLog, read_log, write_log
+from cio_jax.pipeline import events_from_truth
 from cio_jax.tuning import (
-    LOSSES, NonFiniteLoss, Spec, TuneOptions, TuneSettings, TuningError, apply_theta, allan_noise,
-    data_from_simulation, init_theta, evaluate_params, load_params, loss_from_terms, make_optimizer,
-    params_from_noise, provenance, run_terms, split_episodes, stillness, tune, tune_log,
+    LOSSES, NonFiniteLoss, Spec, TuneOptions, TuneSettings, TuningError, apply_theta, allan_noise, auto_loss,
+    consistency_scale, data_from_log, data_from_simulation, init_theta, evaluate_params, load_params, loss_from_terms,
+    make_optimizer, metrics_from_terms, params_from_noise, provenance, run_terms, scale_covariances, split_episodes,
+    stillness, tune, tune_log,
 )
 
 # Model-matched truth: robot_localization's model driven by w ~ N(0, dt Q), IMU
@@ -188,9 +195,6 @@ def test_yaml_export_parses_225_entries_and_round_trips(matched, tmp_path):
 def test_every_loss_has_finite_nonzero_gradients():
     """Small bouncing episodes with collision updates: all five losses, one
     compilation (the Jacobian of the stacked losses)."""
-    from cio_jax.ekf import simulate_bouncing
-    from cio_jax.pipeline import events_from_truth
-
     d = simulate_bouncing(jax.random.PRNGKey(3), 80, 2, mode="flying")
     c, n = events_from_truth(np.asarray(d["in_collision"]), np.asarray(d["normal"]))
     c = c.copy()
@@ -276,9 +280,6 @@ def test_allan_noise_reads_white_noise_and_init_applies_it():
 
 
 def test_cli_noise_writes_init_json_and_plot(tmp_path, capsys):
-    from cio_jax.cli import main
-    from cio_jax.io import FlightLog, write_log
-
     rng = np.random.default_rng(1)
     dt, T = 0.01, 6000
     t = np.arange(T)[None] * dt
@@ -317,9 +318,6 @@ def quat_mul_z(q, yaw):
 def test_data_from_log_reads_truth_events_and_rolling():
     """The log path of `cio tune` (no compilation): truth states, collision
     events, the rolling flag for the ground constraint, and the no-truth start."""
-    from cio_jax.ekf import bouncing_log
-    from cio_jax.tuning import auto_loss, data_from_log
-
     log = bouncing_log(jax.random.PRNGKey(2), 4, 400, with_attitude=True)
     d = data_from_log(log, events="truth", ground=True)
     assert d.truth.shape == (4, 400, 15) and d.x0.shape == (4, 15) and d.P0.shape == (4, 15, 15)
@@ -335,7 +333,6 @@ def test_data_from_log_reads_truth_events_and_rolling():
     np.testing.assert_array_equal(np.asarray(blind.x0[:, 6:9]), 0.0)  # starts at rest
     # ... at the AHRS attitude, heading included (the attitude update fuses yaw: a zero start
     # yaw against P0's 1e-6 rad^2 was an innovation of the whole heading at the first sample)
-    from cio_jax.ekf import rpy_from_quat
 
     turned = log.replace(attitude=np.asarray(quat_mul_z(log.attitude, 1.2)))
     b2 = data_from_log(turned, events="truth", use_truth=False)
@@ -356,9 +353,6 @@ def test_data_from_log_reads_truth_events_and_rolling():
 
 
 def _bouncing_data(E=4, T=120):
-    from cio_jax.ekf import simulate_bouncing
-    from cio_jax.pipeline import events_from_truth
-
     d = simulate_bouncing(jax.random.PRNGKey(5), T, E, mode="flying")
     c, n = events_from_truth(np.asarray(d["in_collision"]), np.asarray(d["normal"]))
     data = data_from_simulation(d, P0=np.eye(15) * 1e-4, collision=c, normal=n)
@@ -372,9 +366,6 @@ SCALE_INVARIANCE_ATOL = 1e-9
 def test_common_covariance_scale_leaves_the_estimate_and_scales_nees():
     """Q, every R and P0 times c: the same estimates, P times c, NEES divided by c;
     ``consistency_scale`` then gives ANEES = its degrees of freedom."""
-    from cio_jax.ekf import run_batch
-    from cio_jax.tuning import consistency_scale, metrics_from_terms, scale_covariances
-
     data = _bouncing_data()
     cfg = EkfConfig(contact="normal", use_attitude=True)
     p = default_params()
@@ -466,9 +457,6 @@ def test_tune_log_window_splits_one_long_flight(tmp_path, capsys):
     """One long truth-less flight (the usual real log): without a window there is nothing to
     hold out (1 training / 0 validation episodes); ``window=1`` cuts it into 1-s windows,
     split into training and validation, reported in the summary."""
-    from cio_jax.cli import main
-    from cio_jax.io import FlightLog, read_log, write_log
-
     rng = np.random.default_rng(4)
     T, dt = 650, 0.01
     t = (np.arange(T) * dt)[None]
