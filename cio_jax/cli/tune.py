@@ -32,7 +32,8 @@ from pathlib import Path
 
 from cio_jax.cli._common import read_log_selected
 from cio_jax.cli._options import add_episodes, add_precision, apply_precision, input_file, output_file, plot_dir, positive_float, print_json, progress, seed
-from cio_jax.cli._tune_args import ONLY, add_estimator_options, ekf_overrides, render, value_error
+from cio_jax.cli._tune_args import ONLY, add_estimator_options, ekf_overrides, value_error
+from cio_jax.cli._tune_render import render
 from cio_jax.errors import CLIError
 from cio_jax.tuning import TuneOptions, TuningError, tune_log, write_outputs
 
