@@ -21,8 +21,7 @@ from cio_jax.cli._options import count, input_file, output_file, plot_dir, print
 from cio_jax.cli._tune_args import value_error
 from cio_jax.io import read_log
 from cio_jax.jsonio import to_json
-from cio_jax.tuning import TuningError
-from cio_jax.tuning.noise import noise_log, plot_allan
+from cio_jax.tuning import TuningError, noise_log, plot_allan
 
 
 def _segment(text: str):

@@ -28,7 +28,7 @@ from cio_jax.tuning.export import load_params, params_to_dict, plot_history, pro
 from cio_jax.tuning.ident import analyse, tune_identified
 from cio_jax.tuning.ins import INS_DEFAULT_TUNE, INS_FORMAT, INS_TUNABLE, ins_data_from_log, load_ins_params
 from cio_jax.tuning.losses import LOSSES, Terms, loss_from_terms, metrics_from_terms, run_terms
-from cio_jax.tuning.noise import allan_channel, allan_noise, plot_allan, stillness
+from cio_jax.tuning.noise import allan_channel, allan_noise, noise_log, plot_allan, stillness
 from cio_jax.tuning.params import (
     COVARIANCE_FIELDS, TUNABLE, Spec, apply_theta, consistency_scale, init_theta, params_from_noise, scale_covariances,
 )
@@ -42,7 +42,7 @@ __all__ = [
     "TuneSettings", "TuningError",
     "allan_channel", "allan_noise", "analyse", "apply_theta", "auto_loss", "consistency_scale", "data_from_log",
     "data_from_simulation", "data_hash", "eval_runner", "evaluate_params", "init_theta", "ins_data_from_log",
-    "load_ins_params", "load_params", "loss_from_terms", "make_optimizer", "metrics_from_terms", "node_data",
+    "load_ins_params", "load_params", "loss_from_terms", "make_optimizer", "metrics_from_terms", "node_data", "noise_log",
     "pad_time", "params_from_noise", "params_to_dict", "plot_allan", "plot_history", "provenance", "run_terms",
     "scale_covariances", "split_episodes", "stillness", "truth_states", "tune", "tune_identified", "tune_log",
     "windows", "write_outputs",
