@@ -15,7 +15,7 @@ Public API::
     auto_loss(data): mse with velocity truth, else nll
     evaluate_params(config, params, data) -> metrics; eval_runner(config, truth_idx)
     provenance(result, ...), load_params(path), params_from_noise(noise, base), plot_history
-    allan_noise(time, gyro, accel, ...), noise_report(log, ...), plot_allan, stillness   (noise.py)
+    allan_noise(time, gyro, accel, ...), noise_log(log, ...), plot_allan, stillness   (noise.py)
     the INS: ins_data_from_log, INS_TUNABLE, INS_DEFAULT_TUNE, load_ins_params           (ins.py)
     TuningError, NonFiniteLoss
 """
