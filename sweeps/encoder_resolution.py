@@ -1,6 +1,7 @@
-"""Monte-Carlo sweep of the encoder quantisation-noise theory (issue 5).
+"""Monte-Carlo sweep of the encoder quantisation-noise theory.
 
-    python -m cio_jax.sweeps.encoder_resolution [--json FILE] [--quick]
+Library functions; the command that runs the study and prints its tables is
+``python benchmarks/encoder_resolution.py [--json FILE] [--quick]`` (docs/sweeps.md).
 
 Part A (validation): a wheel whose quantisation error is exactly iid uniform
 (``white_motion``), over R x tau x T_s, both estimators' second-stage noise
@@ -15,25 +16,32 @@ over episodes, peak noise / (3 sigma of theory), the fraction of samples beyond
 3 sigma (false alarms of a detector thresholded at 3 sigma), and the lag-1
 correlation of the error.
 
-The entry point enables x64 and jits once; swept quantities are arrays.
+The caller sets the precision (the benchmark script enables x64); the study jits its
+Monte-Carlo runs once, the swept quantities are arrays.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
-import sys
 import time
 
+import jax
+import jax.numpy as jnp
+import numpy as np
 
-def run(quick: bool = False) -> dict:
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
+import cio_jax.quantization as Q
+from cio_jax.model import default
 
-    import cio_jax.quantization as Q
-    from cio_jax.model import default
 
+def encoder_resolution_study(quick: bool = False) -> dict:
+    """Part A (validation on white error) and part B (breakdown on a smooth wheel).
+
+    Args:
+        quick: smaller Monte-Carlo sizes (16 episodes x 2000 samples, not 32 x 4000).
+
+    Returns:
+        A dict: ``validation`` and ``breakdown`` rows (MC / theory ratios, z-scores,
+        peaks, exceedances), their run times and the Monte-Carlo setup.
+    """
     cfg = default()
     J, r_w = cfg.wheel_spin_inertia, cfg.wheel_radius
     mc = jax.jit(Q.monte_carlo, static_argnames=("estimator", "n_episodes", "n_steps", "n_burn"))
@@ -117,45 +125,32 @@ def run(quick: bool = False) -> dict:
     return out
 
 
-def _print(out: dict) -> None:
-    print(f"A. validation (white error), {out['episodes']} episodes x {out['steps']} samples, "
-          f"{out['validation_seconds']:.1f} s")
-    print("| estimator | R | tau | T_s | MC/exact | white/exact | rel. SE (theory / empirical) | z exact | z white | N_eff | peak/3σ | > 3σ |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+def format_tables(out: dict) -> str:
+    """The study's two tables as Markdown.
+
+    Args:
+        out: the result of ``encoder_resolution_study``.
+
+    Returns:
+        The text (validation table, then breakdown table), newline-terminated.
+    """
+    lines = []
+    lines.append(f"A. validation (white error), {out['episodes']} episodes x {out['steps']} samples, "
+                 f"{out['validation_seconds']:.1f} s")
+    lines.append("| estimator | R | tau | T_s | MC/exact | white/exact | rel. SE (theory / empirical) | z exact | z white | N_eff | peak/3σ | > 3σ |")
+    lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in out["validation"]:
-        print(f"| {r['estimator']} | {r['bits']:.0f} | {r['tau']} | {r['ts']} | {r['mc_over_exact']:.4f} | "
-              f"{r['paper27_over_exact']:.4f} | {r['rel_se']:.4f} / {r['emp_rel_se']:.4f} | "
-              f"{r['z_exact']:+.2f} | {r['z_paper27']:+.1f} | {r['n_eff']:.0f} | {r['peak_over_3sigma']:.3f} | {r['exceed']:.1e} |")
+        lines.append(f"| {r['estimator']} | {r['bits']:.0f} | {r['tau']} | {r['ts']} | {r['mc_over_exact']:.4f} | "
+                     f"{r['paper27_over_exact']:.4f} | {r['rel_se']:.4f} / {r['emp_rel_se']:.4f} | "
+                     f"{r['z_exact']:+.2f} | {r['z_paper27']:+.1f} | {r['n_eff']:.0f} | {r['peak_over_3sigma']:.3f} | {r['exceed']:.1e} |")
     s = out["breakdown_setup"]
-    print(f"\nB. breakdown (smooth wheel, R = {s['bits']:.0f}, T_s = {s['ts']}, "
-          f"{s['mod_depth']:.0%} speed modulation at {s['mod_freq']} Hz), {out['breakdown_seconds']:.1f} s")
-    print("| tau | counts/sample | counts/tau | ground speed at R=7 [m/s] | torque var MC/theory (episode min–max) "
-          "| velocity var MC/theory | peak/3σ | samples > 3σ | lag-1 corr of error |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    lines.append(f"\nB. breakdown (smooth wheel, R = {s['bits']:.0f}, T_s = {s['ts']}, "
+                 f"{s['mod_depth']:.0%} speed modulation at {s['mod_freq']} Hz), {out['breakdown_seconds']:.1f} s")
+    lines.append("| tau | counts/sample | counts/tau | ground speed at R=7 [m/s] | torque var MC/theory (episode min–max) "
+                 "| velocity var MC/theory | peak/3σ | samples > 3σ | lag-1 corr of error |")
+    lines.append("|---|---|---|---|---|---|---|---|---|")
     for r in out["breakdown"]:
-        print(f"| {r['tau']} | {r['counts_per_sample']} | {r['counts_per_tau']:.3g} | {r['ground_speed_m_s']:.3g} | "
-              f"{r['torque_ratio']:.3f} ({r['torque_ratio_min']:.3f}–{r['torque_ratio_max']:.3f}) | "
-              f"{r['velocity_ratio']:.3f} | {r['peak_over_3sigma']:.3f} | {r['exceed']:.4f} | {r['error_lag1']:+.3f} |")
-
-
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m cio_jax.sweeps.encoder_resolution", description=__doc__.split("\n")[0])
-    p.add_argument("--json", metavar="FILE", help="write the results as JSON")
-    p.add_argument("--quick", action="store_true", help="smaller Monte-Carlo sizes")
-    a = p.parse_args(argv)
-    import jax
-
-    jax.config.update("jax_enable_x64", True)  # entry point owns precision
-    out = run(quick=a.quick)
-    _print(out)
-    if a.json:
-        from cio_jax.files import write_text_atomic
-
-        from cio_jax.jsonio import to_json
-
-        write_text_atomic(a.json, to_json(out, indent=1))
-    return 0
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+        lines.append(f"| {r['tau']} | {r['counts_per_sample']} | {r['counts_per_tau']:.3g} | {r['ground_speed_m_s']:.3g} | "
+                     f"{r['torque_ratio']:.3f} ({r['torque_ratio_min']:.3f}–{r['torque_ratio_max']:.3f}) | "
+                     f"{r['velocity_ratio']:.3f} | {r['peak_over_3sigma']:.3f} | {r['exceed']:.4f} | {r['error_lag1']:+.3f} |")
+    return "\n".join(lines) + "\n"

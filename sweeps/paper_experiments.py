@@ -1,6 +1,8 @@
-"""The paper's experiments in simulation (issue 4, item 4) and the small-contact study.
+"""The paper's experiments in simulation and the small-contact study.
 
-    python -m cio_jax.sweeps.paper_experiments OUTDIR [--logs DIR] [--episodes N]
+Library functions; the command that runs them and writes ``OUTDIR/results.json`` and
+the figures is ``python benchmarks/paper_experiments.py OUTDIR [--logs DIR]
+[--episodes N] [--skip-study]`` (docs/sweeps.md, "The paper studies").
 
 * ``small_contact_study``: a batch of small, slow contacts on the wheel rims
   (synthetic signals from the model, ``cio_jax.observers.synthetic``: IMU white noise
@@ -12,19 +14,26 @@
   box, from logs simulated by ``cio_jax.sim`` (``cio simulate --scenario table2``
   etc.), with Fig. 7/8/9-style plots.
 
-Entry point: sets x64 itself (not the library).
+The caller sets the precision (the benchmark script enables x64).
 """
 
 from __future__ import annotations
 
-import argparse
 import math
-import sys
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
+from cio_jax import detection, pipeline
+from cio_jax.contact import solve_contact_points_batch
 from cio_jax.files import save_figure, write_text_atomic
+from cio_jax.io import read_log
+from cio_jax.jsonio import to_json
+from cio_jax.model import default
+from cio_jax.observers import ObserverConfig
+from cio_jax.observers import synthetic as syn
 
 
 # (name, W terms, factor on w_we).  The wheel-torque estimate's noise floor (encoder
@@ -38,15 +47,22 @@ VARIANTS = (("imu_only", ("force", "moment"), 1.0),
 
 def small_contact_study(n_episodes: int = 128, seed: int = 0, threshold: float = 1.5, tau_hp: float = 0.5,
                         n_steps: int = 700, force_range=(0.3, 4.0), ramp_range=(1.0, 2.0)):
-    """Recall of small slow rim contacts with and without the wheel-torque term."""
-    import jax
-    import jax.numpy as jnp
+    """Recall of small slow rim contacts with and without the wheel-torque term.
 
-    from cio_jax import detection, pipeline
-    from cio_jax.model import default
-    from cio_jax.observers import ObserverConfig
-    from cio_jax.observers import synthetic as syn
+    Args:
+        n_episodes: synthetic episodes (each with one rim contact; as many contact-free).
+        seed: seed of the contacts' sampling and of the sensor noise.
+        threshold: the detector's threshold on sqrt(W) [N].
+        tau_hp: the IMU high-pass time constant [s].
+        n_steps: samples per episode (T_s = 10 ms).
+        force_range: range of the normal force [N].
+        ramp_range: range of the contact's rise and fall time [s].
 
+    Returns:
+        A dict: the settings and, per detector variant (``VARIANTS``), recall,
+        precision, onset latency, recall per peak-force bin and the false-alarm rate
+        on the contact-free episodes.
+    """
     vp = default().params()
     rng = np.random.default_rng(seed)
     E = n_episodes
@@ -144,14 +160,19 @@ def _plot_run(path, log, out, dt, title, threshold):
 
 
 def paper_runs(outdir: Path, logs: Path, threshold: float = 2.0, tau_hp=None) -> dict:
-    """Run the estimators on simulated table2 / table3 / rolling-box logs in ``logs``."""
-    import jax
+    """Run the estimators on simulated table2 / table3 / rolling-box logs in ``logs``.
 
-    from cio_jax import detection, pipeline
-    from cio_jax.contact import solve_contact_points_batch
-    from cio_jax.io import read_log
-    from cio_jax.observers import ObserverConfig
+    Args:
+        outdir: where the Fig. 7/8/9-style plots are written.
+        logs: directory with ``table2.h5``, ``table3.h5`` and ``rolling-box.h5``
+            (``cio simulate --scenario table2`` etc.); a missing log is reported.
+        threshold: the detector's threshold on sqrt(W) [N].
+        tau_hp: the IMU high-pass time constant [s]; None: no high-pass.
 
+    Returns:
+        A dict per log: each variant's scores (table2, table3) or the contact-depth
+        estimate (rolling-box).
+    """
     run = jax.jit(pipeline.run_estimators, static_argnames="config")
     res = {}
     for fam, fig in (("table2", "fig7_flying"), ("table3", "fig8_rolling")):
@@ -219,29 +240,25 @@ def paper_runs(outdir: Path, logs: Path, threshold: float = 2.0, tau_hp=None) ->
     return res
 
 
-def main(argv=None) -> int:
-    import jax
+def run_paper_experiments(outdir, logs=None, *, episodes: int = 128, skip_study: bool = False) -> dict:
+    """The small-contact study and the paper runs, written to ``outdir/results.json``.
 
-    jax.config.update("jax_enable_x64", True)
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("outdir")
-    ap.add_argument("--logs", default=None, help="directory with table2.h5, table3.h5, rolling-box.h5")
-    ap.add_argument("--episodes", type=int, default=128)
-    ap.add_argument("--skip-study", action="store_true")
-    args = ap.parse_args(argv)
-    out = Path(args.outdir)
+    Args:
+        outdir: output directory (created): ``results.json`` and the figures.
+        logs: directory of the simulated logs for ``paper_runs``; None: skip them.
+        episodes: episodes of ``small_contact_study``.
+        skip_study: leave the small-contact study out.
+
+    Returns:
+        The results dict written to ``results.json`` (``small_contact_study``,
+        ``paper_runs``; each present when run).
+    """
+    out = Path(outdir)
     out.mkdir(parents=True, exist_ok=True)
     res = {}
-    if not args.skip_study:
-        res["small_contact_study"] = small_contact_study(args.episodes)
-    if args.logs:
-        res["paper_runs"] = paper_runs(out, Path(args.logs))
-    from cio_jax.jsonio import to_json
-
+    if not skip_study:
+        res["small_contact_study"] = small_contact_study(episodes)
+    if logs:
+        res["paper_runs"] = paper_runs(out, Path(logs))
     write_text_atomic(out / "results.json", to_json(res, indent=2))
-    print(to_json(res, indent=2))
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    return res
