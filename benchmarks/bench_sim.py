@@ -40,7 +40,7 @@ def bench_native(n_ep: int, repeats: int, pipeline: bool = True) -> dict:
     from cio_jax import model
     from cio_jax.sensors.models import SensorParams
     from cio_jax.sim.core import SimSettings, to_flightlog
-    from cio_jax.sim.native import NativeBackend, apply_episode
+    from cio_jax.sim import NativeBackend
     from cio_jax.sim.scenarios import Scenario
 
     cfg = model.default()
@@ -74,9 +74,7 @@ def bench_native(n_ep: int, repeats: int, pipeline: bool = True) -> dict:
         ours.append(time.perf_counter() - t0)
         ours_cpu.append(time.process_time() - c0)
         n_coll = int(np.any(log.truth.in_collision, axis=1).sum())
-        models = be._models(n_ep)
-        for i in range(n_ep):
-            apply_episode(models[i], batch, i, be.obs_ids, be.body_ids, be.tyre_ids)
+        models = be.pool.episode_models(batch)
         st0 = be.initial_state(batch)
         ctrl = be.last_ctrl
         datas = [mujoco.MjData(be.model) for _ in range(be.nthread)]

@@ -44,7 +44,7 @@ d["episodes"], d["chunk"] = a["episodes"], a["chunk"]
 spec = spec_from_dict(d)
 if a.get("one_process"):   # one worker *process* (single-threaded, as each of N workers), not in-process
     from cio_jax.sweeps import executors
-    executors.run_inline = lambda spec, todo, ed: executors.run_processes(spec, todo, 1, ed)
+    executors.run_inline = lambda run_unit, spec, todo, ed: executors.run_processes(run_unit, spec, todo, 1, ed)
 t = time.perf_counter()
 r = run_sweep(spec, a["out"], workers=a["workers"], episodes_dir=a["episodes_dir"])
 wall = time.perf_counter() - t

@@ -16,6 +16,7 @@ the units without a file.
 
 from __future__ import annotations
 
+import io
 import json
 import os
 from pathlib import Path
@@ -24,29 +25,43 @@ from typing import Any
 import numpy as np
 
 from cio_jax.errors import CioError
+from cio_jax.files import write_bytes_atomic
 
-# 2: the units' sums gained force_dir_err_deg (2026-12-18); a format-1 directory cannot be resumed
+# 2: the units' sums gained force_dir_err_deg; a format-1 directory cannot be resumed
 MANIFEST_VERSION = 2
 
 
 class StoreError(CioError):
-    """The output directory cannot be used (names the path and why)."""
+    """The output directory cannot be used (``field`` "out"; the detail names the path and why)."""
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """The package's one atomic writer (``cio_jax.files``), with fsync of file and directory."""
-    from cio_jax.files import write_bytes_atomic
+    """The package's one atomic writer (``cio_jax.files``), with fsync of file and directory.
 
+    Args:
+        path: the file to write.
+        data: its contents.
+    """
     write_bytes_atomic(path, data, fsync=True)
 
 
 def atomic_write_text(path, text: str) -> None:
+    """``atomic_write_bytes`` of UTF-8 text.
+
+    Args:
+        path: the file to write.
+        text: its contents.
+    """
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
 def atomic_savez(path, **arrays) -> None:
-    import io
+    """``numpy.savez`` of ``arrays``, written atomically.
 
+    Args:
+        path: the ``.npz`` file to write.
+        **arrays: the arrays by name.
+    """
     buf = io.BytesIO()
     np.savez(buf, **arrays)
     atomic_write_bytes(path, buf.getvalue())
@@ -60,30 +75,30 @@ class Store:
         self.units_dir = self.root / "units"
         man = self.root / "manifest.json"
         if self.root.exists() and not self.root.is_dir():
-            raise StoreError(f"--out {out}: exists and is not a directory")
+            raise StoreError(f"{out}: exists and is not a directory", field="out")
         if man.is_file():
             try:
                 old = json.loads(man.read_text())
             except (OSError, ValueError):
-                raise StoreError(f"--out {out}: manifest.json is unreadable; use a new directory") from None
+                raise StoreError(f"{out}: manifest.json is unreadable; use a new directory", field="out") from None
             if not resume:
-                raise StoreError(f"--out {out}: holds a sweep already; pass --resume to continue it "
-                                 "or choose a new directory")
+                raise StoreError(f"{out}: holds a sweep already; pass --resume to continue it "
+                                 "or choose a new directory", field="out")
             if old.get("version") != MANIFEST_VERSION:
                 fmt = "an unversioned format" if old.get("version") is None else f"format {old.get('version')}"
-                raise StoreError(f"--out {out}: was written by another cio_jax version ({fmt}, this one "
-                                 f"writes format {MANIFEST_VERSION}: the metrics differ); use a new directory")
+                raise StoreError(f"{out}: was written by another cio_jax version ({fmt}, this one "
+                                 f"writes format {MANIFEST_VERSION}: the metrics differ); use a new directory", field="out")
             if old.get("spec_digest") != spec.digest():
-                raise StoreError(f"--out {out}: holds a different sweep (spec digest {old.get('spec_digest')} "
-                                 f"!= {spec.digest()}); use a new directory")
+                raise StoreError(f"{out}: holds a different sweep (spec digest {old.get('spec_digest')} "
+                                 f"!= {spec.digest()}); use a new directory", field="out")
         elif self.root.is_dir() and any(self.root.iterdir()) and not resume:
-            raise StoreError(f"--out {out}: directory is not empty and holds no sweep; choose a new directory")
+            raise StoreError(f"{out}: directory is not empty and holds no sweep; choose a new directory", field="out")
         try:
             self.units_dir.mkdir(parents=True, exist_ok=True)
         except OSError as e:
-            raise StoreError(f"--out {out}: cannot create ({e.strerror})") from None
+            raise StoreError(f"{out}: cannot create ({e.strerror})", field="out") from None
         if not os.access(self.root, os.W_OK):
-            raise StoreError(f"--out {out}: not writable")
+            raise StoreError(f"{out}: not writable", field="out")
         for stale in self.units_dir.glob(".*.tmp"):   # a write interrupted by a kill
             stale.unlink(missing_ok=True)
         if not man.is_file():

@@ -45,8 +45,9 @@ def test_budget_closed_form_and_collisions_bound_it():
     # steady state with R = q = 1e-4 (m/s)^2 per second: post = R pre / (pre + R), pre = post + q
     # -> pre = q (1 + sqrt 5) / 2 (the golden ratio), peak sigma = 0.01 sqrt(1.618) m/s
     assert b["with_collisions"]["peak_sigma_mps"] == pytest.approx(0.01 * np.sqrt((1 + np.sqrt(5)) / 2), rel=2e-3)
-    with pytest.raises(ConfigError, match="--bound"):
+    with pytest.raises(ConfigError, match="^bound: expected a finite speed") as ei:
         budget(m, -1.0)
+    assert ei.value.field == "bound"
 
 
 def test_cli_budget(capsys, tmp_path):

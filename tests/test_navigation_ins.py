@@ -11,7 +11,7 @@ from cio_jax.ekf import InsConfig, align, decimate_aid, default_ins_params, make
 from cio_jax.errors import ConfigError
 from cio_jax.geometry import rpy_from_quat
 from cio_jax.model import default
-from cio_jax.navigation.closed_loop import REST_S, ClosedLoop, LoopConfig, to_flightlog
+from cio_jax.navigation import REST_S, ClosedLoop, LoopConfig, to_flightlog
 from cio_jax.navigation.outcomes import episode_outcomes, summary
 from cio_jax.pipeline.detect import default_settings, run_estimators
 from cio_jax.pipeline.evaluate import events_from_truth
@@ -111,16 +111,17 @@ def test_loop_filter_options():
     imu = LoopConfig(estimator="imu").ins_used
     assert imu.contact == "none" and not imu.wheel and not imu.ground and imu.zupt and imu.aid == "tilt+heading"
     # the Mahony AHRS (correlated error): cio evaluate's aid, tilt at 1 Hz
-    from cio_jax.navigation.closed_loop import LOOP_SENSORS
+    from cio_jax.navigation import LOOP_SENSORS
     from cio_jax.sim import SimSettings
 
     mah = LoopConfig(sim=SimSettings(sensors=LOOP_SENSORS["mahony"]))
     assert mah.ins_config.aid == "tilt" and mah.aid_rate == 1.0
-    for kw, name in ((dict(filter="kalman"), "--filter"), (dict(start="zero"), "--start"),
-                     (dict(filter="ekf", start="truth"), "--start"), (dict(rest_s=-1.0), "--rest"),
-                     (dict(rest_s=0.0), "--rest")):
-        with pytest.raises(ConfigError, match=name):
+    for kw, name in ((dict(filter="kalman"), "filter"), (dict(start="zero"), "start"),
+                     (dict(filter="ekf", start="truth"), "start"), (dict(rest_s=-1.0), "rest_s"),
+                     (dict(rest_s=0.0), "rest_s")):
+        with pytest.raises(ConfigError, match=f"^{name}: ") as ei:
             LoopConfig(**kw)
+        assert ei.value.field == name
 
 
 def test_cli_navigate_filter_option(capsys):

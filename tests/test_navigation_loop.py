@@ -8,7 +8,7 @@ import pytest
 
 from cio_jax.ekf import EkfConfig, default_params, run_batch, make_inputs
 from cio_jax.model import default
-from cio_jax.navigation.closed_loop import LOOP_SENSORS, ClosedLoop, LoopConfig, to_flightlog
+from cio_jax.navigation import LOOP_SENSORS, ClosedLoop, LoopConfig, to_flightlog
 from cio_jax.navigation.outcomes import Limits, episode_outcomes, summary
 from cio_jax.navigation.run import navigate
 from cio_jax.pipeline.detect import default_settings, run_estimators
@@ -129,7 +129,7 @@ def test_loop_ekf_bias_states_take_the_imu_specification(cfg):
     """The loop's EKF has bias states by default, with the IMU's turn-on bias as prior σ
     and its bias instability as random walk; ``bias=False`` is the 15-state filter."""
     from cio_jax.ekf._filter import BACC, BGYR
-    from cio_jax.navigation.closed_loop import loop_initial_state, loop_params
+    from cio_jax.navigation import loop_initial_state, loop_params
 
     config = LoopConfig()
     assert config.ekf.bias and config.ekf_used.bias

@@ -1,4 +1,4 @@
-"""Monte-Carlo sweeps (issue 12): specs, exact merging, reuse of simulations, no
+"""Monte-Carlo sweeps: specs, exact merging, reuse of simulations, no
 recompilation of traced axes, identical tables with 1 / 2 workers / a Dask
 LocalCluster, and SIGKILL-and-resume.  Sweeps here are tiny (a few episodes)."""
 
@@ -14,8 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cio_jax.sweeps import SpecError, engine, run_sweep, spec_from_dict
-from cio_jax.sweeps.engine import QUANTITIES, merge, ratio_stats
+from cio_jax.sweeps import SpecError, run_sweep, spec_from_dict, units, velocity
+from cio_jax.sweeps.plan import Plan, Unit, make_plan
+from cio_jax.sweeps.results import QUANTITIES, merge, ratio_stats
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -103,8 +104,8 @@ def test_merged_chunk_statistics_equal_the_whole():
     assert r_all == pytest.approx(R, rel=REL_SE_TOL) and se_all == pytest.approx(se, rel=1e-9)
     # the same episodes in ragged chunks, merged in unit order whatever order they finished in
     cuts = [0, 5, 6, 20, 37]
-    plan = engine.Plan([{}], [{}], [{}], [0], [engine.Unit(f"g0_c{i}", 0, i, a, b)
-                                               for i, (a, b) in enumerate(zip(cuts[:-1], cuts[1:]))])
+    plan = Plan([{}], [{}], [{}], [0], [Unit(f"g0_c{i}", 0, i, a, b)
+                                        for i, (a, b) in enumerate(zip(cuts[:-1], cuts[1:]))])
     results = []
     for i, (a, b) in enumerate(zip(cuts[:-1], cuts[1:])):
         n, d = num[a:b], den[a:b]
@@ -125,21 +126,19 @@ def reference(tmp_path_factory):
     """The tiny sweep, uninterrupted, in this process."""
     out = tmp_path_factory.mktemp("sweep") / "ref"
     calls = []
-    import cio_jax.sim as sim
-
-    real = sim.simulate_truth
+    real = units.simulate_truth
 
     def counting(*a, **k):
         calls.append(a[3:5])
         return real(*a, **k)
 
-    sim.simulate_truth = counting
+    units.simulate_truth = counting
     try:
-        t0 = engine.TRACES["estimators"]
+        t0 = units.POINT_BATCH.traces
         res = run_sweep(spec_from_dict(TINY), out)
-        traces = engine.TRACES["estimators"] - t0
+        traces = units.POINT_BATCH.traces - t0
     finally:
-        sim.simulate_truth = real
+        units.simulate_truth = real
     return out, res, calls, traces
 
 
@@ -162,7 +161,7 @@ F32_REL_TOL = 1e-4   # float32 vs float64 observers: rounding only (detection co
 
 
 def _metric_rows(res):
-    from cio_jax.sweeps.engine import metric_columns
+    from cio_jax.sweeps.results import metric_columns
 
     cols = metric_columns(spec_from_dict(TINY))
     return [{c: r[c] for c in cols} for r in res["rows"]]
@@ -216,9 +215,9 @@ def test_worker_processes_run_single_threaded_with_the_compilation_cache(tmp_pat
 def test_static_axis_is_a_group_with_its_own_compile(tmp_path):
     d = {**TINY, "episodes": 2, "chunk": 2,
          "axes": {"observer.wheel_form": ["momentum", "direct"], "observer.k_wheel": [10.0, 20.0]}}
-    t0 = engine.TRACES["estimators"]
+    t0 = units.POINT_BATCH.traces
     res = run_sweep(spec_from_dict(d), tmp_path / "o")
-    assert engine.TRACES["estimators"] - t0 == 2
+    assert units.POINT_BATCH.traces - t0 == 2
     assert res["points"] == 4
 
 
@@ -232,7 +231,7 @@ def test_same_table_with_two_worker_processes_and_a_local_cluster(reference, tmp
     assert len(r2["timing"]["worker_pids"]) >= 1 and os.getpid() not in r2["timing"]["worker_pids"]
     # timing.json: every unit run, by a worker, with when it began and ended
     units = json.loads((tmp_path / "w2" / "timing.json").read_text())["units"]
-    assert sorted(u["id"] for u in units) == sorted(u.id for u in engine.make_plan(spec_from_dict(TINY)).units)
+    assert sorted(u["id"] for u in units) == sorted(u.id for u in make_plan(spec_from_dict(TINY)).units)
     assert {u["pid"] for u in units} == set(r2["timing"]["worker_pids"])
     assert all(0.0 <= u["began_s"] < u["ended_s"] <= r2["timing"]["wall_s"] + 1.0 for u in units), units
     assert (tmp_path / "w2" / "results.csv").read_bytes() == ref_csv
@@ -256,13 +255,13 @@ def test_a_worker_that_dies_is_a_clear_error_naming_the_main_guard(tmp_path):
         "try:\n"
         f"    run_sweep(spec, {str(tmp_path / 'o')!r}, workers=2)\n"
         "except ExecutorError as e:\n"
-        "    print('EXECUTOR-ERROR', e)\n"
+        "    print('EXECUTOR-ERROR', e.field, e)\n"
         "    sys.exit(3)\n")
     env = {**os.environ, "MUJOCO_GL": "disable", "CIO_JAX_CACHE": "off"}
     r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=600, env=env,
                        cwd=tmp_path)
     assert r.returncode == 3, (r.stdout, r.stderr[-2000:])
-    assert "EXECUTOR-ERROR --workers:" in r.stdout and "__main__" in r.stdout and "--resume" in r.stdout
+    assert "EXECUTOR-ERROR workers workers:" in r.stdout and "__main__" in r.stdout and "--resume" in r.stdout
     assert (tmp_path / "o" / "manifest.json").is_file()   # the sweep's directory is there to resume
 
 
@@ -347,7 +346,7 @@ def test_force_direction_error_is_against_the_true_force_not_the_normal():
     normal = np.zeros((1, T, 3))
     normal[0, 40:45] = [1.0, 0.0, 0.0]
     truth = {"in_collision": c, "contact_force": f, "normal": normal}
-    out = engine._Out(onset=c & (np.arange(T) == 40), in_event=c, f_hat=f)
+    out = units._Out(onset=c & (np.arange(T) == 40), in_event=c, f_hat=f)
     cnt = episode_counts(out, truth, dt)
     assert cnt["n_force_dir"][0] == 1 and cnt["force_dir_sum"][0] == pytest.approx(0.0, abs=1e-6)
     assert cnt["angle_sum"][0] / cnt["n_angle"][0] == pytest.approx(20.0, abs=1e-6)
@@ -371,7 +370,7 @@ def test_velocity_metrics_use_the_ins_by_default_and_the_ekf_when_asked(tmp_path
     for r in rows:
         assert all(np.isfinite(r[k]) and r[k] > 0 for k in ("vel_rmse_cio_m_s", "vel_rmse_imu_m_s"))
     assert abs(rows[0]["vel_rmse_imu_m_s"] - rows[1]["vel_rmse_imu_m_s"]) > 1e-6
-    assert engine.DEFAULT_VEL_ESTIMATOR == "ins"
+    assert velocity.DEFAULT_VEL_ESTIMATOR == "ins"
     with pytest.raises(SpecError, match=r"fixed.ekf.gyro_std: applies to ekf.estimator = \"ekf\" only"):
         spec_from_dict({**d, "axes": {}, "fixed": {"ekf.gyro_std": 0.01}})
     with pytest.raises(SpecError, match=r"axes.ekf.start: applies to ekf.estimator = \"ins\" only"):

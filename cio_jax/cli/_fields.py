@@ -19,6 +19,23 @@ FLAGS: dict[str, str | dict[str, str]] = {
     # --- io (import)
 
     # --- sim, navigation, sweeps (simulate, navigate, sweep)
+    "out": {"sweep": "--out"},
+    "workers": {"sweep": "--workers"},
+    "scheduler": {"sweep": "--scheduler"},
+    "maze": {"navigate": "--maze"},
+    "episodes": {"navigate": "--episodes", "simulate": "--episodes"},
+    "time_limit": {"navigate": "--time-limit"},
+    "mode": {"navigate": "--mode"},
+    "estimator": {"navigate": "--estimator"},
+    "filter": {"navigate": "--filter"},
+    "start": {"navigate": "--start"},
+    "rest_s": {"navigate": "--rest"},
+    "backend": {"simulate": "--backend", "demo": "--backend"},
+    "scenario": {"simulate": "--scenario"},
+    "collision_every": {"budget": "--collision-every"},
+    "horizon": {"budget": "--horizon"},
+    "bound": {"budget": "--bound"},
+    "imu": {"budget": "--imu"},
 
     # --- ekf, sysid (sysid)
 

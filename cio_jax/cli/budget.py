@@ -4,7 +4,12 @@ collisions every N seconds (docs/navigation.md, "Flight budget")."""
 
 from __future__ import annotations
 
-from cio_jax.cli._options import add_force, add_json, add_quiet, check_budget, count, positive_float, positive_upto, print_json, text_file
+import numpy as np
+
+from cio_jax.cli._common import enable_x64
+from cio_jax.cli._options import (add_force, add_json, add_quiet, check_budget, count, positive_float, positive_upto,
+                                  print_json, progress, text_file)
+from cio_jax.navigation import BudgetModel, budget, load_imu, monte_carlo, propagate
 
 
 def register(sub) -> None:
@@ -33,47 +38,17 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def _load_imu(path):
-    import tomllib
-
-    from cio_jax.errors import ConfigError
-    from cio_jax.sensors.models import SensorParams, sensors_from_dict
-
-    if path is None:
-        return SensorParams.default(), "built-in consumer MEMS IMU (ICM-20602 class)"
-    with open(path, "rb") as f:
-        try:
-            data = tomllib.load(f)
-        except tomllib.TOMLDecodeError as e:
-            raise ConfigError(f"--imu: {path} is not valid TOML ({e})") from None
-    table = data.get("sensors", data)
-    if not isinstance(table, dict):
-        raise ConfigError(f"sensors: expected a table in {path}")
-    table = {k: v for k, v in table.items() if k not in ("scenario",)}
-    if not table:
-        raise ConfigError(f"--imu: {path} has no sensor keys (an empty file?); see docs/navigation.md")
-    _, sp = sensors_from_dict(table, source=str(path))
-    return sp, str(path)
-
-
 def run(args) -> int:
-    import numpy as np
-
-    from cio_jax.cli._common import enable_x64
-    from cio_jax.navigation.budget import BudgetModel, budget, monte_carlo, propagate
-
     enable_x64()
     n = float(args.horizon) * float(args.rate)  # samples of the propagated curves (and of each MC run)
     check_budget(n * 8 * 16 + (min(500, args.monte_carlo) * n * 8 * 8 if args.monte_carlo else 0),
                  f"a {args.horizon:g} s horizon at {args.rate:g} Hz ({n:.3g} samples)", args, "--horizon")
-    sp, label = _load_imu(args.imu)
+    sp, label = load_imu(args.imu)
     dt = 1.0 / args.rate
     m = BudgetModel.from_sensors(sp, dt, args.normal_std, args.axis)
     out = budget(m, args.bound, collision_every=args.collision_every, horizon=args.horizon)
     out.update(imu=label, axis=args.axis, rate_hz=args.rate, model=m._asdict())
     if args.monte_carlo:
-        from cio_jax.cli._options import progress
-
         with progress(2, "budget Monte Carlo", args, unit="case") as bar:
             for key, every in (("no_collisions", None), ("with_collisions", args.collision_every)):
                 t, s, _ = propagate(m, args.horizon, every)
@@ -87,16 +62,21 @@ def run(args) -> int:
     if args.json:
         print_json(out)
     else:
-        nc = out["no_collisions"]["time_s"]
-        print(f"IMU: {label}; {args.axis} velocity 1-sigma bound {args.bound} m/s")
-        print(f"  no collisions: exceeded after {'never (within %g s)' % args.horizon if nc is None else f'{nc:.1f} s'}")
-        w = out["with_collisions"]
-        wt = w["time_s"]
-        print(f"  a collision every {args.collision_every:g} s: "
-              f"{'bounded' if wt is None else f'exceeded after {wt:.1f} s'} (peak 1-sigma {w['peak_sigma_mps']:.3f} m/s)")
-        for key in ("no_collisions", "with_collisions"):
-            mcd = out[key].get("monte_carlo")
-            if mcd:
-                tm = "never" if mcd["time_s"] is None else f"{mcd['time_s']:.1f} s"
-                print(f"  Monte Carlo ({mcd['runs']} runs), {key.replace('_', ' ')}: time {tm}")
+        render(args, out, label)
     return 0
+
+
+def render(args, out: dict, label: str) -> None:
+    """The budgets as text (and the Monte-Carlo checks when run)."""
+    nc = out["no_collisions"]["time_s"]
+    print(f"IMU: {label}; {args.axis} velocity 1-sigma bound {args.bound} m/s")
+    print(f"  no collisions: exceeded after {'never (within %g s)' % args.horizon if nc is None else f'{nc:.1f} s'}")
+    w = out["with_collisions"]
+    wt = w["time_s"]
+    print(f"  a collision every {args.collision_every:g} s: "
+          f"{'bounded' if wt is None else f'exceeded after {wt:.1f} s'} (peak 1-sigma {w['peak_sigma_mps']:.3f} m/s)")
+    for key in ("no_collisions", "with_collisions"):
+        mcd = out[key].get("monte_carlo")
+        if mcd:
+            tm = "never" if mcd["time_s"] is None else f"{mcd['time_s']:.1f} s"
+            print(f"  Monte Carlo ({mcd['runs']} runs), {key.replace('_', ' ')}: time {tm}")

@@ -6,7 +6,13 @@ from __future__ import annotations
 import sys
 import time
 
-from cio_jax.cli._options import nonneg_float, add_force, add_json, check_budget, add_plot, add_precision, add_quiet, apply_precision, add_vehicle, count, positive_float, positive_upto, print_json, progress, seed
+from cio_jax import model
+from cio_jax.cli._options import (add_force, add_json, add_plot, add_precision, add_quiet, add_vehicle, apply_precision,
+                                  check_budget, count, fmt_metric, nonneg_float, positive_float, positive_upto,
+                                  print_json, progress, seed)
+from cio_jax.errors import CLIError
+from cio_jax.navigation import (DEFAULT_TIME_LIMIT, Limits, animate_episode, default_rest, loop_config, navigate,
+                                planner_params, plot_errors, plot_trajectories)
 
 
 def register(sub) -> None:
@@ -62,20 +68,8 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    import dataclasses
-
-    from cio_jax import model
-    from cio_jax.navigation.closed_loop import LOOP_SENSORS, REST_S, REST_S_ROLLING, LoopConfig
-    from cio_jax.navigation.outcomes import Limits, animate_episode, plot_errors, plot_trajectories
-    from cio_jax.navigation.planner import PlannerConfig, planner_params
-    from cio_jax.navigation.run import DEFAULT_TIME_LIMIT, navigate, rolling_filters
-
     if args.gif and not args.plot:
-        from cio_jax.errors import CLIError
-
         raise CLIError("--gif: the animation is written into the --plot directory; give --plot DIR")
-    from cio_jax.errors import CLIError
-
     if not args.bias_states and args.filter != "ekf":
         raise CLIError("--no-bias-states: applies to --filter ekf only (the INS always estimates the IMU biases)")
     if args.start != "align" and args.filter != "ins":
@@ -87,26 +81,21 @@ def run(args) -> int:
                        f"got {args.rest:g}")
     apply_precision(args)
     cfg = model.load(getattr(args, "vehicle", None))
-    lim = Limits(max_tilt_deg=args.max_tilt, max_impact_speed=args.max_impact)
     tl = args.time_limit or DEFAULT_TIME_LIMIT[args.maze]
-    rest = args.rest if args.rest is not None else (
-        (REST_S_ROLLING if args.mode == "rolling" else REST_S) if args.filter == "ins" and args.start == "align" else 0.0)
+    rest = args.rest if args.rest is not None else default_rest(args.mode, args.filter, args.start)
     steps = (tl + rest) / res_dt
     # noise drawn up front (accel, gyro, AHRS, rotors) and the per-step records, float64:
     # refuse before XLA is asked for an array it cannot even describe (it aborts the process)
     check_budget(float(args.episodes) * steps * 8 * (9 + cfg.n_rotors + 90),
                  f"{args.episodes} episode(s) of {tl:g} s at {1 / res_dt:g} Hz", args, "--time-limit")
     t0 = time.perf_counter()
-    config = LoopConfig(estimator=args.estimator, planner=PlannerConfig(args.mode), filter=args.filter,
-                        start=args.start, rest_s=args.rest)
-    if args.mode == "rolling":
-        config = rolling_filters(config)
-    config = dataclasses.replace(config, ekf=config.ekf._replace(bias=args.bias_states))
-    config = dataclasses.replace(config, sim=dataclasses.replace(config.sim, sensors=LOOP_SENSORS[args.sensors]))
+    config = loop_config(args.estimator, mode=args.mode, filter=args.filter, start=args.start, rest_s=args.rest,
+                         bias_states=args.bias_states, sensors=args.sensors)
     with progress(int(round(tl + rest)), f"navigate {args.maze} ({args.estimator}, {args.filter})", args,
                   unit="s") as bar:
         res, out, s = navigate(cfg, args.maze, episodes=args.episodes, estimator=args.estimator, seed=args.seed,
-                               time_limit=tl, limits=lim, planner=planner_params(speed=args.speed),
+                               time_limit=tl, limits=Limits(max_tilt_deg=args.max_tilt, max_impact_speed=args.max_impact),
+                               planner=planner_params(speed=args.speed),
                                progress=lambda k, T: bar.set(int(k * res_dt)), mode=args.mode, config=config)
     s["wall_time_s"] = time.perf_counter() - t0
     s["speed_mps"] = args.speed
@@ -114,7 +103,8 @@ def run(args) -> int:
     if args.plot:
         tag = (f"{args.maze}_{args.estimator}_" + ("" if args.filter == "ins" else f"{args.filter}_")
                + ("" if args.start == "align" else f"{args.start}_") + ("" if args.mode == "flying" else "rolling_")
-               + ("" if args.sensors == "integrate" else f"{args.sensors}_") + ("" if args.speed == 0.8 else f"v{args.speed:g}_") + ("" if args.bias_states else "nobias_"))
+               + ("" if args.sensors == "integrate" else f"{args.sensors}_")
+               + ("" if args.speed == 0.8 else f"v{args.speed:g}_") + ("" if args.bias_states else "nobias_"))
         paths = plot_trajectories({args.estimator: (res, out)}, args.plot, prefix=tag)
         paths += plot_errors({args.estimator: (res, out)}, args.plot, prefix=tag)
         if args.gif:
@@ -123,20 +113,23 @@ def run(args) -> int:
     if args.json:
         print_json(s)
     else:
-        from cio_jax.cli._options import fmt_metric
-
-        f = lambda v, spec: fmt_metric(v, spec, "no samples")  # noqa: E731
-        tg = s["time_to_goal_median_s"]
-        al = s.get("alignment") or {}
-        if al.get("message"):
-            print(al["message"], file=sys.stderr)
-        print(f"{args.maze} maze, {s['episodes']} episodes, estimator {args.estimator} ({args.filter}): success "
-              f"{100 * s['success_rate']:.0f} %, crash {100 * s['crash_rate']:.0f} % {s['crash_reasons']}, "
-              f"time to goal (median) {'n/a (no episode reached the goal)' if tg is None else f'{tg:.1f} s'}, "
-              f"velocity RMSE {f(s['vel_rmse'], '.3f')} m/s (first/last quarter "
-              f"{f(s['vel_err_first_quarter'], '.3f')}/{f(s['vel_err_last_quarter'], '.3f')}), "
-              f"{f(s['collisions_per_min'], '.1f')} collisions/min; {s['wall_time_s']:.0f} s wall")
+        render(args, s)
     return 0
+
+
+def render(args, s: dict) -> None:
+    """The one-line summary (and the INS alignment's message on stderr)."""
+    f = lambda v, spec: fmt_metric(v, spec, "no samples")  # noqa: E731
+    tg = s["time_to_goal_median_s"]
+    al = s.get("alignment") or {}
+    if al.get("message"):
+        print(al["message"], file=sys.stderr)
+    print(f"{args.maze} maze, {s['episodes']} episodes, estimator {args.estimator} ({args.filter}): success "
+          f"{100 * s['success_rate']:.0f} %, crash {100 * s['crash_rate']:.0f} % {s['crash_reasons']}, "
+          f"time to goal (median) {'n/a (no episode reached the goal)' if tg is None else f'{tg:.1f} s'}, "
+          f"velocity RMSE {f(s['vel_rmse'], '.3f')} m/s (first/last quarter "
+          f"{f(s['vel_err_first_quarter'], '.3f')}/{f(s['vel_err_last_quarter'], '.3f')}), "
+          f"{f(s['collisions_per_min'], '.1f')} collisions/min; {s['wall_time_s']:.0f} s wall")
 
 
 res_dt = 0.01  # the loop's sample time (progress in simulated seconds)

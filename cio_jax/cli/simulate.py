@@ -4,11 +4,15 @@ from __future__ import annotations
 
 import time
 
+from cio_jax import model
 from cio_jax.cli._common import enable_x64, print_json
-from cio_jax.cli._options import progress
-from cio_jax.cli._options import (H5_SUFFIXES, LIMITS, add_force, add_json, add_quiet, add_vehicle, check_budget, check_disk,
-                                  count, estimate_log_bytes, name_or_file, output_file, seed)
-from cio_jax.sim.scenarios import FAMILIES
+from cio_jax.cli._options import (H5_SUFFIXES, LIMITS, add_force, add_json, add_quiet, add_vehicle, check_budget,
+                                  check_disk, count, estimate_log_bytes, name_or_file, output_file, progress, seed)
+from cio_jax.errors import CLIError
+from cio_jax.sensors import sensors_from_dict
+from cio_jax.sim import SimSettings, simulate_to_file
+from cio_jax.sim.api import n_steps_for
+from cio_jax.sim.scenarios import FAMILIES, load_scenario
 
 
 def register(sub) -> None:
@@ -35,8 +39,6 @@ def register(sub) -> None:
 def check_request(args, n_steps: int, n_rotors: int, what: str = "simulate") -> None:
     """Refuse a simulation whose output cannot fit on disk or whose chunk cannot fit in
     memory (estimated before anything runs)."""
-    from cio_jax.errors import CLIError
-
     if args.episodes > LIMITS["episodes"] and not args.force:
         raise CLIError(f"--episodes: {args.episodes} episodes is beyond the bound of {LIMITS['episodes']:.0e} "
                        "per command (split the sweep, or --force)")
@@ -49,15 +51,6 @@ def check_request(args, n_steps: int, n_rotors: int, what: str = "simulate") -> 
 
 
 def run(args) -> int:
-    from cio_jax import model
-    from cio_jax.errors import CLIError
-    from cio_jax.sensors.models import sensors_from_dict
-    from cio_jax.sim.api import simulate_to_file
-    from cio_jax.sim.core import SimSettings
-    from cio_jax.sim.scenarios import load_scenario
-
-    from cio_jax.sim.api import n_steps_for
-
     enable_x64()
     cfg = model.load(None if args.vehicle == "builtin" else args.vehicle)
     scenario, sensors = load_scenario(args.scenario)
@@ -75,8 +68,13 @@ def run(args) -> int:
     if args.json:
         print_json(summary)
     else:
-        print(f"wrote {summary['episodes']} episodes x {summary['steps_per_episode']} samples "
-              f"({summary['scenario']}, {summary['backend']}, seed {summary['seed']}) to {summary['out']} "
-              f"in {summary['wall_time_s']:.1f} s; {summary['episodes_with_collision']} episodes collided, "
-              f"peak contact force {summary['peak_contact_force_N']:.0f} N")
+        render(summary)
     return 0
+
+
+def render(summary: dict) -> None:
+    """One line: what was written where."""
+    print(f"wrote {summary['episodes']} episodes x {summary['steps_per_episode']} samples "
+          f"({summary['scenario']}, {summary['backend']}, seed {summary['seed']}) to {summary['out']} "
+          f"in {summary['wall_time_s']:.1f} s; {summary['episodes_with_collision']} episodes collided, "
+          f"peak contact force {summary['peak_contact_force_N']:.0f} N")

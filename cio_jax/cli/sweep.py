@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import tomllib
+from pathlib import Path
+
 from cio_jax.cli._common import enable_x64
-from cio_jax.cli._options import add_json, add_quiet, count, plot_dir, print_json, progress, text_file
-from cio_jax.errors import CLIError
+from cio_jax.cli._fields import flag_for
+from cio_jax.cli._options import add_json, add_quiet, count, fmt_metric, plot_dir, print_json, progress, text_file
+from cio_jax.errors import CioError, CLIError
+from cio_jax.sweeps import ExecutorError, StoreError, load_spec, plot_sweep, run_sweep
 
 
 def register(sub) -> None:
@@ -29,13 +34,16 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
+def _with_value(e: CioError, args) -> CioError:
+    """An error about the path or address given to a flag prints as ``--flag VALUE: why``
+    (the library's detail starts with the value); any other as the CLI prints it."""
+    flag, value = flag_for(e.field, "sweep"), getattr(args, e.field or "", None)
+    if flag and value is not None and e.detail.startswith(f"{value}:"):
+        return CLIError(f"{flag} {e.detail}")
+    return e
+
+
 def run(args) -> int:
-    from pathlib import Path
-
-    from cio_jax.sweeps import load_spec, run_sweep
-
-    import tomllib
-
     try:
         if not tomllib.loads(Path(args.spec).read_text(encoding="utf-8-sig")):
             raise CLIError(f"{args.spec}: an empty sweep spec (no keys); examples in sweeps/*.toml")
@@ -58,15 +66,22 @@ def run(args) -> int:
         def show(done, total, elapsed, eta):  # the engine's ETA counts only units still to run
             bar.set(done, total=total, ETA="?" if eta is None else f"{eta:,.0f} s")
 
-        res = run_sweep(spec, args.out, resume=args.resume, workers=args.workers, scheduler=args.scheduler,
-                        episodes_dir=args.episodes_dir, progress=show)
+        try:
+            res = run_sweep(spec, args.out, resume=args.resume, workers=args.workers, scheduler=args.scheduler,
+                            episodes_dir=args.episodes_dir, progress=show)
+        except (StoreError, ExecutorError) as e:
+            raise _with_value(e, args) from None
     if plot_dir is not None:
-        from cio_jax.sweeps.plots import plot_sweep
-
         res["plots"] = plot_sweep(spec, res["rows"], plot_dir)
     if args.json:
         print_json({k: v for k, v in res.items()})
         return 0
+    render(spec, res)
+    return 0
+
+
+def render(spec, res) -> None:
+    """The table as text: the first four metrics of the first 20 points, then the paths."""
     t = res["timing"]
     print(f"cio sweep {spec.name}: {res['points']} point(s) x {spec.episodes} episode(s), "
           f"{t['units_total']} unit(s) ({t['units_run']} run, {t['units_resumed']} resumed) "
@@ -75,8 +90,6 @@ def run(args) -> int:
                         "wheel_torque_noise_over_theory", "vel_rmse_cio_m_s", "vel_rmse_imu_m_s")
             if m in spec.metrics][:4]
     names = [a.name for a in spec.axes]
-    from cio_jax.cli._options import fmt_metric
-
     fmt = lambda v: (fmt_metric(v, ".4g").replace(" (undefined)", "") if isinstance(v, float) or v is None  # noqa: E731
                      else str(v))
     print("  " + "  ".join(f"{c:>22s}" for c in names + cols))
@@ -89,4 +102,3 @@ def run(args) -> int:
     print(f"  table: {res['csv']}  (and {res['json']})")
     for p in res.get("plots", []):
         print(f"  plot: {p}")
-    return 0

@@ -31,6 +31,7 @@ two budgets agree within 10 %.
 from __future__ import annotations
 
 import math
+import tomllib
 from typing import NamedTuple
 
 import jax
@@ -38,7 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cio_jax.errors import ConfigError
-from cio_jax.sensors.models import SensorParams, SensorSpec, apply_sensors
+from cio_jax.sensors import SensorParams, SensorSpec, apply_sensors, sensors_from_dict
 
 G = 9.81
 
@@ -73,7 +74,7 @@ def _update_mask(n_steps: int, dt: float, every: float | None):
     if every is None:
         return np.zeros(n_steps, bool)
     if not (every > 0):
-        raise ConfigError(f"--collision-every: expected seconds > 0, got {every!r}")
+        raise ConfigError(f"expected seconds > 0, got {every!r}", field="collision_every")
     k = max(1, int(round(every / dt)))
     m = np.zeros(n_steps, bool)
     m[k - 1::k] = True
@@ -85,7 +86,7 @@ def propagate(m: BudgetModel, horizon: float, collision_every: float | None = No
     update]); x64 numerics."""
     n = int(round(horizon / m.dt))
     if n < 1:
-        raise ConfigError(f"--horizon: expected at least one sample ({m.dt} s), got {horizon}")
+        raise ConfigError(f"expected at least one sample ({m.dt} s), got {horizon}", field="horizon")
     F, Q, P0 = _matrices(m)
     upd = _update_mask(n, m.dt, collision_every)
     with jax.enable_x64(True):
@@ -118,7 +119,7 @@ def _first_above(t, sig, bound):
 def budget(m: BudgetModel, bound: float, *, collision_every: float | None = None, horizon: float = 3600.0) -> dict:
     """Time until σ_v exceeds ``bound`` [m/s] without and with collisions."""
     if not (bound > 0 and math.isfinite(bound)):
-        raise ConfigError(f"--bound: expected a finite speed > 0 m/s, got {bound!r}")
+        raise ConfigError(f"expected a finite speed > 0 m/s, got {bound!r}", field="bound")
     t, s, _ = propagate(m, horizon, None)
     out = {"bound_mps": bound, "horizon_s": horizon, "no_collisions": {"time_s": _first_above(t, s, bound),
                                                                        "sigma_at_horizon_mps": float(s[-1])}}
@@ -184,3 +185,33 @@ def monte_carlo(m: BudgetModel, sp: SensorParams, horizon: float, *, collision_e
             done += chunk
             c += 1
     return np.sqrt(sumsq / done)
+
+
+def load_imu(path=None) -> tuple[SensorParams, str]:
+    """The IMU noise of a TOML file (a ``[sensors]`` table or top-level keys), or the built-in one.
+
+    Args:
+        path: the TOML file, or None for the built-in consumer MEMS IMU.
+
+    Returns:
+        (``SensorParams``, a label naming the IMU).
+
+    Raises:
+        ConfigError: the file is not valid TOML (field "imu"), has no sensor keys, or a
+            key is invalid.
+    """
+    if path is None:
+        return SensorParams.default(), "built-in consumer MEMS IMU (ICM-20602 class)"
+    with open(path, "rb") as f:
+        try:
+            data = tomllib.load(f)
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"{path} is not valid TOML ({e})", field="imu") from None
+    table = data.get("sensors", data)
+    if not isinstance(table, dict):
+        raise ConfigError(f"sensors: expected a table in {path}")
+    table = {k: v for k, v in table.items() if k not in ("scenario",)}
+    if not table:
+        raise ConfigError(f"{path} has no sensor keys (an empty file?); see docs/navigation.md", field="imu")
+    _, sp = sensors_from_dict(table, source=str(path))
+    return sp, str(path)

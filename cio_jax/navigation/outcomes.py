@@ -35,6 +35,7 @@ import numpy as np
 
 from cio_jax.errors import ConfigError
 from cio_jax.files import save_figure, save_gif
+from cio_jax.sim.scenarios.mazes import WALL_THICK
 
 
 @dataclasses.dataclass(frozen=True)
@@ -156,7 +157,6 @@ def _maze_axes(ax, layout):
     ax.add_patch(Rectangle((gx - c / 2, gy - c / 2), c, c, color="#cfe8cf", zorder=0, label="goal"))
     sx, sy = layout.centers[0]
     ax.add_patch(Rectangle((sx - c / 2, sy - c / 2), c, c, color="#e6e0f5", zorder=0, label="start"))
-    from cio_jax.sim.scenarios.mazes import WALL_THICK
 
     for (x, y), yaw in layout.walls():
         L = c + WALL_THICK

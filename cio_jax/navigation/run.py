@@ -8,9 +8,12 @@ import math
 import numpy as np
 
 from cio_jax.errors import ConfigError
-from cio_jax.navigation.closed_loop import ClosedLoop, LoopConfig
-from cio_jax.navigation.planner import MODES, PlannerConfig
+from cio_jax.navigation.closed_loop import ClosedLoop
+from cio_jax.navigation.loop_config import LOOP_SENSORS, REST_S, REST_S_ROLLING, LoopConfig
 from cio_jax.navigation.outcomes import Limits, StopTracker, episode_outcomes, summary
+from cio_jax.navigation.planner import MODES, PlannerConfig
+from cio_jax.sim.scenarios import Scenario
+from cio_jax.sim.scenarios.mazes import sample_mazes
 
 MAZES = {"paper": "paper-maze", "tunnel": "tunnel", "random": "random-maze"}
 DEFAULT_TIME_LIMIT = {"paper": 90.0, "tunnel": 40.0, "random": 90.0}
@@ -19,7 +22,7 @@ DEFAULT_TIME_LIMIT = {"paper": 90.0, "tunnel": 40.0, "random": 90.0}
 def navigate(cfg, maze: str = "paper", *, episodes: int = 8, estimator: str = "cio", seed: int = 0,
              time_limit: float | None = None, limits: Limits = Limits(), config: LoopConfig | None = None,
              planner=None, progress=None, stop_early: bool = True, mode: str = "flying", filter: str | None = None):
-    """-> (LoopResult, per-episode outcomes, summary dict).
+    """Sample a maze family, fly it in the closed loop, and score it.
 
     ``filter``: the loop's filter, ``"ins"`` (the strapdown INS, default) or ``"ekf"``
     (the robot_localization-family EKF with bias states); None: ``config``'s, else "ins".
@@ -31,14 +34,14 @@ def navigate(cfg, maze: str = "paper", *, episodes: int = 8, estimator: str = "c
     from cio_jax.sim.scenarios.mazes import sample_mazes
 
     if maze not in MAZES:
-        raise ConfigError(f"--maze: expected one of {', '.join(MAZES)}, got {maze!r}")
+        raise ConfigError(f"expected one of {', '.join(MAZES)}, got {maze!r}", field="maze")
     if not isinstance(episodes, int) or episodes < 1:
-        raise ConfigError(f"--episodes: expected an integer >= 1, got {episodes!r}")
+        raise ConfigError(f"expected an integer >= 1, got {episodes!r}", field="episodes")
     tl = DEFAULT_TIME_LIMIT[maze] if time_limit is None else time_limit
     if not (tl > 0):
-        raise ConfigError(f"--time-limit: expected seconds > 0, got {time_limit!r}")
+        raise ConfigError(f"expected seconds > 0, got {time_limit!r}", field="time_limit")
     if mode not in MODES:
-        raise ConfigError(f"--mode: expected one of {', '.join(MODES)}, got {mode!r}")
+        raise ConfigError(f"expected one of {', '.join(MODES)}, got {mode!r}", field="mode")
     if config is None:
         config = LoopConfig(estimator=estimator, planner=PlannerConfig(mode), filter=filter or "ins")
         if mode == "rolling":
@@ -48,7 +51,7 @@ def navigate(cfg, maze: str = "paper", *, episodes: int = 8, estimator: str = "c
     if config.estimator != estimator:
         config = dataclasses.replace(config, estimator=estimator)
     if config.planner.mode != mode:
-        raise ConfigError(f"--mode: {mode!r} but the loop config's planner is {config.planner.mode!r}")
+        raise ConfigError(f"{mode!r} but the loop config's planner is {config.planner.mode!r}", field="mode")
     sc = Scenario(MAZES[maze])
     batch, layouts = sample_mazes(sc, seed, episodes, cfg)
     if mode == "rolling":   # start on the floor, wheels down
@@ -73,6 +76,55 @@ def navigate(cfg, maze: str = "paper", *, episodes: int = 8, estimator: str = "c
 
 
 def rolling_filters(config: LoopConfig) -> LoopConfig:
-    """Rolling: CIO also fuses the wheel odometry and the rolling ground constraint (both filters)."""
+    """Rolling: CIO also fuses the wheel odometry and the rolling ground constraint (both filters).
+
+    Args:
+        config: the loop's configuration.
+
+    Returns:
+        ``config`` with wheel and ground updates on in the EKF's and the INS's configuration.
+    """
     return dataclasses.replace(config, ekf=config.ekf._replace(wheel=True, ground=True),
                                ins=config.ins_config._replace(wheel=True, ground=True))
+
+
+def loop_config(estimator: str = "cio", *, mode: str = "flying", filter: str = "ins", start: str = "align",
+                rest_s: float | None = None, bias_states: bool = True, sensors: str = "integrate") -> LoopConfig:
+    """The loop's configuration for the options of ``cio navigate``.
+
+    Args:
+        estimator: "cio", "imu", "truth" or "frozen".
+        mode: "flying" or "rolling" (then ``rolling_filters``).
+        filter: "ins" or "ekf".
+        start: the INS's start, "align" or "truth".
+        rest_s: the pre-mission rest [s]; None: ``LoopConfig.rest``'s default.
+        bias_states: the EKF's accelerometer/gyro bias states.
+        sensors: the loop's sensor models, a key of ``LOOP_SENSORS``.
+
+    Returns:
+        The ``LoopConfig``.
+
+    Raises:
+        ConfigError: an invalid combination (its field).
+    """
+    config = LoopConfig(estimator=estimator, planner=PlannerConfig(mode), filter=filter, start=start, rest_s=rest_s)
+    if mode == "rolling":
+        config = rolling_filters(config)
+    config = dataclasses.replace(config, ekf=config.ekf._replace(bias=bias_states))
+    return dataclasses.replace(config, sim=dataclasses.replace(config.sim, sensors=LOOP_SENSORS[sensors]))
+
+
+def default_rest(mode: str = "flying", filter: str = "ins", start: str = "align") -> float:
+    """The pre-mission rest [s] by default: the aligned INS 2 s (rolling 5 s), else none.
+
+    Args:
+        mode: "flying" or "rolling".
+        filter: "ins" or "ekf".
+        start: the INS's start, "align" or "truth".
+
+    Returns:
+        Seconds.
+    """
+    if filter == "ins" and start == "align":
+        return REST_S_ROLLING if mode == "rolling" else REST_S
+    return 0.0

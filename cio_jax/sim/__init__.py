@@ -11,7 +11,9 @@ Public API::
     episode_encoder_counts(keys, wheel_angle, counts_per_rev)   its encoder readings alone
     Scenario(family, ...), get_scenario(name_or_file), load_scenario(...), FAMILIES, PARTS
     SimSettings(timestep=0.002, substeps=5, sensors=SensorSpec())
+    make_backend(name, cfg, scenario, settings, chunk, nthread=None) -> NativeBackend | MjxBackend
     NativeBackend, MjxBackend (cio_jax.sim.mjx_backend; imports MJX)
+    MujocoPool(cfg, template, timestep, nthread)   a scenario's MuJoCo model pool for mujoco.rollout
 
 See docs/simulation.md.
 """
@@ -19,10 +21,10 @@ See docs/simulation.md.
 from cio_jax.sim.api import BACKENDS, make_backend, sample_episodes, simulate, simulate_to_file, simulate_truth
 from cio_jax.sim.core import (SimSettings, TrueSignals, episode_encoder_counts, episode_keys, episode_sensors,
                               to_flightlog)
-from cio_jax.sim.native import NativeBackend
+from cio_jax.sim.native import MujocoPool, NativeBackend
 from cio_jax.sim.scenarios import FAMILIES, PARTS, EpisodeBatch, Scenario, get_scenario, load_scenario
 
-__all__ = ["BACKENDS", "FAMILIES", "PARTS", "EpisodeBatch", "NativeBackend", "Scenario", "SimSettings",
+__all__ = ["BACKENDS", "FAMILIES", "PARTS", "EpisodeBatch", "MujocoPool", "NativeBackend", "Scenario", "SimSettings",
            "get_scenario", "load_scenario", "make_backend", "simulate", "simulate_to_file", "to_flightlog",
            "TrueSignals", "episode_encoder_counts", "episode_keys", "episode_sensors", "sample_episodes",
            "simulate_truth"]

@@ -22,6 +22,7 @@ from cio_jax._heap import trim_heap
 from cio_jax.errors import ConfigError
 from cio_jax.sensors.models import SensorParams
 from cio_jax.sim.core import SimSettings, TrueSignals, episode_keys, recording_truth, to_flightlog, true_signals
+from cio_jax.sim.native import NativeBackend
 from cio_jax.sim.scenarios import FAMILIES, Scenario
 
 BACKENDS = ("native", "mjx")
@@ -42,16 +43,31 @@ def sample_episodes(scenario: Scenario, cfg, seed: int, start: int, stop: int):
     return first.select(slice(start - b0 * B, stop - b0 * B))
 
 
-def make_backend(name: str, cfg, scenario: Scenario, settings: SimSettings, chunk: int):
-    if name == "native":
-        from cio_jax.sim.native import NativeBackend
+def make_backend(name: str, cfg, scenario: Scenario, settings: SimSettings, chunk: int,
+                 nthread: int | None = None):
+    """A simulator backend.
 
-        return NativeBackend(cfg, scenario, settings, chunk=chunk)
+    Args:
+        name: "native" (MuJoCo, ``NativeBackend``) or "mjx" (``MjxBackend``; imports MJX).
+        cfg: the vehicle.
+        scenario: the scenario.
+        settings: physics step, substeps and sensors.
+        chunk: the batch size the backend is compiled for.
+        nthread: native only: MuJoCo threads (default: the CPUs, at most 8).
+
+    Returns:
+        The backend (``run(batch, n_steps) -> Recording``).
+
+    Raises:
+        ConfigError: an unknown backend (field "backend").
+    """
+    if name == "native":
+        return NativeBackend(cfg, scenario, settings, chunk=chunk, nthread=nthread)
     if name == "mjx":
         from cio_jax.sim.mjx_backend import MjxBackend
 
         return MjxBackend(cfg, scenario, settings, chunk=chunk)
-    raise ConfigError(f"--backend: expected one of {BACKENDS}, got {name!r}")
+    raise ConfigError(f"expected one of {BACKENDS}, got {name!r}", field="backend")
 
 
 def n_steps_for(scenario: Scenario, settings: SimSettings) -> int:
@@ -73,9 +89,9 @@ def simulate(cfg, scenario: Scenario, episodes: int, *, backend: str = "native",
              chunk: int = 256, progress=None) -> Iterator:
     """Yield FlightLog chunks of at most ``chunk`` episodes."""
     if not isinstance(episodes, int) or episodes < 1:
-        raise ConfigError(f"--episodes: expected an integer >= 1, got {episodes!r}")
+        raise ConfigError(f"expected an integer >= 1, got {episodes!r}", field="episodes")
     if scenario.family not in FAMILIES:
-        raise ConfigError(f"--scenario: unknown {scenario.family!r}")
+        raise ConfigError(f"unknown {scenario.family!r}", field="scenario")
     settings.sensors.check()
     sp = sensor_params if sensor_params is not None else SensorParams.default()
     be = make_backend(backend, cfg, scenario, settings, chunk)

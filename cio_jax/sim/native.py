@@ -75,54 +75,109 @@ def initial_qpos(m: mujoco.MjModel, batch) -> np.ndarray:
     return qpos
 
 
+class MujocoPool:
+    """A scenario's MuJoCo model and what ``mujoco.rollout`` needs to run batches of it:
+    the per-episode model copies (made once, reused), one ``MjData`` per thread, the
+    obstacle and tyre ids that episodes rewrite, and the full-physics state layout.
+    Shared by the simulator's native backend and the navigation loop.
+
+    Args:
+        cfg: the vehicle (``VehicleConfig``).
+        template: the scenario's obstacle template (``Scenario.template()``).
+        timestep: the physics time step [s].
+        nthread: MuJoCo threads (default: the CPUs, at most 8).
+
+    Raises:
+        RuntimeError: the model's sensor layout is not the simulator's (``SENSOR_DIM``).
+    """
+
+    def __init__(self, cfg, template, timestep: float, nthread: int | None = None):
+        self.template = template
+        self.model = load_model(cfg, template, ContactProps(), timestep)
+        if self.model.nsensordata != SENSOR_DIM:
+            raise RuntimeError(f"sensor layout: expected {SENSOR_DIM} values, model has {self.model.nsensordata}")
+        self.nthread = nthread or max(1, min(os.cpu_count() or 1, 8))
+        self.obs_ids = obstacle_geom_ids(self.model, template)
+        self.body_ids = obstacle_body_ids(self.model, template)
+        self.tyre_ids = tyre_geom_ids(self.model)
+        self.datas = [mujoco.MjData(self.model) for _ in range(self.nthread)]
+        self.state_spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        self.nstate = mujoco.mj_stateSize(self.model, self.state_spec)
+        nq, nv = self.model.nq, self.model.nv
+        self.qpos = slice(1, 1 + nq)            # of a full-physics state vector
+        self.qvel = slice(1 + nq, 1 + nq + nv)
+        self._copies: list[mujoco.MjModel] = []
+
+    def episode_models(self, batch) -> list[mujoco.MjModel]:
+        """One model per episode of ``batch`` with its obstacle poses and contact properties.
+
+        Args:
+            batch: an ``EpisodeBatch``.
+
+        Returns:
+            ``len(batch)`` models (the pool's copies, rewritten).
+        """
+        n = len(batch)
+        while len(self._copies) < n:
+            self._copies.append(copy.copy(self.model))
+        models = self._copies[:n]
+        for i in range(n):
+            apply_episode(models[i], batch, i, self.obs_ids, self.body_ids, self.tyre_ids)
+        return models
+
+    def initial_state(self, batch) -> np.ndarray:
+        """The full-physics states (E, nstate) at rest at each episode's start pose.
+
+        Args:
+            batch: an ``EpisodeBatch``.
+
+        Returns:
+            The states, one row per episode.
+        """
+        m = self.model
+        d = mujoco.MjData(m)
+        qpos = initial_qpos(m, batch)
+        out = np.zeros((len(batch), self.nstate))
+        for i in range(len(batch)):
+            d.qpos[:] = qpos[i]
+            d.qvel[:] = 0.0
+            d.time = 0.0
+            mujoco.mj_getState(m, d, out[i], self.state_spec)
+        return out
+
+
 class NativeBackend:
-    """Simulate batches of episodes with native MuJoCo."""
+    """Simulate batches of episodes with native MuJoCo.
+
+    Args:
+        cfg: the vehicle.
+        scenario: the scenario.
+        settings: physics step, substeps and sensors.
+        chunk: the batch size the controller is compiled for.
+        nthread: MuJoCo threads (default: the CPUs, at most 8).
+        gains: the flight controller's gains (default ``ControllerGains.default()``).
+    """
 
     name = "native"
 
     def __init__(self, cfg, scenario, settings: SimSettings = SimSettings(), chunk: int = 256,
                  nthread: int | None = None, gains: ctl.ControllerGains | None = None):
         self.cfg, self.scenario, self.settings = cfg, scenario, settings
-        self.template = scenario.template()
-        self.model = load_model(cfg, self.template, ContactProps(), settings.timestep)
-        if self.model.nsensordata != SENSOR_DIM:
-            raise RuntimeError(f"sensor layout: expected {SENSOR_DIM} values, model has {self.model.nsensordata}")
+        self.pool = MujocoPool(cfg, scenario.template(), settings.timestep, nthread)
+        self.template = self.pool.template
+        self.model = self.pool.model
+        self.nthread = self.pool.nthread
         self.chunk = chunk
-        self.nthread = nthread or max(1, min(os.cpu_count() or 1, 8))
-        self.obs_ids = obstacle_geom_ids(self.model, self.template)
-        self.body_ids = obstacle_body_ids(self.model, self.template)
-        self.tyre_ids = tyre_geom_ids(self.model)
         self.params = cfg.params()
         self.gains = gains if gains is not None else ctl.ControllerGains.default()
         dt = jnp.asarray(settings.timestep)
         kind, S = scenario.mission, settings.substeps
         self._step = lambda em, cs, t, q, v, sens: control_batch(  # noqa: E731
             self.params, self.gains, dt, em, cs, t, q, v, sens, kind=kind, substeps=S)
-        self._pool: list[mujoco.MjModel] = []
-        self._datas = [mujoco.MjData(self.model) for _ in range(self.nthread)]
-        self._spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
-        self._nstate = mujoco.mj_stateSize(self.model, self._spec)
-        d = mujoco.MjData(self.model)
-        self._qpos_slice = slice(1, 1 + self.model.nq)
-        self._qvel_slice = slice(1 + self.model.nq, 1 + self.model.nq + self.model.nv)
-        del d
-
-    def _models(self, n: int) -> list[mujoco.MjModel]:
-        while len(self._pool) < n:
-            self._pool.append(copy.copy(self.model))
-        return self._pool[:n]
 
     def initial_state(self, batch) -> np.ndarray:
-        m = self.model
-        d = mujoco.MjData(m)
-        qpos = initial_qpos(m, batch)
-        out = np.zeros((len(batch), self._nstate))
-        for i in range(len(batch)):
-            d.qpos[:] = qpos[i]
-            d.qvel[:] = 0.0
-            d.time = 0.0
-            mujoco.mj_getState(m, d, out[i], self._spec)
-        return out
+        """The full-physics start states of ``batch`` (``MujocoPool.initial_state``)."""
+        return self.pool.initial_state(batch)
 
     def run(self, batch, n_steps: int, record_ctrl: bool = False, pipeline: bool = True) -> Recording:
         """Simulate ``len(batch)`` episodes for ``n_steps`` control steps.
@@ -143,9 +198,8 @@ class NativeBackend:
         if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 1:
             raise ValueError(f"n_steps: expected an integer >= 1, got {n_steps!r}")
         E = len(batch)
-        models = self._models(E)
-        for i in range(E):
-            apply_episode(models[i], batch, i, self.obs_ids, self.body_ids, self.tyre_ids)
+        pool = self.pool
+        models = pool.episode_models(batch)
         S = self.settings.substeps
         state = self.initial_state(batch)
         em = EpisodeMission.from_batch(batch)
@@ -173,7 +227,7 @@ class NativeBackend:
             padj = lambda tree, pad=pad, sl=sl: jax.tree.map(lambda x: jnp.asarray(pad(np.asarray(x)[sl])), tree)  # noqa: E731
             groups.append(dict(sl=sl, n=n, pad=pad, em=padj(em), cs=padj(cs), models=models[sl],
                                state=state[sl].copy(), sens=np.zeros((n, SENSOR_DIM)),
-                               st_out=np.zeros((n, S, self._nstate)), sd_out=np.zeros((n, S, SENSOR_DIM)),
+                               st_out=np.zeros((n, S, pool.nstate)), sd_out=np.zeros((n, S, SENSOR_DIM)),
                                n_end=None, fut=None))
 
         def control(gr, k):
@@ -181,8 +235,8 @@ class NativeBackend:
             pad = gr["pad"]
             # numpy in, numpy out: no JAX dispatch besides the one compiled call (slicing a
             # device array would be another XLA op per group and step)
-            gr["cs"], ctrl, n_end = self._step(gr["em"], gr["cs"], t, pad(gr["state"][:, self._qpos_slice]),
-                                               pad(gr["state"][:, self._qvel_slice]), pad(gr["sens"]))
+            gr["cs"], ctrl, n_end = self._step(gr["em"], gr["cs"], t, pad(gr["state"][:, pool.qpos]),
+                                               pad(gr["state"][:, pool.qvel]), pad(gr["sens"]))
             ctrl = np.asarray(ctrl, np.float64)[:gr["n"]]
             gr["n_end"] = n_end
             if record_ctrl:
@@ -190,7 +244,7 @@ class NativeBackend:
             return ctrl
 
         def physics(gr, ctrl):
-            rollout.rollout(gr["models"], self._datas, gr["state"], ctrl, nstep=S, state=gr["st_out"],
+            rollout.rollout(gr["models"], pool.datas, gr["state"], ctrl, nstep=S, state=gr["st_out"],
                             sensordata=gr["sd_out"], skip_checks=True, persistent_pool=True)
 
         def record(gr, k):
@@ -199,8 +253,8 @@ class NativeBackend:
             # state and the sensors alike.
             sl, st_out = gr["sl"], gr["st_out"]
             before = st_out[:, -2] if S > 1 else gr["state"]
-            rec_q[sl, k] = before[:, self._qpos_slice]
-            rec_v[sl, k] = before[:, self._qvel_slice]
+            rec_q[sl, k] = before[:, pool.qpos]
+            rec_v[sl, k] = before[:, pool.qvel]
             gr["state"] = st_out[:, -1].copy()
             gr["sens"] = gr["sd_out"][:, -1].copy()
             rec_s[sl, k] = gr["sens"]
@@ -227,24 +281,24 @@ class NativeBackend:
 
             def run_group(g):
                 gr = groups[g]
-                datas = self._datas[g * per:(g + 1) * per]
+                datas = pool.datas[g * per:(g + 1) * per]
                 # this group's own rollout object: nthread 0 runs on this thread; more
                 # starts a pool of its own (the module's persistent pool is one per process)
-                pool = rollout.Rollout(nthread=per if per > 1 else 0)
+                ro = rollout.Rollout(nthread=per if per > 1 else 0)
                 try:
                     with jax.enable_x64(x64):
                         for k in range(n_steps):
                             if stop.is_set():
                                 return
                             ctrl = ctrl0[g] if k == 0 else control(gr, k)
-                            pool.rollout(gr["models"], datas, gr["state"], ctrl, nstep=S, state=gr["st_out"],
+                            ro.rollout(gr["models"], datas, gr["state"], ctrl, nstep=S, state=gr["st_out"],
                                          sensordata=gr["sd_out"], skip_checks=True)
                             record(gr, k)
                 except BaseException:
                     stop.set()
                     raise
                 finally:
-                    pool.close()
+                    ro.close()
 
             with ThreadPoolExecutor(max_workers=n_groups) as ex:
                 futs = [ex.submit(run_group, g) for g in range(n_groups)]
@@ -257,13 +311,13 @@ class NativeBackend:
         else:
             # one worker: the groups' rollouts run one after the other, each overlapping
             # the main thread's bookkeeping and controller for the other group
-            with ThreadPoolExecutor(max_workers=1) as pool:
+            with ThreadPoolExecutor(max_workers=1) as ex1:
                 for k in range(n_steps):
                     for gr in groups:
                         if gr["fut"] is not None:
                             gr["fut"].result()
                             record(gr, k - 1)
-                        gr["fut"] = pool.submit(physics, gr, control(gr, k))
+                        gr["fut"] = ex1.submit(physics, gr, control(gr, k))
                 for gr in groups:
                     gr["fut"].result()
                     record(gr, n_steps - 1)

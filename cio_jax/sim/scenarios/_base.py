@@ -309,11 +309,11 @@ def load_scenario(name_or_file: str | None) -> tuple[Scenario, dict]:
     p = Path(name_or_file)
     if p.suffix == ".toml" or p.exists():
         if not p.is_file():
-            raise ConfigError(f"--scenario: no such file {name_or_file!r}")
+            raise ConfigError(f"no such file {name_or_file!r}", field="scenario")
         try:
             data = tomllib.loads(p.read_text())
         except tomllib.TOMLDecodeError as e:
-            raise ConfigError(f"--scenario: {p} is not valid TOML ({e})") from None
+            raise ConfigError(f"{p} is not valid TOML ({e})", field="scenario") from None
         if "scenario" not in data or not isinstance(data["scenario"], dict):
             raise ConfigError(f"scenario: {p} has no [scenario] table")
         extra = sorted(set(data) - {"scenario", "sensors"})
@@ -323,4 +323,5 @@ def load_scenario(name_or_file: str | None) -> tuple[Scenario, dict]:
         if not isinstance(sensors, dict):
             raise ConfigError(f"sensors: expected a table in {p}")
         return scenario_from_dict(data["scenario"], source=str(p)), sensors
-    raise ConfigError(f"--scenario: unknown scenario {name_or_file!r}; expected one of {', '.join(REGISTRY)} or a .toml file")
+    raise ConfigError(f"unknown scenario {name_or_file!r}; expected one of {', '.join(REGISTRY)} or a .toml file",
+                      field="scenario")
