@@ -1,4 +1,4 @@
-"""Simulation benchmark (issue 3).
+"""Simulation benchmark.
 
 Measures, in one run on this machine:
   * native backend: episodes/s and physics steps/s on N flying-collision episodes,
@@ -51,11 +51,11 @@ def bench_native(n_ep: int, repeats: int, pipeline: bool = True) -> dict:
     batch = sc.sample(0, n_ep, cfg)
     # compile the controller at the batch size this mode runs it at (without the pipeline: the
     # whole batch, with it: half; warming up only the pipelined size put the unpipelined
-    # compile into its first timed repeat, the 0.50 of 2026-12-18 13:00)
+    # compile into its first timed repeat: a ratio of 0.50)
     be.run(batch.select(slice(0, 8)), 3, pipeline=pipeline)
     # ... and to_flightlog's jitted passes (truth, sensors) at this batch size and horizon,
     # on a dummy recording: otherwise the first timed run of every batch size includes
-    # their compile (it did before 2026-12-18: 0.31 at 256 episodes in a 1-repeat run
+    # their compile (it did: 0.31 at 256 episodes in a 1-repeat run
     # against 0.78 for the next, compiled, run of the same size)
     from cio_jax.sim.core import SENSOR_DIM, Recording
 

@@ -1,4 +1,4 @@
-"""Sweep benchmark (issue 12): the reference sweep -- 10^4 simulated wall collisions x 13
+"""Sweep benchmark: the reference sweep -- 10^4 simulated wall collisions x 13
 encoder resolutions (6..18 bits) x 5 wheel-torque observer gains, detection metrics and
 the wheel-torque noise against the quantisation theory -- its time and peak memory,
 and the speed-up of 2 local workers over 1 on the estimator part.

@@ -1,7 +1,7 @@
-"""Ours vs the flight stacks' crash rules (issue 15 item 9), on synthetic multirotor logs
+"""Ours vs the flight stacks' crash rules, on synthetic multirotor logs
 with truth and on the real logs.  Prints the markdown tables of docs/real-logs.md.
 
-    .venv/bin/python benchmarks/compare_baselines.py [--real-dir ../shared/data/real]
+    .venv/bin/python benchmarks/compare_baselines.py [--real-dir DIR]   (DIR: the real logs, docs/real-logs.md)
 
 Synthetic: ``cio_jax.detection.multirotor_synthetic`` flights of the px4_450 and
 crazyflie21 configs (ground, take-off, 8 s of hover, landing), one impact each at

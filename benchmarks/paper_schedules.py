@@ -1,4 +1,4 @@
-"""Issue 10's "done when" figures on the paper's schedules, in one go.
+"""The velocity-estimation figures on the paper's schedules, in one go.
 
 Makes (once) and reuses the simulator logs
 
@@ -24,7 +24,7 @@ the targets with PASS/FAIL, and writes everything as JSON (``--out``).
 
 Usage: python benchmarks/paper_schedules.py [--dir /tmp/ekf_logs] [--out FILE.json]
        [--only table2|table3] [--configs default,ros,...]
-       python benchmarks/paper_schedules.py --box LOG.h5   (item 11: contact depth on a rolling-box log)
+       python benchmarks/paper_schedules.py --box LOG.h5   (contact depth on a rolling-box log)
 """
 
 from __future__ import annotations
@@ -113,7 +113,7 @@ def main(argv=None):
     ap.add_argument("--configs", default=",".join(CONFIGS))
     ap.add_argument("--out", default=None, help="write all metrics as JSON")
     ap.add_argument("--box", default=None, metavar="LOG",
-                    help="only the contact-depth study on a rolling-box log (issue 10 item 11), e.g. one made by "
+                    help="only the contact-depth study on a rolling-box log, e.g. one made by "
                          "cio simulate --scenario rolling-box --episodes 4 --seed 5")
     args = ap.parse_args(argv)
     if args.box:
@@ -130,7 +130,7 @@ def main(argv=None):
     import jax.numpy as jnp
 
     from cio_jax.ekf import default_params, run_batch
-    from cio_jax.ekf._contact_stats import normal_velocity_stats
+    from cio_jax.ekf import normal_velocity_stats
     from cio_jax.pipeline.evaluate import evaluate_log, evaluation_config, log_events
     from cio_jax.io import read_log
 
@@ -170,7 +170,7 @@ def main(argv=None):
                   f"{m.get('vel_nees_mean_imu', float('nan')):8.2f} (95% [{m['vel_nees_bounds'][0]:.2f}, "
                   f"{m['vel_nees_bounds'][1]:.2f}])  mode ratio {mode_m.get('vel_rmse_ratio_cio_over_imu', float('nan')):.2f}"
                   f"  [{time.time() - t0:.0f} s]", flush=True)
-    # targets (issue 10, "Done when")
+    # targets
     checks = []
     t2 = results.get("table2", {}).get("configs", {}).get("default")
     if t2:

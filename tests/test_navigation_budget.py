@@ -8,7 +8,7 @@ from cio_jax.errors import ConfigError
 from cio_jax.navigation.budget import BudgetModel, budget, monte_carlo, propagate
 from cio_jax.sensors.models import SensorParams
 
-TOL_BUDGET = 0.10   # the 10 %
+TOL_BUDGET = 0.10   # the budget's stated accuracy: 10 %
 RUNS = 1000         # MC std error of a std ~ 1/sqrt(2 * RUNS) = 2.2 %
 
 

@@ -29,10 +29,29 @@ def navigate(cfg, maze: str = "paper", *, episodes: int = 8, estimator: str = "c
     ``mode="rolling"``: the robot starts on the floor and rolls (the planner's rolling
     manoeuvre, the controller's rolling mode); CIO then also fuses the wheel odometry
     and the rolling ground constraint (``InsConfig`` / ``EkfConfig(wheel=True,
-    ground=True)``), the IMU-only baseline neither."""
-    from cio_jax.sim.scenarios import Scenario
-    from cio_jax.sim.scenarios.mazes import sample_mazes
+    ground=True)``), the IMU-only baseline neither.
 
+    Args:
+        cfg: the vehicle.
+        maze: "paper", "tunnel" or "random" (``MAZES``).
+        episodes: episodes (one maze each, from ``seed``).
+        estimator: "cio", "imu", "truth" or "frozen" (``LoopConfig.estimator``).
+        seed: the maze and sensor-noise seed.
+        time_limit: seconds per episode after take-off (default ``DEFAULT_TIME_LIMIT[maze]``).
+        limits: the crash and success rules.
+        config: the loop's configuration (default: from ``estimator``, ``mode``, ``filter``).
+        planner: the planner's parameters (default ``planner_params()``).
+        progress: ``progress(k, T)`` called every simulated second, or None.
+        stop_early: stop once every episode is over (reached the goal or crashed).
+        mode: "flying" or "rolling".
+        filter: "ins" or "ekf"; None: ``config``'s, else "ins".
+
+    Returns:
+        (``LoopResult``, per-episode outcomes dict, summary dict).
+
+    Raises:
+        ConfigError: an invalid option (its field: maze, episodes, time_limit, mode, ...).
+    """
     if maze not in MAZES:
         raise ConfigError(f"expected one of {', '.join(MAZES)}, got {maze!r}", field="maze")
     if not isinstance(episodes, int) or episodes < 1:

@@ -20,6 +20,7 @@ import numpy as np
 
 from cio_jax._heap import trim_heap
 from cio_jax.errors import ConfigError
+from cio_jax.io import LogWriter
 from cio_jax.sensors.models import SensorParams
 from cio_jax.sim.core import SimSettings, TrueSignals, episode_keys, recording_truth, to_flightlog, true_signals
 from cio_jax.sim.native import NativeBackend
@@ -132,9 +133,20 @@ def simulate_truth(cfg, scenario: Scenario, seed: int, start: int, stop: int, *,
 
 
 def simulate_to_file(path, cfg, scenario: Scenario, episodes: int, progress=None, **kw) -> dict:
-    """Stream a simulation into one HDF5 log.  Returns a summary dict."""
-    from cio_jax.io import LogWriter
+    """Stream a simulation into one HDF5 log.
 
+    Args:
+        path: the HDF5 file to write.
+        cfg: the vehicle.
+        scenario: the scenario.
+        episodes: episodes to simulate.
+        progress: ``progress(n)`` after each chunk of n episodes, or None.
+        **kw: ``simulate``'s keywords (backend, seed, settings, sensor_params, chunk).
+
+    Returns:
+        A summary dict: out, episodes, steps per episode, sample time, episodes with a
+        collision, peak contact force, scenario, backend, seed.
+    """
     n_coll = 0
     n_ep = 0
     peak_force = 0.0

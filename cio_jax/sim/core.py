@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cio_jax.geometry import quat_to_rot
+from cio_jax.io import FlightLog, Truth
 from cio_jax.model.mjcf import CONTACT_SENSORS
 from cio_jax.model.params import VehicleParams
 from cio_jax.model.rotors import input_wrench
@@ -206,7 +207,7 @@ def aligned_zeros(shape, dtype=np.float64, align: int = 64) -> np.ndarray:
     takes such an array (C-contiguous, of its dtype) by ``jax.device_put`` without
     copying it; NumPy's own large allocations start 16 bytes past a page, and copying a
     recording of 1024 episodes (260 MB) into XLA buffers cost ~0.27 s, mostly page
-    faults (BENCHMARKS.md, 2026-12-18)."""
+    faults (BENCHMARKS.md)."""
     dtype = np.dtype(dtype)
     n = int(np.prod(shape, dtype=np.int64))
     buf = np.zeros(n * dtype.itemsize + align, np.uint8)
@@ -221,9 +222,16 @@ def _device64(x):
 
 
 def recording_truth(rec: Recording, batch, pad_to: int | None = None):
-    """Ground truth (``cio_jax.io.Truth``, numpy float64) of a backend recording."""
-    from cio_jax.io import Truth
+    """Ground truth (``cio_jax.io.Truth``, numpy float64) of a backend recording.
 
+    Args:
+        rec: the backend's ``Recording``.
+        batch: the episodes' ``EpisodeBatch`` (flying or rolling).
+        pad_to: pad the batch to this many episodes for the jitted pass (one shape per chunk).
+
+    Returns:
+        The ``Truth`` of the E recorded episodes.
+    """
     E = rec.qpos.shape[0]
     P = max(E, pad_to or E)
     pad = lambda x: _pad_rows(x, P)  # noqa: E731
@@ -288,9 +296,21 @@ def to_flightlog(rec: Recording, batch, cfg, settings: SimSettings, sensor_param
     ``key``: one key per episode (E, 2) (``episode_keys``: readings independent of the
     batching), or a single key, split into E.  ``pad_to``: pad the batch to this many
     episodes for the jitted truth and sensor passes (a ragged last chunk does not
-    recompile); the result has E episodes either way."""
-    from cio_jax.io import FlightLog
+    recompile); the result has E episodes either way.
 
+    Args:
+        rec: the backend's ``Recording``.
+        batch: the episodes' ``EpisodeBatch``.
+        cfg: the vehicle.
+        settings: the simulation settings (sample time, sensor spec).
+        sensor_params: the sensor models' parameters.
+        key: (E, 2) per-episode keys, or one key.
+        generator: the generator record (stored as JSON in the log).
+        pad_to: the padded batch size, or None.
+
+    Returns:
+        The ``FlightLog``.
+    """
     E, T = rec.qpos.shape[:2]
     P = max(E, pad_to or E)
     keys = jnp.asarray(key)
