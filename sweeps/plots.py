@@ -26,7 +26,14 @@ def _val(v):
 
 
 def pareto_front(x, y) -> np.ndarray:
-    """Indices of the points not dominated in (minimise x, minimise y)."""
+    """Indices of the points not dominated in (minimise x, minimise y).
+
+    Args:
+        x, y: the two objectives, one value per point (NaN: never on the front).
+
+    Returns:
+        The indices of the front, in increasing x.
+    """
     x, y = np.asarray(x, float), np.asarray(y, float)
     ok = np.isfinite(x) & np.isfinite(y)
     idx = np.nonzero(ok)[0]
@@ -39,6 +46,16 @@ def pareto_front(x, y) -> np.ndarray:
 
 
 def plot_sweep(spec, rows: list[dict[str, Any]], outdir) -> list[str]:
+    """Heatmaps, theory plots, Pareto fronts and threshold curves of a sweep table.
+
+    Args:
+        spec: the sweep spec (its axes and metrics).
+        rows: the table (``run_sweep(...)["rows"]``).
+        outdir: the directory to write the PNG files into (created).
+
+    Returns:
+        The paths written.
+    """
     import matplotlib
 
     matplotlib.use("Agg")

@@ -156,6 +156,18 @@ def _int(d, key, default, lo, hi=None):
 
 
 def spec_from_dict(d: dict[str, Any], source: str = "<dict>") -> SweepSpec:
+    """A sweep spec from a table (docs/sweeps.md, "The spec").
+
+    Args:
+        d: the spec as a table (a parsed TOML document).
+        source: where it came from, for the messages and the default name.
+
+    Returns:
+        The validated ``SweepSpec``.
+
+    Raises:
+        SpecError: a key is unknown or a value invalid (the message names the key).
+    """
     if not isinstance(d, dict):
         raise SpecError(f"{source}: expected a table")
     unknown = sorted(set(d) - _TOP)
@@ -308,6 +320,17 @@ def _check_scenario(scen: dict, where: str) -> None:
 
 
 def load_spec(path: str | Path) -> SweepSpec:
+    """Read and validate a sweep spec (TOML).
+
+    Args:
+        path: the TOML file.
+
+    Returns:
+        The validated ``SweepSpec``.
+
+    Raises:
+        SpecError: no such file, not UTF-8 or not TOML, or an invalid spec.
+    """
     p = Path(path)
     if not p.is_file():
         raise SpecError(f"{path}: no such spec file")

@@ -38,11 +38,11 @@ def test_new_backend_reuses_the_compiled_controller():
     cfg = model.default()
     b = Scenario("wall", duration=0.2).sample(0, 4, cfg)
     NativeBackend(cfg, Scenario("wall", duration=0.2), chunk=4).run(b, 3)
-    t0 = native.TRACES["control"]
+    t0 = native.control_batch.traces
     # another backend (another scenario) and a ragged batch (padded): no new trace
     NativeBackend(cfg, Scenario("wall", duration=0.3, speed=(0.5, 1.0)), chunk=4).run(b, 3)
     NativeBackend(cfg, Scenario("wall", duration=0.2), chunk=4).run(b.select(slice(0, 3)), 3)
-    assert native.TRACES["control"] == t0
+    assert native.control_batch.traces == t0
 
 
 def test_encoder_counts_alone_equal_the_full_sensor_model():

@@ -83,7 +83,17 @@ def _update_mask(n_steps: int, dt: float, every: float | None):
 
 def propagate(m: BudgetModel, horizon: float, collision_every: float | None = None, return_prior: bool = False):
     """(t (T,), σ_v (T,) after each step's update, gains K (T, 2)[, σ_v before the
-    update]); x64 numerics."""
+    update]); x64 numerics.
+
+    Args:
+        m: the budget model.
+        horizon: seconds.
+        collision_every: seconds between collision updates, or None.
+        return_prior: also return sigma_v before each update.
+
+    Returns:
+        (t, sigma_v, K) or (t, sigma_v, K, sigma_v before the update).
+    """
     n = int(round(horizon / m.dt))
     if n < 1:
         raise ConfigError(f"expected at least one sample ({m.dt} s), got {horizon}", field="horizon")
@@ -117,7 +127,23 @@ def _first_above(t, sig, bound):
 
 
 def budget(m: BudgetModel, bound: float, *, collision_every: float | None = None, horizon: float = 3600.0) -> dict:
-    """Time until σ_v exceeds ``bound`` [m/s] without and with collisions."""
+    """Time until σ_v exceeds ``bound`` [m/s] without and with collisions.
+
+    Args:
+        m: the budget model (``BudgetModel.from_sensors``).
+        bound: the velocity 1-sigma bound [m/s].
+        collision_every: seconds between collisions for the second budget, or None (no
+            second budget).
+        horizon: the longest time considered [s].
+
+    Returns:
+        A dict: ``no_collisions`` (the time the bound is exceeded, None: never within the
+        horizon; sigma at the horizon) and, with ``collision_every``, ``with_collisions``
+        (the time, the peak sigma between updates, whether it stays bounded).
+
+    Raises:
+        ConfigError: an invalid bound (field "bound"), collision period or horizon.
+    """
     if not (bound > 0 and math.isfinite(bound)):
         raise ConfigError(f"expected a finite speed > 0 m/s, got {bound!r}", field="bound")
     t, s, _ = propagate(m, horizon, None)
@@ -135,7 +161,21 @@ def budget(m: BudgetModel, bound: float, *, collision_every: float | None = None
 def monte_carlo(m: BudgetModel, sp: SensorParams, horizon: float, *, collision_every: float | None = None,
                 runs: int = 2000, seed: int = 0, axis: int = 0, chunk: int = 500):
     """Empirical σ_v(t) (T,) of the filter on the simulator's IMU at rest (see the
-    module doc); ``axis`` 0/1 horizontal, 2 vertical."""
+    module doc); ``axis`` 0/1 horizontal, 2 vertical.
+
+    Args:
+        m: the budget model.
+        sp: the IMU's sensor parameters.
+        horizon: seconds.
+        collision_every: seconds between collision updates, or None.
+        runs: Monte-Carlo runs.
+        seed: the noise seed.
+        axis: 0/1 horizontal, 2 vertical.
+        chunk: runs per batch (memory).
+
+    Returns:
+        (T,) the empirical standard deviation of the velocity estimate.
+    """
     n = int(round(horizon / m.dt))
     _, _, K = propagate(m, horizon, collision_every)
     upd = _update_mask(n, m.dt, collision_every)

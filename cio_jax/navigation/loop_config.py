@@ -173,7 +173,19 @@ def loop_params(cfg, config: LoopConfig, *, sensors: SensorParams | None = None,
     (``sensors.accel_bias_rw``, ``gyro_bias_rw``): the filter is told the sensor's
     specification, as a user would read it off the datasheet.  The INS's are
     ``default_ins_params`` of the loop's ``SensorParams`` (noise densities and bias
-    random walks, floored at ``BIAS_FLOOR``), as ``cio evaluate``'s."""
+    random walks, floored at ``BIAS_FLOOR``), as ``cio evaluate``'s.
+
+    Args:
+        cfg: the vehicle.
+        config: the loop's configuration.
+        sensors: the IMU's parameters (default ``SensorParams.default()``).
+        ekf: the EKF's parameters, or None for the defaults above.
+        threshold_on: the detector's threshold [N].
+        ins: the INS's parameters, or None for the defaults above.
+
+    Returns:
+        The ``LoopParams``.
+    """
     vp = cfg.params()
     dt = config.sim.sample_time
     sp = sensors if sensors is not None else SensorParams.default()
@@ -241,7 +253,18 @@ def aid_mask(time, rate_hz):
 
 def loop_initial_state(config: LoopConfig, sensors: SensorParams, position, quat, velocity, gyro0, accel0, dtype=None):
     """x0, P0 of the loop's EKF (``pipeline.evaluate.initial_state``): with bias states
-    their prior σ is the IMU's turn-on bias (``sensors.accel_bias0``, ``gyro_bias0``)."""
+    their prior σ is the IMU's turn-on bias (``sensors.accel_bias0``, ``gyro_bias0``).
+
+    Args:
+        config: the loop's configuration (bias states).
+        sensors: the IMU's parameters (turn-on biases).
+        position, quat, velocity: (E, ...) the truth at the first sample (velocity: body).
+        gyro0, accel0: (E, 3) the first readings.
+        dtype: the arrays' dtype, or None.
+
+    Returns:
+        (x0, P0).
+    """
     kw = {}
     if config.ekf_used.bias:
         kw = dict(bias=True, accel_bias_std=max(float(sensors.accel_bias0), BIAS_FLOOR),

@@ -172,7 +172,15 @@ def make_loop(config: LoopConfig, cfg):
 
     ``init(raw0, noise0, lp, pp, forward, yaw, side, x0, P0) -> Carry`` and
     ``step(carry, raw, noise, lp, pp, t, k, aid_on) -> (carry, ctrl (substeps, n), Record)`` (``aid_on``
-    (T,) bool: the samples at which the INS fuses the AHRS, ``aid_mask``)."""
+    (T,) bool: the samples at which the INS fuses the AHRS, ``aid_mask``).
+
+    Args:
+        config: the loop's static configuration.
+        cfg: the vehicle (rest rotor speed).
+
+    Returns:
+        ``(init, step)`` as above.
+    """
     est = make_estimator(config.detection)
     use_ins = config.filter == "ins"
     if use_ins:   # the same step as offline (ekf.run_ins scans it)

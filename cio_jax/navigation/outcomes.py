@@ -61,7 +61,16 @@ def _first(mask: np.ndarray) -> np.ndarray:
 
 
 def episode_outcomes(res, limits: Limits = Limits()) -> dict:
-    """Per-episode outcome arrays (E,) and per-sample error curves (E, T)."""
+    """Per-episode outcome arrays (E,) and per-sample error curves (E, T).
+
+    Args:
+        res: the ``LoopResult``.
+        limits: the crash and success rules.
+
+    Returns:
+        A dict of arrays: success, crash and its reason, time to goal, velocity and
+        position errors.
+    """
     r = res.records
     k0 = int(getattr(res, "k_start", 0) or 0)
     t = np.asarray(res.time) - k0 * res.sample_time   # time since take-off
@@ -115,7 +124,16 @@ def _rms(x, m):
 
 
 def summary(res, out: dict | None = None, limits: Limits = Limits()) -> dict:
-    """JSON-able aggregate: success_rate, crash_rate, time_to_goal_median_s, vel_rmse, ..."""
+    """JSON-able aggregate: success_rate, crash_rate, time_to_goal_median_s, vel_rmse, ...
+
+    Args:
+        res: the ``LoopResult``.
+        out: its ``episode_outcomes`` (computed when None).
+        limits: the crash and success rules.
+
+    Returns:
+        The summary dict.
+    """
     o = out if out is not None else episode_outcomes(res, limits)
     E = len(o["success"])
     tg = o["t_goal"][o["success"]]
@@ -170,7 +188,17 @@ def _maze_axes(ax, layout):
 def plot_trajectories(results: dict, outdir: str, *, max_episodes: int = 16, prefix: str = "") -> list[str]:
     """Top-down trajectories over the maze (cf. paper Fig. 12/15): one panel per
     estimator in ``results`` ({name: (LoopResult, outcomes)}), true path coloured by
-    outcome, dots at detected collisions."""
+    outcome, dots at detected collisions.
+
+    Args:
+        results: {estimator name: (LoopResult, outcomes)}.
+        outdir: the directory to write into (created).
+        max_episodes: episodes drawn per panel.
+        prefix: file-name prefix.
+
+    Returns:
+        The paths written.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -201,7 +229,16 @@ def plot_trajectories(results: dict, outdir: str, *, max_episodes: int = 16, pre
 
 
 def plot_errors(results: dict, outdir: str, *, prefix: str = "") -> list[str]:
-    """Velocity and position error over time (RMS over the episodes still running)."""
+    """Velocity and position error over time (RMS over the episodes still running).
+
+    Args:
+        results: {estimator name: (LoopResult, outcomes)}.
+        outdir: the directory to write into (created).
+        prefix: file-name prefix.
+
+    Returns:
+        The paths written.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -231,7 +268,20 @@ def plot_errors(results: dict, outdir: str, *, prefix: str = "") -> list[str]:
 def animate_episode(res, o, outdir: str, episode: int = 0, *, fps: int = 10, max_frames: int = 120,
                     prefix: str = "") -> str:
     """A short top-down GIF of one episode (true position, estimated velocity arrow,
-    detected collisions)."""
+    detected collisions).
+
+    Args:
+        res: the ``LoopResult``.
+        o: its outcomes.
+        outdir: the directory to write into (created).
+        episode: which episode.
+        fps: frames per second.
+        max_frames: frames at most (the episode is subsampled).
+        prefix: file-name prefix.
+
+    Returns:
+        The path of the GIF.
+    """
     import matplotlib
 
     matplotlib.use("Agg")

@@ -108,7 +108,16 @@ def planner_params(*, speed=0.8, cone_half_angle_deg=25.0, front_angle_deg=50.0,
                    refractory=0.3,
                    goal_dir=(1.0, 0.0), roll_speed=0.6, backup_speed=0.3, backup_time=1.0,
                    turn_tolerance_deg=5.0, turn_timeout=4.0, reassert=0.5, dtype=None) -> PlannerParams:
-    """Defaults: 0.8 m/s, a 25° cone, a touchdown every 2 s (paper §3.2)."""
+    """Defaults: 0.8 m/s, a 25° cone, a touchdown every 2 s (paper §3.2).
+
+    Args:
+        speed: cruise speed [m/s]; the other keywords are the planner's angles [deg],
+            speeds [m/s] and times [s] (fields of ``PlannerParams``).
+        dtype: the arrays' dtype, or None for JAX's default.
+
+    Returns:
+        The ``PlannerParams`` (traced).
+    """
     for name, v in (("speed", speed), ("descend_speed", descend_speed), ("climb_speed", climb_speed),
                     ("touchdown_period", touchdown_period), ("roll_speed", roll_speed), ("reassert", reassert)):
         if not (isinstance(v, (int, float)) and v > 0):
@@ -164,7 +173,15 @@ class Reference(NamedTuple):
 # --------------------------------------------------------------------------- geometry
 
 def reflect(v, n):
-    """Eq. (16): v − 2 (v·N)/(N·N) N (N need not be unit)."""
+    """Eq. (16): v − 2 (v·N)/(N·N) N (N need not be unit).
+
+    Args:
+        v: (..., d) velocity.
+        n: (..., d) surface normal.
+
+    Returns:
+        The reflected velocity.
+    """
     nn = jnp.sum(n * n, axis=-1, keepdims=True)
     return v - 2.0 * jnp.sum(v * n, axis=-1, keepdims=True) / jnp.where(nn > 0, nn, 1.0) * n
 
@@ -178,7 +195,16 @@ def cone_project(n, f, half_angle):
     """Eq. (17) in the horizontal plane: ψ = ∠(f, n) clipped to ±half_angle, and the
     result R(ψ) f — ``n`` itself (normalised) when it lies inside the cone about the
     unit axis ``f``, else the cone edge nearest to it.  Exactly opposite (ψ = π) goes
-    to the +half_angle edge: callers turn f first on a front collision."""
+    to the +half_angle edge: callers turn f first on a front collision.
+
+    Args:
+        n: (2,) direction to project.
+        f: (2,) unit cone axis.
+        half_angle: the cone's half angle [rad].
+
+    Returns:
+        (2,) the projected unit direction.
+    """
     psi = jnp.arctan2(f[..., 0] * n[..., 1] - f[..., 1] * n[..., 0], jnp.sum(f * n, axis=-1))
     return _rot2(f, jnp.clip(psi, -half_angle, half_angle))
 
@@ -216,7 +242,15 @@ def _wrap(a):
 # --------------------------------------------------------------------------- planner
 
 def make_planner(config: PlannerConfig = PlannerConfig()):
-    """``(init, step)`` for a static ``config`` (see the module doc)."""
+    """``(init, step)`` for a static ``config`` (see the module doc).
+
+    Args:
+        config: the planner's static configuration (mode).
+
+    Returns:
+        ``(init, step)``: ``init(forward, yaw, side, params) -> PlannerState`` and
+        ``step(state, Estimates, Events, params) -> (state, Reference)``.
+    """
     if not isinstance(config, PlannerConfig):
         raise ConfigError(f"planner config: expected a PlannerConfig, got {type(config).__name__}")
     rolling = config.mode == "rolling"

@@ -22,7 +22,7 @@ from cio_jax._heap import trim_heap
 from cio_jax.errors import ConfigError
 from cio_jax.io import LogWriter
 from cio_jax.sensors.models import SensorParams
-from cio_jax.sim.core import SimSettings, TrueSignals, episode_keys, recording_truth, to_flightlog, true_signals
+from cio_jax.sim.core import SimSettings, episode_keys, recording_truth, to_flightlog, true_signals
 from cio_jax.sim.native import NativeBackend
 from cio_jax.sim.scenarios import FAMILIES, Scenario
 
@@ -32,7 +32,17 @@ SAMPLE_BLOCK = 64   # episodes per scenario-sampling block (fixed: part of the s
 
 def sample_episodes(scenario: Scenario, cfg, seed: int, start: int, stop: int):
     """Episodes [start, stop) of the stream ``seed`` (an ``EpisodeBatch``); episode i is
-    row i mod B of block i // B, sampled with ``SeedSequence([seed, i // B])``."""
+    row i mod B of block i // B, sampled with ``SeedSequence([seed, i // B])``.
+
+    Args:
+        scenario: the scenario.
+        cfg: the vehicle.
+        seed: the stream's seed.
+        start, stop: the episodes [start, stop).
+
+    Returns:
+        The ``EpisodeBatch`` of those episodes.
+    """
     B = SAMPLE_BLOCK
     b0, b1 = start // B, (stop - 1) // B
     blocks = [scenario.sample(int(np.random.SeedSequence([seed, b]).generate_state(1)[0]), B, cfg)
@@ -72,6 +82,15 @@ def make_backend(name: str, cfg, scenario: Scenario, settings: SimSettings, chun
 
 
 def n_steps_for(scenario: Scenario, settings: SimSettings) -> int:
+    """Samples per episode.
+
+    Args:
+        scenario: the scenario (its duration).
+        settings: the simulation settings (its sample time).
+
+    Returns:
+        The control steps (samples) of one episode.
+    """
     return int(round(scenario.duration / settings.sample_time))
 
 
@@ -88,7 +107,25 @@ def generator_record(scenario: Scenario, settings: SimSettings, sensor_params: S
 def simulate(cfg, scenario: Scenario, episodes: int, *, backend: str = "native", seed: int = 0,
              settings: SimSettings = SimSettings(), sensor_params: SensorParams | None = None,
              chunk: int = 256, progress=None) -> Iterator:
-    """Yield FlightLog chunks of at most ``chunk`` episodes."""
+    """Yield FlightLog chunks of at most ``chunk`` episodes.
+
+    Args:
+        cfg: the vehicle.
+        scenario: the scenario.
+        episodes: episodes to simulate (>= 1).
+        backend: "native" or "mjx".
+        seed: the stream's seed (episode i depends on (seed, i) only).
+        settings: physics step, substeps and sensors.
+        sensor_params: the sensor models' parameters (default ``SensorParams.default()``).
+        chunk: episodes per chunk.
+        progress: ``progress(n)`` after each chunk of n episodes, or None.
+
+    Returns:
+        An iterator of ``FlightLog`` chunks.
+
+    Raises:
+        ConfigError: an invalid episode count (field "episodes"), scenario or backend.
+    """
     if not isinstance(episodes, int) or episodes < 1:
         raise ConfigError(f"expected an integer >= 1, got {episodes!r}", field="episodes")
     if scenario.family not in FAMILIES:
@@ -123,7 +160,22 @@ def simulate_truth(cfg, scenario: Scenario, seed: int, start: int, stop: int, *,
     ``backend_obj``: a backend made by ``make_backend`` to reuse (its model pool).
     ``pipeline`` (native): overlap two groups' physics and control on two threads
     (``NativeBackend.run``).  The controller is then jitted at another batch size, so
-    the two modes agree to rounding, not bit for bit: a sweep keeps the default."""
+    the two modes agree to rounding, not bit for bit: a sweep keeps the default.
+
+    Args:
+        cfg: the vehicle.
+        scenario: the scenario.
+        seed: the stream's seed.
+        start, stop: the episodes [start, stop).
+        backend: "native" or "mjx" (when ``backend_obj`` is None).
+        settings: physics step, substeps and sensors.
+        backend_obj: a backend to reuse, or None.
+        pad_to: pad the batch to this many episodes for the jitted truth pass, or None.
+        pipeline: native: overlap two groups' physics and control.
+
+    Returns:
+        (time (T,), ``Truth``, ``TrueSignals``), numpy.
+    """
     be = backend_obj or make_backend(backend, cfg, scenario, settings, stop - start)
     batch = sample_episodes(scenario, cfg, seed, start, stop)
     kw = {} if pipeline or getattr(be, "name", "") != "native" else {"pipeline": False}

@@ -106,10 +106,44 @@ class Recording(NamedTuple):
     rotor: np.ndarray    # (E, T, n)
 
 
+class CountedJit:
+    """``jax.jit(fn, **options)`` that counts its traces (``traces``): compiled once per
+    process, it must not be traced again for a new backend, seed or padded batch (tests).
+
+    Args:
+        fn: the function to compile.
+        **options: ``jax.jit``'s options (``static_argnames``).
+    """
+
+    def __init__(self, fn, **options):
+        self.traces = 0
+
+        @functools.wraps(fn)
+        def traced(*args, **kw):
+            self.traces += 1   # runs at trace time only
+            return fn(*args, **kw)
+
+        self._jit = jax.jit(traced, **options)
+        self.__doc__ = fn.__doc__
+
+    def __call__(self, *args, **kw):
+        return self._jit(*args, **kw)
+
+
 @jax.jit
 def truth_arrays(qpos, qvel, sens, flying):
     """Ground truth per sample from the recorded state and contact sensors (jitted:
-    one fused pass instead of dozens of numpy temporaries)."""
+    one fused pass instead of dozens of numpy temporaries).
+
+    Args:
+        qpos, qvel: (E, T, nq), (E, T, nv) recorded MuJoCo state.
+        sens: (E, T, SENSOR_DIM) recorded sensors (contact block included).
+        flying: (E,) bool: a floor contact is a collision while flying.
+
+    Returns:
+        A dict of truth arrays (position, body velocity, unit quaternion, contact force and
+        moment, per-wheel contact force and point, in_collision, normal, floor_contact, ...).
+    """
     quat = qpos[..., 3:7] / jnp.linalg.norm(qpos[..., 3:7], axis=-1, keepdims=True)
     R = quat_to_rot(quat)                                              # (E, T, 3, 3)
 
@@ -150,7 +184,25 @@ def episode_sensors(keys, spec: SensorSpec, sp: SensorParams, dt, accel, gyro, w
                     quat, vehicle, pwm_range, counts_per_rev=None, velocity_world=None) -> SensorOutputs:
     """``apply_sensors`` with one key per episode (``keys`` (E, 2)): episode e's readings
     depend on its key and its true signals only, not on the batch it is simulated in.
-    Jitted here once (the sensor parameters are traced; ``spec`` is static)."""
+    Jitted here once (the sensor parameters are traced; ``spec`` is static).
+
+    Args:
+        keys: (E, 2) per-episode keys (``episode_keys``).
+        spec: the sensor spec (static).
+        sp: the sensor parameters (traced).
+        dt: the sample time [s].
+        accel, gyro: (E, T, 3) true specific force and angular rate (body).
+        wheel_angle: (E, T, 2) true wheel angles [rad].
+        rotor_speed: (E, T, n) true rotor speeds [rev/s].
+        quat: (E, T, 4) true attitude.
+        vehicle: the vehicle parameters (PWM model).
+        pwm_range: (pwm_min, pwm_max) (static).
+        counts_per_rev: the encoder resolution (traced), or None for ``spec``'s.
+        velocity_world: (E, T, 3) true world velocity (the integrating IMU), or None.
+
+    Returns:
+        The ``SensorOutputs`` (E, T, ...).
+    """
     def one(k, a, g, w, n, q, v):
         so = apply_sensors(k, spec, sp, dt, a[None], g[None], w[None], n[None],
                            quat=None if q is None else q[None], vehicle=vehicle, pwm_range=pwm_range,
@@ -167,7 +219,17 @@ def episode_encoder_counts(keys, wheel_angle, counts_per_rev, decimation: int = 
     offset (the encoder part of its key), so that a sweep over encoder resolution
     re-runs only this, not the IMU/AHRS models.  Equal, count for count, to
     ``episode_sensors(...).encoder_counts`` with the same keys (tested).  Keep the wheel
-    angles in float64: at 18 bits a float32 angle is too coarse for the count."""
+    angles in float64: at 18 bits a float32 angle is too coarse for the count.
+
+    Args:
+        keys: (E, 2) per-episode keys (``episode_keys``).
+        wheel_angle: (E, T, 2) true wheel angles [rad] (float64).
+        counts_per_rev: the encoder resolution (traced).
+        decimation: hold each count this many samples (static).
+
+    Returns:
+        (E, T, 2) integer counts.
+    """
     def one(k, w):
         ke = jax.random.split(k, 5)[2]   # apply_sensors: ka, kg, ke, kn, kq = split(key, 5)
         offset = jax.random.uniform(ke, (1, 1, 2), w.dtype)
@@ -184,7 +246,15 @@ def episode_keys(seed: int, start: int, stop: int):
     """Sensor-noise keys of episodes [start, stop) of the stream ``seed``: episode i's key
     is ``fold_in(PRNGKey(seed), i)``.  (Jitted once per (seed, stop - start), the start
     traced: the eager vmap re-traced on every call, ~50 ms a chunk, and cost ~0.35 s on
-    a process's first.)"""
+    a process's first.)
+
+    Args:
+        seed: the stream's seed.
+        start, stop: the episodes [start, stop).
+
+    Returns:
+        (stop - start, 2) keys.
+    """
     return _episode_keys(int(seed), jnp.asarray(start, jnp.uint32), int(stop) - int(start))
 
 

@@ -10,7 +10,6 @@ the native backend is ~100x faster (BENCHMARKS.md).
 
 from __future__ import annotations
 
-import functools
 from typing import NamedTuple
 
 import jax
@@ -21,7 +20,7 @@ from mujoco import mjx
 from cio_jax.geometry import hover_speed
 from cio_jax.model.mjcf import ContactProps, load_model
 from cio_jax.sim import controller as ctl
-from cio_jax.sim.core import CtrlState, Recording, SimSettings, control_step
+from cio_jax.sim.core import CountedJit, CtrlState, Recording, SimSettings, control_step
 from cio_jax.sim.mission import EpisodeMission, init_state
 from cio_jax.sim.native import initial_qpos, obstacle_body_ids, obstacle_geom_ids, tyre_geom_ids
 
@@ -59,9 +58,6 @@ def contact_block(m, d, tyre_sets, floor_ids, obs_ids):
     return jnp.concatenate(out)
 
 
-TRACES = {"rollout": 0}   # how many times the batched MJX rollout was traced (tests)
-
-
 class _Static(NamedTuple):
     """What the compiled rollout is specialised on (hashable)."""
 
@@ -72,15 +68,13 @@ class _Static(NamedTuple):
     dt_ctrl: float
 
 
-@functools.partial(jax.jit, static_argnames=("static",))
-def mjx_rollout(mx, p, gains, dt, hover, tyre_sets, floor_ids, obs_ids, bpos, bquat, fr, sr, qpos0, em,
+def _mjx_rollout(mx, p, gains, dt, hover, tyre_sets, floor_ids, obs_ids, bpos, bquat, fr, sr, qpos0, em,
                 *, static: _Static):
     """E episodes (leading axis of ``bpos``...``em``), vmapped, scanned over time.
 
     Jitted once per (static, shapes) for the whole process: the model, vehicle
     parameters, gains and per-episode fields are traced arguments, so a new backend
     instance, vehicle or seed reuses the compiled function."""
-    TRACES["rollout"] += 1  # runs at trace time only
     kind, S, n_rot, n_steps, dt_ctrl = static
 
     def episode(bpos, bquat, fr, sr, qpos0, em):
@@ -108,6 +102,10 @@ def mjx_rollout(mx, p, gains, dt, hover, tyre_sets, floor_ids, obs_ids, bpos, bq
     return jax.vmap(episode)(bpos, bquat, fr, sr, qpos0, em)
 
 
+#: the compiled MJX rollout (``mjx_rollout.traces``: how often it was traced)
+mjx_rollout = CountedJit(_mjx_rollout, static_argnames=("static",))
+
+
 class MjxBackend:
     name = "mjx"
 
@@ -128,12 +126,12 @@ class MjxBackend:
                      jnp.asarray(self.obs_ids[:1]),   # template index 0 is the floor
                      jnp.asarray(self.obs_ids[1:]) if len(self.obs_ids) > 1 else jnp.asarray([-7]))
         self._hover = float(hover_speed(cfg.total_mass, cfg.c_t, cfg.n_rotors))
-        self._t0 = TRACES["rollout"]
+        self._t0 = mjx_rollout.traces
 
     @property
     def compiles(self) -> int:
         """Traces of the shared compiled rollout since this backend was made."""
-        return TRACES["rollout"] - self._t0
+        return mjx_rollout.traces - self._t0
 
     def _episode_fields(self, batch):
         """Per-episode model fields (E, ...) as arrays."""

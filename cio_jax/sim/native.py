@@ -10,7 +10,6 @@ models share a size signature), so nothing is recompiled or re-parsed per episod
 from __future__ import annotations
 
 import copy
-import functools
 import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
@@ -24,20 +23,20 @@ from mujoco import rollout
 from cio_jax.geometry import hover_speed
 from cio_jax.model.mjcf import WHEEL_NAMES, ContactProps, load_model
 from cio_jax.sim import controller as ctl
-from cio_jax.sim.core import SENSOR_DIM, CtrlState, Recording, SimSettings, aligned_zeros, batched_control_step
+from cio_jax.sim.core import (SENSOR_DIM, CountedJit, CtrlState, Recording, SimSettings, aligned_zeros,
+                              batched_control_step)
 from cio_jax.sim.mission import EpisodeMission, init_state
 
 
-TRACES = {"control": 0}   # how many times the batched controller was traced (tests)
-
-
-@functools.partial(jax.jit, static_argnames=("kind", "substeps"))
-def control_batch(p, gains, dt, em, cs, t, qpos, qvel, sens, *, kind: int, substeps: int):
+def _control_batch(p, gains, dt, em, cs, t, qpos, qvel, sens, *, kind: int, substeps: int):
     """The controller over a batch, jitted once per (mission kind, substeps, batch size,
     dtype) for the whole process: vehicle parameters, gains and time step are traced,
     so a new backend (vehicle, scenario, seed) reuses the compiled function."""
-    TRACES["control"] += 1  # runs at trace time only
     return batched_control_step(p, gains, kind, substeps, dt)(em, cs, t, qpos, qvel, sens)
+
+
+#: the compiled batched controller (``control_batch.traces``: how often it was traced)
+control_batch = CountedJit(_control_batch, static_argnames=("kind", "substeps"))
 
 
 def obstacle_geom_ids(m: mujoco.MjModel, template) -> np.ndarray:
