@@ -149,7 +149,14 @@ def run_inline(run_unit: Callable, spec, units: Iterable, episodes_dir=None) -> 
 
 def worker_pool(workers: int):
     """The local worker processes (spawned, single-threaded XLA/BLAS, MuJoCo on
-    cpu_count // workers threads, the compilation cache on)."""
+    cpu_count // workers threads, the compilation cache on).
+
+    Args:
+        workers: worker processes.
+
+    Returns:
+        A ``concurrent.futures.ProcessPoolExecutor``.
+    """
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 

@@ -54,7 +54,14 @@ def tyre_geom_ids(m: mujoco.MjModel) -> np.ndarray:
 
 def apply_episode(m: mujoco.MjModel, batch, i: int, obs_ids, body_ids, tyre_ids) -> None:
     """Write episode i's obstacle poses and contact properties into model m.
-    (The floor, template index 0, stays where it is.)"""
+    (The floor, template index 0, stays where it is.)
+
+    Args:
+        m: the model to write into.
+        batch: the ``EpisodeBatch``.
+        i: the episode.
+        obs_ids, body_ids, tyre_ids: the model's obstacle geoms, obstacle bodies, tyre geoms.
+    """
     mov = body_ids >= 0
     m.body_pos[body_ids[mov]] = batch.obstacle_pos[i][mov]
     m.body_quat[body_ids[mov]] = batch.obstacle_quat[i][mov]
@@ -65,6 +72,15 @@ def apply_episode(m: mujoco.MjModel, batch, i: int, obs_ids, body_ids, tyre_ids)
 
 
 def initial_qpos(m: mujoco.MjModel, batch) -> np.ndarray:
+    """The episodes' start configurations.
+
+    Args:
+        m: the model.
+        batch: the ``EpisodeBatch``.
+
+    Returns:
+        (E, nq) start positions (pose, yaw, wheel angles).
+    """
     n = len(batch)
     qpos = np.zeros((n, m.nq))
     qpos[:, :3] = batch.init_pos

@@ -280,6 +280,18 @@ KEYS: dict[str, Key] = {
 
 
 def scenario_from_dict(d: dict[str, Any], source: str = "<dict>") -> Scenario:
+    """A scenario from a ``[scenario]`` table.
+
+    Args:
+        d: the ``[scenario]`` table: ``family`` and any of ``KEYS``.
+        source: where it came from, for the messages.
+
+    Returns:
+        The ``Scenario``.
+
+    Raises:
+        ConfigError: an unknown key or family, or an invalid value (names ``scenario.KEY``).
+    """
     allowed = ["family", *KEYS]
     unknown = sorted(set(d) - set(allowed))
     if unknown:
@@ -295,13 +307,34 @@ def scenario_from_dict(d: dict[str, Any], source: str = "<dict>") -> Scenario:
 
 
 def get_scenario(name_or_file: str | None) -> Scenario:
-    """A family name (``wall``, ``free-flight``, ...) or a TOML file with a [scenario] table."""
+    """A family name (``wall``, ``free-flight``, ...) or a TOML file with a [scenario] table.
+
+    Args:
+        name_or_file: a family name, a TOML file, or None (``wall``).
+
+    Returns:
+        The ``Scenario``.
+
+    Raises:
+        ConfigError: see ``load_scenario``.
+    """
     return load_scenario(name_or_file)[0]
 
 
 def load_scenario(name_or_file: str | None) -> tuple[Scenario, dict]:
     """(Scenario, the file's ``[sensors]`` table or {}) from a family name or a TOML file.
-    A file may hold only the tables ``scenario`` and ``sensors``."""
+    A file may hold only the tables ``scenario`` and ``sensors``.
+
+    Args:
+        name_or_file: a family name, a TOML file, or None (``wall``).
+
+    Returns:
+        (``Scenario``, the ``[sensors]`` table or {}).
+
+    Raises:
+        ConfigError: no such file, not TOML, an unknown family (field "scenario"), or an
+            invalid table.
+    """
     if name_or_file is None:
         return Scenario("wall"), {}
     if name_or_file in REGISTRY:
