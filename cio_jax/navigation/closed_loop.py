@@ -14,7 +14,7 @@ Per control step k (T_s = ``substeps`` × physics step, 10 ms by default):
    layout, and stay on the device).  ``LoopConfig.sim.sensors``: the integrating IMU
    (``interval_mean_imu`` from the previous and current sample's truth: causal) by
    default, or point sampling; the white-noise AHRS by default, or the Mahony AHRS
-   stepped online (``sensors._ahrs.mahony_step``) — ``LOOP_SENSORS``;
+   stepped online (``sensors.mahony_step``) — ``LOOP_SENSORS``;
 3. the estimators, *the same step functions as offline*: ``pipeline.detect.
    make_estimator`` (observers + detector) and the filter (``LoopConfig.filter``): the
    strapdown INS ``ekf.make_ins`` (default; aligned by ``ekf.align`` over a pre-mission
@@ -112,7 +112,14 @@ class LoopResult:
 
 
 class ClosedLoop:
-    """Batched closed-loop runner on native MuJoCo for one scenario family."""
+    """Batched closed-loop runner on native MuJoCo for one scenario family.
+
+    Args:
+        cfg: the vehicle.
+        scenario: the scenario (a maze family).
+        config: the loop's static configuration.
+        nthread: MuJoCo threads (default: the CPUs, at most 8).
+    """
 
     def __init__(self, cfg, scenario, config: LoopConfig = LoopConfig(), nthread: int | None = None):
         self.cfg, self.scenario, self.config = cfg, scenario, config
