@@ -50,6 +50,13 @@ FLAGS: dict[str, str | dict[str, str]] = {
     "signal / tau / ts": {"encoder": "--signal / --tau / --ts"},
 
     # --- sim, navigation, sweeps (simulate, navigate, sweep)
+    "out": {"sweep": "--out"},
+    "workers": {"sweep": "--workers"},
+    "scheduler": {"sweep": "--scheduler"},
+    "time_limit": {"navigate": "--time-limit"},
+    "scenario": {"simulate": "--scenario"},
+    "horizon": {"budget": "--horizon"},
+    "imu": {"budget": "--imu"},
 
     # --- ekf, sysid (sysid)
 

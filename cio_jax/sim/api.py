@@ -20,8 +20,10 @@ import numpy as np
 
 from cio_jax._heap import trim_heap
 from cio_jax.errors import ConfigError
+from cio_jax.io import LogWriter
 from cio_jax.sensors.models import SensorParams
-from cio_jax.sim.core import SimSettings, TrueSignals, episode_keys, recording_truth, to_flightlog, true_signals
+from cio_jax.sim.core import SimSettings, episode_keys, recording_truth, to_flightlog, true_signals
+from cio_jax.sim.native import NativeBackend
 from cio_jax.sim.scenarios import FAMILIES, Scenario
 
 BACKENDS = ("native", "mjx")
@@ -30,7 +32,17 @@ SAMPLE_BLOCK = 64   # episodes per scenario-sampling block (fixed: part of the s
 
 def sample_episodes(scenario: Scenario, cfg, seed: int, start: int, stop: int):
     """Episodes [start, stop) of the stream ``seed`` (an ``EpisodeBatch``); episode i is
-    row i mod B of block i // B, sampled with ``SeedSequence([seed, i // B])``."""
+    row i mod B of block i // B, sampled with ``SeedSequence([seed, i // B])``.
+
+    Args:
+        scenario: the scenario.
+        cfg: the vehicle.
+        seed: the stream's seed.
+        start, stop: the episodes [start, stop).
+
+    Returns:
+        The ``EpisodeBatch`` of those episodes.
+    """
     B = SAMPLE_BLOCK
     b0, b1 = start // B, (stop - 1) // B
     blocks = [scenario.sample(int(np.random.SeedSequence([seed, b]).generate_state(1)[0]), B, cfg)
@@ -42,19 +54,43 @@ def sample_episodes(scenario: Scenario, cfg, seed: int, start: int, stop: int):
     return first.select(slice(start - b0 * B, stop - b0 * B))
 
 
-def make_backend(name: str, cfg, scenario: Scenario, settings: SimSettings, chunk: int):
-    if name == "native":
-        from cio_jax.sim.native import NativeBackend
+def make_backend(name: str, cfg, scenario: Scenario, settings: SimSettings, chunk: int,
+                 nthread: int | None = None):
+    """A simulator backend.
 
-        return NativeBackend(cfg, scenario, settings, chunk=chunk)
+    Args:
+        name: "native" (MuJoCo, ``NativeBackend``) or "mjx" (``MjxBackend``; imports MJX).
+        cfg: the vehicle.
+        scenario: the scenario.
+        settings: physics step, substeps and sensors.
+        chunk: the batch size the backend is compiled for.
+        nthread: native only: MuJoCo threads (default: the CPUs, at most 8).
+
+    Returns:
+        The backend (``run(batch, n_steps) -> Recording``).
+
+    Raises:
+        ConfigError: an unknown backend (field "backend").
+    """
+    if name == "native":
+        return NativeBackend(cfg, scenario, settings, chunk=chunk, nthread=nthread)
     if name == "mjx":
         from cio_jax.sim.mjx_backend import MjxBackend
 
         return MjxBackend(cfg, scenario, settings, chunk=chunk)
-    raise ConfigError(f"--backend: expected one of {BACKENDS}, got {name!r}")
+    raise ConfigError(f"expected one of {BACKENDS}, got {name!r}", field="backend")
 
 
 def n_steps_for(scenario: Scenario, settings: SimSettings) -> int:
+    """Samples per episode.
+
+    Args:
+        scenario: the scenario (its duration).
+        settings: the simulation settings (its sample time).
+
+    Returns:
+        The control steps (samples) of one episode.
+    """
     return int(round(scenario.duration / settings.sample_time))
 
 
@@ -71,11 +107,29 @@ def generator_record(scenario: Scenario, settings: SimSettings, sensor_params: S
 def simulate(cfg, scenario: Scenario, episodes: int, *, backend: str = "native", seed: int = 0,
              settings: SimSettings = SimSettings(), sensor_params: SensorParams | None = None,
              chunk: int = 256, progress=None) -> Iterator:
-    """Yield FlightLog chunks of at most ``chunk`` episodes."""
+    """Yield FlightLog chunks of at most ``chunk`` episodes.
+
+    Args:
+        cfg: the vehicle.
+        scenario: the scenario.
+        episodes: episodes to simulate (>= 1).
+        backend: "native" or "mjx".
+        seed: the stream's seed (episode i depends on (seed, i) only).
+        settings: physics step, substeps and sensors.
+        sensor_params: the sensor models' parameters (default ``SensorParams.default()``).
+        chunk: episodes per chunk.
+        progress: ``progress(n)`` after each chunk of n episodes, or None.
+
+    Returns:
+        An iterator of ``FlightLog`` chunks.
+
+    Raises:
+        ConfigError: an invalid episode count (field "episodes"), scenario or backend.
+    """
     if not isinstance(episodes, int) or episodes < 1:
-        raise ConfigError(f"--episodes: expected an integer >= 1, got {episodes!r}")
+        raise ConfigError(f"expected an integer >= 1, got {episodes!r}", field="episodes")
     if scenario.family not in FAMILIES:
-        raise ConfigError(f"--scenario: unknown {scenario.family!r}")
+        raise ConfigError(f"unknown {scenario.family!r}", field="scenario")
     settings.sensors.check()
     sp = sensor_params if sensor_params is not None else SensorParams.default()
     be = make_backend(backend, cfg, scenario, settings, chunk)
@@ -106,7 +160,22 @@ def simulate_truth(cfg, scenario: Scenario, seed: int, start: int, stop: int, *,
     ``backend_obj``: a backend made by ``make_backend`` to reuse (its model pool).
     ``pipeline`` (native): overlap two groups' physics and control on two threads
     (``NativeBackend.run``).  The controller is then jitted at another batch size, so
-    the two modes agree to rounding, not bit for bit: a sweep keeps the default."""
+    the two modes agree to rounding, not bit for bit: a sweep keeps the default.
+
+    Args:
+        cfg: the vehicle.
+        scenario: the scenario.
+        seed: the stream's seed.
+        start, stop: the episodes [start, stop).
+        backend: "native" or "mjx" (when ``backend_obj`` is None).
+        settings: physics step, substeps and sensors.
+        backend_obj: a backend to reuse, or None.
+        pad_to: pad the batch to this many episodes for the jitted truth pass, or None.
+        pipeline: native: overlap two groups' physics and control.
+
+    Returns:
+        (time (T,), ``Truth``, ``TrueSignals``), numpy.
+    """
     be = backend_obj or make_backend(backend, cfg, scenario, settings, stop - start)
     batch = sample_episodes(scenario, cfg, seed, start, stop)
     kw = {} if pipeline or getattr(be, "name", "") != "native" else {"pipeline": False}
@@ -116,9 +185,20 @@ def simulate_truth(cfg, scenario: Scenario, seed: int, start: int, stop: int, *,
 
 
 def simulate_to_file(path, cfg, scenario: Scenario, episodes: int, progress=None, **kw) -> dict:
-    """Stream a simulation into one HDF5 log.  Returns a summary dict."""
-    from cio_jax.io import LogWriter
+    """Stream a simulation into one HDF5 log.
 
+    Args:
+        path: the HDF5 file to write.
+        cfg: the vehicle.
+        scenario: the scenario.
+        episodes: episodes to simulate.
+        progress: ``progress(n)`` after each chunk of n episodes, or None.
+        **kw: ``simulate``'s keywords (backend, seed, settings, sensor_params, chunk).
+
+    Returns:
+        A summary dict: out, episodes, steps per episode, sample time, episodes with a
+        collision, peak contact force, scenario, backend, seed.
+    """
     n_coll = 0
     n_ep = 0
     peak_force = 0.0

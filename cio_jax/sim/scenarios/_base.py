@@ -280,6 +280,18 @@ KEYS: dict[str, Key] = {
 
 
 def scenario_from_dict(d: dict[str, Any], source: str = "<dict>") -> Scenario:
+    """A scenario from a ``[scenario]`` table.
+
+    Args:
+        d: the ``[scenario]`` table: ``family`` and any of ``KEYS``.
+        source: where it came from, for the messages.
+
+    Returns:
+        The ``Scenario``.
+
+    Raises:
+        ConfigError: an unknown key or family, or an invalid value (names ``scenario.KEY``).
+    """
     allowed = ["family", *KEYS]
     unknown = sorted(set(d) - set(allowed))
     if unknown:
@@ -295,13 +307,34 @@ def scenario_from_dict(d: dict[str, Any], source: str = "<dict>") -> Scenario:
 
 
 def get_scenario(name_or_file: str | None) -> Scenario:
-    """A family name (``wall``, ``free-flight``, ...) or a TOML file with a [scenario] table."""
+    """A family name (``wall``, ``free-flight``, ...) or a TOML file with a [scenario] table.
+
+    Args:
+        name_or_file: a family name, a TOML file, or None (``wall``).
+
+    Returns:
+        The ``Scenario``.
+
+    Raises:
+        ConfigError: see ``load_scenario``.
+    """
     return load_scenario(name_or_file)[0]
 
 
 def load_scenario(name_or_file: str | None) -> tuple[Scenario, dict]:
     """(Scenario, the file's ``[sensors]`` table or {}) from a family name or a TOML file.
-    A file may hold only the tables ``scenario`` and ``sensors``."""
+    A file may hold only the tables ``scenario`` and ``sensors``.
+
+    Args:
+        name_or_file: a family name, a TOML file, or None (``wall``).
+
+    Returns:
+        (``Scenario``, the ``[sensors]`` table or {}).
+
+    Raises:
+        ConfigError: no such file, not TOML, an unknown family (field "scenario"), or an
+            invalid table.
+    """
     if name_or_file is None:
         return Scenario("wall"), {}
     if name_or_file in REGISTRY:
@@ -309,11 +342,11 @@ def load_scenario(name_or_file: str | None) -> tuple[Scenario, dict]:
     p = Path(name_or_file)
     if p.suffix == ".toml" or p.exists():
         if not p.is_file():
-            raise ConfigError(f"--scenario: no such file {name_or_file!r}")
+            raise ConfigError(f"no such file {name_or_file!r}", field="scenario")
         try:
             data = tomllib.loads(p.read_text())
         except tomllib.TOMLDecodeError as e:
-            raise ConfigError(f"--scenario: {p} is not valid TOML ({e})") from None
+            raise ConfigError(f"{p} is not valid TOML ({e})", field="scenario") from None
         if "scenario" not in data or not isinstance(data["scenario"], dict):
             raise ConfigError(f"scenario: {p} has no [scenario] table")
         extra = sorted(set(data) - {"scenario", "sensors"})
@@ -323,4 +356,5 @@ def load_scenario(name_or_file: str | None) -> tuple[Scenario, dict]:
         if not isinstance(sensors, dict):
             raise ConfigError(f"sensors: expected a table in {p}")
         return scenario_from_dict(data["scenario"], source=str(p)), sensors
-    raise ConfigError(f"--scenario: unknown scenario {name_or_file!r}; expected one of {', '.join(REGISTRY)} or a .toml file")
+    raise ConfigError(f"unknown scenario {name_or_file!r}; expected one of {', '.join(REGISTRY)} or a .toml file",
+                      field="scenario")
