@@ -414,6 +414,19 @@ def test_library_error_prints_the_flag_of_its_field(monkeypatch, capsys, field, 
     assert capsys.readouterr().err == printed + "\n"
 
 
+def test_the_field_table_names_each_field_once():
+    """A field written twice in cli/_fields.py's FLAGS literal silently loses one entry:
+    each key appears once (merge the per-command flags into one dict)."""
+    import ast
+
+    tree = ast.parse(Path(_fields.__file__).read_text())
+    table = next(n.value for n in ast.walk(tree) if isinstance(n, ast.AnnAssign)
+                 and getattr(n.target, "id", "") == "FLAGS")
+    keys = [k.value for k in table.keys]
+    assert sorted(k for k in set(keys) if keys.count(k) > 1) == []
+    assert len(keys) == len(_fields.FLAGS) > 10
+
+
 # --------------------------------------------------------------------------- subprocesses: signals, file-size limit
 
 def _env():

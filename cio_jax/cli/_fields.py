@@ -35,7 +35,7 @@ FLAGS: dict[str, str | dict[str, str]] = {
     "polish": {"tune": "--polish"}, "eval_every": {"tune": "--eval-every"}, "patience": {"tune": "--patience"},
     "segment": {"tune": "--segment"}, "init": {"tune": "--init"}, "window": {"tune": "--window"},
     "attitude": {"tune": "--attitude"}, "aid": {"tune": "--aid"}, "wheel": {"tune": "--wheel"},
-    "out": {"tune": "--out", "noise": "--out"}, "out_provenance": {"tune": "--out (its provenance .json)"},
+    "out": {"tune": "--out", "noise": "--out", "sweep": "--out"}, "out_provenance": {"tune": "--out (its provenance .json)"},
     "static": {"noise": "--static"}, "episode": {"noise": "--episode"},
 
     # --- io (import)
@@ -50,7 +50,6 @@ FLAGS: dict[str, str | dict[str, str]] = {
     "signal / tau / ts": {"encoder": "--signal / --tau / --ts"},
 
     # --- sim, navigation, sweeps (simulate, navigate, sweep)
-    "out": {"sweep": "--out"},
     "workers": {"sweep": "--workers"},
     "scheduler": {"sweep": "--scheduler"},
     "time_limit": {"navigate": "--time-limit"},
