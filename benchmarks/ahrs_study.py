@@ -15,7 +15,7 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp
 from cio_jax.io import read_log
 from cio_jax.ekf import default_params, run_batch
-from cio_jax.pipeline.evaluate import evaluate_log, evaluation_config, log_events
+from cio_jax.pipeline import evaluate_log, evaluation_config, log_events
 from cio_jax.sensors import mahony_ahrs
 from cio_jax.geometry import yaw_from_quat, quat_mul, quat_conj, quat_to_axis_angle, quat_from_axis_angle
 
@@ -74,7 +74,7 @@ for name in names:
             kw, pkw = CONF[cname]
             cfg = evaluation_config(lg, **kw)
             t0 = time.time()
-            m = evaluate_log(lg, config=cfg, params=default_params(jnp.float64, bias=cfg.bias, **pkw), runner=runner, event_data=ev)["metrics"]
+            m = evaluate_log(lg, config=cfg, params=default_params(jnp.float64, bias=cfg.bias, **pkw), runner=runner, event_data=ev).metrics
             r = dict(tilt_rms=te, cio=m["vel_rmse_cio"], imu=m["vel_rmse_imu"], ratio=m["vel_rmse_ratio_cio_over_imu"],
                      last10=m["vel_rmse_final_cio"], last10_ratio=m["vel_rmse_final_cio"] / m["vel_rmse_cio"],
                      nees=m.get("vel_nees_mean_cio"), nees_imu=m.get("vel_nees_mean_imu"), bounds=m["vel_nees_bounds"])

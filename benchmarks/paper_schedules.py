@@ -131,7 +131,7 @@ def main(argv=None):
 
     from cio_jax.ekf import default_params, run_batch
     from cio_jax.ekf import normal_velocity_stats
-    from cio_jax.pipeline.evaluate import evaluate_log, evaluation_config, log_events
+    from cio_jax.pipeline import evaluate_log, evaluation_config, log_events
     from cio_jax.io import read_log
 
     runner = jax.jit(run_batch, static_argnums=0)
@@ -161,7 +161,7 @@ def main(argv=None):
             t0 = time.time()
             res = evaluate_log(log, config=cfg, params=default_params(jnp.float64, bias=cfg.bias), runner=runner,
                                event_data=ev)
-            m = res["metrics"]
+            m = res.metrics
             results[name]["configs"][cname] = m
             mode_m = m.get(SCHEDULES[name]["mode"], {})
             print(f"  {cname:18s} CIO {m['vel_rmse_cio']:8.3f}  IMU {m['vel_rmse_imu']:8.3f}  "

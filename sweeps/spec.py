@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 
 from cio_jax.errors import CioError
-from cio_jax.sim.scenarios import scenario_from_dict
+from cio_jax.sim import scenario_from_dict
 from cio_jax.sweeps.parameters import (DEFAULT_METRICS, ESTIMATOR_DTYPES, METRICS, PARAMETERS, STAGES, SpecError,
                                        check_value)
 

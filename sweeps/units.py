@@ -29,7 +29,7 @@ from cio_jax.pipeline import EstimatorConfig, default_settings, run_estimators
 from cio_jax.sensors import SensorParams, SensorSpec
 from cio_jax.sim import (SimSettings, TrueSignals, episode_encoder_counts, episode_keys, episode_sensors,
                          make_backend, simulate_truth)
-from cio_jax.sim.scenarios import scenario_from_dict
+from cio_jax.sim import scenario_from_dict
 from cio_jax.sweeps.executors import SIM_THREADS_ENV
 from cio_jax.sweeps.plan import Plan, Unit, make_plan, static_key, sweep_vehicle, traced_names
 from cio_jax.sweeps.results import N_SUMS, QUANTITIES

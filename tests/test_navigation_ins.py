@@ -13,8 +13,8 @@ from cio_jax.geometry import rpy_from_quat
 from cio_jax.model import default
 from cio_jax.navigation import REST_S, ClosedLoop, LoopConfig, to_flightlog
 from cio_jax.navigation.outcomes import episode_outcomes, summary
-from cio_jax.pipeline.detect import default_settings, run_estimators
-from cio_jax.pipeline.evaluate import events_from_truth
+from cio_jax.pipeline import default_settings, run_estimators
+from cio_jax.pipeline import events_from_truth
 from cio_jax.sensors.models import SensorParams
 from cio_jax.sim.scenarios import Scenario
 from cio_jax.sim.scenarios.mazes import sample_mazes

@@ -11,8 +11,8 @@ from cio_jax.model import default
 from cio_jax.navigation import LOOP_SENSORS, ClosedLoop, LoopConfig, to_flightlog
 from cio_jax.navigation.outcomes import Limits, episode_outcomes, summary
 from cio_jax.navigation.run import navigate
-from cio_jax.pipeline.detect import default_settings, run_estimators
-from cio_jax.pipeline.evaluate import events_from_truth, initial_state
+from cio_jax.pipeline import default_settings, run_estimators
+from cio_jax.pipeline import events_from_truth, initial_state
 from cio_jax.detection import inputs_from_log
 from cio_jax.sensors.models import SensorParams, SensorSpec, apply_sensors
 from cio_jax.sim import SimSettings

@@ -13,7 +13,7 @@ from cio_jax.cli._common import print_json
 from cio_jax.cli._options import (H5_SUFFIXES, LIMITS, add_force, add_json, add_precision, apply_precision, add_quiet, add_vehicle, count, fmt_metric,
                                   output_file, positive_float, progress, seed)
 from cio_jax.cli.simulate import check_request
-from cio_jax.sim.api import n_steps_for
+from cio_jax.sim import n_steps_for
 
 
 def register(sub) -> None:

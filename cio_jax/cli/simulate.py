@@ -11,7 +11,7 @@ from cio_jax.cli._options import (H5_SUFFIXES, LIMITS, add_force, add_json, add_
 from cio_jax.errors import CLIError
 from cio_jax.sensors import sensors_from_dict
 from cio_jax.sim import SimSettings, simulate_to_file
-from cio_jax.sim.api import n_steps_for
+from cio_jax.sim import n_steps_for
 from cio_jax.sim.scenarios import FAMILIES, load_scenario
 
 

@@ -39,3 +39,9 @@ __all__ = [
     "Accelerations", "WheelContactWrench", "accelerations", "gyroscopic_wheel_term", "rolling_kinematics",
     "wheel_centres", "wheel_contact_wrench",
 ]
+
+from cio_jax.model.mjcf import (CONTACT_SENSORS, N_SEGMENTS, TYRE_RADIUS, WHEEL_NAMES, Box, ContactProps, Plane,
+                                load_model, tyre_polygon_radius)
+
+__all__ += ["CONTACT_SENSORS", "N_SEGMENTS", "TYRE_RADIUS", "WHEEL_NAMES", "Box", "ContactProps", "Plane",
+            "load_model", "tyre_polygon_radius"]

@@ -71,7 +71,7 @@ from cio_jax.navigation.loop_config import (
 from cio_jax.navigation.loop_step import Raw, Record, draw_noise, episode_truth, make_loop, read_sensors
 from cio_jax.navigation.planner import PlannerParams, planner_params
 from cio_jax.sim import MujocoPool
-from cio_jax.sim.core import SENSOR_DIM
+from cio_jax.sim import SENSOR_DIM
 
 
 _CACHE: dict = {}

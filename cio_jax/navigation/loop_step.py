@@ -23,7 +23,7 @@ from cio_jax.observers import ObserverSample
 from cio_jax.pipeline import make_estimator
 from cio_jax.sensors import SensorParams, SensorSpec, apply_sensors, interval_mean_imu, mahony_step
 from cio_jax.sim import controller as ctl
-from cio_jax.sim.core import truth_arrays
+from cio_jax.sim import truth_arrays
 
 class Raw(NamedTuple):
     """One episode's true sample: MuJoCo state + sensors, rotor speed."""

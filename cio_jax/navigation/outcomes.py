@@ -35,7 +35,7 @@ import numpy as np
 
 from cio_jax.errors import ConfigError
 from cio_jax.files import save_figure, save_gif
-from cio_jax.sim.scenarios.mazes import WALL_THICK
+from cio_jax.sim import WALL_THICK
 
 
 @dataclasses.dataclass(frozen=True)

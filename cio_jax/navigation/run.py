@@ -13,7 +13,7 @@ from cio_jax.navigation.loop_config import LOOP_SENSORS, REST_S, REST_S_ROLLING,
 from cio_jax.navigation.outcomes import Limits, StopTracker, episode_outcomes, summary
 from cio_jax.navigation.planner import MODES, PlannerConfig
 from cio_jax.sim.scenarios import Scenario
-from cio_jax.sim.scenarios.mazes import sample_mazes
+from cio_jax.sim import sample_mazes
 
 MAZES = {"paper": "paper-maze", "tunnel": "tunnel", "random": "random-maze"}
 DEFAULT_TIME_LIMIT = {"paper": 90.0, "tunnel": 40.0, "random": 90.0}

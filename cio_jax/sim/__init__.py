@@ -18,13 +18,17 @@ Public API::
 See docs/simulation.md.
 """
 
-from cio_jax.sim.api import BACKENDS, make_backend, sample_episodes, simulate, simulate_to_file, simulate_truth
-from cio_jax.sim.core import (SimSettings, TrueSignals, episode_encoder_counts, episode_keys, episode_sensors,
-                              to_flightlog)
+from cio_jax.sim.api import (BACKENDS, make_backend, n_steps_for, sample_episodes, simulate, simulate_to_file,
+                             simulate_truth)
+from cio_jax.sim.core import (SENSOR_DIM, SimSettings, TrueSignals, episode_encoder_counts, episode_keys,
+                              episode_sensors, to_flightlog, truth_arrays)
 from cio_jax.sim.native import MujocoPool, NativeBackend
-from cio_jax.sim.scenarios import FAMILIES, PARTS, EpisodeBatch, Scenario, get_scenario, load_scenario
+from cio_jax.sim.scenarios import (FAMILIES, PARTS, EpisodeBatch, Scenario, get_scenario, load_scenario,
+                                   scenario_from_dict)
+from cio_jax.sim.scenarios.mazes import WALL_THICK, sample_mazes
 
 __all__ = ["BACKENDS", "FAMILIES", "PARTS", "EpisodeBatch", "MujocoPool", "NativeBackend", "Scenario", "SimSettings",
            "get_scenario", "load_scenario", "make_backend", "simulate", "simulate_to_file", "to_flightlog",
            "TrueSignals", "episode_encoder_counts", "episode_keys", "episode_sensors", "sample_episodes",
            "simulate_truth"]
+__all__ += ["SENSOR_DIM", "WALL_THICK", "n_steps_for", "sample_mazes", "scenario_from_dict", "truth_arrays"]

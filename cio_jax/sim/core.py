@@ -24,7 +24,7 @@ import numpy as np
 
 from cio_jax.geometry import quat_to_rot
 from cio_jax.io import FlightLog, Truth
-from cio_jax.model.mjcf import CONTACT_SENSORS
+from cio_jax.model import CONTACT_SENSORS
 from cio_jax.model.params import VehicleParams
 from cio_jax.model.rotors import input_wrench
 from cio_jax.sensors.models import SensorOutputs, SensorParams, SensorSpec, apply_sensors, interval_mean_imu

@@ -18,7 +18,7 @@ import numpy as np
 from mujoco import mjx
 
 from cio_jax.geometry import hover_speed
-from cio_jax.model.mjcf import ContactProps, load_model
+from cio_jax.model import ContactProps, load_model
 from cio_jax.sim import controller as ctl
 from cio_jax.sim.core import CountedJit, CtrlState, Recording, SimSettings, control_step
 from cio_jax.sim.mission import EpisodeMission, init_state

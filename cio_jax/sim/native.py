@@ -21,7 +21,7 @@ import numpy as np
 from mujoco import rollout
 
 from cio_jax.geometry import hover_speed
-from cio_jax.model.mjcf import WHEEL_NAMES, ContactProps, load_model
+from cio_jax.model import WHEEL_NAMES, ContactProps, load_model
 from cio_jax.sim import controller as ctl
 from cio_jax.sim.core import (SENSOR_DIM, CountedJit, CtrlState, Recording, SimSettings, aligned_zeros,
                               batched_control_step)

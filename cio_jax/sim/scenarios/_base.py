@@ -39,7 +39,7 @@ import numpy as np
 
 from cio_jax import geometry
 from cio_jax.errors import ConfigError
-from cio_jax.model.mjcf import N_SEGMENTS, TYRE_RADIUS, Box, Plane, tyre_polygon_radius
+from cio_jax.model import N_SEGMENTS, TYRE_RADIUS, Box, Plane, tyre_polygon_radius
 
 FAR = 500.0  # unused obstacles are parked this far away
 

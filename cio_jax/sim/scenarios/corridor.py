@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cio_jax.model.mjcf import Plane
+from cio_jax.model import Plane
 from cio_jax.sim.scenarios._base import (
     FAR, MISSION_BOUNCE, EpisodeBatch, Family, Scenario, _common, _quat_z_to, floor_plane, register,
 )

@@ -36,7 +36,7 @@ import math
 
 import numpy as np
 
-from cio_jax.model.mjcf import Box, Plane
+from cio_jax.model import Box, Plane
 from cio_jax.sim.scenarios._base import (
     FAR, MISSION_BOUNCE, EpisodeBatch, Family, Scenario, _common, floor_plane, register,
 )

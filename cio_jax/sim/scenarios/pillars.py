@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cio_jax.model.mjcf import Box
+from cio_jax.model import Box
 from cio_jax.sim.scenarios._base import FAR, MISSION_BOUNCE, EpisodeBatch, Family, Scenario, _common, floor_plane, register
 
 _MAZE_PILLARS = 6

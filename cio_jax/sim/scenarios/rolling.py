@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-from cio_jax.model.mjcf import Box, Plane
+from cio_jax.model import Box, Plane
 from cio_jax.sim.scenarios._base import (
     FAR, MISSION_APPROACH, EpisodeBatch, Family, Scenario, _common, _quat_z_to, _rotz, floor_plane, register,
 )

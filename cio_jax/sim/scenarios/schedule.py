@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 
-from cio_jax.model.mjcf import Box
+from cio_jax.model import Box
 from cio_jax.sim.scenarios._base import (
     FAR, MISSION_SCHEDULE, ROOM, ROOM_ROLL, SCHEDULES, EpisodeBatch, Family, Scenario, _common, _qmul, _qrot,
     _rotz, _support, floor_plane, register,

@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 
-from cio_jax.model.mjcf import Plane
+from cio_jax.model import Plane
 from cio_jax.sim.scenarios._base import (
     FAR, MISSION_APPROACH, PARTS, EpisodeBatch, Family, Scenario, _common, _quat_z_to, _rodrigues, _rotz,
     _support, floor_plane, register,
