@@ -1,5 +1,5 @@
 """Benchmark: the CIO EKF vs dynamax's ``extended_kalman_filter`` on the same
-15-state model (issue 6).
+15-state model.
 
 Model (both filters): robot_localization's transfer function f(x, dt) with
 dt = 0.01 s, process covariance dt·Q (Q = robot_localization's default), and the
@@ -13,7 +13,7 @@ return the filtered means only; both in float32 (x64 off).  Time is steps per
 second over the batch (episodes × steps / wall time), median of repeats, after a
 compile/warm-up call.
 
-``--motion rigid`` (default: both) runs the rigid-body model (v̇ = a − ω×v, issue 10)
+``--motion rigid`` (default: both) runs the rigid-body model (v̇ = a − ω×v)
 in ours and in dynamax's dynamics function; every model is measured in the same
 process, interleaved.
 
@@ -56,9 +56,8 @@ def main(argv=None):
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
 
-    from cio_jax.ekf import EkfConfig, default_params, make_inputs, run_batch, run_filter, ros_default_Q
-    from cio_jax.ekf._model import gravity_body, transition
-    from cio_jax.ekf._synthetic import simulate_model
+    from cio_jax.ekf import (EkfConfig, default_params, gravity_body, make_inputs, ros_default_Q, run_batch, run_filter,
+                             simulate_model, transition)
 
     dtype = jnp.float32
     dt = 0.01
@@ -105,9 +104,7 @@ def main(argv=None):
     # the strapdown INS (error-state, 15 error states) on the same IMU stream, batched
     # (episode-minor, run_ins_batch): the IMU is its input, so a step is a
     # prediction only (no IMU updates); the body-frame velocity is returned
-    from cio_jax.ekf import InsConfig, default_ins_params, make_ins_inputs, run_ins_batch
-
-    from cio_jax.ekf import decimate_aid
+    from cio_jax.ekf import InsConfig, decimate_aid, default_ins_params, make_ins_inputs, run_ins_batch
 
     ins_params = default_ins_params(dtype)
     ins_x0 = jnp.broadcast_to(jnp.zeros(16, dtype).at[6].set(1.0), (B, 16))

@@ -1,4 +1,4 @@
-"""Benchmark: thrust identification (issue 7).
+"""Benchmark: thrust identification.
 
 1. Time to fit C_T and C_Q from one hour of 100 Hz free-flight data (360 001
    samples, one episode, 8 rotors): first call (compile + fit) and the median of

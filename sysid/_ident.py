@@ -19,7 +19,7 @@ fits it anyway, ``--no-accel-bias`` never fits it).  A collinear pair that remai
 thrust parameters, e.g. the PWM quadratic's terms on a narrow PWM range, or a bias the
 user forced) makes the status ``unidentifiable``.
 
-Status words (``_thrust._assess``), first that applies: ``not-converged`` (the optimiser
+Status words (``_assess.assess``), first that applies: ``not-converged`` (the optimiser
 stopped), ``unidentifiable``, ``implausible`` (a plausibility check failed), ``misfit``
 (the roll/pitch moment balance disagrees with the force balance: C_T from the force
 rows, C_Q not written), ``converged``.
@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cio_jax.model import GRAVITY
+from cio_jax.model import GRAVITY, thrust_to_weight
 
 RHO_COLLINEAR = 0.999
 RHO_NEAR = 0.99
@@ -140,8 +140,6 @@ def plausibility(cfg_fit, inputs: str, values: dict, bias: list | None, hover: d
                 warn.append(f"the fitted accelerometer bias on {worst[2]} (episode {worst[1]}) is {worst[3]:+.3g} m/s^2, "
                             f"beyond what a consumer MEMS IMU has (|b| <= {bias_bound:g} m/s^2): the bias is "
                             f"absorbing a thrust-model misfit, and C_T with it; --no-accel-bias holds it at 0")
-    from cio_jax.model._validate import thrust_to_weight
-
     extra = ""
     if inputs == "speed":
         tw = float(thrust_to_weight(cfg_fit))

@@ -3,10 +3,12 @@ the loss, the fitted vehicle, and the closed-form check of the linear case."""
 
 from __future__ import annotations
 
+import warnings
+
 import jax.numpy as jnp
 import numpy as np
 
-from cio_jax.model import GRAVITY, PwmMap, VehicleConfig, mixer_matrix, pwm_to_thrust
+from cio_jax.model import GRAVITY, PhysicsWarning, PwmMap, VehicleConfig, mixer_matrix, pwm_to_thrust
 from cio_jax.sysid._prepare import _window_integral
 from cio_jax.sysid._types import PWM_CENTER, PWM_HALF, FitData, FitOptions, Prepared
 
@@ -208,10 +210,6 @@ def fitted_vehicle(cfg: VehicleConfig, values: dict[str, float]) -> VehicleConfi
         ch["pwm"] = PwmMap(values["pwm_a"], values["pwm_b"], values["pwm_c"], cfg.pwm.pwm_min, cfg.pwm.pwm_max)
     if not ch:
         return cfg
-    import warnings
-
-    from cio_jax.model._validate import PhysicsWarning
-
     with warnings.catch_warnings():
         # the fitted config's own checks (thrust-to-weight) are the fit's plausibility checks
         # (``_ident.plausibility``), reported as about the fitted config, not the log's

@@ -104,15 +104,32 @@ def _momentum_windows(w: int):
     return jax.jit(f)
 
 
+def resolve_vehicle(log: FlightLog, cfg: VehicleConfig | None) -> VehicleConfig:
+    """The vehicle a fit uses: ``cfg``, else the log's own (``/@vehicle_toml``).
+
+    Args:
+        log: the flight log.
+        cfg: the vehicle config given by the caller, or None.
+
+    Returns:
+        ``cfg``, or the vehicle config stored in the log.
+
+    Raises:
+        SysidError: neither is there (field ``/@vehicle_toml``).
+    """
+    if cfg is not None:
+        return cfg
+    if not log.vehicle_toml:
+        raise SysidError("the log has no vehicle config and none was given; thrust fitting needs the mass, inertia "
+                         "and rotor layout (a vehicle config)", field="/@vehicle_toml")
+    return log.vehicle()
+
+
 def prepare(log: FlightLog, cfg: VehicleConfig | None = None, opts: FitOptions = FitOptions()) -> Prepared:
     """Check the log and build the loss arrays (host side, once)."""
     require(log, "imu", purpose="thrust fitting")
     require(log, "rotor", purpose="thrust fitting")
-    if cfg is None:
-        if not log.vehicle_toml:
-            raise SysidError("/@vehicle_toml: the log has no vehicle config and none was given; thrust fitting "
-                             "needs the mass, inertia and rotor layout (--vehicle FILE)")
-        cfg = log.vehicle()
+    cfg = resolve_vehicle(log, cfg)
     if log.n_rotors != cfg.n_rotors:
         raise SysidError(f"/rotor: the log has {log.n_rotors} rotor columns, the vehicle {cfg.name!r} "
                          f"has {cfg.n_rotors} rotors")

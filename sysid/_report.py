@@ -7,12 +7,72 @@ from pathlib import Path
 import numpy as np
 
 from cio_jax.files import save_figure
+from cio_jax.sysid._types import SysidError
 
 UNITS = {"C_T": "N/(rev/s)^2", "C_Q": "N m/(rev/s)^2", "tau": "s", "pwm_a": "N/us^2", "pwm_b": "N/us",
          "pwm_c": "N", "pwm_alpha": "N", "pwm_beta": "N", "pwm_gamma": "N", "com_x": "m", "com_y": "m"}
 
 
+def check_finite(fit) -> None:
+    """A fit whose parameters or residuals are not finite is an error, never a result
+    (a NaN cell in a CSV, values beyond the sensors' range).
+
+    Args:
+        fit: a ``ThrustFit`` or a ``StandFit``.
+
+    Raises:
+        SysidError: a value or residual of the fit is not finite (names it).
+    """
+    d = fit.to_dict() if hasattr(fit, "to_dict") else fit.as_dict()
+    vals = {}
+
+    def walk(x, path):
+        if isinstance(x, dict):
+            for k, v in x.items():
+                key = f"{path}.{k}" if path else str(k)
+                if k == "value" or str(k).startswith(("residual", "rms")):
+                    vals[key] = v
+                walk(v, key)
+
+    walk(d, "")
+    for name, v in vals.items():
+        try:
+            a = np.asarray(v, dtype=float)
+        except (TypeError, ValueError):
+            continue
+        if a.size and not np.isfinite(a).all():
+            src = getattr(fit, "source", None)
+            raise SysidError(f"{src + ': ' if src else ''}the fit gives a non-finite {name} "
+                             f"({a.ravel()[~np.isfinite(a.ravel())][0]}); check the data (NaN cells, values beyond "
+                             "the sensors' range) and the vehicle config")
+
+
+def fitted_vehicle_text(fit, source: str) -> str:
+    """The fitted vehicle config as ``cio sysid thrust`` writes it: a provenance line,
+    one ``# WARNING:`` line per warning of the fit, then the TOML.
+
+    Args:
+        fit: a ``ThrustFit``.
+        source: the log the fit came from (named in the first line).
+
+    Returns:
+        The text of the ``.toml`` file.
+    """
+    note = "".join(f"# WARNING: {w}\n" for w in fit.warnings)
+    return "# Fitted by `cio sysid thrust` from " + str(source) + "\n" + note + fit.vehicle.to_toml()
+
+
 def format_thrust_fit(fit, report: dict | None = None) -> str:
+    """The text report of ``cio sysid thrust``.
+
+    Args:
+        fit: a ``ThrustFit``.
+        report: the JSON report (``fit.to_dict()``) with the CLI's additions
+            (``vehicle_out``, ``plots``), named at the end when given.
+
+    Returns:
+        The report, one line per item, without a trailing newline.
+    """
     status = getattr(fit, "status", "converged" if fit.converged else "not-converged")
     word = {"converged": "converged (identified, plausible)", "not-converged": "NOT CONVERGED",
             "unidentifiable": "UNIDENTIFIABLE", "implausible": "IMPLAUSIBLE",
@@ -127,6 +187,16 @@ def _plt():
 
 
 def plot_thrust_fit(fit, outdir: Path) -> list[str]:
+    """Write the residual plots of a thrust fit (PNG): ``force_residual.png``,
+    ``residual_hist.png`` and, when the fit has its plot data, ``thrust_balance.png``.
+
+    Args:
+        fit: a ``ThrustFit``.
+        outdir: the folder (created when missing).
+
+    Returns:
+        The paths written.
+    """
     plt = _plt()
     outdir.mkdir(parents=True, exist_ok=True)
     files = []
@@ -228,6 +298,14 @@ def _plot_thrust_balance(plt, fit, pd, outdir: Path) -> str:
 
 
 def format_stand_fit(sf) -> str:
+    """The text report of one ``cio sysid stand`` fit.
+
+    Args:
+        sf: a ``StandFit``.
+
+    Returns:
+        The report, without a trailing newline.
+    """
     p, s = sf.pwm, sf.speed
     lines = [f"thrust stand {sf.source}: tare {sf.tare_g:+.3f} g, {sf.n_rotors} rotors"]
     lines.append(f"  PWM -> thrust per rotor, T = a pwm^2 + b pwm + c  ({p.n} steady samples):")
@@ -246,6 +324,15 @@ def format_stand_fit(sf) -> str:
 
 
 def plot_stand_fit(sf, outdir: Path) -> list[str]:
+    """Write the fit plot of a thrust-stand file (``stand_<stem>.png``).
+
+    Args:
+        sf: a ``StandFit``.
+        outdir: the folder (created when missing).
+
+    Returns:
+        The paths written (one).
+    """
     plt = _plt()
     outdir.mkdir(parents=True, exist_ok=True)
     stem = Path(sf.source).stem

@@ -1,6 +1,6 @@
-"""Thrust-stand fits: PWM -> thrust and rotor speed -> thrust (issue 7, item 3).
+"""Thrust-stand fits: PWM -> thrust and rotor speed -> thrust.
 
-For the Crazyflie 2.1 stand sweeps (../shared/data/real/crazyflie-thrust-stand/,
+For the Crazyflie 2.1 stand sweeps (docs/sysid.md, "Real data: Crazyflie 2.1 thrust stand";
 columns ``weight[g], pwm, vbat[V], rpm1..rpm4, v[V], i[A], p[W]``; MIT licence):
 the load cell reads the whole vehicle's thrust as a mass in grams, the four motors
 run at the same ``pwm`` command (the Crazyflie's 16-bit motor command 0..65535, not
@@ -29,8 +29,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from cio_jax.io._csv import read_csv_columns
-from cio_jax.sysid._thrust import SysidError
+from cio_jax.io import read_csv_columns
+from cio_jax.sysid._ident import RHO_COLLINEAR, information
+from cio_jax.sysid._types import SysidError
 
 G_TO_N = 9.81e-3
 
@@ -131,8 +132,6 @@ def linear_fit(names: Sequence[str], X: np.ndarray, y: np.ndarray, basis: np.nda
 def _identifiability(names, X: np.ndarray) -> dict:
     """Condition number of the unit-diagonal information X^T X and the largest parameter
     correlation (the same rule as the flight fit: |rho| > 0.999 is not separable)."""
-    from cio_jax.sysid._ident import RHO_COLLINEAR, information
-
     info = information(X.T @ X)
     c = np.asarray(info["corr"])
     out = {"condition_number": info["condition_number"]}

@@ -15,7 +15,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from cio_jax.errors import CioError
+from cio_jax.jsonio import to_json
 from cio_jax.model import VehicleConfig
+
 
 class SysidError(CioError):
     """The log cannot support the requested fit (names what is missing)."""
@@ -173,8 +175,6 @@ class ThrustFit:
 
     def to_json(self, indent: int | None = 2) -> str:
         """Through the package's one encoder (NaN/inf -> null)."""
-        from cio_jax.jsonio import to_json
-
         return to_json(self.to_dict(), indent)
 
 

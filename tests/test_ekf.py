@@ -1,4 +1,4 @@
-"""The CIO EKF (issue 6): model, updates, references, consistency, robustness."""
+"""The CIO EKF: model, updates, references, consistency, robustness."""
 
 from functools import partial
 

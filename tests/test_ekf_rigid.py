@@ -1,4 +1,4 @@
-"""Issue 10 (items 1, 2, 5, 6): rigid-body kinematics, bias states, honest collision
+"""Rigid-body kinematics, bias states, honest collision
 updates, wheel odometry and the rolling ground constraint; end to end on simulator logs."""
 
 import dataclasses

@@ -1,4 +1,4 @@
-"""The strapdown INS (cio_jax.ekf._ins) and its alignment (cio_jax.ekf._align):
+"""The strapdown INS (cio_jax.ekf._ins, _ins_model) and its alignment (cio_jax.ekf._align):
 Jacobians against jax.jacfwd, the reset, model-matched consistency, masking,
 online = offline, gradients (docs/ekf.md, "The strapdown INS")."""
 
@@ -9,7 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cio_jax.ekf import _ins as ins
+import cio_jax.ekf as ins
+from cio_jax.ekf import _ins_model as insm, _ins_types as inst
 from cio_jax.geometry import GRAVITY, quat_from_rpy
 
 JAC_TOL = 1e-9      # analytic vs jacfwd Jacobians (float64, exact formulas)
@@ -35,7 +36,7 @@ def test_transition_jacobian_matches_jacfwd(seed):
     F, ref, blk = _transition_and_jacfwd(x, gyro, accel, dt)
     np.testing.assert_allclose(F, ref, atol=JAC_TOL, rtol=0)
     # the noise inputs: an accelerometer / gyro input error n enters as −(bias error)
-    for sl, G in ((ins.EBA, "Ga"), (ins.EBG, "Gg")):
+    for sl, G in ((inst.EBA, "Ga"), (inst.EBG, "Gg")):
         Gd = jnp.concatenate([b for b in blk[G]], axis=0) * dt
         np.testing.assert_allclose(Gd, -F[:3 * len(blk[G]), sl], atol=JAC_TOL)
 
@@ -44,11 +45,11 @@ def test_transition_jacobian_matches_jacfwd(seed):
 def _transition_and_jacfwd(x, gyro, accel, dt):
     """The analytic F (with its blocks) and jacfwd's, in one compiled call (faster than
     the op-by-op dispatch of an eager jacfwd)."""
-    f0 = ins.propagate_nominal(x, gyro, accel, dt)
-    ref = jax.jacfwd(lambda d: ins.difference(ins.propagate_nominal(ins.inject(x, d), gyro, accel, dt), f0))(
+    f0 = insm.propagate_nominal(x, gyro, accel, dt)
+    ref = jax.jacfwd(lambda d: insm.difference(insm.propagate_nominal(insm.inject(x, d), gyro, accel, dt), f0))(
         jnp.zeros(15))
-    blk = ins.transition_blocks(x, gyro, accel, dt)
-    return ins.dense_F(blk, x.dtype), ref, blk
+    blk = insm.transition_blocks(x, gyro, accel, dt)
+    return insm.dense_F(blk, x.dtype), ref, blk
 
 
 def _meas_case(seed):
@@ -69,10 +70,10 @@ def test_measurement_jacobians_match_jacfwd(seed):
     # wheel: eᵀ Rᵀ v, e held at the estimate (documented approximation)
     np.testing.assert_allclose(r["H_wheel"], r["ref_wheel"], atol=JAC_TOL)
     # aid: world-frame attitude error Log(q_true ⊗ q⁻¹) = R δθ
-    np.testing.assert_allclose(r["ref_aid"][:, ins.ETH], ins.qrot(x[ins.XQ]), atol=JAC_TOL)
+    np.testing.assert_allclose(r["ref_aid"][:, inst.ETH], insm.qrot(x[inst.XQ]), atol=JAC_TOL)
     np.testing.assert_allclose(r["ref_aid"][:, :6], 0.0, atol=JAC_TOL)
     # zupt: h = v
-    np.testing.assert_allclose(r["ref_zupt"][:, ins.EV], np.eye(3), atol=JAC_TOL)
+    np.testing.assert_allclose(r["ref_zupt"][:, inst.EV], np.eye(3), atol=JAC_TOL)
 
 
 @jax.jit
@@ -81,19 +82,19 @@ def _measurement_jacobians(x, n_hat):
     z15 = jnp.zeros(15)
 
     def vb(xx):
-        return ins.body_velocity(xx)[0]
+        return insm.body_velocity(xx)[0]
 
-    vb0, Hv, Hth = ins.body_velocity(x)
-    r = {"ref_contact": jax.jacfwd(lambda d: jnp.dot(n_hat, vb(ins.inject(x, d))))(z15),
-         "H_contact": jnp.zeros(15).at[ins.EV].set(Hv.T @ n_hat).at[ins.ETH].set(Hth.T @ n_hat),
-         "ref_ground": jax.jacfwd(lambda d: jnp.stack([vb(ins.inject(x, d))[1], ins.inject(x, d)[5]]))(z15),
-         "H_ground": jnp.zeros((2, 15)).at[0, ins.EV].set(Hv[1]).at[0, ins.ETH].set(Hth[1]).at[1, 5].set(1.0)}
-    e = ins._forward_axis_body(ins.qrot(x[ins.XQ]))
-    r["ref_wheel"] = jax.jacfwd(lambda d: jnp.dot(e, vb(ins.inject(x, d))))(z15)
-    r["H_wheel"] = jnp.zeros(15).at[ins.EV].set(Hv.T @ e).at[ins.ETH].set(Hth.T @ e)
-    qc = ins.qconj(x[ins.XQ])
-    r["ref_aid"] = jax.jacfwd(lambda d: ins.qlog(ins.qmul(ins.inject(x, d)[ins.XQ], qc)))(z15)
-    r["ref_zupt"] = jax.jacfwd(lambda d: ins.inject(x, d)[ins.XV])(z15)
+    vb0, Hv, Hth = insm.body_velocity(x)
+    r = {"ref_contact": jax.jacfwd(lambda d: jnp.dot(n_hat, vb(insm.inject(x, d))))(z15),
+         "H_contact": jnp.zeros(15).at[inst.EV].set(Hv.T @ n_hat).at[inst.ETH].set(Hth.T @ n_hat),
+         "ref_ground": jax.jacfwd(lambda d: jnp.stack([vb(insm.inject(x, d))[1], insm.inject(x, d)[5]]))(z15),
+         "H_ground": jnp.zeros((2, 15)).at[0, inst.EV].set(Hv[1]).at[0, inst.ETH].set(Hth[1]).at[1, 5].set(1.0)}
+    e = insm.forward_axis_body(insm.qrot(x[inst.XQ]))
+    r["ref_wheel"] = jax.jacfwd(lambda d: jnp.dot(e, vb(insm.inject(x, d))))(z15)
+    r["H_wheel"] = jnp.zeros(15).at[inst.EV].set(Hv.T @ e).at[inst.ETH].set(Hth.T @ e)
+    qc = insm.qconj(x[inst.XQ])
+    r["ref_aid"] = jax.jacfwd(lambda d: insm.qlog(insm.qmul(insm.inject(x, d)[inst.XQ], qc)))(z15)
+    r["ref_zupt"] = jax.jacfwd(lambda d: insm.inject(x, d)[inst.XV])(z15)
     return r
 
 
@@ -102,20 +103,20 @@ def test_reset_and_its_jacobian():
     x = _nominal(rng)
     dx = jnp.asarray(rng.normal(0, 0.05, 15))
     # the new error after injecting dx: δθ' = Log(Exp(δθ̂)ᵀ Exp(δθ)); its Jacobian at δθ = δθ̂ is J_r(δθ̂)
-    a = dx[ins.ETH]
-    ref = jax.jacfwd(lambda e: ins.qlog(ins.qmul(ins.qconj(ins.qexp(a)), ins.qexp(a + e))))(jnp.zeros(3))
-    np.testing.assert_allclose(ins.reset_jacobian(a), ref, atol=JAC_TOL)
+    a = dx[inst.ETH]
+    ref = jax.jacfwd(lambda e: insm.qlog(insm.qmul(insm.qconj(insm.qexp(a)), insm.qexp(a + e))))(jnp.zeros(3))
+    np.testing.assert_allclose(insm.reset_jacobian(a), ref, atol=JAC_TOL)
     # first order: I − [δθ̂/2]× (Solà eq. 287)
-    np.testing.assert_allclose(ins.reset_jacobian(a), np.eye(3) - 0.5 * np.asarray(ins.skew(a)), atol=np.sum(a**2))
+    np.testing.assert_allclose(insm.reset_jacobian(a), np.eye(3) - 0.5 * np.asarray(insm.skew(a)), atol=np.sum(a**2))
     # reset: x ⊕ dx and P ← G P Gᵀ
     L = rng.normal(0, 0.1, (15, 15))
     P = jnp.asarray(L @ L.T + np.eye(15) * 1e-3)
-    x2, P2 = ins.reset(x, P, dx)
-    np.testing.assert_allclose(ins.difference(x2, x), dx, atol=1e-12)
-    G = jnp.eye(15).at[ins.ETH, ins.ETH].set(ins.reset_jacobian(a))
+    x2, P2 = insm.reset(x, P, dx)
+    np.testing.assert_allclose(insm.difference(x2, x), dx, atol=1e-12)
+    G = jnp.eye(15).at[inst.ETH, inst.ETH].set(insm.reset_jacobian(a))
     np.testing.assert_allclose(P2, G @ P @ G.T, atol=1e-12)
     # a zero correction leaves x and P bit for bit
-    x3, P3 = ins.reset(x, P, jnp.zeros(15))
+    x3, P3 = insm.reset(x, P, jnp.zeros(15))
     np.testing.assert_array_equal(P3, P)
     np.testing.assert_allclose(x3, x, atol=1e-15)
 
@@ -138,7 +139,7 @@ def _simulate_ins_model(key, E, T, dt, params, x0, P0, sigma_n, coll_every, aid_
 
     def episode(k):
         ks = jax.random.split(k, 6)
-        xt = ins.inject(x0, L0 @ jax.random.normal(ks[0], (15,)))
+        xt = insm.inject(x0, L0 @ jax.random.normal(ks[0], (15,)))
         amp_w = jax.random.uniform(ks[1], (3,), minval=0.3, maxval=1.0)
         amp_a = jax.random.uniform(ks[2], (3,), minval=0.5, maxval=2.0)
         ph = jax.random.uniform(ks[3], (6,), maxval=2 * np.pi)
@@ -148,29 +149,29 @@ def _simulate_ins_model(key, E, T, dt, params, x0, P0, sigma_n, coll_every, aid_
             k1, k2, k3, k4, k5, k6, k7 = jax.random.split(kk, 7)
             w = amp_w * jnp.sin(2.0 * t + ph[:3])
             a_w = amp_a * jnp.sin(1.3 * t + ph[3:])
-            q_next = ins.qmul(xt[ins.XQ], ins.qexp(w * dt))
-            R_next = ins.qrot(q_next / jnp.linalg.norm(q_next))
+            q_next = insm.qmul(xt[inst.XQ], insm.qexp(w * dt))
+            R_next = insm.qrot(q_next / jnp.linalg.norm(q_next))
             n = jax.random.normal(k5, (3,))
             n = n / jnp.linalg.norm(n)
             eps = sigma_n * jax.random.normal(k6, ())
-            v_free = xt[ins.XV] + a_w * dt
+            v_free = xt[inst.XV] + a_w * dt
             dv = -(jnp.dot(n, R_next.T @ v_free) - eps) * (R_next @ n)
             a_w = a_w + jnp.where(hit, 1.0, 0.0) * dv / dt
-            q_mid = ins.qmul(xt[ins.XQ], ins.qexp(0.5 * w * dt))
-            f = ins.qrot(q_mid).T @ (a_w - g_w)
-            gyro = w + xt[ins.XBG] + gd / jnp.sqrt(dt) * jax.random.normal(k1, (3,))
-            accel = f + xt[ins.XBA] + ad / jnp.sqrt(dt) * jax.random.normal(k2, (3,))
-            xn = ins.propagate_nominal(xt, w + xt[ins.XBG], f + xt[ins.XBA], jnp.asarray(dt))
-            xn = xn.at[ins.XBA].add(arw * jnp.sqrt(dt) * jax.random.normal(k3, (3,)))
-            xn = xn.at[ins.XBG].add(grw * jnp.sqrt(dt) * jax.random.normal(k4, (3,)))
-            qa = ins.qmul(ins.qexp(aid_std * jax.random.normal(k7, (3,))), xn[ins.XQ])
+            q_mid = insm.qmul(xt[inst.XQ], insm.qexp(0.5 * w * dt))
+            f = insm.qrot(q_mid).T @ (a_w - g_w)
+            gyro = w + xt[inst.XBG] + gd / jnp.sqrt(dt) * jax.random.normal(k1, (3,))
+            accel = f + xt[inst.XBA] + ad / jnp.sqrt(dt) * jax.random.normal(k2, (3,))
+            xn = insm.propagate_nominal(xt, w + xt[inst.XBG], f + xt[inst.XBA], jnp.asarray(dt))
+            xn = xn.at[inst.XBA].add(arw * jnp.sqrt(dt) * jax.random.normal(k3, (3,)))
+            xn = xn.at[inst.XBG].add(grw * jnp.sqrt(dt) * jax.random.normal(k4, (3,)))
+            qa = insm.qmul(insm.qexp(aid_std * jax.random.normal(k7, (3,))), xn[inst.XQ])
             return xn, (xn, gyro, accel, n, qa)
 
         n_t = jnp.arange(1, T) * dt
         _, (xs, gy, ac, nn, qa) = jax.lax.scan(body, xt, (jax.random.split(ks[4], T - 1), n_t, coll_t))
         cat = lambda a0, a: jnp.concatenate([a0[None], a])  # noqa: E731
-        return (cat(xt, xs), cat(jnp.zeros(3), gy), cat(jnp.array([0, 0, GRAVITY]) + xt[ins.XBA], ac),
-                cat(jnp.array([1.0, 0, 0]), nn), cat(xt[ins.XQ], qa))
+        return (cat(xt, xs), cat(jnp.zeros(3), gy), cat(jnp.array([0, 0, GRAVITY]) + xt[inst.XBA], ac),
+                cat(jnp.array([1.0, 0, 0]), nn), cat(xt[inst.XQ], qa))
 
     xs, gy, ac, nn, qa = jax.vmap(episode)(jax.random.split(key, E))
     k = np.arange(T)
@@ -196,19 +197,19 @@ def test_model_matched_nees_inside_bounds():
     out = RUN(cfg, params, inputs, jnp.broadcast_to(x0, (E, 16)), jnp.broadcast_to(P0, (E, 15, 15)))
     assert np.all(np.asarray(out.ok))
     assert np.asarray(out.contact.accepted).sum() == coll.sum()
-    err = np.asarray(jax.vmap(jax.vmap(ins.difference))(xs, out.x))           # true ⊖ estimate
+    err = np.asarray(jax.vmap(jax.vmap(insm.difference))(xs, out.x))           # true ⊖ estimate
     P = np.asarray(out.P)
     nees = np.einsum("eti,etij,etj->et", err, np.linalg.inv(P), err)
     mean_t = nees.mean(0)
     lo, hi = chi2_bounds(15, E)
     assert fraction_inside(mean_t[1:], lo, hi) >= 0.85, (mean_t.min(), mean_t.max())
     assert 0.85 * 15 < mean_t.mean() < 1.15 * 15
-    ev = err[..., ins.EV]
-    nv = np.einsum("eti,etij,etj->et", ev, np.linalg.inv(P[..., ins.EV, ins.EV]), ev).mean(0)
+    ev = err[..., inst.EV]
+    nv = np.einsum("eti,etij,etj->et", ev, np.linalg.inv(P[..., inst.EV, inst.EV]), ev).mean(0)
     lo3, hi3 = chi2_bounds(3, E)
     assert fraction_inside(nv[1:], lo3, hi3) >= 0.85
     # the body-frame velocity covariance the evaluation scores with
-    vb_true = np.einsum("etji,etj->eti", np.asarray(jax.vmap(jax.vmap(ins.qrot))(xs[..., ins.XQ])), xs[..., ins.XV])
+    vb_true = np.einsum("etji,etj->eti", np.asarray(jax.vmap(jax.vmap(insm.qrot))(xs[..., inst.XQ])), xs[..., inst.XV])
     eb = vb_true - np.asarray(out.v_body)
     nb = np.einsum("eti,etij,etj->et", eb, np.linalg.inv(np.asarray(out.P_v_body)), eb).mean(0)
     assert fraction_inside(nb[1:], lo3, hi3) >= 0.85
@@ -426,7 +427,7 @@ def test_alignment_back_propagates_over_a_settle():
     rate[0, 1:k_set + 1, 0] = 0.3
     q = [np.array([1.0, 0, 0, 0])]
     for k in range(1, T):
-        q.append(np.asarray(quat_mul(q[-1], np.asarray(ins.qexp(jnp.asarray(rate[0, k] * dt))))))
+        q.append(np.asarray(quat_mul(q[-1], np.asarray(insm.qexp(jnp.asarray(rate[0, k] * dt))))))
     q = np.stack(q)[None]
     from cio_jax.geometry import quat_to_rot
 

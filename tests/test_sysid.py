@@ -24,23 +24,22 @@ from cio_jax.sysid import (
     prepare,
     simulate_free_flight,
 )
-from cio_jax.sysid import _thrust
+from cio_jax.sysid._model import _scales, param_names
 
 CFG = model.default()
 from _realdata import find
 
 STAND = (find("crazyflie-thrust-stand/cf2.1-stock-prop.csv") or Path("crazyflie-thrust-stand/x")).parent
 
-# Tolerances (named, per the conventions)
+# Tolerances (named)
 Z_MAX = 4.0                 # |estimate - truth| / standard error
 CLOSED_FORM_RTOL = 1e-5     # optax L-BFGS (stops at its gradient tolerance) vs numpy lstsq on the same weighted
-#   problem: 2.8e-6 measured on 2026-12-18 with a fresh install (numpy 2.4.6, scipy 1.17.1; the same on the
-#   unchanged code of 2026-12-16, so an environment change), below 1e-8 before; far below the fit's sigma
+#   problem: 2.8e-6 measured (numpy 2.4.6, scipy 1.17.1); far below the fit's sigma
 NOISE_FREE_RTOL_CT = 1e-9
 NOISE_FREE_RTOL_CQ = 5e-4   # Simpson windows + encoder-rate differences (docs/sysid.md)
 TAU_RTOL = 0.02
 # C_T relative accuracy on these 2 x 10 s logs.  With the per-episode accelerometer
-# bias fitted (the default, issue 10 item 10) a z bias trades against C_T wherever the
+# bias fitted (the default) a z bias trades against C_T wherever the
 # thrust varies little, so C_T's uncertainty is ~1e-3 relative (it was 2.5e-4 without).
 CT_RTOL = 3e-3
 
@@ -91,8 +90,8 @@ def _grad_ok(log, opts):
     prep = prepare(log, None, opts)
     init = make_fitter("speed", opts).init
     E = log.n_episodes
-    scale = jnp.asarray(_thrust._scales(CFG, "speed", opts, E))
-    u = jnp.full(len(_thrust.param_names("speed", opts, E)), 0.9)
+    scale = jnp.asarray(_scales(CFG, "speed", opts, E))
+    u = jnp.full(len(param_names("speed", opts, E)), 0.9)
     st = init(u, prep.data, prep.params, scale)
     assert np.isfinite(float(st.value)) and np.isfinite(float(st.gnorm)) and float(st.gnorm) > 0
 
@@ -141,7 +140,7 @@ def test_collisions_excluded_without_truth():
 
 # --------------------------------------------------------------------------- bad input
 
-def test_bad_input_messages(flight, tmp_path):
+def test_bad_input_messages(flight, tmp_path, capsys):
     with pytest.raises(SchemaError, match=r"/rotor/speed or /rotor/pwm: missing.*thrust fitting"):
         fit_thrust(flight.replace(rotor_speed=None))
     with pytest.raises(SysidError, match=r"no free-flight segment.*rolling \(mode = 1\): 2002"):
@@ -150,8 +149,9 @@ def test_bad_input_messages(flight, tmp_path):
         fit_thrust(flight.replace(truth=Truth(in_collision=np.ones(flight.mode.shape, bool))))
     with pytest.raises(SysidError, match=r"no free-flight segment.*rotors idle"):
         fit_thrust(flight.replace(rotor_speed=np.zeros_like(flight.rotor_speed)))
-    with pytest.raises(SysidError, match=r"/@vehicle_toml: the log has no vehicle config"):
+    with pytest.raises(SysidError, match=r"/@vehicle_toml: the log has no vehicle config") as e:
         fit_thrust(flight.replace(vehicle_toml=""))
+    assert e.value.field == "/@vehicle_toml" and "--" not in e.value.detail
     with pytest.raises(SchemaError, match=r"/rotor/pwm: missing.*inputs='pwm'"):
         fit_thrust(flight, opts=FitOptions(inputs="pwm"))
     # a file without IMU data
@@ -163,6 +163,13 @@ def test_bad_input_messages(flight, tmp_path):
     with pytest.raises(SchemaError, match=r"/imu/accel: missing \(required\)"):
         read_log(p)
     assert main(["sysid", "thrust", str(p), "--quiet"]) == 2
+    # no vehicle anywhere: the CLI names its flag, the library the missing field
+    capsys.readouterr()
+    p = write_log(tmp_path / "no_vehicle.h5", flight[0].replace(vehicle_toml=""))
+    assert main(["sysid", "thrust", str(p), "--quiet"]) == 2
+    assert capsys.readouterr().err.strip() == (
+        "cio sysid: error: /@vehicle_toml: the log has no vehicle config and none was given; thrust fitting needs "
+        "the mass, inertia and rotor layout (--vehicle FILE)")
 
 
 def test_cli_sysid_thrust(flight, tmp_path, capsys):

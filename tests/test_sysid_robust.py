@@ -1,4 +1,4 @@
-"""Issue 15 item 7 and issue 10 item 10: robust thrust fits - accelerometer bias in the
+"""Robust thrust fits: accelerometer bias in the
 fit and in the uncertainty, force-only fits, C_Q that is not identified, HAC errors,
 force-vs-moment disagreement and the CoM offset fit.  Synthetic logs with known truth."""
 
@@ -27,7 +27,7 @@ def biased():
 def test_accel_bias_fitted_and_in_the_uncertainty(biased):
     fit = fit_thrust(biased)
     z = (fit.values["C_T"] - CFG.c_t) / fit.stderr_robust["C_T"]
-    assert abs(z) <= 1.0, z                                    # issue 10 item 10: within 1 sigma
+    assert abs(z) <= 1.0, z                                    # within 1 sigma
     assert abs((fit.values["C_T"] - CFG.c_t) / fit.stderr["C_T"]) <= 1.0
     b = np.array([e["value_m_s2"] for e in fit.accel_bias])
     sb = np.array([e["stderr_m_s2"] for e in fit.accel_bias])

@@ -22,7 +22,7 @@ def test_recover_thrust_and_torque_coefficients_from_simulated_free_flight():
     # and not the nominal values it started from
     assert abs(fit.values["C_T"] - model.default().c_t) > 50 * fit.stderr["C_T"]
     assert np.isfinite(fit.stderr["C_T"]) and np.isfinite(fit.stderr["C_Q"])
-    # issue 10 item 10: with the per-episode accelerometer bias fitted (default) and the
+    # with the per-episode accelerometer bias fitted (default) and the
     # motor lag (which absorbs the interval-mean IMU's half-sample delay), C_T is within
     # 1 sigma of the truth (measured: z = -0.21; default options without the lag: z = -1.17,
     # and without the bias states the Hessian error hides a 14-sigma offset; docs/sysid.md)

@@ -6,42 +6,48 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from cio_jax.errors import CLIError
 from cio_jax.cli._common import check_rotors, check_time, enable_x64, print_json, read_log_selected
 from cio_jax.cli._options import (add_episodes, add_plot, add_quiet, add_vehicle, check_output, count, input_file,
-                                  output_file, progress, text_file)
+                                  output_file, progress, text_file, write_text_atomic)
+from cio_jax.errors import CLIError
+from cio_jax.model import load
+from cio_jax.sysid import (FitOptions, check_finite, fit_thrust, fit_thrust_stand, fitted_vehicle_text,
+                           format_stand_fit, format_thrust_fit, plot_stand_fit, plot_thrust_fit)
+
+_H = {  # help of the thrust fit's flags
+    "inputs": "rotor inputs to fit from (default: speed if logged, else PWM)",
+    "motor-lag": "also fit a first-order motor time constant", "no-cq": "hold C_Q at the vehicle's value",
+    "force-only": "fit the force balance alone (no moment windows; C_Q held): C_T when the moment model is in "
+                  "doubt (CoM offset, unequal motors)",
+    "no-accel-bias": "do not fit a per-episode accelerometer bias (default: fitted where the data separate it "
+                     "from the thrust, else held at 0 and reported)",
+    "fit-accel-bias": "fit the accelerometer bias on every axis even where the data cannot separate it from the "
+                      "thrust (the status then says unidentifiable)",
+    "ct-from": "rows that determine C_T: auto (default: the force rows, and the moment rows too only when their "
+               "balance agrees with the force rows'), force, or joint (all rows)",
+    "allow-unidentifiable": "write the fitted config even when the status is unidentifiable (default: exit 2 "
+                            "naming the pair)",
+    "com-offset": "also fit the centre of mass's (x, y) offset from the rotor table's origin",
+}
 
 
 def register(sub) -> None:
     p = sub.add_parser("sysid", help="system identification: thrust/torque coefficients from logs",
-                       description="System identification (issue 7); see docs/sysid.md.")
+                       description="System identification; see docs/sysid.md.")
     what = p.add_subparsers(dest="what", metavar="WHAT")
     what.required = True
     q = what.add_parser("thrust", help="fit C_T, C_Q (or the PWM -> thrust map) from the free-flight part of a log")
     q.add_argument("log", metavar="LOG.h5", type=input_file, help="flight log (cio_jax.flightlog schema)")
     add_vehicle(q, "vehicle config (default: the one stored in the log); --config is an alias")
-    q.add_argument("--inputs", choices=("auto", "speed", "pwm"), default="auto",
-                   help="rotor inputs to fit from (default: speed if logged, else PWM)")
-    q.add_argument("--motor-lag", action="store_true", help="also fit a first-order motor time constant")
-    q.add_argument("--no-cq", action="store_true", help="hold C_Q at the vehicle's value")
-    q.add_argument("--force-only", action="store_true",
-                   help="fit the force balance alone (no moment windows; C_Q held): C_T when the moment model is in "
-                        "doubt (CoM offset, unequal motors)")
+    q.add_argument("--inputs", choices=("auto", "speed", "pwm"), default="auto", help=_H["inputs"])
+    for flag in ("motor-lag", "no-cq", "force-only"):
+        q.add_argument(f"--{flag}", action="store_true", help=_H[flag])
     bias = q.add_mutually_exclusive_group()
-    bias.add_argument("--no-accel-bias", action="store_true",
-                      help="do not fit a per-episode accelerometer bias (default: fitted where the data separate it "
-                           "from the thrust, else held at 0 and reported)")
-    bias.add_argument("--fit-accel-bias", action="store_true",
-                      help="fit the accelerometer bias on every axis even where the data cannot separate it from "
-                           "the thrust (the status then says unidentifiable)")
-    q.add_argument("--ct-from", choices=("auto", "force", "joint"), default="auto",
-                   help="rows that determine C_T: auto (default: the force rows, and the moment rows too only when "
-                        "their balance agrees with the force rows'), force, or joint (all rows)")
-    q.add_argument("--allow-unidentifiable", action="store_true",
-                   help="write the fitted config even when the status is unidentifiable (default: exit 2 naming "
-                        "the pair)")
-    q.add_argument("--com-offset", action="store_true",
-                   help="also fit the centre of mass's (x, y) offset from the rotor table's origin")
+    for flag in ("no-accel-bias", "fit-accel-bias"):
+        bias.add_argument(f"--{flag}", action="store_true", help=_H[flag])
+    q.add_argument("--ct-from", choices=("auto", "force", "joint"), default="auto", help=_H["ct-from"])
+    for flag in ("allow-unidentifiable", "com-offset"):
+        q.add_argument(f"--{flag}", action="store_true", help=_H[flag])
     q.add_argument("--hac-lags", type=count(0), default=None, metavar="N",
                    help="Newey-West lags for the robust errors (default: from the residuals' autocorrelation)")
     q.add_argument("--window", type=count(2), default=10, metavar="N", help="samples per moment window (default 10)")
@@ -64,17 +70,8 @@ def register(sub) -> None:
     s.set_defaults(func=run_stand)
 
 
-def _atomic_text(path: Path, text: str) -> None:
-    from cio_jax.cli._options import write_text_atomic
-
-    write_text_atomic(path, text, "--vehicle-out")
-
-
 def run_thrust(args) -> int:
     enable_x64()
-    from cio_jax.model import load
-    from cio_jax.sysid import FitOptions, fit_thrust
-
     log = read_log_selected(args.log, args.episodes)
     cfg = load(None if args.vehicle == "builtin" else args.vehicle) if args.vehicle else None
     if cfg is not None:
@@ -91,31 +88,25 @@ def run_thrust(args) -> int:
     out = Path(args.vehicle_out) if args.vehicle_out else Path(args.log).with_suffix(".fitted.toml")
     if not args.vehicle_out:  # the default output: checked before the fit, like --vehicle-out
         check_output(str(out), ".toml", flag="--vehicle-out (default: beside the log)")
+    if cfg is None and not log.vehicle_toml:
+        raise CLIError("/@vehicle_toml: the log has no vehicle config and none was given; thrust fitting "
+                       "needs the mass, inertia and rotor layout (--vehicle FILE)")
     with progress(opts.rounds, "sysid thrust (first round compiles)", args, unit="round") as bar:
         def on_round(rounds_done, n_rounds, iterations, loss):
             bar.set(rounds_done, "sysid thrust", total=n_rounds, iterations=iterations, loss=f"{loss:.4g}")
 
         fit = fit_thrust(log, cfg, opts, progress=on_round)
-    _check_fit(fit)
+    check_finite(fit)
     if fit.status == "unidentifiable" and not args.allow_unidentifiable:
         raise CLIError(f"{args.log}: " + "; ".join(fit.status_reasons) + "; " + _frees(fit)
                        + " (nothing written; --allow-unidentifiable writes the fit anyway)")
-    note = "".join(f"# WARNING: {w}\n" for w in fit.warnings)
-    _atomic_text(out, "# Fitted by `cio sysid thrust` from " + str(args.log) + "\n" + note + fit.vehicle.to_toml())
+    write_text_atomic(out, fitted_vehicle_text(fit, args.log), "--vehicle-out")
     for w in fit.warnings:
         print(f"cio sysid thrust: warning: {w}", file=sys.stderr)
-    report = fit.to_dict()
-    report["vehicle_out"] = str(out)
+    report = {**fit.to_dict(), "vehicle_out": str(out)}
     if args.plot:
-        from cio_jax.sysid._report import plot_thrust_fit
-
         report["plots"] = plot_thrust_fit(fit, Path(args.plot))
-    if args.json:
-        print_json(report)
-        return 0
-    from cio_jax.sysid._report import format_thrust_fit
-
-    print(format_thrust_fit(fit, report))
+    print_json(report) if args.json else print(format_thrust_fit(fit, report))
     return 0
 
 
@@ -132,56 +123,16 @@ def _frees(fit) -> str:
     return "give a flight with more excitation"
 
 
-def _check_fit(fit) -> None:
-    """A fit whose parameters or residuals are not finite is an error, never a result
-    (a NaN cell in a CSV, values beyond the sensors' range)."""
-    import numpy as np
-
-    from cio_jax.errors import CLIError
-
-    d = fit.to_dict() if hasattr(fit, "to_dict") else fit.as_dict()
-    vals = {}
-
-    def walk(x, path):
-        if isinstance(x, dict):
-            for k, v in x.items():
-                key = f"{path}.{k}" if path else str(k)
-                if k == "value" or str(k).startswith(("residual", "rms")):
-                    vals[key] = v
-                walk(v, key)
-
-    walk(d, "")
-    for name, v in vals.items():
-        try:
-            a = np.asarray(v, dtype=float)
-        except (TypeError, ValueError):
-            continue
-        if a.size and not np.isfinite(a).all():
-            src = getattr(fit, "source", None)
-            raise CLIError(f"{src + ': ' if src else ''}the fit gives a non-finite {name} "
-                           f"({a.ravel()[~np.isfinite(a.ravel())][0]}); check the data (NaN cells, values beyond "
-                           "the sensors' range) and the vehicle config")
-
-
 def run_stand(args) -> int:
     enable_x64()
-    from cio_jax.sysid import fit_thrust_stand
-
     fits = [fit_thrust_stand(c, settle=args.settle, n_rotors=args.rotors) for c in args.csv]
     for f in fits:
-        _check_fit(f)
+        check_finite(f)
     report = {"fits": [f.as_dict() for f in fits]}
     if args.plot:
-        from cio_jax.sysid._report import plot_stand_fit
-
         report["plots"] = sum((plot_stand_fit(f, Path(args.plot)) for f in fits), [])
     if args.json:
         print_json(report)
         return 0
-    from cio_jax.sysid._report import format_stand_fit
-
-    for f in fits:
-        print(format_stand_fit(f))
-    for p in report.get("plots", []):
-        print(f"plot: {p}")
+    print("\n".join([format_stand_fit(f) for f in fits] + [f"plot: {p}" for p in report.get("plots", [])]))
     return 0

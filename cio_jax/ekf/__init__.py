@@ -1,5 +1,5 @@
 """robot_localization's 15-state EKF and the CIO collision pseudo-measurements
-(SPEC §6, paper §3.1).  See docs/ekf.md.
+(paper §3.1, eq. (14), (15)).  See docs/ekf.md.
 
 Public API::
 
@@ -37,26 +37,26 @@ score, evaluate_log, evaluation_config: the filter ``cio evaluate`` runs) lives 
 
 from cio_jax.ekf._contact_stats import normal_velocity_stats
 from cio_jax.ekf._wheel import wheel_speed, wheel_speed_std
-from cio_jax.ekf._filter import (
-    bias_Q, CONTACT_MODES, EkfConfig, EkfInputs, EkfOutputs, EkfParams, EkfState, default_params, imu_only,
-    make_ekf, make_inputs, ros_default_Q, run_batch, run_filter,
+from cio_jax.ekf._config import (
+    CONTACT_MODES, ROS_GRAVITY, EkfConfig, EkfInputs, EkfOutputs, EkfParams, EkfState, NodeCarry, bias_Q,
+    default_params, imu_only, make_inputs, node_carry, ros_default_Q,
 )
+from cio_jax.ekf._filter import make_ekf, run_batch, run_filter
+from cio_jax.ekf._node import node_schedule, with_node_schedule
 from cio_jax.ekf._model import (
     ATT, VEL, GRAVITY, MOTION_MODELS, N_STATE, N_STATE_BIAS, STATE_NAMES_BIAS, ROS_DEFAULT_Q_DIAG, STATE_NAMES,
     gravity_body, predict_cov, quat_from_rpy, rot_from_rpy, rpy_from_quat, transition, transition_jacobian,
     wrap_angle,
 )
 from cio_jax.ekf._rosyaml import params_from_ros_yaml, ros_yaml
-from cio_jax.ekf._filter import NodeCarry, ROS_GRAVITY, node_carry, node_schedule, with_node_schedule  # node parity
 from cio_jax.ekf._rosyaml import RosExport, ros_export  # node parity
 from cio_jax.ekf._synthetic import bouncing_log, simulate_bouncing, simulate_model
 from cio_jax.ekf._update import UpdateInfo, kalman_update
-from cio_jax.ekf._ins import (
-    AID_MODES, AID_RATE_HZ, INS_NORMAL_MEAN, InsConfig, InsInputs, InsOutputs, InsParams, InsState, decimate_aid,
-    default_ins_params,
-    ins_imu_only, make_ins, make_ins_inputs, run_ins, run_ins_batch,
+from cio_jax.ekf._ins import make_ins, run_ins, run_ins_batch
+from cio_jax.ekf._ins_types import (
+    AID_MODES, AID_RATE_HZ, INS_NORMAL_MEAN, INS_QUAT, INS_VEL, InsConfig, InsInputs, InsOutputs, InsParams, InsState,
+    decimate_aid, default_ins_params, ins_imu_only, make_ins_inputs,
 )
-from cio_jax.ekf._ins import XQ as INS_QUAT, XV as INS_VEL
 from cio_jax.ekf._align import AlignSettings, Alignment, align, align_log, ekf_initial_state, still_samples
 
 __all__ = [

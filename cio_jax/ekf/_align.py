@@ -42,7 +42,10 @@ from typing import NamedTuple
 import numpy as np
 
 from cio_jax.errors import ConfigError
-from cio_jax.geometry import GRAVITY, quat_from_rpy, rpy_from_quat
+from cio_jax.geometry import (
+    GRAVITY, quat_conj, quat_from_axis_angle, quat_from_rpy, quat_mul, quat_to_rot, rpy_from_quat,
+)
+from cio_jax.sensors import SensorParams
 
 
 class AlignSettings(NamedTuple):
@@ -146,8 +149,6 @@ def _back_propagate(q, k0, t, a, g, b_a, b_g):
     """(q, v) at sample 0 from (q, v = 0) at sample k0, the strapdown step inverted
     (sample k moves the state from k − 1 to k: q_k = q_{k−1} ⊗ Exp(ω_k dt_k),
     v_k = v_{k−1} + (R(q_{k−1}) Exp(ω_k dt_k / 2) f_k + g) dt_k)."""
-    from cio_jax.geometry import quat_conj, quat_from_axis_angle, quat_mul, quat_to_rot
-
     q = np.array(q, float)
     v = np.zeros_like(q[:, :3])
     dts = np.diff(t, axis=1, prepend=t[:, :1])
@@ -254,8 +255,6 @@ def align_log(log, *, heading: str = "auto", settings: AlignSettings = AlignSett
     """``align`` on a FlightLog.  ``heading``: "ahrs" (the yaw of /imu/attitude at
     the rest start), "truth" (of /truth/quat: studies only), "none", or "auto"
     (the AHRS when the log has one, else none)."""
-    from cio_jax.sensors.models import SensorParams
-
     if heading not in ("auto", "ahrs", "truth", "none"):
         raise ConfigError(f"heading: expected 'auto', 'ahrs', 'truth' or 'none', got {heading!r}")
     if heading == "auto":
@@ -287,8 +286,6 @@ def ekf_initial_state(al: Alignment, gyro0, accel0, *, bias: bool = False):
     E = al.x0.shape[0]
     q = al.x0[:, 6:10]
     rpy = np.asarray(rpy_from_quat(q))
-    from cio_jax.geometry import quat_to_rot
-
     R = np.asarray(quat_to_rot(q))
     g_body = -GRAVITY * R[:, 2, :]            # Rᵀ (0, 0, −g)
     ba, bg = al.x0[:, 10:13], al.x0[:, 13:16]

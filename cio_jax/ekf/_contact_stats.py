@@ -1,5 +1,5 @@
 """What σ_n of the 1-D collision update should be: the true normal velocity at the
-update times, measured on simulator logs (issue 10.5; docs/ekf.md).
+update times, measured on simulator logs (docs/ekf.md).
 
 The update says N̂ᵀv = μ_n + ε with ε ~ N(0, σ_n²) at every flagged sample.  On a
 log with truth, u = N̂ᵀv_true at those samples (N̂ the normal the filter is given,

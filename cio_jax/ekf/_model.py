@@ -1,4 +1,4 @@
-"""robot_localization's 15-state omnidirectional motion model (SPEC §6).
+"""robot_localization's 15-state omnidirectional motion model (docs/ekf.md).
 
 State, in robot_localization's order (``filter_common.h``)::
 
@@ -42,7 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cio_jax.geometry import GRAVITY, quat_from_rpy, rpy_from_quat  # noqa: F401  SPEC §2 g; re-exported
+from cio_jax.geometry import GRAVITY, quat_from_rpy, rpy_from_quat  # noqa: F401  (navigation imports the two rotations from here)
 
 N_STATE = 15
 N_STATE_BIAS = 21

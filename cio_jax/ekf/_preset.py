@@ -31,7 +31,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from cio_jax.errors import ConfigError
-from cio_jax.ekf._filter import bias_Q, default_params
+from cio_jax.sensors import SensorParams
+from cio_jax.ekf._config import bias_Q, default_params
 from cio_jax.ekf._model import N_STATE
 
 #: a log's measured Q never goes below this fraction of its noise increment rate 2σ²/dt
@@ -55,8 +56,6 @@ class MeasuredQ(NamedTuple):
 
 
 def _sensor(sensor_params):
-    from cio_jax.sensors.models import SensorParams
-
     return sensor_params if sensor_params is not None else SensorParams.default()
 
 

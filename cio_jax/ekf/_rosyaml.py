@@ -1,4 +1,4 @@
-"""Export tuned covariances as robot_localization parameters (SPEC §1).
+"""Export tuned covariances as robot_localization parameters (docs/ekf.md, docs/tuning.md).
 
 robot_localization reads ``process_noise_covariance`` and
 ``initial_estimate_covariance`` as row-major 15×15 lists (its ``ekf.yaml``), and
@@ -26,9 +26,12 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax.numpy as jnp
 import numpy as np
 
-from cio_jax.ekf._filter import GRAVITY, ROS_GRAVITY, EkfConfig, EkfParams
+from cio_jax.errors import CioError
+from cio_jax.ekf._config import ROS_GRAVITY, EkfConfig, EkfParams, default_params
+from cio_jax.ekf._model import GRAVITY
 
 LAYOUTS = ("ros2", "ros1")
 SENSOR_SECTION = "cio_sensor_covariances"
@@ -224,11 +227,7 @@ def params_from_ros_yaml(text: str, base: EkfParams | None = None, *, node: str 
     ``frequency``, ``sensor_timeout``, ``predict_to_current_time`` and
     ``gravitational_acceleration``, each at the node's default when absent), and
     a fourth item is ``initial_state`` (15,) or None.  Needs PyYAML."""
-    import jax.numpy as jnp
     import yaml
-
-    from cio_jax.ekf._filter import default_params
-    from cio_jax.errors import CioError
 
     doc = yaml.safe_load(text)
     if not isinstance(doc, dict):
@@ -270,7 +269,6 @@ def params_from_ros_yaml(text: str, base: EkfParams | None = None, *, node: str 
     use_att = bool(cfg[3]) if isinstance(cfg, list) and len(cfg) == 15 else False
     if not config:
         return base._replace(**upd), P0, use_att
-    from cio_jax.ekf._filter import EkfConfig
 
     def num(key, default):
         v = p.get(key, default)

@@ -21,10 +21,13 @@ Both are pure JAX (``lax.scan`` over time, ``vmap`` over episodes via
 
 from __future__ import annotations
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cio_jax.io import FlightLog, Truth
 from cio_jax.ekf._model import (
     ACC, ATT, N_STATE, RATE, VEL, gravity_body, quat_from_rpy, rot_from_rpy,
     transition, wrap_angle,
@@ -170,10 +173,6 @@ def bouncing_log(key, n_episodes: int, n_steps: int, *, modes=("flying", "rollin
     """A ``cio_jax.io.FlightLog`` of ``simulate_bouncing`` episodes (split evenly
     over ``modes``), float64, with truth; ``source="synthetic-bouncing"``.
     Labelled model-matched synthetic data for tests and demos."""
-    import json
-
-    from cio_jax.io import FlightLog, Truth
-
     keys = jax.random.split(key, len(modes))
     parts = []
     counts = [n_episodes // len(modes) + (1 if i < n_episodes % len(modes) else 0) for i in range(len(modes))]

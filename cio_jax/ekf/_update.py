@@ -39,6 +39,13 @@ class UpdateInfo(NamedTuple):
                                # with ``nis`` the innovation likelihood (cio_jax.tuning)
 
 
+
+def empty_info(dtype, bshape=()) -> UpdateInfo:
+    """The ``UpdateInfo`` of an update that did not run (nothing measured)."""
+    z = jnp.zeros(bshape, dtype)
+    f = jnp.zeros(bshape, bool)
+    return UpdateInfo(nis=z, dof=z, accepted=f, bad=f, logdet=z)
+
 def _adj_small(S):
     """Adjugate, determinant and positive-definiteness of a small symmetric S
     (m×m): S⁻¹ = adj / det (det = 1 where S is not PD).  For m > 3 (unbatched

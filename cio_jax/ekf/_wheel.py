@@ -1,4 +1,4 @@
-"""Wheel odometry for the EKF's optional rolling-mode velocity update (issue 10.6).
+"""Wheel odometry for the EKF's optional rolling-mode velocity update (docs/ekf.md).
 
 On the ground the axle's centre moves along the ground, perpendicular to the axle,
 at v = r·(γ_y + ω̄): r the wheel radius, γ_y the body's rate about the axle (body
