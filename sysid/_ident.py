@@ -41,7 +41,15 @@ HOVER_ACCEL_REL = 0.1               # ... and | |a| / g - 1 | below this
 
 
 def information(Hu: np.ndarray) -> dict:
-    """Correlations (from H^-1) and the condition number of the unit-diagonal information."""
+    """Correlations (from H^-1) and the condition number of the unit-diagonal information.
+
+    Args:
+        Hu: (P, P) the information (Hessian of the loss in the normalised parameters).
+
+    Returns:
+        ``{"corr": (P, P), "condition_number": float}`` (NaN / inf when H is not
+        finite with a positive diagonal).
+    """
     P = Hu.shape[0]
     d = np.diag(Hu).copy()
     if P == 0:

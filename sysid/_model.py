@@ -79,7 +79,15 @@ def _scales(cfg: VehicleConfig, inputs: str, opts: FitOptions, n_episodes: int =
 
 
 def pwm_coeffs_from_normalised(alpha, beta, gamma):
-    """(a, b, c) of T = a pwm^2 + b pwm + c from T = alpha x^2 + beta x + gamma, x = (pwm - 1500)/500."""
+    """(a, b, c) of T = a pwm^2 + b pwm + c from T = alpha x^2 + beta x + gamma,
+    x = (pwm - 1500)/500.
+
+    Args:
+        alpha, beta, gamma: the normalised coefficients [N].
+
+    Returns:
+        ``(a, b, c)`` in N/us^2, N/us, N.
+    """
     c0, h = PWM_CENTER, PWM_HALF
     a = alpha / h**2
     b = beta / h - 2.0 * c0 * alpha / h**2
@@ -197,8 +205,15 @@ def _physical(th: np.ndarray, names, inputs) -> dict[str, float]:
 
 def fitted_vehicle(cfg: VehicleConfig, values: dict[str, float]) -> VehicleConfig:
     """The vehicle config with fitted coefficients (C_T, C_Q -> dimensionless C_p, C_q).
-    ``values`` holds only what should be written (``fit_thrust`` leaves out a C_Q that
-    is not positive or not identified)."""
+
+    Args:
+        cfg: the vehicle config.
+        values: what should be written (``C_T``, ``C_Q``, ``tau``, ``pwm_a/b/c``;
+            ``fit_thrust`` leaves out a C_Q that is not positive or not identified).
+
+    Returns:
+        The updated ``VehicleConfig`` (``cfg`` when there is nothing to write).
+    """
     ch = {}
     if "C_T" in values:
         ch["rotor_cp"] = values["C_T"] / (cfg.air_density * cfg.rotor_diameter**4)
@@ -218,11 +233,18 @@ def fitted_vehicle(cfg: VehicleConfig, values: dict[str, float]) -> VehicleConfi
 
 
 def closed_form(prep: Prepared, opts: FitOptions) -> np.ndarray | None:
-    """Weighted linear least squares (numpy) for the linear case: speed inputs, no lag,
-    no CoM offset (bilinear in C_T and c).
+    """Weighted linear least squares (numpy) for the linear case: speed inputs, no
+    lag, no CoM offset (bilinear in C_T and c).
 
     Features from the mixer at unit coefficients: f_in = C_T F, M_in = C_T A + C_Q B;
     a per-episode bias b_e enters the force rows as -m_t b_e.
+
+    Args:
+        prep: the prepared fit (its final weights and masks).
+        opts: the fit's options.
+
+    Returns:
+        The parameter vector in the fit's layout, or None when the case is not linear.
     """
     if prep.inputs != "speed" or opts.motor_lag or opts.com_offset:
         return None

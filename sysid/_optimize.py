@@ -27,12 +27,19 @@ class OptState(NamedTuple):
 
 @functools.lru_cache(maxsize=32)
 def make_fitter(inputs: str, opts: FitOptions):
-    """Compiled (init, run_chunk, hessian) for one static configuration.
+    """The compiled functions of one static configuration.
 
     Cached: fitting another log of the same shapes reuses the compiled code, and
-    every traced quantity (data, weights, masks, vehicle parameters) is an argument.
-    ``opts`` should be ``FitOptions.compile_key()`` (only fit_cq, motor_lag, window,
-    force_only, accel_bias and com_offset reach the compiled code).
+    every traced quantity (data, weights, masks, vehicle parameters) is an
+    argument.  Only ``opts.compile_key()`` (fit_cq, motor_lag, window, force_only,
+    accel_bias, com_offset, bias_fixed, hold_core) reaches the compiled code.
+
+    Args:
+        inputs: ``"speed"`` or ``"pwm"``.
+        opts: the fit's options.
+
+    Returns:
+        The ``Fitter`` (jitted init, run_chunk, hessian, residuals, jacobian).
     """
     opts = opts.compile_key()
     solver = optax.lbfgs()

@@ -35,7 +35,17 @@ def _dilate(bad: np.ndarray, n: int) -> np.ndarray:
 
 
 def free_flight_mask(log: FlightLog, cfg: VehicleConfig, inputs: str, opts: FitOptions) -> tuple[np.ndarray, dict]:
-    """(E, T) bool free-flight samples, and how many samples each rule removed."""
+    """The free-flight samples of a log, and how many samples each rule removed.
+
+    Args:
+        log: the flight log.
+        cfg: the vehicle (hover thrust for the idle rule).
+        inputs: ``"speed"`` or ``"pwm"``.
+        opts: the fit's options (guard, idle fraction, truth use).
+
+    Returns:
+        ``(mask, flags)``: (E, T) bool and rule -> samples removed.
+    """
     E, T = log.time.shape
     dt = float(np.median(np.diff(log.time, axis=1))) if T > 1 else 0.01
     guard = int(round(opts.guard_s / dt)) if dt > 0 else 0
@@ -126,7 +136,20 @@ def resolve_vehicle(log: FlightLog, cfg: VehicleConfig | None) -> VehicleConfig:
 
 
 def prepare(log: FlightLog, cfg: VehicleConfig | None = None, opts: FitOptions = FitOptions()) -> Prepared:
-    """Check the log and build the loss arrays (host side, once)."""
+    """Check the log and build the loss arrays (host side, once).
+
+    Args:
+        log: the flight log.
+        cfg: the vehicle config; default the one stored in the log.
+        opts: the fit's options.
+
+    Returns:
+        The ``Prepared`` fit (arrays, vehicle, masks, exclusion counts).
+
+    Raises:
+        SysidError: no vehicle, rotor count mismatch, too few samples, no free flight.
+        SchemaError: the log lacks a dataset the fit needs.
+    """
     require(log, "imu", purpose="thrust fitting")
     require(log, "rotor", purpose="thrust fitting")
     cfg = resolve_vehicle(log, cfg)

@@ -37,6 +37,14 @@ G_TO_N = 9.81e-3
 
 
 def read_thrust_stand(path: str | Path) -> dict[str, np.ndarray]:
+    """The columns of a thrust-stand CSV.
+
+    Args:
+        path: the CSV.
+
+    Returns:
+        Column name -> values (``cio_jax.io.read_csv_columns``).
+    """
     return read_csv_columns(path)
 
 
@@ -63,6 +71,8 @@ class LinearFit:
 
 @dataclasses.dataclass
 class StandFit:
+    """The two fits of one thrust-stand file (``fit_thrust_stand``); ``as_dict`` is its JSON report."""
+
     source: str
     tare_g: float
     pwm: LinearFit
@@ -145,6 +155,22 @@ def _identifiability(names, X: np.ndarray) -> dict:
 
 def fit_thrust_stand(path: str | Path, *, settle: int = 3, n_rotors: int = 4, weight_column: str = "weight[g]",
                      pwm_column: str = "pwm", rpm_columns: Sequence[str] | None = None) -> StandFit:
+    """PWM -> thrust and speed -> thrust maps of a thrust-stand CSV (module doc).
+
+    Args:
+        path: the CSV.
+        settle: samples a PWM level must hold before use.
+        n_rotors: motors on the stand.
+        weight_column, pwm_column: the load cell [g] and command columns.
+        rpm_columns: the motor speed columns [rpm]; default ``rpm1`` .. ``rpm<n_rotors>``.
+
+    Returns:
+        The ``StandFit``.
+
+    Raises:
+        SysidError: a column is missing, no tare samples, too few steady samples or
+            PWM levels, or levels that cannot separate the quadratic's terms.
+    """
     cols = read_thrust_stand(path)
     rpm_columns = list(rpm_columns or [f"rpm{i + 1}" for i in range(n_rotors)])
     for c in [weight_column, pwm_column, *rpm_columns]:

@@ -104,14 +104,27 @@ def simulate_free_flight(cfg: VehicleConfig, *, duration_s: float = 30.0, rate_h
                          motor_tau: float | None = None, log_pwm: bool = False, log_speed: bool = True,
                          encoder_cpr: int | None = 4096, collisions: int = 0, collision_force: float = 15.0,
                          substeps: int = 4, seed: int = 0, accel_bias=None, com_offset=None) -> FlightLog:
-    """Simulated free-flight log(s) of ``cfg`` (true C_T, C_Q, tau are the config's).
+    """SYNTHETIC free-flight log(s) of ``cfg`` (true C_T, C_Q, tau are the config's).
 
-    ``collisions`` force pulses per episode (0.05-0.2 s, ``collision_force`` N, at a
-    wheel rim) are marked in ``truth.in_collision``.  ``accel_bias`` ((3,) or (E, 3)
-    [m/s^2]) is added to the accelerometer (a constant per episode); ``com_offset``
-    ((2,) [m], x, y) puts the true centre of mass there relative to the rotor table's
-    origin (the rotors' moment arms change; the log's vehicle config does not know it).
-    Returns a validated FlightLog.
+    Args:
+        cfg: the vehicle.
+        duration_s, rate_hz, n_episodes: the log's size.
+        accel_noise, gyro_noise: the IMU's white noise σ.
+        amplitude, n_sines, freq_hz: the excitation (sums of sines on the rotor inputs).
+        motor_tau: a first-order motor lag [s], or None.
+        log_pwm, log_speed: which rotor data the log carries.
+        encoder_cpr: encoder counts per revolution, or None (no encoders).
+        collisions: force pulses per episode (0.05-0.2 s, ``collision_force`` N, at a
+            wheel rim), marked in ``truth.in_collision``.
+        collision_force: their force [N].
+        substeps: integration substeps per sample.
+        seed: the random seed.
+        accel_bias: (3,) or (E, 3) [m/s^2] added to the accelerometer (constant per episode).
+        com_offset: (2,) [m] (x, y): the true centre of mass relative to the rotor
+            table's origin (the log's vehicle config does not know it).
+
+    Returns:
+        A validated ``FlightLog``.
     """
     rng = np.random.default_rng(seed)
     E, R = n_episodes, cfg.n_rotors

@@ -54,16 +54,29 @@ def fit_thrust(log: FlightLog, cfg: VehicleConfig | None = None, opts: FitOption
                progress: Callable[[int, int, int, float], None] | None = None) -> ThrustFit:
     """Fit thrust/torque coefficients from the free-flight part of ``log``.
 
-    Default (``opts.joint`` False): the **force stage** fits C_T (or the PWM map) and the
-    accelerometer bias from the force rows alone; the identifiability rule (``_ident``)
-    may hold bias axes at 0 and repeat it; the **moment stage** then fits C_Q (and the
-    CoM offset) from the moment windows with C_T held, so a moment model that does not
-    fit never pulls C_T.  ``joint=True`` fits everything together (the moment rows
-    then inform C_T through the arms).  The result carries the identifiability report,
-    the plausibility checks, the hover consistency figure and a status word.
+    Default (``opts.ct_from="auto"``): the **force stage** fits C_T (or the PWM map)
+    and the accelerometer bias from the force rows alone; the identifiability rule
+    (``_ident``) may hold bias axes at 0 and repeat it; the **moment stage** then
+    fits C_Q (and the CoM offset) from the moment windows with C_T held, so a moment
+    model that does not fit never pulls C_T; when the two balances agree, the joint
+    fit follows, warm-started.  ``ct_from="joint"`` fits everything together (the
+    moment rows then inform C_T through the arms).  The result carries the
+    identifiability report, the plausibility checks, the hover consistency figure
+    and a status word.
 
-    ``progress(rounds_done, n_rounds, iterations, loss)`` is called between compiled
-    chunks (the CLI drives a tqdm bar with it).
+    Args:
+        log: the flight log (free flight, IMU and rotor data).
+        cfg: the vehicle config; default the one stored in the log.
+        opts: the fit's options.
+        progress: ``progress(rounds_done, n_rounds, iterations, loss)``, called
+            between compiled chunks (the CLI drives a progress bar with it).
+
+    Returns:
+        The ``ThrustFit``.
+
+    Raises:
+        SysidError: the log cannot support the fit (no vehicle, no free flight, ...).
+        SchemaError: the log lacks a dataset the fit needs.
     """
     cfg = resolve_vehicle(log, cfg)
     staged = not opts.force_only and opts.ct_from != "joint" and (opts.fits_cq or opts.com_offset)

@@ -123,6 +123,10 @@ class Prepared:
 
 @dataclasses.dataclass
 class ThrustFit:
+    """The result of ``fit_thrust``: values, errors, diagnostics, status and the
+    fitted vehicle; ``to_dict`` / ``to_json`` are its JSON report.
+    """
+
     inputs: str
     names: tuple[str, ...]
     values: dict[str, float]

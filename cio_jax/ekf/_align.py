@@ -91,7 +91,16 @@ def _moving_mean(x, w):
 
 
 def still_samples(time, accel, gyro, settings: AlignSettings = AlignSettings()):
-    """(E, T) bool: the stillness test of the module doc."""
+    """The stillness test of the module doc.
+
+    Args:
+        time: (E, T) sample times [s].
+        accel, gyro: (E, T, 3) IMU samples.
+        settings: the alignment's thresholds.
+
+    Returns:
+        (E, T) bool: the samples that pass.
+    """
     t = np.asarray(time, float)
     a = np.asarray(accel, float)
     g = np.asarray(gyro, float)
@@ -169,9 +178,20 @@ def _back_propagate(q, k0, t, a, g, b_a, b_g):
 
 def align(time, accel, gyro, *, heading=None, settings: AlignSettings = AlignSettings(),
           accel_density: float = 2.0e-3, gyro_density: float = 1.7e-4) -> Alignment:
-    """Align every episode of (E, T) IMU data (module doc).  ``heading``: yaw [rad]
-    (E, T) per sample (an AHRS or a compass; read at the rest start) or (E,), or None.  The densities are
-    the IMU's white-noise densities (``SensorParams``), for P0."""
+    """Align every episode of (E, T) IMU data (module doc).
+
+    Args:
+        time: (E, T) sample times [s].
+        accel, gyro: (E, T, 3) IMU samples.
+        heading: yaw [rad], (E, T) per sample (an AHRS or a compass; read at the
+            rest start) or (E,); None: no heading (yaw 0, its variance open).
+        settings: the alignment's thresholds and σ.
+        accel_density, gyro_density: the IMU's white-noise densities
+            (``SensorParams``), for P0.
+
+    Returns:
+        The ``Alignment`` (x0 (E, 16), P0 (E, 15, 15), the rest found, ...).
+    """
     s = settings
     t = np.asarray(time, float)
     a = np.asarray(accel, float)
@@ -252,9 +272,23 @@ def align(time, accel, gyro, *, heading=None, settings: AlignSettings = AlignSet
 
 
 def align_log(log, *, heading: str = "auto", settings: AlignSettings = AlignSettings(), sensor_params=None) -> Alignment:
-    """``align`` on a FlightLog.  ``heading``: "ahrs" (the yaw of /imu/attitude at
-    the rest start), "truth" (of /truth/quat: studies only), "none", or "auto"
-    (the AHRS when the log has one, else none)."""
+    """``align`` on a FlightLog.
+
+    Args:
+        log: the ``cio_jax.io.FlightLog``.
+        heading: "ahrs" (the yaw of /imu/attitude at the rest start), "truth" (of
+            /truth/quat: studies only), "none", or "auto" (the AHRS when the log has
+            one, else none).
+        settings: the alignment's thresholds and σ.
+        sensor_params: the IMU's ``SensorParams`` (noise densities); default the
+            simulator's default IMU.
+
+    Returns:
+        The ``Alignment``, ``heading`` naming the source used.
+
+    Raises:
+        ConfigError: an unknown ``heading`` or one the log cannot give.
+    """
     if heading not in ("auto", "ahrs", "truth", "none"):
         raise ConfigError(f"heading: expected 'auto', 'ahrs', 'truth' or 'none', got {heading!r}")
     if heading == "auto":
@@ -276,13 +310,22 @@ def align_log(log, *, heading: str = "auto", settings: AlignSettings = AlignSett
 
 
 def ekf_initial_state(al: Alignment, gyro0, accel0, *, bias: bool = False):
-    """x0, P0 for the robot_localization-family EKF (15 or 21 states) from an
-    alignment: pose (position 0, the aligned roll, pitch, yaw), velocity 0, the
-    first bias-corrected rate, the first specific force with gravity (at the aligned
-    tilt) removed; P0 from the alignment's attitude, velocity and bias blocks
-    (the tilt in Euler angles to first order: δrpy ≈ δθ near level), 1e-4 on the
-    rates, 1e-2 on the accelerations.  ``bias=True``: the 21-state filter's
-    biases from the alignment."""
+    """x0, P0 for the robot_localization-family EKF from an alignment.
+
+    Pose: position 0, the aligned roll, pitch, yaw; velocity 0; the first
+    bias-corrected rate; the first specific force with gravity (at the aligned
+    tilt) removed.  P0 from the alignment's attitude, velocity and bias blocks (the
+    tilt in Euler angles to first order: δrpy ≈ δθ near level), 1e-4 on the rates,
+    1e-2 on the accelerations.
+
+    Args:
+        al: the ``Alignment``.
+        gyro0, accel0: (E, 3) the first IMU samples.
+        bias: the 21-state filter (its biases from the alignment).
+
+    Returns:
+        ``(x0, P0)``: (E, n) and (E, n, n), n = 15 or 21.
+    """
     E = al.x0.shape[0]
     q = al.x0[:, 6:10]
     rpy = np.asarray(rpy_from_quat(q))

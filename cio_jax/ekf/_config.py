@@ -107,6 +107,8 @@ class NodeCarry(NamedTuple):
 
 
 class EkfState(NamedTuple):
+    """The filter's state: mean, covariance and (node parity) the node's carry."""
+
     x: jnp.ndarray  # (n,) n = 15, or 21 with bias states
     P: jnp.ndarray  # (n, n)
     node: NodeCarry | None = None   # EkfConfig.node only
@@ -131,6 +133,8 @@ class EkfInputs(NamedTuple):
 
 
 class EkfOutputs(NamedTuple):
+    """What one step returns: the posterior, each update's ``UpdateInfo``, a health flag."""
+
     x: jnp.ndarray            # (15,) posterior mean
     P: jnp.ndarray | None     # (15, 15) posterior covariance (config.store_cov)
     gyro: UpdateInfo
@@ -143,7 +147,14 @@ class EkfOutputs(NamedTuple):
 
 
 def ros_default_Q(dtype=jnp.float64):
-    """robot_localization's default process-noise rate, diag(0.05, …, 0.015)."""
+    """robot_localization's default process-noise rate, diag(0.05, …, 0.015).
+
+    Args:
+        dtype: the array dtype.
+
+    Returns:
+        The (15, 15) diagonal rate Q (P⁻ += dt Q).
+    """
     return jnp.diag(jnp.asarray(ROS_DEFAULT_Q_DIAG, dtype=dtype))
 
 
@@ -161,8 +172,17 @@ GYRO_BIAS_RW = 1.0e-5
 
 
 def bias_Q(Q15, dtype=jnp.float64, accel_bias_rw=ACCEL_BIAS_RW, gyro_bias_rw=GYRO_BIAS_RW):
-    """The 21×21 process-noise rate: ``Q15`` plus the bias random walks (rates
-    σ_rw², in (m/s²)²/s and (rad/s)²/s) on the diagonal."""
+    """The 21×21 process-noise rate of the filter with bias states.
+
+    Args:
+        Q15: the (15, 15) rate of the pose, velocity, rate and acceleration states.
+        dtype: the array dtype.
+        accel_bias_rw: the accelerometer bias random walk σ_rw [m/s²/√s].
+        gyro_bias_rw: the gyro bias random walk σ_rw [rad/s/√s].
+
+    Returns:
+        (21, 21): ``Q15`` with σ_rw² on the diagonal of the bias blocks.
+    """
     Q = jnp.zeros((N_STATE_BIAS, N_STATE_BIAS), dtype).at[:N_STATE, :N_STATE].set(jnp.asarray(Q15, dtype))
     return (Q.at[BACC, BACC].set(jnp.eye(3, dtype=dtype) * accel_bias_rw**2)
             .at[BGYR, BGYR].set(jnp.eye(3, dtype=dtype) * gyro_bias_rw**2))
@@ -174,10 +194,30 @@ def default_params(dtype=jnp.float64, *, Q=None, gyro_std=0.01, accel_std=0.1, a
                    accel_bias_rw=ACCEL_BIAS_RW, gyro_bias_rw=GYRO_BIAS_RW, wheel_std=0.05,
                    wheel_gate=5.0, ground_std=GROUND_STD, ground_gate=np.inf) -> EkfParams:
     """Parameters with robot_localization's default Q and isotropic sensor noise.
+
     ``bias=True``: Q is 21×21 (``bias_Q``), for ``EkfConfig(bias=True)``, and (when
     ``Q`` is not given) its attitude rate is ``BIAS_Q_ATTITUDE`` instead of
     robot_localization's 0.03–0.06 rad²/s: without an attitude sensor that random
-    walk would let the tilt absorb the accelerometer bias (docs/ekf.md)."""
+    walk would let the tilt absorb the accelerometer bias (docs/ekf.md).
+
+    Args:
+        dtype: the array dtype.
+        Q: the process-noise rate (15 or 21 square); default robot_localization's.
+        gyro_std, accel_std, attitude_std: σ of the gyro [rad/s], accelerometer
+            [m/s²] and AHRS attitude [rad] (per axis).
+        contact_std: σ of the parallel collision update [m/s].
+        normal_std, normal_mean: σ_n and μ_n of the 1-D normal update [m/s].
+        gate, contact_gate: the IMU/attitude and the collision gates [sigmas]; inf = none.
+        gyro_limit, accel_limit: the sensors' range (|component| ≥ limit: saturated).
+        bias: 21 states (``EkfConfig(bias=True)``).
+        accel_bias_rw, gyro_bias_rw: the bias random walks (see ``bias_Q``).
+        wheel_std, wheel_gate: σ [m/s] and gate of the wheel forward-speed update.
+        ground_std, ground_gate: σ (lateral, off-ground) [m/s] and gate of the
+            rolling-contact constraint.
+
+    Returns:
+        The ``EkfParams``.
+    """
     f = lambda v: jnp.asarray(v, dtype=dtype)  # noqa: E731
     eye = jnp.eye(3, dtype=dtype)
     if Q is None:
@@ -226,9 +266,16 @@ def check_config(config: EkfConfig) -> None:
 
 
 def node_carry(config: EkfConfig, x0):
-    """The ``EkfState.node`` a run starts with (``None`` unless ``config.node``):
-    x0 laid out (n, *b); the attitude for gravity removal is x0's until the first
-    timer cycle, the filter uninitialised."""
+    """The ``EkfState.node`` a run starts with: the attitude for gravity removal
+    is x0's until the first timer cycle, the filter uninitialised.
+
+    Args:
+        config: the filter's configuration.
+        x0: the initial state, laid out (n, *batch).
+
+    Returns:
+        A ``NodeCarry``, or None unless ``config.node``.
+    """
     if not config.node:
         return None
     x0 = jnp.asarray(x0)
@@ -236,19 +283,41 @@ def node_carry(config: EkfConfig, x0):
 
 
 def imu_only(config: EkfConfig) -> EkfConfig:
-    """The IMU-only baseline: the same filter without contact updates, wheel
-    odometry or the ground constraint (the paper's comparison)."""
+    """The IMU-only baseline of a configuration (the paper's comparison).
+
+    Args:
+        config: a filter configuration.
+
+    Returns:
+        The same configuration without contact updates, wheel odometry or the
+        ground constraint.
+    """
     return config._replace(contact="none", wheel=False, ground=False)
 
 
 def make_inputs(time, gyro, accel, attitude=None, collision=None, normal=None, dtype=None,
                 wheel=None, rolling=None) -> EkfInputs:
-    """``EkfInputs`` from per-sample arrays with leading axes (..., T): dt from
-    ``time`` (dt = 0 at the first sample), missing attitude → NaN, missing
-    collision → none, ``wheel`` (..., T) forward speed [m/s] (NaN = no update;
-    None: no wheel field, for ``EkfConfig(wheel=False)``), ``rolling`` (..., T) bool
-    (on the ground, for ``EkfConfig(ground=True)``).  numpy in, jax out;
-    ``dtype`` defaults to float64 when x64 is on, else float32."""
+    """``EkfInputs`` from per-sample arrays with leading axes (..., T).
+
+    numpy in, jax out.
+
+    Args:
+        time: (..., T) sample times [s]; dt = 0 at the first sample.
+        gyro, accel: (..., T, 3) rate [rad/s] and specific force [m/s²], body frame.
+        attitude: (..., T, 4) AHRS quaternion (w, x, y, z); None: NaN (no attitude).
+        collision: (..., T) bool; None: no collision.
+        normal: (..., T, 3) collision normal, body frame; None: zeros.
+        dtype: the array dtype; default float64 when x64 is on, else float32.
+        wheel: (..., T) forward speed [m/s] (NaN = no update); None: no wheel field,
+            for ``EkfConfig(wheel=False)``.
+        rolling: (..., T) bool, on the ground, for ``EkfConfig(ground=True)``.
+
+    Returns:
+        The ``EkfInputs`` (leading axes as given).
+
+    Raises:
+        ConfigError: decreasing times or a shape that does not match ``time``.
+    """
     if dtype is None:
         dtype = jnp.zeros(()).dtype
     time = np.asarray(time, dtype=np.float64)

@@ -32,11 +32,19 @@ def _runs(mask_1d):
 
 
 def normal_velocity_stats(collision, normal, velocity) -> dict:
-    """Statistics of u = N̂ᵀv_true over the flagged samples (E, T), normals (E, T, 3)
-    and true body velocity (E, T, 3): per-sample mean/std/rms, events (runs of
-    consecutive flags), mean run length N̄, within-event correlation ρ, the
-    inflation 1 + (N̄ − 1)ρ and the honest per-sample σ_n; also the once-per-event
-    figures (the first flagged sample of each run: ``rms_first``)."""
+    """Statistics of u = N̂ᵀv_true over the flagged samples (what σ_n should be).
+
+    Args:
+        collision: (E, T) bool, the flagged samples.
+        normal: (E, T, 3) the normals the filter is given, body frame.
+        velocity: (E, T, 3) the true body velocity.
+
+    Returns:
+        A dict: per-sample mean/std/rms, events (runs of consecutive flags), mean
+        run length N̄, within-event correlation ρ, the inflation 1 + (N̄ − 1)ρ, the
+        honest per-sample σ_n and the once-per-event figures (the first flagged
+        sample of each run: ``rms_first``).
+    """
     c = np.asarray(collision, bool)
     n = np.asarray(normal, float)
     v = np.asarray(velocity, float)

@@ -57,10 +57,21 @@ from cio_jax.ekf._update import empty_info, kalman_update
 
 
 def make_ekf(config: EkfConfig = EkfConfig()):
-    """Build ``(init, step)`` for a static ``config``.
+    """Build the filter for a static configuration.
 
-    ``init(x0, P0) -> EkfState``;
-    ``step(state, inputs, params) -> (state, EkfOutputs)`` — pure, jit/vmap/scan-able.
+    The stage never jits: ``step`` is pure and jit/vmap/scan-able; the caller
+    (a driver) decides.
+
+    Args:
+        config: the static configuration (changing it rebuilds and recompiles).
+
+    Returns:
+        ``(init, step)``: ``init(x0, P0) -> EkfState`` and
+        ``step(state, inputs, params) -> (state, EkfOutputs)``.
+
+    Raises:
+        ConfigError: an invalid ``config``, or (from ``init``/``step``) states and
+            parameters of the wrong size.
     """
     check_config(config)
 
@@ -183,11 +194,20 @@ def make_ekf(config: EkfConfig = EkfConfig()):
 
 
 def run_filter(config: EkfConfig, params: EkfParams, inputs: EkfInputs, x0, P0):
-    """Scan the filter over one episode (``inputs`` with a leading time axis).
+    """Scan the filter over one episode.
 
-    Returns ``(final EkfState, EkfOutputs stacked over time)``.  Batch with
-    ``jax.vmap(run_filter, in_axes=(None, None, 0, 0, 0))`` (config static:
-    wrap in ``functools.partial`` before ``jax.jit``)."""
+    Batch with ``jax.vmap(run_filter, in_axes=(None, None, 0, 0, 0))``; the config
+    is static: wrap in ``functools.partial`` before ``jax.jit``.
+
+    Args:
+        config: the static configuration.
+        params: the traced parameters.
+        inputs: ``EkfInputs`` with a leading time axis (T, ...).
+        x0, P0: the initial mean (n,) and covariance (n, n).
+
+    Returns:
+        ``(final EkfState, EkfOutputs stacked over time)``.
+    """
     init, step = make_ekf(config)
     state = init(x0, P0)
     if config.node and config.node_frequency > 0 and inputs.node_dt is None:
@@ -196,13 +216,26 @@ def run_filter(config: EkfConfig, params: EkfParams, inputs: EkfInputs, x0, P0):
 
 
 def run_batch(config: EkfConfig, params: EkfParams, inputs: EkfInputs, x0, P0):
-    """Run E episodes at once: ``inputs`` (E, T, ...), ``x0`` (E, 15), ``P0``
-    (E, 15, 15) → ``EkfOutputs`` stacked (E, T, ...).  Same numbers as
-    ``vmap(run_filter)`` (tested), but the step runs on an episode-minor layout —
-    x (15, E), P (15, 15, E) — so that every operation is elementwise over a
-    contiguous episode axis; on CPU this is several times faster than ``vmap``
-    (docs/ekf.md, "Speed").  Not jitted: wrap it (config static).  Params are
-    shared by all episodes (vmap over ``run_filter`` for per-episode params)."""
+    """Run E episodes at once on the episode-minor layout.
+
+    Same numbers as ``vmap(run_filter)`` (tested), but the step runs on x (n, E),
+    P (n, n, E) so that every operation is elementwise over a contiguous episode
+    axis; on CPU several times faster than ``vmap`` (docs/ekf.md, "Speed").  Not
+    jitted: wrap it (config static).  Params are shared by all episodes (vmap over
+    ``run_filter`` for per-episode params).
+
+    Args:
+        config: the static configuration.
+        params: the traced parameters (shared).
+        inputs: ``EkfInputs`` (E, T, ...).
+        x0, P0: (E, n) and (E, n, n).
+
+    Returns:
+        ``EkfOutputs`` stacked (E, T, ...).
+
+    Raises:
+        ConfigError: shapes that are not (E, n), (E, n, n) and (E, T, ...).
+    """
     _, step = make_ekf(config)
     x0 = jnp.asarray(x0)
     P0 = jnp.asarray(P0, dtype=x0.dtype)

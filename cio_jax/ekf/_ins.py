@@ -44,12 +44,21 @@ from cio_jax.ekf._update import empty_info, kalman_update
 
 
 def make_ins(config: InsConfig = InsConfig()):
-    """Build ``(init, step)`` for a static ``config``.
+    """Build the strapdown INS for a static configuration.
 
-    ``init(x0, P0) -> InsState`` (x0 (16,), P0 (15, 15); the hold buffer starts at
-    the at-rest IMU reading of x0: gyro b_g, specific force Rᵀ(0, 0, g) + b_a);
-    ``step(state, inputs, params) -> (state, InsOutputs)``: pure, jit/vmap/scan-able,
-    and runs on the episode-minor layout of ``run_ins_batch`` (trailing batch axes).
+    The stage never jits: ``step`` is pure, jit/vmap/scan-able, and runs on the
+    episode-minor layout of ``run_ins_batch`` (trailing batch axes).
+
+    Args:
+        config: the static configuration.
+
+    Returns:
+        ``(init, step)``: ``init(x0, P0) -> InsState`` (x0 (16,), P0 (15, 15); the
+        hold buffer starts at the at-rest IMU reading of x0: gyro b_g, specific
+        force Rᵀ(0, 0, g) + b_a) and ``step(state, inputs, params) -> (state, InsOutputs)``.
+
+    Raises:
+        ConfigError: an invalid ``config``, or (from ``init``) states of the wrong size.
     """
     check_ins_config(config)
 
@@ -205,18 +214,41 @@ def make_ins(config: InsConfig = InsConfig()):
 # --------------------------------------------------------------------------- runs
 
 def run_ins(config: InsConfig, params: InsParams, inputs: InsInputs, x0, P0):
-    """Scan the INS over one episode (``inputs`` with a leading time axis).
-    Returns ``(final InsState, InsOutputs stacked over time)``; batch with
-    ``jax.vmap(run_ins, in_axes=(None, None, 0, 0, 0))`` (config static: wrap in
-    ``functools.partial`` before ``jax.jit``)."""
+    """Scan the INS over one episode.
+
+    Batch with ``jax.vmap(run_ins, in_axes=(None, None, 0, 0, 0))``; the config is
+    static: wrap in ``functools.partial`` before ``jax.jit``.
+
+    Args:
+        config: the static configuration.
+        params: the traced parameters.
+        inputs: ``InsInputs`` with a leading time axis (T, ...).
+        x0, P0: the nominal state (16,) and error covariance (15, 15).
+
+    Returns:
+        ``(final InsState, InsOutputs stacked over time)``.
+    """
     init, step = make_ins(config)
     return jax.lax.scan(lambda s, u: step(s, u, params), init(x0, P0), inputs)
 
 
 def run_ins_batch(config: InsConfig, params: InsParams, inputs: InsInputs, x0, P0):
-    """E episodes at once on the episode-minor layout (as ``run_batch``): ``inputs``
-    (E, T, ...), x0 (E, 16), P0 (E, 15, 15) → ``InsOutputs`` (E, T, ...).  The same
-    numbers as ``vmap(run_ins)`` (tested).  Not jitted; params shared."""
+    """E episodes at once on the episode-minor layout (as ``run_batch``).
+
+    The same numbers as ``vmap(run_ins)`` (tested).  Not jitted; params shared.
+
+    Args:
+        config: the static configuration.
+        params: the traced parameters (shared).
+        inputs: ``InsInputs`` (E, T, ...).
+        x0, P0: (E, 16) and (E, 15, 15).
+
+    Returns:
+        ``InsOutputs`` stacked (E, T, ...).
+
+    Raises:
+        ConfigError: shapes that are not (E, 16), (E, 15, 15) and (E, T, ...).
+    """
     init, step = make_ins(config)
     x0 = jnp.asarray(x0)
     P0 = jnp.asarray(P0, x0.dtype)

@@ -131,9 +131,25 @@ def default_ins_params(dtype=jnp.float64, sensor_params=None, *, normal_std=NORM
                        ground_gate=np.inf, aid_tilt_std=AID_TILT_STD, aid_yaw_std=AID_YAW_STD, aid_gate=np.inf,
                        zupt_std=ZUPT_STD, zupt_gate=np.inf, accel_limit=np.inf, gyro_limit=np.inf,
                        held_accel_std=5.0, held_gyro_std=0.5) -> InsParams:
-    """INS parameters: IMU noise densities and bias random walks from
-    ``sensor_params`` (a ``cio_jax.sensors.SensorParams``; default: the simulator's
-    default IMU), the measured collision and ground σ of the EKF family."""
+    """INS parameters: the IMU's noise and the measured σ of the EKF family.
+
+    Args:
+        dtype: the array dtype.
+        sensor_params: a ``cio_jax.sensors.SensorParams`` (noise densities, bias
+            random walks); default the simulator's default IMU.
+        normal_std, normal_mean: σ_n and μ_n (flying impacts) of the collision update [m/s].
+        contact_gate: its gate [sigmas]; inf = none.
+        wheel_std, wheel_gate: σ [m/s] and gate of the wheel forward-speed update.
+        ground_std, ground_gate: σ (lateral, off-ground) [m/s] and gate of the
+            rolling-contact constraint.
+        aid_tilt_std, aid_yaw_std, aid_gate: σ [rad] and gate of the AHRS aid.
+        zupt_std, zupt_gate: σ [m/s] and gate of the zero-velocity update.
+        accel_limit, gyro_limit: the sensors' range (a sample at it is held).
+        held_accel_std, held_gyro_std: the input σ added to a held sample.
+
+    Returns:
+        The ``InsParams``.
+    """
     sp = sensor_params if sensor_params is not None else SensorParams.default()
     f = lambda v: jnp.asarray(v, dtype=dtype)  # noqa: E731
     return InsParams(
@@ -161,16 +177,42 @@ def check_ins_config(config) -> None:
 
 
 def ins_imu_only(config: InsConfig) -> InsConfig:
-    """The IMU-only INS: no collision, wheel or ground updates (the alignment's
-    zero-velocity updates and the attitude aid stay: they are not contact)."""
+    """The IMU-only INS of a configuration.
+
+    Args:
+        config: an INS configuration.
+
+    Returns:
+        The same configuration without collision, wheel or ground updates (the
+        alignment's zero-velocity updates and the attitude aid stay: they are not
+        contact).
+    """
     return config._replace(contact="none", wheel=False, ground=False)
 
 
 def make_ins_inputs(time, gyro, accel, attitude=None, collision=None, normal=None, wheel=None, rolling=None,
                     zupt=None, dtype=None) -> InsInputs:
-    """``InsInputs`` from per-sample arrays with leading axes (..., T) (dt = 0 at
-    the first sample); missing fields: no update (NaN attitude/wheel, False
-    flags).  numpy in, jax out."""
+    """``InsInputs`` from per-sample arrays with leading axes (..., T).
+
+    numpy in, jax out; a missing field means no update (NaN attitude/wheel, False flags).
+
+    Args:
+        time: (..., T) sample times [s]; dt = 0 at the first sample.
+        gyro, accel: (..., T, 3) interval-mean rate [rad/s] and specific force [m/s²].
+        attitude: (..., T, 4) aid quaternion (w, x, y, z), NaN = none.
+        collision: (..., T) bool.
+        normal: (..., T, 3) collision normal, body frame.
+        wheel: (..., T) forward speed [m/s], NaN = none.
+        rolling: (..., T) bool.
+        zupt: (..., T) bool: zero-velocity update.
+        dtype: the array dtype; default float64 when x64 is on, else float32.
+
+    Returns:
+        The ``InsInputs``.
+
+    Raises:
+        ConfigError: decreasing times or a shape that does not match ``time``.
+    """
     if dtype is None:
         dtype = jnp.zeros(()).dtype
     time = np.asarray(time, np.float64)
@@ -197,8 +239,17 @@ def make_ins_inputs(time, gyro, accel, attitude=None, collision=None, normal=Non
 
 
 def decimate_aid(attitude, time, rate_hz):
-    """Keep the aid quaternion at ``rate_hz`` (one sample per 1/rate_hz s, from the
-    first), NaN elsewhere; ``rate_hz`` = inf or ≤ 0 handled as every sample / none."""
+    """Keep the aid quaternion at ``rate_hz``, NaN elsewhere.
+
+    Args:
+        attitude: (..., T, 4) quaternions.
+        time: (..., T) sample times [s].
+        rate_hz: one sample per 1/rate_hz s, from the first; inf: every sample;
+            None or ≤ 0: none.
+
+    Returns:
+        A copy of ``attitude`` with the dropped samples NaN.
+    """
     att = np.array(attitude, float, copy=True)
     if rate_hz is None or rate_hz <= 0:
         att[...] = np.nan

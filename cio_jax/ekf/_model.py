@@ -76,7 +76,14 @@ ROS_DEFAULT_P0_DIAG = 1e-9
 
 def wrap_angle(a):
     """Wrap to [-π, π) (robot_localization's ``angles::normalize_angle`` up to the
-    boundary point).  Differentiable almost everywhere."""
+    boundary point).  Differentiable almost everywhere.
+
+    Args:
+        a: angles [rad], any shape.
+
+    Returns:
+        The wrapped angles.
+    """
     return jnp.mod(a + jnp.pi, 2.0 * jnp.pi) - jnp.pi
 
 
@@ -94,7 +101,14 @@ def _rot_trig(sr, cr, sp, cp, sy, cy):
 
 def rot_from_rpy(rpy):
     """World-from-body rotation R = Rz(yaw) Ry(pitch) Rx(roll) (tf2 ``setRPY``),
-    written out entry by entry."""
+    written out entry by entry.
+
+    Args:
+        rpy: roll, pitch, yaw [rad] laid out (3, *b).
+
+    Returns:
+        R laid out (3, 3, *b).
+    """
     return _rot_trig(*_trig(rpy))
 
 
@@ -178,9 +192,16 @@ def gravity_body_quat_t(q, g):
 
 
 def gravity_body(rpy):
-    """Rᵀ g: gravity in the body frame, g (sin p, −cos p sin r, −cos p cos r), for
-    rpy (..., 3).  The accelerometer's specific force f gives the linear
-    acceleration a = f + Rᵀ g (robot_localization subtracts Rᵀ(0, 0, +9.81))."""
+    """Rᵀ g: gravity in the body frame, g (sin p, −cos p sin r, −cos p cos r).
+
+    The accelerometer's specific force f gives the linear acceleration a = f + Rᵀg.
+
+    Args:
+        rpy: (..., 3) roll, pitch, yaw [rad].
+
+    Returns:
+        (..., 3) [m/s²].
+    """
     rpy = jnp.asarray(rpy)
     return jnp.moveaxis(gravity_body_t(jnp.moveaxis(rpy, -1, 0)), 0, -1)
 
@@ -200,9 +221,16 @@ def skew(u):
 
 @trailing_batch
 def transition(x, dt, motion: str = "ros"):
-    """x⁺ = f(x, dt), angles wrapped.  ``motion="ros"``: robot_localization's
-    transfer function; ``"rigid"``: v⁺ = v + (a − ω×v) dt.  Rows beyond 15 (bias
-    states) are unchanged."""
+    """x⁺ = f(x, dt), angles wrapped (module doc).
+
+    Args:
+        x: the state (n, *b), n = 15 or 21 (bias rows unchanged).
+        dt: the step [s], () or (*b).
+        motion: ``"ros"`` (robot_localization: v̇ = a) or ``"rigid"`` (v̇ = a − ω×v).
+
+    Returns:
+        The predicted state, shaped as ``x``.
+    """
     _check_motion(motion)
     rpy, v, w, a = x[ATT], x[VEL], x[RATE], x[ACC]
     R = rot_from_rpy(rpy)
@@ -264,7 +292,16 @@ def transition_blocks(x, dt, motion: str = "ros"):
 
 
 def transition_jacobian(x, dt, motion: str = "ros"):
-    """Dense F (n×n, n = len(x)), for tests and reference implementations only."""
+    """Dense F = ∂f/∂x, for tests and reference implementations only.
+
+    Args:
+        x: the state (n,).
+        dt: the step [s].
+        motion: ``"ros"`` or ``"rigid"``.
+
+    Returns:
+        (n, n).
+    """
     J_pa, R, J_aa, E, J_vv, J_vw = transition_blocks(x, dt, motion)
     F = jnp.eye(x.shape[0], dtype=x.dtype)
     F = F.at[POS, ATT].set(J_pa)
@@ -324,10 +361,18 @@ def _apply_Ft_sym(M, blocks, dt):
 
 @trailing_batch
 def predict_cov(P, x, dt, Q, motion: str = "ros"):
-    """P⁻ = F P Fᵀ + dt Q with F linearised at the prior mean ``x``, exactly
-    symmetric (built from its upper blocks; Q symmetrised).
-    ``Q`` is (n, n), shared by every episode of a batch laid out (n, n, *b);
-    n = 15, or 21 with bias states (identity rows of F)."""
+    """P⁻ = F P Fᵀ + dt Q with F linearised at the prior mean, exactly symmetric.
+
+    Args:
+        P: (n, n, *b) covariance; n = 15, or 21 with bias states (identity rows of F).
+        x: (n, *b) the prior mean.
+        dt: the step [s].
+        Q: (n, n) process-noise rate, shared by every episode of a batch.
+        motion: ``"ros"`` or ``"rigid"``.
+
+    Returns:
+        P⁻, shaped as ``P``.
+    """
     blocks = transition_blocks(x, dt, motion)
     # F P's changed rows 0-8 under a cond on "time elapsed" (dt = 0 makes F = I
     # exactly, so the false branch is the same value).  The conditional is a fusion

@@ -155,16 +155,29 @@ NODE_TICK_TOL = 1e-9
 
 def node_schedule(time, frequency: float, *, sensor_timeout: float = 0.0,
                   predict_to_current_time: bool = False) -> dict:
-    """robot_localization's timer against the IMU stamps ``time`` (..., T) [s]:
-    ticks at t₀ + j/``frequency`` (phase: the first tick at the first stamp;
-    a message arrives at its stamp, before a tick at the same time, within
+    """robot_localization's timer against the IMU stamps.
+
+    Ticks at t₀ + j/``frequency`` (phase: the first tick at the first stamp; a
+    message arrives at its stamp, before a tick at the same time, within
     ``NODE_TICK_TOL``).  Each tick processes the messages that arrived since the
     last one; a tick that finds none predicts to itself when
     ``predict_to_current_time`` or when the time since the filter's last
-    measurement is at least ``sensor_timeout`` (0: 1/frequency, the node's
-    default); ``predict_to_current_time`` also predicts to the tick after the
-    messages.  Returns the ``EkfInputs`` fields ``node_pre`` (..., T, K),
-    ``node_dt``, ``node_post``, ``node_tick`` (..., T) as numpy arrays."""
+    measurement is at least ``sensor_timeout``; ``predict_to_current_time`` also
+    predicts to the tick after the messages.
+
+    Args:
+        time: (..., T) sample stamps [s], finite and non-decreasing.
+        frequency: the node's ``frequency`` [Hz], > 0.
+        sensor_timeout: the node's ``sensor_timeout`` [s]; 0: 1/frequency (its default).
+        predict_to_current_time: the node's ``predict_to_current_time``.
+
+    Returns:
+        The ``EkfInputs`` fields as numpy arrays: ``node_pre`` (..., T, K),
+        ``node_dt``, ``node_post``, ``node_tick`` (..., T).
+
+    Raises:
+        ConfigError: a frequency, timeout or time axis that is not as above.
+    """
     time = np.asarray(time, np.float64)
     f = float(frequency)
     if not (np.isfinite(f) and f > 0):
@@ -222,10 +235,22 @@ def node_schedule(time, frequency: float, *, sensor_timeout: float = 0.0,
 
 
 def with_node_schedule(config: EkfConfig, inputs: EkfInputs, time=None) -> EkfInputs:
-    """``inputs`` with the node's timer fields for ``config`` (``node_schedule``):
-    unchanged unless ``config.node`` with ``node_frequency > 0``.  ``time``
-    (..., T) defaults to the cumulative sum of ``inputs.dt`` (concrete arrays:
-    call it outside ``jit``)."""
+    """``inputs`` with the node's timer fields for ``config`` (``node_schedule``).
+
+    Needs concrete arrays: call it outside ``jit``.
+
+    Args:
+        config: the filter's configuration.
+        inputs: the ``EkfInputs`` (..., T, ...).
+        time: (..., T) stamps [s]; default the cumulative sum of ``inputs.dt``.
+
+    Returns:
+        ``inputs`` with ``node_pre``, ``node_dt``, ``node_post`` and ``node_tick``
+        set; unchanged unless ``config.node`` with ``node_frequency > 0``.
+
+    Raises:
+        ConfigError: traced inputs, or a schedule error (``node_schedule``).
+    """
     if not (config.node and config.node_frequency > 0):
         return inputs
     if time is None:

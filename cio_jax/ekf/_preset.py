@@ -60,8 +60,20 @@ def _sensor(sensor_params):
 
 
 def measured_q(time, gyro, accel, sensor_params=None) -> MeasuredQ:
-    """Q on the rate and acceleration states from the IMU's own increments (module
-    doc): ``time`` (E, T) or (T,), ``gyro`` and ``accel`` (..., T, 3)."""
+    """Q on the rate and acceleration states from the IMU's own increments (module doc).
+
+    Args:
+        time: (E, T) or (T,) sample times [s].
+        gyro, accel: (..., T, 3) IMU samples.
+        sensor_params: the IMU's ``SensorParams`` (white-noise densities); default
+            the simulator's default IMU.
+
+    Returns:
+        The ``MeasuredQ``.
+
+    Raises:
+        ConfigError: shapes that do not match, fewer than 3 samples, no finite pair.
+    """
     t = np.asarray(time, float)
     g = np.asarray(gyro, float)
     a = np.asarray(accel, float)
@@ -95,11 +107,22 @@ def measured_q(time, gyro, accel, sensor_params=None) -> MeasuredQ:
 
 def measured_params(time, gyro, accel, dtype=jnp.float64, *, sensor_params=None, attitude_tilt_std=AHRS_AID_TILT_STD,
                     attitude_yaw_std=AHRS_AID_YAW_STD, **kw):
-    """21-state ``EkfParams`` of the measured preset: Q on the rate and acceleration
-    states from ``measured_q``, zero on position, attitude and velocity, the bias
-    random walks and R from the IMU's datasheet (``sensor_params``, default the
-    simulator's default IMU), the AHRS aid's σ (roll, pitch, yaw) in R_attitude;
-    other ``default_params`` keywords (σ_n, gates, limits, ...) by name."""
+    """21-state ``EkfParams`` of the measured preset.
+
+    Q on the rate and acceleration states from ``measured_q``, zero on position,
+    attitude and velocity, the bias random walks and R from the IMU's datasheet,
+    the AHRS aid's σ (roll, pitch, yaw) in R_attitude.
+
+    Args:
+        time, gyro, accel: as ``measured_q``.
+        dtype: the array dtype.
+        sensor_params: the IMU's ``SensorParams``; default the simulator's default IMU.
+        attitude_tilt_std, attitude_yaw_std: σ of the AHRS aid [rad].
+        **kw: other ``default_params`` keywords (σ_n, gates, limits, ...).
+
+    Returns:
+        The ``EkfParams`` (for ``EkfConfig(bias=True)``).
+    """
     mq = measured_q(time, gyro, accel, sensor_params)
     sp = _sensor(sensor_params)
     diag = np.zeros(N_STATE)

@@ -81,20 +81,38 @@ def _b(v: bool) -> str:
 def ros_export(params: EkfParams, P0=None, *, config: EkfConfig | None = None, node: str = "ekf_filter_node",
                frequency: float = 100.0, layout: str = "ros2", use_attitude: bool | None = None, header: str = "",
                orientation_in_messages: bool | None = None, x0=None) -> RosExport:
-    """robot_localization YAML for ``params`` (and ``P0`` (15, 15) if given) and
-    the filter ``config`` they were tuned with.
+    """robot_localization YAML for ``params`` and the filter ``config`` they
+    were tuned with.
 
-    ``config.node`` (robot_localization's node mode) gives the node's timer,
-    sensor timeout, ``predict_to_current_time`` and gravity; otherwise
-    ``frequency`` (the IMU rate) and our filter's g are written, and a warning
-    says that the node feeds its filter differently.  ``frequency``: the IMU
-    rate [Hz], the node's ``frequency`` when ``config.node_frequency`` is 0.
-    ``use_attitude`` (default ``config.use_attitude``) sets ``imu0_config``'s
-    roll/pitch/yaw; angular velocity and linear acceleration are always fused.
-    ``orientation_in_messages``: whether the tuning data's IMU messages carried
-    an orientation (None: unknown) — the node removes gravity with it whenever
-    present.  ``x0`` (15,): written as ``initial_state``.  ``layout``: ``"ros2"``
-    or ``"ros1"``.  ``header``: comment lines to put first (provenance)."""
+    ``config.node`` (robot_localization's node mode) gives the node's timer, sensor
+    timeout, ``predict_to_current_time`` and gravity; otherwise ``frequency`` and
+    our filter's g are written, and a warning says that the node feeds its filter
+    differently.
+
+    Args:
+        params: the tuned ``EkfParams``.
+        P0: (15, 15) written as ``initial_estimate_covariance``, or None.
+        config: the ``EkfConfig`` of the tuning, or None.
+        node: the node's name.
+        frequency: the IMU rate [Hz], the node's ``frequency`` when
+            ``config.node_frequency`` is 0.
+        layout: ``"ros2"`` or ``"ros1"``.
+        use_attitude: ``imu0_config``'s roll/pitch/yaw (default
+            ``config.use_attitude``); angular velocity and linear acceleration are
+            always fused.
+        header: comment lines to put first (provenance).
+        orientation_in_messages: whether the tuning data's IMU messages carried an
+            orientation (None: unknown): the node removes gravity with it whenever
+            present.
+        x0: (15,) written as ``initial_state``, or None.
+
+    Returns:
+        The ``RosExport``: the YAML text and the warnings about what the node does
+        differently.
+
+    Raises:
+        ValueError: an unknown ``layout``.
+    """
     if layout not in LAYOUTS:
         raise ValueError(f"layout: expected one of {LAYOUTS}, got {layout!r}")
     if config is not None and not isinstance(config, EkfConfig):
@@ -211,8 +229,15 @@ def ros_export(params: EkfParams, P0=None, *, config: EkfConfig | None = None, n
 def ros_yaml(params: EkfParams, P0=None, *, node: str = "ekf_filter_node", frequency: float = 100.0,
              layout: str = "ros2", use_attitude: bool | None = None, header: str = "",
              config: EkfConfig | None = None, orientation_in_messages: bool | None = None, x0=None) -> str:
-    """robot_localization YAML for ``params``: ``ros_export(...).text`` (the
-    warnings are in the YAML as comments)."""
+    """robot_localization YAML for ``params``: ``ros_export(...).text``.
+
+    Args:
+        params, P0, node, frequency, layout, use_attitude, header, config,
+            orientation_in_messages, x0: as ``ros_export``.
+
+    Returns:
+        The YAML text.
+    """
     return ros_export(params, P0, config=config, node=node, frequency=frequency, layout=layout,
                       use_attitude=use_attitude, header=header, orientation_in_messages=orientation_in_messages,
                       x0=x0).text
@@ -220,13 +245,25 @@ def ros_yaml(params: EkfParams, P0=None, *, node: str = "ekf_filter_node", frequ
 
 def params_from_ros_yaml(text: str, base: EkfParams | None = None, *, node: str | None = None,
                          config: bool = False):
-    """Parse ``ros_yaml``'s output (either layout) → ``(EkfParams, P0 or None,
-    use_attitude)``.  Values absent from the YAML keep ``base``'s (default
-    ``default_params()``).  ``config=True``: the third item is instead the
-    ``EkfConfig`` of the node the YAML configures (``node=True``, IMU only, its
-    ``frequency``, ``sensor_timeout``, ``predict_to_current_time`` and
-    ``gravitational_acceleration``, each at the node's default when absent), and
-    a fourth item is ``initial_state`` (15,) or None.  Needs PyYAML."""
+    """Parse ``ros_yaml``'s output (either layout).  Needs PyYAML.
+
+    Args:
+        text: the YAML.
+        base: the parameters for values absent from the YAML (default
+            ``default_params()``).
+        node: the ROS 2 node's name in the YAML (default: the first node).
+        config: also return the node's ``EkfConfig``.
+
+    Returns:
+        ``(EkfParams, P0 or None, use_attitude)``; with ``config=True``
+        ``(EkfParams, P0 or None, EkfConfig, initial_state or None)``: the config of
+        the node the YAML configures (``node=True``, IMU only, its ``frequency``,
+        ``sensor_timeout``, ``predict_to_current_time`` and
+        ``gravitational_acceleration``, each at the node's default when absent).
+
+    Raises:
+        CioError: YAML that is not robot_localization's parameters.
+    """
     import yaml
 
     doc = yaml.safe_load(text)

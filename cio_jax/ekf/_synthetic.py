@@ -47,8 +47,19 @@ def simulate_model(key, n_steps: int, n_episodes: int, *, dt=0.01, Q, x0, P0,
                    gyro_std=0.01, accel_std=0.1, attitude_std=0.01, dtype=jnp.float64):
     """Model-matched episodes: x_0 ~ N(x0, P0), x_{k+1} = f(x_k, dt) + w_k.
 
-    Returns dict with ``time (E,T)``, ``gyro``, ``accel (E,T,3)``, ``attitude
-    (E,T,4)`` and ``state (E,T,15)`` (the true state)."""
+    Args:
+        key: a JAX PRNG key.
+        n_steps, n_episodes: T and E.
+        dt: the step [s].
+        Q: (15, 15) process-noise rate of w_k (covariance dt Q).
+        x0, P0: the initial mean (15,) and covariance (15, 15).
+        gyro_std, accel_std, attitude_std: the IMU's and the AHRS's σ.
+        dtype: the array dtype.
+
+    Returns:
+        A dict: ``time`` (E, T), ``gyro``, ``accel`` (E, T, 3), ``attitude``
+        (E, T, 4) and ``state`` (E, T, 15), the true state.
+    """
     Q = jnp.asarray(Q, dtype)
     x0 = jnp.asarray(x0, dtype)
     L0 = jnp.linalg.cholesky(jnp.asarray(P0, dtype) + 1e-15 * jnp.eye(N_STATE, dtype=dtype))
@@ -79,11 +90,25 @@ def simulate_bouncing(key, n_steps: int, n_episodes: int, *, mode: str = "flying
                       box=(4.0, 3.0, 2.0), speed=1.0, gain=1.5, accel_noise=0.3,
                       restitution=0.0, gyro_std=0.005, accel_std=0.05, attitude_std=0.01,
                       accel_bias_std=0.0, dtype=jnp.float64):
-    """Billiard episodes between the walls of a box centred at the origin
-    (half-sizes ``box``; flying: also floor/ceiling).  ``mode`` "flying" or
-    "rolling".  Returns dict: time, gyro, accel, attitude (AHRS), state (E,T,15),
-    position, velocity (body), quat, in_collision (E,T) bool, normal (E,T,3) body,
-    mode (E,T) int8 (0 flying, 1 rolling)."""
+    """Billiard episodes between the walls of a box centred at the origin.
+
+    Args:
+        key: a JAX PRNG key.
+        n_steps, n_episodes: T and E.
+        mode: ``"flying"`` (also floor and ceiling) or ``"rolling"``.
+        dt: the step [s].
+        box: the box's half-sizes [m].
+        speed, gain, accel_noise: the cruise speed [m/s], its controller's gain and
+            the random acceleration [m/s²].
+        restitution: the walls' coefficient of restitution.
+        gyro_std, accel_std, attitude_std: the IMU's and the AHRS's σ.
+        (further keywords: see the signature.)
+
+    Returns:
+        A dict: time, gyro, accel, attitude (AHRS), state (E, T, 15), position,
+        velocity (body), quat, in_collision (E, T) bool, normal (E, T, 3) body,
+        mode (E, T) int8 (0 flying, 1 rolling).
+    """
     if mode not in ("flying", "rolling"):
         raise ValueError(f"mode: expected 'flying' or 'rolling', got {mode!r}")
     flying = mode == "flying"
@@ -170,9 +195,19 @@ __all__ = ["simulate_model", "simulate_bouncing", "bouncing_log"]
 
 def bouncing_log(key, n_episodes: int, n_steps: int, *, modes=("flying", "rolling"), with_attitude=False,
                  **kwargs):
-    """A ``cio_jax.io.FlightLog`` of ``simulate_bouncing`` episodes (split evenly
-    over ``modes``), float64, with truth; ``source="synthetic-bouncing"``.
-    Labelled model-matched synthetic data for tests and demos."""
+    """A FlightLog of ``simulate_bouncing`` episodes: labelled model-matched
+    synthetic data for tests and demos (float64, with truth).
+
+    Args:
+        key: a JAX PRNG key.
+        n_episodes, n_steps: E (split evenly over ``modes``) and T.
+        modes: the modes of ``simulate_bouncing``.
+        with_attitude: keep the AHRS quaternion as /imu/attitude.
+        **kwargs: passed to ``simulate_bouncing``.
+
+    Returns:
+        The ``cio_jax.io.FlightLog`` (``source="synthetic"``).
+    """
     keys = jax.random.split(key, len(modes))
     parts = []
     counts = [n_episodes // len(modes) + (1 if i < n_episodes % len(modes) else 0) for i in range(len(modes))]

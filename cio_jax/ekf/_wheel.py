@@ -38,9 +38,21 @@ def _dilate(mask, n: int):
 
 
 def wheel_speed(log, wheel_radius: float, *, reject=None, guard_s: float = 0.05):
-    """(E, T) forward speed r·(γ_y + ω̄) [m/s] from the encoders and the gyro, NaN
-    where not rolling, where ``reject`` (E, T) bool (detector events: collision or
-    slip) within ``guard_s`` seconds, and at each episode's first sample."""
+    """Rolling forward speed r·(γ_y + ω̄) [m/s] from the encoders and the gyro.
+
+    Args:
+        log: the ``cio_jax.io.FlightLog`` (needs /encoder/counts).
+        wheel_radius: r [m].
+        reject: (E, T) bool, samples to drop (detector events: collision or slip).
+        guard_s: drop this long around each rejected sample [s].
+
+    Returns:
+        (E, T) [m/s]; NaN where not rolling, near ``reject`` and at each episode's
+        first sample.
+
+    Raises:
+        SchemaError: the log has no encoder counts.
+    """
     if log.encoder_counts is None or log.counts_per_rev is None:
         raise SchemaError("/encoder/counts: missing from the log (needed for --wheel)")
     t = np.asarray(log.time, float)
@@ -60,9 +72,21 @@ def wheel_speed(log, wheel_radius: float, *, reject=None, guard_s: float = 0.05)
 
 def wheel_speed_std(counts_per_rev: int, dt: float, wheel_radius: float, *, gyro_std: float = 0.0,
                     floor: float = 0.01) -> float:
-    """σ of ``wheel_speed`` [m/s]: encoder quantisation through the one-sample
-    difference, mean of two wheels (σ² = r²·2(2π/N)²/12/T_s²/2), the gyro's σ·r, and
-    ``floor`` in quadrature."""
+    """σ of ``wheel_speed`` [m/s].
+
+    Encoder quantisation through the one-sample difference, mean of two wheels
+    (σ² = r²·2(2π/N)²/12/T_s²/2), the gyro's σ·r, and ``floor`` in quadrature.
+
+    Args:
+        counts_per_rev: N.
+        dt: the sample interval T_s [s].
+        wheel_radius: r [m].
+        gyro_std: the gyro's σ [rad/s].
+        floor: the σ floor [m/s].
+
+    Returns:
+        σ [m/s].
+    """
     lsb = 2.0 * np.pi / counts_per_rev
     var_q = wheel_radius**2 * (2.0 * lsb**2 / 12.0) / dt**2 / 2.0
     return float(np.sqrt(var_q + (wheel_radius * gyro_std) ** 2 + floor**2))
