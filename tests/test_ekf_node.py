@@ -13,13 +13,17 @@ import numpy as np
 import pytest
 import yaml
 
+from cio_jax.cli import main
 from cio_jax.ekf import (
-    ROS_GRAVITY, EkfConfig, default_params, make_inputs, node_schedule, params_from_ros_yaml, quat_from_rpy,
-    ros_export, ros_yaml, run_filter, simulate_bouncing, transition, transition_jacobian, with_node_schedule,
+    ROS_GRAVITY, EkfConfig, bouncing_log, default_params, make_inputs, node_schedule, params_from_ros_yaml, quat_from_rpy,
+    ros_export, ros_yaml, run_batch, run_filter, simulate_bouncing, transition, transition_jacobian, with_node_schedule,
 )
 from cio_jax.errors import ConfigError
+from cio_jax.io import write_log
+from cio_jax.pipeline import initial_state
+from cio_jax.tuning import data_from_simulation, loss_from_terms, node_data, run_terms
 
-TOL_NODE = 1e-9        # the issue's parity target (position, over the run), float64
+TOL_NODE = 1e-9        # the parity target (position, over the run), float64
 TOL_ALG = 1e-12        # one step against a hand computation
 ATT, RATE, ACC = slice(3, 6), slice(9, 12), slice(12, 15)
 TICK_TOL = 1e-9
@@ -466,11 +470,6 @@ def test_cli_tune_exports_the_node_and_evaluate_scores_it(tmp_path, capsys):
     configured by the YAML (read back independently), on the same log."""
     import json
 
-    from cio_jax.cli import main
-    from cio_jax.ekf import bouncing_log, run_batch
-    from cio_jax.io import write_log
-    from cio_jax.pipeline import initial_state
-
     log = bouncing_log(jax.random.PRNGKey(5), 3, 150, modes=("flying",), with_attitude=True)
     path = tmp_path / "log.h5"
     write_log(path, log)
@@ -505,8 +504,6 @@ def test_cli_tune_exports_the_node_and_evaluate_scores_it(tmp_path, capsys):
 
 
 def test_node_mode_gradients_are_finite_through_the_tuning_scan():
-    from cio_jax.tuning import data_from_simulation, loss_from_terms, node_data, run_terms
-
     d = simulate_bouncing(jax.random.PRNGKey(2), 30, 2)
     d = {k: np.asarray(v) for k, v in d.items()}
     d["attitude"] = np.full_like(d["attitude"], np.nan)

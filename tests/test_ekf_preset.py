@@ -15,11 +15,11 @@ import pytest
 
 from cio_jax.cli import main
 from cio_jax.ekf import (AHRS_AID_RATE_HZ, AHRS_AID_TILT_STD, AHRS_AID_YAW_STD, default_params, measured_params,
-                         measured_q)
+                         measured_q, run_batch)
 from cio_jax.errors import CioError
 from cio_jax.io import FlightLog, Truth, write_log
 from cio_jax.pipeline import EKF_PRESETS, ekf_preset, evaluate_log, evaluation_config
-from cio_jax.sensors.models import SensorParams
+from cio_jax.sensors import SensorParams
 
 DT = 0.01
 SP = SensorParams.default()
@@ -117,8 +117,6 @@ def test_evaluate_ekf_defaults_to_the_aligned_start_and_the_measured_preset():
         seen = []
 
         def runner(c, p, u, x0, P0):
-            from cio_jax.ekf import run_batch
-
             seen.append((c, np.asarray(x0), u))
             return run_batch(c, p, u, x0, P0)
 

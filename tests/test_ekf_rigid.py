@@ -13,10 +13,13 @@ from cio_jax.ekf import (
     EkfConfig, default_params, imu_only, make_inputs, predict_cov, run_batch, run_filter, transition,
     transition_jacobian,
 )
-from cio_jax.pipeline.evaluate import evaluate_log, evaluation_config, initial_state
-from cio_jax.ekf._model import N_STATE_BIAS, cross
-from cio_jax.ekf._wheel import wheel_speed, wheel_speed_std
+from cio_jax.pipeline import evaluate_log, evaluation_config, initial_state
+from cio_jax.ekf import N_STATE_BIAS, normal_velocity_stats, wheel_speed, wheel_speed_std
+from cio_jax.ekf._model import cross
 from cio_jax.errors import ConfigError
+from cio_jax import model
+from cio_jax.sensors import SensorSpec
+from cio_jax.sim import Scenario, SimSettings, simulate
 
 TOL_JAC = 1e-12
 TOL_F64 = 1e-10
@@ -234,12 +237,6 @@ def test_wheel_speed_from_counts():
 
 @pytest.fixture(scope="module")
 def sim_logs():
-    from cio_jax import model
-    from cio_jax.sim.api import simulate
-    from cio_jax.sim.core import SimSettings
-    from cio_jax.sim.scenarios import Scenario
-    from cio_jax.sensors.models import SensorSpec
-
     cfg = model.default()
     settings = SimSettings(sensors=SensorSpec(ahrs=True))
     wall = next(simulate(cfg, Scenario("wall"), 6, seed=1, settings=settings))
@@ -302,8 +299,6 @@ def test_config_validation_new_options():
 def test_normal_velocity_stats_inflation():
     """Runs of equal errors (ρ = 1) inflate by the run length; independent errors
     (ρ ≈ 0) do not."""
-    from cio_jax.ekf._contact_stats import normal_velocity_stats
-
     rng = np.random.default_rng(0)
     E, T, L = 2, 4000, 20
     c = np.zeros((E, T), bool)

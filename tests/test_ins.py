@@ -11,7 +11,9 @@ import pytest
 
 import cio_jax.ekf as ins
 from cio_jax.ekf import _ins_model as insm, _ins_types as inst
-from cio_jax.geometry import GRAVITY, quat_from_rpy
+from cio_jax.errors import ConfigError
+from cio_jax.geometry import GRAVITY, quat_conj, quat_from_rpy, quat_mul, quat_to_axis_angle, quat_to_rot, rpy_from_quat
+from cio_jax.metrics import chi2_bounds, fraction_inside
 
 JAC_TOL = 1e-9      # analytic vs jacfwd Jacobians (float64, exact formulas)
 
@@ -181,8 +183,6 @@ def _simulate_ins_model(key, E, T, dt, params, x0, P0, sigma_n, coll_every, aid_
 
 
 def test_model_matched_nees_inside_bounds():
-    from cio_jax.metrics import chi2_bounds, fraction_inside
-
     E, T, dt = 64, 200, 0.01
     sigma_n = 0.05
     # the model's impacts leave N̂ᵀv_b ~ N(0, σ_n²): no rebound mean
@@ -309,8 +309,6 @@ def test_gradients_through_a_short_run_are_finite():
 
 
 def test_bad_config_and_shapes_name_the_field():
-    from cio_jax.errors import ConfigError
-
     with pytest.raises(ConfigError, match="InsConfig.aid"):
         ins.make_ins(ins.InsConfig(aid="every"))
     with pytest.raises(ConfigError, match="InsConfig.contact"):
@@ -336,8 +334,6 @@ def test_decimate_aid():
 def _imu_log(E, T, dt, rpy, b_a, b_g, rest_s, seed=0, moving_from_start=False):
     """Stationary IMU data at attitude rpy (E, 3) with biases and the default
     densities for rest_s, then a rotation about body x at 0.5 rad/s."""
-    from cio_jax.geometry import quat_to_rot
-
     rng = np.random.default_rng(seed)
     ad, gd = 2.0e-3, 1.7e-4
     R = np.asarray(quat_to_rot(quat_from_rpy(rpy)))
@@ -352,16 +348,13 @@ def _imu_log(E, T, dt, rpy, b_a, b_g, rest_s, seed=0, moving_from_start=False):
 
 
 def test_alignment_at_rest_recovers_tilt_and_gyro_bias():
-    from cio_jax.ekf import _align
-    from cio_jax.geometry import quat_conj, quat_mul, quat_to_axis_angle
-
     E, T, dt = 3, 600, 0.01
     rng = np.random.default_rng(1)
     rpy = np.column_stack([rng.uniform(-0.3, 0.3, (E, 2)), rng.uniform(-3, 3, E)])
     b_a = rng.normal(0, 0.03, (E, 3))
     b_g = rng.normal(0, 2e-3, (E, 3))
     t, accel, gyro = _imu_log(E, T, dt, rpy, b_a, b_g, rest_s=3.0)
-    al = _align.align(t, accel, gyro, heading=rpy[:, 2])
+    al = ins.align(t, accel, gyro, heading=rpy[:, 2])
     assert al.at_rest.all() and al.message == ""
     rest_s = (al.rest_end - al.rest_start) * dt
     assert np.all(rest_s > 2.0) and np.all(al.rest_end * dt <= 3.0)    # never into the motion
@@ -372,8 +365,6 @@ def test_alignment_at_rest_recovers_tilt_and_gyro_bias():
     # tilt: the error is the inseparable part M b_a (M = [û]×/g), to the mean's noise
     q_true = quat_from_rpy(rpy)
     err = np.asarray(quat_to_axis_angle(quat_mul(quat_conj(q_true), al.x0[:, 6:10])))   # q_hat = q_true Exp(err)
-    from cio_jax.geometry import quat_to_rot
-
     u = np.einsum("eji,j->ei", np.asarray(quat_to_rot(q_true)), [0, 0, 1.0])
     pred = np.cross(u, b_a) / GRAVITY            # the true δθ (q_true = q_hat Exp(δθ)) is −err
     TILT_TOL = 4 * 2.0e-3 / np.sqrt(2.0) / GRAVITY + 1e-5
@@ -387,38 +378,31 @@ def test_alignment_at_rest_recovers_tilt_and_gyro_bias():
         M = np.cross(u_hat, np.eye(3)).T / GRAVITY                  # [û]× / g  (column j: û × e_j)
         np.testing.assert_allclose(al.P0[e, 6:9, 9:12], M @ al.P0[e, 9:12, 9:12], atol=2e-8)
     # the robot_localization family's start from the same alignment
-    x0, P0 = _align.ekf_initial_state(al, gyro[:, 0], accel[:, 0], bias=True)
+    x0, P0 = ins.ekf_initial_state(al, gyro[:, 0], accel[:, 0], bias=True)
     assert x0.shape == (E, 21) and P0.shape == (E, 21, 21)
     np.testing.assert_allclose(x0[:, 3:5], rpy[:, :2], atol=0.01)
 
 
 def test_alignment_of_a_log_that_starts_in_motion():
-    from cio_jax.ekf import _align
-
     E, T, dt = 2, 300, 0.01
     rpy = np.array([[0.1, -0.05, 0.3], [0.0, 0.2, -1.0]])
     t, accel, gyro = _imu_log(E, T, dt, rpy, np.zeros((E, 3)), np.full((E, 3), 1e-3), rest_s=0.0,
                               moving_from_start=True)
-    al = _align.align(t, accel, gyro)
+    al = ins.align(t, accel, gyro)
     assert not al.at_rest.any() and not al.rest.any()
     assert al.message.startswith("alignment: 2 of 2 episodes start in motion")
     assert "\n" not in al.message
     np.testing.assert_array_equal(al.x0[:, 13:16], 0.0)          # no gyro bias estimate
     assert al.heading == "none"
     # levelled only: roll and pitch from the mean specific force of the first level_s
-    from cio_jax.geometry import rpy_from_quat
-
     rp = np.asarray(rpy_from_quat(al.x0[:, 6:10]))[:, :2]
     assert np.max(np.abs(rp[:, 1] - rpy[:, 1])) < 0.02
-    assert np.all(np.sqrt(al.P0[:, 3, 3]) == _align.AlignSettings().motion_vel_std)
+    assert np.all(np.sqrt(al.P0[:, 3, 3]) == ins.AlignSettings().motion_vel_std)
 
 
 def test_alignment_back_propagates_over_a_settle():
     """A rest that begins after the first sample: x0 refers to sample 0 (the
     strapdown step inverted over the settle)."""
-    from cio_jax.ekf import _align
-    from cio_jax.geometry import quat_conj, quat_mul, quat_to_axis_angle
-
     E, T, dt = 1, 500, 0.01
     t = np.arange(T)[None] * dt
     # truth: a constant rate 0.3 rad/s about x for 0.5 s (the settle), then still
@@ -429,10 +413,8 @@ def test_alignment_back_propagates_over_a_settle():
     for k in range(1, T):
         q.append(np.asarray(quat_mul(q[-1], np.asarray(insm.qexp(jnp.asarray(rate[0, k] * dt))))))
     q = np.stack(q)[None]
-    from cio_jax.geometry import quat_to_rot
-
     f = np.einsum("etji,j->eti", np.asarray(quat_to_rot(q)), [0, 0, GRAVITY])
-    al = _align.align(t, f, rate, settings=_align.AlignSettings(margin_s=0.0))
+    al = ins.align(t, f, rate, settings=ins.AlignSettings(margin_s=0.0))
     assert al.rest_start[0] > k_set - 1 and al.at_rest[0]
     err = np.asarray(quat_to_axis_angle(quat_mul(quat_conj(q[:, 0]), al.x0[:, 6:10])))
     assert np.max(np.abs(err)) < 2e-3, err        # without back-propagation: 0.15 rad

@@ -17,8 +17,7 @@ import pytest
 import cio_jax.model as model
 from cio_jax.cli import main
 from cio_jax.io import write_log
-from cio_jax.sysid import FitOptions, fit_thrust, simulate_free_flight
-from cio_jax.sysid._ident import RHO_COLLINEAR
+from cio_jax.sysid import RHO_COLLINEAR, FitOptions, SysidError, fit_thrust, fit_thrust_stand, simulate_free_flight
 from _realdata import real
 
 CF = model.load("crazyflie21")
@@ -116,8 +115,6 @@ def test_thrust_to_weight_is_about_the_fitted_config(hover_log, recwarn):
 
 
 def test_all_rotors_idle_says_why(hover_log):
-    from cio_jax.sysid import SysidError
-
     slow = hover_log.replace(rotor_speed=hover_log.rotor_speed / 60.0)      # e.g. rev/min taken as rev/s the wrong way
     with pytest.raises(SysidError, match=r"rotors idle: 2001\).*below 20 % of the hover speed .* rev/s of the vehicle "
                                          r"'crazyflie21'.*must be in rev/s"):
@@ -125,8 +122,6 @@ def test_all_rotors_idle_says_why(hover_log):
 
 
 def test_stand_reports_identifiability():
-    from cio_jax.sysid import fit_thrust_stand
-
     fit = fit_thrust_stand(real("crazyflie-thrust-stand/cf2.1-stock-prop.csv"))
     idf = fit.pwm.identifiability
     assert idf["separable"] and idf["condition_number"] < 100 and abs(idf["max_abs_corr"]["rho"]) < 0.9

@@ -28,6 +28,9 @@ _H = {  # help of the thrust fit's flags
     "allow-unidentifiable": "write the fitted config even when the status is unidentifiable (default: exit 2 "
                             "naming the pair)",
     "com-offset": "also fit the centre of mass's (x, y) offset from the rotor table's origin",
+    "hac-lags": "Newey-West lags for the robust errors (default: from the residuals' autocorrelation)",
+    "no-truth-mask": "do not use /truth contact flags to exclude samples (rely on the outlier detector)",
+    "vehicle-out": "where to write the fitted vehicle config (default: LOG.fitted.toml beside the log)",
 }
 
 
@@ -48,14 +51,11 @@ def register(sub) -> None:
     q.add_argument("--ct-from", choices=("auto", "force", "joint"), default="auto", help=_H["ct-from"])
     for flag in ("allow-unidentifiable", "com-offset"):
         q.add_argument(f"--{flag}", action="store_true", help=_H[flag])
-    q.add_argument("--hac-lags", type=count(0), default=None, metavar="N",
-                   help="Newey-West lags for the robust errors (default: from the residuals' autocorrelation)")
+    q.add_argument("--hac-lags", type=count(0), default=None, metavar="N", help=_H["hac-lags"])
     q.add_argument("--window", type=count(2), default=10, metavar="N", help="samples per moment window (default 10)")
     add_episodes(q, "use only these episodes: N, A:B, A:, :B or i,j,k (default: all)")
-    q.add_argument("--no-truth-mask", action="store_true",
-                   help="do not use /truth contact flags to exclude samples (rely on the outlier detector)")
-    q.add_argument("--vehicle-out", metavar="FILE", type=output_file(".toml"),
-                   help="where to write the fitted vehicle config (default: LOG.fitted.toml beside the log)")
+    q.add_argument("--no-truth-mask", action="store_true", help=_H["no-truth-mask"])
+    q.add_argument("--vehicle-out", metavar="FILE", type=output_file(".toml"), help=_H["vehicle-out"])
     q.add_argument("--json", action="store_true", help="print the report as JSON")
     add_plot(q, "write residual plots (PNG) into DIR")
     add_quiet(q)
