@@ -30,7 +30,7 @@ from cio_jax.sysid._types import FitOptions, SysidError, ThrustFit
 
 __all__ = [
     "FitOptions", "RHO_COLLINEAR", "StandFit", "SysidError", "ThrustFit", "check_finite", "closed_form",
-    "fit_thrust", "fit_thrust_stand", "fitted_vehicle", "fitted_vehicle_text", "format_stand_fit", "format_thrust_fit", "free_flight_mask",
-    "information", "make_fitter", "plot_stand_fit", "plot_thrust_fit", "prepare", "pwm_coeffs_from_normalised",
-    "read_thrust_stand", "simulate_free_flight",
+    "fit_thrust", "fit_thrust_stand", "fitted_vehicle", "fitted_vehicle_text", "format_stand_fit",
+    "format_thrust_fit", "free_flight_mask", "information", "make_fitter", "plot_stand_fit", "plot_thrust_fit",
+    "prepare", "pwm_coeffs_from_normalised", "read_thrust_stand", "simulate_free_flight",
 ]

@@ -74,21 +74,22 @@ class FitOptions:
 
     def __post_init__(self):
         if self.inputs not in ("auto", "speed", "pwm"):
-            raise SysidError(f"inputs: expected 'auto', 'speed' or 'pwm', got {self.inputs!r}")
+            raise SysidError(f"expected 'auto', 'speed' or 'pwm', got {self.inputs!r}", field="inputs")
         if self.window < 2:
-            raise SysidError(f"window: expected >= 2 samples, got {self.window}")
+            raise SysidError(f"expected >= 2 samples, got {self.window}", field="window")
         if self.rounds < 1:
-            raise SysidError(f"rounds: expected >= 1, got {self.rounds}")
+            raise SysidError(f"expected >= 1, got {self.rounds}", field="rounds")
         if self.force_only and self.com_offset:
-            raise SysidError("com_offset: the CoM offset is seen only by the moment balance; not with force_only")
+            raise SysidError("the CoM offset is seen only by the moment balance; not with force_only",
+                             field="com_offset")
         if self.ct_from not in ("auto", "force", "joint"):
-            raise SysidError(f"ct_from: expected 'auto', 'force' or 'joint', got {self.ct_from!r}")
+            raise SysidError(f"expected 'auto', 'force' or 'joint', got {self.ct_from!r}", field="ct_from")
         if any(a not in (0, 1, 2) for a in self.bias_fixed):
-            raise SysidError(f"bias_fixed: expected axes 0, 1, 2 (x, y, z), got {self.bias_fixed!r}")
+            raise SysidError(f"expected axes 0, 1, 2 (x, y, z), got {self.bias_fixed!r}", field="bias_fixed")
         if not self.bias_bound > 0:
-            raise SysidError(f"bias_bound: expected > 0 m/s^2, got {self.bias_bound!r}")
+            raise SysidError(f"expected > 0 m/s^2, got {self.bias_bound!r}", field="bias_bound")
         if self.hac_lags is not None and self.hac_lags < 0:
-            raise SysidError(f"hac_lags: expected >= 0 samples, got {self.hac_lags}")
+            raise SysidError(f"expected >= 0 samples, got {self.hac_lags}", field="hac_lags")
 
 
 # --------------------------------------------------------------------------- data

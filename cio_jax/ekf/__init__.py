@@ -35,29 +35,31 @@ score, evaluate_log, evaluation_config: the filter ``cio evaluate`` runs) lives 
 ``cio_jax.pipeline``.
 """
 
-from cio_jax.ekf._contact_stats import normal_velocity_stats
-from cio_jax.ekf._wheel import wheel_speed, wheel_speed_std
+from cio_jax.ekf._align import AlignSettings, Alignment, align, align_log, ekf_initial_state, still_samples
 from cio_jax.ekf._config import (
     CONTACT_MODES, ROS_GRAVITY, EkfConfig, EkfInputs, EkfOutputs, EkfParams, EkfState, NodeCarry, bias_Q,
     default_params, imu_only, make_inputs, node_carry, ros_default_Q,
 )
+from cio_jax.ekf._contact_stats import normal_velocity_stats
 from cio_jax.ekf._filter import make_ekf, run_batch, run_filter
-from cio_jax.ekf._node import node_schedule, with_node_schedule
-from cio_jax.ekf._model import (
-    ATT, VEL, GRAVITY, MOTION_MODELS, N_STATE, N_STATE_BIAS, STATE_NAMES_BIAS, ROS_DEFAULT_Q_DIAG, STATE_NAMES,
-    gravity_body, predict_cov, quat_from_rpy, rot_from_rpy, rpy_from_quat, transition, transition_jacobian,
-    wrap_angle,
-)
-from cio_jax.ekf._rosyaml import params_from_ros_yaml, ros_yaml
-from cio_jax.ekf._rosyaml import RosExport, ros_export  # node parity
-from cio_jax.ekf._synthetic import bouncing_log, simulate_bouncing, simulate_model
-from cio_jax.ekf._update import UpdateInfo, kalman_update
 from cio_jax.ekf._ins import make_ins, run_ins, run_ins_batch
 from cio_jax.ekf._ins_types import (
     AID_MODES, AID_RATE_HZ, INS_NORMAL_MEAN, INS_QUAT, INS_VEL, InsConfig, InsInputs, InsOutputs, InsParams, InsState,
     decimate_aid, default_ins_params, ins_imu_only, make_ins_inputs,
 )
-from cio_jax.ekf._align import AlignSettings, Alignment, align, align_log, ekf_initial_state, still_samples
+from cio_jax.ekf._model import (
+    ATT, MOTION_MODELS, N_STATE, N_STATE_BIAS, ROS_DEFAULT_Q_DIAG, STATE_NAMES, STATE_NAMES_BIAS, VEL, gravity_body,
+    predict_cov, rot_from_rpy, transition, transition_jacobian, wrap_angle,
+)
+from cio_jax.ekf._node import node_schedule, with_node_schedule
+from cio_jax.ekf._preset import (
+    AHRS_AID_RATE_HZ, AHRS_AID_TILT_STD, AHRS_AID_YAW_STD, MeasuredQ, measured_params, measured_q,
+)
+from cio_jax.ekf._rosyaml import RosExport, params_from_ros_yaml, ros_export, ros_yaml
+from cio_jax.ekf._synthetic import bouncing_log, simulate_bouncing, simulate_model
+from cio_jax.ekf._update import UpdateInfo, kalman_update
+from cio_jax.ekf._wheel import wheel_speed, wheel_speed_std
+from cio_jax.geometry import GRAVITY, quat_from_rpy, rpy_from_quat
 
 __all__ = [
     "AID_MODES", "AID_RATE_HZ", "INS_NORMAL_MEAN", "INS_QUAT", "INS_VEL",
@@ -72,9 +74,6 @@ __all__ = [
     "InsConfig", "InsInputs", "InsOutputs", "InsParams", "InsState", "decimate_aid", "default_ins_params",
     "ins_imu_only", "make_ins", "make_ins_inputs", "run_ins", "run_ins_batch",
     "AlignSettings", "Alignment", "align", "align_log", "ekf_initial_state", "still_samples",
+    "NodeCarry", "ROS_GRAVITY", "node_carry", "node_schedule", "with_node_schedule", "ros_export", "RosExport",
+    "AHRS_AID_RATE_HZ", "AHRS_AID_TILT_STD", "AHRS_AID_YAW_STD", "MeasuredQ", "measured_params", "measured_q",
 ]
-__all__ += ["NodeCarry", "ROS_GRAVITY", "node_carry", "node_schedule", "with_node_schedule", "ros_export", "RosExport"]
-from cio_jax.ekf._preset import (AHRS_AID_RATE_HZ, AHRS_AID_TILT_STD, AHRS_AID_YAW_STD, MeasuredQ,  # noqa: E402
-                                 measured_params, measured_q)
-__all__ += ["AHRS_AID_RATE_HZ", "AHRS_AID_TILT_STD", "AHRS_AID_YAW_STD", "MeasuredQ", "measured_params",
-            "measured_q"]

@@ -244,20 +244,20 @@ def check_config(config: EkfConfig) -> None:
     if not isinstance(config, EkfConfig):
         raise ConfigError(f"config: expected an EkfConfig, got {type(config).__name__}")
     if config.contact not in CONTACT_MODES:
-        raise ConfigError(f"EkfConfig.contact: expected one of {CONTACT_MODES}, got {config.contact!r}")
+        raise ConfigError(f"expected one of {CONTACT_MODES}, got {config.contact!r}", field="EkfConfig.contact")
     if config.motion not in MOTION_MODELS:
-        raise ConfigError(f"EkfConfig.motion: expected one of {MOTION_MODELS}, got {config.motion!r}")
+        raise ConfigError(f"expected one of {MOTION_MODELS}, got {config.motion!r}", field="EkfConfig.motion")
     for name in ("use_attitude", "gravity_coupling", "store_cov", "bias", "wheel", "ground", "node",
                  "node_predict_to_current_time"):
         if not isinstance(getattr(config, name), bool):
-            raise ConfigError(f"EkfConfig.{name}: expected a bool, got {getattr(config, name)!r}")
+            raise ConfigError(f"expected a bool, got {getattr(config, name)!r}", field=f"EkfConfig.{name}")
     for name in ("node_frequency", "node_sensor_timeout", "node_gravity"):
         v = getattr(config, name)
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
-            raise ConfigError(f"EkfConfig.{name}: expected a finite number >= 0, got {v!r}")
+            raise ConfigError(f"expected a finite number >= 0, got {v!r}", field=f"EkfConfig.{name}")
     if config.node:
         if config.node_gravity <= 0:
-            raise ConfigError(f"EkfConfig.node_gravity: expected > 0 m/s², got {config.node_gravity!r}")
+            raise ConfigError(f"expected > 0 m/s², got {config.node_gravity!r}", field="EkfConfig.node_gravity")
         for name, want in (("motion", "ros"), ("bias", False), ("gravity_coupling", False), ("wheel", False),
                            ("ground", False)):
             if getattr(config, name) != want:

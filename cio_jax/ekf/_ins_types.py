@@ -168,12 +168,12 @@ def check_ins_config(config) -> None:
     if not isinstance(config, InsConfig):
         raise ConfigError(f"config: expected an InsConfig, got {type(config).__name__}")
     if config.contact not in CONTACT_MODES_INS:
-        raise ConfigError(f"InsConfig.contact: expected one of {CONTACT_MODES_INS}, got {config.contact!r}")
+        raise ConfigError(f"expected one of {CONTACT_MODES_INS}, got {config.contact!r}", field="InsConfig.contact")
     if config.aid not in AID_MODES:
-        raise ConfigError(f"InsConfig.aid: expected one of {AID_MODES}, got {config.aid!r}")
+        raise ConfigError(f"expected one of {AID_MODES}, got {config.aid!r}", field="InsConfig.aid")
     for name in ("wheel", "ground", "zupt", "store_cov"):
         if not isinstance(getattr(config, name), bool):
-            raise ConfigError(f"InsConfig.{name}: expected a bool, got {getattr(config, name)!r}")
+            raise ConfigError(f"expected a bool, got {getattr(config, name)!r}", field=f"InsConfig.{name}")
 
 
 def ins_imu_only(config: InsConfig) -> InsConfig:

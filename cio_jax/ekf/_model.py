@@ -42,7 +42,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cio_jax.geometry import GRAVITY, quat_from_rpy, rpy_from_quat  # noqa: F401  (navigation imports the two rotations from here)
+# quat_from_rpy, rpy_from_quat: imported from here by navigation.closed_loop (to move to cio_jax.ekf)
+from cio_jax.geometry import GRAVITY, quat_from_rpy, rpy_from_quat  # noqa: F401
 
 N_STATE = 15
 N_STATE_BIAS = 21
