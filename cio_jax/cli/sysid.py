@@ -10,9 +10,9 @@ from cio_jax.cli._common import check_rotors, check_time, enable_x64, print_json
 from cio_jax.cli._options import (add_episodes, add_plot, add_quiet, add_vehicle, check_output, count, input_file,
                                   output_file, progress, text_file, write_text_atomic)
 from cio_jax.errors import CLIError
-from cio_jax.model import load
-from cio_jax.sysid import (FitOptions, check_finite, fit_thrust, fit_thrust_stand, fitted_vehicle_text,
-                           format_stand_fit, format_thrust_fit, plot_stand_fit, plot_thrust_fit)
+
+# The library (and with it jax) is imported when a command runs, not when ``cio``
+# builds its parser: every subcommand module is imported for that.
 
 _H = {  # help of the thrust fit's flags
     "inputs": "rotor inputs to fit from (default: speed if logged, else PWM)",
@@ -72,6 +72,9 @@ def register(sub) -> None:
 
 def run_thrust(args) -> int:
     enable_x64()
+    from cio_jax import sysid
+    from cio_jax.model import load
+
     log = read_log_selected(args.log, args.episodes)
     cfg = load(None if args.vehicle == "builtin" else args.vehicle) if args.vehicle else None
     if cfg is not None:
@@ -81,10 +84,10 @@ def run_thrust(args) -> int:
     check_time(log, "cio sysid thrust")
     if args.force_only and args.com_offset:
         raise CLIError("--com-offset: the CoM offset is seen only by the moment balance; not with --force-only")
-    opts = FitOptions(inputs=args.inputs, fit_cq=not args.no_cq, motor_lag=args.motor_lag, window=args.window,
-                      use_truth=not args.no_truth_mask, force_only=args.force_only,
-                      accel_bias=not args.no_accel_bias, bias_auto=not args.fit_accel_bias,
-                      com_offset=args.com_offset, hac_lags=args.hac_lags, ct_from=args.ct_from)
+    opts = sysid.FitOptions(inputs=args.inputs, fit_cq=not args.no_cq, motor_lag=args.motor_lag, window=args.window,
+                            use_truth=not args.no_truth_mask, force_only=args.force_only,
+                            accel_bias=not args.no_accel_bias, bias_auto=not args.fit_accel_bias,
+                            com_offset=args.com_offset, hac_lags=args.hac_lags, ct_from=args.ct_from)
     out = Path(args.vehicle_out) if args.vehicle_out else Path(args.log).with_suffix(".fitted.toml")
     if not args.vehicle_out:  # the default output: checked before the fit, like --vehicle-out
         check_output(str(out), ".toml", flag="--vehicle-out (default: beside the log)")
@@ -95,18 +98,18 @@ def run_thrust(args) -> int:
         def on_round(rounds_done, n_rounds, iterations, loss):
             bar.set(rounds_done, "sysid thrust", total=n_rounds, iterations=iterations, loss=f"{loss:.4g}")
 
-        fit = fit_thrust(log, cfg, opts, progress=on_round)
-    check_finite(fit)
+        fit = sysid.fit_thrust(log, cfg, opts, progress=on_round)
+    sysid.check_finite(fit)
     if fit.status == "unidentifiable" and not args.allow_unidentifiable:
         raise CLIError(f"{args.log}: " + "; ".join(fit.status_reasons) + "; " + _frees(fit)
                        + " (nothing written; --allow-unidentifiable writes the fit anyway)")
-    write_text_atomic(out, fitted_vehicle_text(fit, args.log), "--vehicle-out")
+    write_text_atomic(out, sysid.fitted_vehicle_text(fit, args.log), "--vehicle-out")
     for w in fit.warnings:
         print(f"cio sysid thrust: warning: {w}", file=sys.stderr)
     report = {**fit.to_dict(), "vehicle_out": str(out)}
     if args.plot:
-        report["plots"] = plot_thrust_fit(fit, Path(args.plot))
-    print_json(report) if args.json else print(format_thrust_fit(fit, report))
+        report["plots"] = sysid.plot_thrust_fit(fit, Path(args.plot))
+    print_json(report) if args.json else print(sysid.format_thrust_fit(fit, report))
     return 0
 
 
@@ -125,14 +128,16 @@ def _frees(fit) -> str:
 
 def run_stand(args) -> int:
     enable_x64()
-    fits = [fit_thrust_stand(c, settle=args.settle, n_rotors=args.rotors) for c in args.csv]
+    from cio_jax import sysid
+
+    fits = [sysid.fit_thrust_stand(c, settle=args.settle, n_rotors=args.rotors) for c in args.csv]
     for f in fits:
-        check_finite(f)
+        sysid.check_finite(f)
     report = {"fits": [f.as_dict() for f in fits]}
     if args.plot:
-        report["plots"] = sum((plot_stand_fit(f, Path(args.plot)) for f in fits), [])
+        report["plots"] = sum((sysid.plot_stand_fit(f, Path(args.plot)) for f in fits), [])
     if args.json:
         print_json(report)
         return 0
-    print("\n".join([format_stand_fit(f) for f in fits] + [f"plot: {p}" for p in report.get("plots", [])]))
+    print("\n".join([sysid.format_stand_fit(f) for f in fits] + [f"plot: {p}" for p in report.get("plots", [])]))
     return 0
