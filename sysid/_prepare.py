@@ -35,7 +35,17 @@ def _dilate(bad: np.ndarray, n: int) -> np.ndarray:
 
 
 def free_flight_mask(log: FlightLog, cfg: VehicleConfig, inputs: str, opts: FitOptions) -> tuple[np.ndarray, dict]:
-    """(E, T) bool free-flight samples, and how many samples each rule removed."""
+    """The free-flight samples of a log, and how many samples each rule removed.
+
+    Args:
+        log: the flight log.
+        cfg: the vehicle (hover thrust for the idle rule).
+        inputs: ``"speed"`` or ``"pwm"``.
+        opts: the fit's options (guard, idle fraction, truth use).
+
+    Returns:
+        ``(mask, flags)``: (E, T) bool and rule -> samples removed.
+    """
     E, T = log.time.shape
     dt = float(np.median(np.diff(log.time, axis=1))) if T > 1 else 0.01
     guard = int(round(opts.guard_s / dt)) if dt > 0 else 0
@@ -104,15 +114,45 @@ def _momentum_windows(w: int):
     return jax.jit(f)
 
 
+def resolve_vehicle(log: FlightLog, cfg: VehicleConfig | None) -> VehicleConfig:
+    """The vehicle a fit uses: ``cfg``, else the log's own (``/@vehicle_toml``).
+
+    Args:
+        log: the flight log.
+        cfg: the vehicle config given by the caller, or None.
+
+    Returns:
+        ``cfg``, or the vehicle config stored in the log.
+
+    Raises:
+        SysidError: neither is there (field ``/@vehicle_toml``).
+    """
+    if cfg is not None:
+        return cfg
+    if not log.vehicle_toml:
+        raise SysidError("the log has no vehicle config and none was given; thrust fitting needs the mass, inertia "
+                         "and rotor layout (a vehicle config)", field="/@vehicle_toml")
+    return log.vehicle()
+
+
 def prepare(log: FlightLog, cfg: VehicleConfig | None = None, opts: FitOptions = FitOptions()) -> Prepared:
-    """Check the log and build the loss arrays (host side, once)."""
+    """Check the log and build the loss arrays (host side, once).
+
+    Args:
+        log: the flight log.
+        cfg: the vehicle config; default the one stored in the log.
+        opts: the fit's options.
+
+    Returns:
+        The ``Prepared`` fit (arrays, vehicle, masks, exclusion counts).
+
+    Raises:
+        SysidError: no vehicle, rotor count mismatch, too few samples, no free flight.
+        SchemaError: the log lacks a dataset the fit needs.
+    """
     require(log, "imu", purpose="thrust fitting")
     require(log, "rotor", purpose="thrust fitting")
-    if cfg is None:
-        if not log.vehicle_toml:
-            raise SysidError("/@vehicle_toml: the log has no vehicle config and none was given; thrust fitting "
-                             "needs the mass, inertia and rotor layout (--vehicle FILE)")
-        cfg = log.vehicle()
+    cfg = resolve_vehicle(log, cfg)
     if log.n_rotors != cfg.n_rotors:
         raise SysidError(f"/rotor: the log has {log.n_rotors} rotor columns, the vehicle {cfg.name!r} "
                          f"has {cfg.n_rotors} rotors")

@@ -1,6 +1,6 @@
-"""Thrust-stand fits: PWM -> thrust and rotor speed -> thrust (issue 7, item 3).
+"""Thrust-stand fits: PWM -> thrust and rotor speed -> thrust.
 
-For the Crazyflie 2.1 stand sweeps (../shared/data/real/crazyflie-thrust-stand/,
+For the Crazyflie 2.1 stand sweeps (docs/sysid.md, "Real data: Crazyflie 2.1 thrust stand";
 columns ``weight[g], pwm, vbat[V], rpm1..rpm4, v[V], i[A], p[W]``; MIT licence):
 the load cell reads the whole vehicle's thrust as a mass in grams, the four motors
 run at the same ``pwm`` command (the Crazyflie's 16-bit motor command 0..65535, not
@@ -29,13 +29,22 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from cio_jax.io._csv import read_csv_columns
-from cio_jax.sysid._thrust import SysidError
+from cio_jax.io import read_csv_columns
+from cio_jax.sysid._ident import RHO_COLLINEAR, information
+from cio_jax.sysid._types import SysidError
 
 G_TO_N = 9.81e-3
 
 
 def read_thrust_stand(path: str | Path) -> dict[str, np.ndarray]:
+    """The columns of a thrust-stand CSV.
+
+    Args:
+        path: the CSV.
+
+    Returns:
+        Column name -> values (``cio_jax.io.read_csv_columns``).
+    """
     return read_csv_columns(path)
 
 
@@ -62,6 +71,8 @@ class LinearFit:
 
 @dataclasses.dataclass
 class StandFit:
+    """The two fits of one thrust-stand file (``fit_thrust_stand``); ``as_dict`` is its JSON report."""
+
     source: str
     tare_g: float
     pwm: LinearFit
@@ -131,8 +142,6 @@ def linear_fit(names: Sequence[str], X: np.ndarray, y: np.ndarray, basis: np.nda
 def _identifiability(names, X: np.ndarray) -> dict:
     """Condition number of the unit-diagonal information X^T X and the largest parameter
     correlation (the same rule as the flight fit: |rho| > 0.999 is not separable)."""
-    from cio_jax.sysid._ident import RHO_COLLINEAR, information
-
     info = information(X.T @ X)
     c = np.asarray(info["corr"])
     out = {"condition_number": info["condition_number"]}
@@ -146,6 +155,22 @@ def _identifiability(names, X: np.ndarray) -> dict:
 
 def fit_thrust_stand(path: str | Path, *, settle: int = 3, n_rotors: int = 4, weight_column: str = "weight[g]",
                      pwm_column: str = "pwm", rpm_columns: Sequence[str] | None = None) -> StandFit:
+    """PWM -> thrust and speed -> thrust maps of a thrust-stand CSV (module doc).
+
+    Args:
+        path: the CSV.
+        settle: samples a PWM level must hold before use.
+        n_rotors: motors on the stand.
+        weight_column, pwm_column: the load cell [g] and command columns.
+        rpm_columns: the motor speed columns [rpm]; default ``rpm1`` .. ``rpm<n_rotors>``.
+
+    Returns:
+        The ``StandFit``.
+
+    Raises:
+        SysidError: a column is missing, no tare samples, too few steady samples or
+            PWM levels, or levels that cannot separate the quadratic's terms.
+    """
     cols = read_thrust_stand(path)
     rpm_columns = list(rpm_columns or [f"rpm{i + 1}" for i in range(n_rotors)])
     for c in [weight_column, pwm_column, *rpm_columns]:

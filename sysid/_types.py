@@ -15,7 +15,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from cio_jax.errors import CioError
+from cio_jax.jsonio import to_json
 from cio_jax.model import VehicleConfig
+
 
 class SysidError(CioError):
     """The log cannot support the requested fit (names what is missing)."""
@@ -72,21 +74,22 @@ class FitOptions:
 
     def __post_init__(self):
         if self.inputs not in ("auto", "speed", "pwm"):
-            raise SysidError(f"inputs: expected 'auto', 'speed' or 'pwm', got {self.inputs!r}")
+            raise SysidError(f"expected 'auto', 'speed' or 'pwm', got {self.inputs!r}", field="inputs")
         if self.window < 2:
-            raise SysidError(f"window: expected >= 2 samples, got {self.window}")
+            raise SysidError(f"expected >= 2 samples, got {self.window}", field="window")
         if self.rounds < 1:
-            raise SysidError(f"rounds: expected >= 1, got {self.rounds}")
+            raise SysidError(f"expected >= 1, got {self.rounds}", field="rounds")
         if self.force_only and self.com_offset:
-            raise SysidError("com_offset: the CoM offset is seen only by the moment balance; not with force_only")
+            raise SysidError("the CoM offset is seen only by the moment balance; not with force_only",
+                             field="com_offset")
         if self.ct_from not in ("auto", "force", "joint"):
-            raise SysidError(f"ct_from: expected 'auto', 'force' or 'joint', got {self.ct_from!r}")
+            raise SysidError(f"expected 'auto', 'force' or 'joint', got {self.ct_from!r}", field="ct_from")
         if any(a not in (0, 1, 2) for a in self.bias_fixed):
-            raise SysidError(f"bias_fixed: expected axes 0, 1, 2 (x, y, z), got {self.bias_fixed!r}")
+            raise SysidError(f"expected axes 0, 1, 2 (x, y, z), got {self.bias_fixed!r}", field="bias_fixed")
         if not self.bias_bound > 0:
-            raise SysidError(f"bias_bound: expected > 0 m/s^2, got {self.bias_bound!r}")
+            raise SysidError(f"expected > 0 m/s^2, got {self.bias_bound!r}", field="bias_bound")
         if self.hac_lags is not None and self.hac_lags < 0:
-            raise SysidError(f"hac_lags: expected >= 0 samples, got {self.hac_lags}")
+            raise SysidError(f"expected >= 0 samples, got {self.hac_lags}", field="hac_lags")
 
 
 # --------------------------------------------------------------------------- data
@@ -121,6 +124,10 @@ class Prepared:
 
 @dataclasses.dataclass
 class ThrustFit:
+    """The result of ``fit_thrust``: values, errors, diagnostics, status and the
+    fitted vehicle; ``to_dict`` / ``to_json`` are its JSON report.
+    """
+
     inputs: str
     names: tuple[str, ...]
     values: dict[str, float]
@@ -173,8 +180,6 @@ class ThrustFit:
 
     def to_json(self, indent: int | None = 2) -> str:
         """Through the package's one encoder (NaN/inf -> null)."""
-        from cio_jax.jsonio import to_json
-
         return to_json(self.to_dict(), indent)
 
 
