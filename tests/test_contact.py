@@ -178,7 +178,7 @@ def _static_box_contacts(h, push, lift, mu_box):
 
 @pytest.mark.parametrize("mu_box", [0.0, 0.4])
 def test_box_depth_is_not_observable_from_a_static_wrench(mu_box):
-    """Issue 10 item 11, from first principles.  Held still against a box edge, the
+    """From first principles.  Held still against a box edge, the
     robot's contact forces sum (Newton-Euler) to minus the rotor and gravity wrench, and
     the passive wheels' axle torques to zero, *whatever the edge height*.  Boxes from 3
     to 20 cm (true contact 0.24 to 0.07 m below the axle), with or without friction on

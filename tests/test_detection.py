@@ -248,7 +248,7 @@ def test_flickering_contact_is_one_event():
 
 
 def test_scores_mean_what_they_say():
-    """Issue 10 item 7.  A 20 ms, 40 N push whose force is 20 deg off the truth normal
+    """A 20 ms, 40 N push whose force is 20 deg off the truth normal
     (friction): the impulse per event is recovered (observer DC gain 1 + the filter's
     tail), the force direction matches the true force, the wall-normal error equals
     the friction angle, and the force RMSE against the truth filtered at the

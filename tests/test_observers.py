@@ -337,7 +337,7 @@ START_MOMENT_TOL = 0.05   # [N m]
 
 
 def test_log_starting_with_spinning_wheels_has_no_transient_or_alarm():
-    """Issue 10 item 8: a log cut mid-motion starts with the wheels spinning (here
+    """A log cut mid-motion starts with the wheels spinning (here
     60 and 45 rad/s relative to the body, hovering, no contact).  The observers start
     from the logged rate (the mean increment of the first intervals), so neither the
     wheel-torque nor the moment observer shows a start-up transient, and the detector
@@ -368,7 +368,7 @@ QUANT_STD_TOL_REL = 0.08   # Monte Carlo: 64 episodes x 1500 samples (sampling e
 
 @pytest.mark.parametrize("bits", [8, 12])
 def test_wheel_torque_on_quantised_counts_matches_theory(bits):
-    """Issue 10: the wheel-torque observer (the library's own, both forms) on
+    """The wheel-torque observer (the library's own, both forms) on
     quantised counts of a free wheel has the noise std that
     ``quantization.torque_noise_std`` predicts (exact Lyapunov, unit PD form, the
     observer's K_we and tau).  The wheel turns at an irrational rate with a random

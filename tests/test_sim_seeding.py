@@ -1,4 +1,4 @@
-"""Simulator contracts (issues 12 and 14): an episode's data depend on (seed, index)
+"""Simulator contracts: an episode's data depend on (seed, index)
 only, and a new backend reuses the compiled controller."""
 
 import numpy as np

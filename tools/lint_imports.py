@@ -1,6 +1,6 @@
 """Check the import layers and the public-API rule.
 
-    python tools/lint_imports.py [--list-unexported]
+    python tools/lint_imports.py
 
 1. import-linter's contracts in ``pyproject.toml`` (``[tool.importlinter]``): the
    layers of docs/architecture.md, and no import cycle between the modules of one
@@ -8,14 +8,13 @@
 2. No module imports another package's private module (a name after the package
    that starts with ``_``): across packages, only the public names of a package's
    ``__init__`` are used.
-3. Reported, not enforced: the cross-package imports of a name the target package's
-   ``__init__`` does not export (``from cio_jax.b import X`` with no ``X`` in
-   ``cio_jax/b/__init__.py``, or ``from cio_jax.b.mod import X``); their count, and
-   each one with ``--list-unexported``.
+3. No cross-package import of a name the target package's ``__init__`` does not
+   export (``from cio_jax.b import X`` with no ``X`` in ``cio_jax/b/__init__.py``, or
+   ``from cio_jax.b.mod import X``).
 
 ``sysid/`` and ``sweeps/`` install as ``cio_jax.sysid`` and ``cio_jax.sweeps``; the
 check lays the sources out as installed in a temporary folder and reads them there
-(nothing is imported or run).  Exit status 0 when rules 1 and 2 hold, 1 otherwise.
+(nothing is imported or run).  Exit status 0 when all three rules hold, 1 otherwise.
 """
 
 from __future__ import annotations
@@ -114,10 +113,10 @@ def main(argv: list[str] | None = None) -> int:
     """Run the checks.
 
     Args:
-        argv: ``["--list-unexported"]`` to list rule 3's imports.
+        argv: ignored (the command takes no options).
 
     Returns:
-        0 when the contracts and the private-import rule hold, 1 otherwise.
+        0 when the contracts, the private-import rule and the exported-names rule hold, 1 otherwise.
     """
     import grimp
     from importlinter.cli import lint_imports
@@ -138,12 +137,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"private module imported from another package: {line}")
     if not bad:
         print("No package imports another package's private module.")
-    print(f"{len(unexported)} cross-package import(s) of a name the target package does not export "
-          "(reported, not enforced" + ("" if "--list-unexported" in argv else "; --list-unexported lists them") + ")")
-    if "--list-unexported" in argv:
-        for line in unexported:
-            print(f"  {line}")
-    return 1 if (rc or bad) else 0
+    for line in unexported:
+        print(f"name the target package does not export: {line}")
+    if not unexported:
+        print("Every cross-package import uses a name the target package exports.")
+    return 1 if (rc or bad or unexported) else 0
 
 
 if __name__ == "__main__":
