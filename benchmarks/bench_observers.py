@@ -74,7 +74,7 @@ def main():
     args = ap.parse_args()
 
     vp, inp = make_inputs(args.batch, args.steps)
-    st = pipeline.default_settings(vp, 0.01)
+    st = pipeline.estimator_params(vp, 0.01)
     res = {"batch": args.batch, "steps": args.steps, "dtype": "float32", "repeats": args.repeats,
            "jax": jax.__version__, "device": str(jax.devices()[0]), "cpu_count": os.cpu_count(),
            "machine": platform.machine(), "results": {}}

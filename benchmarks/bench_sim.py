@@ -39,13 +39,13 @@ def bench_native(n_ep: int, repeats: int, pipeline: bool = True) -> dict:
 
     from cio_jax import model
     from cio_jax.sensors.models import SensorParams
-    from cio_jax.sim.core import SimSettings, to_flightlog
+    from cio_jax.sim.core import SimConfig, to_flightlog
     from cio_jax.sim import NativeBackend
     from cio_jax.sim.scenarios import Scenario
 
     cfg = model.default()
     sc = Scenario("wall")
-    settings = SimSettings()
+    settings = SimConfig()
     T = int(round(sc.duration / settings.sample_time))
     be = NativeBackend(cfg, sc, settings, chunk=n_ep)
     batch = sc.sample(0, n_ep, cfg)

@@ -52,7 +52,7 @@ from cio_jax.ekf import EkfConfig, default_params, simulate_bouncing, simulate_m
 from cio_jax.io import read_log  # noqa: E402
 from cio_jax.pipeline import evaluation_config, events_from_truth  # noqa: E402
 from cio_jax.tuning import (  # noqa: E402
-    Spec, TuneData, TuneSettings, apply_theta, data_from_log, data_from_simulation, eval_runner, init_theta,
+    TuneSpace, TuneData, TuneSettings, apply_theta, data_from_log, data_from_simulation, eval_runner, init_theta,
     loss_from_terms, make_optimizer, metrics_from_terms, pad_time, split_episodes, truth_states, tune,
 )
 
@@ -73,7 +73,7 @@ def dataset_a(E, T, seed=0):
     d = simulate_model(jax.random.PRNGKey(seed), T, E, Q=np.diag(Q_TRUE), x0=np.zeros(15), P0=P0,
                        gyro_std=GYRO_STD, accel_std=ACCEL_STD, attitude_std=ATT_STD)
     cfg = EkfConfig(contact="none", use_attitude=True, gravity_coupling=True)
-    spec = Spec(("Q", "R_gyro", "R_accel", "R_attitude"))
+    spec = TuneSpace(("Q", "R_gyro", "R_accel", "R_attitude"))
     oracle = default_params()._replace(Q=jnp.diag(jnp.asarray(Q_TRUE)), R_gyro=jnp.eye(3) * GYRO_STD**2,
                                        R_accel=jnp.eye(3) * ACCEL_STD**2, R_attitude=jnp.eye(3) * ATT_STD**2)
     return data_from_simulation(d, P0=P0), cfg, spec, oracle
@@ -91,7 +91,7 @@ def dataset_b(E, T, seed=1):
     # like a real log: no acceleration truth (the impacts make it a spike train)
     data = data._replace(truth=data.truth.at[..., 12:].set(jnp.nan))
     cfg = EkfConfig(contact="parallel", use_attitude=True)
-    spec = Spec(("Q", "R_gyro", "R_accel", "R_attitude", "R_contact"))
+    spec = TuneSpace(("Q", "R_gyro", "R_accel", "R_attitude", "R_contact"))
     return data, cfg, spec, None
 
 
@@ -242,7 +242,7 @@ def scale(args):
 
 # --------------------------------------------------------------------------- default scenarios
 
-SCEN_SPEC = Spec(("Q", "R_gyro", "R_accel", "R_attitude", "var_normal"))
+SCEN_SPEC = TuneSpace(("Q", "R_gyro", "R_accel", "R_attitude", "var_normal"))
 SCEN_LOSSES = ("nll", "truth-nll", "mse", "nees")
 
 

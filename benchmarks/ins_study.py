@@ -42,7 +42,7 @@ def ensure_log(d, name, episodes):
     from cio_jax import model
     from cio_jax.sensors.models import sensors_from_dict
     from cio_jax.sim.api import simulate_to_file
-    from cio_jax.sim.core import SimSettings
+    from cio_jax.sim.core import SimConfig
     from cio_jax.sim.scenarios import load_scenario
 
     path = os.path.join(d, f"{name}_{episodes}.h5")
@@ -51,7 +51,7 @@ def ensure_log(d, name, episodes):
         scenario, sensors = load_scenario(name)
         spec, sp = sensors_from_dict(sensors, source=name)
         simulate_to_file(path, model.load(None), scenario, episodes, backend="native", seed=SCHEDULES[name],
-                         settings=SimSettings(sensors=spec), sensor_params=sp, chunk=min(256, episodes))
+                         settings=SimConfig(sensors=spec), sensor_params=sp, chunk=min(256, episodes))
     return path
 
 

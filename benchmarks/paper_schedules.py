@@ -78,7 +78,7 @@ def box_depths(path):
     log = read_log(path)
     vp = log.vehicle().params()
     inp, dt = detection.inputs_from_log(log, vp)
-    out = jax.jit(pipeline.run_estimators, static_argnames="config")(inp, vp, pipeline.default_settings(vp, dt))
+    out = jax.jit(pipeline.run_estimators, static_argnames="config")(inp, vp, pipeline.estimator_params(vp, dt))
     o = out.observers
     f_in, _ = input_wrench(vp, jnp.asarray(inp.rotor_speed, o.f_imu.dtype))
     pcs = jnp.stack([jnp.cos(o.pitch), jnp.sin(o.pitch)], -1)

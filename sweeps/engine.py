@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from cio_jax.sim import SimSettings
+from cio_jax.sim import SimConfig
 from cio_jax.sweeps import executors
 from cio_jax.sweeps.executors import ExecutorError
 from cio_jax.sweeps.plan import make_plan, sweep_vehicle
@@ -88,7 +88,7 @@ def run_sweep(spec: SweepSpec, out, *, resume: bool = False, workers: int = 1, s
             progress(len(results), total_units, el, el / ran * (len(todo) - ran))
     wall = time.perf_counter() - t0
     total = merge(plan, results)
-    rows = finalize(spec, plan, total, SimSettings().sample_time, sweep_vehicle(spec))
+    rows = finalize(spec, plan, total, SimConfig().sample_time, sweep_vehicle(spec))
     csv_path, json_path = write_results(store.root, spec, plan, rows)
     timing = {"wall_s": wall, "executor": how, "units_total": total_units, "units_run": ran,
               "units_resumed": total_units - len(todo),

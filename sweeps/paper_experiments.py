@@ -96,7 +96,7 @@ def small_contact_study(n_episodes: int = 128, seed: int = 0, threshold: float =
     inp0, tr0 = sim(free, jax.random.split(jax.random.PRNGKey(seed + 1), E))
     inp0 = inp0._replace(counts_per_rev=inp0.counts_per_rev[0])
 
-    st = pipeline.default_settings(vp, 0.01, threshold_on=threshold, tau_hp=tau_hp)
+    st = pipeline.estimator_params(vp, 0.01, threshold_on=threshold, tau_hp=tau_hp)
     run = jax.jit(pipeline.run_estimators, static_argnames="config")
     truth = {"in_collision": np.asarray(tr.in_collision), "contact_force": np.asarray(tr.force),
              "contact_moment": np.asarray(tr.moment), "normal": np.asarray(tr.normal)}
@@ -184,7 +184,7 @@ def paper_runs(outdir: Path, logs: Path, threshold: float = 2.0, tau_hp=None) ->
         cfg = log.vehicle()
         vp = cfg.params()
         inp, dt = detection.inputs_from_log(log, vp)
-        st = pipeline.default_settings(vp, dt, threshold_on=threshold, tau_hp=tau_hp or 1.0)
+        st = pipeline.estimator_params(vp, dt, threshold_on=threshold, tau_hp=tau_hp or 1.0)
         r = {}
         for name, terms, wscale in VARIANTS:
             conf = pipeline.EstimatorConfig(observer=ObserverConfig(highpass=tau_hp is not None),
@@ -203,7 +203,7 @@ def paper_runs(outdir: Path, logs: Path, threshold: float = 2.0, tau_hp=None) ->
         log = read_log(p)
         vp = log.vehicle().params()
         inp, dt = detection.inputs_from_log(log, vp)
-        st = pipeline.default_settings(vp, dt, threshold_on=threshold)
+        st = pipeline.estimator_params(vp, dt, threshold_on=threshold)
         out = run(inp, vp, st)
         o = out.observers
         cp = jax.jit(lambda f, m, w: solve_contact_points_batch(vp, f, m, w))(o.f_imu, o.m_imu, o.mw_momentum)

@@ -25,9 +25,9 @@ import numpy as np
 
 from cio_jax.detection import DetectorConfig, count_windows, episode_counts, merge_gaps
 from cio_jax.observers import EstimatorInputs, ObserverConfig
-from cio_jax.pipeline import EstimatorConfig, default_settings, run_estimators
-from cio_jax.sensors import SensorParams, SensorSpec
-from cio_jax.sim import (SimSettings, TrueSignals, episode_encoder_counts, episode_keys, episode_sensors,
+from cio_jax.pipeline import EstimatorConfig, estimator_params, run_estimators
+from cio_jax.sensors import SensorParams, SensorConfig
+from cio_jax.sim import (SimConfig, TrueSignals, episode_encoder_counts, episode_keys, episode_sensors,
                          make_backend, simulate_truth)
 from cio_jax.sim import scenario_from_dict
 from cio_jax.sweeps.executors import SIM_THREADS_ENV
@@ -60,7 +60,7 @@ class _Context:
         if k not in self.backends:
             # a local worker process's share of the cores (executors.SIM_THREADS_ENV)
             nt = os.environ.get(SIM_THREADS_ENV)
-            self.backends[k] = make_backend(self.spec.backend, self.cfg, self.scenario(scen), SimSettings(),
+            self.backends[k] = make_backend(self.spec.backend, self.cfg, self.scenario(scen), SimConfig(),
                                             self.spec.chunk, nthread=int(nt) if nt else None)
         return self.backends[k]
 
@@ -257,9 +257,9 @@ def run_unit(spec: SweepSpec, unit: Unit, episodes_dir=None) -> dict[str, Any]:
         keys = jnp.asarray(pad(np.asarray(episode_keys(spec.seed, unit.start, unit.stop))))
         dt = float(np.median(np.diff(tgrid)))
         vp = ctx.cfg.params()
-        settings = default_settings(vp, dt)
+        settings = estimator_params(vp, dt)
         sensor_params = SensorParams.default(jnp.float64)
-        sspec = SensorSpec(ahrs=False)   # the estimators here read no attitude (the EKFs: use_attitude=False)
+        sspec = SensorConfig(ahrs=False)   # the estimators here read no attitude (the EKFs: use_attitude=False)
         pwm = (float(ctx.cfg.pwm.pwm_min), float(ctx.cfg.pwm.pwm_max))
         quiet = _quiet_mask(truth["in_collision"], dt, spec.scoring)
         # the truth half of the scoring (events, windows, true impulses), once for every point

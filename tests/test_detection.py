@@ -22,7 +22,7 @@ from cio_jax.detection import (
 from cio_jax.errors import ConfigError, SchemaError
 from cio_jax.io import FlightLog, Truth, read_log, write_log
 from cio_jax.metrics import plot_detection
-from cio_jax.pipeline import DetectOptions, default_settings, detect_log, run_estimators
+from cio_jax.pipeline import DetectOptions, estimator_params, detect_log, run_estimators
 from cio_jax.model import default
 from cio_jax.observers import synthetic as syn
 
@@ -140,7 +140,7 @@ def test_run_estimators_flying_and_no_recompile():
         return run_estimators(inp, vp, st)
 
     f = jax.jit(run)
-    out = f(inp, VP, default_settings(VP, DT, threshold_on=2.0))
+    out = f(inp, VP, estimator_params(VP, DT, threshold_on=2.0))
     assert out.f_hat.shape == (2, 300, 3) and out.mw_hat.shape == (2, 300, 2) and out.W.shape == (2, 300)
     assert out.in_event.dtype == jnp.bool_ and out.normal_hat.shape == (2, 300, 3)
     truth = {"in_collision": np.asarray(tr.in_collision), "contact_force": np.asarray(tr.force),
@@ -155,7 +155,7 @@ def test_run_estimators_flying_and_no_recompile():
               "force_rmse", "moment_rmse"):
         assert k in m
     # new thresholds and gains: same compiled function
-    st2 = default_settings(VP, DT, threshold_on=0.3, min_duration=0.05, k_force=20.0, tau_pd=0.05)
+    st2 = estimator_params(VP, DT, threshold_on=0.3, min_duration=0.05, k_force=20.0, tau_pd=0.05)
     out2 = f(inp, VP, st2)
     assert len(traces) == 1
     assert score(out2, truth, DT)["n_detected"] >= m["n_detected"]
@@ -166,7 +166,7 @@ def test_run_estimators_rolling_mode():
     con = syn.make_contacts(1.0, 0.3, f, jnp.zeros((2, 3)), ramp=0.03)
     inp, tr = jax.jit(lambda c: syn.simulate_rolling(VP, c, 250, v0=0.0, rotor_speed=jnp.zeros(8)))(con)
     inp = jax.tree_util.tree_map(lambda x: x[None] if jnp.ndim(x) else x, inp)
-    out = jax.jit(run_estimators)(inp, VP, default_settings(VP, DT, threshold_on=2.0))
+    out = jax.jit(run_estimators)(inp, VP, estimator_params(VP, DT, threshold_on=2.0))
     m = score(out, {"in_collision": np.asarray(tr.in_collision)[None], "contact_force": np.asarray(tr.force)[None]}, DT)
     assert m["recall"] == 1.0 and m["precision"] == 1.0
     # the estimated normal points backwards (the obstacle is in front)
@@ -261,7 +261,7 @@ def test_scores_mean_what_they_say():
                             normal=jnp.array([[-1.0, 0.0, 0.0]]))
     inp, tr = jax.jit(lambda c: syn.simulate_flying(VP, c, 150, substeps=10, control=False))(con)
     batch = jax.tree_util.tree_map(lambda x: x[None] if jnp.ndim(x) > 0 else x, inp)
-    out = jax.jit(run_estimators)(batch, VP, default_settings(VP, DT, threshold_on=1.0))
+    out = jax.jit(run_estimators)(batch, VP, estimator_params(VP, DT, threshold_on=1.0))
     truth = {"in_collision": np.asarray(tr.in_collision)[None], "contact_force": np.asarray(tr.force)[None],
              "normal": np.asarray(tr.normal)[None]}
     m = score(out, truth, DT, bandwidth=10.0)

@@ -18,8 +18,8 @@ from cio_jax.ekf import N_STATE_BIAS, normal_velocity_stats, wheel_speed, wheel_
 from cio_jax.ekf._model import cross
 from cio_jax.errors import ConfigError
 from cio_jax import model
-from cio_jax.sensors import SensorSpec
-from cio_jax.sim import Scenario, SimSettings, simulate
+from cio_jax.sensors import SensorConfig
+from cio_jax.sim import Scenario, SimConfig, simulate
 
 TOL_JAC = 1e-12
 TOL_F64 = 1e-10
@@ -238,7 +238,7 @@ def test_wheel_speed_from_counts():
 @pytest.fixture(scope="module")
 def sim_logs():
     cfg = model.default()
-    settings = SimSettings(sensors=SensorSpec(ahrs=True))
+    settings = SimConfig(sensors=SensorConfig(ahrs=True))
     wall = next(simulate(cfg, Scenario("wall"), 6, seed=1, settings=settings))
     roll = next(simulate(cfg, Scenario("rolling-wall"), 4, seed=2, settings=settings))
     return wall, roll

@@ -397,7 +397,7 @@ def test_alignment_of_a_log_that_starts_in_motion():
     # levelled only: roll and pitch from the mean specific force of the first level_s
     rp = np.asarray(rpy_from_quat(al.x0[:, 6:10]))[:, :2]
     assert np.max(np.abs(rp[:, 1] - rpy[:, 1])) < 0.02
-    assert np.all(np.sqrt(al.P0[:, 3, 3]) == ins.AlignSettings().motion_vel_std)
+    assert np.all(np.sqrt(al.P0[:, 3, 3]) == ins.AlignConfig().motion_vel_std)
 
 
 def test_alignment_back_propagates_over_a_settle():
@@ -414,7 +414,7 @@ def test_alignment_back_propagates_over_a_settle():
         q.append(np.asarray(quat_mul(q[-1], np.asarray(insm.qexp(jnp.asarray(rate[0, k] * dt))))))
     q = np.stack(q)[None]
     f = np.einsum("etji,j->eti", np.asarray(quat_to_rot(q)), [0, 0, GRAVITY])
-    al = ins.align(t, f, rate, settings=ins.AlignSettings(margin_s=0.0))
+    al = ins.align(t, f, rate, settings=ins.AlignConfig(margin_s=0.0))
     assert al.rest_start[0] > k_set - 1 and al.at_rest[0]
     err = np.asarray(quat_to_axis_angle(quat_mul(quat_conj(q[:, 0]), al.x0[:, 6:10])))
     assert np.max(np.abs(err)) < 2e-3, err        # without back-propagation: 0.15 rad

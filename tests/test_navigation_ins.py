@@ -13,7 +13,7 @@ from cio_jax.geometry import rpy_from_quat
 from cio_jax.model import default
 from cio_jax.navigation import REST_S, ClosedLoop, LoopConfig, to_flightlog
 from cio_jax.navigation.outcomes import episode_outcomes, summary
-from cio_jax.pipeline import default_settings, run_estimators
+from cio_jax.pipeline import estimator_params, run_estimators
 from cio_jax.pipeline import events_from_truth
 from cio_jax.sensors.models import SensorParams
 from cio_jax.sim.scenarios import Scenario
@@ -76,7 +76,7 @@ def test_ins_online_equals_offline(cfg, ins_run):
     log = to_flightlog(res, cfg, config)
     vp = cfg.params()
     inputs, dt = inputs_from_log(log, vp)
-    det = run_estimators(inputs, vp, default_settings(vp, dt))
+    det = run_estimators(inputs, vp, estimator_params(vp, dt))
     np.testing.assert_array_equal(np.asarray(det.in_event), r.in_event)
     coll, nrm = events_from_truth(np.asarray(det.in_event), np.asarray(det.normal_hat), "after")
     np.testing.assert_allclose(nrm, r.ins_in.normal, atol=TOL_OBS)
@@ -112,9 +112,9 @@ def test_loop_filter_options():
     assert imu.contact == "none" and not imu.wheel and not imu.ground and imu.zupt and imu.aid == "tilt+heading"
     # the Mahony AHRS (correlated error): cio evaluate's aid, tilt at 1 Hz
     from cio_jax.navigation import LOOP_SENSORS
-    from cio_jax.sim import SimSettings
+    from cio_jax.sim import SimConfig
 
-    mah = LoopConfig(sim=SimSettings(sensors=LOOP_SENSORS["mahony"]))
+    mah = LoopConfig(sim=SimConfig(sensors=LOOP_SENSORS["mahony"]))
     assert mah.ins_config.aid == "tilt" and mah.aid_rate == 1.0
     for kw, name in ((dict(filter="kalman"), "filter"), (dict(start="zero"), "start"),
                      (dict(filter="ekf", start="truth"), "start"), (dict(rest_s=-1.0), "rest_s"),

@@ -11,11 +11,11 @@ from cio_jax.model import default
 from cio_jax.navigation import LOOP_SENSORS, ClosedLoop, LoopConfig, to_flightlog
 from cio_jax.navigation.outcomes import Limits, episode_outcomes, summary
 from cio_jax.navigation.run import navigate
-from cio_jax.pipeline import default_settings, run_estimators
+from cio_jax.pipeline import estimator_params, run_estimators
 from cio_jax.pipeline import events_from_truth, initial_state
 from cio_jax.detection import inputs_from_log
-from cio_jax.sensors.models import SensorParams, SensorSpec, apply_sensors
-from cio_jax.sim import SimSettings
+from cio_jax.sensors.models import SensorParams, SensorConfig, apply_sensors
+from cio_jax.sim import SimConfig
 from cio_jax.sim.scenarios import Scenario
 from cio_jax.sim.scenarios.mazes import sample_mazes
 
@@ -36,7 +36,7 @@ def cio_run(cfg):
     the simulator's default sensors (integrating IMU, Mahony AHRS stepped online)."""
     sc = Scenario("tunnel")
     batch, lays = sample_mazes(sc, 1, 2, cfg)
-    config = LoopConfig(estimator="cio", sim=SimSettings(sensors=LOOP_SENSORS["mahony"]), filter="ekf")
+    config = LoopConfig(estimator="cio", sim=SimConfig(sensors=LOOP_SENSORS["mahony"]), filter="ekf")
     return ClosedLoop(cfg, sc, config).run(batch, lays, 4.0, seed=1), config
 
 
@@ -46,7 +46,7 @@ def test_online_sensors_equal_offline_sensor_models(cio_run):
     res, config = cio_run
     r = res.records
     spec = config.sim.sensors
-    assert spec == SensorSpec()   # the simulator's defaults
+    assert spec == SensorConfig()   # the simulator's defaults
     key = jax.random.fold_in(jax.random.PRNGKey(1), 1)
     so = apply_sensors(key, spec, SensorParams.default(), jnp.asarray(res.sample_time), jnp.asarray(r.accel_point),
                        jnp.asarray(r.gyro_point), jnp.asarray(r.wheel_angle), jnp.asarray(r.rotor_true),
@@ -68,7 +68,7 @@ def test_online_equals_offline_step_by_step(cfg, cio_run):
     log = to_flightlog(res, cfg, config)
     vp = cfg.params()
     inputs, dt = inputs_from_log(log, vp)
-    out = run_estimators(inputs, vp, default_settings(vp, dt))
+    out = run_estimators(inputs, vp, estimator_params(vp, dt))
     np.testing.assert_array_equal(np.asarray(out.in_event), r.in_event)
     np.testing.assert_allclose(np.asarray(out.normal_hat), r.normal_hat, atol=TOL_OBS)
     coll, nrm = events_from_truth(np.asarray(out.in_event), np.asarray(out.normal_hat), "after")

@@ -24,7 +24,7 @@ from cio_jax.observers import (
     scan_episode,
 )
 from cio_jax.observers import synthetic as syn
-from cio_jax.pipeline import default_settings, run_estimators
+from cio_jax.pipeline import estimator_params, run_estimators
 
 DT = 0.01
 # Named tolerances (relative unless stated).
@@ -348,7 +348,7 @@ def test_log_starting_with_spinning_wheels_has_no_transient_or_alarm():
     con = syn.make_contacts(10.0, 1.0, jnp.zeros((2, 3)), jnp.zeros((2, 3)))
     inp, _ = _sim(con, n=100, counts_per_rev=4096, x0=x0)
     batch = jax.tree_util.tree_map(lambda x: x[None] if jnp.ndim(x) > 0 else x, inp)
-    out = jax.jit(run_estimators)(batch, VP, default_settings(VP, DT))
+    out = jax.jit(run_estimators)(batch, VP, estimator_params(VP, DT))
     assert not np.asarray(out.in_event).any()
     assert np.abs(np.asarray(out.mw_hat)).max() < START_WHEEL_TOL
     assert np.abs(np.asarray(out.m_hat)).max() < START_MOMENT_TOL

@@ -31,7 +31,7 @@ def wall():
     log = next(sim_api.simulate(cfg, Scenario("wall"), 4, seed=3, chunk=4))
     vp = cfg.params()
     inp, dt = detection.inputs_from_log(log, vp)
-    out = jax.jit(pipeline.run_estimators)(inp, vp, pipeline.default_settings(vp, dt))
+    out = jax.jit(pipeline.run_estimators)(inp, vp, pipeline.estimator_params(vp, dt))
     return cfg, vp, log, dt, jax.device_get(out)
 
 

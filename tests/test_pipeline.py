@@ -40,7 +40,7 @@ def test_detect_result_matches_the_stages():
     inp = inp._replace(counts_per_rev=inp.counts_per_rev[0])
     truth = {"in_collision": np.asarray(tr.in_collision), "contact_force": np.asarray(tr.force),
              "normal": np.asarray(tr.normal)}
-    st = pipeline.default_settings(VP, DT, threshold_on=2.0)
+    st = pipeline.estimator_params(VP, DT, threshold_on=2.0)
     run = jax.jit(pipeline.run_estimators, static_argnames="config")
     res = pipeline.detect(inp, VP, st, dt=DT, truth=truth, runner=run)
     ref = score(run(inp, VP, st), truth, DT, bandwidth=float(np.asarray(st.observer.k_force)))

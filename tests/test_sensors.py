@@ -16,7 +16,7 @@ from cio_jax.errors import ConfigError
 from cio_jax.model import default
 from cio_jax.observers import make_force_observer, observer_params, samples_from_arrays, scan_episode
 from cio_jax.observers import synthetic as syn
-from cio_jax.sensors import SensorParams, SensorSpec, apply_sensors, sensors_from_dict
+from cio_jax.sensors import SensorParams, SensorConfig, apply_sensors, sensors_from_dict
 
 DT = 0.01
 IMPULSE_TOL_REL = 0.01   # measured 1.4e-4 at 110 samples (the bound: "within a few per cent")
@@ -89,7 +89,7 @@ def test_interval_mean_reference():
 
 
 def test_sampling_option_and_errors():
-    assert SensorSpec().sampling == "integrate"
+    assert SensorConfig().sampling == "integrate"
     spec, _ = sensors_from_dict({"sampling": "point"})
     assert spec.sampling == "point"
     with pytest.raises(ConfigError, match="sensors.sampling"):
@@ -97,7 +97,7 @@ def test_sampling_option_and_errors():
     q, v = _truth()
     E, T = q.shape[:2]
     z = jnp.zeros((E, T, 3))
-    args = (jax.random.PRNGKey(0), SensorSpec(), SensorParams.noiseless(), jnp.asarray(DT), z, z,
+    args = (jax.random.PRNGKey(0), SensorConfig(), SensorParams.noiseless(), jnp.asarray(DT), z, z,
             jnp.zeros((E, T, 2)), jnp.ones((E, T, 8)))
     with pytest.raises(ConfigError, match="sampling"):
         apply_sensors(*args)
@@ -153,7 +153,7 @@ def test_ahrs_error_model_is_a_real_ahrs():
 
 
 def test_ahrs_is_on_by_default_in_the_suite():
-    spec = SensorSpec()
+    spec = SensorConfig()
     assert spec.ahrs and spec.ahrs_model == "mahony"
     with pytest.raises(ConfigError, match="sensors.ahrs_model"):
         sensors_from_dict({"ahrs_model": "kalman"})

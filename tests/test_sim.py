@@ -11,9 +11,9 @@ import pytest
 from cio_jax import model
 from cio_jax.errors import ConfigError
 from cio_jax.io import read_log
-from cio_jax.sensors.models import SensorParams, SensorSpec
+from cio_jax.sensors.models import SensorParams, SensorConfig
 from cio_jax.sim.api import simulate, simulate_to_file
-from cio_jax.sim.core import SimSettings, to_flightlog
+from cio_jax.sim.core import SimConfig, to_flightlog
 from cio_jax.sim.native import NativeBackend
 from cio_jax.sim.scenarios import FAMILIES, PARTS, Scenario, get_scenario, scenario_from_dict
 
@@ -35,7 +35,7 @@ def wall_run(cfg):
     sc = Scenario("wall")
     b = sc.sample(3, 6, cfg)
     rec = NativeBackend(cfg, sc).run(b, 400)
-    log = to_flightlog(rec, b, cfg, SimSettings(), SensorParams.noiseless(), jax.random.PRNGKey(0), {})
+    log = to_flightlog(rec, b, cfg, SimConfig(), SensorParams.noiseless(), jax.random.PRNGKey(0), {})
     return sc, b, rec, log
 
 
@@ -115,7 +115,7 @@ def test_truth_is_consistent_with_the_model(cfg, wall_run):
 
 def test_sensor_models_quantize_and_add_noise(cfg, wall_run):
     sc, b, rec, _ = wall_run
-    point = SimSettings(sensors=SensorSpec(sampling="point"))   # noise against the instantaneous truth
+    point = SimConfig(sensors=SensorConfig(sampling="point"))   # noise against the instantaneous truth
     log = to_flightlog(rec, b, cfg, point, SensorParams.default(), jax.random.PRNGKey(1), {})
     assert log.encoder_counts.dtype == np.int64 and log.counts_per_rev == 4096
     ang = log.encoder_counts * 2 * np.pi / 4096
@@ -183,7 +183,7 @@ def test_rolling_box_both_wheels_hit_the_edge(cfg):
     sc = Scenario("rolling-box", duration=4.0, direction=("forward",))
     b = sc.sample(2, 2, cfg)
     rec = NativeBackend(cfg, sc).run(b, 400)
-    log = to_flightlog(rec, b, cfg, SimSettings(), SensorParams.noiseless(), jax.random.PRNGKey(0), {})
+    log = to_flightlog(rec, b, cfg, SimConfig(), SensorParams.noiseless(), jax.random.PRNGKey(0), {})
     tr = log.truth
     for e in range(2):
         assert tr.floor_contact[e, :100].all()                 # rolling on the ground
@@ -207,7 +207,7 @@ def test_paper_schedules(cfg, family, parts):
     sc = Scenario(family, duration=36.0)
     b = sc.sample(0, 1, cfg)
     rec = NativeBackend(cfg, sc).run(b, 3600)
-    log = to_flightlog(rec, b, cfg, SimSettings(), SensorParams.noiseless(), jax.random.PRNGKey(0), {})
+    log = to_flightlog(rec, b, cfg, SimConfig(), SensorParams.noiseless(), jax.random.PRNGKey(0), {})
     tr = log.truth
     ic = tr.in_collision[0]
     onsets = np.nonzero(ic & ~np.r_[False, ic[:-1]])[0]

@@ -51,7 +51,7 @@ def test_encoder_counts_alone_equal_the_full_sensor_model():
     import jax
     import jax.numpy as jnp
 
-    from cio_jax.sensors.models import SensorParams, SensorSpec
+    from cio_jax.sensors.models import SensorParams, SensorConfig
     from cio_jax.sim import episode_encoder_counts, episode_keys, episode_sensors
 
     cfg = model.default()
@@ -64,7 +64,7 @@ def test_encoder_counts_alone_equal_the_full_sensor_model():
         quat = jnp.tile(jnp.asarray([1.0, 0.0, 0.0, 0.0]), (E, T, 1))
         rotor = jnp.full((E, T, 8), 80.0)
         for dec in (1, 2):
-            spec = SensorSpec(ahrs=False, encoder_decimation=dec)
+            spec = SensorConfig(ahrs=False, encoder_decimation=dec)
             for bits in (6, 12, 18):
                 cpr = jnp.asarray(2.0 ** bits)
                 full = episode_sensors(keys, spec, SensorParams.default(jnp.float64), jnp.asarray(0.01), z3, z3,

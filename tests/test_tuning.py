@@ -20,7 +20,7 @@ from cio_jax.ekf import (
 from cio_jax.io import FlightLog, read_log, write_log
 from cio_jax.pipeline import events_from_truth
 from cio_jax.tuning import (
-    LOSSES, NonFiniteLoss, Spec, TuneOptions, TuneSettings, TuningError, apply_theta, allan_noise, auto_loss,
+    LOSSES, NonFiniteLoss, TuneSpace, TuneOptions, TuneSettings, TuningError, apply_theta, allan_noise, auto_loss,
     consistency_scale, data_from_log, data_from_simulation, init_theta, evaluate_params, load_params, loss_from_terms,
     make_optimizer, metrics_from_terms, params_from_noise, provenance, run_terms, scale_covariances, split_episodes,
     stillness, tune, tune_log,
@@ -36,7 +36,7 @@ GYRO_STD, ACCEL_STD, ATT_STD = 0.01, 0.1, 0.01
 #: the start: robot_localization's Q and sensor noise far from the truth
 START = dict(gyro_std=0.03, accel_std=0.03, attitude_std=0.03)
 CFG = EkfConfig(contact="none", use_attitude=True, gravity_coupling=True)
-SPEC = Spec(("Q", "R_gyro", "R_accel", "R_attitude"))
+SPEC = TuneSpace(("Q", "R_gyro", "R_accel", "R_attitude"))
 #: recovered / true within this for every identifiable entry
 REL_TOL = 0.10
 #: Q entries the innovations see: attitude, rates, accelerations.  Position and
@@ -125,7 +125,7 @@ def test_tuned_covariances_positive_definite(matched):
     rng = np.random.default_rng(0)
     base = default_params()
     for form in ("diag", "chol"):
-        spec = Spec(("Q", "R_gyro", "R_accel", "R_contact", "var_normal", "P0"), form, form)
+        spec = TuneSpace(("Q", "R_gyro", "R_accel", "R_contact", "var_normal", "P0"), form, form)
         th0 = init_theta(spec, base, np.eye(15))
         # (θ ± 3 spans variances over e^±12 and more with the off-diagonal terms;
         # far beyond that float64 itself cannot tell a PD matrix from a singular one)
@@ -138,7 +138,7 @@ def test_tuned_covariances_positive_definite(matched):
                 assert np.all(np.isfinite(np.linalg.cholesky(M)))      # raises LinAlgError if not PD
             assert float(p.var_normal) > 0
     # chol form round-trips a full block
-    spec = Spec(("R_accel",), "diag", "chol")
+    spec = TuneSpace(("R_accel",), "diag", "chol")
     A = np.array([[2.0, 0.3, 0.1], [0.3, 1.0, -0.2], [0.1, -0.2, 0.5]])
     p, _ = apply_theta(spec, init_theta(spec, base._replace(R_accel=jnp.asarray(A))), base)
     np.testing.assert_allclose(np.asarray(p.R_accel), A, rtol=1e-12)
@@ -153,7 +153,7 @@ def test_nan_loss_is_reported_not_continued(matched):
     with pytest.raises(TuningError, match="positive definite"):
         init_theta(SPEC, base._replace(R_gyro=base.R_gyro.at[0, 0].set(-1.0)))
     with pytest.raises(TuningError, match="subset of") as err:
-        tune(CFG, data, TuneSettings(spec=Spec(("Q", "bogus"))))
+        tune(CFG, data, TuneSettings(spec=TuneSpace(("Q", "bogus"))))
     assert err.value.field == "tune"
     with pytest.raises(TuningError, match="needs truth") as err:
         tune(CFG, data._replace(truth=jnp.full_like(data.truth, jnp.nan)), TuneSettings(loss="truth-nll"))
@@ -204,7 +204,7 @@ def test_every_loss_has_finite_nonzero_gradients():
     data = data_from_simulation(d, P0=np.eye(15) * 1e-4, collision=c, normal=n)
     data = data._replace(truth=data.truth.at[..., 12:].set(jnp.nan))    # like a log: no acceleration truth
     cfg = EkfConfig(contact="parallel", use_attitude=True)
-    spec = Spec(("Q", "R_gyro", "R_accel", "R_attitude", "R_contact"), "diag", "chol")
+    spec = TuneSpace(("Q", "R_gyro", "R_accel", "R_attitude", "R_contact"), "diag", "chol")
     base = default_params()
     th = init_theta(spec, base)
 
@@ -394,7 +394,7 @@ def test_mse_tuning_calibrates_the_covariance_scale():
     exact), and leaves the velocity error where the MSE put it."""
     data = _bouncing_data()
     cfg = EkfConfig(contact="normal", use_attitude=True)
-    spec = Spec(("Q", "R_accel", "var_normal"))
+    spec = TuneSpace(("Q", "R_accel", "var_normal"))
     s = TuneSettings(loss="mse", spec=spec, steps=3, batch=2, optimizer=make_optimizer("adam", 0.1, 3),
                      validation=0.25, eval_every=3, segment=40)
     res = tune(cfg, data, s)
@@ -420,7 +420,7 @@ def test_polish_is_lbfgs_from_the_adam_result_with_one_history():
     evaluation counts continue Adam's."""
     data = _bouncing_data()
     cfg = EkfConfig(contact="normal", use_attitude=True)
-    spec = Spec(("Q", "R_accel", "var_normal"))
+    spec = TuneSpace(("Q", "R_accel", "var_normal"))
     kw = dict(loss="mse", spec=spec, validation=0.25, segment=40)
     adam_s = TuneSettings(steps=3, batch=2, optimizer=make_optimizer("adam", 0.1, 3), eval_every=3, **kw)
     adam = tune(cfg, data, adam_s)

@@ -36,7 +36,7 @@ def run(args) -> int:
     apply_precision(args)
     cfg = model.load(None if args.vehicle == "builtin" else args.vehicle)
     args.chunk = args.episodes  # the demo reads the whole log back: budget all of it
-    check_request(args, n_steps_for(sim.Scenario(pipeline.DEMO_SCENARIO), sim.SimSettings()), cfg.n_rotors)
+    check_request(args, n_steps_for(sim.Scenario(pipeline.DEMO_SCENARIO), sim.SimConfig()), cfg.n_rotors)
     with progress(args.episodes, "demo: simulate", args) as bar:
         r = pipeline.demo(cfg, args.episodes, args.seed, args.out, args.threshold, progress=bar.update)
     if args.json:

@@ -10,7 +10,7 @@ from cio_jax.cli._options import (H5_SUFFIXES, LIMITS, add_force, add_json, add_
                                   check_disk, count, estimate_log_bytes, name_or_file, output_file, progress, seed)
 from cio_jax.errors import CLIError
 from cio_jax.sensors import sensors_from_dict
-from cio_jax.sim import SimSettings, simulate_to_file
+from cio_jax.sim import SimConfig, simulate_to_file
 from cio_jax.sim import n_steps_for
 from cio_jax.sim.scenarios import FAMILIES, load_scenario
 
@@ -57,7 +57,7 @@ def run(args) -> int:
     if args.encoder_bits is not None:
         sensors = {**sensors, "encoder_bits": args.encoder_bits}
     spec, sensor_params = sensors_from_dict(sensors, source=args.scenario)
-    settings = SimSettings(sensors=spec)
+    settings = SimConfig(sensors=spec)
     check_request(args, n_steps_for(scenario, settings), cfg.n_rotors)
     t0 = time.perf_counter()
     with progress(args.episodes, f"simulate {scenario.family}", args) as bar:

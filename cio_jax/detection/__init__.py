@@ -1,7 +1,7 @@
 """Collision detection (8), event logic, and scoring against ground truth.
 
 Observers + detector composed over a batch (``run_estimators``,
-``default_settings``, ``EstimatorConfig``...) live in ``cio_jax.pipeline``.
+``estimator_params``, ``EstimatorConfig``...) live in ``cio_jax.pipeline``.
 
 Public API (signatures in docs/observers.md)::
 

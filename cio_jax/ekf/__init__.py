@@ -23,7 +23,7 @@ The strapdown INS (error-state EKF, docs/ekf.md "The strapdown INS")::
     InsConfig, InsParams, InsState, InsInputs, InsOutputs, default_ins_params, ins_imu_only
     make_ins(config) -> (init, step); run_ins (one episode, scan), run_ins_batch (episode-minor)
     make_ins_inputs, decimate_aid
-    AlignSettings, Alignment, align, align_log, still_samples, ekf_initial_state   start-up alignment
+    AlignConfig, Alignment, align, align_log, still_samples, ekf_initial_state   start-up alignment
 
 The measured evaluation preset of the robot_localization family (docs/ekf.md)::
 
@@ -35,7 +35,7 @@ score, evaluate_log, evaluation_config: the filter ``cio evaluate`` runs) lives 
 ``cio_jax.pipeline``.
 """
 
-from cio_jax.ekf._align import AlignSettings, Alignment, align, align_log, ekf_initial_state, still_samples
+from cio_jax.ekf._align import AlignConfig, Alignment, align, align_log, ekf_initial_state, still_samples
 from cio_jax.ekf._config import (
     CONTACT_MODES, ROS_GRAVITY, EkfConfig, EkfInputs, EkfOutputs, EkfParams, EkfState, NodeCarry, bias_Q,
     default_params, imu_only, make_inputs, node_carry, ros_default_Q,
@@ -73,7 +73,7 @@ __all__ = [
     "N_STATE_BIAS", "STATE_NAMES_BIAS",
     "InsConfig", "InsInputs", "InsOutputs", "InsParams", "InsState", "decimate_aid", "default_ins_params",
     "ins_imu_only", "make_ins", "make_ins_inputs", "run_ins", "run_ins_batch",
-    "AlignSettings", "Alignment", "align", "align_log", "ekf_initial_state", "still_samples",
+    "AlignConfig", "Alignment", "align", "align_log", "ekf_initial_state", "still_samples",
     "NodeCarry", "ROS_GRAVITY", "node_carry", "node_schedule", "with_node_schedule", "ros_export", "RosExport",
     "AHRS_AID_RATE_HZ", "AHRS_AID_TILT_STD", "AHRS_AID_YAW_STD", "MeasuredQ", "measured_params", "measured_q",
 ]

@@ -48,7 +48,7 @@ from cio_jax.geometry import (
 from cio_jax.sensors import SensorParams
 
 
-class AlignSettings(NamedTuple):
+class AlignConfig(NamedTuple):
     window_s: float = 0.25        # moving window of the stillness test [s]
     gyro_thr: float = 0.01        # mean ‖ω̃‖ [rad/s]
     accel_thr: float = 0.1        # mean |‖f̃‖ − g| [m/s²]
@@ -90,7 +90,7 @@ def _moving_mean(x, w):
     return (c[:, hi] - c[:, lo]) / n
 
 
-def still_samples(time, accel, gyro, settings: AlignSettings = AlignSettings()):
+def still_samples(time, accel, gyro, settings: AlignConfig = AlignConfig()):
     """The stillness test of the module doc.
 
     Args:
@@ -120,7 +120,7 @@ def still_samples(time, accel, gyro, settings: AlignSettings = AlignSettings()):
     return (mg <= settings.gyro_thr) & (ma <= settings.accel_thr) & (sd <= settings.accel_std_thr) & ~bad
 
 
-def _first_rest(still, dt, s: AlignSettings):
+def _first_rest(still, dt, s: AlignConfig):
     E, T = still.shape
     k_start = np.full(E, -1)
     k_end = np.full(E, -1)
@@ -176,7 +176,7 @@ def _back_propagate(q, k0, t, a, g, b_a, b_g):
     return q, v
 
 
-def align(time, accel, gyro, *, heading=None, settings: AlignSettings = AlignSettings(),
+def align(time, accel, gyro, *, heading=None, settings: AlignConfig = AlignConfig(),
           accel_density: float = 2.0e-3, gyro_density: float = 1.7e-4) -> Alignment:
     """Align every episode of (E, T) IMU data (module doc).
 
@@ -271,7 +271,7 @@ def align(time, accel, gyro, *, heading=None, settings: AlignSettings = AlignSet
                      heading="given" if have_heading else "none", message=message)
 
 
-def align_log(log, *, heading: str = "auto", settings: AlignSettings = AlignSettings(), sensor_params=None) -> Alignment:
+def align_log(log, *, heading: str = "auto", settings: AlignConfig = AlignConfig(), sensor_params=None) -> Alignment:
     """``align`` on a FlightLog.
 
     Args:

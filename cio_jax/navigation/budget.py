@@ -39,7 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cio_jax.errors import ConfigError
-from cio_jax.sensors import SensorParams, SensorSpec, apply_sensors, sensors_from_dict
+from cio_jax.sensors import SensorParams, SensorConfig, apply_sensors, sensors_from_dict
 
 G = 9.81
 
@@ -179,7 +179,7 @@ def monte_carlo(m: BudgetModel, sp: SensorParams, horizon: float, *, collision_e
     n = int(round(horizon / m.dt))
     _, _, K = propagate(m, horizon, collision_every)
     upd = _update_mask(n, m.dt, collision_every)
-    spec = SensorSpec(ahrs=m.tilt_sigma > 0, sampling="point", ahrs_model="noise")  # noise sequences on known signals
+    spec = SensorConfig(ahrs=m.tilt_sigma > 0, sampling="point", ahrs_model="noise")  # noise sequences on known signals
     sumsq = np.zeros(n)
     done = 0
     with jax.enable_x64(True):

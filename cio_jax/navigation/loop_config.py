@@ -14,15 +14,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from cio_jax.ekf import (
-    AID_RATE_HZ, AlignSettings, EkfConfig, EkfParams, InsConfig, InsParams, align, decimate_aid, default_ins_params,
+    AID_RATE_HZ, AlignConfig, EkfConfig, EkfParams, InsConfig, InsParams, align, decimate_aid, default_ins_params,
     default_params, imu_only, ins_imu_only,
 )
 from cio_jax.errors import ConfigError
 from cio_jax.geometry import rpy_from_quat
 from cio_jax.navigation.planner import PlannerConfig
-from cio_jax.pipeline import EstimatorConfig, EstimatorSettings, default_settings, initial_state
-from cio_jax.sensors import SensorParams, SensorSpec
-from cio_jax.sim import SimSettings
+from cio_jax.pipeline import EstimatorConfig, EstimatorParams, estimator_params, initial_state
+from cio_jax.sensors import SensorParams, SensorConfig
+from cio_jax.sim import SimConfig
 from cio_jax.sim import controller as ctl
 
 ESTIMATORS = ("truth", "cio", "imu", "frozen")
@@ -33,17 +33,17 @@ FILTERS = ("ins", "ekf")
 #: (default), or the truth at the first sample (a study option)
 STARTS = ("align", "truth")
 #: the pre-mission rest before take-off [s] (the INS's alignment; docs/navigation.md):
-#: the alignment drops the first 0.5 s and needs 0.5 s more (``AlignSettings``)
+#: the alignment drops the first 0.5 s and needs 0.5 s more (``AlignConfig``)
 REST_S = 2.0
 #: rolling: the robot settles onto its wheels and rocks for a few seconds first (2 s left
 #: 1 of 2 episodes without a still span; 5 s: both aligned at rest, docs/navigation.md)
 REST_S_ROLLING = 5.0
 #: the previous loop sensors: point-sampled IMU, truth + white-noise AHRS
-SENSORS_POINT = SensorSpec(ahrs=True, sampling="point", ahrs_model="noise")
+SENSORS_POINT = SensorConfig(ahrs=True, sampling="point", ahrs_model="noise")
 #: the loop's default: the simulator's integrating IMU, the white-noise AHRS
-SENSORS_INTEGRATE = SensorSpec(ahrs=True, sampling="integrate", ahrs_model="noise")
-#: ``cio navigate --sensors``: "mahony" is the simulator's default SensorSpec()
-LOOP_SENSORS = {"integrate": SENSORS_INTEGRATE, "point": SENSORS_POINT, "mahony": SensorSpec()}
+SENSORS_INTEGRATE = SensorConfig(ahrs=True, sampling="integrate", ahrs_model="noise")
+#: ``cio navigate --sensors``: "mahony" is the simulator's default SensorConfig()
+LOOP_SENSORS = {"integrate": SENSORS_INTEGRATE, "point": SENSORS_POINT, "mahony": SensorConfig()}
 #: rolling: no wheel-odometry update within this long after a detector event (the
 #: causal half of ``ekf.wheel_speed``'s guard; the filter's innovation gate does the rest)
 WHEEL_GUARD_S = 0.05
@@ -52,7 +52,7 @@ WHEEL_GUARD_S = 0.05
 BIAS_FLOOR = 1e-6
 
 
-def ins_for(spec: SensorSpec) -> InsConfig:
+def ins_for(spec: SensorConfig) -> InsConfig:
     """The loop's INS for its sensors: collision updates and the pre-mission rest's
     zero-velocity updates, and the AHRS as an attitude aid matched to the AHRS model
     (docs/navigation.md, "The INS in the loop"): the white-noise AHRS ("noise", the
@@ -67,7 +67,7 @@ def ins_for(spec: SensorSpec) -> InsConfig:
     return InsConfig(contact="normal", aid=aid, zupt=True)
 
 
-def aid_rate_for(spec: SensorSpec) -> float:
+def aid_rate_for(spec: SensorConfig) -> float:
     """The aid rate [Hz] of ``ins_for``: every sample (inf) for the white-noise AHRS, else ``AID_RATE_HZ``."""
     return math.inf if (spec.ahrs and spec.ahrs_model == "noise") else float(AID_RATE_HZ)
 
@@ -82,10 +82,10 @@ class LoopConfig:
     ekf: EkfConfig = EkfConfig(contact="normal", use_attitude=True, store_cov=False, motion="rigid", bias=True)
     detection: EstimatorConfig = EstimatorConfig()
     planner: PlannerConfig = PlannerConfig()
-    # the sensor models (SensorSpec), run online: the simulator's integrating IMU (interval
+    # the sensor models (SensorConfig), run online: the simulator's integrating IMU (interval
     # means) with the white-noise AHRS by default; LOOP_SENSORS has the point-sampled IMU
     # and the simulator's full default (the Mahony AHRS stepped on the noisy IMU)
-    sim: SimSettings = SimSettings(sensors=SENSORS_INTEGRATE)
+    sim: SimConfig = SimConfig(sensors=SENSORS_INTEGRATE)
     # the filter: "ins" (the strapdown INS of cio evaluate, default) or "ekf" (``ekf`` above)
     filter: str = "ins"
     # the INS (``filter="ins"``): collision updates, zero-velocity updates in the pre-mission
@@ -160,7 +160,7 @@ class LoopParams(NamedTuple):
 
     vehicle: object               # VehicleParams
     gains: ctl.ControllerGains
-    detection: EstimatorSettings
+    detection: EstimatorParams
     ekf: EkfParams
     sensors: SensorParams
     ins: InsParams
@@ -202,7 +202,7 @@ def loop_params(cfg, config: LoopConfig, *, sensors: SensorParams | None = None,
             s_ahrs = max(float(sp.ahrs_sigma), BIAS_FLOOR)
             kw = dict(aid_tilt_std=s_ahrs, aid_yaw_std=s_ahrs)
         ins = default_ins_params(jnp.zeros(()).dtype, _floored(sp), **kw)
-    return LoopParams(vp, ctl.ControllerGains.default(), default_settings(vp, dt, threshold_on=threshold_on), ekf, sp,
+    return LoopParams(vp, ctl.ControllerGains.default(), estimator_params(vp, dt, threshold_on=threshold_on), ekf, sp,
                       ins)
 
 
@@ -229,7 +229,7 @@ def ins_truth_start(sensors: SensorParams, position, quat, velocity_world, dtype
 
 
 def loop_alignment(time, accel, gyro, attitude, position, sensors: SensorParams,
-                   settings: AlignSettings = AlignSettings()):
+                   settings: AlignConfig = AlignConfig()):
     """The loop's INS start: ``ekf.align`` on the pre-mission rest's samples (E, K)
     (the same stage as ``cio evaluate``'s: stillness test, levelling, gyro bias, P0
     with the tilt–bias correlation), yaw from the AHRS at the rest start, the position

@@ -21,7 +21,7 @@ from cio_jax.navigation.loop_config import WHEEL_GUARD_S, LoopConfig, LoopParams
 from cio_jax.navigation.planner import Estimates, Events, PlannerParams, make_planner
 from cio_jax.observers import ObserverSample
 from cio_jax.pipeline import make_estimator
-from cio_jax.sensors import SensorParams, SensorSpec, apply_sensors, interval_mean_imu, mahony_step
+from cio_jax.sensors import SensorParams, SensorConfig, apply_sensors, interval_mean_imu, mahony_step
 from cio_jax.sim import controller as ctl
 from cio_jax.sim import truth_arrays
 
@@ -139,7 +139,7 @@ def read_sensors(raw: Raw, noise: Noise, sp: SensorParams, cpr: int, imu=None) -
 
 
 @functools.partial(jax.jit, static_argnames=("spec", "E", "T", "n_rotors", "dtype"))
-def draw_noise(key, spec: SensorSpec, sp: SensorParams, dt: float, E: int, T: int, n_rotors: int, dtype) -> Noise:
+def draw_noise(key, spec: SensorConfig, sp: SensorParams, dt: float, E: int, T: int, n_rotors: int, dtype) -> Noise:
     """Noise sequences (E, T, ...) with the offline sensor model: the IMU's comes
     from ``apply_sensors`` on zero signals (bias + white, same key layout)."""
     z3 = jnp.zeros((E, T, 3), dtype)

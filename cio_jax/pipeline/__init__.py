@@ -13,9 +13,9 @@ Used by the CLI (``cio detect``, ``cio evaluate``, ``cio demo``) and by the swee
 from cio_jax.pipeline.estimators import (
     EstimatorConfig,
     EstimatorOutputs,
-    EstimatorSettings,
+    EstimatorParams,
     EstimatorState,
-    default_settings,
+    estimator_params,
     make_estimator,
     run_estimators,
 )
@@ -66,8 +66,8 @@ from cio_jax.pipeline.results import DetectResult, EvaluateResult, event_list
 
 __all__ = [
     "DetectResult", "EvaluateResult", "EVENT_SOURCES", "EstimatorConfig", "detect", "event_list",
-    "EstimatorOutputs", "EstimatorSettings", "EstimatorState",
-    "default_settings", "delay_events", "detector_events", "evaluate_log", "evaluation_config", "events_from_truth",
+    "EstimatorOutputs", "EstimatorParams", "EstimatorState",
+    "estimator_params", "delay_events", "detector_events", "evaluate_log", "evaluation_config", "events_from_truth",
     "initial_state", "log_events", "make_estimator", "plot_evaluation",
     "run_estimators", "evaluate_ins_log", "truth_start", "evaluate_ekf_log", "ESTIMATORS", "STARTS",
 ]

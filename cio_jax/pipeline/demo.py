@@ -15,7 +15,7 @@ import numpy as np
 from cio_jax.detection import DetectorConfig, inputs_from_log
 from cio_jax.io import read_log
 from cio_jax.pipeline.detect import detect
-from cio_jax.pipeline.estimators import EstimatorConfig, default_settings, run_estimators
+from cio_jax.pipeline.estimators import EstimatorConfig, estimator_params, run_estimators
 from cio_jax.sim import Scenario, simulate_to_file
 
 #: the demo's scenario family: flying wall collisions
@@ -53,7 +53,7 @@ def demo(cfg, episodes: int, seed: int, out: str, threshold: float | None = None
     vp = type(cfg.params()).from_config(cfg, dtype=jax.numpy.zeros(()).dtype)
     inputs, dt = inputs_from_log(log, vp)
     kw = {} if threshold is None else {"threshold_on": threshold}
-    settings = default_settings(vp, dt, **kw)
+    settings = estimator_params(vp, dt, **kw)
     config = EstimatorConfig(detector=DetectorConfig(terms=("force",)))
     run = jax.jit(run_estimators, static_argnames="config")
     det = detect(inputs, vp, settings, config, dt=dt, truth=log.truth, runner=run)

@@ -42,14 +42,14 @@ from cio_jax.model import VehicleParams
 from cio_jax.observers import EstimatorInputs, ObserverConfig
 from cio_jax.pipeline.estimators import (
     EstimatorConfig,
-    EstimatorSettings,
-    default_settings,
+    EstimatorParams,
+    estimator_params,
     run_estimators,
 )
 from cio_jax.pipeline.results import DetectResult, event_list, true_runs
 
 
-def detect(inputs: EstimatorInputs, vehicle: VehicleParams, settings: EstimatorSettings,
+def detect(inputs: EstimatorInputs, vehicle: VehicleParams, settings: EstimatorParams,
            config: EstimatorConfig = EstimatorConfig(), *, dt: float, truth=None, t0=None,
            runner=None) -> DetectResult:
     """Observers -> detector -> events on a batch of episodes.
@@ -175,7 +175,7 @@ def vehicle_config(vehicle, log) -> tuple:
 
 
 def detect_log(log, vehicle=None, options: DetectOptions = DetectOptions(), *, vehicle_src: str | None = None,
-               settings: EstimatorSettings | None = None, runner=None) -> DetectResult:
+               settings: EstimatorParams | None = None, runner=None) -> DetectResult:
     """``cio detect`` as a function, on any FlightLog the schema accepts.
 
     A Rollocopter log with encoders, a PX4/Betaflight/Crazyflie log with rotor PWM or
@@ -193,7 +193,7 @@ def detect_log(log, vehicle=None, options: DetectOptions = DetectOptions(), *, v
         options: ``DetectOptions``.
         vehicle_src: how the vehicle was chosen, for the report (default: said here).
         settings: observer gains and detector parameters to use instead of
-            ``default_settings`` (its thresholds are then used as given).
+            ``estimator_params`` (its thresholds are then used as given).
         runner: the function that runs the estimators (default ``run_estimators``;
             entry points pass ``jax.jit(run_estimators, static_argnames="config")``:
             one compile per log shape, which the lateral fallback reuses).
@@ -221,7 +221,7 @@ def detect_log(log, vehicle=None, options: DetectOptions = DetectOptions(), *, v
     rolling, _ = rolling_semantics(log, cfg)
     fixed = settings is not None
     if settings is None:
-        settings = default_settings(vp, dt, threshold_on=o.threshold or 1.0, threshold_off=o.threshold_off,
+        settings = estimator_params(vp, dt, threshold_on=o.threshold or 1.0, threshold_off=o.threshold_off,
                                     min_duration=o.min_duration, tau_pd=o.tau, tau_hp=o.highpass if o.highpass else 1.0)
         w = settings.detector.weights * jnp.asarray([1.0, 1.0, o.wheel_weight], dtype)
         settings = settings._replace(detector=settings.detector._replace(weights=w))

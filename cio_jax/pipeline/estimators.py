@@ -1,7 +1,7 @@
 """The observers and the detector composed over a batch of episodes.
 
     run_estimators(inputs: EstimatorInputs, params: VehicleParams,
-                   settings: EstimatorSettings, config: EstimatorConfig = EstimatorConfig())
+                   settings: EstimatorParams, config: EstimatorConfig = EstimatorConfig())
         -> EstimatorOutputs   # f_hat (E,T,3), m_hat (E,T,3), mw_hat (E,T,2), W (E,T), ...
 
 Not jitted here: callers jit once with ``config`` static, e.g.
@@ -35,15 +35,15 @@ from cio_jax.observers import (
 )
 
 
-class EstimatorSettings(NamedTuple):
+class EstimatorParams(NamedTuple):
     """The traced parameters of the observers and the detector (new values reuse a compile)."""
 
     observer: ObserverParams   # gains, time constants, T_s (its ``vehicle`` is replaced by ``params``)
     detector: DetectorParams   # weights, thresholds, minimum duration
 
 
-def default_settings(vehicle: VehicleParams, dt=0.01, *, threshold_on=2.0, threshold_off=None,
-                     min_duration=0.02, **observer_kw) -> EstimatorSettings:
+def estimator_params(vehicle: VehicleParams, dt=0.01, *, threshold_on=2.0, threshold_off=None,
+                     min_duration=0.02, **observer_kw) -> EstimatorParams:
     """The observers' and the detector's default parameters for a vehicle.
 
     Args:
@@ -55,9 +55,9 @@ def default_settings(vehicle: VehicleParams, dt=0.01, *, threshold_on=2.0, thres
         **observer_kw: gains and time constants of ``cio_jax.observers.observer_params``.
 
     Returns:
-        ``EstimatorSettings``.
+        ``EstimatorParams``.
     """
-    return EstimatorSettings(observer_params(vehicle, dt, **observer_kw),
+    return EstimatorParams(observer_params(vehicle, dt, **observer_kw),
                              detector_params(vehicle, threshold_on, threshold_off, min_duration))
 
 
@@ -100,17 +100,17 @@ def make_estimator(config: EstimatorConfig = EstimatorConfig()) -> Observer:
     Returns:
         ``Observer(init, step)``: ``init(sample, settings)``, ``step(state, sample,
         settings) -> (state, (ObserverOutput, DetectorOutput))``, with ``settings`` an
-        ``EstimatorSettings`` (the vehicle inside ``settings.observer.vehicle``).
+        ``EstimatorParams`` (the vehicle inside ``settings.observer.vehicle``).
     """
     obs = make_observer(config.observer)
     terms = config.detector.terms
 
-    def init(sample, settings: EstimatorSettings):
+    def init(sample, settings: EstimatorParams):
         dtype = sample.accel.dtype
         return EstimatorState(obs.init(sample, settings.observer),
                               DetectorState(jnp.asarray(False), jnp.zeros((), dtype), jnp.asarray(False)))
 
-    def step(s: EstimatorState, sample, settings: EstimatorSettings):
+    def step(s: EstimatorState, sample, settings: EstimatorParams):
         so, o = obs.step(s.observer, sample, settings.observer)
         sd, d = detector_step(s.detector, o.f_hat, o.m_hat, o.mw_hat, settings.detector, settings.observer.dt, terms)
         return EstimatorState(so, sd), (o, d)
@@ -118,7 +118,7 @@ def make_estimator(config: EstimatorConfig = EstimatorConfig()) -> Observer:
     return Observer(init, step)
 
 
-def run_estimators(inputs: EstimatorInputs, params: VehicleParams, settings: EstimatorSettings,
+def run_estimators(inputs: EstimatorInputs, params: VehicleParams, settings: EstimatorParams,
                    config: EstimatorConfig = EstimatorConfig()) -> EstimatorOutputs:
     """Run every observer and the detector over E episodes of T samples.
 

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cio_jax import ekf as ins
-from cio_jax.ekf import VEL, AlignSettings, align_log
+from cio_jax.ekf import VEL, AlignConfig, align_log
 from cio_jax.errors import CioError, SchemaError
 from cio_jax.geometry import quat_conj, quat_mul, quat_rotate, quat_to_axis_angle
 from cio_jax.metrics import chi2_bounds, fraction_inside, nees, rmse
@@ -149,7 +149,7 @@ def resolve_aid(log, aid: str | None = DEFAULT_AID) -> str:
 def evaluate_ins_log(log, *, events: str = "auto", start: str = "align", aid: str = DEFAULT_AID,
                      aid_rate_hz: float = DEFAULT_AID_RATE_HZ, config: ins.InsConfig | None = None,
                      params: ins.InsParams | None = None, runner=None, after_s: float = 1.0, when: str = "after",
-                     dtype=None, event_data=None, align_settings: AlignSettings = AlignSettings(),
+                     dtype=None, event_data=None, align_settings: AlignConfig = AlignConfig(),
                      sensor_params=None) -> EvaluateResult:
     """Run the INS with CIO updates and the INS on the IMU alone on every episode of
     a FlightLog with truth, and score them with ``score`` (the same dict as
@@ -170,7 +170,7 @@ def evaluate_ins_log(log, *, events: str = "auto", start: str = "align", aid: st
         when: the update rule of ``events_from_truth``.
         dtype: the float type (default: JAX's default float).
         event_data: ``log_events(..., return_in_event=True)`` reused, or ``None``.
-        align_settings: the start-up alignment's ``AlignSettings``.
+        align_settings: the start-up alignment's ``AlignConfig``.
         sensor_params: the IMU's ``SensorParams`` (noise, alignment).
 
     Returns:

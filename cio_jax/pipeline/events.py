@@ -130,7 +130,7 @@ def detector_events(log, *, when: str = "after", vehicle=None, settings=None, re
         when: the update rule of ``events_from_truth``.
         vehicle: a VehicleConfig, built-in name or TOML path (default: the log's
             vehicle_toml, else the built-in Rollocopter).
-        settings: ``EstimatorSettings`` used as given instead of the log's default
+        settings: ``EstimatorParams`` used as given instead of the log's default
             rule, or ``None``.
         return_in_event: also return the raw (E, T) in-event flags.
 

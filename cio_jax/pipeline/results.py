@@ -71,7 +71,7 @@ class DetectResult:
     a log, ``in_event``/``onset``/``offset``/``normal_hat`` after the gate and the
     high-g rule.  ``events``: ``event_list(out)`` (for a log with each event's
     ``rule`` and ``phase``).  ``scores``: ``cio_jax.detection.score`` against the
-    truth, or None.  ``settings``/``config``: what ran (``EstimatorSettings`` with the
+    truth, or None.  ``settings``/``config``: what ran (``EstimatorParams`` with the
     thresholds used, ``EstimatorConfig``).
     """
 

@@ -4,7 +4,7 @@ Pure JAX, applied to a whole simulated batch (E, T, ...) at once, deterministic 
 key.  Parameters are a NamedTuple of arrays (sweeping a noise level never
 recompiles); rates are static integers (decimation factors of the base rate).
 
-IMU sampling (``SensorSpec.sampling``): ``"integrate"`` (default) reports the mean
+IMU sampling (``SensorConfig.sampling``): ``"integrate"`` (default) reports the mean
 specific force and the mean angular rate over each sample interval (t[k-1], t[k]],
 as a real IMU does behind its anti-alias filter or as delta-velocity / delta-angle
 output: an impact shorter than T_s then shows its full impulse whatever its phase).
@@ -92,7 +92,7 @@ SAMPLINGS = ("integrate", "point")
 AHRS_MODELS = ("mahony", "noise", "datasheet")
 
 
-class SensorSpec(NamedTuple):
+class SensorConfig(NamedTuple):
     """Static sensor settings."""
 
     encoder_bits: int = 12         # counts per revolution = 2**bits
@@ -102,7 +102,7 @@ class SensorSpec(NamedTuple):
     rotor: str = "speed"           # rotor readings: "speed", "pwm" or "both"
     sampling: str = "integrate"    # IMU: "integrate" (interval mean) or "point" (instantaneous)
 
-    def check(self) -> "SensorSpec":
+    def check(self) -> "SensorConfig":
         if not (isinstance(self.encoder_bits, int) and 1 <= self.encoder_bits <= 30):
             raise ConfigError(f"sensors.encoder_bits: expected an integer in [1, 30], got {self.encoder_bits!r}")
         if not (isinstance(self.encoder_decimation, int) and self.encoder_decimation >= 1):
@@ -125,16 +125,16 @@ class SensorSpec(NamedTuple):
 _SPEC_KEYS = {"encoder_bits": int, "encoder_decimation": int, "ahrs": bool, "rotor": str, "sampling": str, "ahrs_model": str}
 
 
-def sensors_from_dict(d: dict, source: str = "<dict>") -> tuple[SensorSpec, SensorParams]:
+def sensors_from_dict(d: dict, source: str = "<dict>") -> tuple[SensorConfig, SensorParams]:
     """The ``[sensors]`` table of a scenario file.
 
     Args:
-        d: the table: any ``SensorSpec`` or ``SensorParams`` field (SI units, see the
+        d: the table: any ``SensorConfig`` or ``SensorParams`` field (SI units, see the
             class docs).
         source: the file, named in errors.
 
     Returns:
-        ``(SensorSpec, SensorParams)``: the defaults with the table's values.
+        ``(SensorConfig, SensorParams)``: the defaults with the table's values.
 
     Raises:
         ConfigError: an unknown key or an invalid value (names ``sensors.KEY``).
@@ -154,7 +154,7 @@ def sensors_from_dict(d: dict, source: str = "<dict>") -> tuple[SensorSpec, Sens
     for k in ("accel_range", "gyro_range"):
         if k in par_kw and float(par_kw[k]) <= 0:
             raise ConfigError(f"sensors.{k}: expected > 0, got {float(par_kw[k])}")
-    return SensorSpec(**spec_kw).check(), base._replace(**par_kw)
+    return SensorConfig(**spec_kw).check(), base._replace(**par_kw)
 
 
 def gauss_markov_error(key, shape, dt, sp: SensorParams):
@@ -257,14 +257,14 @@ def speed_to_pwm(vehicle, n):
     return (-b + jnp.sqrt(disc)) / (2 * a)
 
 
-def apply_sensors(key, spec: SensorSpec, sp: SensorParams, dt, accel, gyro, wheel_angle, rotor_speed,
+def apply_sensors(key, spec: SensorConfig, sp: SensorParams, dt, accel, gyro, wheel_angle, rotor_speed,
                   quat=None, vehicle=None, pwm_range=(1000.0, 2000.0), velocity_world=None,
                   counts_per_rev=None) -> SensorOutputs:
     """Turn true signals (E, T, ...) into sensor readings.
 
     Args:
         key: PRNG key.
-        spec: the static sensor choices (``SensorSpec``).
+        spec: the static sensor choices (``SensorConfig``).
         sp: the traced sensor parameters (``SensorParams``).
         dt: sample interval [s].
         accel: instantaneous specific force at the samples (E, T, 3).

@@ -22,7 +22,7 @@ from cio_jax._heap import trim_heap
 from cio_jax.errors import ConfigError
 from cio_jax.io import LogWriter
 from cio_jax.sensors.models import SensorParams
-from cio_jax.sim.core import SimSettings, episode_keys, recording_truth, to_flightlog, true_signals
+from cio_jax.sim.core import SimConfig, episode_keys, recording_truth, to_flightlog, true_signals
 from cio_jax.sim.native import NativeBackend
 from cio_jax.sim.scenarios import FAMILIES, Scenario
 
@@ -54,7 +54,7 @@ def sample_episodes(scenario: Scenario, cfg, seed: int, start: int, stop: int):
     return first.select(slice(start - b0 * B, stop - b0 * B))
 
 
-def make_backend(name: str, cfg, scenario: Scenario, settings: SimSettings, chunk: int,
+def make_backend(name: str, cfg, scenario: Scenario, settings: SimConfig, chunk: int,
                  nthread: int | None = None):
     """A simulator backend.
 
@@ -81,7 +81,7 @@ def make_backend(name: str, cfg, scenario: Scenario, settings: SimSettings, chun
     raise ConfigError(f"expected one of {BACKENDS}, got {name!r}", field="backend")
 
 
-def n_steps_for(scenario: Scenario, settings: SimSettings) -> int:
+def n_steps_for(scenario: Scenario, settings: SimConfig) -> int:
     """Samples per episode.
 
     Args:
@@ -94,7 +94,7 @@ def n_steps_for(scenario: Scenario, settings: SimSettings) -> int:
     return int(round(scenario.duration / settings.sample_time))
 
 
-def generator_record(scenario: Scenario, settings: SimSettings, sensor_params: SensorParams, backend: str,
+def generator_record(scenario: Scenario, settings: SimConfig, sensor_params: SensorParams, backend: str,
                      seed: int, chunk: int) -> dict:
     sp = {k: float(np.asarray(v)) for k, v in sensor_params._asdict().items()}
     return {"generator": "cio_jax.sim", "backend": backend, "seed": seed, "chunk": chunk,
@@ -105,7 +105,7 @@ def generator_record(scenario: Scenario, settings: SimSettings, sensor_params: S
 
 
 def simulate(cfg, scenario: Scenario, episodes: int, *, backend: str = "native", seed: int = 0,
-             settings: SimSettings = SimSettings(), sensor_params: SensorParams | None = None,
+             settings: SimConfig = SimConfig(), sensor_params: SensorParams | None = None,
              chunk: int = 256, progress=None) -> Iterator:
     """Yield FlightLog chunks of at most ``chunk`` episodes.
 
@@ -151,7 +151,7 @@ def simulate(cfg, scenario: Scenario, episodes: int, *, backend: str = "native",
 
 
 def simulate_truth(cfg, scenario: Scenario, seed: int, start: int, stop: int, *, backend="native",
-                   settings: SimSettings = SimSettings(), backend_obj=None, pad_to: int | None = None,
+                   settings: SimConfig = SimConfig(), backend_obj=None, pad_to: int | None = None,
                    pipeline: bool = True):
     """Episodes [start, stop) of the stream ``seed`` without the sensor models:
     ``(time (T,), Truth, TrueSignals)`` (numpy).  Re-run the sensors on the recorded

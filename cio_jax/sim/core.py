@@ -27,7 +27,7 @@ from cio_jax.io import FlightLog, Truth
 from cio_jax.model import CONTACT_SENSORS
 from cio_jax.model.params import VehicleParams
 from cio_jax.model.rotors import input_wrench
-from cio_jax.sensors.models import SensorOutputs, SensorParams, SensorSpec, apply_sensors, interval_mean_imu
+from cio_jax.sensors.models import SensorOutputs, SensorParams, SensorConfig, apply_sensors, interval_mean_imu
 from cio_jax.sim import controller as ctl
 from cio_jax.sim.mission import EpisodeMission, MissionState, setpoint
 
@@ -39,12 +39,12 @@ SENSOR_DIM = N_BASE + PAIR * len(CONTACT_SENSORS)
 
 
 @dataclasses.dataclass(frozen=True)
-class SimSettings:
+class SimConfig:
     """Static simulation settings."""
 
     timestep: float = 0.002   # physics step [s]
     substeps: int = 5         # physics steps per control/sensor sample
-    sensors: SensorSpec = SensorSpec()
+    sensors: SensorConfig = SensorConfig()
 
     @property
     def sample_time(self) -> float:
@@ -180,7 +180,7 @@ def truth_arrays(qpos, qvel, sens, flying):
 
 
 @functools.partial(jax.jit, static_argnames=("spec", "pwm_range"))
-def episode_sensors(keys, spec: SensorSpec, sp: SensorParams, dt, accel, gyro, wheel_angle, rotor_speed,
+def episode_sensors(keys, spec: SensorConfig, sp: SensorParams, dt, accel, gyro, wheel_angle, rotor_speed,
                     quat, vehicle, pwm_range, counts_per_rev=None, velocity_world=None) -> SensorOutputs:
     """``apply_sensors`` with one key per episode (``keys`` (E, 2)): episode e's readings
     depend on its key and its true signals only, not on the batch it is simulated in.
@@ -359,7 +359,7 @@ def _interval_mean_contact(dt, quat, qvel, sens, rotor, p):
     return p.total_mass * f_sf - f_in_mean
 
 
-def to_flightlog(rec: Recording, batch, cfg, settings: SimSettings, sensor_params: SensorParams, key,
+def to_flightlog(rec: Recording, batch, cfg, settings: SimConfig, sensor_params: SensorParams, key,
                  generator: dict, pad_to: int | None = None):
     """Ground truth + sensor models -> a FlightLog (numpy, float64).
 

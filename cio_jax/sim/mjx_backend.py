@@ -20,7 +20,7 @@ from mujoco import mjx
 from cio_jax.geometry import hover_speed
 from cio_jax.model import ContactProps, load_model
 from cio_jax.sim import controller as ctl
-from cio_jax.sim.core import CountedJit, CtrlState, Recording, SimSettings, control_step
+from cio_jax.sim.core import CountedJit, CtrlState, Recording, SimConfig, control_step
 from cio_jax.sim.mission import EpisodeMission, init_state
 from cio_jax.sim.native import initial_qpos, obstacle_body_ids, obstacle_geom_ids, tyre_geom_ids
 
@@ -109,7 +109,7 @@ mjx_rollout = CountedJit(_mjx_rollout, static_argnames=("static",))
 class MjxBackend:
     name = "mjx"
 
-    def __init__(self, cfg, scenario, settings: SimSettings = SimSettings(), chunk: int = 256,
+    def __init__(self, cfg, scenario, settings: SimConfig = SimConfig(), chunk: int = 256,
                  gains: ctl.ControllerGains | None = None):
         self.cfg, self.scenario, self.settings = cfg, scenario, settings
         self.template = scenario.template()

@@ -23,7 +23,7 @@ from mujoco import rollout
 from cio_jax.geometry import hover_speed
 from cio_jax.model import WHEEL_NAMES, ContactProps, load_model
 from cio_jax.sim import controller as ctl
-from cio_jax.sim.core import (SENSOR_DIM, CountedJit, CtrlState, Recording, SimSettings, aligned_zeros,
+from cio_jax.sim.core import (SENSOR_DIM, CountedJit, CtrlState, Recording, SimConfig, aligned_zeros,
                               batched_control_step)
 from cio_jax.sim.mission import EpisodeMission, init_state
 
@@ -175,7 +175,7 @@ class NativeBackend:
 
     name = "native"
 
-    def __init__(self, cfg, scenario, settings: SimSettings = SimSettings(), chunk: int = 256,
+    def __init__(self, cfg, scenario, settings: SimConfig = SimConfig(), chunk: int = 256,
                  nthread: int | None = None, gains: ctl.ControllerGains | None = None):
         self.cfg, self.scenario, self.settings = cfg, scenario, settings
         self.pool = MujocoPool(cfg, scenario.template(), settings.timestep, nthread)

@@ -8,7 +8,7 @@ Public API::
     tune_log(log, TuneOptions) -> TuneReport; write_outputs(report, ...)   the cio tune workflow
     tune(config, data, TuneSettings(...), base=...) -> TuneResult; make_optimizer(name, lr, steps)
     tune_identified(config, data, settings) -> (TuneResult, report); analyse           (ident.py)
-    Spec(tune, q_form, r_form), TUNABLE, LOSSES
+    TuneSpace(tune, q_form, r_form), TUNABLE, LOSSES
     TuneData, data_from_log(log, ...), data_from_simulation(d, P0=...), data_hash, windows
     init_theta(spec, params, P0), apply_theta(spec, theta, params, P0)
     run_terms(config, params, data, ...), loss_from_terms, metrics_from_terms
@@ -30,7 +30,7 @@ from cio_jax.tuning.ins import INS_DEFAULT_TUNE, INS_FORMAT, INS_TUNABLE, ins_da
 from cio_jax.tuning.losses import LOSSES, Terms, loss_from_terms, metrics_from_terms, run_terms
 from cio_jax.tuning.noise import allan_channel, allan_noise, noise_log, plot_allan, stillness
 from cio_jax.tuning.params import (
-    COVARIANCE_FIELDS, TUNABLE, Spec, apply_theta, consistency_scale, init_theta, params_from_noise, scale_covariances,
+    COVARIANCE_FIELDS, TUNABLE, TuneSpace, apply_theta, consistency_scale, init_theta, params_from_noise, scale_covariances,
 )
 from cio_jax.tuning.program import StepProgram, TuneSettings, eval_runner, make_optimizer
 from cio_jax.tuning.tune import TuneResult, auto_loss, evaluate_params, tune
@@ -38,7 +38,7 @@ from cio_jax.tuning.workflow import TuneOptions, TuneReport, tune_log, write_out
 
 __all__ = [
     "COVARIANCE_FIELDS", "INS_DEFAULT_TUNE", "INS_FORMAT", "INS_TUNABLE", "LOSSES", "TUNABLE",
-    "NonFiniteLoss", "Spec", "StepProgram", "Terms", "TuneData", "TuneOptions", "TuneReport", "TuneResult",
+    "NonFiniteLoss", "TuneSpace", "StepProgram", "Terms", "TuneData", "TuneOptions", "TuneReport", "TuneResult",
     "TuneSettings", "TuningError",
     "allan_channel", "allan_noise", "analyse", "apply_theta", "auto_loss", "consistency_scale", "data_from_log",
     "data_from_simulation", "data_hash", "eval_runner", "evaluate_params", "init_theta", "ins_data_from_log",

@@ -53,7 +53,7 @@ from cio_jax.pipeline.evaluate_ins import DEFAULT_AID_RATE_HZ, resolve_aid
 from cio_jax.tuning.data import TuneData, TuningError
 from cio_jax.tuning.export import _arr, _num, _unnum
 from cio_jax.tuning.losses import Terms, scan_terms, update_terms
-from cio_jax.tuning.params import Spec
+from cio_jax.tuning.params import TuneSpace
 
 #: name -> (InsParams field, index into it or None, power: the field holds value**power)
 INS_FIELDS = {
@@ -82,10 +82,10 @@ def check_spec_ins(spec):
     """``spec`` with its names checked against ``INS_TUNABLE`` (duplicates dropped).
 
     Args:
-        spec: a ``Spec`` of INS names.
+        spec: a ``TuneSpace`` of INS names.
 
     Returns:
-        The checked ``Spec``.
+        The checked ``TuneSpace``.
 
     Raises:
         TuningError: an unknown name, or none.
@@ -95,7 +95,7 @@ def check_spec_ins(spec):
     if bad or not tune:
         raise TuningError(f"expected a comma-separated subset of {', '.join(INS_TUNABLE)} for "
                           f"--estimator ins, got {','.join(spec.tune) or '(nothing)'}", field="tune")
-    return Spec(tune, spec.q_form, spec.r_form)
+    return TuneSpace(tune, spec.q_form, spec.r_form)
 
 
 def ins_value(params: InsParams, name: str):

@@ -18,7 +18,7 @@ TUNABLE = ("Q", "R_gyro", "R_accel", "R_attitude", "R_contact", "var_normal", "P
 FORMS = ("diag", "chol")
 
 
-class Spec(NamedTuple):
+class TuneSpace(NamedTuple):
     """What is tuned (static): names from ``TUNABLE``; ``q_form`` / ``r_form``
     ``"diag"`` (log-diagonal) or ``"chol"`` (Cholesky per 3×3 block)."""
 
@@ -27,14 +27,14 @@ class Spec(NamedTuple):
     r_form: str = "diag"
 
 
-def check_spec(spec: Spec) -> Spec:
+def check_spec(spec: TuneSpace) -> TuneSpace:
     """``spec`` with its names and forms checked.
 
     Args:
-        spec: the ``Spec``.
+        spec: the ``TuneSpace``.
 
     Returns:
-        The ``Spec`` with duplicates dropped.
+        The ``TuneSpace`` with duplicates dropped.
 
     Raises:
         TuningError: an unknown name or form (field ``tune``, ``q_form``, ``r_form``).
@@ -47,7 +47,7 @@ def check_spec(spec: Spec) -> Spec:
     for name in ("q_form", "r_form"):
         if getattr(spec, name) not in FORMS:
             raise TuningError(f"expected one of {FORMS}, got {getattr(spec, name)!r}", field=name)
-    return Spec(tuple(dict.fromkeys(tune)), spec.q_form, spec.r_form)
+    return TuneSpace(tuple(dict.fromkeys(tune)), spec.q_form, spec.r_form)
 
 
 _TRIL3 = np.tril_indices(3)
@@ -65,7 +65,7 @@ def _chol_block(t):
     return L @ L.T
 
 
-def init_theta(spec: Spec, params: EkfParams, P0=None) -> dict:
+def init_theta(spec: TuneSpace, params: EkfParams, P0=None) -> dict:
     """θ for the starting ``params`` (and ``P0`` (15, 15) when it is tuned).
     Off-diagonal terms are dropped in the ``diag`` forms.
 
@@ -103,7 +103,7 @@ def init_theta(spec: Spec, params: EkfParams, P0=None) -> dict:
     return th
 
 
-def apply_theta(spec: Spec, theta: dict, params: EkfParams, P0=None):
+def apply_theta(spec: TuneSpace, theta: dict, params: EkfParams, P0=None):
     """(params, P0) with the tuned entries of θ substituted (P0 returned as given
     unless "P0" is tuned, then (15, 15)).
 

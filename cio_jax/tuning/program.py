@@ -17,7 +17,7 @@ from cio_jax.ekf import InsConfig, default_ins_params, default_params
 from cio_jax.tuning.data import TuningError, node_data
 from cio_jax.tuning.ins import apply_theta_ins, check_spec_ins, init_theta_ins, run_terms_ins, scale_ins
 from cio_jax.tuning.losses import LOSSES, Terms, loss_from_terms, run_terms
-from cio_jax.tuning.params import Spec, apply_theta, check_spec, init_theta, scale_covariances
+from cio_jax.tuning.params import TuneSpace, apply_theta, check_spec, init_theta, scale_covariances
 
 
 class _Backend(NamedTuple):
@@ -87,7 +87,7 @@ class TuneSettings:
 
     Args:
         loss: one of ``LOSSES``.
-        spec: what is tuned (``Spec``; the INS's names for an ``InsConfig``).
+        spec: what is tuned (``TuneSpace``; the INS's names for an ``InsConfig``).
         steps: optimiser steps at most.
         batch: training episodes per step, drawn without replacement (the same size every
             step: one compilation); None: the whole training set every step (L-BFGS).
@@ -118,7 +118,7 @@ class TuneSettings:
     """
 
     loss: str = "nll"
-    spec: Spec = Spec()
+    spec: TuneSpace = TuneSpace()
     steps: int = 200
     batch: int | None = 32
     optimizer: Any = None

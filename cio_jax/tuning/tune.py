@@ -40,7 +40,7 @@ import numpy as np
 from cio_jax.ekf import EkfConfig, EkfParams
 from cio_jax.tuning.data import NonFiniteLoss, TuneData, TuningError, pad_time, split_episodes, truth_states
 from cio_jax.tuning.losses import loss_from_terms, metrics_from_terms
-from cio_jax.tuning.params import Spec, consistency_scale, hold_mask
+from cio_jax.tuning.params import TuneSpace, consistency_scale, hold_mask
 from cio_jax.tuning.program import StepProgram, TuneSettings, _Backend, backend, eval_runner, make_optimizer, step_program
 
 
@@ -54,7 +54,7 @@ class TuneResult(NamedTuple):
     (``calibrate_scale``).  ``program``: the compiled optimiser step of the run (of its
     first stage with ``polish``)."""
 
-    spec: Spec
+    spec: TuneSpace
     config: EkfConfig
     loss: str
     theta: dict
@@ -98,7 +98,7 @@ class _Run(NamedTuple):
 
     config: Any
     settings: TuneSettings
-    spec: Spec
+    spec: TuneSpace
     be: _Backend
     base: Any
     train_eval: TuneData

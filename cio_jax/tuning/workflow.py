@@ -23,7 +23,7 @@ from cio_jax.tuning.data import TuningError, data_from_log, data_hash, pad_time,
 from cio_jax.tuning.export import plot_history, provenance
 from cio_jax.tuning.ident import tune_identified
 from cio_jax.tuning.ins import INS_DEFAULT_TUNE, INS_FORMAT, ins_data_from_log, ins_value
-from cio_jax.tuning.params import Spec, params_from_noise
+from cio_jax.tuning.params import TuneSpace, params_from_noise
 from cio_jax.tuning.program import TuneSettings, make_optimizer
 from cio_jax.tuning.tune import auto_loss, evaluate_params
 
@@ -223,7 +223,7 @@ def _tune_ekf(log, o: TuneOptions, window, progress) -> TuneReport:
     contact = o.contact or ("none" if o.out else "normal")
     # the YAML target: tune the filter robot_localization's node runs (docs/ekf.md); ekf= can override
     config = EkfConfig(contact=contact, use_attitude=use_att, **({"node": True} if o.out else {}))._replace(**o.ekf)
-    spec = Spec(_names(o.tune, EKF_DEFAULT_TUNE), o.q_form, o.r_form)
+    spec = TuneSpace(_names(o.tune, EKF_DEFAULT_TUNE), o.q_form, o.r_form)
     base = default_params(dtype)
     if o.init:
         try:
@@ -329,7 +329,7 @@ def _tune_ins(log, o: TuneOptions, window, progress) -> TuneReport:
         drop |= {"ground_lateral_std", "ground_vertical_std"} if not config.ground else set()
         drop |= {"aid_tilt_std"} if config.aid == "none" else set()
         names = tuple(n for n in names if n not in drop)
-    spec = Spec(names)
+    spec = TuneSpace(names)
     has_truth = log.truth is not None and log.truth.velocity is not None and log.truth.quat is not None
     ref = log.reference if not has_truth else None
     has_ref = ref is not None and (ref.velocity is not None or ref.velocity_body is not None)
