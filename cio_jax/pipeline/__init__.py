@@ -63,6 +63,7 @@ from cio_jax.pipeline.evaluate_ins import (
 )
 from cio_jax.metrics import plot_evaluation
 from cio_jax.pipeline.results import DetectResult, EvaluateResult, event_list
+from cio_jax.pipeline.report import evaluation_text
 
 __all__ = [
     "DetectResult", "EvaluateResult", "EVENT_SOURCES", "EstimatorConfig", "detect", "event_list",
@@ -77,3 +78,4 @@ __all__ += ["ACCEL_BIAS_PRIOR_STD", "GYRO_BIAS_PRIOR_STD", "FilterPair", "ScoreT
             "score_target", "EventChoice", "check_delay", "choose_events", "EvaluateOptions", "DEFAULT_AID_RATE_HZ",
             "imu_limits", "jit_ins_runner", "resolve_aid", "tilt_errors", "FilterOptions", "default_start",
             "evaluate_filter", "tuned_ins_config"]
+__all__ += ["evaluation_text"]
