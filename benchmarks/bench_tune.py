@@ -37,6 +37,7 @@ compiled runs repeated ``--grad-repeats`` times, the median reported.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -341,7 +342,7 @@ def run_scenarios(args):
         r["vs_defaults"] = r["vel_rmse_test"] / rows["defaults"]["vel_rmse_test"] - 1
         if ref:
             r["vs_oracle"] = r["vel_rmse_test"] / ref["vel_rmse_test"] - 1
-    return {"dataset": "scenarios", "logs": list(args.logs), "events": args.events, "config": dict(cfg._asdict()),
+    return {"dataset": "scenarios", "logs": list(args.logs), "events": args.events, "config": dataclasses.asdict(cfg),
             "n_test": len(test), "n_train_validation": len(trval), "n_steps": int(data.inputs.dt.shape[1]),
             "truth_states": list(tidx), "tuned": list(SCEN_SPEC.tune), "rows": rows}
 

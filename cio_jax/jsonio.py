@@ -42,7 +42,16 @@ def to_jsonable(x: Any, undefined: dict | None = None, _path: str = "") -> Any:
     """Plain JSON types from results: dicts, lists, numbers, strings, None.
 
     A non-finite number or an ``Undefined`` becomes ``None``; when ``undefined`` (a
-    dict) is given, it receives ``{path: reason}`` for each of them (``a.b[2]``)."""
+    dict) is given, it receives ``{path: reason}`` for each of them (``a.b[2]``).
+
+    Args:
+        x: a result: NamedTuples, dataclasses, objects with ``to_dict()``, dicts,
+            sequences, NumPy/JAX arrays and scalars.
+        undefined: optional dict that collects the reason of each ``None``.
+
+    Returns:
+        The same data in plain JSON types.
+    """
     def sub(v, key):
         return to_jsonable(v, undefined, key)
 
@@ -89,7 +98,16 @@ def to_json(obj: Any, indent: int | None = 2, *, reasons: dict | None = None) ->
 
     With ``reasons`` (a dict, e.g. ``{}``) and a dict result, every ``null`` that was an
     undefined number is explained under the key ``null_reasons`` (``{path: reason}``;
-    entries of ``reasons`` for a key override the generic reason)."""
+    entries of ``reasons`` for a key override the generic reason).
+
+    Args:
+        obj: the result (anything ``to_jsonable`` takes).
+        indent: JSON indentation (None: one line).
+        reasons: optional ``{path or key: reason}`` for the ``null_reasons`` list.
+
+    Returns:
+        The JSON text.
+    """
     if reasons is None:
         return json.dumps(to_jsonable(obj), indent=indent, allow_nan=False, sort_keys=False)
     found: dict[str, str] = {}

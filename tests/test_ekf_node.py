@@ -5,6 +5,7 @@ timer cycles pop the priority queue, predict and correct; ``FilterBase::
 processMeasurement`` initialises from the first measurement; ``Ekf::correct`` skips
 NaN components and floors variances at 1e-9), and against hand computations."""
 
+import dataclasses
 import functools
 
 import jax
@@ -167,7 +168,7 @@ def _run(cfg, e, p, x0=None, P0=None):
     """The filter over one episode ``e``, compiled once per configuration."""
     x0 = e["state"][0] if x0 is None else x0
     P0 = np.eye(15) * 1e-6 if P0 is None else P0
-    cfg = cfg._replace(contact="none")
+    cfg = dataclasses.replace(cfg, contact="none")
     inp = with_node_schedule(cfg, make_inputs(e["time"], e["gyro"], e["accel"], e["attitude"]))
     return _jitted(cfg)(p, inp, jnp.asarray(x0), jnp.asarray(P0))
 

@@ -1,6 +1,7 @@
 """The closed loop: online estimators = offline pipeline step by step; the loop
 really uses the estimate; a crash ends the episode."""
 
+import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -149,7 +150,7 @@ def test_loop_ekf_bias_states_take_the_imu_specification(cfg):
     np.testing.assert_array_equal(np.asarray(x0[0, 15:]), 0.0)
     # the IMU-only baseline keeps them; bias=False is the 15-state filter
     assert LoopConfig(estimator="imu").ekf_used.bias
-    off = LoopConfig(ekf=config.ekf._replace(bias=False))
+    off = LoopConfig(ekf=dataclasses.replace(config.ekf, bias=False))
     assert loop_params(cfg, off).ekf.Q.shape == (15, 15)
     assert loop_initial_state(off, sp, z3, q0, z3, z3, np.array([[0.0, 0.0, 9.81]]))[0].shape == (1, 15)
     # a noiseless IMU: the bias prior and random walk are floored, never zero

@@ -4,6 +4,8 @@ and runs)."""
 
 from __future__ import annotations
 
+import dataclasses
+
 from cio_jax.cli._fields import flag_for
 from cio_jax.cli._options import count, positive_float, probability, text_file
 from cio_jax.ekf import EkfConfig
@@ -102,6 +104,10 @@ def _coerce(key: str, text: str, default):
     return text
 
 
+#: the static EkfConfig fields ``--ekf KEY=VALUE`` may set
+EKF_OPTIONS = tuple(f.name for f in dataclasses.fields(EkfConfig))
+
+
 def ekf_overrides(pairs) -> dict:
     """``KEY=VALUE`` strings → ``EkfConfig`` fields (types from the defaults), in order."""
     defaults = EkfConfig()
@@ -111,8 +117,8 @@ def ekf_overrides(pairs) -> dict:
             raise CLIError(f"--ekf: expected KEY=VALUE, got {item!r}")
         k, v = item.split("=", 1)
         k = k.strip().replace("-", "_")
-        if k not in EkfConfig._fields:
-            raise CLIError(f"--ekf {k}: not an EkfConfig option (expected one of {', '.join(EkfConfig._fields)})")
+        if k not in EKF_OPTIONS:
+            raise CLIError(f"--ekf {k}: not an EkfConfig option (expected one of {', '.join(EKF_OPTIONS)})")
         out.pop(k, None)
         out[k] = _coerce(k, v.strip(), getattr(defaults, k))
     return out

@@ -37,6 +37,7 @@ later: standing still and moving at constant velocity read the same on an IMU.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import numpy as np
@@ -48,7 +49,8 @@ from cio_jax.geometry import (
 from cio_jax.sensors import SensorParams
 
 
-class AlignConfig(NamedTuple):
+@dataclasses.dataclass(frozen=True)
+class AlignConfig:
     window_s: float = 0.25        # moving window of the stillness test [s]
     gyro_thr: float = 0.01        # mean ‖ω̃‖ [rad/s]
     accel_thr: float = 0.1        # mean |‖f̃‖ − g| [m/s²]

@@ -4,6 +4,7 @@ measured noise figures of docs/ekf.md, and ``make_inputs``."""
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import jax.numpy as jnp
@@ -20,7 +21,8 @@ ROS_GRAVITY = 9.80665
 ROS_MIN_VARIANCE = 1e-9
 
 
-class EkfConfig(NamedTuple):
+@dataclasses.dataclass(frozen=True)
+class EkfConfig:
     """Static filter configuration (Python values; changing one recompiles).
 
     contact: ``"none"`` (the IMU-only baseline), ``"normal"`` (default: the 1-D
@@ -292,7 +294,7 @@ def imu_only(config: EkfConfig) -> EkfConfig:
         The same configuration without contact updates, wheel odometry or the
         ground constraint.
     """
-    return config._replace(contact="none", wheel=False, ground=False)
+    return dataclasses.replace(config, contact="none", wheel=False, ground=False)
 
 
 def make_inputs(time, gyro, accel, attitude=None, collision=None, normal=None, dtype=None,

@@ -5,6 +5,7 @@ defaults of docs/ekf.md ("The strapdown INS"), ``make_ins_inputs`` and
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import jax.numpy as jnp
@@ -30,7 +31,8 @@ INS_QUAT, INS_VEL = XQ, XV
 
 
 
-class InsConfig(NamedTuple):
+@dataclasses.dataclass(frozen=True)
+class InsConfig:
     """Static INS configuration (Python values; changing one recompiles).
 
     contact: ``"normal"`` (the 1-D collision update) or ``"none"`` (IMU only).
@@ -187,7 +189,7 @@ def ins_imu_only(config: InsConfig) -> InsConfig:
         alignment's zero-velocity updates and the attitude aid stay: they are not
         contact).
     """
-    return config._replace(contact="none", wheel=False, ground=False)
+    return dataclasses.replace(config, contact="none", wheel=False, ground=False)
 
 
 def make_ins_inputs(time, gyro, accel, attitude=None, collision=None, normal=None, wheel=None, rolling=None,

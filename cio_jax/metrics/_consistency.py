@@ -17,9 +17,16 @@ import numpy as np
 
 
 def rmse(err, axis=None, where=None):
-    """sqrt(mean(‖e‖²)) over the last axis (vector norm) then ``axis``.
+    """Root-mean-square error norm: sqrt(mean(‖e‖²)), the norm over the last axis.
 
-    ``where`` (broadcastable to err.shape[:-1]) selects samples; NaN if none."""
+    Args:
+        err: errors (..., d).
+        axis: the axes of ``err.shape[:-1]`` to average over (None: all).
+        where: optional mask broadcastable to ``err.shape[:-1]`` selecting samples.
+
+    Returns:
+        The RMSE (a scalar, or the axes not averaged); NaN where no sample is selected.
+    """
     sq = jnp.sum(jnp.square(err), axis=-1)
     if where is None:
         return jnp.sqrt(jnp.mean(sq, axis=axis))
@@ -28,19 +35,43 @@ def rmse(err, axis=None, where=None):
 
 
 def rms_over_time(err):
-    """(E, T, d) errors → (T,) RMS of ‖e‖ across episodes: the drift curve."""
+    """The drift curve: the RMS of ‖e‖ across episodes at each time step.
+
+    Args:
+        err: errors (E, T, d).
+
+    Returns:
+        (T,) RMS error norm over the E episodes.
+    """
     return jnp.sqrt(jnp.mean(jnp.sum(jnp.square(err), axis=-1), axis=0))
 
 
 def nees(err, P):
-    """eᵀ P⁻¹ e for e (..., n) and P (..., n, n) (Cholesky solve)."""
+    """Normalised estimation error squared, eᵀ P⁻¹ e (by a Cholesky solve).
+
+    Args:
+        err: errors (..., n).
+        P: covariances (..., n, n), positive definite.
+
+    Returns:
+        (...,) NEES values.
+    """
     L = jnp.linalg.cholesky(P)
     z = jnp.linalg.solve(L, err[..., None])[..., 0]
     return jnp.sum(jnp.square(z), axis=-1)
 
 
 def chi2_bounds(dof: int, n_runs: int = 1, alpha: float = 0.05) -> tuple[float, float]:
-    """Two-sided (1 − alpha) bounds for the average of ``n_runs`` χ²(dof) values."""
+    """Two-sided (1 − alpha) bounds for the average of ``n_runs`` χ²(dof) values.
+
+    Args:
+        dof: degrees of freedom of one value (3 for a velocity NEES).
+        n_runs: how many independent values are averaged.
+        alpha: the two-sided significance level.
+
+    Returns:
+        (lower, upper) bounds of the average.
+    """
     from scipy.stats import chi2
 
     n = dof * n_runs
@@ -48,15 +79,32 @@ def chi2_bounds(dof: int, n_runs: int = 1, alpha: float = 0.05) -> tuple[float, 
 
 
 def fraction_inside(values, lo: float, hi: float):
-    """Fraction of finite ``values`` within [lo, hi]."""
+    """Fraction of the finite ``values`` within [lo, hi].
+
+    Args:
+        values: numbers (any shape); non-finite ones are left out.
+        lo: lower bound.
+        hi: upper bound.
+
+    Returns:
+        The fraction in [0, 1], or NaN when no value is finite.
+    """
     v = np.asarray(values, dtype=float)
     v = v[np.isfinite(v)]
     return float(np.mean((v >= lo) & (v <= hi))) if v.size else float("nan")
 
 
 def average_nis(nis, dof, used):
-    """Per time step mean NIS over episodes where the update was used, and the
-    common dof (``dof`` must be the same wherever used).  nis/dof/used (E, T)."""
+    """Per time step mean NIS over the episodes where the update was used.
+
+    Args:
+        nis: normalised innovations squared (E, T).
+        dof: the update's degrees of freedom (E, T); the same wherever it is used.
+        used: whether the update was applied (E, T).
+
+    Returns:
+        (mean (T,), NaN where no episode used it; count (T,) of the episodes that did).
+    """
     used = jnp.asarray(used, bool)
     cnt = jnp.sum(used, axis=0)
     mean = jnp.sum(jnp.where(used, nis, 0.0), axis=0) / jnp.maximum(cnt, 1)

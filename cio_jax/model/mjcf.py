@@ -71,7 +71,16 @@ def _vec(x: Sequence[float]) -> str:
 
 
 def tyre_polygon_radius(wheel_radius: float, n_segments: int = N_SEGMENTS, tyre: float = TYRE_RADIUS) -> float:
-    """Circumradius of the capsule-axis polygon so that the mean outer radius is r."""
+    """Circumradius of the capsule-axis polygon whose mean outer radius is the wheel's.
+
+    Args:
+        wheel_radius: the wheel's outer radius [m].
+        n_segments: capsules in the tyre polygon.
+        tyre: the capsules' radius [m].
+
+    Returns:
+        The polygon's circumradius [m].
+    """
     return (wheel_radius - tyre) / (0.5 * (1.0 + math.cos(math.pi / n_segments)))
 
 
@@ -215,7 +224,18 @@ def vehicle_mjcf(cfg, obstacles: Sequence[Plane | Box] = (), props: ContactProps
 
 def load_model(cfg, obstacles=(), props: ContactProps = ContactProps(), timestep: float = 0.002,
                contact_sensors: bool = True):
-    """Compile the MJCF into a native ``mujoco.MjModel``."""
+    """Compile the vehicle's MJCF (with obstacles) into a native ``mujoco.MjModel``.
+
+    Args:
+        cfg: the ``VehicleConfig``.
+        obstacles: ``Plane``/``Box`` obstacles of the scene.
+        props: contact properties.
+        timestep: physics step [s].
+        contact_sensors: include the per-obstacle contact sensors.
+
+    Returns:
+        The ``mujoco.MjModel``.
+    """
     import mujoco
 
     return mujoco.MjModel.from_xml_string(vehicle_mjcf(cfg, obstacles, props, timestep,

@@ -6,6 +6,7 @@ planner and the flight controller.  docs/navigation.md.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from typing import NamedTuple
@@ -143,7 +144,7 @@ def draw_noise(key, spec: SensorConfig, sp: SensorParams, dt: float, E: int, T: 
     """Noise sequences (E, T, ...) with the offline sensor model: the IMU's comes
     from ``apply_sensors`` on zero signals (bias + white, same key layout)."""
     z3 = jnp.zeros((E, T, 3), dtype)
-    so = apply_sensors(key, spec._replace(ahrs=False, rotor="speed", sampling="point"), sp._replace(
+    so = apply_sensors(key, dataclasses.replace(spec, ahrs=False, rotor="speed", sampling="point"), sp._replace(
         accel_range=jnp.asarray(jnp.inf, dtype), gyro_range=jnp.asarray(jnp.inf, dtype)),
         jnp.asarray(dt, dtype), z3, z3, jnp.zeros((E, T, 2), dtype), jnp.zeros((E, T, n_rotors), dtype))
     ka, kg, ke, kn, kq = jax.random.split(key, 5)

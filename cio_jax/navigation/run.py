@@ -103,8 +103,8 @@ def rolling_filters(config: LoopConfig) -> LoopConfig:
     Returns:
         ``config`` with wheel and ground updates on in the EKF's and the INS's configuration.
     """
-    return dataclasses.replace(config, ekf=config.ekf._replace(wheel=True, ground=True),
-                               ins=config.ins_config._replace(wheel=True, ground=True))
+    return dataclasses.replace(config, ekf=dataclasses.replace(config.ekf, wheel=True, ground=True),
+                               ins=dataclasses.replace(config.ins_config, wheel=True, ground=True))
 
 
 def loop_config(estimator: str = "cio", *, mode: str = "flying", filter: str = "ins", start: str = "align",
@@ -129,7 +129,7 @@ def loop_config(estimator: str = "cio", *, mode: str = "flying", filter: str = "
     config = LoopConfig(estimator=estimator, planner=PlannerConfig(mode), filter=filter, start=start, rest_s=rest_s)
     if mode == "rolling":
         config = rolling_filters(config)
-    config = dataclasses.replace(config, ekf=config.ekf._replace(bias=bias_states))
+    config = dataclasses.replace(config, ekf=dataclasses.replace(config.ekf, bias=bias_states))
     return dataclasses.replace(config, sim=dataclasses.replace(config.sim, sensors=LOOP_SENSORS[sensors]))
 
 

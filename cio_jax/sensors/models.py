@@ -34,6 +34,7 @@ Manual MT0605P, section 4.3: roll/pitch dynamic 0.5 deg typical 1-sigma RMS, yaw
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import NamedTuple
 
@@ -92,7 +93,8 @@ SAMPLINGS = ("integrate", "point")
 AHRS_MODELS = ("mahony", "noise", "datasheet")
 
 
-class SensorConfig(NamedTuple):
+@dataclasses.dataclass(frozen=True)
+class SensorConfig:
     """Static sensor settings."""
 
     encoder_bits: int = 12         # counts per revolution = 2**bits

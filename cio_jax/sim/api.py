@@ -100,7 +100,7 @@ def generator_record(scenario: Scenario, settings: SimConfig, sensor_params: Sen
     return {"generator": "cio_jax.sim", "backend": backend, "seed": seed, "chunk": chunk,
             "scenario": dataclasses.asdict(scenario),
             "settings": {"timestep": settings.timestep, "substeps": settings.substeps,
-                         "sensors": settings.sensors._asdict()},
+                         "sensors": dataclasses.asdict(settings.sensors)},
             "sensor_params": sp}
 
 

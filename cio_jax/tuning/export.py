@@ -3,6 +3,7 @@ its loader for ``cio evaluate --params``, and the loss curves.  See docs/tuning.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from importlib import metadata
@@ -69,7 +70,7 @@ def provenance(result, *, data: TuneData | None = None, source: str | None = Non
     h = result.history
     return _clean({
         "format": format,
-        "config": dict(result.config._asdict()),
+        "config": dataclasses.asdict(result.config),
         "params": params_to_dict(result.params),
         "P0": None if result.P0 is None else _arr(result.P0),
         "tuned": list(result.spec.tune),

@@ -35,6 +35,7 @@ it has no innovations of its own and reaches the likelihood through P.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from typing import NamedTuple
 
@@ -224,7 +225,7 @@ def run_terms_ins(config: InsConfig, params: InsParams, data, *, P0=None, truth_
     Returns:
         The per-episode ``Terms``.
     """
-    init, step = make_ins(config._replace(store_cov=False))
+    init, step = make_ins(dataclasses.replace(config, store_cov=False))
     E = data.x0.shape[0]
     dtype = data.x0.dtype
     to_minor = lambda a: jnp.moveaxis(jnp.asarray(a), 0, -1)  # noqa: E731

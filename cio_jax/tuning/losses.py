@@ -23,6 +23,7 @@ metrics made from them.  See docs/tuning.md for each loss.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any, NamedTuple
 
@@ -156,7 +157,7 @@ def run_terms(config: EkfConfig, params: EkfParams, data: TuneData, *, P0=None, 
     Returns:
         The per-episode ``Terms``.
     """
-    _, step = make_ekf(config._replace(store_cov=False))
+    _, step = make_ekf(dataclasses.replace(config, store_cov=False))
     E = data.x0.shape[0]
     dtype = data.x0.dtype
     to_minor = lambda a: jnp.moveaxis(jnp.asarray(a), 0, -1)  # noqa: E731

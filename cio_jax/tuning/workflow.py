@@ -222,7 +222,7 @@ def _tune_ekf(log, o: TuneOptions, window, progress) -> TuneReport:
         raise TuningError("the log has no /imu/attitude", field="attitude", value="on")
     contact = o.contact or ("none" if o.out else "normal")
     # the YAML target: tune the filter robot_localization's node runs (docs/ekf.md); ekf= can override
-    config = EkfConfig(contact=contact, use_attitude=use_att, **({"node": True} if o.out else {}))._replace(**o.ekf)
+    config = dataclasses.replace(EkfConfig(contact=contact, use_attitude=use_att, **({"node": True} if o.out else {})), **o.ekf)
     spec = TuneSpace(_names(o.tune, EKF_DEFAULT_TUNE), o.q_form, o.r_form)
     base = default_params(dtype)
     if o.init:
@@ -354,7 +354,7 @@ def _tune_ins(log, o: TuneOptions, window, progress) -> TuneReport:
         _drop_truth(("anees", "anees_dof", "anees_bounds", "anees_inside", "truth_nll"), m_tuned, m_def, m_all)
     values = {n: float(ins_value(res.params, n)) for n in spec.tune}
     defaults = {n: float(ins_value(base, n)) for n in spec.tune}
-    cfg = {**config._asdict(), "aid_rate_hz": setup.aid_rate_hz if config.aid != "none" else None}
+    cfg = {**dataclasses.asdict(config), "aid_rate_hz": setup.aid_rate_hz if config.aid != "none" else None}
     out = {"log": None if o.source is None else str(o.source), "estimator": "ins", "loss": loss,
            "loss_against": ("truth (world-frame velocity)" if has_truth else f"reference: {ref.describe()}"
                             if loss == "mse" and has_ref else "no truth (innovations)"),

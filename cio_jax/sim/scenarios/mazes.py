@@ -167,7 +167,17 @@ def template(sc: Scenario):
 
 
 def sample_mazes(sc: Scenario, seed: int, n: int, cfg) -> tuple[EpisodeBatch, list[MazeLayout]]:
-    """``sc.sample(seed, n, cfg)`` and the n mazes it holds."""
+    """Sample a maze scenario's episodes together with their layouts.
+
+    Args:
+        sc: a maze-family ``Scenario``.
+        seed: the sampling seed (the same episodes as ``sc.sample(seed, n, cfg)``).
+        n: number of episodes.
+        cfg: the ``VehicleConfig``.
+
+    Returns:
+        (the ``EpisodeBatch``, the n ``MazeLayout``s).
+    """
     return _sample_with_layouts(sc, np.random.default_rng(seed), n, cfg)
 
 
