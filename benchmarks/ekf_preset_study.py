@@ -55,7 +55,7 @@ def truth_q(log):
 
 def tilt_deg(x, q_true):
     from cio_jax.geometry import quat_from_rpy
-    from cio_jax.pipeline.evaluate_ins import tilt_errors
+    from cio_jax.pipeline import tilt_errors
 
     te = tilt_errors(np.asarray(quat_from_rpy(np.asarray(x[..., 3:6], float))), q_true)
     return float(np.degrees(np.sqrt(np.mean(te[..., :2] ** 2))))
@@ -106,7 +106,7 @@ def main(argv=None):
             res = evaluate_log(log, estimator="ekf", start=spec["start"], config=pre.config, params=pre.params,
                                runner=runner, event_data=ev, truth_start_beside=False,
                                attitude_rate_hz=rate)
-            m = res["metrics"]
+            m = res.metrics
             x = np.asarray(keep["normal"].x)
             vt = np.asarray(log.truth.velocity)
             T = x.shape[1]

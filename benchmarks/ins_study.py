@@ -57,7 +57,7 @@ def ensure_log(d, name, episodes):
 
 def _rl_tilt_deg(x, q_true):
     from cio_jax.geometry import quat_from_rpy
-    from cio_jax.pipeline.evaluate_ins import tilt_errors
+    from cio_jax.pipeline import tilt_errors
 
     te = tilt_errors(np.asarray(quat_from_rpy(np.asarray(x[..., 3:6], float))), q_true)
     return float(np.degrees(np.sqrt(np.mean(te[..., :2] ** 2))))
@@ -68,7 +68,7 @@ def rl_rows(log, ev, runner):
     import jax.numpy as jnp
 
     from cio_jax.ekf import align_log, default_params, ekf_initial_state, imu_only, make_inputs
-    from cio_jax.pipeline.evaluate import evaluate_log, evaluation_config, score
+    from cio_jax.pipeline import evaluate_log, evaluation_config, score
 
     keep = {}
 
@@ -78,7 +78,7 @@ def rl_rows(log, ev, runner):
         return out
 
     res = evaluate_log(log, estimator="ekf", event_data=ev, runner=capture)
-    rows = {"rl default (truth start)": _row(res["metrics"], _rl_tilt_deg(np.asarray(keep["normal"].x), log.truth.quat))}
+    rows = {"rl default (truth start)": _row(res.metrics, _rl_tilt_deg(np.asarray(keep["normal"].x), log.truth.quat))}
     # the same filter from the alignment (no truth at the start)
     cfg = evaluation_config(log)
     params = default_params(jnp.float64, bias=cfg.bias)
@@ -90,7 +90,7 @@ def rl_rows(log, ev, runner):
     x0, P0 = jnp.asarray(x0), jnp.asarray(P0)
     oc = runner(cfg, params, inputs, x0, P0)
     oi = runner(imu_only(cfg), params, inputs._replace(rolling=None), x0, P0)
-    m = score(oc, oi, log.time, log.truth.velocity, collision, mode=log.mode)["metrics"]
+    m = score(oc, oi, log.time, log.truth.velocity, collision, mode=log.mode).metrics
     rows["rl default, aligned start"] = _row(m, _rl_tilt_deg(np.asarray(oc.x), log.truth.quat))
     return rows
 
@@ -118,7 +118,7 @@ def main(argv=None):
     from cio_jax.ekf import run_batch
     from cio_jax.io import read_log
     from cio_jax.pipeline import evaluate_ins_log, log_events
-    from cio_jax.pipeline.evaluate_ins import jit_ins_runner
+    from cio_jax.pipeline import jit_ins_runner
 
     rl_runner = jax.jit(run_batch, static_argnums=0)
     ins_runner = jit_ins_runner()
@@ -132,8 +132,8 @@ def main(argv=None):
 
         def ins_row(**kw):
             res = evaluate_ins_log(log, event_data=ev, runner=ins_runner, **kw)
-            m = res["metrics"]
-            e = res["curves"]["vel_cio"] - log.truth.velocity
+            m = res.metrics
+            e = res.curves["vel_cio"] - log.truth.velocity
             last = np.sqrt(np.mean(np.sum(e[:, int(0.9 * T):] ** 2, -1), axis=1))
             m["last10_per_episode_max"] = float(last.max())
             return _row(m), m

@@ -120,7 +120,7 @@ def test_evaluate_ekf_defaults_to_the_aligned_start_and_the_measured_preset():
             seen.append((c, np.asarray(x0), u))
             return run_batch(c, p, u, x0, P0)
 
-        m = evaluate_log(log, estimator="ekf", events="none", runner=runner, truth_start_beside=False)["metrics"]
+        m = evaluate_log(log, estimator="ekf", events="none", runner=runner, truth_start_beside=False).metrics
         assert m["start"] == "align" and m["initial_state"].startswith("the start-up alignment")
         assert m["preset"] == "measured" and m["attitude_rate_hz"] == AHRS_AID_RATE_HZ and m["bias_states"]
         cfg, x0, u = seen[0]

@@ -188,10 +188,10 @@ def test_wheel_and_ground_updates_bound_rolling_error_and_nan_is_a_no_op():
     base = EkfConfig(motion="rigid", contact="none", use_attitude=True)
     runs = {}
     for name, cfg, kw in (("imu", base, {}),
-                          ("wheel", base._replace(wheel=True), dict(wheel=wheel)),
-                          ("ground", base._replace(ground=True), dict(rolling=np.ones(T, bool))),
-                          ("wheel_nan", base._replace(wheel=True), dict(wheel=np.full(T, np.nan))),
-                          ("ground_off", base._replace(ground=True), dict(rolling=np.zeros(T, bool)))):
+                          ("wheel", dataclasses.replace(base, wheel=True), dict(wheel=wheel)),
+                          ("ground", dataclasses.replace(base, ground=True), dict(rolling=np.ones(T, bool))),
+                          ("wheel_nan", dataclasses.replace(base, wheel=True), dict(wheel=np.full(T, np.nan))),
+                          ("ground_off", dataclasses.replace(base, ground=True), dict(rolling=np.zeros(T, bool)))):
         inp = make_inputs(t, gyr, acc, att, **kw)
         _, out = jax.jit(partial(run_filter, cfg))(p, inp, x0, P0)
         runs[name] = out
@@ -262,7 +262,7 @@ def test_dead_reckoning_rigid_matches_world_frame_integration(sim_logs):
         cfg = evaluation_config(log_true, motion=motion, attitude="on", contact="none")
         p = default_params(attitude_std=1e-4)
         res = evaluate_log(log_true, events="truth", config=cfg, params=p, runner=run_batch_jit)
-        errs[motion] = res["metrics"]["vel_rmse_imu"]
+        errs[motion] = res.metrics["vel_rmse_imu"]
     assert abs(errs["rigid"] - err_world) < TOL_DEAD_RECKONING + 0.2 * err_world
     assert errs["ros"] > errs["rigid"]
 
@@ -279,12 +279,12 @@ def test_end_to_end_detector_events_cio_beats_imu_only(sim_logs):
     the default evaluation filter (rigid, 1-D normal update, AHRS): CIO beats
     IMU-only on flying wall runs; rolling with the ground constraint, and with wheels."""
     wall, roll = sim_logs
-    m = evaluate_log(wall, estimator="ekf", events="detector", runner=run_batch_jit)["metrics"]
+    m = evaluate_log(wall, estimator="ekf", events="detector", runner=run_batch_jit).metrics
     assert m["events"] == "detector" and m["motion"] == "rigid" and m["contact_model"] == "normal"
     assert m["n_collision_updates_cio"] > 0
     assert m["vel_rmse_cio"] < m["vel_rmse_imu"]
     cfg = evaluation_config(roll, ground=True, wheel=True)
-    m = evaluate_log(roll, events="detector", config=cfg, runner=run_batch_jit)["metrics"]
+    m = evaluate_log(roll, events="detector", config=cfg, runner=run_batch_jit).metrics
     assert m["n_wheel_updates_cio"] > 0
     assert m["vel_rmse_cio"] < 0.5 * m["vel_rmse_imu"]
 
