@@ -54,7 +54,7 @@ def wheel_speed(log, wheel_radius: float, *, reject=None, guard_s: float = 0.05)
         SchemaError: the log has no encoder counts.
     """
     if log.encoder_counts is None or log.counts_per_rev is None:
-        raise SchemaError("/encoder/counts: missing from the log (needed for --wheel)")
+        raise SchemaError("missing from the log (needed for the wheel-odometry update)", field="/encoder/counts")
     t = np.asarray(log.time, float)
     dt = np.diff(t, axis=-1)
     counts = np.asarray(log.encoder_counts, np.float64)

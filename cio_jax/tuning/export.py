@@ -124,11 +124,11 @@ def load_params(path, base: EkfParams | None = None, dtype=jnp.float64):
         with open(path) as f:
             doc = json.load(f)
     except FileNotFoundError:
-        raise TuningError(f"--params: no such file: {path}") from None
+        raise TuningError(f"no such file: {path}", field="params") from None
     except (OSError, json.JSONDecodeError) as e:
-        raise TuningError(f"--params: {path}: not a JSON file ({e})") from None
+        raise TuningError(f"{path}: not a JSON file ({e})", field="params") from None
     if not isinstance(doc, dict) or not isinstance(doc.get("params"), dict):
-        raise TuningError(f"--params: {path}: expected the JSON written by `cio tune` (key 'params')")
+        raise TuningError(f"{path}: expected the JSON written by `cio tune` (key 'params')", field="params")
     base = base if base is not None else default_params(dtype)
     upd = {}
     for k, v in doc["params"].items():
@@ -137,11 +137,11 @@ def load_params(path, base: EkfParams | None = None, dtype=jnp.float64):
         ref = getattr(base, k)
         a = np.asarray(_unnum(v) if np.ndim(v) == 0 else v, float)
         if ref is not None and a.shape != np.shape(ref):
-            raise TuningError(f"--params: {path}: params.{k}: expected shape {np.shape(ref)}, got {a.shape}")
+            raise TuningError(f"{path}: params.{k}: expected shape {np.shape(ref)}, got {a.shape}", field="params")
         upd[k] = jnp.asarray(a, dtype)
     for k in ("Q", "R_gyro", "R_accel", "R_attitude", "R_contact"):
         if k in upd and np.linalg.eigvalsh(0.5 * (np.asarray(upd[k]) + np.asarray(upd[k]).T)).min() <= 0:
-            raise TuningError(f"--params: {path}: params.{k}: expected a positive-definite matrix")
+            raise TuningError(f"{path}: params.{k}: expected a positive-definite matrix", field="params")
     P0 = None if doc.get("P0") is None else jnp.asarray(doc["P0"], dtype)
     return base._replace(**upd), P0, doc.get("config", {})
 

@@ -348,29 +348,29 @@ def load_ins_params(path, base: InsParams | None = None, dtype=jnp.float64):
         with open(path) as f:
             doc = json.load(f)
     except FileNotFoundError:
-        raise TuningError(f"--params: no such file: {path}") from None
+        raise TuningError(f"no such file: {path}", field="params") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise TuningError(f"--params: {path}: not a JSON file ({e})") from None
+        raise TuningError(f"{path}: not a JSON file ({e})", field="params") from None
     if not isinstance(doc, dict) or doc.get("format") != INS_FORMAT or not isinstance(doc.get("params"), dict):
         fmt = doc.get("format") if isinstance(doc, dict) else None
         hint = (" (this is the robot_localization export: use it with --estimator ekf)"
                 if fmt == "cio_jax.tuned/1" else "")
-        raise TuningError(f"--params: {path}: format: expected {INS_FORMAT!r} (the JSON written by "
-                          f"`cio tune --estimator ins --out`), got {fmt!r}{hint}")
+        raise TuningError(f"{path}: format: expected {INS_FORMAT!r} (the JSON written by "
+                          f"`cio tune --estimator ins --out`), got {fmt!r}{hint}", field="params")
     base = base if base is not None else default_ins_params(dtype)
     upd = {}
     for k, v in doc["params"].items():
         if k not in InsParams._fields:
-            raise TuningError(f"--params: {path}: params.{k}: not an INS parameter (expected one of "
-                              f"{', '.join(InsParams._fields)})")
+            raise TuningError(f"{path}: params.{k}: not an INS parameter (expected one of "
+                              f"{', '.join(InsParams._fields)})", field="params")
         ref = np.shape(getattr(base, k))
         try:
             a = np.asarray(_unnum(v) if np.ndim(v) == 0 and not isinstance(v, list) else v, float)
         except (TypeError, ValueError):
-            raise TuningError(f"--params: {path}: params.{k}: expected a number or an array of shape {ref}, "
-                              f"got {v!r}") from None
+            raise TuningError(f"{path}: params.{k}: expected a number or an array of shape {ref}, "
+                              f"got {v!r}", field="params") from None
         if a.shape != ref:
-            raise TuningError(f"--params: {path}: params.{k}: expected shape {ref}, got {a.shape}")
+            raise TuningError(f"{path}: params.{k}: expected shape {ref}, got {a.shape}", field="params")
         if k == "normal_mean":
             ok = np.all(np.isfinite(a))
         elif k.startswith("gate_") or k.endswith("_limit"):
@@ -383,6 +383,6 @@ def load_ins_params(path, base: InsParams | None = None, dtype=jnp.float64):
             what = "a finite number" if k == "normal_mean" else (
                 "a positive-definite matrix" if k == "R_ground" else
                 "a number > 0 (or \"inf\")" if k.startswith("gate_") or k.endswith("_limit") else "a finite number > 0")
-            raise TuningError(f"--params: {path}: params.{k}: expected {what}, got {v!r}")
+            raise TuningError(f"{path}: params.{k}: expected {what}, got {v!r}", field="params")
         upd[k] = jnp.asarray(a, dtype)
     return base._replace(**upd), doc
