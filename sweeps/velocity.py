@@ -11,8 +11,8 @@ import jax
 import numpy as np
 
 from cio_jax import ekf as ins
-from cio_jax.ekf import EkfConfig, align, default_params, imu_only, make_inputs, run_batch
-from cio_jax.pipeline import events_from_truth, initial_state, truth_start
+from cio_jax.ekf import VEL, EkfConfig, align, default_params, make_inputs, run_batch
+from cio_jax.pipeline import events_from_truth, initial_state, run_cio_and_imu, truth_start
 from cio_jax.sensors import SensorParams
 
 #: the sweep's velocity estimator (``ekf.estimator``) and the INS's start (``ekf.start``) by default:
@@ -65,15 +65,16 @@ def velocity_errors(p: dict[str, Any], tgrid, truth, accel, gyro, in_event, norm
                            accel[:, 0])
 
     def sq(out):
-        e = np.asarray(out.x)[..., 6:9] - vel
+        e = np.asarray(out.x)[..., VEL] - vel
         return np.sum(e * e, axis=(1, 2))[:n]
 
     coll, nrm = events_from_truth(in_event, normal_hat, "after")
-    cio = sq(run(cfg, params, make_inputs(time_, gyro, accel, None, coll, nrm), x0, P0))
     key = ("ekf", sensor_key, tuple(sorted(kw.items())))
+    pair = run_cio_and_imu(cfg, params, make_inputs(time_, gyro, accel, None, coll, nrm), x0, P0, runner=run,
+                           imu=imu_cache.get(key))
     if key not in imu_cache:
-        imu_cache[key] = sq(run(imu_only(cfg), params, make_inputs(time_, gyro, accel), x0, P0))
-    return cio, imu_cache[key], np.full(n, float(T))
+        imu_cache[key] = sq(pair.imu)   # the baseline's error sums stand in for its outputs next time
+    return sq(pair.cio), imu_cache[key], np.full(n, float(T))
 
 
 def _ins_rmse(p, tgrid, truth, accel, gyro, in_event, normal_hat, n, imu_cache, sensor_key, mode):
@@ -116,10 +117,10 @@ def _ins_rmse(p, tgrid, truth, accel, gyro, in_event, normal_hat, n, imu_cache, 
         e = np.asarray(out.v_body) - vel
         return np.sum(e * e, axis=(1, 2))[:n]
 
-    cio = sq(run(cfg, params, inputs, x0, P0))
     key = ("ins", start, sensor_key, tuple(sorted(kw.items())))
+    pair = run_cio_and_imu(cfg, params, inputs, x0, P0, runner=run, imu=imu_cache.get(key))
     if key not in imu_cache:
-        imu_cache[key] = sq(run(ins.ins_imu_only(cfg), params, inputs, x0, P0))
-    return cio, imu_cache[key], np.full(n, float(T))
+        imu_cache[key] = sq(pair.imu)
+    return sq(pair.cio), imu_cache[key], np.full(n, float(T))
 
 

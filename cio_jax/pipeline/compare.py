@@ -55,7 +55,8 @@ def run_cio_and_imu(config, params, inputs, x0, P0, *, runner=None, imu=None) ->
         runner: ``runner(config, params, inputs, x0, P0) -> outputs``; default
             ``run_batch`` or ``run_ins_batch`` (entry points pass a jitted one).
         imu: the baseline's outputs of an earlier call on the same IMU samples,
-            parameters and initial state, reused instead of running it again (the
+            parameters and initial state (or what the caller kept of them: the sweep
+            keeps its error sums), returned as given instead of running it again (the
             baseline does not see the collision input).
 
     Returns:
