@@ -34,6 +34,24 @@ class Undefined:
         return float("nan")
 
 
+def undefined_reason(v: Any, reason: str = "undefined") -> str | None:
+    """Why a metric has no value, or None when it has one.
+
+    Args:
+        v: the value.
+        reason: the reason given for None or a non-finite float.
+
+    Returns:
+        ``v.reason`` for an ``Undefined``, ``reason`` for None or a non-finite float,
+        else None (the value is defined).
+    """
+    if isinstance(v, Undefined):
+        return v.reason
+    if v is None or (isinstance(v, (float, np.floating)) and not math.isfinite(float(v))):
+        return reason
+    return None
+
+
 def _nonfinite_reason(v: float) -> str:
     return "not a number (undefined)" if math.isnan(v) else "infinite"
 

@@ -3,14 +3,11 @@ atomic text files."""
 
 from __future__ import annotations
 
-import math
 import sys
-
-import numpy as np
 
 from cio_jax import files
 from cio_jax.errors import CLIError, WriteError
-from cio_jax.jsonio import Undefined, to_json
+from cio_jax.jsonio import to_json, undefined_reason
 
 
 def print_json(obj, reasons: dict | None = None) -> None:
@@ -37,11 +34,8 @@ def fmt_metric(v, spec: str = ".4g", reason: str = "undefined") -> str:
     Returns:
         The formatted value, or ``n/a (reason)``.
     """
-    if isinstance(v, Undefined):
-        return f"n/a ({v.reason})"
-    if v is None or (isinstance(v, (float, np.floating)) and not math.isfinite(float(v))):
-        return f"n/a ({reason})"
-    return format(v, spec)
+    why = undefined_reason(v, reason)
+    return format(v, spec) if why is None else f"n/a ({why})"
 
 
 def note(args, msg: str) -> None:

@@ -8,11 +8,7 @@ rows, the footnotes of undefined cells and the NEES 95 % bounds.
 
 from __future__ import annotations
 
-import math
-
-import numpy as np
-
-from cio_jax.jsonio import Undefined
+from cio_jax.jsonio import undefined_reason
 from cio_jax.pipeline.results import EvaluateResult
 
 _W = 40   # width of the label column
@@ -54,11 +50,8 @@ class _Cells:
         self.footnotes: list[str] = []
 
     def __call__(self, v, why: str) -> str:
-        if isinstance(v, Undefined):
-            note = v.reason
-        elif v is None or (isinstance(v, (float, np.floating)) and not math.isfinite(float(v))):
-            note = why
-        else:
+        note = undefined_reason(v, why)
+        if note is None:
             return format(v, "10.4f")
         if note not in self.footnotes:
             self.footnotes.append(note)
