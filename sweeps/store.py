@@ -82,7 +82,7 @@ class Store:
             except (OSError, ValueError):
                 raise StoreError(f"{out}: manifest.json is unreadable; use a new directory", field="out") from None
             if not resume:
-                raise StoreError(f"{out}: holds a sweep already; pass --resume to continue it "
+                raise StoreError(f"{out}: holds a sweep already; pass resume=True to continue it "
                                  "or choose a new directory", field="out")
             if old.get("version") != MANIFEST_VERSION:
                 fmt = "an unversioned format" if old.get("version") is None else f"format {old.get('version')}"

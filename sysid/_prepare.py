@@ -200,7 +200,7 @@ def prepare(log: FlightLog, cfg: VehicleConfig | None = None, opts: FitOptions =
     mask_m = _window_mask(mask, starts, w)
     if opts.fits_cq and not mask_m.any():
         raise SysidError(f"no free-flight window of {w} samples ({w * float(np.median(dt)):.3g} s) for the moment "
-                         "balance; C_Q needs longer free-flight segments (or fit_cq=False / --no-cq)")
+                         "balance; C_Q needs longer free-flight segments (or fit_cq=False)")
     data = FitData(
         accel=jnp.asarray(log.accel), inputs=jnp.asarray(log.rotor_speed if inputs == "speed" else log.rotor_pwm),
         dt=jnp.asarray(dt), h=jnp.asarray(np.median(dt, axis=1)), mask_f=jnp.asarray(mask, dtype=jnp.float64), dH=dH,

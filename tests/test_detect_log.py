@@ -19,7 +19,7 @@ from cio_jax.cli import main
 from cio_jax.detection import gated_events, parse_terms
 from cio_jax.detection.multirotor_synthetic import multirotor_flight
 from cio_jax.errors import ConfigError
-from cio_jax.io import read_log, write_log
+from cio_jax.io import import_log, import_mapping, read_log, write_log
 from cio_jax.jsonio import to_json
 from cio_jax.metrics import plot_detection
 from cio_jax.pipeline import DetectOptions, detect_log, detector_events, run_estimators
@@ -154,7 +154,7 @@ def test_a_wrong_thrust_map_falls_back_and_finds_the_take_off_crash(scale):
     assert full.fallback is None and full.terms == ("force", "moment") and full.thrust_check.fits is False
     # ... and says so: one line, and in the JSON, with what the detector sees
     w = full.thrust_warning
-    assert w.startswith("--terms full: the thrust-map terms kept on a log whose thrust model does not fit")
+    assert w.startswith("terms='full': the thrust-map terms kept on a log whose thrust model does not fit")
     assert "\n" not in w and full.to_dict()["thrust_model_warning"] == w and "on the ground in" in w
     if scale < 1:
         assert full.scores["recall"] == 0.0 and "on the ground in 100 %" in w
@@ -269,9 +269,8 @@ def test_real_betaflight_guessed_vehicle_falls_back_without_false_alarms(tmp_pat
     guessed vehicle: the floor is 44 % of m g, the detector says so, falls back, and
     declares nothing in normal flight."""
     out = tmp_path / "bb.h5"
-    assert main(["import", "blackbox", str(real("betaflight-blackbox/example_smooth_tune_first400k.BBL")),
-                 "--out", str(out), "--vehicle", "docs/examples/cs110_dshot.toml", "--quiet"]) == 0
-    capsys.readouterr()
+    mp = import_mapping("blackbox", vehicle="docs/examples/cs110_dshot.toml")
+    write_log(out, import_log("blackbox", real("betaflight-blackbox/example_smooth_tune_first400k.BBL"), mp))
     log = read_log(out)
     res = detect_log(log, None, runner=RUN)
     tm = res.thrust_check
@@ -282,7 +281,7 @@ def test_real_betaflight_guessed_vehicle_falls_back_without_false_alarms(tmp_pat
     full = detect_log(log, None, DetectOptions(terms="full"), runner=RUN)
     w = full.thrust_warning
     assert full.fallback is None and "\n" not in w and full.to_dict()["thrust_model_warning"] == w
-    assert "--terms full: the thrust-map terms kept" in w and "fall back" in w
+    assert "terms='full': the thrust-map terms kept" in w and "fall back" in w
 
 
 @pytest.mark.parametrize("field, value", [("threshold", -1.0), ("min_duration", float("nan")), ("tau", 0.0),

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 
+import jax
 import numpy as np
 import pytest
 
@@ -16,6 +17,8 @@ from cio_jax.detection.multirotor_synthetic import multirotor_flight
 from cio_jax.errors import ConfigError, SchemaError
 from cio_jax.io import (builtin_mapping, import_log, import_mapping, import_summary, import_ulog, read_log, validate,
                         write_log)
+from cio_jax.jsonio import to_json
+from cio_jax.pipeline import DetectOptions, detect_log, run_estimators
 
 # --------------------------------------------------------------------------- 1 vehicles
 
@@ -121,9 +124,13 @@ def test_crazyflie_config_matches_the_stand():
 
 # --------------------------------------------------------------------------- 2-4 detection
 
-def _detect_json(path, capsys, *extra):
-    assert main(["detect", str(path), "--json", *extra]) == 0
-    return json.loads(capsys.readouterr().out)
+RUN = jax.jit(run_estimators, static_argnames="config")
+
+
+def _detect_json(path, **options):
+    """The detection report of a log file, as JSON (``cio detect --json`` prints it with
+    the file name and the options' flags)."""
+    return json.loads(to_json(detect_log(read_log(path), None, DetectOptions(**options), runner=RUN).to_dict()))
 
 
 @pytest.mark.parametrize("name, pwm", [("px4_450", True), ("crazyflie21", False)])
@@ -132,7 +139,7 @@ def test_synthetic_quad_without_encoders_one_impact(tmp_path, capsys, name, pwm)
     # a gentle push: 0.3 m g peak for 50 ms (a high-g rule at 2 g never sees it)
     log = multirotor_flight(cfg, impacts=((6.0, (0.3 * cfg.weight, 0.0, 0.0), 0.05),), pwm=pwm, seed=1)
     path = write_log(tmp_path / "q.h5", log)
-    rep = _detect_json(path, capsys)
+    rep = _detect_json(path)
     assert rep["settings"]["terms"] == ["force", "moment"]
     assert rep["terms_used"]["wheel"].startswith("left out")
     assert rep["flight_mode"]["source"] == "inferred"
@@ -150,13 +157,13 @@ def test_synthetic_quad_without_encoders_one_impact(tmp_path, capsys, name, pwm)
 def test_threshold_from_noise_floor_and_override(tmp_path, capsys):
     cfg = model.load("px4_450")
     noisy = multirotor_flight(cfg, impacts=(), accel_noise=3.0, seed=2)
-    rep = _detect_json(write_log(tmp_path / "n.h5", noisy), capsys)
+    rep = _detect_json(write_log(tmp_path / "n.h5", noisy))
     th = rep["threshold"]
     assert th["used_N"] == pytest.approx(3.0 * th["noise_floor_N"], rel=1e-9)
     assert th["used_N"] > 0.05 * cfg.weight
     assert rep["n_events"] == 0
-    rep = _detect_json(tmp_path / "n.h5", capsys, "--threshold", "0.5")
-    assert rep["threshold"]["used_N"] == 0.5 and rep["threshold"]["chosen_by"] == "--threshold"
+    rep = _detect_json(tmp_path / "n.h5", threshold=0.5)
+    assert rep["threshold"]["used_N"] == 0.5 and rep["threshold"]["chosen_by"] == "options.threshold"
     assert rep["n_events"] > 0       # far below the noise: what a 2 N-style fixed threshold does
 
 
@@ -164,7 +171,7 @@ def test_no_rotor_data_uses_the_lateral_force(tmp_path, capsys):
     cfg = model.load("px4_450")
     log = multirotor_flight(cfg, impacts=((6.0, (0.4 * cfg.weight, 0.0, 0.0), 0.05),), seed=3)
     log = log.replace(rotor_speed=None)
-    rep = _detect_json(write_log(tmp_path / "imu.h5", log), capsys)
+    rep = _detect_json(write_log(tmp_path / "imu.h5", log))
     assert rep["settings"]["terms"] == ["force"] and "lateral" in rep["terms_used"]["force"]
     assert rep["n_events"] == 1 and 6.0 <= rep["events"][0]["onset_s"] <= 6.1
 
@@ -189,7 +196,7 @@ def test_mode_from_the_log_is_used(tmp_path, capsys):
     log = multirotor_flight(cfg, impacts=(), seed=4)
     gen = json.loads(log.generator_json)
     gen["streams"] = {"mode": {"source": "topic 'vehicle_land_detected'"}}
-    rep = _detect_json(write_log(tmp_path / "m.h5", log.replace(generator_json=json.dumps(gen))), capsys)
+    rep = _detect_json(write_log(tmp_path / "m.h5", log.replace(generator_json=json.dumps(gen))))
     assert rep["flight_mode"]["source"] == "log" and rep["n_events"] == 0
     assert rep["flight_mode"]["landed_fraction"] == pytest.approx(float(log.mode.mean()), abs=1e-12)
 
@@ -248,7 +255,7 @@ def test_real_px4_logs_import_and_detect(tmp_path, capsys):
         imp = import_summary(log, write_log(out, log))
         assert imp["vehicle"] == "px4_450" and imp["rate_hz"] == pytest.approx(250 if name == "sample.ulg" else 205,
                                                                                rel=0.01)
-        rep = _detect_json(out, capsys)
+        rep = _detect_json(out)
         # the bench log (disarmed, PWM 900 us) is on the ground or carried throughout: no collision
         if name == "sample.ulg":
             assert rep["settings"]["terms"] == ["force", "moment"]
@@ -267,7 +274,7 @@ def test_real_px4_logs_import_and_detect(tmp_path, capsys):
             whys = {s["why"].split(" (")[0] for s in rep["gated_spans"]}
             assert whys == {"on the ground", "settling after take-off", "touchdown"}
             # --terms full keeps the thrust-map terms (and still says that the model does not fit)
-            rep = _detect_json(out, capsys, "--terms", "full")
+            rep = _detect_json(out, terms="full")
             assert rep["settings"]["terms"] == ["force", "moment"] and rep["fallback"] is None
             assert rep["thrust_model"]["fits"] is False
 
@@ -383,7 +390,7 @@ def test_baselines_fire_on_their_rule_and_not_on_a_quiet_flight():
 def test_cli_baselines_on_a_gentle_contact(tmp_path, capsys):
     cfg = model.load("px4_450")
     log = multirotor_flight(cfg, impacts=((6.0, (0.3 * cfg.weight, 0.0, 0.0), 0.05),), pwm=True, seed=7)
-    rep = _detect_json(write_log(tmp_path / "g.h5", log), capsys, "--baselines")
+    rep = _detect_json(write_log(tmp_path / "g.h5", log), baselines=True)
     names = [b["name"] for b in rep["baselines"]]
     assert names == ["high_g", "betaflight_crash", "arducopter_crash_check", "crazyflie_supervisor"]
     assert rep["recall"] == 1.0 and rep["false_alarms_per_min"] == 0.0      # ours finds the gentle push

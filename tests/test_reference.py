@@ -25,7 +25,8 @@ from cio_jax.cli import main
 from cio_jax.cli._options import progress
 from cio_jax.ekf import EkfConfig, default_params
 from cio_jax.errors import ConfigError, SchemaError
-from cio_jax.io import FlightLog, Reference, parse_mapping, read_log, validate, write_log
+from cio_jax.io import (FlightLog, Reference, import_log, import_mapping, parse_mapping, read_log, validate,
+                        write_log)
 from cio_jax.pipeline import evaluate_log
 from cio_jax.tuning import data_from_log, evaluate_params
 
@@ -221,7 +222,7 @@ def px4_small(tmp_path_factory):
     if src is None:
         pytest.skip(f"{PX4_SMALL} not found")
     out = tmp_path_factory.mktemp("px4") / "small.h5"
-    assert main(["import", "ulog", str(src), "--out", str(out)]) == 0
+    write_log(out, import_log("ulog", src, import_mapping("ulog")))
     return src, out
 
 

@@ -1,14 +1,11 @@
-"""The ``cio`` command line.  Each subcommand lives in its own module here and
-exposes ``register(subparsers)``, which adds its parser and sets ``func``.
-
-Entry points own the global JAX settings (precision, platform): nothing is set at
-import time of the library.
-
-The contract every subcommand keeps (docs/cli.md): options are validated before any
-work (``cio_jax.cli._options``); a user error is one line on stderr and exit 2;
-SIGINT / SIGTERM remove any temporary, keep an existing output intact, print one
-line and exit 130 / 143 (``_signals``); an OS error during a write (disk full,
-permission) is one line and exit 2, never a traceback (``_failures``).
+"""The ``cio`` command line (docs/cli.md).  Each subcommand has a parser,
+``cio_jax.cli.args.<name>`` (``register(subparsers)``; no JAX, no library package), and a
+command module, ``cio_jax.cli.<name>`` (``run(args)``, ``render``), imported only once the
+arguments are parsed and checked (``_parser.Command``): ``--help``, a wrong option or a
+missing file answer before JAX loads.  Entry points own the global JAX settings; nothing
+is set when the library is imported.  A user error is one line on stderr and exit 2;
+SIGINT / SIGTERM remove any temporary, print one line and exit 130 / 143 (``_signals``);
+an OS error during a write is one line and exit 2 (``_failures``).
 """
 
 from __future__ import annotations
@@ -21,8 +18,8 @@ import warnings
 from cio_jax import _jaxcache
 from cio_jax.cli._adders import restore_x64, x64_state
 from cio_jax.cli._failures import failure, interrupted, one_line
-from cio_jax.cli._outputs import check_paths
 from cio_jax.cli._parser import CioArgumentParser, broken_subcommand
+from cio_jax.cli._paths import check_paths
 from cio_jax.cli._signals import SIGTERM_GRACE_S, Signals, Terminated
 
 __all__ = ["main", "build_parser", "SUBCOMMANDS", "Terminated", "SIGTERM_GRACE_S"]
@@ -61,7 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
     for name in SUBCOMMANDS:
         try:
-            register = importlib.import_module(f"cio_jax.cli.{name}").register
+            register = importlib.import_module(f"cio_jax.cli.args.{name}").register
         except Exception as e:
             register = broken_subcommand(name, e)
         register(sub)
@@ -99,9 +96,12 @@ def main(argv: list[str] | None = None) -> int:
 
     warnings.showwarning = show
     try:
+        check_paths(args)
+        check = getattr(args.func, "check", None)   # a Command's option combinations, before any import
+        if check is not None:
+            check(args)
         if argv is None:   # the `cio` process itself: compiled functions persist across runs
             _jaxcache.enable()
-        check_paths(args)
         rc = args.func(args)
     except BaseException as e:
         code = failure(prog, e, argv)
@@ -119,6 +119,3 @@ def main(argv: list[str] | None = None) -> int:
             pass
     return int(rc or 0)
 
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

@@ -1,80 +1,25 @@
-"""Helpers shared by the subcommands: the vehicle of a command, the checks of a log
-before it is used, precision.  (``print_json`` is importable here too: subcommands import
-it from this module.)"""
+"""Helpers shared by the command modules (they import JAX and the io package; the parsers
+never import this module): the checks of a log before it is used, precision (the vehicle
+of a command: ``_vehicle``).  ``print_json``, ``load_vehicle`` and
+``check_rotors`` are importable here too."""
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 
-from cio_jax.cli._printing import note, print_json
+from cio_jax.cli._printing import print_json
+from cio_jax.cli._vehicle import check_rotors, load_vehicle
 from cio_jax.errors import CLIError
+from cio_jax.io import check_holes, log_info, read_log
 
 __all__ = ["enable_x64", "load_vehicle", "check_rotors", "check_time", "read_log_selected", "check_finite",
            "print_json"]
 
-# cio_jax.model and cio_jax.io are imported inside the functions: they load JAX and
-# h5py, and ``cio --help`` (argument parsing) does not.
-
 
 def enable_x64() -> None:
     """Run the estimators in float64 (entry points decide; the library does not)."""
-    import jax
-
     jax.config.update("jax_enable_x64", True)
-
-
-def load_vehicle(spec, log=None, args=None, what: str = "cio"):
-    """The vehicle of a command: ``--vehicle FILE`` (or 'builtin'), else the log's
-    stored config, else the built-in Rollocopter (with a note).
-
-    Args:
-        spec: the ``--vehicle`` value (a file, a built-in name, "builtin" or None).
-        log: the log the command reads, if any.
-        args: the parsed arguments (``quiet`` silences the note; ``log`` names the file).
-        what: the command, for the note.
-
-    Returns:
-        ``(cfg, label)``: the ``VehicleConfig`` and where it came from.
-
-    Raises:
-        CLIError: the log has no vehicle config and another rotor count than the default.
-    """
-    from cio_jax import model
-
-    if spec == "builtin":
-        return model.default(), "built-in rollocopter"
-    if spec:
-        return model.load(spec), str(spec)
-    if log is not None and getattr(log, "vehicle_toml", None):
-        cfg = log.vehicle()
-        return cfg, f"{cfg.name} (stored in the log)"
-    cfg = model.default()
-    if log is not None:
-        n = getattr(log, "n_rotors", None)
-        if n is not None and n != cfg.n_rotors:
-            src = getattr(args, "log", None) or "the log"
-            raise CLIError(f"{src}: the log has no vehicle config and {n} rotor column(s), but the default vehicle "
-                           f"(the built-in Rollocopter) has {cfg.n_rotors}: give --vehicle (built-in: crazyflie21, "
-                           f"px4_450; or your own TOML, docs/vehicle.md)")
-        note(args, f"{what}: note: the log has no vehicle config; using the built-in Rollocopter (give --vehicle FILE)")
-    return cfg, "built-in rollocopter"
-
-
-def check_rotors(cfg, log, flag: str = "--vehicle") -> None:
-    """Refuse a vehicle whose rotor count differs from the log's rotor columns.
-
-    Args:
-        cfg: the vehicle config.
-        log: the flight log.
-        flag: the option that chose the vehicle.
-
-    Raises:
-        CLIError: the counts differ.
-    """
-    r = getattr(log, "n_rotors", None)
-    if r is not None and r != cfg.n_rotors:
-        raise CLIError(f"{flag}: the vehicle {cfg.name!r} has {cfg.n_rotors} rotors, the log's /rotor data have "
-                       f"{r} columns; give the vehicle config of the aircraft that flew this log")
 
 
 def check_time(log, purpose: str) -> float:
@@ -89,8 +34,6 @@ def check_time(log, purpose: str) -> float:
     Returns:
         The median sample interval in seconds.
     """
-    from cio_jax.io import check_holes
-
     return check_holes(log, purpose)
 
 
@@ -105,8 +48,6 @@ def read_log_selected(path, sel, flag: str = "--episodes"):
     Returns:
         The ``FlightLog``.
     """
-    from cio_jax.io import log_info, read_log
-
     if sel is None:
         return read_log(path)
     n = log_info(path)["n_episodes"]

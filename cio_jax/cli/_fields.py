@@ -8,7 +8,8 @@ dataset) is printed as it is.  Each package keeps its entries in its own block.
 
 from __future__ import annotations
 
-from cio_jax.errors import CioError
+from cio_jax.cli._phrases import flags_in
+from cio_jax.errors import CioError, CLIError
 
 # field -> flag, or {command: flag} where the same field has another flag per command.
 FLAGS: dict[str, str | dict[str, str]] = {
@@ -24,7 +25,7 @@ FLAGS: dict[str, str | dict[str, str]] = {
     "delay_s": {"evaluate": "--delay"},
     "params": {"evaluate": "--params"},
     "estimator": {"evaluate": "--estimator"},
-    "start": {"evaluate": "--start"},
+    "start": {"evaluate": "--start", "navigate": "--start"},
     "events": {"evaluate": "--events"},
     "when": {"evaluate": "--when"},
 
@@ -53,12 +54,13 @@ FLAGS: dict[str, str | dict[str, str]] = {
     "workers": {"sweep": "--workers"},
     "scheduler": {"sweep": "--scheduler"},
     "time_limit": {"navigate": "--time-limit"},
+    "rest_s": {"navigate": "--rest"},
     "scenario": {"simulate": "--scenario"},
     "horizon": {"budget": "--horizon"},
     "imu": {"budget": "--imu"},
 
     # --- ekf, sysid (sysid)
-
+    "com_offset": {"sysid": "--com-offset"},
 }
 
 
@@ -90,4 +92,13 @@ def error_text(e: CioError, command: str = "") -> str:
         (``field: detail``, or the detail alone for an error without a field).
     """
     flag = flag_for(getattr(e, "field", None), command)
-    return f"{flag}: {e.detail}" if flag else str(e)
+    return flags_in(f"{flag}: {e.detail}" if flag else str(e), command)
+
+
+
+def value_error(e, command: str):
+    """A library error about an option's value as the CLI prints it (``--loss truth-nll:
+    detail``); the error itself when it names no value."""
+    if getattr(e, "value", None) is None:
+        return e
+    return CLIError(f"{flag_for(e.field, command)} {e.value}: {flags_in(e.detail, command)}")

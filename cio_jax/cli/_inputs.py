@@ -4,9 +4,11 @@
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
+from cio_jax.cli._names import BUILTIN
 from cio_jax.cli._numbers import OptionTypeError
 from cio_jax.errors import CLIError
 
@@ -69,12 +71,20 @@ def name_or_file(text):
 
 def vehicle_file(text) -> InputPath | str:
     """``--vehicle``: a UTF-8 TOML file, the word ``builtin`` (the Rollocopter), or the
-    name of a shipped config (``cio_jax.model.config.BUILTIN``: rollocopter, crazyflie21,
+    name of a shipped config (``cio_jax.model.BUILTIN``: rollocopter, crazyflie21,
     px4_450) when no file of that name exists."""
     if text == "builtin":
         return "builtin"
-    from cio_jax.model.config import BUILTIN   # lazy: the model package loads JAX, argument parsing does not
-
     if text in BUILTIN and not Path(text).exists():
         return text
     return text_file(text)
+
+
+def json_object(path) -> dict:
+    """The JSON object in ``path``, or {} (the loaders name what is wrong with the file)."""
+    try:
+        with open(path) as f:
+            doc = json.load(f)
+    except (OSError, ValueError):
+        return {}
+    return doc if isinstance(doc, dict) else {}

@@ -10,8 +10,6 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import numpy as np
-
 from cio_jax.errors import CLIError
 from cio_jax.files import available_memory, human_bytes
 
@@ -103,25 +101,3 @@ def check_disk(path, nbytes: float, what: str, flag: str = "--out") -> None:
     free = st.f_bavail * st.f_frsize
     if nbytes > free:
         raise CLIError(f"{flag}: {what} would write about {human_bytes(nbytes)}; {str(d)!r} has {human_bytes(free)} free")
-
-
-def estimate_log_bytes(n_episodes: int, n_steps: int, n_rotors: int = 8) -> int:
-    """The bytes of a flight log with every schema field present (an upper bound).
-
-    Args:
-        n_episodes: episodes in the log.
-        n_steps: samples per episode.
-        n_rotors: rotors of the vehicle (the size of the ``R`` axes).
-
-    Returns:
-        The size in bytes, in memory or on disk.
-    """
-    from cio_jax.io import ALL_FIELDS   # lazy: the io package loads h5py, argument parsing does not
-
-    per_step = 0
-    for f in ALL_FIELDS:
-        inner = 1
-        for s in f.shape[2:]:
-            inner *= n_rotors if s == "R" else (int(s) if isinstance(s, int) or str(s).isdigit() else 1)
-        per_step += inner * np.dtype(f.dtype).itemsize
-    return int(n_episodes) * int(n_steps) * per_step

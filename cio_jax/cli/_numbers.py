@@ -4,17 +4,15 @@
     nonneg_float        finite number >= 0
     finite_float        any finite number
     probability         finite number in [0, 1]
-    seed                integer in [0, 2**32 - 1]
-    count(lo=1, hi=None)      -> a type: integer in [lo, hi]
     positive_upto(hi, why)    -> a type: finite number in (0, hi]
+
+The integer kinds (``seed``, ``count``) are in ``_counts``.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
-
-from cio_jax.cli._limits import LIMITS
 
 
 class OptionTypeError(argparse.ArgumentTypeError):
@@ -95,49 +93,3 @@ def probability(text) -> float:
     if not (math.isfinite(v) and 0.0 <= v <= 1.0):
         raise bad("a probability in [0, 1]", text)
     return v
-
-
-def _int(text, expected: str) -> int:
-    s = str(text).strip()
-    try:
-        return int(s)
-    except ValueError:
-        pass
-    try:  # "1e3" is a fine way to write 1000; "2.5" is not an integer
-        v = float(s)
-    except ValueError:
-        raise bad(expected, text) from None
-    if not (math.isfinite(v) and v == int(v)):
-        raise bad(expected, text)
-    return int(v)
-
-
-def seed(text) -> int:
-    """An integer seed in [0, 2**32 - 1]."""
-    want = f"an integer seed in [0, {LIMITS['seed_max']}]"
-    v = _int(text, want)
-    if not 0 <= v <= LIMITS["seed_max"]:
-        raise bad(want, text)
-    return v
-
-
-def count(lo: int = 1, hi: int | None = None):
-    """An option kind for an integer in [lo, hi].
-
-    Args:
-        lo: the smallest value accepted.
-        hi: the largest, or None for no bound.
-
-    Returns:
-        The argparse type.
-    """
-    want = f"an integer >= {lo}" if hi is None else f"an integer in [{lo}, {hi}]"
-
-    def parse(text) -> int:
-        v = _int(text, want)
-        if v < lo or (hi is not None and v > hi):
-            raise bad(want, text)
-        return v
-
-    parse.__name__ = "count"
-    return parse

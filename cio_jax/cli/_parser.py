@@ -1,8 +1,11 @@
-"""The argument parser of ``cio`` and of every subcommand."""
+"""The argument parser of ``cio`` and of every subcommand, and ``Command``: what a
+subcommand's parser calls (its command module, imported only once the arguments are
+parsed and checked)."""
 
 from __future__ import annotations
 
 import argparse
+import importlib
 
 from cio_jax.errors import CLIError
 
@@ -26,7 +29,7 @@ def broken_subcommand(name: str, err: BaseException):
         A ``register(subparsers)`` adding the subcommand, listed in ``cio --help`` as
         unavailable; running it is a one-line error (never silently dropped).
     """
-    msg = f"subcommand {name.rstrip('_')!r} is unavailable: its module failed to import ({type(err).__name__}: {err})"
+    msg = _unavailable(name, err)
 
     def register(sub):
         p = sub.add_parser(name.rstrip("_"), help=f"(unavailable: {type(err).__name__}: {err})", add_help=False)
@@ -38,3 +41,31 @@ def broken_subcommand(name: str, err: BaseException):
         p.set_defaults(func=run)
 
     return register
+
+
+def _unavailable(name: str, err: BaseException) -> str:
+    return f"subcommand {name.rstrip('_')!r} is unavailable: its module failed to import ({type(err).__name__}: {err})"
+
+
+class Command:
+    """``args.func`` of a subcommand: ``cio_jax.cli.<module>.<entry>(args)``, the module
+    imported when the command runs (after parsing), so that parsing loads no JAX.
+
+    Args:
+        module: the command module's name in ``cio_jax.cli`` (``import_`` for ``cio import``).
+        entry: the function it runs (``run``).
+        check: the parse-time checks of option combinations, ``check(args)`` raising
+            ``CLIError``; run by ``cio_jax.cli.main`` before the heavy imports.
+    """
+
+    def __init__(self, module: str, entry: str = "run", check=None):
+        self.module, self.entry, self.check = module, entry, check
+
+    def __call__(self, args):
+        """Import the command module and run its entry (a module that fails to import: one
+        ``CLIError`` line naming the import error)."""
+        try:
+            mod = importlib.import_module(f"cio_jax.cli.{self.module}")
+        except Exception as e:
+            raise CLIError(_unavailable(self.module, e)) from None
+        return getattr(mod, self.entry)(args)

@@ -1,15 +1,11 @@
-"""``cio tune``'s flags of the two estimators, the ``--ekf KEY=VALUE`` parser and the
-rendering of a library error about an option's value (``cio_jax.cli.tune`` registers
-and runs)."""
+"""``cio tune``'s flags of the two estimators (``cio_jax.cli.args.tune`` registers them
+and checks their combinations)."""
 
 from __future__ import annotations
 
-import dataclasses
-
-from cio_jax.cli._fields import flag_for
-from cio_jax.cli._options import count, positive_float, probability, text_file
-from cio_jax.ekf import EkfConfig
-from cio_jax.errors import CLIError
+from cio_jax.cli._counts import count
+from cio_jax.cli._inputs import text_file
+from cio_jax.cli._numbers import positive_float, probability
 
 #: options of one estimator only: (dest, flag, the estimator, why not the other)
 ONLY = (("attitude", "--attitude", "ekf", "the INS's AHRS option is --aid"),
@@ -78,47 +74,3 @@ def add_estimator_options(p) -> None:
                         "else collision truth when present, else none")
     p.add_argument("--ekf", action="append", default=[], metavar="KEY=VALUE",
                    help="any other static EkfConfig option (repeatable), e.g. --ekf gravity_coupling=true")
-
-
-def value_error(e, command: str):
-    """A library error about an option's value as the CLI prints it (``--loss truth-nll:
-    detail``); the error itself when it names no value."""
-    if getattr(e, "value", None) is None:
-        return e
-    return CLIError(f"{flag_for(e.field, command)} {e.value}: {e.detail}")
-
-
-def _coerce(key: str, text: str, default):
-    if isinstance(default, bool):
-        if text.lower() in ("1", "true", "yes", "on"):
-            return True
-        if text.lower() in ("0", "false", "no", "off"):
-            return False
-        raise CLIError(f"--ekf {key}: expected true or false, got {text!r}")
-    for typ in (int, float):
-        if isinstance(default, typ):
-            try:
-                return typ(text)
-            except ValueError:
-                raise CLIError(f"--ekf {key}: expected {typ.__name__}, got {text!r}") from None
-    return text
-
-
-#: the static EkfConfig fields ``--ekf KEY=VALUE`` may set
-EKF_OPTIONS = tuple(f.name for f in dataclasses.fields(EkfConfig))
-
-
-def ekf_overrides(pairs) -> dict:
-    """``KEY=VALUE`` strings → ``EkfConfig`` fields (types from the defaults), in order."""
-    defaults = EkfConfig()
-    out: dict = {}
-    for item in pairs:
-        if "=" not in item:
-            raise CLIError(f"--ekf: expected KEY=VALUE, got {item!r}")
-        k, v = item.split("=", 1)
-        k = k.strip().replace("-", "_")
-        if k not in EKF_OPTIONS:
-            raise CLIError(f"--ekf {k}: not an EkfConfig option (expected one of {', '.join(EKF_OPTIONS)})")
-        out.pop(k, None)
-        out[k] = _coerce(k, v.strip(), getattr(defaults, k))
-    return out

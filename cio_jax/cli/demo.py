@@ -1,35 +1,13 @@
-"""``cio demo``: the whole data flow on built-in defaults, in about a minute.
-
-scenario (flying wall collisions) -> native MuJoCo -> IMU/encoder models -> force
-observer (5a) -> detector (8, force term) -> metrics against MuJoCo's contact
-forces -> HDF5 log.  The work is ``cio_jax.pipeline.demo``; this module parses and
-renders.
-"""
+"""``cio demo``: run ``cio_jax.pipeline.demo`` and render its report.
+The parser is ``cio_jax.cli.args.demo``."""
 
 from __future__ import annotations
 
 from cio_jax import model, pipeline, sim
 from cio_jax.cli._common import print_json
-from cio_jax.cli._options import (H5_SUFFIXES, LIMITS, add_force, add_json, add_precision, apply_precision, add_quiet, add_vehicle, count, fmt_metric,
-                                  output_file, positive_float, progress, seed)
+from cio_jax.cli._options import apply_precision, fmt_metric, progress
 from cio_jax.cli.simulate import check_request
 from cio_jax.sim import n_steps_for
-
-
-def register(sub) -> None:
-    p = sub.add_parser("demo", help="simulate flying wall collisions, detect them from the IMU, score, write a log")
-    p.add_argument("--episodes", type=count(1), default=64, help="episodes to simulate")
-    p.add_argument("--seed", type=seed, default=0, help="PRNG seed (0 .. 2^32-1)")
-    add_vehicle(p)
-    p.add_argument("--threshold", type=positive_float, default=None, metavar="N",
-                   help="detection threshold on sqrt(W) [N] (default: the detector's default)")
-    p.add_argument("--out", default="cio_demo.h5", metavar="FILE.h5", type=output_file(*H5_SUFFIXES),
-                   help="where to write the simulated log")
-    add_json(p)
-    add_quiet(p)
-    add_precision(p, what="the observers and the detector (the simulation always runs in float64)")
-    add_force(p, f"more than {LIMITS['episodes']:.0e} episodes")
-    p.set_defaults(func=run)
 
 
 def run(args) -> int:

@@ -1,7 +1,5 @@
-"""``cio detect LOG.h5 [--json] [--plot DIR]``: observers (5a-5c, 7a-7c) and the
-collision detector (8) on any log in the schema (logged or simulated); metrics
-against the truth when the log has ``/truth/in_collision``.  The work is
-``cio_jax.pipeline.detect_log``; this module parses and renders."""
+"""``cio detect``: run ``cio_jax.pipeline.detect_log`` on a log and render the detection.
+The parser is ``cio_jax.cli.args.detect``."""
 
 from __future__ import annotations
 
@@ -11,40 +9,8 @@ import jax
 
 from cio_jax import detection, metrics, pipeline
 from cio_jax.cli._common import check_rotors, check_time, load_vehicle, print_json, read_log_selected
-from cio_jax.cli._options import (add_episodes, add_precision, apply_precision, add_plot, add_quiet, add_vehicle, check_less,
-                                  check_time_constant, input_file, nonneg_float, positive_float, progress)
-
-
-def register(sub) -> None:
-    p = sub.add_parser("detect", help="run the force/moment/wheel-torque observers and the collision detector on a log")
-    p.add_argument("log", metavar="LOG.h5", type=input_file, help="flight log (schema cio_jax.flightlog, docs/schema.md)")
-    p.add_argument("--json", action="store_true", help="machine-readable output (metrics as top-level keys; undefined: null)")
-    add_plot(p, "write Fig. 7-style plots to DIR (created with its parents): per episode the whole log (the "
-                "terms used, sqrt(W), gated spans, events) and each event zoomed")
-    add_vehicle(p, "vehicle TOML or built-in name (crazyflie21, px4_450, rollocopter; default: the log's vehicle_toml, "
-                "else the built-in Rollocopter); --config is an alias")
-    p.add_argument("--threshold", type=positive_float, default=None, help="detection threshold on sqrt(W) [N] (default: "
-                   "max(3 x the log's noise floor, 0.05 x weight), reported; docs/real-logs.md)")
-    p.add_argument("--threshold-off", type=positive_float, default=None,
-                   help="hysteresis release threshold [N], below the threshold (default 0.7 x threshold)")
-    p.add_argument("--min-duration", type=nonneg_float, default=0.02, help="minimum event duration before it is declared [s] (default 0.02)")
-    p.add_argument("--terms", default="auto", help="what the detector uses: auto (default: every term of W (8) the log's "
-                   "contents allow; when the thrust model does not fit the log (noise floor or hover thrust residual > 25 %% "
-                   "of m g, or rotor data slower than 15 Hz) the lateral force and the high-g rule instead, stated), full "
-                   "(every term, never the fallback), lateral (the lateral force alone: no thrust map), or a "
-                   "comma-separated list of force,lateral,moment,wheel,highg (docs/observers.md)")
-    p.add_argument("--baselines", action="store_true", help="also run the flight stacks' crash detectors (high-g, "
-                   "ArduCopter crash check, Crazyflie supervisor) and compare (docs/real-logs.md)")
-    p.add_argument("--wheel-weight", type=positive_float, default=1.0, metavar="X", help="multiply the wheel-torque weight "
-                   "w_we = 1/r^2 of W by X (its noise floor is far below the IMU terms'; docs/observers.md, Results)")
-    p.add_argument("--wheel-form", choices=("momentum", "direct"), default="momentum", help="wheel-torque estimate used in W")
-    p.add_argument("--highpass", type=positive_float, default=None, metavar="TAU", help="high-pass the IMU-based estimates "
-                   "with time constant TAU [s] (paper section 4.1: removes IMU offsets)")
-    p.add_argument("--tau", type=positive_float, default=0.1, help="pseudo-differentiator time constant [s] (default 0.1)")
-    add_episodes(p)
-    add_precision(p, what="the observers and the detector")
-    add_quiet(p)
-    p.set_defaults(func=run)
+from cio_jax.cli._options import apply_precision, check_time_constant, progress
+from cio_jax.cli._phrases import flags_in, flags_in_doc
 
 
 def run(args) -> int:
@@ -53,8 +19,6 @@ def run(args) -> int:
                                   min_duration=args.min_duration, wheel_weight=args.wheel_weight,
                                   wheel_form=args.wheel_form, highpass=args.highpass, tau=args.tau, dtype=dtype,
                                   baselines=args.baselines)
-    if args.threshold is not None:
-        check_less("--threshold-off", args.threshold_off, "--threshold", args.threshold)
     path = Path(args.log)
     with progress(3, "detect", args, unit="stage") as bar:
         log = read_log_selected(path, args.episodes)
@@ -68,7 +32,7 @@ def run(args) -> int:
         res = pipeline.detect_log(log, cfg, opts, vehicle_src=vehicle_src,
                                   runner=jax.jit(pipeline.run_estimators, static_argnames="config"))
         bar.update(2)
-        report = {"file": str(path), **res.to_dict()}
+        report = flags_in_doc({"file": str(path), **res.to_dict()}, "detect")
         if args.plot:
             report["plots"] = [str(f) for f in metrics.plot_detection(res, Path(args.plot), truth=log.truth)]
         if args.json:
@@ -83,16 +47,17 @@ def render(res, report: dict, path, terms: str, max_listed: int) -> None:
     fmt = lambda v, f: "n/a" if v is None else f.format(v)
     mode, th, m, events, dt = res.mode, res.threshold, res.scores, res.events, res.dt
     print(f"{path}: {res.n_episodes} episode(s) x {res.n_steps} samples, T_s = {dt * 1e3:.3g} ms, vehicle: {res.vehicle_src}")
+    shown = lambda text: flags_in(text, "detect")  # noqa: E731  (the options the library names, as flags)
     print(f"  thrust model: {res.thrust_check.detail}")
     if res.fallback is not None:
         print("  WARNING: fallback to the terms that do not need the thrust map (lateral force, high-g rule); "
               "--terms full keeps the thrust-map terms")
     if res.thrust_warning is not None:
-        print(f"  WARNING: {res.thrust_warning}")
+        print(f"  WARNING: {shown(res.thrust_warning)}")
     how = "chosen from the log's contents" if terms == "auto" else f"--terms {terms}"
     print(f"  W terms {','.join(res.terms)} ({how}" + ("; fallback" if res.fallback else "") + "):")
     for line in res.choice.describe():
-        print(f"    {line}")
+        print(f"    {shown(line)}")
     print(f"    high-g: {res.high_g['reason']}")
     print(f"  flight mode {mode.source}: {mode.detail}; on the ground {100 * mode.landed_fraction:.1f} % of samples")
     spans = report["gated_spans"]
@@ -101,7 +66,7 @@ def render(res, report: dict, path, terms: str, max_listed: int) -> None:
         print(f"  gated: {len(spans)} span(s){' (--json lists them)' if len(spans) > 4 else ''}: {shown}"
               + (" ..." if len(spans) > 4 else ""))
     fl = "n/a" if th.floor is None else f"{th.floor:.4g} N"
-    print(f"  threshold {res.threshold_on:.4g} N on sqrt(W) ({res.chosen_by}; noise floor {fl}) "
+    print(f"  threshold {res.threshold_on:.4g} N on sqrt(W) ({shown(res.chosen_by)}; noise floor {fl}) "
           f"(off {res.threshold_off:.4g} N), min duration {res.options.min_duration:g} s")
     print(f"  {len(events)} event(s) detected")
     for ev in events[:20]:

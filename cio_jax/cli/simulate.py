@@ -1,39 +1,41 @@
-"""``cio simulate``: simulate a batch of episodes into a flight log."""
+"""``cio simulate``: simulate a batch of episodes into a flight log (``cio_jax.sim.simulate_to_file``).
+The parser is ``cio_jax.cli.args.simulate``."""
 
 from __future__ import annotations
 
 import time
 
+import numpy as np
+
 from cio_jax import model
 from cio_jax.cli._common import enable_x64, print_json
-from cio_jax.cli._options import (H5_SUFFIXES, LIMITS, add_force, add_json, add_quiet, add_vehicle, check_budget,
-                                  check_disk, count, estimate_log_bytes, name_or_file, output_file, progress, seed)
+from cio_jax.cli._options import LIMITS, check_budget, check_disk, progress
 from cio_jax.errors import CLIError
+from cio_jax.io import ALL_FIELDS
 from cio_jax.sensors import sensors_from_dict
 from cio_jax.sim import SimConfig, simulate_to_file
 from cio_jax.sim import n_steps_for
-from cio_jax.sim.scenarios import FAMILIES, load_scenario
+from cio_jax.sim.scenarios import load_scenario
 
 
-def register(sub) -> None:
-    p = sub.add_parser(
-        "simulate", help="simulate episodes (MuJoCo) into an HDF5 flight log",
-        description="Scenario families: " + ", ".join(FAMILIES) + " (default: wall = flying wall collisions), "
-                    "or a TOML file with a [scenario] table (see docs/simulation.md).")
-    p.add_argument("--scenario", default="wall", metavar="NAME|FILE", type=name_or_file,
-                   help="one of: " + ", ".join(FAMILIES) + "; or a scenario .toml file")
-    p.add_argument("--episodes", type=count(1), default=64, help="episodes to simulate")
-    p.add_argument("--backend", choices=("native", "mjx"), default="native")
-    p.add_argument("--seed", type=seed, default=0, help="PRNG seed (0 .. 2^32-1)")
-    add_vehicle(p)
-    p.add_argument("--chunk", type=count(1), default=256, help="episodes simulated (and written) per chunk")
-    p.add_argument("--encoder-bits", type=count(1, 32), default=None,
-                   help="encoder resolution R (2^R counts/rev; default 12, or the scenario file's [sensors])")
-    p.add_argument("--out", required=True, metavar="FILE.h5", type=output_file(*H5_SUFFIXES))
-    add_json(p)
-    add_quiet(p)
-    add_force(p, f"more than {LIMITS['episodes']:.0e} episodes or chunks beyond half the available RAM")
-    p.set_defaults(func=run)
+def estimate_log_bytes(n_episodes: int, n_steps: int, n_rotors: int = 8) -> int:
+    """The bytes of a flight log with every schema field present (an upper bound).
+
+    Args:
+        n_episodes: episodes in the log.
+        n_steps: samples per episode.
+        n_rotors: rotors of the vehicle (the size of the ``R`` axes).
+
+    Returns:
+        The size in bytes, in memory or on disk.
+    """
+    per_step = 0
+    for f in ALL_FIELDS:
+        inner = 1
+        for s in f.shape[2:]:
+            inner *= n_rotors if s == "R" else (int(s) if isinstance(s, int) or str(s).isdigit() else 1)
+        per_step += inner * np.dtype(f.dtype).itemsize
+    return int(n_episodes) * int(n_steps) * per_step
 
 
 def check_request(args, n_steps: int, n_rotors: int, what: str = "simulate") -> None:

@@ -1,4 +1,5 @@
-"""``cio sweep``: a Monte-Carlo sweep from a TOML spec (docs/sweeps.md)."""
+"""``cio sweep``: run ``cio_jax.sweeps.run_sweep`` on a spec and render the results.
+The parser is ``cio_jax.cli.args.sweep``."""
 
 from __future__ import annotations
 
@@ -7,31 +8,9 @@ from pathlib import Path
 
 from cio_jax.cli._common import enable_x64
 from cio_jax.cli._fields import flag_for
-from cio_jax.cli._options import add_json, add_quiet, count, fmt_metric, plot_dir, print_json, progress, text_file
+from cio_jax.cli._options import fmt_metric, plot_dir, print_json, progress
 from cio_jax.errors import CioError, CLIError
 from cio_jax.sweeps import ExecutorError, StoreError, load_spec, plot_sweep, run_sweep
-
-
-def register(sub) -> None:
-    p = sub.add_parser(
-        "sweep", help="Monte-Carlo sweep over any stage's parameters (resumable, parallel, Dask)",
-        description="Run the sweep in SPEC.toml: simulate once per (scenario, chunk), re-run sensors, observers "
-                    "and detector for every point, merge per-point metrics with Monte-Carlo standard errors. "
-                    "Writes DIR/results.csv (one row per point), DIR/results.json, DIR/manifest.json, "
-                    "DIR/units/. See docs/sweeps.md.")
-    p.add_argument("spec", metavar="SPEC.toml", type=text_file, help="sweep spec (examples in sweeps/*.toml)")
-    p.add_argument("--out", required=True, metavar="DIR", help="output directory (new, or a sweep to --resume)")
-    p.add_argument("--resume", action="store_true", help="continue the sweep in --out (finished units are kept)")
-    p.add_argument("--workers", type=count(1, 256), default=1, metavar="N",
-                   help="local worker processes (default 1: in this process)")
-    p.add_argument("--scheduler", metavar="ADDR", help="run on a Dask cluster, e.g. tcp://HOST:8786")
-    p.add_argument("--episodes-dir", metavar="DIR",
-                   help="keep simulated episodes here and reuse them (same seed, scenario and chunks)")
-    p.add_argument("--plot", nargs="?", type=plot_dir, const="", default=None, metavar="DIR",
-                   help="write heatmaps, Pareto fronts and threshold curves into DIR (default: OUT/plots)")
-    add_json(p)
-    add_quiet(p)
-    p.set_defaults(func=run)
 
 
 def _with_value(e: CioError, args) -> CioError:

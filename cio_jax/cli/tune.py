@@ -1,100 +1,23 @@
-"""``cio tune``: tune the EKF's noise covariances by gradient descent, export them.
-
-    cio tune LOG.h5 [--loss nll|truth-nll|mse|nees|nis] [--tune Q,R_accel,...]
-             [--validation 0.2] [--steps N] [--init noise.json] [--out tuned.yaml]
-             [--layout ros2|ros1] [--json] [--plot DIR]
-
-Backpropagates through the EKF (``cio_jax.tuning``) with optax and keeps the
-parameters with the best held-out validation loss.  ``--loss nll`` (default)
-needs no truth (innovation likelihood); ``truth-nll``, ``mse``, ``nees`` need
-/truth.  ``--out X.yaml`` writes robot_localization parameters (ROS 2 or ROS 1
-layout) and ``X.json`` beside it: every tuned value, the loss, the split, the
-data's hash, the package versions and the node version targeted; ``cio evaluate
-LOG.h5 --params X.json`` reads it.  With ``--out`` the tuned filter is
-robot_localization's node (``EkfConfig(node=True)``: what the node does with the
-YAML; ``--ekf node=false`` for the plain filter) without collision updates
-(the node has no input for them) unless ``--contact`` is given; the export's
-warnings (where the node cannot reproduce the tuned filter) go to stderr.  Runs in float64 unless ``--float32``.  See docs/tuning.md.
-
-``--estimator ins``: the strapdown INS of ``cio evaluate`` instead (its IMU noise
-densities and bias random walks, the σ of its collision, ground, wheel and aid
-updates, in log space), with the identifiability rule at the solution (parameters the
-data cannot inform or separate held at their defaults, a status word), exported with
-``--out X.json`` as our JSON for ``cio evaluate --estimator ins --params X.json``.
-"""
+"""``cio tune``: run ``cio_jax.tuning.tune_log``, write its outputs (``write_outputs``), render.
+The parser is ``cio_jax.cli.args.tune``."""
 
 from __future__ import annotations
 
-import argparse
-import os
+import dataclasses
 import sys
-from pathlib import Path
 
 from cio_jax.cli._common import read_log_selected
-from cio_jax.cli._options import add_episodes, add_precision, apply_precision, input_file, output_file, plot_dir, positive_float, print_json, progress, seed
-from cio_jax.cli._tune_args import ONLY, add_estimator_options, ekf_overrides, value_error
+from cio_jax.cli._fields import value_error
+from cio_jax.cli._options import apply_precision, print_json, progress
+from cio_jax.cli._phrases import flags_in_doc
 from cio_jax.cli._tune_render import render
+from cio_jax.ekf import EkfConfig
 from cio_jax.errors import CLIError
 from cio_jax.tuning import TuneOptions, TuningError, tune_log, write_outputs
 
 
-def register(subparsers) -> None:
-    p = subparsers.add_parser(
-        "tune", help="tune Q, R and collision noise by gradient descent; export robot_localization YAML",
-        description=__doc__.split("\n")[0] + "  See docs/tuning.md.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("log", metavar="LOG.h5", type=input_file, help="flight log (cio_jax.flightlog schema)")
-    add_estimator_options(p)
-    add_episodes(p, "episodes of the log to tune on (then split into training / validation): N, A:B, A:, :B or "
-                    "i,j,k (default: all)")
-    p.add_argument("--window", type=positive_float, default=None, metavar="SECONDS",
-                   help="cut every episode into consecutive windows of this length, each an episode of its own "
-                        "(the remainder dropped), so that one long flight gives training and validation episodes "
-                        "(default: off)")
-    p.add_argument("--seed", type=seed, default=0, help="split and minibatch seed")
-    add_precision(p, what="the filter and its gradients")
-    p.add_argument("--out", metavar="tuned.yaml", type=output_file(".yaml", ".yml", ".json"), default=None,
-                   help="ekf: write robot_localization YAML here and the provenance JSON beside it (.json); "
-                        "ins: write the tuned INS parameters with their provenance here (.json)")
-    p.add_argument("--layout", choices=("ros2", "ros1"), default=None, help="ekf: YAML layout (default ros2)")
-    p.add_argument("--json", action="store_true", help="print the result as JSON")
-    p.add_argument("--quiet", "-q", action="store_true",
-                   help="no progress report (a bar on a terminal, else a line every 10 s)")
-    p.add_argument("--plot", metavar="DIR", type=plot_dir, default=None, help="write the train/validation curves into DIR")
-    p.set_defaults(func=_run)
-
-
-def _check_flags(args) -> None:
-    """The flag combinations (the values are the library's to check)."""
-    for dest, flag, owner, why in ONLY:
-        if getattr(args, dest) is not None and args.estimator != owner:
-            raise CLIError(f"{flag}: applies to --estimator {owner} only ({why}); drop it or add --estimator {owner}")
-    if args.estimator == "ins":
-        if args.ekf:
-            raise CLIError("--ekf: applies to --estimator ekf only (the INS's options are --aid, --aid-rate, "
-                           "--ground, --wheel); drop it")
-        if args.polish:
-            raise CLIError("--polish: applies to --estimator ekf only; use --optimizer lbfgs for the INS")
-        if args.out and not args.out.endswith(".json"):
-            raise CLIError(f"--out: expected a .json path with --estimator ins (the INS's parameters with their "
-                           f"provenance, docs/tuning.md), got {args.out!r}")
-        if args.out and Path(args.out).resolve() == Path(args.log).resolve():
-            raise CLIError("--out: would overwrite the input LOG.h5; choose another --out name")
-        return
-    if args.out and not args.out.endswith((".yaml", ".yml")):
-        raise CLIError(f"--out: expected a .yaml path (the .json is written beside it; a .json --out is the "
-                       f"INS's export, --estimator ins), got {args.out!r}")
-    if args.out:  # the provenance .json beside --out must not be one of the inputs
-        jp = Path(os.path.splitext(args.out)[0] + ".json").resolve()
-        for flag, v in (("LOG.h5", args.log), ("--init", args.init)):
-            if v and Path(v).resolve() == jp:
-                raise CLIError(f"--out: its provenance file {str(jp)!r} would overwrite the input {flag}; "
-                               "choose another --out name")
-
-
-def _run(args) -> int:
+def run(args) -> int:
     dtype = apply_precision(args)
-    _check_flags(args)
     log = read_log_selected(args.log, args.episodes)   # the shared selection syntax (docs/cli.md)
     opts = TuneOptions(
         estimator=args.estimator, loss=args.loss, tune=args.tune, q_form=args.q_form, r_form=args.r_form,
@@ -112,10 +35,46 @@ def _run(args) -> int:
         print(f"cio tune: warning: {w}", file=sys.stderr)
     files = write_outputs(report, plot=args.plot)
     if args.json:
-        print_json({**report.summary, "files": files})
+        print_json(flags_in_doc({**report.summary, "files": files}, "tune"))   # the options its notes name, as flags
         return 0
     render(report, files)
     return 0
+
+
+def _coerce(key: str, text: str, default):
+    if isinstance(default, bool):
+        if text.lower() in ("1", "true", "yes", "on"):
+            return True
+        if text.lower() in ("0", "false", "no", "off"):
+            return False
+        raise CLIError(f"--ekf {key}: expected true or false, got {text!r}")
+    for typ in (int, float):
+        if isinstance(default, typ):
+            try:
+                return typ(text)
+            except ValueError:
+                raise CLIError(f"--ekf {key}: expected {typ.__name__}, got {text!r}") from None
+    return text
+
+
+#: the static EkfConfig fields ``--ekf KEY=VALUE`` may set
+EKF_OPTIONS = tuple(f.name for f in dataclasses.fields(EkfConfig))
+
+
+def ekf_overrides(pairs) -> dict:
+    """``KEY=VALUE`` strings → ``EkfConfig`` fields (types from the defaults), in order."""
+    defaults = EkfConfig()
+    out: dict = {}
+    for item in pairs:
+        if "=" not in item:
+            raise CLIError(f"--ekf: expected KEY=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        k = k.strip().replace("-", "_")
+        if k not in EKF_OPTIONS:
+            raise CLIError(f"--ekf {k}: not an EkfConfig option (expected one of {', '.join(EKF_OPTIONS)})")
+        out.pop(k, None)
+        out[k] = _coerce(k, v.strip(), getattr(defaults, k))
+    return out
 
 
 __all__ = ["register"]

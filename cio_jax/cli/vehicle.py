@@ -1,4 +1,5 @@
-"""``cio vehicle``: derived quantities of a vehicle config."""
+"""``cio vehicle``: the derived quantities of a vehicle config (``cio_jax.model.derived``).
+The parser is ``cio_jax.cli.args.vehicle``."""
 
 from __future__ import annotations
 
@@ -8,15 +9,6 @@ import numpy as np
 
 from cio_jax import model
 from cio_jax.cli._common import enable_x64, print_json
-from cio_jax.cli._options import add_json, add_vehicle
-
-
-def register(sub) -> None:
-    p = sub.add_parser("vehicle", help="print the vehicle's derived quantities (C_T, C_Q, hover speed, I_sys, mixer)")
-    add_vehicle(p, "vehicle TOML file or a built-in name (rollocopter, crazyflie21, px4_450; default: the built-in "
-                "Rollocopter, paper Table 1); --config is an alias")
-    add_json(p)
-    p.set_defaults(func=run)
 
 
 def run(args) -> int:

@@ -191,7 +191,7 @@ def choose_terms(log, cfg, rotor_src: str, requested: tuple[str, ...] | None = N
         raise SchemaError(f"{missing[0]!r} cannot run on this log ({reasons[missing[0]]})", field="terms")
     for t in avail:
         if t not in requested:
-            reasons[t] = "left out (--terms)"
+            reasons[t] = "left out (not in terms)"
     return tuple(requested), reasons
 
 

@@ -258,9 +258,9 @@ def _output_grid(mapping: ImportMapping, conv: dict, notes: dict, input_path: st
     rate = mapping.rate_hz
     if rate is None:
         rate = imu_rate(conv["gyro"][0])
-        notes["rate"] = f"{rate:g} Hz, chosen from the IMU (gyro median interval); override with --rate"
+        notes["rate"] = f"{rate:g} Hz, chosen from the IMU (gyro median interval); override with rate_hz"
     else:
-        notes["rate"] = f"{rate:g} Hz, from the mapping / --rate"
+        notes["rate"] = f"{rate:g} Hz, from the mapping / rate_hz"
     n = int(math.floor((t1 - t0) * rate + 1e-9)) + 1
     check_grid_size(n, sum(c[1].shape[-1] for c in conv.values()), rate, input_path)  # before allocating
     grid = t0 + np.arange(n) / rate

@@ -319,7 +319,7 @@ def require(log: FlightLog, *what: str, purpose: str | None = None) -> None:
         if name == "vehicle":
             if not log.vehicle_toml:
                 raise SchemaError(f"/@vehicle_toml: the log has no vehicle config{why}; "
-                                  "give one (e.g. --vehicle FILE)")
+                                  "give one (e.g. vehicle=FILE)")
             continue
         if name == "truth":
             if log.truth is None or not log.truth.present():

@@ -67,6 +67,11 @@ def ins_for(spec: SensorConfig) -> InsConfig:
     return InsConfig(contact="normal", aid=aid, zupt=True)
 
 
+def _num(v) -> str:
+    """A value in a message: a number as ``:g`` (``60``, not ``60.0``), anything else as ``repr``."""
+    return f"{v:g}" if isinstance(v, (int, float)) and not isinstance(v, bool) else repr(v)
+
+
 def aid_rate_for(spec: SensorConfig) -> float:
     """The aid rate [Hz] of ``ins_for``: every sample (inf) for the white-noise AHRS, else ``AID_RATE_HZ``."""
     return math.inf if (spec.ahrs and spec.ahrs_model == "noise") else float(AID_RATE_HZ)
@@ -106,14 +111,12 @@ class LoopConfig:
         if self.start not in STARTS:
             raise ConfigError(f"expected one of {', '.join(STARTS)}, got {self.start!r}", field="start")
         if self.start != "align" and self.filter != "ins":
-            raise ConfigError(f"{self.start!r} applies to filter 'ins' only (the EKF starts from "
-                              "pipeline.evaluate.initial_state)", field="start")
+            raise ConfigError(f"{self.start!r} applies to filter='ins' only", field="start")
         if self.rest_s is not None and not (isinstance(self.rest_s, (int, float)) and 0 <= self.rest_s < 60):
-            raise ConfigError(f"expected seconds in [0, 60), got {self.rest_s!r}", field="rest_s")
+            raise ConfigError(f"expected seconds in [0, 60), got {_num(self.rest_s)}", field="rest_s")
         if self.filter == "ins" and self.start == "align" and self.rest_s is not None and self.rest_s < self.sim.sample_time:
-            raise ConfigError(f"the aligned INS start needs a pre-mission rest (expected >= "
-                              f"{self.sim.sample_time:g} s, {REST_S:g} s by default), got {self.rest_s!r}",
-                              field="rest_s")
+            raise ConfigError(f"the aligned INS start needs a pre-mission rest (>= {self.sim.sample_time:g} s; "
+                              f"{REST_S:g} s by default), got {_num(self.rest_s)}", field="rest_s")
         if self.aid_rate_hz is not None and not (isinstance(self.aid_rate_hz, (int, float)) and self.aid_rate_hz >= 0):
             raise ConfigError(f"LoopConfig.aid_rate_hz: expected a rate >= 0 (inf: every sample), got {self.aid_rate_hz!r}")
         if self.filter == "ekf" and not self.sim.sensors.ahrs and self.ekf.use_attitude:

@@ -137,6 +137,9 @@ class DetectOptions:
             if not ok:
                 raise ConfigError(f"expected a finite {'positive' if positive else 'non-negative'} number, "
                                   f"got {v!r}", field=name)
+        if self.threshold is not None and self.threshold_off is not None and not self.threshold_off < self.threshold:
+            raise ConfigError(f"expected less than the threshold = {self.threshold:g}, got {self.threshold_off:g}",
+                              field="threshold_off")
         if self.wheel_form not in ("momentum", "direct"):
             raise ConfigError(f"expected 'momentum' or 'direct', got {self.wheel_form!r}", field="wheel_form")
         parse_terms(self.terms)
@@ -251,7 +254,7 @@ def detect_log(log, vehicle=None, options: DetectOptions = DetectOptions(), *, v
         th = auto_threshold(sw, gate, dt, cfg.weight)
         return inputs, choice, n, mode, out, gate, th
 
-    lateral_req = "--terms lateral: the thrust map not used" if req.lateral else None
+    lateral_req = "terms='lateral': the thrust map not used" if req.lateral else None
     inputs, choice, n, mode, out, gate, th = one(lateral_req)
     if rolling:
         flying = gate & (np.asarray(log.mode) == 0)
@@ -272,13 +275,13 @@ def detect_log(log, vehicle=None, options: DetectOptions = DetectOptions(), *, v
         # say what the detector sees with a map that does not fit
         mg = cfg.total_mass * GRAVITY
         fl = "" if th.floor is None else f", noise floor {th.floor:.3g} N = {100 * th.floor / mg:.0f} % of m g"
-        thrust_warning = (f"--terms {req.text}: the thrust-map terms kept on a log whose thrust model does not fit "
-                          f"(--terms auto would fall back to the lateral force and the high-g rule); with this map "
+        thrust_warning = (f"terms={req.text!r}: the thrust-map terms kept on a log whose thrust model does not fit "
+                          f"(terms='auto' would fall back to the lateral force and the high-g rule); with this map "
                           f"the detector sees the vehicle on the ground in {100 * mode.landed_fraction:.0f} % of "
                           f"samples (W off there){fl}: impacts may be missed or read as landed")
     det = settings.detector
     if o.threshold is not None:
-        th_on, chosen_by = float(o.threshold), "--threshold"
+        th_on, chosen_by = float(o.threshold), "options.threshold"
     elif fixed:
         th_on, chosen_by = float(np.asarray(det.threshold_on)), "the given settings"
     else:

@@ -188,7 +188,7 @@ def choose_events(log, source: str = "auto", *, when: str = "after") -> EventCho
     if source not in EVENT_SOURCES:
         raise CioError(f"expected one of {EVENT_SOURCES}, got {source!r}", field="events")
     E, T = np.shape(log.time)
-    reason = f"--events {source}"
+    reason = f"events={source!r}"
     if source == "auto":
         try:
             c, n, ev = detector_events(log, when=when, return_in_event=True)
@@ -205,7 +205,7 @@ def choose_events(log, source: str = "auto", *, when: str = "after") -> EventCho
         return EventChoice(np.zeros((E, T), bool), np.zeros((E, T, 3)), "none", np.zeros((E, T), bool), reason)
     if not _has_collision_truth(log):
         raise SchemaError("/truth/in_collision, /truth/normal: missing from the log "
-                          "(needed for --events truth; --events detector or none run without them)")
+                          "(needed for events='truth'; events='detector' or none run without them)")
     truth = log.truth
     c, n = events_from_truth(truth.in_collision, truth.normal, when)
     return EventChoice(c, n, "truth", np.asarray(truth.in_collision, bool), reason)

@@ -128,10 +128,10 @@ def stillness(time, gyro, accel) -> dict[str, Any]:
     for name, x in (("time", t), ("gyro", g), ("accel", a)):
         bad = int(np.sum(~np.isfinite(x)))
         if bad:
-            raise TuningError(f"{bad} non-finite value(s) in the --static segment", field=name)
+            raise TuningError(f"{bad} non-finite value(s) in the static segment", field=name)
     dt = float(np.median(np.diff(t)))
     if not dt > 0:
-        raise TuningError("the --static segment has no positive sample interval", field="time")
+        raise TuningError("the static segment has no positive sample interval", field="time")
     T = t.size
     n = min(T, max(2, int(round(STILL_WINDOW_S / dt))))
     windows = np.array_split(np.arange(T), max(2, int(round(T / n))))

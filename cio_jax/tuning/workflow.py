@@ -124,10 +124,10 @@ def _names(tune, default) -> tuple[str, ...]:
 
 def _check_loss(loss, has_truth, has_ref, mse_hint):
     if loss in ("truth-nll", "nees") and not has_truth:
-        raise TuningError("needs /truth (a reference trajectory is not truth: use --loss mse against it, or nll)",
+        raise TuningError("needs /truth (a reference trajectory is not truth: use loss='mse' against it, or nll)",
                           field="loss", value=loss)
     if loss == "mse" and not (has_truth or has_ref):
-        raise TuningError(f"needs /truth/velocity or a /reference velocity{mse_hint}; use --loss nll for logs "
+        raise TuningError(f"needs /truth/velocity or a /reference velocity{mse_hint}; use loss='nll' for logs "
                           "without either", field="loss", value="mse")
 
 
