@@ -47,17 +47,17 @@ def render(res, report: dict, path, terms: str, max_listed: int) -> None:
     fmt = lambda v, f: "n/a" if v is None else f.format(v)
     mode, th, m, events, dt = res.mode, res.threshold, res.scores, res.events, res.dt
     print(f"{path}: {res.n_episodes} episode(s) x {res.n_steps} samples, T_s = {dt * 1e3:.3g} ms, vehicle: {res.vehicle_src}")
-    shown = lambda text: flags_in(text, "detect")  # noqa: E731  (the options the library names, as flags)
+    flagged = lambda text: flags_in(text, "detect")  # noqa: E731  (the options the library names, as flags)
     print(f"  thrust model: {res.thrust_check.detail}")
     if res.fallback is not None:
         print("  WARNING: fallback to the terms that do not need the thrust map (lateral force, high-g rule); "
               "--terms full keeps the thrust-map terms")
     if res.thrust_warning is not None:
-        print(f"  WARNING: {shown(res.thrust_warning)}")
+        print(f"  WARNING: {flagged(res.thrust_warning)}")
     how = "chosen from the log's contents" if terms == "auto" else f"--terms {terms}"
     print(f"  W terms {','.join(res.terms)} ({how}" + ("; fallback" if res.fallback else "") + "):")
     for line in res.choice.describe():
-        print(f"    {shown(line)}")
+        print(f"    {flagged(line)}")
     print(f"    high-g: {res.high_g['reason']}")
     print(f"  flight mode {mode.source}: {mode.detail}; on the ground {100 * mode.landed_fraction:.1f} % of samples")
     spans = report["gated_spans"]
@@ -66,7 +66,7 @@ def render(res, report: dict, path, terms: str, max_listed: int) -> None:
         print(f"  gated: {len(spans)} span(s){' (--json lists them)' if len(spans) > 4 else ''}: {shown}"
               + (" ..." if len(spans) > 4 else ""))
     fl = "n/a" if th.floor is None else f"{th.floor:.4g} N"
-    print(f"  threshold {res.threshold_on:.4g} N on sqrt(W) ({shown(res.chosen_by)}; noise floor {fl}) "
+    print(f"  threshold {res.threshold_on:.4g} N on sqrt(W) ({flagged(res.chosen_by)}; noise floor {fl}) "
           f"(off {res.threshold_off:.4g} N), min duration {res.options.min_duration:g} s")
     print(f"  {len(events)} event(s) detected")
     for ev in events[:20]:

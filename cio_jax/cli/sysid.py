@@ -23,7 +23,8 @@ def run_thrust(args) -> int:
     elif log.vehicle_toml:
         check_rotors(log.vehicle(), log, "/@vehicle_toml")
     check_time(log, "cio sysid thrust")
-    opts = sysid.FitOptions(  # checks the combinations (--force-only with --com-offset)inputs=args.inputs, fit_cq=not args.no_cq, motor_lag=args.motor_lag, window=args.window,
+    # FitOptions checks the combinations (--force-only with --com-offset)
+    opts = sysid.FitOptions(inputs=args.inputs, fit_cq=not args.no_cq, motor_lag=args.motor_lag, window=args.window,
                             use_truth=not args.no_truth_mask, force_only=args.force_only,
                             accel_bias=not args.no_accel_bias, bias_auto=not args.fit_accel_bias,
                             com_offset=args.com_offset, hac_lags=args.hac_lags, ct_from=args.ct_from)
