@@ -13,6 +13,8 @@ from cio_jax.model.dynamics import (
     wheel_contact_wrench,
 )
 from cio_jax.model.params import VehicleParams, angular_momentum, system_inertia
+from cio_jax.model.drag import (aero_force, body_drag, drag_mu, drag_specific_force, hover_mu, rotor_drag,
+                                rotor_drag_moment)
 from cio_jax.model.rotors import (
     GRAVITY,
     Allocation,
@@ -35,6 +37,8 @@ __all__ = [
     "VehicleParams", "angular_momentum", "system_inertia",
     "GRAVITY", "Allocation", "allocate", "drag_torque", "hover_speed", "input_wrench", "mixer4", "mixer_matrix",
     "pwm_to_speed", "pwm_to_thrust", "thrust",
+    # aerodynamic drag
+    "aero_force", "body_drag", "drag_mu", "drag_specific_force", "hover_mu", "rotor_drag", "rotor_drag_moment",
     # multibody dynamics
     "Accelerations", "WheelContactWrench", "accelerations", "gyroscopic_wheel_term", "rolling_kinematics",
     "wheel_centres", "wheel_contact_wrench",

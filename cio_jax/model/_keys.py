@@ -73,6 +73,28 @@ def _coefficient(kind: str):
     return check
 
 
+# Units of a rotor-drag coefficient k_r (F_i = -k_r |n_i| v_perp) -> factor to
+# N s/m per rev/s.  Per rad/s (the Gazebo / PX4 SITL motor model's rotorDragCoefficient,
+# equal to kg/rad) is 2 pi times smaller per unit of speed.
+DRAG_UNITS = {"N s/m per rev/s": 1.0, "N s/m per rad/s": 2.0 * math.pi, "kg/rad": 2.0 * math.pi}
+
+
+def _drag_coefficient(key: str, v: Any) -> float:
+    allowed = list(DRAG_UNITS)
+    if not isinstance(v, dict) or set(v) != {"value", "units"}:
+        raise ConfigError(_fmt(key, f"a table {{ value = NUMBER, units = one of {allowed} }}", v))
+    val = _nonneg(f"{key}.value", v["value"])
+    if v["units"] not in DRAG_UNITS:
+        raise ConfigError(_fmt(f"{key}.units", f"one of {allowed}", v["units"]))
+    return val * DRAG_UNITS[v["units"]]
+
+
+def _text(key: str, v: Any) -> str:
+    if not isinstance(v, str):
+        raise ConfigError(_fmt(key, "a string", v))
+    return v
+
+
 # The schema: section -> key -> validator.  Order is the file's order.
 _SCHEMA: dict[str, dict[str, Any]] = {
     "mass": {
@@ -114,6 +136,12 @@ _SCHEMA: dict[str, dict[str, Any]] = {
         "moment_gain": _positive,
         "wheel_torque_gain": _positive,
     },
+    # Aerodynamic drag (model.drag); absent: no drag.
+    "drag": _Optional({
+        "rotor": _Optional(_drag_coefficient, 0.0),
+        "body_cda": _Optional(lambda k, v: _vector(k, v, 3, _nonneg), (0.0, 0.0, 0.0)),
+        "sources": _Optional(_text, ""),
+    }),
 }
 
 

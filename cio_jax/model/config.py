@@ -75,6 +75,11 @@ class VehicleConfig:
     # or the units string of a directly given c_t / c_q.
     coefficient_form: str = "dimensionless"
     sources: str = ""   # free text: where the numbers come from (config key ``sources``)
+    # Aerodynamic drag (``[drag]``, model.drag): rotor drag k_r [N s/m per rev/s] per
+    # rotor, body C_d A per body axis [m^2], and where the figures come from.
+    drag_rotor: float = 0.0
+    drag_body_cda: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    drag_sources: str = ""
 
     # -- derived quantities (paper eq. 1) ------------------------------------
     @property
@@ -107,6 +112,12 @@ class VehicleConfig:
         """Torque coefficient C_Q = rho C_q D^5 [N m/(rev/s)^2]."""
         return self.air_density * self.rotor_cq * self.rotor_diameter**5
 
+    @property
+    def has_drag(self) -> bool:
+        """Whether the config describes any aerodynamic drag (a ``[drag]`` table with a
+        coefficient > 0)."""
+        return self.drag_rotor > 0.0 or any(c > 0.0 for c in self.drag_body_cda)
+
     def params(self):
         """The JAX parameter pytree (arrays; traced, so sweeps do not recompile)."""
         return VehicleParams.from_config(self)
@@ -130,6 +141,13 @@ class VehicleConfig:
             f"transverse_inertia = {self.wheel_transverse_inertia!r}",
             f"half_shaft = {self.half_shaft!r}",
             f"bearing_damping = {self.bearing_damping!r}",
+            "",
+        ]
+        drag = [] if not self.has_drag else [
+            "[drag]",
+            f'rotor = {{ value = {self.drag_rotor!r}, units = "N s/m per rev/s" }}',
+            f"body_cda = {lst(self.drag_body_cda)}",
+            *([f"sources = {toml_string(self.drag_sources)}"] if self.drag_sources else []),
             "",
         ]
         return "\n".join([
@@ -166,6 +184,7 @@ class VehicleConfig:
             f"moment_gain = {self.moment_gain!r}",
             f"wheel_torque_gain = {self.wheel_torque_gain!r}",
             "",
+            *drag,
         ])
 
     def replace(self, **changes) -> "VehicleConfig":
@@ -200,7 +219,8 @@ def from_dict(data: dict[str, Any], source: str = "<dict>") -> VehicleConfig:
     if not isinstance(sources, str):
         raise ConfigError(_fmt("sources", "a string (where the numbers come from)", sources))
     v = _check_section("", data, _SCHEMA)
-    m, r, w, o = v["mass"], v["rotor"], v["wheel"], v["observer"]
+    m, r, w, o, d = v["mass"], v["rotor"], v["wheel"], v["observer"], v["drag"]
+    d = d if d is not None else {"rotor": 0.0, "body_cda": (0.0, 0.0, 0.0), "sources": ""}
     has_wheels = w is not None
     if has_wheels and m["wheel"] is None:
         raise ConfigError("mass.wheel: missing key (required with a [wheel] section)")
@@ -247,6 +267,7 @@ def from_dict(data: dict[str, Any], source: str = "<dict>") -> VehicleConfig:
         half_shaft=w["half_shaft"], bearing_damping=w["bearing_damping"],
         force_gain=o["force_gain"], moment_gain=o["moment_gain"], wheel_torque_gain=o["wheel_torque_gain"],
         source=source, has_wheels=has_wheels, coefficient_form=form, sources=sources,
+        drag_rotor=d["rotor"], drag_body_cda=tuple(d["body_cda"]), drag_sources=d["sources"],
     ))
 
 

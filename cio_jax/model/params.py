@@ -16,7 +16,7 @@ class VehicleParams(NamedTuple):
     """The vehicle's parameters as JAX arrays (a pytree: traced, so sweeps over them
     do not recompile).  Build it with ``VehicleConfig.params()``; the fields carry their
     units in the source (masses, inertias, C_T, C_Q, rotor geometry, PWM map, wheel
-    geometry, observer gains K_f, K_M, K_we).
+    geometry, observer gains K_f, K_M, K_we, rotor and body drag).
     """
     total_mass: jnp.ndarray           # m_t [kg]
     wheel_mass: jnp.ndarray           # m_w [kg]
@@ -35,6 +35,8 @@ class VehicleParams(NamedTuple):
     half_shaft: jnp.ndarray           # L [m]
     bearing_damping: jnp.ndarray      # [N m s/rad]
     gains: jnp.ndarray                # (3,) K_f, K_M, K_we [1/s]
+    drag_rotor: jnp.ndarray           # k_r: rotor drag per rotor [N s/m per rev/s] (model.drag)
+    drag_body: jnp.ndarray            # (3,) 1/2 rho C_d A per body axis [kg/m] (model.drag)
 
     @classmethod
     def from_config(cls, cfg, dtype=None) -> "VehicleParams":
@@ -77,6 +79,9 @@ class VehicleParams(NamedTuple):
             half_shaft=f(arm),
             bearing_damping=f(cfg.bearing_damping),
             gains=f([cfg.force_gain, cfg.moment_gain, cfg.wheel_torque_gain]),
+            drag_rotor=f(getattr(cfg, "drag_rotor", 0.0)),
+            drag_body=f(0.5 * cfg.air_density
+                        * np.asarray(getattr(cfg, "drag_body_cda", (0.0, 0.0, 0.0)), dtype=np.float64)),
         )
 
 
