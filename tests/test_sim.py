@@ -13,7 +13,7 @@ from cio_jax.errors import ConfigError
 from cio_jax.io import read_log
 from cio_jax.sensors.models import SensorParams, SensorConfig
 from cio_jax.sim.api import simulate, simulate_to_file
-from cio_jax.sim.core import SimConfig, to_flightlog
+from cio_jax.sim.core import SimConfig, contact_pairs, to_flightlog
 from cio_jax.sim.native import NativeBackend
 from cio_jax.sim.scenarios import FAMILIES, PARTS, Scenario, get_scenario, scenario_from_dict
 
@@ -100,12 +100,13 @@ def test_every_wall_episode_collides_with_the_intended_part(wall_run):
 
 
 def test_truth_is_consistent_with_the_model(cfg, wall_run):
-    """Noiseless accelerometer = (f_in(n) + contact force)/m_t at every sample, with
-    contact; and the contact moment equals sum p x f + torques."""
+    """Noiseless accelerometer = (f_in(n) + contact force + drag)/m_t at every sample,
+    with contact; and the contact moment equals sum p x f + torques."""
     sc, b, rec, log = wall_run
     p = cfg.params()
     f_in, _ = model.input_wrench(p, jnp.asarray(rec.rotor))
-    spec = (np.asarray(f_in) + log.truth.contact_force) / cfg.total_mass
+    assert log.truth.aero_force is not None, "the shipped Rollocopter has drag, on by default"
+    spec = (np.asarray(f_in) + log.truth.contact_force + log.truth.aero_force) / cfg.total_mass
     acc_true = rec.sens[..., :3]
     np.testing.assert_allclose(acc_true, spec, atol=SPECIFIC_FORCE_ATOL)
     # the contact flag and the force agree
@@ -185,13 +186,16 @@ def test_rolling_box_both_wheels_hit_the_edge(cfg):
     rec = NativeBackend(cfg, sc).run(b, 400)
     log = to_flightlog(rec, b, cfg, SimConfig(), SensorParams.noiseless(), jax.random.PRNGKey(0), {})
     tr = log.truth
+    obs_found = contact_pairs(rec.sens)["obs"]["found"]         # (E, T, wheel)
     for e in range(2):
         assert tr.floor_contact[e, :100].all()                 # rolling on the ground
-        k = np.nonzero(tr.in_collision[e])[0]
-        assert len(k) > 0
-        pts = tr.wheel_contact_point[e, k[0]]
-        # the box edge at 0.15 m height: 0.117 m below the wheel centre
-        assert pts[:, 2].mean() == pytest.approx(-(cfg.wheel_radius - 0.15), abs=0.03)
+        assert tr.in_collision[e].any()
+        # each wheel's first obstacle contact (the two need not start in the same sample)
+        # is on the box edge at 0.15 m height: 0.117 m below the wheel centre
+        for w in range(2):
+            k = np.nonzero(obs_found[e, :, w])[0]
+            assert len(k) > 0
+            assert tr.wheel_contact_point[e, k[0], w, 2] == pytest.approx(-(cfg.wheel_radius - 0.15), abs=0.03)
 
 
 @pytest.mark.parametrize("family,parts", [

@@ -113,6 +113,8 @@ TRUTH_FIELDS: tuple[Field, ...] = (
           "collision normal, unit vector (zero when not in collision)"),
     Field("/truth/floor_contact", "floor_contact", ("E", "T"), B, "1", "none", False,
           "touching the floor"),
+    Field("/truth/aero_force", "aero_force", ("E", "T", 3), F64, "N", "body", False,
+          "aerodynamic drag force on the vehicle (rotor and body drag; absent when not simulated)"),
 )
 
 # A reference trajectory that is not ground truth: motion capture, the flight stack's

@@ -56,6 +56,7 @@ class Truth:
     in_collision: np.ndarray | None = None
     normal: np.ndarray | None = None
     floor_contact: np.ndarray | None = None
+    aero_force: np.ndarray | None = None
 
     def episodes(self, idx) -> "Truth":
         idx = _episode_index(idx)

@@ -95,13 +95,17 @@ def n_steps_for(scenario: Scenario, settings: SimConfig) -> int:
 
 
 def generator_record(scenario: Scenario, settings: SimConfig, sensor_params: SensorParams, backend: str,
-                     seed: int, chunk: int) -> dict:
+                     seed: int, chunk: int, cfg=None) -> dict:
+    """The log's generator record (JSON-able).  With a vehicle that has a ``[drag]``
+    table, ``settings`` also records whether drag was simulated and the wind (a
+    vehicle without one: the record of before drag was modelled)."""
     sp = {k: float(np.asarray(v)) for k, v in sensor_params._asdict().items()}
+    st = {"timestep": settings.timestep, "substeps": settings.substeps,
+          "sensors": dataclasses.asdict(settings.sensors)}
+    if cfg is not None and cfg.has_drag:
+        st.update(drag=bool(settings.drag), wind=[float(w) for w in settings.wind])
     return {"generator": "cio_jax.sim", "backend": backend, "seed": seed, "chunk": chunk,
-            "scenario": dataclasses.asdict(scenario),
-            "settings": {"timestep": settings.timestep, "substeps": settings.substeps,
-                         "sensors": dataclasses.asdict(settings.sensors)},
-            "sensor_params": sp}
+            "scenario": dataclasses.asdict(scenario), "settings": st, "sensor_params": sp}
 
 
 def simulate(cfg, scenario: Scenario, episodes: int, *, backend: str = "native", seed: int = 0,
@@ -134,7 +138,7 @@ def simulate(cfg, scenario: Scenario, episodes: int, *, backend: str = "native",
     sp = sensor_params if sensor_params is not None else SensorParams.default()
     be = make_backend(backend, cfg, scenario, settings, chunk)
     T = n_steps_for(scenario, settings)
-    gen = generator_record(scenario, settings, sp, backend, seed, chunk)
+    gen = generator_record(scenario, settings, sp, backend, seed, chunk, cfg)
     n_chunks = math.ceil(episodes / chunk)
     for c in range(n_chunks):
         a, b = c * chunk, min(episodes, (c + 1) * chunk)

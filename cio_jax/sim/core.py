@@ -27,6 +27,8 @@ from cio_jax.io import FlightLog, Truth
 from cio_jax.model import CONTACT_SENSORS
 from cio_jax.model.params import VehicleParams
 from cio_jax.model.rotors import input_wrench
+from cio_jax.sim.aero import aero_in_body, aero_wrench, limit_yaw_step
+from cio_jax.sim.aero import interval_mean as aero_interval_mean
 from cio_jax.sensors.models import SensorOutputs, SensorParams, SensorConfig, apply_sensors, interval_mean_imu
 from cio_jax.sim import controller as ctl
 from cio_jax.sim.mission import EpisodeMission, MissionState, setpoint
@@ -45,6 +47,10 @@ class SimConfig:
     timestep: float = 0.002   # physics step [s]
     substeps: int = 5         # physics steps per control/sensor sample
     sensors: SensorConfig = SensorConfig()
+    # aerodynamic drag (cio_jax.sim.aero): applied when the vehicle has a [drag] table,
+    # unless switched off here; wind: constant, world frame [m/s] (needs drag)
+    drag: bool = True
+    wind: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     @property
     def sample_time(self) -> float:
@@ -73,8 +79,10 @@ class CtrlState(NamedTuple):
 
 
 def control_step(p: VehicleParams, gains: ctl.ControllerGains, kind: int, substeps: int, dt,
-                 em: EpisodeMission, st: CtrlState, t, qpos, qvel, sens):
-    """One episode's control step.  Returns (new state, ctrl (substeps, n), n at the end)."""
+                 em: EpisodeMission, st: CtrlState, t, qpos, qvel, sens, wind=None):
+    """One episode's control step.  Returns (new state, ctrl (substeps, n), n at the end);
+    with a ``wind`` (3,) (drag simulated, ``cio_jax.sim.aero``) also the drag wrench
+    (substeps, 6) on the free joint (world force, body moment)."""
     pos, quat = qpos[:3], qpos[3:7]
     quat = quat / jnp.linalg.norm(quat)
     gyro = qvel[3:6]
@@ -85,15 +93,21 @@ def control_step(p: VehicleParams, gains: ctl.ControllerGains, kind: int, subste
     contact = jnp.any(found)
     normal = jnp.where(contact, c["normal"][w], jnp.zeros(3, qpos.dtype))
     v_sp, yaw_sp, ms = setpoint(kind, em, st.mission, t, pos, contact, normal)
+    if wind is not None:
+        yaw_sp = limit_yaw_step(quat, yaw_sp)
     n_cmd, _ = ctl.command(p, gains, quat, qvel[:3], gyro, v_sp, yaw_sp, em.rolling)
     n_sub = ctl.motor_lag(p, st.rotor, n_cmd, dt, substeps)
     ctrl = p.c_t * n_sub**2
-    return CtrlState(ms, n_sub[-1]), ctrl, n_sub[-1]
+    if wind is None:
+        return CtrlState(ms, n_sub[-1]), ctrl, n_sub[-1]
+    qfrc, _ = aero_wrench(p, quat, qvel, n_sub, wind)
+    return CtrlState(ms, n_sub[-1]), ctrl, n_sub[-1], qfrc
 
 
 def batched_control_step(p, gains, kind, substeps, dt):
-    f = lambda em, st, t, qpos, qvel, sens: control_step(p, gains, kind, substeps, dt, em, st, t, qpos, qvel, sens)
-    return jax.vmap(f, in_axes=(0, 0, None, 0, 0, 0))
+    f = lambda em, st, t, qpos, qvel, sens, wind=None: control_step(  # noqa: E731
+        p, gains, kind, substeps, dt, em, st, t, qpos, qvel, sens, wind)
+    return jax.vmap(f, in_axes=(0, 0, None, 0, 0, 0, None))
 
 
 class Recording(NamedTuple):
@@ -104,6 +118,7 @@ class Recording(NamedTuple):
     qvel: np.ndarray     # (E, T, nv)
     sens: np.ndarray     # (E, T, SENSOR_DIM)
     rotor: np.ndarray    # (E, T, n)
+    aero: np.ndarray | None = None   # (E, T, 3) drag force at each sample, world [N]; None: no drag
 
 
 class CountedJit:
@@ -310,7 +325,8 @@ def recording_truth(rec: Recording, batch, pad_to: int | None = None):
                            jnp.asarray(pad(batch.rolling < 0.5)))
         tr = {k: np.asarray(v)[:E] for k, v in tr.items()}
     quat = tr.pop("quat_unit")
-    return Truth(quat=quat, **tr)
+    aero = None if rec.aero is None else aero_in_body(rec.qpos, rec.aero)
+    return Truth(quat=quat, aero_force=aero, **tr)
 
 
 class TrueSignals(NamedTuple):
@@ -343,9 +359,11 @@ def interval_mean_contact_force(cfg, dt, quat, rec: Recording, pad_to: int | Non
         p = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), cfg.params())
         E = rec.qpos.shape[0]
         pad = lambda x: _pad_rows(x, max(E, pad_to or E))  # noqa: E731  (one compiled shape per chunk size)
-        return np.asarray(_interval_mean_contact(jnp.asarray(dt, jnp.float64), _device64(pad(quat)),
-                                                 _device64(pad(rec.qvel)), _device64(pad(rec.sens)),
-                                                 _device64(pad(rec.rotor)), p))[:E]
+        f = np.asarray(_interval_mean_contact(jnp.asarray(dt, jnp.float64), _device64(pad(quat)),
+                                              _device64(pad(rec.qvel)), _device64(pad(rec.sens)),
+                                              _device64(pad(rec.rotor)), p))[:E]
+    # the drag is an external force too, but not a contact's (the truth's aero_force)
+    return f if rec.aero is None else f - aero_interval_mean(aero_in_body(rec.qpos, rec.aero))
 
 
 @jax.jit

@@ -20,6 +20,7 @@ from mujoco import mjx
 from cio_jax.geometry import hover_speed
 from cio_jax.model import ContactProps, load_model
 from cio_jax.sim import controller as ctl
+from cio_jax.sim.aero import WRENCH_DIM, drag_enabled
 from cio_jax.sim.core import CountedJit, CtrlState, Recording, SimConfig, control_step
 from cio_jax.sim.mission import EpisodeMission, init_state
 from cio_jax.sim.native import initial_qpos, obstacle_body_ids, obstacle_geom_ids, tyre_geom_ids
@@ -69,12 +70,14 @@ class _Static(NamedTuple):
 
 
 def _mjx_rollout(mx, p, gains, dt, hover, tyre_sets, floor_ids, obs_ids, bpos, bquat, fr, sr, qpos0, em,
-                *, static: _Static):
+                wind=None, *, static: _Static):
     """E episodes (leading axis of ``bpos``...``em``), vmapped, scanned over time.
 
-    Jitted once per (static, shapes) for the whole process: the model, vehicle
-    parameters, gains and per-episode fields are traced arguments, so a new backend
-    instance, vehicle or seed reuses the compiled function."""
+    Jitted once per (static, shapes, drag or not) for the whole process: the model,
+    vehicle parameters, gains, wind and per-episode fields are traced arguments, so a
+    new backend instance, vehicle or seed reuses the compiled function.  ``wind`` None:
+    no drag; else the drag wrench (``cio_jax.sim.aero``) enters each substep as the free
+    joint's ``qfrc_applied``, and its world force at each sample is a fifth output."""
     kind, S, n_rot, n_steps, dt_ctrl = static
 
     def episode(bpos, bquat, fr, sr, qpos0, em):
@@ -87,14 +90,23 @@ def _mjx_rollout(mx, p, gains, dt, hover, tyre_sets, floor_ids, obs_ids, bpos, b
         def ctrl_step(carry, k):
             d, cs = carry
             t = k * dt_ctrl
-            cs, ctrl, n_end = control_step(p, gains, kind, S, dt, em, cs, t, d.qpos, d.qvel, sens_of(d))
+            out = control_step(p, gains, kind, S, dt, em, cs, t, d.qpos, d.qvel, sens_of(d), wind)
+            cs, ctrl, n_end = out[:3]
+            if wind is None:
+                def phys(d, u):
+                    return mjx.step(m, d.replace(ctrl=u)), (d.qpos, d.qvel)
 
-            def phys(d, u):
-                return mjx.step(m, d.replace(ctrl=u)), (d.qpos, d.qvel)
+                d, (qs, vs) = jax.lax.scan(phys, d, ctrl.astype(d.qpos.dtype))
+                # as native: sensors of a step describe its start, so sample the state there too
+                return (d, cs), (qs[-1], vs[-1], sens_of(d), n_end)
+            qfrc = jnp.zeros(ctrl.shape[:1] + d.qvel.shape, d.qpos.dtype).at[:, :WRENCH_DIM].set(out[3])
 
-            d, (qs, vs) = jax.lax.scan(phys, d, ctrl.astype(d.qpos.dtype))
-            # as native: sensors of a step describe its start, so sample the state there too
-            return (d, cs), (qs[-1], vs[-1], sens_of(d), n_end)
+            def phys_drag(d, uq):
+                u, q = uq
+                return mjx.step(m, d.replace(ctrl=u, qfrc_applied=q)), (d.qpos, d.qvel)
+
+            d, (qs, vs) = jax.lax.scan(phys_drag, d, (ctrl.astype(d.qpos.dtype), qfrc))
+            return (d, cs), (qs[-1], vs[-1], sens_of(d), n_end, out[3][-1, :3])
 
         _, out = jax.lax.scan(ctrl_step, (d, cs), jnp.arange(n_steps, dtype=qpos0.dtype))
         return out
@@ -126,6 +138,7 @@ class MjxBackend:
                      jnp.asarray(self.obs_ids[:1]),   # template index 0 is the floor
                      jnp.asarray(self.obs_ids[1:]) if len(self.obs_ids) > 1 else jnp.asarray([-7]))
         self._hover = float(hover_speed(cfg.total_mass, cfg.c_t, cfg.n_rotors))
+        self.drag = drag_enabled(cfg, settings)
         self._t0 = mjx_rollout.traces
 
     @property
@@ -162,9 +175,10 @@ class MjxBackend:
                      float(self.settings.sample_time))
         tyre_sets, floor_ids, obs_ids = self._ids
         dtype = qpos0.dtype
-        qpos, qvel, sens, rotor = mjx_rollout(self.mx, self.params, self.gains, jnp.asarray(self.settings.timestep, dtype),
-                                              jnp.asarray(self._hover, dtype), tyre_sets, floor_ids, obs_ids,
-                                              bpos, bquat, fr, sr, qpos0, em, static=st)
+        wind = jnp.asarray(self.settings.wind, dtype) if self.drag else None
+        out = mjx_rollout(self.mx, self.params, self.gains, jnp.asarray(self.settings.timestep, dtype),
+                          jnp.asarray(self._hover, dtype), tyre_sets, floor_ids, obs_ids,
+                          bpos, bquat, fr, sr, qpos0, em, wind, static=st)
         time = (np.arange(n_steps) + 1) * self.settings.sample_time - self.settings.timestep
         cut = lambda x: np.asarray(x)[:E]  # noqa: E731
-        return Recording(time, cut(qpos), cut(qvel), cut(sens), cut(rotor))
+        return Recording(time, *(cut(x) for x in out[:4]), cut(out[4]) if self.drag else None)

@@ -23,16 +23,18 @@ from mujoco import rollout
 from cio_jax.geometry import hover_speed
 from cio_jax.model import WHEEL_NAMES, ContactProps, load_model
 from cio_jax.sim import controller as ctl
+from cio_jax.sim.aero import control_with_wrench, drag_enabled
 from cio_jax.sim.core import (SENSOR_DIM, CountedJit, CtrlState, Recording, SimConfig, aligned_zeros,
                               batched_control_step)
 from cio_jax.sim.mission import EpisodeMission, init_state
 
 
-def _control_batch(p, gains, dt, em, cs, t, qpos, qvel, sens, *, kind: int, substeps: int):
+def _control_batch(p, gains, dt, em, cs, t, qpos, qvel, sens, wind=None, *, kind: int, substeps: int):
     """The controller over a batch, jitted once per (mission kind, substeps, batch size,
-    dtype) for the whole process: vehicle parameters, gains and time step are traced,
-    so a new backend (vehicle, scenario, seed) reuses the compiled function."""
-    return batched_control_step(p, gains, kind, substeps, dt)(em, cs, t, qpos, qvel, sens)
+    dtype, drag or not) for the whole process: vehicle parameters, gains, time step and
+    wind are traced, so a new backend (vehicle, scenario, seed) reuses the compiled
+    function.  ``wind`` None: no drag (the outputs of before drag was modelled)."""
+    return batched_control_step(p, gains, kind, substeps, dt)(em, cs, t, qpos, qvel, sens, wind)
 
 
 #: the compiled batched controller (``control_batch.traces``: how often it was traced)
@@ -187,8 +189,14 @@ class NativeBackend:
         self.gains = gains if gains is not None else ctl.ControllerGains.default()
         dt = jnp.asarray(settings.timestep)
         kind, S = scenario.mission, settings.substeps
+        #: aerodynamic drag simulated (cio_jax.sim.aero): the rollout's controls then carry
+        #: the free joint's drag wrench (qfrc_applied) after the actuators' ctrl
+        self.drag = drag_enabled(cfg, settings)
+        wind = jnp.asarray(settings.wind, dt.dtype) if self.drag else None
+        self.control_spec = int(mujoco.mjtState.mjSTATE_CTRL) | (
+            int(mujoco.mjtState.mjSTATE_QFRC_APPLIED) if self.drag else 0)
         self._step = lambda em, cs, t, q, v, sens: control_batch(  # noqa: E731
-            self.params, self.gains, dt, em, cs, t, q, v, sens, kind=kind, substeps=S)
+            self.params, self.gains, dt, em, cs, t, q, v, sens, wind, kind=kind, substeps=S)
 
     def initial_state(self, batch) -> np.ndarray:
         """The full-physics start states of ``batch`` (``MujocoPool.initial_state``)."""
@@ -198,7 +206,8 @@ class NativeBackend:
         """Simulate ``len(batch)`` episodes for ``n_steps`` control steps.
 
         ``record_ctrl`` keeps every physics step's ``ctrl`` in ``self.last_ctrl``
-        (E, n_steps * substeps, nu), for replaying the run open-loop (benchmarks).
+        (E, n_steps * substeps, nu; with drag nu + nv, ``control_spec``), for replaying
+        the run open-loop (benchmarks).
 
         ``pipeline`` splits the batch into two groups and overlaps them.  With two or
         more MuJoCo threads (``nthread``), each group runs in a thread of its own --
@@ -226,8 +235,11 @@ class NativeBackend:
         rec_v = aligned_zeros((E, n_steps, nv))
         rec_s = aligned_zeros((E, n_steps, SENSOR_DIM))
         rec_n = aligned_zeros((E, n_steps, nu))
+        rec_a = aligned_zeros((E, n_steps, 3)) if self.drag else None
+        spec = self.control_spec
+        nc = nu + (nv if self.drag else 0)
         dt_ctrl = self.settings.sample_time
-        self.last_ctrl = np.zeros((E, n_steps * S, nu)) if record_ctrl else None
+        self.last_ctrl = np.zeros((E, n_steps * S, nc)) if record_ctrl else None
         n_groups = 2 if (pipeline and E >= 2) else 1
         bounds = np.linspace(0, E, n_groups + 1).round().astype(int)
         # The jitted controller sees one fixed batch size per backend and mode (half
@@ -243,24 +255,28 @@ class NativeBackend:
             groups.append(dict(sl=sl, n=n, pad=pad, em=padj(em), cs=padj(cs), models=models[sl],
                                state=state[sl].copy(), sens=np.zeros((n, SENSOR_DIM)),
                                st_out=np.zeros((n, S, pool.nstate)), sd_out=np.zeros((n, S, SENSOR_DIM)),
-                               n_end=None, fut=None))
+                               n_end=None, f_aero=None, fut=None))
 
         def control(gr, k):
             t = np.asarray(k * dt_ctrl)
             pad = gr["pad"]
             # numpy in, numpy out: no JAX dispatch besides the one compiled call (slicing a
             # device array would be another XLA op per group and step)
-            gr["cs"], ctrl, n_end = self._step(gr["em"], gr["cs"], t, pad(gr["state"][:, pool.qpos]),
-                                               pad(gr["state"][:, pool.qvel]), pad(gr["sens"]))
+            out = self._step(gr["em"], gr["cs"], t, pad(gr["state"][:, pool.qpos]),
+                             pad(gr["state"][:, pool.qvel]), pad(gr["sens"]))
+            gr["cs"], ctrl, n_end = out[:3]
             ctrl = np.asarray(ctrl, np.float64)[:gr["n"]]
+            if self.drag:
+                ctrl = control_with_wrench(ctrl, np.asarray(out[3], np.float64)[:gr["n"]], nv)
+                gr["f_aero"] = np.asarray(out[3])[:, -1, :3]   # the last substep's: what sample k sees
             gr["n_end"] = n_end
             if record_ctrl:
                 self.last_ctrl[gr["sl"], k * S:(k + 1) * S] = ctrl
             return ctrl
 
         def physics(gr, ctrl):
-            rollout.rollout(gr["models"], pool.datas, gr["state"], ctrl, nstep=S, state=gr["st_out"],
-                            sensordata=gr["sd_out"], skip_checks=True, persistent_pool=True)
+            rollout.rollout(gr["models"], pool.datas, gr["state"], ctrl, control_spec=spec, nstep=S,
+                            state=gr["st_out"], sensordata=gr["sd_out"], skip_checks=True, persistent_pool=True)
 
         def record(gr, k):
             # MuJoCo computes sensors (and contact forces) at the start of a step, before
@@ -274,6 +290,8 @@ class NativeBackend:
             gr["sens"] = gr["sd_out"][:, -1].copy()
             rec_s[sl, k] = gr["sens"]
             rec_n[sl, k] = np.asarray(gr["n_end"])[:gr["n"]]
+            if rec_a is not None:
+                rec_a[sl, k] = np.asarray(gr["f_aero"])[:gr["n"]]
 
         if n_groups == 1:
             gr = groups[0]
@@ -306,8 +324,8 @@ class NativeBackend:
                             if stop.is_set():
                                 return
                             ctrl = ctrl0[g] if k == 0 else control(gr, k)
-                            ro.rollout(gr["models"], datas, gr["state"], ctrl, nstep=S, state=gr["st_out"],
-                                         sensordata=gr["sd_out"], skip_checks=True)
+                            ro.rollout(gr["models"], datas, gr["state"], ctrl, control_spec=spec, nstep=S,
+                                       state=gr["st_out"], sensordata=gr["sd_out"], skip_checks=True)
                             record(gr, k)
                 except BaseException:
                     stop.set()
@@ -337,4 +355,4 @@ class NativeBackend:
                     gr["fut"].result()
                     record(gr, n_steps - 1)
         time = (np.arange(n_steps) + 1) * dt_ctrl - self.settings.timestep
-        return Recording(time, rec_q, rec_v, rec_s, rec_n)
+        return Recording(time, rec_q, rec_v, rec_s, rec_n, rec_a)
