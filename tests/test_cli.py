@@ -183,3 +183,17 @@ def test_help_and_usage_errors_load_no_jax(tmp_path, argv, rc):
     assert line, p.stderr
     _, got, heavy = line[-1].split()
     assert (int(got), heavy) == (rc, "-"), p.stderr
+
+
+@pytest.mark.parametrize("name", ["tune", "import_", "sysid", "evaluate"])
+def test_the_one_parser_cio_name_builds_is_the_full_parsers(name):
+    """``cio NAME ...`` registers NAME's parser alone: the same parser as in the full one."""
+    from cio_jax.cli import SUBCOMMANDS
+
+    def sub(parser):
+        return parser._subparsers._group_actions[0].choices[name.rstrip("_")]
+
+    assert name in SUBCOMMANDS
+    one, full = build_parser(name), build_parser()
+    assert list(one._subparsers._group_actions[0].choices) == [name.rstrip("_")]
+    assert sub(one).format_help() == sub(full).format_help()

@@ -2,10 +2,9 @@
 ``cio_jax.cli.args.<name>`` (``register(subparsers)``; no JAX, no library package), and a
 command module, ``cio_jax.cli.<name>`` (``run(args)``, ``render``), imported only once the
 arguments are parsed and checked (``_parser.Command``): ``--help``, a wrong option or a
-missing file answer before JAX loads.  Entry points own the global JAX settings; nothing
-is set when the library is imported.  A user error is one line on stderr and exit 2;
-SIGINT / SIGTERM remove any temporary, print one line and exit 130 / 143 (``_signals``);
-an OS error during a write is one line and exit 2 (``_failures``).
+missing file answer before JAX loads.  Entry points own the global JAX settings.  A user
+error is one line on stderr and exit 2; SIGINT / SIGTERM remove any temporary, print one
+line and exit 130 / 143 (``_signals``); an OS error during a write is one line, exit 2.
 """
 
 from __future__ import annotations
@@ -18,7 +17,7 @@ import warnings
 from cio_jax import _jaxcache
 from cio_jax.cli._adders import restore_x64, x64_state
 from cio_jax.cli._failures import failure, interrupted, one_line
-from cio_jax.cli._parser import CioArgumentParser, broken_subcommand
+from cio_jax.cli._parser import CioArgumentParser, broken_subcommand, named_subcommand
 from cio_jax.cli._paths import check_paths
 from cio_jax.cli._signals import SIGTERM_GRACE_S, Signals, Terminated
 
@@ -42,8 +41,12 @@ SUBCOMMANDS = (
 )
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     """The ``cio`` parser with every subcommand of ``SUBCOMMANDS``.
+
+    Args:
+        only: register this subcommand alone (its module name: ``cio tune ...`` needs no
+            other parser); None: every one (``cio --help``, an unknown subcommand).
 
     Returns:
         The parser; a subcommand whose module fails to import is listed, and using it
@@ -56,7 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=CioArgumentParser)
     sub.required = True
-    for name in SUBCOMMANDS:
+    for name in SUBCOMMANDS if only is None else (only,):
         try:
             register = importlib.import_module(f"cio_jax.cli.args.{name}").register
         except Exception as e:
@@ -79,7 +82,8 @@ def main(argv: list[str] | None = None) -> int:
     signals = Signals(argv)
     signals.install()
     try:
-        args = build_parser().parse_args(argv)
+        named = named_subcommand(sys.argv[1:] if argv is None else argv, SUBCOMMANDS)
+        args = (build_parser(named) if named else build_parser()).parse_args(argv)
     except (KeyboardInterrupt, Terminated) as e:  # while the subcommands import: nothing started yet
         signals.restore()
         return interrupted("cio", e, argv)

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import os
 import sys
-import traceback
 
 from cio_jax.cli._fields import error_text
 from cio_jax.cli._signals import TERM_HANDLED, Terminated, signal_exit
@@ -115,6 +114,8 @@ def failure(prog: str, e: BaseException, argv) -> int | None:
         return 2
     if not isinstance(e, Exception) or os.environ.get("CIO_TRACEBACK"):
         return None
+    import traceback   # (only for a bug: not on every command's start-up path)
+
     tb = traceback.extract_tb(e.__traceback__)  # a bug: one line by default
     where = f" at {os.path.basename(tb[-1].filename)}:{tb[-1].lineno}" if tb else ""
     print(f"{prog}: internal error: {type(e).__name__}: {one_line(e)}{where} "

@@ -43,6 +43,20 @@ def broken_subcommand(name: str, err: BaseException):
     return register
 
 
+def named_subcommand(argv, names) -> str | None:
+    """The module (of ``names``) of the subcommand that ``argv`` names first, or None.
+
+    Args:
+        argv: the arguments after ``cio``.
+        names: the subcommands' module names (``import_`` for ``cio import``).
+
+    Returns:
+        ``"tune"`` for ``cio tune ...``; None for ``cio --help`` or an unknown name.
+    """
+    first = argv[0] if argv else ""
+    return next((m for m in names if m.rstrip("_") == first), None)
+
+
 def _unavailable(name: str, err: BaseException) -> str:
     return f"subcommand {name.rstrip('_')!r} is unavailable: its module failed to import ({type(err).__name__}: {err})"
 
