@@ -197,3 +197,20 @@ def test_the_one_parser_cio_name_builds_is_the_full_parsers(name):
     one, full = build_parser(name), build_parser()
     assert list(one._subparsers._group_actions[0].choices) == [name.rstrip("_")]
     assert sub(one).format_help() == sub(full).format_help()
+
+
+def test_a_command_module_that_fails_to_import_is_one_line(monkeypatch, capsys):
+    import cio_jax.cli as cli
+    from cio_jax.cli._parser import CioArgumentParser, Command
+
+    def parser(only=None):
+        p = CioArgumentParser(prog="cio")
+        p.add_subparsers(dest="command", parser_class=CioArgumentParser).add_parser("x").set_defaults(
+            func=Command("no_such_command_module_xyz"))
+        return p
+
+    monkeypatch.setattr(cli, "build_parser", parser)
+    assert cli.main(["x"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("cio x: error: subcommand 'no_such_command_module_xyz' is unavailable: its module failed "
+                          "to import (ModuleNotFoundError") and len(err.strip().splitlines()) == 1

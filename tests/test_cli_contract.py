@@ -383,7 +383,7 @@ def test_broken_subcommand_is_an_error(monkeypatch, capsys):
 def _one_subcommand(monkeypatch, name, func):
     """``cio NAME`` runs ``func`` through ``cio_jax.cli.main`` (its error printing)."""
 
-    def parser():
+    def parser(only=None):
         p = CioArgumentParser(prog="cio")
         sub = p.add_subparsers(dest="command", parser_class=CioArgumentParser)
         sub.add_parser(name).set_defaults(func=func)
@@ -946,7 +946,7 @@ def _run_as_cio(name: str, func: str) -> str:
     """Program text: register ``func`` as the only subcommand ``name`` and run it through
     ``cio_jax.cli.main`` (its signal handling and cleanup), as the subprocess tests need."""
     return f'''
-def parser():
+def parser(only=None):
     p = CioArgumentParser(prog="cio")
     sub = p.add_subparsers(dest="command", parser_class=CioArgumentParser)
     sub.add_parser("{name}").set_defaults(func={func})
