@@ -35,13 +35,34 @@ _NO_VELOCITY = ("the log has no velocity reference: drag fitting needs the body 
 
 # --------------------------------------------------------------------------- inputs
 
-def body_velocity(log: FlightLog, which: str = "auto") -> tuple[np.ndarray, np.ndarray, str]:
+def _advance(x: np.ndarray, t: np.ndarray, delay: float) -> np.ndarray:
+    """x(t + delay) per episode and component by linear interpolation (NaN outside, and
+    next to invalid samples)."""
+    if delay == 0.0:
+        return x
+    out = np.full_like(x, np.nan)
+    for e in range(x.shape[0]):
+        for k in range(x.shape[-1]):
+            ok = np.isfinite(x[e, :, k])
+            if ok.sum() < 2:
+                continue
+            ts = t[e] + delay
+            y = np.interp(ts, t[e], np.where(ok, x[e, :, k], 0.0))
+            bad = np.interp(ts, t[e], (~ok).astype(float)) > 0
+            inside = (ts >= t[e, 0]) & (ts <= t[e, -1])
+            out[e, :, k] = np.where(inside & ~bad, y, np.nan)
+    return out
+
+
+def body_velocity(log: FlightLog, which: str = "auto", delay_s: float = 0.0) -> tuple[np.ndarray, np.ndarray, str]:
     """The body-frame velocity a drag fit uses, where it is valid, and what it is.
 
     Args:
         log: the flight log.
         which: ``"auto"`` (truth if the log has /truth/velocity, else the reference),
             ``"truth"`` or ``"reference"``.
+        delay_s: a reference's lag behind the IMU [s]: the reference is read at
+            t + delay_s (before it is rotated by the attitude at t); not applied to truth.
 
     Returns:
         ``(v, valid, source)``: (E, T, 3) [m/s], (E, T) bool, a description.
@@ -61,9 +82,9 @@ def body_velocity(log: FlightLog, which: str = "auto") -> tuple[np.ndarray, np.n
     if not has_ref:
         raise SysidError(_NO_VELOCITY, field="/reference/velocity")
     if ref.velocity_body is not None:
-        v = ref.data("velocity_body")
+        v = _advance(ref.data("velocity_body"), np.asarray(log.time, np.float64), delay_s)
         return v, np.all(np.isfinite(v), axis=-1), f"reference {ref.describe()}, body frame"
-    vw = ref.data("velocity")
+    vw = _advance(ref.data("velocity"), np.asarray(log.time, np.float64), delay_s)
     q, qname = None, ""
     if ref.quat is not None:
         q, qname = ref.data("quat"), "the reference's attitude"
@@ -219,7 +240,9 @@ def fit_drag(log: FlightLog, cfg: VehicleConfig | None = None, opts: DragOptions
             raise SysidError("the log has no vehicle config and none was given; drag fitting needs the mass and "
                              "rotor layout (a vehicle config)", field="/@vehicle_toml")
         cfg = log.vehicle()
-    v, v_ok, vsrc = body_velocity(log, opts.velocity)
+    v, v_ok, vsrc = body_velocity(log, opts.velocity, opts.reference_delay_s)
+    if opts.reference_delay_s and not vsrc.startswith("truth"):
+        vsrc += f", read {opts.reference_delay_s:g} s ahead (its delay)"
     if not v_ok.any():
         frac = "" if log.reference is None or log.reference.velocity_valid is None else (
             " (valid per component: " + ", ".join(

@@ -58,9 +58,10 @@ def format_drag_fit(fit, report: dict | None = None) -> str:
     sp = fit.speed
     lines.append(f"  horizontal speed: RMS {sp['rms']:.3g}, 95 % {sp['p95']:.3g}, largest {sp['max']:.3g} m/s")
     s = fit.samples
-    lines.append(f"  samples: {s['used']} used of {s['total']} (" + ", ".join(
-        f"{k}: {v}" for k, v in s.items() if k not in ("used", "total", "free flight", "used (before outlier rounds)")
-        and v) + ")")
+    excl = ", ".join(f"{k}: {v}" for k, v in s.items()
+                     if k not in ("used", "total", "free flight", "used (before outlier rounds)") and v)
+    lines.append(f"  samples: {s['used']} used of {s['total']}" + (f" (excluded: {excl}, and a guard around them)"
+                                                                    if excl else ""))
     lines += [f"  warning: {w}" for w in fit.warnings]
     lines += [f"  plot: {p}" for p in (report or {}).get("plots", [])]
     return "\n".join(lines)

@@ -37,7 +37,8 @@ def _body_rates(Rm: np.ndarray, h: float) -> np.ndarray:
 def simulate_drag_flight(cfg: VehicleConfig, *, duration_s: float = 60.0, rate_hz: float = 100.0,
                          speed: float = 5.0, cruise=(0.0, 0.0), n_episodes: int = 1, accel_noise: float = 0.3,
                          gyro_noise: float = 0.01, accel_bias=(0.0, 0.0), rotor_variation: float = 0.05,
-                         reference_noise: float | None = None, seed: int = 0) -> FlightLog:
+                         reference_noise: float | None = None, reference_delay_s: float = 0.0,
+                         seed: int = 0) -> FlightLog:
     """A synthetic log of horizontal flight with the vehicle's drag (``cfg``'s ``[drag]``).
 
     Args:
@@ -54,6 +55,7 @@ def simulate_drag_flight(cfg: VehicleConfig, *, duration_s: float = 60.0, rate_h
         rotor_variation: relative amplitude of the rotor speeds' variation about hover.
         reference_noise: None, or the white noise [m/s] of a GPS-like world-frame
             reference velocity stored in ``/reference`` (source ``"gps"``).
+        reference_delay_s: the reference lags the truth by this [s] (invalid before it).
         seed: the random seed.
 
     Returns:
@@ -89,12 +91,15 @@ def simulate_drag_flight(cfg: VehicleConfig, *, duration_s: float = 60.0, rate_h
                   floor_contact=np.zeros((E, T), bool))
     ref = None
     if reference_noise is not None:
-        ref = Reference(source="gps", label="synthetic GPS velocity",
-                        velocity=o["vw"] + rng.normal(0.0, reference_noise, (E, T, 3)),
-                        velocity_valid=np.ones((E, T, 3), bool))
+        lagged = np.stack([np.stack([np.interp(t - reference_delay_s, t, o["vw"][e, :, k]) for k in range(3)], -1)
+                           for e in range(E)])
+        valid = np.broadcast_to((t >= reference_delay_s)[None, :, None], (E, T, 3)).copy()
+        vref = lagged + rng.normal(0.0, reference_noise, (E, T, 3))
+        ref = Reference(source="gps", label="synthetic GPS velocity", velocity=np.where(valid, vref, np.nan),
+                        velocity_valid=valid)
     gen = {"generator": "cio_jax.sysid.simulate_drag_flight (synthetic, drag model only)", "duration_s": duration_s,
            "rate_hz": rate_hz, "speed": speed, "cruise": list(cruise), "accel_noise": accel_noise, "seed": seed,
-           "reference_noise": reference_noise,
+           "reference_noise": reference_noise, "reference_delay_s": reference_delay_s,
            "true": {"drag_rotor": cfg.drag_rotor, "drag_body_cda": list(cfg.drag_body_cda),
                     "mu_hover": cfg.drag_rotor * R_ * n_h / cfg.total_mass}}
     return FlightLog(time=np.broadcast_to(t, (E, T)).copy(), accel=accel, gyro=gyro, mode=np.zeros((E, T), np.int8),

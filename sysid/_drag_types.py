@@ -42,6 +42,8 @@ class DragOptions:
     outlier_sigma: float = 5.0     # |residual| > k robust sigma -> an unflagged contact, excluded
     bias_bound: float = 0.5        # [m/s^2] the largest accelerometer bias a consumer MEMS IMU has
     hac_lags: int | None = None    # Newey-West bandwidth (samples); None: from the residuals
+    reference_delay_s: float = 0.0  # the reference velocity lags the IMU by this [s] (a GPS receiver's own
+                                    # velocity: ~0.1-0.2 s); the fit pairs a(t) with v_ref(t + delay)
 
     def __post_init__(self):
         for name, allowed in (("velocity", ("auto", "truth", "reference")), ("rotors", ("auto", "hover")),
@@ -55,6 +57,9 @@ class DragOptions:
             raise SysidError(f"expected > 0 m/s^2, got {self.bias_bound!r}", field="bias_bound")
         if self.hac_lags is not None and self.hac_lags < 0:
             raise SysidError(f"expected >= 0 samples, got {self.hac_lags}", field="hac_lags")
+        if not (np.isfinite(self.reference_delay_s) and abs(self.reference_delay_s) < 5.0):
+            raise SysidError(f"expected a delay in (-5, 5) s, got {self.reference_delay_s!r}",
+                             field="reference_delay_s")
         if not self.guard_s >= 0:
             raise SysidError(f"expected >= 0 s, got {self.guard_s!r}", field="guard_s")
 
