@@ -309,8 +309,9 @@ def fit_drag(log: FlightLog, cfg: VehicleConfig | None = None, opts: DragOptions
                 if pr is not None:
                     why = f"not separable from the rotor drag (rho = {pr['rho']:+.5f}; {pr['rule']})"
                 elif not abs(val) >= SIGNIFICANT * s:
-                    why = (f"not distinguishable from 0 ({val:.3g} +- {s:.2g} kg/m, < {SIGNIFICANT:g} sigma): the "
-                           "speed range cannot separate the quadratic term from the linear one")
+                    c2 = 2.0 / cfg.air_density
+                    why = (f"not distinguishable from 0 (C_d A = {c2 * val:.3g} +- {c2 * s:.2g} m^2, < {SIGNIFICANT:g} "
+                           "sigma): the speed range cannot separate the quadratic term from the linear one")
                 else:
                     continue
                 drop.add(j)
@@ -319,8 +320,15 @@ def fit_drag(log: FlightLog, cfg: VehicleConfig | None = None, opts: DragOptions
         if not drop:
             break
         active = [i for i in active if i not in drop]
-    return _result(log, cfg, opts, res, info, names, active, held_body, held_bias, rho_rb, first_pairs, found,
-                   flags, v, n, y, X, vsrc, nsrc, prior)
+    fit = _result(log, cfg, opts, res, info, names, active, held_body, held_bias, rho_rb, first_pairs, found,
+                  flags, v, n, y, X, vsrc, nsrc, prior)
+    held = [a for a in range(2) if 1 + a not in active and prior[a] > 0]
+    if held:                                                  # what the held prior does to mu
+        zero = _solve(y, X, res["mask"], res["sig"], active,
+                      np.zeros_like(y) + sum(prior[a] * X[..., 1 + a] for a in range(2) if a not in held
+                                             and 1 + a not in active))[0]
+        fit.mu_body_zero = float(zero[0] / res["theta"][0] * fit.mu) if res["theta"][0] else float("nan")
+    return fit
 
 
 def _se(res, active):

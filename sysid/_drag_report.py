@@ -29,6 +29,10 @@ def format_drag_fit(fit, report: dict | None = None) -> str:
     rel = 100 * fit.mu_se / abs(fit.mu) if fit.mu else float("nan")
     lines.append(f"  mu (hover) = {fit.mu:.4g} +- {fit.mu_se:.2g} 1/s ({rel:.0f} %; PX4 EKF2_MCOEF); at the logged "
                  f"rotor speeds {fit.mu_logged:.4g} 1/s")
+    if fit.mu_body_zero is not None:
+        lines.append(f"  with the body drag held at the vehicle's value; with no body drag mu would be "
+                     f"{fit.mu_body_zero:.4g} 1/s ({100 * (fit.mu_body_zero / fit.mu - 1):+.1f} %: the held prior's "
+                     "weight on mu, not in its error bar)")
     lines.append(f"  k_r = {fit.k_r:.4g} +- {fit.k_r_se:.2g} N s/m per rev/s per rotor "
                  f"(HAC {fit.stderr_robust.get('k_r', float('nan')):.2g}, "
                  f"white-noise {fit.identifiability['stderr_white'].get('k_r', float('nan')):.2g}; {fit.hac_lags} lags)")

@@ -76,7 +76,9 @@ class DragFit:
     residual RMS per body axis [m/s^2]: the drag measurement noise to deploy
     (vibration included).  ``status``: ``converged``, ``implausible`` or
     ``unidentifiable`` (``status_reasons`` say why).  ``vehicle`` is the vehicle config
-    with the fitted values written into its ``[drag]`` table.
+    with the fitted values written into its ``[drag]`` table.  Where a body term is held
+    at the vehicle's value, ``mu_body_zero`` is the mu the same fit gives with that term
+    at 0: how much the held prior weighs on mu (not in ``mu_se``).
     """
 
     names: tuple[str, ...]
@@ -106,6 +108,7 @@ class DragFit:
     hac_lags: int
     vehicle: VehicleConfig
     bias: list | None = None
+    mu_body_zero: float | None = None   # mu had the held body drag been 0 (the held prior's weight on mu)
     plot_data: dict = dataclasses.field(repr=False, default_factory=dict)
 
     @property
@@ -116,7 +119,7 @@ class DragFit:
     def to_dict(self) -> dict[str, Any]:
         return {
             "mu_hover_per_s": {"value": self.mu, "stderr": self.mu_se},
-            "mu_logged_per_s": self.mu_logged,
+            "mu_logged_per_s": self.mu_logged, "mu_if_no_body_drag_per_s": self.mu_body_zero,
             "k_r": {"value": self.k_r, "stderr": self.k_r_se, "units": "N s/m per rev/s"},
             "cda_m2": {"x": _maybe(self.cda[0], self.cda_se[0]), "y": _maybe(self.cda[1], self.cda_se[1])},
             "cda_held": self.cda_held, "rho_rotor_body": self.rho_rotor_body,

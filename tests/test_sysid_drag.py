@@ -85,6 +85,8 @@ def test_small_speed_range_holds_the_body_term_and_fits_mu_alone():
     assert fit.cda_held["x"]["cda_m2"] == pytest.approx(PX4.drag_body_cda[0])
     assert "drag_body_x" not in fit.values and fit.status == "converged"
     assert abs(fit.mu - _true_mu(log)) < Z_MAX * fit.mu_se
+    assert fit.mu_body_zero is not None and fit.mu_body_zero != fit.mu      # the held prior's weight on mu
+    assert "with no body drag mu would be" in format_drag_fit(fit)
 
 
 def test_one_sided_speed_range_is_collinear_by_the_rule():
