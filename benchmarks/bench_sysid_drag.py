@@ -62,6 +62,20 @@ def main() -> None:
             print(f"{duration:5.0f} s  +-{speed:3.1f} m/s  mu |err| {100 * r['mu_abs_rel_err']:5.2f} %  "
                   f"quoted {100 * r['mu_rel_stderr']:5.2f} %  z std {r['z_std']:4.2f}  body fitted "
                   f"{100 * r['body_fitted_frac']:3.0f} %  C_dA |err| {cda}  fit {r['fit_s_median']:.2f} s", flush=True)
+    # the held prior's weight: the vehicle given to the fit has no body drag (the truth has 0.015 m^2)
+    zero = cfg.replace(drag_body_cda=(0.0, 0.0, 0.0))
+    for speed in (2.0, 6.0):
+        err, moved = [], []
+        for s in range(args.seeds):
+            log = simulate_drag_flight(cfg, duration_s=120.0, speed=speed, accel_bias=(0.05, -0.03), seed=1000 + s)
+            mu = json.loads(log.generator_json)["true"]["mu_hover"]
+            fit = fit_drag(log, zero)
+            err.append(fit.mu / mu - 1.0)
+            moved.append(all(c is not None for c in fit.cda))
+        rows.append({"duration_s": 120.0, "speed_m_s": speed, "seeds": args.seeds, "prior_cda": 0.0,
+                     "mu_mean_rel_err": float(np.mean(err)), "body_fitted_frac": float(np.mean(moved))})
+        print(f"  120 s  +-{speed:3.1f} m/s  vehicle without body drag: mu mean error {100 * np.mean(err):+.2f} %, "
+              f"body fitted {100 * np.mean(moved):3.0f} %", flush=True)
     out = {"machine": f"{platform.processor() or platform.machine()}, jax {jax.__version__}", "rows": rows}
     if args.json:
         with open(args.json, "w") as f:

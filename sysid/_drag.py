@@ -20,8 +20,9 @@ import numpy as np
 
 from cio_jax.geometry import hover_speed, quat_to_rot
 from cio_jax.io import FlightLog
-from cio_jax.model import VehicleConfig, rotor_drag
-from cio_jax.sysid._drag_types import MU_MAX, SIGNIFICANT, DragFit, DragOptions
+from cio_jax.model import VehicleConfig, hover_mu, rotor_drag
+from cio_jax.sysid._drag_types import (BCOEF_DEFAULT, MU_DEFAULT, MU_MAX, REL_SE, SIGNIFICANT, DragFit,
+                                       DragOptions)
 from cio_jax.sysid._ident import RHO_COLLINEAR, information, is_bias, pairs
 from cio_jax.sysid._prepare import _dilate, free_flight_mask
 from cio_jax.sysid._stats import _bartlett_meat, hac_lags
@@ -270,6 +271,8 @@ def fit_drag(log: FlightLog, cfg: VehicleConfig | None = None, opts: DragOptions
     y, X, names = _columns(cfg, log, n, v, opts)
     p = cfg.params()
     prior = [float(x) for x in np.asarray(p.drag_body)[:2]]
+    # the scale a body term must be determined to (REL_SE of it): the vehicle's, else EKF2_BCOEF's default
+    d_ref = [prior[a] if prior[a] > 0 else 0.5 * cfg.air_density * cfg.total_mass / BCOEF_DEFAULT for a in range(2)]
     active = [0, 1, 2] if opts.body != "hold" else [0]
     active += list(range(3, len(names)))
     held_body: dict[str, dict] = {}
@@ -308,10 +311,11 @@ def fit_drag(log: FlightLog, cfg: VehicleConfig | None = None, opts: DragOptions
                 val, s = res["theta"][j], se[active.index(j)]
                 if pr is not None:
                     why = f"not separable from the rotor drag (rho = {pr['rho']:+.5f}; {pr['rule']})"
-                elif not abs(val) >= SIGNIFICANT * s:
+                elif not s <= REL_SE * d_ref[a]:
                     c2 = 2.0 / cfg.air_density
-                    why = (f"not distinguishable from 0 (C_d A = {c2 * val:.3g} +- {c2 * s:.2g} m^2, < {SIGNIFICANT:g} "
-                           "sigma): the speed range cannot separate the quadratic term from the linear one")
+                    why = (f"the data determine C_d A only to +-{c2 * s:.2g} m^2 (fitted {c2 * val:.3g}), more than "
+                           f"{100 * REL_SE:g} % of the {c2 * d_ref[a]:.3g} m^2 expected: the speed range cannot "
+                           "separate the quadratic term from the linear one")
                 else:
                     continue
                 drop.add(j)
@@ -369,8 +373,11 @@ def _result(log, cfg, opts, res, info, names, active, held_body, held_bias, rho_
         reasons.append(f"{q['pair'][0]} and {q['pair'][1]} are not separable (rho = {q['rho']}; {q['rule']})")
     vh = np.linalg.norm(v[..., :2], axis=-1)[mask]
     speed = {"max": float(vh.max()), "rms": float(np.sqrt(np.mean(vh**2))), "p95": float(np.percentile(vh, 95))}
-    if not (abs(k_r) >= SIGNIFICANT * k_se):
-        reasons.append(f"mu = {mu:.3g} +- {mu_se:.2g} 1/s is not distinguishable from 0 (< {SIGNIFICANT:g} sigma): "
+    mu_ref = float(hover_mu(p)) if cfg.drag_rotor > 0 else MU_DEFAULT
+    if not (abs(k_r) >= SIGNIFICANT * k_se and mu_se <= REL_SE * mu_ref):
+        what = (f"not distinguishable from 0 (< {SIGNIFICANT:g} sigma)" if not abs(k_r) >= SIGNIFICANT * k_se else
+                f"determined only to more than {100 * REL_SE:g} % of the {mu_ref:.3g} 1/s expected")
+        reasons.append(f"mu = {mu:.3g} +- {mu_se:.2g} 1/s is {what}: "
                        f"the flight's horizontal speed (RMS {speed['rms']:.2g} m/s, largest {speed['max']:.2g} m/s over "
                        f"{int(mask.sum())} samples) is too small to identify rotor drag; fly back and forth at a few m/s")
     ok = 0.0 < mu <= MU_MAX
@@ -409,7 +416,9 @@ def _result(log, cfg, opts, res, info, names, active, held_body, held_bias, rho_
                          drag_sources=(f"fitted by cio_jax.sysid.fit_drag (mu = {mu:.4g} +- {mu_se:.2g} 1/s); "
                                        + (cfg.drag_sources or "")).strip())
     ident = {"rule": (f"a pair is not separable when |rho| > {RHO_COLLINEAR} (or > 0.99 with a bias beyond the IMU "
-                      f"bound); a body term is fitted only when |value| >= {SIGNIFICANT:g} standard errors"),
+                      f"bound); a body term is fitted only when its standard error is <= {100 * REL_SE:g} % of the C_d A "
+                      "expected (the vehicle's, else m / EKF2_BCOEF's default); mu is identified when >= "
+                      f"{SIGNIFICANT:g} standard errors and its standard error <= {100 * REL_SE:g} % of the expected"),
              "names": an, "condition_number": info["condition_number"], "first_fit_pairs": first_pairs,
              "held_bias": held_bias, "held_body": held_body, "unidentified_pairs": remaining}
     r = res["r"]

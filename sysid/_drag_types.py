@@ -13,7 +13,11 @@ from cio_jax.sysid._types import SysidError
 
 # Plausibility bounds (docs/sysid.md, "Drag fitting", with their sources)
 MU_MAX = 1.0          # [1/s] PX4 EKF2_MCOEF's range is 0 .. 1 (src/modules/ekf2/params_drag.yaml)
-SIGNIFICANT = 2.0     # a drag term is identified when |value| >= SIGNIFICANT standard errors
+SIGNIFICANT = 2.0     # mu is identified when |mu| >= SIGNIFICANT standard errors ...
+REL_SE = 0.5          # ... and its standard error <= REL_SE of the expected mu; a body term is fitted only
+                      # when its standard error <= REL_SE of the expected C_d A (an information rule)
+MU_DEFAULT = 0.15     # [1/s] the expected mu of a vehicle without rotor drag in its config (EKF2_MCOEF default)
+BCOEF_DEFAULT = 100.0  # [kg/m^2] EKF2_BCOEF_X/Y default: the expected C_d A = m / BCOEF when the config has none
 
 
 @dataclasses.dataclass(frozen=True)

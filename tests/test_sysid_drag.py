@@ -81,7 +81,7 @@ def test_small_speed_range_holds_the_body_term_and_fits_mu_alone():
     log = simulate_drag_flight(PX4, **{**FAST, "speed": 0.5})
     fit = fit_drag(log)
     assert fit.cda == [None, None]
-    assert all("not distinguishable from 0" in fit.cda_held[a]["reason"] for a in "xy")
+    assert all("cannot separate the quadratic term" in fit.cda_held[a]["reason"] for a in "xy")
     assert fit.cda_held["x"]["cda_m2"] == pytest.approx(PX4.drag_body_cda[0])
     assert "drag_body_x" not in fit.values and fit.status == "converged"
     assert abs(fit.mu - _true_mu(log)) < Z_MAX * fit.mu_se
