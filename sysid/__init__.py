@@ -15,12 +15,13 @@
 - ``fit_drag(log, cfg=None, opts=DragOptions()) -> DragFit``: rotor drag (mu at hover,
   PX4's EKF2_MCOEF) and, where the data separate it, the body C_d A on x and y, from a
   log with a velocity reference; ``format_drag_fit``, ``plot_drag_fit``; ``body_velocity``
-  (the velocity it fits against); ``simulate_drag_flight``: SYNTHETIC drag logs.
+  (the velocity it fits against), ``has_velocity`` (whether a log has one); ``simulate_drag_flight``: SYNTHETIC drag logs.
 
 Importers live in ``cio_jax.io`` (``import_ulog``, ``import_rosbag``, ``import_csv``).
 """
 
-from cio_jax.sysid._drag import body_velocity, fit_drag
+from cio_jax.sysid._drag import fit_drag
+from cio_jax.sysid._drag_inputs import body_velocity, has_velocity
 from cio_jax.sysid._drag_report import format_drag_fit, plot_drag_fit
 from cio_jax.sysid._drag_synthetic import simulate_drag_flight
 from cio_jax.sysid._drag_types import DragFit, DragOptions
@@ -37,7 +38,7 @@ from cio_jax.sysid._thrust import fit_thrust
 from cio_jax.sysid._types import FitOptions, SysidError, ThrustFit
 
 __all__ = [
-    "DragFit", "DragOptions", "body_velocity", "fit_drag", "format_drag_fit", "plot_drag_fit", "simulate_drag_flight",
+    "DragFit", "DragOptions", "body_velocity", "fit_drag", "format_drag_fit", "has_velocity", "plot_drag_fit", "simulate_drag_flight",
     "FitOptions", "RHO_COLLINEAR", "StandFit", "SysidError", "ThrustFit", "check_finite", "closed_form",
     "fit_thrust", "fit_thrust_stand", "fitted_vehicle", "fitted_vehicle_text", "format_stand_fit",
     "format_thrust_fit", "free_flight_mask", "information", "make_fitter", "plot_stand_fit", "plot_thrust_fit",

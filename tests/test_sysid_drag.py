@@ -14,7 +14,7 @@ import pytest
 import cio_jax.model as model
 from cio_jax.io import import_mapping, import_ulog, validate
 from cio_jax.sysid import (RHO_COLLINEAR, DragOptions, SysidError, body_velocity, fit_drag, format_drag_fit,
-                           plot_drag_fit, simulate_drag_flight)
+                           has_velocity, plot_drag_fit, simulate_drag_flight)
 from _realdata import real
 
 PX4 = model.load("px4_450")
@@ -119,6 +119,7 @@ def test_without_rotor_speeds_uses_the_hover_speed_and_says_so():
 
 def test_bad_input_names_the_field():
     log = simulate_drag_flight(PX4, duration_s=2.0, speed=3.0)
+    assert has_velocity(log) and not has_velocity(log.replace(truth=None))
     with pytest.raises(SysidError) as e:
         fit_drag(log.replace(truth=None))
     assert e.value.field == "/reference/velocity" and "velocity reference" in str(e.value)
