@@ -21,7 +21,8 @@ import numpy as np
 from cio_jax.geometry import hover_speed
 from cio_jax.io import FlightLog
 from cio_jax.model import VehicleConfig, hover_mu, rotor_drag
-from cio_jax.sysid._drag_inputs import body_velocity, free_samples, rotor_speeds
+from cio_jax.sysid._drag_inputs import body_velocity, free_samples, rotor_speeds, world_from_body
+from cio_jax.sysid._drag_wind import WIND_ITER, wind_columns, wind_estimate, wind_result
 from cio_jax.sysid._drag_types import (BCOEF_DEFAULT, MU_DEFAULT, MU_MAX, REL_SE, SIGNIFICANT, DragFit,
                                        DragOptions)
 from cio_jax.sysid._ident import RHO_COLLINEAR, information, is_bias, pairs
@@ -34,13 +35,17 @@ AXES = "xy"
 
 # --------------------------------------------------------------------------- least squares
 
-def _columns(cfg: VehicleConfig, log: FlightLog, n, v, opts: DragOptions):
-    """y (E, T, 2) and the columns (E, T, 2, P) with their names; rotor, body x, body y, biases."""
+def _columns(cfg: VehicleConfig, log: FlightLog, n, v, opts: DragOptions, R=None, v_body=None):
+    """y (E, T, 2) and the columns (E, T, 2, P) with their names: rotor, body x, body y, biases and,
+    with R (world-from-body, for ``opts.wind``), k_r times the wind per episode; ``v_body``: the
+    air velocity the body columns see (default v)."""
     p = cfg.params()
     m = cfg.total_mass
     gyro = np.nan_to_num(np.asarray(log.gyro, np.float64))
     vv, nn = np.nan_to_num(v), np.nan_to_num(n)
-    f_r = np.asarray(rotor_drag(p._replace(drag_rotor=p.drag_rotor * 0 + 1.0), nn, vv, gyro))[..., :2] / m
+    p1 = p._replace(drag_rotor=p.drag_rotor * 0 + 1.0)
+    f_r = np.asarray(rotor_drag(p1, nn, vv, gyro))[..., :2] / m
+    vv = vv if v_body is None else np.nan_to_num(v_body)
     speed = np.linalg.norm(vv, axis=-1)
     E, T = log.time.shape
     cols, names = [f_r], ["k_r"]
@@ -56,6 +61,10 @@ def _columns(cfg: VehicleConfig, log: FlightLog, n, v, opts: DragOptions):
                 c[e, :, a] = 1.0
                 cols.append(c)
                 names.append(f"bias_{AXES[a]}" + (f"[{e}]" if E > 1 else ""))
+    if R is not None:                                         # a_rotor(v - w_b) = a_rotor(v) - k_r F0(R^T w)
+        cols_w, names_w = wind_columns(p1, nn, R, m)
+        cols += cols_w
+        names += names_w
     thrust = float(cfg.c_t) * np.einsum("etr,ri->eti", nn**2, np.asarray(p.rotor_axis))[..., :2]
     y = np.asarray(log.accel, np.float64)[..., :2] - thrust / m
     return y, np.stack(cols, axis=-1), names
@@ -160,11 +169,32 @@ def fit_drag(log: FlightLog, cfg: VehicleConfig | None = None, opts: DragOptions
                          f"{reasons}); drag fitting needs flight without contact{hint}", field="/mode")
     dt = float(np.median(np.diff(log.time, axis=1))) if log.n_steps > 1 else 0.01
     guard = int(round(opts.guard_s / dt)) if dt > 0 else 0
-    y, X, names = _columns(cfg, log, n, v, opts)
+    R = world_from_body(log) if opts.wind else None
+    y, X, names = _columns(cfg, log, n, v, opts, R)
     p = cfg.params()
     prior = [float(x) for x in np.asarray(p.drag_body)[:2]]
     # the scale a body term must be determined to (REL_SE of it): the vehicle's, else EKF2_BCOEF's default
     d_ref = [prior[a] if prior[a] > 0 else 0.5 * cfg.air_density * cfg.total_mass / BCOEF_DEFAULT for a in range(2)]
+    st = _rules(y, X, names, base, prior, d_ref, opts, guard, cfg)
+    for _ in range(WIND_ITER if opts.wind else 0):           # the body drag sees the air velocity v - R^T w
+        w = wind_estimate(st["res"]["theta"], names, log.n_episodes)
+        v_air = v - np.einsum("etji,ej->eti", R, np.pad(w, ((0, 0), (0, 1))))
+        y, X, names = _columns(cfg, log, n, v, opts, R, v_body=v_air)
+        st = _rules(y, X, names, base, prior, d_ref, opts, guard, cfg)
+    res, active = st["res"], st["active"]
+    fit = _result(log, cfg, opts, res, st["info"], names, active, st["held_body"], st["held_bias"], st["rho_rb"],
+                  st["first_pairs"], st["found"], flags, v, n, y, X, vsrc, nsrc, prior)
+    held = [a for a in range(2) if 1 + a not in active and prior[a] > 0]
+    if held:                                                  # what the held prior does to mu
+        zero = _solve(y, X, res["mask"], res["sig"], active,
+                      np.zeros_like(y) + sum(prior[a] * X[..., 1 + a] for a in range(2) if a not in held
+                                             and 1 + a not in active))[0]
+        fit.mu_body_zero = float(zero[0] / res["theta"][0] * fit.mu) if res["theta"][0] else float("nan")
+    return fit
+
+
+def _rules(y, X, names, base, prior, d_ref, opts, guard, cfg) -> dict:
+    """The fit with the identifiability rules applied in turn (docs/sysid.md, "Identifiability")."""
     active = [0, 1, 2] if opts.body != "hold" else [0]
     active += list(range(3, len(names)))
     held_body: dict[str, dict] = {}
@@ -173,14 +203,13 @@ def fit_drag(log: FlightLog, cfg: VehicleConfig | None = None, opts: DragOptions
     held_bias: list[dict] = []
     rho_rb: dict[str, float] = {}
     first_pairs = None
-    for _ in range(6):                                        # the rules: each pass holds at most a few terms
+    for _ in range(6):                                        # each pass holds at most a few terms
         offset = sum(prior[a] * X[..., 1 + a] for a in range(2) if 1 + a not in active)
         offset = np.zeros_like(y) + offset
         res = _round_fit(y, X, base, active, offset, opts, guard)
         info = information(res["H"])
         an = [names[i] for i in active]
-        theta_a = res["theta"][active]
-        found = pairs(an, info["corr"], theta_a, opts.bias_bound)
+        found = pairs(an, info["corr"], res["theta"][active], opts.bias_bound)
         first_pairs = found if first_pairs is None else first_pairs
         for a in range(2):
             j = f"drag_body_{AXES[a]}"
@@ -216,15 +245,8 @@ def fit_drag(log: FlightLog, cfg: VehicleConfig | None = None, opts: DragOptions
         if not drop:
             break
         active = [i for i in active if i not in drop]
-    fit = _result(log, cfg, opts, res, info, names, active, held_body, held_bias, rho_rb, first_pairs, found,
-                  flags, v, n, y, X, vsrc, nsrc, prior)
-    held = [a for a in range(2) if 1 + a not in active and prior[a] > 0]
-    if held:                                                  # what the held prior does to mu
-        zero = _solve(y, X, res["mask"], res["sig"], active,
-                      np.zeros_like(y) + sum(prior[a] * X[..., 1 + a] for a in range(2) if a not in held
-                                             and 1 + a not in active))[0]
-        fit.mu_body_zero = float(zero[0] / res["theta"][0] * fit.mu) if res["theta"][0] else float("nan")
-    return fit
+    return dict(res=res, info=info, active=active, held_body=held_body, held_bias=held_bias, rho_rb=rho_rb,
+                first_pairs=first_pairs, found=found)
 
 
 def _se(res, active):
@@ -283,6 +305,9 @@ def _result(log, cfg, opts, res, info, names, active, held_body, held_bias, rho_
             checks[f"cda_{AXES[a]}"] = {"value_m2": cda[a], "bound": ">= 0", "ok": bool(ok)}
             if not ok:
                 warns.append(f"the body C_d A on {AXES[a]} came out negative ({cda[a]:.3g} +- {cda_se[a]:.2g} m^2)")
+    wind = None
+    if opts.wind:
+        wind = wind_result(theta, (res["cov"], res["cov_hac"]), names, active, log.n_episodes)
     bias = None
     if opts.accel_bias:
         bias = [{"parameter": k, "value_m_s2": values.get(k, 0.0), "stderr_m_s2": stderr.get(k),
@@ -322,6 +347,6 @@ def _result(log, cfg, opts, res, info, names, active, held_body, held_bias, rho_
         mu_se=float(mu_se), mu_logged=mu_logged, k_r=k_r, k_r_se=k_se, cda=cda, cda_se=cda_se, cda_held=held_body,
         rho_rotor_body=rho_rb, noise=noise, status=status, status_reasons=reasons, warnings=warns,
         identifiability={**ident, "stderr_white": white}, plausibility=checks, samples=samples, speed=speed,
-        velocity_source=vsrc, rotor_source=nsrc, hac_lags=res["lags"], vehicle=fitted, bias=bias,
+        velocity_source=vsrc, rotor_source=nsrc, hac_lags=res["lags"], vehicle=fitted, bias=bias, wind=wind,
         plot_data={"time": np.asarray(log.time), "mask": mask, "a_xy": y, "pred_xy": np.where(mask[..., None], pred,
                    np.nan), "v_xy": v[..., :2], "residual": np.where(mask[..., None], r, np.nan)})

@@ -136,3 +136,24 @@ def free_samples(log: FlightLog, cfg: VehicleConfig, opts: DragOptions) -> tuple
     mask, flags = free_flight_mask(gated, cfg, "speed", fo)
     flags.pop("rotors idle", None)
     return mask, flags
+
+
+def world_from_body(log: FlightLog) -> np.ndarray:
+    """World-from-body rotations (E, T, 3, 3) for the wind columns: the reference's attitude,
+    else /imu/attitude, else the truth's (invalid samples: identity; they are not used).
+
+    Raises:
+        SysidError: the log has no attitude (field ``/imu/attitude``).
+    """
+    ref, q = log.reference, None
+    if ref is not None and ref.quat is not None:
+        q = ref.data("quat")
+    if (q is None or not np.isfinite(q).any()) and log.attitude is not None:
+        q = np.asarray(log.attitude, np.float64)
+    if q is None and log.truth is not None and log.truth.quat is not None:
+        q = np.asarray(log.truth.quat, np.float64)
+    if q is None:
+        raise SysidError("a wind fit needs the attitude (the wind is constant in the world frame)",
+                         field="/imu/attitude")
+    ok = np.all(np.isfinite(q), axis=-1, keepdims=True)
+    return quat_to_rot(np.where(ok, q, np.array([1.0, 0.0, 0.0, 0.0])))

@@ -25,7 +25,8 @@ def format_drag_fit(fit, report: dict | None = None) -> str:
     """
     lines = [f"drag fit, status: {_WORD.get(fit.status, fit.status)}"]
     lines += [f"  status reason: {r}" for r in fit.status_reasons]
-    lines.append(f"  velocity: {fit.velocity_source}; rotor speeds: {fit.rotor_source}; still air assumed")
+    air = "a constant wind fitted per episode" if fit.wind is not None else "still air assumed"
+    lines.append(f"  velocity: {fit.velocity_source}; rotor speeds: {fit.rotor_source}; {air}")
     rel = 100 * fit.mu_se / abs(fit.mu) if fit.mu else float("nan")
     lines.append(f"  mu (hover) = {fit.mu:.4g} +- {fit.mu_se:.2g} 1/s ({rel:.0f} %; PX4 EKF2_MCOEF); at the logged "
                  f"rotor speeds {fit.mu_logged:.4g} 1/s")
@@ -52,6 +53,9 @@ def format_drag_fit(fit, report: dict | None = None) -> str:
             lines.append(f"  {b['parameter']} held at 0 m/s^2")
         else:
             lines.append(f"  {b['parameter']} = {b['value_m_s2']:+.3g} +- {b['stderr_m_s2']:.2g} m/s^2")
+    for w in fit.wind or []:
+        lines.append(f"  wind (episode {w['episode']}, world x, y) = ({w['value_m_s'][0]:+.3g}, {w['value_m_s'][1]:+.3g})"
+                     f" +- ({w['stderr_m_s'][0]:.2g}, {w['stderr_m_s'][1]:.2g}) m/s")
     ident = fit.identifiability
     lines.append(f"  identifiability: condition number {ident['condition_number']:.3g} (unit-diagonal information); "
                  + ("; ".join(f"{p['pair'][0]}, {p['pair'][1]}: rho {p['rho']}" for p in ident["unidentified_pairs"])

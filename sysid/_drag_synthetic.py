@@ -38,7 +38,7 @@ def simulate_drag_flight(cfg: VehicleConfig, *, duration_s: float = 60.0, rate_h
                          speed: float = 5.0, cruise=(0.0, 0.0), n_episodes: int = 1, accel_noise: float = 0.3,
                          gyro_noise: float = 0.01, accel_bias=(0.0, 0.0), rotor_variation: float = 0.05,
                          reference_noise: float | None = None, reference_delay_s: float = 0.0,
-                         seed: int = 0) -> FlightLog:
+                         wind=(0.0, 0.0), seed: int = 0) -> FlightLog:
     """A synthetic log of horizontal flight with the vehicle's drag (``cfg``'s ``[drag]``).
 
     Args:
@@ -56,6 +56,8 @@ def simulate_drag_flight(cfg: VehicleConfig, *, duration_s: float = 60.0, rate_h
         reference_noise: None, or the white noise [m/s] of a GPS-like world-frame
             reference velocity stored in ``/reference`` (source ``"gps"``).
         reference_delay_s: the reference lags the truth by this [s] (invalid before it).
+        wind: (2,) a constant horizontal wind in the world frame [m/s]: the drag sees
+            v - wind, the truth and the reference keep the ground velocity.
         seed: the random seed.
 
     Returns:
@@ -77,9 +79,10 @@ def simulate_drag_flight(cfg: VehicleConfig, *, duration_s: float = 60.0, rate_h
         q = quat_from_rpy(rpy)
         Rm = quat_to_rot(q)
         vb = np.einsum("tji,tj->ti", Rm, vw)
+        v_air = np.einsum("tji,tj->ti", Rm, vw - np.array([wind[0], wind[1], 0.0]))
         w = _body_rates(Rm, h)
         n = n_h * (1.0 + np.stack([_sines(rng, t, rotor_variation, 0.5, 3.0) for _ in range(R_)], axis=-1))
-        a = np.asarray(drag_specific_force(p, n, vb, w))
+        a = np.asarray(drag_specific_force(p, n, v_air, w))
         a = a + float(cfg.c_t) * np.einsum("tr,ri->ti", n**2, np.asarray(p.rotor_axis)) / cfg.total_mass
         a[:, :2] += np.asarray(accel_bias, float)
         for k, x in zip(out, (vw, vb, q, w, n, a)):
@@ -99,7 +102,7 @@ def simulate_drag_flight(cfg: VehicleConfig, *, duration_s: float = 60.0, rate_h
                         velocity_valid=valid)
     gen = {"generator": "cio_jax.sysid.simulate_drag_flight (synthetic, drag model only)", "duration_s": duration_s,
            "rate_hz": rate_hz, "speed": speed, "cruise": list(cruise), "accel_noise": accel_noise, "seed": seed,
-           "reference_noise": reference_noise, "reference_delay_s": reference_delay_s,
+           "reference_noise": reference_noise, "reference_delay_s": reference_delay_s, "wind": list(wind),
            "true": {"drag_rotor": cfg.drag_rotor, "drag_body_cda": list(cfg.drag_body_cda),
                     "mu_hover": cfg.drag_rotor * R_ * n_h / cfg.total_mass}}
     return FlightLog(time=np.broadcast_to(t, (E, T)).copy(), accel=accel, gyro=gyro, mode=np.zeros((E, T), np.int8),

@@ -46,6 +46,8 @@ class DragOptions:
     outlier_sigma: float = 5.0     # |residual| > k robust sigma -> an unflagged contact, excluded
     bias_bound: float = 0.5        # [m/s^2] the largest accelerometer bias a consumer MEMS IMU has
     hac_lags: int | None = None    # Newey-West bandwidth (samples); None: from the residuals
+    wind: bool = False             # also fit a constant horizontal wind per episode (world frame); default:
+                                   # still air (the reference's ground velocity is the air velocity)
     reference_delay_s: float = 0.0  # the reference velocity lags the IMU by this [s] (a GPS receiver's own
                                     # velocity: ~0.1-0.2 s); the fit pairs a(t) with v_ref(t + delay)
 
@@ -112,6 +114,7 @@ class DragFit:
     hac_lags: int
     vehicle: VehicleConfig
     bias: list | None = None
+    wind: list | None = None            # per episode: the fitted wind [m/s] (world x, y) with errors
     mu_body_zero: float | None = None   # mu had the held body drag been 0 (the held prior's weight on mu)
     plot_data: dict = dataclasses.field(repr=False, default_factory=dict)
 
@@ -135,7 +138,7 @@ class DragFit:
             "warnings": list(self.warnings), "identifiability": self.identifiability,
             "plausibility": self.plausibility, "samples": self.samples, "speed_m_s": self.speed,
             "velocity_source": self.velocity_source, "rotor_source": self.rotor_source, "hac_lags": self.hac_lags,
-            "accel_bias": self.bias,
+            "accel_bias": self.bias, "wind": self.wind,
         }
 
     def to_json(self, indent: int | None = 2) -> str:

@@ -75,6 +75,20 @@ def test_a_delayed_reference_is_read_ahead_by_its_delay():
     assert "read 0.3 s ahead" in ahead.velocity_source
 
 
+def test_a_constant_wind_is_fitted_on_request():
+    """A 3.6 m/s wind: the still-air default misfits (residual 0.57 m/s^2 against the
+    0.3 of the noise, measured; mu's HAC error bar widens to ~14 %), DragOptions(wind=True)
+    recovers mu and the wind."""
+    log = simulate_drag_flight(PX4, **{**FAST, "wind": (3.0, -2.0)})
+    still = fit_drag(log)
+    windy = fit_drag(log, opts=DragOptions(wind=True))
+    assert min(still.noise) > 1.5 * max(windy.noise)
+    assert abs(windy.mu / _true_mu(log) - 1.0) < MU_RTOL
+    w = windy.wind[0]
+    assert w["value_m_s"] == pytest.approx([3.0, -2.0], abs=Z_MAX * max(w["stderr_m_s"]) + 0.05)
+    assert "a constant wind fitted" in format_drag_fit(windy)
+
+
 def test_small_speed_range_holds_the_body_term_and_fits_mu_alone():
     """The verdict flips: at +-0.5 m/s the quadratic term is not distinguishable from 0
     and is held at the vehicle's value; mu alone is fitted, with its (wider) error bar."""
