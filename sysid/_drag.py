@@ -329,9 +329,13 @@ def _result(log, cfg, opts, res, info, names, active, held_body, held_bias, rho_
     if status == "implausible":
         reasons = [w for w in warns if "outside" in w or "negative" in w or "bias reaches" in w]
     new_cda = tuple(cda[a] if cda[a] is not None else cfg.drag_body_cda[a] for a in range(2)) + (cfg.drag_body_cda[2],)
-    fitted = cfg.replace(drag_rotor=max(k_r, 0.0), drag_body_cda=tuple(max(c, 0.0) for c in new_cda),
-                         drag_sources=(f"fitted by cio_jax.sysid.fit_drag (mu = {mu:.4g} +- {mu_se:.2g} 1/s); "
-                                       + (cfg.drag_sources or "")).strip())
+    if status == "unidentifiable":                            # nothing trustworthy to write
+        fitted = cfg
+        warns.append("the vehicle config keeps its [drag] values (the fit is unidentifiable)")
+    else:
+        fitted = cfg.replace(drag_rotor=max(k_r, 0.0), drag_body_cda=tuple(max(c, 0.0) for c in new_cda),
+                             drag_sources=(f"fitted by cio_jax.sysid.fit_drag (mu = {mu:.4g} +- {mu_se:.2g} 1/s); "
+                                           + (cfg.drag_sources or "")).strip())
     ident = {"rule": (f"a pair is not separable when |rho| > {RHO_COLLINEAR} (or > 0.99 with a bias beyond the IMU "
                       f"bound); a body term is fitted only when its standard error is <= {100 * REL_SE:g} % of the C_d A "
                       "expected (the vehicle's, else m / EKF2_BCOEF's default); mu is identified when >= "

@@ -82,7 +82,8 @@ class DragFit:
     residual RMS per body axis [m/s^2]: the drag measurement noise to deploy
     (vibration included).  ``status``: ``converged``, ``implausible`` or
     ``unidentifiable`` (``status_reasons`` say why).  ``vehicle`` is the vehicle config
-    with the fitted values written into its ``[drag]`` table.  Where a body term is held
+    with the fitted values written into its ``[drag]`` table (unchanged when the status is
+    ``unidentifiable``).  Where a body term is held
     at the vehicle's value, ``mu_body_zero`` is the mu the same fit gives with that term
     at 0: how much the held prior weighs on mu (not in ``mu_se``).
     """

@@ -122,6 +122,7 @@ def test_no_speed_is_unidentifiable_not_a_tight_wrong_number():
     assert fit.status == "unidentifiable"
     assert "too small to identify rotor drag" in fit.status_reasons[0]
     assert "UNIDENTIFIABLE" in format_drag_fit(fit)
+    assert fit.vehicle.drag_rotor == PX4.drag_rotor                         # nothing untrustworthy written
 
 
 def test_without_rotor_speeds_uses_the_hover_speed_and_says_so():
