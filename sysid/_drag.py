@@ -164,7 +164,7 @@ def fit_drag(log: FlightLog, cfg: VehicleConfig | None = None, opts: DragOptions
         if opts.rotor_gate and flags.get("rotors idle", 0) == flags["total"]:
             hint = (f"; every sample has a rotor the vehicle {cfg.name!r} calls idle (below "
                     f"{100 * opts.min_input_frac:g} % of hover by its rotor speed or [rotor.pwm] map): is it this "
-                    "vehicle?  DragOptions(rotor_gate=False) gates by the log's flight mode alone")
+                    "vehicle? (rotor_gate=False gates by the log's flight mode alone)")
         raise SysidError(f"no free-flight samples with a valid velocity reference ({flags['total']} samples; "
                          f"{reasons}); drag fitting needs flight without contact{hint}", field="/mode")
     dt = float(np.median(np.diff(log.time, axis=1))) if log.n_steps > 1 else 0.01
