@@ -61,6 +61,7 @@ FLAGS: dict[str, str | dict[str, str]] = {
 
     # --- ekf, sysid (sysid)
     "com_offset": {"sysid": "--com-offset"},
+    "reference_delay_s": {"sysid": "--reference-delay"},
 }
 
 

@@ -1,5 +1,6 @@
-"""``cio sysid thrust`` (``cio_jax.sysid.fit_thrust``) and ``cio sysid stand``
-(``fit_thrust_stand``): run the fit, write the fitted vehicle, render.
+"""``cio sysid thrust`` (``cio_jax.sysid.fit_thrust``; the drag fit too where the log has a
+velocity reference) and ``cio sysid stand`` (``fit_thrust_stand``): run the fit, write the
+fitted vehicle, render.  ``cio sysid drag`` is ``cio_jax.cli.sysid_drag``.
 The parser is ``cio_jax.cli.args.sysid``."""
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ from pathlib import Path
 from cio_jax import sysid
 from cio_jax.cli._common import check_rotors, check_time, enable_x64, print_json, read_log_selected
 from cio_jax.cli._options import check_output, progress, write_text_atomic
+from cio_jax.cli.sysid_drag import drag_report
 from cio_jax.errors import CLIError
 from cio_jax.model import load
 
@@ -49,7 +51,11 @@ def run_thrust(args) -> int:
     report = {**fit.to_dict(), "vehicle_out": str(out)}
     if args.plot:
         report["plots"] = sysid.plot_thrust_fit(fit, Path(args.plot))
-    print_json(report) if args.json else print(sysid.format_thrust_fit(fit, report))
+    drag, drag_text = (None, "") if args.no_drag else drag_report(log, fit.vehicle, args.plot)
+    if drag is not None:  # where the log has a velocity reference (sysid.has_velocity)
+        report["drag"] = drag
+    text = sysid.format_thrust_fit(fit, report) + (f"\n{drag_text}" if drag_text else "")
+    print_json(report) if args.json else print(text)
     return 0
 
 

@@ -1,5 +1,6 @@
 """``cio sysid thrust LOG.h5``: fit C_T, C_Q (and optionally the motor lag or the PWM map)
-from free flight; ``cio sysid stand CSV``: thrust-stand PWM/RPM -> thrust maps."""
+from free flight; ``cio sysid drag LOG.h5``: rotor drag mu and body C_d A from a log with a
+velocity reference; ``cio sysid stand CSV``: thrust-stand PWM/RPM -> thrust maps."""
 
 from __future__ import annotations
 
@@ -27,6 +28,13 @@ _H = {  # help of the thrust fit's flags
     "hac-lags": "Newey-West lags for the robust errors (default: from the residuals' autocorrelation)",
     "no-truth-mask": "do not use /truth contact flags to exclude samples (rely on the outlier detector)",
     "vehicle-out": "where to write the fitted vehicle config (default: LOG.fitted.toml beside the log)",
+    "no-drag": "leave the drag fit out of the report (default: fitted when the log has a velocity reference)",
+    "velocity": "velocity to fit the drag against: auto (default: /truth/velocity if logged, else /reference), "
+                "truth or reference",
+    "body": "body C_d A on x, y: auto (default: fitted where the data separate it from the rotor drag), fit or hold",
+    "wind": "also fit a constant horizontal wind per episode (default: still air)",
+    "reference-delay": "the reference velocity lags the IMU by S seconds (a GPS receiver's: ~0.1-0.2; default 0)",
+    "no-rotor-gate": "gate free flight by the log's flight mode alone (rotor data the vehicle's map does not fit)",
 }
 
 
@@ -52,10 +60,24 @@ def register(sub) -> None:
     add_episodes(q, "use only these episodes: N, A:B, A:, :B or i,j,k (default: all)")
     q.add_argument("--no-truth-mask", action="store_true", help=_H["no-truth-mask"])
     q.add_argument("--vehicle-out", metavar="FILE", type=output_file(".toml"), help=_H["vehicle-out"])
+    q.add_argument("--no-drag", action="store_true", help=_H["no-drag"])
     q.add_argument("--json", action="store_true", help="print the report as JSON")
     add_plot(q, "write residual plots (PNG) into DIR")
     add_quiet(q)
     q.set_defaults(func=Command("sysid", "run_thrust"))
+    d = what.add_parser("drag", help="fit the rotor drag mu (EKF2_MCOEF) and body C_d A from a log with a velocity")
+    d.add_argument("log", metavar="LOG.h5", type=input_file, help="flight log (cio_jax.flightlog schema)")
+    add_vehicle(d, "vehicle config (default: the one stored in the log); --config is an alias")
+    d.add_argument("--velocity", choices=("auto", "truth", "reference"), default="auto", help=_H["velocity"])
+    d.add_argument("--body", choices=("auto", "fit", "hold"), default="auto", help=_H["body"])
+    d.add_argument("--reference-delay", type=float, default=0.0, metavar="S", help=_H["reference-delay"])
+    for flag in ("wind", "no-rotor-gate", "no-truth-mask"):
+        d.add_argument(f"--{flag}", action="store_true", help=_H[flag])
+    add_episodes(d, "use only these episodes: N, A:B, A:, :B or i,j,k (default: all)")
+    d.add_argument("--json", action="store_true", help="print the report as JSON")
+    add_plot(d, "write fit plots (PNG) into DIR")
+    add_quiet(d)
+    d.set_defaults(func=Command("sysid_drag", "run"))
     s = what.add_parser("stand", help="fit PWM -> thrust and RPM -> thrust maps of thrust-stand CSV data")
     s.add_argument("csv", nargs="+", metavar="CSV", type=text_file, help="thrust-stand CSV (columns weight[g], pwm, rpm1..rpm4, ...)")
     s.add_argument("--rotors", type=count(1, 64), default=4, help="motors on the stand (default 4)")

@@ -1,0 +1,70 @@
+"""``cio sysid drag`` (``cio_jax.sysid.fit_drag``): the rotor drag mu and body C_d A from a
+log with a velocity reference; and ``drag_report``, the drag part of ``cio sysid thrust``'s
+report.  The parser is ``cio_jax.cli.args.sysid``; the library names its options by keyword
+(``rotor_gate=False``), printed here as flags (``cio_jax.cli._phrases``)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from cio_jax import sysid
+from cio_jax.cli._common import check_rotors, check_time, enable_x64, print_json, read_log_selected
+from cio_jax.cli._phrases import flags_in, flags_in_doc
+from cio_jax.errors import CLIError, CioError
+from cio_jax.model import load
+
+
+def run(args) -> int:
+    enable_x64()
+    log = read_log_selected(args.log, args.episodes)
+    cfg = load(None if args.vehicle == "builtin" else args.vehicle) if args.vehicle else None
+    if cfg is not None:
+        check_rotors(cfg, log)
+    elif log.vehicle_toml:
+        check_rotors(log.vehicle(), log, "/@vehicle_toml")
+    else:
+        raise CLIError("/@vehicle_toml: the log has no vehicle config and none was given; drag fitting needs the "
+                       "mass and rotor layout (--vehicle FILE)")
+    check_time(log, "cio sysid drag")
+    opts = sysid.DragOptions(velocity=args.velocity, body=args.body, wind=args.wind,
+                             reference_delay_s=args.reference_delay, rotor_gate=not args.no_rotor_gate,
+                             use_truth=not args.no_truth_mask)
+    fit = sysid.fit_drag(log, cfg, opts)
+    for w in fit.warnings:
+        print("cio sysid drag: warning: " + flags_in(w, "sysid"), file=sys.stderr)
+    report = flags_in_doc(fit.to_dict(), "sysid")
+    if args.plot:
+        report["plots"] = sysid.plot_drag_fit(fit, Path(args.plot))
+    print_json(report) if args.json else print(render(fit, report))
+    return 0
+
+
+def render(fit, report: dict) -> str:
+    """The text report (the library's, with its options named as flags)."""
+    return flags_in(sysid.format_drag_fit(fit, report), "sysid")
+
+
+def drag_report(log, cfg, plot_dir=None) -> tuple[dict | None, str]:
+    """The drag fit for ``cio sysid thrust``'s report where the log allows it.
+
+    Args:
+        log: the flight log.
+        cfg: the vehicle (the thrust fit's, so the hover speed is the fitted one).
+        plot_dir: a directory for the drag plots, or None.
+
+    Returns:
+        ``(report, text)``: ``(None, "")`` without a velocity reference; a fit the data
+        refuse is ``{"error": ...}`` and one line (the thrust fit stands).
+    """
+    if not sysid.has_velocity(log):
+        return None, ""
+    try:
+        fit = sysid.fit_drag(log, cfg)
+    except CioError as e:
+        line = flags_in(str(e), "sysid")
+        return {"error": line}, f"drag fit: not fitted: {line}"
+    report = flags_in_doc(fit.to_dict(), "sysid")
+    if plot_dir:
+        report["plots"] = sysid.plot_drag_fit(fit, Path(plot_dir))
+    return report, render(fit, report)
