@@ -4,6 +4,7 @@ exit codes, the JSON report, a log without a velocity reference, an option's err
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -22,6 +23,7 @@ def logs(tmp_path_factory):
     log = simulate_drag_flight(PX4, duration_s=60.0, speed=6.0, reference_noise=0.05, seed=2)
     write_log(d / "ref.h5", log)
     write_log(d / "novel.h5", log.replace(reference=None, truth=None))
+    write_log(d / "noveh.h5", log.replace(vehicle_toml=""))
     return d
 
 
@@ -33,13 +35,13 @@ def _run(capsys, argv):
 
 def test_drag_json_report(logs, capsys, tmp_path):
     rc, out, err = _run(capsys, ["sysid", "drag", logs / "ref.h5", "--vehicle", "px4_450", "--json",
-                                 "--plot", tmp_path / "plots"])
+                                 "--velocity", "reference", "--plot", tmp_path / "plots"])
     assert rc == 0, err
     rep = json.loads(out)
     mu_true = float(model.hover_mu(PX4.params()))
     assert rep["mu_hover_per_s"]["value"] == pytest.approx(mu_true, rel=MU_REL_TOL)
     assert rep["status"] == "converged" and rep["velocity_source"].startswith("reference")
-    assert rep["plots"] and all((tmp_path / "plots").joinpath(p).exists() or p for p in rep["plots"])
+    assert rep["plots"] and all(Path(p).is_file() for p in rep["plots"])
 
 
 def test_drag_text_report(logs, capsys):
@@ -65,5 +67,7 @@ def test_drag_bad_option_names_the_flag(logs, capsys, argv, flag):
 
 
 def test_drag_without_a_vehicle_names_the_flag(logs, capsys):
-    rc, out, err = _run(capsys, ["sysid", "drag", logs / "ref.h5"])
-    assert rc == 2 and "--vehicle" in err
+    rc, out, err = _run(capsys, ["sysid", "drag", logs / "noveh.h5"])
+    assert rc == 2 and "--vehicle" in err and "/@vehicle_toml" in err
+    rc, out, err = _run(capsys, ["sysid", "drag", logs / "ref.h5"])   # the log's own vehicle
+    assert rc == 0, err
