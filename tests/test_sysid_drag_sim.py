@@ -12,7 +12,9 @@ from cio_jax.io import write_log
 from cio_jax.sim import Scenario, simulate
 
 # Two 20 s free-flight episodes of the Rollocopter at up to ~1.7 m/s: measured mu = 0.1189
-# +- 0.0014 1/s against the vehicle's 0.1234 (-3.7 %); the done-when bound is 5 %.
+# +- 0.0014 1/s against the vehicle's 0.1234 (-3.7 %); the done-when bound is 5 %.  The fit on
+# /truth/aero_force recovers mu to 0.02 %: the rest is the simulated IMU's own x-y artefact
+# (docs/sysid.md, "Simulated flights").
 MU_REL_TOL = 0.05
 
 
