@@ -105,7 +105,8 @@ def test_steady_flight_accelerometer_sees_rotor_and_body_drag(cfg):
     np.testing.assert_allclose(acc, expect, atol=STEADY_ACCEL_ATOL)
     np.testing.assert_allclose(mu, float(model.hover_mu(p)), rtol=MU_HOVER_RTOL)
     # the truth's aero force is what the accelerometer sees on top of thrust
-    np.testing.assert_allclose(aero_in_body(rec.qpos, rec.aero)[:, tail, 0] / cfg.total_mass, acc, atol=STEADY_ACCEL_ATOL)
+    aero = aero_in_body(rec.qpos, rec.aero)
+    np.testing.assert_allclose(aero[:, tail, 0] / cfg.total_mass, acc, atol=STEADY_ACCEL_ATOL)
 
 
 def test_wind_at_zero_ground_speed_is_drag_of_minus_the_wind(cfg):

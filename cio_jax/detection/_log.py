@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import jax.numpy as jnp
 
 from cio_jax.errors import SchemaError
+from cio_jax.geometry import quat_to_rot
 from cio_jax.model import pwm_to_speed
 from cio_jax.observers import EstimatorInputs
 
@@ -77,3 +80,66 @@ def inputs_from_log(log, vehicle=None, dtype=None) -> tuple[EstimatorInputs, flo
                              jnp.asarray(np.asarray(log.encoder_counts)), jnp.asarray(log.counts_per_rev, dtype),
                              n, jnp.asarray(np.asarray(log.mode), jnp.int32))
     return inputs, dt
+
+
+def _simulated_without_drag(log) -> bool:
+    """True for a log of ``cio_jax.sim`` whose generator record says drag was off."""
+    try:
+        gen = json.loads(getattr(log, "generator_json", "") or "{}")
+    except (TypeError, ValueError):
+        return False
+    return (isinstance(gen, dict) and gen.get("generator") == "cio_jax.sim"
+            and isinstance(gen.get("settings"), dict) and gen["settings"].get("drag") is False)
+
+
+def drag_velocity(log, cfg) -> tuple[np.ndarray | None, str]:
+    """The body velocity the detector's drag model uses on a log, and where it came from.
+
+    The force observer's estimate contains the vehicle's aerodynamic drag (rotor drag
+    ~ mu v and body drag ~ |v| v); the observers subtract the modelled drag when they
+    are given a velocity (``EstimatorInputs.velocity``).  In order of preference:
+
+    1. the log's velocity reference (``/reference/velocity_body``, or
+       ``/reference/velocity`` rotated into the body by ``/reference/quat`` or the
+       log's attitude): motion capture or the flight stack's GPS-aided estimate;
+       samples without one get no subtraction (velocity 0 there);
+    2. a simulated log's true velocity (the analogue of the motion-capture loop that
+       flies the simulated vehicle);
+    3. none: no subtraction, stated (also for a log simulated with drag off).
+
+    Still air is assumed (a wind reads as a slowly varying external force).
+
+    Args:
+        log: the FlightLog.
+        cfg: the VehicleConfig (no ``[drag]`` table: nothing to subtract).
+
+    Returns:
+        (velocity (E, T, 3) [m/s] float64 or None, a sentence saying which).
+    """
+    if not cfg.has_drag:
+        return None, "no drag model: the vehicle config has no [drag] table"
+    if _simulated_without_drag(log):
+        return None, "drag not subtracted: the log was simulated without drag"
+    ref = getattr(log, "reference", None)
+    if ref is not None:
+        v = ref.data("velocity_body")
+        frame = "body"
+        if v is None and ref.velocity is not None:
+            q = ref.data("quat") if ref.quat is not None else (
+                None if log.attitude is None else np.asarray(log.attitude, np.float64))
+            if q is not None:
+                vw = ref.data("velocity")
+                qn = q / np.linalg.norm(q, axis=-1, keepdims=True)
+                v = np.einsum("etji,etj->eti", quat_to_rot(np.nan_to_num(qn)), vw)
+                v = np.where(np.isfinite(q).all(-1, keepdims=True), v, np.nan)
+                frame = "world, rotated into the body"
+        if v is not None:
+            ok = np.isfinite(v).all(axis=-1)
+            return (np.where(ok[..., None], v, 0.0),
+                    f"modelled drag subtracted with the {ref.describe()} velocity ({frame}; "
+                    f"{100.0 * ok.mean():.0f} % of samples, none subtracted elsewhere)")
+    tr = log.truth
+    if tr is not None and tr.velocity is not None:
+        return (np.asarray(tr.velocity, np.float64),
+                "modelled drag subtracted with the simulation's true velocity (still air assumed)")
+    return None, "drag not subtracted: the log has no velocity reference (the force estimate contains it)"

@@ -20,11 +20,12 @@ from cio_jax.observers._observers import (
     make_wheel_torque_observer,
 )
 from cio_jax.observers._rolling import RollingOutput, make_rolling_observer, rolling_to_body
-from cio_jax.observers._run import EstimatorInputs, samples_from_arrays, scan_batch, scan_episode, start_increment
+from cio_jax.observers._run import (EstimatorInputs, known_wrench, samples_from_arrays, scan_batch, scan_episode,
+                                    start_increment)
 from cio_jax.observers._types import ObserverConfig, ObserverParams, ObserverSample, observer_params
 
 __all__ = [
-    "EstimatorInputs", "MomentState", "Observer", "ObserverConfig", "ObserverOutput", "ObserverParams",
+    "EstimatorInputs", "known_wrench", "MomentState", "Observer", "ObserverConfig", "ObserverOutput", "ObserverParams",
     "ObserverSample", "ObserverState", "RollingOutput", "WheelRateState", "WheelTorqueOutput",
     "lowpass", "make_force_observer", "make_moment_observer", "make_observer", "make_rolling_observer",
     "make_wheel_rate", "make_wheel_torque_observer", "observer_params", "pd_gain", "pseudo_diff",

@@ -8,7 +8,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from cio_jax.model import VehicleParams, input_wrench
+from cio_jax.model import VehicleParams, aero_force, input_wrench, rotor_drag_moment
 from cio_jax.observers._types import ObserverSample
 
 
@@ -17,6 +17,9 @@ class EstimatorInputs(NamedTuple):
 
     ``counts`` are the integer encoder counts (left, right) and ``counts_per_rev`` a
     scalar array (angle = 2 pi counts / counts_per_rev).  ``mode``: 0 flying, 1 rolling.
+    ``velocity``: the body velocity relative to the air (E, T, 3) [m/s] for the drag
+    model (``known_wrench``), or None: the drag is not subtracted and the force
+    estimate contains it (docs/observers.md, "Aerodynamic drag").
     """
 
     accel: jnp.ndarray          # (E, T, 3)
@@ -25,6 +28,29 @@ class EstimatorInputs(NamedTuple):
     counts_per_rev: jnp.ndarray  # ()
     rotor_speed: jnp.ndarray    # (E, T, n_rotors)
     mode: jnp.ndarray           # (E, T) int
+    velocity: jnp.ndarray | None = None   # (E, T, 3) body, air-relative [m/s]; None: no drag model
+
+
+def known_wrench(vehicle: VehicleParams, n, velocity=None, gyro=None):
+    """The forces the observers treat as known: the rotor input wrench (1-2) and, with a
+    velocity, the vehicle's modelled aerodynamic drag (rotor drag at each hub and body
+    drag, ``cio_jax.model.aero_force``, and the rotor drag's moment), so that the
+    external force and moment estimates are the contact's alone.
+
+    Args:
+        vehicle: the vehicle (its ``drag_rotor``, ``drag_body``).
+        n: rotor speeds (..., n_rotors) [rev/s].
+        velocity: body velocity relative to the air (..., 3) [m/s], or None (no drag).
+        gyro: body rate (..., 3) [rad/s] (the hubs' velocity), or None.
+
+    Returns:
+        (f (..., 3) [N], M (..., 3) [N m]), body frame; without a velocity exactly
+        ``input_wrench(vehicle, n)``.
+    """
+    f, m = input_wrench(vehicle, n)
+    if velocity is None:
+        return f, m
+    return f + aero_force(vehicle, n, velocity, gyro), m + rotor_drag_moment(vehicle, n, velocity, gyro)
 
 
 #: samples over which the wheel rate at the start of a log is estimated (0.08 s at
@@ -68,7 +94,8 @@ def start_increment(counts, counts_per_rev, dtype, gyro_y=None, dt=None, n: int 
 def samples_from_arrays(inputs: EstimatorInputs, vehicle: VehicleParams, dt=None) -> ObserverSample:
     """Per-sample observer inputs from estimator inputs, for any leading shape (E, T, ...):
     encoder increments in radians (from the integer counts, exact), rotor wrench from
-    (1-2).  The first sample's increment is ``start_increment`` (the rate the log starts at).
+    (1-2) plus the modelled drag when ``inputs.velocity`` is given (``known_wrench``).
+    The first sample's increment is ``start_increment`` (the rate the log starts at).
 
     Args:
         inputs: ``EstimatorInputs``.
@@ -83,7 +110,8 @@ def samples_from_arrays(inputs: EstimatorInputs, vehicle: VehicleParams, dt=None
     dc = jnp.diff(c, axis=-2, prepend=c[..., :1, :])            # integer, exact
     dtheta = dc.astype(dtype) * (jnp.asarray(2.0 * math.pi, dtype) / jnp.asarray(inputs.counts_per_rev, dtype))
     dtheta = dtheta.at[..., 0, :].set(start_increment(c, inputs.counts_per_rev, dtype, inputs.gyro[..., 1], dt))
-    f_in, m_in = input_wrench(vehicle, inputs.rotor_speed.astype(dtype))
+    v = None if inputs.velocity is None else jnp.asarray(inputs.velocity, dtype)
+    f_in, m_in = known_wrench(vehicle, inputs.rotor_speed.astype(dtype), v, inputs.gyro)
     return ObserverSample(inputs.accel, inputs.gyro, dtheta, f_in, m_in, jnp.asarray(inputs.mode, jnp.int32))
 
 

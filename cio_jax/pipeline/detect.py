@@ -25,6 +25,7 @@ from cio_jax.detection import (
     auto_threshold,
     baselines,
     check_thrust_model,
+    drag_velocity,
     evaluation_function,
     flight_mode,
     flying_samples,
@@ -106,6 +107,10 @@ class DetectOptions:
         high_g_hold_s: how long the high-g rule holds an event [s].
         baselines: also run the flight stacks' crash detectors
             (``cio_jax.detection.baselines``) and summarise them.
+        drag: ``"auto"``: subtract the vehicle's modelled aerodynamic drag from the
+            force estimate before detection, with the log's velocity reference
+            (``cio_jax.detection.drag_velocity``; none: not subtracted, said in the
+            report); ``"off"``: never.
 
     Raises:
         ConfigError: (``field=`` the option) for a value out of its range.
@@ -124,6 +129,7 @@ class DetectOptions:
     high_g_threshold: float = 2.0 * 9.80665   # [m/s^2] on | |a| - g |
     high_g_hold_s: float = 0.1
     baselines: bool = False
+    drag: str = "auto"
 
     def __post_init__(self):
         for name in ("threshold", "threshold_off", "min_duration", "wheel_weight", "highpass", "tau",
@@ -137,6 +143,8 @@ class DetectOptions:
             if not ok:
                 raise ConfigError(f"expected a finite {'positive' if positive else 'non-negative'} number, "
                                   f"got {v!r}", field=name)
+        if self.drag not in ("auto", "off"):
+            raise ConfigError(f"expected 'auto' or 'off', got {self.drag!r}", field="drag")
         if self.wheel_form not in ("momentum", "direct"):
             raise ConfigError(f"expected 'momentum' or 'direct', got {self.wheel_form!r}", field="wheel_form")
         parse_terms(self.terms)
@@ -233,10 +241,18 @@ def detect_log(log, vehicle=None, options: DetectOptions = DetectOptions(), *, v
     # rotor speeds as the thrust map gives them (None without rotor data): the flight
     # mode is inferred from them also when the force term runs lateral only
     n_map = None if rolling else rotor_speeds(log, cfg)[0]
+    # the force estimate contains the aerodynamic drag: subtract the modelled drag where
+    # the log has a velocity (docs/detection.md, "What the detector sees")
+    v_drag, drag_note = drag_velocity(log, cfg) if o.drag == "auto" else (None, "drag not subtracted (drag off)")
 
     def one(lateral_reason, thrust_fits=True):
         inputs, choice = log_inputs(log, cfg, vehicle_src, dtype=dtype, requested_terms=req.w_terms,
                                     lateral=lateral_reason, rolling=rolling)
+        if v_drag is not None:
+            inputs = inputs._replace(velocity=jnp.asarray(v_drag, dtype))
+        if cfg.has_drag and "force" in choice.terms:
+            choice = dataclasses.replace(choice, reasons={**choice.reasons,
+                                                          "force": f"{choice.reasons['force']}; {drag_note}"})
         n = None if choice.rotor_source == "none" or choice.lateral_force_only else np.asarray(inputs.rotor_speed)
         mode = flight_mode(log, cfg, n_map, dt, rolling=rolling, thrust_fits=thrust_fits)
         out = jax.device_get(run(inputs, vp, settings, config=config))

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from cio_jax.detection import DetectorConfig, DetectorParams, DetectorState, detector_params, detector_step
-from cio_jax.model import VehicleParams, input_wrench
+from cio_jax.model import VehicleParams
 from cio_jax.observers import (
     EstimatorInputs,
     Observer,
@@ -29,6 +29,7 @@ from cio_jax.observers import (
     ObserverParams,
     ObserverSample,
     ObserverState,
+    known_wrench,
     make_observer,
     observer_params,
     start_increment,
@@ -140,11 +141,13 @@ def run_estimators(inputs: EstimatorInputs, params: VehicleParams, settings: Est
     scale = jnp.asarray(2.0 * math.pi, dtype) / jnp.asarray(inputs.counts_per_rev, dtype)
 
     def sample_of(raw, c_prev):
-        # Encoder increments from the integer counts (exact), rotor wrench (1-2): formed
-        # inside the scan so that no (E, T, ...) intermediate is materialised.
-        accel, gyro, counts, n, mode = raw
+        # Encoder increments from the integer counts (exact), rotor wrench (1-2) and, with
+        # a velocity, the modelled drag (known_wrench): formed inside the scan so that no
+        # (E, T, ...) intermediate is materialised.
+        accel, gyro, counts, n, mode = raw[:5]
+        v = raw[5].astype(dtype) if len(raw) > 5 else None
         dtheta = (counts - c_prev).astype(dtype) * scale
-        f_in, m_in = input_wrench(params, n.astype(dtype))
+        f_in, m_in = known_wrench(params, n.astype(dtype), v, gyro)
         return ObserverSample(accel, gyro, dtheta, f_in, m_in, mode.astype(jnp.int32))
 
     def episode(raw):
@@ -163,6 +166,8 @@ def run_estimators(inputs: EstimatorInputs, params: VehicleParams, settings: Est
         return o, d
 
     raw = (inputs.accel, inputs.gyro, jnp.asarray(inputs.counts), inputs.rotor_speed, jnp.asarray(inputs.mode))
+    if inputs.velocity is not None:
+        raw += (jnp.asarray(inputs.velocity),)
     o, d = jax.vmap(episode)(raw)
     return EstimatorOutputs(o.f_hat, o.m_hat, o.mw_hat, d.W, d.sqrt_W, d.in_event, d.onset, d.offset,
                             d.normal_hat, o)
