@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from cio_jax import model
-from cio_jax.detection import drag_velocity
+from cio_jax.detection import drag_velocity, inputs_from_log
 from cio_jax.errors import ConfigError
 from cio_jax.io import Reference
 from cio_jax.observers import EstimatorInputs, known_wrench
@@ -135,3 +135,15 @@ def test_no_velocity_leaves_the_estimates_unchanged(cfg, fast):
     b = detect_log(log_d, None, DetectOptions(threshold=2.0, drag="off"))
     assert np.array_equal(np.asarray(a.out.f_hat), np.asarray(b.out.f_hat))
     assert "no velocity reference" in a.choice.reasons["force"]
+
+
+def test_inputs_from_log_carry_the_velocity_by_default(cfg, fast):
+    log_d, log_0 = fast
+    vp = cfg.params()
+    inp, _ = inputs_from_log(log_d, vp)
+    np.testing.assert_array_equal(np.asarray(inp.velocity), np.asarray(log_d.truth.velocity))
+    assert inputs_from_log(log_d, vp, drag="off")[0].velocity is None
+    assert inputs_from_log(log_0, vp)[0].velocity is None          # simulated without drag
+    with pytest.raises(ConfigError) as e:
+        inputs_from_log(log_d, vp, drag="on")
+    assert e.value.field == "drag"

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import jax.numpy as jnp
 
-from cio_jax.errors import SchemaError
+from cio_jax.errors import ConfigError, SchemaError
 from cio_jax.geometry import quat_to_rot
 from cio_jax.model import pwm_to_speed
 from cio_jax.observers import EstimatorInputs
@@ -43,13 +43,17 @@ def log_sample_time(log) -> float:
     return dt
 
 
-def inputs_from_log(log, vehicle=None, dtype=None) -> tuple[EstimatorInputs, float]:
+def inputs_from_log(log, vehicle=None, dtype=None, drag: str = "auto") -> tuple[EstimatorInputs, float]:
     """Estimator inputs from a Rollocopter FlightLog (IMU, encoders, rotor speed or PWM).
 
     Args:
         log: the FlightLog.
-        vehicle: ``VehicleParams`` to convert PWM to rotor speed (needed for a PWM-only log).
+        vehicle: ``VehicleParams`` to convert PWM to rotor speed (needed for a PWM-only
+            log) and whose drag coefficients the observers subtract (None: the log's
+            vehicle config).
         dtype: float dtype (default JAX's default float).
+        drag: ``"auto"``: the inputs carry the velocity ``drag_velocity`` finds (the
+            observers then subtract the modelled drag); ``"off"``: no velocity.
 
     Returns:
         (``EstimatorInputs``, T_s [s]).
@@ -76,10 +80,24 @@ def inputs_from_log(log, vehicle=None, dtype=None) -> tuple[EstimatorInputs, flo
         raise SchemaError(f"/rotor/speed or /rotor/pwm: missing from the log (source {log.source!r}) "
                           "(needed for the input wrench f_in, M_in)")
     dt = log_sample_time(log)
+    v = None
+    if drag == "auto":
+        drag_of = vehicle if vehicle is not None else (log.vehicle() if getattr(log, "vehicle_toml", "") else None)
+        v = None if drag_of is None else drag_velocity(log, drag_of)[0]
+    elif drag != "off":
+        raise ConfigError(f"expected 'auto' or 'off', got {drag!r}", field="drag")
     inputs = EstimatorInputs(jnp.asarray(log.accel, dtype), jnp.asarray(log.gyro, dtype),
                              jnp.asarray(np.asarray(log.encoder_counts)), jnp.asarray(log.counts_per_rev, dtype),
-                             n, jnp.asarray(np.asarray(log.mode), jnp.int32))
+                             n, jnp.asarray(np.asarray(log.mode), jnp.int32),
+                             None if v is None else jnp.asarray(v, dtype))
     return inputs, dt
+
+
+def _has_drag(vehicle) -> bool:
+    """A VehicleConfig's ``has_drag``, or non-zero drag coefficients of VehicleParams."""
+    if hasattr(vehicle, "has_drag"):
+        return bool(vehicle.has_drag)
+    return bool(np.any(np.asarray(vehicle.drag_rotor) != 0) or np.any(np.asarray(vehicle.drag_body) != 0))
 
 
 def _simulated_without_drag(log) -> bool:
@@ -111,12 +129,13 @@ def drag_velocity(log, cfg) -> tuple[np.ndarray | None, str]:
 
     Args:
         log: the FlightLog.
-        cfg: the VehicleConfig (no ``[drag]`` table: nothing to subtract).
+        cfg: the VehicleConfig (no ``[drag]`` table: nothing to subtract), or
+            ``VehicleParams`` (zero drag coefficients: nothing to subtract).
 
     Returns:
         (velocity (E, T, 3) [m/s] float64 or None, a sentence saying which).
     """
-    if not cfg.has_drag:
+    if not _has_drag(cfg):
         return None, "no drag model: the vehicle config has no [drag] table"
     if _simulated_without_drag(log):
         return None, "drag not subtracted: the log was simulated without drag"
