@@ -23,6 +23,8 @@ The strapdown INS (error-state EKF, docs/ekf.md "The strapdown INS")::
     InsConfig, InsParams, InsState, InsInputs, InsOutputs, default_ins_params, ins_imu_only
     make_ins(config) -> (init, step); run_ins (one episode, scan), run_ins_batch (episode-minor)
     make_ins_inputs, decimate_aid
+    InsConfig(drag="still-air"): the rotor-drag measurement; drag_mu_input, drag_body_per_mass,
+    drag_prediction, DRAG_MODES, DRAG_GATE, DRAG_MODEL_STD; simulate_drag_flight (synthetic)
     AlignConfig, Alignment, align, align_log, still_samples, ekf_initial_state   start-up alignment
 
 The measured evaluation preset of the robot_localization family (docs/ekf.md)::
@@ -41,10 +43,11 @@ from cio_jax.ekf._config import (
     default_params, imu_only, make_inputs, node_carry, ros_default_Q,
 )
 from cio_jax.ekf._contact_stats import normal_velocity_stats
+from cio_jax.ekf._drag import drag_body_per_mass, drag_mu_input, drag_prediction
 from cio_jax.ekf._filter import make_ekf, run_batch, run_filter
 from cio_jax.ekf._ins import make_ins, run_ins, run_ins_batch
 from cio_jax.ekf._ins_types import (
-    AID_MODES, AID_RATE_HZ, INS_NORMAL_MEAN, INS_QUAT, INS_VEL, InsConfig, InsInputs, InsOutputs, InsParams, InsState,
+    AID_MODES, AID_RATE_HZ, DRAG_GATE, DRAG_MODEL_STD, DRAG_MODES, INS_NORMAL_MEAN, INS_QUAT, INS_VEL, InsConfig, InsInputs, InsOutputs, InsParams, InsState,
     decimate_aid, default_ins_params, ins_imu_only, make_ins_inputs,
 )
 from cio_jax.ekf._model import (
@@ -56,7 +59,7 @@ from cio_jax.ekf._preset import (
     AHRS_AID_RATE_HZ, AHRS_AID_TILT_STD, AHRS_AID_YAW_STD, MeasuredQ, measured_params, measured_q,
 )
 from cio_jax.ekf._rosyaml import RosExport, params_from_ros_yaml, ros_export, ros_yaml
-from cio_jax.ekf._synthetic import bouncing_log, simulate_bouncing, simulate_model
+from cio_jax.ekf._synthetic import bouncing_log, simulate_bouncing, simulate_drag_flight, simulate_model
 from cio_jax.ekf._update import UpdateInfo, kalman_update
 from cio_jax.ekf._wheel import wheel_speed, wheel_speed_std
 from cio_jax.geometry import GRAVITY, quat_from_rpy, rpy_from_quat
@@ -75,5 +78,7 @@ __all__ = [
     "ins_imu_only", "make_ins", "make_ins_inputs", "run_ins", "run_ins_batch",
     "AlignConfig", "Alignment", "align", "align_log", "ekf_initial_state", "still_samples",
     "NodeCarry", "ROS_GRAVITY", "node_carry", "node_schedule", "with_node_schedule", "ros_export", "RosExport",
+    "DRAG_GATE", "DRAG_MODEL_STD", "DRAG_MODES", "drag_body_per_mass", "drag_mu_input", "drag_prediction",
+    "simulate_drag_flight",
     "AHRS_AID_RATE_HZ", "AHRS_AID_TILT_STD", "AHRS_AID_YAW_STD", "MeasuredQ", "measured_params", "measured_q",
 ]

@@ -22,7 +22,9 @@ I, J_r(δθ̂), I, I), Solà §6.3):
 * wheel: the forward speed eᵀ Rᵀ v (e the body-frame unit vector along level
   ground perpendicular to the axle, body y; treated as known at the estimate);
 * ground, while ``inputs.rolling``: 0 = (e_yᵀ Rᵀ v, e_zᵀ v) + ε (no velocity along
-  the axle, none off level ground).
+  the axle, none off level ground);
+* drag (``config.drag``), in free flight: the body x, y specific force = the rotor and
+  body drag of Rᵀ v (``_drag``).
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ import jax
 import jax.numpy as jnp
 
 from cio_jax.errors import ConfigError
+from cio_jax.ekf._drag import drag_update
 from cio_jax.ekf._ins_model import (
     body_velocity, forward_axis_body, predict_cov, propagate_nominal, qconj, qlog, qmul, qrot, reset,
     transition_blocks,
@@ -191,6 +194,12 @@ def make_ins(config: InsConfig = InsConfig()):
             x, P, info_gr = update(x, P, y, ((I_EV, Mv), (I_ETH, Mth)), params.R_ground, roll_ok, params.gate_ground)
             bad = bad | info_gr.bad
 
+        # 7. rotor drag in free flight: body x, y specific force = drag(Rᵀ v) + b_a
+        info_d = None
+        if config.drag != "none":
+            x, P, info_d = drag_update(update, x, P, accel, dt, inp, params, a_ok)
+            bad = bad | info_d.bad
+
         vb, Hv, Hth = body_velocity(x)
         # cov(v_b) = [Rᵀ, [v_b]×] P[(v, θ)] [Rᵀ, [v_b]×]ᵀ
         J = jnp.concatenate([Hv, Hth], axis=1)                                # (3, 6, *b)
@@ -205,7 +214,7 @@ def make_ins(config: InsConfig = InsConfig()):
               & ~bad)
         out = InsOutputs(x=x, P=P if config.store_cov else None, v_body=vb, P_v_body=Pvb, P_v=P[EV, EV], tilt_std=tilt_std,
                          held=jnp.stack([~g_ok, ~a_ok]), contact=info_c, wheel=info_w, ground=info_gr, aid=info_aid,
-                         zupt=info_z, ok=ok)
+                         zupt=info_z, ok=ok, drag=info_d)
         return InsState(x, P, hold), out
 
     return init, step
@@ -257,10 +266,12 @@ def run_ins_batch(config: InsConfig, params: InsParams, inputs: InsInputs, x0, P
         raise ConfigError(f"run_ins_batch: expected x0 (E, {N_NOMINAL}) and P0 (E, {N_ERROR}, {N_ERROR}), "
                           f"got {x0.shape} and {P0.shape}")
     for name, arr in zip(InsInputs._fields, inputs):
+        if arr is None:
+            continue
         if jnp.shape(arr)[:1] != (E,) or jnp.ndim(arr) < 2:
             raise ConfigError(f"run_ins_batch: inputs.{name}: expected a leading (E={E}, T) axis pair, "
                               f"got shape {jnp.shape(arr)}")
-    to_minor = lambda a: jnp.moveaxis(jnp.asarray(a), 0, -1)  # noqa: E731
+    to_minor = lambda a: None if a is None else jnp.moveaxis(jnp.asarray(a), 0, -1)  # noqa: E731
     state = init(to_minor(x0), to_minor(P0))
     seq = InsInputs(*(to_minor(a) for a in inputs))
     _, out = jax.lax.scan(lambda s, u: step(s, u, params), state, seq)

@@ -26,6 +26,14 @@ ERROR_NAMES = ("dpx", "dpy", "dpz", "dvx", "dvy", "dvz", "dthx", "dthy", "dthz",
                "dbax", "dbay", "dbaz", "dbgx", "dbgy", "dbgz")
 CONTACT_MODES_INS = ("none", "normal")
 AID_MODES = ("none", "tilt", "tilt+heading")
+#: the rotor-drag measurement's modes (``InsConfig.drag``; ``_drag``)
+DRAG_MODES = ("none", "still-air")
+#: its innovation gate [sigmas] (PX4 EKF2's EKF2_DRAG_GATE default)
+DRAG_GATE = 5.0
+#: σ of the drag model's residual beyond the IMU's white noise [m/s²], per sample
+#: (vibration, the unmodelled hub velocity ω × r, rotor-speed and attitude transients;
+#: measured: docs/ekf.md, "Rotor drag as a velocity aid")
+DRAG_MODEL_STD = 0.05
 #: the nominal state's quaternion and velocity slices (public names)
 INS_QUAT, INS_VEL = XQ, XV
 
@@ -42,6 +50,9 @@ class InsConfig:
       (AHRS quaternion; NaN where none — decimate it to the aid rate, see
       ``decimate_aid``).
     zupt: zero-velocity updates where ``inputs.zupt`` (the pre-mission rest).
+    drag: ``"none"`` or ``"still-air"``: the rotor-drag measurement on the body x, y
+      specific force where ``inputs.drag_mu`` is finite (``_drag``; docs/ekf.md, "Rotor
+      drag as a velocity aid").
     store_cov: return the full 15×15 P for every step (the body-velocity
       covariance is always returned).
     """
@@ -52,6 +63,7 @@ class InsConfig:
     aid: str = "none"
     zupt: bool = True
     store_cov: bool = False
+    drag: str = "none"
 
 
 class InsParams(NamedTuple):
@@ -77,6 +89,11 @@ class InsParams(NamedTuple):
     gate_aid: jnp.ndarray        # ()
     zupt_std: jnp.ndarray        # () m/s: σ of the zero-velocity update (per axis)
     gate_zupt: jnp.ndarray       # ()
+    # the drag measurement (``InsConfig.drag``; None: not set, read only with drag on)
+    drag_body: jnp.ndarray = None      # (2,) 1/m: ½ρ(C_d A)/m_t on body x, y
+    drag_mu_scale: jnp.ndarray = None  # (): factor on inputs.drag_mu (1)
+    var_drag: jnp.ndarray = None       # () (m/s²)²: model/vibration variance beyond the white noise
+    gate_drag: jnp.ndarray = None      # ()
 
 
 class InsState(NamedTuple):
@@ -97,6 +114,7 @@ class InsInputs(NamedTuple):
     wheel: jnp.ndarray       # () m/s forward speed, NaN = none
     rolling: jnp.ndarray     # () bool
     zupt: jnp.ndarray        # () bool: zero-velocity update now (pre-mission rest)
+    drag_mu: jnp.ndarray = None  # () 1/s: μ of the drag measurement, NaN = none (free flight only)
 
 
 class InsOutputs(NamedTuple):
@@ -113,6 +131,7 @@ class InsOutputs(NamedTuple):
     aid: UpdateInfo | None
     zupt: UpdateInfo | None
     ok: jnp.ndarray           # bool: P finite with a positive diagonal, q finite, no bad S
+    drag: UpdateInfo | None = None   # the drag measurement (config.drag)
 
 
 #: AHRS aid σ (tilt, heading) [rad] and rate [Hz] of the evaluation (measured: docs/ekf.md)
@@ -132,7 +151,8 @@ def default_ins_params(dtype=jnp.float64, sensor_params=None, *, normal_std=NORM
                        contact_gate=np.inf, wheel_std=0.05, wheel_gate=5.0, ground_std=GROUND_STD,
                        ground_gate=np.inf, aid_tilt_std=AID_TILT_STD, aid_yaw_std=AID_YAW_STD, aid_gate=np.inf,
                        zupt_std=ZUPT_STD, zupt_gate=np.inf, accel_limit=np.inf, gyro_limit=np.inf,
-                       held_accel_std=5.0, held_gyro_std=0.5) -> InsParams:
+                       held_accel_std=5.0, held_gyro_std=0.5, drag_body=(0.0, 0.0), drag_mu_scale=1.0,
+                       drag_std=DRAG_MODEL_STD, drag_gate=DRAG_GATE) -> InsParams:
     """INS parameters: the IMU's noise and the measured σ of the EKF family.
 
     Args:
@@ -148,6 +168,11 @@ def default_ins_params(dtype=jnp.float64, sensor_params=None, *, normal_std=NORM
         zupt_std, zupt_gate: σ [m/s] and gate of the zero-velocity update.
         accel_limit, gyro_limit: the sensors' range (a sample at it is held).
         held_accel_std, held_gyro_std: the input σ added to a held sample.
+        drag_body: ½ρ(C_d A)/m_t on body x, y [1/m] of the drag measurement
+            (``drag_body_per_mass(vehicle_params)``).
+        drag_mu_scale: a factor on its μ input (1).
+        drag_std: σ of its model and vibration residual beyond the IMU's white noise [m/s²].
+        drag_gate: its gate [sigmas].
 
     Returns:
         The ``InsParams``.
@@ -163,7 +188,9 @@ def default_ins_params(dtype=jnp.float64, sensor_params=None, *, normal_std=NORM
         var_wheel=f(wheel_std**2), gate_wheel=f(wheel_gate),
         R_ground=jnp.diag(f(np.broadcast_to(np.asarray(ground_std, float), (2,)) ** 2)), gate_ground=f(ground_gate),
         aid_tilt_std=f(aid_tilt_std), aid_yaw_std=f(aid_yaw_std), gate_aid=f(aid_gate),
-        zupt_std=f(zupt_std), gate_zupt=f(zupt_gate))
+        zupt_std=f(zupt_std), gate_zupt=f(zupt_gate),
+        drag_body=f(np.broadcast_to(np.asarray(drag_body, float), (2,))), drag_mu_scale=f(drag_mu_scale),
+        var_drag=f(drag_std**2), gate_drag=f(drag_gate))
 
 
 def check_ins_config(config) -> None:
@@ -173,6 +200,8 @@ def check_ins_config(config) -> None:
         raise ConfigError(f"expected one of {CONTACT_MODES_INS}, got {config.contact!r}", field="InsConfig.contact")
     if config.aid not in AID_MODES:
         raise ConfigError(f"expected one of {AID_MODES}, got {config.aid!r}", field="InsConfig.aid")
+    if config.drag not in DRAG_MODES:
+        raise ConfigError(f"expected one of {DRAG_MODES}, got {config.drag!r}", field="InsConfig.drag")
     for name in ("wheel", "ground", "zupt", "store_cov"):
         if not isinstance(getattr(config, name), bool):
             raise ConfigError(f"expected a bool, got {getattr(config, name)!r}", field=f"InsConfig.{name}")
@@ -193,7 +222,7 @@ def ins_imu_only(config: InsConfig) -> InsConfig:
 
 
 def make_ins_inputs(time, gyro, accel, attitude=None, collision=None, normal=None, wheel=None, rolling=None,
-                    zupt=None, dtype=None) -> InsInputs:
+                    zupt=None, dtype=None, drag_mu=None) -> InsInputs:
     """``InsInputs`` from per-sample arrays with leading axes (..., T).
 
     numpy in, jax out; a missing field means no update (NaN attitude/wheel, False flags).
@@ -207,6 +236,7 @@ def make_ins_inputs(time, gyro, accel, attitude=None, collision=None, normal=Non
         wheel: (..., T) forward speed [m/s], NaN = none.
         rolling: (..., T) bool.
         zupt: (..., T) bool: zero-velocity update.
+        drag_mu: (..., T) μ of the drag measurement [1/s], NaN = none (``drag_mu_input``).
         dtype: the array dtype; default float64 when x64 is on, else float32.
 
     Returns:
@@ -229,15 +259,16 @@ def make_ins_inputs(time, gyro, accel, attitude=None, collision=None, normal=Non
     wheel = fill(wheel, (), np.nan)
     rolling = fill(rolling, (), False, bool)
     zupt = fill(zupt, (), False, bool)
+    drag_mu = fill(drag_mu, (), np.nan)
     for name, arr, tail in (("gyro", gyro, (3,)), ("accel", accel, (3,)), ("attitude", attitude, (4,)),
                             ("collision", collision, ()), ("normal", normal, (3,)), ("wheel", wheel, ()),
-                            ("rolling", rolling, ()), ("zupt", zupt, ())):
+                            ("rolling", rolling, ()), ("zupt", zupt, ()), ("drag_mu", drag_mu, ())):
         if np.shape(arr) != shape + tail:
             raise ConfigError(f"{name}: expected shape {shape + tail}, got {np.shape(arr)}")
     f = lambda a: jnp.asarray(a, dtype)  # noqa: E731
     b = lambda a: jnp.asarray(a, bool)  # noqa: E731
     return InsInputs(dt=f(dt), gyro=f(gyro), accel=f(accel), attitude=f(attitude), collision=b(collision),
-                     normal=f(normal), wheel=f(wheel), rolling=b(rolling), zupt=b(zupt))
+                     normal=f(normal), wheel=f(wheel), rolling=b(rolling), zupt=b(zupt), drag_mu=f(drag_mu))
 
 
 def decimate_aid(attitude, time, rate_hz):

@@ -5,6 +5,8 @@ simulator output.
   process noise w ~ N(0, dt·Q) and emits IMU readings from it (gyro = ω + noise,
   accel = a − Rᵀg + noise, optional AHRS quaternion).  The EKF's assumptions hold
   exactly (up to linearisation): use it for NEES/NIS consistency.
+* ``simulate_drag_flight``: a multirotor's free flight with rotor and body drag
+  in the INS's own strapdown model (the drag measurement's test data).
 * ``simulate_bouncing``: a "billiard" between walls, flying (3-D box, floor and
   ceiling are walls) or rolling (planar, level attitude).  The body follows the
   same kinematics (so IMU-only drift comes only from sensor noise, optional
@@ -28,6 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from cio_jax.io import FlightLog, Truth
+from cio_jax.ekf._drag import drag_prediction
+from cio_jax.ekf._ins_model import propagate_nominal, qrot
 from cio_jax.ekf._model import (
     ACC, ATT, N_STATE, RATE, VEL, gravity_body, quat_from_rpy, rot_from_rpy,
     transition, wrap_angle,
@@ -224,3 +228,103 @@ def bouncing_log(key, n_episodes: int, n_steps: int, *, modes=("flying", "rollin
                                                 "modes": list(modes), **{k: v for k, v in kwargs.items()
                                                                          if isinstance(v, (int, float, str))}}),
                      source="synthetic")
+
+
+def simulate_drag_flight(key, n_steps: int, n_episodes: int, *, dt=0.01, mu=0.12, drag_body=(0.0, 0.0),
+                         v_ref=(1.5, -0.8, 0.0), v_change_s=None, v_max=2.0, accel_std=0.02, gyro_std=1e-3,
+                         accel_bias=(0.0, 0.0, 0.0), k_vel=1.0, k_att=8.0):
+    """Model-matched free flight of a multirotor with rotor and body drag, for the INS
+    (labelled synthetic data, not the simulator).
+
+    The truth follows the strapdown INS's own nominal step (``_ins_model.propagate_nominal``)
+    driven by the true IMU; the true specific force is the drag of the body velocity on
+    body x, y (``_drag.drag_prediction``: −μ v_b − c|v_b| v_b at the sample's start) plus
+    the thrust on body z; a velocity controller (gain ``k_vel``) tilts the body (rate
+    ``k_att`` times the attitude error, yaw held at 0) so that thrust and drag track
+    ``v_ref`` (world frame).  The episodes start at ``v_ref`` in trim.
+
+    Args:
+        key: a JAX PRNG key.
+        n_steps, n_episodes: T and E.
+        dt: the IMU step [s].
+        mu: the rotor-drag coefficient [1/s].
+        drag_body: body drag per unit mass on x, y [1/m].
+        v_ref: (3,) the world velocity reference [m/s].
+        v_change_s: draw a new random reference (uniform in ±``v_max`` horizontally, 0
+            vertically) every this many seconds, or None (constant ``v_ref``).
+        v_max: the random reference's bound [m/s].
+        accel_std, gyro_std: the IMU's white noise per sample [m/s², rad/s].
+        accel_bias: (3,) the accelerometer's constant bias [m/s²].
+        k_vel, k_att: controller gains [1/s].
+
+    Returns:
+        A dict of numpy arrays: ``time`` (E, T), ``gyro``, ``accel`` (E, T, 3), ``state``
+        (E, T, 16) the INS's nominal state (p, v world, q, b_a, b_g), ``v_body`` (E, T, 3).
+    """
+    dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
+    E = n_episodes
+    g = 9.81
+    c = jnp.asarray(drag_body, dtype)
+    ba = jnp.reshape(jnp.asarray(accel_bias, dtype), (3, 1))
+    kr, kn = jax.random.split(key)
+    n_seg = 1 if v_change_s is None else int(np.ceil(n_steps * dt / v_change_s)) + 1
+    refs = jax.random.uniform(kr, (n_seg, 3, E), dtype, -v_max, v_max).at[:, 2].set(0.0)
+    refs = refs.at[0].set(jnp.broadcast_to(jnp.asarray(v_ref, dtype)[:, None], (3, E)))
+    seg_len = n_steps if v_change_s is None else max(1, int(round(v_change_s / dt)))
+
+    def trim_quat(F_w):
+        b3 = F_w / jnp.linalg.norm(F_w, axis=0)
+        b2 = jnp.cross(b3, jnp.array([1.0, 0.0, 0.0], dtype)[:, None], axis=0)
+        b2 = b2 / jnp.linalg.norm(b2, axis=0)
+        b1 = jnp.cross(b2, b3, axis=0)
+        return jnp.stack([b1, b2, b3], axis=1)        # (3, 3, E) columns b1 b2 b3
+
+    def specific(x, v_r):
+        R = qrot(x[6:10])
+        vb = jnp.einsum("jie,je->ie", R, x[3:6])
+        h, _ = drag_prediction(vb, jnp.full((E,), mu, dtype), c)
+        d_b = jnp.concatenate([h, jnp.zeros((1, E), dtype)])
+        F_w = k_vel * (v_r - x[3:6]) + jnp.array([0.0, 0.0, g], dtype)[:, None] - jnp.einsum("ije,je->ie", R, d_b)
+        R_des = trim_quat(F_w)
+        thrust = jnp.sum(F_w * R[:, 2], axis=0)
+        M = jnp.einsum("jie,jke->ike", R, R_des)       # Rᵀ R_des
+        err = 0.5 * jnp.stack([M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]])
+        return d_b.at[2].set(thrust), k_att * err
+
+    # trim start: attitude that balances drag at v_ref (a few fixed-point passes)
+    v0 = refs[0]
+    q = jnp.broadcast_to(jnp.array([1.0, 0.0, 0.0, 0.0], dtype)[:, None], (4, E))
+    x = jnp.concatenate([jnp.zeros((3, E), dtype), v0, q, jnp.zeros((6, E), dtype)])
+    for _ in range(30):
+        R = qrot(x[6:10])
+        vb = jnp.einsum("jie,je->ie", R, v0)
+        h, _ = drag_prediction(vb, jnp.full((E,), mu, dtype), c)
+        F_w = jnp.array([0.0, 0.0, g], dtype)[:, None] - jnp.einsum("ije,je->ie", R, jnp.concatenate(
+            [h, jnp.zeros((1, E), dtype)]))
+        Rd = trim_quat(F_w)
+        w = jnp.sqrt(jnp.maximum(1.0 + Rd[0, 0] + Rd[1, 1] + Rd[2, 2], 1e-12)) / 2
+        qd = jnp.stack([w, (Rd[2, 1] - Rd[1, 2]) / (4 * w), (Rd[0, 2] - Rd[2, 0]) / (4 * w),
+                        (Rd[1, 0] - Rd[0, 1]) / (4 * w)])
+        x = x.at[6:10].set(qd)
+    noise = jax.random.normal(kn, (n_steps, 6, E), dtype)
+
+    def body(x, k):
+        seg = jnp.minimum(k // seg_len, n_seg - 1)
+        f, w = specific(x, refs[seg])
+        gyro = w
+        xn = propagate_nominal(x, gyro, f, jnp.asarray(dt, dtype))
+        meas_g = gyro + gyro_std * noise[k, :3]
+        meas_a = f + ba + accel_std * noise[k, 3:]
+        return xn, (xn, meas_g, meas_a)
+
+    _, (xs, gm, am) = jax.lax.scan(body, x, jnp.arange(n_steps))
+    # sample k: the interval (t_{k-1}, t_k]; sample 0 is the start (dt = 0 there)
+    xs = jnp.concatenate([x[None], xs[:-1]])
+    gm = jnp.concatenate([gm[:1], gm[:-1]])
+    am = jnp.concatenate([am[:1], am[:-1]])
+    mv = lambda a: np.moveaxis(np.asarray(a), -1, 0)  # noqa: E731   (T, n, E) -> (E, T, n)
+    st = mv(xs)
+    R = np.asarray(qrot(jnp.moveaxis(xs[:, 6:10], 1, 0)))      # (3, 3, T, E)
+    vb = np.einsum("jite,tje->eti", R, np.asarray(xs[:, 3:6]))
+    time = np.broadcast_to(np.arange(n_steps) * dt, (E, n_steps)).copy()
+    return {"time": time, "gyro": mv(gm), "accel": mv(am), "state": st, "v_body": vb}
