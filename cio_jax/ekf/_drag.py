@@ -68,6 +68,28 @@ def drag_prediction(vb, mu, c):
     return h, J
 
 
+@trailing_batch
+def drag_row(x, mu, c, i: int):
+    """h_i(x) = drag_i(Rᵀ v) + b_a,i and its error-state Jacobian rows (module doc).
+
+    Args:
+        x: (16, *b) the INS's nominal state.
+        mu: (*b) rotor-drag coefficient [1/s].
+        c: (2,) body drag per unit mass [1/m].
+        i: 0 (body x) or 1 (body y).
+
+    Returns:
+        ``(h, H_v, H_θ, H_ba)``: h (*b) [m/s²] and the three (3, *b) rows (δv, δθ, δb_a).
+    """
+    vb, Hv, Hth = body_velocity(x)
+    h, J = drag_prediction(vb, mu, c)
+    dh = J[i]                                           # (3, *b)
+    hv = mv_small(mT(Hv), dh)                           # (Rᵀ)ᵀ ∂h = R ∂h
+    hth = mv_small(mT(Hth), dh)                         # [v_b]×ᵀ ∂h
+    hba = jnp.zeros_like(dh).at[i].set(1.0)
+    return h[i] + x[XBA][i], hv, hth, hba
+
+
 def drag_update(update, x, P, accel, dt, inp, params, a_ok):
     """The two scalar drag updates of one INS step (module doc).
 
@@ -95,14 +117,10 @@ def drag_update(update, x, P, accel, dt, inp, params, a_ok):
     c = jnp.asarray(params.drag_body, dtype)
     infos = []
     for i in (0, 1):
-        vb, Hv, Hth = body_velocity(x)
-        h, J = drag_prediction(vb, mu, c)
-        dh = J[i]                                           # (3, *b)
-        hv = mv_small(mT(Hv), dh) / sigma                   # (Rᵀ)ᵀ ∂h = R ∂h
-        hth = mv_small(mT(Hth), dh) / sigma
-        hba = jnp.zeros_like(dh).at[i].set(1.0) / sigma
-        y = (accel[i] - h[i] - x[XBA][i]) / sigma
-        x, P, info = update(x, P, y[None], ((I_EV, hv[None]), (I_ETH, hth[None]), (I_EBA, hba[None])),
+        h, hv, hth, hba = drag_row(x, mu, c, i)
+        y = (accel[i] - h) / sigma
+        x, P, info = update(x, P, y[None], ((I_EV, (hv / sigma)[None]), (I_ETH, (hth / sigma)[None]),
+                                            (I_EBA, (hba / sigma)[None])),
                             jnp.ones((1, 1), dtype), free[None], params.gate_drag)
         infos.append(info)
     a, b = infos

@@ -34,7 +34,7 @@ from cio_jax.ekf._drag import drag_prediction
 from cio_jax.ekf._ins_model import propagate_nominal, qrot
 from cio_jax.ekf._model import (
     ACC, ATT, N_STATE, RATE, VEL, gravity_body, quat_from_rpy, rot_from_rpy,
-    transition, wrap_angle,
+    trailing_batch, transition, wrap_angle,
 )
 
 
@@ -230,6 +230,7 @@ def bouncing_log(key, n_episodes: int, n_steps: int, *, modes=("flying", "rollin
                      source="synthetic")
 
 
+@trailing_batch
 def simulate_drag_flight(key, n_steps: int, n_episodes: int, *, dt=0.01, mu=0.12, drag_body=(0.0, 0.0),
                          v_ref=(1.5, -0.8, 0.0), v_change_s=None, v_max=2.0, accel_std=0.02, gyro_std=1e-3,
                          accel_bias=(0.0, 0.0, 0.0), k_vel=1.0, k_att=8.0):
