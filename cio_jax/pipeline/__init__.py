@@ -27,11 +27,13 @@ from cio_jax.pipeline.compare import (
     GYRO_BIAS_PRIOR_STD,
     STARTS,
     FilterPair,
+    FilterRuns,
     ScoreTarget,
     run_cio_and_imu,
     score,
     score_target,
 )
+from cio_jax.pipeline.drag import DRAG_CONTACT_MARGIN_S, DRAG_OPTIONS, DragSetup, drag_metrics, drag_setup
 from cio_jax.pipeline.events import (
     EVENT_SOURCES,
     EventChoice,
@@ -79,3 +81,4 @@ __all__ += ["ACCEL_BIAS_PRIOR_STD", "GYRO_BIAS_PRIOR_STD", "FilterPair", "ScoreT
             "imu_limits", "jit_ins_runner", "resolve_aid", "tilt_errors", "FilterOptions", "default_start",
             "evaluate_filter", "tuned_ins_config"]
 __all__ += ["evaluation_text"]
+__all__ += ["DRAG_CONTACT_MARGIN_S", "DRAG_OPTIONS", "DragSetup", "FilterRuns", "drag_metrics", "drag_setup"]

@@ -9,13 +9,15 @@ from __future__ import annotations
 
 from typing import Any, NamedTuple
 
+import dataclasses
+
 import jax.numpy as jnp
 import numpy as np
 
 from cio_jax import geometry, model
 from cio_jax.ekf import (ATT, N_STATE, VEL, InsConfig, imu_only, ins_imu_only, run_batch, run_ins_batch,
                          wheel_speed, wrap_angle)
-from cio_jax.errors import SchemaError
+from cio_jax.errors import CioError, SchemaError
 from cio_jax.metrics import average_nis, chi2_bounds, fraction_inside, nees, rmse
 from cio_jax.pipeline.results import EvaluateResult
 
@@ -36,7 +38,19 @@ class FilterPair(NamedTuple):
     imu: Any
 
 
-def run_cio_and_imu(config, params, inputs, x0, P0, *, runner=None, imu=None) -> FilterPair:
+class FilterRuns(NamedTuple):
+    """The four runs of ``run_cio_and_imu(..., drag=True)``: ``cio`` and ``imu`` as in
+    ``FilterPair`` (no drag measurement), ``cio_drag`` (CIO + drag) and ``drag`` (the
+    drag-aided IMU-only INS: IMU + drag, no contact)."""
+
+    cio: Any
+    imu: Any
+    cio_drag: Any
+    drag: Any
+
+
+def run_cio_and_imu(config, params, inputs, x0, P0, *, runner=None, imu=None, drag: bool = False,
+                    drag_imu=None):
     """Run CIO and the IMU-only baseline on the same inputs and initial state.
 
     The baseline is the same filter without contact updates: for the
@@ -58,11 +72,27 @@ def run_cio_and_imu(config, params, inputs, x0, P0, *, runner=None, imu=None) ->
             parameters and initial state (or what the caller kept of them: the sweep
             keeps its error sums), returned as given instead of running it again (the
             baseline does not see the collision input).
+        drag: the strapdown INS only: also run the two drag-aided estimators
+            (``InsConfig.drag``, ``inputs.drag_mu``).  ``cio`` and ``imu`` are then
+            ``config`` with the drag measurement off, ``cio_drag`` and ``drag`` with it on
+            (``config.drag``, or ``"still-air"`` where that is ``"none"``).  Off, the
+            two runs are ``config`` as given.
+        drag_imu: like ``imu``, for the drag-aided IMU-only run.
 
     Returns:
-        ``FilterPair(cio, imu)`` of the runner's outputs.
+        ``FilterPair(cio, imu)`` of the runner's outputs; with ``drag``,
+        ``FilterRuns(cio, imu, cio_drag, drag)``.
     """
     ins = isinstance(config, InsConfig)
+    if drag:
+        if not ins:
+            raise CioError("expected an InsConfig with drag=True (the drag measurement is the strapdown INS's)",
+                           field="config")
+        on = dataclasses.replace(config, drag=config.drag if config.drag != "none" else "still-air")
+        pair = run_cio_and_imu(dataclasses.replace(config, drag="none"), params, inputs, x0, P0, runner=runner,
+                               imu=imu)
+        pair_d = run_cio_and_imu(on, params, inputs, x0, P0, runner=runner, imu=drag_imu)
+        return FilterRuns(pair.cio, pair.imu, pair_d.cio, pair_d.imu)
     runner = runner or (run_ins_batch if ins else run_batch)
     out_cio = runner(config, params, inputs, x0, P0)
     if imu is None:

@@ -61,6 +61,11 @@ class EvaluateOptions:
         preset: the EKF's evaluation preset (``ekf_preset``: "measured", the
             default, or "ahrs").
         attitude_rate_hz: the EKF's AHRS fusion rate [Hz] (``evaluate_ekf_log``).
+        drag: the INS's drag-aided estimators (``DRAG_OPTIONS``; ``None``: "auto", on
+            where the log's vehicle config has a drag model): IMU + drag and CIO + drag,
+            reported beside IMU-only and CIO (docs/ekf.md, "Rotor drag as a velocity aid").
+        drag_mu: a fitted μ [1/s] for the drag model instead of the vehicle config's.
+        drag_mu_scale: a factor on the drag model's μ (1; a study of a wrong μ).
     """
 
     estimator: str | None = None
@@ -80,6 +85,9 @@ class EvaluateOptions:
     sensor_params: Any = None
     preset: str | None = None
     attitude_rate_hz: float | None = None
+    drag: str | None = None
+    drag_mu: float | None = None
+    drag_mu_scale: float = 1.0
 
 
 #: the figures of the truth-start run reported beside the aligned start (``metrics["truth_start"]``)
@@ -128,6 +136,9 @@ def evaluate_log(log, options: EvaluateOptions | None = None, **kw) -> EvaluateR
         raise CioError("apply to estimator='ekf' only (the INS's AHRS option is aid, aid_rate_hz)",
                        field="preset, attitude_rate_hz")
     if estimator == "ekf":
+        if o.drag not in (None, "auto", "off") or o.drag_mu is not None or o.drag_mu_scale != 1.0:
+            raise CioError("apply to estimator='ins' only (the drag measurement is the strapdown INS's)",
+                           field="drag, drag_mu, drag_mu_scale")
         if aid is not None or aid_rate_hz is not None:
             raise CioError("apply to estimator='ins' only (the EKF fuses the AHRS through "
                            "evaluation_config(attitude=...))", field="aid, aid_rate_hz")
@@ -166,6 +177,7 @@ def evaluate_log(log, options: EvaluateOptions | None = None, **kw) -> EvaluateR
     if n_delay:
         collision, normal = delay_events(collision, normal, n_delay)
     ev = (collision, normal, used, in_event)
+    dkw = dict(drag=o.drag, drag_mu=o.drag_mu, drag_mu_scale=o.drag_mu_scale)
     if config is None:   # zero-velocity updates compiled in for both starts (a truth start has no rest flags)
         config = InsConfig(contact="normal", ground=True, aid=aid, zupt=True)
     if target.kind == "reference":
@@ -174,14 +186,16 @@ def evaluate_log(log, options: EvaluateOptions | None = None, **kw) -> EvaluateR
                               "start='truth'; the default start='align' needs no truth)")
         res = evaluate_ins_reference(log, target, event_data=ev, aid=aid, aid_rate_hz=aid_rate_hz, config=config,
                                      params=params, runner=runner, after_s=after_s, dtype=dtype,
-                                     sensor_params=sensor_params)
+                                     sensor_params=sensor_params, **dkw)
         res.curves["truth_label"] = f"{target.label} ({target.frame} frame)"
         beside = None
     else:
         ikw = dict(events=events, aid=aid, aid_rate_hz=aid_rate_hz, config=config, params=params, runner=runner,
                    after_s=after_s, when=when, dtype=dtype, event_data=ev, sensor_params=sensor_params)
-        res = evaluate_ins_log(log, start=start, **ikw)
-        beside = evaluate_ins_log(log, start="truth", **ikw) if truth_start_beside and start == "align" else None
+        res = evaluate_ins_log(log, start=start, **ikw, **dkw)
+        # the truth start beside without the drag-aided runs (its table has CIO and IMU only)
+        beside = (evaluate_ins_log(log, start="truth", **ikw, drag="off") if truth_start_beside and start == "align"
+                  else None)
     m = res.metrics
     m["events_reason"] = reason
     m["scored_against"] = target.label

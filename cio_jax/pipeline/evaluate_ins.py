@@ -33,6 +33,7 @@ from cio_jax.geometry import quat_conj, quat_mul, quat_rotate, quat_to_axis_angl
 from cio_jax.metrics import chi2_bounds, fraction_inside, nees, rmse
 from cio_jax.pipeline.compare import (ACCEL_BIAS_PRIOR_STD, GYRO_BIAS_PRIOR_STD, STARTS, ScoreTarget,
                                       run_cio_and_imu, score, wheel_odometry)
+from cio_jax.pipeline.drag import DragSetup, drag_metrics, drag_setup
 from cio_jax.pipeline.events import log_events
 from cio_jax.pipeline.results import EvaluateResult
 
@@ -150,7 +151,8 @@ def evaluate_ins_log(log, *, events: str = "auto", start: str = "align", aid: st
                      aid_rate_hz: float = DEFAULT_AID_RATE_HZ, config: ins.InsConfig | None = None,
                      params: ins.InsParams | None = None, runner=None, after_s: float = 1.0, when: str = "after",
                      dtype=None, event_data=None, align_settings: AlignConfig = AlignConfig(),
-                     sensor_params=None) -> EvaluateResult:
+                     sensor_params=None, drag: str | None = "auto", drag_mu: float | None = None,
+                     drag_mu_scale: float = 1.0) -> EvaluateResult:
     """Run the INS with CIO updates and the INS on the IMU alone on every episode of
     a FlightLog with truth, and score them with ``score`` (the same dict as
     ``evaluate_log``; extra metrics: world-frame velocity RMSE and NEES, tilt RMS,
@@ -172,12 +174,15 @@ def evaluate_ins_log(log, *, events: str = "auto", start: str = "align", aid: st
         event_data: ``log_events(..., return_in_event=True)`` reused, or ``None``.
         align_settings: the start-up alignment's ``AlignConfig``.
         sensor_params: the IMU's ``SensorParams`` (noise, alignment).
+        drag, drag_mu, drag_mu_scale: the drag-aided estimators (``pipeline.drag_setup``):
+            with drag on, two more runs (IMU + drag, CIO + drag) and their metrics
+            (``_drag``, ``_cio_drag``; ``metrics["drag"]``).
 
     Returns:
         ``EvaluateResult``.
 
     Raises:
-        CioError: ``field="start"`` or ``"aid"``.
+        CioError: ``field="start"``, ``"aid"`` or ``"drag"``.
         SchemaError: the log has no truth, or lacks what the run needs.
     """
     tr = log.truth
@@ -212,24 +217,38 @@ def evaluate_ins_log(log, *, events: str = "auto", start: str = "align", aid: st
     inputs = ins.make_ins_inputs(log.time, log.gyro, log.accel, attitude=att, collision=collision, normal=normal,
                                  wheel=wheel, rolling=rolling, zupt=zupt, dtype=dtype)
     x0j, P0j = jnp.asarray(x0, dtype), jnp.asarray(P0, dtype)
-    out_cio, out_imu = run_cio_and_imu(config, params, inputs, x0j, P0j, runner=runner)
+    setup = drag_setup(log, params, drag=drag, drag_mu=drag_mu, drag_mu_scale=drag_mu_scale, in_event=in_event,
+                       zupt=zupt)
+    runs = _runs(config, setup, inputs, x0j, P0j, runner, dtype)
+    out_cio, out_imu = runs.cio, runs.imu
     res = score(_for_score(out_cio), _for_score(out_imu), log.time, tr.velocity, collision, mode=log.mode,
                 after_s=after_s)
     m = res.metrics
     E = np.shape(log.time)[0]
     lo3, hi3 = chi2_bounds(3, E)
     v_w_true = np.asarray(quat_rotate(np.asarray(tr.quat, float), np.asarray(tr.velocity, float)))
-    for tag, out in (("cio", out_cio), ("imu", out_imu)):
-        x = np.asarray(out.x, float)
-        ew = x[..., ins.INS_VEL] - v_w_true
-        m[f"vel_world_rmse_{tag}"] = float(rmse(ew))
-        an = np.nanmean(np.asarray(nees(jnp.asarray(ew), jnp.asarray(np.asarray(out.P_v, float)))), axis=0)
-        m[f"vel_world_nees_mean_{tag}"] = float(np.nanmean(an))
-        m[f"vel_world_nees_inside_{tag}"] = fraction_inside(an, lo3, hi3)
-        te = tilt_errors(x[..., ins.INS_QUAT], tr.quat)
-        m[f"tilt_rms_deg_{tag}"] = float(np.degrees(np.sqrt(np.mean(te[..., :2] ** 2))))
-        m[f"heading_rms_deg_{tag}"] = float(np.degrees(np.sqrt(np.mean(te[..., 2] ** 2))))
-        m[f"imu_held_fraction_{tag}"] = float(np.mean(np.asarray(out.held)))
+
+    def world_and_tilt(m, pair):
+        for tag, out in pair:
+            x = np.asarray(out.x, float)
+            ew = x[..., ins.INS_VEL] - v_w_true
+            m[f"vel_world_rmse_{tag}"] = float(rmse(ew))
+            an = np.nanmean(np.asarray(nees(jnp.asarray(ew), jnp.asarray(np.asarray(out.P_v, float)))), axis=0)
+            m[f"vel_world_nees_mean_{tag}"] = float(np.nanmean(an))
+            m[f"vel_world_nees_inside_{tag}"] = fraction_inside(an, lo3, hi3)
+            te = tilt_errors(x[..., ins.INS_QUAT], tr.quat)
+            m[f"tilt_rms_deg_{tag}"] = float(np.degrees(np.sqrt(np.mean(te[..., :2] ** 2))))
+            m[f"heading_rms_deg_{tag}"] = float(np.degrees(np.sqrt(np.mean(te[..., 2] ** 2))))
+            m[f"imu_held_fraction_{tag}"] = float(np.mean(np.asarray(out.held)))
+
+    world_and_tilt(m, (("cio", out_cio), ("imu", out_imu)))
+    if setup.mode is not None:
+        rd = score(_for_score(runs.cio_drag), _for_score(runs.drag), log.time, tr.velocity, collision,
+                   mode=log.mode, after_s=after_s)
+        world_and_tilt(rd.metrics, (("cio", runs.cio_drag), ("imu", runs.drag)))
+        _drag_curves(res, rd)
+    drag_metrics(m, rd.metrics if setup.mode is not None else {}, setup,
+                 (runs.cio_drag, runs.drag) if setup.mode is not None else None)
     m["events"] = used
     m["estimator"] = "ins"
     m["start"] = start
@@ -250,8 +269,22 @@ def evaluate_ins_log(log, *, events: str = "auto", start: str = "align", aid: st
     return res
 
 
+def _runs(config, setup: DragSetup, inputs, x0, P0, runner, dtype):
+    """``run_cio_and_imu`` with the drag-aided pair where ``setup`` turns it on."""
+    if setup.mode is None:
+        return run_cio_and_imu(config, setup.params, inputs, x0, P0, runner=runner)
+    inputs = inputs._replace(drag_mu=jnp.asarray(setup.mu, dtype))
+    return run_cio_and_imu(config, setup.params, inputs, x0, P0, runner=runner, drag=True)
+
+
+def _drag_curves(res: EvaluateResult, rd: EvaluateResult) -> None:
+    res.curves["vel_err_cio_drag"] = rd.curves["vel_err_cio"]
+    res.curves["vel_err_drag"] = rd.curves["vel_err_imu"]
+
+
 def evaluate_ins_reference(log, target: ScoreTarget, *, event_data, aid, aid_rate_hz, config, params, runner,
-                            after_s, dtype, sensor_params) -> EvaluateResult:
+                            after_s, dtype, sensor_params, drag="auto", drag_mu=None,
+                            drag_mu_scale=1.0) -> EvaluateResult:
     """The INS from the start-up alignment on a log without truth, scored against its
     ``/reference`` (``score_target``): the same runs as ``evaluate_ins_log``'s aligned
     start (its input assembly), the estimate put in the reference's frame (world:
@@ -269,6 +302,7 @@ def evaluate_ins_reference(log, target: ScoreTarget, *, event_data, aid, aid_rat
         after_s: the "after collision" window [s] of ``score``.
         dtype: the float type, or ``None``.
         sensor_params: the IMU's ``SensorParams``, or ``None``.
+        drag, drag_mu, drag_mu_scale: the drag-aided estimators (``evaluate_ins_log``).
 
     Returns:
         ``EvaluateResult``.
@@ -284,7 +318,9 @@ def evaluate_ins_reference(log, target: ScoreTarget, *, event_data, aid, aid_rat
     inputs = ins.make_ins_inputs(log.time, log.gyro, log.accel, attitude=att, collision=collision, normal=normal,
                                  wheel=wheel, rolling=np.asarray(log.mode) == 1, zupt=al.rest, dtype=dtype)
     x0, P0 = jnp.asarray(al.x0, dtype), jnp.asarray(al.P0, dtype)
-    outs = run_cio_and_imu(config, params, inputs, x0, P0, runner=runner)   # FilterPair(cio, imu)
+    setup = drag_setup(log, params, drag=drag, drag_mu=drag_mu, drag_mu_scale=drag_mu_scale, in_event=in_event,
+                       zupt=al.rest)
+    outs = _runs(config, setup, inputs, x0, P0, runner, dtype)   # FilterPair(cio, imu) [+ cio_drag, drag]
     scored = []
     for out in outs:
         s = _for_score(out)
@@ -294,6 +330,12 @@ def evaluate_ins_reference(log, target: ScoreTarget, *, event_data, aid, aid_rat
     res = score(scored[0], scored[1], log.time, target.velocity, collision, mode=log.mode, after_s=after_s,
                 valid=target.valid)
     m = res.metrics
+    rd = None
+    if setup.mode is not None:
+        rd = score(scored[2], scored[3], log.time, target.velocity, collision, mode=log.mode, after_s=after_s,
+                   valid=target.valid)
+        _drag_curves(res, rd)
+    drag_metrics(m, rd.metrics if rd is not None else {}, setup, (outs[2], outs[3]) if rd is not None else None)
     m.update(events=used, estimator="ins", start="align", attitude_aid=config.aid,
              attitude_aid_rate_hz=float(aid_rate_hz) if config.aid != "none" else None,
              ground_constraint=config.ground, wheel_odometry=config.wheel,
