@@ -90,6 +90,8 @@ PARAMETERS: dict[str, Param] = {
     "ekf.accel_std": Param("ekf", "float", True, "EKF only: accelerometer measurement sigma [m/s^2]", lo=0.0),
     "ekf.contact_std": Param("ekf", "float", True, "EKF only: parallel-update sigma [m/s]", lo=0.0),
     "ekf.normal_std": Param("ekf", "float", True, "sigma_n of the normal update [m/s]", lo=0.0),
+    "ekf.drag_mu_scale": Param("ekf", "float", True, "INS only: factor on the drag-aided estimators' mu (the "
+                               "estimator's, not the simulator's; 1)", lo=0.0, hi=10.0),
 }
 
 STAGES = ("scenario", "sensors", "observer", "detector", "ekf")
@@ -117,7 +119,13 @@ EKF_METRICS = {
     "vel_rmse_cio_m_s": ("m/s", "CIO (ekf.estimator, default the INS; detector events) velocity error, "
                                 "RMS of |v^ - v| over samples"),
     "vel_rmse_imu_m_s": ("m/s", "IMU-only (the same estimator) velocity error, RMS of |v^ - v| over samples"),
+    "vel_rmse_drag_m_s": ("m/s", "drag-aided IMU-only INS (IMU + rotor drag, no contact) velocity error, RMS of "
+                                 "|v^ - v| over samples"),
+    "vel_rmse_cio_drag_m_s": ("m/s", "CIO + rotor drag (the INS; detector events) velocity error, RMS of |v^ - v| "
+                                     "over samples"),
 }
+#: the metrics of the drag-aided INS runs (two more filters per point and chunk)
+DRAG_METRICS = ("vel_rmse_drag_m_s", "vel_rmse_cio_drag_m_s")
 ESTIMATOR_DTYPES = ("float32", "float64")   # of the observers and the detector
 DEFAULT_METRICS = tuple(METRICS)   # the EKF metrics are opt-in (two filters per point and chunk)
 METRICS.update(EKF_METRICS)

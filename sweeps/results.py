@@ -38,6 +38,8 @@ QUANTITIES = (
     ("wheel_torque_noise_Nm", "mw_sq_sum", "n_quiet", "sqrt"),
     ("vel_rmse_cio_m_s", "vel_sq_cio", "n_vel", "sqrt"),
     ("vel_rmse_imu_m_s", "vel_sq_imu", "n_vel", "sqrt"),
+    ("vel_rmse_drag_m_s", "vel_sq_drag", "n_vel", "sqrt"),
+    ("vel_rmse_cio_drag_m_s", "vel_sq_cio_drag", "n_vel", "sqrt"),
 )
 N_SUMS = 6   # sum n, sum d, sum n^2, sum d^2, sum n d, episodes
 

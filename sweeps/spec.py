@@ -261,12 +261,13 @@ def spec_from_dict(d: dict[str, Any], source: str = "<dict>") -> SweepSpec:
 
 
 _EKF_ONLY = ("ekf.contact", "ekf.gyro_std", "ekf.accel_std", "ekf.contact_std")
+_INS_ONLY = ("ekf.start", "ekf.drag_mu_scale")
 
 
 def _check_estimator(p: dict[str, Any], fixed: dict[str, Any]) -> None:
     """Options of one velocity estimator given with the other: one error naming the key."""
     est = p.get("ekf.estimator", "ins")
-    bad = [k for k in _EKF_ONLY if k in p] if est == "ins" else ["ekf.start"] if "ekf.start" in p else []
+    bad = [k for k in _EKF_ONLY if k in p] if est == "ins" else [k for k in _INS_ONLY if k in p]
     if bad:
         k = bad[0]
         where = "fixed" if k in fixed else "axes"

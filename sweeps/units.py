@@ -31,6 +31,7 @@ from cio_jax.sim import (SimConfig, TrueSignals, episode_encoder_counts, episode
                          make_backend, simulate_truth)
 from cio_jax.sim import scenario_from_dict
 from cio_jax.sweeps.executors import SIM_THREADS_ENV
+from cio_jax.sweeps.parameters import DRAG_METRICS
 from cio_jax.sweeps.plan import Plan, Unit, make_plan, static_key, sweep_vehicle, traced_names
 from cio_jax.sweeps.results import N_SUMS, QUANTITIES
 from cio_jax.sweeps.spec import SweepSpec
@@ -274,6 +275,7 @@ def run_unit(spec: SweepSpec, unit: Unit, episodes_dir=None) -> dict[str, Any]:
             groups.setdefault(static_key(plan.params[i]), []).append(j)
         B = spec.point_batch
         with_ekf = any(m.startswith("vel_rmse") for m in spec.metrics)
+        with_drag = any(m in DRAG_METRICS for m in spec.metrics)
         imu_cache: dict = {}
         for skey, members in groups.items():
             wheel_form, pd_form, highpass, terms, _ = skey
@@ -299,9 +301,13 @@ def run_unit(spec: SweepSpec, unit: Unit, episodes_dir=None) -> dict[str, Any]:
                         pp = plan.params[ids[j]]
                         skey_s = tuple(sorted((k, v) for k, v in pp.items() if k.startswith("sensors.")))
                         qi_ = q if res[5].shape[0] > 1 else 0
-                        cnt["vel_sq_cio"], cnt["vel_sq_imu"], cnt["n_vel"] = velocity_errors(
+                        ve = velocity_errors(
                             pp, tgrid, truth, res[5][qi_], res[6][qi_], ine[q], res[4][q], n, imu_cache, skey_s,
-                            mode=pad(np.asarray(sig.mode)))
+                            mode=pad(np.asarray(sig.mode)),
+                            drag_vehicle=ctx.cfg if with_drag and pp.get("ekf.estimator", "ins") == "ins" else None)
+                        cnt["vel_sq_cio"], cnt["vel_sq_imu"], cnt["n_vel"] = ve[0], ve[1], ve[-1]
+                        if len(ve) == 5:
+                            cnt["vel_sq_cio_drag"], cnt["vel_sq_drag"] = ve[2], ve[3]
                     for qi, (_, num, den, _) in enumerate(QUANTITIES):
                         a = cnt.get(num, np.zeros(n))
                         d = cnt.get(den, np.zeros(n))

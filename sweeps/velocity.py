@@ -1,5 +1,8 @@
 """The velocity metrics of a sweep (``vel_rmse_cio_m_s``, ``vel_rmse_imu_m_s``): the
-point's velocity estimator run with the detector's events (CIO) and on the IMU alone.
+point's velocity estimator run with the detector's events (CIO) and on the IMU alone;
+with the strapdown INS also the drag-aided pair (``vel_rmse_cio_drag_m_s``,
+``vel_rmse_drag_m_s``: CIO + rotor drag and IMU + rotor drag, the vehicle's drag model at
+hover μ times ``ekf.drag_mu_scale``).
 """
 
 from __future__ import annotations
@@ -12,7 +15,7 @@ import numpy as np
 
 from cio_jax import ekf as ins
 from cio_jax.ekf import VEL, EkfConfig, align, default_params, make_inputs, run_batch
-from cio_jax.pipeline import events_from_truth, initial_state, run_cio_and_imu, truth_start
+from cio_jax.pipeline import drag_setup_arrays, events_from_truth, initial_state, run_cio_and_imu, truth_start
 from cio_jax.sensors import SensorParams
 
 #: the sweep's velocity estimator (``ekf.estimator``) and the INS's start (``ekf.start``) by default:
@@ -26,7 +29,7 @@ _EKF_RUNNER: dict = {}   # the jitted filter runs, one per estimator (this modul
 
 
 def velocity_errors(p: dict[str, Any], tgrid, truth, accel, gyro, in_event, normal_hat, n: int, imu_cache: dict,
-                    sensor_key, mode=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                    sensor_key, mode=None, drag_vehicle=None) -> tuple:
     """Per-episode sum |v^ - v|^2 (body frame) for CIO (events from the detector, the
     ``after`` rule of ``pipeline.events_from_truth``) and the same estimator on the IMU
     alone (cached per sensor/estimator parameters: it does not see the detector), and
@@ -44,18 +47,23 @@ def velocity_errors(p: dict[str, Any], tgrid, truth, accel, gyro, in_event, norm
         imu_cache: the IMU-only results already computed in this unit (updated).
         sensor_key: the point's ``sensors.*`` values, sorted (key, value) pairs.
         mode: (E, T) flight mode (1: rolling; the INS's ground constraint) or None.
+        drag_vehicle: the ``VehicleConfig`` whose drag model the drag-aided INS runs use
+            (``pipeline.drag_setup_arrays``), or None (no drag-aided runs).
 
     Returns:
-        (CIO sum, IMU-only sum, samples), each (n,).
+        (CIO sum, IMU-only sum, samples), each (n,); with ``drag_vehicle`` (the INS
+        only) (CIO sum, IMU-only sum, CIO + drag sum, IMU + drag sum, samples), the
+        drag sums NaN where the vehicle has no drag model.
     """
     if p.get("ekf.estimator", DEFAULT_VEL_ESTIMATOR) == "ins":
-        return _ins_rmse(p, tgrid, truth, accel, gyro, in_event, normal_hat, n, imu_cache, sensor_key, mode)
+        return _ins_rmse(p, tgrid, truth, accel, gyro, in_event, normal_hat, n, imu_cache, sensor_key, mode,
+                         drag_vehicle)
     if "run" not in _EKF_RUNNER:
         _EKF_RUNNER["run"] = jax.jit(run_batch, static_argnums=0)
     run = _EKF_RUNNER["run"]
     E, T = in_event.shape
     kw = {k.split(".", 1)[1]: float(v) for k, v in p.items()
-          if k.startswith("ekf.") and k not in ("ekf.contact", "ekf.estimator", "ekf.start")}
+          if k.startswith("ekf.") and k not in ("ekf.contact", "ekf.estimator", "ekf.start", "ekf.drag_mu_scale")}
     params = default_params(**kw)
     cfg = EkfConfig(contact=p.get("ekf.contact", "parallel"), use_attitude=False)
     time_ = np.broadcast_to(np.asarray(tgrid)[None, :], (E, T))
@@ -77,7 +85,7 @@ def velocity_errors(p: dict[str, Any], tgrid, truth, accel, gyro, in_event, norm
     return sq(pair.cio), imu_cache[key], np.full(n, float(T))
 
 
-def _ins_rmse(p, tgrid, truth, accel, gyro, in_event, normal_hat, n, imu_cache, sensor_key, mode):
+def _ins_rmse(p, tgrid, truth, accel, gyro, in_event, normal_hat, n, imu_cache, sensor_key, mode, drag_vehicle=None):
     """``velocity_errors`` for the strapdown INS: the configuration of ``cio evaluate``'s
     default (1-D normal update with ``ekf.normal_std``, the ground constraint while
     ``mode`` = 1, no attitude aid), its noise from the point's IMU (the default
@@ -118,9 +126,27 @@ def _ins_rmse(p, tgrid, truth, accel, gyro, in_event, normal_hat, n, imu_cache, 
         return np.sum(e * e, axis=(1, 2))[:n]
 
     key = ("ins", start, sensor_key, tuple(sorted(kw.items())))
-    pair = run_cio_and_imu(cfg, params, inputs, x0, P0, runner=run, imu=imu_cache.get(key))
+    if drag_vehicle is None:
+        pair = run_cio_and_imu(cfg, params, inputs, x0, P0, runner=run, imu=imu_cache.get(key))
+        if key not in imu_cache:
+            imu_cache[key] = sq(pair.imu)
+        return sq(pair.cio), imu_cache[key], np.full(n, float(T))
+    scale = float(p.get("ekf.drag_mu_scale", 1.0))
+    setup = drag_setup_arrays(drag_vehicle, params, np.zeros((E, T), np.int8) if mode is None else mode,
+                              float(np.median(np.diff(tgrid))), drag_mu_scale=scale, in_event=in_event, zupt=zupt)
+    if setup.mode is None:
+        pair = run_cio_and_imu(cfg, params, inputs, x0, P0, runner=run, imu=imu_cache.get(key))
+        if key not in imu_cache:
+            imu_cache[key] = sq(pair.imu)
+        nan = np.full(n, np.nan)
+        return sq(pair.cio), imu_cache[key], nan, nan, np.full(n, float(T))
+    dkey = key + (("drag_mu_scale", scale),)
+    runs = run_cio_and_imu(cfg, setup.params, inputs._replace(drag_mu=setup.mu), x0, P0, runner=run,
+                           imu=imu_cache.get(key), drag=True, drag_imu=imu_cache.get(dkey))
     if key not in imu_cache:
-        imu_cache[key] = sq(pair.imu)
-    return sq(pair.cio), imu_cache[key], np.full(n, float(T))
+        imu_cache[key] = sq(runs.imu)
+    if dkey not in imu_cache:
+        imu_cache[dkey] = sq(runs.drag)
+    return sq(runs.cio), imu_cache[key], sq(runs.cio_drag), imu_cache[dkey], np.full(n, float(T))
 
 

@@ -375,3 +375,23 @@ def test_velocity_metrics_use_the_ins_by_default_and_the_ekf_when_asked(tmp_path
         spec_from_dict({**d, "axes": {}, "fixed": {"ekf.gyro_std": 0.01}})
     with pytest.raises(SpecError, match=r"axes.ekf.start: applies to ekf.estimator = \"ins\" only"):
         spec_from_dict({**d, "fixed": {"ekf.estimator": "ekf"}, "axes": {"ekf.start": ["align"]}})
+
+
+def test_drag_metrics_leave_the_existing_velocity_metrics_unchanged(tmp_path):
+    """The drag-aided pair (vel_rmse_drag_m_s, vel_rmse_cio_drag_m_s) beside CIO and
+    IMU-only: the existing two metrics are the same numbers as in a sweep without the
+    drag metrics, at every ekf.drag_mu_scale (the baseline does not depend on it), and the
+    drag metrics move with the scale."""
+    base = {**TINY, "episodes": 2, "chunk": 2, "axes": {}, "metrics": ["vel_rmse_cio_m_s", "vel_rmse_imu_m_s"]}
+    ref = run_sweep(spec_from_dict(base), tmp_path / "a")["rows"]
+    d = {**base, "axes": {"ekf.drag_mu_scale": [0.7, 1.3]},
+         "metrics": ["vel_rmse_cio_m_s", "vel_rmse_imu_m_s", "vel_rmse_drag_m_s", "vel_rmse_cio_drag_m_s"]}
+    rows = run_sweep(spec_from_dict(d), tmp_path / "b")["rows"]
+    assert len(ref) == 1 and len(rows) == 2
+    for r in rows:
+        for k in ("vel_rmse_cio_m_s", "vel_rmse_imu_m_s"):
+            assert r[k] == ref[0][k]
+        assert all(np.isfinite(r[k]) and r[k] > 0 for k in ("vel_rmse_drag_m_s", "vel_rmse_cio_drag_m_s"))
+    assert rows[0]["vel_rmse_drag_m_s"] != rows[1]["vel_rmse_drag_m_s"]
+    with pytest.raises(SpecError, match=r"axes.ekf.drag_mu_scale: applies to ekf.estimator = \"ins\" only"):
+        spec_from_dict({**d, "fixed": {"ekf.estimator": "ekf"}})

@@ -33,7 +33,8 @@ from cio_jax.pipeline.compare import (
     score,
     score_target,
 )
-from cio_jax.pipeline.drag import DRAG_CONTACT_MARGIN_S, DRAG_OPTIONS, DragSetup, drag_metrics, drag_setup
+from cio_jax.pipeline.drag import (DRAG_CONTACT_MARGIN_S, DRAG_OPTIONS, DragSetup, drag_metrics, drag_setup,
+                                  drag_setup_arrays)
 from cio_jax.pipeline.events import (
     EVENT_SOURCES,
     EventChoice,
@@ -81,4 +82,5 @@ __all__ += ["ACCEL_BIAS_PRIOR_STD", "GYRO_BIAS_PRIOR_STD", "FilterPair", "ScoreT
             "imu_limits", "jit_ins_runner", "resolve_aid", "tilt_errors", "FilterOptions", "default_start",
             "evaluate_filter", "tuned_ins_config"]
 __all__ += ["evaluation_text"]
-__all__ += ["DRAG_CONTACT_MARGIN_S", "DRAG_OPTIONS", "DragSetup", "FilterRuns", "drag_metrics", "drag_setup"]
+__all__ += ["DRAG_CONTACT_MARGIN_S", "DRAG_OPTIONS", "DragSetup", "FilterRuns", "drag_metrics", "drag_setup",
+            "drag_setup_arrays"]

@@ -83,22 +83,43 @@ def drag_setup(log, params, *, drag: str | None = "auto", drag_mu: float | None 
         raise CioError(f"expected a μ > 0 [1/s], got {drag_mu!r}", field="drag_mu")
     if not (np.isfinite(drag_mu_scale) and drag_mu_scale > 0):
         raise CioError(f"expected a factor > 0, got {drag_mu_scale!r}", field="drag_mu_scale")
+    if drag == "off":
+        return DragSetup(None, None, params, {}, "off")
+    vcfg = log.vehicle() if log.vehicle_toml else None
+    n = log.valid_data("rotor_speed") if log.rotor_speed is not None else None
+    dt = float(np.median(np.diff(np.asarray(log.time), axis=-1)))
+    return drag_setup_arrays(vcfg, params, log.mode, dt, drag=drag, drag_mu=drag_mu, drag_mu_scale=drag_mu_scale,
+                             in_event=in_event, zupt=zupt, rotor_speed=n)
+
+
+def drag_setup_arrays(vcfg, params, mode, dt: float, *, drag: str = "auto", drag_mu: float | None = None,
+                      drag_mu_scale: float = 1.0, in_event=None, zupt=None, rotor_speed=None) -> DragSetup:
+    """``drag_setup`` from arrays (a sweep's episodes have no FlightLog).
+
+    Args:
+        vcfg: the ``VehicleConfig``, or None (unknown: only a given ``drag_mu``).
+        params: the ``InsParams``.
+        mode: (E, T) 0 flying / 1 rolling.
+        dt: the sample time [s].
+        drag, drag_mu, drag_mu_scale, in_event, zupt: as ``drag_setup`` (checked there).
+        rotor_speed: (E, T, n_rotors) [rev/s] or None (hover μ).
+
+    Returns:
+        ``DragSetup``.
+    """
     off = lambda why: DragSetup(None, None, params, {}, why)  # noqa: E731
     if drag == "off":
         return off("off")
-    vcfg = log.vehicle() if log.vehicle_toml else None
     if drag_mu is None and (vcfg is None or not vcfg.has_drag):
         why = ("the log has no vehicle config" if vcfg is None else "the vehicle config has no [drag] table")
         if drag == "still-air":
             raise CioError(f"{why}: the drag model is unknown (give a fitted μ)", field="drag_mu")
         return off(why)
-    mode = np.asarray(log.mode)
-    free = mode == 0
+    free = np.asarray(mode) == 0
     if not free.any():
         if drag == "still-air":
             raise CioError("the log has no flying sample (/mode = 0): no drag update to make", field="drag")
         return off("no flying samples")
-    dt = float(np.median(np.diff(np.asarray(log.time), axis=-1)))
     if zupt is not None:
         free &= ~np.asarray(zupt, bool)
     if in_event is not None:
@@ -109,10 +130,9 @@ def drag_setup(log, params, *, drag: str | None = "auto", drag_mu: float | None 
         c = drag_body_per_mass(vp) if vcfg is not None and vcfg.has_drag else np.zeros(2)
         source = "given"
     else:
-        n = log.valid_data("rotor_speed") if log.rotor_speed is not None else None
-        mu = drag_mu_input(vp, free, n)
+        mu = drag_mu_input(vp, free, rotor_speed)
         c = drag_body_per_mass(vp)
-        source = "rotor speeds" if n is not None else "hover"
+        source = "rotor speeds" if rotor_speed is not None else "hover"
     dtype = np.asarray(params.var_normal).dtype
     f = lambda v: np.asarray(v, dtype)  # noqa: E731
     p = params._replace(drag_body=f(c), drag_mu_scale=f(drag_mu_scale),

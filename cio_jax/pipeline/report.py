@@ -58,6 +58,26 @@ class _Cells:
         return f"n/a [{self.footnotes.index(note) + 1}]"
 
 
+def _drag_lines(m: dict, vs: str, cell) -> list[str]:
+    """The drag-aided estimators (IMU + drag, CIO + drag) beside the table, when they ran."""
+    d = m.get("drag")
+    if not d:
+        return []
+    if d.get("model") == "off":
+        return [f"rotor-drag aid: off ({d.get('reason', '')})"]
+    mu = d.get("mu_mean")
+    lines = [f"rotor-drag aid: still air, mu {mu:.3g} 1/s from {d['mu_source']}" + (
+             f" x {d['mu_scale']:g}" if d.get("mu_scale", 1.0) != 1.0 else "")
+             + f", on {100 * d['free_flight_fraction']:.0f} % of the samples (free flight)",
+             f"{'':{_W}s}{'IMU+drag':>10s}{'CIO+drag':>10s}"]
+    for label, key in (("velocity RMSE{vs} [m/s]", "vel_rmse"), ("  last 10 % of the run", "vel_rmse_final"),
+                       ("velocity NEES (mean, 3 dof)", "vel_nees_mean")):
+        if f"{key}_drag" in m:
+            lines.append(f"{label.format(vs=vs):{_W}s}{cell(m.get(f'{key}_drag'), 'undefined'):>10s}"
+                         f"{cell(m.get(f'{key}_cio_drag'), 'undefined'):>10s}")
+    return lines
+
+
 def evaluation_text(result: EvaluateResult, log_name: str, *, events_option: str = "auto",
                     wheelless: bool = False) -> str:
     """The evaluation as the text table ``cio evaluate`` prints: CIO against IMU only.
@@ -109,6 +129,7 @@ def evaluation_text(result: EvaluateResult, log_name: str, *, events_option: str
             name = "on the ground" if mode == "rolling" and wheelless else mode
             out.append(row(name + " velocity RMSE" + vs, lambda d, t, md=mode: d.get(md, {}).get(f"vel_rmse_{t}"),
                            "no samples"))
+    out += _drag_lines(m, vs, cell)
     out += [f"  [{i}] n/a ({note})" for i, note in enumerate(cell.footnotes, 1)]
     if ref:
         out.append("  (no NEES against a reference: it is not ground truth)")
