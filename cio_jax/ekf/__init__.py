@@ -59,7 +59,8 @@ from cio_jax.ekf._preset import (
     AHRS_AID_RATE_HZ, AHRS_AID_TILT_STD, AHRS_AID_YAW_STD, MeasuredQ, measured_params, measured_q,
 )
 from cio_jax.ekf._rosyaml import RosExport, params_from_ros_yaml, ros_export, ros_yaml
-from cio_jax.ekf._synthetic import bouncing_log, simulate_bouncing, simulate_drag_flight, simulate_model
+from cio_jax.ekf._synthetic import (bouncing_log, drag_flight_log, simulate_bouncing, simulate_drag_flight,
+                                    simulate_model)
 from cio_jax.ekf._update import UpdateInfo, kalman_update
 from cio_jax.ekf._wheel import wheel_speed, wheel_speed_std
 from cio_jax.geometry import GRAVITY, quat_from_rpy, rpy_from_quat
@@ -79,6 +80,6 @@ __all__ = [
     "AlignConfig", "Alignment", "align", "align_log", "ekf_initial_state", "still_samples",
     "NodeCarry", "ROS_GRAVITY", "node_carry", "node_schedule", "with_node_schedule", "ros_export", "RosExport",
     "DRAG_GATE", "DRAG_MODEL_STD", "DRAG_MODES", "drag_body_per_mass", "drag_mu_input", "drag_prediction",
-    "simulate_drag_flight",
+    "simulate_drag_flight", "drag_flight_log",
     "AHRS_AID_RATE_HZ", "AHRS_AID_TILT_STD", "AHRS_AID_YAW_STD", "MeasuredQ", "measured_params", "measured_q",
 ]

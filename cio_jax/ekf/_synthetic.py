@@ -30,7 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from cio_jax.io import FlightLog, Truth
-from cio_jax.ekf._drag import drag_prediction
+from cio_jax.model import hover_mu, load as load_vehicle
+from cio_jax.ekf._drag import drag_body_per_mass, drag_prediction
 from cio_jax.ekf._ins_model import propagate_nominal, qrot
 from cio_jax.ekf._model import (
     ACC, ATT, N_STATE, RATE, VEL, gravity_body, quat_from_rpy, rot_from_rpy,
@@ -194,7 +195,7 @@ def simulate_bouncing(key, n_steps: int, n_episodes: int, *, mode: str = "flying
     }
 
 
-__all__ = ["simulate_model", "simulate_bouncing", "bouncing_log"]
+__all__ = ["simulate_model", "simulate_bouncing", "bouncing_log", "simulate_drag_flight", "drag_flight_log"]
 
 
 def bouncing_log(key, n_episodes: int, n_steps: int, *, modes=("flying", "rolling"), with_attitude=False,
@@ -329,3 +330,33 @@ def simulate_drag_flight(key, n_steps: int, n_episodes: int, *, dt=0.01, mu=0.12
     vb = np.einsum("jite,tje->eti", R, np.asarray(xs[:, 3:6]))
     time = np.broadcast_to(np.arange(n_steps) * dt, (E, n_steps)).copy()
     return {"time": time, "gyro": mv(gm), "accel": mv(am), "state": st, "v_body": vb}
+
+
+def drag_flight_log(key, n_episodes: int, n_steps: int, *, vehicle: str = "px4_450", **kwargs):
+    """A FlightLog of ``simulate_drag_flight`` episodes with a shipped vehicle's drag model
+    (its hover μ and body drag per unit mass; ``vehicle_toml`` set, no rotor speeds):
+    labelled model-matched synthetic data for tests of the drag-aided evaluation.
+
+    Args:
+        key: a JAX PRNG key.
+        n_episodes, n_steps: E and T.
+        vehicle: a built-in vehicle config name.
+        **kwargs: passed to ``simulate_drag_flight`` (not ``mu``, ``drag_body``).
+
+    Returns:
+        The ``cio_jax.io.FlightLog`` (``source="synthetic"``, ``/mode`` 0, float64).
+    """
+    cfg = load_vehicle(vehicle)
+    vp = cfg.params()
+    d = simulate_drag_flight(key, n_steps, n_episodes, mu=float(hover_mu(vp)), drag_body=drag_body_per_mass(vp),
+                             **kwargs)
+    st = d["state"]
+    E, T = d["time"].shape
+    truth = Truth(position=st[..., 0:3], velocity=d["v_body"], quat=st[..., 6:10],
+                  angular_velocity=d["gyro"], in_collision=np.zeros((E, T), bool), normal=np.zeros((E, T, 3)))
+    return FlightLog(time=d["time"], accel=d["accel"], gyro=d["gyro"], mode=np.zeros((E, T), np.int8), truth=truth,
+                     vehicle_toml=cfg.to_toml(),
+                     generator_json=json.dumps({"generator": "cio_jax.ekf.simulate_drag_flight", "vehicle": vehicle,
+                                                **{k: v for k, v in kwargs.items()
+                                                   if isinstance(v, (int, float, str))}}),
+                     source="synthetic")
