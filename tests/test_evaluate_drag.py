@@ -46,7 +46,7 @@ def test_drag_pair_leaves_cio_and_imu_unchanged_and_helps(log):
 
 def test_drag_options_are_checked(log):
     with pytest.raises(CioError) as e:
-        pipeline.evaluate_log(log, events="none", start="truth", drag="wind", runner=RUN)
+        pipeline.evaluate_log(log, events="none", start="truth", drag="gust", runner=RUN)
     assert e.value.field == "drag"
     with pytest.raises(CioError) as e:
         pipeline.evaluate_log(log, events="none", start="truth", drag_mu_scale=-1.0, runner=RUN)

@@ -105,29 +105,55 @@ def test_drag_off_is_bit_identical(flight):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_drag_jacobian_matches_finite_differences(seed):
+@pytest.mark.parametrize("seed, wind", [(0, False), (1, False), (2, True)])
+def test_drag_jacobian_matches_finite_differences(seed, wind):
     rng = np.random.default_rng(seed)
     q = np.asarray(ins.quat_from_rpy(rng.uniform(-0.5, 0.5, 3)))
-    x = jnp.asarray(np.concatenate([rng.normal(0, 1, 3), rng.normal(0, 2.0, 3), q, rng.normal(0, 0.05, 3),
-                                    rng.normal(0, 0.01, 3)]))
+    x = np.concatenate([rng.normal(0, 1, 3), rng.normal(0, 2.0, 3), q, rng.normal(0, 0.05, 3),
+                        rng.normal(0, 0.01, 3)] + ([rng.normal(0, 2.0, 2)] if wind else []))
+    x = jnp.asarray(x)
+    n = 17 if wind else 15
     mu, c = jnp.asarray(rng.uniform(0.05, 0.3)), jnp.asarray(rng.uniform(0.0, 0.2, 2))
     eps = 1e-6
+
+    def plus(dx):   # x ⊕ δx, the wind additive
+        xi = insm.inject(x[:16], jnp.asarray(dx[:15]))
+        return jnp.concatenate([xi, x[16:] + dx[15:]]) if wind else xi
+
     for i in (0, 1):
-        h0, hv, hth, hba = _drag.drag_row(x, mu, c, i)
-        H = np.concatenate([np.zeros(3), np.asarray(hv), np.asarray(hth), np.asarray(hba), np.zeros(3)])
-        fd = np.zeros(15)
-        for j in range(15):
-            dx = np.zeros(15)
+        h0, hv, hth, hba, hw = _drag.drag_row(x, mu, c, i)
+        assert (hw is None) == (not wind)
+        H = np.concatenate([np.zeros(3), np.asarray(hv), np.asarray(hth), np.asarray(hba), np.zeros(3)]
+                           + ([np.asarray(hw)] if wind else []))
+        fd = np.zeros(n)
+        for j in range(n):
+            dx = np.zeros(n)
             dx[j] = eps
-            hp = _drag.drag_row(insm.inject(x, jnp.asarray(dx)), mu, c, i)[0]
-            hm = _drag.drag_row(insm.inject(x, jnp.asarray(-dx)), mu, c, i)[0]
-            fd[j] = (float(hp) - float(hm)) / (2 * eps)
+            fd[j] = (float(_drag.drag_row(plus(dx), mu, c, i)[0]) - float(_drag.drag_row(plus(-dx), mu, c, i)[0])) / (2 * eps)
         np.testing.assert_allclose(H, fd, atol=FD_TOL, rtol=0)
         # h itself: the model of cio_jax.model.drag for rotors along body z
-        vb = np.asarray(insm.qrot(x[6:10])).T @ np.asarray(x[3:6])
+        v_air = np.asarray(x[3:6]) - (np.r_[np.asarray(x[16:18]), 0.0] if wind else 0.0)
+        vb = np.asarray(insm.qrot(x[6:10])).T @ v_air
         ref = -float(mu) * vb[i] - float(c[i]) * np.linalg.norm(vb) * vb[i] + float(x[10 + i])
         assert abs(float(h0) - ref) < 1e-12
+
+
+def test_wind_states_take_a_steady_wind_still_air_does_not():
+    """A steady 2.2 m/s wind: the still-air model reads it as a velocity error; the wind
+    states estimate it (the INS's own velocity from a truth start with a known bias tells
+    ground from air velocity here; with no velocity reference at all they only widen P)."""
+    d = ins.simulate_drag_flight(jax.random.PRNGKey(4), 1500, 2, mu=MU, drag_body=C_BODY, v_change_s=4.0,
+                                 v_max=3.0, wind=(2.0, -1.0), accel_std=ACCEL_STD, gyro_std=GYRO_STD)
+    E, T = d["time"].shape
+    P0 = np.broadcast_to(np.diag([1e-6] * 3 + [1e-4] * 3 + [1e-6] * 3 + [0.005**2] * 3 + [1e-6] * 3),
+                         (E, 15, 15)).copy()
+    inp = ins.make_ins_inputs(d["time"], d["gyro"], d["accel"], drag_mu=np.full((E, T), MU))
+    prm = ins.default_ins_params(drag_body=C_BODY)
+    still = RUN(ins.InsConfig(contact="none", zupt=False, drag="still-air"), prm, inp, d["state"][:, 0], P0)
+    wind = RUN(ins.InsConfig(contact="none", zupt=False, drag="wind"), prm, inp, d["state"][:, 0], P0)
+    assert np.asarray(wind.x).shape[-1] == 18 and np.all(np.asarray(wind.ok))
+    np.testing.assert_allclose(np.asarray(wind.x)[:, -1, 16:], np.broadcast_to([2.0, -1.0], (E, 2)), atol=0.15)
+    assert _rmse(wind, d) < 0.3 * _rmse(still, d), (_rmse(wind, d), _rmse(still, d))
 
 
 def test_drag_mu_input_and_config_checks():

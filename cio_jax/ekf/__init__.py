@@ -47,7 +47,7 @@ from cio_jax.ekf._drag import drag_body_per_mass, drag_mu_input, drag_prediction
 from cio_jax.ekf._filter import make_ekf, run_batch, run_filter
 from cio_jax.ekf._ins import make_ins, run_ins, run_ins_batch
 from cio_jax.ekf._ins_types import (
-    AID_MODES, AID_RATE_HZ, DRAG_GATE, DRAG_MODEL_STD, DRAG_MODES, INS_NORMAL_MEAN, INS_QUAT, INS_VEL, InsConfig, InsInputs, InsOutputs, InsParams, InsState,
+    AID_MODES, AID_RATE_HZ, DRAG_GATE, DRAG_MODEL_STD, DRAG_MODES, INS_NORMAL_MEAN, WIND_PRIOR_STD, WIND_RW, INS_QUAT, INS_VEL, InsConfig, InsInputs, InsOutputs, InsParams, InsState,
     decimate_aid, default_ins_params, ins_imu_only, make_ins_inputs,
 )
 from cio_jax.ekf._model import (
@@ -79,7 +79,7 @@ __all__ = [
     "ins_imu_only", "make_ins", "make_ins_inputs", "run_ins", "run_ins_batch",
     "AlignConfig", "Alignment", "align", "align_log", "ekf_initial_state", "still_samples",
     "NodeCarry", "ROS_GRAVITY", "node_carry", "node_schedule", "with_node_schedule", "ros_export", "RosExport",
-    "DRAG_GATE", "DRAG_MODEL_STD", "DRAG_MODES", "drag_body_per_mass", "drag_mu_input", "drag_prediction",
+    "DRAG_GATE", "DRAG_MODEL_STD", "DRAG_MODES", "WIND_PRIOR_STD", "WIND_RW", "drag_body_per_mass", "drag_mu_input", "drag_prediction",
     "simulate_drag_flight", "drag_flight_log",
     "AHRS_AID_RATE_HZ", "AHRS_AID_TILT_STD", "AHRS_AID_YAW_STD", "MeasuredQ", "measured_params", "measured_q",
 ]

@@ -36,9 +36,9 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from cio_jax.ekf._ins_model import body_velocity
-from cio_jax.ekf._ins_types import I_EBA, I_ETH, I_EV, XBA
-from cio_jax.ekf._model import mT, mv_small, trailing_batch
+from cio_jax.ekf._ins_model import _F_row_blocks, _apply, predict_cov, propagate_nominal, qrot, reset, skew
+from cio_jax.ekf._ins_types import I_EBA, I_ETH, I_EV, N_ERROR, N_NOMINAL, WIND_PRIOR_STD, XBA, XQ, XV
+from cio_jax.ekf._model import bcast, mT, mv_small, trailing_batch
 from cio_jax.ekf._update import UpdateInfo
 from cio_jax.model import drag_mu, hover_mu, hover_speed
 
@@ -70,24 +70,30 @@ def drag_prediction(vb, mu, c):
 
 @trailing_batch
 def drag_row(x, mu, c, i: int):
-    """h_i(x) = drag_i(Rᵀ v) + b_a,i and its error-state Jacobian rows (module doc).
+    """h_i(x) = drag_i(Rᵀ(v − w)) + b_a,i and its error-state Jacobian rows (module doc).
 
     Args:
-        x: (16, *b) the INS's nominal state.
+        x: (16, *b) the INS's nominal state, or (18, *b) with the wind (x, y, world) last.
         mu: (*b) rotor-drag coefficient [1/s].
         c: (2,) body drag per unit mass [1/m].
         i: 0 (body x) or 1 (body y).
 
     Returns:
-        ``(h, H_v, H_θ, H_ba)``: h (*b) [m/s²] and the three (3, *b) rows (δv, δθ, δb_a).
+        ``(h, H_v, H_θ, H_ba, H_w)``: h (*b) [m/s²], the three (3, *b) rows (δv, δθ, δb_a)
+        and the wind's (2, *b) row (None without wind states).
     """
-    vb, Hv, Hth = body_velocity(x)
+    R = qrot(x[XQ])
+    v_air = x[XV]
+    if x.shape[0] > N_NOMINAL:
+        v_air = v_air - jnp.concatenate([x[N_NOMINAL:N_NOMINAL + 2], jnp.zeros_like(x[:1])])
+    vb = mv_small(mT(R), v_air)
     h, J = drag_prediction(vb, mu, c)
     dh = J[i]                                           # (3, *b)
-    hv = mv_small(mT(Hv), dh)                           # (Rᵀ)ᵀ ∂h = R ∂h
-    hth = mv_small(mT(Hth), dh)                         # [v_b]×ᵀ ∂h
+    hv = mv_small(R, dh)                                # (Rᵀ)ᵀ ∂h = R ∂h
+    hth = mv_small(mT(skew(vb)), dh)                    # [v_b]×ᵀ ∂h
     hba = jnp.zeros_like(dh).at[i].set(1.0)
-    return h[i] + x[XBA][i], hv, hth, hba
+    hw = -hv[:2] if x.shape[0] > N_NOMINAL else None
+    return h[i] + x[XBA][i], hv, hth, hba, hw
 
 
 def drag_update(update, x, P, accel, dt, inp, params, a_ok):
@@ -117,11 +123,12 @@ def drag_update(update, x, P, accel, dt, inp, params, a_ok):
     c = jnp.asarray(params.drag_body, dtype)
     infos = []
     for i in (0, 1):
-        h, hv, hth, hba = drag_row(x, mu, c, i)
+        h, hv, hth, hba, hw = drag_row(x, mu, c, i)
         y = (accel[i] - h) / sigma
-        x, P, info = update(x, P, y[None], ((I_EV, (hv / sigma)[None]), (I_ETH, (hth / sigma)[None]),
-                                            (I_EBA, (hba / sigma)[None])),
-                            jnp.ones((1, 1), dtype), free[None], params.gate_drag)
+        H = ((I_EV, (hv / sigma)[None]), (I_ETH, (hth / sigma)[None]), (I_EBA, (hba / sigma)[None]))
+        if hw is not None:
+            H = H + ((N_ERROR, (hw / sigma)[None]),)
+        x, P, info = update(x, P, y[None], H, jnp.ones((1, 1), dtype), free[None], params.gate_drag)
         infos.append(info)
     a, b = infos
     return x, P, UpdateInfo(nis=a.nis + b.nis, dof=a.dof + b.dof, accepted=a.accepted | b.accepted,
@@ -169,3 +176,47 @@ def drag_mu_input(vehicle_params, free, rotor_speed=None):
             mu = np.where(ok, mu_n, mu)
             free = free & (spinning | ~ok)
     return np.where(free, mu, np.nan)
+
+
+# --------------------------------------------------------------------------- wind states
+
+@trailing_batch
+def wind_augment(x0, P0):
+    """The nominal state and covariance with the two wind states appended (0 ± ``WIND_PRIOR_STD``).
+
+    Args:
+        x0: (16, *b); P0: (15, 15, *b).
+
+    Returns:
+        ``(x0 (18, *b), P0 (17, 17, *b))``.
+    """
+    bshape = x0.shape[1:]
+    x = jnp.concatenate([x0, jnp.zeros((2,) + bshape, x0.dtype)])
+    z = jnp.zeros((N_ERROR, 2) + bshape, P0.dtype)
+    Pw = bcast(jnp.eye(2, dtype=P0.dtype) * WIND_PRIOR_STD**2, len(bshape)) + jnp.zeros((2, 2) + bshape, P0.dtype)
+    return x, jnp.concatenate([jnp.concatenate([P0, z], axis=1), jnp.concatenate([mT(z), Pw], axis=1)], axis=0)
+
+
+@trailing_batch
+def wind_propagate(x, gyro, accel, dt):
+    """The nominal step of the 16 INS numbers; the wind (a random walk) is held."""
+    return jnp.concatenate([propagate_nominal(x[:N_NOMINAL], gyro, accel, dt), x[N_NOMINAL:]])
+
+
+@trailing_batch
+def wind_predict_cov(P, blk, var_a, var_g, var_ba, var_bg, dt, var_w):
+    """P⁻ of the 17 error states: the INS's 15 through ``predict_cov``, their cross
+    covariance with the wind through F, and the wind's random walk (rate ``var_w``)."""
+    P15 = predict_cov(P[:N_ERROR, :N_ERROR], blk, var_a, var_g, var_ba, var_bg, dt)
+    C = P[:N_ERROR, N_ERROR:]                                          # (15, 2, *b)
+    Fr = _F_row_blocks(blk)
+    FC = jnp.concatenate([sum(_apply(M, C[3 * c:3 * c + 3]) for c, M in Fr[r]) for r in range(5)], axis=0)
+    Pw = P[N_ERROR:, N_ERROR:] + bcast(jnp.eye(2, dtype=P.dtype), P.ndim - 2) * (var_w * dt)
+    return jnp.concatenate([jnp.concatenate([P15, FC], axis=1), jnp.concatenate([mT(FC), Pw], axis=1)], axis=0)
+
+
+@trailing_batch
+def wind_reset(x, P, dx):
+    """Inject δx̂ (the wind additively) and reset P (the wind's rows as identity)."""
+    x16, P = reset(x[:N_NOMINAL], P, dx)
+    return jnp.concatenate([x16, x[N_NOMINAL:] + dx[N_ERROR:]]), P

@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 
 from cio_jax.errors import ConfigError
-from cio_jax.ekf._drag import drag_update
+from cio_jax.ekf._drag import drag_update, wind_augment, wind_predict_cov, wind_propagate, wind_reset
 from cio_jax.ekf._ins_model import (
     body_velocity, forward_axis_body, predict_cov, propagate_nominal, qconj, qlog, qmul, qrot, reset,
     transition_blocks,
@@ -74,6 +74,8 @@ def make_ins(config: InsConfig = InsConfig()):
                               f"got {x0.shape} and {P0.shape}")
         R = qrot(x0[XQ])
         f0 = R[2] * GRAVITY + x0[XBA]       # Rᵀ e_z g
+        if config.drag == "wind":
+            x0, P0 = wind_augment(x0, P0)
         return InsState(x0, P0, jnp.concatenate([x0[XBG], f0]))
 
     @trailing_batch
@@ -101,11 +103,13 @@ def make_ins(config: InsConfig = InsConfig()):
         # boundary, so that P⁻ is computed once into a buffer instead of re-derived inside
         # each update that reads it (measured: the step with any update 15× slower
         # without it; docs/ekf.md, "Speed"); a select under vmap
+        pc = predict_cov if config.drag != "wind" else (
+            lambda *a: wind_predict_cov(*a, params.wind_rw**2))   # + the wind states (_drag)
         P = jax.lax.cond(jnp.any(dt > 0),
-                         lambda P, blk, va, vg, vba, vbg, dt: predict_cov(P, blk, va, vg, vba, vbg, dt),
+                         lambda P, blk, va, vg, vba, vbg, dt: pc(P, blk, va, vg, vba, vbg, dt),
                          lambda P, *_: P, P, blk, var_a, var_g, params.accel_bias_rw**2, params.gyro_bias_rw**2, dt)
-        x = propagate_nominal(x, gyro, accel, dt)
-        zero_dx = jnp.zeros((N_ERROR,) + bshape, dtype)
+        x = (propagate_nominal if config.drag != "wind" else wind_propagate)(x, gyro, accel, dt)
+        zero_dx = jnp.zeros(P.shape[:1] + bshape, dtype)
         bad = jnp.zeros(bshape, bool)
 
         def update(x, P, y, H, R, mask, gate):
@@ -116,7 +120,8 @@ def make_ins(config: InsConfig = InsConfig()):
                 # the injection and reset under a cond on "any episode accepted" (δx̂ = 0
                 # otherwise, where the reset is the identity): a fusion boundary, and
                 # skipped where nothing was accepted
-                x, P = jax.lax.cond(jnp.any(info.accepted), reset, lambda x, P, dx: (x, P), x, P, dx)
+                x, P = jax.lax.cond(jnp.any(info.accepted), reset if config.drag != "wind" else wind_reset,
+                                    lambda x, P, dx: (x, P), x, P, dx)
                 return x, P, info
 
             # the whole update under a cond on "any episode has this measurement" (no

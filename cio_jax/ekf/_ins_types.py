@@ -27,13 +27,17 @@ ERROR_NAMES = ("dpx", "dpy", "dpz", "dvx", "dvy", "dvz", "dthx", "dthy", "dthz",
 CONTACT_MODES_INS = ("none", "normal")
 AID_MODES = ("none", "tilt", "tilt+heading")
 #: the rotor-drag measurement's modes (``InsConfig.drag``; ``_drag``)
-DRAG_MODES = ("none", "still-air")
+DRAG_MODES = ("none", "still-air", "wind")
 #: its innovation gate [sigmas] (PX4 EKF2's EKF2_DRAG_GATE default)
 DRAG_GATE = 5.0
 #: σ of the drag model's residual beyond the IMU's white noise [m/s²], per sample
 #: (vibration, the unmodelled hub velocity ω × r, rotor-speed and attitude transients;
 #: measured: docs/ekf.md, "Rotor drag as a velocity aid")
 DRAG_MODEL_STD = 0.05
+#: the wind states (``InsConfig(drag="wind")``): prior σ [m/s] and random walk [m/s/√s]
+#: (PX4 EKF2's EKF2_WIND_NSD default 0.05 m/s²/√Hz)
+WIND_PRIOR_STD = 2.0
+WIND_RW = 0.05
 #: the nominal state's quaternion and velocity slices (public names)
 INS_QUAT, INS_VEL = XQ, XV
 
@@ -50,9 +54,10 @@ class InsConfig:
       (AHRS quaternion; NaN where none — decimate it to the aid rate, see
       ``decimate_aid``).
     zupt: zero-velocity updates where ``inputs.zupt`` (the pre-mission rest).
-    drag: ``"none"`` or ``"still-air"``: the rotor-drag measurement on the body x, y
-      specific force where ``inputs.drag_mu`` is finite (``_drag``; docs/ekf.md, "Rotor
-      drag as a velocity aid").
+    drag: ``"none"``, ``"still-air"`` or ``"wind"``: the rotor-drag measurement on the
+      body x, y specific force where ``inputs.drag_mu`` is finite (``_drag``; docs/ekf.md,
+      "Rotor drag as a velocity aid"); ``"wind"`` adds two error states (world x, y wind,
+      a random walk: x 18 numbers, P 17×17).
     store_cov: return the full 15×15 P for every step (the body-velocity
       covariance is always returned).
     """
@@ -94,6 +99,7 @@ class InsParams(NamedTuple):
     drag_mu_scale: jnp.ndarray = None  # (): factor on inputs.drag_mu (1)
     var_drag: jnp.ndarray = None       # () (m/s²)²: model/vibration variance beyond the white noise
     gate_drag: jnp.ndarray = None      # ()
+    wind_rw: jnp.ndarray = None        # () m/s/√s: the wind states' random walk (drag="wind")
 
 
 class InsState(NamedTuple):
@@ -152,7 +158,7 @@ def default_ins_params(dtype=jnp.float64, sensor_params=None, *, normal_std=NORM
                        ground_gate=np.inf, aid_tilt_std=AID_TILT_STD, aid_yaw_std=AID_YAW_STD, aid_gate=np.inf,
                        zupt_std=ZUPT_STD, zupt_gate=np.inf, accel_limit=np.inf, gyro_limit=np.inf,
                        held_accel_std=5.0, held_gyro_std=0.5, drag_body=(0.0, 0.0), drag_mu_scale=1.0,
-                       drag_std=DRAG_MODEL_STD, drag_gate=DRAG_GATE) -> InsParams:
+                       drag_std=DRAG_MODEL_STD, drag_gate=DRAG_GATE, wind_rw=WIND_RW) -> InsParams:
     """INS parameters: the IMU's noise and the measured σ of the EKF family.
 
     Args:
@@ -173,6 +179,7 @@ def default_ins_params(dtype=jnp.float64, sensor_params=None, *, normal_std=NORM
         drag_mu_scale: a factor on its μ input (1).
         drag_std: σ of its model and vibration residual beyond the IMU's white noise [m/s²].
         drag_gate: its gate [sigmas].
+        wind_rw: the wind states' random walk [m/s/√s] (``drag="wind"``).
 
     Returns:
         The ``InsParams``.
@@ -190,7 +197,7 @@ def default_ins_params(dtype=jnp.float64, sensor_params=None, *, normal_std=NORM
         aid_tilt_std=f(aid_tilt_std), aid_yaw_std=f(aid_yaw_std), gate_aid=f(aid_gate),
         zupt_std=f(zupt_std), gate_zupt=f(zupt_gate),
         drag_body=f(np.broadcast_to(np.asarray(drag_body, float), (2,))), drag_mu_scale=f(drag_mu_scale),
-        var_drag=f(drag_std**2), gate_drag=f(drag_gate))
+        var_drag=f(drag_std**2), gate_drag=f(drag_gate), wind_rw=f(wind_rw))
 
 
 def check_ins_config(config) -> None:

@@ -234,7 +234,7 @@ def bouncing_log(key, n_episodes: int, n_steps: int, *, modes=("flying", "rollin
 @trailing_batch
 def simulate_drag_flight(key, n_steps: int, n_episodes: int, *, dt=0.01, mu=0.12, drag_body=(0.0, 0.0),
                          v_ref=(1.5, -0.8, 0.0), v_change_s=None, v_max=2.0, accel_std=0.02, gyro_std=1e-3,
-                         accel_bias=(0.0, 0.0, 0.0), k_vel=1.0, k_att=8.0):
+                         accel_bias=(0.0, 0.0, 0.0), k_vel=1.0, k_att=8.0, wind=(0.0, 0.0)):
     """Model-matched free flight of a multirotor with rotor and body drag, for the INS
     (labelled synthetic data, not the simulator).
 
@@ -258,6 +258,7 @@ def simulate_drag_flight(key, n_steps: int, n_episodes: int, *, dt=0.01, mu=0.12
         accel_std, gyro_std: the IMU's white noise per sample [m/s², rad/s].
         accel_bias: (3,) the accelerometer's constant bias [m/s²].
         k_vel, k_att: controller gains [1/s].
+        wind: (2,) a constant horizontal wind, world frame [m/s]: the drag is of v − w.
 
     Returns:
         A dict of numpy arrays: ``time`` (E, T), ``gyro``, ``accel`` (E, T, 3), ``state``
@@ -267,6 +268,7 @@ def simulate_drag_flight(key, n_steps: int, n_episodes: int, *, dt=0.01, mu=0.12
     E = n_episodes
     g = 9.81
     c = jnp.asarray(drag_body, dtype)
+    w_air = jnp.reshape(jnp.asarray([wind[0], wind[1], 0.0], dtype), (3, 1))
     ba = jnp.reshape(jnp.asarray(accel_bias, dtype), (3, 1))
     kr, kn = jax.random.split(key)
     n_seg = 1 if v_change_s is None else int(np.ceil(n_steps * dt / v_change_s)) + 1
@@ -283,7 +285,7 @@ def simulate_drag_flight(key, n_steps: int, n_episodes: int, *, dt=0.01, mu=0.12
 
     def specific(x, v_r):
         R = qrot(x[6:10])
-        vb = jnp.einsum("jie,je->ie", R, x[3:6])
+        vb = jnp.einsum("jie,je->ie", R, x[3:6] - w_air)
         h, _ = drag_prediction(vb, jnp.full((E,), mu, dtype), c)
         d_b = jnp.concatenate([h, jnp.zeros((1, E), dtype)])
         F_w = k_vel * (v_r - x[3:6]) + jnp.array([0.0, 0.0, g], dtype)[:, None] - jnp.einsum("ije,je->ie", R, d_b)
@@ -299,7 +301,7 @@ def simulate_drag_flight(key, n_steps: int, n_episodes: int, *, dt=0.01, mu=0.12
     x = jnp.concatenate([jnp.zeros((3, E), dtype), v0, q, jnp.zeros((6, E), dtype)])
     for _ in range(30):
         R = qrot(x[6:10])
-        vb = jnp.einsum("jie,je->ie", R, v0)
+        vb = jnp.einsum("jie,je->ie", R, v0 - w_air)
         h, _ = drag_prediction(vb, jnp.full((E,), mu, dtype), c)
         F_w = jnp.array([0.0, 0.0, g], dtype)[:, None] - jnp.einsum("ije,je->ie", R, jnp.concatenate(
             [h, jnp.zeros((1, E), dtype)]))

@@ -20,12 +20,13 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from cio_jax import model
-from cio_jax.ekf import DRAG_GATE, DRAG_MODEL_STD, drag_body_per_mass, drag_mu_input
+from cio_jax.ekf import DRAG_GATE, DRAG_MODEL_STD, WIND_RW, drag_body_per_mass, drag_mu_input
 from cio_jax.errors import CioError
 
-#: ``drag`` choices of the evaluation: "auto" (on where the log's vehicle config has a
-#: drag model, or ``drag_mu`` is given, and the log has flying samples), "off", "still-air"
-DRAG_OPTIONS = ("auto", "off", "still-air")
+#: ``drag`` choices of the evaluation: "auto" (still air where the log's vehicle config has
+#: a drag model, or ``drag_mu`` is given, and the log has flying samples), "off",
+#: "still-air", "wind" (with the two wind states)
+DRAG_OPTIONS = ("auto", "off", "still-air", "wind")
 #: no drag update within this time of a detected (or true) contact [s]
 DRAG_CONTACT_MARGIN_S = 0.2
 #: the metrics of ``score`` carried over for the drag-aided estimators
@@ -35,7 +36,7 @@ _KEYS = ("vel_rmse", "vel_rmse_final", "vel_rmse_after_collision", "vel_drift_ra
 
 class DragSetup(NamedTuple):
     """What the drag-aided runs need: ``mode`` ("still-air", or None: not run),
-    ``mu`` (E, T) the μ input (NaN: no update), ``params`` (the ``InsParams`` with the
+    ``mode`` "wind" with the wind states; ``mu`` (E, T) the μ input (NaN: no update), ``params`` (the ``InsParams`` with the
     vehicle's drag model), ``info`` (what was used, for the metrics) and ``reason``
     (why not run, or "")."""
 
@@ -112,12 +113,12 @@ def drag_setup_arrays(vcfg, params, mode, dt: float, *, drag: str = "auto", drag
         return off("off")
     if drag_mu is None and (vcfg is None or not vcfg.has_drag):
         why = ("the log has no vehicle config" if vcfg is None else "the vehicle config has no [drag] table")
-        if drag == "still-air":
+        if drag != "auto":
             raise CioError(f"{why}: the drag model is unknown (give a fitted μ)", field="drag_mu")
         return off(why)
     free = np.asarray(mode) == 0
     if not free.any():
-        if drag == "still-air":
+        if drag != "auto":
             raise CioError("the log has no flying sample (/mode = 0): no drag update to make", field="drag")
         return off("no flying samples")
     if zupt is not None:
@@ -137,13 +138,15 @@ def drag_setup_arrays(vcfg, params, mode, dt: float, *, drag: str = "auto", drag
     f = lambda v: np.asarray(v, dtype)  # noqa: E731
     p = params._replace(drag_body=f(c), drag_mu_scale=f(drag_mu_scale),
                         var_drag=f(DRAG_MODEL_STD**2) if params.var_drag is None else params.var_drag,
-                        gate_drag=f(DRAG_GATE) if params.gate_drag is None else params.gate_drag)
+                        gate_drag=f(DRAG_GATE) if params.gate_drag is None else params.gate_drag,
+                        wind_rw=f(WIND_RW) if params.wind_rw is None else params.wind_rw)
     ok = np.isfinite(mu)
-    info = {"model": "still-air", "mu_source": source,
+    mode_ = "wind" if drag == "wind" else "still-air"
+    info = {"model": mode_, "mu_source": source,
             "mu_mean": float(np.nanmean(mu)) if ok.any() else None, "mu_scale": float(drag_mu_scale),
             "body_drag_per_mass": [float(v) for v in c], "free_flight_fraction": float(ok.mean()),
             "sigma_model": float(np.sqrt(p.var_drag)), "gate_sigmas": float(p.gate_drag)}
-    return DragSetup("still-air", mu, p, info, "")
+    return DragSetup(mode_, mu, p, info, "")
 
 
 def _rename(k: str) -> str | None:

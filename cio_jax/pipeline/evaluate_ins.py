@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from typing import Any, NamedTuple
 
+import dataclasses
 import json
 
 import jax
@@ -274,7 +275,8 @@ def _runs(config, setup: DragSetup, inputs, x0, P0, runner, dtype):
     if setup.mode is None:
         return run_cio_and_imu(config, setup.params, inputs, x0, P0, runner=runner)
     inputs = inputs._replace(drag_mu=jnp.asarray(setup.mu, dtype))
-    return run_cio_and_imu(config, setup.params, inputs, x0, P0, runner=runner, drag=True)
+    return run_cio_and_imu(dataclasses.replace(config, drag=setup.mode), setup.params, inputs, x0, P0,
+                           runner=runner, drag=True)
 
 
 def _drag_curves(res: EvaluateResult, rd: EvaluateResult) -> None:

@@ -66,7 +66,7 @@ def _drag_lines(m: dict, vs: str, cell) -> list[str]:
     if d.get("model") == "off":
         return [f"rotor-drag aid: off ({d.get('reason', '')})"]
     mu = d.get("mu_mean")
-    lines = [f"rotor-drag aid: still air, mu {mu:.3g} 1/s from {d['mu_source']}" + (
+    lines = [f"rotor-drag aid: {'still air' if d['model'] == 'still-air' else 'wind states'}, mu {mu:.3g} 1/s from {d['mu_source']}" + (
              f" x {d['mu_scale']:g}" if d.get("mu_scale", 1.0) != 1.0 else "")
              + f", on {100 * d['free_flight_fraction']:.0f} % of the samples (free flight)",
              f"{'':{_W}s}{'IMU+drag':>10s}{'CIO+drag':>10s}"]
