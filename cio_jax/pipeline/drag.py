@@ -6,7 +6,8 @@ Four estimators are reported: IMU-only (``_imu``), drag-aided (IMU + drag, ``_dr
 CIO (``_cio``) and CIO + drag (``_cio_drag``).  The first and the third are those of
 the evaluation without drag, number for number.
 
-Free flight, the samples that get the drag update: ``/mode`` = 0 (flying), not in the
+A simulated log gets them only where its simulator applied drag (its generator record's
+``settings.drag``).  Free flight, the samples that get the drag update: ``/mode`` = 0 (flying), not in the
 pre-mission rest (the alignment's zero-velocity span: on the ground or hovering still),
 not within ``DRAG_CONTACT_MARGIN_S`` of a collision input's in-event samples, and, where
 the log has rotor speeds, every rotor above a third of its hover speed.  The 5σ
@@ -86,6 +87,13 @@ def drag_setup(log, params, *, drag: str | None = "auto", drag_mu: float | None 
         raise CioError(f"expected a factor > 0, got {drag_mu_scale!r}", field="drag_mu_scale")
     if drag == "off":
         return DragSetup(None, None, params, {}, "off")
+    gen = log.generator() if hasattr(log, "generator") else {}
+    if isinstance(gen, dict) and gen.get("generator") == "cio_jax.sim" and drag_mu is None \
+            and (gen.get("settings") or {}).get("drag") is not True:
+        # a simulated log whose simulator applied no drag (SimConfig(drag=False), or older)
+        if drag != "auto":
+            raise CioError("the log was simulated without aerodynamic drag: no drag to measure", field="drag")
+        return DragSetup(None, None, params, {}, "the log was simulated without aerodynamic drag")
     vcfg = log.vehicle() if log.vehicle_toml else None
     n = log.valid_data("rotor_speed") if log.rotor_speed is not None else None
     dt = float(np.median(np.diff(np.asarray(log.time), axis=-1)))
