@@ -10,6 +10,7 @@ import math
 from typing import Any
 
 from cio_jax.errors import CioError
+from cio_jax.sim import SimConfig
 
 
 class SpecError(CioError):
@@ -54,6 +55,8 @@ PARAMETERS: dict[str, Param] = {
     "scenario.direction": Param("scenario", "list", False, "rolling directions"),
     "scenario.box_height": Param("scenario", "float", False, "box height [m]"),
     "scenario.corridor_width": Param("scenario", "float", False, "corridor width [m]"),
+    "scenario.wind_speed": Param("scenario", "float", False, "a constant wind along world x [m/s] (the "
+                                 "simulator's SimConfig.wind; it acts through the vehicle's [drag])", lo=0.0, hi=20.0),
     # sensors: re-run on the recorded truth (no re-simulation); traced
     "sensors.encoder_bits": Param("sensors", "int", True, "encoder resolution R [bits]", lo=1, hi=30),
     **{f"sensors.{k}": Param("sensors", "float", True, v, lo=0.0) for k, v in _SENSOR_FLOATS.items()},
@@ -95,6 +98,22 @@ PARAMETERS: dict[str, Param] = {
 }
 
 STAGES = ("scenario", "sensors", "observer", "detector", "ekf")
+#: the ``scenario.*`` parameters that are simulator settings (``SimConfig``), not scenario fields
+SIM_SETTINGS = ("wind_speed",)
+
+
+def sim_config(scen: dict):
+    """The simulator settings of a simulation group: ``SimConfig()`` with the group's
+    ``scenario.wind_speed`` as a constant world-x wind.
+
+    Args:
+        scen: the group's scenario parameters (``Plan.sim_groups``).
+
+    Returns:
+        A ``cio_jax.sim.SimConfig``.
+    """
+    w = float(scen.get("wind_speed", 0.0) or 0.0)
+    return SimConfig() if w == 0.0 else SimConfig(wind=(w, 0.0, 0.0))
 
 # metric -> (unit, description); every one is reported with its Monte-Carlo standard error
 METRICS: dict[str, tuple[str, str]] = {

@@ -45,7 +45,7 @@ import numpy as np
 
 from cio_jax.errors import CioError
 from cio_jax.sim import scenario_from_dict
-from cio_jax.sweeps.parameters import (DEFAULT_METRICS, ESTIMATOR_DTYPES, METRICS, PARAMETERS, STAGES, SpecError,
+from cio_jax.sweeps.parameters import (SIM_SETTINGS, DEFAULT_METRICS, ESTIMATOR_DTYPES, METRICS, PARAMETERS, STAGES, SpecError,
                                        check_value)
 
 
@@ -313,7 +313,7 @@ def _axis(key: str, name: str, v: Any, design: str) -> Axis:
 
 
 def _check_scenario(scen: dict, where: str) -> None:
-    d = {k: (list(v) if isinstance(v, tuple) else v) for k, v in scen.items()}
+    d = {k: (list(v) if isinstance(v, tuple) else v) for k, v in scen.items() if k not in SIM_SETTINGS}
     try:
         scenario_from_dict(d, source="the sweep spec")
     except CioError as e:

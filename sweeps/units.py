@@ -27,11 +27,11 @@ from cio_jax.detection import DetectorConfig, count_windows, episode_counts, mer
 from cio_jax.observers import EstimatorInputs, ObserverConfig
 from cio_jax.pipeline import EstimatorConfig, estimator_params, run_estimators
 from cio_jax.sensors import SensorParams, SensorConfig
-from cio_jax.sim import (SimConfig, TrueSignals, episode_encoder_counts, episode_keys, episode_sensors,
+from cio_jax.sim import (TrueSignals, episode_encoder_counts, episode_keys, episode_sensors,
                          make_backend, simulate_truth)
 from cio_jax.sim import scenario_from_dict
 from cio_jax.sweeps.executors import SIM_THREADS_ENV
-from cio_jax.sweeps.parameters import DRAG_METRICS
+from cio_jax.sweeps.parameters import DRAG_METRICS, SIM_SETTINGS, sim_config
 from cio_jax.sweeps.plan import Plan, Unit, make_plan, static_key, sweep_vehicle, traced_names
 from cio_jax.sweeps.results import N_SUMS, QUANTITIES
 from cio_jax.sweeps.spec import SweepSpec
@@ -53,7 +53,8 @@ class _Context:
     def scenario(self, scen: dict):
         k = repr(sorted(scen.items()))
         if k not in self.scenarios:
-            self.scenarios[k] = scenario_from_dict({a: (list(b) if isinstance(b, tuple) else b) for a, b in scen.items()})
+            self.scenarios[k] = scenario_from_dict({a: (list(b) if isinstance(b, tuple) else b) for a, b in scen.items()
+                                                    if a not in SIM_SETTINGS})
         return self.scenarios[k]
 
     def backend(self, scen: dict):
@@ -61,7 +62,7 @@ class _Context:
         if k not in self.backends:
             # a local worker process's share of the cores (executors.SIM_THREADS_ENV)
             nt = os.environ.get(SIM_THREADS_ENV)
-            self.backends[k] = make_backend(self.spec.backend, self.cfg, self.scenario(scen), SimConfig(),
+            self.backends[k] = make_backend(self.spec.backend, self.cfg, self.scenario(scen), sim_config(scen),
                                             self.spec.chunk, nthread=int(nt) if nt else None)
         return self.backends[k]
 
