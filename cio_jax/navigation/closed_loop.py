@@ -236,7 +236,7 @@ class ClosedLoop:
             info = {"start": "align", "at_rest": [bool(b) for b in al.at_rest],
                     "rest_s": [float(max(0, b - a) * config.sim.sample_time) for a, b in zip(al.rest_start, al.rest_end)],
                     "message": al.message}
-        inputs = InsInputs(*(jnp.asarray(a) for a in fi._replace(zupt=zupt)))
+        inputs = InsInputs(*(None if a is None else jnp.asarray(a) for a in fi._replace(zupt=zupt)))
         final, out = _rest_runner(config.ins_used)(lp.ins, inputs, x0, P0)
         xs = np.asarray(out.x)
         for j in range(K):

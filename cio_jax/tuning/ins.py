@@ -377,10 +377,12 @@ def load_ins_params(path, base: InsParams | None = None, dtype=jnp.float64):
             ok = np.all(a > 0) and not np.any(np.isnan(a))
         elif k == "R_ground":
             ok = np.all(np.isfinite(a)) and np.all(np.linalg.eigvalsh(0.5 * (a + a.T)) > 0)
+        elif k == "drag_body":   # the drag measurement's body drag: 0 = none
+            ok = np.all(np.isfinite(a) & (a >= 0))
         else:
             ok = np.all(np.isfinite(a) & (a > 0))
         if not ok:
-            what = "a finite number" if k == "normal_mean" else (
+            what = "a finite number" if k == "normal_mean" else "finite numbers >= 0" if k == "drag_body" else (
                 "a positive-definite matrix" if k == "R_ground" else
                 "a number > 0 (or \"inf\")" if k.startswith("gate_") or k.endswith("_limit") else "a finite number > 0")
             raise TuningError(f"{path}: params.{k}: expected {what}, got {v!r}", field="params")
