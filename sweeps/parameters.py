@@ -10,6 +10,7 @@ import math
 from typing import Any
 
 from cio_jax.errors import CioError
+from cio_jax.sim import SimConfig
 
 
 class SpecError(CioError):
@@ -54,6 +55,8 @@ PARAMETERS: dict[str, Param] = {
     "scenario.direction": Param("scenario", "list", False, "rolling directions"),
     "scenario.box_height": Param("scenario", "float", False, "box height [m]"),
     "scenario.corridor_width": Param("scenario", "float", False, "corridor width [m]"),
+    "scenario.wind_speed": Param("scenario", "float", False, "a constant wind along world x [m/s] (the "
+                                 "simulator's SimConfig.wind; it acts through the vehicle's [drag])", lo=0.0, hi=20.0),
     # sensors: re-run on the recorded truth (no re-simulation); traced
     "sensors.encoder_bits": Param("sensors", "int", True, "encoder resolution R [bits]", lo=1, hi=30),
     **{f"sensors.{k}": Param("sensors", "float", True, v, lo=0.0) for k, v in _SENSOR_FLOATS.items()},
@@ -90,9 +93,27 @@ PARAMETERS: dict[str, Param] = {
     "ekf.accel_std": Param("ekf", "float", True, "EKF only: accelerometer measurement sigma [m/s^2]", lo=0.0),
     "ekf.contact_std": Param("ekf", "float", True, "EKF only: parallel-update sigma [m/s]", lo=0.0),
     "ekf.normal_std": Param("ekf", "float", True, "sigma_n of the normal update [m/s]", lo=0.0),
+    "ekf.drag_mu_scale": Param("ekf", "float", True, "INS only: factor on the drag-aided estimators' mu (the "
+                               "estimator's, not the simulator's; 1)", lo=0.0, hi=10.0),
 }
 
 STAGES = ("scenario", "sensors", "observer", "detector", "ekf")
+#: the ``scenario.*`` parameters that are simulator settings (``SimConfig``), not scenario fields
+SIM_SETTINGS = ("wind_speed",)
+
+
+def sim_config(scen: dict):
+    """The simulator settings of a simulation group: ``SimConfig()`` with the group's
+    ``scenario.wind_speed`` as a constant world-x wind.
+
+    Args:
+        scen: the group's scenario parameters (``Plan.sim_groups``).
+
+    Returns:
+        A ``cio_jax.sim.SimConfig``.
+    """
+    w = float(scen.get("wind_speed", 0.0) or 0.0)
+    return SimConfig() if w == 0.0 else SimConfig(wind=(w, 0.0, 0.0))
 
 # metric -> (unit, description); every one is reported with its Monte-Carlo standard error
 METRICS: dict[str, tuple[str, str]] = {
@@ -117,7 +138,13 @@ EKF_METRICS = {
     "vel_rmse_cio_m_s": ("m/s", "CIO (ekf.estimator, default the INS; detector events) velocity error, "
                                 "RMS of |v^ - v| over samples"),
     "vel_rmse_imu_m_s": ("m/s", "IMU-only (the same estimator) velocity error, RMS of |v^ - v| over samples"),
+    "vel_rmse_drag_m_s": ("m/s", "drag-aided IMU-only INS (IMU + rotor drag, no contact) velocity error, RMS of "
+                                 "|v^ - v| over samples"),
+    "vel_rmse_cio_drag_m_s": ("m/s", "CIO + rotor drag (the INS; detector events) velocity error, RMS of |v^ - v| "
+                                     "over samples"),
 }
+#: the metrics of the drag-aided INS runs (two more filters per point and chunk)
+DRAG_METRICS = ("vel_rmse_drag_m_s", "vel_rmse_cio_drag_m_s")
 ESTIMATOR_DTYPES = ("float32", "float64")   # of the observers and the detector
 DEFAULT_METRICS = tuple(METRICS)   # the EKF metrics are opt-in (two filters per point and chunk)
 METRICS.update(EKF_METRICS)

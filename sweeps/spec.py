@@ -45,7 +45,7 @@ import numpy as np
 
 from cio_jax.errors import CioError
 from cio_jax.sim import scenario_from_dict
-from cio_jax.sweeps.parameters import (DEFAULT_METRICS, ESTIMATOR_DTYPES, METRICS, PARAMETERS, STAGES, SpecError,
+from cio_jax.sweeps.parameters import (SIM_SETTINGS, DEFAULT_METRICS, ESTIMATOR_DTYPES, METRICS, PARAMETERS, STAGES, SpecError,
                                        check_value)
 
 
@@ -261,12 +261,13 @@ def spec_from_dict(d: dict[str, Any], source: str = "<dict>") -> SweepSpec:
 
 
 _EKF_ONLY = ("ekf.contact", "ekf.gyro_std", "ekf.accel_std", "ekf.contact_std")
+_INS_ONLY = ("ekf.start", "ekf.drag_mu_scale")
 
 
 def _check_estimator(p: dict[str, Any], fixed: dict[str, Any]) -> None:
     """Options of one velocity estimator given with the other: one error naming the key."""
     est = p.get("ekf.estimator", "ins")
-    bad = [k for k in _EKF_ONLY if k in p] if est == "ins" else ["ekf.start"] if "ekf.start" in p else []
+    bad = [k for k in _EKF_ONLY if k in p] if est == "ins" else [k for k in _INS_ONLY if k in p]
     if bad:
         k = bad[0]
         where = "fixed" if k in fixed else "axes"
@@ -312,7 +313,7 @@ def _axis(key: str, name: str, v: Any, design: str) -> Axis:
 
 
 def _check_scenario(scen: dict, where: str) -> None:
-    d = {k: (list(v) if isinstance(v, tuple) else v) for k, v in scen.items()}
+    d = {k: (list(v) if isinstance(v, tuple) else v) for k, v in scen.items() if k not in SIM_SETTINGS}
     try:
         scenario_from_dict(d, source="the sweep spec")
     except CioError as e:
