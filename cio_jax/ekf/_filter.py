@@ -252,8 +252,59 @@ def run_batch(config: EkfConfig, params: EkfParams, inputs: EkfInputs, x0, P0):
         if jnp.shape(arr)[:1] != (E,) or jnp.ndim(arr) < 2:
             raise ConfigError(f"run_batch: inputs.{name}: expected a leading (E={E}, T) axis pair, "
                               f"got shape {jnp.shape(arr)}")
+    def run(x0, P0, inputs):
+        state = EkfState(x0, P0, node_carry(config, x0))
+        _, out = jax.lax.scan(lambda s, u: step(s, u, params), state, inputs)
+        return out
+
+    return scan_episode_chunks(run, (x0, P0), inputs, EkfInputs)
+
+
+#: episodes per chunk of ``scan_episode_chunks`` (docs/ekf.md, "Speed")
+EPISODE_CHUNK = 512
+
+
+def scan_episode_chunks(run, init, inputs, inputs_type, chunk: int = EPISODE_CHUNK):
+    """Run ``run`` on the episode-minor layout, ``chunk`` episodes at a time.
+
+    The batch (E, ...) is cut into ⌈E / chunk⌉ chunks (the last padded with copies
+    of the last episode, dropped again), run one after the other (``lax.map``):
+    each chunk's covariances stay in the core's L2 cache and each of its loops is
+    small enough for XLA:CPU to run on one thread, which measured faster than one
+    scan over all episodes (docs/ekf.md, "Speed").  Episodes are independent: the
+    same numbers as one scan.
+
+    Args:
+        run: ``run(*init_minor, inputs_minor) -> outputs`` (a scan over time), on
+            arrays with the episode axis last.
+        init: tuple of (E, ...) arrays (the initial state).
+        inputs: an ``inputs_type`` NamedTuple of (E, T, ...) arrays (or None).
+        inputs_type: the NamedTuple class of ``inputs``.
+        chunk: episodes per chunk.
+
+    Returns:
+        ``run``'s outputs, (E, T, ...).
+    """
     to_minor = lambda a: jnp.moveaxis(jnp.asarray(a), 0, -1)      # (E, T, *f) -> (T, *f, E)  # noqa: E731
-    state = EkfState(to_minor(x0), to_minor(P0), node_carry(config, to_minor(x0)))
-    seq = EkfInputs(*(None if a is None else to_minor(a) for a in inputs))
-    _, out = jax.lax.scan(lambda s, u: step(s, u, params), state, seq)
-    return jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, -1, 0), out)  # -> (E, T, *f)
+    from_minor = lambda a: jnp.moveaxis(a, -1, 0)                 # noqa: E731
+    E = init[0].shape[0]
+    if E <= chunk:
+        seq = inputs_type(*(None if a is None else to_minor(a) for a in inputs))
+        return jax.tree_util.tree_map(from_minor, run(*(to_minor(a) for a in init), seq))
+    C = -(-E // chunk)
+    pad = C * chunk - E
+
+    def split(a):
+        a = jnp.asarray(a)
+        if pad:
+            a = jnp.concatenate([a, jnp.broadcast_to(a[-1:], (pad,) + a.shape[1:])])
+        return a.reshape((C, chunk) + a.shape[1:])
+
+    def one(args):
+        ini, inp = args
+        out = run(*(to_minor(a) for a in ini), inputs_type(*(None if a is None else to_minor(a) for a in inp)))
+        return jax.tree_util.tree_map(from_minor, out)
+
+    chunks = inputs_type(*(None if a is None else split(a) for a in inputs))
+    out = jax.lax.map(one, (tuple(split(a) for a in init), chunks))
+    return jax.tree_util.tree_map(lambda a: a.reshape((C * chunk,) + a.shape[2:])[:E], out)

@@ -40,6 +40,7 @@ from cio_jax.ekf._ins_types import (
     InsState, check_ins_config,
 )
 from cio_jax.ekf._model import GRAVITY, bcast, mm_small, mT, mv_small, trailing_batch
+from cio_jax.ekf._filter import scan_episode_chunks
 from cio_jax.ekf._update import empty_info, kalman_update
 
 
@@ -260,8 +261,8 @@ def run_ins_batch(config: InsConfig, params: InsParams, inputs: InsInputs, x0, P
         if jnp.shape(arr)[:1] != (E,) or jnp.ndim(arr) < 2:
             raise ConfigError(f"run_ins_batch: inputs.{name}: expected a leading (E={E}, T) axis pair, "
                               f"got shape {jnp.shape(arr)}")
-    to_minor = lambda a: jnp.moveaxis(jnp.asarray(a), 0, -1)  # noqa: E731
-    state = init(to_minor(x0), to_minor(P0))
-    seq = InsInputs(*(to_minor(a) for a in inputs))
-    _, out = jax.lax.scan(lambda s, u: step(s, u, params), state, seq)
-    return jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, -1, 0), out)
+    def run(x0, P0, inputs):
+        _, out = jax.lax.scan(lambda s, u: step(s, u, params), init(x0, P0), inputs)
+        return out
+
+    return scan_episode_chunks(run, (x0, P0), inputs, InsInputs)

@@ -86,18 +86,29 @@ def _adj_small(S):
 mm = mm_small
 
 
-def _h_rows(X, H, m):
-    """H @ X for a (15, n) X."""
+def _h_p(P, H, m):
+    """H P (m, n) from P's row blocks (P symmetric: H P = (P Hᵀ)ᵀ).  Rows of P are
+    slices of its leading axis: contiguous on the episode-minor layout, where a
+    slice of the second axis is a strided gather that XLA:CPU's fused loops run
+    several times slower ("Speed" below)."""
     out = None
     for start, M in H:
-        rows = X[start:start + (m if M is None else M.shape[1])]
+        rows = P[start:start + (m if M is None else M.shape[1])]
         term = rows if M is None else mm(M, rows)
         out = term if out is None else out + term
     return out
 
 
+def _mtm(A, B):
+    """Aᵀ B for (k, m) A and (k, n) B, unrolled over k: leading-axis slices only."""
+    out = A[0][:, None] * B[0][None]
+    for k in range(1, A.shape[0]):
+        out = out + A[k][:, None] * B[k][None]
+    return out
+
+
 def _x_ht(X, H, m):
-    """X @ Hᵀ for an (n, 15) X."""
+    """X @ Hᵀ for an (k, n) X (k = m: the small H P Hᵀ)."""
     out = None
     for start, M in H:
         cols = X[:, start:start + (m if M is None else M.shape[1])]
@@ -139,17 +150,18 @@ def kalman_update(x, P, innovation, H, R, mask, gate_sigmas, angle_rows=()):
     # its adjugate and the gate read P Hᵀ from a buffer instead of re-deriving it
     # (measured 14 % on the whole step; see "Speed" below).  H's starts are static.
     starts = tuple(st for st, _ in H)
-    PHt = jax.lax.cond(jnp.any(mask), lambda P, Ms: _x_ht(P, tuple(zip(starts, Ms)), m),
-                       lambda P, Ms: jnp.zeros(P.shape[:1] + (m,) + P.shape[2:], P.dtype),
-                       P, tuple(M for _, M in H))    # (n, m)
-    S = _h_rows(PHt, H, m) + bcast(R, nb)     # (m, m)
+    # H P (m, n): P's rows (P is symmetric), the transpose of P Hᵀ
+    HP = jax.lax.cond(jnp.any(mask), lambda P, Ms: _h_p(P, tuple(zip(starts, Ms)), m),
+                      lambda P, Ms: jnp.zeros((m,) + P.shape[1:], P.dtype),
+                      P, tuple(M for _, M in H))    # (m, n)
+    S = _x_ht(HP, H, m) + bcast(R, nb)     # (m, m)
     S = 0.5 * (S + mT(S))
     both = mask[:, None] & mask[None, :]
     eye = bcast(jnp.eye(m, dtype=P.dtype), nb)
     S = jnp.where(both, S, eye)
     adj, det, ok = _adj_small(S)
     adj = jnp.where(ok, adj, eye)
-    PHt = jnp.where(mask[None, :], PHt, 0.0)
+    HP = jnp.where(mask[:, None], HP, 0.0)
     nis = jnp.sum(y * mv_small(adj, y), axis=0) / det
     any_used = jnp.any(mask, axis=0)
     gate2 = jnp.asarray(gate_sigmas, P.dtype) ** 2
@@ -159,9 +171,10 @@ def kalman_update(x, P, innovation, H, R, mask, gate_sigmas, angle_rows=()):
     # (expand the product), so masked/rejected gains stay exact; one 15×m×15
     # product instead of four.
     # G + Gᵀ = Σ_k (d_k k_kᵀ + k_k d_kᵀ) over the m columns: built without a
-    # transpose of P-sized arrays.  Each entry is a + b and its mirror b + a,
-    # symmetric up to rounding (XLA may contract into FMAs); the next prediction
-    # re-symmetrises exactly.
+    # transpose of P-sized arrays.  Each entry is a + b and its mirror b + a (the
+    # same two products): exactly symmetric, so the next update may read rows of P
+    # for its columns.  The gain is held transposed, Kᵀ (m, n) and Dᵀ, so that its
+    # columns are leading-axis slices.
     #
     # Speed: the gain and the P-sized update each run under a ``cond`` on "any
     # episode accepted".  Besides skipping the work when nothing was accepted
@@ -172,25 +185,30 @@ def kalman_update(x, P, innovation, H, R, mask, gate_sigmas, angle_rows=()):
     # batch 2048: the step 3-4× slower).  As operands of a conditional they are
     # computed once into buffers.  (``optimization_barrier`` does not stop fusion
     # on XLA:CPU.)  Under ``vmap`` the conds become selects: the same values.
+    # The mean's update runs in the gain's conditional too, so that the innovation
+    # is read from a buffer.
     any_acc = jnp.any(accepted)
 
-    def gain(PHt, adj, det, S, accepted):
-        K_det = jnp.where(accepted, mm(PHt, adj), 0.0)     # K = P Hᵀ adj(S) / det
-        return K_det / det, (0.5 * mm(K_det, S) - det * PHt) / det
+    def gain(x, y, HP, adj, det, S, accepted):
+        Kt_det = jnp.where(accepted, _mtm(adj, HP), 0.0)     # Kᵀ = adj(S)ᵀ H P / det
+        Kt = Kt_det / det
+        dx = Kt[0] * y[0]
+        for k in range(1, Kt.shape[0]):
+            dx = dx + Kt[k] * y[k]
+        return x + dx, Kt, (0.5 * _mtm(S, Kt_det) - det * HP) / det
 
-    def no_gain(PHt, adj, det, S, accepted):
-        return jnp.zeros_like(PHt), -PHt
+    def no_gain(x, y, HP, adj, det, S, accepted):
+        return x, jnp.zeros_like(HP), -HP
 
-    K, D = jax.lax.cond(any_acc, gain, no_gain, PHt, adj, det, S, accepted)
-    x_new = x + mv_small(K, y)
+    x_new, Kt, Dt = jax.lax.cond(any_acc, gain, no_gain, x, y, HP, adj, det, S, accepted)
 
-    def joseph(P, K, D):
+    def joseph(P, Kt, Dt):
         P_new = P
         for k in range(m):
-            P_new = P_new + (D[:, k][:, None] * K[:, k][None] + K[:, k][:, None] * D[:, k][None])
+            P_new = P_new + (Dt[k][:, None] * Kt[k][None] + Kt[k][:, None] * Dt[k][None])
         return P_new
 
-    P_new = jax.lax.cond(any_acc, joseph, lambda P, K, D: P, P, K, D)
+    P_new = jax.lax.cond(any_acc, joseph, lambda P, Kt, Dt: P, P, Kt, Dt)
     dof = jnp.sum(mask, axis=0).astype(P.dtype)
     logdet = jnp.log(det) if m <= 3 else 2.0 * jnp.sum(jnp.log(jnp.abs(jnp.diagonal(jnp.linalg.cholesky(S)))))
     info = UpdateInfo(nis=jnp.where(any_used & ok, nis, 0.0), dof=dof, accepted=accepted,
