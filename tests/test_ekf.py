@@ -350,6 +350,44 @@ def test_run_batch_equals_vmapped_per_episode_filter(config):
     assert int(jnp.sum(out.contact.accepted)) > 0 or config.contact == "none"
 
 
+def test_run_batch_in_episode_chunks_is_the_same_filter(monkeypatch):
+    """Chunks of episodes run one after the other (the last padded): the same
+    numbers as one scan over the whole batch, bit for bit (episodes are independent)."""
+    import cio_jax.ekf._filter as filt
+    d, inputs, x0, P0 = _bounce_inputs(7, 120, mode="flying", key=5)
+    config = EkfConfig(contact="normal", gravity_coupling=True)
+    params = default_params(gyro_std=0.005, accel_std=0.05, gate=6.0)
+    whole = jax.jit(lambda u, a, b: run_batch(config, params, u, a, b))(inputs, x0, P0)
+    monkeypatch.setattr(filt, "EPISODE_CHUNK", 3)            # 3 chunks, 2 padded episodes
+    chunked = jax.jit(lambda u, a, b: run_batch(config, params, u, a, b))(inputs, x0, P0)
+    assert chunked.x.shape == whole.x.shape == (7, 120, 15)
+    for a, b in zip(jax.tree_util.tree_leaves(chunked), jax.tree_util.tree_leaves(whole)):
+        np.testing.assert_array_equal(a, b)
+    assert int(jnp.sum(whole.contact.accepted)) > 0
+
+
+#: float32 against float64, the same-model filter on model-matched data over 300
+#: steps: velocities, rates and accelerations (m/s, rad/s, m/s²; position and
+#: attitude integrate the rounding)
+TOL_F32_VS_F64 = 2e-4
+
+
+def test_float32_batch_stays_close_to_float64():
+    E, T = 8, 300
+    Q = ros_default_Q()
+    x0, P0 = jnp.zeros(15), jnp.eye(15) * 1e-4
+    d = jax.jit(partial(simulate_model, n_steps=T, n_episodes=E, dt=0.01, Q=Q, x0=x0, P0=P0))(jax.random.PRNGKey(1))
+    cfg = EkfConfig(contact="none", gravity_coupling=True, store_cov=False)
+    out = {}
+    for dtype in (jnp.float32, jnp.float64):
+        inputs = make_inputs(d["time"], d["gyro"], d["accel"], dtype=dtype)
+        out[dtype] = run_batch_jit(cfg, default_params(dtype), inputs, jnp.broadcast_to(x0.astype(dtype), (E, 15)),
+                                   jnp.broadcast_to(P0.astype(dtype), (E, 15, 15))).x
+    err = np.abs(np.asarray(out[jnp.float32], np.float64) - np.asarray(out[jnp.float64]))[..., 6:15]
+    assert out[jnp.float32].dtype == jnp.float32
+    assert 0 < float(err.max()) < TOL_F32_VS_F64
+
+
 def test_run_batch_rejects_misshapen_inputs():
     d, inputs, x0, P0 = _bounce_inputs(2, 20, key=4)
     with pytest.raises(ConfigError, match="x0"):

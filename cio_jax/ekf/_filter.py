@@ -257,14 +257,14 @@ def run_batch(config: EkfConfig, params: EkfParams, inputs: EkfInputs, x0, P0):
         _, out = jax.lax.scan(lambda s, u: step(s, u, params), state, inputs)
         return out
 
-    return scan_episode_chunks(run, (x0, P0), inputs, EkfInputs)
+    return scan_episode_chunks(run, (x0, P0), inputs, EkfInputs, EPISODE_CHUNK)
 
 
 #: episodes per chunk of ``scan_episode_chunks`` (docs/ekf.md, "Speed")
 EPISODE_CHUNK = 512
 
 
-def scan_episode_chunks(run, init, inputs, inputs_type, chunk: int = EPISODE_CHUNK):
+def scan_episode_chunks(run, init, inputs, inputs_type, chunk: int):
     """Run ``run`` on the episode-minor layout, ``chunk`` episodes at a time.
 
     The batch (E, ...) is cut into ⌈E / chunk⌉ chunks (the last padded with copies

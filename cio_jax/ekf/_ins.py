@@ -40,6 +40,7 @@ from cio_jax.ekf._ins_types import (
     InsState, check_ins_config,
 )
 from cio_jax.ekf._model import GRAVITY, bcast, mm_small, mT, mv_small, trailing_batch
+from cio_jax.ekf import _filter
 from cio_jax.ekf._filter import scan_episode_chunks
 from cio_jax.ekf._update import empty_info, kalman_update
 
@@ -265,4 +266,4 @@ def run_ins_batch(config: InsConfig, params: InsParams, inputs: InsInputs, x0, P
         _, out = jax.lax.scan(lambda s, u: step(s, u, params), init(x0, P0), inputs)
         return out
 
-    return scan_episode_chunks(run, (x0, P0), inputs, InsInputs)
+    return scan_episode_chunks(run, (x0, P0), inputs, InsInputs, _filter.EPISODE_CHUNK)
