@@ -352,17 +352,21 @@ def test_run_batch_equals_vmapped_per_episode_filter(config):
 
 def test_run_batch_in_episode_chunks_is_the_same_filter(monkeypatch):
     """Chunks of episodes run one after the other (the last padded): the same
-    numbers as one scan over the whole batch, bit for bit (episodes are independent)."""
+    numbers as one scan over the whole batch (episodes are independent; XLA's loops
+    over a different batch size may round differently: float64 rounding)."""
     import cio_jax.ekf._filter as filt
-    d, inputs, x0, P0 = _bounce_inputs(7, 120, mode="flying", key=5)
+    d, inputs, x0, P0 = _bounce_inputs(7, 300, mode="flying", key=3)
     config = EkfConfig(contact="normal", gravity_coupling=True)
     params = default_params(gyro_std=0.005, accel_std=0.05, gate=6.0)
     whole = jax.jit(lambda u, a, b: run_batch(config, params, u, a, b))(inputs, x0, P0)
     monkeypatch.setattr(filt, "EPISODE_CHUNK", 3)            # 3 chunks, 2 padded episodes
     chunked = jax.jit(lambda u, a, b: run_batch(config, params, u, a, b))(inputs, x0, P0)
-    assert chunked.x.shape == whole.x.shape == (7, 120, 15)
+    assert chunked.x.shape == whole.x.shape == (7, 300, 15)
     for a, b in zip(jax.tree_util.tree_leaves(chunked), jax.tree_util.tree_leaves(whole)):
-        np.testing.assert_array_equal(a, b)
+        if a.dtype == bool:
+            np.testing.assert_array_equal(a, b)
+        else:
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=TOL_LAYOUT)
     assert int(jnp.sum(whole.contact.accepted)) > 0
 
 

@@ -295,7 +295,7 @@ def test_online_equals_offline_and_batch_equals_vmap():
 
 
 def test_batch_in_episode_chunks_is_the_same_ins(monkeypatch):
-    """Chunks of episodes (the last padded) give the one-scan numbers bit for bit."""
+    """Chunks of episodes (the last padded) give the one-scan numbers (to float64 rounding)."""
     import cio_jax.ekf._filter as filt
     t, gyro, accel, coll, n, rolling, zupt, x0, P0 = _short_case(T=60, E=5)
     inputs = ins.make_ins_inputs(t, gyro, accel, collision=coll, normal=n, rolling=rolling, zupt=zupt)
@@ -306,7 +306,10 @@ def test_batch_in_episode_chunks_is_the_same_ins(monkeypatch):
     chunked = jax.jit(lambda u, a, b: ins.run_ins_batch(cfg, p, u, a, b))(inputs, x0, P0)
     assert chunked.x.shape == whole.x.shape
     for a, b in zip(jax.tree_util.tree_leaves(chunked), jax.tree_util.tree_leaves(whole)):
-        np.testing.assert_array_equal(a, b)
+        if a.dtype == bool:
+            np.testing.assert_array_equal(a, b)
+        else:
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
 
 
 def test_gradients_through_a_short_run_are_finite():
