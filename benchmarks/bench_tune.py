@@ -32,7 +32,15 @@ compiled runs repeated ``--grad-repeats`` times, the median reported.
 
     python benchmarks/bench_tune.py [--episodes 32] [--steps 400] [--trials 60] [--only A|B]
     python benchmarks/bench_tune.py --scale
-"""
+    python benchmarks/bench_tune.py --flight bb.h5 [--flight-baseline /path/to/other/venv/bin/cio]
+
+``--flight``: ``cio tune LOG --window 10 --out tuned.yaml`` as a new user runs it, in a
+fresh process, cold (an empty compilation cache) and then warm (the same cache, the
+same command), ``--flight-repeats`` times each: wall time from the command line to the
+written YAML, the time to the first optimiser step's end (the plain progress line of
+step 1, every 0.5 s), and the tuned loss; ``--flight-baseline`` runs another install's
+``cio`` (e.g. the previous release) the same way in the same run.
+
 
 from __future__ import annotations
 
@@ -347,6 +355,59 @@ def run_scenarios(args):
             "truth_states": list(tidx), "tuned": list(SCEN_SPEC.tune), "rows": rows}
 
 
+def _cio_run(cio, log, workdir, cache, window):
+    """One ``cio tune`` process: (wall s, s to the end of step 1, summary JSON)."""
+    import os
+    import re
+    import subprocess
+
+    out = os.path.join(workdir, "tuned.yaml")
+    env = {**os.environ, "CIO_JAX_CACHE": cache, "CIO_PROGRESS_INTERVAL": "0.5"}
+    t0 = time.perf_counter()
+    p = subprocess.Popen([cio, "tune", log, "--window", str(window), "--out", out], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, env=env)
+    first = None
+    for line in p.stderr:
+        m = re.search(r"(\d+)/\d+ step", line)
+        if first is None and m and int(m.group(1)) >= 1:
+            first = time.perf_counter() - t0
+    p.wait()
+    wall = time.perf_counter() - t0
+    if p.returncode != 0:
+        raise RuntimeError(f"{cio} tune failed ({p.returncode}): {p.stdout.read()[-2000:]}")
+    with open(os.path.splitext(out)[0] + ".json") as f:
+        prov = json.load(f)
+    return wall, first, {"loss_validation": prov.get("loss_validation"), "loss_train": prov.get("loss_train")}
+
+
+def flight(args):
+    """Cold and warm ``cio tune --window 10 --out`` on one real flight, ours and the baseline."""
+    import os
+    import shutil
+    import tempfile
+
+    cios = {"ours": os.path.join(os.path.dirname(sys.executable), "cio")}
+    if args.flight_baseline:
+        cios["baseline"] = args.flight_baseline
+    out = {"log": args.flight, "window": 10, "repeats": args.flight_repeats, "load_before": os.getloadavg()}
+    for name, cio in cios.items():
+        rows = {"cold": [], "warm": []}
+        for _ in range(args.flight_repeats):
+            work = tempfile.mkdtemp(prefix="bench-flight-")
+            cache = os.path.join(work, "cache")
+            for kind in ("cold", "warm"):
+                wall, first, loss = _cio_run(cio, args.flight, work, cache, 10)
+                rows[kind].append({"wall_s": wall, "first_step_s": first, **loss})
+                print(name, kind, rows[kind][-1], flush=True)
+            shutil.rmtree(work, ignore_errors=True)
+        out[name] = {k: {"wall_s_median": float(np.median([r["wall_s"] for r in v])),
+                         "first_step_s_median": float(np.median([r["first_step_s"] for r in v])),
+                         "runs": v} for k, v in rows.items()}
+    out["load_after"] = os.getloadavg()
+    print(json.dumps({k: v for k, v in out.items()}, indent=1, default=float))
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--episodes", type=int, default=32)
@@ -373,8 +434,14 @@ def main(argv=None):
     ap.add_argument("--grad-repeats", type=int, default=3, help="repeats of each compiled gradient run")
     ap.add_argument("--fast-batch", type=int, default=1, help="grad-nll-adam's minibatch (episodes)")
     ap.add_argument("--fast-lr", type=float, default=1.5, help="grad-nll-adam's peak learning rate")
+    ap.add_argument("--flight", default=None, metavar="LOG.h5",
+                    help="a real flight (cio import): cold and warm cio tune --window 10 --out, as a user runs it")
+    ap.add_argument("--flight-baseline", default=None, metavar="CIO", help="another install's cio, same runs")
+    ap.add_argument("--flight-repeats", type=int, default=1)
     args = ap.parse_args(argv)
-    if args.logs:
+    if args.flight:
+        out = flight(args)
+    elif args.logs:
         out = run_scenarios(args)
     elif args.scale:
         out = scale(args)

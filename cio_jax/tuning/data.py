@@ -326,3 +326,27 @@ def windows(log, seconds: float):
     out = log.windows(n_win)
     return out, {"window_s": n_win * dt, "window_samples": n_win, "n_windows": out.n_episodes,
                  "dropped_samples_per_episode": T_src % n_win}
+
+
+def pad_episodes(data: TuneData, n: int) -> TuneData:
+    """``data`` with copies of its first episode appended up to ``n`` episodes, so that
+    a pass compiled for ``n`` episodes serves any smaller set: drop the copies' terms
+    (``Terms`` are per episode; a copy runs the filter as its original does, so it can
+    neither fail nor change the others).
+
+    Args:
+        data: the tuning data (1 ≤ E ≤ ``n`` episodes).
+        n: the episode count wanted.
+
+    Returns:
+        The padded data (``data`` itself when it has ``n`` episodes).
+
+    Raises:
+        TuningError: no episode, or more than ``n`` (field ``episodes``).
+    """
+    E = data.n_episodes
+    if not 1 <= E <= n:
+        raise TuningError(f"expected 1 to {n} episodes, got {E}", field="episodes")
+    if E == n:
+        return data
+    return data.take(np.concatenate([np.arange(E), np.zeros(n - E, int)]))

@@ -14,6 +14,7 @@ import numpy as np
 import optax
 
 from cio_jax.ekf import InsConfig, default_ins_params, default_params
+from cio_jax.tuning.cache import CachedProgram
 from cio_jax.tuning.data import TuningError, node_data
 from cio_jax.tuning.ins import apply_theta_ins, check_spec_ins, init_theta_ins, run_terms_ins, scale_ins
 from cio_jax.tuning.losses import LOSSES, Terms, loss_from_terms, run_terms
@@ -74,11 +75,19 @@ def make_optimizer(name: str = "adam", lr: float = 0.05, steps: int = 200) -> op
     if name == "adam":
         if not (np.isfinite(lr) and lr > 0):
             raise TuningError(f"expected a finite number > 0, got {lr}", field="lr")
-        return optax.adam(optax.cosine_decay_schedule(float(lr), max(int(steps), 1), alpha=0.05))
-    if name == "lbfgs":
-        return optax.lbfgs(linesearch=optax.scale_by_backtracking_linesearch(max_backtracking_steps=20,
-                                                                             store_grad=False))
-    raise TuningError(f"expected adam or lbfgs, got {name!r}", field="optimizer")
+        opt = optax.adam(optax.cosine_decay_schedule(float(lr), max(int(steps), 1), alpha=0.05))
+    elif name == "lbfgs":
+        opt = optax.lbfgs(linesearch=optax.scale_by_backtracking_linesearch(max_backtracking_steps=20,
+                                                                            store_grad=False))
+    else:
+        raise TuningError(f"expected adam or lbfgs, got {name!r}", field="optimizer")
+    _OPT_KEYS[id(opt)] = (opt, repr((name, float(lr), int(steps) if name == "adam" else 0)))
+    return opt
+
+
+#: id of each ``make_optimizer`` result -> (the object, its arguments' text): the key of
+#: its exported programs (``cio_jax.tuning.cache``); another transformation is not exported
+_OPT_KEYS: dict = {}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -174,7 +183,9 @@ class StepProgram:
     """The jitted optimiser step for one static setting, ``step(theta, opt_state, base,
     data, hold) -> (theta, opt_state, loss, gradient)``; the gradient of the ``hold``
     entries (θ's structure of booleans) is zeroed, so they stay where θ starts them.
-    ``traces`` counts its tracings (one per shape of the data).
+    ``traces`` counts its tracings (one per shape of the data); where the persistent
+    cache is on, the traced step is exported and a later process loads it
+    (``cio_jax.tuning.cache``: ``traces`` stays 0 there).
 
     Args:
         config: the filter's static configuration.
@@ -204,7 +215,13 @@ class StepProgram:
                 upd, opt_state = opt.update(g, opt_state, theta)
             return optax.apply_updates(theta, upd), opt_state, val, g
 
-        self.step = jax.jit(step)
+        okey = _OPT_KEYS.get(id(opt))
+        if okey is None or okey[0] is not opt:   # not make_optimizer's: traced in each process
+            self.step = jax.jit(step)
+            return
+        static = repr((config, spec, loss, tuple(truth_idx), segment, okey[1]))
+        tree = jax.tree_util.tree_structure
+        self.step = CachedProgram("tune-step", static, step, lambda a: tree((a[0], a[1], 0.0, a[0])))
 
     def init(self, theta: dict):
         """The optimiser state for ``theta``, strongly typed: optax's L-BFGS starts its
@@ -242,4 +259,7 @@ def eval_runner(config, truth_idx) -> Callable[..., Terms]:
         The jitted function.
     """
     rt = backend(config).run_terms
-    return jax.jit(lambda params, data, P0: rt(config, params, data, P0=P0, truth_idx=truth_idx, with_truth=True))
+    zero = jax.tree_util.tree_structure(Terms(*([0.0] * len(Terms._fields))))
+    return CachedProgram("tune-eval", repr((config, tuple(truth_idx))),
+                         lambda params, data, P0: rt(config, params, data, P0=P0, truth_idx=truth_idx,
+                                                     with_truth=True), lambda a: zero)

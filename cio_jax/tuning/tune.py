@@ -38,8 +38,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from cio_jax.ekf import EkfConfig, EkfParams
-from cio_jax.tuning.data import NonFiniteLoss, TuneData, TuningError, pad_time, split_episodes, truth_states
-from cio_jax.tuning.losses import loss_from_terms, metrics_from_terms
+from cio_jax.tuning.data import (
+    NonFiniteLoss, TuneData, TuningError, pad_episodes, pad_time, split_episodes, truth_states,
+)
+from cio_jax.tuning.losses import Terms, loss_from_terms, metrics_from_terms
 from cio_jax.tuning.params import TuneSpace, consistency_scale, hold_mask
 from cio_jax.tuning.program import StepProgram, TuneSettings, _Backend, backend, eval_runner, make_optimizer, step_program
 
@@ -52,7 +54,8 @@ class TuneResult(NamedTuple):
     cumulative).  ``n_filter_evals``: episode-passes of the filter (forward+backward
     count as one).  ``covariance_scale``: c applied to every covariance after the loss
     (``calibrate_scale``).  ``program``: the compiled optimiser step of the run (of its
-    first stage with ``polish``)."""
+    first stage with ``polish``).  ``eval_size``: the episode count the run's forward
+    passes were compiled for (``eval_chunks``; pass it to ``evaluate_params``)."""
 
     spec: TuneSpace
     config: EkfConfig
@@ -71,6 +74,7 @@ class TuneResult(NamedTuple):
     truth_idx: tuple
     covariance_scale: float = 1.0
     program: Any = None
+    eval_size: int | None = None
 
 
 def auto_loss(data: TuneData, config=None) -> str:
@@ -101,14 +105,17 @@ class _Run(NamedTuple):
     spec: TuneSpace
     be: _Backend
     base: Any
-    train_eval: TuneData
-    valid: TuneData | None
+    train_eval: list
+    valid: list | None
     tr_idx: np.ndarray
     va_idx: np.ndarray
     truth_idx: tuple
     runner: Callable
     program: StepProgram
     t_start: float
+    eval_size: int
+    n_train_eval: int
+    n_valid: int
 
 
 class _State(NamedTuple):
@@ -128,12 +135,46 @@ def _snapshot(run: _Run, st: _State, k: int) -> TuneResult:
     params, P0t = run.be.apply_theta(run.spec, st.theta, run.base, None)
     return TuneResult(run.spec, run.config, run.settings.loss, st.theta, params, P0t, st.hist, st.step, run.tr_idx,
                       run.va_idx, k, st.stopped, _time.perf_counter() - run.t_start, st.n_evals, run.truth_idx,
-                      program=run.program)
+                      program=run.program, eval_size=run.eval_size)
 
 
-def _full_loss(run: _Run, th: dict, d: TuneData) -> float:
+def eval_chunks(data: TuneData, size: int) -> list:
+    """``data`` cut into chunks of ``size`` episodes, the last one padded
+    (``pad_episodes``): every forward pass of a run is then one compiled shape.
+
+    Args:
+        data: the episodes.
+        size: the episodes per chunk.
+
+    Returns:
+        ``[(chunk, n_real), ...]`` in episode order.
+    """
+    E = data.n_episodes
+    return [(pad_episodes(data.take(np.arange(i, min(i + size, E))), size), min(size, E - i))
+            for i in range(0, E, size)]
+
+
+def eval_terms(runner, params, chunks: list, P0=None) -> Terms:
+    """The per-episode ``Terms`` of ``eval_chunks``' chunks, the padding dropped (the
+    chunks are dispatched before any result is read: JAX's dispatch is asynchronous).
+
+    Args:
+        runner: the jitted forward pass (``eval_runner``).
+        params: the filter's parameters.
+        chunks: ``eval_chunks``' list.
+        P0: a common initial covariance, or None (the data's).
+
+    Returns:
+        The ``Terms``, one entry per real episode.
+    """
+    outs = [(runner(params, c, P0), n) for c, n in chunks]
+    parts = [Terms(*(a[:n] for a in t)) for t, n in outs]
+    return parts[0] if len(parts) == 1 else jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *parts)
+
+
+def _full_loss(run: _Run, th: dict, chunks: list) -> float:
     params, P0t = run.be.apply_theta(run.spec, th, run.base, None)
-    return float(loss_from_terms(run.settings.loss, run.runner(params, d, P0t), len(run.truth_idx)))
+    return float(loss_from_terms(run.settings.loss, eval_terms(run.runner, params, chunks, P0t), len(run.truth_idx)))
 
 
 def _evaluate(run: _Run, st: _State, k: int, th: dict) -> tuple[_State, float, float]:
@@ -141,10 +182,10 @@ def _evaluate(run: _Run, st: _State, k: int, th: dict) -> tuple[_State, float, f
     s, hist = run.settings, st.hist
     t_eval = _time.perf_counter()
     lt = _full_loss(run, th, run.train_eval)
-    n_evals = st.n_evals + run.train_eval.n_episodes
+    n_evals = st.n_evals + run.n_train_eval
     if run.valid is not None:
         lv = _full_loss(run, th, run.valid)
-        n_evals += run.valid.n_episodes
+        n_evals += run.n_valid
     else:
         lv = float("nan")
     hist["eval_step"].append(k)
@@ -174,8 +215,7 @@ def _finish(run: _Run, st: _State, k: int, calibrate: bool) -> TuneResult:
     # unless P0 is tuned: P0 is data here, so it is not scaled, and the estimate moves
     # by that alone (0.07 % in velocity RMSE on the default scenarios; with P0 scaled
     # too it is unchanged, tested)
-    parts = [run.runner(res.params, d, res.P0) for d in (run.train_eval, run.valid) if d is not None]
-    t = jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *parts)   # Terms: (E,) per episode
+    t = eval_terms(run.runner, res.params, run.train_eval + (run.valid or []), res.P0)   # Terms: (E,) per episode
     c = consistency_scale(metrics_from_terms(t, len(run.truth_idx)))
     if not (np.isfinite(c) and c > 0):
         raise NonFiniteLoss(f"the consistency scale is {c}; parameters left uncalibrated in .result", res,
@@ -244,8 +284,12 @@ def tune(config: EkfConfig, data: TuneData, settings: TuneSettings = TuneSetting
     prog = step_program(config, spec, loss, truth_idx, s.segment, s.transformation())
     opt_state = prog.init(theta)
     rng = np.random.default_rng(s.seed + 1)
-    run = _Run(config, s, spec, be, base, train_eval, valid, tr_idx, va_idx, truth_idx, eval_runner(config, truth_idx),
-               prog, t_start)
+    # one compiled forward pass for both sets: chunks of the smaller one's size
+    size = min(train_eval.n_episodes, valid.n_episodes) if valid is not None else train_eval.n_episodes
+    run = _Run(config, s, spec, be, base, eval_chunks(train_eval, size),
+               None if valid is None else eval_chunks(valid, size), tr_idx, va_idx, truth_idx,
+               eval_runner(config, truth_idx), prog, t_start, size, train_eval.n_episodes,
+               0 if valid is None else valid.n_episodes)
     st = _State(theta, np.inf, 0, 0, False, 0, {"step": [], "loss_train": [], "eval_step": [], "eval_train": [],
                                                 "eval_validation": [], "eval_wall_s": [], "eval_cost_s": []})
     st, _, _ = _evaluate(run, st, 0, theta)
@@ -308,7 +352,7 @@ def _polished(first: TuneResult, second: TuneResult, t_start: float) -> TuneResu
 
 
 def evaluate_params(config: EkfConfig, params: EkfParams, data: TuneData, *, P0=None, truth_idx=None,
-                    runner=None) -> dict[str, Any]:
+                    runner=None, size: int | None = None) -> dict[str, Any]:
     """Metrics of fixed parameters on ``data``; one forward pass.
 
     Args:
@@ -318,6 +362,8 @@ def evaluate_params(config: EkfConfig, params: EkfParams, data: TuneData, *, P0=
         P0: a common initial covariance (n, n), or None (the data's).
         truth_idx: the states with truth (default every state with truth in ``data``).
         runner: the jitted forward pass (default ``eval_runner(config, truth_idx)``).
+        size: run in chunks of this many episodes (``TuneResult.eval_size``: the tune's
+            compiled pass serves them), None: all at once.
 
     Returns:
         ``metrics_from_terms``' dict.
@@ -329,7 +375,8 @@ def evaluate_params(config: EkfConfig, params: EkfParams, data: TuneData, *, P0=
     data = backend(config).node_data(config, data)
     dtype = data.x0.dtype
     params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), params)
-    t = runner(params, data, None if P0 is None else jnp.asarray(P0, dtype))
+    P0 = None if P0 is None else jnp.asarray(P0, dtype)
+    t = runner(params, data, P0) if size is None else eval_terms(runner, params, eval_chunks(data, size), P0)
     return metrics_from_terms(t, len(truth_idx))
 
 

@@ -248,8 +248,8 @@ def _tune_ekf(log, o: TuneOptions, window, progress) -> TuneReport:
     res, ident = _tune(config, data, _settings(o, loss, spec, segment, polish, None), o, base,
                        2 * (o.steps + polish), "tune", progress)
     held = _held(data, res)
-    m_tuned = evaluate_params(config, res.params, held, P0=res.P0, truth_idx=res.truth_idx)
-    m_def = evaluate_params(config, base, held, truth_idx=res.truth_idx)
+    m_tuned = evaluate_params(config, res.params, held, P0=res.P0, truth_idx=res.truth_idx, size=res.eval_size)
+    m_def = evaluate_params(config, base, held, truth_idx=res.truth_idx, size=res.eval_size)
     if not has_truth:   # NEES against a reference (an estimate, or mocap) is not a consistency check
         _drop_truth(_TRUTH_KEYS, m_tuned, m_def)
     out = {"log": None if o.source is None else str(o.source), "loss": loss,
@@ -343,10 +343,11 @@ def _tune_ins(log, o: TuneOptions, window, progress) -> TuneReport:
                        "tune INS", progress)
     base = default_ins_params(dtype)
     held = _held(data, res)
-    m_tuned = evaluate_params(config, res.params, held, truth_idx=res.truth_idx)
-    m_def = evaluate_params(config, base, held, truth_idx=res.truth_idx)
-    m_all = evaluate_params(config, res.params, data, truth_idx=res.truth_idx)   # what cio evaluate sees
-    m_fit = evaluate_params(config, res.params, data.take(res.train_idx), truth_idx=res.truth_idx)
+    m_tuned = evaluate_params(config, res.params, held, truth_idx=res.truth_idx, size=res.eval_size)
+    m_def = evaluate_params(config, base, held, truth_idx=res.truth_idx, size=res.eval_size)
+    m_all = evaluate_params(config, res.params, data, truth_idx=res.truth_idx, size=res.eval_size)   # what cio evaluate sees
+    m_fit = evaluate_params(config, res.params, data.take(res.train_idx), truth_idx=res.truth_idx,
+                            size=res.eval_size)
     loss_exported = loss_of_metrics(loss, m_fit)
     for n, hd in ident["held"].items():   # with a calibrated scale, the held values carry it too
         hd["exported_value"] = float(ins_value(res.params, n))
