@@ -345,7 +345,8 @@ def _tune_ins(log, o: TuneOptions, window, progress) -> TuneReport:
     held = _held(data, res)
     m_tuned = evaluate_params(config, res.params, held, truth_idx=res.truth_idx, size=res.eval_size)
     m_def = evaluate_params(config, base, held, truth_idx=res.truth_idx, size=res.eval_size)
-    m_all = evaluate_params(config, res.params, data, truth_idx=res.truth_idx, size=res.eval_size)   # what cio evaluate sees
+    # what cio evaluate sees
+    m_all = evaluate_params(config, res.params, data, truth_idx=res.truth_idx, size=res.eval_size)
     m_fit = evaluate_params(config, res.params, data.take(res.train_idx), truth_idx=res.truth_idx,
                             size=res.eval_size)
     loss_exported = loss_of_metrics(loss, m_fit)
