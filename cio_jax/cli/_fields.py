@@ -28,6 +28,9 @@ FLAGS: dict[str, str | dict[str, str]] = {
     "start": {"evaluate": "--start", "navigate": "--start"},
     "events": {"evaluate": "--events"},
     "when": {"evaluate": "--when"},
+    "drag": {"detect": "--drag", "evaluate": "--drag"},
+    "drag_mu": {"evaluate": "--drag-mu"}, "drag_mu_scale": {"evaluate": "--drag-mu-scale"},
+    "drag, drag_mu, drag_mu_scale": {"evaluate": "--drag / --drag-mu / --drag-mu-scale"},
 
     # --- tuning (tune)
     "loss": {"tune": "--loss"}, "tune": {"tune": "--tune"}, "q_form": {"tune": "--q-form"},
@@ -56,6 +59,7 @@ FLAGS: dict[str, str | dict[str, str]] = {
     "time_limit": {"navigate": "--time-limit"},
     "rest_s": {"navigate": "--rest"},
     "scenario": {"simulate": "--scenario"},
+    "wind": {"simulate": "--wind"},
     "horizon": {"budget": "--horizon"},
     "imu": {"budget": "--imu"},
 

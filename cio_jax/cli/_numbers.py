@@ -93,3 +93,15 @@ def probability(text) -> float:
     if not (math.isfinite(v) and 0.0 <= v <= 1.0):
         raise bad("a probability in [0, 1]", text)
     return v
+
+
+def vector3(text) -> tuple[float, float, float]:
+    """Three finite numbers, comma-separated (``WX,WY,WZ``)."""
+    parts = str(text).split(",")
+    try:
+        v = tuple(float(x) for x in parts)
+    except ValueError:
+        raise bad("three comma-separated numbers (X,Y,Z)", text) from None
+    if len(v) != 3 or not all(math.isfinite(x) for x in v):
+        raise bad("three comma-separated finite numbers (X,Y,Z)", text)
+    return v

@@ -19,6 +19,7 @@ PHRASES: dict[str, tuple[tuple[str, str], ...]] = {
     "detect": ((r"\bterms='([^']*)'", r"--terms \1"), (r"^options\.threshold$", "--threshold"),
                (r"\bleft out \(not in terms\)", "left out (--terms)"),
                (r"\bexpected less than the threshold = ", "expected less than --threshold = ")),
+    "evaluate": ((r"\bto estimator='(\w+)' only\b", r"to --estimator \1 only"),),
     "tune": ((r"\buse loss='(\w+)'", r"use --loss \1"),),
     "noise": ((r"\bthe static segment\b", "the --static segment"),),
     "import": ((r"\boverride with rate_hz\b", "override with --rate"),

@@ -18,7 +18,7 @@ def run(args) -> int:
     opts = pipeline.DetectOptions(terms=args.terms, threshold=args.threshold, threshold_off=args.threshold_off,
                                   min_duration=args.min_duration, wheel_weight=args.wheel_weight,
                                   wheel_form=args.wheel_form, highpass=args.highpass, tau=args.tau, dtype=dtype,
-                                  baselines=args.baselines)
+                                  baselines=args.baselines, drag=args.drag)
     path = Path(args.log)
     with progress(3, "detect", args, unit="stage") as bar:
         log = read_log_selected(path, args.episodes)

@@ -68,7 +68,8 @@ def run(args) -> int:
     runs = 2 if start == "align" and target.kind == "truth" else 1
     with progress(runs, "evaluate (compiles first)", args, unit="run") as bar:
         res = evaluate_filter(log, filt, EvaluateOptions(start=start, events=args.events, when=args.when,
-                                                         delay_s=args.delay), dtype=dtype, plot_dir=args.plot)
+                                                         delay_s=args.delay, drag=args.drag, drag_mu=args.drag_mu,
+                                                         drag_mu_scale=args.drag_mu_scale), dtype=dtype, plot_dir=args.plot)
         bar.update(runs)
     res.metrics.update(flags_in_doc(res.metrics, "evaluate"))   # the options its notes name, as flags
     render(res, args, log)

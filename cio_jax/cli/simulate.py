@@ -59,7 +59,7 @@ def run(args) -> int:
     if args.encoder_bits is not None:
         sensors = {**sensors, "encoder_bits": args.encoder_bits}
     spec, sensor_params = sensors_from_dict(sensors, source=args.scenario)
-    settings = SimConfig(sensors=spec)
+    settings = SimConfig(sensors=spec, drag=args.drag, wind=args.wind or (0.0, 0.0, 0.0))
     check_request(args, n_steps_for(scenario, settings), cfg.n_rotors)
     t0 = time.perf_counter()
     with progress(args.episodes, f"simulate {scenario.family}", args) as bar:

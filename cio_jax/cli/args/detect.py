@@ -6,6 +6,7 @@ against the truth when the log has ``/truth/in_collision``.  The work is
 from __future__ import annotations
 
 from cio_jax.cli._adders import add_episodes, add_plot, add_precision, add_quiet, add_vehicle
+from cio_jax.cli._drag_args import add_drag
 from cio_jax.cli._inputs import input_file
 from cio_jax.cli._numbers import nonneg_float, positive_float
 from cio_jax.cli._parser import Command
@@ -37,6 +38,8 @@ def register(sub) -> None:
     p.add_argument("--highpass", type=positive_float, default=None, metavar="TAU", help="high-pass the IMU-based estimates "
                    "with time constant TAU [s] (paper section 4.1: removes IMU offsets)")
     p.add_argument("--tau", type=positive_float, default=0.1, help="pseudo-differentiator time constant [s] (default 0.1)")
+    add_drag(p, ("auto", "off"), "auto: subtract the vehicle's modelled aerodynamic drag from the force estimate; "
+             "off: do not")
     add_episodes(p)
     add_precision(p, what="the observers and the detector")
     add_quiet(p)

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 
 from cio_jax.cli._adders import add_episodes, add_plot, add_precision, add_quiet, add_vehicle
+from cio_jax.cli._drag_args import add_drag, add_drag_mu
 from cio_jax.cli._inputs import input_file, json_object
 from cio_jax.cli._names import INS_FORMAT
 from cio_jax.cli._numbers import nonneg_float, positive_float, positive_upto
@@ -74,6 +75,9 @@ def register(subparsers) -> None:
         help="accelerometer saturation: samples with |a_i| >= limit are skipped")
     add("--gyro-limit", type=positive_float, default=None, metavar="RADS",
         help="gyro saturation: samples with |w_i| >= limit are skipped")
+    add_drag(p, ("auto", "off", "still-air", "wind"), "INS only: drag-aided estimators (IMU + drag, CIO + drag); "
+             "auto = still-air where the vehicle has a [drag] model, wind = with wind states")
+    add_drag_mu(p)
     add_episodes(p, "episodes to evaluate: N, A:B, A:, :B or i,j,k (default: all; ':4' = the first four)")
     add_vehicle(p, "vehicle TOML for --events detector (default: the log's vehicle_toml); --config is an alias")
     add("--json", action="store_true", help="print the metrics as JSON (undefined metrics: null)")

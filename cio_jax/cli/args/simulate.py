@@ -7,6 +7,7 @@ from cio_jax.cli._counts import count, seed
 from cio_jax.cli._inputs import name_or_file
 from cio_jax.cli._limits import LIMITS
 from cio_jax.cli._names import FAMILIES
+from cio_jax.cli._numbers import vector3
 from cio_jax.cli._outputs import H5_SUFFIXES, output_file
 from cio_jax.cli._parser import Command
 
@@ -25,6 +26,10 @@ def register(sub) -> None:
     p.add_argument("--chunk", type=count(1), default=256, help="episodes simulated (and written) per chunk")
     p.add_argument("--encoder-bits", type=count(1, 32), default=None,
                    help="encoder resolution R (2^R counts/rev; default 12, or the scenario file's [sensors])")
+    p.add_argument("--no-drag", dest="drag", action="store_false",
+                   help="simulate without aerodynamic drag (default: drag on where the vehicle has a [drag] table)")
+    p.add_argument("--wind", type=vector3, default=None, metavar="WX,WY,WZ",
+                   help="constant wind, world frame [m/s] (needs drag; default: 0,0,0, still air)")
     p.add_argument("--out", required=True, metavar="FILE.h5", type=output_file(*H5_SUFFIXES))
     add_json(p)
     add_quiet(p)
