@@ -21,6 +21,6 @@ def add_drag_mu(p) -> None:
     """``--drag-mu MU`` (default: the vehicle's μ) and ``--drag-mu-scale X`` (default 1)."""
     p.add_argument("--drag-mu", type=finite_float, default=None, metavar="MU",
                    help="INS only: rotor-drag μ [1/s] at every free-flight sample (a fit: cio sysid drag; "
-                        "default: the vehicle's [drag] model)")
+                        "default %(default)s: the vehicle's [drag] model)")
     p.add_argument("--drag-mu-scale", type=finite_float, default=1.0, metavar="X",
                    help="INS only: multiply the drag model's μ by X > 0 (a study of a wrong μ; default: %(default)s)")
