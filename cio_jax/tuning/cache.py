@@ -19,12 +19,13 @@ import functools
 import hashlib
 import os
 import pathlib
-import tempfile
 from typing import Any, Callable
 
 import jax
 
 import cio_jax
+from cio_jax import files
+from cio_jax.errors import WriteError
 
 #: a directory for the exported programs that overrides the default (tests); None:
 #: ``<jax_compilation_cache_dir>/cio-tune-exported`` when that cache is on
@@ -131,12 +132,9 @@ class CachedProgram:
         STATS["misses"] += 1
         try:
             os.makedirs(d, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-")
-            with os.fdopen(fd, "wb") as f:
-                f.write(blob)
-            os.replace(tmp, path)
+            files.write_bytes_atomic(path, blob)
             STATS["writes"] += 1
             _prune(d)
-        except OSError:
+        except (OSError, WriteError):   # a cache that cannot be written: run as compiled
             pass
         return jax.jit(exp.call)
