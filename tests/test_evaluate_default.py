@@ -156,7 +156,10 @@ def test_library_default_mirrors_the_cli(logs, capsys):
     assert main(["evaluate", logs[0], "--events", "none", "--start", "truth", "--json"]) == 0
     cli = json.loads(capsys.readouterr().out)
     lib = evaluate_filter(log, FilterOptions(), opts)
-    assert cli == json.loads(lib.to_json())
+    lib = json.loads(lib.to_json())
+    # the library names the option as a keyword, the CLI prints its flag (cli/_phrases.py)
+    assert (lib.pop("events_reason"), cli.pop("events_reason")) == ("events='none'", "--events none")
+    assert cli == lib
 
 
 def test_imu_range_of_a_simulated_log_masks_its_saturated_samples():

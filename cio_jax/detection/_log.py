@@ -101,12 +101,13 @@ def _has_drag(vehicle) -> bool:
 
 
 def _simulated_without_drag(log) -> bool:
-    """True for a log of ``cio_jax.sim`` whose generator record says drag was off."""
+    """True for a log of ``cio_jax.sim`` (or of the navigation loop, whose physics has no
+    drag) whose generator record says drag was off."""
     try:
         gen = json.loads(getattr(log, "generator_json", "") or "{}")
     except (TypeError, ValueError):
         return False
-    return (isinstance(gen, dict) and gen.get("generator") == "cio_jax.sim"
+    return (isinstance(gen, dict) and gen.get("generator") in ("cio_jax.sim", "cio_jax.navigation")
             and isinstance(gen.get("settings"), dict) and gen["settings"].get("drag") is False)
 
 

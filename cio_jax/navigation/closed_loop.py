@@ -278,7 +278,9 @@ def to_flightlog(res: LoopResult, cfg, config: LoopConfig = LoopConfig()):
                      counts_per_rev=config.sim.sensors.counts_per_rev,
                      rotor_speed=np.asarray(rd.rotor_speed, float), truth=truth, vehicle_toml=cfg.to_toml(),
                      generator_json=json.dumps({"generator": "cio_jax.navigation", "estimator": res.estimator,
-                                                 "filter": res.filter, "rest_samples": res.k_start}),
+                                                 "filter": res.filter, "rest_samples": res.k_start,
+                                                 # the loop's physics has no aerodynamic drag
+                                                 "settings": {"drag": False}}),
                      source="sim")
 
 

@@ -90,7 +90,8 @@ class LoopConfig:
     # the sensor models (SensorConfig), run online: the simulator's integrating IMU (interval
     # means) with the white-noise AHRS by default; LOOP_SENSORS has the point-sampled IMU
     # and the simulator's full default (the Mahony AHRS stepped on the noisy IMU)
-    sim: SimConfig = SimConfig(sensors=SENSORS_INTEGRATE)
+    # the closed loop's own physics has no aerodynamic drag: its logs say so (drag=False)
+    sim: SimConfig = SimConfig(sensors=SENSORS_INTEGRATE, drag=False)
     # the filter: "ins" (the strapdown INS of cio evaluate, default) or "ekf" (``ekf`` above)
     filter: str = "ins"
     # the INS (``filter="ins"``): collision updates, zero-velocity updates in the pre-mission

@@ -88,7 +88,7 @@ def drag_setup(log, params, *, drag: str | None = "auto", drag_mu: float | None 
     if drag == "off":
         return DragSetup(None, None, params, {}, "off")
     gen = log.generator() if hasattr(log, "generator") else {}
-    if isinstance(gen, dict) and gen.get("generator") == "cio_jax.sim" and drag_mu is None \
+    if isinstance(gen, dict) and gen.get("generator") in ("cio_jax.sim", "cio_jax.navigation") and drag_mu is None \
             and (gen.get("settings") or {}).get("drag") is not True:
         # a simulated log whose simulator applied no drag (SimConfig(drag=False), or older)
         if drag != "auto":
