@@ -145,6 +145,12 @@ def test_one_check_per_rule_printed_as_before():
      "--terms full: the thrust-map terms kept (--terms auto would fall back)"),
     ("options.threshold", "detect", "--threshold"),
     ("use loss='mse'", "noise", "use loss='mse'"),   # a command without the flag keeps the library's words
+    ("expected a comma-separated subset of a, b for estimator='ins', got x", "tune",
+     "expected a comma-separated subset of a, b for --estimator ins, got x"),
+    ("got 'cio_jax.tuned/1' (this is the robot_localization export: use it with estimator='ekf')", "evaluate",
+     "got 'cio_jax.tuned/1' (this is the robot_localization export: use it with --estimator ekf)"),
+    ("a window of samples would span different times: select episodes of one rate (episodes=SEL)", "tune",
+     "a window of samples would span different times: select episodes of one rate (--episodes)"),
 ])
 def test_library_phrases_print_as_flags(text, command, printed):
     assert flags_in(text, command) == printed

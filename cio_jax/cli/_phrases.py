@@ -15,7 +15,10 @@ import re
 _EVENTS = (r"\bevents='(\w+)'", r"--events \1")
 
 PHRASES: dict[str, tuple[tuple[str, str], ...]] = {
-    "*": ((r"\(e\.g\. vehicle=FILE\)", "(e.g. --vehicle FILE)"), _EVENTS),
+    "*": ((r"\(e\.g\. vehicle=FILE\)", "(e.g. --vehicle FILE)"), _EVENTS,
+          (r"\bfor estimator='(\w+)', got\b", r"for --estimator \1, got"),
+          (r"\buse it with estimator='(\w+)'\)", r"use it with --estimator \1)"),
+          (r"\bof one rate \(episodes=SEL\)", "of one rate (--episodes)")),
     "detect": ((r"\bterms='([^']*)'", r"--terms \1"), (r"^options\.threshold$", "--threshold"),
                (r"\bleft out \(not in terms\)", "left out (--terms)"),
                (r"\bexpected less than the threshold = ", "expected less than --threshold = ")),

@@ -316,7 +316,7 @@ def windows(log, seconds: float):
         if not np.all(np.abs(per - dt) <= 0.02 * dt):
             raise TuningError(f"the episodes are sampled at different rates (median intervals "
                               f"{per.min():.4g}-{per.max():.4g} s); a window of samples would span different "
-                              "times: select episodes of one rate (--episodes)", field="window")
+                              "times: select episodes of one rate (episodes=SEL)", field="window")
     n_win = int(round(seconds / dt)) if np.isfinite(dt) and dt > 0 else 0
     if n_win < 2 or n_win > log.n_steps:
         raise TuningError(f"expected between 2 samples ({2 * dt:.3g} s) and the log's length ({log.n_steps} "

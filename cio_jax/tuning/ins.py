@@ -95,7 +95,7 @@ def check_spec_ins(spec):
     bad = [t for t in tune if t not in INS_FIELDS]
     if bad or not tune:
         raise TuningError(f"expected a comma-separated subset of {', '.join(INS_TUNABLE)} for "
-                          f"--estimator ins, got {','.join(spec.tune) or '(nothing)'}", field="tune")
+                          f"estimator='ins', got {','.join(spec.tune) or '(nothing)'}", field="tune")
     return TuneSpace(tune, spec.q_form, spec.r_form)
 
 
@@ -353,7 +353,7 @@ def load_ins_params(path, base: InsParams | None = None, dtype=jnp.float64):
         raise TuningError(f"{path}: not a JSON file ({e})", field="params") from None
     if not isinstance(doc, dict) or doc.get("format") != INS_FORMAT or not isinstance(doc.get("params"), dict):
         fmt = doc.get("format") if isinstance(doc, dict) else None
-        hint = (" (this is the robot_localization export: use it with --estimator ekf)"
+        hint = (" (this is the robot_localization export: use it with estimator='ekf')"
                 if fmt == "cio_jax.tuned/1" else "")
         raise TuningError(f"{path}: format: expected {INS_FORMAT!r} (the JSON written by "
                           f"`cio tune --estimator ins --out`), got {fmt!r}{hint}", field="params")
