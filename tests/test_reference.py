@@ -258,11 +258,14 @@ def test_px4_evaluate_against_the_reference(px4_small, capsys):
     assert "velocity RMSE vs reference [m/s]" in o
     assert "scored against the reference: estimate (PX4 vehicle_local_position) (not ground truth)" in o
     assert ")n/a" not in o and "n/a [1]" in o and "[1] n/a (no collision updates)" in o
-    for line in o.splitlines():
-        if line.startswith("velocity RMSE vs reference"):
-            cio, imu = (float(x) for x in line.split()[-2:])
-            assert cio == pytest.approx(m["vel_rmse_cio"], abs=1e-3) or m["events"] == "detector"
-            assert imu == pytest.approx(m["vel_rmse_imu"], abs=1e-4)
+    rows = [line for line in o.splitlines() if line.startswith("velocity RMSE vs reference")]
+    cio, imu = (float(x) for x in rows[0].split()[-2:])      # the table: CIO, IMU-only
+    assert cio == pytest.approx(m["vel_rmse_cio"], abs=1e-3) or m["events"] == "detector"
+    assert imu == pytest.approx(m["vel_rmse_imu"], abs=1e-4)
+    if "vel_rmse_drag" in m:                                  # the rotor-drag block: IMU+drag, CIO+drag
+        imu_drag, cio_drag = (float(x) for x in rows[1].split()[-2:])
+        assert imu_drag == pytest.approx(m["vel_rmse_drag"], abs=1e-4)
+        assert cio_drag == pytest.approx(m["vel_rmse_cio_drag"], abs=1e-3) or m["events"] == "detector"
 
 
 def test_evaluate_delay_longer_than_the_log_exits_2(px4_small, capsys):
