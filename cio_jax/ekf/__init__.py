@@ -62,7 +62,7 @@ from cio_jax.ekf._rosyaml import RosExport, params_from_ros_yaml, ros_export, ro
 from cio_jax.ekf._synthetic import (bouncing_log, drag_flight_log, simulate_bouncing, simulate_drag_flight,
                                     simulate_model)
 from cio_jax.ekf._update import UpdateInfo, kalman_update
-from cio_jax.ekf._wheel import wheel_speed, wheel_speed_std
+from cio_jax.ekf._wheel import dilate_mask, wheel_speed, wheel_speed_std
 from cio_jax.geometry import GRAVITY, quat_from_rpy, rpy_from_quat
 
 __all__ = [
@@ -73,7 +73,7 @@ __all__ = [
     "quat_from_rpy", "rot_from_rpy", "rpy_from_quat", "transition", "transition_jacobian",
     "wrap_angle", "kalman_update", "simulate_bouncing", "simulate_model", "bouncing_log",
     "run_batch", "ros_yaml", "params_from_ros_yaml",
-    "wheel_speed", "wheel_speed_std", "normal_velocity_stats", "bias_Q", "MOTION_MODELS",
+    "wheel_speed", "wheel_speed_std", "dilate_mask", "normal_velocity_stats", "bias_Q", "MOTION_MODELS",
     "N_STATE_BIAS", "STATE_NAMES_BIAS",
     "InsConfig", "InsInputs", "InsOutputs", "InsParams", "InsState", "decimate_aid", "default_ins_params",
     "ins_imu_only", "make_ins", "make_ins_inputs", "run_ins", "run_ins_batch",

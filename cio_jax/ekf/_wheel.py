@@ -28,7 +28,16 @@ import numpy as np
 from cio_jax.errors import SchemaError
 
 
-def _dilate(mask, n: int):
+def dilate_mask(mask, n: int):
+    """Grow the True runs of a boolean mask by n samples on each side (last axis).
+
+    Args:
+        mask: boolean array (..., T).
+        n: samples to add on each side (0: a copy).
+
+    Returns:
+        The grown mask (..., T).
+    """
     m = np.asarray(mask, bool).copy()
     out = m.copy()
     for k in range(1, n + 1):
@@ -66,7 +75,7 @@ def wheel_speed(log, wheel_radius: float, *, reject=None, guard_s: float = 0.05)
     ok = np.asarray(log.mode) == 1
     if reject is not None:
         step = float(np.median(dt)) if dt.size else 1.0
-        ok &= ~_dilate(reject, max(0, int(round(guard_s / step))))
+        ok &= ~dilate_mask(reject, max(0, int(round(guard_s / step))))
     return np.where(ok & np.isfinite(v), v, np.nan)
 
 

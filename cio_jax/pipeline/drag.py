@@ -21,7 +21,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from cio_jax import model
-from cio_jax.ekf import DRAG_GATE, DRAG_MODEL_STD, WIND_RW, drag_body_per_mass, drag_mu_input
+from cio_jax.ekf import DRAG_GATE, DRAG_MODEL_STD, WIND_RW, dilate_mask, drag_body_per_mass, drag_mu_input
 from cio_jax.errors import CioError
 
 #: ``drag`` choices of the evaluation: "auto" (still air where the log's vehicle config has
@@ -47,14 +47,6 @@ class DragSetup(NamedTuple):
     info: dict
     reason: str
 
-
-def _dilate(mask, n: int):
-    m = np.asarray(mask, bool).copy()
-    out = m.copy()
-    for k in range(1, n + 1):
-        out[..., k:] |= m[..., :-k]
-        out[..., :-k] |= m[..., k:]
-    return out
 
 
 def drag_setup(log, params, *, drag: str | None = "auto", drag_mu: float | None = None, drag_mu_scale: float = 1.0,
@@ -132,7 +124,7 @@ def drag_setup_arrays(vcfg, params, mode, dt: float, *, drag: str = "auto", drag
     if zupt is not None:
         free &= ~np.asarray(zupt, bool)
     if in_event is not None:
-        free &= ~_dilate(in_event, max(1, int(round(DRAG_CONTACT_MARGIN_S / dt))))
+        free &= ~dilate_mask(in_event, max(1, int(round(DRAG_CONTACT_MARGIN_S / dt))))
     vp = (vcfg if vcfg is not None else model.default()).params()
     if drag_mu is not None:
         mu = np.where(free, float(drag_mu), np.nan)
