@@ -9,21 +9,16 @@ import sys
 from pathlib import Path
 
 from cio_jax import sysid
-from cio_jax.cli._common import check_rotors, check_time, enable_x64, print_json, read_log_selected
+from cio_jax.cli._common import check_time, enable_x64, print_json, read_log_selected
 from cio_jax.cli._options import check_output, progress, write_text_atomic
-from cio_jax.cli.sysid_drag import drag_report
+from cio_jax.cli.sysid_drag import drag_report, given_vehicle
 from cio_jax.errors import CLIError
-from cio_jax.model import load
 
 
 def run_thrust(args) -> int:
     enable_x64()
     log = read_log_selected(args.log, args.episodes)
-    cfg = load(None if args.vehicle == "builtin" else args.vehicle) if args.vehicle else None
-    if cfg is not None:
-        check_rotors(cfg, log)
-    elif log.vehicle_toml:
-        check_rotors(log.vehicle(), log, "/@vehicle_toml")
+    cfg = given_vehicle(args, log)
     check_time(log, "cio sysid thrust")
     # FitOptions checks the combinations (--force-only with --com-offset)
     opts = sysid.FitOptions(inputs=args.inputs, fit_cq=not args.no_cq, motor_lag=args.motor_lag, window=args.window,

@@ -15,15 +15,22 @@ from cio_jax.errors import CLIError, CioError
 from cio_jax.model import load
 
 
-def run(args) -> int:
-    enable_x64()
-    log = read_log_selected(args.log, args.episodes)
+def given_vehicle(args, log):
+    """The ``--vehicle`` config checked against the log's rotors, or None (then the log's
+    own config, if it has one, is checked)."""
     cfg = load(None if args.vehicle == "builtin" else args.vehicle) if args.vehicle else None
     if cfg is not None:
         check_rotors(cfg, log)
     elif log.vehicle_toml:
         check_rotors(log.vehicle(), log, "/@vehicle_toml")
-    else:
+    return cfg
+
+
+def run(args) -> int:
+    enable_x64()
+    log = read_log_selected(args.log, args.episodes)
+    cfg = given_vehicle(args, log)
+    if cfg is None and not log.vehicle_toml:
         raise CLIError("/@vehicle_toml: the log has no vehicle config and none was given; drag fitting needs the "
                        "mass and rotor layout (--vehicle FILE)")
     check_time(log, "cio sysid drag")
