@@ -14,7 +14,7 @@ import importlib
 import sys
 import warnings
 
-from cio_jax import _jaxcache
+from cio_jax import _devices, _jaxcache
 from cio_jax.cli._adders import restore_x64, x64_state
 from cio_jax.cli._failures import failure, interrupted, one_line
 from cio_jax.cli._parser import CioArgumentParser, broken_subcommand, named_subcommand
@@ -104,8 +104,9 @@ def main(argv: list[str] | None = None) -> int:
         check = getattr(args.func, "check", None)   # a Command's option combinations, before any import
         if check is not None:
             check(args)
-        if argv is None:   # the `cio` process itself: compiled functions persist across runs
-            _jaxcache.enable()
+        if argv is None:   # the `cio` process itself: compiled functions persist across runs,
+            _jaxcache.enable()         # and the batched filters use every core
+            _devices.use_cpu_cores()
         rc = args.func(args)
     except BaseException as e:
         code = failure(prog, e, argv)

@@ -45,6 +45,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from cio_jax._devices import episode_mesh
 from cio_jax.errors import ConfigError
 from cio_jax.ekf._config import EkfConfig, EkfInputs, EkfOutputs, EkfParams, EkfState, check_config, node_carry
 from cio_jax.ekf._measure import contact_update, forward_axis, gravity_body_jacobian
@@ -267,7 +268,9 @@ EPISODE_CHUNK = 512
 def scan_episode_chunks(run, init, inputs, inputs_type, chunk: int):
     """Run ``run`` on the episode-minor layout, ``chunk`` episodes at a time.
 
-    The batch (E, ...) is cut into ⌈E / chunk⌉ chunks (the last padded with copies
+    With several devices (``cio_jax.use_cpu_cores``; ``cio`` asks for one per core) the
+    episodes are first split across them (``cio_jax._devices.episode_mesh``), each
+    device running its share as below.  The batch (E, ...) is cut into ⌈E / chunk⌉ chunks (the last padded with copies
     of the last episode, dropped again), run one after the other (``lax.map``):
     each chunk's covariances stay in the core's L2 cache and each of its loops is
     small enough for XLA:CPU to run on one thread, which measured faster than one
@@ -286,6 +289,30 @@ def scan_episode_chunks(run, init, inputs, inputs_type, chunk: int):
     Returns:
         ``run``'s outputs, (E, T, ...).
     """
+    E = init[0].shape[0]
+    mesh = episode_mesh(E)
+    if mesh is None:
+        return _scan_chunks(run, init, inputs, inputs_type, chunk)
+    # one share of the episodes per device (``cio_jax._devices``), padded with copies of
+    # the last episode to a multiple of the device count and dropped again
+    D = mesh.devices.size
+    pad = (-E) % D
+
+    def padded(a):
+        if a is None or not pad:
+            return a
+        a = jnp.asarray(a)
+        return jnp.concatenate([a, jnp.broadcast_to(a[-1:], (pad,) + a.shape[1:])])
+
+    spec = jax.sharding.PartitionSpec("episodes")
+    split = jax.shard_map(lambda ini, inp: _scan_chunks(run, ini, inp, inputs_type, chunk), mesh=mesh,
+                          in_specs=(spec, spec), out_specs=spec, check_vma=False)
+    out = split(tuple(padded(a) for a in init), inputs_type(*(padded(a) for a in inputs)))
+    return jax.tree_util.tree_map(lambda a: a[:E], out) if pad else out
+
+
+def _scan_chunks(run, init, inputs, inputs_type, chunk: int):
+    """``scan_episode_chunks`` on one device."""
     to_minor = lambda a: None if a is None else jnp.moveaxis(jnp.asarray(a), 0, -1)  # (E, T, *f) -> (T, *f, E)  # noqa: E731
     from_minor = lambda a: jnp.moveaxis(a, -1, 0)                 # noqa: E731
     E = init[0].shape[0]
