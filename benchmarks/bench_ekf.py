@@ -27,7 +27,15 @@ from step 500.  ``cio_ekf_same_model_contact`` is the 15-state filter with the s
 collision and ground masks (``contact="normal", ground=True``).  ``cio_ins_batch``:
 the INS with no measurement (the IMU is its input, so its step is a prediction only).
 
-Usage: python benchmarks/bench_ekf.py [--batch 2048] [--steps 1000] [--repeats 3] [--motion ros,rigid]
+Both cores: like the ``cio`` command, the benchmark gives JAX one CPU device per core
+(``cio_jax.use_cpu_cores``) and ``run_batch`` / ``run_ins_batch`` split the episodes
+across them; ``--one-device`` keeps JAX's single CPU device.  dynamax's filter under
+``vmap`` runs on one device as written (``dynamax_ekf``); ``dynamax_ekf_sharded`` is the
+same jitted function with its episodes sharded over the same devices (``jit``'s
+``in_shardings``: what a dynamax user would write to use both cores), so that both
+ratios are reported.
+
+Usage: python benchmarks/bench_ekf.py [--batch 2048] [--steps 1000] [--repeats 3] [--motion ros,rigid] [--one-device]
 Needs dynamax (the dev extra); the library and tests do not.
 """
 
@@ -54,7 +62,13 @@ def main(argv=None):
     ap.add_argument("--skip-dynamax", action="store_true")
     ap.add_argument("--motion", default="ros,rigid", help="comma-separated motion models to measure")
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--one-device", action="store_true", help="keep JAX's single CPU device")
     args = ap.parse_args(argv)
+    if not args.one_device:
+        import cio_jax
+
+        cio_jax.use_cpu_cores()
+    from cio_jax._devices import episode_mesh
 
     from cio_jax.ekf import (EkfConfig, default_params, gravity_body, make_inputs, ros_default_Q, run_batch, run_filter,
                              simulate_model, transition)
@@ -98,8 +112,14 @@ def main(argv=None):
                 emission_function=lambda z: jnp.concatenate([z[9:12], z[12:15] - gravity_body(z[3:6])]),
                 emission_covariance=R)
             emissions = jnp.concatenate([inputs.gyro, inputs.accel], axis=-1)
-            fns[f"dynamax_ekf{sfx}"] = (jax.jit(jax.vmap(lambda y, dparams=dparams: extended_kalman_filter(
-                dparams, y, output_fields=["filtered_means"]).filtered_means)), (emissions,))
+            dyn = jax.vmap(lambda y, dparams=dparams: extended_kalman_filter(
+                dparams, y, output_fields=["filtered_means"]).filtered_means)
+            fns[f"dynamax_ekf{sfx}"] = (jax.jit(dyn), (emissions,))
+            mesh = episode_mesh(B)
+            if mesh is not None:   # the same function, its episodes sharded over the devices
+                sh = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("episodes"))
+                fns[f"dynamax_ekf_sharded{sfx}"] = (jax.jit(dyn, in_shardings=sh, out_shardings=sh),
+                                                    (jax.device_put(emissions, sh),))
 
     # the strapdown INS (error-state, 15 error states) on the same IMU stream, batched
     # (episode-minor, run_ins_batch): the IMU is its input, so a step is a
@@ -171,11 +191,14 @@ def main(argv=None):
             # (sequential 3-D updates) and dynamax's 1e-9 diagonal boost in its solve.
             results[f"max_abs_diff_vs_dynamax_vel_rate_acc{sfx}"] = max_diff(
                 outs[f"dynamax_ekf{sfx}"], outs[f"cio_ekf_same_model{sfx}"])
-            for k in ("cio_ekf_same_model", "cio_ekf_ros_preprocess", "cio_ekf_same_model_vmap"):
-                results[f"ratio_{k}{sfx}_over_dynamax{sfx}"] = (results[k + sfx]["steps_per_s"]
-                                                                / results[f"dynamax_ekf{sfx}"]["steps_per_s"])
+            for ref in ("dynamax_ekf", "dynamax_ekf_sharded"):
+                if ref + sfx not in results:
+                    continue
+                for k in ("cio_ekf_same_model", "cio_ekf_ros_preprocess", "cio_ekf_same_model_vmap"):
+                    results[f"ratio_{k}{sfx}_over_{ref}{sfx}"] = (results[k + sfx]["steps_per_s"]
+                                                                  / results[ref + sfx]["steps_per_s"])
     for ins_key in ("cio_ins_batch", "cio_ins_eval"):
-        for ref in ("cio_ekf_same_model", "cio_ekf_same_model_contact", "dynamax_ekf"):
+        for ref in ("cio_ekf_same_model", "cio_ekf_same_model_contact", "dynamax_ekf", "dynamax_ekf_sharded"):
             if ref in results:
                 results[f"ratio_{ins_key}_over_{ref}"] = (results[ins_key]["steps_per_s"]
                                                           / results[ref]["steps_per_s"])
@@ -183,7 +206,9 @@ def main(argv=None):
     results["cio_ins_eval_finite_fraction"] = float(np.mean(np.isfinite(ev)))
     results["config"] = {"batch": B, "steps": T, "repeats": args.repeats, "dtype": "float32",
                          "jax": jax.__version__, "backend": jax.default_backend(),
-                         "cpus": os.cpu_count(), "machine": platform.processor() or platform.machine()}
+                         "cpus": os.cpu_count(), "devices": jax.device_count(),
+                         "machine": platform.processor() or platform.machine(),
+                         "load_average": os.getloadavg()}
     if args.json:
         print(json.dumps(results, indent=2))
     else:

@@ -51,7 +51,7 @@ from cio_jax.ekf._config import EkfConfig, EkfInputs, EkfOutputs, EkfParams, Ekf
 from cio_jax.ekf._measure import contact_update, forward_axis, gravity_body_jacobian
 from cio_jax.ekf._model import (
     ACC, ATT, BACC, BGYR, I_ACC, I_ATT, I_BACC, I_BGYR, I_RATE, I_VEL, RATE, VEL, bcast, gravity_body_t,
-    predict_cov, rpy_from_quat, trailing_batch, transition, wrap_angle,
+    predict_cov, rpy_from_quat, trailing_batch, transition, trig_rp, wrap_angle,
 )
 from cio_jax.ekf._node import node_step, with_node_schedule
 from cio_jax.ekf._update import empty_info, kalman_update
@@ -168,7 +168,7 @@ def make_ekf(config: EkfConfig = EkfConfig()):
                 raise ConfigError("EkfConfig.ground=True needs inputs.rolling (make_inputs(rolling=...)) and "
                                   "params.R_ground, params.gate_ground (default_params)")
             rpy = x[ATT]
-            sr, cr, sp, cp = jnp.sin(rpy[0]), jnp.cos(rpy[0]), jnp.sin(rpy[1]), jnp.cos(rpy[1])
+            sr, cr, sp, cp = trig_rp(rpy)
             z0 = jnp.zeros_like(sr)
             Mg = jnp.stack([jnp.stack([z0, z0 + 1.0, z0]), jnp.stack([-sp, cp * sr, cp * cr])])   # (2, 3, *b)
             v = x[VEL]

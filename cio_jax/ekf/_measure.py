@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from cio_jax.ekf._model import GRAVITY, I_VEL, VEL, bcast, trailing_batch
+from cio_jax.ekf._model import GRAVITY, I_VEL, VEL, bcast, trailing_batch, trig_rp
 from cio_jax.ekf._update import empty_info, kalman_update
 
 
@@ -17,7 +17,7 @@ def forward_axis(rpy):
     (body y): e ∝ e_y × (Rᵀ e_z) = (cos p cos r, 0, sin p).  Treated as known at the
     current estimate (its attitude derivative multiplies the velocity across the
     ground plane, ~0 while rolling)."""
-    cr, sp, cp = jnp.cos(rpy[0]), jnp.sin(rpy[1]), jnp.cos(rpy[1])
+    _, cr, sp, cp = trig_rp(rpy)
     ex = cp * cr
     nrm = jnp.sqrt(ex * ex + sp * sp)
     return jnp.stack([ex / nrm, jnp.zeros_like(ex), sp / nrm])
@@ -26,7 +26,7 @@ def forward_axis(rpy):
 @trailing_batch
 def gravity_body_jacobian(rpy):
     """∂(Rᵀg)/∂rpy for Rᵀg = g (sin p, −cos p sin r, −cos p cos r); rpy (3, *b)."""
-    sr, cr, sp, cp = jnp.sin(rpy[0]), jnp.cos(rpy[0]), jnp.sin(rpy[1]), jnp.cos(rpy[1])
+    sr, cr, sp, cp = trig_rp(rpy)
     z = jnp.zeros_like(sr)
     return GRAVITY * jnp.stack([jnp.stack([z, cp, z]),
                                 jnp.stack([-cp * cr, sp * sr, z]),

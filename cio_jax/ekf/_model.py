@@ -88,9 +88,34 @@ def wrap_angle(a):
     return jnp.mod(a + jnp.pi, 2.0 * jnp.pi) - jnp.pi
 
 
+def buffered(fn, *args):
+    """``fn(*args)``, computed once into buffers.
+
+    XLA:CPU's loop fusion copies an elementwise producer into every element of the
+    consumer that reads it: a rotation matrix built from six sines and cosines
+    re-evaluates them for each of its nine entries (~4× the cost of the matrix,
+    measured; docs/ekf.md, "Speed").  A conditional is a fusion boundary, so
+    ``fn`` runs under a ``lax.cond`` whose two branches are both ``fn`` (the
+    predicate, "the first element equals itself", only keeps XLA from folding it;
+    under ``vmap`` it becomes a select of two equal values).
+    """
+    first = jnp.ravel(jax.tree_util.tree_leaves(args)[0])[0]
+    return jax.lax.cond(first == first, fn, fn, *args)
+
+
+def _sincos(a):
+    return jnp.sin(a), jnp.cos(a)
+
+
 def _trig(rpy):
-    return (jnp.sin(rpy[0]), jnp.cos(rpy[0]), jnp.sin(rpy[1]), jnp.cos(rpy[1]),
-            jnp.sin(rpy[2]), jnp.cos(rpy[2]))
+    s, c = buffered(_sincos, rpy)
+    return s[0], c[0], s[1], c[1], s[2], c[2]
+
+
+def trig_rp(rpy):
+    """sin, cos of roll and pitch, computed once (``buffered``)."""
+    s, c = buffered(_sincos, rpy[:2])
+    return s[0], c[0], s[1], c[1]
 
 
 def _rot_trig(sr, cr, sp, cp, sy, cy):
@@ -172,13 +197,13 @@ def _euler_trig(sr, cr, sp, cp):
 
 def euler_rate_matrix(rpy):
     """E with d(rpy)/dt = E ω_body (ZYX Euler angles)."""
-    return _euler_trig(jnp.sin(rpy[0]), jnp.cos(rpy[0]), jnp.sin(rpy[1]), jnp.cos(rpy[1]))
+    return _euler_trig(*trig_rp(rpy))
 
 
 @trailing_batch
 def gravity_body_t(rpy, g=GRAVITY):
     """Rᵀ g for rpy laid out (3, *b) (the filter's layout); ``g`` the magnitude."""
-    sr, cr, sp, cp = jnp.sin(rpy[0]), jnp.cos(rpy[0]), jnp.sin(rpy[1]), jnp.cos(rpy[1])
+    sr, cr, sp, cp = trig_rp(rpy)
     return g * jnp.stack([sp, -cp * sr, -cp * cr])
 
 
