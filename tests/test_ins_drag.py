@@ -105,8 +105,9 @@ def test_drag_off_is_bit_identical(flight):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
-@pytest.mark.parametrize("seed, wind", [(0, False), (1, False), (2, True)])
-def test_drag_jacobian_matches_finite_differences(seed, wind):
+@pytest.mark.parametrize("seed, wind, tilt", [(0, False, False), (1, False, False), (2, True, False),
+                                              (3, False, True), (4, True, True)])
+def test_drag_jacobian_matches_finite_differences(seed, wind, tilt):
     rng = np.random.default_rng(seed)
     q = np.asarray(ins.quat_from_rpy(rng.uniform(-0.5, 0.5, 3)))
     x = np.concatenate([rng.normal(0, 1, 3), rng.normal(0, 2.0, 3), q, rng.normal(0, 0.05, 3),
@@ -114,14 +115,17 @@ def test_drag_jacobian_matches_finite_differences(seed, wind):
     x = jnp.asarray(x)
     n = 17 if wind else 15
     mu, c = jnp.asarray(rng.uniform(0.05, 0.3)), jnp.asarray(rng.uniform(0.0, 0.2, 2))
+    alpha = jnp.asarray(rng.uniform(-0.05, 0.05, 2)) if tilt else None     # a thrust axis off z
+    fz = jnp.asarray(rng.uniform(8.0, 12.0))
     eps = 1e-6
+    row = lambda xx, i: _drag.drag_row(xx, mu, c, i, alpha, fz)  # noqa: E731
 
     def plus(dx):   # x ⊕ δx, the wind additive
         xi = insm.inject(x[:16], jnp.asarray(dx[:15]))
         return jnp.concatenate([xi, x[16:] + dx[15:]]) if wind else xi
 
     for i in (0, 1):
-        h0, hv, hth, hba, hw = _drag.drag_row(x, mu, c, i)
+        h0, hv, hth, hba, hw = row(x, i)
         assert (hw is None) == (not wind)
         H = np.concatenate([np.zeros(3), np.asarray(hv), np.asarray(hth), np.asarray(hba), np.zeros(3)]
                            + ([np.asarray(hw)] if wind else []))
@@ -129,12 +133,14 @@ def test_drag_jacobian_matches_finite_differences(seed, wind):
         for j in range(n):
             dx = np.zeros(n)
             dx[j] = eps
-            fd[j] = (float(_drag.drag_row(plus(dx), mu, c, i)[0]) - float(_drag.drag_row(plus(-dx), mu, c, i)[0])) / (2 * eps)
+            fd[j] = (float(row(plus(dx), i)[0]) - float(row(plus(-dx), i)[0])) / (2 * eps)
         np.testing.assert_allclose(H, fd, atol=FD_TOL, rtol=0)
         # h itself: the model of cio_jax.model.drag for rotors along body z
         v_air = np.asarray(x[3:6]) - (np.r_[np.asarray(x[16:18]), 0.0] if wind else 0.0)
         vb = np.asarray(insm.qrot(x[6:10])).T @ v_air
         ref = -float(mu) * vb[i] - float(c[i]) * np.linalg.norm(vb) * vb[i] + float(x[10 + i])
+        if tilt:          # the thrust's share through the tilted axis: α_i (f̃_z − b_a,z)
+            ref += float(alpha[i]) * (float(fz) - float(x[12]))
         assert abs(float(h0) - ref) < 1e-12
 
 
@@ -168,3 +174,30 @@ def test_drag_mu_input_and_config_checks():
     assert np.isclose(mu[0, 0], float(model.hover_mu(vp))) and np.isnan(mu[0, 1])
     with pytest.raises(ConfigError, match="InsConfig.drag"):
         ins.make_ins(ins.InsConfig(drag="wind?"))
+
+
+TILT = (0.0, -0.026)     # the thrust axis 1.5° off the IMU's z, about body x
+
+
+def test_thrust_axis_term_takes_the_tilt_and_zero_is_neutral(flight):
+    d0, x0, P0, sp = flight
+    d = ins.simulate_drag_flight(jax.random.PRNGKey(3), 1200, 2, mu=MU, drag_body=C_BODY, v_ref=(1.5, -0.8, 0.0),
+                                 accel_std=ACCEL_STD, gyro_std=GYRO_STD, thrust_axis=TILT)
+    # the tilt is in the data: beyond the drag of the true body velocity, body y reads TILT × f_z
+    vb = d["v_body"]
+    drag_y = -(MU + C_BODY[1] * np.linalg.norm(vb, axis=-1)) * vb[..., 1]
+    extra = np.mean(d["accel"][..., 1] - drag_y) / np.mean(d["accel"][..., 2])
+    assert abs(extra - TILT[1]) < 0.002, extra
+    tflight = (d, x0, P0, sp)
+    blind = _run(tflight, "still-air")                          # the drag model without the tilt
+    known = _run(tflight, "still-air", drag_thrust_axis=TILT)
+    r_blind, r_known = _rmse(blind, d), _rmse(known, d)
+    # without the term the 0.26 m/s² is read as body-y velocity (0.85 m/s RMSE when written);
+    # with it the drag aid is back to a few cm/s (0.050)
+    assert r_blind > 0.5, r_blind
+    assert r_known < 0.1 * r_blind and r_known < 0.1, (r_known, r_blind)
+    # α = 0 given explicitly: the same numbers, bit for bit, as the measurement without the term
+    ref = _run(flight, "still-air")
+    zero = _run(flight, "still-air", drag_thrust_axis=(0.0, 0.0))
+    for a, b in zip(jax.tree.leaves(ref), jax.tree.leaves(zero)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

@@ -13,14 +13,20 @@ with v_b = Rᵀ(v − w) the air-relative body velocity (still air: w = 0), μ =
 the rotor-drag coefficient at this sample's rotor speeds (``inputs.drag_mu``, NaN = no
 update; ``drag_mu_input``), c_i = ½ρ(C_d A)_i / m_t the body drag per unit mass
 (``InsParams.drag_body``), both from the vehicle config (``cio_jax.model.drag``), and
-``InsParams.drag_mu_scale`` a factor on μ (1; a study of a wrong μ scales it).  The
+``InsParams.drag_mu_scale`` a factor on μ (1; a study of a wrong μ scales it).
+A thrust axis off the IMU's z axis (``InsParams.drag_thrust_axis`` = α, the vehicle's
+``[drag] thrust_axis``: the axis's body x, y components per unit z) adds the thrust's
+own share, ``+ α_i (f̃_z − b_a,z)`` (the thrust specific force, measured by the
+accelerometer's z in free flight): it scales with the thrust and is absent at rest, so
+the accelerometer bias learnt on the ground does not hold it.  None (the default) leaves
+the term out: the measurement is then exactly the one without it.  The
 rotors are taken along body z and the hub velocity as the CoM's (ω × r dropped:
 |ω| |r| ≈ 0.1 m/s at 0.5 rad/s on a 0.2 m arm).
 
 The error-state Jacobian, through v_b = Rᵀ v (δv_b = Rᵀ δv + [v_b]× δθ):
 
     ∂h_i/∂v_b = −μ e_i − c_i (|v_b| e_i + v_b,i v_b/|v_b|)
-    H_v = (∂h_i/∂v_b) Rᵀ,   H_θ = (∂h_i/∂v_b) [v_b]×,   H_ba = e_iᵀ
+    H_v = (∂h_i/∂v_b) Rᵀ,   H_θ = (∂h_i/∂v_b) [v_b]×,   H_ba = e_iᵀ − α_i e_zᵀ
 
 Two sequential scalar updates (x, then y, re-linearised), each whitened by its σ
 (σ² = accel_density²/dt + ``var_drag``: the sample's white noise plus the model and
@@ -69,14 +75,17 @@ def drag_prediction(vb, mu, c):
 
 
 @trailing_batch
-def drag_row(x, mu, c, i: int):
-    """h_i(x) = drag_i(Rᵀ(v − w)) + b_a,i and its error-state Jacobian rows (module doc).
+def drag_row(x, mu, c, i: int, thrust_axis=None, fz=None):
+    """h_i(x) = drag_i(Rᵀ(v − w)) + b_a,i [+ α_i (f̃_z − b_a,z)] and its error-state
+    Jacobian rows (module doc).
 
     Args:
         x: (16, *b) the INS's nominal state, or (18, *b) with the wind (x, y, world) last.
         mu: (*b) rotor-drag coefficient [1/s].
         c: (2,) body drag per unit mass [1/m].
         i: 0 (body x) or 1 (body y).
+        thrust_axis: (2,) α, the thrust axis's body x, y per unit z, or None (no term).
+        fz: (*b) the sample's measured specific force on body z [m/s²] (with ``thrust_axis``).
 
     Returns:
         ``(h, H_v, H_θ, H_ba, H_w)``: h (*b) [m/s²], the three (3, *b) rows (δv, δθ, δb_a)
@@ -93,7 +102,12 @@ def drag_row(x, mu, c, i: int):
     hth = mv_small(mT(skew(vb)), dh)                    # [v_b]×ᵀ ∂h
     hba = jnp.zeros_like(dh).at[i].set(1.0)
     hw = -hv[:2] if x.shape[0] > N_NOMINAL else None
-    return h[i] + x[XBA][i], hv, hth, hba, hw
+    hi = h[i] + x[XBA][i]
+    if thrust_axis is not None:                         # the thrust's share: α_i (f̃_z − b_a,z)
+        a = jnp.asarray(thrust_axis, x.dtype)[i]
+        hi = hi + a * (fz - x[XBA][2])
+        hba = hba.at[2].set(-a)
+    return hi, hv, hth, hba, hw
 
 
 def drag_update(update, x, P, accel, dt, inp, params, a_ok):
@@ -107,7 +121,7 @@ def drag_update(update, x, P, accel, dt, inp, params, a_ok):
         dt: (*b) the step [s].
         inp: the step's ``InsInputs`` (``drag_mu``, ``zupt``, ``rolling``, ``collision``).
         params: ``InsParams`` (``drag_body``, ``drag_mu_scale``, ``var_drag``,
-            ``gate_drag``, ``accel_density``).
+            ``gate_drag``, ``accel_density``, ``drag_thrust_axis``: None leaves its term out).
         a_ok: (*b) the accelerometer sample is good (not held).
 
     Returns:
@@ -123,7 +137,7 @@ def drag_update(update, x, P, accel, dt, inp, params, a_ok):
     c = jnp.asarray(params.drag_body, dtype)
     infos = []
     for i in (0, 1):
-        h, hv, hth, hba, hw = drag_row(x, mu, c, i)
+        h, hv, hth, hba, hw = drag_row(x, mu, c, i, params.drag_thrust_axis, accel[2])
         y = (accel[i] - h) / sigma
         H = ((I_EV, (hv / sigma)[None]), (I_ETH, (hth / sigma)[None]), (I_EBA, (hba / sigma)[None]))
         if hw is not None:

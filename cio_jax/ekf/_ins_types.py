@@ -100,6 +100,7 @@ class InsParams(NamedTuple):
     var_drag: jnp.ndarray = None       # () (m/s²)²: model/vibration variance beyond the white noise
     gate_drag: jnp.ndarray = None      # ()
     wind_rw: jnp.ndarray = None        # () m/s/√s: the wind states' random walk (drag="wind")
+    drag_thrust_axis: jnp.ndarray = None  # (2,): the thrust axis's body x, y per unit z (None: no term)
 
 
 class InsState(NamedTuple):
@@ -158,7 +159,8 @@ def default_ins_params(dtype=jnp.float64, sensor_params=None, *, normal_std=NORM
                        ground_gate=np.inf, aid_tilt_std=AID_TILT_STD, aid_yaw_std=AID_YAW_STD, aid_gate=np.inf,
                        zupt_std=ZUPT_STD, zupt_gate=np.inf, accel_limit=np.inf, gyro_limit=np.inf,
                        held_accel_std=5.0, held_gyro_std=0.5, drag_body=(0.0, 0.0), drag_mu_scale=1.0,
-                       drag_std=DRAG_MODEL_STD, drag_gate=DRAG_GATE, wind_rw=WIND_RW) -> InsParams:
+                       drag_std=DRAG_MODEL_STD, drag_gate=DRAG_GATE, wind_rw=WIND_RW,
+                       drag_thrust_axis=None) -> InsParams:
     """INS parameters: the IMU's noise and the measured σ of the EKF family.
 
     Args:
@@ -180,6 +182,8 @@ def default_ins_params(dtype=jnp.float64, sensor_params=None, *, normal_std=NORM
         drag_std: σ of its model and vibration residual beyond the IMU's white noise [m/s²].
         drag_gate: its gate [sigmas].
         wind_rw: the wind states' random walk [m/s/√s] (``drag="wind"``).
+        drag_thrust_axis: (2,) the thrust axis's body x, y components per unit z (the
+            vehicle's ``[drag] thrust_axis``), or None: the drag measurement without it.
 
     Returns:
         The ``InsParams``.
@@ -197,7 +201,9 @@ def default_ins_params(dtype=jnp.float64, sensor_params=None, *, normal_std=NORM
         aid_tilt_std=f(aid_tilt_std), aid_yaw_std=f(aid_yaw_std), gate_aid=f(aid_gate),
         zupt_std=f(zupt_std), gate_zupt=f(zupt_gate),
         drag_body=f(np.broadcast_to(np.asarray(drag_body, float), (2,))), drag_mu_scale=f(drag_mu_scale),
-        var_drag=f(drag_std**2), gate_drag=f(drag_gate), wind_rw=f(wind_rw))
+        var_drag=f(drag_std**2), gate_drag=f(drag_gate), wind_rw=f(wind_rw),
+        drag_thrust_axis=None if drag_thrust_axis is None else f(np.broadcast_to(np.asarray(drag_thrust_axis,
+                                                                                           float), (2,))))
 
 
 def check_ins_config(config) -> None:

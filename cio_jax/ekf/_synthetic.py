@@ -234,7 +234,7 @@ def bouncing_log(key, n_episodes: int, n_steps: int, *, modes=("flying", "rollin
 @trailing_batch
 def simulate_drag_flight(key, n_steps: int, n_episodes: int, *, dt=0.01, mu=0.12, drag_body=(0.0, 0.0),
                          v_ref=(1.5, -0.8, 0.0), v_change_s=None, v_max=2.0, accel_std=0.02, gyro_std=1e-3,
-                         accel_bias=(0.0, 0.0, 0.0), k_vel=1.0, k_att=8.0, wind=(0.0, 0.0)):
+                         accel_bias=(0.0, 0.0, 0.0), k_vel=1.0, k_att=8.0, wind=(0.0, 0.0), thrust_axis=(0.0, 0.0)):
     """Model-matched free flight of a multirotor with rotor and body drag, for the INS
     (labelled synthetic data, not the simulator).
 
@@ -259,6 +259,10 @@ def simulate_drag_flight(key, n_steps: int, n_episodes: int, *, dt=0.01, mu=0.12
         accel_bias: (3,) the accelerometer's constant bias [m/s²].
         k_vel, k_att: controller gains [1/s].
         wind: (2,) a constant horizontal wind, world frame [m/s]: the drag is of v − w.
+        thrust_axis: (2,) the thrust axis's body x, y components per unit z (a tilted
+            thrust axis, the vehicle's ``[drag] thrust_axis``): the true specific force
+            gains thrust_axis × thrust on body x, y (the controller does not know it; its
+            velocity loop takes up the push).  (0, 0): exactly the data without it.
 
     Returns:
         A dict of numpy arrays: ``time`` (E, T), ``gyro``, ``accel`` (E, T, 3), ``state``
@@ -270,6 +274,8 @@ def simulate_drag_flight(key, n_steps: int, n_episodes: int, *, dt=0.01, mu=0.12
     c = jnp.asarray(drag_body, dtype)
     w_air = jnp.reshape(jnp.asarray([wind[0], wind[1], 0.0], dtype), (3, 1))
     ba = jnp.reshape(jnp.asarray(accel_bias, dtype), (3, 1))
+    tilted = any(float(a) != 0.0 for a in thrust_axis)
+    alpha = jnp.reshape(jnp.asarray(thrust_axis, dtype), (2, 1))
     kr, kn = jax.random.split(key)
     n_seg = 1 if v_change_s is None else int(np.ceil(n_steps * dt / v_change_s)) + 1
     refs = jax.random.uniform(kr, (n_seg, 3, E), dtype, -v_max, v_max).at[:, 2].set(0.0)
@@ -293,7 +299,10 @@ def simulate_drag_flight(key, n_steps: int, n_episodes: int, *, dt=0.01, mu=0.12
         thrust = jnp.sum(F_w * R[:, 2], axis=0)
         M = jnp.einsum("jie,jke->ike", R, R_des)       # Rᵀ R_des
         err = 0.5 * jnp.stack([M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]])
-        return d_b.at[2].set(thrust), k_att * err
+        f = d_b.at[2].set(thrust)
+        if tilted:
+            f = f.at[:2].add(alpha * thrust)
+        return f, k_att * err
 
     # trim start: attitude that balances drag at v_ref (a few fixed-point passes)
     v0 = refs[0]

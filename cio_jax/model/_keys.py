@@ -89,6 +89,20 @@ def _drag_coefficient(key: str, v: Any) -> float:
     return val * DRAG_UNITS[v["units"]]
 
 
+#: the largest thrust-axis offset accepted [tan of the tilt]: 0.2 is 11 degrees, far beyond a
+#: mounting error (a frame built that crooked is a different vehicle)
+THRUST_AXIS_MAX = 0.2
+
+
+def _thrust_axis(key: str, v: Any) -> tuple[float, float]:
+    xs = _vector(key, v, 2, _finite)
+    for i, x in enumerate(xs):
+        if abs(x) > THRUST_AXIS_MAX:
+            raise ConfigError(_fmt(f"{key}[{i}]", f"|value| <= {THRUST_AXIS_MAX} (the body x, y component of the "
+                                   "thrust axis per unit z: tan of its tilt from the IMU's z axis)", x))
+    return xs
+
+
 def _text(key: str, v: Any) -> str:
     if not isinstance(v, str):
         raise ConfigError(_fmt(key, "a string", v))
@@ -140,6 +154,9 @@ _SCHEMA: dict[str, dict[str, Any]] = {
     "drag": _Optional({
         "rotor": _Optional(_drag_coefficient, 0.0),
         "body_cda": _Optional(lambda k, v: _vector(k, v, 3, _nonneg), (0.0, 0.0, 0.0)),
+        # the thrust axis's body x, y components per unit z (tan of its tilt from the IMU's z):
+        # in flight the accelerometer's x, y read thrust_axis * f_z besides the drag
+        "thrust_axis": _Optional(_thrust_axis, (0.0, 0.0)),
         "sources": _Optional(_text, ""),
     }),
 }

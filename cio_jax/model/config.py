@@ -80,6 +80,10 @@ class VehicleConfig:
     drag_rotor: float = 0.0
     drag_body_cda: tuple[float, float, float] = (0.0, 0.0, 0.0)
     drag_sources: str = ""
+    # The thrust axis's body x, y components per unit z (``[drag] thrust_axis``; tan of its
+    # tilt from the IMU's z axis: IMU mounting, tilted motors, a bent frame): in flight the
+    # accelerometer's x, y read drag_thrust_axis * f_z besides the drag (docs/vehicle.md).
+    drag_thrust_axis: tuple[float, float] = (0.0, 0.0)
 
     # -- derived quantities (paper eq. 1) ------------------------------------
     @property
@@ -143,10 +147,12 @@ class VehicleConfig:
             f"bearing_damping = {self.bearing_damping!r}",
             "",
         ]
-        drag = [] if not self.has_drag else [
+        tilted = any(a != 0.0 for a in self.drag_thrust_axis)
+        drag = [] if not (self.has_drag or tilted) else [
             "[drag]",
             f'rotor = {{ value = {self.drag_rotor!r}, units = "N s/m per rev/s" }}',
             f"body_cda = {lst(self.drag_body_cda)}",
+            *([f"thrust_axis = {lst(self.drag_thrust_axis)}"] if tilted else []),
             *([f"sources = {toml_string(self.drag_sources)}"] if self.drag_sources else []),
             "",
         ]
@@ -220,7 +226,7 @@ def from_dict(data: dict[str, Any], source: str = "<dict>") -> VehicleConfig:
         raise ConfigError(_fmt("sources", "a string (where the numbers come from)", sources))
     v = _check_section("", data, _SCHEMA)
     m, r, w, o, d = v["mass"], v["rotor"], v["wheel"], v["observer"], v["drag"]
-    d = d if d is not None else {"rotor": 0.0, "body_cda": (0.0, 0.0, 0.0), "sources": ""}
+    d = d if d is not None else {"rotor": 0.0, "body_cda": (0.0, 0.0, 0.0), "thrust_axis": (0.0, 0.0), "sources": ""}
     has_wheels = w is not None
     if has_wheels and m["wheel"] is None:
         raise ConfigError("mass.wheel: missing key (required with a [wheel] section)")
@@ -268,6 +274,7 @@ def from_dict(data: dict[str, Any], source: str = "<dict>") -> VehicleConfig:
         force_gain=o["force_gain"], moment_gain=o["moment_gain"], wheel_torque_gain=o["wheel_torque_gain"],
         source=source, has_wheels=has_wheels, coefficient_form=form, sources=sources,
         drag_rotor=d["rotor"], drag_body_cda=tuple(d["body_cda"]), drag_sources=d["sources"],
+        drag_thrust_axis=tuple(d["thrust_axis"]),
     ))
 
 

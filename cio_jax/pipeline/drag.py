@@ -136,7 +136,13 @@ def drag_setup_arrays(vcfg, params, mode, dt: float, *, drag: str = "auto", drag
         source = "rotor speeds" if rotor_speed is not None else "hover"
     dtype = np.asarray(params.var_normal).dtype
     f = lambda v: np.asarray(v, dtype)  # noqa: E731
-    p = params._replace(drag_body=f(c), drag_mu_scale=f(drag_mu_scale),
+    # the thrust axis's share of the x, y specific force (the vehicle's [drag] thrust_axis);
+    # a vehicle without one leaves the term out (the measurement then exactly as without it)
+    alpha = tuple(vcfg.drag_thrust_axis) if vcfg is not None else (0.0, 0.0)
+    tilt = params.drag_thrust_axis
+    if tilt is None and any(a != 0.0 for a in alpha):
+        tilt = f(alpha)
+    p = params._replace(drag_body=f(c), drag_mu_scale=f(drag_mu_scale), drag_thrust_axis=tilt,
                         var_drag=f(DRAG_MODEL_STD**2) if params.var_drag is None else params.var_drag,
                         gate_drag=f(DRAG_GATE) if params.gate_drag is None else params.gate_drag,
                         wind_rw=f(WIND_RW) if params.wind_rw is None else params.wind_rw)
@@ -146,6 +152,8 @@ def drag_setup_arrays(vcfg, params, mode, dt: float, *, drag: str = "auto", drag
             "mu_mean": float(np.nanmean(mu)) if ok.any() else None, "mu_scale": float(drag_mu_scale),
             "body_drag_per_mass": [float(v) for v in c], "free_flight_fraction": float(ok.mean()),
             "sigma_model": float(np.sqrt(p.var_drag)), "gate_sigmas": float(p.gate_drag)}
+    if tilt is not None:
+        info["thrust_axis"] = [float(a) for a in np.asarray(tilt)]
     return DragSetup(mode_, mu, p, info, "")
 
 

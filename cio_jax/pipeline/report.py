@@ -68,7 +68,8 @@ def _drag_lines(m: dict, vs: str, cell) -> list[str]:
     mu = d.get("mu_mean")
     lines = [f"rotor-drag aid: {'still air' if d['model'] == 'still-air' else 'wind states'}, mu {mu:.3g} 1/s from {d['mu_source']}" + (
              f" x {d['mu_scale']:g}" if d.get("mu_scale", 1.0) != 1.0 else "")
-             + f", on {100 * d['free_flight_fraction']:.0f} % of the samples (free flight)",
+             + f", on {100 * d['free_flight_fraction']:.0f} % of the samples (free flight)"
+             + (", thrust axis ({:+.4g}, {:+.4g})".format(*d["thrust_axis"]) if d.get("thrust_axis") else ""),
              f"{'':{_W}s}{'IMU+drag':>10s}{'CIO+drag':>10s}"]
     for label, key in (("velocity RMSE{vs} [m/s]", "vel_rmse"), ("  last 10 % of the run", "vel_rmse_final"),
                        ("velocity NEES (mean, 3 dof)", "vel_nees_mean")):
