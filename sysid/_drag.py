@@ -22,6 +22,8 @@ from cio_jax.geometry import hover_speed
 from cio_jax.io import FlightLog
 from cio_jax.model import VehicleConfig, hover_mu, rotor_drag
 from cio_jax.sysid._drag_inputs import body_velocity, free_samples, rotor_speeds, world_from_body
+from cio_jax.sysid._drag_tilt import NAMES as TILT_NAMES
+from cio_jax.sysid._drag_tilt import THRUST_AXIS_MAX, add_tilt, decide, rest_rows
 from cio_jax.sysid._drag_wind import WIND_ITER, wind_columns, wind_estimate, wind_result
 from cio_jax.sysid._drag_types import (BCOEF_DEFAULT, MU_DEFAULT, MU_MAX, REL_SE, SIGNIFICANT, DragFit,
                                        DragOptions)
@@ -170,20 +172,23 @@ def fit_drag(log: FlightLog, cfg: VehicleConfig | None = None, opts: DragOptions
     dt = float(np.median(np.diff(log.time, axis=1))) if log.n_steps > 1 else 0.01
     guard = int(round(opts.guard_s / dt)) if dt > 0 else 0
     R = world_from_body(log) if opts.wind else None
-    y, X, names = _columns(cfg, log, n, v, opts, R)
     p = cfg.params()
     prior = [float(x) for x in np.asarray(p.drag_body)[:2]]
     # the scale a body term must be determined to (REL_SE of it): the vehicle's, else EKF2_BCOEF's default
     d_ref = [prior[a] if prior[a] > 0 else 0.5 * cfg.air_density * cfg.total_mass / BCOEF_DEFAULT for a in range(2)]
-    st = _rules(y, X, names, base, prior, d_ref, opts, guard, cfg)
+    y, X, names = _columns(cfg, log, n, v, opts, R)
+    tilt = _tilt(log, cfg, opts, y, X, names, base, v, v_ok, prior, guard)
+    rows = base | tilt["rest"]
+    y, X, names = _tilted(y, X, names, log, base, tilt)
+    st = _rules(y, X, names, rows, prior, d_ref, opts, guard, cfg)
     for _ in range(WIND_ITER if opts.wind else 0):           # the body drag sees the air velocity v - R^T w
         w = wind_estimate(st["res"]["theta"], names, log.n_episodes)
         v_air = v - np.einsum("etji,ej->eti", R, np.pad(w, ((0, 0), (0, 1))))
-        y, X, names = _columns(cfg, log, n, v, opts, R, v_body=v_air)
-        st = _rules(y, X, names, base, prior, d_ref, opts, guard, cfg)
+        y, X, names = _tilted(*_columns(cfg, log, n, v, opts, R, v_body=v_air), log, base, tilt)
+        st = _rules(y, X, names, rows, prior, d_ref, opts, guard, cfg)
     res, active = st["res"], st["active"]
     fit = _result(log, cfg, opts, res, st["info"], names, active, st["held_body"], st["held_bias"], st["rho_rb"],
-                  st["first_pairs"], st["found"], flags, v, n, y, X, vsrc, nsrc, prior)
+                  st["first_pairs"], st["found"], flags, v, n, y, X, vsrc, nsrc, prior, tilt)
     held = [a for a in range(2) if 1 + a not in active and prior[a] > 0]
     if held:                                                  # what the held prior does to mu
         zero = _solve(y, X, res["mask"], res["sig"], active,
@@ -191,6 +196,47 @@ def fit_drag(log: FlightLog, cfg: VehicleConfig | None = None, opts: DragOptions
                                              and 1 + a not in active))[0]
         fit.mu_body_zero = float(zero[0] / res["theta"][0] * fit.mu) if res["theta"][0] else float("nan")
     return fit
+
+
+def _tilt(log, cfg, opts, y, X, names, base, v, v_ok, prior, guard) -> dict:
+    """The thrust-axis decision (``_drag_tilt``): the rest rows, and per axis whether alpha is
+    fitted (else held at the vehicle's value) from a preliminary fit of k_r, the biases and
+    alpha with the body terms held."""
+    held = [float(a) for a in cfg.drag_thrust_axis]
+    E, T = log.time.shape
+    none = {"rest": np.zeros((E, T), bool), "fit": [False, False], "held": held, "decision": {},
+            "attitude": ""}
+    if opts.thrust_axis == "hold" or not opts.accel_bias:
+        why = "held (thrust_axis='hold')" if opts.thrust_axis == "hold" else "held (no accelerometer bias fitted)"
+        return {**none, "decision": {a: {"fit": False, "reason": why} for a in "xy"}}
+    rest, y_rest, src = rest_rows(log, base, v, v_ok, opts.use_truth)
+    yt, Xt, nt = add_tilt(y, X, names, log, base, rest, y_rest)
+    active = [0] + [i for i, k in enumerate(nt) if is_bias(k) or k.startswith("wind_") or k in TILT_NAMES]
+    offset = np.zeros_like(yt) + sum(prior[a] * Xt[..., 1 + a] for a in range(2))
+    res = _round_fit(yt, Xt, base | rest, active, offset, opts, guard)
+    dec = decide(res["theta"], _se(res, active), information(res["H"])["corr"], nt, active, opts.thrust_axis,
+                 RHO_COLLINEAR)
+    for a in "xy":
+        dec[a]["rest_samples"], dec[a]["rest_attitude"] = int(rest.sum()), src
+    fit = [dec[a]["fit"] for a in "xy"]
+    return {"rest": rest if any(fit) else none["rest"], "y_rest": y_rest, "fit": fit, "held": held,
+            "decision": dec, "attitude": src}
+
+
+def _tilted(y, X, names, log, base, tilt):
+    """The rows with the fitted alpha columns and the rest rows; a held axis's alpha (the
+    vehicle's) is taken off the free-flight rows (nothing changes where it is 0)."""
+    fz = np.nan_to_num(np.asarray(log.accel, np.float64)[..., 2])
+    if any(tilt["fit"]):
+        y, X, names = add_tilt(y, X, names, log, base, tilt["rest"], tilt["y_rest"])
+        drop = [names.index(TILT_NAMES[a]) for a in range(2) if not tilt["fit"][a]]
+        X = np.delete(X, drop, axis=-1)
+        names = [k for i, k in enumerate(names) if i not in drop]
+    for a in range(2):
+        if not tilt["fit"][a] and tilt["held"][a] != 0.0:
+            y = y.copy()
+            y[..., a] -= tilt["held"][a] * fz * base
+    return y, X, names
 
 
 def _rules(y, X, names, base, prior, d_ref, opts, guard, cfg) -> dict:
@@ -256,8 +302,8 @@ def _se(res, active):
 
 
 def _result(log, cfg, opts, res, info, names, active, held_body, held_bias, rho_rb, first_pairs, found, flags,
-            v, n, y, X, vsrc, nsrc, prior) -> DragFit:
-    theta, mask = res["theta"], res["mask"]
+            v, n, y, X, vsrc, nsrc, prior, tilt) -> DragFit:
+    theta, mask = res["theta"], res["mask"] & ~tilt["rest"]          # mask: the free-flight rows
     an = [names[i] for i in active]
     se_w = np.sqrt(np.maximum(np.diag(res["cov"]), 0.0))
     se_h = np.sqrt(np.maximum(np.diag(res["cov_hac"]), 0.0))
@@ -305,6 +351,22 @@ def _result(log, cfg, opts, res, info, names, active, held_body, held_bias, rho_
             checks[f"cda_{AXES[a]}"] = {"value_m2": cda[a], "bound": ">= 0", "ok": bool(ok)}
             if not ok:
                 warns.append(f"the body C_d A on {AXES[a]} came out negative ({cda[a]:.3g} +- {cda_se[a]:.2g} m^2)")
+    alpha, alpha_se, alpha_held = [None, None], [None, None], {}
+    for a, axis in enumerate("xy"):
+        k = TILT_NAMES[a]
+        if k in values:
+            alpha[a], alpha_se[a] = values[k], stderr[k]
+            ok = abs(alpha[a]) <= THRUST_AXIS_MAX
+            checks[f"thrust_axis_{axis}"] = {"value": alpha[a], "bound": THRUST_AXIS_MAX, "ok": bool(ok)}
+            if not ok:
+                warns.append(f"the thrust axis's {axis} offset came out {alpha[a]:+.3g} (|alpha| > {THRUST_AXIS_MAX:g}, "
+                             f"{np.degrees(np.arctan(THRUST_AXIS_MAX)):.1f} deg): not a mounting error")
+        else:
+            d = tilt["decision"].get(axis, {})
+            alpha_held[axis] = {"value": tilt["held"][a], "reason": d.get("reason", "held")}
+            if "stderr" in d:
+                alpha_held[axis].update(fitted=d["value"], stderr=d["stderr"], rho_bias=d["rho_bias"],
+                                        rest_samples=d["rest_samples"], rest_attitude=d["rest_attitude"])
     wind = None
     if opts.wind:
         wind = wind_result(theta, (res["cov"], res["cov_hac"]), names, active, log.n_episodes)
@@ -334,6 +396,8 @@ def _result(log, cfg, opts, res, info, names, active, held_body, held_bias, rho_
         warns.append("the vehicle config keeps its [drag] values (the fit is unidentifiable)")
     else:
         fitted = cfg.replace(drag_rotor=max(k_r, 0.0), drag_body_cda=tuple(max(c, 0.0) for c in new_cda),
+                             drag_thrust_axis=tuple(alpha[a] if alpha[a] is not None else tilt["held"][a]
+                                                    for a in range(2)),
                              drag_sources=(f"fitted by cio_jax.sysid.fit_drag (mu = {mu:.4g} +- {mu_se:.2g} 1/s); "
                                            + (cfg.drag_sources or "")).strip())
     ident = {"rule": (f"a pair is not separable when |rho| > {RHO_COLLINEAR} (or > 0.99 with a bias beyond the IMU "
@@ -346,11 +410,14 @@ def _result(log, cfg, opts, res, info, names, active, held_body, held_bias, rho_
     noise = [float(np.sqrt(np.mean(r[..., a][mask] ** 2))) for a in range(2)]
     pred = y - r
     samples = {**flags, "used": int(mask.sum()), "outliers": int(flags["used (before outlier rounds)"] - mask.sum())}
+    if tilt["rest"].any():
+        samples["rest (thrust-axis anchor)"] = int((res["mask"] & tilt["rest"]).sum())
     return DragFit(
         names=tuple(an), values=values, stderr=stderr, stderr_robust=robust, corr=info["corr"], mu=float(mu),
         mu_se=float(mu_se), mu_logged=mu_logged, k_r=k_r, k_r_se=k_se, cda=cda, cda_se=cda_se, cda_held=held_body,
         rho_rotor_body=rho_rb, noise=noise, status=status, status_reasons=reasons, warnings=warns,
         identifiability={**ident, "stderr_white": white}, plausibility=checks, samples=samples, speed=speed,
         velocity_source=vsrc, rotor_source=nsrc, hac_lags=res["lags"], vehicle=fitted, bias=bias, wind=wind,
+        thrust_axis=alpha, thrust_axis_se=alpha_se, thrust_axis_held=alpha_held,
         plot_data={"time": np.asarray(log.time), "mask": mask, "a_xy": y, "pred_xy": np.where(mask[..., None], pred,
                    np.nan), "v_xy": v[..., :2], "residual": np.where(mask[..., None], r, np.nan)})

@@ -48,6 +48,14 @@ def format_drag_fit(fit, report: dict | None = None) -> str:
             h = fit.cda_held.get(axis, {})
             lines.append(f"  C_d A {axis} held at {h.get('cda_m2', float('nan')):.4g} m^2 (the vehicle's): "
                          f"{h.get('reason', '')}")
+    for a, axis in enumerate("xy"):
+        if fit.thrust_axis[a] is not None:
+            al, se = fit.thrust_axis[a], fit.thrust_axis_se[a]
+            lines.append(f"  thrust axis {axis} = {al:+.4g} +- {se:.2g} ({np.degrees(np.arctan(al)):+.2f} deg off the "
+                         f"IMU's z; {al * 9.81:+.3g} m/s^2 at hover)")
+        elif axis in fit.thrust_axis_held:
+            h = fit.thrust_axis_held[axis]
+            lines.append(f"  thrust axis {axis} held at {h['value']:+.4g} (the vehicle's): {h['reason']}")
     for b in fit.bias or []:
         if b["held"]:
             lines.append(f"  {b['parameter']} held at 0 m/s^2")

@@ -50,10 +50,14 @@ class DragOptions:
                                    # still air (the reference's ground velocity is the air velocity)
     reference_delay_s: float = 0.0  # the reference velocity lags the IMU by this [s] (a GPS receiver's own
                                     # velocity: ~0.1-0.2 s); the fit pairs a(t) with v_ref(t + delay)
+    thrust_axis: str = "auto"      # the thrust axis's x, y offset (a_xy gains alpha f_z in flight):
+                                   # "auto" fitted where the data separate it from the bias (the rest on
+                                   # the ground, the thrust's variation), else held at the vehicle's;
+                                   # "fit" always; "hold" never (and no rest rows)
 
     def __post_init__(self):
         for name, allowed in (("velocity", ("auto", "truth", "reference")), ("rotors", ("auto", "hover")),
-                              ("body", ("auto", "fit", "hold"))):
+                              ("body", ("auto", "fit", "hold")), ("thrust_axis", ("auto", "fit", "hold"))):
             if getattr(self, name) not in allowed:
                 raise SysidError(f"expected one of {', '.join(map(repr, allowed))}, got {getattr(self, name)!r}",
                                  field=name)
@@ -83,7 +87,10 @@ class DragFit:
     (vibration included).  ``status``: ``converged``, ``implausible`` or
     ``unidentifiable`` (``status_reasons`` say why).  ``vehicle`` is the vehicle config
     with the fitted values written into its ``[drag]`` table (unchanged when the status is
-    ``unidentifiable``).  Where a body term is held
+    ``unidentifiable``).  ``thrust_axis`` is the thrust axis's body x, y offset
+    per unit z (the accelerometer's x, y read thrust_axis × f_z in flight; ``None`` per axis
+    where held, ``thrust_axis_held`` saying why), ``thrust_axis_se`` its standard error.
+    Where a body term is held
     at the vehicle's value, ``mu_body_zero`` is the mu the same fit gives with that term
     at 0: how much the held prior weighs on mu (not in ``mu_se``).
     """
@@ -117,6 +124,9 @@ class DragFit:
     bias: list | None = None
     wind: list | None = None            # per episode: the fitted wind [m/s] (world x, y) with errors
     mu_body_zero: float | None = None   # mu had the held body drag been 0 (the held prior's weight on mu)
+    thrust_axis: list = dataclasses.field(default_factory=lambda: [None, None])
+    thrust_axis_se: list = dataclasses.field(default_factory=lambda: [None, None])
+    thrust_axis_held: dict = dataclasses.field(default_factory=dict)
     plot_data: dict = dataclasses.field(repr=False, default_factory=dict)
 
     @property
@@ -140,6 +150,9 @@ class DragFit:
             "plausibility": self.plausibility, "samples": self.samples, "speed_m_s": self.speed,
             "velocity_source": self.velocity_source, "rotor_source": self.rotor_source, "hac_lags": self.hac_lags,
             "accel_bias": self.bias, "wind": self.wind,
+            "thrust_axis": {"x": _maybe(self.thrust_axis[0], self.thrust_axis_se[0]),
+                            "y": _maybe(self.thrust_axis[1], self.thrust_axis_se[1]),
+                            "held": self.thrust_axis_held},
         }
 
     def to_json(self, indent: int | None = 2) -> str:
