@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 import cio_jax.model as model
+from cio_jax.errors import ConfigError
 from cio_jax.io import import_mapping, import_ulog, validate
 from cio_jax.sysid import (RHO_COLLINEAR, DragOptions, SysidError, body_velocity, fit_drag, format_drag_fit,
                            has_velocity, plot_drag_fit, simulate_drag_flight)
@@ -171,3 +172,60 @@ def test_real_px4_sample_against_gps_velocity():
     with pytest.raises(SysidError) as e:
         fit_drag(import_ulog(path, import_mapping("ulog", "px4_ulog")))
     assert e.value.field == "/reference/velocity_valid" and "x 0 %" in str(e.value)
+
+
+TILT = (0.01, -0.026)     # the thrust axis ~1.6 deg off the IMU's z (x, y per unit z)
+TILT_ABS = 0.002          # alpha recovered to 0.002 (0.11 deg; 0.02 m/s^2 at hover): measured within 0.0016
+# 30 s of +-2 m/s after 3 s at rest on the ground (rotors stopped), 0.1 m/s^2 noise
+TILTED = dict(duration_s=30.0, speed=2.0, accel_bias=(0.05, -0.03), rest_s=3.0, thrust_axis=TILT,
+              accel_noise=0.1)
+
+
+def test_thrust_axis_is_recovered_where_the_rest_anchors_the_bias():
+    """The rest on the ground gives the bias (gravity of the attitude only: the ground takes
+    the thrust's sideways share); the flight gives bias + alpha f_z: alpha is separable."""
+    for seed in (2, 3):
+        log = simulate_drag_flight(PX4, **TILTED, seed=seed)
+        fit = fit_drag(log)
+        assert fit.status == "converged", fit.status_reasons
+        for a in range(2):
+            assert fit.thrust_axis[a] == pytest.approx(TILT[a], abs=TILT_ABS)
+            assert abs(fit.thrust_axis[a] - TILT[a]) < 4 * fit.thrust_axis_se[a]
+        b = {x["parameter"]: x["value_m_s2"] for x in fit.bias}
+        assert b["bias_x"] == pytest.approx(0.05, abs=0.02) and b["bias_y"] == pytest.approx(-0.03, abs=0.02)
+        assert abs(fit.mu / _true_mu(log) - 1.0) < MU_RTOL
+        assert fit.samples["rest (thrust-axis anchor)"] > 250
+        v = fit.vehicle                                           # written into [drag], and back
+        assert v.drag_thrust_axis == tuple(fit.thrust_axis)
+        assert model.loads(v.to_toml()).drag_thrust_axis == v.drag_thrust_axis
+        assert "thrust axis y = -0.02" in format_drag_fit(fit)
+    # held, the in-flight share goes into the bias: alpha_y g of it on y
+    held = fit_drag(log, opts=DragOptions(thrust_axis="hold"))
+    assert held.thrust_axis == [None, None] and "thrust_axis='hold'" in held.thrust_axis_held["y"]["reason"]
+    bh = {x["parameter"]: x["value_m_s2"] for x in held.bias}
+    assert bh["bias_y"] == pytest.approx(-0.03 + TILT[1] * 9.81, abs=0.03)
+
+
+def test_without_a_rest_the_thrust_axis_is_held_and_the_fit_is_unchanged():
+    """A flight alone: alpha f_z and the bias are one constant (rho ~ -0.9993 > the rule's
+    0.999): alpha is held at the vehicle's value, said why, and every number is the fit's
+    without the term."""
+    log = simulate_drag_flight(PX4, **{**FAST, "speed": 2.0, "duration_s": 60.0})
+    auto, hold = fit_drag(log), fit_drag(log, opts=DragOptions(thrust_axis="hold"))
+    assert auto.thrust_axis == [None, None]
+    assert all("not separable from the accelerometer bias" in auto.thrust_axis_held[a]["reason"] for a in "xy")
+    assert abs(auto.thrust_axis_held["x"]["rho_bias"]) > RHO_COLLINEAR
+    assert auto.mu == hold.mu and auto.values == hold.values and auto.noise == hold.noise
+    assert auto.vehicle.to_toml() == hold.vehicle.to_toml() and "thrust_axis" not in auto.vehicle.to_toml()
+    with pytest.raises(SysidError) as e:
+        DragOptions(thrust_axis="tilt")
+    assert e.value.field == "thrust_axis"
+
+
+def test_thrust_axis_key_is_checked():
+    base = PX4.to_toml().replace("[drag]\n", "[drag]\nthrust_axis = [0.01, -0.02]\n")
+    assert model.loads(base).drag_thrust_axis == (0.01, -0.02)
+    for bad, where in (("[0.01]", "drag.thrust_axis"), ("[0.3, 0.0]", "drag.thrust_axis[0]"),
+                       ('["a", 0.0]', "drag.thrust_axis[0]")):
+        with pytest.raises(ConfigError, match=where.replace("[", r"\[").replace("]", r"\]")):
+            model.loads(base.replace("[0.01, -0.02]", bad))
