@@ -79,6 +79,8 @@ def format_drag_fit(fit, report: dict | None = None) -> str:
     lines.append(f"  samples: {s['used']} used of {s['total']}" + (f" (excluded: {excl}, and a guard around them)"
                                                                     if excl else ""))
     lines += [f"  warning: {w}" for w in fit.warnings]
+    if (report or {}).get("vehicle_out"):
+        lines.append(f"  vehicle config with the fitted [drag] written to {report['vehicle_out']}")
     lines += [f"  plot: {p}" for p in (report or {}).get("plots", [])]
     return "\n".join(lines)
 

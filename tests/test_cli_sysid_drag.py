@@ -71,3 +71,24 @@ def test_drag_without_a_vehicle_names_the_flag(logs, capsys):
     assert rc == 2 and "--vehicle" in err and "/@vehicle_toml" in err
     rc, out, err = _run(capsys, ["sysid", "drag", logs / "ref.h5"])   # the log's own vehicle
     assert rc == 0, err
+
+
+def test_drag_vehicle_out_carries_the_thrust_axis(capsys, tmp_path):
+    """A tilted vehicle's log with a rest: --vehicle-out writes the fitted [drag] (with
+    thrust_axis) that cio evaluate --vehicle reads; --thrust-axis hold says so; an
+    unidentifiable fit writes nothing."""
+    log = simulate_drag_flight(PX4, duration_s=30.0, speed=2.0, accel_bias=(0.05, -0.03), seed=2, rest_s=3.0,
+                               thrust_axis=(0.0, -0.026), accel_noise=0.1)
+    write_log(tmp_path / "tilt.h5", log)
+    out = tmp_path / "fitted.toml"
+    rc, text, err = _run(capsys, ["sysid", "drag", tmp_path / "tilt.h5", "--vehicle-out", out])
+    assert rc == 0, err
+    assert "thrust axis y = -0.02" in text and f"written to {out}" in text
+    fitted = model.load(str(out))
+    assert fitted.drag_thrust_axis[1] == pytest.approx(-0.026, abs=0.002)
+    assert out.read_text().startswith("# Fitted by `cio sysid drag` from ")
+    rc, text, err = _run(capsys, ["sysid", "drag", tmp_path / "tilt.h5", "--thrust-axis", "hold"])
+    assert rc == 0 and "held (--thrust-axis hold)" in text
+    write_log(tmp_path / "still.h5", simulate_drag_flight(PX4, duration_s=20.0, speed=0.02, seed=1))
+    rc, text, err = _run(capsys, ["sysid", "drag", tmp_path / "still.h5", "--vehicle-out", tmp_path / "no.toml"])
+    assert rc == 2 and "nothing written" in err and not (tmp_path / "no.toml").exists()

@@ -31,7 +31,7 @@ PHRASES: dict[str, tuple[tuple[str, str], ...]] = {
     "sysid": ((r"\bnot with force_only$", "not with --force-only"),
               (r"\(or fit_cq=False\)", "(or fit_cq=False / --no-cq)"),
               (r"\brotor_gate=False\b", "--no-rotor-gate"), (r"\bvelocity='(\w+)'", r"--velocity \1"),
-              (r"\bbody='(\w+)'", r"--body \1")),
+              (r"\bbody='(\w+)'", r"--body \1"), (r"\bthrust_axis='(\w+)'", r"--thrust-axis \1")),
     "navigate": ((r"\bapplies to filter='ins' only$", "applies to --filter ins only"),),
 }
 

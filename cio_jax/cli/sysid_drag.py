@@ -10,6 +10,7 @@ from pathlib import Path
 
 from cio_jax import sysid
 from cio_jax.cli._common import check_rotors, check_time, enable_x64, print_json, read_log_selected
+from cio_jax.cli._options import write_text_atomic
 from cio_jax.cli._phrases import flags_in, flags_in_doc
 from cio_jax.errors import CLIError, CioError
 from cio_jax.model import load
@@ -36,11 +37,20 @@ def run(args) -> int:
     check_time(log, "cio sysid drag")
     opts = sysid.DragOptions(velocity=args.velocity, body=args.body, wind=args.wind,
                              reference_delay_s=args.reference_delay, rotor_gate=not args.no_rotor_gate,
-                             use_truth=not args.no_truth_mask)
+                             use_truth=not args.no_truth_mask, thrust_axis=args.thrust_axis)
     fit = sysid.fit_drag(log, cfg, opts)
+    if args.vehicle_out:      # the fitted [drag] for cio evaluate --vehicle (an unidentifiable fit: nothing)
+        if fit.status == "unidentifiable":
+            raise CLIError(f"{args.log}: " + flags_in("; ".join(fit.status_reasons), "sysid")
+                           + " (--vehicle-out: nothing written)")
+        note = "".join(f"# WARNING: {flags_in(w, 'sysid')}\n" for w in fit.warnings)
+        write_text_atomic(Path(args.vehicle_out), f"# Fitted by `cio sysid drag` from {args.log}\n{note}"
+                          + fit.vehicle.to_toml(), "--vehicle-out")
     for w in fit.warnings:
         print("cio sysid drag: warning: " + flags_in(w, "sysid"), file=sys.stderr)
     report = flags_in_doc(fit.to_dict(), "sysid")
+    if args.vehicle_out:
+        report["vehicle_out"] = str(args.vehicle_out)
     if args.plot:
         report["plots"] = sysid.plot_drag_fit(fit, Path(args.plot))
     print_json(report) if args.json else print(render(fit, report))

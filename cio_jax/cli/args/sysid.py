@@ -35,6 +35,11 @@ _H = {  # help of the thrust fit's flags
     "wind": "also fit a constant horizontal wind per episode (default: still air)",
     "reference-delay": "the reference velocity lags the IMU by S seconds (a GPS receiver's: ~0.1-0.2; default 0)",
     "no-rotor-gate": "gate free flight by the log's flight mode alone (rotor data the vehicle's map does not fit)",
+    "thrust-axis": "the thrust axis's x, y offset from the IMU's z (in flight the accelerometer's x, y read it times "
+                   "f_z): auto (default: fitted where the rest on the ground or the thrust's variation separates it "
+                   "from the bias, else held at the vehicle's), fit or hold",
+    "drag-vehicle-out": "write the vehicle config with the fitted [drag] table (rotor, body_cda, thrust_axis) to "
+                        "FILE, for cio evaluate --vehicle FILE (default: not written)",
 }
 
 
@@ -71,6 +76,8 @@ def register(sub) -> None:
     d.add_argument("--velocity", choices=("auto", "truth", "reference"), default="auto", help=_H["velocity"])
     d.add_argument("--body", choices=("auto", "fit", "hold"), default="auto", help=_H["body"])
     d.add_argument("--reference-delay", type=float, default=0.0, metavar="S", help=_H["reference-delay"])
+    d.add_argument("--thrust-axis", choices=("auto", "fit", "hold"), default="auto", help=_H["thrust-axis"])
+    d.add_argument("--vehicle-out", metavar="FILE", type=output_file(".toml"), help=_H["drag-vehicle-out"])
     for flag in ("wind", "no-rotor-gate", "no-truth-mask"):
         d.add_argument(f"--{flag}", action="store_true", help=_H[flag])
     add_episodes(d, "use only these episodes: N, A:B, A:, :B or i,j,k (default: all)")
