@@ -10,6 +10,7 @@ import numpy as np
 
 from cio_jax.io import FlightLog
 from cio_jax.model import VehicleConfig
+from cio_jax.sysid._drag_moment import with_drag_moment
 from cio_jax.sysid._ident import information, pairs
 from cio_jax.sysid._model import (
     _physical, _scales, _theta, bias_axes, closed_form, fitted_vehicle, layout, param_names,
@@ -68,7 +69,7 @@ def fit_stage(log: FlightLog, cfg: VehicleConfig | None, opts: FitOptions, progr
     ``theta0`` (name -> value) warm-starts the named parameters."""
     clock = time.perf_counter
     t_start = clock()
-    prep = prepare(log, cfg, opts)
+    prep, drag_note = with_drag_moment(prepare(log, cfg, opts), log, opts)
     t_prep = clock()
     cfg, inputs, p = prep.cfg, prep.inputs, prep.params
     E = log.n_episodes
@@ -161,7 +162,7 @@ def fit_stage(log: FlightLog, cfg: VehicleConfig | None, opts: FitOptions, progr
     samples["used force samples"] = n_f
     samples["used moment windows"] = n_m
     samples["excluded as contact outliers"] = int((prep.base_mask & ~mf).sum())
-    diagnostics = {"hac_lags": int(lags), "balance": bal, "force_only": opts.force_only,
+    diagnostics = {"hac_lags": int(lags), "balance": bal, "force_only": opts.force_only, "drag_moment": drag_note,
                    "accel_bias_fitted": opts.accel_bias, "com_offset_fitted": opts.com_offset,
                    "stderr_note": "stderr: Hessian (white residuals); stderr_robust: Newey-West HAC with hac_lags "
                                   "lags; both include the fitted accelerometer bias (a systematic term) when fitted"}
