@@ -359,8 +359,8 @@ def _result(log, cfg, opts, res, info, names, active, held_body, held_bias, rho_
             ok = abs(alpha[a]) <= THRUST_AXIS_MAX
             checks[f"thrust_axis_{axis}"] = {"value": alpha[a], "bound": THRUST_AXIS_MAX, "ok": bool(ok)}
             if not ok:
-                warns.append(f"the thrust axis's {axis} offset came out {alpha[a]:+.3g} (|alpha| > {THRUST_AXIS_MAX:g}, "
-                             f"{np.degrees(np.arctan(THRUST_AXIS_MAX)):.1f} deg): not a mounting error")
+                warns.append(f"the thrust axis's {axis} offset {alpha[a]:+.3g} is outside +-{THRUST_AXIS_MAX:g} "
+                             f"({np.degrees(np.arctan(THRUST_AXIS_MAX)):.1f} deg): not a mounting error")
         else:
             d = tilt["decision"].get(axis, {})
             alpha_held[axis] = {"value": tilt["held"][a], "reason": d.get("reason", "held")}

@@ -40,6 +40,10 @@ def with_drag_moment(prep: Prepared, log: FlightLog, opts: FitOptions) -> tuple[
         return prep, "not modelled (the vehicle has no rotor drag)"
     if prep.inputs != "speed" or log.rotor_speed is None:
         return prep, "not modelled (needs logged rotor speeds)"
+    gen = log.generator() if log.generator_json else {}
+    if isinstance(gen, dict) and gen.get("generator") in ("cio_jax.sim", "cio_jax.navigation") \
+            and (gen.get("settings") or {}).get("drag") is not True:
+        return prep, "not modelled (the log was simulated without aerodynamic drag)"
     if not has_velocity(log):
         return prep, "not modelled (the log has no velocity: truth or reference)"
     v, ok, src = body_velocity(log)
