@@ -40,7 +40,7 @@ same command), ``--flight-repeats`` times each: wall time from the command line 
 written YAML, the time to the first optimiser step's end (the plain progress line of
 step 1, every 0.5 s), and the tuned loss; ``--flight-baseline`` runs another install's
 ``cio`` (e.g. the previous release) the same way in the same run.
-
+"""
 
 from __future__ import annotations
 
