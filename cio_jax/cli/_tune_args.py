@@ -49,6 +49,9 @@ def add_estimator_options(p) -> None:
                    help="early stop after P validations without improvement")
     p.add_argument("--segment", type=count(1), default=100, metavar="S",
                    help="jax.checkpoint segment length in steps (memory ~ T/S + S filter states)")
+    p.add_argument("--gradient", choices=("auto", "crops", "full"), default="auto",
+                   help="auto: each Adam step's gradient from short time crops of episodes of 4000+ samples, "
+                        "else through whole episodes; full: always whole episodes (docs/tuning.md)")
     p.add_argument("--init", metavar="noise.json", type=text_file, default=None,
                    help="start from `cio noise`'s R_gyro and R_accel, with Q's rate and acceleration entries "
                         "raised to its lower bounds where the defaults are below them")

@@ -22,7 +22,7 @@ def run(args) -> int:
     opts = TuneOptions(
         estimator=args.estimator, loss=args.loss, tune=args.tune, q_form=args.q_form, r_form=args.r_form,
         validation=args.validation, steps=args.steps, batch=args.batch, lr=args.lr, optimizer=args.optimizer,
-        polish=args.polish, eval_every=args.eval_every, patience=args.patience, segment=args.segment,
+        polish=args.polish, gradient=args.gradient, eval_every=args.eval_every, patience=args.patience, segment=args.segment,
         seed=args.seed, init=args.init, contact=args.contact, attitude=args.attitude, ekf=ekf_overrides(args.ekf),
         aid=args.aid, aid_rate=args.aid_rate, ground=args.ground, wheel=args.wheel, hold=not args.no_hold,
         events=args.events, window=args.window, dtype=dtype, out=args.out, layout=args.layout,

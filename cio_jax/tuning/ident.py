@@ -40,6 +40,7 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from cio_jax.sysid import RHO_COLLINEAR, information
+from cio_jax.tuning.crops import tile_crops
 from cio_jax.tuning.data import pad_time, split_episodes
 from cio_jax.tuning.params import hold_mask
 from cio_jax.tuning.program import TuneSettings, backend
@@ -90,7 +91,9 @@ def hessian(program, theta: dict, base, data, hold: dict, columns: list[int] | N
         program: the ``StepProgram`` of the tune.
         theta: where.
         base: the parameters θ is applied to.
-        data: episodes of the step's shape.
+        data: episodes of the step's shape (with crops, the step's ``(episodes, states,
+            e, seg)``; a list of them: H averaged over the list, the same crops at every
+            point of the differences).
         hold: θ's structure of booleans (rows of held entries are 0: their gradient is masked).
         columns: the columns computed (default all), the others left 0.
 
@@ -100,9 +103,11 @@ def hessian(program, theta: dict, base, data, hold: dict, columns: list[int] | N
     opt_state = program.init(theta)
     vec, unravel = ravel_pytree(theta)
 
+    batches = data if isinstance(data, list) else [data]
+
     def grad(v):
-        g = program.step(unravel(v), opt_state, base, data, hold)[3]
-        return np.asarray(ravel_pytree(g)[0], float)
+        gs = [program.step(unravel(v), opt_state, base, d, hold)[3] for d in batches]   # dispatched, then read
+        return np.mean([np.asarray(ravel_pytree(g)[0], float) for g in gs], axis=0)
 
     P = int(vec.size)
     H = np.zeros((P, P))
@@ -215,7 +220,7 @@ def tune_identified(config, data, settings: TuneSettings = TuneSettings(), *, ba
     tr_idx, _ = split_episodes(data.n_episodes, settings.validation, settings.seed)
     d = be.node_data(config, data)
     d = pad_time(d, segment) if segment else d
-    n_h = len(tr_idx) if settings.batch is None else min(settings.batch, len(tr_idx))
+    n_h = len(tr_idx) if settings.batch is None or program.crop else min(settings.batch, len(tr_idx))
     train = d.take(tr_idx[:n_h])            # the step's shape: the minibatch size, or the training set
     if P0 is None and "P0" in spec.tune:
         P0 = data.P0[0]
@@ -224,14 +229,23 @@ def tune_identified(config, data, settings: TuneSettings = TuneSettings(), *, ba
     scale_dir = loss == "mse" and bool(calibrate)
 
     def run_analysis(r, free, hold, b):
-        H = hessian(program, {k: jnp.asarray(v, dtype) for k, v in r.theta.items()},
-                    jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), b), train, hold,
-                    columns=[names.index(n) for n in free])
-        return analyse(H, names, free, scale_direction=scale_dir)
+        th = {k: jnp.asarray(v, dtype) for k, v in r.theta.items()}
+        b = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), b)
+        at = train
+        if program.crop:   # the crops' states at the solution; fixed draws (crops.tile_crops)
+            length, _, cseg = program.crop
+            params, P0t = be.apply_theta(spec, th, b, None)
+            states = program.states(params, train, P0t)[1]
+            at = [(train, states, e, sg) for e, sg in tile_crops(len(tr_idx), int(train.inputs.dt.shape[1]), cseg,
+                                                                  length, settings.crops, settings.crop_batches,
+                                                                  settings.seed + 3)]
+        H = hessian(program, th, b, at, hold, columns=[names.index(n) for n in free])
+        return analyse(H, names, free, scale_direction=scale_dir), H
 
-    first = run_analysis(res, names, hold_mask(theta0, None), base)
+    first, H_first = run_analysis(res, names, hold_mask(theta0, None), base)
     held = {}
     report: dict[str, Any] = {}
+    retuned = False
     if hold_auto and first["hold"]:
         hold_set = set(first["hold"])
         if len(hold_set) == len(names):
@@ -240,8 +254,14 @@ def tune_identified(config, data, settings: TuneSettings = TuneSettings(), *, ba
             mask = _flat_mask(theta0, hold_set)
             start = {k: jnp.where(jnp.asarray(mask[k]), theta0[k], res.theta[k]) for k in theta0}
             base2, P0_2 = be.apply_theta(spec, start, base, None)
-            res = tune(config, data, settings, base=base2, P0=P0_2 if "P0" in spec.tune else P0, callback=callback,
-                       hold=mask)
+            # with crops, a run whose held entries never moved (their gradient was 0 at
+            # every step: no information) already is the run with them held
+            unmoved = all(bool(np.all(np.asarray(res.theta[k])[mask[k]] == np.asarray(theta0[k])[mask[k]]))
+                          for k in theta0)
+            if not (program.crop and unmoved):
+                res = tune(config, data, settings, base=base2, P0=P0_2 if "P0" in spec.tune else P0,
+                           callback=callback, hold=mask)
+                retuned = True
             report["first"] = first
             v0 = np.concatenate([np.ravel(np.asarray(theta0[k], float)) for k in sorted(theta0)])
             for n in sorted(hold_set, key=names.index):
@@ -251,7 +271,10 @@ def tune_identified(config, data, settings: TuneSettings = TuneSettings(), *, ba
                 held[n] = {"log_value": float(v0[names.index(n)]), "value": float(np.exp(v0[names.index(n)])),
                            "why": why}
     free = [n for n in names if n not in held]
-    final = run_analysis(res, free, hold_mask(theta0, mask), base2) if held else first
+    final = first
+    if held:
+        final = run_analysis(res, free, hold_mask(theta0, mask), base2)[0] if retuned else \
+            analyse(H_first, names, free, scale_direction=scale_dir)
     status = "converged"
     if _still_improving(res) or not final["positive_definite"]:
         status = "not-converged"
@@ -263,5 +286,5 @@ def tune_identified(config, data, settings: TuneSettings = TuneSettings(), *, ba
                      f"information > {COND_MAX:g}",
         "space": "theta = log of each tuned value", "loss": loss,
         "common_scale": "set by the covariance calibration" if scale_dir else "fitted by the loss"},
-        still_improving=_still_improving(res))
+        still_improving=_still_improving(res), retuned=retuned)
     return res, report

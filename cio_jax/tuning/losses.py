@@ -140,7 +140,8 @@ def _step_terms(state, out, truth_k, params, truth_idx, with_truth, vel_world=No
 
 
 def run_terms(config: EkfConfig, params: EkfParams, data: TuneData, *, P0=None, truth_idx=(),
-              with_truth=True, segment: int = 0) -> Terms:
+              with_truth=True, segment: int = 0, start: EkfState | None = None, burn: int = 0,
+              states: bool = False):
     """Run the filter over ``data`` (T a multiple of ``segment`` when > 0) and
     return the per-episode ``Terms``.  Episode-minor layout (as ``run_batch``);
     ``segment > 0`` scans in ``jax.checkpoint`` segments.  Not jitted.
@@ -153,9 +154,16 @@ def run_terms(config: EkfConfig, params: EkfParams, data: TuneData, *, P0=None, 
         truth_idx: the states with truth for the truth terms.
         with_truth: compute the truth terms.
         segment: ``jax.checkpoint`` segment length (0: none).
+        start: the filter's state at the first sample, episode-minor (x (n, E), P
+            (n, n, E), the node's carry), instead of ``data.x0``, ``data.P0`` (a crop of
+            a longer episode: ``cio_jax.tuning.crops``).
+        burn: the first ``burn`` steps run the filter but add nothing to the sums (but
+            a bad step, which still makes the loss NaN).
+        states: also return the filter's state at the start of every segment
+            (``segment`` > 0 dividing T): episode-minor, a leading axis of T / segment.
 
     Returns:
-        The per-episode ``Terms``.
+        The per-episode ``Terms``; with ``states``, ``(Terms, EkfState)``.
     """
     _, step = make_ekf(dataclasses.replace(config, store_cov=False))
     E = data.x0.shape[0]
@@ -164,23 +172,28 @@ def run_terms(config: EkfConfig, params: EkfParams, data: TuneData, *, P0=None, 
     x0 = to_minor(data.x0)
     n = data.x0.shape[1]
     P0m = to_minor(data.P0) if P0 is None else jnp.broadcast_to(jnp.asarray(P0, dtype)[..., None], (n, n, E))
-    state = EkfState(x0, P0m, node_carry(config, x0))
+    state = EkfState(x0, P0m, node_carry(config, x0)) if start is None else start
+    T = data.inputs.dt.shape[1]
     seq = (EkfInputs(*(None if a is None else to_minor(a) for a in data.inputs)), to_minor(data.truth))
+    if burn:
+        seq = seq + (jnp.arange(T) >= burn,)
     vel_world = None if data.vel_world is None else jnp.asarray(data.vel_world, dtype)
     zero = Terms(*([jnp.zeros((E,), dtype)] * len(Terms._fields)))
 
     def body(carry, u):
         st, acc = carry
-        inp, tk = u
+        inp, tk = u[0], u[1]
         with jax.numpy_rank_promotion("allow"):
             st, out = step(st, inp, params)
             t = _step_terms(st, out, tk, params, truth_idx, with_truth, vel_world)
+        if burn:   # counted after the burn-in; a bad step always
+            t = t._replace(**{f: jnp.where(u[2], getattr(t, f), 0.0) for f in Terms._fields if f != "n_bad"})
         return (st, Terms(*(a + b for a, b in zip(acc, t)))), None
 
-    return scan_terms(body, state, zero, seq, data.inputs.dt.shape[1], segment)
+    return scan_terms(body, state, zero, seq, T, segment, states=states)
 
 
-def scan_terms(body, state, zero: Terms, seq, T: int, segment: int) -> Terms:
+def scan_terms(body, state, zero: Terms, seq, T: int, segment: int, *, states: bool = False):
     """Scan ``body`` ((filter state, Terms) carry) over the T-step ``seq`` from
     ``(state, zero)`` and return the accumulated ``Terms``; ``segment > 0`` (T a
     multiple of it) scans in ``jax.checkpoint`` segments.  Serves both filters'
@@ -193,26 +206,30 @@ def scan_terms(body, state, zero: Terms, seq, T: int, segment: int) -> Terms:
         seq: the inputs and truth, time-major.
         T: the number of steps.
         segment: the segment length (0: one scan).
+        states: also return the filter's state at the start of every segment.
 
     Returns:
-        The summed ``Terms``.
+        The summed ``Terms``; with ``states``, ``(Terms, states)`` (a leading axis of
+        T / segment).
 
     Raises:
-        TuningError: T not a multiple of ``segment`` (field ``segment``).
+        TuningError: T not a multiple of ``segment`` (field ``segment``), or ``states``
+            without a segment.
     """
-    if segment and T > segment:
+    if states and not segment:
+        raise TuningError("the states at segment starts need a segment > 0", field="segment")
+    if segment and (T > segment or states):
         if T % segment:
             raise TuningError(f"T={T} is not a multiple of segment={segment} (pad with pad_time)", field="segment")
         nseg = T // segment
         seq = jax.tree_util.tree_map(lambda a: jnp.reshape(a, (nseg, segment) + a.shape[1:]), seq)
 
-        @jax.checkpoint
         def seg_body(carry, useg):
-            return jax.lax.scan(body, carry, useg)[0], None
+            return jax.lax.scan(body, carry, useg)[0], (carry[0] if states else None)
 
-        (_, acc), _ = jax.lax.scan(seg_body, (state, zero), seq)
-    else:
-        (_, acc), _ = jax.lax.scan(body, (state, zero), seq)
+        (_, acc), ys = jax.lax.scan(seg_body if states else jax.checkpoint(seg_body), (state, zero), seq)
+        return (acc, ys) if states else acc
+    (_, acc), _ = jax.lax.scan(body, (state, zero), seq)
     return acc
 
 

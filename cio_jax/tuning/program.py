@@ -14,7 +14,9 @@ import numpy as np
 import optax
 
 from cio_jax.ekf import InsConfig, default_ins_params, default_params
+from cio_jax.ekf import EkfState, NodeCarry
 from cio_jax.tuning.cache import CachedProgram
+from cio_jax.tuning.crops import GRADIENTS, crop_batch, crop_start
 from cio_jax.tuning.data import TuningError, node_data
 from cio_jax.tuning.ins import apply_theta_ins, check_spec_ins, init_theta_ins, run_terms_ins, scale_ins
 from cio_jax.tuning.losses import LOSSES, Terms, loss_from_terms, run_terms
@@ -124,6 +126,17 @@ class TuneSettings:
             result, same loss and split, evaluated every 2 steps (patience 3): the result
             is the L-BFGS run's best by validation loss (its step 0, the first run's
             result, among the candidates), with one history.
+        gradient: ``"auto"`` (time crops for EKF episodes of at least
+            ``crops.CROP_AUTO_MIN`` samples with Adam, else the full gradient),
+            ``"crops"`` or ``"full"`` (every step's gradient through whole episodes of
+            ``batch`` of them).
+        crops: the crops per step (K).
+        crop_length: each crop's samples (the burn-in included).
+        crop_burn: the crop's first samples that only settle the filter.
+        crop_refresh: the crops' start states are refreshed (a forward pass over the
+            training episodes) every this many steps.
+        crop_batches: the identifiability rule's Hessian averages this many fixed draws
+            of ``crops`` crops.
     """
 
     loss: str = "nll"
@@ -141,6 +154,12 @@ class TuneSettings:
     eval_train_max: int = 256
     calibrate_scale: bool | None = None
     polish: int = 0
+    gradient: str = "auto"
+    crops: int = 32
+    crop_length: int = 300
+    crop_burn: int = 100
+    crop_refresh: int = 5
+    crop_batches: int = 4
 
     def transformation(self) -> optax.GradientTransformation:
         """The optimiser: ``optimizer``, or the default Adam for ``steps``."""
@@ -151,25 +170,37 @@ class TuneSettings:
         if self.loss not in LOSSES:
             raise TuningError(f"expected one of {', '.join(LOSSES)}, got {self.loss!r}", field="loss")
         for name, lo in (("steps", 1), ("batch", 1), ("eval_every", 1), ("patience", 1), ("segment", 0),
-                         ("polish", 0), ("eval_train_max", 1)):
+                         ("polish", 0), ("eval_train_max", 1), ("crops", 1), ("crop_length", 2),
+                         ("crop_burn", 0), ("crop_refresh", 1), ("crop_batches", 1)):
             v = getattr(self, name)
             if name == "batch" and v is None:
                 continue
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < lo:
                 raise TuningError(f"expected an integer >= {lo}, got {v!r}", field=name)
+        if self.gradient not in GRADIENTS:
+            raise TuningError(f"expected one of {', '.join(GRADIENTS)}, got {self.gradient!r}", field="gradient")
         if not (np.isfinite(self.tol) and self.tol >= 0):
             raise TuningError(f"expected a finite number >= 0, got {self.tol}", field="tol")
 
 
-def _objective(config, spec, loss, truth_idx, segment):
-    """objective(theta, base, data) -> the scalar loss (not jitted)."""
+def _objective(config, spec, loss, truth_idx, segment, crop=None):
+    """objective(theta, base, data) -> the scalar loss (not jitted); with ``crop``
+    (``crops.crop_plan``'s ``(length, burn, segment)``) ``data`` is ``(episodes,
+    states, e, seg)``: the crops ``crops.crop_batch`` cuts, from ``crop_start``'s states."""
     be = backend(config)
     n_truth = len(truth_idx)
     with_truth = loss in ("truth-nll", "nees")
 
     def objective(theta, base, data):
         params, P0 = be.apply_theta(spec, theta, base, None)
-        t = be.run_terms(config, params, data, P0=P0, truth_idx=truth_idx, with_truth=with_truth, segment=segment)
+        if crop is None:
+            t = be.run_terms(config, params, data, P0=P0, truth_idx=truth_idx, with_truth=with_truth, segment=segment)
+        else:
+            length, burn, cseg = crop
+            episodes, states, e, seg = data
+            t = be.run_terms(config, params, crop_batch(episodes, e, seg * cseg, length),
+                             start=crop_start(states, e, seg, P0), burn=burn, truth_idx=truth_idx,
+                             with_truth=with_truth, segment=0)
         return loss_from_terms(loss, t, n_truth)
 
     return objective
@@ -195,13 +226,17 @@ class StepProgram:
         segment: ``jax.checkpoint`` segment length.
         opt: the optax transformation (given the loss, its gradient and the loss
             function as extra arguments when it takes them: L-BFGS's line search).
+        crop: None (``data`` is a batch of episodes), or ``(length, burn, segment)``:
+            ``data`` is ``(episodes, states, e, seg)``, the gradient that of the crops
+            (``cio_jax.tuning.crops``).
     """
 
-    def __init__(self, config, spec, loss, truth_idx, segment, opt):
-        self.key = (config, spec, loss, tuple(truth_idx), segment, opt)
+    def __init__(self, config, spec, loss, truth_idx, segment, opt, crop=None):
+        self.key = (config, spec, loss, tuple(truth_idx), segment, opt, crop)
         self.opt = opt
+        self.crop = crop
         self.traces = 0
-        objective = _objective(config, spec, loss, tuple(truth_idx), segment)
+        objective = _objective(config, spec, loss, tuple(truth_idx), segment, crop)
         extra = isinstance(opt, optax.GradientTransformationExtraArgs)
 
         def step(theta, opt_state, base, data, hold):
@@ -219,7 +254,7 @@ class StepProgram:
         if okey is None or okey[0] is not opt:   # not make_optimizer's: traced in each process
             self.step = jax.jit(step)
             return
-        static = repr((config, spec, loss, tuple(truth_idx), segment, okey[1]))
+        static = repr((config, spec, loss, tuple(truth_idx), segment, okey[1]) + ((crop,) if crop else ()))
         tree = jax.tree_util.tree_structure
         self.step = CachedProgram("tune-step", static, step, lambda a: tree((a[0], a[1], 0.0, a[0])))
 
@@ -231,18 +266,42 @@ class StepProgram:
 
 
 @functools.lru_cache(maxsize=32)
-def step_program(config, spec, loss, truth_idx, segment, opt) -> StepProgram:
+def step_program(config, spec, loss, truth_idx, segment, opt, crop=None) -> StepProgram:
     """The ``StepProgram`` of a static setting, one per setting in the process (a second
     ``tune`` with the same setting, e.g. the identifiability rule's re-tune or a polish,
     does not recompile).
 
     Args:
-        config, spec, loss, truth_idx, segment, opt: as ``StepProgram``.
+        config, spec, loss, truth_idx, segment, opt, crop: as ``StepProgram``.
 
     Returns:
         The program.
     """
-    return StepProgram(config, spec, loss, truth_idx, segment, opt)
+    return StepProgram(config, spec, loss, truth_idx, segment, opt, crop)
+
+
+@functools.lru_cache(maxsize=32)
+def states_runner(config, truth_idx, segment: int) -> Callable:
+    """The jitted forward pass that also returns the filter's state at every segment
+    start, ``runner(params, data, P0) -> (Terms, EkfState)`` (the crops' starts;
+    ``run_terms(states=True)``), one per configuration.
+
+    Args:
+        config: the EKF's static configuration.
+        truth_idx: the states with truth (a tuple).
+        segment: the spacing of the states (T a multiple of it).
+
+    Returns:
+        The jitted function.
+    """
+    rt = backend(config).run_terms
+    zero = Terms(*([0.0] * len(Terms._fields)))
+    st = EkfState(0.0, 0.0, NodeCarry(0.0, 0.0) if getattr(config, "node", False) else None)
+    tree = jax.tree_util.tree_structure((zero, st))
+    return CachedProgram("tune-states", repr((config, tuple(truth_idx), int(segment))),
+                         lambda params, data, P0: rt(config, params, data, P0=P0, truth_idx=truth_idx,
+                                                     with_truth=True, segment=segment, states=True),
+                         lambda a: tree)
 
 
 @functools.lru_cache(maxsize=32)

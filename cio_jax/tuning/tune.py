@@ -43,7 +43,10 @@ from cio_jax.tuning.data import (
 )
 from cio_jax.tuning.losses import Terms, loss_from_terms, metrics_from_terms
 from cio_jax.tuning.params import TuneSpace, consistency_scale, hold_mask
-from cio_jax.tuning.program import StepProgram, TuneSettings, _Backend, backend, eval_runner, make_optimizer, step_program
+from cio_jax.tuning.crops import crop_plan, draw_crops
+from cio_jax.tuning.program import (
+    _OPT_KEYS, StepProgram, TuneSettings, _Backend, backend, eval_runner, make_optimizer, states_runner, step_program,
+)
 
 
 class TuneResult(NamedTuple):
@@ -281,7 +284,15 @@ def tune(config: EkfConfig, data: TuneData, settings: TuneSettings = TuneSetting
     else:
         train_eval = train
     b = len(tr_idx) if s.batch is None else min(s.batch, len(tr_idx))
-    prog = step_program(config, spec, loss, truth_idx, s.segment, s.transformation())
+    opt = s.transformation()
+    T = int(data.inputs.dt.shape[1])
+    okey = _OPT_KEYS.get(id(opt))
+    stochastic = s.batch is not None and not (okey is not None and okey[0] is opt and okey[1].startswith("('lbfgs'"))
+    crop = crop_plan(s.gradient, T, s.segment, s.crop_length, s.crop_burn, stochastic, be is backend(EkfConfig()))
+    prog = step_program(config, spec, loss, truth_idx, s.segment, opt, crop)
+    if crop is not None:
+        prog.states = states_runner(config, truth_idx, s.segment)
+        crop_cost = s.crops * crop[0] / T        # episodes' worth of filter steps per step
     opt_state = prog.init(theta)
     rng = np.random.default_rng(s.seed + 1)
     # one compiled forward pass for both sets: chunks of the smaller one's size
@@ -295,9 +306,17 @@ def tune(config: EkfConfig, data: TuneData, settings: TuneSettings = TuneSetting
     st, _, _ = _evaluate(run, st, 0, theta)
     k = 0
     for k in range(1, s.steps + 1):
-        mb = train if s.batch is None else train.take(np.sort(rng.choice(len(tr_idx), size=b, replace=False)))
+        if crop is not None:
+            if (k - 1) % s.crop_refresh == 0:   # the crops' start states at the current θ
+                params_k, P0_k = be.apply_theta(spec, theta, base, None)
+                states = prog.states(params_k, train, P0_k)[1]
+                st = st._replace(n_evals=st.n_evals + len(tr_idx))
+            e, sg = draw_crops(rng, len(tr_idx), T, s.segment, crop[0], s.crops)
+            mb = (train, states, e, sg)
+        else:
+            mb = train if s.batch is None else train.take(np.sort(rng.choice(len(tr_idx), size=b, replace=False)))
         new_theta, opt_state, val, g = prog.step(theta, opt_state, base, mb, hold)
-        st = st._replace(n_evals=st.n_evals + b)
+        st = st._replace(n_evals=st.n_evals + (b if crop is None else crop_cost))
         val = float(val)
         if not np.isfinite(val) or not _finite_tree(g):
             what = "loss" if not np.isfinite(val) else "gradient"

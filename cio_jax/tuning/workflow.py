@@ -44,7 +44,7 @@ class TuneOptions:
         tune: the names tuned (a tuple or a comma-separated string; None: the default).
         q_form, r_form: ``"diag"`` or ``"chol"`` (EKF).
         validation: held-out fraction of episodes.
-        steps, batch, lr, optimizer, polish, eval_every, patience, segment, seed: the
+        steps, batch, lr, optimizer, polish, gradient, eval_every, patience, segment, seed: the
             driver's (``TuneSettings``, ``make_optimizer``); ``polish`` applies to Adam only.
         init: path of ``cio noise``'s JSON: the EKF's starting R and Q bounds.
         contact: the EKF's collision update (default normal; none with ``out``).
@@ -73,6 +73,7 @@ class TuneOptions:
     lr: float = 0.05
     optimizer: str = "adam"
     polish: int = 0
+    gradient: str = "auto"
     eval_every: int = 10
     patience: int = 5
     segment: int = 100
@@ -135,7 +136,7 @@ def _settings(o: TuneOptions, loss, spec, segment, polish, calibrate) -> TuneSet
     return TuneSettings(loss=loss, spec=spec, steps=o.steps, batch=None if o.optimizer == "lbfgs" else o.batch,
                         optimizer=make_optimizer(o.optimizer, o.lr, o.steps), validation=o.validation, seed=o.seed,
                         eval_every=o.eval_every, patience=o.patience, segment=segment, calibrate_scale=calibrate,
-                        polish=polish)
+                        polish=polish, gradient=o.gradient)
 
 
 def _progress_callback(bar, desc):
