@@ -42,7 +42,7 @@ def crop_batch(data: TuneData, e, s, length: int) -> TuneData:
         ``TuneData`` of K episodes of ``length`` samples (x0 and P0 the episodes'; a
         crop starts from ``crop_start``'s state instead).
     """
-    idx = jnp.asarray(s)[:, None] + jnp.arange(length)
+    idx = jnp.asarray(s)[:, None] + jnp.arange(length)[None, :]
     ee = jnp.asarray(e)[:, None]
     take = lambda a: a[ee, idx]  # noqa: E731
     inputs = type(data.inputs)(*(None if a is None else take(a) for a in data.inputs))

@@ -239,7 +239,12 @@ def tune_identified(config, data, settings: TuneSettings = TuneSettings(), *, ba
             at = [(train, states, e, sg) for e, sg in tile_crops(len(tr_idx), int(train.inputs.dt.shape[1]), cseg,
                                                                   length, settings.crops, settings.crop_batches,
                                                                   settings.seed + 3)]
-        H = hessian(program, th, b, at, hold, columns=[names.index(n) for n in free])
+        # an entry whose gradient was exactly 0 at every step (the loss does not depend on it)
+        # has a zero row, hence column: not differenced
+        zero = set() if r.zero_gradient is None else \
+            {n for n, z in zip(names, np.concatenate([np.ravel(r.zero_gradient[k]) for k in sorted(r.zero_gradient)]))
+             if z}
+        H = hessian(program, th, b, at, hold, columns=[names.index(n) for n in free if n not in zero])
         return analyse(H, names, free, scale_direction=scale_dir), H
 
     first, H_first = run_analysis(res, names, hold_mask(theta0, None), base)

@@ -155,11 +155,11 @@ class TuneSettings:
     calibrate_scale: bool | None = None
     polish: int = 0
     gradient: str = "auto"
-    crops: int = 32
-    crop_length: int = 300
-    crop_burn: int = 100
+    crops: int = 16
+    crop_length: int = 256
+    crop_burn: int = 64
     crop_refresh: int = 5
-    crop_batches: int = 4
+    crop_batches: int = 1
 
     def transformation(self) -> optax.GradientTransformation:
         """The optimiser: ``optimizer``, or the default Adam for ``steps``."""

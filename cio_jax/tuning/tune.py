@@ -58,7 +58,9 @@ class TuneResult(NamedTuple):
     count as one).  ``covariance_scale``: c applied to every covariance after the loss
     (``calibrate_scale``).  ``program``: the compiled optimiser step of the run (of its
     first stage with ``polish``).  ``eval_size``: the episode count the run's forward
-    passes were compiled for (``eval_chunks``; pass it to ``evaluate_params``)."""
+    passes were compiled for (``eval_chunks``; pass it to ``evaluate_params``).  ``zero_gradient``: θ's structure of booleans, True
+    where the gradient was exactly 0 at every step (the loss does not depend on the
+    entry: its Hessian row and column are 0)."""
 
     spec: TuneSpace
     config: EkfConfig
@@ -78,6 +80,7 @@ class TuneResult(NamedTuple):
     covariance_scale: float = 1.0
     program: Any = None
     eval_size: int | None = None
+    zero_gradient: dict | None = None
 
 
 def auto_loss(data: TuneData, config=None) -> str:
@@ -132,13 +135,14 @@ class _State(NamedTuple):
     stopped: bool
     n_evals: int
     hist: dict
+    zero_grad: dict | None = None
 
 
 def _snapshot(run: _Run, st: _State, k: int) -> TuneResult:
     params, P0t = run.be.apply_theta(run.spec, st.theta, run.base, None)
     return TuneResult(run.spec, run.config, run.settings.loss, st.theta, params, P0t, st.hist, st.step, run.tr_idx,
                       run.va_idx, k, st.stopped, _time.perf_counter() - run.t_start, st.n_evals, run.truth_idx,
-                      program=run.program, eval_size=run.eval_size)
+                      program=run.program, eval_size=run.eval_size, zero_gradient=st.zero_grad)
 
 
 def eval_chunks(data: TuneData, size: int) -> list:
@@ -290,27 +294,36 @@ def tune(config: EkfConfig, data: TuneData, settings: TuneSettings = TuneSetting
     stochastic = s.batch is not None and not (okey is not None and okey[0] is opt and okey[1].startswith("('lbfgs'"))
     crop = crop_plan(s.gradient, T, s.segment, s.crop_length, s.crop_burn, stochastic, be is backend(EkfConfig()))
     prog = step_program(config, spec, loss, truth_idx, s.segment, opt, crop)
+    runner = eval_runner(config, truth_idx)
+    # one compiled forward pass for both sets: chunks of the smaller one's size
+    size = min(train_eval.n_episodes, valid.n_episodes) if valid is not None else train_eval.n_episodes
     if crop is not None:
+        # the forward pass that gives the crops' starts serves every evaluation: the training
+        # set is one chunk (its states kept: a refresh at that θ), the validation set in
+        # chunks of its size
         prog.states = states_runner(config, truth_idx, s.segment)
+        prog.runner = runner = _KeepStates(prog.states, train)
+        train_eval, size = train, len(tr_idx)
         crop_cost = s.crops * crop[0] / T        # episodes' worth of filter steps per step
     opt_state = prog.init(theta)
     rng = np.random.default_rng(s.seed + 1)
-    # one compiled forward pass for both sets: chunks of the smaller one's size
-    size = min(train_eval.n_episodes, valid.n_episodes) if valid is not None else train_eval.n_episodes
-    run = _Run(config, s, spec, be, base, eval_chunks(train_eval, size),
+    run = _Run(config, s, spec, be, base, eval_chunks(train_eval, size) if crop is None else [(train, size)],
                None if valid is None else eval_chunks(valid, size), tr_idx, va_idx, truth_idx,
-               eval_runner(config, truth_idx), prog, t_start, size, train_eval.n_episodes,
-               0 if valid is None else valid.n_episodes)
+               runner, prog, t_start, size, train_eval.n_episodes, 0 if valid is None else valid.n_episodes)
     st = _State(theta, np.inf, 0, 0, False, 0, {"step": [], "loss_train": [], "eval_step": [], "eval_train": [],
                                                 "eval_validation": [], "eval_wall_s": [], "eval_cost_s": []})
     st, _, _ = _evaluate(run, st, 0, theta)
-    k = 0
+    k, evaluated = 0, 0
+    zg = jax.tree_util.tree_map(lambda a: np.ones(np.shape(a), bool), theta)
     for k in range(1, s.steps + 1):
         if crop is not None:
             if (k - 1) % s.crop_refresh == 0:   # the crops' start states at the current θ
-                params_k, P0_k = be.apply_theta(spec, theta, base, None)
-                states = prog.states(params_k, train, P0_k)[1]
-                st = st._replace(n_evals=st.n_evals + len(tr_idx))
+                if evaluated == k - 1 and runner.kept is not None:
+                    states = runner.kept        # the evaluation at this θ ran the pass
+                else:
+                    params_k, P0_k = be.apply_theta(spec, theta, base, None)
+                    states = prog.states(params_k, train, P0_k)[1]
+                    st = st._replace(n_evals=st.n_evals + len(tr_idx))
             e, sg = draw_crops(rng, len(tr_idx), T, s.segment, crop[0], s.crops)
             mb = (train, states, e, sg)
         else:
@@ -324,11 +337,14 @@ def tune(config: EkfConfig, data: TuneData, settings: TuneSettings = TuneSetting
                                 "filter or a step it flagged bad (non-PD S, non-finite P); stopped, last finite "
                                 "parameters in .result", _snapshot(run, st, k))
         theta = new_theta
+        zg = jax.tree_util.tree_map(lambda z, a: z & (np.asarray(a) == 0), zg, g)
+        st = st._replace(zero_grad=zg)
         st.hist["step"].append(k)
         st.hist["loss_train"].append(val)
         rec = {"step": k, "loss": val}
         if k % s.eval_every == 0 or k == s.steps:
             st, lt, lv = _evaluate(run, st, k, theta)
+            evaluated = k
             rec.update(eval_train=lt, eval_validation=lv)
         if callback is not None:
             callback(rec)
@@ -344,6 +360,21 @@ def tune(config: EkfConfig, data: TuneData, settings: TuneSettings = TuneSetting
                   callback=None if callback is None else
                   (lambda r, n=res.n_steps_run: callback({**r, "step": n + r["step"]})))
     return _polished(res, second, t_start)
+
+
+class _KeepStates:
+    """A forward pass ``(params, data, P0) -> Terms`` made of the states runner
+    (``program.states_runner``) that keeps the states of its last call on ``keep`` (the
+    training set): the crops' starts at the θ just evaluated."""
+
+    def __init__(self, states_prog, keep):
+        self.prog, self.keep, self.kept = states_prog, keep, None
+
+    def __call__(self, params, data, P0):
+        terms, states = self.prog(params, data, P0)
+        if data is self.keep:
+            self.kept = states
+        return terms
 
 
 def _finite_tree(tree) -> bool:
@@ -367,7 +398,9 @@ def _polished(first: TuneResult, second: TuneResult, t_start: float) -> TuneResu
     best = first.best_step if second.best_step == 0 else n + second.best_step
     return second._replace(history=hist, best_step=best, n_steps_run=n + second.n_steps_run,
                            wall_s=_time.perf_counter() - t_start,
-                           n_filter_evals=first.n_filter_evals + second.n_filter_evals, program=first.program)
+                           n_filter_evals=first.n_filter_evals + second.n_filter_evals, program=first.program,
+                           zero_gradient=None if first.zero_gradient is None or second.zero_gradient is None else
+                           jax.tree_util.tree_map(lambda a, b: a & b, first.zero_gradient, second.zero_gradient))
 
 
 def evaluate_params(config: EkfConfig, params: EkfParams, data: TuneData, *, P0=None, truth_idx=None,

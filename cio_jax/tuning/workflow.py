@@ -249,8 +249,10 @@ def _tune_ekf(log, o: TuneOptions, window, progress) -> TuneReport:
     res, ident = _tune(config, data, _settings(o, loss, spec, segment, polish, None), o, base,
                        2 * (o.steps + polish), "tune", progress)
     held = _held(data, res)
-    m_tuned = evaluate_params(config, res.params, held, P0=res.P0, truth_idx=res.truth_idx, size=res.eval_size)
-    m_def = evaluate_params(config, base, held, truth_idx=res.truth_idx, size=res.eval_size)
+    runner = getattr(res.program, "runner", None) if getattr(res.program, "crop", None) else None   # the run's pass
+    m_tuned = evaluate_params(config, res.params, held, P0=res.P0, truth_idx=res.truth_idx, size=res.eval_size,
+                              runner=runner)
+    m_def = evaluate_params(config, base, held, truth_idx=res.truth_idx, size=res.eval_size, runner=runner)
     if not has_truth:   # NEES against a reference (an estimate, or mocap) is not a consistency check
         _drop_truth(_TRUTH_KEYS, m_tuned, m_def)
     out = {"log": None if o.source is None else str(o.source), "loss": loss,
