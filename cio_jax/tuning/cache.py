@@ -90,10 +90,16 @@ class CachedProgram:
         return self._jit._cache_size() + len(self._calls)
 
     def __call__(self, *args) -> Any:
+        # every input committed to the first device: with several CPU devices
+        # (``cio_jax.use_cpu_cores``) jit keys its compilations by committed-ness too, and a
+        # step fed its own (committed) outputs after fresh (uncommitted) inputs compiled
+        # the whole program again
+        leaves, tree = jax.tree_util.tree_flatten(args)
+        leaves = jax.device_put(leaves, jax.devices()[0])
+        args = jax.tree_util.tree_unflatten(tree, leaves)
         d = export_dir()
         if d is None:
             return self._jit(*args)
-        leaves, tree = jax.tree_util.tree_flatten(args)
         sig = (tree, tuple((tuple(jax.numpy.shape(a)), str(jax.numpy.result_type(a))) for a in leaves))
         call = self._calls.get(sig)
         if call is None:
