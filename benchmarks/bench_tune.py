@@ -37,8 +37,9 @@ compiled runs repeated ``--grad-repeats`` times, the median reported.
 ``--flight``: ``cio tune LOG --window 10 --out tuned.yaml`` as a new user runs it, in a
 fresh process, cold (an empty compilation cache) and then warm (the same cache, the
 same command), ``--flight-repeats`` times each: wall time from the command line to the
-written YAML, the time to the first optimiser step's end (the plain progress line of
-step 1, every 0.5 s), and the tuned loss; ``--flight-baseline`` runs another install's
+written YAML, the process's CPU time (user + system: on a shared machine the figure that
+load moves least), the time to the first optimiser step's end (the plain progress line of
+step 1, every 0.5 s), the tuned loss, the status and the held entries; ``--flight-baseline`` runs another install's
 ``cio`` (e.g. the previous release) the same way in the same run.
 
 
@@ -361,8 +362,11 @@ def _cio_run(cio, log, workdir, cache, window):
     import re
     import subprocess
 
+    import resource
+
     out = os.path.join(workdir, "tuned.yaml")
     env = {**os.environ, "CIO_JAX_CACHE": cache, "CIO_PROGRESS_INTERVAL": "0.5"}
+    cpu0 = sum(resource.getrusage(resource.RUSAGE_CHILDREN)[:2])
     t0 = time.perf_counter()
     p = subprocess.Popen([cio, "tune", log, "--window", str(window), "--out", out], stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True, env=env)
@@ -373,11 +377,15 @@ def _cio_run(cio, log, workdir, cache, window):
             first = time.perf_counter() - t0
     p.wait()
     wall = time.perf_counter() - t0
+    cpu = sum(resource.getrusage(resource.RUSAGE_CHILDREN)[:2]) - cpu0   # user + system of the process
     if p.returncode != 0:
         raise RuntimeError(f"{cio} tune failed ({p.returncode}): {p.stdout.read()[-2000:]}")
     with open(os.path.splitext(out)[0] + ".json") as f:
         prov = json.load(f)
-    return wall, first, {"loss_validation": prov.get("loss_validation"), "loss_train": prov.get("loss_train")}
+    ident = prov.get("identifiability", {})
+    return wall, first, {"cpu_s": cpu, "loss_validation": prov.get("loss_validation"),
+                         "loss_train": prov.get("loss_train"), "status": ident.get("status"),
+                         "held": sorted(ident.get("held", {})), "load": os.getloadavg()[0]}
 
 
 def flight(args):
@@ -401,6 +409,7 @@ def flight(args):
                 print(name, kind, rows[kind][-1], flush=True)
             shutil.rmtree(work, ignore_errors=True)
         out[name] = {k: {"wall_s_median": float(np.median([r["wall_s"] for r in v])),
+                         "cpu_s_median": float(np.median([r["cpu_s"] for r in v])),
                          "first_step_s_median": float(np.median([r["first_step_s"] for r in v])),
                          "runs": v} for k, v in rows.items()}
     out["load_after"] = os.getloadavg()

@@ -15,6 +15,7 @@ from cio_jax.tuning import (
     run_terms, tune,
 )
 from cio_jax.tuning.crops import CROP_AUTO_MIN, crop_batch, crop_plan, crop_start, draw_crops
+from cio_jax.tuning import ident
 from cio_jax.tuning.ident import tune_identified
 from cio_jax.tuning.program import _objective, states_runner
 
@@ -144,14 +145,16 @@ def test_short_episodes_keep_the_full_gradient(data):
     assert res.program.crop is None
 
 
-def test_identifiability_on_crops_holds_what_has_no_information(data):
+@pytest.mark.parametrize("skip", [False, True])
+def test_identifiability_on_crops_holds_what_has_no_information(data, monkeypatch, skip):
     """Position, attitude and velocity noise: no IMU innovation depends on them in the
     node (gravity removed before the update): exactly zero gradient, held, not
-    differenced, and no second run (the held entries never moved)."""
+    differenced; the second run is skipped only when asked (the held entries never moved)."""
+    monkeypatch.setattr(ident, "SKIP_UNMOVED_RETUNE", skip)
     res, rep = tune_identified(CFG, data, CROP_SETTINGS)
     zero = np.asarray(res.zero_gradient["Q"])
     assert zero[:9].all() and not zero[9:].any()
     assert sorted(rep["held"]) == sorted(f"Q[{i}]" for i in range(9))
-    assert rep["retuned"] is False
+    assert rep["retuned"] is (not skip)
     assert rep["analysis"]["names"] == [f"Q[{i}]" for i in range(9, 15)] + [f"R_accel[{i}]" for i in range(3)] + \
         [f"R_gyro[{i}]" for i in range(3)]

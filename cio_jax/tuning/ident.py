@@ -48,6 +48,12 @@ from cio_jax.tuning.tune import tune
 
 INFO_REL_FLOOR = 1e-6
 COND_MAX = 1e6
+#: with time crops, skip the second run when every held entry is still at its start (its
+#: gradient was 0 at every step: the first run already is the run with it held).  Off: the
+#: second run, from the first's solution with Adam's schedule restarted, also goes on
+#: optimising (on the Betaflight sample it took the validation NLL from -3.06 to -3.22),
+#: which the defaults' users get today
+SKIP_UNMOVED_RETUNE = False
 
 
 def flat_names(theta: dict) -> list[str]:
@@ -235,10 +241,11 @@ def tune_identified(config, data, settings: TuneSettings = TuneSettings(), *, ba
         if program.crop:   # the crops' states at the solution; fixed draws (crops.tile_crops)
             length, _, cseg = program.crop
             params, P0t = be.apply_theta(spec, th, b, None)
-            states = program.states(params, train, P0t)[1]
-            at = [(train, states, e, sg) for e, sg in tile_crops(len(tr_idx), int(train.inputs.dt.shape[1]), cseg,
-                                                                  length, settings.crops, settings.crop_batches,
-                                                                  settings.seed + 3)]
+            episodes = program.runner.keep          # the run's: training episodes first
+            states = program.states(params, episodes, P0t)[1]
+            at = [(episodes, states, e, sg) for e, sg in tile_crops(len(tr_idx), int(train.inputs.dt.shape[1]),
+                                                                     cseg, length, settings.crops,
+                                                                     settings.crop_batches, settings.seed + 3)]
         # an entry whose gradient was exactly 0 at every step (the loss does not depend on it)
         # has a zero row, hence column: not differenced
         zero = set() if r.zero_gradient is None else \
@@ -263,7 +270,7 @@ def tune_identified(config, data, settings: TuneSettings = TuneSettings(), *, ba
             # every step: no information) already is the run with them held
             unmoved = all(bool(np.all(np.asarray(res.theta[k])[mask[k]] == np.asarray(theta0[k])[mask[k]]))
                           for k in theta0)
-            if not (program.crop and unmoved):
+            if not (SKIP_UNMOVED_RETUNE and program.crop and unmoved):
                 res = tune(config, data, settings, base=base2, P0=P0_2 if "P0" in spec.tune else P0,
                            callback=callback, hold=mask)
                 retuned = True

@@ -122,6 +122,7 @@ class _Run(NamedTuple):
     eval_size: int
     n_train_eval: int
     n_valid: int
+    both: Any = None    # crops: the training then the validation episodes, evaluated in one pass
 
 
 class _State(NamedTuple):
@@ -188,13 +189,22 @@ def _evaluate(run: _Run, st: _State, k: int, th: dict) -> tuple[_State, float, f
     """The full-set losses at step ``k``, the history and the best θ updated."""
     s, hist = run.settings, st.hist
     t_eval = _time.perf_counter()
-    lt = _full_loss(run, th, run.train_eval)
-    n_evals = st.n_evals + run.n_train_eval
-    if run.valid is not None:
-        lv = _full_loss(run, th, run.valid)
-        n_evals += run.n_valid
+    if run.both is not None:   # crops: one pass over both sets (its states kept for the crops)
+        params, P0t = run.be.apply_theta(run.spec, th, run.base, None)
+        t = run.runner(params, run.both, P0t)
+        n = run.n_train_eval
+        lt, lv = (float(loss_from_terms(s.loss, Terms(*(a[sl] for a in t)), len(run.truth_idx)))
+                  for sl in (slice(0, n), slice(n, None)))
+        lv = lv if run.valid is not None else float("nan")
+        n_evals = st.n_evals + run.both.n_episodes
     else:
-        lv = float("nan")
+        lt = _full_loss(run, th, run.train_eval)
+        n_evals = st.n_evals + run.n_train_eval
+        if run.valid is not None:
+            lv = _full_loss(run, th, run.valid)
+            n_evals += run.n_valid
+        else:
+            lv = float("nan")
     hist["eval_step"].append(k)
     hist["eval_train"].append(lt)
     hist["eval_validation"].append(lv)
@@ -222,7 +232,8 @@ def _finish(run: _Run, st: _State, k: int, calibrate: bool) -> TuneResult:
     # unless P0 is tuned: P0 is data here, so it is not scaled, and the estimate moves
     # by that alone (0.07 % in velocity RMSE on the default scenarios; with P0 scaled
     # too it is unchanged, tested)
-    t = eval_terms(run.runner, res.params, run.train_eval + (run.valid or []), res.P0)   # Terms: (E,) per episode
+    chunks = run.train_eval + (run.valid or []) if run.both is None else [(run.both, run.both.n_episodes)]
+    t = eval_terms(run.runner, res.params, chunks, res.P0)   # Terms: (E,) per episode
     c = consistency_scale(metrics_from_terms(t, len(run.truth_idx)))
     if not (np.isfinite(c) and c > 0):
         raise NonFiniteLoss(f"the consistency scale is {c}; parameters left uncalibrated in .result", res,
@@ -297,19 +308,21 @@ def tune(config: EkfConfig, data: TuneData, settings: TuneSettings = TuneSetting
     runner = eval_runner(config, truth_idx)
     # one compiled forward pass for both sets: chunks of the smaller one's size
     size = min(train_eval.n_episodes, valid.n_episodes) if valid is not None else train_eval.n_episodes
+    both = None
     if crop is not None:
-        # the forward pass that gives the crops' starts serves every evaluation: the training
-        # set is one chunk (its states kept: a refresh at that θ), the validation set in
-        # chunks of its size
+        # one forward program for the run: over the training then the validation episodes,
+        # it gives the crops' starts (crops are drawn from the training ones) and every
+        # evaluation (its states kept: a refresh at that θ); the report's passes pad to it
+        both = train if valid is None else data.take(np.concatenate([tr_idx, va_idx]))
         prog.states = states_runner(config, truth_idx, s.segment)
-        prog.runner = runner = _KeepStates(prog.states, train)
-        train_eval, size = train, len(tr_idx)
+        prog.runner = runner = _KeepStates(prog.states, both)
+        train_eval, size = train, both.n_episodes
         crop_cost = s.crops * crop[0] / T        # episodes' worth of filter steps per step
     opt_state = prog.init(theta)
     rng = np.random.default_rng(s.seed + 1)
-    run = _Run(config, s, spec, be, base, eval_chunks(train_eval, size) if crop is None else [(train, size)],
+    run = _Run(config, s, spec, be, base, eval_chunks(train_eval, size) if crop is None else [(both, len(tr_idx))],
                None if valid is None else eval_chunks(valid, size), tr_idx, va_idx, truth_idx,
-               runner, prog, t_start, size, train_eval.n_episodes, 0 if valid is None else valid.n_episodes)
+               runner, prog, t_start, size, train_eval.n_episodes, 0 if valid is None else valid.n_episodes, both)
     st = _State(theta, np.inf, 0, 0, False, 0, {"step": [], "loss_train": [], "eval_step": [], "eval_train": [],
                                                 "eval_validation": [], "eval_wall_s": [], "eval_cost_s": []})
     st, _, _ = _evaluate(run, st, 0, theta)
@@ -322,10 +335,10 @@ def tune(config: EkfConfig, data: TuneData, settings: TuneSettings = TuneSetting
                     states = runner.kept        # the evaluation at this θ ran the pass
                 else:
                     params_k, P0_k = be.apply_theta(spec, theta, base, None)
-                    states = prog.states(params_k, train, P0_k)[1]
-                    st = st._replace(n_evals=st.n_evals + len(tr_idx))
+                    states = prog.states(params_k, both, P0_k)[1]
+                    st = st._replace(n_evals=st.n_evals + both.n_episodes)
             e, sg = draw_crops(rng, len(tr_idx), T, s.segment, crop[0], s.crops)
-            mb = (train, states, e, sg)
+            mb = (both, states, e, sg)
         else:
             mb = train if s.batch is None else train.take(np.sort(rng.choice(len(tr_idx), size=b, replace=False)))
         new_theta, opt_state, val, g = prog.step(theta, opt_state, base, mb, hold)
