@@ -39,9 +39,10 @@ fresh process, cold (an empty compilation cache) and then warm (the same cache, 
 same command), ``--flight-repeats`` times each: wall time from the command line to the
 written YAML, the process's CPU time (user + system: on a shared machine the figure that
 load moves least), the time to the first optimiser step's end (the plain progress line of
-step 1, every 0.5 s), the tuned loss, the status and the held entries; ``--flight-baseline`` runs another install's
-``cio`` (e.g. the previous release) the same way in the same run.
-
+step 1, every 0.5 s), the tuned loss, the status and the held entries;
+``--flight-baseline`` runs another install's ``cio`` (e.g. the previous release) the same
+way in the same run.
+"""
 
 from __future__ import annotations
 
