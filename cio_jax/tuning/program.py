@@ -155,9 +155,9 @@ class TuneSettings:
     calibrate_scale: bool | None = None
     polish: int = 0
     gradient: str = "auto"
-    crops: int = 16
-    crop_length: int = 256
-    crop_burn: int = 64
+    crops: int = 8
+    crop_length: int = 192
+    crop_burn: int = 48
     crop_refresh: int = 5
     crop_batches: int = 1
 
