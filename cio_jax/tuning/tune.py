@@ -43,7 +43,10 @@ from cio_jax.tuning.data import (
 )
 from cio_jax.tuning.losses import Terms, loss_from_terms, metrics_from_terms
 from cio_jax.tuning.params import TuneSpace, consistency_scale, hold_mask
-from cio_jax.tuning.program import StepProgram, TuneSettings, _Backend, backend, eval_runner, make_optimizer, step_program
+from cio_jax.tuning.crops import crop_plan, draw_crops
+from cio_jax.tuning.program import (
+    _OPT_KEYS, StepProgram, TuneSettings, _Backend, backend, eval_runner, make_optimizer, states_runner, step_program,
+)
 
 
 class TuneResult(NamedTuple):
@@ -55,7 +58,9 @@ class TuneResult(NamedTuple):
     count as one).  ``covariance_scale``: c applied to every covariance after the loss
     (``calibrate_scale``).  ``program``: the compiled optimiser step of the run (of its
     first stage with ``polish``).  ``eval_size``: the episode count the run's forward
-    passes were compiled for (``eval_chunks``; pass it to ``evaluate_params``)."""
+    passes were compiled for (``eval_chunks``; pass it to ``evaluate_params``).  ``zero_gradient``: θ's structure of booleans, True
+    where the gradient was exactly 0 at every step (the loss does not depend on the
+    entry: its Hessian row and column are 0)."""
 
     spec: TuneSpace
     config: EkfConfig
@@ -75,6 +80,7 @@ class TuneResult(NamedTuple):
     covariance_scale: float = 1.0
     program: Any = None
     eval_size: int | None = None
+    zero_gradient: dict | None = None
 
 
 def auto_loss(data: TuneData, config=None) -> str:
@@ -116,6 +122,7 @@ class _Run(NamedTuple):
     eval_size: int
     n_train_eval: int
     n_valid: int
+    both: Any = None    # crops: the training then the validation episodes, evaluated in one pass
 
 
 class _State(NamedTuple):
@@ -129,13 +136,14 @@ class _State(NamedTuple):
     stopped: bool
     n_evals: int
     hist: dict
+    zero_grad: dict | None = None
 
 
 def _snapshot(run: _Run, st: _State, k: int) -> TuneResult:
     params, P0t = run.be.apply_theta(run.spec, st.theta, run.base, None)
     return TuneResult(run.spec, run.config, run.settings.loss, st.theta, params, P0t, st.hist, st.step, run.tr_idx,
                       run.va_idx, k, st.stopped, _time.perf_counter() - run.t_start, st.n_evals, run.truth_idx,
-                      program=run.program, eval_size=run.eval_size)
+                      program=run.program, eval_size=run.eval_size, zero_gradient=st.zero_grad)
 
 
 def eval_chunks(data: TuneData, size: int) -> list:
@@ -181,13 +189,22 @@ def _evaluate(run: _Run, st: _State, k: int, th: dict) -> tuple[_State, float, f
     """The full-set losses at step ``k``, the history and the best θ updated."""
     s, hist = run.settings, st.hist
     t_eval = _time.perf_counter()
-    lt = _full_loss(run, th, run.train_eval)
-    n_evals = st.n_evals + run.n_train_eval
-    if run.valid is not None:
-        lv = _full_loss(run, th, run.valid)
-        n_evals += run.n_valid
+    if run.both is not None:   # crops: one pass over both sets (its states kept for the crops)
+        params, P0t = run.be.apply_theta(run.spec, th, run.base, None)
+        t = run.runner(params, run.both, P0t)
+        n = run.n_train_eval
+        lt, lv = (float(loss_from_terms(s.loss, Terms(*(a[sl] for a in t)), len(run.truth_idx)))
+                  for sl in (slice(0, n), slice(n, None)))
+        lv = lv if run.valid is not None else float("nan")
+        n_evals = st.n_evals + run.both.n_episodes
     else:
-        lv = float("nan")
+        lt = _full_loss(run, th, run.train_eval)
+        n_evals = st.n_evals + run.n_train_eval
+        if run.valid is not None:
+            lv = _full_loss(run, th, run.valid)
+            n_evals += run.n_valid
+        else:
+            lv = float("nan")
     hist["eval_step"].append(k)
     hist["eval_train"].append(lt)
     hist["eval_validation"].append(lv)
@@ -215,7 +232,8 @@ def _finish(run: _Run, st: _State, k: int, calibrate: bool) -> TuneResult:
     # unless P0 is tuned: P0 is data here, so it is not scaled, and the estimate moves
     # by that alone (0.07 % in velocity RMSE on the default scenarios; with P0 scaled
     # too it is unchanged, tested)
-    t = eval_terms(run.runner, res.params, run.train_eval + (run.valid or []), res.P0)   # Terms: (E,) per episode
+    chunks = run.train_eval + (run.valid or []) if run.both is None else [(run.both, run.both.n_episodes)]
+    t = eval_terms(run.runner, res.params, chunks, res.P0)   # Terms: (E,) per episode
     c = consistency_scale(metrics_from_terms(t, len(run.truth_idx)))
     if not (np.isfinite(c) and c > 0):
         raise NonFiniteLoss(f"the consistency scale is {c}; parameters left uncalibrated in .result", res,
@@ -281,23 +299,50 @@ def tune(config: EkfConfig, data: TuneData, settings: TuneSettings = TuneSetting
     else:
         train_eval = train
     b = len(tr_idx) if s.batch is None else min(s.batch, len(tr_idx))
-    prog = step_program(config, spec, loss, truth_idx, s.segment, s.transformation())
-    opt_state = prog.init(theta)
-    rng = np.random.default_rng(s.seed + 1)
+    opt = s.transformation()
+    T = int(data.inputs.dt.shape[1])
+    okey = _OPT_KEYS.get(id(opt))
+    stochastic = s.batch is not None and not (okey is not None and okey[0] is opt and okey[1].startswith("('lbfgs'"))
+    crop = crop_plan(s.gradient, T, s.segment, s.crop_length, s.crop_burn, stochastic, be is backend(EkfConfig()))
+    prog = step_program(config, spec, loss, truth_idx, s.segment, opt, crop)
+    runner = eval_runner(config, truth_idx)
     # one compiled forward pass for both sets: chunks of the smaller one's size
     size = min(train_eval.n_episodes, valid.n_episodes) if valid is not None else train_eval.n_episodes
-    run = _Run(config, s, spec, be, base, eval_chunks(train_eval, size),
+    both = None
+    if crop is not None:
+        # one forward program for the run: over the training then the validation episodes,
+        # it gives the crops' starts (crops are drawn from the training ones) and every
+        # evaluation (its states kept: a refresh at that θ); the report's passes pad to it
+        both = train if valid is None else data.take(np.concatenate([tr_idx, va_idx]))
+        prog.states = states_runner(config, truth_idx, s.segment)
+        prog.runner = runner = _KeepStates(prog.states, both)
+        train_eval, size = train, both.n_episodes
+        crop_cost = s.crops * crop[0] / T        # episodes' worth of filter steps per step
+    opt_state = prog.init(theta)
+    rng = np.random.default_rng(s.seed + 1)
+    run = _Run(config, s, spec, be, base, eval_chunks(train_eval, size) if crop is None else [(both, len(tr_idx))],
                None if valid is None else eval_chunks(valid, size), tr_idx, va_idx, truth_idx,
-               eval_runner(config, truth_idx), prog, t_start, size, train_eval.n_episodes,
-               0 if valid is None else valid.n_episodes)
+               runner, prog, t_start, size, train_eval.n_episodes, 0 if valid is None else valid.n_episodes, both)
     st = _State(theta, np.inf, 0, 0, False, 0, {"step": [], "loss_train": [], "eval_step": [], "eval_train": [],
                                                 "eval_validation": [], "eval_wall_s": [], "eval_cost_s": []})
     st, _, _ = _evaluate(run, st, 0, theta)
-    k = 0
+    k, evaluated = 0, 0
+    zg = jax.tree_util.tree_map(lambda a: np.ones(np.shape(a), bool), theta)
     for k in range(1, s.steps + 1):
-        mb = train if s.batch is None else train.take(np.sort(rng.choice(len(tr_idx), size=b, replace=False)))
+        if crop is not None:
+            if (k - 1) % s.crop_refresh == 0:   # the crops' start states at the current θ
+                if evaluated == k - 1 and runner.kept is not None:
+                    states = runner.kept        # the evaluation at this θ ran the pass
+                else:
+                    params_k, P0_k = be.apply_theta(spec, theta, base, None)
+                    states = prog.states(params_k, both, P0_k)[1]
+                    st = st._replace(n_evals=st.n_evals + both.n_episodes)
+            e, sg = draw_crops(rng, len(tr_idx), T, s.segment, crop[0], s.crops)
+            mb = (both, states, e, sg)
+        else:
+            mb = train if s.batch is None else train.take(np.sort(rng.choice(len(tr_idx), size=b, replace=False)))
         new_theta, opt_state, val, g = prog.step(theta, opt_state, base, mb, hold)
-        st = st._replace(n_evals=st.n_evals + b)
+        st = st._replace(n_evals=st.n_evals + (b if crop is None else crop_cost))
         val = float(val)
         if not np.isfinite(val) or not _finite_tree(g):
             what = "loss" if not np.isfinite(val) else "gradient"
@@ -305,11 +350,14 @@ def tune(config: EkfConfig, data: TuneData, settings: TuneSettings = TuneSetting
                                 "filter or a step it flagged bad (non-PD S, non-finite P); stopped, last finite "
                                 "parameters in .result", _snapshot(run, st, k))
         theta = new_theta
+        zg = jax.tree_util.tree_map(lambda z, a: z & (np.asarray(a) == 0), zg, g)
+        st = st._replace(zero_grad=zg)
         st.hist["step"].append(k)
         st.hist["loss_train"].append(val)
         rec = {"step": k, "loss": val}
         if k % s.eval_every == 0 or k == s.steps:
             st, lt, lv = _evaluate(run, st, k, theta)
+            evaluated = k
             rec.update(eval_train=lt, eval_validation=lv)
         if callback is not None:
             callback(rec)
@@ -325,6 +373,21 @@ def tune(config: EkfConfig, data: TuneData, settings: TuneSettings = TuneSetting
                   callback=None if callback is None else
                   (lambda r, n=res.n_steps_run: callback({**r, "step": n + r["step"]})))
     return _polished(res, second, t_start)
+
+
+class _KeepStates:
+    """A forward pass ``(params, data, P0) -> Terms`` made of the states runner
+    (``program.states_runner``) that keeps the states of its last call on ``keep`` (the
+    training set): the crops' starts at the θ just evaluated."""
+
+    def __init__(self, states_prog, keep):
+        self.prog, self.keep, self.kept = states_prog, keep, None
+
+    def __call__(self, params, data, P0):
+        terms, states = self.prog(params, data, P0)
+        if data is self.keep:
+            self.kept = states
+        return terms
 
 
 def _finite_tree(tree) -> bool:
@@ -348,7 +411,9 @@ def _polished(first: TuneResult, second: TuneResult, t_start: float) -> TuneResu
     best = first.best_step if second.best_step == 0 else n + second.best_step
     return second._replace(history=hist, best_step=best, n_steps_run=n + second.n_steps_run,
                            wall_s=_time.perf_counter() - t_start,
-                           n_filter_evals=first.n_filter_evals + second.n_filter_evals, program=first.program)
+                           n_filter_evals=first.n_filter_evals + second.n_filter_evals, program=first.program,
+                           zero_gradient=None if first.zero_gradient is None or second.zero_gradient is None else
+                           jax.tree_util.tree_map(lambda a, b: a & b, first.zero_gradient, second.zero_gradient))
 
 
 def evaluate_params(config: EkfConfig, params: EkfParams, data: TuneData, *, P0=None, truth_idx=None,

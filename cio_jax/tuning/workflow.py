@@ -44,7 +44,7 @@ class TuneOptions:
         tune: the names tuned (a tuple or a comma-separated string; None: the default).
         q_form, r_form: ``"diag"`` or ``"chol"`` (EKF).
         validation: held-out fraction of episodes.
-        steps, batch, lr, optimizer, polish, eval_every, patience, segment, seed: the
+        steps, batch, lr, optimizer, polish, gradient, eval_every, patience, segment, seed: the
             driver's (``TuneSettings``, ``make_optimizer``); ``polish`` applies to Adam only.
         init: path of ``cio noise``'s JSON: the EKF's starting R and Q bounds.
         contact: the EKF's collision update (default normal; none with ``out``).
@@ -73,6 +73,7 @@ class TuneOptions:
     lr: float = 0.05
     optimizer: str = "adam"
     polish: int = 0
+    gradient: str = "auto"
     eval_every: int = 10
     patience: int = 5
     segment: int = 100
@@ -135,7 +136,7 @@ def _settings(o: TuneOptions, loss, spec, segment, polish, calibrate) -> TuneSet
     return TuneSettings(loss=loss, spec=spec, steps=o.steps, batch=None if o.optimizer == "lbfgs" else o.batch,
                         optimizer=make_optimizer(o.optimizer, o.lr, o.steps), validation=o.validation, seed=o.seed,
                         eval_every=o.eval_every, patience=o.patience, segment=segment, calibrate_scale=calibrate,
-                        polish=polish)
+                        polish=polish, gradient=o.gradient)
 
 
 def _progress_callback(bar, desc):
@@ -248,8 +249,10 @@ def _tune_ekf(log, o: TuneOptions, window, progress) -> TuneReport:
     res, ident = _tune(config, data, _settings(o, loss, spec, segment, polish, None), o, base,
                        2 * (o.steps + polish), "tune", progress)
     held = _held(data, res)
-    m_tuned = evaluate_params(config, res.params, held, P0=res.P0, truth_idx=res.truth_idx, size=res.eval_size)
-    m_def = evaluate_params(config, base, held, truth_idx=res.truth_idx, size=res.eval_size)
+    runner = getattr(res.program, "runner", None) if getattr(res.program, "crop", None) else None   # the run's pass
+    m_tuned = evaluate_params(config, res.params, held, P0=res.P0, truth_idx=res.truth_idx, size=res.eval_size,
+                              runner=runner)
+    m_def = evaluate_params(config, base, held, truth_idx=res.truth_idx, size=res.eval_size, runner=runner)
     if not has_truth:   # NEES against a reference (an estimate, or mocap) is not a consistency check
         _drop_truth(_TRUTH_KEYS, m_tuned, m_def)
     out = {"log": None if o.source is None else str(o.source), "loss": loss,
