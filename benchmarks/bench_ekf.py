@@ -29,11 +29,12 @@ the INS with no measurement (the IMU is its input, so its step is a prediction o
 
 Both cores: like the ``cio`` command, the benchmark gives JAX one CPU device per core
 (``cio_jax.use_cpu_cores``) and ``run_batch`` / ``run_ins_batch`` split the episodes
-across them; ``--one-device`` keeps JAX's single CPU device.  dynamax's filter under
-``vmap`` runs on one device as written (``dynamax_ekf``); ``dynamax_ekf_sharded`` is the
-same jitted function with its episodes sharded over the same devices (``jit``'s
-``in_shardings``: what a dynamax user would write to use both cores), so that both
-ratios are reported.
+across them; ``--one-device`` keeps JAX's single CPU device (run both: the split
+against dynamax as written, and the per-core ratio).  dynamax's filter under ``vmap``
+runs on one device as written (``dynamax_ekf``).  Its episodes sharded over the same
+devices by ``jit``'s ``in_shardings`` (what a dynamax user would write to use both
+cores) hung on XLA:CPU here (jax 0.10.2: no progress after 5 minutes at 2048 × 100, the
+threads idle), so ``--dynamax-sharded`` is off by default.
 
 Usage: python benchmarks/bench_ekf.py [--batch 2048] [--steps 1000] [--repeats 3] [--motion ros,rigid] [--one-device]
 Needs dynamax (the dev extra); the library and tests do not.
@@ -63,6 +64,8 @@ def main(argv=None):
     ap.add_argument("--motion", default="ros,rigid", help="comma-separated motion models to measure")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--one-device", action="store_true", help="keep JAX's single CPU device")
+    ap.add_argument("--dynamax-sharded", action="store_true",
+                    help="also dynamax with its episodes sharded over the devices (hung on XLA:CPU here)")
     args = ap.parse_args(argv)
     if not args.one_device:
         import cio_jax
@@ -116,7 +119,7 @@ def main(argv=None):
                 dparams, y, output_fields=["filtered_means"]).filtered_means)
             fns[f"dynamax_ekf{sfx}"] = (jax.jit(dyn), (emissions,))
             mesh = episode_mesh(B)
-            if mesh is not None:   # the same function, its episodes sharded over the devices
+            if mesh is not None and args.dynamax_sharded:   # its episodes sharded over the devices
                 sh = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("episodes"))
                 fns[f"dynamax_ekf_sharded{sfx}"] = (jax.jit(dyn, in_shardings=sh, out_shardings=sh),
                                                     (jax.device_put(emissions, sh),))
