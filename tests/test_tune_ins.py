@@ -161,3 +161,26 @@ def test_text_output_names_the_status_and_the_held_parameters(tuned, capsys):
     assert rc == 0
     assert "status: " in out and "held at its default: ground_lateral_std = 0.01 (no information" in out
     assert "condition number" in out and "normal_std" in out
+
+
+def test_ins_params_file_takes_an_unset_or_a_signed_thrust_axis(tmp_path):
+    """The INS export writes ``drag_thrust_axis`` as null when the vehicle has none; the
+    reader keeps it unset, reads a signed pair, and names the field of a bad one."""
+    from cio_jax.ekf import default_ins_params
+    from cio_jax.tuning.ins import INS_FORMAT, ins_params_to_dict, load_ins_params
+    from cio_jax.tuning.data import TuningError
+
+    base = ins_params_to_dict(default_ins_params())
+    assert base["drag_thrust_axis"] is None
+    p = tmp_path / "p.json"
+    for value, expect in ((None, None), ([0.012, -0.026], [0.012, -0.026])):
+        p.write_text(json.dumps({"format": INS_FORMAT, "params": {**base, "drag_thrust_axis": value}}))
+        params, _ = load_ins_params(str(p))
+        if expect is None:
+            assert params.drag_thrust_axis is None
+        else:
+            np.testing.assert_allclose(np.asarray(params.drag_thrust_axis), expect, rtol=0, atol=0)
+    for bad in ([0.5, 0.0], [0.01]):
+        p.write_text(json.dumps({"format": INS_FORMAT, "params": {**base, "drag_thrust_axis": bad}}))
+        with pytest.raises(TuningError, match="params.drag_thrust_axis: expected"):
+            load_ins_params(str(p))

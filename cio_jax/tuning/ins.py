@@ -320,9 +320,9 @@ def ins_params_to_dict(params: InsParams) -> dict:
         params: the ``InsParams``.
 
     Returns:
-        field → number or nested list.
+        field → number, nested list or None (an optional parameter left unset).
     """
-    return {k: (_num(v) if np.ndim(v) == 0 else _arr(v)) for k, v in params._asdict().items()}
+    return {k: (None if v is None else _num(v) if np.ndim(v) == 0 else _arr(v)) for k, v in params._asdict().items()}
 
 
 def load_ins_params(path, base: InsParams | None = None, dtype=jnp.float64):
@@ -363,7 +363,9 @@ def load_ins_params(path, base: InsParams | None = None, dtype=jnp.float64):
         if k not in InsParams._fields:
             raise TuningError(f"{path}: params.{k}: not an INS parameter (expected one of "
                               f"{', '.join(InsParams._fields)})", field="params")
-        ref = np.shape(getattr(base, k))
+        if v is None and getattr(base, k) is None:   # an optional parameter left unset (written as null)
+            continue
+        ref = (2,) if k == "drag_thrust_axis" else np.shape(getattr(base, k))
         try:
             a = np.asarray(_unnum(v) if np.ndim(v) == 0 and not isinstance(v, list) else v, float)
         except (TypeError, ValueError):
@@ -379,10 +381,13 @@ def load_ins_params(path, base: InsParams | None = None, dtype=jnp.float64):
             ok = np.all(np.isfinite(a)) and np.all(np.linalg.eigvalsh(0.5 * (a + a.T)) > 0)
         elif k == "drag_body":   # the drag measurement's body drag: 0 = none
             ok = np.all(np.isfinite(a) & (a >= 0))
+        elif k == "drag_thrust_axis":   # the thrust axis's body x, y per unit z (either sign)
+            ok = np.all(np.isfinite(a) & (np.abs(a) <= 0.2))
         else:
             ok = np.all(np.isfinite(a) & (a > 0))
         if not ok:
             what = "a finite number" if k == "normal_mean" else "finite numbers >= 0" if k == "drag_body" else (
+                "two finite numbers of magnitude <= 0.2" if k == "drag_thrust_axis" else
                 "a positive-definite matrix" if k == "R_ground" else
                 "a number > 0 (or \"inf\")" if k.startswith("gate_") or k.endswith("_limit") else "a finite number > 0")
             raise TuningError(f"{path}: params.{k}: expected {what}, got {v!r}", field="params")
