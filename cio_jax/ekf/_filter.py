@@ -270,8 +270,9 @@ def scan_episode_chunks(run, init, inputs, inputs_type, chunk: int):
 
     With several devices (``cio_jax.use_cpu_cores``; ``cio`` asks for one per core) the
     episodes are first split across them (``cio_jax._devices.episode_mesh``), each
-    device running its share as below.  The batch (E, ...) is cut into ⌈E / chunk⌉ chunks (the last padded with copies
-    of the last episode, dropped again), run one after the other (``lax.map``):
+    device running its share as below.  The batch (E, ...) is cut into ⌈E / chunk⌉
+    chunks (the last padded with copies of the last episode, dropped again), run one
+    after the other (``lax.map``):
     each chunk's covariances stay in the core's L2 cache and each of its loops is
     small enough for XLA:CPU to run on one thread, which measured faster than one
     scan over all episodes (docs/ekf.md, "Speed").  Episodes are independent: the
@@ -295,20 +296,20 @@ def scan_episode_chunks(run, init, inputs, inputs_type, chunk: int):
         return _scan_chunks(run, init, inputs, inputs_type, chunk)
     # one share of the episodes per device (``cio_jax._devices``), padded with copies of
     # the last episode to a multiple of the device count and dropped again
-    D = mesh.devices.size
-    pad = (-E) % D
-
-    def padded(a):
-        if a is None or not pad:
-            return a
-        a = jnp.asarray(a)
-        return jnp.concatenate([a, jnp.broadcast_to(a[-1:], (pad,) + a.shape[1:])])
-
+    pad = (-E) % mesh.devices.size
     spec = jax.sharding.PartitionSpec("episodes")
     split = jax.shard_map(lambda ini, inp: _scan_chunks(run, ini, inp, inputs_type, chunk), mesh=mesh,
                           in_specs=(spec, spec), out_specs=spec, check_vma=False)
-    out = split(tuple(padded(a) for a in init), inputs_type(*(padded(a) for a in inputs)))
+    out = split(tuple(_pad_with_last(a, pad) for a in init), inputs_type(*(_pad_with_last(a, pad) for a in inputs)))
     return jax.tree_util.tree_map(lambda a: a[:E], out) if pad else out
+
+
+def _pad_with_last(a, pad: int):
+    """``a`` (E, ...) with ``pad`` copies of its last episode appended (None stays None)."""
+    if a is None or not pad:
+        return a
+    a = jnp.asarray(a)
+    return jnp.concatenate([a, jnp.broadcast_to(a[-1:], (pad,) + a.shape[1:])])
 
 
 def _scan_chunks(run, init, inputs, inputs_type, chunk: int):
@@ -323,12 +324,8 @@ def _scan_chunks(run, init, inputs, inputs_type, chunk: int):
     pad = C * chunk - E
 
     def split(a):
-        if a is None:
-            return None
-        a = jnp.asarray(a)
-        if pad:
-            a = jnp.concatenate([a, jnp.broadcast_to(a[-1:], (pad,) + a.shape[1:])])
-        return a.reshape((C, chunk) + a.shape[1:])
+        a = _pad_with_last(a, pad)
+        return None if a is None else a.reshape((C, chunk) + a.shape[1:])
 
     def one(args):
         ini, inp = args
