@@ -26,8 +26,10 @@ from __future__ import annotations
 import hashlib
 import os
 
-#: compilations shorter than this are not written (a load costs ~0.1 s)
-MIN_COMPILE_S = 0.5
+#: compilations shorter than this are not written: 0, every one, the eager operations too
+#: (each load takes milliseconds; a warm `cio tune` reached its first step in 9.7
+#: against 16.7 s, under load, with the 127 small entries, 1.4 MB, loaded instead of compiled)
+MIN_COMPILE_S = 0.0
 #: the size at which ``enable`` prunes the oldest entries (to 3/4 of it)
 MAX_BYTES = 2 * 2**30
 

@@ -74,8 +74,11 @@ class TuneData(NamedTuple):
         return int(self.x0.shape[0])
 
     def take(self, idx) -> "TuneData":
-        idx = jnp.asarray(idx)
-        return TuneData(*jax.tree_util.tree_map(lambda a: jnp.take(a, idx, axis=0), tuple(self)))
+        """The episodes ``idx`` (a host-side gather: ``jnp.take`` compiled one small
+        program per array shape, 1.9 s of a cold ``cio tune``)."""
+        idx = np.asarray(idx)
+        return TuneData(*jax.tree_util.tree_map(lambda a: jnp.asarray(np.take(np.asarray(a), idx, axis=0)),
+                                                tuple(self)))
 
 
 def data_from_simulation(d, *, P0, collision=None, normal=None, with_attitude=True, dtype=jnp.float64,

@@ -208,7 +208,7 @@ def _step_terms_ins(x, P, out, tk, params, with_truth, vel_world):
 
 
 def run_terms_ins(config: InsConfig, params: InsParams, data, *, P0=None, truth_idx=(), with_truth=True,
-                  segment: int = 0):
+                  segment: int = 0, unroll: int = 1):
     """``run_terms`` for the INS (same ``Terms``; ``P0`` unused: the alignment's P0
     is data).  The truth-based terms use the world-frame velocity (``truth_idx``
     non-empty) or nothing.
@@ -221,6 +221,7 @@ def run_terms_ins(config: InsConfig, params: InsParams, data, *, P0=None, truth_
         truth_idx: non-empty: the truth terms are computed.
         with_truth: compute the truth terms.
         segment: ``jax.checkpoint`` segment length (0: none).
+        unroll: steps per loop iteration (``scan_terms``).
 
     Returns:
         The per-episode ``Terms``.
@@ -243,7 +244,7 @@ def run_terms_ins(config: InsConfig, params: InsParams, data, *, P0=None, truth_
             t = _step_terms_ins(st.x, st.P, out, tk, params, with_truth, vel_world)
         return (st, Terms(*(a + b for a, b in zip(acc, t)))), None
 
-    return scan_terms(body, state, zero, seq, data.inputs.dt.shape[1], segment)
+    return scan_terms(body, state, zero, seq, data.inputs.dt.shape[1], segment, unroll=unroll)
 
 
 class InsTuneSetup(NamedTuple):

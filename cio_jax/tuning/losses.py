@@ -141,7 +141,7 @@ def _step_terms(state, out, truth_k, params, truth_idx, with_truth, vel_world=No
 
 def run_terms(config: EkfConfig, params: EkfParams, data: TuneData, *, P0=None, truth_idx=(),
               with_truth=True, segment: int = 0, start: EkfState | None = None, burn: int = 0,
-              states: bool = False):
+              states: bool = False, remat: bool = False, unroll: int = 1):
     """Run the filter over ``data`` (T a multiple of ``segment`` when > 0) and
     return the per-episode ``Terms``.  Episode-minor layout (as ``run_batch``);
     ``segment > 0`` scans in ``jax.checkpoint`` segments.  Not jitted.
@@ -161,6 +161,7 @@ def run_terms(config: EkfConfig, params: EkfParams, data: TuneData, *, P0=None, 
             a bad step, which still makes the loss NaN).
         states: also return the filter's state at the start of every segment
             (``segment`` > 0 dividing T): episode-minor, a leading axis of T / segment.
+        remat, unroll: as ``scan_terms``.
 
     Returns:
         The per-episode ``Terms``; with ``states``, ``(Terms, EkfState)``.
@@ -190,10 +191,11 @@ def run_terms(config: EkfConfig, params: EkfParams, data: TuneData, *, P0=None, 
             t = t._replace(**{f: jnp.where(u[2], getattr(t, f), 0.0) for f in Terms._fields if f != "n_bad"})
         return (st, Terms(*(a + b for a, b in zip(acc, t)))), None
 
-    return scan_terms(body, state, zero, seq, T, segment, states=states)
+    return scan_terms(body, state, zero, seq, T, segment, states=states, remat=remat, unroll=unroll)
 
 
-def scan_terms(body, state, zero: Terms, seq, T: int, segment: int, *, states: bool = False):
+def scan_terms(body, state, zero: Terms, seq, T: int, segment: int, *, states: bool = False,
+               remat: bool = False, unroll: int = 1):
     """Scan ``body`` ((filter state, Terms) carry) over the T-step ``seq`` from
     ``(state, zero)`` and return the accumulated ``Terms``; ``segment > 0`` (T a
     multiple of it) scans in ``jax.checkpoint`` segments.  Serves both filters'
@@ -207,6 +209,12 @@ def scan_terms(body, state, zero: Terms, seq, T: int, segment: int, *, states: b
         T: the number of steps.
         segment: the segment length (0: one scan).
         states: also return the filter's state at the start of every segment.
+        remat: differentiated, recompute each step's intermediates from its carry in
+            the backward pass instead of stacking them (``jax.checkpoint`` of the body;
+            a no-op without a gradient).  The time crops' gradient: 12 % faster, 963
+            against 613 kernels (docs/tuning.md, "Speed").
+        unroll: steps per loop iteration (``lax.scan``'s); the forward passes use 2
+            (13 % faster on one core, the same compile time).
 
     Returns:
         The summed ``Terms``; with ``states``, ``(Terms, states)`` (a leading axis of
@@ -218,6 +226,8 @@ def scan_terms(body, state, zero: Terms, seq, T: int, segment: int, *, states: b
     """
     if states and not segment:
         raise TuningError("the states at segment starts need a segment > 0", field="segment")
+    if remat:
+        body = jax.checkpoint(body, policy=jax.checkpoint_policies.nothing_saveable, prevent_cse=False)
     if segment and (T > segment or states):
         if T % segment:
             raise TuningError(f"T={T} is not a multiple of segment={segment} (pad with pad_time)", field="segment")
@@ -225,11 +235,11 @@ def scan_terms(body, state, zero: Terms, seq, T: int, segment: int, *, states: b
         seq = jax.tree_util.tree_map(lambda a: jnp.reshape(a, (nseg, segment) + a.shape[1:]), seq)
 
         def seg_body(carry, useg):
-            return jax.lax.scan(body, carry, useg)[0], (carry[0] if states else None)
+            return jax.lax.scan(body, carry, useg, unroll=unroll)[0], (carry[0] if states else None)
 
         (_, acc), ys = jax.lax.scan(seg_body if states else jax.checkpoint(seg_body), (state, zero), seq)
         return (acc, ys) if states else acc
-    (_, acc), _ = jax.lax.scan(body, (state, zero), seq)
+    (_, acc), _ = jax.lax.scan(body, (state, zero), seq, unroll=unroll)
     return acc
 
 

@@ -134,7 +134,10 @@ class TuneSettings:
         crop_length: each crop's samples (the burn-in included).
         crop_burn: the crop's first samples that only settle the filter.
         crop_refresh: the crops' start states are refreshed (a forward pass over the
-            training episodes) every this many steps.
+            training episodes) every this many steps; None: every ``eval_every`` steps,
+            each refresh then the evaluation's own pass (on the Betaflight sample, 42
+            forward passes instead of 79, the warm ``cio tune`` 35 → 23 s, the validation
+            NLL −3.22346 → −3.22322).
         crop_batches: the identifiability rule's Hessian averages this many fixed draws
             of ``crops`` crops.
     """
@@ -158,7 +161,7 @@ class TuneSettings:
     crops: int = 8
     crop_length: int = 192
     crop_burn: int = 48
-    crop_refresh: int = 5
+    crop_refresh: int | None = None
     crop_batches: int = 1
 
     def transformation(self) -> optax.GradientTransformation:
@@ -173,7 +176,7 @@ class TuneSettings:
                          ("polish", 0), ("eval_train_max", 1), ("crops", 1), ("crop_length", 2),
                          ("crop_burn", 0), ("crop_refresh", 1), ("crop_batches", 1)):
             v = getattr(self, name)
-            if name == "batch" and v is None:
+            if name in ("batch", "crop_refresh") and v is None:
                 continue
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < lo:
                 raise TuningError(f"expected an integer >= {lo}, got {v!r}", field=name)
@@ -200,7 +203,7 @@ def _objective(config, spec, loss, truth_idx, segment, crop=None):
             episodes, states, e, seg = data
             t = be.run_terms(config, params, crop_batch(episodes, e, seg * cseg, length),
                              start=crop_start(states, e, seg, P0), burn=burn, truth_idx=truth_idx,
-                             with_truth=with_truth, segment=0)
+                             with_truth=with_truth, segment=0, remat=True)
         return loss_from_terms(loss, t, n_truth)
 
     return objective
@@ -280,6 +283,12 @@ def step_program(config, spec, loss, truth_idx, segment, opt, crop=None) -> Step
     return StepProgram(config, spec, loss, truth_idx, segment, opt, crop)
 
 
+#: filter steps per loop iteration of the forward passes (``scan_terms``): 2 ran the
+#: states pass of a 3 × 19 800-sample Betaflight tune in 160 against 216 ms (one core),
+#: compiled in the same time; 4 was slower
+FORWARD_UNROLL = 2
+
+
 @functools.lru_cache(maxsize=32)
 def states_runner(config, truth_idx, segment: int) -> Callable:
     """The jitted forward pass that also returns the filter's state at every segment
@@ -300,7 +309,8 @@ def states_runner(config, truth_idx, segment: int) -> Callable:
     tree = jax.tree_util.tree_structure((zero, st))
     return CachedProgram("tune-states", repr((config, tuple(truth_idx), int(segment))),
                          lambda params, data, P0: rt(config, params, data, P0=P0, truth_idx=truth_idx,
-                                                     with_truth=True, segment=segment, states=True),
+                                                     with_truth=True, segment=segment, states=True,
+                                                     unroll=FORWARD_UNROLL),
                          lambda a: tree)
 
 
@@ -321,4 +331,4 @@ def eval_runner(config, truth_idx) -> Callable[..., Terms]:
     zero = jax.tree_util.tree_structure(Terms(*([0.0] * len(Terms._fields))))
     return CachedProgram("tune-eval", repr((config, tuple(truth_idx))),
                          lambda params, data, P0: rt(config, params, data, P0=P0, truth_idx=truth_idx,
-                                                     with_truth=True), lambda a: zero)
+                                                     with_truth=True, unroll=FORWARD_UNROLL), lambda a: zero)

@@ -330,7 +330,7 @@ def tune(config: EkfConfig, data: TuneData, settings: TuneSettings = TuneSetting
     zg = jax.tree_util.tree_map(lambda a: np.ones(np.shape(a), bool), theta)
     for k in range(1, s.steps + 1):
         if crop is not None:
-            if (k - 1) % s.crop_refresh == 0:   # the crops' start states at the current θ
+            if (k - 1) % (s.crop_refresh or s.eval_every) == 0:   # the crops' start states at the current θ
                 if evaluated == k - 1 and runner.kept is not None:
                     states = runner.kept        # the evaluation at this θ ran the pass
                 else:
