@@ -140,6 +140,29 @@ def test_tune_on_crops_lowers_the_validation_loss_and_repeats(data):
     assert again.program.traces == res.program.traces      # no second tracing in the process
 
 
+def test_crops_refresh_at_the_evaluations_by_default(data, monkeypatch):
+    """crop_refresh None: the crops start from the states of the last evaluation's pass
+    (every eval_every steps), so the run's forward passes are its evaluations only."""
+    from cio_jax.tuning import cache
+
+    calls = []
+    orig = cache.CachedProgram.__call__
+
+    def counting(self, *a):
+        calls.append(self.name)
+        return orig(self, *a)
+
+    monkeypatch.setattr(cache.CachedProgram, "__call__", counting)
+    s = dataclasses.replace(CROP_SETTINGS, crop_refresh=None)
+    res = tune(CFG, data, s)
+    n_evals = len(res.history["eval_step"])
+    assert res.history["eval_step"] == [0, 4, 8, 12]
+    assert calls.count("tune-states") == n_evals
+    calls.clear()
+    tune(CFG, data, dataclasses.replace(s, crop_refresh=3))     # refreshes at steps 4, 7, 10 run passes of their own
+    assert calls.count("tune-states") == n_evals + 3
+
+
 def test_short_episodes_keep_the_full_gradient(data):
     res = tune(CFG, data, dataclasses.replace(CROP_SETTINGS, gradient="auto", steps=2))
     assert res.program.crop is None
