@@ -23,7 +23,7 @@ from cio_jax.io import FlightLog
 from cio_jax.model import VehicleConfig, hover_mu, rotor_drag
 from cio_jax.sysid._drag_inputs import body_velocity, free_samples, rotor_speeds, world_from_body
 from cio_jax.sysid._drag_tilt import NAMES as TILT_NAMES
-from cio_jax.sysid._drag_tilt import THRUST_AXIS_MAX, add_tilt, decide, rest_rows
+from cio_jax.sysid._drag_tilt import THRUST_AXIS_PLAUSIBLE, add_tilt, decide, rest_rows
 from cio_jax.sysid._drag_wind import WIND_ITER, wind_columns, wind_estimate, wind_result
 from cio_jax.sysid._drag_types import (BCOEF_DEFAULT, MU_DEFAULT, MU_MAX, REL_SE, SIGNIFICANT, DragFit,
                                        DragOptions)
@@ -356,11 +356,11 @@ def _result(log, cfg, opts, res, info, names, active, held_body, held_bias, rho_
         k = TILT_NAMES[a]
         if k in values:
             alpha[a], alpha_se[a] = values[k], stderr[k]
-            ok = abs(alpha[a]) <= THRUST_AXIS_MAX
-            checks[f"thrust_axis_{axis}"] = {"value": alpha[a], "bound": THRUST_AXIS_MAX, "ok": bool(ok)}
+            ok = abs(alpha[a]) <= THRUST_AXIS_PLAUSIBLE
+            checks[f"thrust_axis_{axis}"] = {"value": alpha[a], "bound": THRUST_AXIS_PLAUSIBLE, "ok": bool(ok)}
             if not ok:
-                warns.append(f"the thrust axis's {axis} offset {alpha[a]:+.3g} is outside +-{THRUST_AXIS_MAX:g} "
-                             f"({np.degrees(np.arctan(THRUST_AXIS_MAX)):.1f} deg): not a mounting error")
+                warns.append(f"the thrust axis's {axis} offset {alpha[a]:+.3g} is outside +-{THRUST_AXIS_PLAUSIBLE:g} "
+                             f"({np.degrees(np.arctan(THRUST_AXIS_PLAUSIBLE)):.1f} deg): not a mounting error")
         else:
             d = tilt["decision"].get(axis, {})
             alpha_held[axis] = {"value": tilt["held"][a], "reason": d.get("reason", "held")}

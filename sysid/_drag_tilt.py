@@ -39,7 +39,7 @@ REST_ACCEL = 0.5
 #: specific force at hover, the drag measurement's own model sigma)
 THRUST_AXIS_SE = 0.005
 #: plausibility: |alpha| above this (5.7 degrees) is not a mounting error
-THRUST_AXIS_MAX = 0.1
+THRUST_AXIS_PLAUSIBLE = 0.1
 NAMES = ("thrust_axis_x", "thrust_axis_y")
 _G = 9.81
 

@@ -1,6 +1,7 @@
 """Vehicle model: configuration, thrust and mixer, multibody dynamics, MJCF."""
 
 from cio_jax.model._validate import PhysicsWarning, read_text, thrust_to_weight
+from cio_jax.model._keys import THRUST_AXIS_MAX
 from cio_jax.model.config import BUILTIN, PwmMap, VehicleConfig, default, load, loads
 from cio_jax.model._derived import derived
 from cio_jax.model.dynamics import (
@@ -32,7 +33,7 @@ from cio_jax.model.rotors import (
 __all__ = [
     # configuration
     "BUILTIN", "PwmMap", "VehicleConfig", "default", "load", "loads", "derived",
-    "PhysicsWarning", "read_text", "thrust_to_weight",
+    "PhysicsWarning", "read_text", "thrust_to_weight", "THRUST_AXIS_MAX",
     # parameters, rotors and mixer
     "VehicleParams", "angular_momentum", "system_inertia",
     "GRAVITY", "Allocation", "allocate", "drag_torque", "hover_speed", "input_wrench", "mixer4", "mixer_matrix",

@@ -48,7 +48,7 @@ from cio_jax.ekf import (
     wheel_speed,
 )
 from cio_jax.geometry import quat_rotate
-from cio_jax.model import default as default_vehicle
+from cio_jax.model import THRUST_AXIS_MAX, default as default_vehicle
 from cio_jax.pipeline.evaluate import choose_events, score_target
 from cio_jax.pipeline.evaluate_ins import DEFAULT_AID_RATE_HZ, resolve_aid
 from cio_jax.tuning.data import TuneData, TuningError
@@ -383,12 +383,12 @@ def load_ins_params(path, base: InsParams | None = None, dtype=jnp.float64):
         elif k == "drag_body":   # the drag measurement's body drag: 0 = none
             ok = np.all(np.isfinite(a) & (a >= 0))
         elif k == "drag_thrust_axis":   # the thrust axis's body x, y per unit z (either sign)
-            ok = np.all(np.isfinite(a) & (np.abs(a) <= 0.2))
+            ok = np.all(np.isfinite(a) & (np.abs(a) <= THRUST_AXIS_MAX))   # the vehicle config's bound
         else:
             ok = np.all(np.isfinite(a) & (a > 0))
         if not ok:
             what = "a finite number" if k == "normal_mean" else "finite numbers >= 0" if k == "drag_body" else (
-                "two finite numbers of magnitude <= 0.2" if k == "drag_thrust_axis" else
+                f"two finite numbers of magnitude <= {THRUST_AXIS_MAX}" if k == "drag_thrust_axis" else
                 "a positive-definite matrix" if k == "R_ground" else
                 "a number > 0 (or \"inf\")" if k.startswith("gate_") or k.endswith("_limit") else "a finite number > 0")
             raise TuningError(f"{path}: params.{k}: expected {what}, got {v!r}", field="params")

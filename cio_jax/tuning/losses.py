@@ -211,8 +211,8 @@ def scan_terms(body, state, zero: Terms, seq, T: int, segment: int, *, states: b
         states: also return the filter's state at the start of every segment.
         remat: differentiated, recompute each step's intermediates from its carry in
             the backward pass instead of stacking them (``jax.checkpoint`` of the body;
-            a no-op without a gradient).  The time crops' gradient: 12 % faster, 963
-            against 613 kernels (docs/tuning.md, "Speed").
+            a no-op without a gradient).  The time crops' gradient: 12 % faster, 613
+            kernels against 963 (docs/tuning.md, "Speed").
         unroll: steps per loop iteration (``lax.scan``'s); the forward passes use 2
             (13 % faster on one core, the same compile time).
 
