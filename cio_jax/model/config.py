@@ -122,6 +122,11 @@ class VehicleConfig:
         coefficient > 0)."""
         return self.drag_rotor > 0.0 or any(c > 0.0 for c in self.drag_body_cda)
 
+    @property
+    def has_thrust_axis(self) -> bool:
+        """Whether ``[drag] thrust_axis`` is off the IMU's z axis (either component ≠ 0)."""
+        return any(a != 0.0 for a in self.drag_thrust_axis)
+
     def params(self):
         """The JAX parameter pytree (arrays; traced, so sweeps do not recompile)."""
         return VehicleParams.from_config(self)
@@ -147,7 +152,7 @@ class VehicleConfig:
             f"bearing_damping = {self.bearing_damping!r}",
             "",
         ]
-        tilted = any(a != 0.0 for a in self.drag_thrust_axis)
+        tilted = self.has_thrust_axis
         drag = [] if not (self.has_drag or tilted) else [
             "[drag]",
             f'rotor = {{ value = {self.drag_rotor!r}, units = "N s/m per rev/s" }}',

@@ -138,10 +138,9 @@ def drag_setup_arrays(vcfg, params, mode, dt: float, *, drag: str = "auto", drag
     f = lambda v: np.asarray(v, dtype)  # noqa: E731
     # the thrust axis's share of the x, y specific force (the vehicle's [drag] thrust_axis);
     # a vehicle without one leaves the term out (the measurement then exactly as without it)
-    alpha = tuple(vcfg.drag_thrust_axis) if vcfg is not None else (0.0, 0.0)
     tilt = params.drag_thrust_axis
-    if tilt is None and any(a != 0.0 for a in alpha):
-        tilt = f(alpha)
+    if tilt is None and vcfg is not None and vcfg.has_thrust_axis:
+        tilt = f(vcfg.drag_thrust_axis)
     p = params._replace(drag_body=f(c), drag_mu_scale=f(drag_mu_scale), drag_thrust_axis=tilt,
                         var_drag=f(DRAG_MODEL_STD**2) if params.var_drag is None else params.var_drag,
                         gate_drag=f(DRAG_GATE) if params.gate_drag is None else params.gate_drag,
